@@ -1,0 +1,3 @@
+from vifuse_cli.cli import main
+
+main()

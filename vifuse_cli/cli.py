@@ -1,0 +1,175 @@
+"""The ``vifuse`` command line: one small function per subcommand, no logic.
+
+Each subcommand parses its options and calls one library function. Exit codes (README):
+0 success, 1 internal error (a bug: traceback shown), 2 bad usage or arguments,
+3 bad input data (unreadable or invalid recording, rig or dataset), 4 output folder locked,
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from vifuse_cli import __version__
+from vifuse_cli.errors import EXIT_INTERRUPTED, EXIT_USAGE, VifuseError
+from vifuse_cli.log import setup_logging
+
+app = typer.Typer(
+    name="vifuse",
+    help="Closed-form visual-inertial estimation for recorded multi-drone flights.\n\n"
+    "Stages: ingest -> detect -> window -> solve -> evaluate; `vifuse run` chains them.\n\n"
+    "Exit codes: 0 ok, 1 internal error, 2 bad usage, 3 bad input data, 4 output locked, 130 interrupted.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"vifuse {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="Print the version and exit.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging on stderr.")] = False,
+) -> None:
+    setup_logging(quiet=quiet, verbose=verbose)
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (created; must not hold a different run).")],
+    scenario: Annotated[str, typer.Option(help="loops, figure8 or hover (near-constant velocity: degenerate).")] = "loops",
+    agents: Annotated[int, typer.Option(help="Number of drones (>= 2).")] = 2,
+    duration: Annotated[float, typer.Option(help="Flight length in seconds, static part included.")] = 12.0,
+    seed: Annotated[int, typer.Option(help="Random seed; same seed, same bytes.")] = 0,
+    fmt: Annotated[str, typer.Option("--format", help="mcap (one ROS 2 MCAP) or asl (EuRoC mav0 folder per agent).")] = "mcap",
+) -> None:
+    """Simulate N quadrotors in a motion-capture room and write what a lab would have recorded.
+
+    Writes OUT/flight.mcap (or OUT/<agent>/mav0/), OUT/rig.yaml with Kalibr camchain and imu YAMLs,
+    and OUT/truth.parquet with the exact state at every IMU sample.
+    """
+    from vifuse_cli.simulate import run_simulation
+
+    run_simulation(out=out, scenario=scenario, n_agents=agents, duration=duration, seed=seed, fmt=fmt)
+
+
+@app.command()
+def ingest(
+    rig: Annotated[Path, typer.Argument(help="Rig YAML naming each agent's recording and calibration.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder to write (replaced atomically).")],
+) -> None:
+    """Read every recording the rig names into OUT/ (imu, frames, camera_info, mocap, bearings Parquet;
+    rig.yaml; manifest.json)."""
+    from vifuse_cli.io.ingest import ingest as run_ingest
+
+    run_ingest(rig, out)
+
+
+@app.command()
+def detect(
+    dataset: Annotated[Path, typer.Argument(help="Dataset folder written by `vifuse ingest`.")],
+    workers: Annotated[int, typer.Option(help="Worker processes (0 = number of cores).")] = 0,
+    overlay: Annotated[Path | None, typer.Option(help="Write PNG overlays of detections to this folder.")] = None,
+    every: Annotated[int, typer.Option(help="With --overlay: every N-th frame.")] = 10,
+) -> None:
+    """Find the red tags in every frame and write OUT/bearings.parquet (unit bearings in the body frame)."""
+    from vifuse_cli.detect import detect_dataset
+
+    detect_dataset(dataset, workers=workers, overlay=overlay, every=every)
+
+
+@app.command()
+def window(
+    dataset: Annotated[Path, typer.Argument(help="Dataset folder with imu and bearings tables.")],
+    length: Annotated[float, typer.Option(help="Window length in seconds.")] = 3.0,
+    stride: Annotated[float, typer.Option(help="Stride between window starts in seconds.")] = 1.0,
+    mode: Annotated[str, typer.Option(help="coop (ordered agent pairs) or single (per agent).")] = "coop",
+    sync_tolerance: Annotated[float, typer.Option(help="Max time difference (s) to pair the two cameras.")] = 0.005,
+    gyro_bias: Annotated[str, typer.Option(help="static, zero or x,y,z in rad/s.")] = "static",
+    at: Annotated[str, typer.Option(help="Reference time: end or start of the window.")] = "end",
+) -> None:
+    """Align clocks, preintegrate the IMU once per flight and write OUT/windows.parquet."""
+    from vifuse_cli.window import build_windows
+
+    build_windows(dataset, length=length, stride=stride, mode=mode, sync_tolerance=sync_tolerance,
+                  gyro_bias=gyro_bias, at=at)
+
+
+@app.command()
+def solve(
+    dataset: Annotated[Path, typer.Argument(help="Dataset folder with windows.parquet.")],
+    solver: Annotated[str, typer.Option(help="coop or single.")] = "coop",
+    method: Annotated[str, typer.Option(help="Comma-separated methods, or all. Default: the most accurate.")] = "default",
+    workers: Annotated[int, typer.Option(help="Worker processes (0 = number of cores).")] = 0,
+) -> None:
+    """Solve every window and write OUT/solutions.parquet; prints a one-line summary per method."""
+    from vifuse_cli.solvers import solve_dataset
+
+    solve_dataset(dataset, solver=solver, methods=method, workers=workers)
+
+
+@app.command()
+def evaluate(
+    dataset: Annotated[Path, typer.Argument(help="Dataset folder with solutions and mocap tables.")],
+    methods: Annotated[str, typer.Option(help="Comma-separated methods to evaluate, or all.")] = "all",
+    json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout.")] = False,
+) -> None:
+    """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
+    from vifuse_cli.evaluate import evaluate_dataset
+
+    evaluate_dataset(dataset, methods=methods, json_out=json_out)
+
+
+@app.command()
+def run(
+    rig: Annotated[Path, typer.Argument(help="Rig YAML.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder.")],
+    config: Annotated[Path | None, typer.Option(help="pipeline.toml with stage parameters.")] = None,
+    force: Annotated[bool, typer.Option(help="Redo every stage.")] = False,
+    workers: Annotated[int, typer.Option(help="Worker processes (0 = number of cores).")] = 0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")] = False,
+) -> None:
+    """Run ingest, detect, window, solve and evaluate; skip stages whose inputs are unchanged."""
+    from vifuse_cli.pipeline import run_pipeline
+
+    run_pipeline(rig, out, config=config, force=force, workers=workers, json_out=json_out)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: maps errors to exit codes and one-line messages on stderr."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except typer.Abort:
+        sys.stderr.write("vifuse: interrupted\n")
+        sys.exit(EXIT_INTERRUPTED)
+    except typer.TyperException as exc:
+        # bad usage: one line naming the option and what was expected (typer's own exceptions)
+        ctx = getattr(exc, "ctx", None)
+        prefix = f"{ctx.command_path}: " if ctx is not None else "vifuse: "
+        message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+        if type(exc).__name__ == "NoArgsIsHelpError" and ctx is not None:
+            sys.stderr.write(ctx.get_help() + "\n")
+            sys.exit(EXIT_USAGE)
+        sys.stderr.write(f"{prefix}error: {message} (see --help)\n")
+        sys.exit(int(getattr(exc, "exit_code", EXIT_USAGE)) or EXIT_USAGE)
+    except VifuseError as exc:
+        sys.stderr.write(f"vifuse: error: {exc}\n")
+        sys.exit(exc.exit_code)
+    except KeyboardInterrupt:
+        sys.stderr.write("vifuse: interrupted\n")
+        sys.exit(EXIT_INTERRUPTED)
+    sys.exit(0)

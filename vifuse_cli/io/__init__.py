@@ -1,0 +1,1 @@
+"""Readers and writers: recordings (MCAP, EuRoC/ASL, CSV), the Parquet dataset store, the rig."""

@@ -1,0 +1,310 @@
+"""The rig file (one per setup) and the Kalibr calibration files it names.
+
+:func:`load_rig` validates the YAML against ``schemas/rig.jsonschema.json``, resolves paths
+relative to the rig file, loads the Kalibr camchain / imu YAMLs, and returns plain dataclasses.
+Every error is a :class:`~vifuse_cli.errors.RigError` naming the file and the key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import yaml
+
+from vifuse_cli.errors import RigError
+from vifuse_cli.schemas import load_json_schema
+
+DEFAULT_TAG_DIAMETER = 0.04
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """Kalibr imu.yaml noise model (continuous-time densities)."""
+
+    gyroscope_noise_density: float = 1.7e-4  # rad/s/sqrt(Hz)
+    gyroscope_random_walk: float = 2.0e-5  # rad/s^2/sqrt(Hz)
+    accelerometer_noise_density: float = 2.0e-3  # m/s^2/sqrt(Hz)
+    accelerometer_random_walk: float = 3.0e-3  # m/s^3/sqrt(Hz)
+    update_rate: float = 200.0  # Hz
+    source: str | None = None  # file it came from; None = defaults (EuRoC-like)
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    """Kalibr ``cam0`` block: pinhole intrinsics, distortion, extrinsics and time shift."""
+
+    intrinsics: tuple[float, float, float, float]  # fu, fv, pu, pv
+    distortion_model: str  # 'radtan' | 'equidistant' | 'none'
+    distortion: tuple[float, ...]
+    resolution: tuple[int, int]  # width, height
+    T_cam_imu: np.ndarray = field(default_factory=lambda: np.eye(4))  # T_C_B
+    timeshift_cam_imu: float = 0.0  # s, t_imu = t_cam + shift
+    camera_model: str = "pinhole"
+    source: str | None = None
+
+    @property
+    def K(self) -> np.ndarray:
+        fu, fv, pu, pv = self.intrinsics
+        return np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
+
+    @property
+    def R_B_C(self) -> np.ndarray:
+        return self.T_cam_imu[:3, :3].T
+
+    @property
+    def camera_centre_b(self) -> np.ndarray:
+        """Camera optical centre in B: ``-R_C_B^T t_C_B``."""
+        r, t = self.T_cam_imu[:3, :3], self.T_cam_imu[:3, 3]
+        return -r.T @ t
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    topic: str | None
+    file: Path | None
+    kalibr: Path | None
+    noise: ImuNoise
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    topic: str | None
+    folder: Path | None
+    camchain: Path | None
+    camera_info_topic: str | None
+    calibration: CameraCalibration | None  # None until CameraInfo is read (no camchain given)
+
+
+@dataclass(frozen=True)
+class MocapConfig:
+    topic: str | None
+    file: Path | None
+    format: str | None
+    rigid_body: str | None
+    up_axis: str
+    T_B_M: np.ndarray
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    name: str
+    source: Path
+    source_kind: str  # 'mcap' | 'asl' | 'csv'
+    imu: ImuConfig
+    camera: CameraConfig | None
+    tags_b: np.ndarray  # (K, 3) tag centres in B, metres
+    tag_diameter: float
+    mocap: MocapConfig | None
+
+
+@dataclass(frozen=True)
+class Rig:
+    path: Path
+    gravity: float
+    clock: str
+    agents: dict[str, AgentConfig]  # in rig order: the first observes the second
+    bearings: Path | None
+    landmarks_w: np.ndarray | None  # (L, 3)
+    raw: dict[str, Any]
+
+    @property
+    def agent_names(self) -> list[str]:
+        return list(self.agents)
+
+    def agent(self, name: str) -> AgentConfig:
+        if name not in self.agents:
+            raise RigError(f"{self.path}: unknown agent {name!r}; the rig has {', '.join(self.agents)}")
+        return self.agents[name]
+
+    def with_agent(self, agent: AgentConfig) -> Rig:
+        agents = dict(self.agents)
+        agents[agent.name] = agent
+        return replace(self, agents=agents)
+
+
+def _read_yaml(path: Path, what: str) -> Any:
+    if not path.exists():
+        raise RigError(f"{path}: {what} not found")
+    if path.is_dir():
+        raise RigError(f"{path}: {what} is a folder, expected a YAML file")
+    try:
+        with path.open("r", encoding="utf-8") as fh:
+            return yaml.safe_load(fh)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise RigError(f"{path}:{where}: invalid YAML ({getattr(exc, 'problem', exc)})") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RigError(f"{path}: cannot read {what}: {exc}") from exc
+
+
+def _key_path(error: jsonschema.ValidationError) -> str:
+    return ".".join(str(p) for p in error.absolute_path) or "(top level)"
+
+
+def _describe(error: jsonschema.ValidationError) -> str:
+    if error.validator == "additionalProperties":
+        return f"{error.message} (allowed: {', '.join(sorted(error.schema.get('properties', {})))})"
+    if error.validator == "required":
+        return error.message
+    return f"{error.message}"
+
+
+def validate_rig_document(doc: Any, path: Path) -> None:
+    """Validate a parsed rig against the JSON Schema; raise RigError naming the first bad key."""
+    if not isinstance(doc, dict):
+        raise RigError(f"{path}: expected a YAML mapping with keys vifuse_rig, agents, ...")
+    validator = jsonschema.Draft202012Validator(load_json_schema("rig"))
+    errors = sorted(validator.iter_errors(doc), key=lambda e: (len(list(e.absolute_path)), _key_path(e)))
+    if errors:
+        e = errors[0]
+        more = f" (and {len(errors) - 1} more problem(s))" if len(errors) > 1 else ""
+        raise RigError(f"{path}: key {_key_path(e)}: {_describe(e)}{more}")
+
+
+def _matrix(value: Any, path: Path, key: str, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        m = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise RigError(f"{path}: key {key}: expected a {shape} array of numbers") from exc
+    if m.shape != shape or not np.all(np.isfinite(m)):
+        raise RigError(f"{path}: key {key}: expected a finite {shape} array, got shape {m.shape}")
+    return m
+
+
+def _check_rigid(m: np.ndarray, path: Path, key: str) -> np.ndarray:
+    r = m[:3, :3]
+    if not np.allclose(r @ r.T, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0 or not np.allclose(
+        m[3], [0, 0, 0, 1]
+    ):
+        raise RigError(f"{path}: key {key}: not a rigid transform (rotation block must be orthonormal, "
+                       "det +1, last row 0 0 0 1)")
+    return m
+
+
+def load_kalibr_imu(path: Path) -> ImuNoise:
+    """Kalibr imu.yaml (``imu0:`` block or keys at top level)."""
+    doc = _read_yaml(path, "Kalibr imu file")
+    block = doc.get("imu0", doc) if isinstance(doc, dict) else None
+    if not isinstance(block, dict):
+        raise RigError(f"{path}: expected a Kalibr imu.yaml mapping (imu0: ...)")
+    keys = ["gyroscope_noise_density", "gyroscope_random_walk", "accelerometer_noise_density",
+            "accelerometer_random_walk", "update_rate"]
+    values = {}
+    for k in keys:
+        if k not in block:
+            raise RigError(f"{path}: key imu0.{k} is missing (Kalibr imu.yaml)")
+        try:
+            values[k] = float(block[k])
+        except (TypeError, ValueError) as exc:
+            raise RigError(f"{path}: key imu0.{k}: expected a number, got {block[k]!r}") from exc
+        if not np.isfinite(values[k]) or values[k] < 0 or (k == "update_rate" and values[k] == 0):
+            raise RigError(f"{path}: key imu0.{k}: expected a positive number, got {block[k]!r}")
+    return ImuNoise(**values, source=str(path))
+
+
+_DISTORTION_ALIASES = {"radtan": "radtan", "plumb_bob": "radtan", "equidistant": "equidistant",
+                       "fisheye": "equidistant", "none": "none"}
+
+
+def load_kalibr_camchain(path: Path, camera: str = "cam0") -> CameraCalibration:
+    """One camera of a Kalibr camchain YAML."""
+    doc = _read_yaml(path, "Kalibr camchain")
+    if not isinstance(doc, dict) or camera not in doc or not isinstance(doc[camera], dict):
+        have = ", ".join(doc) if isinstance(doc, dict) else "nothing"
+        raise RigError(f"{path}: key {camera} is missing (the camchain has {have})")
+    c = doc[camera]
+    pre = f"{camera}."
+    model = str(c.get("camera_model", "pinhole"))
+    if model != "pinhole":
+        raise RigError(f"{path}: key {pre}camera_model: {model!r} is not supported (expected pinhole)")
+    for k in ("intrinsics", "resolution"):
+        if k not in c:
+            raise RigError(f"{path}: key {pre}{k} is missing")
+    intr = _matrix(c["intrinsics"], path, pre + "intrinsics", (4,))
+    res = _matrix(c["resolution"], path, pre + "resolution", (2,))
+    dmodel = str(c.get("distortion_model", "none"))
+    if dmodel not in _DISTORTION_ALIASES:
+        raise RigError(f"{path}: key {pre}distortion_model: {dmodel!r} is not supported "
+                       "(expected radtan, equidistant or none)")
+    dmodel = _DISTORTION_ALIASES[dmodel]
+    coeffs = tuple(float(x) for x in (c.get("distortion_coeffs") or []))
+    expected = {"radtan": (4, 5), "equidistant": (4,), "none": (0,)}[dmodel]
+    if len(coeffs) not in expected:
+        raise RigError(f"{path}: key {pre}distortion_coeffs: {dmodel} needs {expected[0]} coefficients, "
+                       f"got {len(coeffs)}")
+    t = _check_rigid(_matrix(c.get("T_cam_imu", np.eye(4).tolist()), path, pre + "T_cam_imu", (4, 4)),
+                     path, pre + "T_cam_imu")
+    try:
+        shift = float(c.get("timeshift_cam_imu", 0.0))
+    except (TypeError, ValueError) as exc:
+        raise RigError(f"{path}: key {pre}timeshift_cam_imu: expected seconds as a number") from exc
+    if intr[0] <= 0 or intr[1] <= 0:
+        raise RigError(f"{path}: key {pre}intrinsics: focal lengths must be positive")
+    return CameraCalibration(
+        intrinsics=tuple(float(x) for x in intr),  # type: ignore[arg-type]
+        distortion_model=dmodel, distortion=coeffs,
+        resolution=(int(res[0]), int(res[1])), T_cam_imu=t, timeshift_cam_imu=shift,
+        camera_model=model, source=str(path),
+    )
+
+
+def _source_kind(source: Path) -> str:
+    if source.is_dir():
+        if (source / "imu0").is_dir() or (source / "mav0" / "imu0").is_dir():
+            return "asl"
+        return "csv"
+    return "mcap" if source.suffix.lower() == ".mcap" else "csv"
+
+
+def load_rig(path: Path | str) -> Rig:
+    """Load and validate a rig file; every path is resolved relative to it."""
+    path = Path(path).expanduser().absolute()
+    doc = _read_yaml(path, "rig file")
+    validate_rig_document(doc, path)
+    base = path.parent
+
+    def rel(p: str | None) -> Path | None:
+        return None if p is None else (base / Path(p).expanduser())
+
+    agents: dict[str, AgentConfig] = {}
+    for name, a in doc["agents"].items():
+        key = f"agents.{name}"
+        source = rel(a["source"])
+        assert source is not None
+        if not source.exists():
+            raise RigError(f"{path}: key {key}.source: {source} does not exist")
+        imu = a["imu"]
+        kalibr = rel(imu.get("kalibr"))
+        noise = load_kalibr_imu(kalibr) if kalibr is not None else ImuNoise()
+        imu_cfg = ImuConfig(imu.get("topic"), rel(imu.get("file")), kalibr, noise)
+        cam = a.get("camera")
+        cam_cfg = None
+        if cam:
+            camchain = rel(cam.get("camchain"))
+            calib = load_kalibr_camchain(camchain) if camchain is not None else None
+            cam_cfg = CameraConfig(cam.get("topic"), rel(cam.get("folder")), camchain,
+                                   cam.get("camera_info_topic"), calib)
+        tags = np.asarray(a.get("tags") or [], dtype=float).reshape(-1, 3)
+        mocap = a.get("mocap")
+        mocap_cfg = None
+        if mocap:
+            t_b_m = _check_rigid(_matrix(mocap.get("T_B_M", np.eye(4).tolist()), path,
+                                         f"{key}.mocap.T_B_M", (4, 4)), path, f"{key}.mocap.T_B_M")
+            mocap_cfg = MocapConfig(mocap.get("topic"), rel(mocap.get("file")), mocap.get("format"),
+                                    mocap.get("rigid_body"), mocap.get("up_axis", "y"), t_b_m)
+        agents[name] = AgentConfig(
+            name=name, source=source, source_kind=_source_kind(source), imu=imu_cfg, camera=cam_cfg,
+            tags_b=tags, tag_diameter=float(a.get("tag_diameter", DEFAULT_TAG_DIAMETER)), mocap=mocap_cfg,
+        )
+    bearings = rel(doc.get("bearings"))
+    if bearings is not None and not bearings.is_file():
+        raise RigError(f"{path}: key bearings: {bearings} does not exist")
+    landmarks = doc.get("landmarks")
+    lm = np.asarray(landmarks, dtype=float).reshape(-1, 3) if landmarks else None
+    return Rig(path=path, gravity=float(doc.get("gravity", 9.81)), clock=doc.get("clock", "common"),
+               agents=agents, bearings=bearings, landmarks_w=lm, raw=doc)
