@@ -1,0 +1,424 @@
+"""Fast decoders for the fixed-layout ROS 2 messages vifuse reads, with the generic decoder as fallback.
+
+ROS 2 serializes messages as CDR (XCDR1, little endian: encapsulation header ``00 01 00 00``).
+Alignment is relative to the byte after the 4-byte encapsulation header. A ``std_msgs/Header`` is
+``int32 sec, uint32 nanosec, string frame_id`` (uint32 length including the NUL, then the bytes).
+For ``sensor_msgs/msg/Imu`` and ``geometry_msgs/msg/PoseStamped`` everything after the header is
+float64s aligned to 8, so the payload length alone fixes every offset: a whole batch of same-length
+messages is decoded with one ``numpy.frombuffer`` over a structured dtype. Other layouts are decoded
+per message with :mod:`struct`. Anything the fast path does not recognise (big-endian or XCDR2
+encapsulation, unexpected length) goes to ``mcap_ros2``'s generic decoder, which gives identical
+values (tested).
+
+Every decoder returns plain columns: ``t_ns`` is ``header.stamp`` as int64 nanoseconds.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vifuse_cli.io import ros2_msgs
+
+_LE = b"\x00\x01"  # CDR_LE encapsulation id
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+_F64x7 = struct.Struct("<7d")
+_IMU_TAIL = 296  # quaternion + 9 cov + vector3 + 9 cov + vector3 + 9 cov, float64
+_POSE_TAIL = 56  # 7 float64
+
+
+class CdrDecodeError(ValueError):
+    """A payload that is not a valid CDR message of the expected type."""
+
+
+def _align(pos: int, n: int) -> int:
+    """Align absolute buffer position ``pos`` to ``n`` relative to the CDR origin (offset 4)."""
+    rel = pos - 4
+    return 4 + ((rel + n - 1) // n) * n
+
+
+def _header_end(buf: bytes | memoryview) -> int:
+    """Offset just past ``header.frame_id``."""
+    (flen,) = _U32.unpack_from(buf, 12)
+    end = 16 + flen
+    if flen == 0 or end > len(buf):
+        raise CdrDecodeError("bad header.frame_id length")
+    return end
+
+
+def _string(buf: bytes | memoryview, pos: int) -> tuple[str, int]:
+    pos = _align(pos, 4)
+    (n,) = _U32.unpack_from(buf, pos)
+    start = pos + 4
+    end = start + n
+    if n == 0 or end > len(buf):
+        raise CdrDecodeError("bad string length")
+    return bytes(buf[start:end - 1]).decode("utf-8", errors="replace"), end
+
+
+def _stamp_ns(sec: int, nanosec: int) -> int:
+    return sec * 1_000_000_000 + nanosec
+
+
+# --------------------------------------------------------------------------------------------- columns
+
+
+@dataclass
+class ImuColumns:
+    t_ns: np.ndarray
+    gyro: np.ndarray  # (N, 3)
+    accel: np.ndarray  # (N, 3)
+
+
+@dataclass
+class PoseColumns:
+    t_ns: np.ndarray
+    position: np.ndarray  # (N, 3)
+    quat_xyzw: np.ndarray  # (N, 4)
+    child_frame_id: list[str] | None = None  # TransformStamped only
+
+
+@dataclass
+class FrameRecord:
+    t_ns: int
+    encoding: str  # 'jpeg', 'png', ... for CompressedImage (format as given, lower case); Image.encoding
+    width: int
+    height: int
+    data: bytes
+    step: int = 0
+    is_bigendian: int = 0
+
+
+@dataclass
+class CameraInfoRecord:
+    t_ns: int
+    width: int
+    height: int
+    distortion_model: str
+    d: list[float]
+    k: list[float]
+    p: list[float] = field(default_factory=list)
+
+
+# --------------------------------------------------------------------------------------------- fast
+
+
+def _imu_dtype(length: int) -> np.dtype:
+    p = length - _IMU_TAIL
+    return np.dtype({
+        "names": ["enc", "sec", "nanosec", "flen", "gyro", "accel"],
+        "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 3)],
+        "offsets": [0, 4, 8, 12, p + 32 + 72, p + 32 + 72 + 24 + 72],
+        "itemsize": length,
+    })
+
+
+def _pose_dtype(length: int) -> np.dtype:
+    p = length - _POSE_TAIL
+    return np.dtype({
+        "names": ["enc", "sec", "nanosec", "flen", "position", "quat"],
+        "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 4)],
+        "offsets": [0, 4, 8, 12, p, p + 24],
+        "itemsize": length,
+    })
+
+
+def _batch_fixed(payloads: Sequence[bytes], dtype_for: Callable[[int], np.dtype], tail: int
+                 ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Decode same-layout messages in one go; None if any payload is not plain CDR_LE of that layout.
+
+    Returns (structured rows, order) where ``order`` maps rows back to input positions.
+    """
+    lengths = np.fromiter((len(b) for b in payloads), dtype=np.int64, count=len(payloads))
+    order_parts, rows_parts = [], []
+    for length in np.unique(lengths):
+        length = int(length)
+        if length < 16 + tail:
+            return None
+        idx = np.flatnonzero(lengths == length)
+        blob = b"".join(payloads[i] for i in idx) if len(idx) != len(payloads) else b"".join(payloads)
+        rows = np.frombuffer(blob, dtype=dtype_for(length))
+        # encapsulation CDR_LE, and the frame_id length must put the float64 block exactly at length - tail
+        if not np.all(rows["enc"] == 0x0100):
+            return None
+        flen = rows["flen"].astype(np.int64)
+        expected = 4 + ((12 + flen + 7) // 8) * 8
+        if np.any(flen == 0) or np.any(expected != length - tail):
+            return None
+        order_parts.append(idx)
+        rows_parts.append(rows)
+    return rows_parts, order_parts  # type: ignore[return-value]
+
+
+def _stamps(rows: np.ndarray) -> np.ndarray:
+    return rows["sec"].astype(np.int64) * 1_000_000_000 + rows["nanosec"].astype(np.int64)
+
+
+def fast_imu(payloads: Sequence[bytes]) -> ImuColumns | None:
+    """Vectorized ``sensor_msgs/msg/Imu`` decoding; None when the generic decoder must be used."""
+    n = len(payloads)
+    if n == 0:
+        return ImuColumns(np.empty(0, np.int64), np.empty((0, 3)), np.empty((0, 3)))
+    got = _batch_fixed(payloads, _imu_dtype, _IMU_TAIL)
+    if got is None:
+        return None
+    t = np.empty(n, np.int64)
+    gyro = np.empty((n, 3))
+    accel = np.empty((n, 3))
+    for rows, idx in zip(*got, strict=True):
+        t[idx] = _stamps(rows)
+        gyro[idx] = rows["gyro"]
+        accel[idx] = rows["accel"]
+    return ImuColumns(t, gyro, accel)
+
+
+def fast_pose_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
+    """Vectorized ``geometry_msgs/msg/PoseStamped`` decoding; None when the generic decoder must be used."""
+    n = len(payloads)
+    if n == 0:
+        return PoseColumns(np.empty(0, np.int64), np.empty((0, 3)), np.empty((0, 4)))
+    got = _batch_fixed(payloads, _pose_dtype, _POSE_TAIL)
+    if got is None:
+        return None
+    t = np.empty(n, np.int64)
+    pos = np.empty((n, 3))
+    quat = np.empty((n, 4))
+    for rows, idx in zip(*got, strict=True):
+        t[idx] = _stamps(rows)
+        pos[idx] = rows["position"]
+        quat[idx] = rows["quat"]
+    return PoseColumns(t, pos, quat)
+
+
+def fast_transform_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
+    n = len(payloads)
+    t = np.empty(n, np.int64)
+    pos = np.empty((n, 3))
+    quat = np.empty((n, 4))
+    children: list[str] = []
+    try:
+        for i, b in enumerate(payloads):
+            if b[:2] != _LE:
+                return None
+            sec, nsec = _STAMP.unpack_from(b, 4)
+            child, end = _string(b, _header_end(b))
+            p = _align(end, 8)
+            if p + _POSE_TAIL != len(b):
+                return None
+            v = _F64x7.unpack_from(b, p)
+            t[i] = _stamp_ns(sec, nsec)
+            pos[i] = v[:3]
+            quat[i] = v[3:]
+            children.append(child)
+    except (struct.error, CdrDecodeError):
+        return None
+    return PoseColumns(t, pos, quat, children)
+
+
+def fast_compressed_image(b: bytes) -> FrameRecord | None:
+    if b[:2] != _LE:
+        return None
+    try:
+        sec, nsec = _STAMP.unpack_from(b, 4)
+        fmt, end = _string(b, _header_end(b))
+        pos = _align(end, 4)
+        (n,) = _U32.unpack_from(b, pos)
+        start = pos + 4
+        if start + n > len(b):
+            return None
+    except (struct.error, CdrDecodeError):
+        return None
+    return FrameRecord(_stamp_ns(sec, nsec), fmt, 0, 0, b[start:start + n])
+
+
+def fast_image(b: bytes) -> FrameRecord | None:
+    if b[:2] != _LE:
+        return None
+    try:
+        sec, nsec = _STAMP.unpack_from(b, 4)
+        pos = _align(_header_end(b), 4)
+        height, width = struct.unpack_from("<II", b, pos)
+        enc, end = _string(b, pos + 8)
+        is_big = b[end]
+        pos = _align(end + 1, 4)
+        step, n = struct.unpack_from("<II", b, pos)
+        start = pos + 8
+        if start + n > len(b):
+            return None
+    except (struct.error, CdrDecodeError, IndexError):
+        return None
+    return FrameRecord(_stamp_ns(sec, nsec), enc, width, height, b[start:start + n], step, is_big)
+
+
+def fast_camera_info(b: bytes) -> CameraInfoRecord | None:
+    if b[:2] != _LE:
+        return None
+    try:
+        sec, nsec = _STAMP.unpack_from(b, 4)
+        pos = _align(_header_end(b), 4)
+        height, width = struct.unpack_from("<II", b, pos)
+        model, end = _string(b, pos + 8)
+        pos = _align(end, 4)
+        (nd,) = _U32.unpack_from(b, pos)
+        pos = _align(pos + 4, 8) if nd else pos + 4
+        d = list(struct.unpack_from(f"<{nd}d", b, pos))
+        pos = _align(pos + 8 * nd, 8)
+        k = list(struct.unpack_from("<9d", b, pos))
+        p = list(struct.unpack_from("<12d", b, pos + 72 + 72))
+    except (struct.error, CdrDecodeError):
+        return None
+    return CameraInfoRecord(_stamp_ns(sec, nsec), width, height, model, d, k, p)
+
+
+# --------------------------------------------------------------------------------------------- generic
+
+
+class GenericDecoder:
+    """``mcap_ros2``'s dynamic decoder for one schema (slow: about 5x the raw read rate)."""
+
+    def __init__(self, schema_name: str, schema_text: str):
+        from mcap_ros2._dynamic import generate_dynamic
+
+        types = generate_dynamic(schema_name, schema_text)
+        if schema_name not in types:
+            raise CdrDecodeError(f"cannot parse the ros2msg definition of {schema_name}")
+        self.name = schema_name
+        self._decode = types[schema_name]
+
+    def __call__(self, payload: bytes) -> Any:
+        try:
+            return self._decode(payload)
+        except Exception as exc:  # the generic decoder raises assorted errors on bad bytes
+            raise CdrDecodeError(f"{type(exc).__name__}: {exc}") from exc
+
+    def imu(self, payloads: Sequence[bytes]) -> ImuColumns:
+        n = len(payloads)
+        t, g, a = np.empty(n, np.int64), np.empty((n, 3)), np.empty((n, 3))
+        for i, b in enumerate(payloads):
+            m = self(b)
+            t[i] = _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec)
+            w, f = m.angular_velocity, m.linear_acceleration
+            g[i] = (w.x, w.y, w.z)
+            a[i] = (f.x, f.y, f.z)
+        return ImuColumns(t, g, a)
+
+    def pose_stamped(self, payloads: Sequence[bytes]) -> PoseColumns:
+        n = len(payloads)
+        t, p, q = np.empty(n, np.int64), np.empty((n, 3)), np.empty((n, 4))
+        for i, b in enumerate(payloads):
+            m = self(b)
+            t[i] = _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec)
+            pp, qq = m.pose.position, m.pose.orientation
+            p[i] = (pp.x, pp.y, pp.z)
+            q[i] = (qq.x, qq.y, qq.z, qq.w)
+        return PoseColumns(t, p, q)
+
+    def transform_stamped(self, payloads: Sequence[bytes]) -> PoseColumns:
+        n = len(payloads)
+        t, p, q = np.empty(n, np.int64), np.empty((n, 3)), np.empty((n, 4))
+        children = []
+        for i, b in enumerate(payloads):
+            m = self(b)
+            t[i] = _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec)
+            pp, qq = m.transform.translation, m.transform.rotation
+            p[i] = (pp.x, pp.y, pp.z)
+            q[i] = (qq.x, qq.y, qq.z, qq.w)
+            children.append(m.child_frame_id)
+        return PoseColumns(t, p, q, children)
+
+    def compressed_image(self, b: bytes) -> FrameRecord:
+        m = self(b)
+        t = _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec)
+        return FrameRecord(t, m.format, 0, 0, bytes(m.data))
+
+    def image(self, b: bytes) -> FrameRecord:
+        m = self(b)
+        return FrameRecord(_stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec), m.encoding, int(m.width),
+                           int(m.height), bytes(m.data), int(m.step), int(m.is_bigendian))
+
+    def camera_info(self, b: bytes) -> CameraInfoRecord:
+        m = self(b)
+        return CameraInfoRecord(_stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec), int(m.width),
+                                int(m.height), m.distortion_model, [float(x) for x in m.d],
+                                [float(x) for x in m.k], [float(x) for x in m.p])
+
+
+SUPPORTED_TYPES = {
+    "imu": (ros2_msgs.IMU,),
+    "camera": (ros2_msgs.COMPRESSED_IMAGE, ros2_msgs.IMAGE),
+    "mocap": (ros2_msgs.POSE_STAMPED, ros2_msgs.TRANSFORM_STAMPED),
+    "camera_info": (ros2_msgs.CAMERA_INFO,),
+}
+
+
+def normalize_type_name(name: str) -> str:
+    """``sensor_msgs/Imu`` (ROS 1 style, some converters) -> ``sensor_msgs/msg/Imu``."""
+    parts = name.split("/")
+    if len(parts) == 2:
+        return f"{parts[0]}/msg/{parts[1]}"
+    return name
+
+
+class MessageDecoder:
+    """Decode the payloads of one channel: the fast path first, the generic decoder where it declines.
+
+    ``use_fast=False`` forces the generic decoder (used by the tests that compare both).
+    """
+
+    def __init__(self, schema_name: str, schema_text: str, use_fast: bool = True):
+        self.type = normalize_type_name(schema_name)
+        self._schema_name, self._schema_text = schema_name, schema_text
+        self._generic: GenericDecoder | None = None
+        self.use_fast = use_fast
+        self.fallbacks = 0  # messages that went through the generic decoder
+
+    @property
+    def generic(self) -> GenericDecoder:
+        if self._generic is None:
+            self._generic = GenericDecoder(self._schema_name, self._schema_text)
+        return self._generic
+
+    def imu(self, payloads: Sequence[bytes]) -> ImuColumns:
+        out = fast_imu(payloads) if self.use_fast else None
+        if out is None:
+            self.fallbacks += len(payloads)
+            out = self.generic.imu(payloads)
+        return out
+
+    def pose(self, payloads: Sequence[bytes]) -> PoseColumns:
+        if self.type == ros2_msgs.POSE_STAMPED:
+            out = fast_pose_stamped(payloads) if self.use_fast else None
+            if out is None:
+                self.fallbacks += len(payloads)
+                out = self.generic.pose_stamped(payloads)
+            return out
+        out = fast_transform_stamped(payloads) if self.use_fast else None
+        if out is None:
+            self.fallbacks += len(payloads)
+            out = self.generic.transform_stamped(payloads)
+        return out
+
+    def frame(self, payload: bytes) -> FrameRecord:
+        if self.type == ros2_msgs.COMPRESSED_IMAGE:
+            out = fast_compressed_image(payload) if self.use_fast else None
+            if out is None:
+                self.fallbacks += 1
+                out = self.generic.compressed_image(payload)
+            return out
+        out = fast_image(payload) if self.use_fast else None
+        if out is None:
+            self.fallbacks += 1
+            out = self.generic.image(payload)
+        return out
+
+    def camera_info(self, payload: bytes) -> CameraInfoRecord:
+        out = fast_camera_info(payload) if self.use_fast else None
+        if out is None:
+            self.fallbacks += 1
+            out = self.generic.camera_info(payload)
+        return out

@@ -1,0 +1,431 @@
+"""Streaming reader for ROS 2 MCAP recordings, robust to the ways real recordings break.
+
+:class:`McapFile` opens a file, reads its summary with ``mcap.reader.make_reader`` when there is one
+(channels, schemas, per-channel message counts, chunk indexes), and then streams the data section
+once, in file order, chunk by chunk: for every chunk it yields, per wanted channel, the log times and
+raw CDR payloads (:class:`Batch`), which the caller decodes in bulk (:mod:`vifuse_cli.io.cdr`).
+Memory is bounded by one chunk. Chunks without a wanted channel are skipped undecompressed when the
+summary's chunk index says so.
+
+The record loop is our own (a few ``struct.unpack_from`` per message, cheaper than building
+``mcap.records.Message`` objects) because it must also:
+
+- read a **truncated** file (recorder crash: no footer or summary) up to its last complete record,
+  reporting the offset and the number of bytes left unread (:attr:`ScanReport.truncated_at`);
+- locate a **corrupt chunk** (bad compression, CRC mismatch, broken inner record) by byte offset: with
+  ``on_corrupt="error"`` a :class:`~vifuse_cli.errors.RecordingError` names the file and offset; with
+  ``"skip"`` the chunk is left out and its messages are counted per topic from the message indexes that
+  follow it.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+from collections import defaultdict
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vifuse_cli.errors import RecordingError
+
+MAGIC = b"\x89MCAP0\r\n"
+
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
+OP_DATA_END = 0x0F
+_MAX_OPCODE = 0x0F
+
+_REC = struct.Struct("<BQ")
+_MSG = struct.Struct("<HIQQ")
+_CHUNK_HEAD = struct.Struct("<QQQI")
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+
+UNCHUNKED_BATCH = 2048  # messages per batch for files without chunks
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    id: int
+    topic: str
+    message_encoding: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes = field(repr=False)
+
+    @property
+    def schema_text(self) -> str:
+        return self.schema_data.decode("utf-8", errors="replace")
+
+
+@dataclass
+class Batch:
+    """Messages of one channel from one chunk, in file order."""
+
+    channel: ChannelInfo
+    log_t_ns: np.ndarray  # int64
+    payloads: list[bytes]
+
+
+@dataclass
+class CorruptChunk:
+    offset: int
+    reason: str
+    lost: dict[str, int] = field(default_factory=dict)  # topic -> messages left out (from message indexes)
+
+
+@dataclass
+class ScanReport:
+    """What the scan saw beyond the messages it delivered."""
+
+    has_summary: bool = False
+    truncated_at: int | None = None  # byte offset of the first incomplete record
+    truncated_bytes: int = 0
+    corrupt_chunks: list[CorruptChunk] = field(default_factory=list)
+    delivered: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # wanted topic -> messages
+    other_topics: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # topic -> messages
+    topics: dict[str, ChannelInfo] = field(default_factory=dict)  # every topic seen
+    summary_counts: dict[str, int] | None = None  # from the summary statistics
+
+
+def _read_string(buf: memoryview | bytes, pos: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, pos)
+    end = pos + 4 + n
+    if end > len(buf):
+        raise ValueError("string runs past the record")
+    return bytes(buf[pos + 4:end]).decode("utf-8"), end
+
+
+def _parse_schema(body: memoryview | bytes) -> tuple[int, str, str, bytes]:
+    (sid,) = _U16.unpack_from(body, 0)
+    name, pos = _read_string(body, 2)
+    enc, pos = _read_string(body, pos)
+    (n,) = _U32.unpack_from(body, pos)
+    if pos + 4 + n > len(body):
+        raise ValueError("schema data runs past the record")
+    return sid, name, enc, bytes(body[pos + 4:pos + 4 + n])
+
+
+def _parse_channel(body: memoryview | bytes) -> tuple[int, int, str, str]:
+    cid, sid = struct.unpack_from("<HH", body, 0)
+    topic, pos = _read_string(body, 4)
+    enc, pos = _read_string(body, pos)
+    return cid, sid, topic, enc
+
+
+def _decompress(compression: str, data: bytes | memoryview, size: int) -> bytes:
+    if compression == "":
+        return bytes(data)
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(bytes(data))
+    raise ValueError(f"unsupported chunk compression {compression!r} (expected zstd, lz4 or none)")
+
+
+class McapFile:
+    """One MCAP file, read once in a streaming pass.
+
+    Parameters
+    ----------
+    path
+        The ``.mcap`` file.
+    on_corrupt
+        ``"error"`` (default): a corrupt chunk raises RecordingError naming the byte offset;
+        ``"skip"``: it is left out and counted in :attr:`report`.
+    """
+
+    def __init__(self, path: Path | str, on_corrupt: str = "error"):
+        self.path = Path(path)
+        if on_corrupt not in ("error", "skip"):
+            raise ValueError(f"on_corrupt must be 'error' or 'skip', got {on_corrupt!r}")
+        self.on_corrupt = on_corrupt
+        self.size = self.path.stat().st_size
+        self.report = ScanReport()
+        self._schemas: dict[int, tuple[str, str, bytes]] = {}
+        self._channels: dict[int, ChannelInfo] = {}
+        self._chunk_channels: dict[int, set[int]] = {}  # chunk offset -> channel ids (summary)
+        self._chunk_offsets: list[int] = []
+        with self.path.open("rb") as fh:
+            head = fh.read(8)
+            if head != MAGIC:
+                raise RecordingError(f"{self.path}: not an MCAP file (bad magic bytes at offset 0)")
+            fh.seek(max(self.size - 8, 0))
+            tail_ok = self.size >= 16 and fh.read(8) == MAGIC
+        self._complete = tail_ok  # ends with the magic: not cut off (it may still lack a summary)
+        if tail_ok:
+            self._read_summary()
+
+    # ------------------------------------------------------------------ summary
+
+    def _read_summary(self) -> None:
+        from mcap.reader import make_reader
+
+        try:
+            with self.path.open("rb") as fh:
+                summary = make_reader(fh).get_summary()
+        except Exception:  # a damaged summary is the same as none: the data section is scanned
+            return
+        if summary is None:
+            return
+        self.report.has_summary = True
+        for sid, s in summary.schemas.items():
+            self._schemas[sid] = (s.name, s.encoding, s.data)
+        for cid, c in summary.channels.items():
+            self._channels[cid] = self._channel_info(cid, c.schema_id, c.topic, c.message_encoding)
+            self.report.topics.setdefault(c.topic, self._channels[cid])
+        if summary.statistics is not None and summary.statistics.channel_message_counts:
+            counts: dict[str, int] = defaultdict(int)
+            for cid, n in summary.statistics.channel_message_counts.items():
+                if cid in self._channels:
+                    counts[self._channels[cid].topic] += int(n)
+            for c in self._channels.values():
+                counts.setdefault(c.topic, 0)
+            self.report.summary_counts = dict(counts)
+        for ci in summary.chunk_indexes:
+            if ci.message_index_offsets:
+                self._chunk_channels[ci.chunk_start_offset] = set(ci.message_index_offsets)
+            self._chunk_offsets.append(ci.chunk_start_offset)
+        self._chunk_offsets.sort()
+
+    def _channel_info(self, cid: int, sid: int, topic: str, msg_enc: str) -> ChannelInfo:
+        name, enc, data = self._schemas.get(sid, ("", "", b""))
+        return ChannelInfo(cid, topic, msg_enc, name, enc, data)
+
+    def summary_topics(self) -> dict[str, ChannelInfo] | None:
+        """Topics from the summary (None when the file has no usable summary)."""
+        return dict(self.report.topics) if self.report.has_summary else None
+
+    def describe_topics(self) -> str:
+        topics = self.report.topics
+        if not topics:
+            return "no topics"
+        return ", ".join(f"{t} ({c.schema_name or 'no schema'})" for t, c in sorted(topics.items()))
+
+    # ------------------------------------------------------------------ scan
+
+    def iter_batches(self, topics: Iterable[str]) -> Iterator[Batch]:
+        """Stream every message of ``topics`` once, in file order, as per-chunk batches."""
+        wanted_topics = set(topics)
+        report = self.report
+        count_others = report.summary_counts is None
+        with self.path.open("rb", buffering=0) as raw:
+            fh = io.BufferedReader(raw, buffer_size=1 << 20)
+            fh.seek(8)
+            pos = 8
+            pending_corrupt: CorruptChunk | None = None
+            loose: dict[int, tuple[list[int], list[bytes]]] = {}
+            loose_n = 0
+            while True:
+                head = fh.read(9)
+                if len(head) < 9:
+                    self._truncated(pos)
+                    break
+                op, length = _REC.unpack(head)
+                body_start = pos + 9
+                bad_opcode = op == 0 or _MAX_OPCODE < op < 0x80
+                if bad_opcode or length > self.size - body_start:
+                    if not self._complete:  # recorder crash: the last record was cut off
+                        self._truncated(pos)
+                        break
+                    what = f"invalid record header (opcode {op})" if bad_opcode else (
+                        f"record length {length} runs past the end of the file")
+                    cc = self._corrupt(pos, what)  # raises unless on_corrupt == "skip"
+                    nxt = self._next_chunk_offset(pos)
+                    if nxt is None:
+                        cc.lost["<rest of file>"] = self.size - pos
+                        break
+                    fh.seek(nxt)
+                    pos = nxt
+                    continue
+                if op == OP_MESSAGE_INDEX and pending_corrupt is not None:
+                    body = fh.read(length)
+                    (cid,) = _U16.unpack_from(body, 0)
+                    (n,) = _U32.unpack_from(body, 2)
+                    ch = self._channels.get(cid)
+                    topic = ch.topic if ch else f"<channel {cid}>"
+                    pending_corrupt.lost[topic] = pending_corrupt.lost.get(topic, 0) + n // 16
+                    pos = body_start + length
+                    continue
+                pending_corrupt = None
+                if op == OP_CHUNK:
+                    want = self._chunk_wanted(pos, wanted_topics)
+                    if want is False:
+                        fh.seek(length, io.SEEK_CUR)
+                    else:
+                        body = fh.read(length)
+                        try:
+                            records = self._chunk_records(body)
+                        except ValueError as exc:
+                            pending_corrupt = self._corrupt(pos, str(exc))
+                        else:
+                            try:
+                                yield from self._scan_records(records, wanted_topics, count_others, pos)
+                            except _CorruptInner as exc:
+                                pending_corrupt = self._corrupt(pos, str(exc))
+                elif op in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
+                    body = fh.read(length)
+                    if op == OP_MESSAGE:
+                        cid, _seq, log_t, _pub = _MSG.unpack_from(body, 0)
+                        ch = self._channels.get(cid)
+                        if ch is None:
+                            raise RecordingError(f"{self.path}: message at byte offset {pos} uses channel "
+                                                 f"{cid}, which no Channel record defines")
+                        if ch.topic in wanted_topics:
+                            bucket = loose.setdefault(cid, ([], []))
+                            bucket[0].append(log_t)
+                            bucket[1].append(body[22:])
+                            loose_n += 1
+                            if loose_n >= UNCHUNKED_BATCH:
+                                yield from self._flush(loose)
+                                loose_n = 0
+                        elif count_others:
+                            report.other_topics[ch.topic] += 1
+                    else:
+                        self._definition(op, body, pos)
+                elif op in (OP_DATA_END, OP_FOOTER):
+                    break
+                else:
+                    fh.seek(length, io.SEEK_CUR)
+                pos = body_start + length
+            yield from self._flush(loose)
+        if report.summary_counts is not None:
+            for topic, n in report.summary_counts.items():
+                if topic not in wanted_topics and n:
+                    report.other_topics[topic] = n
+            if report.corrupt_chunks:  # what the message indexes did not account for
+                last = report.corrupt_chunks[-1]
+                for topic in wanted_topics:
+                    counted = sum(c.lost.get(topic, 0) for c in report.corrupt_chunks)
+                    missing = report.summary_counts.get(topic, 0) - report.delivered.get(topic, 0) - counted
+                    if missing > 0:
+                        last.lost[topic] = last.lost.get(topic, 0) + missing
+
+    def _flush(self, loose: dict[int, tuple[list[int], list[bytes]]]) -> Iterator[Batch]:
+        for cid, (times, payloads) in loose.items():
+            if payloads:
+                ch = self._channels[cid]
+                self.report.delivered[ch.topic] += len(payloads)
+                yield Batch(ch, np.asarray(times, dtype=np.int64), payloads)
+        loose.clear()
+
+    def _chunk_wanted(self, offset: int, wanted_topics: set[str]) -> bool | None:
+        """False if the summary says the chunk at ``offset`` holds none of the wanted topics."""
+        if not self.report.has_summary or self.report.summary_counts is None:
+            return None
+        ids = self._chunk_channels.get(offset)
+        if ids is None:
+            return None
+        return any(self._channels[c].topic in wanted_topics for c in ids if c in self._channels)
+
+    def _chunk_records(self, body: bytes) -> bytes:
+        try:
+            _start, _end, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
+            compression, pos = _read_string(body, 28)
+            (n,) = _U64.unpack_from(body, pos)
+        except (struct.error, UnicodeDecodeError) as exc:
+            raise ValueError(f"unreadable chunk header ({exc})") from exc
+        if pos + 8 + n > len(body):
+            raise ValueError("chunk data runs past the record")
+        try:
+            data = _decompress(compression, memoryview(body)[pos + 8:pos + 8 + n], usize)
+        except ValueError:
+            raise
+        except Exception as exc:  # zstd/lz4 raise their own error types
+            raise ValueError(f"{compression} decompression failed ({exc})") from exc
+        if len(data) != usize:
+            raise ValueError(f"chunk decompressed to {len(data)} bytes, header says {usize}")
+        if crc != 0 and zlib.crc32(data) != crc:
+            raise ValueError("chunk CRC mismatch")
+        return data
+
+    def _scan_records(self, data: bytes, wanted_topics: set[str], count_others: bool,
+                      chunk_offset: int) -> Iterator[Batch]:
+        """Messages inside one decompressed chunk. Validates the whole chunk before yielding anything."""
+        rec_unpack, msg_unpack = _REC.unpack_from, _MSG.unpack_from
+        channels = self._channels
+        buckets: dict[int, tuple[list[int], list[bytes]]] = {}
+        others = self.report.other_topics
+        wanted_ids = {cid for cid, c in channels.items() if c.topic in wanted_topics}
+        pos, n = 0, len(data)
+        while pos < n:
+            if pos + 9 > n:
+                raise _CorruptInner("record header runs past the chunk end")
+            op, length = rec_unpack(data, pos)
+            body = pos + 9
+            end = body + length
+            if end > n:
+                raise _CorruptInner(f"inner record (opcode {op}) runs past the chunk end")
+            if op == OP_MESSAGE:
+                if length < 22:
+                    raise _CorruptInner("message record shorter than its fixed fields")
+                cid, _seq, log_t, _pub = msg_unpack(data, body)
+                if cid in wanted_ids:
+                    b = buckets.get(cid)
+                    if b is None:
+                        b = buckets[cid] = ([], [])
+                    b[0].append(log_t)
+                    b[1].append(data[body + 22:end])
+                elif cid not in channels:
+                    raise _CorruptInner(f"message uses channel {cid}, which no Channel record defines")
+                elif count_others:
+                    others[channels[cid].topic] += 1
+            elif op in (OP_SCHEMA, OP_CHANNEL):
+                try:
+                    self._definition(op, data[body:end], chunk_offset)
+                except ValueError as exc:
+                    raise _CorruptInner(str(exc)) from exc
+                wanted_ids = {cid for cid, c in channels.items() if c.topic in wanted_topics}
+            elif op == 0 or _MAX_OPCODE < op < 0x80:
+                raise _CorruptInner(f"invalid inner record opcode {op}")
+            pos = end
+        yield from self._flush(buckets)
+
+    def _definition(self, op: int, body: bytes, offset: int) -> None:
+        try:
+            if op == OP_SCHEMA:
+                sid, name, enc, data = _parse_schema(body)
+                self._schemas[sid] = (name, enc, data)
+            else:
+                cid, sid, topic, enc = _parse_channel(body)
+                if cid not in self._channels or not self._channels[cid].schema_name:
+                    if sid != 0 and sid not in self._schemas:
+                        raise ValueError(f"channel {topic!r} refers to schema {sid}, which is not defined")
+                    self._channels[cid] = self._channel_info(cid, sid, topic, enc)
+                    self.report.topics.setdefault(topic, self._channels[cid])
+        except (struct.error, UnicodeDecodeError) as exc:
+            what = "schema" if op == OP_SCHEMA else "channel"
+            raise ValueError(f"unreadable {what} record ({exc})") from exc
+
+    # ------------------------------------------------------------------ faults
+
+    def _truncated(self, pos: int) -> None:
+        self.report.truncated_at = pos
+        self.report.truncated_bytes = max(self.size - pos, 0)
+
+    def _corrupt(self, offset: int, reason: str) -> CorruptChunk:
+        if self.on_corrupt == "error":
+            raise RecordingError(f"{self.path}: corrupt chunk at byte offset {offset}: {reason} "
+                                 "(use --on-corrupt skip to ingest the rest and count what is lost)")
+        cc = CorruptChunk(offset, reason)
+        self.report.corrupt_chunks.append(cc)
+        return cc
+
+    def _next_chunk_offset(self, pos: int) -> int | None:
+        for off in self._chunk_offsets:
+            if off > pos:
+                return off
+        return None
+
+
+class _CorruptInner(Exception):
+    pass
+
