@@ -32,15 +32,32 @@ def mixed_mcap(tmp_path_factory):
                 q /= np.linalg.norm(q)
                 p = rng.normal(size=3)
                 rec.write("/a/pose", R.POSE_STAMPED, R.pose_stamped_message(t, p, q, frame), t)
-                rec.write("/a/tf", R.TRANSFORM_STAMPED,
-                          R.transform_stamped_message(t, p, q, "body" * (i % 3 + 1), frame), t)
-                rec.write("/a/jpg", R.COMPRESSED_IMAGE,
-                          R.compressed_image_message(t, rng.bytes(i % 13 + 1), "jpeg", frame), t)
-                rec.write("/a/raw", R.IMAGE, R.image_message(t, rng.integers(0, 255, (3, i % 4 + 1)), "mono8",
-                                                             frame), t)
-                rec.write("/a/info", R.CAMERA_INFO,
-                          R.camera_info_message(t, 640, 480, np.diag([300.0, 301.0, 1.0]), "plumb_bob",
-                                                rng.normal(size=i % 6), frame), t)
+                rec.write(
+                    "/a/tf",
+                    R.TRANSFORM_STAMPED,
+                    R.transform_stamped_message(t, p, q, "body" * (i % 3 + 1), frame),
+                    t,
+                )
+                rec.write(
+                    "/a/jpg",
+                    R.COMPRESSED_IMAGE,
+                    R.compressed_image_message(t, rng.bytes(i % 13 + 1), "jpeg", frame),
+                    t,
+                )
+                rec.write(
+                    "/a/raw",
+                    R.IMAGE,
+                    R.image_message(t, rng.integers(0, 255, (3, i % 4 + 1)), "mono8", frame),
+                    t,
+                )
+                rec.write(
+                    "/a/info",
+                    R.CAMERA_INFO,
+                    R.camera_info_message(
+                        t, 640, 480, np.diag([300.0, 301.0, 1.0]), "plumb_bob", rng.normal(size=i % 6), frame
+                    ),
+                    t,
+                )
     return path
 
 

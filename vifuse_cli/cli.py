@@ -69,12 +69,17 @@ def simulate(
 def ingest(
     rig: Annotated[Path, typer.Argument(help="Rig YAML naming each agent's recording and calibration.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder to write (replaced atomically).")],
+    on_corrupt: Annotated[str, typer.Option(help="A corrupt MCAP chunk: 'error' (stop, naming the offset) or "
+                                                 "'skip' (leave it out and count its messages).")] = "error",
 ) -> None:
     """Read every recording the rig names into OUT/ (imu, frames, camera_info, mocap, bearings Parquet;
     rig.yaml; manifest.json)."""
+    from vifuse_cli.errors import UsageError
     from vifuse_cli.io.ingest import ingest as run_ingest
 
-    run_ingest(rig, out)
+    if on_corrupt not in ("error", "skip"):
+        raise UsageError(f"--on-corrupt must be 'error' or 'skip', got {on_corrupt!r}")
+    run_ingest(rig, out, on_corrupt=on_corrupt)
 
 
 @app.command()

@@ -58,7 +58,7 @@ def _string(buf: bytes | memoryview, pos: int) -> tuple[str, int]:
     end = start + n
     if n == 0 or end > len(buf):
         raise CdrDecodeError("bad string length")
-    return bytes(buf[start:end - 1]).decode("utf-8", errors="replace"), end
+    return bytes(buf[start : end - 1]).decode("utf-8", errors="replace"), end
 
 
 def _stamp_ns(sec: int, nanosec: int) -> int:
@@ -110,26 +110,31 @@ class CameraInfoRecord:
 
 def _imu_dtype(length: int) -> np.dtype:
     p = length - _IMU_TAIL
-    return np.dtype({
-        "names": ["enc", "sec", "nanosec", "flen", "gyro", "accel"],
-        "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 3)],
-        "offsets": [0, 4, 8, 12, p + 32 + 72, p + 32 + 72 + 24 + 72],
-        "itemsize": length,
-    })
+    return np.dtype(
+        {
+            "names": ["enc", "sec", "nanosec", "flen", "gyro", "accel"],
+            "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 3)],
+            "offsets": [0, 4, 8, 12, p + 32 + 72, p + 32 + 72 + 24 + 72],
+            "itemsize": length,
+        }
+    )
 
 
 def _pose_dtype(length: int) -> np.dtype:
     p = length - _POSE_TAIL
-    return np.dtype({
-        "names": ["enc", "sec", "nanosec", "flen", "position", "quat"],
-        "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 4)],
-        "offsets": [0, 4, 8, 12, p, p + 24],
-        "itemsize": length,
-    })
+    return np.dtype(
+        {
+            "names": ["enc", "sec", "nanosec", "flen", "position", "quat"],
+            "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 4)],
+            "offsets": [0, 4, 8, 12, p, p + 24],
+            "itemsize": length,
+        }
+    )
 
 
-def _batch_fixed(payloads: Sequence[bytes], dtype_for: Callable[[int], np.dtype], tail: int
-                 ) -> tuple[np.ndarray, np.ndarray] | None:
+def _batch_fixed(
+    payloads: Sequence[bytes], dtype_for: Callable[[int], np.dtype], tail: int
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Decode same-layout messages in one go; None if any payload is not plain CDR_LE of that layout.
 
     Returns (structured rows, order) where ``order`` maps rows back to input positions.
@@ -233,7 +238,7 @@ def fast_compressed_image(b: bytes) -> FrameRecord | None:
             return None
     except (struct.error, CdrDecodeError):
         return None
-    return FrameRecord(_stamp_ns(sec, nsec), fmt, 0, 0, b[start:start + n])
+    return FrameRecord(_stamp_ns(sec, nsec), fmt, 0, 0, b[start : start + n])
 
 
 def fast_image(b: bytes) -> FrameRecord | None:
@@ -252,7 +257,7 @@ def fast_image(b: bytes) -> FrameRecord | None:
             return None
     except (struct.error, CdrDecodeError, IndexError):
         return None
-    return FrameRecord(_stamp_ns(sec, nsec), enc, width, height, b[start:start + n], step, is_big)
+    return FrameRecord(_stamp_ns(sec, nsec), enc, width, height, b[start : start + n], step, is_big)
 
 
 def fast_camera_info(b: bytes) -> CameraInfoRecord | None:
@@ -338,14 +343,27 @@ class GenericDecoder:
 
     def image(self, b: bytes) -> FrameRecord:
         m = self(b)
-        return FrameRecord(_stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec), m.encoding, int(m.width),
-                           int(m.height), bytes(m.data), int(m.step), int(m.is_bigendian))
+        return FrameRecord(
+            _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec),
+            m.encoding,
+            int(m.width),
+            int(m.height),
+            bytes(m.data),
+            int(m.step),
+            int(m.is_bigendian),
+        )
 
     def camera_info(self, b: bytes) -> CameraInfoRecord:
         m = self(b)
-        return CameraInfoRecord(_stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec), int(m.width),
-                                int(m.height), m.distortion_model, [float(x) for x in m.d],
-                                [float(x) for x in m.k], [float(x) for x in m.p])
+        return CameraInfoRecord(
+            _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec),
+            int(m.width),
+            int(m.height),
+            m.distortion_model,
+            [float(x) for x in m.d],
+            [float(x) for x in m.k],
+            [float(x) for x in m.p],
+        )
 
 
 SUPPORTED_TYPES = {

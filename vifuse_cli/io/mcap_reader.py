@@ -97,7 +97,7 @@ def _read_string(buf: memoryview | bytes, pos: int) -> tuple[str, int]:
     end = pos + 4 + n
     if end > len(buf):
         raise ValueError("string runs past the record")
-    return bytes(buf[pos + 4:end]).decode("utf-8"), end
+    return bytes(buf[pos + 4 : end]).decode("utf-8"), end
 
 
 def _parse_schema(body: memoryview | bytes) -> tuple[int, str, str, bytes]:
@@ -107,7 +107,7 @@ def _parse_schema(body: memoryview | bytes) -> tuple[int, str, str, bytes]:
     (n,) = _U32.unpack_from(body, pos)
     if pos + 4 + n > len(body):
         raise ValueError("schema data runs past the record")
-    return sid, name, enc, bytes(body[pos + 4:pos + 4 + n])
+    return sid, name, enc, bytes(body[pos + 4 : pos + 4 + n])
 
 
 def _parse_channel(body: memoryview | bytes) -> tuple[int, int, str, str]:
@@ -236,8 +236,11 @@ class McapFile:
                     if not self._complete:  # recorder crash: the last record was cut off
                         self._truncated(pos)
                         break
-                    what = f"invalid record header (opcode {op})" if bad_opcode else (
-                        f"record length {length} runs past the end of the file")
+                    what = (
+                        f"invalid record header (opcode {op})"
+                        if bad_opcode
+                        else (f"record length {length} runs past the end of the file")
+                    )
                     cc = self._corrupt(pos, what)  # raises unless on_corrupt == "skip"
                     nxt = self._next_chunk_offset(pos)
                     if nxt is None:
@@ -277,8 +280,10 @@ class McapFile:
                         cid, _seq, log_t, _pub = _MSG.unpack_from(body, 0)
                         ch = self._channels.get(cid)
                         if ch is None:
-                            raise RecordingError(f"{self.path}: message at byte offset {pos} uses channel "
-                                                 f"{cid}, which no Channel record defines")
+                            raise RecordingError(
+                                f"{self.path}: message at byte offset {pos} uses channel "
+                                f"{cid}, which no Channel record defines"
+                            )
                         if ch.topic in wanted_topics:
                             bucket = loose.setdefault(cid, ([], []))
                             bucket[0].append(log_t)
@@ -336,7 +341,7 @@ class McapFile:
         if pos + 8 + n > len(body):
             raise ValueError("chunk data runs past the record")
         try:
-            data = _decompress(compression, memoryview(body)[pos + 8:pos + 8 + n], usize)
+            data = _decompress(compression, memoryview(body)[pos + 8 : pos + 8 + n], usize)
         except ValueError:
             raise
         except Exception as exc:  # zstd/lz4 raise their own error types
@@ -347,8 +352,9 @@ class McapFile:
             raise ValueError("chunk CRC mismatch")
         return data
 
-    def _scan_records(self, data: bytes, wanted_topics: set[str], count_others: bool,
-                      chunk_offset: int) -> Iterator[Batch]:
+    def _scan_records(
+        self, data: bytes, wanted_topics: set[str], count_others: bool, chunk_offset: int
+    ) -> Iterator[Batch]:
         """Messages inside one decompressed chunk. Validates the whole chunk before yielding anything."""
         rec_unpack, msg_unpack = _REC.unpack_from, _MSG.unpack_from
         channels = self._channels
@@ -373,7 +379,7 @@ class McapFile:
                     if b is None:
                         b = buckets[cid] = ([], [])
                     b[0].append(log_t)
-                    b[1].append(data[body + 22:end])
+                    b[1].append(data[body + 22 : end])
                 elif cid not in channels:
                     raise _CorruptInner(f"message uses channel {cid}, which no Channel record defines")
                 elif count_others:
@@ -413,8 +419,10 @@ class McapFile:
 
     def _corrupt(self, offset: int, reason: str) -> CorruptChunk:
         if self.on_corrupt == "error":
-            raise RecordingError(f"{self.path}: corrupt chunk at byte offset {offset}: {reason} "
-                                 "(use --on-corrupt skip to ingest the rest and count what is lost)")
+            raise RecordingError(
+                f"{self.path}: corrupt chunk at byte offset {offset}: {reason} "
+                "(use --on-corrupt skip to ingest the rest and count what is lost)"
+            )
         cc = CorruptChunk(offset, reason)
         self.report.corrupt_chunks.append(cc)
         return cc
@@ -428,4 +436,3 @@ class McapFile:
 
 class _CorruptInner(Exception):
     pass
-

@@ -20,7 +20,7 @@ _DEPS = {
     "geometry_msgs/Pose": "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n",
     "geometry_msgs/Transform": "geometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation\n",
     "sensor_msgs/RegionOfInterest": "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\n"
-                                    "bool do_rectify\n",
+    "bool do_rectify\n",
 }
 
 _TOP = {
@@ -32,13 +32,23 @@ _TOP = {
     ),
     "geometry_msgs/msg/PoseStamped": (
         "std_msgs/Header header\ngeometry_msgs/Pose pose\n",
-        ["std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Pose", "geometry_msgs/Point",
-         "geometry_msgs/Quaternion"],
+        [
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/Pose",
+            "geometry_msgs/Point",
+            "geometry_msgs/Quaternion",
+        ],
     ),
     "geometry_msgs/msg/TransformStamped": (
         "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform transform\n",
-        ["std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Transform", "geometry_msgs/Vector3",
-         "geometry_msgs/Quaternion"],
+        [
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/Transform",
+            "geometry_msgs/Vector3",
+            "geometry_msgs/Quaternion",
+        ],
     ),
     "sensor_msgs/msg/CompressedImage": (
         "std_msgs/Header header\nstring format\nuint8[] data\n",
@@ -104,28 +114,41 @@ def pose_stamped_message(t_ns: int, position: Any, quat_xyzw: Any, frame_id: str
         "header": header(t_ns, frame_id),
         "pose": {
             "position": {"x": float(position[0]), "y": float(position[1]), "z": float(position[2])},
-            "orientation": {"x": float(quat_xyzw[0]), "y": float(quat_xyzw[1]), "z": float(quat_xyzw[2]),
-                            "w": float(quat_xyzw[3])},
+            "orientation": {
+                "x": float(quat_xyzw[0]),
+                "y": float(quat_xyzw[1]),
+                "z": float(quat_xyzw[2]),
+                "w": float(quat_xyzw[3]),
+            },
         },
     }
 
 
-def transform_stamped_message(t_ns: int, translation: Any, quat_xyzw: Any, child_frame_id: str,
-                              frame_id: str = "world") -> dict[str, Any]:
+def transform_stamped_message(
+    t_ns: int, translation: Any, quat_xyzw: Any, child_frame_id: str, frame_id: str = "world"
+) -> dict[str, Any]:
     return {
         "header": header(t_ns, frame_id),
         "child_frame_id": child_frame_id,
         "transform": {
-            "translation": {"x": float(translation[0]), "y": float(translation[1]),
-                            "z": float(translation[2])},
-            "rotation": {"x": float(quat_xyzw[0]), "y": float(quat_xyzw[1]), "z": float(quat_xyzw[2]),
-                         "w": float(quat_xyzw[3])},
+            "translation": {
+                "x": float(translation[0]),
+                "y": float(translation[1]),
+                "z": float(translation[2]),
+            },
+            "rotation": {
+                "x": float(quat_xyzw[0]),
+                "y": float(quat_xyzw[1]),
+                "z": float(quat_xyzw[2]),
+                "w": float(quat_xyzw[3]),
+            },
         },
     }
 
 
-def compressed_image_message(t_ns: int, data: bytes, fmt: str = "jpeg",
-                             frame_id: str = "camera") -> dict[str, Any]:
+def compressed_image_message(
+    t_ns: int, data: bytes, fmt: str = "jpeg", frame_id: str = "camera"
+) -> dict[str, Any]:
     return {"header": header(t_ns, frame_id), "format": fmt, "data": bytes(data)}
 
 
@@ -135,22 +158,36 @@ def image_message(t_ns: int, pixels: Any, encoding: str, frame_id: str = "camera
 
     arr = np.ascontiguousarray(pixels, dtype=np.uint8)
     h, w = arr.shape[:2]
-    return {"header": header(t_ns, frame_id), "height": h, "width": w, "encoding": encoding,
-            "is_bigendian": 0, "step": int(arr.strides[0]), "data": arr.tobytes()}
+    return {
+        "header": header(t_ns, frame_id),
+        "height": h,
+        "width": w,
+        "encoding": encoding,
+        "is_bigendian": 0,
+        "step": int(arr.strides[0]),
+        "data": arr.tobytes(),
+    }
 
 
-def camera_info_message(t_ns: int, width: int, height: int, K: Any, distortion_model: str, d: Any,
-                        frame_id: str = "camera") -> dict[str, Any]:
+def camera_info_message(
+    t_ns: int, width: int, height: int, K: Any, distortion_model: str, d: Any, frame_id: str = "camera"
+) -> dict[str, Any]:
     import numpy as np
 
     k = np.asarray(K, dtype=float).reshape(3, 3)
     p = np.zeros((3, 4))
     p[:, :3] = k
     return {
-        "header": header(t_ns, frame_id), "height": int(height), "width": int(width),
-        "distortion_model": distortion_model, "d": [float(x) for x in d],
-        "k": k.ravel().tolist(), "r": np.eye(3).ravel().tolist(), "p": p.ravel().tolist(),
-        "binning_x": 0, "binning_y": 0,
+        "header": header(t_ns, frame_id),
+        "height": int(height),
+        "width": int(width),
+        "distortion_model": distortion_model,
+        "d": [float(x) for x in d],
+        "k": k.ravel().tolist(),
+        "r": np.eye(3).ravel().tolist(),
+        "p": p.ravel().tolist(),
+        "binning_x": 0,
+        "binning_y": 0,
         "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
     }
 
@@ -167,19 +204,27 @@ class McapRecorder:
         from mcap_ros2.writer import Writer
 
         self._fh = open(path, "wb")  # noqa: SIM115 - closed in close()
-        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE}[compression]
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[
+            compression
+        ]
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=comp)
         self._schemas: dict[str, Any] = {}
 
-    def write(self, topic: str, msg_type: str, message: dict[str, Any], log_time_ns: int,
-              publish_time_ns: int | None = None) -> None:
+    def write(
+        self,
+        topic: str,
+        msg_type: str,
+        message: dict[str, Any],
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
         schema = self._schemas.get(msg_type)
         if schema is None:
             schema = self._schemas[msg_type] = self._writer.register_msgdef(msg_type, MSGDEFS[msg_type])
         publish = log_time_ns if publish_time_ns is None else publish_time_ns
-        self._writer.write_message(topic, schema, message, log_time=int(log_time_ns),
-                                   publish_time=int(publish))
+        self._writer.write_message(
+            topic, schema, message, log_time=int(log_time_ns), publish_time=int(publish)
+        )
 
     def close(self) -> None:
         self._writer.finish()

@@ -1,0 +1,1178 @@
+"""``vifuse ingest RIG.yaml --out OUT/``: every recording the rig names -> one Parquet dataset.
+
+Output (see ``schemas/``): ``imu``, ``frames``, ``mocap`` (hive-partitioned by agent), ``camera_info``,
+``bearings`` (only with an external bearings CSV), ``rig.yaml`` (normalized: absolute paths, the Kalibr
+files copied to ``calibration/``, or written there from EuRoC sensor.yaml / ROS CameraInfo) and
+``manifest.json`` (``schemas/manifest.jsonschema.json``).
+
+Behaviour:
+
+- **Lossless**: every message of a rig stream lands in a table or is counted in the manifest under
+  ``left_out`` with a reason (``nan_or_inf``, ``duplicate_timestamp``, ``undecodable_image``,
+  ``undecodable_message``, ``invalid_quaternion``, ``tracking_lost``, ``corrupt_chunk``...); messages of
+  topics the rig does not name are counted under ``unknown_topic``. Out-of-order time stamps are
+  sorted (``repaired.out_of_order_sorted``), never dropped. Duplicates: the first in file order is kept.
+- **Streaming**: sources are read in bounded batches. IMU and mocap rows go to scratch Parquet
+  files and are sorted per agent at the end holding only their numeric columns; frames go to an
+  uncompressed scratch file per camera with small row groups, and are re-emitted in time order by reading
+  only the row groups each output slice needs. Memory does not grow with the image data.
+- **Atomic**: the whole dataset is built in a hidden sibling folder renamed onto OUT at the end; a failed
+  ingest leaves a previous OUT untouched. An existing OUT that is not a vifuse dataset is never replaced.
+- **Repeatable**: same inputs, same tables (no wall-clock value in any table).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import shutil
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import yaml
+
+from vifuse_cli import __version__
+from vifuse_cli.errors import MissingStreamError, OutputError, RecordingError, RigError
+from vifuse_cli.io import asl as asl_io
+from vifuse_cli.io import ros2_msgs
+from vifuse_cli.io.bearings_csv import read_bearings_csv
+from vifuse_cli.io.cdr import (
+    SUPPORTED_TYPES,
+    CameraInfoRecord,
+    CdrDecodeError,
+    MessageDecoder,
+    normalize_type_name,
+)
+from vifuse_cli.io.images import check_compressed, check_raw
+from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile
+from vifuse_cli.io.rig import AgentConfig, Rig, load_kalibr_camchain, load_rig, validate_rig_document
+from vifuse_cli.io.store import TableWriter, atomic_path, write_json_atomic, write_table
+from vifuse_cli.schemas import load_json_schema
+
+logger = logging.getLogger("vifuse")
+
+FRAME_GROUP = 128  # frames per row group (scratch and output): streaming readers load one at a time
+CAMERA = "cam0"
+SUPPORTED_SCHEMA_ENCODING = "ros2msg"
+SUPPORTED_MESSAGE_ENCODING = "cdr"
+
+_IMU_COLS = ["t_ns", "gx", "gy", "gz", "ax", "ay", "az", "log_t_ns"]
+_MOCAP_COLS = ["t_ns", "px", "py", "pz", "qx", "qy", "qz", "qw", "log_t_ns"]
+
+
+# ============================================================================================ accounting
+
+
+@dataclass
+class StreamStats:
+    """Per-stream bookkeeping for the manifest: ``agent/imu``, ``alpha/mocap``, ``alpha/cam0``..."""
+
+    source: str
+    received: int = 0
+    rows: int = 0
+    t_min_ns: int | None = None
+    t_max_ns: int | None = None
+    left_out: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    repaired: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+
+
+class Accounting:
+    def __init__(self) -> None:
+        self.streams: dict[str, StreamStats] = {}
+        self.warnings: list[str] = []
+        self.unknown_topics: dict[str, dict[str, Any]] = {}
+
+    def stream(self, key: str, source: str = "") -> StreamStats:
+        if key not in self.streams:
+            self.streams[key] = StreamStats(source)
+        return self.streams[key]
+
+    def warn(self, msg: str) -> None:
+        logger.warning(msg)
+        self.warnings.append(msg)
+
+
+# ============================================================================================ collectors
+
+
+class NumericCollector:
+    """IMU or mocap rows of every agent: scratch Parquet per agent, sorted + deduplicated at the end."""
+
+    def __init__(self, scratch: Path, table: str, columns: list[str], acct: Accounting):
+        self.scratch = scratch / table
+        self.scratch.mkdir(parents=True, exist_ok=True)
+        self.table, self.columns, self.acct = table, columns, acct
+        self._schema = pa.schema(
+            [pa.field(c, pa.int64() if c.endswith("t_ns") else pa.float64()) for c in columns]
+        )
+        self._writers: dict[str, pq.ParquetWriter] = {}
+        self.agents: list[str] = []
+
+    def add(self, agent: str, cols: dict[str, np.ndarray], stream_key: str) -> None:
+        st = self.acct.stream(stream_key)
+        n = len(cols["t_ns"])
+        st.received += n
+        if n == 0:
+            return
+        values = np.column_stack([cols[c] for c in self.columns if c not in ("t_ns", "log_t_ns")])
+        finite = np.isfinite(values).all(axis=1)
+        keep = finite
+        if not finite.all():
+            st.left_out["nan_or_inf"] += int((~finite).sum())
+        if self.table == "mocap":
+            qn = np.linalg.norm(values[:, 3:7], axis=1)
+            bad_q = finite & ~((qn > 0.5) & (qn < 2.0))
+            if bad_q.any():
+                st.left_out["invalid_quaternion"] += int(bad_q.sum())
+            keep = finite & ~bad_q
+        if not keep.all():
+            cols = {k: v[keep] for k, v in cols.items()}
+        if len(cols["t_ns"]) == 0:
+            return
+        arrays = []
+        for c in self.columns:
+            if c == "log_t_ns" and cols.get("log_t_ns") is None:
+                arrays.append(pa.nulls(len(cols["t_ns"]), pa.int64()))
+            else:
+                arrays.append(pa.array(np.ascontiguousarray(cols[c]), type=self._schema.field(c).type))
+        if agent not in self._writers:
+            self._writers[agent] = pq.ParquetWriter(
+                self.scratch / f"{agent}.parquet", self._schema, compression="none"
+            )
+            self.agents.append(agent)
+        self._writers[agent].write_table(pa.Table.from_arrays(arrays, schema=self._schema))
+
+    def finish(self, out_dir: Path, stream_key: Callable[[str], str]) -> dict[str, int]:
+        rows: dict[str, int] = {}
+        for w in self._writers.values():
+            w.close()
+        with TableWriter(out_dir, self.table) as writer:
+            for agent in sorted(self.agents):
+                st = self.acct.stream(stream_key(agent))
+                tbl = pq.read_table(self.scratch / f"{agent}.parquet")
+                t = tbl.column("t_ns").to_numpy()
+                order, ooo, dup = sort_and_dedupe(t)
+                if ooo:
+                    st.repaired["out_of_order_sorted"] += ooo
+                if dup:
+                    st.left_out["duplicate_timestamp"] += dup
+                tbl = tbl.take(pa.array(order)).append_column(
+                    "agent", pa.array([agent] * len(order), pa.string())
+                )
+                writer.write(tbl)
+                st.rows = tbl.num_rows
+                rows[agent] = tbl.num_rows
+                if tbl.num_rows:
+                    ts = tbl.column("t_ns").to_numpy()
+                    st.t_min_ns, st.t_max_ns = int(ts[0]), int(ts[-1])
+                del tbl
+        return rows
+
+
+def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """Stable time order, keeping the first of equal time stamps.
+
+    Returns (indices into ``t`` to keep, in output order; rows that arrived out of order; duplicates).
+    A row is out of order when its time is below the maximum of the rows before it.
+    """
+    t = np.asarray(t, dtype=np.int64)
+    if len(t) == 0:
+        return np.empty(0, np.int64), 0, 0
+    running = np.maximum.accumulate(t)
+    ooo = int(np.count_nonzero(t[1:] < running[:-1]))
+    order = np.argsort(t, kind="stable")
+    ts = t[order]
+    dup = np.zeros(len(t), bool)
+    dup[1:] = ts[1:] == ts[:-1]
+    return order[~dup], ooo, int(dup.sum())
+
+
+class FrameCollector:
+    """Encoded frames per (agent, camera): uncompressed scratch in arrival order, re-emitted sorted."""
+
+    SCHEMA = pa.schema(
+        [
+            pa.field("t_ns", pa.int64()),
+            pa.field("log_t_ns", pa.int64()),
+            pa.field("encoding", pa.string()),
+            pa.field("width", pa.int32()),
+            pa.field("height", pa.int32()),
+            pa.field("data", pa.large_binary()),
+        ]
+    )
+
+    def __init__(self, scratch: Path, acct: Accounting, max_buffer_bytes: int = 32 << 20):
+        self.scratch = scratch / "frames"
+        self.scratch.mkdir(parents=True, exist_ok=True)
+        self.acct = acct
+        self.max_buffer_bytes = max_buffer_bytes
+        self._writers: dict[tuple[str, str], pq.ParquetWriter] = {}
+        self._buffers: dict[tuple[str, str], list[list[Any]]] = {}
+        self._buffer_bytes: dict[tuple[str, str], int] = defaultdict(int)
+        self.keys: list[tuple[str, str]] = []
+
+    def add(
+        self,
+        agent: str,
+        camera: str,
+        t_ns: int,
+        log_t_ns: int | None,
+        encoding: str,
+        width: int,
+        height: int,
+        data: bytes,
+    ) -> None:
+        key = (agent, camera)
+        buf = self._buffers.get(key)
+        if buf is None:
+            buf = self._buffers[key] = [[] for _ in range(6)]
+            self.keys.append(key)
+        for col, v in zip(buf, (t_ns, log_t_ns, encoding, width, height, data), strict=True):
+            col.append(v)
+        self._buffer_bytes[key] += len(data)
+        if len(buf[0]) >= FRAME_GROUP or self._buffer_bytes[key] >= self.max_buffer_bytes:
+            self._flush(key)
+
+    def _flush(self, key: tuple[str, str]) -> None:
+        buf = self._buffers[key]
+        if not buf[0]:
+            return
+        tbl = pa.Table.from_arrays(
+            [pa.array(c, type=f.type) for c, f in zip(buf, self.SCHEMA, strict=True)], schema=self.SCHEMA
+        )
+        if key not in self._writers:
+            self._writers[key] = pq.ParquetWriter(
+                self.scratch / f"{key[0]}__{key[1]}.parquet", self.SCHEMA, compression="none"
+            )
+        self._writers[key].write_table(tbl, row_group_size=len(buf[0]))
+        self._buffers[key] = [[] for _ in range(6)]
+        self._buffer_bytes[key] = 0
+
+    def finish(self, out_dir: Path, stream_key: Callable[[str, str], str]) -> dict[str, int]:
+        for key in self.keys:
+            self._flush(key)
+        for w in self._writers.values():
+            w.close()
+        rows: dict[str, int] = defaultdict(int)
+        with TableWriter(out_dir, "frames", row_group_rows=FRAME_GROUP) as writer:
+            for agent, camera in sorted(self.keys):
+                st = self.acct.stream(stream_key(agent, camera))
+                pf = pq.ParquetFile(self.scratch / f"{agent}__{camera}.parquet")
+                t = pf.read(columns=["t_ns"]).column("t_ns").to_numpy()
+                order, ooo, dup = sort_and_dedupe(t)
+                if ooo:
+                    st.repaired["out_of_order_sorted"] += ooo
+                if dup:
+                    st.left_out["duplicate_timestamp"] += dup
+                starts = np.cumsum(
+                    [0] + [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)]
+                )
+                cache: dict[int, pa.Table] = {}
+                for s in range(0, len(order), FRAME_GROUP):
+                    idx = order[s : s + FRAME_GROUP]
+                    groups = np.unique(np.searchsorted(starts, idx, side="right") - 1)
+                    for g in list(cache):
+                        if g not in groups:
+                            del cache[g]
+                    for g in groups:
+                        if g not in cache:
+                            cache[int(g)] = pf.read_row_group(int(g))
+                    parts = [cache[int(g)] for g in groups]
+                    base = pa.concat_tables(parts) if len(parts) > 1 else parts[0]
+                    local = np.concatenate([np.arange(starts[g], starts[g + 1]) for g in groups])
+                    pos = np.searchsorted(local, idx)
+                    piece = base.take(pa.array(pos))
+                    n = piece.num_rows
+                    piece = piece.append_column("agent", pa.array([agent] * n, pa.string())).append_column(
+                        "camera", pa.array([camera] * n, pa.string())
+                    )
+                    writer.write(piece)
+                del cache
+                st.rows = len(order)
+                rows[agent] += len(order)
+                if len(order):
+                    st.t_min_ns, st.t_max_ns = int(t[order[0]]), int(t[order[-1]])
+        return dict(rows)
+
+
+# ============================================================================================ plan
+
+
+@dataclass
+class Role:
+    agent: str
+    kind: str  # imu | camera | mocap | camera_info
+    key: str  # rig key, for messages
+
+
+@dataclass
+class CameraCal:
+    """Calibration resolved for one agent's camera, and where it came from."""
+
+    camchain_doc: dict[str, Any] | None = None  # Kalibr camchain document (written to OUT/calibration)
+    source: str = ""
+    from_camera_info: bool = False
+
+
+class Ingest:
+    def __init__(self, rig: Rig, final_out: Path, tmp: Path, on_corrupt: str):
+        self.rig, self.final_out, self.tmp, self.on_corrupt = rig, final_out, tmp, on_corrupt
+        self.scratch = tmp / ".scratch"
+        self.acct = Accounting()
+        self.imu = NumericCollector(self.scratch, "imu", _IMU_COLS, self.acct)
+        self.mocap = NumericCollector(self.scratch, "mocap", _MOCAP_COLS, self.acct)
+        self.frames = FrameCollector(self.scratch, self.acct)
+        self.inputs: list[dict[str, Any]] = []
+        self.cal: dict[str, CameraCal] = {}
+        self.imu_kalibr: dict[str, dict[str, Any]] = {}
+        self.t_b_m: dict[str, np.ndarray] = {}
+        self.camera_info_msgs: dict[str, CameraInfoRecord] = {}
+        self.mcap_reports: list[dict[str, Any]] = []
+
+    # ---------------------------------------------------------------- inputs
+
+    def add_input(
+        self, path: Path, kind: str, sha: str | None = None, size: int | None = None, **extra: Any
+    ) -> None:
+        path = Path(path)
+        if any(i["path"] == str(path) for i in self.inputs):
+            return
+        if sha is None:
+            sha, size = sha256_file(path)
+        self.inputs.append({"path": str(path), "kind": kind, "size": int(size or 0), "sha256": sha, **extra})
+
+    # ---------------------------------------------------------------- run
+
+    def run(self) -> None:
+        rig = self.rig
+        for name, a in rig.agents.items():
+            if a.mocap is not None:
+                self.t_b_m[name] = a.mocap.T_B_M
+        mcap_groups: dict[Path, list[AgentConfig]] = defaultdict(list)
+        for a in rig.agents.values():
+            if a.source_kind == "mcap":
+                mcap_groups[a.source].append(a)
+            elif a.source_kind == "asl":
+                self.read_asl_agent(a)
+            else:
+                self.read_csv_agent(a)
+            self.read_file_overrides(a)
+        for path, agents in mcap_groups.items():
+            self.read_mcap(path, agents)
+        for name, a in rig.agents.items():
+            if a.camera is not None and name not in self.cal:
+                self.resolve_camera_calibration(a)
+        self.write_all()
+
+    # ---------------------------------------------------------------- MCAP
+
+    def mcap_roles(self, path: Path, agents: list[AgentConfig]) -> dict[str, list[Role]]:
+        roles: dict[str, list[Role]] = defaultdict(list)
+        for a in agents:
+            k = f"agents.{a.name}"
+            if a.imu.file is None:
+                if not a.imu.topic:
+                    raise RigError(
+                        f"{self.rig.path}: key {k}.imu.topic is required: {path.name} is an MCAP file "
+                        "(or give imu.file, a CSV log)"
+                    )
+                roles[a.imu.topic].append(Role(a.name, "imu", f"{k}.imu.topic"))
+            if a.camera is not None and a.camera.folder is None:
+                if not a.camera.topic:
+                    raise RigError(
+                        f"{self.rig.path}: key {k}.camera.topic is required for an MCAP source "
+                        "(or give camera.folder, or omit camera)"
+                    )
+                roles[a.camera.topic].append(Role(a.name, "camera", f"{k}.camera.topic"))
+                if a.camera.camera_info_topic:
+                    roles[a.camera.camera_info_topic].append(
+                        Role(a.name, "camera_info", f"{k}.camera.camera_info_topic")
+                    )
+            if a.mocap is not None and a.mocap.file is None:
+                if not a.mocap.topic:
+                    raise RigError(
+                        f"{self.rig.path}: key {k}.mocap.topic is required for an MCAP source "
+                        "(or give mocap.file, or omit mocap)"
+                    )
+                roles[a.mocap.topic].append(Role(a.name, "mocap", f"{k}.mocap.topic"))
+        for topic, rs in roles.items():
+            kinds = {r.kind for r in rs}
+            if len(kinds) > 1:
+                raise RigError(
+                    f"{self.rig.path}: topic {topic} is used as both {' and '.join(sorted(kinds))}"
+                )
+            if len(rs) > 1 and rs[0].kind != "mocap":
+                raise RigError(
+                    f"{self.rig.path}: topic {topic} is named by several agents "
+                    f"({', '.join(r.agent for r in rs)}); only a TransformStamped mocap topic can be "
+                    "shared (told apart by child_frame_id)"
+                )
+        return roles
+
+    def check_channel(self, path: Path, ch: ChannelInfo, roles: list[Role], shared_types: set[str]) -> None:
+        r = roles[0]
+        if (
+            ch.schema_encoding != SUPPORTED_SCHEMA_ENCODING
+            or ch.message_encoding != SUPPORTED_MESSAGE_ENCODING
+        ):
+            raise RecordingError(
+                f"{path}: topic {ch.topic} ({r.key}) has schema encoding {ch.schema_encoding or 'none'!r} "
+                "and "
+                f"message encoding {ch.message_encoding!r}; only ROS 2 'ros2msg' schemas with 'cdr' messages "
+                "are supported (ros2idl, protobuf, json... are not)"
+            )
+        ty = normalize_type_name(ch.schema_name)
+        if ty not in SUPPORTED_TYPES[r.kind]:
+            raise RecordingError(
+                f"{path}: topic {ch.topic} ({r.key}) has type {ch.schema_name}; expected "
+                f"{' or '.join(SUPPORTED_TYPES[r.kind])}"
+            )
+        if len(roles) > 1 and ty != ros2_msgs.TRANSFORM_STAMPED:
+            raise RigError(
+                f"{self.rig.path}: topic {ch.topic} ({ty}) is named by several agents "
+                f"({', '.join(x.agent for x in roles)}); only a TransformStamped topic can be shared"
+            )
+
+    def missing_topic_error(self, path: Path, mf: McapFile, topic: str, role: Role) -> MissingStreamError:
+        return MissingStreamError(
+            f"{path}: topic {topic} ({role.key}) is not in the file; it has {mf.describe_topics()}"
+        )
+
+    def read_mcap(self, path: Path, agents: list[AgentConfig]) -> None:
+        roles = self.mcap_roles(path, agents)
+        mf = McapFile(path, on_corrupt=self.on_corrupt)
+        # camera_info auto-discovery when a camera has no camchain and no explicit topic
+        summary = mf.summary_topics()
+        for a in agents:
+            if (
+                a.camera is not None
+                and a.camera.calibration is None
+                and not a.camera.camera_info_topic
+                and a.camera.folder is None
+                and summary is not None
+            ):
+                guess = guess_camera_info_topic(a.camera.topic or "", summary)
+                if guess and guess not in roles:
+                    roles[guess].append(
+                        Role(a.name, "camera_info", f"agents.{a.name}.camera (CameraInfo {guess})")
+                    )
+        if summary is not None:
+            for topic, rs in roles.items():
+                if topic not in summary:
+                    raise self.missing_topic_error(path, mf, topic, rs[0])
+                self.check_channel(path, summary[topic], rs, set())
+        sha = hashlib.sha256()
+        decoders: dict[int, MessageDecoder] = {}
+        checked: set[int] = set()
+        for batch in mf.iter_batches(roles):
+            ch = batch.channel
+            rs = roles[ch.topic]
+            if ch.id not in checked:
+                self.check_channel(path, ch, rs, set())
+                checked.add(ch.id)
+            dec = decoders.get(ch.id)
+            if dec is None:
+                dec = decoders[ch.id] = MessageDecoder(ch.schema_name, ch.schema_text)
+            self.dispatch(path, batch, dec, rs)
+        for topic, rs in roles.items():
+            if topic not in mf.report.topics and rs[0].kind != "camera_info":
+                raise self.missing_topic_error(path, mf, topic, rs[0])
+        rep = mf.report
+        sha_hex, size = sha256_file(path, sha)
+        truncated = None
+        if rep.truncated_at is not None:
+            truncated = {"at_offset": rep.truncated_at, "bytes_unread": rep.truncated_bytes}
+            self.acct.warn(
+                f"{path}: truncated recording (no summary or footer): read up to byte "
+                f"{rep.truncated_at} of {mf.size}, {rep.truncated_bytes} bytes after the last complete "
+                "record left out"
+            )
+        for topic, n in sorted(rep.other_topics.items()):
+            ch = rep.topics.get(topic)
+            self.acct.unknown_topics[topic] = {
+                "type": ch.schema_name if ch else "",
+                "count": int(n),
+                "source": str(path),
+            }
+        corrupt = []
+        for cc in rep.corrupt_chunks:
+            corrupt.append({"offset": cc.offset, "reason": cc.reason, "lost": dict(cc.lost)})
+            self.acct.warn(
+                f"{path}: corrupt chunk at byte offset {cc.offset} left out ({cc.reason}); "
+                f"lost {sum(v for k, v in cc.lost.items() if not k.startswith('<'))} messages"
+            )
+            for topic, n in cc.lost.items():
+                if topic in roles:
+                    r = roles[topic][0]
+                    self.acct.stream(self.key_for(r), str(path)).left_out["corrupt_chunk"] += n
+                elif rep.summary_counts is None and not topic.startswith("<"):
+                    # no summary: unknown-topic messages inside the lost chunk were never counted
+                    u = self.acct.unknown_topics.setdefault(
+                        topic, {"type": "", "count": 0, "source": str(path)}
+                    )
+                    u["count"] += n
+        topic_counts = {}
+        for topic in roles:
+            exp = rep.summary_counts.get(topic) if rep.summary_counts else None
+            topic_counts[topic] = {
+                "messages": int(rep.delivered.get(topic, 0)),
+                "summary_count": exp,
+                "type": rep.topics[topic].schema_name if topic in rep.topics else None,
+            }
+        self.add_input(
+            path,
+            "mcap",
+            sha=sha_hex,
+            size=size,
+            has_summary=rep.has_summary,
+            truncated=truncated,
+            corrupt_chunks=corrupt,
+            topics=topic_counts,
+            fallback_decoded=int(sum(d.fallbacks for d in decoders.values())),
+        )
+
+    def key_for(self, r: Role) -> str:
+        return {
+            "imu": f"{r.agent}/imu",
+            "mocap": f"{r.agent}/mocap",
+            "camera": f"{r.agent}/{CAMERA}",
+            "camera_info": f"{r.agent}/camera_info",
+        }[r.kind]
+
+    def dispatch(self, path: Path, batch: Batch, dec: MessageDecoder, roles: list[Role]) -> None:
+        r = roles[0]
+        src = f"{path}:{batch.channel.topic}"
+        if r.kind == "imu":
+            cols, bad = decode_robust(dec.imu, batch.payloads)
+            st = self.acct.stream(self.key_for(r), src)
+            if bad:
+                st.received += len(bad)
+                st.left_out["undecodable_message"] += len(bad)
+            log_t = np.delete(batch.log_t_ns, bad) if bad else batch.log_t_ns
+            if cols is not None:
+                self.imu.add(
+                    r.agent,
+                    {
+                        "t_ns": cols.t_ns,
+                        "gx": cols.gyro[:, 0],
+                        "gy": cols.gyro[:, 1],
+                        "gz": cols.gyro[:, 2],
+                        "ax": cols.accel[:, 0],
+                        "ay": cols.accel[:, 1],
+                        "az": cols.accel[:, 2],
+                        "log_t_ns": log_t,
+                    },
+                    self.key_for(r),
+                )
+        elif r.kind == "mocap":
+            cols, bad = decode_robust(dec.pose, batch.payloads)
+            log_t = np.delete(batch.log_t_ns, bad) if bad else batch.log_t_ns
+            if bad:
+                st = self.acct.stream(self.key_for(r), src)
+                st.received += len(bad)
+                st.left_out["undecodable_message"] += len(bad)
+            if cols is None:
+                return
+            if len(roles) == 1:
+                targets = [(r, np.ones(len(cols.t_ns), bool))]
+            else:
+                child = np.asarray(cols.child_frame_id or [""] * len(cols.t_ns), dtype=object)
+                targets, claimed = [], np.zeros(len(child), bool)
+                for rr in roles:
+                    a = self.rig.agents[rr.agent]
+                    want = (a.mocap.rigid_body if a.mocap and a.mocap.rigid_body else rr.agent).lstrip("/")
+                    m = np.array([str(c).lstrip("/") == want for c in child], bool)
+                    targets.append((rr, m))
+                    claimed |= m
+                if (~claimed).any():
+                    for c in sorted({str(x) for x in child[~claimed]}):
+                        n = int(np.sum(child[~claimed] == c))
+                        u = self.acct.unknown_topics.setdefault(
+                            f"{batch.channel.topic} child_frame_id={c}",
+                            {"type": batch.channel.schema_name, "count": 0, "source": str(path)},
+                        )
+                        u["count"] += n
+            for rr, m in targets:
+                self.mocap.add(
+                    rr.agent,
+                    {
+                        "t_ns": cols.t_ns[m],
+                        "px": cols.position[m, 0],
+                        "py": cols.position[m, 1],
+                        "pz": cols.position[m, 2],
+                        "qx": cols.quat_xyzw[m, 0],
+                        "qy": cols.quat_xyzw[m, 1],
+                        "qz": cols.quat_xyzw[m, 2],
+                        "qw": cols.quat_xyzw[m, 3],
+                        "log_t_ns": log_t[m],
+                    },
+                    self.key_for(rr),
+                )
+        elif r.kind == "camera":
+            st = self.acct.stream(self.key_for(r), src)
+            for log_t, p in zip(batch.log_t_ns.tolist(), batch.payloads, strict=True):
+                st.received += 1
+                try:
+                    fr = dec.frame(p)
+                except CdrDecodeError:
+                    st.left_out["undecodable_message"] += 1
+                    continue
+                if dec.type == ros2_msgs.COMPRESSED_IMAGE:
+                    chk = check_compressed(fr.encoding, fr.data)
+                    if isinstance(chk, str):
+                        st.left_out["undecodable_image"] += 1
+                        continue
+                    enc, w, h = chk
+                else:
+                    why = check_raw(fr.encoding, fr.width, fr.height, fr.step, len(fr.data))
+                    if why is not None:
+                        st.left_out["undecodable_image"] += 1
+                        continue
+                    enc, w, h = fr.encoding.lower(), fr.width, fr.height
+                    if fr.step != w * _raw_channels(enc):  # keep rows tightly packed: width x channels
+                        fr.data = repack_rows(fr.data, h, fr.step, w * _raw_channels(enc))
+                        st.repaired["row_padding_removed"] += 1
+                self.frames.add(r.agent, CAMERA, fr.t_ns, int(log_t), enc, w, h, fr.data)
+        elif r.kind == "camera_info":
+            st = self.acct.stream(self.key_for(r), src)
+            for p in batch.payloads:
+                st.received += 1
+                try:
+                    ci = dec.camera_info(p)
+                except CdrDecodeError:
+                    st.left_out["undecodable_message"] += 1
+                    continue
+                first = self.camera_info_msgs.get(r.agent)
+                if first is None:
+                    self.camera_info_msgs[r.agent] = ci
+                    st.rows += 1
+                elif (ci.width, ci.height, ci.distortion_model, ci.d, ci.k) == (
+                    first.width,
+                    first.height,
+                    first.distortion_model,
+                    first.d,
+                    first.k,
+                ):
+                    st.repaired["repeated_camera_info_merged"] += 1
+                else:
+                    st.left_out["camera_info_changed"] += 1
+
+    # ---------------------------------------------------------------- ASL / CSV
+
+    def read_asl_agent(self, a: AgentConfig) -> None:
+        folder = asl_io.open_asl(a.source)
+        name = a.name
+        if a.imu.file is None:
+            self.read_imu_csv(name, folder.imu_csv)
+        if a.imu.kalibr is None:
+            doc = asl_io.kalibr_imu_from_sensor_yaml(folder)
+            if doc is not None:
+                self.imu_kalibr[name] = doc
+                self.add_input(folder.root / "imu0" / "sensor.yaml", "euroc_sensor_yaml")
+        if a.camera is not None and a.camera.folder is None:
+            if folder.cam_dir is None:
+                raise MissingStreamError(
+                    f"{folder.root}: no cam0/ folder for agents.{name}.camera "
+                    "(omit camera, or give camera.folder)"
+                )
+            images, left = asl_io.list_euroc_cam(folder.cam_dir)
+            self.add_input(folder.cam_dir / "data.csv", "euroc_cam_csv")
+            self.read_images(name, images, left, str(folder.cam_dir))
+            if a.camera.calibration is None:
+                self.cal[name] = CameraCal(
+                    asl_io.camchain_from_sensor_yaml(folder), str(folder.cam_dir / "sensor.yaml")
+                )
+                self.add_input(folder.cam_dir / "sensor.yaml", "euroc_sensor_yaml")
+        if a.mocap is None or a.mocap.file is None:
+            if folder.mocap_csv is not None:
+                self.read_pose_csv(name, folder.mocap_csv, "euroc")
+                explicit = (self.rig.raw["agents"][name].get("mocap") or {}).get("T_B_M") is not None
+                t_b_m = asl_io.euroc_T_B_M(folder)
+                if explicit and not np.allclose(a.mocap.T_B_M, t_b_m):  # type: ignore[union-attr]
+                    self.acct.warn(
+                        f"agents.{name}.mocap.T_B_M is ignored for the ASL {folder.mocap_kind} stream "
+                        f"({folder.mocap_csv}): it is the pose of "
+                        + (
+                            "B itself (identity)"
+                            if folder.mocap_kind == "groundtruth"
+                            else "the vicon body given by vicon0/sensor.yaml T_BS"
+                        )
+                    )
+                self.t_b_m[name] = t_b_m
+            elif a.mocap is not None:
+                raise MissingStreamError(
+                    f"{folder.root}: agents.{name}.mocap is given but the folder has neither "
+                    "state_groundtruth_estimate0/data.csv nor vicon0/data.csv"
+                )
+
+    def read_csv_agent(self, a: AgentConfig) -> None:
+        if a.imu.file is None:
+            src = a.source
+            if src.is_file():
+                return self.read_imu_csv(a.name, src)
+            raise RigError(
+                f"{self.rig.path}: key agents.{a.name}.imu.file is required: the source {src} is "
+                "neither an MCAP file nor an EuRoC/ASL folder"
+            )
+
+    def read_file_overrides(self, a: AgentConfig) -> None:
+        """imu.file, camera.folder, mocap.file: used whatever the source kind."""
+        if a.imu.file is not None:
+            self.read_imu_csv(a.name, a.imu.file)
+        if a.camera is not None and a.camera.folder is not None:
+            images, bad = asl_io.list_image_folder(a.camera.folder)
+            self.read_images(
+                a.name, images, {"not_timestamp_named": bad} if bad else {}, str(a.camera.folder)
+            )
+        if a.mocap is not None and a.mocap.file is not None:
+            fmt = a.mocap.format or detect_mocap_format(a.mocap.file)
+            self.read_pose_csv(a.name, a.mocap.file, fmt)
+
+    def read_imu_csv(self, agent: str, path: Path) -> None:
+        key = f"{agent}/imu"
+        self.acct.stream(key, str(path))
+        for blk in asl_io.read_imu_csv(path):
+            self.imu.add(
+                agent,
+                {
+                    "t_ns": blk.t_ns,
+                    "gx": blk.gyro[:, 0],
+                    "gy": blk.gyro[:, 1],
+                    "gz": blk.gyro[:, 2],
+                    "ax": blk.accel[:, 0],
+                    "ay": blk.accel[:, 1],
+                    "az": blk.accel[:, 2],
+                    "log_t_ns": None,
+                },
+                key,
+            )
+        self.add_input(path, "imu_csv")
+
+    def read_pose_csv(self, agent: str, path: Path, fmt: str) -> None:
+        key = f"{agent}/mocap"
+        st = self.acct.stream(key, str(path))
+        if fmt == "motive":
+            m = self.rig.agents[agent].mocap
+            blocks = asl_io.read_motive_csv(path, m.rigid_body if m else None, agent, m.up_axis if m else "y")
+        else:
+            blocks = asl_io.read_euroc_pose_csv(path)
+        for blk in blocks:
+            for reason, n in blk.left_out.items():
+                st.received += n
+                st.left_out[reason] += n
+            self.mocap.add(
+                agent,
+                {
+                    "t_ns": blk.t_ns,
+                    "px": blk.position[:, 0],
+                    "py": blk.position[:, 1],
+                    "pz": blk.position[:, 2],
+                    "qx": blk.quat_xyzw[:, 0],
+                    "qy": blk.quat_xyzw[:, 1],
+                    "qz": blk.quat_xyzw[:, 2],
+                    "qw": blk.quat_xyzw[:, 3],
+                    "log_t_ns": None,
+                },
+                key,
+            )
+        self.add_input(path, f"mocap_csv_{fmt}")
+
+    def read_images(
+        self, agent: str, images: Sequence[asl_io.ImageFile], left: dict[str, int], folder: str
+    ) -> None:
+        st = self.acct.stream(f"{agent}/{CAMERA}", folder)
+        for reason, n in left.items():
+            st.received += n
+            st.left_out[reason] += n
+        sha = hashlib.sha256()
+        total = 0
+        for img in images:
+            st.received += 1
+            got = asl_io.read_image_file(img)
+            if isinstance(got, str):
+                st.left_out["undecodable_image"] += 1
+                continue
+            enc, w, h, data = got
+            sha.update(img.path.name.encode() + b"\0" + hashlib.sha256(data).digest())
+            total += len(data)
+            self.frames.add(agent, CAMERA, img.t_ns, None, enc, w, h, data)
+        self.add_input(Path(folder), "image_folder", sha=sha.hexdigest(), size=total, files=len(images))
+
+    # ---------------------------------------------------------------- calibration
+
+    def resolve_camera_calibration(self, a: AgentConfig) -> None:
+        assert a.camera is not None
+        if a.camera.calibration is not None:
+            with a.camera.camchain.open("r", encoding="utf-8") as fh:  # type: ignore[union-attr]
+                self.cal[a.name] = CameraCal(yaml.safe_load(fh), str(a.camera.camchain))
+            self.add_input(a.camera.camchain, "kalibr_camchain")  # type: ignore[arg-type]
+            return
+        ci = self.camera_info_msgs.get(a.name)
+        if ci is None:
+            raise RigError(
+                f"{self.rig.path}: key agents.{a.name}.camera: no calibration: give camchain (Kalibr) "
+                "or camera_info_topic (sensor_msgs/msg/CameraInfo); none was found next to "
+                f"{a.camera.topic or a.camera.folder}"
+            )
+        doc = camchain_from_camera_info(ci, f"agents.{a.name}.camera")
+        self.cal[a.name] = CameraCal(doc, "sensor_msgs/msg/CameraInfo", from_camera_info=True)
+        self.acct.warn(
+            f"agents.{a.name}.camera: calibration from CameraInfo, which has no camera-IMU extrinsics: "
+            "T_cam_imu = identity, timeshift 0 (give a Kalibr camchain for real extrinsics)"
+        )
+
+    # ---------------------------------------------------------------- output
+
+    def write_all(self) -> None:
+        out, final = self.tmp, self.final_out
+        rows: dict[str, dict[str, int]] = {}
+        rows["imu"] = self.imu.finish(out, lambda a: f"{a}/imu")
+        rows["mocap"] = self.mocap.finish(out, lambda a: f"{a}/mocap")
+        rows["frames"] = self.frames.finish(out, lambda a, c: f"{a}/{c}")
+        for name, a in self.rig.agents.items():
+            st = self.acct.streams.get(f"{name}/imu")
+            if st is None or st.rows == 0:
+                raise RecordingError(f"agents.{name}.imu: no IMU samples in {self._imu_source(a)}")
+        cal_dir = out / "calibration"
+        cal_dir.mkdir()
+        cam_rows = []
+        norm_agents: dict[str, Any] = {}
+        for name, a in self.rig.agents.items():
+            raw = self.rig.raw["agents"][name]
+            doc: dict[str, Any] = {"source": str(a.source)}
+            imu: dict[str, Any] = {}
+            if a.imu.topic and a.source_kind == "mcap" and a.imu.file is None:
+                imu["topic"] = a.imu.topic
+            if a.imu.file is not None:
+                imu["file"] = str(a.imu.file)
+            kalibr = self.imu_kalibr.get(name)
+            if a.imu.kalibr is not None:
+                dst = cal_dir / f"{name}-imu.yaml"
+                shutil.copyfile(a.imu.kalibr, dst)
+                self.add_input(a.imu.kalibr, "kalibr_imu")
+                imu["kalibr"] = str(final / "calibration" / dst.name)
+            elif kalibr is not None:
+                dst = cal_dir / f"{name}-imu.yaml"
+                dst.write_text(yaml.safe_dump(kalibr, sort_keys=False), encoding="utf-8")
+                imu["kalibr"] = str(final / "calibration" / dst.name)
+            doc["imu"] = imu
+            if a.camera is not None:
+                cal = self.cal[name]
+                dst = cal_dir / f"{name}-camchain.yaml"
+                dst.write_text(yaml.safe_dump(cal.camchain_doc, sort_keys=False), encoding="utf-8")
+                calib = load_kalibr_camchain(dst)  # validates what we wrote / copied
+                cam: dict[str, Any] = {"camchain": str(final / "calibration" / dst.name)}
+                if a.camera.topic and a.camera.folder is None and a.source_kind == "mcap":
+                    cam["topic"] = a.camera.topic
+                if a.camera.folder is not None:
+                    cam["folder"] = str(a.camera.folder)
+                if a.camera.camera_info_topic:
+                    cam["camera_info_topic"] = a.camera.camera_info_topic
+                doc["camera"] = cam
+                cam_rows.append(
+                    {
+                        "agent": name,
+                        "camera": CAMERA,
+                        "model": calib.camera_model,
+                        "distortion_model": calib.distortion_model,
+                        "width": calib.resolution[0],
+                        "height": calib.resolution[1],
+                        "intrinsics": list(calib.intrinsics),
+                        "distortion": list(calib.distortion),
+                        "T_cam_imu": calib.T_cam_imu.ravel().tolist(),
+                        "timeshift_cam_imu": calib.timeshift_cam_imu,
+                        "source": cal.source,
+                    }
+                )
+            doc["tags"] = a.tags_b.tolist()
+            doc["tag_diameter"] = a.tag_diameter
+            if a.mocap is not None or name in self.t_b_m:
+                mocap: dict[str, Any] = {}
+                if a.mocap is not None:
+                    if a.mocap.topic and a.mocap.file is None and a.source_kind == "mcap":
+                        mocap["topic"] = a.mocap.topic
+                    if a.mocap.file is not None:
+                        mocap["file"] = str(a.mocap.file)
+                        mocap["format"] = a.mocap.format or detect_mocap_format(a.mocap.file)
+                    if a.mocap.rigid_body:
+                        mocap["rigid_body"] = a.mocap.rigid_body
+                    if raw.get("mocap", {}).get("up_axis"):
+                        mocap["up_axis"] = a.mocap.up_axis
+                mocap["T_B_M"] = np.asarray(self.t_b_m.get(name, np.eye(4))).tolist()
+                doc["mocap"] = mocap
+            norm_agents[name] = doc
+        camera_info_tbl = pa.Table.from_pylist(cam_rows) if cam_rows else None
+        if camera_info_tbl is None:
+            from vifuse_cli.schemas import load_table_schema
+
+            camera_info_tbl = load_table_schema("camera_info").arrow().empty_table()
+        write_table(camera_info_tbl, out, "camera_info")
+        rows["camera_info"] = {r["agent"]: 1 for r in cam_rows}
+        bearings_info = None
+        if self.rig.bearings is not None:
+            res = read_bearings_csv(self.rig.bearings, self.rig.agent_names)
+            write_table(res.table, out, "bearings")
+            self.add_input(self.rig.bearings, "bearings_csv")
+            counts: dict[str, int] = defaultdict(int)
+            for o in res.table.column("observer").to_pylist():
+                counts[o] += 1
+            rows["bearings"] = dict(counts)
+            bearings_info = {
+                "rows_in": res.rows_in,
+                "rows": res.table.num_rows,
+                "left_out": res.left_out,
+                "repaired": res.repaired,
+            }
+            if res.table.num_rows:
+                t = res.table.column("t_ns").to_numpy()
+                bearings_info["t_min_ns"], bearings_info["t_max_ns"] = int(t.min()), int(t.max())
+        norm = {
+            "vifuse_rig": 1,
+            "gravity": self.rig.gravity,
+            "clock": self.rig.clock,
+            "agents": norm_agents,
+            "bearings": str(self.rig.bearings) if self.rig.bearings else None,
+            "landmarks": self.rig.landmarks_w.tolist() if self.rig.landmarks_w is not None else None,
+        }
+        validate_rig_document(norm, out / "rig.yaml")
+        (out / "rig.yaml").write_text(
+            "# normalized by vifuse ingest from "
+            + str(self.rig.path)
+            + "\n"
+            + yaml.safe_dump(norm, sort_keys=False, default_flow_style=None),
+            encoding="utf-8",
+        )
+        self.add_input(self.rig.path, "rig")
+        manifest = self.manifest(rows, bearings_info)
+        jsonschema.Draft202012Validator(load_json_schema("manifest")).validate(manifest)
+        write_json_atomic(out / "manifest.json", manifest)
+
+    def _imu_source(self, a: AgentConfig) -> str:
+        if a.imu.file is not None:
+            return str(a.imu.file)
+        if a.source_kind == "mcap":
+            return f"{a.source} topic {a.imu.topic}"
+        return str(a.source)
+
+    def manifest(self, rows: dict[str, dict[str, int]], bearings: dict[str, Any] | None) -> dict[str, Any]:
+        left: dict[str, dict[str, int]] = defaultdict(dict)
+        repaired: dict[str, dict[str, int]] = defaultdict(dict)
+        streams = {}
+        for key, st in sorted(self.acct.streams.items()):
+            for reason, n in st.left_out.items():
+                if n:
+                    left[reason][key] = int(n)
+            for reason, n in st.repaired.items():
+                if n:
+                    repaired[reason][key] = int(n)
+            streams[key] = {
+                "source": st.source,
+                "received": int(st.received),
+                "rows": int(st.rows),
+                "t_min_ns": st.t_min_ns,
+                "t_max_ns": st.t_max_ns,
+                "left_out": {k: int(v) for k, v in st.left_out.items() if v},
+                "repaired": {k: int(v) for k, v in st.repaired.items() if v},
+            }
+        if self.acct.unknown_topics:
+            left["unknown_topic"] = {t: int(u["count"]) for t, u in sorted(self.acct.unknown_topics.items())}
+        for inp in self.inputs:
+            if inp.get("truncated"):
+                left["truncated"][inp["path"]] = 1
+        if bearings:
+            for reason, n in bearings["left_out"].items():
+                left[reason]["bearings"] = int(n)
+            for reason, n in bearings["repaired"].items():
+                repaired[reason]["bearings"] = int(n)
+        return {
+            "vifuse_manifest": 1,
+            "tool": {"name": "vifuse", "version": __version__},
+            "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "rig": str(self.rig.path),
+            "inputs": self.inputs,
+            "rows": {t: dict(sorted(v.items())) for t, v in rows.items()},
+            "streams": streams,
+            "bearings": bearings,
+            "left_out": {k: dict(sorted(v.items())) for k, v in sorted(left.items())},
+            "repaired": {k: dict(sorted(v.items())) for k, v in sorted(repaired.items())},
+            "unknown_topics": self.acct.unknown_topics,
+            "warnings": self.acct.warnings,
+        }
+
+
+# ============================================================================================ helpers
+
+
+def _raw_channels(enc: str) -> int:
+    from vifuse_cli.io.images import RAW_CHANNELS
+
+    return RAW_CHANNELS[enc]
+
+
+def repack_rows(data: bytes, height: int, step: int, row_bytes: int) -> bytes:
+    arr = np.frombuffer(data, np.uint8).reshape(height, step)
+    return np.ascontiguousarray(arr[:, :row_bytes]).tobytes()
+
+
+def decode_robust(fn: Callable[[list[bytes]], Any], payloads: list[bytes]) -> tuple[Any, list[int]]:
+    """Decode a batch; when it fails, decode one by one and return the indices that do not decode."""
+    try:
+        return fn(payloads), []
+    except CdrDecodeError:
+        pass
+    good, bad = [], []
+    for i, p in enumerate(payloads):
+        try:
+            fn([p])
+            good.append(p)
+        except CdrDecodeError:
+            bad.append(i)
+    return (fn(good) if good else None), bad
+
+
+def guess_camera_info_topic(image_topic: str, topics: dict[str, ChannelInfo]) -> str | None:
+    """``/alpha/camera/image_raw/compressed`` -> ``/alpha/camera/camera_info`` if that is CameraInfo."""
+    ns = image_topic
+    for suffix in (
+        "/compressed",
+        "/image_raw",
+        "/image_rect_color",
+        "/image_rect",
+        "/image_color",
+        "/image_mono",
+        "/image",
+    ):
+        if ns.endswith(suffix):
+            ns = ns[: -len(suffix)]
+    cand = f"{ns}/camera_info"
+    ch = topics.get(cand)
+    if ch is not None and normalize_type_name(ch.schema_name) == ros2_msgs.CAMERA_INFO:
+        return cand
+    return None
+
+
+_CI_MODELS = {
+    "plumb_bob": "radtan",
+    "radtan": "radtan",
+    "equidistant": "equidistant",
+    "fisheye": "equidistant",
+}
+
+
+def camchain_from_camera_info(ci: CameraInfoRecord, key: str) -> dict[str, Any]:
+    """A Kalibr camchain (cam0) from a ROS CameraInfo: K -> intrinsics, plumb_bob -> radtan."""
+    model = ci.distortion_model.lower()
+    if model not in _CI_MODELS:
+        raise RecordingError(
+            f"{key}: CameraInfo distortion_model {ci.distortion_model!r} is not supported "
+            "(plumb_bob, equidistant)"
+        )
+    dmodel = _CI_MODELS[model]
+    d = list(ci.d)
+    if dmodel == "radtan":
+        if len(d) == 5 and d[4] == 0.0:
+            d = d[:4]
+        if len(d) not in (4, 5):
+            raise RecordingError(f"{key}: CameraInfo plumb_bob needs 4 or 5 coefficients, got {len(d)}")
+    elif len(d) != 4:
+        raise RecordingError(f"{key}: CameraInfo equidistant needs 4 coefficients, got {len(d)}")
+    k = ci.k
+    if not all(np.isfinite(k)) or k[0] <= 0 or k[4] <= 0:
+        raise RecordingError(f"{key}: CameraInfo K has no positive focal lengths ({k})")
+    return {
+        "cam0": {
+            "camera_model": "pinhole",
+            "intrinsics": [k[0], k[4], k[2], k[5]],
+            "distortion_model": dmodel,
+            "distortion_coeffs": d,
+            "resolution": [int(ci.width), int(ci.height)],
+            "T_cam_imu": np.eye(4).tolist(),
+            "timeshift_cam_imu": 0.0,
+        }
+    }
+
+
+def detect_mocap_format(path: Path) -> str:
+    line = asl_io._first_line(Path(path))
+    return "motive" if line.startswith("Format Version") else "euroc"
+
+
+def sha256_file(path: Path, h: Any = None) -> tuple[str, int]:
+    h = h or hashlib.sha256()
+    size = 0
+    try:
+        with Path(path).open("rb") as fh:
+            while True:
+                block = fh.read(1 << 20)
+                if not block:
+                    break
+                size += len(block)
+                h.update(block)
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read ({exc.strerror or exc})") from exc
+    return h.hexdigest(), size
+
+
+def _check_out(out: Path, rig: Rig) -> None:
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "manifest.json").is_file():
+        raise OutputError(
+            f"{out}: exists, is not empty and is not a vifuse dataset (no manifest.json); "
+            "refusing to replace it - choose a new --out folder"
+        )
+    for a in rig.agents.values():
+        for p in (a.source, a.imu.file, a.imu.kalibr, a.camera.camchain if a.camera else None):
+            if (
+                p is not None
+                and out.is_dir()
+                and (Path(p).absolute() == out or out in Path(p).absolute().parents)
+            ):
+                raise OutputError(f"{out}: holds the input {p}; choose a --out folder outside the recording")
+
+
+def ingest(rig_path: Path | str, out_dir: Path | str, on_corrupt: str = "error") -> Path:
+    """Read every source of the rig into the dataset folder ``out_dir`` (replaced atomically).
+
+    Parameters
+    ----------
+    rig_path
+        The rig YAML (``schemas/rig.jsonschema.json``).
+    out_dir
+        Dataset folder to write. A previous dataset there is replaced only when the new one is complete.
+    on_corrupt
+        ``"error"`` (default) or ``"skip"``: what a corrupt MCAP chunk does.
+
+    Returns
+    -------
+    Path
+        ``out_dir``.
+    """
+    rig = load_rig(rig_path)
+    out = Path(out_dir).expanduser().absolute()
+    _check_out(out, rig)
+    with atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        job = Ingest(rig, out, tmp, on_corrupt)
+        job.run()
+        shutil.rmtree(job.scratch, ignore_errors=True)
+    m = out / "manifest.json"
+    logger.info(
+        f"ingest: wrote {out} ({m.stat().st_size} bytes of manifest; "
+        f"{', '.join(f'{k}={sum(v.values())}' for k, v in job_rows(out).items())})"
+    )
+    return out
+
+
+def job_rows(out: Path) -> dict[str, dict[str, int]]:
+    import json
+
+    return json.loads((out / "manifest.json").read_text())["rows"]
