@@ -14,7 +14,7 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).parent))
 from conftest import assert_user_error, run_cli  # noqa: E402
-from ingest_fixtures import AGENTS, T0, jpeg, make_mcap_recording, write_yaml  # noqa: E402
+from test_ingest_fixtures import AGENTS, T0, jpeg, make_mcap_recording, write_yaml  # noqa: E402
 
 from vifuse_cli.io import ros2_msgs as R  # noqa: E402
 from vifuse_cli.io.ingest import ingest  # noqa: E402

@@ -28,7 +28,7 @@ import logging
 import shutil
 from collections import defaultdict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -53,7 +53,15 @@ from vifuse_cli.io.cdr import (
 )
 from vifuse_cli.io.images import check_compressed, check_raw
 from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile
-from vifuse_cli.io.rig import AgentConfig, Rig, load_kalibr_camchain, load_rig, validate_rig_document
+from vifuse_cli.io.rig import (
+    AgentConfig,
+    CameraConfig,
+    MocapConfig,
+    Rig,
+    load_kalibr_camchain,
+    load_rig,
+    validate_rig_document,
+)
 from vifuse_cli.io.store import TableWriter, atomic_path, write_json_atomic, write_table
 from vifuse_cli.schemas import load_json_schema
 
@@ -352,7 +360,7 @@ class Ingest:
     # ---------------------------------------------------------------- run
 
     def run(self) -> None:
-        rig = self.rig
+        self.rig = rig = with_empty_blocks(self.rig)
         for name, a in rig.agents.items():
             if a.mocap is not None:
                 self.t_b_m[name] = a.mocap.T_B_M
@@ -1009,6 +1017,19 @@ class Ingest:
 
 
 # ============================================================================================ helpers
+
+
+def with_empty_blocks(rig: Rig) -> Rig:
+    """``camera: {}`` / ``mocap: {}`` in the rig mean "this agent has one, found in its source" (e.g. an ASL
+    folder's cam0 and ground truth); the rig loader reads an empty block as absent."""
+    for name, a in rig.agents.items():
+        raw = rig.raw["agents"][name]
+        if a.camera is None and raw.get("camera") == {}:
+            a = replace(a, camera=CameraConfig(None, None, None, None, None))
+        if a.mocap is None and raw.get("mocap") == {}:
+            a = replace(a, mocap=MocapConfig(None, None, None, None, "y", np.eye(4)))
+        rig = rig.with_agent(a)
+    return rig
 
 
 def _raw_channels(enc: str) -> int:
