@@ -383,3 +383,26 @@ def test_rig_without_imu_topic_for_mcap(tmp_path):
     rig = _rig(tmp_path, {"solo": {"source": "f.mcap", "imu": {}}})
     r = run_cli("ingest", rig, "--out", tmp_path / "out")
     assert_user_error(r, 3, "agents.solo.imu.topic is required")
+
+
+def test_frames_deep_disorder_is_merged_sorted(tmp_path):
+    """Frames out of order by more than the reorder window take the external-sort path: all kept, sorted."""
+    from vifuse_cli.io.ingest import Accounting, FrameCollector
+
+    rng = np.random.default_rng(11)
+    t = T0 + np.arange(700, dtype=np.int64) * 1000
+    arrival = np.concatenate(
+        [rng.permutation(t[:350]), t[350:][::-1], t[[5, 600]]]
+    )  # two duplicates at the end
+    acct = Accounting()
+    fc = FrameCollector(tmp_path, tmp_path / "scratch", acct, window=16)
+    for tt in arrival:
+        fc.add("a", "cam0", int(tt), int(tt) + 1, "jpeg", 1, 1, int(tt).to_bytes(8, "little"), "a/cam0")
+    assert fc.finish() == {"a": 700}
+    tbl = pd.read_parquet(tmp_path / "frames.parquet")
+    assert tbl.t_ns.tolist() == t.tolist()
+    assert [int.from_bytes(bytes(b), "little") for b in tbl.data] == t.tolist()
+    assert tbl.log_t_ns.tolist() == (t + 1).tolist()
+    st = acct.streams["a/cam0"]
+    assert st.left_out["duplicate_timestamp"] == 2
+    assert st.rows == 700 and st.t_min_ns == t[0] and st.t_max_ns == t[-1]

@@ -15,6 +15,7 @@ Every decoder returns plain columns: ``t_ns`` is ``header.stamp`` as int64 nanos
 
 from __future__ import annotations
 
+import functools
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -108,6 +109,7 @@ class CameraInfoRecord:
 # --------------------------------------------------------------------------------------------- fast
 
 
+@functools.lru_cache(maxsize=64)
 def _imu_dtype(length: int) -> np.dtype:
     p = length - _IMU_TAIL
     return np.dtype(
@@ -120,6 +122,7 @@ def _imu_dtype(length: int) -> np.dtype:
     )
 
 
+@functools.lru_cache(maxsize=64)
 def _pose_dtype(length: int) -> np.dtype:
     p = length - _POSE_TAIL
     return np.dtype(
@@ -134,30 +137,35 @@ def _pose_dtype(length: int) -> np.dtype:
 
 def _batch_fixed(
     payloads: Sequence[bytes], dtype_for: Callable[[int], np.dtype], tail: int
-) -> tuple[np.ndarray, np.ndarray] | None:
+) -> tuple[list[np.ndarray], list[np.ndarray | None]] | None:
     """Decode same-layout messages in one go; None if any payload is not plain CDR_LE of that layout.
 
-    Returns (structured rows, order) where ``order`` maps rows back to input positions.
+    Returns (structured rows per payload length, input positions of those rows or None for "all, in order").
     """
-    lengths = np.fromiter((len(b) for b in payloads), dtype=np.int64, count=len(payloads))
-    order_parts, rows_parts = [], []
-    for length in np.unique(lengths):
-        length = int(length)
+    lengths = [len(b) for b in payloads]
+    first = lengths[0]
+    if lengths.count(first) == len(lengths):  # the usual case: one frame_id, one length
+        groups: list[tuple[int, np.ndarray | None]] = [(first, None)]
+    else:
+        arr = np.asarray(lengths)
+        groups = [(int(n), np.flatnonzero(arr == n)) for n in np.unique(arr)]
+    rows_parts, order_parts = [], []
+    for length, idx in groups:
         if length < 16 + tail:
             return None
-        idx = np.flatnonzero(lengths == length)
-        blob = b"".join(payloads[i] for i in idx) if len(idx) != len(payloads) else b"".join(payloads)
+        blob = b"".join(payloads) if idx is None else b"".join([payloads[i] for i in idx])
         rows = np.frombuffer(blob, dtype=dtype_for(length))
         # encapsulation CDR_LE, and the frame_id length must put the float64 block exactly at length - tail
-        if not np.all(rows["enc"] == 0x0100):
-            return None
-        flen = rows["flen"].astype(np.int64)
-        expected = 4 + ((12 + flen + 7) // 8) * 8
-        if np.any(flen == 0) or np.any(expected != length - tail):
+        flen = rows["flen"]
+        if (
+            not np.all(rows["enc"] == 0x0100)
+            or np.any(flen == 0)
+            or np.any(4 + ((12 + flen.astype(np.int64) + 7) // 8) * 8 != length - tail)
+        ):
             return None
         order_parts.append(idx)
         rows_parts.append(rows)
-    return rows_parts, order_parts  # type: ignore[return-value]
+    return rows_parts, order_parts
 
 
 def _stamps(rows: np.ndarray) -> np.ndarray:
@@ -172,6 +180,9 @@ def fast_imu(payloads: Sequence[bytes]) -> ImuColumns | None:
     got = _batch_fixed(payloads, _imu_dtype, _IMU_TAIL)
     if got is None:
         return None
+    if got[1][0] is None:
+        rows = got[0][0]
+        return ImuColumns(_stamps(rows), np.array(rows["gyro"]), np.array(rows["accel"]))
     t = np.empty(n, np.int64)
     gyro = np.empty((n, 3))
     accel = np.empty((n, 3))
@@ -190,6 +201,9 @@ def fast_pose_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
     got = _batch_fixed(payloads, _pose_dtype, _POSE_TAIL)
     if got is None:
         return None
+    if got[1][0] is None:
+        rows = got[0][0]
+        return PoseColumns(_stamps(rows), np.array(rows["position"]), np.array(rows["quat"]))
     t = np.empty(n, np.int64)
     pos = np.empty((n, 3))
     quat = np.empty((n, 4))
@@ -208,7 +222,7 @@ def fast_transform_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
     children: list[str] = []
     try:
         for i, b in enumerate(payloads):
-            if b[:2] != _LE:
+            if bytes(b[:2]) != _LE:
                 return None
             sec, nsec = _STAMP.unpack_from(b, 4)
             child, end = _string(b, _header_end(b))
@@ -226,7 +240,7 @@ def fast_transform_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
 
 
 def fast_compressed_image(b: bytes) -> FrameRecord | None:
-    if b[:2] != _LE:
+    if bytes(b[:2]) != _LE:
         return None
     try:
         sec, nsec = _STAMP.unpack_from(b, 4)
@@ -238,11 +252,11 @@ def fast_compressed_image(b: bytes) -> FrameRecord | None:
             return None
     except (struct.error, CdrDecodeError):
         return None
-    return FrameRecord(_stamp_ns(sec, nsec), fmt, 0, 0, b[start : start + n])
+    return FrameRecord(_stamp_ns(sec, nsec), fmt, 0, 0, bytes(b[start : start + n]))
 
 
 def fast_image(b: bytes) -> FrameRecord | None:
-    if b[:2] != _LE:
+    if bytes(b[:2]) != _LE:
         return None
     try:
         sec, nsec = _STAMP.unpack_from(b, 4)
@@ -257,11 +271,11 @@ def fast_image(b: bytes) -> FrameRecord | None:
             return None
     except (struct.error, CdrDecodeError, IndexError):
         return None
-    return FrameRecord(_stamp_ns(sec, nsec), enc, width, height, b[start : start + n], step, is_big)
+    return FrameRecord(_stamp_ns(sec, nsec), enc, width, height, bytes(b[start : start + n]), step, is_big)
 
 
 def fast_camera_info(b: bytes) -> CameraInfoRecord | None:
-    if b[:2] != _LE:
+    if bytes(b[:2]) != _LE:
         return None
     try:
         sec, nsec = _STAMP.unpack_from(b, 4)
@@ -295,9 +309,9 @@ class GenericDecoder:
         self.name = schema_name
         self._decode = types[schema_name]
 
-    def __call__(self, payload: bytes) -> Any:
+    def __call__(self, payload: bytes | memoryview) -> Any:
         try:
-            return self._decode(payload)
+            return self._decode(bytes(payload))
         except Exception as exc:  # the generic decoder raises assorted errors on bad bytes
             raise CdrDecodeError(f"{type(exc).__name__}: {exc}") from exc
 

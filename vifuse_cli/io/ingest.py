@@ -24,10 +24,13 @@ Behaviour:
 from __future__ import annotations
 
 import hashlib
+import heapq
 import logging
+import os
 import shutil
 from collections import defaultdict
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -67,6 +70,7 @@ from vifuse_cli.schemas import load_json_schema
 
 logger = logging.getLogger("vifuse")
 
+SCRATCH_ROWS = 65536  # IMU/mocap rows buffered per agent before a scratch write
 FRAME_GROUP = 128  # frames per row group (scratch and output): streaming readers load one at a time
 CAMERA = "cam0"
 SUPPORTED_SCHEMA_ENCODING = "ros2msg"
@@ -122,6 +126,8 @@ class NumericCollector:
             [pa.field(c, pa.int64() if c.endswith("t_ns") else pa.float64()) for c in columns]
         )
         self._writers: dict[str, pq.ParquetWriter] = {}
+        self._buffers: dict[str, list[dict[str, Any]]] = {}
+        self._buffered: dict[str, int] = {}
         self.agents: list[str] = []
 
     def add(self, agent: str, cols: dict[str, np.ndarray], stream_key: str) -> None:
@@ -130,36 +136,64 @@ class NumericCollector:
         st.received += n
         if n == 0:
             return
-        values = np.column_stack([cols[c] for c in self.columns if c not in ("t_ns", "log_t_ns")])
-        finite = np.isfinite(values).all(axis=1)
+        value_cols = [c for c in self.columns if c not in ("t_ns", "log_t_ns")]
+        finite = np.ones(n, bool)
+        for c in value_cols:
+            finite &= np.isfinite(cols[c])
         keep = finite
         if not finite.all():
             st.left_out["nan_or_inf"] += int((~finite).sum())
         if self.table == "mocap":
-            qn = np.linalg.norm(values[:, 3:7], axis=1)
+            qn = np.sqrt(sum(np.square(cols[c]) for c in ("qx", "qy", "qz", "qw")))
             bad_q = finite & ~((qn > 0.5) & (qn < 2.0))
             if bad_q.any():
                 st.left_out["invalid_quaternion"] += int(bad_q.sum())
             keep = finite & ~bad_q
-        if not keep.all():
-            cols = {k: v[keep] for k, v in cols.items()}
-        if len(cols["t_ns"]) == 0:
+        all_kept = bool(keep.all())
+        m = n if all_kept else int(keep.sum())
+        if m == 0:
+            return
+        if agent not in self._buffers:
+            self._buffers[agent] = []
+            self._buffered[agent] = 0
+            self.agents.append(agent)
+        block = {}
+        for c in self.columns:
+            v = cols.get(c)
+            if v is None:  # log_t_ns absent (CSV sources)
+                block[c] = None
+            else:
+                v = np.asarray(v)
+                block[c] = v.copy() if all_kept else v[keep]
+        block["_n"] = m  # type: ignore[assignment]
+        self._buffers[agent].append(block)
+        self._buffered[agent] += m
+        if self._buffered[agent] >= SCRATCH_ROWS:
+            self._flush(agent)
+
+    def _flush(self, agent: str) -> None:
+        blocks = self._buffers.get(agent)
+        if not blocks:
             return
         arrays = []
         for c in self.columns:
-            if c == "log_t_ns" and cols.get("log_t_ns") is None:
-                arrays.append(pa.nulls(len(cols["t_ns"]), pa.int64()))
-            else:
-                arrays.append(pa.array(np.ascontiguousarray(cols[c]), type=self._schema.field(c).type))
+            f = self._schema.field(c)
+            parts = [
+                pa.array(b[c], type=f.type) if b[c] is not None else pa.nulls(b["_n"], f.type) for b in blocks
+            ]
+            arrays.append(pa.chunked_array(parts, type=f.type).combine_chunks())
         if agent not in self._writers:
             self._writers[agent] = pq.ParquetWriter(
                 self.scratch / f"{agent}.parquet", self._schema, compression="none"
             )
-            self.agents.append(agent)
         self._writers[agent].write_table(pa.Table.from_arrays(arrays, schema=self._schema))
+        self._buffers[agent] = []
+        self._buffered[agent] = 0
 
     def finish(self, out_dir: Path, stream_key: Callable[[str], str]) -> dict[str, int]:
         rows: dict[str, int] = {}
+        for agent in self.agents:
+            self._flush(agent)
         for w in self._writers.values():
             w.close()
         with TableWriter(out_dir, self.table) as writer:
@@ -185,6 +219,15 @@ class NumericCollector:
         return rows
 
 
+def binary_array(items: Sequence[bytes]) -> pa.Array:
+    """large_binary array from bytes objects with one copy (``pa.array`` on a list of bytes is slower)."""
+    offsets = np.zeros(len(items) + 1, np.int64)
+    np.cumsum([len(b) for b in items], out=offsets[1:])
+    return pa.Array.from_buffers(
+        pa.large_binary(), len(items), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(items))]
+    )
+
+
 def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
     """Stable time order, keeping the first of equal time stamps.
 
@@ -204,28 +247,27 @@ def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
 
 
 class FrameCollector:
-    """Encoded frames per (agent, camera): uncompressed scratch in arrival order, re-emitted sorted."""
+    """Encoded frames per agent, written straight into ``frames.parquet/agent=<a>/part-0.parquet``.
 
-    SCHEMA = pa.schema(
-        [
-            pa.field("t_ns", pa.int64()),
-            pa.field("log_t_ns", pa.int64()),
-            pa.field("encoding", pa.string()),
-            pa.field("width", pa.int32()),
-            pa.field("height", pa.int32()),
-            pa.field("data", pa.large_binary()),
-        ]
-    )
+    Frames pass through a reorder buffer of ``window`` frames per agent (a heap on ``t_ns``), so stamps
+    that are locally out of order come out sorted without a second copy of the image bytes. A frame
+    older than one already written (disorder deeper than the window) goes to a scratch file, and at the
+    end that agent's output and the scratch are merged by an external sort that reads one row group
+    (``FRAME_GROUP`` frames) at a time. The ``data`` column is stored uncompressed (JPEG/PNG do not
+    compress; zstd on them only costs time); the other columns use zstd like every table.
+    """
 
-    def __init__(self, scratch: Path, acct: Accounting, max_buffer_bytes: int = 32 << 20):
+    def __init__(self, out_dir: Path, scratch: Path, acct: Accounting, window: int = 256):
+        from vifuse_cli.schemas import load_table_schema
+
+        self.schema = load_table_schema("frames")
+        arrow = self.schema.arrow()
+        self.file_schema = arrow.remove(arrow.get_field_index("agent"))
+        self.folder = out_dir / "frames.parquet"
         self.scratch = scratch / "frames"
-        self.scratch.mkdir(parents=True, exist_ok=True)
-        self.acct = acct
-        self.max_buffer_bytes = max_buffer_bytes
-        self._writers: dict[tuple[str, str], pq.ParquetWriter] = {}
-        self._buffers: dict[tuple[str, str], list[list[Any]]] = {}
-        self._buffer_bytes: dict[tuple[str, str], int] = defaultdict(int)
-        self.keys: list[tuple[str, str]] = []
+        self.acct, self.window = acct, window
+        self.compression = {f.name: ("none" if f.name == "data" else "zstd") for f in self.file_schema}
+        self._streams: dict[str, _FrameStream] = {}
 
     def add(
         self,
@@ -237,78 +279,150 @@ class FrameCollector:
         width: int,
         height: int,
         data: bytes,
+        stream_key: str,
     ) -> None:
-        key = (agent, camera)
-        buf = self._buffers.get(key)
-        if buf is None:
-            buf = self._buffers[key] = [[] for _ in range(6)]
-            self.keys.append(key)
-        for col, v in zip(buf, (t_ns, log_t_ns, encoding, width, height, data), strict=True):
-            col.append(v)
-        self._buffer_bytes[key] += len(data)
-        if len(buf[0]) >= FRAME_GROUP or self._buffer_bytes[key] >= self.max_buffer_bytes:
-            self._flush(key)
+        st = self._streams.get(agent)
+        if st is None:
+            st = self._streams[agent] = _FrameStream(self, agent, self.acct.stream(stream_key))
+        st.add((t_ns, log_t_ns, camera, encoding, width, height, data))
 
-    def _flush(self, key: tuple[str, str]) -> None:
-        buf = self._buffers[key]
-        if not buf[0]:
+    def finish(self) -> dict[str, int]:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        rows = {}
+        for agent in sorted(self._streams):
+            rows[agent] = self._streams[agent].finish()
+        return rows
+
+
+class _FrameStream:
+    def __init__(self, owner: FrameCollector, agent: str, stats: StreamStats):
+        self.owner, self.agent, self.stats = owner, agent, stats
+        self.heap: list[tuple[int, int, tuple]] = []
+        self.seq = 0
+        self.max_in = None
+        self.last_out: int | None = None
+        self.pending: list[tuple] = []
+        self.writer: pq.ParquetWriter | None = None
+        self.late: pq.ParquetWriter | None = None
+        self.late_rows: list[tuple] = []
+        self.rows = 0
+        self.t_min: int | None = None
+        folder = owner.folder / f"agent={agent}"
+        folder.mkdir(parents=True, exist_ok=True)
+        self.path = folder / "part-0.parquet"
+
+    def add(self, row: tuple) -> None:
+        t = row[0]
+        if self.max_in is not None and t < self.max_in:
+            self.stats.repaired["out_of_order_sorted"] += 1
+        self.max_in = t if self.max_in is None else max(self.max_in, t)
+        if self.last_out is not None and t <= self.last_out:
+            if t == self.last_out:
+                self.stats.left_out["duplicate_timestamp"] += 1
+            else:  # deeper disorder than the window: merged at the end
+                self.late_rows.append(row)
+                if len(self.late_rows) >= FRAME_GROUP:
+                    self._write_late()
             return
-        tbl = pa.Table.from_arrays(
-            [pa.array(c, type=f.type) for c, f in zip(buf, self.SCHEMA, strict=True)], schema=self.SCHEMA
-        )
-        if key not in self._writers:
-            self._writers[key] = pq.ParquetWriter(
-                self.scratch / f"{key[0]}__{key[1]}.parquet", self.SCHEMA, compression="none"
-            )
-        self._writers[key].write_table(tbl, row_group_size=len(buf[0]))
-        self._buffers[key] = [[] for _ in range(6)]
-        self._buffer_bytes[key] = 0
+        heapq.heappush(self.heap, (t, self.seq, row))
+        self.seq += 1
+        if len(self.heap) > self.owner.window:
+            self._emit(heapq.heappop(self.heap)[2])
 
-    def finish(self, out_dir: Path, stream_key: Callable[[str, str], str]) -> dict[str, int]:
-        for key in self.keys:
-            self._flush(key)
-        for w in self._writers.values():
-            w.close()
-        rows: dict[str, int] = defaultdict(int)
-        with TableWriter(out_dir, "frames", row_group_rows=FRAME_GROUP) as writer:
-            for agent, camera in sorted(self.keys):
-                st = self.acct.stream(stream_key(agent, camera))
-                pf = pq.ParquetFile(self.scratch / f"{agent}__{camera}.parquet")
-                t = pf.read(columns=["t_ns"]).column("t_ns").to_numpy()
-                order, ooo, dup = sort_and_dedupe(t)
-                if ooo:
-                    st.repaired["out_of_order_sorted"] += ooo
-                if dup:
-                    st.left_out["duplicate_timestamp"] += dup
-                starts = np.cumsum(
-                    [0] + [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)]
-                )
-                cache: dict[int, pa.Table] = {}
-                for s in range(0, len(order), FRAME_GROUP):
-                    idx = order[s : s + FRAME_GROUP]
-                    groups = np.unique(np.searchsorted(starts, idx, side="right") - 1)
-                    for g in list(cache):
-                        if g not in groups:
-                            del cache[g]
-                    for g in groups:
-                        if g not in cache:
-                            cache[int(g)] = pf.read_row_group(int(g))
-                    parts = [cache[int(g)] for g in groups]
-                    base = pa.concat_tables(parts) if len(parts) > 1 else parts[0]
-                    local = np.concatenate([np.arange(starts[g], starts[g + 1]) for g in groups])
-                    pos = np.searchsorted(local, idx)
-                    piece = base.take(pa.array(pos))
-                    n = piece.num_rows
-                    piece = piece.append_column("agent", pa.array([agent] * n, pa.string())).append_column(
-                        "camera", pa.array([camera] * n, pa.string())
-                    )
-                    writer.write(piece)
-                del cache
-                st.rows = len(order)
-                rows[agent] += len(order)
-                if len(order):
-                    st.t_min_ns, st.t_max_ns = int(t[order[0]]), int(t[order[-1]])
-        return dict(rows)
+    def _emit(self, row: tuple) -> None:
+        if self.last_out is not None and row[0] == self.last_out:
+            self.stats.left_out["duplicate_timestamp"] += 1
+            return
+        self.last_out = row[0]
+        if self.t_min is None:
+            self.t_min = row[0]
+        self.pending.append(row)
+        if len(self.pending) >= FRAME_GROUP:
+            self._write_pending()
+
+    def _table(self, rows: list[tuple]) -> pa.Table:
+        cols = list(zip(*rows, strict=True))
+        names = ["t_ns", "log_t_ns", "camera", "encoding", "width", "height", "data"]
+        schema = self.owner.file_schema
+        arrays = {
+            n: pa.array(c, type=schema.field(n).type) for n, c in zip(names[:-1], cols[:-1], strict=True)
+        }
+        arrays["data"] = binary_array(cols[-1])
+        return pa.Table.from_arrays([arrays[f.name] for f in schema], schema=schema)
+
+    def _write_pending(self) -> None:
+        if not self.pending:
+            return
+        if self.writer is None:
+            self.writer = pq.ParquetWriter(
+                self.path, self.owner.file_schema, compression=self.owner.compression
+            )
+        self.writer.write_table(self._table(self.pending), row_group_size=FRAME_GROUP)
+        self.rows += len(self.pending)
+        self.pending = []
+
+    def _write_late(self) -> None:
+        if not self.late_rows:
+            return
+        if self.late is None:
+            self.owner.scratch.mkdir(parents=True, exist_ok=True)
+            self.late = pq.ParquetWriter(
+                self.owner.scratch / f"{self.agent}-late.parquet", self.owner.file_schema, compression="none"
+            )
+        self.late.write_table(self._table(self.late_rows), row_group_size=FRAME_GROUP)
+        self.late_rows = []
+
+    def finish(self) -> int:
+        while self.heap:
+            self._emit(heapq.heappop(self.heap)[2])
+        self._write_pending()
+        if self.writer is not None:
+            self.writer.close()
+        self._write_late()
+        if self.late is not None:
+            self.late.close()
+            self._merge_late()
+        self.stats.rows = self.rows
+        if self.rows:
+            t = pq.read_table(self.path, columns=["t_ns"]).column("t_ns")
+            self.stats.t_min_ns, self.stats.t_max_ns = int(t[0].as_py()), int(t[-1].as_py())
+        return self.rows
+
+    def _merge_late(self) -> None:
+        """External sort of (written output + late frames), one row group of each at a time."""
+        scratch = self.owner.scratch
+        sorted_path = scratch / f"{self.agent}-streamed.parquet"
+        if self.path.exists():
+            os.replace(self.path, sorted_path)
+        files = [
+            pq.ParquetFile(f) for f in (sorted_path, scratch / f"{self.agent}-late.parquet") if f.exists()
+        ]
+        t = np.concatenate([f.read(columns=["t_ns"]).column("t_ns").to_numpy() for f in files])
+        order, _, dup = sort_and_dedupe(t)
+        if dup:
+            self.stats.left_out["duplicate_timestamp"] += dup
+        starts, groups = [0], []
+        for fi, f in enumerate(files):
+            for g in range(f.num_row_groups):
+                groups.append((fi, g))
+                starts.append(starts[-1] + f.metadata.row_group(g).num_rows)
+        starts_arr = np.asarray(starts)
+        writer = pq.ParquetWriter(self.path, self.owner.file_schema, compression=self.owner.compression)
+        cache: dict[int, pa.Table] = {}
+        for s in range(0, len(order), FRAME_GROUP):
+            idx = order[s : s + FRAME_GROUP]
+            need = np.unique(np.searchsorted(starts_arr, idx, side="right") - 1)
+            for g in [g for g in cache if g not in need]:
+                del cache[g]
+            for g in need:
+                if int(g) not in cache:
+                    fi, rg = groups[int(g)]
+                    cache[int(g)] = files[fi].read_row_group(rg)
+            base = pa.concat_tables([cache[int(g)] for g in need])
+            local = np.concatenate([np.arange(starts_arr[g], starts_arr[g + 1]) for g in need])
+            writer.write_table(base.take(pa.array(np.searchsorted(local, idx))), row_group_size=FRAME_GROUP)
+        writer.close()
+        self.rows = len(order)
 
 
 # ============================================================================================ plan
@@ -337,7 +451,7 @@ class Ingest:
         self.acct = Accounting()
         self.imu = NumericCollector(self.scratch, "imu", _IMU_COLS, self.acct)
         self.mocap = NumericCollector(self.scratch, "mocap", _MOCAP_COLS, self.acct)
-        self.frames = FrameCollector(self.scratch, self.acct)
+        self.frames = FrameCollector(tmp, self.scratch, self.acct)
         self.inputs: list[dict[str, Any]] = []
         self.cal: dict[str, CameraCal] = {}
         self.imu_kalibr: dict[str, dict[str, Any]] = {}
@@ -477,7 +591,8 @@ class Ingest:
                 if topic not in summary:
                     raise self.missing_topic_error(path, mf, topic, rs[0])
                 self.check_channel(path, summary[topic], rs, set())
-        sha = hashlib.sha256()
+        pool = ThreadPoolExecutor(max_workers=1)  # sha256 of the file, overlapped with the scan
+        sha_future = pool.submit(sha256_file, path)
         decoders: dict[int, MessageDecoder] = {}
         checked: set[int] = set()
         for batch in mf.iter_batches(roles):
@@ -494,7 +609,8 @@ class Ingest:
             if topic not in mf.report.topics and rs[0].kind != "camera_info":
                 raise self.missing_topic_error(path, mf, topic, rs[0])
         rep = mf.report
-        sha_hex, size = sha256_file(path, sha)
+        sha_hex, size = sha_future.result()
+        pool.shutdown()
         truncated = None
         if rep.truncated_at is not None:
             truncated = {"at_offset": rep.truncated_at, "bytes_unread": rep.truncated_bytes}
@@ -648,7 +764,7 @@ class Ingest:
                     if fr.step != w * _raw_channels(enc):  # keep rows tightly packed: width x channels
                         fr.data = repack_rows(fr.data, h, fr.step, w * _raw_channels(enc))
                         st.repaired["row_padding_removed"] += 1
-                self.frames.add(r.agent, CAMERA, fr.t_ns, int(log_t), enc, w, h, fr.data)
+                self.frames.add(r.agent, CAMERA, fr.t_ns, int(log_t), enc, w, h, fr.data, self.key_for(r))
         elif r.kind == "camera_info":
             st = self.acct.stream(self.key_for(r), src)
             for p in batch.payloads:
@@ -811,7 +927,7 @@ class Ingest:
             enc, w, h, data = got
             sha.update(img.path.name.encode() + b"\0" + hashlib.sha256(data).digest())
             total += len(data)
-            self.frames.add(agent, CAMERA, img.t_ns, None, enc, w, h, data)
+            self.frames.add(agent, CAMERA, img.t_ns, None, enc, w, h, data, f"{agent}/{CAMERA}")
         self.add_input(Path(folder), "image_folder", sha=sha.hexdigest(), size=total, files=len(images))
 
     # ---------------------------------------------------------------- calibration
@@ -844,7 +960,7 @@ class Ingest:
         rows: dict[str, dict[str, int]] = {}
         rows["imu"] = self.imu.finish(out, lambda a: f"{a}/imu")
         rows["mocap"] = self.mocap.finish(out, lambda a: f"{a}/mocap")
-        rows["frames"] = self.frames.finish(out, lambda a, c: f"{a}/{c}")
+        rows["frames"] = self.frames.finish()
         for name, a in self.rig.agents.items():
             st = self.acct.streams.get(f"{name}/imu")
             if st is None or st.rows == 0:

@@ -222,6 +222,7 @@ class McapFile:
             fh.seek(8)
             pos = 8
             pending_corrupt: CorruptChunk | None = None
+            scratch = bytearray(4 << 20)  # reused for every chunk record (no page faults per chunk)
             loose: dict[int, tuple[list[int], list[bytes]]] = {}
             loose_n = 0
             while True:
@@ -264,7 +265,12 @@ class McapFile:
                     if want is False:
                         fh.seek(length, io.SEEK_CUR)
                     else:
-                        body = fh.read(length)
+                        if len(scratch) < length:
+                            scratch = bytearray(max(length, 2 * len(scratch)))
+                        body = memoryview(scratch)[:length]
+                        if fh.readinto(body) != length:
+                            self._truncated(pos)
+                            break
                         try:
                             records = self._chunk_records(body)
                         except ValueError as exc:
@@ -331,7 +337,7 @@ class McapFile:
             return None
         return any(self._channels[c].topic in wanted_topics for c in ids if c in self._channels)
 
-    def _chunk_records(self, body: bytes) -> bytes:
+    def _chunk_records(self, body: bytes | memoryview) -> bytes:
         try:
             _start, _end, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
             compression, pos = _read_string(body, 28)
@@ -357,6 +363,7 @@ class McapFile:
     ) -> Iterator[Batch]:
         """Messages inside one decompressed chunk. Validates the whole chunk before yielding anything."""
         rec_unpack, msg_unpack = _REC.unpack_from, _MSG.unpack_from
+        view = memoryview(data)  # payloads are zero-copy views into the chunk; decoders copy what they keep
         channels = self._channels
         buckets: dict[int, tuple[list[int], list[bytes]]] = {}
         others = self.report.other_topics
@@ -379,7 +386,7 @@ class McapFile:
                     if b is None:
                         b = buckets[cid] = ([], [])
                     b[0].append(log_t)
-                    b[1].append(data[body + 22 : end])
+                    b[1].append(view[body + 22 : end])
                 elif cid not in channels:
                     raise _CorruptInner(f"message uses channel {cid}, which no Channel record defines")
                 elif count_others:

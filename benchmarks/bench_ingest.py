@@ -1,0 +1,411 @@
+"""Ingest speed and memory: IMU and image messages/s from ROS 2 MCAP next to the raw floor, EuRoC CSV rows/s.
+
+The floor is ``mcap.reader.make_reader(f).iter_messages(topics, log_time_order=False)`` over the same
+file, measured in the same run (no decoding, no writing). The ingest rate is the whole
+``vifuse_cli.io.ingest.ingest`` (read, decode, validate, sort, write zstd Parquet, sha256 of the input,
+manifest) divided into the number of messages of that kind. Peak RSS of a fresh ingest process is
+measured for two recording sizes to show that memory does not grow with the recording.
+
+Run: ``pytest benchmarks/bench_ingest.py -m benchmark`` (``VIFUSE_BENCH_SMOKE=1`` for a seconds-long
+version) or ``python benchmarks/bench_ingest.py``. Results: ``benchmarks/results/ingest.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from vifuse_cli.io import ros2_msgs as R  # noqa: E402
+
+RESULTS = REPO / "benchmarks" / "results"
+T0 = 1_700_000_000_000_000_000
+
+
+def smoke() -> bool:
+    return os.environ.get("VIFUSE_BENCH_SMOKE") == "1"
+
+
+# ------------------------------------------------------------------------------------------ fixtures
+
+
+def _header(t_ns: int, frame_id: bytes) -> bytes:
+    sec, nsec = divmod(t_ns, 1_000_000_000)
+    fid = frame_id + b"\0"
+    return b"\x00\x01\x00\x00" + struct.pack("<iiI", sec, nsec, len(fid)) + fid
+
+
+def _pad(buf: bytes, n: int) -> bytes:
+    rel = len(buf) - 4
+    return buf + b"\0" * ((-rel) % n)
+
+
+def imu_cdr(t_ns: int, g, a) -> bytes:
+    """sensor_msgs/msg/Imu in CDR_LE (same bytes as mcap_ros2's encoder; the tests check the decoders)."""
+    b = _pad(_header(t_ns, b"imu"), 8)
+    cov = [0.0] * 9
+    return b + struct.pack("<4d9d3d9d3d9d", 0, 0, 0, 1, -1, *cov[1:], *g, *cov, *a, *cov)
+
+
+def compressed_cdr(t_ns: int, data: bytes) -> bytes:
+    b = _pad(_header(t_ns, b"camera"), 4)
+    b += struct.pack("<I", 5) + b"jpeg\0"
+    b = _pad(b, 4)
+    return b + struct.pack("<I", len(data)) + data
+
+
+def write_mcap(path: Path, streams: list[tuple[str, str, list[tuple[int, bytes]]]]) -> dict[str, int]:
+    from mcap.writer import CompressionType, Writer
+
+    counts = {}
+    with path.open("wb") as fh:
+        w = Writer(fh, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w.start(profile="ros2", library="vifuse-bench")
+        chans = {}
+        schemas = {}
+        for topic, ty, _ in streams:
+            if ty not in schemas:
+                schemas[ty] = w.register_schema(ty, "ros2msg", R.MSGDEFS[ty].encode())
+            chans[topic] = w.register_channel(topic, "cdr", schemas[ty])
+        merged = sorted((t, topic, data) for topic, _, msgs in streams for t, data in msgs)
+        for t, topic, data in merged:
+            w.add_message(chans[topic], log_time=t, data=data, publish_time=t)
+            counts[topic] = counts.get(topic, 0) + 1
+        w.finish()
+    return counts
+
+
+def write_mcap_streaming(
+    path: Path, agents: list[str], seconds: float, imu_hz: int, cam_hz: int, jpegs: list[bytes]
+) -> dict[str, int]:
+    """Big recordings without holding them: messages generated in time order and written as they come."""
+    from mcap.writer import CompressionType, Writer
+
+    rng = np.random.default_rng(0)
+    counts: dict[str, int] = {}
+    with path.open("wb") as fh:
+        w = Writer(fh, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        w.start(profile="ros2", library="vifuse-bench")
+        s_imu = w.register_schema(R.IMU, "ros2msg", R.MSGDEFS[R.IMU].encode())
+        s_img = w.register_schema(R.COMPRESSED_IMAGE, "ros2msg", R.MSGDEFS[R.COMPRESSED_IMAGE].encode())
+        ch = {}
+        for a in agents:
+            ch[(a, "imu")] = w.register_channel(f"/{a}/imu/data", "cdr", s_imu)
+            if cam_hz:
+                ch[(a, "cam")] = w.register_channel(f"/{a}/camera/image_raw/compressed", "cdr", s_img)
+        n_imu = int(seconds * imu_hz)
+        per_frame = imu_hz // cam_hz if cam_hz else None
+        k = 0
+        for i in range(n_imu):
+            t = T0 + i * (1_000_000_000 // imu_hz)
+            for a in agents:
+                g = rng.normal(size=3)
+                w.add_message(ch[(a, "imu")], log_time=t, publish_time=t, data=imu_cdr(t, g, g + 9.81))
+                counts[f"/{a}/imu/data"] = counts.get(f"/{a}/imu/data", 0) + 1
+                if per_frame and i % per_frame == 0:
+                    w.add_message(
+                        ch[(a, "cam")],
+                        log_time=t,
+                        publish_time=t,
+                        data=compressed_cdr(t, jpegs[k % len(jpegs)]),
+                    )
+                    k += 1
+                    key = f"/{a}/camera/image_raw/compressed"
+                    counts[key] = counts.get(key, 0) + 1
+        w.finish()
+    return counts
+
+
+def make_jpegs(n: int, shape=(480, 640)) -> list[bytes]:
+    import cv2
+
+    rng = np.random.default_rng(1)
+    out = []
+    for i in range(n):
+        base = cv2.GaussianBlur(rng.integers(0, 255, (*shape, 3), dtype=np.uint8), (0, 0), 2.0)
+        cv2.circle(base, (50 + 7 * i % 500, 240), 12, (0, 0, 255), -1)
+        ok, buf = cv2.imencode(".jpg", base, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        out.append(buf.tobytes())
+    return out
+
+
+def rig_for(folder: Path, agents: list[str], camera: bool) -> Path:
+    cam = {
+        "cam0": {
+            "camera_model": "pinhole",
+            "intrinsics": [500.0, 500.0, 320.0, 240.0],
+            "distortion_model": "none",
+            "resolution": [640, 480],
+        }
+    }
+    (folder / "cam.yaml").write_text(yaml.safe_dump(cam))
+    doc = {"vifuse_rig": 1, "agents": {}}
+    for a in agents:
+        d = {"source": "flight.mcap", "imu": {"topic": f"/{a}/imu/data"}}
+        if camera:
+            d["camera"] = {"topic": f"/{a}/camera/image_raw/compressed", "camchain": "cam.yaml"}
+        doc["agents"][a] = d
+    path = folder / "rig.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+# ------------------------------------------------------------------------------------------ measures
+
+
+def raw_floor(path: Path, topics: list[str]) -> tuple[int, float]:
+    from mcap.reader import make_reader
+
+    t0 = time.perf_counter()
+    n = 0
+    with path.open("rb") as fh:
+        for _ in make_reader(fh).iter_messages(topics=topics, log_time_order=False):
+            n += 1
+    return n, time.perf_counter() - t0
+
+
+def timed_ingest(rig: Path, out: Path) -> float:
+    from vifuse_cli.io.ingest import ingest
+
+    t0 = time.perf_counter()
+    ingest(rig, out)
+    return time.perf_counter() - t0
+
+
+def ingest_peak_rss_mb(rig: Path, out: Path) -> tuple[float, float]:
+    """(peak RSS in MB, wall seconds) of ``ingest`` in a fresh process."""
+    code = (
+        "import resource, sys, time; from vifuse_cli.io.ingest import ingest; t = time.perf_counter(); "
+        f"ingest({str(rig)!r}, {str(out)!r}); "
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, time.perf_counter() - t)"
+    )
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    rss, wall = proc.stdout.split()[-2:]
+    return float(rss), float(wall)
+
+
+def bench_mcap_imu(tmp: Path, n_per_agent: int) -> dict:
+    folder = tmp / "imu"
+    folder.mkdir()
+    agents = ["alpha", "bravo"]
+    rng = np.random.default_rng(0)
+    streams = []
+    for k, a in enumerate(agents):
+        msgs = []
+        for i in range(n_per_agent):
+            t = T0 + i * 1_000_000 + k
+            g = rng.normal(size=3)
+            msgs.append((t, imu_cdr(t, g, g + 9.81)))
+        streams.append((f"/{a}/imu/data", R.IMU, msgs))
+    counts = write_mcap(folder / "flight.mcap", streams)
+    rig = rig_for(folder, agents, camera=False)
+    topics = list(counts)
+    n_raw, t_raw = raw_floor(folder / "flight.mcap", topics)
+    t_ing = timed_ingest(rig, folder / "out")
+    n = sum(counts.values())
+    assert n_raw == n
+    # reader + fast decoder alone (what the floor compares to, without the Parquet writing)
+    from vifuse_cli.io.cdr import MessageDecoder
+    from vifuse_cli.io.mcap_reader import McapFile
+
+    t0 = time.perf_counter()
+    m = 0
+    for b in McapFile(folder / "flight.mcap").iter_batches(topics):
+        m += len(MessageDecoder(b.channel.schema_name, b.channel.schema_text).imu(b.payloads).t_ns)
+    t_dec = time.perf_counter() - t0
+    assert m == n
+    return {
+        "messages": n,
+        "file_mb": (folder / "flight.mcap").stat().st_size / 1e6,
+        "raw_iter_messages_per_s": n_raw / t_raw,
+        "ingest_messages_per_s": n / t_ing,
+        "read_and_decode_messages_per_s": n / t_dec,
+        "ingest_over_raw": (n / t_ing) / (n_raw / t_raw),
+        "read_and_decode_over_raw": (n / t_dec) / (n_raw / t_raw),
+    }
+
+
+def bench_mcap_images(tmp: Path, seconds: float) -> dict:
+    folder = tmp / "img"
+    folder.mkdir()
+    agents = ["alpha", "bravo"]
+    jpegs = make_jpegs(24)
+    counts = write_mcap_streaming(folder / "flight.mcap", agents, seconds, imu_hz=200, cam_hz=30, jpegs=jpegs)
+    rig = rig_for(folder, agents, camera=True)
+    img_topics = [t for t in counts if "camera" in t]
+    n_img = sum(counts[t] for t in img_topics)
+    n_raw, t_raw = raw_floor(folder / "flight.mcap", img_topics)
+    assert n_raw == n_img
+    n_raw_all, t_raw_all = raw_floor(folder / "flight.mcap", list(counts))
+    t_ing = timed_ingest(rig, folder / "out")
+    return {
+        "image_messages": n_img,
+        "all_messages": sum(counts.values()),
+        "file_mb": (folder / "flight.mcap").stat().st_size / 1e6,
+        "mean_jpeg_kb": float(np.mean([len(j) for j in jpegs]) / 1e3),
+        "raw_iter_image_messages_per_s": n_raw / t_raw,
+        "raw_iter_all_messages_per_s": n_raw_all / t_raw_all,
+        "ingest_all_messages_per_s": sum(counts.values()) / t_ing,
+        "ingest_image_messages_per_s_whole_file": n_img / t_ing,
+        "ingest_over_raw_all_topics": (sum(counts.values()) / t_ing) / (n_raw_all / t_raw_all),
+        "ingest_over_raw_image_topics": (n_img / t_ing) / (n_raw / t_raw),
+    }
+
+
+def bench_memory(tmp: Path, seconds_list: list[float]) -> list[dict]:
+    out = []
+    jpegs = make_jpegs(24)
+    for s in seconds_list:
+        folder = tmp / f"mem{s:g}"
+        folder.mkdir()
+        write_mcap_streaming(
+            folder / "flight.mcap", ["alpha", "bravo"], s, imu_hz=200, cam_hz=30, jpegs=jpegs
+        )
+        rig = rig_for(folder, ["alpha", "bravo"], camera=True)
+        rss, wall = ingest_peak_rss_mb(rig, folder / "out")
+        out.append(
+            {
+                "seconds": s,
+                "file_mb": (folder / "flight.mcap").stat().st_size / 1e6,
+                "peak_rss_mb": rss,
+                "wall_s": wall,
+            }
+        )
+        import shutil
+
+        shutil.rmtree(folder)
+    return out
+
+
+def bench_euroc_csv(tmp: Path, n: int) -> dict:
+    from vifuse_cli.io.asl import IMU_HEADER, read_imu_csv
+
+    folder = tmp / "asl" / "mav0" / "imu0"
+    folder.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    t = T0 + np.arange(n, dtype=np.int64) * 5_000_000
+    v = rng.normal(size=(n, 6))
+    with (folder / "data.csv").open("w") as fh:
+        fh.write(IMU_HEADER + "\n")
+        block = 200_000
+        for s in range(0, n, block):
+            lines = [f"{t[i]}," + ",".join(repr(float(x)) for x in v[i]) for i in range(s, min(n, s + block))]
+            fh.write("\n".join(lines) + "\n")
+    t0 = time.perf_counter()
+    rows = sum(len(b.t_ns) for b in read_imu_csv(folder / "data.csv"))
+    t_parse = time.perf_counter() - t0
+    assert rows == n
+    rig = tmp / "asl-rig.yaml"
+    rig.write_text(yaml.safe_dump({"vifuse_rig": 1, "agents": {"a": {"source": "asl", "imu": {}}}}))
+    t_ing = timed_ingest(rig, tmp / "asl-out")
+    return {
+        "rows": n,
+        "file_mb": (folder / "data.csv").stat().st_size / 1e6,
+        "parse_rows_per_s": n / t_parse,
+        "ingest_rows_per_s": n / t_ing,
+    }
+
+
+# ------------------------------------------------------------------------------------------ report
+
+
+def run(tmp: Path) -> dict:
+    quick = smoke()
+    res = {
+        "benchmark": "ingest",
+        "smoke": quick,
+        "machine": {
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+            "load_avg_1min": os.getloadavg()[0],
+        },
+        "mcap_imu": bench_mcap_imu(tmp, 5_000 if quick else 300_000),
+        "mcap_images": bench_mcap_images(tmp, 2.0 if quick else 60.0),
+        "euroc_csv": bench_euroc_csv(tmp, 50_000 if quick else 2_000_000),
+        "memory": bench_memory(tmp, [2.0, 4.0] if quick else [60.0, 480.0]),
+    }
+    res["targets"] = {
+        "mcap_imu_ingest_over_raw >= 0.7": res["mcap_imu"]["ingest_over_raw"] >= 0.7,
+        "mcap_images_ingest_over_raw >= 0.7": res["mcap_images"]["ingest_over_raw_all_topics"] >= 0.7,
+        "euroc_csv_rows_per_s >= 1e6": res["euroc_csv"]["parse_rows_per_s"] >= 1e6,
+        "peak_rss_mb <= 400": max(m["peak_rss_mb"] for m in res["memory"]) <= 400,
+    }
+    return res
+
+
+def markdown(res: dict) -> str:
+    i, g, c = res["mcap_imu"], res["mcap_images"], res["euroc_csv"]
+    lines = [
+        f"# Ingest speed ({'smoke' if res['smoke'] else 'full'} run)",
+        "",
+        f"Machine: {res['machine']['cpus']} CPUs, load average {res['machine']['load_avg_1min']:.1f}",
+        "(shared machine: absolute rates vary with load; the ratios are measured back to back in one run).",
+        "",
+        "| measure | raw `iter_messages` floor | vifuse | ratio | target |",
+        "|---|---|---|---|---|",
+        f"| MCAP IMU msgs/s, whole ingest ({i['messages']} msgs, {i['file_mb']:.0f} MB) | "
+        f"{i['raw_iter_messages_per_s']:,.0f} | {i['ingest_messages_per_s']:,.0f} | "
+        f"{i['ingest_over_raw']:.2f}x | >= 0.7x |",
+        f"| MCAP IMU msgs/s, read + decode only | {i['raw_iter_messages_per_s']:,.0f} | "
+        f"{i['read_and_decode_messages_per_s']:,.0f} | {i['read_and_decode_over_raw']:.2f}x | |",
+        f"| MCAP all msgs/s, IMU + {g['mean_jpeg_kb']:.0f} kB JPEG frames ({g['all_messages']} msgs, "
+        f"{g['file_mb']:.0f} MB) | {g['raw_iter_all_messages_per_s']:,.0f} | "
+        f"{g['ingest_all_messages_per_s']:,.0f} | {g['ingest_over_raw_all_topics']:.2f}x | >= 0.7x |",
+        f"| MCAP image msgs/s ({g['image_messages']} frames; vifuse: whole ingest of the file) | "
+        f"{g['raw_iter_image_messages_per_s']:,.0f} | {g['ingest_image_messages_per_s_whole_file']:,.0f} | "
+        f"{g['ingest_over_raw_image_topics']:.2f}x | |",
+        f"| EuRoC CSV IMU rows/s, parse ({c['rows']} rows, {c['file_mb']:.0f} MB) | | "
+        f"{c['parse_rows_per_s']:,.0f} | | >= 1,000,000 |",
+        f"| EuRoC CSV IMU rows/s, whole ingest | | {c['ingest_rows_per_s']:,.0f} | | |",
+        "",
+        "Peak RSS of a fresh `ingest` process (IMU 200 Hz + 30 Hz JPEG, two agents):",
+        "",
+        "| recording | file MB | peak RSS MB | wall s |",
+        "|---|---|---|---|",
+    ]
+    for m in res["memory"]:
+        lines.append(
+            f"| {m['seconds']:g} s | {m['file_mb']:.0f} | {m['peak_rss_mb']:.0f} | {m['wall_s']:.1f} |"
+        )
+    lines += [
+        "",
+        "Targets: " + ", ".join(f"{k}: {'pass' if v else 'FAIL'}" for k, v in res["targets"].items()),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def save(res: dict) -> None:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    name = "ingest-smoke" if res["smoke"] else "ingest"
+    (RESULTS / f"{name}.json").write_text(json.dumps(res, indent=2) + "\n")
+    (RESULTS / f"{name}.md").write_text(markdown(res))
+
+
+@pytest.mark.benchmark
+def test_bench_ingest(tmp_path):
+    res = run(tmp_path)
+    save(res)
+    assert res["mcap_imu"]["messages"] > 0
+
+
+if __name__ == "__main__":
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        r = run(Path(d))
+    save(r)
+    print(markdown(r))
