@@ -31,6 +31,7 @@ sys.path.insert(0, str(REPO))
 from vifuse_cli.io import ros2_msgs as R  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results"
+CPU: dict[tuple, float] = {}  # CPU seconds (all threads) of the last measurement of each kind
 T0 = 1_700_000_000_000_000_000
 
 
@@ -168,19 +169,21 @@ def rig_for(folder: Path, agents: list[str], camera: bool) -> Path:
 def raw_floor(path: Path, topics: list[str]) -> tuple[int, float]:
     from mcap.reader import make_reader
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     with path.open("rb") as fh:
         for _ in make_reader(fh).iter_messages(topics=topics, log_time_order=False):
             n += 1
+    CPU[("raw", str(path), tuple(topics))] = time.process_time() - c0
     return n, time.perf_counter() - t0
 
 
 def timed_ingest(rig: Path, out: Path) -> float:
     from vifuse_cli.io.ingest import ingest
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ingest(rig, out)
+    CPU[("ingest", str(rig))] = time.process_time() - c0
     return time.perf_counter() - t0
 
 
@@ -217,6 +220,8 @@ def bench_mcap_imu(tmp: Path, n_per_agent: int) -> dict:
     t_ing = timed_ingest(rig, folder / "out")
     n = sum(counts.values())
     assert n_raw == n
+    cpu_raw = CPU[("raw", str(folder / "flight.mcap"), tuple(topics))]
+    cpu_ing = CPU[("ingest", str(rig))]
     # reader + fast decoder alone (what the floor compares to, without the Parquet writing)
     from vifuse_cli.io.cdr import MessageDecoder
     from vifuse_cli.io.mcap_reader import McapFile
@@ -235,6 +240,9 @@ def bench_mcap_imu(tmp: Path, n_per_agent: int) -> dict:
         "read_and_decode_messages_per_s": n / t_dec,
         "ingest_over_raw": (n / t_ing) / (n_raw / t_raw),
         "read_and_decode_over_raw": (n / t_dec) / (n_raw / t_raw),
+        "raw_cpu_s": cpu_raw,
+        "ingest_cpu_s": cpu_ing,
+        "ingest_over_raw_cpu": cpu_raw / cpu_ing,
     }
 
 
@@ -250,7 +258,9 @@ def bench_mcap_images(tmp: Path, seconds: float) -> dict:
     n_raw, t_raw = raw_floor(folder / "flight.mcap", img_topics)
     assert n_raw == n_img
     n_raw_all, t_raw_all = raw_floor(folder / "flight.mcap", list(counts))
+    cpu_raw = CPU[("raw", str(folder / "flight.mcap"), tuple(counts))]
     t_ing = timed_ingest(rig, folder / "out")
+    cpu_ing = CPU[("ingest", str(rig))]
     return {
         "image_messages": n_img,
         "all_messages": sum(counts.values()),
@@ -262,6 +272,9 @@ def bench_mcap_images(tmp: Path, seconds: float) -> dict:
         "ingest_image_messages_per_s_whole_file": n_img / t_ing,
         "ingest_over_raw_all_topics": (sum(counts.values()) / t_ing) / (n_raw_all / t_raw_all),
         "ingest_over_raw_image_topics": (n_img / t_ing) / (n_raw / t_raw),
+        "raw_all_cpu_s": cpu_raw,
+        "ingest_cpu_s": cpu_ing,
+        "ingest_over_raw_all_topics_cpu": cpu_raw / cpu_ing,
     }
 
 
@@ -304,9 +317,9 @@ def bench_euroc_csv(tmp: Path, n: int) -> dict:
         for s in range(0, n, block):
             lines = [f"{t[i]}," + ",".join(repr(float(x)) for x in v[i]) for i in range(s, min(n, s + block))]
             fh.write("\n".join(lines) + "\n")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rows = sum(len(b.t_ns) for b in read_imu_csv(folder / "data.csv"))
-    t_parse = time.perf_counter() - t0
+    t_parse, c_parse = time.perf_counter() - t0, time.process_time() - c0
     assert rows == n
     rig = tmp / "asl-rig.yaml"
     rig.write_text(yaml.safe_dump({"vifuse_rig": 1, "agents": {"a": {"source": "asl", "imu": {}}}}))
@@ -316,6 +329,7 @@ def bench_euroc_csv(tmp: Path, n: int) -> dict:
         "file_mb": (folder / "data.csv").stat().st_size / 1e6,
         "parse_rows_per_s": n / t_parse,
         "ingest_rows_per_s": n / t_ing,
+        "parse_rows_per_cpu_s": n / c_parse,
     }
 
 
@@ -341,6 +355,9 @@ def run(tmp: Path) -> dict:
         "mcap_imu_ingest_over_raw >= 0.7": res["mcap_imu"]["ingest_over_raw"] >= 0.7,
         "mcap_images_ingest_over_raw >= 0.7": res["mcap_images"]["ingest_over_raw_all_topics"] >= 0.7,
         "euroc_csv_rows_per_s >= 1e6": res["euroc_csv"]["parse_rows_per_s"] >= 1e6,
+        "euroc_csv_rows_per_cpu_s >= 1e6": res["euroc_csv"]["parse_rows_per_cpu_s"] >= 1e6,
+        "mcap_imu_ingest_over_raw_cpu >= 0.7": res["mcap_imu"]["ingest_over_raw_cpu"] >= 0.7,
+        "mcap_images_ingest_over_raw_cpu >= 0.7": res["mcap_images"]["ingest_over_raw_all_topics_cpu"] >= 0.7,
         "peak_rss_mb <= 400": max(m["peak_rss_mb"] for m in res["memory"]) <= 400,
     }
     return res
@@ -369,7 +386,13 @@ def markdown(res: dict) -> str:
         f"{g['ingest_over_raw_image_topics']:.2f}x | |",
         f"| EuRoC CSV IMU rows/s, parse ({c['rows']} rows, {c['file_mb']:.0f} MB) | | "
         f"{c['parse_rows_per_s']:,.0f} | | >= 1,000,000 |",
+        f"| EuRoC CSV IMU rows per CPU-second, parse | | {c['parse_rows_per_cpu_s']:,.0f} | | >= 1,000,000 |",
         f"| EuRoC CSV IMU rows/s, whole ingest | | {c['ingest_rows_per_s']:,.0f} | | |",
+        f"| MCAP IMU, CPU seconds (all threads) | {i['raw_cpu_s']:.2f} | {i['ingest_cpu_s']:.2f} | "
+        f"{i['ingest_over_raw_cpu']:.2f}x | >= 0.7x |",
+        f"| MCAP IMU + JPEG, CPU seconds (all threads) | {g['raw_all_cpu_s']:.2f} | "
+        f"{g['ingest_cpu_s']:.2f} | "
+        f"{g['ingest_over_raw_all_topics_cpu']:.2f}x | >= 0.7x |",
         "",
         "Peak RSS of a fresh `ingest` process (IMU 200 Hz + 30 Hz JPEG, two agents):",
         "",

@@ -15,10 +15,12 @@ from conftest import assert_user_error, run_cli  # noqa: E402
 from test_ingest_fixtures import (  # noqa: E402
     IMU_YAML,
     T0,
+    assert_intact,
     camchain_doc,
     fmt,
     make_asl_folder,
     png,
+    previous_dataset,
     random_quats,
     write_motive_csv,
     write_yaml,
@@ -102,9 +104,10 @@ def test_euroc_header_must_match(tmp_path):
     csv = tmp_path / "a" / "mav0" / "imu0" / "data.csv"
     csv.write_text(csv.read_text().replace("w_RS_S_x", "gyro_x"))
     rig = _rig(tmp_path, {"a": {"source": "a", "imu": {}}})
+    before = previous_dataset(tmp_path / "out")
     r = run_cli("ingest", rig, "--out", tmp_path / "out")
     assert_user_error(r, 3, str(csv), "line 1", "expected the EuRoC header")
-    assert not (tmp_path / "out").exists()
+    assert_intact(tmp_path / "out", before)
 
 
 def test_bad_csv_cell_names_file(tmp_path):
@@ -114,8 +117,10 @@ def test_bad_csv_cell_names_file(tmp_path):
     lines[3] = lines[3].replace(",", ",abc", 1)
     csv.write_text("\n".join(lines) + "\n")
     rig = _rig(tmp_path, {"a": {"source": "a", "imu": {}}})
+    before = previous_dataset(tmp_path / "out")
     r = run_cli("ingest", rig, "--out", tmp_path / "out")
-    assert_user_error(r, 3, str(csv))
+    assert_user_error(r, 3, str(csv), "line 4", "column w_RS_S_x", "is not a number")
+    assert_intact(tmp_path / "out", before)
 
 
 def test_csv_imu_is_fast_path_exact_for_awkward_floats(tmp_path):
@@ -213,8 +218,10 @@ def test_motive_missing_body_lists_bodies(tmp_path):
     rig = _rig(
         tmp_path, {"a": {"source": "a", "imu": {}, "mocap": {"file": "take.csv", "rigid_body": "drone"}}}
     )
+    before = previous_dataset(tmp_path / "out")
     r = run_cli("ingest", rig, "--out", tmp_path / "out")
     assert_user_error(r, 3, "take.csv", "rigid body 'drone'", "b1, b2")
+    assert_intact(tmp_path / "out", before)
 
 
 def test_timestamp_names():
@@ -259,12 +266,11 @@ def test_bearings_unknown_observer_names_line(tmp_path):
     make_asl_folder(tmp_path / "a", n_imu=5, n_cam=1, n_gt=3)
     (tmp_path / "bear.csv").write_text(f"t_ns,observer,target,bx,by,bz,sigma_rad\n{T0},a,zed,0,0,1,0.01\n")
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "manifest.json").write_text('{"old": true}')
+    before = previous_dataset(out)
     rig = _rig(tmp_path, {"a": {"source": "a", "imu": {}}}, bearings="bear.csv")
     r = run_cli("ingest", rig, "--out", out)
     assert_user_error(r, 3, "bear.csv", "line 2", "'zed'")
-    assert (out / "manifest.json").read_text() == '{"old": true}'
+    assert_intact(out, before)
 
 
 def test_missing_image_file_counted(tmp_path):

@@ -288,3 +288,21 @@ def write_motive_csv(
                 row += [fmt(v) for v in q[i]] + [fmt(v) for v in p[i]] + ["0.0001"]
         lines.append(",".join(row))
     path.write_text("\r\n".join(lines) + "\r\n")
+
+
+def previous_dataset(out: Path) -> dict[Path, bytes]:
+    """A stand-in for a good earlier dataset in OUT (manifest + a table file); returns its snapshot."""
+    (out / "imu.parquet" / "agent=alpha").mkdir(parents=True)
+    (out / "imu.parquet" / "agent=alpha" / "part-0.parquet").write_bytes(b"PAR1 previous PAR1")
+    (out / "manifest.json").write_text('{"vifuse_manifest": 1, "previous": true}\n')
+    return snapshot(out)
+
+
+def snapshot(out: Path) -> dict[Path, bytes]:
+    return {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+
+
+def assert_intact(out: Path, before: dict[Path, bytes]) -> None:
+    """OUT is byte-for-byte what it was, and no temporary sibling was left behind."""
+    assert snapshot(out) == before
+    assert not [p for p in out.parent.iterdir() if p.name.startswith((".tmp-", ".old-"))]

@@ -14,7 +14,15 @@ import yaml
 
 sys.path.insert(0, str(Path(__file__).parent))
 from conftest import assert_user_error, run_cli  # noqa: E402
-from test_ingest_fixtures import AGENTS, T0, jpeg, make_mcap_recording, write_yaml  # noqa: E402
+from test_ingest_fixtures import (  # noqa: E402
+    AGENTS,
+    T0,
+    assert_intact,
+    jpeg,
+    make_mcap_recording,
+    previous_dataset,
+    write_yaml,
+)
 
 from vifuse_cli.io import ros2_msgs as R  # noqa: E402
 from vifuse_cli.io.ingest import ingest  # noqa: E402
@@ -249,12 +257,6 @@ def small(tmp_path):
     return tmp_path / "rec", rig, out, before
 
 
-def assert_intact(out: Path, before: dict) -> None:
-    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
-    assert after == before
-    assert not [p for p in out.parent.iterdir() if p.name.startswith(".tmp-")]
-
-
 def test_missing_topic_lists_the_file_topics(small):
     rec, rig, out, before = small
     doc = yaml.safe_load(rig.read_text())
@@ -300,11 +302,10 @@ def test_unsupported_schema_encoding_named(tmp_path, encoding):
         w.finish()
     rig = _rig(tmp_path, {"solo": {"source": "f.mcap", "imu": {"topic": "/imu"}}})
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "manifest.json").write_text("{}")
+    before = previous_dataset(out)
     r = run_cli("ingest", rig, "--out", out)
     assert_user_error(r, 3, "/imu", repr(encoding), "only ROS 2 'ros2msg' schemas")
-    assert (out / "manifest.json").read_text() == "{}"
+    assert_intact(out, before)
 
 
 def test_truncated_recording_is_read_to_its_last_complete_record(small, tmp_path):
@@ -373,16 +374,19 @@ def test_out_that_is_not_a_dataset_is_never_replaced(small, tmp_path):
 def test_not_an_mcap_file(tmp_path):
     (tmp_path / "f.mcap").write_bytes(b"hello world, not mcap at all")
     rig = _rig(tmp_path, {"solo": {"source": "f.mcap", "imu": {"topic": "/imu"}}})
+    before = previous_dataset(tmp_path / "out")
     r = run_cli("ingest", rig, "--out", tmp_path / "out")
     assert_user_error(r, 3, "f.mcap", "not an MCAP file")
-    assert not (tmp_path / "out").exists()
+    assert_intact(tmp_path / "out", before)
 
 
 def test_rig_without_imu_topic_for_mcap(tmp_path):
     _write_messages(tmp_path / "f.mcap", [("/imu", R.IMU, R.imu_message(T0, [0, 0, 0], [0, 0, 9.8]), T0)])
     rig = _rig(tmp_path, {"solo": {"source": "f.mcap", "imu": {}}})
+    before = previous_dataset(tmp_path / "out")
     r = run_cli("ingest", rig, "--out", tmp_path / "out")
     assert_user_error(r, 3, "agents.solo.imu.topic is required")
+    assert_intact(tmp_path / "out", before)
 
 
 def test_frames_deep_disorder_is_merged_sorted(tmp_path):

@@ -121,10 +121,25 @@ def _stream_csv(path: Path, names: list[str], types: dict[str, pa.DataType]) -> 
         reader = pacsv.open_csv(path, read_options=read, convert_options=convert)
         yield from reader
     except pa.ArrowInvalid as exc:
-        msg = str(exc).split("\n")[0]
-        raise RecordingError(f"{path}: {msg}") from exc
+        raise RecordingError(csv_error_message(path, names, str(exc))) from exc
     except OSError as exc:
         raise RecordingError(f"{path}: cannot read ({exc})") from exc
+
+
+def csv_error_message(path: Path, names: list[str], arrow_msg: str) -> str:
+    """pyarrow's CSV error with the line number and the column name (pyarrow gives neither for bad cells)."""
+    first = arrow_msg.split("\n")[0]
+    m = re.search(r"column #(\d+).*invalid value '(.*)'", first)
+    if not m:
+        return f"{path}: {first}"
+    col, value = int(m.group(1)), m.group(2)
+    name = names[col] if col < len(names) else f"#{col + 1}"
+    with path.open("r", encoding="utf-8", errors="replace") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            cells = line.rstrip("\r\n").split(",")
+            if lineno > 1 and col < len(cells) and cells[col].strip() == value:
+                return f"{path}: line {lineno}: column {name}: {value!r} is not a number"
+    return f"{path}: column {name}: {value!r} is not a number"
 
 
 # ----------------------------------------------------------------------------------------- IMU
@@ -281,7 +296,7 @@ def read_motive_csv(
                 p, q = y_up_to_z_up(p, q)
             yield PoseBlock(np.round(sec * 1e9).astype(np.int64), p, q, left)
     except pa.ArrowInvalid as exc:
-        raise RecordingError(f"{path}: {str(exc).splitlines()[0]}") from exc
+        raise RecordingError(csv_error_message(path, names, str(exc))) from exc
 
 
 # ----------------------------------------------------------------------------------------- images

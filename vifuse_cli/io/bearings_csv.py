@@ -17,6 +17,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 
 from vifuse_cli.errors import RecordingError
+from vifuse_cli.io.asl import csv_error_message
 
 COLUMNS = ["t_ns", "observer", "target", "bx", "by", "bz", "sigma_rad"]
 NORM_TOL = 1e-9
@@ -58,7 +59,7 @@ def read_bearings_csv(path: Path, agents: list[str]) -> BearingsResult:
             ),
         )
     except pa.ArrowInvalid as exc:
-        raise RecordingError(f"{path}: {str(exc).splitlines()[0]}") from exc
+        raise RecordingError(csv_error_message(path, header, str(exc))) from exc
     n = tbl.num_rows
     obs = np.asarray(tbl.column("observer").to_pylist(), dtype=object)
     tgt = np.asarray(tbl.column("target").to_pylist(), dtype=object)
