@@ -13,16 +13,19 @@ from vifuse_cli.simulate.trajectory import SCENARIOS, random_flight
 
 def _integrate(t, gyro, accel, r0, p0, v0, gravity):
     """Strapdown integration written independently of the simulator: rotation by the exact
-    exponential of the mean body rate over each step, specific force rotated to W at both ends
-    of the step and averaged (trapezoid), position by the exact double integral of that constant."""
+    exponential of the body-rate increment over each step (second-order Magnus); the world acceleration ``R f + g`` at both
+    ends of the step, integrated as a linear function of time (trapezoid for velocity, its
+    exact double integral for position)."""
     g_w = np.array([0.0, 0.0, -gravity])
     r, p, v = r0.copy(), p0.copy(), v0.copy()
     for k in range(len(t) - 1):
         dt = t[k + 1] - t[k]
-        r_next = r @ so3_exp(0.5 * (gyro[k] + gyro[k + 1]) * dt)
-        a_w = 0.5 * (r @ accel[k] + r_next @ accel[k + 1]) + g_w
-        p = p + v * dt + 0.5 * a_w * dt * dt
-        v = v + a_w * dt
+        # Magnus series to second order for a linearly varying rate: (w0 + w1) dt / 2 + dt^2 / 12 w0 x w1
+        increment = 0.5 * (gyro[k] + gyro[k + 1]) * dt + np.cross(gyro[k], gyro[k + 1]) * dt * dt / 12.0
+        r_next = r @ so3_exp(increment)
+        a_start, a_end = r @ accel[k] + g_w, r_next @ accel[k + 1] + g_w
+        p = p + v * dt + (a_start / 3.0 + a_end / 6.0) * dt * dt
+        v = v + 0.5 * (a_start + a_end) * dt
         r = r_next
     return r, p, v
 
@@ -89,3 +92,17 @@ def test_initial_biases_drawn_with_benchmark_std_and_seed_is_deterministic():
     b = simulate_imu(st, flight.gravity, ImuNoise(), np.random.default_rng(99))
     np.testing.assert_array_equal(a.gyro, b.gyro)
     np.testing.assert_array_equal(a.accel, b.accel)
+
+
+def test_remaining_integration_error_is_the_integrators_second_order_error():
+    """Doubling the rate quarters the error: the IMU model itself adds none."""
+    flight = random_flight(np.random.default_rng(11), scenario="figure8", duration=8.0)
+    errors = []
+    for rate in (200.0, 400.0):
+        t = 3.0 + np.arange(0, int(3.0 * rate) + 1) / rate
+        st = flight.state(t)[flight.names[0]]
+        imu = simulate_imu(st, flight.gravity, None, noise_free=True)
+        _, p, _ = _integrate(t, imu.gyro, imu.accel, st.rotation[0], st.position[0], st.velocity[0],
+                             flight.gravity)
+        errors.append(np.linalg.norm(p - st.position[-1]))
+    assert 3.0 < errors[0] / errors[1] < 5.0
