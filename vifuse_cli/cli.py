@@ -135,16 +135,33 @@ def evaluate(
 @app.command()
 def run(
     rig: Annotated[Path, typer.Argument(help="Rig YAML.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder.")],
-    config: Annotated[Path | None, typer.Option(help="pipeline.toml with stage parameters.")] = None,
-    force: Annotated[bool, typer.Option(help="Redo every stage.")] = False,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder (one per flight).")],
+    config: Annotated[Path | None, typer.Option(help="pipeline.toml with stage parameters (see pipelines/).")] = None,
+    force: Annotated[bool, typer.Option(help="Redo every stage, even when its inputs are unchanged.")] = False,
     workers: Annotated[int, typer.Option(help="Worker processes (0 = number of cores).")] = 0,
+    executor: Annotated[str, typer.Option(help="serial, process or dask.")] = "",
+    scheduler: Annotated[str, typer.Option(help="Dask scheduler address tcp://HOST:PORT (--executor dask).")] = "",
     json_out: Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")] = False,
 ) -> None:
-    """Run ingest, detect, window, solve and evaluate; skip stages whose inputs are unchanged."""
+    """Run ingest, detect, window, solve and evaluate; skip stages whose inputs and parameters are unchanged.
+
+    Stage state is kept in OUT/.vifuse/; a lock file OUT.vifuse-lock refuses a concurrent run on the same OUT.
+    """
     from vifuse_cli.pipeline import run_pipeline
 
-    run_pipeline(rig, out, config=config, force=force, workers=workers, json_out=json_out)
+    run_pipeline(rig, out, config=config, force=force, workers=workers, executor=executor or None,
+                 scheduler=scheduler or None, json_out=json_out)
+
+
+@app.command()
+def combine(
+    outs: Annotated[list[Path], typer.Argument(help="Dataset folders of several flights (each evaluated).")],
+    summary: Annotated[Path, typer.Option("--summary", help="Combined summary JSON to write.")],
+) -> None:
+    """Combine the evaluation summaries of several flights into one table (used by pipelines/batch.sh)."""
+    from vifuse_cli.pipeline import combine_summaries
+
+    combine_summaries(outs, summary)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -1,0 +1,142 @@
+"""`vifuse run` machinery: skip/rerun by content hash and parameters, locking, interruption."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from vifuse_cli.errors import LockError, UsageError
+from vifuse_cli.parallel import ExecutorConfig, map_tasks
+from vifuse_cli.pipeline import STAGE_DEFAULTS, RunContext, Stage, load_config, output_lock, run_stages
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def _make_stages(out: Path, calls: list[str], params: dict | None = None, fail_at: str | None = None):
+    src = out.parent / "input.txt"
+
+    def writer(name: str, reads: str | None, writes: str):
+        def run(_ctx):
+            calls.append(name)
+            if name == fail_at:
+                raise KeyboardInterrupt
+            data = (out / reads).read_text() if reads else src.read_text()
+            tmp = out / f".tmp-{writes}"
+            out.mkdir(exist_ok=True)
+            tmp.write_text(data + f"|{name}{(params or {}).get(name, '')}")
+            os.replace(tmp, out / writes)
+        return run
+
+    return [
+        Stage("a", writer("a", None, "a.txt"), lambda _c: [src], ["a.txt"], {"p": (params or {}).get("a")}),
+        Stage("b", writer("b", "a.txt", "b.txt"), lambda _c: [out / "a.txt"], ["b.txt"], {}),
+        Stage("c", writer("c", "b.txt", "c.txt"), lambda _c: [out / "b.txt"], ["c.txt"],
+              {"p": (params or {}).get("c")}),
+    ]
+
+
+def test_rerun_skips_unchanged_and_redoes_what_changed(tmp_path):
+    out = tmp_path / "out"
+    (tmp_path / "input.txt").write_text("v1")
+    ctx = RunContext(tmp_path / "rig.yaml", out, load_config(None), 1)
+    calls: list[str] = []
+    reports = run_stages(ctx, _make_stages(out, calls))
+    assert [r.action for r in reports] == ["ran"] * 3 and calls == ["a", "b", "c"]
+    calls.clear()
+    assert [r.action for r in run_stages(ctx, _make_stages(out, calls))] == ["skipped"] * 3 and not calls
+    # a changed parameter of the last stage reruns only it
+    run_stages(ctx, _make_stages(out, calls, params={"c": 2}))
+    assert calls == ["c"]
+    calls.clear()
+    # a changed input reruns everything after it
+    (tmp_path / "input.txt").write_text("v2")
+    reports = run_stages(ctx, _make_stages(out, calls, params={"c": 2}))
+    assert calls == ["a", "b", "c"] and "input changed" in reports[0].reason
+    calls.clear()
+    # a deleted output reruns that stage (and the rest, since its output may differ)
+    (out / "b.txt").unlink()
+    run_stages(ctx, _make_stages(out, calls, params={"c": 2}))
+    assert calls == ["b", "c"]
+    calls.clear()
+    run_stages(ctx, _make_stages(out, calls, params={"c": 2}), force=True)
+    assert calls == ["a", "b", "c"]
+
+
+def test_interrupted_stage_keeps_earlier_outputs_and_resumes(tmp_path):
+    out = tmp_path / "out"
+    (tmp_path / "input.txt").write_text("v1")
+    ctx = RunContext(tmp_path / "rig.yaml", out, load_config(None), 1)
+    calls: list[str] = []
+    run_stages(ctx, _make_stages(out, calls))
+    before = {p.name: p.read_text() for p in out.glob("*.txt")}
+    (tmp_path / "input.txt").write_text("v2")
+    calls.clear()
+    with pytest.raises(KeyboardInterrupt):
+        run_stages(ctx, _make_stages(out, calls, fail_at="b"))
+    assert (out / "b.txt").read_text() == before["b.txt"] and (out / "c.txt").read_text() == before["c.txt"]
+    calls.clear()
+    run_stages(ctx, _make_stages(out, calls))
+    assert calls == ["b", "c"]  # a finished and was recorded; b did not
+    assert (out / "c.txt").read_text() == "v2|a|b|c"
+
+
+def test_lock_refuses_a_second_run_and_takes_stale_locks(tmp_path):
+    out = tmp_path / "out"
+    with output_lock(out) as lock:
+        assert json.loads(lock.read_text())["pid"] == os.getpid()
+        with pytest.raises(LockError, match="holds"), output_lock(out):
+            pass
+    assert not lock.exists()
+    # a lock left by a process that died (kill -9) is stale
+    proc = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = int(proc.stdout)
+    import socket
+
+    lock.write_text(json.dumps({"pid": dead_pid, "host": socket.gethostname()}))
+    with output_lock(out):
+        pass
+    assert not lock.exists()
+
+
+def test_config_overrides_and_rejects_unknown_keys(tmp_path):
+    cfg = tmp_path / "p.toml"
+    cfg.write_text("[window]\nlength = 2\nstride = 0.5\n")
+    c = load_config(cfg)
+    assert c["window"]["length"] == 2.0 and c["window"]["gyro_bias"] == "static"
+    cfg.write_text("[window]\nlenght = 2\n")
+    with pytest.raises(UsageError, match="window.lenght"):
+        load_config(cfg)
+    cfg.write_text("[window]\nlength = 'long'\n")
+    with pytest.raises(UsageError, match="expected float"):
+        load_config(cfg)
+
+
+def test_documented_pipeline_toml_lists_every_default():
+    import tomllib
+
+    doc = tomllib.loads((REPO / "pipelines" / "pipeline.toml").read_text())
+    assert doc == STAGE_DEFAULTS
+
+
+def test_process_pool_matches_serial():
+    tasks = list(range(20))
+    serial = list(map_tasks(_square, tasks, ExecutorConfig("serial")))
+    pooled = list(map_tasks(_square, tasks, ExecutorConfig("process", workers=2)))
+    assert serial == pooled == [t * t for t in tasks]
+
+
+def test_dask_local_cluster_matches_serial():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        tasks = list(range(10))
+        got = list(map_tasks(_square, tasks, ExecutorConfig("dask", scheduler=cluster.scheduler_address)))
+    assert got == [t * t for t in tasks]

@@ -1,0 +1,401 @@
+"""``vifuse run``: the stages chained, resumable, locked, and safe against interruption.
+
+Each stage records, in ``OUT/.vifuse/stages.json``, the content hashes of its inputs, its
+parameters and the hashes of its outputs. A re-run skips a stage whose record still matches
+(same inputs, same parameters, outputs present and unchanged) and redoes the rest; ``--force``
+redoes everything. Because every stage writes its tables atomically, an interrupted run leaves
+the previous outputs intact and the next run resumes from the first stage that did not finish.
+
+A lock file next to the output folder (``OUT.vifuse-lock``: the ingest stage replaces OUT as a
+whole, so the lock cannot live inside it) refuses a second run on the same OUT while the first
+is alive; a lock whose process is gone is stale and taken over with a warning.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import hashlib
+import json
+import os
+import socket
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from vifuse_cli import __version__
+from vifuse_cli.errors import LockError, UsageError
+from vifuse_cli.io.store import write_json_atomic
+from vifuse_cli.log import logger
+from vifuse_cli.parallel import ExecutorConfig
+
+STATE_DIR = ".vifuse"
+STATE_FILE = "stages.json"
+
+# Every parameter `vifuse run` passes to a stage, with its default. pipelines/pipeline.toml documents
+# the same table (a test keeps them equal); a --config file overrides any subset.
+STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
+    "detect": {"enabled": True},
+    "window": {"length": 3.0, "stride": 1.0, "sync_tolerance": 0.005, "gyro_bias": "static", "at": "end"},
+    "solve": {"coop_methods": "all", "single_methods": "all"},
+    "evaluate": {"methods": "all"},
+    "executor": {"kind": "process", "workers": 0, "scheduler": ""},
+}
+
+
+def load_config(path: Path | None) -> dict[str, dict[str, Any]]:
+    """Stage parameters: the defaults, overridden by a pipeline.toml; unknown keys are errors."""
+    config = {stage: dict(values) for stage, values in STAGE_DEFAULTS.items()}
+    if path is None:
+        return config
+    try:
+        doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise UsageError(f"--config {path}: file not found") from exc
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"--config {path}: invalid TOML ({exc})") from exc
+    for stage, values in doc.items():
+        if stage not in config or not isinstance(values, dict):
+            raise UsageError(f"--config {path}: unknown section [{stage}]; expected one of {', '.join(config)}")
+        for key, value in values.items():
+            if key not in config[stage]:
+                raise UsageError(f"--config {path}: unknown key {stage}.{key}; expected one of "
+                                 f"{', '.join(config[stage])}")
+            default = config[stage][key]
+            if type(value) is not type(default) and not (isinstance(default, float) and isinstance(value, int)):
+                raise UsageError(f"--config {path}: key {stage}.{key}: expected {type(default).__name__}, "
+                                 f"got {value!r}")
+            config[stage][key] = float(value) if isinstance(default, float) else value
+    return config
+
+
+# ----------------------------------------------------------------------------------------------- hashing
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class HashCache:
+    """Content hashes of files, reused while a file's (size, mtime_ns) is unchanged."""
+
+    entries: dict[str, list[Any]] = field(default_factory=dict)
+
+    def file(self, path: Path) -> str:
+        st = path.stat()
+        key = str(path.resolve())
+        hit = self.entries.get(key)
+        if hit and hit[0] == st.st_size and hit[1] == st.st_mtime_ns:
+            return str(hit[2])
+        digest = _sha256_file(path)
+        self.entries[key] = [st.st_size, st.st_mtime_ns, digest]
+        return digest
+
+    def path(self, path: Path) -> str | None:
+        """Hash of a file, or of a folder's files (names + contents, sorted); None if missing."""
+        if path.is_file():
+            return self.file(path)
+        if not path.is_dir():
+            return None
+        h = hashlib.sha256()
+        for p in sorted(q for q in path.rglob("*") if q.is_file() and not q.name.startswith(".tmp")):
+            h.update(str(p.relative_to(path)).encode())
+            h.update(self.file(p).encode())
+        return h.hexdigest()
+
+
+def _params_hash(params: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()
+
+
+# ----------------------------------------------------------------------------------------------- lock
+
+@contextlib.contextmanager
+def output_lock(out: Path) -> Iterator[Path]:
+    """Hold ``OUT.vifuse-lock`` (pid, host) for the duration; stale locks of dead processes are taken."""
+    lock = out.with_name(out.name + ".vifuse-lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time()}
+    for _attempt in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            holder = _read_lock(lock)
+            if holder is not None and _alive(holder):
+                raise LockError(f"{out}: another vifuse run (pid {holder.get('pid')} on {holder.get('host')}) "
+                                f"holds {lock}; wait for it or stop it") from None
+            logger.warning("removing stale lock %s (process %s is gone)", lock,
+                           holder.get("pid") if holder else "?")
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
+            continue
+        except OSError as exc:
+            raise UsageError(f"cannot create the lock {lock}: {os.strerror(exc.errno or errno.EIO)}") from exc
+        with os.fdopen(fd, "w") as fh:
+            json.dump(me, fh)
+        break
+    else:  # pragma: no cover - lost a race twice
+        raise LockError(f"{out}: could not take the lock {lock}")
+    try:
+        yield lock
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            if (_read_lock(lock) or {}).get("pid") == me["pid"]:
+                lock.unlink()
+
+
+def _read_lock(lock: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(lock.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _alive(holder: dict[str, Any]) -> bool:
+    if holder.get("host") != socket.gethostname():
+        return True  # cannot check another machine's processes: assume alive
+    pid = holder.get("pid")
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+# ----------------------------------------------------------------------------------------------- stages
+
+@dataclass
+class Stage:
+    """One pipeline step: ``run(ctx)`` does the work; inputs/outputs are paths relative to OUT
+    (inputs may also be absolute paths outside OUT, e.g. the recordings)."""
+
+    name: str
+    run: Callable[[RunContext], None]
+    inputs: Callable[[RunContext], list[Path]]
+    outputs: list[str]
+    params: dict[str, Any]
+
+
+@dataclass
+class RunContext:
+    rig_path: Path
+    out: Path
+    config: dict[str, dict[str, Any]]
+    workers: int
+    quiet: bool = False
+
+
+def _rig_inputs(ctx: RunContext) -> list[Path]:
+    from vifuse_cli.io.rig import load_rig
+
+    rig = load_rig(ctx.rig_path)
+    paths = [rig.path]
+    for a in rig.agents.values():
+        paths.append(a.source)
+        paths += [p for p in (a.imu.kalibr, a.imu.file) if p is not None]
+        if a.camera is not None:
+            paths += [p for p in (a.camera.camchain, a.camera.folder) if p is not None]
+        if a.mocap is not None and a.mocap.file is not None:
+            paths.append(a.mocap.file)
+    if rig.bearings is not None:
+        paths.append(rig.bearings)
+    return list(dict.fromkeys(paths))
+
+
+def _dataset_rig(ctx: RunContext) -> Any:
+    from vifuse_cli.io.rig import load_rig
+
+    return load_rig(ctx.out / "rig.yaml")
+
+
+def _has_cameras(ctx: RunContext) -> bool:
+    rig = _dataset_rig(ctx)
+    return rig.bearings is None and any(a.camera is not None for a in rig.agents.values())
+
+
+def build_stages(ctx: RunContext) -> list[Stage]:
+    """The stage list for this rig (what the rig allows: coop needs two agents, single needs landmarks)."""
+    from vifuse_cli.detect import detect_dataset
+    from vifuse_cli.evaluate import evaluate_dataset
+    from vifuse_cli.io.ingest import ingest
+    from vifuse_cli.solvers import solve_dataset
+    from vifuse_cli.window import build_windows
+
+    c = ctx.config
+    out = ctx.out
+    tables = ["imu.parquet", "frames.parquet", "camera_info.parquet", "mocap.parquet", "rig.yaml"]
+
+    def rel(*names: str) -> Callable[[RunContext], list[Path]]:
+        return lambda _ctx: [out / n for n in names]
+
+    def run_detect(_ctx: RunContext) -> None:
+        if not c["detect"]["enabled"] or not _has_cameras(_ctx):
+            logger.info("detect: skipped (%s)", "disabled in config" if not c["detect"]["enabled"]
+                        else "the rig gives external bearings or no agent has a camera")
+            return
+        detect_dataset(out, workers=ctx.workers, overlay=None, every=10)
+
+    w = c["window"]
+
+    def run_window(_ctx: RunContext) -> None:
+        build_windows(out, length=w["length"], stride=w["stride"], mode="coop",
+                      sync_tolerance=w["sync_tolerance"], gyro_bias=w["gyro_bias"], at=w["at"])
+
+    def run_solve(_ctx: RunContext) -> None:
+        solve_dataset(out, solver="coop", methods=c["solve"]["coop_methods"], workers=ctx.workers)
+
+    def run_evaluate(_ctx: RunContext) -> None:
+        evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False)
+
+    return [
+        Stage("ingest", lambda _ctx: ingest(ctx.rig_path, out), _rig_inputs, tables, {}),
+        Stage("detect", run_detect, rel("frames.parquet", "camera_info.parquet", "rig.yaml"),
+              ["bearings.parquet"], dict(c["detect"])),
+        Stage("window", run_window, rel("imu.parquet", "bearings.parquet", "mocap.parquet", "rig.yaml"),
+              ["windows.parquet"], dict(w)),
+        Stage("solve", run_solve, rel("windows.parquet"), ["solutions.parquet"], dict(c["solve"])),
+        Stage("evaluate", run_evaluate, rel("solutions.parquet", "windows.parquet", "mocap.parquet", "rig.yaml"),
+              ["evaluation"], dict(c["evaluate"])),
+    ]
+
+
+# ----------------------------------------------------------------------------------------------- runner
+
+@dataclass
+class StageReport:
+    name: str
+    action: str  # ran | skipped
+    reason: str
+    seconds: float
+
+
+def _load_state(out: Path) -> dict[str, Any]:
+    try:
+        return json.loads((out / STATE_DIR / STATE_FILE).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _save_state(out: Path, state: dict[str, Any]) -> None:
+    write_json_atomic(out / STATE_DIR / STATE_FILE, state)
+
+
+def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> list[StageReport]:
+    """Run or skip each stage in order; a stage reruns if it, or anything it reads, changed."""
+    state = _load_state(ctx.out)
+    cache = HashCache(state.get("_hash_cache", {}))
+    reports: list[StageReport] = []
+    dirty = force
+    for stage in stages:
+        t0 = time.perf_counter()
+        inputs = {str(p): cache.path(p) for p in stage.inputs(ctx)}
+        params = _params_hash(stage.params)
+        record = state.get(stage.name)
+        outputs_now = {o: cache.path(ctx.out / o) for o in stage.outputs}
+        reason = ""
+        if dirty:
+            reason = "--force" if force else "an earlier stage ran"
+        elif record is None:
+            reason = "never ran"
+        elif record.get("params") != params:
+            reason = "parameters changed"
+        elif record.get("inputs") != inputs:
+            changed = [k for k in inputs if record.get("inputs", {}).get(k) != inputs[k]]
+            reason = f"input changed: {Path(changed[0]).name}" if changed else "inputs changed"
+        elif record.get("outputs") != outputs_now:
+            reason = "an output is missing or was modified"
+        elif record.get("version") != __version__:
+            reason = f"vifuse version changed ({record.get('version')} -> {__version__})"
+        if not reason:
+            reports.append(StageReport(stage.name, "skipped", "inputs and parameters unchanged", 0.0))
+            logger.info("%s: skipped (inputs and parameters unchanged)", stage.name)
+            continue
+        logger.info("%s: running (%s)", stage.name, reason)
+        stage.run(ctx)
+        dirty = True
+        state = _load_state(ctx.out) if stage.name == "ingest" else state  # ingest replaces OUT
+        state[stage.name] = {
+            "params": params, "inputs": inputs, "version": __version__,
+            "outputs": {o: cache.path(ctx.out / o) for o in stage.outputs},
+            "finished_unix": time.time(),
+        }
+        state["_hash_cache"] = cache.entries
+        _save_state(ctx.out, state)
+        reports.append(StageReport(stage.name, "ran", reason, time.perf_counter() - t0))
+    return reports
+
+
+def run_pipeline(rig: Path, out: Path, config: Path | None = None, force: bool = False, workers: int = 0,
+                 executor: str | None = None, scheduler: str | None = None,
+                 json_out: bool = False) -> list[StageReport]:
+    """Everything from the recording to the evaluation table, skipping what is up to date."""
+    cfg = load_config(config)
+    if workers:
+        cfg["executor"]["workers"] = workers
+    if executor:
+        cfg["executor"]["kind"] = executor
+    if scheduler:
+        cfg["executor"]["scheduler"] = scheduler
+    ExecutorConfig(cfg["executor"]["kind"], cfg["executor"]["workers"], cfg["executor"]["scheduler"] or None)
+    out = Path(out).absolute()
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    ctx = RunContext(Path(rig).absolute(), out, cfg, cfg["executor"]["workers"])
+    with output_lock(out):
+        reports = run_stages(ctx, build_stages(ctx), force=force)
+    if json_out:
+        summary_path = out / "evaluation" / "summary.json"
+        doc = {
+            "vifuse": __version__, "out": str(out),
+            "stages": [r.__dict__ for r in reports],
+            "summary": json.loads(summary_path.read_text()) if summary_path.exists() else None,
+        }
+        sys.stdout.write(json.dumps(doc, indent=2) + "\n")
+    return reports
+
+
+def combine_summaries(outs: list[Path], summary_path: Path) -> dict[str, Any]:
+    """One JSON across flights: each flight's evaluation summary, keyed by its folder name, plus the
+    pooled per-method medians of each error (median of the flights' medians)."""
+    import statistics
+
+    flights: dict[str, Any] = {}
+    missing = []
+    for out in outs:
+        path = Path(out) / "evaluation" / "summary.json"
+        try:
+            flights[Path(out).name] = json.loads(path.read_text())
+        except (OSError, ValueError):
+            missing.append(str(out))
+    pooled: dict[str, dict[str, list[float]]] = {}
+    for doc in flights.values():
+        for key, method in _iter_methods(doc):
+            for metric, stats in method.get("errors", {}).items():
+                if isinstance(stats, dict) and isinstance(stats.get("median"), int | float):
+                    pooled.setdefault(key, {}).setdefault(metric, []).append(float(stats["median"]))
+    combined = {
+        "vifuse": __version__, "flights": flights, "missing": missing,
+        "median_of_flight_medians": {k: {m: statistics.median(v) for m, v in d.items()} for k, d in pooled.items()},
+    }
+    write_json_atomic(summary_path, combined)
+    return combined
+
+
+def _iter_methods(doc: dict[str, Any]) -> Iterator[tuple[str, dict[str, Any]]]:
+    for solver, methods in (doc.get("solvers") or {}).items():
+        if isinstance(methods, dict):
+            for name, method in methods.items():
+                if isinstance(method, dict):
+                    yield f"{solver}/{name}", method
