@@ -12,6 +12,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
+# the rig format users write (shared/examples); a vendored copy keeps the tests runnable without shared/
+EXAMPLE_RIG = (SHARED / "examples" / "rig.example.yaml") if (SHARED / "examples" / "rig.example.yaml").exists() \
+    else REPO / "tests" / "data" / "rig.example.yaml"
 
 
 @dataclass

@@ -10,7 +10,7 @@ import pyarrow as pa
 import pytest
 import yaml
 
-from tests.conftest import SHARED, assert_user_error, run_cli
+from tests.conftest import EXAMPLE_RIG, REPO, SHARED, assert_user_error, run_cli
 from vifuse_cli import geometry as geo
 from vifuse_cli.errors import RigError
 from vifuse_cli.io import store
@@ -43,7 +43,7 @@ CAMCHAIN = """cam0:
 def make_example_rig(folder: Path) -> Path:
     """The shared example rig, as it stands, next to the files it names."""
     rig = folder / "rig.yaml"
-    shutil.copy(SHARED / "examples" / "rig.example.yaml", rig)
+    shutil.copy(EXAMPLE_RIG, rig)
     (folder / "flight.mcap").write_bytes(b"")
     for agent in ("alpha", "bravo"):
         (folder / f"{agent}-imu.yaml").write_text(KALIBR_IMU)
@@ -59,7 +59,13 @@ def test_every_table_schema_loads_and_builds_arrow():
         assert s.arrow().metadata[b"vifuse.schema"] == f"{n}/{s.version}".encode()
 
 
-@pytest.mark.skipif(not (SHARED / "examples" / "rig.example.yaml").exists(), reason="shared/ not present")
+def test_vendored_rig_example_matches_shared():
+    shared = SHARED / "examples" / "rig.example.yaml"
+    if not shared.exists():
+        pytest.skip("shared/ not beside the repository")
+    assert shared.read_text() == (REPO / "tests" / "data" / "rig.example.yaml").read_text()
+
+
 def test_rig_example_is_accepted_as_it_stands(tmp_path):
     rig = load_rig(make_example_rig(tmp_path))
     assert rig.agent_names == ["alpha", "bravo"]
