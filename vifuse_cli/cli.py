@@ -83,11 +83,15 @@ def detect(
     workers: Annotated[int, typer.Option(help="Worker processes (0 = number of cores).")] = 0,
     overlay: Annotated[Path | None, typer.Option(help="Write PNG overlays of detections to this folder.")] = None,
     every: Annotated[int, typer.Option(help="With --overlay: every N-th frame.")] = 10,
+    overlay_range: Annotated[str | None, typer.Option(
+        help="With --overlay: only frames START:END (frame indices per camera, END exclusive).")] = None,
+    force: Annotated[bool, typer.Option(
+        help="Detect even when the rig gives external bearings (replaces the imported ones).")] = False,
 ) -> None:
     """Find the red tags in every frame and write OUT/bearings.parquet (unit bearings in the body frame)."""
     from vifuse_cli.detect import detect_dataset
 
-    detect_dataset(dataset, workers=workers, overlay=overlay, every=every)
+    detect_dataset(dataset, workers=workers, overlay=overlay, every=every, force=force, overlay_range=overlay_range)
 
 
 @app.command()

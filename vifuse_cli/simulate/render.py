@@ -11,7 +11,7 @@ API (stable; the simulator calls it once per frame)::
 - ``drones``: list of dicts, one per *other* drone in the scene:
   ``{"name": str (optional, default "drone<i>"), "T_W_B": (4, 4), "tags_b": (K, 3) tag centres in B (m),
   "tag_diameter": float (m), "body_size": float (m, side of the square central body, drawn dark;
-  default 0.12)}``.
+  default 0.10)}``.
 - ``landmarks_w``: (L, 3) static red tags in W, or None; ``landmark_diameter`` (m).
 - ``rng``: numpy Generator for the per-frame randomness (sensor noise, blur direction, in-view
   distractors). The room (walls, clutter, static distractors) depends only on ``options.room_seed``.
@@ -297,7 +297,7 @@ def _drone_objects(cam: CameraModel, T_C_W: np.ndarray, drone: dict, name: str, 
     t_c_b = T_C_W @ t_w_b
     r, t = t_c_b[:3, :3], t_c_b[:3, 3]
     tags_b = np.asarray(drone.get("tags_b", np.zeros((0, 3))), float).reshape(-1, 3)
-    body = float(drone.get("body_size", 0.12))
+    body = float(drone.get("body_size", 0.10))
     # central body box and one thin arm per tag (drawn as the convex hull of their projected corners)
     parts = [_box_corners(np.zeros(3), np.array([body / 2, body / 2, min(body * 0.15, 0.02)]))]
     for s in tags_b:
@@ -306,7 +306,9 @@ def _drone_objects(cam: CameraModel, T_C_W: np.ndarray, drone: dict, name: str, 
             continue
         direction = np.array([s[0], s[1], 0.0]) / length
         perp = np.array([-direction[1], direction[0], 0.0])
-        a, b = np.zeros(3), np.array([s[0], s[1], 0.0]) * 0.85
+        # the arm stops short of the ball so that it never covers it
+        a = np.zeros(3)
+        b = np.array([s[0], s[1], 0.0]) * max(1.0 - 0.75 * float(drone["tag_diameter"]) / length, 0.0)
         w = 0.008
         corners = np.array([a + perp * w, b + perp * w, b - perp * w, a - perp * w])
         parts.append(np.concatenate([corners + [0, 0, w], corners - [0, 0, w]]))

@@ -1,0 +1,223 @@
+"""Per-frame detection for one observer camera: search, pair, track, and build the rows.
+
+:class:`FrameDetector` is stateful (one per observer camera and stream of consecutive frames):
+for each target drone it searches the region around the tracker's prediction first (mode
+``tracking``), then the full frame (mode ``full``). Every frame yields one result per target
+drone, found or not, with a status:
+
+- ``ok``: a pair of tags consistent with the target's geometry;
+- ``out_of_view``: not found, and the track's prediction is outside the image;
+- ``rejected:single_tag``: one round red blob where the target was predicted (the other tag hidden);
+- ``rejected:no_pair``: round red blobs, but no two consistent with the target's tag geometry;
+- ``rejected:shape`` / ``rejected:colour`` / ``rejected:size``: red components, none tag-like;
+- ``rejected:ambiguous``: several untracked targets and several pairs (identity unknown);
+- ``lost``: nothing red and tag-like at all.
+
+When landmarks are enabled, the full frame is searched every frame and the round blobs no target
+claimed are returned as landmark candidates (associated into tracks by :mod:`.landmarks`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from vifuse_cli.detect.bearings import midpoint_ray, tag_rays
+from vifuse_cli.detect.camera import CameraModel
+from vifuse_cli.detect.pairing import PairParams, TargetGeometry, pair_candidates
+from vifuse_cli.detect.segment import Blob, LensMap, Rejection, SegmentParams, find_blobs
+from vifuse_cli.detect.track import PairTrack
+
+
+@dataclass
+class TargetResult:
+    """One target in one frame (the future bearings row, plus what the overlay shows)."""
+
+    target: str
+    status: str
+    mode: str
+    blobs: list[Blob] = field(default_factory=list)
+    rays_b: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    bearing_b: np.ndarray | None = None
+    sigma_rad: float | None = None
+    search_region: tuple[int, int, int, int] | None = None
+    prediction: np.ndarray | None = None
+
+
+@dataclass
+class FrameResult:
+    t_cam_ns: int
+    targets: list[TargetResult]
+    landmarks: list[dict[str, Any]]
+    rejections: list[Rejection]
+
+
+class FrameDetector:
+    """Detect the target drones' tag pairs (and landmark candidates) in consecutive frames."""
+
+    def __init__(self, cam: CameraModel, targets: list[TargetGeometry], landmarks: bool = False,
+                 segment: SegmentParams | None = None, pairing: PairParams | None = None,
+                 lens: LensMap | None = None):
+        self.cam = cam
+        self.lens = lens or LensMap(cam)
+        self.targets = targets
+        self.landmarks = landmarks
+        self.segment = segment or SegmentParams()
+        self.pairing = pairing or PairParams()
+        self.tracks = {t.name: PairTrack() for t in targets}
+        self.f_px = float(np.sqrt(cam.fu * cam.fv))
+
+    def reset(self) -> None:
+        self.tracks = {t.name: PairTrack() for t in self.targets}
+
+    # ------------------------------------------------------------------ one frame
+    def process(self, img_bgr: np.ndarray, t_cam_ns: int) -> FrameResult:
+        h, w = img_bgr.shape[:2]
+        results: dict[str, TargetResult] = {}
+        full: tuple[list[Blob], list[Rejection]] | None = None
+        if self.landmarks:
+            full = find_blobs(img_bgr, self.lens, self.segment)
+        # 1) tracking: search around each prediction
+        for geom in self.targets:
+            track = self.tracks[geom.name]
+            region = track.search_region(t_cam_ns, w, h)
+            pred = track.predict(t_cam_ns)
+            if region is None:
+                continue
+            if full is not None:
+                x0, y0, x1, y1 = region
+                blobs = [b for b in full[0] if x0 <= b.u < x1 and y0 <= b.v < y1]
+            else:
+                blobs, _ = find_blobs(img_bgr, self.lens, self.segment, roi=region)
+            pair = self._best_tracked_pair(blobs, geom, track, t_cam_ns)
+            if pair is not None:
+                results[geom.name] = self._found(geom, [blobs[pair[0]], blobs[pair[1]]], "tracking", region,
+                                                 pred, t_cam_ns)
+        # 2) full frame for the rest
+        missing = [g for g in self.targets if g.name not in results]
+        used: set[tuple[float, float]] = {(b.u, b.v) for r in results.values() for b in r.blobs}
+        if missing or self.landmarks:
+            if full is None:
+                full = find_blobs(img_bgr, self.lens, self.segment)
+            blobs, rejections = full
+        else:
+            blobs, rejections = [], []
+        free = [k for k, b in enumerate(blobs) if (b.u, b.v) not in used]
+        untracked = [g for g in missing if self.tracks[g.name].predict(t_cam_ns) is None]
+        for geom in missing:
+            track = self.tracks[geom.name]
+            pred = track.predict(t_cam_ns)
+            cand_blobs = [blobs[k] for k in free]
+            pairs = pair_candidates(cand_blobs, geom, self.f_px, self.pairing)
+            chosen = None
+            if pred is not None:
+                gate = track.gate_px() * 2.0
+                scored = [(track.match_cost(np.array([[cand_blobs[p.i].u, cand_blobs[p.i].v],
+                                                      [cand_blobs[p.j].u, cand_blobs[p.j].v]]), t_cam_ns), p)
+                          for p in pairs]
+                scored = [s for s in scored if s[0] <= gate]
+                if scored:
+                    chosen = min(scored, key=lambda s: s[0])[1]
+            elif pairs:
+                if len(untracked) > 1 and len(pairs) > 1:
+                    results[geom.name] = TargetResult(geom.name, "rejected:ambiguous", "full")
+                    continue
+                chosen = pairs[0]
+            if chosen is not None:
+                pb = [cand_blobs[chosen.i], cand_blobs[chosen.j]]
+                results[geom.name] = self._found(geom, pb, "full", None, pred, t_cam_ns)
+                free = [k for k in free if (blobs[k].u, blobs[k].v) not in {(b.u, b.v) for b in pb}]
+                continue
+            results[geom.name] = self._not_found(geom, track, pred, cand_blobs, pairs, rejections, w, h,
+                                                 t_cam_ns)
+        landmark_candidates: list[dict[str, Any]] = []
+        if self.landmarks:
+            claimed = {(b.u, b.v) for r in results.values() if r.status == "ok" for b in r.blobs}
+            lm = [b for b in blobs if (b.u, b.v) not in claimed]
+            if lm:
+                rays, sig, _ = tag_rays(self.cam, np.array([b.xn for b in lm]), np.array([[b.u, b.v] for b in lm]),
+                                        np.array([b.cov_px for b in lm]))
+                for b, r, s in zip(lm, rays, sig, strict=True):
+                    landmark_candidates.append({"u": b.u, "v": b.v, "diameter_px": b.diameter_px, "ray_b": r,
+                                                "sigma_rad": float(s)})
+        return FrameResult(int(t_cam_ns), [results[g.name] for g in self.targets], landmark_candidates,
+                           rejections)
+
+    # ------------------------------------------------------------------ helpers
+    def _best_tracked_pair(self, blobs: list[Blob], geom: TargetGeometry, track: PairTrack,
+                           t_ns: int) -> tuple[int, int] | None:
+        pairs = pair_candidates(blobs, geom, self.f_px, self.pairing)
+        best, best_cost = None, track.gate_px()
+        for p in pairs:
+            uv = np.array([[blobs[p.i].u, blobs[p.i].v], [blobs[p.j].u, blobs[p.j].v]])
+            c = track.match_cost(uv, t_ns)
+            if c <= best_cost:
+                best, best_cost = (p.i, p.j), c
+        return best
+
+    def _found(self, geom: TargetGeometry, pair: list[Blob], mode: str, region, pred, t_ns: int) -> TargetResult:
+        pair = sorted(pair, key=lambda b: b.u)
+        uv = np.array([[b.u, b.v] for b in pair])
+        rays, _sig, cov_b = tag_rays(self.cam, np.array([b.xn for b in pair]), uv, np.array([b.cov_px for b in pair]))
+        bearing, sigma = midpoint_ray(rays, cov_b)
+        self.tracks[geom.name].update(uv, float(np.mean([b.diameter_px for b in pair])), t_ns)
+        return TargetResult(geom.name, "ok", mode, pair, rays, bearing, sigma, region, pred)
+
+    def _not_found(self, geom: TargetGeometry, track: PairTrack, pred, blobs: list[Blob], pairs, rejections,
+                   w: int, h: int, t_ns: int) -> TargetResult:
+        region = track.search_region(t_ns, w, h)
+        track.miss()
+        mode = "full"
+        if pred is not None and np.all((pred[:, 0] < 0) | (pred[:, 0] >= w) | (pred[:, 1] < 0) | (pred[:, 1] >= h)):
+            return TargetResult(geom.name, "out_of_view", mode, search_region=region, prediction=pred)
+        if pred is not None:
+            near = [b for b in blobs if np.min(np.linalg.norm(pred - [b.u, b.v], axis=1)) <= 2 * track.gate_px()]
+            if len(near) == 1:
+                b = near[0]
+                rays, sig, _ = tag_rays(self.cam, b.xn[None], np.array([[b.u, b.v]]), b.cov_px[None])
+                return TargetResult(geom.name, "rejected:single_tag", mode, [b], rays, None, None, region, pred)
+        if len(blobs) >= 2:
+            return TargetResult(geom.name, "rejected:no_pair", mode, search_region=region, prediction=pred)
+        if len(blobs) == 1 and not self.landmarks:
+            b = blobs[0]
+            rays, _, _ = tag_rays(self.cam, b.xn[None], np.array([[b.u, b.v]]), b.cov_px[None])
+            return TargetResult(geom.name, "rejected:single_tag", mode, [b], rays, None, None, region, pred)
+        if rejections:
+            reasons = sorted({r.reason for r in rejections})
+            return TargetResult(geom.name, f"rejected:{reasons[0]}", mode, search_region=region, prediction=pred)
+        return TargetResult(geom.name, "lost", mode, search_region=region, prediction=pred)
+
+
+def draw_overlay(img_bgr: np.ndarray, result: FrameResult, label: str = "") -> np.ndarray:
+    """A copy of the frame with detections (green), landmark candidates (yellow), rejected red
+    components (red x), search regions (blue) and predictions (magenta +), and a status line."""
+    out = img_bgr.copy()
+    for r in result.rejections:
+        c = (int(round(r.u)), int(round(r.v)))
+        cv2.drawMarker(out, c, (0, 0, 255), cv2.MARKER_TILTED_CROSS, 8, 1)
+    for lm in result.landmarks:
+        cv2.circle(out, (int(round(lm["u"])), int(round(lm["v"]))), int(lm["diameter_px"] / 2 + 3), (0, 255, 255), 1)
+    lines = [label] if label else []
+    for tr in result.targets:
+        if tr.search_region is not None:
+            x0, y0, x1, y1 = tr.search_region
+            cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), (255, 128, 0), 1)
+        if tr.prediction is not None:
+            for p in tr.prediction:
+                if np.all(np.isfinite(p)):
+                    cv2.drawMarker(out, (int(round(p[0])), int(round(p[1]))), (255, 0, 255), cv2.MARKER_CROSS, 10, 1)
+        colour = (0, 255, 0) if tr.status == "ok" else (0, 165, 255)
+        for b in tr.blobs:
+            cv2.circle(out, (int(round(b.u)), int(round(b.v))), int(b.diameter_px / 2 + 4), colour, 1)
+        if tr.status == "ok" and len(tr.blobs) == 2:
+            p0 = (int(round(tr.blobs[0].u)), int(round(tr.blobs[0].v)))
+            p1 = (int(round(tr.blobs[1].u)), int(round(tr.blobs[1].v)))
+            cv2.line(out, p0, p1, colour, 1)
+        lines.append(f"{tr.target}: {tr.status} ({tr.mode})")
+    for k, text in enumerate(lines):
+        cv2.putText(out, text, (6, 16 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, text, (6, 16 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return out

@@ -1,0 +1,97 @@
+"""Pairing: which two round red blobs are one drone's tags.
+
+Geometry (rig): the target's tags are balls of diameter ``D`` whose centres are ``s`` apart
+(the largest spacing among its tags). Seen from range ``r``, each tag subtends about ``D / r`` and
+the pair at most ``s / r``, so the angular separation of the two blobs relative to their angular
+size cannot exceed ``s / D`` (plus measurement slack), and the two sizes differ at most by the
+depth ratio ``(r + s/2) / (r - s/2)``. Angles are measured between the undistorted rays, so the
+test holds across the whole lens.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vifuse_cli.detect.segment import Blob
+
+
+@dataclass(frozen=True)
+class TargetGeometry:
+    """A target drone's tag geometry from the rig."""
+
+    name: str
+    tags_b: np.ndarray  # (K, 3)
+    tag_diameter: float
+
+    @property
+    def spacing(self) -> float:
+        t = np.asarray(self.tags_b, float)
+        if len(t) < 2:
+            return 0.0
+        d = np.linalg.norm(t[:, None] - t[None], axis=-1)
+        return float(d.max())
+
+
+@dataclass(frozen=True)
+class PairParams:
+    """Tolerances of the pair test. ``range_min``/``range_max`` bound plausible target ranges (m)."""
+
+    spacing_slack: float = 0.25  # relative slack on s / D
+    size_slack: float = 0.25  # relative slack on the depth ratio
+    range_min: float = 0.15
+    range_max: float = 30.0
+
+
+@dataclass
+class Pair:
+    i: int
+    j: int
+    score: float  # lower is better
+
+
+def blob_angle_diameter(blob: Blob, f_px: float) -> float:
+    """Angular diameter (rad) of a blob: pixel diameter over the local focal length."""
+    return blob.diameter_px / f_px
+
+
+def _ray(blob: Blob) -> np.ndarray:
+    r = np.array([blob.xn[0], blob.xn[1], 1.0])
+    return r / np.linalg.norm(r)
+
+
+def pair_candidates(blobs: list[Blob], geom: TargetGeometry, f_px: float, params: PairParams,
+                    exclude: set[int] | None = None) -> list[Pair]:
+    """All blob pairs consistent with the target's geometry, best first."""
+    exclude = exclude or set()
+    s, d3 = geom.spacing, geom.tag_diameter
+    if s <= 0 or len(blobs) < 2:
+        return []
+    rays = [_ray(b) for b in blobs]
+    ang_d = [blob_angle_diameter(b, f_px) for b in blobs]
+    out: list[Pair] = []
+    for i in range(len(blobs)):
+        if i in exclude:
+            continue
+        for j in range(i + 1, len(blobs)):
+            if j in exclude:
+                continue
+            dm = 0.5 * (ang_d[i] + ang_d[j])
+            rng = d3 / max(dm, 1e-9)
+            if not (params.range_min <= rng <= params.range_max):
+                continue
+            sep = float(np.arccos(np.clip(rays[i] @ rays[j], -1.0, 1.0)))
+            # measurement slack: ~1 px on each size
+            slack_px = 1.5 / max(min(blobs[i].diameter_px, blobs[j].diameter_px), 1.0)
+            ratio = sep / dm
+            if ratio > (s / d3) * (1 + params.spacing_slack) + slack_px * (s / d3) or ratio < 0.8:
+                continue
+            big, small = max(ang_d[i], ang_d[j]), min(ang_d[i], ang_d[j])
+            depth_ratio = (rng + s / 2) / (rng - s / 2) if rng > s / 2 else np.inf
+            if big / small > depth_ratio * (1 + params.size_slack) + 2 * slack_px:
+                continue
+            score = abs(np.log(big / small))
+            out.append(Pair(i, j, float(score)))
+    out.sort(key=lambda p: p.score)
+    return out

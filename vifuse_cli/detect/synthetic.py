@@ -1,0 +1,114 @@
+"""Synthetic observer-target sequences with exact truth, for the detector's tests and benchmarks.
+
+An observer drone hovers with a slow yaw/pitch sway in the room; the target drone flies a smooth
+path in front of it (range ``range_m``), turning about its vertical axis so that the tags'
+foreshortening and depth ratio change. Frames come from :func:`vifuse_cli.simulate.render.render_frame`;
+the truth per frame is the exact projection of every tag and the true per-tag and midpoint rays in
+the observer's body frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from vifuse_cli.geometry import so3_exp
+from vifuse_cli.io.rig import CameraCalibration
+from vifuse_cli.simulate.render import RenderOptions, TagTruth, render_frame
+
+TAGS_B = np.array([[0.10, 0.0, 0.03], [-0.10, 0.0, 0.03]])
+# camera looking along the body x axis: C z = B x, C x = -B y, C y = -B z
+R_B_C_FORWARD = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def default_calibration(model: str = "radtan", f: float = 450.0) -> CameraCalibration:
+    """640x480, f = 450 px, a mild real-looking lens; camera 3 cm ahead of the IMU, looking forward."""
+    t_c_b = np.eye(4)
+    t_c_b[:3, :3] = R_B_C_FORWARD.T
+    t_c_b[:3, 3] = -R_B_C_FORWARD.T @ np.array([0.03, 0.0, 0.01])
+    if model == "radtan":
+        dist: tuple[float, ...] = (-0.12, 0.03, 0.0004, -0.0003)
+    elif model == "equidistant":
+        dist = (0.01, -0.004, 0.001, -0.0002)
+    else:
+        dist = ()
+    return CameraCalibration((f, f * 1.002, 321.3, 239.1), model, dist, (640, 480), T_cam_imu=t_c_b,
+                             timeshift_cam_imu=0.004)
+
+
+@dataclass
+class SyntheticFrame:
+    t_ns: int
+    image: np.ndarray  # BGR, or None when jpeg only
+    jpeg: bytes | None
+    truths: list[TagTruth]
+    T_W_B_observer: np.ndarray
+    T_W_B_target: np.ndarray
+    tag_rays_b: np.ndarray  # (K, 3) true rays from the camera centre to the tag centres, in B
+    midpoint_ray_b: np.ndarray  # normalize(sum of the true tag rays)
+
+
+@dataclass
+class SequenceSpec:
+    n_frames: int = 100
+    fps: float = 30.0
+    range_m: tuple[float, float] = (1.0, 4.0)
+    lateral_m: float = 1.2  # target sweeps +- this across the view at mid range
+    options: RenderOptions = field(default_factory=lambda: RenderOptions(noise_sigma=2.0))
+    jpeg_quality: int | None = 90
+    landmarks_w: np.ndarray | None = None
+    landmark_diameter: float = 0.06
+    seed: int = 0
+    keep_image: bool = True
+
+
+def _pose(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = r, t
+    return m
+
+
+def generate(calib: CameraCalibration, spec: SequenceSpec) -> Iterator[SyntheticFrame]:
+    """Yield the frames of one sequence (deterministic from ``spec.seed``)."""
+    rng = np.random.default_rng(spec.seed)
+    phase = rng.uniform(0, 2 * np.pi, 6)
+    t_c_b = np.asarray(calib.T_cam_imu, float)
+    t_b_c = np.linalg.inv(t_c_b)
+    obs_p = np.array([-2.2, rng.uniform(-0.5, 0.5), 1.2])
+    r_min, r_max = spec.range_m
+    for k in range(spec.n_frames):
+        t = k / spec.fps
+        yaw_o = 0.15 * np.sin(0.7 * t + phase[0])
+        pitch_o = 0.05 * np.sin(1.1 * t + phase[1])
+        r_w_bo = so3_exp(np.array([0.0, 0.0, yaw_o])) @ so3_exp(np.array([0.0, pitch_o, 0.0]))
+        t_w_bo = _pose(r_w_bo, obs_p)
+        rng_m = 0.5 * (r_min + r_max) + 0.5 * (r_max - r_min) * np.sin(1.1 * t + phase[2])
+        lateral = spec.lateral_m * np.sin(0.5 * t + phase[3]) * rng_m / 2.5
+        height = 0.25 * np.sin(0.6 * t + phase[4]) * rng_m / 2.5
+        p_target = obs_p + r_w_bo @ np.array([rng_m, lateral, height])
+        yaw_t = 0.9 * t + phase[5]
+        roll_t = 0.1 * np.sin(1.3 * t)
+        t_w_bt = _pose(so3_exp(np.array([0.0, 0.0, yaw_t])) @ so3_exp(np.array([roll_t, 0.0, 0.0])), p_target)
+        t_w_c = t_w_bo @ t_b_c
+        drones = [{"name": "bravo", "T_W_B": t_w_bt, "tags_b": TAGS_B, "tag_diameter": 0.04, "body_size": 0.10}]
+        img, truths = render_frame(calib, t_w_c, drones, spec.landmarks_w, spec.landmark_diameter, rng,
+                                   spec.options)
+        jpeg = None
+        if spec.jpeg_quality:
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg_quality)])
+            assert ok
+            jpeg = buf.tobytes()
+            if spec.keep_image:
+                img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        # true rays in the observer's B from the camera centre
+        tags_w = TAGS_B @ t_w_bt[:3, :3].T + t_w_bt[:3, 3]
+        cam_centre_w = t_w_c[:3, 3]
+        rays_w = tags_w - cam_centre_w
+        rays_w /= np.linalg.norm(rays_w, axis=1, keepdims=True)
+        rays_b = rays_w @ r_w_bo  # R_B_W rays
+        mid = rays_b.sum(axis=0)
+        yield SyntheticFrame(int(round(t * 1e9)) + 1_000_000_000, img if spec.keep_image else None, jpeg, truths,
+                             t_w_bo, t_w_bt, rays_b, mid / np.linalg.norm(mid))
