@@ -1,0 +1,354 @@
+"""Three quadratic equations in three unknowns, by the Macaulay-matrix eigenvalue method (no I/O).
+
+The method is the truncated-normal-form eigenvalue method of Telen, Mourrain and Van Barel
+("Solving polynomial systems via truncated normal forms", SIAM J. Matrix Anal. Appl. 2018),
+specialised to three dense quadrics, whose Bezout number is 8:
+
+1. **Projective chart.** Each quadric ``f_i(x)`` is written as a symmetric 4x4 form
+   ``f_i = X^T Q_i X`` with ``X = (1, x)``. A fixed random orthogonal ``T`` (``X = T Y``) moves the
+   plane at infinity to a generic position, so all 8 projective solutions are affine in the new
+   chart ``Y = (1, y)``; solutions at infinity of the original system (possible when fewer than 8
+   are finite) come back with ``X_0 ~ 0`` and are flagged, not mistaken for finite roots.
+2. **Macaulay matrix of degree 4** (30 x 35): rows ``m * g_i`` for the 10 monomials ``m`` of degree
+   <= 2 and the three transformed quadrics ``g_i``; columns the 35 monomials of degree <= 4. Its
+   rank is 27 (the three Koszul syzygies ``g_i g_j - g_j g_i`` live in degree 4) and its null space
+   ``N`` (35 x 8) is spanned by the evaluations of the monomials at the 8 roots:
+   ``N = V K`` with ``V[m, k] = m(y_k)`` and ``K`` invertible. Degree 3 is not enough: the basis
+   must live in degree <= 3 and its shifts by a variable in degree <= 4.
+3. **Basis choice.** QR with column pivoting on the rows of ``N`` of the 20 monomials of degree
+   <= 3 picks 8 monomials ``B`` whose block ``N_B`` is well conditioned.
+4. **Multiplication matrix.** For a random linear form ``h = c . y``:
+   ``M_h = N_B^{-1} N_{hB} = K^{-1} diag(h(y_k)) K``; its eigenvectors ``w_k`` give
+   ``N w_k = V[:, k]``, the monomials evaluated at root ``k``, from which ``y_k`` is read
+   (least squares over the basis rows ``y_j b`` against ``b``).
+5. **Newton polish** (complex, in the generic chart where every root is finite), then back to the
+   original chart ``x = X[1:] / X[0]``; real roots are those whose imaginary part vanishes to a
+   tolerance, near-real ones are reported separately (near-double real roots split into a complex
+   pair of tiny imaginary part by rounding).
+
+Everything is vectorized over a batch of systems: ``solve_quadratic_systems`` takes ``(B, 3, 10)``.
+
+Coefficient layout (dense, degree <= 2, this order)::
+
+    MONOMIALS_DEG2 = [1, x, y, z, x^2, x y, x z, y^2, y z, z^2]
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+#: Names of the 10 coefficients of one quadric, in the order expected by every function here.
+MONOMIALS_DEG2: tuple[str, ...] = ("1", "x", "y", "z", "x^2", "xy", "xz", "y^2", "yz", "z^2")
+
+BEZOUT_NUMBER = 8
+
+
+def _graded_exponents(max_degree: int) -> list[tuple[int, int, int]]:
+    """Exponents of all monomials in 3 variables of degree <= max_degree, graded, then lex (x > y > z)."""
+    out: list[tuple[int, int, int]] = []
+    for degree in range(max_degree + 1):
+        block = [e for e in itertools.product(range(degree + 1), repeat=3) if sum(e) == degree]
+        block.sort(reverse=True)
+        out.extend(block)
+    return out
+
+
+_EXP4 = _graded_exponents(4)  # 35 monomials; the first 20 have degree <= 3, the first 10 degree <= 2
+_EXP2 = _EXP4[:10]
+_INDEX4 = {e: i for i, e in enumerate(_EXP4)}
+assert [_EXP2[i] for i in range(10)] == [
+    (0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (2, 0, 0), (1, 1, 0), (1, 0, 1), (0, 2, 0), (0, 1, 1),
+    (0, 0, 2)]
+
+# Macaulay matrix scatter pattern: row (i, a) = monomial a (deg <= 2) times equation i; column of term k.
+_MAC_ROW, _MAC_COL, _MAC_EQ, _MAC_TERM = [], [], [], []
+for _i in range(3):
+    for _a, _ea in enumerate(_EXP2):
+        for _k, _ek in enumerate(_EXP2):
+            _MAC_ROW.append(10 * _i + _a)
+            _MAC_COL.append(_INDEX4[tuple(p + q for p, q in zip(_ea, _ek, strict=True))])
+            _MAC_EQ.append(_i)
+            _MAC_TERM.append(_k)
+_MAC_ROW_A, _MAC_COL_A = np.array(_MAC_ROW), np.array(_MAC_COL)
+_MAC_EQ_A, _MAC_TERM_A = np.array(_MAC_EQ), np.array(_MAC_TERM)
+
+# _SHIFT[j, m]: index (among the 35) of y_j * m for the 20 monomials m of degree <= 3.
+_SHIFT = np.array([[_INDEX4[tuple(p + (1 if v == j else 0) for v, p in enumerate(e))] for e in _EXP4[:20]]
+                   for j in range(3)])
+
+# Quadric coefficients <-> symmetric 4x4 forms over X = (1, x, y, z).
+_SYM_I = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2, 3])
+_SYM_J = np.array([0, 1, 2, 3, 1, 2, 3, 2, 3, 3])
+
+
+def coefficients_to_forms(coefficients: ArrayLike) -> Array:
+    """Dense quadric coefficients (..., 10) -> symmetric forms Q (..., 4, 4) with ``f = X^T Q X``."""
+    c = np.asarray(coefficients)
+    q = np.zeros(c.shape[:-1] + (4, 4), dtype=c.dtype)
+    half = np.where(_SYM_I == _SYM_J, 1.0, 0.5)
+    q[..., _SYM_I, _SYM_J] = c * half
+    q[..., _SYM_J, _SYM_I] = c * half
+    return q
+
+
+def forms_to_coefficients(forms: ArrayLike) -> Array:
+    """Inverse of :func:`coefficients_to_forms`."""
+    q = np.asarray(forms)
+    factor = np.where(_SYM_I == _SYM_J, 1.0, 2.0)
+    return q[..., _SYM_I, _SYM_J] * factor
+
+
+def evaluate_quadrics(coefficients: ArrayLike, points: ArrayLike) -> NDArray:
+    """Values of quadrics (..., E, 10) at points (..., K, 3) -> (..., K, E); complex points allowed."""
+    c = np.asarray(coefficients)
+    p = np.asarray(points)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    one = np.ones_like(x)
+    mono = np.stack([one, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z], axis=-1)  # (..., K, 10)
+    return np.einsum("...kt,...et->...ke", mono, c)
+
+
+def quadric_jacobian(coefficients: ArrayLike, points: ArrayLike) -> NDArray:
+    """Jacobians (..., K, E, 3) of quadrics (..., E, 10) at points (..., K, 3)."""
+    c = np.asarray(coefficients)
+    p = np.asarray(points)
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    # d(mono)/dx_j, each (..., K, 10)
+    dx = np.stack([zero, one, zero, zero, 2 * x, y, z, zero, zero, zero], axis=-1)
+    dy = np.stack([zero, zero, one, zero, zero, x, zero, 2 * y, z, zero], axis=-1)
+    dz = np.stack([zero, zero, zero, one, zero, zero, x, zero, y, 2 * z], axis=-1)
+    dmono = np.stack([dx, dy, dz], axis=-1)  # (..., K, 10, 3)
+    return np.einsum("...ktj,...et->...kej", dmono, c)
+
+
+def _default_chart() -> Array:
+    """A fixed, seeded random orthogonal 4x4 (reproducible results)."""
+    rng = np.random.default_rng(20190417)
+    q, r = np.linalg.qr(rng.standard_normal((4, 4)))
+    return q * np.sign(np.diag(r))
+
+
+_DEFAULT_CHART = _default_chart()
+_DEFAULT_FORM = np.array([0.5257311121, -0.3090169944, 0.7919186]) + 0.1  # generic linear form h = c.y
+
+
+# Rows dropped before the QR null space: one per Koszul syzygy g_i g_j = g_j g_i (z^2 g_1, z^2 g_2,
+# yz g_2); the 3x3 matrix of their coefficients in the three syzygies is generically invertible, so the
+# remaining 27 rows are generically independent and span the same row space as all 30.
+_DROPPED_ROWS = (10 + 9, 20 + 9, 20 + 8)
+_KEPT_ROWS = np.array([r for r in range(30) if r not in _DROPPED_ROWS])
+
+
+def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
+    """Orthonormal null space (B, 35, 8) of Macaulay matrices (B, 30, 35) and a rank-gap measure (B,).
+
+    Fast path: complete QR of the 27 kept rows (transposed); its last 8 columns are orthogonal to
+    those rows. Where that basis does not annihilate all 30 rows (the kept rows were dependent) the
+    SVD of the full matrix is used instead. ``gap`` is ``sigma_28 / sigma_27`` on the SVD path and
+    ``||M N|| / ||M||`` on the QR path (both about 1e-16 for a zero-dimensional system).
+    """
+    q, _ = np.linalg.qr(np.swapaxes(mac[:, _KEPT_ROWS, :], -1, -2), mode="complete")
+    null = q[:, :, 27:]
+    scale = np.linalg.norm(mac, axis=(-1, -2))
+    gap = np.linalg.norm(mac @ null, axis=(-1, -2)) / np.maximum(scale, 1e-300)
+    redo = ~(gap < 1e-10)
+    if np.any(redo):
+        _, sing, vh = np.linalg.svd(mac[redo], full_matrices=True)
+        null[redo] = np.swapaxes(vh[:, 27:, :], -1, -2)
+        gap[redo] = sing[:, 27] / np.maximum(sing[:, 26], 1e-300)
+    return null, gap
+
+
+def _solve3(a: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
+    """Batched 3x3 solve by cofactors (no exception on singular): returns (solution, |det|/scale^3)."""
+    c00 = a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1]
+    c01 = a[..., 1, 2] * a[..., 2, 0] - a[..., 1, 0] * a[..., 2, 2]
+    c02 = a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0]
+    c10 = a[..., 0, 2] * a[..., 2, 1] - a[..., 0, 1] * a[..., 2, 2]
+    c11 = a[..., 0, 0] * a[..., 2, 2] - a[..., 0, 2] * a[..., 2, 0]
+    c12 = a[..., 0, 1] * a[..., 2, 0] - a[..., 0, 0] * a[..., 2, 1]
+    c20 = a[..., 0, 1] * a[..., 1, 2] - a[..., 0, 2] * a[..., 1, 1]
+    c21 = a[..., 0, 2] * a[..., 1, 0] - a[..., 0, 0] * a[..., 1, 2]
+    c22 = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    det = a[..., 0, 0] * c00 + a[..., 0, 1] * c01 + a[..., 0, 2] * c02
+    scale = np.max(np.abs(a), axis=(-1, -2)) + 1e-300
+    ok = np.abs(det) > 1e-14 * scale**3
+    safe = np.where(ok, det, 1.0)
+    adj = np.stack([np.stack([c00, c10, c20], -1), np.stack([c01, c11, c21], -1),
+                    np.stack([c02, c12, c22], -1)], -2)
+    x = np.einsum("...ij,...j->...i", adj, b) / safe[..., None]
+    return np.where(ok[..., None], x, 0.0), np.abs(det) / scale**3
+
+
+@dataclass
+class QuadraticRoots:
+    """All 8 (projective) solutions of a batch of three-quadric systems.
+
+    Attributes
+    ----------
+    roots : (B, 8, 3) complex
+        Solutions in the original coordinates; NaN for solutions at infinity.
+    is_real : (B, 8) bool
+        Finite, ``max |Im x| <= real_tol (1 + |x|)`` (the imaginary part is then dropped),
+        ``residual <= residual_tol`` and the last Newton correction below ``real_tol`` (relative):
+        Newton converges only linearly to a multiple root, so those land in ``is_near_real``.
+    is_near_real : (B, 8) bool
+        Finite, not real, but ``max |Im x| <= near_real_tol (1 + |x|)``: a near-double real root.
+    residual : (B, 8) float
+        ``max_i |f_i(x)| / (||c_i|| (1 + |x|^2))`` after polishing (NaN at infinity).
+    at_infinity : (B, 8) bool
+        ``|X_0| <= infinity_tol ||X||`` in homogeneous coordinates.
+    null_space_gap : (B,) float
+        How well the 8-dimensional null space is separated (about 1e-16 for a zero-dimensional
+        system; near 1 when it is not, e.g. dependent equations); see ``_macaulay_null_space``.
+    basis_condition : (B,) float
+        Condition number of the chosen basis block ``N_B`` (large: the eigenvectors are unreliable).
+    """
+
+    roots: NDArray[np.complex128]
+    is_real: NDArray[np.bool_]
+    is_near_real: NDArray[np.bool_]
+    residual: Array
+    at_infinity: NDArray[np.bool_]
+    null_space_gap: Array
+    basis_condition: Array
+
+    def real(self, index: int, include_near_real: bool = False) -> Array:
+        """Real roots (k, 3) of system ``index`` (optionally with the real parts of near-real ones)."""
+        mask = self.is_real[index] | (self.is_near_real[index] if include_near_real else False)
+        return np.real(self.roots[index][mask])
+
+
+def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
+                            near_real_tol: float = 1e-4, residual_tol: float = 1e-10,
+                            infinity_tol: float = 1e-7, newton_steps: int = 4,
+                            chart: ArrayLike | None = None) -> QuadraticRoots:
+    """Solve a batch of systems of three quadrics in (x, y, z).
+
+    Parameters
+    ----------
+    coefficients : (B, 3, 10) or (3, 10) array
+        Coefficients in the order :data:`MONOMIALS_DEG2` (each equation may have any scale).
+    real_tol, near_real_tol : float
+        Relative imaginary-part tolerances for "real" and "near real" (after polishing).
+    residual_tol : float
+        A real root must also have ``residual <= residual_tol`` (a near-real one
+        ``<= sqrt(residual_tol)``): eigenvectors of a multiple root (e.g. at infinity) are smeared and
+        their polished points are not roots.
+    infinity_tol : float
+        Solutions with ``|X_0| <= infinity_tol ||X||`` are at infinity (``|x| >~ 1 / infinity_tol``).
+    newton_steps : int
+        Complex Newton iterations per root (in the generic chart).
+    chart : (4, 4) orthogonal array, optional
+        Projective change of coordinates ``X = T Y``; a fixed random one by default.
+
+    Returns
+    -------
+    QuadraticRoots
+        Batch of results (B = 1 when a single (3, 10) system is given).
+    """
+    c = np.asarray(coefficients, dtype=float)
+    if c.ndim == 2:
+        c = c[None]
+    if c.shape[-2:] != (3, 10):
+        raise ValueError(f"coefficients must have shape (B, 3, 10), got {c.shape}")
+    batch = c.shape[0]
+    c = c / (np.linalg.norm(c, axis=-1, keepdims=True) + 1e-300)
+    t = _DEFAULT_CHART if chart is None else np.asarray(chart, dtype=float)
+
+    # 1. chart change: g_i(Y) = Y^T (T^T Q_i T) Y, coefficients in y with Y = (1, y)
+    forms = t.T @ coefficients_to_forms(c) @ t  # (B, 3, 4, 4)
+    g = forms_to_coefficients(forms)
+    g = g / (np.linalg.norm(g, axis=-1, keepdims=True) + 1e-300)
+    forms_g = coefficients_to_forms(g)
+
+    # 2. Macaulay matrix of degree 4 and its null space
+    mac = np.zeros((batch, 30, 35))
+    mac[:, _MAC_ROW_A, _MAC_COL_A] = g[:, _MAC_EQ_A, _MAC_TERM_A]
+    null, gap = _macaulay_null_space(mac)
+
+    # 3. basis among the 20 monomials of degree <= 3: QR with column pivoting on N3^T (8 x 20)
+    work = np.swapaxes(null[:, :20, :], -1, -2).copy()  # (B, 8, 20)
+    chosen = np.empty((batch, 8), dtype=np.int64)
+    rows = np.arange(batch)
+    for k in range(8):
+        norms = np.einsum("bij,bij->bj", work, work)
+        if k:
+            norms[rows[:, None], chosen[:, :k]] = -1.0
+        pivot = np.argmax(norms, axis=1)
+        chosen[:, k] = pivot
+        column = work[rows, :, pivot]  # (B, 8)
+        column = column / (np.linalg.norm(column, axis=1, keepdims=True) + 1e-300)
+        work = work - column[:, :, None] * np.einsum("bi,bij->bj", column, work)[:, None, :]
+    n_basis = null[rows[:, None], chosen, :]  # (B, 8, 8)
+    h = _DEFAULT_FORM
+    n_shift = [null[rows[:, None], _SHIFT[j][chosen], :] for j in range(3)]
+    n_h = h[0] * n_shift[0] + h[1] * n_shift[1] + h[2] * n_shift[2]
+    basis_cond = np.linalg.cond(n_basis)
+    good = np.isfinite(basis_cond) & (basis_cond < 1e14)
+    n_basis_safe = np.where(good[:, None, None], n_basis, np.eye(8))
+
+    # 4. multiplication matrix and its eigenvectors
+    mult = np.linalg.solve(n_basis_safe, n_h)
+    _, eigvec = np.linalg.eig(mult)  # (B, 8, 8) complex, columns
+    v_basis = n_basis @ eigvec  # monomials of the basis at each root, (B, 8, 8)
+    denom = np.sum(np.abs(v_basis) ** 2, axis=1)  # (B, 8)
+    y = np.stack([np.sum((n_shift[j] @ eigvec) * np.conj(v_basis), axis=1) for j in range(3)], axis=-1)
+    y = y / np.maximum(denom, 1e-300)[..., None]  # (B, 8, 3)
+
+    # 5. Newton polish in the generic chart
+    for _ in range(newton_steps):
+        big_y = np.concatenate([np.ones(y.shape[:-1] + (1,)), y], axis=-1)  # (B, 8, 4)
+        qy = np.einsum("beij,bkj->bkei", forms_g, big_y)  # (B, 8, 3, 4)
+        f = np.einsum("bkei,bki->bke", qy, big_y)
+        jac = 2.0 * qy[..., 1:]
+        step, _ = _solve3(jac, f)
+        step = np.where(np.isfinite(step), step, 0.0)
+        y = y - step
+    # size of the last correction: tiny for a simple root (quadratic convergence), not for a multiple one
+    last_step = np.linalg.norm(step, axis=-1) / (1.0 + np.linalg.norm(y, axis=-1)) if newton_steps else 0.0
+
+    big_y = np.concatenate([np.ones(y.shape[:-1] + (1,)), y], axis=-1)
+    big_x = np.einsum("ij,bkj->bki", t, big_y)
+    at_inf = np.abs(big_x[..., 0]) <= infinity_tol * np.linalg.norm(big_x, axis=-1)
+    x = big_x[..., 1:] / np.where(at_inf, 1.0, big_x[..., 0])[..., None]
+    x = np.where(at_inf[..., None], np.nan, x)
+    bad = ~good
+    x[bad] = np.nan
+    at_inf[bad] = True
+
+    size = 1.0 + np.linalg.norm(np.real(x), axis=-1)
+    imag = np.max(np.abs(np.imag(x)), axis=-1)
+    finite = ~at_inf & np.all(np.isfinite(x), axis=-1)
+    small_imag = finite & (imag <= real_tol * size)
+    x = np.where(small_imag[..., None], np.real(x) + 0j, x)
+    val = evaluate_quadrics(c, np.where(finite[..., None], x, 0.0))
+    resid = np.max(np.abs(val), axis=-1) / (1.0 + np.sum(np.abs(x) ** 2, axis=-1))
+    resid = np.where(finite, resid, np.nan)
+    is_real = small_imag & (resid <= residual_tol) & (last_step <= real_tol)
+    near = finite & ~is_real & (imag <= near_real_tol * size) & (resid <= np.sqrt(residual_tol))
+    return QuadraticRoots(x, is_real, near, resid, at_inf, gap, basis_cond)
+
+
+def polish_real_roots(coefficients: ArrayLike, points: ArrayLike, steps: int = 3) -> Array:
+    """Real Newton iterations on roots (B, K, 3) of quadric systems (B, 3, 10) (square systems)."""
+    c = np.asarray(coefficients, dtype=float)
+    x = np.array(points, dtype=float)
+    for _ in range(steps):
+        f = evaluate_quadrics(c, x)
+        jac = quadric_jacobian(c, x)
+        step, _ = _solve3(jac, f)
+        x = x - np.where(np.isfinite(step), step, 0.0)
+    return x
+
+
+def real_roots(coefficients: ArrayLike, *, include_near_real: bool = False, **kwargs) -> Array:
+    """Real solutions (k, 3) of one system of three quadrics (3, 10); see :func:`solve_quadratic_systems`."""
+    return solve_quadratic_systems(coefficients, **kwargs).real(0, include_near_real=include_near_real)
