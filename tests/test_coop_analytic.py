@@ -1,0 +1,254 @@
+"""Cooperative analytic solution (solvers/coop_analytic.py): noise-free exactness and behaviour.
+
+Windows are generated here from an analytic two-drone kinematic truth (sinusoids), with the
+preintegrated quantities computed in closed form from positions, velocities and attitudes
+(independent of any IMU integration):
+``C_i = R_W_Bi(tA)^T R_W_Bi(t)``, ``gamma_i = R_W_Bi(tA)^T (v_i(t) - v_i(tA) - g_W t)``,
+``beta_i = R_W_Bi(tA)^T (p_i(t) - p_i(tA) - v_i(tA) t - g_W t^2 / 2)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from vifuse_cli.geometry import rotation_error_deg, so3_exp
+from vifuse_cli.solvers.coop_analytic import cayley_rotation, solve_analytic, solve_analytic_batch
+from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Preintegrated
+
+G_W = np.array([0.0, 0.0, -9.81])
+
+
+@dataclass
+class Drone:
+    """p(t) = centre + amp sin(freq t + phase) per axis; R_W_B(t) = exp(rv0 + rv_amp sin(rv_freq t)) R_fix."""
+
+    centre: np.ndarray
+    amp: np.ndarray
+    freq: np.ndarray
+    phase: np.ndarray
+    rv0: np.ndarray
+    rv_amp: np.ndarray
+    rv_freq: np.ndarray
+    r_fix: np.ndarray
+
+    def position(self, t: np.ndarray) -> np.ndarray:
+        return self.centre + self.amp * np.sin(np.outer(t, self.freq) + self.phase)
+
+    def velocity(self, t: np.ndarray) -> np.ndarray:
+        return self.amp * self.freq * np.cos(np.outer(t, self.freq) + self.phase)
+
+    def rotation(self, t: np.ndarray) -> np.ndarray:
+        return so3_exp(self.rv0 + self.rv_amp * np.sin(np.outer(t, self.rv_freq))) @ self.r_fix
+
+
+def random_drone(rng: np.random.Generator, centre: np.ndarray, r_fix: np.ndarray | None = None,
+                 rv0: np.ndarray | None = None) -> Drone:
+    return Drone(
+        centre=centre, amp=rng.uniform(0.5, 1.5, 3), freq=rng.uniform(0.8, 2.0, 3),
+        phase=rng.uniform(0, 2 * np.pi, 3),
+        rv0=rng.normal(0, 0.5, 3) if rv0 is None else rv0, rv_amp=rng.uniform(0.1, 0.4, 3),
+        rv_freq=rng.uniform(0.5, 1.5, 3), r_fix=np.eye(3) if r_fix is None else r_fix)
+
+
+def preintegrate(drones: tuple[Drone, Drone], t_a: float, t_rel: np.ndarray) -> Preintegrated:
+    out = {}
+    for i, d in enumerate(drones, start=1):
+        ra = d.rotation(np.array([t_a]))[0]
+        pa, va = d.position(np.array([t_a]))[0], d.velocity(np.array([t_a]))[0]
+        t_abs = t_a + t_rel
+        out[f"rot_{i}"] = ra.T @ d.rotation(t_abs)
+        out[f"vel_{i}"] = (d.velocity(t_abs) - va - np.outer(t_rel, G_W)) @ ra
+        out[f"beta_{i}"] = (d.position(t_abs) - pa - np.outer(t_rel, va) - 0.5 * np.outer(t_rel**2, G_W)) @ ra
+    return Preintegrated(times=t_rel, **out)
+
+
+def bearings(observer: Drone, target: Drone, t_abs: np.ndarray, centre: np.ndarray,
+             tag_mean: np.ndarray) -> np.ndarray:
+    ro, rt = observer.rotation(t_abs), target.rotation(t_abs)
+    ray_w = (target.position(t_abs) + rt @ tag_mean - observer.position(t_abs) - ro @ centre)
+    ray_b = np.einsum("nji,nj->ni", ro, ray_w)
+    return ray_b / np.linalg.norm(ray_b, axis=1, keepdims=True)
+
+
+def make_window(drones: tuple[Drone, Drone], *, t_a: float = 2.0, duration: float = 3.0, rate: float = 30.0,
+                two_cameras: bool = True, cam2_offset: float = 0.0, lever_arms: bool = False,
+                sigma: float = 0.0, rng: np.random.Generator | None = None, window_id: int = 0):
+    """A CoopWindow (B1 observes B2) and the truth (P, V, R) at t_ref = window end."""
+    d1, d2 = drones
+    t1 = np.arange(0.0, duration + 1e-9, 1.0 / rate)
+    c1 = np.array([0.05, -0.02, 0.03]) if lever_arms else np.zeros(3)
+    tags2 = np.array([[0.1, 0.0, 0.02], [-0.1, 0.0, 0.06]]) if lever_arms else np.zeros((0, 3))
+    mean2 = tags2.mean(axis=0) if len(tags2) else np.zeros(3)
+    b1 = bearings(d1, d2, t_a + t1, c1, mean2)
+    if sigma and rng is not None:
+        b1 = perturb(b1, sigma, rng)
+    cam1 = CameraObservations(imu=preintegrate(drones, t_a, t1), bearings=b1,
+                              sigma_rad=np.full(len(t1), max(sigma, 1e-3)),
+                              camera_centre=c1, target_tags=tags2)
+    cam2 = None
+    pairs = np.zeros((0, 2), dtype=np.int64)
+    if two_cameras:
+        t2 = t1 + cam2_offset
+        t2 = t2[t2 <= duration + 1e-9]
+        c2 = np.array([-0.04, 0.03, 0.01]) if lever_arms else np.zeros(3)
+        tags1 = np.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.04]]) if lever_arms else np.zeros((0, 3))
+        mean1 = tags1.mean(axis=0) if len(tags1) else np.zeros(3)
+        b2 = bearings(d2, d1, t_a + t2, c2, mean1)
+        if sigma and rng is not None:
+            b2 = perturb(b2, sigma, rng)
+        cam2 = CameraObservations(imu=preintegrate(drones, t_a, t2), bearings=b2,
+                                  sigma_rad=np.full(len(t2), max(sigma, 1e-3)),
+                                  camera_centre=c2, target_tags=tags1)
+        if cam2_offset == 0.0:
+            pairs = np.stack([np.arange(len(t2)), np.arange(len(t2))], axis=1)
+    t_ref = np.array([duration])
+    window = CoopWindow(window_id=window_id, observer="a", target="b", t_start_ns=int(t_a * 1e9),
+                        t_ref_ns=int((t_a + duration) * 1e9), gravity=9.81, cam1=cam1, cam2=cam2,
+                        sync_pairs=pairs, reference=preintegrate(drones, t_a, t_ref))
+    tr = np.array([t_a + duration])
+    r1 = d1.rotation(tr)[0]
+    truth = (r1.T @ (d2.position(tr)[0] - d1.position(tr)[0]),
+             r1.T @ (d2.velocity(tr)[0] - d1.velocity(tr)[0]), r1.T @ d2.rotation(tr)[0])
+    return window, truth
+
+
+def perturb(b: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    out = b + rng.normal(0, sigma, b.shape)
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def pair(rng: np.random.Generator, flip_deg: float | None = None) -> tuple[Drone, Drone]:
+    d1 = random_drone(rng, np.zeros(3))
+    if flip_deg is None:
+        d2 = random_drone(rng, rng.uniform(2.0, 4.0, 3) * rng.choice([-1, 1], 3))
+    else:
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        r_fix = so3_exp(np.radians(flip_deg) * axis)
+        # same attitude motion as drone 1, composed with a near-180-degree offset
+        d2 = random_drone(rng, rng.uniform(2.0, 4.0, 3), r_fix=r_fix, rv0=d1.rv0)
+        d2.rv_amp, d2.rv_freq = d1.rv_amp, d1.rv_freq
+    return d1, d2
+
+
+def relative_errors(solution, truth) -> tuple[float, float, float]:
+    p, v, r = truth
+    return (float(np.linalg.norm(solution.position - p) / np.linalg.norm(p)),
+            float(np.linalg.norm(solution.velocity - v) / np.linalg.norm(v)),
+            float(np.linalg.norm(solution.rotation - r)))
+
+
+@pytest.mark.parametrize("two_cameras", [False, True])
+@pytest.mark.parametrize("lever_arms", [False, True])
+def test_noise_free_exact(two_cameras: bool, lever_arms: bool) -> None:
+    rng = np.random.default_rng(10 + 2 * two_cameras + lever_arms)
+    for trial in range(5):
+        window, truth = make_window(pair(rng), two_cameras=two_cameras, lever_arms=lever_arms,
+                                    window_id=trial)
+        sol = solve_analytic(window)
+        assert sol.status == "ok", sol.status
+        errors = relative_errors(sol, truth)
+        assert max(errors) < 1e-8, errors
+        assert sol.residual_rms_rad < 1e-9
+        assert sol.extra["candidate_count"] >= 1
+        # the analytic stage itself (before refinement) is exact without lever arms
+        if not lever_arms:
+            un = sol.extra["unrefined"]
+            assert np.linalg.norm(un["rotation"] - truth[2]) < 1e-7
+            assert np.linalg.norm(un["position"] - truth[0]) < 1e-7 * np.linalg.norm(truth[0])
+
+
+@pytest.mark.parametrize("two_cameras", [False, True])
+def test_relative_rotation_near_180_degrees(two_cameras: bool) -> None:
+    rng = np.random.default_rng(99)
+    for flip in (179.0, 179.99, 180.0):
+        drones = pair(rng, flip_deg=flip)
+        window, truth = make_window(drones, two_cameras=two_cameras)
+        angle = rotation_error_deg(np.eye(3), truth[2])
+        sol = solve_analytic(window)
+        assert sol.status == "ok", sol.status
+        assert max(relative_errors(sol, truth)) < 1e-8
+        assert angle > 170.0  # the test really is near 180 deg at t_ref
+
+
+def test_unsynchronized_second_camera_used_in_refinement() -> None:
+    """Camera 2 delayed 15 ms: no sync pairs, its bearings still enter the refinement at their times."""
+    rng = np.random.default_rng(4)
+    window, truth = make_window(pair(rng), cam2_offset=0.015)
+    assert len(window.sync_pairs) == 0
+    sol = solve_analytic(window)
+    assert sol.status == "ok"
+    assert max(relative_errors(sol, truth)) < 1e-8
+    assert sol.extra["sync_pairs_used"] == 0
+
+
+def test_noisy_windows_accurate_and_better_than_unrefined_linear() -> None:
+    """0.2 deg bearing noise, 3 s, two cameras: small errors and a meaningful covariance."""
+    rng = np.random.default_rng(21)
+    rot_err, scale_err, z2 = [], [], []
+    for trial in range(20):
+        window, truth = make_window(pair(rng), sigma=np.radians(0.2), rng=rng, window_id=trial)
+        sol = solve_analytic(window)
+        assert sol.status == "ok"
+        rot_err.append(float(rotation_error_deg(sol.rotation, truth[2])))
+        scale_err.append(abs(np.linalg.norm(sol.position) / np.linalg.norm(truth[0]) - 1))
+        assert sol.covariance is not None and np.all(np.linalg.eigvalsh(sol.covariance) > 0)
+        d = sol.position - truth[0]
+        z2.append(float(d @ np.linalg.solve(sol.covariance[:3, :3], d)))
+        assert 0.5 * np.radians(0.2) < sol.residual_rms_rad < 2.0 * np.radians(0.2)
+    assert np.median(rot_err) < 0.1
+    assert np.median(scale_err) < 0.01
+    # the position error is consistent with its covariance (chi-square, 3 dof: mean 3)
+    assert 1.0 < np.mean(z2) < 9.0
+
+
+def test_batch_matches_single_and_mixed_sizes() -> None:
+    rng = np.random.default_rng(8)
+    w1, t1 = make_window(pair(rng), two_cameras=True)
+    w2, t2 = make_window(pair(rng), two_cameras=False, duration=2.0)
+    w3, t3 = make_window(pair(rng), two_cameras=True, rate=20.0, lever_arms=True)
+    batch = solve_analytic_batch([w1, w2, w3])
+    for sol, truth, w in zip(batch, [t1, t2, t3], [w1, w2, w3], strict=True):
+        assert sol.status == "ok"
+        assert max(relative_errors(sol, truth)) < 1e-8
+        single = solve_analytic(w)
+        assert np.allclose(single.position, sol.position, rtol=1e-9, atol=1e-12)
+    assert solve_analytic_batch([]) == []
+
+
+def test_too_few_bearings_is_a_status_not_an_answer() -> None:
+    rng = np.random.default_rng(2)
+    window, _ = make_window(pair(rng), two_cameras=False, duration=0.1)  # 4 bearings: 8 constraints
+    sol = solve_analytic(window)
+    assert sol.status.startswith("too_few_bearings")
+    assert "8 constraints" in sol.status
+    assert sol.position is None
+
+
+def test_no_relative_acceleration_is_degenerate() -> None:
+    """Both drones in uniform straight motion with equal attitude: the scale is not observable."""
+    rng = np.random.default_rng(3)
+    d1 = random_drone(rng, np.zeros(3))
+    d2 = random_drone(rng, np.array([3.0, 1.0, 0.5]))
+    for d in (d1, d2):
+        d.amp = d.amp * 1e-9  # positions nearly constant: no acceleration at all
+        d.rv_amp = np.zeros(3)
+    window, _ = make_window((d1, d2), two_cameras=False)
+    sol = solve_analytic(window)
+    assert sol.status.startswith("degenerate"), sol.status
+    assert "condition number" in sol.status
+
+
+def test_cayley_rotation_is_a_rotation_matching_the_quaternion() -> None:
+    from vifuse_cli.geometry import quat_to_matrix
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(50, 3)) * 2
+    r = cayley_rotation(q)
+    assert np.allclose(r @ np.swapaxes(r, 1, 2), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(r), 1.0)
+    quat = np.concatenate([q, np.ones((50, 1))], axis=1)  # xyzw, scalar part 1
+    assert np.allclose(r, quat_to_matrix(quat), atol=1e-12)

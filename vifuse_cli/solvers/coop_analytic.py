@@ -1,0 +1,520 @@
+"""The cooperative analytic solution (method A of Martinelli, Oliva, Mourrain, RA-L 2019), vectorized.
+
+Notation and equations are those of :mod:`vifuse_cli.solvers.problem` (DESIGN.md, "The cooperative
+equations"); unknowns are the window-start state ``xi_A, eta_A`` (in N1) and ``R_A = R_B1_B2(tA)``.
+
+Derivation (paper's equation numbers in brackets)
+--------------------------------------------------
+1. **Linear equations** [the system Sigma_Lin, eqs. (7) and (9)]. A camera-1 bearing ``b_j`` at
+   ``t_j`` gives ``mu_j = C_1(t_j) b_j`` and ``lambda_j mu_j = xi_A + eta_A t_j + R_A w2_j - w1_j`` with
+   ``w2_j = beta_2(t_j) + C_2(t_j) s_2`` and ``w1_j = beta_1(t_j) + C_1(t_j) c_1`` (``s_2`` the mean of
+   camera 1's target tags in B2, ``c_1`` camera 1's centre in B1: the lever arms enter linearly, and
+   vanish when both are zero). ``lambda_j`` is eliminated by the two rows ``T_j^T`` of an orthonormal
+   basis of the plane orthogonal to ``mu_j`` (rank-exact version of ``[mu_j]x``). A synchronized pair
+   (camera-2 bearing ``b'_j``, ``nu_j = C_2(t_j) b'_j``) gives ``R_A nu_j = -mu_i`` [eq. (9)], three
+   rows in the 9 entries ``r = vec(R_A)`` (exact only without lever arms; the refinement below uses
+   the exact model). Rows are whitened: camera-1 rows by ``1 / (sigma_j lambda_j)`` (angles, not
+   metres: the unweighted system collapses toward zero scale, DESIGN.md pitfalls), with
+   ``lambda_j`` from a first unweighted pass; pair rows by ``1 / sqrt(sigma_i^2 + sigma_j^2)``.
+2. **Elimination by QR.** With the unknowns ordered ``(xi_A, eta_A, r, 1)``, the QR factorization of
+   the weighted matrix ``[A_x, A_r, -b]`` leaves in rows 6..15 of its triangular factor the cost over
+   ``r`` with ``xi_A, eta_A`` minimized out: ``J(r) = |R_22 [r; 1]|^2``; ``xi_A, eta_A`` follow by back
+   substitution. The unconstrained minimizer (the closed form C) projected onto SO(3) is ``R_0``.
+3. **Quaternion chart** [Section IV]. ``R_A = R_0 R(q)`` with the quaternion ``(1, q)`` (scalar part
+   fixed to one, the Cayley/Gibbs chart): ``(1 + |q|^2) R(q) = (1 - |q|^2) I + 2 q q^T + 2 [q]x``.
+   Centring the chart at ``R_0`` keeps the solution far from the chart's singular set (rotations by
+   180 deg relative to ``R_0``): this is the chart change near 180 deg, made always. Multiplying by
+   ``s = 1 + |q|^2``, ``s [vec R(q); 1] = L v(q)`` with ``v(q)`` the 10 monomials of degree <= 2
+   (``L`` a fixed invertible 10 x 10), so every residual becomes a quadratic ``E v(q)`` with
+   ``E = R_22 blockdiag(kron(R_0, I), 1) L`` and ``J = v^T H v / s^2``, ``H = E^T E``.
+4. **Three quadratics in three unknowns.** The first-order optimality of the cost linearized at the
+   chart centre, ``Dv(0)^T H v(q) = 0``, i.e. rows ``q_1, q_2, q_3`` of ``H v(q) = 0``: three quadrics.
+   Noise-free every residual vanishes at the truth (``E v(q*) = 0``), so ``q*`` is an exact root; with
+   noise the root differs from the constrained least-squares minimizer only to second order (the
+   linearization error times the residual). Solved by :mod:`polysolve` (degree-4 Macaulay matrix,
+   8 solutions), all real (and near-real) roots kept.
+5. **Selection and refinement.** The candidate of least residual over *all* equations,
+   ``J(q) = |E v(q)|^2 / s^2``, is chosen; then Gauss-Newton (Levenberg-Marquardt safeguarded) on
+   the angular residuals of every bearing of both cameras at their own times, with the lever arms,
+   over ``(xi_A, eta_A, R_A)`` (``R_A <- R_A exp([delta]x)``). The reported state is at ``t_ref``
+   (:func:`problem.coop_state_at_reference`), with the Gauss-Newton covariance.
+
+Covariance order: ``(P, V, phi)`` at ``t_ref`` with ``R = R_hat exp([phi]x)`` (phi in B2 at t_ref).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vifuse_cli.geometry import hat, project_to_so3, so3_exp
+from vifuse_cli.solvers import polysolve
+from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
+
+Array = NDArray[np.float64]
+
+METHOD = "analytic"
+#: minimum number of scalar constraints (2 per camera-1 bearing, 2 per camera-2 bearing) for 9 unknowns
+MIN_CONSTRAINTS = 10
+MIN_CAMERA1_BEARINGS = 3
+#: Jacobian condition number (columns normalized) above which the window is called degenerate
+MAX_CONDITION = 1e8
+
+
+def _cayley_lift() -> Array:
+    """``L`` (10 x 10): ``(1 + |q|^2) [vec R(q) (row-major); 1] = L v(q)``, v in polysolve order."""
+    # v = [1, q1, q2, q3, q1^2, q1q2, q1q3, q2^2, q2q3, q3^2]
+    lift = np.zeros((10, 10))
+    lift[0, [0, 4, 7, 9]] = [1, 1, -1, -1]      # R00 = 1 + q1^2 - q2^2 - q3^2
+    lift[1, [5, 3]] = [2, -2]                   # R01 = 2 q1 q2 - 2 q3
+    lift[2, [6, 2]] = [2, 2]                    # R02 = 2 q1 q3 + 2 q2
+    lift[3, [5, 3]] = [2, 2]                    # R10 = 2 q1 q2 + 2 q3
+    lift[4, [0, 4, 7, 9]] = [1, -1, 1, -1]      # R11
+    lift[5, [8, 1]] = [2, -2]                   # R12 = 2 q2 q3 - 2 q1
+    lift[6, [6, 2]] = [2, -2]                   # R20 = 2 q1 q3 - 2 q2
+    lift[7, [8, 1]] = [2, 2]                    # R21 = 2 q2 q3 + 2 q1
+    lift[8, [0, 4, 7, 9]] = [1, -1, -1, 1]      # R22
+    lift[9, [0, 4, 7, 9]] = [1, 1, 1, 1]        # s = 1 + |q|^2
+    return lift
+
+
+CAYLEY_LIFT = _cayley_lift()
+
+
+def cayley_rotation(q: Array) -> Array:
+    """``R(q)`` of the quaternion ``(1, q)``, (..., 3) -> (..., 3, 3)."""
+    q = np.asarray(q, dtype=float)
+    s = 1.0 + np.sum(q * q, axis=-1)
+    eye = np.broadcast_to(np.eye(3), q.shape[:-1] + (3, 3))
+    num = (2.0 - s)[..., None, None] * eye + 2.0 * q[..., :, None] * q[..., None, :] + 2.0 * hat(q)
+    return num / s[..., None, None]
+
+
+def _monomials(q: Array) -> Array:
+    x, y, z = q[..., 0], q[..., 1], q[..., 2]
+    return np.stack([np.ones_like(x), x, y, z, x * x, x * y, x * z, y * y, y * z, z * z], axis=-1)
+
+
+def tangent_basis(u: Array) -> Array:
+    """Orthonormal basis (..., 3, 2) of the plane orthogonal to unit vectors u (..., 3)."""
+    helper = np.where((np.abs(u[..., 0]) < 0.9)[..., None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    e1 = np.cross(u, helper)
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    e2 = np.cross(u, e1)
+    return np.stack([e1, e2], axis=-1)
+
+
+@dataclass
+class _Batch:
+    """Stacked, padded arrays of B windows (invalid entries have zero weight)."""
+
+    n_windows: int
+    # camera 1: (B, n1, ...)
+    t1: Array
+    c1_1: Array
+    c2_1: Array
+    w1_1: Array   # beta_1 + C_1 c_1
+    w2_1: Array   # beta_2 + C_2 s_2
+    b1: Array
+    sig1: Array
+    ok1: NDArray[np.bool_]
+    # camera 2 (n2 may be 0)
+    t2: Array
+    c1_2: Array
+    c2_2: Array
+    w1_2: Array   # beta_1 + C_1 s_1
+    w2_2: Array   # beta_2 + C_2 c_2
+    b2: Array
+    sig2: Array
+    ok2: NDArray[np.bool_]
+    # synchronized pairs (B, ns): camera-1 index, camera-2 index
+    pair1: NDArray[np.int64]
+    pair2: NDArray[np.int64]
+    okp: NDArray[np.bool_]
+    lever_arms: NDArray[np.bool_]
+
+
+def _stack(windows: Sequence[CoopWindow]) -> _Batch:
+    nb = len(windows)
+    n1 = max(len(w.cam1) for w in windows)
+    n2 = max((len(w.cam2) if w.cam2 is not None else 0) for w in windows)
+    ns = max((len(w.sync_pairs) if w.cam2 is not None else 0) for w in windows)
+    eye = np.eye(3)
+
+    def alloc(n: int, *shape: int, fill: float = 0.0) -> Array:
+        return np.full((nb, n, *shape), fill)
+
+    t1, c11, c21 = alloc(n1), np.tile(eye, (nb, n1, 1, 1)), np.tile(eye, (nb, n1, 1, 1))
+    w11, w21, b1 = alloc(n1, 3), alloc(n1, 3), np.tile([0.0, 0.0, 1.0], (nb, n1, 1))
+    sig1, ok1 = np.ones((nb, n1)), np.zeros((nb, n1), dtype=bool)
+    t2, c12, c22 = alloc(n2), np.tile(eye, (nb, n2, 1, 1)), np.tile(eye, (nb, n2, 1, 1))
+    w12, w22, b2 = alloc(n2, 3), alloc(n2, 3), np.tile([0.0, 0.0, 1.0], (nb, n2, 1))
+    sig2, ok2 = np.ones((nb, n2)), np.zeros((nb, n2), dtype=bool)
+    pair1, pair2 = np.zeros((nb, ns), dtype=np.int64), np.zeros((nb, ns), dtype=np.int64)
+    okp = np.zeros((nb, ns), dtype=bool)
+    lever = np.zeros(nb, dtype=bool)
+    for k, w in enumerate(windows):
+        cam = w.cam1
+        imu = cam.imu
+        assert imu.rot_2 is not None and imu.beta_2 is not None
+        m = len(cam)
+        s2 = np.mean(cam.target_tags, axis=0) if len(cam.target_tags) else np.zeros(3)
+        c1 = np.asarray(cam.camera_centre, dtype=float)
+        t1[k, :m], c11[k, :m], c21[k, :m] = imu.times, imu.rot_1, imu.rot_2
+        w11[k, :m] = imu.beta_1 + imu.rot_1 @ c1
+        w21[k, :m] = imu.beta_2 + imu.rot_2 @ s2
+        b1[k, :m], sig1[k, :m] = cam.bearings, cam.sigma_rad
+        ok1[k, :m] = np.all(np.isfinite(cam.bearings), axis=1)
+        lev = bool(np.any(c1 != 0) or np.any(s2 != 0))
+        if w.cam2 is not None and len(w.cam2):
+            cam = w.cam2
+            imu = cam.imu
+            assert imu.rot_2 is not None and imu.beta_2 is not None
+            m = len(cam)
+            s1 = np.mean(cam.target_tags, axis=0) if len(cam.target_tags) else np.zeros(3)
+            c2 = np.asarray(cam.camera_centre, dtype=float)
+            t2[k, :m], c12[k, :m], c22[k, :m] = imu.times, imu.rot_1, imu.rot_2
+            w12[k, :m] = imu.beta_1 + imu.rot_1 @ s1
+            w22[k, :m] = imu.beta_2 + imu.rot_2 @ c2
+            b2[k, :m], sig2[k, :m] = cam.bearings, cam.sigma_rad
+            ok2[k, :m] = np.all(np.isfinite(cam.bearings), axis=1)
+            lev = lev or bool(np.any(c2 != 0) or np.any(s1 != 0))
+            pairs = np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2)
+            p = len(pairs)
+            pair1[k, :p], pair2[k, :p] = pairs[:, 0], pairs[:, 1]
+            okp[k, :p] = ok1[k, pairs[:, 0]] & ok2[k, pairs[:, 1]]
+        lever[k] = lev
+    b1 = np.where(ok1[..., None], b1, [0.0, 0.0, 1.0])
+    b2 = np.where(ok2[..., None], b2, [0.0, 0.0, 1.0])
+    b1 = b1 / np.linalg.norm(b1, axis=-1, keepdims=True)
+    b2 = b2 / np.linalg.norm(b2, axis=-1, keepdims=True)
+    return _Batch(nb, t1, c11, c21, w11, w21, b1, sig1, ok1, t2, c12, c22, w12, w22, b2, sig2, ok2,
+                  pair1, pair2, okp, lever)
+
+
+def _linear_rows(bt: _Batch) -> tuple[Array, Array, Array, Array]:
+    """Camera-1 rows (B, n1, 2, 16) and pair rows (B, ns, 3, 16) of ``[A_x, A_r, -b]``, plus mu."""
+    nb = bt.n_windows
+    mu = np.einsum("bnij,bnj->bni", bt.c1_1, bt.b1)
+    tb = tangent_basis(mu)  # (B, n1, 3, 2)
+    tbt = np.swapaxes(tb, -1, -2)  # (B, n1, 2, 3)
+    n1 = mu.shape[1]
+    rows1 = np.empty((nb, n1, 2, 16))
+    rows1[..., 0:3] = tbt
+    rows1[..., 3:6] = tbt * bt.t1[:, :, None, None]
+    rows1[..., 6:15] = (tbt[..., :, None] * bt.w2_1[:, :, None, None, :]).reshape(nb, n1, 2, 9)
+    rows1[..., 15] = -np.einsum("bnki,bni->bnk", tbt, bt.w1_1)
+    ns = bt.pair1.shape[1]
+    rows_p = np.zeros((nb, ns, 3, 16))
+    if ns:
+        rows_idx = np.arange(nb)[:, None]
+        nu = np.einsum("bnij,bnj->bni", bt.c2_2[rows_idx, bt.pair2], bt.b2[rows_idx, bt.pair2])
+        mu_p = mu[rows_idx, bt.pair1]
+        for a in range(3):
+            rows_p[:, :, a, 6 + 3 * a:9 + 3 * a] = nu
+        rows_p[..., 15] = mu_p  # R nu + mu = 0
+    return rows1, rows_p, mu, tb
+
+
+def _qr_factor(rows1: Array, w1: Array, rows_p: Array, wp: Array) -> Array:
+    """Upper-triangular factor (B, 16, 16) of the weighted, stacked rows."""
+    nb = rows1.shape[0]
+    a1 = (rows1 * w1[:, :, None, None]).reshape(nb, -1, 16)
+    ap = (rows_p * wp[:, :, None, None]).reshape(nb, -1, 16)
+    stacked = np.concatenate([a1, ap], axis=1)
+    if stacked.shape[1] < 16:
+        stacked = np.concatenate([stacked, np.zeros((nb, 16 - stacked.shape[1], 16))], axis=1)
+    return np.linalg.qr(stacked, mode="r")
+
+
+def _unconstrained(r_factor: Array) -> Array:
+    """Minimizer (B, 15) of |R [z; 1]| (the closed form, R unconstrained), min-norm if rank deficient."""
+    return -np.einsum("bij,bj->bi", np.linalg.pinv(r_factor[:, :15, :15], rcond=1e-12), r_factor[:, :15, 15])
+
+
+def _linear_unknowns(r_factor: Array, rot: Array) -> Array:
+    """(xi_A, eta_A) (B, 6) minimizing the cost for given R_A (B, 3, 3)."""
+    rhs = np.einsum("bij,bj->bi", r_factor[:, :6, 6:15], rot.reshape(-1, 9)) + r_factor[:, :6, 15]
+    return -np.einsum("bij,bj->bi", np.linalg.pinv(r_factor[:, :6, :6], rcond=1e-12), rhs)
+
+
+def _predict(bt: _Batch, xi: Array, eta: Array, rot: Array, jacobian: bool):
+    """Angular residuals (B, N, 2) of all bearings (whitened) and their Jacobians (B, N, 2, 9)."""
+    out_j, out_w, out_u, out_b = [], [], [], []
+    # camera 1: d = C1^T (xi + eta t + R w2 - w1), in B1
+    ray = xi[:, None] + eta[:, None] * bt.t1[..., None] + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1
+    d = np.einsum("bnji,bnj->bni", bt.c1_1, ray)
+    out_b.append(bt.b1)
+    out_w.append(np.where(bt.ok1, 1.0 / bt.sig1, 0.0))
+    out_u.append(d)
+    if jacobian:
+        ct = np.swapaxes(bt.c1_1, -1, -2)
+        jd = np.empty(d.shape[:2] + (3, 9))
+        jd[..., 0:3] = ct
+        jd[..., 3:6] = ct * bt.t1[..., None, None]
+        jd[..., 6:9] = -ct @ rot[:, None] @ hat(bt.w2_1)
+        out_j.append(jd)
+    if bt.b2.shape[1]:
+        rt = np.swapaxes(rot, -1, -2)
+        a = np.einsum("bij,bnj->bni", rt, xi[:, None] + eta[:, None] * bt.t2[..., None] - bt.w1_2)
+        d2 = -np.einsum("bnji,bnj->bni", bt.c2_2, a + bt.w2_2)
+        out_b.append(bt.b2)
+        out_w.append(np.where(bt.ok2, 1.0 / bt.sig2, 0.0))
+        out_u.append(d2)
+        if jacobian:
+            c2t = np.swapaxes(bt.c2_2, -1, -2)
+            jd2 = np.empty(d2.shape[:2] + (3, 9))
+            m = -c2t @ rt[:, None]
+            jd2[..., 0:3] = m
+            jd2[..., 3:6] = m * bt.t2[..., None, None]
+            jd2[..., 6:9] = -c2t @ hat(a)
+            out_j.append(jd2)
+    d = np.concatenate(out_u, axis=1)
+    b = np.concatenate(out_b, axis=1)
+    weight = np.concatenate(out_w, axis=1)
+    norm = np.linalg.norm(d, axis=-1)
+    u = d / np.maximum(norm, 1e-300)[..., None]
+    tb = tangent_basis(b)
+    res = np.einsum("bnik,bni->bnk", tb, u) * weight[..., None]
+    behind = (np.sum(u * b, axis=-1) < 0) & (weight > 0)
+    # exact angle, for the reported RMS
+    angle = np.arctan2(np.linalg.norm(np.cross(u, b), axis=-1), np.sum(u * b, axis=-1))
+    jac = None
+    if jacobian:
+        jd = np.concatenate(out_j, axis=1)
+        proj = (np.eye(3) - u[..., :, None] * u[..., None, :]) / np.maximum(norm, 1e-300)[..., None, None]
+        jac = np.swapaxes(tb, -1, -2) @ proj @ jd * weight[..., None, None]
+    return res, jac, angle, weight > 0, behind
+
+
+def _refine(bt: _Batch, xi: Array, eta: Array, rot: Array, iterations: int = 12):
+    """Levenberg-Marquardt on the whitened angular residuals; returns the refined state and diagnostics."""
+    nb = bt.n_windows
+    res, jac, _, _, _ = _predict(bt, xi, eta, rot, True)
+    cost = np.sum(res**2, axis=(1, 2))
+    damping = np.full(nb, 1e-6)
+    active = np.ones(nb, dtype=bool)
+    for _ in range(iterations):
+        jf = jac.reshape(nb, -1, 9)
+        rf = res.reshape(nb, -1)
+        hess = np.swapaxes(jf, 1, 2) @ jf
+        grad = np.einsum("bni,bn->bi", jf, rf)
+        diag = np.diagonal(hess, axis1=1, axis2=2)
+        lhs = hess + damping[:, None, None] * (np.eye(9) * (diag[:, None, :] + 1e-12))
+        step = -np.linalg.solve(lhs, grad[..., None])[..., 0]
+        step = np.where(active[:, None] & np.all(np.isfinite(step), axis=1, keepdims=True), step, 0.0)
+        xi_n, eta_n = xi + step[:, 0:3], eta + step[:, 3:6]
+        rot_n = rot @ so3_exp(step[:, 6:9])
+        res_n, jac_n, _, _, _ = _predict(bt, xi_n, eta_n, rot_n, True)
+        cost_n = np.sum(res_n**2, axis=(1, 2))
+        accept = active & (cost_n <= cost)
+        xi = np.where(accept[:, None], xi_n, xi)
+        eta = np.where(accept[:, None], eta_n, eta)
+        rot = np.where(accept[:, None, None], rot_n, rot)
+        res = np.where(accept[:, None, None], res_n, res)
+        jac = np.where(accept[:, None, None, None], jac_n, jac)
+        small = np.linalg.norm(step, axis=1) < 1e-12 * (1.0 + np.linalg.norm(xi, axis=1))
+        converged = accept & ((cost - cost_n) <= 1e-14 * cost + 1e-30) | small
+        cost = np.where(accept, cost_n, cost)
+        damping = np.where(accept, damping * 0.1, damping * 10.0)
+        active = active & ~converged & (damping < 1e8)
+        if not active.any():
+            break
+    return xi, eta, rot, res, jac, cost
+
+
+#: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights)
+CHART_ITERATIONS = (3, 2)
+_HALF_TURNS = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
+                        np.diag([-1.0, -1.0, 1.0])])
+
+
+def _cost_at(r_factor: Array, rot: Array) -> Array:
+    """Cost ``J(R) = |R_22 [vec R; 1]|^2`` (B,) of the eliminated system at rotations (B, 3, 3)."""
+    aug = np.concatenate([rot.reshape(-1, 9), np.ones((rot.shape[0], 1))], axis=1)
+    return np.sum(np.einsum("bij,bj->bi", r_factor[:, 6:16, 6:16], aug) ** 2, axis=1)
+
+
+def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Array, Array, NDArray]:
+    """Steps 3-5 of the module docstring, with the chart re-centred on the best candidate.
+
+    Each iteration builds the three quadrics in the chart centred at ``centre``, solves them with
+    :mod:`polysolve`, evaluates the full cost ``J(q)`` of every real / near-real root and of the
+    centre itself (so the cost never increases), and moves the centre to the best. Noise-free the
+    truth is a root in any chart; with noise the re-centring removes the linearization error of the
+    first chart (a far-off closed-form ``R_0``, typical with one camera). Returns the rotation
+    (B, 3, 3), the candidate costs of the last iteration (B, 8; inf for non-real roots) and whether
+    any real root was found there.
+    """
+    nb = r_factor.shape[0]
+    costs = np.full((nb, 8), np.inf)
+    has_root = np.zeros(nb, dtype=bool)
+    chart = np.zeros((nb, 10, 10))
+    chart[:, 9, 9] = 1.0
+    for _ in range(iterations):
+        chart[:, :9, :9] = _kron_rot_identity(centre)
+        e_mat = r_factor[:, 6:16, 6:16] @ chart @ CAYLEY_LIFT  # (B, 10, 10)
+        h_mat = np.swapaxes(e_mat, 1, 2) @ e_mat
+        scale = np.linalg.norm(h_mat[:, 1:4, :], axis=(1, 2))[:, None, None]
+        coefficients = h_mat[:, 1:4, :] / np.maximum(scale, 1e-300)
+        roots = polysolve.solve_quadratic_systems(coefficients)
+        usable = roots.is_real | roots.is_near_real
+        cand = np.where(usable[..., None], np.real(np.nan_to_num(roots.roots)), 0.0)  # (B, 8, 3)
+        resid = np.einsum("bij,bkj->bki", e_mat, _monomials(cand))
+        costs = np.where(usable, np.sum(resid**2, axis=-1) / (1.0 + np.sum(cand**2, axis=-1)) ** 2, np.inf)
+        has_root = usable.any(axis=1)
+        best = np.argmin(costs, axis=1)
+        centre_cost = np.sum(e_mat[:, :, 0] ** 2, axis=-1)  # q = 0
+        improve = costs[np.arange(nb), best] < centre_cost
+        q_best = np.where(improve[:, None], cand[np.arange(nb), best], 0.0)
+        centre = centre @ cayley_rotation(q_best)
+        if np.all(np.linalg.norm(q_best, axis=1) < 1e-13):
+            break
+    return centre, costs, has_root
+
+
+def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
+    """Method A for many windows at once (numpy-vectorized over windows); see the module docstring.
+
+    Windows of different sizes are padded (padding has zero weight). Returns one :class:`Solution`
+    per window, in order. ``extra`` holds ``candidate_count``, ``unrefined`` (P, V, R before the
+    refinement), ``linear_rotation`` (R_0), ``behind_camera`` and ``runtime_us`` (the batch time
+    divided by the number of windows).
+    """
+    start = time.perf_counter()
+    windows = list(windows)
+    if not windows:
+        return []
+    nb = len(windows)
+    bt = _stack(windows)
+    rows1, rows_p, mu, _ = _linear_rows(bt)
+    n1_valid = bt.ok1.sum(axis=1)
+    n2_valid = bt.ok2.sum(axis=1) if bt.ok2.shape[1] else np.zeros(nb, dtype=np.int64)
+    np_valid = bt.okp.sum(axis=1) if bt.okp.shape[1] else np.zeros(nb, dtype=np.int64)
+
+    # stage 1: camera-1 rows at a common depth of 1 m (angles times metres)
+    w1 = np.where(bt.ok1, 1.0 / bt.sig1, 0.0)
+    if bt.pair1.shape[1]:
+        rows_idx = np.arange(nb)[:, None]
+        sig_p = np.hypot(bt.sig1[rows_idx, bt.pair1], bt.sig2[rows_idx, bt.pair2])
+        wp = np.where(bt.okp, 1.0 / sig_p, 0.0)
+    else:
+        wp = np.zeros((nb, 0))
+    r_factor = _qr_factor(rows1, w1, rows_p, wp)
+    z = _unconstrained(r_factor)
+    rot0 = project_to_so3(z[:, 6:15].reshape(nb, 3, 3))
+    rot0 = np.where(np.all(np.isfinite(rot0), axis=(1, 2))[:, None, None], rot0, np.eye(3))
+    # first chart iteration from four centres (R_0 and R_0 turned by 180 deg about each axis): the
+    # closed form R_0 can be far off (one camera), and the union of the charts' roots covers SO(3)
+    centres = rot0[:, None] @ _HALF_TURNS[None]  # (B, 4, 3, 3)
+    rot_multi, cost_multi, _ = _analytic_stage(np.repeat(r_factor, 4, axis=0), centres.reshape(-1, 3, 3), 1)
+    cost_multi = np.min(cost_multi, axis=1).reshape(nb, 4)
+    centre_cost = _cost_at(r_factor[:, None].repeat(4, axis=1).reshape(-1, 16, 16), rot_multi).reshape(nb, 4)
+    pick = np.argmin(np.minimum(cost_multi, centre_cost), axis=1)
+    rot_start = rot_multi.reshape(nb, 4, 3, 3)[np.arange(nb), pick]
+    rot_a, _, _ = _analytic_stage(r_factor, rot_start, CHART_ITERATIONS[0] - 1)
+
+    # stage 2: whitened angles, rows reweighted by 1 / lambda_j from stage 1
+    lin = _linear_unknowns(r_factor, rot_a)
+    ray = (lin[:, None, 0:3] + lin[:, None, 3:6] * bt.t1[..., None]
+           + np.einsum("bij,bnj->bni", rot_a, bt.w2_1) - bt.w1_1)
+    depth = np.abs(np.sum(ray * mu, axis=-1))
+    typical = np.array([np.median(d[m]) if m.any() else 1.0 for d, m in zip(depth, bt.ok1, strict=True)])
+    typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
+    depth = np.clip(np.where(np.isfinite(depth), depth, typical[:, None]), 0.1 * typical[:, None], None)
+    r_factor = _qr_factor(rows1, w1 / depth, rows_p, wp)
+    rot_a, costs, has_root = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
+    usable_count = np.isfinite(costs).sum(axis=1)
+    lin = _linear_unknowns(r_factor, rot_a)
+    xi_a, eta_a = lin[:, 0:3], lin[:, 3:6]
+    unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
+
+    xi_a, eta_a, rot_a, res, jac, _ = _refine(bt, xi_a, eta_a, rot_a)
+    _, _, angle, valid, behind = _predict(bt, xi_a, eta_a, rot_a, False)
+    elapsed_us = (time.perf_counter() - start) * 1e6 / nb
+
+    out: list[Solution] = []
+    for k, w in enumerate(windows):
+        constraints = 2 * int(n1_valid[k]) + 2 * int(n2_valid[k])
+        if int(n1_valid[k]) < MIN_CAMERA1_BEARINGS or constraints < MIN_CONSTRAINTS:
+            out.append(Solution(
+                status=(f"too_few_bearings: {int(n1_valid[k])} camera-1 and {int(n2_valid[k])} camera-2 "
+                        f"bearings give {constraints} constraints, need >= {MIN_CONSTRAINTS} with >= "
+                        f"{MIN_CAMERA1_BEARINGS} from camera 1"),
+                extra={"method": METHOD, "runtime_us": elapsed_us}))
+            continue
+        jk = jac[k].reshape(-1, 9)
+        jk = jk[np.repeat(valid[k], 2)]
+        hess = jk.T @ jk
+        col = np.sqrt(np.maximum(np.diagonal(hess), 1e-300))
+        sing = np.linalg.svd(jk / col, compute_uv=False)
+        cond = float(sing[0] / sing[-1]) if sing[-1] > 0 else float("inf")
+        position, velocity, rotation = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
+        covariance = _state_covariance(w, hess, xi_a[k], eta_a[k], rot_a[k])
+        p0, v0, r0 = coop_state_at_reference(w.reference, *(u[k] for u in unrefined))
+        finite_cost = np.sort(costs[k][np.isfinite(costs[k])])
+        status = "ok"
+        n_behind = int(behind[k].sum())
+        if not np.all(np.isfinite(position)) or not np.isfinite(cond):
+            status = f"degenerate: non-finite solution (Jacobian condition {cond:.3g})"
+        elif cond > MAX_CONDITION:
+            status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
+                      f"> {MAX_CONDITION:.0e} (no relative acceleration, collinear or too few bearings)")
+        elif n_behind > 0.5 * int(valid[k].sum()):
+            status = f"degenerate: {n_behind} of {int(valid[k].sum())} bearings behind the camera"
+        out.append(Solution(
+            status=status,
+            position=position, velocity=velocity, rotation=rotation,
+            candidate_costs=[float(c) for c in finite_cost],
+            residual_rms_rad=float(np.sqrt(np.mean(angle[k][valid[k]] ** 2))),
+            covariance=covariance,
+            condition_number=cond,
+            extra={
+                "method": METHOD,
+                "candidate_count": int(usable_count[k]),
+                "real_root_found": bool(has_root[k]),
+                "unrefined": {"position": p0, "velocity": v0, "rotation": r0},
+                "linear_rotation_a": rot0[k],
+                "chart_iterations": CHART_ITERATIONS,
+                "behind_camera": n_behind,
+                "lever_arms": bool(bt.lever_arms[k]),
+                "sync_pairs_used": int(np_valid[k]),
+                "runtime_us": elapsed_us,
+            }))
+    return out
+
+
+def _kron_rot_identity(rot: Array) -> Array:
+    """``kron(R, I3)`` (B, 9, 9): ``vec(R R') = kron(R, I) vec(R')`` for row-major vec."""
+    return np.einsum("bac,de->badce", rot, np.eye(3)).reshape(-1, 9, 9)
+
+
+def _state_covariance(window: CoopWindow, hess: Array, xi: Array, eta: Array, rot: Array) -> Array | None:
+    """Covariance (9 x 9) of (P, V, phi) at t_ref from the Gauss-Newton Hessian over (xi, eta, delta)."""
+    try:
+        cov_z = np.linalg.inv(hess)
+    except np.linalg.LinAlgError:
+        return None
+    ref = window.reference
+    assert ref.rot_2 is not None and ref.beta_2 is not None and ref.vel_2 is not None
+    c1, c2 = ref.rot_1[0], ref.rot_2[0]
+    t = float(ref.times[0])
+    jac = np.zeros((9, 9))
+    c1t = c1.T
+    jac[0:3, 0:3] = c1t
+    jac[0:3, 3:6] = t * c1t
+    jac[0:3, 6:9] = -c1t @ rot @ hat(ref.beta_2[0])
+    jac[3:6, 3:6] = c1t
+    jac[3:6, 6:9] = -c1t @ rot @ hat(ref.vel_2[0])
+    jac[6:9, 6:9] = c2.T
+    cov = jac @ cov_z @ jac.T
+    return 0.5 * (cov + cov.T)
+
+
+def solve_analytic(window: CoopWindow) -> Solution:
+    """Method A for one window (B1 observes B2, camera 2 optional); see the module docstring."""
+    return solve_analytic_batch([window])[0]
