@@ -242,89 +242,144 @@ def _linear_unknowns(r_factor: Array, rot: Array) -> Array:
     return -np.einsum("bij,bj->bi", np.linalg.pinv(r_factor[:, :6, :6], rcond=1e-12), rhs)
 
 
-def _predict(bt: _Batch, xi: Array, eta: Array, rot: Array, jacobian: bool):
-    """Angular residuals (B, N, 2) of all bearings (whitened) and their Jacobians (B, N, 2, 9)."""
-    out_j, out_w, out_u, out_b = [], [], [], []
-    # camera 1: d = C1^T (xi + eta t + R w2 - w1), in B1
-    ray = xi[:, None] + eta[:, None] * bt.t1[..., None] + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1
-    d = np.einsum("bnji,bnj->bni", bt.c1_1, ray)
-    out_b.append(bt.b1)
-    out_w.append(np.where(bt.ok1, 1.0 / bt.sig1, 0.0))
-    out_u.append(d)
-    if jacobian:
-        ct = np.swapaxes(bt.c1_1, -1, -2)
-        jd = np.empty(d.shape[:2] + (3, 9))
-        jd[..., 0:3] = ct
-        jd[..., 3:6] = ct * bt.t1[..., None, None]
-        jd[..., 6:9] = -ct @ rot[:, None] @ hat(bt.w2_1)
-        out_j.append(jd)
+def _mv(m: Array, v: Array) -> Array:
+    """``M v`` for component-first arrays: M (3, 3, ...), v (3, ...)."""
+    return m[:, 0] * v[0] + m[:, 1] * v[1] + m[:, 2] * v[2]
+
+
+def _mtv(m: Array, v: Array) -> Array:
+    """``M^T v`` for component-first arrays."""
+    return m[0] * v[0] + m[1] * v[1] + m[2] * v[2]
+
+
+def _cross(a: Array, b: Array) -> Array:
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _dot(a: Array, b: Array) -> Array:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@dataclass
+class _Observations:
+    """Component-first copies (3, B, N) / (3, 3, B, N) of one camera's data for the refinement."""
+
+    rot: Array       # C_1 (camera 1) or C_2 (camera 2) at the bearing times
+    times: Array     # (B, N)
+    w1: Array
+    w2: Array
+    bearing: Array
+    basis: Array     # (2, 3, B, N) tangent basis of the measured bearing
+    weight: Array    # (B, N): 1 / sigma, 0 for padding
+
+    @classmethod
+    def build(cls, rot: Array, times: Array, w1: Array, w2: Array, bearing: Array, sigma: Array,
+              ok: NDArray[np.bool_]) -> _Observations:
+        basis = tangent_basis(bearing)  # (B, N, 3, 2)
+        return cls(np.ascontiguousarray(rot.transpose(2, 3, 0, 1)), times,
+                   np.ascontiguousarray(w1.transpose(2, 0, 1)), np.ascontiguousarray(w2.transpose(2, 0, 1)),
+                   np.ascontiguousarray(bearing.transpose(2, 0, 1)),
+                   np.ascontiguousarray(basis.transpose(3, 2, 0, 1)), np.where(ok, 1.0 / sigma, 0.0))
+
+
+def _observations(bt: _Batch) -> list[_Observations]:
+    out = [_Observations.build(bt.c1_1, bt.t1, bt.w1_1, bt.w2_1, bt.b1, bt.sig1, bt.ok1)]
     if bt.b2.shape[1]:
-        rt = np.swapaxes(rot, -1, -2)
-        a = np.einsum("bij,bnj->bni", rt, xi[:, None] + eta[:, None] * bt.t2[..., None] - bt.w1_2)
-        d2 = -np.einsum("bnji,bnj->bni", bt.c2_2, a + bt.w2_2)
-        out_b.append(bt.b2)
-        out_w.append(np.where(bt.ok2, 1.0 / bt.sig2, 0.0))
-        out_u.append(d2)
+        out.append(_Observations.build(bt.c2_2, bt.t2, bt.w1_2, bt.w2_2, bt.b2, bt.sig2, bt.ok2))
+    return out
+
+
+def _predict(obs: list[_Observations], xi: Array, eta: Array, rot: Array, jacobian: bool):
+    """Whitened angular residuals (B, K) of all bearings, Jacobians (B, 9, K) over (xi, eta, delta).
+
+    Camera 1 predicts ``d = C_1^T (xi + eta t + R w2 - w1)`` in B1; camera 2
+    ``d = -C_2^T (R^T (xi + eta t - w1) + w2)`` in B2 (``R <- R exp([delta]x)``). The residual is the
+    predicted unit vector in the tangent basis of the measured bearing (about the angle, in rad).
+    Also returns the exact angles (B, N_total), the validity mask and the behind-the-camera mask.
+    """
+    nb = xi.shape[0]
+    xs, es = xi.T[:, :, None], eta.T[:, :, None]
+    rs = rot.transpose(1, 2, 0)[..., None]  # (3, 3, B, 1)
+    res_parts, jac_parts, angles, valid, behind = [], [], [], [], []
+    for cam, ob in enumerate(obs):
+        if cam == 0:
+            d = _mtv(ob.rot, xs + es * ob.times + _mv(rs, ob.w2) - ob.w1)
+        else:
+            a = _mtv(rs, xs + es * ob.times - ob.w1)
+            d = -_mtv(ob.rot, a + ob.w2)
+        norm = np.sqrt(_dot(d, d))
+        u = d / np.maximum(norm, 1e-300)
+        proj = np.stack([_dot(ob.basis[0], u), _dot(ob.basis[1], u)])  # (2, B, N)
+        res_parts.append((proj * ob.weight).transpose(1, 0, 2).reshape(nb, -1))
+        cosine = _dot(u, ob.bearing)
+        angles.append(np.arctan2(np.sqrt(np.maximum(_dot(*(2 * [_cross(u, ob.bearing)])), 0.0)), cosine))
+        valid.append(ob.weight > 0)
+        behind.append((cosine < 0) & (ob.weight > 0))
         if jacobian:
-            c2t = np.swapaxes(bt.c2_2, -1, -2)
-            jd2 = np.empty(d2.shape[:2] + (3, 9))
-            m = -c2t @ rt[:, None]
-            jd2[..., 0:3] = m
-            jd2[..., 3:6] = m * bt.t2[..., None, None]
-            jd2[..., 6:9] = -c2t @ hat(a)
-            out_j.append(jd2)
-    d = np.concatenate(out_u, axis=1)
-    b = np.concatenate(out_b, axis=1)
-    weight = np.concatenate(out_w, axis=1)
-    norm = np.linalg.norm(d, axis=-1)
-    u = d / np.maximum(norm, 1e-300)[..., None]
-    tb = tangent_basis(b)
-    res = np.einsum("bnik,bni->bnk", tb, u) * weight[..., None]
-    behind = (np.sum(u * b, axis=-1) < 0) & (weight > 0)
-    # exact angle, for the reported RMS
-    angle = np.arctan2(np.linalg.norm(np.cross(u, b), axis=-1), np.sum(u * b, axis=-1))
-    jac = None
-    if jacobian:
-        jd = np.concatenate(out_j, axis=1)
-        proj = (np.eye(3) - u[..., :, None] * u[..., None, :]) / np.maximum(norm, 1e-300)[..., None, None]
-        jac = np.swapaxes(tb, -1, -2) @ proj @ jd * weight[..., None, None]
-    return res, jac, angle, weight > 0, behind
+            jac = np.empty((2, 9) + d.shape[1:])
+            scale = ob.weight / np.maximum(norm, 1e-300)
+            for k in range(2):
+                g = (ob.basis[k] - proj[k] * u) * scale  # d e_k / d d
+                m = _mv(ob.rot, g)
+                if cam == 0:
+                    jac[k, 0:3] = m
+                    jac[k, 3:6] = m * ob.times
+                    jac[k, 6:9] = _cross(ob.w2, _mtv(rs, m))
+                else:
+                    dxi = -_mv(rs, m)
+                    jac[k, 0:3] = dxi
+                    jac[k, 3:6] = dxi * ob.times
+                    jac[k, 6:9] = _cross(a, m)
+            jac_parts.append(jac.transpose(2, 1, 0, 3).reshape(nb, 9, -1))
+    res = np.concatenate(res_parts, axis=1)
+    jac_all = np.concatenate(jac_parts, axis=2) if jacobian else None
+    return (res, jac_all, np.concatenate(angles, axis=1), np.concatenate(valid, axis=1),
+            np.concatenate(behind, axis=1))
 
 
-def _refine(bt: _Batch, xi: Array, eta: Array, rot: Array, iterations: int = 12):
-    """Levenberg-Marquardt on the whitened angular residuals; returns the refined state and diagnostics."""
-    nb = bt.n_windows
-    res, jac, _, _, _ = _predict(bt, xi, eta, rot, True)
-    cost = np.sum(res**2, axis=(1, 2))
+def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterations: int = 10):
+    """Levenberg-Marquardt on the whitened angular residuals.
+
+    Returns the refined ``xi, eta, R``, the Gauss-Newton Hessian ``J^T J`` (B, 9, 9) at the result
+    and the final cost (sum of squared whitened residuals).
+    """
+    nb = xi.shape[0]
+    res, jac, _, _, _ = _predict(obs, xi, eta, rot, True)
+    cost = np.sum(res**2, axis=1)
+    hess = jac @ np.swapaxes(jac, 1, 2)
+    grad = np.einsum("bik,bk->bi", jac, res)
     damping = np.full(nb, 1e-6)
     active = np.ones(nb, dtype=bool)
+    eye = np.eye(9)
     for _ in range(iterations):
-        jf = jac.reshape(nb, -1, 9)
-        rf = res.reshape(nb, -1)
-        hess = np.swapaxes(jf, 1, 2) @ jf
-        grad = np.einsum("bni,bn->bi", jf, rf)
         diag = np.diagonal(hess, axis1=1, axis2=2)
-        lhs = hess + damping[:, None, None] * (np.eye(9) * (diag[:, None, :] + 1e-12))
-        step = -np.linalg.solve(lhs, grad[..., None])[..., 0]
+        lhs = hess + damping[:, None, None] * (eye * (diag[:, None, :] + 1e-12))
+        try:
+            step = -np.linalg.solve(lhs, grad[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            step = -np.einsum("bij,bj->bi", np.linalg.pinv(lhs), grad)
         step = np.where(active[:, None] & np.all(np.isfinite(step), axis=1, keepdims=True), step, 0.0)
         xi_n, eta_n = xi + step[:, 0:3], eta + step[:, 3:6]
         rot_n = rot @ so3_exp(step[:, 6:9])
-        res_n, jac_n, _, _, _ = _predict(bt, xi_n, eta_n, rot_n, True)
-        cost_n = np.sum(res_n**2, axis=(1, 2))
+        res_n, jac_n, _, _, _ = _predict(obs, xi_n, eta_n, rot_n, True)
+        cost_n = np.sum(res_n**2, axis=1)
         accept = active & (cost_n <= cost)
         xi = np.where(accept[:, None], xi_n, xi)
         eta = np.where(accept[:, None], eta_n, eta)
         rot = np.where(accept[:, None, None], rot_n, rot)
-        res = np.where(accept[:, None, None], res_n, res)
-        jac = np.where(accept[:, None, None, None], jac_n, jac)
+        if accept.any():
+            hess_n = jac_n @ np.swapaxes(jac_n, 1, 2)
+            grad_n = np.einsum("bik,bk->bi", jac_n, res_n)
+            hess = np.where(accept[:, None, None], hess_n, hess)
+            grad = np.where(accept[:, None], grad_n, grad)
         small = np.linalg.norm(step, axis=1) < 1e-12 * (1.0 + np.linalg.norm(xi, axis=1))
-        converged = accept & ((cost - cost_n) <= 1e-14 * cost + 1e-30) | small
+        converged = (accept & ((cost - cost_n) <= 1e-14 * cost + 1e-30)) | small
         cost = np.where(accept, cost_n, cost)
         damping = np.where(accept, damping * 0.1, damping * 10.0)
         active = active & ~converged & (damping < 1e8)
         if not active.any():
             break
-    return xi, eta, rot, res, jac, cost
+    return xi, eta, rot, hess, cost
 
 
 #: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights)
@@ -433,8 +488,14 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     xi_a, eta_a = lin[:, 0:3], lin[:, 3:6]
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 
-    xi_a, eta_a, rot_a, res, jac, _ = _refine(bt, xi_a, eta_a, rot_a)
-    _, _, angle, valid, behind = _predict(bt, xi_a, eta_a, rot_a, False)
+    obs = _observations(bt)
+    xi_a, eta_a, rot_a, hess_all, _ = _refine(obs, xi_a, eta_a, rot_a)
+    _, _, angle, valid, behind = _predict(obs, xi_a, eta_a, rot_a, False)
+    col = np.sqrt(np.maximum(np.diagonal(hess_all, axis1=1, axis2=2), 1e-300))
+    normalized = hess_all / (col[:, :, None] * col[:, None, :])
+    eig = np.linalg.eigvalsh(normalized)
+    # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
+    cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
     elapsed_us = (time.perf_counter() - start) * 1e6 / nb
 
     out: list[Solution] = []
@@ -447,23 +508,19 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
                         f"{MIN_CAMERA1_BEARINGS} from camera 1"),
                 extra={"method": METHOD, "runtime_us": elapsed_us}))
             continue
-        jk = jac[k].reshape(-1, 9)
-        jk = jk[np.repeat(valid[k], 2)]
-        hess = jk.T @ jk
-        col = np.sqrt(np.maximum(np.diagonal(hess), 1e-300))
-        sing = np.linalg.svd(jk / col, compute_uv=False)
-        cond = float(sing[0] / sing[-1]) if sing[-1] > 0 else float("inf")
+        hess = hess_all[k]
+        cond = float(cond_all[k])
         position, velocity, rotation = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
         covariance = _state_covariance(w, hess, xi_a[k], eta_a[k], rot_a[k])
         p0, v0, r0 = coop_state_at_reference(w.reference, *(u[k] for u in unrefined))
         finite_cost = np.sort(costs[k][np.isfinite(costs[k])])
         status = "ok"
         n_behind = int(behind[k].sum())
-        if not np.all(np.isfinite(position)) or not np.isfinite(cond):
-            status = f"degenerate: non-finite solution (Jacobian condition {cond:.3g})"
-        elif cond > MAX_CONDITION:
+        if cond > MAX_CONDITION or not np.isfinite(cond):
             status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
                       f"> {MAX_CONDITION:.0e} (no relative acceleration, collinear or too few bearings)")
+        elif not np.all(np.isfinite(position)):
+            status = "degenerate: non-finite solution"
         elif n_behind > 0.5 * int(valid[k].sum()):
             status = f"degenerate: {n_behind} of {int(valid[k].sum())} bearings behind the camera"
         out.append(Solution(
