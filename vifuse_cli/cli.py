@@ -54,15 +54,45 @@ def simulate(
     duration: Annotated[float, typer.Option(help="Flight length in seconds, static part included.")] = 12.0,
     seed: Annotated[int, typer.Option(help="Random seed; same seed, same bytes.")] = 0,
     fmt: Annotated[str, typer.Option("--format", help="mcap (one ROS 2 MCAP) or asl (EuRoC mav0 folder per agent).")] = "mcap",
+    imu_rate: Annotated[float, typer.Option(help="IMU rate in Hz.")] = 200.0,
+    camera_rate: Annotated[float, typer.Option(help="Camera rate in Hz.")] = 30.0,
+    mocap_rate: Annotated[float, typer.Option(help="Motion-capture rate in Hz.")] = 120.0,
+    frames: Annotated[bool, typer.Option("--frames/--no-frames",
+                                                 help="Render camera frames (--no-frames: CameraInfo only, fast).")] = True,
+    landmarks: Annotated[int, typer.Option(help="Static red tags on the floor and walls, placed where the cameras look.")] = 0,
+    distractors: Annotated[int, typer.Option(help="Red clutter objects in the room.")] = 0,
+    clock_offsets: Annotated[str | None, typer.Option(
+        help="Per-agent clock offsets in s, comma separated (agent clock = true time + offset; "
+             "rig clock becomes per-agent).")] = None,
+    timeshift: Annotated[str | None, typer.Option(
+        help="Camera-IMU time shift in s (Kalibr timeshift_cam_imu, t_imu = t_cam + shift), "
+             "one value or one per agent.")] = None,
+    noise_free: Annotated[bool, typer.Option("--noise-free", help="No IMU, mocap or image noise; zero biases.")] = False,
+    blur: Annotated[float, typer.Option(help="Exposure time in s for motion blur (0 = none).")] = 0.0,
+    jpeg_quality: Annotated[int, typer.Option(help="JPEG quality of the MCAP frames (1-100).")] = 90,
+    yaw: Annotated[str, typer.Option(help="face (keep the next drone in view), fixed or turn (slow).")] = "face",
+    distortion: Annotated[str, typer.Option(help="Lens distortion: radtan, equidistant or none.")] = "radtan",
+    static: Annotated[float, typer.Option(help="Seconds on the ground before take-off.")] = 1.5,
+    imu_yaml: Annotated[Path | None, typer.Option(
+        help="Kalibr imu.yaml to take the IMU noise densities and random walks from (default EuRoC-like).")] = None,
 ) -> None:
     """Simulate N quadrotors in a motion-capture room and write what a lab would have recorded.
 
     Writes OUT/flight.mcap (or OUT/<agent>/mav0/), OUT/rig.yaml with Kalibr camchain and imu YAMLs,
-    and OUT/truth.parquet with the exact state at every IMU sample.
+    OUT/truth.parquet with the exact state at every IMU sample, and OUT/simulation.json (every
+    parameter drawn). Defaults follow BENCHMARKS.md coop-loops: IMU 200 Hz with EuRoC-like noise,
+    cameras 30 Hz 640x480 f = 450 px, mocap 120 Hz with sub-millimetre noise.
     """
-    from vifuse_cli.simulate import run_simulation
+    from vifuse_cli.simulate import SimulationOptions, parse_seconds_list, run_simulation
 
-    run_simulation(out=out, scenario=scenario, n_agents=agents, duration=duration, seed=seed, fmt=fmt)
+    options = SimulationOptions(
+        imu_rate=imu_rate, camera_rate=camera_rate, mocap_rate=mocap_rate, frames=frames, landmarks=landmarks,
+        distractors=distractors, clock_offsets=parse_seconds_list(clock_offsets, "--clock-offsets"),
+        timeshifts=parse_seconds_list(timeshift, "--timeshift"), noise_free=noise_free, blur=blur,
+        jpeg_quality=jpeg_quality, yaw=yaw, distortion=distortion, t_static=static, imu_yaml=imu_yaml,
+    )
+    run_simulation(out=out, scenario=scenario, n_agents=agents, duration=duration, seed=seed, fmt=fmt,
+                   options=options)
 
 
 @app.command()

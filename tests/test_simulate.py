@@ -1,0 +1,245 @@
+"""`vifuse simulate`: the recording opens with standard readers, has the requested rates, agrees
+with the truth, reproduces byte for byte, and bad arguments fail cleanly."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from tests.conftest import assert_user_error, run_cli
+from vifuse_cli.geometry import quat_to_matrix, rotation_error_deg
+from vifuse_cli.io.rig import load_rig
+from vifuse_cli.simulate import SimulationOptions, run_simulation
+from vifuse_cli.simulate.recorder import EUROC_CAM_HEADER, EUROC_IMU_HEADER, EUROC_VICON_HEADER
+from vifuse_cli.simulate.sensors import EPOCH_NS
+from vifuse_cli.simulate.trajectory import DroneMotion, Flight
+
+NS = 1_000_000_000
+
+
+def _decode(path: Path) -> dict[str, list[tuple[int, object]]]:
+    """topic -> [(log_time, decoded message)] with the plain mcap reader + mcap_ros2 decoder."""
+    out: dict[str, list[tuple[int, object]]] = defaultdict(list)
+    with path.open("rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        header = reader.get_header()
+        assert header.profile == "ros2"
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            out[channel.topic].append((message.log_time, decoded))
+    return out
+
+
+def _stamp_ns(msg) -> int:
+    return msg.header.stamp.sec * NS + msg.header.stamp.nanosec
+
+
+@pytest.fixture(scope="module")
+def noisy_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sim") / "run"
+    run_simulation(out, "loops", 2, 3.0, seed=5, options=SimulationOptions(
+        frames=False, landmarks=4, clock_offsets=(0.0, 0.0173), timeshifts=(0.004, -0.002)))
+    return out
+
+
+def test_mcap_opens_decodes_and_has_the_requested_rates(noisy_run):
+    topics = _decode(noisy_run / "flight.mcap")
+    duration = 3.0
+    for agent in ("alpha", "bravo"):
+        for topic, rate in ((f"/{agent}/imu/data", 200.0), (f"/{agent}/camera/camera_info", 30.0),
+                            (f"/mocap/{agent}/pose", 120.0)):
+            msgs = topics[topic]
+            stamps = np.array([_stamp_ns(m) for _, m in msgs])
+            measured = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / NS)
+            assert abs(measured - rate) / rate < 0.01, (topic, measured)
+            assert abs(len(msgs) - rate * duration) <= 1, (topic, len(msgs))
+            assert np.all(np.diff(stamps) > 0)
+    assert set(topics) == {f"/{a}/{t}" for a in ("alpha", "bravo") for t in ("imu/data", "camera/camera_info")} | {
+        "/mocap/alpha/pose", "/mocap/bravo/pose"}
+    # messages are in log-time order, and log_time is after the measurement on the world clock
+    with (noisy_run / "flight.mcap").open("rb") as fh:
+        logs = [m.log_time for _, _, m in make_reader(fh).iter_messages(log_time_order=False)]
+    assert logs == sorted(logs)
+    mocap = topics["/mocap/alpha/pose"]
+    assert all(0 < log - _stamp_ns(m) < 0.05 * NS for log, m in mocap)
+
+
+def test_clock_offsets_and_timeshift_are_in_the_stamps(noisy_run):
+    topics = _decode(noisy_run / "flight.mcap")
+    truth = pd.read_parquet(noisy_run / "truth.parquet")
+    for agent, offset, shift in (("alpha", 0.0, 0.004), ("bravo", 0.0173, -0.002)):
+        imu_stamps = np.array([_stamp_ns(m) for _, m in topics[f"/{agent}/imu/data"]])
+        true_t = truth[truth.agent == agent].t_ns.to_numpy()
+        np.testing.assert_array_equal(imu_stamps - true_t, round(offset * NS))
+        # the recorder receives each message a fixed latency after the true time
+        logs = np.array([log for log, _ in topics[f"/{agent}/imu/data"]])
+        assert np.all(logs - true_t == logs[0] - true_t[0])
+        cam = [(log, m) for log, m in topics[f"/{agent}/camera/camera_info"]]
+        cam_offset = np.array([_stamp_ns(m) - log for log, m in cam])
+        latency = cam_offset.mean() - (offset - shift) * NS
+        np.testing.assert_allclose(cam_offset - (offset - shift) * NS, latency, atol=1)
+        assert -0.05 * NS < latency < 0
+    rig = load_rig(noisy_run / "rig.yaml")
+    assert rig.clock == "per-agent"
+    assert rig.agent("alpha").camera.calibration.timeshift_cam_imu == 0.004
+    assert rig.agent("bravo").camera.calibration.timeshift_cam_imu == -0.002
+
+
+def test_rig_and_kalibr_files_load_and_describe_the_simulation(noisy_run):
+    rig = load_rig(noisy_run / "rig.yaml")
+    assert rig.agent_names == ["alpha", "bravo"]
+    assert rig.landmarks_w is not None and rig.landmarks_w.shape == (4, 3)
+    for agent in rig.agents.values():
+        assert agent.source_kind == "mcap"
+        np.testing.assert_allclose(agent.tags_b, [[0, 0.1, 0], [0, -0.1, 0]])
+        assert agent.tag_diameter == 0.04
+        cal = agent.camera.calibration
+        assert cal.intrinsics[:2] == (450.0, 450.0) and cal.resolution == (640, 480)
+        assert cal.distortion_model == "radtan" and len(cal.distortion) == 4
+        np.testing.assert_allclose(cal.T_cam_imu[:3, :3], [[0, -1, 0], [0, 0, -1], [1, 0, 0]])
+        np.testing.assert_allclose(cal.camera_centre_b, [0.05, 0.0, 0.01], atol=1e-12)
+        assert agent.imu.noise.update_rate == 200.0
+        assert agent.imu.noise.gyroscope_noise_density == pytest.approx(1.7e-4)
+    # landmarks lie on the floor or a wall of the room
+    lm = rig.landmarks_w
+    on_floor = np.isclose(lm[:, 2], 0.0)
+    room = json.loads((noisy_run / "simulation.json").read_text())["room"]
+    on_wall = np.isclose(np.abs(lm[:, 0]), room["half_x"]) | np.isclose(np.abs(lm[:, 1]), room["half_y"])
+    assert np.all(on_floor | on_wall) and on_floor.any() and on_wall.any()
+
+
+def _flight_from_summary(folder: Path) -> Flight:
+    """Rebuild the exact flight from simulation.json (every drawn parameter is recorded there)."""
+    summary = json.loads((folder / "simulation.json").read_text())
+    drones = [DroneMotion(**{k: tuple(v) if isinstance(v, list) else v for k, v in a["motion"].items()})
+              for a in summary["agents"]]
+    return Flight(tuple(drones), gravity=summary["gravity"], duration=summary["command"]["duration"])
+
+
+def test_mocap_is_the_rigid_body_pose_with_submillimetre_noise(noisy_run):
+    topics = _decode(noisy_run / "flight.mcap")
+    rig = load_rig(noisy_run / "rig.yaml")
+    flight = _flight_from_summary(noisy_run)
+    for name in ("alpha", "bravo"):
+        t_b_m = rig.agent(name).mocap.T_B_M
+        assert np.linalg.norm(t_b_m[:3, 3]) > 0.02  # a real offset, so using it matters
+        poses = [m.pose for _, m in topics[f"/mocap/{name}/pose"]]
+        t_m = np.array([_stamp_ns(m) for _, m in topics[f"/mocap/{name}/pose"]])
+        st = flight.state((t_m - EPOCH_NS) / NS)[name]
+        p_w_m = st.position + st.rotation @ t_b_m[:3, 3]
+        r_w_m = st.rotation @ t_b_m[:3, :3]
+        meas_p = np.array([[p.position.x, p.position.y, p.position.z] for p in poses])
+        meas_r = quat_to_matrix([[p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w]
+                                 for p in poses])
+        errs = np.linalg.norm(meas_p - p_w_m, axis=1)
+        assert 1e-4 < np.median(errs) < 1e-3 and np.max(errs) < 2e-3  # sub-millimetre, not zero
+        angles = rotation_error_deg(meas_r, r_w_m)
+        assert 0.01 < np.median(angles) < 0.3
+        # without T_B_M the poses would be centimetres off
+        assert np.median(np.linalg.norm(meas_p - st.position, axis=1)) > 0.02
+
+
+def test_noise_free_imu_in_the_mcap_is_exactly_the_truth(tmp_path):
+    out = tmp_path / "clean"
+    run_simulation(out, "figure8", 2, 2.0, seed=3, options=SimulationOptions(frames=False, noise_free=True))
+    topics = _decode(out / "flight.mcap")
+    truth = pd.read_parquet(out / "truth.parquet")
+    for name in ("alpha", "bravo"):
+        tr = truth[truth.agent == name].reset_index(drop=True)
+        msgs = [m for _, m in topics[f"/{name}/imu/data"]]
+        gyro = np.array([[m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z] for m in msgs])
+        np.testing.assert_array_equal(gyro, tr[["wx", "wy", "wz"]].to_numpy())
+        assert np.all(tr[["bgx", "bgy", "bgz", "bax", "bay", "baz"]].to_numpy() == 0)
+        accel = np.array([[m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z]
+                          for m in msgs])
+        r_w_b = quat_to_matrix(tr[["qx", "qy", "qz", "qw"]].to_numpy())
+        a_w = tr[["ax", "ay", "az"]].to_numpy() + [0, 0, 9.81]
+        np.testing.assert_allclose(accel, np.einsum("nji,nj->ni", r_w_b, a_w), atol=1e-9)
+        assert np.all(tr.t_ns.to_numpy() >= EPOCH_NS)
+
+
+def _digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "asl"])
+def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path, fmt):
+    opts = SimulationOptions(frames=False, landmarks=3, clock_offsets=(0.0, 0.01))
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    run_simulation(a, "loops", 2, 2.0, seed=9, fmt=fmt, options=opts)
+    run_simulation(b, "loops", 2, 2.0, seed=9, fmt=fmt, options=opts)
+    run_simulation(c, "loops", 2, 2.0, seed=10, fmt=fmt, options=opts)
+    da, db, dc = _digest(a), _digest(b), _digest(c)
+    assert len(da) >= 8
+    assert da == db
+    assert da.keys() == dc.keys() and da != dc
+
+
+def test_asl_folders_have_euroc_layout_and_load_with_the_rig(tmp_path):
+    out = tmp_path / "asl"
+    run_simulation(out, "hover", 3, 2.0, seed=2, fmt="asl", options=SimulationOptions(frames=False))
+    rig = load_rig(out / "rig.yaml")
+    assert rig.agent_names == ["alpha", "bravo", "charlie"]
+    for name, agent in rig.agents.items():
+        assert agent.source_kind == "asl"
+        mav = out / name / "mav0"
+        assert (mav / "imu0" / "data.csv").read_text().splitlines()[0] == EUROC_IMU_HEADER
+        assert (mav / "cam0" / "data.csv").read_text().splitlines()[0] == EUROC_CAM_HEADER
+        assert (mav / "vicon0" / "data.csv").read_text().splitlines()[0] == EUROC_VICON_HEADER
+        imu = pd.read_csv(mav / "imu0" / "data.csv")
+        assert len(imu) == 400 and imu.shape[1] == 7
+        gt = pd.read_csv(mav / "state_groundtruth_estimate0" / "data.csv")
+        assert gt.shape == (400, 17)
+        assert agent.mocap.file == mav / "vicon0" / "data.csv" and agent.mocap.format == "euroc"
+        assert (mav / "cam0" / "sensor.yaml").is_file()
+
+
+def test_bad_arguments_exit_2_with_one_line_and_no_output(tmp_path):
+    out = tmp_path / "out"
+    cases = [
+        (["--duration", "-1"], "--duration"),
+        (["--duration", "0"], "--duration"),
+        (["--scenario", "spiral"], "--scenario"),
+        (["--agents", "1"], "--agents"),
+    ]
+    for args, fragment in cases:
+        result = run_cli("simulate", "--out", out, "--no-frames", *args)
+        assert_user_error(result, 2, fragment)
+        assert len(result.stderr.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    result = run_cli("simulate", "--out", blocker / "out", "--no-frames", "--duration", "1")
+    assert_user_error(result, 2, str(blocker))
+    result = run_cli("simulate", "--out", blocker, "--no-frames", "--duration", "1")
+    assert_user_error(result, 2, "--out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+    assert blocker.read_text() == "not a folder"
+    # a folder with other data is not overwritten
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "keep.txt").write_text("x")
+    assert_user_error(run_cli("simulate", "--out", other, "--no-frames", "--duration", "1"), 2, "not empty")
+    assert [p.name for p in other.iterdir()] == ["keep.txt"]
+
+
+def test_cli_writes_a_recording(tmp_path):
+    out = tmp_path / "cli"
+    result = run_cli("simulate", "--out", out, "--no-frames", "--duration", "1.5", "--seed", "4",
+                     "--clock-offsets", "0,0.02", "--imu-rate", "400")
+    assert result.returncode == 0, result.stderr
+    assert load_rig(out / "rig.yaml").agent("alpha").imu.noise.update_rate == 400.0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cli"]
+    # a rerun replaces an earlier simulation in place
+    result = run_cli("simulate", "--out", out, "--no-frames", "--duration", "1.0", "--seed", "4")
+    assert result.returncode == 0, result.stderr
+    assert load_rig(out / "rig.yaml").clock == "common"

@@ -1,0 +1,458 @@
+"""``vifuse simulate``: put the pieces together and write one simulated recording atomically."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from vifuse_cli.errors import OutputError, UsageError
+from vifuse_cli.geometry import invert_transform, matrix_to_quat
+from vifuse_cli.io.rig import ImuNoise, RigError, load_kalibr_imu
+from vifuse_cli.io.store import atomic_path, write_table
+from vifuse_cli.log import Progress, logger
+from vifuse_cli.simulate import files, recorder
+from vifuse_cli.simulate.imu_model import ImuSamples, simulate_imu
+from vifuse_cli.simulate.sensors import (
+    BODY_SIZE,
+    DISTORTION_MODELS,
+    EPOCH_NS,
+    LANDMARK_DIAMETER,
+    LATENCY_CAMERA,
+    LATENCY_IMU,
+    LATENCY_MOCAP,
+    NS,
+    TAG_DIAMETER,
+    TAGS_B,
+    AgentSetup,
+    camera_calibration,
+    mocap_offset,
+    mocap_poses,
+    place_landmarks,
+    room_around,
+    sample_times_ns,
+)
+from vifuse_cli.simulate.trajectory import SCENARIOS, YAW_MODES, Flight, KinematicState, random_flight
+
+FORMATS = ("mcap", "asl")
+AGENT_NAMES = ("alpha", "bravo", "charlie", "delta", "echo", "foxtrot", "golf", "hotel")
+MARKER_FILE = "simulation.json"
+
+# independent random streams (so e.g. turning frames off does not change the IMU noise)
+_STREAM_FLIGHT, _STREAM_SETUP, _STREAM_IMU, _STREAM_MOCAP, _STREAM_FRAMES, _STREAM_LANDMARKS = range(6)
+
+
+@dataclass(frozen=True)
+class SimulationOptions:
+    """Everything ``vifuse simulate`` can change besides scenario, agents, duration, seed, format."""
+
+    imu_rate: float = 200.0  # Hz
+    camera_rate: float = 30.0  # Hz
+    mocap_rate: float = 120.0  # Hz
+    frames: bool = True  # render camera frames (otherwise only CameraInfo on the camera topics)
+    landmarks: int = 0  # static red tags on the floor and walls
+    distractors: int = 0  # red clutter objects in the room (renderer)
+    clock_offsets: tuple[float, ...] | None = None  # s per agent (agent clock = true time + offset)
+    timeshifts: tuple[float, ...] | None = None  # s per agent, Kalibr timeshift_cam_imu
+    noise_free: bool = False  # IMU, mocap and image noise off, zero biases
+    blur: float = 0.0  # exposure time in s for motion blur (0 = none)
+    jpeg_quality: int = 90
+    yaw: str = "face"  # face | fixed | turn
+    distortion: str = "radtan"  # radtan | equidistant | none
+    t_static: float = 1.5  # s on the ground before take-off
+    imu_yaml: Path | None = None  # Kalibr imu.yaml to take the noise model from
+    width: int = 640
+    height: int = 480
+    focal: float = 450.0
+
+
+def _rng(seed: int, *stream: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, *stream]))
+
+
+def _per_agent(values: tuple[float, ...] | None, n: int, what: str) -> list[float]:
+    if values is None:
+        return [0.0] * n
+    vals = [float(v) for v in values]
+    if len(vals) == 1:
+        vals = vals * n
+    if len(vals) != n or not all(math.isfinite(v) for v in vals):
+        raise UsageError(f"{what}: expected 1 or {n} finite numbers (one per agent), got {len(vals)}")
+    return vals
+
+
+def parse_seconds_list(text: str | None, option: str) -> tuple[float, ...] | None:
+    """``"0,0.013"`` -> ``(0.0, 0.013)``; ``None`` stays ``None``."""
+    if text is None or not text.strip():
+        return None
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise UsageError(f"{option}: expected comma-separated seconds such as 0,0.013, got {text!r}") from exc
+
+
+def check_arguments(out: Path, scenario: str, n_agents: int, duration: float, seed: int, fmt: str,
+                    options: SimulationOptions) -> None:
+    """Raise :class:`UsageError` naming the first bad argument (nothing is written)."""
+    if scenario not in SCENARIOS:
+        raise UsageError(f"--scenario: unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
+    if not isinstance(n_agents, int) or n_agents < 2:
+        raise UsageError(f"--agents: at least 2 drones are needed, got {n_agents}")
+    if n_agents > len(AGENT_NAMES):
+        raise UsageError(f"--agents: at most {len(AGENT_NAMES)} drones are supported, got {n_agents}")
+    if not math.isfinite(duration) or duration <= 0:
+        raise UsageError(f"--duration: expected a positive number of seconds, got {duration:g}")
+    if duration > 3600:
+        raise UsageError(f"--duration: at most 3600 s, got {duration:g}")
+    if seed < 0:
+        raise UsageError(f"--seed: expected a non-negative integer, got {seed}")
+    if fmt not in FORMATS:
+        raise UsageError(f"--format: unknown format {fmt!r}; expected mcap or asl")
+    for name, rate in (("--imu-rate", options.imu_rate), ("--camera-rate", options.camera_rate),
+                       ("--mocap-rate", options.mocap_rate)):
+        if not math.isfinite(rate) or rate <= 0 or rate > 10000:
+            raise UsageError(f"{name}: expected a rate in Hz in (0, 10000], got {rate:g}")
+    if options.yaw not in YAW_MODES:
+        raise UsageError(f"--yaw: unknown yaw mode {options.yaw!r}; expected one of {', '.join(YAW_MODES)}")
+    if options.distortion not in DISTORTION_MODELS:
+        raise UsageError(f"--distortion: unknown model {options.distortion!r}; expected one of "
+                         f"{', '.join(DISTORTION_MODELS)}")
+    if not 1 <= options.jpeg_quality <= 100:
+        raise UsageError(f"--jpeg-quality: expected 1 to 100, got {options.jpeg_quality}")
+    if options.landmarks < 0 or options.distractors < 0:
+        raise UsageError("--landmarks/--distractors: expected a non-negative count")
+    if not math.isfinite(options.blur) or options.blur < 0 or options.blur > 0.1:
+        raise UsageError(f"--blur: expected an exposure time in [0, 0.1] s, got {options.blur:g}")
+    if not math.isfinite(options.t_static) or options.t_static < 0:
+        raise UsageError(f"--static: expected a non-negative number of seconds, got {options.t_static:g}")
+    if options.width < 16 or options.height < 16 or options.focal <= 0:
+        raise UsageError("--width/--height/--focal: expected an image of at least 16 x 16 px and f > 0")
+    offsets = _per_agent(options.clock_offsets, n_agents, "--clock-offsets")
+    shifts = _per_agent(options.timeshifts, n_agents, "--timeshift")
+    if any(abs(v) > 10 for v in offsets) or any(abs(v) > 0.5 for v in shifts):
+        raise UsageError("--clock-offsets/--timeshift: offsets at most 10 s, time shifts at most 0.5 s")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / MARKER_FILE).is_file():
+        raise UsageError(f"--out: {out} is not empty and holds no earlier simulation; "
+                         "choose a new or empty folder")
+
+
+def _imu_noise(options: SimulationOptions) -> ImuNoise:
+    if options.imu_yaml is None:
+        return ImuNoise(update_rate=options.imu_rate, source=None)
+    try:
+        noise = load_kalibr_imu(Path(options.imu_yaml))
+    except RigError as exc:
+        raise UsageError(f"--imu-yaml: {exc}") from exc
+    return replace(noise, update_rate=options.imu_rate, source=None)
+
+
+def _camera_poses(state: KinematicState, t_c_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``R_W_C``, ``p_W_C`` of a camera with extrinsics ``T_C_B`` on a drone in ``state``."""
+    t_b_c = invert_transform(t_c_b)
+    r_w_c = state.rotation @ t_b_c[:3, :3]
+    p_w_c = state.position + state.rotation @ t_b_c[:3, 3]
+    return r_w_c, p_w_c
+
+
+def _frame_renderer():
+    """The renderer (simulate/render.py, or the basic one until it exists)."""
+    try:
+        from vifuse_cli.simulate import render  # noqa: F401
+        return render
+    except ImportError:  # pragma: no cover - depends on which renderer is installed
+        from vifuse_cli.simulate import render_basic
+        return render_basic
+
+
+@dataclass
+class _Plan:
+    flight: Flight
+    setups: list[AgentSetup]
+    noise: ImuNoise
+    imu_t: list[np.ndarray]  # true times ns since EPOCH
+    cam_t: list[np.ndarray]
+    mocap_t: np.ndarray
+    landmarks_w: np.ndarray
+    room: Any
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _plan(scenario: str, n_agents: int, duration: float, seed: int, options: SimulationOptions) -> _Plan:
+    names = list(AGENT_NAMES[:n_agents])
+    flight = random_flight(_rng(seed, _STREAM_FLIGHT), scenario=scenario, n_agents=n_agents,
+                           duration=duration, yaw_mode=options.yaw, t_static=options.t_static, names=names)
+    setup_rng = _rng(seed, _STREAM_SETUP)
+    offsets = _per_agent(options.clock_offsets, n_agents, "--clock-offsets")
+    shifts = _per_agent(options.timeshifts, n_agents, "--timeshift")
+    imu_period = int(round(NS / options.imu_rate))
+    cam_period = int(round(NS / options.camera_rate))
+    setups = []
+    for i, name in enumerate(names):
+        calib = camera_calibration(setup_rng, options.distortion, options.width, options.height,
+                                   options.focal, shifts[i])
+        t_b_m = mocap_offset(setup_rng)
+        imu_phase = int(setup_rng.integers(0, imu_period))
+        cam_phase = int(setup_rng.integers(0, cam_period))
+        setups.append(AgentSetup(name, calib, t_b_m, offsets[i], imu_phase, cam_phase))
+    imu_t = [sample_times_ns(options.imu_rate, duration, s.imu_phase_ns) for s in setups]
+    cam_t = [sample_times_ns(options.camera_rate, duration, s.camera_phase_ns) for s in setups]
+    mocap_t = sample_times_ns(options.mocap_rate, duration, 0)
+    # a room around the flight and landmarks where the cameras look
+    coarse = np.arange(0.0, duration, 0.05)
+    states = flight.state(coarse)
+    room = room_around([s.position for s in states.values()])
+    cameras = [_camera_poses(states[s.name], s.calibration.T_cam_imu) for s in setups]
+    landmarks = place_landmarks(options.landmarks, room, cameras, setups[0].calibration,
+                                _rng(seed, _STREAM_LANDMARKS))
+    return _Plan(flight, setups, _imu_noise(options), imu_t, cam_t, mocap_t, landmarks, room)
+
+
+def _truth_table(name: str, t_ns: np.ndarray, state: KinematicState, imu: ImuSamples) -> pa.Table:
+    q = matrix_to_quat(state.rotation)
+    cols: dict[str, Any] = {"agent": [name] * len(t_ns), "t_ns": EPOCH_NS + t_ns}
+    for k, axis in enumerate("xyz"):
+        cols[f"p{axis}"] = state.position[:, k]
+    for k, axis in enumerate("xyz"):
+        cols[f"v{axis}"] = state.velocity[:, k]
+    for k, axis in enumerate("xyz"):
+        cols[f"a{axis}"] = state.acceleration[:, k]
+    for k, axis in enumerate("xyzw"):
+        cols[f"q{axis}"] = q[:, k]
+    for k, axis in enumerate("xyz"):
+        cols[f"w{axis}"] = state.omega_b[:, k]
+    for k, axis in enumerate("xyz"):
+        cols[f"bg{axis}"] = imu.gyro_bias[:, k]
+    for k, axis in enumerate("xyz"):
+        cols[f"ba{axis}"] = imu.accel_bias[:, k]
+    return pa.table(cols)
+
+
+def _encode(image: np.ndarray, fmt: str, quality: int) -> bytes:
+    import cv2
+
+    if fmt == "mcap":
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    else:
+        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:  # pragma: no cover - OpenCV always encodes a uint8 BGR image
+        raise RuntimeError("image encoding failed")
+    return buf.tobytes()
+
+
+class _Frames:
+    """Render agent ``i``'s frame ``j`` on demand (the scene at the frame's true time)."""
+
+    def __init__(self, plan: _Plan, options: SimulationOptions, seed: int):
+        self.plan, self.options = plan, options
+        self.render = _frame_renderer()
+        self.states = [plan.flight.state(t / NS) for t in plan.cam_t]
+        self.rngs = [_rng(seed, _STREAM_FRAMES, i) for i in range(len(plan.setups))]
+        self.render_options = self.render.RenderOptions(**self._option_fields())
+
+    def _option_fields(self) -> dict[str, Any]:
+        import inspect
+
+        wanted = {"noise_free": self.options.noise_free, "distractors": self.options.distractors,
+                  "blur": self.options.blur, "seed_scene": 0}
+        fields = inspect.signature(self.render.RenderOptions).parameters
+        return {k: v for k, v in wanted.items() if k in fields}
+
+    def render_frame(self, i: int, j: int) -> np.ndarray:
+        plan = self.plan
+        me = plan.setups[i]
+        states = self.states[i]
+        st = states[me.name]
+        r_w_c, p_w_c = _camera_poses(st, me.calibration.T_cam_imu)
+        t_w_c = np.eye(4)
+        t_w_c[:3, :3], t_w_c[:3, 3] = r_w_c[j], p_w_c[j]
+        drones = []
+        for other in plan.setups:
+            if other.name == me.name:
+                continue
+            so = states[other.name]
+            t_w_b = np.eye(4)
+            t_w_b[:3, :3], t_w_b[:3, 3] = so.rotation[j], so.position[j]
+            drones.append({"T_W_B": t_w_b, "tags_b": TAGS_B, "tag_diameter": TAG_DIAMETER,
+                           "body_size": BODY_SIZE})
+        image, _ = self.render.render_frame(me.calibration, t_w_c, drones, plan.landmarks_w,
+                                            LANDMARK_DIAMETER, self.rngs[i], self.render_options)
+        return image
+
+
+def _record(plan: _Plan, options: SimulationOptions, seed: int, fmt: str, tmp: Path,
+            imu: list[ImuSamples]) -> None:
+    setups = plan.setups
+    n = len(setups)
+    mocap_rng = _rng(seed, _STREAM_MOCAP)
+    mocap_state = plan.flight.state(plan.mocap_t / NS)
+    mocap = [mocap_poses(mocap_state[s.name], plan.mocap_t, s.T_B_M, mocap_rng, options.noise_free)
+             for s in setups]
+    frames = _Frames(plan, options, seed) if options.frames else None
+
+    # every message: (log time, stream kind, agent, index); written in log-time order
+    kinds, logs, agents, idx = [], [], [], []
+    for i in range(n):
+        for kind, times, latency in ((0, plan.imu_t[i], LATENCY_IMU), (1, plan.cam_t[i], LATENCY_CAMERA),
+                                     (2, plan.mocap_t, LATENCY_MOCAP)):
+            m = len(times)
+            kinds.append(np.full(m, kind))
+            logs.append(times + int(round(latency * NS)))
+            agents.append(np.full(m, i))
+            idx.append(np.arange(m))
+    kind_a, log_a, agent_a, idx_a = (np.concatenate(x) for x in (kinds, logs, agents, idx))
+    order = np.lexsort((idx_a, kind_a, agent_a, log_a))
+    offset_ns = [int(round(s.clock_offset * NS)) for s in setups]
+    shift_ns = [int(round(s.calibration.timeshift_cam_imu * NS)) for s in setups]
+
+    if fmt == "mcap":
+        fh = (tmp / "flight.mcap").open("wb")
+        rec: Any = recorder.McapRecorder(fh, {s.name: plan.noise for s in setups})
+    else:
+        fh = None
+        rec = recorder.AslRecorder(tmp, [s.name for s in setups])
+    progress = Progress("simulate: frames", total=int(sum(len(t) for t in plan.cam_t)) if frames else None)
+    try:
+        for e in order:
+            kind, i, j = int(kind_a[e]), int(agent_a[e]), int(idx_a[e])
+            log_ns = EPOCH_NS + int(log_a[e])
+            name = setups[i].name
+            if kind == 0:
+                stamp = EPOCH_NS + int(plan.imu_t[i][j]) + offset_ns[i]
+                rec.imu(name, stamp, log_ns, imu[i].gyro[j], imu[i].accel[j])
+            elif kind == 1:
+                stamp = EPOCH_NS + int(plan.cam_t[i][j]) + offset_ns[i] - shift_ns[i]
+                if frames is not None:
+                    image = frames.render_frame(i, j)
+                    rec.image(name, stamp, log_ns, _encode(image, fmt, options.jpeg_quality))
+                    progress.update()
+                rec.camera_info(name, stamp, log_ns, setups[i].calibration)
+            else:
+                stamp = EPOCH_NS + int(plan.mocap_t[j])
+                rec.pose(name, stamp, log_ns, mocap[i].position[j], mocap[i].quaternion_xyzw[j])
+        if fmt == "asl":
+            for i, s in enumerate(setups):
+                st = plan.flight.state(plan.imu_t[i] / NS)[s.name]
+                rec.groundtruth(s.name, EPOCH_NS + plan.imu_t[i], st.position, matrix_to_quat(st.rotation),
+                                st.velocity, imu[i].gyro_bias, imu[i].accel_bias)
+                mav = rec.mav0(s.name)
+                (mav / "imu0" / "sensor.yaml").write_text(files.euroc_imu_sensor_yaml(plan.noise), encoding="utf-8")
+                (mav / "cam0" / "sensor.yaml").write_text(
+                    files.euroc_camera_sensor_yaml(s.calibration, options.camera_rate), encoding="utf-8")
+                (mav / "vicon0" / "sensor.yaml").write_text(files.euroc_pose_sensor_yaml(s.T_B_M, "vicon"),
+                                                            encoding="utf-8")
+    finally:
+        rec.close()
+        if fh is not None:
+            fh.close()
+    if frames is not None:
+        progress.close()
+
+
+def _rig_text(plan: _Plan, fmt: str) -> str:
+    agents = []
+    for s in plan.setups:
+        if fmt == "mcap":
+            entry = {
+                "name": s.name, "source": "flight.mcap",
+                "imu": {"topic": recorder.imu_topic(s.name), "kalibr": f"{s.name}-imu.yaml"},
+                "camera": {"topic": recorder.image_topic(s.name), "camchain": f"{s.name}-camchain.yaml",
+                           "camera_info_topic": recorder.camera_info_topic(s.name)},
+                "mocap": {"topic": recorder.mocap_topic(s.name), "T_B_M": s.T_B_M},
+            }
+        else:
+            entry = {
+                "name": s.name, "source": f"{s.name}/mav0",
+                "imu": {"kalibr": f"{s.name}-imu.yaml"},
+                "camera": {"camchain": f"{s.name}-camchain.yaml"},
+                "mocap": {"file": f"{s.name}/mav0/vicon0/data.csv", "format": "euroc", "T_B_M": s.T_B_M},
+            }
+        entry.update({"tags": TAGS_B, "tag_diameter": TAG_DIAMETER})
+        agents.append(entry)
+    clock = "per-agent" if any(s.clock_offset != 0 for s in plan.setups) else "common"
+    return files.rig_yaml(agents, plan.flight.gravity, clock, plan.landmarks_w)
+
+
+def _summary(plan: _Plan, scenario: str, n_agents: int, duration: float, seed: int, fmt: str,
+             options: SimulationOptions, imu: list[ImuSamples]) -> dict[str, Any]:
+    opts = asdict(options)
+    opts["imu_yaml"] = None if options.imu_yaml is None else str(options.imu_yaml)
+    return {
+        "vifuse_simulation": 1,
+        "command": {"scenario": scenario, "agents": n_agents, "duration": duration, "seed": seed,
+                    "format": fmt, **opts},
+        "epoch_ns": EPOCH_NS,
+        "gravity": plan.flight.gravity,
+        "room": asdict(plan.room),
+        "landmarks_w": plan.landmarks_w.tolist(),
+        "landmark_diameter": LANDMARK_DIAMETER,
+        "imu_noise": {k: v for k, v in asdict(plan.noise).items() if k != "source"},
+        "agents": [
+            {"name": s.name, "clock_offset": s.clock_offset,
+             "timeshift_cam_imu": s.calibration.timeshift_cam_imu,
+             "initial_gyro_bias": imu[i].gyro_bias[0].tolist(),
+             "initial_accel_bias": imu[i].accel_bias[0].tolist(),
+             "imu_samples": len(plan.imu_t[i]), "camera_frames": len(plan.cam_t[i]),
+             "mocap_poses": len(plan.mocap_t), "T_B_M": s.T_B_M.tolist(),
+             "tags_b": TAGS_B.tolist(), "tag_diameter": TAG_DIAMETER,
+             "motion": asdict(plan.flight.drones[i])}
+            for i, s in enumerate(plan.setups)
+        ],
+    }
+
+
+def run_simulation(out: Path | str, scenario: str = "loops", n_agents: int = 2, duration: float = 12.0,
+                   seed: int = 0, fmt: str = "mcap", options: SimulationOptions | None = None) -> Path:
+    """Simulate ``n_agents`` quadrotors and write the recording, rig, Kalibr files and truth to ``out``.
+
+    The whole folder is built next to ``out`` and renamed into place at the end: on any error
+    nothing is left behind and an earlier simulation in ``out`` is untouched.
+
+    Raises
+    ------
+    UsageError
+        A bad argument (the message names it), or ``out`` cannot be written.
+    """
+    options = options or SimulationOptions()
+    out = Path(out).expanduser()
+    check_arguments(out, scenario, n_agents, duration, seed, fmt, options)
+    plan = _plan(scenario, n_agents, duration, seed, options)
+    imu_rng = [_rng(seed, _STREAM_IMU, i) for i in range(n_agents)]
+    with atomic_path(out) as tmp:
+        try:
+            tmp.mkdir()
+        except OSError as exc:
+            raise OutputError(f"--out: cannot create {out}: {exc.strerror or exc}") from exc
+        if not os.access(tmp, os.W_OK):
+            raise OutputError(f"--out: cannot write into {out.parent}")
+        imu, truth = [], []
+        for i, s in enumerate(plan.setups):
+            st = plan.flight.state(plan.imu_t[i] / NS)[s.name]
+            samples = simulate_imu(st, plan.flight.gravity, plan.noise, imu_rng[i], rate=options.imu_rate,
+                                   noise_free=options.noise_free)
+            imu.append(samples)
+            truth.append(_truth_table(s.name, plan.imu_t[i], st, samples))
+        _record(plan, options, seed, fmt, tmp, imu)
+        write_table(pa.concat_tables(truth), tmp, "truth")
+        for s in plan.setups:
+            topic = recorder.imu_topic(s.name) if fmt == "mcap" else None
+            (tmp / f"{s.name}-imu.yaml").write_text(files.kalibr_imu_yaml(plan.noise, topic), encoding="utf-8")
+            cam_topic = recorder.image_topic(s.name) if fmt == "mcap" else None
+            (tmp / f"{s.name}-camchain.yaml").write_text(files.kalibr_camchain_yaml(s.calibration, cam_topic),
+                                                         encoding="utf-8")
+        (tmp / "rig.yaml").write_text(_rig_text(plan, fmt), encoding="utf-8")
+        summary = _summary(plan, scenario, n_agents, duration, seed, fmt, options, imu)
+        (tmp / MARKER_FILE).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    logger.info("simulate: wrote %s (%s, %d agents, %.1f s, seed %d)", out, scenario, n_agents, duration, seed)
+    return out
+
+
+__all__ = ["FORMATS", "SimulationOptions", "check_arguments", "parse_seconds_list", "run_simulation"]
