@@ -243,3 +243,63 @@ def test_cli_writes_a_recording(tmp_path):
     result = run_cli("simulate", "--out", out, "--no-frames", "--duration", "1.0", "--seed", "4")
     assert result.returncode == 0, result.stderr
     assert load_rig(out / "rig.yaml").clock == "common"
+
+
+@pytest.fixture(scope="module")
+def framed_run(tmp_path_factory) -> Path:
+    pytest.importorskip("vifuse_cli.simulate.render")
+    out = tmp_path_factory.mktemp("simframes") / "run"
+    run_simulation(out, "loops", 2, 3.0, seed=21, options=SimulationOptions(
+        camera_rate=10.0, landmarks=4, noise_free=True, distortion="none", jpeg_quality=95,
+        clock_offsets=(0.0, 0.011), timeshifts=(0.002,)))
+    return out
+
+
+def test_frames_are_jpeg_at_the_camera_rate_and_show_the_tags_where_they_project(framed_run):
+    import cv2
+
+    topics = _decode(framed_run / "flight.mcap")
+    rig = load_rig(framed_run / "rig.yaml")
+    flight = _flight_from_summary(framed_run)
+    checked = 0
+    for observer, target, offset, shift in (("alpha", "bravo", 0.0, 0.002), ("bravo", "alpha", 0.011, 0.002)):
+        images = topics[f"/{observer}/camera/image_raw/compressed"]
+        infos = topics[f"/{observer}/camera/camera_info"]
+        assert len(images) == len(infos) == 30
+        stamps = np.array([_stamp_ns(m) for _, m in images])
+        np.testing.assert_array_equal(stamps, [_stamp_ns(m) for _, m in infos])
+        rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / NS)
+        assert abs(rate - 10.0) / 10.0 < 0.01
+        cal = rig.agent(observer).camera.calibration
+        fu, fv, pu, pv = cal.intrinsics
+        tags_b = rig.agent(target).tags_b
+        for _, msg in images:
+            assert msg.format.endswith("jpeg compressed bgr8")
+            image = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+            assert image.shape == (480, 640, 3)
+            t_true = (_stamp_ns(msg) - EPOCH_NS) / NS - offset + shift  # the scene time of the frame
+            states = flight.state(np.array([t_true]))
+            obs, tgt = states[observer], states[target]
+            r_w_c = obs.rotation[0] @ cal.R_B_C
+            p_w_c = obs.position[0] + obs.rotation[0] @ cal.camera_centre_b
+            for s in tags_b:
+                pc = r_w_c.T @ (tgt.position[0] + tgt.rotation[0] @ s - p_w_c)
+                if pc[2] < 0.5 or pc[2] > 6.0:
+                    continue
+                u, v = fu * pc[0] / pc[2] + pu, fv * pc[1] / pc[2] + pv
+                if not (5 < u < 635 and 5 < v < 475):
+                    continue
+                b, g, r = image[int(v), int(u)].astype(int)  # pixel (row v, col u) holds (u, v) centre
+                assert r > g + 50 and r > b + 50, (observer, t_true, u, v, (b, g, r))
+                checked += 1
+    assert checked > 20, checked
+
+
+def test_frames_are_deterministic(tmp_path):
+    pytest.importorskip("vifuse_cli.simulate.render")
+    opts = SimulationOptions(camera_rate=5.0, landmarks=2, blur=0.01)
+    a, b = tmp_path / "a", tmp_path / "b"
+    run_simulation(a, "figure8", 2, 2.0, seed=8, options=opts)
+    run_simulation(b, "figure8", 2, 2.0, seed=8, options=opts)
+    assert _digest(a) == _digest(b)
+    assert len(_decode(a / "flight.mcap")["/alpha/camera/image_raw/compressed"]) == 10

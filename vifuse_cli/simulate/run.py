@@ -240,7 +240,7 @@ def _encode(image: np.ndarray, fmt: str, quality: int) -> bytes:
     import cv2
 
     if fmt == "mcap":
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_OPTIMIZE, 1])
     else:
         ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
     if not ok:  # pragma: no cover - OpenCV always encodes a uint8 BGR image
@@ -249,22 +249,38 @@ def _encode(image: np.ndarray, fmt: str, quality: int) -> bytes:
 
 
 class _Frames:
-    """Render agent ``i``'s frame ``j`` on demand (the scene at the frame's true time)."""
+    """Render agent ``i``'s frame ``j`` on demand: the scene at the frame's true time (the middle
+    of the exposure). Motion blur, when asked for, is a linear kernel along the image motion of the
+    point 3 m ahead of the camera during the exposure."""
 
     def __init__(self, plan: _Plan, options: SimulationOptions, seed: int):
         self.plan, self.options = plan, options
         self.render = _frame_renderer()
         self.states = [plan.flight.state(t / NS) for t in plan.cam_t]
         self.rngs = [_rng(seed, _STREAM_FRAMES, i) for i in range(len(plan.setups))]
-        self.render_options = self.render.RenderOptions(**self._option_fields())
+        room = plan.room
+        self.base_options = self.render.RenderOptions(
+            room_seed=int(seed), room_min=(-room.half_x, -room.half_y, 0.0),
+            room_max=(room.half_x, room.half_y, room.height), distractors=int(options.distractors),
+            noise_sigma=0.0 if options.noise_free else 2.0)
+        self.blur_px: list[np.ndarray] = []
+        self.blur_deg: list[np.ndarray] = []
+        if options.blur > 0:
+            for i, s in enumerate(plan.setups):
+                length, angle = self._image_motion(s, plan.cam_t[i] / NS, options.blur)
+                self.blur_px.append(length)
+                self.blur_deg.append(angle)
 
-    def _option_fields(self) -> dict[str, Any]:
-        import inspect
-
-        wanted = {"noise_free": self.options.noise_free, "distractors": self.options.distractors,
-                  "blur": self.options.blur, "seed_scene": 0}
-        fields = inspect.signature(self.render.RenderOptions).parameters
-        return {k: v for k, v in wanted.items() if k in fields}
+    def _image_motion(self, setup: AgentSetup, t: np.ndarray, exposure: float) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel displacement of the point 3 m along the optical axis over the exposure."""
+        r0, p0 = _camera_poses(self.plan.flight.state(t - exposure / 2)[setup.name], setup.calibration.T_cam_imu)
+        r1, p1 = _camera_poses(self.plan.flight.state(t + exposure / 2)[setup.name], setup.calibration.T_cam_imu)
+        point_w = p0 + 3.0 * r0[:, :, 2]
+        point_c1 = np.einsum("nji,nj->ni", r1, point_w - p1)
+        fu, fv, _, _ = setup.calibration.intrinsics
+        du = fu * point_c1[:, 0] / point_c1[:, 2]
+        dv = fv * point_c1[:, 1] / point_c1[:, 2]
+        return np.hypot(du, dv), np.degrees(np.arctan2(dv, du))
 
     def render_frame(self, i: int, j: int) -> np.ndarray:
         plan = self.plan
@@ -281,10 +297,14 @@ class _Frames:
             so = states[other.name]
             t_w_b = np.eye(4)
             t_w_b[:3, :3], t_w_b[:3, 3] = so.rotation[j], so.position[j]
-            drones.append({"T_W_B": t_w_b, "tags_b": TAGS_B, "tag_diameter": TAG_DIAMETER,
-                           "body_size": BODY_SIZE})
+            drones.append({"name": other.name, "T_W_B": t_w_b, "tags_b": TAGS_B,
+                           "tag_diameter": TAG_DIAMETER, "body_size": BODY_SIZE})
+        opts = self.base_options
+        if self.blur_px:
+            opts = replace(opts, motion_blur=True, blur_length_px=float(self.blur_px[i][j]),
+                           blur_angle_deg=float(self.blur_deg[i][j]))
         image, _ = self.render.render_frame(me.calibration, t_w_c, drones, plan.landmarks_w,
-                                            LANDMARK_DIAMETER, self.rngs[i], self.render_options)
+                                            LANDMARK_DIAMETER, self.rngs[i], opts)
         return image
 
 

@@ -33,7 +33,7 @@ CAMERA_CENTRE_B = np.array([0.05, 0.0, 0.01])  # m, optical centre ~5 cm ahead o
 TAGS_B = np.array([[0.0, 0.10, 0.0], [0.0, -0.10, 0.0]])  # two tags either side of the body origin
 TAG_DIAMETER = 0.04  # m
 LANDMARK_DIAMETER = 0.08  # m, static floor / wall tags
-BODY_SIZE = 0.25  # m, arm-to-arm size of the rendered body
+BODY_SIZE = 0.12  # m, side of the rendered square central body (tags stick out at +-0.10 m)
 
 # recorder receive latencies (s) after the true measurement time
 LATENCY_IMU = 0.0008
