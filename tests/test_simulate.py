@@ -232,6 +232,13 @@ def test_bad_arguments_exit_2_with_one_line_and_no_output(tmp_path):
     assert [p.name for p in other.iterdir()] == ["keep.txt"]
 
 
+def test_light_option_constants_match_the_simulator():
+    from vifuse_cli.simulate import options, trajectory
+
+    assert options.SCENARIOS == trajectory.SCENARIOS
+    assert options.YAW_MODES == trajectory.YAW_MODES
+
+
 def test_cli_writes_a_recording(tmp_path):
     out = tmp_path / "cli"
     result = run_cli("simulate", "--out", out, "--no-frames", "--duration", "1.5", "--seed", "4",
@@ -240,9 +247,9 @@ def test_cli_writes_a_recording(tmp_path):
     assert load_rig(out / "rig.yaml").agent("alpha").imu.noise.update_rate == 400.0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cli"]
     # a rerun replaces an earlier simulation in place
-    result = run_cli("simulate", "--out", out, "--no-frames", "--duration", "1.0", "--seed", "4")
-    assert result.returncode == 0, result.stderr
+    run_simulation(out, duration=1.0, seed=4, options=SimulationOptions(frames=False))
     assert load_rig(out / "rig.yaml").clock == "common"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cli"]
 
 
 @pytest.fixture(scope="module")
@@ -297,9 +304,9 @@ def test_frames_are_jpeg_at_the_camera_rate_and_show_the_tags_where_they_project
 
 def test_frames_are_deterministic(tmp_path):
     pytest.importorskip("vifuse_cli.simulate.render")
-    opts = SimulationOptions(camera_rate=5.0, landmarks=2, blur=0.01)
+    opts = SimulationOptions(camera_rate=5.0, landmarks=2, blur=0.01, t_static=0.2)
     a, b = tmp_path / "a", tmp_path / "b"
-    run_simulation(a, "figure8", 2, 2.0, seed=8, options=opts)
-    run_simulation(b, "figure8", 2, 2.0, seed=8, options=opts)
+    run_simulation(a, "figure8", 2, 1.2, seed=8, options=opts)
+    run_simulation(b, "figure8", 2, 1.2, seed=8, options=opts)
     assert _digest(a) == _digest(b)
-    assert len(_decode(a / "flight.mcap")["/alpha/camera/image_raw/compressed"]) == 10
+    assert len(_decode(a / "flight.mcap")["/alpha/camera/image_raw/compressed"]) == 6

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -19,9 +18,17 @@ from vifuse_cli.io.store import atomic_path, write_table
 from vifuse_cli.log import Progress, logger
 from vifuse_cli.simulate import files, recorder
 from vifuse_cli.simulate.imu_model import ImuSamples, simulate_imu
+from vifuse_cli.simulate.options import (
+    AGENT_NAMES,
+    FORMATS,
+    MARKER_FILE,
+    SimulationOptions,
+    _per_agent,
+    check_arguments,
+    parse_seconds_list,
+)
 from vifuse_cli.simulate.sensors import (
     BODY_SIZE,
-    DISTORTION_MODELS,
     EPOCH_NS,
     LANDMARK_DIAMETER,
     LATENCY_CAMERA,
@@ -38,111 +45,14 @@ from vifuse_cli.simulate.sensors import (
     room_around,
     sample_times_ns,
 )
-from vifuse_cli.simulate.trajectory import SCENARIOS, YAW_MODES, Flight, KinematicState, random_flight
-
-FORMATS = ("mcap", "asl")
-AGENT_NAMES = ("alpha", "bravo", "charlie", "delta", "echo", "foxtrot", "golf", "hotel")
-MARKER_FILE = "simulation.json"
+from vifuse_cli.simulate.trajectory import Flight, KinematicState, random_flight
 
 # independent random streams (so e.g. turning frames off does not change the IMU noise)
 _STREAM_FLIGHT, _STREAM_SETUP, _STREAM_IMU, _STREAM_MOCAP, _STREAM_FRAMES, _STREAM_LANDMARKS = range(6)
 
 
-@dataclass(frozen=True)
-class SimulationOptions:
-    """Everything ``vifuse simulate`` can change besides scenario, agents, duration, seed, format."""
-
-    imu_rate: float = 200.0  # Hz
-    camera_rate: float = 30.0  # Hz
-    mocap_rate: float = 120.0  # Hz
-    frames: bool = True  # render camera frames (otherwise only CameraInfo on the camera topics)
-    landmarks: int = 0  # static red tags on the floor and walls
-    distractors: int = 0  # red clutter objects in the room (renderer)
-    clock_offsets: tuple[float, ...] | None = None  # s per agent (agent clock = true time + offset)
-    timeshifts: tuple[float, ...] | None = None  # s per agent, Kalibr timeshift_cam_imu
-    noise_free: bool = False  # IMU, mocap and image noise off, zero biases
-    blur: float = 0.0  # exposure time in s for motion blur (0 = none)
-    jpeg_quality: int = 90
-    yaw: str = "face"  # face | fixed | turn
-    distortion: str = "radtan"  # radtan | equidistant | none
-    t_static: float = 1.5  # s on the ground before take-off
-    imu_yaml: Path | None = None  # Kalibr imu.yaml to take the noise model from
-    width: int = 640
-    height: int = 480
-    focal: float = 450.0
-
-
 def _rng(seed: int, *stream: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, *stream]))
-
-
-def _per_agent(values: tuple[float, ...] | None, n: int, what: str) -> list[float]:
-    if values is None:
-        return [0.0] * n
-    vals = [float(v) for v in values]
-    if len(vals) == 1:
-        vals = vals * n
-    if len(vals) != n or not all(math.isfinite(v) for v in vals):
-        raise UsageError(f"{what}: expected 1 or {n} finite numbers (one per agent), got {len(vals)}")
-    return vals
-
-
-def parse_seconds_list(text: str | None, option: str) -> tuple[float, ...] | None:
-    """``"0,0.013"`` -> ``(0.0, 0.013)``; ``None`` stays ``None``."""
-    if text is None or not text.strip():
-        return None
-    try:
-        return tuple(float(x) for x in text.split(","))
-    except ValueError as exc:
-        raise UsageError(f"{option}: expected comma-separated seconds such as 0,0.013, got {text!r}") from exc
-
-
-def check_arguments(out: Path, scenario: str, n_agents: int, duration: float, seed: int, fmt: str,
-                    options: SimulationOptions) -> None:
-    """Raise :class:`UsageError` naming the first bad argument (nothing is written)."""
-    if scenario not in SCENARIOS:
-        raise UsageError(f"--scenario: unknown scenario {scenario!r}; expected one of {', '.join(SCENARIOS)}")
-    if not isinstance(n_agents, int) or n_agents < 2:
-        raise UsageError(f"--agents: at least 2 drones are needed, got {n_agents}")
-    if n_agents > len(AGENT_NAMES):
-        raise UsageError(f"--agents: at most {len(AGENT_NAMES)} drones are supported, got {n_agents}")
-    if not math.isfinite(duration) or duration <= 0:
-        raise UsageError(f"--duration: expected a positive number of seconds, got {duration:g}")
-    if duration > 3600:
-        raise UsageError(f"--duration: at most 3600 s, got {duration:g}")
-    if seed < 0:
-        raise UsageError(f"--seed: expected a non-negative integer, got {seed}")
-    if fmt not in FORMATS:
-        raise UsageError(f"--format: unknown format {fmt!r}; expected mcap or asl")
-    for name, rate in (("--imu-rate", options.imu_rate), ("--camera-rate", options.camera_rate),
-                       ("--mocap-rate", options.mocap_rate)):
-        if not math.isfinite(rate) or rate <= 0 or rate > 10000:
-            raise UsageError(f"{name}: expected a rate in Hz in (0, 10000], got {rate:g}")
-    if options.yaw not in YAW_MODES:
-        raise UsageError(f"--yaw: unknown yaw mode {options.yaw!r}; expected one of {', '.join(YAW_MODES)}")
-    if options.distortion not in DISTORTION_MODELS:
-        raise UsageError(f"--distortion: unknown model {options.distortion!r}; expected one of "
-                         f"{', '.join(DISTORTION_MODELS)}")
-    if not 1 <= options.jpeg_quality <= 100:
-        raise UsageError(f"--jpeg-quality: expected 1 to 100, got {options.jpeg_quality}")
-    if options.landmarks < 0 or options.distractors < 0:
-        raise UsageError("--landmarks/--distractors: expected a non-negative count")
-    if not math.isfinite(options.blur) or options.blur < 0 or options.blur > 0.1:
-        raise UsageError(f"--blur: expected an exposure time in [0, 0.1] s, got {options.blur:g}")
-    if not math.isfinite(options.t_static) or options.t_static < 0:
-        raise UsageError(f"--static: expected a non-negative number of seconds, got {options.t_static:g}")
-    if options.width < 16 or options.height < 16 or options.focal <= 0:
-        raise UsageError("--width/--height/--focal: expected an image of at least 16 x 16 px and f > 0")
-    offsets = _per_agent(options.clock_offsets, n_agents, "--clock-offsets")
-    shifts = _per_agent(options.timeshifts, n_agents, "--timeshift")
-    if any(abs(v) > 10 for v in offsets) or any(abs(v) > 0.5 for v in shifts):
-        raise UsageError("--clock-offsets/--timeshift: offsets at most 10 s, time shifts at most 0.5 s")
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out: {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / MARKER_FILE).is_file():
-        raise UsageError(f"--out: {out} is not empty and holds no earlier simulation; "
-                         "choose a new or empty folder")
 
 
 def _imu_noise(options: SimulationOptions) -> ImuNoise:

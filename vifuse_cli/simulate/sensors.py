@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from vifuse_cli.geometry import matrix_to_quat, so3_exp, transform
 from vifuse_cli.io.rig import CameraCalibration
+from vifuse_cli.simulate.options import DISTORTION_MODELS
 from vifuse_cli.simulate.trajectory import KinematicState
 
 Array = NDArray[np.float64]
@@ -43,7 +44,6 @@ LATENCY_MOCAP = 0.004
 MOCAP_POSITION_SIGMA = 3e-4  # m per axis (sub-millimetre)
 MOCAP_ROTATION_SIGMA = 1e-3  # rad per axis (0.06 deg)
 
-DISTORTION_MODELS = ("radtan", "equidistant", "none")
 
 
 def sample_times_ns(rate_hz: float, duration: float, phase_ns: int = 0) -> NDArray[np.int64]:
