@@ -197,8 +197,9 @@ def test_asl_folders_have_euroc_layout_and_load_with_the_rig(tmp_path):
         assert (mav / "vicon0" / "data.csv").read_text().splitlines()[0] == EUROC_VICON_HEADER
         imu = pd.read_csv(mav / "imu0" / "data.csv")
         assert len(imu) == 400 and imu.shape[1] == 7
-        gt = pd.read_csv(mav / "state_groundtruth_estimate0" / "data.csv")
-        assert gt.shape == (400, 17)
+        vicon = pd.read_csv(mav / "vicon0" / "data.csv")
+        assert abs(len(vicon) - 240) <= 1 and vicon.shape[1] == 8
+        assert not (mav / "state_groundtruth_estimate0").exists()
         assert agent.mocap.file == mav / "vicon0" / "data.csv" and agent.mocap.format == "euroc"
         assert (mav / "cam0" / "sensor.yaml").is_file()
 

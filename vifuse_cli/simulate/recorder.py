@@ -10,8 +10,10 @@ the recorder received the message, on its own clock). Messages must be given in 
   (sensor_msgs/msg/CameraInfo) and ``/mocap/<agent>/pose`` (geometry_msgs/msg/PoseStamped,
   pose of the rigid body M in W).
 * :class:`AslRecorder`: one EuRoC ``mav0`` folder per agent (``imu0/``, ``cam0/`` with PNG frames
-  named by their stamp, ``vicon0/`` = mocap of M, each with ``data.csv`` and ``sensor.yaml``), with
-  the exact header lines EuRoC uses.
+  named by their stamp, ``vicon0/`` = mocap of M with ``sensor.yaml`` T_BS = T_B_M, each with
+  ``data.csv`` and ``sensor.yaml``), with the exact header lines EuRoC uses. No
+  ``state_groundtruth_estimate0``: the exact truth is in ``truth.parquet``, and a perfect
+  "mocap" next to the noisy one would be ambiguous.
 
 Nothing depends on the wall clock; the bytes are a function of the calls.
 """
@@ -133,11 +135,6 @@ EUROC_IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_R
 EUROC_CAM_HEADER = "#timestamp [ns],filename"
 EUROC_VICON_HEADER = ("#timestamp [ns], p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], "
                       "q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z []")
-EUROC_GROUNDTRUTH_HEADER = (
-    "#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], "
-    "v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], b_w_RS_S_y [rad s^-1], "
-    "b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]")
-
 
 def _row(t_ns: int, values: Any) -> str:
     return str(int(t_ns)) + "," + ",".join(repr(float(v)) for v in values) + "\n"
@@ -177,18 +174,6 @@ class AslRecorder:
              quaternion_xyzw: np.ndarray) -> None:
         x, y, z, w = quaternion_xyzw
         self._files[(agent, "vicon0")].write(_row(stamp_ns, [*position, w, x, y, z]))
-
-    def groundtruth(self, agent: str, t_ns: np.ndarray, position: np.ndarray, quaternion_xyzw: np.ndarray,
-                    velocity: np.ndarray, gyro_bias: np.ndarray, accel_bias: np.ndarray) -> None:
-        """``state_groundtruth_estimate0/data.csv``: the exact IMU-frame state (EuRoC layout)."""
-        folder = self.mav0(agent) / "state_groundtruth_estimate0"
-        folder.mkdir(parents=True, exist_ok=True)
-        q = quaternion_xyzw
-        with (folder / "data.csv").open("w", encoding="ascii", newline="\n") as fh:
-            fh.write(EUROC_GROUNDTRUTH_HEADER + "\n")
-            for k in range(len(t_ns)):
-                fh.write(_row(t_ns[k], [*position[k], q[k, 3], q[k, 0], q[k, 1], q[k, 2], *velocity[k],
-                                        *gyro_bias[k], *accel_bias[k]]))
 
     def close(self) -> None:
         for fh in self._files.values():

@@ -269,10 +269,7 @@ def _record(plan: _Plan, options: SimulationOptions, seed: int, fmt: str, tmp: P
                 stamp = EPOCH_NS + int(plan.mocap_t[j])
                 rec.pose(name, stamp, log_ns, mocap[i].position[j], mocap[i].quaternion_xyzw[j])
         if fmt == "asl":
-            for i, s in enumerate(setups):
-                st = plan.flight.state(plan.imu_t[i] / NS)[s.name]
-                rec.groundtruth(s.name, EPOCH_NS + plan.imu_t[i], st.position, matrix_to_quat(st.rotation),
-                                st.velocity, imu[i].gyro_bias, imu[i].accel_bias)
+            for s in setups:
                 mav = rec.mav0(s.name)
                 (mav / "imu0" / "sensor.yaml").write_text(files.euroc_imu_sensor_yaml(plan.noise), encoding="utf-8")
                 (mav / "cam0" / "sensor.yaml").write_text(
