@@ -1,0 +1,76 @@
+"""The cooperative methods by name, and running several of them on one window.
+
+``linear``    the paper's closed form C (coop_linear.solve_linear)
+``analytic``  the paper's analytic solution A (coop_analytic.solve_analytic, when available)
+``separated`` Property 2: SO(3) Procrustes + angular-weighted linear solve (coop_separated)
+``ml``        maximum likelihood on bearing angles, lever arms exact (coop_ml.solve_ml)
+
+The default is ``ml``: the most accurate in benchmarks/results/coop_loops.md.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from vifuse_cli.solvers.coop_linear import solve_linear
+from vifuse_cli.solvers.coop_ml import default_initializers, solve_ml
+from vifuse_cli.solvers.coop_separated import solve_separated
+from vifuse_cli.solvers.problem import CoopWindow, Solution
+
+DEFAULT_COOP_METHOD = "ml"
+
+
+def _analytic() -> Callable[[CoopWindow], Solution] | None:
+    try:
+        from vifuse_cli.solvers.coop_analytic import solve_analytic
+    except ImportError:
+        return None
+    return solve_analytic
+
+
+def coop_methods() -> dict[str, Callable[[CoopWindow], Solution]]:
+    """Every available cooperative method, in report order."""
+    methods: dict[str, Callable[[CoopWindow], Solution]] = {"linear": solve_linear}
+    analytic = _analytic()
+    if analytic is not None:
+        methods["analytic"] = analytic
+    methods["separated"] = solve_separated
+    methods["ml"] = solve_ml
+    return methods
+
+
+def _timed(fn: Callable[[CoopWindow], Solution], window: CoopWindow) -> Solution:
+    start = time.perf_counter()
+    try:
+        sol = fn(window)
+    except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
+        sol = Solution(status=f"solver failed: {type(exc).__name__}: {exc}")
+    sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
+    return sol
+
+
+def solve_coop_window(window: CoopWindow, methods: list[str]) -> dict[str, Solution]:
+    """Run ``methods`` on one window. ``ml`` starts from the closed forms (computed once and shared);
+    its ``runtime_us`` includes theirs."""
+    table = coop_methods()
+    out: dict[str, Solution] = {}
+    for name in methods:
+        if name != "ml":
+            out[name] = _timed(table[name], window)
+    if "ml" in methods:
+        inits = {}
+        init_us = 0.0
+        for name, fn in default_initializers().items():
+            if name not in out:
+                out_init = _timed(fn, window)
+                inits[name] = out_init
+            else:
+                inits[name] = out[name]
+            init_us += inits[name].extra.get("runtime_us", 0.0)
+        ml = _timed(lambda w: solve_ml(w, initial=inits), window)
+        ml.extra["runtime_us"] += init_us
+        out["ml"] = ml
+    return {name: out[name] for name in methods}

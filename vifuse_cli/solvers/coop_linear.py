@@ -1,0 +1,138 @@
+"""The paper's closed-form solution C (Martinelli, Oliva, Mourrain, RA-L 2019): the linear system
+Sigma_Lin by least squares, R_A projected onto SO(3), then xi_A, eta_A re-solved.
+
+Sigma_Lin stacks, in the unknowns ``(xi_A, eta_A, vec R_A, lambda_1..n)`` (15 + n):
+
+- eq. 7, one per camera-1 bearing:  ``lambda_j mu_j - xi_A - eta_A t_j - R_A u_j = -v_j``
+- eq. 9, one per synchronized pair: ``R_A nu_j = -mu_j``
+
+(``u_j``, ``v_j``: see coop_common; with zero lever arms ``u_j = beta_2(t_j)``, ``v_j = beta_1(t_j)``).
+The plain least-squares minimizer over all 15 + n unknowns is computed exactly, but without forming
+the (3n + 3m) x (15 + n) matrix: for unit ``mu_j`` the optimal ``lambda_j`` is ``mu_j^T a_j``, which
+leaves the projected rows ``(I - mu_j mu_j^T)(...)`` in the 15 unknowns (the same minimizer).
+The rows are *unweighted* as in the paper, which is what makes this estimate collapse toward zero
+scale under noise (DESIGN.md pitfalls): it is the faithful baseline, not the recommended method.
+
+Exactness: noise-free windows are solved exactly when the model holds: lever arms on camera 1 are
+linear and modelled; eq. 9 assumes the two rays of a synchronized pair are antiparallel, which is
+exact only with zero lever arms / camera offsets, so with lever arms this method is exact only for
+one camera (or when synchronized pairs are dropped).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from vifuse_cli.geometry import project_to_so3
+from vifuse_cli.solvers.coop_common import (
+    Array,
+    camera_rows,
+    count_status,
+    finish,
+    has_lever_arms,
+    solve_translation,
+    tangent_basis,
+)
+from vifuse_cli.solvers.problem import CoopWindow, Solution
+
+
+def linear_system(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None,
+                  mu_sync: Array | None) -> tuple[Array, Array]:
+    """Sigma_Lin with lambda eliminated: ``(A, b)`` with unknowns ``(xi, eta, vec R)`` (row-major R), 15 columns.
+
+    Each eq. 7 becomes two rows ``E_j^T [I, t_j I, kron(I, u_j^T)] = E_j^T v_j`` (``E_j`` an orthonormal basis
+    of the plane normal to ``mu_j``: same least-squares minimizer as keeping lambda_j), each eq. 9 three
+    rows ``kron(I, nu_j^T) = -mu_j``. Leading batch dimensions are allowed on every argument.
+    """
+    basis_t = np.swapaxes(tangent_basis(mu), -1, -2)  # (..., n, 2, 3)
+    n = mu.shape[-2]
+    a_xi = basis_t
+    a_eta = basis_t * times[..., None, None]
+    a_r = np.einsum("...nia,...nk->...niak", basis_t, u).reshape(basis_t.shape[:-1] + (9,))
+    a = np.concatenate([a_xi, a_eta, a_r], axis=-1).reshape(mu.shape[:-2] + (2 * n, 15))
+    b = np.einsum("...nia,...na->...ni", basis_t, v).reshape(mu.shape[:-2] + (2 * n,))
+    if nu_sync is not None and mu_sync is not None and nu_sync.shape[-2] > 0:
+        m = nu_sync.shape[-2]
+        rows = np.zeros(nu_sync.shape[:-2] + (m, 3, 15))
+        for i in range(3):
+            rows[..., i, 6 + 3 * i:9 + 3 * i] = nu_sync
+        a = np.concatenate([a, rows.reshape(nu_sync.shape[:-2] + (3 * m, 15))], axis=-2)
+        b = np.concatenate([b, -mu_sync.reshape(mu_sync.shape[:-2] + (3 * m,))], axis=-1)
+    return a, b
+
+
+def scaled_lstsq(a: Array, b: Array) -> tuple[Array, float]:
+    """Least squares by QR with column equilibration (stacked); returns (x, condition number of scaled A)."""
+    scale = np.linalg.norm(a, axis=-2)
+    scale = np.where(scale > 0, scale, 1.0)
+    q, r = np.linalg.qr(a / scale[..., None, :])
+    x = np.linalg.solve(r, np.einsum("...ji,...j->...i", q, b)[..., None])[..., 0] / scale
+    diag = np.abs(np.diagonal(r, axis1=-2, axis2=-1))
+    cond = diag.max(axis=-1) / np.maximum(diag.min(axis=-1), 1e-300)
+    return x, cond
+
+
+def _sync_rows(window: CoopWindow, mu: Array) -> tuple[Array | None, Array | None]:
+    rows1, rows2 = camera_rows(window)
+    if rows2 is None or len(window.sync_pairs) == 0:
+        return None, None
+    i, j = window.sync_pairs[:, 0], window.sync_pairs[:, 1]
+    return rows2.direction[j], mu[i]
+
+
+def solve_linear(window: CoopWindow) -> Solution:
+    """The paper's closed form C: Sigma_Lin (eqs. 7 and 9) by unweighted least squares.
+
+    Steps: solve the 15 + n unknowns (lambda eliminated exactly), project R_A onto SO(3) (SVD),
+    re-solve (xi_A, eta_A, lambda) with R_A fixed by the same unweighted least squares, report the
+    state at t_ref. ``condition_number`` is that of the column-equilibrated Sigma_Lin (15 columns, from QR); ``extra`` holds
+    ``r_orthonormality`` (Frobenius distance of the raw R_A from SO(3)) and ``lever_arms``.
+    """
+    start = time.perf_counter()
+    status = count_status(window)
+    need = 8  # 2 independent equations per projected eq. 7 row: 2n >= 15
+    if status is None and len(window.cam1) < need and len(window.sync_pairs) < 3:
+        status = f"too few bearings: {len(window.cam1)} camera-1 bearings (need {need})"
+    if status is not None:
+        return Solution(status=status, extra={"method": "linear"})
+    rows1, _ = camera_rows(window)
+    nu_s, mu_s = _sync_rows(window, rows1.direction)
+    a, b = linear_system(rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu_s, mu_s)
+    try:
+        theta, cond = scaled_lstsq(a, b)
+        cond = float(cond)
+    except np.linalg.LinAlgError:
+        theta, cond = np.linalg.lstsq(a, b, rcond=None)[0], float("inf")
+    raw_r = theta[6:].reshape(3, 3)
+    rot_a = project_to_so3(raw_r)
+    xi, eta, _ = solve_translation(window, rot_a, angular=False)
+    return finish(window, xi, eta, rot_a, "linear", condition_number=cond,
+                  extra={"r_orthonormality": float(np.linalg.norm(raw_r - rot_a)),
+                         "lever_arms": has_lever_arms(window),
+                         "solve_us": (time.perf_counter() - start) * 1e6})
+
+
+def solve_linear_batch(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None = None,
+                       mu_sync: Array | None = None) -> tuple[Array, Array, Array]:
+    """Closed form C for a batch of windows with equal bearing counts, all in one numpy pass.
+
+    Arguments stacked over windows: ``mu`` (W, n, 3), ``times`` (W, n), ``u``/``v`` (W, n, 3),
+    ``nu_sync``/``mu_sync`` (W, m, 3). Returns ``(xi_A, eta_A, R_A)`` (W,3), (W,3), (W,3,3) at tA,
+    with R_A projected onto SO(3) and (xi_A, eta_A) re-solved with R_A fixed (unweighted).
+    """
+    a, b = linear_system(mu, times, u, v, nu_sync, mu_sync)
+    theta, _ = scaled_lstsq(a, b)
+    raw = theta[..., 6:].reshape(theta.shape[:-1] + (3, 3))
+    uu, _, vt = np.linalg.svd(raw)
+    d = np.sign(np.linalg.det(uu @ vt))
+    uu[..., :, 2] *= d[..., None]
+    rot = uu @ vt
+    basis_t = np.swapaxes(tangent_basis(mu), -1, -2)  # (W, n, 2, 3)
+    f = v - np.einsum("...ij,...nj->...ni", rot, u)
+    n = mu.shape[-2]
+    a6 = np.concatenate([basis_t, basis_t * times[..., None, None]], axis=-1).reshape(mu.shape[:-2] + (2 * n, 6))
+    b6 = np.einsum("...nia,...na->...ni", basis_t, f).reshape(mu.shape[:-2] + (2 * n,))
+    x, _ = scaled_lstsq(a6, b6)
+    return x[..., :3], x[..., 3:], rot

@@ -1,0 +1,327 @@
+"""Maximum likelihood on the bearing angles of both cameras (refinement of the closed forms).
+
+Unknowns ``theta = (xi_A, eta_A, R_A)`` at the window start (chart: ``R_A <- exp([dphi]x) R_A``, a
+rotation increment in N1). Every ray is modelled exactly, lever arms and camera offsets included, at
+its own camera's time (the cameras need not be synchronized):
+
+- camera 1 (in B1) to tag s of B2:  ``r = C_1^T (xi_A + eta_A t + R_A (beta_2 + C_2 s) - beta_1) - c_1``
+- camera 2 (in B2) to tag s of B1:  ``r = C_2^T (R_A^T (beta_1 + C_1 s - xi_A - eta_A t) - beta_2) - c_2``
+
+With per-tag rays (``CameraObservations.tag_bearings``) each ray is one observation; which tag it is
+is resolved per image by the assignment (over permutations) closest to the current prediction.
+Without them the midpoint bearing is used with ``s`` = the tags' mean offset. The residual of a
+measured unit bearing ``b`` is ``E^T (r / |r|) / sigma`` with ``E`` an orthonormal basis of the plane
+normal to ``b``: the bearing-angle error (two components) in units of sigma. Levenberg-Marquardt with
+analytic Jacobians, vectorized over observations.
+
+Covariance: ``(J^T J)^-1`` of the whitened problem at the optimum (the Gauss-Newton / Fisher
+information), propagated to the reported state by the linearization of ``coop_state_at_reference``.
+Order ``(P, V, dR)`` with ``R_hat = exp([dR]x) R`` (rotation error vector in B1). It counts the
+bearing noise only (the preintegrated IMU quantities are taken as exact).
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from vifuse_cli.geometry import hat, so3_exp
+from vifuse_cli.solvers.coop_common import Array, count_status, finish
+from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
+
+MAX_ITERATIONS = 30
+STEP_TOLERANCE = 1e-10  # squared step size in whitened units (sigma^2)
+SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
+
+
+@dataclass
+class _Obs:
+    """Stacked observations of one camera (n rays)."""
+
+    camera: int
+    times: Array
+    c1: Array
+    c2: Array
+    beta1: Array
+    beta2: Array
+    bearing: Array  # (n,3) measured, in the observing body frame
+    basis: Array  # (n,3,2)
+    sigma: Array
+    centre: Array  # (3,)
+    tags: Array  # (K,3) in the observed body
+    slots: int  # rays per image (K) when per-tag, else 1
+    tag_index: Array  # (n,) assigned tag (per-tag mode), or -1 = midpoint
+
+
+def _tangent_basis(b: Array) -> Array:
+    helper = np.where(np.abs(b[:, :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    e1 = np.cross(b, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(b, e1)
+    return np.stack([e1, e2], axis=2)
+
+
+def _stack(obs: CameraObservations, camera: int, use_tags: bool) -> _Obs | None:
+    imu = obs.imu
+    assert imu.rot_2 is not None and imu.beta_2 is not None
+    n = len(obs)
+    if n == 0:
+        return None
+    sigma = np.broadcast_to(np.asarray(obs.sigma_rad, float), (n,))
+    sigma = np.where(sigma > 0, sigma, SIGMA_FLOOR)
+    tags = np.asarray(obs.target_tags, float).reshape(-1, 3)
+    centre = np.asarray(obs.camera_centre, float)
+    per_tag = use_tags and obs.tag_bearings is not None and len(tags) > 0 and obs.tag_bearings.shape[1] == len(tags)
+    if per_tag:
+        rays = np.asarray(obs.tag_bearings, float)
+        k = rays.shape[1]
+        valid = np.all(np.isfinite(rays), axis=2)
+        img, slot = np.nonzero(valid)
+        if len(img) == 0:
+            per_tag = False
+    if per_tag:
+        b = rays[img, slot]
+        b = b / np.linalg.norm(b, axis=1, keepdims=True)
+        return _Obs(camera, imu.times[img], imu.rot_1[img], imu.rot_2[img], imu.beta_1[img], imu.beta_2[img], b,
+                    _tangent_basis(b), sigma[img], centre, tags, k, np.zeros(len(img), dtype=np.int64))
+    mid = tags.mean(axis=0, keepdims=True) if len(tags) else np.zeros((1, 3))
+    b = np.asarray(obs.bearings, float)
+    return _Obs(camera, imu.times, imu.rot_1, imu.rot_2, imu.beta_1, imu.beta_2, b, _tangent_basis(b), sigma,
+                centre, mid, 1, np.zeros(n, dtype=np.int64))
+
+
+def _image_groups(o: _Obs) -> tuple[Array, Array]:
+    """(image index per ray, slot index per ray) recovered from the stacked per-tag rays."""
+    _, img = np.unique(o.times, return_inverse=True)
+    slot = np.zeros(len(img), dtype=np.int64)
+    order = np.argsort(img, kind="stable")
+    counts = np.bincount(img)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot[order] = np.arange(len(img)) - np.repeat(starts, counts)
+    return img, slot
+
+
+def _rays_all_tags(o: _Obs, xi: Array, eta: Array, rot: Array) -> Array:
+    """Predicted unit rays for every observation and every tag: (n, K, 3)."""
+    if o.camera == 1:
+        g = o.beta2[:, None, :] + np.einsum("nij,kj->nki", o.c2, o.tags)
+        m = xi + (o.times[:, None] * eta)[:, None, :] + g @ rot.T - o.beta1[:, None, :]
+        r = np.einsum("nji,nkj->nki", o.c1, m) - o.centre
+    else:
+        q = o.beta1[:, None, :] + np.einsum("nij,kj->nki", o.c1, o.tags) - xi - (o.times[:, None] * eta)[:, None, :]
+        r = np.einsum("nji,nkj->nki", o.c2, q @ rot - o.beta2[:, None, :]) - o.centre
+    return r / np.linalg.norm(r, axis=2, keepdims=True)
+
+
+def _assign(o: _Obs, xi: Array, eta: Array, rot: Array) -> None:
+    """Resolve the tag of every ray: per image, the permutation with the least total angle."""
+    k = o.slots
+    if k == 1:
+        o.tag_index[:] = 0
+        return
+    u = _rays_all_tags(o, xi, eta, rot)  # (n, K, 3)
+    cost = 1.0 - np.einsum("ni,nki->nk", o.bearing, u)  # (n rays, K tags)
+    img, slot = _image_groups(o)
+    n_img = int(img.max()) + 1
+    grid = np.zeros((n_img, k, k))  # image, slot, tag (missing slots cost 0)
+    grid[img, slot] = cost
+    if k <= 4:
+        perms = np.array(list(itertools.permutations(range(k))))  # (P, K)
+        total = grid[:, np.arange(k)[None, :], perms].sum(axis=2)  # (n_img, P)
+        best = perms[np.argmin(total, axis=1)]  # (n_img, K)
+    else:  # greedy fallback for many tags
+        best = np.argmin(grid, axis=2)
+    o.tag_index[:] = best[img, slot]
+
+
+def _residuals(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool) -> tuple[Array, Array | None]:
+    """Whitened residuals (2n,) and Jacobian (2n, 9) over (xi, eta, dphi)."""
+    s = o.tags[o.tag_index]  # (n,3)
+    t = o.times
+    if o.camera == 1:
+        g = o.beta2 + np.einsum("nij,nj->ni", o.c2, s)
+        rg = g @ rot.T
+        m = xi + np.outer(t, eta) + rg - o.beta1
+        r = np.einsum("nji,nj->ni", o.c1, m) - o.centre
+    else:
+        q = o.beta1 + np.einsum("nij,nj->ni", o.c1, s) - xi - np.outer(t, eta)
+        rq = q @ rot  # R^T q
+        r = np.einsum("nji,nj->ni", o.c2, rq - o.beta2) - o.centre
+    norm = np.linalg.norm(r, axis=1)
+    u = r / norm[:, None]
+    res = np.einsum("nia,ni->na", o.basis, u) / o.sigma[:, None]
+    if not jacobian:
+        return res.ravel(), None
+    # d u = (I - u u^T)/|r| d r ; whitened, projected: E^T (I - u u^T) = E^T - (E^T u) u^T
+    etu = np.einsum("nia,ni->na", o.basis, u)
+    left = (np.swapaxes(o.basis, 1, 2) - etu[:, :, None] * u[:, None, :]) / (norm * o.sigma)[:, None, None]  # (n,2,3)
+    if o.camera == 1:
+        a = np.swapaxes(o.c1, 1, 2)  # C1^T, dr/dxi
+        d_phi = -a @ hat(rg)
+    else:
+        a = -np.einsum("nji,kj->nik", o.c2, rot)  # -C2^T R^T
+        d_phi = -a @ hat(q)  # C2^T R^T [q]x
+    jac = np.concatenate([left @ a, left @ (a * t[:, None, None]), left @ d_phi], axis=2)  # (n,2,9)
+    return res.ravel(), jac.reshape(-1, 9)
+
+
+def _stack_window(window: CoopWindow, use_tags: bool) -> list[_Obs]:
+    out = [o for o in (_stack(window.cam1, 1, use_tags),
+                       _stack(window.cam2, 2, use_tags) if window.cam2 is not None else None) if o is not None]
+    return out
+
+
+def _cost(obs: list[_Obs], xi: Array, eta: Array, rot: Array, assign: bool) -> float:
+    if assign:
+        for o in obs:
+            _assign(o, xi, eta, rot)
+    return float(sum(np.sum(_residuals(o, xi, eta, rot, False)[0] ** 2) for o in obs))
+
+
+def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: int = MAX_ITERATIONS
+           ) -> tuple[Array, Array, Array, float, Array, int]:
+    """Levenberg-Marquardt on the whitened bearing residuals; returns (xi, eta, R, cost, J^T J, iterations)."""
+    cost = _cost(obs, xi, eta, rot, assign=True)
+    damping = 1e-4
+    hess = np.eye(9)
+    it = 0
+    for it in range(1, max_iterations + 1):
+        parts = [_residuals(o, xi, eta, rot, True) for o in obs]
+        res = np.concatenate([p[0] for p in parts])
+        jac = np.concatenate([p[1] for p in parts])
+        hess = jac.T @ jac
+        grad = jac.T @ res
+        diag = np.maximum(np.diag(hess), 1e-12)
+        improved = False
+        for _ in range(8):
+            try:
+                step = -np.linalg.solve(hess + damping * np.diag(diag), grad)
+            except np.linalg.LinAlgError:
+                damping *= 10
+                continue
+            xi_n, eta_n = xi + step[:3], eta + step[3:6]
+            rot_n = so3_exp(step[6:]) @ rot
+            cost_n = _cost(obs, xi_n, eta_n, rot_n, assign=False)
+            if cost_n <= cost:
+                improved = True
+                break
+            damping *= 4
+        if not improved:
+            break
+        xi, eta, rot, cost = xi_n, eta_n, rot_n, cost_n
+        damping = max(damping / 3, 1e-9)
+        # Mahalanobis size of the step (whitened units): below 1e-5 sigma nothing changes any more
+        if float(step @ hess @ step) < STEP_TOLERANCE:
+            break
+        if it % 3 == 0:  # re-resolve tag assignment as the estimate moves
+            cost = _cost(obs, xi, eta, rot, assign=True)
+    parts = [_residuals(o, xi, eta, rot, True) for o in obs]
+    jac = np.concatenate([p[1] for p in parts])
+    return xi, eta, rot, cost, jac.T @ jac, it
+
+
+def start_unknowns(window: CoopWindow, sol: Solution) -> tuple[Array, Array, Array] | None:
+    """Window-start unknowns (xi_A, eta_A, R_A) from a solution's state at t_ref (inverse of coop_state_at_reference)."""
+    if "xi_a" in sol.extra:
+        return np.asarray(sol.extra["xi_a"]), np.asarray(sol.extra["eta_a"]), np.asarray(sol.extra["rot_a"])
+    if sol.position is None or sol.velocity is None or sol.rotation is None:
+        return None
+    ref = window.reference
+    assert ref.rot_2 is not None and ref.vel_2 is not None and ref.beta_2 is not None
+    c1, c2, t = ref.rot_1[0], ref.rot_2[0], float(ref.times[0])
+    rot_a = c1 @ sol.rotation @ c2.T
+    eta = c1 @ sol.velocity - rot_a @ ref.vel_2[0] + ref.vel_1[0]
+    xi = c1 @ sol.position - eta * t - rot_a @ ref.beta_2[0] + ref.beta_1[0]
+    return xi, eta, rot_a
+
+
+def reference_jacobian(window: CoopWindow, eta_a: Array, rot_a: Array, xi_a: Array) -> Array:
+    """d(P, V, dR) / d(xi_A, eta_A, dphi) at t_ref (9x9), see the module docstring for the order."""
+    ref = window.reference
+    assert ref.rot_2 is not None and ref.vel_2 is not None and ref.beta_2 is not None
+    c1t = ref.rot_1[0].T
+    t = float(ref.times[0])
+    g = np.zeros((9, 9))
+    g[0:3, 0:3] = c1t
+    g[0:3, 3:6] = t * c1t
+    g[0:3, 6:9] = -c1t @ hat(rot_a @ ref.beta_2[0])
+    g[3:6, 3:6] = c1t
+    g[3:6, 6:9] = -c1t @ hat(rot_a @ ref.vel_2[0])
+    g[6:9, 6:9] = c1t
+    return g
+
+
+def default_initializers() -> dict[str, Callable[[CoopWindow], Solution]]:
+    """The closed forms ML may start from (analytic when its module is available)."""
+    from vifuse_cli.solvers.coop_linear import solve_linear
+    from vifuse_cli.solvers.coop_separated import solve_separated
+
+    inits: dict[str, Callable[[CoopWindow], Solution]] = {"separated": solve_separated, "linear": solve_linear}
+    try:
+        from vifuse_cli.solvers.coop_analytic import solve_analytic
+    except ImportError:
+        pass
+    else:
+        inits = {"analytic": solve_analytic, **inits}
+    return inits
+
+
+def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use_tags: bool = True) -> Solution:
+    """Maximum likelihood (bearing angles, both cameras, lever arms exact) from the best closed form.
+
+    ``initial`` maps method name -> an already computed Solution (else the closed forms are run).
+    Every available start is ranked by the ML cost; LM runs from the best, and from the next ones
+    when that does not reach a residual RMS within 3 sigma. ``candidate_costs`` are the final
+    costs (sum of squared whitened residuals), the selected one first.
+    """
+    start = time.perf_counter()
+    status = count_status(window)
+    if status is not None:
+        return Solution(status=status, extra={"method": "ml"})
+    obs = _stack_window(window, use_tags)
+    if initial is None:
+        initial = {}
+        for name, fn in default_initializers().items():
+            try:
+                initial[name] = fn(window)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+                continue
+    starts = []
+    for name, sol in initial.items():
+        unk = start_unknowns(window, sol)
+        if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
+            continue
+        starts.append((_cost(obs, *unk, assign=True), name, unk))
+    if not starts:
+        return Solution(status="solver failed: no closed-form start", extra={"method": "ml"})
+    starts.sort(key=lambda s: s[0])
+    n_res = 2 * sum(len(o.times) for o in obs)
+    results = []
+    for _, name, (xi, eta, rot) in starts:
+        xi, eta, rot, cost, hess, iters = refine(obs, xi.copy(), eta.copy(), rot.copy())
+        results.append((cost, name, xi, eta, rot, hess, iters))
+        if np.sqrt(cost / max(n_res, 1)) < 3.0:  # whitened RMS: consistent with the noise
+            break
+    results.sort(key=lambda r: r[0])
+    cost, name, xi, eta, rot, hess, iters = results[0]
+    sigmas = np.concatenate([o.sigma for o in obs])
+    unweighted = np.concatenate([_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) * o.sigma[:, None]
+                                 for o in obs])
+    rms = float(np.sqrt(np.mean(np.sum(unweighted**2, axis=1))))
+    cov = None
+    cond = float(np.linalg.cond(hess))
+    sig_in = np.concatenate([np.broadcast_to(np.asarray(c.sigma_rad, float), (len(c),))
+                             for c in (window.cam1, window.cam2) if c is not None])
+    if np.all(sig_in > 0) and np.isfinite(cond) and cond < 1e15:
+        g = reference_jacobian(window, eta, rot, xi)
+        cov = g @ np.linalg.inv(hess) @ g.T
+        cov = 0.5 * (cov + cov.T)
+    extra = {"start": name, "iterations": iters, "per_tag": any(o.slots > 1 for o in obs),
+             "n_rays": int(len(sigmas)), "xi_a": xi, "eta_a": eta, "rot_a": rot,
+             "solve_us": (time.perf_counter() - start) * 1e6}
+    return finish(window, xi, eta, rot, "ml", candidate_costs=[r[0] for r in results], condition_number=cond,
+                  covariance=cov, extra=extra, residual=rms)

@@ -1,0 +1,226 @@
+"""``vifuse solve``: every window of a dataset through the chosen methods -> OUT/solutions.parquet.
+
+Windows come from ``vifuse_cli.window.read_windows(dataset, mode)`` (mode ``coop`` or ``single``).
+They are spread over a process pool (``workers``; BLAS pinned to one thread per worker so the pool
+does not oversubscribe the cores); each (window, method) gives one row of the ``solutions`` table
+(schemas/solutions.schema.json). A one-line summary per method goes to stderr.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from vifuse_cli.errors import DatasetError, UsageError
+from vifuse_cli.geometry import matrix_to_quat, roll_pitch_from_gravity
+from vifuse_cli.log import logger
+from vifuse_cli.schemas import load_table_schema
+from vifuse_cli.solvers.problem import CoopWindow, SingleWindow, Solution
+
+SOLVERS = ("coop", "single")
+_BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
+             "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+def _single_methods() -> tuple[dict[str, Callable[[SingleWindow], Solution]], str]:
+    try:
+        from vifuse_cli.solvers.single_agent import DEFAULT_SINGLE_METHOD, SINGLE_METHODS
+    except ImportError as exc:
+        raise UsageError("--solver single: the single-agent solvers are not installed in this build") from exc
+    return dict(SINGLE_METHODS), DEFAULT_SINGLE_METHOD
+
+
+def available_methods(solver: str) -> tuple[list[str], str]:
+    """(method names in report order, default method) for ``solver``."""
+    if solver == "coop":
+        from vifuse_cli.solvers.coop import DEFAULT_COOP_METHOD, coop_methods
+
+        return list(coop_methods()), DEFAULT_COOP_METHOD
+    if solver == "single":
+        methods, default = _single_methods()
+        return list(methods), default
+    raise UsageError(f"--solver {solver!r}: expected one of {', '.join(SOLVERS)}")
+
+
+def parse_methods(solver: str, methods: str | Sequence[str]) -> list[str]:
+    """``default``, ``all`` or a comma-separated list -> validated method names (UsageError otherwise)."""
+    names, default = available_methods(solver)
+    items = [m.strip() for m in (methods.split(",") if isinstance(methods, str) else methods) if m.strip()]
+    if not items:
+        raise UsageError(f"--method is empty; expected default, all, or some of {', '.join(names)}")
+    out: list[str] = []
+    for item in items:
+        chosen = names if item == "all" else [default] if item == "default" else [item]
+        for name in chosen:
+            if name not in names:
+                raise UsageError(f"--method {item!r}: unknown {solver} method; expected default, all, "
+                                 f"or some of {', '.join(names)}")
+            if name not in out:
+                out.append(name)
+    return out
+
+
+def _nan_to_none(x: Any) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def solution_row(window: CoopWindow | SingleWindow, solver: str, method: str, sol: Solution) -> dict[str, Any]:
+    """One row of the solutions table (schema column names) from a Solution."""
+    row: dict[str, Any] = {
+        "window_id": int(window.window_id), "solver": solver, "method": method,
+        "t_ref_ns": int(window.t_ref_ns), "status": sol.status,
+        "n_candidates": len(sol.candidate_costs), "candidate_costs": [float(c) for c in sol.candidate_costs],
+        "residual_rms_rad": _nan_to_none(sol.residual_rms_rad),
+        "covariance": None if sol.covariance is None else [float(c) for c in np.asarray(sol.covariance).ravel()],
+        "condition_number": _nan_to_none(sol.condition_number),
+        "runtime_us": float(sol.extra.get("runtime_us", 0.0)),
+    }
+    if isinstance(window, CoopWindow):
+        row["observer"], row["target"] = window.observer, window.target
+    else:
+        row["observer"], row["target"] = window.agent, None
+        row["feature_ids"] = list(window.feature_ids) if sol.features is not None else None
+    for prefix, vec in (("p", sol.position), ("v", sol.velocity), ("g", sol.gravity), ("ba", sol.accel_bias),
+                        ("bg", sol.gyro_bias)):
+        if vec is not None:
+            for axis, value in zip("xyz", np.asarray(vec, float), strict=True):
+                row[prefix + axis] = float(value)
+    if sol.rotation is not None:
+        for axis, value in zip(("qx", "qy", "qz", "qw"), matrix_to_quat(sol.rotation), strict=True):
+            row[axis] = float(value)
+    if sol.gravity is not None:
+        roll, pitch = roll_pitch_from_gravity(sol.gravity)
+        row["roll"], row["pitch"] = float(roll), float(pitch)
+    if sol.features is not None:
+        row["features_xyz"] = [float(x) for x in np.asarray(sol.features, float).ravel()]
+    return row
+
+
+def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[str]) -> list[dict[str, Any]]:
+    """All rows of one window (pure apart from timing)."""
+    import time
+
+    if solver == "coop":
+        from vifuse_cli.solvers.coop import solve_coop_window
+
+        sols = solve_coop_window(window, methods)  # type: ignore[arg-type]
+        return [solution_row(window, solver, name, sol) for name, sol in sols.items()]
+    table, _ = _single_methods()
+    rows = []
+    for name in methods:
+        start = time.perf_counter()
+        try:
+            sol = table[name](window)  # type: ignore[arg-type]
+        except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
+            sol = Solution(status=f"solver failed: {type(exc).__name__}: {exc}")
+        sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
+        rows.append(solution_row(window, solver, name, sol))
+    return rows
+
+
+def _solve_chunk(args: tuple[list, str, list[str]]) -> list[dict[str, Any]]:
+    windows, solver, methods = args
+    return [row for w in windows for row in solve_window(w, solver, methods)]
+
+
+def solve_windows(windows: Iterable[CoopWindow | SingleWindow], solver: str, methods: list[str],
+                  workers: int = 1) -> list[dict[str, Any]]:
+    """Rows for every window and method; ``workers > 1`` uses a process pool (BLAS threads pinned to 1)."""
+    windows = list(windows)
+    if workers == 0:
+        workers = os.cpu_count() or 1
+    if workers < 0:
+        raise UsageError(f"--workers {workers}: expected 0 (all cores) or a positive number")
+    if workers == 1 or len(windows) < 2 * workers:
+        return _solve_chunk((windows, solver, methods))
+    n_chunks = min(len(windows), 4 * workers)
+    chunks = [windows[i::n_chunks] for i in range(n_chunks)]
+    import multiprocessing
+
+    saved = {k: os.environ.get(k) for k in _BLAS_ENV}
+    os.environ.update({k: "1" for k in _BLAS_ENV})  # inherited by the spawned workers before numpy loads
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            parts = list(pool.map(_solve_chunk, [(c, solver, methods) for c in chunks]))
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    rows = [r for part in parts for r in part]
+    rows.sort(key=lambda r: (r["window_id"], r["observer"], r["target"] or "", methods.index(r["method"])))
+    return rows
+
+
+def rows_table(rows: list[dict[str, Any]]) -> pa.Table:
+    """The solutions table (schema order and types) from row dicts."""
+    schema = load_table_schema("solutions").arrow()
+    return pa.Table.from_pylist(rows, schema=schema)
+
+
+def summarize(rows: list[dict[str, Any]], solver: str, methods: list[str]) -> list[str]:
+    """One line per method: windows, ok share, median residual, median runtime, main failure reasons."""
+    lines = []
+    for name in methods:
+        mine = [r for r in rows if r["method"] == name]
+        ok = [r for r in mine if r["status"] == "ok"]
+        res = [r["residual_rms_rad"] for r in ok if r["residual_rms_rad"] is not None]
+        rt = [r["runtime_us"] for r in mine]
+        reasons: dict[str, int] = {}
+        for r in mine:
+            if r["status"] != "ok":
+                key = r["status"].split(":")[0]
+                reasons[key] = reasons.get(key, 0) + 1
+        share = 100.0 * len(ok) / len(mine) if mine else 0.0
+        line = (f"solve {solver}/{name}: {len(mine)} windows, {len(ok)} ok ({share:.1f}%)"
+                + (f", median residual {1e3 * float(np.median(res)):.3g} mrad" if res else "")
+                + (f", median {float(np.median(rt)):.0f} us/window" if rt else ""))
+        if reasons:
+            line += "; " + ", ".join(f"{v} {k}" for k, v in sorted(reasons.items(), key=lambda kv: -kv[1]))
+        lines.append(line)
+    return lines
+
+
+def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequence[str] = "default",
+                  workers: int = 0) -> Path:
+    """Solve every window of ``dataset`` with ``methods``; write ``dataset/solutions.parquet``; return its path.
+
+    Existing rows of the *other* solver are kept, so ``--solver coop`` and ``--solver single`` runs add up.
+    """
+    from vifuse_cli.io.store import read_table, table_path, write_table
+
+    if solver not in SOLVERS:
+        raise UsageError(f"--solver {solver!r}: expected one of {', '.join(SOLVERS)}")
+    names = parse_methods(solver, methods)
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise DatasetError(f"{dataset}: not a dataset folder (run vifuse window first)")
+    try:
+        from vifuse_cli.window import read_windows
+    except ImportError as exc:
+        raise DatasetError(f"{dataset}: cannot read windows: the window stage is not available ({exc})") from exc
+    windows = list(read_windows(dataset, solver))
+    rows = solve_windows(windows, solver, names, workers)
+    table = rows_table(rows)
+    if table_path(dataset, "solutions").exists():
+        old = read_table(dataset, "solutions")
+        keep = old.filter(pc.not_equal(old["solver"], solver))
+        if keep.num_rows:
+            table = pa.concat_tables([keep, table.cast(keep.schema)])
+    path = write_table(table, dataset, "solutions")
+    if not windows:
+        logger.warning("solve %s: %s has no %s windows; wrote an empty solutions table", solver, dataset, solver)
+    for line in summarize(rows, solver, names):
+        logger.info(line)
+    return path
