@@ -141,16 +141,19 @@ def procrustes_rotation(nu: Array, mu: Array, weights: Array) -> tuple[Array, fl
 
 
 def solve_translation(window: CoopWindow, rot_a: Array, reweight: int = 2,
-                      angular: bool = True) -> tuple[Array, Array, float]:
+                      angular: bool = True, both_cameras: bool = True) -> tuple[Array, Array, float]:
     """(xi_A, eta_A) with R_A fixed, lambda eliminated by projection.
 
     Every midpoint bearing d (mu_j, or R_A nu_j for camera 2) gives ``(I - d d^T)(xi_A + eta_A t + R_A o - f) = 0``
     (``o``/``f`` = offset_rot / offset_fixed). With ``angular`` the rows are divided by ``sigma_j lambda_j``
     (``lambda_j`` from the previous pass, ``reweight`` passes), which turns the algebraic residual in metres
     into the bearing angle; without it this is the paper's unweighted algebraic least squares.
+    ``both_cameras=False`` uses camera 1's rows only (eq. 7 of Sigma_Lin).
     Returns (xi_A, eta_A, condition number of the column-equilibrated 2n x 6 system).
     """
     rows1, rows2 = camera_rows(window)
+    if not both_cameras:
+        rows2 = None
     dirs, times, rhs_vec, sig = [], [], [], []
     for rows, rot in ((rows1, np.eye(3)), (rows2, rot_a)):
         if rows is None:

@@ -107,7 +107,7 @@ def solve_linear(window: CoopWindow) -> Solution:
         theta, cond = np.linalg.lstsq(a, b, rcond=None)[0], float("inf")
     raw_r = theta[6:].reshape(3, 3)
     rot_a = project_to_so3(raw_r)
-    xi, eta, _ = solve_translation(window, rot_a, angular=False)
+    xi, eta, _ = solve_translation(window, rot_a, angular=False, both_cameras=False)
     return finish(window, xi, eta, rot_a, "linear", condition_number=cond,
                   extra={"r_orthonormality": float(np.linalg.norm(raw_r - rot_a)),
                          "lever_arms": has_lever_arms(window),

@@ -1,0 +1,80 @@
+"""The solve stage: method parsing, rows conforming to the solutions schema, process pool, summary."""
+
+from __future__ import annotations
+
+import logging
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from vifuse_cli.errors import DatasetError, UsageError
+from vifuse_cli.geometry import quat_to_matrix, rotation_error_deg
+from vifuse_cli.io.store import read_table
+from vifuse_cli.simulate.trajectory import random_flight
+from vifuse_cli.simulate.windows import coop_truth, exact_coop_window
+from vifuse_cli.solvers import solve_dataset
+from vifuse_cli.solvers.dataset import parse_methods, rows_table, solve_windows, summarize
+
+
+@pytest.fixture(scope="module")
+def windows():
+    flight = random_flight(np.random.default_rng(7))
+    rng = np.random.default_rng(8)
+    out = [exact_coop_window(flight, "drone0", "drone1", 4.0 + k, 2.0, sigma_rad=1e-3, rng=rng, window_id=k,
+                             tags_1=[[0, 0.1, 0], [0, -0.1, 0]], tags_2=[[0.1, 0, 0], [-0.1, 0, 0]])
+           for k in range(4)]
+    return flight, out
+
+
+def test_parse_methods():
+    assert parse_methods("coop", "default") == ["ml"]
+    assert parse_methods("coop", "linear, ml,linear") == ["linear", "ml"]
+    assert set(parse_methods("coop", "all")) >= {"linear", "separated", "ml"}
+    with pytest.raises(UsageError, match="'fancy': unknown coop method; expected default, all, or some of linear"):
+        parse_methods("coop", "fancy")
+    with pytest.raises(UsageError, match="--solver 'both'"):
+        parse_methods("both", "default")
+
+
+def test_rows_conform_and_match_truth(windows):
+    flight, ws = windows
+    rows = solve_windows(ws, "coop", ["linear", "separated", "ml"], workers=1)
+    table = rows_table(rows)
+    assert table.num_rows == 3 * len(ws)
+    df = table.to_pandas()
+    ml = df[df.method == "ml"]
+    assert (ml.status == "ok").all() and (ml.solver == "coop").all()
+    for _, r in ml.iterrows():
+        p, v, rot = coop_truth(flight, "drone0", "drone1", r.t_ref_ns / 1e9)
+        assert np.linalg.norm([r.px - p[0], r.py - p[1], r.pz - p[2]]) / np.linalg.norm(p) < 0.02
+        assert rotation_error_deg(quat_to_matrix([r.qx, r.qy, r.qz, r.qw]), rot) < 0.5
+        assert len(r.covariance) == 81 and r.n_candidates >= 1 and r.runtime_us > 0
+    lines = summarize(rows, "coop", ["linear", "ml"])
+    assert len(lines) == 2 and lines[1].startswith("solve coop/ml: 4 windows, 4 ok (100.0%), median residual")
+
+
+def test_process_pool_gives_the_same_rows(windows):
+    _, ws = windows
+    serial = solve_windows(ws, "coop", ["separated"], workers=1)
+    pooled = solve_windows(ws * 2, "coop", ["separated"], workers=2)
+    assert [r["window_id"] for r in pooled] == sorted([r["window_id"] for r in serial] * 2)
+    assert pooled[0]["px"] == pytest.approx(serial[0]["px"], rel=1e-12)
+
+
+def test_solve_dataset_writes_table(tmp_path, windows, monkeypatch, caplog):
+    _, ws = windows
+    fake = types.ModuleType("vifuse_cli.window")
+    fake.read_windows = lambda dataset, mode: list(ws) if mode == "coop" else []
+    monkeypatch.setitem(sys.modules, "vifuse_cli.window", fake)
+    logger = logging.getLogger("vifuse")
+    logger.propagate = True
+    with caplog.at_level(logging.INFO, logger="vifuse"):
+        path = solve_dataset(tmp_path, solver="coop", methods="linear,ml", workers=1)
+    assert path.exists()
+    table = read_table(tmp_path, "solutions")
+    assert table.num_rows == 8
+    assert sum("solve coop/" in m for m in caplog.messages) == 2
+    with pytest.raises(DatasetError, match="not a dataset folder"):
+        solve_dataset(tmp_path / "missing")

@@ -1,0 +1,216 @@
+"""Cooperative solvers: noise-free exactness against the kinematic truth, degeneracy statuses,
+tag assignment, unsynchronized cameras, covariance and the Cramer-Rao machinery."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vifuse_cli.geometry import rotation_error_deg, so3_exp
+from vifuse_cli.simulate.trajectory import random_flight
+from vifuse_cli.simulate.windows import coop_truth, exact_coop_window
+from vifuse_cli.solvers.coop import coop_methods, solve_coop_window
+from vifuse_cli.solvers.coop_common import camera_rows, procrustes_rotation
+from vifuse_cli.solvers.coop_crb import ImuErrorModel, coop_crb, truth_imu_model
+from vifuse_cli.solvers.coop_linear import solve_linear, solve_linear_batch
+from vifuse_cli.solvers.coop_ml import _residuals, _stack_window, solve_ml
+from vifuse_cli.solvers.coop_separated import solve_separated
+from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, ImuNoiseParams, Preintegrated
+
+OBS, TGT = "drone0", "drone1"
+LEVER = dict(camera_centre_1=[0.06, 0.01, 0.03], camera_centre_2=[0.05, -0.02, 0.02],
+             tags_1=[[0.0, 0.1, 0.03], [0.0, -0.1, 0.03]], tags_2=[[0.1, 0.0, 0.02], [-0.1, 0.0, 0.02]])
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return random_flight(np.random.default_rng(11))
+
+
+def _errors(sol, truth):
+    p, v, r = truth
+    return (np.linalg.norm(sol.position - p) / np.linalg.norm(p), np.linalg.norm(sol.velocity - v) / np.linalg.norm(v),
+            float(np.radians(rotation_error_deg(sol.rotation, r))))
+
+
+# (method, lever arms, two cameras) -> exact?   What each method claims (module docstrings).
+CLAIMS = [
+    ("linear", False, True, True), ("linear", False, False, True), ("linear", True, False, True),
+    ("linear", True, True, False),  # eq. 9 assumes antiparallel pair rays
+    ("separated", False, True, True),
+    ("separated", True, True, False),  # Procrustes assumes antiparallel pair rays
+    ("ml", False, True, True), ("ml", False, False, True), ("ml", True, True, True), ("ml", True, False, True),
+]
+
+
+@pytest.mark.parametrize("method,lever,two,exact", CLAIMS)
+@pytest.mark.parametrize("at", ["end", "start"])
+def test_noise_free_exactness(flight, method, lever, two, exact, at):
+    t0, length = 5.0, 3.0
+    w = exact_coop_window(flight, OBS, TGT, t0, length, rate_2=30.0 if two else None, at=at, **(LEVER if lever else {}))
+    truth = coop_truth(flight, OBS, TGT, t0 + (length if at == "end" else 0.0))
+    sol = coop_methods()[method](w)
+    assert sol.status == "ok", sol.status
+    errs = _errors(sol, truth)
+    if exact:
+        assert max(errs) < 1e-8, errs
+        assert sol.residual_rms_rad < 1e-8
+    else:  # biased by about lever / distance, but close
+        assert 1e-6 < max(errs) < 0.1, errs
+
+
+def test_ml_unsynchronized_and_shuffled_tags(flight):
+    """Camera 2 delayed 13 ms (no synchronized pair) and tag rays in random slot order: ml still exact."""
+    rng = np.random.default_rng(2)
+    w = exact_coop_window(flight, OBS, TGT, 6.0, 2.5, delay_2=0.013, **LEVER)
+    assert len(w.sync_pairs) == 0
+    tb = w.cam1.tag_bearings.copy()
+    swap = rng.random(len(tb)) < 0.5
+    tb[swap] = tb[swap][:, ::-1]
+    tb[3, 0] = np.nan  # a missed tag
+    w = dataclasses.replace(w, cam1=dataclasses.replace(w.cam1, tag_bearings=tb))
+    sol = solve_ml(w)
+    assert sol.status == "ok"
+    assert sol.extra["per_tag"] and sol.extra["n_rays"] == 2 * (len(w.cam1) + len(w.cam2)) - 1
+    assert max(_errors(sol, coop_truth(flight, OBS, TGT, 8.5))) < 1e-8
+    assert solve_separated(w).status.startswith("no synchronized camera pairs: 0")
+
+
+def test_batch_linear_matches_single(flight):
+    windows = [exact_coop_window(flight, OBS, TGT, 4.0 + 0.3 * k, 2.0, sigma_rad=1e-3, rng=np.random.default_rng(k))
+               for k in range(4)]
+    rows = [camera_rows(w) for w in windows]
+    mu = np.stack([r[0].direction for r in rows])
+    t = np.stack([r[0].times for r in rows])
+    u = np.stack([r[0].offset_rot for r in rows])
+    v = np.stack([r[0].offset_fixed for r in rows])
+    i, j = windows[0].sync_pairs.T
+    nu_s = np.stack([r[1].direction[j] for r in rows])
+    mu_s = np.stack([r[0].direction[i] for r in rows])
+    xi, eta, rot = solve_linear_batch(mu, t, u, v, nu_s, mu_s)
+    for k, w in enumerate(windows):
+        sol = solve_linear(w)
+        np.testing.assert_allclose(rot[k], sol.extra["rot_a"], atol=1e-10)
+        np.testing.assert_allclose(xi[k], sol.extra["xi_a"], atol=1e-9)
+        np.testing.assert_allclose(eta[k], sol.extra["eta_a"], atol=1e-9)
+
+
+def test_procrustes_recovers_planted_rotation():
+    rng = np.random.default_rng(0)
+    rot = so3_exp(rng.normal(size=3))
+    mu = rng.normal(size=(20, 3))
+    mu /= np.linalg.norm(mu, axis=1, keepdims=True)
+    nu = -mu @ rot  # R nu = -mu
+    est, ratio = procrustes_rotation(nu, mu, np.ones(20))
+    np.testing.assert_allclose(est, rot, atol=1e-12)
+    assert ratio > 0.1
+
+
+def _constant_velocity_window(rel_velocity: np.ndarray, n: int = 40) -> CoopWindow:
+    """Both drones unaccelerated (hovering attitude, specific force = +g up): MOM 2019 Property 1."""
+    g = 9.81
+    r1, r2 = so3_exp([0.1, -0.2, 0.3]), so3_exp([-0.2, 0.1, 1.0])
+    dp = np.array([2.0, 0.5, 0.3])
+    times = np.linspace(0.0, 3.0, n)
+    up = np.array([0.0, 0.0, g])
+
+    def pre(ts):
+        f1, f2 = r1.T @ up, r2.T @ up
+        eye = np.broadcast_to(np.eye(3), (len(ts), 3, 3)).copy()
+        return Preintegrated(ts, eye, np.outer(ts, f1), 0.5 * np.outer(ts**2, f1), eye.copy(), np.outer(ts, f2),
+                             0.5 * np.outer(ts**2, f2))
+
+    rel_w = dp + np.outer(times, rel_velocity)
+    b1 = rel_w @ r1
+    b1 /= np.linalg.norm(b1, axis=1, keepdims=True)
+    b2 = -rel_w @ r2
+    b2 /= np.linalg.norm(b2, axis=1, keepdims=True)
+    sig = np.full(n, 1e-3)
+    cam1 = CameraObservations(pre(times), b1, sig)
+    cam2 = CameraObservations(pre(times), b2, sig)
+    pairs = np.stack([np.arange(n), np.arange(n)], axis=1)
+    return CoopWindow(0, "a", "b", 0, 3_000_000_000, g, cam1, cam2, pairs, pre(np.array([3.0])))
+
+
+def test_no_relative_acceleration_is_flagged():
+    w = _constant_velocity_window(np.array([0.3, -0.2, 0.1]))
+    for name in ("linear", "ml"):
+        sol = coop_methods()[name](w)
+        assert sol.status.startswith("no relative acceleration: scale signal-to-noise"), (name, sol.status)
+        assert sol.position is None and sol.rotation is not None
+    sol = solve_separated(w)  # the rotation itself is fine (Property 2), the scale is not
+    assert sol.status.startswith("no relative acceleration")
+    truth_r = so3_exp([0.1, -0.2, 0.3]).T @ so3_exp([-0.2, 0.1, 1.0])
+    assert rotation_error_deg(sol.rotation, truth_r) < 1e-6
+
+
+def test_collinear_pairs_are_flagged():
+    w = _constant_velocity_window(np.zeros(3))  # fixed relative position: every pair along one axis
+    sol = solve_separated(w)
+    assert sol.status.startswith("collinear bearings: angular spread"), sol.status
+    assert sol.extra["collinear_spread_rad"] < 1e-6 and "(Property 2)" in sol.status
+
+
+def test_too_few_bearings(flight):
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 0.07, rate_2=None)
+    assert len(w.cam1) == 3
+    for name in coop_methods():
+        assert coop_methods()[name](w).status.startswith("too few bearings: 3"), name
+
+
+def test_ml_jacobian_matches_finite_differences(flight):
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 1.0, delay_2=0.01, **LEVER)
+    rng = np.random.default_rng(4)
+    xi, eta, rot = rng.normal(size=3) + [2, 0, 0], rng.normal(size=3), so3_exp(rng.normal(size=3) * 0.3)
+    for o in _stack_window(w, True):
+        _, jac = _residuals(o, xi, eta, rot, True)
+        h = 1e-6
+        num = []
+        for e in np.eye(9):
+            args_p = (xi + h * e[:3], eta + h * e[3:6], so3_exp(h * e[6:]) @ rot)
+            args_m = (xi - h * e[:3], eta - h * e[3:6], so3_exp(-h * e[6:]) @ rot)
+            num.append((_residuals(o, *args_p, False)[0] - _residuals(o, *args_m, False)[0]) / (2 * h))
+        np.testing.assert_allclose(jac, np.stack(num, axis=1), rtol=1e-5, atol=1e-3)
+
+
+def test_ml_covariance_equals_bearing_only_bound(flight):
+    """The Gauss-Newton covariance (analytic Jacobians) equals the finite-difference Cramer-Rao bound."""
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 2.0, **LEVER)
+    sig = 1e-3
+    w = dataclasses.replace(w, cam1=dataclasses.replace(w.cam1, sigma_rad=np.full(len(w.cam1), sig)),
+                            cam2=dataclasses.replace(w.cam2, sigma_rad=np.full(len(w.cam2), sig)))
+    sol = solve_ml(w)
+    crb = coop_crb(w, sol.extra["xi_a"], sol.extra["eta_a"], sol.extra["rot_a"])
+    np.testing.assert_allclose(sol.covariance, crb, rtol=1e-4, atol=1e-12 * np.max(np.abs(crb)))
+
+
+def test_imu_error_covariance_matches_samples(flight):
+    model = truth_imu_model(flight, OBS, 5.0, 1.0, ImuNoiseParams(accel_random_walk=0.05), rate=200.0)
+    idx = np.array([50, 120, 200])
+    cov = model.covariance(idx)
+    rng = np.random.default_rng(5)
+    samples = np.stack([model.sample(rng)[idx, :9].ravel() for _ in range(1500)])
+    emp = np.cov(samples.T)
+    d = np.sqrt(np.diag(cov))
+    assert np.all(d > 0)
+    np.testing.assert_allclose(np.diag(emp), np.diag(cov), rtol=0.15)
+    corr_emp = emp / np.outer(d, d)
+    corr = cov / np.outer(d, d)
+    assert np.max(np.abs(corr_emp - corr)) < 0.12
+
+
+def test_imu_error_model_shapes():
+    times = np.linspace(0, 1, 11)
+    m = ImuErrorModel(times, np.broadcast_to(np.eye(3), (11, 3, 3)), np.tile([0, 0, 9.81], (11, 1)), ImuNoiseParams())
+    assert m.covariance(np.array([0, 10])).shape == (18, 18)
+    assert np.allclose(m.covariance(np.array([0]))[:9, :9], 0.0)
+
+
+def test_solve_coop_window_shares_starts(flight):
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 2.0, sigma_rad=1e-3, rng=np.random.default_rng(3))
+    sols = solve_coop_window(w, ["ml", "linear"])
+    assert list(sols) == ["ml", "linear"]
+    assert sols["ml"].extra["runtime_us"] >= sols["linear"].extra["runtime_us"]
+    assert sols["ml"].residual_rms_rad < 3e-3
