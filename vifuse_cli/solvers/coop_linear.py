@@ -114,6 +114,47 @@ def solve_linear(window: CoopWindow) -> Solution:
                          "solve_us": (time.perf_counter() - start) * 1e6})
 
 
+def solve_linear_weighted(window: CoopWindow, passes: int = 3) -> Solution:
+    """Sigma_Lin re-weighted into bearing angles (not the paper's C; an initializer for ``ml``).
+
+    Same system as :func:`solve_linear`, but each projected eq.-7 row is divided by ``sigma_j lambda_j``
+    (``lambda_j`` from the previous pass, first pass unweighted) and each eq.-9 row by its pair's sigma,
+    which removes the pull toward zero scale (DESIGN.md pitfalls). R_A projected onto SO(3), then
+    (xi_A, eta_A) re-solved with angular weights from both cameras.
+    """
+    status = count_status(window)
+    if status is None and len(window.cam1) < 8 and len(window.sync_pairs) < 3:
+        status = f"too few bearings: {len(window.cam1)} camera-1 bearings (need 8)"
+    if status is not None:
+        return Solution(status=status, extra={"method": "linear-weighted"})
+    rows1, rows2 = camera_rows(window)
+    nu_s, mu_s = _sync_rows(window, rows1.direction)
+    a, b = linear_system(rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu_s, mu_s)
+    n = len(rows1)
+    sigma1 = np.where(rows1.sigma > 0, rows1.sigma, 1.0)
+    row_w = np.ones(a.shape[0])
+    if nu_s is not None and rows2 is not None:
+        i, j = window.sync_pairs[:, 0], window.sync_pairs[:, 1]
+        s2 = np.sqrt(rows1.sigma[i] ** 2 + rows2.sigma[j] ** 2)
+        row_w[2 * n:] = np.repeat(1.0 / np.where(s2 > 0, s2, 1.0), 3)
+    theta = np.zeros(15)
+    cond = float("inf")
+    for it in range(passes):
+        w = row_w.copy()
+        if it > 0:
+            ray = theta[0:3] + np.outer(rows1.times, theta[3:6]) + rows1.offset_rot @ theta[6:].reshape(3, 3).T \
+                - rows1.offset_fixed
+            lam = np.abs(np.einsum("ni,ni->n", rows1.direction, ray))
+            lam = np.maximum(lam, 1e-3 * max(float(np.median(lam)), 1e-9))
+            w[:2 * n] = np.repeat(1.0 / (sigma1 * lam), 2)
+        else:
+            w[:2 * n] = np.repeat(1.0 / sigma1, 2)
+        theta, cond = scaled_lstsq(a * w[:, None], b * w)
+    rot_a = project_to_so3(theta[6:].reshape(3, 3))
+    xi, eta, _ = solve_translation(window, rot_a, reweight=2, angular=True)
+    return finish(window, xi, eta, rot_a, "linear-weighted", condition_number=float(cond))
+
+
 def solve_linear_batch(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None = None,
                        mu_sync: Array | None = None) -> tuple[Array, Array, Array]:
     """Closed form C for a batch of windows with equal bearing counts, all in one numpy pass.

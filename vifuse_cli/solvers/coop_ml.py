@@ -30,10 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from vifuse_cli.geometry import hat, so3_exp
-from vifuse_cli.solvers.coop_common import Array, count_status, finish
+from vifuse_cli.solvers.coop_common import Array, count_status, finish, solve_translation
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
 
 MAX_ITERATIONS = 30
+CONSISTENT_RMS = 3.0  # whitened residual RMS below which a start is accepted without trying others
 STEP_TOLERANCE = 1e-10  # squared step size in whitened units (sigma^2)
 SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
 
@@ -255,12 +256,68 @@ def reference_jacobian(window: CoopWindow, eta_a: Array, rot_a: Array, xi_a: Arr
     return g
 
 
+def _mean_specific_force(times: Array, beta: Array) -> Array:
+    """Least-squares ``c`` in ``beta(t) ~ c t^2 / 2 + d t^3``: the window's mean specific force (in N)."""
+    basis = np.stack([0.5 * times**2, times**3], axis=1)
+    coef, *_ = np.linalg.lstsq(basis, beta, rcond=None)
+    return coef[0]
+
+
+def _rotation_between(a: Array, b: Array) -> Array:
+    """Smallest rotation taking unit direction ``a`` to ``b``."""
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(a @ b)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else so3_exp(np.pi * _any_normal(a))
+    return so3_exp(axis / s * np.arctan2(s, c))
+
+
+def _any_normal(a: Array) -> Array:
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    n = np.cross(a, helper)
+    return n / np.linalg.norm(n)
+
+
+def yaw_sweep_starts(window: CoopWindow, steps: int = 36, keep: int = 4) -> dict[str, Solution]:
+    """Starts for windows without synchronized pairs (one camera, or delayed camera 2).
+
+    Both bodies' mean specific force over the window points (nearly) up in N1 and N2 (the relative
+    rotation must map one to the other: roll and pitch of R_A); the heading about that axis is swept
+    in ``steps`` steps, (xi_A, eta_A) solved linearly for each (angular weights, both cameras), and the
+    ``keep`` best local minima of the midpoint residual over the heading returned (as window-start unknowns in ``extra``).
+    """
+    from vifuse_cli.solvers.coop_common import residual_rms
+
+    imu = window.cam1.imu
+    assert imu.beta_2 is not None
+    up_1 = _mean_specific_force(imu.times, imu.beta_1)
+    up_2 = _mean_specific_force(imu.times, imu.beta_2)
+    if not (np.linalg.norm(up_1) > 0 and np.linalg.norm(up_2) > 0):
+        return {}
+    up_1, up_2 = up_1 / np.linalg.norm(up_1), up_2 / np.linalg.norm(up_2)
+    base = _rotation_between(up_2, up_1)
+    scored = []
+    for psi in np.arange(steps) * (2 * np.pi / steps):
+        rot = so3_exp(up_1 * psi) @ base
+        xi, eta, _ = solve_translation(window, rot, reweight=1, angular=True)
+        scored.append((residual_rms(window, xi, eta, rot), psi, xi, eta, rot))
+    costs = np.array([r[0] for r in scored])
+    # local minima of the cost around the circle (distinct basins), best first
+    minima = [k for k in range(steps) if costs[k] <= costs[k - 1] and costs[k] <= costs[(k + 1) % steps]]
+    minima.sort(key=lambda k: costs[k])
+    return {f"yaw-sweep {np.degrees(scored[k][1]):.0f}": Solution(extra={"xi_a": scored[k][2], "eta_a": scored[k][3],
+                                                                          "rot_a": scored[k][4]})
+            for k in minima[:keep]}
+
+
 def default_initializers() -> dict[str, Callable[[CoopWindow], Solution]]:
     """The closed forms ML may start from (analytic when its module is available)."""
-    from vifuse_cli.solvers.coop_linear import solve_linear
+    from vifuse_cli.solvers.coop_linear import solve_linear, solve_linear_weighted
     from vifuse_cli.solvers.coop_separated import solve_separated
 
-    inits: dict[str, Callable[[CoopWindow], Solution]] = {"separated": solve_separated, "linear": solve_linear}
+    inits: dict[str, Callable[[CoopWindow], Solution]] = {"separated": solve_separated,
+                                                          "linear-weighted": solve_linear_weighted,
+                                                          "linear": solve_linear}
     try:
         from vifuse_cli.solvers.coop_analytic import solve_analytic
     except ImportError:
@@ -290,6 +347,8 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 initial[name] = fn(window)
             except (np.linalg.LinAlgError, ValueError, FloatingPointError):
                 continue
+    if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
+        initial = {**initial, **yaw_sweep_starts(window)}
     starts = []
     for name, sol in initial.items():
         unk = start_unknowns(window, sol)
@@ -301,11 +360,25 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     starts.sort(key=lambda s: s[0])
     n_res = 2 * sum(len(o.times) for o in obs)
     results = []
-    for _, name, (xi, eta, rot) in starts:
+    queue = [(name, unk) for _, name, unk in starts]
+    flipped = False
+    while queue:
+        name, (xi, eta, rot) = queue.pop(0)
         xi, eta, rot, cost, hess, iters = refine(obs, xi.copy(), eta.copy(), rot.copy())
         results.append((cost, name, xi, eta, rot, hess, iters))
-        if np.sqrt(cost / max(n_res, 1)) < 3.0:  # whitened RMS: consistent with the noise
+        if np.sqrt(cost / max(n_res, 1)) < CONSISTENT_RMS:  # whitened RMS consistent with the noise
             break
+        if not queue and not flipped and len(window.sync_pairs) < 2:
+            # one-camera windows have a mirror basin near a half turn about gravity: try the flip
+            flipped = True
+            best = min(results, key=lambda r: r[0])
+            up = _mean_specific_force(window.cam1.imu.times, window.cam1.imu.beta_1)
+            up = up / max(np.linalg.norm(up), 1e-12)
+            for axis_name, axis in (("up", up), ("x", best[4] @ np.array([1.0, 0, 0])),
+                                    ("y", best[4] @ np.array([0, 1.0, 0]))):
+                rot_f = so3_exp(np.pi * axis) @ best[4]
+                xi_f, eta_f, _ = solve_translation(window, rot_f, reweight=1, angular=True)
+                queue.append((f"{best[1]} flipped {axis_name}", (xi_f, eta_f, rot_f)))
     results.sort(key=lambda r: r[0])
     cost, name, xi, eta, rot, hess, iters = results[0]
     sigmas = np.concatenate([o.sigma for o in obs])
