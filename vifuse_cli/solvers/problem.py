@@ -50,6 +50,11 @@ class Preintegrated:
 
     ``rot_1``/``rot_2`` (n, 3, 3), ``vel_*``/``beta_*`` (n, 3). For a single agent only the ``_1``
     fields are used and the ``_2`` ones may be None.
+
+    Optional bias Jacobians (single agent; None when the preintegrator does not provide them):
+    ``rot_int_1(t) = H(t) = integral_tA^t C_1`` and ``rot_dint_1(t) = G(t) = integral_tA^t H``
+    (n, 3, 3). A constant accelerometer bias ``b_a`` adds ``H b_a`` to ``vel_1`` and ``G b_a`` to
+    ``beta_1``; a gyro bias ``b_g`` rotates ``C_1`` by ``-H b_g`` to first order (left, in N).
     """
 
     times: Array
@@ -59,6 +64,8 @@ class Preintegrated:
     rot_2: Array | None = None
     vel_2: Array | None = None
     beta_2: Array | None = None
+    rot_int_1: Array | None = None
+    rot_dint_1: Array | None = None
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,182 @@
+"""Single-agent solver (A. Martinelli, IEEE T-RO 2012): speed, roll, pitch, distances to static
+features and accelerometer bias from one drone's IMU and camera over one window.
+
+``SINGLE_METHODS`` maps a method name to a pure function ``SingleWindow -> Solution``:
+
+- ``closed-form``: the paper's linear system (eqs. 22-23, appendix C), lambda eliminated by projection,
+  depth-reweighted pseudo-inverse; the minimal cases (Theorem 1) return both roots of eq. 24.
+- ``constrained``: the same system with ``|chi| = g`` enforced exactly (global minimizer, secular
+  equation; see :mod:`vifuse_cli.solvers.single_closed_form`).
+- ``bias``: the accelerometer bias as three more linear unknowns (property 13, eqs. 27-28), ``|chi| = g``
+  enforced (``bias_method(window, constrain_gravity=False)`` for the plain linear version).
+- ``ml``: maximum likelihood on bearing angles, gravity on the sphere, accelerometer bias (optionally the
+  gyro bias), covariance from the Gauss-Newton Hessian (:mod:`vifuse_cli.solvers.single_ml`).
+
+Every ``Solution`` is at ``t_ref``: ``velocity`` = V in B, ``gravity`` = chi in B, ``features`` (K, 3) in B
+(NaN rows for features that could not be located), ``accel_bias`` when estimated. ``extra`` holds roll,
+pitch (eq. 25 / appendix D, from chi), speed |V|, distances |F_k|, every candidate, and the notes.
+Observability (section VI) is checked first: too few images for Theorem 1, constant velocity (property 8:
+no scale), no parallax, and, with the bias, no rotation; the status then gives the reason and the number.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from vifuse_cli.geometry import roll_pitch_from_gravity, so3_log
+from vifuse_cli.solvers.problem import SingleWindow, Solution
+from vifuse_cli.solvers.single_closed_form import (
+    LinearResult,
+    SingleSystem,
+    build_system,
+    solve_linear,
+    state_at_reference,
+)
+
+Array = np.ndarray
+
+MIN_BIAS_ROTATION_DEG = 0.5  # the bias is not separable from gravity without rotation (property 13)
+
+
+def _excitation(window: SingleWindow) -> tuple[float, float]:
+    """(RMS of the non-constant part of the N-frame specific force integral (m/s), noise level (m/s)).
+
+    Constant velocity means ``C f = -chi_A`` at every time, so ``vel_1(t) = -chi_A t`` exactly (property 8).
+    """
+    t = np.asarray(window.imu.times, float)
+    vel = np.asarray(window.imu.vel_1, float)
+    denom = float(t @ t)
+    if denom <= 0:
+        return 0.0, 0.0
+    q = (t @ vel) / denom
+    res = vel - np.outer(t, q)
+    rms = float(np.sqrt(np.mean(np.sum(res * res, axis=1))))
+    span = float(t.max() - t.min()) if len(t) else 0.0
+    noise = 3.0 * window.noise.accel_noise_density * np.sqrt(max(span, 1e-12)) + 1e-9
+    return rms, float(noise)
+
+
+def observability_status(window: SingleWindow, sys: SingleSystem) -> str | None:
+    """A reason (with the number) why the window cannot be solved, or None (section VI)."""
+    k = len(sys.used_features)
+    n_img = sys.n_images
+    if k == 0:
+        return (f"unobservable: no feature seen in two images with parallax ({len(window.feature_ids)} features, "
+                f"{len(np.unique(window.imu.times))} images)")
+    need = 4 if k == 1 else 3
+    if n_img < need:
+        return (f"unobservable: {k} feature{'s' if k > 1 else ''} need n_obs >= {need} images (theorem 1), "
+                f"got {n_img}")
+    n_eq, n_unknown = 2 * len(sys.mu), 3 * k + sys.m
+    if n_eq < n_unknown - 1:  # one missing equation is the minimal case, |chi| = g closes it
+        return f"unobservable: {n_eq} equations for {n_unknown} unknowns (features {k}, images {n_img})"
+    rms, noise = _excitation(window)
+    if rms <= noise:
+        return (f"unobservable: constant velocity (property 8: no absolute scale): the specific force varies by "
+                f"{rms:.2e} m/s over the window, noise level {noise:.2e} m/s")
+    if sys.with_bias:
+        rot = window.imu.rot_1
+        angle = float(np.degrees(np.max(np.linalg.norm(so3_log(rot), axis=-1))))
+        if angle < MIN_BIAS_ROTATION_DEG:
+            return (f"unobservable: accelerometer bias not separable from gravity without rotation (property 13): "
+                    f"the body turned {angle:.2f} deg < {MIN_BIAS_ROTATION_DEG} deg")
+    return None
+
+
+def _candidate_dict(window: SingleWindow, sys: SingleSystem, cand) -> dict:
+    feats, vel, chi, bias = state_at_reference(window, sys, cand.features, cand.y)
+    return {"velocity": vel, "gravity": chi, "features": feats, "accel_bias": bias, "cost": cand.cost,
+            "positive_depth": cand.positive_depth}
+
+
+def summarize(sol: Solution) -> Solution:
+    """Fill roll, pitch, speed and distances in ``extra`` from the state (eq. 25 / appendix D)."""
+    if sol.gravity is not None and np.all(np.isfinite(sol.gravity)):
+        roll, pitch = roll_pitch_from_gravity(sol.gravity)
+        sol.extra["roll"], sol.extra["pitch"] = float(roll), float(pitch)
+    if sol.velocity is not None:
+        sol.extra["speed"] = float(np.linalg.norm(sol.velocity))
+    if sol.features is not None:
+        sol.extra["distances"] = np.linalg.norm(sol.features, axis=1)
+    return sol
+
+
+def failed(window: SingleWindow, status: str, start: float, **extra) -> Solution:
+    sol = Solution(status=status, features=np.full((len(window.feature_ids), 3), np.nan))
+    sol.extra.update(extra)
+    sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
+    return sol
+
+
+def _ambiguity(result: LinearResult) -> str | None:
+    cands = result.candidates
+    if len(cands) < 2:
+        return None
+    a, b = cands[0], cands[1]
+    if a.positive_depth > b.positive_depth + 1e-9:
+        return None
+    if b.cost > 10.0 * max(a.cost, 1e-20) and b.cost > 1e-18:
+        return None
+    return (f"ambiguous: {len(cands)} solutions ({result.note}); bearing costs {a.cost:.2e}, {b.cost:.2e} rad^2, "
+            f"positive depths {a.positive_depth:.2f}, {b.positive_depth:.2f}")
+
+
+def linear_solution(window: SingleWindow, with_bias: bool, constrain_gravity: bool, reweight: int = 2) -> Solution:
+    """Run one linear method on a window and package the :class:`Solution` (all candidates in extra)."""
+    start = time.perf_counter()
+    sys = build_system(window, with_bias)
+    reason = observability_status(window, sys)
+    if reason:
+        return failed(window, reason, start)
+    result = solve_linear(sys, window.gravity, constrain_gravity, reweight)
+    if not result.candidates:
+        return failed(window, result.status, start, condition_number=result.condition_number)
+    cands = [_candidate_dict(window, sys, c) for c in result.candidates]
+    best = cands[0]
+    status = _ambiguity(result) or "ok"
+    n = len(sys.mu)
+    sol = Solution(
+        status=status, velocity=best["velocity"], gravity=best["gravity"], features=best["features"],
+        accel_bias=best["accel_bias"], candidate_costs=[c["cost"] for c in cands],
+        residual_rms_rad=float(np.sqrt(best["cost"] / max(n, 1))), condition_number=result.condition_number,
+    )
+    sol.extra.update(candidates=cands, note=result.note, n_images=sys.n_images,
+                     n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
+                     exact_bias_jacobians=sys.exact_bias_jacobians, gravity_norm=float(np.linalg.norm(best["gravity"])))
+    summarize(sol)
+    sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
+    return sol
+
+
+def closed_form(window: SingleWindow, reweight: int = 2) -> Solution:
+    """The paper's closed form (eqs. 22-24): ``reweight=0`` is the plain (unweighted) pseudo-inverse."""
+    return linear_solution(window, with_bias=False, constrain_gravity=False, reweight=reweight)
+
+
+def constrained(window: SingleWindow, reweight: int = 2) -> Solution:
+    """Closed form with ``|chi| = g`` enforced exactly (secular equation, global minimizer)."""
+    return linear_solution(window, with_bias=False, constrain_gravity=True, reweight=reweight)
+
+
+def bias_method(window: SingleWindow, constrain_gravity: bool = True, reweight: int = 2) -> Solution:
+    """Accelerometer bias as three more linear unknowns (property 13, eqs. 27-28)."""
+    return linear_solution(window, with_bias=True, constrain_gravity=constrain_gravity, reweight=reweight)
+
+
+def ml(window: SingleWindow, **kwargs) -> Solution:
+    """Maximum likelihood refinement (see :func:`vifuse_cli.solvers.single_ml.refine`)."""
+    from vifuse_cli.solvers.single_ml import ml_method
+
+    return ml_method(window, **kwargs)
+
+
+SINGLE_METHODS: dict[str, Callable[[SingleWindow], Solution]] = {
+    "closed-form": closed_form,
+    "constrained": constrained,
+    "bias": bias_method,
+    "ml": ml,
+}
+DEFAULT_SINGLE_METHOD = "ml"  # most accurate, measured: benchmarks/results/single_room.md

@@ -1,0 +1,479 @@
+"""Single-agent closed-form solutions (A. Martinelli, "Vision and IMU Data Fusion: Closed-Form
+Solutions for Attitude, Speed, Absolute Scale and Bias Determination", IEEE T-RO 28(1), 2012).
+
+Pure functions, no I/O. Conventions (DESIGN.md, solvers/problem.py): ``N`` is the body frame at the
+window start ``tA``; for a bearing ``b_j`` (unit, in B) to feature ``k`` at time ``t_j`` (relative to tA)
+with ``mu_j = C(t_j) b_j`` (the paper's ``M^T`` times the bearing, eq. 22)::
+
+    lambda_j mu_j = F_k - V_A t_j - chi_A t_j^2 / 2 - beta(t_j) - C(t_j) c  (+ G(t_j) b_a)      (eq. 22/27)
+
+Unknowns: feature positions ``F_k`` in N, velocity ``V_A``, gravity ``chi_A`` (``|chi_A| = g``) and,
+optionally, the accelerometer bias ``b_a`` (property 13, eqs. 27-28: a constant bias adds
+``-integral integral C b_a`` to the measured double integral, so ``beta_true = beta_meas - G b_a`` with
+``G(t) = integral_0^t integral_0^s C(r) dr ds``).
+
+The depths ``lambda_j`` are eliminated by projecting each equation on the plane orthogonal to
+``mu_j`` (``P_j = I - mu_j mu_j^T``, rank 2: two equations per bearing, equivalent to the paper's
+appendix-C system with the lambdas as unknowns). With ``y = [V_A, chi_A (, b_a)]`` and the known term
+``r_j = beta_j + C_j c`` the system is ``P_j (F_k + D_j y) = P_j r_j`` with
+``D_j = [-t_j I, -t_j^2/2 I (, G_j)]``. The features are eliminated by their 3x3 normal blocks (a
+Schur complement), leaving an m x m system in ``y`` (m = 6 or 9): ``N y = n`` with cost
+``y^T N y - 2 n^T y + c0``.
+
+- closed form: ``y = N^+ n`` (the paper's pseudo-inverse, eq. 23) when the rank is full. Minimal
+  cases (Theorem 1): one feature seen in 4 images (8 equations, 9 unknowns) and two or more features
+  in 3 images (rank 11 of 12) leave a one-dimensional null space ``y = y_p + gamma n_0``; ``|chi| = g``
+  is then a quadratic in ``gamma`` (eq. 24) with two solutions, both reported.
+- constrained: ``|chi| = g`` enforced exactly. Eliminating V (and b_a) leaves
+  ``min chi^T M chi - 2 m^T chi  s.t. |chi| = g``; with ``M = U diag(sigma) U^T``, ``e = U^T m`` the
+  global minimizer is ``chi = U e / (sigma - lambda*)`` with ``lambda*`` the unique root below
+  ``sigma_min`` of the secular equation ``sum e_i^2 / (sigma_i - lambda)^2 = g^2`` (Gander, Golub,
+  von Matt 1989; equivalently the smallest real eigenvalue of
+  ``[[0, I], [-(D^2 - d d^T / g^2), 2 D]]``, :func:`sphere_lagrange_eigen`). The "hard case"
+  (``e_min = 0``, which is what the minimal cases give) has two global minimizers, both reported.
+- depth weighting: the projected residual is in metres and grows with lambda, so the unweighted
+  solution shrinks the scale (DESIGN.md, "Pitfalls"); ``reweight`` passes re-solve with weights
+  ``1 / (sigma_j lambda_j)^2`` from the previous depths, making each residual an angle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vifuse_cli.solvers.problem import Preintegrated, SingleWindow
+
+Array = NDArray[np.float64]
+
+SV_NULL_TOL = 1e-9  # singular-value ratio (column-scaled factor) treated as a structural null direction
+NULL_TOL = 1e-12  # relative eigenvalue gap treated as a repeated smallest eigenvalue (sphere problem)
+FEATURE_TOL = 1e-10  # eigenvalue ratio of a feature's 3x3 block below which it has no parallax
+
+
+# --------------------------------------------------------------------------- bias Jacobians
+
+
+def rotation_integrals(times: Array, rotations: Array) -> tuple[Array, Array]:
+    """``H(t) = integral_0^t C`` and ``G(t) = integral_0^t H`` at ``times`` from C at those times only.
+
+    Approximate (the exact terms need the IMU samples: ``Preintegrated.rot_int_1/rot_dint_1``):
+    ``C(0) = I`` is prepended when the first time is after 0, H by the trapezoid rule, G by the
+    trapezoid rule with its end correction ``dt^2 (C_i - C_{i+1}) / 12`` (H' = C is known).
+    """
+    t = np.asarray(times, float)
+    order = np.argsort(t, kind="stable")
+    ts, cs = t[order], np.asarray(rotations, float)[order]
+    uniq, first, inverse = np.unique(ts, return_index=True, return_inverse=True)
+    cu = cs[first]
+    if uniq[0] > 0:
+        uniq = np.concatenate([[0.0], uniq])
+        cu = np.concatenate([np.eye(3)[None], cu])
+        inverse = inverse + 1
+    dt = np.diff(uniq)[:, None, None]
+    h = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(0.5 * dt * (cu[1:] + cu[:-1]), axis=0)])
+    g_steps = 0.5 * dt * (h[1:] + h[:-1]) + dt * dt / 12.0 * (cu[:-1] - cu[1:])
+    g = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(g_steps, axis=0)])
+    out_h, out_g = np.empty((len(t), 3, 3)), np.empty((len(t), 3, 3))
+    out_h[order], out_g[order] = h[inverse], g[inverse]
+    return out_h, out_g
+
+
+def bias_jacobians(window: SingleWindow) -> tuple[Array, Array, Array, Array, bool]:
+    """(H, G) at the bearing times and at ``t_ref``, and whether they are exact (from the preintegrator)."""
+    imu, ref = window.imu, window.reference
+    if imu.rot_int_1 is not None and imu.rot_dint_1 is not None and ref.rot_int_1 is not None \
+            and ref.rot_dint_1 is not None:
+        return imu.rot_int_1, imu.rot_dint_1, ref.rot_int_1[0], ref.rot_dint_1[0], True
+    times = np.concatenate([imu.times, ref.times[:1]])
+    rots = np.concatenate([imu.rot_1, ref.rot_1[:1]])
+    h, g = rotation_integrals(times, rots)
+    return h[:-1], g[:-1], h[-1], g[-1], False
+
+
+# --------------------------------------------------------------------------- the linear system
+
+
+@dataclass
+class SingleSystem:
+    """The lambda-free linear system of one window (see the module docstring)."""
+
+    times: Array  # (n,)
+    mu: Array  # (n, 3) bearings rotated into N
+    known: Array  # (n, 3) r_j = beta_j + C_j c
+    design: Array  # (n, 3, m) D_j
+    feature_slot: NDArray[np.int64]  # (n,) 0..K'-1 into used_features
+    used_features: NDArray[np.int64]  # (K',) indices into window.feature_ids
+    n_features: int
+    sigma: Array  # (n,)
+    with_bias: bool
+    exact_bias_jacobians: bool = True
+    g_ref: Array | None = None  # (3, 3) G at t_ref
+    h_ref: Array | None = None  # (3, 3) H at t_ref
+    n_images: int = 0
+    dropped: list[int] = field(default_factory=list)  # features without two distinct bearings
+
+    @property
+    def m(self) -> int:
+        return self.design.shape[2]
+
+
+def build_system(window: SingleWindow, with_bias: bool = False) -> SingleSystem:
+    """Rotate the bearings into N and form ``D_j`` and ``r_j`` (eq. 22, or eq. 27 with the bias)."""
+    imu = window.imu
+    t = np.asarray(imu.times, float)
+    rot = np.asarray(imu.rot_1, float)
+    mu = np.einsum("nij,nj->ni", rot, np.asarray(window.bearings, float))
+    mu /= np.linalg.norm(mu, axis=1, keepdims=True)
+    known = np.asarray(imu.beta_1, float) + rot @ np.asarray(window.camera_centre, float)
+    n = len(t)
+    m = 9 if with_bias else 6
+    design = np.zeros((n, 3, m))
+    eye = np.eye(3)
+    design[:, :, 0:3] = -t[:, None, None] * eye
+    design[:, :, 3:6] = -0.5 * (t * t)[:, None, None] * eye
+    exact, g_ref, h_ref = True, None, None
+    if with_bias:
+        _, g, h_ref, g_ref, exact = bias_jacobians(window)
+        design[:, :, 6:9] = g
+    index = np.asarray(window.feature_index, dtype=np.int64)
+    k_all = len(window.feature_ids)
+    # a feature needs two non-parallel rays to be located at all
+    used, dropped = [], []
+    for k in range(k_all):
+        sel = index == k
+        if sel.sum() >= 2 and np.linalg.norm(np.cross(mu[sel][0], mu[sel]), axis=1).max() > 1e-9:
+            used.append(k)
+        else:
+            dropped.append(k)
+    slot_of = np.full(k_all, -1, dtype=np.int64)
+    slot_of[used] = np.arange(len(used))
+    keep = slot_of[index] >= 0
+    sigma = np.asarray(window.sigma_rad, float)
+    return SingleSystem(
+        t[keep], mu[keep], known[keep], design[keep], slot_of[index][keep], np.asarray(used, dtype=np.int64),
+        k_all, sigma[keep], with_bias, exact, g_ref, h_ref, int(len(np.unique(t[keep]))), dropped,
+    )
+
+
+@dataclass
+class ReducedSystem:
+    """The least squares in ``y`` after the features are eliminated, as a triangular factor:
+    ``cost(y) = |R y - q|^2 + c0`` (R upper triangular m x m, from a QR of the stacked reduced rows).
+
+    Each feature's minimizer for given y is ``F_k = feature_rhs[k] - feature_gain[k] @ y`` (its 3x3
+    normal block only); substituting it leaves the rows ``sqrt(w_j) P_j (D_j - gain_k) y = sqrt(w_j)
+    P_j (r_j - feature_rhs_k)``, factored by QR so the conditioning of the big system is not squared.
+    """
+
+    r_factor: Array  # (m, m)
+    qtb: Array  # (m,)
+    c0: float
+    feature_rhs: Array  # (K', 3)
+    feature_gain: Array  # (K', 3, m)
+    feature_ratio: Array  # (K',) eigenvalue ratio of each feature's 3x3 block (parallax)
+
+    @property
+    def normal(self) -> Array:
+        return self.r_factor.T @ self.r_factor
+
+    @property
+    def rhs(self) -> Array:
+        return self.r_factor.T @ self.qtb
+
+    def features(self, y: Array) -> Array:
+        return self.feature_rhs - self.feature_gain @ y
+
+
+def reduce_system(sys: SingleSystem, weights: Array) -> ReducedSystem:
+    """Eliminate the features (3x3 blocks), stack the reduced rows, QR-factor them (vectorized)."""
+    mu, d, r = sys.mu, sys.design, sys.known
+    n, m = len(mu), sys.m
+    proj = np.eye(3)[None] - mu[:, :, None] * mu[:, None, :]
+    w = weights[:, None, None] * proj  # (n,3,3)
+    k = len(sys.used_features)
+    onehot = np.zeros((k, n))
+    onehot[sys.feature_slot, np.arange(n)] = 1.0
+    ff = (onehot @ w.reshape(n, 9)).reshape(k, 3, 3)
+    fd = (onehot @ (w @ d).reshape(n, 3 * m)).reshape(k, 3, m)
+    fr = onehot @ np.einsum("nij,nj->ni", w, r)
+    ev = np.linalg.eigvalsh(ff)
+    ratio = ev[:, 0] / np.maximum(ev[:, -1], 1e-300)
+    ffinv = np.linalg.inv(ff)
+    gain = ffinv @ fd
+    frhs = np.einsum("kij,kj->ki", ffinv, fr)
+    sw = np.sqrt(weights)[:, None, None]
+    rows = np.empty((n, 3, m + 1))
+    rows[:, :, :m] = d - gain[sys.feature_slot]
+    rows[:, :, m] = r - frhs[sys.feature_slot]
+    rows -= mu[:, :, None] * np.einsum("ni,nim->nm", mu, rows)[:, None, :]  # P_j
+    rows *= sw
+    tri = np.linalg.qr(rows.reshape(3 * n, m + 1), mode="r")
+    if tri.shape[0] < m + 1:  # fewer rows than columns
+        tri = np.vstack([tri, np.zeros((m + 1 - tri.shape[0], m + 1))])
+    return ReducedSystem(tri[:m, :m], tri[:m, m], float(tri[m, m] ** 2), frhs, gain, ratio)
+
+
+def depths(sys: SingleSystem, features: Array, y: Array) -> Array:
+    """``lambda_j = mu_j . (F_k + D_j y - r_j)`` (the along-ray component; eq. 22)."""
+    p = features[sys.feature_slot] + np.einsum("nim,m->ni", sys.design, y) - sys.known
+    return np.einsum("ni,ni->n", p, sys.mu)
+
+
+def angular_residuals(sys: SingleSystem, features: Array, y: Array) -> Array:
+    """Angle (rad) between each measured ray ``mu_j`` and the predicted ``F_k + D_j y - r_j``."""
+    p = features[sys.feature_slot] + np.einsum("nim,m->ni", sys.design, y) - sys.known
+    cross = np.linalg.norm(np.cross(p, sys.mu), axis=1)
+    return np.arctan2(cross, np.einsum("ni,ni->n", p, sys.mu))
+
+
+def depth_weights(sys: SingleSystem, lam: Array | None) -> Array:
+    """``1 / (sigma_j lambda_j)^2``; lambda clipped below at 5% of the median depth (and 1 cm)."""
+    sig = np.where(sys.sigma > 0, sys.sigma, 1.0)
+    if lam is None:
+        return 1.0 / (sig * sig)
+    floor = max(0.05 * float(np.median(np.abs(lam))), 1e-2)
+    lam_c = np.maximum(np.abs(lam), floor)
+    return 1.0 / (sig * lam_c) ** 2
+
+
+# --------------------------------------------------------------------------- closed form
+
+
+@dataclass
+class LinearCandidate:
+    y: Array  # [V_A, chi_A (, b_a)] in N
+    features: Array  # (K', 3) in N
+    cost: float = 0.0  # sum of squared bearing angles (rad^2)
+    positive_depth: float = 1.0  # fraction of lambda_j > 0
+
+
+@dataclass
+class LinearResult:
+    candidates: list[LinearCandidate]
+    status: str = "ok"
+    null_dim: int = 0
+    condition_number: float | None = None
+    eigen_ratio: Array | None = None
+    note: str = ""
+
+
+def _column_scale(r_factor: Array) -> Array:
+    norms = np.linalg.norm(r_factor, axis=0)
+    return 1.0 / np.where(norms > 0, norms, 1.0)
+
+
+def solve_unconstrained(red: ReducedSystem, gravity: float, chi_slice: slice = slice(3, 6)) -> LinearResult:
+    """Pseudo-inverse solution (eq. 23); with a 1-D null space the two roots of ``|chi| = g`` (eq. 24)."""
+    scale = _column_scale(red.r_factor)
+    u, sv, vt = np.linalg.svd(red.r_factor * scale[None, :])
+    ratio = sv[::-1] / sv[0]  # ascending singular-value ratios
+    null = sv / sv[0] < SV_NULL_TOL
+    null_dim = int(null.sum())
+    cond = float(sv[0] / max(sv[-1], 1e-300))
+    good = ~null
+    y_p = scale * (vt[good].T @ ((u[:, good].T @ red.qtb) / sv[good]))
+    if null_dim == 0:
+        return LinearResult([LinearCandidate(y_p, red.features(y_p))], "ok", 0, cond, ratio)
+    if null_dim > 1:
+        return LinearResult([], f"unobservable: {null_dim}-dimensional null space of the linear system "
+                                f"(singular-value ratios {ratio[:null_dim].max():.1e}); too few images or features",
+                            null_dim, cond, ratio)
+    n0 = scale * vt[-1]
+    n0 /= np.linalg.norm(n0)
+    nc, cp = n0[chi_slice], y_p[chi_slice]
+    if np.linalg.norm(nc) < 1e-6:
+        return LinearResult([], "unobservable: the null direction leaves gravity unchanged (|n_chi| = "
+                                f"{np.linalg.norm(nc):.1e}): no absolute scale, constant velocity (property 8)",
+                            1, cond, ratio)
+    a, b, c = nc @ nc, 2.0 * cp @ nc, cp @ cp - gravity * gravity
+    disc = b * b - 4 * a * c
+    if disc < 0:  # noise: the line misses the sphere; closest point, one candidate
+        gammas = [-b / (2 * a)]
+        note = f"|chi| = g has no real root (discriminant {disc:.2e}); closest point"
+    else:
+        root = np.sqrt(disc)
+        gammas = [(-b - root) / (2 * a), (-b + root) / (2 * a)]
+        note = "minimal case: two solutions of |chi| = g (eq. 24)"
+    cands = []
+    for gam in gammas:
+        y = y_p + gam * n0
+        cands.append(LinearCandidate(y, red.features(y)))
+    return LinearResult(cands, "ok", 1, cond, ratio, note)
+
+
+# --------------------------------------------------------------------------- |chi| = g exactly
+
+
+def sphere_lagrange_eigen(sigma: Array, e: Array, radius: float) -> float:
+    """Smallest real eigenvalue of ``[[0, I], [-(D^2 - d d^T / r^2), 2 D]]`` (D = diag sigma, d = e):
+    the Lagrange multiplier of ``min x^T M x - 2 m^T x, |x| = r`` (Gander, Golub, von Matt 1989)."""
+    p = len(sigma)
+    big = np.zeros((2 * p, 2 * p))
+    big[:p, p:] = np.eye(p)
+    big[p:, :p] = -(np.diag(sigma**2) - np.outer(e, e) / radius**2)
+    big[p:, p:] = 2 * np.diag(sigma)
+    ev = np.linalg.eigvals(big)
+    real = ev[np.abs(ev.imag) <= 1e-9 * max(1.0, np.abs(ev).max())].real
+    return float(real.min())
+
+
+def sphere_constrained_minimum(quad: Array, lin: Array, radius: float) -> tuple[list[Array], float, bool]:
+    """Global minimizers of ``x^T Q x - 2 l^T x`` on ``|x| = radius`` (Q symmetric PSD).
+
+    Returns (minimizers, lagrange multiplier lambda*, hard_case). ``lambda*`` is the unique root below
+    ``sigma_min(Q)`` of ``sum e_i^2 / (sigma_i - lambda)^2 = radius^2`` (``Q = U diag(sigma) U^T``,
+    ``e = U^T l``). In the hard case (``e`` has no component on the lowest eigenspace) ``lambda* = sigma_min``
+    and the two minimizers differ by the sign of that component.
+    """
+    sig, u = np.linalg.eigh(quad)
+    e = u.T @ lin
+    singular = sig <= NULL_TOL * max(abs(sig[-1]), 1e-300)
+    z, lam, hard = _sphere_diagonal(sig, e, radius, singular)
+    return [u @ zi for zi in z], lam, hard
+
+
+def sphere_constrained_minimum_factor(r_cc: Array, q_c: Array, radius: float) -> tuple[list[Array], float, bool]:
+    """As :func:`sphere_constrained_minimum` for ``|R x - q|^2`` (``Q = R^T R``, ``l = R^T q``), via the SVD of R
+    (no squaring). A structurally singular R (minimal cases) has ``e = 0`` on its null space exactly: ``l`` is
+    in the range of ``Q``."""
+    uu, sv, vt = np.linalg.svd(r_cc)
+    e = sv * (uu.T @ q_c)
+    order = np.argsort(sv * sv)
+    sig, e, vt = (sv * sv)[order], e[order], vt[order]
+    singular = sv[order] <= SV_NULL_TOL * max(sv.max(), 1e-300)
+    z, lam, hard = _sphere_diagonal(sig, e, radius, singular)
+    return [vt.T @ zi for zi in z], lam, hard
+
+
+def _sphere_diagonal(sig: Array, e: Array, radius: float, singular: Array) -> tuple[list[Array], float, bool]:
+    """``min sum sig_i z_i^2 - 2 e_i z_i  s.t. |z| = radius``, sig ascending (the secular equation)."""
+    e = np.where(singular, 0.0, e)
+    scale = max(abs(sig[-1]), 1e-300)
+    lowest = (sig - sig[0]) <= NULL_TOL * scale
+    if np.all(np.abs(e[lowest]) <= 1e-13 * max(np.linalg.norm(e), 1e-300)):
+        rest = ~lowest
+        z_rest = e[rest] / (sig[rest] - sig[0])
+        norm_rest = float(np.linalg.norm(z_rest))
+        if norm_rest <= radius:  # hard case: lambda* = sigma_min, two minimizers
+            tau = np.sqrt(max(radius * radius - norm_rest * norm_rest, 0.0))
+            base = np.zeros_like(e)
+            base[rest] = z_rest
+            direction = np.zeros_like(e)
+            direction[np.flatnonzero(lowest)[0]] = 1.0
+            return [base + tau * direction, base - tau * direction], float(sig[0]), True
+        e = np.where(lowest, 0.0, e)
+
+    def norm_z(lam: float) -> tuple[float, float]:
+        q = e / (sig - lam)
+        nz = float(np.sqrt(q @ q))
+        return nz, float((q @ (q / (sig - lam))) / nz)  # |z| and d|z|/dlambda
+
+    en = float(np.linalg.norm(e))
+    hi = sig[0] - abs(e[0]) / radius if abs(e[0]) > 0 else sig[0]
+    lo = sig[0] - en / radius
+    lam = lo
+    for _ in range(100):
+        nz, dn = norm_z(lam)
+        phi = 1.0 / nz - 1.0 / radius  # decreasing in lambda, nearly linear (More and Sorensen 1983)
+        if abs(phi) * radius < 1e-15:
+            break
+        if phi > 0:
+            lo = lam
+        else:
+            hi = lam
+        new = lam + phi * nz * nz / dn  # Newton on phi
+        if not (lo <= new <= hi) or not np.isfinite(new):
+            new = 0.5 * (lo + hi)
+        if abs(new - lam) <= 1e-15 * max(1.0, abs(lam)):
+            lam = new
+            break
+        lam = new
+    return [e / (sig - lam)], float(lam), False
+
+
+def solve_gravity_constrained(red: ReducedSystem, gravity: float, chi_slice: slice = slice(3, 6)) -> LinearResult:
+    """``min |R y - q|^2 s.t. |chi| = g``: eliminate the other unknowns, then :func:`sphere_constrained_minimum`.
+
+    Columns are ordered (others, chi) and re-triangularized: ``[[R_oo, R_oc], [0, R_cc]]``; then
+    ``y_o = R_oo^-1 (q_o - R_oc chi)`` and the sphere problem is ``|R_cc chi - q_c|^2`` (M = R_cc^T R_cc).
+    """
+    m = red.r_factor.shape[0]
+    idx_c = np.arange(m)[chi_slice]
+    idx_o = np.setdiff1d(np.arange(m), idx_c)
+    scale = _column_scale(red.r_factor)
+    sv_all = np.linalg.svd(red.r_factor * scale[None, :], compute_uv=False)
+    cond = float(sv_all[0] / max(sv_all[-1], 1e-300))
+    ratio = sv_all[::-1] / sv_all[0]
+    perm = np.concatenate([idx_o, idx_c])
+    q_mat, tri = np.linalg.qr(red.r_factor[:, perm])
+    qv = q_mat.T @ red.qtb
+    p = len(idx_o)
+    r_oo, r_oc, r_cc = tri[:p, :p], tri[:p, p:], tri[p:, p:]
+    so = _column_scale(r_oo)
+    sv_o = np.linalg.svd(r_oo * so[None, :], compute_uv=False)
+    if sv_o[-1] / sv_o[0] < SV_NULL_TOL:
+        return LinearResult([], "unobservable: velocity/bias block singular with gravity fixed (singular-value ratio "
+                                f"{sv_o[-1] / sv_o[0]:.1e}): no absolute scale (constant velocity, property 8) "
+                                "or too few images", 1, cond, ratio)
+    sols, lam, hard = sphere_constrained_minimum_factor(r_cc, qv[p:], gravity)
+    cands = []
+    for chi in sols:
+        y = np.empty(m)
+        y[idx_c] = chi
+        y[idx_o] = np.linalg.solve(r_oo, qv[:p] - r_oc @ chi)
+        cands.append(LinearCandidate(y, red.features(y)))
+    note = f"lagrange multiplier {lam:.3e}" + ("; hard case: two global minimizers" if hard else "")
+    return LinearResult(cands, "ok", int(hard), cond, ratio, note)
+
+
+# --------------------------------------------------------------------------- drivers
+
+
+def score_candidates(sys: SingleSystem, result: LinearResult) -> LinearResult:
+    """Bearing-angle cost and positive-depth fraction of each candidate; best first."""
+    for cand in result.candidates:
+        ang = angular_residuals(sys, cand.features, cand.y)
+        cand.cost = float(ang @ ang)
+        cand.positive_depth = float(np.mean(depths(sys, cand.features, cand.y) > 0))
+    result.candidates.sort(key=lambda c: (-round(c.positive_depth, 6), c.cost))
+    return result
+
+
+def solve_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2) -> LinearResult:
+    """Closed form (``constrain_gravity=False``) or |chi| = g exactly, with ``reweight`` depth passes."""
+    solver = solve_gravity_constrained if constrain_gravity else solve_unconstrained
+    result = solver(reduce_system(sys, depth_weights(sys, None)), gravity)
+    for _ in range(reweight):
+        if not result.candidates or len(result.candidates) > 1:
+            break  # minimal cases are exact solutions of the equations: weights do not change them
+        best = result.candidates[0]
+        again = solver(reduce_system(sys, depth_weights(sys, depths(sys, best.features, best.y))), gravity)
+        if not again.candidates:
+            break
+        result = again
+    return score_candidates(sys, result)
+
+
+def state_at_reference(window: SingleWindow, sys: SingleSystem, features_n: Array, y: Array
+                       ) -> tuple[Array, Array, Array, Array | None]:
+    """(features (K,3) in B at t_ref with NaN rows for dropped features, V, chi, b_a) from the N unknowns.
+
+    With the bias the reference preintegration is corrected too: ``vel_ref - H_ref b_a``,
+    ``beta_ref - G_ref b_a`` (the measured integrals contain the bias).
+    """
+    ref: Preintegrated = window.reference
+    c = ref.rot_1[0]
+    t = float(ref.times[0])
+    v_a, chi_a = y[0:3], y[3:6]
+    beta, vel = ref.beta_1[0].copy(), ref.vel_1[0].copy()
+    bias = None
+    if sys.with_bias:
+        bias = y[6:9]
+        beta = beta - sys.g_ref @ bias
+        vel = vel - sys.h_ref @ bias
+    displacement = v_a * t + 0.5 * chi_a * t * t + beta
+    feats = np.full((sys.n_features, 3), np.nan)
+    feats[sys.used_features] = (features_n - displacement) @ c
+    return feats, c.T @ (v_a + chi_a * t + vel), c.T @ chi_a, bias
