@@ -125,11 +125,12 @@ def evaluate(
     dataset: Annotated[Path, typer.Argument(help="Dataset folder with solutions and mocap tables.")],
     methods: Annotated[str, typer.Option(help="Comma-separated methods to evaluate, or all.")] = "all",
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout.")] = False,
+    plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Write PNG plots (needs matplotlib).")] = True,
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
     from vifuse_cli.evaluate import evaluate_dataset
 
-    evaluate_dataset(dataset, methods=methods, json_out=json_out)
+    evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots)
 
 
 @app.command()

@@ -1,0 +1,79 @@
+"""BENCHMARKS.md error definitions: one hand-computed case per metric, NaN in -> NaN out."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from vifuse_cli.evaluate import metrics
+from vifuse_cli.geometry import so3_exp
+
+
+def rz(deg: float) -> np.ndarray:
+    return so3_exp([0.0, 0.0, math.radians(deg)])
+
+
+def test_scale_error_pct():
+    # |P^| = 5, |P| = 4 -> 100 * 1 / 4 = 25 %
+    assert metrics.scale_error_pct([3.0, 4.0, 0.0], [0.0, 0.0, 4.0]) == 25.0
+    # direction does not matter, only the length
+    assert metrics.scale_error_pct([[0.0, 2.0, 0.0]], [[2.0, 0.0, 0.0]])[0] == 0.0
+
+
+def test_position_error_m_and_pct():
+    # P^ - P = (0, 2, 2): 2 sqrt(2) m; |P| = 1 -> 282.84 %
+    assert math.isclose(metrics.position_error_m([1.0, 2.0, 2.0], [1.0, 0.0, 0.0]), 2 * math.sqrt(2))
+    assert math.isclose(metrics.position_error_pct([1.0, 2.0, 2.0], [1.0, 0.0, 0.0]), 200 * math.sqrt(2))
+
+
+def test_speed_error_pct():
+    # |V^ - V| = |(0, 1, 0)| = 1, |V| = 2 -> 50 %
+    assert metrics.speed_error_pct([2.0, 1.0, 0.0], [2.0, 0.0, 0.0]) == 50.0
+    assert metrics.velocity_error_mps([2.0, 1.0, 0.0], [2.0, 0.0, 0.0]) == 1.0
+
+
+def test_rotation_error_deg():
+    # R^ = Rz(10), R = Rz(-20): R^^T R = Rz(-30) -> 30 deg
+    err = metrics.rotation_error(np.stack([rz(10), rz(0)]), np.stack([rz(-20), rz(0)]))
+    assert np.allclose(err, [30.0, 0.0], atol=1e-9)
+    assert np.isnan(metrics.rotation_error(np.full((3, 3), np.nan), np.eye(3)))
+
+
+def test_roll_pitch_error_wraps():
+    # 179 deg vs -179 deg is 2 deg apart, not 358
+    assert math.isclose(float(metrics.angle_difference_deg(math.radians(179), math.radians(-179))), 2.0)
+    assert math.isclose(float(metrics.angle_difference_deg(math.radians(3), math.radians(-2))), 5.0)
+
+
+def test_gravity_direction_error_deg():
+    g = 9.81
+    est = [0.0, 0.0, -g]
+    truth = [0.0, g * math.sin(math.radians(30)), -g * math.cos(math.radians(30))]
+    assert math.isclose(float(metrics.direction_error_deg(est, truth)), 30.0, abs_tol=1e-9)
+    # a wrong magnitude alone is no direction error
+    assert math.isclose(float(metrics.direction_error_deg([0, 0, -2 * g], est)), 0.0, abs_tol=1e-12)
+
+
+def test_distance_error_pct_per_feature():
+    est = np.array([[1.1, 0.0, 0.0], [0.0, 0.0, 1.8]])
+    truth = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    assert np.allclose(metrics.scale_error_pct(est, truth), [10.0, 10.0])
+
+
+def test_nan_is_never_zero():
+    nan3 = [np.nan] * 3
+    assert np.isnan(metrics.scale_error_pct(nan3, [1.0, 0, 0]))
+    assert np.isnan(metrics.speed_error_pct([1.0, 0, 0], nan3))
+    assert np.isnan(metrics.speed_error_pct([1.0, 0, 0], [0.0, 0, 0]))  # |V| = 0: undefined, not infinite
+    assert np.isnan(metrics.direction_error_deg(nan3, [0, 0, -1.0]))
+
+
+def test_summary_stats():
+    s = metrics.summary_stats([1.0, 2.0, 3.0, 4.0, np.nan])
+    assert s["n"] == 4
+    assert s["median"] == 2.5 and s["mean"] == 2.5 and s["max"] == 4.0
+    assert math.isclose(s["rmse"], math.sqrt(7.5))
+    assert math.isclose(s["p90"], 3.7)  # linear interpolation between 3 and 4
+    empty = metrics.summary_stats([np.nan])
+    assert empty == {"n": 0, "median": None, "mean": None, "rmse": None, "p90": None, "max": None}

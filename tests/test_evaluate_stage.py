@@ -1,0 +1,202 @@
+"""`vifuse evaluate OUT/`: outputs, counts, plots, TUM files, schemas, CLI behaviour."""
+
+from __future__ import annotations
+
+import json
+
+import jsonschema
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from tests.conftest import assert_user_error, run_cli
+from vifuse_cli.errors import DatasetError, UsageError
+from vifuse_cli.evaluate import evaluate_dataset
+from vifuse_cli.evaluate.synthetic import synthetic_mocap
+from vifuse_cli.geometry import matrix_to_quat, so3_exp, transform
+from vifuse_cli.io.store import write_table
+from vifuse_cli.schemas import load_json_schema
+from vifuse_cli.simulate.trajectory import random_flight
+
+T_B_M = transform(so3_exp([0.2, 0.1, -0.4]), [0.03, 0.02, 0.07])
+LANDMARKS = np.array([[2.0, 0.5, 0.0], [-1.5, 2.0, 0.0], [0.5, -2.5, 1.0]])
+WINDOW_TIMES = np.arange(4.0, 10.0, 0.5)  # window starts; t_ref = start + 1 s
+GAP = (5.9, 6.15)  # occlusion of the second drone: the window with t_ref 6.0 s has no truth
+
+
+def _rig(folder, names):
+    (folder / "flight.mcap").write_bytes(b"")
+    doc = {"vifuse_rig": 1, "gravity": 9.81, "agents": {}, "landmarks": LANDMARKS.tolist()}
+    for n in names:
+        doc["agents"][n] = {"source": "flight.mcap", "imu": {"topic": f"/{n}/imu"},
+                            "mocap": {"topic": f"/mocap/{n}", "T_B_M": T_B_M.tolist()}}
+    (folder / "rig.yaml").write_text(yaml.safe_dump(doc))
+
+
+def _base_row(window_id, solver, method, observer, target, t_ref_ns):
+    return {"window_id": window_id, "solver": solver, "method": method, "observer": observer, "target": target,
+            "t_ref_ns": t_ref_ns, "status": "ok", "n_candidates": 1, "candidate_costs": [0.0],
+            "residual_rms_rad": 1e-3, "condition_number": 10.0, "runtime_us": 50.0}
+
+
+def make_dataset(folder, shift_mocap_s: float = 0.0):
+    """A small dataset: two drones, mocap at 120 Hz with an occlusion, windows, coop and single solutions."""
+    flight = random_flight(np.random.default_rng(5), duration=12.0)
+    a, b = flight.names
+    _rig(folder, flight.names)
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=1e-4, rng=np.random.default_rng(2))
+    t = mocap["t_ns"] * 1e-9
+    mocap = mocap[~((mocap["agent"] == b) & (t > GAP[0]) & (t < GAP[1]))]
+    mocap = mocap.assign(t_ns=mocap["t_ns"] + int(shift_mocap_s * 1e9))
+    write_table(mocap, folder, "mocap")
+    t_start = np.round(WINDOW_TIMES * 1e9).astype(np.int64)
+    t_ref = t_start + 1_000_000_000
+    windows = pd.DataFrame({"window_id": np.arange(len(t_start)), "status": "ok", "t_start_ns": t_start,
+                            "t_end_ns": t_start + 2_000_000_000, "t_ref_ns": t_ref,
+                            "n_bearings": np.full(len(t_start), 60), "tags": [[1.0]] * len(t_start)})
+    windows.to_parquet(folder / "windows.parquet")
+    st = flight.state(t_ref * 1e-9)
+    s1, s2 = st[a], st[b]
+    p = np.einsum("nji,nj->ni", s1.rotation, s2.position - s1.position)
+    v = np.einsum("nji,nj->ni", s1.rotation, s2.velocity - s1.velocity)
+    q = matrix_to_quat(np.swapaxes(s1.rotation, 1, 2) @ s2.rotation)
+    rows = []
+    for i, wid in enumerate(windows["window_id"]):
+        for method, scale in (("exact", 1.0), ("scaled", 1.02)):
+            r = _base_row(wid, "coop", method, a, b, t_ref[i])
+            r.update(dict(zip(["px", "py", "pz"], p[i] * scale, strict=True)),
+                     **dict(zip(["vx", "vy", "vz"], v[i] * scale, strict=True)),
+                     **dict(zip(["qx", "qy", "qz", "qw"], q[i], strict=True)))
+            rows.append(r)
+        # single agent: velocity, gravity, features 'landmark:k' in B
+        rt = s1.rotation[i].T
+        r = _base_row(wid, "single", "closed-form", a, None, t_ref[i])
+        vel_b, chi = rt @ s1.velocity[i], rt @ np.array([0, 0, -9.81])
+        feats = (LANDMARKS[[2, 0]] - s1.position[i]) @ s1.rotation[i]
+        r.update(vx=vel_b[0], vy=vel_b[1], vz=vel_b[2], gx=chi[0], gy=chi[1], gz=chi[2],
+                 feature_ids=["landmark:2", "landmark:0"], features_xyz=(feats * [[1.05], [1.0]]).ravel().tolist())
+        rows.append(r)
+    rows[2]["status"] = "rejected: condition number 1e12"  # single, window 0
+    rows[1]["status"] = "rejected: condition number 1e12"  # scaled, window 0
+    write_table(pd.DataFrame(rows), folder, "solutions")
+    return flight
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("eval")
+    make_dataset(folder)
+    summary = evaluate_dataset(folder)
+    return folder, summary
+
+
+def test_summary_counts_and_errors(evaluated):
+    folder, summary = evaluated
+    jsonschema.validate(summary, load_json_schema("summary"))
+    on_disk = json.loads((folder / "evaluation" / "summary.json").read_text())
+    jsonschema.validate(on_disk, load_json_schema("summary"))
+    assert on_disk["solvers"].keys() == {"coop", "single"}
+    n = len(WINDOW_TIMES)
+    exact, scaled = on_disk["solvers"]["coop"]["exact"], on_disk["solvers"]["coop"]["scaled"]
+    assert exact["windows"] == n and exact["no_truth"] == 1 and exact["solved"] == n
+    assert scaled["solved"] == n - 1 and scaled["unsolved"] == 1 and scaled["evaluated"] == n - 2
+    # the scaled method is 2 % too long: scale and speed errors are 2 %, rotation is exact
+    # (speed within the mocap velocity truth's own error, ~2 mm/s on |V| of 0.3-1 m/s)
+    assert scaled["errors"]["scale_pct"]["median"] == pytest.approx(2.0, abs=0.01)
+    assert scaled["errors"]["position_pct"]["max"] == pytest.approx(2.0, abs=0.01)
+    assert scaled["errors"]["speed_pct"]["median"] == pytest.approx(2.0, abs=0.5)
+    assert scaled["errors"]["rotation_deg"]["max"] < 0.05
+    assert exact["errors"]["position_m"]["max"] < 1e-3
+    assert exact["errors"]["speed_pct"]["median"] < 1.0
+    single = on_disk["solvers"]["single"]["closed-form"]
+    assert single["unsolved"] == 1
+    assert single["errors"]["speed_pct"]["median"] < 1.0 and single["errors"]["gravity_deg"]["max"] < 0.05
+    # per feature: one feature 5 % too far, one exact -> half of the values near 5, half near 0
+    d = single["errors"]["distance_pct"]
+    assert d["n"] == 2 * single["evaluated"] and d["max"] == pytest.approx(5.0, abs=0.05)
+
+
+def test_windows_table(evaluated):
+    folder, _ = evaluated
+    table = pq.read_table(folder / "evaluation" / "windows.parquet")
+    assert table.schema.metadata[b"vifuse.schema"] == b"evaluation/1"
+    df = table.to_pandas()
+    assert len(df) == 3 * len(WINDOW_TIMES)
+    gap = df[(df["solver"] == "coop") & (df["status"] == "no_truth")]
+    assert len(gap) == 2 and gap["reason"].str.contains("mocap gap").all()
+    assert gap["scale_pct"].isna().all()  # never a silent zero
+    unsolved = df[df["status"] == "unsolved"]
+    assert set(unsolved["reason"]) == {"rejected: condition number 1e12"}
+    assert "window_n_bearings" in df.columns and (df["window_n_bearings"] == 60).all()
+    ok = df[(df["status"] == "ok") & (df["solver"] == "coop")]
+    assert (ok["accel_mps2"] > 0).all() and (ok["accel_rms_mps2"] > 0).all()
+    single = df[(df["solver"] == "single") & (df["status"] == "ok")]
+    assert (single["feature_match"] == "id").all()
+    assert [list(x) for x in single["feature_landmarks"]][0] == [2, 0]
+
+
+def test_plots_are_real_pngs(evaluated):
+    import matplotlib.image as mpimg
+
+    folder, summary = evaluated
+    names = ["errors_vs_time_coop.png", "errors_vs_time_single.png", "error_distribution_coop.png",
+             "error_distribution_single.png", "top_view.png"]
+    for name in names:
+        img = mpimg.imread(folder / "evaluation" / name)
+        assert img.shape[0] >= 300 and img.shape[1] >= 300, name
+        assert img[..., :3].std() > 0.01, name  # not a blank canvas
+        assert name in summary["files"]
+
+
+def test_tum_files_and_report(evaluated):
+    folder, _ = evaluated
+    tum = folder / "evaluation" / "tum"
+    files = sorted(p.name for p in tum.iterdir())
+    assert files == ["coop_exact_drone0-drone1.tum", "coop_scaled_drone0-drone1.tum", "truth_drone0-drone1.tum"]
+    est = np.loadtxt(tum / "coop_scaled_drone0-drone1.tum")
+    truth = np.loadtxt(tum / "truth_drone0-drone1.tum")
+    assert est.shape[1] == 8 and truth.shape[0] == len(WINDOW_TIMES) - 1
+    common, i, j = np.intersect1d(est[:, 0], truth[:, 0], return_indices=True)
+    assert len(common) == len(est) - 1  # every solved estimate with truth has a matching truth stamp
+    ratio = np.linalg.norm(est[i, 1:4], axis=1) / np.linalg.norm(truth[j, 1:4], axis=1)
+    assert np.allclose(ratio, 1.02, atol=1e-3)
+    assert np.allclose(np.linalg.norm(est[:, 4:], axis=1), 1.0)
+    report = (folder / "evaluation" / "report.md").read_text()
+    assert "| `scaled` |" in report and "Worst" in report and "Windows without truth" in report
+    assert "mocap gap of N ms" in report
+
+
+def test_methods_filter_and_errors(tmp_path):
+    make_dataset(tmp_path)
+    summary = evaluate_dataset(tmp_path, methods="scaled", plots_enabled=False)
+    assert list(summary["solvers"]) == ["coop"] and list(summary["solvers"]["coop"]) == ["scaled"]
+    with pytest.raises(UsageError, match="unknown method"):
+        evaluate_dataset(tmp_path, methods="nope")
+
+
+def test_no_overlap_is_a_clear_error_and_keeps_previous_output(tmp_path):
+    make_dataset(tmp_path, shift_mocap_s=100.0)
+    (tmp_path / "evaluation").mkdir()
+    (tmp_path / "evaluation" / "old.txt").write_text("keep")
+    with pytest.raises(DatasetError, match="no solution has motion-capture truth"):
+        evaluate_dataset(tmp_path)
+    assert (tmp_path / "evaluation" / "old.txt").read_text() == "keep"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+
+
+def test_cli_json_and_console_table(tmp_path):
+    make_dataset(tmp_path)
+    res = run_cli("evaluate", tmp_path, "--json", "--methods", "exact,scaled", "--no-plots")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads(res.stdout)
+    jsonschema.validate(summary, load_json_schema("summary"))
+    assert summary == json.loads((tmp_path / "evaluation" / "summary.json").read_text())
+    assert "scale % (med)" in res.stderr and "scaled" in res.stderr
+    assert "plots skipped" in (tmp_path / "evaluation" / "report.md").read_text()
+    assert not list((tmp_path / "evaluation").glob("*.png"))
+    bad = run_cli("evaluate", tmp_path, "--methods", "bogus")
+    assert_user_error(bad, 2, "--methods", "bogus", "exact")
+    missing = run_cli("evaluate", tmp_path / "nowhere")
+    assert_user_error(missing, 3, "nowhere")

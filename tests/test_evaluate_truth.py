@@ -1,0 +1,164 @@
+"""Ground truth from mocap: body poses, interpolation, smoothing differentiator, gaps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vifuse_cli.evaluate.synthetic import synthetic_mocap
+from vifuse_cli.evaluate.truth import (
+    TruthConfig,
+    body_poses,
+    coop_truth,
+    local_polynomial,
+    make_track,
+    single_truth,
+    slerp,
+    truth_at,
+)
+from vifuse_cli.geometry import (
+    invert_transform,
+    matrix_to_quat,
+    roll_pitch_from_gravity,
+    rotation_error_deg,
+    so3_exp,
+    transform,
+)
+from vifuse_cli.simulate.trajectory import random_flight
+
+T_B_M = transform(so3_exp([0.3, -0.5, 0.9]), [0.06, -0.04, 0.09])
+
+
+def _tracks(mocap, t_b_m=T_B_M):
+    out = {}
+    for agent, rows in mocap.groupby("agent"):
+        out[agent] = make_track(agent, rows["t_ns"], rows[["px", "py", "pz"]], rows[["qx", "qy", "qz", "qw"]], t_b_m)
+    return out
+
+
+def _exact(flight, t):
+    st = flight.state(t)
+    a, b = (st[n] for n in flight.names[:2])
+    p = np.einsum("nji,nj->ni", a.rotation, b.position - a.position)
+    v = np.einsum("nji,nj->ni", a.rotation, b.velocity - a.velocity)
+    r = np.swapaxes(a.rotation, 1, 2) @ b.rotation
+    return st, p, v, r
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return random_flight(np.random.default_rng(7), duration=10.0)
+
+
+def test_body_poses_match_homogeneous_composition():
+    rng = np.random.default_rng(1)
+    r_w_m = so3_exp(rng.normal(size=(5, 3)))
+    p_w_m = rng.normal(size=(5, 3))
+    p, r = body_poses(p_w_m, matrix_to_quat(r_w_m), T_B_M)
+    expected = transform(r_w_m, p_w_m) @ invert_transform(T_B_M)  # T_W_B = T_W_M inv(T_B_M)
+    assert np.allclose(r, expected[:, :3, :3], atol=1e-12)
+    assert np.allclose(p, expected[:, :3, 3], atol=1e-12)
+
+
+def test_slerp_endpoints_and_midpoint():
+    r0 = so3_exp([0.1, 0.2, 0.3])
+    r1 = r0 @ so3_exp([0.0, 0.0, 1.0])
+    out = slerp(np.stack([r0, r0, r0]), np.stack([r1, r1, r1]), np.array([0.0, 0.5, 1.0]))
+    assert np.allclose(out[0], r0, atol=1e-12)
+    assert np.allclose(out[1], r0 @ so3_exp([0.0, 0.0, 0.5]), atol=1e-12)
+    assert np.allclose(out[2], r1, atol=1e-12)
+
+
+def test_local_polynomial_is_exact_on_quadratics():
+    t = np.sort(np.random.default_rng(2).uniform(0, 1, 200))
+    y = np.stack([3 + 2 * t - 5 * t**2, -1 + 0.5 * t + t**2], axis=1)
+    c, n = local_polynomial(t, y, 0.4, 0.05, 2)
+    assert n >= 4
+    assert np.allclose(c[0], [3 + 0.8 - 0.8, -1 + 0.2 + 0.16], atol=1e-10)
+    assert np.allclose(c[1] / 0.05, [2 - 10 * 0.4, 0.5 + 0.8], atol=1e-9)
+    assert np.allclose(2 * c[2] / 0.05**2, [-10, 2], atol=1e-7)
+    assert local_polynomial(t[:3], y[:3], 0.0, 0.05, 2)[0] is None
+
+
+@pytest.mark.parametrize("rotation", ["slerp", "smoothed"])
+def test_noise_free_truth_matches_simulator(flight, rotation):
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0)
+    tracks = _tracks(mocap)
+    tq = np.random.default_rng(3).uniform(4.0, 9.5, 150)
+    cfg = TruthConfig(rotation=rotation)
+    a, b = (truth_at(tracks[n], tq, cfg) for n in flight.names)
+    assert a.valid.all() and b.valid.all()
+    p, v, r, acc = coop_truth(a, b)
+    st, p_x, v_x, r_x = _exact(flight, tq)
+    # interpolation/smoothing bias alone, far below the noisy-case bounds
+    assert np.linalg.norm(p - p_x, axis=1).max() < 2e-4
+    assert np.linalg.norm(v - v_x, axis=1).max() < 3e-3
+    assert rotation_error_deg(r, r_x).max() < 0.005
+    a_x = np.einsum("nji,nj->ni", st[flight.names[0]].rotation,
+                    st[flight.names[1]].acceleration - st[flight.names[0]].acceleration)
+    assert np.linalg.norm(acc - a_x, axis=1).max() < 0.05
+
+
+def test_noisy_mocap_truth_within_1mm_005deg_1cms(flight):
+    """Issue 8: 120 Hz mocap with sub-mm noise and a non-identity T_B_M gives the exact truth within
+    1 mm, 0.05 deg and 1 cm/s (max over 200 reference times)."""
+    rng = np.random.default_rng(11)
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=1e-4,
+                            sigma_rotation_rad=np.radians(0.005), rng=rng)
+    tracks = _tracks(mocap)
+    tq = rng.uniform(4.0, 9.5, 200)
+    a, b = (truth_at(tracks[n], tq) for n in flight.names)
+    p, v, r, _ = coop_truth(a, b)
+    _, p_x, v_x, r_x = _exact(flight, tq)
+    assert np.linalg.norm(p - p_x, axis=1).max() < 1e-3
+    assert np.linalg.norm(v - v_x, axis=1).max() < 1e-2
+    assert rotation_error_deg(r, r_x).max() < 0.05
+    # the same noise through raw finite differences would miss the velocity bound by far
+    tr = tracks[flight.names[0]]
+    fd = np.diff(tr.position, axis=0) / np.diff(tr.times)[:, None]
+    mid = 0.5 * (tr.times[1:] + tr.times[:-1])
+    sel = (mid > 4) & (mid < 9.5)
+    fd_err = np.linalg.norm(fd[sel] - flight.state(mid[sel])[flight.names[0]].velocity, axis=1)
+    assert fd_err.max() > 2e-2
+
+
+def test_single_agent_truth(flight):
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=200.0)
+    tracks = _tracks(mocap)
+    name = flight.names[0]
+    tq = np.array([5.0, 6.25, 8.1])
+    landmarks = np.array([[2.0, 1.0, 0.0], [-1.0, 3.0, 2.5]])
+    tr = single_truth(truth_at(tracks[name], tq), 9.81, landmarks)
+    st = flight.state(tq)[name]
+    rt = np.swapaxes(st.rotation, 1, 2)
+    assert np.allclose(tr.velocity, np.einsum("nij,nj->ni", rt, st.velocity), atol=3e-3)
+    chi = np.einsum("nij,j->ni", rt, [0, 0, -9.81])
+    assert np.allclose(tr.gravity, chi, atol=1e-3)
+    roll, pitch = roll_pitch_from_gravity(chi)
+    assert np.allclose(tr.roll, roll, atol=1e-4) and np.allclose(tr.pitch, pitch, atol=1e-4)
+    feats = np.einsum("nij,nkj->nki", rt, landmarks[None] - st.position[:, None])
+    assert np.allclose(tr.features, feats, atol=2e-4)
+
+
+def test_gaps_range_and_missing_samples_give_reasons_not_values(flight):
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=100.0, t_start=2.0, t_end=9.0)
+    name = flight.names[0]
+    rows = mocap[mocap["agent"] == name]
+    t_s = rows["t_ns"].to_numpy() * 1e-9
+    keep = ~((t_s > 5.0) & (t_s < 5.2))  # 200 ms occlusion
+    rows = rows[keep].copy()
+    rows.loc[rows.index[10], ["qx", "qy", "qz", "qw"]] = np.nan  # a dropped (NaN) sample is ignored
+    tr = make_track(name, rows["t_ns"], rows[["px", "py", "pz"]], rows[["qx", "qy", "qz", "qw"]], T_B_M)
+    assert len(tr) == keep.sum() - 1
+    out = truth_at(tr, np.array([1.0, 5.1, 6.0, 9.5]))
+    assert out.valid.tolist() == [False, False, True, False]
+    assert "outside the mocap time range" in out.reasons[0]
+    assert "mocap gap of 200 ms" in out.reasons[1] and name in out.reasons[1]
+    assert np.isnan(out.position[1]).all() and np.isnan(out.rotation[1]).all() and np.isnan(out.velocity[1]).all()
+    assert np.isfinite(out.position[2]).all()
+    empty = make_track("ghost", [], np.zeros((0, 3)), np.zeros((0, 4)), np.eye(4))
+    assert "no mocap samples for agent ghost" in truth_at(empty, np.array([3.0])).reasons[0]
+    sparse = make_track("sparse", [0, 40_000_000, 80_000_000], np.zeros((3, 3)), np.tile([0, 0, 0, 1.0], (3, 1)),
+                        np.eye(4))
+    reason = truth_at(sparse, np.array([0.05])).reasons[0]
+    assert "only 3 mocap samples" in reason

@@ -1,0 +1,380 @@
+"""Per-window evaluation: solutions rows + mocap body tracks -> one row of errors per window and method.
+
+Works on in-memory tables (pandas), no file I/O: :mod:`vifuse_cli.evaluate.stage` reads the dataset
+and writes the results. Truth comes from :mod:`vifuse_cli.evaluate.truth`, errors from
+:mod:`vifuse_cli.evaluate.metrics`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
+
+from vifuse_cli.evaluate import metrics
+from vifuse_cli.evaluate.truth import (
+    NS,
+    BodyTrack,
+    TruthConfig,
+    coop_truth,
+    local_polynomial,
+    single_truth,
+    truth_at,
+)
+from vifuse_cli.geometry import matrix_to_quat, quat_to_matrix, roll_pitch_from_gravity
+
+Array = NDArray[np.float64]
+EXCITATION_RATE_HZ = 25.0
+LANDMARK_ID = re.compile(r"^landmark:(\d+)$")
+
+COOP_ERRORS = ("scale_pct", "position_m", "position_pct", "speed_pct", "velocity_mps", "rotation_deg")
+SINGLE_ERRORS = ("speed_pct", "velocity_mps", "roll_deg", "pitch_deg", "gravity_deg", "distance_pct")
+ERRORS = {"coop": COOP_ERRORS, "single": SINGLE_ERRORS}
+
+
+@dataclass
+class EvaluationInputs:
+    """Everything the per-window evaluation needs (already read from the dataset)."""
+
+    solutions: pd.DataFrame
+    tracks: dict[str, BodyTrack]
+    agent_order: list[str]
+    gravity: float = 9.81
+    landmarks_w: Array | None = None
+    windows: pd.DataFrame | None = None
+    config: TruthConfig = field(default_factory=TruthConfig)
+
+
+def acceleration_curve(track: BodyTrack, times_s: Array, half_width: float) -> Array:
+    """Inertial acceleration a_W (n, 3) at ``times_s`` from local quadratic fits; NaN where too few samples."""
+    out = np.full((len(times_s), 3), np.nan)
+    if len(track) < 4:
+        return out
+    for i, t in enumerate(times_s):
+        if t < track.times[0] or t > track.times[-1]:
+            continue
+        coeffs, _ = local_polynomial(track.times, track.position, float(t), half_width, 2)
+        if coeffs is not None:
+            out[i] = 2.0 * coeffs[2] / half_width**2
+    return out
+
+
+def excitation_grid(tracks: dict[str, BodyTrack], config: TruthConfig,
+                    rate_hz: float = EXCITATION_RATE_HZ) -> tuple[Array, dict[str, Array]]:
+    """Regular time grid over all mocap and each agent's acceleration a_W on it (for window RMS and plots)."""
+    spans = [(tr.times[0], tr.times[-1]) for tr in tracks.values() if len(tr) >= 2]
+    if not spans:
+        return np.zeros(0), {}
+    t0, t1 = min(s[0] for s in spans), max(s[1] for s in spans)
+    grid = np.arange(t0, t1 + 0.5 / rate_hz, 1.0 / rate_hz)
+    return grid, {name: acceleration_curve(tr, grid, config.accel_half_width) for name, tr in tracks.items()}
+
+
+def _resolve_agent(name: object, agent_order: list[str], role: int) -> str | None:
+    """Solutions name agents directly; 'B1'/'B2' are read as the rig's first/second agent."""
+    if name is None or (isinstance(name, float) and np.isnan(name)):
+        return agent_order[role] if len(agent_order) > role else None
+    s = str(name)
+    if s in agent_order:
+        return s
+    if s in ("B1", "B2") and len(agent_order) > int(s[1]) - 1:
+        return agent_order[int(s[1]) - 1]
+    return s
+
+
+def _vec(df: pd.DataFrame, cols: list[str]) -> Array:
+    out = np.full((len(df), len(cols)), np.nan)
+    for j, c in enumerate(cols):
+        if c in df.columns:
+            out[:, j] = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=float, na_value=np.nan)
+    return out
+
+
+def _agent_truth(tracks: dict[str, BodyTrack], agent: str | None, t_s: Array, config: TruthConfig):
+    from vifuse_cli.evaluate.truth import TruthAt
+
+    if agent is None or agent not in tracks:
+        m = len(t_s)
+        reason = f"no motion capture for agent {agent}" if agent else "no agent named in the solution"
+        return TruthAt(t_s, np.full((m, 3), np.nan), np.full((m, 3), np.nan), np.full((m, 3), np.nan),
+                       np.full((m, 3, 3), np.nan), [reason] * m)
+    return truth_at(tracks[agent], t_s, config)
+
+
+def _window_rms(grid: Array, magnitude: Array, t_start: Array, t_end: Array) -> Array:
+    out = np.full(len(t_start), np.nan)
+    if grid.size == 0:
+        return out
+    for i, (a, b) in enumerate(zip(t_start, t_end, strict=True)):
+        if not (np.isfinite(a) and np.isfinite(b)):
+            continue
+        lo, hi = np.searchsorted(grid, a, "left"), np.searchsorted(grid, b, "right")
+        seg = magnitude[lo:hi]
+        seg = seg[np.isfinite(seg)]
+        if seg.size:
+            out[i] = float(np.sqrt(np.mean(seg * seg)))
+    return out
+
+
+def match_features(estimates: Array, ids: list[str], truth: Array) -> tuple[NDArray[np.int64], str]:
+    """Rig landmark index for each estimated feature (-1 when unmatched) and how it was matched.
+
+    ``'landmark:<k>'`` ids name rig landmark ``k`` directly ('id'). Otherwise (track ids that are not
+    rig indices) each feature is assigned one-to-one to the nearest true landmark position in B
+    ('nearest', Hungarian assignment on the Euclidean distance).
+    """
+    n_lm = truth.shape[0]
+    parsed = [LANDMARK_ID.match(str(i)) for i in ids]
+    if parsed and all(p is not None and int(p.group(1)) < n_lm for p in parsed):
+        return np.array([int(p.group(1)) for p in parsed], dtype=np.int64), "id"  # type: ignore[union-attr]
+    out = np.full(len(ids), -1, dtype=np.int64)
+    finite = np.all(np.isfinite(estimates), axis=1)
+    if n_lm == 0 or not finite.any():
+        return out, "nearest"
+    est_idx = np.flatnonzero(finite)
+    cost = np.linalg.norm(estimates[est_idx, None, :] - truth[None, :, :], axis=-1)
+    rows, cols = linear_sum_assignment(cost)
+    out[est_idx[rows]] = cols
+    return out, "nearest"
+
+
+def _window_columns(windows: pd.DataFrame | None) -> tuple[pd.DataFrame | None, list[str]]:
+    """windows.parquet reduced to one row per window_id: times, status, numeric diagnostics."""
+    if windows is None or "window_id" not in windows.columns or windows.empty:
+        return None, []
+    w = windows.drop_duplicates("window_id", keep="first").set_index("window_id")
+    known = {"t_start_ns", "t_end_ns", "t_ref_ns", "status"}
+    diag = [c for c in w.columns if c not in known and pd.api.types.is_numeric_dtype(w[c])
+            and not pd.api.types.is_bool_dtype(w[c])]
+    diag += [c for c in w.columns if c not in known and pd.api.types.is_bool_dtype(w[c])]
+    return w, diag
+
+
+def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
+    """One row per solutions row: status, reason, errors, truth, excitation, diagnostics."""
+    sol = inputs.solutions.reset_index(drop=True)
+    cfg = inputs.config
+    n = len(sol)
+    wins, diag_cols = _window_columns(inputs.windows)
+    t_ref_ns = sol["t_ref_ns"].to_numpy(dtype=np.int64)
+    t_ref = t_ref_ns.astype(float) * NS
+    out = pd.DataFrame({
+        "window_id": sol["window_id"].to_numpy(dtype=np.int64),
+        "solver": sol["solver"].astype(str).to_numpy(),
+        "method": sol["method"].astype(str).to_numpy(),
+        "t_ref_ns": t_ref_ns,
+        "solution_status": sol["status"].astype(str).to_numpy(),
+    })
+    observers = [_resolve_agent(o, inputs.agent_order, 0) for o in sol["observer"]]
+    targets = [(_resolve_agent(t, inputs.agent_order, 1) if s == "coop" else None)
+               for t, s in zip(sol.get("target", pd.Series([None] * n)), out["solver"], strict=True)]
+    out["observer"] = observers
+    out["target"] = targets
+    t_start = np.full(n, np.nan)
+    t_end = np.full(n, np.nan)
+    out["t_start_ns"] = pd.array([pd.NA] * n, dtype="Int64")
+    out["t_end_ns"] = pd.array([pd.NA] * n, dtype="Int64")
+    out["window_status"] = pd.array([None] * n, dtype=object)
+    if wins is not None:
+        joined = wins.reindex(out["window_id"].to_numpy())
+        for c in ("t_start_ns", "t_end_ns"):
+            if c in joined.columns:
+                out[c] = pd.array(joined[c].to_numpy(), dtype="Int64")
+        t_start = out["t_start_ns"].astype("Float64").to_numpy(dtype=float, na_value=np.nan) * NS
+        t_end = out["t_end_ns"].astype("Float64").to_numpy(dtype=float, na_value=np.nan) * NS
+        if "status" in joined.columns:
+            out["window_status"] = joined["status"].to_numpy(dtype=object)
+        for c in diag_cols:
+            out[f"window_{c}"] = pd.to_numeric(joined[c], errors="coerce").to_numpy(dtype=float)
+
+    # truth per agent, once for every time it is needed
+    truth_rows: dict[str, dict] = {}
+    needed: dict[str, list[int]] = {}
+    for i in range(n):
+        for a in (observers[i], targets[i]):
+            if a is not None:
+                needed.setdefault(a, []).append(i)
+    for a, idx in needed.items():
+        idx_arr = np.unique(np.asarray(idx))
+        truth = _agent_truth(inputs.tracks, a, t_ref[idx_arr], cfg)
+        truth_rows[a] = {"index": {int(k): j for j, k in enumerate(idx_arr)}, "truth": truth}
+
+    grid, grid_acc = excitation_grid(inputs.tracks, cfg)
+
+    errors = {k: np.full(n, np.nan) for k in dict.fromkeys(COOP_ERRORS + SINGLE_ERRORS)}
+    truth_cols = {k: np.full(n, np.nan) for k in
+                  [f"true_p{a}" for a in "xyz"] + [f"true_v{a}" for a in "xyz"] + [f"true_q{a}" for a in "xyzw"]
+                  + [f"true_g{a}" for a in "xyz"] + ["true_roll", "true_pitch", "true_distance_m", "true_speed_mps",
+                                                     "accel_mps2", "accel_rms_mps2"]}
+    has_truth = np.zeros(n, dtype=bool)
+    solved = np.zeros(n, dtype=bool)
+    reason: list[str | None] = [None] * n
+    per_feature: list[list[float] | None] = [None] * n
+    feature_ids: list[list[str] | None] = [None] * n
+    feature_lms: list[list[int] | None] = [None] * n
+    feature_match: list[str | None] = [None] * n
+    status_ok = out["solution_status"].to_numpy() == "ok"
+
+    def take(agent: str | None, rows: NDArray[np.int64]):
+        info = truth_rows[agent]
+        j = np.array([info["index"][int(r)] for r in rows], dtype=np.int64)
+        tr = info["truth"]
+        from vifuse_cli.evaluate.truth import TruthAt
+
+        return TruthAt(tr.times[j], tr.position[j], tr.velocity[j], tr.acceleration[j], tr.rotation[j],
+                       [tr.reasons[k] for k in j])
+
+    est_p = _vec(sol, ["px", "py", "pz"])
+    est_v = _vec(sol, ["vx", "vy", "vz"])
+    est_q = _vec(sol, ["qx", "qy", "qz", "qw"])
+    est_g = _vec(sol, ["gx", "gy", "gz"])
+    est_rp = _vec(sol, ["roll", "pitch"])
+
+    # cooperative rows, grouped by ordered pair
+    coop = np.flatnonzero(out["solver"].to_numpy() == "coop")
+    pairs: dict[tuple, list[int]] = {}
+    for i in coop:
+        pairs.setdefault((observers[i], targets[i]), []).append(int(i))
+    for (obs, tgt), rows_list in pairs.items():
+        rows = np.asarray(rows_list, dtype=np.int64)
+        if obs is None or tgt is None:
+            for i in rows:
+                reason[i] = "coop solution without observer/target agents"
+            continue
+        t1, t2 = take(obs, rows), take(tgt, rows)
+        p, v, r, a = coop_truth(t1, t2)
+        for k, i in enumerate(rows):
+            rs = [x for x in (t1.reasons[k], t2.reasons[k]) if x]
+            if rs:
+                reason[i] = "; ".join(rs)
+            else:
+                has_truth[i] = True
+        q_true = np.full((len(rows), 4), np.nan)
+        ok_r = np.all(np.isfinite(r), axis=(1, 2))
+        if ok_r.any():
+            q_true[ok_r] = matrix_to_quat(r[ok_r])
+        r_est = np.full((len(rows), 3, 3), np.nan)
+        fin_q = np.all(np.isfinite(est_q[rows]), axis=1) & (np.linalg.norm(np.nan_to_num(est_q[rows]), axis=1) > 0)
+        if fin_q.any():
+            r_est[fin_q] = quat_to_matrix(est_q[rows][fin_q])
+        finite = np.all(np.isfinite(est_p[rows]), axis=1) & np.all(np.isfinite(est_v[rows]), axis=1) & fin_q
+        solved[rows] = status_ok[rows] & finite
+        errors["scale_pct"][rows] = metrics.scale_error_pct(est_p[rows], p)
+        errors["position_m"][rows] = metrics.position_error_m(est_p[rows], p)
+        errors["position_pct"][rows] = metrics.position_error_pct(est_p[rows], p)
+        errors["speed_pct"][rows] = metrics.speed_error_pct(est_v[rows], v)
+        errors["velocity_mps"][rows] = metrics.velocity_error_mps(est_v[rows], v)
+        errors["rotation_deg"][rows] = metrics.rotation_error(r_est, r)
+        for j, ax in enumerate("xyz"):
+            truth_cols[f"true_p{ax}"][rows] = p[:, j]
+            truth_cols[f"true_v{ax}"][rows] = v[:, j]
+        for j, ax in enumerate("xyzw"):
+            truth_cols[f"true_q{ax}"][rows] = q_true[:, j]
+        truth_cols["true_distance_m"][rows] = np.linalg.norm(p, axis=1)
+        truth_cols["true_speed_mps"][rows] = np.linalg.norm(v, axis=1)
+        truth_cols["accel_mps2"][rows] = np.linalg.norm(a, axis=1)
+        if grid.size and obs in grid_acc and tgt in grid_acc:
+            mag = np.linalg.norm(grid_acc[tgt] - grid_acc[obs], axis=1)
+            truth_cols["accel_rms_mps2"][rows] = _window_rms(grid, mag, t_start[rows], t_end[rows])
+
+    # single-agent rows, grouped by agent
+    single = np.flatnonzero(out["solver"].to_numpy() == "single")
+    agents: dict[str | None, list[int]] = {}
+    for i in single:
+        agents.setdefault(observers[i], []).append(int(i))
+    lm = inputs.landmarks_w
+    for agent, rows_list in agents.items():
+        rows = np.asarray(rows_list, dtype=np.int64)
+        if agent is None:
+            for i in rows:
+                reason[i] = "single solution without an agent"
+            continue
+        st = take(agent, rows)
+        tr = single_truth(st, inputs.gravity, lm)
+        for k, i in enumerate(rows):
+            if st.reasons[k]:
+                reason[i] = st.reasons[k]
+            else:
+                has_truth[i] = True
+        g_est = est_g[rows]
+        roll_est, pitch_est = est_rp[rows, 0].copy(), est_rp[rows, 1].copy()
+        fill = ~np.isfinite(roll_est) | ~np.isfinite(pitch_est)
+        if fill.any():
+            with np.errstate(invalid="ignore", divide="ignore"):
+                r_from_g, p_from_g = roll_pitch_from_gravity(g_est[fill])
+            roll_est[fill], pitch_est[fill] = r_from_g, p_from_g
+        finite = np.all(np.isfinite(est_v[rows]), axis=1) & np.all(np.isfinite(g_est), axis=1)
+        solved[rows] = status_ok[rows] & finite
+        errors["speed_pct"][rows] = metrics.speed_error_pct(est_v[rows], tr.velocity)
+        errors["velocity_mps"][rows] = metrics.velocity_error_mps(est_v[rows], tr.velocity)
+        errors["roll_deg"][rows] = metrics.angle_difference_deg(roll_est, tr.roll)
+        errors["pitch_deg"][rows] = metrics.angle_difference_deg(pitch_est, tr.pitch)
+        errors["gravity_deg"][rows] = metrics.direction_error_deg(g_est, tr.gravity)
+        for j, ax in enumerate("xyz"):
+            truth_cols[f"true_v{ax}"][rows] = tr.velocity[:, j]
+            truth_cols[f"true_g{ax}"][rows] = tr.gravity[:, j]
+        truth_cols["true_roll"][rows] = tr.roll
+        truth_cols["true_pitch"][rows] = tr.pitch
+        truth_cols["true_speed_mps"][rows] = np.linalg.norm(tr.velocity, axis=1)
+        truth_cols["accel_mps2"][rows] = np.linalg.norm(st.acceleration, axis=1)
+        if grid.size and agent in grid_acc:
+            truth_cols["accel_rms_mps2"][rows] = _window_rms(grid, np.linalg.norm(grid_acc[agent], axis=1),
+                                                             t_start[rows], t_end[rows])
+        for k, i in enumerate(rows):
+            ids = sol.at[i, "feature_ids"] if "feature_ids" in sol.columns else None
+            xyz = sol.at[i, "features_xyz"] if "features_xyz" in sol.columns else None
+            if ids is None or xyz is None or len(ids) == 0:
+                continue
+            ids = [str(x) for x in ids]
+            est_f = np.asarray(list(xyz), dtype=float).reshape(-1, 3)
+            feature_ids[i] = ids
+            if est_f.shape[0] != len(ids):
+                feature_match[i] = f"bad features_xyz length {est_f.size} for {len(ids)} ids"
+                continue
+            if tr.features is None:
+                feature_match[i] = "rig has no landmarks"
+                feature_lms[i] = [-1] * len(ids)
+                per_feature[i] = [float("nan")] * len(ids)
+                continue
+            idx, how = match_features(est_f, ids, tr.features[k])
+            feature_match[i] = how
+            feature_lms[i] = idx.tolist()
+            d = np.full(len(ids), np.nan)
+            ok = idx >= 0
+            d[ok] = metrics.scale_error_pct(est_f[ok], tr.features[k][idx[ok]])
+            per_feature[i] = d.tolist()
+            if np.isfinite(d).any():
+                errors["distance_pct"][i] = float(np.nanmean(d))
+
+    status = np.where(~has_truth, "no_truth", np.where(solved, "ok", "unsolved"))
+    for i in range(n):
+        if status[i] == "unsolved":
+            reason[i] = (out.at[i, "solution_status"] if not status_ok[i] else "non-finite estimate")
+        elif status[i] == "ok":
+            reason[i] = None
+    out["status"] = status
+    out["reason"] = reason
+    out["solved"] = solved
+    out["has_truth"] = has_truth
+    keep = status == "ok"
+    for k, v in errors.items():
+        out[k] = np.where(keep, v, np.nan)  # errors only where both truth and an accepted solution exist
+    out["distance_pct_per_feature"] = [pf if keep[i] else None for i, pf in enumerate(per_feature)]
+    out["feature_ids"] = feature_ids
+    out["feature_landmarks"] = feature_lms
+    out["feature_match"] = feature_match
+    for k, v in truth_cols.items():
+        out[k] = v
+    for j, ax in enumerate("xyz"):  # the estimates themselves (for TUM files and plots; not in the schema)
+        out[f"est_p{ax}"] = est_p[:, j]
+    for j, ax in enumerate("xyzw"):
+        out[f"est_q{ax}"] = est_q[:, j]
+    for c in ("residual_rms_rad", "condition_number", "runtime_us"):
+        out[c] = pd.to_numeric(sol[c], errors="coerce").to_numpy(dtype=float) if c in sol.columns else np.nan
+    out["n_candidates"] = (pd.array(sol["n_candidates"], dtype="Int32") if "n_candidates" in sol.columns
+                           else pd.array([pd.NA] * n, dtype="Int32"))
+    return out.sort_values(["solver", "method", "window_id", "observer"], kind="stable").reset_index(drop=True)

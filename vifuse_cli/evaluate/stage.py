@@ -1,0 +1,206 @@
+"""``vifuse evaluate OUT/``: read solutions, mocap, windows and the rig; write ``OUT/evaluation/``.
+
+Output folder (written to a temporary sibling and renamed into place, so it is complete or absent):
+
+- ``windows.parquet``   one row per window and method (schema ``schemas/evaluation.schema.json``)
+- ``summary.json``      per solver and method: counts and error statistics
+                        (``schemas/summary.jsonschema.json``); ``--json`` prints it on stdout
+- ``report.md``         comparison tables, worst windows with their diagnostics, truth gaps
+- ``*.png``             errors vs time with the excitation underneath, error distributions, top view
+                        (skipped, with a note, when matplotlib is not installed)
+- ``tum/``              estimated and true relative poses of B2 in B1 for ``evo_ape tum``
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
+from vifuse_cli.errors import DatasetError, UsageError
+from vifuse_cli.evaluate import plots
+from vifuse_cli.evaluate.evaluation import EvaluationInputs, evaluate_windows, excitation_grid
+from vifuse_cli.evaluate.report import build_summary, console_table, markdown_report, write_tum
+from vifuse_cli.evaluate.truth import NS, BodyTrack, TruthConfig, make_track
+from vifuse_cli.io.rig import Rig, load_rig
+from vifuse_cli.io.store import atomic_path, read_table
+from vifuse_cli.log import logger
+from vifuse_cli.schemas import load_json_schema, load_table_schema
+
+EVALUATION_DIR = "evaluation"
+
+
+def _read_windows(out: Path) -> pd.DataFrame | None:
+    """windows.parquet if present (its schema belongs to the window stage: read tolerantly)."""
+    path = out / "windows.parquet"
+    if not path.exists():
+        return None
+    try:
+        dataset = ds.dataset(path, format="parquet", partitioning="hive" if path.is_dir() else None)
+        names = [f.name for f in dataset.schema
+                 if not (pa.types.is_list(f.type) or pa.types.is_large_list(f.type) or pa.types.is_binary(f.type)
+                         or pa.types.is_large_binary(f.type) or pa.types.is_struct(f.type))]
+        return dataset.to_table(columns=names).to_pandas()
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise DatasetError(f"{path}: cannot read table 'windows': {exc}") from exc
+
+
+def _select_methods(solutions: pd.DataFrame, methods: str | list[str] | None, path: Path) -> pd.DataFrame:
+    available = sorted(solutions["method"].astype(str).unique())
+    if methods is None or methods == "all" or methods == ["all"]:
+        return solutions
+    wanted = [m.strip() for m in (methods.split(",") if isinstance(methods, str) else methods) if m.strip()]
+    unknown = [m for m in wanted if m not in available]
+    if not wanted or unknown:
+        raise UsageError(f"--methods: unknown method(s) {', '.join(map(repr, unknown)) or '(none given)'}; "
+                         f"{path} has {', '.join(available) or 'no methods'} (or use all)")
+    return solutions[solutions["method"].astype(str).isin(wanted)]
+
+
+def build_tracks(mocap: pd.DataFrame, rig: Rig) -> tuple[dict[str, BodyTrack], list[str]]:
+    """Body tracks per agent (T_B_M from the rig) and notes about agents without a rig mocap block."""
+    notes: list[str] = []
+    tracks: dict[str, BodyTrack] = {}
+    for agent, rows in mocap.groupby("agent", sort=False):
+        cfg = rig.agents.get(str(agent))
+        if cfg is not None and cfg.mocap is not None:
+            t_b_m = cfg.mocap.T_B_M
+        else:
+            t_b_m = np.eye(4)
+            notes.append(f"agent {agent}: no mocap block in the rig, T_B_M taken as identity")
+        tracks[str(agent)] = make_track(str(agent), rows["t_ns"].to_numpy(), rows[["px", "py", "pz"]].to_numpy(),
+                                        rows[["qx", "qy", "qz", "qw"]].to_numpy(), t_b_m)
+    return tracks, notes
+
+
+def _no_overlap_error(table: pd.DataFrame, tracks: dict[str, BodyTrack], out: Path) -> DatasetError:
+    t = table["t_ref_ns"].to_numpy(dtype=float) * NS
+    spans = ", ".join(f"{a} [{tr.times[0]:.3f}, {tr.times[-1]:.3f}] s" if len(tr) else f"{a} (empty)"
+                      for a, tr in tracks.items()) or "no agents"
+    reason = table["reason"].dropna().iloc[0] if table["reason"].notna().any() else "unknown"
+    return DatasetError(f"{out}: no solution has motion-capture truth: solutions t_ref span "
+                        f"[{t.min():.3f}, {t.max():.3f}] s, mocap {spans} (first reason: {reason})")
+
+
+def _evaluation_arrow(table: pd.DataFrame) -> pa.Table:
+    schema = load_table_schema("evaluation")
+    cols = [c for c in schema.names if c in table.columns]
+    arrow = schema.conform(pa.Table.from_pandas(table[cols], preserve_index=False))
+    for c in table.columns:
+        if c.startswith("window_") and c not in schema.names:
+            arrow = arrow.append_column(pa.field(c, pa.float64(), nullable=True),
+                                        pa.array(table[c].to_numpy(dtype=float), type=pa.float64(), from_pandas=True))
+    return arrow.replace_schema_metadata(schema.arrow().metadata)
+
+
+def _best_method(summary: dict) -> str | None:
+    coop = summary["solvers"].get("coop", {})
+    scored = [(e["errors"]["position_m"]["median"], m) for m, e in coop.items()
+              if e["errors"].get("position_m", {}).get("median") is not None]
+    return min(scored)[1] if scored else (next(iter(coop)) if coop else None)
+
+
+def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all", json_out: bool = False,
+                     config: TruthConfig | None = None, plots_enabled: bool = True) -> dict:
+    """Evaluate ``dataset/solutions.parquet`` against ``dataset/mocap.parquet``; write ``dataset/evaluation/``.
+
+    Returns the summary (the content of summary.json). Raises :class:`DatasetError` when a table or
+    the rig is missing or no solution overlaps the motion capture, :class:`UsageError` for an unknown
+    ``methods`` entry.
+    """
+    out = Path(dataset)
+    config = config or TruthConfig()
+    if not out.is_dir():
+        raise DatasetError(f"{out}: dataset folder not found")
+    rig_path = out / "rig.yaml"
+    if not rig_path.is_file():
+        raise DatasetError(f"{rig_path}: rig file not found (ingest copies it into the dataset folder)")
+    rig = load_rig(rig_path)
+    solutions = read_table(out, "solutions").to_pandas()
+    if solutions.empty:
+        raise DatasetError(f"{out / 'solutions.parquet'}: no solutions to evaluate (run solve first)")
+    solutions = _select_methods(solutions, methods, out / "solutions.parquet")
+    mocap = read_table(out, "mocap").to_pandas()
+    if mocap.empty:
+        raise DatasetError(f"{out / 'mocap.parquet'}: the mocap table is empty: nothing to evaluate against")
+    windows = _read_windows(out)
+    tracks, notes = build_tracks(mocap, rig)
+    inputs = EvaluationInputs(solutions=solutions, tracks=tracks, agent_order=rig.agent_names, gravity=rig.gravity,
+                              landmarks_w=rig.landmarks_w, windows=windows, config=config)
+    table = evaluate_windows(inputs)
+    if not table["has_truth"].any():
+        raise _no_overlap_error(table, tracks, out)
+    if windows is None:
+        notes.append("windows.parquet not found: window spans, window diagnostics and excitation RMS are empty")
+    n_missing = int((~table["has_truth"]).sum())
+    if n_missing:
+        notes.append(f"{n_missing} of {len(table)} rows have no motion-capture truth (see 'Windows without truth')")
+    match = table["feature_match"].dropna()
+    if (match == "nearest").any():
+        notes.append("single-agent feature ids do not name rig landmarks ('landmark:<k>'): features were assigned "
+                     "one-to-one to the nearest true landmark, which can flatter the distance error")
+    if match.str.startswith("rig has no landmarks").any():
+        notes.append("the rig has no landmarks: single-agent distance errors are not computed")
+
+    t0 = min((tr.times[0] for tr in tracks.values() if len(tr)), default=0.0)
+    files = {"windows.parquet": "one row per window and method (schemas/evaluation.schema.json)",
+             "summary.json": "counts and error statistics per solver and method (schemas/summary.jsonschema.json)",
+             "report.md": "this report", "tum/": "relative poses of B2 in B1, TUM format (evo_ape tum truth est)"}
+    plot_note = None
+    have_mpl = plots_enabled and plots.matplotlib_available()
+    if plots_enabled and not have_mpl:
+        plot_note = "plots skipped: matplotlib is not installed (pip install 'vifuse[plots]')"
+    elif not plots_enabled:
+        plot_note = "plots skipped (disabled)"
+    summary = build_summary(table, out, config.describe(), notes, files)
+    solvers_present = list(summary["solvers"])
+    plot_files: list[str] = []
+    if have_mpl:
+        for s in solvers_present:
+            plot_files += [f"errors_vs_time_{s}.png", f"error_distribution_{s}.png"]
+        if "coop" in solvers_present:
+            plot_files.append("top_view.png")
+        for p in plot_files:
+            files[p] = "plot"
+    if plot_note:
+        summary["notes"].append(plot_note)
+    jsonschema.validate(summary, load_json_schema("summary"))
+
+    with atomic_path(out / EVALUATION_DIR) as tmp:
+        tmp.mkdir(parents=True)
+        pq.write_table(_evaluation_arrow(table), tmp / "windows.parquet", compression="zstd")
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        write_tum(table, tmp / "tum")
+        if have_mpl:
+            grid, acc = excitation_grid(tracks, config)
+            for s in solvers_present:
+                exc = None
+                if s == "coop":
+                    pair = table[table["solver"] == "coop"][["observer", "target"]].dropna().drop_duplicates()
+                    if len(pair) and pair.iloc[0, 0] in acc and pair.iloc[0, 1] in acc:
+                        exc = np.linalg.norm(acc[pair.iloc[0, 1]] - acc[pair.iloc[0, 0]], axis=1)
+                else:
+                    agent = table[table["solver"] == s]["observer"].dropna()
+                    if len(agent) and agent.iloc[0] in acc:
+                        exc = np.linalg.norm(acc[agent.iloc[0]], axis=1)
+                plots.plot_errors_vs_time(table, s, grid, exc, t0, tmp / f"errors_vs_time_{s}.png")
+                plots.plot_error_distribution(table, s, tmp / f"error_distribution_{s}.png")
+            if "coop" in solvers_present:
+                plots.plot_top_view(table, tracks, _best_method(summary), config, tmp / "top_view.png")
+        report = markdown_report(table, summary, t0, plot_files, None)
+        (tmp / "report.md").write_text(report, encoding="utf-8")
+
+    if logger.isEnabledFor(logging.INFO):
+        sys.stderr.write(console_table(summary))
+        sys.stderr.write(f"evaluation written to {out / EVALUATION_DIR} (report.md, summary.json, windows.parquet)\n")
+    if json_out:
+        sys.stdout.write(json.dumps(summary, indent=2) + "\n")
+    return summary

@@ -1,0 +1,263 @@
+"""Ground truth from motion capture at a solution's reference time (pure functions, no I/O).
+
+Pipeline, per agent:
+
+1. Body poses from the rigid-body poses: ``T_W_B = T_W_M inv(T_B_M)`` (``T_B_M`` from the rig), so
+   ``R_W_B = R_W_M R_B_M^T`` and ``p_W_B = p_W_M - R_W_B t_B_M``. Samples with non-finite values or
+   a zero quaternion (what trackers write while occluded) are dropped first.
+2. At a query time ``t`` (the window's ``t_ref``):
+
+   - rotation: SLERP between the two samples that bracket ``t``
+     (``R = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``);
+   - position and velocity: a **local polynomial fit** (the Savitzky-Golay smoothing differentiator
+     generalised to irregular sampling): a least-squares polynomial of degree ``degree`` (2) in
+     ``t_i - t`` over the samples within ``+- half_width`` (50 ms, i.e. a 100 ms window, 12 samples at
+     120 Hz); position = its value at ``t``, velocity = its slope at ``t``. For a symmetric window the
+     slope is biased by ``p''' h^2 / 10`` (0.06 cm/s for 2.3 m/s^3 jerk, h = 50 ms) and its noise is
+     ``sigma / sqrt(sum (t_i - t)^2)`` (about 3 mm/s for 0.3 mm mocap noise at 120 Hz): not the raw
+     finite difference, whose noise would be ``sqrt(2) sigma / dt`` (5 cm/s);
+   - acceleration (excitation diagnostic only): the curvature of a wider local quadratic fit
+     (``+- accel_half_width``, 150 ms).
+
+3. Validity: ``t`` must lie inside the agent's mocap time range, the bracketing samples must be at
+   most ``max_gap`` (50 ms) apart, and the fit window must hold ``degree + 2`` samples. Otherwise the
+   query gets a reason string (e.g. ``"mocap gap of 83 ms around t_ref for agent alpha (max 50 ms)"``)
+   and NaN values - never a silent zero.
+
+Relative (cooperative) truth, DESIGN.md: ``P = R_W_B1^T (p2 - p1)``, ``V = R_W_B1^T (v2 - v1)``,
+``R = R_W_B1^T R_W_B2``. Single-agent truth: ``V = R_W_B^T v``, ``chi = R_W_B^T g_W`` with
+``g_W = [0, 0, -g]``, roll and pitch from ``chi``, and feature positions ``F_k = R_W_B^T (L_k - p)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vifuse_cli.geometry import quat_to_matrix, roll_pitch_from_gravity, so3_exp, so3_log
+
+Array = NDArray[np.float64]
+NS = 1e-9
+
+
+@dataclass(frozen=True)
+class TruthConfig:
+    """How mocap is turned into truth at a query time (see the module docstring)."""
+
+    half_width: float = 0.05  # s, local fit window for position and velocity (+-)
+    degree: int = 2  # local polynomial degree
+    max_gap: float = 0.05  # s, largest allowed spacing of the samples bracketing t_ref
+    accel_half_width: float = 0.15  # s, wider fit for the acceleration (excitation diagnostic)
+    rotation: str = "smoothed"  # "smoothed" (SLERP + local fit in its tangent space) or "slerp"
+    rotation_half_width: float = 0.1  # s, local fit window for the rotation smoothing (+-)
+
+    def describe(self) -> dict:
+        rotation = ("SLERP between the bracketing mocap samples" if self.rotation == "slerp" else
+                    f"SLERP between the bracketing samples, then a degree-{self.degree} local fit of "
+                    f"log(R_slerp^T R_i) over +-{self.rotation_half_width * 1e3:g} ms (noise smoothing)")
+        return {
+            "rotation": rotation,
+            "position": f"local polynomial fit, degree {self.degree}, window +-{self.half_width * 1e3:g} ms",
+            "velocity": f"slope of the same local fit (Savitzky-Golay-type smoothing differentiator), "
+                        f"window +-{self.half_width * 1e3:g} ms",
+            "acceleration": f"curvature of a local quadratic fit, window +-{self.accel_half_width * 1e3:g} ms",
+            "max_gap_ms": self.max_gap * 1e3,
+        }
+
+
+@dataclass(frozen=True)
+class BodyTrack:
+    """One agent's body poses from mocap: times (s), ``p_W_B`` (n, 3), ``R_W_B`` (n, 3, 3)."""
+
+    agent: str
+    times: Array
+    position: Array
+    rotation: Array
+
+    def __len__(self) -> int:
+        return int(self.times.shape[0])
+
+
+@dataclass
+class TruthAt:
+    """Truth of one agent at query times; rows with a ``reason`` are NaN."""
+
+    times: Array
+    position: Array  # (m, 3) p_W_B
+    velocity: Array  # (m, 3) v_W_B
+    acceleration: Array  # (m, 3) a_W_B (diagnostic, NaN when the wide fit has too few samples)
+    rotation: Array  # (m, 3, 3) R_W_B
+    reasons: list[str | None]
+
+    @property
+    def valid(self) -> NDArray[np.bool_]:
+        return np.array([r is None for r in self.reasons], dtype=bool)
+
+
+def body_poses(p_w_m: ArrayLike, q_w_m: ArrayLike, t_b_m: ArrayLike) -> tuple[Array, Array]:
+    """``T_W_B = T_W_M inv(T_B_M)``: body positions (n, 3) and rotations (n, 3, 3).
+
+    ``p_w_m`` (n, 3), ``q_w_m`` (n, 4) xyzw: pose of the rigid body M in W; ``t_b_m`` (4, 4): pose of
+    M in B. ``R_W_B = R_W_M R_B_M^T``, ``p_W_B = p_W_M - R_W_B t_B_M``.
+    """
+    p = np.asarray(p_w_m, dtype=float).reshape(-1, 3)
+    r_w_m = quat_to_matrix(np.asarray(q_w_m, dtype=float).reshape(-1, 4))
+    t = np.asarray(t_b_m, dtype=float)
+    r_w_b = r_w_m @ t[:3, :3].T
+    p_w_b = p - r_w_b @ t[:3, 3]
+    return p_w_b, r_w_b
+
+
+def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, t_b_m: ArrayLike) -> BodyTrack:
+    """Clean (finite, non-zero quaternion, sorted, de-duplicated) body track of one agent."""
+    t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+    p = np.asarray(p_w_m, dtype=float).reshape(-1, 3)
+    q = np.asarray(q_w_m, dtype=float).reshape(-1, 4)
+    norm = np.linalg.norm(q, axis=1)
+    keep = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1) & (norm > 1e-6)
+    t, p, q = t[keep], p[keep], q[keep]
+    order = np.argsort(t, kind="stable")
+    t, p, q = t[order], p[order], q[order]
+    if t.size:
+        first = np.concatenate([[True], np.diff(t) > 0])
+        t, p, q = t[first], p[first], q[first]
+    pos, rot = body_poses(p, q, t_b_m)
+    return BodyTrack(agent, t.astype(float) * NS, pos, rot)
+
+
+def slerp(rot_0: Array, rot_1: Array, fraction: ArrayLike) -> Array:
+    """Geodesic interpolation ``R_0 exp(s log(R_0^T R_1))`` of stacked rotations (shortest arc)."""
+    s = np.asarray(fraction, dtype=float)
+    delta = so3_log(np.swapaxes(rot_0, -1, -2) @ rot_1)
+    return rot_0 @ so3_exp(delta * s[..., None])
+
+
+def local_polynomial(times: Array, values: Array, t_query: float, half_width: float,
+                     degree: int) -> tuple[Array, int] | tuple[None, int]:
+    """Least-squares polynomial fit of ``values`` (n, d) against ``times - t_query`` within ``+-half_width``.
+
+    Returns the coefficients ``c`` (degree + 1, d) of ``sum_k c_k (dt / half_width)^k`` and the number
+    of samples used, or ``(None, n)`` when fewer than ``degree + 2`` samples are in the window.
+    Value at ``t_query`` = ``c[0]``, first derivative = ``c[1] / half_width``, second = ``2 c[2] / half_width^2``.
+    """
+    lo = np.searchsorted(times, t_query - half_width, side="left")
+    hi = np.searchsorted(times, t_query + half_width, side="right")
+    n = int(hi - lo)
+    if n < degree + 2:
+        return None, n
+    u = (times[lo:hi] - t_query) / half_width
+    vander = np.vander(u, degree + 1, increasing=True)
+    coeffs, *_ = np.linalg.lstsq(vander, values[lo:hi], rcond=None)
+    return coeffs, n
+
+
+def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = TruthConfig()) -> TruthAt:
+    """Interpolated and smoothed body truth of one agent at ``t_query_s`` (s); see the module docstring."""
+    tq = np.atleast_1d(np.asarray(t_query_s, dtype=float))
+    m = tq.shape[0]
+    pos = np.full((m, 3), np.nan)
+    vel = np.full((m, 3), np.nan)
+    acc = np.full((m, 3), np.nan)
+    rot = np.full((m, 3, 3), np.nan)
+    reasons: list[str | None] = [None] * m
+    t = track.times
+    name = track.agent
+    if len(track) < 2:
+        reasons = [f"no mocap samples for agent {name}" if len(track) == 0 else
+                   f"only one mocap sample for agent {name}"] * m
+        return TruthAt(tq, pos, vel, acc, rot, reasons)
+    idx = np.clip(np.searchsorted(t, tq, side="right"), 1, len(t) - 1)
+    t0, t1 = t[idx - 1], t[idx]
+    inside = (tq >= t[0]) & (tq <= t[-1])
+    gap = t1 - t0
+    good = []
+    for i in range(m):
+        if not inside[i]:
+            reasons[i] = (f"t_ref outside the mocap time range of agent {name} "
+                          f"[{t[0]:.3f}, {t[-1]:.3f}] s (t_ref {tq[i]:.3f} s)")
+        elif gap[i] > config.max_gap:
+            reasons[i] = (f"mocap gap of {gap[i] * 1e3:.0f} ms around t_ref for agent {name} "
+                          f"(max {config.max_gap * 1e3:.0f} ms)")
+        else:
+            coeffs, n = local_polynomial(t, track.position, tq[i], config.half_width, config.degree)
+            if coeffs is None:
+                reasons[i] = (f"only {n} mocap samples within +-{config.half_width * 1e3:.0f} ms of t_ref "
+                              f"for agent {name} (need {config.degree + 2})")
+                continue
+            pos[i] = coeffs[0]
+            vel[i] = coeffs[1] / config.half_width
+            wide, _ = local_polynomial(t, track.position, tq[i], config.accel_half_width, 2)
+            if wide is not None:
+                acc[i] = 2.0 * wide[2] / config.accel_half_width**2
+            good.append(i)
+    if good:
+        g = np.asarray(good)
+        frac = (tq[g] - t0[g]) / gap[g]
+        rot[g] = slerp(track.rotation[idx[g] - 1], track.rotation[idx[g]], frac)
+        if config.rotation == "smoothed":
+            for i in g:
+                rot[i] = _smoothed_rotation(track, tq[i], rot[i], config)
+        elif config.rotation != "slerp":
+            raise ValueError(f"unknown rotation interpolation {config.rotation!r} (smoothed or slerp)")
+    return TruthAt(tq, pos, vel, acc, rot, reasons)
+
+
+def _smoothed_rotation(track: BodyTrack, t_query: float, base: Array, config: TruthConfig) -> Array:
+    """``base exp(r(t_query))`` with ``r`` a local polynomial fit of ``log(base^T R_i)`` over the window.
+
+    Within +-100 ms the body turns by at most a few degrees, where the log chart is nearly linear,
+    so the fit averages mocap orientation noise without biasing the SLERP base.
+    """
+    h = config.rotation_half_width
+    lo = np.searchsorted(track.times, t_query - h, side="left")
+    hi = np.searchsorted(track.times, t_query + h, side="right")
+    if hi - lo < config.degree + 2:
+        return base
+    chart = so3_log(base.T @ track.rotation[lo:hi])
+    u = (track.times[lo:hi] - t_query) / h
+    coeffs, *_ = np.linalg.lstsq(np.vander(u, config.degree + 1, increasing=True), chart, rcond=None)
+    return base @ so3_exp(coeffs[0])
+
+
+def coop_truth(observer: TruthAt, target: TruthAt) -> tuple[Array, Array, Array, Array]:
+    """Relative truth in B1 (DESIGN.md): P = R_W_B1^T (p2 - p1), V = R_W_B1^T (v2 - v1), R = R_W_B1^T R_W_B2.
+
+    Also returns the relative acceleration ``R_W_B1^T (a2 - a1)`` (excitation diagnostic). Shapes
+    (m, 3), (m, 3), (m, 3, 3), (m, 3).
+    """
+    r1t = np.swapaxes(observer.rotation, -1, -2)
+    p = np.einsum("nij,nj->ni", r1t, target.position - observer.position)
+    v = np.einsum("nij,nj->ni", r1t, target.velocity - observer.velocity)
+    r = r1t @ target.rotation
+    a = np.einsum("nij,nj->ni", r1t, target.acceleration - observer.acceleration)
+    return p, v, r, a
+
+
+@dataclass
+class SingleTruth:
+    """Single-agent truth in B at query times: V, chi, roll, pitch, landmark positions F (m, L, 3)."""
+
+    velocity: Array
+    gravity: Array
+    roll: Array
+    pitch: Array
+    features: Array | None
+
+
+def single_truth(state: TruthAt, gravity: float, landmarks_w: ArrayLike | None = None) -> SingleTruth:
+    """``V = R_W_B^T v``, ``chi = R_W_B^T g_W`` (g_W = [0, 0, -g]), roll/pitch from chi,
+    ``F_k = R_W_B^T (L_k - p)`` for each rig landmark."""
+    rt = np.swapaxes(state.rotation, -1, -2)
+    g_w = np.array([0.0, 0.0, -float(gravity)])
+    v = np.einsum("nij,nj->ni", rt, state.velocity)
+    chi = np.einsum("nij,j->ni", rt, g_w)
+    with np.errstate(invalid="ignore"):
+        roll, pitch = roll_pitch_from_gravity(chi)
+    features = None
+    if landmarks_w is not None and len(np.asarray(landmarks_w)):
+        lm = np.asarray(landmarks_w, dtype=float).reshape(-1, 3)
+        rel = lm[None, :, :] - state.position[:, None, :]
+        features = np.einsum("nij,nkj->nki", rt, rel)
+    return SingleTruth(v, chi, roll, pitch, features)
