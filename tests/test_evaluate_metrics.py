@@ -77,3 +77,18 @@ def test_summary_stats():
     assert math.isclose(s["p90"], 3.7)  # linear interpolation between 3 and 4
     empty = metrics.summary_stats([np.nan])
     assert empty == {"n": 0, "median": None, "mean": None, "rmse": None, "p90": None, "max": None}
+
+
+def test_feature_matching_by_id_and_nearest():
+    from vifuse_cli.evaluate.evaluation import match_features
+
+    truth = np.array([[1.0, 0, 0], [0, 5.0, 0], [0, 0, 9.0]])
+    est = np.array([[0, 0, 8.5], [1.2, 0, 0]])
+    idx, how = match_features(est, ["landmark:2", "landmark:0"], truth)
+    assert how == "id" and idx.tolist() == [2, 0]
+    idx, how = match_features(est, ["2", "0"], truth)  # windows.parquet stores ids without the prefix
+    assert how == "id" and idx.tolist() == [2, 0]
+    idx, how = match_features(est, ["track-17", "track-4"], truth)  # not rig indices: nearest, one-to-one
+    assert how == "nearest" and idx.tolist() == [2, 0]
+    idx, how = match_features(est, ["landmark:7", "landmark:0"], truth)  # out of range -> nearest
+    assert how == "nearest" and idx.tolist() == [2, 0]

@@ -53,9 +53,18 @@ def make_dataset(folder, shift_mocap_s: float = 0.0):
     write_table(mocap, folder, "mocap")
     t_start = np.round(WINDOW_TIMES * 1e9).astype(np.int64)
     t_ref = t_start + 1_000_000_000
-    windows = pd.DataFrame({"window_id": np.arange(len(t_start)), "status": "ok", "t_start_ns": t_start,
-                            "t_end_ns": t_start + 2_000_000_000, "t_ref_ns": t_ref,
-                            "n_bearings": np.full(len(t_start), 60), "tags": [[1.0]] * len(t_start)})
+    # like windows.parquet: one row per window and pair (mode coop) or agent (mode single), shared window_id
+    ids = np.arange(len(t_start))
+    common = {"window_id": ids, "t_start_ns": t_start, "t_end_ns": t_start + 2_000_000_000, "t_ref_ns": t_ref,
+              "status": "ok", "status_detail": "", "imu1_rate_hz": 200.0, "cam1_bearings": [[1.0, 0.0, 0.0]] * len(ids)}
+    windows = pd.concat([
+        pd.DataFrame({**common, "mode": "coop", "observer": a, "target": b, "n_bearings_1": 60,
+                      "rel_accel_mean_lower": 0.8}),
+        pd.DataFrame({**common, "mode": "single", "observer": a, "target": None, "n_bearings_1": 33,
+                      "rel_accel_mean_lower": np.nan}),
+    ], ignore_index=True)
+    windows.loc[(windows["mode"] == "single") & (windows["window_id"] == 0), ["status", "status_detail"]] = (
+        "no_parallax", "bearing spread 0.4 deg < 1 deg")
     windows.to_parquet(folder / "windows.parquet")
     st = flight.state(t_ref * 1e-9)
     s1, s2 = st[a], st[b]
@@ -63,7 +72,7 @@ def make_dataset(folder, shift_mocap_s: float = 0.0):
     v = np.einsum("nji,nj->ni", s1.rotation, s2.velocity - s1.velocity)
     q = matrix_to_quat(np.swapaxes(s1.rotation, 1, 2) @ s2.rotation)
     rows = []
-    for i, wid in enumerate(windows["window_id"]):
+    for i, wid in enumerate(ids):
         for method, scale in (("exact", 1.0), ("scaled", 1.02)):
             r = _base_row(wid, "coop", method, a, b, t_ref[i])
             r.update(dict(zip(["px", "py", "pz"], p[i] * scale, strict=True)),
@@ -129,7 +138,14 @@ def test_windows_table(evaluated):
     assert gap["scale_pct"].isna().all()  # never a silent zero
     unsolved = df[df["status"] == "unsolved"]
     assert set(unsolved["reason"]) == {"rejected: condition number 1e12"}
-    assert "window_n_bearings" in df.columns and (df["window_n_bearings"] == 60).all()
+    coop = df[df["solver"] == "coop"]
+    single = df[df["solver"] == "single"]
+    assert (coop["window_n_bearings_1"] == 60).all() and (single["window_n_bearings_1"] == 33).all()
+    assert (coop["window_rel_accel_mean_lower"] == 0.8).all()
+    assert "window_imu1_rate_hz" not in df.columns and "window_cam1_bearings" not in df.columns
+    assert single.loc[single["window_id"] == 0, "window_status"].iloc[0] == "no_parallax: bearing spread 0.4 deg < 1 deg"
+    assert (coop["window_status"] == "ok").all()
+    assert (df["t_end_ns"] - df["t_start_ns"] == 2_000_000_000).all()
     ok = df[(df["status"] == "ok") & (df["solver"] == "coop")]
     assert (ok["accel_mps2"] > 0).all() and (ok["accel_rms_mps2"] > 0).all()
     single = df[(df["solver"] == "single") & (df["status"] == "ok")]

@@ -29,7 +29,7 @@ from vifuse_cli.geometry import matrix_to_quat, quat_to_matrix, roll_pitch_from_
 
 Array = NDArray[np.float64]
 EXCITATION_RATE_HZ = 25.0
-LANDMARK_ID = re.compile(r"^landmark:(\d+)$")
+LANDMARK_ID = re.compile(r"^(?:landmark:)?(\d+)$")
 
 COOP_ERRORS = ("scale_pct", "position_m", "position_pct", "speed_pct", "velocity_mps", "rotation_deg")
 SINGLE_ERRORS = ("speed_pct", "velocity_mps", "roll_deg", "pitch_deg", "gravity_deg", "distance_pct")
@@ -47,6 +47,7 @@ class EvaluationInputs:
     landmarks_w: Array | None = None
     windows: pd.DataFrame | None = None
     config: TruthConfig = field(default_factory=TruthConfig)
+    excitation: tuple[Array, dict[str, Array]] | None = None  # excitation_grid(tracks, config), if computed
 
 
 def acceleration_curve(track: BodyTrack, times_s: Array, half_width: float) -> Array:
@@ -123,7 +124,8 @@ def _window_rms(grid: Array, magnitude: Array, t_start: Array, t_end: Array) -> 
 def match_features(estimates: Array, ids: list[str], truth: Array) -> tuple[NDArray[np.int64], str]:
     """Rig landmark index for each estimated feature (-1 when unmatched) and how it was matched.
 
-    ``'landmark:<k>'`` ids name rig landmark ``k`` directly ('id'). Otherwise (track ids that are not
+    ``'landmark:<k>'`` (or bare ``'<k>'``, as windows.parquet stores them) ids name rig landmark ``k``
+    directly ('id'). Otherwise (track ids that are not
     rig indices) each feature is assigned one-to-one to the nearest true landmark position in B
     ('nearest', Hungarian assignment on the Euclidean distance).
     """
@@ -142,16 +144,27 @@ def match_features(estimates: Array, ids: list[str], truth: Array) -> tuple[NDAr
     return out, "nearest"
 
 
-def _window_columns(windows: pd.DataFrame | None) -> tuple[pd.DataFrame | None, list[str]]:
-    """windows.parquet reduced to one row per window_id: times, status, numeric diagnostics."""
+_NOT_DIAGNOSTICS = ("imu1_", "imu2_", "gravity", "clock_offset_", "cam1_", "cam2_")
+
+
+def _window_columns(windows: pd.DataFrame | None) -> tuple[pd.DataFrame | None, list[str], list[str]]:
+    """windows.parquet reduced to one row per join key: times, status, numeric diagnostics.
+
+    windows.parquet has one row per window and ordered pair (coop) or agent (single); its ``mode``
+    column is the solutions' ``solver``. The join keys are ``window_id`` plus whichever of
+    solver / observer / target the table has.
+    """
     if windows is None or "window_id" not in windows.columns or windows.empty:
-        return None, []
-    w = windows.drop_duplicates("window_id", keep="first").set_index("window_id")
-    known = {"t_start_ns", "t_end_ns", "t_ref_ns", "status"}
-    diag = [c for c in w.columns if c not in known and pd.api.types.is_numeric_dtype(w[c])
-            and not pd.api.types.is_bool_dtype(w[c])]
-    diag += [c for c in w.columns if c not in known and pd.api.types.is_bool_dtype(w[c])]
-    return w, diag
+        return None, [], []
+    w = windows.rename(columns={"mode": "solver"}) if "mode" in windows.columns else windows.copy()
+    keys = ["window_id"] + [k for k in ("solver", "observer", "target") if k in w.columns]
+    for k in keys[1:]:
+        w[k] = w[k].astype(object).where(w[k].notna(), "").astype(str)
+    w = w.drop_duplicates(keys, keep="first")
+    known = {"t_start_ns", "t_end_ns", "t_ref_ns", "status", "status_detail", *keys}
+    diag = [c for c in w.columns if c not in known and not c.startswith(_NOT_DIAGNOSTICS)
+            and pd.api.types.is_numeric_dtype(w[c])]
+    return w, keys, diag
 
 
 def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
@@ -159,7 +172,7 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     sol = inputs.solutions.reset_index(drop=True)
     cfg = inputs.config
     n = len(sol)
-    wins, diag_cols = _window_columns(inputs.windows)
+    wins, win_keys, diag_cols = _window_columns(inputs.windows)
     t_ref_ns = sol["t_ref_ns"].to_numpy(dtype=np.int64)
     t_ref = t_ref_ns.astype(float) * NS
     out = pd.DataFrame({
@@ -180,14 +193,19 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     out["t_end_ns"] = pd.array([pd.NA] * n, dtype="Int64")
     out["window_status"] = pd.array([None] * n, dtype=object)
     if wins is not None:
-        joined = wins.reindex(out["window_id"].to_numpy())
+        left = pd.DataFrame({"window_id": out["window_id"], "solver": out["solver"],
+                             "observer": [o or "" for o in observers], "target": [t or "" for t in targets]})
+        joined = left[win_keys].merge(wins, on=win_keys, how="left")
+        assert len(joined) == n
         for c in ("t_start_ns", "t_end_ns"):
             if c in joined.columns:
                 out[c] = pd.array(joined[c].to_numpy(), dtype="Int64")
         t_start = out["t_start_ns"].astype("Float64").to_numpy(dtype=float, na_value=np.nan) * NS
         t_end = out["t_end_ns"].astype("Float64").to_numpy(dtype=float, na_value=np.nan) * NS
         if "status" in joined.columns:
-            out["window_status"] = joined["status"].to_numpy(dtype=object)
+            detail = joined["status_detail"] if "status_detail" in joined.columns else pd.Series([None] * n)
+            out["window_status"] = [None if not isinstance(st, str) else (f"{st}: {d}" if isinstance(d, str) and d else st)
+                                    for st, d in zip(joined["status"], detail, strict=True)]
         for c in diag_cols:
             out[f"window_{c}"] = pd.to_numeric(joined[c], errors="coerce").to_numpy(dtype=float)
 
@@ -203,7 +221,7 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         truth = _agent_truth(inputs.tracks, a, t_ref[idx_arr], cfg)
         truth_rows[a] = {"index": {int(k): j for j, k in enumerate(idx_arr)}, "truth": truth}
 
-    grid, grid_acc = excitation_grid(inputs.tracks, cfg)
+    grid, grid_acc = inputs.excitation if inputs.excitation is not None else excitation_grid(inputs.tracks, cfg)
 
     errors = {k: np.full(n, np.nan) for k in dict.fromkeys(COOP_ERRORS + SINGLE_ERRORS)}
     truth_cols = {k: np.full(n, np.nan) for k in

@@ -133,8 +133,9 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
         raise DatasetError(f"{out / 'mocap.parquet'}: the mocap table is empty: nothing to evaluate against")
     windows = _read_windows(out)
     tracks, notes = build_tracks(mocap, rig)
+    excitation = excitation_grid(tracks, config)
     inputs = EvaluationInputs(solutions=solutions, tracks=tracks, agent_order=rig.agent_names, gravity=rig.gravity,
-                              landmarks_w=rig.landmarks_w, windows=windows, config=config)
+                              landmarks_w=rig.landmarks_w, windows=windows, config=config, excitation=excitation)
     table = evaluate_windows(inputs)
     if not table["has_truth"].any():
         raise _no_overlap_error(table, tracks, out)
@@ -180,7 +181,7 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         write_tum(table, tmp / "tum")
         if have_mpl:
-            grid, acc = excitation_grid(tracks, config)
+            grid, acc = excitation
             for s in solvers_present:
                 exc = None
                 if s == "coop":
