@@ -10,19 +10,26 @@ from vifuse_cli.detect.camera import CameraModel
 from vifuse_cli.geometry import so3_exp
 from vifuse_cli.io.rig import CameraCalibration
 
-RADTAN = CameraCalibration((458.654, 457.296, 367.215, 248.375), "radtan",
-                           (-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05), (752, 480))
-RADTAN5 = CameraCalibration((450.0, 452.0, 320.5, 239.5), "radtan", (-0.25, 0.08, 0.001, -0.0005, -0.01),
-                            (640, 480))
-EQUI = CameraCalibration((380.0, 381.0, 321.0, 241.0), "equidistant", (0.02, -0.01, 0.004, -0.001),
-                         (640, 480))
+RADTAN = CameraCalibration(
+    (458.654, 457.296, 367.215, 248.375),
+    "radtan",
+    (-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05),
+    (752, 480),
+)
+RADTAN5 = CameraCalibration(
+    (450.0, 452.0, 320.5, 239.5), "radtan", (-0.25, 0.08, 0.001, -0.0005, -0.01), (640, 480)
+)
+EQUI = CameraCalibration(
+    (380.0, 381.0, 321.0, 241.0), "equidistant", (0.02, -0.01, 0.004, -0.001), (640, 480)
+)
 PLAIN = CameraCalibration((450.0, 450.0, 320.0, 240.0), "none", (), (640, 480))
 ALL = {"radtan": RADTAN, "radtan5": RADTAN5, "equidistant": EQUI, "none": PLAIN}
 
 
 def _image_points(cam: CameraModel, step: int = 8) -> np.ndarray:
-    u, v = np.meshgrid(np.arange(0, cam.width, step, dtype=float),
-                       np.arange(0, cam.height, step, dtype=float))
+    u, v = np.meshgrid(
+        np.arange(0, cam.width, step, dtype=float), np.arange(0, cam.height, step, dtype=float)
+    )
     uv = np.stack([u.ravel(), v.ravel()], axis=-1)
     w, h = cam.width - 1, cam.height - 1
     corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], float)
@@ -65,8 +72,9 @@ def test_equidistant_matches_opencv_fisheye():
     cam = CameraModel.from_calibration(EQUI)
     k, d = cam.opencv()
     rng = np.random.default_rng(2)
-    pts = np.column_stack([rng.uniform(-1.2, 1.2, 500), rng.uniform(-1.0, 1.0, 500),
-                           rng.uniform(0.5, 3, 500)])
+    pts = np.column_stack(
+        [rng.uniform(-1.2, 1.2, 500), rng.uniform(-1.0, 1.0, 500), rng.uniform(0.5, 3, 500)]
+    )
     cv_uv, _ = cv2.fisheye.projectPoints(pts.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), k, d)
     ours, _ = cam.project(pts)
     assert np.max(np.abs(cv_uv.reshape(-1, 2) - ours)) < 1e-8

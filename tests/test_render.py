@@ -10,10 +10,10 @@ from vifuse_cli.geometry import so3_exp
 from vifuse_cli.io.rig import CameraCalibration
 from vifuse_cli.simulate.render import RenderOptions, render_frame
 
-RADTAN = CameraCalibration((450.0, 450.0, 320.0, 240.0), "radtan", (-0.28, 0.07, 0.0002, 0.00002),
-                           (640, 480))
-EQUI = CameraCalibration((300.0, 300.0, 320.0, 240.0), "equidistant", (0.02, -0.01, 0.004, -0.001),
-                         (640, 480))
+RADTAN = CameraCalibration((450.0, 450.0, 320.0, 240.0), "radtan", (-0.28, 0.07, 0.0002, 0.00002), (640, 480))
+EQUI = CameraCalibration(
+    (300.0, 300.0, 320.0, 240.0), "equidistant", (0.02, -0.01, 0.004, -0.001), (640, 480)
+)
 CALIBS = {"radtan": RADTAN, "equidistant": EQUI}
 
 # camera at the origin of W looking along +x of W (C: x right, y down, z forward)
@@ -82,8 +82,11 @@ def _render_field(calib, background, seed, n_frames=3):
         base, _ = render_frame(calib, t_w_c, [], None, 0.04, np.random.default_rng(0), opts)
         keep = []
         for i, t in enumerate(truths):
-            sep = min(np.hypot(o.u - t.u, o.v - t.v) - (o.diameter_px + t.diameter_px) / 2
-                      for j, o in enumerate(truths) if j != i)
+            sep = min(
+                np.hypot(o.u - t.u, o.v - t.v) - (o.diameter_px + t.diameter_px) / 2
+                for j, o in enumerate(truths)
+                if j != i
+            )
             if t.fully_visible and sep > 8:
                 keep.append(t)
         rows.append((keep, _centroids(img, base, keep), _centroids(img, base, keep, cam)))
@@ -121,11 +124,17 @@ def test_apparent_diameter_matches_coverage_area():
     cover = (red - 128.0) / (215.0 - 128.0)
     for t in truths:
         r = int(np.ceil(t.diameter_px / 2 + 3))
-        if min(np.hypot(o.u - t.u, o.v - t.v) - (o.diameter_px + t.diameter_px) / 2 for o in truths
-               if o is not t) < 7:
+        if (
+            min(
+                np.hypot(o.u - t.u, o.v - t.v) - (o.diameter_px + t.diameter_px) / 2
+                for o in truths
+                if o is not t
+            )
+            < 7
+        ):
             continue
         u0, v0 = int(round(t.u)), int(round(t.v))
-        area = cover[v0 - r:v0 + r + 1, u0 - r:u0 + r + 1].sum()
+        area = cover[v0 - r : v0 + r + 1, u0 - r : u0 + r + 1].sum()
         assert abs(2 * np.sqrt(area / np.pi) / t.diameter_px - 1) < 0.03
 
 
@@ -136,8 +145,13 @@ def test_visibility_flags():
     rng = np.random.default_rng(0)
 
     def drone(p, yaw=0.0):
-        return {"name": "bravo", "T_W_B": _pose(so3_exp(np.array([0, 0, yaw])), p), "tags_b": tags_b,
-                "tag_diameter": 0.04, "body_size": 0.12}
+        return {
+            "name": "bravo",
+            "T_W_B": _pose(so3_exp(np.array([0, 0, yaw])), p),
+            "tags_b": tags_b,
+            "tag_diameter": 0.04,
+            "body_size": 0.12,
+        }
 
     # in view, side-on: both visible
     _, tr = render_frame(RADTAN, t_w_c, [drone([2.0, 0, 0], yaw=np.pi / 2)], None, 0.04, rng, opts)
@@ -157,8 +171,13 @@ def test_visibility_flags():
 
 def test_same_seed_same_pixels_and_noise_changes_them():
     tags_b = np.array([[0.1, 0.0, 0.03], [-0.1, 0.0, 0.03]])
-    d = [{"T_W_B": _pose(so3_exp(np.array([0, 0, 1.0])), [2.0, 0.2, 0.1]), "tags_b": tags_b,
-          "tag_diameter": 0.04}]
+    d = [
+        {
+            "T_W_B": _pose(so3_exp(np.array([0, 0, 1.0])), [2.0, 0.2, 0.1]),
+            "tags_b": tags_b,
+            "tag_diameter": 0.04,
+        }
+    ]
     opts = RenderOptions(distractors=5, distractors_in_view=2, noise_sigma=3.0, motion_blur=True)
     t_w_c = _pose(R_W_C, [-1, 0, 1.2])
     a, ta = render_frame(RADTAN, t_w_c, d, np.array([[2.5, 1.0, 1.0]]), 0.05, np.random.default_rng(4), opts)
@@ -174,8 +193,9 @@ def test_motion_blur_keeps_the_centroid():
     landmarks_w, _ = _landmarks_in_view(RADTAN, rng, 12, (8.0, 16.0))
     t_w_c = _pose(R_W_C, [0, 0, 0])
     sharp = RenderOptions(background="flat", noise_sigma=0.0)
-    blur = RenderOptions(background="flat", noise_sigma=0.0, motion_blur=True, blur_length_px=7,
-                         blur_angle_deg=30.0)
+    blur = RenderOptions(
+        background="flat", noise_sigma=0.0, motion_blur=True, blur_length_px=7, blur_angle_deg=30.0
+    )
     base, _ = render_frame(RADTAN, t_w_c, [], None, 0.04, rng, sharp)
     img, truths = render_frame(RADTAN, t_w_c, [], landmarks_w, 0.04, rng, blur)
     keep = [t for t in truths if t.fully_visible and 8 < t.u < 632 and 8 < t.v < 472]

@@ -21,11 +21,15 @@ import numpy as np
 from vifuse_cli.detect.camera import CameraModel, normalized_to_ray
 
 
-def tag_rays(cam: CameraModel, xn: np.ndarray, uv: np.ndarray,
-             cov_px: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-tag unit rays in B ``(K, 3)``, their angular sigmas ``(K,)`` and ray covariances in B ``(K, 3, 3)``."""
-    rays_c = normalized_to_ray(np.asarray(xn, float).reshape(-1, 2))
-    cov_c = cam.ray_covariance(np.asarray(uv, float).reshape(-1, 2), np.asarray(cov_px, float).reshape(-1, 2, 2))
+def tag_rays(
+    cam: CameraModel, xn: np.ndarray, uv: np.ndarray, cov_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-tag unit rays in B ``(K, 3)``, angular sigmas ``(K,)`` and ray covariances in B ``(K, 3, 3)``."""
+    xn = np.asarray(xn, float).reshape(-1, 2)
+    rays_c = normalized_to_ray(xn)
+    cov_c = cam.ray_covariance(
+        np.asarray(uv, float).reshape(-1, 2), np.asarray(cov_px, float).reshape(-1, 2, 2), xn=xn
+    )
     r_b_c = cam.T_C_B[:3, :3].T
     cov_b = r_b_c @ cov_c @ r_b_c.T
     sigma = np.sqrt(np.trace(cov_b, axis1=-2, axis2=-1) / 2.0)

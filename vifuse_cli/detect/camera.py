@@ -56,8 +56,17 @@ class CameraModel:
             coeffs = ()
         else:
             raise ValueError(f"unsupported distortion model {model!r}")
-        return cls(float(fu), float(fv), float(pu), float(pv), model, coeffs,
-                   int(calib.resolution[0]), int(calib.resolution[1]), np.asarray(calib.T_cam_imu, float))
+        return cls(
+            float(fu),
+            float(fv),
+            float(pu),
+            float(pv),
+            model,
+            coeffs,
+            int(calib.resolution[0]),
+            int(calib.resolution[1]),
+            np.asarray(calib.T_cam_imu, float),
+        )
 
     # ------------------------------------------------------------------ distortion in normalized coords
     def distort(self, xn: np.ndarray) -> np.ndarray:
@@ -203,13 +212,14 @@ class CameraModel:
         jac[..., 1, :] *= self.fv
         return jac
 
-    def ray_covariance(self, uv: np.ndarray, cov_px: np.ndarray) -> np.ndarray:
+    def ray_covariance(self, uv: np.ndarray, cov_px: np.ndarray, xn: np.ndarray | None = None) -> np.ndarray:
         """Propagate pixel covariances ``(..., 2, 2)`` at ``uv`` to unit-ray covariances in C ``(..., 3, 3)``.
 
         ``Sigma_b = J_b J_n Sigma_px J_n^T J_b^T`` with ``J_n = (d uv / d xn)^-1`` (the lens model)
         and ``J_b = (I - b b^T) / |(x, y, 1)| [e1 e2]`` (normalization onto the unit sphere).
+        ``xn``: the undistorted points if already known (skips the undistortion).
         """
-        xn = self.undistort(uv)
+        xn = self.undistort(uv) if xn is None else np.asarray(xn, float)
         jn = np.linalg.inv(self.pixel_jacobian(xn))
         ray_h = np.concatenate([xn, np.ones(xn.shape[:-1] + (1,))], axis=-1)
         norm = np.linalg.norm(ray_h, axis=-1)

@@ -39,8 +39,12 @@ CHUNK_FRAMES = 48
 FRAME_COLUMNS = ["camera", "t_ns", "encoding", "width", "height", "data"]
 
 # ROS sensor_msgs/Image Bayer encodings -> OpenCV conversion (as cv_bridge maps them)
-_BAYER = {"bayer_rggb8": cv2.COLOR_BayerBG2BGR, "bayer_bggr8": cv2.COLOR_BayerRG2BGR,
-          "bayer_gbrg8": cv2.COLOR_BayerGR2BGR, "bayer_grbg8": cv2.COLOR_BayerGB2BGR}
+_BAYER = {
+    "bayer_rggb8": cv2.COLOR_BayerBG2BGR,
+    "bayer_bggr8": cv2.COLOR_BayerRG2BGR,
+    "bayer_gbrg8": cv2.COLOR_BayerGR2BGR,
+    "bayer_grbg8": cv2.COLOR_BayerGB2BGR,
+}
 _MONO = {"mono8", "8uc1", "mono16", "16uc1"}
 
 
@@ -62,8 +66,10 @@ def decode_frame(encoding: str, width: int, height: int, data: bytes) -> np.ndar
         raise DatasetError(f"frames encoding {encoding!r}: the red tags need a colour camera")
     channels = {"bgr8": 3, "rgb8": 3, "bgra8": 4, "rgba8": 4}.get(enc, 1 if enc in _BAYER else 0)
     if channels == 0:
-        raise DatasetError(f"frames encoding {encoding!r} is not supported (expected jpeg, png, bgr8, rgb8, "
-                           "bgra8, rgba8 or bayer_*8)")
+        raise DatasetError(
+            f"frames encoding {encoding!r} is not supported (expected jpeg, png, bgr8, rgb8, "
+            "bgra8, rgba8 or bayer_*8)"
+        )
     buf = np.frombuffer(data, np.uint8)
     if width <= 0 or height <= 0 or buf.size < width * height * channels:
         raise UndecodableFrame(f"{buf.size} bytes for a {width}x{height} {encoding} image")
@@ -113,8 +119,9 @@ def _detector_for(spec: StreamSpec) -> FrameDetector:
     return det
 
 
-def process_chunk(spec: StreamSpec, frames: list[tuple[int, int, str, int, int, bytes]]
-                  ) -> list[tuple[int, list[dict[str, Any]], list[dict[str, Any]]]]:
+def process_chunk(
+    spec: StreamSpec, frames: list[tuple[int, int, str, int, int, bytes]]
+) -> list[tuple[int, list[dict[str, Any]], list[dict[str, Any]]]]:
     """Detect in consecutive frames ``(index, t_ns, encoding, width, height, data)``.
 
     Returns per frame ``(t_cam_ns, target rows, landmark candidates)``.
@@ -131,16 +138,26 @@ def process_chunk(spec: StreamSpec, frames: list[tuple[int, int, str, int, int, 
         try:
             img = decode_frame(encoding, width, height, data)
         except UndecodableFrame:
-            out.append((t_ns, [_empty_row(spec, t_ns, name, "rejected:undecodable") for name, _, _ in spec.targets],
-                        []))
+            out.append(
+                (
+                    t_ns,
+                    [_empty_row(spec, t_ns, name, "rejected:undecodable") for name, _, _ in spec.targets],
+                    [],
+                )
+            )
             continue
         if img.shape[1] != cam.width or img.shape[0] != cam.height:
-            raise DatasetError(f"frames: agent {spec.observer} camera {spec.camera} t_ns {t_ns}: image is "
-                               f"{img.shape[1]}x{img.shape[0]}, the calibration says {cam.width}x{cam.height}")
+            raise DatasetError(
+                f"frames: agent {spec.observer} camera {spec.camera} t_ns {t_ns}: image is "
+                f"{img.shape[1]}x{img.shape[0]}, the calibration says {cam.width}x{cam.height}"
+            )
         res = det.process(img, t_ns)
         out.append((t_ns, [_target_row(spec, cam, res, k) for k in range(len(res.targets))], res.landmarks))
-        if spec.overlay_dir and index % max(spec.every, 1) == 0 and (
-                spec.overlay_range is None or spec.overlay_range[0] <= index < spec.overlay_range[1]):
+        if (
+            spec.overlay_dir
+            and index % max(spec.every, 1) == 0
+            and (spec.overlay_range is None or spec.overlay_range[0] <= index < spec.overlay_range[1])
+        ):
             _write_overlay(spec, img, res, index)
     return out
 
@@ -159,27 +176,55 @@ def _shift_ns(spec: StreamSpec) -> int:
     return int(round(spec.calibration.timeshift_cam_imu * 1e9))
 
 
-def _empty_row(spec: StreamSpec, t_cam_ns: int, target: str, status: str, mode: str = "full") -> dict[str, Any]:
-    return {"observer": spec.observer, "camera": spec.camera, "t_ns": t_cam_ns + _shift_ns(spec),
-            "t_cam_ns": t_cam_ns, "target": target, "status": status, "mode": mode, "n_tags": 0,
-            "tag_u": [], "tag_v": [], "tag_bx": [], "tag_by": [], "tag_bz": [],
-            "bx": None, "by": None, "bz": None, "sigma_rad": None}
+def _empty_row(
+    spec: StreamSpec, t_cam_ns: int, target: str, status: str, mode: str = "full"
+) -> dict[str, Any]:
+    return {
+        "observer": spec.observer,
+        "camera": spec.camera,
+        "t_ns": t_cam_ns + _shift_ns(spec),
+        "t_cam_ns": t_cam_ns,
+        "target": target,
+        "status": status,
+        "mode": mode,
+        "n_tags": 0,
+        "tag_u": [],
+        "tag_v": [],
+        "tag_bx": [],
+        "tag_by": [],
+        "tag_bz": [],
+        "bx": None,
+        "by": None,
+        "bz": None,
+        "sigma_rad": None,
+    }
 
 
 def _target_row(spec: StreamSpec, cam: CameraModel, res: FrameResult, k: int) -> dict[str, Any]:
     tr = res.targets[k]
     row = _empty_row(spec, res.t_cam_ns, tr.target, tr.status, tr.mode)
     if tr.blobs:
-        row.update(n_tags=len(tr.blobs), tag_u=[b.u for b in tr.blobs], tag_v=[b.v for b in tr.blobs],
-                   tag_bx=tr.rays_b[:, 0].tolist(), tag_by=tr.rays_b[:, 1].tolist(), tag_bz=tr.rays_b[:, 2].tolist())
+        row.update(
+            n_tags=len(tr.blobs),
+            tag_u=[b.u for b in tr.blobs],
+            tag_v=[b.v for b in tr.blobs],
+            tag_bx=tr.rays_b[:, 0].tolist(),
+            tag_by=tr.rays_b[:, 1].tolist(),
+            tag_bz=tr.rays_b[:, 2].tolist(),
+        )
     if tr.bearing_b is not None:
-        row.update(bx=float(tr.bearing_b[0]), by=float(tr.bearing_b[1]), bz=float(tr.bearing_b[2]),
-                   sigma_rad=tr.sigma_rad)
+        row.update(
+            bx=float(tr.bearing_b[0]),
+            by=float(tr.bearing_b[1]),
+            bz=float(tr.bearing_b[2]),
+            sigma_rad=tr.sigma_rad,
+        )
     return row
 
 
-def landmark_rows(spec: StreamSpec, tracker: LandmarkTracker, t_cam_ns: int,
-                  candidates: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def landmark_rows(
+    spec: StreamSpec, tracker: LandmarkTracker, t_cam_ns: int, candidates: list[dict[str, Any]]
+) -> list[dict[str, Any]]:
     """Associate one frame's landmark candidates and make their rows (``target = 'landmark:<id>'``)."""
     rows = []
     for track_id, cand in tracker.step(t_cam_ns, candidates):
@@ -189,8 +234,18 @@ def landmark_rows(spec: StreamSpec, tracker: LandmarkTracker, t_cam_ns: int,
             continue
         row = _empty_row(spec, t_cam_ns, target, "ok")
         r = cand["ray_b"]
-        row.update(n_tags=1, tag_u=[cand["u"]], tag_v=[cand["v"]], tag_bx=[float(r[0])], tag_by=[float(r[1])],
-                   tag_bz=[float(r[2])], bx=float(r[0]), by=float(r[1]), bz=float(r[2]), sigma_rad=cand["sigma_rad"])
+        row.update(
+            n_tags=1,
+            tag_u=[cand["u"]],
+            tag_v=[cand["v"]],
+            tag_bx=[float(r[0])],
+            tag_by=[float(r[1])],
+            tag_bz=[float(r[2])],
+            bx=float(r[0]),
+            by=float(r[1]),
+            bz=float(r[2]),
+            sigma_rad=cand["sigma_rad"],
+        )
         rows.append(row)
     return rows
 
@@ -209,13 +264,20 @@ def _calibrations(dataset: Path, rig: Rig) -> dict[tuple[str, str], CameraCalibr
             t = np.array(row["T_cam_imu"], float).reshape(4, 4) if row.get("T_cam_imu") else np.eye(4)
             try:
                 out[key] = CameraCalibration(
-                    tuple(float(x) for x in row["intrinsics"]), str(row["distortion_model"]),
-                    tuple(float(x) for x in (row["distortion"] or [])), (int(row["width"]), int(row["height"])),
-                    T_cam_imu=t, timeshift_cam_imu=float(row["timeshift_cam_imu"] or 0.0),
-                    camera_model=str(row["model"]), source=row.get("source"))
+                    tuple(float(x) for x in row["intrinsics"]),
+                    str(row["distortion_model"]),
+                    tuple(float(x) for x in (row["distortion"] or [])),
+                    (int(row["width"]), int(row["height"])),
+                    T_cam_imu=t,
+                    timeshift_cam_imu=float(row["timeshift_cam_imu"] or 0.0),
+                    camera_model=str(row["model"]),
+                    source=row.get("source"),
+                )
             except (TypeError, ValueError) as exc:
-                raise DatasetError(f"{table_path(dataset, 'camera_info')}: agent {key[0]} camera {key[1]}: "
-                                   f"invalid calibration ({exc})") from exc
+                raise DatasetError(
+                    f"{table_path(dataset, 'camera_info')}: agent {key[0]} camera {key[1]}: "
+                    f"invalid calibration ({exc})"
+                ) from exc
     return out
 
 
@@ -237,7 +299,9 @@ def _iter_frames(frames: ds.Dataset, agent: str, batch_rows: int) -> Iterator[tu
     scanner = frames.scanner(columns=FRAME_COLUMNS, filter=ds.field("agent") == agent, batch_size=batch_rows)
     for batch in scanner.to_batches():
         cols = [batch.column(c).to_pylist() for c in FRAME_COLUMNS]
-        yield from ((c, (int(t), e, int(w or 0), int(h or 0), d)) for c, t, e, w, h, d in zip(*cols, strict=True))
+        yield from (
+            (c, (int(t), e, int(w or 0), int(h or 0), d)) for c, t, e, w, h, d in zip(*cols, strict=True)
+        )
 
 
 def _parse_range(overlay_range: str | None) -> tuple[int, int] | None:
@@ -247,15 +311,23 @@ def _parse_range(overlay_range: str | None) -> tuple[int, int] | None:
         a, b = overlay_range.split(":")
         lo, hi = int(a or 0), int(b) if b else 2**62
     except ValueError as exc:
-        raise UsageError(f"--overlay-range {overlay_range!r}: expected START:END frame indices, e.g. 100:400") from exc
+        raise UsageError(
+            f"--overlay-range {overlay_range!r}: expected START:END frame indices, e.g. 100:400"
+        ) from exc
     if lo < 0 or hi <= lo:
         raise UsageError(f"--overlay-range {overlay_range!r}: expected 0 <= START < END")
     return lo, hi
 
 
-def detect_dataset(dataset: Path | str, workers: int = 0, overlay: Path | str | None = None, every: int = 10,
-                   force: bool = False, overlay_range: str | None = None,
-                   chunk_frames: int = CHUNK_FRAMES) -> Path | None:
+def detect_dataset(
+    dataset: Path | str,
+    workers: int = 0,
+    overlay: Path | str | None = None,
+    every: int = 10,
+    force: bool = False,
+    overlay_range: str | None = None,
+    chunk_frames: int = CHUNK_FRAMES,
+) -> Path | None:
     """Detect the tags in every frame of ``dataset`` and write ``dataset/bearings.parquet``.
 
     Parameters
@@ -281,9 +353,11 @@ def detect_dataset(dataset: Path | str, workers: int = 0, overlay: Path | str | 
         raise DatasetError(f"{rig_path}: rig not found (the dataset folder is written by `vifuse ingest`)")
     rig = load_rig(rig_path)
     if rig.bearings is not None and not force:
-        logger.warning(f"{rig_path}: key bearings names external bearings ({rig.bearings}); ingest imported "
-                       "them into bearings.parquet, so detection is skipped (use --force to detect anyway and "
-                       "replace them)")
+        logger.warning(
+            f"{rig_path}: key bearings names external bearings ({rig.bearings}); ingest imported "
+            "them into bearings.parquet, so detection is skipped (use --force to detect anyway and "
+            "replace them)"
+        )
         return None
     orange = _parse_range(overlay_range)
     overlay_dir = None
@@ -299,8 +373,9 @@ def detect_dataset(dataset: Path | str, workers: int = 0, overlay: Path | str | 
     n_workers = os.cpu_count() or 1 if workers == 0 else workers
     pool = None
     if n_workers > 1:
-        pool = cf.ProcessPoolExecutor(n_workers, mp_context=multiprocessing.get_context("spawn"),
-                                      initializer=_init_worker)
+        pool = cf.ProcessPoolExecutor(
+            n_workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker
+        )
     else:
         _init_worker()
     counts: dict[tuple[str, str], collections.Counter] = {}
@@ -310,15 +385,33 @@ def detect_dataset(dataset: Path | str, workers: int = 0, overlay: Path | str | 
             for observer, agent in rig.agents.items():
                 if agent.camera is None:
                     continue
-                targets = tuple((n, tuple(map(tuple, a.tags_b.tolist())), a.tag_diameter)
-                                for n, a in rig.agents.items() if n != observer and len(a.tags_b) >= 2)
+                targets = tuple(
+                    (n, tuple(map(tuple, a.tags_b.tolist())), a.tag_diameter)
+                    for n, a in rig.agents.items()
+                    if n != observer and len(a.tags_b) >= 2
+                )
                 for n, a in rig.agents.items():
                     if n != observer and 0 < len(a.tags_b) < 2:
                         logger.warning(f"{rig_path}: key agents.{n}.tags: one tag only; detection needs two")
                 if not targets and not landmarks:
                     continue
-                _run_observer(observer, targets, landmarks, calibs, frames, pool, n_workers, writer, overlay_dir,
-                              every, orange, chunk_frames, counts, progress, rig_path)
+                _run_observer(
+                    observer,
+                    targets,
+                    landmarks,
+                    calibs,
+                    frames,
+                    pool,
+                    n_workers,
+                    writer,
+                    overlay_dir,
+                    every,
+                    orange,
+                    chunk_frames,
+                    counts,
+                    progress,
+                    rig_path,
+                )
     finally:
         progress.close()
         if pool is not None:
@@ -330,9 +423,23 @@ def detect_dataset(dataset: Path | str, workers: int = 0, overlay: Path | str | 
     return table_path(dataset, "bearings")
 
 
-def _run_observer(observer: str, targets, landmarks: bool, calibs, frames: ds.Dataset, pool, n_workers: int,
-                  writer: TableWriter, overlay_dir: Path | None, every: int, orange, chunk_frames: int,
-                  counts, progress: Progress, rig_path: Path) -> None:
+def _run_observer(
+    observer: str,
+    targets,
+    landmarks: bool,
+    calibs,
+    frames: ds.Dataset,
+    pool,
+    n_workers: int,
+    writer: TableWriter,
+    overlay_dir: Path | None,
+    every: int,
+    orange,
+    chunk_frames: int,
+    counts,
+    progress: Progress,
+    rig_path: Path,
+) -> None:
     specs: dict[str, StreamSpec] = {}
     trackers: dict[str, LandmarkTracker] = {}
     pending: collections.deque = collections.deque()
@@ -342,10 +449,20 @@ def _run_observer(observer: str, targets, landmarks: bool, calibs, frames: ds.Da
         if camera not in specs:
             calib = calibs.get((observer, camera))
             if calib is None:
-                raise DatasetError(f"{rig_path}: agent {observer} camera {camera}: no calibration (give "
-                                   f"agents.{observer}.camera.camchain in the rig, or a CameraInfo topic at ingest)")
-            specs[camera] = StreamSpec(observer, camera, calib, targets, landmarks,
-                                       str(overlay_dir) if overlay_dir else None, every, orange)
+                raise DatasetError(
+                    f"{rig_path}: agent {observer} camera {camera}: no calibration (give "
+                    f"agents.{observer}.camera.camchain in the rig, or a CameraInfo topic at ingest)"
+                )
+            specs[camera] = StreamSpec(
+                observer,
+                camera,
+                calib,
+                targets,
+                landmarks,
+                str(overlay_dir) if overlay_dir else None,
+                every,
+                orange,
+            )
             trackers[camera] = LandmarkTracker()
         return specs[camera]
 

@@ -8,9 +8,11 @@ drone, found or not, with a status:
 - ``ok``: a pair of tags consistent with the target's geometry;
 - ``out_of_view``: not found, and the track's prediction is outside the image;
 - ``rejected:single_tag``: one round red blob where the target was predicted (the other tag hidden);
-- ``rejected:no_pair``: round red blobs, but no two consistent with the target's tag geometry;
+- ``rejected:no_pair``: round red blobs, but no two consistent with the target's tag geometry (or a
+  single one, with no track to say it is the target: the tags seen end-on merge into one blob);
 - ``rejected:shape`` / ``rejected:colour`` / ``rejected:size``: red components, none tag-like;
-- ``rejected:ambiguous``: several untracked targets and several pairs (identity unknown);
+- ``rejected:ambiguous``: several untracked targets and several pairs (identity unknown), or several
+  pairs none of which is near the track's prediction (a single far pair is taken as a jump);
 - ``lost``: nothing red and tag-like at all.
 
 When landmarks are enabled, the full frame is searched every frame and the round blobs no target
@@ -58,9 +60,15 @@ class FrameResult:
 class FrameDetector:
     """Detect the target drones' tag pairs (and landmark candidates) in consecutive frames."""
 
-    def __init__(self, cam: CameraModel, targets: list[TargetGeometry], landmarks: bool = False,
-                 segment: SegmentParams | None = None, pairing: PairParams | None = None,
-                 lens: LensMap | None = None):
+    def __init__(
+        self,
+        cam: CameraModel,
+        targets: list[TargetGeometry],
+        landmarks: bool = False,
+        segment: SegmentParams | None = None,
+        pairing: PairParams | None = None,
+        lens: LensMap | None = None,
+    ):
         self.cam = cam
         self.lens = lens or LensMap(cam)
         self.targets = targets
@@ -94,8 +102,9 @@ class FrameDetector:
                 blobs, _ = find_blobs(img_bgr, self.lens, self.segment, roi=region)
             pair = self._best_tracked_pair(blobs, geom, track, t_cam_ns)
             if pair is not None:
-                results[geom.name] = self._found(geom, [blobs[pair[0]], blobs[pair[1]]], "tracking", region,
-                                                 pred, t_cam_ns)
+                results[geom.name] = self._found(
+                    geom, [blobs[pair[0]], blobs[pair[1]]], "tracking", region, pred, t_cam_ns
+                )
         # 2) full frame for the rest
         missing = [g for g in self.targets if g.name not in results]
         used: set[tuple[float, float]] = {(b.u, b.v) for r in results.values() for b in r.blobs}
@@ -115,12 +124,37 @@ class FrameDetector:
             chosen = None
             if pred is not None:
                 gate = track.gate_px() * 2.0
-                scored = [(track.match_cost(np.array([[cand_blobs[p.i].u, cand_blobs[p.i].v],
-                                                      [cand_blobs[p.j].u, cand_blobs[p.j].v]]), t_cam_ns), p)
-                          for p in pairs]
-                scored = [s for s in scored if s[0] <= gate]
-                if scored:
-                    chosen = min(scored, key=lambda s: s[0])[1]
+                scored = [
+                    (
+                        track.match_cost(
+                            np.array(
+                                [
+                                    [cand_blobs[p.i].u, cand_blobs[p.i].v],
+                                    [cand_blobs[p.j].u, cand_blobs[p.j].v],
+                                ]
+                            ),
+                            t_cam_ns,
+                        ),
+                        p,
+                    )
+                    for p in pairs
+                ]
+                near = [s for s in scored if s[0] <= gate]
+                if near:
+                    chosen = min(near, key=lambda s: s[0])[1]
+                elif len(pairs) == 1:  # far from the prediction but the only candidate: a jump
+                    chosen = pairs[0]
+                    track.uv = None
+                elif pairs:
+                    track.miss()
+                    results[geom.name] = TargetResult(
+                        geom.name,
+                        "rejected:ambiguous",
+                        "full",
+                        search_region=track.search_region(t_cam_ns, w, h),
+                        prediction=pred,
+                    )
+                    continue
             elif pairs:
                 if len(untracked) > 1 and len(pairs) > 1:
                     results[geom.name] = TargetResult(geom.name, "rejected:ambiguous", "full")
@@ -131,24 +165,32 @@ class FrameDetector:
                 results[geom.name] = self._found(geom, pb, "full", None, pred, t_cam_ns)
                 free = [k for k in free if (blobs[k].u, blobs[k].v) not in {(b.u, b.v) for b in pb}]
                 continue
-            results[geom.name] = self._not_found(geom, track, pred, cand_blobs, pairs, rejections, w, h,
-                                                 t_cam_ns)
+            results[geom.name] = self._not_found(
+                geom, track, pred, cand_blobs, pairs, rejections, w, h, t_cam_ns
+            )
         landmark_candidates: list[dict[str, Any]] = []
         if self.landmarks:
             claimed = {(b.u, b.v) for r in results.values() if r.status == "ok" for b in r.blobs}
             lm = [b for b in blobs if (b.u, b.v) not in claimed]
             if lm:
-                rays, sig, _ = tag_rays(self.cam, np.array([b.xn for b in lm]), np.array([[b.u, b.v] for b in lm]),
-                                        np.array([b.cov_px for b in lm]))
+                rays, sig, _ = tag_rays(
+                    self.cam,
+                    np.array([b.xn for b in lm]),
+                    np.array([[b.u, b.v] for b in lm]),
+                    np.array([b.cov_px for b in lm]),
+                )
                 for b, r, s in zip(lm, rays, sig, strict=True):
-                    landmark_candidates.append({"u": b.u, "v": b.v, "diameter_px": b.diameter_px, "ray_b": r,
-                                                "sigma_rad": float(s)})
-        return FrameResult(int(t_cam_ns), [results[g.name] for g in self.targets], landmark_candidates,
-                           rejections)
+                    landmark_candidates.append(
+                        {"u": b.u, "v": b.v, "diameter_px": b.diameter_px, "ray_b": r, "sigma_rad": float(s)}
+                    )
+        return FrameResult(
+            int(t_cam_ns), [results[g.name] for g in self.targets], landmark_candidates, rejections
+        )
 
     # ------------------------------------------------------------------ helpers
-    def _best_tracked_pair(self, blobs: list[Blob], geom: TargetGeometry, track: PairTrack,
-                           t_ns: int) -> tuple[int, int] | None:
+    def _best_tracked_pair(
+        self, blobs: list[Blob], geom: TargetGeometry, track: PairTrack, t_ns: int
+    ) -> tuple[int, int] | None:
         pairs = pair_candidates(blobs, geom, self.f_px, self.pairing)
         best, best_cost = None, track.gate_px()
         for p in pairs:
@@ -158,36 +200,54 @@ class FrameDetector:
                 best, best_cost = (p.i, p.j), c
         return best
 
-    def _found(self, geom: TargetGeometry, pair: list[Blob], mode: str, region, pred, t_ns: int) -> TargetResult:
+    def _found(
+        self, geom: TargetGeometry, pair: list[Blob], mode: str, region, pred, t_ns: int
+    ) -> TargetResult:
         pair = sorted(pair, key=lambda b: b.u)
         uv = np.array([[b.u, b.v] for b in pair])
-        rays, _sig, cov_b = tag_rays(self.cam, np.array([b.xn for b in pair]), uv, np.array([b.cov_px for b in pair]))
+        rays, _sig, cov_b = tag_rays(
+            self.cam, np.array([b.xn for b in pair]), uv, np.array([b.cov_px for b in pair])
+        )
         bearing, sigma = midpoint_ray(rays, cov_b)
         self.tracks[geom.name].update(uv, float(np.mean([b.diameter_px for b in pair])), t_ns)
         return TargetResult(geom.name, "ok", mode, pair, rays, bearing, sigma, region, pred)
 
-    def _not_found(self, geom: TargetGeometry, track: PairTrack, pred, blobs: list[Blob], pairs, rejections,
-                   w: int, h: int, t_ns: int) -> TargetResult:
+    def _not_found(
+        self,
+        geom: TargetGeometry,
+        track: PairTrack,
+        pred,
+        blobs: list[Blob],
+        pairs,
+        rejections,
+        w: int,
+        h: int,
+        t_ns: int,
+    ) -> TargetResult:
         region = track.search_region(t_ns, w, h)
         track.miss()
         mode = "full"
-        if pred is not None and np.all((pred[:, 0] < 0) | (pred[:, 0] >= w) | (pred[:, 1] < 0) | (pred[:, 1] >= h)):
+        if pred is not None and np.all(
+            (pred[:, 0] < 0) | (pred[:, 0] >= w) | (pred[:, 1] < 0) | (pred[:, 1] >= h)
+        ):
             return TargetResult(geom.name, "out_of_view", mode, search_region=region, prediction=pred)
         if pred is not None:
-            near = [b for b in blobs if np.min(np.linalg.norm(pred - [b.u, b.v], axis=1)) <= 2 * track.gate_px()]
+            near = [
+                b for b in blobs if np.min(np.linalg.norm(pred - [b.u, b.v], axis=1)) <= 2 * track.gate_px()
+            ]
             if len(near) == 1:
                 b = near[0]
                 rays, sig, _ = tag_rays(self.cam, b.xn[None], np.array([[b.u, b.v]]), b.cov_px[None])
-                return TargetResult(geom.name, "rejected:single_tag", mode, [b], rays, None, None, region, pred)
-        if len(blobs) >= 2:
+                return TargetResult(
+                    geom.name, "rejected:single_tag", mode, [b], rays, None, None, region, pred
+                )
+        if blobs:
             return TargetResult(geom.name, "rejected:no_pair", mode, search_region=region, prediction=pred)
-        if len(blobs) == 1 and not self.landmarks:
-            b = blobs[0]
-            rays, _, _ = tag_rays(self.cam, b.xn[None], np.array([[b.u, b.v]]), b.cov_px[None])
-            return TargetResult(geom.name, "rejected:single_tag", mode, [b], rays, None, None, region, pred)
         if rejections:
             reasons = sorted({r.reason for r in rejections})
-            return TargetResult(geom.name, f"rejected:{reasons[0]}", mode, search_region=region, prediction=pred)
+            return TargetResult(
+                geom.name, f"rejected:{reasons[0]}", mode, search_region=region, prediction=pred
+            )
         return TargetResult(geom.name, "lost", mode, search_region=region, prediction=pred)
 
 
@@ -199,7 +259,9 @@ def draw_overlay(img_bgr: np.ndarray, result: FrameResult, label: str = "") -> n
         c = (int(round(r.u)), int(round(r.v)))
         cv2.drawMarker(out, c, (0, 0, 255), cv2.MARKER_TILTED_CROSS, 8, 1)
     for lm in result.landmarks:
-        cv2.circle(out, (int(round(lm["u"])), int(round(lm["v"]))), int(lm["diameter_px"] / 2 + 3), (0, 255, 255), 1)
+        cv2.circle(
+            out, (int(round(lm["u"])), int(round(lm["v"]))), int(lm["diameter_px"] / 2 + 3), (0, 255, 255), 1
+        )
     lines = [label] if label else []
     for tr in result.targets:
         if tr.search_region is not None:
@@ -208,7 +270,9 @@ def draw_overlay(img_bgr: np.ndarray, result: FrameResult, label: str = "") -> n
         if tr.prediction is not None:
             for p in tr.prediction:
                 if np.all(np.isfinite(p)):
-                    cv2.drawMarker(out, (int(round(p[0])), int(round(p[1]))), (255, 0, 255), cv2.MARKER_CROSS, 10, 1)
+                    cv2.drawMarker(
+                        out, (int(round(p[0])), int(round(p[1]))), (255, 0, 255), cv2.MARKER_CROSS, 10, 1
+                    )
         colour = (0, 255, 0) if tr.status == "ok" else (0, 165, 255)
         for b in tr.blobs:
             cv2.circle(out, (int(round(b.u)), int(round(b.v))), int(b.diameter_px / 2 + 4), colour, 1)
@@ -219,5 +283,7 @@ def draw_overlay(img_bgr: np.ndarray, result: FrameResult, label: str = "") -> n
         lines.append(f"{tr.target}: {tr.status} ({tr.mode})")
     for k, text in enumerate(lines):
         cv2.putText(out, text, (6, 16 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, text, (6, 16 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            out, text, (6, 16 + 16 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA
+        )
     return out

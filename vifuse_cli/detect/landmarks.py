@@ -53,8 +53,14 @@ class LandmarkTracker:
         if self.tracks and len(candidates):
             pred = np.array([self._predict(t, t_ns) for t in self.tracks])
             dist = np.linalg.norm(pred[:, None, :] - uv[None, :, :], axis=-1)
-            gate = np.array([max(self.gate_min_px, 2.0 * t.diameter_px) + 10.0 * t.missed
-                             + 0.3 * np.linalg.norm(t.velocity) * abs(t_ns - t.t_ns) * 1e-9 for t in self.tracks])
+            gate = np.array(
+                [
+                    max(self.gate_min_px, 2.0 * t.diameter_px)
+                    + 10.0 * t.missed
+                    + 0.3 * np.linalg.norm(t.velocity) * abs(t_ns - t.t_ns) * 1e-9
+                    for t in self.tracks
+                ]
+            )
             cost = np.where(dist <= gate[:, None], dist, 1e6)
             rows, cols = linear_sum_assignment(cost)
             for r, c in zip(rows, cols, strict=True):

@@ -61,8 +61,9 @@ def _ray(blob: Blob) -> np.ndarray:
     return r / np.linalg.norm(r)
 
 
-def pair_candidates(blobs: list[Blob], geom: TargetGeometry, f_px: float, params: PairParams,
-                    exclude: set[int] | None = None) -> list[Pair]:
+def pair_candidates(
+    blobs: list[Blob], geom: TargetGeometry, f_px: float, params: PairParams, exclude: set[int] | None = None
+) -> list[Pair]:
     """All blob pairs consistent with the target's geometry, best first."""
     exclude = exclude or set()
     s, d3 = geom.spacing, geom.tag_diameter

@@ -32,7 +32,11 @@ class SegmentParams:
     min_area / max_diameter_px: component size limits. min_axis_ratio: second-moment minor/major
     axis ratio (a disc is 1). max_radius_sigma: the farthest pixel centre of a disc lies 2
     sigma (second-moment) from its centroid; allowance ``+ 1 px``. fill range: area / bbox area
-    (a disc is pi/4).
+    (a disc is pi/4). Shape is measured on the half-peak region (fill from 40 px of area,
+    the radius check from 20 px). max_c4(_small): four-fold symmetry ``|C4|`` of the redness-weighted
+    blob, for blobs >= 12 px (8-12 px); measured on JPEG 90 renders: discs 8-12 px p95 0.17, >= 12 px
+    max 0.13; boxes 8 px >= 0.31, >= 10 px >= 0.42. Below 8 px boxes and discs look alike and only
+    pairing and tracking tell them apart.
     """
 
     min_redness: int = 45
@@ -46,6 +50,8 @@ class SegmentParams:
     max_radius_sigma: float = 2.0
     fill_min: float = 0.55
     fill_max: float = 0.95
+    max_c4_small: float = 0.3
+    max_c4: float = 0.25
 
 
 @dataclass
@@ -86,9 +92,13 @@ def redness(img_bgr: np.ndarray) -> np.ndarray:
     return cv2.subtract(r, cv2.max(g, b))
 
 
-def find_blobs(img_bgr: np.ndarray, lens: LensMap, params: SegmentParams,
-               roi: tuple[int, int, int, int] | None = None,
-               noise_floor_px: float = 0.05) -> tuple[list[Blob], list[Rejection]]:
+def find_blobs(
+    img_bgr: np.ndarray,
+    lens: LensMap,
+    params: SegmentParams,
+    roi: tuple[int, int, int, int] | None = None,
+    noise_floor_px: float = 0.05,
+) -> tuple[list[Blob], list[Rejection]]:
     """Red, round blobs in ``img_bgr`` (optionally only inside ``roi = (x0, y0, x1, y1)``).
 
     Returns the accepted blobs and the rejected red components with their reason.
@@ -129,32 +139,72 @@ def find_blobs(img_bgr: np.ndarray, lens: LensMap, params: SegmentParams,
     return blobs, rejections
 
 
-def _check_component(sub: np.ndarray, red: np.ndarray, labels: np.ndarray, lab: int,
-                     stat: tuple[int, int, int, int, int], params: SegmentParams) -> str | None:
+def _check_component(
+    sub: np.ndarray,
+    red: np.ndarray,
+    labels: np.ndarray,
+    lab: int,
+    stat: tuple[int, int, int, int, int],
+    params: SegmentParams,
+) -> str | None:
     """Colour (mean hue, saturation, value of the component) and shape checks; None if tag-like."""
     bx, by, bw, bh, area = stat
-    own = (labels[by:by + bh, bx:bx + bw] == lab).astype(np.uint8)
-    b, g, r, _ = cv2.mean(sub[by:by + bh, bx:bx + bw], mask=own)
+    bx0, by0, bw0, bh0 = bx, by, bw, bh
+    own = (labels[by : by + bh, bx : bx + bw] == lab).astype(np.uint8)
+    b, g, r, _ = cv2.mean(sub[by : by + bh, bx : bx + bw], mask=own)
     mx, mn = max(r, g, b), min(r, g, b)
     if mx < params.min_value or (mx - mn) / max(mx, 1.0) < params.min_saturation or r < mx:
         return "colour"
     # hue of a red-dominant colour: 60 (G - B) / (R - min) deg, negative below 0 (wrap-around)
     if abs(60.0 * (g - b) / max(r - mn, 1.0)) > params.max_hue_deg:
         return "colour"
-    m = cv2.moments(own, binaryImage=True)
+    # shape at half the peak redness: the anti-aliased / blurred edge makes the low-threshold mask of
+    # a small disc square-ish, its half-maximum region follows the disc's outline
+    red_roi = red[by : by + bh, bx : bx + bw]
+    peak = float(np.percentile(red_roi[own > 0], 90)) if area >= 10 else float(red_roi.max())
+    half = ((red_roi >= 0.5 * peak) & (own > 0)).astype(np.uint8)
+    m = cv2.moments(half, binaryImage=True)
+    area_full = area
+    area = int(m["m00"])
+    if area < 3:
+        return "shape"
+    _, _, bw, bh = cv2.boundingRect(half)
+    own = half
     cxx, cyy, cxy = m["mu20"] / area + 1 / 12, m["mu02"] / area + 1 / 12, m["mu11"] / area
     tr, det = cxx + cyy, cxx * cyy - cxy * cxy
     disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
     l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-9)
     if math.sqrt(l2 / l1) < params.min_axis_ratio:
         return "shape"
-    if area >= 20 and not (params.fill_min <= area / float(bw * bh) <= params.fill_max):
+    del area_full
+    if area >= 40 and not (params.fill_min <= area / float(bw * bh) <= params.fill_max):
         return "shape"
-    if area >= 12:
+    if area >= 20:
         ys, xs = np.nonzero(own)
         dx, dy = xs - m["m10"] / area, ys - m["m01"] / area
         maha2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / det
         if math.sqrt(float(maha2.max())) > params.max_radius_sigma + 1.0 / (l1 * l2) ** 0.25:
+            return "shape"
+    diameter = 2.0 * math.sqrt(area / math.pi)
+    if diameter >= 8.0:
+        # four-fold symmetry (boxes): |sum w z^4| / (sum w |z|^2)^2 with soft weights, z = x + iy
+        w = np.clip(red_roi.astype(np.float32) / max(peak, 1.0), 0.0, 1.0)
+        w[
+            (w < 0.25)
+            | (
+                (labels[by0 : by0 + bh0, bx0 : bx0 + bw0] != lab)
+                & (labels[by0 : by0 + bh0, bx0 : bx0 + bw0] != 0)
+            )
+        ] = 0
+        ys, xs = np.nonzero(w)
+        ww = w[ys, xs]
+        wt = float(ww.sum())
+        zx, zy = xs - float((ww * xs).sum()) / wt, ys - float((ww * ys).sum()) / wt
+        r2 = zx * zx + zy * zy
+        re4 = zx**4 - 6 * zx * zx * zy * zy + zy**4
+        im4 = 4 * zx * zy * (zx * zx - zy * zy)
+        c4 = math.hypot(float((ww * re4).sum()), float((ww * im4).sum())) * wt / float((ww * r2).sum()) ** 2
+        if c4 > (params.max_c4_small if diameter < 12.0 else params.max_c4):
             return "shape"
     return None
 
@@ -163,8 +213,18 @@ _KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _KERNEL3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 
 
-def _centroid(sub: np.ndarray, red: np.ndarray, labels: np.ndarray, lab: int, bbox: tuple[int, int, int, int],
-              x0: int, y0: int, lens: LensMap, params: SegmentParams, noise_floor_px: float) -> Blob | None:
+def _centroid(
+    sub: np.ndarray,
+    red: np.ndarray,
+    labels: np.ndarray,
+    lab: int,
+    bbox: tuple[int, int, int, int],
+    x0: int,
+    y0: int,
+    lens: LensMap,
+    params: SegmentParams,
+    noise_floor_px: float,
+) -> Blob | None:
     """Coverage-weighted, lens-aware centroid of one component.
 
     Each pixel's weight is its estimated tag coverage ``c = <p - B, T - B> / |T - B|^2`` (two-colour
@@ -209,15 +269,17 @@ def _centroid(sub: np.ndarray, red: np.ndarray, labels: np.ndarray, lab: int, bb
     counts = np.bincount(rb, minlength=n_bins).astype(np.float32)
     sums = np.stack([np.bincount(rb, weights=ring_pix[:, c], minlength=n_bins) for c in range(3)], axis=-1)
     mean_all = ring_pix.mean(axis=0)
-    bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all).astype(np.float32)
+    bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all).astype(
+        np.float32
+    )
     back = bin_colour[bins]
     delta = tag - back
     norm2 = np.maximum(np.einsum("ijk,ijk->ij", delta, delta), 100.0)
     cover = np.einsum("ijk,ijk->ij", pix - back, delta) / norm2
     w = np.where(support, np.clip(cover, -0.3, 1.3), 0.0).astype(np.float64)
     gy0, gx0 = y0 + ay0, x0 + ax0  # full-image offsets
-    xn = lens.xn[gy0:gy0 + hh, gx0:gx0 + ww]
-    wa = w * lens.area[gy0:gy0 + hh, gx0:gx0 + ww]
+    xn = lens.xn[gy0 : gy0 + hh, gx0 : gx0 + ww]
+    wa = w * lens.area[gy0 : gy0 + hh, gx0 : gx0 + ww]
     total = float(wa.sum())
     wsum = float(w.sum())
     if total <= 0 or wsum <= 0:
@@ -229,14 +291,25 @@ def _centroid(sub: np.ndarray, red: np.ndarray, labels: np.ndarray, lab: int, bb
     du, dv = uu - pu, vv - pv
     wp = np.maximum(w, 0.0)
     wps = float(wp.sum())
-    sxx, syy, sxy = (float((wp * du * du).sum()) / wps, float((wp * dv * dv).sum()) / wps,
-                     float((wp * du * dv).sum()) / wps)
+    sxx, syy, sxy = (
+        float((wp * du * du).sum()) / wps,
+        float((wp * dv * dv).sum()) / wps,
+        float((wp * du * dv).sum()) / wps,
+    )
     diameter = 4.0 * math.sqrt(math.sqrt(max(sxx * syy - sxy * sxy, 1e-12)))
     # centroid covariance: d c / d w_i = (x_i - c) / W, weight noise from the pixel noise in the ring
     sigma_w = _ring_noise(pix, ring, delta, norm2)
     dus, dvs = du[support], dv[support]
-    cov = sigma_w**2 * np.array([[float((dus * dus).sum()), float((dus * dvs).sum())],
-                                 [float((dus * dvs).sum()), float((dvs * dvs).sum())]]) / wsum**2
+    cov = (
+        sigma_w**2
+        * np.array(
+            [
+                [float((dus * dus).sum()), float((dus * dvs).sum())],
+                [float((dus * dvs).sum()), float((dvs * dvs).sum())],
+            ]
+        )
+        / wsum**2
+    )
     cov += np.eye(2) * noise_floor_px**2
     return Blob(float(uv[0]), float(uv[1]), cn, diameter, 0, cov, (x0 + bx, y0 + by, bw, bh))
 

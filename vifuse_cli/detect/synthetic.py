@@ -35,8 +35,9 @@ def default_calibration(model: str = "radtan", f: float = 450.0) -> CameraCalibr
         dist = (0.01, -0.004, 0.001, -0.0002)
     else:
         dist = ()
-    return CameraCalibration((f, f * 1.002, 321.3, 239.1), model, dist, (640, 480), T_cam_imu=t_c_b,
-                             timeshift_cam_imu=0.004)
+    return CameraCalibration(
+        (f, f * 1.002, 321.3, 239.1), model, dist, (640, 480), T_cam_imu=t_c_b, timeshift_cam_imu=0.004
+    )
 
 
 @dataclass
@@ -93,9 +94,12 @@ def generate(calib: CameraCalibration, spec: SequenceSpec) -> Iterator[Synthetic
         roll_t = 0.1 * np.sin(1.3 * t)
         t_w_bt = _pose(so3_exp(np.array([0.0, 0.0, yaw_t])) @ so3_exp(np.array([roll_t, 0.0, 0.0])), p_target)
         t_w_c = t_w_bo @ t_b_c
-        drones = [{"name": "bravo", "T_W_B": t_w_bt, "tags_b": TAGS_B, "tag_diameter": 0.04, "body_size": 0.10}]
-        img, truths = render_frame(calib, t_w_c, drones, spec.landmarks_w, spec.landmark_diameter, rng,
-                                   spec.options)
+        drones = [
+            {"name": "bravo", "T_W_B": t_w_bt, "tags_b": TAGS_B, "tag_diameter": 0.04, "body_size": 0.10}
+        ]
+        img, truths = render_frame(
+            calib, t_w_c, drones, spec.landmarks_w, spec.landmark_diameter, rng, spec.options
+        )
         jpeg = None
         if spec.jpeg_quality:
             ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg_quality)])
@@ -110,5 +114,120 @@ def generate(calib: CameraCalibration, spec: SequenceSpec) -> Iterator[Synthetic
         rays_w /= np.linalg.norm(rays_w, axis=1, keepdims=True)
         rays_b = rays_w @ r_w_bo  # R_B_W rays
         mid = rays_b.sum(axis=0)
-        yield SyntheticFrame(int(round(t * 1e9)) + 1_000_000_000, img if spec.keep_image else None, jpeg, truths,
-                             t_w_bo, t_w_bt, rays_b, mid / np.linalg.norm(mid))
+        yield SyntheticFrame(
+            int(round(t * 1e9)) + 1_000_000_000,
+            img if spec.keep_image else None,
+            jpeg,
+            truths,
+            t_w_bo,
+            t_w_bt,
+            rays_b,
+            mid / np.linalg.norm(mid),
+        )
+
+
+@dataclass
+class SequenceScore:
+    """Detector accuracy on one synthetic sequence against exact truth."""
+
+    frames: int
+    centroid_err_px: np.ndarray  # per found, fully visible tag
+    centroid_diameter_px: np.ndarray
+    both_visible: int  # frames with both tags fully visible and >= min_found_px across
+    both_found: int  # ... of which the pair was found correctly
+    ok_frames: int
+    wrong_pairs: int  # ok frames whose tags are not the target's
+    bearing_err_deg: np.ndarray  # midpoint ray vs the true midpoint ray (both tags fully visible)
+    bearing_sigma_deg: np.ndarray
+    modes: dict[str, int]
+    detect_seconds: float
+
+    def summary(self, min_diameter_px: float = 6.0) -> dict[str, float]:
+        big = self.centroid_err_px[self.centroid_diameter_px >= min_diameter_px]
+        return {
+            "frames": self.frames,
+            "centroid_median_px": float(np.median(big)) if big.size else float("nan"),
+            "centroid_p95_px": float(np.percentile(big, 95)) if big.size else float("nan"),
+            "centroid_tags": int(big.size),
+            "both_found_rate": self.both_found / self.both_visible if self.both_visible else float("nan"),
+            "both_visible_frames": self.both_visible,
+            "wrong_pair_rate": self.wrong_pairs / self.frames,
+            "wrong_pairs": self.wrong_pairs,
+            "bearing_median_deg": float(np.median(self.bearing_err_deg))
+            if self.bearing_err_deg.size
+            else float("nan"),
+            "bearing_p90_deg": float(np.percentile(self.bearing_err_deg, 90))
+            if self.bearing_err_deg.size
+            else float("nan"),
+            "sigma_median_deg": float(np.median(self.bearing_sigma_deg))
+            if self.bearing_sigma_deg.size
+            else float("nan"),
+            "detect_ms_per_frame": 1e3 * self.detect_seconds / max(self.frames, 1),
+        }
+
+
+def score_sequence(calib: CameraCalibration, spec: SequenceSpec, min_found_px: float = 4.0) -> SequenceScore:
+    """Render ``spec``, run :class:`FrameDetector` on the (JPEG-decoded) frames and score it."""
+    import time
+
+    from vifuse_cli.detect.camera import CameraModel
+    from vifuse_cli.detect.detector import FrameDetector
+    from vifuse_cli.detect.pairing import TargetGeometry
+
+    det = FrameDetector(
+        CameraModel.from_calibration(calib),
+        [TargetGeometry("bravo", TAGS_B, 0.04)],
+        landmarks=spec.landmarks_w is not None,
+    )
+    errs, diams, b_err, b_sig = [], [], [], []
+    both_vis = both_found = ok = wrong = 0
+    modes: dict[str, int] = {}
+    seconds = 0.0
+    n = 0
+    for fr in generate(calib, spec):
+        n += 1
+        t0 = time.perf_counter()
+        res = det.process(fr.image, fr.t_ns)
+        seconds += time.perf_counter() - t0
+        tr = res.targets[0]
+        key = f"{tr.status}/{tr.mode}"
+        modes[key] = modes.get(key, 0) + 1
+        truths = [t for t in fr.truths if t.owner == "bravo"]
+        visible = all(t.fully_visible and t.diameter_px >= min_found_px for t in truths)
+        both_vis += visible
+        if tr.status != "ok":
+            continue
+        ok += 1
+        tuv = np.array([[t.u, t.v] if t.in_front else [np.inf, np.inf] for t in truths])
+        duv = np.array([[b.u, b.v] for b in tr.blobs])
+        dist = np.linalg.norm(duv[:, None] - tuv[None], axis=-1)  # (detected, truth)
+        tol = np.array([max(2.0, 0.5 * t.diameter_px) for t in truths])
+        assign = [int(np.argmin(dist[i])) for i in range(len(duv))]
+        correct = len(set(assign)) == len(truths) and all(
+            dist[i, assign[i]] <= tol[assign[i]] for i in range(len(duv))
+        )
+        if not correct:
+            wrong += 1
+            continue
+        both_found += visible
+        for i, j in enumerate(assign):
+            if truths[j].fully_visible:
+                errs.append(dist[i, j])
+                diams.append(truths[j].diameter_px)
+        if all(t.fully_visible for t in truths):
+            cosang = float(np.clip(tr.bearing_b @ fr.midpoint_ray_b, -1.0, 1.0))
+            b_err.append(np.degrees(np.arccos(cosang)))
+            b_sig.append(np.degrees(tr.sigma_rad))
+    return SequenceScore(
+        n,
+        np.array(errs),
+        np.array(diams),
+        both_vis,
+        both_found,
+        ok,
+        wrong,
+        np.array(b_err),
+        np.array(b_sig),
+        modes,
+        seconds,
+    )

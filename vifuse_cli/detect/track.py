@@ -70,7 +70,10 @@ class PairTrack:
             dt = (t_ns - self.t_ns) * 1e-9
             prev = self.uv
             # keep tag identity: match to the previous order
-            if np.linalg.norm(uv_pair[::-1] - prev, axis=1).sum() < np.linalg.norm(uv_pair - prev, axis=1).sum():
+            if (
+                np.linalg.norm(uv_pair[::-1] - prev, axis=1).sum()
+                < np.linalg.norm(uv_pair - prev, axis=1).sum()
+            ):
                 prev = prev[::-1]
             if dt > 0:
                 vel = (uv_pair - prev) / dt

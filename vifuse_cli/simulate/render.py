@@ -190,8 +190,9 @@ def _room_textures(seed: int, room_min: tuple, room_max: tuple) -> tuple[np.ndar
     return atlas, faces
 
 
-def _render_room(cam: CameraModel, rays_c: np.ndarray, T_W_C: np.ndarray,
-                 options: RenderOptions) -> np.ndarray:
+def _render_room(
+    cam: CameraModel, rays_c: np.ndarray, T_W_C: np.ndarray, options: RenderOptions
+) -> np.ndarray:
     atlas, faces = _room_textures(options.room_seed, tuple(options.room_min), tuple(options.room_max))
     lo, hi = np.array(options.room_min, np.float32), np.array(options.room_max, np.float32)
     centre = T_W_C[:3, 3].astype(np.float32)
@@ -218,12 +219,13 @@ def _render_room(cam: CameraModel, rays_c: np.ndarray, T_W_C: np.ndarray,
 # --------------------------------------------------------------------------------------------- drawing
 def _blend(img: np.ndarray, x0: int, y0: int, cover: np.ndarray, color: np.ndarray) -> None:
     h, w = cover.shape
-    roi = img[y0:y0 + h, x0:x0 + w]
+    roi = img[y0 : y0 + h, x0 : x0 + w]
     roi += cover[..., None] * (color - roi)
 
 
-def _disc_cover(cam: CameraModel, xn_grid: np.ndarray, centre_n: np.ndarray, radius_n: float,
-                uv: np.ndarray) -> tuple[int, int, np.ndarray, float]:
+def _disc_cover(
+    cam: CameraModel, xn_grid: np.ndarray, centre_n: np.ndarray, radius_n: float, uv: np.ndarray
+) -> tuple[int, int, np.ndarray, float]:
     """Coverage of a disc (normalized centre, radius) in a pixel ROI: (x0, y0, cover, diameter_px)."""
     jac = cam.pixel_jacobian(centre_n[None])[0]  # d uv / d xn
     scale = float(np.sqrt(abs(np.linalg.det(jac))))
@@ -247,8 +249,9 @@ def _disc_cover(cam: CameraModel, xn_grid: np.ndarray, centre_n: np.ndarray, rad
     return x0c, y0c, ramp.mean(axis=-1).astype(np.float32), 2 * radius_n * scale
 
 
-def _polygon_cover(cam: CameraModel, corners_c: np.ndarray,
-                   samples: int = 6) -> tuple[int, int, np.ndarray] | None:
+def _polygon_cover(
+    cam: CameraModel, corners_c: np.ndarray, samples: int = 6
+) -> tuple[int, int, np.ndarray] | None:
     """Anti-aliased coverage of a convex 3D polygon (corners in C, in order) drawn through the lens."""
     if np.any(corners_c[:, 2] < MIN_DEPTH):
         return None
@@ -291,8 +294,17 @@ class _Obj:
     truth_index: int = -1
 
 
-def _drone_objects(cam: CameraModel, T_C_W: np.ndarray, drone: dict, name: str, xn_grid: np.ndarray,
-                   color_tag: np.ndarray, color_body: np.ndarray, truths: list, objs: list) -> None:
+def _drone_objects(
+    cam: CameraModel,
+    T_C_W: np.ndarray,
+    drone: dict,
+    name: str,
+    xn_grid: np.ndarray,
+    color_tag: np.ndarray,
+    color_body: np.ndarray,
+    truths: list,
+    objs: list,
+) -> None:
     t_w_b = np.asarray(drone["T_W_B"], float)
     t_c_b = T_C_W @ t_w_b
     r, t = t_c_b[:3, :3], t_c_b[:3, 3]
@@ -322,22 +334,49 @@ def _drone_objects(cam: CameraModel, T_C_W: np.ndarray, drone: dict, name: str, 
         _tag_object(cam, s @ r.T + t, float(drone["tag_diameter"]), name, k, xn_grid, color_tag, truths, objs)
 
 
-def _tag_object(cam: CameraModel, p_c: np.ndarray, diameter: float, owner: str, index: int,
-                xn_grid: np.ndarray, color: np.ndarray, truths: list, objs: list) -> None:
+def _tag_object(
+    cam: CameraModel,
+    p_c: np.ndarray,
+    diameter: float,
+    owner: str,
+    index: int,
+    xn_grid: np.ndarray,
+    color: np.ndarray,
+    truths: list,
+    objs: list,
+) -> None:
     depth = float(p_c[2])
     if depth < MIN_DEPTH:
-        truths.append(TagTruth(owner, index, np.nan, np.nan, 0.0, depth, False, False, False, False,
-                               tuple(p_c)))
+        truths.append(
+            TagTruth(owner, index, np.nan, np.nan, 0.0, depth, False, False, False, False, tuple(p_c))
+        )
         return
     uv, _ = cam.project(p_c)
     centre_n = p_c[:2] / depth
     radius_n = diameter / 2 / depth
     x0, y0, cover, diam_px = _disc_cover(cam, xn_grid, centre_n, radius_n, uv)
     r_px = diam_px / 2
-    in_image = bool(uv[0] - r_px >= 0 and uv[1] - r_px >= 0 and uv[0] + r_px <= cam.width - 1
-                    and uv[1] + r_px <= cam.height - 1)
-    truths.append(TagTruth(owner, index, float(uv[0]), float(uv[1]), diam_px, depth, True, in_image,
-                           False, in_image, tuple(p_c)))
+    in_image = bool(
+        uv[0] - r_px >= 0
+        and uv[1] - r_px >= 0
+        and uv[0] + r_px <= cam.width - 1
+        and uv[1] + r_px <= cam.height - 1
+    )
+    truths.append(
+        TagTruth(
+            owner,
+            index,
+            float(uv[0]),
+            float(uv[1]),
+            diam_px,
+            depth,
+            True,
+            in_image,
+            False,
+            in_image,
+            tuple(p_c),
+        )
+    )
     objs.append(_Obj(depth, "tag", color, (x0, y0, cover) if cover.size else None, len(truths) - 1))
 
 
@@ -383,9 +422,15 @@ def _in_view_distractors(cam: CameraModel, rng: np.random.Generator, n: int) -> 
 
 
 # --------------------------------------------------------------------------------------------- main
-def render_frame(calibration: CameraCalibration, T_W_C: np.ndarray, drones: list[dict],
-                 landmarks_w: np.ndarray | None, landmark_diameter: float, rng: np.random.Generator,
-                 options: RenderOptions | None = None) -> tuple[np.ndarray, list[TagTruth]]:
+def render_frame(
+    calibration: CameraCalibration,
+    T_W_C: np.ndarray,
+    drones: list[dict],
+    landmarks_w: np.ndarray | None,
+    landmark_diameter: float,
+    rng: np.random.Generator,
+    options: RenderOptions | None = None,
+) -> tuple[np.ndarray, list[TagTruth]]:
     """Render one frame; see the module docstring for the contract."""
     options = options or RenderOptions()
     cam, xn_grid, rays_c = _camera_cache(_calib_key(calibration))
@@ -405,13 +450,31 @@ def render_frame(calibration: CameraCalibration, T_W_C: np.ndarray, drones: list
     body_color = np.array(options.body_color_bgr, np.float32)
     red = np.array(options.distractor_color_bgr, np.float32)
     for i, drone in enumerate(drones):
-        _drone_objects(cam, T_C_W, drone, str(drone.get("name", f"drone{i}")), xn_grid, tag_color,
-                       body_color, truths, objs)
+        _drone_objects(
+            cam,
+            T_C_W,
+            drone,
+            str(drone.get("name", f"drone{i}")),
+            xn_grid,
+            tag_color,
+            body_color,
+            truths,
+            objs,
+        )
     if landmarks_w is not None:
         lw = np.asarray(landmarks_w, float).reshape(-1, 3)
         for k, p in enumerate(lw):
-            _tag_object(cam, T_C_W[:3, :3] @ p + T_C_W[:3, 3], landmark_diameter, "landmark", k, xn_grid,
-                        tag_color, truths, objs)
+            _tag_object(
+                cam,
+                T_C_W[:3, :3] @ p + T_C_W[:3, 3],
+                landmark_diameter,
+                "landmark",
+                k,
+                xn_grid,
+                tag_color,
+                truths,
+                objs,
+            )
     for _c, corners_w in _distractor_boxes(options):
         pc = corners_w @ T_C_W[:3, :3].T + T_C_W[:3, 3]
         cov = _polygon_cover(cam, pc)
@@ -435,19 +498,34 @@ def render_frame(calibration: CameraCalibration, T_W_C: np.ndarray, drones: list
             ix1 = min(x0 + cover.shape[1], tx0 + tcov.shape[1])
             iy1 = min(y0 + cover.shape[0], ty0 + tcov.shape[0])
             if ix1 > ix0 and iy1 > iy0:
-                a = cover[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0]
-                b = tcov[iy0 - ty0:iy1 - ty0, ix0 - tx0:ix1 - tx0]
+                a = cover[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
+                b = tcov[iy0 - ty0 : iy1 - ty0, ix0 - tx0 : ix1 - tx0]
                 if float(np.sum(a * b)) > 1e-3:
                     t = truths[tag.truth_index]
-                    truths[tag.truth_index] = TagTruth(t.owner, t.index, t.u, t.v, t.diameter_px, t.depth,
-                                                       t.in_front, t.in_image, True, False, t.position_c)
+                    truths[tag.truth_index] = TagTruth(
+                        t.owner,
+                        t.index,
+                        t.u,
+                        t.v,
+                        t.diameter_px,
+                        t.depth,
+                        t.in_front,
+                        t.in_image,
+                        True,
+                        False,
+                        t.position_c,
+                    )
         _blend(img, x0, y0, cover, obj.color)
         if obj.kind == "tag":
             drawn_tags.append(obj)
 
     if options.motion_blur and options.blur_length_px > 1:
-        img = cv2.filter2D(img, -1, _blur_kernel(options.blur_length_px, options.blur_angle_deg, rng),
-                           borderType=cv2.BORDER_REFLECT)
+        img = cv2.filter2D(
+            img,
+            -1,
+            _blur_kernel(options.blur_length_px, options.blur_angle_deg, rng),
+            borderType=cv2.BORDER_REFLECT,
+        )
     if options.noise_sigma > 0:
         img += rng.normal(0.0, options.noise_sigma, img.shape).astype(np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8), truths

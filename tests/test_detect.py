@@ -1,0 +1,197 @@
+"""Detector units: colour and shape checks, pairing, landmark tracks, bearings, tracking modes."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from vifuse_cli.detect.bearings import midpoint_ray, tag_rays
+from vifuse_cli.detect.camera import CameraModel
+from vifuse_cli.detect.detector import FrameDetector
+from vifuse_cli.detect.landmarks import LandmarkTracker
+from vifuse_cli.detect.pairing import PairParams, TargetGeometry, pair_candidates
+from vifuse_cli.detect.segment import LensMap, SegmentParams, find_blobs
+from vifuse_cli.detect.synthetic import TAGS_B, default_calibration
+from vifuse_cli.geometry import so3_exp
+from vifuse_cli.io.rig import CameraCalibration
+
+CAM = CameraModel.from_calibration(default_calibration())
+
+
+@pytest.fixture(scope="module")
+def lens() -> LensMap:
+    return LensMap(CAM)
+
+
+def _disc_image(discs, background=(120, 130, 125), shape=(480, 640)):
+    img = np.zeros(shape + (3,), np.uint8)
+    img[:] = background
+    for u, v, r, colour in discs:
+        cv2.circle(img, (int(u * 16), int(v * 16)), int(r * 16), colour, -1, cv2.LINE_AA, shift=4)
+    return img
+
+
+def _hsv_bgr(h_deg: float, s: float, v: float) -> tuple[int, int, int]:
+    pix = cv2.cvtColor(
+        np.uint8([[[int(round((h_deg % 360) / 2)), int(s * 255), int(v * 255)]]]), cv2.COLOR_HSV2BGR
+    )
+    return tuple(int(x) for x in pix[0, 0])
+
+
+def test_red_on_both_sides_of_the_hue_wrap_is_found_and_other_colours_are_not(lens):
+    discs = [
+        (100, 100, 8, _hsv_bgr(-8, 0.85, 0.85)),  # magenta side of red (B > G)
+        (200, 100, 8, _hsv_bgr(8, 0.85, 0.85)),  # orange side of red (G > B)
+        (300, 100, 8, (215, 35, 40)),  # "red" written in RGB order: blue in BGR
+        (400, 100, 8, _hsv_bgr(35, 0.85, 0.9)),  # orange
+        (500, 100, 8, _hsv_bgr(0, 0.85, 0.2)),  # dark red (below the brightness floor)
+        (100, 300, 8, _hsv_bgr(0, 0.3, 0.9)),  # pale pink (below the saturation floor)
+        (300, 300, 8, _hsv_bgr(0, 0.85, 0.85)),  # red
+    ]
+    blobs, _ = find_blobs(_disc_image(discs), lens, SegmentParams())
+    found = sorted((round(b.u), round(b.v)) for b in blobs)
+    assert found == [(100, 100), (200, 100), (300, 300)]
+
+
+def test_shape_checks_reject_boxes_and_bars_but_keep_discs(lens):
+    red = (35, 35, 215)
+    img = _disc_image([(100, 100, 9, red), (400, 300, 3, red)])
+    cv2.rectangle(img, (200, 90), (218, 108), red, -1)  # square box
+    cv2.rectangle(img, (300, 95), (340, 105), red, -1)  # bar
+    rot = cv2.boxPoints(((500, 100), (20, 20), 30)).astype(np.int32)  # tilted square
+    cv2.fillPoly(img, [rot], red)
+    blobs, rejected = find_blobs(img, lens, SegmentParams())
+    assert sorted((round(b.u), round(b.v)) for b in blobs) == [(100, 100), (400, 300)]
+    assert sorted(r.reason for r in rejected) == ["shape", "shape", "shape"]
+
+
+def test_centroid_is_sub_pixel_and_lens_aware(lens):
+    rng = np.random.default_rng(0)
+    # discs drawn in undistorted coordinates would need the renderer; here: small discs where the lens
+    # is locally flat, at random sub-pixel positions, anti-aliased by OpenCV (16x sub-pixel)
+    errs = []
+    for _ in range(20):
+        u, v = rng.uniform(150, 490), rng.uniform(150, 330)
+        img = _disc_image([(u, v, rng.uniform(3, 8), (35, 35, 215))])
+        blobs, _ = find_blobs(img, lens, SegmentParams())
+        assert len(blobs) == 1
+        errs.append(np.hypot(blobs[0].u - u, blobs[0].v - v))
+    # OpenCV's anti-aliasing is not exact coverage: ~0.05 px
+    assert np.median(errs) < 0.08
+
+
+def test_roi_search_only_sees_inside(lens):
+    img = _disc_image([(100, 100, 6, (35, 35, 215)), (300, 200, 6, (35, 35, 215))])
+    blobs, _ = find_blobs(img, lens, SegmentParams(), roi=(250, 150, 350, 250))
+    assert [(round(b.u), round(b.v)) for b in blobs] == [(300, 200)]
+
+
+def _blob_at(lens, u, v, d):
+    img = _disc_image([(u, v, d / 2, (35, 35, 215))])
+    blobs, _ = find_blobs(img, lens, SegmentParams())
+    assert len(blobs) == 1
+    return blobs[0]
+
+
+def test_pairing_respects_the_tag_geometry(lens):
+    geom = TargetGeometry("bravo", TAGS_B, 0.04)  # spacing 0.2 m, diameter 0.04 m: s / D = 5
+    a = _blob_at(lens, 300, 240, 10)
+    near = _blob_at(lens, 340, 240, 10)  # 4 diameters apart: possible
+    far = _blob_at(lens, 380, 240, 10)  # 8 diameters apart: impossible
+    small = _blob_at(lens, 330, 240, 4)  # 2.5x smaller at ~2 m range: impossible depth ratio
+    f = CAM.fu
+    assert len(pair_candidates([a, near], geom, f, PairParams())) == 1
+    assert pair_candidates([a, far], geom, f, PairParams()) == []
+    assert pair_candidates([a, small], geom, f, PairParams()) == []
+
+
+def test_landmark_tracks_keep_ids_and_report_lost():
+    tracker = LandmarkTracker(max_missed=2)
+
+    def cand(u, v):
+        return {"u": u, "v": v, "diameter_px": 6.0}
+
+    out0 = tracker.step(0, [cand(100, 100), cand(300, 200)])
+    assert [i for i, _ in out0] == [0, 1]
+    # the camera pans: both move 5 px per frame; a new landmark appears
+    out1 = tracker.step(33_000_000, [cand(305, 200), cand(105, 100), cand(500, 50)])
+    assert [(i, c["u"]) for i, c in out1] == [(0, 105), (1, 305), (2, 500)]
+    out2 = tracker.step(66_000_000, [cand(110, 100)])  # 1 and 2 missed
+    assert [(i, c is None) for i, c in out2] == [(0, False), (1, True), (2, True)]
+    out3 = tracker.step(99_000_000, [cand(115, 100)])
+    assert [(i, c is None) for i, c in out3] == [(0, False), (1, True), (2, True)]
+    out4 = tracker.step(132_000_000, [cand(120, 100)])  # 1 and 2 end after their third miss
+    assert [(i, c is None) for i, c in out4] == [(0, False)]
+    out5 = tracker.step(165_000_000, [cand(125, 100), cand(330, 200)])  # ids are not reused
+    assert [i for i, c in out5 if c is not None] == [0, 3]
+
+
+def test_bearings_are_exact_rays_in_the_body_frame():
+    t_c_b = np.eye(4)
+    t_c_b[:3, :3] = so3_exp(np.array([0.2, -1.1, 0.4]))
+    t_c_b[:3, 3] = [0.02, -0.03, 0.05]
+    calib = CameraCalibration(
+        (450.0, 452.0, 320.0, 240.0), "radtan", (-0.2, 0.05, 0.001, -0.0005), (640, 480), T_cam_imu=t_c_b
+    )
+    cam = CameraModel.from_calibration(calib)
+    p_b = np.array([[2.0, 0.3, -0.2], [2.1, 0.1, -0.1]])
+    r_c_b, t = t_c_b[:3, :3], t_c_b[:3, 3]
+    p_c = p_b @ r_c_b.T + t
+    uv, _ = cam.project(p_c)
+    xn = cam.undistort(uv)
+    rays, sigma, cov = tag_rays(cam, xn, uv, np.broadcast_to(np.eye(2) * 0.25, (2, 2, 2)))
+    origin = calib.camera_centre_b
+    expected = (p_b - origin) / np.linalg.norm(p_b - origin, axis=1, keepdims=True)
+    assert np.max(np.abs(rays - expected)) < 1e-12
+    b, s_mid = midpoint_ray(rays, cov)
+    m = expected.sum(axis=0)
+    assert np.max(np.abs(b - m / np.linalg.norm(m))) < 1e-12
+    # 0.5 px per axis at f = 450 near the centre: ~1.1e-3 rad per tag, ~1/sqrt(2) of it for the midpoint
+    assert 0.9e-3 < sigma.mean() < 1.3e-3
+    assert abs(s_mid / (sigma.mean() / np.sqrt(2)) - 1) < 0.05
+
+
+def test_tracking_then_full_frame_fallback_and_status_rows(lens):
+    geom = TargetGeometry("bravo", TAGS_B, 0.04)
+    det = FrameDetector(CAM, [geom], lens=lens)
+    red = (35, 35, 215)
+    t = 0
+    modes = []
+    for k in range(5):  # the pair drifts right
+        img = _disc_image([(300 + 3 * k, 240, 5, red), (345 + 3 * k, 240, 5, red)])
+        res = det.process(img, t)
+        modes.append((res.targets[0].status, res.targets[0].mode))
+        t += 33_333_333
+    assert modes[0] == ("ok", "full") and all(m == ("ok", "tracking") for m in modes[1:])
+    # jump across the image: the region misses, the full frame finds it
+    res = det.process(_disc_image([(100, 100, 5, red), (145, 100, 5, red)]), t)
+    assert (res.targets[0].status, res.targets[0].mode) == ("ok", "full")
+    t += 33_333_333
+    # one tag hidden: single_tag near the prediction
+    res = det.process(_disc_image([(100, 100, 5, red)]), t)
+    assert res.targets[0].status == "rejected:single_tag" and len(res.targets[0].blobs) == 1
+    t += 33_333_333
+    # only a red box: rejected by shape; nothing at all: lost
+    img = _disc_image([])
+    cv2.rectangle(img, (400, 300), (440, 330), red, -1)
+    assert det.process(img, t).targets[0].status == "rejected:shape"
+    for _ in range(8):
+        t += 33_333_333
+        assert det.process(_disc_image([]), t).targets[0].status == "lost"
+
+
+def test_out_of_view_when_the_prediction_leaves_the_image(lens):
+    geom = TargetGeometry("bravo", TAGS_B, 0.04)
+    det = FrameDetector(CAM, [geom], lens=lens)
+    red = (35, 35, 215)
+    t = 0
+    for k in range(4):  # moving left fast, 30 px per frame
+        det.process(_disc_image([(110 - 30 * k, 240, 5, red), (155 - 30 * k, 240, 5, red)]), t)
+        t += 33_333_333
+    # predicted at u ~ -10 and 35 -> still partly inside; next frame both outside
+    statuses = []
+    for _ in range(3):
+        statuses.append(det.process(_disc_image([]), t).targets[0].status)
+        t += 33_333_333
+    assert "out_of_view" in statuses
