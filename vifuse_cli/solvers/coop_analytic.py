@@ -289,6 +289,42 @@ def _observations(bt: _Batch) -> list[_Observations]:
     return out
 
 
+#: iteratively reweighted (1 / lambda_j) solves of (xi_A, eta_A) with R_A fixed, before the refinement
+DEPTH_REWEIGHTINGS = 3
+
+
+def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
+    """lambda_j = mu_j . (xi_A + eta_A t_j + R_A w2_j - w1_j), clipped to >= 0.1 x their median."""
+    ray = (lin[:, None, 0:3] + lin[:, None, 3:6] * bt.t1[..., None]
+           + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1)
+    depth = np.abs(np.sum(ray * mu, axis=-1))
+    masked = np.where(bt.ok1 & np.isfinite(depth), depth, np.nan)
+    typical = np.nanmedian(np.where(bt.ok1.any(axis=1, keepdims=True), masked, 1.0), axis=1)
+    typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
+    depth = np.where(np.isfinite(depth), depth, typical[:, None])
+    return np.clip(depth, 0.1 * typical[:, None], None)
+
+
+def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, rot: Array, lin: Array,
+                                iterations: int) -> Array:
+    """(xi_A, eta_A) (B, 6) for fixed R_A from the camera-1 rows weighted by 1 / (sigma_j lambda_j).
+
+    The algebraic residual is in metres; with the weights from the current depths it approximates the
+    angular one, which removes the pull toward a small scale before the refinement.
+    """
+    nb = rows1.shape[0]
+    a = rows1[..., :6].reshape(nb, -1, 6)
+    rhs = -(np.einsum("bnki,bi->bnk", rows1[..., 6:15], rot.reshape(nb, 9)) + rows1[..., 15]).reshape(nb, -1)
+    for _ in range(iterations):
+        weight = np.repeat(w1 / _depths(bt, mu, lin, rot), 2, axis=1)
+        aw = a * weight[..., None]
+        normal = np.swapaxes(aw, 1, 2) @ aw
+        new = np.einsum("bij,bj->bi", np.linalg.pinv(normal, rcond=1e-13),
+                        np.einsum("bni,bn->bi", aw, rhs * weight))
+        lin = np.where(np.all(np.isfinite(new), axis=1, keepdims=True), new, lin)
+    return lin
+
+
 def _predict(obs: list[_Observations], xi: Array, eta: Array, rot: Array, jacobian: bool):
     """Whitened angular residuals (B, K) of all bearings, Jacobians (B, 9, K) over (xi, eta, delta).
 
@@ -372,8 +408,8 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
             grad_n = np.einsum("bik,bk->bi", jac_n, res_n)
             hess = np.where(accept[:, None, None], hess_n, hess)
             grad = np.where(accept[:, None], grad_n, grad)
-        small = np.linalg.norm(step, axis=1) < 1e-12 * (1.0 + np.linalg.norm(xi, axis=1))
-        converged = (accept & ((cost - cost_n) <= 1e-14 * cost + 1e-30)) | small
+        small = np.linalg.norm(step, axis=1) < 1e-10 * (1.0 + np.linalg.norm(xi, axis=1))
+        converged = (accept & ((cost - cost_n) <= 1e-10 * cost + 1e-30)) | small
         cost = np.where(accept, cost_n, cost)
         damping = np.where(accept, damping * 0.1, damping * 10.0)
         active = active & ~converged & (damping < 1e8)
@@ -382,8 +418,12 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
     return xi, eta, rot, hess, cost
 
 
-#: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights)
-CHART_ITERATIONS = (3, 2)
+#: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights), at most
+CHART_ITERATIONS = (2, 1)
+#: stop re-centring once the best candidate moves the chart centre by less than this (|q| ~ angle / 2)
+RECENTRE_TOLERANCE = 1e-4
+#: stage-2 passes (depths -> weights -> QR -> three quadrics)
+STAGE2_REWEIGHTINGS = 1
 _HALF_TURNS = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
                         np.diag([-1.0, -1.0, 1.0])])
 
@@ -427,7 +467,8 @@ def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Ar
         improve = costs[np.arange(nb), best] < centre_cost
         q_best = np.where(improve[:, None], cand[np.arange(nb), best], 0.0)
         centre = centre @ cayley_rotation(q_best)
-        if np.all(np.linalg.norm(q_best, axis=1) < 1e-13):
+        # a move below ~1e-4 rad leaves a linearization error ~1e-8 rad: the refinement takes over
+        if np.all(np.linalg.norm(q_best, axis=1) < RECENTRE_TOLERANCE):
             break
     return centre, costs, has_root
 
@@ -473,18 +514,16 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     rot_start = rot_multi.reshape(nb, 4, 3, 3)[np.arange(nb), pick]
     rot_a, _, _ = _analytic_stage(r_factor, rot_start, CHART_ITERATIONS[0] - 1)
 
-    # stage 2: whitened angles, rows reweighted by 1 / lambda_j from stage 1
+    # stage 2: whitened angles, rows reweighted by 1 / lambda_j from the previous solution (repeated)
     lin = _linear_unknowns(r_factor, rot_a)
-    ray = (lin[:, None, 0:3] + lin[:, None, 3:6] * bt.t1[..., None]
-           + np.einsum("bij,bnj->bni", rot_a, bt.w2_1) - bt.w1_1)
-    depth = np.abs(np.sum(ray * mu, axis=-1))
-    typical = np.array([np.median(d[m]) if m.any() else 1.0 for d, m in zip(depth, bt.ok1, strict=True)])
-    typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
-    depth = np.clip(np.where(np.isfinite(depth), depth, typical[:, None]), 0.1 * typical[:, None], None)
-    r_factor = _qr_factor(rows1, w1 / depth, rows_p, wp)
-    rot_a, costs, has_root = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
+    for _ in range(STAGE2_REWEIGHTINGS):
+        lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
+        r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), rows_p, wp)
+        rot_a, costs, has_root = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
+        lin = _linear_unknowns(r_factor, rot_a)
     usable_count = np.isfinite(costs).sum(axis=1)
     lin = _linear_unknowns(r_factor, rot_a)
+    lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
     xi_a, eta_a = lin[:, 0:3], lin[:, 3:6]
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 

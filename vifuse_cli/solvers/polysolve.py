@@ -136,6 +136,19 @@ def _default_chart() -> Array:
 
 
 _DEFAULT_CHART = _default_chart()
+_FORM_INDEX = np.zeros((4, 4), dtype=np.int64)
+_FORM_INDEX[_SYM_I, _SYM_J] = np.arange(10)
+_FORM_INDEX[_SYM_J, _SYM_I] = np.arange(10)
+_FORM_SCALE = np.where(np.eye(4, dtype=bool), 1.0, 0.5)
+
+
+def _chart_map(chart: Array) -> Array:
+    """(10, 10) matrix taking quadric coefficients in x to those in y, for ``(1, x) ~ chart @ (1, y)``."""
+    forms = chart.T @ coefficients_to_forms(np.eye(10)) @ chart
+    return forms_to_coefficients(forms)
+
+
+_DEFAULT_CHART_MAP = _chart_map(_DEFAULT_CHART)
 _DEFAULT_FORM = np.array([0.5257311121, -0.3090169944, 0.7919186]) + 0.1  # generic linear form h = c.y
 
 
@@ -164,6 +177,43 @@ def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
         null[redo] = np.swapaxes(vh[:, 27:, :], -1, -2)
         gap[redo] = sing[:, 27] / np.maximum(sing[:, 26], 1e-300)
     return null, gap
+
+
+def _pivoted_columns(matrix: Array) -> tuple[NDArray[np.int64], Array]:
+    """Column pivots of QR with column pivoting of each (8 x 20) matrix in a batch (B, 8, 20).
+
+    Returns the 8 chosen column indices per matrix, in pivot order, and the pivot norms |r_kk|.
+    Small batches use LAPACK (scipy) per matrix; large ones a vectorized modified Gram-Schmidt.
+    """
+    batch, rank = matrix.shape[0], matrix.shape[1]
+    if batch <= 16:
+        from scipy.linalg import qr
+
+        chosen = np.empty((batch, rank), dtype=np.int64)
+        pivots = np.empty((batch, rank))
+        for b in range(batch):
+            r, piv = qr(matrix[b], mode="r", pivoting=True)
+            chosen[b] = piv[:rank]
+            pivots[b] = np.abs(np.diagonal(r))[:rank]
+        return chosen, pivots
+    work = matrix.copy()
+    chosen = np.empty((batch, rank), dtype=np.int64)
+    pivots = np.empty((batch, rank))
+    rows = np.arange(batch)
+    norms = np.einsum("bij,bij->bj", work, work)
+    for k in range(rank):
+        if k:
+            norms[rows[:, None], chosen[:, :k]] = -1.0
+        pivot = np.argmax(norms, axis=1)
+        chosen[:, k] = pivot
+        column = work[rows, :, pivot]  # (B, 8)
+        length = np.linalg.norm(column, axis=1)
+        pivots[:, k] = length
+        column = column / (length[:, None] + 1e-300)
+        proj = np.einsum("bi,bij->bj", column, work)
+        work -= column[:, :, None] * proj[:, None, :]
+        norms = norms - proj**2
+    return chosen, pivots
 
 
 def _solve3(a: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
@@ -228,7 +278,7 @@ class QuadraticRoots:
 
 def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
                             near_real_tol: float = 1e-4, residual_tol: float = 1e-10,
-                            infinity_tol: float = 1e-7, newton_steps: int = 4,
+                            infinity_tol: float = 1e-7, newton_steps: int = 3,
                             chart: ArrayLike | None = None) -> QuadraticRoots:
     """Solve a batch of systems of three quadrics in (x, y, z).
 
@@ -263,11 +313,10 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     c = c / (np.linalg.norm(c, axis=-1, keepdims=True) + 1e-300)
     t = _DEFAULT_CHART if chart is None else np.asarray(chart, dtype=float)
 
-    # 1. chart change: g_i(Y) = Y^T (T^T Q_i T) Y, coefficients in y with Y = (1, y)
-    forms = t.T @ coefficients_to_forms(c) @ t  # (B, 3, 4, 4)
-    g = forms_to_coefficients(forms)
+    # 1. chart change: g_i(Y) = Y^T (T^T Q_i T) Y, coefficients in y with Y = (1, y) (a linear map)
+    g = c @ (_DEFAULT_CHART_MAP if chart is None else _chart_map(t))
     g = g / (np.linalg.norm(g, axis=-1, keepdims=True) + 1e-300)
-    forms_g = coefficients_to_forms(g)
+    forms_g = g[..., _FORM_INDEX] * _FORM_SCALE  # (B, 3, 4, 4)
 
     # 2. Macaulay matrix of degree 4 and its null space
     mac = np.zeros((batch, 30, 35))
@@ -275,24 +324,15 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     null, gap = _macaulay_null_space(mac)
 
     # 3. basis among the 20 monomials of degree <= 3: QR with column pivoting on N3^T (8 x 20)
-    work = np.swapaxes(null[:, :20, :], -1, -2).copy()  # (B, 8, 20)
-    chosen = np.empty((batch, 8), dtype=np.int64)
     rows = np.arange(batch)
-    for k in range(8):
-        norms = np.einsum("bij,bij->bj", work, work)
-        if k:
-            norms[rows[:, None], chosen[:, :k]] = -1.0
-        pivot = np.argmax(norms, axis=1)
-        chosen[:, k] = pivot
-        column = work[rows, :, pivot]  # (B, 8)
-        column = column / (np.linalg.norm(column, axis=1, keepdims=True) + 1e-300)
-        work = work - column[:, :, None] * np.einsum("bi,bij->bj", column, work)[:, None, :]
+    chosen, pivots = _pivoted_columns(np.swapaxes(null[:, :20, :], -1, -2))
     n_basis = null[rows[:, None], chosen, :]  # (B, 8, 8)
     h = _DEFAULT_FORM
     n_shift = [null[rows[:, None], _SHIFT[j][chosen], :] for j in range(3)]
     n_h = h[0] * n_shift[0] + h[1] * n_shift[1] + h[2] * n_shift[2]
-    basis_cond = np.linalg.cond(n_basis)
-    good = np.isfinite(basis_cond) & (basis_cond < 1e14)
+    # |r_11| / |r_88| of the pivoted QR: a cheap estimate of the condition of N_B
+    basis_cond = pivots[:, 0] / np.maximum(pivots[:, -1], 1e-300)
+    good = np.isfinite(basis_cond) & (basis_cond < 1e12)
     n_basis_safe = np.where(good[:, None, None], n_basis, np.eye(8))
 
     # 4. multiplication matrix and its eigenvectors
@@ -304,18 +344,22 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     y = y / np.maximum(denom, 1e-300)[..., None]  # (B, 8, 3)
 
     # 5. Newton polish in the generic chart
+    big_y = np.concatenate([np.ones(y.shape[:-1] + (1,)), y], axis=-1)  # (B, 8, 4)
+    step = np.zeros(y.shape)
     for _ in range(newton_steps):
-        big_y = np.concatenate([np.ones(y.shape[:-1] + (1,)), y], axis=-1)  # (B, 8, 4)
         qy = np.einsum("beij,bkj->bkei", forms_g, big_y)  # (B, 8, 3, 4)
         f = np.einsum("bkei,bki->bke", qy, big_y)
         jac = 2.0 * qy[..., 1:]
-        step, _ = _solve3(jac, f)
+        try:
+            step = np.linalg.solve(jac, f[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # an exactly singular Jacobian somewhere: slow, safe path
+            step, _ = _solve3(jac, f)
         step = np.where(np.isfinite(step), step, 0.0)
-        y = y - step
+        big_y[..., 1:] -= step
+    y = big_y[..., 1:]
     # size of the last correction: tiny for a simple root (quadratic convergence), not for a multiple one
-    last_step = np.linalg.norm(step, axis=-1) / (1.0 + np.linalg.norm(y, axis=-1)) if newton_steps else 0.0
+    last_step = np.linalg.norm(step, axis=-1) / (1.0 + np.linalg.norm(y, axis=-1))
 
-    big_y = np.concatenate([np.ones(y.shape[:-1] + (1,)), y], axis=-1)
     big_x = np.einsum("ij,bkj->bki", t, big_y)
     at_inf = np.abs(big_x[..., 0]) <= infinity_tol * np.linalg.norm(big_x, axis=-1)
     x = big_x[..., 1:] / np.where(at_inf, 1.0, big_x[..., 0])[..., None]
