@@ -282,6 +282,9 @@ class _Observations:
                    np.ascontiguousarray(basis.transpose(3, 2, 0, 1)), np.where(ok, 1.0 / sigma, 0.0))
 
 
+_OBS_FIELDS = ("rot", "times", "w1", "w2", "bearing", "basis", "weight")
+
+
 def _observations(bt: _Batch) -> list[_Observations]:
     out = [_Observations.build(bt.c1_1, bt.t1, bt.w1_1, bt.w2_1, bt.b1, bt.sig1, bt.ok1)]
     if bt.b2.shape[1]:
@@ -387,7 +390,15 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
     damping = np.full(nb, 1e-6)
     active = np.ones(nb, dtype=bool)
     eye = np.eye(9)
-    for _ in range(iterations):
+    for iteration in range(iterations):
+        if nb > 8 and 0 < active.sum() <= nb // 2:
+            # most windows converged: continue on the others only (padding-free subset, fresh damping)
+            idx = np.flatnonzero(active)
+            sub = [_Observations(*(getattr(ob, f)[..., idx, :] for f in _OBS_FIELDS)) for ob in obs]
+            xs, es, rs, hs, cs = _refine(sub, xi[idx], eta[idx], rot[idx], iterations - iteration)
+            xi, eta, rot, hess, cost = xi.copy(), eta.copy(), rot.copy(), hess.copy(), cost.copy()
+            xi[idx], eta[idx], rot[idx], hess[idx], cost[idx] = xs, es, rs, hs, cs
+            break
         diag = np.diagonal(hess, axis1=1, axis2=2)
         lhs = hess + damping[:, None, None] * (eye * (diag[:, None, :] + 1e-12))
         try:
@@ -409,7 +420,7 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
             hess = np.where(accept[:, None, None], hess_n, hess)
             grad = np.where(accept[:, None], grad_n, grad)
         small = np.linalg.norm(step, axis=1) < 1e-10 * (1.0 + np.linalg.norm(xi, axis=1))
-        converged = (accept & ((cost - cost_n) <= 1e-10 * cost + 1e-30)) | small
+        converged = (accept & ((cost - cost_n) <= 1e-9 * cost + 1e-30)) | small
         cost = np.where(accept, cost_n, cost)
         damping = np.where(accept, damping * 0.1, damping * 10.0)
         active = active & ~converged & (damping < 1e8)
@@ -420,8 +431,10 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
 
 #: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights), at most
 CHART_ITERATIONS = (2, 1)
-#: stop re-centring once the best candidate moves the chart centre by less than this (|q| ~ angle / 2)
-RECENTRE_TOLERANCE = 1e-4
+#: re-centre a window's chart again only if its best candidate moved it by more than this (|q| ~ angle/2)
+RECENTRE_TOLERANCE = 3e-3
+#: multi-chart start when the first chart's best root is farther than this from R_0 (or none is real)
+MULTI_START_ANGLE_DEG = 30.0
 #: stage-2 passes (depths -> weights -> QR -> three quadrics)
 STAGE2_REWEIGHTINGS = 1
 _HALF_TURNS = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
@@ -448,28 +461,34 @@ def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Ar
     nb = r_factor.shape[0]
     costs = np.full((nb, 8), np.inf)
     has_root = np.zeros(nb, dtype=bool)
-    chart = np.zeros((nb, 10, 10))
-    chart[:, 9, 9] = 1.0
+    centre = centre.copy()
+    todo = np.arange(nb)
     for _ in range(iterations):
-        chart[:, :9, :9] = _kron_rot_identity(centre)
-        e_mat = r_factor[:, 6:16, 6:16] @ chart @ CAYLEY_LIFT  # (B, 10, 10)
+        if not todo.size:
+            break
+        m = todo.size
+        chart = np.zeros((m, 10, 10))
+        chart[:, 9, 9] = 1.0
+        chart[:, :9, :9] = _kron_rot_identity(centre[todo])
+        e_mat = r_factor[todo, 6:16, 6:16] @ chart @ CAYLEY_LIFT  # (m, 10, 10)
         h_mat = np.swapaxes(e_mat, 1, 2) @ e_mat
         scale = np.linalg.norm(h_mat[:, 1:4, :], axis=(1, 2))[:, None, None]
         coefficients = h_mat[:, 1:4, :] / np.maximum(scale, 1e-300)
         roots = polysolve.solve_quadratic_systems(coefficients)
         usable = roots.is_real | roots.is_near_real
-        cand = np.where(usable[..., None], np.real(np.nan_to_num(roots.roots)), 0.0)  # (B, 8, 3)
+        cand = np.where(usable[..., None], np.real(np.nan_to_num(roots.roots)), 0.0)  # (m, 8, 3)
         resid = np.einsum("bij,bkj->bki", e_mat, _monomials(cand))
-        costs = np.where(usable, np.sum(resid**2, axis=-1) / (1.0 + np.sum(cand**2, axis=-1)) ** 2, np.inf)
-        has_root = usable.any(axis=1)
-        best = np.argmin(costs, axis=1)
+        cost = np.where(usable, np.sum(resid**2, axis=-1) / (1.0 + np.sum(cand**2, axis=-1)) ** 2, np.inf)
+        costs[todo] = cost
+        has_root[todo] = usable.any(axis=1)
+        best = np.argmin(cost, axis=1)
         centre_cost = np.sum(e_mat[:, :, 0] ** 2, axis=-1)  # q = 0
-        improve = costs[np.arange(nb), best] < centre_cost
-        q_best = np.where(improve[:, None], cand[np.arange(nb), best], 0.0)
-        centre = centre @ cayley_rotation(q_best)
-        # a move below ~1e-4 rad leaves a linearization error ~1e-8 rad: the refinement takes over
-        if np.all(np.linalg.norm(q_best, axis=1) < RECENTRE_TOLERANCE):
-            break
+        improve = cost[np.arange(m), best] < centre_cost
+        q_best = np.where(improve[:, None], cand[np.arange(m), best], 0.0)
+        centre[todo] = centre[todo] @ cayley_rotation(q_best)
+        # a move of |q| ~ angle / 2 leaves a linearization error of order |q|^2: below the tolerance
+        # the refinement takes over; only the windows that moved more are solved again
+        todo = todo[np.linalg.norm(q_best, axis=1) >= RECENTRE_TOLERANCE]
     return centre, costs, has_root
 
 
@@ -504,15 +523,21 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     z = _unconstrained(r_factor)
     rot0 = project_to_so3(z[:, 6:15].reshape(nb, 3, 3))
     rot0 = np.where(np.all(np.isfinite(rot0), axis=(1, 2))[:, None, None], rot0, np.eye(3))
-    # first chart iteration from four centres (R_0 and R_0 turned by 180 deg about each axis): the
-    # closed form R_0 can be far off (one camera), and the union of the charts' roots covers SO(3)
-    centres = rot0[:, None] @ _HALF_TURNS[None]  # (B, 4, 3, 3)
-    rot_multi, cost_multi, _ = _analytic_stage(np.repeat(r_factor, 4, axis=0), centres.reshape(-1, 3, 3), 1)
-    cost_multi = np.min(cost_multi, axis=1).reshape(nb, 4)
-    centre_cost = _cost_at(r_factor[:, None].repeat(4, axis=1).reshape(-1, 16, 16), rot_multi).reshape(nb, 4)
-    pick = np.argmin(np.minimum(cost_multi, centre_cost), axis=1)
-    rot_start = rot_multi.reshape(nb, 4, 3, 3)[np.arange(nb), pick]
-    rot_a, _, _ = _analytic_stage(r_factor, rot_start, CHART_ITERATIONS[0] - 1)
+    # first chart: centred at the closed form R_0. Where the best root lies far from R_0 (R_0 was poor,
+    # typical with one camera) or there is no real root, also try the charts centred at R_0 turned by
+    # 180 deg about each axis (their union covers SO(3) well) and keep the least cost.
+    rot_a, _, found = _analytic_stage(r_factor, rot0, 1)
+    cos_moved = (np.trace(np.swapaxes(rot0, 1, 2) @ rot_a, axis1=1, axis2=2) - 1.0) / 2.0
+    retry = np.flatnonzero(~found | (cos_moved < np.cos(np.radians(MULTI_START_ANGLE_DEG))))
+    if retry.size:
+        centres = (rot0[retry, None] @ _HALF_TURNS[None, 1:]).reshape(-1, 3, 3)  # (3 R, 3, 3)
+        rf = np.repeat(r_factor[retry], 3, axis=0)
+        rot_multi, _, _ = _analytic_stage(rf, centres, 1)
+        options = np.concatenate([rot_a[retry, None], rot_multi.reshape(-1, 3, 3, 3)], axis=1)  # (R, 4, ...)
+        option_cost = _cost_at(np.repeat(r_factor[retry], 4, axis=0),
+                               options.reshape(-1, 3, 3)).reshape(-1, 4)
+        rot_a[retry] = options[np.arange(retry.size), np.argmin(option_cost, axis=1)]
+    rot_a, _, _ = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[0] - 1)
 
     # stage 2: whitened angles, rows reweighted by 1 / lambda_j from the previous solution (repeated)
     lin = _linear_unknowns(r_factor, rot_a)
@@ -537,6 +562,7 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
     elapsed_us = (time.perf_counter() - start) * 1e6 / nb
 
+    covariances = _state_covariances(windows, hess_all, rot_a)
     out: list[Solution] = []
     for k, w in enumerate(windows):
         constraints = 2 * int(n1_valid[k]) + 2 * int(n2_valid[k])
@@ -547,10 +573,8 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
                         f"{MIN_CAMERA1_BEARINGS} from camera 1"),
                 extra={"method": METHOD, "runtime_us": elapsed_us}))
             continue
-        hess = hess_all[k]
         cond = float(cond_all[k])
         position, velocity, rotation = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
-        covariance = _state_covariance(w, hess, xi_a[k], eta_a[k], rot_a[k])
         p0, v0, r0 = coop_state_at_reference(w.reference, *(u[k] for u in unrefined))
         finite_cost = np.sort(costs[k][np.isfinite(costs[k])])
         status = "ok"
@@ -567,7 +591,7 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
             position=position, velocity=velocity, rotation=rotation,
             candidate_costs=[float(c) for c in finite_cost],
             residual_rms_rad=float(np.sqrt(np.mean(angle[k][valid[k]] ** 2))),
-            covariance=covariance,
+            covariance=None if np.isnan(covariances[k]).any() else covariances[k],
             condition_number=cond,
             extra={
                 "method": METHOD,
@@ -589,26 +613,32 @@ def _kron_rot_identity(rot: Array) -> Array:
     return np.einsum("bac,de->badce", rot, np.eye(3)).reshape(-1, 9, 9)
 
 
-def _state_covariance(window: CoopWindow, hess: Array, xi: Array, eta: Array, rot: Array) -> Array | None:
-    """Covariance (9 x 9) of (P, V, phi) at t_ref from the Gauss-Newton Hessian over (xi, eta, delta)."""
-    try:
-        cov_z = np.linalg.inv(hess)
-    except np.linalg.LinAlgError:
-        return None
-    ref = window.reference
-    assert ref.rot_2 is not None and ref.beta_2 is not None and ref.vel_2 is not None
-    c1, c2 = ref.rot_1[0], ref.rot_2[0]
-    t = float(ref.times[0])
-    jac = np.zeros((9, 9))
-    c1t = c1.T
-    jac[0:3, 0:3] = c1t
-    jac[0:3, 3:6] = t * c1t
-    jac[0:3, 6:9] = -c1t @ rot @ hat(ref.beta_2[0])
-    jac[3:6, 3:6] = c1t
-    jac[3:6, 6:9] = -c1t @ rot @ hat(ref.vel_2[0])
-    jac[6:9, 6:9] = c2.T
-    cov = jac @ cov_z @ jac.T
-    return 0.5 * (cov + cov.T)
+def _state_covariances(windows: Sequence[CoopWindow], hess: Array, rot: Array) -> Array:
+    """Covariances (B, 9, 9) of (P, V, phi) at t_ref from the Gauss-Newton Hessians over (xi, eta, delta).
+
+    ``P = C1^T (xi + eta t + R beta2 - beta1)``, ``V = C1^T (eta + R gamma2 - gamma1)``,
+    ``R_ref = C1^T R C2``; with ``R <- R exp([delta]x)``: ``dP/ddelta = -C1^T R [beta2]x``,
+    ``dV/ddelta = -C1^T R [gamma2]x``, ``phi = C2^T delta``. NaN where the Hessian is singular.
+    """
+    refs = [w.reference for w in windows]
+    c1 = np.stack([r.rot_1[0] for r in refs])
+    c2 = np.stack([r.rot_2[0] for r in refs])  # type: ignore[index]
+    t = np.array([float(r.times[0]) for r in refs])
+    beta2 = np.stack([r.beta_2[0] for r in refs])  # type: ignore[index]
+    vel2 = np.stack([r.vel_2[0] for r in refs])  # type: ignore[index]
+    c1t = np.swapaxes(c1, 1, 2)
+    jac = np.zeros((len(refs), 9, 9))
+    jac[:, 0:3, 0:3] = c1t
+    jac[:, 0:3, 3:6] = t[:, None, None] * c1t
+    jac[:, 0:3, 6:9] = -c1t @ rot @ hat(beta2)
+    jac[:, 3:6, 3:6] = c1t
+    jac[:, 3:6, 6:9] = -c1t @ rot @ hat(vel2)
+    jac[:, 6:9, 6:9] = np.swapaxes(c2, 1, 2)
+    det_ok = np.linalg.cond(hess) < 1e15
+    cov_z = np.linalg.inv(np.where(det_ok[:, None, None], hess, np.eye(9)))
+    cov = jac @ cov_z @ np.swapaxes(jac, 1, 2)
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    return np.where(det_ok[:, None, None], cov, np.nan)
 
 
 def solve_analytic(window: CoopWindow) -> Solution:
