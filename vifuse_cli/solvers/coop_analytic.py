@@ -231,15 +231,31 @@ def _qr_factor(rows1: Array, w1: Array, rows_p: Array, wp: Array) -> Array:
     return np.linalg.qr(stacked, mode="r")
 
 
+def _solve_or_lstsq(matrix: Array, rhs: Array) -> Array:
+    """Batched ``matrix^{-1} rhs`` (B, n, n), (B, n); min-norm least squares where singular/ill-posed."""
+    with np.errstate(all="ignore"):
+        try:
+            out = np.linalg.solve(matrix, rhs[..., None])[..., 0]
+            bad = ~np.all(np.isfinite(out), axis=1)
+        except np.linalg.LinAlgError:
+            out = np.zeros(rhs.shape)
+            bad = np.ones(rhs.shape[0], dtype=bool)
+        diag = np.abs(np.diagonal(matrix, axis1=1, axis2=2))
+        bad |= diag.min(axis=1) <= 1e-13 * np.maximum(diag.max(axis=1), 1e-300)
+    if bad.any():
+        out[bad] = np.einsum("bij,bj->bi", np.linalg.pinv(matrix[bad], rcond=1e-12), rhs[bad])
+    return out
+
+
 def _unconstrained(r_factor: Array) -> Array:
     """Minimizer (B, 15) of |R [z; 1]| (the closed form, R unconstrained), min-norm if rank deficient."""
-    return -np.einsum("bij,bj->bi", np.linalg.pinv(r_factor[:, :15, :15], rcond=1e-12), r_factor[:, :15, 15])
+    return -_solve_or_lstsq(r_factor[:, :15, :15], r_factor[:, :15, 15])
 
 
 def _linear_unknowns(r_factor: Array, rot: Array) -> Array:
     """(xi_A, eta_A) (B, 6) minimizing the cost for given R_A (B, 3, 3)."""
     rhs = np.einsum("bij,bj->bi", r_factor[:, :6, 6:15], rot.reshape(-1, 9)) + r_factor[:, :6, 15]
-    return -np.einsum("bij,bj->bi", np.linalg.pinv(r_factor[:, :6, :6], rcond=1e-12), rhs)
+    return -_solve_or_lstsq(r_factor[:, :6, :6], rhs)
 
 
 def _mv(m: Array, v: Array) -> Array:
@@ -322,8 +338,7 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
         weight = np.repeat(w1 / _depths(bt, mu, lin, rot), 2, axis=1)
         aw = a * weight[..., None]
         normal = np.swapaxes(aw, 1, 2) @ aw
-        new = np.einsum("bij,bj->bi", np.linalg.pinv(normal, rcond=1e-13),
-                        np.einsum("bni,bn->bi", aw, rhs * weight))
+        new = _solve_or_lstsq(normal, np.einsum("bni,bn->bi", aw, rhs * weight))
         lin = np.where(np.all(np.isfinite(new), axis=1, keepdims=True), new, lin)
     return lin
 
