@@ -9,6 +9,7 @@ preintegrated quantities computed in closed form from positions, velocities and 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -221,25 +222,50 @@ def test_batch_matches_single_and_mixed_sizes() -> None:
 
 def test_too_few_bearings_is_a_status_not_an_answer() -> None:
     rng = np.random.default_rng(2)
-    window, _ = make_window(pair(rng), two_cameras=False, duration=0.1)  # 4 bearings: 8 constraints
+    window, _ = make_window(pair(rng), two_cameras=False, duration=0.1)  # 4 bearings
     sol = solve_analytic(window)
-    assert sol.status.startswith("too_few_bearings")
-    assert "8 constraints" in sol.status
-    assert sol.position is None
+    assert sol.status == "too few bearings: 4 (need 5)"
+    assert sol.position is None and sol.rotation is None
+    window, _ = make_window(pair(rng), two_cameras=True, duration=1.0)
+    imu = window.cam1.imu
+    keep = slice(0, 2)
+    short = Preintegrated(imu.times[keep], imu.rot_1[keep], imu.vel_1[keep], imu.beta_1[keep],
+                          imu.rot_2[keep], imu.vel_2[keep], imu.beta_2[keep])
+    cam1 = dataclasses.replace(window.cam1, imu=short, bearings=window.cam1.bearings[keep],
+                               sigma_rad=window.cam1.sigma_rad[keep])
+    window = dataclasses.replace(window, cam1=cam1, sync_pairs=window.sync_pairs[keep])  # 2 + 31 bearings
+    sol = solve_analytic(window)
+    assert sol.status.startswith("too few bearings: 2 from camera 1 (need 3)"), sol.status
 
 
-def test_no_relative_acceleration_is_degenerate() -> None:
-    """Both drones in uniform straight motion with equal attitude: the scale is not observable."""
+def test_no_relative_acceleration_is_flagged() -> None:
+    """Both drones in uniform straight motion: the scale is not observable (Property 1)."""
     rng = np.random.default_rng(3)
     d1 = random_drone(rng, np.zeros(3))
     d2 = random_drone(rng, np.array([3.0, 1.0, 0.5]))
     for d in (d1, d2):
         d.amp = d.amp * 1e-9  # positions nearly constant: no acceleration at all
         d.rv_amp = np.zeros(3)
+    window, _ = make_window((d1, d2), two_cameras=True)
+    sol = solve_analytic(window)
+    assert sol.status.startswith("no relative acceleration: scale signal-to-noise"), sol.status
+    assert sol.position is None and sol.rotation is not None
+
+
+def test_collinear_bearings_are_degenerate() -> None:
+    """One camera, every bearing along one line through B1 and no attitude change: rank deficient."""
+    rng = np.random.default_rng(6)
+    d1 = random_drone(rng, np.zeros(3))
+    d2 = random_drone(rng, np.array([3.0, 0.0, 0.0]))
+    d1.rv_amp = d2.rv_amp = np.zeros(3)
+    d1.amp = np.array([0.0, 0.0, 0.0])
+    d2.amp = np.array([1.0, 0.0, 0.0])  # drone 2 moves along the line of sight only
+    d2.freq = np.array([1.3, 1.0, 1.0])
+    d2.phase = np.array([0.4, 0.0, 0.0])
     window, _ = make_window((d1, d2), two_cameras=False)
     sol = solve_analytic(window)
-    assert sol.status.startswith("degenerate"), sol.status
-    assert "condition number" in sol.status
+    assert sol.status != "ok", sol.status
+    assert any(word in sol.status for word in ("degenerate", "no relative acceleration")), sol.status
 
 
 def test_cayley_rotation_is_a_rotation_matching_the_quaternion() -> None:
@@ -252,3 +278,26 @@ def test_cayley_rotation_is_a_rotation_matching_the_quaternion() -> None:
     assert np.allclose(np.linalg.det(r), 1.0)
     quat = np.concatenate([q, np.ones((50, 1))], axis=1)  # xyzw, scalar part 1
     assert np.allclose(r, quat_to_matrix(quat), atol=1e-12)
+
+
+@pytest.mark.parametrize("at", ["end", "start"])
+@pytest.mark.parametrize("two_cameras", [False, True])
+@pytest.mark.parametrize("lever_arms", [False, True])
+def test_noise_free_exact_on_shared_simulator(at: str, two_cameras: bool, lever_arms: bool) -> None:
+    """The lead's kinematic truth (simulate/trajectory.py + windows.py): exact to 1e-8 as well."""
+    from vifuse_cli.simulate.trajectory import random_flight
+    from vifuse_cli.simulate.windows import coop_truth, exact_coop_window
+
+    flight = random_flight(np.random.default_rng(11))
+    lever = dict(camera_centre_1=[0.06, 0.01, 0.03], camera_centre_2=[0.05, -0.02, 0.02],
+                 tags_1=[[0.0, 0.1, 0.03], [0.0, -0.1, 0.03]], tags_2=[[0.1, 0.0, 0.02], [-0.1, 0.0, 0.02]])
+    obs, tgt = "drone0", "drone1"
+    for t0 in (5.0, 9.0):
+        window = exact_coop_window(flight, obs, tgt, t0, 3.0, rate_2=30.0 if two_cameras else None, at=at,
+                                   **(lever if lever_arms else {}))
+        truth = coop_truth(flight, obs, tgt, t0 + (3.0 if at == "end" else 0.0))
+        sol = solve_analytic(window)
+        assert sol.status == "ok", sol.status
+        assert max(relative_errors(sol, truth)) < 1e-8
+        assert sol.residual_rms_rad < 1e-8
+        assert np.allclose(sol.extra["rot_a"] @ sol.extra["rot_a"].T, np.eye(3), atol=1e-12)

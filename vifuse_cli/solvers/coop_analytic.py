@@ -53,13 +53,15 @@ from numpy.typing import NDArray
 
 from vifuse_cli.geometry import hat, project_to_so3, so3_exp
 from vifuse_cli.solvers import polysolve
+from vifuse_cli.solvers.coop_common import count_status, finish
 from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
 
 Array = NDArray[np.float64]
 
 METHOD = "analytic"
-#: minimum number of scalar constraints (2 per camera-1 bearing, 2 per camera-2 bearing) for 9 unknowns
-MIN_CONSTRAINTS = 10
+#: bearing sigmas are floored here (noise-free simulations may give 0)
+MIN_SIGMA_RAD = 1e-9
+#: besides coop_common.MIN_BEARINGS (both cameras): xi_A, eta_A need camera-1 bearings
 MIN_CAMERA1_BEARINGS = 3
 #: Jacobian condition number (columns normalized) above which the window is called degenerate
 MAX_CONDITION = 1e8
@@ -167,7 +169,7 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
         t1[k, :m], c11[k, :m], c21[k, :m] = imu.times, imu.rot_1, imu.rot_2
         w11[k, :m] = imu.beta_1 + imu.rot_1 @ c1
         w21[k, :m] = imu.beta_2 + imu.rot_2 @ s2
-        b1[k, :m], sig1[k, :m] = cam.bearings, cam.sigma_rad
+        b1[k, :m], sig1[k, :m] = cam.bearings, np.maximum(cam.sigma_rad, MIN_SIGMA_RAD)
         ok1[k, :m] = np.all(np.isfinite(cam.bearings), axis=1)
         lev = bool(np.any(c1 != 0) or np.any(s2 != 0))
         if w.cam2 is not None and len(w.cam2):
@@ -180,7 +182,7 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
             t2[k, :m], c12[k, :m], c22[k, :m] = imu.times, imu.rot_1, imu.rot_2
             w12[k, :m] = imu.beta_1 + imu.rot_1 @ s1
             w22[k, :m] = imu.beta_2 + imu.rot_2 @ c2
-            b2[k, :m], sig2[k, :m] = cam.bearings, cam.sigma_rad
+            b2[k, :m], sig2[k, :m] = cam.bearings, np.maximum(cam.sigma_rad, MIN_SIGMA_RAD)
             ok2[k, :m] = np.all(np.isfinite(cam.bearings), axis=1)
             lev = lev or bool(np.any(c2 != 0) or np.any(s1 != 0))
             pairs = np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2)
@@ -511,19 +513,41 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     """Method A for many windows at once (numpy-vectorized over windows); see the module docstring.
 
     Windows of different sizes are padded (padding has zero weight). Returns one :class:`Solution`
-    per window, in order. ``extra`` holds ``candidate_count``, ``unrefined`` (P, V, R before the
-    refinement), ``linear_rotation`` (R_0), ``behind_camera`` and ``runtime_us`` (the batch time
+    per window, in order, built by :func:`coop_common.finish` (shared statuses: "too few bearings",
+    "no relative acceleration ... (Property 1)"; plus "degenerate: condition number ..." when the
+    Jacobian of the refinement is rank deficient). ``extra`` holds ``xi_a, eta_a, rot_a`` (the
+    window-start state, for ``ml``), ``candidate_count``, ``unrefined`` (P, V, R before the
+    refinement), ``linear_rotation_a`` (R_0), ``behind_camera`` and ``runtime_us`` (the batch time
     divided by the number of windows).
     """
     start = time.perf_counter()
     windows = list(windows)
-    if not windows:
-        return []
+    out: list[Solution | None] = [None] * len(windows)
+    todo = []
+    for k, w in enumerate(windows):
+        status = count_status(w)
+        if status is None and len(w.cam1) < MIN_CAMERA1_BEARINGS:
+            status = f"too few bearings: {len(w.cam1)} from camera 1 (need {MIN_CAMERA1_BEARINGS})"
+        if status is not None:
+            out[k] = Solution(status=status, extra={"method": METHOD})
+        else:
+            todo.append(k)
+    if todo:
+        solved = _solve_batch([windows[k] for k in todo])
+        for k, sol in zip(todo, solved, strict=True):
+            out[k] = sol
+    elapsed_us = (time.perf_counter() - start) * 1e6 / max(len(windows), 1)
+    for sol in out:
+        assert sol is not None
+        sol.extra["runtime_us"] = elapsed_us
+    return [sol for sol in out if sol is not None]
+
+
+def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
+    """The vectorized method A on windows that passed the bearing count."""
     nb = len(windows)
     bt = _stack(windows)
     rows1, rows_p, mu, _ = _linear_rows(bt)
-    n1_valid = bt.ok1.sum(axis=1)
-    n2_valid = bt.ok2.sum(axis=1) if bt.ok2.shape[1] else np.zeros(nb, dtype=np.int64)
     np_valid = bt.okp.sum(axis=1) if bt.okp.shape[1] else np.zeros(nb, dtype=np.int64)
 
     # stage 1: camera-1 rows at a common depth of 1 m (angles times metres)
@@ -575,41 +599,21 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     eig = np.linalg.eigvalsh(normalized)
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
-    elapsed_us = (time.perf_counter() - start) * 1e6 / nb
 
     covariances = _state_covariances(windows, hess_all, rot_a)
     out: list[Solution] = []
     for k, w in enumerate(windows):
-        constraints = 2 * int(n1_valid[k]) + 2 * int(n2_valid[k])
-        if int(n1_valid[k]) < MIN_CAMERA1_BEARINGS or constraints < MIN_CONSTRAINTS:
-            out.append(Solution(
-                status=(f"too_few_bearings: {int(n1_valid[k])} camera-1 and {int(n2_valid[k])} camera-2 "
-                        f"bearings give {constraints} constraints, need >= {MIN_CONSTRAINTS} with >= "
-                        f"{MIN_CAMERA1_BEARINGS} from camera 1"),
-                extra={"method": METHOD, "runtime_us": elapsed_us}))
-            continue
         cond = float(cond_all[k])
-        position, velocity, rotation = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
         p0, v0, r0 = coop_state_at_reference(w.reference, *(u[k] for u in unrefined))
-        finite_cost = np.sort(costs[k][np.isfinite(costs[k])])
-        status = "ok"
         n_behind = int(behind[k].sum())
-        if cond > MAX_CONDITION or not np.isfinite(cond):
-            status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
-                      f"> {MAX_CONDITION:.0e} (no relative acceleration, collinear or too few bearings)")
-        elif not np.all(np.isfinite(position)):
-            status = "degenerate: non-finite solution"
-        elif n_behind > 0.5 * int(valid[k].sum()):
-            status = f"degenerate: {n_behind} of {int(valid[k].sum())} bearings behind the camera"
-        out.append(Solution(
-            status=status,
-            position=position, velocity=velocity, rotation=rotation,
-            candidate_costs=[float(c) for c in finite_cost],
-            residual_rms_rad=float(np.sqrt(np.mean(angle[k][valid[k]] ** 2))),
-            covariance=None if np.isnan(covariances[k]).any() else covariances[k],
+        n_valid = int(valid[k].sum())
+        sol = finish(
+            w, xi_a[k], eta_a[k], rot_a[k], METHOD,
+            candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
             condition_number=cond,
+            covariance=None if np.isnan(covariances[k]).any() else covariances[k],
+            residual=float(np.sqrt(np.mean(angle[k][valid[k]] ** 2))),
             extra={
-                "method": METHOD,
                 "candidate_count": int(usable_count[k]),
                 "real_root_found": bool(has_root[k]),
                 "unrefined": {"position": p0, "velocity": v0, "rotation": r0},
@@ -618,8 +622,13 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
                 "behind_camera": n_behind,
                 "lever_arms": bool(bt.lever_arms[k]),
                 "sync_pairs_used": int(np_valid[k]),
-                "runtime_us": elapsed_us,
-            }))
+            })
+        if sol.status == "ok" and (cond > MAX_CONDITION or not np.isfinite(cond)):
+            sol.status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
+                          f"> {MAX_CONDITION:.0e} (collinear bearings or too little motion)")
+        elif sol.status == "ok" and n_behind > 0.5 * n_valid:
+            sol.status = f"degenerate: {n_behind} of {n_valid} bearings behind the camera"
+        out.append(sol)
     return out
 
 
