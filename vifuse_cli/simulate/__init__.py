@@ -1,4 +1,50 @@
-"""Simulator (docstring completed below in a later step)."""
+"""``vifuse simulate``: N quadrotors in a motion-capture room, recorded the way a lab records them.
+
+Scenarios (``--scenario``, BENCHMARKS.md coop-loops ranges; see :mod:`.trajectory`)
+    ``loops``    horizontal circles, radius 0.8-1.5 m, centripetal acceleration 0.5-2 m/s^2, random
+                 phase and direction, altitude 0.8-1.5 m with +-0.1 m oscillation, centres 2-4 m apart;
+    ``figure8``  lemniscate-like eights with the same ranges;
+    ``hover``    near-constant velocity drift (the degenerate case: no scale, no gravity direction).
+    Every drone sits on the floor for ``--static`` s (default 1.5), then takes off with a C3 blend.
+    Attitude is what a quadrotor needs (thrust axis along ``a_W - g_W``); yaw (``--yaw``) faces the next
+    drone (``face``: it stays in the camera), stays ``fixed`` or ``turn``s slowly. Body rates agree with
+    the attitude's derivative to ~1e-12 rad/s.
+
+Sensors (:mod:`.sensors`, :mod:`.imu_model`)
+    IMU at ``--imu-rate`` (200 Hz), Kalibr noise model: white noise ``sigma = density * sqrt(rate)``,
+    bias random walks ``sigma = rw / sqrt(rate)`` per step, initial biases N(0, 0.005^2) rad/s and
+    N(0, 0.05^2) m/s^2 per axis; EuRoC-like densities by default or taken from ``--imu-yaml``.
+    Camera at ``--camera-rate`` (30 Hz), 640x480 pinhole f = 450 px, principal point within 3 px of the
+    centre, radtan / equidistant / no distortion (``--distortion``), looking along body +x
+    (``R_C_B = [[0,-1,0],[0,0,-1],[1,0,0]]``, centre [0.05, 0, 0.01] m in B). Frames from
+    :mod:`.render` (room with clutter, the other drones' bodies and two red tags 0.1 m either side of
+    the body origin, 4 cm, optional static landmark tags on the floor and walls, ``--distractors``,
+    2 DN sensor noise, optional motion blur over a ``--blur`` s exposure), JPEG ``--jpeg-quality`` 90.
+    Mocap of each rigid body M (``T_W_M = T_W_B T_B_M``, a few cm / degrees off B) at ``--mocap-rate``
+    (120 Hz) with 0.3 mm and 0.06 deg noise per axis. ``--noise-free`` turns every noise and bias off.
+
+Clocks
+    True time 0 is UNIX 1 700 000 000 s. Agent i's IMU stamps true time + ``--clock-offsets[i]``
+    (rig ``clock: per-agent`` when any is non-zero); its camera stamps true time + offset -
+    ``--timeshift[i]`` (Kalibr ``timeshift_cam_imu``: t_imu = t_cam + shift); mocap stamps true
+    time. Each sensor has its own random phase. MCAP ``log_time`` is the true time plus a fixed
+    transport latency (IMU 0.8 ms, camera 12 ms, mocap 4 ms): when the recorder received it.
+
+Outputs (OUT/, written next to OUT and renamed into place: nothing partial on error)
+    ``flight.mcap``         ROS 2 MCAP, zstd chunks: ``/<agent>/imu/data`` (sensor_msgs/msg/Imu),
+                            ``/<agent>/camera/image_raw/compressed`` (CompressedImage, JPEG),
+                            ``/<agent>/camera/camera_info`` (CameraInfo, with every frame),
+                            ``/mocap/<agent>/pose`` (geometry_msgs/msg/PoseStamped of M in W);
+    or ``<agent>/mav0/``    EuRoC/ASL with ``--format asl`` (imu0, cam0 PNG frames, vicon0 = mocap);
+    ``rig.yaml``            the vifuse rig (tags, T_B_M, landmarks, clock) naming
+    ``<agent>-imu.yaml``, ``<agent>-camchain.yaml``  the Kalibr files;
+    ``truth.parquet``       exact state (p, v, a, q, body rates, IMU biases) at every IMU sample;
+    ``simulation.json``     every drawn parameter (motions, offsets, biases, room, landmarks).
+
+Same seed, same bytes: every random draw comes from ``SeedSequence([seed, stream, ...])`` with one
+stream per purpose (flight, setup, IMU per agent, mocap, frames per agent, landmarks), nothing
+reads the wall clock, and the MCAP, Parquet, JPEG and YAML writers run with fixed settings.
+"""
 
 from __future__ import annotations
 
