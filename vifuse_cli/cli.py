@@ -99,12 +99,17 @@ def simulate(
 def ingest(
     rig: Annotated[Path, typer.Argument(help="Rig YAML naming each agent's recording and calibration.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder to write (replaced atomically).")],
+    on_corrupt: Annotated[str, typer.Option(help="A corrupt MCAP chunk: 'error' (stop, naming the offset) or "
+                                                 "'skip' (leave it out and count its messages).")] = "error",
 ) -> None:
     """Read every recording the rig names into OUT/ (imu, frames, camera_info, mocap, bearings Parquet;
     rig.yaml; manifest.json)."""
+    from vifuse_cli.errors import UsageError
     from vifuse_cli.io.ingest import ingest as run_ingest
 
-    run_ingest(rig, out)
+    if on_corrupt not in ("error", "skip"):
+        raise UsageError(f"--on-corrupt must be 'error' or 'skip', got {on_corrupt!r}")
+    run_ingest(rig, out, on_corrupt=on_corrupt)
 
 
 @app.command()
@@ -113,11 +118,15 @@ def detect(
     workers: Annotated[int, typer.Option(help="Worker processes (0 = number of cores).")] = 0,
     overlay: Annotated[Path | None, typer.Option(help="Write PNG overlays of detections to this folder.")] = None,
     every: Annotated[int, typer.Option(help="With --overlay: every N-th frame.")] = 10,
+    overlay_range: Annotated[str | None, typer.Option(
+        help="With --overlay: only frames START:END (frame indices per camera, END exclusive).")] = None,
+    force: Annotated[bool, typer.Option(
+        help="Detect even when the rig gives external bearings (replaces the imported ones).")] = False,
 ) -> None:
     """Find the red tags in every frame and write OUT/bearings.parquet (unit bearings in the body frame)."""
     from vifuse_cli.detect import detect_dataset
 
-    detect_dataset(dataset, workers=workers, overlay=overlay, every=every)
+    detect_dataset(dataset, workers=workers, overlay=overlay, every=every, force=force, overlay_range=overlay_range)
 
 
 @app.command()
@@ -155,11 +164,12 @@ def evaluate(
     dataset: Annotated[Path, typer.Argument(help="Dataset folder with solutions and mocap tables.")],
     methods: Annotated[str, typer.Option(help="Comma-separated methods to evaluate, or all.")] = "all",
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout.")] = False,
+    plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Write PNG plots (needs matplotlib).")] = True,
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
     from vifuse_cli.evaluate import evaluate_dataset
 
-    evaluate_dataset(dataset, methods=methods, json_out=json_out)
+    evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots)
 
 
 @app.command()
