@@ -311,3 +311,17 @@ def test_frames_are_deterministic(tmp_path):
     run_simulation(b, "figure8", 2, 1.2, seed=8, options=opts)
     assert _digest(a) == _digest(b)
     assert len(_decode(a / "flight.mcap")["/alpha/camera/image_raw/compressed"]) == 6
+
+
+def test_landmarks_are_placed_where_every_camera_looks():
+    from vifuse_cli.simulate.run import _camera_poses, _plan
+    from vifuse_cli.simulate.sensors import visible_fraction
+
+    plan = _plan("loops", 2, 8.0, 3, SimulationOptions(landmarks=4, frames=False))
+    assert plan.landmarks_w.shape == (4, 3)
+    t = np.arange(0.0, 8.0, 0.1)
+    for s in plan.setups:
+        r_w_c, p_w_c = _camera_poses(plan.flight.state(t)[s.name], s.calibration.T_cam_imu)
+        in_view = np.array([visible_fraction(plan.landmarks_w, [(r_w_c[k:k + 1], p_w_c[k:k + 1])],
+                                             s.calibration).sum() for k in range(len(t))])
+        assert np.mean(in_view >= 1) > 0.9, s.name

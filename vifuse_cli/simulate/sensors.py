@@ -13,7 +13,7 @@ small fixed latency after ``t`` (MCAP ``log_time``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -162,17 +162,23 @@ def visible_fraction(points_w: Array, cameras: list[tuple[Array, Array]], calib:
 
 def place_landmarks(n: int, room: Room, cameras: list[tuple[Array, Array]], calib: CameraCalibration,
                     rng: np.random.Generator, min_spacing: float = 0.5) -> Array:
-    """``n`` static tags, alternately on the floor and on the walls, each at the candidate spot the
-    cameras see most often (at least ``min_spacing`` apart)."""
+    """``n`` static tags on the floor and the walls where the cameras look.
+
+    Tag ``k`` goes to camera ``k mod C`` (so every camera gets its share), alternately on the floor
+    and on a wall, at the candidate spot that camera sees in the most frames, at least
+    ``min_spacing`` from the tags already placed. (Spots seen by both cameras of two drones facing
+    each other are rare, and never while they sit on the floor.)
+    """
     if n <= 0:
         return np.zeros((0, 3))
     cand = _candidates(room, rng, 600)
-    score = visible_fraction(cand, cameras, calib)
+    scores = [visible_fraction(cand, [cam], calib) for cam in cameras]
     on_floor = cand[:, 2] == 0.0
-    order = np.argsort(-score, kind="stable")
     chosen: list[Array] = []
     for k in range(n):
-        want_floor = k % 2 == 0
+        camera = k % len(cameras)
+        want_floor = (k // len(cameras)) % 2 == 0
+        order = np.argsort(-scores[camera], kind="stable")
         pick = None
         for any_surface in (False, True):
             for i in order:
@@ -198,5 +204,3 @@ class AgentSetup:
     clock_offset: float  # s, the agent's clocks read true time + offset
     imu_phase_ns: int
     camera_phase_ns: int
-    gyro_bias0: Array = field(default_factory=lambda: np.zeros(3))
-    accel_bias0: Array = field(default_factory=lambda: np.zeros(3))
