@@ -99,12 +99,14 @@ def window(
     sync_tolerance: Annotated[float, typer.Option(help="Max time difference (s) to pair the two cameras.")] = 0.005,
     gyro_bias: Annotated[str, typer.Option(help="static, zero or x,y,z in rad/s.")] = "static",
     at: Annotated[str, typer.Option(help="Reference time: end or start of the window.")] = "end",
+    accel_bias: Annotated[str, typer.Option(help="static (component along gravity from the static segment), "
+                                                 "zero or x,y,z in m/s^2.")] = "static",
 ) -> None:
     """Align clocks, preintegrate the IMU once per flight and write OUT/windows.parquet."""
     from vifuse_cli.window import build_windows
 
     build_windows(dataset, length=length, stride=stride, mode=mode, sync_tolerance=sync_tolerance,
-                  gyro_bias=gyro_bias, at=at)
+                  gyro_bias=gyro_bias, at=at, accel_bias=accel_bias)
 
 
 @app.command()

@@ -109,6 +109,8 @@ class CoopWindow:
     reference: Preintegrated
     noise_1: ImuNoiseParams = field(default_factory=ImuNoiseParams)
     noise_2: ImuNoiseParams = field(default_factory=ImuNoiseParams)
+    status: str = "ok"  # windows.parquet status: ok, too_few_bearings, no_excitation, collinear, ...
+    diagnostics: dict = field(default_factory=dict)  # windows.parquet diagnostics (status_detail, ...)
 
 
 @dataclass(frozen=True)
@@ -132,6 +134,8 @@ class SingleWindow:
     reference: Preintegrated
     camera_centre: Array = field(default_factory=lambda: np.zeros(3))
     noise: ImuNoiseParams = field(default_factory=ImuNoiseParams)
+    status: str = "ok"  # windows.parquet status: ok, too_few_bearings, no_excitation, no_parallax, ...
+    diagnostics: dict = field(default_factory=dict)  # windows.parquet diagnostics (status_detail, ...)
 
 
 @dataclass

@@ -1,0 +1,294 @@
+"""``vifuse window OUT/``: time alignment, bias handling, whole-flight preintegration, windows.parquet.
+
+Reads ``OUT/rig.yaml``, the ``imu`` and ``bearings`` tables (and ``mocap`` for ``clock: per-agent``),
+then per agent: static segment -> biases (``--gyro-bias`` / ``--accel-bias``) -> clock offset to the
+mocap clock -> one cumulative preintegration pass. Windows of ``length`` every ``stride`` on one grid
+from the first IMU sample; each is assembled in O(its bearings) (assemble.py) and streamed to
+``OUT/windows.parquet`` in small batches (memory flat in the number of windows). What was used and
+why goes to ``OUT/manifest.json`` under ``"window"``.
+
+Pairs (coop): for each two agents in rig order, B1 is the first, unless it never observes the
+other while the other observes it (then the roles swap so camera 1 is a real camera).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+
+from vifuse_cli.errors import DatasetError, UsageError
+from vifuse_cli.imu.preintegration import integrate_flight
+from vifuse_cli.io.rig import AgentConfig, Rig, load_rig
+from vifuse_cli.io.store import TableWriter, read_table, table_path, write_json_atomic
+from vifuse_cli.solvers.problem import ImuNoiseParams
+from vifuse_cli.window.assemble import (
+    AgentImu,
+    BearingSeries,
+    Thresholds,
+    iter_coop_windows,
+    iter_single_windows,
+    window_starts,
+)
+from vifuse_cli.window.bias import BiasChoice, choose_bias, detect_static_segment, parse_bias_option
+from vifuse_cli.window.clock import ClockOffset, estimate_clock_offset
+from vifuse_cli.window.table import rows_to_table, window_row
+
+log = logging.getLogger(__name__)
+NS = 1e-9
+BATCH_ROWS = 64
+DEFAULT_SIGMA_PX = 0.5  # bearing sigma when the table has none: 0.5 px over the focal length
+
+
+def _check_options(length: float, stride: float, mode: str, sync_tolerance: float, at: str,
+                   gyro_bias: str, accel_bias: str) -> None:
+    if not np.isfinite(length) or length <= 0:
+        raise UsageError(f"--length {length}: expected a positive number of seconds")
+    if not np.isfinite(stride) or stride <= 0:
+        raise UsageError(f"--stride {stride}: expected a positive number of seconds")
+    if mode not in ("coop", "single"):
+        raise UsageError(f"--mode {mode!r}: expected coop or single")
+    if not np.isfinite(sync_tolerance) or sync_tolerance < 0:
+        raise UsageError(f"--sync-tolerance {sync_tolerance}: expected seconds >= 0")
+    if at not in ("end", "start"):
+        raise UsageError(f"--at {at!r}: expected end or start")
+    parse_bias_option(gyro_bias, "--gyro-bias")
+    parse_bias_option(accel_bias, "--accel-bias")
+
+
+def _imu_arrays(table, agent: str, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    sub = table.filter(pc.equal(table.column("agent"), agent))
+    t = sub.column("t_ns").to_numpy()
+    gyro = np.stack([sub.column(c).to_numpy() for c in ("gx", "gy", "gz")], axis=1)
+    accel = np.stack([sub.column(c).to_numpy() for c in ("ax", "ay", "az")], axis=1)
+    order = np.argsort(t, kind="stable")
+    t, gyro, accel = t[order], gyro[order], accel[order]
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    if not keep.all():
+        log.warning("%s: agent %s: dropped %d IMU samples with a repeated time stamp", path, agent, int((~keep).sum()))
+        t, gyro, accel = t[keep], gyro[keep], accel[keep]
+    bad = ~(np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise DatasetError(f"{path}: agent {agent}: IMU sample at t_ns={t[k]} is not finite")
+    if len(t) < 10:
+        raise DatasetError(f"{path}: agent {agent}: only {len(t)} IMU samples")
+    return t.astype(np.int64), gyro, accel
+
+
+def _noise(agent: AgentConfig) -> ImuNoiseParams:
+    n = agent.imu.noise
+    return ImuNoiseParams(n.gyroscope_noise_density, n.gyroscope_random_walk, n.accelerometer_noise_density,
+                          n.accelerometer_random_walk, n.update_rate)
+
+
+def _camera_centre(agent: AgentConfig) -> np.ndarray:
+    if agent.camera is not None and agent.camera.calibration is not None:
+        return np.asarray(agent.camera.calibration.camera_centre_b, float)
+    return np.zeros(3)
+
+
+def _default_sigma(agent: AgentConfig) -> float:
+    if agent.camera is not None and agent.camera.calibration is not None:
+        return DEFAULT_SIGMA_PX / float(agent.camera.calibration.intrinsics[0])
+    return DEFAULT_SIGMA_PX / 450.0
+
+
+def _bearing_series(table, observer: str, target_filter, offset_ns: int, default_sigma: float,
+                    landmarks: bool) -> BearingSeries:
+    obs = table.column("observer")
+    mask = pc.and_(pc.equal(obs, observer), target_filter)
+    sub = table.filter(mask)
+    if sub.num_rows == 0:
+        return BearingSeries.empty()
+    t = sub.column("t_ns").to_numpy().astype(np.int64) + np.int64(offset_ns)
+    b = np.stack([sub.column(c).to_numpy(zero_copy_only=False) for c in ("bx", "by", "bz")], axis=1).astype(float)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    sig = sub.column("sigma_rad").to_numpy(zero_copy_only=False).astype(float)
+    sig = np.where(np.isfinite(sig) & (sig > 0), sig, default_sigma)
+    tags = None
+    lists = [sub.column(c).to_pylist() for c in ("tag_bx", "tag_by", "tag_bz")]
+    k = max((len(x) for x in lists[0] if x), default=0)
+    if k:
+        tags = np.full((sub.num_rows, k, 3), np.nan)
+        for r, (xs, ys, zs) in enumerate(zip(*lists, strict=True)):
+            if xs:
+                n = min(len(xs), k)
+                tags[r, :n] = np.stack([xs[:n], ys[:n], zs[:n]], axis=1)
+    ids = None
+    if landmarks:
+        ids = np.array([s.split(":", 1)[1] for s in sub.column("target").to_pylist()])
+    order = np.argsort(t, kind="stable")
+    return BearingSeries(t[order], b[order], sig[order], None if tags is None else tags[order],
+                         None if ids is None else ids[order])
+
+
+def _read_manifest(dataset: Path) -> dict:
+    path = dataset / "manifest.json"
+    if not path.exists():
+        return {}
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DatasetError(f"{path}: not valid JSON ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise DatasetError(f"{path}: expected a JSON object")
+    return doc
+
+
+def _clock_offsets(dataset: Path, rig: Rig, imu: dict, biases: dict[str, BiasChoice]) -> dict[str, ClockOffset | None]:
+    if rig.clock != "per-agent":
+        return {a: None for a in imu}
+    try:
+        mocap = read_table(dataset, "mocap")
+    except DatasetError as exc:
+        raise DatasetError(f"{rig.path}: clock: per-agent needs the mocap table to align clocks: {exc}") from exc
+    out: dict[str, ClockOffset | None] = {}
+    for agent, (t, gyro, _) in imu.items():
+        sub = mocap.filter(pc.equal(mocap.column("agent"), agent))
+        if sub.num_rows < 10:
+            raise DatasetError(f"{table_path(dataset, 'mocap')}: clock: per-agent needs mocap poses of agent {agent} "
+                               f"(found {sub.num_rows})")
+        mt = sub.column("t_ns").to_numpy()
+        order = np.argsort(mt)
+        q = np.stack([sub.column(c).to_numpy() for c in ("qx", "qy", "qz", "qw")], axis=1)[order]
+        try:
+            est = estimate_clock_offset(t, gyro - np.asarray(biases[agent].gyro_bias), mt[order], q)
+        except ValueError as exc:
+            raise DatasetError(f"agent {agent}: cannot estimate its clock offset to mocap: {exc}") from exc
+        if est.correlation < 0.5:
+            log.warning("agent %s: clock offset %.4f s has a weak gyro/mocap correlation %.2f", agent, est.offset_s,
+                        est.correlation)
+        out[agent] = est
+    return out
+
+
+def _pairs(names: list[str], cams: dict[tuple[str, str], BearingSeries]) -> list[tuple[str, str]]:
+    pairs = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            if len(cams[(a, b)]) == 0 and len(cams[(b, a)]) > 0:
+                pairs.append((b, a))
+            else:
+                pairs.append((a, b))
+    return pairs
+
+
+def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0, mode: str = "coop",
+                  sync_tolerance: float = 0.005, gyro_bias: str = "static", at: str = "end",
+                  accel_bias: str = "static", thresholds: Thresholds | None = None) -> Path:
+    """Write ``dataset/windows.parquet`` (module docstring); returns its path."""
+    _check_options(length, stride, mode, sync_tolerance, at, gyro_bias, accel_bias)
+    started = time.perf_counter()
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise DatasetError(f"{dataset}: dataset folder not found")
+    rig_path = dataset / "rig.yaml"
+    if not rig_path.exists():
+        raise DatasetError(f"{rig_path}: rig not found (run `vifuse ingest` first)")
+    rig = load_rig(rig_path)
+    th = thresholds or Thresholds()
+    imu_table = read_table(dataset, "imu")
+    imu_path = table_path(dataset, "imu")
+    present = set(imu_table.column("agent").to_pylist()) if imu_table.num_rows else set()
+    names = [a for a in rig.agent_names if a in present]
+    for extra in sorted(present - set(rig.agent_names)):
+        log.warning("%s: agent %s is not in the rig; ignored", imu_path, extra)
+    if mode == "coop" and len(names) < 2:
+        raise DatasetError(f"{imu_path}: coop windows need IMU data of two agents; found {', '.join(names) or 'none'}")
+    if not names:
+        raise DatasetError(f"{imu_path}: no IMU samples of any rig agent ({', '.join(rig.agent_names)})")
+    imu = {a: _imu_arrays(imu_table, a, imu_path) for a in names}
+    del imu_table
+    # biases from each agent's static segment
+    biases: dict[str, BiasChoice] = {}
+    for a in names:
+        t, g, f = imu[a]
+        n = rig.agent(a).imu.noise
+        seg = detect_static_segment(t, g, f, rig.gravity, n.gyroscope_noise_density, n.accelerometer_noise_density)
+        biases[a] = choose_bias(gyro_bias, accel_bias, seg, rig.gravity)
+        if biases[a].gyro_source == "zero" and seg is None and gyro_bias.strip().lower() == "static":
+            log.warning("agent %s: no static segment found; gyro bias assumed zero", a)
+    clocks = _clock_offsets(dataset, rig, imu, biases)
+    offsets = {a: (clocks[a].offset_ns if clocks[a] is not None else 0) for a in names}
+    agents: dict[str, AgentImu] = {}
+    for a in names:
+        t, g, f = imu[a]
+        cfg = rig.agent(a)
+        flight = integrate_flight(t + np.int64(offsets[a]), g, f, biases[a].gyro_bias, biases[a].accel_bias)
+        agents[a] = AgentImu(a, flight, _noise(cfg), _camera_centre(cfg), np.asarray(cfg.tags_b, float).reshape(-1, 3))
+    del imu
+    bearings = read_table(dataset, "bearings")
+    ok = pc.and_(pc.equal(bearings.column("status"), "ok"), pc.is_valid(bearings.column("bx")))
+    bearings = bearings.filter(ok)
+    length_ns, stride_ns = round(length / NS), round(stride / NS)
+    t_first = min(ag.flight.t0_ns for ag in agents.values())
+    t_last = max(ag.flight.t_end_ns for ag in agents.values())
+    starts = window_starts(t_first, t_last, length_ns, stride_ns)
+    tol_ns = round(sync_tolerance / NS)
+    meta = {a: {"gyro_bias": biases[a].gyro_bias, "accel_bias": biases[a].accel_bias,
+                "bias_source": f"gyro={biases[a].gyro_source};accel={biases[a].accel_source}",
+                "clock_offset_ns": offsets[a]} for a in names}
+    counts: Counter[str] = Counter()
+    rows: list[dict] = []
+    pair_list: list[list[str]] = []
+    with TableWriter(dataset, "windows") as writer:
+        def emit(row: dict) -> None:
+            rows.append(row)
+            counts[row["status"]] += 1
+            if len(rows) >= BATCH_ROWS:
+                writer.write(rows_to_table(rows))
+                rows.clear()
+
+        if mode == "coop":
+            target_col = bearings.column("target")
+            cams = {(o, t): _bearing_series(bearings, o, pc.equal(target_col, t), offsets[o],
+                                            _default_sigma(rig.agent(o)), False)
+                    for o in names for t in names if o != t}
+            for b1, b2 in _pairs(names, cams):
+                pair_list.append([b1, b2])
+                for aw in iter_coop_windows(agents[b1], agents[b2], cams[(b1, b2)], cams[(b2, b1)], starts,
+                                            length_ns, at, rig.gravity, tol_ns, th):
+                    emit(window_row(aw, aw.window.t_start_ns + length_ns, meta[b1], meta[b2]))
+        else:
+            lm = pc.starts_with(bearings.column("target"), "landmark:")
+            for a in names:
+                cam = _bearing_series(bearings, a, lm, offsets[a], _default_sigma(rig.agent(a)), True)
+                if len(cam) == 0:
+                    log.warning("agent %s has no landmark bearings: its single-agent windows are too_few_bearings", a)
+                for aw in iter_single_windows(agents[a], cam, starts, length_ns, at, rig.gravity, th):
+                    emit(window_row(aw, aw.window.t_start_ns + length_ns, meta[a]))
+        if rows:
+            writer.write(rows_to_table(rows))
+            rows.clear()
+    out = table_path(dataset, "windows")
+    manifest = _read_manifest(dataset)
+    manifest["window"] = {
+        "parameters": {"length_s": length, "stride_s": stride, "mode": mode, "sync_tolerance_s": sync_tolerance,
+                       "gyro_bias": gyro_bias, "accel_bias": accel_bias, "at": at},
+        "clock": rig.clock,
+        "agents": {a: {"bias": biases[a].as_dict(),
+                       "clock_offset": clocks[a].as_dict() if clocks[a] is not None else
+                       {"offset_s": 0.0, "offset_ns": 0, "method": "clock: common (no alignment)"},
+                       "imu_samples": len(agents[a].flight), "imu_rate_hz": 1.0 / agents[a].nominal_dt_s,
+                       "imu_span_ns": [agents[a].flight.t0_ns, agents[a].flight.t_end_ns]} for a in names},
+        "pairs": pair_list,
+        "windows": int(sum(counts.values())),
+        "status_counts": dict(sorted(counts.items())),
+        "thresholds": th.__dict__,
+        "runtime_s": time.perf_counter() - started,
+    }
+    write_json_atomic(dataset / "manifest.json", manifest)
+    total = sum(counts.values())
+    log.info("windows: %d rows (%s) -> %s", total, ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), out)
+    if total == 0:
+        log.warning("no window of %.2f s fits in the IMU span (%.2f s)", length, (t_last - t_first) * NS)
+    return out
+
+
+__all__ = ["build_windows"]
