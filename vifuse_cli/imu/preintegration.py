@@ -60,6 +60,17 @@ def quat_multiply(p: Array, q: Array) -> Array:
     ], axis=-1)
 
 
+def _cross(a: Array, b: Array) -> Array:
+    """``np.cross`` for (..., 3) arrays without its axis bookkeeping (5x faster on small arrays)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    out[..., 0] = ay * bz - az * by
+    out[..., 1] = az * bx - ax * bz
+    out[..., 2] = ax * by - ay * bx
+    return out
+
+
 def quat_conjugate(q: Array) -> Array:
     """Inverse of unit xyzw quaternions."""
     out = np.array(q, dtype=float, copy=True)
@@ -83,8 +94,8 @@ def quat_exp(rotation_vector: Array) -> Array:
 def quat_rotate(q: Array, v: Array) -> Array:
     """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4): ``R(q) v``."""
     u, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * _cross(u, v)
+    return v + w * t + _cross(u, t)
 
 
 def _hamilton(p: tuple[Array, ...], q: tuple[Array, ...]) -> tuple[Array, Array, Array, Array]:
@@ -185,7 +196,7 @@ def magnus_vector(w_start: Array, w_end: Array, h: Array, tau: Array) -> Array:
     h = np.asarray(h, dtype=float)[..., None]
     dw = w_end - w_start
     return (tau * w_start + tau * tau / (2.0 * h) * dw
-            + tau ** 3 / (12.0 * h) * np.cross(w_start, w_end))
+            + tau ** 3 / (12.0 * h) * _cross(w_start, w_end))
 
 
 @dataclass(frozen=True)
@@ -250,8 +261,9 @@ class FlightPreintegration:
         """``C`` as xyzw quaternions (n, 4), ``gamma`` (n, 3), ``beta`` (n, 3) at ``t_ns`` for a window
         starting at ``t_start_ns`` (all in the frame ``N`` of the body at ``t_start_ns``)."""
         t = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
-        qa, s1a, s2a, _ = self.evaluate(np.array([t_start_ns], dtype=np.int64))
-        q, s1, s2, _ = self.evaluate(t)
+        q_all, s1_all, s2_all, _ = self.evaluate(np.concatenate([[np.int64(t_start_ns)], t]))
+        qa, s1a, s2a = q_all[:1], s1_all[0], s2_all[0]
+        q, s1, s2 = q_all[1:], s1_all[1:], s2_all[1:]
         qa_inv = quat_conjugate(qa[0])
         dt = ((t - np.int64(t_start_ns)) * NS)[:, None]
         rel = quat_multiply(np.broadcast_to(qa_inv, q.shape), q)

@@ -151,18 +151,32 @@ def _preint(flight: FlightPreintegration, t_start_ns: int, t_ns: NDArray[np.int6
     return flight.window(t_start_ns, t_ns)
 
 
+def preintegrated_many(agent1: AgentImu, agent2: AgentImu | None, t_start_ns: int,
+                       time_sets: list[NDArray[np.int64]]) -> list[tuple[Preintegrated, dict[str, Array]]]:
+    """:class:`Preintegrated` at each set of times (one lookup per agent for all sets) and the
+    quaternions the rotations were converted from (what windows.parquet stores)."""
+    sizes = [len(t) for t in time_sets]
+    all_t = np.concatenate([np.asarray(t, dtype=np.int64) for t in time_sets]) if time_sets else np.zeros(0, np.int64)
+    per_agent = [_preint(a.flight, t_start_ns, all_t) for a in (agent1, agent2) if a is not None]
+    out = []
+    lo = 0
+    for n, t_ns in zip(sizes, time_sets, strict=True):
+        hi = lo + n
+        times = (np.asarray(t_ns, dtype=np.int64) - np.int64(t_start_ns)) * NS
+        stored: dict[str, Array] = {}
+        fields: list[Array] = []
+        for i, (q, v, b) in enumerate(per_agent, start=1):
+            stored.update({f"rot_{i}": q[lo:hi], f"vel_{i}": v[lo:hi], f"beta_{i}": b[lo:hi]})
+            fields += [quat_to_matrix(q[lo:hi]).reshape(-1, 3, 3), v[lo:hi], b[lo:hi]]
+        out.append((Preintegrated(times, *fields), stored))
+        lo = hi
+    return out
+
+
 def preintegrated_at(agent1: AgentImu, agent2: AgentImu | None, t_start_ns: int,
                      t_ns: NDArray[np.int64]) -> tuple[Preintegrated, dict[str, Array]]:
     """:class:`Preintegrated` at ``t_ns`` (rotations from xyzw quaternions) and the quaternions used."""
-    q1, v1, b1 = _preint(agent1.flight, t_start_ns, t_ns)
-    times = (t_ns - np.int64(t_start_ns)) * NS
-    stored = {"rot_1": q1, "vel_1": v1, "beta_1": b1}
-    if agent2 is None:
-        return Preintegrated(times, quat_to_matrix(q1).reshape(-1, 3, 3), v1, b1), stored
-    q2, v2, b2 = _preint(agent2.flight, t_start_ns, t_ns)
-    stored.update(rot_2=q2, vel_2=v2, beta_2=b2)
-    return Preintegrated(times, quat_to_matrix(q1).reshape(-1, 3, 3), v1, b1,
-                         quat_to_matrix(q2).reshape(-1, 3, 3), v2, b2), stored
+    return preintegrated_many(agent1, agent2, t_start_ns, [t_ns])[0]
 
 
 # ----------------------------------------------------------------------------- diagnostics
@@ -311,22 +325,24 @@ def coop_window(window_id: int, t_start_ns: int, t_end_ns: int, t_ref_ns: int, a
                          np.zeros((0, 2), np.int64), empty_ref, agent1.noise, agent2.noise)
         return AssembledWindow(with_status(win, diag), {}, diag)
     quats: dict[str, dict[str, Array]] = {}
-    pre1, q1 = preintegrated_at(agent1, agent2, t_start_ns, cam1.t_ns)
+    have2 = cam2 is not None and len(cam2) > 0
+    t_ref = np.array([t_ref_ns], dtype=np.int64)
+    sets = [cam1.t_ns, cam2.t_ns if have2 else np.zeros(0, np.int64), t_ref]
+    (pre1, q1), (pre2, q2), (ref, qr) = preintegrated_many(agent1, agent2, t_start_ns, sets)
     quats["cam1"] = q1
     slots2 = max(len(agent2.tags_b), 0 if cam1.tag_bearings is None else cam1.tag_bearings.shape[1])
     obs1 = CameraObservations(pre1, cam1.bearings, cam1.sigma_rad, _tags_padded(cam1, slots2),
                               np.asarray(agent1.camera_centre, float), np.asarray(agent2.tags_b, float).reshape(-1, 3))
     obs2 = None
     pairs = np.zeros((0, 2), dtype=np.int64)
-    if cam2 is not None and len(cam2):
-        pre2, q2 = preintegrated_at(agent1, agent2, t_start_ns, cam2.t_ns)
+    if have2:
+        assert cam2 is not None
         quats["cam2"] = q2
         slots1 = max(len(agent1.tags_b), 0 if cam2.tag_bearings is None else cam2.tag_bearings.shape[1])
         obs2 = CameraObservations(pre2, cam2.bearings, cam2.sigma_rad, _tags_padded(cam2, slots1),
                                   np.asarray(agent2.camera_centre, float),
                                   np.asarray(agent1.tags_b, float).reshape(-1, 3))
         pairs = sync_pairs(cam1.t_ns, cam2.t_ns, sync_tolerance_ns)
-    ref, qr = preintegrated_at(agent1, agent2, t_start_ns, np.array([t_ref_ns], dtype=np.int64))
     quats["ref"] = qr
     win = CoopWindow(window_id, agent1.name, agent2.name, t_start_ns, t_ref_ns, gravity, obs1, obs2, pairs, ref,
                      agent1.noise, agent2.noise)
@@ -383,8 +399,8 @@ def single_window(window_id: int, t_start_ns: int, t_end_ns: int, t_ref_ns: int,
                            Preintegrated(np.zeros(1), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 3))),
                            np.asarray(agent.camera_centre, float), agent.noise)
         return AssembledWindow(with_status(win, diag), {}, diag)
-    pre, q = preintegrated_at(agent, None, t_start_ns, cam.t_ns)
-    ref, qr = preintegrated_at(agent, None, t_start_ns, np.array([t_ref_ns], dtype=np.int64))
+    (pre, q), (ref, qr) = preintegrated_many(agent, None, t_start_ns,
+                                             [cam.t_ns, np.array([t_ref_ns], dtype=np.int64)])
     win = SingleWindow(window_id, agent.name, t_start_ns, t_ref_ns, gravity, tuple(map(str, feature_ids)),
                        feature_index, cam.bearings, cam.sigma_rad, pre, ref, np.asarray(agent.camera_centre, float),
                        agent.noise)
@@ -457,5 +473,5 @@ def with_status(win: CoopWindow | SingleWindow, diagnostics: dict) -> CoopWindow
 __all__ = [
     "AgentImu", "AssembledWindow", "BearingSeries", "Thresholds", "bearing_spread_deg", "coop_window",
     "iter_coop_windows", "iter_single_windows", "kinematic_acceleration_n0", "preintegrated_at",
-    "relative_acceleration_bounds", "single_window", "sync_pairs", "window_starts", "quat_conjugate",
+    "preintegrated_many", "relative_acceleration_bounds", "single_window", "sync_pairs", "window_starts", "quat_conjugate",
 ]
