@@ -345,11 +345,6 @@ def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bi
     return FlightPreintegration(t, quat, s1, s2, accel, gyro_rows, offset, bg, ba)
 
 
-def window_rotation_matrices(quat: Array) -> Array:
-    """``C`` matrices (n, 3, 3) from the window quaternions (the same conversion the reader uses)."""
-    return quat_to_matrix(quat)
-
-
 def integrate_window_direct(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, t_start_ns: int,
                             t_eval_ns: ArrayLike, gyro_bias: ArrayLike | None = None,
                             accel_bias: ArrayLike | None = None) -> tuple[Array, Array, Array]:
@@ -393,7 +388,6 @@ def integrate_window_direct(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, 
     t_prev = t_start_ns
     vel = np.zeros(3)
     pos = np.zeros(3)
-    idx = 0
     knot = k0 + 1
     for j in order:
         target = int(te[j])
@@ -411,5 +405,4 @@ def integrate_window_direct(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, 
         vel_out[j] = vel + dt * 0.5 * (a_prev + a_t)
         qk = knots_q[k - k0]
         rot_out[j] = quat_to_matrix(quat_multiply(qk, quat_exp(magnus_vector(w[k], w[k + 1], hk, tau))))
-        idx += 1
     return rot_out, vel_out, beta_out
