@@ -30,14 +30,21 @@ sys.path.insert(0, str(ROOT))
 RESULTS = Path(__file__).resolve().parent / "results"
 
 CHILD = r"""
-import json, resource, sys, time
+import json, sys, time
 from pathlib import Path
 import vifuse_cli.window.build as build
 from vifuse_cli.window import read_windows
 
+def status_mb(key):
+    # VmHWM (peak) is per address space, reset at exec; getrusage's ru_maxrss survives exec (parent's peak)
+    for line in open('/proc/self/status'):
+        if line.startswith(key + ':'):
+            return int(line.split()[1]) / 1024
+
 def rss_mb():
-    with open('/proc/self/statm') as fh:
-        return int(fh.read().split()[1]) * 4096 / 2**20
+    return status_mb('VmRSS')
+
+baseline = rss_mb()
 
 task, dataset, stride = sys.argv[1], Path(sys.argv[2]), float(sys.argv[3])
 samples = []
@@ -62,7 +69,7 @@ else:
             samples.append((i, rss_mb()))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 print(json.dumps({'task': task, 'stride_s': stride, 'windows': n, 'wall_s': wall, 'cpu_s': cpu,
-                  'peak_rss_mb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 'rss_samples': samples}))
+                  'peak_rss_mb': status_mb('VmHWM'), 'rss_after_imports_mb': baseline, 'rss_samples': samples}))
 """
 
 
@@ -127,7 +134,7 @@ def write(result: dict) -> None:
         f"# Window benchmark ({result['flight_s']:.0f} s, two drones, IMU 400 Hz, cameras 30 Hz, seed {result['seed']})",
         "", f"Machine: {m['cpu']}, {m['cores']} cores shared with other sessions, load average "
         f"{', '.join(f'{x:.2f}' for x in m['load_average'])}.", "",
-        "| run | windows | wall s | CPU s | ms CPU / window | peak RSS MB |", "|---|---:|---:|---:|---:|---:|",
+        "| run | windows | wall s | CPU s | ms CPU / window | peak RSS MB (VmHWM) |", "|---|---:|---:|---:|---:|---:|",
         f"| build, 3 s / 0.5 s stride | {d['windows']} | {d['wall_s']:.1f} | {d['cpu_s']:.1f} | "
         f"{1e3 * d['cpu_s'] / max(d['windows'], 1):.1f} | {d['peak_rss_mb']:.0f} |",
         f"| build, 3 s / 2 s stride | {s['windows']} | {s['wall_s']:.1f} | {s['cpu_s']:.1f} | "
@@ -139,6 +146,8 @@ def write(result: dict) -> None:
         f"{d['windows'] / max(s['windows'], 1):.1f}x the windows. RSS growth during the loop: "
         f"{'n/a' if g_build is None else f'{g_build:+.2f}'} MB per 1000 windows (build), "
         f"{'n/a' if g_read is None else f'{g_read:+.2f}'} MB per 1000 windows (read).",
+        f"RSS after imports: {d['rss_after_imports_mb']:.0f} MB; during the 0.5 s build loop (every 100 windows): "
+        f"{', '.join(f'{mb:.0f}' for _, mb in d['rss_samples'])} MB.",
         f"windows.parquet: {result['windows_parquet_mb']:.1f} MB. Status counts (0.5 s stride): "
         f"{result['status_counts_stride_0.5']}.", "",
     ]
