@@ -131,3 +131,32 @@ def test_gyro_and_accel_bias_are_subtracted_before_the_pass():
 def test_rejects_non_increasing_times():
     with pytest.raises(ValueError, match="strictly increase"):
         integrate_flight(np.array([0, 5, 5, 9]), np.zeros((4, 3)), np.zeros((4, 3)))
+
+
+def test_bias_jacobians_predict_the_effect_of_an_accel_bias():
+    """H and G are exact derivatives of gamma and beta w.r.t. a constant accelerometer bias (linear)."""
+    rng = np.random.default_rng(10)
+    n = 6000
+    t_ns = np.cumsum(rng.integers(2_400_000, 2_600_000, n)).astype(np.int64)
+    w, f = rng.normal(size=(n, 3)) * 0.5, rng.normal(size=(n, 3)) + [0, 0, 9.8]
+    b_a = np.array([0.3, -0.2, 0.5])
+    plain = integrate_flight(t_ns, w, f, jacobians=True)
+    shifted = integrate_flight(t_ns, w, f + b_a)
+    ts = int(t_ns[1000] + 1_234_567)
+    te = np.sort(rng.integers(ts, ts + 3_000_000_000, 25))
+    h, g = plain.bias_jacobians(ts, te)
+    _, gamma0, beta0 = plain.window(ts, te)
+    _, gamma1, beta1 = shifted.window(ts, te)
+    np.testing.assert_allclose(gamma1 - gamma0, h @ b_a, atol=1e-9)
+    np.testing.assert_allclose(beta1 - beta0, g @ b_a, atol=1e-9)
+    # H = integral of C: against the trapezoid of the window rotations at the samples (sample-aligned window)
+    k0 = 1000
+    te2 = t_ns[k0:k0 + 400]
+    h2, _ = plain.bias_jacobians(int(t_ns[k0]), te2)
+    q2, _, _ = plain.window(int(t_ns[k0]), te2)
+    c2 = quat_to_matrix(q2)
+    dt = np.diff(te2) * 1e-9
+    trap = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(0.5 * dt[:, None, None] * (c2[1:] + c2[:-1]), axis=0)])
+    np.testing.assert_allclose(h2, trap, atol=1e-12)
+    with pytest.raises(ValueError, match="jacobians"):
+        shifted.bias_jacobians(ts, te)

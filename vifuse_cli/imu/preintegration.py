@@ -207,6 +207,10 @@ class FlightPreintegration:
     sample times; ``quat`` (4, N) ``Q_k = R_B(t0)_B(t_k)`` xyzw; ``s1``/``s2`` (3, N);
     ``accel_n0`` (3, N) ``a_k - c`` with ``a_k = Q_k f_k``; ``gyro`` (3, N) the bias-corrected rates;
     ``offset`` (3,) the constant ``c``; ``gyro_bias``/``accel_bias`` what was subtracted.
+
+    Bias Jacobians (``integrate_flight(..., jacobians=True)``, else None): ``iq``/``iiq`` (9, N) the
+    single and double integrals of ``Q - M`` (row-major 3x3 entries, ``Q`` linear between samples)
+    and ``iq_offset`` (9,) the constant ``M`` (flight mean of ``Q``) taken out, as for ``S1``/``S2``.
     """
 
     t_ns: NDArray[np.int64]
@@ -218,6 +222,10 @@ class FlightPreintegration:
     offset: Array
     gyro_bias: Array
     accel_bias: Array
+    iq: Array | None = None
+    iiq: Array | None = None
+    iq_offset: Array | None = None
+    rot_n0: Array | None = None  # (9, N) Q_k entries, kept with the Jacobians
 
     @property
     def t0_ns(self) -> int:
@@ -280,6 +288,28 @@ class FlightPreintegration:
         qa_inv = np.broadcast_to(quat_conjugate(qa[0]), a.shape[:-1] + (4,))
         return quat_rotate(qa_inv, a + self.offset)
 
+    def bias_jacobians(self, t_start_ns: int, t_ns: ArrayLike) -> tuple[Array, Array]:
+        """``H(t) = integral_tA^t C`` and ``G(t) = integral_tA^t H`` (n, 3, 3) in the window frame:
+        ``H = Q(tA)^T [IQ(t) - IQ(tA) + M dt]``, ``G = Q(tA)^T [IIQ(t) - IIQ(tA) - dt IQ(tA) + M dt^2 / 2]``.
+
+        A constant accelerometer bias ``b_a`` adds ``H b_a`` to ``gamma`` and ``G b_a`` to ``beta``.
+        """
+        if self.iq is None or self.iiq is None or self.iq_offset is None or self.rot_n0 is None:
+            raise ValueError("bias Jacobians were not integrated (integrate_flight(..., jacobians=True))")
+        t = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        all_t = np.concatenate([[np.int64(t_start_ns)], t])
+        k, tau, h = self.locate(all_t)
+        r0, r1 = self.rot_n0.T[k] - self.iq_offset, self.rot_n0.T[k + 1] - self.iq_offset  # (n, 9), centred
+        slope = (r1 - r0) / h[:, None]
+        tc = tau[:, None]
+        iq = self.iq.T[k] + r0 * tc + slope * (tc * tc / 2.0)
+        iiq = self.iiq.T[k] + self.iq.T[k] * tc + r0 * (tc * tc / 2.0) + slope * (tc ** 3 / 6.0)
+        dt = ((t - np.int64(t_start_ns)) * NS)[:, None]
+        h_flat = iq[1:] - iq[0] + self.iq_offset * dt
+        g_flat = iiq[1:] - iiq[0] - dt * iq[0] + self.iq_offset * (dt * dt / 2.0)
+        qa = quat_to_matrix(self.evaluate(all_t[:1])[0][0])
+        return qa.T @ h_flat.reshape(-1, 3, 3), qa.T @ g_flat.reshape(-1, 3, 3)
+
     def mean_specific_force_n0(self, t_from_ns: int, t_to_ns: int) -> Array:
         """Time average of ``Q f`` over ``[t_from, t_to]`` in ``N0``: ``(S1(t_to) - S1(t_from)) / T + c``."""
         _, s1, _, _ = self.evaluate(np.array([t_from_ns, t_to_ns], dtype=np.int64))
@@ -288,7 +318,7 @@ class FlightPreintegration:
 
 
 def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bias: ArrayLike | None = None,
-                     accel_bias: ArrayLike | None = None) -> FlightPreintegration:
+                     accel_bias: ArrayLike | None = None, jacobians: bool = False) -> FlightPreintegration:
     """The whole-flight cumulative pass for one agent (module docstring).
 
     Parameters
@@ -296,6 +326,8 @@ def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bi
     t_ns : (N,) int64, strictly increasing sample times.
     gyro : (N, 3) angular rate in B (rad/s); ``gyro_bias`` (3,) is subtracted first.
     accel : (N, 3) specific force in B (m/s^2); ``accel_bias`` (3,) is subtracted first.
+    jacobians : also integrate ``Q`` once and twice, for the accelerometer-bias Jacobians
+        (:meth:`FlightPreintegration.bias_jacobians`; 9 more cumulative sums).
     """
     t = np.asarray(t_ns, dtype=np.int64)
     w = np.asarray(gyro, dtype=float)
@@ -342,7 +374,17 @@ def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bi
     gyro_rows = np.empty((3, n))
     for row, comp in zip(gyro_rows, (wx, wy, wz), strict=True):
         row[:] = comp
-    return FlightPreintegration(t, quat, s1, s2, accel, gyro_rows, offset, bg, ba)
+    if not jacobians:
+        return FlightPreintegration(t, quat, s1, s2, accel, gyro_rows, offset, bg, ba)
+    rot = quat_to_matrix(quat.T).reshape(n, 9).T.copy()  # (9, N) row-major entries of Q_k
+    iq_offset = rot.mean(axis=1)
+    centred = rot - iq_offset[:, None]
+    iq = np.zeros((9, n))
+    iiq = np.zeros((9, n))
+    for comp, r1, r2 in zip(centred, iq, iiq, strict=True):
+        np.cumsum(half * (comp[:-1] + comp[1:]), out=r1[1:])
+        np.cumsum(h * r1[:-1] + c6 * (2.0 * comp[:-1] + comp[1:]), out=r2[1:])
+    return FlightPreintegration(t, quat, s1, s2, accel, gyro_rows, offset, bg, ba, iq, iiq, iq_offset, rot)
 
 
 def integrate_window_direct(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, t_start_ns: int,
