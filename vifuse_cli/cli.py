@@ -54,27 +54,62 @@ def simulate(
     duration: Annotated[float, typer.Option(help="Flight length in seconds, static part included.")] = 12.0,
     seed: Annotated[int, typer.Option(help="Random seed; same seed, same bytes.")] = 0,
     fmt: Annotated[str, typer.Option("--format", help="mcap (one ROS 2 MCAP) or asl (EuRoC mav0 folder per agent).")] = "mcap",
+    imu_rate: Annotated[float, typer.Option(help="IMU rate in Hz.")] = 200.0,
+    camera_rate: Annotated[float, typer.Option(help="Camera rate in Hz.")] = 30.0,
+    mocap_rate: Annotated[float, typer.Option(help="Motion-capture rate in Hz.")] = 120.0,
+    frames: Annotated[bool, typer.Option("--frames/--no-frames",
+                                                 help="Render camera frames (--no-frames: CameraInfo only, fast).")] = True,
+    landmarks: Annotated[int, typer.Option(help="Static red tags on the floor and walls, placed where the cameras look.")] = 0,
+    distractors: Annotated[int, typer.Option(help="Red clutter objects in the room.")] = 0,
+    clock_offsets: Annotated[str | None, typer.Option(
+        help="Per-agent clock offsets in s, comma separated (agent clock = true time + offset; "
+             "rig clock becomes per-agent).")] = None,
+    timeshift: Annotated[str | None, typer.Option(
+        help="Camera-IMU time shift in s (Kalibr timeshift_cam_imu, t_imu = t_cam + shift), "
+             "one value or one per agent.")] = None,
+    noise_free: Annotated[bool, typer.Option("--noise-free", help="No IMU, mocap or image noise; zero biases.")] = False,
+    blur: Annotated[float, typer.Option(help="Exposure time in s for motion blur (0 = none).")] = 0.0,
+    jpeg_quality: Annotated[int, typer.Option(help="JPEG quality of the MCAP frames (1-100).")] = 90,
+    yaw: Annotated[str, typer.Option(help="face (keep the next drone in view), fixed or turn (slow).")] = "face",
+    distortion: Annotated[str, typer.Option(help="Lens distortion: radtan, equidistant or none.")] = "radtan",
+    static: Annotated[float, typer.Option(help="Seconds on the ground before take-off.")] = 1.5,
+    imu_yaml: Annotated[Path | None, typer.Option(
+        help="Kalibr imu.yaml to take the IMU noise densities and random walks from (default EuRoC-like).")] = None,
 ) -> None:
     """Simulate N quadrotors in a motion-capture room and write what a lab would have recorded.
 
     Writes OUT/flight.mcap (or OUT/<agent>/mav0/), OUT/rig.yaml with Kalibr camchain and imu YAMLs,
-    and OUT/truth.parquet with the exact state at every IMU sample.
+    OUT/truth.parquet with the exact state at every IMU sample, and OUT/simulation.json (every
+    parameter drawn). Defaults follow BENCHMARKS.md coop-loops: IMU 200 Hz with EuRoC-like noise,
+    cameras 30 Hz 640x480 f = 450 px, mocap 120 Hz with sub-millimetre noise.
     """
-    from vifuse_cli.simulate import run_simulation
+    from vifuse_cli.simulate import SimulationOptions, parse_seconds_list, run_simulation
 
-    run_simulation(out=out, scenario=scenario, n_agents=agents, duration=duration, seed=seed, fmt=fmt)
+    options = SimulationOptions(
+        imu_rate=imu_rate, camera_rate=camera_rate, mocap_rate=mocap_rate, frames=frames, landmarks=landmarks,
+        distractors=distractors, clock_offsets=parse_seconds_list(clock_offsets, "--clock-offsets"),
+        timeshifts=parse_seconds_list(timeshift, "--timeshift"), noise_free=noise_free, blur=blur,
+        jpeg_quality=jpeg_quality, yaw=yaw, distortion=distortion, t_static=static, imu_yaml=imu_yaml,
+    )
+    run_simulation(out=out, scenario=scenario, n_agents=agents, duration=duration, seed=seed, fmt=fmt,
+                   options=options)
 
 
 @app.command()
 def ingest(
     rig: Annotated[Path, typer.Argument(help="Rig YAML naming each agent's recording and calibration.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder to write (replaced atomically).")],
+    on_corrupt: Annotated[str, typer.Option(help="A corrupt MCAP chunk: 'error' (stop, naming the offset) or "
+                                                 "'skip' (leave it out and count its messages).")] = "error",
 ) -> None:
     """Read every recording the rig names into OUT/ (imu, frames, camera_info, mocap, bearings Parquet;
     rig.yaml; manifest.json)."""
+    from vifuse_cli.errors import UsageError
     from vifuse_cli.io.ingest import ingest as run_ingest
 
-    run_ingest(rig, out)
+    if on_corrupt not in ("error", "skip"):
+        raise UsageError(f"--on-corrupt must be 'error' or 'skip', got {on_corrupt!r}")
+    run_ingest(rig, out, on_corrupt=on_corrupt)
 
 
 @app.command()
@@ -83,11 +118,15 @@ def detect(
     workers: Annotated[int, typer.Option(help="Worker processes (0 = number of cores).")] = 0,
     overlay: Annotated[Path | None, typer.Option(help="Write PNG overlays of detections to this folder.")] = None,
     every: Annotated[int, typer.Option(help="With --overlay: every N-th frame.")] = 10,
+    overlay_range: Annotated[str | None, typer.Option(
+        help="With --overlay: only frames START:END (frame indices per camera, END exclusive).")] = None,
+    force: Annotated[bool, typer.Option(
+        help="Detect even when the rig gives external bearings (replaces the imported ones).")] = False,
 ) -> None:
     """Find the red tags in every frame and write OUT/bearings.parquet (unit bearings in the body frame)."""
     from vifuse_cli.detect import detect_dataset
 
-    detect_dataset(dataset, workers=workers, overlay=overlay, every=every)
+    detect_dataset(dataset, workers=workers, overlay=overlay, every=every, force=force, overlay_range=overlay_range)
 
 
 @app.command()
@@ -127,26 +166,44 @@ def evaluate(
     dataset: Annotated[Path, typer.Argument(help="Dataset folder with solutions and mocap tables.")],
     methods: Annotated[str, typer.Option(help="Comma-separated methods to evaluate, or all.")] = "all",
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout.")] = False,
+    plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Write PNG plots (needs matplotlib).")] = True,
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
     from vifuse_cli.evaluate import evaluate_dataset
 
-    evaluate_dataset(dataset, methods=methods, json_out=json_out)
+    evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots)
 
 
 @app.command()
 def run(
     rig: Annotated[Path, typer.Argument(help="Rig YAML.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder.")],
-    config: Annotated[Path | None, typer.Option(help="pipeline.toml with stage parameters.")] = None,
-    force: Annotated[bool, typer.Option(help="Redo every stage.")] = False,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder (one per flight).")],
+    config: Annotated[Path | None, typer.Option(help="pipeline.toml with stage parameters (see pipelines/).")] = None,
+    force: Annotated[bool, typer.Option(help="Redo every stage, even when its inputs are unchanged.")] = False,
     workers: Annotated[int, typer.Option(help="Worker processes (0 = number of cores).")] = 0,
+    executor: Annotated[str, typer.Option(help="serial, process or dask.")] = "",
+    scheduler: Annotated[str, typer.Option(help="Dask scheduler address tcp://HOST:PORT (--executor dask).")] = "",
     json_out: Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")] = False,
 ) -> None:
-    """Run ingest, detect, window, solve and evaluate; skip stages whose inputs are unchanged."""
+    """Run ingest, detect, window, solve and evaluate; skip stages whose inputs and parameters are unchanged.
+
+    Stage state is kept in OUT/.vifuse/; a lock file OUT.vifuse-lock refuses a concurrent run on the same OUT.
+    """
     from vifuse_cli.pipeline import run_pipeline
 
-    run_pipeline(rig, out, config=config, force=force, workers=workers, json_out=json_out)
+    run_pipeline(rig, out, config=config, force=force, workers=workers, executor=executor or None,
+                 scheduler=scheduler or None, json_out=json_out)
+
+
+@app.command()
+def combine(
+    outs: Annotated[list[Path], typer.Argument(help="Dataset folders of several flights (each evaluated).")],
+    summary: Annotated[Path, typer.Option("--summary", help="Combined summary JSON to write.")],
+) -> None:
+    """Combine the evaluation summaries of several flights into one table (used by pipelines/batch.sh)."""
+    from vifuse_cli.pipeline import combine_summaries
+
+    combine_summaries(outs, summary)
 
 
 def main(argv: list[str] | None = None) -> None:
