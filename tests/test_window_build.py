@@ -261,6 +261,15 @@ def test_single_agent_windows(tmp_path):
         t0 = w.t_start_ns * 1e-9
         truth = preintegrated_truth(flight, [a], t0, t0 + w.imu.times)
         assert np.abs(w.imu.beta_1 - truth.beta_1).max() < 1e-3
+        # accelerometer-bias Jacobians H = integral of C, G = integral of H, against the truth on a fine grid
+        grid = np.linspace(0.0, w.imu.times[-1], 3001)
+        c_true = preintegrated_truth(flight, [a], t0, t0 + grid).rot_1
+        d = np.diff(grid)[:, None, None]
+        h_true = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(0.5 * d * (c_true[1:] + c_true[:-1]), axis=0)])
+        g_true = np.sum(0.5 * d * (h_true[1:] + h_true[:-1]), axis=0)
+        assert np.abs(w.imu.rot_int_1[-1] - h_true[-1]).max() < 5e-5  # 200 Hz: C linear between samples
+        assert np.abs(w.imu.rot_dint_1[-1] - g_true).max() < 5e-5
+        assert w.reference.rot_int_1.shape == (1, 3, 3)
         # bearing model: lambda C b = F - V t - chi t^2/2 - beta - C c  (single_state_at_reference inputs)
         st = flight.state(np.array([t0]))[a]
         r0 = st.rotation[0]
@@ -332,3 +341,33 @@ def test_cli_window_and_user_errors(tmp_path):
     with pytest.raises(DatasetError, match="bearings"):
         build_windows(tmp_path / "ds")
     assert store.read_table(tmp_path / "ds", "windows").num_rows == 4  # the previous table is untouched
+
+
+def test_single_reader_round_trip_is_exact(tmp_path):
+    from vifuse_cli.imu.preintegration import integrate_flight
+    from vifuse_cli.window.assemble import AgentImu, BearingSeries, single_window
+    from vifuse_cli.window.table import rows_to_table, window_row
+
+    rng = np.random.default_rng(13)
+    flight = random_flight(rng, duration=8.0)
+    t = np.arange(0, 8.0, 1 / 200)
+    st = flight.state(t)[flight.names[0]]
+    agent = AgentImu(flight.names[0], integrate_flight(np.round(t * 1e9).astype(np.int64), st.omega_b,
+                                                       st.specific_force_b(9.81), jacobians=True),
+                     camera_centre=CAMERA_CENTRE)
+    tb = np.sort(rng.integers(3_000_000_000, 6_000_000_000, 30))
+    b = rng.normal(size=(30, 3))
+    cam = BearingSeries(tb, b / np.linalg.norm(b, axis=1, keepdims=True), np.full(30, 1e-3), None,
+                        np.array(["7", "9", "11"] * 10))
+    aw = single_window(3, 3_000_000_000, 6_000_000_000, 6_000_000_000, agent, cam, 9.81)
+    row = window_row(aw, 6_000_000_000, {"gyro_bias": [0, 0, 0], "accel_bias": [0, 0, 0], "bias_source": "x",
+                                         "clock_offset_ns": 5})
+    store.write_table(rows_to_table([row]), tmp_path, "windows")
+    (back,) = list(read_windows(tmp_path, "single", only_ok=False))
+    w1 = aw.window
+    for f in ("times", "rot_1", "vel_1", "beta_1", "rot_int_1", "rot_dint_1"):
+        assert np.array_equal(getattr(w1.imu, f), getattr(back.imu, f)), f
+        assert np.array_equal(getattr(w1.reference, f), getattr(back.reference, f)), f
+    assert back.feature_ids == ("11", "7", "9") and np.array_equal(back.feature_index, w1.feature_index)
+    assert np.array_equal(back.bearings, w1.bearings) and np.array_equal(back.camera_centre, CAMERA_CENTRE)
+    assert back.diagnostics["clock_offset_1_ns"] == 5 and back.status == aw.diagnostics["status"]

@@ -158,6 +158,9 @@ def preintegrated_many(agent1: AgentImu, agent2: AgentImu | None, t_start_ns: in
     sizes = [len(t) for t in time_sets]
     all_t = np.concatenate([np.asarray(t, dtype=np.int64) for t in time_sets]) if time_sets else np.zeros(0, np.int64)
     per_agent = [_preint(a.flight, t_start_ns, all_t) for a in (agent1, agent2) if a is not None]
+    jac = None
+    if agent2 is None and agent1.flight.iq is not None and all_t.size:
+        jac = agent1.flight.bias_jacobians(t_start_ns, all_t)  # H, G (single agent)
     out = []
     lo = 0
     for n, t_ns in zip(sizes, time_sets, strict=True):
@@ -168,6 +171,9 @@ def preintegrated_many(agent1: AgentImu, agent2: AgentImu | None, t_start_ns: in
         for i, (q, v, b) in enumerate(per_agent, start=1):
             stored.update({f"rot_{i}": q[lo:hi], f"vel_{i}": v[lo:hi], f"beta_{i}": b[lo:hi]})
             fields += [quat_to_matrix(q[lo:hi]).reshape(-1, 3, 3), v[lo:hi], b[lo:hi]]
+        if jac is not None:
+            stored.update(rot_int_1=jac[0][lo:hi], rot_dint_1=jac[1][lo:hi])
+            fields += [None, None, None, jac[0][lo:hi], jac[1][lo:hi]]
         out.append((Preintegrated(times, *fields), stored))
         lo = hi
     return out

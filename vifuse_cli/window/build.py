@@ -220,7 +220,8 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     for a in names:
         t, g, f = imu[a]
         cfg = rig.agent(a)
-        flight = integrate_flight(t + np.int64(offsets[a]), g, f, biases[a].gyro_bias, biases[a].accel_bias)
+        flight = integrate_flight(t + np.int64(offsets[a]), g, f, biases[a].gyro_bias, biases[a].accel_bias,
+                                  jacobians=(mode == "single"))
         agents[a] = AgentImu(a, flight, _noise(cfg), _camera_centre(cfg), np.asarray(cfg.tags_b, float).reshape(-1, 3))
     del imu
     bearings = read_table(dataset, "bearings")

@@ -52,7 +52,7 @@ def _camera_cols(prefix: str, obs: CameraObservations | None, quats: dict[str, n
                  t_start_ns: int, coop: bool) -> dict[str, Any]:
     if obs is None:
         names = ["t_ns", "bearings", "sigma_rad", "tag_slots", "tag_bearings", "camera_centre", "target_tags",
-                 "rot_1", "vel_1", "beta_1", "rot_2", "vel_2", "beta_2"]
+                 "rot_1", "vel_1", "beta_1", "rot_2", "vel_2", "beta_2", "rot_int_1", "rot_dint_1"]
         return {f"{prefix}_{n}": None for n in names}
     t_ns = t_start_ns + np.round(obs.imu.times / NS).astype(np.int64)
     tags = obs.tag_bearings
@@ -70,6 +70,8 @@ def _camera_cols(prefix: str, obs: CameraObservations | None, quats: dict[str, n
         out[f"{prefix}_rot_{i}"] = _flat(quats[f"rot_{i}"]) if have else None
         out[f"{prefix}_vel_{i}"] = _flat(quats[f"vel_{i}"]) if have else None
         out[f"{prefix}_beta_{i}"] = _flat(quats[f"beta_{i}"]) if have else None
+    for k in ("rot_int_1", "rot_dint_1"):
+        out[f"{prefix}_{k}"] = _flat(quats.get(k)) if quats is not None else None
     return out
 
 
@@ -111,6 +113,8 @@ def window_row(assembled: AssembledWindow, t_end_ns: int, meta_1: dict | None = 
         row[f"ref_rot_{i}"] = _flat(ref[f"rot_{i}"]) if have else None
         row[f"ref_vel_{i}"] = _flat(ref[f"vel_{i}"]) if have else None
         row[f"ref_beta_{i}"] = _flat(ref[f"beta_{i}"]) if have else None
+    for k in ("rot_int_1", "rot_dint_1"):
+        row[f"ref_{k}"] = _flat(ref.get(k)) if ref is not None else None
     row.update(_meta_cols("1", meta_1))
     row.update(_meta_cols("2", meta_2 if coop else None))
     return row
@@ -138,6 +142,9 @@ def _preint_from(row: dict, prefix: str, times: np.ndarray, coop: bool) -> Prein
     if coop and row.get(f"{prefix}_rot_2") is not None:
         parts += [_rot(row[f"{prefix}_rot_2"]), _arr(row[f"{prefix}_vel_2"], (-1, 3)),
                   _arr(row[f"{prefix}_beta_2"], (-1, 3))]
+    elif row.get(f"{prefix}_rot_int_1") is not None:
+        parts += [None, None, None, _arr(row[f"{prefix}_rot_int_1"], (-1, 3, 3)),
+                  _arr(row[f"{prefix}_rot_dint_1"], (-1, 3, 3))]
     return Preintegrated(times, *parts)
 
 
