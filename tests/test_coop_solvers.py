@@ -138,7 +138,7 @@ def test_no_relative_acceleration_is_flagged():
     w = _constant_velocity_window(np.array([0.3, -0.2, 0.1]))
     for name in ("linear", "ml"):
         sol = coop_methods()[name](w)
-        assert sol.status.startswith("no relative acceleration: scale signal-to-noise"), (name, sol.status)
+        assert sol.status.startswith("no relative acceleration: ") and "(Property 1)" in sol.status, (name, sol.status)
         assert sol.position is None and sol.rotation is not None
     sol = solve_separated(w)  # the rotation itself is fine (Property 2), the scale is not
     assert sol.status.startswith("no relative acceleration")

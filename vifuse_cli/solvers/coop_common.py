@@ -182,13 +182,11 @@ def solve_translation(window: CoopWindow, rot_a: Array, reweight: int = 2,
             weights = 1.0 / sigma
         a = (design * weights[:, None, None]).reshape(-1, 6)
         b = (target * weights[:, None]).ravel()
-        scale = np.linalg.norm(a, axis=0)
-        scale = np.where(scale > 0, scale, 1.0)
-        q, r = np.linalg.qr(a / scale)
-        x = np.linalg.solve(r, q.T @ b) / scale
+        from vifuse_cli.solvers.coop_linear import scaled_lstsq
+
+        x, c = scaled_lstsq(a, b, condition=(it == (reweight if angular else 0)))
         xi, eta = x[:3], x[3:]
-        diag = np.abs(np.diag(r))
-        cond = float(diag.max() / max(diag.min(), 1e-300))
+        cond = float(c)
     return xi, eta, cond
 
 

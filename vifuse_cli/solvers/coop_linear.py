@@ -37,6 +37,8 @@ from vifuse_cli.solvers.coop_common import (
 )
 from vifuse_cli.solvers.problem import CoopWindow, Solution
 
+COND_MAX = 1e7  # equilibrated Sigma_Lin; beyond this the scale direction is numerically null (Property 1)
+
 
 def linear_system(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None,
                   mu_sync: Array | None) -> tuple[Array, Array]:
@@ -63,15 +65,28 @@ def linear_system(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | 
     return a, b
 
 
-def scaled_lstsq(a: Array, b: Array) -> tuple[Array, float]:
-    """Least squares by QR with column equilibration (stacked); returns (x, condition number of scaled A)."""
-    scale = np.linalg.norm(a, axis=-2)
+def scaled_lstsq(a: Array, b: Array, condition: bool = True) -> tuple[Array, Array | float]:
+    """Least squares by column-equilibrated normal equations plus two steps of iterative refinement (stacked).
+
+    The refinement steps (residual in the original rows) makes the result as accurate as a QR solve for
+    the condition numbers met here (scaled cond(A) up to ~1e6), at a fraction of the cost for small
+    systems. Returns (x, condition number of the equilibrated A, from the normal matrix's eigenvalues;
+    NaN when ``condition`` is False).
+    """
+    scale = np.sqrt(np.einsum("...ij,...ij->...j", a, a))
     scale = np.where(scale > 0, scale, 1.0)
-    q, r = np.linalg.qr(a / scale[..., None, :])
-    x = np.linalg.solve(r, np.einsum("...ji,...j->...i", q, b)[..., None])[..., 0] / scale
-    diag = np.abs(np.diagonal(r, axis1=-2, axis2=-1))
-    cond = diag.max(axis=-1) / np.maximum(diag.min(axis=-1), 1e-300)
-    return x, cond
+    a_s = a / scale[..., None, :]
+    at = np.swapaxes(a_s, -1, -2)
+    normal = at @ a_s
+    x = np.linalg.solve(normal, (at @ b[..., None]))
+    for _ in range(2):
+        resid = b[..., None] - a_s @ x
+        x = x + np.linalg.solve(normal, at @ resid)
+    cond: Array | float = float("nan")
+    if condition:
+        ev = np.linalg.eigvalsh(normal)
+        cond = np.sqrt(ev[..., -1] / np.maximum(ev[..., 0], 1e-300))
+    return x[..., 0] / scale, cond
 
 
 def _sync_rows(window: CoopWindow, mu: Array) -> tuple[Array | None, Array | None]:
@@ -87,7 +102,7 @@ def solve_linear(window: CoopWindow) -> Solution:
 
     Steps: solve the 15 + n unknowns (lambda eliminated exactly), project R_A onto SO(3) (SVD),
     re-solve (xi_A, eta_A, lambda) with R_A fixed by the same unweighted least squares, report the
-    state at t_ref. ``condition_number`` is that of the column-equilibrated Sigma_Lin (15 columns, from QR); ``extra`` holds
+    state at t_ref. ``condition_number`` is that of the column-equilibrated Sigma_Lin (15 columns); ``extra`` holds
     ``r_orthonormality`` (Frobenius distance of the raw R_A from SO(3)) and ``lever_arms``.
     """
     start = time.perf_counter()
@@ -108,7 +123,10 @@ def solve_linear(window: CoopWindow) -> Solution:
     raw_r = theta[6:].reshape(3, 3)
     rot_a = project_to_so3(raw_r)
     xi, eta, _ = solve_translation(window, rot_a, angular=False, both_cameras=False)
-    return finish(window, xi, eta, rot_a, "linear", condition_number=cond,
+    status = None
+    if not cond < COND_MAX:
+        status = f"no relative acceleration: linear system rank-deficient, condition number {cond:.2g} (Property 1)"
+    return finish(window, xi, eta, rot_a, "linear", condition_number=cond, status=status,
                   extra={"r_orthonormality": float(np.linalg.norm(raw_r - rot_a)),
                          "lever_arms": has_lever_arms(window),
                          "solve_us": (time.perf_counter() - start) * 1e6})
@@ -164,7 +182,7 @@ def solve_linear_batch(mu: Array, times: Array, u: Array, v: Array, nu_sync: Arr
     with R_A projected onto SO(3) and (xi_A, eta_A) re-solved with R_A fixed (unweighted).
     """
     a, b = linear_system(mu, times, u, v, nu_sync, mu_sync)
-    theta, _ = scaled_lstsq(a, b)
+    theta, _ = scaled_lstsq(a, b, condition=False)
     raw = theta[..., 6:].reshape(theta.shape[:-1] + (3, 3))
     uu, _, vt = np.linalg.svd(raw)
     d = np.sign(np.linalg.det(uu @ vt))
@@ -175,5 +193,5 @@ def solve_linear_batch(mu: Array, times: Array, u: Array, v: Array, nu_sync: Arr
     n = mu.shape[-2]
     a6 = np.concatenate([basis_t, basis_t * times[..., None, None]], axis=-1).reshape(mu.shape[:-2] + (2 * n, 6))
     b6 = np.einsum("...nia,...na->...ni", basis_t, f).reshape(mu.shape[:-2] + (2 * n,))
-    x, _ = scaled_lstsq(a6, b6)
+    x, _ = scaled_lstsq(a6, b6, condition=False)
     return x[..., :3], x[..., 3:], rot

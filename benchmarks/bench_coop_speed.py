@@ -1,0 +1,135 @@
+"""Cooperative solver speed (BENCHMARKS.md speed): per-window latency at 30 / 90 / 180 bearings per camera,
+batched closed form, next to a plain least-squares floor measured in the same run.
+
+    /work/main/.venv/bin/python benchmarks/bench_coop_speed.py [--seed 1]
+    VIFUSE_BENCH_SMOKE=1 ... (seconds)
+
+Windows: coop-loops geometry (3 s, two cameras at 10 / 30 / 60 Hz, 1.11 mrad bearing noise, tags and
+camera offsets). Latency = median of repeated single-window calls of the full method (statuses,
+residuals and diagnostics included), one process, warm. Floors, on the same data: ``numpy.linalg.lstsq``
+of the paper's Sigma_Lin as a dense (3n + 3m) x (15 + n) matrix (what a plain least-squares
+implementation costs) and a single 15 x 15 ``numpy.linalg.solve`` (the numpy call overhead floor).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from bench_coop_common import SMOKE, machine, write_results
+
+from vifuse_cli.simulate.trajectory import random_flight
+from vifuse_cli.simulate.windows import exact_coop_window
+from vifuse_cli.solvers.coop import coop_methods
+from vifuse_cli.solvers.coop_common import camera_rows
+from vifuse_cli.solvers.coop_linear import solve_linear_batch
+
+TAGS = np.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]])
+CAMERA = np.array([0.05, 0.0, 0.0])
+PAPER_MS = {"linear": 0.46, "analytic": 1.1}
+
+
+def _median_us(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e6 * float(np.median(times))
+
+
+def dense_sigma_lin(window) -> tuple[np.ndarray, np.ndarray]:
+    """Sigma_Lin as the paper writes it (lambda kept): (3n + 3m) x (15 + n)."""
+    rows1, rows2 = camera_rows(window)
+    n = len(rows1)
+    a = np.zeros((3 * n, 15 + n))
+    for j in range(n):
+        a[3 * j:3 * j + 3, 0:3] = -np.eye(3)
+        a[3 * j:3 * j + 3, 3:6] = -rows1.times[j] * np.eye(3)
+        a[3 * j:3 * j + 3, 6:15] = -np.kron(np.eye(3), rows1.offset_rot[j])
+        a[3 * j:3 * j + 3, 15 + j] = rows1.direction[j]
+    b = -rows1.offset_fixed.ravel()
+    if rows2 is not None and len(window.sync_pairs):
+        i, k = window.sync_pairs.T
+        extra = np.zeros((3 * len(i), 15 + n))
+        for r, kk in enumerate(k):
+            extra[3 * r:3 * r + 3, 6:15] = np.kron(np.eye(3), rows2.direction[kk])
+        a = np.vstack([a, extra])
+        b = np.concatenate([b, -rows1.direction[i].ravel()])
+    return a, b
+
+
+def batch_inputs(windows):
+    rows = [camera_rows(w) for w in windows]
+    i, j = windows[0].sync_pairs.T
+    return (np.stack([r[0].direction for r in rows]), np.stack([r[0].times for r in rows]),
+            np.stack([r[0].offset_rot for r in rows]), np.stack([r[0].offset_fixed for r in rows]),
+            np.stack([r[1].direction[j] for r in rows]), np.stack([r[0].direction[i] for r in rows]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    flight = random_flight(rng, duration=14.0)
+    methods = coop_methods()
+    reps = {"linear": 200, "separated": 200, "analytic": 100, "ml": 40}
+    if SMOKE:
+        reps = {k: 3 for k in reps}
+    res = {"benchmark": "coop-speed", "seed": args.seed, "smoke": SMOKE, "machine": machine(),
+           "command": f"python benchmarks/bench_coop_speed.py --seed {args.seed}", "latency": [], "batched": {}}
+    for rate in (10.0, 30.0, 60.0):
+        w = exact_coop_window(flight, "drone0", "drone1", 6.0, 3.0, rate_1=rate, rate_2=rate, sigma_rad=1.11e-3,
+                              rng=rng, camera_centre_1=CAMERA, camera_centre_2=CAMERA, tags_1=TAGS, tags_2=TAGS)
+        entry = {"bearings_per_camera": len(w.cam1), "methods": {}}
+        for name, fn in methods.items():
+            entry["methods"][name] = _median_us(lambda fn=fn, w=w: fn(w), reps.get(name, 20))
+        a, b = dense_sigma_lin(w)
+        entry["floor_dense_lstsq_us"] = _median_us(lambda a=a, b=b: np.linalg.lstsq(a, b, rcond=None), reps["linear"])
+        m15 = np.eye(15) + 0.1
+        entry["floor_solve15_us"] = _median_us(lambda: np.linalg.solve(m15, np.ones(15)), reps["linear"])
+        res["latency"].append(entry)
+        print(entry, flush=True)
+    n_batch = 200 if SMOKE else 5000
+    base = exact_coop_window(flight, "drone0", "drone1", 6.0, 3.0, camera_centre_1=CAMERA, camera_centre_2=CAMERA,
+                             tags_1=TAGS, tags_2=TAGS)
+    windows = [exact_coop_window(flight, "drone0", "drone1", 5.0 + 0.001 * k, 3.0, sigma_rad=1.11e-3, rng=rng)
+               for k in range(min(n_batch, 50))]
+    inputs = batch_inputs(windows)
+    reps_b = int(np.ceil(n_batch / len(windows)))
+    stacked = tuple(np.concatenate([x] * reps_b)[:n_batch] for x in inputs)
+    solve_linear_batch(*(x[:10] for x in stacked))
+    t0 = time.perf_counter()
+    solve_linear_batch(*stacked)
+    dt = time.perf_counter() - t0
+    normals = np.broadcast_to(np.eye(15) + 0.1, (n_batch, 15, 15)).copy()
+    t1 = time.perf_counter()
+    np.linalg.solve(normals, np.ones((n_batch, 15, 1)))
+    dt_floor = time.perf_counter() - t1
+    res["batched"] = {"windows": n_batch, "bearings_per_camera": int(stacked[0].shape[1]),
+                      "linear_windows_per_s": n_batch / dt, "floor_batched_solve15_windows_per_s": n_batch / dt_floor}
+    del base
+    print(res["batched"], flush=True)
+    lines = ["# Cooperative solver speed", "",
+             f"Command: `{res['command']}`; machine {res['machine']['processor']}, {res['machine']['cpus']} cores "
+             f"shared with other sessions (load average {res['machine']['load_avg'][0]:.1f} at start: timings are "
+             f"inflated accordingly); numpy {res['machine']['numpy']}, one process.", "",
+             "Median per-window latency (us), full method call (statuses, residual RMS, diagnostics):", "",
+             "| bearings / camera | " + " | ".join(methods) + " | floor: dense lstsq of Sigma_Lin | floor: one 15x15 solve |",
+             "|---|" + "---|" * (len(methods) + 2)]
+    for e in res["latency"]:
+        lines.append(f"| {e['bearings_per_camera']} | " + " | ".join(f"{e['methods'][m]:.0f}" for m in methods)
+                     + f" | {e['floor_dense_lstsq_us']:.0f} | {e['floor_solve15_us']:.1f} |")
+    b = res["batched"]
+    lines += ["", f"Batched closed form C (`solve_linear_batch`, {b['windows']} windows x {b['bearings_per_camera']} "
+              f"bearings per camera, one numpy pass): {b['linear_windows_per_s']:.0f} windows/s; floor (batched 15x15 "
+              f"solves alone): {b['floor_batched_solve15_windows_per_s']:.0f} windows/s.", "",
+              "Paper (MATLAB, i7 3.1 GHz, 4 s windows, 21 bearings per camera): C 0.46 ms, A 1.1 ms.", ""]
+    write_results("coop_speed", res, "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
