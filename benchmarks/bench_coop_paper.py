@@ -173,7 +173,7 @@ def markdown(res: dict) -> str:
     for m in methods:
         s = last["methods"][m]
         p = PAPER.get(m)
-        paper = (lambda k: f" ({p[k]:g})") if p else (lambda k: "")
+        paper = (lambda k, p=p: f" ({p[k]:g})") if p else (lambda k: "")
         lines.append(f"| {m} | {fmt(s['position_pct'], 'mean')}{paper('position_pct')} | {fmt(s['speed_pct'], 'mean')}"
                      f"{paper('speed_pct')} | {fmt(s['quaternion_pct'], 'mean')}{paper('orientation_pct')} | "
                      f"{s['median_runtime_us'] / 1e3:.2f} ms" + (f" ({p['runtime_ms']} ms)" if p else "") + " |")

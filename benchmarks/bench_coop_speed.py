@@ -90,7 +90,7 @@ def main() -> None:
         a, b = dense_sigma_lin(w)
         entry["floor_dense_lstsq_us"] = _median_us(lambda a=a, b=b: np.linalg.lstsq(a, b, rcond=None), reps["linear"])
         m15 = np.eye(15) + 0.1
-        entry["floor_solve15_us"] = _median_us(lambda: np.linalg.solve(m15, np.ones(15)), reps["linear"])
+        entry["floor_solve15_us"] = _median_us(lambda m15=m15: np.linalg.solve(m15, np.ones(15)), reps["linear"])
         res["latency"].append(entry)
         print(entry, flush=True)
     n_batch = 200 if SMOKE else 5000

@@ -221,6 +221,8 @@ def scale_signal(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array) ->
     disp = imu.beta_2 @ rot_a.T - imu.beta_1
     dist = np.linalg.norm(predicted_rays(rows1, xi_a, eta_a, rot_a), axis=1)
     mean_dist = float(np.mean(dist)) if len(dist) else 0.0
+    if mean_dist < 1e-6:  # the solution collapsed to zero scale: nothing fixes it (no signal)
+        return 0.0, 0.0
     signal = nonaffine_rms(rows1.times, disp) / max(mean_dist, 1e-12)
     n = len(rows1) + (len(window.cam2) if window.cam2 is not None else 0)
     sigma = float(np.median(rows1.sigma)) if len(rows1) else 0.0
