@@ -63,8 +63,37 @@ def _mean_tag(obs: CameraObservations) -> Array:
     return tags.mean(axis=0) if len(tags) else np.zeros(3)
 
 
+_ROWS_CACHE: dict[int, tuple[CoopWindow, tuple]] = {}
+
+
 def camera_rows(window: CoopWindow) -> tuple[CameraRows, CameraRows | None]:
-    """Midpoint rows of camera 1 and (if any) camera 2, in the module docstring's notation."""
+    """Midpoint rows of camera 1 and (if any) camera 2, in the module docstring's notation.
+
+    Cached for the last few windows (windows are immutable; several methods ask for the same rows).
+    """
+    hit = _ROWS_CACHE.get(id(window))
+    if hit is not None and hit[0] is window:
+        return hit[1]
+    rows = _camera_rows(window)
+    if len(_ROWS_CACHE) > 16:
+        _ROWS_CACHE.clear()
+    _ROWS_CACHE[id(window)] = (window, rows)
+    return rows
+
+
+def cross(a: Array, b: Array) -> Array:
+    """Cross product along the last axis (explicit components: much faster than np.cross for small inputs)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def unit(v: Array) -> Array:
+    """Normalize along the last axis."""
+    return v / np.sqrt(np.einsum("...i,...i->...", v, v))[..., None]
+
+
+def _camera_rows(window: CoopWindow) -> tuple[CameraRows, CameraRows | None]:
     c1 = window.cam1
     imu = c1.imu
     assert imu.rot_2 is not None and imu.beta_2 is not None
@@ -87,9 +116,8 @@ def camera_rows(window: CoopWindow) -> tuple[CameraRows, CameraRows | None]:
 def tangent_basis(d: Array) -> Array:
     """Orthonormal bases (..., 3, 2) of the planes normal to unit vectors ``d`` (..., 3)."""
     helper = np.where(np.abs(d[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-    e1 = np.cross(d, helper)
-    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
-    e2 = np.cross(d, e1)
+    e1 = unit(cross(d, np.broadcast_to(helper, d.shape)))
+    e2 = cross(d, e1)
     return np.stack([e1, e2], axis=-1)
 
 
@@ -116,8 +144,8 @@ def angular_residuals(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Arra
             continue
         ray = predicted_rays(rows, xi_a, eta_a, rot_a)
         meas = rows.direction @ rot.T
-        cross = np.linalg.norm(np.cross(ray, meas), axis=1)
-        out.append(np.arctan2(cross, np.einsum("ni,ni->n", ray, meas)))
+        sin = np.sqrt(np.einsum("ni,ni->n", *(2 * (cross(ray, meas),))))
+        out.append(np.arctan2(sin, np.einsum("ni,ni->n", ray, meas)))
     return np.concatenate(out)
 
 
@@ -219,7 +247,8 @@ def scale_signal(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array) ->
     imu = window.cam1.imu
     assert imu.beta_2 is not None
     disp = imu.beta_2 @ rot_a.T - imu.beta_1
-    dist = np.linalg.norm(predicted_rays(rows1, xi_a, eta_a, rot_a), axis=1)
+    ray = predicted_rays(rows1, xi_a, eta_a, rot_a)
+    dist = np.sqrt(np.einsum("ni,ni->n", ray, ray))
     mean_dist = float(np.mean(dist)) if len(dist) else 0.0
     if mean_dist < 1e-6:  # the solution collapsed to zero scale: nothing fixes it (no signal)
         return 0.0, 0.0

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vifuse_cli.geometry import hat, so3_exp
-from vifuse_cli.solvers.coop_common import Array, count_status, finish, solve_translation
+from vifuse_cli.solvers.coop_common import Array, count_status, finish, solve_translation, tangent_basis
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
 
 MAX_ITERATIONS = 30
@@ -59,11 +59,7 @@ class _Obs:
 
 
 def _tangent_basis(b: Array) -> Array:
-    helper = np.where(np.abs(b[:, :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-    e1 = np.cross(b, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(b, e1)
-    return np.stack([e1, e2], axis=2)
+    return tangent_basis(b)
 
 
 def _stack(obs: CameraObservations, camera: int, use_tags: bool) -> _Obs | None:
@@ -152,7 +148,7 @@ def _residuals(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool) -> tu
         q = o.beta1 + np.einsum("nij,nj->ni", o.c1, s) - xi - np.outer(t, eta)
         rq = q @ rot  # R^T q
         r = np.einsum("nji,nj->ni", o.c2, rq - o.beta2) - o.centre
-    norm = np.linalg.norm(r, axis=1)
+    norm = np.sqrt(np.einsum("ni,ni->n", r, r))
     u = r / norm[:, None]
     res = np.einsum("nia,ni->na", o.basis, u) / o.sigma[:, None]
     if not jacobian:
