@@ -156,8 +156,10 @@ def test_collinear_pairs_are_flagged():
 def test_too_few_bearings(flight):
     w = exact_coop_window(flight, OBS, TGT, 5.0, 0.07, rate_2=None)
     assert len(w.cam1) == 3
-    for name in coop_methods():
+    for name in ("linear", "separated", "ml"):
         assert coop_methods()[name](w).status.startswith("too few bearings: 3"), name
+    for name, sol in solve_coop_window(w, list(coop_methods())).items():
+        assert sol.status == "too few bearings: 3 (need 5)", name
 
 
 def test_ml_jacobian_matches_finite_differences(flight):

@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from vifuse_cli.solvers.coop_common import count_status
 from vifuse_cli.solvers.coop_linear import solve_linear
 from vifuse_cli.solvers.coop_ml import default_initializers, solve_ml
 from vifuse_cli.solvers.coop_separated import solve_separated
@@ -57,6 +58,9 @@ def solve_coop_window(window: CoopWindow, methods: list[str]) -> dict[str, Solut
     its ``runtime_us`` includes theirs."""
     table = coop_methods()
     out: dict[str, Solution] = {}
+    status = count_status(window)
+    if status is not None:  # the same verdict for every method, none run
+        return {name: Solution(status=status, extra={"method": name, "runtime_us": 0.0}) for name in methods}
     for name in methods:
         if name != "ml":
             out[name] = _timed(table[name], window)
