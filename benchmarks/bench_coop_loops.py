@@ -60,23 +60,28 @@ def make_trial(rng: np.random.Generator, length: float, two_cameras: bool = True
     return window, truth, bound
 
 
-def run_variant(label: str, n: int, rng: np.random.Generator, methods: list[str], bound: bool = False, **kw) -> dict:
+def run_variant(label: str, n: int, rng: np.random.Generator, methods: list[str], bound: bool = False,
+                bound_trials: int = 0, **kw) -> dict:
     errs: dict[str, list] = {m: [] for m in methods}
     runtimes: dict[str, list] = {m: [] for m in methods}
     crbs = []
     start = time.perf_counter()
-    for _ in range(n):
-        window, truth, crb = make_trial(rng, want_bound=bound, **kw)
+    for k in range(n):
+        window, truth, crb = make_trial(rng, want_bound=bound and k < bound_trials, **kw)
         sols = solve_coop_window(window, methods)
         for m in methods:
             errs[m].append(errors(sols[m], truth))
             runtimes[m].append(sols[m].extra.get("runtime_us", np.nan))
-        if bound:
+        if crb is not None:
             crbs.append(crb)
     out = {"label": label, "settings": {k: v for k, v in kw.items()}, "trials": n,
            "seconds": time.perf_counter() - start, "methods": {}}
     for m in methods:
-        out["methods"][m] = summarize(errs[m], crbs if bound else None)
+        out["methods"][m] = summarize(errs[m])
+        if crbs:  # RMSE vs bound over the trials that have one
+            with_bound = summarize(errs[m][:len(crbs)], crbs)
+            out["methods"][m].update({k: v for k, v in with_bound.items() if k.startswith(("rmse", "crb"))})
+            out["methods"][m]["bound_trials"] = len(crbs)
         out["methods"][m]["median_runtime_us"] = float(np.nanmedian(runtimes[m]))
     print(f"{label}: {n} trials in {out['seconds']:.0f} s; "
           + "; ".join(f"{m} scale {fmt(out['methods'][m]['scale_pct'])}% rot {fmt(out['methods'][m]['rotation_deg'])} deg"
@@ -109,7 +114,8 @@ def markdown(res: dict) -> str:
              "Errors over successful windows (status ok); the bound is the hybrid CRB of coop_crb "
              "(bearing noise + IMU noise propagated into the preintegrated quantities), RMSE over the same trials.", ""]
     for v in res["variants"]:
-        lines += [f"## {v['label']} ({v['trials']} trials)", "",
+        nb = max((s.get("bound_trials", 0) for s in v["methods"].values()), default=0)
+        lines += [f"## {v['label']} ({v['trials']} trials" + (f", bound on the first {nb}" if nb else "") + ")", "",
                   "| method | success % | scale % med / p90 | position % med | speed % med / p90 | rotation deg med / p90 |"
                   " RMSE/CRB P, V, R | runtime us (med) |",
                   "|---|---|---|---|---|---|---|---|"]
@@ -139,6 +145,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=300)
     ap.add_argument("--variant-trials", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--bound-trials", type=int, default=200, help="main variant: first N trials get a bound")
     ap.add_argument("--only", default="", help="comma list: main,lengths,onecam,bias,delay,efficiency")
     args = ap.parse_args()
     n_main, n_var, n_eff = (3, 2, 3) if SMOKE else (args.trials, args.variant_trials, 200)
@@ -151,7 +158,8 @@ def main() -> None:
                f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if v != ""),
            "variants": [], "notes": []}
     if "main" in only:
-        res["variants"].append(run_variant("3 s, two cameras (main)", n_main, rng, methods, bound=True, length=3.0))
+        res["variants"].append(run_variant("3 s, two cameras (main)", n_main, rng, methods, bound=True,
+                                           bound_trials=n_main if SMOKE else args.bound_trials, length=3.0))
     if "lengths" in only:
         for length in (1.0, 2.0, 4.0):
             res["variants"].append(run_variant(f"{length:g} s, two cameras", n_var, rng, methods, length=length))

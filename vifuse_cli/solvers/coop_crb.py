@@ -182,63 +182,65 @@ def coop_crb(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array,
     if models is None:
         info = jx.T @ jx
         return gx @ np.linalg.inv(info) @ gx.T
-    # error vector e: per agent, (dtheta, dgamma, dbeta) at the union of grid points used (obs + ref)
-    idx_sets = []
-    for md in models:
-        times = np.concatenate([o.times for o in obs] + [window.reference.times])
-        idx_sets.append(np.unique(grid_index(md, times)))
-    offsets = [0, 9 * len(idx_sets[0])]
-    n_e = offsets[1] + 9 * len(idx_sets[1])
-    sigma_e = np.zeros((n_e, n_e))
-    for a, md in enumerate(models):
-        sl = slice(offsets[a], offsets[a] + 9 * len(idx_sets[a]))
-        sigma_e[sl, sl] = md.covariance(idx_sets[a])
-    # J_e: each residual row depends on its own time's errors only -> vectorized central differences
-    je = np.zeros((jx.shape[0], n_e))
-    row0 = 0
-    for o in obs:
-        n_rows = 2 * len(o.times)
-        for agent in (0, 1):
-            col = offsets[agent] + 9 * np.searchsorted(idx_sets[agent], grid_index(models[agent], o.times))
-            for comp in list(range(0, 3)) + list(range(6, 9)):
+    # error vector e, per agent: (dtheta, dbeta) at every observation grid point, plus dgamma at t_ref
+    ref_times = window.reference.times
+    obs_times = np.concatenate([o.times for o in obs])
+    jes, sigmas, ges = [], [], []
+    for agent, md in enumerate(models):
+        ref_idx = int(grid_index(md, ref_times)[0])
+        idx = np.unique(np.concatenate([grid_index(md, obs_times), [ref_idx]]))
+        comps = np.array([0, 1, 2, 6, 7, 8])
+        sel = [9 * k + c for k, i in enumerate(idx) for c in (range(9) if i == ref_idx else comps)]
+        lookup = -np.ones(9 * len(idx), dtype=np.int64)
+        lookup[sel] = np.arange(len(sel))
+        sigmas.append(md.covariance(idx)[np.ix_(sel, sel)])
+        je = np.zeros((jx.shape[0], len(sel)))
+        row0 = 0
+        for o in obs:
+            n_rows = 2 * len(o.times)
+            pos = 9 * np.searchsorted(idx, grid_index(md, o.times))
+            for comp in comps:
                 d = np.zeros((len(o.times), 9))
                 d[:, comp] = step
-                plus = _perturbed_obs(o, agent, d)
-                minus = _perturbed_obs(o, agent, -d)
-                diff = (coop_ml._residuals(plus, xi_a, eta_a, rot_a, False)[0]
-                        - coop_ml._residuals(minus, xi_a, eta_a, rot_a, False)[0]) / (2 * step)
-                rows = row0 + np.arange(n_rows)
-                je[rows, np.repeat(col + comp, 2)] = diff
-        row0 += n_rows
-    ge = np.zeros((9, n_e))
-    for agent in (0, 1):
-        col = offsets[agent] + 9 * int(np.searchsorted(idx_sets[agent], grid_index(models[agent],
-                                                                                  window.reference.times)[0]))
+                diff = (coop_ml._residuals(_perturbed_obs(o, agent, d), xi_a, eta_a, rot_a, False)[0]
+                        - coop_ml._residuals(_perturbed_obs(o, agent, -d), xi_a, eta_a, rot_a, False)[0]) / (2 * step)
+                je[row0 + np.arange(n_rows), np.repeat(lookup[pos + comp], 2)] = diff
+            row0 += n_rows
+        ge = np.zeros((9, len(sel)))
+        ref_pos = 9 * int(np.searchsorted(idx, ref_idx))
         for comp in range(9):
             d = np.zeros((1, 9))
             d[0, comp] = step
-            e_pair = [d if agent == 0 else None, d if agent == 1 else None]
-            ref_p = _perturb(window.reference, *e_pair)
-            e_pair = [-d if agent == 0 else None, -d if agent == 1 else None]
-            ref_m = _perturb(window.reference, *e_pair)
-            ge[:, col + comp] = (_state_error(window, ref_p, np.zeros(9), base, truth)
-                                 - _state_error(window, ref_m, np.zeros(9), base, truth)) / (2 * step)
-    return hybrid_bound(jx, je, sigma_e, gx, ge)
+            pair_p = (d, None) if agent == 0 else (None, d)
+            pair_m = (-d, None) if agent == 0 else (None, -d)
+            ge[:, lookup[ref_pos + comp]] = (
+                _state_error(window, _perturb(window.reference, *pair_p), np.zeros(9), base, truth)
+                - _state_error(window, _perturb(window.reference, *pair_m), np.zeros(9), base, truth)) / (2 * step)
+        jes.append(je)
+        ges.append(ge)
+    return hybrid_bound(jx, jes, sigmas, gx, ges)
 
 
-def hybrid_bound(jx: Array, je: Array, sigma_e: Array, gx: Array, ge: Array) -> Array:
-    """Error covariance of the best linear unbiased predictor of ``z = G_x x + G_e e`` (module docstring)."""
-    s_y = np.eye(jx.shape[0]) + je @ sigma_e @ je.T
+def hybrid_bound(jx: Array, jes: list[Array], sigmas: list[Array], gx: Array, ges: list[Array]) -> Array:
+    """Error covariance of the best linear unbiased predictor of ``z = G_x x + G_e e`` (module docstring),
+    with ``e`` made of independent blocks (one per agent): ``J_e = [J_1 J_2]``, ``S_e = diag(S_1, S_2)``."""
+    ny = jx.shape[0]
+    s_y = np.eye(ny)
+    for je, se in zip(jes, sigmas, strict=True):
+        s_y += je @ se @ je.T
     chol = np.linalg.cholesky(s_y)
-    wx = np.linalg.solve(chol, jx)
-    info = wx.T @ wx
-    s_y_inv_jx = np.linalg.solve(chol.T, wx)  # S_y^-1 J_x
-    k = np.linalg.solve(info, s_y_inv_jx.T)  # (9, ny)
-    resid_op = np.eye(jx.shape[0]) - jx @ k
-    s_y_inv = np.linalg.solve(chol.T, np.linalg.solve(chol, np.eye(jx.shape[0])))
-    a = gx @ k + ge @ sigma_e @ je.T @ s_y_inv @ resid_op
-    d = a @ je - ge
-    cov = d @ sigma_e @ d.T + a @ a.T
+    s_y_inv = np.linalg.solve(chol.T, np.linalg.solve(chol, np.eye(ny)))
+    sx = s_y_inv @ jx
+    info = jx.T @ sx
+    k = np.linalg.solve(info, sx.T)  # (9, ny) GLS gain
+    resid_op = np.eye(ny) - jx @ k
+    a = gx @ k
+    for je, se, ge in zip(jes, sigmas, ges, strict=True):
+        a = a + ((ge @ se) @ je.T) @ s_y_inv @ resid_op
+    cov = a @ a.T
+    for je, se, ge in zip(jes, sigmas, ges, strict=True):
+        d = a @ je - ge
+        cov += d @ se @ d.T
     return 0.5 * (cov + cov.T)
 
 
