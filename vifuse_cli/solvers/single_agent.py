@@ -29,6 +29,7 @@ import numpy as np
 from vifuse_cli.geometry import roll_pitch_from_gravity, so3_log
 from vifuse_cli.solvers.problem import SingleWindow, Solution
 from vifuse_cli.solvers.single_closed_form import (
+    BIAS_PRIOR_SIGMA,
     LinearResult,
     SingleSystem,
     build_system,
@@ -66,9 +67,12 @@ def observability_status(window: SingleWindow, sys: SingleSystem) -> str | None:
     if k == 0:
         return (f"unobservable: no feature seen in two images with parallax ({len(window.feature_ids)} features, "
                 f"{len(np.unique(window.imu.times))} images)")
-    need = 4 if k == 1 else 3
+    if sys.with_bias:  # rank of eqs. 27-28 (measured): 1 feature 6 images, 2+ features 4 (two solutions)
+        need, rule = (6 if k == 1 else 4), "property 13, with the accelerometer bias"
+    else:
+        need, rule = (4 if k == 1 else 3), "theorem 1"
     if n_img < need:
-        return (f"unobservable: {k} feature{'s' if k > 1 else ''} need n_obs >= {need} images (theorem 1), "
+        return (f"unobservable: {k} feature{'s' if k > 1 else ''} need n_obs >= {need} images ({rule}), "
                 f"got {n_img}")
     n_eq, n_unknown = 2 * len(sys.mu), 3 * k + sys.m
     if n_eq < n_unknown - 1:  # one missing equation is the minimal case, |chi| = g closes it
@@ -124,14 +128,15 @@ def _ambiguity(result: LinearResult) -> str | None:
             f"positive depths {a.positive_depth:.2f}, {b.positive_depth:.2f}")
 
 
-def linear_solution(window: SingleWindow, with_bias: bool, constrain_gravity: bool, reweight: int = 2) -> Solution:
+def linear_solution(window: SingleWindow, with_bias: bool, constrain_gravity: bool, reweight: int = 2,
+                    bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA) -> Solution:
     """Run one linear method on a window and package the :class:`Solution` (all candidates in extra)."""
     start = time.perf_counter()
     sys = build_system(window, with_bias)
     reason = observability_status(window, sys)
     if reason:
         return failed(window, reason, start)
-    result = solve_linear(sys, window.gravity, constrain_gravity, reweight)
+    result = solve_linear(sys, window.gravity, constrain_gravity, reweight, bias_prior_sigma)
     if not result.candidates:
         return failed(window, result.status, start, condition_number=result.condition_number)
     cands = [_candidate_dict(window, sys, c) for c in result.candidates]
@@ -161,9 +166,11 @@ def constrained(window: SingleWindow, reweight: int = 2) -> Solution:
     return linear_solution(window, with_bias=False, constrain_gravity=True, reweight=reweight)
 
 
-def bias_method(window: SingleWindow, constrain_gravity: bool = True, reweight: int = 2) -> Solution:
-    """Accelerometer bias as three more linear unknowns (property 13, eqs. 27-28)."""
-    return linear_solution(window, with_bias=True, constrain_gravity=constrain_gravity, reweight=reweight)
+def bias_method(window: SingleWindow, constrain_gravity: bool = True, reweight: int = 2,
+                bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA) -> Solution:
+    """Accelerometer bias as three more linear unknowns (property 13, eqs. 27-28), with a weak zero-mean
+    prior (``bias_prior_sigma`` m/s^2; None for the plain least squares)."""
+    return linear_solution(window, True, constrain_gravity, reweight, bias_prior_sigma)
 
 
 def ml(window: SingleWindow, **kwargs) -> Solution:

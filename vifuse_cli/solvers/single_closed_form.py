@@ -186,8 +186,12 @@ class ReducedSystem:
         return self.feature_rhs - self.feature_gain @ y
 
 
-def reduce_system(sys: SingleSystem, weights: Array) -> ReducedSystem:
-    """Eliminate the features (3x3 blocks), stack the reduced rows, QR-factor them (vectorized)."""
+def reduce_system(sys: SingleSystem, weights: Array, bias_prior_sigma: float | None = None) -> ReducedSystem:
+    """Eliminate the features (3x3 blocks), stack the reduced rows, QR-factor them (vectorized).
+
+    ``bias_prior_sigma`` (m/s^2) adds the rows ``b_a / sigma_b = 0`` (a zero-mean Gaussian prior on the
+    accelerometer bias, as in MAP initializers); it is skipped when the bearings are exact (sigma = 0).
+    """
     mu, d, r = sys.mu, sys.design, sys.known
     n, m = len(mu), sys.m
     proj = np.eye(3)[None] - mu[:, :, None] * mu[:, None, :]
@@ -209,7 +213,12 @@ def reduce_system(sys: SingleSystem, weights: Array) -> ReducedSystem:
     rows[:, :, m] = r - frhs[sys.feature_slot]
     rows -= mu[:, :, None] * np.einsum("ni,nim->nm", mu, rows)[:, None, :]  # P_j
     rows *= sw
-    tri = np.linalg.qr(rows.reshape(3 * n, m + 1), mode="r")
+    stacked = rows.reshape(3 * n, m + 1)
+    if sys.with_bias and bias_prior_sigma and np.any(sys.sigma > 0):
+        prior = np.zeros((3, m + 1))
+        prior[:, 6:9] = np.eye(3) / bias_prior_sigma
+        stacked = np.vstack([stacked, prior])
+    tri = np.linalg.qr(stacked, mode="r")
     if tri.shape[0] < m + 1:  # fewer rows than columns
         tri = np.vstack([tri, np.zeros((m + 1 - tri.shape[0], m + 1))])
     return ReducedSystem(tri[:m, :m], tri[:m, m], float(tri[m, m] ** 2), frhs, gain, ratio)
@@ -441,15 +450,24 @@ def score_candidates(sys: SingleSystem, result: LinearResult) -> LinearResult:
     return result
 
 
-def solve_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2) -> LinearResult:
-    """Closed form (``constrain_gravity=False``) or |chi| = g exactly, with ``reweight`` depth passes."""
+BIAS_PRIOR_SIGMA = 0.1  # m/s^2: zero-mean prior on the accelerometer bias (MEMS biases are ~0.01-0.1 m/s^2)
+
+
+def solve_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2,
+                 bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA) -> LinearResult:
+    """Closed form (``constrain_gravity=False``) or |chi| = g exactly, with ``reweight`` depth passes.
+
+    With the bias, a quadrotor's nearly constant attitude makes ``chi`` and ``b_a`` nearly collinear
+    (``G ~ t^2/2 I``): without a prior the minimizer can flip gravity and put ``2 g`` into the bias.
+    """
     solver = solve_gravity_constrained if constrain_gravity else solve_unconstrained
-    result = solver(reduce_system(sys, depth_weights(sys, None)), gravity)
+    result = solver(reduce_system(sys, depth_weights(sys, None), bias_prior_sigma), gravity)
     for _ in range(reweight):
         if not result.candidates or len(result.candidates) > 1:
             break  # minimal cases are exact solutions of the equations: weights do not change them
         best = result.candidates[0]
-        again = solver(reduce_system(sys, depth_weights(sys, depths(sys, best.features, best.y))), gravity)
+        again = solver(reduce_system(sys, depth_weights(sys, depths(sys, best.features, best.y)), bias_prior_sigma),
+                       gravity)
         if not again.candidates:
             break
         result = again

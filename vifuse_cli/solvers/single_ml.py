@@ -1,0 +1,394 @@
+"""Maximum-likelihood refinement of the single-agent state on bearing angles (pure, no I/O).
+
+Model (problem.py conventions; t relative to tA, everything in N = body at tA)::
+
+    C'_j   = Exp(-H_j b_g) C_j                                    (gyro bias, first order in b_g)
+    p_j    = F_k - V_A t_j - chi_A t_j^2/2 - (beta_j + Jb_j b_g - G_j b_a) - C'_j c
+    q_j    = C'_j^T p_j                                           (the ray from the camera, in B)
+    r_j    = E_j q_j / |q_j| / sigma_j                            (E_j: 2x3 tangent basis at the measured b_j)
+
+``H = int C``, ``G = int H`` (accelerometer-bias Jacobians, exact when the preintegrator provides
+``rot_int_1`` / ``rot_dint_1``), ``Jb = int int [a]x H`` (first-order gyro-bias Jacobian of beta, computed
+here from the preintegrated values at the bearing times: ``Jv(t) = [vel(t)]x H(t) - int [vel]x C``,
+``Jb = int Jv``, trapezoid rule). Gravity lives on the sphere ``|chi| = g``: a 2-D tangent step and a
+retraction. Levenberg-Marquardt with the analytic Jacobian (numerical for b_g); the covariance is the
+inverse Gauss-Newton Hessian ``(J^T J)^-1`` mapped to the state at ``t_ref`` (V, chi, [b_a], [b_g], F_k),
+which is also the Cramer-Rao bound when evaluated at the truth (:func:`cramer_rao_bound`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vifuse_cli.geometry import hat, so3_exp
+from vifuse_cli.solvers.problem import SingleWindow, Solution
+from vifuse_cli.solvers.single_closed_form import (
+    BIAS_PRIOR_SIGMA,
+    bias_jacobians,
+    build_system,
+    rotation_integrals,
+    solve_linear,
+)
+
+Array = NDArray[np.float64]
+
+
+def _tangent_basis(v: Array) -> Array:
+    """(n, 2, 3) orthonormal rows spanning the plane orthogonal to each unit vector of ``v`` (n, 3)."""
+    helper = np.where(np.abs(v[:, :1]) < 0.9, np.array([1.0, 0, 0]), np.array([0, 1.0, 0]))
+    e1 = np.cross(v, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(v, e1)
+    return np.stack([e1, e2], axis=1)
+
+
+def gyro_bias_jacobians(times: Array, rot: Array, vel: Array, rot_int: Array) -> tuple[Array, Array]:
+    """First-order ``d vel/d b_g = [vel]x H - int [vel]x C`` and ``d beta/d b_g = int d vel/d b_g`` at
+    ``times`` from the values at those times only (trapezoid rule, ``C(0) = I``, ``vel(0) = 0``)."""
+    t = np.asarray(times, float)
+    order = np.argsort(t, kind="stable")
+    uniq, first, inverse = np.unique(t[order], return_index=True, return_inverse=True)
+    cu, vu = rot[order][first], vel[order][first]
+    if uniq[0] > 0:
+        uniq = np.concatenate([[0.0], uniq])
+        cu = np.concatenate([np.eye(3)[None], cu])
+        vu = np.concatenate([np.zeros((1, 3)), vu])
+        inverse = inverse + 1
+    hu, _ = rotation_integrals(uniq, cu)
+    dt = np.diff(uniq)[:, None, None]
+    vc = hat(vu) @ cu
+    int_vc = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(0.5 * dt * (vc[1:] + vc[:-1]), axis=0)])
+    jv = hat(vu) @ hu - int_vc
+    jb = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(0.5 * dt * (jv[1:] + jv[:-1]), axis=0)])
+    out_v, out_b = np.empty((len(t), 3, 3)), np.empty((len(t), 3, 3))
+    out_v[order], out_b[order] = jv[inverse], jb[inverse]
+    return out_v, out_b
+
+
+@dataclass
+class MlProblem:
+    """Everything the residual needs, precomputed once per window."""
+
+    times: Array
+    rot: Array
+    beta: Array
+    bearings: Array
+    basis: Array  # (n, 2, 3)
+    inv_sigma: Array
+    slot: NDArray[np.int64]
+    n_feat: int
+    centre: Array
+    gravity: float
+    h: Array
+    g: Array
+    jb: Array | None
+    use_accel_bias: bool
+    use_gyro_bias: bool
+    bias_prior_sigma: float | None = None  # zero-mean prior on b_a (residual b_a / sigma_b)
+
+    @property
+    def n_params(self) -> int:
+        return 3 * self.n_feat + 5 + 3 * self.use_accel_bias + 3 * self.use_gyro_bias
+
+
+def _unpack(prob: MlProblem, theta: Array, chi0: Array, basis: Array):
+    k = prob.n_feat
+    feats = theta[: 3 * k].reshape(k, 3)
+    vel = theta[3 * k: 3 * k + 3]
+    chi = chi0 + basis @ theta[3 * k + 3: 3 * k + 5]
+    chi = prob.gravity * chi / np.linalg.norm(chi)
+    i = 3 * k + 5
+    ba = theta[i: i + 3] if prob.use_accel_bias else np.zeros(3)
+    i += 3 * prob.use_accel_bias
+    bg = theta[i: i + 3] if prob.use_gyro_bias else np.zeros(3)
+    return feats, vel, chi, ba, bg
+
+
+def _rays(prob: MlProblem, feats: Array, vel: Array, chi: Array, ba: Array, bg: Array) -> tuple[Array, Array]:
+    """(q_j rays in B, C'_j)."""
+    t = prob.times
+    rot = prob.rot
+    beta = prob.beta - prob.g @ ba
+    if prob.use_gyro_bias:
+        rot = so3_exp(-(prob.h @ bg)) @ rot
+        beta = beta + prob.jb @ bg
+    p = feats[prob.slot] - np.outer(t, vel) - 0.5 * np.outer(t * t, chi) - beta - rot @ prob.centre
+    return np.einsum("nji,nj->ni", rot, p), rot
+
+
+def _residual(prob: MlProblem, q: Array, ba: Array) -> Array:
+    u = q / np.linalg.norm(q, axis=1, keepdims=True)
+    res = (np.einsum("nij,nj->ni", prob.basis, u) * prob.inv_sigma[:, None]).ravel()
+    if prob.use_accel_bias and prob.bias_prior_sigma:
+        res = np.concatenate([res, ba / prob.bias_prior_sigma])
+    return res
+
+
+def residual_and_jacobian(prob: MlProblem, theta: Array, chi0: Array, basis: Array) -> tuple[Array, Array]:
+    """Whitened bearing residuals (2n,) and their Jacobian (2n, p) at ``theta`` (tangent chart at chi0)."""
+    feats, vel, chi, ba, bg = _unpack(prob, theta, chi0, basis)
+    q, rot = _rays(prob, feats, vel, chi, ba, bg)
+    res = _residual(prob, q, ba)
+    nq = np.linalg.norm(q, axis=1)
+    u = q / nq[:, None]
+    proj = (np.eye(3)[None] - u[:, :, None] * u[:, None, :]) / nq[:, None, None]
+    jq = np.einsum("nij,njk->nik", prob.basis, proj) * prob.inv_sigma[:, None, None]  # (n,2,3)
+    jqr = np.einsum("nik,njk->nij", jq, rot)  # jq @ C'^T  (n,2,3)
+    n, k = len(prob.times), prob.n_feat
+    jac = np.zeros((n, 2, prob.n_params))
+    cols = 3 * prob.slot[:, None] + np.arange(3)[None, :]
+    rows = np.arange(n)[:, None]
+    for c in range(3):
+        jac[rows[:, 0], :, cols[:, c]] = jqr[:, :, c]
+    t = prob.times
+    jac[:, :, 3 * k: 3 * k + 3] = -t[:, None, None] * jqr
+    # d chi / d delta at the current point (retraction): g (I - chi chi^T/g^2) B / |chi0 + B delta|
+    raw = chi0 + basis @ theta[3 * k + 3: 3 * k + 5]
+    nr = np.linalg.norm(raw)
+    uc = raw / nr
+    dchi = prob.gravity * (np.eye(3) - np.outer(uc, uc)) @ basis / nr
+    jac[:, :, 3 * k + 3: 3 * k + 5] = -0.5 * (t * t)[:, None, None] * (jqr @ dchi)
+    i = 3 * k + 5
+    if prob.use_accel_bias:
+        jac[:, :, i: i + 3] = jqr @ prob.g
+        i += 3
+    if prob.use_gyro_bias:
+        eps = 1e-6
+        for c in range(3):
+            d = np.zeros_like(theta)
+            d[i + c] = eps
+            fp = _residual(prob, _rays(prob, *_unpack(prob, theta + d, chi0, basis))[0], ba)
+            fm = _residual(prob, _rays(prob, *_unpack(prob, theta - d, chi0, basis))[0], ba)
+            jac[:, :, i + c] = ((fp[:2 * n] - fm[:2 * n]) / (2 * eps)).reshape(n, 2)
+    jac = jac.reshape(2 * n, -1)
+    if len(res) > 2 * n:
+        prior = np.zeros((3, jac.shape[1]))
+        prior[:, 3 * k + 5: 3 * k + 8] = np.eye(3) / prob.bias_prior_sigma
+        jac = np.vstack([jac, prior])
+    return res, jac
+
+
+def _sphere_basis(chi: Array) -> Array:
+    return _tangent_basis((chi / np.linalg.norm(chi))[None])[0].T  # (3, 2)
+
+
+@dataclass
+class MlResult:
+    features_n: Array
+    velocity_n: Array
+    gravity_n: Array
+    accel_bias: Array
+    gyro_bias: Array
+    cost: float
+    iterations: int
+    hessian: Array
+    converged: bool
+
+
+def make_problem(window: SingleWindow, used: NDArray[np.int64], accel_bias: bool, gyro_bias: bool,
+                 bias_prior_sigma: float | None = None) -> MlProblem:
+    imu = window.imu
+    index = np.asarray(window.feature_index)
+    slot_of = np.full(len(window.feature_ids), -1, dtype=np.int64)
+    slot_of[used] = np.arange(len(used))
+    keep = slot_of[index] >= 0
+    h, g, _, _, _ = bias_jacobians(window)
+    jb = None
+    if gyro_bias:
+        _, jb = gyro_bias_jacobians(imu.times, imu.rot_1, imu.vel_1, h)
+        jb = jb[keep]
+    b = np.asarray(window.bearings, float)[keep]
+    sig = np.asarray(window.sigma_rad, float)[keep]
+    prior = bias_prior_sigma if np.any(sig > 0) else None  # exact bearings: the data decide
+    sig = np.where(sig > 0, sig, 1.0)
+    return MlProblem(np.asarray(imu.times, float)[keep], imu.rot_1[keep], imu.beta_1[keep], b, _tangent_basis(b),
+                     1.0 / sig, slot_of[index][keep], len(used), np.asarray(window.camera_centre, float),
+                     window.gravity, h[keep], g[keep], jb, accel_bias, gyro_bias, prior)
+
+
+def refine(prob: MlProblem, features_n: Array, velocity_n: Array, gravity_n: Array, accel_bias: Array | None = None,
+           gyro_bias: Array | None = None, max_iterations: int = 30) -> MlResult:
+    """Levenberg-Marquardt on the whitened bearing residuals from an initial state (in N)."""
+    chi0 = prob.gravity * gravity_n / np.linalg.norm(gravity_n)
+    basis = _sphere_basis(chi0)
+    parts = [np.asarray(features_n, float).ravel(), np.asarray(velocity_n, float), np.zeros(2)]
+    if prob.use_accel_bias:
+        parts.append(np.zeros(3) if accel_bias is None else np.asarray(accel_bias, float))
+    if prob.use_gyro_bias:
+        parts.append(np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, float))
+    theta = np.concatenate(parts)
+    res, jac = residual_and_jacobian(prob, theta, chi0, basis)
+    cost = float(res @ res)
+    damping = 1e-4
+    converged = False
+    it = 0
+    for it in range(1, max_iterations + 1):
+        jtj = jac.T @ jac
+        grad = jac.T @ res
+        diag = np.diag(jtj).copy()
+        diag[diag <= 0] = 1.0
+        improved = False
+        for _ in range(12):
+            try:
+                step = -np.linalg.solve(jtj + damping * np.diag(diag), grad)
+            except np.linalg.LinAlgError:
+                damping *= 10
+                continue
+            trial = theta + step
+            # re-chart gravity at the new point
+            _, _, chi_t, _, _ = _unpack(prob, trial, chi0, basis)
+            trial_chart = trial.copy()
+            k = prob.n_feat
+            trial_chart[3 * k + 3: 3 * k + 5] = 0.0
+            basis_t = _sphere_basis(chi_t)
+            res_t, jac_t = residual_and_jacobian(prob, trial_chart, chi_t, basis_t)
+            cost_t = float(res_t @ res_t)
+            if cost_t <= cost:
+                small = np.linalg.norm(step) <= 1e-12 * (1.0 + np.linalg.norm(theta)) or cost - cost_t <= 1e-15 * cost
+                theta, chi0, basis, res, jac, cost = trial_chart, chi_t, basis_t, res_t, jac_t, cost_t
+                damping = max(damping / 10, 1e-12)
+                improved = True
+                if small:
+                    converged = True
+                break
+            damping *= 10
+        if not improved:
+            converged = True  # no descent possible: at a minimum to machine precision
+            break
+        if converged:
+            break
+    feats, vel, chi, ba, bg = _unpack(prob, theta, chi0, basis)
+    return MlResult(feats, vel, chi, ba, bg, cost, it, jac.T @ jac, converged)
+
+
+def _theta_from(prob: MlProblem, feats: Array, vel: Array, ba: Array, bg: Array) -> Array:
+    parts = [feats.ravel(), vel, np.zeros(2)]
+    if prob.use_accel_bias:
+        parts.append(ba)
+    if prob.use_gyro_bias:
+        parts.append(bg)
+    return np.concatenate(parts)
+
+
+def reference_state(window: SingleWindow, prob: MlProblem, feats: Array, vel: Array, chi: Array, ba: Array,
+                    bg: Array) -> Array:
+    """State vector at t_ref [V (3), chi (3), (b_a), (b_g), F_k (3K')] in B from the N unknowns."""
+    ref = window.reference
+    _, _, h_ref, g_ref, _ = bias_jacobians(window)
+    c = ref.rot_1[0]
+    t = float(ref.times[0])
+    beta = ref.beta_1[0] - g_ref @ ba
+    v = ref.vel_1[0] - h_ref @ ba
+    if prob.use_gyro_bias:
+        imu = window.imu
+        times = np.concatenate([imu.times, ref.times[:1]])
+        hh, _ = rotation_integrals(times, np.concatenate([imu.rot_1, ref.rot_1[:1]]))
+        jv, jb = gyro_bias_jacobians(times, np.concatenate([imu.rot_1, ref.rot_1[:1]]),
+                                     np.concatenate([imu.vel_1, ref.vel_1[:1]]), hh)
+        c = so3_exp(-(h_ref @ bg)) @ c
+        beta = beta + jb[-1] @ bg
+        v = v + jv[-1] @ bg
+    disp = vel * t + 0.5 * chi * t * t + beta
+    parts = [c.T @ (vel + chi * t + v), c.T @ chi]
+    if prob.use_accel_bias:
+        parts.append(ba)
+    if prob.use_gyro_bias:
+        parts.append(bg)
+    parts.append(((feats - disp) @ c).ravel())
+    return np.concatenate(parts)
+
+
+def state_covariance(window: SingleWindow, prob: MlProblem, result: MlResult) -> Array:
+    """Covariance of the state at t_ref from the inverse Gauss-Newton Hessian (in the sphere chart)."""
+    chi0 = result.gravity_n
+    basis = _sphere_basis(chi0)
+    theta = _theta_from(prob, result.features_n, result.velocity_n, result.accel_bias, result.gyro_bias)
+    _, jac = residual_and_jacobian(prob, theta, chi0, basis)
+    return _map_covariance(window, prob, theta, chi0, basis, jac)
+
+
+def _map_covariance(window, prob, theta, chi0, basis, jac) -> Array:
+    cov_theta = np.linalg.pinv(jac.T @ jac)
+    eps = 1e-6
+    f0 = reference_state(window, prob, *_unpack(prob, theta, chi0, basis))
+    jm = np.empty((len(f0), len(theta)))
+    for i in range(len(theta)):
+        d = np.zeros_like(theta)
+        d[i] = eps
+        fp = reference_state(window, prob, *_unpack(prob, theta + d, chi0, basis))
+        fm = reference_state(window, prob, *_unpack(prob, theta - d, chi0, basis))
+        jm[:, i] = (fp - fm) / (2 * eps)
+    return jm @ cov_theta @ jm.T
+
+
+def cramer_rao_bound(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
+                     accel_bias: bool = True, gyro_bias: bool = False, bias_prior_sigma: float | None = None) -> Array:
+    """Cramer-Rao bound (bearing noise only, IMU taken as exact, biases unknown) of the state at t_ref
+    [V, chi, (b_a), (b_g), F_k] at the true window-start unknowns (N frame), all features used.
+    ``bias_prior_sigma`` adds the prior's information ``I / sigma_b^2`` (the bound of the MAP estimate)."""
+    used = np.arange(len(window.feature_ids))
+    prob = make_problem(window, used, accel_bias, gyro_bias, bias_prior_sigma)
+    chi0 = window.gravity * gravity_n / np.linalg.norm(gravity_n)
+    basis = _sphere_basis(chi0)
+    theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), np.zeros(3), np.zeros(3))
+    _, jac = residual_and_jacobian(prob, theta, chi0, basis)
+    return _map_covariance(window, prob, theta, chi0, basis, jac)
+
+
+def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool = False,
+              max_iterations: int = 30, bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA) -> Solution:
+    """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
+    refine by Levenberg-Marquardt, report the state at t_ref with its covariance."""
+    from vifuse_cli.solvers.single_agent import failed, observability_status, summarize
+
+    start = time.perf_counter()
+    sys = build_system(window, with_bias=estimate_accel_bias)
+    reason = observability_status(window, sys)
+    if reason and estimate_accel_bias:
+        sys0 = build_system(window, with_bias=False)
+        if observability_status(window, sys0) is None:
+            return failed(window, reason + "; use estimate_accel_bias=False", start)
+    if reason:
+        return failed(window, reason, start)
+    lin = solve_linear(sys, window.gravity, constrain_gravity=True, bias_prior_sigma=bias_prior_sigma)
+    if not lin.candidates:
+        return failed(window, lin.status, start)
+    prob = make_problem(window, sys.used_features, estimate_accel_bias, estimate_gyro_bias, bias_prior_sigma)
+    results = []
+    for cand in lin.candidates:
+        ba0 = cand.y[6:9] if estimate_accel_bias else None
+        results.append(refine(prob, cand.features, cand.y[0:3], cand.y[3:6], ba0, None, max_iterations))
+    results.sort(key=lambda r: r.cost)
+    best = results[0]
+    theta = _theta_from(prob, best.features_n, best.velocity_n, best.accel_bias, best.gyro_bias)
+    state = reference_state(window, prob, best.features_n, best.velocity_n, best.gravity_n, best.accel_bias,
+                            best.gyro_bias)
+    basis = _sphere_basis(best.gravity_n)
+    _, jac = residual_and_jacobian(prob, theta, best.gravity_n, basis)
+    cov = _map_covariance(window, prob, theta, best.gravity_n, basis, jac)
+    i = 6
+    ba = state[i:i + 3] if estimate_accel_bias else None
+    i += 3 * estimate_accel_bias
+    bg = state[i:i + 3] if estimate_gyro_bias else None
+    i += 3 * estimate_gyro_bias
+    feats = np.full((len(window.feature_ids), 3), np.nan)
+    feats[sys.used_features] = state[i:].reshape(-1, 3)
+    n = len(prob.times)
+    sol = Solution(status="ok" if best.converged else f"not converged after {best.iterations} iterations",
+                   velocity=state[0:3], gravity=state[3:6], features=feats, accel_bias=ba, gyro_bias=bg,
+                   candidate_costs=[r.cost for r in results],
+                   residual_rms_rad=float(np.sqrt(best.cost / (2 * n)) * np.median(1.0 / prob.inv_sigma)),
+                   covariance=cov, condition_number=float(np.linalg.cond(best.hessian)))
+    order = ["vx", "vy", "vz", "gx", "gy", "gz"] + (["bax", "bay", "baz"] if estimate_accel_bias else []) \
+        + (["bgx", "bgy", "bgz"] if estimate_gyro_bias else []) \
+        + [f"{window.feature_ids[k]}.{a}" for k in sys.used_features for a in "xyz"]
+    sol.extra.update(covariance_order=order, iterations=best.iterations, n_images=sys.n_images,
+                     n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
+                     exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost, note=lin.note)
+    summarize(sol)
+    sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
+    return sol
