@@ -41,12 +41,28 @@ def _base_row(window_id, solver, method, observer, target, t_ref_ns):
             "residual_rms_rad": 1e-3, "condition_number": 10.0, "runtime_us": 50.0}
 
 
+def _truth_table(flight, rate_hz=200.0):
+    t_ns = np.round(np.arange(0.0, flight.duration, 1.0 / rate_hz) * 1e9).astype(np.int64)
+    frames = []
+    for name, st in flight.state(t_ns * 1e-9).items():
+        q = matrix_to_quat(st.rotation)
+        cols = {"agent": name, "t_ns": t_ns}
+        for j, ax in enumerate("xyz"):
+            cols.update({f"p{ax}": st.position[:, j], f"v{ax}": st.velocity[:, j], f"a{ax}": st.acceleration[:, j],
+                         f"w{ax}": st.omega_b[:, j], f"bg{ax}": 0.0, f"ba{ax}": 0.0})
+        cols.update(qx=q[:, 0], qy=q[:, 1], qz=q[:, 2], qw=q[:, 3])
+        frames.append(pd.DataFrame(cols))
+    return pd.concat(frames, ignore_index=True)
+
+
 def make_dataset(folder, shift_mocap_s: float = 0.0):
     """A small dataset: two drones, mocap at 120 Hz with an occlusion, windows, coop and single solutions."""
     flight = random_flight(np.random.default_rng(5), duration=12.0)
     a, b = flight.names
     _rig(folder, flight.names)
-    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=1e-4, rng=np.random.default_rng(2))
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=1e-4,
+                            sigma_rotation_rad=np.radians(0.005), rng=np.random.default_rng(2))
+    write_table(_truth_table(flight), folder, "truth")  # a simulator recording carries its exact truth
     t = mocap["t_ns"] * 1e-9
     mocap = mocap[~((mocap["agent"] == b) & (t > GAP[0]) & (t < GAP[1]))]
     mocap = mocap.assign(t_ns=mocap["t_ns"] + int(shift_mocap_s * 1e9))
@@ -125,6 +141,17 @@ def test_summary_counts_and_errors(evaluated):
     # per feature: one feature 5 % too far, one exact -> half of the values near 5, half near 0
     d = single["errors"]["distance_pct"]
     assert d["n"] == 2 * single["evaluated"] and d["max"] == pytest.approx(5.0, abs=0.05)
+
+
+def test_mocap_truth_equals_simulator_truth(evaluated):
+    """Issue 8 'Done when': on a simulator recording, evaluate's truth equals the exact truth within
+    1 mm, 0.05 deg and 1 cm/s (here: 120 Hz mocap, 0.1 mm / 0.005 deg noise, non-identity T_B_M)."""
+    _, summary = evaluated
+    check = summary["truth_check"]
+    assert check["rows"] == 3 * len(WINDOW_TIMES) - 2  # every row with truth, coop and single
+    assert check["position_mm_max"] < 1.0 and check["velocity_cms_max"] < 1.0
+    assert check["rotation_deg_max"] < 0.05 and check["gravity_deg_max"] < 0.05
+    assert any(n.startswith("simulator recording") for n in summary["notes"])
 
 
 def test_windows_table(evaluated):

@@ -8,6 +8,7 @@ and writes the results. Truth comes from :mod:`vifuse_cli.evaluate.truth`, error
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,6 +20,7 @@ from vifuse_cli.evaluate import metrics
 from vifuse_cli.evaluate.truth import (
     NS,
     BodyTrack,
+    TruthAt,
     TruthConfig,
     coop_truth,
     local_polynomial,
@@ -28,6 +30,7 @@ from vifuse_cli.evaluate.truth import (
 from vifuse_cli.geometry import matrix_to_quat, quat_to_matrix, roll_pitch_from_gravity
 
 Array = NDArray[np.float64]
+TruthAtFn = Callable[[Array], TruthAt]
 EXCITATION_RATE_HZ = 25.0
 LANDMARK_ID = re.compile(r"^(?:landmark:)?(\d+)$")
 
@@ -96,8 +99,6 @@ def _vec(df: pd.DataFrame, cols: list[str]) -> Array:
 
 
 def _agent_truth(tracks: dict[str, BodyTrack], agent: str | None, t_s: Array, config: TruthConfig):
-    from vifuse_cli.evaluate.truth import TruthAt
-
     if agent is None or agent not in tracks:
         m = len(t_s)
         reason = f"no motion capture for agent {agent}" if agent else "no agent named in the solution"
@@ -237,12 +238,10 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     feature_match: list[str | None] = [None] * n
     status_ok = out["solution_status"].to_numpy() == "ok"
 
-    def take(agent: str | None, rows: NDArray[np.int64]):
+    def take(agent: str | None, rows: NDArray[np.int64]) -> TruthAt:
         info = truth_rows[agent]
         j = np.array([info["index"][int(r)] for r in rows], dtype=np.int64)
         tr = info["truth"]
-        from vifuse_cli.evaluate.truth import TruthAt
-
         return TruthAt(tr.times[j], tr.position[j], tr.velocity[j], tr.acceleration[j], tr.rotation[j],
                        [tr.reasons[k] for k in j])
 
@@ -396,3 +395,45 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     out["n_candidates"] = (pd.array(sol["n_candidates"], dtype="Int32") if "n_candidates" in sol.columns
                            else pd.array([pd.NA] * n, dtype="Int32"))
     return out.sort_values(["solver", "method", "window_id", "observer"], kind="stable").reset_index(drop=True)
+
+
+def truth_check(table: pd.DataFrame, simulator: dict[str, TruthAtFn], gravity: float) -> dict:
+    """Compare the mocap-derived truth of every row with the simulator's exact truth.
+
+    ``simulator`` maps agent -> function(t_query_s) -> TruthAt (see :func:`truth.sampled_truth_at`).
+    Returns the number of rows compared and the largest deviations: position (coop P) in mm,
+    velocity (coop V and single V) in cm/s, rotation (coop R) and gravity direction (single chi) in deg.
+    """
+    rows = table[table["has_truth"]]
+    pos_err: list[float] = []
+    vel_err: list[float] = []
+    rot_err: list[float] = []
+    grav_err: list[float] = []
+    compared = 0
+    for (solver, obs, tgt), sub in rows.groupby(["solver", "observer", rows["target"].fillna("")], sort=False):
+        t = sub["t_ref_ns"].to_numpy(dtype=float) * NS
+        if obs not in simulator or (solver == "coop" and tgt not in simulator):
+            continue
+        a = simulator[obs](t)
+        v_true = sub[["true_vx", "true_vy", "true_vz"]].to_numpy(dtype=float)
+        if solver == "coop":
+            b = simulator[tgt](t)
+            p, v, r, _ = coop_truth(a, b)
+            pos_err += list(np.linalg.norm(p - sub[["true_px", "true_py", "true_pz"]].to_numpy(dtype=float), axis=1))
+            q = sub[["true_qx", "true_qy", "true_qz", "true_qw"]].to_numpy(dtype=float)
+            rot_err += list(metrics.rotation_error(quat_to_matrix(q), r))
+        else:
+            st = single_truth(a, gravity)
+            v = st.velocity
+            grav_err += list(metrics.direction_error_deg(sub[["true_gx", "true_gy", "true_gz"]].to_numpy(dtype=float),
+                                                         st.gravity))
+        vel_err += list(np.linalg.norm(v - v_true, axis=1))
+        compared += len(sub)
+
+    def worst(values: list[float], scale: float) -> float | None:
+        v = np.asarray(values, dtype=float)
+        v = v[np.isfinite(v)]
+        return float(v.max() * scale) if v.size else None
+
+    return {"rows": compared, "position_mm_max": worst(pos_err, 1e3), "velocity_cms_max": worst(vel_err, 1e2),
+            "rotation_deg_max": worst(rot_err, 1.0), "gravity_deg_max": worst(grav_err, 1.0)}

@@ -19,6 +19,9 @@ LABELS = {
     "velocity_mps": "velocity m/s", "rotation_deg": "rotation deg", "roll_deg": "roll deg",
     "pitch_deg": "pitch deg", "gravity_deg": "gravity deg", "distance_pct": "distance %",
 }
+# windows.parquet diagnostics shown first in the worst-window tables (Properties 1, 2 and 8 of the papers)
+PREFERRED_WINDOW_DIAGNOSTICS = ("window_n_bearings_1", "window_n_bearings_2", "window_rel_accel_mean_lower",
+                                "window_accel_1_mean", "window_bearing_spread_1_deg")
 SOLVER_TITLES = {"coop": "Cooperative (B1 observes B2): relative P, V, R in B1",
                  "single": "Single agent: V, gravity, roll/pitch, feature distances in B"}
 
@@ -124,8 +127,11 @@ def markdown_report(table: pd.DataFrame, summary: dict, t0_s: float, plots: list
         if primary and len(sub):
             worst = sub.sort_values(primary, ascending=False).head(n_worst)
             diag = ["accel_mps2", "accel_rms_mps2", "residual_rms_rad", "condition_number"]
-            diag += [c for c in table.columns if c.startswith("window_") and c not in ("window_id", "window_status")][:4]
-            head = ["method", "window", "t_ref s", LABELS[primary]] + [LABELS[k] for k in keys if k != primary][:3] + diag
+            window_cols = [c for c in table.columns if c.startswith("window_") and c not in ("window_id", "window_status")]
+            preferred = [c for c in PREFERRED_WINDOW_DIAGNOSTICS if c in window_cols]
+            diag += (preferred or window_cols)[:4]
+            head = (["method", "window", "t_ref s", LABELS[primary]] + [LABELS[k] for k in keys if k != primary][:3]
+                    + [c.removeprefix("window_") for c in diag])
             rows = []
             for _, r in worst.iterrows():
                 rows.append([f"`{r['method']}`", str(r["window_id"]), f"{r['t_ref_ns'] * 1e-9 - t0_s:.2f}",

@@ -27,9 +27,9 @@ import pyarrow.parquet as pq
 
 from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.evaluate import plots
-from vifuse_cli.evaluate.evaluation import EvaluationInputs, evaluate_windows, excitation_grid
+from vifuse_cli.evaluate.evaluation import EvaluationInputs, evaluate_windows, excitation_grid, truth_check
 from vifuse_cli.evaluate.report import build_summary, console_table, markdown_report, write_tum
-from vifuse_cli.evaluate.truth import NS, BodyTrack, TruthConfig, make_track
+from vifuse_cli.evaluate.truth import NS, BodyTrack, TruthConfig, make_track, sampled_truth_at
 from vifuse_cli.io.rig import Rig, load_rig
 from vifuse_cli.io.store import atomic_path, read_table
 from vifuse_cli.log import logger
@@ -101,6 +101,24 @@ def _evaluation_arrow(table: pd.DataFrame) -> pa.Table:
     return arrow.replace_schema_metadata(schema.arrow().metadata)
 
 
+def _simulator_check(out: Path, table: pd.DataFrame, gravity: float) -> dict | None:
+    """When the dataset is a simulator recording (it has a ``truth`` table), check the mocap truth against it."""
+    if not (out / "truth.parquet").exists():
+        return None
+    truth = read_table(out, "truth").to_pandas()
+    simulator = {}
+    for agent, rows in truth.groupby("agent", sort=False):
+        def fn(t_query, rows=rows, agent=agent):
+            return sampled_truth_at(str(agent), rows["t_ns"], rows[["px", "py", "pz"]], rows[["vx", "vy", "vz"]],
+                                    rows[["ax", "ay", "az"]], rows[["qx", "qy", "qz", "qw"]], t_query)
+        simulator[str(agent)] = fn
+    return truth_check(table, simulator, gravity)
+
+
+def _num(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3g}"
+
+
 def _best_method(summary: dict) -> str | None:
     coop = summary["solvers"].get("coop", {})
     scored = [(e["errors"]["position_m"]["median"], m) for m, e in coop.items()
@@ -161,7 +179,14 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
         plot_note = "plots skipped: matplotlib is not installed (pip install 'vifuse[plots]')"
     elif not plots_enabled:
         plot_note = "plots skipped (disabled)"
+    check = _simulator_check(out, table, rig.gravity)
+    if check is not None:
+        notes.append(f"simulator recording: the mocap-derived truth of {check['rows']} rows deviates from the exact "
+                     f"truth by at most {_num(check['position_mm_max'])} mm (P), {_num(check['velocity_cms_max'])} cm/s (V), "
+                     f"{_num(check['rotation_deg_max'])} deg (R), {_num(check['gravity_deg_max'])} deg (gravity)")
     summary = build_summary(table, out, config.describe(), notes, files)
+    if check is not None:
+        summary["truth_check"] = check
     solvers_present = list(summary["solvers"])
     plot_files: list[str] = []
     if have_mpl:

@@ -261,3 +261,38 @@ def single_truth(state: TruthAt, gravity: float, landmarks_w: ArrayLike | None =
         rel = lm[None, :, :] - state.position[:, None, :]
         features = np.einsum("nij,nkj->nki", rt, rel)
     return SingleTruth(v, chi, roll, pitch, features)
+
+
+def sampled_truth_at(agent: str, t_ns: ArrayLike, position: ArrayLike, velocity: ArrayLike,
+                     acceleration: ArrayLike, q_w_b: ArrayLike, t_query_s: ArrayLike) -> TruthAt:
+    """Interpolate a densely sampled exact truth (the simulator's ``truth`` table) at ``t_query_s``.
+
+    Position: cubic Hermite from (p, v); velocity: cubic Hermite from (v, a); rotation: SLERP. At
+    200 Hz this is exact to well below a micrometre, so it can check the mocap-derived truth.
+    Queries outside the sampled range get a reason.
+    """
+    t = np.asarray(t_ns, dtype=np.int64).astype(float) * NS
+    p = np.asarray(position, dtype=float).reshape(-1, 3)
+    v = np.asarray(velocity, dtype=float).reshape(-1, 3)
+    a = np.asarray(acceleration, dtype=float).reshape(-1, 3)
+    r = quat_to_matrix(np.asarray(q_w_b, dtype=float).reshape(-1, 4))
+    tq = np.atleast_1d(np.asarray(t_query_s, dtype=float))
+    m = tq.shape[0]
+    out = TruthAt(tq, np.full((m, 3), np.nan), np.full((m, 3), np.nan), np.full((m, 3), np.nan),
+                  np.full((m, 3, 3), np.nan), [None] * m)
+    if t.size < 2:
+        out.reasons = [f"no simulator truth for agent {agent}"] * m
+        return out
+    inside = (tq >= t[0]) & (tq <= t[-1])
+    for i in np.flatnonzero(~inside):
+        out.reasons[i] = f"t_ref outside the simulator truth of agent {agent}"
+    g = np.flatnonzero(inside)
+    k = np.clip(np.searchsorted(t, tq[g], side="right"), 1, t.size - 1)
+    h = (t[k] - t[k - 1])[:, None]
+    s = ((tq[g] - t[k - 1]) / h[:, 0])[:, None]
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    out.position[g] = h00 * p[k - 1] + h10 * h * v[k - 1] + h01 * p[k] + h11 * h * v[k]
+    out.velocity[g] = h00 * v[k - 1] + h10 * h * a[k - 1] + h01 * v[k] + h11 * h * a[k]
+    out.acceleration[g] = (1 - s) * a[k - 1] + s * a[k]
+    out.rotation[g] = slerp(r[k - 1], r[k], s[:, 0])
+    return out
