@@ -217,6 +217,14 @@ def test_methods_filter_and_errors(tmp_path):
     assert list(summary["solvers"]) == ["coop"] and list(summary["solvers"]["coop"]) == ["scaled"]
     with pytest.raises(UsageError, match="unknown method"):
         evaluate_dataset(tmp_path, methods="nope")
+    # without windows.parquet: still evaluated, window spans unknown and said so
+    (tmp_path / "windows.parquet").unlink()
+    summary = evaluate_dataset(tmp_path, methods="closed-form", plots_enabled=False)
+    assert summary["solvers"]["single"]["closed-form"]["evaluated"] == len(WINDOW_TIMES) - 1
+    assert any("windows.parquet not found" in n for n in summary["notes"])
+    df = pd.read_parquet(tmp_path / "evaluation" / "windows.parquet")
+    assert df["t_start_ns"].isna().all() and df["accel_rms_mps2"].isna().all() and df["accel_mps2"].notna().all()
+    assert not (tmp_path / "evaluation" / "tum").exists()
 
 
 def test_no_overlap_is_a_clear_error_and_keeps_previous_output(tmp_path):
@@ -241,5 +249,10 @@ def test_cli_json_and_console_table(tmp_path):
     assert not list((tmp_path / "evaluation").glob("*.png"))
     bad = run_cli("evaluate", tmp_path, "--methods", "bogus")
     assert_user_error(bad, 2, "--methods", "bogus", "exact")
-    missing = run_cli("evaluate", tmp_path / "nowhere")
-    assert_user_error(missing, 3, "nowhere")
+    with pytest.raises(DatasetError, match="nowhere: dataset folder not found"):
+        evaluate_dataset(tmp_path / "nowhere")
+    import shutil
+
+    shutil.rmtree(tmp_path / "mocap.parquet")
+    with pytest.raises(DatasetError, match="mocap"):
+        evaluate_dataset(tmp_path)

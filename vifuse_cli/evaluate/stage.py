@@ -172,7 +172,10 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     t0 = min((tr.times[0] for tr in tracks.values() if len(tr)), default=0.0)
     files = {"windows.parquet": "one row per window and method (schemas/evaluation.schema.json)",
              "summary.json": "counts and error statistics per solver and method (schemas/summary.jsonschema.json)",
-             "report.md": "this report", "tum/": "relative poses of B2 in B1, TUM format (evo_ape tum truth est)"}
+             "report.md": "this report"}
+    if (table["solver"] == "coop").any():
+        files["tum/"] = ("relative poses of B2 in B1, TUM format: "
+                         "evo_ape tum tum/truth_<B1>-<B2>.tum tum/coop_<method>_<B1>-<B2>.tum")
     plot_note = None
     have_mpl = plots_enabled and plots.matplotlib_available()
     if plots_enabled and not have_mpl:
