@@ -256,3 +256,14 @@ def test_cli_json_and_console_table(tmp_path):
     shutil.rmtree(tmp_path / "mocap.parquet")
     with pytest.raises(DatasetError, match="mocap"):
         evaluate_dataset(tmp_path)
+
+
+def test_without_matplotlib_plots_are_skipped_and_said_so(tmp_path, monkeypatch):
+    from vifuse_cli.evaluate import plots
+
+    make_dataset(tmp_path)
+    monkeypatch.setattr(plots, "matplotlib_available", lambda: False)
+    summary = evaluate_dataset(tmp_path, methods="exact")
+    assert any("matplotlib is not installed" in n for n in summary["notes"])
+    assert not list((tmp_path / "evaluation").glob("*.png"))
+    assert "plots skipped: matplotlib is not installed" in (tmp_path / "evaluation" / "report.md").read_text()
