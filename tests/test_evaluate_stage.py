@@ -249,6 +249,8 @@ def test_cli_json_and_console_table(tmp_path):
     assert not list((tmp_path / "evaluation").glob("*.png"))
     bad = run_cli("evaluate", tmp_path, "--methods", "bogus")
     assert_user_error(bad, 2, "--methods", "bogus", "exact")
+    bad = run_cli("evaluate", tmp_path, "--truth-window", "-5")
+    assert_user_error(bad, 2, "--truth-window", "-5")
     with pytest.raises(DatasetError, match="nowhere: dataset folder not found"):
         evaluate_dataset(tmp_path / "nowhere")
     import shutil
@@ -267,3 +269,16 @@ def test_without_matplotlib_plots_are_skipped_and_said_so(tmp_path, monkeypatch)
     assert any("matplotlib is not installed" in n for n in summary["notes"])
     assert not list((tmp_path / "evaluation").glob("*.png"))
     assert "plots skipped: matplotlib is not installed" in (tmp_path / "evaluation" / "report.md").read_text()
+
+
+def test_truth_options(tmp_path):
+    from vifuse_cli.evaluate import truth_config
+
+    make_dataset(tmp_path)
+    cfg = truth_config(truth_window_ms=100, rotation_window_ms=0, max_gap_ms=20)
+    assert (cfg.half_width, cfg.rotation, cfg.max_gap) == (0.05, "slerp", 0.02)
+    summary = evaluate_dataset(tmp_path, methods="exact", plots_enabled=False, config=cfg)
+    assert summary["truth"]["rotation"].startswith("SLERP between the bracketing mocap samples")
+    assert summary["truth"]["max_gap_ms"] == 20.0
+    with pytest.raises(UsageError, match="--rotation-window"):
+        truth_config(rotation_window_ms=-1)

@@ -122,6 +122,29 @@ def test_noisy_mocap_truth_within_1mm_005deg_1cms(flight):
     assert fd_err.max() > 2e-2
 
 
+def test_simulator_level_noise(flight):
+    """At the simulator's mocap noise (120 Hz, 0.3 mm and 0.06 deg per axis per sample) the velocity
+    truth stays within 1 cm/s everywhere; P and R are limited by the orientation noise of B1
+    (|P| d_theta): R within 0.05 deg in the median, P within 0.05 deg of arc (|dP| / |P|) in the median,
+    i.e. about 1 mm at 3-4 m, and a few mm / under 0.1 deg at worst."""
+    rng = np.random.default_rng(5)
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=3e-4, sigma_rotation_rad=1e-3, rng=rng)
+    tracks = _tracks(mocap)
+    tq = rng.uniform(4.0, 9.5, 200)
+    a, b = (truth_at(tracks[n], tq) for n in flight.names)
+    p, v, r, _ = coop_truth(a, b)
+    _, p_x, v_x, r_x = _exact(flight, tq)
+    p_err, v_err, r_err = np.linalg.norm(p - p_x, axis=1), np.linalg.norm(v - v_x, axis=1), rotation_error_deg(r, r_x)
+    assert v_err.max() < 1e-2
+    arc_deg = np.degrees(p_err / np.linalg.norm(p_x, axis=1))
+    assert np.median(arc_deg) < 0.05 and np.median(r_err) < 0.05
+    assert p_err.max() < 5e-3 and r_err.max() < 0.1
+    # the smoothing is what makes this possible: plain SLERP of the noisy samples is 2-3x worse
+    a_s, b_s = (truth_at(tracks[n], tq, TruthConfig(rotation="slerp")) for n in flight.names)
+    r_slerp = rotation_error_deg(coop_truth(a_s, b_s)[2], r_x)
+    assert np.median(r_slerp) > 2 * np.median(r_err)
+
+
 def test_single_agent_truth(flight):
     mocap = synthetic_mocap(flight, T_B_M, rate_hz=200.0)
     tracks = _tracks(mocap)

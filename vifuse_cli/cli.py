@@ -165,11 +165,15 @@ def evaluate(
     methods: Annotated[str, typer.Option(help="Comma-separated methods to evaluate, or all.")] = "all",
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout.")] = False,
     plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Write PNG plots (needs matplotlib).")] = True,
+    truth_window: Annotated[float, typer.Option(help="Mocap position/velocity fit window in ms (full width).")] = 400.0,
+    rotation_window: Annotated[float, typer.Option(help="Mocap rotation smoothing window in ms (0 = plain SLERP).")] = 600.0,
+    max_gap: Annotated[float, typer.Option(help="Largest mocap gap around t_ref in ms; wider gaps give no_truth.")] = 50.0,
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
-    from vifuse_cli.evaluate import evaluate_dataset
+    from vifuse_cli.evaluate import evaluate_dataset, truth_config
 
-    evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots)
+    evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots,
+                     config=truth_config(truth_window, rotation_window, max_gap))
 
 
 @app.command()

@@ -8,14 +8,20 @@ Pipeline, per agent:
 2. At a query time ``t`` (the window's ``t_ref``):
 
    - rotation: SLERP between the two samples that bracket ``t``
-     (``R = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``);
+     (``R = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``), then (default
+     ``rotation="smoothed"``) a degree-4 polynomial fit of ``log(R_slerp^T R_i)`` over the samples
+     within +-300 ms, evaluated at ``t``. Mocap orientation noise is what limits the relative truth (an
+     error d_theta of R_W_B1 moves P by |P| d_theta: 4 mm at 4 m for 0.06 deg), so it is averaged;
+     degree 4 keeps the bias of the wide window below 0.006 deg on coop-loops flights (degree 2 over
+     the same window: 0.07 deg);
    - position and velocity: a **local polynomial fit** (the Savitzky-Golay smoothing differentiator
-     generalised to irregular sampling): a least-squares polynomial of degree ``degree`` (2) in
-     ``t_i - t`` over the samples within ``+- half_width`` (50 ms, i.e. a 100 ms window, 12 samples at
-     120 Hz); position = its value at ``t``, velocity = its slope at ``t``. For a symmetric window the
-     slope is biased by ``p''' h^2 / 10`` (0.06 cm/s for 2.3 m/s^3 jerk, h = 50 ms) and its noise is
-     ``sigma / sqrt(sum (t_i - t)^2)`` (about 3 mm/s for 0.3 mm mocap noise at 120 Hz): not the raw
-     finite difference, whose noise would be ``sqrt(2) sigma / dt`` (5 cm/s);
+     generalised to irregular sampling): a least-squares polynomial of degree ``degree`` (4) in
+     ``t_i - t`` over the samples within ``+- half_width`` (200 ms); position = its value at ``t``,
+     velocity = its slope at ``t``. Measured on coop-loops flights with the simulator's mocap noise
+     (120 Hz, 0.3 mm and 0.06 deg per axis), relative velocity error median / max: 0.21 / 0.48 cm/s;
+     a local quadratic over +-50 ms gives 0.61 / 1.3 cm/s (its noise ~ sigma / sqrt(sum (t_i - t)^2)),
+     one over +-100 ms is biased by the jerk (bias p_ddd h^2 / 10: 0.35 cm/s noise-free). Raw finite
+     differences would have a noise of ``sqrt(2) sigma / dt`` (5 cm/s);
    - acceleration (excitation diagnostic only): the curvature of a wider local quadratic fit
      (``+- accel_half_width``, 150 ms).
 
@@ -46,16 +52,17 @@ NS = 1e-9
 class TruthConfig:
     """How mocap is turned into truth at a query time (see the module docstring)."""
 
-    half_width: float = 0.05  # s, local fit window for position and velocity (+-)
-    degree: int = 2  # local polynomial degree
+    half_width: float = 0.2  # s, local fit window for position and velocity (+-)
+    degree: int = 4  # local polynomial degree (position and velocity)
     max_gap: float = 0.05  # s, largest allowed spacing of the samples bracketing t_ref
     accel_half_width: float = 0.15  # s, wider fit for the acceleration (excitation diagnostic)
     rotation: str = "smoothed"  # "smoothed" (SLERP + local fit in its tangent space) or "slerp"
-    rotation_half_width: float = 0.1  # s, local fit window for the rotation smoothing (+-)
+    rotation_half_width: float = 0.3  # s, local fit window for the rotation smoothing (+-)
+    rotation_degree: int = 4  # polynomial degree of the rotation smoothing
 
     def describe(self) -> dict:
         rotation = ("SLERP between the bracketing mocap samples" if self.rotation == "slerp" else
-                    f"SLERP between the bracketing samples, then a degree-{self.degree} local fit of "
+                    f"SLERP between the bracketing samples, then a degree-{self.rotation_degree} local fit of "
                     f"log(R_slerp^T R_i) over +-{self.rotation_half_width * 1e3:g} ms (noise smoothing)")
         return {
             "rotation": rotation,
@@ -65,6 +72,24 @@ class TruthConfig:
             "acceleration": f"curvature of a local quadratic fit, window +-{self.accel_half_width * 1e3:g} ms",
             "max_gap_ms": self.max_gap * 1e3,
         }
+
+
+def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 600.0,
+                 max_gap_ms: float = 50.0) -> TruthConfig:
+    """A :class:`TruthConfig` from full window widths in ms (the ``vifuse evaluate`` options).
+
+    ``rotation_window_ms = 0`` means plain SLERP. Raises :class:`UsageError` for non-positive windows.
+    """
+    from vifuse_cli.errors import UsageError
+
+    for name, value in (("--truth-window", truth_window_ms), ("--max-gap", max_gap_ms)):
+        if not np.isfinite(value) or value <= 0:
+            raise UsageError(f"{name}: expected a positive number of milliseconds, got {value:g}")
+    if not np.isfinite(rotation_window_ms) or rotation_window_ms < 0:
+        raise UsageError(f"--rotation-window: expected milliseconds >= 0, got {rotation_window_ms:g}")
+    return TruthConfig(half_width=truth_window_ms * 5e-4, max_gap=max_gap_ms * 1e-3,
+                       rotation="smoothed" if rotation_window_ms > 0 else "slerp",
+                       rotation_half_width=max(rotation_window_ms, 1.0) * 5e-4)
 
 
 @dataclass(frozen=True)
@@ -207,17 +232,18 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
 def _smoothed_rotation(track: BodyTrack, t_query: float, base: Array, config: TruthConfig) -> Array:
     """``base exp(r(t_query))`` with ``r`` a local polynomial fit of ``log(base^T R_i)`` over the window.
 
-    Within +-100 ms the body turns by at most a few degrees, where the log chart is nearly linear,
-    so the fit averages mocap orientation noise without biasing the SLERP base.
+    The chart is centred on the SLERP base, so the fit only follows the rotation relative to it over
+    the window (a smooth curve that a polynomial of ``rotation_degree`` follows closely) and averages
+    the orientation noise of every sample in the window.
     """
     h = config.rotation_half_width
     lo = np.searchsorted(track.times, t_query - h, side="left")
     hi = np.searchsorted(track.times, t_query + h, side="right")
-    if hi - lo < config.degree + 2:
+    if hi - lo < config.rotation_degree + 2:
         return base
     chart = so3_log(base.T @ track.rotation[lo:hi])
     u = (track.times[lo:hi] - t_query) / h
-    coeffs, *_ = np.linalg.lstsq(np.vander(u, config.degree + 1, increasing=True), chart, rcond=None)
+    coeffs, *_ = np.linalg.lstsq(np.vander(u, config.rotation_degree + 1, increasing=True), chart, rcond=None)
     return base @ so3_exp(coeffs[0])
 
 
