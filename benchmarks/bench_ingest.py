@@ -189,10 +189,13 @@ def timed_ingest(rig: Path, out: Path) -> float:
 
 def ingest_peak_rss_mb(rig: Path, out: Path) -> tuple[float, float]:
     """(peak RSS in MB, wall seconds) of ``ingest`` in a fresh process."""
+    # VmHWM (this process's own peak), not ru_maxrss: Linux carries ru_maxrss over exec from the
+    # forking parent, which here holds the benchmark's own test data
     code = (
-        "import resource, sys, time; from vifuse_cli.io.ingest import ingest; t = time.perf_counter(); "
-        f"ingest({str(rig)!r}, {str(out)!r}); "
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, time.perf_counter() - t)"
+        "import time; from vifuse_cli.io.ingest import ingest; t = time.perf_counter(); "
+        f"ingest({str(rig)!r}, {str(out)!r}); w = time.perf_counter() - t; "
+        "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1]; "
+        "print(int(hwm) / 1024, w)"
     )
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
@@ -261,6 +264,23 @@ def bench_mcap_images(tmp: Path, seconds: float) -> dict:
     cpu_raw = CPU[("raw", str(folder / "flight.mcap"), tuple(counts))]
     t_ing = timed_ingest(rig, folder / "out")
     cpu_ing = CPU[("ingest", str(rig))]
+    # reader + decoder + image checks alone, no writing or hashing (the part the floor compares to)
+    from vifuse_cli.io.cdr import MessageDecoder
+    from vifuse_cli.io.images import check_compressed
+    from vifuse_cli.io.mcap_reader import McapFile
+
+    t0 = time.perf_counter()
+    ok = 0
+    for b in McapFile(folder / "flight.mcap").iter_batches(list(counts)):
+        dec = MessageDecoder(b.channel.schema_name, b.channel.schema_text)
+        if "camera" in b.channel.topic:
+            for pl in b.payloads:
+                fr = dec.frame(pl)
+                ok += not isinstance(check_compressed(fr.encoding, fr.data), str)
+        else:
+            dec.imu(b.payloads)
+    t_dec = time.perf_counter() - t0
+    assert ok == n_img
     return {
         "image_messages": n_img,
         "all_messages": sum(counts.values()),
@@ -272,6 +292,8 @@ def bench_mcap_images(tmp: Path, seconds: float) -> dict:
         "ingest_image_messages_per_s_whole_file": n_img / t_ing,
         "ingest_over_raw_all_topics": (sum(counts.values()) / t_ing) / (n_raw_all / t_raw_all),
         "ingest_over_raw_image_topics": (n_img / t_ing) / (n_raw / t_raw),
+        "read_decode_check_all_messages_per_s": sum(counts.values()) / t_dec,
+        "read_decode_check_over_raw_all_topics": (sum(counts.values()) / t_dec) / (n_raw_all / t_raw_all),
         "raw_all_cpu_s": cpu_raw,
         "ingest_cpu_s": cpu_ing,
         "ingest_over_raw_all_topics_cpu": cpu_raw / cpu_ing,
@@ -284,9 +306,7 @@ def bench_memory(tmp: Path, seconds_list: list[float]) -> list[dict]:
     for s in seconds_list:
         folder = tmp / f"mem{s:g}"
         folder.mkdir()
-        write_mcap_streaming(
-            folder / "flight.mcap", ["alpha", "bravo"], s, imu_hz=200, cam_hz=30, jpegs=jpegs
-        )
+        write_mcap_streaming(folder / "flight.mcap", ["alpha", "bravo"], s, imu_hz=200, cam_hz=30, jpegs=jpegs)
         rig = rig_for(folder, ["alpha", "bravo"], camera=True)
         rss, wall = ingest_peak_rss_mb(rig, folder / "out")
         out.append(
@@ -381,6 +401,9 @@ def markdown(res: dict) -> str:
         f"| MCAP all msgs/s, IMU + {g['mean_jpeg_kb']:.0f} kB JPEG frames ({g['all_messages']} msgs, "
         f"{g['file_mb']:.0f} MB) | {g['raw_iter_all_messages_per_s']:,.0f} | "
         f"{g['ingest_all_messages_per_s']:,.0f} | {g['ingest_over_raw_all_topics']:.2f}x | >= 0.7x |",
+        f"| MCAP all msgs/s, IMU + JPEG, read + decode + image checks only | "
+        f"{g['raw_iter_all_messages_per_s']:,.0f} | {g['read_decode_check_all_messages_per_s']:,.0f} | "
+        f"{g['read_decode_check_over_raw_all_topics']:.2f}x | |",
         f"| MCAP image msgs/s ({g['image_messages']} frames; vifuse: whole ingest of the file) | "
         f"{g['raw_iter_image_messages_per_s']:,.0f} | {g['ingest_image_messages_per_s_whole_file']:,.0f} | "
         f"{g['ingest_over_raw_image_topics']:.2f}x | |",
@@ -400,9 +423,7 @@ def markdown(res: dict) -> str:
         "|---|---|---|---|",
     ]
     for m in res["memory"]:
-        lines.append(
-            f"| {m['seconds']:g} s | {m['file_mb']:.0f} | {m['peak_rss_mb']:.0f} | {m['wall_s']:.1f} |"
-        )
+        lines.append(f"| {m['seconds']:g} s | {m['file_mb']:.0f} | {m['peak_rss_mb']:.0f} | {m['wall_s']:.1f} |")
     lines += [
         "",
         "Targets: " + ", ".join(f"{k}: {'pass' if v else 'FAIL'}" for k, v in res["targets"].items()),

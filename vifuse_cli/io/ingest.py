@@ -23,6 +23,7 @@ Behaviour:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import heapq
 import logging
@@ -122,9 +123,7 @@ class NumericCollector:
         self.scratch = scratch / table
         self.scratch.mkdir(parents=True, exist_ok=True)
         self.table, self.columns, self.acct = table, columns, acct
-        self._schema = pa.schema(
-            [pa.field(c, pa.int64() if c.endswith("t_ns") else pa.float64()) for c in columns]
-        )
+        self._schema = pa.schema([pa.field(c, pa.int64() if c.endswith("t_ns") else pa.float64()) for c in columns])
         self._writers: dict[str, pq.ParquetWriter] = {}
         self._buffers: dict[str, list[dict[str, Any]]] = {}
         self._buffered: dict[str, int] = {}
@@ -178,14 +177,10 @@ class NumericCollector:
         arrays = []
         for c in self.columns:
             f = self._schema.field(c)
-            parts = [
-                pa.array(b[c], type=f.type) if b[c] is not None else pa.nulls(b["_n"], f.type) for b in blocks
-            ]
+            parts = [pa.array(b[c], type=f.type) if b[c] is not None else pa.nulls(b["_n"], f.type) for b in blocks]
             arrays.append(pa.chunked_array(parts, type=f.type).combine_chunks())
         if agent not in self._writers:
-            self._writers[agent] = pq.ParquetWriter(
-                self.scratch / f"{agent}.parquet", self._schema, compression="none"
-            )
+            self._writers[agent] = pq.ParquetWriter(self.scratch / f"{agent}.parquet", self._schema, compression="none")
         self._writers[agent].write_table(pa.Table.from_arrays(arrays, schema=self._schema))
         self._buffers[agent] = []
         self._buffered[agent] = 0
@@ -206,9 +201,7 @@ class NumericCollector:
                     st.repaired["out_of_order_sorted"] += ooo
                 if dup:
                     st.left_out["duplicate_timestamp"] += dup
-                tbl = tbl.take(pa.array(order)).append_column(
-                    "agent", pa.array([agent] * len(order), pa.string())
-                )
+                tbl = tbl.take(pa.array(order)).append_column("agent", pa.array([agent] * len(order), pa.string()))
                 writer.write(tbl)
                 st.rows = tbl.num_rows
                 rows[agent] = tbl.num_rows
@@ -223,9 +216,7 @@ def binary_array(items: Sequence[bytes]) -> pa.Array:
     """large_binary array from bytes objects with one copy (``pa.array`` on a list of bytes is slower)."""
     offsets = np.zeros(len(items) + 1, np.int64)
     np.cumsum([len(b) for b in items], out=offsets[1:])
-    return pa.Array.from_buffers(
-        pa.large_binary(), len(items), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(items))]
-    )
+    return pa.Array.from_buffers(pa.large_binary(), len(items), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(items))])
 
 
 def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
@@ -268,6 +259,14 @@ class FrameCollector:
         self.acct, self.window = acct, window
         self.compression = {f.name: ("none" if f.name == "data" else "zstd") for f in self.file_schema}
         self._streams: dict[str, _FrameStream] = {}
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vifuse-frames")
+
+    def output_writer(self, path: Path) -> pq.ParquetWriter:
+        """Parquet writer for one agent's frames: no dictionary or statistics on the image bytes."""
+        small = [f.name for f in self.file_schema if f.name != "data"]
+        return pq.ParquetWriter(
+            path, self.file_schema, compression=self.compression, use_dictionary=small, write_statistics=small
+        )
 
     def add(
         self,
@@ -289,9 +288,26 @@ class FrameCollector:
     def finish(self) -> dict[str, int]:
         self.folder.mkdir(parents=True, exist_ok=True)
         rows = {}
-        for agent in sorted(self._streams):
-            rows[agent] = self._streams[agent].finish()
+        try:
+            for agent in sorted(self._streams):
+                rows[agent] = self._streams[agent].finish()
+        finally:
+            self.close()
         return rows
+
+    def close(self) -> None:
+        """Wait for queued writes and close every file (also on errors, so the temp folder can go)."""
+        for st in self._streams.values():
+            for f in st.inflight:
+                with contextlib.suppress(Exception):
+                    f.result()
+            st.inflight = []
+        self.pool.shutdown(wait=True)
+        for st in self._streams.values():
+            for w in (st.writer, st.late):
+                if w is not None:
+                    with contextlib.suppress(Exception):
+                        w.close()
 
 
 class _FrameStream:
@@ -303,6 +319,7 @@ class _FrameStream:
         self.last_out: int | None = None
         self.pending: list[tuple] = []
         self.writer: pq.ParquetWriter | None = None
+        self.inflight: list[Any] = []  # futures of row-group writes
         self.late: pq.ParquetWriter | None = None
         self.late_rows: list[tuple] = []
         self.rows = 0
@@ -344,9 +361,7 @@ class _FrameStream:
         cols = list(zip(*rows, strict=True))
         names = ["t_ns", "log_t_ns", "camera", "encoding", "width", "height", "data"]
         schema = self.owner.file_schema
-        arrays = {
-            n: pa.array(c, type=schema.field(n).type) for n, c in zip(names[:-1], cols[:-1], strict=True)
-        }
+        arrays = {n: pa.array(c, type=schema.field(n).type) for n, c in zip(names[:-1], cols[:-1], strict=True)}
         arrays["data"] = binary_array(cols[-1])
         return pa.Table.from_arrays([arrays[f.name] for f in schema], schema=schema)
 
@@ -354,10 +369,13 @@ class _FrameStream:
         if not self.pending:
             return
         if self.writer is None:
-            self.writer = pq.ParquetWriter(
-                self.path, self.owner.file_schema, compression=self.owner.compression
-            )
-        self.writer.write_table(self._table(self.pending), row_group_size=FRAME_GROUP)
+            self.writer = self.owner.output_writer(self.path)
+        table = self._table(self.pending)
+        # pyarrow writes without the GIL: a writer thread overlaps the image bytes' I/O with reading;
+        # at most two row groups in flight, in order (one worker)
+        while len(self.inflight) >= 2:
+            self.inflight.pop(0).result()
+        self.inflight.append(self.owner.pool.submit(self.writer.write_table, table, row_group_size=FRAME_GROUP))
         self.rows += len(self.pending)
         self.pending = []
 
@@ -376,6 +394,9 @@ class _FrameStream:
         while self.heap:
             self._emit(heapq.heappop(self.heap)[2])
         self._write_pending()
+        for f in self.inflight:
+            f.result()
+        self.inflight = []
         if self.writer is not None:
             self.writer.close()
         self._write_late()
@@ -394,9 +415,7 @@ class _FrameStream:
         sorted_path = scratch / f"{self.agent}-streamed.parquet"
         if self.path.exists():
             os.replace(self.path, sorted_path)
-        files = [
-            pq.ParquetFile(f) for f in (sorted_path, scratch / f"{self.agent}-late.parquet") if f.exists()
-        ]
+        files = [pq.ParquetFile(f) for f in (sorted_path, scratch / f"{self.agent}-late.parquet") if f.exists()]
         t = np.concatenate([f.read(columns=["t_ns"]).column("t_ns").to_numpy() for f in files])
         order, _, dup = sort_and_dedupe(t)
         if dup:
@@ -407,7 +426,7 @@ class _FrameStream:
                 groups.append((fi, g))
                 starts.append(starts[-1] + f.metadata.row_group(g).num_rows)
         starts_arr = np.asarray(starts)
-        writer = pq.ParquetWriter(self.path, self.owner.file_schema, compression=self.owner.compression)
+        writer = self.owner.output_writer(self.path)
         cache: dict[int, pa.Table] = {}
         for s in range(0, len(order), FRAME_GROUP):
             idx = order[s : s + FRAME_GROUP]
@@ -461,9 +480,7 @@ class Ingest:
 
     # ---------------------------------------------------------------- inputs
 
-    def add_input(
-        self, path: Path, kind: str, sha: str | None = None, size: int | None = None, **extra: Any
-    ) -> None:
+    def add_input(self, path: Path, kind: str, sha: str | None = None, size: int | None = None, **extra: Any) -> None:
         path = Path(path)
         if any(i["path"] == str(path) for i in self.inputs):
             return
@@ -474,6 +491,12 @@ class Ingest:
     # ---------------------------------------------------------------- run
 
     def run(self) -> None:
+        try:
+            self._run()
+        finally:
+            self.frames.close()  # no-op after a normal finish; on errors stops the writer thread
+
+    def _run(self) -> None:
         self.rig = rig = with_empty_blocks(self.rig)
         for name, a in rig.agents.items():
             if a.mocap is not None:
@@ -515,22 +538,17 @@ class Ingest:
                     )
                 roles[a.camera.topic].append(Role(a.name, "camera", f"{k}.camera.topic"))
                 if a.camera.camera_info_topic:
-                    roles[a.camera.camera_info_topic].append(
-                        Role(a.name, "camera_info", f"{k}.camera.camera_info_topic")
-                    )
+                    roles[a.camera.camera_info_topic].append(Role(a.name, "camera_info", f"{k}.camera.camera_info_topic"))
             if a.mocap is not None and a.mocap.file is None:
                 if not a.mocap.topic:
                     raise RigError(
-                        f"{self.rig.path}: key {k}.mocap.topic is required for an MCAP source "
-                        "(or give mocap.file, or omit mocap)"
+                        f"{self.rig.path}: key {k}.mocap.topic is required for an MCAP source (or give mocap.file, or omit mocap)"
                     )
                 roles[a.mocap.topic].append(Role(a.name, "mocap", f"{k}.mocap.topic"))
         for topic, rs in roles.items():
             kinds = {r.kind for r in rs}
             if len(kinds) > 1:
-                raise RigError(
-                    f"{self.rig.path}: topic {topic} is used as both {' and '.join(sorted(kinds))}"
-                )
+                raise RigError(f"{self.rig.path}: topic {topic} is used as both {' and '.join(sorted(kinds))}")
             if len(rs) > 1 and rs[0].kind != "mocap":
                 raise RigError(
                     f"{self.rig.path}: topic {topic} is named by several agents "
@@ -541,10 +559,7 @@ class Ingest:
 
     def check_channel(self, path: Path, ch: ChannelInfo, roles: list[Role], shared_types: set[str]) -> None:
         r = roles[0]
-        if (
-            ch.schema_encoding != SUPPORTED_SCHEMA_ENCODING
-            or ch.message_encoding != SUPPORTED_MESSAGE_ENCODING
-        ):
+        if ch.schema_encoding != SUPPORTED_SCHEMA_ENCODING or ch.message_encoding != SUPPORTED_MESSAGE_ENCODING:
             raise RecordingError(
                 f"{path}: topic {ch.topic} ({r.key}) has schema encoding {ch.schema_encoding or 'none'!r} "
                 "and "
@@ -554,8 +569,7 @@ class Ingest:
         ty = normalize_type_name(ch.schema_name)
         if ty not in SUPPORTED_TYPES[r.kind]:
             raise RecordingError(
-                f"{path}: topic {ch.topic} ({r.key}) has type {ch.schema_name}; expected "
-                f"{' or '.join(SUPPORTED_TYPES[r.kind])}"
+                f"{path}: topic {ch.topic} ({r.key}) has type {ch.schema_name}; expected {' or '.join(SUPPORTED_TYPES[r.kind])}"
             )
         if len(roles) > 1 and ty != ros2_msgs.TRANSFORM_STAMPED:
             raise RigError(
@@ -564,9 +578,7 @@ class Ingest:
             )
 
     def missing_topic_error(self, path: Path, mf: McapFile, topic: str, role: Role) -> MissingStreamError:
-        return MissingStreamError(
-            f"{path}: topic {topic} ({role.key}) is not in the file; it has {mf.describe_topics()}"
-        )
+        return MissingStreamError(f"{path}: topic {topic} ({role.key}) is not in the file; it has {mf.describe_topics()}")
 
     def read_mcap(self, path: Path, agents: list[AgentConfig]) -> None:
         roles = self.mcap_roles(path, agents)
@@ -583,9 +595,7 @@ class Ingest:
             ):
                 guess = guess_camera_info_topic(a.camera.topic or "", summary)
                 if guess and guess not in roles:
-                    roles[guess].append(
-                        Role(a.name, "camera_info", f"agents.{a.name}.camera (CameraInfo {guess})")
-                    )
+                    roles[guess].append(Role(a.name, "camera_info", f"agents.{a.name}.camera (CameraInfo {guess})"))
         if summary is not None:
             for topic, rs in roles.items():
                 if topic not in summary:
@@ -639,9 +649,7 @@ class Ingest:
                     self.acct.stream(self.key_for(r), str(path)).left_out["corrupt_chunk"] += n
                 elif rep.summary_counts is None and not topic.startswith("<"):
                     # no summary: unknown-topic messages inside the lost chunk were never counted
-                    u = self.acct.unknown_topics.setdefault(
-                        topic, {"type": "", "count": 0, "source": str(path)}
-                    )
+                    u = self.acct.unknown_topics.setdefault(topic, {"type": "", "count": 0, "source": str(path)})
                     u["count"] += n
         topic_counts = {}
         for topic in roles:
@@ -804,16 +812,13 @@ class Ingest:
         if a.camera is not None and a.camera.folder is None:
             if folder.cam_dir is None:
                 raise MissingStreamError(
-                    f"{folder.root}: no cam0/ folder for agents.{name}.camera "
-                    "(omit camera, or give camera.folder)"
+                    f"{folder.root}: no cam0/ folder for agents.{name}.camera (omit camera, or give camera.folder)"
                 )
             images, left = asl_io.list_euroc_cam(folder.cam_dir)
             self.add_input(folder.cam_dir / "data.csv", "euroc_cam_csv")
             self.read_images(name, images, left, str(folder.cam_dir))
             if a.camera.calibration is None:
-                self.cal[name] = CameraCal(
-                    asl_io.camchain_from_sensor_yaml(folder), str(folder.cam_dir / "sensor.yaml")
-                )
+                self.cal[name] = CameraCal(asl_io.camchain_from_sensor_yaml(folder), str(folder.cam_dir / "sensor.yaml"))
                 self.add_input(folder.cam_dir / "sensor.yaml", "euroc_sensor_yaml")
         if a.mocap is None or a.mocap.file is None:
             if folder.mocap_csv is not None:
@@ -853,9 +858,7 @@ class Ingest:
             self.read_imu_csv(a.name, a.imu.file)
         if a.camera is not None and a.camera.folder is not None:
             images, bad = asl_io.list_image_folder(a.camera.folder)
-            self.read_images(
-                a.name, images, {"not_timestamp_named": bad} if bad else {}, str(a.camera.folder)
-            )
+            self.read_images(a.name, images, {"not_timestamp_named": bad} if bad else {}, str(a.camera.folder))
         if a.mocap is not None and a.mocap.file is not None:
             fmt = a.mocap.format or detect_mocap_format(a.mocap.file)
             self.read_pose_csv(a.name, a.mocap.file, fmt)
@@ -909,9 +912,7 @@ class Ingest:
             )
         self.add_input(path, f"mocap_csv_{fmt}")
 
-    def read_images(
-        self, agent: str, images: Sequence[asl_io.ImageFile], left: dict[str, int], folder: str
-    ) -> None:
+    def read_images(self, agent: str, images: Sequence[asl_io.ImageFile], left: dict[str, int], folder: str) -> None:
         st = self.acct.stream(f"{agent}/{CAMERA}", folder)
         for reason, n in left.items():
             st.received += n
@@ -1209,8 +1210,7 @@ def camchain_from_camera_info(ci: CameraInfoRecord, key: str) -> dict[str, Any]:
     model = ci.distortion_model.lower()
     if model not in _CI_MODELS:
         raise RecordingError(
-            f"{key}: CameraInfo distortion_model {ci.distortion_model!r} is not supported "
-            "(plumb_bob, equidistant)"
+            f"{key}: CameraInfo distortion_model {ci.distortion_model!r} is not supported (plumb_bob, equidistant)"
         )
     dmodel = _CI_MODELS[model]
     d = list(ci.d)
@@ -1268,11 +1268,7 @@ def _check_out(out: Path, rig: Rig) -> None:
         )
     for a in rig.agents.values():
         for p in (a.source, a.imu.file, a.imu.kalibr, a.camera.camchain if a.camera else None):
-            if (
-                p is not None
-                and out.is_dir()
-                and (Path(p).absolute() == out or out in Path(p).absolute().parents)
-            ):
+            if p is not None and out.is_dir() and (Path(p).absolute() == out or out in Path(p).absolute().parents):
                 raise OutputError(f"{out}: holds the input {p}; choose a --out folder outside the recording")
 
 
