@@ -180,7 +180,9 @@ class NumericCollector:
             parts = [pa.array(b[c], type=f.type) if b[c] is not None else pa.nulls(b["_n"], f.type) for b in blocks]
             arrays.append(pa.chunked_array(parts, type=f.type).combine_chunks())
         if agent not in self._writers:
-            self._writers[agent] = pq.ParquetWriter(self.scratch / f"{agent}.parquet", self._schema, compression="none")
+            self._writers[agent] = pq.ParquetWriter(
+                self.scratch / f"{agent}.parquet", self._schema, compression="none", use_dictionary=False
+            )
         self._writers[agent].write_table(pa.Table.from_arrays(arrays, schema=self._schema))
         self._buffers[agent] = []
         self._buffered[agent] = 0
@@ -191,7 +193,7 @@ class NumericCollector:
             self._flush(agent)
         for w in self._writers.values():
             w.close()
-        with TableWriter(out_dir, self.table) as writer:
+        with TableWriter(out_dir, self.table, use_dictionary=False) as writer:
             for agent in sorted(self.agents):
                 st = self.acct.stream(stream_key(agent))
                 tbl = pq.read_table(self.scratch / f"{agent}.parquet")
@@ -385,7 +387,10 @@ class _FrameStream:
         if self.late is None:
             self.owner.scratch.mkdir(parents=True, exist_ok=True)
             self.late = pq.ParquetWriter(
-                self.owner.scratch / f"{self.agent}-late.parquet", self.owner.file_schema, compression="none"
+                self.owner.scratch / f"{self.agent}-late.parquet",
+                self.owner.file_schema,
+                compression="none",
+                use_dictionary=False,
             )
         self.late.write_table(self._table(self.late_rows), row_group_size=FRAME_GROUP)
         self.late_rows = []

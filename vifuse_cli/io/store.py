@@ -121,8 +121,10 @@ class TableWriter:
     Use as a context manager: an exception discards everything written.
     """
 
-    def __init__(self, out_dir: Path | str, name: str, row_group_rows: int = ROW_GROUP_ROWS):
+    def __init__(self, out_dir: Path | str, name: str, row_group_rows: int = ROW_GROUP_ROWS,
+                 use_dictionary: bool | list[str] = True):
         self.schema = load_table_schema(name)
+        self.use_dictionary = use_dictionary  # False for float tables: dictionary attempts cost ~5x the write
         self.target = table_path(out_dir, name)
         self.tmp = _tmp_sibling(self.target)
         self.row_group_rows = row_group_rows
@@ -149,7 +151,8 @@ class TableWriter:
                 path = folder / "part-0.parquet"
             else:
                 path = self.tmp
-            self._writers[k] = pq.ParquetWriter(path, self._file_schema, compression=COMPRESSION)
+            self._writers[k] = pq.ParquetWriter(path, self._file_schema, compression=COMPRESSION,
+                                                use_dictionary=self.use_dictionary)
         return self._writers[k]
 
     def write(self, table: pa.Table | pa.RecordBatch) -> None:
