@@ -1302,11 +1302,8 @@ def ingest(rig_path: Path | str, out_dir: Path | str, on_corrupt: str = "error")
         job = Ingest(rig, out, tmp, on_corrupt)
         job.run()
         shutil.rmtree(job.scratch, ignore_errors=True)
-    m = out / "manifest.json"
-    logger.info(
-        f"ingest: wrote {out} ({m.stat().st_size} bytes of manifest; "
-        f"{', '.join(f'{k}={sum(v.values())}' for k, v in job_rows(out).items())})"
-    )
+    rows = ", ".join(f"{k} {sum(v.values())}" for k, v in job_rows(out).items())
+    logger.info(f"ingest: wrote {out} (rows: {rows}; see manifest.json)")
     return out
 
 
