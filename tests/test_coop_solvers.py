@@ -183,9 +183,44 @@ def test_ml_covariance_equals_bearing_only_bound(flight):
     sig = 1e-3
     w = dataclasses.replace(w, cam1=dataclasses.replace(w.cam1, sigma_rad=np.full(len(w.cam1), sig)),
                             cam2=dataclasses.replace(w.cam2, sigma_rad=np.full(len(w.cam2), sig)))
-    sol = solve_ml(w)
+    sol = solve_ml(w, imu_noise=False)
     crb = coop_crb(w, sol.extra["xi_a"], sol.extra["eta_a"], sol.extra["rot_a"])
     np.testing.assert_allclose(sol.covariance, crb, rtol=1e-4, atol=1e-12 * np.max(np.abs(crb)))
+
+
+def test_ml_with_imu_modes_matches_the_full_bound(flight):
+    """With the IMU errors as unknowns (coop_imu_modes) the ML covariance is close to the hybrid bound that
+    counts bearing and IMU noise (equal up to the mode truncation), and well above the bearing-only one."""
+    noise = ImuNoiseParams(gyro_noise_density=1e-3, accel_noise_density=1e-2, gyro_random_walk=1e-4,
+                           accel_random_walk=1e-2)
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 1.5, rate_1=15.0, rate_2=15.0, noise=noise, **LEVER)
+    sig = 1e-3
+    w = dataclasses.replace(w, cam1=dataclasses.replace(w.cam1, sigma_rad=np.full(len(w.cam1), sig)),
+                            cam2=dataclasses.replace(w.cam2, sigma_rad=np.full(len(w.cam2), sig)))
+    sol = solve_ml(w)
+    assert sol.extra["imu_modes"]
+    xi, eta, rot = coop_truth(flight, OBS, TGT, 5.0)
+    assert max(_errors(sol, coop_truth(flight, OBS, TGT, 6.5))) < 1e-8  # noise-free: modes stay at zero
+    models = tuple(truth_imu_model(flight, a, 5.0, 1.5, noise, rate=300.0) for a in (OBS, TGT))
+    full = np.sqrt(np.diag(coop_crb(w, xi, eta, rot, models=models)))
+    bearing_only = np.sqrt(np.diag(coop_crb(w, xi, eta, rot)))
+    ml = np.sqrt(np.diag(sol.covariance))
+    assert np.all(full > 1.2 * bearing_only)
+    np.testing.assert_allclose(ml, full, rtol=0.2)
+
+
+def test_imu_modes_reproduce_the_error_covariance(flight):
+    """The modes' prior-implied covariance of the preintegration errors matches coop_crb's error model."""
+    from vifuse_cli.solvers.coop_imu_modes import build_modes
+
+    noise = ImuNoiseParams()
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, noise=noise)
+    modes = build_modes(w)
+    model = truth_imu_model(flight, OBS, 5.0, 3.0, noise, rate=300.0)
+    cov = model.covariance(np.array([len(model.times) - 1]))  # (dtheta, dgamma, dbeta) at the end
+    th, ga, be = (x[-1] for x in modes.at(0, np.array([3.0])))
+    for block, sens in ((slice(0, 3), th), (slice(3, 6), ga), (slice(6, 9), be)):
+        np.testing.assert_allclose(np.trace(sens @ sens.T), np.trace(cov[block, block]), rtol=0.2)
 
 
 def test_imu_error_covariance_matches_samples(flight):

@@ -25,12 +25,13 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from vifuse_cli.geometry import hat, so3_exp
 from vifuse_cli.solvers.coop_common import Array, count_status, finish, solve_translation, tangent_basis
+from vifuse_cli.solvers.coop_imu_modes import build_modes
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
 
 MAX_ITERATIONS = 30
@@ -323,13 +324,18 @@ def default_initializers() -> dict[str, Callable[[CoopWindow], Solution]]:
     return inits
 
 
-def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use_tags: bool = True) -> Solution:
+def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use_tags: bool = True,
+             imu_noise: bool = True) -> Solution:
     """Maximum likelihood (bearing angles, both cameras, lever arms exact) from the best closed form.
 
     ``initial`` maps method name -> an already computed Solution (else the closed forms are run).
     Every available start is ranked by the ML cost; LM runs from the best, and from the next ones
     when that does not reach a residual RMS within 3 sigma. ``candidate_costs`` are the final
     costs (sum of squared whitened residuals), the selected one first.
+
+    With ``imu_noise`` (and nonzero ``window.noise_1/2``) a second stage estimates the preintegration
+    errors jointly (coop_imu_modes): the state at t_ref then uses the corrected reference preintegration
+    and the covariance counts the IMU noise too (columns (P, V, dR) as above).
     """
     start = time.perf_counter()
     status = count_status(window)
@@ -377,6 +383,17 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 queue.append((f"{best[1]} flipped {axis_name}", (xi_f, eta_f, rot_f)))
     results.sort(key=lambda r: r[0])
     cost, name, xi, eta, rot, hess, iters = results[0]
+    modes = build_modes(window) if imu_noise else None
+    reference = window.reference
+    g_z = None
+    if modes is not None:  # second stage: the preintegration errors as unknowns with their prior
+        xi, eta, rot, z, _, hess_joint = refine_with_imu(obs, modes, xi, eta, rot)
+        reference, sens = corrected_reference(window, modes, z)
+        g_z = reference_z_jacobian(reference, sens, xi, eta, rot)
+        hess = hess_joint
+        win_ref = replace(window, reference=reference)
+    else:
+        win_ref = window
     sigmas = np.concatenate([o.sigma for o in obs])
     unweighted = np.concatenate([_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) * o.sigma[:, None]
                                  for o in obs])
@@ -386,11 +403,126 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     sig_in = np.concatenate([np.broadcast_to(np.asarray(c.sigma_rad, float), (len(c),))
                              for c in (window.cam1, window.cam2) if c is not None])
     if np.all(sig_in > 0) and np.isfinite(cond) and cond < 1e15:
-        g = reference_jacobian(window, eta, rot, xi)
+        g = reference_jacobian(win_ref, eta, rot, xi)
+        if g_z is not None:
+            g = np.concatenate([g, g_z], axis=1)
         cov = g @ np.linalg.inv(hess) @ g.T
         cov = 0.5 * (cov + cov.T)
     extra = {"start": name, "iterations": iters, "per_tag": any(o.slots > 1 for o in obs),
-             "n_rays": int(len(sigmas)), "xi_a": xi, "eta_a": eta, "rot_a": rot,
+             "n_rays": int(len(sigmas)), "xi_a": xi, "eta_a": eta, "rot_a": rot, "imu_modes": modes is not None,
              "solve_us": (time.perf_counter() - start) * 1e6}
-    return finish(window, xi, eta, rot, "ml", candidate_costs=[r[0] for r in results], condition_number=cond,
+    return finish(win_ref, xi, eta, rot, "ml", candidate_costs=[r[0] for r in results], condition_number=cond,
                   covariance=cov, extra=extra, residual=rms)
+
+
+def _imu_terms(o: _Obs, modes, xi: Array, eta: Array, rot: Array, z: Array, jacobian: bool):
+    """Residuals with the preintegration corrected by the IMU modes ``z``; Jacobians over x (9) and z."""
+    nz = modes.nz
+    th1, _, b1 = modes.at(0, o.times)
+    th2, _, b2 = modes.at(1, o.times)
+    z1, z2 = z[:nz], z[nz:]
+    d_th1, d_b1, d_th2, d_b2 = th1 @ z1, b1 @ z1, th2 @ z2, b2 @ z2
+    oc = replace(o, c1=so3_exp(d_th1) @ o.c1, beta1=o.beta1 + d_b1, c2=so3_exp(d_th2) @ o.c2, beta2=o.beta2 + d_b2)
+    res, jx = _residuals(oc, xi, eta, rot, jacobian)
+    if not jacobian:
+        return res, None, None
+    s = oc.tags[oc.tag_index]
+    t = oc.times
+    if o.camera == 1:
+        cs = np.einsum("nij,nj->ni", oc.c2, s)
+        m = xi + np.outer(t, eta) + (oc.beta2 + cs) @ rot.T - oc.beta1
+        r = np.einsum("nji,nj->ni", oc.c1, m) - oc.centre
+        c1t = np.swapaxes(oc.c1, 1, 2)
+        d_theta1 = c1t @ hat(m)
+        d_beta1 = -c1t
+        d_beta2 = c1t @ rot
+        d_theta2 = -d_beta2 @ hat(cs)
+    else:
+        cs = np.einsum("nij,nj->ni", oc.c1, s)
+        q = oc.beta1 + cs - xi - np.outer(t, eta)
+        w = q @ rot - oc.beta2
+        r = np.einsum("nji,nj->ni", oc.c2, w) - oc.centre
+        c2t = np.swapaxes(oc.c2, 1, 2)
+        d_theta2 = c2t @ hat(w)
+        d_beta2 = -c2t
+        d_beta1 = c2t @ rot.T
+        d_theta1 = -d_beta1 @ hat(cs)
+    norm = np.sqrt(np.einsum("ni,ni->n", r, r))
+    u = r / norm[:, None]
+    etu = np.einsum("nia,ni->na", oc.basis, u)
+    left = (np.swapaxes(oc.basis, 1, 2) - etu[:, :, None] * u[:, None, :]) / (norm * oc.sigma)[:, None, None]
+    jz1 = left @ (d_theta1 @ th1 + d_beta1 @ b1)
+    jz2 = left @ (d_theta2 @ th2 + d_beta2 @ b2)
+    jz = np.concatenate([jz1, jz2], axis=2).reshape(-1, 2 * nz)
+    return res, jx, jz
+
+
+def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6):
+    """Joint Gauss-Newton / LM over (xi_A, eta_A, dphi, z) with the prior |z|^2 (coop_imu_modes)."""
+    nz2 = 2 * modes.nz
+    z = np.zeros(nz2)
+
+    def cost_of(xi_, eta_, rot_, z_):
+        return float(sum(np.sum(_imu_terms(o, modes, xi_, eta_, rot_, z_, False)[0] ** 2) for o in obs) + z_ @ z_)
+
+    cost = cost_of(xi, eta, rot, z)
+    damping = 1e-6
+    prior = np.concatenate([np.zeros(9), np.ones(nz2)])
+    hess = None
+    for _ in range(iterations):
+        parts = [_imu_terms(o, modes, xi, eta, rot, z, True) for o in obs]
+        res = np.concatenate([p[0] for p in parts])
+        jac = np.concatenate([np.concatenate([p[1], p[2]], axis=1) for p in parts])
+        hess = jac.T @ jac + np.diag(prior)
+        grad = jac.T @ res + np.concatenate([np.zeros(9), z])
+        diag = np.maximum(np.diag(hess), 1e-12)
+        accepted = False
+        for _ in range(6):
+            step = -np.linalg.solve(hess + damping * np.diag(diag), grad)
+            xi_n, eta_n = xi + step[:3], eta + step[3:6]
+            rot_n = so3_exp(step[6:9]) @ rot
+            z_n = z + step[9:]
+            cost_n = cost_of(xi_n, eta_n, rot_n, z_n)
+            if cost_n <= cost:
+                accepted = True
+                break
+            damping *= 10
+        if not accepted:
+            break
+        xi, eta, rot, z, cost = xi_n, eta_n, rot_n, z_n, cost_n
+        damping = max(damping / 10, 1e-9)
+        if float(step @ hess @ step) < STEP_TOLERANCE:
+            break
+    parts = [_imu_terms(o, modes, xi, eta, rot, z, True) for o in obs]
+    jac = np.concatenate([np.concatenate([p[1], p[2]], axis=1) for p in parts])
+    hess = jac.T @ jac + np.diag(prior)
+    return xi, eta, rot, z, cost, hess
+
+
+def corrected_reference(window: CoopWindow, modes, z: Array):
+    """The reference preintegration corrected by the IMU modes, and d(P, V, dR)/dz (9, 2 nz) there."""
+    ref = window.reference
+    nz = modes.nz
+    kw = {}
+    sens = []
+    for agent, tag in ((0, "1"), (1, "2")):
+        th, ga, be = (x[0] for x in modes.at(agent, ref.times[:1]))
+        zz = z[agent * nz:(agent + 1) * nz]
+        kw["rot_" + tag] = so3_exp(th @ zz)[None] @ getattr(ref, "rot_" + tag)
+        kw["vel_" + tag] = getattr(ref, "vel_" + tag) + (ga @ zz)[None]
+        kw["beta_" + tag] = getattr(ref, "beta_" + tag) + (be @ zz)[None]
+        sens.append((th, ga, be))
+    return replace(ref, **kw), sens
+
+
+def reference_z_jacobian(ref, sens, xi: Array, eta: Array, rot: Array) -> Array:
+    """d(P, V, dR) at t_ref / dz through the corrected reference preintegration (analytic)."""
+    c1t = ref.rot_1[0].T
+    t = float(ref.times[0])
+    xi_ref = xi + eta * t + rot @ ref.beta_2[0] - ref.beta_1[0]
+    eta_ref = eta + rot @ ref.vel_2[0] - ref.vel_1[0]
+    (th1, ga1, be1), (th2, ga2, be2) = sens
+    gp = np.concatenate([c1t @ hat(xi_ref) @ th1 - c1t @ be1, c1t @ rot @ be2], axis=1)
+    gv = np.concatenate([c1t @ hat(eta_ref) @ th1 - c1t @ ga1, c1t @ rot @ ga2], axis=1)
+    gr = np.concatenate([-c1t @ th1, c1t @ rot @ th2], axis=1)
+    return np.concatenate([gp, gv, gr], axis=0)

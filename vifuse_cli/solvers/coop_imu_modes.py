@@ -1,0 +1,104 @@
+"""IMU noise as a few unknowns with a prior: the preintegration errors modelled in the ML estimate.
+
+The bearing-only ML (coop_ml) takes the preintegrated quantities as exact. Their errors (gyro and
+accelerometer white noise, bias random walks; coop_crb's first-order model) are smooth over a window,
+so they are well described by a few modes: every noise channel (4 per agent: gyro / accel white, gyro /
+accel bias walk; 3 axes) is projected on the first K cosine modes of the window,
+``n_c(t) ~= sigma_c sum_m z_cm phi_m(t)`` with ``phi_0 = 1/sqrt(T)``, ``phi_m = sqrt(2/T) cos(m pi t / T)``
+(orthonormal on [0, T]) and ``z ~ N(0, I)``: exactly the prior of the white noise's projection. The
+error state ``(dtheta, dgamma, dbeta)`` at any time is then linear in z, ``e(t) = L(t) z``, obtained by
+integrating the error dynamics of coop_crb along the window's own preintegrated rotation ``C(t)`` and
+specific force ``a(t) = d gamma / dt`` (finite differences between the bearing times).
+
+The joint MAP over (xi_A, eta_A, dphi, z) with the prior ``|z|^2`` and the whitened bearing residuals,
+evaluated with the preintegration corrected by ``e(z)``, is the estimator the hybrid Cramer-Rao bound
+of coop_crb describes (up to the mode truncation); its state at t_ref uses the corrected reference
+preintegration, and its covariance is the joint Gauss-Newton inverse propagated to (P, V, dR).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vifuse_cli.geometry import hat
+from vifuse_cli.solvers.problem import CoopWindow, ImuNoiseParams, Preintegrated
+
+Array = np.ndarray
+DEFAULT_MODES = 4
+
+
+@dataclass(frozen=True)
+class ImuModes:
+    """``theta[a](t)``, ``gamma[a](t)``, ``beta[a](t)`` sensitivities (g, 3, nz) of agent a on grid ``times``;
+    z is stacked agent 1 then agent 2 (``nz`` each)."""
+
+    times: Array
+    theta: tuple[Array, Array]
+    gamma: tuple[Array, Array]
+    beta: tuple[Array, Array]
+    nz: int
+
+    def index(self, times: Array) -> Array:
+        return np.clip(np.searchsorted(self.times, np.asarray(times) - 1e-12), 0, len(self.times) - 1)
+
+    def at(self, agent: int, times: Array) -> tuple[Array, Array, Array]:
+        k = self.index(times)
+        return self.theta[agent][k], self.gamma[agent][k], self.beta[agent][k]
+
+
+def _grid(window: CoopWindow) -> tuple[Array, list[Array], list[Array]]:
+    """Sorted unique times with both agents' C and gamma there (from every Preintegrated of the window)."""
+    parts: list[Preintegrated] = [window.cam1.imu, window.reference]
+    if window.cam2 is not None:
+        parts.append(window.cam2.imu)
+    times = np.concatenate([[0.0]] + [p.times for p in parts])
+    rots = [np.concatenate([np.eye(3)[None]] + [getattr(p, f"rot_{a}") for p in parts]) for a in (1, 2)]
+    vels = [np.concatenate([np.zeros((1, 3))] + [getattr(p, f"vel_{a}") for p in parts]) for a in (1, 2)]
+    t_unique, first = np.unique(times, return_index=True)
+    return t_unique, [r[first] for r in rots], [v[first] for v in vels]
+
+
+def build_modes(window: CoopWindow, n_modes: int = DEFAULT_MODES) -> ImuModes | None:
+    """The linear map z -> preintegration errors for ``window`` (None when its IMU noise is zero)."""
+    noises = (window.noise_1, window.noise_2)
+    if all(_silent(n) for n in noises):
+        return None
+    times, rots, vels = _grid(window)
+    if len(times) < 3:
+        return None
+    span = float(times[-1] - times[0])
+    h = np.diff(times)
+    mid = times[:-1] + 0.5 * h
+    m = np.arange(n_modes)
+    phi = np.where(m == 0, np.sqrt(1.0 / span), np.sqrt(2.0 / span)) * np.cos(np.outer(mid - times[0], m) * np.pi / span)
+    nz = 12 * n_modes
+    thetas, gammas, betas = [], [], []
+    for agent in (0, 1):
+        nzp: ImuNoiseParams = noises[agent]
+        c = rots[agent][:-1]  # (g-1,3,3), piecewise constant on each interval
+        accel = np.diff(vels[agent], axis=0) / h[:, None]  # a = C f on each interval
+        sig = (nzp.gyro_noise_density, nzp.accel_noise_density, nzp.gyro_random_walk, nzp.accel_random_walk)
+        u = np.zeros((4, len(h), 3, nz))  # channel inputs: gyro white, accel white, gyro walk, accel walk
+        for ch in range(4):
+            for axis in range(3):
+                cols = ch * 3 * n_modes + axis * n_modes + m
+                u[ch, :, axis, cols] = (sig[ch] * phi).T
+        def integrate(rate: Array) -> Array:
+            out = np.zeros((len(times),) + rate.shape[1:])
+            out[1:] = np.cumsum(rate * h[:, None, None], axis=0)
+            return out
+        b_g = integrate(u[2])
+        b_a = integrate(u[3])
+        d_theta = integrate(c @ (u[0] + b_g[:-1]))
+        d_gamma = integrate(-hat(accel) @ d_theta[:-1] + c @ (u[1] + b_a[:-1]))
+        d_beta = integrate(d_gamma[:-1])
+        thetas.append(d_theta)
+        gammas.append(d_gamma)
+        betas.append(d_beta)
+    return ImuModes(times, (thetas[0], thetas[1]), (gammas[0], gammas[1]), (betas[0], betas[1]), nz)
+
+
+def _silent(n: ImuNoiseParams) -> bool:
+    return max(n.gyro_noise_density, n.accel_noise_density, n.gyro_random_walk, n.accel_random_walk) <= 0
