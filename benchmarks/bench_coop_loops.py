@@ -18,11 +18,13 @@ synchronized by the methods that need pairs; ml uses each camera's own times).
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
-from bench_coop_common import SMOKE, errors, fmt, machine, summarize, write_results
+from bench_coop_common import RESULTS, SMOKE, errors, fmt, machine, summarize, write_results
 
+from vifuse_cli.io.store import write_json_atomic
 from vifuse_cli.simulate.trajectory import random_flight
 from vifuse_cli.simulate.windows import coop_truth, exact_coop_window
 from vifuse_cli.solvers.coop import coop_methods, solve_coop_window
@@ -34,6 +36,7 @@ TAGS = np.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]])
 CAMERA = np.array([0.05, 0.0, 0.0])
 EUROC = ImuNoiseParams(gyro_noise_density=1.7e-4, gyro_random_walk=2e-5, accel_noise_density=2.0e-3,
                        accel_random_walk=3.0e-3, rate_hz=200.0)
+SILENT = ImuNoiseParams(0.0, 0.0, 0.0, 0.0, 200.0)
 GRID_HZ = 300.0  # error-model grid; camera times (30 Hz) fall on it
 OBS, TGT = "drone0", "drone1"
 
@@ -44,7 +47,8 @@ def make_trial(rng: np.random.Generator, length: float, two_cameras: bool = True
     flight = flight or random_flight(rng, duration=14.0, yaw_mode="face")
     t0 = float(rng.uniform(4.0, 14.0 - length - 0.2)) if t0 is None else t0
     kw = dict(rate_1=30.0, rate_2=30.0 if two_cameras else None, delay_2=delay, camera_centre_1=CAMERA,
-              camera_centre_2=CAMERA, tags_1=TAGS, tags_2=TAGS, sync_tolerance=delay + 1e-6, noise=EUROC)
+              camera_centre_2=CAMERA, tags_1=TAGS, tags_2=TAGS, sync_tolerance=delay + 1e-6,
+              noise=EUROC if imu_noise else SILENT)  # the window states the IMU noise it carries
     window = exact_coop_window(flight, OBS, TGT, t0, length, sigma_rad=SIGMA, rng=rng, **kw)
     models = (truth_imu_model(flight, OBS, t0, length, EUROC, GRID_HZ),
               truth_imu_model(flight, TGT, t0, length, EUROC, GRID_HZ))
@@ -147,8 +151,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--bound-trials", type=int, default=200, help="main variant: first N trials get a bound")
     ap.add_argument("--only", default="", help="comma list: main,lengths,onecam,bias,delay,efficiency")
+    ap.add_argument("--efficiency-trials", type=int, default=200)
+    ap.add_argument("--part", default="", help="write results/coop_loops_part_<PART>.json (merge with --merge)")
+    ap.add_argument("--merge", default="", help="comma list of parts to merge into coop_loops.json/.md")
     args = ap.parse_args()
-    n_main, n_var, n_eff = (3, 2, 3) if SMOKE else (args.trials, args.variant_trials, 200)
+    if args.merge:
+        merge_parts(args.merge.split(","))
+        return
+    n_main, n_var, n_eff = (3, 2, 3) if SMOKE else (args.trials, args.variant_trials, args.efficiency_trials)
     only = set(args.only.split(",")) if args.only else {"main", "lengths", "onecam", "bias", "delay", "efficiency"}
     rng = np.random.default_rng(args.seed)
     methods = list(coop_methods())
@@ -176,6 +186,22 @@ def main() -> None:
                                                length=3.0, delay=d))
     if "efficiency" in only:
         res["efficiency_check"] = efficiency_check(rng, n_eff)
+    if args.part:
+        write_json_atomic(RESULTS / f"coop_loops_part_{args.part}.json", res)
+        return
+    write_results("coop_loops", res, markdown(res))
+
+
+def merge_parts(parts: list[str]) -> None:
+    """Combine the parts (run as separate processes) into one result, variants in protocol order."""
+    loaded = [json.loads((RESULTS / f"coop_loops_part_{p}.json").read_text()) for p in parts]
+    res = dict(loaded[0])
+    res["variants"] = [v for part in loaded for v in part["variants"]]
+    res["command"] = "; ".join(part["command"] for part in loaded)
+    for part in loaded:
+        if part.get("efficiency_check"):
+            res["efficiency_check"] = part["efficiency_check"]
+    res["notes"] = [n for part in loaded for n in part.get("notes", [])]
     write_results("coop_loops", res, markdown(res))
 
 

@@ -97,9 +97,7 @@ def trial_bound(trial: dict, length: float) -> np.ndarray:
     """CRB (coop_crb) of the state at the window start: 1 deg bearings + the per-sample IMU noise as
     densities (sigma * sqrt(dt)), propagated along the true trajectory on the 2 ms grid."""
     n = int(round(length / DT))
-    noise = ImuNoiseParams(gyro_noise_density=np.radians(0.1) * trial["imu_scale"] * np.sqrt(DT), gyro_random_walk=0.0,
-                           accel_noise_density=0.03 * trial["imu_scale"] * np.sqrt(DT), accel_random_walk=0.0,
-                           rate_hz=1 / DT)
+    noise = paper_noise(trial["imu_scale"])
     models = tuple(ImuErrorModel(np.arange(n + 1) * DT, a["c_true"][:n + 1],
                                  np.concatenate([a["accel_n"][:n], a["accel_n"][n - 1:n]]), noise)
                    for a in trial["agents"])
@@ -133,7 +131,14 @@ def window_from(trial: dict, length: float, exact: bool = False) -> CoopWindow:
     cam1 = CameraObservations(pre(idx), b1[:n], sig)
     cam2 = CameraObservations(pre(idx), b2[:n], sig)
     pairs = np.stack([np.arange(n), np.arange(n)], axis=1)
-    return CoopWindow(0, "agent1", "agent2", 0, 0, G, cam1, cam2, pairs, pre(np.array([0])))
+    noise = paper_noise(trial["imu_scale"])
+    return CoopWindow(0, "agent1", "agent2", 0, 0, G, cam1, cam2, pairs, pre(np.array([0])), noise, noise)
+
+
+def paper_noise(imu_scale: float) -> ImuNoiseParams:
+    """The per-sample IMU noise of the protocol as continuous densities (sigma * sqrt(dt)), no bias walk."""
+    return ImuNoiseParams(gyro_noise_density=np.radians(0.1) * imu_scale * np.sqrt(DT), gyro_random_walk=0.0,
+                          accel_noise_density=0.03 * imu_scale * np.sqrt(DT), accel_random_walk=0.0, rate_hz=1 / DT)
 
 
 def markdown(res: dict) -> str:
