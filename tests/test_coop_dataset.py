@@ -22,7 +22,8 @@ from vifuse_cli.solvers.dataset import parse_methods, rows_table, solve_windows,
 def windows():
     flight = random_flight(np.random.default_rng(7))
     rng = np.random.default_rng(8)
-    out = [exact_coop_window(flight, "drone0", "drone1", 4.0 + k, 2.0, sigma_rad=1e-3, rng=rng, window_id=k,
+    out = [exact_coop_window(flight, "drone0", "drone1", 4.0 + k, 2.0, rate_1=15.0, rate_2=15.0, sigma_rad=1e-3,
+                             rng=rng, window_id=k,
                              tags_1=[[0, 0.1, 0], [0, -0.1, 0]], tags_2=[[0.1, 0, 0], [-0.1, 0, 0]])
            for k in range(4)]
     return flight, out

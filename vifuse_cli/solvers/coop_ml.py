@@ -36,6 +36,7 @@ from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
 
 MAX_ITERATIONS = 30
 CONSISTENT_RMS = 3.0  # whitened residual RMS below which a start is accepted without trying others
+GOOD_START_RMS = 10.0  # whitened RMS of a start close enough that the other closed forms are not run
 STEP_TOLERANCE = 1e-10  # squared step size in whitened units (sigma^2)
 SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
 
@@ -328,9 +329,10 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
              imu_noise: bool = True) -> Solution:
     """Maximum likelihood (bearing angles, both cameras, lever arms exact) from the best closed form.
 
-    ``initial`` maps method name -> an already computed Solution (else the closed forms are run).
-    Every available start is ranked by the ML cost; LM runs from the best, and from the next ones
-    when that does not reach a residual RMS within 3 sigma. ``candidate_costs`` are the final
+    ``initial`` maps method name -> an already computed Solution (else the closed forms are run lazily,
+    cheapest first, until one start has a whitened residual RMS below 10). Every start is ranked by the
+    ML cost; LM runs from the best, and from the next ones when that does not reach a residual RMS
+    within 3 sigma. ``candidate_costs`` are the final
     costs (sum of squared whitened residuals), the selected one first.
 
     With ``imu_noise`` (and nonzero ``window.noise_1/2``) a second stage estimates the preintegration
@@ -342,13 +344,22 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     if status is not None:
         return Solution(status=status, extra={"method": "ml"})
     obs = _stack_window(window, use_tags)
-    if initial is None:
+    n_res = 2 * sum(len(o.times) for o in obs)
+    if initial is None:  # run the closed forms lazily, cheapest first, until one start is close enough
         initial = {}
-        for name, fn in default_initializers().items():
+        order = ["separated", "analytic", "linear-weighted", "linear"]
+        inits = default_initializers()
+        for name in [n for n in order if n in inits]:
             try:
-                initial[name] = fn(window)
+                with np.errstate(all="ignore"):
+                    sol = inits[name](window)
             except (np.linalg.LinAlgError, ValueError, FloatingPointError):
                 continue
+            initial[name] = sol
+            unk = start_unknowns(window, sol)
+            if unk is not None and all(np.all(np.isfinite(x)) for x in unk) \
+                    and np.sqrt(_cost(obs, *unk, assign=True) / max(n_res, 1)) < GOOD_START_RMS:
+                break
     if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
         initial = {**initial, **yaw_sweep_starts(window)}
     starts = []
@@ -360,7 +371,6 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     if not starts:
         return Solution(status="solver failed: no closed-form start", extra={"method": "ml"})
     starts.sort(key=lambda s: s[0])
-    n_res = 2 * sum(len(o.times) for o in obs)
     results = []
     queue = [(name, unk) for _, name, unk in starts]
     flipped = False
