@@ -1,3 +1,4 @@
+# ruff: noqa: E402  (BLAS threads are pinned before numpy is imported)
 """coop-loops (BENCHMARKS.md): two quadrotors flying loops, every cooperative method, vs a Cramer-Rao bound.
 
     /work/main/.venv/bin/python benchmarks/bench_coop_loops.py [--trials 300] [--seed 1]
@@ -16,6 +17,11 @@ synchronized by the methods that need pairs; ml uses each camera's own times).
 """
 
 from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one BLAS thread: small matrices, shared machine
 
 import argparse
 import json
@@ -37,7 +43,7 @@ CAMERA = np.array([0.05, 0.0, 0.0])
 EUROC = ImuNoiseParams(gyro_noise_density=1.7e-4, gyro_random_walk=2e-5, accel_noise_density=2.0e-3,
                        accel_random_walk=3.0e-3, rate_hz=200.0)
 SILENT = ImuNoiseParams(0.0, 0.0, 0.0, 0.0, 200.0)
-GRID_HZ = 300.0  # error-model grid; camera times (30 Hz) fall on it
+GRID_HZ = 150.0  # error-model grid; camera times (30 Hz) fall on it
 OBS, TGT = "drone0", "drone1"
 
 

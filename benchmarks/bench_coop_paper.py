@@ -1,3 +1,4 @@
+# ruff: noqa: E402  (BLAS threads are pinned before numpy is imported)
 """coop-paper (BENCHMARKS.md): Martinelli, Oliva, Mourrain, RA-L 2019, section V-A, every method.
 
     /work/main/.venv/bin/python benchmarks/bench_coop_paper.py [--trials 300] [--seed 1]
@@ -13,6 +14,11 @@ the state is reported at the window start (the paper's unknowns xi_A, eta_A, R_A
 """
 
 from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one BLAS thread: small matrices, shared machine
 
 import argparse
 import time

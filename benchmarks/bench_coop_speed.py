@@ -1,3 +1,4 @@
+# ruff: noqa: E402  (BLAS threads are pinned before numpy is imported)
 """Cooperative solver speed (BENCHMARKS.md speed): per-window latency at 30 / 90 / 180 bearings per camera,
 batched closed form, next to a plain least-squares floor measured in the same run.
 
@@ -12,6 +13,11 @@ implementation costs) and a single 15 x 15 ``numpy.linalg.solve`` (the numpy cal
 """
 
 from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one BLAS thread: small matrices, shared machine
 
 import argparse
 import time

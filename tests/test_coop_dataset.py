@@ -79,3 +79,24 @@ def test_solve_dataset_writes_table(tmp_path, windows, monkeypatch, caplog):
     assert sum("solve coop/" in m for m in caplog.messages) == 2
     with pytest.raises(DatasetError, match="not a dataset folder"):
         solve_dataset(tmp_path / "missing")
+
+
+def test_single_solver_rows_dispatch_to_single_agent():
+    from vifuse_cli.simulate.windows import exact_single_window
+    from vifuse_cli.solvers.single_agent import SINGLE_METHODS
+
+    flight = random_flight(np.random.default_rng(3))
+    landmarks = np.array([[3.0, 1.0, 0.2], [-2.0, 2.5, 1.8], [1.0, -3.0, 0.5]])
+    w = exact_single_window(flight, "drone0", landmarks, 5.0, 2.0, rate=10.0)
+    first = next(iter(SINGLE_METHODS))
+    rows = solve_windows([w], "single", parse_methods("single", first), workers=1)
+    assert [r["method"] for r in rows] == [first] and rows[0]["observer"] == "drone0"
+    table = rows_table(rows)
+    assert table.column("solver").to_pylist() == ["single"] and table.column("target").to_pylist() == [None]
+
+
+def test_cli_solve_errors(tmp_path):
+    from conftest import assert_user_error, run_cli
+
+    assert_user_error(run_cli("solve", str(tmp_path), "--method", "fancy"), 2, "--method 'fancy'", "linear")
+    assert_user_error(run_cli("solve", str(tmp_path / "missing")), 3, "missing", "not a dataset folder")
