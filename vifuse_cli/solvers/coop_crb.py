@@ -32,12 +32,16 @@ The Jacobians are central finite differences of the ML residual model (coop_ml) 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from vifuse_cli.geometry import hat, so3_exp, so3_log
 from vifuse_cli.solvers import coop_ml
-from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, ImuNoiseParams, Preintegrated
+from vifuse_cli.solvers.problem import CoopWindow, ImuNoiseParams, Preintegrated, coop_state_at_reference
+
+if TYPE_CHECKING:
+    from vifuse_cli.simulate.trajectory import Flight
 
 Array = np.ndarray
 
@@ -151,8 +155,6 @@ def apply_imu_errors(window: CoopWindow, models: tuple[ImuErrorModel, ImuErrorMo
 
 def _state_error(window: CoopWindow, ref: Preintegrated, x: Array, base: tuple[Array, Array, Array],
                  truth: tuple[Array, Array, Array]) -> Array:
-    from vifuse_cli.solvers.problem import coop_state_at_reference
-
     xi, eta, rot = base
     p, v, r = coop_state_at_reference(ref, xi + x[0:3], eta + x[3:6], so3_exp(x[6:9]) @ rot)
     return np.concatenate([p - truth[0], v - truth[1], so3_log(r @ truth[2].T)])
@@ -168,13 +170,12 @@ def coop_crb(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array,
     for o in obs:
         coop_ml._assign(o, xi_a, eta_a, rot_a)
 
-    def residual(x: Array, which: list | None = None) -> Array:
+    def residual(x: Array) -> Array:
         xi, eta, rot = xi_a + x[0:3], eta_a + x[3:6], so3_exp(x[6:9]) @ rot_a
-        return np.concatenate([coop_ml._residuals(o if which is None else which[i], xi, eta, rot, False)[0]
-                               for i, o in enumerate(obs)])
+        return np.concatenate([coop_ml._residuals(o, xi, eta, rot, False)[0] for o in obs])
 
     jx = np.stack([(residual(step * e) - residual(-step * e)) / (2 * step) for e in np.eye(9)], axis=1)
-    truth = coop_state_at_reference_tuple(window, xi_a, eta_a, rot_a)
+    truth = coop_state_at_reference(window.reference, xi_a, eta_a, rot_a)
     base = (xi_a, eta_a, rot_a)
     gx = np.stack([(_state_error(window, window.reference, step * e, base, truth)
                     - _state_error(window, window.reference, -step * e, base, truth)) / (2 * step)
@@ -251,14 +252,7 @@ def _perturbed_obs(o: coop_ml._Obs, agent: int, d: Array) -> coop_ml._Obs:
     return replace(o, c2=so3_exp(d[:, 0:3]) @ o.c2, beta2=o.beta2 + d[:, 6:9])
 
 
-def coop_state_at_reference_tuple(window: CoopWindow, xi_a: Array, eta_a: Array,
-                                  rot_a: Array) -> tuple[Array, Array, Array]:
-    from vifuse_cli.solvers.problem import coop_state_at_reference
-
-    return coop_state_at_reference(window.reference, xi_a, eta_a, rot_a)
-
-
-def truth_imu_model(flight, agent: str, t_start: float, length: float, noise: ImuNoiseParams,
+def truth_imu_model(flight: Flight, agent: str, t_start: float, length: float, noise: ImuNoiseParams,
                     rate: float = 600.0) -> ImuErrorModel:
     """ImuErrorModel of ``agent`` over [t_start, t_start + length] from the kinematic truth (a Flight)."""
     times = np.arange(0.0, length + 0.5 / rate + 1e-9, 1.0 / rate)
@@ -270,5 +264,4 @@ def truth_imu_model(flight, agent: str, t_start: float, length: float, noise: Im
     return ImuErrorModel(times, rot, accel, noise)
 
 
-__all__ = ["ImuErrorModel", "apply_imu_errors", "coop_crb", "hybrid_bound", "truth_imu_model",
-           "CameraObservations"]
+__all__ = ["ImuErrorModel", "apply_imu_errors", "coop_crb", "hybrid_bound", "truth_imu_model"]

@@ -409,7 +409,8 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                                  for o in obs])
     rms = float(np.sqrt(np.mean(np.sum(unweighted**2, axis=1))))
     cov = None
-    cond = float(np.linalg.cond(hess))
+    ev = np.linalg.eigvalsh(hess)
+    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
     sig_in = np.concatenate([np.broadcast_to(np.asarray(c.sigma_rad, float), (len(c),))
                              for c in (window.cam1, window.cam2) if c is not None])
     if np.all(sig_in > 0) and np.isfinite(cond) and cond < 1e15:
