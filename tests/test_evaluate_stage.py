@@ -41,12 +41,28 @@ def _base_row(window_id, solver, method, observer, target, t_ref_ns):
             "residual_rms_rad": 1e-3, "condition_number": 10.0, "runtime_us": 50.0}
 
 
+def _truth_table(flight, rate_hz=200.0):
+    t_ns = np.round(np.arange(0.0, flight.duration, 1.0 / rate_hz) * 1e9).astype(np.int64)
+    frames = []
+    for name, st in flight.state(t_ns * 1e-9).items():
+        q = matrix_to_quat(st.rotation)
+        cols = {"agent": name, "t_ns": t_ns}
+        for j, ax in enumerate("xyz"):
+            cols.update({f"p{ax}": st.position[:, j], f"v{ax}": st.velocity[:, j], f"a{ax}": st.acceleration[:, j],
+                         f"w{ax}": st.omega_b[:, j], f"bg{ax}": 0.0, f"ba{ax}": 0.0})
+        cols.update(qx=q[:, 0], qy=q[:, 1], qz=q[:, 2], qw=q[:, 3])
+        frames.append(pd.DataFrame(cols))
+    return pd.concat(frames, ignore_index=True)
+
+
 def make_dataset(folder, shift_mocap_s: float = 0.0):
     """A small dataset: two drones, mocap at 120 Hz with an occlusion, windows, coop and single solutions."""
     flight = random_flight(np.random.default_rng(5), duration=12.0)
     a, b = flight.names
     _rig(folder, flight.names)
-    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=1e-4, rng=np.random.default_rng(2))
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=1e-4,
+                            sigma_rotation_rad=np.radians(0.005), rng=np.random.default_rng(2))
+    write_table(_truth_table(flight), folder, "truth")  # a simulator recording carries its exact truth
     t = mocap["t_ns"] * 1e-9
     mocap = mocap[~((mocap["agent"] == b) & (t > GAP[0]) & (t < GAP[1]))]
     mocap = mocap.assign(t_ns=mocap["t_ns"] + int(shift_mocap_s * 1e9))
@@ -127,6 +143,17 @@ def test_summary_counts_and_errors(evaluated):
     assert d["n"] == 2 * single["evaluated"] and d["max"] == pytest.approx(5.0, abs=0.05)
 
 
+def test_mocap_truth_equals_simulator_truth(evaluated):
+    """Issue 8 'Done when': on a simulator recording, evaluate's truth equals the exact truth within
+    1 mm, 0.05 deg and 1 cm/s (here: 120 Hz mocap, 0.1 mm / 0.005 deg noise, non-identity T_B_M)."""
+    _, summary = evaluated
+    check = summary["truth_check"]
+    assert check["rows"] == 3 * len(WINDOW_TIMES) - 2  # every row with truth, coop and single
+    assert check["position_mm_max"] < 1.0 and check["velocity_cms_max"] < 1.0
+    assert check["rotation_deg_max"] < 0.05 and check["gravity_deg_max"] < 0.05
+    assert any(n.startswith("simulator recording") for n in summary["notes"])
+
+
 def test_windows_table(evaluated):
     folder, _ = evaluated
     table = pq.read_table(folder / "evaluation" / "windows.parquet")
@@ -190,6 +217,14 @@ def test_methods_filter_and_errors(tmp_path):
     assert list(summary["solvers"]) == ["coop"] and list(summary["solvers"]["coop"]) == ["scaled"]
     with pytest.raises(UsageError, match="unknown method"):
         evaluate_dataset(tmp_path, methods="nope")
+    # without windows.parquet: still evaluated, window spans unknown and said so
+    (tmp_path / "windows.parquet").unlink()
+    summary = evaluate_dataset(tmp_path, methods="closed-form", plots_enabled=False)
+    assert summary["solvers"]["single"]["closed-form"]["evaluated"] == len(WINDOW_TIMES) - 1
+    assert any("windows.parquet not found" in n for n in summary["notes"])
+    df = pd.read_parquet(tmp_path / "evaluation" / "windows.parquet")
+    assert df["t_start_ns"].isna().all() and df["accel_rms_mps2"].isna().all() and df["accel_mps2"].notna().all()
+    assert not (tmp_path / "evaluation" / "tum").exists()
 
 
 def test_no_overlap_is_a_clear_error_and_keeps_previous_output(tmp_path):
@@ -214,5 +249,36 @@ def test_cli_json_and_console_table(tmp_path):
     assert not list((tmp_path / "evaluation").glob("*.png"))
     bad = run_cli("evaluate", tmp_path, "--methods", "bogus")
     assert_user_error(bad, 2, "--methods", "bogus", "exact")
-    missing = run_cli("evaluate", tmp_path / "nowhere")
-    assert_user_error(missing, 3, "nowhere")
+    bad = run_cli("evaluate", tmp_path, "--truth-window", "-5")
+    assert_user_error(bad, 2, "--truth-window", "-5")
+    with pytest.raises(DatasetError, match="nowhere: dataset folder not found"):
+        evaluate_dataset(tmp_path / "nowhere")
+    import shutil
+
+    shutil.rmtree(tmp_path / "mocap.parquet")
+    with pytest.raises(DatasetError, match="mocap"):
+        evaluate_dataset(tmp_path)
+
+
+def test_without_matplotlib_plots_are_skipped_and_said_so(tmp_path, monkeypatch):
+    from vifuse_cli.evaluate import plots
+
+    make_dataset(tmp_path)
+    monkeypatch.setattr(plots, "matplotlib_available", lambda: False)
+    summary = evaluate_dataset(tmp_path, methods="exact")
+    assert any("matplotlib is not installed" in n for n in summary["notes"])
+    assert not list((tmp_path / "evaluation").glob("*.png"))
+    assert "plots skipped: matplotlib is not installed" in (tmp_path / "evaluation" / "report.md").read_text()
+
+
+def test_truth_options(tmp_path):
+    from vifuse_cli.evaluate import truth_config
+
+    make_dataset(tmp_path)
+    cfg = truth_config(truth_window_ms=100, rotation_window_ms=0, max_gap_ms=20)
+    assert (cfg.half_width, cfg.rotation, cfg.max_gap) == (0.05, "slerp", 0.02)
+    summary = evaluate_dataset(tmp_path, methods="exact", plots_enabled=False, config=cfg)
+    assert summary["truth"]["rotation"].startswith("SLERP between the bracketing mocap samples")
+    assert summary["truth"]["max_gap_ms"] == 20.0
+    with pytest.raises(UsageError, match="--rotation-window"):
+        truth_config(rotation_window_ms=-1)

@@ -138,12 +138,14 @@ def window(
     sync_tolerance: Annotated[float, typer.Option(help="Max time difference (s) to pair the two cameras.")] = 0.005,
     gyro_bias: Annotated[str, typer.Option(help="static, zero or x,y,z in rad/s.")] = "static",
     at: Annotated[str, typer.Option(help="Reference time: end or start of the window.")] = "end",
+    accel_bias: Annotated[str, typer.Option(help="static (component along gravity from the static segment), "
+                                                 "zero or x,y,z in m/s^2.")] = "static",
 ) -> None:
     """Align clocks, preintegrate the IMU once per flight and write OUT/windows.parquet."""
     from vifuse_cli.window import build_windows
 
     build_windows(dataset, length=length, stride=stride, mode=mode, sync_tolerance=sync_tolerance,
-                  gyro_bias=gyro_bias, at=at)
+                  gyro_bias=gyro_bias, at=at, accel_bias=accel_bias)
 
 
 @app.command()
@@ -165,11 +167,15 @@ def evaluate(
     methods: Annotated[str, typer.Option(help="Comma-separated methods to evaluate, or all.")] = "all",
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout.")] = False,
     plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Write PNG plots (needs matplotlib).")] = True,
+    truth_window: Annotated[float, typer.Option(help="Mocap position/velocity fit window in ms (full width).")] = 400.0,
+    rotation_window: Annotated[float, typer.Option(help="Mocap rotation smoothing window in ms (0 = plain SLERP).")] = 600.0,
+    max_gap: Annotated[float, typer.Option(help="Largest mocap gap around t_ref in ms; wider gaps give no_truth.")] = 50.0,
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
-    from vifuse_cli.evaluate import evaluate_dataset
+    from vifuse_cli.evaluate import evaluate_dataset, truth_config
 
-    evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots)
+    evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots,
+                     config=truth_config(truth_window, rotation_window, max_gap))
 
 
 @app.command()
