@@ -145,9 +145,29 @@ def markdown(res: dict) -> str:
             lines.append(f"| {k} | {s['trials']} | {s['rmse_over_crb_P']:.3f} | {s['rmse_over_crb_V']:.3f} | "
                          f"{s['rmse_over_crb_R']:.3f} |")
         lines.append("")
-    if res.get("notes"):
-        lines += ["## Notes", ""] + [f"- {n}" for n in res["notes"]] + [""]
+    lines += ["## Notes", ""] + [f"- {n}" for n in NOTES + res.get("notes", [])] + [""]
     return "\n".join(lines)
+
+
+NOTES = [
+    "Default method: `ml` (maximum likelihood on the bearing angles with the preintegration errors as "
+    "prior-weighted unknowns, coop_imu_modes), the most accurate method in every variant above.",
+    "Lever arms: tags 0.1 m either side of each body origin and cameras 5 cm ahead of the IMU. `ml` models "
+    "them exactly (per-tag rays, assignment resolved); `linear`, `analytic` and `separated` use the midpoint "
+    "bearings: the camera-1 equations model the offsets exactly, the synchronized-pair equation "
+    "R nu = -mu (eq. 9 / Property 2) assumes antiparallel rays and is biased by about lever / distance.",
+    "Bound: coop_crb.coop_crb, the hybrid Cramer-Rao bound of the linearized model y = J_x x + J_e e + n "
+    "(bearing noise n, preintegration errors e with the covariance of the IMU error model propagated along "
+    "the true trajectory); RMSE/CRB compares sqrt(mean |error|^2) with sqrt(mean trace CRB) over the same "
+    "trials, per block (P in m, V in m/s, rotation vector in rad). The bound is checked against Monte Carlo "
+    "on one fixed geometry (table above): bearing noise only (ml is efficient there) and with IMU noise.",
+    "Unknown accelerometer bias: ml models the bias random walk, not an unknown constant bias; the curve shows "
+    "what an uncalibrated bias costs (the window stage removes the static part of the bias before solving).",
+    "Camera 2 delayed: ml uses each camera's own time stamps; the pair-based parts of linear / analytic / "
+    "separated treat frames within the delay as synchronized (the paper's Fig. 4 setting).",
+    "Runtimes are wall-clock medians on a machine shared by many sessions (load average 15-20 on 2 cores); "
+    "see coop_speed.md for latency measured separately.",
+]
 
 
 def main() -> None:

@@ -21,6 +21,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # one BLAS thread: small matrices, shared machine
 
 import argparse
+import json
 import time
 
 import numpy as np
@@ -189,9 +190,23 @@ def markdown(res: dict) -> str:
                      f"{paper('speed_pct')} | {fmt(s['quaternion_pct'], 'mean')}{paper('orientation_pct')} | "
                      f"{s['median_runtime_us'] / 1e3:.2f} ms" + (f" ({p['runtime_ms']} ms)" if p else "") + " |")
     lines.append("")
-    if res.get("notes"):
-        lines += ["## Notes", ""] + [f"- {n}" for n in res["notes"]] + [""]
+    lines += ["## Notes", ""] + [f"- {n}" for n in NOTES + res.get("notes", [])] + [""]
     return "\n".join(lines)
+
+
+NOTES = [
+    "Far from the paper's figures, for every method, and the bound says why: with the protocol as written "
+    "(a fresh N(0, 1 m/s^2) acceleration every 2 ms) the acceleration averages out within each 0.2 s camera "
+    "period, the relative trajectory is almost a constant-velocity one, and the scale is barely observable "
+    "(MOM 2019 Property 1) from 1 deg bearings: the Cramer-Rao bound on the position error (table above) is "
+    "tens of percent, not the paper's 0.4%. The paper's simulation must differ from its text (e.g. a "
+    "smoother or larger acceleration); we report the protocol as written.",
+    "`ml` flags most windows `no relative acceleration` (scale signal-to-noise below 3, Property 1) instead of "
+    "returning a confident scale; the others return a number whose error is of the order of the scale itself.",
+    "Orientation error is reported both as 100 |q_hat - q| (our reading of the paper's relative orientation "
+    "error) and in degrees.",
+    "Runtimes are wall-clock medians on a machine shared by many sessions; see coop_speed.md.",
+]
 
 
 def main() -> None:
@@ -199,7 +214,14 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=300)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--bound-trials", type=int, default=100, help="first N trials also get a Cramer-Rao bound")
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite coop_paper.md from coop_paper.json")
     args = ap.parse_args()
+    if args.markdown_only:
+        from bench_coop_common import RESULTS
+
+        res = json.loads((RESULTS / "coop_paper.json").read_text())
+        write_results("coop_paper", res, markdown(res))
+        return
     trials = 4 if SMOKE else args.trials
     lengths = (1.0, 4.0) if SMOKE else (0.4, 0.8, 1.2, 1.6, 2.0, 3.0, 4.0)
     methods = list(coop_methods())
