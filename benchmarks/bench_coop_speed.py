@@ -27,6 +27,7 @@ from bench_coop_common import SMOKE, machine, write_results
 
 from vifuse_cli.simulate.trajectory import random_flight
 from vifuse_cli.simulate.windows import exact_coop_window
+from vifuse_cli.solvers import coop_common
 from vifuse_cli.solvers.coop import coop_methods
 from vifuse_cli.solvers.coop_common import camera_rows
 from vifuse_cli.solvers.coop_linear import solve_linear_batch
@@ -37,12 +38,15 @@ PAPER_MS = {"linear": 0.46, "analytic": 1.1}
 
 
 def _median_us(fn, repeats: int) -> float:
+    """Median CPU time (us) of ``fn()``: process CPU time, not wall time, because the machine is shared
+    (wall time there mostly measures the other sessions). The rows cache is cleared before each call."""
     fn()
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        coop_common._ROWS_CACHE.clear()
+        t0 = time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return 1e6 * float(np.median(times))
 
 
@@ -108,13 +112,13 @@ def main() -> None:
     reps_b = int(np.ceil(n_batch / len(windows)))
     stacked = tuple(np.concatenate([x] * reps_b)[:n_batch] for x in inputs)
     solve_linear_batch(*(x[:10] for x in stacked))
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     solve_linear_batch(*stacked)
-    dt = time.perf_counter() - t0
+    dt = time.process_time() - t0
     normals = np.broadcast_to(np.eye(15) + 0.1, (n_batch, 15, 15)).copy()
-    t1 = time.perf_counter()
+    t1 = time.process_time()
     np.linalg.solve(normals, np.ones((n_batch, 15, 1)))
-    dt_floor = time.perf_counter() - t1
+    dt_floor = time.process_time() - t1
     res["batched"] = {"windows": n_batch, "bearings_per_camera": int(stacked[0].shape[1]),
                       "linear_windows_per_s": n_batch / dt, "floor_batched_solve15_windows_per_s": n_batch / dt_floor}
     del base
@@ -123,14 +127,16 @@ def main() -> None:
              f"Command: `{res['command']}`; machine {res['machine']['processor']}, {res['machine']['cpus']} cores "
              f"shared with other sessions (load average {res['machine']['load_avg'][0]:.1f} at start: timings are "
              f"inflated accordingly); numpy {res['machine']['numpy']}, one process.", "",
-             "Median per-window latency (us), full method call (statuses, residual RMS, diagnostics):", "",
+             "Median per-window latency (us of process CPU time, single thread; wall time on this shared "
+             "machine is dominated by the other sessions), full method call (statuses, residual RMS, "
+             "diagnostics; ml includes its closed-form starts):", "",
              "| bearings / camera | " + " | ".join(methods) + " | floor: dense lstsq of Sigma_Lin | floor: one 15x15 solve |",
              "|---|" + "---|" * (len(methods) + 2)]
     for e in res["latency"]:
         lines.append(f"| {e['bearings_per_camera']} | " + " | ".join(f"{e['methods'][m]:.0f}" for m in methods)
                      + f" | {e['floor_dense_lstsq_us']:.0f} | {e['floor_solve15_us']:.1f} |")
     b = res["batched"]
-    lines += ["", f"Batched closed form C (`solve_linear_batch`, {b['windows']} windows x {b['bearings_per_camera']} "
+    lines += ["", f"Batched closed form C (CPU time) (`solve_linear_batch`, {b['windows']} windows x {b['bearings_per_camera']} "
               f"bearings per camera, one numpy pass): {b['linear_windows_per_s']:.0f} windows/s; floor (batched 15x15 "
               f"solves alone): {b['floor_batched_solve15_windows_per_s']:.0f} windows/s.", "",
               "Paper (MATLAB, i7 3.1 GHz, 4 s windows, 21 bearings per camera): C 0.46 ms, A 1.1 ms.", ""]
