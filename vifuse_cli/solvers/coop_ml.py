@@ -405,8 +405,12 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     else:
         win_ref = window
     sigmas = np.concatenate([o.sigma for o in obs])
-    unweighted = np.concatenate([_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) * o.sigma[:, None]
-                                 for o in obs])
+    if modes is not None:  # residuals with the corrected preintegration the estimate was made with
+        unweighted = np.concatenate([_imu_terms(o, modes, xi, eta, rot, z, False)[0].reshape(-1, 2)
+                                     * o.sigma[:, None] for o in obs])
+    else:
+        unweighted = np.concatenate([_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) * o.sigma[:, None]
+                                     for o in obs])
     rms = float(np.sqrt(np.mean(np.sum(unweighted**2, axis=1))))
     cov = None
     ev = np.linalg.eigvalsh(hess)
