@@ -4,11 +4,14 @@ Run: ``python -m pytest -m benchmark benchmarks/bench_analytic.py`` (``VIFUSE_BE
 seconds-long version) or ``python benchmarks/bench_analytic.py``. Writes
 ``benchmarks/results/analytic_speed.{json,md}``.
 
-Windows: two drones on analytic sinusoidal trajectories (the generator of tests/test_coop_analytic.py),
-3 s at 30 Hz = 91 bearings per camera, both cameras synchronized, bearing noise 0.064 deg (0.5 px at
-f = 450 px), one core. Reported: median single-window latency, batched windows/s, and the same for the
-baseline (the plain least-squares solve of the same window's stacked linear system, numpy lstsq), plus
-the three-quadric solver alone.
+Windows: coop-loops flights of the shared simulator (``simulate.trajectory.random_flight``, exact
+preintegration from ``simulate.windows.exact_coop_window``), 3 s at 30 Hz = 91 bearings per camera,
+both cameras synchronized, lever arms (camera centres, two tags 0.1 m either side), bearing noise
+0.5 px at f = 450 px (0.064 deg). One process, one thread. Reported: median single-window latency
+and batched windows/s, in wall-clock and in CPU time of this process (the machine is shared: CPU time
+is the fairer figure), with the baseline of BENCHMARKS.md measured in the same run (the plain
+least-squares solve of the same window's stacked linear system, numpy lstsq), plus the three-quadric
+solver alone.
 """
 
 from __future__ import annotations
@@ -24,13 +27,16 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
-from test_coop_analytic import make_window, pair  # noqa: E402
-
 from vifuse_cli.geometry import rotation_error_deg  # noqa: E402
+from vifuse_cli.simulate.trajectory import random_flight  # noqa: E402
+from vifuse_cli.simulate.windows import coop_truth, exact_coop_window  # noqa: E402
 from vifuse_cli.solvers import coop_analytic, polysolve  # noqa: E402
+
+LEVER = dict(camera_centre_1=[0.06, 0.01, 0.03], camera_centre_2=[0.05, -0.02, 0.02],
+             tags_1=[[0.0, 0.1, 0.03], [0.0, -0.1, 0.03]], tags_2=[[0.1, 0.0, 0.02], [-0.1, 0.0, 0.02]])
+SIGMA_RAD = 0.5 / 450.0
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -43,53 +49,76 @@ def _baseline_lstsq(window) -> np.ndarray:
     return np.linalg.lstsq(a[:, :15], -a[:, 15], rcond=None)[0]
 
 
-def _time_each(fn, items) -> np.ndarray:
-    out = []
+def _time_each(fn, items) -> tuple[np.ndarray, np.ndarray]:
+    wall, cpu = [], []
     for item in items:
-        start = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         fn(item)
-        out.append(time.perf_counter() - start)
-    return np.array(out)
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.process_time() - c0)
+    return np.array(wall), np.array(cpu)
+
+
+def make_windows(n: int, rng: np.random.Generator, two_cameras: bool = True):
+    windows, truths = [], []
+    per_flight = 10
+    while len(windows) < n:
+        flight = random_flight(rng)
+        for t0 in np.linspace(3.6, 8.8, per_flight):
+            w = exact_coop_window(flight, "drone0", "drone1", float(t0), 3.0, rate_2=30.0 if two_cameras else None,
+                                  sigma_rad=SIGMA_RAD, rng=rng, window_id=len(windows), **LEVER)
+            windows.append(w)
+            truths.append(coop_truth(flight, "drone0", "drone1", float(t0) + 3.0))
+    return windows[:n], truths[:n]
+
+
+def _accuracy(solutions, truths, windows) -> dict:
+    ok = [s.status == "ok" for s in solutions]
+    good = [(s, t, w) for s, t, w in zip(solutions, truths, windows, strict=True) if s.status == "ok"]
+    rot = [float(rotation_error_deg(s.rotation, t[2])) for s, t, _ in good]
+    rot_unrefined = [float(rotation_error_deg(s.extra["unrefined"]["rotation"], t[2])) for s, t, _ in good]
+    rot_linear = []
+    for s, t, w in good:
+        ref = w.reference
+        r_lin = ref.rot_1[0].T @ s.extra["linear_rotation_a"] @ ref.rot_2[0]
+        rot_linear.append(float(rotation_error_deg(r_lin, t[2])))
+    scale = [abs(np.linalg.norm(s.position) / np.linalg.norm(t[0]) - 1) * 100 for s, t, _ in good]
+    return {
+        "windows": len(solutions), "success_rate": float(np.mean(ok)),
+        "median_rotation_error_deg_refined": float(np.median(rot)),
+        "median_rotation_error_deg_analytic_unrefined": float(np.median(rot_unrefined)),
+        "median_rotation_error_deg_closed_form_projected": float(np.median(rot_linear)),
+        "median_scale_error_pct": float(np.median(scale)),
+        "p90_rotation_error_deg_refined": float(np.quantile(rot, 0.9)),
+    }
 
 
 def run(smoke: bool = False, seed: int = 7) -> dict:
     rng = np.random.default_rng(seed)
     n_single = 10 if smoke else 200
     n_batch = 40 if smoke else 1000
-    sigma = np.radians(0.064)
-    windows, truths = [], []
-    for k in range(max(n_single, n_batch)):
-        w, t = make_window(pair(rng), sigma=sigma, rng=rng, window_id=k)
-        windows.append(w)
-        truths.append(t)
+    windows, truths = make_windows(max(n_single, n_batch), rng)
     n_bearings = len(windows[0].cam1)
 
     coop_analytic.solve_analytic(windows[0])  # warm-up
-    single = _time_each(coop_analytic.solve_analytic, windows[:n_single])
-    base_single = _time_each(_baseline_lstsq, windows[:n_single])
+    single, single_cpu = _time_each(coop_analytic.solve_analytic, windows[:n_single])
+    base_single, base_cpu = _time_each(_baseline_lstsq, windows[:n_single])
 
-    start = time.perf_counter()
+    w0, c0 = time.perf_counter(), time.process_time()
     solutions = coop_analytic.solve_analytic_batch(windows[:n_batch])
-    batch_seconds = time.perf_counter() - start
+    batch_wall, batch_cpu = time.perf_counter() - w0, time.process_time() - c0
 
     coefficients = rng.standard_normal((n_batch, 3, 10))
-    poly_single = _time_each(polysolve.solve_quadratic_systems, coefficients[:n_single])
-    start = time.perf_counter()
+    poly_single, poly_single_cpu = _time_each(polysolve.solve_quadratic_systems, coefficients[:n_single])
+    w0, c0 = time.perf_counter(), time.process_time()
     polysolve.solve_quadratic_systems(coefficients)
-    poly_batch = time.perf_counter() - start
+    poly_wall, poly_cpu = time.perf_counter() - w0, time.process_time() - c0
 
-    ok = [s.status == "ok" for s in solutions]
-    rot = [float(rotation_error_deg(s.rotation, t[2])) for s, t in zip(solutions, truths, strict=False)
-           if s.status == "ok"]
-    rot_unrefined = [float(rotation_error_deg(s.extra["unrefined"]["rotation"], t[2]))
-                     for s, t in zip(solutions, truths, strict=False) if s.status == "ok"]
-    rot_linear = []
-    for s, w, t in zip(solutions, windows, truths, strict=False):
-        ref = w.reference
-        r_lin = ref.rot_1[0].T @ s.extra["linear_rotation_a"] @ ref.rot_2[0]
-        rot_linear.append(float(rotation_error_deg(r_lin, t[2])))
-    scale = [abs(np.linalg.norm(s.position) / np.linalg.norm(t[0]) - 1) * 100
-             for s, t in zip(solutions, truths, strict=False) if s.status == "ok"]
+    one_cam, one_truth = make_windows(10 if smoke else 200, rng, two_cameras=False)
+    one_solutions = coop_analytic.solve_analytic_batch(one_cam)
+
+    accuracy = _accuracy(solutions, truths, windows)
+    n_bearings = len(windows[0].cam1)
 
     result = {
         "benchmark": "analytic-speed",
@@ -100,18 +129,18 @@ def run(smoke: bool = False, seed: int = 7) -> dict:
                     "load_average": list(os.getloadavg()), "cpu_count": os.cpu_count()},
         "bearings_per_camera": n_bearings,
         "analytic_single_median_us": float(np.median(single) * 1e6),
-        "analytic_batched_windows_per_s": n_batch / batch_seconds,
+        "analytic_single_median_cpu_us": float(np.median(single_cpu) * 1e6),
+        "analytic_batched_windows_per_s": n_batch / batch_wall,
+        "analytic_batched_windows_per_cpu_s": n_batch / batch_cpu,
         "baseline_lstsq_single_median_us": float(np.median(base_single) * 1e6),
+        "baseline_lstsq_single_median_cpu_us": float(np.median(base_cpu) * 1e6),
         "ratio_single_analytic_over_lstsq": float(np.median(single) / np.median(base_single)),
         "polysolve_single_median_us": float(np.median(poly_single) * 1e6),
-        "polysolve_batched_systems_per_s": n_batch / poly_batch,
-        "accuracy": {
-            "windows": n_batch, "success_rate": float(np.mean(ok)),
-            "median_rotation_error_deg_refined": float(np.median(rot)),
-            "median_rotation_error_deg_analytic_unrefined": float(np.median(rot_unrefined)),
-            "median_rotation_error_deg_closed_form_projected": float(np.median(rot_linear)),
-            "median_scale_error_pct": float(np.median(scale)),
-        },
+        "polysolve_single_median_cpu_us": float(np.median(poly_single_cpu) * 1e6),
+        "polysolve_batched_systems_per_s": n_batch / poly_wall,
+        "polysolve_batched_systems_per_cpu_s": n_batch / poly_cpu,
+        "one_camera_accuracy": _accuracy(one_solutions, one_truth, one_cam),
+        "accuracy": accuracy,
         "targets": {"analytic_single_median_us": 500, "analytic_batched_windows_per_s": 2000},
     }
     return result
@@ -121,36 +150,47 @@ def write(result: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     name = "analytic_speed_smoke" if result["smoke"] else "analytic_speed"
     (RESULTS / f"{name}.json").write_text(json.dumps(result, indent=2))
-    acc = result["accuracy"]
+    r = result
     lines = [
-        "# Analytic solution A: speed (one core)",
+        "# Analytic solution A: speed (one process, one thread)",
         "",
-        f"{result['bearings_per_camera']} bearings per camera, two synchronized cameras, 0.064 deg noise; "
-        f"machine: {result['machine']['platform']}, load average {result['machine']['load_average']}.",
+        f"coop-loops flights, {r['bearings_per_camera']} bearings per camera, two synchronized cameras, "
+        "lever arms, 0.5 px noise (0.064 deg).",
+        f"Machine: {r['machine']['platform']}, {r['machine']['cpu_count']} cores shared with other jobs, "
+        f"load average {', '.join(f'{x:.1f}' for x in r['machine']['load_average'])}: wall-clock figures "
+        "are inflated by waiting for a core; CPU time of this process is the fairer figure.",
         "",
-        "| quantity | measured | target |",
+        "| quantity | wall clock | CPU time | target |",
+        "|---|---|---|---|",
+        f"| analytic, single window, median | {r['analytic_single_median_us']:.0f} us | "
+        f"{r['analytic_single_median_cpu_us']:.0f} us | <= 500 us |",
+        f"| analytic, batched | {r['analytic_batched_windows_per_s']:.0f} windows/s | "
+        f"{r['analytic_batched_windows_per_cpu_s']:.0f} windows/s | >= 2000 windows/s |",
+        f"| baseline: plain lstsq of the same linear system, single | {r['baseline_lstsq_single_median_us']:.0f} us"
+        f" | {r['baseline_lstsq_single_median_cpu_us']:.0f} us | |",
+        f"| ratio analytic / lstsq (single, wall) | {r['ratio_single_analytic_over_lstsq']:.1f} | | |",
+        f"| three-quadric solver, one system | {r['polysolve_single_median_us']:.0f} us | "
+        f"{r['polysolve_single_median_cpu_us']:.0f} us | |",
+        f"| three-quadric solver, batched | {r['polysolve_batched_systems_per_s']:.0f} systems/s | "
+        f"{r['polysolve_batched_systems_per_cpu_s']:.0f} systems/s | |",
+        "",
+        "Side accuracy check on the same windows (not a protocol of BENCHMARKS.md; medians):",
+        "",
+        "| | two cameras | one camera |",
         "|---|---|---|",
-        f"| analytic, single window, median | {result['analytic_single_median_us']:.0f} us | <= 500 us |",
-        f"| analytic, batched | {result['analytic_batched_windows_per_s']:.0f} windows/s | >= 2000 |",
-        f"| baseline: plain lstsq of the same system, single | {result['baseline_lstsq_single_median_us']:.0f} us"
-        " | |",
-        f"| ratio analytic / lstsq (single) | {result['ratio_single_analytic_over_lstsq']:.1f} | |",
-        f"| three-quadric solver, single system | {result['polysolve_single_median_us']:.0f} us | |",
-        f"| three-quadric solver, batched | {result['polysolve_batched_systems_per_s']:.0f} systems/s | |",
-        "",
-        "Side accuracy check on the same windows (not a protocol of BENCHMARKS.md):",
-        "",
-        "| median | value |",
-        "|---|---|",
-        f"| rotation error, A refined | {acc['median_rotation_error_deg_refined']:.4f} deg |",
-        f"| rotation error, A before refinement | {acc['median_rotation_error_deg_analytic_unrefined']:.4f} deg |",
-        f"| rotation error, closed form projected to SO(3) | "
-        f"{acc['median_rotation_error_deg_closed_form_projected']:.4f} deg |",
-        f"| scale error, A refined | {acc['median_scale_error_pct']:.3f} % |",
-        f"| success rate | {acc['success_rate']:.3f} |",
-        "",
-        "Paper (MATLAB, i7 3.1 GHz, 4 s windows): A 1.1 ms, C 0.46 ms.",
     ]
+    two, one = r["accuracy"], r["one_camera_accuracy"]
+    for key, label, fmt in [
+        ("median_rotation_error_deg_refined", "rotation error, A refined (deg)", ".4f"),
+        ("p90_rotation_error_deg_refined", "rotation error, A refined, 90th percentile (deg)", ".4f"),
+        ("median_rotation_error_deg_analytic_unrefined", "rotation error, A before refinement (deg)", ".4f"),
+        ("median_rotation_error_deg_closed_form_projected", "rotation error, closed form C projected (deg)",
+         ".4f"),
+        ("median_scale_error_pct", "scale error, A refined (%)", ".3f"),
+        ("success_rate", "success rate", ".3f"),
+    ]:
+        lines.append(f"| {label} | {two[key]:{fmt}} | {one[key]:{fmt}} |")
+    lines += ["", "Paper (MATLAB, i7 3.1 GHz, 4 s windows): A 1.1 ms, C 0.46 ms per window."]
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
 
 

@@ -265,7 +265,7 @@ def test_collinear_bearings_are_degenerate() -> None:
     window, _ = make_window((d1, d2), two_cameras=False)
     sol = solve_analytic(window)
     assert sol.status != "ok", sol.status
-    assert any(word in sol.status for word in ("degenerate", "no relative acceleration")), sol.status
+    assert sol.status.startswith("collinear bearings: angular spread"), sol.status
 
 
 def test_cayley_rotation_is_a_rotation_matching_the_quaternion() -> None:

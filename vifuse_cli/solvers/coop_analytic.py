@@ -53,7 +53,7 @@ from numpy.typing import NDArray
 
 from vifuse_cli.geometry import hat, project_to_so3, so3_exp
 from vifuse_cli.solvers import polysolve
-from vifuse_cli.solvers.coop_common import count_status, finish
+from vifuse_cli.solvers.coop_common import COLLINEAR_SNR_MIN, collinearity_signal, count_status, finish
 from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
 
 Array = NDArray[np.float64]
@@ -198,6 +198,14 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
                   pair1, pair2, okp, lever)
 
 
+def _take_batch(bt: _Batch, idx: NDArray[np.int64]) -> _Batch:
+    """The windows ``idx`` (repetitions allowed) of a stacked batch."""
+    values = {f: (getattr(bt, f)[idx] if isinstance(getattr(bt, f), np.ndarray) else getattr(bt, f))
+              for f in bt.__dataclass_fields__}
+    values["n_windows"] = len(idx)
+    return _Batch(**values)
+
+
 def _linear_rows(bt: _Batch) -> tuple[Array, Array, Array, Array]:
     """Camera-1 rows (B, n1, 2, 16) and pair rows (B, ns, 3, 16) of ``[A_x, A_r, -b]``, plus mu."""
     nb = bt.n_windows
@@ -287,20 +295,17 @@ class _Observations:
     w1: Array
     w2: Array
     bearing: Array
-    basis: Array     # (2, 3, B, N) tangent basis of the measured bearing
     weight: Array    # (B, N): 1 / sigma, 0 for padding
 
     @classmethod
     def build(cls, rot: Array, times: Array, w1: Array, w2: Array, bearing: Array, sigma: Array,
               ok: NDArray[np.bool_]) -> _Observations:
-        basis = tangent_basis(bearing)  # (B, N, 3, 2)
         return cls(np.ascontiguousarray(rot.transpose(2, 3, 0, 1)), times,
                    np.ascontiguousarray(w1.transpose(2, 0, 1)), np.ascontiguousarray(w2.transpose(2, 0, 1)),
-                   np.ascontiguousarray(bearing.transpose(2, 0, 1)),
-                   np.ascontiguousarray(basis.transpose(3, 2, 0, 1)), np.where(ok, 1.0 / sigma, 0.0))
+                   np.ascontiguousarray(bearing.transpose(2, 0, 1)), np.where(ok, 1.0 / sigma, 0.0))
 
 
-_OBS_FIELDS = ("rot", "times", "w1", "w2", "bearing", "basis", "weight")
+_OBS_FIELDS = ("rot", "times", "w1", "w2", "bearing", "weight")
 
 
 def _observations(bt: _Batch) -> list[_Observations]:
@@ -346,12 +351,13 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
 
 
 def _predict(obs: list[_Observations], xi: Array, eta: Array, rot: Array, jacobian: bool):
-    """Whitened angular residuals (B, K) of all bearings, Jacobians (B, 9, K) over (xi, eta, delta).
+    """Whitened residuals (B, 3N) of all bearings, Jacobians (B, 9, 3N) over (xi, eta, delta).
 
     Camera 1 predicts ``d = C_1^T (xi + eta t + R w2 - w1)`` in B1; camera 2
     ``d = -C_2^T (R^T (xi + eta t - w1) + w2)`` in B2 (``R <- R exp([delta]x)``). The residual is the
-    predicted unit vector in the tangent basis of the measured bearing (about the angle, in rad).
-    Also returns the exact angles (B, N_total), the validity mask and the behind-the-camera mask.
+    chordal difference ``u - b`` of the predicted and measured unit vectors (norm ``2 sin(angle/2)``,
+    the angle for small errors, and still increasing for a ray behind the camera, unlike a tangent-
+    plane projection). Also returns the exact angles (B, N_total), the validity mask and the behind-the-camera mask.
     """
     nb = xi.shape[0]
     xs, es = xi.T[:, :, None], eta.T[:, :, None]
@@ -365,17 +371,17 @@ def _predict(obs: list[_Observations], xi: Array, eta: Array, rot: Array, jacobi
             d = -_mtv(ob.rot, a + ob.w2)
         norm = np.sqrt(_dot(d, d))
         u = d / np.maximum(norm, 1e-300)
-        proj = np.stack([_dot(ob.basis[0], u), _dot(ob.basis[1], u)])  # (2, B, N)
-        res_parts.append((proj * ob.weight).transpose(1, 0, 2).reshape(nb, -1))
+        res_parts.append(((u - ob.bearing) * ob.weight).transpose(1, 0, 2).reshape(nb, -1))
         cosine = _dot(u, ob.bearing)
         angles.append(np.arctan2(np.sqrt(np.maximum(_dot(*(2 * [_cross(u, ob.bearing)])), 0.0)), cosine))
         valid.append(ob.weight > 0)
         behind.append((cosine < 0) & (ob.weight > 0))
         if jacobian:
-            jac = np.empty((2, 9) + d.shape[1:])
+            jac = np.empty((3, 9) + d.shape[1:])
             scale = ob.weight / np.maximum(norm, 1e-300)
-            for k in range(2):
-                g = (ob.basis[k] - proj[k] * u) * scale  # d e_k / d d
+            for k in range(3):
+                g = -u[k] * u * scale  # d u_k / d d = (e_k - u_k u) / |d|
+                g[k] += scale
                 m = _mv(ob.rot, g)
                 if cam == 0:
                     jac[k, 0:3] = m
@@ -452,6 +458,9 @@ CHART_ITERATIONS = (2, 1)
 RECENTRE_TOLERANCE = 3e-3
 #: multi-chart start when the first chart's best root is farther than this from R_0 (or none is real)
 MULTI_START_ANGLE_DEG = 30.0
+#: restart the refinement from other candidates when its angular RMS exceeds this many sigmas
+#: (at the optimum it is about sqrt(2) sigma)
+RETRY_RMS_SIGMA = 3.0
 #: stage-2 passes (depths -> weights -> QR -> three quadrics)
 STAGE2_REWEIGHTINGS = 1
 _HALF_TURNS = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
@@ -464,7 +473,8 @@ def _cost_at(r_factor: Array, rot: Array) -> Array:
     return np.sum(np.einsum("bij,bj->bi", r_factor[:, 6:16, 6:16], aug) ** 2, axis=1)
 
 
-def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Array, Array, NDArray]:
+def _analytic_stage(r_factor: Array, centre: Array,
+                    iterations: int) -> tuple[Array, Array, NDArray, Array]:
     """Steps 3-5 of the module docstring, with the chart re-centred on the best candidate.
 
     Each iteration builds the three quadrics in the chart centred at ``centre``, solves them with
@@ -472,13 +482,14 @@ def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Ar
     centre itself (so the cost never increases), and moves the centre to the best. Noise-free the
     truth is a root in any chart; with noise the re-centring removes the linearization error of the
     first chart (a far-off closed-form ``R_0``, typical with one camera). Returns the rotation
-    (B, 3, 3), the candidate costs of the last iteration (B, 8; inf for non-real roots) and whether
-    any real root was found there.
+    (B, 3, 3), the candidate costs of the last iteration (B, 8; inf for non-real roots), whether
+    any real root was found there, and the candidates' rotations (B, 8, 3, 3).
     """
     nb = r_factor.shape[0]
     costs = np.full((nb, 8), np.inf)
     has_root = np.zeros(nb, dtype=bool)
     centre = centre.copy()
+    candidates = np.broadcast_to(np.eye(3), (nb, 8, 3, 3)).copy()
     todo = np.arange(nb)
     for _ in range(iterations):
         if not todo.size:
@@ -497,6 +508,7 @@ def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Ar
         resid = np.einsum("bij,bkj->bki", e_mat, _monomials(cand))
         cost = np.where(usable, np.sum(resid**2, axis=-1) / (1.0 + np.sum(cand**2, axis=-1)) ** 2, np.inf)
         costs[todo] = cost
+        candidates[todo] = centre[todo, None] @ cayley_rotation(cand)
         has_root[todo] = usable.any(axis=1)
         best = np.argmin(cost, axis=1)
         centre_cost = np.sum(e_mat[:, :, 0] ** 2, axis=-1)  # q = 0
@@ -506,7 +518,7 @@ def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Ar
         # a move of |q| ~ angle / 2 leaves a linearization error of order |q|^2: below the tolerance
         # the refinement takes over; only the windows that moved more are solved again
         todo = todo[np.linalg.norm(q_best, axis=1) >= RECENTRE_TOLERANCE]
-    return centre, costs, has_root
+    return centre, costs, has_root, candidates
 
 
 def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
@@ -565,25 +577,25 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # first chart: centred at the closed form R_0. Where the best root lies far from R_0 (R_0 was poor,
     # typical with one camera) or there is no real root, also try the charts centred at R_0 turned by
     # 180 deg about each axis (their union covers SO(3) well) and keep the least cost.
-    rot_a, _, found = _analytic_stage(r_factor, rot0, 1)
+    rot_a, _, found, _ = _analytic_stage(r_factor, rot0, 1)
     cos_moved = (np.trace(np.swapaxes(rot0, 1, 2) @ rot_a, axis1=1, axis2=2) - 1.0) / 2.0
     retry = np.flatnonzero(~found | (cos_moved < np.cos(np.radians(MULTI_START_ANGLE_DEG))))
     if retry.size:
         centres = (rot0[retry, None] @ _HALF_TURNS[None, 1:]).reshape(-1, 3, 3)  # (3 R, 3, 3)
         rf = np.repeat(r_factor[retry], 3, axis=0)
-        rot_multi, _, _ = _analytic_stage(rf, centres, 1)
+        rot_multi, _, _, _ = _analytic_stage(rf, centres, 1)
         options = np.concatenate([rot_a[retry, None], rot_multi.reshape(-1, 3, 3, 3)], axis=1)  # (R, 4, ...)
         option_cost = _cost_at(np.repeat(r_factor[retry], 4, axis=0),
                                options.reshape(-1, 3, 3)).reshape(-1, 4)
         rot_a[retry] = options[np.arange(retry.size), np.argmin(option_cost, axis=1)]
-    rot_a, _, _ = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[0] - 1)
+    rot_a, _, _, _ = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[0] - 1)
 
     # stage 2: whitened angles, rows reweighted by 1 / lambda_j from the previous solution (repeated)
     lin = _linear_unknowns(r_factor, rot_a)
     for _ in range(STAGE2_REWEIGHTINGS):
         lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
         r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), rows_p, wp)
-        rot_a, costs, has_root = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
+        rot_a, costs, has_root, cand_rot = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
         lin = _linear_unknowns(r_factor, rot_a)
     usable_count = np.isfinite(costs).sum(axis=1)
     lin = _linear_unknowns(r_factor, rot_a)
@@ -592,8 +604,39 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 
     obs = _observations(bt)
-    xi_a, eta_a, rot_a, hess_all, _ = _refine(obs, xi_a, eta_a, rot_a)
+    xi_a, eta_a, rot_a, hess_all, cost = _refine(obs, xi_a, eta_a, rot_a)
     _, _, angle, valid, behind = _predict(obs, xi_a, eta_a, rot_a, False)
+
+    # a refinement that ends far above the noise level started in the wrong basin: restart it from
+    # every other real root, the four half-turn charts of R_0 and the half turns of the result
+    sig_all = np.concatenate([bt.sig1, bt.sig2], axis=1)
+    sig_med = np.array([np.median(sg[v]) for sg, v in zip(sig_all, valid, strict=True)])
+    rms = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
+    retry = np.flatnonzero(rms > RETRY_RMS_SIGMA * sig_med)
+    n_restarts = np.zeros(nb, dtype=np.int64)
+    if retry.size:
+        starts, owner = [], []
+        for k in retry:
+            ok = np.isfinite(costs[k])
+            options = [cand_rot[k][ok], rot0[k] @ _HALF_TURNS, rot_a[k] @ _HALF_TURNS[1:]]
+            options = np.concatenate(options, axis=0)
+            starts.append(options)
+            owner += [k] * len(options)
+        owner_a = np.array(owner)
+        start_rot = np.concatenate(starts, axis=0)
+        sub = _take_batch(bt, owner_a)
+        lin0 = _linear_unknowns(r_factor[owner_a], start_rot)
+        lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
+                                           DEPTH_REWEIGHTINGS)
+        sub_obs = [_Observations(*(getattr(ob, f)[..., owner_a, :] for f in _OBS_FIELDS)) for ob in obs]
+        xs, es, rs, hs, cs = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
+        for k in retry:
+            mine = np.flatnonzero(owner_a == k)
+            best = mine[np.argmin(np.where(np.isfinite(cs[mine]), cs[mine], np.inf))]
+            n_restarts[k] = mine.size
+            if cs[best] < cost[k]:
+                xi_a[k], eta_a[k], rot_a[k], hess_all[k], cost[k] = xs[best], es[best], rs[best], hs[best], cs[best]
+        _, _, angle, valid, behind = _predict(obs, xi_a, eta_a, rot_a, False)
     col = np.sqrt(np.maximum(np.diagonal(hess_all, axis1=1, axis2=2), 1e-300))
     normalized = hess_all / (col[:, :, None] * col[:, None, :])
     eig = np.linalg.eigvalsh(normalized)
@@ -622,7 +665,15 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
                 "behind_camera": n_behind,
                 "lever_arms": bool(bt.lever_arms[k]),
                 "sync_pairs_used": int(np_valid[k]),
+                "restarts": int(n_restarts[k]),
             })
+        mu_k = mu[k][bt.ok1[k]]
+        snr, spread = collinearity_signal(mu_k, float(np.median(bt.sig1[k][bt.ok1[k]])))
+        sol.extra["collinear_spread_rad"], sol.extra["collinear_snr"] = spread, snr
+        if sol.status == "ok" and snr < COLLINEAR_SNR_MIN:
+            # every camera-1 ray (in N1) along one line: the range along it is not observable
+            sol.status = (f"collinear bearings: angular spread {spread:.2g} rad, signal-to-noise {snr:.2g} "
+                          "of the camera-1 rays")
         if sol.status == "ok" and (cond > MAX_CONDITION or not np.isfinite(cond)):
             sol.status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
                           f"> {MAX_CONDITION:.0e} (collinear bearings or too little motion)")
