@@ -301,3 +301,16 @@ def test_noise_free_exact_on_shared_simulator(at: str, two_cameras: bool, lever_
         assert max(relative_errors(sol, truth)) < 1e-8
         assert sol.residual_rms_rad < 1e-8
         assert np.allclose(sol.extra["rot_a"] @ sol.extra["rot_a"].T, np.eye(3), atol=1e-12)
+
+
+def test_gross_outliers_give_an_inconsistent_status() -> None:
+    """A third of the camera-1 bearings replaced by random directions: no confident answer."""
+    rng = np.random.default_rng(12)
+    window, _ = make_window(pair(rng), sigma=np.radians(0.1), rng=rng)
+    bad = rng.random(len(window.cam1)) < 0.33
+    b = window.cam1.bearings.copy()
+    b[bad] = perturb(rng.normal(size=(int(bad.sum()), 3)), 0.0, rng)
+    window = dataclasses.replace(window, cam1=dataclasses.replace(window.cam1, bearings=b))
+    sol = solve_analytic(window)
+    assert sol.status.startswith("inconsistent: angular residual RMS"), sol.status
+    assert sol.extra["restarts"] > 0

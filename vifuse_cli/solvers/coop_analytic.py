@@ -461,6 +461,8 @@ MULTI_START_ANGLE_DEG = 30.0
 #: restart the refinement from other candidates when its angular RMS exceeds this many sigmas
 #: (at the optimum it is about sqrt(2) sigma)
 RETRY_RMS_SIGMA = 3.0
+#: ... and call the window inconsistent when it still exceeds this many sigmas after the restarts
+INCONSISTENT_RMS_SIGMA = 10.0
 #: stage-2 passes (depths -> weights -> QR -> three quadrics)
 STAGE2_REWEIGHTINGS = 1
 _HALF_TURNS = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
@@ -643,6 +645,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
 
+    rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     covariances = _state_covariances(windows, hess_all, rot_a)
     out: list[Solution] = []
     for k, w in enumerate(windows):
@@ -679,6 +682,10 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
                           f"> {MAX_CONDITION:.0e} (collinear bearings or too little motion)")
         elif sol.status == "ok" and n_behind > 0.5 * n_valid:
             sol.status = f"degenerate: {n_behind} of {n_valid} bearings behind the camera"
+        elif sol.status == "ok" and rms_final[k] > INCONSISTENT_RMS_SIGMA * sig_med[k]:
+            sol.status = (f"inconsistent: angular residual RMS {rms_final[k]:.3g} rad = "
+                          f"{rms_final[k] / sig_med[k]:.3g} sigma after {int(n_restarts[k])} restarts "
+                          "(wrong basin or outliers)")
         out.append(sol)
     return out
 
