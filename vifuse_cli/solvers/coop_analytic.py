@@ -2,6 +2,9 @@
 
 Notation and equations are those of :mod:`vifuse_cli.solvers.problem` (DESIGN.md, "The cooperative
 equations"); unknowns are the window-start state ``xi_A, eta_A`` (in N1) and ``R_A = R_B1_B2(tA)``.
+The paper's own text was not available here: the reduction below follows the issue's description of
+A (QR elimination, quaternion with scalar part 1, three quadrics, all real roots, least residual,
+refinement); where a choice had to be made it is stated, with the reason.
 
 Derivation (paper's equation numbers in brackets)
 --------------------------------------------------
@@ -12,32 +15,49 @@ Derivation (paper's equation numbers in brackets)
    vanish when both are zero). ``lambda_j`` is eliminated by the two rows ``T_j^T`` of an orthonormal
    basis of the plane orthogonal to ``mu_j`` (rank-exact version of ``[mu_j]x``). A synchronized pair
    (camera-2 bearing ``b'_j``, ``nu_j = C_2(t_j) b'_j``) gives ``R_A nu_j = -mu_i`` [eq. (9)], three
-   rows in the 9 entries ``r = vec(R_A)`` (exact only without lever arms; the refinement below uses
-   the exact model). Rows are whitened: camera-1 rows by ``1 / (sigma_j lambda_j)`` (angles, not
-   metres: the unweighted system collapses toward zero scale, DESIGN.md pitfalls), with
-   ``lambda_j`` from a first unweighted pass; pair rows by ``1 / sqrt(sigma_i^2 + sigma_j^2)``.
+   rows in the 9 entries ``r = vec(R_A)`` (exact only without lever arms; the refinement uses the exact
+   model). Rows are whitened by ``1 / sigma`` (pairs: ``1 / sqrt(sigma_i^2 + sigma_j^2)``); camera-1
+   rows are in metres, so stage 2 below also divides them by ``lambda_j`` (angles, not metres: the
+   metric system is pulled toward a small scale, DESIGN.md pitfalls).
 2. **Elimination by QR.** With the unknowns ordered ``(xi_A, eta_A, r, 1)``, the QR factorization of
    the weighted matrix ``[A_x, A_r, -b]`` leaves in rows 6..15 of its triangular factor the cost over
    ``r`` with ``xi_A, eta_A`` minimized out: ``J(r) = |R_22 [r; 1]|^2``; ``xi_A, eta_A`` follow by back
    substitution. The unconstrained minimizer (the closed form C) projected onto SO(3) is ``R_0``.
-3. **Quaternion chart** [Section IV]. ``R_A = R_0 R(q)`` with the quaternion ``(1, q)`` (scalar part
+3. **Quaternion chart** [Section IV]. ``R_A = R_c R(q)`` with the quaternion ``(1, q)`` (scalar part
    fixed to one, the Cayley/Gibbs chart): ``(1 + |q|^2) R(q) = (1 - |q|^2) I + 2 q q^T + 2 [q]x``.
-   Centring the chart at ``R_0`` keeps the solution far from the chart's singular set (rotations by
-   180 deg relative to ``R_0``): this is the chart change near 180 deg, made always. Multiplying by
-   ``s = 1 + |q|^2``, ``s [vec R(q); 1] = L v(q)`` with ``v(q)`` the 10 monomials of degree <= 2
-   (``L`` a fixed invertible 10 x 10), so every residual becomes a quadratic ``E v(q)`` with
-   ``E = R_22 blockdiag(kron(R_0, I), 1) L`` and ``J = v^T H v / s^2``, ``H = E^T E``.
-4. **Three quadratics in three unknowns.** The first-order optimality of the cost linearized at the
-   chart centre, ``Dv(0)^T H v(q) = 0``, i.e. rows ``q_1, q_2, q_3`` of ``H v(q) = 0``: three quadrics.
-   Noise-free every residual vanishes at the truth (``E v(q*) = 0``), so ``q*`` is an exact root; with
-   noise the root differs from the constrained least-squares minimizer only to second order (the
-   linearization error times the residual). Solved by :mod:`polysolve` (degree-4 Macaulay matrix,
-   8 solutions), all real (and near-real) roots kept.
-5. **Selection and refinement.** The candidate of least residual over *all* equations,
-   ``J(q) = |E v(q)|^2 / s^2``, is chosen; then Gauss-Newton (Levenberg-Marquardt safeguarded) on
-   the angular residuals of every bearing of both cameras at their own times, with the lever arms,
-   over ``(xi_A, eta_A, R_A)`` (``R_A <- R_A exp([delta]x)``). The reported state is at ``t_ref``
-   (:func:`problem.coop_state_at_reference`), with the Gauss-Newton covariance.
+   The chart is centred at a current estimate ``R_c`` (first ``R_0``), which keeps the solution far
+   from the chart's singular set (rotations by 180 deg relative to ``R_c``): this is the chart change
+   near 180 deg, made always. Multiplying by ``s = 1 + |q|^2``, ``s [vec R(q); 1] = L v(q)`` with
+   ``v(q)`` the 10 monomials of degree <= 2 (``L`` a fixed invertible 10 x 10), so every residual
+   becomes a quadratic ``E v(q)``, ``E = R_22 blockdiag(kron(R_c, I), 1) L``, and the cost is
+   ``J = v^T H v / s^2`` with ``H = E^T E`` (a 10 x 10 matrix: all the window's data).
+4. **Three quadratics in three unknowns.** The exact stationarity of ``J`` is of degree 3. We take the
+   first-order optimality of the cost with the Jacobian of ``v`` frozen at the chart centre,
+   ``Dv(0)^T H v(q) = 0``, i.e. rows ``q_1, q_2, q_3`` of ``H v(q) = 0``: three quadrics. Noise-free
+   every residual vanishes at the truth (``E v(q*) = 0``), so ``q*`` is an exact root in any chart;
+   with noise the root near the minimizer is displaced by the linearization error times the residual
+   (second order when the centre is close). Solved by :mod:`polysolve` (degree-4 Macaulay matrix,
+   8 solutions); all real and near-real roots are candidates, the one of least residual over *all*
+   equations, ``J(q) = |E v(q)|^2 / s^2`` (the centre itself included, so the cost never increases),
+   is kept and the chart re-centred on it while it moves by more than ``RECENTRE_TOLERANCE``.
+   Where the first root lands more than ``MULTI_START_ANGLE_DEG`` from ``R_0`` (a poor closed form,
+   typical with one camera) or none is real, the charts at ``R_0`` turned by 180 deg about each axis
+   are solved too (their union covers SO(3)).
+5. **Two weightings.** Stage 1 uses unit depths; stage 2 re-weights the camera-1 rows by
+   ``1 / lambda_j`` from stage 1 (new QR) and solves the three quadrics again. ``xi_A, eta_A`` for the
+   chosen ``R_A`` come from ``DEPTH_REWEIGHTINGS`` re-weighted solves (angle-like, no scale pull).
+6. **Refinement.** Levenberg-Marquardt on all bearings of both cameras at their own times, with the
+   lever arms, over ``(xi_A, eta_A, R_A)`` (``R_A <- R_A exp([delta]x)``); residual ``(u - b) / sigma``
+   per bearing (chordal: the angle for small errors, and no spurious minimum with a ray behind the
+   camera). When the final angular RMS exceeds ``RETRY_RMS_SIGMA`` sigmas, it restarts from every
+   other real root, the half-turn charts of ``R_0`` and the half turns of the result, keeping the least
+   cost. The state is reported at ``t_ref`` (:func:`problem.coop_state_at_reference`) with the
+   Gauss-Newton covariance; :func:`coop_common.finish` adds the Property 1 (scale) check.
+
+Statuses other than ``ok`` (with the number behind them): ``too few bearings``, ``no relative
+acceleration`` (Property 1), ``collinear bearings`` (camera-1 rays along one line),
+``degenerate: condition number`` (refinement Jacobian, columns normalized), ``degenerate: ... behind
+the camera`` and ``inconsistent: angular residual RMS`` (above ``INCONSISTENT_RMS_SIGMA`` sigmas).
 
 Covariance order: ``(P, V, phi)`` at ``t_ref`` with ``R = R_hat exp([phi]x)`` (phi in B2 at t_ref).
 """
