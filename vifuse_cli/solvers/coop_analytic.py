@@ -339,13 +339,20 @@ def _observations(bt: _Batch) -> list[_Observations]:
 DEPTH_REWEIGHTINGS = 3
 
 
+def _masked_median(values: Array, mask: NDArray[np.bool_]) -> Array:
+    """Per-row (lower) median of ``values[b][mask[b]]`` (B, N) -> (B,); NaN for an empty row."""
+    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
+    count = mask.sum(axis=1)
+    middle = ordered[np.arange(len(values)), np.maximum(count - 1, 0) // 2]
+    return np.where(count > 0, middle, np.nan)
+
+
 def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
     """lambda_j = mu_j . (xi_A + eta_A t_j + R_A w2_j - w1_j), clipped to >= 0.1 x their median."""
     ray = (lin[:, None, 0:3] + lin[:, None, 3:6] * bt.t1[..., None]
            + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1)
     depth = np.abs(np.sum(ray * mu, axis=-1))
-    masked = np.where(bt.ok1 & np.isfinite(depth), depth, np.nan)
-    typical = np.nanmedian(np.where(bt.ok1.any(axis=1, keepdims=True), masked, 1.0), axis=1)
+    typical = _masked_median(depth, bt.ok1 & np.isfinite(depth))
     typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
     depth = np.where(np.isfinite(depth), depth, typical[:, None])
     return np.clip(depth, 0.1 * typical[:, None], None)
@@ -473,7 +480,7 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
 
 
 #: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights), at most
-CHART_ITERATIONS = (2, 1)
+CHART_ITERATIONS = (1, 2)
 #: re-centre a window's chart again only if its best candidate moved it by more than this (|q| ~ angle/2)
 RECENTRE_TOLERANCE = 3e-3
 #: multi-chart start when the first chart's best root is farther than this from R_0 (or none is real)
@@ -632,7 +639,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # a refinement that ends far above the noise level started in the wrong basin: restart it from
     # every other real root, the four half-turn charts of R_0 and the half turns of the result
     sig_all = np.concatenate([bt.sig1, bt.sig2], axis=1)
-    sig_med = np.array([np.median(sg[v]) for sg, v in zip(sig_all, valid, strict=True)])
+    sig_med = _masked_median(sig_all, valid)
     rms = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     retry = np.flatnonzero(rms > RETRY_RMS_SIGMA * sig_med)
     n_restarts = np.zeros(nb, dtype=np.int64)
