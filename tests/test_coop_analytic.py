@@ -314,3 +314,29 @@ def test_gross_outliers_give_an_inconsistent_status() -> None:
     sol = solve_analytic(window)
     assert sol.status.startswith("inconsistent: angular residual RMS"), sol.status
     assert sol.extra["restarts"] > 0
+
+
+def test_vectorized_scale_signal_matches_coop_common() -> None:
+    """The batched Property 1 check is coop_common.scale_signal, window by window."""
+    from vifuse_cli.solvers import coop_analytic as ca
+    from vifuse_cli.solvers.coop_common import scale_signal
+
+    rng = np.random.default_rng(30)
+    windows = [make_window(pair(rng), two_cameras=bool(k % 2), lever_arms=bool(k % 3 == 0), sigma=1e-3,
+                           rng=rng, duration=2.0 + 0.3 * k)[0] for k in range(5)]
+    bt = ca._stack(windows)
+    xi, eta = rng.normal(size=(5, 3)) * 2, rng.normal(size=(5, 3))
+    rot = so3_exp(rng.normal(size=(5, 3)))
+    snr, signal = ca._scale_signals(bt, xi, eta, rot)
+    for k, w in enumerate(windows):
+        ref_snr, ref_signal = scale_signal(w, xi[k], eta[k], rot[k])
+        assert np.isclose(snr[k], ref_snr, rtol=1e-10) and np.isclose(signal[k], ref_signal, rtol=1e-10)
+    values = rng.normal(size=(4, 7))
+    mask = rng.random((4, 7)) < 0.6
+    mask[0] = False
+    mask[1] = True
+    median = ca._masked_median(values, mask)
+    assert np.isnan(median[0])
+    for k in range(1, 4):
+        if mask[k].any():
+            assert np.isclose(median[k], np.median(values[k][mask[k]]))

@@ -52,7 +52,7 @@ Derivation (paper's equation numbers in brackets)
    camera). When the final angular RMS exceeds ``RETRY_RMS_SIGMA`` sigmas, it restarts from every
    other real root, the half-turn charts of ``R_0`` and the half turns of the result, keeping the least
    cost. The state is reported at ``t_ref`` (:func:`problem.coop_state_at_reference`) with the
-   Gauss-Newton covariance; :func:`coop_common.finish` adds the Property 1 (scale) check.
+   Gauss-Newton covariance; :func:`_scale_signals` adds the Property 1 check of :func:`coop_common.finish` (vectorized).
 
 Statuses other than ``ok`` (with the number behind them): ``too few bearings``, ``no relative
 acceleration`` (Property 1), ``collinear bearings`` (camera-1 rays along one line),
@@ -73,14 +73,19 @@ from numpy.typing import NDArray
 
 from vifuse_cli.geometry import hat, project_to_so3, so3_exp
 from vifuse_cli.solvers import polysolve
-from vifuse_cli.solvers.coop_common import COLLINEAR_SNR_MIN, collinearity_signal, count_status, finish
+from vifuse_cli.solvers.coop_common import (
+    COLLINEAR_SNR_MIN,
+    SCALE_SNR_MIN,
+    collinearity_signal,
+    count_status,
+)
 from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
 
 Array = NDArray[np.float64]
 
 METHOD = "analytic"
 #: bearing sigmas are floored here (noise-free simulations may give 0)
-MIN_SIGMA_RAD = 1e-9
+MIN_SIGMA_RAD = 1e-12
 #: besides coop_common.MIN_BEARINGS (both cameras): xi_A, eta_A need camera-1 bearings
 MIN_CAMERA1_BEARINGS = 3
 #: Jacobian condition number (columns normalized) above which the window is called degenerate
@@ -158,6 +163,8 @@ class _Batch:
     pair2: NDArray[np.int64]
     okp: NDArray[np.bool_]
     lever_arms: NDArray[np.bool_]
+    lever_c1: Array   # (B, 3) camera-1 centre in B1
+    lever_s2: Array   # (B, 3) mean target tag of camera 1, in B2
 
 
 def _stack(windows: Sequence[CoopWindow]) -> _Batch:
@@ -179,6 +186,7 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
     pair1, pair2 = np.zeros((nb, ns), dtype=np.int64), np.zeros((nb, ns), dtype=np.int64)
     okp = np.zeros((nb, ns), dtype=bool)
     lever = np.zeros(nb, dtype=bool)
+    lever_c1, lever_s2 = np.zeros((nb, 3)), np.zeros((nb, 3))
     for k, w in enumerate(windows):
         cam = w.cam1
         imu = cam.imu
@@ -186,6 +194,7 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
         m = len(cam)
         s2 = np.mean(cam.target_tags, axis=0) if len(cam.target_tags) else np.zeros(3)
         c1 = np.asarray(cam.camera_centre, dtype=float)
+        lever_c1[k], lever_s2[k] = c1, s2
         t1[k, :m], c11[k, :m], c21[k, :m] = imu.times, imu.rot_1, imu.rot_2
         w11[k, :m] = imu.beta_1 + imu.rot_1 @ c1
         w21[k, :m] = imu.beta_2 + imu.rot_2 @ s2
@@ -215,7 +224,7 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
     b1 = b1 / np.linalg.norm(b1, axis=-1, keepdims=True)
     b2 = b2 / np.linalg.norm(b2, axis=-1, keepdims=True)
     return _Batch(nb, t1, c11, c21, w11, w21, b1, sig1, ok1, t2, c12, c22, w12, w22, b2, sig2, ok2,
-                  pair1, pair2, okp, lever)
+                  pair1, pair2, okp, lever, lever_c1, lever_s2)
 
 
 def _take_batch(bt: _Batch, idx: NDArray[np.int64]) -> _Batch:
@@ -340,11 +349,47 @@ DEPTH_REWEIGHTINGS = 3
 
 
 def _masked_median(values: Array, mask: NDArray[np.bool_]) -> Array:
-    """Per-row (lower) median of ``values[b][mask[b]]`` (B, N) -> (B,); NaN for an empty row."""
+    """Per-row median of ``values[b][mask[b]]`` (B, N) -> (B,) as np.median; NaN for an empty row."""
     ordered = np.sort(np.where(mask, values, np.inf), axis=1)
     count = mask.sum(axis=1)
-    middle = ordered[np.arange(len(values)), np.maximum(count - 1, 0) // 2]
+    rows = np.arange(len(values))
+    low = ordered[rows, np.maximum(count - 1, 0) // 2]
+    high = ordered[rows, np.maximum(count, 1) // 2 - (count == 0)]
+    with np.errstate(invalid="ignore"):
+        middle = np.where(count % 2 == 1, low, 0.5 * (low + high))
     return np.where(count > 0, middle, np.nan)
+
+
+def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array]:
+    """Vectorized :func:`coop_common.scale_signal` (Property 1): (signal-to-noise, signal in rad), (B,).
+
+    ``d(t) = R_A beta_2 - beta_1`` at the camera-1 times minus its least-squares affine fit in t; its
+    RMS over the mean camera-1 ray length, divided by ``median(sigma_1) / sqrt(n_1 + n_2)``.
+    """
+    beta1 = bt.w1_1 - np.einsum("bnij,bj->bni", bt.c1_1, bt.lever_c1)
+    beta2 = bt.w2_1 - np.einsum("bnij,bj->bni", bt.c2_1, bt.lever_s2)
+    disp = np.einsum("bij,bnj->bni", rot, beta2) - beta1
+    ok = bt.ok1
+    m = ok.astype(float)
+    t = bt.t1
+    # affine fit per window (normal equations of [1, t], masked)
+    s0, s1, s2 = m.sum(1), (m * t).sum(1), (m * t * t).sum(1)
+    det = s0 * s2 - s1 * s1
+    safe = np.where(np.abs(det) > 1e-300, det, 1.0)
+    y0 = np.einsum("bn,bni->bi", m, disp)
+    y1 = np.einsum("bn,bni->bi", m * t, disp)
+    a0 = (s2[:, None] * y0 - s1[:, None] * y1) / safe[:, None]
+    a1 = (s0[:, None] * y1 - s1[:, None] * y0) / safe[:, None]
+    resid = disp - a0[:, None] - a1[:, None] * t[..., None]
+    rms = np.sqrt(np.sum(m[..., None] * resid**2, axis=(1, 2)) / np.maximum(s0, 1))
+    rms = np.where(s0 >= 3, rms, 0.0)
+    ray = xi[:, None] + eta[:, None] * t[..., None] + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1
+    mean_dist = np.sum(m * np.linalg.norm(ray, axis=-1), axis=1) / np.maximum(s0, 1)
+    signal = rms / np.maximum(mean_dist, 1e-12)
+    n = ok.sum(1) + (bt.ok2.sum(1) if bt.ok2.shape[1] else 0)
+    sigma = _masked_median(bt.sig1, ok)
+    noise = np.maximum(sigma, 1e-12) / np.sqrt(np.maximum(n, 1))
+    return signal / noise, signal
 
 
 def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
@@ -554,7 +599,7 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     """Method A for many windows at once (numpy-vectorized over windows); see the module docstring.
 
     Windows of different sizes are padded (padding has zero weight). Returns one :class:`Solution`
-    per window, in order, built by :func:`coop_common.finish` (shared statuses: "too few bearings",
+    per window, in order, as :func:`coop_common.finish` builds them (shared statuses: "too few bearings",
     "no relative acceleration ... (Property 1)"; plus "degenerate: condition number ..." when the
     Jacobian of the refinement is rank deficient). ``extra`` holds ``xi_a, eta_a, rot_a`` (the
     window-start state, for ``ml``), ``candidate_count``, ``unrefined`` (P, V, R before the
@@ -672,6 +717,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
 
+    snr_all, signal_all = _scale_signals(bt, xi_a, eta_a, rot_a)
     rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     covariances = _state_covariances(windows, hess_all, rot_a)
     out: list[Solution] = []
@@ -680,23 +726,33 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         p0, v0, r0 = coop_state_at_reference(w.reference, *(u[k] for u in unrefined))
         n_behind = int(behind[k].sum())
         n_valid = int(valid[k].sum())
-        sol = finish(
-            w, xi_a[k], eta_a[k], rot_a[k], METHOD,
-            candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
-            condition_number=cond,
-            covariance=None if np.isnan(covariances[k]).any() else covariances[k],
-            residual=float(np.sqrt(np.mean(angle[k][valid[k]] ** 2))),
-            extra={
-                "candidate_count": int(usable_count[k]),
-                "real_root_found": bool(has_root[k]),
-                "unrefined": {"position": p0, "velocity": v0, "rotation": r0},
-                "linear_rotation_a": rot0[k],
-                "chart_iterations": CHART_ITERATIONS,
-                "behind_camera": n_behind,
-                "lever_arms": bool(bt.lever_arms[k]),
-                "sync_pairs_used": int(np_valid[k]),
-                "restarts": int(n_restarts[k]),
-            })
+        info = {
+            "method": METHOD, "xi_a": xi_a[k].copy(), "eta_a": eta_a[k].copy(), "rot_a": rot_a[k].copy(),
+            "scale_snr": float(snr_all[k]), "scale_signal_rad": float(signal_all[k]),
+            "candidate_count": int(usable_count[k]),
+            "real_root_found": bool(has_root[k]),
+            "unrefined": {"position": p0, "velocity": v0, "rotation": r0},
+            "linear_rotation_a": rot0[k],
+            "chart_iterations": CHART_ITERATIONS,
+            "behind_camera": n_behind,
+            "lever_arms": bool(bt.lever_arms[k]),
+            "sync_pairs_used": int(np_valid[k]),
+            "restarts": int(n_restarts[k]),
+        }
+        if not (np.all(np.isfinite(xi_a[k])) and np.all(np.isfinite(eta_a[k]))
+                and np.all(np.isfinite(rot_a[k]))):
+            out.append(Solution(status="solver failed: non-finite solution", extra=info))
+            continue
+        p, v, r = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
+        sol = Solution(status="ok", position=p, velocity=v, rotation=r,
+                       candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
+                       residual_rms_rad=float(rms_final[k]), condition_number=cond,
+                       covariance=None if np.isnan(covariances[k]).any() else covariances[k], extra=info)
+        if snr_all[k] < SCALE_SNR_MIN:  # as coop_common.finish: the scale is not trustworthy, R is
+            sol.status = f"no relative acceleration: scale signal-to-noise {snr_all[k]:.2g} (Property 1)"
+            sol.position = sol.velocity = sol.covariance = None
+            out.append(sol)
+            continue
         mu_k = mu[k][bt.ok1[k]]
         snr, spread = collinearity_signal(mu_k, float(np.median(bt.sig1[k][bt.ok1[k]])))
         sol.extra["collinear_spread_rad"], sol.extra["collinear_snr"] = spread, snr
