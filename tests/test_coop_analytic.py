@@ -319,7 +319,7 @@ def test_gross_outliers_give_an_inconsistent_status() -> None:
 def test_vectorized_scale_signal_matches_coop_common() -> None:
     """The batched Property 1 check is coop_common.scale_signal, window by window."""
     from vifuse_cli.solvers import coop_analytic as ca
-    from vifuse_cli.solvers.coop_common import scale_signal
+    from vifuse_cli.solvers.coop_common import collinearity_signal, scale_signal
 
     rng = np.random.default_rng(30)
     windows = [make_window(pair(rng), two_cameras=bool(k % 2), lever_arms=bool(k % 3 == 0), sigma=1e-3,
@@ -331,6 +331,11 @@ def test_vectorized_scale_signal_matches_coop_common() -> None:
     for k, w in enumerate(windows):
         ref_snr, ref_signal = scale_signal(w, xi[k], eta[k], rot[k])
         assert np.isclose(snr[k], ref_snr, rtol=1e-10) and np.isclose(signal[k], ref_signal, rtol=1e-10)
+    rows1, _, mu, _ = ca._linear_rows(bt)
+    col_snr, col_spread = ca._collinearity(mu, bt.ok1, bt.sig1)
+    for k, w in enumerate(windows):
+        ref_snr, ref_spread = collinearity_signal(mu[k][bt.ok1[k]], float(np.median(w.cam1.sigma_rad)))
+        assert np.isclose(col_snr[k], ref_snr, rtol=1e-8) and np.isclose(col_spread[k], ref_spread, rtol=1e-8)
     values = rng.normal(size=(4, 7))
     mask = rng.random((4, 7)) < 0.6
     mask[0] = False

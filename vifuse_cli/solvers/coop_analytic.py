@@ -76,7 +76,6 @@ from vifuse_cli.solvers import polysolve
 from vifuse_cli.solvers.coop_common import (
     COLLINEAR_SNR_MIN,
     SCALE_SNR_MIN,
-    collinearity_signal,
     count_status,
 )
 from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
@@ -358,6 +357,16 @@ def _masked_median(values: Array, mask: NDArray[np.bool_]) -> Array:
     with np.errstate(invalid="ignore"):
         middle = np.where(count % 2 == 1, low, 0.5 * (low + high))
     return np.where(count > 0, middle, np.nan)
+
+
+def _collinearity(mu: Array, ok: NDArray[np.bool_], sigma: Array) -> tuple[Array, Array]:
+    """Vectorized :func:`coop_common.collinearity_signal` of the camera-1 rays mu (B, N, 3)."""
+    n = ok.sum(axis=1)
+    m = np.where(ok[..., None], mu, 0.0)
+    second = np.swapaxes(m, 1, 2) @ m / np.maximum(n, 1)[:, None, None]
+    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(second)[:, 1], 0.0))
+    spread = np.where(n >= 2, spread, 0.0)
+    return spread * np.sqrt(n) / np.maximum(_masked_median(sigma, ok), 1e-12), spread
 
 
 def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array]:
@@ -718,6 +727,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
 
     snr_all, signal_all = _scale_signals(bt, xi_a, eta_a, rot_a)
+    col_snr, col_spread = _collinearity(mu, bt.ok1, bt.sig1)
     rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     covariances = _state_covariances(windows, hess_all, rot_a)
     out: list[Solution] = []
@@ -753,8 +763,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
             sol.position = sol.velocity = sol.covariance = None
             out.append(sol)
             continue
-        mu_k = mu[k][bt.ok1[k]]
-        snr, spread = collinearity_signal(mu_k, float(np.median(bt.sig1[k][bt.ok1[k]])))
+        snr, spread = float(col_snr[k]), float(col_spread[k])
         sol.extra["collinear_spread_rad"], sol.extra["collinear_snr"] = spread, snr
         if sol.status == "ok" and snr < COLLINEAR_SNR_MIN:
             # every camera-1 ray (in N1) along one line: the range along it is not observable
