@@ -138,6 +138,8 @@ def run(smoke: bool = False, seed: int = 7) -> dict:
         "baseline_lstsq_single_median_us": float(np.median(base_single) * 1e6),
         "baseline_lstsq_single_median_cpu_us": float(np.median(base_cpu) * 1e6),
         "ratio_single_analytic_over_lstsq": float(np.median(single) / np.median(base_single)),
+        "ratio_single_cpu": float(np.median(single_cpu) / np.median(base_cpu)),
+        "ratio_batched_cpu": float(batch_cpu / n_batch / np.median(base_cpu)),
         "polysolve_single_median_us": float(np.median(poly_single) * 1e6),
         "polysolve_single_median_cpu_us": float(np.median(poly_single_cpu) * 1e6),
         "polysolve_batched_systems_per_s": n_batch / poly_wall,
@@ -193,7 +195,19 @@ def write(result: dict) -> None:
         ("success_rate", "success rate", ".3f"),
     ]:
         lines.append(f"| {label} | {two[key]:{fmt}} | {one[key]:{fmt}} |")
-    lines += ["", "Paper (MATLAB, i7 3.1 GHz, 4 s windows): A 1.1 ms, C 0.46 ms per window."]
+    lines += [
+        "",
+        "Success = status ok; the error rows are over those windows. With one camera on these loops the",
+        "problem is weakly conditioned: an ad-hoc check (60 windows, seed 3) found about a third of them",
+        "ending in a different local minimum than a refinement started at the truth (median 2.0 deg vs",
+        "0.97 deg from the truth); the 90th percentile above shows them. Windows whose residual stays far",
+        "above the noise are reported `inconsistent`, not ok.",
+        "",
+        f"CPU-time ratios to the baseline measured in the same run: single {r['ratio_single_cpu']:.1f}x, "
+        f"batched {r['ratio_batched_cpu']:.2f}x per window.",
+        "",
+        "Paper (MATLAB, i7 3.1 GHz, 4 s windows): A 1.1 ms, C 0.46 ms per window.",
+    ]
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
 
 
