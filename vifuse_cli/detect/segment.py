@@ -26,17 +26,20 @@ from vifuse_cli.detect.camera import CameraModel
 class SegmentParams:
     """Thresholds of the red-tag segmentation (8-bit scale).
 
-    min_redness: mask threshold on ``R - max(G, B)``. min_value: brightness floor (max channel).
-    min_saturation: ``(max - min) / max`` floor (median over the blob). max_hue_deg: median hue
-    within this many degrees of red. weight_floor: redness subtracted for the centroid weights.
-    min_area / max_diameter_px: component size limits. min_axis_ratio: second-moment minor/major
-    axis ratio (a disc is 1). max_radius_sigma: the farthest pixel centre of a disc lies 2
-    sigma (second-moment) from its centroid; allowance ``+ 1 px``. fill range: area / bbox area
-    (a disc is pi/4). Shape is measured on the half-peak region (fill from 40 px of area,
-    the radius check from 20 px). max_c4(_small): four-fold symmetry ``|C4|`` of the redness-weighted
-    blob, for blobs >= 12 px (8-12 px); measured on JPEG 90 renders: discs 8-12 px p95 0.17, >= 12 px
-    max 0.13; boxes 8 px >= 0.31, >= 10 px >= 0.42. Below 8 px boxes and discs look alike and only
-    pairing and tracking tell them apart.
+    - min_redness: mask threshold on ``R - max(G, B)``; min_value: brightness floor (max channel);
+      min_saturation: ``(max - min) / max`` floor; max_hue_deg: hue within this many degrees of red
+      (both sides of 0). Colour is the component's mean colour.
+    - weight_floor: unused by the coverage centroid (kept for callers that threshold redness).
+    - min_area / max_diameter_px: component size limits.
+    - min_axis_ratio: minor/major axis ratio of the redness-weighted second moments (a disc is 1;
+      0.2 lower for blobs under 6 px, linear up to 8 px, where JPEG's chroma blocks stretch blobs).
+    - max_radius_sigma: the farthest pixel of a disc's half-peak region lies 2 sigma (second moment)
+      from its centre; allowance ``+ 1 px``. fill_min/fill_max: half-peak area / its bounding box
+      (a disc is pi/4), from 40 px of area; the radius check from 20 px.
+    - max_c4 / max_c4_small: four-fold symmetry ``|C4|`` of the redness-weighted blob, for blobs of
+      12 px and more (8-12 px). Measured on JPEG 90 renders: discs 8-12 px p95 0.17, >= 12 px max 0.13;
+      boxes of 8 px >= 0.31, >= 10 px >= 0.42. Below 8 px boxes and discs look alike and only pairing
+      and tracking tell them apart.
     """
 
     min_redness: int = 45
@@ -149,7 +152,6 @@ def _check_component(
 ) -> str | None:
     """Colour (mean hue, saturation, value of the component) and shape checks; None if tag-like."""
     bx, by, bw, bh, area = stat
-    bx0, by0, bw0, bh0 = bx, by, bw, bh
     own = (labels[by : by + bh, bx : bx + bw] == lab).astype(np.uint8)
     b, g, r, _ = cv2.mean(sub[by : by + bh, bx : bx + bw], mask=own)
     mx, mn = max(r, g, b), min(r, g, b)
@@ -158,48 +160,51 @@ def _check_component(
     # hue of a red-dominant colour: 60 (G - B) / (R - min) deg, negative below 0 (wrap-around)
     if abs(60.0 * (g - b) / max(r - mn, 1.0)) > params.max_hue_deg:
         return "colour"
-    # shape at half the peak redness: the anti-aliased / blurred edge makes the low-threshold mask of
-    # a small disc square-ish, its half-maximum region follows the disc's outline
+    # Shape. Elongation and four-fold symmetry from soft weights (redness / peak), which JPEG's
+    # chroma blocks and the anti-aliased edge disturb least; fill and extent on the half-peak region
+    # (the low-threshold mask of a small blurred disc is square-ish, its half-maximum region follows
+    # the disc's outline).
     red_roi = red[by : by + bh, bx : bx + bw]
     peak = float(np.percentile(red_roi[own > 0], 90)) if area >= 10 else float(red_roi.max())
-    half = ((red_roi >= 0.5 * peak) & (own > 0)).astype(np.uint8)
-    m = cv2.moments(half, binaryImage=True)
-    area_full = area
-    area = int(m["m00"])
-    if area < 3:
+    lab_roi = labels[by : by + bh, bx : bx + bw]
+    w = np.clip(red_roi.astype(np.float32) / max(peak, 1.0), 0.0, 1.0)
+    w[(w < 0.25) | ((lab_roi != lab) & (lab_roi != 0))] = 0
+    ys, xs = np.nonzero(w)
+    ww = w[ys, xs]
+    wt = float(ww.sum())
+    if wt <= 0:
         return "shape"
-    _, _, bw, bh = cv2.boundingRect(half)
-    own = half
-    cxx, cyy, cxy = m["mu20"] / area + 1 / 12, m["mu02"] / area + 1 / 12, m["mu11"] / area
-    tr, det = cxx + cyy, cxx * cyy - cxy * cxy
+    zx, zy = xs - float((ww * xs).sum()) / wt, ys - float((ww * ys).sum()) / wt
+    sxx = float((ww * zx * zx).sum()) / wt + 1 / 12
+    syy = float((ww * zy * zy).sum()) / wt + 1 / 12
+    sxy = float((ww * zx * zy).sum()) / wt
+    tr, det = sxx + syy, sxx * syy - sxy * sxy
     disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
     l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-9)
-    if math.sqrt(l2 / l1) < params.min_axis_ratio:
+    # JPEG's 2x2 chroma blocks stretch blobs of a few pixels: relax the ratio below 8 px
+    size = 4.0 * (l1 * l2) ** 0.25
+    min_ratio = params.min_axis_ratio - 0.2 * min(max((8.0 - size) / 2.0, 0.0), 1.0)
+    if math.sqrt(l2 / l1) < min_ratio:
         return "shape"
-    del area_full
-    if area >= 40 and not (params.fill_min <= area / float(bw * bh) <= params.fill_max):
+    half = ((red_roi >= 0.5 * peak) & (own > 0)).astype(np.uint8)
+    m = cv2.moments(half, binaryImage=True)
+    area_h = int(m["m00"])
+    if area_h < 3:
         return "shape"
-    if area >= 20:
-        ys, xs = np.nonzero(own)
-        dx, dy = xs - m["m10"] / area, ys - m["m01"] / area
-        maha2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / det
-        if math.sqrt(float(maha2.max())) > params.max_radius_sigma + 1.0 / (l1 * l2) ** 0.25:
+    _, _, hw, hh = cv2.boundingRect(half)
+    if area_h >= 40 and not (params.fill_min <= area_h / float(hw * hh) <= params.fill_max):
+        return "shape"
+    if area_h >= 20:
+        cxx, cyy, cxy = m["mu20"] / area_h + 1 / 12, m["mu02"] / area_h + 1 / 12, m["mu11"] / area_h
+        hdet = cxx * cyy - cxy * cxy
+        hy, hx = np.nonzero(half)
+        dx, dy = hx - m["m10"] / area_h, hy - m["m01"] / area_h
+        maha2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / hdet
+        if math.sqrt(float(maha2.max())) > params.max_radius_sigma + 1.0 / hdet**0.25:
             return "shape"
-    diameter = 2.0 * math.sqrt(area / math.pi)
+    diameter = 2.0 * math.sqrt(area_h / math.pi)
     if diameter >= 8.0:
-        # four-fold symmetry (boxes): |sum w z^4| / (sum w |z|^2)^2 with soft weights, z = x + iy
-        w = np.clip(red_roi.astype(np.float32) / max(peak, 1.0), 0.0, 1.0)
-        w[
-            (w < 0.25)
-            | (
-                (labels[by0 : by0 + bh0, bx0 : bx0 + bw0] != lab)
-                & (labels[by0 : by0 + bh0, bx0 : bx0 + bw0] != 0)
-            )
-        ] = 0
-        ys, xs = np.nonzero(w)
-        ww = w[ys, xs]
-        wt = float(ww.sum())
-        zx, zy = xs - float((ww * xs).sum()) / wt, ys - float((ww * ys).sum()) / wt
+        # four-fold symmetry (boxes): |sum w z^4| / (sum w |z|^2)^2, z = x + iy
         r2 = zx * zx + zy * zy
         re4 = zx**4 - 6 * zx * zx * zy * zy + zy**4
         im4 = 4 * zx * zy * (zx * zx - zy * zy)

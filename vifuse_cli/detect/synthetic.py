@@ -88,7 +88,7 @@ def generate(calib: CameraCalibration, spec: SequenceSpec) -> Iterator[Synthetic
         t_w_bo = _pose(r_w_bo, obs_p)
         rng_m = 0.5 * (r_min + r_max) + 0.5 * (r_max - r_min) * np.sin(1.1 * t + phase[2])
         lateral = spec.lateral_m * np.sin(0.5 * t + phase[3]) * rng_m / 2.5
-        height = 0.25 * np.sin(0.6 * t + phase[4]) * rng_m / 2.5
+        height = (-0.12 + 0.2 * np.sin(0.6 * t + phase[4])) * rng_m / 2.5  # mostly seen from above
         p_target = obs_p + r_w_bo @ np.array([rng_m, lateral, height])
         yaw_t = 0.9 * t + phase[5]
         roll_t = 0.1 * np.sin(1.3 * t)

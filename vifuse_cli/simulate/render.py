@@ -311,25 +311,30 @@ def _drone_objects(
     tags_b = np.asarray(drone.get("tags_b", np.zeros((0, 3))), float).reshape(-1, 3)
     body = float(drone.get("body_size", 0.10))
     # central body box and one thin arm per tag (drawn as the convex hull of their projected corners)
-    parts = [_box_corners(np.zeros(3), np.array([body / 2, body / 2, min(body * 0.15, 0.02)]))]
-    for s in tags_b:
+    # parts: (corners in B, depth key: None = own mean depth, k = just behind tag k)
+    parts: list[tuple[np.ndarray, int | None]] = [
+        (_box_corners(np.zeros(3), np.array([body / 2, body / 2, min(body * 0.08, 0.008)])), None)
+    ]
+    for k, s in enumerate(tags_b):
         length = np.linalg.norm(s[:2])
         if length < 1e-6:
             continue
         direction = np.array([s[0], s[1], 0.0]) / length
         perp = np.array([-direction[1], direction[0], 0.0])
-        # the arm stops short of the ball so that it never covers it
+        # a thin arm from the body to below the ball; it is drawn just behind its own ball
         a = np.zeros(3)
         b = np.array([s[0], s[1], 0.0]) * max(1.0 - 0.75 * float(drone["tag_diameter"]) / length, 0.0)
-        w = 0.008
+        w = 0.006
         corners = np.array([a + perp * w, b + perp * w, b - perp * w, a - perp * w])
-        parts.append(np.concatenate([corners + [0, 0, w], corners - [0, 0, w]]))
-    for corners_b in parts:
+        parts.append((np.concatenate([corners + [0, 0, w], corners - [0, 0, w]]), k))
+    tag_depth = (tags_b @ r.T + t)[:, 2] if len(tags_b) else np.zeros(0)
+    for corners_b, behind in parts:
         pc = corners_b @ r.T + t
         if np.any(pc[:, 2] < MIN_DEPTH):
             continue
         uv, _ = cam.project(pc)
-        objs.append(_Obj(float(pc[:, 2].mean()), "solid", color_body, _fill_uv(cam, uv, convex=True)))
+        depth = float(pc[:, 2].mean()) if behind is None else float(tag_depth[behind]) + 1e-6
+        objs.append(_Obj(depth, "solid", color_body, _fill_uv(cam, uv, convex=True)))
     for k, s in enumerate(tags_b):
         _tag_object(cam, s @ r.T + t, float(drone["tag_diameter"]), name, k, xn_grid, color_tag, truths, objs)
 
