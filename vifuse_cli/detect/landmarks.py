@@ -32,7 +32,7 @@ class _Track:
 class LandmarkTracker:
     """Sequential association of landmark candidates (one tracker per observer camera)."""
 
-    max_missed: int = 3
+    max_missed: int = 10
     gate_min_px: float = 10.0
     tracks: list[_Track] = field(default_factory=list)
     next_id: int = 0

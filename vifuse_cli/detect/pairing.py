@@ -11,6 +11,7 @@ test holds across the whole lens.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -25,7 +26,7 @@ class TargetGeometry:
     tags_b: np.ndarray  # (K, 3)
     tag_diameter: float
 
-    @property
+    @cached_property
     def spacing(self) -> float:
         t = np.asarray(self.tags_b, float)
         if len(t) < 2:

@@ -95,6 +95,9 @@ def redness(img_bgr: np.ndarray) -> np.ndarray:
     return cv2.subtract(r, cv2.max(g, b))
 
 
+COARSE = 8  # full-frame search: cells of COARSE x COARSE pixels locate the red regions first
+
+
 def find_blobs(
     img_bgr: np.ndarray,
     lens: LensMap,
@@ -104,6 +107,9 @@ def find_blobs(
 ) -> tuple[list[Blob], list[Rejection]]:
     """Red, round blobs in ``img_bgr`` (optionally only inside ``roi = (x0, y0, x1, y1)``).
 
+    Large regions are searched coarse to fine: the red mask is reduced to cells of 8 x 8 pixels,
+    connected groups of red cells give small regions, and the connected components are labelled at
+    full resolution only there (a component lies inside its cells' bounding box).
     Returns the accepted blobs and the rejected red components with their reason.
     """
     h_img, w_img = img_bgr.shape[:2]
@@ -117,29 +123,53 @@ def find_blobs(
     sub = img_bgr[y0:y1, x0:x1]
     red = redness(sub)
     _, mask = cv2.threshold(red, params.min_redness - 1, 255, cv2.THRESH_BINARY)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    if n <= 1:
-        return [], []
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    candidates = np.nonzero(areas >= params.min_area)[0] + 1
     blobs: list[Blob] = []
     rejections: list[Rejection] = []
-    for lab in candidates:
-        bx, by, bw, bh, area = (int(s) for s in stats[lab])
+    h, w = mask.shape
+    if h * w <= 160 * 160:
+        _search_region(sub, red, mask, (0, 0, w, h), x0, y0, lens, params, noise_floor_px, blobs, rejections)
+        return blobs, rejections
+    cw, ch = -(-w // COARSE), -(-h // COARSE)
+    coarse = cv2.resize(mask, (cw, ch), interpolation=cv2.INTER_AREA)
+    n, _, stats, _ = cv2.connectedComponentsWithStats((coarse > 0).astype(np.uint8), connectivity=8)
+    for cx, cy, cbw, cbh, _ in stats[1:].tolist():
+        inner = (cx * COARSE, cy * COARSE, min((cx + cbw) * COARSE, w), min((cy + cbh) * COARSE, h))
+        _search_region(sub, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections)
+    return blobs, rejections
+
+
+PAD = 6
+
+
+def _search_region(sub, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections) -> None:
+    """Label the components of ``mask`` inside ``inner`` (x0, y0, x1, y1 of ``sub``) and check them."""
+    h, w = mask.shape
+    ix0, iy0, ix1, iy1 = inner
+    rx0, ry0, rx1, ry1 = max(ix0 - PAD, 0), max(iy0 - PAD, 0), min(ix1 + PAD, w), min(iy1 + PAD, h)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask[ry0:ry1, rx0:rx1], connectivity=8)
+    if n <= 1:
+        return
+    rsub, rred = sub[ry0:ry1, rx0:rx1], red[ry0:ry1, rx0:rx1]
+    ox, oy = x0 + rx0, y0 + ry0
+    for lab, (bx, by, bw, bh, area) in enumerate(stats.tolist()):
+        if lab == 0 or area < params.min_area:
+            continue
+        # only components that belong to this region (the padding holds neighbours' pieces)
+        if bx + rx0 < ix0 or by + ry0 < iy0 or bx + bw + rx0 > ix1 or by + bh + ry0 > iy1:
+            continue
         if max(bw, bh) > params.max_diameter_px * 1.2:
-            rejections.append(Rejection(x0 + bx + bw / 2, y0 + by + bh / 2, "size"))
+            rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, "size"))
             continue
-        result = _check_component(sub, red, labels, lab, (bx, by, bw, bh, area), params)
+        result = _check_component(rsub, rred, labels, lab, (bx, by, bw, bh, area), params)
         if isinstance(result, str):
-            rejections.append(Rejection(x0 + bx + bw / 2, y0 + by + bh / 2, result))
+            rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, result))
             continue
-        blob = _centroid(sub, red, labels, lab, (bx, by, bw, bh), x0, y0, lens, params, noise_floor_px)
+        blob = _centroid(rsub, rred, labels, lab, (bx, by, bw, bh), ox, oy, lens, params, noise_floor_px)
         if blob is None:
-            rejections.append(Rejection(x0 + bx + bw / 2, y0 + by + bh / 2, "shape"))
+            rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, "shape"))
             continue
         blob.area = area
         blobs.append(blob)
-    return blobs, rejections
 
 
 def _check_component(
@@ -165,7 +195,12 @@ def _check_component(
     # (the low-threshold mask of a small blurred disc is square-ish, its half-maximum region follows
     # the disc's outline).
     red_roi = red[by : by + bh, bx : bx + bw]
-    peak = float(np.percentile(red_roi[own > 0], 90)) if area >= 10 else float(red_roi.max())
+    if area >= 10:
+        vals = red_roi[own > 0]
+        k = int(0.9 * (len(vals) - 1))
+        peak = float(np.partition(vals, k)[k])
+    else:
+        peak = float(red_roi.max())
     lab_roi = labels[by : by + bh, bx : bx + bw]
     w = np.clip(red_roi.astype(np.float32) / max(peak, 1.0), 0.0, 1.0)
     w[(w < 0.25) | ((lab_roi != lab) & (lab_roi != 0))] = 0
@@ -239,6 +274,7 @@ def _centroid(
     values, so blur that is symmetric, such as JPEG's chroma subsampling, moves no mass and keeps the
     centroid; a thresholded redness weight does not (measured: twice the error on JPEG frames).
     The support is the component dilated by one pixel (the anti-aliased and blurred edge).
+    Computed on the flat lists of support and ring pixels.
     """
     bx, by, bw, bh = bbox
     pad = 4
@@ -249,86 +285,62 @@ def _centroid(
     free = (lab_roi == 0) | (lab_roi == lab)  # not another component
     support = (cv2.dilate(own, _KERNEL3) > 0) & free
     ring = (cv2.dilate(support.astype(np.uint8), _KERNEL) > 0) & ~support & free
-    ring_n = int(np.count_nonzero(ring))
-    if ring_n < 4:
+    ry, rx = np.nonzero(ring)
+    if len(ry) < 4:
         return None
-    pix = sub[ay0:ay1, ax0:ax1].astype(np.float32)
-    hh, ww = own.shape
+    sy, sx = np.nonzero(support)
+    pix_roi = sub[ay0:ay1, ax0:ax1]
     # tag colour: mean of the interior (or of the reddest half of a small blob)
     interior = cv2.erode(own, _KERNEL3)
     if cv2.countNonZero(interior) < 3:
         r_roi = red[ay0:ay1, ax0:ax1]
-        thr = float(np.median(r_roi[own > 0]))
+        vals = r_roi[own > 0]
+        thr = np.partition(vals, len(vals) // 2)[len(vals) // 2]
         interior = ((own > 0) & (r_roi >= thr)).astype(np.uint8)
-    tag = np.array(cv2.mean(pix, mask=interior)[:3], np.float32)
-    # background per direction from the blob centre
-    ys, xs = np.nonzero(ring)
+    tag = np.array(cv2.mean(pix_roi, mask=interior)[:3])
     m = cv2.moments(own, binaryImage=True)
     cu, cv_ = m["m10"] / max(m["m00"], 1.0), m["m01"] / max(m["m00"], 1.0)
-    n_bins = int(min(max(ring_n // 6, 1), 16))
-    vv, uu = np.mgrid[0:hh, 0:ww].astype(np.float32)
-    ang = np.arctan2(vv - cv_, uu - cu)
-    bins = np.minimum(((ang + np.pi) * (n_bins / (2 * np.pi))).astype(np.int64), n_bins - 1)
-    rb = bins[ys, xs]
-    ring_pix = pix[ys, xs]
-    counts = np.bincount(rb, minlength=n_bins).astype(np.float32)
-    sums = np.stack([np.bincount(rb, weights=ring_pix[:, c], minlength=n_bins) for c in range(3)], axis=-1)
+    # background per direction from the blob centre
+    ring_pix = pix_roi[ry, rx].astype(np.float64)
+    n_bins = int(min(max(len(ry) // 6, 1), 16))
+    scale = n_bins / (2 * np.pi)
+    rb = np.minimum(((np.arctan2(ry - cv_, rx - cu) + np.pi) * scale).astype(np.intp), n_bins - 1)
+    counts = np.bincount(rb, minlength=n_bins)
+    sums = np.empty((n_bins, 3))
+    for c in range(3):
+        sums[:, c] = np.bincount(rb, weights=ring_pix[:, c], minlength=n_bins)
     mean_all = ring_pix.mean(axis=0)
-    bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all).astype(
-        np.float32
-    )
-    back = bin_colour[bins]
+    bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all)
+    sb = np.minimum(((np.arctan2(sy - cv_, sx - cu) + np.pi) * scale).astype(np.intp), n_bins - 1)
+    back = bin_colour[sb]
+    pix = pix_roi[sy, sx].astype(np.float64)
     delta = tag - back
-    norm2 = np.maximum(np.einsum("ijk,ijk->ij", delta, delta), 100.0)
-    cover = np.einsum("ijk,ijk->ij", pix - back, delta) / norm2
-    w = np.where(support, np.clip(cover, -0.3, 1.3), 0.0).astype(np.float64)
-    gy0, gx0 = y0 + ay0, x0 + ax0  # full-image offsets
-    xn = lens.xn[gy0 : gy0 + hh, gx0 : gx0 + ww]
-    wa = w * lens.area[gy0 : gy0 + hh, gx0 : gx0 + ww]
+    norm2 = np.maximum((delta * delta).sum(axis=1), 100.0)
+    w = np.clip(((pix - back) * delta).sum(axis=1) / norm2, -0.3, 1.3)
+    gy, gx = sy + (y0 + ay0), sx + (x0 + ax0)  # full-image pixel indices
+    xn = lens.xn[gy, gx]
+    wa = w * lens.area[gy, gx]
     total = float(wa.sum())
     wsum = float(w.sum())
     if total <= 0 or wsum <= 0:
         return None
-    cn = np.array([float((wa * xn[..., 0]).sum()), float((wa * xn[..., 1]).sum())]) / total
+    cn = (wa @ xn) / total
     uv = lens.cam.project_normalized(cn)
     # pixel-space moments (size and the centroid covariance)
-    pu, pv = float((w * uu).sum()) / wsum, float((w * vv).sum()) / wsum
-    du, dv = uu - pu, vv - pv
+    pu, pv = float(w @ gx) / wsum, float(w @ gy) / wsum
+    du, dv = gx - pu, gy - pv
     wp = np.maximum(w, 0.0)
     wps = float(wp.sum())
-    sxx, syy, sxy = (
-        float((wp * du * du).sum()) / wps,
-        float((wp * dv * dv).sum()) / wps,
-        float((wp * du * dv).sum()) / wps,
-    )
+    sxx, syy, sxy = float(wp @ (du * du)) / wps, float(wp @ (dv * dv)) / wps, float(wp @ (du * dv)) / wps
     diameter = 4.0 * math.sqrt(math.sqrt(max(sxx * syy - sxy * sxy, 1e-12)))
-    # centroid covariance: d c / d w_i = (x_i - c) / W, weight noise from the pixel noise in the ring
-    sigma_w = _ring_noise(pix, ring, delta, norm2)
-    dus, dvs = du[support], dv[support]
+    # centroid covariance: d c / d w_i = (x_i - c) / W; weight noise from the ring's spread about
+    # its per-direction background, along the tag-background colour axis
+    axis = (tag - mean_all) / max(float(np.linalg.norm(tag - mean_all)), 10.0)
+    resid = (ring_pix - bin_colour[rb]) @ axis
+    sigma_dn = max(1.2533 * float(np.mean(np.abs(resid))), 0.3)
+    sigma_w = sigma_dn / math.sqrt(float(np.median(norm2)))
     cov = (
-        sigma_w**2
-        * np.array(
-            [
-                [float((dus * dus).sum()), float((dus * dvs).sum())],
-                [float((dus * dvs).sum()), float((dvs * dvs).sum())],
-            ]
-        )
-        / wsum**2
+        sigma_w**2 * np.array([[float(du @ du), float(du @ dv)], [float(du @ dv), float(dv @ dv)]]) / wsum**2
     )
     cov += np.eye(2) * noise_floor_px**2
     return Blob(float(uv[0]), float(uv[1]), cn, diameter, 0, cov, (x0 + bx, y0 + by, bw, bh))
-
-
-def _ring_noise(pix: np.ndarray, ring: np.ndarray, delta: np.ndarray, norm2: np.ndarray) -> float:
-    """Noise of the coverage weights: spread of horizontal differences in the ring, along the
-    tag-background colour axis (mean absolute deviation; floor 0.3 DN for 8-bit quantization)."""
-    pair = ring[:, 1:] & ring[:, :-1]
-    if np.count_nonzero(pair) < 6:
-        dn = 2.0
-    else:
-        axis = delta / np.sqrt(norm2)[..., None]
-        proj = np.einsum("ijk,ijk->ij", pix, axis)
-        d = (proj[:, 1:] - proj[:, :-1])[pair]
-        dn = 1.2533 * float(np.mean(np.abs(d - d.mean()))) / math.sqrt(2.0)
-    dn = max(dn, 0.3)
-    return dn / math.sqrt(float(np.median(norm2)))
