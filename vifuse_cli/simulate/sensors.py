@@ -161,7 +161,7 @@ def visible_fraction(points_w: Array, cameras: list[tuple[Array, Array]], calib:
 
 
 def place_landmarks(n: int, room: Room, cameras: list[tuple[Array, Array]], calib: CameraCalibration,
-                    rng: np.random.Generator, min_spacing: float = 0.5) -> Array:
+                    rng: np.random.Generator, min_spacing: float = 1.5) -> Array:
     """``n`` static tags on the floor and the walls where the cameras look.
 
     Tag ``k`` goes to camera ``k mod C`` (so every camera gets its share), alternately on the floor

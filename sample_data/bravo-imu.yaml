@@ -1,0 +1,15 @@
+# Kalibr IMU noise model (continuous-time densities); written by vifuse simulate
+imu0:
+  T_i_b:
+  - [1.0, 0.0, 0.0, 0.0]
+  - [0.0, 1.0, 0.0, 0.0]
+  - [0.0, 0.0, 1.0, 0.0]
+  - [0.0, 0.0, 0.0, 1.0]
+  accelerometer_noise_density: 0.002
+  accelerometer_random_walk: 0.003
+  gyroscope_noise_density: 0.00017
+  gyroscope_random_walk: 2.0e-05
+  model: calibrated
+  rostopic: /bravo/imu/data
+  time_offset: 0.0
+  update_rate: 200.0
