@@ -60,6 +60,17 @@ def quat_multiply(p: Array, q: Array) -> Array:
     ], axis=-1)
 
 
+def _cross(a: Array, b: Array) -> Array:
+    """``np.cross`` for (..., 3) arrays without its axis bookkeeping (5x faster on small arrays)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    out[..., 0] = ay * bz - az * by
+    out[..., 1] = az * bx - ax * bz
+    out[..., 2] = ax * by - ay * bx
+    return out
+
+
 def quat_conjugate(q: Array) -> Array:
     """Inverse of unit xyzw quaternions."""
     out = np.array(q, dtype=float, copy=True)
@@ -83,8 +94,8 @@ def quat_exp(rotation_vector: Array) -> Array:
 def quat_rotate(q: Array, v: Array) -> Array:
     """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4): ``R(q) v``."""
     u, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * _cross(u, v)
+    return v + w * t + _cross(u, t)
 
 
 def _hamilton(p: tuple[Array, ...], q: tuple[Array, ...]) -> tuple[Array, Array, Array, Array]:
@@ -185,7 +196,7 @@ def magnus_vector(w_start: Array, w_end: Array, h: Array, tau: Array) -> Array:
     h = np.asarray(h, dtype=float)[..., None]
     dw = w_end - w_start
     return (tau * w_start + tau * tau / (2.0 * h) * dw
-            + tau ** 3 / (12.0 * h) * np.cross(w_start, w_end))
+            + tau ** 3 / (12.0 * h) * _cross(w_start, w_end))
 
 
 @dataclass(frozen=True)
@@ -196,6 +207,10 @@ class FlightPreintegration:
     sample times; ``quat`` (4, N) ``Q_k = R_B(t0)_B(t_k)`` xyzw; ``s1``/``s2`` (3, N);
     ``accel_n0`` (3, N) ``a_k - c`` with ``a_k = Q_k f_k``; ``gyro`` (3, N) the bias-corrected rates;
     ``offset`` (3,) the constant ``c``; ``gyro_bias``/``accel_bias`` what was subtracted.
+
+    Bias Jacobians (``integrate_flight(..., jacobians=True)``, else None): ``iq``/``iiq`` (9, N) the
+    single and double integrals of ``Q - M`` (row-major 3x3 entries, ``Q`` linear between samples)
+    and ``iq_offset`` (9,) the constant ``M`` (flight mean of ``Q``) taken out, as for ``S1``/``S2``.
     """
 
     t_ns: NDArray[np.int64]
@@ -207,6 +222,10 @@ class FlightPreintegration:
     offset: Array
     gyro_bias: Array
     accel_bias: Array
+    iq: Array | None = None
+    iiq: Array | None = None
+    iq_offset: Array | None = None
+    rot_n0: Array | None = None  # (9, N) Q_k entries, kept with the Jacobians
 
     @property
     def t0_ns(self) -> int:
@@ -250,8 +269,9 @@ class FlightPreintegration:
         """``C`` as xyzw quaternions (n, 4), ``gamma`` (n, 3), ``beta`` (n, 3) at ``t_ns`` for a window
         starting at ``t_start_ns`` (all in the frame ``N`` of the body at ``t_start_ns``)."""
         t = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
-        qa, s1a, s2a, _ = self.evaluate(np.array([t_start_ns], dtype=np.int64))
-        q, s1, s2, _ = self.evaluate(t)
+        q_all, s1_all, s2_all, _ = self.evaluate(np.concatenate([[np.int64(t_start_ns)], t]))
+        qa, s1a, s2a = q_all[:1], s1_all[0], s2_all[0]
+        q, s1, s2 = q_all[1:], s1_all[1:], s2_all[1:]
         qa_inv = quat_conjugate(qa[0])
         dt = ((t - np.int64(t_start_ns)) * NS)[:, None]
         rel = quat_multiply(np.broadcast_to(qa_inv, q.shape), q)
@@ -268,6 +288,28 @@ class FlightPreintegration:
         qa_inv = np.broadcast_to(quat_conjugate(qa[0]), a.shape[:-1] + (4,))
         return quat_rotate(qa_inv, a + self.offset)
 
+    def bias_jacobians(self, t_start_ns: int, t_ns: ArrayLike) -> tuple[Array, Array]:
+        """``H(t) = integral_tA^t C`` and ``G(t) = integral_tA^t H`` (n, 3, 3) in the window frame:
+        ``H = Q(tA)^T [IQ(t) - IQ(tA) + M dt]``, ``G = Q(tA)^T [IIQ(t) - IIQ(tA) - dt IQ(tA) + M dt^2 / 2]``.
+
+        A constant accelerometer bias ``b_a`` adds ``H b_a`` to ``gamma`` and ``G b_a`` to ``beta``.
+        """
+        if self.iq is None or self.iiq is None or self.iq_offset is None or self.rot_n0 is None:
+            raise ValueError("bias Jacobians were not integrated (integrate_flight(..., jacobians=True))")
+        t = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        all_t = np.concatenate([[np.int64(t_start_ns)], t])
+        k, tau, h = self.locate(all_t)
+        r0, r1 = self.rot_n0.T[k] - self.iq_offset, self.rot_n0.T[k + 1] - self.iq_offset  # (n, 9), centred
+        slope = (r1 - r0) / h[:, None]
+        tc = tau[:, None]
+        iq = self.iq.T[k] + r0 * tc + slope * (tc * tc / 2.0)
+        iiq = self.iiq.T[k] + self.iq.T[k] * tc + r0 * (tc * tc / 2.0) + slope * (tc ** 3 / 6.0)
+        dt = ((t - np.int64(t_start_ns)) * NS)[:, None]
+        h_flat = iq[1:] - iq[0] + self.iq_offset * dt
+        g_flat = iiq[1:] - iiq[0] - dt * iq[0] + self.iq_offset * (dt * dt / 2.0)
+        qa = quat_to_matrix(self.evaluate(all_t[:1])[0][0])
+        return qa.T @ h_flat.reshape(-1, 3, 3), qa.T @ g_flat.reshape(-1, 3, 3)
+
     def mean_specific_force_n0(self, t_from_ns: int, t_to_ns: int) -> Array:
         """Time average of ``Q f`` over ``[t_from, t_to]`` in ``N0``: ``(S1(t_to) - S1(t_from)) / T + c``."""
         _, s1, _, _ = self.evaluate(np.array([t_from_ns, t_to_ns], dtype=np.int64))
@@ -276,7 +318,7 @@ class FlightPreintegration:
 
 
 def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bias: ArrayLike | None = None,
-                     accel_bias: ArrayLike | None = None) -> FlightPreintegration:
+                     accel_bias: ArrayLike | None = None, jacobians: bool = False) -> FlightPreintegration:
     """The whole-flight cumulative pass for one agent (module docstring).
 
     Parameters
@@ -284,6 +326,8 @@ def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bi
     t_ns : (N,) int64, strictly increasing sample times.
     gyro : (N, 3) angular rate in B (rad/s); ``gyro_bias`` (3,) is subtracted first.
     accel : (N, 3) specific force in B (m/s^2); ``accel_bias`` (3,) is subtracted first.
+    jacobians : also integrate ``Q`` once and twice, for the accelerometer-bias Jacobians
+        (:meth:`FlightPreintegration.bias_jacobians`; 9 more cumulative sums).
     """
     t = np.asarray(t_ns, dtype=np.int64)
     w = np.asarray(gyro, dtype=float)
@@ -330,12 +374,17 @@ def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bi
     gyro_rows = np.empty((3, n))
     for row, comp in zip(gyro_rows, (wx, wy, wz), strict=True):
         row[:] = comp
-    return FlightPreintegration(t, quat, s1, s2, accel, gyro_rows, offset, bg, ba)
-
-
-def window_rotation_matrices(quat: Array) -> Array:
-    """``C`` matrices (n, 3, 3) from the window quaternions (the same conversion the reader uses)."""
-    return quat_to_matrix(quat)
+    if not jacobians:
+        return FlightPreintegration(t, quat, s1, s2, accel, gyro_rows, offset, bg, ba)
+    rot = quat_to_matrix(quat.T).reshape(n, 9).T.copy()  # (9, N) row-major entries of Q_k
+    iq_offset = rot.mean(axis=1)
+    centred = rot - iq_offset[:, None]
+    iq = np.zeros((9, n))
+    iiq = np.zeros((9, n))
+    for comp, r1, r2 in zip(centred, iq, iiq, strict=True):
+        np.cumsum(half * (comp[:-1] + comp[1:]), out=r1[1:])
+        np.cumsum(h * r1[:-1] + c6 * (2.0 * comp[:-1] + comp[1:]), out=r2[1:])
+    return FlightPreintegration(t, quat, s1, s2, accel, gyro_rows, offset, bg, ba, iq, iiq, iq_offset, rot)
 
 
 def integrate_window_direct(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, t_start_ns: int,
@@ -381,7 +430,6 @@ def integrate_window_direct(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, 
     t_prev = t_start_ns
     vel = np.zeros(3)
     pos = np.zeros(3)
-    idx = 0
     knot = k0 + 1
     for j in order:
         target = int(te[j])
@@ -399,5 +447,4 @@ def integrate_window_direct(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, 
         vel_out[j] = vel + dt * 0.5 * (a_prev + a_t)
         qk = knots_q[k - k0]
         rot_out[j] = quat_to_matrix(quat_multiply(qk, quat_exp(magnus_vector(w[k], w[k + 1], hk, tau))))
-        idx += 1
     return rot_out, vel_out, beta_out
