@@ -325,3 +325,25 @@ def test_landmarks_are_placed_where_every_camera_looks():
         in_view = np.array([visible_fraction(plan.landmarks_w, [(r_w_c[k:k + 1], p_w_c[k:k + 1])],
                                              s.calibration).sum() for k in range(len(t))])
         assert np.mean(in_view >= 1) > 0.9, s.name
+
+
+def test_imu_noise_from_a_kalibr_file_and_equidistant_cameras(tmp_path):
+    kalibr = tmp_path / "imu.yaml"
+    kalibr.write_text("imu0:\n  gyroscope_noise_density: 0.001\n  gyroscope_random_walk: 0.0001\n"
+                      "  accelerometer_noise_density: 0.01\n  accelerometer_random_walk: 0.002\n"
+                      "  update_rate: 100.0\n")
+    out = tmp_path / "run"
+    run_simulation(out, "loops", 3, 1.0, seed=1, options=SimulationOptions(
+        frames=False, imu_yaml=kalibr, imu_rate=250.0, distortion="equidistant"))
+    rig = load_rig(out / "rig.yaml")
+    for agent in rig.agents.values():
+        noise = agent.imu.noise
+        assert (noise.gyroscope_noise_density, noise.accelerometer_random_walk) == (0.001, 0.002)
+        assert noise.update_rate == 250.0  # the simulated rate, written back into the Kalibr file
+        cal = agent.camera.calibration
+        assert cal.distortion_model == "equidistant" and len(cal.distortion) == 4
+    truth = pd.read_parquet(out / "truth.parquet")
+    assert sorted(truth.agent.unique()) == ["alpha", "bravo", "charlie"]
+    assert (truth.groupby("agent").size() == 250).all()
+    assert_user_error(run_cli("simulate", "--out", tmp_path / "x", "--imu-yaml", tmp_path / "missing.yaml"),
+                      2, "--imu-yaml")
