@@ -16,7 +16,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from tests.conftest import assert_user_error, run_cli
 from vifuse_cli.geometry import quat_to_matrix, rotation_error_deg
-from vifuse_cli.io.rig import load_rig
+from vifuse_cli.io.rig import load_kalibr_camchain, load_rig
 from vifuse_cli.simulate import SimulationOptions, run_simulation
 from vifuse_cli.simulate.recorder import EUROC_CAM_HEADER, EUROC_IMU_HEADER, EUROC_VICON_HEADER
 from vifuse_cli.simulate.sensors import EPOCH_NS
@@ -89,8 +89,8 @@ def test_clock_offsets_and_timeshift_are_in_the_stamps(noisy_run):
         assert -0.05 * NS < latency < 0
     rig = load_rig(noisy_run / "rig.yaml")
     assert rig.clock == "per-agent"
-    assert rig.agent("alpha").camera.calibration.timeshift_cam_imu == 0.004
-    assert rig.agent("bravo").camera.calibration.timeshift_cam_imu == -0.002
+    assert load_kalibr_camchain(noisy_run / "alpha-camchain.yaml").timeshift_cam_imu == 0.004
+    assert load_kalibr_camchain(noisy_run / "bravo-camchain.yaml").timeshift_cam_imu == -0.002
 
 
 def test_rig_and_kalibr_files_load_and_describe_the_simulation(noisy_run):
@@ -101,7 +101,8 @@ def test_rig_and_kalibr_files_load_and_describe_the_simulation(noisy_run):
         assert agent.source_kind == "mcap"
         np.testing.assert_allclose(agent.tags_b, [[0, 0.1, 0], [0, -0.1, 0]])
         assert agent.tag_diameter == 0.04
-        cal = agent.camera.calibration
+        assert agent.camera is None  # no frames: the rig names no camera, the camchain is still written
+        cal = load_kalibr_camchain(noisy_run / f"{agent.name}-camchain.yaml")
         assert cal.intrinsics[:2] == (450.0, 450.0) and cal.resolution == (640, 480)
         assert cal.distortion_model == "radtan" and len(cal.distortion) == 4
         np.testing.assert_allclose(cal.T_cam_imu[:3, :3], [[0, -1, 0], [0, 0, -1], [1, 0, 0]])
@@ -340,10 +341,46 @@ def test_imu_noise_from_a_kalibr_file_and_equidistant_cameras(tmp_path):
         noise = agent.imu.noise
         assert (noise.gyroscope_noise_density, noise.accelerometer_random_walk) == (0.001, 0.002)
         assert noise.update_rate == 250.0  # the simulated rate, written back into the Kalibr file
-        cal = agent.camera.calibration
+        cal = load_kalibr_camchain(out / f"{agent.name}-camchain.yaml")
         assert cal.distortion_model == "equidistant" and len(cal.distortion) == 4
     truth = pd.read_parquet(out / "truth.parquet")
     assert sorted(truth.agent.unique()) == ["alpha", "bravo", "charlie"]
     assert (truth.groupby("agent").size() == 250).all()
     assert_user_error(run_cli("simulate", "--out", tmp_path / "x", "--imu-yaml", tmp_path / "missing.yaml"),
                       2, "--imu-yaml")
+
+
+@pytest.mark.parametrize("noise_free", [True, False])
+def test_bearings_csv_are_the_true_directions_on_the_imu_clock(tmp_path, noise_free):
+    out = tmp_path / "b"
+    run_simulation(out, "loops", 2, 3.0, seed=12, options=SimulationOptions(
+        frames=False, bearings=True, landmarks=4, noise_free=noise_free, clock_offsets=(0.0, 0.02),
+        timeshifts=(0.003,)))
+    rig = load_rig(out / "rig.yaml")
+    assert rig.bearings == out / "bearings.csv"
+    rows = pd.read_csv(rig.bearings)
+    assert list(rows.columns) == ["t_ns", "observer", "target", "bx", "by", "bz", "sigma_rad"]
+    flight = _flight_from_summary(out)
+    offsets = {"alpha": 0.0, "bravo": 0.02}
+    errors = []
+    for (observer, target), group in rows.groupby(["observer", "target"]):
+        t_true = (group.t_ns.to_numpy() - EPOCH_NS) / NS - offsets[observer]  # t_ns is on the IMU clock
+        states = flight.state(t_true)
+        obs = states[observer]
+        if target.startswith("landmark:"):
+            goal = np.broadcast_to(rig.landmarks_w[int(target.split(":")[1])], (len(group), 3))
+        else:
+            goal = states[target].position
+        ray = np.einsum("nji,nj->ni", obs.rotation, goal - obs.position)  # from the body origin (no camera)
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        b = group[["bx", "by", "bz"]].to_numpy()
+        errors.append(np.arccos(np.clip(np.sum(ray * b, axis=1), -1, 1)))
+    errors = np.concatenate(errors)
+    assert len(errors) > 200 and set(rows.observer) == {"alpha", "bravo"}
+    assert {"alpha", "bravo"} <= set(rows.target) and rows.target.str.startswith("landmark:").any()
+    sigma = 0.5 / 450.0
+    np.testing.assert_allclose(rows.sigma_rad, sigma)
+    if noise_free:
+        assert errors.max() < 1e-7
+    else:  # 2-D isotropic noise: the angle is Rayleigh, RMS sqrt(2) sigma
+        assert 0.9 < np.sqrt(np.mean(errors**2)) / (np.sqrt(2) * sigma) < 1.1

@@ -59,6 +59,9 @@ def simulate(
     mocap_rate: Annotated[float, typer.Option(help="Motion-capture rate in Hz.")] = 120.0,
     frames: Annotated[bool, typer.Option("--frames/--no-frames",
                                                  help="Render camera frames (--no-frames: CameraInfo only, fast).")] = True,
+    bearings: Annotated[bool, typer.Option(
+        "--bearings", help="Also write OUT/bearings.csv (true bearings with 0.5 px noise) and name it in the rig, "
+                           "so window/solve run without detection (with --no-frames: no rendering at all).")] = False,
     landmarks: Annotated[int, typer.Option(help="Static red tags on the floor and walls, placed where the cameras look.")] = 0,
     distractors: Annotated[int, typer.Option(help="Red clutter objects in the room.")] = 0,
     clock_offsets: Annotated[str | None, typer.Option(
@@ -86,7 +89,8 @@ def simulate(
     from vifuse_cli.simulate import SimulationOptions, parse_seconds_list, run_simulation
 
     options = SimulationOptions(
-        imu_rate=imu_rate, camera_rate=camera_rate, mocap_rate=mocap_rate, frames=frames, landmarks=landmarks,
+        imu_rate=imu_rate, camera_rate=camera_rate, mocap_rate=mocap_rate, frames=frames, bearings=bearings,
+        landmarks=landmarks,
         distractors=distractors, clock_offsets=parse_seconds_list(clock_offsets, "--clock-offsets"),
         timeshifts=parse_seconds_list(timeshift, "--timeshift"), noise_free=noise_free, blur=blur,
         jpeg_quality=jpeg_quality, yaw=yaw, distortion=distortion, t_static=static, imu_yaml=imu_yaml,

@@ -39,7 +39,12 @@ Outputs (OUT/, written next to OUT and renamed into place: nothing partial on er
     ``rig.yaml``            the vifuse rig (tags, T_B_M, landmarks, clock) naming
     ``<agent>-imu.yaml``, ``<agent>-camchain.yaml``  the Kalibr files;
     ``truth.parquet``       exact state (p, v, a, q, body rates, IMU biases) at every IMU sample;
-    ``simulation.json``     every drawn parameter (motions, offsets, biases, room, landmarks).
+    ``simulation.json``     every drawn parameter (motions, offsets, biases, room, landmarks);
+    ``bearings.csv``        with ``--bearings``: true bearings to the other drones' body origins and
+                            the landmarks in view, 0.5 px / f angular noise, ``t_ns`` on the observer's
+                            IMU clock, named by the rig (``bearings:``) so window/solve need no detection.
+    With ``--no-frames`` the rig names no camera (the camchain files are still written) and the
+    bearings rays start at the body origin; with frames they start at the camera centre.
 
 Same seed, same bytes: every random draw comes from ``SeedSequence([seed, stream, ...])`` with one
 stream per purpose (flight, setup, IMU per agent, mocap, frames per agent, landmarks), nothing

@@ -111,7 +111,7 @@ def euroc_pose_sensor_yaml(t_b_m: np.ndarray, kind: str) -> str:
 
 
 def rig_yaml(agents: list[dict[str, Any]], gravity: float, clock: str,
-             landmarks_w: np.ndarray | None) -> str:
+             landmarks_w: np.ndarray | None, bearings: str | None = None) -> str:
     """The vifuse rig file. ``agents`` items: name, source, imu (dict), camera (dict or None),
     tags (K,3), tag_diameter, mocap (dict with T_B_M as an array)."""
     doc: dict[str, Any] = {"vifuse_rig": 1, "gravity": _num(gravity), "clock": clock, "agents": {}}
@@ -126,7 +126,7 @@ def rig_yaml(agents: list[dict[str, Any]], gravity: float, clock: str,
             mocap["T_B_M"] = _mat(mocap["T_B_M"])
             entry["mocap"] = mocap
         doc["agents"][a["name"]] = entry
-    doc["bearings"] = None
+    doc["bearings"] = bearings
     if landmarks_w is not None and len(landmarks_w):
         doc["landmarks"] = _mat(landmarks_w)
     header = ("# vifuse rig written by `vifuse simulate` (paths relative to this file).\n"

@@ -23,6 +23,7 @@ class SimulationOptions:
     camera_rate: float = 30.0  # Hz
     mocap_rate: float = 120.0  # Hz
     frames: bool = True  # render camera frames (otherwise only CameraInfo on the camera topics)
+    bearings: bool = False  # also write OUT/bearings.csv (true bearings + centroid noise), named by the rig
     landmarks: int = 0  # static red tags on the floor and walls
     distractors: int = 0  # red clutter objects in the room (renderer)
     clock_offsets: tuple[float, ...] | None = None  # s per agent (agent clock = true time + offset)

@@ -48,7 +48,8 @@ from vifuse_cli.simulate.sensors import (
 from vifuse_cli.simulate.trajectory import Flight, KinematicState, random_flight
 
 # independent random streams (so e.g. turning frames off does not change the IMU noise)
-_STREAM_FLIGHT, _STREAM_SETUP, _STREAM_IMU, _STREAM_MOCAP, _STREAM_FRAMES, _STREAM_LANDMARKS = range(6)
+(_STREAM_FLIGHT, _STREAM_SETUP, _STREAM_IMU, _STREAM_MOCAP, _STREAM_FRAMES, _STREAM_LANDMARKS,
+ _STREAM_BEARINGS) = range(7)
 
 
 def _rng(seed: int, *stream: int) -> np.random.Generator:
@@ -284,7 +285,60 @@ def _record(plan: _Plan, options: SimulationOptions, seed: int, fmt: str, tmp: P
         progress.close()
 
 
-def _rig_text(plan: _Plan, fmt: str) -> str:
+BEARINGS_FILE = "bearings.csv"
+BEARING_PIXEL_SIGMA = 0.5  # px: centroid noise of a detected tag (BENCHMARKS.md coop-loops)
+
+
+def _bearings_csv(plan: _Plan, options: SimulationOptions, seed: int) -> str:
+    from_camera = options.frames
+    """External bearings (rig ``bearings``): ``t_ns,observer,target,bx,by,bz,sigma_rad``.
+
+    One row per camera frame and visible target: the unit vector in the observer's body frame to
+    the target drone's body origin (or to landmark ``k``, ``landmark:<k>``), with isotropic angular
+    noise of ``0.5 px / f``. The ray starts at the camera centre when the rig names the camera
+    (frames rendered: the camchain gives the lever arm), at the observer's body origin otherwise.
+    ``t_ns`` is on the observer's IMU clock (the frame's camera stamp + ``timeshift_cam_imu``), as
+    in the ``bearings`` table. A target is visible
+    when it is 0.2 m or more in front of the camera and projects (pinhole) inside the image.
+    """
+    from vifuse_cli.simulate.windows import perturb_bearings
+
+    lines = ["t_ns,observer,target,bx,by,bz,sigma_rad"]
+    rows: list[tuple[int, int, int, str, np.ndarray, float]] = []
+    for i, me in enumerate(plan.setups):
+        cal = me.calibration
+        fu, fv, pu, pv = cal.intrinsics
+        width, height = cal.resolution
+        sigma = BEARING_PIXEL_SIGMA / fu
+        rng = _rng(seed, _STREAM_BEARINGS, i)
+        t = plan.cam_t[i]
+        states = plan.flight.state(t / NS)
+        st = states[me.name]
+        r_w_c, p_w_c = _camera_poses(st, cal.T_cam_imu)
+        targets = [(o.name, states[o.name].position) for o in plan.setups if o.name != me.name]
+        targets += [(f"landmark:{k}", np.broadcast_to(lm, (len(t), 3))) for k, lm in enumerate(plan.landmarks_w)]
+        stamp = EPOCH_NS + t + int(round(me.clock_offset * NS))
+        for order, (name, p_w) in enumerate(targets):
+            p_c = np.einsum("nji,nj->ni", r_w_c, p_w - p_w_c)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = fu * p_c[:, 0] / p_c[:, 2] + pu
+                v = fv * p_c[:, 1] / p_c[:, 2] + pv
+            seen = (p_c[:, 2] > 0.2) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+            origin = p_w_c if from_camera else st.position
+            ray_b = np.einsum("nij,nj->ni", np.swapaxes(st.rotation, 1, 2), p_w - origin)
+            ray_b /= np.linalg.norm(ray_b, axis=1, keepdims=True)
+            noisy = ray_b if options.noise_free else perturb_bearings(ray_b, sigma, rng)
+            for j in np.nonzero(seen)[0]:
+                rows.append((int(stamp[j]), i, order, name, noisy[j], sigma))
+    rows.sort(key=lambda r: (r[0], r[1], r[2]))
+    for t_ns, i, _, name, b, sigma in rows:
+        bx, by, bz = (float(c) for c in b)
+        lines.append(f"{t_ns},{plan.setups[i].name},{name},{bx!r},{by!r},{bz!r},{float(sigma)!r}")
+    return "\n".join(lines) + "\n"
+
+
+def _rig_text(plan: _Plan, fmt: str, frames: bool = True, bearings: bool = False) -> str:
+    """The rig; without frames it names no camera (the camchain files are still written)."""
     agents = []
     for s in plan.setups:
         if fmt == "mcap":
@@ -302,10 +356,13 @@ def _rig_text(plan: _Plan, fmt: str) -> str:
                 "camera": {"camchain": f"{s.name}-camchain.yaml"},
                 "mocap": {"file": f"{s.name}/mav0/vicon0/data.csv", "format": "euroc", "T_B_M": s.T_B_M},
             }
+        if not frames:
+            entry["camera"] = None
         entry.update({"tags": TAGS_B, "tag_diameter": TAG_DIAMETER})
         agents.append(entry)
     clock = "per-agent" if any(s.clock_offset != 0 for s in plan.setups) else "common"
-    return files.rig_yaml(agents, plan.flight.gravity, clock, plan.landmarks_w)
+    return files.rig_yaml(agents, plan.flight.gravity, clock, plan.landmarks_w,
+                          BEARINGS_FILE if bearings else None)
 
 
 def _summary(plan: _Plan, scenario: str, n_agents: int, duration: float, seed: int, fmt: str,
@@ -375,7 +432,9 @@ def run_simulation(out: Path | str, scenario: str = "loops", n_agents: int = 2, 
             cam_topic = recorder.image_topic(s.name) if fmt == "mcap" else None
             (tmp / f"{s.name}-camchain.yaml").write_text(files.kalibr_camchain_yaml(s.calibration, cam_topic),
                                                          encoding="utf-8")
-        (tmp / "rig.yaml").write_text(_rig_text(plan, fmt), encoding="utf-8")
+        if options.bearings:
+            (tmp / BEARINGS_FILE).write_text(_bearings_csv(plan, options, seed), encoding="utf-8")
+        (tmp / "rig.yaml").write_text(_rig_text(plan, fmt, options.frames, options.bearings), encoding="utf-8")
         summary = _summary(plan, scenario, n_agents, duration, seed, fmt, options, imu)
         (tmp / MARKER_FILE).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     logger.info("simulate: wrote %s (%s, %d agents, %.1f s, seed %d)", out, scenario, n_agents, duration, seed)
