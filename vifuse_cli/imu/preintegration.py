@@ -108,8 +108,11 @@ def _hamilton(p: tuple[Array, ...], q: tuple[Array, ...]) -> tuple[Array, Array,
             pw * qw - px * qx - py * qy - pz * qz)
 
 
-def _scan_components(comps: list[Array]) -> list[Array]:
-    """Inclusive prefix product of quaternion component arrays (x, y, z, w), each (n,)."""
+def _scan_components(comps: list[Array], out: list[Array] | None = None) -> list[Array]:
+    """Inclusive prefix product of quaternion component arrays (x, y, z, w), each (n,).
+
+    ``out``: optional four contiguous (n,) arrays to write the result into (saves a copy).
+    """
     n = comps[0].shape[0]
     if n <= 4096:  # Hillis-Steele: ceil(log2 n) vectorized passes
         comps = [c.copy() for c in comps]
@@ -119,6 +122,10 @@ def _scan_components(comps: list[Array]) -> list[Array]:
             for c, v in zip(comps, new, strict=True):
                 c[d:] = v
             d *= 2
+        if out is not None:
+            for o, c in zip(out, comps, strict=True):
+                o[:] = c
+            return out
         return comps
     # blocked: rows of BLOCK consecutive increments, scanned column by column for all rows at once
     block = 64
@@ -139,8 +146,14 @@ def _scan_components(comps: list[Array]) -> list[Array]:
             g[m] = v
     totals = _scan_components([g[-1].copy() for g in grid])  # prefix over the block products
     prev = [np.concatenate([[e], t[:-1]]) for t, e in zip(totals, identity, strict=True)]
-    out = _hamilton(tuple(p[None, :] for p in prev), tuple(grid))
-    return [o.T.reshape(-1)[:n] for o in out]
+    result = _hamilton(tuple(p[None, :] for p in prev), tuple(grid))
+    if out is None:
+        return [r.T.reshape(-1)[:n] for r in result]
+    for o, r in zip(out, result, strict=True):
+        o[:full * block].reshape(full, block)[:] = r.T[:full]
+        if full < rows:
+            o[full * block:] = r.T[full, :n - full * block]
+    return out
 
 
 def _quat_exp_components(vx: Array, vy: Array, vz: Array) -> tuple[Array, Array, Array, Array]:
@@ -161,16 +174,19 @@ def _quat_exp_components(vx: Array, vy: Array, vz: Array) -> tuple[Array, Array,
     return vx * s, vy * s, vz * s, c
 
 
-def _rotate_components(q: tuple[Array, ...], v: tuple[Array, ...]) -> tuple[Array, Array, Array]:
+def _rotate_components(q: tuple[Array, ...], v: tuple[Array, ...],
+                       out: tuple[Array, Array, Array] | None = None) -> tuple[Array, Array, Array]:
     """:func:`quat_rotate` on component arrays: ``v + w t + u x t`` with ``t = 2 u x v``."""
     ux, uy, uz, w = q
     vx, vy, vz = v
     tx = 2.0 * (uy * vz - uz * vy)
     ty = 2.0 * (uz * vx - ux * vz)
     tz = 2.0 * (ux * vy - uy * vx)
-    return (vx + w * tx + (uy * tz - uz * ty),
-            vy + w * ty + (uz * tx - ux * tz),
-            vz + w * tz + (ux * ty - uy * tx))
+    res = out if out is not None else (np.empty_like(vx), np.empty_like(vy), np.empty_like(vz))
+    np.add(vx + w * tx, uy * tz - uz * ty, out=res[0])
+    np.add(vy + w * ty, uz * tx - ux * tz, out=res[1])
+    np.add(vz + w * tz, ux * ty - uy * tx, out=res[2])
+    return res
 
 
 def quat_prefix_product(increments: Array) -> Array:
@@ -345,7 +361,9 @@ def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bi
     ba = np.zeros(3) if accel_bias is None else np.asarray(accel_bias, dtype=float).reshape(3)
     h = steps * NS
     # structure of arrays from here on: contiguous per-component vectors (about 3x faster than (N, 3))
-    wx, wy, wz = (w[:, i] - bg[i] for i in range(3))
+    gyro_rows = np.empty((3, n))  # kept in the result (partial-interval rotations)
+    np.subtract(w.T, bg[:, None], out=gyro_rows)
+    wx, wy, wz = gyro_rows
     fx, fy, fz = (f[:, i] - ba[i] for i in range(3))
     # per-interval Magnus vector h (w_k + w_k+1) / 2 + h^2 / 12 (w_k x w_k+1)
     half, c12 = 0.5 * h, h * h / 12.0
@@ -354,15 +372,12 @@ def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bi
     phi[1] += c12 * (wz[:-1] * wx[1:] - wx[:-1] * wz[1:])
     phi[2] += c12 * (wx[:-1] * wy[1:] - wy[:-1] * wx[1:])
     inc = _quat_exp_components(*phi)
-    scanned = _scan_components(list(inc))
-    inv_norm = 1.0 / np.sqrt(scanned[0] ** 2 + scanned[1] ** 2 + scanned[2] ** 2 + scanned[3] ** 2)
     quat = np.empty((4, n))  # component-major: quat[:, k] = Q_k (xyzw), Q_0 = identity
     quat[:, 0] = (0.0, 0.0, 0.0, 1.0)
-    for row, comp in zip(quat, scanned, strict=True):
-        np.multiply(comp, inv_norm, out=row[1:])
+    # products of exact unit quaternions stay unit to ~eps (64 + log2 N): no renormalization pass
+    _scan_components(list(inc), out=[row[1:] for row in quat])
     accel = np.empty((3, n))
-    for row, comp in zip(accel, _rotate_components(tuple(quat), (fx, fy, fz)), strict=True):
-        row[:] = comp
+    _rotate_components(tuple(quat), (fx, fy, fz), out=tuple(accel))
     offset = accel.mean(axis=1)
     accel -= offset[:, None]
     s1 = np.zeros((3, n))
@@ -371,9 +386,6 @@ def integrate_flight(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gyro_bi
     for comp, r1, r2 in zip(accel, s1, s2, strict=True):
         np.cumsum(half * (comp[:-1] + comp[1:]), out=r1[1:])
         np.cumsum(h * r1[:-1] + c6 * (2.0 * comp[:-1] + comp[1:]), out=r2[1:])
-    gyro_rows = np.empty((3, n))
-    for row, comp in zip(gyro_rows, (wx, wy, wz), strict=True):
-        row[:] = comp
     if not jacobians:
         return FlightPreintegration(t, quat, s1, s2, accel, gyro_rows, offset, bg, ba)
     rot = quat_to_matrix(quat.T).reshape(n, 9).T.copy()  # (9, N) row-major entries of Q_k
