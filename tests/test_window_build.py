@@ -326,8 +326,12 @@ def test_cli_window_and_user_errors(tmp_path):
     rng = np.random.default_rng(9)
     flight = random_flight(rng, duration=6.0)
     make_dataset(tmp_path / "ds", flight)
+    (tmp_path / "ds" / "manifest.json").write_text(json.dumps({"ingest": {"agents": 2}}))
     ok = run_cli("window", tmp_path / "ds", "--length", "2", "--stride", "1")
     assert ok.returncode == 0, ok.stderr
+    assert "window: 4 coop rows" in ok.stderr
+    manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert manifest["ingest"] == {"agents": 2} and manifest["window"]["parameters"]["length_s"] == 2.0
     assert store.read_table(tmp_path / "ds", "windows").num_rows == 4  # starts 0..3 s: the IMU ends at 5.995 s
     assert_user_error(run_cli("window", tmp_path / "ds", "--gyro-bias", "1,2"), 2, "--gyro-bias")
     # the same errors in-process (a subprocess per case is slow on a shared machine)

@@ -26,6 +26,7 @@ from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.imu.preintegration import integrate_flight
 from vifuse_cli.io.rig import AgentConfig, Rig, load_rig
 from vifuse_cli.io.store import TableWriter, read_table, table_path, write_json_atomic
+from vifuse_cli.log import Progress
 from vifuse_cli.solvers.problem import ImuNoiseParams
 from vifuse_cli.window.assemble import (
     AgentImu,
@@ -39,7 +40,7 @@ from vifuse_cli.window.bias import BiasChoice, choose_bias, detect_static_segmen
 from vifuse_cli.window.clock import ClockOffset, estimate_clock_offset
 from vifuse_cli.window.table import rows_to_table, window_row
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("vifuse.window")
 NS = 1e-9
 BATCH_ROWS = 64
 DEFAULT_SIGMA_PX = 0.5  # bearing sigma when the table has none: 0.5 px over the focal length
@@ -238,10 +239,13 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     counts: Counter[str] = Counter()
     rows: list[dict] = []
     pair_list: list[list[str]] = []
+    n_units = max(1, len(names) * (len(names) - 1) // 2) if mode == "coop" else len(names)
+    progress = Progress("window", total=len(starts) * n_units)
     with TableWriter(dataset, "windows") as writer:
         def emit(row: dict) -> None:
             rows.append(row)
             counts[row["status"]] += 1
+            progress.update()
             if len(rows) >= BATCH_ROWS:
                 writer.write(rows_to_table(rows))
                 rows.clear()
@@ -267,6 +271,7 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         if rows:
             writer.write(rows_to_table(rows))
             rows.clear()
+    progress.close()
     out = table_path(dataset, "windows")
     manifest = _read_manifest(dataset)
     manifest["window"] = {
@@ -286,7 +291,10 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     }
     write_json_atomic(dataset / "manifest.json", manifest)
     total = sum(counts.values())
-    log.info("windows: %d rows (%s) -> %s", total, ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), out)
+    biases_used = "; ".join(f"{a}: gyro {biases[a].gyro_source}, accel {biases[a].accel_source}" for a in names)
+    clock_note = ", ".join(f"{a} {offsets[a] * 1e-6:+.2f} ms" for a in names) if rig.clock == "per-agent" else "common"
+    log.info("window: %d %s rows (%s) -> %s; biases %s; clock %s", total, mode,
+             ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), out, biases_used, clock_note)
     if total == 0:
         log.warning("no window of %.2f s fits in the IMU span (%.2f s)", length, (t_last - t_first) * NS)
     return out
