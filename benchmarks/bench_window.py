@@ -60,14 +60,18 @@ if task == 'build':
     build.build_windows(dataset, length=3.0, stride=stride, mode='coop')
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     n = json.loads((dataset / 'manifest.json').read_text())['window']['windows']
-else:
-    t0 = time.perf_counter(); c0 = time.process_time()
-    n = 0
-    for i, w in enumerate(read_windows(dataset, 'coop', only_ok=False)):
-        n += 1
-        if i % 100 == 0:
-            samples.append((i, rss_mb()))
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+else:  # two passes: the first warms the allocators, the second shows whether memory keeps growing
+    wall = cpu = 0.0
+    count = 0
+    for rep in range(2):
+        t0 = time.perf_counter(); c0 = time.process_time()
+        n = 0
+        for i, w in enumerate(read_windows(dataset, 'coop', only_ok=False)):
+            n += 1
+            if i % 100 == 0:
+                samples.append((count + i, rss_mb()))
+        count += n
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0  # the second pass
 print(json.dumps({'task': task, 'stride_s': stride, 'windows': n, 'wall_s': wall, 'cpu_s': cpu,
                   'peak_rss_mb': status_mb('VmHWM'), 'rss_after_imports_mb': baseline, 'rss_samples': samples}))
 """
@@ -81,9 +85,9 @@ def _child(task: str, dataset: Path, stride: float) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _slope_mb_per_1000(samples: list) -> float | None:
+def _slope_mb_per_1000(samples: list, skip: int = 100) -> float | None:
     pts = np.array(samples, dtype=float)
-    pts = pts[pts[:, 0] >= 100]  # after the first batches are allocated
+    pts = pts[pts[:, 0] >= skip]  # after the first batches are allocated
     if len(pts) < 3:
         return None
     return float(np.polyfit(pts[:, 0], pts[:, 1], 1)[0] * 1000)
@@ -116,10 +120,16 @@ def run(seed: int = 0, smoke: bool | None = None) -> dict:
         "status_counts_stride_0.5": statuses, "windows_parquet_mb": table_mb,
         "rss_growth_mb_per_1000_windows_build": _slope_mb_per_1000(dense["rss_samples"]),
         "rss_growth_mb_per_1000_windows_read": _slope_mb_per_1000(reader["rss_samples"]),
+        "rss_growth_mb_per_1000_windows_read_second_pass": _slope_mb_per_1000(reader["rss_samples"],
+                                                                              skip=reader["windows"]),
         "peak_rss_ratio_dense_vs_sparse": dense["peak_rss_mb"] / sparse["peak_rss_mb"],
     }
     write(result)
     return result
+
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:+.2f} MB per 1000 windows"
 
 
 def write(result: dict) -> None:
@@ -139,13 +149,15 @@ def write(result: dict) -> None:
         f"{1e3 * d['cpu_s'] / max(d['windows'], 1):.1f} | {d['peak_rss_mb']:.0f} |",
         f"| build, 3 s / 2 s stride | {s['windows']} | {s['wall_s']:.1f} | {s['cpu_s']:.1f} | "
         f"{1e3 * s['cpu_s'] / max(s['windows'], 1):.1f} | {s['peak_rss_mb']:.0f} |",
-        f"| read_windows (stream all) | {r['windows']} | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
+        f"| read_windows (stream all, 2nd pass) | {r['windows']} | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | "
         f"{1e3 * r['cpu_s'] / max(r['windows'], 1):.1f} | {r['peak_rss_mb']:.0f} |",
         "",
         f"Peak RSS, 0.5 s vs 2 s stride: ratio {result['peak_rss_ratio_dense_vs_sparse']:.3f} for "
         f"{d['windows'] / max(s['windows'], 1):.1f}x the windows. RSS growth during the loop: "
         f"{'n/a' if g_build is None else f'{g_build:+.2f}'} MB per 1000 windows (build), "
-        f"{'n/a' if g_read is None else f'{g_read:+.2f}'} MB per 1000 windows (read).",
+        f"{'n/a' if g_read is None else f'{g_read:+.2f}'} MB per 1000 windows (read, two passes over the table; "
+        f"second pass alone {_fmt(result['rss_growth_mb_per_1000_windows_read_second_pass'])}). "
+        f"RSS while reading (every 100 windows, both passes): {', '.join(f'{mb:.0f}' for _, mb in r['rss_samples'])} MB.",
         f"RSS after imports: {d['rss_after_imports_mb']:.0f} MB; during the 0.5 s build loop (every 100 windows): "
         f"{', '.join(f'{mb:.0f}' for _, mb in d['rss_samples'])} MB.",
         f"windows.parquet: {result['windows_parquet_mb']:.1f} MB. Status counts (0.5 s stride): "
