@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -375,3 +376,11 @@ def test_single_reader_round_trip_is_exact(tmp_path):
     assert back.feature_ids == ("11", "7", "9") and np.array_equal(back.feature_index, w1.feature_index)
     assert np.array_equal(back.bearings, w1.bearings) and np.array_equal(back.camera_centre, CAMERA_CENTRE)
     assert back.diagnostics["clock_offset_1_ns"] == 5 and back.status == aw.diagnostics["status"]
+
+
+def test_per_agent_clock_without_mocap_is_a_dataset_error(tmp_path):
+    flight = random_flight(np.random.default_rng(10), duration=5.0)
+    make_dataset(tmp_path, flight, clock="per-agent")
+    shutil.rmtree(tmp_path / "mocap.parquet")
+    with pytest.raises(DatasetError, match="per-agent needs the mocap table"):
+        build_windows(tmp_path, length=2.0)

@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vifuse_cli.geometry import quat_to_matrix
-from vifuse_cli.imu.preintegration import FlightPreintegration, quat_conjugate, quat_rotate
+from vifuse_cli.imu.preintegration import FlightPreintegration, quat_rotate
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, ImuNoiseParams, Preintegrated, SingleWindow
 
 Array = NDArray[np.float64]
@@ -479,5 +479,5 @@ def with_status(win: CoopWindow | SingleWindow, diagnostics: dict) -> CoopWindow
 __all__ = [
     "AgentImu", "AssembledWindow", "BearingSeries", "Thresholds", "bearing_spread_deg", "coop_window",
     "iter_coop_windows", "iter_single_windows", "kinematic_acceleration_n0", "preintegrated_at",
-    "preintegrated_many", "relative_acceleration_bounds", "single_window", "sync_pairs", "window_starts", "quat_conjugate",
+    "preintegrated_many", "relative_acceleration_bounds", "single_window", "sync_pairs", "window_starts",
 ]

@@ -198,8 +198,8 @@ def row_to_window(row: dict) -> CoopWindow | SingleWindow:
                         _noise_from(row, "imu1"), row["status"], diag)
 
 
-def read_windows(dataset: Path | str, mode: str, only_ok: bool = True, batch_rows: int = 64,
-                 columns: list[str] | None = None) -> Iterator[CoopWindow | SingleWindow]:
+def read_windows(dataset: Path | str, mode: str, only_ok: bool = True,
+                 batch_rows: int = 64) -> Iterator[CoopWindow | SingleWindow]:
     """Stream the windows of ``mode`` (coop | single) from ``dataset/windows.parquet``.
 
     Reads ``batch_rows`` rows at a time (memory flat in the number of windows). ``only_ok=False``
@@ -219,7 +219,7 @@ def read_windows(dataset: Path | str, mode: str, only_ok: bool = True, batch_row
     expected = f"windows/{load_table_schema('windows').version}"
     if tag != expected:
         raise DatasetError(f"{path}: written as {tag or 'an unknown table'}, expected {expected} (re-run vifuse window)")
-    for batch in pf.iter_batches(batch_size=batch_rows, columns=columns):
+    for batch in pf.iter_batches(batch_size=batch_rows):
         for row in batch.to_pylist():
             if row["mode"] != mode or (only_ok and row["status"] != "ok"):
                 continue
