@@ -275,7 +275,8 @@ def _imu_status(contexts: list[_AgentContext], t0: int, t1: int, diag: dict, th:
         cov = ctx.coverage(t0, t1)
         if cov < length - 1e-9 or ctx.agent.flight.t0_ns > t0 or ctx.agent.flight.t_end_ns < t1:
             diag.update(status="no_imu", status_value=cov,
-                        status_detail=f"IMU of {ctx.agent.name} covers {cov:.3f} of {length:.3f} s")
+                        status_detail=f"IMU of {ctx.agent.name} covers {cov:.4f} of {length:.4f} s "
+                                      f"({length - cov:.4f} s missing)")
             return False
         worst_gap = max(worst_gap, ctx.max_gap(t0, t1))
     diag["imu_max_gap_s"] = worst_gap

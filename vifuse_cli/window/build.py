@@ -3,7 +3,7 @@
 Reads ``OUT/rig.yaml``, the ``imu`` and ``bearings`` tables (and ``mocap`` for ``clock: per-agent``),
 then per agent: static segment -> biases (``--gyro-bias`` / ``--accel-bias``) -> clock offset to the
 mocap clock -> one cumulative preintegration pass. Windows of ``length`` every ``stride`` on one grid
-from the first IMU sample; each is assembled in O(its bearings) (assemble.py) and streamed to
+from the first time every agent's IMU runs; each is assembled in O(its bearings) (assemble.py) and streamed to
 ``OUT/windows.parquet`` in small batches (memory flat in the number of windows). What was used and
 why goes to ``OUT/manifest.json`` under ``"window"``.
 
@@ -229,7 +229,9 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     ok = pc.and_(pc.equal(bearings.column("status"), "ok"), pc.is_valid(bearings.column("bx")))
     bearings = bearings.filter(ok)
     length_ns, stride_ns = round(length / NS), round(stride / NS)
-    t_first = min(ag.flight.t0_ns for ag in agents.values())
+    # one grid for every pair / agent (window ids line up): from when every agent's IMU runs, to the last
+    # sample of any (windows past an agent's IMU end are no_imu rows, not missing)
+    t_first = max(ag.flight.t0_ns for ag in agents.values())
     t_last = max(ag.flight.t_end_ns for ag in agents.values())
     starts = window_starts(t_first, t_last, length_ns, stride_ns)
     tol_ns = round(sync_tolerance / NS)
@@ -283,6 +285,8 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
                        {"offset_s": 0.0, "offset_ns": 0, "method": "clock: common (no alignment)"},
                        "imu_samples": len(agents[a].flight), "imu_rate_hz": 1.0 / agents[a].nominal_dt_s,
                        "imu_span_ns": [agents[a].flight.t0_ns, agents[a].flight.t_end_ns]} for a in names},
+        "grid": {"t_first_ns": int(t_first), "t_last_ns": int(t_last), "starts": len(starts),
+                 "rule": "t_start = t_first + window_id * stride, t_first = latest first IMU sample of the agents"},
         "pairs": pair_list,
         "windows": int(sum(counts.values())),
         "status_counts": dict(sorted(counts.items())),
