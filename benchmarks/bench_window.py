@@ -123,6 +123,8 @@ def run(seed: int = 0, smoke: bool | None = None) -> dict:
         "rss_growth_mb_per_1000_windows_read_second_pass": _slope_mb_per_1000(reader["rss_samples"],
                                                                               skip=reader["windows"]),
         "peak_rss_ratio_dense_vs_sparse": dense["peak_rss_mb"] / sparse["peak_rss_mb"],
+        "read_rss_max_pass1_mb": max((mb for i, mb in reader["rss_samples"] if i < reader["windows"]), default=None),
+        "read_rss_max_pass2_mb": max((mb for i, mb in reader["rss_samples"] if i >= reader["windows"]), default=None),
     }
     write(result)
     return result
@@ -158,6 +160,8 @@ def write(result: dict) -> None:
         f"{'n/a' if g_read is None else f'{g_read:+.2f}'} MB per 1000 windows (read, two passes over the table; "
         f"second pass alone {_fmt(result['rss_growth_mb_per_1000_windows_read_second_pass'])}). "
         f"RSS while reading (every 100 windows, both passes): {', '.join(f'{mb:.0f}' for _, mb in r['rss_samples'])} MB.",
+        f"Largest RSS while reading: first pass {result['read_rss_max_pass1_mb']} MB, second pass "
+        f"{result['read_rss_max_pass2_mb']} MB (same table again: growth would show here).",
         f"RSS after imports: {d['rss_after_imports_mb']:.0f} MB; during the 0.5 s build loop (every 100 windows): "
         f"{', '.join(f'{mb:.0f}' for _, mb in d['rss_samples'])} MB.",
         f"windows.parquet: {result['windows_parquet_mb']:.1f} MB. Status counts (0.5 s stride): "
