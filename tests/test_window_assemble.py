@@ -95,6 +95,23 @@ def test_iterating_a_flight_gives_every_window_once():
         assert len(w.window.cam1) == np.sum((cam1.t_ns >= w.window.t_start_ns) & (cam1.t_ns <= w.window.t_start_ns + 3 * S))
 
 
+def test_epoch_time_stamps():
+    """Real recordings are stamped in epoch nanoseconds (~1.7e18): no float64 round trip of absolute times."""
+    flight, (a1, a2) = _agents(duration=8.0)
+    epoch = 1_700_000_000_003_510_843
+    shifted = [AgentImu(a.name, integrate_flight(a.flight.t_ns + epoch, a.flight.gyro.T, flight.state(
+        a.flight.t_ns * 1e-9)[a.name].specific_force_b(9.81))) for a in (a1, a2)]
+    rng = np.random.default_rng(7)
+    t0, t1 = epoch + 4 * S, shifted[0].flight.t_end_ns
+    cam = _series(t0, t1, 60, rng)
+    aw = coop_window(0, t0, t1, t1, shifted[0], shifted[1], cam, None, 9.81, 5_000_000)
+    ref = coop_window(0, 4 * S, t1 - epoch, t1 - epoch, a1, a2,
+                      BearingSeries(cam.t_ns - epoch, cam.bearings, cam.sigma_rad), None, 9.81, 5_000_000)
+    assert aw.diagnostics["status"] == "ok"
+    np.testing.assert_allclose(aw.window.cam1.imu.beta_2, ref.window.cam1.imu.beta_2, atol=1e-9)
+    np.testing.assert_array_equal(aw.window.cam1.imu.times, ref.window.cam1.imu.times)
+
+
 def test_sync_pairs_mutual_nearest_within_tolerance():
     t1 = np.array([0, 100, 200, 300, 400], dtype=np.int64)
     t2 = np.array([3, 96, 150, 155, 420, 1000], dtype=np.int64)

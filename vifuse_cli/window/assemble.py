@@ -250,8 +250,9 @@ def sync_pairs(t1_ns: NDArray[np.int64], t2_ns: NDArray[np.int64], tolerance_ns:
 
 
 def _diag_times(t_start_ns: int, t_end_ns: int) -> NDArray[np.int64]:
+    """Evenly spaced times in integer arithmetic (float64 cannot hold epoch nanoseconds exactly)."""
     n = max(11, int(np.ceil((t_end_ns - t_start_ns) * NS / DIAG_STEP_S)) + 1)
-    return np.linspace(t_start_ns, t_end_ns, n).round().astype(np.int64)
+    return np.int64(t_start_ns) + (np.arange(n, dtype=np.int64) * np.int64(t_end_ns - t_start_ns)) // np.int64(n - 1)
 
 
 def _accel_stats(acc: Array) -> tuple[float, float]:
