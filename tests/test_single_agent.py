@@ -145,7 +145,7 @@ def _brute_force_sphere(q, lin, radius):
 
 def test_sphere_minimum_is_global_against_brute_force():
     rng = np.random.default_rng(0)
-    for trial in range(30):
+    for _ in range(30):
         q, lin = _random_sphere_problem(rng)
         sols, lam, hard = sphere_constrained_minimum(q, lin, G)
         x = sols[0]

@@ -225,8 +225,8 @@ def refine(prob: MlProblem, features_n: Array, velocity_n: Array, gravity_n: Arr
     cost = float(res @ res)
     damping = 1e-4
     converged = False
-    it = 0
-    for it in range(1, max_iterations + 1):
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):  # noqa: B007 (reported)
         jtj = jac.T @ jac
         grad = jac.T @ res
         diag = np.diag(jtj).copy()
@@ -262,7 +262,7 @@ def refine(prob: MlProblem, features_n: Array, velocity_n: Array, gravity_n: Arr
         if converged:
             break
     feats, vel, chi, ba, bg = _unpack(prob, theta, chi0, basis)
-    return MlResult(feats, vel, chi, ba, bg, cost, it, jac.T @ jac, converged)
+    return MlResult(feats, vel, chi, ba, bg, cost, iterations, jac.T @ jac, converged)
 
 
 def _theta_from(prob: MlProblem, feats: Array, vel: Array, ba: Array, bg: Array) -> Array:

@@ -272,6 +272,7 @@ def room_trial(rng: np.random.Generator, flight: Flight, agent: str, tags_w: Arr
     The state is reported at the window end.
     """
     dt = 1.0 / noise.rate_hz
+    t_start = round(t_start / dt) * dt  # the window starts on an IMU sample
     static_end = flight.drones[0].t_static - 0.1 if static_end is None else static_end
     t_all = np.arange(0.0, t_start + length + dt / 2, dt)
     st = flight.state(t_all)[agent]
