@@ -49,7 +49,6 @@ Array = NDArray[np.float64]
 
 SV_NULL_TOL = 1e-9  # singular-value ratio (column-scaled factor) treated as a structural null direction
 NULL_TOL = 1e-12  # relative eigenvalue gap treated as a repeated smallest eigenvalue (sphere problem)
-FEATURE_TOL = 1e-10  # eigenvalue ratio of a feature's 3x3 block below which it has no parallax
 
 
 # --------------------------------------------------------------------------- bias Jacobians
@@ -139,14 +138,14 @@ def build_system(window: SingleWindow, with_bias: bool = False) -> SingleSystem:
         design[:, :, 6:9] = g
     index = np.asarray(window.feature_index, dtype=np.int64)
     k_all = len(window.feature_ids)
-    # a feature needs two non-parallel rays to be located at all
-    used, dropped = [], []
-    for k in range(k_all):
-        sel = index == k
-        if sel.sum() >= 2 and np.linalg.norm(np.cross(mu[sel][0], mu[sel]), axis=1).max() > 1e-9:
-            used.append(k)
-        else:
-            dropped.append(k)
+    # a feature needs two non-parallel rays to be located at all (vectorized: cross with its first ray)
+    first = np.full(k_all, -1, dtype=np.int64)
+    first[index[::-1]] = np.arange(n)[::-1]
+    spread = np.zeros(k_all)
+    np.maximum.at(spread, index, np.linalg.norm(np.cross(mu, mu[first[index]]), axis=1))
+    good = (np.bincount(index, minlength=k_all) >= 2) & (spread > 1e-9)
+    used = np.flatnonzero(good)
+    dropped = [int(k) for k in np.flatnonzero(~good)]
     slot_of = np.full(k_all, -1, dtype=np.int64)
     slot_of[used] = np.arange(len(used))
     keep = slot_of[index] >= 0
@@ -172,7 +171,6 @@ class ReducedSystem:
     c0: float
     feature_rhs: Array  # (K', 3)
     feature_gain: Array  # (K', 3, m)
-    feature_ratio: Array  # (K',) eigenvalue ratio of each feature's 3x3 block (parallax)
 
     @property
     def normal(self) -> Array:
@@ -202,8 +200,6 @@ def reduce_system(sys: SingleSystem, weights: Array, bias_prior_sigma: float | N
     ff = (onehot @ w.reshape(n, 9)).reshape(k, 3, 3)
     fd = (onehot @ (w @ d).reshape(n, 3 * m)).reshape(k, 3, m)
     fr = onehot @ np.einsum("nij,nj->ni", w, r)
-    ev = np.linalg.eigvalsh(ff)
-    ratio = ev[:, 0] / np.maximum(ev[:, -1], 1e-300)
     ffinv = np.linalg.inv(ff)
     gain = ffinv @ fd
     frhs = np.einsum("kij,kj->ki", ffinv, fr)
@@ -221,7 +217,7 @@ def reduce_system(sys: SingleSystem, weights: Array, bias_prior_sigma: float | N
     tri = np.linalg.qr(stacked, mode="r")
     if tri.shape[0] < m + 1:  # fewer rows than columns
         tri = np.vstack([tri, np.zeros((m + 1 - tri.shape[0], m + 1))])
-    return ReducedSystem(tri[:m, :m], tri[:m, m], float(tri[m, m] ** 2), frhs, gain, ratio)
+    return ReducedSystem(tri[:m, :m], tri[:m, m], float(tri[m, m] ** 2), frhs, gain)
 
 
 def depths(sys: SingleSystem, features: Array, y: Array) -> Array:
