@@ -14,6 +14,7 @@ from vifuse_cli.evaluate.truth import (
     make_track,
     single_truth,
     slerp,
+    symmetric_window,
     truth_at,
 )
 from vifuse_cli.geometry import (
@@ -78,6 +79,8 @@ def test_local_polynomial_is_exact_on_quadratics():
     assert np.allclose(c[1] / 0.05, [2 - 10 * 0.4, 0.5 + 0.8], atol=1e-9)
     assert np.allclose(2 * c[2] / 0.05**2, [-10, 2], atol=1e-7)
     assert local_polynomial(t[:3], y[:3], 0.0, 0.05, 2)[0] is None
+    c4, _ = local_polynomial(t, y, 0.4, 0.05, 4)  # higher degree: still exact on a quadratic
+    assert np.allclose(c4[0], c[0], atol=1e-10) and np.allclose(c4[1], c[1], atol=1e-9)
 
 
 @pytest.mark.parametrize("rotation", ["slerp", "smoothed"])
@@ -184,4 +187,20 @@ def test_gaps_range_and_missing_samples_give_reasons_not_values(flight):
     sparse = make_track("sparse", [0, 40_000_000, 80_000_000], np.zeros((3, 3)), np.tile([0, 0, 0, 1.0], (3, 1)),
                         np.eye(4))
     reason = truth_at(sparse, np.array([0.05])).reasons[0]
-    assert "only 3 mocap samples" in reason
+    assert "only 2 mocap samples" in reason
+
+
+def test_fit_window_shrinks_symmetrically_at_the_end_of_the_data(flight):
+    """t_ref 20 ms before the last mocap sample: the fit uses +-20 ms, not a one-sided 200 ms window."""
+    rng = np.random.default_rng(8)
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=1e-4, rng=rng, t_end=8.0)
+    tracks = _tracks(mocap)
+    tr = tracks[flight.names[0]]
+    tq = tr.times[-1] - np.array([0.02, 0.1, 0.5])
+    out = truth_at(tr, tq)
+    st = flight.state(tq)[flight.names[0]]
+    v_err = np.linalg.norm(out.velocity - st.velocity, axis=1)
+    assert out.valid.all() and v_err.max() < 0.05
+    lo, hi = symmetric_window(tr.times, float(tq[0]), 0.2)
+    assert tr.times[hi - 1] == tr.times[-1] and tr.times[lo] >= tq[0] - 0.02 - 1e-9
+    assert tr.times[lo - 1] < tq[0] - 0.02

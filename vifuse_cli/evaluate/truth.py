@@ -26,7 +26,7 @@ Pipeline, per agent:
      (``+- accel_half_width``, 150 ms).
 
 3. Validity: ``t`` must lie inside the agent's mocap time range, the bracketing samples must be at
-   most ``max_gap`` (50 ms) apart, and the fit window must hold ``degree + 2`` samples. Otherwise the
+   most ``max_gap`` (50 ms) apart, and the symmetric fit window must hold 4 samples. Otherwise the
    query gets a reason string (e.g. ``"mocap gap of 83 ms around t_ref for agent alpha (max 50 ms)"``)
    and NaN values - never a silent zero.
 
@@ -159,21 +159,44 @@ def slerp(rot_0: Array, rot_1: Array, fraction: ArrayLike) -> Array:
     return rot_0 @ so3_exp(delta * s[..., None])
 
 
+def symmetric_window(times: Array, t_query: float, half_width: float) -> tuple[int, int]:
+    """Index range ``[lo, hi)`` of the samples within ``+-r`` of ``t_query``, where ``r <= half_width``
+    is shrunk until the samples reach as far on both sides (near the end of the data or a gap, the fit
+    interpolates over a narrower symmetric window instead of extrapolating a one-sided one)."""
+    lo = int(np.searchsorted(times, t_query - half_width, side="left"))
+    hi = int(np.searchsorted(times, t_query + half_width, side="right"))
+    if hi <= lo:
+        return lo, lo
+    reach = min(half_width, t_query - times[lo], times[hi - 1] - t_query)
+    if reach < 0:
+        return lo, lo
+    if reach < half_width:
+        eps = 1e-9
+        lo = int(np.searchsorted(times, t_query - reach - eps, side="left"))
+        hi = int(np.searchsorted(times, t_query + reach + eps, side="right"))
+    return lo, hi
+
+
+MIN_DEGREE = 2  # a window too short for ``degree`` falls back to a lower degree, down to this
+
+
 def local_polynomial(times: Array, values: Array, t_query: float, half_width: float,
                      degree: int) -> tuple[Array, int] | tuple[None, int]:
-    """Least-squares polynomial fit of ``values`` (n, d) against ``times - t_query`` within ``+-half_width``.
+    """Least-squares polynomial fit of ``values`` (n, d) against ``times - t_query`` within ``+-half_width``
+    (shrunk to a symmetric window by :func:`symmetric_window`).
 
-    Returns the coefficients ``c`` (degree + 1, d) of ``sum_k c_k (dt / half_width)^k`` and the number
-    of samples used, or ``(None, n)`` when fewer than ``degree + 2`` samples are in the window.
+    Returns the coefficients ``c`` (at least 3, d) of ``sum_k c_k (dt / half_width)^k`` and the number
+    of samples used. A (shrunk) window with fewer than ``degree + 2`` samples is fitted with degree
+    ``n - 2`` (its bias falls with the window); ``(None, n)`` when even a quadratic has fewer than 4.
     Value at ``t_query`` = ``c[0]``, first derivative = ``c[1] / half_width``, second = ``2 c[2] / half_width^2``.
     """
-    lo = np.searchsorted(times, t_query - half_width, side="left")
-    hi = np.searchsorted(times, t_query + half_width, side="right")
+    lo, hi = symmetric_window(times, t_query, half_width)
     n = int(hi - lo)
-    if n < degree + 2:
+    use = min(degree, n - 2)
+    if use < MIN_DEGREE:
         return None, n
     u = (times[lo:hi] - t_query) / half_width
-    vander = np.vander(u, degree + 1, increasing=True)
+    vander = np.vander(u, use + 1, increasing=True)
     coeffs, *_ = np.linalg.lstsq(vander, values[lo:hi], rcond=None)
     return coeffs, n
 
@@ -208,8 +231,8 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
         else:
             coeffs, n = local_polynomial(t, track.position, tq[i], config.half_width, config.degree)
             if coeffs is None:
-                reasons[i] = (f"only {n} mocap samples within +-{config.half_width * 1e3:.0f} ms of t_ref "
-                              f"for agent {name} (need {config.degree + 2})")
+                reasons[i] = (f"only {n} mocap samples in a symmetric window of at most +-{config.half_width * 1e3:.0f} ms "
+                              f"around t_ref for agent {name} (need {MIN_DEGREE + 2})")
                 continue
             pos[i] = coeffs[0]
             vel[i] = coeffs[1] / config.half_width
@@ -237,14 +260,12 @@ def _smoothed_rotation(track: BodyTrack, t_query: float, base: Array, config: Tr
     the orientation noise of every sample in the window.
     """
     h = config.rotation_half_width
-    lo = np.searchsorted(track.times, t_query - h, side="left")
-    hi = np.searchsorted(track.times, t_query + h, side="right")
-    if hi - lo < config.rotation_degree + 2:
+    lo, hi = symmetric_window(track.times, t_query, h)
+    if hi - lo < MIN_DEGREE + 2:
         return base
     chart = so3_log(base.T @ track.rotation[lo:hi])
-    u = (track.times[lo:hi] - t_query) / h
-    coeffs, *_ = np.linalg.lstsq(np.vander(u, config.rotation_degree + 1, increasing=True), chart, rcond=None)
-    return base @ so3_exp(coeffs[0])
+    coeffs, _ = local_polynomial(track.times[lo:hi], chart, t_query, h, config.rotation_degree)
+    return base if coeffs is None else base @ so3_exp(coeffs[0])
 
 
 def coop_truth(observer: TruthAt, target: TruthAt) -> tuple[Array, Array, Array, Array]:
