@@ -175,7 +175,6 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     n = len(sol)
     wins, win_keys, diag_cols = _window_columns(inputs.windows)
     t_ref_ns = sol["t_ref_ns"].to_numpy(dtype=np.int64)
-    t_ref = t_ref_ns.astype(float) * NS
     out = pd.DataFrame({
         "window_id": sol["window_id"].to_numpy(dtype=np.int64),
         "solver": sol["solver"].astype(str).to_numpy(),
@@ -218,9 +217,10 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
             if a is not None:
                 needed.setdefault(a, []).append(i)
     for a, idx in needed.items():
-        idx_arr = np.unique(np.asarray(idx))
-        truth = _agent_truth(inputs.tracks, a, t_ref[idx_arr], cfg)
-        truth_rows[a] = {"index": {int(k): j for j, k in enumerate(idx_arr)}, "truth": truth}
+        rows_a = np.unique(np.asarray(idx))
+        times, inverse = np.unique(t_ref_ns[rows_a], return_inverse=True)  # each method shares the window's t_ref
+        truth = _agent_truth(inputs.tracks, a, times.astype(float) * NS, cfg)
+        truth_rows[a] = {"index": {int(k): int(j) for k, j in zip(rows_a, inverse, strict=True)}, "truth": truth}
 
     grid, grid_acc = inputs.excitation if inputs.excitation is not None else excitation_grid(inputs.tracks, cfg)
 
