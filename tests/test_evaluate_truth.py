@@ -204,3 +204,15 @@ def test_fit_window_shrinks_symmetrically_at_the_end_of_the_data(flight):
     lo, hi = symmetric_window(tr.times, float(tq[0]), 0.2)
     assert tr.times[hi - 1] == tr.times[-1] and tr.times[lo] >= tq[0] - 0.02 - 1e-9
     assert tr.times[lo - 1] < tq[0] - 0.02
+
+
+def test_mocap_quality_recovers_the_noise(flight):
+    from vifuse_cli.evaluate.truth import mocap_quality
+
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=3e-4, sigma_rotation_rad=1e-3,
+                            rng=np.random.default_rng(4), t_start=3.0)
+    tracks = _tracks(mocap)
+    q = mocap_quality(tracks[flight.names[0]])
+    assert q["rate_hz"] == pytest.approx(120.0, rel=1e-3) and q["gaps_over_max"] == 0
+    assert q["position_noise_mm"] == pytest.approx(0.3, rel=0.1)
+    assert q["rotation_noise_deg"] == pytest.approx(np.degrees(1e-3), rel=0.1)

@@ -110,8 +110,16 @@ def markdown_report(table: pd.DataFrame, summary: dict, t0_s: float, plots: list
     md = [f"# vifuse evaluation: {summary['dataset']}", ""]
     truth = summary["truth"]
     md += ["Ground truth from motion capture (body poses T_W_B = T_W_M inv(T_B_M)):", ""]
-    md += [f"- {k}: {v}" for k, v in truth.items()]
+    md += [f"- {k}: {v}" for k, v in truth.items() if not isinstance(v, dict)]
     md += [""]
+    mocap = truth.get("mocap") or {}
+    if mocap:
+        md += ["Motion capture per agent (noise = RMS residual of the same local fits):", ""]
+        md += _md_table(["agent", "samples", "rate Hz", "gaps > max", "longest gap ms", "position noise mm",
+                         "rotation noise deg"],
+                        [[a, str(q["samples"]), _fmt(q["rate_hz"]), str(q["gaps_over_max"]), _fmt(q["longest_gap_ms"]),
+                          _fmt(q["position_noise_mm"]), _fmt(q["rotation_noise_deg"])] for a, q in mocap.items()])
+        md += [""]
     for solver, methods in summary["solvers"].items():
         keys = list(ERRORS.get(solver, ()))
         md += [f"## {SOLVER_TITLES.get(solver, solver)}", "", "Median / 90th percentile over evaluated windows.", ""]

@@ -29,7 +29,7 @@ from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.evaluate import plots
 from vifuse_cli.evaluate.evaluation import EvaluationInputs, evaluate_windows, excitation_grid, truth_check
 from vifuse_cli.evaluate.report import build_summary, console_table, markdown_report, write_tum
-from vifuse_cli.evaluate.truth import NS, BodyTrack, TruthConfig, make_track, sampled_truth_at
+from vifuse_cli.evaluate.truth import NS, BodyTrack, TruthConfig, make_track, mocap_quality, sampled_truth_at
 from vifuse_cli.io.rig import Rig, load_rig
 from vifuse_cli.io.store import atomic_path, read_table
 from vifuse_cli.log import logger
@@ -187,7 +187,9 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
         notes.append(f"simulator recording: the mocap-derived truth of {check['rows']} rows deviates from the exact "
                      f"truth by at most {_num(check['position_mm_max'])} mm (P), {_num(check['velocity_cms_max'])} cm/s (V), "
                      f"{_num(check['rotation_deg_max'])} deg (R), {_num(check['gravity_deg_max'])} deg (gravity)")
-    summary = build_summary(table, out, config.describe(), notes, files)
+    truth_info = config.describe()
+    truth_info["mocap"] = {agent: mocap_quality(tr, config) for agent, tr in tracks.items()}
+    summary = build_summary(table, out, truth_info, notes, files)
     if check is not None:
         summary["truth_check"] = check
     solvers_present = list(summary["solvers"])

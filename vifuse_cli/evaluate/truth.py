@@ -343,3 +343,47 @@ def sampled_truth_at(agent: str, t_ns: ArrayLike, position: ArrayLike, velocity:
     out.acceleration[g] = (1 - s) * a[k - 1] + s * a[k]
     out.rotation[g] = slerp(r[k - 1], r[k], s[:, 0])
     return out
+
+
+def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe: int = 200) -> dict:
+    """Rate, gaps and noise of one agent's mocap, for the report.
+
+    Noise is the RMS residual (per axis, degrees-of-freedom corrected) of the same local fits the
+    truth uses, at up to ``n_probe`` evenly spread times: position in mm, orientation in deg.
+    """
+    n = len(track)
+    if n < 2:
+        return {"samples": n, "rate_hz": None, "gaps_over_max": 0, "longest_gap_ms": None,
+                "position_noise_mm": None, "rotation_noise_deg": None}
+    dt = np.diff(track.times)
+    probes = np.linspace(track.times[0] + config.half_width, track.times[-1] - config.half_width,
+                         max(1, min(n_probe, n // 10)))
+    pos_res: list[float] = []
+    rot_res: list[float] = []
+    dof_p = dof_r = 0
+    for t in probes:
+        lo, hi = symmetric_window(track.times, float(t), config.half_width)
+        coeffs, m = local_polynomial(track.times, track.position, float(t), config.half_width, config.degree)
+        if coeffs is not None and m > coeffs.shape[0]:
+            u = (track.times[lo:hi] - t) / config.half_width
+            r = track.position[lo:hi] - np.vander(u, coeffs.shape[0], increasing=True) @ coeffs
+            pos_res.append(float(np.sum(r * r)))
+            dof_p += 3 * (m - coeffs.shape[0])
+        lo, hi = symmetric_window(track.times, float(t), config.rotation_half_width)
+        if hi - lo > config.rotation_degree + 2:
+            base = track.rotation[(lo + hi) // 2]
+            chart = so3_log(base.T @ track.rotation[lo:hi])
+            u = (track.times[lo:hi] - t) / config.rotation_half_width
+            vander = np.vander(u, config.rotation_degree + 1, increasing=True)
+            c, *_ = np.linalg.lstsq(vander, chart, rcond=None)
+            r = chart - vander @ c
+            rot_res.append(float(np.sum(r * r)))
+            dof_r += 3 * (hi - lo - vander.shape[1])
+    return {
+        "samples": n,
+        "rate_hz": float(1.0 / np.median(dt)),
+        "gaps_over_max": int(np.sum(dt > config.max_gap)),
+        "longest_gap_ms": float(dt.max() * 1e3),
+        "position_noise_mm": float(np.sqrt(sum(pos_res) / dof_p) * 1e3) if dof_p else None,
+        "rotation_noise_deg": float(np.degrees(np.sqrt(sum(rot_res) / dof_r))) if dof_r else None,
+    }
