@@ -79,16 +79,18 @@ def test_summary_stats():
     assert empty == {"n": 0, "median": None, "mean": None, "rmse": None, "p90": None, "max": None}
 
 
-def test_feature_matching_by_id_and_nearest():
-    from vifuse_cli.evaluate.evaluation import match_features
+def test_feature_mapping_by_id_and_by_track_vote():
+    from vifuse_cli.evaluate.evaluation import feature_mapping, nearest_landmarks
 
     truth = np.array([[1.0, 0, 0], [0, 5.0, 0], [0, 0, 9.0]])
     est = np.array([[0, 0, 8.5], [1.2, 0, 0]])
-    idx, how = match_features(est, ["landmark:2", "landmark:0"], truth)
-    assert how == "id" and idx.tolist() == [2, 0]
-    idx, how = match_features(est, ["2", "0"], truth)  # windows.parquet stores ids without the prefix
-    assert how == "id" and idx.tolist() == [2, 0]
-    idx, how = match_features(est, ["track-17", "track-4"], truth)  # not rig indices: nearest, one-to-one
-    assert how == "nearest" and idx.tolist() == [2, 0]
-    idx, how = match_features(est, ["landmark:7", "landmark:0"], truth)  # out of range -> nearest
-    assert how == "nearest" and idx.tolist() == [2, 0]
+    assert nearest_landmarks(est, truth).tolist() == [2, 0]
+    assert nearest_landmarks(np.array([[np.nan] * 3, [0, 4.0, 0]]), truth).tolist() == [-1, 1]
+    # ids that are rig indices (with or without the prefix): the identity, 'id'
+    assert feature_mapping([(["landmark:2", "landmark:0"], est, truth)]) == ({"landmark:2": 2, "landmark:0": 0}, "id")
+    assert feature_mapping([(["2", "0"], est, truth)]) == ({"2": 2, "0": 0}, "id")
+    # detector track ids: majority over windows, so one bad window does not change the mapping
+    bad = np.array([[1.1, 0, 0], [0, 0, 9.5]])  # this window's estimates swapped
+    mapping, how = feature_mapping([(["landmark:0", "landmark:1"], est, truth)] * 2
+                                   + [(["landmark:0", "landmark:1"], bad, truth)])
+    assert how == "track-vote" and mapping == {"landmark:0": 2, "landmark:1": 0}

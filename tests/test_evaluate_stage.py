@@ -55,7 +55,7 @@ def _truth_table(flight, rate_hz=200.0):
     return pd.concat(frames, ignore_index=True)
 
 
-def make_dataset(folder, shift_mocap_s: float = 0.0):
+def make_dataset(folder, shift_mocap_s: float = 0.0, feature_ids=("landmark:2", "landmark:0")):
     """A small dataset: two drones, mocap at 120 Hz with an occlusion, windows, coop and single solutions."""
     flight = random_flight(np.random.default_rng(5), duration=12.0)
     a, b = flight.names
@@ -101,7 +101,7 @@ def make_dataset(folder, shift_mocap_s: float = 0.0):
         vel_b, chi = rt @ s1.velocity[i], rt @ np.array([0, 0, -9.81])
         feats = (LANDMARKS[[2, 0]] - s1.position[i]) @ s1.rotation[i]
         r.update(vx=vel_b[0], vy=vel_b[1], vz=vel_b[2], gx=chi[0], gy=chi[1], gz=chi[2],
-                 feature_ids=["landmark:2", "landmark:0"], features_xyz=(feats * [[1.05], [1.0]]).ravel().tolist())
+                 feature_ids=list(feature_ids), features_xyz=(feats * [[1.05], [1.0]]).ravel().tolist())
         rows.append(r)
     rows[2]["status"] = "rejected: condition number 1e12"  # single, window 0
     rows[1]["status"] = "rejected: condition number 1e12"  # scaled, window 0
@@ -282,3 +282,16 @@ def test_truth_options(tmp_path):
     assert summary["truth"]["max_gap_ms"] == 20.0
     with pytest.raises(UsageError, match="--rotation-window"):
         truth_config(rotation_window_ms=-1)
+
+
+def test_detector_track_ids_are_mapped_by_vote(tmp_path):
+    """Track ids 0 and 1 are rig landmarks 2 and 0: mapped once for the dataset, errors as planted."""
+    make_dataset(tmp_path, feature_ids=("landmark:0", "landmark:1"))
+    summary = evaluate_dataset(tmp_path, methods="closed-form", plots_enabled=False)
+    d = summary["solvers"]["single"]["closed-form"]["errors"]["distance_pct"]
+    assert d["max"] == pytest.approx(5.0, abs=0.05) and d["median"] == pytest.approx(2.5, abs=0.05)
+    assert any("detector track ids" in n for n in summary["notes"])
+    df = pd.read_parquet(tmp_path / "evaluation" / "windows.parquet")
+    ok = df[df["status"] == "ok"]
+    assert (ok["feature_match"] == "track-vote").all()
+    assert all(list(x) == [2, 0] for x in ok["feature_landmarks"])

@@ -122,27 +122,43 @@ def _window_rms(grid: Array, magnitude: Array, t_start: Array, t_end: Array) -> 
     return out
 
 
-def match_features(estimates: Array, ids: list[str], truth: Array) -> tuple[NDArray[np.int64], str]:
-    """Rig landmark index for each estimated feature (-1 when unmatched) and how it was matched.
+def nearest_landmarks(estimates: Array, truth: Array) -> NDArray[np.int64]:
+    """One-to-one assignment (Hungarian, Euclidean) of estimated features to true landmark positions.
 
-    ``'landmark:<k>'`` (or bare ``'<k>'``, as windows.parquet stores them) ids name rig landmark ``k``
-    directly ('id'). Otherwise (track ids that are not
-    rig indices) each feature is assigned one-to-one to the nearest true landmark position in B
-    ('nearest', Hungarian assignment on the Euclidean distance).
+    ``estimates`` (K, 3), ``truth`` (L, 3), both in B; returns the landmark index per feature, -1 for
+    non-finite estimates or when there are more features than landmarks.
     """
-    n_lm = truth.shape[0]
-    parsed = [LANDMARK_ID.match(str(i)) for i in ids]
-    if parsed and all(p is not None and int(p.group(1)) < n_lm for p in parsed):
-        return np.array([int(p.group(1)) for p in parsed], dtype=np.int64), "id"  # type: ignore[union-attr]
-    out = np.full(len(ids), -1, dtype=np.int64)
+    out = np.full(estimates.shape[0], -1, dtype=np.int64)
     finite = np.all(np.isfinite(estimates), axis=1)
-    if n_lm == 0 or not finite.any():
-        return out, "nearest"
+    if truth.shape[0] == 0 or not finite.any():
+        return out
     est_idx = np.flatnonzero(finite)
     cost = np.linalg.norm(estimates[est_idx, None, :] - truth[None, :, :], axis=-1)
     rows, cols = linear_sum_assignment(cost)
     out[est_idx[rows]] = cols
-    return out, "nearest"
+    return out
+
+
+def feature_mapping(samples: list[tuple[list[str], Array, Array]]) -> tuple[dict[str, int], str]:
+    """Which rig landmark each feature id is, from every window where it was estimated.
+
+    ``samples``: (feature ids, estimates (K, 3), true landmark positions (L, 3)) per window. The
+    detector names features ``landmark:<track id>`` (track ids count up in order of discovery, they are
+    not rig indices), an external bearings CSV may use rig indices. So each window votes with its
+    nearest one-to-one assignment and each id takes its majority landmark: one fixed mapping for the
+    whole dataset, so a bad estimate in one window is not re-assigned to flatter it. Returns the
+    mapping and ``'id'`` when it is the identity on ``landmark:<k>`` / ``<k>`` ids, else ``'track-vote'``.
+    """
+    votes: dict[str, dict[int, int]] = {}
+    for ids, est, truth in samples:
+        for fid, lm in zip(ids, nearest_landmarks(est, truth), strict=True):
+            if lm >= 0:
+                votes.setdefault(fid, {}).setdefault(int(lm), 0)
+                votes[fid][int(lm)] += 1
+    mapping = {fid: max(v, key=lambda lm: (v[lm], -lm)) for fid, v in votes.items()}
+    parsed = {fid: LANDMARK_ID.match(fid) for fid in mapping}
+    identity = bool(mapping) and all(m is not None and int(m.group(1)) == mapping[f] for f, m in parsed.items())
+    return mapping, "id" if identity else "track-vote"
 
 
 _NOT_DIAGNOSTICS = ("imu1_", "imu2_", "gravity", "clock_offset_", "cam1_", "cam2_")
@@ -341,6 +357,7 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         if grid.size and agent in grid_acc:
             truth_cols["accel_rms_mps2"][rows] = _window_rms(grid, np.linalg.norm(grid_acc[agent], axis=1),
                                                              t_start[rows], t_end[rows])
+        parsed: list[tuple[int, int, list[str], Array]] = []
         for k, i in enumerate(rows):
             ids = sol.at[i, "feature_ids"] if "feature_ids" in sol.columns else None
             xyz = sol.at[i, "features_xyz"] if "features_xyz" in sol.columns else None
@@ -351,13 +368,15 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
             feature_ids[i] = ids
             if est_f.shape[0] != len(ids):
                 feature_match[i] = f"bad features_xyz length {est_f.size} for {len(ids)} ids"
-                continue
-            if tr.features is None:
+            elif tr.features is None:
                 feature_match[i] = "rig has no landmarks"
                 feature_lms[i] = [-1] * len(ids)
-                per_feature[i] = [float("nan")] * len(ids)
-                continue
-            idx, how = match_features(est_f, ids, tr.features[k])
+            else:
+                parsed.append((k, int(i), ids, est_f))
+        voters = [(ids, est_f, tr.features[k]) for k, i, ids, est_f in parsed if has_truth[i] and solved[i]]
+        mapping, how = feature_mapping(voters) if voters else ({}, "id")
+        for k, i, ids, est_f in parsed:
+            idx = np.array([mapping.get(fid, -1) for fid in ids], dtype=np.int64)
             feature_match[i] = how
             feature_lms[i] = idx.tolist()
             d = np.full(len(ids), np.nan)

@@ -163,9 +163,10 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     if n_missing:
         notes.append(f"{n_missing} of {len(table)} rows have no motion-capture truth (see 'Windows without truth')")
     match = table["feature_match"].dropna()
-    if (match == "nearest").any():
-        notes.append("single-agent feature ids do not name rig landmarks ('landmark:<k>'): features were assigned "
-                     "one-to-one to the nearest true landmark, which can flatter the distance error")
+    if (match == "track-vote").any():
+        notes.append("single-agent feature ids are not rig landmark indices (detector track ids): each id was "
+                     "mapped to the rig landmark it is nearest to in most windows (one mapping for the whole "
+                     "dataset, see feature_landmarks in windows.parquet)")
     if match.str.startswith("rig has no landmarks").any():
         notes.append("the rig has no landmarks: single-agent distance errors are not computed")
 
