@@ -53,13 +53,15 @@ from numpy.typing import NDArray
 
 from vifuse_cli.geometry import hat, project_to_so3, so3_exp
 from vifuse_cli.solvers import polysolve
+from vifuse_cli.solvers.coop_common import count_status, finish
 from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
 
 Array = NDArray[np.float64]
 
 METHOD = "analytic"
-#: minimum number of scalar constraints (2 per camera-1 bearing, 2 per camera-2 bearing) for 9 unknowns
-MIN_CONSTRAINTS = 10
+#: bearing sigmas are floored here (noise-free simulations may give 0)
+MIN_SIGMA_RAD = 1e-9
+#: besides coop_common.MIN_BEARINGS (both cameras): xi_A, eta_A need camera-1 bearings
 MIN_CAMERA1_BEARINGS = 3
 #: Jacobian condition number (columns normalized) above which the window is called degenerate
 MAX_CONDITION = 1e8
@@ -167,7 +169,7 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
         t1[k, :m], c11[k, :m], c21[k, :m] = imu.times, imu.rot_1, imu.rot_2
         w11[k, :m] = imu.beta_1 + imu.rot_1 @ c1
         w21[k, :m] = imu.beta_2 + imu.rot_2 @ s2
-        b1[k, :m], sig1[k, :m] = cam.bearings, cam.sigma_rad
+        b1[k, :m], sig1[k, :m] = cam.bearings, np.maximum(cam.sigma_rad, MIN_SIGMA_RAD)
         ok1[k, :m] = np.all(np.isfinite(cam.bearings), axis=1)
         lev = bool(np.any(c1 != 0) or np.any(s2 != 0))
         if w.cam2 is not None and len(w.cam2):
@@ -180,7 +182,7 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
             t2[k, :m], c12[k, :m], c22[k, :m] = imu.times, imu.rot_1, imu.rot_2
             w12[k, :m] = imu.beta_1 + imu.rot_1 @ s1
             w22[k, :m] = imu.beta_2 + imu.rot_2 @ c2
-            b2[k, :m], sig2[k, :m] = cam.bearings, cam.sigma_rad
+            b2[k, :m], sig2[k, :m] = cam.bearings, np.maximum(cam.sigma_rad, MIN_SIGMA_RAD)
             ok2[k, :m] = np.all(np.isfinite(cam.bearings), axis=1)
             lev = lev or bool(np.any(c2 != 0) or np.any(s1 != 0))
             pairs = np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2)
@@ -231,15 +233,31 @@ def _qr_factor(rows1: Array, w1: Array, rows_p: Array, wp: Array) -> Array:
     return np.linalg.qr(stacked, mode="r")
 
 
+def _solve_or_lstsq(matrix: Array, rhs: Array) -> Array:
+    """Batched ``matrix^{-1} rhs`` (B, n, n), (B, n); min-norm least squares where singular/ill-posed."""
+    with np.errstate(all="ignore"):
+        try:
+            out = np.linalg.solve(matrix, rhs[..., None])[..., 0]
+            bad = ~np.all(np.isfinite(out), axis=1)
+        except np.linalg.LinAlgError:
+            out = np.zeros(rhs.shape)
+            bad = np.ones(rhs.shape[0], dtype=bool)
+        diag = np.abs(np.diagonal(matrix, axis1=1, axis2=2))
+        bad |= diag.min(axis=1) <= 1e-13 * np.maximum(diag.max(axis=1), 1e-300)
+    if bad.any():
+        out[bad] = np.einsum("bij,bj->bi", np.linalg.pinv(matrix[bad], rcond=1e-12), rhs[bad])
+    return out
+
+
 def _unconstrained(r_factor: Array) -> Array:
     """Minimizer (B, 15) of |R [z; 1]| (the closed form, R unconstrained), min-norm if rank deficient."""
-    return -np.einsum("bij,bj->bi", np.linalg.pinv(r_factor[:, :15, :15], rcond=1e-12), r_factor[:, :15, 15])
+    return -_solve_or_lstsq(r_factor[:, :15, :15], r_factor[:, :15, 15])
 
 
 def _linear_unknowns(r_factor: Array, rot: Array) -> Array:
     """(xi_A, eta_A) (B, 6) minimizing the cost for given R_A (B, 3, 3)."""
     rhs = np.einsum("bij,bj->bi", r_factor[:, :6, 6:15], rot.reshape(-1, 9)) + r_factor[:, :6, 15]
-    return -np.einsum("bij,bj->bi", np.linalg.pinv(r_factor[:, :6, :6], rcond=1e-12), rhs)
+    return -_solve_or_lstsq(r_factor[:, :6, :6], rhs)
 
 
 def _mv(m: Array, v: Array) -> Array:
@@ -282,11 +300,49 @@ class _Observations:
                    np.ascontiguousarray(basis.transpose(3, 2, 0, 1)), np.where(ok, 1.0 / sigma, 0.0))
 
 
+_OBS_FIELDS = ("rot", "times", "w1", "w2", "bearing", "basis", "weight")
+
+
 def _observations(bt: _Batch) -> list[_Observations]:
     out = [_Observations.build(bt.c1_1, bt.t1, bt.w1_1, bt.w2_1, bt.b1, bt.sig1, bt.ok1)]
     if bt.b2.shape[1]:
         out.append(_Observations.build(bt.c2_2, bt.t2, bt.w1_2, bt.w2_2, bt.b2, bt.sig2, bt.ok2))
     return out
+
+
+#: iteratively reweighted (1 / lambda_j) solves of (xi_A, eta_A) with R_A fixed, before the refinement
+DEPTH_REWEIGHTINGS = 3
+
+
+def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
+    """lambda_j = mu_j . (xi_A + eta_A t_j + R_A w2_j - w1_j), clipped to >= 0.1 x their median."""
+    ray = (lin[:, None, 0:3] + lin[:, None, 3:6] * bt.t1[..., None]
+           + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1)
+    depth = np.abs(np.sum(ray * mu, axis=-1))
+    masked = np.where(bt.ok1 & np.isfinite(depth), depth, np.nan)
+    typical = np.nanmedian(np.where(bt.ok1.any(axis=1, keepdims=True), masked, 1.0), axis=1)
+    typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
+    depth = np.where(np.isfinite(depth), depth, typical[:, None])
+    return np.clip(depth, 0.1 * typical[:, None], None)
+
+
+def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, rot: Array, lin: Array,
+                                iterations: int) -> Array:
+    """(xi_A, eta_A) (B, 6) for fixed R_A from the camera-1 rows weighted by 1 / (sigma_j lambda_j).
+
+    The algebraic residual is in metres; with the weights from the current depths it approximates the
+    angular one, which removes the pull toward a small scale before the refinement.
+    """
+    nb = rows1.shape[0]
+    a = rows1[..., :6].reshape(nb, -1, 6)
+    rhs = -(np.einsum("bnki,bi->bnk", rows1[..., 6:15], rot.reshape(nb, 9)) + rows1[..., 15]).reshape(nb, -1)
+    for _ in range(iterations):
+        weight = np.repeat(w1 / _depths(bt, mu, lin, rot), 2, axis=1)
+        aw = a * weight[..., None]
+        normal = np.swapaxes(aw, 1, 2) @ aw
+        new = _solve_or_lstsq(normal, np.einsum("bni,bn->bi", aw, rhs * weight))
+        lin = np.where(np.all(np.isfinite(new), axis=1, keepdims=True), new, lin)
+    return lin
 
 
 def _predict(obs: list[_Observations], xi: Array, eta: Array, rot: Array, jacobian: bool):
@@ -351,7 +407,15 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
     damping = np.full(nb, 1e-6)
     active = np.ones(nb, dtype=bool)
     eye = np.eye(9)
-    for _ in range(iterations):
+    for iteration in range(iterations):
+        if nb > 8 and 0 < active.sum() <= nb // 2:
+            # most windows converged: continue on the others only (padding-free subset, fresh damping)
+            idx = np.flatnonzero(active)
+            sub = [_Observations(*(getattr(ob, f)[..., idx, :] for f in _OBS_FIELDS)) for ob in obs]
+            xs, es, rs, hs, cs = _refine(sub, xi[idx], eta[idx], rot[idx], iterations - iteration)
+            xi, eta, rot, hess, cost = xi.copy(), eta.copy(), rot.copy(), hess.copy(), cost.copy()
+            xi[idx], eta[idx], rot[idx], hess[idx], cost[idx] = xs, es, rs, hs, cs
+            break
         diag = np.diagonal(hess, axis1=1, axis2=2)
         lhs = hess + damping[:, None, None] * (eye * (diag[:, None, :] + 1e-12))
         try:
@@ -372,8 +436,8 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
             grad_n = np.einsum("bik,bk->bi", jac_n, res_n)
             hess = np.where(accept[:, None, None], hess_n, hess)
             grad = np.where(accept[:, None], grad_n, grad)
-        small = np.linalg.norm(step, axis=1) < 1e-12 * (1.0 + np.linalg.norm(xi, axis=1))
-        converged = (accept & ((cost - cost_n) <= 1e-14 * cost + 1e-30)) | small
+        small = np.linalg.norm(step, axis=1) < 1e-10 * (1.0 + np.linalg.norm(xi, axis=1))
+        converged = (accept & ((cost - cost_n) <= 1e-9 * cost + 1e-30)) | small
         cost = np.where(accept, cost_n, cost)
         damping = np.where(accept, damping * 0.1, damping * 10.0)
         active = active & ~converged & (damping < 1e8)
@@ -382,8 +446,14 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
     return xi, eta, rot, hess, cost
 
 
-#: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights)
-CHART_ITERATIONS = (3, 2)
+#: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights), at most
+CHART_ITERATIONS = (2, 1)
+#: re-centre a window's chart again only if its best candidate moved it by more than this (|q| ~ angle/2)
+RECENTRE_TOLERANCE = 3e-3
+#: multi-chart start when the first chart's best root is farther than this from R_0 (or none is real)
+MULTI_START_ANGLE_DEG = 30.0
+#: stage-2 passes (depths -> weights -> QR -> three quadrics)
+STAGE2_REWEIGHTINGS = 1
 _HALF_TURNS = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
                         np.diag([-1.0, -1.0, 1.0])])
 
@@ -408,27 +478,34 @@ def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Ar
     nb = r_factor.shape[0]
     costs = np.full((nb, 8), np.inf)
     has_root = np.zeros(nb, dtype=bool)
-    chart = np.zeros((nb, 10, 10))
-    chart[:, 9, 9] = 1.0
+    centre = centre.copy()
+    todo = np.arange(nb)
     for _ in range(iterations):
-        chart[:, :9, :9] = _kron_rot_identity(centre)
-        e_mat = r_factor[:, 6:16, 6:16] @ chart @ CAYLEY_LIFT  # (B, 10, 10)
+        if not todo.size:
+            break
+        m = todo.size
+        chart = np.zeros((m, 10, 10))
+        chart[:, 9, 9] = 1.0
+        chart[:, :9, :9] = _kron_rot_identity(centre[todo])
+        e_mat = r_factor[todo, 6:16, 6:16] @ chart @ CAYLEY_LIFT  # (m, 10, 10)
         h_mat = np.swapaxes(e_mat, 1, 2) @ e_mat
         scale = np.linalg.norm(h_mat[:, 1:4, :], axis=(1, 2))[:, None, None]
         coefficients = h_mat[:, 1:4, :] / np.maximum(scale, 1e-300)
         roots = polysolve.solve_quadratic_systems(coefficients)
         usable = roots.is_real | roots.is_near_real
-        cand = np.where(usable[..., None], np.real(np.nan_to_num(roots.roots)), 0.0)  # (B, 8, 3)
+        cand = np.where(usable[..., None], np.real(np.nan_to_num(roots.roots)), 0.0)  # (m, 8, 3)
         resid = np.einsum("bij,bkj->bki", e_mat, _monomials(cand))
-        costs = np.where(usable, np.sum(resid**2, axis=-1) / (1.0 + np.sum(cand**2, axis=-1)) ** 2, np.inf)
-        has_root = usable.any(axis=1)
-        best = np.argmin(costs, axis=1)
+        cost = np.where(usable, np.sum(resid**2, axis=-1) / (1.0 + np.sum(cand**2, axis=-1)) ** 2, np.inf)
+        costs[todo] = cost
+        has_root[todo] = usable.any(axis=1)
+        best = np.argmin(cost, axis=1)
         centre_cost = np.sum(e_mat[:, :, 0] ** 2, axis=-1)  # q = 0
-        improve = costs[np.arange(nb), best] < centre_cost
-        q_best = np.where(improve[:, None], cand[np.arange(nb), best], 0.0)
-        centre = centre @ cayley_rotation(q_best)
-        if np.all(np.linalg.norm(q_best, axis=1) < 1e-13):
-            break
+        improve = cost[np.arange(m), best] < centre_cost
+        q_best = np.where(improve[:, None], cand[np.arange(m), best], 0.0)
+        centre[todo] = centre[todo] @ cayley_rotation(q_best)
+        # a move of |q| ~ angle / 2 leaves a linearization error of order |q|^2: below the tolerance
+        # the refinement takes over; only the windows that moved more are solved again
+        todo = todo[np.linalg.norm(q_best, axis=1) >= RECENTRE_TOLERANCE]
     return centre, costs, has_root
 
 
@@ -436,19 +513,41 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     """Method A for many windows at once (numpy-vectorized over windows); see the module docstring.
 
     Windows of different sizes are padded (padding has zero weight). Returns one :class:`Solution`
-    per window, in order. ``extra`` holds ``candidate_count``, ``unrefined`` (P, V, R before the
-    refinement), ``linear_rotation`` (R_0), ``behind_camera`` and ``runtime_us`` (the batch time
+    per window, in order, built by :func:`coop_common.finish` (shared statuses: "too few bearings",
+    "no relative acceleration ... (Property 1)"; plus "degenerate: condition number ..." when the
+    Jacobian of the refinement is rank deficient). ``extra`` holds ``xi_a, eta_a, rot_a`` (the
+    window-start state, for ``ml``), ``candidate_count``, ``unrefined`` (P, V, R before the
+    refinement), ``linear_rotation_a`` (R_0), ``behind_camera`` and ``runtime_us`` (the batch time
     divided by the number of windows).
     """
     start = time.perf_counter()
     windows = list(windows)
-    if not windows:
-        return []
+    out: list[Solution | None] = [None] * len(windows)
+    todo = []
+    for k, w in enumerate(windows):
+        status = count_status(w)
+        if status is None and len(w.cam1) < MIN_CAMERA1_BEARINGS:
+            status = f"too few bearings: {len(w.cam1)} from camera 1 (need {MIN_CAMERA1_BEARINGS})"
+        if status is not None:
+            out[k] = Solution(status=status, extra={"method": METHOD})
+        else:
+            todo.append(k)
+    if todo:
+        solved = _solve_batch([windows[k] for k in todo])
+        for k, sol in zip(todo, solved, strict=True):
+            out[k] = sol
+    elapsed_us = (time.perf_counter() - start) * 1e6 / max(len(windows), 1)
+    for sol in out:
+        assert sol is not None
+        sol.extra["runtime_us"] = elapsed_us
+    return [sol for sol in out if sol is not None]
+
+
+def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
+    """The vectorized method A on windows that passed the bearing count."""
     nb = len(windows)
     bt = _stack(windows)
     rows1, rows_p, mu, _ = _linear_rows(bt)
-    n1_valid = bt.ok1.sum(axis=1)
-    n2_valid = bt.ok2.sum(axis=1) if bt.ok2.shape[1] else np.zeros(nb, dtype=np.int64)
     np_valid = bt.okp.sum(axis=1) if bt.okp.shape[1] else np.zeros(nb, dtype=np.int64)
 
     # stage 1: camera-1 rows at a common depth of 1 m (angles times metres)
@@ -463,28 +562,32 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     z = _unconstrained(r_factor)
     rot0 = project_to_so3(z[:, 6:15].reshape(nb, 3, 3))
     rot0 = np.where(np.all(np.isfinite(rot0), axis=(1, 2))[:, None, None], rot0, np.eye(3))
-    # first chart iteration from four centres (R_0 and R_0 turned by 180 deg about each axis): the
-    # closed form R_0 can be far off (one camera), and the union of the charts' roots covers SO(3)
-    centres = rot0[:, None] @ _HALF_TURNS[None]  # (B, 4, 3, 3)
-    rot_multi, cost_multi, _ = _analytic_stage(np.repeat(r_factor, 4, axis=0), centres.reshape(-1, 3, 3), 1)
-    cost_multi = np.min(cost_multi, axis=1).reshape(nb, 4)
-    centre_cost = _cost_at(r_factor[:, None].repeat(4, axis=1).reshape(-1, 16, 16), rot_multi).reshape(nb, 4)
-    pick = np.argmin(np.minimum(cost_multi, centre_cost), axis=1)
-    rot_start = rot_multi.reshape(nb, 4, 3, 3)[np.arange(nb), pick]
-    rot_a, _, _ = _analytic_stage(r_factor, rot_start, CHART_ITERATIONS[0] - 1)
+    # first chart: centred at the closed form R_0. Where the best root lies far from R_0 (R_0 was poor,
+    # typical with one camera) or there is no real root, also try the charts centred at R_0 turned by
+    # 180 deg about each axis (their union covers SO(3) well) and keep the least cost.
+    rot_a, _, found = _analytic_stage(r_factor, rot0, 1)
+    cos_moved = (np.trace(np.swapaxes(rot0, 1, 2) @ rot_a, axis1=1, axis2=2) - 1.0) / 2.0
+    retry = np.flatnonzero(~found | (cos_moved < np.cos(np.radians(MULTI_START_ANGLE_DEG))))
+    if retry.size:
+        centres = (rot0[retry, None] @ _HALF_TURNS[None, 1:]).reshape(-1, 3, 3)  # (3 R, 3, 3)
+        rf = np.repeat(r_factor[retry], 3, axis=0)
+        rot_multi, _, _ = _analytic_stage(rf, centres, 1)
+        options = np.concatenate([rot_a[retry, None], rot_multi.reshape(-1, 3, 3, 3)], axis=1)  # (R, 4, ...)
+        option_cost = _cost_at(np.repeat(r_factor[retry], 4, axis=0),
+                               options.reshape(-1, 3, 3)).reshape(-1, 4)
+        rot_a[retry] = options[np.arange(retry.size), np.argmin(option_cost, axis=1)]
+    rot_a, _, _ = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[0] - 1)
 
-    # stage 2: whitened angles, rows reweighted by 1 / lambda_j from stage 1
+    # stage 2: whitened angles, rows reweighted by 1 / lambda_j from the previous solution (repeated)
     lin = _linear_unknowns(r_factor, rot_a)
-    ray = (lin[:, None, 0:3] + lin[:, None, 3:6] * bt.t1[..., None]
-           + np.einsum("bij,bnj->bni", rot_a, bt.w2_1) - bt.w1_1)
-    depth = np.abs(np.sum(ray * mu, axis=-1))
-    typical = np.array([np.median(d[m]) if m.any() else 1.0 for d, m in zip(depth, bt.ok1, strict=True)])
-    typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
-    depth = np.clip(np.where(np.isfinite(depth), depth, typical[:, None]), 0.1 * typical[:, None], None)
-    r_factor = _qr_factor(rows1, w1 / depth, rows_p, wp)
-    rot_a, costs, has_root = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
+    for _ in range(STAGE2_REWEIGHTINGS):
+        lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
+        r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), rows_p, wp)
+        rot_a, costs, has_root = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
+        lin = _linear_unknowns(r_factor, rot_a)
     usable_count = np.isfinite(costs).sum(axis=1)
     lin = _linear_unknowns(r_factor, rot_a)
+    lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
     xi_a, eta_a = lin[:, 0:3], lin[:, 3:6]
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 
@@ -496,42 +599,21 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     eig = np.linalg.eigvalsh(normalized)
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
-    elapsed_us = (time.perf_counter() - start) * 1e6 / nb
 
+    covariances = _state_covariances(windows, hess_all, rot_a)
     out: list[Solution] = []
     for k, w in enumerate(windows):
-        constraints = 2 * int(n1_valid[k]) + 2 * int(n2_valid[k])
-        if int(n1_valid[k]) < MIN_CAMERA1_BEARINGS or constraints < MIN_CONSTRAINTS:
-            out.append(Solution(
-                status=(f"too_few_bearings: {int(n1_valid[k])} camera-1 and {int(n2_valid[k])} camera-2 "
-                        f"bearings give {constraints} constraints, need >= {MIN_CONSTRAINTS} with >= "
-                        f"{MIN_CAMERA1_BEARINGS} from camera 1"),
-                extra={"method": METHOD, "runtime_us": elapsed_us}))
-            continue
-        hess = hess_all[k]
         cond = float(cond_all[k])
-        position, velocity, rotation = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
-        covariance = _state_covariance(w, hess, xi_a[k], eta_a[k], rot_a[k])
         p0, v0, r0 = coop_state_at_reference(w.reference, *(u[k] for u in unrefined))
-        finite_cost = np.sort(costs[k][np.isfinite(costs[k])])
-        status = "ok"
         n_behind = int(behind[k].sum())
-        if cond > MAX_CONDITION or not np.isfinite(cond):
-            status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
-                      f"> {MAX_CONDITION:.0e} (no relative acceleration, collinear or too few bearings)")
-        elif not np.all(np.isfinite(position)):
-            status = "degenerate: non-finite solution"
-        elif n_behind > 0.5 * int(valid[k].sum()):
-            status = f"degenerate: {n_behind} of {int(valid[k].sum())} bearings behind the camera"
-        out.append(Solution(
-            status=status,
-            position=position, velocity=velocity, rotation=rotation,
-            candidate_costs=[float(c) for c in finite_cost],
-            residual_rms_rad=float(np.sqrt(np.mean(angle[k][valid[k]] ** 2))),
-            covariance=covariance,
+        n_valid = int(valid[k].sum())
+        sol = finish(
+            w, xi_a[k], eta_a[k], rot_a[k], METHOD,
+            candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
             condition_number=cond,
+            covariance=None if np.isnan(covariances[k]).any() else covariances[k],
+            residual=float(np.sqrt(np.mean(angle[k][valid[k]] ** 2))),
             extra={
-                "method": METHOD,
                 "candidate_count": int(usable_count[k]),
                 "real_root_found": bool(has_root[k]),
                 "unrefined": {"position": p0, "velocity": v0, "rotation": r0},
@@ -540,8 +622,13 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
                 "behind_camera": n_behind,
                 "lever_arms": bool(bt.lever_arms[k]),
                 "sync_pairs_used": int(np_valid[k]),
-                "runtime_us": elapsed_us,
-            }))
+            })
+        if sol.status == "ok" and (cond > MAX_CONDITION or not np.isfinite(cond)):
+            sol.status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
+                          f"> {MAX_CONDITION:.0e} (collinear bearings or too little motion)")
+        elif sol.status == "ok" and n_behind > 0.5 * n_valid:
+            sol.status = f"degenerate: {n_behind} of {n_valid} bearings behind the camera"
+        out.append(sol)
     return out
 
 
@@ -550,26 +637,32 @@ def _kron_rot_identity(rot: Array) -> Array:
     return np.einsum("bac,de->badce", rot, np.eye(3)).reshape(-1, 9, 9)
 
 
-def _state_covariance(window: CoopWindow, hess: Array, xi: Array, eta: Array, rot: Array) -> Array | None:
-    """Covariance (9 x 9) of (P, V, phi) at t_ref from the Gauss-Newton Hessian over (xi, eta, delta)."""
-    try:
-        cov_z = np.linalg.inv(hess)
-    except np.linalg.LinAlgError:
-        return None
-    ref = window.reference
-    assert ref.rot_2 is not None and ref.beta_2 is not None and ref.vel_2 is not None
-    c1, c2 = ref.rot_1[0], ref.rot_2[0]
-    t = float(ref.times[0])
-    jac = np.zeros((9, 9))
-    c1t = c1.T
-    jac[0:3, 0:3] = c1t
-    jac[0:3, 3:6] = t * c1t
-    jac[0:3, 6:9] = -c1t @ rot @ hat(ref.beta_2[0])
-    jac[3:6, 3:6] = c1t
-    jac[3:6, 6:9] = -c1t @ rot @ hat(ref.vel_2[0])
-    jac[6:9, 6:9] = c2.T
-    cov = jac @ cov_z @ jac.T
-    return 0.5 * (cov + cov.T)
+def _state_covariances(windows: Sequence[CoopWindow], hess: Array, rot: Array) -> Array:
+    """Covariances (B, 9, 9) of (P, V, phi) at t_ref from the Gauss-Newton Hessians over (xi, eta, delta).
+
+    ``P = C1^T (xi + eta t + R beta2 - beta1)``, ``V = C1^T (eta + R gamma2 - gamma1)``,
+    ``R_ref = C1^T R C2``; with ``R <- R exp([delta]x)``: ``dP/ddelta = -C1^T R [beta2]x``,
+    ``dV/ddelta = -C1^T R [gamma2]x``, ``phi = C2^T delta``. NaN where the Hessian is singular.
+    """
+    refs = [w.reference for w in windows]
+    c1 = np.stack([r.rot_1[0] for r in refs])
+    c2 = np.stack([r.rot_2[0] for r in refs])  # type: ignore[index]
+    t = np.array([float(r.times[0]) for r in refs])
+    beta2 = np.stack([r.beta_2[0] for r in refs])  # type: ignore[index]
+    vel2 = np.stack([r.vel_2[0] for r in refs])  # type: ignore[index]
+    c1t = np.swapaxes(c1, 1, 2)
+    jac = np.zeros((len(refs), 9, 9))
+    jac[:, 0:3, 0:3] = c1t
+    jac[:, 0:3, 3:6] = t[:, None, None] * c1t
+    jac[:, 0:3, 6:9] = -c1t @ rot @ hat(beta2)
+    jac[:, 3:6, 3:6] = c1t
+    jac[:, 3:6, 6:9] = -c1t @ rot @ hat(vel2)
+    jac[:, 6:9, 6:9] = np.swapaxes(c2, 1, 2)
+    det_ok = np.linalg.cond(hess) < 1e15
+    cov_z = np.linalg.inv(np.where(det_ok[:, None, None], hess, np.eye(9)))
+    cov = jac @ cov_z @ np.swapaxes(jac, 1, 2)
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    return np.where(det_ok[:, None, None], cov, np.nan)
 
 
 def solve_analytic(window: CoopWindow) -> Solution:
