@@ -59,6 +59,9 @@ def simulate(
     mocap_rate: Annotated[float, typer.Option(help="Motion-capture rate in Hz.")] = 120.0,
     frames: Annotated[bool, typer.Option("--frames/--no-frames",
                                                  help="Render camera frames (--no-frames: CameraInfo only, fast).")] = True,
+    bearings: Annotated[bool, typer.Option(
+        "--bearings", help="Also write OUT/bearings.csv (true bearings with 0.5 px noise) and name it in the rig, "
+                           "so window/solve run without detection (with --no-frames: no rendering at all).")] = False,
     landmarks: Annotated[int, typer.Option(help="Static red tags on the floor and walls, placed where the cameras look.")] = 0,
     distractors: Annotated[int, typer.Option(help="Red clutter objects in the room.")] = 0,
     clock_offsets: Annotated[str | None, typer.Option(
@@ -86,7 +89,8 @@ def simulate(
     from vifuse_cli.simulate import SimulationOptions, parse_seconds_list, run_simulation
 
     options = SimulationOptions(
-        imu_rate=imu_rate, camera_rate=camera_rate, mocap_rate=mocap_rate, frames=frames, landmarks=landmarks,
+        imu_rate=imu_rate, camera_rate=camera_rate, mocap_rate=mocap_rate, frames=frames, bearings=bearings,
+        landmarks=landmarks,
         distractors=distractors, clock_offsets=parse_seconds_list(clock_offsets, "--clock-offsets"),
         timeshifts=parse_seconds_list(timeshift, "--timeshift"), noise_free=noise_free, blur=blur,
         jpeg_quality=jpeg_quality, yaw=yaw, distortion=distortion, t_static=static, imu_yaml=imu_yaml,
@@ -138,12 +142,14 @@ def window(
     sync_tolerance: Annotated[float, typer.Option(help="Max time difference (s) to pair the two cameras.")] = 0.005,
     gyro_bias: Annotated[str, typer.Option(help="static, zero or x,y,z in rad/s.")] = "static",
     at: Annotated[str, typer.Option(help="Reference time: end or start of the window.")] = "end",
+    accel_bias: Annotated[str, typer.Option(help="static (component along gravity from the static segment), "
+                                                 "zero or x,y,z in m/s^2.")] = "static",
 ) -> None:
     """Align clocks, preintegrate the IMU once per flight and write OUT/windows.parquet."""
     from vifuse_cli.window import build_windows
 
     build_windows(dataset, length=length, stride=stride, mode=mode, sync_tolerance=sync_tolerance,
-                  gyro_bias=gyro_bias, at=at)
+                  gyro_bias=gyro_bias, at=at, accel_bias=accel_bias)
 
 
 @app.command()
@@ -165,11 +171,15 @@ def evaluate(
     methods: Annotated[str, typer.Option(help="Comma-separated methods to evaluate, or all.")] = "all",
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout.")] = False,
     plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Write PNG plots (needs matplotlib).")] = True,
+    truth_window: Annotated[float, typer.Option(help="Mocap position/velocity fit window in ms (full width).")] = 400.0,
+    rotation_window: Annotated[float, typer.Option(help="Mocap rotation smoothing window in ms (0 = plain SLERP).")] = 600.0,
+    max_gap: Annotated[float, typer.Option(help="Largest mocap gap around t_ref in ms; wider gaps give no_truth.")] = 50.0,
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
-    from vifuse_cli.evaluate import evaluate_dataset
+    from vifuse_cli.evaluate import evaluate_dataset, truth_config
 
-    evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots)
+    evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots,
+                     config=truth_config(truth_window, rotation_window, max_gap))
 
 
 @app.command()

@@ -8,6 +8,7 @@ and writes the results. Truth comes from :mod:`vifuse_cli.evaluate.truth`, error
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -19,6 +20,7 @@ from vifuse_cli.evaluate import metrics
 from vifuse_cli.evaluate.truth import (
     NS,
     BodyTrack,
+    TruthAt,
     TruthConfig,
     coop_truth,
     local_polynomial,
@@ -28,6 +30,7 @@ from vifuse_cli.evaluate.truth import (
 from vifuse_cli.geometry import matrix_to_quat, quat_to_matrix, roll_pitch_from_gravity
 
 Array = NDArray[np.float64]
+TruthAtFn = Callable[[Array], TruthAt]
 EXCITATION_RATE_HZ = 25.0
 LANDMARK_ID = re.compile(r"^(?:landmark:)?(\d+)$")
 
@@ -96,8 +99,6 @@ def _vec(df: pd.DataFrame, cols: list[str]) -> Array:
 
 
 def _agent_truth(tracks: dict[str, BodyTrack], agent: str | None, t_s: Array, config: TruthConfig):
-    from vifuse_cli.evaluate.truth import TruthAt
-
     if agent is None or agent not in tracks:
         m = len(t_s)
         reason = f"no motion capture for agent {agent}" if agent else "no agent named in the solution"
@@ -121,27 +122,43 @@ def _window_rms(grid: Array, magnitude: Array, t_start: Array, t_end: Array) -> 
     return out
 
 
-def match_features(estimates: Array, ids: list[str], truth: Array) -> tuple[NDArray[np.int64], str]:
-    """Rig landmark index for each estimated feature (-1 when unmatched) and how it was matched.
+def nearest_landmarks(estimates: Array, truth: Array) -> NDArray[np.int64]:
+    """One-to-one assignment (Hungarian, Euclidean) of estimated features to true landmark positions.
 
-    ``'landmark:<k>'`` (or bare ``'<k>'``, as windows.parquet stores them) ids name rig landmark ``k``
-    directly ('id'). Otherwise (track ids that are not
-    rig indices) each feature is assigned one-to-one to the nearest true landmark position in B
-    ('nearest', Hungarian assignment on the Euclidean distance).
+    ``estimates`` (K, 3), ``truth`` (L, 3), both in B; returns the landmark index per feature, -1 for
+    non-finite estimates or when there are more features than landmarks.
     """
-    n_lm = truth.shape[0]
-    parsed = [LANDMARK_ID.match(str(i)) for i in ids]
-    if parsed and all(p is not None and int(p.group(1)) < n_lm for p in parsed):
-        return np.array([int(p.group(1)) for p in parsed], dtype=np.int64), "id"  # type: ignore[union-attr]
-    out = np.full(len(ids), -1, dtype=np.int64)
+    out = np.full(estimates.shape[0], -1, dtype=np.int64)
     finite = np.all(np.isfinite(estimates), axis=1)
-    if n_lm == 0 or not finite.any():
-        return out, "nearest"
+    if truth.shape[0] == 0 or not finite.any():
+        return out
     est_idx = np.flatnonzero(finite)
     cost = np.linalg.norm(estimates[est_idx, None, :] - truth[None, :, :], axis=-1)
     rows, cols = linear_sum_assignment(cost)
     out[est_idx[rows]] = cols
-    return out, "nearest"
+    return out
+
+
+def feature_mapping(samples: list[tuple[list[str], Array, Array]]) -> tuple[dict[str, int], str]:
+    """Which rig landmark each feature id is, from every window where it was estimated.
+
+    ``samples``: (feature ids, estimates (K, 3), true landmark positions (L, 3)) per window. The
+    detector names features ``landmark:<track id>`` (track ids count up in order of discovery, they are
+    not rig indices), an external bearings CSV may use rig indices. So each window votes with its
+    nearest one-to-one assignment and each id takes its majority landmark: one fixed mapping for the
+    whole dataset, so a bad estimate in one window is not re-assigned to flatter it. Returns the
+    mapping and ``'id'`` when it is the identity on ``landmark:<k>`` / ``<k>`` ids, else ``'track-vote'``.
+    """
+    votes: dict[str, dict[int, int]] = {}
+    for ids, est, truth in samples:
+        for fid, lm in zip(ids, nearest_landmarks(est, truth), strict=True):
+            if lm >= 0:
+                votes.setdefault(fid, {}).setdefault(int(lm), 0)
+                votes[fid][int(lm)] += 1
+    mapping = {fid: max(v, key=lambda lm: (v[lm], -lm)) for fid, v in votes.items()}
+    parsed = {fid: LANDMARK_ID.match(fid) for fid in mapping}
+    identity = bool(mapping) and all(m is not None and int(m.group(1)) == mapping[f] for f, m in parsed.items())
+    return mapping, "id" if identity else "track-vote"
 
 
 _NOT_DIAGNOSTICS = ("imu1_", "imu2_", "gravity", "clock_offset_", "cam1_", "cam2_")
@@ -174,7 +191,6 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     n = len(sol)
     wins, win_keys, diag_cols = _window_columns(inputs.windows)
     t_ref_ns = sol["t_ref_ns"].to_numpy(dtype=np.int64)
-    t_ref = t_ref_ns.astype(float) * NS
     out = pd.DataFrame({
         "window_id": sol["window_id"].to_numpy(dtype=np.int64),
         "solver": sol["solver"].astype(str).to_numpy(),
@@ -217,9 +233,10 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
             if a is not None:
                 needed.setdefault(a, []).append(i)
     for a, idx in needed.items():
-        idx_arr = np.unique(np.asarray(idx))
-        truth = _agent_truth(inputs.tracks, a, t_ref[idx_arr], cfg)
-        truth_rows[a] = {"index": {int(k): j for j, k in enumerate(idx_arr)}, "truth": truth}
+        rows_a = np.unique(np.asarray(idx))
+        times, inverse = np.unique(t_ref_ns[rows_a], return_inverse=True)  # each method shares the window's t_ref
+        truth = _agent_truth(inputs.tracks, a, times.astype(float) * NS, cfg)
+        truth_rows[a] = {"index": {int(k): int(j) for k, j in zip(rows_a, inverse, strict=True)}, "truth": truth}
 
     grid, grid_acc = inputs.excitation if inputs.excitation is not None else excitation_grid(inputs.tracks, cfg)
 
@@ -237,12 +254,10 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     feature_match: list[str | None] = [None] * n
     status_ok = out["solution_status"].to_numpy() == "ok"
 
-    def take(agent: str | None, rows: NDArray[np.int64]):
+    def take(agent: str | None, rows: NDArray[np.int64]) -> TruthAt:
         info = truth_rows[agent]
         j = np.array([info["index"][int(r)] for r in rows], dtype=np.int64)
         tr = info["truth"]
-        from vifuse_cli.evaluate.truth import TruthAt
-
         return TruthAt(tr.times[j], tr.position[j], tr.velocity[j], tr.acceleration[j], tr.rotation[j],
                        [tr.reasons[k] for k in j])
 
@@ -342,6 +357,7 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         if grid.size and agent in grid_acc:
             truth_cols["accel_rms_mps2"][rows] = _window_rms(grid, np.linalg.norm(grid_acc[agent], axis=1),
                                                              t_start[rows], t_end[rows])
+        parsed: list[tuple[int, int, list[str], Array]] = []
         for k, i in enumerate(rows):
             ids = sol.at[i, "feature_ids"] if "feature_ids" in sol.columns else None
             xyz = sol.at[i, "features_xyz"] if "features_xyz" in sol.columns else None
@@ -352,13 +368,15 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
             feature_ids[i] = ids
             if est_f.shape[0] != len(ids):
                 feature_match[i] = f"bad features_xyz length {est_f.size} for {len(ids)} ids"
-                continue
-            if tr.features is None:
+            elif tr.features is None:
                 feature_match[i] = "rig has no landmarks"
                 feature_lms[i] = [-1] * len(ids)
-                per_feature[i] = [float("nan")] * len(ids)
-                continue
-            idx, how = match_features(est_f, ids, tr.features[k])
+            else:
+                parsed.append((k, int(i), ids, est_f))
+        voters = [(ids, est_f, tr.features[k]) for k, i, ids, est_f in parsed if has_truth[i] and solved[i]]
+        mapping, how = feature_mapping(voters) if voters else ({}, "id")
+        for k, i, ids, est_f in parsed:
+            idx = np.array([mapping.get(fid, -1) for fid in ids], dtype=np.int64)
             feature_match[i] = how
             feature_lms[i] = idx.tolist()
             d = np.full(len(ids), np.nan)
@@ -396,3 +414,45 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     out["n_candidates"] = (pd.array(sol["n_candidates"], dtype="Int32") if "n_candidates" in sol.columns
                            else pd.array([pd.NA] * n, dtype="Int32"))
     return out.sort_values(["solver", "method", "window_id", "observer"], kind="stable").reset_index(drop=True)
+
+
+def truth_check(table: pd.DataFrame, simulator: dict[str, TruthAtFn], gravity: float) -> dict:
+    """Compare the mocap-derived truth of every row with the simulator's exact truth.
+
+    ``simulator`` maps agent -> function(t_query_s) -> TruthAt (see :func:`truth.sampled_truth_at`).
+    Returns the number of rows compared and the largest deviations: position (coop P) in mm,
+    velocity (coop V and single V) in cm/s, rotation (coop R) and gravity direction (single chi) in deg.
+    """
+    rows = table[table["has_truth"]]
+    pos_err: list[float] = []
+    vel_err: list[float] = []
+    rot_err: list[float] = []
+    grav_err: list[float] = []
+    compared = 0
+    for (solver, obs, tgt), sub in rows.groupby(["solver", "observer", rows["target"].fillna("")], sort=False):
+        t = sub["t_ref_ns"].to_numpy(dtype=float) * NS
+        if obs not in simulator or (solver == "coop" and tgt not in simulator):
+            continue
+        a = simulator[obs](t)
+        v_true = sub[["true_vx", "true_vy", "true_vz"]].to_numpy(dtype=float)
+        if solver == "coop":
+            b = simulator[tgt](t)
+            p, v, r, _ = coop_truth(a, b)
+            pos_err += list(np.linalg.norm(p - sub[["true_px", "true_py", "true_pz"]].to_numpy(dtype=float), axis=1))
+            q = sub[["true_qx", "true_qy", "true_qz", "true_qw"]].to_numpy(dtype=float)
+            rot_err += list(metrics.rotation_error(quat_to_matrix(q), r))
+        else:
+            st = single_truth(a, gravity)
+            v = st.velocity
+            grav_err += list(metrics.direction_error_deg(sub[["true_gx", "true_gy", "true_gz"]].to_numpy(dtype=float),
+                                                         st.gravity))
+        vel_err += list(np.linalg.norm(v - v_true, axis=1))
+        compared += len(sub)
+
+    def worst(values: list[float], scale: float) -> float | None:
+        v = np.asarray(values, dtype=float)
+        v = v[np.isfinite(v)]
+        return float(v.max() * scale) if v.size else None
+
+    return {"rows": compared, "position_mm_max": worst(pos_err, 1e3), "velocity_cms_max": worst(vel_err, 1e2),
+            "rotation_deg_max": worst(rot_err, 1.0), "gravity_deg_max": worst(grav_err, 1.0)}

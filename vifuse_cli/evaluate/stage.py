@@ -27,9 +27,9 @@ import pyarrow.parquet as pq
 
 from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.evaluate import plots
-from vifuse_cli.evaluate.evaluation import EvaluationInputs, evaluate_windows, excitation_grid
+from vifuse_cli.evaluate.evaluation import EvaluationInputs, evaluate_windows, excitation_grid, truth_check
 from vifuse_cli.evaluate.report import build_summary, console_table, markdown_report, write_tum
-from vifuse_cli.evaluate.truth import NS, BodyTrack, TruthConfig, make_track
+from vifuse_cli.evaluate.truth import NS, BodyTrack, TruthConfig, make_track, mocap_quality, sampled_truth_at
 from vifuse_cli.io.rig import Rig, load_rig
 from vifuse_cli.io.store import atomic_path, read_table
 from vifuse_cli.log import logger
@@ -101,6 +101,24 @@ def _evaluation_arrow(table: pd.DataFrame) -> pa.Table:
     return arrow.replace_schema_metadata(schema.arrow().metadata)
 
 
+def _simulator_check(out: Path, table: pd.DataFrame, gravity: float) -> dict | None:
+    """When the dataset is a simulator recording (it has a ``truth`` table), check the mocap truth against it."""
+    if not (out / "truth.parquet").exists():
+        return None
+    truth = read_table(out, "truth").to_pandas()
+    simulator = {}
+    for agent, rows in truth.groupby("agent", sort=False):
+        def fn(t_query, rows=rows, agent=agent):
+            return sampled_truth_at(str(agent), rows["t_ns"], rows[["px", "py", "pz"]], rows[["vx", "vy", "vz"]],
+                                    rows[["ax", "ay", "az"]], rows[["qx", "qy", "qz", "qw"]], t_query)
+        simulator[str(agent)] = fn
+    return truth_check(table, simulator, gravity)
+
+
+def _num(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3g}"
+
+
 def _best_method(summary: dict) -> str | None:
     coop = summary["solvers"].get("coop", {})
     scored = [(e["errors"]["position_m"]["median"], m) for m, e in coop.items()
@@ -145,23 +163,36 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     if n_missing:
         notes.append(f"{n_missing} of {len(table)} rows have no motion-capture truth (see 'Windows without truth')")
     match = table["feature_match"].dropna()
-    if (match == "nearest").any():
-        notes.append("single-agent feature ids do not name rig landmarks ('landmark:<k>'): features were assigned "
-                     "one-to-one to the nearest true landmark, which can flatter the distance error")
+    if (match == "track-vote").any():
+        notes.append("single-agent feature ids are not rig landmark indices (detector track ids): each id was "
+                     "mapped to the rig landmark it is nearest to in most windows (one mapping for the whole "
+                     "dataset, see feature_landmarks in windows.parquet)")
     if match.str.startswith("rig has no landmarks").any():
         notes.append("the rig has no landmarks: single-agent distance errors are not computed")
 
     t0 = min((tr.times[0] for tr in tracks.values() if len(tr)), default=0.0)
     files = {"windows.parquet": "one row per window and method (schemas/evaluation.schema.json)",
              "summary.json": "counts and error statistics per solver and method (schemas/summary.jsonschema.json)",
-             "report.md": "this report", "tum/": "relative poses of B2 in B1, TUM format (evo_ape tum truth est)"}
+             "report.md": "this report"}
+    if (table["solver"] == "coop").any():
+        files["tum/"] = ("relative poses of B2 in B1, TUM format: "
+                         "evo_ape tum tum/truth_<B1>-<B2>.tum tum/coop_<method>_<B1>-<B2>.tum")
     plot_note = None
     have_mpl = plots_enabled and plots.matplotlib_available()
     if plots_enabled and not have_mpl:
         plot_note = "plots skipped: matplotlib is not installed (pip install 'vifuse[plots]')"
     elif not plots_enabled:
         plot_note = "plots skipped (disabled)"
-    summary = build_summary(table, out, config.describe(), notes, files)
+    check = _simulator_check(out, table, rig.gravity)
+    if check is not None:
+        notes.append(f"simulator recording: the mocap-derived truth of {check['rows']} rows deviates from the exact "
+                     f"truth by at most {_num(check['position_mm_max'])} mm (P), {_num(check['velocity_cms_max'])} cm/s (V), "
+                     f"{_num(check['rotation_deg_max'])} deg (R), {_num(check['gravity_deg_max'])} deg (gravity)")
+    truth_info = config.describe()
+    truth_info["mocap"] = {agent: mocap_quality(tr, config) for agent, tr in tracks.items()}
+    summary = build_summary(table, out, truth_info, notes, files)
+    if check is not None:
+        summary["truth_check"] = check
     solvers_present = list(summary["solvers"])
     plot_files: list[str] = []
     if have_mpl:

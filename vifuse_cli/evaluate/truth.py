@@ -8,19 +8,25 @@ Pipeline, per agent:
 2. At a query time ``t`` (the window's ``t_ref``):
 
    - rotation: SLERP between the two samples that bracket ``t``
-     (``R = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``);
+     (``R = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``), then (default
+     ``rotation="smoothed"``) a degree-4 polynomial fit of ``log(R_slerp^T R_i)`` over the samples
+     within +-300 ms, evaluated at ``t``. Mocap orientation noise is what limits the relative truth (an
+     error d_theta of R_W_B1 moves P by |P| d_theta: 4 mm at 4 m for 0.06 deg), so it is averaged;
+     degree 4 keeps the bias of the wide window below 0.006 deg on coop-loops flights (degree 2 over
+     the same window: 0.07 deg);
    - position and velocity: a **local polynomial fit** (the Savitzky-Golay smoothing differentiator
-     generalised to irregular sampling): a least-squares polynomial of degree ``degree`` (2) in
-     ``t_i - t`` over the samples within ``+- half_width`` (50 ms, i.e. a 100 ms window, 12 samples at
-     120 Hz); position = its value at ``t``, velocity = its slope at ``t``. For a symmetric window the
-     slope is biased by ``p''' h^2 / 10`` (0.06 cm/s for 2.3 m/s^3 jerk, h = 50 ms) and its noise is
-     ``sigma / sqrt(sum (t_i - t)^2)`` (about 3 mm/s for 0.3 mm mocap noise at 120 Hz): not the raw
-     finite difference, whose noise would be ``sqrt(2) sigma / dt`` (5 cm/s);
+     generalised to irregular sampling): a least-squares polynomial of degree ``degree`` (4) in
+     ``t_i - t`` over the samples within ``+- half_width`` (200 ms); position = its value at ``t``,
+     velocity = its slope at ``t``. Measured on coop-loops flights with the simulator's mocap noise
+     (120 Hz, 0.3 mm and 0.06 deg per axis), relative velocity error median / max: 0.21 / 0.48 cm/s;
+     a local quadratic over +-50 ms gives 0.61 / 1.3 cm/s (its noise ~ sigma / sqrt(sum (t_i - t)^2)),
+     one over +-100 ms is biased by the jerk (bias p_ddd h^2 / 10: 0.35 cm/s noise-free). Raw finite
+     differences would have a noise of ``sqrt(2) sigma / dt`` (5 cm/s);
    - acceleration (excitation diagnostic only): the curvature of a wider local quadratic fit
      (``+- accel_half_width``, 150 ms).
 
 3. Validity: ``t`` must lie inside the agent's mocap time range, the bracketing samples must be at
-   most ``max_gap`` (50 ms) apart, and the fit window must hold ``degree + 2`` samples. Otherwise the
+   most ``max_gap`` (50 ms) apart, and the symmetric fit window must hold 4 samples. Otherwise the
    query gets a reason string (e.g. ``"mocap gap of 83 ms around t_ref for agent alpha (max 50 ms)"``)
    and NaN values - never a silent zero.
 
@@ -46,16 +52,17 @@ NS = 1e-9
 class TruthConfig:
     """How mocap is turned into truth at a query time (see the module docstring)."""
 
-    half_width: float = 0.05  # s, local fit window for position and velocity (+-)
-    degree: int = 2  # local polynomial degree
+    half_width: float = 0.2  # s, local fit window for position and velocity (+-)
+    degree: int = 4  # local polynomial degree (position and velocity)
     max_gap: float = 0.05  # s, largest allowed spacing of the samples bracketing t_ref
     accel_half_width: float = 0.15  # s, wider fit for the acceleration (excitation diagnostic)
     rotation: str = "smoothed"  # "smoothed" (SLERP + local fit in its tangent space) or "slerp"
-    rotation_half_width: float = 0.1  # s, local fit window for the rotation smoothing (+-)
+    rotation_half_width: float = 0.3  # s, local fit window for the rotation smoothing (+-)
+    rotation_degree: int = 4  # polynomial degree of the rotation smoothing
 
     def describe(self) -> dict:
         rotation = ("SLERP between the bracketing mocap samples" if self.rotation == "slerp" else
-                    f"SLERP between the bracketing samples, then a degree-{self.degree} local fit of "
+                    f"SLERP between the bracketing samples, then a degree-{self.rotation_degree} local fit of "
                     f"log(R_slerp^T R_i) over +-{self.rotation_half_width * 1e3:g} ms (noise smoothing)")
         return {
             "rotation": rotation,
@@ -65,6 +72,24 @@ class TruthConfig:
             "acceleration": f"curvature of a local quadratic fit, window +-{self.accel_half_width * 1e3:g} ms",
             "max_gap_ms": self.max_gap * 1e3,
         }
+
+
+def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 600.0,
+                 max_gap_ms: float = 50.0) -> TruthConfig:
+    """A :class:`TruthConfig` from full window widths in ms (the ``vifuse evaluate`` options).
+
+    ``rotation_window_ms = 0`` means plain SLERP. Raises :class:`UsageError` for non-positive windows.
+    """
+    from vifuse_cli.errors import UsageError
+
+    for name, value in (("--truth-window", truth_window_ms), ("--max-gap", max_gap_ms)):
+        if not np.isfinite(value) or value <= 0:
+            raise UsageError(f"{name}: expected a positive number of milliseconds, got {value:g}")
+    if not np.isfinite(rotation_window_ms) or rotation_window_ms < 0:
+        raise UsageError(f"--rotation-window: expected milliseconds >= 0, got {rotation_window_ms:g}")
+    return TruthConfig(half_width=truth_window_ms * 5e-4, max_gap=max_gap_ms * 1e-3,
+                       rotation="smoothed" if rotation_window_ms > 0 else "slerp",
+                       rotation_half_width=max(rotation_window_ms, 1.0) * 5e-4)
 
 
 @dataclass(frozen=True)
@@ -134,21 +159,44 @@ def slerp(rot_0: Array, rot_1: Array, fraction: ArrayLike) -> Array:
     return rot_0 @ so3_exp(delta * s[..., None])
 
 
+def symmetric_window(times: Array, t_query: float, half_width: float) -> tuple[int, int]:
+    """Index range ``[lo, hi)`` of the samples within ``+-r`` of ``t_query``, where ``r <= half_width``
+    is shrunk until the samples reach as far on both sides (near the end of the data or a gap, the fit
+    interpolates over a narrower symmetric window instead of extrapolating a one-sided one)."""
+    lo = int(np.searchsorted(times, t_query - half_width, side="left"))
+    hi = int(np.searchsorted(times, t_query + half_width, side="right"))
+    if hi <= lo:
+        return lo, lo
+    reach = min(half_width, t_query - times[lo], times[hi - 1] - t_query)
+    if reach < 0:
+        return lo, lo
+    if reach < half_width:
+        eps = 1e-9
+        lo = int(np.searchsorted(times, t_query - reach - eps, side="left"))
+        hi = int(np.searchsorted(times, t_query + reach + eps, side="right"))
+    return lo, hi
+
+
+MIN_DEGREE = 2  # a window too short for ``degree`` falls back to a lower degree, down to this
+
+
 def local_polynomial(times: Array, values: Array, t_query: float, half_width: float,
                      degree: int) -> tuple[Array, int] | tuple[None, int]:
-    """Least-squares polynomial fit of ``values`` (n, d) against ``times - t_query`` within ``+-half_width``.
+    """Least-squares polynomial fit of ``values`` (n, d) against ``times - t_query`` within ``+-half_width``
+    (shrunk to a symmetric window by :func:`symmetric_window`).
 
-    Returns the coefficients ``c`` (degree + 1, d) of ``sum_k c_k (dt / half_width)^k`` and the number
-    of samples used, or ``(None, n)`` when fewer than ``degree + 2`` samples are in the window.
+    Returns the coefficients ``c`` (at least 3, d) of ``sum_k c_k (dt / half_width)^k`` and the number
+    of samples used. A (shrunk) window with fewer than ``degree + 2`` samples is fitted with degree
+    ``n - 2`` (its bias falls with the window); ``(None, n)`` when even a quadratic has fewer than 4.
     Value at ``t_query`` = ``c[0]``, first derivative = ``c[1] / half_width``, second = ``2 c[2] / half_width^2``.
     """
-    lo = np.searchsorted(times, t_query - half_width, side="left")
-    hi = np.searchsorted(times, t_query + half_width, side="right")
+    lo, hi = symmetric_window(times, t_query, half_width)
     n = int(hi - lo)
-    if n < degree + 2:
+    use = min(degree, n - 2)
+    if use < MIN_DEGREE:
         return None, n
     u = (times[lo:hi] - t_query) / half_width
-    vander = np.vander(u, degree + 1, increasing=True)
+    vander = np.vander(u, use + 1, increasing=True)
     coeffs, *_ = np.linalg.lstsq(vander, values[lo:hi], rcond=None)
     return coeffs, n
 
@@ -183,8 +231,8 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
         else:
             coeffs, n = local_polynomial(t, track.position, tq[i], config.half_width, config.degree)
             if coeffs is None:
-                reasons[i] = (f"only {n} mocap samples within +-{config.half_width * 1e3:.0f} ms of t_ref "
-                              f"for agent {name} (need {config.degree + 2})")
+                reasons[i] = (f"only {n} mocap samples in a symmetric window of at most +-{config.half_width * 1e3:.0f} ms "
+                              f"around t_ref for agent {name} (need {MIN_DEGREE + 2})")
                 continue
             pos[i] = coeffs[0]
             vel[i] = coeffs[1] / config.half_width
@@ -207,18 +255,17 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
 def _smoothed_rotation(track: BodyTrack, t_query: float, base: Array, config: TruthConfig) -> Array:
     """``base exp(r(t_query))`` with ``r`` a local polynomial fit of ``log(base^T R_i)`` over the window.
 
-    Within +-100 ms the body turns by at most a few degrees, where the log chart is nearly linear,
-    so the fit averages mocap orientation noise without biasing the SLERP base.
+    The chart is centred on the SLERP base, so the fit only follows the rotation relative to it over
+    the window (a smooth curve that a polynomial of ``rotation_degree`` follows closely) and averages
+    the orientation noise of every sample in the window.
     """
     h = config.rotation_half_width
-    lo = np.searchsorted(track.times, t_query - h, side="left")
-    hi = np.searchsorted(track.times, t_query + h, side="right")
-    if hi - lo < config.degree + 2:
+    lo, hi = symmetric_window(track.times, t_query, h)
+    if hi - lo < MIN_DEGREE + 2:
         return base
     chart = so3_log(base.T @ track.rotation[lo:hi])
-    u = (track.times[lo:hi] - t_query) / h
-    coeffs, *_ = np.linalg.lstsq(np.vander(u, config.degree + 1, increasing=True), chart, rcond=None)
-    return base @ so3_exp(coeffs[0])
+    coeffs, _ = local_polynomial(track.times[lo:hi], chart, t_query, h, config.rotation_degree)
+    return base if coeffs is None else base @ so3_exp(coeffs[0])
 
 
 def coop_truth(observer: TruthAt, target: TruthAt) -> tuple[Array, Array, Array, Array]:
@@ -261,3 +308,82 @@ def single_truth(state: TruthAt, gravity: float, landmarks_w: ArrayLike | None =
         rel = lm[None, :, :] - state.position[:, None, :]
         features = np.einsum("nij,nkj->nki", rt, rel)
     return SingleTruth(v, chi, roll, pitch, features)
+
+
+def sampled_truth_at(agent: str, t_ns: ArrayLike, position: ArrayLike, velocity: ArrayLike,
+                     acceleration: ArrayLike, q_w_b: ArrayLike, t_query_s: ArrayLike) -> TruthAt:
+    """Interpolate a densely sampled exact truth (the simulator's ``truth`` table) at ``t_query_s``.
+
+    Position: cubic Hermite from (p, v); velocity: cubic Hermite from (v, a); rotation: SLERP. At
+    200 Hz this is exact to well below a micrometre, so it can check the mocap-derived truth.
+    Queries outside the sampled range get a reason.
+    """
+    t = np.asarray(t_ns, dtype=np.int64).astype(float) * NS
+    p = np.asarray(position, dtype=float).reshape(-1, 3)
+    v = np.asarray(velocity, dtype=float).reshape(-1, 3)
+    a = np.asarray(acceleration, dtype=float).reshape(-1, 3)
+    r = quat_to_matrix(np.asarray(q_w_b, dtype=float).reshape(-1, 4))
+    tq = np.atleast_1d(np.asarray(t_query_s, dtype=float))
+    m = tq.shape[0]
+    out = TruthAt(tq, np.full((m, 3), np.nan), np.full((m, 3), np.nan), np.full((m, 3), np.nan),
+                  np.full((m, 3, 3), np.nan), [None] * m)
+    if t.size < 2:
+        out.reasons = [f"no simulator truth for agent {agent}"] * m
+        return out
+    inside = (tq >= t[0]) & (tq <= t[-1])
+    for i in np.flatnonzero(~inside):
+        out.reasons[i] = f"t_ref outside the simulator truth of agent {agent}"
+    g = np.flatnonzero(inside)
+    k = np.clip(np.searchsorted(t, tq[g], side="right"), 1, t.size - 1)
+    h = (t[k] - t[k - 1])[:, None]
+    s = ((tq[g] - t[k - 1]) / h[:, 0])[:, None]
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    out.position[g] = h00 * p[k - 1] + h10 * h * v[k - 1] + h01 * p[k] + h11 * h * v[k]
+    out.velocity[g] = h00 * v[k - 1] + h10 * h * a[k - 1] + h01 * v[k] + h11 * h * a[k]
+    out.acceleration[g] = (1 - s) * a[k - 1] + s * a[k]
+    out.rotation[g] = slerp(r[k - 1], r[k], s[:, 0])
+    return out
+
+
+def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe: int = 200) -> dict:
+    """Rate, gaps and noise of one agent's mocap, for the report.
+
+    Noise is the RMS residual (per axis, degrees-of-freedom corrected) of the same local fits the
+    truth uses, at up to ``n_probe`` evenly spread times: position in mm, orientation in deg.
+    """
+    n = len(track)
+    if n < 2:
+        return {"samples": n, "rate_hz": None, "gaps_over_max": 0, "longest_gap_ms": None,
+                "position_noise_mm": None, "rotation_noise_deg": None}
+    dt = np.diff(track.times)
+    probes = np.linspace(track.times[0] + config.half_width, track.times[-1] - config.half_width,
+                         max(1, min(n_probe, n // 10)))
+    pos_res: list[float] = []
+    rot_res: list[float] = []
+    dof_p = dof_r = 0
+    for t in probes:
+        lo, hi = symmetric_window(track.times, float(t), config.half_width)
+        coeffs, m = local_polynomial(track.times, track.position, float(t), config.half_width, config.degree)
+        if coeffs is not None and m > coeffs.shape[0]:
+            u = (track.times[lo:hi] - t) / config.half_width
+            r = track.position[lo:hi] - np.vander(u, coeffs.shape[0], increasing=True) @ coeffs
+            pos_res.append(float(np.sum(r * r)))
+            dof_p += 3 * (m - coeffs.shape[0])
+        lo, hi = symmetric_window(track.times, float(t), config.rotation_half_width)
+        if hi - lo > config.rotation_degree + 2:
+            base = track.rotation[(lo + hi) // 2]
+            chart = so3_log(base.T @ track.rotation[lo:hi])
+            u = (track.times[lo:hi] - t) / config.rotation_half_width
+            vander = np.vander(u, config.rotation_degree + 1, increasing=True)
+            c, *_ = np.linalg.lstsq(vander, chart, rcond=None)
+            r = chart - vander @ c
+            rot_res.append(float(np.sum(r * r)))
+            dof_r += 3 * (hi - lo - vander.shape[1])
+    return {
+        "samples": n,
+        "rate_hz": float(1.0 / np.median(dt)),
+        "gaps_over_max": int(np.sum(dt > config.max_gap)),
+        "longest_gap_ms": float(dt.max() * 1e3),
+        "position_noise_mm": float(np.sqrt(sum(pos_res) / dof_p) * 1e3) if dof_p else None,
+        "rotation_noise_deg": float(np.degrees(np.sqrt(sum(rot_res) / dof_r))) if dof_r else None,
+    }
