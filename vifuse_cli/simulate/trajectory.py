@@ -45,7 +45,7 @@ class DroneMotion:
     yaw_rate: float = 0.05  # rad/s (turn)
     t_static: float = 1.5  # s on the ground before take-off
     t_takeoff: float = 2.0  # s of smooth blend from the ground into the flight pattern
-    ground_height: float = 0.0
+    ground_height: float = 0.12  # m: body origin of a drone standing on its legs (tags clear of the floor)
 
 
 @dataclass
