@@ -225,6 +225,18 @@ def _has_cameras(ctx: RunContext) -> bool:
     return rig.bearings is None and any(a.camera is not None for a in rig.agents.values())
 
 
+def _has_landmark_bearings(out: Path) -> bool:
+    import pyarrow.compute as pc
+
+    from vifuse_cli.io.store import read_table, table_path
+
+    if not table_path(out, "bearings").exists():
+        return False
+    targets = read_table(out, "bearings", columns=["target", "status"])
+    landmark = pc.starts_with(targets["target"], "landmark:")
+    return bool(pc.any(pc.and_(landmark, pc.equal(targets["status"], "ok"))).as_py())
+
+
 def build_stages(ctx: RunContext) -> list[Stage]:
     """The stage list for this rig (what the rig allows: coop needs two agents, single needs landmarks)."""
     from vifuse_cli.detect import detect_dataset
@@ -249,12 +261,23 @@ def build_stages(ctx: RunContext) -> list[Stage]:
 
     w = c["window"]
 
+    def modes(_ctx: RunContext) -> list[str]:
+        """coop needs two agents; single needs bearings to static tags (landmark tracks)."""
+        found = []
+        if len(_dataset_rig(_ctx).agents) >= 2:
+            found.append("coop")
+        if _has_landmark_bearings(out):
+            found.append("single")
+        return found
+
     def run_window(_ctx: RunContext) -> None:
-        build_windows(out, length=w["length"], stride=w["stride"], mode="coop",
-                      sync_tolerance=w["sync_tolerance"], gyro_bias=w["gyro_bias"], at=w["at"])
+        for mode in modes(_ctx):
+            build_windows(out, length=w["length"], stride=w["stride"], mode=mode,
+                          sync_tolerance=w["sync_tolerance"], gyro_bias=w["gyro_bias"], at=w["at"])
 
     def run_solve(_ctx: RunContext) -> None:
-        solve_dataset(out, solver="coop", methods=c["solve"]["coop_methods"], workers=ctx.workers)
+        for mode in modes(_ctx):
+            solve_dataset(out, solver=mode, methods=c["solve"][f"{mode}_methods"], workers=ctx.workers)
 
     def run_evaluate(_ctx: RunContext) -> None:
         evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False)

@@ -180,6 +180,22 @@ def _pairs(names: list[str], cams: dict[tuple[str, str], BearingSeries]) -> list
     return pairs
 
 
+def _keep_other_mode(dataset: Path | str, mode: str, writer: TableWriter) -> None:
+    """Copy the existing windows of the other mode, batch by batch, so `--mode coop` and `--mode single`
+    runs add up in one table (as `solve --solver` does for solutions)."""
+    import pyarrow.dataset as ds
+
+    path = table_path(dataset, "windows")
+    if not path.exists():
+        return
+    old = ds.dataset(path, format="parquet")
+    if "mode" not in old.schema.names:
+        return
+    for batch in old.to_batches(filter=pc.field("mode") != mode, batch_size=256):
+        if batch.num_rows:
+            writer.write(batch)
+
+
 def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0, mode: str = "coop",
                   sync_tolerance: float = 0.005, gyro_bias: str = "static", at: str = "end",
                   accel_bias: str = "static", thresholds: Thresholds | None = None) -> Path:
@@ -244,6 +260,8 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     n_units = max(1, len(names) * (len(names) - 1) // 2) if mode == "coop" else len(names)
     progress = Progress("window", total=len(starts) * n_units)
     with TableWriter(dataset, "windows") as writer:
+        _keep_other_mode(dataset, mode, writer)
+
         def emit(row: dict) -> None:
             rows.append(row)
             counts[row["status"]] += 1
