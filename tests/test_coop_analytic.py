@@ -265,7 +265,7 @@ def test_collinear_bearings_are_degenerate() -> None:
     window, _ = make_window((d1, d2), two_cameras=False)
     sol = solve_analytic(window)
     assert sol.status != "ok", sol.status
-    assert any(word in sol.status for word in ("degenerate", "no relative acceleration")), sol.status
+    assert sol.status.startswith("collinear bearings: angular spread"), sol.status
 
 
 def test_cayley_rotation_is_a_rotation_matching_the_quaternion() -> None:
@@ -301,3 +301,47 @@ def test_noise_free_exact_on_shared_simulator(at: str, two_cameras: bool, lever_
         assert max(relative_errors(sol, truth)) < 1e-8
         assert sol.residual_rms_rad < 1e-8
         assert np.allclose(sol.extra["rot_a"] @ sol.extra["rot_a"].T, np.eye(3), atol=1e-12)
+
+
+def test_gross_outliers_give_an_inconsistent_status() -> None:
+    """A third of the camera-1 bearings replaced by random directions: no confident answer."""
+    rng = np.random.default_rng(12)
+    window, _ = make_window(pair(rng), sigma=np.radians(0.1), rng=rng)
+    bad = rng.random(len(window.cam1)) < 0.33
+    b = window.cam1.bearings.copy()
+    b[bad] = perturb(rng.normal(size=(int(bad.sum()), 3)), 0.0, rng)
+    window = dataclasses.replace(window, cam1=dataclasses.replace(window.cam1, bearings=b))
+    sol = solve_analytic(window)
+    assert sol.status.startswith("inconsistent: angular residual RMS"), sol.status
+    assert sol.extra["restarts"] > 0
+
+
+def test_vectorized_scale_signal_matches_coop_common() -> None:
+    """The batched Property 1 check is coop_common.scale_signal, window by window."""
+    from vifuse_cli.solvers import coop_analytic as ca
+    from vifuse_cli.solvers.coop_common import collinearity_signal, scale_signal
+
+    rng = np.random.default_rng(30)
+    windows = [make_window(pair(rng), two_cameras=bool(k % 2), lever_arms=bool(k % 3 == 0), sigma=1e-3,
+                           rng=rng, duration=2.0 + 0.3 * k)[0] for k in range(5)]
+    bt = ca._stack(windows)
+    xi, eta = rng.normal(size=(5, 3)) * 2, rng.normal(size=(5, 3))
+    rot = so3_exp(rng.normal(size=(5, 3)))
+    snr, signal = ca._scale_signals(bt, xi, eta, rot)
+    for k, w in enumerate(windows):
+        ref_snr, ref_signal = scale_signal(w, xi[k], eta[k], rot[k])
+        assert np.isclose(snr[k], ref_snr, rtol=1e-10) and np.isclose(signal[k], ref_signal, rtol=1e-10)
+    rows1, _, mu, _ = ca._linear_rows(bt)
+    col_snr, col_spread = ca._collinearity(mu, bt.ok1, bt.sig1)
+    for k, w in enumerate(windows):
+        ref_snr, ref_spread = collinearity_signal(mu[k][bt.ok1[k]], float(np.median(w.cam1.sigma_rad)))
+        assert np.isclose(col_snr[k], ref_snr, rtol=1e-8) and np.isclose(col_spread[k], ref_spread, rtol=1e-8)
+    values = rng.normal(size=(4, 7))
+    mask = rng.random((4, 7)) < 0.6
+    mask[0] = False
+    mask[1] = True
+    median = ca._masked_median(values, mask)
+    assert np.isnan(median[0])
+    for k in range(1, 4):
+        if mask[k].any():
+            assert np.isclose(median[k], np.median(values[k][mask[k]]))
