@@ -37,6 +37,7 @@ from vifuse_cli.solvers.coop_common import (
 )
 from vifuse_cli.solvers.problem import CoopWindow, Solution
 
+BATCH_CHUNK = 512  # windows per numpy pass in solve_linear_batch
 COND_MAX = 1e7  # equilibrated Sigma_Lin; beyond this the scale direction is numerically null (Property 1)
 
 
@@ -181,6 +182,12 @@ def solve_linear_batch(mu: Array, times: Array, u: Array, v: Array, nu_sync: Arr
     ``nu_sync``/``mu_sync`` (W, m, 3). Returns ``(xi_A, eta_A, R_A)`` (W,3), (W,3), (W,3,3) at tA,
     with R_A projected onto SO(3) and (xi_A, eta_A) re-solved with R_A fixed (unweighted).
     """
+    if mu.ndim == 3 and mu.shape[0] > BATCH_CHUNK:  # chunks keep the stacked systems in cache
+        parts = [solve_linear_batch(mu[k:k + BATCH_CHUNK], times[k:k + BATCH_CHUNK], u[k:k + BATCH_CHUNK],
+                                    v[k:k + BATCH_CHUNK], None if nu_sync is None else nu_sync[k:k + BATCH_CHUNK],
+                                    None if mu_sync is None else mu_sync[k:k + BATCH_CHUNK])
+                 for k in range(0, mu.shape[0], BATCH_CHUNK)]
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))  # type: ignore[return-value]
     a, b = linear_system(mu, times, u, v, nu_sync, mu_sync)
     theta, _ = scaled_lstsq(a, b, condition=False)
     raw = theta[..., 6:].reshape(theta.shape[:-1] + (3, 3))
