@@ -14,6 +14,7 @@ from vifuse_cli.evaluate.truth import (
     make_track,
     single_truth,
     slerp,
+    symmetric_window,
     truth_at,
 )
 from vifuse_cli.geometry import (
@@ -78,6 +79,8 @@ def test_local_polynomial_is_exact_on_quadratics():
     assert np.allclose(c[1] / 0.05, [2 - 10 * 0.4, 0.5 + 0.8], atol=1e-9)
     assert np.allclose(2 * c[2] / 0.05**2, [-10, 2], atol=1e-7)
     assert local_polynomial(t[:3], y[:3], 0.0, 0.05, 2)[0] is None
+    c4, _ = local_polynomial(t, y, 0.4, 0.05, 4)  # higher degree: still exact on a quadratic
+    assert np.allclose(c4[0], c[0], atol=1e-10) and np.allclose(c4[1], c[1], atol=1e-9)
 
 
 @pytest.mark.parametrize("rotation", ["slerp", "smoothed"])
@@ -122,6 +125,29 @@ def test_noisy_mocap_truth_within_1mm_005deg_1cms(flight):
     assert fd_err.max() > 2e-2
 
 
+def test_simulator_level_noise(flight):
+    """At the simulator's mocap noise (120 Hz, 0.3 mm and 0.06 deg per axis per sample) the velocity
+    truth stays within 1 cm/s everywhere; P and R are limited by the orientation noise of B1
+    (|P| d_theta): R within 0.05 deg in the median, P within 0.05 deg of arc (|dP| / |P|) in the median,
+    i.e. about 1 mm at 3-4 m, and a few mm / under 0.1 deg at worst."""
+    rng = np.random.default_rng(5)
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=3e-4, sigma_rotation_rad=1e-3, rng=rng)
+    tracks = _tracks(mocap)
+    tq = rng.uniform(4.0, 9.5, 200)
+    a, b = (truth_at(tracks[n], tq) for n in flight.names)
+    p, v, r, _ = coop_truth(a, b)
+    _, p_x, v_x, r_x = _exact(flight, tq)
+    p_err, v_err, r_err = np.linalg.norm(p - p_x, axis=1), np.linalg.norm(v - v_x, axis=1), rotation_error_deg(r, r_x)
+    assert v_err.max() < 1e-2
+    arc_deg = np.degrees(p_err / np.linalg.norm(p_x, axis=1))
+    assert np.median(arc_deg) < 0.05 and np.median(r_err) < 0.05
+    assert p_err.max() < 5e-3 and r_err.max() < 0.1
+    # the smoothing is what makes this possible: plain SLERP of the noisy samples is 2-3x worse
+    a_s, b_s = (truth_at(tracks[n], tq, TruthConfig(rotation="slerp")) for n in flight.names)
+    r_slerp = rotation_error_deg(coop_truth(a_s, b_s)[2], r_x)
+    assert np.median(r_slerp) > 2 * np.median(r_err)
+
+
 def test_single_agent_truth(flight):
     mocap = synthetic_mocap(flight, T_B_M, rate_hz=200.0)
     tracks = _tracks(mocap)
@@ -161,4 +187,32 @@ def test_gaps_range_and_missing_samples_give_reasons_not_values(flight):
     sparse = make_track("sparse", [0, 40_000_000, 80_000_000], np.zeros((3, 3)), np.tile([0, 0, 0, 1.0], (3, 1)),
                         np.eye(4))
     reason = truth_at(sparse, np.array([0.05])).reasons[0]
-    assert "only 3 mocap samples" in reason
+    assert "only 2 mocap samples" in reason
+
+
+def test_fit_window_shrinks_symmetrically_at_the_end_of_the_data(flight):
+    """t_ref 20 ms before the last mocap sample: the fit uses +-20 ms, not a one-sided 200 ms window."""
+    rng = np.random.default_rng(8)
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=1e-4, rng=rng, t_end=8.0)
+    tracks = _tracks(mocap)
+    tr = tracks[flight.names[0]]
+    tq = tr.times[-1] - np.array([0.02, 0.1, 0.5])
+    out = truth_at(tr, tq)
+    st = flight.state(tq)[flight.names[0]]
+    v_err = np.linalg.norm(out.velocity - st.velocity, axis=1)
+    assert out.valid.all() and v_err.max() < 0.05
+    lo, hi = symmetric_window(tr.times, float(tq[0]), 0.2)
+    assert tr.times[hi - 1] == tr.times[-1] and tr.times[lo] >= tq[0] - 0.02 - 1e-9
+    assert tr.times[lo - 1] < tq[0] - 0.02
+
+
+def test_mocap_quality_recovers_the_noise(flight):
+    from vifuse_cli.evaluate.truth import mocap_quality
+
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=3e-4, sigma_rotation_rad=1e-3,
+                            rng=np.random.default_rng(4), t_start=3.0)
+    tracks = _tracks(mocap)
+    q = mocap_quality(tracks[flight.names[0]])
+    assert q["rate_hz"] == pytest.approx(120.0, rel=1e-3) and q["gaps_over_max"] == 0
+    assert q["position_noise_mm"] == pytest.approx(0.3, rel=0.1)
+    assert q["rotation_noise_deg"] == pytest.approx(np.degrees(1e-3), rel=0.1)
