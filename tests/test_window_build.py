@@ -286,6 +286,13 @@ def test_single_agent_windows(tmp_path):
     summary = read_window_summary(tmp_path).to_pandas()
     assert set(summary["mode"]) == {"single"} and set(summary["observer"]) == set(flight.names)
     assert set(summary["bias_source_1"]) == {"gyro=zero;accel=zero"}
+    # a coop run afterwards keeps the single rows and both summaries
+    build_windows(tmp_path, length=2.0, stride=1.0, mode="coop")
+    both = read_window_summary(tmp_path).to_pandas()
+    assert set(both["mode"]) == {"single", "coop"}
+    assert (both["mode"] == "single").sum() == len(summary)
+    by_mode = json.loads((tmp_path / "manifest.json").read_text())["window"]["by_mode"]
+    assert set(by_mode) == {"single", "coop"} and by_mode["single"]["windows"] == len(summary)
 
 
 def test_one_camera_pair_swaps_observer_and_hover_has_no_excitation(tmp_path):

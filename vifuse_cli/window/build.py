@@ -294,6 +294,8 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     progress.close()
     out = table_path(dataset, "windows")
     manifest = _read_manifest(dataset)
+    old_window = manifest.get("window")
+    old_by_mode = old_window.get("by_mode", {}) if isinstance(old_window, dict) else {}
     manifest["window"] = {
         "parameters": {"length_s": length, "stride_s": stride, "mode": mode, "sync_tolerance_s": sync_tolerance,
                        "gyro_bias": gyro_bias, "accel_bias": accel_bias, "at": at},
@@ -311,6 +313,10 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         "thresholds": th.__dict__,
         "runtime_s": time.perf_counter() - started,
     }
+    # windows.parquet keeps the other mode's rows (see _keep_other_mode): keep its summary too
+    by_mode = dict(old_by_mode) if isinstance(old_by_mode, dict) else {}
+    by_mode[mode] = {k: manifest["window"][k] for k in ("parameters", "pairs", "windows", "status_counts")}
+    manifest["window"]["by_mode"] = by_mode
     write_json_atomic(dataset / "manifest.json", manifest)
     total = sum(counts.values())
     biases_used = "; ".join(f"{a}: gyro {biases[a].gyro_source}, accel {biases[a].accel_source}" for a in names)
