@@ -40,7 +40,8 @@ STATE_FILE = "stages.json"
 # the same table (a test keeps them equal); a --config file overrides any subset.
 STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "detect": {"enabled": True},
-    "window": {"length": 3.0, "stride": 1.0, "sync_tolerance": 0.005, "gyro_bias": "static", "at": "end"},
+    "window": {"length": 3.0, "stride": 1.0, "sync_tolerance": 0.005, "gyro_bias": "static", "accel_bias": "static",
+               "at": "end"},
     "solve": {"coop_methods": "all", "single_methods": "all"},
     "evaluate": {"methods": "all"},
     "executor": {"kind": "process", "workers": 0, "scheduler": ""},
@@ -273,7 +274,8 @@ def build_stages(ctx: RunContext) -> list[Stage]:
     def run_window(_ctx: RunContext) -> None:
         for mode in modes(_ctx):
             build_windows(out, length=w["length"], stride=w["stride"], mode=mode,
-                          sync_tolerance=w["sync_tolerance"], gyro_bias=w["gyro_bias"], at=w["at"])
+                          sync_tolerance=w["sync_tolerance"], gyro_bias=w["gyro_bias"],
+                          accel_bias=w["accel_bias"], at=w["at"])
 
     def run_solve(_ctx: RunContext) -> None:
         for mode in modes(_ctx):
