@@ -1,3 +1,4 @@
+# ruff: noqa: E402  (BLAS threads are pinned before numpy is imported)
 """coop-paper (BENCHMARKS.md): Martinelli, Oliva, Mourrain, RA-L 2019, section V-A, every method.
 
     /work/main/.venv/bin/python benchmarks/bench_coop_paper.py [--trials 300] [--seed 1]
@@ -14,7 +15,13 @@ the state is reported at the window start (the paper's unknowns xi_A, eta_A, R_A
 
 from __future__ import annotations
 
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # one BLAS thread: small matrices, shared machine
+
 import argparse
+import json
 import time
 
 import numpy as np
@@ -97,9 +104,7 @@ def trial_bound(trial: dict, length: float) -> np.ndarray:
     """CRB (coop_crb) of the state at the window start: 1 deg bearings + the per-sample IMU noise as
     densities (sigma * sqrt(dt)), propagated along the true trajectory on the 2 ms grid."""
     n = int(round(length / DT))
-    noise = ImuNoiseParams(gyro_noise_density=np.radians(0.1) * trial["imu_scale"] * np.sqrt(DT), gyro_random_walk=0.0,
-                           accel_noise_density=0.03 * trial["imu_scale"] * np.sqrt(DT), accel_random_walk=0.0,
-                           rate_hz=1 / DT)
+    noise = paper_noise(trial["imu_scale"])
     models = tuple(ImuErrorModel(np.arange(n + 1) * DT, a["c_true"][:n + 1],
                                  np.concatenate([a["accel_n"][:n], a["accel_n"][n - 1:n]]), noise)
                    for a in trial["agents"])
@@ -133,7 +138,14 @@ def window_from(trial: dict, length: float, exact: bool = False) -> CoopWindow:
     cam1 = CameraObservations(pre(idx), b1[:n], sig)
     cam2 = CameraObservations(pre(idx), b2[:n], sig)
     pairs = np.stack([np.arange(n), np.arange(n)], axis=1)
-    return CoopWindow(0, "agent1", "agent2", 0, 0, G, cam1, cam2, pairs, pre(np.array([0])))
+    noise = paper_noise(trial["imu_scale"])
+    return CoopWindow(0, "agent1", "agent2", 0, 0, G, cam1, cam2, pairs, pre(np.array([0])), noise, noise)
+
+
+def paper_noise(imu_scale: float) -> ImuNoiseParams:
+    """The per-sample IMU noise of the protocol as continuous densities (sigma * sqrt(dt)), no bias walk."""
+    return ImuNoiseParams(gyro_noise_density=np.radians(0.1) * imu_scale * np.sqrt(DT), gyro_random_walk=0.0,
+                          accel_noise_density=0.03 * imu_scale * np.sqrt(DT), accel_random_walk=0.0, rate_hz=1 / DT)
 
 
 def markdown(res: dict) -> str:
@@ -178,9 +190,23 @@ def markdown(res: dict) -> str:
                      f"{paper('speed_pct')} | {fmt(s['quaternion_pct'], 'mean')}{paper('orientation_pct')} | "
                      f"{s['median_runtime_us'] / 1e3:.2f} ms" + (f" ({p['runtime_ms']} ms)" if p else "") + " |")
     lines.append("")
-    if res.get("notes"):
-        lines += ["## Notes", ""] + [f"- {n}" for n in res["notes"]] + [""]
+    lines += ["## Notes", ""] + [f"- {n}" for n in NOTES + res.get("notes", [])] + [""]
     return "\n".join(lines)
+
+
+NOTES = [
+    "Far from the paper's figures, for every method, and the bound says why: with the protocol as written "
+    "(a fresh N(0, 1 m/s^2) acceleration every 2 ms) the acceleration averages out within each 0.2 s camera "
+    "period, the relative trajectory is almost a constant-velocity one, and the scale is barely observable "
+    "(MOM 2019 Property 1) from 1 deg bearings: the Cramer-Rao bound on the position error (table above) is "
+    "tens of percent, not the paper's 0.4%. The paper's simulation must differ from its text (e.g. a "
+    "smoother or larger acceleration); we report the protocol as written.",
+    "`ml` flags most windows `no relative acceleration` (scale signal-to-noise below 3, Property 1) instead of "
+    "returning a confident scale; the others return a number whose error is of the order of the scale itself.",
+    "Orientation error is reported both as 100 |q_hat - q| (our reading of the paper's relative orientation "
+    "error) and in degrees.",
+    "Runtimes are wall-clock medians on a machine shared by many sessions; see coop_speed.md.",
+]
 
 
 def main() -> None:
@@ -188,7 +214,14 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=300)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--bound-trials", type=int, default=100, help="first N trials also get a Cramer-Rao bound")
+    ap.add_argument("--markdown-only", action="store_true", help="rewrite coop_paper.md from coop_paper.json")
     args = ap.parse_args()
+    if args.markdown_only:
+        from bench_coop_common import RESULTS
+
+        res = json.loads((RESULTS / "coop_paper.json").read_text())
+        write_results("coop_paper", res, markdown(res))
+        return
     trials = 4 if SMOKE else args.trials
     lengths = (1.0, 4.0) if SMOKE else (0.4, 0.8, 1.2, 1.6, 2.0, 3.0, 4.0)
     methods = list(coop_methods())

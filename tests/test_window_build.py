@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -285,6 +286,13 @@ def test_single_agent_windows(tmp_path):
     summary = read_window_summary(tmp_path).to_pandas()
     assert set(summary["mode"]) == {"single"} and set(summary["observer"]) == set(flight.names)
     assert set(summary["bias_source_1"]) == {"gyro=zero;accel=zero"}
+    # a coop run afterwards keeps the single rows and both summaries
+    build_windows(tmp_path, length=2.0, stride=1.0, mode="coop")
+    both = read_window_summary(tmp_path).to_pandas()
+    assert set(both["mode"]) == {"single", "coop"}
+    assert (both["mode"] == "single").sum() == len(summary)
+    by_mode = json.loads((tmp_path / "manifest.json").read_text())["window"]["by_mode"]
+    assert set(by_mode) == {"single", "coop"} and by_mode["single"]["windows"] == len(summary)
 
 
 def test_one_camera_pair_swaps_observer_and_hover_has_no_excitation(tmp_path):
@@ -326,8 +334,12 @@ def test_cli_window_and_user_errors(tmp_path):
     rng = np.random.default_rng(9)
     flight = random_flight(rng, duration=6.0)
     make_dataset(tmp_path / "ds", flight)
+    (tmp_path / "ds" / "manifest.json").write_text(json.dumps({"ingest": {"agents": 2}}))
     ok = run_cli("window", tmp_path / "ds", "--length", "2", "--stride", "1")
     assert ok.returncode == 0, ok.stderr
+    assert "window: 4 coop rows" in ok.stderr
+    manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert manifest["ingest"] == {"agents": 2} and manifest["window"]["parameters"]["length_s"] == 2.0
     assert store.read_table(tmp_path / "ds", "windows").num_rows == 4  # starts 0..3 s: the IMU ends at 5.995 s
     assert_user_error(run_cli("window", tmp_path / "ds", "--gyro-bias", "1,2"), 2, "--gyro-bias")
     # the same errors in-process (a subprocess per case is slow on a shared machine)
@@ -371,3 +383,11 @@ def test_single_reader_round_trip_is_exact(tmp_path):
     assert back.feature_ids == ("11", "7", "9") and np.array_equal(back.feature_index, w1.feature_index)
     assert np.array_equal(back.bearings, w1.bearings) and np.array_equal(back.camera_centre, CAMERA_CENTRE)
     assert back.diagnostics["clock_offset_1_ns"] == 5 and back.status == aw.diagnostics["status"]
+
+
+def test_per_agent_clock_without_mocap_is_a_dataset_error(tmp_path):
+    flight = random_flight(np.random.default_rng(10), duration=5.0)
+    make_dataset(tmp_path, flight, clock="per-agent")
+    shutil.rmtree(tmp_path / "mocap.parquet")
+    with pytest.raises(DatasetError, match="per-agent needs the mocap table"):
+        build_windows(tmp_path, length=2.0)

@@ -2,6 +2,9 @@
 
 Notation and equations are those of :mod:`vifuse_cli.solvers.problem` (DESIGN.md, "The cooperative
 equations"); unknowns are the window-start state ``xi_A, eta_A`` (in N1) and ``R_A = R_B1_B2(tA)``.
+The paper's own text was not available here: the reduction below follows the issue's description of
+A (QR elimination, quaternion with scalar part 1, three quadrics, all real roots, least residual,
+refinement); where a choice had to be made it is stated, with the reason.
 
 Derivation (paper's equation numbers in brackets)
 --------------------------------------------------
@@ -12,32 +15,49 @@ Derivation (paper's equation numbers in brackets)
    vanish when both are zero). ``lambda_j`` is eliminated by the two rows ``T_j^T`` of an orthonormal
    basis of the plane orthogonal to ``mu_j`` (rank-exact version of ``[mu_j]x``). A synchronized pair
    (camera-2 bearing ``b'_j``, ``nu_j = C_2(t_j) b'_j``) gives ``R_A nu_j = -mu_i`` [eq. (9)], three
-   rows in the 9 entries ``r = vec(R_A)`` (exact only without lever arms; the refinement below uses
-   the exact model). Rows are whitened: camera-1 rows by ``1 / (sigma_j lambda_j)`` (angles, not
-   metres: the unweighted system collapses toward zero scale, DESIGN.md pitfalls), with
-   ``lambda_j`` from a first unweighted pass; pair rows by ``1 / sqrt(sigma_i^2 + sigma_j^2)``.
+   rows in the 9 entries ``r = vec(R_A)`` (exact only without lever arms; the refinement uses the exact
+   model). Rows are whitened by ``1 / sigma`` (pairs: ``1 / sqrt(sigma_i^2 + sigma_j^2)``); camera-1
+   rows are in metres, so stage 2 below also divides them by ``lambda_j`` (angles, not metres: the
+   metric system is pulled toward a small scale, DESIGN.md pitfalls).
 2. **Elimination by QR.** With the unknowns ordered ``(xi_A, eta_A, r, 1)``, the QR factorization of
    the weighted matrix ``[A_x, A_r, -b]`` leaves in rows 6..15 of its triangular factor the cost over
    ``r`` with ``xi_A, eta_A`` minimized out: ``J(r) = |R_22 [r; 1]|^2``; ``xi_A, eta_A`` follow by back
    substitution. The unconstrained minimizer (the closed form C) projected onto SO(3) is ``R_0``.
-3. **Quaternion chart** [Section IV]. ``R_A = R_0 R(q)`` with the quaternion ``(1, q)`` (scalar part
+3. **Quaternion chart** [Section IV]. ``R_A = R_c R(q)`` with the quaternion ``(1, q)`` (scalar part
    fixed to one, the Cayley/Gibbs chart): ``(1 + |q|^2) R(q) = (1 - |q|^2) I + 2 q q^T + 2 [q]x``.
-   Centring the chart at ``R_0`` keeps the solution far from the chart's singular set (rotations by
-   180 deg relative to ``R_0``): this is the chart change near 180 deg, made always. Multiplying by
-   ``s = 1 + |q|^2``, ``s [vec R(q); 1] = L v(q)`` with ``v(q)`` the 10 monomials of degree <= 2
-   (``L`` a fixed invertible 10 x 10), so every residual becomes a quadratic ``E v(q)`` with
-   ``E = R_22 blockdiag(kron(R_0, I), 1) L`` and ``J = v^T H v / s^2``, ``H = E^T E``.
-4. **Three quadratics in three unknowns.** The first-order optimality of the cost linearized at the
-   chart centre, ``Dv(0)^T H v(q) = 0``, i.e. rows ``q_1, q_2, q_3`` of ``H v(q) = 0``: three quadrics.
-   Noise-free every residual vanishes at the truth (``E v(q*) = 0``), so ``q*`` is an exact root; with
-   noise the root differs from the constrained least-squares minimizer only to second order (the
-   linearization error times the residual). Solved by :mod:`polysolve` (degree-4 Macaulay matrix,
-   8 solutions), all real (and near-real) roots kept.
-5. **Selection and refinement.** The candidate of least residual over *all* equations,
-   ``J(q) = |E v(q)|^2 / s^2``, is chosen; then Gauss-Newton (Levenberg-Marquardt safeguarded) on
-   the angular residuals of every bearing of both cameras at their own times, with the lever arms,
-   over ``(xi_A, eta_A, R_A)`` (``R_A <- R_A exp([delta]x)``). The reported state is at ``t_ref``
-   (:func:`problem.coop_state_at_reference`), with the Gauss-Newton covariance.
+   The chart is centred at a current estimate ``R_c`` (first ``R_0``), which keeps the solution far
+   from the chart's singular set (rotations by 180 deg relative to ``R_c``): this is the chart change
+   near 180 deg, made always. Multiplying by ``s = 1 + |q|^2``, ``s [vec R(q); 1] = L v(q)`` with
+   ``v(q)`` the 10 monomials of degree <= 2 (``L`` a fixed invertible 10 x 10), so every residual
+   becomes a quadratic ``E v(q)``, ``E = R_22 blockdiag(kron(R_c, I), 1) L``, and the cost is
+   ``J = v^T H v / s^2`` with ``H = E^T E`` (a 10 x 10 matrix: all the window's data).
+4. **Three quadratics in three unknowns.** The exact stationarity of ``J`` is of degree 3. We take the
+   first-order optimality of the cost with the Jacobian of ``v`` frozen at the chart centre,
+   ``Dv(0)^T H v(q) = 0``, i.e. rows ``q_1, q_2, q_3`` of ``H v(q) = 0``: three quadrics. Noise-free
+   every residual vanishes at the truth (``E v(q*) = 0``), so ``q*`` is an exact root in any chart;
+   with noise the root near the minimizer is displaced by the linearization error times the residual
+   (second order when the centre is close). Solved by :mod:`polysolve` (degree-4 Macaulay matrix,
+   8 solutions); all real and near-real roots are candidates, the one of least residual over *all*
+   equations, ``J(q) = |E v(q)|^2 / s^2`` (the centre itself included, so the cost never increases),
+   is kept and the chart re-centred on it while it moves by more than ``RECENTRE_TOLERANCE``.
+   Where the first root lands more than ``MULTI_START_ANGLE_DEG`` from ``R_0`` (a poor closed form,
+   typical with one camera) or none is real, the charts at ``R_0`` turned by 180 deg about each axis
+   are solved too (their union covers SO(3)).
+5. **Two weightings.** Stage 1 uses unit depths; stage 2 re-weights the camera-1 rows by
+   ``1 / lambda_j`` from stage 1 (new QR) and solves the three quadrics again. ``xi_A, eta_A`` for the
+   chosen ``R_A`` come from ``DEPTH_REWEIGHTINGS`` re-weighted solves (angle-like, no scale pull).
+6. **Refinement.** Levenberg-Marquardt on all bearings of both cameras at their own times, with the
+   lever arms, over ``(xi_A, eta_A, R_A)`` (``R_A <- R_A exp([delta]x)``); residual ``(u - b) / sigma``
+   per bearing (chordal: the angle for small errors, and no spurious minimum with a ray behind the
+   camera). When the final angular RMS exceeds ``RETRY_RMS_SIGMA`` sigmas, it restarts from every
+   other real root, the half-turn charts of ``R_0`` and the half turns of the result, keeping the least
+   cost. The state is reported at ``t_ref`` (:func:`problem.coop_state_at_reference`) with the
+   Gauss-Newton covariance; :func:`_scale_signals` adds the Property 1 check of :func:`coop_common.finish` (vectorized).
+
+Statuses other than ``ok`` (with the number behind them): ``too few bearings``, ``no relative
+acceleration`` (Property 1), ``collinear bearings`` (camera-1 rays along one line),
+``degenerate: condition number`` (refinement Jacobian, columns normalized), ``degenerate: ... behind
+the camera`` and ``inconsistent: angular residual RMS`` (above ``INCONSISTENT_RMS_SIGMA`` sigmas).
 
 Covariance order: ``(P, V, phi)`` at ``t_ref`` with ``R = R_hat exp([phi]x)`` (phi in B2 at t_ref).
 """
@@ -53,14 +73,18 @@ from numpy.typing import NDArray
 
 from vifuse_cli.geometry import hat, project_to_so3, so3_exp
 from vifuse_cli.solvers import polysolve
-from vifuse_cli.solvers.coop_common import count_status, finish
+from vifuse_cli.solvers.coop_common import (
+    COLLINEAR_SNR_MIN,
+    SCALE_SNR_MIN,
+    count_status,
+)
 from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
 
 Array = NDArray[np.float64]
 
 METHOD = "analytic"
 #: bearing sigmas are floored here (noise-free simulations may give 0)
-MIN_SIGMA_RAD = 1e-9
+MIN_SIGMA_RAD = 1e-12
 #: besides coop_common.MIN_BEARINGS (both cameras): xi_A, eta_A need camera-1 bearings
 MIN_CAMERA1_BEARINGS = 3
 #: Jacobian condition number (columns normalized) above which the window is called degenerate
@@ -138,6 +162,8 @@ class _Batch:
     pair2: NDArray[np.int64]
     okp: NDArray[np.bool_]
     lever_arms: NDArray[np.bool_]
+    lever_c1: Array   # (B, 3) camera-1 centre in B1
+    lever_s2: Array   # (B, 3) mean target tag of camera 1, in B2
 
 
 def _stack(windows: Sequence[CoopWindow]) -> _Batch:
@@ -159,6 +185,7 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
     pair1, pair2 = np.zeros((nb, ns), dtype=np.int64), np.zeros((nb, ns), dtype=np.int64)
     okp = np.zeros((nb, ns), dtype=bool)
     lever = np.zeros(nb, dtype=bool)
+    lever_c1, lever_s2 = np.zeros((nb, 3)), np.zeros((nb, 3))
     for k, w in enumerate(windows):
         cam = w.cam1
         imu = cam.imu
@@ -166,6 +193,7 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
         m = len(cam)
         s2 = np.mean(cam.target_tags, axis=0) if len(cam.target_tags) else np.zeros(3)
         c1 = np.asarray(cam.camera_centre, dtype=float)
+        lever_c1[k], lever_s2[k] = c1, s2
         t1[k, :m], c11[k, :m], c21[k, :m] = imu.times, imu.rot_1, imu.rot_2
         w11[k, :m] = imu.beta_1 + imu.rot_1 @ c1
         w21[k, :m] = imu.beta_2 + imu.rot_2 @ s2
@@ -195,7 +223,15 @@ def _stack(windows: Sequence[CoopWindow]) -> _Batch:
     b1 = b1 / np.linalg.norm(b1, axis=-1, keepdims=True)
     b2 = b2 / np.linalg.norm(b2, axis=-1, keepdims=True)
     return _Batch(nb, t1, c11, c21, w11, w21, b1, sig1, ok1, t2, c12, c22, w12, w22, b2, sig2, ok2,
-                  pair1, pair2, okp, lever)
+                  pair1, pair2, okp, lever, lever_c1, lever_s2)
+
+
+def _take_batch(bt: _Batch, idx: NDArray[np.int64]) -> _Batch:
+    """The windows ``idx`` (repetitions allowed) of a stacked batch."""
+    values = {f: (getattr(bt, f)[idx] if isinstance(getattr(bt, f), np.ndarray) else getattr(bt, f))
+              for f in bt.__dataclass_fields__}
+    values["n_windows"] = len(idx)
+    return _Batch(**values)
 
 
 def _linear_rows(bt: _Batch) -> tuple[Array, Array, Array, Array]:
@@ -287,20 +323,17 @@ class _Observations:
     w1: Array
     w2: Array
     bearing: Array
-    basis: Array     # (2, 3, B, N) tangent basis of the measured bearing
     weight: Array    # (B, N): 1 / sigma, 0 for padding
 
     @classmethod
     def build(cls, rot: Array, times: Array, w1: Array, w2: Array, bearing: Array, sigma: Array,
               ok: NDArray[np.bool_]) -> _Observations:
-        basis = tangent_basis(bearing)  # (B, N, 3, 2)
         return cls(np.ascontiguousarray(rot.transpose(2, 3, 0, 1)), times,
                    np.ascontiguousarray(w1.transpose(2, 0, 1)), np.ascontiguousarray(w2.transpose(2, 0, 1)),
-                   np.ascontiguousarray(bearing.transpose(2, 0, 1)),
-                   np.ascontiguousarray(basis.transpose(3, 2, 0, 1)), np.where(ok, 1.0 / sigma, 0.0))
+                   np.ascontiguousarray(bearing.transpose(2, 0, 1)), np.where(ok, 1.0 / sigma, 0.0))
 
 
-_OBS_FIELDS = ("rot", "times", "w1", "w2", "bearing", "basis", "weight")
+_OBS_FIELDS = ("rot", "times", "w1", "w2", "bearing", "weight")
 
 
 def _observations(bt: _Batch) -> list[_Observations]:
@@ -314,13 +347,66 @@ def _observations(bt: _Batch) -> list[_Observations]:
 DEPTH_REWEIGHTINGS = 3
 
 
+def _masked_median(values: Array, mask: NDArray[np.bool_]) -> Array:
+    """Per-row median of ``values[b][mask[b]]`` (B, N) -> (B,) as np.median; NaN for an empty row."""
+    ordered = np.sort(np.where(mask, values, np.inf), axis=1)
+    count = mask.sum(axis=1)
+    rows = np.arange(len(values))
+    low = ordered[rows, np.maximum(count - 1, 0) // 2]
+    high = ordered[rows, np.maximum(count, 1) // 2 - (count == 0)]
+    with np.errstate(invalid="ignore"):
+        middle = np.where(count % 2 == 1, low, 0.5 * (low + high))
+    return np.where(count > 0, middle, np.nan)
+
+
+def _collinearity(mu: Array, ok: NDArray[np.bool_], sigma: Array) -> tuple[Array, Array]:
+    """Vectorized :func:`coop_common.collinearity_signal` of the camera-1 rays mu (B, N, 3)."""
+    n = ok.sum(axis=1)
+    m = np.where(ok[..., None], mu, 0.0)
+    second = np.swapaxes(m, 1, 2) @ m / np.maximum(n, 1)[:, None, None]
+    spread = np.sqrt(np.maximum(np.linalg.eigvalsh(second)[:, 1], 0.0))
+    spread = np.where(n >= 2, spread, 0.0)
+    return spread * np.sqrt(n) / np.maximum(_masked_median(sigma, ok), 1e-12), spread
+
+
+def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array]:
+    """Vectorized :func:`coop_common.scale_signal` (Property 1): (signal-to-noise, signal in rad), (B,).
+
+    ``d(t) = R_A beta_2 - beta_1`` at the camera-1 times minus its least-squares affine fit in t; its
+    RMS over the mean camera-1 ray length, divided by ``median(sigma_1) / sqrt(n_1 + n_2)``.
+    """
+    beta1 = bt.w1_1 - np.einsum("bnij,bj->bni", bt.c1_1, bt.lever_c1)
+    beta2 = bt.w2_1 - np.einsum("bnij,bj->bni", bt.c2_1, bt.lever_s2)
+    disp = np.einsum("bij,bnj->bni", rot, beta2) - beta1
+    ok = bt.ok1
+    m = ok.astype(float)
+    t = bt.t1
+    # affine fit per window (normal equations of [1, t], masked)
+    s0, s1, s2 = m.sum(1), (m * t).sum(1), (m * t * t).sum(1)
+    det = s0 * s2 - s1 * s1
+    safe = np.where(np.abs(det) > 1e-300, det, 1.0)
+    y0 = np.einsum("bn,bni->bi", m, disp)
+    y1 = np.einsum("bn,bni->bi", m * t, disp)
+    a0 = (s2[:, None] * y0 - s1[:, None] * y1) / safe[:, None]
+    a1 = (s0[:, None] * y1 - s1[:, None] * y0) / safe[:, None]
+    resid = disp - a0[:, None] - a1[:, None] * t[..., None]
+    rms = np.sqrt(np.sum(m[..., None] * resid**2, axis=(1, 2)) / np.maximum(s0, 1))
+    rms = np.where(s0 >= 3, rms, 0.0)
+    ray = xi[:, None] + eta[:, None] * t[..., None] + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1
+    mean_dist = np.sum(m * np.linalg.norm(ray, axis=-1), axis=1) / np.maximum(s0, 1)
+    signal = rms / np.maximum(mean_dist, 1e-12)
+    n = ok.sum(1) + (bt.ok2.sum(1) if bt.ok2.shape[1] else 0)
+    sigma = _masked_median(bt.sig1, ok)
+    noise = np.maximum(sigma, 1e-12) / np.sqrt(np.maximum(n, 1))
+    return signal / noise, signal
+
+
 def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
     """lambda_j = mu_j . (xi_A + eta_A t_j + R_A w2_j - w1_j), clipped to >= 0.1 x their median."""
     ray = (lin[:, None, 0:3] + lin[:, None, 3:6] * bt.t1[..., None]
            + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1)
     depth = np.abs(np.sum(ray * mu, axis=-1))
-    masked = np.where(bt.ok1 & np.isfinite(depth), depth, np.nan)
-    typical = np.nanmedian(np.where(bt.ok1.any(axis=1, keepdims=True), masked, 1.0), axis=1)
+    typical = _masked_median(depth, bt.ok1 & np.isfinite(depth))
     typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
     depth = np.where(np.isfinite(depth), depth, typical[:, None])
     return np.clip(depth, 0.1 * typical[:, None], None)
@@ -346,12 +432,13 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
 
 
 def _predict(obs: list[_Observations], xi: Array, eta: Array, rot: Array, jacobian: bool):
-    """Whitened angular residuals (B, K) of all bearings, Jacobians (B, 9, K) over (xi, eta, delta).
+    """Whitened residuals (B, 3N) of all bearings, Jacobians (B, 9, 3N) over (xi, eta, delta).
 
     Camera 1 predicts ``d = C_1^T (xi + eta t + R w2 - w1)`` in B1; camera 2
     ``d = -C_2^T (R^T (xi + eta t - w1) + w2)`` in B2 (``R <- R exp([delta]x)``). The residual is the
-    predicted unit vector in the tangent basis of the measured bearing (about the angle, in rad).
-    Also returns the exact angles (B, N_total), the validity mask and the behind-the-camera mask.
+    chordal difference ``u - b`` of the predicted and measured unit vectors (norm ``2 sin(angle/2)``,
+    the angle for small errors, and still increasing for a ray behind the camera, unlike a tangent-
+    plane projection). Also returns the exact angles (B, N_total), the validity mask and the behind-the-camera mask.
     """
     nb = xi.shape[0]
     xs, es = xi.T[:, :, None], eta.T[:, :, None]
@@ -365,17 +452,17 @@ def _predict(obs: list[_Observations], xi: Array, eta: Array, rot: Array, jacobi
             d = -_mtv(ob.rot, a + ob.w2)
         norm = np.sqrt(_dot(d, d))
         u = d / np.maximum(norm, 1e-300)
-        proj = np.stack([_dot(ob.basis[0], u), _dot(ob.basis[1], u)])  # (2, B, N)
-        res_parts.append((proj * ob.weight).transpose(1, 0, 2).reshape(nb, -1))
+        res_parts.append(((u - ob.bearing) * ob.weight).transpose(1, 0, 2).reshape(nb, -1))
         cosine = _dot(u, ob.bearing)
         angles.append(np.arctan2(np.sqrt(np.maximum(_dot(*(2 * [_cross(u, ob.bearing)])), 0.0)), cosine))
         valid.append(ob.weight > 0)
         behind.append((cosine < 0) & (ob.weight > 0))
         if jacobian:
-            jac = np.empty((2, 9) + d.shape[1:])
+            jac = np.empty((3, 9) + d.shape[1:])
             scale = ob.weight / np.maximum(norm, 1e-300)
-            for k in range(2):
-                g = (ob.basis[k] - proj[k] * u) * scale  # d e_k / d d
+            for k in range(3):
+                g = -u[k] * u * scale  # d u_k / d d = (e_k - u_k u) / |d|
+                g[k] += scale
                 m = _mv(ob.rot, g)
                 if cam == 0:
                     jac[k, 0:3] = m
@@ -447,11 +534,16 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
 
 
 #: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights), at most
-CHART_ITERATIONS = (2, 1)
+CHART_ITERATIONS = (1, 2)
 #: re-centre a window's chart again only if its best candidate moved it by more than this (|q| ~ angle/2)
 RECENTRE_TOLERANCE = 3e-3
 #: multi-chart start when the first chart's best root is farther than this from R_0 (or none is real)
 MULTI_START_ANGLE_DEG = 30.0
+#: restart the refinement from other candidates when its angular RMS exceeds this many sigmas
+#: (at the optimum it is about sqrt(2) sigma)
+RETRY_RMS_SIGMA = 3.0
+#: ... and call the window inconsistent when it still exceeds this many sigmas after the restarts
+INCONSISTENT_RMS_SIGMA = 10.0
 #: stage-2 passes (depths -> weights -> QR -> three quadrics)
 STAGE2_REWEIGHTINGS = 1
 _HALF_TURNS = np.stack([np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
@@ -464,7 +556,8 @@ def _cost_at(r_factor: Array, rot: Array) -> Array:
     return np.sum(np.einsum("bij,bj->bi", r_factor[:, 6:16, 6:16], aug) ** 2, axis=1)
 
 
-def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Array, Array, NDArray]:
+def _analytic_stage(r_factor: Array, centre: Array,
+                    iterations: int) -> tuple[Array, Array, NDArray, Array]:
     """Steps 3-5 of the module docstring, with the chart re-centred on the best candidate.
 
     Each iteration builds the three quadrics in the chart centred at ``centre``, solves them with
@@ -472,13 +565,14 @@ def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Ar
     centre itself (so the cost never increases), and moves the centre to the best. Noise-free the
     truth is a root in any chart; with noise the re-centring removes the linearization error of the
     first chart (a far-off closed-form ``R_0``, typical with one camera). Returns the rotation
-    (B, 3, 3), the candidate costs of the last iteration (B, 8; inf for non-real roots) and whether
-    any real root was found there.
+    (B, 3, 3), the candidate costs of the last iteration (B, 8; inf for non-real roots), whether
+    any real root was found there, and the candidates' rotations (B, 8, 3, 3).
     """
     nb = r_factor.shape[0]
     costs = np.full((nb, 8), np.inf)
     has_root = np.zeros(nb, dtype=bool)
     centre = centre.copy()
+    candidates = np.broadcast_to(np.eye(3), (nb, 8, 3, 3)).copy()
     todo = np.arange(nb)
     for _ in range(iterations):
         if not todo.size:
@@ -497,6 +591,7 @@ def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Ar
         resid = np.einsum("bij,bkj->bki", e_mat, _monomials(cand))
         cost = np.where(usable, np.sum(resid**2, axis=-1) / (1.0 + np.sum(cand**2, axis=-1)) ** 2, np.inf)
         costs[todo] = cost
+        candidates[todo] = centre[todo, None] @ cayley_rotation(cand)
         has_root[todo] = usable.any(axis=1)
         best = np.argmin(cost, axis=1)
         centre_cost = np.sum(e_mat[:, :, 0] ** 2, axis=-1)  # q = 0
@@ -506,14 +601,14 @@ def _analytic_stage(r_factor: Array, centre: Array, iterations: int) -> tuple[Ar
         # a move of |q| ~ angle / 2 leaves a linearization error of order |q|^2: below the tolerance
         # the refinement takes over; only the windows that moved more are solved again
         todo = todo[np.linalg.norm(q_best, axis=1) >= RECENTRE_TOLERANCE]
-    return centre, costs, has_root
+    return centre, costs, has_root, candidates
 
 
 def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     """Method A for many windows at once (numpy-vectorized over windows); see the module docstring.
 
     Windows of different sizes are padded (padding has zero weight). Returns one :class:`Solution`
-    per window, in order, built by :func:`coop_common.finish` (shared statuses: "too few bearings",
+    per window, in order, as :func:`coop_common.finish` builds them (shared statuses: "too few bearings",
     "no relative acceleration ... (Property 1)"; plus "degenerate: condition number ..." when the
     Jacobian of the refinement is rank deficient). ``extra`` holds ``xi_a, eta_a, rot_a`` (the
     window-start state, for ``ml``), ``candidate_count``, ``unrefined`` (P, V, R before the
@@ -565,25 +660,25 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # first chart: centred at the closed form R_0. Where the best root lies far from R_0 (R_0 was poor,
     # typical with one camera) or there is no real root, also try the charts centred at R_0 turned by
     # 180 deg about each axis (their union covers SO(3) well) and keep the least cost.
-    rot_a, _, found = _analytic_stage(r_factor, rot0, 1)
+    rot_a, _, found, _ = _analytic_stage(r_factor, rot0, 1)
     cos_moved = (np.trace(np.swapaxes(rot0, 1, 2) @ rot_a, axis1=1, axis2=2) - 1.0) / 2.0
     retry = np.flatnonzero(~found | (cos_moved < np.cos(np.radians(MULTI_START_ANGLE_DEG))))
     if retry.size:
         centres = (rot0[retry, None] @ _HALF_TURNS[None, 1:]).reshape(-1, 3, 3)  # (3 R, 3, 3)
         rf = np.repeat(r_factor[retry], 3, axis=0)
-        rot_multi, _, _ = _analytic_stage(rf, centres, 1)
+        rot_multi, _, _, _ = _analytic_stage(rf, centres, 1)
         options = np.concatenate([rot_a[retry, None], rot_multi.reshape(-1, 3, 3, 3)], axis=1)  # (R, 4, ...)
         option_cost = _cost_at(np.repeat(r_factor[retry], 4, axis=0),
                                options.reshape(-1, 3, 3)).reshape(-1, 4)
         rot_a[retry] = options[np.arange(retry.size), np.argmin(option_cost, axis=1)]
-    rot_a, _, _ = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[0] - 1)
+    rot_a, _, _, _ = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[0] - 1)
 
     # stage 2: whitened angles, rows reweighted by 1 / lambda_j from the previous solution (repeated)
     lin = _linear_unknowns(r_factor, rot_a)
     for _ in range(STAGE2_REWEIGHTINGS):
         lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
         r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), rows_p, wp)
-        rot_a, costs, has_root = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
+        rot_a, costs, has_root, cand_rot = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
         lin = _linear_unknowns(r_factor, rot_a)
     usable_count = np.isfinite(costs).sum(axis=1)
     lin = _linear_unknowns(r_factor, rot_a)
@@ -592,14 +687,48 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 
     obs = _observations(bt)
-    xi_a, eta_a, rot_a, hess_all, _ = _refine(obs, xi_a, eta_a, rot_a)
+    xi_a, eta_a, rot_a, hess_all, cost = _refine(obs, xi_a, eta_a, rot_a)
     _, _, angle, valid, behind = _predict(obs, xi_a, eta_a, rot_a, False)
+
+    # a refinement that ends far above the noise level started in the wrong basin: restart it from
+    # every other real root, the four half-turn charts of R_0 and the half turns of the result
+    sig_all = np.concatenate([bt.sig1, bt.sig2], axis=1)
+    sig_med = _masked_median(sig_all, valid)
+    rms = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
+    retry = np.flatnonzero(rms > RETRY_RMS_SIGMA * sig_med)
+    n_restarts = np.zeros(nb, dtype=np.int64)
+    if retry.size:
+        starts, owner = [], []
+        for k in retry:
+            ok = np.isfinite(costs[k])
+            options = [cand_rot[k][ok], rot0[k] @ _HALF_TURNS, rot_a[k] @ _HALF_TURNS[1:]]
+            options = np.concatenate(options, axis=0)
+            starts.append(options)
+            owner += [k] * len(options)
+        owner_a = np.array(owner)
+        start_rot = np.concatenate(starts, axis=0)
+        sub = _take_batch(bt, owner_a)
+        lin0 = _linear_unknowns(r_factor[owner_a], start_rot)
+        lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
+                                           DEPTH_REWEIGHTINGS)
+        sub_obs = [_Observations(*(getattr(ob, f)[..., owner_a, :] for f in _OBS_FIELDS)) for ob in obs]
+        xs, es, rs, hs, cs = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
+        for k in retry:
+            mine = np.flatnonzero(owner_a == k)
+            best = mine[np.argmin(np.where(np.isfinite(cs[mine]), cs[mine], np.inf))]
+            n_restarts[k] = mine.size
+            if cs[best] < cost[k]:
+                xi_a[k], eta_a[k], rot_a[k], hess_all[k], cost[k] = xs[best], es[best], rs[best], hs[best], cs[best]
+        _, _, angle, valid, behind = _predict(obs, xi_a, eta_a, rot_a, False)
     col = np.sqrt(np.maximum(np.diagonal(hess_all, axis1=1, axis2=2), 1e-300))
     normalized = hess_all / (col[:, :, None] * col[:, None, :])
     eig = np.linalg.eigvalsh(normalized)
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
 
+    snr_all, signal_all = _scale_signals(bt, xi_a, eta_a, rot_a)
+    col_snr, col_spread = _collinearity(mu, bt.ok1, bt.sig1)
+    rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     covariances = _state_covariances(windows, hess_all, rot_a)
     out: list[Solution] = []
     for k, w in enumerate(windows):
@@ -607,27 +736,48 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         p0, v0, r0 = coop_state_at_reference(w.reference, *(u[k] for u in unrefined))
         n_behind = int(behind[k].sum())
         n_valid = int(valid[k].sum())
-        sol = finish(
-            w, xi_a[k], eta_a[k], rot_a[k], METHOD,
-            candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
-            condition_number=cond,
-            covariance=None if np.isnan(covariances[k]).any() else covariances[k],
-            residual=float(np.sqrt(np.mean(angle[k][valid[k]] ** 2))),
-            extra={
-                "candidate_count": int(usable_count[k]),
-                "real_root_found": bool(has_root[k]),
-                "unrefined": {"position": p0, "velocity": v0, "rotation": r0},
-                "linear_rotation_a": rot0[k],
-                "chart_iterations": CHART_ITERATIONS,
-                "behind_camera": n_behind,
-                "lever_arms": bool(bt.lever_arms[k]),
-                "sync_pairs_used": int(np_valid[k]),
-            })
+        info = {
+            "method": METHOD, "xi_a": xi_a[k].copy(), "eta_a": eta_a[k].copy(), "rot_a": rot_a[k].copy(),
+            "scale_snr": float(snr_all[k]), "scale_signal_rad": float(signal_all[k]),
+            "candidate_count": int(usable_count[k]),
+            "real_root_found": bool(has_root[k]),
+            "unrefined": {"position": p0, "velocity": v0, "rotation": r0},
+            "linear_rotation_a": rot0[k],
+            "chart_iterations": CHART_ITERATIONS,
+            "behind_camera": n_behind,
+            "lever_arms": bool(bt.lever_arms[k]),
+            "sync_pairs_used": int(np_valid[k]),
+            "restarts": int(n_restarts[k]),
+        }
+        if not (np.all(np.isfinite(xi_a[k])) and np.all(np.isfinite(eta_a[k]))
+                and np.all(np.isfinite(rot_a[k]))):
+            out.append(Solution(status="solver failed: non-finite solution", extra=info))
+            continue
+        p, v, r = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
+        sol = Solution(status="ok", position=p, velocity=v, rotation=r,
+                       candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
+                       residual_rms_rad=float(rms_final[k]), condition_number=cond,
+                       covariance=None if np.isnan(covariances[k]).any() else covariances[k], extra=info)
+        if snr_all[k] < SCALE_SNR_MIN:  # as coop_common.finish: the scale is not trustworthy, R is
+            sol.status = f"no relative acceleration: scale signal-to-noise {snr_all[k]:.2g} (Property 1)"
+            sol.position = sol.velocity = sol.covariance = None
+            out.append(sol)
+            continue
+        snr, spread = float(col_snr[k]), float(col_spread[k])
+        sol.extra["collinear_spread_rad"], sol.extra["collinear_snr"] = spread, snr
+        if sol.status == "ok" and snr < COLLINEAR_SNR_MIN:
+            # every camera-1 ray (in N1) along one line: the range along it is not observable
+            sol.status = (f"collinear bearings: angular spread {spread:.2g} rad, signal-to-noise {snr:.2g} "
+                          "of the camera-1 rays")
         if sol.status == "ok" and (cond > MAX_CONDITION or not np.isfinite(cond)):
             sol.status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
                           f"> {MAX_CONDITION:.0e} (collinear bearings or too little motion)")
         elif sol.status == "ok" and n_behind > 0.5 * n_valid:
             sol.status = f"degenerate: {n_behind} of {n_valid} bearings behind the camera"
+        elif sol.status == "ok" and rms_final[k] > INCONSISTENT_RMS_SIGMA * sig_med[k]:
+            sol.status = (f"inconsistent: angular residual RMS {rms_final[k]:.3g} rad = "
+                          f"{rms_final[k] / sig_med[k]:.3g} sigma after {int(n_restarts[k])} restarts "
+                          "(wrong basin or outliers)")
         out.append(sol)
     return out
 

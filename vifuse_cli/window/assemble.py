@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vifuse_cli.geometry import quat_to_matrix
-from vifuse_cli.imu.preintegration import FlightPreintegration, quat_conjugate, quat_rotate
+from vifuse_cli.imu.preintegration import FlightPreintegration, quat_rotate
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, ImuNoiseParams, Preintegrated, SingleWindow
 
 Array = NDArray[np.float64]
@@ -250,8 +250,9 @@ def sync_pairs(t1_ns: NDArray[np.int64], t2_ns: NDArray[np.int64], tolerance_ns:
 
 
 def _diag_times(t_start_ns: int, t_end_ns: int) -> NDArray[np.int64]:
+    """Evenly spaced times in integer arithmetic (float64 cannot hold epoch nanoseconds exactly)."""
     n = max(11, int(np.ceil((t_end_ns - t_start_ns) * NS / DIAG_STEP_S)) + 1)
-    return np.linspace(t_start_ns, t_end_ns, n).round().astype(np.int64)
+    return np.int64(t_start_ns) + (np.arange(n, dtype=np.int64) * np.int64(t_end_ns - t_start_ns)) // np.int64(n - 1)
 
 
 def _accel_stats(acc: Array) -> tuple[float, float]:
@@ -275,7 +276,8 @@ def _imu_status(contexts: list[_AgentContext], t0: int, t1: int, diag: dict, th:
         cov = ctx.coverage(t0, t1)
         if cov < length - 1e-9 or ctx.agent.flight.t0_ns > t0 or ctx.agent.flight.t_end_ns < t1:
             diag.update(status="no_imu", status_value=cov,
-                        status_detail=f"IMU of {ctx.agent.name} covers {cov:.3f} of {length:.3f} s")
+                        status_detail=f"IMU of {ctx.agent.name} covers {cov:.4f} of {length:.4f} s "
+                                      f"({length - cov:.4f} s missing)")
             return False
         worst_gap = max(worst_gap, ctx.max_gap(t0, t1))
     diag["imu_max_gap_s"] = worst_gap
@@ -479,5 +481,5 @@ def with_status(win: CoopWindow | SingleWindow, diagnostics: dict) -> CoopWindow
 __all__ = [
     "AgentImu", "AssembledWindow", "BearingSeries", "Thresholds", "bearing_spread_deg", "coop_window",
     "iter_coop_windows", "iter_single_windows", "kinematic_acceleration_n0", "preintegrated_at",
-    "preintegrated_many", "relative_acceleration_bounds", "single_window", "sync_pairs", "window_starts", "quat_conjugate",
+    "preintegrated_many", "relative_acceleration_bounds", "single_window", "sync_pairs", "window_starts",
 ]

@@ -3,7 +3,7 @@
 Reads ``OUT/rig.yaml``, the ``imu`` and ``bearings`` tables (and ``mocap`` for ``clock: per-agent``),
 then per agent: static segment -> biases (``--gyro-bias`` / ``--accel-bias``) -> clock offset to the
 mocap clock -> one cumulative preintegration pass. Windows of ``length`` every ``stride`` on one grid
-from the first IMU sample; each is assembled in O(its bearings) (assemble.py) and streamed to
+from the first time every agent's IMU runs; each is assembled in O(its bearings) (assemble.py) and streamed to
 ``OUT/windows.parquet`` in small batches (memory flat in the number of windows). What was used and
 why goes to ``OUT/manifest.json`` under ``"window"``.
 
@@ -26,6 +26,7 @@ from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.imu.preintegration import integrate_flight
 from vifuse_cli.io.rig import AgentConfig, Rig, load_rig
 from vifuse_cli.io.store import TableWriter, read_table, table_path, write_json_atomic
+from vifuse_cli.log import Progress
 from vifuse_cli.solvers.problem import ImuNoiseParams
 from vifuse_cli.window.assemble import (
     AgentImu,
@@ -39,7 +40,7 @@ from vifuse_cli.window.bias import BiasChoice, choose_bias, detect_static_segmen
 from vifuse_cli.window.clock import ClockOffset, estimate_clock_offset
 from vifuse_cli.window.table import rows_to_table, window_row
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("vifuse.window")
 NS = 1e-9
 BATCH_ROWS = 64
 DEFAULT_SIGMA_PX = 0.5  # bearing sigma when the table has none: 0.5 px over the focal length
@@ -179,6 +180,22 @@ def _pairs(names: list[str], cams: dict[tuple[str, str], BearingSeries]) -> list
     return pairs
 
 
+def _keep_other_mode(dataset: Path | str, mode: str, writer: TableWriter) -> None:
+    """Copy the existing windows of the other mode, batch by batch, so `--mode coop` and `--mode single`
+    runs add up in one table (as `solve --solver` does for solutions)."""
+    import pyarrow.dataset as ds
+
+    path = table_path(dataset, "windows")
+    if not path.exists():
+        return
+    old = ds.dataset(path, format="parquet")
+    if "mode" not in old.schema.names:
+        return
+    for batch in old.to_batches(filter=pc.field("mode") != mode, batch_size=256):
+        if batch.num_rows:
+            writer.write(batch)
+
+
 def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0, mode: str = "coop",
                   sync_tolerance: float = 0.005, gyro_bias: str = "static", at: str = "end",
                   accel_bias: str = "static", thresholds: Thresholds | None = None) -> Path:
@@ -228,7 +245,9 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     ok = pc.and_(pc.equal(bearings.column("status"), "ok"), pc.is_valid(bearings.column("bx")))
     bearings = bearings.filter(ok)
     length_ns, stride_ns = round(length / NS), round(stride / NS)
-    t_first = min(ag.flight.t0_ns for ag in agents.values())
+    # one grid for every pair / agent (window ids line up): from when every agent's IMU runs, to the last
+    # sample of any (windows past an agent's IMU end are no_imu rows, not missing)
+    t_first = max(ag.flight.t0_ns for ag in agents.values())
     t_last = max(ag.flight.t_end_ns for ag in agents.values())
     starts = window_starts(t_first, t_last, length_ns, stride_ns)
     tol_ns = round(sync_tolerance / NS)
@@ -238,10 +257,15 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     counts: Counter[str] = Counter()
     rows: list[dict] = []
     pair_list: list[list[str]] = []
+    n_units = max(1, len(names) * (len(names) - 1) // 2) if mode == "coop" else len(names)
+    progress = Progress("window", total=len(starts) * n_units)
     with TableWriter(dataset, "windows") as writer:
+        _keep_other_mode(dataset, mode, writer)
+
         def emit(row: dict) -> None:
             rows.append(row)
             counts[row["status"]] += 1
+            progress.update()
             if len(rows) >= BATCH_ROWS:
                 writer.write(rows_to_table(rows))
                 rows.clear()
@@ -267,8 +291,11 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         if rows:
             writer.write(rows_to_table(rows))
             rows.clear()
+    progress.close()
     out = table_path(dataset, "windows")
     manifest = _read_manifest(dataset)
+    old_window = manifest.get("window")
+    old_by_mode = old_window.get("by_mode", {}) if isinstance(old_window, dict) else {}
     manifest["window"] = {
         "parameters": {"length_s": length, "stride_s": stride, "mode": mode, "sync_tolerance_s": sync_tolerance,
                        "gyro_bias": gyro_bias, "accel_bias": accel_bias, "at": at},
@@ -278,15 +305,24 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
                        {"offset_s": 0.0, "offset_ns": 0, "method": "clock: common (no alignment)"},
                        "imu_samples": len(agents[a].flight), "imu_rate_hz": 1.0 / agents[a].nominal_dt_s,
                        "imu_span_ns": [agents[a].flight.t0_ns, agents[a].flight.t_end_ns]} for a in names},
+        "grid": {"t_first_ns": int(t_first), "t_last_ns": int(t_last), "starts": len(starts),
+                 "rule": "t_start = t_first + window_id * stride, t_first = latest first IMU sample of the agents"},
         "pairs": pair_list,
         "windows": int(sum(counts.values())),
         "status_counts": dict(sorted(counts.items())),
         "thresholds": th.__dict__,
         "runtime_s": time.perf_counter() - started,
     }
+    # windows.parquet keeps the other mode's rows (see _keep_other_mode): keep its summary too
+    by_mode = dict(old_by_mode) if isinstance(old_by_mode, dict) else {}
+    by_mode[mode] = {k: manifest["window"][k] for k in ("parameters", "pairs", "windows", "status_counts")}
+    manifest["window"]["by_mode"] = by_mode
     write_json_atomic(dataset / "manifest.json", manifest)
     total = sum(counts.values())
-    log.info("windows: %d rows (%s) -> %s", total, ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), out)
+    biases_used = "; ".join(f"{a}: gyro {biases[a].gyro_source}, accel {biases[a].accel_source}" for a in names)
+    clock_note = ", ".join(f"{a} {offsets[a] * 1e-6:+.2f} ms" for a in names) if rig.clock == "per-agent" else "common"
+    log.info("window: %d %s rows (%s) -> %s; biases %s; clock %s", total, mode,
+             ", ".join(f"{k} {v}" for k, v in sorted(counts.items())), out, biases_used, clock_note)
     if total == 0:
         log.warning("no window of %.2f s fits in the IMU span (%.2f s)", length, (t_last - t_first) * NS)
     return out
