@@ -72,6 +72,8 @@ def check_arguments(out: Path, scenario: str, n_agents: int, duration: float, se
         raise UsageError(f"--agents: at most {len(AGENT_NAMES)} drones are supported, got {n_agents}")
     if not math.isfinite(duration) or duration <= 0:
         raise UsageError(f"--duration: expected a positive number of seconds, got {duration:g}")
+    if duration < 0.1:
+        raise UsageError(f"--duration: at least 0.1 s, got {duration:g}")
     if duration > 3600:
         raise UsageError(f"--duration: at most 3600 s, got {duration:g}")
     if seed < 0:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,6 @@ from vifuse_cli.simulate.options import (
     SimulationOptions,
     _per_agent,
     check_arguments,
-    parse_seconds_list,
 )
 from vifuse_cli.simulate.sensors import (
     BODY_SIZE,
@@ -74,16 +73,6 @@ def _camera_poses(state: KinematicState, t_c_b: np.ndarray) -> tuple[np.ndarray,
     return r_w_c, p_w_c
 
 
-def _frame_renderer():
-    """The renderer (simulate/render.py, or the basic one until it exists)."""
-    try:
-        from vifuse_cli.simulate import render  # noqa: F401
-        return render
-    except ImportError:  # pragma: no cover - depends on which renderer is installed
-        from vifuse_cli.simulate import render_basic
-        return render_basic
-
-
 @dataclass
 class _Plan:
     flight: Flight
@@ -94,7 +83,6 @@ class _Plan:
     mocap_t: np.ndarray
     landmarks_w: np.ndarray
     room: Any
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def _plan(scenario: str, n_agents: int, duration: float, seed: int, options: SimulationOptions) -> _Plan:
@@ -166,7 +154,9 @@ class _Frames:
 
     def __init__(self, plan: _Plan, options: SimulationOptions, seed: int):
         self.plan, self.options = plan, options
-        self.render = _frame_renderer()
+        from vifuse_cli.simulate import render
+
+        self.render = render
         self.states = [plan.flight.state(t / NS) for t in plan.cam_t]
         self.rngs = [_rng(seed, _STREAM_FRAMES, i) for i in range(len(plan.setups))]
         room = plan.room
@@ -441,4 +431,4 @@ def run_simulation(out: Path | str, scenario: str = "loops", n_agents: int = 2, 
     return out
 
 
-__all__ = ["FORMATS", "SimulationOptions", "check_arguments", "parse_seconds_list", "run_simulation"]
+__all__ = ["FORMATS", "SimulationOptions", "check_arguments", "run_simulation"]
