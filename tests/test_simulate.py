@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from tests.conftest import assert_user_error, run_cli
+from vifuse_cli.errors import UsageError
 from vifuse_cli.geometry import quat_to_matrix, rotation_error_deg
 from vifuse_cli.io.rig import load_kalibr_camchain, load_rig
 from vifuse_cli.simulate import SimulationOptions, run_simulation
@@ -87,6 +88,11 @@ def test_clock_offsets_and_timeshift_are_in_the_stamps(noisy_run):
         latency = cam_offset.mean() - (offset - shift) * NS
         np.testing.assert_allclose(cam_offset - (offset - shift) * NS, latency, atol=1)
         assert -0.05 * NS < latency < 0
+    # the cameras are triggered together: equal true capture times once offsets and shifts are undone
+    capture = {agent: np.array([_stamp_ns(m) for _, m in topics[f"/{agent}/camera/camera_info"]])
+               - round((offset - shift) * NS)
+               for agent, offset, shift in (("alpha", 0.0, 0.004), ("bravo", 0.0173, -0.002))}
+    np.testing.assert_array_equal(capture["alpha"], capture["bravo"])
     rig = load_rig(noisy_run / "rig.yaml")
     assert rig.clock == "per-agent"
     assert load_kalibr_camchain(noisy_run / "alpha-camchain.yaml").timeshift_cam_imu == 0.004
@@ -384,3 +390,19 @@ def test_bearings_csv_are_the_true_directions_on_the_imu_clock(tmp_path, noise_f
         assert errors.max() < 1e-7
     else:  # 2-D isotropic noise: the angle is Rayleigh, RMS sqrt(2) sigma
         assert 0.9 < np.sqrt(np.mean(errors**2)) / (np.sqrt(2) * sigma) < 1.1
+
+
+def test_camera_delays_and_unsynced_cameras(tmp_path):
+    def capture_times(options):
+        out = tmp_path / f"run{len(list(tmp_path.iterdir()))}"
+        run_simulation(out, "loops", 2, 1.0, seed=3, options=options)
+        topics = _decode(out / "flight.mcap")
+        return [np.array([_stamp_ns(m) for _, m in topics[f"/{a}/camera/camera_info"]]) for a in ("alpha", "bravo")]
+
+    a, b = capture_times(SimulationOptions(frames=False, camera_delays=(0.0, 0.015)))
+    n = min(len(a), len(b))
+    np.testing.assert_array_equal((b[:n] - a[:n]) % round(NS / 30), 15_000_000)  # bravo 15 ms after a trigger
+    a, b = capture_times(SimulationOptions(frames=False, synced_cameras=False))
+    assert not np.array_equal(a[: min(len(a), len(b))], b[: min(len(a), len(b))])
+    with pytest.raises(UsageError, match="--camera-delays"):
+        run_simulation(tmp_path / "bad", options=SimulationOptions(camera_delays=(0.0, 0.05)))

@@ -70,6 +70,11 @@ def simulate(
     timeshift: Annotated[str | None, typer.Option(
         help="Camera-IMU time shift in s (Kalibr timeshift_cam_imu, t_imu = t_cam + shift), "
              "one value or one per agent.")] = None,
+    camera_delays: Annotated[str | None, typer.Option(
+        help="Per-agent capture delay in s after the common camera trigger (true time; e.g. 0,0.015).")] = None,
+    synced_cameras: Annotated[bool, typer.Option(
+        "--synced-cameras/--unsynced-cameras",
+        help="Trigger all cameras together (default) or give each its own random phase.")] = True,
     noise_free: Annotated[bool, typer.Option("--noise-free", help="No IMU, mocap or image noise; zero biases.")] = False,
     blur: Annotated[float, typer.Option(help="Exposure time in s for motion blur (0 = none).")] = 0.0,
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality of the MCAP frames (1-100).")] = 90,
@@ -92,7 +97,9 @@ def simulate(
         imu_rate=imu_rate, camera_rate=camera_rate, mocap_rate=mocap_rate, frames=frames, bearings=bearings,
         landmarks=landmarks,
         distractors=distractors, clock_offsets=parse_seconds_list(clock_offsets, "--clock-offsets"),
-        timeshifts=parse_seconds_list(timeshift, "--timeshift"), noise_free=noise_free, blur=blur,
+        timeshifts=parse_seconds_list(timeshift, "--timeshift"),
+        camera_delays=parse_seconds_list(camera_delays, "--camera-delays"), synced_cameras=synced_cameras,
+        noise_free=noise_free, blur=blur,
         jpeg_quality=jpeg_quality, yaw=yaw, distortion=distortion, t_static=static, imu_yaml=imu_yaml,
     )
     run_simulation(out=out, scenario=scenario, n_agents=agents, duration=duration, seed=seed, fmt=fmt,

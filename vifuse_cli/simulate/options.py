@@ -28,6 +28,8 @@ class SimulationOptions:
     distractors: int = 0  # red clutter objects in the room (renderer)
     clock_offsets: tuple[float, ...] | None = None  # s per agent (agent clock = true time + offset)
     timeshifts: tuple[float, ...] | None = None  # s per agent, Kalibr timeshift_cam_imu
+    camera_delays: tuple[float, ...] | None = None  # s per agent: true capture time after the common trigger
+    synced_cameras: bool = True  # all cameras triggered together (else each has its own random phase)
     noise_free: bool = False  # IMU, mocap and image noise off, zero biases
     blur: float = 0.0  # exposure time in s for motion blur (0 = none)
     jpeg_quality: int = 90
@@ -101,8 +103,12 @@ def check_arguments(out: Path, scenario: str, n_agents: int, duration: float, se
         raise UsageError("--width/--height/--focal: expected an image of at least 16 x 16 px and f > 0")
     offsets = _per_agent(options.clock_offsets, n_agents, "--clock-offsets")
     shifts = _per_agent(options.timeshifts, n_agents, "--timeshift")
+    delays = _per_agent(options.camera_delays, n_agents, "--camera-delays")
     if any(abs(v) > 10 for v in offsets) or any(abs(v) > 0.5 for v in shifts):
         raise UsageError("--clock-offsets/--timeshift: offsets at most 10 s, time shifts at most 0.5 s")
+    if any(v < 0 or v >= 1.0 / options.camera_rate for v in delays):
+        raise UsageError(f"--camera-delays: expected delays in [0, {1.0 / options.camera_rate:g}) s "
+                         "(one camera period)")
     if options.imu_yaml is not None and not Path(options.imu_yaml).is_file():
         raise UsageError(f"--imu-yaml: {options.imu_yaml} is not a file (expected a Kalibr imu.yaml)")
     out = Path(out)

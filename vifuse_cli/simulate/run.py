@@ -92,6 +92,7 @@ def _plan(scenario: str, n_agents: int, duration: float, seed: int, options: Sim
     setup_rng = _rng(seed, _STREAM_SETUP)
     offsets = _per_agent(options.clock_offsets, n_agents, "--clock-offsets")
     shifts = _per_agent(options.timeshifts, n_agents, "--timeshift")
+    delays = _per_agent(options.camera_delays, n_agents, "--camera-delays")
     imu_period = int(round(NS / options.imu_rate))
     cam_period = int(round(NS / options.camera_rate))
     setups = []
@@ -102,6 +103,13 @@ def _plan(scenario: str, n_agents: int, duration: float, seed: int, options: Sim
         imu_phase = int(setup_rng.integers(0, imu_period))
         cam_phase = int(setup_rng.integers(0, cam_period))
         setups.append(AgentSetup(name, calib, t_b_m, offsets[i], imu_phase, cam_phase))
+    if options.synced_cameras:  # one trigger for every camera (the first agent's phase), plus its delay
+        trigger = setups[0].camera_phase_ns
+        for i, s in enumerate(setups):
+            s.camera_phase_ns = (trigger + int(round(delays[i] * NS))) % cam_period
+    else:
+        for i, s in enumerate(setups):
+            s.camera_phase_ns = (s.camera_phase_ns + int(round(delays[i] * NS))) % cam_period
     imu_t = [sample_times_ns(options.imu_rate, duration, s.imu_phase_ns) for s in setups]
     cam_t = [sample_times_ns(options.camera_rate, duration, s.camera_phase_ns) for s in setups]
     mocap_t = sample_times_ns(options.mocap_rate, duration, 0)
@@ -372,6 +380,7 @@ def _summary(plan: _Plan, scenario: str, n_agents: int, duration: float, seed: i
         "agents": [
             {"name": s.name, "clock_offset": s.clock_offset,
              "timeshift_cam_imu": s.calibration.timeshift_cam_imu,
+             "camera_phase_ns": s.camera_phase_ns, "imu_phase_ns": s.imu_phase_ns,
              "initial_gyro_bias": imu[i].gyro_bias[0].tolist(),
              "initial_accel_bias": imu[i].accel_bias[0].tolist(),
              "imu_samples": len(plan.imu_t[i]), "camera_frames": len(plan.cam_t[i]),
