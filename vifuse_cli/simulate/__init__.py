@@ -27,8 +27,10 @@ Clocks
     True time 0 is UNIX 1 700 000 000 s. Agent i's IMU stamps true time + ``--clock-offsets[i]``
     (rig ``clock: per-agent`` when any is non-zero); its camera stamps true time + offset -
     ``--timeshift[i]`` (Kalibr ``timeshift_cam_imu``: t_imu = t_cam + shift); mocap stamps true
-    time. Each sensor has its own random phase. MCAP ``log_time`` is the true time plus a fixed
-    transport latency (IMU 0.8 ms, camera 12 ms, mocap 4 ms): when the recorder received it.
+    time. Each IMU has its own random phase; the cameras are triggered together (BENCHMARKS.md
+    coop-loops) unless ``--unsynced-cameras``, each ``--camera-delays[i]`` s after the trigger.
+    MCAP ``log_time`` is the true time plus a fixed transport latency (IMU 0.8 ms, camera 12 ms,
+    mocap 4 ms): when the recorder received it.
 
 Outputs (OUT/, written next to OUT and renamed into place: nothing partial on error)
     ``flight.mcap``         ROS 2 MCAP, zstd chunks: ``/<agent>/imu/data`` (sensor_msgs/msg/Imu),
