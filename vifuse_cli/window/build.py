@@ -180,6 +180,22 @@ def _pairs(names: list[str], cams: dict[tuple[str, str], BearingSeries]) -> list
     return pairs
 
 
+def _keep_other_mode(dataset: Path | str, mode: str, writer: TableWriter) -> None:
+    """Copy the existing windows of the other mode, batch by batch, so `--mode coop` and `--mode single`
+    runs add up in one table (as `solve --solver` does for solutions)."""
+    import pyarrow.dataset as ds
+
+    path = table_path(dataset, "windows")
+    if not path.exists():
+        return
+    old = ds.dataset(path, format="parquet")
+    if "mode" not in old.schema.names:
+        return
+    for batch in old.to_batches(filter=pc.field("mode") != mode, batch_size=256):
+        if batch.num_rows:
+            writer.write(batch)
+
+
 def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0, mode: str = "coop",
                   sync_tolerance: float = 0.005, gyro_bias: str = "static", at: str = "end",
                   accel_bias: str = "static", thresholds: Thresholds | None = None) -> Path:
@@ -244,6 +260,8 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     n_units = max(1, len(names) * (len(names) - 1) // 2) if mode == "coop" else len(names)
     progress = Progress("window", total=len(starts) * n_units)
     with TableWriter(dataset, "windows") as writer:
+        _keep_other_mode(dataset, mode, writer)
+
         def emit(row: dict) -> None:
             rows.append(row)
             counts[row["status"]] += 1
@@ -276,6 +294,8 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     progress.close()
     out = table_path(dataset, "windows")
     manifest = _read_manifest(dataset)
+    old_window = manifest.get("window")
+    old_by_mode = old_window.get("by_mode", {}) if isinstance(old_window, dict) else {}
     manifest["window"] = {
         "parameters": {"length_s": length, "stride_s": stride, "mode": mode, "sync_tolerance_s": sync_tolerance,
                        "gyro_bias": gyro_bias, "accel_bias": accel_bias, "at": at},
@@ -293,6 +313,10 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         "thresholds": th.__dict__,
         "runtime_s": time.perf_counter() - started,
     }
+    # windows.parquet keeps the other mode's rows (see _keep_other_mode): keep its summary too
+    by_mode = dict(old_by_mode) if isinstance(old_by_mode, dict) else {}
+    by_mode[mode] = {k: manifest["window"][k] for k in ("parameters", "pairs", "windows", "status_counts")}
+    manifest["window"]["by_mode"] = by_mode
     write_json_atomic(dataset / "manifest.json", manifest)
     total = sum(counts.values())
     biases_used = "; ".join(f"{a}: gyro {biases[a].gyro_source}, accel {biases[a].accel_source}" for a in names)
