@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +25,6 @@ from vifuse_cli.simulate.options import (
     SimulationOptions,
     _per_agent,
     check_arguments,
-    parse_seconds_list,
 )
 from vifuse_cli.simulate.sensors import (
     BODY_SIZE,
@@ -74,16 +73,6 @@ def _camera_poses(state: KinematicState, t_c_b: np.ndarray) -> tuple[np.ndarray,
     return r_w_c, p_w_c
 
 
-def _frame_renderer():
-    """The renderer (simulate/render.py, or the basic one until it exists)."""
-    try:
-        from vifuse_cli.simulate import render  # noqa: F401
-        return render
-    except ImportError:  # pragma: no cover - depends on which renderer is installed
-        from vifuse_cli.simulate import render_basic
-        return render_basic
-
-
 @dataclass
 class _Plan:
     flight: Flight
@@ -94,7 +83,6 @@ class _Plan:
     mocap_t: np.ndarray
     landmarks_w: np.ndarray
     room: Any
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def _plan(scenario: str, n_agents: int, duration: float, seed: int, options: SimulationOptions) -> _Plan:
@@ -104,6 +92,7 @@ def _plan(scenario: str, n_agents: int, duration: float, seed: int, options: Sim
     setup_rng = _rng(seed, _STREAM_SETUP)
     offsets = _per_agent(options.clock_offsets, n_agents, "--clock-offsets")
     shifts = _per_agent(options.timeshifts, n_agents, "--timeshift")
+    delays = _per_agent(options.camera_delays, n_agents, "--camera-delays")
     imu_period = int(round(NS / options.imu_rate))
     cam_period = int(round(NS / options.camera_rate))
     setups = []
@@ -114,6 +103,13 @@ def _plan(scenario: str, n_agents: int, duration: float, seed: int, options: Sim
         imu_phase = int(setup_rng.integers(0, imu_period))
         cam_phase = int(setup_rng.integers(0, cam_period))
         setups.append(AgentSetup(name, calib, t_b_m, offsets[i], imu_phase, cam_phase))
+    if options.synced_cameras:  # one trigger for every camera (the first agent's phase), plus its delay
+        trigger = setups[0].camera_phase_ns
+        for i, s in enumerate(setups):
+            s.camera_phase_ns = (trigger + int(round(delays[i] * NS))) % cam_period
+    else:
+        for i, s in enumerate(setups):
+            s.camera_phase_ns = (s.camera_phase_ns + int(round(delays[i] * NS))) % cam_period
     imu_t = [sample_times_ns(options.imu_rate, duration, s.imu_phase_ns) for s in setups]
     cam_t = [sample_times_ns(options.camera_rate, duration, s.camera_phase_ns) for s in setups]
     mocap_t = sample_times_ns(options.mocap_rate, duration, 0)
@@ -166,7 +162,9 @@ class _Frames:
 
     def __init__(self, plan: _Plan, options: SimulationOptions, seed: int):
         self.plan, self.options = plan, options
-        self.render = _frame_renderer()
+        from vifuse_cli.simulate import render
+
+        self.render = render
         self.states = [plan.flight.state(t / NS) for t in plan.cam_t]
         self.rngs = [_rng(seed, _STREAM_FRAMES, i) for i in range(len(plan.setups))]
         room = plan.room
@@ -382,6 +380,7 @@ def _summary(plan: _Plan, scenario: str, n_agents: int, duration: float, seed: i
         "agents": [
             {"name": s.name, "clock_offset": s.clock_offset,
              "timeshift_cam_imu": s.calibration.timeshift_cam_imu,
+             "camera_phase_ns": s.camera_phase_ns, "imu_phase_ns": s.imu_phase_ns,
              "initial_gyro_bias": imu[i].gyro_bias[0].tolist(),
              "initial_accel_bias": imu[i].accel_bias[0].tolist(),
              "imu_samples": len(plan.imu_t[i]), "camera_frames": len(plan.cam_t[i]),
@@ -441,4 +440,4 @@ def run_simulation(out: Path | str, scenario: str = "loops", n_agents: int = 2, 
     return out
 
 
-__all__ = ["FORMATS", "SimulationOptions", "check_arguments", "parse_seconds_list", "run_simulation"]
+__all__ = ["FORMATS", "SimulationOptions", "check_arguments", "run_simulation"]
