@@ -26,8 +26,8 @@ from typing import IO, Any
 import numpy as np
 from mcap.writer import CompressionType
 
+from vifuse_cli.io import ros2_msgs as msgs
 from vifuse_cli.io.rig import CameraCalibration, ImuNoise
-from vifuse_cli.simulate import ros2_msgs as msgs
 
 CHUNK_SIZE = 1024 * 1024
 JPEG_FORMAT = "bgr8; jpeg compressed bgr8"
@@ -77,8 +77,8 @@ class McapRecorder:
 
         self._writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
                               enable_crcs=True)
-        self._schemas = {name: self._writer.register_msgdef(name, text)
-                         for name, text in msgs.DEFINITIONS.items()}
+        recorded = (msgs.IMU, msgs.COMPRESSED_IMAGE, msgs.CAMERA_INFO, msgs.POSE_STAMPED)
+        self._schemas = {name: self._writer.register_msgdef(name, msgs.MSGDEFS[name]) for name in recorded}
         self._imu_cov: dict[str, tuple[list[float], list[float]]] = {}
         for agent, n in noise.items():
             g = (n.gyroscope_noise_density ** 2) * n.update_rate
