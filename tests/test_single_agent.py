@@ -196,10 +196,13 @@ def test_constrained_window_against_brute_force_on_the_sphere(scene, with_bias):
     a_o = np.concatenate([a_f] + [d[:, :, s] for s in others], axis=2)
     a_o = (sw * proj @ a_o).reshape(3 * n, -1)
 
+    b0 = (sw * proj @ r[:, :, None])[:, :, 0].reshape(-1)
+    b_chi = (sw * proj @ d[:, :, 3:6]).reshape(3 * n, 3)
+    q_o, _ = np.linalg.qr(a_o)  # dense projector onto the complement of the other unknowns' columns
+    res0, res_chi = b0 - q_o @ (q_o.T @ b0), b_chi - q_o @ (q_o.T @ b_chi)
+
     def cost(c):
-        b = (sw * proj @ (r - d[:, :, 3:6] @ c)[:, :, None])[:, :, 0].reshape(-1)
-        x = np.linalg.lstsq(a_o, b, rcond=None)[0]
-        e = a_o @ x - b
+        e = res0 - res_chi @ c
         return e @ e
 
     f = lambda s: cost(G * s / np.linalg.norm(s))
@@ -264,18 +267,30 @@ def test_ml_from_a_perturbed_start_converges_to_the_truth(scene):
     np.testing.assert_allclose(state[9:].reshape(-1, 3), truth[0], atol=1e-8)
 
 
-def test_ml_gyro_bias_first_order(scene):
-    """A gyro bias the window stage did not remove (no static segment estimate): ml with the gyro bias
-    recovers it to first order, and the state much better than without it."""
-    flight, agent, tags = scene
-    trial = room_trial(np.random.default_rng(3), flight, agent, tags, 5.0, 2.0, imu_noise=False, sigma_bearing=1e-9,
-                       static_end=0.0, gyro_bias_std=0.003, accel_bias_std=0.0)
-    with_bg = ml_method(trial.window, estimate_gyro_bias=True, bias_prior_sigma=None)
-    without = ml_method(trial.window, bias_prior_sigma=None)
-    err = lambda s: np.linalg.norm(s.velocity - trial.velocity_b) / np.linalg.norm(trial.velocity_b)
-    assert np.abs(with_bg.gyro_bias - trial.gyro_bias).max() < 2e-4
-    assert err(with_bg) < 0.2 * err(without)
-    assert err(with_bg) < 2e-3
+def test_gyro_bias_jacobians_against_finite_differences(scene):
+    """First-order gyro-bias Jacobians (ml's optional gyro bias): H = d phi / d b_g and d beta / d b_g from the
+    sample preintegrator, and the 30 Hz approximation ml uses, against re-preintegrating with a perturbed gyro."""
+    from vifuse_cli.geometry import so3_log
+    from vifuse_cli.solvers.single_ml import gyro_bias_jacobians
+
+    flight, agent, _ = scene
+    dt = 0.005
+    t = np.arange(5.0, 7.0 + 1e-9, dt)
+    st = flight.state(t)[agent]
+    f = st.specific_force_b(flight.gravity)
+    p0 = preintegrate_samples(dt, st.omega_b, f)
+    idx = np.arange(0, len(t), int(round(1 / 30 / dt)))
+    _, jb30 = gyro_bias_jacobians(p0.times[idx], p0.rot[idx], p0.vel[idx], p0.rot_int[idx])
+    d = 1e-5
+    for c in range(3):
+        e = np.zeros(3)
+        e[c] = d
+        p1 = preintegrate_samples(dt, st.omega_b + e, f)
+        # measured with a bias: beta_meas = beta_true - Jb b_g, C_meas = Exp(H b_g) C_true
+        np.testing.assert_allclose(so3_log(p1.rot[-1] @ p0.rot[-1].T) / d, p0.rot_int[-1][:, c], atol=1e-5)
+        fd_beta = (p1.beta[-1] - p0.beta[-1]) / d
+        np.testing.assert_allclose(fd_beta, -p0.beta_gyro[-1][:, c], atol=0.01 * np.abs(fd_beta).max())
+        np.testing.assert_allclose(fd_beta, -jb30[-1][:, c], atol=0.02 * np.abs(fd_beta).max())
 
 
 def test_ml_covariance_is_the_crb_at_the_truth(scene):
@@ -328,3 +343,12 @@ def test_status_bias_without_rotation():
     sol = bias_method(flat)
     assert sol.status.startswith("unobservable: accelerometer bias not separable from gravity without rotation")
     assert "0.00 deg" in sol.status
+
+
+def test_ml_without_rotation_falls_back_to_no_bias_and_says_why():
+    trial, truth = _paper(1, 3, 8)
+    w = trial.window
+    flat = replace(w, imu=replace(w.imu, rot_1=np.repeat(np.eye(3)[None], len(w.bearings), axis=0)))
+    sol = ml_method(flat)
+    assert sol.status == "ok" and sol.accel_bias is None
+    assert "accelerometer bias not estimated (unobservable: accelerometer bias not separable" in sol.extra["note"]

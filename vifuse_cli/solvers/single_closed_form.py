@@ -406,14 +406,16 @@ def solve_gravity_constrained(red: ReducedSystem, gravity: float, chi_slice: sli
     """
     m = red.r_factor.shape[0]
     idx_c = np.arange(m)[chi_slice]
-    idx_o = np.setdiff1d(np.arange(m), idx_c)
+    mask = np.ones(m, dtype=bool)
+    mask[idx_c] = False
+    idx_o = np.flatnonzero(mask)
     scale = _column_scale(red.r_factor)
     sv_all = np.linalg.svd(red.r_factor * scale[None, :], compute_uv=False)
     cond = float(sv_all[0] / max(sv_all[-1], 1e-300))
     ratio = sv_all[::-1] / sv_all[0]
     perm = np.concatenate([idx_o, idx_c])
-    q_mat, tri = np.linalg.qr(red.r_factor[:, perm])
-    qv = q_mat.T @ red.qtb
+    aug = np.linalg.qr(np.column_stack([red.r_factor[:, perm], red.qtb]), mode="r")
+    tri, qv = aug[:m, :m], aug[:m, m]
     p = len(idx_o)
     r_oo, r_oc, r_cc = tri[:p, :p], tri[:p, p:], tri[p:, p:]
     so = _column_scale(r_oo)

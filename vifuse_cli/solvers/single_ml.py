@@ -11,7 +11,8 @@ Model (problem.py conventions; t relative to tA, everything in N = body at tA)::
 ``rot_int_1`` / ``rot_dint_1``), ``Jb = int int [a]x H`` (first-order gyro-bias Jacobian of beta, computed
 here from the preintegrated values at the bearing times: ``Jv(t) = [vel(t)]x H(t) - int [vel]x C``,
 ``Jb = int Jv``, trapezoid rule). Gravity lives on the sphere ``|chi| = g``: a 2-D tangent step and a
-retraction. Levenberg-Marquardt with the analytic Jacobian (numerical for b_g); the covariance is the
+retraction. Levenberg-Marquardt with the analytic Jacobian (numerical for b_g) and a Huber loss (3 sigma) per bearing
+(mis-associated landmark tracks); the covariance is the
 inverse Gauss-Newton Hessian ``(J^T J)^-1`` mapped to the state at ``t_ref`` (V, chi, [b_a], [b_g], F_k),
 which is also the Cramer-Rao bound when evaluated at the truth (:func:`cramer_rao_bound`).
 """
@@ -35,6 +36,8 @@ from vifuse_cli.solvers.single_closed_form import (
 )
 
 Array = NDArray[np.float64]
+
+HUBER_K = 3.0  # Huber threshold in sigmas: Gaussian inliers are untouched, mis-associated tracks are down-weighted
 
 
 def _tangent_basis(v: Array) -> Array:
@@ -89,6 +92,8 @@ class MlProblem:
     use_accel_bias: bool
     use_gyro_bias: bool
     bias_prior_sigma: float | None = None  # zero-mean prior on b_a (residual b_a / sigma_b)
+    whitened: bool = True  # residuals in sigmas (False: exact bearings, residuals in rad)
+    huber: float | None = HUBER_K  # robust loss on each bearing's whitened 2-D residual (None: least squares)
 
     @property
     def n_params(self) -> int:
@@ -165,6 +170,14 @@ def residual_and_jacobian(prob: MlProblem, theta: Array, chi0: Array, basis: Arr
             fm = _residual(prob, _rays(prob, *_unpack(prob, theta - d, chi0, basis))[0], ba)
             jac[:, :, i + c] = ((fp[:2 * n] - fm[:2 * n]) / (2 * eps)).reshape(n, 2)
     jac = jac.reshape(2 * n, -1)
+    if prob.huber:  # rows scaled so |r_j|^2 = rho(|r_j|); the Jacobian by the same factor (IRLS, as Ceres does)
+        norms = np.linalg.norm(res[:2 * n].reshape(n, 2), axis=1)
+        k_h = prob.huber
+        factor = np.where(norms <= k_h, 1.0, np.sqrt(np.maximum(2 * k_h * norms - k_h * k_h, 0.0)) / np.maximum(norms, 1e-300))
+        f2 = np.repeat(factor, 2)
+        res = res.copy()
+        res[:2 * n] *= f2
+        jac *= f2[:, None]
     if len(res) > 2 * n:
         prior = np.zeros((3, jac.shape[1]))
         prior[:, 3 * k + 5: 3 * k + 8] = np.eye(3) / prob.bias_prior_sigma
@@ -207,11 +220,12 @@ def make_problem(window: SingleWindow, used: NDArray[np.int64], accel_bias: bool
     sig = np.where(sig > 0, sig, 1.0)
     return MlProblem(np.asarray(imu.times, float)[keep], imu.rot_1[keep], imu.beta_1[keep], b, _tangent_basis(b),
                      1.0 / sig, slot_of[index][keep], len(used), np.asarray(window.camera_centre, float),
-                     window.gravity, h[keep], g[keep], jb, accel_bias, gyro_bias, prior)
+                     window.gravity, h[keep], g[keep], jb, accel_bias, gyro_bias, prior, prior is not None or
+                     bool(np.any(np.asarray(window.sigma_rad)[keep] > 0)))
 
 
 def refine(prob: MlProblem, features_n: Array, velocity_n: Array, gravity_n: Array, accel_bias: Array | None = None,
-           gyro_bias: Array | None = None, max_iterations: int = 30) -> MlResult:
+           gyro_bias: Array | None = None, max_iterations: int = 50) -> MlResult:
     """Levenberg-Marquardt on the whitened bearing residuals from an initial state (in N)."""
     chi0 = prob.gravity * gravity_n / np.linalg.norm(gravity_n)
     basis = _sphere_basis(chi0)
@@ -248,7 +262,8 @@ def refine(prob: MlProblem, features_n: Array, velocity_n: Array, gravity_n: Arr
             res_t, jac_t = residual_and_jacobian(prob, trial_chart, chi_t, basis_t)
             cost_t = float(res_t @ res_t)
             if cost_t <= cost:
-                small = np.linalg.norm(step) <= 1e-12 * (1.0 + np.linalg.norm(theta)) or cost - cost_t <= 1e-15 * cost
+                small = (np.linalg.norm(step) <= 1e-10 * (1.0 + np.linalg.norm(theta)) or cost - cost_t <= 1e-12 * cost
+                         or (prob.whitened and cost - cost_t <= 1e-4))  # chi^2 change << 1: statistically converged
                 theta, chi0, basis, res, jac, cost = trial_chart, chi_t, basis_t, res_t, jac_t, cost_t
                 damping = max(damping / 10, 1e-12)
                 improved = True
@@ -332,6 +347,7 @@ def cramer_rao_bound(window: SingleWindow, features_n: Array, velocity_n: Array,
     ``bias_prior_sigma`` adds the prior's information ``I / sigma_b^2`` (the bound of the MAP estimate)."""
     used = np.arange(len(window.feature_ids))
     prob = make_problem(window, used, accel_bias, gyro_bias, bias_prior_sigma)
+    prob.huber = None  # the bound of the Gaussian model: no robust down-weighting
     chi0 = window.gravity * gravity_n / np.linalg.norm(gravity_n)
     basis = _sphere_basis(chi0)
     theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), np.zeros(3), np.zeros(3))
@@ -340,7 +356,8 @@ def cramer_rao_bound(window: SingleWindow, features_n: Array, velocity_n: Array,
 
 
 def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool = False,
-              max_iterations: int = 30, bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA) -> Solution:
+              max_iterations: int = 50, bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA,
+              huber: float | None = HUBER_K) -> Solution:
     """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
     refine by Levenberg-Marquardt, report the state at t_ref with its covariance."""
     from vifuse_cli.solvers.single_agent import failed, observability_status, summarize
@@ -348,16 +365,18 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     start = time.perf_counter()
     sys = build_system(window, with_bias=estimate_accel_bias)
     reason = observability_status(window, sys)
+    bias_note = ""
     if reason and estimate_accel_bias:
         sys0 = build_system(window, with_bias=False)
-        if observability_status(window, sys0) is None:
-            return failed(window, reason + "; use estimate_accel_bias=False", start)
+        if observability_status(window, sys0) is None:  # solve without the bias, say why
+            bias_note, reason, sys, estimate_accel_bias = f"accelerometer bias not estimated ({reason})", None, sys0, False
     if reason:
         return failed(window, reason, start)
     lin = solve_linear(sys, window.gravity, constrain_gravity=True, bias_prior_sigma=bias_prior_sigma)
     if not lin.candidates:
         return failed(window, lin.status, start)
     prob = make_problem(window, sys.used_features, estimate_accel_bias, estimate_gyro_bias, bias_prior_sigma)
+    prob.huber = huber
     results = []
     for cand in lin.candidates:
         ba0 = cand.y[6:9] if estimate_accel_bias else None
@@ -388,7 +407,8 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
         + [f"{window.feature_ids[k]}.{a}" for k in sys.used_features for a in "xyz"]
     sol.extra.update(covariance_order=order, iterations=best.iterations, n_images=sys.n_images,
                      n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
-                     exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost, note=lin.note)
+                     exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost,
+                     note="; ".join(x for x in (lin.note, bias_note) if x))
     summarize(sol)
     sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
     return sol
