@@ -33,7 +33,8 @@ Schur complement), leaving an m x m system in ``y`` (m = 6 or 9): ``N y = n`` wi
   (``e_min = 0``, which is what the minimal cases give) has two global minimizers, both reported.
 - depth weighting: the projected residual is in metres and grows with lambda, so the unweighted
   solution shrinks the scale (DESIGN.md, "Pitfalls"); ``reweight`` passes re-solve with weights
-  ``1 / (sigma_j lambda_j)^2`` from the previous depths, making each residual an angle.
+  ``1 / (sigma_j lambda_j)^2`` from the previous depths, making each residual an angle, times a Huber
+  (3 sigma) IRLS weight on the previous bearing angles. ``reweight=0`` is the paper's plain system.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from vifuse_cli.solvers.problem import Preintegrated, SingleWindow
 
 Array = NDArray[np.float64]
 
+HUBER_K = 3.0  # robust (Huber) threshold in sigmas for the reweighted passes
 SV_NULL_TOL = 1e-9  # singular-value ratio (column-scaled factor) treated as a structural null direction
 NULL_TOL = 1e-12  # relative eigenvalue gap treated as a repeated smallest eigenvalue (sphere problem)
 
@@ -233,14 +235,24 @@ def angular_residuals(sys: SingleSystem, features: Array, y: Array) -> Array:
     return np.arctan2(cross, np.einsum("ni,ni->n", p, sys.mu))
 
 
-def depth_weights(sys: SingleSystem, lam: Array | None) -> Array:
-    """``1 / (sigma_j lambda_j)^2``; lambda clipped below at 5% of the median depth (and 1 cm)."""
+def depth_weights(sys: SingleSystem, lam: Array | None, angles: Array | None = None,
+                  huber_k: float = HUBER_K) -> Array:
+    """``1 / (sigma_j lambda_j)^2``; lambda clipped below at 5% of the median depth (and 1 cm).
+
+    With the previous solution's bearing ``angles`` (rad), bearings beyond ``huber_k`` sigmas also get the Huber
+    IRLS weight ``huber_k sigma / |angle|``: a mis-associated short track otherwise pulls its feature close,
+    which raises its depth weight (a feedback the unweighted system does not have). Skipped for exact bearings.
+    """
     sig = np.where(sys.sigma > 0, sys.sigma, 1.0)
     if lam is None:
         return 1.0 / (sig * sig)
     floor = max(0.05 * float(np.median(np.abs(lam))), 1e-2)
     lam_c = np.maximum(np.abs(lam), floor)
-    return 1.0 / (sig * lam_c) ** 2
+    w = 1.0 / (sig * lam_c) ** 2
+    if angles is not None and huber_k and np.any(sys.sigma > 0):
+        z = np.abs(angles) / sig
+        w = w * np.where(z > huber_k, huber_k / np.maximum(z, 1e-300), 1.0)
+    return w
 
 
 # --------------------------------------------------------------------------- closed form
@@ -464,8 +476,8 @@ def solve_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, rew
         if not result.candidates or len(result.candidates) > 1:
             break  # minimal cases are exact solutions of the equations: weights do not change them
         best = result.candidates[0]
-        again = solver(reduce_system(sys, depth_weights(sys, depths(sys, best.features, best.y)), bias_prior_sigma),
-                       gravity)
+        weights = depth_weights(sys, depths(sys, best.features, best.y), angular_residuals(sys, best.features, best.y))
+        again = solver(reduce_system(sys, weights, bias_prior_sigma), gravity)
         if not again.candidates:
             break
         result = again
