@@ -159,7 +159,8 @@ def markdown(full: dict, exact: dict, args) -> str:
            "image (no field-of-view model). IMU 200 Hz: gyro 1.7e-4 rad/s/sqrt(Hz), accel 2.0e-3 m/s^2/sqrt(Hz), "
            "random walks 2e-5 / 3e-3, constant biases N(0, 0.005 rad/s), N(0, 0.05 m/s^2) per axis; gyro bias = mean "
            "over the static segment (as the window stage does), accelerometer bias unknown. Preintegration of the "
-           "samples here (midpoint; simulate/imu_model.py and imu/ landed on main during this work and are not used yet). Camera 30 Hz, 0.5 px / 450 px "
+           "samples here (midpoint; simulate/imu_model.py and imu/ landed on main during this "
+           "work and are not used yet). Camera 30 Hz, 0.5 px / 450 px "
            "bearing noise. State at the window end. `bias` and `ml` use a zero-mean bias prior sigma "
            f"{BIAS_PRIOR_SIGMA} m/s^2.", "",
            "Targets (3 s): median speed error <= 2%, roll/pitch <= 0.3 deg, distance <= 2%; ml within 1.3x the CRB.",
