@@ -36,6 +36,9 @@ Array = NDArray[np.float64]
 SCALE_SNR_MIN = 3.0
 COLLINEAR_SNR_MIN = 3.0
 MIN_BEARINGS = 5  # 9 unknowns, 2 constraints per bearing
+# Consistency: a residual RMS above this many times what the sigmas predict (sqrt(2) sigma for a 2-dof
+# bearing angle) is not noise. Closed forms on clean noisy windows stay below about 5 (linear) and 1 (others).
+MAX_RESIDUAL_SCALE = 20.0
 
 
 @dataclass(frozen=True)
@@ -292,6 +295,8 @@ def finish(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array, method: 
     p, v, r = coop_state_at_reference(window.reference, xi_a, eta_a, rot_a)
     if status is None and snr < SCALE_SNR_MIN:
         status = f"no relative acceleration: scale signal-to-noise {snr:.2g} (Property 1)"
+    if status is None:
+        status = consistency_status(window, res)
     sol = Solution(status=status or "ok", position=p, velocity=v, rotation=r,
                    candidate_costs=list(candidate_costs if candidate_costs is not None else [res]),
                    residual_rms_rad=res, covariance=covariance, condition_number=condition_number, extra=info)
@@ -299,6 +304,26 @@ def finish(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array, method: 
         sol.position = sol.velocity = None  # the scale is not trustworthy; R still is
         sol.covariance = None
     return sol
+
+
+def consistency_status(window: CoopWindow, residual_rms_rad: float) -> str | None:
+    """``inconsistent: ...`` when the residual RMS is far above what the bearings' sigmas predict, else None.
+
+    A bearing angle error with standard deviation sigma per axis has RMS sqrt(2) sigma; a ratio above
+    MAX_RESIDUAL_SCALE means gross outliers (wrong blob pairings) or a wrong solution, not noise.
+    """
+    sig = [np.broadcast_to(np.asarray(c.sigma_rad, float), (len(c),)) for c in (window.cam1, window.cam2)
+           if c is not None and len(c)]
+    if not sig or not np.isfinite(residual_rms_rad):
+        return None
+    sigma = float(np.median(np.concatenate(sig)))
+    if sigma <= 0:
+        return None
+    ratio = residual_rms_rad / (np.sqrt(2.0) * sigma)
+    if ratio > MAX_RESIDUAL_SCALE:
+        return (f"inconsistent: residual RMS {residual_rms_rad:.3g} rad is {ratio:.3g} x the bearing noise "
+                f"(limit {MAX_RESIDUAL_SCALE:g})")
+    return None
 
 
 def skew(v: Array) -> Array:

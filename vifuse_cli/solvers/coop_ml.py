@@ -39,6 +39,13 @@ CONSISTENT_RMS = 3.0  # whitened residual RMS below which a start is accepted wi
 GOOD_START_RMS = 10.0  # whitened RMS of a start close enough that the other closed forms are not run
 STEP_TOLERANCE = 1e-10  # squared step size in whitened units (sigma^2)
 SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
+# Robustness (gross outliers: wrong blob pairings, a static tag taken for the other drone)
+CAUCHY_SCALE = 3.0  # Cauchy loss scale, in units of the (estimated) noise scale
+OUTLIER_CHI2 = 13.8  # chi2(2 dof) 99.9% quantile: a ray beyond it (x noise scale^2) is an outlier
+CHI2_2_MEDIAN = 2.0 * np.log(2.0)  # median of chi2(2 dof): robust noise scale from the median ray residual
+MAX_NOISE_SCALE = 10.0  # a posteriori noise scale above which the window is inconsistent with its sigmas
+MAX_OUTLIER_FRACTION = 0.5  # more outliers than this: no consensus, inconsistent
+MAX_CONDITION = 1e10  # condition number of the Jacobi-equilibrated information matrix
 
 
 @dataclass
@@ -174,24 +181,53 @@ def _stack_window(window: CoopWindow, use_tags: bool) -> list[_Obs]:
     return out
 
 
-def _cost(obs: list[_Obs], xi: Array, eta: Array, rot: Array, assign: bool) -> float:
+def _ray_sq(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> Array:
+    """Squared whitened residual of every ray (n,): chi2 with 2 degrees of freedom under the noise model."""
+    return np.concatenate([np.sum(_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) ** 2, axis=1) for o in obs])
+
+
+def _rho(e2: Array, cauchy: float | None) -> Array:
+    """Per-ray loss: e2 (least squares) or the Cauchy loss ``c^2 log(1 + e2 / c^2)``."""
+    return e2 if cauchy is None else cauchy**2 * np.log1p(e2 / cauchy**2)
+
+
+def _cost(obs: list[_Obs], xi: Array, eta: Array, rot: Array, assign: bool, cauchy: float | None = None) -> float:
     if assign:
         for o in obs:
             _assign(o, xi, eta, rot)
-    return float(sum(np.sum(_residuals(o, xi, eta, rot, False)[0] ** 2) for o in obs))
+    return float(np.sum(_rho(_ray_sq(obs, xi, eta, rot), cauchy)))
 
 
-def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: int = MAX_ITERATIONS
-           ) -> tuple[Array, Array, Array, float, Array, int]:
-    """Levenberg-Marquardt on the whitened bearing residuals; returns (xi, eta, R, cost, J^T J, iterations)."""
-    cost = _cost(obs, xi, eta, rot, assign=True)
+def noise_scale_median(e2: Array) -> float:
+    """Robust noise scale (1 = the sigmas are right) from the median squared ray residual."""
+    return float(np.sqrt(np.median(e2) / CHI2_2_MEDIAN)) if len(e2) else float("nan")
+
+
+def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy: float | None) -> tuple[Array, Array]:
+    """Residuals and Jacobian, each ray scaled by sqrt of its IRLS weight ``1 / (1 + e2 / c^2)`` (Cauchy)."""
+    parts = [_residuals(o, xi, eta, rot, True) for o in obs]
+    res = np.concatenate([p[0] for p in parts])
+    jac = np.concatenate([p[1] for p in parts])
+    if cauchy is not None:
+        e2 = np.sum(res.reshape(-1, 2) ** 2, axis=1)
+        w = np.repeat(1.0 / np.sqrt(1.0 + e2 / cauchy**2), 2)
+        res, jac = res * w, jac * w[:, None]
+    return res, jac
+
+
+def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: int = MAX_ITERATIONS,
+           cauchy: float | None = None) -> tuple[Array, Array, Array, float, Array, int]:
+    """Levenberg-Marquardt on the whitened bearing residuals; returns (xi, eta, R, cost, J^T W J, iterations).
+
+    With ``cauchy`` = c the loss of a ray with squared whitened residual e2 is ``c^2 log(1 + e2 / c^2)``
+    (iteratively reweighted: weight ``1 / (1 + e2 / c^2)``), so gross outliers barely pull.
+    """
+    cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
     damping = 1e-4
     hess = np.eye(9)
     it = 0
     for it in range(1, max_iterations + 1):
-        parts = [_residuals(o, xi, eta, rot, True) for o in obs]
-        res = np.concatenate([p[0] for p in parts])
-        jac = np.concatenate([p[1] for p in parts])
+        res, jac = _weighted_system(obs, xi, eta, rot, cauchy)
         hess = jac.T @ jac
         grad = jac.T @ res
         diag = np.maximum(np.diag(hess), 1e-12)
@@ -204,7 +240,7 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
                 continue
             xi_n, eta_n = xi + step[:3], eta + step[3:6]
             rot_n = so3_exp(step[6:]) @ rot
-            cost_n = _cost(obs, xi_n, eta_n, rot_n, assign=False)
+            cost_n = _cost(obs, xi_n, eta_n, rot_n, assign=False, cauchy=cauchy)
             if cost_n <= cost:
                 improved = True
                 break
@@ -217,10 +253,60 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
         if float(step @ hess @ step) < STEP_TOLERANCE:
             break
         if it % 3 == 0:  # re-resolve tag assignment as the estimate moves
-            cost = _cost(obs, xi, eta, rot, assign=True)
-    parts = [_residuals(o, xi, eta, rot, True) for o in obs]
-    jac = np.concatenate([p[1] for p in parts])
+            cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
+    _, jac = _weighted_system(obs, xi, eta, rot, cauchy)
     return xi, eta, rot, cost, jac.T @ jac, it
+
+
+def robust_refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array, float, int]:
+    """Cauchy-loss LM with a graduated scale: from the start's median residual down to CAUCHY_SCALE noise scales.
+
+    Returns (xi, eta, R, robust noise scale at the optimum, total iterations).
+    """
+    _cost(obs, xi, eta, rot, assign=True)  # resolve the tag assignment at the start
+    scale = noise_scale_median(_ray_sq(obs, xi, eta, rot))
+    c = CAUCHY_SCALE * max(1.0, scale)
+    total = 0
+    for _ in range(8):
+        xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, cauchy=c)
+        total += iters
+        scale = noise_scale_median(_ray_sq(obs, xi, eta, rot))
+        target = CAUCHY_SCALE * max(1.0, scale)
+        if c <= 1.01 * target:
+            break
+        c = max(target, c / 4.0)
+    return xi, eta, rot, scale, total
+
+
+def _subset(o: _Obs, keep: Array) -> _Obs:
+    return replace(o, times=o.times[keep], c1=o.c1[keep], c2=o.c2[keep], beta1=o.beta1[keep],
+                   beta2=o.beta2[keep], bearing=o.bearing[keep], basis=o.basis[keep], sigma=o.sigma[keep],
+                   tag_index=o.tag_index[keep].copy())
+
+
+def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[list[_Obs], Array, float]:
+    """Inlier rays (squared whitened residual below OUTLIER_CHI2 x the noise scale^2), the outlier mask
+    over all rays, and the a posteriori variance factor of the inliers (sum e2 / (2 n_in - 9))."""
+    e2 = _ray_sq(obs, xi, eta, rot)
+    s2 = max(1.0, noise_scale_median(e2) ** 2)
+    outlier = e2 > OUTLIER_CHI2 * s2
+    for _ in range(3):  # re-estimate the scale from the inliers, then re-classify
+        n_in = int(np.sum(~outlier))
+        s2_post = float(np.sum(e2[~outlier]) / max(2 * n_in - 9, 1))
+        new = e2 > OUTLIER_CHI2 * max(1.0, s2_post)
+        if np.array_equal(new, outlier):
+            break
+        outlier = new
+    n_in = int(np.sum(~outlier))
+    s2_post = float(np.sum(e2[~outlier]) / max(2 * n_in - 9, 1))
+    out, at = [], 0
+    for o in obs:
+        n = len(o.times)
+        keep = ~outlier[at:at + n]
+        at += n
+        if np.any(keep):
+            out.append(_subset(o, keep))
+    return out, outlier, s2_post
 
 
 def start_unknowns(window: CoopWindow, sol: Solution) -> tuple[Array, Array, Array] | None:
@@ -367,7 +453,8 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         unk = start_unknowns(window, sol)
         if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
             continue
-        starts.append((_cost(obs, *unk, assign=True), name, unk))
+        _cost(obs, *unk, assign=True)
+        starts.append((noise_scale_median(_ray_sq(obs, *unk)), name, unk))  # least median of squares
     if not starts:
         return Solution(status="solver failed: no closed-form start", extra={"method": "ml"})
     starts.sort(key=lambda s: s[0])
@@ -376,9 +463,9 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     flipped = False
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
-        xi, eta, rot, cost, hess, iters = refine(obs, xi.copy(), eta.copy(), rot.copy())
-        results.append((cost, name, xi, eta, rot, hess, iters))
-        if np.sqrt(cost / max(n_res, 1)) < CONSISTENT_RMS:  # whitened RMS consistent with the noise
+        xi, eta, rot, scale, iters = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
+        results.append((scale, name, xi, eta, rot, iters))
+        if scale < CONSISTENT_RMS:  # median residual consistent with the noise
             break
         if not queue and not flipped and len(window.sync_pairs) < 2:
             # one-camera windows have a mirror basin near a half turn about gravity: try the flip
@@ -392,7 +479,18 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 xi_f, eta_f, _ = solve_translation(window, rot_f, reweight=1, angular=True)
                 queue.append((f"{best[1]} flipped {axis_name}", (xi_f, eta_f, rot_f)))
     results.sort(key=lambda r: r[0])
-    cost, name, xi, eta, rot, hess, iters = results[0]
+    _, name, xi, eta, rot, iters = results[0]
+    _cost(obs, xi, eta, rot, assign=True)
+    n_all = sum(len(o.times) for o in obs)
+    inliers, outlier, _ = _split_inliers(obs, xi, eta, rot)
+    n_out = int(np.sum(outlier))
+    if n_out and inliers:  # plain maximum likelihood on the inliers (the Cauchy weights bias nothing then)
+        xi, eta, rot, _, hess, more = refine(inliers, xi, eta, rot)
+        iters += more
+        obs = inliers
+    else:
+        _, _, _, _, hess, _ = refine(obs, xi, eta, rot, max_iterations=0)
+    _cost(obs, xi, eta, rot, assign=True)
     modes = build_modes(window) if imu_noise else None
     reference = window.reference
     g_z = None
@@ -412,22 +510,48 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         unweighted = np.concatenate([_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) * o.sigma[:, None]
                                      for o in obs])
     rms = float(np.sqrt(np.mean(np.sum(unweighted**2, axis=1))))
+    whitened_sq = np.sum((unweighted / sigmas[:, None]) ** 2, axis=1)
+    dof = max(2 * len(sigmas) - 9, 1)
+    variance_factor = float(np.sum(whitened_sq) / dof)  # a posteriori variance factor of the inliers
     cov = None
     ev = np.linalg.eigvalsh(hess)
     cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+    d = 1.0 / np.sqrt(np.maximum(np.diag(hess), 1e-300))
+    ev_eq = np.linalg.eigvalsh(hess * d[:, None] * d[None, :])
+    cond_eq = float(ev_eq[-1] / ev_eq[0]) if ev_eq[0] > 0 else float("inf")
     sig_in = np.concatenate([np.broadcast_to(np.asarray(c.sigma_rad, float), (len(c),))
                              for c in (window.cam1, window.cam2) if c is not None])
     if np.all(sig_in > 0) and np.isfinite(cond) and cond < 1e15:
         g = reference_jacobian(win_ref, eta, rot, xi)
         if g_z is not None:
             g = np.concatenate([g, g_z], axis=1)
-        cov = g @ np.linalg.inv(hess) @ g.T
+        # optimistic sigmas: the bearing information divided by the a posteriori variance factor (never
+        # below the stated noise); the IMU modes' prior (unit information, last 2 nz entries) is kept
+        prior = np.zeros(len(hess))
+        prior[9:] = 1.0
+        hess_scaled = (hess - np.diag(prior)) / max(1.0, variance_factor) + np.diag(prior)
+        cov = g @ np.linalg.inv(hess_scaled) @ g.T
         cov = 0.5 * (cov + cov.T)
+    noise_scale = float(np.sqrt(variance_factor)) if np.all(sig_in > 0) else float("nan")
+    status = None
+    if n_out > MAX_OUTLIER_FRACTION * n_all:
+        status = f"inconsistent: {n_out} of {n_all} rays rejected as outliers (no consensus)"
+    elif np.isfinite(noise_scale) and noise_scale > MAX_NOISE_SCALE:
+        status = (f"inconsistent: inlier residual {noise_scale:.3g} x sigma (RMS {rms:.3g} rad), "
+                  f"{n_out} of {n_all} rays rejected as outliers")
+    elif not cond_eq < MAX_CONDITION:
+        status = f"inconsistent: ill-conditioned, condition number {cond_eq:.3g} ({n_out} of {n_all} rays rejected)"
     extra = {"start": name, "iterations": iters, "per_tag": any(o.slots > 1 for o in obs),
-             "n_rays": int(len(sigmas)), "xi_a": xi, "eta_a": eta, "rot_a": rot, "imu_modes": modes is not None,
+             "n_rays": int(n_all), "outliers": n_out, "outlier_fraction": n_out / max(n_all, 1),
+             "noise_scale": noise_scale, "variance_factor": variance_factor, "condition_equilibrated": cond_eq,
+             "xi_a": xi, "eta_a": eta, "rot_a": rot, "imu_modes": modes is not None,
              "solve_us": (time.perf_counter() - start) * 1e6}
-    return finish(win_ref, xi, eta, rot, "ml", candidate_costs=[r[0] for r in results], condition_number=cond,
-                  covariance=cov, extra=extra, residual=rms)
+    sol = finish(win_ref, xi, eta, rot, "ml", candidate_costs=[r[0] for r in results], condition_number=cond,
+                 covariance=cov, extra=extra, residual=rms)
+    if status is not None and sol.status == "ok":  # a more specific verdict (Property 1) takes precedence
+        sol.status = status
+        sol.covariance = None
+    return sol
 
 
 def _imu_terms(o: _Obs, modes, xi: Array, eta: Array, rot: Array, z: Array, jacobian: bool):

@@ -1,0 +1,119 @@
+"""Robust cooperative ML: gross outliers (wrong blob pairings, a static tag taken for the other drone),
+optimistic sigmas, and windows that must not be reported ``ok``."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vifuse_cli.geometry import rotation_error_deg
+from vifuse_cli.simulate.trajectory import random_flight
+from vifuse_cli.simulate.windows import coop_truth, exact_coop_window
+from vifuse_cli.solvers.coop import coop_methods
+from vifuse_cli.solvers.coop_ml import solve_ml
+
+OBS, TGT = "drone0", "drone1"
+SIGMA = 1.2e-4
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return random_flight(np.random.default_rng(11))
+
+
+def _random_directions(rng, n):
+    d = rng.normal(size=(n, 3))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _corrupt(cam, rows, new_bearings):
+    """Replace the midpoint bearings (and every per-tag ray) of images ``rows`` by ``new_bearings``."""
+    b = cam.bearings.copy()
+    b[rows] = new_bearings
+    tb = None
+    if cam.tag_bearings is not None:
+        tb = cam.tag_bearings.copy()
+        tb[rows] = new_bearings[:, None, :]
+    return dataclasses.replace(cam, bearings=b, tag_bearings=tb)
+
+
+def _errors(sol, truth):
+    p, v, r = truth
+    return (np.linalg.norm(sol.position - p) / np.linalg.norm(p), np.linalg.norm(sol.velocity - v) / np.linalg.norm(v),
+            float(rotation_error_deg(sol.rotation, r)))
+
+
+def _window(flight, sigma=0.0, seed=0, **kw):
+    rng = np.random.default_rng(seed)
+    return exact_coop_window(flight, OBS, TGT, 5.0, 3.0, sigma_rad=sigma, rng=rng, **kw)
+
+
+@pytest.mark.parametrize("fraction", [0.1, 0.2, 0.3])
+def test_random_wrong_bearings_are_rejected(flight, fraction):
+    """10-30% of both cameras' bearings replaced by random directions: P, V, R as on the clean window."""
+    rng = np.random.default_rng(int(fraction * 100))
+    w = _window(flight)
+    cams = {}
+    for key in ("cam1", "cam2"):
+        cam = getattr(w, key)
+        rows = rng.choice(len(cam), int(round(fraction * len(cam))), replace=False)
+        cams[key] = _corrupt(cam, rows, _random_directions(rng, len(rows)))
+    bad = dataclasses.replace(w, **cams)
+    sol = solve_ml(bad)
+    assert sol.status == "ok", sol.status
+    truth = coop_truth(flight, OBS, TGT, 8.0)
+    assert max(_errors(sol, truth)[:2]) < 1e-6 and _errors(sol, truth)[2] < 1e-5, _errors(sol, truth)
+    n_bad = sum(int(round(fraction * len(getattr(w, k)))) for k in ("cam1", "cam2"))
+    assert sol.extra["outliers"] == n_bad  # every wrong ray, and only those (they are far off)
+
+
+def test_static_point_for_one_second(flight):
+    """Camera 1 locks onto a static far tag for 1 s (a consistent wrong track, fixed direction in N1)."""
+    w = _window(flight, sigma=SIGMA, seed=3)
+    clean = solve_ml(w)
+    cam = w.cam1
+    rows = np.nonzero((cam.times > 1.0) & (cam.times <= 2.0))[0]
+    direction = np.array([0.6, -0.3, 0.74])
+    direction /= np.linalg.norm(direction)
+    new = np.einsum("nji,j->ni", cam.imu.rot_1[rows], direction)  # C_1^T d: fixed in N1
+    bad = dataclasses.replace(w, cam1=_corrupt(cam, rows, new))
+    sol = solve_ml(bad)
+    assert sol.status == "ok", sol.status
+    assert sol.extra["outliers"] >= len(rows)
+    truth = coop_truth(flight, OBS, TGT, 8.0)
+    e_clean, e_bad = _errors(clean, truth), _errors(sol, truth)
+    # as good as the clean answer, up to the information lost with those rays
+    assert e_bad[0] < 3 * e_clean[0] + 1e-4 and e_bad[2] < 3 * e_clean[2] + 1e-3, (e_clean, e_bad)
+
+
+def test_optimistic_sigmas_inflate_the_covariance(flight):
+    """Noise 5x the stated sigma: the variance factor is about 25 and the covariance is scaled by it."""
+    w = _window(flight, sigma=5 * SIGMA, seed=5)
+    stated = dataclasses.replace(w, cam1=dataclasses.replace(w.cam1, sigma_rad=np.full(len(w.cam1), SIGMA)),
+                                 cam2=dataclasses.replace(w.cam2, sigma_rad=np.full(len(w.cam2), SIGMA)))
+    honest = solve_ml(w)
+    sol = solve_ml(stated)
+    assert sol.status == "ok", sol.status
+    assert 3.5 < sol.extra["noise_scale"] < 6.5
+    assert honest.extra["noise_scale"] < 1.5
+    ratio = np.diag(sol.covariance) / np.diag(honest.covariance)
+    assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
+    assert sol.extra["outliers"] <= 0.01 * sol.extra["n_rays"] + 1
+
+
+def test_hopeless_window_is_not_ok(flight):
+    """Most bearings wrong (70%): no method reports ok with residuals of tens of degrees."""
+    rng = np.random.default_rng(9)
+    w = _window(flight, sigma=SIGMA, seed=9)
+    cams = {}
+    for key in ("cam1", "cam2"):
+        cam = getattr(w, key)
+        rows = rng.choice(len(cam), int(0.7 * len(cam)), replace=False)
+        cams[key] = _corrupt(cam, rows, _random_directions(rng, len(rows)))
+    bad = dataclasses.replace(w, **cams)
+    for name, fn in coop_methods().items():
+        sol = fn(bad)
+        assert sol.status != "ok" or sol.residual_rms_rad < 50 * SIGMA, (name, sol.status, sol.residual_rms_rad)
+    assert solve_ml(bad).status.startswith("inconsistent: ")
