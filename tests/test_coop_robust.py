@@ -117,3 +117,39 @@ def test_hopeless_window_is_not_ok(flight):
         sol = fn(bad)
         assert sol.status != "ok" or sol.residual_rms_rad < 50 * SIGMA, (name, sol.status, sol.residual_rms_rad)
     assert solve_ml(bad).status.startswith("inconsistent: ")
+
+
+def test_analytic_and_ml_covariances_agree(flight):
+    """One rotation convention (left, in B1): analytic's and ml's (bearings only) covariances match."""
+    from vifuse_cli.solvers.coop_analytic import solve_analytic
+
+    w = _window(flight, sigma=1e-3, seed=1)
+    a = solve_analytic(w)
+    m = solve_ml(w, imu_noise=False)
+    assert a.status == "ok" and m.status == "ok"
+    sd_a, sd_m = np.sqrt(np.diag(a.covariance)), np.sqrt(np.diag(m.covariance))
+    assert np.allclose(sd_a, sd_m, rtol=0.1), (sd_a, sd_m)
+    corr = lambda c: c / np.sqrt(np.outer(np.diag(c), np.diag(c)))  # noqa: E731
+    assert np.max(np.abs(corr(a.covariance) - corr(m.covariance))) < 0.1
+
+
+def test_analytic_three_bearing_window_has_a_status(flight):
+    """3 camera-1 + 2 unsynchronized camera-2 bearings: a status, no LinAlgError (alone or in a batch)."""
+    from vifuse_cli.solvers.coop_analytic import solve_analytic, solve_analytic_batch
+
+    tiny = exact_coop_window(flight, OBS, TGT, 5.0, 2.0, rate_1=1.0, rate_2=1.0, delay_2=0.3)
+    good = _window(flight)
+    assert (len(tiny.cam1), len(tiny.cam2), len(tiny.sync_pairs)) == (3, 2, 0)
+    assert solve_analytic(tiny).status.startswith("degenerate: singular system")
+    batch = solve_analytic_batch([good, tiny, good])
+    assert [s.status for s in batch][::2] == ["ok", "ok"] and batch[1].status.startswith("degenerate")
+
+
+def test_zero_noise_raises_no_warning(flight):
+    import warnings
+
+    w = _window(flight)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for fn in coop_methods().values():
+            assert fn(w).status == "ok"

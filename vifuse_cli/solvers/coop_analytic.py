@@ -59,7 +59,8 @@ acceleration`` (Property 1), ``collinear bearings`` (camera-1 rays along one lin
 ``degenerate: condition number`` (refinement Jacobian, columns normalized), ``degenerate: ... behind
 the camera`` and ``inconsistent: angular residual RMS`` (above ``INCONSISTENT_RMS_SIGMA`` sigmas).
 
-Covariance order: ``(P, V, phi)`` at ``t_ref`` with ``R = R_hat exp([phi]x)`` (phi in B2 at t_ref).
+Covariance order: ``(P, V, phi)`` at ``t_ref`` with ``R_true = exp([phi]x) R_hat`` (phi in B1 at t_ref, a
+perturbation on the left), the same convention as ``ml`` and schemas/solutions.schema.json.
 """
 
 from __future__ import annotations
@@ -604,6 +605,21 @@ def _analytic_stage(r_factor: Array, centre: Array,
     return centre, costs, has_root, candidates
 
 
+def _solve_guarded(windows: list[CoopWindow]) -> list[Solution]:
+    """_solve_batch, and when a degenerate window makes a batched factorization singular, each window
+    alone; a window that is singular by itself gets a ``degenerate: ...`` status (never an exception)."""
+    try:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return _solve_batch(windows)
+    except np.linalg.LinAlgError as exc:
+        if len(windows) == 1:
+            n2 = len(windows[0].cam2) if windows[0].cam2 is not None else 0
+            return [Solution(status=f"degenerate: singular system ({exc}) with {len(windows[0].cam1)} camera-1 "
+                                    f"and {n2} camera-2 bearings, {len(windows[0].sync_pairs)} synchronized pairs",
+                             extra={"method": METHOD})]
+        return [sol for w in windows for sol in _solve_guarded([w])]
+
+
 def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     """Method A for many windows at once (numpy-vectorized over windows); see the module docstring.
 
@@ -628,8 +644,7 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
         else:
             todo.append(k)
     if todo:
-        solved = _solve_batch([windows[k] for k in todo])
-        for k, sol in zip(todo, solved, strict=True):
+        for k, sol in zip(todo, _solve_guarded([windows[k] for k in todo]), strict=True):
             out[k] = sol
     elapsed_us = (time.perf_counter() - start) * 1e6 / max(len(windows), 1)
     for sol in out:
@@ -792,11 +807,11 @@ def _state_covariances(windows: Sequence[CoopWindow], hess: Array, rot: Array) -
 
     ``P = C1^T (xi + eta t + R beta2 - beta1)``, ``V = C1^T (eta + R gamma2 - gamma1)``,
     ``R_ref = C1^T R C2``; with ``R <- R exp([delta]x)``: ``dP/ddelta = -C1^T R [beta2]x``,
-    ``dV/ddelta = -C1^T R [gamma2]x``, ``phi = C2^T delta``. NaN where the Hessian is singular.
+    ``dV/ddelta = -C1^T R [gamma2]x``, and ``C1^T R exp([delta]x) C2 = exp([C1^T R delta]x) R_ref``, so the
+    rotation error on the left, in B1 at t_ref, is ``phi = C1^T R delta``. NaN where the Hessian is singular.
     """
     refs = [w.reference for w in windows]
     c1 = np.stack([r.rot_1[0] for r in refs])
-    c2 = np.stack([r.rot_2[0] for r in refs])  # type: ignore[index]
     t = np.array([float(r.times[0]) for r in refs])
     beta2 = np.stack([r.beta_2[0] for r in refs])  # type: ignore[index]
     vel2 = np.stack([r.vel_2[0] for r in refs])  # type: ignore[index]
@@ -807,7 +822,7 @@ def _state_covariances(windows: Sequence[CoopWindow], hess: Array, rot: Array) -
     jac[:, 0:3, 6:9] = -c1t @ rot @ hat(beta2)
     jac[:, 3:6, 3:6] = c1t
     jac[:, 3:6, 6:9] = -c1t @ rot @ hat(vel2)
-    jac[:, 6:9, 6:9] = np.swapaxes(c2, 1, 2)
+    jac[:, 6:9, 6:9] = c1t @ rot
     det_ok = np.linalg.cond(hess) < 1e15
     cov_z = np.linalg.inv(np.where(det_ok[:, None, None], hess, np.eye(9)))
     cov = jac @ cov_z @ np.swapaxes(jac, 1, 2)
