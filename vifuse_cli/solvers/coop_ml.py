@@ -41,7 +41,7 @@ STEP_TOLERANCE = 1e-10  # squared step size in whitened units (sigma^2)
 SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
 # Robustness (gross outliers: wrong blob pairings, a static tag taken for the other drone)
 CAUCHY_SCALE = 3.0  # Cauchy loss scale, in units of the (estimated) noise scale
-OUTLIER_CHI2 = 13.8  # chi2(2 dof) 99.9% quantile: a ray beyond it (x noise scale^2) is an outlier
+OUTLIER_CHI2 = 23.0  # chi2(2 dof) quantile 1 - 1e-5 (4.8 sigma): a ray beyond it (x noise scale^2) is an outlier
 CHI2_2_MEDIAN = 2.0 * np.log(2.0)  # median of chi2(2 dof): robust noise scale from the median ray residual
 MAX_NOISE_SCALE = 10.0  # a posteriori noise scale above which the window is inconsistent with its sigmas
 MAX_OUTLIER_FRACTION = 0.5  # more outliers than this: no consensus, inconsistent
@@ -463,8 +463,15 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     flipped = False
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
-        xi, eta, rot, scale, iters = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
-        results.append((scale, name, xi, eta, rot, iters))
+        # plain least squares first: when no ray is beyond the outlier threshold it is the answer
+        xi_l, eta_l, rot_l, _, _, iters = refine(obs, xi.copy(), eta.copy(), rot.copy())
+        e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
+        scale = noise_scale_median(e2)
+        if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
+            results.append((scale, name, xi_l, eta_l, rot_l, iters))
+            break
+        xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
+        results.append((scale, name, xi, eta, rot, iters + more))
         if scale < CONSISTENT_RMS:  # median residual consistent with the noise
             break
         if not queue and not flipped and len(window.sync_pairs) < 2:
@@ -485,11 +492,9 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     inliers, outlier, _ = _split_inliers(obs, xi, eta, rot)
     n_out = int(np.sum(outlier))
     if n_out and inliers:  # plain maximum likelihood on the inliers (the Cauchy weights bias nothing then)
-        xi, eta, rot, _, hess, more = refine(inliers, xi, eta, rot)
-        iters += more
         obs = inliers
-    else:
-        _, _, _, _, hess, _ = refine(obs, xi, eta, rot, max_iterations=0)
+    xi, eta, rot, _, hess, more = refine(obs, xi, eta, rot)  # (converged already on clean windows)
+    iters += more
     _cost(obs, xi, eta, rot, assign=True)
     modes = build_modes(window) if imu_noise else None
     reference = window.reference
