@@ -45,6 +45,7 @@ OUTLIER_CHI2 = 23.0  # chi2(2 dof) quantile 1 - 1e-5 (4.8 sigma): a ray beyond i
 CHI2_2_MEDIAN = 2.0 * np.log(2.0)  # median of chi2(2 dof): robust noise scale from the median ray residual
 MAX_NOISE_SCALE = 10.0  # a posteriori noise scale above which the window is inconsistent with its sigmas
 MAX_OUTLIER_FRACTION = 0.5  # more outliers than this: no consensus, inconsistent
+GRADUATED_ITERATIONS = 8  # LM iterations per intermediate Cauchy scale
 MAX_CONDITION = 1e10  # condition number of the Jacobi-equilibrated information matrix
 
 
@@ -267,15 +268,17 @@ def robust_refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[A
     scale = noise_scale_median(_ray_sq(obs, xi, eta, rot))
     c = CAUCHY_SCALE * max(1.0, scale)
     total = 0
-    for _ in range(8):
-        xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, cauchy=c)
+    for _ in range(8):  # the intermediate scales need only a rough optimum
+        xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, max_iterations=GRADUATED_ITERATIONS, cauchy=c)
         total += iters
         scale = noise_scale_median(_ray_sq(obs, xi, eta, rot))
         target = CAUCHY_SCALE * max(1.0, scale)
         if c <= 1.01 * target:
             break
         c = max(target, c / 4.0)
-    return xi, eta, rot, scale, total
+    xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, cauchy=c)
+    scale = noise_scale_median(_ray_sq(obs, xi, eta, rot))
+    return xi, eta, rot, scale, total + iters
 
 
 def _subset(o: _Obs, keep: Array) -> _Obs:
