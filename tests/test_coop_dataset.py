@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import logging
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -64,19 +62,31 @@ def test_process_pool_gives_the_same_rows(windows):
     assert pooled[0]["px"] == pytest.approx(serial[0]["px"], rel=1e-12)
 
 
-def test_solve_dataset_writes_table(tmp_path, windows, monkeypatch, caplog):
-    _, ws = windows
-    fake = types.ModuleType("vifuse_cli.window")
-    fake.read_windows = lambda dataset, mode: list(ws) if mode == "coop" else []
-    monkeypatch.setitem(sys.modules, "vifuse_cli.window", fake)
+def test_solve_dataset_writes_table(tmp_path, caplog):
+    """A real windows table (window stage) solved task by task, each task one row group read by path."""
+    from tests.test_window_build import make_dataset
+    from vifuse_cli.window import build_windows, read_windows
+
+    flight = random_flight(np.random.default_rng(11), scenario="loops", duration=9.0, t_static=1.0, t_takeoff=2.0)
+    make_dataset(tmp_path, flight)
+    build_windows(tmp_path, length=2.0, stride=1.0, mode="coop", gyro_bias="zero", accel_bias="zero")
+    n_ok = sum(1 for _ in read_windows(tmp_path, "coop"))
+    assert n_ok >= 3
     logger = logging.getLogger("vifuse")
     logger.propagate = True
     with caplog.at_level(logging.INFO, logger="vifuse"):
         path = solve_dataset(tmp_path, solver="coop", methods="linear,ml", workers=1)
     assert path.exists()
     table = read_table(tmp_path, "solutions")
-    assert table.num_rows == 8
+    assert table.num_rows == 2 * n_ok
     assert sum("solve coop/" in m for m in caplog.messages) == 2
+    pooled = tmp_path / "pooled"
+    import shutil
+
+    shutil.copytree(tmp_path, pooled, ignore=shutil.ignore_patterns("pooled"))
+    solve_dataset(pooled, solver="coop", methods="linear,ml", workers=2)
+    cols = [c for c in table.column_names if c != "runtime_us"]
+    assert read_table(pooled, "solutions").select(cols).equals(table.select(cols))
     with pytest.raises(DatasetError, match="not a dataset folder"):
         solve_dataset(tmp_path / "missing")
 

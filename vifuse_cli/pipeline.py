@@ -197,6 +197,11 @@ class RunContext:
     workers: int
     quiet: bool = False
 
+    @property
+    def executor(self) -> ExecutorConfig:
+        e = self.config["executor"]
+        return ExecutorConfig(e["kind"], self.workers, e["scheduler"] or None)
+
 
 def _rig_inputs(ctx: RunContext) -> list[Path]:
     from vifuse_cli.io.rig import load_rig
@@ -279,7 +284,8 @@ def build_stages(ctx: RunContext) -> list[Stage]:
 
     def run_solve(_ctx: RunContext) -> None:
         for mode in modes(_ctx):
-            solve_dataset(out, solver=mode, methods=c["solve"][f"{mode}_methods"], workers=ctx.workers)
+            solve_dataset(out, solver=mode, methods=c["solve"][f"{mode}_methods"], workers=ctx.workers,
+                          executor=ctx.executor)
 
     def run_evaluate(_ctx: RunContext) -> None:
         evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False)

@@ -21,6 +21,7 @@ import pyarrow.compute as pc
 from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.geometry import matrix_to_quat, roll_pitch_from_gravity
 from vifuse_cli.log import logger
+from vifuse_cli.parallel import ExecutorConfig, map_tasks
 from vifuse_cli.schemas import load_table_schema
 from vifuse_cli.solvers.problem import CoopWindow, SingleWindow, Solution
 
@@ -192,11 +193,21 @@ def summarize(rows: list[dict[str, Any]], solver: str, methods: list[str]) -> li
     return lines
 
 
+def _solve_row_group(task: tuple[str, int, str, list[str]]) -> list[dict[str, Any]]:
+    """One task: read one row group of windows.parquet by path, solve its windows (runs on any executor)."""
+    from vifuse_cli.window.table import read_windows_row_group
+
+    dataset, index, solver, methods = task
+    return [row for w in read_windows_row_group(dataset, index, solver) for row in solve_window(w, solver, methods)]
+
+
 def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequence[str] = "default",
-                  workers: int = 0) -> Path:
+                  workers: int = 0, executor: ExecutorConfig | None = None) -> Path:
     """Solve every window of ``dataset`` with ``methods``; write ``dataset/solutions.parquet``; return its path.
 
     Existing rows of the *other* solver are kept, so ``--solver coop`` and ``--solver single`` runs add up.
+    Work is spread by row group of windows.parquet: each task carries the dataset path and a row-group
+    index, never window data, so the same tasks run on the local process pool or a Dask cluster.
     """
     from vifuse_cli.io.store import read_table, table_path, write_table
 
@@ -206,12 +217,13 @@ def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequ
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise DatasetError(f"{dataset}: not a dataset folder (run vifuse window first)")
-    try:
-        from vifuse_cli.window import read_windows
-    except ImportError as exc:
-        raise DatasetError(f"{dataset}: cannot read windows: the window stage is not available ({exc})") from exc
-    windows = list(read_windows(dataset, solver))
-    rows = solve_windows(windows, solver, names, workers)
+    from vifuse_cli.window.table import open_windows_table
+
+    n_groups = open_windows_table(dataset).num_row_groups
+    config = executor or ExecutorConfig("process", workers)
+    tasks = [(str(dataset.absolute()), i, solver, names) for i in range(n_groups)]
+    rows = [row for part in map_tasks(_solve_row_group, tasks, config) for row in part]
+    rows.sort(key=lambda r: (r["window_id"], r["observer"], r["target"] or "", names.index(r["method"])))
     table = rows_table(rows)
     if table_path(dataset, "solutions").exists():
         old = read_table(dataset, "solutions")
@@ -219,7 +231,7 @@ def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequ
         if keep.num_rows:
             table = pa.concat_tables([keep, table.cast(keep.schema)])
     path = write_table(table, dataset, "solutions")
-    if not windows:
+    if not rows:
         logger.warning("solve %s: %s has no %s windows; wrote an empty solutions table", solver, dataset, solver)
     for line in summarize(rows, solver, names):
         logger.info(line)

@@ -198,16 +198,8 @@ def row_to_window(row: dict) -> CoopWindow | SingleWindow:
                         _noise_from(row, "imu1"), row["status"], diag)
 
 
-def read_windows(dataset: Path | str, mode: str, only_ok: bool = True,
-                 batch_rows: int = 64) -> Iterator[CoopWindow | SingleWindow]:
-    """Stream the windows of ``mode`` (coop | single) from ``dataset/windows.parquet``.
-
-    Reads ``batch_rows`` rows at a time (memory flat in the number of windows). ``only_ok=False``
-    also yields failing windows (``window.status`` says why; ``window.diagnostics`` has the numbers;
-    windows without IMU coverage have empty preintegrated arrays).
-    """
-    if mode not in ("coop", "single"):
-        raise UsageError(f"mode {mode!r}: expected coop or single")
+def open_windows_table(dataset: Path | str) -> pq.ParquetFile:
+    """``dataset/windows.parquet``, checked to be a windows table of this version."""
     path = table_path(dataset, "windows")
     if not path.exists():
         raise DatasetError(f"{path}: table 'windows' not found (run `vifuse window {dataset}` first)")
@@ -219,11 +211,35 @@ def read_windows(dataset: Path | str, mode: str, only_ok: bool = True,
     expected = f"windows/{load_table_schema('windows').version}"
     if tag != expected:
         raise DatasetError(f"{path}: written as {tag or 'an unknown table'}, expected {expected} (re-run vifuse window)")
+    return pf
+
+
+def _windows_of(batch: pa.RecordBatch | pa.Table, mode: str, only_ok: bool) -> Iterator[CoopWindow | SingleWindow]:
+    for row in batch.to_pylist():
+        if row["mode"] != mode or (only_ok and row["status"] != "ok"):
+            continue
+        yield row_to_window(row)
+
+
+def read_windows(dataset: Path | str, mode: str, only_ok: bool = True,
+                 batch_rows: int = 64) -> Iterator[CoopWindow | SingleWindow]:
+    """Stream the windows of ``mode`` (coop | single) from ``dataset/windows.parquet``.
+
+    Reads ``batch_rows`` rows at a time (memory flat in the number of windows). ``only_ok=False``
+    also yields failing windows (``window.status`` says why; ``window.diagnostics`` has the numbers;
+    windows without IMU coverage have empty preintegrated arrays).
+    """
+    if mode not in ("coop", "single"):
+        raise UsageError(f"mode {mode!r}: expected coop or single")
+    pf = open_windows_table(dataset)
     for batch in pf.iter_batches(batch_size=batch_rows):
-        for row in batch.to_pylist():
-            if row["mode"] != mode or (only_ok and row["status"] != "ok"):
-                continue
-            yield row_to_window(row)
+        yield from _windows_of(batch, mode, only_ok)
+
+
+def read_windows_row_group(dataset: Path | str, index: int, mode: str,
+                           only_ok: bool = True) -> list[CoopWindow | SingleWindow]:
+    """The windows of ``mode`` in row group ``index``: the unit of work a solve task reads by path."""
+    return list(_windows_of(open_windows_table(dataset).read_row_group(index), mode, only_ok))
 
 
 def read_window_summary(dataset: Path | str) -> pa.Table:
