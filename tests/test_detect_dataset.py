@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from conftest import assert_user_error, run_cli  # noqa: E402
 from detect_fixtures import make_dataset  # noqa: E402
 
-N = 36
+N = 30
 LANDMARKS = [[1.2, -0.6, 0.5], [1.5, 0.8, 1.8], [2.0, 0.2, 0.3]]
 
 

@@ -370,7 +370,7 @@ def detect_dataset(
     calibs = _calibrations(dataset, rig)
     frames = _frames_dataset(dataset)
     landmarks = rig.landmarks_w is not None
-    n_workers = os.cpu_count() or 1 if workers == 0 else workers
+    n_workers = (os.cpu_count() or 1) if workers == 0 else workers
     pool = None
     if n_workers > 1:
         pool = cf.ProcessPoolExecutor(

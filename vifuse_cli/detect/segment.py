@@ -28,7 +28,7 @@ class SegmentParams:
 
     - min_redness: mask threshold on ``R - max(G, B)``; min_value: brightness floor (max channel);
       min_saturation: ``(max - min) / max`` floor; max_hue_deg: hue within this many degrees of red
-      (both sides of 0). Colour is the component's mean colour.
+      (both sides of 0). Colour is the mean colour of the blob's half-peak core.
     - weight_floor: unused by the coverage centroid (kept for callers that threshold redness).
     - min_area / max_diameter_px: component size limits.
     - min_axis_ratio: minor/major axis ratio of the redness-weighted second moments (a disc is 1;
@@ -183,13 +183,6 @@ def _check_component(
     """Colour (mean hue, saturation, value of the component) and shape checks; None if tag-like."""
     bx, by, bw, bh, area = stat
     own = (labels[by : by + bh, bx : bx + bw] == lab).astype(np.uint8)
-    b, g, r, _ = cv2.mean(sub[by : by + bh, bx : bx + bw], mask=own)
-    mx, mn = max(r, g, b), min(r, g, b)
-    if mx < params.min_value or (mx - mn) / max(mx, 1.0) < params.min_saturation or r < mx:
-        return "colour"
-    # hue of a red-dominant colour: 60 (G - B) / (R - min) deg, negative below 0 (wrap-around)
-    if abs(60.0 * (g - b) / max(r - mn, 1.0)) > params.max_hue_deg:
-        return "colour"
     # Shape. Elongation and four-fold symmetry from soft weights (redness / peak), which JPEG's
     # chroma blocks and the anti-aliased edge disturb least; fill and extent on the half-peak region
     # (the low-threshold mask of a small blurred disc is square-ish, its half-maximum region follows
@@ -201,6 +194,16 @@ def _check_component(
         peak = float(np.partition(vals, k)[k])
     else:
         peak = float(red_roi.max())
+    # colour of the blob's core (the half-peak region): the edge pixels of a small blob are mostly
+    # background and would dilute the mean colour
+    core = ((red_roi >= 0.5 * peak) & (own > 0)).astype(np.uint8)
+    b, g, r, _ = cv2.mean(sub[by : by + bh, bx : bx + bw], mask=core if core.any() else own)
+    mx, mn = max(r, g, b), min(r, g, b)
+    if mx < params.min_value or (mx - mn) / max(mx, 1.0) < params.min_saturation or r < mx:
+        return "colour"
+    # hue of a red-dominant colour: 60 (G - B) / (R - min) deg, negative below 0 (wrap-around)
+    if abs(60.0 * (g - b) / max(r - mn, 1.0)) > params.max_hue_deg:
+        return "colour"
     lab_roi = labels[by : by + bh, bx : bx + bw]
     w = np.clip(red_roi.astype(np.float32) / max(peak, 1.0), 0.0, 1.0)
     w[(w < 0.25) | ((lab_roi != lab) & (lab_roi != 0))] = 0
@@ -221,7 +224,7 @@ def _check_component(
     min_ratio = params.min_axis_ratio - 0.2 * min(max((8.0 - size) / 2.0, 0.0), 1.0)
     if math.sqrt(l2 / l1) < min_ratio:
         return "shape"
-    half = ((red_roi >= 0.5 * peak) & (own > 0)).astype(np.uint8)
+    half = core
     m = cv2.moments(half, binaryImage=True)
     area_h = int(m["m00"])
     if area_h < 3:
