@@ -191,40 +191,35 @@ def speed_end_to_end(n_frames: int, seed: int, workers: int) -> dict:
 
 
 def memory(n_small: int, n_large: int, seed: int) -> dict:
-    code = r"""
-import resource, sys
+    """Peak RSS of a fresh process running detect_dataset (1 worker) on recordings of two lengths."""
+    make = r"""
+import sys
 from pathlib import Path
 sys.path.insert(0, {root!r}); sys.path.insert(0, {tests!r})
 from detect_fixtures import make_dataset
 from vifuse_cli.detect.synthetic import SequenceSpec
 from vifuse_cli.simulate.render import RenderOptions
-from vifuse_cli.detect import detect_dataset
 spec = SequenceSpec(n_frames=int(sys.argv[2]), seed={seed}, keep_image=False,
                     options=RenderOptions(noise_sigma=2.0))
-out, _ = make_dataset(Path(sys.argv[1]), spec)
-del _
-import gc; gc.collect()
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-detect_dataset(out, workers=1, chunk_frames=48)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before, before)
+make_dataset(Path(sys.argv[1]), spec)
+"""
+    run = r"""
+import resource, sys
+sys.path.insert(0, {root!r})
+from vifuse_cli.detect import detect_dataset
+detect_dataset(sys.argv[1], workers=1, chunk_frames=48)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
     res = {}
+    fmt = {"root": str(ROOT), "tests": str(ROOT / "tests"), "seed": seed}
     for n in (n_small, n_large):
         with tempfile.TemporaryDirectory() as tmp:
+            out = str(Path(tmp) / "OUT")
+            subprocess.run([sys.executable, "-c", make.format(**fmt), out, str(n)], check=True)
             p = subprocess.run(
-                [
-                    sys.executable,
-                    "-c",
-                    code.format(root=str(ROOT), tests=str(ROOT / "tests"), seed=seed),
-                    str(Path(tmp) / "OUT"),
-                    str(n),
-                ],
-                capture_output=True,
-                text=True,
-                check=True,
+                [sys.executable, "-c", run.format(**fmt), out], capture_output=True, text=True, check=True
             )
-            grow, before = (int(x) for x in p.stdout.split()[-2:])
-            res[str(n)] = {"peak_rss_growth_kb": grow, "rss_before_kb": before}
+            res[str(n)] = {"peak_rss_kb": int(p.stdout.split()[-1])}
     return res
 
 
@@ -295,12 +290,12 @@ def write_results(results: dict) -> None:
         ]
     if "memory" in results:
         lines += [
-            "## Memory (detect_dataset, 1 worker): peak RSS growth during detection",
+            "## Memory (detect_dataset, 1 worker, fresh process): peak RSS",
             "",
-            "| frames | growth (kB) |",
+            "| frames | peak RSS (kB) |",
             "|---|---|",
         ]
-        lines += [f"| {n} | {m['peak_rss_growth_kb']} |" for n, m in results["memory"].items()]
+        lines += [f"| {n} | {m['peak_rss_kb']} |" for n, m in results["memory"].items()]
         lines.append("")
     (RESULTS / "detect.md").write_text("\n".join(lines))
 

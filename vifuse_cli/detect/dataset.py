@@ -296,7 +296,13 @@ def _frames_dataset(dataset: Path) -> ds.Dataset:
 
 def _iter_frames(frames: ds.Dataset, agent: str, batch_rows: int) -> Iterator[tuple[str, tuple]]:
     """(camera, (t_ns, encoding, width, height, data)) in stored order, streaming by batches."""
-    scanner = frames.scanner(columns=FRAME_COLUMNS, filter=ds.field("agent") == agent, batch_size=batch_rows)
+    scanner = frames.scanner(
+        columns=FRAME_COLUMNS,
+        filter=ds.field("agent") == agent,
+        batch_size=batch_rows,
+        batch_readahead=1,  # bounded memory: at most ~2 batches of encoded frames in flight here
+        fragment_readahead=1,
+    )
     for batch in scanner.to_batches():
         cols = [batch.column(c).to_pylist() for c in FRAME_COLUMNS]
         yield from (
