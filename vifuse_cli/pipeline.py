@@ -221,9 +221,9 @@ def _rig_inputs(ctx: RunContext) -> list[Path]:
 
 
 def _dataset_rig(ctx: RunContext) -> Any:
-    from vifuse_cli.io.rig import load_rig
+    from vifuse_cli.io.rig import load_dataset_rig
 
-    return load_rig(ctx.out / "rig.yaml")
+    return load_dataset_rig(ctx.out)
 
 
 def _has_cameras(ctx: RunContext) -> bool:

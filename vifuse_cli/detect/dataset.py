@@ -31,7 +31,7 @@ from vifuse_cli.detect.detector import FrameDetector, FrameResult, draw_overlay
 from vifuse_cli.detect.landmarks import LandmarkTracker
 from vifuse_cli.detect.pairing import TargetGeometry
 from vifuse_cli.errors import DatasetError, UsageError
-from vifuse_cli.io.rig import CameraCalibration, Rig, load_rig
+from vifuse_cli.io.rig import CameraCalibration, Rig, load_dataset_rig
 from vifuse_cli.io.store import TableWriter, read_table, table_path
 from vifuse_cli.log import Progress, logger
 
@@ -352,12 +352,8 @@ def detect_dataset(
         raise UsageError(f"--every {every}: expected a positive number of frames")
     if workers < 0:
         raise UsageError(f"--workers {workers}: expected 0 (all cores) or a positive number")
-    if not dataset.is_dir():
-        raise DatasetError(f"{dataset}: dataset folder not found (run `vifuse ingest` first)")
-    rig_path = dataset / "rig.yaml"
-    if not rig_path.is_file():
-        raise DatasetError(f"{rig_path}: rig not found (the dataset folder is written by `vifuse ingest`)")
-    rig = load_rig(rig_path)
+    rig = load_dataset_rig(dataset)
+    rig_path = rig.path
     if rig.bearings is not None and not force:
         logger.warning(
             f"{rig_path}: key bearings names external bearings ({rig.bearings}); ingest imported "

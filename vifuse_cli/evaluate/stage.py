@@ -30,7 +30,7 @@ from vifuse_cli.evaluate import plots
 from vifuse_cli.evaluate.evaluation import EvaluationInputs, evaluate_windows, excitation_grid, truth_check
 from vifuse_cli.evaluate.report import build_summary, console_table, markdown_report, write_tum
 from vifuse_cli.evaluate.truth import NS, BodyTrack, TruthConfig, make_track, mocap_quality, sampled_truth_at
-from vifuse_cli.io.rig import Rig, load_rig
+from vifuse_cli.io.rig import Rig, load_dataset_rig
 from vifuse_cli.io.store import atomic_path, read_table
 from vifuse_cli.log import logger
 from vifuse_cli.schemas import load_json_schema, load_table_schema
@@ -136,12 +136,7 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     """
     out = Path(dataset)
     config = config or TruthConfig()
-    if not out.is_dir():
-        raise DatasetError(f"{out}: dataset folder not found")
-    rig_path = out / "rig.yaml"
-    if not rig_path.is_file():
-        raise DatasetError(f"{rig_path}: rig file not found (ingest copies it into the dataset folder)")
-    rig = load_rig(rig_path)
+    rig = load_dataset_rig(out)
     solutions = read_table(out, "solutions").to_pandas()
     if solutions.empty:
         raise DatasetError(f"{out / 'solutions.parquet'}: no solutions to evaluate (run solve first)")

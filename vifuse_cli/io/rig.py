@@ -308,3 +308,16 @@ def load_rig(path: Path | str) -> Rig:
     lm = np.asarray(landmarks, dtype=float).reshape(-1, 3) if landmarks else None
     return Rig(path=path, gravity=float(doc.get("gravity", 9.81)), clock=doc.get("clock", "common"),
                agents=agents, bearings=bearings, landmarks_w=lm, raw=doc)
+
+
+def load_dataset_rig(dataset: Path | str) -> Rig:
+    """The normalized rig that ``vifuse ingest`` writes into a dataset folder (``OUT/rig.yaml``)."""
+    from vifuse_cli.errors import DatasetError
+
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise DatasetError(f"{dataset}: dataset folder not found (run `vifuse ingest` first)")
+    rig_path = dataset / "rig.yaml"
+    if not rig_path.is_file():
+        raise DatasetError(f"{rig_path}: rig not found (the dataset folder is written by `vifuse ingest`)")
+    return load_rig(rig_path)

@@ -8,9 +8,7 @@ does not oversubscribe the cores); each (window, method) gives one row of the ``
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +24,6 @@ from vifuse_cli.schemas import load_table_schema
 from vifuse_cli.solvers.problem import CoopWindow, SingleWindow, Solution
 
 SOLVERS = ("coop", "single")
-_BLAS_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
-             "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
 def _single_methods() -> tuple[dict[str, Callable[[SingleWindow], Solution]], str]:
@@ -136,30 +132,13 @@ def _solve_chunk(args: tuple[list, str, list[str]]) -> list[dict[str, Any]]:
 
 def solve_windows(windows: Iterable[CoopWindow | SingleWindow], solver: str, methods: list[str],
                   workers: int = 1) -> list[dict[str, Any]]:
-    """Rows for every window and method; ``workers > 1`` uses a process pool (BLAS threads pinned to 1)."""
+    """Rows for every window and method of in-memory windows; ``workers > 1`` spreads chunks of windows
+    over a process pool (BLAS threads pinned to 1, see vifuse_cli.parallel)."""
     windows = list(windows)
-    if workers == 0:
-        workers = os.cpu_count() or 1
-    if workers < 0:
-        raise UsageError(f"--workers {workers}: expected 0 (all cores) or a positive number")
-    if workers == 1 or len(windows) < 2 * workers:
-        return _solve_chunk((windows, solver, methods))
-    n_chunks = min(len(windows), 4 * workers)
-    chunks = [windows[i::n_chunks] for i in range(n_chunks)]
-    import multiprocessing
-
-    saved = {k: os.environ.get(k) for k in _BLAS_ENV}
-    os.environ.update({k: "1" for k in _BLAS_ENV})  # inherited by the spawned workers before numpy loads
-    try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            parts = list(pool.map(_solve_chunk, [(c, solver, methods) for c in chunks]))
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-    rows = [r for part in parts for r in part]
+    config = ExecutorConfig("process", workers)  # validates workers (0 = all cores)
+    n_chunks = min(len(windows), 4 * max(1, workers))
+    chunks = [(windows[i::n_chunks], solver, methods) for i in range(n_chunks)]
+    rows = [r for part in map_tasks(_solve_chunk, chunks, config) for r in part]
     rows.sort(key=lambda r: (r["window_id"], r["observer"], r["target"] or "", methods.index(r["method"])))
     return rows
 

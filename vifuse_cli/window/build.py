@@ -24,7 +24,7 @@ import pyarrow.compute as pc
 
 from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.imu.preintegration import integrate_flight
-from vifuse_cli.io.rig import AgentConfig, Rig, load_rig
+from vifuse_cli.io.rig import AgentConfig, Rig, load_dataset_rig
 from vifuse_cli.io.store import TableWriter, read_table, table_path, write_json_atomic
 from vifuse_cli.log import Progress
 from vifuse_cli.solvers.problem import ImuNoiseParams
@@ -203,12 +203,7 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     _check_options(length, stride, mode, sync_tolerance, at, gyro_bias, accel_bias)
     started = time.perf_counter()
     dataset = Path(dataset)
-    if not dataset.is_dir():
-        raise DatasetError(f"{dataset}: dataset folder not found")
-    rig_path = dataset / "rig.yaml"
-    if not rig_path.exists():
-        raise DatasetError(f"{rig_path}: rig not found (run `vifuse ingest` first)")
-    rig = load_rig(rig_path)
+    rig = load_dataset_rig(dataset)
     th = thresholds or Thresholds()
     imu_table = read_table(dataset, "imu")
     imu_path = table_path(dataset, "imu")
