@@ -17,6 +17,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+	VIFUSE_BENCH_SMOKE=1 $(BIN)/python -m pytest -m benchmark benchmarks
 
 bench: $(STAMP)
 	$(BIN)/python -m pytest -m benchmark -p no:cacheprovider benchmarks
