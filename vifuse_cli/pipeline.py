@@ -122,7 +122,14 @@ def _params_hash(params: dict[str, Any]) -> str:
 def output_lock(out: Path) -> Iterator[Path]:
     """Hold ``OUT.vifuse-lock`` (pid, host) for the duration; stale locks of dead processes are taken."""
     lock = out.with_name(out.name + ".vifuse-lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError as exc:  # a parent of OUT is a regular file
+        raise UsageError(f"--out {out}: cannot create the folder {lock.parent}: "
+                         f"{Path(exc.filename or lock.parent)} is not a folder") from exc
+    except OSError as exc:
+        raise UsageError(f"--out {out}: cannot create the folder {lock.parent}: "
+                         f"{os.strerror(exc.errno or errno.EIO)}") from exc
     me = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time()}
     for _attempt in range(2):
         try:
