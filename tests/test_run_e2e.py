@@ -72,9 +72,13 @@ def test_run_finishes_and_writes_the_summary(first):
     assert doc["summary"]["solvers"]["coop"]["analytic"]["windows"] > 0
 
 
-def test_second_run_skips_everything_and_config_change_reruns_from_window(first, rec):
-    result, out = first
+def test_second_run_skips_everything_and_config_change_reruns_from_window(first, rec, tmp_path):
+    import shutil
+
+    result, good = first
     assert result.returncode == 0, result.stderr
+    out = tmp_path / "moved" / "out"  # a copied (moved) OUT keeps its stage records
+    shutil.copytree(good, out)
     before = _hashes(out)
     again = run_cli("run", rec / "rig.yaml", "--out", out, "--workers", "1", "--config", rec.parent / "pipeline.toml")
     assert again.returncode == 0, again.stderr

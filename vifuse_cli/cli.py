@@ -217,7 +217,13 @@ def combine(
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: maps errors to exit codes and one-line messages on stderr."""
     try:
-        app(args=argv, standalone_mode=False)
+        rv = app(args=argv, standalone_mode=False)
+        # typer turns KeyboardInterrupt (and a typer.Exit raised in a command) into an exit code that,
+        # outside standalone mode, is *returned*: without this, Ctrl-C during a run exited 0
+        if isinstance(rv, int) and not isinstance(rv, bool) and rv:
+            if rv == EXIT_INTERRUPTED:
+                sys.stderr.write("vifuse: interrupted\n")
+            sys.exit(rv)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)
     except typer.Abort:

@@ -299,6 +299,14 @@ def _save_state(out: Path, state: dict[str, Any]) -> None:
     write_json_atomic(out / STATE_DIR / STATE_FILE, state)
 
 
+def _input_key(path: Path, out: Path) -> str:
+    """Inputs inside OUT are recorded relative to it, so a moved or copied OUT keeps its records."""
+    try:
+        return "OUT/" + Path(path).relative_to(out).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> list[StageReport]:
     """Run or skip each stage in order; a stage reruns if it, or anything it reads, changed."""
     state = _load_state(ctx.out)
@@ -307,7 +315,7 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
     dirty = force
     for stage in stages:
         t0 = time.perf_counter()
-        inputs = {str(p): cache.path(p) for p in stage.inputs(ctx)}
+        inputs = {_input_key(p, ctx.out): cache.path(p) for p in stage.inputs(ctx)}
         params = _params_hash(stage.params)
         record = state.get(stage.name)
         outputs_now = {o: cache.path(ctx.out / o) for o in stage.outputs}
