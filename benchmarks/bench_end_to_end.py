@@ -129,7 +129,8 @@ def run_benchmark(duration: float, workers: int, seed: int = 0) -> dict[str, Any
 
 def write_results(res: dict[str, Any], smoke: bool) -> Path:
     RESULTS.mkdir(exist_ok=True)
-    stem = "end_to_end_smoke" if smoke else "end_to_end"
+    stem = "end_to_end_smoke" if smoke else ("end_to_end" if res["duration_s"] == 60 else
+                                             f"end_to_end_{res['duration_s']:g}s")
     (RESULTS / f"{stem}.json").write_text(json.dumps(res, indent=2) + "\n")
     overloaded = max(res["run"]["load1_before"], res["imdecode"]["load1_before"]) > (res["cores"] or 1)
     used = "CPU" if overloaded else "wall"
@@ -169,7 +170,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     res = run_benchmark(args.duration, args.workers, args.seed)
-    print(write_results(res, SMOKE or args.duration < 60).read_text())
+    print(write_results(res, SMOKE).read_text())
 
 
 if __name__ == "__main__":
