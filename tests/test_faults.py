@@ -333,11 +333,6 @@ def test_clock_jump_windows_get_a_status_and_the_run_finishes(clock_jump_run):
     assert (out / "evaluation" / "summary.json").exists()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "windows whose window status is not ok (gap_in_imu, no_imu, collinear) get no solutions row and are "
-    "not counted in evaluation/summary.json: 12 window rows, solvers.coop.analytic.windows == 3 "
-    "(vifuse_cli/solvers/dataset.py::solve_dataset drops them; either it writes a row with the window "
-    "status, or vifuse_cli/evaluate counts windows.parquet statuses in the summary)"))
 def test_clock_jump_failed_windows_are_counted_in_the_summary(clock_jump_run):
     result, out = clock_jump_run
     assert result.returncode == 0, result.stderr

@@ -163,19 +163,9 @@ def test_interrupted_run_keeps_earlier_outputs_and_resumes(first, rec, tmp_path,
         pd.read_parquet(good / "solutions.parquet").drop(columns=["runtime_us"]))
 
 
-def _uses_map_tasks() -> bool:
-    import vifuse_cli.detect.dataset as d
-    import vifuse_cli.solvers.dataset as s
-
-    return all("map_tasks" in Path(m.__file__).read_text() for m in (d, s))
-
-
-@pytest.mark.xfail(not _uses_map_tasks(), strict=True, reason=(
-    "detect and solve do not route work through vifuse_cli.parallel.map_tasks, and run_pipeline builds the "
-    "ExecutorConfig but never passes it to a stage: `--executor dask --scheduler` runs everything locally "
-    "(vifuse_cli/pipeline.py::build_stages, vifuse_cli/detect/dataset.py::detect_dataset, "
-    "vifuse_cli/solvers/dataset.py::solve_dataset)"))
 def test_dask_executor_matches_serial(first, rec, tmp_path):
+    """`--executor dask`: solve tasks (windows.parquet row groups, by path) run on the cluster's workers;
+    detect still uses its local process pool (its tracking state runs per camera stream)."""
     distributed = pytest.importorskip("distributed")
     result, good = first
     assert result.returncode == 0

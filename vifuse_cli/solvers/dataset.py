@@ -104,8 +104,15 @@ def solution_row(window: CoopWindow | SingleWindow, solver: str, method: str, so
 
 
 def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[str]) -> list[dict[str, Any]]:
-    """All rows of one window (pure apart from timing)."""
+    """All rows of one window (pure apart from timing). A window the window stage marked as not ok
+    (gap_in_imu, too_few_bearings, ...) gets one row per method carrying that status, so every window
+    is counted downstream and none silently disappears."""
     import time
+
+    if window.status != "ok":
+        detail = window.diagnostics.get("status_detail") if window.diagnostics else None
+        status = f"window {window.status}" + (f": {detail}" if detail else "")
+        return [solution_row(window, solver, name, Solution(status=status)) for name in methods]
 
     if solver == "coop":
         from vifuse_cli.solvers.coop import solve_coop_window
@@ -177,7 +184,8 @@ def _solve_row_group(task: tuple[str, int, str, list[str]]) -> list[dict[str, An
     from vifuse_cli.window.table import read_windows_row_group
 
     dataset, index, solver, methods = task
-    return [row for w in read_windows_row_group(dataset, index, solver) for row in solve_window(w, solver, methods)]
+    windows = read_windows_row_group(dataset, index, solver, only_ok=False)
+    return [row for w in windows for row in solve_window(w, solver, methods)]
 
 
 def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequence[str] = "default",
