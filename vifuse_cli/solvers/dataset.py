@@ -78,6 +78,7 @@ def solution_row(window: CoopWindow | SingleWindow, solver: str, method: str, so
         "t_ref_ns": int(window.t_ref_ns), "status": sol.status,
         "n_candidates": len(sol.candidate_costs), "candidate_costs": [float(c) for c in sol.candidate_costs],
         "residual_rms_rad": _nan_to_none(sol.residual_rms_rad),
+        "n_outliers": int(sol.extra["outliers"]) if sol.extra.get("outliers") is not None else None,
         "covariance": None if sol.covariance is None else [float(c) for c in np.asarray(sol.covariance).ravel()],
         "condition_number": _nan_to_none(sol.condition_number),
         "runtime_us": float(sol.extra.get("runtime_us", 0.0)),
