@@ -172,6 +172,21 @@ def _stamps(rows: np.ndarray) -> np.ndarray:
     return rows["sec"].astype(np.int64) * 1_000_000_000 + rows["nanosec"].astype(np.int64)
 
 
+def _gather(got: tuple[list[np.ndarray], list[np.ndarray | None]], n: int,
+            *fields: tuple[str, int]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Time stamps and the named float fields of :func:`_batch_fixed` groups, back in input order."""
+    parts, orders = got
+    if orders[0] is None:  # one group, already in order
+        return _stamps(parts[0]), [np.array(parts[0][name]) for name, _ in fields]
+    t = np.empty(n, np.int64)
+    out = [np.empty((n, width)) for _, width in fields]
+    for rows, idx in zip(parts, orders, strict=True):
+        t[idx] = _stamps(rows)
+        for arr, (name, _) in zip(out, fields, strict=True):
+            arr[idx] = rows[name]
+    return t, out
+
+
 def fast_imu(payloads: Sequence[bytes]) -> ImuColumns | None:
     """Vectorized ``sensor_msgs/msg/Imu`` decoding; None when the generic decoder must be used."""
     n = len(payloads)
@@ -180,16 +195,7 @@ def fast_imu(payloads: Sequence[bytes]) -> ImuColumns | None:
     got = _batch_fixed(payloads, _imu_dtype, _IMU_TAIL)
     if got is None:
         return None
-    if got[1][0] is None:
-        rows = got[0][0]
-        return ImuColumns(_stamps(rows), np.array(rows["gyro"]), np.array(rows["accel"]))
-    t = np.empty(n, np.int64)
-    gyro = np.empty((n, 3))
-    accel = np.empty((n, 3))
-    for rows, idx in zip(*got, strict=True):
-        t[idx] = _stamps(rows)
-        gyro[idx] = rows["gyro"]
-        accel[idx] = rows["accel"]
+    t, (gyro, accel) = _gather(got, n, ("gyro", 3), ("accel", 3))
     return ImuColumns(t, gyro, accel)
 
 
@@ -201,16 +207,7 @@ def fast_pose_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
     got = _batch_fixed(payloads, _pose_dtype, _POSE_TAIL)
     if got is None:
         return None
-    if got[1][0] is None:
-        rows = got[0][0]
-        return PoseColumns(_stamps(rows), np.array(rows["position"]), np.array(rows["quat"]))
-    t = np.empty(n, np.int64)
-    pos = np.empty((n, 3))
-    quat = np.empty((n, 4))
-    for rows, idx in zip(*got, strict=True):
-        t[idx] = _stamps(rows)
-        pos[idx] = rows["position"]
-        quat[idx] = rows["quat"]
+    t, (pos, quat) = _gather(got, n, ("position", 3), ("quat", 4))
     return PoseColumns(t, pos, quat)
 
 
