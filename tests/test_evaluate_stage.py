@@ -272,7 +272,7 @@ def test_without_matplotlib_plots_are_skipped_and_said_so(tmp_path, monkeypatch)
 
 
 def test_truth_options(tmp_path):
-    from vifuse_cli.evaluate import truth_config
+    from vifuse_cli.evaluate import TruthConfig, truth_config
 
     make_dataset(tmp_path)
     cfg = truth_config(truth_window_ms=100, rotation_window_ms=0, max_gap_ms=20)
@@ -282,6 +282,10 @@ def test_truth_options(tmp_path):
     assert summary["truth"]["max_gap_ms"] == 20.0
     with pytest.raises(UsageError, match="--rotation-window"):
         truth_config(rotation_window_ms=-1)
+    default = truth_config()
+    assert (default.rotation, default.rotation_half_width) == ("adaptive", 0.75) and default == TruthConfig()
+    fixed = truth_config(rotation_window_ms=600, rotation_adaptive=False)
+    assert (fixed.rotation, fixed.rotation_half_width) == ("smoothed", 0.3)
 
 
 def test_detector_track_ids_are_mapped_by_vote(tmp_path):

@@ -83,12 +83,14 @@ def test_local_polynomial_is_exact_on_quadratics():
     assert np.allclose(c4[0], c[0], atol=1e-10) and np.allclose(c4[1], c[1], atol=1e-9)
 
 
-@pytest.mark.parametrize("rotation", ["slerp", "smoothed"])
+@pytest.mark.parametrize("rotation", ["slerp", "smoothed", "adaptive"])
 def test_noise_free_truth_matches_simulator(flight, rotation):
     mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0)
     tracks = _tracks(mocap)
     tq = np.random.default_rng(3).uniform(4.0, 9.5, 150)
-    cfg = TruthConfig(rotation=rotation)
+    # "smoothed": a fixed window short enough not to reach across the end of the take-off (C3 only)
+    cfg = (TruthConfig(rotation=rotation, rotation_half_width=0.3, rotation_degree=4) if rotation == "smoothed"
+           else TruthConfig(rotation=rotation))
     a, b = (truth_at(tracks[n], tq, cfg) for n in flight.names)
     assert a.valid.all() and b.valid.all()
     p, v, r, acc = coop_truth(a, b)
@@ -125,27 +127,97 @@ def test_noisy_mocap_truth_within_1mm_005deg_1cms(flight):
     assert fd_err.max() > 2e-2
 
 
-def test_simulator_level_noise(flight):
-    """At the simulator's mocap noise (120 Hz, 0.3 mm and 0.06 deg per axis per sample) the velocity
-    truth stays within 1 cm/s everywhere; P and R are limited by the orientation noise of B1
-    (|P| d_theta): R within 0.05 deg in the median, P within 0.05 deg of arc (|dP| / |P|) in the median,
-    i.e. about 1 mm at 3-4 m, and a few mm / under 0.1 deg at worst."""
-    rng = np.random.default_rng(5)
-    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=3e-4, sigma_rotation_rad=1e-3, rng=rng)
+def _default_noise_truth(flight, config=TruthConfig(), seed=5):
+    from vifuse_cli.simulate.sensors import MOCAP_POSITION_SIGMA, MOCAP_ROTATION_SIGMA
+
+    rng = np.random.default_rng(seed)
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=MOCAP_POSITION_SIGMA,
+                            sigma_rotation_rad=MOCAP_ROTATION_SIGMA, rng=rng)
     tracks = _tracks(mocap)
     tq = rng.uniform(4.0, 9.5, 200)
-    a, b = (truth_at(tracks[n], tq) for n in flight.names)
+    a, b = (truth_at(tracks[n], tq, config) for n in flight.names)
     p, v, r, _ = coop_truth(a, b)
-    _, p_x, v_x, r_x = _exact(flight, tq)
-    p_err, v_err, r_err = np.linalg.norm(p - p_x, axis=1), np.linalg.norm(v - v_x, axis=1), rotation_error_deg(r, r_x)
+    st, p_x, v_x, r_x = _exact(flight, tq)
+    errors = (np.linalg.norm(p - p_x, axis=1), np.linalg.norm(v - v_x, axis=1), rotation_error_deg(r, r_x))
+    return errors, a, st[flight.names[0]], p_x
+
+
+def test_default_mocap_noise_truth(flight):
+    """Issue 8 at the simulator's default mocap noise (120 Hz, 0.3 mm and 1e-3 rad per axis per sample;
+    vifuse_cli/simulate/sensors.py), |P| = 3-6 m, 200 reference times.
+
+    Met: V within 1 cm/s everywhere, P within 1 mm and R within 0.05 deg in the median (R also at p90).
+    Not met, and not reachable: P within 1 mm everywhere. The error of P is |P| times the orientation
+    error of R_W_B1, whose floor is the averaging limit sigma ||w|| of the fit window (checked below: the
+    errors are that noise, not a bias); see the truth module docstring for the numbers."""
+    (p_err, v_err, r_err), b1, b1_exact, p_x = _default_noise_truth(flight)
     assert v_err.max() < 1e-2
-    arc_deg = np.degrees(p_err / np.linalg.norm(p_x, axis=1))
-    assert np.median(arc_deg) < 0.05 and np.median(r_err) < 0.05
-    assert p_err.max() < 5e-3 and r_err.max() < 0.1
-    # the smoothing is what makes this possible: plain SLERP of the noisy samples is 2-3x worse
-    a_s, b_s = (truth_at(tracks[n], tq, TruthConfig(rotation="slerp")) for n in flight.names)
-    r_slerp = rotation_error_deg(coop_truth(a_s, b_s)[2], r_x)
-    assert np.median(r_slerp) > 2 * np.median(r_err)
+    assert np.median(p_err) < 1e-3
+    assert np.median(r_err) < 0.05 and np.percentile(r_err, 90) < 0.05
+    assert p_err.max() < 4e-3 and r_err.max() < 0.08
+    # at the averaging limit: the orientation error of B1 is the predicted sigma ||w|| per axis (RMS ratio ~ 1)
+    e1 = np.radians(rotation_error_deg(b1.rotation, b1_exact.rotation))
+    z = e1 / (np.sqrt(3) * b1.rotation_sigma)
+    assert 0.8 < np.sqrt(np.mean(z * z)) < 1.25
+    # and the P error is |P| times it (perpendicular part), plus sub-mm position noise
+    arc = p_err / np.linalg.norm(p_x, axis=1)
+    assert np.sqrt(np.mean(arc * arc)) < 1.3 * np.sqrt(np.mean((np.sqrt(2) * b1.rotation_sigma) ** 2)) + 1e-4
+    # the smoothing is what makes this possible: plain SLERP of the noisy samples is 3-4x worse, the old
+    # fixed +-300 ms degree-4 fit is 20-40 % worse
+    (p_slerp, _, r_slerp), *_ = _default_noise_truth(flight, TruthConfig(rotation="slerp"))
+    assert np.median(p_slerp) > 3 * np.median(p_err) and np.median(r_slerp) > 3 * np.median(r_err)
+    fixed = TruthConfig(rotation="smoothed", rotation_half_width=0.3, rotation_degree=4)
+    (p_fixed, _, r_fixed), *_ = _default_noise_truth(flight, fixed)
+    assert np.median(p_fixed) > 1.15 * np.median(p_err) and np.median(r_fixed) > 1.15 * np.median(r_err)
+
+
+def _spin(t):
+    """A fast rotation: 10 rad/s about z, a 0.3 rad wobble at 2 Hz about x, a 0.2 rad nod at 0.7 Hz about y."""
+    t = np.asarray(t, dtype=float)
+    return (so3_exp(np.outer(10.0 * t, [0.0, 0.0, 1.0])) @ so3_exp(np.outer(0.3 * np.sin(4 * np.pi * t), [1.0, 0, 0]))
+            @ so3_exp(np.outer(0.2 * np.cos(1.4 * np.pi * t), [0, 1.0, 0])))
+
+
+def test_fast_rotation_is_not_biased():
+    """Noise-free 120 Hz mocap of a 10 rad/s spin with a 2 Hz wobble: the adaptive smoother returns the
+    exact rotation between the samples within 1e-4 deg (it picks short windows: nothing to average), where
+    SLERP alone is off by 0.02 deg and a fixed +-300 ms fit by 0.2 deg. With the default noise the window
+    stays short (the chart limit of 2 rad and the ICI rule) and the error is the predicted noise, not a bias."""
+    from vifuse_cli.evaluate.truth import BodyTrack, rotation_noise
+
+    t = np.arange(0.0, 6.0, 1 / 120)
+    rot = _spin(t)
+    rng = np.random.default_rng(0)
+    tq = rng.uniform(1.0, 5.0, 300)
+    exact = _spin(tq)
+    clean = BodyTrack("spin", t, np.zeros((t.size, 3)), rot, rotation_noise(t, rot))
+    assert clean.rotation_noise < 1e-6
+    out = truth_at(clean, tq)
+    assert rotation_error_deg(out.rotation, exact).max() < 1e-4
+    assert rotation_error_deg(truth_at(clean, tq, TruthConfig(rotation="slerp")).rotation, exact).max() > 1e-2
+    fixed = TruthConfig(rotation="smoothed", rotation_half_width=0.3, rotation_degree=4)
+    assert rotation_error_deg(truth_at(clean, tq, fixed).rotation, exact).max() > 0.1
+    noisy_rot = rot @ so3_exp(rng.normal(size=(t.size, 3)) * 1e-3)
+    noisy = BodyTrack("spin", t, np.zeros((t.size, 3)), noisy_rot, rotation_noise(t, noisy_rot))
+    assert noisy.rotation_noise == pytest.approx(1e-3, rel=0.1)
+    out = truth_at(noisy, tq)
+    z = np.radians(rotation_error_deg(out.rotation, exact)) / (np.sqrt(3) * out.rotation_sigma)
+    assert np.sqrt(np.mean(z * z)) < 1.3
+    assert np.all(out.rotation_window < 0.21)  # 2 rad of chart at ~10 rad/s
+
+
+def test_rotation_noise_estimator():
+    """Difference-based sigma: recovers white orientation noise on a moving track, ignores the motion."""
+    from vifuse_cli.evaluate.truth import rotation_noise
+
+    t = np.arange(0.0, 20.0, 1 / 120)
+    rot = _spin(t * 0.2)
+    rng = np.random.default_rng(3)
+    for sigma in (3e-4, 2e-3):
+        noisy = rot @ so3_exp(rng.normal(size=(t.size, 3)) * sigma)
+        assert rotation_noise(t, noisy) == pytest.approx(sigma, rel=0.05)
+    assert rotation_noise(t, rot) < 1e-7
+    assert rotation_noise(t[:5], rot[:5]) == 0.0
 
 
 def test_single_agent_truth(flight):
@@ -216,3 +288,4 @@ def test_mocap_quality_recovers_the_noise(flight):
     assert q["rate_hz"] == pytest.approx(120.0, rel=1e-3) and q["gaps_over_max"] == 0
     assert q["position_noise_mm"] == pytest.approx(0.3, rel=0.1)
     assert q["rotation_noise_deg"] == pytest.approx(np.degrees(1e-3), rel=0.1)
+    assert q["rotation_window_ms_median"] == pytest.approx(1500.0)  # smooth loops: the widest window

@@ -179,7 +179,9 @@ def evaluate(
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout.")] = False,
     plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Write PNG plots (needs matplotlib).")] = True,
     truth_window: Annotated[float, typer.Option(help="Mocap position/velocity fit window in ms (full width).")] = 400.0,
-    rotation_window: Annotated[float, typer.Option(help="Mocap rotation smoothing window in ms (0 = plain SLERP).")] = 600.0,
+    rotation_window: Annotated[float, typer.Option(
+        help="Largest mocap rotation smoothing window in ms, full width (chosen per t_ref by the ICI rule; "
+             "0 = plain SLERP).")] = 1500.0,
     max_gap: Annotated[float, typer.Option(help="Largest mocap gap around t_ref in ms; wider gaps give no_truth.")] = 50.0,
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""

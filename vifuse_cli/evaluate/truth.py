@@ -8,12 +8,35 @@ Pipeline, per agent:
 2. At a query time ``t`` (the window's ``t_ref``):
 
    - rotation: SLERP between the two samples that bracket ``t``
-     (``R = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``), then (default
-     ``rotation="smoothed"``) a degree-4 polynomial fit of ``log(R_slerp^T R_i)`` over the samples
-     within +-300 ms, evaluated at ``t``. Mocap orientation noise is what limits the relative truth (an
-     error d_theta of R_W_B1 moves P by |P| d_theta: 4 mm at 4 m for 0.06 deg), so it is averaged;
-     degree 4 keeps the bias of the wide window below 0.006 deg on coop-loops flights (degree 2 over
-     the same window: 0.07 deg);
+     (``R_s = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``), then (default
+     ``rotation="adaptive"``) a local polynomial fit of the rotation vectors ``c_i = log(R_s^T R_i)`` (the
+     tangent space at the local reference ``R_s``), degree ``rotation_degree`` (6), evaluated at ``t``:
+     ``R = R_s exp(c(t))``. Mocap orientation noise is what limits the relative truth: an error d_theta of
+     R_W_B1 moves P by |P| d_theta (0.06 deg per sample is 3-6 mm at 3-6 m). The fit averages it down to
+     ``sigma ||w||`` per axis, ``w`` the fit's weights at ``t`` (for N samples uniformly spread,
+     ``||w||^2 ~ K_d / N`` with K_6 ~ 4.8). Its half-width is chosen per query by the **intersection of
+     confidence intervals** rule (ICI; Goldenshluger & Nemirovski 1997, Katkovnik 1999): on the grid
+     ``h_k = h_0 1.2^k`` (``h_0``: the shortest window holding ``degree + 2`` samples) up to
+     ``rotation_half_width`` (0.75 s), keep growing ``h`` while the intervals ``c_k(t) +- gamma sigma ||w_k||``
+     (``gamma`` = 2.5, per axis) of all windows so far intersect; the last such window is used. Where the
+     attitude is smooth over a second (loops) that is the full +-0.75 s (``||w|| = 0.163``); near a
+     manoeuvre (the end of a take-off, a fast turn) the bias of a wide window shows up as a jump outside
+     the intervals and the window stays short; with noise-free data (``sigma`` ~ 1e-8) it stays at a
+     few samples, so fast rotations are not biased (10 rad/s spin + 2 Hz wobble: < 1e-5 deg). Windows
+     also stop growing where a sample is more than ``max_chart_angle`` (2 rad) from ``R_s`` (the chart
+     stays far from the log's cut at pi). ``sigma`` is the track's per-axis orientation noise, estimated
+     once by :func:`rotation_noise` (robust, difference-based). ``rotation="smoothed"`` uses the fixed
+     window ``+-rotation_half_width``, ``"slerp"`` no smoothing.
+
+     Measured on coop-loops flights (|P| 3-6 m) at the simulator's mocap noise (120 Hz, 0.3 mm and
+     1e-3 rad = 0.057 deg per axis), 600 reference times: P error median / p90 / max 0.74 / 1.44 / 4.2 mm,
+     R 0.021 / 0.033 / 0.063 deg (the previous fixed +-300 ms degree-4 fit: 0.96 / 1.91 / 3.4 mm and
+     0.027 / - / 0.067 deg; plain SLERP 3.2 / 6.9 / 13.8 mm). The errors match the predicted
+     ``sigma ||w||`` (RMS of error / prediction 1.06), i.e. they are the averaging limit of the window,
+     not a bias. That limit: per axis ``sigma sqrt(K_d / N)``, N samples in the window, K_6 ~ 4.8, so
+     ``|P| 0.163 sigma`` per axis perpendicular to P (0.5 mm at 3 m, 1 mm at 6 m, and Rayleigh tails 3x
+     that): **a 1 mm maximum is out of reach at this noise for |P| > ~2 m** - it needs ~6x more samples
+     per estimate (a 3-4 s window over which the attitude is a low-degree polynomial to 1e-5 rad);
    - position and velocity: a **local polynomial fit** (the Savitzky-Golay smoothing differentiator
      generalised to irregular sampling): a least-squares polynomial of degree ``degree`` (4) in
      ``t_i - t`` over the samples within ``+- half_width`` (200 ms); position = its value at ``t``,
@@ -37,6 +60,7 @@ Relative (cooperative) truth, DESIGN.md: ``P = R_W_B1^T (p2 - p1)``, ``V = R_W_B
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,14 +80,23 @@ class TruthConfig:
     degree: int = 4  # local polynomial degree (position and velocity)
     max_gap: float = 0.05  # s, largest allowed spacing of the samples bracketing t_ref
     accel_half_width: float = 0.15  # s, wider fit for the acceleration (excitation diagnostic)
-    rotation: str = "smoothed"  # "smoothed" (SLERP + local fit in its tangent space) or "slerp"
-    rotation_half_width: float = 0.3  # s, local fit window for the rotation smoothing (+-)
-    rotation_degree: int = 4  # polynomial degree of the rotation smoothing
+    rotation: str = "adaptive"  # "adaptive" (ICI window), "smoothed" (fixed window) or "slerp"
+    rotation_half_width: float = 0.75  # s, largest local fit window for the rotation smoothing (+-)
+    rotation_degree: int = 6  # polynomial degree of the rotation smoothing
+    ici_gamma: float = 2.5  # ICI interval half-width in standard deviations
+    ici_growth: float = 1.2  # ratio of successive ICI half-widths
+    max_chart_angle: float = 2.0  # rad, largest |log(R_s^T R_i)| in a rotation fit window
 
     def describe(self) -> dict:
-        rotation = ("SLERP between the bracketing mocap samples" if self.rotation == "slerp" else
-                    f"SLERP between the bracketing samples, then a degree-{self.rotation_degree} local fit of "
-                    f"log(R_slerp^T R_i) over +-{self.rotation_half_width * 1e3:g} ms (noise smoothing)")
+        if self.rotation == "slerp":
+            rotation = "SLERP between the bracketing mocap samples"
+        elif self.rotation == "smoothed":
+            rotation = (f"SLERP between the bracketing samples, then a degree-{self.rotation_degree} local fit of "
+                        f"log(R_slerp^T R_i) over +-{self.rotation_half_width * 1e3:g} ms (noise smoothing)")
+        else:
+            rotation = (f"SLERP between the bracketing samples, then a degree-{self.rotation_degree} local fit of "
+                        f"log(R_slerp^T R_i) over a window chosen per t_ref by the ICI rule (gamma {self.ici_gamma:g}, "
+                        f"at most +-{self.rotation_half_width * 1e3:g} ms) from the track's orientation noise")
         return {
             "rotation": rotation,
             "position": f"local polynomial fit, degree {self.degree}, window +-{self.half_width * 1e3:g} ms",
@@ -74,11 +107,12 @@ class TruthConfig:
         }
 
 
-def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 600.0,
-                 max_gap_ms: float = 50.0) -> TruthConfig:
+def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 1500.0,
+                 max_gap_ms: float = 50.0, rotation_adaptive: bool = True) -> TruthConfig:
     """A :class:`TruthConfig` from full window widths in ms (the ``vifuse evaluate`` options).
 
-    ``rotation_window_ms = 0`` means plain SLERP. Raises :class:`UsageError` for non-positive windows.
+    ``rotation_window_ms``: the largest rotation smoothing window (adaptive) or the window
+    (``rotation_adaptive=False``); 0 means plain SLERP. Raises :class:`UsageError` for non-positive windows.
     """
     from vifuse_cli.errors import UsageError
 
@@ -87,8 +121,8 @@ def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 600
             raise UsageError(f"{name}: expected a positive number of milliseconds, got {value:g}")
     if not np.isfinite(rotation_window_ms) or rotation_window_ms < 0:
         raise UsageError(f"--rotation-window: expected milliseconds >= 0, got {rotation_window_ms:g}")
-    return TruthConfig(half_width=truth_window_ms * 5e-4, max_gap=max_gap_ms * 1e-3,
-                       rotation="smoothed" if rotation_window_ms > 0 else "slerp",
+    mode = "slerp" if rotation_window_ms == 0 else ("adaptive" if rotation_adaptive else "smoothed")
+    return TruthConfig(half_width=truth_window_ms * 5e-4, max_gap=max_gap_ms * 1e-3, rotation=mode,
                        rotation_half_width=max(rotation_window_ms, 1.0) * 5e-4)
 
 
@@ -100,6 +134,7 @@ class BodyTrack:
     times: Array
     position: Array
     rotation: Array
+    rotation_noise: float | None = None  # per-axis orientation noise (rad), see rotation_noise()
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -115,6 +150,8 @@ class TruthAt:
     acceleration: Array  # (m, 3) a_W_B (diagnostic, NaN when the wide fit has too few samples)
     rotation: Array  # (m, 3, 3) R_W_B
     reasons: list[str | None]
+    rotation_sigma: Array | None = None  # (m,) per-axis 1-sigma of the smoothed orientation (rad), predicted
+    rotation_window: Array | None = None  # (m,) half-width (s) of the rotation fit used, 0 = SLERP only
 
     @property
     def valid(self) -> NDArray[np.bool_]:
@@ -149,7 +186,39 @@ def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, 
         first = np.concatenate([[True], np.diff(t) > 0])
         t, p, q = t[first], p[first], q[first]
     pos, rot = body_poses(p, q, t_b_m)
-    return BodyTrack(agent, t.astype(float) * NS, pos, rot)
+    times = t.astype(float) * NS
+    return BodyTrack(agent, times, pos, rot, rotation_noise(times, rot))
+
+
+NOISE_DIFFERENCE_ORDER = 6  # order k of the noise differences in rotation_noise (Var = C(2k, k) sigma^2)
+
+
+def rotation_noise(times: ArrayLike, rotations: ArrayLike, order: int = NOISE_DIFFERENCE_ORDER) -> float:
+    """Per-axis orientation noise ``sigma`` (rad) of a rotation track: difference-based and robust.
+
+    The increments ``d_i = log(R_i^T R_{i+1})`` are ``omega dt`` plus ``n_{i+1} - n_i`` (white noise ``n``
+    of std ``sigma`` per axis); their ``(k - 1)``-th differences are ``k``-th differences of the noise, of
+    variance ``C(2k, k) sigma^2`` (924 sigma^2 for k = 6), while a smooth motion contributes only its
+    ``(k - 1)``-th derivative of ``omega`` times ``dt^k`` (difference-based variance estimation: Gasser,
+    Sroka & Jennen-Steinmetz 1986; Hall, Kay & Titterington 1990). Only runs of regular spacing (within
+    10 % of the median) are used and the scale is a MAD, so outliers and single manoeuvres do not
+    inflate it. Noise-free data give the size of the motion's own k-th differences (1e-7 rad-ish).
+    0.0 when fewer than ``k + 4`` samples.
+    """
+    t = np.asarray(times, dtype=float).reshape(-1)
+    r = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
+    if t.size < order + 4:
+        return 0.0
+    d = so3_log(np.swapaxes(r[:-1], -1, -2) @ r[1:])
+    dt = np.diff(t)
+    irregular = (np.abs(dt - np.median(dt)) > 0.1 * np.median(dt)).astype(int)
+    e = np.diff(d, n=order - 1, axis=0)
+    spans_irregular = np.convolve(irregular, np.ones(order, dtype=int), mode="valid") > 0
+    e = e[~spans_irregular]
+    if e.shape[0] < 4:
+        return 0.0
+    mad = np.median(np.abs(e - np.median(e, axis=0)), axis=0)
+    return float(1.4826 * np.median(mad) / np.sqrt(math.comb(2 * order, order)))
 
 
 def slerp(rot_0: Array, rot_1: Array, fraction: ArrayLike) -> Array:
@@ -240,32 +309,94 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
             if wide is not None:
                 acc[i] = 2.0 * wide[2] / config.accel_half_width**2
             good.append(i)
+    sigma_rot = np.full(m, np.nan)
+    window = np.full(m, np.nan)
+    if config.rotation not in ("adaptive", "smoothed", "slerp"):
+        raise ValueError(f"unknown rotation interpolation {config.rotation!r} (adaptive, smoothed or slerp)")
+    noise = track.rotation_noise if track.rotation_noise is not None else rotation_noise(t, track.rotation)
     if good:
         g = np.asarray(good)
         frac = (tq[g] - t0[g]) / gap[g]
         rot[g] = slerp(track.rotation[idx[g] - 1], track.rotation[idx[g]], frac)
-        if config.rotation == "smoothed":
+        sigma_rot[g] = noise  # SLERP between two samples: about sigma per axis
+        window[g] = 0.0
+        if config.rotation != "slerp":
             for i in g:
-                rot[i] = _smoothed_rotation(track, tq[i], rot[i], config)
-        elif config.rotation != "slerp":
-            raise ValueError(f"unknown rotation interpolation {config.rotation!r} (smoothed or slerp)")
-    return TruthAt(tq, pos, vel, acc, rot, reasons)
+                rot[i], window[i], sigma_rot[i] = smooth_rotation(
+                    t, track.rotation, tq[i], rot[i], noise, config,
+                    adaptive=config.rotation == "adaptive")
+    return TruthAt(tq, pos, vel, acc, rot, reasons, sigma_rot, window)
 
 
-def _smoothed_rotation(track: BodyTrack, t_query: float, base: Array, config: TruthConfig) -> Array:
-    """``base exp(r(t_query))`` with ``r`` a local polynomial fit of ``log(base^T R_i)`` over the window.
+def _center_weights(u: Array, degree: int) -> Array:
+    """Weights ``w`` with ``c_0 = w @ y`` for the least-squares polynomial fit of degree ``degree`` at ``u``."""
+    vander = np.vander(u, degree + 1, increasing=True)
+    return np.linalg.pinv(vander)[0]
 
-    The chart is centred on the SLERP base, so the fit only follows the rotation relative to it over
-    the window (a smooth curve that a polynomial of ``rotation_degree`` follows closely) and averages
-    the orientation noise of every sample in the window.
+
+def smooth_rotation(times: Array, rotations: Array, t_query: float, base: Array, sigma: float,
+                    config: TruthConfig = TruthConfig(), adaptive: bool = True) -> tuple[Array, float, float]:
+    """Smoothed ``R(t_query) = base exp(c(t_query))``, ``c`` a local polynomial fit of ``log(base^T R_i)``.
+
+    ``times`` (n,) s and ``rotations`` (n, 3, 3) are the track, ``base`` the SLERP at ``t_query`` (the
+    local reference of the tangent space), ``sigma`` the track's per-axis orientation noise (rad).
+    ``adaptive``: the half-width is chosen by the ICI rule of the module docstring on
+    ``h_k = h_0 growth^k <= rotation_half_width`` (``h_0``: the smallest window holding ``degree + 2``
+    samples); else the fixed window ``+-rotation_half_width``. Windows are symmetric
+    (:func:`symmetric_window`) and stop where a sample is over ``max_chart_angle`` from ``base``; a window
+    with fewer than ``degree + 2`` samples is fitted with degree ``n - 2`` (at least 2).
+
+    Returns the rotation, the half-width used (0.0: too few samples, ``base`` returned) and the
+    predicted per-axis standard deviation ``sigma ||w||`` of the result (``sigma`` for ``base``).
     """
-    h = config.rotation_half_width
-    lo, hi = symmetric_window(track.times, t_query, h)
+    h_max = config.rotation_half_width
+    lo, hi = symmetric_window(times, t_query, h_max)
     if hi - lo < MIN_DEGREE + 2:
-        return base
-    chart = so3_log(base.T @ track.rotation[lo:hi])
-    coeffs, _ = local_polynomial(track.times[lo:hi], chart, t_query, h, config.rotation_degree)
-    return base if coeffs is None else base @ so3_exp(coeffs[0])
+        return base, 0.0, sigma
+    dt = times[lo:hi] - t_query
+    chart = so3_log(base.T @ rotations[lo:hi])
+    far = np.linalg.norm(chart, axis=1) > config.max_chart_angle
+    if far.any():  # the symmetric reach stops before the first sample too far from base on either side
+        reach = np.min(np.abs(dt[far])) - 1e-9
+        if reach <= 0:
+            return base, 0.0, sigma
+        h_max = min(h_max, reach)
+    if not adaptive:
+        a, b = symmetric_window(dt, 0.0, h_max)
+        use = min(config.rotation_degree, b - a - 2)
+        if use < MIN_DEGREE:
+            return base, 0.0, sigma
+        w = _center_weights(dt[a:b] / h_max, use)
+        return base @ so3_exp(w @ chart[a:b]), float(h_max), float(sigma * np.linalg.norm(w))
+    degree = config.rotation_degree
+    order = np.argsort(np.abs(dt))
+    need = degree + 2
+    h0 = float(np.abs(dt[order[min(need, len(dt)) - 1]])) if len(dt) else h_max
+    grid = [h0]
+    while grid[-1] * config.ici_growth < h_max:
+        grid.append(grid[-1] * config.ici_growth)
+    if grid[-1] < h_max:
+        grid.append(h_max)
+    noise = max(float(sigma), 1e-12)  # noise-free data: intervals of zero width, the shortest window wins
+    best: tuple[Array, float, float] | None = None
+    lower = np.full(3, -np.inf)
+    upper = np.full(3, np.inf)
+    for h in grid:
+        a, b = symmetric_window(dt, 0.0, min(h, h_max))
+        use = min(degree, b - a - 2)
+        if use < MIN_DEGREE:
+            continue
+        w = _center_weights(dt[a:b] / h, use)
+        estimate = w @ chart[a:b]
+        spread = config.ici_gamma * noise * float(np.linalg.norm(w))
+        lower = np.maximum(lower, estimate - spread)
+        upper = np.minimum(upper, estimate + spread)
+        if best is not None and np.any(lower > upper):
+            break
+        best = (estimate, float(h), float(sigma * np.linalg.norm(w)))
+    if best is None:
+        return base, 0.0, sigma
+    return base @ so3_exp(best[0]), best[1], best[2]
 
 
 def coop_truth(observer: TruthAt, target: TruthAt) -> tuple[Array, Array, Array, Array]:
@@ -348,19 +479,23 @@ def sampled_truth_at(agent: str, t_ns: ArrayLike, position: ArrayLike, velocity:
 def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe: int = 200) -> dict:
     """Rate, gaps and noise of one agent's mocap, for the report.
 
-    Noise is the RMS residual (per axis, degrees-of-freedom corrected) of the same local fits the
-    truth uses, at up to ``n_probe`` evenly spread times: position in mm, orientation in deg.
+    Position noise is the RMS residual (per axis, degrees-of-freedom corrected) of the same local fits
+    the truth uses, at up to ``n_probe`` evenly spread times, in mm; orientation noise is the
+    difference-based estimate of :func:`rotation_noise` (the one the rotation smoothing uses), in deg.
+    ``rotation_window_ms_median`` (full width) and ``rotation_sigma_deg_median`` (predicted per-axis
+    1-sigma of the smoothed orientation, the truth's own uncertainty) are medians over up to 50 probes.
     """
     n = len(track)
     if n < 2:
         return {"samples": n, "rate_hz": None, "gaps_over_max": 0, "longest_gap_ms": None,
-                "position_noise_mm": None, "rotation_noise_deg": None}
+                "position_noise_mm": None, "rotation_noise_deg": None, "rotation_window_ms_median": None,
+                "rotation_sigma_deg_median": None}
     dt = np.diff(track.times)
+    noise = track.rotation_noise if track.rotation_noise is not None else rotation_noise(track.times, track.rotation)
     probes = np.linspace(track.times[0] + config.half_width, track.times[-1] - config.half_width,
                          max(1, min(n_probe, n // 10)))
     pos_res: list[float] = []
-    rot_res: list[float] = []
-    dof_p = dof_r = 0
+    dof_p = 0
     for t in probes:
         lo, hi = symmetric_window(track.times, float(t), config.half_width)
         coeffs, m = local_polynomial(track.times, track.position, float(t), config.half_width, config.degree)
@@ -369,21 +504,15 @@ def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe
             r = track.position[lo:hi] - np.vander(u, coeffs.shape[0], increasing=True) @ coeffs
             pos_res.append(float(np.sum(r * r)))
             dof_p += 3 * (m - coeffs.shape[0])
-        lo, hi = symmetric_window(track.times, float(t), config.rotation_half_width)
-        if hi - lo > config.rotation_degree + 2:
-            base = track.rotation[(lo + hi) // 2]
-            chart = so3_log(base.T @ track.rotation[lo:hi])
-            u = (track.times[lo:hi] - t) / config.rotation_half_width
-            vander = np.vander(u, config.rotation_degree + 1, increasing=True)
-            c, *_ = np.linalg.lstsq(vander, chart, rcond=None)
-            r = chart - vander @ c
-            rot_res.append(float(np.sum(r * r)))
-            dof_r += 3 * (hi - lo - vander.shape[1])
+    smoothed = truth_at(track, probes[:: max(1, len(probes) // 50)], config)
+    ok = smoothed.valid
     return {
         "samples": n,
         "rate_hz": float(1.0 / np.median(dt)),
         "gaps_over_max": int(np.sum(dt > config.max_gap)),
         "longest_gap_ms": float(dt.max() * 1e3),
         "position_noise_mm": float(np.sqrt(sum(pos_res) / dof_p) * 1e3) if dof_p else None,
-        "rotation_noise_deg": float(np.degrees(np.sqrt(sum(rot_res) / dof_r))) if dof_r else None,
+        "rotation_noise_deg": float(np.degrees(noise)) if noise is not None else None,
+        "rotation_window_ms_median": float(np.median(smoothed.rotation_window[ok]) * 2e3) if ok.any() else None,
+        "rotation_sigma_deg_median": float(np.degrees(np.median(smoothed.rotation_sigma[ok]))) if ok.any() else None,
     }
