@@ -123,6 +123,8 @@ def run_benchmark(duration: float, workers: int, seed: int = 0) -> dict[str, Any
         "peak_rss_mib": run["peak_rss_mib"],
         "ratio_wall": run["wall_s"] / decode["wall_s"], "ratio_cpu": run["cpu_s"] / decode["cpu_s"],
         "stage_order": [k for k in stages if not k.startswith("_")],
+        "stages": {k: {"wall_s": v.get("wall_s"), "cpu_s": v.get("cpu_s")} for k, v in stages.items()
+                   if not k.startswith("_")},
         "cores": os.cpu_count(),
     }
 
@@ -151,7 +153,13 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
         f"- **{'PASS' if ratio <= 1.5 else 'FAIL'}** ({ratio:.2f})",
         f"- peak RSS of a `vifuse run` process (ru_maxrss of reaped children): {res['peak_rss_mib']:.0f} MiB",
         f"- cores: {res['cores']}; simulate (not timed against the target) {res['simulate_wall_s']:.0f} s wall",
+        "", "Per stage (from OUT/.vifuse/stages.json; CPU includes the stage's pool workers), in units of the "
+        "imdecode floor:", "", "| stage | wall s | CPU s | CPU / imdecode CPU |", "|---|---|---|---|",
     ]
+    for name, t in res.get("stages", {}).items():
+        if t.get("wall_s") is None:
+            continue
+        lines.append(f"| {name} | {t['wall_s']:.1f} | {t['cpu_s']:.1f} | {t['cpu_s'] / res['imdecode']['cpu_s']:.2f} |")
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
     return RESULTS / f"{stem}.md"
 

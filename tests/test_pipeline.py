@@ -71,6 +71,24 @@ def test_rerun_skips_unchanged_and_redoes_what_changed(tmp_path):
     assert calls == ["a", "b", "c"]
 
 
+def test_changed_code_reruns_and_stage_times_are_recorded(tmp_path, monkeypatch):
+    import vifuse_cli.pipeline as pipeline
+
+    out = tmp_path / "out"
+    (tmp_path / "input.txt").write_text("v1")
+    ctx = RunContext(tmp_path / "rig.yaml", out, load_config(None), 1)
+    calls: list[str] = []
+    run_stages(ctx, _make_stages(out, calls))
+    state = json.loads((out / ".vifuse" / "stages.json").read_text())
+    assert state["a"]["code"] == pipeline.code_fingerprint()
+    assert state["a"]["wall_s"] >= 0 and state["a"]["cpu_s"] >= 0
+    calls.clear()
+    # same version string, different sources: a development checkout must not trust old outputs
+    monkeypatch.setattr(pipeline, "_CODE_FINGERPRINT", "0" * 64)
+    reports = run_stages(ctx, _make_stages(out, calls))
+    assert calls == ["a", "b", "c"] and reports[0].reason == "vifuse code changed since this stage ran"
+
+
 def test_interrupted_stage_keeps_earlier_outputs_and_resumes(tmp_path):
     out = tmp_path / "out"
     (tmp_path / "input.txt").write_text("v1")

@@ -3,7 +3,10 @@
 Each stage records, in ``OUT/.vifuse/stages.json``, the content hashes of its inputs, its
 parameters and the hashes of its outputs. A re-run skips a stage whose record still matches
 (same inputs, same parameters, outputs present and unchanged) and redoes the rest; ``--force``
-redoes everything. Because every stage writes its tables atomically, an interrupted run leaves
+redoes everything. A stage also reruns when the vifuse code that produced it changed (a fingerprint of
+the package's source and schemas, so a development checkout with an unchanged version string is not
+trusted blindly). Each record keeps the stage's wall and CPU seconds (the process and its reaped
+workers), which ``--json`` reports per stage. Because every stage writes its tables atomically, an interrupted run leaves
 the previous outputs intact and the next run resumes from the first stage that did not finish.
 
 A lock file next to the output folder (``OUT.vifuse-lock``: the ingest stage replaces OUT as a
@@ -18,6 +21,7 @@ import errno
 import hashlib
 import json
 import os
+import resource
 import socket
 import sys
 import time
@@ -317,6 +321,31 @@ class StageReport:
     action: str  # ran | skipped
     reason: str
     seconds: float
+    cpu_seconds: float = 0.0
+
+
+_CODE_FINGERPRINT: str | None = None
+
+
+def code_fingerprint() -> str:
+    """sha256 over the vifuse package's Python sources and the table schemas (paths and bytes)."""
+    global _CODE_FINGERPRINT
+    if _CODE_FINGERPRINT is None:
+        from vifuse_cli.schemas import schema_dir
+
+        package = Path(__file__).resolve().parent
+        digest = hashlib.sha256()
+        for root, pattern in ((package, "*.py"), (schema_dir(), "*.json")):
+            for path in sorted(root.rglob(pattern)):
+                digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+        _CODE_FINGERPRINT = digest.hexdigest()
+    return _CODE_FINGERPRINT
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU of this process and of its reaped children (pool workers)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def _load_state(out: Path) -> dict[str, Any]:
@@ -345,7 +374,7 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
     reports: list[StageReport] = []
     dirty = force
     for stage in stages:
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), _cpu_seconds()
         inputs = {_input_key(p, ctx.out): cache.path(p) for p in stage.inputs(ctx)}
         params = _params_hash(stage.params)
         record = state.get(stage.name)
@@ -364,6 +393,8 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
             reason = "an output is missing or was modified"
         elif record.get("version") != __version__:
             reason = f"vifuse version changed ({record.get('version')} -> {__version__})"
+        elif record.get("code") != code_fingerprint():
+            reason = "vifuse code changed since this stage ran"
         if not reason:
             reports.append(StageReport(stage.name, "skipped", "inputs and parameters unchanged", 0.0))
             logger.info("%s: skipped (inputs and parameters unchanged)", stage.name)
@@ -371,15 +402,17 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
         logger.info("%s: running (%s)", stage.name, reason)
         stage.run(ctx)
         dirty = True
+        wall, cpu = time.perf_counter() - t0, _cpu_seconds() - cpu0
         state = _load_state(ctx.out) if stage.name == "ingest" else state  # ingest replaces OUT
         state[stage.name] = {
-            "params": params, "inputs": inputs, "version": __version__,
+            "params": params, "inputs": inputs, "version": __version__, "code": code_fingerprint(),
             "outputs": {o: cache.path(ctx.out / o) for o in stage.outputs},
-            "finished_unix": time.time(),
+            "finished_unix": time.time(), "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
         }
         state["_hash_cache"] = cache.entries
         _save_state(ctx.out, state)
-        reports.append(StageReport(stage.name, "ran", reason, time.perf_counter() - t0))
+        logger.info("%s: done in %.1f s (CPU %.1f s)", stage.name, wall, cpu)
+        reports.append(StageReport(stage.name, "ran", reason, wall, cpu))
     return reports
 
 
