@@ -91,6 +91,19 @@ def test_solve_dataset_writes_table(tmp_path, caplog):
         solve_dataset(tmp_path / "missing")
 
 
+def test_window_stage_status_is_carried_as_code_colon_detail(windows):
+    """A window the window stage rejected: one row per method, status ``<window code>: <detail> (window stage)``,
+    so summaries count it under the same code the window table uses."""
+    import dataclasses
+
+    _, ws = windows
+    bad = dataclasses.replace(ws[0], status="gap_in_imu",
+                              diagnostics={**(ws[0].diagnostics or {}), "status_detail": "IMU gap of 0.250 s"})
+    rows = solve_windows([bad], "coop", parse_methods("coop", "linear,ml"), workers=1)
+    assert [r["status"] for r in rows] == ["gap_in_imu: IMU gap of 0.250 s (window stage)"] * 2
+    assert all("px" not in r and "qw" not in r for r in rows)  # no estimate, not a zero
+
+
 def test_single_solver_rows_dispatch_to_single_agent():
     from vifuse_cli.simulate.windows import exact_single_window
     from vifuse_cli.solvers.single_agent import SINGLE_METHODS

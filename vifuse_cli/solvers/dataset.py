@@ -112,7 +112,7 @@ def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[s
 
     if window.status != "ok":
         detail = window.diagnostics.get("status_detail") if window.diagnostics else None
-        status = f"window {window.status}" + (f": {detail}" if detail else "")
+        status = window.status + (f": {detail} (window stage)" if detail else ": (window stage)")
         return [solution_row(window, solver, name, Solution(status=status)) for name in methods]
 
     if solver == "coop":
@@ -127,7 +127,7 @@ def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[s
         try:
             sol = table[name](window)  # type: ignore[arg-type]
         except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
-            sol = Solution(status=f"solver failed: {type(exc).__name__}: {exc}")
+            sol = Solution(status=f"solver_failed: {type(exc).__name__}: {exc}")
         sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
         rows.append(solution_row(window, solver, name, sol))
     return rows
