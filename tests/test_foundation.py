@@ -11,33 +11,12 @@ import pytest
 import yaml
 
 from tests.conftest import EXAMPLE_RIG, REPO, SHARED, assert_user_error, run_cli
+from tests.kalibr_fixtures import kalibr_camchain_yaml, kalibr_imu_yaml
 from vifuse_cli import geometry as geo
 from vifuse_cli.errors import RigError
 from vifuse_cli.io import store
 from vifuse_cli.io.rig import load_rig
 from vifuse_cli.schemas import load_table_schema, schema_dir, schema_tag
-
-KALIBR_IMU = """imu0:
-  accelerometer_noise_density: 2.0e-3
-  accelerometer_random_walk: 3.0e-3
-  gyroscope_noise_density: 1.7e-4
-  gyroscope_random_walk: 2.0e-5
-  rostopic: /imu
-  update_rate: 200.0
-"""
-CAMCHAIN = """cam0:
-  camera_model: pinhole
-  intrinsics: [450.0, 450.0, 320.0, 240.0]
-  distortion_model: radtan
-  distortion_coeffs: [-0.1, 0.01, 0.0001, -0.0002]
-  resolution: [640, 480]
-  T_cam_imu:
-  - [0.0, -1.0, 0.0, 0.0]
-  - [0.0, 0.0, -1.0, 0.0]
-  - [1.0, 0.0, 0.0, -0.05]
-  - [0.0, 0.0, 0.0, 1.0]
-  timeshift_cam_imu: 0.002
-"""
 
 
 def make_example_rig(folder: Path) -> Path:
@@ -46,8 +25,8 @@ def make_example_rig(folder: Path) -> Path:
     shutil.copy(EXAMPLE_RIG, rig)
     (folder / "flight.mcap").write_bytes(b"")
     for agent in ("alpha", "bravo"):
-        (folder / f"{agent}-imu.yaml").write_text(KALIBR_IMU)
-        (folder / f"{agent}-camchain.yaml").write_text(CAMCHAIN)
+        (folder / f"{agent}-imu.yaml").write_text(kalibr_imu_yaml())
+        (folder / f"{agent}-camchain.yaml").write_text(kalibr_camchain_yaml((-0.1, 0.01, 0.0001, -0.0002), 0.002))
     return rig
 
 

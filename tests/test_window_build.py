@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 from tests.conftest import assert_user_error, run_cli
+from tests.kalibr_fixtures import kalibr_camchain_yaml, kalibr_imu_yaml
 from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.geometry import matrix_to_quat, rotation_error_deg
 from vifuse_cli.io import store
@@ -20,27 +21,6 @@ from vifuse_cli.simulate.windows import coop_truth, preintegrated_truth
 from vifuse_cli.solvers.problem import CoopWindow, SingleWindow, relative_xi
 from vifuse_cli.window import build_windows, read_window_summary, read_windows
 
-KALIBR_IMU = """imu0:
-  accelerometer_noise_density: 2.0e-3
-  accelerometer_random_walk: 3.0e-3
-  gyroscope_noise_density: 1.7e-4
-  gyroscope_random_walk: 2.0e-5
-  rostopic: /imu
-  update_rate: {rate}
-"""
-CAMCHAIN = """cam0:
-  camera_model: pinhole
-  intrinsics: [450.0, 450.0, 320.0, 240.0]
-  distortion_model: radtan
-  distortion_coeffs: [0.0, 0.0, 0.0, 0.0]
-  resolution: [640, 480]
-  T_cam_imu:
-  - [0.0, -1.0, 0.0, 0.0]
-  - [0.0, 0.0, -1.0, 0.0]
-  - [1.0, 0.0, 0.0, -0.05]
-  - [0.0, 0.0, 0.0, 1.0]
-  timeshift_cam_imu: 0.0
-"""
 CAMERA_CENTRE = np.array([0.05, 0.0, 0.0])
 TAGS = np.array([[0.1, 0.0, 0.03], [-0.1, 0.0, 0.03]])
 LANDMARKS = np.array([[3.0, 1.0, 0.0], [-2.0, 3.0, 0.5], [0.5, -3.5, 1.0], [4.0, -2.0, 2.0]])
@@ -69,8 +49,8 @@ def make_dataset(folder: Path, flight: Flight, imu_rate: float = 200.0, cam_rate
     (folder / "flight.mcap").write_bytes(b"")
     agents = {}
     for a in names:
-        (folder / f"{a}-imu.yaml").write_text(KALIBR_IMU.format(rate=imu_rate))
-        (folder / f"{a}-camchain.yaml").write_text(CAMCHAIN)
+        (folder / f"{a}-imu.yaml").write_text(kalibr_imu_yaml(imu_rate))
+        (folder / f"{a}-camchain.yaml").write_text(kalibr_camchain_yaml())
         agents[a] = {"source": "flight.mcap", "imu": {"topic": f"/{a}/imu", "kalibr": f"{a}-imu.yaml"},
                      "camera": {"topic": f"/{a}/cam", "camchain": f"{a}-camchain.yaml"} if a in cameras else None,
                      "tags": TAGS.tolist(), "tag_diameter": 0.04,
