@@ -199,6 +199,8 @@ def run(
     executor: Annotated[str, typer.Option(help="serial, process or dask.")] = "",
     scheduler: Annotated[str, typer.Option(help="Dask scheduler address tcp://HOST:PORT (--executor dask).")] = "",
     json_out: Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging on stderr.")] = False,
 ) -> None:
     """Run ingest, detect, window, solve and evaluate; skip stages whose inputs and parameters are unchanged.
 
@@ -206,6 +208,8 @@ def run(
     """
     from vifuse_cli.pipeline import run_pipeline
 
+    if quiet or verbose:
+        setup_logging(quiet=quiet, verbose=verbose)
     run_pipeline(rig, out, config=config, force=force, workers=workers, executor=executor or None,
                  scheduler=scheduler or None, json_out=json_out)
 

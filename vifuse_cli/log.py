@@ -19,11 +19,13 @@ def setup_logging(quiet: bool = False, verbose: bool = False) -> None:
 
 
 class Progress:
-    """A minimal progress line on stderr, redrawn at most every 0.2 s; silent when not a TTY."""
+    """A minimal progress line on stderr, redrawn at most every 0.2 s; silent when not a TTY or ``--quiet``."""
 
     def __init__(self, label: str, total: int | None = None, enabled: bool | None = None):
         self.label, self.total, self.count = label, total, 0
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        if enabled is None:
+            enabled = sys.stderr.isatty() and logger.getEffectiveLevel() <= logging.INFO
+        self.enabled = enabled
         self._last = 0.0
         self._start = time.perf_counter()
 

@@ -18,7 +18,7 @@ import pyarrow.compute as pc
 
 from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.geometry import matrix_to_quat, roll_pitch_from_gravity
-from vifuse_cli.log import logger
+from vifuse_cli.log import Progress, logger
 from vifuse_cli.parallel import ExecutorConfig, map_tasks
 from vifuse_cli.schemas import load_table_schema
 from vifuse_cli.solvers.problem import CoopWindow, SingleWindow, Solution
@@ -210,7 +210,12 @@ def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequ
     n_groups = open_windows_table(dataset).num_row_groups
     config = executor or ExecutorConfig("process", workers)
     tasks = [(str(dataset.absolute()), i, solver, names) for i in range(n_groups)]
-    rows = [row for part in map_tasks(_solve_row_group, tasks, config) for row in part]
+    progress = Progress(f"solve {solver}: windows")
+    rows = []
+    for part in map_tasks(_solve_row_group, tasks, config):
+        rows.extend(part)
+        progress.update(len({(r["window_id"], r["observer"], r["target"]) for r in part}))
+    progress.close()
     rows.sort(key=lambda r: (r["window_id"], r["observer"], r["target"] or "", names.index(r["method"])))
     table = rows_table(rows)
     if table_path(dataset, "solutions").exists():
