@@ -160,11 +160,14 @@ def test_windows_table(evaluated):
     assert table.schema.metadata[b"vifuse.schema"] == b"evaluation/1"
     df = table.to_pandas()
     assert len(df) == 3 * len(WINDOW_TIMES)
-    gap = df[(df["solver"] == "coop") & (df["status"] == "no_truth")]
+    gap = df[(df["solver"] == "coop") & df["status"].str.startswith("no_truth: ")]
     assert len(gap) == 2 and gap["reason"].str.contains("mocap gap").all()
+    assert (gap["status"] == "no_truth: " + gap["reason"]).all()  # 'code: detail', like the solvers
     assert gap["scale_pct"].isna().all()  # never a silent zero
-    unsolved = df[df["status"] == "unsolved"]
+    unsolved = df[df["status"].str.startswith("unsolved: ")]
     assert set(unsolved["reason"]) == {"rejected: condition number 1e12"}
+    assert set(unsolved["status"]) == {"unsolved: rejected: condition number 1e12"}
+    assert set(df["status"].str.split(":").str[0]) == {"ok", "no_truth", "unsolved"}
     coop = df[df["solver"] == "coop"]
     single = df[df["solver"] == "single"]
     assert (coop["window_n_bearings_1"] == 60).all() and (single["window_n_bearings_1"] == 33).all()
@@ -209,6 +212,72 @@ def test_tum_files_and_report(evaluated):
     report = (folder / "evaluation" / "report.md").read_text()
     assert "| `scaled` |" in report and "Worst" in report and "Windows without truth" in report
     assert "mocap gap of N ms" in report
+    assert "| `scaled` | `rejected` | 1 | rejected: condition number 1e12 |" in report  # grouped by status code
+    # the comparison table: one row per method with median / p90 of every error
+    assert "| method | windows | solved | no truth | evaluated | scale % | position m | position % |" in report
+    # worst windows with their diagnostics (excitation, residual, window-stage numbers)
+    worst = report[report.index("### Worst"):]
+    assert "accel_rms_mps2" in worst and "residual_rms_rad" in worst and "n_bearings_1" in worst
+
+
+TUM_LINE = r"^\d+\.\d{9}( -?\d+\.\d{9}){7}$"
+
+
+def test_tum_lines_are_strict_tum(evaluated):
+    """Every TUM line: 'timestamp tx ty tz qx qy qz qw', 8 columns, timestamp = t_ref in seconds (all nine
+    decimals of the ns stamp), a unit quaternion in the order x y z w of R = R_B1_B2."""
+    import re
+
+    from scipy.spatial.transform import Rotation
+
+    folder, _ = evaluated
+    df = pd.read_parquet(folder / "evaluation" / "windows.parquet")
+    coop = df[(df["solver"] == "coop") & df["has_truth"]].drop_duplicates("t_ref_ns").sort_values("t_ref_ns")
+    lines = (folder / "evaluation" / "tum" / "truth_drone0-drone1.tum").read_text().splitlines()
+    assert len(lines) == len(coop)
+    for line, (_, row) in zip(lines, coop.iterrows(), strict=True):
+        assert re.match(TUM_LINE, line), line
+        cols = line.split(" ")
+        assert len(cols) == 8
+        t_ns = int(row["t_ref_ns"])
+        assert cols[0] == f"{t_ns // 1_000_000_000}.{t_ns % 1_000_000_000:09d}"
+        values = np.array(cols[1:], dtype=float)
+        assert np.allclose(values[:3], row[["true_px", "true_py", "true_pz"]].to_numpy(dtype=float), atol=1e-9)
+        assert np.linalg.norm(values[3:]) == pytest.approx(1.0, abs=1e-8)
+    # order x y z w: rebuilding R from the columns 5-8 as scipy's (x, y, z, w) gives the exact relative rotation
+    flight = random_flight(np.random.default_rng(5), duration=12.0)
+    st = flight.state(coop["t_ref_ns"].to_numpy() * 1e-9)
+    r_true = np.swapaxes(st["drone0"].rotation, 1, 2) @ st["drone1"].rotation
+    quats = np.array([line.split(" ")[4:] for line in lines], dtype=float)
+    from vifuse_cli.geometry import rotation_error_deg
+
+    assert rotation_error_deg(Rotation.from_quat(quats).as_matrix(), r_true).max() < 0.05
+    w_first = Rotation.from_quat(np.roll(quats, 1, axis=1)).as_matrix()  # the wrong (w x y z) reading
+    assert rotation_error_deg(w_first, r_true).max() > 1.0
+
+
+def test_evo_ape_runs_on_the_tum_files(evaluated, tmp_path):
+    """The real evo_ape (not a project dependency) on our TUM files: its APE RMSE of the translation
+    equals our position_m RMSE for the same method (evo associates the files by timestamp)."""
+    import os
+    import re
+    import shutil
+    import subprocess
+
+    exe = shutil.which("evo_ape")
+    if exe is None:
+        pytest.skip("evo_ape is not on PATH (pip install evo in a separate venv and put its bin/ on PATH)")
+    folder, summary = evaluated
+    tum = folder / "evaluation" / "tum"
+    env = {**os.environ, "HOME": str(tmp_path), "MPLBACKEND": "Agg"}  # evo writes ~/.evo/settings.json
+    for method in ("exact", "scaled"):
+        res = subprocess.run([exe, "tum", str(tum / "truth_drone0-drone1.tum"),
+                              str(tum / f"coop_{method}_drone0-drone1.tum")],
+                             capture_output=True, text=True, env=env, timeout=120)
+        assert res.returncode == 0, res.stderr + res.stdout
+        rmse = float(re.search(r"^\s*rmse\s+(\S+)", res.stdout, re.M).group(1))
+        ours = summary["solvers"]["coop"][method]["errors"]["position_m"]["rmse"]
+        assert rmse == pytest.approx(ours, rel=1e-4, abs=2e-6)
 
 
 def test_methods_filter_and_errors(tmp_path):
@@ -225,6 +294,43 @@ def test_methods_filter_and_errors(tmp_path):
     df = pd.read_parquet(tmp_path / "evaluation" / "windows.parquet")
     assert df["t_start_ns"].isna().all() and df["accel_rms_mps2"].isna().all() and df["accel_mps2"].notna().all()
     assert not (tmp_path / "evaluation" / "tum").exists()
+
+
+def _rewrite_mocap(folder, mocap):
+    import shutil
+
+    shutil.rmtree(folder / "mocap.parquet")  # partitioned by agent: a folder
+    write_table(mocap, folder, "mocap")
+
+
+def test_missing_body_and_partial_overlap_give_no_truth_with_reasons(tmp_path):
+    """No mocap at all for the second drone: coop rows are no_truth naming it, single rows (first drone)
+    are still evaluated. Mocap ending at 8 s: later windows are no_truth 'outside the mocap time range'."""
+    make_dataset(tmp_path)
+    mocap = pd.read_parquet(tmp_path / "mocap.parquet")
+    _rewrite_mocap(tmp_path, mocap[mocap["agent"].astype(str) == "drone0"])
+    summary = evaluate_dataset(tmp_path, plots_enabled=False)
+    df = pd.read_parquet(tmp_path / "evaluation" / "windows.parquet")
+    coop = df[df["solver"] == "coop"]
+    assert (coop["status"] == "no_truth: no motion capture for agent drone1").all()
+    assert coop["scale_pct"].isna().all()
+    assert summary["solvers"]["coop"]["exact"]["no_truth"] == len(WINDOW_TIMES)
+    assert summary["solvers"]["single"]["closed-form"]["evaluated"] == len(WINDOW_TIMES) - 1
+
+    t = mocap["t_ns"].to_numpy() * 1e-9
+    _rewrite_mocap(tmp_path, mocap[t < 8.0])
+    evaluate_dataset(tmp_path, methods="exact", plots_enabled=False)
+    df = pd.read_parquet(tmp_path / "evaluation" / "windows.parquet")
+    late = df[df["t_ref_ns"] * 1e-9 > 8.0]
+    assert len(late) and late["status"].str.startswith("no_truth: t_ref outside the mocap time range").all()
+    early = df[(df["t_ref_ns"] * 1e-9 < 7.5) & df["has_truth"]]
+    assert (early["status"] == "ok").all() and early["position_m"].notna().all()
+
+
+def test_no_overlap_cli_exit_3(tmp_path):
+    make_dataset(tmp_path, shift_mocap_s=100.0)
+    res = run_cli("evaluate", tmp_path, "--no-plots")
+    assert_user_error(res, 3, "no solution has motion-capture truth", "mocap", "t_ref")
 
 
 def test_no_overlap_is_a_clear_error_and_keeps_previous_output(tmp_path):

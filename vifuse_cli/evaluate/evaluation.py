@@ -34,6 +34,12 @@ TruthAtFn = Callable[[Array], TruthAt]
 EXCITATION_RATE_HZ = 25.0
 LANDMARK_ID = re.compile(r"^(?:landmark:)?(\d+)$")
 
+def status_code(status: object) -> str:
+    """The code of a ``code: detail`` status (solutions, windows and evaluation statuses): the part
+    before the first ':', stripped; ``''`` for a missing status."""
+    return str(status).split(":", 1)[0].strip() if isinstance(status, str) else ""
+
+
 COOP_ERRORS = ("scale_pct", "position_m", "position_pct", "speed_pct", "velocity_mps", "rotation_deg")
 SINGLE_ERRORS = ("speed_pct", "velocity_mps", "roll_deg", "pitch_deg", "gravity_deg", "distance_pct")
 ERRORS = {"coop": COOP_ERRORS, "single": SINGLE_ERRORS}
@@ -220,7 +226,8 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         t_end = out["t_end_ns"].astype("Float64").to_numpy(dtype=float, na_value=np.nan) * NS
         if "status" in joined.columns:
             detail = joined["status_detail"] if "status_detail" in joined.columns else pd.Series([None] * n)
-            out["window_status"] = [None if not isinstance(st, str) else (f"{st}: {d}" if isinstance(d, str) and d else st)
+            out["window_status"] = [None if not isinstance(st, str) else
+                                    (f"{st}: {d}" if isinstance(d, str) and d and ":" not in st else st)
                                     for st, d in zip(joined["status"], detail, strict=True)]
         for c in diag_cols:
             out[f"window_{c}"] = pd.to_numeric(joined[c], errors="coerce").to_numpy(dtype=float)
@@ -252,7 +259,7 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     feature_ids: list[list[str] | None] = [None] * n
     feature_lms: list[list[int] | None] = [None] * n
     feature_match: list[str | None] = [None] * n
-    status_ok = out["solution_status"].to_numpy() == "ok"
+    status_ok = np.array([status_code(s) == "ok" for s in out["solution_status"]], dtype=bool)
 
     def take(agent: str | None, rows: NDArray[np.int64]) -> TruthAt:
         info = truth_rows[agent]
@@ -386,17 +393,21 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
             if np.isfinite(d).any():
                 errors["distance_pct"][i] = float(np.nanmean(d))
 
-    status = np.where(~has_truth, "no_truth", np.where(solved, "ok", "unsolved"))
+    code = np.where(~has_truth, "no_truth", np.where(solved, "ok", "unsolved"))
+    status: list[str] = []
     for i in range(n):
-        if status[i] == "unsolved":
+        if code[i] == "unsolved":
             reason[i] = (out.at[i, "solution_status"] if not status_ok[i] else "non-finite estimate")
-        elif status[i] == "ok":
+        elif code[i] == "ok":
             reason[i] = None
+        elif not reason[i]:
+            reason[i] = "no truth"
+        status.append("ok" if code[i] == "ok" else f"{code[i]}: {reason[i]}")  # 'code: detail', like the solvers
     out["status"] = status
     out["reason"] = reason
     out["solved"] = solved
     out["has_truth"] = has_truth
-    keep = status == "ok"
+    keep = code == "ok"
     for k, v in errors.items():
         out[k] = np.where(keep, v, np.nan)  # errors only where both truth and an accepted solution exist
     out["distance_pct_per_feature"] = [pf if keep[i] else None for i, pf in enumerate(per_feature)]

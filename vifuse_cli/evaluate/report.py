@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from vifuse_cli.evaluate.evaluation import ERRORS
+from vifuse_cli.evaluate.evaluation import ERRORS, status_code
 from vifuse_cli.evaluate.metrics import summary_stats
 
 SUMMARY_VERSION = 1
@@ -43,13 +43,14 @@ def build_summary(table: pd.DataFrame, dataset: Path, truth: dict, notes: list[s
         sub = table[table["solver"] == solver]
         for method in sorted(sub["method"].unique()):
             rows = sub[sub["method"] == method]
-            ok = rows[rows["status"] == "ok"]
+            codes = rows["status"].map(status_code)
+            ok = rows[codes == "ok"]
             windows = int(len(rows))
             entry = {
                 "windows": windows,
                 "solved": int(rows["solved"].sum()),
                 "no_truth": int((~rows["has_truth"]).sum()),
-                "unsolved": int((rows["status"] == "unsolved").sum()),
+                "unsolved": int((codes == "unsolved").sum()),
                 "evaluated": int(len(ok)),
                 "success_rate": float(rows["solved"].sum() / windows) if windows else None,
                 "errors": {k: summary_stats(_error_values(ok, k)) for k in ERRORS.get(solver, ())},
@@ -131,7 +132,7 @@ def markdown_report(table: pd.DataFrame, summary: dict, t0_s: float, plots: list
         md += _md_table(head, rows) + [""]
         # worst windows by the primary error
         primary = PRIMARY.get(solver, keys[0] if keys else None)
-        sub = table[(table["solver"] == solver) & (table["status"] == "ok")]
+        sub = table[(table["solver"] == solver) & (table["status"].map(status_code) == "ok")]
         if primary and len(sub):
             worst = sub.sort_values(primary, ascending=False).head(n_worst)
             diag = ["accel_mps2", "accel_rms_mps2", "residual_rms_rad", "condition_number"]
@@ -154,11 +155,15 @@ def markdown_report(table: pd.DataFrame, summary: dict, t0_s: float, plots: list
         md += ["## Windows without truth", ""]
         counts = Counter(_reason_kind(r) for r in missing["reason"])
         md += _md_table(["reason", "rows"], [[k, str(v)] for k, v in counts.most_common(10)]) + [""]
-    unsolved = table[table["status"] == "unsolved"]
+    unsolved = table[table["status"].map(status_code) == "unsolved"]
     if len(unsolved):
         md += ["## Unsolved windows (solver status)", ""]
-        counts = Counter(zip(unsolved["method"], (_reason_kind(r) for r in unsolved["reason"]), strict=True))
-        md += _md_table(["method", "status", "rows"], [[f"`{m}`", s, str(v)] for (m, s), v in counts.most_common(10)]) + [""]
+        keys = list(zip(unsolved["method"], (status_code(r) or str(r) for r in unsolved["reason"]), strict=True))
+        counts = Counter(keys)
+        example = dict(zip(keys, unsolved["reason"], strict=True))
+        md += _md_table(["method", "status", "rows", "example"],
+                        [[f"`{m}`", f"`{s}`", str(v), str(example[(m, s)]).replace("|", "/")]
+                         for (m, s), v in counts.most_common(10)]) + [""]
     if summary["notes"] or plot_note:
         md += ["## Notes", ""] + [f"- {n}" for n in summary["notes"]] + ([f"- {plot_note}"] if plot_note else []) + [""]
     if plots:
@@ -178,8 +183,11 @@ def _reason_kind(reason: object) -> str:
 def write_tum(table: pd.DataFrame, folder: Path) -> list[str]:
     """TUM files (``timestamp tx ty tz qx qy qz qw``, seconds) of estimated and true relative poses of B2 in B1.
 
-    One estimate file per coop method and ordered pair (rows with status ok) and one truth file per pair
-    (every row with truth), so ``evo_ape tum truth_<pair>.tum coop_<method>_<pair>.tum`` runs unchanged.
+    One estimate file per coop method and ordered pair (its solved rows; a method without any is
+    skipped: evo cannot read an empty file) and one truth file per pair (every row with truth), so
+    ``evo_ape tum tum/truth_<pair>.tum tum/coop_<method>_<pair>.tum`` runs unchanged. Lines are
+    ``t tx ty tz qx qy qz qw``: t = t_ref in seconds with all nine decimals of the int64 ns stamp,
+    P in m, the unit quaternion of R = R_B1_B2 in TUM's (and our) order x y z w.
     """
     coop = table[table["solver"] == "coop"]
     written: list[str] = []
@@ -195,6 +203,8 @@ def write_tum(table: pd.DataFrame, folder: Path) -> list[str]:
         written.append(name)
         for method, rows in pair.groupby("method", sort=True):
             ok = rows[rows["solved"]].drop_duplicates("t_ref_ns").sort_values("t_ref_ns")
+            if ok.empty:
+                continue
             name = f"coop_{method}_{tag}.tum"
             _write_tum_file(folder / name, ok["t_ref_ns"].to_numpy(), ok[["est_px", "est_py", "est_pz", "est_qx",
                                                                             "est_qy", "est_qz", "est_qw"]].to_numpy(dtype=float))
@@ -206,6 +216,7 @@ def _write_tum_file(path: Path, t_ns: np.ndarray, pose: np.ndarray) -> None:
     lines = []
     for t, row in zip(t_ns, pose, strict=True):
         q = row[3:7] / np.linalg.norm(row[3:7])
-        lines.append(f"{int(t) // 1_000_000_000}.{int(t) % 1_000_000_000:09d} "
+        sec, ns = divmod(abs(int(t)), 1_000_000_000)
+        lines.append(f"{'-' if int(t) < 0 else ''}{sec}.{ns:09d} "
                      + " ".join(f"{x:.9f}" for x in (*row[:3], *q)))
     path.write_text("\n".join(lines) + ("\n" if lines else ""), encoding="utf-8")

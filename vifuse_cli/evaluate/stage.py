@@ -172,6 +172,11 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     if (table["solver"] == "coop").any():
         files["tum/"] = ("relative poses of B2 in B1, TUM format: "
                          "evo_ape tum tum/truth_<B1>-<B2>.tum tum/coop_<method>_<B1>-<B2>.tum")
+        coop_rows = table[table["solver"] == "coop"]
+        solved_any = coop_rows.groupby("method")["solved"].any()
+        if not solved_any.all():
+            notes.append("tum/: no estimate file for coop method(s) without a solved window: "
+                         + ", ".join(sorted(solved_any.index[~solved_any.to_numpy()])))
     plot_note = None
     have_mpl = plots_enabled and plots.matplotlib_available()
     if plots_enabled and not have_mpl:
