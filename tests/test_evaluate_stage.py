@@ -154,6 +154,23 @@ def test_mocap_truth_equals_simulator_truth(evaluated):
     assert any(n.startswith("simulator recording") for n in summary["notes"])
 
 
+def test_truth_uncertainty_is_the_observed_truth_error(evaluated):
+    """truth_position_sigma_m (|P| sigma_B1, per axis) predicts the truth's own error: the 'exact' method
+    carries the simulator's exact P, so its position error IS the mocap truth error (two axes off P)."""
+    folder, summary = evaluated
+    df = pd.read_parquet(folder / "evaluation" / "windows.parquet")
+    exact = df[(df["method"] == "exact") & (df["status"] == "ok")]
+    sigma = exact["truth_position_sigma_m"].to_numpy()
+    assert np.all(sigma > 0) and np.all(sigma < 2e-4)
+    ratio = np.sqrt(np.mean(exact["position_m"] ** 2)) / np.sqrt(np.mean(2 * sigma**2))
+    assert 0.4 < ratio < 2.5
+    unc = summary["truth"]["uncertainty"]
+    coop_sigma = df.loc[df["solver"] == "coop", "truth_position_sigma_m"].dropna()
+    assert unc["coop_position_mm_median"] == pytest.approx(np.median(coop_sigma) * 1e3)
+    assert unc["single_rotation_deg_median"] > 0
+    assert "Truth uncertainty" in (folder / "evaluation" / "report.md").read_text()
+
+
 def test_windows_table(evaluated):
     folder, _ = evaluated
     table = pq.read_table(folder / "evaluation" / "windows.parquet")

@@ -251,7 +251,8 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     truth_cols = {k: np.full(n, np.nan) for k in
                   [f"true_p{a}" for a in "xyz"] + [f"true_v{a}" for a in "xyz"] + [f"true_q{a}" for a in "xyzw"]
                   + [f"true_g{a}" for a in "xyz"] + ["true_roll", "true_pitch", "true_distance_m", "true_speed_mps",
-                                                     "accel_mps2", "accel_rms_mps2"]}
+                                                     "accel_mps2", "accel_rms_mps2", "truth_position_sigma_m",
+                                                     "truth_rotation_sigma_deg"]}
     has_truth = np.zeros(n, dtype=bool)
     solved = np.zeros(n, dtype=bool)
     reason: list[str | None] = [None] * n
@@ -266,7 +267,9 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         j = np.array([info["index"][int(r)] for r in rows], dtype=np.int64)
         tr = info["truth"]
         return TruthAt(tr.times[j], tr.position[j], tr.velocity[j], tr.acceleration[j], tr.rotation[j],
-                       [tr.reasons[k] for k in j])
+                       [tr.reasons[k] for k in j],
+                       None if tr.rotation_sigma is None else tr.rotation_sigma[j],
+                       None if tr.rotation_window is None else tr.rotation_window[j])
 
     est_p = _vec(sol, ["px", "py", "pz"])
     est_v = _vec(sol, ["vx", "vy", "vz"])
@@ -317,6 +320,9 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         truth_cols["true_distance_m"][rows] = np.linalg.norm(p, axis=1)
         truth_cols["true_speed_mps"][rows] = np.linalg.norm(v, axis=1)
         truth_cols["accel_mps2"][rows] = np.linalg.norm(a, axis=1)
+        if t1.rotation_sigma is not None and t2.rotation_sigma is not None:
+            truth_cols["truth_position_sigma_m"][rows] = np.linalg.norm(p, axis=1) * t1.rotation_sigma
+            truth_cols["truth_rotation_sigma_deg"][rows] = np.degrees(np.hypot(t1.rotation_sigma, t2.rotation_sigma))
         if grid.size and obs in grid_acc and tgt in grid_acc:
             mag = np.linalg.norm(grid_acc[tgt] - grid_acc[obs], axis=1)
             truth_cols["accel_rms_mps2"][rows] = _window_rms(grid, mag, t_start[rows], t_end[rows])
@@ -361,6 +367,8 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         truth_cols["true_pitch"][rows] = tr.pitch
         truth_cols["true_speed_mps"][rows] = np.linalg.norm(tr.velocity, axis=1)
         truth_cols["accel_mps2"][rows] = np.linalg.norm(st.acceleration, axis=1)
+        if st.rotation_sigma is not None:
+            truth_cols["truth_rotation_sigma_deg"][rows] = np.degrees(st.rotation_sigma)
         if grid.size and agent in grid_acc:
             truth_cols["accel_rms_mps2"][rows] = _window_rms(grid, np.linalg.norm(grid_acc[agent], axis=1),
                                                              t_start[rows], t_end[rows])

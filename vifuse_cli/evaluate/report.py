@@ -115,12 +115,21 @@ def markdown_report(table: pd.DataFrame, summary: dict, t0_s: float, plots: list
     md += [""]
     mocap = truth.get("mocap") or {}
     if mocap:
-        md += ["Motion capture per agent (noise = RMS residual of the same local fits):", ""]
+        md += ["Motion capture per agent (noise per sample and axis: position = RMS residual of the local fits, "
+               "rotation = difference-based estimate; smoothed = the rotation fit's window and its predicted "
+               "1-sigma, medians):", ""]
         md += _md_table(["agent", "samples", "rate Hz", "gaps > max", "longest gap ms", "position noise mm",
-                         "rotation noise deg"],
+                         "rotation noise deg", "smoothing window ms", "smoothed rotation 1-sigma deg"],
                         [[a, str(q["samples"]), _fmt(q["rate_hz"]), str(q["gaps_over_max"]), _fmt(q["longest_gap_ms"]),
-                          _fmt(q["position_noise_mm"]), _fmt(q["rotation_noise_deg"])] for a, q in mocap.items()])
+                          _fmt(q["position_noise_mm"]), _fmt(q["rotation_noise_deg"]),
+                          _fmt(q.get("rotation_window_ms_median")), _fmt(q.get("rotation_sigma_deg_median"))]
+                         for a, q in mocap.items()])
         md += [""]
+    unc = truth.get("uncertainty") or {}
+    if unc.get("coop_position_mm_median") is not None:
+        md += [f"Truth uncertainty (predicted 1-sigma per axis, median): relative position "
+               f"{_fmt(unc['coop_position_mm_median'])} mm (|P| times the orientation error of B1), relative rotation "
+               f"{_fmt(unc['coop_rotation_deg_median'])} deg. Smaller errors are not resolved by this mocap.", ""]
     for solver, methods in summary["solvers"].items():
         keys = list(ERRORS.get(solver, ()))
         md += [f"## {SOLVER_TITLES.get(solver, solver)}", "", "Median / 90th percentile over evaluated windows.", ""]

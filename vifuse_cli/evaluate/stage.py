@@ -115,6 +115,21 @@ def _simulator_check(out: Path, table: pd.DataFrame, gravity: float) -> dict | N
     return truth_check(table, simulator, gravity)
 
 
+def truth_uncertainty(table: pd.DataFrame) -> dict:
+    """Medians over rows with truth of the truth's predicted 1-sigma (per axis): coop P in mm, coop R and
+    single R_W_B in deg (None when there are no such rows)."""
+    def med(rows: pd.DataFrame, col: str, scale: float) -> float | None:
+        v = rows[col].to_numpy(dtype=float)
+        v = v[np.isfinite(v)]
+        return float(np.median(v) * scale) if v.size else None
+
+    with_truth = table[table["has_truth"]]
+    coop, single = with_truth[with_truth["solver"] == "coop"], with_truth[with_truth["solver"] == "single"]
+    return {"coop_position_mm_median": med(coop, "truth_position_sigma_m", 1e3),
+            "coop_rotation_deg_median": med(coop, "truth_rotation_sigma_deg", 1.0),
+            "single_rotation_deg_median": med(single, "truth_rotation_sigma_deg", 1.0)}
+
+
 def _num(x: float | None) -> str:
     return "-" if x is None else f"{x:.3g}"
 
@@ -190,6 +205,7 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
                      f"{_num(check['rotation_deg_max'])} deg (R), {_num(check['gravity_deg_max'])} deg (gravity)")
     truth_info = config.describe()
     truth_info["mocap"] = {agent: mocap_quality(tr, config) for agent, tr in tracks.items()}
+    truth_info["uncertainty"] = truth_uncertainty(table)
     summary = build_summary(table, out, truth_info, notes, files)
     if check is not None:
         summary["truth_check"] = check
