@@ -163,7 +163,7 @@ def test_truth_uncertainty_is_the_observed_truth_error(evaluated):
     sigma = exact["truth_position_sigma_m"].to_numpy()
     assert np.all(sigma > 0) and np.all(sigma < 2e-4)
     ratio = np.sqrt(np.mean(exact["position_m"] ** 2)) / np.sqrt(np.mean(2 * sigma**2))
-    assert 0.4 < ratio < 2.5
+    assert 0.6 < ratio < 1.6  # ~11 windows: +-0.15 (1 sigma) around 1
     unc = summary["truth"]["uncertainty"]
     coop_sigma = df.loc[df["solver"] == "coop", "truth_position_sigma_m"].dropna()
     assert unc["coop_position_mm_median"] == pytest.approx(np.median(coop_sigma) * 1e3)

@@ -220,6 +220,20 @@ def test_rotation_noise_estimator():
     assert rotation_noise(t[:5], rot[:5]) == 0.0
 
 
+def test_position_noise_estimator(flight):
+    from vifuse_cli.evaluate.truth import position_noise
+
+    # a MAD of overlapping 6th differences: about 4 % relative std with 1200 samples
+    t = np.arange(0.0, 10.0, 1 / 120)
+    p = flight.state(t)[flight.names[0]].position
+    rng = np.random.default_rng(9)
+    assert position_noise(t, p + rng.normal(size=p.shape) * 3e-4) == pytest.approx(3e-4, rel=0.12)
+    assert position_noise(t, p) < 1e-8
+    holes = np.ones(t.size, dtype=bool)
+    holes[100:130] = False  # a gap: differences across it are not used
+    assert position_noise(t[holes], p[holes] + rng.normal(size=p[holes].shape) * 1e-4) == pytest.approx(1e-4, rel=0.12)
+
+
 def test_single_agent_truth(flight):
     mocap = synthetic_mocap(flight, T_B_M, rate_hz=200.0)
     tracks = _tracks(mocap)

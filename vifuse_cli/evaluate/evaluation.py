@@ -269,7 +269,8 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         return TruthAt(tr.times[j], tr.position[j], tr.velocity[j], tr.acceleration[j], tr.rotation[j],
                        [tr.reasons[k] for k in j],
                        None if tr.rotation_sigma is None else tr.rotation_sigma[j],
-                       None if tr.rotation_window is None else tr.rotation_window[j])
+                       None if tr.rotation_window is None else tr.rotation_window[j],
+                       None if tr.position_sigma is None else tr.position_sigma[j])
 
     est_p = _vec(sol, ["px", "py", "pz"])
     est_v = _vec(sol, ["vx", "vy", "vz"])
@@ -321,7 +322,10 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         truth_cols["true_speed_mps"][rows] = np.linalg.norm(v, axis=1)
         truth_cols["accel_mps2"][rows] = np.linalg.norm(a, axis=1)
         if t1.rotation_sigma is not None and t2.rotation_sigma is not None:
-            truth_cols["truth_position_sigma_m"][rows] = np.linalg.norm(p, axis=1) * t1.rotation_sigma
+            arc = np.linalg.norm(p, axis=1) * t1.rotation_sigma
+            s1 = t1.position_sigma if t1.position_sigma is not None else np.zeros(len(rows))
+            s2 = t2.position_sigma if t2.position_sigma is not None else np.zeros(len(rows))
+            truth_cols["truth_position_sigma_m"][rows] = np.sqrt(arc**2 + s1**2 + s2**2)
             truth_cols["truth_rotation_sigma_deg"][rows] = np.degrees(np.hypot(t1.rotation_sigma, t2.rotation_sigma))
         if grid.size and obs in grid_acc and tgt in grid_acc:
             mag = np.linalg.norm(grid_acc[tgt] - grid_acc[obs], axis=1)

@@ -135,6 +135,7 @@ class BodyTrack:
     position: Array
     rotation: Array
     rotation_noise: float | None = None  # per-axis orientation noise (rad), see rotation_noise()
+    position_noise: float | None = None  # per-axis position noise (m), see position_noise()
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -152,6 +153,7 @@ class TruthAt:
     reasons: list[str | None]
     rotation_sigma: Array | None = None  # (m,) per-axis 1-sigma of the smoothed orientation (rad), predicted
     rotation_window: Array | None = None  # (m,) half-width (s) of the rotation fit used, 0 = SLERP only
+    position_sigma: Array | None = None  # (m,) per-axis 1-sigma of the fitted position (m), predicted
 
     @property
     def valid(self) -> NDArray[np.bool_]:
@@ -187,7 +189,7 @@ def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, 
         t, p, q = t[first], p[first], q[first]
     pos, rot = body_poses(p, q, t_b_m)
     times = t.astype(float) * NS
-    return BodyTrack(agent, times, pos, rot, rotation_noise(times, rot))
+    return BodyTrack(agent, times, pos, rot, rotation_noise(times, rot), position_noise(times, pos))
 
 
 NOISE_DIFFERENCE_ORDER = 6  # order k of the noise differences in rotation_noise (Var = C(2k, k) sigma^2)
@@ -209,12 +211,25 @@ def rotation_noise(times: ArrayLike, rotations: ArrayLike, order: int = NOISE_DI
     r = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
     if t.size < order + 4:
         return 0.0
-    d = so3_log(np.swapaxes(r[:-1], -1, -2) @ r[1:])
-    dt = np.diff(t)
+    increments = so3_log(np.swapaxes(r[:-1], -1, -2) @ r[1:])
+    return _difference_sigma(np.diff(t), np.diff(increments, n=order - 1, axis=0), order)
+
+
+def position_noise(times: ArrayLike, positions: ArrayLike, order: int = NOISE_DIFFERENCE_ORDER) -> float:
+    """Per-axis position noise ``sigma`` (m) of a track: the ``order``-th differences of the samples,
+    as :func:`rotation_noise` (variance ``C(2k, k) sigma^2``, MAD, regular runs only)."""
+    t = np.asarray(times, dtype=float).reshape(-1)
+    p = np.asarray(positions, dtype=float).reshape(-1, 3)
+    if t.size < order + 4:
+        return 0.0
+    return _difference_sigma(np.diff(t), np.diff(p, n=order, axis=0), order)
+
+
+def _difference_sigma(dt: Array, differences: Array, order: int) -> float:
+    """sigma from ``order``-th noise differences (one per run of ``order`` intervals), robust (MAD)."""
     irregular = (np.abs(dt - np.median(dt)) > 0.1 * np.median(dt)).astype(int)
-    e = np.diff(d, n=order - 1, axis=0)
     spans_irregular = np.convolve(irregular, np.ones(order, dtype=int), mode="valid") > 0
-    e = e[~spans_irregular]
+    e = differences[~spans_irregular]
     if e.shape[0] < 4:
         return 0.0
     mad = np.median(np.abs(e - np.median(e, axis=0)), axis=0)
@@ -290,6 +305,8 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
     inside = (tq >= t[0]) & (tq <= t[-1])
     gap = t1 - t0
     good = []
+    pos_sigma = np.full(m, np.nan)
+    p_noise = track.position_noise if track.position_noise is not None else position_noise(t, track.position)
     for i in range(m):
         if not inside[i]:
             reasons[i] = (f"t_ref outside the mocap time range of agent {name} "
@@ -305,6 +322,9 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
                 continue
             pos[i] = coeffs[0]
             vel[i] = coeffs[1] / config.half_width
+            lo, hi = symmetric_window(t, tq[i], config.half_width)
+            w_pos = _center_weights((t[lo:hi] - tq[i]) / config.half_width, coeffs.shape[0] - 1)
+            pos_sigma[i] = p_noise * float(np.linalg.norm(w_pos))
             wide, _ = local_polynomial(t, track.position, tq[i], config.accel_half_width, 2)
             if wide is not None:
                 acc[i] = 2.0 * wide[2] / config.accel_half_width**2
@@ -325,7 +345,7 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
                 rot[i], window[i], sigma_rot[i] = smooth_rotation(
                     t, track.rotation, tq[i], rot[i], noise, config,
                     adaptive=config.rotation == "adaptive")
-    return TruthAt(tq, pos, vel, acc, rot, reasons, sigma_rot, window)
+    return TruthAt(tq, pos, vel, acc, rot, reasons, sigma_rot, window, pos_sigma)
 
 
 def _center_weights(u: Array, degree: int) -> Array:
