@@ -94,3 +94,68 @@ def test_feature_mapping_by_id_and_by_track_vote():
     mapping, how = feature_mapping([(["landmark:0", "landmark:1"], est, truth)] * 2
                                    + [(["landmark:0", "landmark:1"], bad, truth)])
     assert how == "track-vote" and mapping == {"landmark:0": 2, "landmark:1": 0}
+
+
+def test_planted_errors_through_the_evaluation():
+    """Every metric end to end (solutions + noise-free mocap -> evaluate_windows), with planted errors
+    whose values are known by hand: coop P 2 % long (scale 2 %, position 2 % = 0.02 |P| m), V 10 % long
+    (speed 10 %), R off by 2 deg about z; single V 10 % short, gravity turned 3 deg about body x (roll 3 deg,
+    pitch 0, gravity direction the angle of that turn seen from chi), first feature 5 % too far,
+    second exact (distance % = [5, 0])."""
+    import pandas as pd
+
+    from vifuse_cli.evaluate.evaluation import EvaluationInputs, evaluate_windows
+    from vifuse_cli.evaluate.synthetic import synthetic_mocap
+    from vifuse_cli.evaluate.truth import make_track
+    from vifuse_cli.geometry import matrix_to_quat
+    from vifuse_cli.simulate.trajectory import random_flight
+
+    flight = random_flight(np.random.default_rng(3), duration=10.0)
+    a, b = flight.names
+    mocap = synthetic_mocap(flight, np.eye(4), rate_hz=200.0)
+    tracks = {n: make_track(n, r["t_ns"], r[["px", "py", "pz"]], r[["qx", "qy", "qz", "qw"]], np.eye(4))
+              for n, r in mocap.groupby("agent")}
+    t_ref = np.array([5.0, 6.5, 8.0])
+    t_ns = np.round(t_ref * 1e9).astype(np.int64)
+    st = flight.state(t_ns * 1e-9)
+    s1, s2 = st[a], st[b]
+    r1t = np.swapaxes(s1.rotation, 1, 2)
+    p = np.einsum("nij,nj->ni", r1t, s2.position - s1.position)
+    v = np.einsum("nij,nj->ni", r1t, s2.velocity - s1.velocity)
+    r = r1t @ s2.rotation
+    landmarks = np.array([[3.0, 1.0, 0.0], [-2.0, 2.0, 1.5]])
+    rows = []
+    for i in range(3):
+        q = matrix_to_quat(r[i] @ rz(2.0))
+        rows.append({"window_id": i, "solver": "coop", "method": "m", "observer": a, "target": b,
+                     "t_ref_ns": t_ns[i], "status": "ok", "px": 1.02 * p[i, 0], "py": 1.02 * p[i, 1],
+                     "pz": 1.02 * p[i, 2], "vx": 1.1 * v[i, 0], "vy": 1.1 * v[i, 1], "vz": 1.1 * v[i, 2],
+                     "qx": q[0], "qy": q[1], "qz": q[2], "qw": q[3]})
+        vel_b = r1t[i] @ s1.velocity[i]
+        chi = so3_exp([math.radians(3.0), 0.0, 0.0]) @ (r1t[i] @ np.array([0.0, 0.0, -9.81]))
+        feats = (landmarks - s1.position[i]) @ s1.rotation[i]
+        rows.append({"window_id": i, "solver": "single", "method": "s", "observer": a, "target": None,
+                     "t_ref_ns": t_ns[i], "status": "ok", "vx": 0.9 * vel_b[0], "vy": 0.9 * vel_b[1],
+                     "vz": 0.9 * vel_b[2], "gx": chi[0], "gy": chi[1], "gz": chi[2],
+                     "feature_ids": ["landmark:0", "landmark:1"],
+                     "features_xyz": (feats * [[1.05], [1.0]]).ravel().tolist()})
+    out = evaluate_windows(EvaluationInputs(solutions=pd.DataFrame(rows), tracks=tracks, agent_order=[a, b],
+                                            gravity=9.81, landmarks_w=landmarks))
+    assert (out["status"] == "ok").all()
+    coop, single = out[out["solver"] == "coop"], out[out["solver"] == "single"]
+    tol = 1e-3  # what the noise-free 200 Hz mocap truth leaves (interpolation/smoothing bias)
+    assert np.allclose(coop["scale_pct"], 2.0, atol=tol)
+    assert np.allclose(coop["position_pct"], 2.0, atol=tol)
+    assert np.allclose(coop["position_m"], 0.02 * np.linalg.norm(p, axis=1), atol=1e-5)
+    assert np.allclose(coop["speed_pct"], 10.0, atol=0.05)
+    assert np.allclose(coop["rotation_deg"], 2.0, atol=tol)
+    assert np.allclose(single["speed_pct"], 10.0, atol=0.05)
+    assert np.allclose(single["roll_deg"], 3.0, atol=tol)
+    assert np.allclose(single["pitch_deg"], 0.0, atol=tol)
+    # turning chi about x by 3 deg moves its direction by the angle of the y-z part only:
+    # cos(angle) = (chi_x^2 + (chi_y^2 + chi_z^2) cos 3 deg) / |chi|^2
+    chi_true = np.einsum("nij,j->ni", r1t, [0.0, 0.0, -9.81])
+    cos = (chi_true[:, 0] ** 2 + (chi_true[:, 1] ** 2 + chi_true[:, 2] ** 2) * math.cos(math.radians(3.0))) / 9.81**2
+    assert np.allclose(single["gravity_deg"], np.degrees(np.arccos(cos)), atol=tol)
+    assert np.allclose(single["distance_pct"], 2.5, atol=tol)
+    assert all(np.allclose(d, [5.0, 0.0], atol=tol) for d in single["distance_pct_per_feature"])
