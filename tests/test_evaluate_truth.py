@@ -303,3 +303,36 @@ def test_mocap_quality_recovers_the_noise(flight):
     assert q["position_noise_mm"] == pytest.approx(0.3, rel=0.1)
     assert q["rotation_noise_deg"] == pytest.approx(np.degrees(1e-3), rel=0.1)
     assert q["rotation_window_ms_median"] == pytest.approx(1500.0)  # smooth loops: the widest window
+
+
+def test_adaptive_window_stays_short_at_a_manoeuvre():
+    """A turn that starts abruptly (yaw rate 0 -> 1 rad/s at t = 3 s, a kink no polynomial follows):
+    next to it the ICI rule keeps the window short and the error at the noise level, far from it the
+    window is (mostly) the widest; a fixed +-0.75 s window is biased there."""
+    from vifuse_cli.evaluate.truth import BodyTrack, rotation_noise
+
+    def yaw(t):
+        return so3_exp(np.outer(np.maximum(np.asarray(t) - 3.0, 0.0), [0.0, 0.0, 1.0]))
+
+    t = np.arange(0.0, 8.0, 1 / 120)
+    rng = np.random.default_rng(4)
+    noisy = yaw(t) @ so3_exp(rng.normal(size=(t.size, 3)) * 1e-3)
+    track = BodyTrack("turn", t, np.zeros((t.size, 3)), noisy, rotation_noise(t, noisy))
+    near = 3.0 + rng.uniform(-0.05, 0.05, 40)
+    far = rng.uniform(5.0, 7.0, 40)
+    out_near, out_far = truth_at(track, near), truth_at(track, far)
+    assert np.median(out_near.rotation_window) < 0.3
+    # far from it the widest window, but for a few early stops (noise outliers: the source of the tails)
+    assert np.mean(np.isclose(out_far.rotation_window, 0.75)) > 0.8
+    err_near = rotation_error_deg(out_near.rotation, yaw(near))
+    # next to the kink the ICI rule lets some bias through (it accepts up to its interval width): the
+    # error is ~2x the noise prediction (median 0.06 deg here), still below plain SLERP's noise (0.08 deg)
+    # and far below a fixed window's bias (+-0.3 s: 0.4 deg, +-0.75 s: 1.2 deg)
+    z = np.radians(err_near) / (np.sqrt(3) * out_near.rotation_sigma)
+    assert np.sqrt(np.mean(z * z)) < 3.0
+    slerp_near = rotation_error_deg(truth_at(track, near, TruthConfig(rotation="slerp")).rotation, yaw(near))
+    assert np.median(err_near) < np.median(slerp_near)
+    for half_width, degree in ((0.3, 4), (0.75, 6)):
+        fixed = truth_at(track, near, TruthConfig(rotation="smoothed", rotation_half_width=half_width,
+                                                  rotation_degree=degree))
+        assert np.median(rotation_error_deg(fixed.rotation, yaw(near))) > 5 * np.median(err_near)

@@ -443,8 +443,9 @@ def truth_check(table: pd.DataFrame, simulator: dict[str, TruthAtFn], gravity: f
     """Compare the mocap-derived truth of every row with the simulator's exact truth.
 
     ``simulator`` maps agent -> function(t_query_s) -> TruthAt (see :func:`truth.sampled_truth_at`).
-    Returns the number of rows compared and the largest deviations: position (coop P) in mm,
-    velocity (coop V and single V) in cm/s, rotation (coop R) and gravity direction (single chi) in deg.
+    Returns the number of rows compared and the median and largest deviations (``<key>_median``,
+    ``<key>_max``): position (coop P) in mm, velocity (coop V and single V) in cm/s, rotation (coop R)
+    and gravity direction (single chi) in deg.
     """
     rows = table[table["has_truth"]]
     pos_err: list[float] = []
@@ -472,10 +473,14 @@ def truth_check(table: pd.DataFrame, simulator: dict[str, TruthAtFn], gravity: f
         vel_err += list(np.linalg.norm(v - v_true, axis=1))
         compared += len(sub)
 
-    def worst(values: list[float], scale: float) -> float | None:
+    def stat(values: list[float], scale: float, how: Callable[[Array], float]) -> float | None:
         v = np.asarray(values, dtype=float)
         v = v[np.isfinite(v)]
-        return float(v.max() * scale) if v.size else None
+        return float(how(v) * scale) if v.size else None
 
-    return {"rows": compared, "position_mm_max": worst(pos_err, 1e3), "velocity_cms_max": worst(vel_err, 1e2),
-            "rotation_deg_max": worst(rot_err, 1.0), "gravity_deg_max": worst(grav_err, 1.0)}
+    out: dict = {"rows": compared}
+    for key, values, scale in (("position_mm", pos_err, 1e3), ("velocity_cms", vel_err, 1e2),
+                               ("rotation_deg", rot_err, 1.0), ("gravity_deg", grav_err, 1.0)):
+        out[f"{key}_median"] = stat(values, scale, np.median)
+        out[f"{key}_max"] = stat(values, scale, np.max)
+    return out

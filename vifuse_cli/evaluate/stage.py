@@ -101,18 +101,47 @@ def _evaluation_arrow(table: pd.DataFrame) -> pa.Table:
     return arrow.replace_schema_metadata(schema.arrow().metadata)
 
 
+def _simulator_truth(out: Path) -> tuple[pd.DataFrame, str] | None:
+    """The simulator's exact truth for this dataset: ``OUT/truth.parquet``, else the ``truth.parquet`` that
+    ``vifuse simulate`` writes next to the recording (found through the manifest's inputs)."""
+    if (out / "truth.parquet").exists():
+        return read_table(out, "truth").to_pandas(), str(out / "truth.parquet")
+    try:
+        manifest = json.loads((out / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    for item in manifest.get("inputs", []) if isinstance(manifest, dict) else []:
+        path = item.get("path") if isinstance(item, dict) else None
+        if not path:
+            continue
+        source = Path(path)
+        candidate = (source if source.is_dir() else source.parent) / "truth.parquet"
+        if candidate.exists():  # a file, or a folder partitioned by agent
+            try:
+                return read_table(candidate.parent, "truth").to_pandas(), str(candidate)
+            except (OSError, pa.ArrowInvalid, DatasetError) as exc:
+                logger.warning("evaluate: %s: cannot read the simulator truth (%s); no truth check", candidate, exc)
+                return None
+    return None
+
+
 def _simulator_check(out: Path, table: pd.DataFrame, gravity: float) -> dict | None:
     """When the dataset is a simulator recording (it has a ``truth`` table), check the mocap truth against it."""
-    if not (out / "truth.parquet").exists():
+    found = _simulator_truth(out)
+    if found is None:
         return None
-    truth = read_table(out, "truth").to_pandas()
+    truth, source = found
+    needed = {"agent", "t_ns", "px", "py", "pz", "vx", "vy", "vz", "ax", "ay", "az", "qx", "qy", "qz", "qw"}
+    if not needed <= set(truth.columns):
+        logger.warning("evaluate: %s lacks %s; no truth check", source, ", ".join(sorted(needed - set(truth.columns))))
+        return None
     simulator = {}
     for agent, rows in truth.groupby("agent", sort=False):
         def fn(t_query, rows=rows, agent=agent):
             return sampled_truth_at(str(agent), rows["t_ns"], rows[["px", "py", "pz"]], rows[["vx", "vy", "vz"]],
                                     rows[["ax", "ay", "az"]], rows[["qx", "qy", "qz", "qw"]], t_query)
         simulator[str(agent)] = fn
-    return truth_check(table, simulator, gravity)
+    return {"source": source, **truth_check(table, simulator, gravity)}
 
 
 def truth_uncertainty(table: pd.DataFrame) -> dict:
@@ -201,8 +230,11 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     check = _simulator_check(out, table, rig.gravity)
     if check is not None:
         notes.append(f"simulator recording: the mocap-derived truth of {check['rows']} rows deviates from the exact "
-                     f"truth by at most {_num(check['position_mm_max'])} mm (P), {_num(check['velocity_cms_max'])} cm/s (V), "
-                     f"{_num(check['rotation_deg_max'])} deg (R), {_num(check['gravity_deg_max'])} deg (gravity)")
+                     f"truth ({check['source']}) by median / max {_num(check['position_mm_median'])} / "
+                     f"{_num(check['position_mm_max'])} mm (P), {_num(check['velocity_cms_median'])} / "
+                     f"{_num(check['velocity_cms_max'])} cm/s (V), {_num(check['rotation_deg_median'])} / "
+                     f"{_num(check['rotation_deg_max'])} deg (R), {_num(check['gravity_deg_median'])} / "
+                     f"{_num(check['gravity_deg_max'])} deg (gravity)")
     truth_info = config.describe()
     truth_info["mocap"] = {agent: mocap_quality(tr, config) for agent, tr in tracks.items()}
     truth_info["uncertainty"] = truth_uncertainty(table)

@@ -18,21 +18,24 @@ Pipeline, per agent:
      confidence intervals** rule (ICI; Goldenshluger & Nemirovski 1997, Katkovnik 1999): on the grid
      ``h_k = h_0 1.2^k`` (``h_0``: the shortest window holding ``degree + 2`` samples) up to
      ``rotation_half_width`` (0.75 s), keep growing ``h`` while the intervals ``c_k(t) +- gamma sigma ||w_k||``
-     (``gamma`` = 2.5, per axis) of all windows so far intersect; the last such window is used. Where the
-     attitude is smooth over a second (loops) that is the full +-0.75 s (``||w|| = 0.163``); near a
-     manoeuvre (the end of a take-off, a fast turn) the bias of a wide window shows up as a jump outside
-     the intervals and the window stays short; with noise-free data (``sigma`` ~ 1e-8) it stays at a
-     few samples, so fast rotations are not biased (10 rad/s spin + 2 Hz wobble: < 1e-5 deg). Windows
-     also stop growing where a sample is more than ``max_chart_angle`` (2 rad) from ``R_s`` (the chart
-     stays far from the log's cut at pi). ``sigma`` is the track's per-axis orientation noise, estimated
-     once by :func:`rotation_noise` (robust, difference-based). ``rotation="smoothed"`` uses the fixed
-     window ``+-rotation_half_width``, ``"slerp"`` no smoothing.
+     (``gamma`` = 3, per axis) of all windows so far intersect, and (the relative ICI of Lerga, Vrankic &
+     Sucic 2011) while the intersection stays wider than ``ici_rc`` (0.5) times the newest interval; the
+     last such window is used. Where the attitude is smooth over a second (loops) that is the full
+     +-0.75 s (``||w|| = 0.163``); near a manoeuvre (the end of a take-off, a fast turn) the bias of a wide
+     window shows up as a jump outside the intervals and the window stays short; with noise-free data
+     (``sigma`` ~ 1e-8) it stays at a few samples, so fast rotations are not biased (10 rad/s spin + 2 Hz
+     wobble: < 1e-5 deg). Windows also stop growing where a sample is more than ``max_chart_angle``
+     (2 rad) from ``R_s`` (the chart stays far from the log's cut at pi). ``sigma`` is the track's per-axis
+     orientation noise, estimated once by :func:`rotation_noise` (robust, difference-based).
+     ``rotation="smoothed"`` uses the fixed window ``+-rotation_half_width``, ``"slerp"`` no smoothing.
 
-     Measured on coop-loops flights (|P| 3-6 m) at the simulator's mocap noise (120 Hz, 0.3 mm and
-     1e-3 rad = 0.057 deg per axis), 600 reference times: P error median / p90 / max 0.74 / 1.44 / 4.2 mm,
-     R 0.021 / 0.033 / 0.063 deg (the previous fixed +-300 ms degree-4 fit: 0.96 / 1.91 / 3.4 mm and
-     0.027 / - / 0.067 deg; plain SLERP 3.2 / 6.9 / 13.8 mm). The errors match the predicted
-     ``sigma ||w||`` (RMS of error / prediction 1.06), i.e. they are the averaging limit of the window,
+     Measured on 6 coop-loops flights (|P| 3-6 m) at the simulator's mocap noise (120 Hz, 0.3 mm and
+     1e-3 rad = 0.057 deg per axis), 600 reference times in 4-10.5 s: P error median / p90 / max
+     0.73 / 1.44 / 5.3 mm, R 0.021 / 0.033 / 0.075 deg (the previous fixed +-300 ms degree-4 fit:
+     0.96 / 1.91 / 3.4 mm and 0.027 / 0.045 / 0.067 deg; plain SLERP 3.2 / 6.9 / 13.8 mm); with the
+     reference times from 3 s (the end of the take-off): 0.79 / 1.81 / 6.0 mm and 0.024 / 0.042 / 0.108 deg
+     (fixed fit 0.97 / 2.00 / 4.4 mm, 0.029 / 0.047 / 0.102 deg). The errors match the predicted
+     ``sigma ||w||`` (RMS of error / prediction 1.01), i.e. they are the averaging limit of the window,
      not a bias. That limit: per axis ``sigma sqrt(K_d / N)``, N samples in the window, K_6 ~ 4.8, so
      ``|P| 0.163 sigma`` per axis perpendicular to P (0.5 mm at 3 m, 1 mm at 6 m, and Rayleigh tails 3x
      that): **a 1 mm maximum is out of reach at this noise for |P| > ~2 m** - it needs ~6x more samples
@@ -83,7 +86,8 @@ class TruthConfig:
     rotation: str = "adaptive"  # "adaptive" (ICI window), "smoothed" (fixed window) or "slerp"
     rotation_half_width: float = 0.75  # s, largest local fit window for the rotation smoothing (+-)
     rotation_degree: int = 6  # polynomial degree of the rotation smoothing
-    ici_gamma: float = 2.5  # ICI interval half-width in standard deviations
+    ici_gamma: float = 3.0  # ICI interval half-width in standard deviations
+    ici_rc: float = 0.5  # relative ICI: stop once the intersection is narrower than rc x the newest interval
     ici_growth: float = 1.2  # ratio of successive ICI half-widths
     max_chart_angle: float = 2.0  # rad, largest |log(R_s^T R_i)| in a rotation fit window
 
@@ -95,8 +99,9 @@ class TruthConfig:
                         f"log(R_slerp^T R_i) over +-{self.rotation_half_width * 1e3:g} ms (noise smoothing)")
         else:
             rotation = (f"SLERP between the bracketing samples, then a degree-{self.rotation_degree} local fit of "
-                        f"log(R_slerp^T R_i) over a window chosen per t_ref by the ICI rule (gamma {self.ici_gamma:g}, "
-                        f"at most +-{self.rotation_half_width * 1e3:g} ms) from the track's orientation noise")
+                        f"log(R_slerp^T R_i) over a window chosen per t_ref by the relative ICI rule (gamma "
+                        f"{self.ici_gamma:g}, rc {self.ici_rc:g}, at most +-{self.rotation_half_width * 1e3:g} ms) "
+                        f"from the track's orientation noise")
         return {
             "rotation": rotation,
             "position": f"local polynomial fit, degree {self.degree}, window +-{self.half_width * 1e3:g} ms",
@@ -411,7 +416,7 @@ def smooth_rotation(times: Array, rotations: Array, t_query: float, base: Array,
         spread = config.ici_gamma * noise * float(np.linalg.norm(w))
         lower = np.maximum(lower, estimate - spread)
         upper = np.minimum(upper, estimate + spread)
-        if best is not None and np.any(lower > upper):
+        if best is not None and np.any(upper - lower < 2.0 * config.ici_rc * spread):
             break
         best = (estimate, float(h), float(sigma * np.linalg.norm(w)))
     if best is None:
