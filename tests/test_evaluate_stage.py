@@ -422,3 +422,25 @@ def test_detector_track_ids_are_mapped_by_vote(tmp_path):
     ok = df[df["status"] == "ok"]
     assert (ok["feature_match"] == "track-vote").all()
     assert all(list(x) == [2, 0] for x in ok["feature_landmarks"])
+
+
+def test_truth_check_finds_the_truth_next_to_the_recording(tmp_path):
+    """vifuse simulate writes truth.parquet next to the recording (sample_data/ does): evaluate finds it
+    through the manifest's inputs when the dataset has no truth table of its own."""
+    import shutil
+
+    data = tmp_path / "data"
+    data.mkdir()
+    make_dataset(data)
+    recording = tmp_path / "recording"
+    recording.mkdir()
+    (recording / "flight.mcap").write_bytes(b"")
+    shutil.move(data / "truth.parquet", recording / "truth.parquet")
+    (data / "manifest.json").write_text(json.dumps({"vifuse_manifest": 1, "inputs": [
+        {"path": str(recording / "flight.mcap"), "kind": "mcap"}]}))
+    summary = evaluate_dataset(data, methods="exact", plots_enabled=False)
+    check = summary["truth_check"]
+    assert check["source"] == str(recording / "truth.parquet") and check["rows"] == len(WINDOW_TIMES) - 1
+    assert check["position_mm_median"] <= check["position_mm_max"] < 1.0
+    (data / "manifest.json").write_text(json.dumps({"vifuse_manifest": 1, "inputs": []}))
+    assert "truth_check" not in evaluate_dataset(data, methods="exact", plots_enabled=False)
