@@ -274,8 +274,9 @@ def test_tum_lines_are_strict_tum(evaluated):
 
 
 def test_evo_ape_runs_on_the_tum_files(evaluated, tmp_path):
-    """The real evo_ape (not a project dependency) on our TUM files: its APE RMSE of the translation
-    equals our position_m RMSE for the same method (evo associates the files by timestamp)."""
+    """The real evo_ape (not a project dependency) on our TUM files: its APE RMSE of the translation and
+    of the rotation angle equal our position_m and rotation_deg RMSE for the same method (evo associates
+    the files by timestamp)."""
     import os
     import re
     import shutil
@@ -288,13 +289,14 @@ def test_evo_ape_runs_on_the_tum_files(evaluated, tmp_path):
     tum = folder / "evaluation" / "tum"
     env = {**os.environ, "HOME": str(tmp_path), "MPLBACKEND": "Agg"}  # evo writes ~/.evo/settings.json
     for method in ("exact", "scaled"):
-        res = subprocess.run([exe, "tum", str(tum / "truth_drone0-drone1.tum"),
-                              str(tum / f"coop_{method}_drone0-drone1.tum")],
-                             capture_output=True, text=True, env=env, timeout=120)
-        assert res.returncode == 0, res.stderr + res.stdout
-        rmse = float(re.search(r"^\s*rmse\s+(\S+)", res.stdout, re.M).group(1))
-        ours = summary["solvers"]["coop"][method]["errors"]["position_m"]["rmse"]
-        assert rmse == pytest.approx(ours, rel=1e-4, abs=2e-6)
+        for relation, key in (("trans_part", "position_m"), ("angle_deg", "rotation_deg")):
+            res = subprocess.run([exe, "tum", str(tum / "truth_drone0-drone1.tum"),
+                                  str(tum / f"coop_{method}_drone0-drone1.tum"), "-r", relation],
+                                 capture_output=True, text=True, env=env, timeout=120)
+            assert res.returncode == 0, res.stderr + res.stdout
+            rmse = float(re.search(r"^\s*rmse\s+(\S+)", res.stdout, re.M).group(1))
+            ours = summary["solvers"]["coop"][method]["errors"][key]["rmse"]
+            assert rmse == pytest.approx(ours, rel=1e-4, abs=2e-6), (method, relation)
 
 
 def test_methods_filter_and_errors(tmp_path):
