@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 
 from vifuse_cli.solvers.problem import Preintegrated, SingleWindow
 
@@ -114,6 +115,7 @@ class SingleSystem:
     h_ref: Array | None = None  # (3, 3) H at t_ref
     n_images: int = 0
     dropped: list[int] = field(default_factory=list)  # features without two distinct bearings
+    _blocks: object = field(default=None, repr=False)  # cached per-window terms of the fast path
 
     @property
     def m(self) -> int:
@@ -125,15 +127,17 @@ def build_system(window: SingleWindow, with_bias: bool = False) -> SingleSystem:
     imu = window.imu
     t = np.asarray(imu.times, float)
     rot = np.asarray(imu.rot_1, float)
-    mu = np.einsum("nij,nj->ni", rot, np.asarray(window.bearings, float))
-    mu /= np.linalg.norm(mu, axis=1, keepdims=True)
-    known = np.asarray(imu.beta_1, float) + rot @ np.asarray(window.camera_centre, float)
     n = len(t)
+    b = np.asarray(window.bearings, float)
+    mu = (rot * b[:, None, :]).sum(axis=2)
+    mu /= np.sqrt((mu * mu).sum(axis=1))[:, None]
+    known = np.asarray(imu.beta_1, float) + (rot.reshape(3 * n, 3) @ np.asarray(window.camera_centre, float)
+                                             ).reshape(n, 3)
     m = 9 if with_bias else 6
     design = np.zeros((n, 3, m))
-    eye = np.eye(3)
-    design[:, :, 0:3] = -t[:, None, None] * eye
-    design[:, :, 3:6] = -0.5 * (t * t)[:, None, None] * eye
+    diag = np.arange(3)
+    design[:, diag, diag] = -t[:, None]
+    design[:, diag, diag + 3] = -0.5 * (t * t)[:, None]
     exact, g_ref, h_ref = True, None, None
     if with_bias:
         _, g, h_ref, g_ref, exact = bias_jacobians(window)
@@ -143,9 +147,16 @@ def build_system(window: SingleWindow, with_bias: bool = False) -> SingleSystem:
     # a feature needs two non-parallel rays to be located at all (vectorized: cross with its first ray)
     first = np.full(k_all, -1, dtype=np.int64)
     first[index[::-1]] = np.arange(n)[::-1]
-    spread = np.zeros(k_all)
-    np.maximum.at(spread, index, np.linalg.norm(np.cross(mu, mu[first[index]]), axis=1))
-    good = (np.bincount(index, minlength=k_all) >= 2) & (spread > 1e-9)
+    a, c = mu, mu[first[index]]
+    cross2 = ((a[:, 1] * c[:, 2] - a[:, 2] * c[:, 1]) ** 2 + (a[:, 2] * c[:, 0] - a[:, 0] * c[:, 2]) ** 2
+              + (a[:, 0] * c[:, 1] - a[:, 1] * c[:, 0]) ** 2)
+    counts = np.bincount(index, minlength=k_all)
+    spread = np.bincount(index, weights=(cross2 > 1e-18).astype(float), minlength=k_all)
+    good = (counts >= 2) & (spread > 0)
+    if good.all():
+        sigma = np.asarray(window.sigma_rad, float)
+        return SingleSystem(t, mu, known, design, index, np.arange(k_all, dtype=np.int64), k_all, sigma, with_bias,
+                            exact, g_ref, h_ref, _count_distinct(t), [])
     used = np.flatnonzero(good)
     dropped = [int(k) for k in np.flatnonzero(~good)]
     slot_of = np.full(k_all, -1, dtype=np.int64)
@@ -154,8 +165,18 @@ def build_system(window: SingleWindow, with_bias: bool = False) -> SingleSystem:
     sigma = np.asarray(window.sigma_rad, float)
     return SingleSystem(
         t[keep], mu[keep], known[keep], design[keep], slot_of[index][keep], np.asarray(used, dtype=np.int64),
-        k_all, sigma[keep], with_bias, exact, g_ref, h_ref, int(len(np.unique(t[keep]))), dropped,
+        k_all, sigma[keep], with_bias, exact, g_ref, h_ref, _count_distinct(t[keep]), dropped,
     )
+
+
+def _count_distinct(t: Array) -> int:
+    """Number of distinct times (images); O(n) when sorted, as windows are."""
+    if len(t) == 0:
+        return 0
+    d = np.diff(t)
+    if np.all(d >= 0):
+        return int(np.count_nonzero(d)) + 1
+    return int(len(np.unique(t)))
 
 
 @dataclass
@@ -220,6 +241,197 @@ def reduce_system(sys: SingleSystem, weights: Array, bias_prior_sigma: float | N
     if tri.shape[0] < m + 1:  # fewer rows than columns
         tri = np.vstack([tri, np.zeros((m + 1 - tri.shape[0], m + 1))])
     return ReducedSystem(tri[:m, :m], tri[:m, m], float(tri[m, m] ** 2), frhs, gain)
+
+
+# --------------------------------------------------------------------------- normal equations (fast path)
+
+
+def bearing_terms(sys: SingleSystem) -> Array:
+    """Per-bearing terms of the normal equations, (n, c): ``P_j`` (9), ``P_j r_j`` (3), ``r_j^T P_j r_j`` (1) and,
+    with the bias, ``P_j G_j`` (9), ``G_j^T P_j G_j`` (9), ``r_j^T P_j G_j`` (3); ``P_j = I - mu_j mu_j^T``.
+
+    With ``D_j = [-t_j I, -t_j^2/2 I (, G_j)]`` every block of ``sum_j w_j [I D_j]^T P_j [I D_j]`` is a time
+    moment ``sum_j w_j t_j^p (term)_j`` (p = 0..4) of these: one (5K x n) @ (n x c) product per weighting.
+    """
+    mu, r = sys.mu, sys.known
+    n = len(mu)
+    proj = -(mu[:, :, None] * mu[:, None, :])
+    diag = np.arange(3)
+    proj[:, diag, diag] += 1.0
+    pr = r - mu * (mu * r).sum(axis=1)[:, None]
+    cols = [proj.reshape(n, 9), pr, (pr * pr).sum(axis=1)[:, None]]
+    if sys.with_bias:
+        g = sys.design[:, :, 6:9]
+        pg = g - mu[:, :, None] * (mu[:, :, None] * g).sum(axis=1)[:, None, :]
+        cols += [pg.reshape(n, 9), np.matmul(pg.transpose(0, 2, 1), pg).reshape(n, 9), (pr[:, :, None] * pg).sum(axis=1)]
+    return np.concatenate(cols, axis=1)
+
+
+@dataclass
+class _FastCache:
+    terms: Array  # (n, c) bearing_terms
+    powers: Array  # (5, 1, n) t^p
+    onehot: Array  # (K, n)
+    ff_index: tuple[Array, Array]  # positions of the 3x3 feature blocks in the full matrix
+    any_noise: bool  # some bearing has sigma > 0 (the bias prior applies)
+
+
+def _fast_cache(sys: SingleSystem) -> _FastCache:
+    if sys._blocks is None:
+        n, k = len(sys.mu), len(sys.used_features)
+        onehot = np.zeros((k, n))
+        onehot[sys.feature_slot, np.arange(n)] = 1.0
+        powers = sys.times[None, :] ** np.arange(5)[:, None]
+        base = 3 * np.arange(k)[:, None, None]
+        rows = (base + np.arange(3)[None, :, None] + 0 * np.arange(3)[None, None, :]).ravel()
+        cols = (base + 0 * np.arange(3)[None, :, None] + np.arange(3)[None, None, :]).ravel()
+        sys._blocks = _FastCache(bearing_terms(sys), powers[:, None, :], onehot, (rows, cols),
+                                 bool(np.any(sys.sigma > 0)))
+    return sys._blocks
+
+
+def normal_equations(sys: SingleSystem, weights: Array, bias_prior_sigma: float | None = None,
+                     chi_last: bool = False) -> tuple[Array, Array, float]:
+    """The full weighted normal equations ``A x = b`` of eq. 22 projected, x = [F_1..F_K', V, chi (, b_a)] (or
+    [F, V, (b_a), chi] with ``chi_last``), and ``c0 = sum w r^T P r`` (cost = x^T A x - 2 b^T x + c0). Built from
+    time moments of :func:`bearing_terms`, no loop over bearings."""
+    fc = _fast_cache(sys)
+    k = len(sys.used_features)
+    n = fc.terms.shape[0]
+    mom = ((fc.powers * (fc.onehot * weights)[None]).reshape(5 * k, n) @ fc.terms).reshape(5, k, -1)  # (p, K, c)
+    tot = mom.sum(axis=1)  # (p, c)
+    m = sys.m
+    nf = 3 * k
+    size = nf + m
+    iv = slice(0, 3)
+    ic, ib = (slice(m - 3, m), slice(3, 6)) if chi_last else (slice(3, 6), slice(6, 9))
+    a = np.zeros((size, size))
+    rhs = np.empty(size)
+    a[fc.ff_index] = mom[0, :, 0:9].ravel()
+    fy = np.empty((k, 3, m))
+    fy[:, :, iv] = -mom[1, :, 0:9].reshape(k, 3, 3)
+    fy[:, :, ic] = -0.5 * mom[2, :, 0:9].reshape(k, 3, 3)
+    p3 = 0.5 * tot[3, 0:9].reshape(3, 3)
+    yy = np.empty((m, m))
+    yy[iv, iv] = tot[2, 0:9].reshape(3, 3)
+    yy[iv, ic] = p3
+    yy[ic, iv] = p3
+    yy[ic, ic] = 0.25 * tot[4, 0:9].reshape(3, 3)
+    rhs[:nf] = mom[0, :, 9:12].ravel()
+    ry = rhs[nf:]
+    ry[iv] = -tot[1, 9:12]
+    ry[ic] = -0.5 * tot[2, 9:12]
+    if sys.with_bias:
+        fy[:, :, ib] = mom[0, :, 13:22].reshape(k, 3, 3)
+        vb = -tot[1, 13:22].reshape(3, 3)
+        cb = -0.5 * tot[2, 13:22].reshape(3, 3)
+        yy[iv, ib], yy[ib, iv] = vb, vb.T
+        yy[ic, ib], yy[ib, ic] = cb, cb.T
+        yy[ib, ib] = tot[0, 22:31].reshape(3, 3)
+        if bias_prior_sigma and fc.any_noise:
+            yy[ib, ib] += np.eye(3) / bias_prior_sigma**2
+        ry[ib] = tot[0, 31:34]
+    fy2 = fy.reshape(nf, m)
+    a[:nf, nf:] = fy2
+    a[nf:, :nf] = fy2.T
+    a[nf:, nf:] = yy
+    return a, rhs, float(tot[0, 12])
+
+
+FAST_RCOND = 1e-8  # reciprocal condition (1-norm estimate) of the scaled normal matrix below which the QR path is used
+
+
+def _cholesky_scaled(a: Array, lead: int | None = None) -> tuple[Array, Array, float] | None:
+    """(lower Cholesky factor of ``S A S``, ``S = diag(1/sqrt(diag A))``, reciprocal condition of its leading
+    ``lead`` block (all by default; 1-norm estimate)), None if not positive definite."""
+    d = np.diag(a)
+    if not d.min() > 0:
+        return None
+    s = 1.0 / np.sqrt(d)
+    scaled = a * np.outer(s, s)
+    chol, info = lapack.dpotrf(scaled, lower=1, clean=1)
+    if info != 0:
+        return None
+    if lead is None:
+        rcond = lapack.dpocon(chol, float(np.abs(scaled).sum(axis=0).max()), uplo="L")[0]
+    else:
+        rcond = lapack.dpocon(chol[:lead, :lead], float(np.abs(scaled[:lead, :lead]).sum(axis=0).max()), uplo="L")[0]
+    return chol, s, float(rcond)
+
+
+def _reduced_diagnostics(chol: Array, s: Array, nf: int) -> tuple[float, Array]:
+    """Condition number and ascending singular-value ratios of the column-scaled reduced factor (the features
+    eliminated; what :func:`solve_unconstrained` reports from its SVD): the trailing block of the Cholesky factor
+    is the factor of the Schur complement."""
+    tail = chol[nf:, nf:]
+    red = (tail @ tail.T) / s[nf:, None] / s[None, nf:]
+    dd = 1.0 / np.sqrt(np.diag(red))
+    ev = lapack.dsyev(red * dd[:, None] * dd[None, :], compute_v=0)[0]
+    sv = np.sqrt(np.maximum(ev, 0.0))
+    return float(sv[-1] / max(sv[0], 1e-300)), sv / sv[-1]
+
+
+def solve_unconstrained_fast(sys: SingleSystem, weights: Array, bias_prior_sigma: float | None,
+                             diagnostics: bool = True) -> LinearResult | None:
+    """Eq. 23 by Cholesky of the scaled full normal equations (one LAPACK factorization of a (3K + m) matrix);
+    None when it is too close to singular for the normal equations (the caller then uses the QR path)."""
+    a, rhs, _ = normal_equations(sys, weights, bias_prior_sigma)
+    fact = _cholesky_scaled(a)
+    if fact is None or fact[2] < FAST_RCOND:
+        return None
+    chol, s, _ = fact
+    x = lapack.dpotrs(chol, s * rhs, lower=1)[0] * s
+    nf = 3 * len(sys.used_features)
+    cond, ratio = _reduced_diagnostics(chol, s, nf) if diagnostics else (None, None)
+    return LinearResult([LinearCandidate(x[nf:], x[:nf].reshape(-1, 3))], "ok", 0, cond, ratio)
+
+
+def solve_constrained_fast(sys: SingleSystem, weights: Array, gravity: float, bias_prior_sigma: float | None,
+                           diagnostics: bool = True) -> LinearResult | None:
+    """``|chi| = g`` by Cholesky of the normal equations ordered [F, V, (b_a), chi]: the trailing 3x3 block of the
+    factor is the Schur complement ``M`` (everything else eliminated) and the forward solve gives ``m``; then the
+    secular equation on the eigen-decomposition of ``M`` (a few Newton steps) and one back substitution.
+    None when the matrix is too close to singular (the caller then uses the QR path)."""
+    a, rhs, _ = normal_equations(sys, weights, bias_prior_sigma, chi_last=True)
+    nf = 3 * len(sys.used_features)
+    m = sys.m
+    size = nf + m
+    fact = _cholesky_scaled(a, size - 3)
+    if fact is None or fact[2] < FAST_RCOND:
+        return None
+    chol, s, _ = fact
+    no = size - 3
+    w = lapack.dtrtrs(chol, s * rhs, lower=1)[0]
+    l_cc = chol[no:, no:]
+    sc = s[no:]
+    quad = (l_cc @ l_cc.T) / sc[:, None] / sc[None, :]  # M in chi's own units
+    lin = (l_cc @ w[no:]) / sc
+    sig, u, _ = lapack.dsyev(0.5 * (quad + quad.T))
+    e = u.T @ lin
+    singular = sig <= NULL_TOL * max(abs(sig[-1]), 1e-300)
+    z, lam, hard = _sphere_diagonal(sig, e, gravity, singular)
+    l_co = chol[no:, :no]
+    cands = []
+    for zi in z:
+        chi = u @ zi
+        x_o = lapack.dtrtrs(chol[:no, :no], w[:no] - l_co.T @ (chi / sc), lower=1, trans=1)[0] * s[:no]
+        y = np.concatenate([x_o[nf:nf + 3], chi, x_o[nf + 3:]])  # [V, chi (, b_a)]
+        cands.append(LinearCandidate(y, x_o[:nf].reshape(-1, 3)))
+    note = f"lagrange multiplier {lam:.3e}" + ("; hard case: two global minimizers" if hard else "")
+    cond, ratio = _reduced_diagnostics(chol, s, nf) if diagnostics else (None, None)
+    return LinearResult(cands, "ok", int(hard), cond, ratio, note)
+
+
+def ray_geometry(sys: SingleSystem, features: Array, y: Array) -> tuple[Array, Array]:
+    """(depths ``lambda_j``, bearing angles) of the predicted rays ``F_k + D_j y - r_j`` against ``mu_j``."""
+    t = sys.times
+    p = features[sys.feature_slot] - sys.known
+    p -= t[:, None] * y[0:3] + (0.5 * t * t)[:, None] * y[3:6]
+    if sys.with_bias:
+        p += sys.design[:, :, 6:9] @ y[6:9]
+    lam = (p * sys.mu).sum(axis=1)
+    perp = p - lam[:, None] * sys.mu
+    return lam, np.arctan2(np.sqrt((perp * perp).sum(axis=1)), lam)
 
 
 def depths(sys: SingleSystem, features: Array, y: Array) -> Array:
@@ -382,26 +594,27 @@ def _sphere_diagonal(sig: Array, e: Array, radius: float, singular: Array) -> tu
             return [base + tau * direction, base - tau * direction], float(sig[0]), True
         e = np.where(lowest, 0.0, e)
 
-    def norm_z(lam: float) -> tuple[float, float]:
-        q = e / (sig - lam)
-        nz = float(np.sqrt(q @ q))
-        return nz, float((q @ (q / (sig - lam))) / nz)  # |z| and d|z|/dlambda
-
-    en = float(np.linalg.norm(e))
-    hi = sig[0] - abs(e[0]) / radius if abs(e[0]) > 0 else sig[0]
-    lo = sig[0] - en / radius
+    # Newton on phi(lambda) = 1/|z(lambda)| - 1/r (nearly linear: More and Sorensen 1983), safeguarded by
+    # bisection on [lo, hi]; plain floats: p is 3 (or 6), a numpy call per operation would dominate
+    sl, el = [float(x) for x in sig], [float(x) for x in e]
+    en = float(np.sqrt(sum(x * x for x in el)))
+    hi = sl[0] - abs(el[0]) / radius if el[0] != 0 else sl[0]
+    lo = sl[0] - en / radius
     lam = lo
     for _ in range(100):
-        nz, dn = norm_z(lam)
-        phi = 1.0 / nz - 1.0 / radius  # decreasing in lambda, nearly linear (More and Sorensen 1983)
+        q = [ei / (si - lam) for si, ei in zip(sl, el, strict=True)]
+        nz2 = sum(x * x for x in q)
+        nz = nz2 ** 0.5
+        dn = sum(x * x / (si - lam) for x, si in zip(q, sl, strict=True)) / nz  # d|z|/dlambda
+        phi = 1.0 / nz - 1.0 / radius  # decreasing in lambda
         if abs(phi) * radius < 1e-15:
             break
         if phi > 0:
             lo = lam
         else:
             hi = lam
-        new = lam + phi * nz * nz / dn  # Newton on phi
-        if not (lo <= new <= hi) or not np.isfinite(new):
+        new = lam + phi * nz2 / dn
+        if not (lo <= new < hi) or not np.isfinite(new):
             new = 0.5 * (lo + hi)
         if abs(new - lam) <= 1e-15 * max(1.0, abs(lam)):
             lam = new
@@ -453,31 +666,57 @@ def solve_gravity_constrained(red: ReducedSystem, gravity: float, chi_slice: sli
 def score_candidates(sys: SingleSystem, result: LinearResult) -> LinearResult:
     """Bearing-angle cost and positive-depth fraction of each candidate; best first."""
     for cand in result.candidates:
-        ang = angular_residuals(sys, cand.features, cand.y)
+        lam, ang = ray_geometry(sys, cand.features, cand.y)
         cand.cost = float(ang @ ang)
-        cand.positive_depth = float(np.mean(depths(sys, cand.features, cand.y) > 0))
-    result.candidates.sort(key=lambda c: (-round(c.positive_depth, 6), c.cost))
+        cand.positive_depth = float(np.count_nonzero(lam > 0)) / max(len(lam), 1)
+    if len(result.candidates) > 1:
+        result.candidates.sort(key=lambda c: (-round(c.positive_depth, 6), c.cost))
     return result
 
 
 BIAS_PRIOR_SIGMA = 0.1  # m/s^2: zero-mean prior on the accelerometer bias (MEMS biases are ~0.01-0.1 m/s^2)
 
 
+def minimal_case(sys: SingleSystem) -> bool:
+    """Theorem 1's minimal cases (one structural null direction, two solutions): the QR/SVD path."""
+    k = len(sys.used_features)
+    need = (6 if k == 1 else 4) if sys.with_bias else (4 if k == 1 else 3)  # property 13 (measured) / theorem 1
+    return sys.n_images <= need or 2 * len(sys.mu) < 3 * k + sys.m
+
+
+def _solve_pass(sys: SingleSystem, weights: Array, gravity: float, constrain_gravity: bool,
+                bias_prior_sigma: float | None, fast: bool, diagnostics: bool = True) -> LinearResult:
+    """One weighted solve: normal equations when well conditioned, else the QR/SVD path."""
+    if fast:
+        res = (solve_constrained_fast(sys, weights, gravity, bias_prior_sigma, diagnostics) if constrain_gravity
+               else solve_unconstrained_fast(sys, weights, bias_prior_sigma, diagnostics))
+        if res is not None:
+            return res
+    solver = solve_gravity_constrained if constrain_gravity else solve_unconstrained
+    return solver(reduce_system(sys, weights, bias_prior_sigma), gravity)
+
+
 def solve_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2,
-                 bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA) -> LinearResult:
+                 bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA, fast: bool = True) -> LinearResult:
     """Closed form (``constrain_gravity=False``) or |chi| = g exactly, with ``reweight`` depth passes.
+
+    ``fast``: the normal equations (:func:`normal_equations`, one Cholesky factorization per pass), with the
+    QR/SVD path (:func:`reduce_system`) for the minimal cases and near-singular systems; ``fast=False``: always
+    the QR/SVD path (same estimator, the reference).
 
     With the bias, a quadrotor's nearly constant attitude makes ``chi`` and ``b_a`` nearly collinear
     (``G ~ t^2/2 I``): without a prior the minimizer can flip gravity and put ``2 g`` into the bias.
     """
-    solver = solve_gravity_constrained if constrain_gravity else solve_unconstrained
-    result = solver(reduce_system(sys, depth_weights(sys, None), bias_prior_sigma), gravity)
-    for _ in range(reweight):
+    fast = fast and not minimal_case(sys)
+    result = _solve_pass(sys, depth_weights(sys, None), gravity, constrain_gravity, bias_prior_sigma, fast,
+                         reweight == 0)
+    for i in range(reweight):
         if not result.candidates or len(result.candidates) > 1:
             break  # minimal cases are exact solutions of the equations: weights do not change them
         best = result.candidates[0]
-        weights = depth_weights(sys, depths(sys, best.features, best.y), angular_residuals(sys, best.features, best.y))
-        again = solver(reduce_system(sys, weights, bias_prior_sigma), gravity)
+        lam, ang = ray_geometry(sys, best.features, best.y)
+        again = _solve_pass(sys, depth_weights(sys, lam, ang), gravity, constrain_gravity, bias_prior_sigma, fast,
+                            i == reweight - 1)
         if not again.candidates:
             break
         result = again
