@@ -40,7 +40,7 @@ METRICS = ("distance_pct", "speed_pct", "roll_deg", "pitch_deg")
 
 
 def errors(sol, trial) -> dict[str, float] | None:
-    if sol.velocity is None or sol.status.startswith("unobservable"):
+    if sol.velocity is None:  # a status without an estimate (observability, degenerate configuration)
         return None
     d_true = np.linalg.norm(trial.features_b, axis=1)
     d_hat = np.linalg.norm(sol.features, axis=1)

@@ -47,7 +47,7 @@ LITERATURE = ("Campos et al., ICRA 2020 (inertial-only optimization for visual-i
 
 
 def errors(sol, trial) -> dict | None:
-    if sol.velocity is None or sol.status.startswith("unobservable"):
+    if sol.velocity is None:  # a status without an estimate (observability, degenerate configuration)
         return None
     d_true = np.linalg.norm(trial.features_b, axis=1)
     d_hat = np.linalg.norm(sol.features, axis=1)

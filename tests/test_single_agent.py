@@ -317,23 +317,24 @@ def test_status_constant_velocity_has_no_scale():
     window = exact_single_window(flight, flight.names[0], tags, 5.0, 2.0, rate=10.0)
     for method in ("closed-form", "constrained", "bias", "ml"):
         sol = SINGLE_METHODS[method](window)
-        assert sol.status.startswith("unobservable: constant velocity"), (method, sol.status)
+        assert sol.status.startswith("constant_velocity: "), (method, sol.status)
         assert "property 8" in sol.status and sol.velocity is None
 
 
 def test_status_too_few_images_and_no_parallax():
     trial, _ = _paper(0, 1, 3)
     sol = closed_form(trial.window)
-    assert sol.status == "unobservable: 1 feature need n_obs >= 4 images (theorem 1), got 3"
+    assert sol.status == "too_few_images: 3 (theorem 1 needs 4 with 1 feature)"
     trial, _ = _paper(0, 2, 2)
-    assert "n_obs >= 3" in closed_form(trial.window).status
+    assert closed_form(trial.window).status == "too_few_images: 2 (theorem 1 needs 3 with 2 features)"
     trial, _ = _paper(0, 1, 5)
-    assert "n_obs >= 6" in bias_method(trial.window).status
+    assert bias_method(trial.window).status == ("too_few_images: 5 (property 13 with the accelerometer bias needs 6 "
+                                                "with 1 feature)")
     # the same bearing repeated: no parallax, the feature cannot be located
     w = trial.window
     still = replace(w, bearings=np.repeat(w.bearings[:1], len(w.bearings), axis=0),
                     imu=replace(w.imu, rot_1=np.repeat(np.eye(3)[None], len(w.bearings), axis=0)))
-    assert closed_form(still).status.startswith("unobservable: no feature seen in two images with parallax")
+    assert closed_form(still).status.startswith("no_parallax: no feature seen in two images with parallax")
 
 
 def test_status_bias_without_rotation():
@@ -341,8 +342,7 @@ def test_status_bias_without_rotation():
     w = trial.window
     flat = replace(w, imu=replace(w.imu, rot_1=np.repeat(np.eye(3)[None], len(w.bearings), axis=0)))
     sol = bias_method(flat)
-    assert sol.status.startswith("unobservable: accelerometer bias not separable from gravity without rotation")
-    assert "0.00 deg" in sol.status
+    assert sol.status.startswith("bias_without_rotation: the body turned 0.00 deg < 0.5 deg (property 13")
 
 
 def test_ml_without_rotation_falls_back_to_no_bias_and_says_why():
@@ -351,4 +351,4 @@ def test_ml_without_rotation_falls_back_to_no_bias_and_says_why():
     flat = replace(w, imu=replace(w.imu, rot_1=np.repeat(np.eye(3)[None], len(w.bearings), axis=0)))
     sol = ml_method(flat)
     assert sol.status == "ok" and sol.accel_bias is None
-    assert "accelerometer bias not estimated (unobservable: accelerometer bias not separable" in sol.extra["note"]
+    assert "accelerometer bias not estimated (bias_without_rotation: the body turned" in sol.extra["note"]

@@ -42,51 +42,85 @@ Array = np.ndarray
 MIN_BIAS_ROTATION_DEG = 0.5  # the bias is not separable from gravity without rotation (property 13)
 
 
-def _excitation(window: SingleWindow) -> tuple[float, float]:
-    """(RMS of the non-constant part of the N-frame specific force integral (m/s), noise level (m/s)).
+def _excitation(window: SingleWindow) -> tuple[float, float, float]:
+    """(RMS of the non-constant part of the N-frame specific force integral (m/s), noise level (m/s), |q| (m/s^2)).
 
-    Constant velocity means ``C f = -chi_A`` at every time, so ``vel_1(t) = -chi_A t`` exactly (property 8).
+    A constant specific force in N (``C f = q``) gives ``vel_1(t) = q t`` exactly: constant velocity when
+    ``|q| = g`` (``q = -chi_A``, property 8) or, without rotation, constant acceleration ``a = q + chi``.
     """
     t = np.asarray(window.imu.times, float)
     vel = np.asarray(window.imu.vel_1, float)
     denom = float(t @ t)
     if denom <= 0:
-        return 0.0, 0.0
+        return 0.0, 0.0, 0.0
     q = (t @ vel) / denom
     res = vel - np.outer(t, q)
     rms = float(np.sqrt(np.mean(np.sum(res * res, axis=1))))
     span = float(t.max() - t.min()) if len(t) else 0.0
     noise = 3.0 * window.noise.accel_noise_density * np.sqrt(max(span, 1e-12)) + 1e-9
-    return rms, float(noise)
+    return rms, float(noise), float(np.linalg.norm(q))
+
+
+def _spread_limit(sys: SingleSystem) -> float:
+    """Parallax (rad) below which no feature can be located: 3 bearing sigmas (median), 0 for exact bearings."""
+    sig = sys.sigma[sys.sigma > 0]
+    return 3.0 * float(np.median(sig)) if len(sig) else 0.0
 
 
 def observability_status(window: SingleWindow, sys: SingleSystem) -> str | None:
-    """A reason (with the number) why the window cannot be solved, or None (section VI)."""
+    """``code: detail`` (with the number) why the window cannot be solved, or None (section VI, VII-B3).
+
+    Codes: ``no_parallax``, ``too_few_images`` (theorem 1 / property 13), ``too_few_equations``,
+    ``constant_velocity`` (property 8), ``constant_acceleration`` (a constant specific force in N: without
+    rotation the scale is not observable, section VII-B3), ``bias_without_rotation`` (property 13).
+    """
     k = len(sys.used_features)
     n_img = sys.n_images
     if k == 0:
-        return (f"unobservable: no feature seen in two images with parallax ({len(window.feature_ids)} features, "
+        return (f"no_parallax: no feature seen in two images with parallax ({len(window.feature_ids)} features, "
                 f"{len(np.unique(window.imu.times))} images)")
+    limit = _spread_limit(sys)
+    if limit > 0:
+        spread = float(np.sqrt(max(sys.max_spread2, 0.0)))
+        if spread < limit:
+            return (f"no_parallax: largest bearing spread {np.degrees(spread):.3f} deg < 3 sigma = "
+                    f"{np.degrees(limit):.3f} deg: no feature can be located (no absolute scale)")
     if sys.with_bias:  # rank of eqs. 27-28 (measured): 1 feature 6 images, 2+ features 4 (two solutions)
-        need, rule = (6 if k == 1 else 4), "property 13, with the accelerometer bias"
+        need, rule = (6 if k == 1 else 4), "property 13 with the accelerometer bias needs"
     else:
-        need, rule = (4 if k == 1 else 3), "theorem 1"
+        need, rule = (4 if k == 1 else 3), "theorem 1 needs"
     if n_img < need:
-        return (f"unobservable: {k} feature{'s' if k > 1 else ''} need n_obs >= {need} images ({rule}), "
-                f"got {n_img}")
+        return f"too_few_images: {n_img} ({rule} {need} with {k} feature{'s' if k > 1 else ''})"
     n_eq, n_unknown = 2 * len(sys.mu), 3 * k + sys.m
     if n_eq < n_unknown - 1:  # one missing equation is the minimal case, |chi| = g closes it
-        return f"unobservable: {n_eq} equations for {n_unknown} unknowns (features {k}, images {n_img})"
-    rms, noise = _excitation(window)
+        return f"too_few_equations: {n_eq} for {n_unknown} unknowns ({k} features, {n_img} images)"
+    rms, noise, q_norm = _excitation(window)
     if rms <= noise:
-        return (f"unobservable: constant velocity (property 8: no absolute scale): the specific force varies by "
-                f"{rms:.2e} m/s over the window, noise level {noise:.2e} m/s")
+        accel = abs(q_norm - window.gravity)
+        if accel <= 3.0 * noise / max(float(np.max(window.imu.times)), 1e-9):
+            return (f"constant_velocity: the specific force varies by {rms:.2e} m/s over the window, noise level "
+                    f"{noise:.2e} m/s (property 8: no absolute scale)")
+        return (f"constant_acceleration: constant specific force in N ({q_norm:.3f} m/s^2, |g| = {window.gravity}), "
+                f"varying by {rms:.2e} m/s <= noise {noise:.2e} m/s (section VII-B3: no absolute scale)")
     if sys.with_bias:
         rot = window.imu.rot_1
         angle = float(np.degrees(np.max(np.linalg.norm(so3_log(rot), axis=-1))))
         if angle < MIN_BIAS_ROTATION_DEG:
-            return (f"unobservable: accelerometer bias not separable from gravity without rotation (property 13): "
-                    f"the body turned {angle:.2f} deg < {MIN_BIAS_ROTATION_DEG} deg")
+            return (f"bias_without_rotation: the body turned {angle:.2f} deg < {MIN_BIAS_ROTATION_DEG} deg "
+                    "(property 13: the accelerometer bias is not separable from gravity)")
+    return None
+
+
+MAX_CONDITION = 1e7  # column-scaled condition number of the reduced linear system beyond which it is a guess
+
+
+def degenerate_status(result: LinearResult) -> str | None:
+    """``degenerate_configuration: ...`` when the (non-minimal) linear system is numerically rank deficient: a
+    special configuration of section VII-B3 the checks above did not name; the estimate would be noise."""
+    cond = result.condition_number
+    if result.null_dim == 0 and len(result.candidates) == 1 and cond is not None and cond > MAX_CONDITION:
+        return (f"degenerate_configuration: condition number {cond:.2e} > {MAX_CONDITION:.0e} of the column-scaled "
+                "linear system (section VII-B3 special configuration: the unknowns are not separable)")
     return None
 
 
@@ -124,8 +158,8 @@ def _ambiguity(result: LinearResult) -> str | None:
         return None
     if b.cost > 10.0 * max(a.cost, 1e-20) and b.cost > 1e-18:
         return None
-    return (f"ambiguous: {len(cands)} solutions ({result.note}); bearing costs {a.cost:.2e}, {b.cost:.2e} rad^2, "
-            f"positive depths {a.positive_depth:.2f}, {b.positive_depth:.2f}")
+    return (f"ambiguous: {len(cands)} solutions, bearing costs {a.cost:.2e}, {b.cost:.2e} rad^2, "
+            f"positive depths {a.positive_depth:.2f}, {b.positive_depth:.2f} ({result.note})")
 
 
 def linear_solution(window: SingleWindow, with_bias: bool, constrain_gravity: bool, reweight: int = 2,
@@ -139,6 +173,9 @@ def linear_solution(window: SingleWindow, with_bias: bool, constrain_gravity: bo
     result = solve_linear(sys, window.gravity, constrain_gravity, reweight, bias_prior_sigma)
     if not result.candidates:
         return failed(window, result.status, start, condition_number=result.condition_number)
+    degenerate = degenerate_status(result)
+    if degenerate:
+        return failed(window, degenerate, start, condition_number=result.condition_number)
     cands = [_candidate_dict(window, sys, c) for c in result.candidates]
     best = cands[0]
     status = _ambiguity(result) or "ok"

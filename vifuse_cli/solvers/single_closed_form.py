@@ -115,6 +115,7 @@ class SingleSystem:
     h_ref: Array | None = None  # (3, 3) H at t_ref
     n_images: int = 0
     dropped: list[int] = field(default_factory=list)  # features without two distinct bearings
+    max_spread2: float = 0.0  # largest squared sine of the angle between a bearing and its feature's first one
     _blocks: object = field(default=None, repr=False)  # cached per-window terms of the fast path
 
     @property
@@ -156,7 +157,7 @@ def build_system(window: SingleWindow, with_bias: bool = False) -> SingleSystem:
     if good.all():
         sigma = np.asarray(window.sigma_rad, float)
         return SingleSystem(t, mu, known, design, index, np.arange(k_all, dtype=np.int64), k_all, sigma, with_bias,
-                            exact, g_ref, h_ref, _count_distinct(t), [])
+                            exact, g_ref, h_ref, _count_distinct(t), [], float(cross2.max()))
     used = np.flatnonzero(good)
     dropped = [int(k) for k in np.flatnonzero(~good)]
     slot_of = np.full(k_all, -1, dtype=np.int64)
@@ -166,6 +167,7 @@ def build_system(window: SingleWindow, with_bias: bool = False) -> SingleSystem:
     return SingleSystem(
         t[keep], mu[keep], known[keep], design[keep], slot_of[index][keep], np.asarray(used, dtype=np.int64),
         k_all, sigma[keep], with_bias, exact, g_ref, h_ref, _count_distinct(t[keep]), dropped,
+        float(cross2[keep].max()) if keep.any() else 0.0,
     )
 
 
@@ -506,15 +508,16 @@ def solve_unconstrained(red: ReducedSystem, gravity: float, chi_slice: slice = s
     if null_dim == 0:
         return LinearResult([LinearCandidate(y_p, red.features(y_p))], "ok", 0, cond, ratio)
     if null_dim > 1:
-        return LinearResult([], f"unobservable: {null_dim}-dimensional null space of the linear system "
-                                f"(singular-value ratios {ratio[:null_dim].max():.1e}); too few images or features",
+        return LinearResult([], f"null_space: {null_dim} dimensions in the linear system (singular-value ratios "
+                                f"<= {ratio[:null_dim].max():.1e}): too few images or features, or a special "
+                                "configuration (section VII-B3)",
                             null_dim, cond, ratio)
     n0 = scale * vt[-1]
     n0 /= np.linalg.norm(n0)
     nc, cp = n0[chi_slice], y_p[chi_slice]
     if np.linalg.norm(nc) < 1e-6:
-        return LinearResult([], "unobservable: the null direction leaves gravity unchanged (|n_chi| = "
-                                f"{np.linalg.norm(nc):.1e}): no absolute scale, constant velocity (property 8)",
+        return LinearResult([], f"no_scale: the null direction leaves gravity unchanged (|n_chi| = "
+                                f"{np.linalg.norm(nc):.1e}): no absolute scale (constant velocity, property 8)",
                             1, cond, ratio)
     a, b, c = nc @ nc, 2.0 * cp @ nc, cp @ cp - gravity * gravity
     disc = b * b - 4 * a * c
@@ -646,9 +649,9 @@ def solve_gravity_constrained(red: ReducedSystem, gravity: float, chi_slice: sli
     so = _column_scale(r_oo)
     sv_o = np.linalg.svd(r_oo * so[None, :], compute_uv=False)
     if sv_o[-1] / sv_o[0] < SV_NULL_TOL:
-        return LinearResult([], "unobservable: velocity/bias block singular with gravity fixed (singular-value ratio "
-                                f"{sv_o[-1] / sv_o[0]:.1e}): no absolute scale (constant velocity, property 8) "
-                                "or too few images", 1, cond, ratio)
+        return LinearResult([], f"no_scale: velocity/bias block singular with gravity fixed (singular-value ratio "
+                                f"{sv_o[-1] / sv_o[0]:.1e}): constant velocity (property 8) or too few images",
+                            1, cond, ratio)
     sols, lam, hard = sphere_constrained_minimum_factor(r_cc, qv[p:], gravity)
     cands = []
     for chi in sols:
