@@ -37,6 +37,8 @@ from vifuse_cli.solvers.single_closed_form import (
 
 Array = NDArray[np.float64]
 
+GYRO_BIAS_PRIOR_SIGMA = 2e-4  # rad/s: what a 1 s static segment leaves at the EuRoC density 1.7e-4 rad/s/sqrt(Hz)
+GYRO_OBSERVABLE_RATIO = 0.7  # the window observes the gyro bias if some axis' posterior sd is below this x prior
 HUBER_K = 3.0  # Huber threshold in sigmas: Gaussian inliers are untouched, mis-associated tracks are down-weighted
 
 
@@ -94,6 +96,7 @@ class MlProblem:
     bias_prior_sigma: float | None = None  # zero-mean prior on b_a (residual b_a / sigma_b)
     whitened: bool = True  # residuals in sigmas (False: exact bearings, residuals in rad)
     huber: float | None = HUBER_K  # robust loss on each bearing's whitened 2-D residual (None: least squares)
+    gyro_prior_sigma: float | None = None  # zero-mean prior on the residual gyro bias (residual b_g / sigma)
 
     @property
     def n_params(self) -> int:
@@ -125,11 +128,13 @@ def _rays(prob: MlProblem, feats: Array, vel: Array, chi: Array, ba: Array, bg: 
     return np.einsum("nji,nj->ni", rot, p), rot
 
 
-def _residual(prob: MlProblem, q: Array, ba: Array) -> Array:
+def _residual(prob: MlProblem, q: Array, ba: Array, bg: Array | None = None) -> Array:
     u = q / np.linalg.norm(q, axis=1, keepdims=True)
     res = (np.einsum("nij,nj->ni", prob.basis, u) * prob.inv_sigma[:, None]).ravel()
     if prob.use_accel_bias and prob.bias_prior_sigma:
         res = np.concatenate([res, ba / prob.bias_prior_sigma])
+    if prob.use_gyro_bias and prob.gyro_prior_sigma and bg is not None:
+        res = np.concatenate([res, bg / prob.gyro_prior_sigma])
     return res
 
 
@@ -137,7 +142,7 @@ def residual_and_jacobian(prob: MlProblem, theta: Array, chi0: Array, basis: Arr
     """Whitened bearing residuals (2n,) and their Jacobian (2n, p) at ``theta`` (tangent chart at chi0)."""
     feats, vel, chi, ba, bg = _unpack(prob, theta, chi0, basis)
     q, rot = _rays(prob, feats, vel, chi, ba, bg)
-    res = _residual(prob, q, ba)
+    res = _residual(prob, q, ba, bg)
     nq = np.linalg.norm(q, axis=1)
     u = q / nq[:, None]
     proj = (np.eye(3)[None] - u[:, :, None] * u[:, None, :]) / nq[:, None, None]
@@ -178,9 +183,14 @@ def residual_and_jacobian(prob: MlProblem, theta: Array, chi0: Array, basis: Arr
         res = res.copy()
         res[:2 * n] *= f2
         jac *= f2[:, None]
-    if len(res) > 2 * n:
+    if prob.use_accel_bias and prob.bias_prior_sigma:
         prior = np.zeros((3, jac.shape[1]))
         prior[:, 3 * k + 5: 3 * k + 8] = np.eye(3) / prob.bias_prior_sigma
+        jac = np.vstack([jac, prior])
+    if prob.use_gyro_bias and prob.gyro_prior_sigma:
+        prior = np.zeros((3, jac.shape[1]))
+        j0 = 3 * k + 5 + 3 * prob.use_accel_bias
+        prior[:, j0: j0 + 3] = np.eye(3) / prob.gyro_prior_sigma
         jac = np.vstack([jac, prior])
     return res, jac
 
@@ -357,9 +367,16 @@ def cramer_rao_bound(window: SingleWindow, features_n: Array, velocity_n: Array,
 
 def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool = False,
               max_iterations: int = 50, bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA,
-              huber: float | None = HUBER_K) -> Solution:
+              huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA) -> Solution:
     """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
-    refine by Levenberg-Marquardt, report the state at t_ref with its covariance."""
+    refine by Levenberg-Marquardt, report the state at t_ref with its covariance.
+
+    ``estimate_gyro_bias``: the residual gyro bias (what the window stage's static estimate left) as three more
+    unknowns, first order (``C' = Exp(-H b_g) C``, Forster et al. 2017), with a zero-mean prior of
+    ``gyro_bias_prior_sigma`` rad/s (None: none); started from the solution without it (the closed forms assume the
+    gyro bias known, so their start is off by the bias). The posterior standard deviation says whether the window
+    observes it: when no axis is reduced below ``GYRO_OBSERVABLE_RATIO`` of the prior the status is
+    ``gyro_bias_unobservable: ...`` with the numbers (the state is the MAP estimate, ``gyro_bias`` None)."""
     from vifuse_cli.solvers.single_agent import failed, observability_status, summarize
 
     start = time.perf_counter()
@@ -375,7 +392,7 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     lin = solve_linear(sys, window.gravity, constrain_gravity=True, bias_prior_sigma=bias_prior_sigma)
     if not lin.candidates:
         return failed(window, lin.status, start)
-    prob = make_problem(window, sys.used_features, estimate_accel_bias, estimate_gyro_bias, bias_prior_sigma)
+    prob = make_problem(window, sys.used_features, estimate_accel_bias, False, bias_prior_sigma)
     prob.huber = huber
     results = []
     for cand in lin.candidates:
@@ -383,6 +400,14 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
         results.append(refine(prob, cand.features, cand.y[0:3], cand.y[3:6], ba0, None, max_iterations))
     results.sort(key=lambda r: r.cost)
     best = results[0]
+    iterations = best.iterations
+    if estimate_gyro_bias:  # second stage from the converged state without it
+        prob = make_problem(window, sys.used_features, estimate_accel_bias, True, bias_prior_sigma)
+        prob.huber, prob.gyro_prior_sigma = huber, (gyro_bias_prior_sigma if prob.whitened else None)
+        results = [refine(prob, best.features_n, best.velocity_n, best.gravity_n,
+                          best.accel_bias if estimate_accel_bias else None, None, max_iterations)] + results
+        best = results[0]
+        iterations += best.iterations
     theta = _theta_from(prob, best.features_n, best.velocity_n, best.accel_bias, best.gyro_bias)
     state = reference_state(window, prob, best.features_n, best.velocity_n, best.gravity_n, best.accel_bias,
                             best.gyro_bias)
@@ -397,7 +422,22 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     feats = np.full((len(window.feature_ids), 3), np.nan)
     feats[sys.used_features] = state[i:].reshape(-1, 3)
     n = len(prob.times)
-    sol = Solution(status="ok" if best.converged else f"not converged after {best.iterations} iterations",
+    status = "ok" if best.converged else (f"not_converged: {best.iterations} iterations (Levenberg-Marquardt, "
+                                          f"whitened cost {best.cost:.3e})")
+    gyro_note = ""
+    if estimate_gyro_bias and status == "ok":
+        i_g = 6 + 3 * estimate_accel_bias
+        sd = np.sqrt(np.maximum(np.diag(cov)[i_g:i_g + 3], 0.0))
+        if prob.gyro_prior_sigma:
+            gyro_note = (f"gyro bias posterior sd {', '.join(f'{x:.1e}' for x in sd)} rad/s, prior "
+                         f"{prob.gyro_prior_sigma:.1e}")
+            if sd.min() > GYRO_OBSERVABLE_RATIO * prob.gyro_prior_sigma:
+                span = float(np.ptp(window.imu.times)) if len(window.imu.times) else 0.0
+                status = (f"gyro_bias_unobservable: posterior sd >= {sd.min():.1e} rad/s on every axis, "
+                          f"> {GYRO_OBSERVABLE_RATIO} x the prior {prob.gyro_prior_sigma:.1e} ({span:.1f} s window: "
+                          "the bearings do not improve on the static estimate)")
+                bg = None
+    sol = Solution(status=status,
                    velocity=state[0:3], gravity=state[3:6], features=feats, accel_bias=ba, gyro_bias=bg,
                    candidate_costs=[r.cost for r in results],
                    residual_rms_rad=float(np.sqrt(best.cost / (2 * n)) * np.median(1.0 / prob.inv_sigma)),
@@ -405,10 +445,165 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     order = ["vx", "vy", "vz", "gx", "gy", "gz"] + (["bax", "bay", "baz"] if estimate_accel_bias else []) \
         + (["bgx", "bgy", "bgz"] if estimate_gyro_bias else []) \
         + [f"{window.feature_ids[k]}.{a}" for k in sys.used_features for a in "xyz"]
-    sol.extra.update(covariance_order=order, iterations=best.iterations, n_images=sys.n_images,
+    sol.extra.update(covariance_order=order, iterations=iterations, n_images=sys.n_images,
                      n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
                      exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost,
-                     note="; ".join(x for x in (lin.note, bias_note) if x))
+                     note="; ".join(x for x in (lin.note, bias_note, gyro_note) if x))
     summarize(sol)
     sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
     return sol
+
+
+# --------------------------------------------------------------------------- bound with the IMU noise counted
+
+
+def preintegration_error_covariance(times: Array, rot: Array, accel_n: Array, noise, gyro_bias_var: float,
+                                    substeps_per_s: float = 200.0) -> Array:
+    """Joint covariance of the preintegration errors ``[phi, dvel, dbeta]`` (9 each, first order) at ``times``
+    (sorted, relative to tA, the first >= 0), from the IMU noise: white gyro and accelerometer noise (densities),
+    both bias random walks, and a constant gyro-bias error of variance ``gyro_bias_var`` per axis (what the static
+    estimate leaves). ``rot`` (n, 3, 3) = C and ``accel_n`` (n, 3) = C f at ``times`` (held over each interval).
+
+    Linear Gauss-Markov chain on ``e = [phi, dvel, dbeta, db_g, db_a]`` with ``C_meas = Exp(phi) C``::
+
+        phi' = C db_g + n_g,   dvel' = -[a]x phi + C db_a + n_a,   dbeta' = dvel,   db_g' = w_g,   db_a' = w_a
+
+    integrated by Euler substeps at ``substeps_per_s``. Returns (9n, 9n).
+    """
+    t = np.asarray(times, float)
+    n = len(t)
+    qg, qa = noise.gyro_noise_density ** 2, noise.accel_noise_density ** 2
+    qbg, qba = noise.gyro_random_walk ** 2, noise.accel_random_walk ** 2
+    p0 = np.zeros((15, 15))
+    p0[9:12, 9:12] = gyro_bias_var * np.eye(3)
+    trans, marg = [], []
+    prev_t, p = 0.0, p0
+    eye = np.eye(15)
+    for j in range(n):
+        span = t[j] - prev_t
+        phi_total = eye.copy()
+        if span > 0:
+            steps = max(1, int(np.ceil(span * substeps_per_s)))
+            h = span / steps
+            c = rot[j - 1] if j > 0 else np.eye(3)
+            a = accel_n[j - 1] if j > 0 else accel_n[0]
+            f = eye.copy()
+            f[0:3, 9:12] = c * h
+            f[3:6, 0:3] = -hat(a) * h
+            f[3:6, 12:15] = c * h
+            f[6:9, 3:6] = np.eye(3) * h
+            qd = np.diag(np.concatenate([np.full(3, qg * h), np.full(3, qa * h), np.zeros(3), np.full(3, qbg * h),
+                                         np.full(3, qba * h)]))
+            for _ in range(steps):
+                p = f @ p @ f.T + qd
+                phi_total = f @ phi_total
+        trans.append(phi_total)
+        marg.append(p.copy())
+        prev_t = t[j]
+    cov = np.zeros((9 * n, 9 * n))
+    for i in range(n):
+        cross = marg[i]  # Cov(e_j, e_i) = Phi(j, i) P_i
+        cov[9 * i:9 * i + 9, 9 * i:9 * i + 9] = cross[:9, :9]
+        for j in range(i + 1, n):
+            cross = trans[j] @ cross
+            cov[9 * j:9 * j + 9, 9 * i:9 * i + 9] = cross[:9, :9]
+            cov[9 * i:9 * i + 9, 9 * j:9 * j + 9] = cross[:9, :9].T
+    return cov
+
+
+def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
+                         accel_bias_n: Array | None = None, gyro_bias_var: float = 0.0,
+                         bias_prior_sigma: float | None = None) -> Array:
+    """Hybrid Cramer-Rao bound of the state at t_ref [V, chi, b_a, F_k] counting the IMU noise.
+
+    The bearings are ``r = J_theta theta + J_p p + n`` (whitened, linearized at the truth ``theta``: the window-start
+    unknowns, accelerometer bias unknown) where ``p`` are the preintegration errors at the image times and at
+    t_ref, Gaussian with the covariance of :func:`preintegration_error_covariance` (white noise, random walks,
+    the residual gyro bias), and the state at t_ref is ``s = G_theta theta + G_p p`` (the reference
+    preintegration is noisy too; signs as in the observation ``-r(theta_0)``). The bound is the covariance of
+    the best linear unbiased estimator of ``s`` (unbiased for every theta; p random):
+    ``L = G_p K + (G_theta - G_p K J_theta) A``, with
+    ``A = (J^T S^-1 J)^-1 J^T S^-1``, ``S = J_p Sigma_p J_p^T + I``, ``K = Sigma_p J_p^T S^-1``; for this linear
+    Gaussian model it is the hybrid CRB. ``bias_prior_sigma`` adds the prior's rows, as ``ml`` has them.
+    """
+    from dataclasses import replace
+
+    used = np.arange(len(window.feature_ids))
+    prob = make_problem(window, used, True, False, bias_prior_sigma)
+    prob.huber = None
+    chi0 = window.gravity * gravity_n / np.linalg.norm(gravity_n)
+    basis = _sphere_basis(chi0)
+    ba = np.zeros(3) if accel_bias_n is None else np.asarray(accel_bias_n, float)
+    theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), ba, np.zeros(3))
+    _, j_theta = residual_and_jacobian(prob, theta, chi0, basis)
+    n_b = len(prob.times)
+    # the grid: image times and t_ref
+    img_t, inverse = np.unique(prob.times, return_inverse=True)
+    t_ref = float(window.reference.times[0])
+    grid = np.concatenate([img_t, [t_ref]])
+    order = np.argsort(grid, kind="stable")
+    first = np.searchsorted(prob.times, img_t)
+    rot_grid = np.concatenate([prob.rot[first], window.reference.rot_1[:1]])
+    vel_grid = np.concatenate([window.imu.vel_1[np.searchsorted(window.imu.times, img_t)], window.reference.vel_1[:1]])
+    # specific force in N by differentiating the preintegrated velocity on the grid (smooth flight)
+    gs = grid[order]
+    acc_sorted = np.gradient(vel_grid[order], gs, axis=0, edge_order=1) if len(gs) > 1 else np.zeros((1, 3))
+    sigma_p_sorted = preintegration_error_covariance(gs, rot_grid[order], acc_sorted, window.noise, gyro_bias_var)
+    pos = np.empty(len(grid), dtype=np.int64)
+    pos[order] = np.arange(len(grid))
+    idx = (9 * pos[:, None] + np.arange(9)[None, :]).ravel()
+    sigma_p = sigma_p_sorted[np.ix_(idx, idx)]  # in grid order: images then t_ref
+    # J_p: bearing residuals against phi (left rotation error) and dbeta at their image (central differences)
+    eps = 1e-7
+    n_p = 9 * len(grid)
+    j_p = np.zeros((j_theta.shape[0], n_p))
+    feats, vel, chi, ba_, bg = _unpack(prob, theta, chi0, basis)
+    for c in range(6):
+        cols = 9 * inverse + (c if c < 3 else 3 + c)  # phi: 0..2, dbeta: 6..8
+        outs = []
+        for sgn in (1.0, -1.0):
+            d = np.zeros(3)
+            d[c % 3] = sgn * eps
+            if c < 3:
+                pr = replace(prob, rot=so3_exp(d) @ prob.rot)
+            else:
+                pr = replace(prob, beta=prob.beta + d)
+            outs.append(_residual(pr, _rays(pr, feats, vel, chi, ba_, bg)[0], ba_)[:2 * n_b])
+        deriv = ((outs[0] - outs[1]) / (2 * eps)).reshape(n_b, 2)
+        j_p[2 * np.arange(n_b), cols] = deriv[:, 0]
+        j_p[2 * np.arange(n_b) + 1, cols] = deriv[:, 1]
+    # G_theta and G_p (reference block) by central differences of the state at t_ref
+    f0 = reference_state(window, prob, feats, vel, chi, ba_, bg)
+    g_theta = np.empty((len(f0), len(theta)))
+    for i in range(len(theta)):
+        d = np.zeros_like(theta)
+        d[i] = 1e-6
+        fp = reference_state(window, prob, *_unpack(prob, theta + d, chi0, basis))
+        fm = reference_state(window, prob, *_unpack(prob, theta - d, chi0, basis))
+        g_theta[:, i] = (fp - fm) / 2e-6
+    g_p = np.zeros((len(f0), n_p))
+    ref0 = window.reference
+    for c in range(9):
+        outs = []
+        for sgn in (1.0, -1.0):
+            d = np.zeros(3)
+            d[c % 3] = sgn * eps
+            if c < 3:
+                ref = replace(ref0, rot_1=so3_exp(d)[None] @ ref0.rot_1)
+            elif c < 6:
+                ref = replace(ref0, vel_1=ref0.vel_1 + d)
+            else:
+                ref = replace(ref0, beta_1=ref0.beta_1 + d)
+            outs.append(reference_state(replace(window, reference=ref), prob, feats, vel, chi, ba_, bg))
+        g_p[:, 9 * (len(grid) - 1) + c] = (outs[0] - outs[1]) / (2 * eps)
+    s_e = j_p @ sigma_p @ j_p.T + np.eye(j_p.shape[0])
+    from scipy.linalg import cho_factor, cho_solve
+
+    fac = cho_factor(s_e)
+    sinv_j = cho_solve(fac, j_theta)
+    a = np.linalg.solve(j_theta.T @ sinv_j, sinv_j.T)
+    sigma_pe = sigma_p @ j_p.T
+    k_gain = cho_solve(fac, sigma_pe.T).T
+    m = (g_theta - g_p @ k_gain @ j_theta) @ a + g_p @ k_gain
+    cross = m @ sigma_pe.T @ g_p.T
+    return m @ s_e @ m.T - cross - cross.T + g_p @ sigma_p @ g_p.T

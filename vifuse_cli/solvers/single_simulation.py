@@ -316,3 +316,80 @@ def room_trial(rng: np.random.Generator, flight: Flight, agent: str, tags_w: Arr
     r = end.rotation[0]
     g_w = np.array([0.0, 0.0, -flight.gravity])
     return RoomTrial(window, (tags_w - end.position[0]) @ r, r.T @ end.velocity[0], r.T @ g_w, ba, bg, bg_hat)
+
+
+# --------------------------------------------------------------------------- single-room through the real path
+
+
+@dataclass
+class PipelineTrial:
+    """One window built the way ``vifuse window`` builds it, with the truth at ``t_ref`` (the window end)."""
+
+    window: SingleWindow
+    window_status: str  # the window stage's status (ok, no_parallax, ...)
+    features_b: Array
+    velocity_b: Array
+    gravity_b: Array
+    accel_bias: Array  # true accelerometer bias at the window start (B)
+    gyro_bias: Array  # true gyro bias at the window start
+    gyro_bias_subtracted: Array  # what the window stage subtracted (static segment mean)
+    accel_bias_subtracted: Array
+    static_duration_s: float  # 0 when no static segment was found
+    t_static_mid: float  # middle of the static segment (s), for the residual gyro-bias variance
+
+
+def pipeline_room_trial(rng: np.random.Generator, flight: Flight, agent: str, tags_w: Array, t_start: float,
+                        length: float, noise: ImuNoiseParams = EUROC_NOISE, sigma_bearing: float = 0.5 / 450.0,
+                        camera_rate: float = 30.0, camera_centre: Array | None = None,
+                        gyro_bias_option: str = "static", accel_bias_option: str = "static") -> PipelineTrial:
+    """The single-room window through the real path: ``simulate/imu_model.simulate_imu`` (Kalibr noise model:
+    white noise, initial biases N(0, 0.005 rad/s) / N(0, 0.05 m/s^2) per axis, random walks) on the flight's
+    200 Hz samples -> ``window/bias`` (static segment, ``--gyro-bias`` / ``--accel-bias`` options, default
+    ``static``) -> ``imu/preintegration.integrate_flight`` (with the bias Jacobians) -> ``window/assemble``
+    ``single_window`` on camera times (``camera_rate`` Hz, not on IMU samples), every tag seen in every image
+    with ``sigma_bearing`` rad noise. The truth is at the window end (``t_ref = t_end``, as ``vifuse window``).
+    """
+    from vifuse_cli.imu.preintegration import integrate_flight
+    from vifuse_cli.io.rig import ImuNoise
+    from vifuse_cli.simulate.imu_model import simulate_imu
+    from vifuse_cli.simulate.windows import perturb_bearings
+    from vifuse_cli.window.assemble import AgentImu, BearingSeries, single_window
+    from vifuse_cli.window.bias import choose_bias, detect_static_segment
+
+    dt = 1.0 / noise.rate_hz
+    t_imu = np.arange(0.0, t_start + length + 0.5, dt)
+    t_ns = np.round(t_imu * 1e9).astype(np.int64)
+    st = flight.state(t_imu)[agent]
+    kalibr = ImuNoise(noise.gyro_noise_density, noise.gyro_random_walk, noise.accel_noise_density,
+                      noise.accel_random_walk, noise.rate_hz)
+    samples = simulate_imu(st, flight.gravity, kalibr, rng, rate=noise.rate_hz)
+    seg = detect_static_segment(t_ns, samples.gyro, samples.accel, flight.gravity, noise.gyro_noise_density,
+                                noise.accel_noise_density)
+    bias = choose_bias(gyro_bias_option, accel_bias_option, seg, flight.gravity)
+    pre = integrate_flight(t_ns, samples.gyro, samples.accel, bias.gyro_bias, bias.accel_bias, jacobians=True)
+    c = np.zeros(3) if camera_centre is None else np.asarray(camera_centre, float)
+    imu_agent = AgentImu(agent, pre, noise, c)
+    phase = float(rng.uniform(0.0, 1.0 / camera_rate))  # camera clock independent of the IMU's
+    t_img = t_start + phase + np.arange(0.0, length - phase + 1e-9, 1.0 / camera_rate)
+    st_img = flight.state(t_img)[agent]
+    cam_w = st_img.position + st_img.rotation @ c
+    rays = np.einsum("nji,nkj->nki", st_img.rotation, tags_w[None] - cam_w[:, None, :])
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    rays = perturb_bearings(rays, sigma_bearing, rng)
+    k = len(tags_w)
+    cam = BearingSeries(np.repeat(np.round(t_img * 1e9).astype(np.int64), k), rays.reshape(-1, 3),
+                        np.full(k * len(t_img), sigma_bearing), None,
+                        np.tile(np.array([f"landmark:{i}" for i in range(k)]), len(t_img)))
+    t0_ns, t1_ns = round(t_start * 1e9), round((t_start + length) * 1e9)
+    aw = single_window(0, t0_ns, t1_ns, t1_ns, imu_agent, cam, flight.gravity)
+    end = flight.state(np.array([t1_ns * 1e-9]))[agent]
+    r = end.rotation[0]
+    g_w = np.array([0.0, 0.0, -flight.gravity])
+    i0 = int(np.searchsorted(t_imu, t_start))
+    order = np.argsort([int(s.split(":")[1]) for s in aw.window.feature_ids])  # feature_ids are sorted as strings
+    feats_b = ((tags_w - end.position[0]) @ r)[[int(aw.window.feature_ids[j].split(":")[1]) for j in range(k)]]
+    del order
+    return PipelineTrial(aw.window, str(aw.diagnostics["status"]), feats_b, r.T @ end.velocity[0], r.T @ g_w,
+                         samples.accel_bias[i0], samples.gyro_bias[i0], np.asarray(bias.gyro_bias),
+                         np.asarray(bias.accel_bias), seg.duration_s if seg else 0.0,
+                         0.5 * (seg.start_ns + seg.end_ns) * 1e-9 if seg else 0.0)
