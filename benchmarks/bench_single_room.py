@@ -1,14 +1,17 @@
 """single-room benchmark (BENCHMARKS.md): one quadrotor among 4-8 static tags in a 6 x 6 x 3 m room.
 
-Windows of 3 s (and 2 s, for the literature comparison) after take-off, IMU at 200 Hz with EuRoC-like noise
-and unknown biases handled as the window stage does (gyro bias = mean gyro over the static segment before
-take-off; the accelerometer bias is left to the solver), 30 Hz camera, 0.5 px centroid noise at f = 450 px.
-Methods: closed-form, constrained, bias, ml (+ ml with the gyro bias). The Cramer-Rao bound (bearing noise
-only, biases unknown, with the same bias prior as ml) is computed at the truth of every trial; ml's
-efficiency is the ratio of its RMS error to the bound's RMS, on trials with exact IMU (where the bound is the
-bound) and with the full IMU noise (where it is not: the IMU noise is not in it).
+Main result, through the REAL path (what a user gets): the flight's 200 Hz IMU samples from
+``simulate/imu_model.simulate_imu`` (EuRoC-like Kalibr noise, unknown initial biases, random walks) ->
+``window/bias`` (static segment, ``--gyro-bias static --accel-bias static``) -> ``imu/preintegration`` ->
+``window/assemble.single_window`` (camera at 30 Hz on its own clock, 0.5 px / 450 px bearing noise) -> the
+solver (:func:`vifuse_cli.solvers.single_simulation.pipeline_room_trial`). Windows of 3 s (targets) and 2 s
+(the literature's length). Methods: closed-form, constrained, bias, ml, ml+gyro-bias. The bound at 3 s is the
+hybrid Cramer-Rao bound counting the IMU noise (:func:`vifuse_cli.solvers.single_ml.cramer_rao_bound_imu`:
+white noise, both random walks, the residual gyro bias of the static estimate; accelerometer bias unknown with
+ml's prior) at the truth of every trial. A second table keeps exact IMU data (bearing noise and unknown
+accelerometer bias only), where the bearing-only bound applies.
 
-    python benchmarks/bench_single_room.py [--seed 0] [--trials 100]     (VIFUSE_BENCH_SMOKE=1: seconds)
+    python benchmarks/bench_single_room.py [--seed 0] [--trials 40]     (VIFUSE_BENCH_SMOKE=1: seconds)
 """
 
 from __future__ import annotations
@@ -34,8 +37,13 @@ from vifuse_cli.geometry import roll_pitch_from_gravity  # noqa: E402
 from vifuse_cli.simulate.trajectory import random_flight  # noqa: E402
 from vifuse_cli.solvers.single_agent import SINGLE_METHODS  # noqa: E402
 from vifuse_cli.solvers.single_closed_form import BIAS_PRIOR_SIGMA  # noqa: E402
-from vifuse_cli.solvers.single_ml import cramer_rao_bound, ml_method  # noqa: E402
-from vifuse_cli.solvers.single_simulation import room_tags, room_trial  # noqa: E402
+from vifuse_cli.solvers.single_ml import cramer_rao_bound, cramer_rao_bound_imu, ml_method  # noqa: E402
+from vifuse_cli.solvers.single_simulation import (  # noqa: E402
+    EUROC_NOISE,
+    pipeline_room_trial,
+    room_tags,
+    room_trial,
+)
 
 RESULTS = Path(__file__).resolve().parent / "results"
 METHODS = dict(SINGLE_METHODS)
@@ -61,6 +69,11 @@ def errors(sol, trial) -> dict | None:
         "v_err2": float(np.sum((sol.velocity - trial.velocity_b) ** 2)),
         "d_err2": float(np.nanmean((d_hat - d_true) ** 2)),
         "runtime_us": sol.extra.get("runtime_us", np.nan),
+        "status": sol.status.split(":")[0],
+        "gyro_err": (None if sol.gyro_bias is None or not hasattr(trial, "gyro_bias_subtracted") else
+                     float(np.linalg.norm(sol.gyro_bias - (trial.gyro_bias - trial.gyro_bias_subtracted)))),
+        "gyro_resid": (float(np.linalg.norm(trial.gyro_bias - trial.gyro_bias_subtracted))
+                       if hasattr(trial, "gyro_bias_subtracted") else None),
     }
 
 
@@ -74,16 +87,25 @@ def stats(values: list[dict | None]) -> dict:
                    "p90": float(np.percentile(arr, 90))} if len(arr) else None)
     out["rms_v"] = float(np.sqrt(np.mean([v["v_err2"] for v in ok]))) if ok else None
     out["rms_d"] = float(np.sqrt(np.mean([v["d_err2"] for v in ok]))) if ok else None
+    codes: dict[str, int] = {}
+    for v in ok:
+        codes[v["status"]] = codes.get(v["status"], 0) + 1
+    out["status_counts"] = codes
+    g = [(v["gyro_err"], v["gyro_resid"]) for v in ok if v.get("gyro_err") is not None]
+    if g:
+        out["gyro_rms_error"] = float(np.sqrt(np.mean([x[0] ** 2 for x in g])))
+        out["gyro_rms_residual"] = float(np.sqrt(np.mean([x[1] ** 2 for x in g])))
     return out
 
 
-def crb_rms(trial, flight, agent, tags, t_start) -> tuple[float, float]:
-    """sqrt(trace CRB_V) and sqrt(mean_k var |F_k|) at the truth (bias unknown, same prior as ml)."""
+def _truth_n(flight, agent, tags, t_start):
     st = flight.state(np.array([t_start]))[agent]
     r = st.rotation[0]
-    w = trial.window
-    crb = cramer_rao_bound(w, (tags - st.position[0]) @ r, r.T @ st.velocity[0], r.T @ [0, 0, -flight.gravity],
-                           accel_bias=True, bias_prior_sigma=BIAS_PRIOR_SIGMA)
+    return (tags - st.position[0]) @ r, r.T @ st.velocity[0], r.T @ np.array([0.0, 0.0, -flight.gravity])
+
+
+def _rms_of_bound(crb, trial) -> tuple[float, float]:
+    """(trace of the V block, mean variance of |F_k|) of a bound over [V, chi, b_a, F_k]."""
     f = trial.features_b
     u = f / np.linalg.norm(f, axis=1, keepdims=True)
     k = len(f)
@@ -92,32 +114,65 @@ def crb_rms(trial, flight, agent, tags, t_start) -> tuple[float, float]:
     return float(np.trace(crb[:3, :3])), float(np.mean(var_d))
 
 
-def run(seed: int, trials: int, lengths, imu_noise: bool, with_crb: bool) -> dict:
+def crb_rms(trial, flight, agent, tags, t_start) -> tuple[float, float]:
+    """Bearing-only bound (IMU exact), bias unknown with ml's prior."""
+    f, v, g = _truth_n(flight, agent, tags, t_start)
+    crb = cramer_rao_bound(trial.window, f, v, g, accel_bias=True, bias_prior_sigma=BIAS_PRIOR_SIGMA)
+    return _rms_of_bound(crb, trial)
+
+
+def crb_imu_rms(trial, flight, agent, tags, t_start) -> tuple[float, float]:
+    """Hybrid bound with the IMU noise counted; the residual gyro bias variance is what the static mean leaves
+    (white noise over the segment) plus the walk from the segment's middle to the window start."""
+    w = trial.window
+    tag_of = [int(x.split(":")[1]) for x in w.feature_ids]
+    f, v, g = _truth_n(flight, agent, tags[tag_of], t_start)
+    st = flight.state(np.array([t_start]))[agent]
+    noise = EUROC_NOISE
+    if trial.static_duration_s > 0:
+        var_bg = (noise.gyro_noise_density ** 2 / trial.static_duration_s
+                  + noise.gyro_random_walk ** 2 * max(t_start - trial.t_static_mid, 0.0))
+    else:
+        var_bg = 0.005 ** 2
+    ba_resid = trial.accel_bias - trial.accel_bias_subtracted  # in B at tA = N
+    del st
+    crb = cramer_rao_bound_imu(w, f, v, g, ba_resid, var_bg, BIAS_PRIOR_SIGMA)
+    return _rms_of_bound(crb, trial)
+
+
+def run(seed: int, trials: int, lengths, mode: str, with_crb) -> dict:
+    """``mode``: "pipeline" (the real path) or "exact" (exact IMU, the bearing-only bound applies)."""
     rng = np.random.default_rng(seed)
     out = {}
     for length in lengths:
         per = {m: [] for m in METHODS}
         crb_v, crb_d = [], []
+        window_status: dict[str, int] = {}
         t0 = time.perf_counter()
         for _ in range(trials):
             flight = random_flight(rng, n_agents=1, duration=12.0, yaw_mode="fixed")
             agent = flight.names[0]
             tags = room_tags(rng, int(rng.integers(4, 9)))
             t_start = float(rng.uniform(4.0, 11.5 - length))
-            trial = room_trial(rng, flight, agent, tags, t_start, length, imu_noise=imu_noise)
+            if mode == "pipeline":
+                trial = pipeline_room_trial(rng, flight, agent, tags, t_start, length)
+                window_status[trial.window_status] = window_status.get(trial.window_status, 0) + 1
+            else:
+                trial = room_trial(rng, flight, agent, tags, t_start, length, imu_noise=False)
             for name, fn in METHODS.items():
                 per[name].append(errors(fn(trial.window), trial))
-            if with_crb:
-                v2, d2 = crb_rms(trial, flight, agent, tags, t_start)
+            if with_crb and (length in with_crb):
+                v2, d2 = (crb_imu_rms if mode == "pipeline" else crb_rms)(trial, flight, agent, tags, t_start)
                 crb_v.append(v2)
                 crb_d.append(d2)
         res = {m: stats(v) for m, v in per.items()}
-        if with_crb:
+        if crb_v:
             res["crb"] = {"rms_v": float(np.sqrt(np.mean(crb_v))), "rms_d": float(np.sqrt(np.mean(crb_d)))}
             for m in ("ml", "ml+gyro-bias"):
                 if res[m]["rms_v"] is not None:
                     res[m]["efficiency_v"] = res[m]["rms_v"] / res["crb"]["rms_v"]
                     res[m]["efficiency_d"] = res[m]["rms_d"] / res["crb"]["rms_d"]
+        res["window_status"] = window_status
         res["seconds"] = time.perf_counter() - t0
         out[f"{length:g}s"] = res
     return out
@@ -127,7 +182,7 @@ def fmt(x, k="median", digits=2):
     return "-" if not x else f"{x[k]:.{digits}f}"
 
 
-def table(res: dict) -> list[str]:
+def table(res: dict, crb_label: str = "CRB") -> list[str]:
     lines = ["| method | speed % med / mean / p90 | roll deg med | pitch deg med | distance % med / mean | ok | "
              "runtime us med | RMS |V err| m/s | / CRB |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -140,38 +195,54 @@ def table(res: dict) -> list[str]:
                      f"{fmt(s['runtime_us'], digits=0)} | {s['rms_v']:.4f} | {eff} |")
     if "crb" in res:
         c = res["crb"]
-        lines.append(f"| CRB (bearing noise, bias unknown) | | | | | | | {c['rms_v']:.4f} | 1.00 |")
+        lines.append(f"| {crb_label} | | | | | | | {c['rms_v']:.4f} | 1.00 |")
         for m in ("ml", "ml+gyro-bias"):
             if "efficiency_d" in res[m]:
-                lines.append(f"\n{m}: RMS distance error / CRB = {res[m]['efficiency_d']:.2f} "
+                lines.append(f"\n{m}: RMS distance error / bound = {res[m]['efficiency_d']:.2f} "
                              f"({res[m]['rms_d']:.4f} m vs {c['rms_d']:.4f} m)")
+    g = res.get("ml+gyro-bias", {})
+    if "gyro_rms_error" in g:
+        lines.append(f"\nml+gyro-bias: RMS |gyro bias estimate - true residual| {g['gyro_rms_error']:.2e} rad/s vs RMS "
+                     f"|residual left by the static estimate| {g['gyro_rms_residual']:.2e} rad/s (windows with an "
+                     "estimate)")
+    codes = {m: res[m]["status_counts"] for m in METHODS if res[m].get("status_counts")}
+    lines.append("\nstatus codes of the solved windows: " + "; ".join(
+        f"{m} " + ", ".join(f"{k} {v}" for k, v in c.items()) for m, c in codes.items()))
+    if res.get("window_status"):
+        lines.append("window stage status: " + ", ".join(f"{k} {v}" for k, v in res["window_status"].items()))
     return lines
 
 
-def markdown(full: dict, exact: dict, args) -> str:
+def markdown(full: dict, exact: dict, args, load0, load1) -> str:
     out = ["# single-room", "",
            f"seed {args.seed}, {args.trials} trials per window length, smoke={args.smoke}; "
-           f"{platform.processor() or platform.machine()} ({os.cpu_count()} cores shared with other jobs: runtimes "
-           "are inflated).", "",
-           "Flights: random_flight loops (radius 0.8-1.5 m, centripetal 0.5-2 m/s^2, fixed yaw: with a turning yaw the "
-           "drone also turns on the ground and the static gyro-bias estimate absorbs the yaw rate), window start "
-           "uniform in [4, 11.5 - length] s (after take-off), 4-8 tags on the floor and walls, every tag seen in every "
-           "image (no field-of-view model). IMU 200 Hz: gyro 1.7e-4 rad/s/sqrt(Hz), accel 2.0e-3 m/s^2/sqrt(Hz), "
-           "random walks 2e-5 / 3e-3, constant biases N(0, 0.005 rad/s), N(0, 0.05 m/s^2) per axis; gyro bias = mean "
-           "over the static segment (as the window stage does), accelerometer bias unknown. Preintegration of the "
-           "samples here (midpoint; simulate/imu_model.py and imu/ landed on main during this "
-           "work and are not used yet). Camera 30 Hz, 0.5 px / 450 px "
-           "bearing noise. State at the window end. `bias` and `ml` use a zero-mean bias prior sigma "
-           f"{BIAS_PRIOR_SIGMA} m/s^2.", "",
-           "Targets (3 s): median speed error <= 2%, roll/pitch <= 0.3 deg, distance <= 2%; ml within 1.3x the CRB.",
+           f"{platform.processor() or platform.machine()} ({os.cpu_count()} cores shared with other jobs); load average "
+           f"{load0:.1f} at the start, {load1:.1f} at the end (runtimes are wall time, inflated by the load).", "",
+           "Flights: random_flight loops (radius 0.8-1.5 m, centripetal 0.5-2 m/s^2, fixed yaw), window start uniform "
+           "in [4, 11.5 - length] s (after take-off; 1.5 s on the ground first), 4-8 tags on the floor and walls, "
+           "every tag seen in every image (no field-of-view model). The REAL path: simulate/imu_model.simulate_imu "
+           "(200 Hz; gyro 1.7e-4 rad/s/sqrt(Hz), accel 2.0e-3 m/s^2/sqrt(Hz), random walks 2e-5 / 3e-3, initial "
+           "biases N(0, 0.005 rad/s), N(0, 0.05 m/s^2) per axis) -> window/bias (static segment detected, "
+           "gyro bias = its mean, accelerometer bias = its component along gravity) -> imu/preintegration "
+           "integrate_flight -> window/assemble single_window (camera 30 Hz on its own clock, 0.5 px / 450 px "
+           "bearing noise, t_ref = window end) -> the solver. `bias` and `ml` use a zero-mean accelerometer-bias "
+           f"prior sigma {BIAS_PRIOR_SIGMA} m/s^2; ml+gyro-bias a zero-mean residual gyro-bias prior 2e-4 rad/s.", "",
+           "Bound (3 s): hybrid Cramer-Rao bound with the IMU noise counted (cramer_rao_bound_imu: the bearings "
+           "linearized at the truth, the preintegration errors at every image time and at t_ref as Gaussian nuisance "
+           "with the covariance propagated from the white noise, both random walks and the residual gyro bias of "
+           "the static estimate (variance sigma_g^2 / T_static + walk to the window start); accelerometer bias "
+           "unknown with ml's prior; the bound is the covariance of the best linear unbiased estimator of the state "
+           "at t_ref, which includes the reference preintegration's error).", "",
+           "Targets (3 s): median speed error <= 2%, roll/pitch <= 0.3 deg, distance <= 2%; ml within 1.3x the bound.",
            ""]
     for key, res in full.items():
-        out += [f"## {key} windows, full IMU noise", ""] + table(res) + [""]
+        label = "bound (IMU noise counted)" if "crb" in res else "bound"
+        out += [f"## {key} windows, real path (simulated IMU -> window stage -> solver)", ""] + table(res, label) + [""]
     for key, res in exact.items():
-        out += [f"## {key} windows, exact IMU (bearing noise and unknown accelerometer bias only): the CRB applies",
-                ""] + table(res) + [""]
+        out += [f"## {key} windows, exact IMU (bearing noise and unknown accelerometer bias only): the bearing-only "
+                "bound applies", ""] + table(res, "CRB (bearing noise, bias unknown)") + [""]
     out += ["## Literature", "", LITERATURE + ".", "",
-            "Ours, mean scale (distance) error at the same ~2 s length: " + ", ".join(
+            "Ours, mean scale (distance) error at the same ~2 s length through the real path: " + ", ".join(
                 f"{m} {fmt(full['2s'][m]['distance_pct'], 'mean')}%" for m in METHODS if "2s" in full) +
             " (simulated room, every tag visible, 4-8 tags: a much easier setting than EuRoC's tracked corners; "
             "the numbers are not directly comparable).", ""]
@@ -181,18 +252,20 @@ def markdown(full: dict, exact: dict, args) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--trials", type=int, default=40)
     args = ap.parse_args()
     args.smoke = os.environ.get("VIFUSE_BENCH_SMOKE") == "1"
     if args.smoke:
         args.trials = min(args.trials, 2)
-    full = run(args.seed, args.trials, (3.0, 2.0), imu_noise=True, with_crb=False)
-    exact = run(args.seed + 1, args.trials, (3.0,), imu_noise=False, with_crb=True)
+    load0 = os.getloadavg()[0]
+    full = run(args.seed, args.trials, (3.0, 2.0), "pipeline", with_crb=(3.0,))
+    exact = run(args.seed + 1, args.trials, (3.0,), "exact", with_crb=(3.0,))
+    load1 = os.getloadavg()[0]
     RESULTS.mkdir(parents=True, exist_ok=True)
     stem = "single_room_smoke" if args.smoke else "single_room"
-    (RESULTS / f"{stem}.json").write_text(json.dumps({"seed": args.seed, "trials": args.trials, "full_imu_noise": full,
-                                                      "exact_imu": exact}, indent=1))
-    (RESULTS / f"{stem}.md").write_text(markdown(full, exact, args))
+    (RESULTS / f"{stem}.json").write_text(json.dumps({"seed": args.seed, "trials": args.trials, "real_path": full,
+                                                      "exact_imu": exact, "load_average": [load0, load1]}, indent=1))
+    (RESULTS / f"{stem}.md").write_text(markdown(full, exact, args, load0, load1))
     print((RESULTS / f"{stem}.md").read_text())
 
 

@@ -386,9 +386,8 @@ def pipeline_room_trial(rng: np.random.Generator, flight: Flight, agent: str, ta
     r = end.rotation[0]
     g_w = np.array([0.0, 0.0, -flight.gravity])
     i0 = int(np.searchsorted(t_imu, t_start))
-    order = np.argsort([int(s.split(":")[1]) for s in aw.window.feature_ids])  # feature_ids are sorted as strings
-    feats_b = ((tags_w - end.position[0]) @ r)[[int(aw.window.feature_ids[j].split(":")[1]) for j in range(k)]]
-    del order
+    tag_of = [int(f.split(":")[1]) for f in aw.window.feature_ids]  # the window sorts the ids as strings
+    feats_b = ((tags_w - end.position[0]) @ r)[tag_of]
     return PipelineTrial(aw.window, str(aw.diagnostics["status"]), feats_b, r.T @ end.velocity[0], r.T @ g_w,
                          samples.accel_bias[i0], samples.gyro_bias[i0], np.asarray(bias.gyro_bias),
                          np.asarray(bias.accel_bias), seg.duration_s if seg else 0.0,
