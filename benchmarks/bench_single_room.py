@@ -33,6 +33,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from numpy.typing import NDArray  # noqa: E402
+
 from vifuse_cli.geometry import roll_pitch_from_gravity  # noqa: E402
 from vifuse_cli.simulate.trajectory import random_flight  # noqa: E402
 from vifuse_cli.solvers.single_agent import SINGLE_METHODS  # noqa: E402
@@ -140,6 +142,19 @@ def crb_imu_rms(trial, flight, agent, tags, t_start) -> tuple[float, float]:
     return _rms_of_bound(crb, trial)
 
 
+GYRO_BOUND_TRIALS = 10  # trials per window length that also get the bound with the gyro bias unknown (slow)
+
+
+def gyro_bias_bound_sd(trial, flight, agent, tags, t_start) -> NDArray[np.float64]:
+    """Per-axis sd of the gyro bias from the window alone, IMU noise counted (constant b_g unknown, no prior)."""
+    w = trial.window
+    tag_of = [int(x.split(":")[1]) for x in w.feature_ids]
+    f, v, g = _truth_n(flight, agent, tags[tag_of], t_start)
+    crb = cramer_rao_bound_imu(w, f, v, g, trial.accel_bias - trial.accel_bias_subtracted, 0.0, BIAS_PRIOR_SIGMA,
+                               gyro_bias=True)
+    return np.sqrt(np.diag(crb[9:12, 9:12]))
+
+
 def run(seed: int, trials: int, lengths, mode: str, with_crb) -> dict:
     """``mode``: "pipeline" (the real path) or "exact" (exact IMU, the bearing-only bound applies)."""
     rng = np.random.default_rng(seed)
@@ -148,8 +163,9 @@ def run(seed: int, trials: int, lengths, mode: str, with_crb) -> dict:
         per = {m: [] for m in METHODS}
         crb_v, crb_d = [], []
         window_status: dict[str, int] = {}
+        gyro_sd, static_sd = [], []
         t0 = time.perf_counter()
-        for _ in range(trials):
+        for i_trial in range(trials):
             flight = random_flight(rng, n_agents=1, duration=12.0, yaw_mode="fixed")
             agent = flight.names[0]
             tags = room_tags(rng, int(rng.integers(4, 9)))
@@ -161,6 +177,9 @@ def run(seed: int, trials: int, lengths, mode: str, with_crb) -> dict:
                 trial = room_trial(rng, flight, agent, tags, t_start, length, imu_noise=False)
             for name, fn in METHODS.items():
                 per[name].append(errors(fn(trial.window), trial))
+            if mode == "pipeline" and i_trial < GYRO_BOUND_TRIALS and trial.static_duration_s > 0:
+                gyro_sd.append(gyro_bias_bound_sd(trial, flight, agent, tags, t_start))
+                static_sd.append(EUROC_NOISE.gyro_noise_density / np.sqrt(trial.static_duration_s))
             if with_crb and (length in with_crb):
                 v2, d2 = (crb_imu_rms if mode == "pipeline" else crb_rms)(trial, flight, agent, tags, t_start)
                 crb_v.append(v2)
@@ -173,6 +192,10 @@ def run(seed: int, trials: int, lengths, mode: str, with_crb) -> dict:
                     res[m]["efficiency_v"] = res[m]["rms_v"] / res["crb"]["rms_v"]
                     res[m]["efficiency_d"] = res[m]["rms_d"] / res["crb"]["rms_d"]
         res["window_status"] = window_status
+        if gyro_sd:
+            arr = np.array(gyro_sd)
+            res["gyro_bound_sd"] = {"median": float(np.median(arr)), "min": float(arr.min()), "max": float(arr.max()),
+                                    "static_sd_median": float(np.median(static_sd)), "n": len(gyro_sd)}
         res["seconds"] = time.perf_counter() - t0
         out[f"{length:g}s"] = res
     return out
@@ -205,6 +228,13 @@ def table(res: dict, crb_label: str = "CRB") -> list[str]:
         lines.append(f"\nml+gyro-bias: RMS |gyro bias estimate - true residual| {g['gyro_rms_error']:.2e} rad/s vs RMS "
                      f"|residual left by the static estimate| {g['gyro_rms_residual']:.2e} rad/s (windows with an "
                      "estimate)")
+    if "gyro_bound_sd" in res:
+        gb = res["gyro_bound_sd"]
+        lines.append(f"\ngyro bias observability ({gb['n']} windows): sd from the window alone with the IMU noise counted "
+                     f"(bound, b_g unknown) median {gb['median']:.2e} rad/s per axis (range {gb['min']:.2e} - "
+                     f"{gb['max']:.2e}) vs {gb['static_sd_median']:.2e} rad/s from the static segment: "
+                     + ("the window does not observe it better than the static estimate" if gb["median"] >=
+                        gb["static_sd_median"] else "the window improves on the static estimate"))
     codes = {m: res[m]["status_counts"] for m in METHODS if res[m].get("status_counts")}
     lines.append("\nstatus codes of the solved windows: " + "; ".join(
         f"{m} " + ", ".join(f"{k} {v}" for k, v in c.items()) for m, c in codes.items()))

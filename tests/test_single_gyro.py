@@ -74,8 +74,8 @@ def test_gyro_bias_status_from_the_posterior(scene):
     flight, agent, tags = scene
     trial = room_trial(np.random.default_rng(8), flight, agent, tags, 5.0, 3.0)
     tight = ml_method(trial.window, estimate_gyro_bias=True, gyro_bias_prior_sigma=1e-6)
-    assert tight.status.startswith("gyro_bias_unobservable: posterior sd >= "), tight.status
+    assert tight.status.startswith("gyro_bias_unobservable: sd from the window alone >= "), tight.status
     assert tight.gyro_bias is None and tight.velocity is not None
     loose = ml_method(trial.window, estimate_gyro_bias=True, gyro_bias_prior_sigma=1e-2)
     assert loose.status == "ok" and loose.gyro_bias is not None
-    assert "gyro bias posterior sd" in loose.extra["note"]
+    assert "gyro bias sd from the window alone" in loose.extra["note"]

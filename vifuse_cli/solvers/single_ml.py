@@ -38,7 +38,6 @@ from vifuse_cli.solvers.single_closed_form import (
 Array = NDArray[np.float64]
 
 GYRO_BIAS_PRIOR_SIGMA = 2e-4  # rad/s: what a 1 s static segment leaves at the EuRoC density 1.7e-4 rad/s/sqrt(Hz)
-GYRO_OBSERVABLE_RATIO = 0.7  # the window observes the gyro bias if some axis' posterior sd is below this x prior
 HUBER_K = 3.0  # Huber threshold in sigmas: Gaussian inliers are untouched, mis-associated tracks are down-weighted
 
 
@@ -375,8 +374,11 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     unknowns, first order (``C' = Exp(-H b_g) C``, Forster et al. 2017), with a zero-mean prior of
     ``gyro_bias_prior_sigma`` rad/s (None: none); started from the solution without it (the closed forms assume the
     gyro bias known, so their start is off by the bias). The posterior standard deviation says whether the window
-    observes it: when no axis is reduced below ``GYRO_OBSERVABLE_RATIO`` of the prior the status is
-    ``gyro_bias_unobservable: ...`` with the numbers (the state is the MAP estimate, ``gyro_bias`` None)."""
+    observes it: when the window alone (the Gauss-Newton information without the prior) gives a standard
+    deviation at least the prior's on every axis, the status is ``gyro_bias_unobservable: ...`` with the numbers
+    (the state is the MAP estimate, ``gyro_bias`` None). That information treats the preintegration as exact, so
+    it is optimistic: with the IMU noise counted (:func:`cramer_rao_bound_imu` with ``gyro_bias=True``) the
+    single-room 3 s windows give 1.3-2.9e-4 rad/s per axis (benchmarks/results/single_room.md)."""
     from vifuse_cli.solvers.single_agent import failed, observability_status, summarize
 
     start = time.perf_counter()
@@ -425,18 +427,20 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     status = "ok" if best.converged else (f"not_converged: {best.iterations} iterations (Levenberg-Marquardt, "
                                           f"whitened cost {best.cost:.3e})")
     gyro_note = ""
-    if estimate_gyro_bias and status == "ok":
-        i_g = 6 + 3 * estimate_accel_bias
-        sd = np.sqrt(np.maximum(np.diag(cov)[i_g:i_g + 3], 0.0))
-        if prob.gyro_prior_sigma:
-            gyro_note = (f"gyro bias posterior sd {', '.join(f'{x:.1e}' for x in sd)} rad/s, prior "
-                         f"{prob.gyro_prior_sigma:.1e}")
-            if sd.min() > GYRO_OBSERVABLE_RATIO * prob.gyro_prior_sigma:
-                span = float(np.ptp(window.imu.times)) if len(window.imu.times) else 0.0
-                status = (f"gyro_bias_unobservable: posterior sd >= {sd.min():.1e} rad/s on every axis, "
-                          f"> {GYRO_OBSERVABLE_RATIO} x the prior {prob.gyro_prior_sigma:.1e} ({span:.1f} s window: "
-                          "the bearings do not improve on the static estimate)")
-                bg = None
+    if estimate_gyro_bias and status == "ok" and prob.gyro_prior_sigma:
+        # what the window's bearings alone say about b_g: the information without the prior's rows
+        j_data = jac[:-3]
+        k_used = prob.n_feat
+        i_g = 3 * k_used + 5 + 3 * estimate_accel_bias
+        sd = np.sqrt(np.maximum(np.diag(np.linalg.pinv(j_data.T @ j_data))[i_g:i_g + 3], 0.0))
+        gyro_note = (f"gyro bias sd from the window alone {', '.join(f'{x:.1e}' for x in sd)} rad/s, prior "
+                     f"{prob.gyro_prior_sigma:.1e} (IMU taken as exact: optimistic)")
+        if sd.min() >= prob.gyro_prior_sigma:
+            span = float(np.ptp(window.imu.times)) if len(window.imu.times) else 0.0
+            status = (f"gyro_bias_unobservable: sd from the window alone >= {sd.min():.1e} rad/s on every axis, "
+                      f">= the prior {prob.gyro_prior_sigma:.1e} ({span:.1f} s window: the bearings do not improve on "
+                      "the static estimate)")
+            bg = None
     sol = Solution(status=status,
                    velocity=state[0:3], gravity=state[3:6], features=feats, accel_bias=ba, gyro_bias=bg,
                    candidate_costs=[r.cost for r in results],
@@ -513,7 +517,7 @@ def preintegration_error_covariance(times: Array, rot: Array, accel_n: Array, no
 
 def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
                          accel_bias_n: Array | None = None, gyro_bias_var: float = 0.0,
-                         bias_prior_sigma: float | None = None) -> Array:
+                         bias_prior_sigma: float | None = None, gyro_bias: bool = False) -> Array:
     """Hybrid Cramer-Rao bound of the state at t_ref [V, chi, b_a, F_k] counting the IMU noise.
 
     The bearings are ``r = J_theta theta + J_p p + n`` (whitened, linearized at the truth ``theta``: the window-start
@@ -525,11 +529,13 @@ def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Ar
     ``L = G_p K + (G_theta - G_p K J_theta) A``, with
     ``A = (J^T S^-1 J)^-1 J^T S^-1``, ``S = J_p Sigma_p J_p^T + I``, ``K = Sigma_p J_p^T S^-1``; for this linear
     Gaussian model it is the hybrid CRB. ``bias_prior_sigma`` adds the prior's rows, as ``ml`` has them.
+    ``gyro_bias``: the constant gyro bias is an unknown too (state [V, chi, b_a, b_g, F_k]); pass
+    ``gyro_bias_var = 0`` then (its random part is the parameter).
     """
     from dataclasses import replace
 
     used = np.arange(len(window.feature_ids))
-    prob = make_problem(window, used, True, False, bias_prior_sigma)
+    prob = make_problem(window, used, True, gyro_bias, bias_prior_sigma)
     prob.huber = None
     chi0 = window.gravity * gravity_n / np.linalg.norm(gravity_n)
     basis = _sphere_basis(chi0)
