@@ -92,3 +92,15 @@ def test_accelerating_window_is_solved_exactly():
         v_end = v0 + amp * (1 - np.cos(om * t_end)) / om
         np.testing.assert_allclose(sol.velocity, v_end, atol=1e-8)
         np.testing.assert_allclose(sol.gravity, chi, atol=1e-8)
+
+
+def test_degenerate_configuration_status_from_the_condition_number():
+    from vifuse_cli.solvers.single_agent import MAX_CONDITION, degenerate_status
+    from vifuse_cli.solvers.single_closed_form import LinearCandidate, LinearResult
+
+    cand = LinearCandidate(np.zeros(6), np.zeros((1, 3)))
+    assert degenerate_status(LinearResult([cand], condition_number=MAX_CONDITION / 10)) is None
+    status = degenerate_status(LinearResult([cand], condition_number=MAX_CONDITION * 30))
+    assert status.startswith("degenerate_configuration: condition number 3.00e+08 > 1e+07") and "VII-B3" in status
+    # the minimal cases' structural null direction is not a degenerate configuration
+    assert degenerate_status(LinearResult([cand, cand], null_dim=1, condition_number=1e30)) is None

@@ -15,8 +15,18 @@ features and accelerometer bias from one drone's IMU and camera over one window.
 Every ``Solution`` is at ``t_ref``: ``velocity`` = V in B, ``gravity`` = chi in B, ``features`` (K, 3) in B
 (NaN rows for features that could not be located), ``accel_bias`` when estimated. ``extra`` holds roll,
 pitch (eq. 25 / appendix D, from chi), speed |V|, distances |F_k|, every candidate, and the notes.
-Observability (section VI) is checked first: too few images for Theorem 1, constant velocity (property 8:
-no scale), no parallax, and, with the bias, no rotation; the status then gives the reason and the number.
+Statuses are ``ok`` or ``code: detail`` with the number behind it (the code is what to group by):
+
+- observability (section VI), checked first: ``no_parallax``, ``too_few_images`` (theorem 1, or property 13
+  with the bias), ``too_few_equations``, ``constant_velocity`` (property 8: no scale), ``constant_acceleration``
+  (a constant specific force in N without rotation, section VII-B3: no scale), ``bias_without_rotation``
+  (property 13);
+- from the linear system: ``null_space``, ``no_scale``, ``degenerate_configuration`` (column-scaled condition
+  number beyond ``MAX_CONDITION``: a special configuration the checks did not name), ``ambiguous`` (two
+  candidates the bearings do not separate; the estimate is the better one);
+- ``ml``: ``not_converged``, ``gyro_bias_unobservable`` (with the gyro-bias option).
+
+Batched: :func:`vifuse_cli.solvers.single_batch.solve_batch` (closed-form and constrained on many windows).
 """
 
 from __future__ import annotations

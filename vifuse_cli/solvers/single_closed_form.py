@@ -35,6 +35,12 @@ Schur complement), leaving an m x m system in ``y`` (m = 6 or 9): ``N y = n`` wi
   solution shrinks the scale (DESIGN.md, "Pitfalls"); ``reweight`` passes re-solve with weights
   ``1 / (sigma_j lambda_j)^2`` from the previous depths, making each residual an angle, times a Huber
   (3 sigma) IRLS weight on the previous bearing angles. ``reweight=0`` is the paper's plain system.
+
+Two computations of the same estimator: the fast path (:func:`normal_equations`: every block of the normal
+equations is a time moment ``sum_j w_j t_j^p (term)_j`` of per-bearing terms, one Cholesky factorization of the
+equilibrated (3K + m) matrix per pass, ``|chi| = g`` from the trailing 3x3 block of that factor and a few
+Newton steps on its eigen-decomposition) and the QR/SVD path (:func:`reduce_system`), used for the minimal
+cases and whenever the normal equations are too ill-conditioned (``FAST_RCOND``).
 """
 
 from __future__ import annotations
@@ -117,6 +123,11 @@ class SingleSystem:
     dropped: list[int] = field(default_factory=list)  # features without two distinct bearings
     max_spread2: float = 0.0  # largest squared sine of the angle between a bearing and its feature's first one
     _blocks: object = field(default=None, repr=False)  # cached per-window terms of the fast path
+
+    def __post_init__(self) -> None:
+        self.sigma_safe = np.where(self.sigma > 0, self.sigma, 1.0)  # 1 for exact bearings (unweighted)
+        self.any_noise = bool(np.any(self.sigma > 0))
+        self.time_design = np.column_stack([self.times, 0.5 * self.times * self.times])  # [t, t^2/2] (n, 2)
 
     @property
     def m(self) -> int:
@@ -346,7 +357,7 @@ FAST_RCOND = 1e-8  # reciprocal condition (1-norm estimate) of the scaled normal
 def _cholesky_scaled(a: Array, lead: int | None = None) -> tuple[Array, Array, float] | None:
     """(lower Cholesky factor of ``S A S``, ``S = diag(1/sqrt(diag A))``, reciprocal condition of its leading
     ``lead`` block (all by default; 1-norm estimate)), None if not positive definite."""
-    d = np.diag(a)
+    d = a.diagonal()
     if not d.min() > 0:
         return None
     s = 1.0 / np.sqrt(d)
@@ -426,14 +437,12 @@ def solve_constrained_fast(sys: SingleSystem, weights: Array, gravity: float, bi
 
 def ray_geometry(sys: SingleSystem, features: Array, y: Array) -> tuple[Array, Array]:
     """(depths ``lambda_j``, bearing angles) of the predicted rays ``F_k + D_j y - r_j`` against ``mu_j``."""
-    t = sys.times
-    p = features[sys.feature_slot] - sys.known
-    p -= t[:, None] * y[0:3] + (0.5 * t * t)[:, None] * y[3:6]
+    p = features[sys.feature_slot] - sys.known - sys.time_design @ y[0:6].reshape(2, 3)
     if sys.with_bias:
         p += sys.design[:, :, 6:9] @ y[6:9]
-    lam = (p * sys.mu).sum(axis=1)
+    lam = np.einsum("ni,ni->n", p, sys.mu)
     perp = p - lam[:, None] * sys.mu
-    return lam, np.arctan2(np.sqrt((perp * perp).sum(axis=1)), lam)
+    return lam, np.arctan2(np.sqrt(np.einsum("ni,ni->n", perp, perp)), lam)
 
 
 def depths(sys: SingleSystem, features: Array, y: Array) -> Array:
@@ -457,13 +466,16 @@ def depth_weights(sys: SingleSystem, lam: Array | None, angles: Array | None = N
     IRLS weight ``huber_k sigma / |angle|``: a mis-associated short track otherwise pulls its feature close,
     which raises its depth weight (a feedback the unweighted system does not have). Skipped for exact bearings.
     """
-    sig = np.where(sys.sigma > 0, sys.sigma, 1.0)
+    sig = sys.sigma_safe
     if lam is None:
         return 1.0 / (sig * sig)
-    floor = max(0.05 * float(np.median(np.abs(lam))), 1e-2)
-    lam_c = np.maximum(np.abs(lam), floor)
+    abs_lam = np.abs(lam)
+    n = len(abs_lam)
+    part = np.partition(abs_lam, [(n - 1) // 2, n // 2])  # the median, as np.median
+    floor = max(0.025 * float(part[(n - 1) // 2] + part[n // 2]), 1e-2)
+    lam_c = np.maximum(abs_lam, floor)
     w = 1.0 / (sig * lam_c) ** 2
-    if angles is not None and huber_k and np.any(sys.sigma > 0):
+    if angles is not None and huber_k and sys.any_noise:
         z = np.abs(angles) / sig
         w = w * np.where(z > huber_k, huber_k / np.maximum(z, 1e-300), 1.0)
     return w

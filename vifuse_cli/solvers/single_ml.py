@@ -379,7 +379,7 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     (the state is the MAP estimate, ``gyro_bias`` None). That information treats the preintegration as exact, so
     it is optimistic: with the IMU noise counted (:func:`cramer_rao_bound_imu` with ``gyro_bias=True``) the
     single-room 3 s windows give 1.3-2.9e-4 rad/s per axis (benchmarks/results/single_room.md)."""
-    from vifuse_cli.solvers.single_agent import failed, observability_status, summarize
+    from vifuse_cli.solvers.single_agent import degenerate_status, failed, observability_status, summarize
 
     start = time.perf_counter()
     sys = build_system(window, with_bias=estimate_accel_bias)
@@ -394,6 +394,9 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     lin = solve_linear(sys, window.gravity, constrain_gravity=True, bias_prior_sigma=bias_prior_sigma)
     if not lin.candidates:
         return failed(window, lin.status, start)
+    degenerate = degenerate_status(lin)
+    if degenerate:
+        return failed(window, degenerate, start)
     prob = make_problem(window, sys.used_features, estimate_accel_bias, False, bias_prior_sigma)
     prob.huber = huber
     results = []
