@@ -29,7 +29,7 @@ def noisy():
     rng = np.random.default_rng(21)
     flight = random_flight(rng, n_agents=1, duration=12.0)
     tags = room_tags(rng, 5)
-    trial = room_trial(np.random.default_rng(3), flight, flight.names[0], tags, 5.0, 3.0,
+    trial = room_trial(np.random.default_rng(3), flight, flight.names[0], tags, 5.0, 3.0, camera_rate=10.0,
                        sigma_bearing=np.radians(0.3), camera_centre=np.array([0.05, 0.01, -0.02]))
     return with_exact_integrals(trial.window, flight, round(trial.window.t_start_ns * 1e-9, 6))
 

@@ -79,3 +79,66 @@ def test_gyro_bias_status_from_the_posterior(scene):
     loose = ml_method(trial.window, estimate_gyro_bias=True, gyro_bias_prior_sigma=1e-2)
     assert loose.status == "ok" and loose.gyro_bias is not None
     assert "gyro bias sd from the window alone" in loose.extra["note"]
+
+
+def test_preintegration_error_covariance_against_monte_carlo():
+    """The Gauss-Markov propagation of the preintegration errors against the actual preintegrator fed noisy samples
+    (white gyro and accelerometer noise, both random walks, a constant gyro-bias error): empirical covariance of
+    (phi, dvel, dbeta) at two times, within the Monte Carlo error."""
+    from vifuse_cli.geometry import so3_log
+    from vifuse_cli.solvers.problem import ImuNoiseParams
+    from vifuse_cli.solvers.single_ml import preintegration_error_covariance
+    from vifuse_cli.solvers.single_simulation import preintegrate_samples
+
+    rate, n = 200.0, 101
+    dt = 1.0 / rate
+    noise = ImuNoiseParams(1e-2, 2e-3, 5e-2, 5e-2, rate)  # large, so the errors dominate the round-off
+    bg_var = (3e-3) ** 2
+    omega = np.tile([0.3, -0.5, 0.8], (n, 1))
+    force = np.tile([0.5, 0.2, 9.81], (n, 1))
+    truth = preintegrate_samples(dt, omega, force, midpoint=False)
+    probe = [50, 100]
+    rng = np.random.default_rng(0)
+    runs = 600
+    errs = np.empty((runs, 9 * len(probe)))
+    for r in range(runs):
+        wg = np.cumsum(rng.normal(0, noise.gyro_random_walk * np.sqrt(dt), (n, 3)), axis=0)
+        wa = np.cumsum(rng.normal(0, noise.accel_random_walk * np.sqrt(dt), (n, 3)), axis=0)
+        white_g = rng.normal(0, noise.gyro_noise_density / np.sqrt(dt), (n, 3))
+        gyro = omega + rng.normal(0, np.sqrt(bg_var), 3) + wg - wg[0] + white_g
+        acc = force + wa - wa[0] + rng.normal(0, noise.accel_noise_density / np.sqrt(dt), (n, 3))
+        meas = preintegrate_samples(dt, gyro, acc, midpoint=False)
+        for i, k in enumerate(probe):
+            phi = so3_log(meas.rot[k] @ truth.rot[k].T)
+            errs[r, 9 * i:9 * i + 9] = np.concatenate([phi, meas.vel[k] - truth.vel[k], meas.beta[k] - truth.beta[k]])
+    emp = np.cov(errs.T)
+    a_n = np.einsum("nij,nj->ni", truth.rot, force)
+    # on the grid of every sample time (C and a at each grid time; the chain holds the previous one over an interval)
+    grid = truth.times[1:]
+    cov = preintegration_error_covariance(grid, truth.rot[1:], a_n[1:], noise, bg_var)
+    pick = np.concatenate([9 * (k - 1) + np.arange(9) for k in probe])
+    model = cov[np.ix_(pick, pick)]
+    sd = np.sqrt(np.diag(model))
+    np.testing.assert_allclose(np.sqrt(np.diag(emp)), sd, rtol=0.12)
+    corr_model = model / np.outer(sd, sd)
+    corr_emp = emp / np.outer(sd, sd)
+    assert np.abs(corr_model - corr_emp).max() < 0.15  # ~3.5 / sqrt(runs)
+
+
+def test_imu_bound_reduces_to_the_bearing_only_bound_and_grows_with_imu_noise(scene):
+    from vifuse_cli.solvers.problem import ImuNoiseParams
+    from vifuse_cli.solvers.single_ml import cramer_rao_bound, cramer_rao_bound_imu
+
+    flight, agent, tags = scene
+    t0 = 5.0
+    trial = room_trial(np.random.default_rng(9), flight, agent, tags, t0, 2.0, imu_noise=False)
+    w = trial.window
+    st = flight.state(np.array([round(w.t_start_ns * 1e-9, 9)]))[agent]
+    r = st.rotation[0]
+    truth = ((tags - st.position[0]) @ r, r.T @ st.velocity[0], r.T @ np.array([0.0, 0.0, -flight.gravity]))
+    quiet = replace(w, noise=ImuNoiseParams(0.0, 0.0, 0.0, 0.0, 200.0))
+    ref = cramer_rao_bound(quiet, *truth, accel_bias=True, bias_prior_sigma=0.1)
+    hyb = cramer_rao_bound_imu(quiet, *truth, None, 0.0, 0.1)
+    np.testing.assert_allclose(hyb, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max())
+    noisy = cramer_rao_bound_imu(w, *truth, None, (1e-4) ** 2, 0.1)
+    assert np.all(np.diag(noisy) >= np.diag(ref) * (1 - 1e-9)) and np.trace(noisy[:3, :3]) > 1.2 * np.trace(ref[:3, :3])

@@ -546,29 +546,27 @@ def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Ar
     theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), ba, np.zeros(3))
     _, j_theta = residual_and_jacobian(prob, theta, chi0, basis)
     n_b = len(prob.times)
-    # the grid: image times and t_ref
+    # the grid: the image times and t_ref, sorted, without duplicates (t_ref may be an image time)
     img_t, inverse = np.unique(prob.times, return_inverse=True)
     t_ref = float(window.reference.times[0])
-    grid = np.concatenate([img_t, [t_ref]])
-    order = np.argsort(grid, kind="stable")
-    first = np.searchsorted(prob.times, img_t)
-    rot_grid = np.concatenate([prob.rot[first], window.reference.rot_1[:1]])
-    vel_grid = np.concatenate([window.imu.vel_1[np.searchsorted(window.imu.times, img_t)], window.reference.vel_1[:1]])
+    grid = np.unique(np.concatenate([img_t, [t_ref]]))
+    img_pos = np.searchsorted(grid, img_t)
+    ref_pos = int(np.searchsorted(grid, t_ref))
+    rot_grid = np.empty((len(grid), 3, 3))
+    vel_grid = np.empty((len(grid), 3))
+    rot_grid[ref_pos], vel_grid[ref_pos] = window.reference.rot_1[0], window.reference.vel_1[0]
+    rot_grid[img_pos] = prob.rot[np.searchsorted(prob.times, img_t)]
+    vel_grid[img_pos] = window.imu.vel_1[np.searchsorted(window.imu.times, img_t)]
     # specific force in N by differentiating the preintegrated velocity on the grid (smooth flight)
-    gs = grid[order]
-    acc_sorted = np.gradient(vel_grid[order], gs, axis=0, edge_order=1) if len(gs) > 1 else np.zeros((1, 3))
-    sigma_p_sorted = preintegration_error_covariance(gs, rot_grid[order], acc_sorted, window.noise, gyro_bias_var)
-    pos = np.empty(len(grid), dtype=np.int64)
-    pos[order] = np.arange(len(grid))
-    idx = (9 * pos[:, None] + np.arange(9)[None, :]).ravel()
-    sigma_p = sigma_p_sorted[np.ix_(idx, idx)]  # in grid order: images then t_ref
+    acc = np.gradient(vel_grid, grid, axis=0, edge_order=1) if len(grid) > 1 else np.zeros((1, 3))
+    sigma_p = preintegration_error_covariance(grid, rot_grid, acc, window.noise, gyro_bias_var)
     # J_p: bearing residuals against phi (left rotation error) and dbeta at their image (central differences)
     eps = 1e-7
     n_p = 9 * len(grid)
     j_p = np.zeros((j_theta.shape[0], n_p))
     feats, vel, chi, ba_, bg = _unpack(prob, theta, chi0, basis)
     for c in range(6):
-        cols = 9 * inverse + (c if c < 3 else 3 + c)  # phi: 0..2, dbeta: 6..8
+        cols = 9 * img_pos[inverse] + (c if c < 3 else 3 + c)  # phi: 0..2, dbeta: 6..8
         outs = []
         for sgn in (1.0, -1.0):
             d = np.zeros(3)
@@ -604,7 +602,7 @@ def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Ar
             else:
                 ref = replace(ref0, beta_1=ref0.beta_1 + d)
             outs.append(reference_state(replace(window, reference=ref), prob, feats, vel, chi, ba_, bg))
-        g_p[:, 9 * (len(grid) - 1) + c] = (outs[0] - outs[1]) / (2 * eps)
+        g_p[:, 9 * ref_pos + c] = (outs[0] - outs[1]) / (2 * eps)
     s_e = j_p @ sigma_p @ j_p.T + np.eye(j_p.shape[0])
     from scipy.linalg import cho_factor, cho_solve
 
