@@ -364,6 +364,51 @@ def cramer_rao_bound(window: SingleWindow, features_n: Array, velocity_n: Array,
     return _map_covariance(window, prob, theta, chi0, basis, jac)
 
 
+GYRO_SD_MAX_BEARINGS = 240  # bearings kept (whole images) for the gyro-bias observability bound in ml
+
+
+def thin_window(window: SingleWindow, max_bearings: int) -> SingleWindow:
+    """The window with every k-th image only (the first and last kept), at most about ``max_bearings`` bearings."""
+    from dataclasses import replace
+
+    times = np.asarray(window.imu.times)
+    step = int(np.ceil(len(times) / max(max_bearings, 1)))
+    if step <= 1:
+        return window
+    uniq = np.unique(times)
+    keep_t = np.union1d(uniq[::step], uniq[-1:])
+    keep = np.isin(times, keep_t)
+    imu = window.imu
+
+    def sub(x):
+        return None if x is None else np.asarray(x)[keep]
+
+    pre = replace(imu, times=times[keep], rot_1=sub(imu.rot_1), vel_1=sub(imu.vel_1), beta_1=sub(imu.beta_1),
+                  rot_int_1=sub(imu.rot_int_1), rot_dint_1=sub(imu.rot_dint_1))
+    return replace(window, imu=pre, bearings=np.asarray(window.bearings)[keep], sigma_rad=np.asarray(window.sigma_rad)[keep],
+                   feature_index=np.asarray(window.feature_index)[keep])
+
+
+def _gyro_bias_window_sd(window: SingleWindow, prob: MlProblem, jac: Array, best: MlResult, accel_bias: bool,
+                         bias_prior_sigma: float | None, all_features: bool) -> tuple[Array, str]:
+    """Per-axis sd of the gyro bias from the window alone: with the IMU noise counted (:func:`cramer_rao_bound_imu`
+    at the estimate, on every k-th image so it stays cheap: fewer images give a larger sd) when every feature is
+    used and the accelerometer bias is estimated, else from ml's information (IMU taken as exact: optimistic)."""
+    if all_features and accel_bias:
+        try:
+            thin = thin_window(window, GYRO_SD_MAX_BEARINGS)
+            crb = cramer_rao_bound_imu(thin, best.features_n, best.velocity_n, best.gravity_n, best.accel_bias, 0.0,
+                                       bias_prior_sigma, gyro_bias=True)
+            n_img = len(np.unique(thin.imu.times))
+            return np.sqrt(np.maximum(np.diag(crb)[9:12], 0.0)), f"IMU noise counted, {n_img} images"
+        except (np.linalg.LinAlgError, ValueError):
+            pass
+    j_data = jac[:-3]  # without the gyro prior's rows
+    i_g = 3 * prob.n_feat + 5 + 3 * accel_bias
+    sd = np.sqrt(np.maximum(np.diag(np.linalg.pinv(j_data.T @ j_data))[i_g:i_g + 3], 0.0))
+    return sd, "IMU taken as exact: optimistic"
+
+
 def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool = False,
               max_iterations: int = 50, bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA,
               huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA) -> Solution:
@@ -374,11 +419,9 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     unknowns, first order (``C' = Exp(-H b_g) C``, Forster et al. 2017), with a zero-mean prior of
     ``gyro_bias_prior_sigma`` rad/s (None: none); started from the solution without it (the closed forms assume the
     gyro bias known, so their start is off by the bias). The posterior standard deviation says whether the window
-    observes it: when the window alone (the Gauss-Newton information without the prior) gives a standard
-    deviation at least the prior's on every axis, the status is ``gyro_bias_unobservable: ...`` with the numbers
-    (the state is the MAP estimate, ``gyro_bias`` None). That information treats the preintegration as exact, so
-    it is optimistic: with the IMU noise counted (:func:`cramer_rao_bound_imu` with ``gyro_bias=True``) the
-    single-room 3 s windows give 1.3-2.9e-4 rad/s per axis (benchmarks/results/single_room.md)."""
+    observes it: when the window alone gives a standard deviation at least the prior's on every axis (with the
+    IMU noise counted: :func:`_gyro_bias_window_sd`), the status is ``gyro_bias_unobservable: ...`` with the
+    numbers (the state is the MAP estimate, ``gyro_bias`` None)."""
     from vifuse_cli.solvers.single_agent import degenerate_status, failed, observability_status, summarize
 
     start = time.perf_counter()
@@ -431,18 +474,15 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
                                           f"whitened cost {best.cost:.3e})")
     gyro_note = ""
     if estimate_gyro_bias and status == "ok" and prob.gyro_prior_sigma:
-        # what the window's bearings alone say about b_g: the information without the prior's rows
-        j_data = jac[:-3]
-        k_used = prob.n_feat
-        i_g = 3 * k_used + 5 + 3 * estimate_accel_bias
-        sd = np.sqrt(np.maximum(np.diag(np.linalg.pinv(j_data.T @ j_data))[i_g:i_g + 3], 0.0))
-        gyro_note = (f"gyro bias sd from the window alone {', '.join(f'{x:.1e}' for x in sd)} rad/s, prior "
-                     f"{prob.gyro_prior_sigma:.1e} (IMU taken as exact: optimistic)")
+        sd, how = _gyro_bias_window_sd(window, prob, jac, best, estimate_accel_bias, bias_prior_sigma,
+                                       len(sys.dropped) == 0)
+        gyro_note = (f"gyro bias sd from the window alone {', '.join(f'{x:.1e}' for x in sd)} rad/s ({how}), "
+                     f"prior {prob.gyro_prior_sigma:.1e}")
         if sd.min() >= prob.gyro_prior_sigma:
             span = float(np.ptp(window.imu.times)) if len(window.imu.times) else 0.0
-            status = (f"gyro_bias_unobservable: sd from the window alone >= {sd.min():.1e} rad/s on every axis, "
-                      f">= the prior {prob.gyro_prior_sigma:.1e} ({span:.1f} s window: the bearings do not improve on "
-                      "the static estimate)")
+            status = (f"gyro_bias_unobservable: sd from the window alone >= {sd.min():.1e} rad/s on every axis "
+                      f"({how}), >= the prior {prob.gyro_prior_sigma:.1e} ({span:.1f} s window: the bearings do not "
+                      "improve on the static estimate)")
             bg = None
     sol = Solution(status=status,
                    velocity=state[0:3], gravity=state[3:6], features=feats, accel_bias=ba, gyro_bias=bg,
