@@ -235,16 +235,24 @@ def _solve_flat(f: _Flat, constrain: bool, reweight: int) -> dict:
     gather = np.where(slot < counts[:, None], order[np.minimum(fstart[:, None] + slot, n - 1)], n)  # (Kg, L)
     terms_g = np.concatenate([terms, np.zeros((1, 12))])[gather]  # (Kg, L, 12)
     powers_g = np.concatenate([powers, np.zeros((1, 5))])[gather].transpose(0, 2, 1).copy()  # (Kg, 5, L)
-    sig = np.where(f.sigma > 0, f.sigma, 1.0)
+    # everything per bearing from here on in the same (Kg, L) layout: no per-pass gathers over all bearings
+    valid = gather < n
+    pad = np.concatenate
+    r_g = pad([r, np.zeros((1, 3))])[gather]
+    mu_g = pad([mu, np.zeros((1, 3))])[gather]
+    t_g = pad([t, [0.0]])[gather]
+    th_g = 0.5 * t_g * t_g
+    sig_g = pad([np.where(f.sigma > 0, f.sigma, 1.0), [1.0]])[gather]
     noisy = np.bincount(f.win, weights=f.sigma > 0, minlength=b) > 0
-    weights = 1.0 / (sig * sig)
+    noisy_f = noisy[f.fwin][:, None]
+    weights_g = valid / (sig_g * sig_g)
+    uniform = bool(valid.all())
     ok = np.ones(b, dtype=bool)
     groups = [(k, np.flatnonzero(f.k_w == k)) for k in np.unique(f.k_w)]
     y = np.zeros((b, 6))
     feats = np.zeros((f.kg, 3))
     for p in range(reweight + 1):
-        w_g = np.concatenate([weights, [0.0]])[gather]  # (Kg, L)
-        mom_f = np.matmul(powers_g * w_g[:, None, :], terms_g)  # (Kg, 5, 12)
+        mom_f = np.matmul(powers_g * weights_g[:, None, :], terms_g)  # (Kg, 5, 12)
         tot = np.add.reduceat(mom_f.reshape(f.kg, 60), f.foff, axis=0).reshape(b, 5, 12).transpose(1, 0, 2)
         mom = mom_f.transpose(1, 0, 2)  # (5, Kg, 12)
         for k, wi in groups:
@@ -252,19 +260,29 @@ def _solve_flat(f: _Flat, constrain: bool, reweight: int) -> dict:
             y[wi] = yk
             feats[f.foff[wi][:, None] + np.arange(k)[None, :]] = fk
             ok[wi] &= okk
-        pos = feats[f.gf] - r - t[:, None] * y[f.win, 0:3] - (0.5 * t * t)[:, None] * y[f.win, 3:6]
-        lam = np.einsum("ni,ni->n", pos, mu)
-        perp = pos - lam[:, None] * mu
-        ang = np.arctan2(np.sqrt(np.einsum("ni,ni->n", perp, perp)), lam)
+        y_f = y[f.fwin]  # (Kg, 6)
+        pos = (feats[:, None, :] - r_g - t_g[:, :, None] * y_f[:, None, 0:3] - th_g[:, :, None] * y_f[:, None, 3:6])
+        lam = np.einsum("klj,klj->kl", pos, mu_g)
+        perp = pos - lam[:, :, None] * mu_g
+        ang = np.arctan2(np.sqrt(np.einsum("klj,klj->kl", perp, perp)), lam)
         if p == reweight:
             break
-        floor = np.maximum(0.05 * _segment_median(np.abs(lam), f.win, b), 1e-2)
-        lam_c = np.maximum(np.abs(lam), floor[f.win])
-        weights = 1.0 / (sig * lam_c) ** 2
-        z = np.abs(ang) / sig
+        abs_lam = np.abs(lam)
+        if uniform:
+            med = np.empty(b)
+            for k, wi in groups:
+                rows = f.foff[wi][:, None] + np.arange(k)[None, :]
+                med[wi] = np.median(abs_lam[rows].reshape(len(wi), -1), axis=1)
+        else:
+            med = _segment_median(abs_lam[valid], np.broadcast_to(f.fwin[:, None], valid.shape)[valid], b)
+        floor = np.maximum(0.05 * med, 1e-2)
+        lam_c = np.maximum(abs_lam, floor[f.fwin][:, None])
+        weights_g = valid / (sig_g * lam_c) ** 2
+        z = np.abs(ang) / sig_g
         hub = np.where(z > HUBER_K, HUBER_K / np.maximum(z, 1e-300), 1.0)
-        weights = np.where(noisy[f.win], weights * hub, weights)
-    cost = np.bincount(f.win, weights=ang * ang, minlength=b)
+        weights_g = np.where(noisy_f, weights_g * hub, weights_g)
+    ang = np.where(valid, ang, 0.0)
+    cost = np.add.reduceat(np.einsum("kl,kl->k", ang, ang), f.foff)
     # state at t_ref (B): V = C^T (V_A + chi t + vel), chi_B = C^T chi, F_B = (F - disp) C
     tr = f.ref_t[:, None]
     v_n = y[:, 0:3] + y[:, 3:6] * tr + f.ref_vel
