@@ -37,6 +37,7 @@ from vifuse_cli.solvers.single_closed_form import (
 
 Array = NDArray[np.float64]
 
+GYRO_BIAS_PRIOR_SIGMA = 2e-4  # rad/s: what a 1 s static segment leaves at the EuRoC density 1.7e-4 rad/s/sqrt(Hz)
 HUBER_K = 3.0  # Huber threshold in sigmas: Gaussian inliers are untouched, mis-associated tracks are down-weighted
 
 
@@ -94,6 +95,7 @@ class MlProblem:
     bias_prior_sigma: float | None = None  # zero-mean prior on b_a (residual b_a / sigma_b)
     whitened: bool = True  # residuals in sigmas (False: exact bearings, residuals in rad)
     huber: float | None = HUBER_K  # robust loss on each bearing's whitened 2-D residual (None: least squares)
+    gyro_prior_sigma: float | None = None  # zero-mean prior on the residual gyro bias (residual b_g / sigma)
 
     @property
     def n_params(self) -> int:
@@ -125,11 +127,13 @@ def _rays(prob: MlProblem, feats: Array, vel: Array, chi: Array, ba: Array, bg: 
     return np.einsum("nji,nj->ni", rot, p), rot
 
 
-def _residual(prob: MlProblem, q: Array, ba: Array) -> Array:
+def _residual(prob: MlProblem, q: Array, ba: Array, bg: Array | None = None) -> Array:
     u = q / np.linalg.norm(q, axis=1, keepdims=True)
     res = (np.einsum("nij,nj->ni", prob.basis, u) * prob.inv_sigma[:, None]).ravel()
     if prob.use_accel_bias and prob.bias_prior_sigma:
         res = np.concatenate([res, ba / prob.bias_prior_sigma])
+    if prob.use_gyro_bias and prob.gyro_prior_sigma and bg is not None:
+        res = np.concatenate([res, bg / prob.gyro_prior_sigma])
     return res
 
 
@@ -137,7 +141,7 @@ def residual_and_jacobian(prob: MlProblem, theta: Array, chi0: Array, basis: Arr
     """Whitened bearing residuals (2n,) and their Jacobian (2n, p) at ``theta`` (tangent chart at chi0)."""
     feats, vel, chi, ba, bg = _unpack(prob, theta, chi0, basis)
     q, rot = _rays(prob, feats, vel, chi, ba, bg)
-    res = _residual(prob, q, ba)
+    res = _residual(prob, q, ba, bg)
     nq = np.linalg.norm(q, axis=1)
     u = q / nq[:, None]
     proj = (np.eye(3)[None] - u[:, :, None] * u[:, None, :]) / nq[:, None, None]
@@ -178,9 +182,14 @@ def residual_and_jacobian(prob: MlProblem, theta: Array, chi0: Array, basis: Arr
         res = res.copy()
         res[:2 * n] *= f2
         jac *= f2[:, None]
-    if len(res) > 2 * n:
+    if prob.use_accel_bias and prob.bias_prior_sigma:
         prior = np.zeros((3, jac.shape[1]))
         prior[:, 3 * k + 5: 3 * k + 8] = np.eye(3) / prob.bias_prior_sigma
+        jac = np.vstack([jac, prior])
+    if prob.use_gyro_bias and prob.gyro_prior_sigma:
+        prior = np.zeros((3, jac.shape[1]))
+        j0 = 3 * k + 5 + 3 * prob.use_accel_bias
+        prior[:, j0: j0 + 3] = np.eye(3) / prob.gyro_prior_sigma
         jac = np.vstack([jac, prior])
     return res, jac
 
@@ -355,12 +364,65 @@ def cramer_rao_bound(window: SingleWindow, features_n: Array, velocity_n: Array,
     return _map_covariance(window, prob, theta, chi0, basis, jac)
 
 
+GYRO_SD_MAX_BEARINGS = 240  # bearings kept (whole images) for the gyro-bias observability bound in ml
+
+
+def thin_window(window: SingleWindow, max_bearings: int) -> SingleWindow:
+    """The window with every k-th image only (the first and last kept), at most about ``max_bearings`` bearings."""
+    from dataclasses import replace
+
+    times = np.asarray(window.imu.times)
+    step = int(np.ceil(len(times) / max(max_bearings, 1)))
+    if step <= 1:
+        return window
+    uniq = np.unique(times)
+    keep_t = np.union1d(uniq[::step], uniq[-1:])
+    keep = np.isin(times, keep_t)
+    imu = window.imu
+
+    def sub(x):
+        return None if x is None else np.asarray(x)[keep]
+
+    pre = replace(imu, times=times[keep], rot_1=sub(imu.rot_1), vel_1=sub(imu.vel_1), beta_1=sub(imu.beta_1),
+                  rot_int_1=sub(imu.rot_int_1), rot_dint_1=sub(imu.rot_dint_1))
+    return replace(window, imu=pre, bearings=np.asarray(window.bearings)[keep], sigma_rad=np.asarray(window.sigma_rad)[keep],
+                   feature_index=np.asarray(window.feature_index)[keep])
+
+
+def _gyro_bias_window_sd(window: SingleWindow, prob: MlProblem, jac: Array, best: MlResult, accel_bias: bool,
+                         bias_prior_sigma: float | None, all_features: bool) -> tuple[Array, str]:
+    """Per-axis sd of the gyro bias from the window alone: with the IMU noise counted (:func:`cramer_rao_bound_imu`
+    at the estimate, on every k-th image so it stays cheap: fewer images give a larger sd) when every feature is
+    used and the accelerometer bias is estimated, else from ml's information (IMU taken as exact: optimistic)."""
+    if all_features and accel_bias:
+        try:
+            thin = thin_window(window, GYRO_SD_MAX_BEARINGS)
+            crb = cramer_rao_bound_imu(thin, best.features_n, best.velocity_n, best.gravity_n, best.accel_bias, 0.0,
+                                       bias_prior_sigma, gyro_bias=True)
+            n_img = len(np.unique(thin.imu.times))
+            return np.sqrt(np.maximum(np.diag(crb)[9:12], 0.0)), f"IMU noise counted, {n_img} images"
+        except (np.linalg.LinAlgError, ValueError):
+            pass
+    j_data = jac[:-3]  # without the gyro prior's rows
+    i_g = 3 * prob.n_feat + 5 + 3 * accel_bias
+    sd = np.sqrt(np.maximum(np.diag(np.linalg.pinv(j_data.T @ j_data))[i_g:i_g + 3], 0.0))
+    return sd, "IMU taken as exact: optimistic"
+
+
 def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool = False,
               max_iterations: int = 50, bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA,
-              huber: float | None = HUBER_K) -> Solution:
+              huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA) -> Solution:
     """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
-    refine by Levenberg-Marquardt, report the state at t_ref with its covariance."""
-    from vifuse_cli.solvers.single_agent import failed, observability_status, summarize
+    refine by Levenberg-Marquardt, report the state at t_ref with its covariance.
+
+    ``estimate_gyro_bias``: the residual gyro bias (what the window stage's static estimate left) as three more
+    unknowns, first order (``C' = Exp(-H b_g) C``, Forster et al. 2017), with a zero-mean prior of
+    ``gyro_bias_prior_sigma`` rad/s (None: none); started from the solution without it (the closed forms assume the
+    gyro bias known, so their start is off by the bias). The posterior standard deviation says whether the window
+    observes it: when the window alone gives a standard deviation at least the prior's on every axis (with the
+    IMU noise counted: :func:`_gyro_bias_window_sd`), the status is ``gyro_bias_unobservable: ...`` with the
+    numbers (the state is the MAP estimate, ``gyro_bias`` None)."""
+    from vifuse_cli.solvers.single_agent import degenerate_status, failed, observability_status, summarize
 
     start = time.perf_counter()
     sys = build_system(window, with_bias=estimate_accel_bias)
@@ -375,7 +437,10 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     lin = solve_linear(sys, window.gravity, constrain_gravity=True, bias_prior_sigma=bias_prior_sigma)
     if not lin.candidates:
         return failed(window, lin.status, start)
-    prob = make_problem(window, sys.used_features, estimate_accel_bias, estimate_gyro_bias, bias_prior_sigma)
+    degenerate = degenerate_status(lin)
+    if degenerate:
+        return failed(window, degenerate, start)
+    prob = make_problem(window, sys.used_features, estimate_accel_bias, False, bias_prior_sigma)
     prob.huber = huber
     results = []
     for cand in lin.candidates:
@@ -383,6 +448,14 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
         results.append(refine(prob, cand.features, cand.y[0:3], cand.y[3:6], ba0, None, max_iterations))
     results.sort(key=lambda r: r.cost)
     best = results[0]
+    iterations = best.iterations
+    if estimate_gyro_bias:  # second stage from the converged state without it
+        prob = make_problem(window, sys.used_features, estimate_accel_bias, True, bias_prior_sigma)
+        prob.huber, prob.gyro_prior_sigma = huber, (gyro_bias_prior_sigma if prob.whitened else None)
+        results = [refine(prob, best.features_n, best.velocity_n, best.gravity_n,
+                          best.accel_bias if estimate_accel_bias else None, None, max_iterations)] + results
+        best = results[0]
+        iterations += best.iterations
     theta = _theta_from(prob, best.features_n, best.velocity_n, best.accel_bias, best.gyro_bias)
     state = reference_state(window, prob, best.features_n, best.velocity_n, best.gravity_n, best.accel_bias,
                             best.gyro_bias)
@@ -397,7 +470,21 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     feats = np.full((len(window.feature_ids), 3), np.nan)
     feats[sys.used_features] = state[i:].reshape(-1, 3)
     n = len(prob.times)
-    sol = Solution(status="ok" if best.converged else f"not converged after {best.iterations} iterations",
+    status = "ok" if best.converged else (f"not_converged: {best.iterations} iterations (Levenberg-Marquardt, "
+                                          f"whitened cost {best.cost:.3e})")
+    gyro_note = ""
+    if estimate_gyro_bias and status == "ok" and prob.gyro_prior_sigma:
+        sd, how = _gyro_bias_window_sd(window, prob, jac, best, estimate_accel_bias, bias_prior_sigma,
+                                       len(sys.dropped) == 0)
+        gyro_note = (f"gyro bias sd from the window alone {', '.join(f'{x:.1e}' for x in sd)} rad/s ({how}), "
+                     f"prior {prob.gyro_prior_sigma:.1e}")
+        if sd.min() >= prob.gyro_prior_sigma:
+            span = float(np.ptp(window.imu.times)) if len(window.imu.times) else 0.0
+            status = (f"gyro_bias_unobservable: sd from the window alone >= {sd.min():.1e} rad/s on every axis "
+                      f"({how}), >= the prior {prob.gyro_prior_sigma:.1e} ({span:.1f} s window: the bearings do not "
+                      "improve on the static estimate)")
+            bg = None
+    sol = Solution(status=status,
                    velocity=state[0:3], gravity=state[3:6], features=feats, accel_bias=ba, gyro_bias=bg,
                    candidate_costs=[r.cost for r in results],
                    residual_rms_rad=float(np.sqrt(best.cost / (2 * n)) * np.median(1.0 / prob.inv_sigma)),
@@ -405,10 +492,165 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     order = ["vx", "vy", "vz", "gx", "gy", "gz"] + (["bax", "bay", "baz"] if estimate_accel_bias else []) \
         + (["bgx", "bgy", "bgz"] if estimate_gyro_bias else []) \
         + [f"{window.feature_ids[k]}.{a}" for k in sys.used_features for a in "xyz"]
-    sol.extra.update(covariance_order=order, iterations=best.iterations, n_images=sys.n_images,
+    sol.extra.update(covariance_order=order, iterations=iterations, n_images=sys.n_images,
                      n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
                      exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost,
-                     note="; ".join(x for x in (lin.note, bias_note) if x))
+                     note="; ".join(x for x in (lin.note, bias_note, gyro_note) if x))
     summarize(sol)
     sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
     return sol
+
+
+# --------------------------------------------------------------------------- bound with the IMU noise counted
+
+
+def preintegration_error_covariance(times: Array, rot: Array, accel_n: Array, noise, gyro_bias_var: float,
+                                    substeps_per_s: float = 200.0) -> Array:
+    """Joint covariance of the preintegration errors ``[phi, dvel, dbeta]`` (9 each, first order) at ``times``
+    (sorted, relative to tA, the first >= 0), from the IMU noise: white gyro and accelerometer noise (densities),
+    both bias random walks, and a constant gyro-bias error of variance ``gyro_bias_var`` per axis (what the static
+    estimate leaves). ``rot`` (n, 3, 3) = C and ``accel_n`` (n, 3) = C f at ``times`` (held over each interval).
+
+    Linear Gauss-Markov chain on ``e = [phi, dvel, dbeta, db_g, db_a]`` with ``C_meas = Exp(phi) C``::
+
+        phi' = C db_g + n_g,   dvel' = -[a]x phi + C db_a + n_a,   dbeta' = dvel,   db_g' = w_g,   db_a' = w_a
+
+    integrated by Euler substeps at ``substeps_per_s``. Returns (9n, 9n).
+    """
+    t = np.asarray(times, float)
+    n = len(t)
+    qg, qa = noise.gyro_noise_density ** 2, noise.accel_noise_density ** 2
+    qbg, qba = noise.gyro_random_walk ** 2, noise.accel_random_walk ** 2
+    p0 = np.zeros((15, 15))
+    p0[9:12, 9:12] = gyro_bias_var * np.eye(3)
+    trans, marg = [], []
+    prev_t, p = 0.0, p0
+    eye = np.eye(15)
+    for j in range(n):
+        span = t[j] - prev_t
+        phi_total = eye.copy()
+        if span > 0:
+            steps = max(1, int(np.ceil(span * substeps_per_s)))
+            h = span / steps
+            c = rot[j - 1] if j > 0 else np.eye(3)
+            a = accel_n[j - 1] if j > 0 else accel_n[0]
+            f = eye.copy()
+            f[0:3, 9:12] = c * h
+            f[3:6, 0:3] = -hat(a) * h
+            f[3:6, 12:15] = c * h
+            f[6:9, 3:6] = np.eye(3) * h
+            qd = np.diag(np.concatenate([np.full(3, qg * h), np.full(3, qa * h), np.zeros(3), np.full(3, qbg * h),
+                                         np.full(3, qba * h)]))
+            for _ in range(steps):
+                p = f @ p @ f.T + qd
+                phi_total = f @ phi_total
+        trans.append(phi_total)
+        marg.append(p.copy())
+        prev_t = t[j]
+    cov = np.zeros((9 * n, 9 * n))
+    for i in range(n):
+        cross = marg[i]  # Cov(e_j, e_i) = Phi(j, i) P_i
+        cov[9 * i:9 * i + 9, 9 * i:9 * i + 9] = cross[:9, :9]
+        for j in range(i + 1, n):
+            cross = trans[j] @ cross
+            cov[9 * j:9 * j + 9, 9 * i:9 * i + 9] = cross[:9, :9]
+            cov[9 * i:9 * i + 9, 9 * j:9 * j + 9] = cross[:9, :9].T
+    return cov
+
+
+def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
+                         accel_bias_n: Array | None = None, gyro_bias_var: float = 0.0,
+                         bias_prior_sigma: float | None = None, gyro_bias: bool = False) -> Array:
+    """Hybrid Cramer-Rao bound of the state at t_ref [V, chi, b_a, F_k] counting the IMU noise.
+
+    The bearings are ``r = J_theta theta + J_p p + n`` (whitened, linearized at the truth ``theta``: the window-start
+    unknowns, accelerometer bias unknown) where ``p`` are the preintegration errors at the image times and at
+    t_ref, Gaussian with the covariance of :func:`preintegration_error_covariance` (white noise, random walks,
+    the residual gyro bias), and the state at t_ref is ``s = G_theta theta + G_p p`` (the reference
+    preintegration is noisy too; signs as in the observation ``-r(theta_0)``). The bound is the covariance of
+    the best linear unbiased estimator of ``s`` (unbiased for every theta; p random):
+    ``L = G_p K + (G_theta - G_p K J_theta) A``, with
+    ``A = (J^T S^-1 J)^-1 J^T S^-1``, ``S = J_p Sigma_p J_p^T + I``, ``K = Sigma_p J_p^T S^-1``; for this linear
+    Gaussian model it is the hybrid CRB. ``bias_prior_sigma`` adds the prior's rows, as ``ml`` has them.
+    ``gyro_bias``: the constant gyro bias is an unknown too (state [V, chi, b_a, b_g, F_k]); pass
+    ``gyro_bias_var = 0`` then (its random part is the parameter).
+    """
+    from dataclasses import replace
+
+    used = np.arange(len(window.feature_ids))
+    prob = make_problem(window, used, True, gyro_bias, bias_prior_sigma)
+    prob.huber = None
+    chi0 = window.gravity * gravity_n / np.linalg.norm(gravity_n)
+    basis = _sphere_basis(chi0)
+    ba = np.zeros(3) if accel_bias_n is None else np.asarray(accel_bias_n, float)
+    theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), ba, np.zeros(3))
+    _, j_theta = residual_and_jacobian(prob, theta, chi0, basis)
+    n_b = len(prob.times)
+    # the grid: the image times and t_ref, sorted, without duplicates (t_ref may be an image time)
+    img_t, inverse = np.unique(prob.times, return_inverse=True)
+    t_ref = float(window.reference.times[0])
+    grid = np.unique(np.concatenate([img_t, [t_ref]]))
+    img_pos = np.searchsorted(grid, img_t)
+    ref_pos = int(np.searchsorted(grid, t_ref))
+    rot_grid = np.empty((len(grid), 3, 3))
+    vel_grid = np.empty((len(grid), 3))
+    rot_grid[ref_pos], vel_grid[ref_pos] = window.reference.rot_1[0], window.reference.vel_1[0]
+    rot_grid[img_pos] = prob.rot[np.searchsorted(prob.times, img_t)]
+    vel_grid[img_pos] = window.imu.vel_1[np.searchsorted(window.imu.times, img_t)]
+    # specific force in N by differentiating the preintegrated velocity on the grid (smooth flight)
+    acc = np.gradient(vel_grid, grid, axis=0, edge_order=1) if len(grid) > 1 else np.zeros((1, 3))
+    sigma_p = preintegration_error_covariance(grid, rot_grid, acc, window.noise, gyro_bias_var)
+    # J_p: bearing residuals against phi (left rotation error) and dbeta at their image (central differences)
+    eps = 1e-7
+    n_p = 9 * len(grid)
+    j_p = np.zeros((j_theta.shape[0], n_p))
+    feats, vel, chi, ba_, bg = _unpack(prob, theta, chi0, basis)
+    for c in range(6):
+        cols = 9 * img_pos[inverse] + (c if c < 3 else 3 + c)  # phi: 0..2, dbeta: 6..8
+        outs = []
+        for sgn in (1.0, -1.0):
+            d = np.zeros(3)
+            d[c % 3] = sgn * eps
+            if c < 3:
+                pr = replace(prob, rot=so3_exp(d) @ prob.rot)
+            else:
+                pr = replace(prob, beta=prob.beta + d)
+            outs.append(_residual(pr, _rays(pr, feats, vel, chi, ba_, bg)[0], ba_)[:2 * n_b])
+        deriv = ((outs[0] - outs[1]) / (2 * eps)).reshape(n_b, 2)
+        j_p[2 * np.arange(n_b), cols] = deriv[:, 0]
+        j_p[2 * np.arange(n_b) + 1, cols] = deriv[:, 1]
+    # G_theta and G_p (reference block) by central differences of the state at t_ref
+    f0 = reference_state(window, prob, feats, vel, chi, ba_, bg)
+    g_theta = np.empty((len(f0), len(theta)))
+    for i in range(len(theta)):
+        d = np.zeros_like(theta)
+        d[i] = 1e-6
+        fp = reference_state(window, prob, *_unpack(prob, theta + d, chi0, basis))
+        fm = reference_state(window, prob, *_unpack(prob, theta - d, chi0, basis))
+        g_theta[:, i] = (fp - fm) / 2e-6
+    g_p = np.zeros((len(f0), n_p))
+    ref0 = window.reference
+    for c in range(9):
+        outs = []
+        for sgn in (1.0, -1.0):
+            d = np.zeros(3)
+            d[c % 3] = sgn * eps
+            if c < 3:
+                ref = replace(ref0, rot_1=so3_exp(d)[None] @ ref0.rot_1)
+            elif c < 6:
+                ref = replace(ref0, vel_1=ref0.vel_1 + d)
+            else:
+                ref = replace(ref0, beta_1=ref0.beta_1 + d)
+            outs.append(reference_state(replace(window, reference=ref), prob, feats, vel, chi, ba_, bg))
+        g_p[:, 9 * ref_pos + c] = (outs[0] - outs[1]) / (2 * eps)
+    s_e = j_p @ sigma_p @ j_p.T + np.eye(j_p.shape[0])
+    from scipy.linalg import cho_factor, cho_solve
+
+    fac = cho_factor(s_e)
+    sinv_j = cho_solve(fac, j_theta)
+    a = np.linalg.solve(j_theta.T @ sinv_j, sinv_j.T)
+    sigma_pe = sigma_p @ j_p.T
+    k_gain = cho_solve(fac, sigma_pe.T).T
+    m = (g_theta - g_p @ k_gain @ j_theta) @ a + g_p @ k_gain
+    cross = m @ sigma_pe.T @ g_p.T
+    return m @ s_e @ m.T - cross - cross.T + g_p @ sigma_p @ g_p.T
