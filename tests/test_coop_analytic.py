@@ -224,7 +224,7 @@ def test_too_few_bearings_is_a_status_not_an_answer() -> None:
     rng = np.random.default_rng(2)
     window, _ = make_window(pair(rng), two_cameras=False, duration=0.1)  # 4 bearings
     sol = solve_analytic(window)
-    assert sol.status == "too few bearings: 4 (need 5)"
+    assert sol.status == "too_few_bearings: 4 (need 5)"
     assert sol.position is None and sol.rotation is None
     window, _ = make_window(pair(rng), two_cameras=True, duration=1.0)
     imu = window.cam1.imu
@@ -235,7 +235,7 @@ def test_too_few_bearings_is_a_status_not_an_answer() -> None:
                                sigma_rad=window.cam1.sigma_rad[keep])
     window = dataclasses.replace(window, cam1=cam1, sync_pairs=window.sync_pairs[keep])  # 2 + 31 bearings
     sol = solve_analytic(window)
-    assert sol.status.startswith("too few bearings: 2 from camera 1 (need 3)"), sol.status
+    assert sol.status.startswith("too_few_bearings: 2 from camera 1 (need 3)"), sol.status
 
 
 def test_no_relative_acceleration_is_flagged() -> None:
@@ -248,7 +248,7 @@ def test_no_relative_acceleration_is_flagged() -> None:
         d.rv_amp = np.zeros(3)
     window, _ = make_window((d1, d2), two_cameras=True)
     sol = solve_analytic(window)
-    assert sol.status.startswith("no relative acceleration: scale signal-to-noise"), sol.status
+    assert sol.status.startswith("no_relative_acceleration: scale SNR"), sol.status
     assert sol.position is None and sol.rotation is not None
 
 
@@ -265,7 +265,7 @@ def test_collinear_bearings_are_degenerate() -> None:
     window, _ = make_window((d1, d2), two_cameras=False)
     sol = solve_analytic(window)
     assert sol.status != "ok", sol.status
-    assert sol.status.startswith("collinear bearings: angular spread"), sol.status
+    assert sol.status.startswith("collinear_bearings: angular spread"), sol.status
 
 
 def test_cayley_rotation_is_a_rotation_matching_the_quaternion() -> None:

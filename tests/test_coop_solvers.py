@@ -75,7 +75,7 @@ def test_ml_unsynchronized_and_shuffled_tags(flight):
     assert sol.status == "ok"
     assert sol.extra["per_tag"] and sol.extra["n_rays"] == 2 * (len(w.cam1) + len(w.cam2)) - 1
     assert max(_errors(sol, coop_truth(flight, OBS, TGT, 8.5))) < 1e-8
-    assert solve_separated(w).status.startswith("no synchronized camera pairs: 0")
+    assert solve_separated(w).status.startswith("no_synchronized_pairs: 0")
 
 
 def test_batch_linear_matches_single(flight):
@@ -138,10 +138,10 @@ def test_no_relative_acceleration_is_flagged():
     w = _constant_velocity_window(np.array([0.3, -0.2, 0.1]))
     for name in ("linear", "ml"):
         sol = coop_methods()[name](w)
-        assert sol.status.startswith("no relative acceleration: ") and "(Property 1)" in sol.status, (name, sol.status)
+        assert sol.status.startswith("no_relative_acceleration: ") and "(Property 1)" in sol.status, (name, sol.status)
         assert sol.position is None and sol.rotation is not None
     sol = solve_separated(w)  # the rotation itself is fine (Property 2), the scale is not
-    assert sol.status.startswith("no relative acceleration")
+    assert sol.status.startswith("no_relative_acceleration")
     truth_r = so3_exp([0.1, -0.2, 0.3]).T @ so3_exp([-0.2, 0.1, 1.0])
     assert rotation_error_deg(sol.rotation, truth_r) < 1e-6
 
@@ -149,7 +149,7 @@ def test_no_relative_acceleration_is_flagged():
 def test_collinear_pairs_are_flagged():
     w = _constant_velocity_window(np.zeros(3))  # fixed relative position: every pair along one axis
     sol = solve_separated(w)
-    assert sol.status.startswith("collinear bearings: angular spread"), sol.status
+    assert sol.status.startswith("collinear_bearings: angular spread"), sol.status
     assert sol.extra["collinear_spread_rad"] < 1e-6 and "(Property 2)" in sol.status
 
 
@@ -157,9 +157,9 @@ def test_too_few_bearings(flight):
     w = exact_coop_window(flight, OBS, TGT, 5.0, 0.07, rate_2=None)
     assert len(w.cam1) == 3
     for name in ("linear", "separated", "ml"):
-        assert coop_methods()[name](w).status.startswith("too few bearings: 3"), name
+        assert coop_methods()[name](w).status.startswith("too_few_bearings: 3"), name
     for name, sol in solve_coop_window(w, list(coop_methods())).items():
-        assert sol.status == "too few bearings: 3 (need 5)", name
+        assert sol.status == "too_few_bearings: 3 (need 5)", name
 
 
 def test_ml_jacobian_matches_finite_differences(flight):

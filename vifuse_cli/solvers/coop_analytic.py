@@ -54,8 +54,8 @@ Derivation (paper's equation numbers in brackets)
    cost. The state is reported at ``t_ref`` (:func:`problem.coop_state_at_reference`) with the
    Gauss-Newton covariance; :func:`_scale_signals` adds the Property 1 check of :func:`coop_common.finish` (vectorized).
 
-Statuses other than ``ok`` (with the number behind them): ``too few bearings``, ``no relative
-acceleration`` (Property 1), ``collinear bearings`` (camera-1 rays along one line),
+Statuses other than ``ok`` are ``code: detail`` with the number behind them: ``too_few_bearings``,
+``no_relative_acceleration`` (Property 1), ``collinear_bearings`` (camera-1 rays along one line),
 ``degenerate: condition number`` (refinement Jacobian, columns normalized), ``degenerate: ... behind
 the camera`` and ``inconsistent: angular residual RMS`` (above ``INCONSISTENT_RMS_SIGMA`` sigmas).
 
@@ -624,8 +624,8 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     """Method A for many windows at once (numpy-vectorized over windows); see the module docstring.
 
     Windows of different sizes are padded (padding has zero weight). Returns one :class:`Solution`
-    per window, in order, as :func:`coop_common.finish` builds them (shared statuses: "too few bearings",
-    "no relative acceleration ... (Property 1)"; plus "degenerate: condition number ..." when the
+    per window, in order, as :func:`coop_common.finish` builds them (shared statuses: "too_few_bearings",
+    "no_relative_acceleration ... (Property 1)"; plus "degenerate: condition number ..." when the
     Jacobian of the refinement is rank deficient). ``extra`` holds ``xi_a, eta_a, rot_a`` (the
     window-start state, for ``ml``), ``candidate_count``, ``unrefined`` (P, V, R before the
     refinement), ``linear_rotation_a`` (R_0), ``behind_camera`` and ``runtime_us`` (the batch time
@@ -638,7 +638,7 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
     for k, w in enumerate(windows):
         status = count_status(w)
         if status is None and len(w.cam1) < MIN_CAMERA1_BEARINGS:
-            status = f"too few bearings: {len(w.cam1)} from camera 1 (need {MIN_CAMERA1_BEARINGS})"
+            status = f"too_few_bearings: {len(w.cam1)} from camera 1 (need {MIN_CAMERA1_BEARINGS})"
         if status is not None:
             out[k] = Solution(status=status, extra={"method": METHOD})
         else:
@@ -766,7 +766,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         }
         if not (np.all(np.isfinite(xi_a[k])) and np.all(np.isfinite(eta_a[k]))
                 and np.all(np.isfinite(rot_a[k]))):
-            out.append(Solution(status="solver failed: non-finite solution", extra=info))
+            out.append(Solution(status="solver_failed: non-finite solution", extra=info))
             continue
         p, v, r = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
         sol = Solution(status="ok", position=p, velocity=v, rotation=r,
@@ -774,7 +774,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
                        residual_rms_rad=float(rms_final[k]), condition_number=cond,
                        covariance=None if np.isnan(covariances[k]).any() else covariances[k], extra=info)
         if snr_all[k] < SCALE_SNR_MIN:  # as coop_common.finish: the scale is not trustworthy, R is
-            sol.status = f"no relative acceleration: scale signal-to-noise {snr_all[k]:.2g} (Property 1)"
+            sol.status = f"no_relative_acceleration: scale SNR {snr_all[k]:.2g} (Property 1)"
             sol.position = sol.velocity = sol.covariance = None
             out.append(sol)
             continue
@@ -782,7 +782,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         sol.extra["collinear_spread_rad"], sol.extra["collinear_snr"] = spread, snr
         if sol.status == "ok" and snr < COLLINEAR_SNR_MIN:
             # every camera-1 ray (in N1) along one line: the range along it is not observable
-            sol.status = (f"collinear bearings: angular spread {spread:.2g} rad, signal-to-noise {snr:.2g} "
+            sol.status = (f"collinear_bearings: angular spread {spread:.2g} rad, signal-to-noise {snr:.2g} "
                           "of the camera-1 rays")
         if sol.status == "ok" and (cond > MAX_CONDITION or not np.isfinite(cond)):
             sol.status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "

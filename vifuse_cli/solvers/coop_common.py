@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 
 from vifuse_cli.geometry import hat
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution, coop_state_at_reference
@@ -96,13 +97,24 @@ def unit(v: Array) -> Array:
     return v / np.sqrt(np.einsum("...i,...i->...", v, v))[..., None]
 
 
+def _rotate_offset(rot: Array, offset: Array) -> Array | None:
+    """``rot @ offset`` for stacked rotations (n, 3, 3) and one vector (3,); None when the offset is zero."""
+    if not offset.any():
+        return None
+    return (rot.reshape(-1, 3) @ offset).reshape(-1, 3)
+
+
+def _plus(base: Array, add: Array | None) -> Array:
+    return base if add is None else base + add
+
+
 def _camera_rows(window: CoopWindow) -> tuple[CameraRows, CameraRows | None]:
     c1 = window.cam1
     imu = c1.imu
     assert imu.rot_2 is not None and imu.beta_2 is not None
     mu = np.einsum("nij,nj->ni", imu.rot_1, c1.bearings)
-    u = imu.beta_2 + imu.rot_2 @ _mean_tag(c1)
-    v = imu.beta_1 + imu.rot_1 @ np.asarray(c1.camera_centre, float)
+    u = _plus(imu.beta_2, _rotate_offset(imu.rot_2, _mean_tag(c1)))
+    v = _plus(imu.beta_1, _rotate_offset(imu.rot_1, np.asarray(c1.camera_centre, float)))
     rows1 = CameraRows(imu.times, mu, u, v, np.broadcast_to(np.asarray(c1.sigma_rad, float), (len(c1),)), 1.0)
     if window.cam2 is None or len(window.cam2) == 0:
         return rows1, None
@@ -110,10 +122,35 @@ def _camera_rows(window: CoopWindow) -> tuple[CameraRows, CameraRows | None]:
     imu2 = c2.imu
     assert imu2.rot_2 is not None and imu2.beta_2 is not None
     nu = np.einsum("nij,nj->ni", imu2.rot_2, c2.bearings)
-    w = imu2.beta_2 + imu2.rot_2 @ np.asarray(c2.camera_centre, float)
-    z = imu2.beta_1 + imu2.rot_1 @ _mean_tag(c2)
+    w = _plus(imu2.beta_2, _rotate_offset(imu2.rot_2, np.asarray(c2.camera_centre, float)))
+    z = _plus(imu2.beta_1, _rotate_offset(imu2.rot_1, _mean_tag(c2)))
     rows2 = CameraRows(imu2.times, nu, w, z, np.broadcast_to(np.asarray(c2.sigma_rad, float), (len(c2),)), -1.0)
     return rows1, rows2
+
+
+def median(values: Array) -> float:
+    """Median of a 1-d array (sort-based: np.median's overhead dominates on small inputs)."""
+    s = np.sort(values, axis=None)
+    n = s.shape[0]
+    return float(0.5 * (s[(n - 1) // 2] + s[n // 2])) if n else float("nan")
+
+
+def project_rotation(matrix: Array) -> Array:
+    """Closest rotation(s) in the Frobenius norm (SVD, determinant +1); (..., 3, 3). LAPACK directly for one."""
+    if matrix.ndim == 2:
+        u, _, vt, info = lapack.dgesvd(matrix)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"SVD did not converge (dgesvd info {info})")
+        m = matrix
+        det = (m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]) - m[0, 1] * (m[1, 0] * m[2, 2] - m[1, 2] * m[2, 0])
+               + m[0, 2] * (m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]))
+        if det < 0:
+            u[:, 2] = -u[:, 2]
+        return u @ vt
+    u, _, vt = np.linalg.svd(matrix)
+    d = np.sign(np.linalg.det(u @ vt))
+    u[..., :, 2] *= d[..., None]
+    return u @ vt
 
 
 def tangent_basis(d: Array) -> Array:
@@ -126,10 +163,8 @@ def tangent_basis(d: Array) -> Array:
 
 def has_lever_arms(window: CoopWindow) -> bool:
     """True when a camera centre or the tags' midpoint is off the body origin."""
-    parts = [window.cam1.camera_centre, _mean_tag(window.cam1)]
-    if window.cam2 is not None:
-        parts += [window.cam2.camera_centre, _mean_tag(window.cam2)]
-    return bool(max(float(np.max(np.abs(np.asarray(p, float)))) for p in parts) > 0.0)
+    cams = [window.cam1] if window.cam2 is None else [window.cam1, window.cam2]
+    return any(np.asarray(c.camera_centre).any() or _mean_tag(c).any() for c in cams)
 
 
 def predicted_rays(rows: CameraRows, xi_a: Array, eta_a: Array, rot_a: Array) -> Array:
@@ -138,18 +173,28 @@ def predicted_rays(rows: CameraRows, xi_a: Array, eta_a: Array, rot_a: Array) ->
     return rows.sign * a
 
 
-def angular_residuals(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array) -> Array:
-    """Angle (rad) between every measured midpoint bearing and the predicted one, cameras 1 then 2."""
+def residual_terms(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array) -> tuple[Array, float]:
+    """(angle in rad between every measured midpoint bearing and the predicted one, cameras 1 then 2;
+    mean predicted camera-1 distance in m) in one pass (the distance feeds :func:`scale_signal`)."""
     rows1, rows2 = camera_rows(window)
     out = []
+    mean_dist = 0.0
     for rows, rot in ((rows1, np.eye(3)), (rows2, rot_a)):
         if rows is None:
             continue
         ray = predicted_rays(rows, xi_a, eta_a, rot_a)
-        meas = rows.direction @ rot.T
-        sin = np.sqrt(np.einsum("ni,ni->n", *(2 * (cross(ray, meas),))))
-        out.append(np.arctan2(sin, np.einsum("ni,ni->n", ray, meas)))
-    return np.concatenate(out)
+        meas = rows.direction if rows.sign > 0 else rows.direction @ rot.T
+        dist = np.sqrt(np.einsum("ni,ni->n", ray, ray))
+        if rows.sign > 0 and len(dist):
+            mean_dist = float(dist.mean())
+        diff = ray / dist[:, None] - meas  # chord between unit vectors: accurate down to 1e-16 rad
+        out.append(2.0 * np.arcsin(np.minimum(0.5 * np.sqrt(np.einsum("ni,ni->n", diff, diff)), 1.0)))
+    return (out[0] if len(out) == 1 else np.concatenate(out)), mean_dist
+
+
+def angular_residuals(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array) -> Array:
+    """Angle (rad) between every measured midpoint bearing and the predicted one, cameras 1 then 2."""
+    return residual_terms(window, xi_a, eta_a, rot_a)[0]
 
 
 def residual_rms(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array) -> float:
@@ -171,6 +216,69 @@ def procrustes_rotation(nu: Array, mu: Array, weights: Array) -> tuple[Array, fl
     return rot, float(s[1] / s[0]) if s[0] > 0 else 0.0
 
 
+def cholesky_solve(normal: Array, rhs: Array, keep_factor: bool = False) -> tuple:
+    """Jacobi-equilibrated Cholesky solve of one SPD system (LAPACK directly: small systems).
+
+    Returns (x, reciprocal 1-norm condition estimate of the equilibrated matrix, ``dpocon``), with
+    ``keep_factor`` also (upper Cholesky factor of the equilibrated matrix, equilibration d). Raises
+    LinAlgError when the equilibrated matrix is not numerically positive definite.
+    """
+    diag = normal.diagonal()
+    if not np.all(diag > 0):
+        raise np.linalg.LinAlgError("zero column in the normal matrix")
+    d = 1.0 / np.sqrt(diag)
+    scaled = normal * d[:, None] * d[None, :]
+    factor, info = lapack.dpotrf(scaled)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"normal matrix not positive definite (dpotrf info {info})")
+    x, _ = lapack.dpotrs(factor, rhs * d)
+    rcond, _ = lapack.dpocon(factor, float(np.abs(scaled).sum(axis=0).max()))
+    if keep_factor:
+        return x * d, float(rcond), factor, d
+    return x * d, float(rcond)
+
+
+def projected_normal(d: Array, phi: Array, f: Array, weights: Array | None = None) -> tuple[Array, Array]:
+    """Normal equations of ``sum_j w_j^2 |(I - d_j d_j^T)(X phi_j - f_j)|^2`` over ``x = vec(X)`` (X: 3 x p, row-major).
+
+    ``d`` (..., n, 3) unit directions, ``phi`` (..., n, p), ``f`` (..., n, 3). The matrix is
+    ``I3 (x) sum w^2 phi phi^T - W^T W`` with ``W_j = w_j vec(d_j phi_j^T)`` and the right-hand side
+    ``vec(sum w_j^2 (P_j f_j) phi_j^T)`` (lambda eliminated by the projection; see coop_linear).
+    Returns (N (..., 3p, 3p), rhs (..., 3p)).
+    """
+    n, p = phi.shape[-2], phi.shape[-1]
+    lead = phi.shape[:-2]
+    s = np.einsum("...i,...i->...", d, f)
+    if weights is not None:
+        phi = phi * weights[..., None]
+        f = f * weights[..., None]
+        s = s * weights
+    w_rows = (d[..., :, None] * phi[..., None, :]).reshape(lead + (n, 3 * p))
+    w_t = np.swapaxes(w_rows, -1, -2)
+    gram = np.swapaxes(phi, -1, -2) @ phi
+    normal = -(w_t @ w_rows)
+    blocks = normal.reshape(lead + (3, p, 3, p))
+    for a in range(3):
+        blocks[..., a, :, a, :] += gram
+    rhs = (np.swapaxes(f, -1, -2) @ phi).reshape(lead + (3 * p,)) - (w_t @ s[..., None])[..., 0]
+    return normal, rhs
+
+
+def projected_lstsq(d: Array, phi: Array, f: Array, weights: Array | None = None) -> Array:
+    """The least squares of :func:`projected_normal` from its explicit rows ``w_j E_j^T (X phi_j - f_j)``
+    (``E_j`` a basis of the plane normal to ``d_j``), column-equilibrated, minimum norm if rank deficient."""
+    basis_t = np.swapaxes(tangent_basis(d), -1, -2)  # (n, 2, 3)
+    n, p = phi.shape
+    a = (basis_t[:, :, :, None] * phi[:, None, None, :]).reshape(2 * n, 3 * p)
+    b = np.einsum("nia,na->ni", basis_t, f).reshape(2 * n)
+    if weights is not None:
+        a = a * np.repeat(weights, 2)[:, None]
+        b = b * np.repeat(weights, 2)
+    scale = np.sqrt(np.einsum("ij,ij->j", a, a))
+    scale = np.where(scale > 0, scale, 1.0)
+    return np.linalg.lstsq(a / scale, b, rcond=None)[0] / scale
+
+
 def solve_translation(window: CoopWindow, rot_a: Array, reweight: int = 2,
                       angular: bool = True, both_cameras: bool = True) -> tuple[Array, Array, float]:
     """(xi_A, eta_A) with R_A fixed, lambda eliminated by projection.
@@ -179,85 +287,94 @@ def solve_translation(window: CoopWindow, rot_a: Array, reweight: int = 2,
     (``o``/``f`` = offset_rot / offset_fixed). With ``angular`` the rows are divided by ``sigma_j lambda_j``
     (``lambda_j`` from the previous pass, ``reweight`` passes), which turns the algebraic residual in metres
     into the bearing angle; without it this is the paper's unweighted algebraic least squares.
-    ``both_cameras=False`` uses camera 1's rows only (eq. 7 of Sigma_Lin).
-    Returns (xi_A, eta_A, condition number of the column-equilibrated 2n x 6 system).
+    ``both_cameras=False`` uses camera 1's rows only (eq. 7 of Sigma_Lin). Solved by the 6 x 6 normal
+    equations (:func:`projected_normal`, times centred). Returns (xi_A, eta_A, condition number of the
+    column-equilibrated 2n x 6 system, ``sqrt(1 / rcond)`` of its normal matrix).
     """
     rows1, rows2 = camera_rows(window)
     if not both_cameras:
         rows2 = None
-    dirs, times, rhs_vec, sig = [], [], [], []
-    for rows, rot in ((rows1, np.eye(3)), (rows2, rot_a)):
-        if rows is None:
-            continue
-        dirs.append(rows.direction @ rot.T)
-        times.append(rows.times)
-        rhs_vec.append(rows.offset_fixed - rows.offset_rot @ rot_a.T)
-        sig.append(rows.sigma)
-    d = np.concatenate(dirs)
-    t = np.concatenate(times)
-    f = np.concatenate(rhs_vec)
-    sigma = np.concatenate(sig)
-    sigma = np.where(sigma > 0, sigma, 1.0)
-    basis_t = np.swapaxes(tangent_basis(d), 1, 2)  # (n,2,3): E^T a is the projected residual
-    design = np.concatenate([basis_t, basis_t * t[:, None, None]], axis=2)  # (n,2,6)
-    target = np.einsum("nia,na->ni", basis_t, f)
-    weights = np.ones(len(t))
+    if rows2 is None:
+        d, t, sig = rows1.direction, rows1.times, rows1.sigma
+        f = rows1.offset_fixed - rows1.offset_rot @ rot_a.T
+    else:
+        d = np.concatenate([rows1.direction, rows2.direction @ rot_a.T])
+        t = np.concatenate([rows1.times, rows2.times])
+        f = np.concatenate([rows1.offset_fixed, rows2.offset_fixed]) - \
+            np.concatenate([rows1.offset_rot, rows2.offset_rot]) @ rot_a.T
+        sig = np.concatenate([rows1.sigma, rows2.sigma])
+    sigma = np.where(sig > 0, sig, 1.0)
+    tbar = float(t.mean())
+    phi = np.empty((len(t), 2))
+    phi[:, 0] = 1.0
+    phi[:, 1] = t - tbar
+    weights = 1.0 / sigma if angular else None
     xi = eta = np.zeros(3)
-    cond = float("inf")
+    rcond = 0.0
     for it in range(reweight + 1 if angular else 1):
         if it > 0:
             lam = np.abs(np.einsum("ni,ni->n", d, xi + np.outer(t, eta) - f))
-            lam = np.maximum(lam, 1e-3 * max(float(np.median(lam)), 1e-9))
+            lam = np.maximum(lam, 1e-3 * max(median(lam), 1e-9))
             weights = 1.0 / (sigma * lam)
-        elif angular:
-            weights = 1.0 / sigma
-        a = (design * weights[:, None, None]).reshape(-1, 6)
-        b = (target * weights[:, None]).ravel()
-        from vifuse_cli.solvers.coop_linear import scaled_lstsq
-
-        x, c = scaled_lstsq(a, b, condition=(it == (reweight if angular else 0)))
-        xi, eta = x[:3], x[3:]
-        cond = float(c)
-    return xi, eta, cond
+        normal, rhs = projected_normal(d, phi, f, weights)
+        try:
+            y, rcond = cholesky_solve(normal, rhs)
+        except np.linalg.LinAlgError:
+            rcond = 0.0
+        if rcond < 1e-6:  # ill-conditioned: QR / SVD of the explicit projected rows (same least squares)
+            y = projected_lstsq(d, phi, f, weights)
+        eta = y[1::2]
+        xi = y[0::2] - eta * tbar
+    return xi, eta, (float(np.sqrt(1.0 / rcond)) if rcond > 0 else float("inf"))
 
 
 def nonaffine_rms(times: Array, disp: Array) -> float:
     """RMS (m) of ``disp`` (n,3) after removing its best affine fit in time (zero = no acceleration)."""
     if len(times) < 3:
         return 0.0
-    basis = np.stack([np.ones_like(times), times], axis=1)
-    coef, *_ = np.linalg.lstsq(basis, disp, rcond=None)
-    resid = disp - basis @ coef
-    return float(np.sqrt(np.mean(np.sum(resid * resid, axis=1))))
+    return float(nonaffine_rms_batch(times, disp))
+
+
+def nonaffine_rms_batch(times: Array, disp: Array) -> Array:
+    """:func:`nonaffine_rms` over leading batch dimensions: times (..., n), disp (..., n, 3); closed form."""
+    tc = times - times.mean(axis=-1, keepdims=True)
+    dc = disp - disp.mean(axis=-2, keepdims=True)
+    slope = np.einsum("...n,...ni->...i", tc, dc) / np.maximum(np.einsum("...n,...n->...", tc, tc), 1e-300)[..., None]
+    resid = dc - tc[..., None] * slope[..., None, :]
+    return np.sqrt(np.einsum("...ni,...ni->...", resid, resid) / times.shape[-1])
 
 
 def count_status(window: CoopWindow, need: int = MIN_BEARINGS) -> str | None:
-    """'too few bearings: n (need m)' or None."""
+    """'too_few_bearings: n (need m)' or None."""
     n = len(window.cam1) + (len(window.cam2) if window.cam2 is not None else 0)
     if n < need:
-        return f"too few bearings: {n} (need {need})"
+        return f"too_few_bearings: {n} (need {need})"
     return None
 
 
-def scale_signal(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array) -> tuple[float, float]:
+def scale_signal(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array,
+                 mean_distance: float | None = None) -> tuple[float, float]:
     """(scale signal-to-noise ratio, angular scale signal in rad) for MOM 2019 Property 1.
 
     The scale is observable only through the relative motion that is not constant-velocity:
     ``d(t) = R_A beta_2 - beta_1`` minus its affine fit. Its RMS divided by the mean distance is the
     bearing angle by which a wrong scale would show; times sqrt(n) / sigma it is a signal-to-noise ratio.
+    ``mean_distance`` (the mean predicted camera-1 distance) when the caller has it (:func:`residual_terms`).
     """
     rows1, _ = camera_rows(window)
     imu = window.cam1.imu
     assert imu.beta_2 is not None
     disp = imu.beta_2 @ rot_a.T - imu.beta_1
-    ray = predicted_rays(rows1, xi_a, eta_a, rot_a)
-    dist = np.sqrt(np.einsum("ni,ni->n", ray, ray))
-    mean_dist = float(np.mean(dist)) if len(dist) else 0.0
+    if mean_distance is None:
+        ray = predicted_rays(rows1, xi_a, eta_a, rot_a)
+        mean_dist = float(np.sqrt(np.einsum("ni,ni->n", ray, ray)).mean()) if len(ray) else 0.0
+    else:
+        mean_dist = mean_distance
     if mean_dist < 1e-6:  # the solution collapsed to zero scale: nothing fixes it (no signal)
         return 0.0, 0.0
     signal = nonaffine_rms(rows1.times, disp) / max(mean_dist, 1e-12)
     n = len(rows1) + (len(window.cam2) if window.cam2 is not None else 0)
-    sigma = float(np.median(rows1.sigma)) if len(rows1) else 0.0
+    sigma = median(rows1.sigma) if len(rows1) else 0.0
     noise = max(sigma, 1e-12) / np.sqrt(max(n, 1))
     return signal / noise, signal
 
@@ -279,28 +396,32 @@ def collinearity_signal(directions: Array, sigma: float) -> tuple[float, float]:
 def finish(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array, method: str,
            candidate_costs: list[float] | None = None, condition_number: float | None = None,
            covariance: Array | None = None, status: str | None = None, extra: dict | None = None,
-           residual: float | None = None) -> Solution:
-    """State at t_ref, residual RMS, Property 1 check; returns the :class:`Solution`."""
+           residual: float | None = None, terms: tuple[Array, float] | None = None) -> Solution:
+    """State at t_ref, residual RMS, Property 1 check; returns the :class:`Solution`.
+
+    ``terms``: :func:`residual_terms` at this solution when the caller computed them already.
+    """
     info = dict(extra or {})
     info["method"] = method
     info.setdefault("xi_a", np.asarray(xi_a, float))
     info.setdefault("eta_a", np.asarray(eta_a, float))
     info.setdefault("rot_a", np.asarray(rot_a, float))
     if not (np.all(np.isfinite(xi_a)) and np.all(np.isfinite(eta_a)) and np.all(np.isfinite(rot_a))):
-        return Solution(status="solver failed: non-finite solution", extra=info)
-    res = residual_rms(window, xi_a, eta_a, rot_a) if residual is None else residual
-    snr, signal = scale_signal(window, xi_a, eta_a, rot_a)
+        return Solution(status="solver_failed: non-finite solution", extra=info)
+    angles, mean_dist = residual_terms(window, xi_a, eta_a, rot_a) if terms is None else terms
+    res = float(np.sqrt(np.mean(angles * angles))) if residual is None and angles.size else residual
+    snr, signal = scale_signal(window, xi_a, eta_a, rot_a, mean_dist)
     info["scale_snr"] = snr
     info["scale_signal_rad"] = signal
     p, v, r = coop_state_at_reference(window.reference, xi_a, eta_a, rot_a)
     if status is None and snr < SCALE_SNR_MIN:
-        status = f"no relative acceleration: scale signal-to-noise {snr:.2g} (Property 1)"
+        status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
     if status is None:
         status = consistency_status(window, res)
     sol = Solution(status=status or "ok", position=p, velocity=v, rotation=r,
                    candidate_costs=list(candidate_costs if candidate_costs is not None else [res]),
                    residual_rms_rad=res, covariance=covariance, condition_number=condition_number, extra=info)
-    if sol.status.startswith("no relative acceleration"):
+    if sol.status.startswith("no_relative_acceleration"):
         sol.position = sol.velocity = None  # the scale is not trustworthy; R still is
         sol.covariance = None
     return sol
@@ -316,13 +437,13 @@ def consistency_status(window: CoopWindow, residual_rms_rad: float) -> str | Non
            if c is not None and len(c)]
     if not sig or not np.isfinite(residual_rms_rad):
         return None
-    sigma = float(np.median(np.concatenate(sig)))
+    sigma = median(sig[0] if len(sig) == 1 else np.concatenate(sig))
     if sigma <= 0:
         return None
     ratio = residual_rms_rad / (np.sqrt(2.0) * sigma)
     if ratio > MAX_RESIDUAL_SCALE:
-        return (f"inconsistent: residual RMS {residual_rms_rad:.3g} rad is {ratio:.3g} x the bearing noise "
-                f"(limit {MAX_RESIDUAL_SCALE:g})")
+        return (f"inconsistent: residual RMS {residual_rms_rad:.3g} rad = {ratio:.3g} x the bearing noise "
+                f"(limit {MAX_RESIDUAL_SCALE:g}; outliers or a wrong solution)")
     return None
 
 

@@ -7,11 +7,38 @@ Sigma_Lin stacks, in the unknowns ``(xi_A, eta_A, vec R_A, lambda_1..n)`` (15 + 
 - eq. 9, one per synchronized pair: ``R_A nu_j = -mu_j``
 
 (``u_j``, ``v_j``: see coop_common; with zero lever arms ``u_j = beta_2(t_j)``, ``v_j = beta_1(t_j)``).
-The plain least-squares minimizer over all 15 + n unknowns is computed exactly, but without forming
-the (3n + 3m) x (15 + n) matrix: for unit ``mu_j`` the optimal ``lambda_j`` is ``mu_j^T a_j``, which
-leaves the projected rows ``(I - mu_j mu_j^T)(...)`` in the 15 unknowns (the same minimizer).
+:func:`dense_sigma_lin` / :func:`solve_linear_dense` build and solve that (3n + 3m) x (15 + n) matrix
+exactly as the paper writes it (the faithful reference, ``numpy.linalg.lstsq``). :func:`solve_linear`
+computes the *same* least-squares estimate (tests/test_coop_linear.py checks it to 1e-10) without it:
+
+1. **lambda eliminated analytically.** For unit ``mu_j`` the optimal ``lambda_j`` is ``mu_j^T a_j``
+   (``a_j = xi_A + eta_A t_j + R_A u_j - v_j``), which leaves ``|P_j a_j|^2`` with ``P_j = I - mu_j mu_j^T``
+   (the projection onto the plane orthogonal to the bearing: two equations, no lambda).
+2. **15 x 15 normal equations by sums.** Write the unknowns as the 3 x 5 matrix ``X = [xi_A, eta_A, R_A]``
+   and ``phi_j = (1, t_j, u_j)``: ``a_j = X phi_j - v_j``. With ``x = vec(X)`` (row-major) the normal
+   matrix is ``sum_j P_j (x) phi_j phi_j^T = I3 (x) G - W^T W`` with ``G = sum phi phi^T`` (5 x 5) and
+   ``W_j = vec(mu_j phi_j^T)`` (a row of 15); the right-hand side is ``vec(sum_j (P_j v_j) phi_j^T)``.
+   Eq. 9 adds ``psi_j = (0, 0, nu_j)`` with ``P = I``: ``G += psi psi^T``, rhs ``-= mu psi^T``.
+   Times and ``u_j`` are centred first (``xi' = xi_A + eta_A tbar + R_A ubar``: an exact change of
+   variables) and the matrix is Jacobi-equilibrated, so the normal equations lose little accuracy.
+3. R_A projected onto SO(3) (SVD), then ``(xi', eta_A)`` re-solved with R_A fixed from the 6 x 6
+   sub-block of the same normal matrix (eq. 7 rows only, unweighted, as in the paper).
+
+Diagnostics come from the same small matrices: ``condition_number`` = ``sqrt(1 / rcond)`` of the
+Cholesky factor of the equilibrated, centred 15 x 15 normal matrix (LAPACK ``dpocon``, a 1-norm
+estimate: the condition number of the equilibrated Sigma_Lin with lambda eliminated, within a
+factor ~4 of the 2-norm one); residual RMS (bearing angles, both cameras) and the Property 1 scale
+signal-to-noise are computed by :func:`coop_common.finish`.
+
 The rows are *unweighted* as in the paper, which is what makes this estimate collapse toward zero
 scale under noise (DESIGN.md pitfalls): it is the faithful baseline, not the recommended method.
+
+Robustness (sample data: wrong tag pairings): with ``reject_outliers`` (the default of the ``linear``
+method) one rejection pass follows: bearings of either camera whose angular residual exceeds
+``OUTLIER_K`` robust noise scales (median absolute residual / 0.6745, never below the stated sigma)
+are dropped and C is solved once more on the rest. This changes nothing on a clean window (no
+residual is that large: noise-free windows are untouched), and it is reported in ``extra['outliers']``.
+:func:`solve_linear` with ``reject_outliers=False`` is the paper's C exactly.
 
 Exactness: noise-free windows are solved exactly when the model holds: lever arms on camera 1 are
 linear and modelled; eq. 9 assumes the two rays of a synchronized pair are antiparallel, which is
@@ -22,183 +49,381 @@ one camera (or when synchronized pairs are dropped).
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
-from vifuse_cli.geometry import project_to_so3
 from vifuse_cli.solvers.coop_common import (
     Array,
     camera_rows,
+    cholesky_solve,
     count_status,
     finish,
     has_lever_arms,
+    median,
+    project_rotation,
+    projected_normal,
+    residual_terms,
     solve_translation,
     tangent_basis,
 )
 from vifuse_cli.solvers.problem import CoopWindow, Solution
 
-BATCH_CHUNK = 512  # windows per numpy pass in solve_linear_batch
+BATCH_CHUNK = 256  # windows per numpy pass in solve_linear_batch
 COND_MAX = 1e7  # equilibrated Sigma_Lin; beyond this the scale direction is numerically null (Property 1)
+MIN_CAMERA1_BEARINGS = 8  # 2 independent equations per projected eq. 7 row: 2n >= 15
+OUTLIER_K = 5.0  # robust noise scales beyond which a bearing is rejected
+OUTLIER_PASSES = 4  # rejection passes at most (each re-solves C on the kept bearings)
+MAD_TO_SIGMA = 0.6745  # median |N(0,1)|
+# the normal equations lose about eps / rcond: below this reciprocal condition (errors > ~1e-10) the same
+# least squares is solved by QR of the explicit projected rows instead (typical of one-camera windows)
+QR_BELOW_RCOND = 1e-6
+
+# x = vec(X) (row-major, X = [xi, eta, R] 3x5) -> theta = (xi, eta, vec R): the usual unknown order
+X_TO_THETA = np.array([0, 5, 10, 1, 6, 11, 2, 3, 4, 7, 8, 9, 12, 13, 14])
+_Y = np.array([0, 1, 5, 6, 10, 11])  # (xi, eta) entries of x, order (xi_0, eta_0, xi_1, eta_1, ...)
+_R = np.array([2, 3, 4, 7, 8, 9, 12, 13, 14])  # vec R entries of x (row-major R)
 
 
-def linear_system(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None,
-                  mu_sync: Array | None) -> tuple[Array, Array]:
-    """Sigma_Lin with lambda eliminated: ``(A, b)`` with unknowns ``(xi, eta, vec R)`` (row-major R), 15 columns.
+def centred_features(times: Array, u: Array) -> tuple[Array, Array, Array]:
+    """``phi_j = (1, t_j - tbar, u_j - ubar)`` (..., n, 5), tbar (...), ubar (..., 3)."""
+    tbar = times.mean(axis=-1)
+    ubar = u.mean(axis=-2)
+    phi = np.empty(u.shape[:-1] + (5,))
+    phi[..., 0] = 1.0
+    phi[..., 1] = times - tbar[..., None]
+    phi[..., 2:] = u - ubar[..., None, :]
+    return phi, tbar, ubar
 
-    Each eq. 7 becomes two rows ``E_j^T [I, t_j I, kron(I, u_j^T)] = E_j^T v_j`` (``E_j`` an orthonormal basis
-    of the plane normal to ``mu_j``: same least-squares minimizer as keeping lambda_j), each eq. 9 three
-    rows ``kron(I, nu_j^T) = -mu_j``. Leading batch dimensions are allowed on every argument.
-    """
-    basis_t = np.swapaxes(tangent_basis(mu), -1, -2)  # (..., n, 2, 3)
-    n = mu.shape[-2]
-    a_xi = basis_t
-    a_eta = basis_t * times[..., None, None]
-    a_r = np.einsum("...nia,...nk->...niak", basis_t, u).reshape(basis_t.shape[:-1] + (9,))
-    a = np.concatenate([a_xi, a_eta, a_r], axis=-1).reshape(mu.shape[:-2] + (2 * n, 15))
-    b = np.einsum("...nia,...na->...ni", basis_t, v).reshape(mu.shape[:-2] + (2 * n,))
-    if nu_sync is not None and mu_sync is not None and nu_sync.shape[-2] > 0:
-        m = nu_sync.shape[-2]
-        rows = np.zeros(nu_sync.shape[:-2] + (m, 3, 15))
+
+def projected_rows(mu: Array, phi: Array, v: Array, nu_sync: Array | None, mu_sync: Array | None) -> tuple[Array, Array]:
+    """The projected rows themselves (one window): ``E_j^T (X phi_j - v_j)`` (2 per bearing, ``E_j`` an
+    orthonormal basis of the plane normal to ``mu_j``) and eq. 9's 3 rows per pair, over ``vec(X)``."""
+    basis_t = np.swapaxes(tangent_basis(mu), -1, -2)  # (n, 2, 3)
+    n = mu.shape[0]
+    a = (basis_t[:, :, :, None] * phi[:, None, None, :]).reshape(2 * n, 15)
+    b = np.einsum("nia,na->ni", basis_t, v).reshape(2 * n)
+    if nu_sync is not None and mu_sync is not None and len(nu_sync):
+        m = len(nu_sync)
+        rows = np.zeros((m, 3, 3, 5))
         for i in range(3):
-            rows[..., i, 6 + 3 * i:9 + 3 * i] = nu_sync
-        a = np.concatenate([a, rows.reshape(nu_sync.shape[:-2] + (3 * m, 15))], axis=-2)
-        b = np.concatenate([b, -mu_sync.reshape(mu_sync.shape[:-2] + (3 * m,))], axis=-1)
+            rows[:, i, i, 2:] = nu_sync
+        a = np.concatenate([a, rows.reshape(3 * m, 15)])
+        b = np.concatenate([b, -mu_sync.reshape(3 * m)])
     return a, b
 
 
-def scaled_lstsq(a: Array, b: Array, condition: bool = True) -> tuple[Array, Array | float]:
-    """Least squares by column-equilibrated normal equations plus two steps of iterative refinement (stacked).
-
-    The refinement steps (residual in the original rows) makes the result as accurate as a QR solve for
-    the condition numbers met here (scaled cond(A) up to ~1e6), at a fraction of the cost for small
-    systems. Returns (x, condition number of the equilibrated A, from the normal matrix's eigenvalues;
-    NaN when ``condition`` is False).
-    """
-    scale = np.sqrt(np.einsum("...ij,...ij->...j", a, a))
+def _qr_lstsq(a: Array, b: Array) -> Array:
+    """Column-equilibrated least squares (LAPACK dgelsd, SVD based: minimum norm when rank deficient)."""
+    scale = np.sqrt(np.einsum("ij,ij->j", a, a))
     scale = np.where(scale > 0, scale, 1.0)
-    a_s = a / scale[..., None, :]
-    at = np.swapaxes(a_s, -1, -2)
-    normal = at @ a_s
-    x = np.linalg.solve(normal, (at @ b[..., None]))
-    for _ in range(2):
-        resid = b[..., None] - a_s @ x
-        x = x + np.linalg.solve(normal, at @ resid)
-    cond: Array | float = float("nan")
-    if condition:
-        ev = np.linalg.eigvalsh(normal)
-        cond = np.sqrt(ev[..., -1] / np.maximum(ev[..., 0], 1e-300))
-    return x[..., 0] / scale, cond
+    return np.linalg.lstsq(a / scale, b, rcond=None)[0] / scale
+
+
+def normal_equations(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None = None,
+                     mu_sync: Array | None = None, weights: Array | None = None,
+                     sync_weights: Array | None = None, features: bool = False) -> tuple:
+    """Normal equations of Sigma_Lin with lambda eliminated, in the centred unknowns (module docstring).
+
+    ``mu`` (..., n, 3) unit camera-1 directions in N1, ``times`` (..., n), ``u``/``v`` (..., n, 3);
+    ``nu_sync``/``mu_sync`` (..., m, 3) the synchronized pairs (eq. 9); optional row ``weights`` (..., n)
+    and ``sync_weights`` (..., m) (cost ``sum w^2 |...|^2``; None = 1, the paper's C). Returns
+    ``(N, rhs, tbar, ubar)``: N (..., 15, 15) and rhs (..., 15) over ``vec([xi', eta, R])`` row-major,
+    ``xi' = xi + eta tbar + R ubar``; with ``features`` also phi (:func:`centred_features`).
+    """
+    phi, tbar, ubar = centred_features(times, u)
+    lead = mu.shape[:-2]
+    normal, rhs = projected_normal(mu, phi, v, weights)
+    if nu_sync is not None and mu_sync is not None and nu_sync.shape[-2] > 0:
+        if sync_weights is not None:
+            nu_sync = nu_sync * sync_weights[..., None]
+            mu_sync = mu_sync * sync_weights[..., None]
+        nu_t = np.swapaxes(nu_sync, -1, -2)
+        gram = nu_t @ nu_sync
+        blocks = normal.reshape(lead + (3, 5, 3, 5))
+        for a in range(3):
+            blocks[..., a, 2:, a, 2:] += gram
+        rhs = rhs.reshape(lead + (3, 5))
+        rhs[..., :, 2:] -= np.swapaxes(mu_sync, -1, -2) @ nu_sync
+        rhs = rhs.reshape(lead + (15,))
+    if features:
+        return normal, rhs, tbar, ubar, phi
+    return normal, rhs, tbar, ubar
+
+
+def _uncentre(x: Array, tbar: float, ubar: Array, rot: Array) -> tuple[Array, Array]:
+    """(xi_A, eta_A) from x (row-major [xi', eta, ...]) with ``xi = xi' - eta tbar - R ubar``."""
+    eta = x[1::5].copy() if x.shape[0] == 15 else x[1::2].copy()
+    xi_c = x[0::5] if x.shape[0] == 15 else x[0::2]
+    return xi_c - eta * tbar - rot @ ubar, eta
 
 
 def _sync_rows(window: CoopWindow, mu: Array) -> tuple[Array | None, Array | None]:
-    rows1, rows2 = camera_rows(window)
+    _, rows2 = camera_rows(window)
     if rows2 is None or len(window.sync_pairs) == 0:
         return None, None
-    i, j = window.sync_pairs[:, 0], window.sync_pairs[:, 1]
-    return rows2.direction[j], mu[i]
+    pairs = window.sync_pairs
+    return rows2.direction[pairs[:, 1]], mu[pairs[:, 0]]
 
 
-def solve_linear(window: CoopWindow) -> Solution:
+def closed_form_c(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None,
+                  mu_sync: Array | None) -> tuple[Array, Array, Array, Array, float]:
+    """One window's closed form C: (xi_A, eta_A, R_A projected, raw R_A, condition number).
+
+    Rank-deficient Sigma_Lin (Property 1): the minimum-norm least squares, condition number inf.
+    """
+    normal, rhs, tbar, ubar, phi = normal_equations(mu, times, u, v, nu_sync, mu_sync, features=True)
+    try:
+        x, rcond = cholesky_solve(normal, rhs)
+    except np.linalg.LinAlgError:  # rank deficient (Property 1): the minimum-norm least squares
+        x, rcond = np.zeros(15), 0.0
+    rows = None
+    if rcond < QR_BELOW_RCOND:  # normal equations would lose ~1/rcond * eps: QR of the projected rows
+        rows = projected_rows(mu, phi, v, nu_sync, mu_sync)
+        x = _qr_lstsq(*rows)
+    raw = x[_R].reshape(3, 3)
+    rot = project_rotation(raw)
+    # (xi', eta) with R fixed: the 6 x 6 sub-block (eq. 9 does not involve them: camera 1 only)
+    rhs6 = rhs[_Y] - normal[np.ix_(_Y, _R)] @ rot.ravel()
+    try:
+        y, rcond6 = cholesky_solve(normal[np.ix_(_Y, _Y)], rhs6)
+    except np.linalg.LinAlgError:
+        y, rcond6 = np.zeros(6), 0.0
+    if rcond6 < QR_BELOW_RCOND:
+        a, b = rows if rows is not None else projected_rows(mu, phi, v, None, None)
+        n2 = 2 * len(mu)
+        y = _qr_lstsq(a[:n2, _Y], b[:n2] - a[:n2, _R] @ rot.ravel())
+    xi, eta = _uncentre(y, float(tbar), ubar, rot)
+    cond = float(np.sqrt(1.0 / rcond)) if rcond > 0 else float("inf")
+    return xi, eta, rot, raw, cond
+
+
+def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     """The paper's closed form C: Sigma_Lin (eqs. 7 and 9) by unweighted least squares.
 
     Steps: solve the 15 + n unknowns (lambda eliminated exactly), project R_A onto SO(3) (SVD),
     re-solve (xi_A, eta_A, lambda) with R_A fixed by the same unweighted least squares, report the
-    state at t_ref. ``condition_number`` is that of the column-equilibrated Sigma_Lin (15 columns); ``extra`` holds
-    ``r_orthonormality`` (Frobenius distance of the raw R_A from SO(3)) and ``lever_arms``.
+    state at t_ref; with ``reject_outliers`` one rejection pass (module docstring). ``condition_number``
+    is that of the column-equilibrated Sigma_Lin; ``extra`` holds ``r_orthonormality`` (Frobenius
+    distance of the raw R_A from SO(3)), ``lever_arms`` and ``outliers`` (bearings rejected).
     """
     start = time.perf_counter()
     status = count_status(window)
-    need = 8  # 2 independent equations per projected eq. 7 row: 2n >= 15
-    if status is None and len(window.cam1) < need and len(window.sync_pairs) < 3:
-        status = f"too few bearings: {len(window.cam1)} camera-1 bearings (need {need})"
+    if status is None and len(window.cam1) < MIN_CAMERA1_BEARINGS and len(window.sync_pairs) < 3:
+        status = f"too_few_bearings: {len(window.cam1)} camera-1 bearings (need {MIN_CAMERA1_BEARINGS})"
     if status is not None:
         return Solution(status=status, extra={"method": "linear"})
     rows1, _ = camera_rows(window)
     nu_s, mu_s = _sync_rows(window, rows1.direction)
-    a, b = linear_system(rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu_s, mu_s)
-    try:
-        theta, cond = scaled_lstsq(a, b)
-        cond = float(cond)
-    except np.linalg.LinAlgError:
-        theta, cond = np.linalg.lstsq(a, b, rcond=None)[0], float("inf")
-    raw_r = theta[6:].reshape(3, 3)
-    rot_a = project_to_so3(raw_r)
-    xi, eta, _ = solve_translation(window, rot_a, angular=False, both_cameras=False)
+    xi, eta, rot_a, raw_r, cond = closed_form_c(rows1.direction, rows1.times, rows1.offset_rot,
+                                                rows1.offset_fixed, nu_s, mu_s)
+    extra = {"lever_arms": has_lever_arms(window), "outliers": 0}
+    terms = None
+    if reject_outliers:
+        full, keep = window, None
+        for _ in range(OUTLIER_PASSES):
+            angles = residual_terms(full, xi, eta, rot_a)[0]  # every bearing, rejected ones included
+            new_keep = inlier_mask(angles, full)
+            if new_keep is None and keep is None:
+                break
+            if new_keep is None:
+                new_keep = np.ones(angles.shape, dtype=bool)
+            if keep is not None and np.array_equal(new_keep, keep):
+                break
+            sub = drop_bearings(full, new_keep)
+            if len(sub.cam1) < MIN_CAMERA1_BEARINGS:
+                break
+            keep = new_keep
+            rows1s, _ = camera_rows(sub)
+            nu_s, mu_s = _sync_rows(sub, rows1s.direction)
+            xi, eta, rot_a, raw_r, cond = closed_form_c(rows1s.direction, rows1s.times, rows1s.offset_rot,
+                                                        rows1s.offset_fixed, nu_s, mu_s)
+            window = sub
+        if keep is None:
+            terms = residual_terms(window, xi, eta, rot_a) if window is full else None
+        extra["outliers"] = 0 if keep is None else int(np.sum(~keep))
+    extra["r_orthonormality"] = float(np.linalg.norm(raw_r - rot_a))
     status = None
     if not cond < COND_MAX:
-        status = f"no relative acceleration: linear system rank-deficient, condition number {cond:.2g} (Property 1)"
-    return finish(window, xi, eta, rot_a, "linear", condition_number=cond, status=status,
-                  extra={"r_orthonormality": float(np.linalg.norm(raw_r - rot_a)),
-                         "lever_arms": has_lever_arms(window),
-                         "solve_us": (time.perf_counter() - start) * 1e6})
+        status = f"no_relative_acceleration: Sigma_Lin condition number {cond:.2g} (Property 1)"
+    extra["solve_us"] = (time.perf_counter() - start) * 1e6
+    return finish(window, xi, eta, rot_a, "linear", condition_number=cond, status=status, extra=extra, terms=terms)
+
+
+def inlier_mask(angles: Array, window: CoopWindow, k: float = OUTLIER_K) -> Array | None:
+    """Bearings (cameras 1 then 2) whose angular residual is within ``k`` robust noise scales; None if all are.
+
+    Robust scale: the median absolute angle / 0.6745, floored at the median stated sigma (so noise-free or
+    clean windows reject nothing). A 2-dof angle has median |r| ~ 1.18 sigma: the scale is conservative.
+    """
+    if angles.size == 0:
+        return None
+    sig = [np.asarray(c.sigma_rad, float).reshape(-1) for c in (window.cam1, window.cam2) if c is not None and len(c)]
+    sigma = median(np.concatenate(sig)) if sig else 0.0
+    scale = max(median(angles) / MAD_TO_SIGMA, sigma)
+    keep = angles <= k * scale
+    if scale <= 0 or keep.all():
+        return None
+    return keep
+
+
+def drop_bearings(window: CoopWindow, keep: Array) -> CoopWindow:
+    """The window without the rejected bearings (``keep`` over camera 1 then camera 2); pairs re-indexed."""
+    n1 = len(window.cam1)
+    k1, k2 = keep[:n1], keep[n1:]
+
+    def cut(cam, mask):
+        imu = cam.imu
+        fields = {f: getattr(imu, f)[mask] for f in ("times", "rot_1", "vel_1", "beta_1", "rot_2", "vel_2", "beta_2")
+                  if getattr(imu, f) is not None}
+        sig = np.broadcast_to(np.asarray(cam.sigma_rad, float), (len(cam),))[mask]
+        tb = None if cam.tag_bearings is None else cam.tag_bearings[mask]
+        return replace(cam, imu=replace(imu, **fields), bearings=cam.bearings[mask], sigma_rad=sig, tag_bearings=tb)
+
+    cam1 = cut(window.cam1, k1)
+    cam2 = window.cam2
+    pairs = window.sync_pairs
+    if cam2 is not None and len(cam2):
+        cam2 = cut(cam2, k2)
+        new1 = np.cumsum(k1) - 1
+        new2 = np.cumsum(k2) - 1
+        ok = k1[pairs[:, 0]] & k2[pairs[:, 1]] if len(pairs) else np.zeros(0, bool)
+        pairs = np.stack([new1[pairs[ok, 0]], new2[pairs[ok, 1]]], axis=1).astype(np.int64).reshape(-1, 2)
+    return replace(window, cam1=cam1, cam2=cam2, sync_pairs=pairs)
+
+
+def dense_sigma_lin(window: CoopWindow) -> tuple[Array, Array]:
+    """Sigma_Lin as the paper writes it (lambda kept): (3n + 3m) x (15 + n) matrix and right-hand side.
+
+    Unknowns ``(xi_A, eta_A, vec R_A (row-major), lambda_1..n)``; eq. 7 rows then eq. 9 rows.
+    """
+    rows1, rows2 = camera_rows(window)
+    n = len(rows1)
+    a = np.zeros((3 * n, 15 + n))
+    eye = np.eye(3)
+    for j in range(n):
+        a[3 * j:3 * j + 3, 0:3] = -eye
+        a[3 * j:3 * j + 3, 3:6] = -rows1.times[j] * eye
+        a[3 * j:3 * j + 3, 6:15] = -np.kron(eye, rows1.offset_rot[j])
+        a[3 * j:3 * j + 3, 15 + j] = rows1.direction[j]
+    b = -rows1.offset_fixed.ravel()
+    if rows2 is not None and len(window.sync_pairs):
+        i, k = window.sync_pairs.T
+        extra = np.zeros((3 * len(i), 15 + n))
+        for r, kk in enumerate(k):
+            extra[3 * r:3 * r + 3, 6:15] = np.kron(eye, rows2.direction[kk])
+        a = np.vstack([a, extra])
+        b = np.concatenate([b, -rows1.direction[i].ravel()])
+    return a, b
+
+
+def solve_linear_dense(window: CoopWindow) -> tuple[Array, Array, Array, Array]:
+    """Reference C with the dense Sigma_Lin: ``lstsq`` over (xi, eta, vec R, lambda), R projected onto SO(3),
+    then ``lstsq`` of the eq.-7 rows over (xi, eta, lambda) with R fixed. Returns (xi_A, eta_A, R_A, raw R_A).
+
+    Slow (the matrix has n + 15 columns); the independent computation :func:`solve_linear` is tested against.
+    """
+    a, b = dense_sigma_lin(window)
+    theta = np.linalg.lstsq(a, b, rcond=None)[0]
+    raw = theta[6:15].reshape(3, 3)
+    u, _, vt = np.linalg.svd(raw)
+    rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    n = len(window.cam1)
+    a7, b7 = a[:3 * n], b[:3 * n]
+    cols = np.r_[0:6, 15:15 + n]
+    rest = np.linalg.lstsq(a7[:, cols], b7 - a7[:, 6:15] @ rot.ravel(), rcond=None)[0]
+    return rest[0:3], rest[3:6], rot, raw
 
 
 def solve_linear_weighted(window: CoopWindow, passes: int = 3) -> Solution:
     """Sigma_Lin re-weighted into bearing angles (not the paper's C; an initializer for ``ml``).
 
-    Same system as :func:`solve_linear`, but each projected eq.-7 row is divided by ``sigma_j lambda_j``
-    (``lambda_j`` from the previous pass, first pass unweighted) and each eq.-9 row by its pair's sigma,
-    which removes the pull toward zero scale (DESIGN.md pitfalls). R_A projected onto SO(3), then
-    (xi_A, eta_A) re-solved with angular weights from both cameras.
+    Same normal equations as :func:`solve_linear`, but each projected eq.-7 row is divided by
+    ``sigma_j lambda_j`` (``lambda_j`` from the previous pass, first pass unweighted) and each eq.-9 row by
+    its pair's sigma, which removes the pull toward zero scale (DESIGN.md pitfalls). R_A projected onto
+    SO(3), then (xi_A, eta_A) re-solved with angular weights from both cameras.
     """
     status = count_status(window)
-    if status is None and len(window.cam1) < 8 and len(window.sync_pairs) < 3:
-        status = f"too few bearings: {len(window.cam1)} camera-1 bearings (need 8)"
+    if status is None and len(window.cam1) < MIN_CAMERA1_BEARINGS and len(window.sync_pairs) < 3:
+        status = f"too_few_bearings: {len(window.cam1)} camera-1 bearings (need {MIN_CAMERA1_BEARINGS})"
     if status is not None:
         return Solution(status=status, extra={"method": "linear-weighted"})
     rows1, rows2 = camera_rows(window)
     nu_s, mu_s = _sync_rows(window, rows1.direction)
-    a, b = linear_system(rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu_s, mu_s)
-    n = len(rows1)
     sigma1 = np.where(rows1.sigma > 0, rows1.sigma, 1.0)
-    row_w = np.ones(a.shape[0])
+    ws = None
     if nu_s is not None and rows2 is not None:
         i, j = window.sync_pairs[:, 0], window.sync_pairs[:, 1]
         s2 = np.sqrt(rows1.sigma[i] ** 2 + rows2.sigma[j] ** 2)
-        row_w[2 * n:] = np.repeat(1.0 / np.where(s2 > 0, s2, 1.0), 3)
-    theta = np.zeros(15)
+        ws = 1.0 / np.where(s2 > 0, s2, 1.0)
+    weights = 1.0 / sigma1
+    x = np.zeros(15)
     cond = float("inf")
+    tbar, ubar = 0.0, np.zeros(3)
     for it in range(passes):
-        w = row_w.copy()
         if it > 0:
-            ray = theta[0:3] + np.outer(rows1.times, theta[3:6]) + rows1.offset_rot @ theta[6:].reshape(3, 3).T \
-                - rows1.offset_fixed
+            xi, eta = _uncentre(x, tbar, ubar, x[_R].reshape(3, 3))
+            ray = xi + np.outer(rows1.times, eta) + rows1.offset_rot @ x[_R].reshape(3, 3).T - rows1.offset_fixed
             lam = np.abs(np.einsum("ni,ni->n", rows1.direction, ray))
             lam = np.maximum(lam, 1e-3 * max(float(np.median(lam)), 1e-9))
-            w[:2 * n] = np.repeat(1.0 / (sigma1 * lam), 2)
-        else:
-            w[:2 * n] = np.repeat(1.0 / sigma1, 2)
-        theta, cond = scaled_lstsq(a * w[:, None], b * w)
-    rot_a = project_to_so3(theta[6:].reshape(3, 3))
+            weights = 1.0 / (sigma1 * lam)
+        normal, rhs, tbar_a, ubar = normal_equations(rows1.direction, rows1.times, rows1.offset_rot,
+                                                     rows1.offset_fixed, nu_s, mu_s, weights, ws)
+        tbar = float(tbar_a)
+        x, rcond = cholesky_solve(normal, rhs)
+        cond = float(np.sqrt(1.0 / rcond)) if rcond > 0 else float("inf")
+    rot_a = project_rotation(x[_R].reshape(3, 3))
     xi, eta, _ = solve_translation(window, rot_a, reweight=2, angular=True)
-    return finish(window, xi, eta, rot_a, "linear-weighted", condition_number=float(cond))
+    return finish(window, xi, eta, rot_a, "linear-weighted", condition_number=cond)
 
 
 def solve_linear_batch(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None = None,
-                       mu_sync: Array | None = None) -> tuple[Array, Array, Array]:
+                       mu_sync: Array | None = None, diagnostics: bool = False):
     """Closed form C for a batch of windows with equal bearing counts, all in one numpy pass.
 
     Arguments stacked over windows: ``mu`` (W, n, 3), ``times`` (W, n), ``u``/``v`` (W, n, 3),
     ``nu_sync``/``mu_sync`` (W, m, 3). Returns ``(xi_A, eta_A, R_A)`` (W,3), (W,3), (W,3,3) at tA,
-    with R_A projected onto SO(3) and (xi_A, eta_A) re-solved with R_A fixed (unweighted).
+    with R_A projected onto SO(3) and (xi_A, eta_A) re-solved with R_A fixed (unweighted) — the same
+    estimate as :func:`solve_linear` without outlier rejection. With ``diagnostics`` a fourth value, a dict
+    of (W,) arrays: ``condition_number`` (2-norm, equilibrated centred normal matrix, square-rooted),
+    ``residual_rms_rad`` (camera-1 bearing angles) and ``scale_snr`` (Property 1, camera-1 count).
     """
     if mu.ndim == 3 and mu.shape[0] > BATCH_CHUNK:  # chunks keep the stacked systems in cache
         parts = [solve_linear_batch(mu[k:k + BATCH_CHUNK], times[k:k + BATCH_CHUNK], u[k:k + BATCH_CHUNK],
                                     v[k:k + BATCH_CHUNK], None if nu_sync is None else nu_sync[k:k + BATCH_CHUNK],
-                                    None if mu_sync is None else mu_sync[k:k + BATCH_CHUNK])
+                                    None if mu_sync is None else mu_sync[k:k + BATCH_CHUNK], diagnostics)
                  for k in range(0, mu.shape[0], BATCH_CHUNK)]
-        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))  # type: ignore[return-value]
-    a, b = linear_system(mu, times, u, v, nu_sync, mu_sync)
-    theta, _ = scaled_lstsq(a, b, condition=False)
-    raw = theta[..., 6:].reshape(theta.shape[:-1] + (3, 3))
-    uu, _, vt = np.linalg.svd(raw)
-    d = np.sign(np.linalg.det(uu @ vt))
-    uu[..., :, 2] *= d[..., None]
-    rot = uu @ vt
-    basis_t = np.swapaxes(tangent_basis(mu), -1, -2)  # (W, n, 2, 3)
-    f = v - np.einsum("...ij,...nj->...ni", rot, u)
-    n = mu.shape[-2]
-    a6 = np.concatenate([basis_t, basis_t * times[..., None, None]], axis=-1).reshape(mu.shape[:-2] + (2 * n, 6))
-    b6 = np.einsum("...nia,...na->...ni", basis_t, f).reshape(mu.shape[:-2] + (2 * n,))
-    x, _ = scaled_lstsq(a6, b6, condition=False)
-    return x[..., :3], x[..., 3:], rot
+        out = [np.concatenate([p[i] for p in parts]) for i in range(3)]
+        if diagnostics:
+            out.append({key: np.concatenate([p[3][key] for p in parts]) for key in parts[0][3]})
+        return tuple(out)
+    normal, rhs, tbar, ubar = normal_equations(mu, times, u, v, nu_sync, mu_sync)
+    d = 1.0 / np.sqrt(np.diagonal(normal, axis1=-2, axis2=-1))
+    scaled = normal * d[..., :, None] * d[..., None, :]
+    x = np.linalg.solve(scaled, (rhs * d)[..., None])[..., 0] * d
+    raw = x[..., _R].reshape(x.shape[:-1] + (3, 3))
+    rot = project_rotation(raw)
+    rhs6 = rhs[..., _Y] - (normal[..., _Y[:, None], _R[None, :]] @ rot.reshape(rot.shape[:-2] + (9, 1)))[..., 0]
+    n6 = normal[..., _Y[:, None], _Y[None, :]]
+    d6 = 1.0 / np.sqrt(np.diagonal(n6, axis1=-2, axis2=-1))
+    y = np.linalg.solve(n6 * d6[..., :, None] * d6[..., None, :], (rhs6 * d6)[..., None])[..., 0] * d6
+    eta = y[..., 1::2]
+    xi = y[..., 0::2] - eta * tbar[..., None] - (rot @ ubar[..., None])[..., 0]
+    if not diagnostics:
+        return xi, eta, rot
+    ev = np.linalg.eigvalsh(scaled)
+    cond = np.sqrt(ev[..., -1] / np.maximum(ev[..., 0], 1e-300 * ev[..., -1] + 1e-300))
+    ray = xi[..., None, :] + times[..., None] * eta[..., None, :] + u @ np.swapaxes(rot, -1, -2) - v
+    rr = np.einsum("...i,...i->...", ray, ray)
+    rm = np.einsum("...i,...i->...", ray, mu)
+    ang = np.arctan2(np.sqrt(np.maximum(rr - rm * rm, 0.0)), rm)
+    rms = np.sqrt(np.mean(ang * ang, axis=-1))
+    from vifuse_cli.solvers.coop_common import nonaffine_rms_batch
+
+    return xi, eta, rot, {"condition_number": cond, "residual_rms_rad": rms,
+                          "nonaffine_rms_m": nonaffine_rms_batch(times, u @ np.swapaxes(rot, -1, -2) - v),
+                          "mean_distance_m": np.mean(np.sqrt(rr), axis=-1)}
+
+
+__all__ = ["closed_form_c", "dense_sigma_lin", "normal_equations", "solve_linear", "solve_linear_batch",
+           "solve_linear_dense", "solve_linear_weighted", "tangent_basis"]

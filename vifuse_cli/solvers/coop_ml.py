@@ -459,7 +459,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         _cost(obs, *unk, assign=True)
         starts.append((noise_scale_median(_ray_sq(obs, *unk)), name, unk))  # least median of squares
     if not starts:
-        return Solution(status="solver failed: no closed-form start", extra={"method": "ml"})
+        return Solution(status="solver_failed: no closed-form start", extra={"method": "ml"})
     starts.sort(key=lambda s: s[0])
     results = []
     queue = [(name, unk) for _, name, unk in starts]

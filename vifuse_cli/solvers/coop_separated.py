@@ -45,7 +45,7 @@ def solve_separated(window: CoopWindow) -> Solution:
     rows1, rows2 = camera_rows(window)
     pairs = window.sync_pairs
     if rows2 is None or len(pairs) < MIN_PAIRS:
-        return Solution(status=f"no synchronized camera pairs: {0 if rows2 is None else len(pairs)} (need {MIN_PAIRS})",
+        return Solution(status=f"no_synchronized_pairs: {0 if rows2 is None else len(pairs)} (need {MIN_PAIRS})",
                         extra={"method": "separated"})
     i, j = pairs[:, 0], pairs[:, 1]
     mu, nu = rows1.direction[i], rows2.direction[j]
@@ -57,7 +57,7 @@ def solve_separated(window: CoopWindow) -> Solution:
     extra = {"procrustes_ratio": ratio, "collinear_spread_rad": spread, "collinear_snr": snr,
              "lever_arms": has_lever_arms(window), "sync_pairs": len(pairs)}
     if snr < COLLINEAR_SNR_MIN:
-        return Solution(status=f"collinear bearings: angular spread {spread:.2g} rad, signal-to-noise {snr:.2g} "
+        return Solution(status=f"collinear_bearings: angular spread {spread:.2g} rad, signal-to-noise {snr:.2g} "
                                "(Property 2)", extra={"method": "separated", **extra})
     xi, eta, cond = solve_translation(window, rot_a, reweight=2, angular=True)
     return finish(window, xi, eta, rot_a, "separated", condition_number=cond, extra=extra)

@@ -1,0 +1,150 @@
+"""The fast closed form C (lambda eliminated, 15 x 15 normal equations) is the paper's dense Sigma_Lin least
+squares; its outlier pass; the batched version."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from vifuse_cli.simulate.trajectory import random_flight
+from vifuse_cli.simulate.windows import coop_truth, exact_coop_window
+from vifuse_cli.solvers.coop_common import camera_rows
+from vifuse_cli.solvers.coop_linear import (
+    X_TO_THETA,
+    _sync_rows,
+    closed_form_c,
+    dense_sigma_lin,
+    normal_equations,
+    solve_linear,
+    solve_linear_batch,
+    solve_linear_dense,
+)
+
+OBS, TGT = "drone0", "drone1"
+LEVER1 = dict(camera_centre_1=[0.06, 0.01, 0.03], tags_2=[[0.1, 0.0, 0.02], [-0.1, 0.0, 0.02]])
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return random_flight(np.random.default_rng(11))
+
+
+def _fast(w):
+    rows1, _ = camera_rows(w)
+    nu, mu = _sync_rows(w, rows1.direction)
+    return closed_form_c(rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1e-3, 2e-2])
+@pytest.mark.parametrize("two", [True, False])
+@pytest.mark.parametrize("lever", [False, True])
+def test_same_estimate_as_dense_sigma_lin(flight, sigma, two, lever):
+    """Noisy or not, one or two cameras, lever arms or not: the same least-squares estimate as
+    numpy.linalg.lstsq of the dense (3n + 3m) x (15 + n) Sigma_Lin (lambda kept), before and after the
+    SO(3) projection and the (xi, eta) re-solve."""
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, rate_2=30.0 if two else None, sigma_rad=sigma,
+                          rng=np.random.default_rng(4), **(LEVER1 if lever else {}))
+    xi, eta, rot, raw, cond = _fast(w)
+    xi_d, eta_d, rot_d, raw_d = solve_linear_dense(w)
+    scale = max(np.abs(xi_d).max(), 1.0)
+    assert np.abs(raw - raw_d).max() < 1e-10
+    assert np.abs(rot - rot_d).max() < 1e-10
+    assert np.abs(xi - xi_d).max() < 1e-10 * scale and np.abs(eta - eta_d).max() < 1e-10 * scale
+    assert np.isfinite(cond) and cond > 1
+
+
+def test_normal_matrix_is_dense_sigma_lin_with_lambda_eliminated(flight):
+    """N is the Schur complement of the lambda block of A^T A (independently assembled), after centring."""
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 2.0, sigma_rad=1e-3, rng=np.random.default_rng(1))
+    a, b = dense_sigma_lin(w)
+    n = len(w.cam1)
+    ata, atb = a.T @ a, a.T @ b
+    k = slice(0, 15)
+    lam = slice(15, 15 + n)
+    schur = ata[k, k] - ata[k, lam] @ np.linalg.solve(ata[lam, lam], ata[lam, k])
+    rhs = atb[k] - ata[k, lam] @ np.linalg.solve(ata[lam, lam], atb[lam])
+    rows1, _ = camera_rows(w)
+    nu, mu = _sync_rows(w, rows1.direction)
+    normal, rhs_c, tbar, ubar = normal_equations(rows1.direction, rows1.times, rows1.offset_rot,
+                                                 rows1.offset_fixed, nu, mu)
+    # centred unknowns: x_c = T theta with xi' = xi + eta tbar + R ubar; the dense system is in -theta rows
+    t_map = np.eye(15)
+    for i in range(3):
+        t_map[i, 3 + i] = tbar
+        t_map[i, 6 + 3 * i:9 + 3 * i] = ubar
+    t_x = t_map[np.argsort(X_TO_THETA)]  # rows in x order (theta = x[X_TO_THETA])
+    # N_theta = T^T N_x T (x = T theta), and the dense cost is the same quadratic
+    n_theta = t_x.T @ normal @ t_x
+    rhs_theta = t_x.T @ rhs_c
+    np.testing.assert_allclose(n_theta, schur, rtol=1e-9, atol=1e-9 * np.abs(schur).max())
+    np.testing.assert_allclose(rhs_theta, rhs, rtol=1e-9, atol=1e-9 * np.abs(rhs).max())
+
+
+def test_noise_free_one_camera_is_exact(flight):
+    """One camera: Sigma_Lin is ill-conditioned (about 1e6): the QR path keeps 1e-8 exactness."""
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, rate_2=None)
+    sol = solve_linear(w)
+    p, v, r = coop_truth(flight, OBS, TGT, 8.0)
+    assert sol.status == "ok"
+    assert np.linalg.norm(sol.position - p) / np.linalg.norm(p) < 1e-8
+    assert np.abs(sol.rotation - r).max() < 1e-8
+
+
+def _corrupt(w, rng, fraction):
+    cams = {}
+    for key in ("cam1", "cam2"):
+        cam = getattr(w, key)
+        rows = rng.choice(len(cam), int(round(fraction * len(cam))), replace=False)
+        b = cam.bearings.copy()
+        d = rng.normal(size=(len(rows), 3))
+        b[rows] = d / np.linalg.norm(d, axis=1, keepdims=True)
+        cams[key] = dataclasses.replace(cam, bearings=b, tag_bearings=None)
+    return dataclasses.replace(w, **cams)
+
+
+def test_outlier_pass_removes_wrong_bearings(flight):
+    """2% wrong bearings (random directions) in each camera: the paper's C alone is metres off and
+    inconsistent; the rejection passes restore it. (At 5% and more the unweighted C is too far off for
+    its own residuals to tell the outliers: ml handles those, tests/test_coop_robust.py.)"""
+    rng = np.random.default_rng(5)
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, sigma_rad=1e-3, rng=rng)
+    clean = solve_linear(w)
+    assert clean.extra["outliers"] == 0  # nothing rejected on a clean window
+    bad = _corrupt(w, rng, 0.02)
+    plain = solve_linear(bad, reject_outliers=False)
+    robust = solve_linear(bad)
+    assert plain.status.startswith("inconsistent: "), plain.status
+    assert robust.status == "ok" and robust.extra["outliers"] >= 2 * int(round(0.02 * len(w.cam1)))
+    p, _, r = coop_truth(flight, OBS, TGT, 8.0)
+    err_plain = np.linalg.norm(plain.position - p)
+    err_robust = np.linalg.norm(robust.position - p)
+    assert err_robust < 0.2 * err_plain
+
+
+def test_batch_matches_single_with_diagnostics(flight):
+    windows = [exact_coop_window(flight, OBS, TGT, 4.0 + 0.3 * k, 2.0, sigma_rad=1e-3, rng=np.random.default_rng(k))
+               for k in range(4)]
+    rows = [camera_rows(w) for w in windows]
+    i, j = windows[0].sync_pairs.T
+    args = (np.stack([r[0].direction for r in rows]), np.stack([r[0].times for r in rows]),
+            np.stack([r[0].offset_rot for r in rows]), np.stack([r[0].offset_fixed for r in rows]),
+            np.stack([r[1].direction[j] for r in rows]), np.stack([r[0].direction[i] for r in rows]))
+    xi, eta, rot, diag = solve_linear_batch(*args, diagnostics=True)
+    for k, w in enumerate(windows):
+        sol = solve_linear(w, reject_outliers=False)
+        xi_d, eta_d, rot_d, _ = solve_linear_dense(w)
+        np.testing.assert_allclose(rot[k], rot_d, atol=1e-10)
+        np.testing.assert_allclose(xi[k], xi_d, atol=1e-9)
+        np.testing.assert_allclose(eta[k], eta_d, atol=1e-9)
+        cam1 = np.sqrt(np.mean(np.square(_camera1_angles(w, xi[k], eta[k], rot[k]))))
+        assert diag["residual_rms_rad"][k] == pytest.approx(cam1, rel=1e-9)
+        assert diag["condition_number"][k] == pytest.approx(sol.condition_number, rel=5.0)  # 2-norm vs 1-norm
+
+
+def _camera1_angles(w, xi, eta, rot):
+    rows1, _ = camera_rows(w)
+    ray = xi + np.outer(rows1.times, eta) + rows1.offset_rot @ rot.T - rows1.offset_fixed
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    return np.arccos(np.clip(np.einsum("ni,ni->n", ray, rows1.direction), -1, 1))
