@@ -78,6 +78,7 @@ from vifuse_cli.solvers.coop_common import (
     COLLINEAR_SNR_MIN,
     SCALE_SNR_MIN,
     count_status,
+    model_error_rad,
 )
 from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
 
@@ -790,9 +791,14 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         elif sol.status == "ok" and n_behind > 0.5 * n_valid:
             sol.status = f"degenerate: {n_behind} of {n_valid} bearings behind the camera"
         elif sol.status == "ok" and rms_final[k] > INCONSISTENT_RMS_SIGMA * sig_med[k]:
-            sol.status = (f"inconsistent: angular residual RMS {rms_final[k]:.3g} rad = "
-                          f"{rms_final[k] / sig_med[k]:.3g} sigma after {int(n_restarts[k])} restarts "
-                          "(wrong basin or outliers)")
+            detail = (f"angular residual RMS {rms_final[k]:.3g} rad = {rms_final[k] / sig_med[k]:.3g} sigma "
+                      f"after {int(n_restarts[k])} restarts")
+            model, why = model_error_rad(w, float(np.linalg.norm(p)), uses_pairs=False)
+            if model > 0 and rms_final[k] <= INCONSISTENT_RMS_SIGMA * model:
+                sol.status = (f"model_error: {detail}, within the midpoint-bearing approximation (~{model:.2g} rad: "
+                              f"{why}); ml models the tags exactly")
+            else:
+                sol.status = f"inconsistent: {detail} (wrong basin or outliers)"
         out.append(sol)
     return out
 

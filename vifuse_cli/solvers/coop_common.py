@@ -417,7 +417,7 @@ def finish(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array, method: 
     if status is None and snr < SCALE_SNR_MIN:
         status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
     if status is None:
-        status = consistency_status(window, res)
+        status = consistency_status(window, res, mean_dist, method)
     sol = Solution(status=status or "ok", position=p, velocity=v, rotation=r,
                    candidate_costs=list(candidate_costs if candidate_costs is not None else [res]),
                    residual_rms_rad=res, covariance=covariance, condition_number=condition_number, extra=info)
@@ -427,11 +427,45 @@ def finish(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array, method: 
     return sol
 
 
-def consistency_status(window: CoopWindow, residual_rms_rad: float) -> str | None:
+PAIR_METHODS = ("linear", "separated", "linear-weighted")  # use eq. 9 / Property 2 (antiparallel pair rays)
+
+
+def model_error_rad(window: CoopWindow, mean_distance: float, uses_pairs: bool) -> tuple[float, str]:
+    """The angle (rad) by which a method's *model* (not the noise) may miss the midpoint bearings, and why.
+
+    - midpoint bearings: the direction to the tags' midpoint is not the mean of the directions to the
+      tags; the difference is of order ``(tag spread / distance)^2`` (second order in the lever);
+    - eq. 9 / Property 2 (``uses_pairs``): the two rays of a synchronized pair are antiparallel only without
+      lever arms; they differ by ``(|m_1 - c_1| + |m_2 - c_2|) / distance`` (tag midpoint m, camera centre c).
+    ``ml`` (per-tag rays, exact lever arms) has neither.
+    """
+    if not mean_distance > 0:
+        return 0.0, ""
+    spread = 0.0
+    for cam in (window.cam1, window.cam2):
+        if cam is not None and len(np.asarray(cam.target_tags).reshape(-1, 3)) > 1:
+            tags = np.asarray(cam.target_tags, float).reshape(-1, 3)
+            spread = max(spread, float(np.max(np.linalg.norm(tags - tags.mean(axis=0), axis=1))))
+    err = (spread / mean_distance) ** 2
+    why = [f"midpoint of tags {spread:.2g} m apart" if spread > 0 else ""]
+    if uses_pairs and window.cam2 is not None and len(window.sync_pairs):
+        lever = float(np.linalg.norm(_mean_tag(window.cam2) - np.asarray(window.cam1.camera_centre, float))
+                      + np.linalg.norm(_mean_tag(window.cam1) - np.asarray(window.cam2.camera_centre, float)))
+        err += lever / mean_distance
+        if lever > 0:
+            why.append(f"eq. 9 takes pair rays as antiparallel, lever arms {lever:.2g} m")
+    return err, "; ".join(w for w in why if w) + f" at {mean_distance:.2g} m"
+
+
+def consistency_status(window: CoopWindow, residual_rms_rad: float, mean_distance: float = 0.0,
+                       method: str = "") -> str | None:
     """``inconsistent: ...`` when the residual RMS is far above what the bearings' sigmas predict, else None.
 
     A bearing angle error with standard deviation sigma per axis has RMS sqrt(2) sigma; a ratio above
-    MAX_RESIDUAL_SCALE means gross outliers (wrong blob pairings) or a wrong solution, not noise.
+    MAX_RESIDUAL_SCALE means gross outliers (wrong blob pairings), a wrong solution, or a model error of the
+    method. When the residual stays within MAX_RESIDUAL_SCALE x the method's own model error
+    (:func:`model_error_rad`: midpoint bearings, eq. 9 with lever arms) the status is
+    ``model_error: ...`` instead, saying so: the estimate is biased by that approximation, not broken.
     """
     sig = [np.broadcast_to(np.asarray(c.sigma_rad, float), (len(c),)) for c in (window.cam1, window.cam2)
            if c is not None and len(c)]
@@ -441,10 +475,14 @@ def consistency_status(window: CoopWindow, residual_rms_rad: float) -> str | Non
     if sigma <= 0:
         return None
     ratio = residual_rms_rad / (np.sqrt(2.0) * sigma)
-    if ratio > MAX_RESIDUAL_SCALE:
-        return (f"inconsistent: residual RMS {residual_rms_rad:.3g} rad = {ratio:.3g} x the bearing noise "
-                f"(limit {MAX_RESIDUAL_SCALE:g}; outliers or a wrong solution)")
-    return None
+    if ratio <= MAX_RESIDUAL_SCALE:
+        return None
+    model, why = model_error_rad(window, mean_distance, method in PAIR_METHODS)
+    detail = f"residual RMS {residual_rms_rad:.3g} rad = {ratio:.3g} x the bearing noise (limit {MAX_RESIDUAL_SCALE:g})"
+    if model > 0 and residual_rms_rad <= MAX_RESIDUAL_SCALE * model:
+        return (f"model_error: {detail}, within this method's approximation (~{model:.2g} rad: {why}); "
+                "ml models the tags and lever arms exactly")
+    return f"inconsistent: {detail}; outliers or a wrong solution"
 
 
 def skew(v: Array) -> Array:

@@ -220,34 +220,48 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     extra = {"lever_arms": has_lever_arms(window), "outliers": 0}
     terms = None
     if reject_outliers:
-        full, keep = window, None
-        for _ in range(OUTLIER_PASSES):
-            angles = residual_terms(full, xi, eta, rot_a)[0]  # every bearing, rejected ones included
-            new_keep = inlier_mask(angles, full)
-            if new_keep is None and keep is None:
-                break
-            if new_keep is None:
-                new_keep = np.ones(angles.shape, dtype=bool)
-            if keep is not None and np.array_equal(new_keep, keep):
-                break
-            sub = drop_bearings(full, new_keep)
+        def resolve(sub: CoopWindow):
             if len(sub.cam1) < MIN_CAMERA1_BEARINGS:
-                break
-            keep = new_keep
+                return None
             rows1s, _ = camera_rows(sub)
-            nu_s, mu_s = _sync_rows(sub, rows1s.direction)
-            xi, eta, rot_a, raw_r, cond = closed_form_c(rows1s.direction, rows1s.times, rows1s.offset_rot,
-                                                        rows1s.offset_fixed, nu_s, mu_s)
-            window = sub
-        if keep is None:
-            terms = residual_terms(window, xi, eta, rot_a) if window is full else None
-        extra["outliers"] = 0 if keep is None else int(np.sum(~keep))
+            nu_ss, mu_ss = _sync_rows(sub, rows1s.direction)
+            return closed_form_c(rows1s.direction, rows1s.times, rows1s.offset_rot, rows1s.offset_fixed, nu_ss, mu_ss)
+
+        window, state, extra["outliers"], terms = trim_outliers(window, (xi, eta, rot_a, raw_r, cond), resolve)
+        xi, eta, rot_a, raw_r, cond = state
     extra["r_orthonormality"] = float(np.linalg.norm(raw_r - rot_a))
     status = None
     if not cond < COND_MAX:
         status = f"no_relative_acceleration: Sigma_Lin condition number {cond:.2g} (Property 1)"
     extra["solve_us"] = (time.perf_counter() - start) * 1e6
     return finish(window, xi, eta, rot_a, "linear", condition_number=cond, status=status, extra=extra, terms=terms)
+
+
+def trim_outliers(window: CoopWindow, state: tuple, resolve, passes: int = OUTLIER_PASSES):
+    """Iterative trimming: reject bearings beyond :func:`inlier_mask`, re-solve, repeat until the set is stable.
+
+    ``state`` starts with (xi_A, eta_A, R_A); ``resolve(sub_window)`` returns a new state (or None to stop).
+    Every pass classifies *all* bearings of the original window (a rejected one may come back). Returns
+    (window actually solved, state, number rejected, residual_terms of the final state on that window or None).
+    """
+    full, keep, terms = window, None, None
+    for _ in range(passes):
+        terms = residual_terms(full, *state[:3])  # every bearing, rejected ones included
+        new_keep = inlier_mask(terms[0], full)
+        if new_keep is None and keep is None:
+            return full, state, 0, terms
+        if new_keep is None:
+            new_keep = np.ones(terms[0].shape, dtype=bool)
+        if keep is not None and np.array_equal(new_keep, keep):
+            break
+        sub = drop_bearings(full, new_keep)
+        new_state = resolve(sub)
+        if new_state is None:
+            break
+        keep, state, window = new_keep, new_state, sub
+    if keep is None:
+        return full, state, 0, terms
+    return window, state, int(np.sum(~keep)), None
 
 
 def inlier_mask(angles: Array, window: CoopWindow, k: float = OUTLIER_K) -> Array | None:
