@@ -24,17 +24,19 @@ import time
 
 import numpy as np
 from bench_coop_common import SMOKE, machine, write_results
+from scipy.linalg import lapack
 
 from vifuse_cli.simulate.trajectory import random_flight
 from vifuse_cli.simulate.windows import exact_coop_window
 from vifuse_cli.solvers import coop_common
 from vifuse_cli.solvers.coop import coop_methods
 from vifuse_cli.solvers.coop_common import camera_rows
-from vifuse_cli.solvers.coop_linear import solve_linear_batch
+from vifuse_cli.solvers.coop_linear import dense_sigma_lin, solve_linear, solve_linear_batch
 
 TAGS = np.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]])
 CAMERA = np.array([0.05, 0.0, 0.0])
 PAPER_MS = {"linear": 0.46, "analytic": 1.1}
+TARGET_US = {"linear": 50, "analytic": 500, "ml": 3000}  # issue #6, at 90 bearings per camera
 
 
 def _median_us(fn, repeats: int) -> float:
@@ -48,27 +50,6 @@ def _median_us(fn, repeats: int) -> float:
         fn()
         times.append(time.process_time() - t0)
     return 1e6 * float(np.median(times))
-
-
-def dense_sigma_lin(window) -> tuple[np.ndarray, np.ndarray]:
-    """Sigma_Lin as the paper writes it (lambda kept): (3n + 3m) x (15 + n)."""
-    rows1, rows2 = camera_rows(window)
-    n = len(rows1)
-    a = np.zeros((3 * n, 15 + n))
-    for j in range(n):
-        a[3 * j:3 * j + 3, 0:3] = -np.eye(3)
-        a[3 * j:3 * j + 3, 3:6] = -rows1.times[j] * np.eye(3)
-        a[3 * j:3 * j + 3, 6:15] = -np.kron(np.eye(3), rows1.offset_rot[j])
-        a[3 * j:3 * j + 3, 15 + j] = rows1.direction[j]
-    b = -rows1.offset_fixed.ravel()
-    if rows2 is not None and len(window.sync_pairs):
-        i, k = window.sync_pairs.T
-        extra = np.zeros((3 * len(i), 15 + n))
-        for r, kk in enumerate(k):
-            extra[3 * r:3 * r + 3, 6:15] = np.kron(np.eye(3), rows2.direction[kk])
-        a = np.vstack([a, extra])
-        b = np.concatenate([b, -rows1.direction[i].ravel()])
-    return a, b
 
 
 def batch_inputs(windows):
@@ -97,10 +78,13 @@ def main() -> None:
         entry = {"bearings_per_camera": len(w.cam1), "methods": {}}
         for name, fn in methods.items():
             entry["methods"][name] = _median_us(lambda fn=fn, w=w: fn(w), reps.get(name, 20))
+        entry["linear_no_rejection_us"] = _median_us(lambda w=w: solve_linear(w, reject_outliers=False), reps["linear"])
         a, b = dense_sigma_lin(w)
         entry["floor_dense_lstsq_us"] = _median_us(lambda a=a, b=b: np.linalg.lstsq(a, b, rcond=None), reps["linear"])
         m15 = np.eye(15) + 0.1
         entry["floor_solve15_us"] = _median_us(lambda m15=m15: np.linalg.solve(m15, np.ones(15)), reps["linear"])
+        entry["floor_lapack_posv15_us"] = _median_us(lambda m15=m15: lapack.dposv(m15, np.ones(15)), reps["linear"])
+        entry["floor_numpy_add_us"] = _median_us(lambda w=w: w.cam1.bearings + w.cam1.bearings, reps["linear"])
         res["latency"].append(entry)
         print(entry, flush=True)
     n_batch = 200 if SMOKE else 5000
@@ -115,12 +99,26 @@ def main() -> None:
     t0 = time.process_time()
     solve_linear_batch(*stacked)
     dt = time.process_time() - t0
+    t0 = time.process_time()
+    solve_linear_batch(*stacked, diagnostics=True)
+    dt_diag = time.process_time() - t0
+    from vifuse_cli.solvers.coop_analytic import solve_analytic_batch
+
+    n_an = 20 if SMOKE else 400
+    batch_an = [windows[k % len(windows)] for k in range(n_an)]
+    solve_analytic_batch(batch_an[:4])
+    t0 = time.process_time()
+    solve_analytic_batch(batch_an)
+    dt_an = time.process_time() - t0
     normals = np.broadcast_to(np.eye(15) + 0.1, (n_batch, 15, 15)).copy()
     t1 = time.process_time()
     np.linalg.solve(normals, np.ones((n_batch, 15, 1)))
     dt_floor = time.process_time() - t1
     res["batched"] = {"windows": n_batch, "bearings_per_camera": int(stacked[0].shape[1]),
-                      "linear_windows_per_s": n_batch / dt, "floor_batched_solve15_windows_per_s": n_batch / dt_floor}
+                      "linear_windows_per_s": n_batch / dt, "linear_with_diagnostics_windows_per_s": n_batch / dt_diag,
+                      "analytic_windows": n_an, "analytic_windows_per_s": n_an / dt_an,
+                      "floor_batched_solve15_windows_per_s": n_batch / dt_floor}
+    res["load_avg_end"] = os.getloadavg()
     del base
     print(res["batched"], flush=True)
     lines = ["# Cooperative solver speed", "",
@@ -130,15 +128,26 @@ def main() -> None:
              "Median per-window latency (us of process CPU time, single thread; wall time on this shared "
              "machine is dominated by the other sessions), full method call (statuses, residual RMS, "
              "diagnostics; ml includes its closed-form starts):", "",
-             "| bearings / camera | " + " | ".join(methods) + " | floor: dense lstsq of Sigma_Lin | floor: one 15x15 solve |",
-             "|---|" + "---|" * (len(methods) + 2)]
+             "| bearings / camera | " + " | ".join(methods) + " | linear without outlier passes (the paper's C) "
+             "| floor: dense lstsq of Sigma_Lin | floor: one 15x15 numpy.linalg.solve | floor: LAPACK dposv 15x15 "
+             "| floor: one numpy add (n x 3) |",
+             "|---|" + "---|" * (len(methods) + 5)]
     for e in res["latency"]:
         lines.append(f"| {e['bearings_per_camera']} | " + " | ".join(f"{e['methods'][m]:.0f}" for m in methods)
-                     + f" | {e['floor_dense_lstsq_us']:.0f} | {e['floor_solve15_us']:.1f} |")
+                     + f" | {e['linear_no_rejection_us']:.0f} | {e['floor_dense_lstsq_us']:.0f} | "
+                     f"{e['floor_solve15_us']:.1f} | {e['floor_lapack_posv15_us']:.1f} | {e['floor_numpy_add_us']:.1f} |")
+    lines += ["", "Targets (issue #6, 91 bearings): " + ", ".join(f"{k} <= {v} us" for k, v in TARGET_US.items())
+              + "; measured: " + ", ".join(f"{k} {res['latency'][1]['methods'][k]:.0f} us" for k in TARGET_US
+                                          if len(res["latency"]) > 1 and k in res["latency"][1]["methods"]) + "."]
     b = res["batched"]
     lines += ["", f"Batched closed form C (CPU time) (`solve_linear_batch`, {b['windows']} windows x {b['bearings_per_camera']} "
-              f"bearings per camera, one numpy pass): {b['linear_windows_per_s']:.0f} windows/s; floor (batched 15x15 "
-              f"solves alone): {b['floor_batched_solve15_windows_per_s']:.0f} windows/s.", "",
+              f"bearings per camera, one numpy pass): {b['linear_windows_per_s']:.0f} windows/s (target >= 20000), "
+              f"{b['linear_with_diagnostics_windows_per_s']:.0f} windows/s with diagnostics (condition number, residual "
+              f"RMS, scale signal); floor (batched 15x15 solves alone): "
+              f"{b['floor_batched_solve15_windows_per_s']:.0f} windows/s.", "",
+              f"Batched analytic A (`solve_analytic_batch`, {b['analytic_windows']} windows): "
+              f"{b['analytic_windows_per_s']:.0f} windows/s (target >= 2000).", "",
+              f"Load average at the end: {res['load_avg_end'][0]:.1f}.", "",
               "Paper (MATLAB, i7 3.1 GHz, 4 s windows, 21 bearings per camera): C 0.46 ms, A 1.1 ms.", ""]
     write_results("coop_speed", res, "\n".join(lines))
 

@@ -34,11 +34,13 @@ The rows are *unweighted* as in the paper, which is what makes this estimate col
 scale under noise (DESIGN.md pitfalls): it is the faithful baseline, not the recommended method.
 
 Robustness (sample data: wrong tag pairings): with ``reject_outliers`` (the default of the ``linear``
-method) one rejection pass follows: bearings of either camera whose angular residual exceeds
-``OUTLIER_K`` robust noise scales (median absolute residual / 0.6745, never below the stated sigma)
-are dropped and C is solved once more on the rest. This changes nothing on a clean window (no
-residual is that large: noise-free windows are untouched), and it is reported in ``extra['outliers']``.
-:func:`solve_linear` with ``reject_outliers=False`` is the paper's C exactly.
+method), and only when C's residual RMS is beyond ``MAX_RESIDUAL_SCALE`` x the noise (the window
+would be ``inconsistent``), up to ``OUTLIER_PASSES`` trimming passes follow: bearings of either camera
+whose angular residual exceeds ``OUTLIER_K`` robust noise scales (median absolute residual / 0.6745,
+never below the stated sigma) are dropped and C is solved again on the rest (:func:`trim_outliers`).
+On windows consistent with the noise nothing changes (the benchmarks' ``linear`` is the paper's C);
+the count is in ``extra['outliers']``. It copes with a few percent of gross outliers: beyond that the
+unweighted C is too far off for its own residuals to tell them (ml is the robust method).
 
 Exactness: noise-free windows are solved exactly when the model holds: lever arms on camera 1 are
 linear and modelled; eq. 9 assumes the two rays of a synchronized pair are antiparallel, which is
@@ -57,6 +59,7 @@ from vifuse_cli.solvers.coop_common import (
     Array,
     camera_rows,
     cholesky_solve,
+    consistency_status,
     count_status,
     finish,
     has_lever_arms,
@@ -241,12 +244,16 @@ def trim_outliers(window: CoopWindow, state: tuple, resolve, passes: int = OUTLI
     """Iterative trimming: reject bearings beyond :func:`inlier_mask`, re-solve, repeat until the set is stable.
 
     ``state`` starts with (xi_A, eta_A, R_A); ``resolve(sub_window)`` returns a new state (or None to stop).
-    Every pass classifies *all* bearings of the original window (a rejected one may come back). Returns
+    Only windows whose residual RMS is beyond coop_common.MAX_RESIDUAL_SCALE x the noise are trimmed (on
+    the others the method's own estimate is kept, e.g. the paper's C exactly). Every pass classifies
+    *all* bearings of the original window (a rejected one may come back). Returns
     (window actually solved, state, number rejected, residual_terms of the final state on that window or None).
     """
     full, keep, terms = window, None, None
-    for _ in range(passes):
+    for it in range(passes):
         terms = residual_terms(full, *state[:3])  # every bearing, rejected ones included
+        if it == 0 and consistency_status(full, float(np.sqrt(np.mean(terms[0] ** 2)))) is None:
+            return full, state, 0, terms  # consistent with the noise: the method's own estimate, untouched
         new_keep = inlier_mask(terms[0], full)
         if new_keep is None and keep is None:
             return full, state, 0, terms

@@ -50,8 +50,9 @@ def _pairs_rotation(window: CoopWindow) -> tuple[Array, float, float, float]:
 def solve_separated(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     """Property 2: R_A by Procrustes over synchronized pairs, then (xi_A, eta_A) by angular-weighted LS.
 
-    With ``reject_outliers`` the bearings beyond 5 robust noise scales are dropped and both steps re-run
-    (coop_linear.trim_outliers; ``extra['outliers']``). Status is not ``ok`` with fewer than 2 synchronized pairs or when the pairs' directions are
+    With ``reject_outliers``, on windows whose residual is beyond the noise, the bearings beyond 5 robust
+    noise scales are dropped and both steps re-run (coop_linear.trim_outliers; ``extra['outliers']``).
+    Status is not ``ok`` with fewer than 2 synchronized pairs or when the pairs' directions are
     collinear (Procrustes cannot fix the rotation about their common axis); the number is in the status.
     ``condition_number`` is that of the (equilibrated) translation system; ``extra['procrustes_ratio']``
     the second-to-first singular value ratio of the Procrustes cross-covariance.
