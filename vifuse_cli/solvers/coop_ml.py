@@ -38,6 +38,10 @@ MAX_ITERATIONS = 30
 CONSISTENT_RMS = 3.0  # whitened residual RMS below which a start is accepted without trying others
 GOOD_START_RMS = 10.0  # whitened RMS of a start close enough that the other closed forms are not run
 STEP_TOLERANCE = 1e-10  # squared step size in whitened units (sigma^2)
+# an accepted Gauss-Newton step this small (squared Mahalanobis size, i.e. 1e-3 sigma) ends the iteration:
+# the next one would be far smaller still; the information matrix of the step's start point is returned
+# (1e-3 sigma away: the covariance it gives differs by that much, relatively)
+CONVERGED_STEP = 1e-6
 SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
 # Robustness (gross outliers: wrong blob pairings, a static tag taken for the other drone)
 CAUCHY_SCALE = 3.0  # Cauchy loss scale, in units of the (estimated) noise scale
@@ -216,6 +220,18 @@ def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy:
     return res, jac
 
 
+STATS = {"imu_iterations": 0, "imu_cost_evals": 0}  # counters (profiling aid; never read by the solver)
+#: a Gauss-Newton step whose predicted cost decrease is below this fraction of (1 + cost) is not tried:
+#: the estimate has converged (its Mahalanobis size is ~1e-6 sigma) and the cost could not even resolve it
+NEGLIGIBLE_DECREASE = 1e-12
+
+
+def _negligible(step: Array, grad: Array, hess: Array, cost: float) -> bool:
+    """True when the predicted decrease ``-g.s - s.H.s / 2`` of the step is below NEGLIGIBLE_DECREASE (1 + cost)."""
+    predicted = -float(grad @ step) - 0.5 * float(step @ hess @ step)
+    return predicted <= NEGLIGIBLE_DECREASE * (1.0 + cost)
+
+
 def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: int = MAX_ITERATIONS,
            cauchy: float | None = None) -> tuple[Array, Array, Array, float, Array, int]:
     """Levenberg-Marquardt on the whitened bearing residuals; returns (xi, eta, R, cost, J^T W J, iterations).
@@ -233,12 +249,16 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
         grad = jac.T @ res
         diag = np.maximum(np.diag(hess), 1e-12)
         improved = False
-        for _ in range(8):
+        converged = False
+        for attempt in range(8):
             try:
                 step = -np.linalg.solve(hess + damping * np.diag(diag), grad)
             except np.linalg.LinAlgError:
                 damping *= 10
                 continue
+            if attempt == 0 and _negligible(step, grad, hess, cost):
+                converged = True
+                break
             xi_n, eta_n = xi + step[:3], eta + step[3:6]
             rot_n = so3_exp(step[6:]) @ rot
             cost_n = _cost(obs, xi_n, eta_n, rot_n, assign=False, cauchy=cauchy)
@@ -246,13 +266,13 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
                 improved = True
                 break
             damping *= 4
-        if not improved:
-            break
+        if converged or not improved:
+            return xi, eta, rot, cost, hess, it  # hess is J^T W J at the current estimate
         xi, eta, rot, cost = xi_n, eta_n, rot_n, cost_n
         damping = max(damping / 3, 1e-9)
-        # Mahalanobis size of the step (whitened units): below 1e-5 sigma nothing changes any more
-        if float(step @ hess @ step) < STEP_TOLERANCE:
-            break
+        # Mahalanobis size of the step (whitened units): below 1e-3 sigma the estimate has converged
+        if float(step @ hess @ step) < CONVERGED_STEP and it % 3 != 0:
+            return xi, eta, rot, cost, hess, it
         if it % 3 == 0:  # re-resolve tag assignment as the estimate moves
             cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
     _, jac = _weighted_system(obs, xi, eta, rot, cauchy)
@@ -562,11 +582,42 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     return sol
 
 
+_MODES_CACHE: dict[tuple, tuple] = {}
+
+
+def _modes_at(modes, o: _Obs) -> tuple[Array, Array, Array, Array]:
+    """(theta_1, beta_1, theta_2, beta_2) sensitivities at the rays' times, cached per (modes, obs) pair
+    (the LM loop evaluates them many times for the same rays)."""
+    key = (id(modes), id(o))
+    hit = _MODES_CACHE.get(key)
+    if hit is not None and hit[0] is modes and hit[1] is o:
+        return hit[2]
+    th1, _, b1 = modes.at(0, o.times)
+    th2, _, b2 = modes.at(1, o.times)
+    if len(_MODES_CACHE) > 16:
+        _MODES_CACHE.clear()
+    _MODES_CACHE[key] = (modes, o, (th1, b1, th2, b2))
+    return th1, b1, th2, b2
+
+
+def _modes_stack(modes, o: _Obs) -> Array:
+    """(n, 12, 2 nz) = [[theta_1, 0], [beta_1, 0], [0, theta_2], [0, beta_2]] at the rays' times (cached)."""
+    key = (id(modes), id(o), "stack")
+    hit = _MODES_CACHE.get(key)
+    if hit is not None and hit[0] is modes and hit[1] is o:
+        return hit[2]
+    th1, b1, th2, b2 = _modes_at(modes, o)
+    nz = modes.nz
+    stack = np.zeros((len(o.times), 12, 2 * nz))
+    stack[:, 0:3, :nz], stack[:, 3:6, :nz], stack[:, 6:9, nz:], stack[:, 9:12, nz:] = th1, b1, th2, b2
+    _MODES_CACHE[key] = (modes, o, stack)
+    return stack
+
+
 def _imu_terms(o: _Obs, modes, xi: Array, eta: Array, rot: Array, z: Array, jacobian: bool):
     """Residuals with the preintegration corrected by the IMU modes ``z``; Jacobians over x (9) and z."""
     nz = modes.nz
-    th1, _, b1 = modes.at(0, o.times)
-    th2, _, b2 = modes.at(1, o.times)
+    th1, b1, th2, b2 = _modes_at(modes, o)
     z1, z2 = z[:nz], z[nz:]
     d_th1, d_b1, d_th2, d_b2 = th1 @ z1, b1 @ z1, th2 @ z2, b2 @ z2
     oc = replace(o, c1=so3_exp(d_th1) @ o.c1, beta1=o.beta1 + d_b1, c2=so3_exp(d_th2) @ o.c2, beta2=o.beta2 + d_b2)
@@ -598,9 +649,10 @@ def _imu_terms(o: _Obs, modes, xi: Array, eta: Array, rot: Array, z: Array, jaco
     u = r / norm[:, None]
     etu = np.einsum("nia,ni->na", oc.basis, u)
     left = (np.swapaxes(oc.basis, 1, 2) - etu[:, :, None] * u[:, None, :]) / (norm * oc.sigma)[:, None, None]
-    jz1 = left @ (d_theta1 @ th1 + d_beta1 @ b1)
-    jz2 = left @ (d_theta2 @ th2 + d_beta2 @ b2)
-    jz = np.concatenate([jz1, jz2], axis=2).reshape(-1, 2 * nz)
+    # d res / dz = left [d_theta1 th1 + d_beta1 b1 | d_theta2 th2 + d_beta2 b2]: the small (n, 2, 12) factor
+    # times the cached block-diagonal stack of the sensitivities (n, 12, 2 nz), one batched product
+    small = np.concatenate([left @ d_theta1, left @ d_beta1, left @ d_theta2, left @ d_beta2], axis=2)
+    jz = (small @ _modes_stack(modes, o)).reshape(-1, 2 * nz)
     return res, jx, jz
 
 
@@ -610,6 +662,7 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     z = np.zeros(nz2)
 
     def cost_of(xi_, eta_, rot_, z_):
+        STATS["imu_cost_evals"] += 1
         return float(sum(np.sum(_imu_terms(o, modes, xi_, eta_, rot_, z_, False)[0] ** 2) for o in obs) + z_ @ z_)
 
     cost = cost_of(xi, eta, rot, z)
@@ -617,6 +670,7 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     prior = np.concatenate([np.zeros(9), np.ones(nz2)])
     hess = None
     for _ in range(iterations):
+        STATS["imu_iterations"] += 1
         parts = [_imu_terms(o, modes, xi, eta, rot, z, True) for o in obs]
         res = np.concatenate([p[0] for p in parts])
         jac = np.concatenate([np.concatenate([p[1], p[2]], axis=1) for p in parts])
@@ -624,8 +678,12 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
         grad = jac.T @ res + np.concatenate([np.zeros(9), z])
         diag = np.maximum(np.diag(hess), 1e-12)
         accepted = False
-        for _ in range(6):
+        converged = False
+        for attempt in range(6):
             step = -np.linalg.solve(hess + damping * np.diag(diag), grad)
+            if attempt == 0 and _negligible(step, grad, hess, cost):
+                converged = True
+                break
             xi_n, eta_n = xi + step[:3], eta + step[3:6]
             rot_n = so3_exp(step[6:9]) @ rot
             z_n = z + step[9:]
@@ -634,12 +692,12 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
                 accepted = True
                 break
             damping *= 10
-        if not accepted:
-            break
+        if converged or not accepted:
+            return xi, eta, rot, z, cost, hess  # hess is at the current estimate
         xi, eta, rot, z, cost = xi_n, eta_n, rot_n, z_n, cost_n
         damping = max(damping / 10, 1e-9)
-        if float(step @ hess @ step) < STEP_TOLERANCE:
-            break
+        if float(step @ hess @ step) < CONVERGED_STEP:
+            return xi, eta, rot, z, cost, hess
     parts = [_imu_terms(o, modes, xi, eta, rot, z, True) for o in obs]
     jac = np.concatenate([np.concatenate([p[1], p[2]], axis=1) for p in parts])
     hess = jac.T @ jac + np.diag(prior)

@@ -112,7 +112,7 @@ def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[s
 
     if window.status != "ok":
         detail = window.diagnostics.get("status_detail") if window.diagnostics else None
-        status = f"window {window.status}" + (f": {detail}" if detail else "")
+        status = f"window_{window.status}: " + (detail or "set by the window stage")
         return [solution_row(window, solver, name, Solution(status=status)) for name in methods]
 
     if solver == "coop":
