@@ -48,7 +48,7 @@ def _timed(fn: Callable[[CoopWindow], Solution], window: CoopWindow) -> Solution
     try:
         sol = fn(window)
     except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
-        sol = Solution(status=f"solver failed: {type(exc).__name__}: {exc}")
+        sol = Solution(status=f"solver_failed: {type(exc).__name__}: {exc}")
     sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
     return sol
 
