@@ -18,6 +18,19 @@ Midpoint bearing models (lever arms included; they stay linear in the unknowns):
       lambda'_j R_A nu_j = -(xi_A + eta_A t_j + R_A w_j - z_j),  w_j = beta_2 + C_2 c_2,  z_j = beta_1 + C_1 m_1
 
 - synchronized pairs with zero lever arms: ``R_A nu_j = -mu_j`` (MOM 2019, eq. 9 / Property 2).
+
+Statuses (every cooperative method): ``ok`` or ``snake_case_code: detail`` with the number behind it;
+the code is what a table groups by (``status.split(":")[0]``):
+
+- ``too_few_bearings: 3 (need 5)`` (also ``... camera-1 bearings (need 8)`` for C)
+- ``no_relative_acceleration: scale SNR 0.8 (Property 1)`` / ``...: Sigma_Lin condition number 3e+07 (Property 1)``
+  (P and V withheld, R kept)
+- ``collinear_bearings: angular spread ... rad, signal-to-noise ...`` (Property 2 / camera-1 rays)
+- ``no_synchronized_pairs: 0 (need 2)`` (separated)
+- ``model_error: residual RMS ... = ... x the bearing noise (limit 20), within this method's approximation
+  (~... rad: midpoint of tags ..., eq. 9 takes pair rays as antiparallel ...)`` (closed forms with lever arms)
+- ``inconsistent: ...`` (outliers or a wrong solution), ``degenerate: ...`` (analytic), ``solver_failed: ...``
+- windows the window stage rejected: ``window_<its status>: <its detail>`` (solvers/dataset.py)
 """
 
 from __future__ import annotations
