@@ -127,7 +127,7 @@ def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[s
         try:
             sol = table[name](window)  # type: ignore[arg-type]
         except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
-            sol = Solution(status=f"solver failed: {type(exc).__name__}: {exc}")
+            sol = Solution(status=f"solver_failed: {type(exc).__name__}: {exc}")
         sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
         rows.append(solution_row(window, solver, name, sol))
     return rows
