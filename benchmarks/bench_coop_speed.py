@@ -52,6 +52,25 @@ def _median_us(fn, repeats: int) -> float:
     return 1e6 * float(np.median(times))
 
 
+def linear_stages(w, repeats: int) -> dict[str, float]:
+    """Median CPU us of the stages of solve_linear on one window (where the time goes)."""
+    from vifuse_cli.solvers.coop_common import _camera_rows, finish, residual_terms
+    from vifuse_cli.solvers.coop_linear import _sync_rows, closed_form_c
+
+    rows1, _ = camera_rows(w)
+    nu, mu = _sync_rows(w, rows1.direction)
+    args = (rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
+    xi, eta, rot, _, _ = closed_form_c(*args)
+    terms = residual_terms(w, xi, eta, rot)
+    return {"camera rows (mu, u, v)": _median_us(lambda: _camera_rows(w), repeats),
+            "closed form C (normal equations, 2 Cholesky solves, SO(3) projection)":
+                _median_us(lambda: closed_form_c(*args), repeats),
+            "residual angles, both cameras": _median_us(lambda: (camera_rows(w), residual_terms(w, xi, eta, rot)),
+                                                        repeats),
+            "finish (state at t_ref, scale SNR, statuses)":
+                _median_us(lambda: (camera_rows(w), finish(w, xi, eta, rot, "linear", terms=terms)), repeats)}
+
+
 def batch_inputs(windows):
     rows = [camera_rows(w) for w in windows]
     i, j = windows[0].sync_pairs.T
@@ -79,6 +98,7 @@ def main() -> None:
         for name, fn in methods.items():
             entry["methods"][name] = _median_us(lambda fn=fn, w=w: fn(w), reps.get(name, 20))
         entry["linear_no_rejection_us"] = _median_us(lambda w=w: solve_linear(w, reject_outliers=False), reps["linear"])
+        entry["linear_stages_us"] = linear_stages(w, reps["linear"])
         a, b = dense_sigma_lin(w)
         entry["floor_dense_lstsq_us"] = _median_us(lambda a=a, b=b: np.linalg.lstsq(a, b, rcond=None), reps["linear"])
         m15 = np.eye(15) + 0.1
@@ -136,6 +156,13 @@ def main() -> None:
         lines.append(f"| {e['bearings_per_camera']} | " + " | ".join(f"{e['methods'][m]:.0f}" for m in methods)
                      + f" | {e['linear_no_rejection_us']:.0f} | {e['floor_dense_lstsq_us']:.0f} | "
                      f"{e['floor_solve15_us']:.1f} | {e['floor_lapack_posv15_us']:.1f} | {e['floor_numpy_add_us']:.1f} |")
+    stages = res["latency"][1 if len(res["latency"]) > 1 else 0]["linear_stages_us"]
+    lines += ["", f"Where `linear`'s time goes ({res['latency'][1 if len(res['latency']) > 1 else 0]['bearings_per_camera']} "
+              "bearings per camera, median CPU us; stages that need the camera rows include recomputing them): "
+              + "; ".join(f"{k} {v:.0f}" for k, v in stages.items()) + ". Each stage is a handful of numpy calls "
+              "on (n, 3) arrays, and one numpy call costs 2 to 15 us of CPU here (see the floors): the whole "
+              "method is about 100 of them, so 50 us (some 5 such calls) is out of reach for numpy code on this "
+              "machine; the batched form amortizes the call overhead over windows instead."]
     lines += ["", "Targets (issue #6, 91 bearings): " + ", ".join(f"{k} <= {v} us" for k, v in TARGET_US.items())
               + "; measured: " + ", ".join(f"{k} {res['latency'][1]['methods'][k]:.0f} us" for k in TARGET_US
                                           if len(res["latency"]) > 1 and k in res["latency"][1]["methods"]) + "."]
