@@ -116,24 +116,25 @@ def main() -> None:
     reps_b = int(np.ceil(n_batch / len(windows)))
     stacked = tuple(np.concatenate([x] * reps_b)[:n_batch] for x in inputs)
     solve_linear_batch(*(x[:10] for x in stacked))
-    t0 = time.process_time()
-    solve_linear_batch(*stacked)
-    dt = time.process_time() - t0
-    t0 = time.process_time()
-    solve_linear_batch(*stacked, diagnostics=True)
-    dt_diag = time.process_time() - t0
+
+    def median_cpu_s(fn, repeats: int = 3) -> float:  # median of 3 passes: the machine is shared
+        times = []
+        for _ in range(repeats):
+            t0 = time.process_time()
+            fn()
+            times.append(time.process_time() - t0)
+        return float(np.median(times))
+
+    dt = median_cpu_s(lambda: solve_linear_batch(*stacked))
+    dt_diag = median_cpu_s(lambda: solve_linear_batch(*stacked, diagnostics=True))
     from vifuse_cli.solvers.coop_analytic import solve_analytic_batch
 
     n_an = 20 if SMOKE else 400
     batch_an = [windows[k % len(windows)] for k in range(n_an)]
     solve_analytic_batch(batch_an[:4])
-    t0 = time.process_time()
-    solve_analytic_batch(batch_an)
-    dt_an = time.process_time() - t0
+    dt_an = median_cpu_s(lambda: solve_analytic_batch(batch_an), 1 if SMOKE else 3)
     normals = np.broadcast_to(np.eye(15) + 0.1, (n_batch, 15, 15)).copy()
-    t1 = time.process_time()
-    np.linalg.solve(normals, np.ones((n_batch, 15, 1)))
-    dt_floor = time.process_time() - t1
+    dt_floor = median_cpu_s(lambda: np.linalg.solve(normals, np.ones((n_batch, 15, 1))))
     res["batched"] = {"windows": n_batch, "bearings_per_camera": int(stacked[0].shape[1]),
                       "linear_windows_per_s": n_batch / dt, "linear_with_diagnostics_windows_per_s": n_batch / dt_diag,
                       "analytic_windows": n_an, "analytic_windows_per_s": n_an / dt_an,
@@ -168,7 +169,8 @@ def main() -> None:
                                           if len(res["latency"]) > 1 and k in res["latency"][1]["methods"]) + "."]
     b = res["batched"]
     lines += ["", f"Batched closed form C (CPU time) (`solve_linear_batch`, {b['windows']} windows x {b['bearings_per_camera']} "
-              f"bearings per camera, one numpy pass): {b['linear_windows_per_s']:.0f} windows/s (target >= 20000), "
+              f"bearings per camera, one numpy pass, median of 3 passes): "
+              f"{b['linear_windows_per_s']:.0f} windows/s (target >= 20000), "
               f"{b['linear_with_diagnostics_windows_per_s']:.0f} windows/s with diagnostics (condition number, residual "
               f"RMS, scale signal); floor (batched 15x15 solves alone): "
               f"{b['floor_batched_solve15_windows_per_s']:.0f} windows/s.", "",

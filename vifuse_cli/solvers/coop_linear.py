@@ -72,7 +72,7 @@ from vifuse_cli.solvers.coop_common import (
 )
 from vifuse_cli.solvers.problem import CoopWindow, Solution
 
-BATCH_CHUNK = 256  # windows per numpy pass in solve_linear_batch
+BATCH_CHUNK = 1024  # windows per numpy pass in solve_linear_batch
 COND_MAX = 1e7  # equilibrated Sigma_Lin; beyond this the scale direction is numerically null (Property 1)
 MIN_CAMERA1_BEARINGS = 8  # 2 independent equations per projected eq. 7 row: 2n >= 15
 OUTLIER_K = 5.0  # robust noise scales beyond which a bearing is rejected

@@ -220,7 +220,6 @@ def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy:
     return res, jac
 
 
-STATS = {"imu_iterations": 0, "imu_cost_evals": 0}  # counters (profiling aid; never read by the solver)
 #: a Gauss-Newton step whose predicted cost decrease is below this fraction of (1 + cost) is not tried:
 #: the estimate has converged (its Mahalanobis size is ~1e-6 sigma) and the cost could not even resolve it
 NEGLIGIBLE_DECREASE = 1e-12
@@ -662,7 +661,6 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     z = np.zeros(nz2)
 
     def cost_of(xi_, eta_, rot_, z_):
-        STATS["imu_cost_evals"] += 1
         return float(sum(np.sum(_imu_terms(o, modes, xi_, eta_, rot_, z_, False)[0] ** 2) for o in obs) + z_ @ z_)
 
     cost = cost_of(xi, eta, rot, z)
@@ -670,7 +668,6 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     prior = np.concatenate([np.zeros(9), np.ones(nz2)])
     hess = None
     for _ in range(iterations):
-        STATS["imu_iterations"] += 1
         parts = [_imu_terms(o, modes, xi, eta, rot, z, True) for o in obs]
         res = np.concatenate([p[0] for p in parts])
         jac = np.concatenate([np.concatenate([p[1], p[2]], axis=1) for p in parts])
