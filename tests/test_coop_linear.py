@@ -148,3 +148,15 @@ def _camera1_angles(w, xi, eta, rot):
     ray = xi + np.outer(rows1.times, eta) + rows1.offset_rot @ rot.T - rows1.offset_fixed
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     return np.arccos(np.clip(np.einsum("ni,ni->n", ray, rows1.direction), -1, 1))
+
+
+def test_lever_arm_bias_is_reported_as_model_error(flight):
+    """Two cameras with lever arms and tiny noise: eq. 9's antiparallel-pair assumption biases C by about
+    lever / distance, far above the noise; the status says it is that approximation, not outliers."""
+    lever = dict(camera_centre_1=[0.06, 0.01, 0.03], camera_centre_2=[0.05, -0.02, 0.02],
+                 tags_1=[[0.0, 0.1, 0.03], [0.0, -0.1, 0.03]], tags_2=[[0.1, 0.0, 0.02], [-0.1, 0.0, 0.02]])
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, sigma_rad=1e-5, rng=np.random.default_rng(2), **lever)
+    sol = solve_linear(w)
+    assert sol.status.startswith("model_error: ") and "eq. 9 takes pair rays as antiparallel" in sol.status, sol.status
+    far = _corrupt(w, np.random.default_rng(3), 0.3)  # 30% random rays: not explained by the lever arms
+    assert solve_linear(far).status.startswith("inconsistent: "), solve_linear(far).status

@@ -794,7 +794,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
             detail = (f"angular residual RMS {rms_final[k]:.3g} rad = {rms_final[k] / sig_med[k]:.3g} sigma "
                       f"after {int(n_restarts[k])} restarts")
             model, why = model_error_rad(w, float(np.linalg.norm(p)), uses_pairs=False)
-            if model > 0 and rms_final[k] <= INCONSISTENT_RMS_SIGMA * model:
+            if model > 0 and rms_final[k] <= INCONSISTENT_RMS_SIGMA * sig_med[k] + model:
                 sol.status = (f"model_error: {detail}, within the midpoint-bearing approximation (~{model:.2g} rad: "
                               f"{why}); ml models the tags exactly")
             else:

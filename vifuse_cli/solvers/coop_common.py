@@ -447,27 +447,34 @@ def model_error_rad(window: CoopWindow, mean_distance: float, uses_pairs: bool) 
     """The angle (rad) by which a method's *model* (not the noise) may miss the midpoint bearings, and why.
 
     - midpoint bearings: the direction to the tags' midpoint is not the mean of the directions to the
-      tags; the difference is of order ``(tag spread / distance)^2`` (second order in the lever);
+      tags; the difference is of order ``(tag spread / distance)^2`` (second order in the lever), or
+      ``tag spread / distance`` when some images saw one tag only (its ray stands in for the midpoint);
     - eq. 9 / Property 2 (``uses_pairs``): the two rays of a synchronized pair are antiparallel only without
       lever arms; they differ by ``(|m_1 - c_1| + |m_2 - c_2|) / distance`` (tag midpoint m, camera centre c).
     ``ml`` (per-tag rays, exact lever arms) has neither.
     """
     if not mean_distance > 0:
         return 0.0, ""
-    spread = 0.0
+    spread, partial = 0.0, 0
     for cam in (window.cam1, window.cam2):
         if cam is not None and len(np.asarray(cam.target_tags).reshape(-1, 3)) > 1:
             tags = np.asarray(cam.target_tags, float).reshape(-1, 3)
             spread = max(spread, float(np.max(np.linalg.norm(tags - tags.mean(axis=0), axis=1))))
-    err = (spread / mean_distance) ** 2
-    why = [f"midpoint of tags {spread:.2g} m apart" if spread > 0 else ""]
+            if cam.tag_bearings is not None:  # images where a tag was missed: the "midpoint" is one tag's ray
+                partial += int(np.sum(np.any(~np.isfinite(cam.tag_bearings), axis=(1, 2))))
+    # midpoint of the tags vs mean of their rays: second order; a single tag seen: first order
+    err = spread / mean_distance if partial else (spread / mean_distance) ** 2
+    why = []
+    if spread > 0:
+        why.append(f"midpoint of tags {spread:.2g} m from their centre" + (f", one tag only in {partial} images"
+                                                                            if partial else ""))
     if uses_pairs and window.cam2 is not None and len(window.sync_pairs):
         lever = float(np.linalg.norm(_mean_tag(window.cam2) - np.asarray(window.cam1.camera_centre, float))
                       + np.linalg.norm(_mean_tag(window.cam1) - np.asarray(window.cam2.camera_centre, float)))
         err += lever / mean_distance
         if lever > 0:
             why.append(f"eq. 9 takes pair rays as antiparallel, lever arms {lever:.2g} m")
-    return err, "; ".join(w for w in why if w) + f" at {mean_distance:.2g} m"
+    return err, "; ".join(why) + f" at {mean_distance:.2g} m"
 
 
 def consistency_status(window: CoopWindow, residual_rms_rad: float, mean_distance: float = 0.0,
@@ -476,9 +483,9 @@ def consistency_status(window: CoopWindow, residual_rms_rad: float, mean_distanc
 
     A bearing angle error with standard deviation sigma per axis has RMS sqrt(2) sigma; a ratio above
     MAX_RESIDUAL_SCALE means gross outliers (wrong blob pairings), a wrong solution, or a model error of the
-    method. When the residual stays within MAX_RESIDUAL_SCALE x the method's own model error
-    (:func:`model_error_rad`: midpoint bearings, eq. 9 with lever arms) the status is
-    ``model_error: ...`` instead, saying so: the estimate is biased by that approximation, not broken.
+    method. When the residual stays within that noise allowance plus the method's own model error
+    (:func:`model_error_rad`: midpoint bearings, eq. 9 with lever arms: a bias, added, not scaled) the
+    status is ``model_error: ...`` instead, saying so: the residual is explained by that approximation.
     """
     sig = [np.broadcast_to(np.asarray(c.sigma_rad, float), (len(c),)) for c in (window.cam1, window.cam2)
            if c is not None and len(c)]
@@ -492,7 +499,7 @@ def consistency_status(window: CoopWindow, residual_rms_rad: float, mean_distanc
         return None
     model, why = model_error_rad(window, mean_distance, method in PAIR_METHODS)
     detail = f"residual RMS {residual_rms_rad:.3g} rad = {ratio:.3g} x the bearing noise (limit {MAX_RESIDUAL_SCALE:g})"
-    if model > 0 and residual_rms_rad <= MAX_RESIDUAL_SCALE * model:
+    if model > 0 and residual_rms_rad <= MAX_RESIDUAL_SCALE * np.sqrt(2.0) * sigma + model:
         return (f"model_error: {detail}, within this method's approximation (~{model:.2g} rad: {why}); "
                 "ml models the tags and lever arms exactly")
     return f"inconsistent: {detail}; outliers or a wrong solution"
