@@ -160,3 +160,25 @@ def test_lever_arm_bias_is_reported_as_model_error(flight):
     assert sol.status.startswith("model_error: ") and "eq. 9 takes pair rays as antiparallel" in sol.status, sol.status
     far = _corrupt(w, np.random.default_rng(3), 0.3)  # 30% random rays: not explained by the lever arms
     assert solve_linear(far).status.startswith("inconsistent: "), solve_linear(far).status
+
+
+def test_imu_error_allowance_matches_monte_carlo(flight):
+    """imu_error_rad's accelerometer white-noise term is the variance of doubly integrated white noise:
+    checked against simulated random walks (density sigma, 200 Hz, 1000 paths)."""
+    from vifuse_cli.solvers.coop_common import imu_error_rad
+    from vifuse_cli.solvers.problem import ImuNoiseParams
+
+    density, rate = 2e-3, 200.0
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, rate_2=None)
+    only_accel = ImuNoiseParams(gyro_noise_density=0.0, gyro_random_walk=0.0, accel_noise_density=density,
+                                accel_random_walk=0.0, rate_hz=rate)
+    silent = ImuNoiseParams(0.0, 0.0, 0.0, 0.0, rate)
+    w = dataclasses.replace(w, noise_1=only_accel, noise_2=silent)
+    rng = np.random.default_rng(0)
+    dt = 1.0 / rate
+    steps = int(round(w.cam1.times.max() / dt)) + 1
+    accel = rng.normal(size=(1000, steps)) * density / np.sqrt(dt)  # white noise with that density
+    pos = np.cumsum(np.cumsum(accel, axis=1) * dt, axis=1) * dt
+    idx = np.minimum(np.round(w.cam1.times / dt).astype(int), steps - 1)
+    mc = float(np.sqrt(np.mean(pos[:, idx] ** 2)))  # RMS over paths and bearing times (one axis)
+    assert imu_error_rad(w, 1.0) == pytest.approx(mc, rel=0.1)

@@ -795,8 +795,8 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
                       f"after {int(n_restarts[k])} restarts")
             model, why = model_error_rad(w, float(np.linalg.norm(p)), uses_pairs=False)
             if model > 0 and rms_final[k] <= INCONSISTENT_RMS_SIGMA * sig_med[k] + model:
-                sol.status = (f"model_error: {detail}, within the midpoint-bearing approximation (~{model:.2g} rad: "
-                              f"{why}); ml models the tags exactly")
+                sol.status = (f"model_error: {detail}, within this method's approximation (~{model:.2g} rad: "
+                              f"{why}); ml models the tags and IMU errors")
             else:
                 sol.status = f"inconsistent: {detail} (wrong basin or outliers)"
         out.append(sol)

@@ -450,11 +450,13 @@ def model_error_rad(window: CoopWindow, mean_distance: float, uses_pairs: bool) 
       tags; the difference is of order ``(tag spread / distance)^2`` (second order in the lever), or
       ``tag spread / distance`` when some images saw one tag only (its ray stands in for the midpoint);
     - eq. 9 / Property 2 (``uses_pairs``): the two rays of a synchronized pair are antiparallel only without
-      lever arms; they differ by ``(|m_1 - c_1| + |m_2 - c_2|) / distance`` (tag midpoint m, camera centre c).
-    ``ml`` (per-tag rays, exact lever arms) has neither.
+      lever arms; they differ by ``(|m_1 - c_1| + |m_2 - c_2|) / distance`` (tag midpoint m, camera centre c);
+    - the preintegration taken as exact: :func:`imu_error_rad` (the window's stated IMU noise).
+    ``ml`` (per-tag rays, exact lever arms, IMU errors estimated) has none of them.
     """
     if not mean_distance > 0:
         return 0.0, ""
+    imu = imu_error_rad(window, mean_distance)
     spread, partial = 0.0, 0
     for cam in (window.cam1, window.cam2):
         if cam is not None and len(np.asarray(cam.target_tags).reshape(-1, 3)) > 1:
@@ -474,7 +476,27 @@ def model_error_rad(window: CoopWindow, mean_distance: float, uses_pairs: bool) 
         err += lever / mean_distance
         if lever > 0:
             why.append(f"eq. 9 takes pair rays as antiparallel, lever arms {lever:.2g} m")
-    return err, "; ".join(why) + f" at {mean_distance:.2g} m"
+    if imu > 0:
+        why.append(f"IMU noise over the window taken as exact ~{imu:.2g} rad")
+    return err + imu, "; ".join(why) + f" at {mean_distance:.2g} m"
+
+
+def imu_error_rad(window: CoopWindow, mean_distance: float) -> float:
+    """RMS over the camera-1 bearing times of the relative-position error per axis (/ distance, rad) that the window's
+    stated IMU noise (``noise_1``, ``noise_2``: white noise and bias random walks, from tA) puts into the
+    preintegrated positions: per agent ``sa^2 t^3/3 + sba^2 t^5/20 + g^2 sg^2 t^5/20 + g^2 sbg^2 t^7/252``
+    (accelerometer / gyro white noise and random walks; a gyro error tilts gravity). Constant biases are
+    not in the noise model and come on top.
+    """
+    t = np.asarray(window.cam1.times, float)
+    if not len(t) or not mean_distance > 0:
+        return 0.0
+    g2 = float(window.gravity) ** 2
+    var = np.zeros_like(t)
+    for n in (window.noise_1, window.noise_2):
+        var += (n.accel_noise_density ** 2 * t ** 3 / 3 + n.accel_random_walk ** 2 * t ** 5 / 20
+                + g2 * n.gyro_noise_density ** 2 * t ** 5 / 20 + g2 * n.gyro_random_walk ** 2 * t ** 7 / 252)
+    return float(np.sqrt(var.mean())) / mean_distance
 
 
 def consistency_status(window: CoopWindow, residual_rms_rad: float, mean_distance: float = 0.0,
@@ -497,11 +519,13 @@ def consistency_status(window: CoopWindow, residual_rms_rad: float, mean_distanc
     ratio = residual_rms_rad / (np.sqrt(2.0) * sigma)
     if ratio <= MAX_RESIDUAL_SCALE:
         return None
-    model, why = model_error_rad(window, mean_distance, method in PAIR_METHODS)
     detail = f"residual RMS {residual_rms_rad:.3g} rad = {ratio:.3g} x the bearing noise (limit {MAX_RESIDUAL_SCALE:g})"
+    if method == "ml":  # per-tag rays, exact lever arms, IMU errors estimated: no approximation to allow for
+        return f"inconsistent: {detail}; outliers or a wrong solution"
+    model, why = model_error_rad(window, mean_distance, method in PAIR_METHODS)
     if model > 0 and residual_rms_rad <= MAX_RESIDUAL_SCALE * np.sqrt(2.0) * sigma + model:
         return (f"model_error: {detail}, within this method's approximation (~{model:.2g} rad: {why}); "
-                "ml models the tags and lever arms exactly")
+                "ml models the tags, lever arms and IMU errors")
     return f"inconsistent: {detail}; outliers or a wrong solution"
 
 
