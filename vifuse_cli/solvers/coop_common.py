@@ -30,7 +30,7 @@ the code is what a table groups by (``status.split(":")[0]``):
 - ``model_error: residual RMS ... = ... x the bearing noise (limit 20), within this method's approximation
   (~... rad: midpoint of tags ..., eq. 9 takes pair rays as antiparallel ...)`` (closed forms with lever arms)
 - ``inconsistent: ...`` (outliers or a wrong solution), ``degenerate: ...`` (analytic), ``solver_failed: ...``
-- windows the window stage rejected: ``window_<its status>: <its detail>`` (solvers/dataset.py)
+- windows the window stage rejected: ``<its code>: <its detail> (window stage)`` (solvers/dataset.py)
 """
 
 from __future__ import annotations
