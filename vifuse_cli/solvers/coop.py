@@ -54,8 +54,8 @@ def _timed(fn: Callable[[CoopWindow], Solution], window: CoopWindow) -> Solution
 
 
 def solve_coop_window(window: CoopWindow, methods: list[str]) -> dict[str, Solution]:
-    """Run ``methods`` on one window. ``ml`` starts from the closed forms (computed once and shared);
-    its ``runtime_us`` includes theirs."""
+    """Run ``methods`` on one window. ``ml`` starts from the closed forms computed for the other methods
+    (shared) and runs the others it needs itself; its ``runtime_us`` includes the shared ones."""
     table = coop_methods()
     out: dict[str, Solution] = {}
     status = count_status(window)
@@ -65,15 +65,10 @@ def solve_coop_window(window: CoopWindow, methods: list[str]) -> dict[str, Solut
         if name != "ml":
             out[name] = _timed(table[name], window)
     if "ml" in methods:
-        inits = {}
-        init_us = 0.0
-        for name, fn in default_initializers().items():
-            if name not in out:
-                out_init = _timed(fn, window)
-                inits[name] = out_init
-            else:
-                inits[name] = out[name]
-            init_us += inits[name].extra.get("runtime_us", 0.0)
+        # the closed forms computed for the other methods are ml's first starts; the rest it runs lazily,
+        # cheapest first, only when none of these is close (its runtime_us includes the shared ones)
+        inits = {name: out[name] for name in default_initializers() if name in out}
+        init_us = sum(sol.extra.get("runtime_us", 0.0) for sol in inits.values())
         ml = _timed(lambda w: solve_ml(w, initial=inits), window)
         ml.extra["runtime_us"] += init_us
         out["ml"] = ml

@@ -437,11 +437,11 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
              imu_noise: bool = True) -> Solution:
     """Maximum likelihood (bearing angles, both cameras, lever arms exact) from the best closed form.
 
-    ``initial`` maps method name -> an already computed Solution (else the closed forms are run lazily,
-    cheapest first, until one start has a whitened residual RMS below 10). Every start is ranked by the
-    ML cost; LM runs from the best, and from the next ones when that does not reach a residual RMS
-    within 3 sigma. ``candidate_costs`` are the final
-    costs (sum of squared whitened residuals), the selected one first.
+    ``initial`` maps method name -> an already computed Solution; when none of them is a close start, the
+    missing closed forms are run lazily, cheapest first, until one start has a whitened residual RMS
+    below 10. Every start is ranked by the ML cost; LM runs from the best, and from the next ones when
+    that does not reach a residual RMS within 3 sigma. ``candidate_costs`` are the final costs (sum of
+    squared whitened residuals), the selected one first.
 
     With ``imu_noise`` (and nonzero ``window.noise_1/2``) a second stage estimates the preintegration
     errors jointly (coop_imu_modes): the state at t_ref then uses the corrected reference preintegration
@@ -453,20 +453,24 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         return Solution(status=status, extra={"method": "ml"})
     obs = _stack_window(window, use_tags)
     n_res = 2 * sum(len(o.times) for o in obs)
-    if initial is None:  # run the closed forms lazily, cheapest first, until one start is close enough
-        initial = {}
-        order = ["separated", "analytic", "linear-weighted", "linear"]
+    def close_enough(sol: Solution) -> bool:
+        unk = start_unknowns(window, sol)
+        return (unk is not None and all(np.all(np.isfinite(x)) for x in unk)
+                and np.sqrt(_cost(obs, *unk, assign=True) / max(n_res, 1)) < GOOD_START_RMS)
+
+    # the closed forms given (already computed for other methods) first; then the missing ones lazily,
+    # cheapest first, until one start is close enough
+    initial = dict(initial or {})
+    if not any(close_enough(sol) for sol in initial.values()):
         inits = default_initializers()
-        for name in [n for n in order if n in inits]:
+        for name in [n for n in ("separated", "analytic", "linear-weighted", "linear") if n in inits and n not in initial]:
             try:
                 with np.errstate(all="ignore"):
                     sol = inits[name](window)
             except (np.linalg.LinAlgError, ValueError, FloatingPointError):
                 continue
             initial[name] = sol
-            unk = start_unknowns(window, sol)
-            if unk is not None and all(np.all(np.isfinite(x)) for x in unk) \
-                    and np.sqrt(_cost(obs, *unk, assign=True) / max(n_res, 1)) < GOOD_START_RMS:
+            if close_enough(sol):
                 break
     if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
         initial = {**initial, **yaw_sweep_starts(window)}
