@@ -142,3 +142,61 @@ def test_cli(base, tmp_path):
     assert (out / "bearings.parquet").exists()
     assert_user_error(run_cli("detect", tmp_path / "missing"), 3, "missing")
     assert_user_error(run_cli("detect", out, "--every", "0", "--overlay", tmp_path / "ov"), 2, "--every")
+
+
+def test_tasks_carry_paths_not_frames_and_each_starts_full_frame(base, tmp_path):
+    import pickle
+
+    from vifuse_cli.detect import dataset as dmod
+    from vifuse_cli.detect.dataset import detect_task, frame_files
+
+    out = _copy(base, tmp_path)
+    tasks = []
+
+    real = dmod.map_tasks
+
+    def spy(fn, ts, config):
+        tasks.extend(ts)
+        return real(fn, ts, config)
+
+    dmod.map_tasks = spy
+    try:
+        detect_dataset(out, workers=1, chunk_frames=12)
+    finally:
+        dmod.map_tasks = real
+    # 30 frames in row groups of 32 -> tasks of 12, 12, 6 frames, by path and row range
+    assert [(t.row_group, t.row_start, t.row_stop, t.first_index) for t in tasks] == [
+        (0, 0, 12, 0),
+        (0, 12, 24, 12),
+        (0, 24, 30, 24),
+    ]
+    assert all(Path(t.path) == frame_files(out)[0][0] for t in tasks)
+    assert max(len(pickle.dumps(t)) for t in tasks) < 4096  # a JPEG frame alone is ~30 kB
+    df = read_table(out, "bearings").to_pandas()
+    bravo = df[df.target == "bravo"].reset_index(drop=True)
+    # the tracker restarts at each task: its first frame is never searched in tracking mode
+    assert (bravo.loc[[0, 12, 24], "mode"] == "full").all()
+    assert (bravo["mode"] == "tracking").sum() >= 10
+    # a task run alone gives the same rows as inside the run
+    alone = detect_task(tasks[1]).rows.to_pandas()
+    got = bravo.iloc[12:24].reset_index(drop=True)
+    pd.testing.assert_frame_equal(alone[got.columns], got, check_dtype=False)
+
+
+def test_dask_executor_gives_the_same_table(base, tmp_path):
+    """Detect tasks (frames Parquet path + row range) on a real dask.distributed cluster."""
+    distributed = pytest.importorskip("distributed")
+    from vifuse_cli.parallel import ExecutorConfig
+
+    a = _copy(base, tmp_path / "a")
+    b = _copy(base, tmp_path / "b")
+    detect_dataset(a, workers=1, chunk_frames=12)
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        detect_dataset(b, chunk_frames=12, executor=ExecutorConfig("dask", 0, cluster.scheduler_address))
+        transitions = cluster.scheduler.transition_counter
+    assert transitions > 0, "no task reached the dask cluster"
+    pd.testing.assert_frame_equal(
+        read_table(a, "bearings").to_pandas(), read_table(b, "bearings").to_pandas()
+    )

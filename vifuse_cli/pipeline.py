@@ -270,7 +270,7 @@ def build_stages(ctx: RunContext) -> list[Stage]:
             logger.info("detect: skipped (%s)", "disabled in config" if not c["detect"]["enabled"]
                         else "the rig gives external bearings or no agent has a camera")
             return
-        detect_dataset(out, workers=ctx.workers, overlay=None, every=10)
+        detect_dataset(out, workers=ctx.workers, overlay=None, every=10, executor=ctx.executor)
 
     w = c["window"]
 

@@ -1,11 +1,17 @@
 """``vifuse detect OUT/``: frames + rig -> OUT/bearings.parquet.
 
 Reads ``OUT/rig.yaml`` and ``OUT/frames.parquet`` (and ``OUT/camera_info.parquet`` when ingest
-wrote one), streams the frames of each observer camera in time order in chunks of consecutive
-frames, detects in a process pool (each worker keeps its own tracker through its chunk; the first
-frame of a chunk is searched full-frame), associates landmark blobs into tracks in the main process
-(sequential, cheap), and writes the bearings table atomically with a streaming writer, so memory
-does not grow with the number of frames.
+wrote one). The work is cut into tasks of consecutive frames of one observer camera: a task is
+``(frames Parquet file, row group, row range)``, never the frame bytes, so the same task runs in
+this process, on the local process pool or on a Dask worker that mounts the same file system
+(:func:`vifuse_cli.parallel.map_tasks`). Each task reads its own frames
+(``pq.ParquetFile.read_row_group``), starts with a fresh tracker (its first frame is searched
+full-frame, as after a lost track) and returns its bearings rows as an Arrow table. The tasks are
+fixed by the table's row groups and ``chunk_frames`` only, so the output does not depend on the
+number of workers or the executor. Landmark candidates are associated into tracks in the main
+process (sequential, cheap), and the rows are streamed into the bearings table as results arrive
+(:class:`~vifuse_cli.io.store.TableWriter`, atomic), so memory does not grow with the number of
+frames.
 
 One row per frame and target drone, found or not; one row per frame and live landmark track.
 """
@@ -13,18 +19,19 @@ One row per frame and target drone, found or not; one row per frame and live lan
 from __future__ import annotations
 
 import collections
-import concurrent.futures as cf
-import multiprocessing
+import hashlib
 import os
-from collections.abc import Iterator
-from dataclasses import dataclass
+import pickle
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.dataset as ds
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from vifuse_cli.detect.camera import CameraModel
 from vifuse_cli.detect.detector import FrameDetector, FrameResult, draw_overlay
@@ -34,9 +41,11 @@ from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.io.rig import CameraCalibration, Rig, load_dataset_rig
 from vifuse_cli.io.store import TableWriter, read_table, table_path
 from vifuse_cli.log import Progress, logger
+from vifuse_cli.parallel import ExecutorConfig, map_tasks
+from vifuse_cli.schemas import load_table_schema
 
-CHUNK_FRAMES = 48
-FRAME_COLUMNS = ["camera", "t_ns", "encoding", "width", "height", "data"]
+CHUNK_FRAMES = 128  # frames per task (ingest writes row groups of 128 frames)
+FRAME_COLUMNS = ["t_ns", "encoding", "width", "height", "data"]
 
 # ROS sensor_msgs/Image Bayer encodings -> OpenCV conversion (as cv_bridge maps them)
 _BAYER = {
@@ -86,10 +95,14 @@ def decode_frame(encoding: str, width: int, height: int, data: bytes) -> np.ndar
     return cv2.cvtColor(img[..., 0], _BAYER[enc])
 
 
-# ------------------------------------------------------------------------------------------ workers
+# ------------------------------------------------------------------------------------------ tasks
 @dataclass(frozen=True)
 class StreamSpec:
-    """What a worker needs to detect in one observer camera's frames (picklable)."""
+    """What a worker needs to detect in one observer camera's frames (small, picklable).
+
+    ``key`` fingerprints the calibration and targets: workers cache one detector per key (a Dask
+    worker outlives one ``detect`` run, and another dataset may reuse the agent names).
+    """
 
     observer: str
     camera: str
@@ -99,52 +112,104 @@ class StreamSpec:
     overlay_dir: str | None
     every: int
     overlay_range: tuple[int, int] | None
+    key: str = ""
 
 
-_WORKER_CACHE: dict[Any, FrameDetector] = {}
+@dataclass(frozen=True)
+class FrameTask:
+    """Frames ``[row_start, row_stop)`` of row group ``row_group`` of the Parquet file ``path``: all
+    of one observer camera, in stored (time) order. ``first_index`` is the camera's frame index of
+    the first row (overlay file names and ``--overlay-range``)."""
+
+    path: str
+    row_group: int
+    row_start: int
+    row_stop: int
+    first_index: int
+    spec: StreamSpec
 
 
-def _init_worker() -> None:
-    cv2.setNumThreads(1)
+@dataclass
+class TaskResult:
+    """Bearings rows of the target drones (Arrow, bearings schema), the landmark candidates of
+    every frame when landmarks are enabled, and the status counts."""
+
+    rows: pa.Table
+    landmark_frames: list[tuple[int, list[dict[str, Any]]]] = field(default_factory=list)
+    n_frames: int = 0
+    counts: dict[str, int] = field(default_factory=dict)
+
+
+_WORKER_CACHE: dict[str, FrameDetector] = {}
+_PARQUET_CACHE: dict[tuple[str, int, int], pq.ParquetFile] = {}
 
 
 def _detector_for(spec: StreamSpec) -> FrameDetector:
-    key = (spec.observer, spec.camera)
-    det = _WORKER_CACHE.get(key)
+    det = _WORKER_CACHE.get(spec.key)
     if det is None:
         cam = CameraModel.from_calibration(spec.calibration)
         targets = [TargetGeometry(n, np.array(t, float).reshape(-1, 3), d) for n, t, d in spec.targets]
         det = FrameDetector(cam, targets, landmarks=spec.landmarks)
-        _WORKER_CACHE[key] = det
+        if len(_WORKER_CACHE) >= 8:
+            _WORKER_CACHE.clear()
+        _WORKER_CACHE[spec.key] = det
     return det
 
 
-def process_chunk(
-    spec: StreamSpec, frames: list[tuple[int, int, str, int, int, bytes]]
-) -> list[tuple[int, list[dict[str, Any]], list[dict[str, Any]]]]:
-    """Detect in consecutive frames ``(index, t_ns, encoding, width, height, data)``.
+def _parquet_file(path: str) -> pq.ParquetFile:
+    """The open file (one per worker, reused by the tasks on the same file while it is unchanged)."""
+    try:
+        st = os.stat(path)
+        key = (path, st.st_mtime_ns, st.st_size)
+        pf = _PARQUET_CACHE.get(key)
+        if pf is None:
+            pf = pq.ParquetFile(path)
+            _PARQUET_CACHE.clear()
+            _PARQUET_CACHE[key] = pf
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise DatasetError(f"{path}: cannot read table 'frames': {exc}") from exc
+    return pf
 
-    Returns per frame ``(t_cam_ns, target rows, landmark candidates)``.
-    """
+
+def detect_task(task: FrameTask) -> TaskResult:
+    """Run one task: read its frames from the Parquet file by path, detect, return the rows."""
+    cv2.setNumThreads(1)
+    spec = task.spec
     det = _detector_for(spec)
     det.reset()
     cam = det.cam
-    out = []
+    pf = _parquet_file(task.path)
+    try:
+        frames = pf.read_row_group(task.row_group, columns=FRAME_COLUMNS)
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise DatasetError(f"{task.path}: row group {task.row_group}: cannot read frames: {exc}") from exc
+    frames = frames.slice(task.row_start, task.row_stop - task.row_start)
+    t_list = frames.column("t_ns").to_pylist()
+    enc_list = frames.column("encoding").to_pylist()
+    w_list = frames.column("width").to_pylist()
+    h_list = frames.column("height").to_pylist()
+    data = frames.column("data").combine_chunks()
+    rows = RowBuilder(spec)
+    result = TaskResult(pa.table({}), n_frames=len(t_list))
     last_t = None
-    for index, t_ns, encoding, width, height, data in frames:
+    names = [name for name, _, _ in spec.targets]
+    for k, t_ns in enumerate(t_list):
+        if t_ns is None:
+            raise DatasetError(f"{task.path}: row group {task.row_group}: frame with a null t_ns")
+        index = task.first_index + k
         if last_t is not None and t_ns <= last_t:
             det.reset()  # time went backwards: no prediction across it
         last_t = t_ns
+        buf = data[k].as_buffer()
         try:
-            img = decode_frame(encoding, width, height, data)
+            if buf is None:
+                raise UndecodableFrame("no image bytes")
+            img = decode_frame(enc_list[k], int(w_list[k] or 0), int(h_list[k] or 0), buf)
         except UndecodableFrame:
-            out.append(
-                (
-                    t_ns,
-                    [_empty_row(spec, t_ns, name, "rejected:undecodable") for name, _, _ in spec.targets],
-                    [],
-                )
-            )
+            for name in names:
+                rows.empty(t_ns, name, "rejected:undecodable")
+            if spec.landmarks:
+                result.landmark_frames.append((t_ns, []))
             continue
         if img.shape[1] != cam.width or img.shape[0] != cam.height:
             raise DatasetError(
@@ -152,14 +217,19 @@ def process_chunk(
                 f"{img.shape[1]}x{img.shape[0]}, the calibration says {cam.width}x{cam.height}"
             )
         res = det.process(img, t_ns)
-        out.append((t_ns, [_target_row(spec, cam, res, k) for k in range(len(res.targets))], res.landmarks))
+        for tr in res.targets:
+            rows.target(res.t_cam_ns, tr)
+        if spec.landmarks:
+            result.landmark_frames.append((t_ns, res.landmarks))
         if (
             spec.overlay_dir
             and index % max(spec.every, 1) == 0
             and (spec.overlay_range is None or spec.overlay_range[0] <= index < spec.overlay_range[1])
         ):
             _write_overlay(spec, img, res, index)
-    return out
+    result.rows = rows.table()
+    result.counts = dict(collections.Counter(rows.columns["status"]))
+    return result
 
 
 def _write_overlay(spec: StreamSpec, img: np.ndarray, res: FrameResult, index: int) -> None:
@@ -172,82 +242,81 @@ def _write_overlay(spec: StreamSpec, img: np.ndarray, res: FrameResult, index: i
     os.replace(tmp, folder / name)
 
 
-def _shift_ns(spec: StreamSpec) -> int:
-    return int(round(spec.calibration.timeshift_cam_imu * 1e9))
+# ------------------------------------------------------------------------------------------ rows
+_COLUMNS = [f.name for f in load_table_schema("bearings").arrow()]
 
 
-def _empty_row(
-    spec: StreamSpec, t_cam_ns: int, target: str, status: str, mode: str = "full"
-) -> dict[str, Any]:
-    return {
-        "observer": spec.observer,
-        "camera": spec.camera,
-        "t_ns": t_cam_ns + _shift_ns(spec),
-        "t_cam_ns": t_cam_ns,
-        "target": target,
-        "status": status,
-        "mode": mode,
-        "n_tags": 0,
-        "tag_u": [],
-        "tag_v": [],
-        "tag_bx": [],
-        "tag_by": [],
-        "tag_bz": [],
-        "bx": None,
-        "by": None,
-        "bz": None,
-        "sigma_rad": None,
-    }
+class RowBuilder:
+    """Bearings rows of one observer camera, accumulated column-wise (no per-row dicts)."""
 
+    def __init__(self, spec: StreamSpec):
+        self.spec = spec
+        self.shift_ns = int(round(spec.calibration.timeshift_cam_imu * 1e9))
+        self.columns: dict[str, list] = {c: [] for c in _COLUMNS}
 
-def _target_row(spec: StreamSpec, cam: CameraModel, res: FrameResult, k: int) -> dict[str, Any]:
-    tr = res.targets[k]
-    row = _empty_row(spec, res.t_cam_ns, tr.target, tr.status, tr.mode)
-    if tr.blobs:
-        row.update(
-            n_tags=len(tr.blobs),
-            tag_u=[b.u for b in tr.blobs],
-            tag_v=[b.v for b in tr.blobs],
-            tag_bx=tr.rays_b[:, 0].tolist(),
-            tag_by=tr.rays_b[:, 1].tolist(),
-            tag_bz=tr.rays_b[:, 2].tolist(),
-        )
-    if tr.bearing_b is not None:
-        row.update(
-            bx=float(tr.bearing_b[0]),
-            by=float(tr.bearing_b[1]),
-            bz=float(tr.bearing_b[2]),
-            sigma_rad=tr.sigma_rad,
-        )
-    return row
+    def _row(
+        self, t_cam_ns: int, target: str, status: str, mode: str, n_tags: int, tag_u, tag_v, rays, bearing, sigma
+    ) -> None:
+        c = self.columns
+        c["observer"].append(self.spec.observer)
+        c["camera"].append(self.spec.camera)
+        c["t_ns"].append(t_cam_ns + self.shift_ns)
+        c["t_cam_ns"].append(t_cam_ns)
+        c["target"].append(target)
+        c["status"].append(status)
+        c["mode"].append(mode)
+        c["n_tags"].append(n_tags)
+        c["tag_u"].append(tag_u)
+        c["tag_v"].append(tag_v)
+        if rays is None:
+            c["tag_bx"].append([])
+            c["tag_by"].append([])
+            c["tag_bz"].append([])
+        else:
+            c["tag_bx"].append(rays[:, 0].tolist())
+            c["tag_by"].append(rays[:, 1].tolist())
+            c["tag_bz"].append(rays[:, 2].tolist())
+        if bearing is None:
+            c["bx"].append(None)
+            c["by"].append(None)
+            c["bz"].append(None)
+        else:
+            c["bx"].append(float(bearing[0]))
+            c["by"].append(float(bearing[1]))
+            c["bz"].append(float(bearing[2]))
+        c["sigma_rad"].append(sigma)
 
+    def empty(self, t_cam_ns: int, target: str, status: str, mode: str = "full") -> None:
+        self._row(t_cam_ns, target, status, mode, 0, [], [], None, None, None)
 
-def landmark_rows(
-    spec: StreamSpec, tracker: LandmarkTracker, t_cam_ns: int, candidates: list[dict[str, Any]]
-) -> list[dict[str, Any]]:
-    """Associate one frame's landmark candidates and make their rows (``target = 'landmark:<id>'``)."""
-    rows = []
-    for track_id, cand in tracker.step(t_cam_ns, candidates):
+    def target(self, t_cam_ns: int, tr) -> None:
+        """A :class:`~vifuse_cli.detect.detector.TargetResult` row."""
+        if tr.blobs:
+            self._row(
+                t_cam_ns,
+                tr.target,
+                tr.status,
+                tr.mode,
+                len(tr.blobs),
+                [b.u for b in tr.blobs],
+                [b.v for b in tr.blobs],
+                np.asarray(tr.rays_b),
+                tr.bearing_b,
+                tr.sigma_rad,
+            )
+        else:
+            self.empty(t_cam_ns, tr.target, tr.status, tr.mode)
+
+    def landmark(self, t_cam_ns: int, track_id: int, cand: dict[str, Any] | None) -> None:
         target = f"landmark:{track_id}"
         if cand is None:
-            rows.append(_empty_row(spec, t_cam_ns, target, "lost"))
-            continue
-        row = _empty_row(spec, t_cam_ns, target, "ok")
-        r = cand["ray_b"]
-        row.update(
-            n_tags=1,
-            tag_u=[cand["u"]],
-            tag_v=[cand["v"]],
-            tag_bx=[float(r[0])],
-            tag_by=[float(r[1])],
-            tag_bz=[float(r[2])],
-            bx=float(r[0]),
-            by=float(r[1]),
-            bz=float(r[2]),
-            sigma_rad=cand["sigma_rad"],
-        )
-        rows.append(row)
-    return rows
+            self.empty(t_cam_ns, target, "lost")
+            return
+        r = np.asarray(cand["ray_b"], float).reshape(1, 3)
+        self._row(t_cam_ns, target, "ok", "full", 1, [cand["u"]], [cand["v"]], r, r[0], cand["sigma_rad"])
+
+    def table(self) -> pa.Table:
+        return pa.table(self.columns, schema=load_table_schema("bearings").arrow())
 
 
 # ------------------------------------------------------------------------------------------ dataset
@@ -281,33 +350,64 @@ def _calibrations(dataset: Path, rig: Rig) -> dict[tuple[str, str], CameraCalibr
     return out
 
 
-def _frames_dataset(dataset: Path) -> ds.Dataset:
+def frame_files(dataset: Path) -> list[tuple[Path, str | None]]:
+    """The frames table's Parquet files: ``(file, agent)`` for a hive folder ``agent=<a>/``, or
+    ``(file, None)`` for a single file with an ``agent`` column."""
     path = table_path(dataset, "frames")
     if not path.exists():
         raise DatasetError(f"{path}: table 'frames' not found (run `vifuse ingest` first)")
-    try:
-        if path.is_dir():
-            part = pa.schema([pa.field("agent", pa.string())])
-            return ds.dataset(path, format="parquet", partitioning=ds.partitioning(part, flavor="hive"))
-        return ds.dataset(path, format="parquet")
-    except (OSError, pa.ArrowInvalid) as exc:
-        raise DatasetError(f"{path}: cannot read table 'frames': {exc}") from exc
+    if path.is_dir():
+        out = []
+        for sub in sorted(p for p in path.iterdir() if p.is_dir() and p.name.startswith("agent=")):
+            out += [(f, sub.name[len("agent=") :]) for f in sorted(sub.glob("*.parquet"))]
+        return out
+    return [(path, None)]
 
 
-def _iter_frames(frames: ds.Dataset, agent: str, batch_rows: int) -> Iterator[tuple[str, tuple]]:
-    """(camera, (t_ns, encoding, width, height, data)) in stored order, streaming by batches."""
-    scanner = frames.scanner(
-        columns=FRAME_COLUMNS,
-        filter=ds.field("agent") == agent,
-        batch_size=batch_rows,
-        batch_readahead=1,  # bounded memory: at most ~2 batches of encoded frames in flight here
-        fragment_readahead=1,
-    )
-    for batch in scanner.to_batches():
-        cols = [batch.column(c).to_pylist() for c in FRAME_COLUMNS]
-        yield from (
-            (c, (int(t), e, int(w or 0), int(h or 0), d)) for c, t, e, w, h, d in zip(*cols, strict=True)
-        )
+def plan_tasks(
+    dataset: Path,
+    observers: list[str],
+    spec_for: Callable[[str, str], StreamSpec],
+    chunk_frames: int,
+) -> list[FrameTask]:
+    """Cut the frames of the observer cameras into tasks: per Parquet file and row group, the runs of
+    one (agent, camera), at most ``chunk_frames`` frames each. Reads only the agent and camera
+    columns. Ordered by observer (``observers``, rig order), then stored order; ``spec_for(agent,
+    camera)`` gives the stream's :class:`StreamSpec`.
+    """
+    per_agent: dict[str, list[FrameTask]] = {a: [] for a in observers}
+    index: collections.Counter = collections.Counter()
+    for file, agent in frame_files(dataset):
+        if agent is not None and agent not in observers:
+            continue
+        pf = _parquet_file(str(file))
+        names = pf.schema_arrow.names
+        missing = [c for c in ["camera", *FRAME_COLUMNS] if c not in names]
+        if agent is None and "agent" not in names:
+            missing.append("agent")
+        if missing:
+            raise DatasetError(f"{file}: table 'frames' has no column(s) {', '.join(missing)}")
+        cols = ["camera"] if agent is not None else ["agent", "camera"]
+        for g in range(pf.num_row_groups):
+            try:
+                part = pf.read_row_group(g, columns=cols)
+            except (OSError, pa.ArrowInvalid) as exc:
+                raise DatasetError(f"{file}: row group {g}: cannot read frames: {exc}") from exc
+            cams = part.column("camera").to_pylist()
+            agents = part.column("agent").to_pylist() if agent is None else [agent] * len(cams)
+            start = 0
+            while start < len(cams):
+                key = (agents[start], cams[start])
+                stop = start + 1
+                while stop < len(cams) and stop - start < chunk_frames and (agents[stop], cams[stop]) == key:
+                    stop += 1
+                a, cam = key
+                if a in observers:
+                    spec = spec_for(a, cam)
+                    per_agent[a].append(FrameTask(str(file), g, start, stop, index[key], spec))
+                index[key] += stop - start
+                start = stop
+    return [t for a in observers for t in per_agent[a]]
 
 
 def _parse_range(overlay_range: str | None) -> tuple[int, int] | None:
@@ -333,6 +433,7 @@ def detect_dataset(
     force: bool = False,
     overlay_range: str | None = None,
     chunk_frames: int = CHUNK_FRAMES,
+    executor: ExecutorConfig | None = None,
 ) -> Path | None:
     """Detect the tags in every frame of ``dataset`` and write ``dataset/bearings.parquet``.
 
@@ -344,6 +445,9 @@ def detect_dataset(
     every : with ``overlay``, every N-th frame of each camera.
     force : detect even if the rig gives external bearings (which ingest wrote to bearings.parquet).
     overlay_range : ``"START:END"`` frame indices (per camera) to restrict the overlays to.
+    chunk_frames : frames per task at most (the tracker restarts with a full-frame search at each).
+    executor : how tasks run (``serial``, ``process`` pool, or ``dask``); default the process pool
+        with ``workers``.
 
     Returns the table path, or None when detection was skipped (external bearings).
     """
@@ -352,6 +456,9 @@ def detect_dataset(
         raise UsageError(f"--every {every}: expected a positive number of frames")
     if workers < 0:
         raise UsageError(f"--workers {workers}: expected 0 (all cores) or a positive number")
+    if chunk_frames < 1:
+        raise UsageError(f"chunk_frames {chunk_frames}: expected a positive number of frames")
+    config = executor or ExecutorConfig("process", workers)
     rig = load_dataset_rig(dataset)
     rig_path = rig.path
     if rig.bearings is not None and not force:
@@ -364,98 +471,40 @@ def detect_dataset(
     orange = _parse_range(overlay_range)
     overlay_dir = None
     if overlay is not None:
-        overlay_dir = Path(overlay)
+        overlay_dir = Path(overlay).absolute()
         try:
             overlay_dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise UsageError(f"--overlay {overlay_dir}: cannot create the folder ({exc.strerror})") from exc
     calibs = _calibrations(dataset, rig)
-    frames = _frames_dataset(dataset)
     landmarks = rig.landmarks_w is not None
-    n_workers = (os.cpu_count() or 1) if workers == 0 else workers
-    pool = None
-    if n_workers > 1:
-        pool = cf.ProcessPoolExecutor(
-            n_workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker
+    observer_targets: dict[str, tuple] = {}
+    for observer, agent in rig.agents.items():
+        if agent.camera is None:
+            continue
+        targets = tuple(
+            (n, tuple(map(tuple, a.tags_b.tolist())), a.tag_diameter)
+            for n, a in rig.agents.items()
+            if n != observer and len(a.tags_b) >= 2
         )
-    else:
-        _init_worker()
-    counts: dict[tuple[str, str], collections.Counter] = {}
-    progress = Progress("detect")
-    try:
-        with TableWriter(dataset, "bearings") as writer:
-            for observer, agent in rig.agents.items():
-                if agent.camera is None:
-                    continue
-                targets = tuple(
-                    (n, tuple(map(tuple, a.tags_b.tolist())), a.tag_diameter)
-                    for n, a in rig.agents.items()
-                    if n != observer and len(a.tags_b) >= 2
-                )
-                for n, a in rig.agents.items():
-                    if n != observer and 0 < len(a.tags_b) < 2:
-                        logger.warning(f"{rig_path}: key agents.{n}.tags: one tag only; detection needs two")
-                if not targets and not landmarks:
-                    continue
-                _run_observer(
-                    observer,
-                    targets,
-                    landmarks,
-                    calibs,
-                    frames,
-                    pool,
-                    n_workers,
-                    writer,
-                    overlay_dir,
-                    every,
-                    orange,
-                    chunk_frames,
-                    counts,
-                    progress,
-                    rig_path,
-                )
-    finally:
-        progress.close()
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
-    for (obs, cam), c in counts.items():
-        total = c.pop("_frames", 0)
-        summary = ", ".join(f"{k} {v}" for k, v in sorted(c.items()))
-        logger.info(f"detect: {obs}/{cam}: {total} frames; {summary}")
-    return table_path(dataset, "bearings")
+        for n, a in rig.agents.items():
+            if n != observer and 0 < len(a.tags_b) < 2:
+                logger.warning(f"{rig_path}: key agents.{n}.tags: one tag only; detection needs two")
+        if targets or landmarks:
+            observer_targets[observer] = targets
+    specs: dict[tuple[str, str], StreamSpec] = {}
 
-
-def _run_observer(
-    observer: str,
-    targets,
-    landmarks: bool,
-    calibs,
-    frames: ds.Dataset,
-    pool,
-    n_workers: int,
-    writer: TableWriter,
-    overlay_dir: Path | None,
-    every: int,
-    orange,
-    chunk_frames: int,
-    counts,
-    progress: Progress,
-    rig_path: Path,
-) -> None:
-    specs: dict[str, StreamSpec] = {}
-    trackers: dict[str, LandmarkTracker] = {}
-    pending: collections.deque = collections.deque()
-    index: collections.Counter = collections.Counter()
-
-    def spec_for(camera: str) -> StreamSpec:
-        if camera not in specs:
+    def spec_for(observer: str, camera: str) -> StreamSpec:
+        if (observer, camera) not in specs:
             calib = calibs.get((observer, camera))
             if calib is None:
                 raise DatasetError(
                     f"{rig_path}: agent {observer} camera {camera}: no calibration (give "
                     f"agents.{observer}.camera.camchain in the rig, or a CameraInfo topic at ingest)"
                 )
-            specs[camera] = StreamSpec(
+            targets = observer_targets[observer]
+            key = hashlib.sha1(pickle.dumps((observer, camera, calib, targets, landmarks))).hexdigest()
+            specs[(observer, camera)] = StreamSpec(
                 observer,
                 camera,
                 calib,
@@ -464,46 +513,40 @@ def _run_observer(
                 str(overlay_dir) if overlay_dir else None,
                 every,
                 orange,
+                key,
             )
-            trackers[camera] = LandmarkTracker()
-        return specs[camera]
+        return specs[(observer, camera)]
 
-    def drain(block_until: int) -> None:
-        while len(pending) > block_until:
-            spec, fut = pending.popleft()
-            result = fut.result() if pool is not None else fut
-            rows = []
-            c = counts.setdefault((spec.observer, spec.camera), collections.Counter())
-            for t_cam, target_rows, lm in result:
-                rows.extend(target_rows)
+    tasks = plan_tasks(dataset, list(observer_targets), spec_for, chunk_frames)
+    trackers: dict[tuple[str, str], LandmarkTracker] = {}
+    counts: dict[tuple[str, str], collections.Counter] = {}
+    progress = Progress("detect", total=sum(t.row_stop - t.row_start for t in tasks))
+    try:
+        with TableWriter(dataset, "bearings") as writer:
+            for task, result in zip(tasks, map_tasks(detect_task, tasks, config), strict=True):
+                spec = task.spec
+                key = (spec.observer, spec.camera)
+                c = counts.setdefault(key, collections.Counter())
+                c["_frames"] += result.n_frames
+                c.update(result.counts)
+                table = result.rows
                 if spec.landmarks:
-                    rows.extend(landmark_rows(spec, trackers[spec.camera], t_cam, lm))
-                c["_frames"] += 1
-            for r in rows:
-                c[r["status"] if not r["target"].startswith("landmark:") else f"landmark {r['status']}"] += 1
-            if rows:
-                rows.sort(key=lambda r: (r["t_ns"], r["target"]))
-                writer.write(pa.Table.from_pylist(rows))
-            progress.update(len(result))
-
-    def submit(camera: str, chunk: list) -> None:
-        spec = spec_for(camera)
-        if pool is not None:
-            pending.append((spec, pool.submit(process_chunk, spec, chunk)))
-            drain(2 * n_workers)
-        else:
-            pending.append((spec, process_chunk(spec, chunk)))
-            drain(0)
-
-    chunk: list = []
-    chunk_camera = None
-    for camera, (t_ns, enc, w, h, data) in _iter_frames(frames, observer, chunk_frames):
-        if chunk and (camera != chunk_camera or len(chunk) >= chunk_frames):
-            submit(chunk_camera, chunk)  # type: ignore[arg-type]
-            chunk = []
-        chunk_camera = camera
-        chunk.append((index[camera], t_ns, enc, w, h, data))
-        index[camera] += 1
-    if chunk:
-        submit(chunk_camera, chunk)  # type: ignore[arg-type]
-    drain(0)
+                    tracker = trackers.setdefault(key, LandmarkTracker())
+                    lm = RowBuilder(spec)
+                    for t_cam, cands in result.landmark_frames:
+                        for track_id, cand in tracker.step(t_cam, cands):
+                            lm.landmark(t_cam, track_id, cand)
+                    c.update(f"landmark {s}" for s in lm.columns["status"])
+                    table = pa.concat_tables([table, lm.table()])
+                if table.num_rows:
+                    writer.write(table.take(pc.sort_indices(
+                        table, sort_keys=[("t_ns", "ascending"), ("target", "ascending")]
+                    )))
+                progress.update(result.n_frames)
+    finally:
+        progress.close()
+    for (obs, cam), c in counts.items():
+        total = c.pop("_frames", 0)
+        summary = ", ".join(f"{k} {v}" for k, v in sorted(c.items()))
+        logger.info(f"detect: {obs}/{cam}: {total} frames; {summary}")
+    return table_path(dataset, "bearings")
