@@ -22,6 +22,7 @@ fixed-point iterations and leaves ~0.3 px at the corners of a real lens).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -135,6 +136,28 @@ class CameraModel:
         """Normalized undistorted ``(..., 2)`` -> distorted pixels ``(..., 2)``."""
         return self.to_pixels(self.distort(xn))
 
+    def project_normalized_point(self, x: float, y: float) -> tuple[float, float]:
+        """:meth:`project_normalized` of one point, in Python floats (no array overhead)."""
+        if self.model == "radtan":
+            k1, k2, p1, p2, k3 = self.coeffs
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+            yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        elif self.model == "equidistant":
+            r = math.hypot(x, y)
+            if r < 1e-12:
+                xd, yd = x, y
+            else:
+                k1, k2, k3, k4 = self.coeffs
+                theta = math.atan(r)
+                t2 = theta * theta
+                scale = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) / r
+                xd, yd = x * scale, y * scale
+        else:
+            xd, yd = x, y
+        return self.fu * xd + self.pu, self.fv * yd + self.pv
+
     def project(self, points_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """3D points in C ``(..., 3)`` -> (distorted pixels ``(..., 2)``, in_front mask).
 
@@ -211,6 +234,37 @@ class CameraModel:
         jac[..., 0, :] *= self.fu
         jac[..., 1, :] *= self.fv
         return jac
+
+    def pixel_jacobian_point(self, x: float, y: float) -> tuple[float, float, float, float]:
+        """:meth:`pixel_jacobian` at one point in Python floats: ``(du/dx, du/dy, dv/dx, dv/dy)``."""
+        if self.model == "radtan":
+            k1, k2, p1, p2, k3 = self.coeffs
+            r2 = x * x + y * y
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+            cross = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+            a = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+            d = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+            return self.fu * a, self.fu * cross, self.fv * cross, self.fv * d
+        if self.model == "equidistant":
+            r = math.hypot(x, y)
+            if r < 1e-12:
+                return self.fu, 0.0, 0.0, self.fv
+            k1, k2, k3, k4 = self.coeffs
+            theta = math.atan(r)
+            t2 = theta * theta
+            theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+            dtd = 1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)))
+            scale = theta_d / r
+            dscale_dr = (dtd / (1.0 + r * r) * r - theta_d) / (r * r)
+            ux, uy = x / r, y / r
+            return (
+                self.fu * (scale + x * dscale_dr * ux),
+                self.fu * x * dscale_dr * uy,
+                self.fv * y * dscale_dr * ux,
+                self.fv * (scale + y * dscale_dr * uy),
+            )
+        return self.fu, 0.0, 0.0, self.fv
 
     def ray_covariance(self, uv: np.ndarray, cov_px: np.ndarray, xn: np.ndarray | None = None) -> np.ndarray:
         """Propagate pixel covariances ``(..., 2, 2)`` at ``uv`` to unit-ray covariances in C ``(..., 3, 3)``.

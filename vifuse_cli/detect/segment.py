@@ -151,71 +151,107 @@ def _search_region(sub, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
         return
     rsub, rred = sub[ry0:ry1, rx0:rx1], red[ry0:ry1, rx0:rx1]
     ox, oy = x0 + rx0, y0 + ry0
+    min_area = params.min_area
+    max_size = params.max_diameter_px * 1.2
     for lab, (bx, by, bw, bh, area) in enumerate(stats.tolist()):
-        if lab == 0 or area < params.min_area:
+        if lab == 0 or area < min_area:
             continue
         # only components that belong to this region (the padding holds neighbours' pieces)
         if bx + rx0 < ix0 or by + ry0 < iy0 or bx + bw + rx0 > ix1 or by + bh + ry0 > iy1:
             continue
-        if max(bw, bh) > params.max_diameter_px * 1.2:
+        if max(bw, bh) > max_size:
             rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, "size"))
             continue
-        result = _check_component(rsub, rred, labels, lab, (bx, by, bw, bh, area), params)
+        result = _measure_component(
+            rsub, rred, labels, lab, (bx, by, bw, bh, area), ox, oy, lens, params, noise_floor_px
+        )
         if isinstance(result, str):
             rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, result))
             continue
-        blob = _centroid(rsub, rred, labels, lab, (bx, by, bw, bh), ox, oy, lens, params, noise_floor_px)
-        if blob is None:
-            rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, "shape"))
-            continue
-        blob.area = area
-        blobs.append(blob)
+        blobs.append(result)
 
 
-def _check_component(
+_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+_KERNEL3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+_POW = np.arange(5.0)
+_CENTROID_PAD = 4
+
+
+def _measure_component(
     sub: np.ndarray,
     red: np.ndarray,
     labels: np.ndarray,
     lab: int,
     stat: tuple[int, int, int, int, int],
+    x0: int,
+    y0: int,
+    lens: LensMap,
     params: SegmentParams,
-) -> str | None:
-    """Colour (mean hue, saturation, value of the component) and shape checks; None if tag-like."""
+    noise_floor_px: float,
+) -> Blob | str:
+    """Check one component (colour, shape) and measure it: the :class:`Blob`, or the rejection reason.
+
+    ``sub``/``red``/``labels`` are the searched window (image, redness, component labels), whose
+    top-left pixel is ``(x0, y0)`` in the image; ``stat`` the component's bounding box and area.
+    Everything is computed on the component's bounding box padded by 4 px (a few dozen numpy / OpenCV
+    calls per component, whatever its size).
+
+    Colour: the mean colour of the blob's core (the half-peak region: the edge pixels of a small blob
+    are mostly background and would dilute it) must pass the brightness, saturation and hue floors.
+
+    Shape: elongation and four-fold symmetry from soft weights ``w = redness / peak`` (>= 0.25; the
+    90th percentile of the blob's redness is the peak), which JPEG's chroma blocks and the
+    anti-aliased edge disturb least; their central moments up to order 4 come from two small matrix
+    products ``dy^q . w . dx^p``. Fill and extent on the half-peak region (the low-threshold mask of a
+    small blurred disc is square-ish, its half-maximum region follows the disc's outline).
+
+    Centroid: see :func:`_coverage_centroid`.
+    """
     bx, by, bw, bh, area = stat
-    own = (labels[by : by + bh, bx : bx + bw] == lab).astype(np.uint8)
-    # Shape. Elongation and four-fold symmetry from soft weights (redness / peak), which JPEG's
-    # chroma blocks and the anti-aliased edge disturb least; fill and extent on the half-peak region
-    # (the low-threshold mask of a small blurred disc is square-ish, its half-maximum region follows
-    # the disc's outline).
-    red_roi = red[by : by + bh, bx : bx + bw]
+    h_win, w_win = red.shape
+    pad = _CENTROID_PAD
+    ax0, ay0 = max(bx - pad, 0), max(by - pad, 0)
+    ax1, ay1 = min(bx + bw + pad, w_win), min(by + bh + pad, h_win)
+    lab_win = labels[ay0:ay1, ax0:ax1]
+    red_win = red[ay0:ay1, ax0:ax1]
+    pix_win = sub[ay0:ay1, ax0:ax1]
+    own = lab_win == lab
+    bsl = (slice(by - ay0, by - ay0 + bh), slice(bx - ax0, bx - ax0 + bw))
+    own_b, red_b = own[bsl], red_win[bsl]
     if area >= 10:
-        vals = red_roi[own > 0]
+        vals = red_b[own_b]
         k = int(0.9 * (len(vals) - 1))
         peak = float(np.partition(vals, k)[k])
     else:
-        peak = float(red_roi.max())
-    # colour of the blob's core (the half-peak region): the edge pixels of a small blob are mostly
-    # background and would dilute the mean colour
-    core = ((red_roi >= 0.5 * peak) & (own > 0)).astype(np.uint8)
-    b, g, r, _ = cv2.mean(sub[by : by + bh, bx : bx + bw], mask=core if core.any() else own)
+        peak = float(red_b.max())
+    core = (red_b >= 0.5 * peak) & own_b
+    core_u8 = core.view(np.uint8)
+    m = cv2.moments(core_u8, binaryImage=True)
+    area_h = int(m["m00"])
+    b, g, r, _ = cv2.mean(pix_win[bsl], mask=core_u8 if area_h else own_b.view(np.uint8))
     mx, mn = max(r, g, b), min(r, g, b)
     if mx < params.min_value or (mx - mn) / max(mx, 1.0) < params.min_saturation or r < mx:
         return "colour"
     # hue of a red-dominant colour: 60 (G - B) / (R - min) deg, negative below 0 (wrap-around)
     if abs(60.0 * (g - b) / max(r - mn, 1.0)) > params.max_hue_deg:
         return "colour"
-    lab_roi = labels[by : by + bh, bx : bx + bw]
-    w = np.clip(red_roi.astype(np.float32) / max(peak, 1.0), 0.0, 1.0)
-    w[(w < 0.25) | ((lab_roi != lab) & (lab_roi != 0))] = 0
-    ys, xs = np.nonzero(w)
-    ww = w[ys, xs]
-    wt = float(ww.sum())
+    # soft weights and their central moments mu_pq = C[q, p]
+    lab_b = lab_win[bsl]
+    w = red_b.astype(np.float64) * (1.0 / max(peak, 1.0))
+    np.minimum(w, 1.0, out=w)
+    w[(w < 0.25) | ((lab_b != lab) & (lab_b != 0))] = 0.0
+    col_w, row_w = w.sum(axis=0), w.sum(axis=1)
+    wt = float(col_w.sum())
     if wt <= 0:
         return "shape"
-    zx, zy = xs - float((ww * xs).sum()) / wt, ys - float((ww * ys).sum()) / wt
-    sxx = float((ww * zx * zx).sum()) / wt + 1 / 12
-    syy = float((ww * zy * zy).sum()) / wt + 1 / 12
-    sxy = float((ww * zx * zy).sum()) / wt
+    cx = float(col_w @ np.arange(bw)) / wt
+    cy = float(row_w @ np.arange(bh)) / wt
+    dxp = (np.arange(bw) - cx)[:, None] ** _POW  # (bw, 5)
+    dyp = (np.arange(bh) - cy)[:, None] ** _POW  # (bh, 5)
+    mom = dyp.T @ w @ dxp  # mom[q, p] = sum w dx^p dy^q
+    sxx = mom[0, 2] / wt + 1 / 12
+    syy = mom[2, 0] / wt + 1 / 12
+    sxy = mom[1, 1] / wt
     tr, det = sxx + syy, sxx * syy - sxy * sxy
     disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
     l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-9)
@@ -224,18 +260,16 @@ def _check_component(
     min_ratio = params.min_axis_ratio - 0.2 * min(max((8.0 - size) / 2.0, 0.0), 1.0)
     if math.sqrt(l2 / l1) < min_ratio:
         return "shape"
-    half = core
-    m = cv2.moments(half, binaryImage=True)
-    area_h = int(m["m00"])
     if area_h < 3:
         return "shape"
-    _, _, hw, hh = cv2.boundingRect(half)
-    if area_h >= 40 and not (params.fill_min <= area_h / float(hw * hh) <= params.fill_max):
-        return "shape"
+    if area_h >= 40:
+        _, _, hw, hh = cv2.boundingRect(core_u8)
+        if not (params.fill_min <= area_h / float(hw * hh) <= params.fill_max):
+            return "shape"
     if area_h >= 20:
         cxx, cyy, cxy = m["mu20"] / area_h + 1 / 12, m["mu02"] / area_h + 1 / 12, m["mu11"] / area_h
         hdet = cxx * cyy - cxy * cxy
-        hy, hx = np.nonzero(half)
+        hy, hx = np.nonzero(core)
         dx, dy = hx - m["m10"] / area_h, hy - m["m01"] / area_h
         maha2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / hdet
         if math.sqrt(float(maha2.max())) > params.max_radius_sigma + 1.0 / hdet**0.25:
@@ -243,32 +277,34 @@ def _check_component(
     diameter = 2.0 * math.sqrt(area_h / math.pi)
     if diameter >= 8.0:
         # four-fold symmetry (boxes): |sum w z^4| / (sum w |z|^2)^2, z = x + iy
-        r2 = zx * zx + zy * zy
-        re4 = zx**4 - 6 * zx * zx * zy * zy + zy**4
-        im4 = 4 * zx * zy * (zx * zx - zy * zy)
-        c4 = math.hypot(float((ww * re4).sum()), float((ww * im4).sum())) * wt / float((ww * r2).sum()) ** 2
+        re4 = mom[0, 4] - 6.0 * mom[2, 2] + mom[4, 0]
+        im4 = 4.0 * (mom[1, 3] - mom[3, 1])
+        c4 = math.hypot(re4, im4) * wt / (mom[0, 2] + mom[2, 0]) ** 2
         if c4 > (params.max_c4_small if diameter < 12.0 else params.max_c4):
             return "shape"
-    return None
+    blob = _coverage_centroid(
+        pix_win, red_win, lab_win, own, lab, x0 + ax0, y0 + ay0, lens, noise_floor_px
+    )
+    if blob is None:
+        return "shape"
+    blob.area = area
+    blob.bbox = (x0 + bx, y0 + by, bw, bh)
+    return blob
 
 
-_KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
-_KERNEL3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
-
-
-def _centroid(
-    sub: np.ndarray,
-    red: np.ndarray,
-    labels: np.ndarray,
+def _coverage_centroid(
+    pix_win: np.ndarray,
+    red_win: np.ndarray,
+    lab_win: np.ndarray,
+    own: np.ndarray,
     lab: int,
-    bbox: tuple[int, int, int, int],
-    x0: int,
-    y0: int,
+    gx0: int,
+    gy0: int,
     lens: LensMap,
-    params: SegmentParams,
     noise_floor_px: float,
 ) -> Blob | None:
-    """Coverage-weighted, lens-aware centroid of one component.
+    """Coverage-weighted, lens-aware centroid of one component (``own``: its pixels in the window
+    whose top-left pixel is ``(gx0, gy0)`` in the image).
 
     Each pixel's weight is its estimated tag coverage ``c = <p - B, T - B> / |T - B|^2`` (two-colour
     model), with ``T`` the tag colour (mean of the component's interior) and ``B`` the local
@@ -279,71 +315,99 @@ def _centroid(
     The support is the component dilated by one pixel (the anti-aliased and blurred edge).
     Computed on the flat lists of support and ring pixels.
     """
-    bx, by, bw, bh = bbox
-    pad = 4
-    ax0, ay0 = max(bx - pad, 0), max(by - pad, 0)
-    ax1, ay1 = min(bx + bw + pad, red.shape[1]), min(by + bh + pad, red.shape[0])
-    lab_roi = labels[ay0:ay1, ax0:ax1]
-    own = (lab_roi == lab).astype(np.uint8)
-    free = (lab_roi == 0) | (lab_roi == lab)  # not another component
-    support = (cv2.dilate(own, _KERNEL3) > 0) & free
-    ring = (cv2.dilate(support.astype(np.uint8), _KERNEL) > 0) & ~support & free
-    ry, rx = np.nonzero(ring)
-    if len(ry) < 4:
+    own_u8 = own.view(np.uint8)
+    free = own | (lab_win == 0)  # not another component
+    support = cv2.dilate(own_u8, _KERNEL3).view(bool) & free
+    grown = cv2.dilate(support.view(np.uint8), _KERNEL).view(bool) & free  # support + ring
+    ys, xs = np.nonzero(grown)  # raster order; the ring and support subsets keep it
+    in_sup = support[ys, xs]
+    n_sup = int(np.count_nonzero(in_sup))
+    n_ring = len(ys) - n_sup
+    if n_ring < 4:
         return None
-    sy, sx = np.nonzero(support)
-    pix_roi = sub[ay0:ay1, ax0:ax1]
     # tag colour: mean of the interior (or of the reddest half of a small blob)
-    interior = cv2.erode(own, _KERNEL3)
+    interior = cv2.erode(own_u8, _KERNEL3)
     if cv2.countNonZero(interior) < 3:
-        r_roi = red[ay0:ay1, ax0:ax1]
-        vals = r_roi[own > 0]
+        vals = red_win[own]
         thr = np.partition(vals, len(vals) // 2)[len(vals) // 2]
-        interior = ((own > 0) & (r_roi >= thr)).astype(np.uint8)
-    tag = np.array(cv2.mean(pix_roi, mask=interior)[:3])
-    m = cv2.moments(own, binaryImage=True)
+        interior = (own & (red_win >= thr)).view(np.uint8)
+    tag = np.array(cv2.mean(pix_win, mask=interior)[:3])
+    m = cv2.moments(own_u8, binaryImage=True)
     cu, cv_ = m["m10"] / max(m["m00"], 1.0), m["m01"] / max(m["m00"], 1.0)
-    # background per direction from the blob centre
-    ring_pix = pix_roi[ry, rx].astype(np.float64)
-    n_bins = int(min(max(len(ry) // 6, 1), 16))
+    # background per direction from the blob centre: angular bins of the ring
+    n_bins = int(min(max(n_ring // 6, 1), 16))
     scale = n_bins / (2 * np.pi)
-    rb = np.minimum(((np.arctan2(ry - cv_, rx - cu) + np.pi) * scale).astype(np.intp), n_bins - 1)
+    bins = np.minimum(((np.arctan2(ys - cv_, xs - cu) + np.pi) * scale).astype(np.intp), n_bins - 1)
+    pix_all = pix_win[ys, xs].astype(np.float64)
+    in_ring = ~in_sup
+    rb, sb = bins[in_ring], bins[in_sup]
+    ring_pix, pix = pix_all[in_ring], pix_all[in_sup]
     counts = np.bincount(rb, minlength=n_bins)
-    sums = np.empty((n_bins, 3))
-    for c in range(3):
-        sums[:, c] = np.bincount(rb, weights=ring_pix[:, c], minlength=n_bins)
-    mean_all = ring_pix.mean(axis=0)
+    sums = np.bincount(
+        (rb[:, None] * 3 + _RGB).ravel(), weights=ring_pix.ravel(), minlength=3 * n_bins
+    ).reshape(n_bins, 3)
+    mean_all = sums.sum(axis=0) / n_ring
     bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all)
-    sb = np.minimum(((np.arctan2(sy - cv_, sx - cu) + np.pi) * scale).astype(np.intp), n_bins - 1)
     back = bin_colour[sb]
-    pix = pix_roi[sy, sx].astype(np.float64)
     delta = tag - back
-    norm2 = np.maximum((delta * delta).sum(axis=1), 100.0)
-    w = np.clip(((pix - back) * delta).sum(axis=1) / norm2, -0.3, 1.3)
-    gy, gx = sy + (y0 + ay0), sx + (x0 + ax0)  # full-image pixel indices
+    norm2 = np.maximum(np.einsum("ij,ij->i", delta, delta), 100.0)
+    w = np.clip(np.einsum("ij,ij->i", pix - back, delta) / norm2, -0.3, 1.3)
+    gy, gx = ys[in_sup] + gy0, xs[in_sup] + gx0  # full-image pixel indices
+    area = lens.area[gy, gx]
     xn = lens.xn[gy, gx]
-    wa = w * lens.area[gy, gx]
-    total = float(wa.sum())
-    wsum = float(w.sum())
+    # all weighted sums in one product: weights (w, w * area, max(w, 0), 1) x features
+    # (1, u, v, u^2, v^2, u v, xn_x, xn_y); u, v relative to the support's first pixel (conditioning)
+    u = (gx - gx[0]).astype(np.float64)
+    v = (gy - gy[0]).astype(np.float64)
+    feats = np.empty((n_sup, 8))
+    feats[:, 0] = 1.0
+    feats[:, 1] = u
+    feats[:, 2] = v
+    feats[:, 3] = u * u
+    feats[:, 4] = v * v
+    feats[:, 5] = u * v
+    feats[:, 6:] = xn
+    weights = np.empty((4, n_sup))
+    weights[0] = w
+    weights[1] = w * area
+    np.maximum(w, 0.0, out=weights[2])
+    weights[3] = 1.0
+    (
+        (wsum, wu, wv, _, _, _, _, _),
+        (total, _, _, _, _, _, wax, way),
+        (wps, pu1, pv1, puu, pvv, puv, _, _),
+        (n1, nu, nv, nuu, nvv, nuv, _, _),
+    ) = (weights @ feats).tolist()
     if total <= 0 or wsum <= 0:
         return None
-    cn = (wa @ xn) / total
-    uv = lens.cam.project_normalized(cn)
-    # pixel-space moments (size and the centroid covariance)
-    pu, pv = float(w @ gx) / wsum, float(w @ gy) / wsum
-    du, dv = gx - pu, gy - pv
-    wp = np.maximum(w, 0.0)
-    wps = float(wp.sum())
-    sxx, syy, sxy = float(wp @ (du * du)) / wps, float(wp @ (dv * dv)) / wps, float(wp @ (du * dv)) / wps
+    cn = np.array([wax / total, way / total])
+    uu, vv = lens.cam.project_normalized_point(float(cn[0]), float(cn[1]))
+    # pixel-space moments (size and the centroid covariance) about the weighted centre (pu, pv)
+    pu, pv = wu / wsum, wv / wsum
+    sxx = (puu - 2 * pu * pu1 + pu * pu * wps) / wps
+    syy = (pvv - 2 * pv * pv1 + pv * pv * wps) / wps
+    sxy = (puv - pu * pv1 - pv * pu1 + pu * pv * wps) / wps
     diameter = 4.0 * math.sqrt(math.sqrt(max(sxx * syy - sxy * sxy, 1e-12)))
     # centroid covariance: d c / d w_i = (x_i - c) / W; weight noise from the ring's spread about
     # its per-direction background, along the tag-background colour axis
-    axis = (tag - mean_all) / max(float(np.linalg.norm(tag - mean_all)), 10.0)
+    axis = tag - mean_all
+    axis = axis / max(math.sqrt(float(axis @ axis)), 10.0)
     resid = (ring_pix - bin_colour[rb]) @ axis
-    sigma_dn = max(1.2533 * float(np.mean(np.abs(resid))), 0.3)
-    sigma_w = sigma_dn / math.sqrt(float(np.median(norm2)))
-    cov = (
-        sigma_w**2 * np.array([[float(du @ du), float(du @ dv)], [float(du @ dv), float(dv @ dv)]]) / wsum**2
-    )
-    cov += np.eye(2) * noise_floor_px**2
-    return Blob(float(uv[0]), float(uv[1]), cn, diameter, 0, cov, (x0 + bx, y0 + by, bw, bh))
+    sigma_dn = max(1.2533 * float(np.abs(resid).sum()) / n_ring, 0.3)
+    half = n_sup // 2
+    if n_sup % 2:
+        med = float(np.partition(norm2, half)[half])
+    else:
+        part = np.partition(norm2, [half - 1, half])
+        med = 0.5 * (float(part[half - 1]) + float(part[half]))
+    sigma_w = sigma_dn / math.sqrt(med)
+    k = sigma_w**2 / wsum**2
+    duu = nuu - 2 * pu * nu + pu * pu * n1
+    dvv = nvv - 2 * pv * nv + pv * pv * n1
+    duv = nuv - pu * nv - pv * nu + pu * pv * n1
+    nf = noise_floor_px**2
+    cov = np.array([[k * duu + nf, k * duv], [k * duv, k * dvv + nf]])
+    return Blob(uu, vv, cn, diameter, 0, cov, (0, 0, 0, 0))
+
+
+_RGB = np.arange(3)
