@@ -80,13 +80,55 @@ class Rejection:
 
 
 class LensMap:
-    """Per-camera lookup tables: undistorted normalized coordinates and pixel area of every pixel."""
+    """Per-camera lookup tables: undistorted normalized coordinates and pixel area of every pixel.
+
+    Filled lazily by tiles of ``TILE x TILE`` pixels the first time a blob touches them
+    (:meth:`lookup`): a tracking worker only ever needs the tiles where the tags were, and a new
+    worker starts without undistorting all 300k pixels first.
+    """
+
+    TILE = 32
 
     def __init__(self, cam: CameraModel):
         self.cam = cam
-        xn = cam.undistort(cam.pixel_grid())
-        self.xn = xn
-        self.area = 1.0 / np.abs(np.linalg.det(cam.pixel_jacobian(xn)))
+        self._xn = np.empty((cam.height, cam.width, 2))
+        self._area = np.empty((cam.height, cam.width))
+        t = self.TILE
+        self._ready = np.zeros((-(-cam.height // t), -(-cam.width // t)), bool)
+
+    def _fill(self, ty0: int, ty1: int, tx0: int, tx1: int) -> None:
+        t = self.TILE
+        for ty in range(ty0, ty1):
+            for tx in range(tx0, tx1):
+                if self._ready[ty, tx]:
+                    continue
+                y0, x0 = ty * t, tx * t
+                y1, x1 = min(y0 + t, self.cam.height), min(x0 + t, self.cam.width)
+                u, v = np.meshgrid(np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float))
+                xn = self.cam.undistort(np.stack([u, v], axis=-1))
+                self._xn[y0:y1, x0:x1] = xn
+                self._area[y0:y1, x0:x1] = 1.0 / np.abs(np.linalg.det(self.cam.pixel_jacobian(xn)))
+                self._ready[ty, tx] = True
+
+    def lookup(self, gy: np.ndarray, gx: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """``(xn (N, 2), area (N,))`` at the pixels ``(gy, gx)``, all inside ``box = (x0, y0, x1, y1)``."""
+        t = self.TILE
+        ty0, ty1, tx0, tx1 = box[1] // t, (box[3] - 1) // t + 1, box[0] // t, (box[2] - 1) // t + 1
+        if not self._ready[ty0:ty1, tx0:tx1].all():
+            self._fill(ty0, ty1, tx0, tx1)
+        return self._xn[gy, gx], self._area[gy, gx]
+
+    @property
+    def xn(self) -> np.ndarray:
+        """The whole ``(H, W, 2)`` table (fills every tile)."""
+        self._fill(0, self._ready.shape[0], 0, self._ready.shape[1])
+        return self._xn
+
+    @property
+    def area(self) -> np.ndarray:
+        """The whole ``(H, W)`` pixel-area table (fills every tile)."""
+        self._fill(0, self._ready.shape[0], 0, self._ready.shape[1])
+        return self._area
 
 
 def redness(img_bgr: np.ndarray) -> np.ndarray:
@@ -353,8 +395,8 @@ def _coverage_centroid(
     norm2 = np.maximum(np.einsum("ij,ij->i", delta, delta), 100.0)
     w = np.clip(np.einsum("ij,ij->i", pix - back, delta) / norm2, -0.3, 1.3)
     gy, gx = ys[in_sup] + gy0, xs[in_sup] + gx0  # full-image pixel indices
-    area = lens.area[gy, gx]
-    xn = lens.xn[gy, gx]
+    h_win, w_win = own.shape
+    xn, area = lens.lookup(gy, gx, (gx0, gy0, gx0 + w_win, gy0 + h_win))
     # all weighted sums in one product: weights (w, w * area, max(w, 0), 1) x features
     # (1, u, v, u^2, v^2, u v, xn_x, xn_y); u, v relative to the support's first pixel (conditioning)
     u = (gx - gx[0]).astype(np.float64)
