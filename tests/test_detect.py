@@ -11,7 +11,7 @@ from vifuse_cli.detect.camera import CameraModel
 from vifuse_cli.detect.detector import FrameDetector
 from vifuse_cli.detect.landmarks import LandmarkTracker
 from vifuse_cli.detect.pairing import PairParams, TargetGeometry, pair_candidates
-from vifuse_cli.detect.segment import LensMap, SegmentParams, find_blobs
+from vifuse_cli.detect.segment import LensMap, SegmentParams, find_blobs, redness
 from vifuse_cli.detect.synthetic import TAGS_B, default_calibration
 from vifuse_cli.geometry import so3_exp
 from vifuse_cli.io.rig import CameraCalibration
@@ -195,3 +195,20 @@ def test_out_of_view_when_the_prediction_leaves_the_image(lens):
         statuses.append(det.process(_disc_image([]), t).targets[0].status)
         t += 33_333_333
     assert "out_of_view" in statuses
+
+
+def test_touching_tags_are_split_and_measured_separately(lens):
+    # a drone seen nearly end-on: two tags of 11 and 10 px with a 1 px gap of partly red pixels
+    # between them form one red component
+    red = (35, 35, 215)
+    img = _disc_image([(300.3, 200.2, 5.5, red), (311.6, 203.1, 5.0, red)])
+    assert cv2.connectedComponents((redness(img) >= SegmentParams().min_redness).astype(np.uint8))[0] == 2
+    blobs, rejected = find_blobs(img, lens, SegmentParams())
+    got = sorted((b.u, b.v) for b in blobs)
+    assert len(got) == 2, rejected
+    assert np.hypot(got[0][0] - 300.3, got[0][1] - 200.2) < 0.3
+    assert np.hypot(got[1][0] - 311.6, got[1][1] - 203.1) < 0.3
+    # a bar of uniform redness does not split into two "tags"
+    bar = _disc_image([])
+    cv2.rectangle(bar, (300, 195), (330, 204), red, -1)
+    assert find_blobs(bar, lens, SegmentParams())[0] == []

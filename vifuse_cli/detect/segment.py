@@ -35,7 +35,10 @@ class SegmentParams:
       0.2 lower for blobs under 6 px, linear up to 8 px, where JPEG's chroma blocks stretch blobs).
     - max_radius_sigma: the farthest pixel of a disc's half-peak region lies 2 sigma (second moment)
       from its centre; allowance ``+ 1 px``. fill_min/fill_max: half-peak area / its bounding box
-      (a disc is pi/4), from 40 px of area; the radius check from 20 px.
+      (a disc is pi/4), fill_min from 40 px of area, fill_max from 50 px (8 px across; below, the
+      half-peak region of a JPEG-compressed disc is a nearly full block of pixels: measured 0.952
+      for a 7 px tag, and boxes that small are told apart by pairing and tracking only); the radius
+      check from 20 px.
     - max_c4 / max_c4_small: four-fold symmetry ``|C4|`` of the redness-weighted blob, for blobs of
       12 px and more (8-12 px). Measured on JPEG 90 renders: discs 8-12 px p95 0.17, >= 12 px max 0.13;
       boxes of 8 px >= 0.31, >= 10 px >= 0.42. Below 8 px boxes and discs look alike and only pairing
@@ -207,10 +210,82 @@ def _search_region(sub, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
         result = _measure_component(
             rsub, rred, labels, lab, (bx, by, bw, bh, area), ox, oy, lens, params, noise_floor_px
         )
+        if result == "shape" and area >= 2 * min_area:
+            parts = _split_touching(
+                rsub, rred, labels, n, lab, (bx, by, bw, bh, area), ox, oy, lens, params, noise_floor_px
+            )
+            if parts:
+                blobs.extend(parts)
+                continue
         if isinstance(result, str):
             rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, result))
             continue
         blobs.append(result)
+
+
+SPLIT_LEVELS = (0.5, 0.65, 0.8)
+
+
+def _split_touching(
+    sub: np.ndarray,
+    red: np.ndarray,
+    labels: np.ndarray,
+    n_labels: int,
+    lab: int,
+    stat: tuple[int, int, int, int, int],
+    x0: int,
+    y0: int,
+    lens: LensMap,
+    params: SegmentParams,
+    noise_floor_px: float,
+) -> list[Blob]:
+    """Two tags that touch in the image (a drone seen nearly end-on: the far tag just beside or
+    behind the near one) form one peanut-shaped component, which fails the shape checks. Split it
+    at the saddle: raise the redness threshold (``SPLIT_LEVELS`` x the peak) until the component
+    falls into exactly two cores of similar size (area ratio <= 4); every pixel of the component
+    goes to the nearer core, and each part is then checked and measured as a component of its own
+    (the other part counting as another component, so neither's pixels enter the other's support
+    or background ring). Returns the parts that pass (none if the component does not split)."""
+    bx, by, bw, bh, area = stat
+    own_b = labels[by : by + bh, bx : bx + bw] == lab
+    red_b = red[by : by + bh, bx : bx + bw]
+    vals = red_b[own_b]
+    peak = float(np.partition(vals, int(0.9 * (len(vals) - 1)))[int(0.9 * (len(vals) - 1))])
+    cores = None
+    for level in SPLIT_LEVELS:
+        core = ((red_b >= level * peak) & own_b).view(np.uint8)
+        n, core_lab, st, _ = cv2.connectedComponentsWithStats(core, connectivity=4)
+        big = [i for i in range(1, n) if st[i, cv2.CC_STAT_AREA] >= 3]
+        if len(big) > 2:
+            return []
+        if len(big) == 2:
+            a1, a2 = int(st[big[0], cv2.CC_STAT_AREA]), int(st[big[1], cv2.CC_STAT_AREA])
+            if max(a1, a2) > 4 * min(a1, a2):
+                return []
+            cores = (core_lab == big[0], core_lab == big[1])
+            break
+    if cores is None:
+        return []
+    d1 = cv2.distanceTransform((~cores[0]).view(np.uint8), cv2.DIST_L2, 3)
+    d2 = cv2.distanceTransform((~cores[1]).view(np.uint8), cv2.DIST_L2, 3)
+    split = labels.copy()
+    win = split[by : by + bh, bx : bx + bw]
+    first = own_b & (d1 <= d2)
+    win[first] = n_labels
+    win[own_b & ~first] = n_labels + 1
+    out = []
+    for part_lab, part in ((n_labels, first), (n_labels + 1, own_b & ~first)):
+        part_u8 = part.view(np.uint8)
+        part_area = cv2.countNonZero(part_u8)
+        if part_area < params.min_area:
+            continue
+        px, py, pw, ph = cv2.boundingRect(part_u8)
+        res = _measure_component(
+            sub, red, split, part_lab, (bx + px, by + py, pw, ph, part_area), x0, y0, lens, params, noise_floor_px
+        )
+        if not isinstance(res, str):
+            out.append(res)
+    return out
 
 
 _KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
@@ -306,7 +381,8 @@ def _measure_component(
         return "shape"
     if area_h >= 40:
         _, _, hw, hh = cv2.boundingRect(core_u8)
-        if not (params.fill_min <= area_h / float(hw * hh) <= params.fill_max):
+        fill = area_h / float(hw * hh)
+        if fill < params.fill_min or (area_h >= 50 and fill > params.fill_max):
             return "shape"
     if area_h >= 20:
         cxx, cyy, cxy = m["mu20"] / area_h + 1 / 12, m["mu02"] / area_h + 1 / 12, m["mu11"] / area_h
