@@ -212,3 +212,28 @@ def test_touching_tags_are_split_and_measured_separately(lens):
     bar = _disc_image([])
     cv2.rectangle(bar, (300, 195), (330, 204), red, -1)
     assert find_blobs(bar, lens, SegmentParams())[0] == []
+
+
+def test_pair_does_not_slide_onto_a_static_blob_when_a_tag_is_hidden(lens):
+    """Track continuity: a red blob that was a separate object in the previous frames (a static
+    landmark) is not taken as the target's hidden tag, although the pair would pass the geometry."""
+    red = (35, 35, 215)
+    det = FrameDetector(CAM, [TargetGeometry("bravo", TAGS_B, 0.04)], lens=lens)
+    landmark = (345.0, 262.0, 5.0, red)
+    statuses = []
+    for k in range(6):
+        tags = [(300.0 + k, 240.0, 5.0, red), (340.0 + k, 240.0, 5.0, red)]
+        if k == 5:
+            tags = tags[:1]  # the right tag is hidden
+        res = det.process(_disc_image(tags + [landmark]), 1_000_000_000 + k * 33_333_333)
+        tr = res.targets[0]
+        statuses.append(tr.status)
+        if tr.status == "ok":
+            assert sorted(round(b.u) for b in tr.blobs) == [300 + k, 340 + k]
+    assert statuses[:5] == ["ok"] * 5
+    assert statuses[5] in ("rejected:single_tag", "rejected:no_pair")
+    # the same last frame seen fresh (no history) pairs the visible tag with the landmark:
+    # the geometry alone allows it, only the track's continuity rules it out
+    det.reset()
+    fresh = det.process(_disc_image([(305.0, 240.0, 5.0, red), landmark]), 2_000_000_000)
+    assert fresh.targets[0].status == "ok"

@@ -77,14 +77,17 @@ class FrameDetector:
         self.pairing = pairing or PairParams()
         self.tracks = {t.name: PairTrack() for t in targets}
         self.f_px = float(np.sqrt(cam.fu * cam.fv))
+        self.others = OtherBlobs()
 
     def reset(self) -> None:
         self.tracks = {t.name: PairTrack() for t in self.targets}
+        self.others = OtherBlobs()
 
     # ------------------------------------------------------------------ one frame
     def process(self, img_bgr: np.ndarray, t_cam_ns: int) -> FrameResult:
         h, w = img_bgr.shape[:2]
         results: dict[str, TargetResult] = {}
+        seen: list[Blob] = []  # every blob found this frame (for the other-blob memory)
         full: tuple[list[Blob], list[Rejection]] | None = None
         if self.landmarks:
             full = find_blobs(img_bgr, self.lens, self.segment)
@@ -100,6 +103,7 @@ class FrameDetector:
                 blobs = [b for b in full[0] if x0 <= b.u < x1 and y0 <= b.v < y1]
             else:
                 blobs, _ = find_blobs(img_bgr, self.lens, self.segment, roi=region)
+                seen.extend(blobs)
             pair = self._best_tracked_pair(blobs, geom, track, t_cam_ns)
             if pair is not None:
                 results[geom.name] = self._found(
@@ -112,6 +116,7 @@ class FrameDetector:
             if full is None:
                 full = find_blobs(img_bgr, self.lens, self.segment)
             blobs, rejections = full
+            seen = list(full[0])
         else:
             blobs, rejections = [], []
         free = [k for k, b in enumerate(blobs) if (b.u, b.v) not in used]
@@ -121,6 +126,8 @@ class FrameDetector:
             pred = track.predict(t_cam_ns)
             cand_blobs = [blobs[k] for k in free]
             pairs = pair_candidates(cand_blobs, geom, self.f_px, self.pairing)
+            if pred is not None:
+                pairs = [p for p in pairs if self._continues_track(cand_blobs[p.i], cand_blobs[p.j], track, t_cam_ns)]
             chosen = None
             if pred is not None:
                 gate = track.gate_px() * 2.0
@@ -183,6 +190,8 @@ class FrameDetector:
                     landmark_candidates.append(
                         {"u": b.u, "v": b.v, "diameter_px": b.diameter_px, "ray_b": r, "sigma_rad": float(s)}
                     )
+        claimed_uv = {(b.u, b.v) for r in results.values() if r.status == "ok" for b in r.blobs}
+        self.others.update([b for b in seen if (b.u, b.v) not in claimed_uv], t_cam_ns)
         return FrameResult(
             int(t_cam_ns), [results[g.name] for g in self.targets], landmark_candidates, rejections
         )
@@ -194,11 +203,28 @@ class FrameDetector:
         pairs = pair_candidates(blobs, geom, self.f_px, self.pairing)
         best, best_cost = None, track.gate_px()
         for p in pairs:
+            if not self._continues_track(blobs[p.i], blobs[p.j], track, t_ns):
+                continue
             uv = np.array([[blobs[p.i].u, blobs[p.i].v], [blobs[p.j].u, blobs[p.j].v]])
             c = track.match_cost(uv, t_ns)
             if c <= best_cost:
                 best, best_cost = (p.i, p.j), c
         return best
+
+    def _continues_track(self, a: Blob, b: Blob, track: PairTrack, t_ns: int) -> bool:
+        """Track continuity: neither blob of a candidate pair may be the continuation of a blob that
+        was a separate object (not the target's tags) in the previous frame, i.e. lie nearer that
+        blob's prediction (within its gate) than the prediction of the tag it would replace. Stops
+        the pair from sliding onto a static landmark or a distractor when one tag is hidden."""
+        pred = track.predict(t_ns)
+        if pred is None or not self.others.blobs:
+            return True
+        uv = np.array([[a.u, a.v], [b.u, b.v]])
+        straight = np.linalg.norm(uv - pred, axis=1)
+        crossed = np.linalg.norm(uv[::-1] - pred, axis=1)[::-1]
+        d_own = straight if straight.sum() <= crossed.sum() else crossed
+        d_other, gate = self.others.nearest(uv, t_ns)
+        return not bool(np.any((d_other < d_own) & (d_other <= gate)))
 
     def _found(
         self, geom: TargetGeometry, pair: list[Blob], mode: str, region, pred, t_ns: int
@@ -249,6 +275,46 @@ class FrameDetector:
                 geom.name, f"rejected:{reasons[0]}", mode, search_region=region, prediction=pred
             )
         return TargetResult(geom.name, "lost", mode, search_region=region, prediction=pred)
+
+
+class OtherBlobs:
+    """The blobs of the previous frame that no target claimed (landmarks, distractors, single tags),
+    with a constant-velocity prediction from their nearest predecessor."""
+
+    def __init__(self) -> None:
+        self.blobs: list[tuple[float, float, float, float, float]] = []  # u, v, du/dt, dv/dt, diameter
+        self.t_ns: int | None = None
+
+    def predict(self, t_ns: int) -> np.ndarray:
+        arr = np.array(self.blobs, float).reshape(-1, 5)
+        dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
+        return arr[:, :2] + arr[:, 2:4] * dt
+
+    def nearest(self, uv: np.ndarray, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """Distance of each point to the nearest predicted other blob, and that blob's gate
+        (its diameter + 4 px)."""
+        pred = self.predict(t_ns)
+        d = np.linalg.norm(uv[:, None, :] - pred[None], axis=-1)
+        k = d.argmin(axis=1)
+        gate = np.array(self.blobs, float)[k, 4] + 4.0
+        return d[np.arange(len(uv)), k], gate
+
+    def update(self, blobs: list[Blob], t_ns: int) -> None:
+        new = []
+        if self.blobs and self.t_ns is not None and t_ns > self.t_ns:
+            prev = self.predict(t_ns)
+            old = np.array(self.blobs, float)
+            dt = (t_ns - self.t_ns) * 1e-9
+        for b in blobs:
+            vel = (0.0, 0.0)
+            if self.blobs and self.t_ns is not None and t_ns > self.t_ns:
+                d = np.linalg.norm(prev - [b.u, b.v], axis=1)
+                k = int(d.argmin())
+                if d[k] <= old[k, 4] + 4.0:
+                    vel = ((b.u - old[k, 0]) / dt, (b.v - old[k, 1]) / dt)
+            new.append((b.u, b.v, vel[0], vel[1], b.diameter_px))
+        self.blobs = new
+        self.t_ns = int(t_ns)
 
 
 def draw_overlay(img_bgr: np.ndarray, result: FrameResult, label: str = "") -> np.ndarray:

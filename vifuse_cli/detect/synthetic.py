@@ -50,6 +50,9 @@ class SyntheticFrame:
     T_W_B_target: np.ndarray
     tag_rays_b: np.ndarray  # (K, 3) true rays from the camera centre to the tag centres, in B
     midpoint_ray_b: np.ndarray  # normalize(sum of the true tag rays)
+    # per truth (same order as ``truths``): the tag's disc comes within TOUCH_PX of a red
+    # distractor in the image (their red regions merge); all False without distractors
+    touches_distractor: list[bool] = field(default_factory=list)
 
 
 @dataclass
@@ -97,9 +100,16 @@ def generate(calib: CameraCalibration, spec: SequenceSpec) -> Iterator[Synthetic
         drones = [
             {"name": "bravo", "T_W_B": t_w_bt, "tags_b": TAGS_B, "tag_diameter": 0.04, "body_size": 0.10}
         ]
+        with_distractors = spec.options.distractors > 0 or spec.options.distractors_in_view > 0
+        if with_distractors:  # same draws as the frame itself
+            rng_copy = np.random.default_rng()
+            rng_copy.bit_generator.state = rng.bit_generator.state
         img, truths = render_frame(
             calib, t_w_c, drones, spec.landmarks_w, spec.landmark_diameter, rng, spec.options
         )
+        touches = [False] * len(truths)
+        if with_distractors:
+            touches = _touching_distractors(calib, t_w_c, drones, spec, rng_copy, truths)
         jpeg = None
         if spec.jpeg_quality:
             ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg_quality)])
@@ -123,7 +133,39 @@ def generate(calib: CameraCalibration, spec: SequenceSpec) -> Iterator[Synthetic
             t_w_bt,
             rays_b,
             mid / np.linalg.norm(mid),
+            touches,
         )
+
+
+TOUCH_PX = 2.0
+
+
+def _touching_distractors(calib, t_w_c, drones, spec: SequenceSpec, rng, truths) -> list[bool]:
+    """Which tags touch red distractors in the image: the same frame rendered noise-free with green
+    tags (landmarks too) holds only the distractors' red; a tag touches one if a red pixel (redness
+    ``R - max(G, B) >= 45``) lies within ``diameter / 2 + TOUCH_PX`` of its centre."""
+    import dataclasses
+
+    opts = dataclasses.replace(spec.options, tag_color_bgr=(40, 200, 40), noise_sigma=0.0)
+    img, _ = render_frame(calib, t_w_c, drones, spec.landmarks_w, spec.landmark_diameter, rng, opts)
+    b, g, r = cv2.split(img)
+    red = cv2.subtract(r, cv2.max(g, b)) >= 45
+    h, w = red.shape
+    out = []
+    for t in truths:
+        if not (t.in_front and np.isfinite(t.u) and np.isfinite(t.v)):
+            out.append(False)
+            continue
+        rad = t.diameter_px / 2 + TOUCH_PX
+        x0, x1 = max(int(t.u - rad), 0), min(int(t.u + rad) + 2, w)
+        y0, y1 = max(int(t.v - rad), 0), min(int(t.v + rad) + 2, h)
+        if x1 <= x0 or y1 <= y0:
+            out.append(False)
+            continue
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        near = (xx - t.u) ** 2 + (yy - t.v) ** 2 <= rad * rad
+        out.append(bool(np.any(red[y0:y1, x0:x1] & near)))
+    return out
 
 
 @dataclass
@@ -135,6 +177,8 @@ class SequenceScore:
     centroid_diameter_px: np.ndarray
     both_visible: int  # frames with both tags fully visible and >= min_found_px across
     both_found: int  # ... of which the pair was found correctly
+    both_isolated: int  # frames of both_visible where neither tag touches a red distractor
+    both_isolated_found: int  # ... of which the pair was found correctly
     ok_frames: int
     wrong_pairs: int  # ok frames whose tags are not the target's
     bearing_err_deg: np.ndarray  # midpoint ray vs the true midpoint ray (both tags fully visible)
@@ -151,6 +195,10 @@ class SequenceScore:
             "centroid_tags": int(big.size),
             "both_found_rate": self.both_found / self.both_visible if self.both_visible else float("nan"),
             "both_visible_frames": self.both_visible,
+            "both_found_rate_isolated": self.both_isolated_found / self.both_isolated
+            if self.both_isolated
+            else float("nan"),
+            "both_isolated_frames": self.both_isolated,
             "wrong_pair_rate": self.wrong_pairs / self.frames,
             "wrong_pairs": self.wrong_pairs,
             "bearing_median_deg": float(np.median(self.bearing_err_deg))
@@ -180,7 +228,7 @@ def score_sequence(calib: CameraCalibration, spec: SequenceSpec, min_found_px: f
         landmarks=spec.landmarks_w is not None,
     )
     errs, diams, b_err, b_sig = [], [], [], []
-    both_vis = both_found = ok = wrong = 0
+    both_vis = both_found = both_iso = both_iso_found = ok = wrong = 0
     modes: dict[str, int] = {}
     seconds = 0.0
     n = 0
@@ -194,7 +242,12 @@ def score_sequence(calib: CameraCalibration, spec: SequenceSpec, min_found_px: f
         modes[key] = modes.get(key, 0) + 1
         truths = [t for t in fr.truths if t.owner == "bravo"]
         visible = all(t.fully_visible and t.diameter_px >= min_found_px for t in truths)
+        touching = any(
+            fr.touches_distractor[i] for i, t in enumerate(fr.truths) if t.owner == "bravo"
+        ) if fr.touches_distractor else False
+        isolated = visible and not touching
         both_vis += visible
+        both_iso += isolated
         if tr.status != "ok":
             continue
         ok += 1
@@ -210,6 +263,7 @@ def score_sequence(calib: CameraCalibration, spec: SequenceSpec, min_found_px: f
             wrong += 1
             continue
         both_found += visible
+        both_iso_found += isolated
         for i, j in enumerate(assign):
             if truths[j].fully_visible:
                 errs.append(dist[i, j])
@@ -224,6 +278,8 @@ def score_sequence(calib: CameraCalibration, spec: SequenceSpec, min_found_px: f
         np.array(diams),
         both_vis,
         both_found,
+        both_iso,
+        both_iso_found,
         ok,
         wrong,
         np.array(b_err),
