@@ -21,7 +21,9 @@ pool; peak memory of `detect_dataset` for two recording lengths.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
+import multiprocessing as mp
 import os
 import platform
 import subprocess
@@ -80,6 +82,9 @@ def accuracy(n_frames: int, seeds: list[int]) -> dict:
                 "centroid_p95_px": float(np.percentile(err, 95)),
                 "both_visible_frames": vis,
                 "both_found_rate": sum(s.both_found for s in scores) / vis if vis else None,
+                "both_isolated_frames": sum(s.both_isolated for s in scores),
+                "both_found_rate_isolated": sum(s.both_isolated_found for s in scores)
+                / max(sum(s.both_isolated for s in scores), 1),
                 "ok_frames": sum(s.ok_frames for s in scores),
                 "wrong_pairs": sum(s.wrong_pairs for s in scores),
                 "wrong_pair_rate": sum(s.wrong_pairs for s in scores) / frames,
@@ -98,7 +103,7 @@ def _decoded_frames(n: int, seed: int) -> tuple[list[np.ndarray], list[bytes]]:
     return [f.image for f in frames], [f.jpeg for f in frames]
 
 
-def speed_single_core(images: list[np.ndarray], repeats: int) -> dict:
+def speed_single_core(images: list[np.ndarray], repeats: int, best_of: int = 5) -> dict:
     cv2.setNumThreads(1)
     cam = CameraModel.from_calibration(default_calibration())
     det = FrameDetector(cam, [TargetGeometry("bravo", TAGS_B, 0.04)])
@@ -131,6 +136,31 @@ def speed_single_core(images: list[np.ndarray], repeats: int) -> dict:
                 cpu_t += dt
                 n_t += 1
     out["tracking_frames_only"] = {"fps_cpu": n_t / cpu_t if cpu_t else None, "frames": n_t}
+    # best of N per frame (the tracker state restored before each repeat): robust to the other
+    # sessions on a shared machine, which only ever add time
+    for mode in ("tracking", "full"):
+        det.reset()
+        total, n, total_t, n_t = 0.0, 0, 0.0, 0
+        for k, img in enumerate(images):
+            if mode == "full":
+                det.reset()
+            snap = copy.deepcopy((det.tracks, det.others))
+            best = float("inf")
+            for _ in range(best_of):
+                det.tracks, det.others = copy.deepcopy(snap)
+                w0 = time.perf_counter()
+                res = det.process(img, 1_000_000_000 + k * 33_333_333)
+                best = min(best, time.perf_counter() - w0)
+            total += best
+            n += 1
+            if res.targets[0].mode == "tracking":
+                total_t += best
+                n_t += 1
+        out[f"{mode}_best_of_{best_of}"] = {
+            "fps": n / total,
+            "fps_tracking_frames": n_t / total_t if n_t else None,
+            "frames": n,
+        }
     c0 = time.process_time()
     for img in images:
         b, g, r = cv2.split(img)
@@ -145,9 +175,37 @@ def _decode_chunk(chunk: list[bytes]) -> int:
     return len(chunk)
 
 
+def _decode_task(task) -> int:
+    """The imdecode floor as a task of the same shape as detect's: read the row range, decode."""
+    from vifuse_cli.detect.dataset import _parquet_file
+
+    cv2.setNumThreads(1)
+    frames = _parquet_file(task.path).read_row_group(task.row_group, columns=["data"])
+    data = frames.column("data").combine_chunks()
+    for k in range(task.row_start, task.row_stop):
+        cv2.imdecode(np.frombuffer(data[k].as_buffer(), np.uint8), cv2.IMREAD_COLOR)
+    return task.row_stop - task.row_start
+
+
+def _warm(_: int) -> int:
+    import vifuse_cli.detect.dataset  # noqa: F401
+
+    cv2.setNumThreads(1)
+    return 0
+
+
 def speed_end_to_end(n_frames: int, seed: int, workers: int) -> dict:
+    """detect_dataset from JPEG bytes against cv2.imdecode alone on the same frames, same run.
+
+    - cold: ``detect_dataset(workers=N)`` as a user runs it (pool start-up, task planning, reading
+      the Parquet row groups, detection, writing bearings);
+    - warm: the same detect tasks mapped over an already started pool of N, against the imdecode
+      floor mapped over the same pool as tasks of the same shape (read row range, decode).
+    Wall clock, best of 2 runs each.
+    """
     from detect_fixtures import make_dataset
 
+    from vifuse_cli.detect import dataset as dmod
     from vifuse_cli.detect import detect_dataset
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -160,34 +218,51 @@ def speed_end_to_end(n_frames: int, seed: int, workers: int) -> dict:
         )
         out, frames = make_dataset(Path(tmp) / "OUT", spec)
         jpegs = [f.jpeg for f in frames]
-        # cv2.imdecode alone: one core, and the same pool shape
-        c0 = time.perf_counter()
-        for data in jpegs:
-            cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-        decode_1 = len(jpegs) / (time.perf_counter() - c0)
-        chunks = [jpegs[i : i + 48] for i in range(0, len(jpegs), 48)]
-        with ProcessPoolExecutor(workers) as pool:
-            list(pool.map(_decode_chunk, chunks[:workers]))  # warm up
-            c0 = time.perf_counter()
-            list(pool.map(_decode_chunk, chunks))
-            decode_pool = len(jpegs) / (time.perf_counter() - c0)
-        c0 = time.perf_counter()
-        detect_dataset(out, workers=workers)
-        detect_pool = len(jpegs) / (time.perf_counter() - c0)
-        c0 = time.perf_counter()
-        detect_dataset(out, workers=1)
-        detect_1 = len(jpegs) / (time.perf_counter() - c0)
+        tasks: list = []
+        real = dmod.map_tasks
+
+        def spy(fn, ts, config):
+            tasks.extend(ts)
+            return real(fn, ts, config)
+
+        dmod.map_tasks = spy
+        try:
+            detect_dataset(out, workers=1)
+        finally:
+            dmod.map_tasks = real
+
+        def best(fn, repeats: int = 2) -> float:
+            return min(_timed(fn) for _ in range(repeats))
+
+        decode_1 = len(jpegs) / best(lambda: [_decode_task(t) for t in tasks])
+        detect_1 = len(jpegs) / best(lambda: detect_dataset(out, workers=1))
+        detect_cold = len(jpegs) / best(lambda: detect_dataset(out, workers=workers))
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            list(pool.map(_warm, range(workers)))
+            decode_pool = len(jpegs) / best(lambda: list(pool.map(_decode_task, tasks)))
+            list(pool.map(dmod.detect_task, tasks[:workers]))  # detectors built in each worker
+            detect_warm = len(jpegs) / best(lambda: list(pool.map(dmod.detect_task, tasks)))
     return {
         "frames": n_frames,
         "workers": workers,
+        "tasks": len(tasks),
         "imdecode_fps_1core": decode_1,
         "imdecode_fps_pool": decode_pool,
-        "detect_fps_pool": detect_pool,
         "detect_fps_1core": detect_1,
-        "ratio_detect_pool_vs_imdecode_pool": detect_pool / decode_pool,
-        "ratio_detect_1core_vs_imdecode_1core": detect_1 / decode_1,
-        "note": "detect includes reading the Parquet table, the pool start-up and writing bearings",
+        "detect_fps_pool_cold": detect_cold,
+        "detect_tasks_fps_pool_warm": detect_warm,
+        "ratio_1core": detect_1 / decode_1,
+        "ratio_pool_cold": detect_cold / decode_pool,
+        "ratio_pool_warm": detect_warm / decode_pool,
+        "note": "wall clock, best of 2; cold = detect_dataset as run by a user (pool start-up, "
+        "planning, Parquet reads, writing bearings); warm = the same tasks on a started pool",
     }
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def memory(n_small: int, n_large: int, seed: int) -> dict:
@@ -207,7 +282,7 @@ make_dataset(Path(sys.argv[1]), spec)
 import resource, sys
 sys.path.insert(0, {root!r})
 from vifuse_cli.detect import detect_dataset
-detect_dataset(sys.argv[1], workers=1, chunk_frames=48)
+detect_dataset(sys.argv[1], workers=1)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
     res = {}
@@ -223,6 +298,61 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
     return res
 
 
+def sample_pairs(run_dir: Path) -> dict:
+    """Wrong pairs on sample_data: every ``ok`` target row of ``vifuse run sample_data/rig.yaml --out
+    RUN_DIR`` against the truth (truth.parquet poses, the rig's tags and landmark positions, used here
+    for scoring only). A row is right when each detected tag ray is within 0.5 deg of a different
+    true tag ray of the target; otherwise the nearest true object (tag or landmark) is recorded.
+    Also the coop ml solver's rejected rays per window (solutions.n_outliers)."""
+    import pandas as pd
+    import yaml
+    from scipy.spatial.transform import Rotation
+
+    sample = ROOT / "sample_data"
+    rig = yaml.safe_load((sample / "rig.yaml").read_text())
+    truth = pd.read_parquet(sample / "truth.parquet")
+    bearings = pd.read_parquet(run_dir / "bearings.parquet")
+    landmarks = np.array(rig["landmarks"], float)
+    t_cam = {
+        a: np.array(yaml.safe_load((sample / f"{a}-camchain.yaml").read_text())["cam0"]["T_cam_imu"])
+        for a in rig["agents"]
+    }
+
+    def pose(agent: str, t_ns: int):
+        d = truth[truth.agent == agent]
+        i = min(int(np.searchsorted(d.t_ns.to_numpy(), t_ns)), len(d) - 1)
+        r = d.iloc[i]
+        return np.array([r.px, r.py, r.pz]), Rotation.from_quat([r.qx, r.qy, r.qz, r.qw]).as_matrix()
+
+    ok = bearings[(bearings.status == "ok") & ~bearings.target.str.startswith("landmark:")]
+    wrong, with_landmark = 0, 0
+    for _, row in ok.iterrows():
+        t = t_cam[row.observer]
+        p_o, r_o = pose(row.observer, row.t_ns)
+        p_t, r_t = pose(row.target, row.t_ns)
+        origin = p_o + r_o @ (-t[:3, :3].T @ t[:3, 3])
+        objects = np.vstack([p_t + np.array(rig["agents"][row.target]["tags"]) @ r_t.T, landmarks])
+        rays = (objects - origin) @ r_o
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        det = np.column_stack([row.tag_bx, row.tag_by, row.tag_bz])
+        ang = np.degrees(np.arccos(np.clip(det @ rays.T, -1.0, 1.0)))
+        nearest = ang.argmin(axis=1)
+        if not (set(nearest.tolist()) == {0, 1} and ang.min(axis=1).max() < 0.5):
+            wrong += 1
+            with_landmark += bool(np.any(nearest >= 2))
+    sol = pd.read_parquet(run_dir / "solutions.parquet")
+    ml = sol[(sol.solver == "coop") & (sol.method == "ml")]
+    return {
+        "run_dir": str(run_dir),
+        "ok_target_rows": int(len(ok)),
+        "wrong_pairs": wrong,
+        "wrong_pairs_with_a_landmark": with_landmark,
+        "coop_ml_windows": int(len(ml)),
+        "coop_ml_rejected_rays_mean": float(ml.n_outliers.mean()) if len(ml) else None,
+        "coop_ml_rejected_rays_max": float(ml.n_outliers.max()) if len(ml) else None,
+    }
+
+
 def write_results(results: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "detect.json").write_text(json.dumps(results, indent=2) + "\n")
@@ -235,57 +365,73 @@ def write_results(results: dict) -> None:
         "",
         "## Accuracy (JPEG 90, noise 2 DN, f = 450 px, 640x480)",
         "",
-        "| lens / scene | frames | centroid median px | p95 px | both found | wrong pairs | "
+        "| lens / scene | frames | centroid median px | p95 px | both found (visible) | "
+        "both found (visible, not touching a distractor) | wrong pairs | "
         "bearing median deg | p90 deg | err / sigma |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k, a in results["accuracy"].items():
         found = f"{a['both_found_rate']:.3f}" if a["both_found_rate"] is not None else "-"
+        iso = a.get("both_found_rate_isolated")
         lines.append(
             f"| {k} | {a['frames']} | {a['centroid_median_px']:.3f} | {a['centroid_p95_px']:.3f} | "
             f"{found} ({a['both_visible_frames']}) | "
+            f"{iso:.3f} ({a['both_isolated_frames']}) | "
             f"{a['wrong_pairs']} ({100 * a['wrong_pair_rate']:.2f}%) | "
             f"{a['bearing_median_deg']:.4f} | {a['bearing_p90_deg']:.4f} | {a['sigma_ratio_median']:.2f} |"
         )
     s = results["speed_single_core"]
+    bt = next(v for k, v in s.items() if k.startswith("tracking_best_of"))
+    bf = next(v for k, v in s.items() if k.startswith("full_best_of"))
+    n_best = next(k for k in s if k.startswith("tracking_best_of")).rsplit("_", 1)[-1]
     lines += [
         "",
         "Issue targets: centroid median <= 0.1 px, p95 <= 0.3 px (tags >= 6 px); both found >= 99% "
-        "(visible, >= 4 px; the distractor scenes include tags merged with red boxes); wrong pairs <= 0.1% "
+        "of the frames where both tags are fully visible and >= 4 px across; wrong pairs <= 0.1% "
         "with 3 distractors; bearing median <= 0.02 deg.",
+        "",
+        "\"Fully visible\" (the renderer's truth: in front, inside the image, not occluded) counts a tag "
+        "lying on or against a red box as visible, though its red region merges with the box's and no "
+        "colour detector can delimit it. The second column also requires that neither tag comes within "
+        "2 px of a distractor's red pixels in the image (`touches_distractor`, from the same frame "
+        "rendered with green tags); the first keeps the issue's literal definition. Clean scenes have "
+        "no distractors: both columns are the same frames.",
         "",
         "## Speed, one core, decoded 640x480",
         "",
-        "| mode | fps (CPU time) | fps (wall) | frames |",
-        "|---|---|---|---|",
+        "| mode | fps (CPU time, mean) | fps (wall, mean) | "
+        f"fps (wall, best of {n_best} per frame) | frames |",
+        "|---|---|---|---|---|",
         "| tracking (track kept; includes its full-frame re-acquisitions) | "
-        f"{s['tracking']['fps_cpu']:.0f} | "
-        f"{s['tracking']['fps_wall']:.0f} | {s['tracking']['frames']} {s['tracking']['modes']} |",
+        f"{s['tracking']['fps_cpu']:.0f} | {s['tracking']['fps_wall']:.0f} | {bt['fps']:.0f} | "
+        f"{s['tracking']['frames']} {s['tracking']['modes']} |",
         f"| tracking frames only | {s['tracking_frames_only']['fps_cpu']:.0f} | - | "
-        f"{s['tracking_frames_only']['frames']} |",
+        f"{bt['fps_tracking_frames']:.0f} | {s['tracking_frames_only']['frames']} |",
         f"| full frame (tracker reset every frame) | {s['full']['fps_cpu']:.0f} | "
-        f"{s['full']['fps_wall']:.0f} | "
-        f"{s['full']['frames']} |",
-        f"| (reference: cv2.split of the frame) | {s['cv2_split_fps_cpu']:.0f} | - | - |",
+        f"{s['full']['fps_wall']:.0f} | {bf['fps']:.0f} | {s['full']['frames']} |",
+        f"| (reference: cv2.split of the frame) | {s['cv2_split_fps_cpu']:.0f} | - | - | - |",
         "",
-        "Issue targets: tracking >= 1000 fps, full frame >= 250 fps.",
+        "Issue targets: tracking >= 1000 fps, full frame >= 250 fps. Best of N: each frame is "
+        "processed N times from the same tracker state and the fastest run counts (other sessions "
+        "on the shared machine only ever add time).",
         "",
     ]
     if "end_to_end" in results:
         e = results["end_to_end"]
         lines += [
-            "## End to end from JPEG bytes",
+            "## End to end from JPEG bytes (same frames, same run)",
             "",
-            "| | fps |",
-            "|---|---|",
-            f"| cv2.imdecode alone, 1 core | {e['imdecode_fps_1core']:.0f} |",
-            f"| cv2.imdecode alone, pool of {e['workers']} | {e['imdecode_fps_pool']:.0f} |",
-            f"| detect_dataset, 1 worker | {e['detect_fps_1core']:.0f} |",
-            f"| detect_dataset, pool of {e['workers']} | {e['detect_fps_pool']:.0f} |",
-            f"| ratio pool / imdecode pool | {e['ratio_detect_pool_vs_imdecode_pool']:.2f} |",
-            f"| ratio 1 core / imdecode 1 core | {e['ratio_detect_1core_vs_imdecode_1core']:.2f} |",
+            "| | fps | ratio to imdecode |",
+            "|---|---|---|",
+            f"| cv2.imdecode alone, 1 core (read row ranges + decode) | {e['imdecode_fps_1core']:.0f} | - |",
+            f"| detect_dataset, 1 worker | {e['detect_fps_1core']:.0f} | {e['ratio_1core']:.2f} |",
+            f"| cv2.imdecode alone, pool of {e['workers']} (started) | {e['imdecode_fps_pool']:.0f} | - |",
+            f"| detect_dataset, pool of {e['workers']} (cold: incl. pool start-up) | "
+            f"{e['detect_fps_pool_cold']:.0f} | {e['ratio_pool_cold']:.2f} |",
+            f"| detect tasks, pool of {e['workers']} (started) | {e['detect_tasks_fps_pool_warm']:.0f} | "
+            f"{e['ratio_pool_warm']:.2f} |",
             "",
-            f"{e['frames']} frames. {e['note']}. Issue target: >= 0.8x imdecode.",
+            f"{e['frames']} frames in {e['tasks']} tasks. {e['note']}. Issue target: >= 0.8x imdecode.",
             "",
         ]
     if "memory" in results:
@@ -296,7 +442,28 @@ def write_results(results: dict) -> None:
             "|---|---|",
         ]
         lines += [f"| {n} | {m['peak_rss_kb']} |" for n, m in results["memory"].items()]
+        ks = list(results["memory"])
+        if len(ks) == 2:
+            a, b = results["memory"][ks[0]]["peak_rss_kb"], results["memory"][ks[1]]["peak_rss_kb"]
+            lines.append("")
+            lines.append(
+                f"Growth: {(b - a) / (int(ks[1]) - int(ks[0])):.1f} kB/frame between {ks[0]} and {ks[1]} "
+                "frames (the lens tables fill by 32x32 tiles as the target moves: at most 7.4 MB)."
+            )
         lines.append("")
+    if results.get("sample_pairs"):
+        lines += ["## sample_data: wrong pairs (`vifuse run sample_data/rig.yaml`, scored against truth)", "",
+                  "| run | ok target rows | wrong pairs | of which with a landmark | coop ml rejected rays "
+                  "per window (mean / max, windows) |", "|---|---|---|---|---|"]
+        for label, sp in results["sample_pairs"].items():
+            lines.append(
+                f"| {label} | {sp['ok_target_rows']} | {sp['wrong_pairs']} | {sp['wrong_pairs_with_a_landmark']} | "
+                f"{sp['coop_ml_rejected_rays_mean']:.1f} / {sp['coop_ml_rejected_rays_max']:.0f} "
+                f"({sp['coop_ml_windows']}) |"
+            )
+        lines.append("")
+    if results.get("before"):
+        lines += ["## Before this change (same command, same machine)", "", results["before"], ""]
     (RESULTS / "detect.md").write_text("\n".join(lines))
 
 
@@ -306,6 +473,14 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300, help="frames per accuracy sequence")
     ap.add_argument("--seeds", type=int, default=3, help="sequences per accuracy setting")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument(
+        "--sample-run",
+        action="append",
+        default=[],
+        metavar="LABEL=DIR",
+        help="score the bearings of a `vifuse run sample_data/rig.yaml --out DIR` (repeatable)",
+    )
+    ap.add_argument("--before", help="a Markdown file with the previous results, appended for reference")
     args = ap.parse_args()
     smoke = os.environ.get("VIFUSE_BENCH_SMOKE") == "1"
     n_frames, n_seeds = (20, 1) if smoke else (args.frames, args.seeds)
@@ -324,8 +499,16 @@ def main() -> None:
     results["end_to_end"] = speed_end_to_end(24 if smoke else 400, args.seed + 60, args.workers)
     print(json.dumps(results["end_to_end"]), flush=True)
     if not smoke:
-        results["memory"] = memory(100, 400, args.seed + 70)
+        results["memory"] = memory(300, 1200, args.seed + 70)
         print(json.dumps(results["memory"]), flush=True)
+    if args.sample_run:
+        results["sample_pairs"] = {}
+        for item in args.sample_run:
+            label, _, folder = item.partition("=")
+            results["sample_pairs"][label] = sample_pairs(Path(folder))
+            print(label, json.dumps(results["sample_pairs"][label]), flush=True)
+    if args.before:
+        results["before"] = Path(args.before).read_text()
     write_results(results)
 
 
