@@ -17,6 +17,13 @@ drone, found or not, with a status:
 
 When landmarks are enabled, the full frame is searched every frame and the round blobs no target
 claimed are returned as landmark candidates (associated into tracks by :mod:`.landmarks`).
+
+Track continuity: the blobs of the previous frame that no target claimed (landmarks, distractors)
+are remembered with a constant-velocity prediction (:class:`OtherBlobs`); while a target is tracked,
+a candidate pair is refused when one of its blobs lies nearer such a blob's prediction than the
+prediction of the tag it would stand for. Without it, a pair whose second tag is hidden slides
+onto a static landmark of the right size and distance (measured on sample_data: 21 of 467 found
+pairs, all with a landmark; 1 with it).
 """
 
 from __future__ import annotations
@@ -191,7 +198,11 @@ class FrameDetector:
                         {"u": b.u, "v": b.v, "diameter_px": b.diameter_px, "ray_b": r, "sigma_rad": float(s)}
                     )
         claimed_uv = {(b.u, b.v) for r in results.values() if r.status == "ok" for b in r.blobs}
-        self.others.update([b for b in seen if (b.u, b.v) not in claimed_uv], t_cam_ns)
+        # where a tracked target was missed, a blob near its prediction may be one of its tags: it
+        # is only kept as a separate object if it already was one in the previous frame
+        missed = [(r.prediction, self.tracks[r.target].gate_px()) for r in results.values()
+                  if r.status != "ok" and r.prediction is not None]
+        self.others.update([b for b in seen if (b.u, b.v) not in claimed_uv], t_cam_ns, missed)
         return FrameResult(
             int(t_cam_ns), [results[g.name] for g in self.targets], landmark_candidates, rejections
         )
@@ -299,19 +310,27 @@ class OtherBlobs:
         gate = np.array(self.blobs, float)[k, 4] + 4.0
         return d[np.arange(len(uv)), k], gate
 
-    def update(self, blobs: list[Blob], t_ns: int) -> None:
+    def update(self, blobs: list[Blob], t_ns: int, missed: list[tuple[np.ndarray, float]]) -> None:
+        """The unclaimed ``blobs`` of this frame become the others. A blob within the gate of a
+        missed target's predicted tags (``missed``: (prediction (2, 2), gate px)) is kept only if it
+        continues an other of the previous frame (else it may be that target's tag)."""
         new = []
-        if self.blobs and self.t_ns is not None and t_ns > self.t_ns:
+        known = bool(self.blobs) and self.t_ns is not None and t_ns > self.t_ns
+        if known:
             prev = self.predict(t_ns)
             old = np.array(self.blobs, float)
-            dt = (t_ns - self.t_ns) * 1e-9
+            dt = (t_ns - self.t_ns) * 1e-9  # type: ignore[operator]
         for b in blobs:
-            vel = (0.0, 0.0)
-            if self.blobs and self.t_ns is not None and t_ns > self.t_ns:
+            vel = None
+            if known:
                 d = np.linalg.norm(prev - [b.u, b.v], axis=1)
                 k = int(d.argmin())
                 if d[k] <= old[k, 4] + 4.0:
                     vel = ((b.u - old[k, 0]) / dt, (b.v - old[k, 1]) / dt)
+            if vel is None:
+                if any(np.min(np.linalg.norm(pred - [b.u, b.v], axis=1)) <= gate for pred, gate in missed):
+                    continue
+                vel = (0.0, 0.0)
             new.append((b.u, b.v, vel[0], vel[1], b.diameter_px))
         self.blobs = new
         self.t_ns = int(t_ns)
