@@ -450,6 +450,10 @@ def write_results(results: dict) -> None:
                 f"Growth: {(b - a) / (int(ks[1]) - int(ks[0])):.1f} kB/frame between {ks[0]} and {ks[1]} "
                 "frames (the lens tables fill by 32x32 tiles as the target moves: at most 7.4 MB)."
             )
+        lines.append(
+            "The peak is the same at both lengths: it is reached before the frame loop (imports, the "
+            "first task); frames and bearings stream through one row group at a time."
+        )
         lines.append("")
     if results.get("sample_pairs"):
         lines += ["## sample_data: wrong pairs (`vifuse run sample_data/rig.yaml`, scored against truth)", "",
@@ -463,7 +467,8 @@ def write_results(results: dict) -> None:
             )
         lines.append("")
     if results.get("before"):
-        lines += ["## Before this change (same command, same machine)", "", results["before"], ""]
+        before = "\n".join(("##" + ln if ln.startswith("#") else ln) for ln in results["before"].splitlines())
+        lines += ["## Before this change (same command, same machine, main at b82ea8b)", "", before, ""]
     (RESULTS / "detect.md").write_text("\n".join(lines))
 
 
