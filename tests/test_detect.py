@@ -11,7 +11,7 @@ from vifuse_cli.detect.camera import CameraModel
 from vifuse_cli.detect.detector import FrameDetector
 from vifuse_cli.detect.landmarks import LandmarkTracker
 from vifuse_cli.detect.pairing import PairParams, TargetGeometry, pair_candidates
-from vifuse_cli.detect.segment import LensMap, SegmentParams, find_blobs
+from vifuse_cli.detect.segment import LensMap, SegmentParams, find_blobs, redness
 from vifuse_cli.detect.synthetic import TAGS_B, default_calibration
 from vifuse_cli.geometry import so3_exp
 from vifuse_cli.io.rig import CameraCalibration
@@ -195,3 +195,45 @@ def test_out_of_view_when_the_prediction_leaves_the_image(lens):
         statuses.append(det.process(_disc_image([]), t).targets[0].status)
         t += 33_333_333
     assert "out_of_view" in statuses
+
+
+def test_touching_tags_are_split_and_measured_separately(lens):
+    # a drone seen nearly end-on: two tags of 11 and 10 px with a 1 px gap of partly red pixels
+    # between them form one red component
+    red = (35, 35, 215)
+    img = _disc_image([(300.3, 200.2, 5.5, red), (311.6, 203.1, 5.0, red)])
+    assert cv2.connectedComponents((redness(img) >= SegmentParams().min_redness).astype(np.uint8))[0] == 2
+    blobs, rejected = find_blobs(img, lens, SegmentParams())
+    got = sorted((b.u, b.v) for b in blobs)
+    assert len(got) == 2, rejected
+    assert np.hypot(got[0][0] - 300.3, got[0][1] - 200.2) < 0.3
+    assert np.hypot(got[1][0] - 311.6, got[1][1] - 203.1) < 0.3
+    # a bar of uniform redness does not split into two "tags"
+    bar = _disc_image([])
+    cv2.rectangle(bar, (300, 195), (330, 204), red, -1)
+    assert find_blobs(bar, lens, SegmentParams())[0] == []
+
+
+def test_pair_does_not_slide_onto_a_static_blob_when_a_tag_is_hidden(lens):
+    """Track continuity: a red blob that was a separate object in the previous frames (a static
+    landmark) is not taken as the target's hidden tag, although the pair would pass the geometry."""
+    red = (35, 35, 215)
+    det = FrameDetector(CAM, [TargetGeometry("bravo", TAGS_B, 0.04)], lens=lens)
+    landmark = (345.0, 262.0, 5.0, red)
+    statuses = []
+    for k in range(6):
+        tags = [(300.0 + k, 240.0, 5.0, red), (340.0 + k, 240.0, 5.0, red)]
+        if k == 5:
+            tags = tags[:1]  # the right tag is hidden
+        res = det.process(_disc_image(tags + [landmark]), 1_000_000_000 + k * 33_333_333)
+        tr = res.targets[0]
+        statuses.append(tr.status)
+        if tr.status == "ok":
+            assert sorted(round(b.u) for b in tr.blobs) == [300 + k, 340 + k]
+    assert statuses[:5] == ["ok"] * 5
+    assert statuses[5] in ("rejected:single_tag", "rejected:no_pair")
+    # the same last frame seen fresh (no history) pairs the visible tag with the landmark:
+    # the geometry alone allows it, only the track's continuity rules it out
+    det.reset()
+    fresh = det.process(_disc_image([(305.0, 240.0, 5.0, red), landmark]), 2_000_000_000)
+    assert fresh.targets[0].status == "ok"
