@@ -252,6 +252,53 @@ def fast_compressed_image(b: bytes) -> FrameRecord | None:
     return FrameRecord(_stamp_ns(sec, nsec), fmt, 0, 0, bytes(b[start : start + n]))
 
 
+@dataclass
+class CompressedImageSpans:
+    """Bulk ``sensor_msgs/msg/CompressedImage`` decoding result: where each image's bytes are."""
+
+    t_ns: np.ndarray  # int64 header.stamp
+    data_start: np.ndarray  # int64 offsets into the chunk buffer
+    data_end: np.ndarray
+
+
+def fast_compressed_image_batch(
+    buffer: bytes, starts: np.ndarray, ends: np.ndarray
+) -> CompressedImageSpans | None:
+    """:func:`fast_compressed_image` for every payload ``buffer[starts[i]:ends[i]]``, without copying
+    the image bytes or building a record per message: the stamps and where each image's bytes are.
+
+    Same checks as the per-message decoder; None when any payload is not plain CDR_LE or is malformed
+    (then decode per message, which falls back to the generic decoder).
+    """
+    unpack_u32, unpack_stamp = _U32.unpack_from, _STAMP.unpack_from
+    t_ns, d0, d1 = [], [], []
+    try:
+        for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
+            if buffer[s : s + 2] != _LE:
+                return None
+            sec, nsec = unpack_stamp(buffer, s + 4)
+            (flen,) = unpack_u32(buffer, s + 12)
+            end = 16 + flen  # payload-relative from here on
+            if flen == 0 or s + end > e:
+                return None
+            pos = 4 + ((end - 1) // 4) * 4  # _align(end, 4)
+            (n,) = unpack_u32(buffer, s + pos)
+            end = pos + 4 + n
+            if n == 0 or s + end > e:
+                return None
+            pos = 4 + ((end - 1) // 4) * 4
+            (n,) = unpack_u32(buffer, s + pos)
+            start = s + pos + 4
+            if pos + 4 > e - s or start + n > e:
+                return None
+            t_ns.append(sec * 1_000_000_000 + nsec)
+            d0.append(start)
+            d1.append(start + n)
+    except struct.error:
+        return None
+    return CompressedImageSpans(np.asarray(t_ns, np.int64), np.asarray(d0, np.int64), np.asarray(d1, np.int64))
+
+
 def fast_image(b: bytes) -> FrameRecord | None:
     if bytes(b[:2]) != _LE:
         return None

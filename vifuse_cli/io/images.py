@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import struct
 
+import numpy as np
+
 RAW_CHANNELS = {
     "mono8": 1,
     "8uc1": 1,
@@ -44,8 +46,14 @@ def png_size(data: bytes) -> tuple[int, int] | None:
     return int(w), int(h)
 
 
-def jpeg_size(data: bytes) -> tuple[int, int] | None:
+def jpeg_size(data: bytes | memoryview) -> tuple[int, int] | None:
     """Width and height from the first SOFn marker (scans marker segments, never the entropy data)."""
+    got = _jpeg_sof(data)
+    return None if got is None else (got[0], got[1])
+
+
+def _jpeg_sof(data: bytes | memoryview) -> tuple[int, int, int] | None:
+    """(width, height, bytes scanned): the size depends only on ``data[:bytes scanned]``."""
     pos, n = 2, len(data)
     while pos + 4 <= n:
         if data[pos] != 0xFF:
@@ -62,11 +70,65 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
             if pos + 9 > n:
                 return None
             h, w = struct.unpack_from(">HH", data, pos + 5)
-            return int(w), int(h)
+            return int(w), int(h), pos + 9
         if marker == 0xDA:  # start of scan before any SOF
             return None
         pos += 2 + seglen
     return None
+
+
+class JpegSizeCache:
+    """:func:`jpeg_size` that reuses the last scan when a frame starts with the same header bytes.
+
+    One camera's encoder writes the same markers (quantization and Huffman tables, SOF) before every
+    frame, so comparing that prefix (a few hundred bytes) replaces the marker scan; the result is the
+    one a scan would give, since the scan reads nothing past the prefix.
+    """
+
+    def __init__(self) -> None:
+        self.prefix = b""
+        self.size: tuple[int, int] | None = None
+
+    def __call__(self, data: bytes | memoryview) -> tuple[int, int] | None:
+        p = self.prefix
+        if p and len(data) >= len(p) and data[: len(p)] == p:
+            return self.size
+        got = _jpeg_sof(data)
+        if got is None:
+            return None
+        self.prefix, self.size = bytes(data[: got[2]]), (got[0], got[1])
+        return self.size
+
+
+def check_compressed_batch(
+    buffer: bytes, starts: np.ndarray, ends: np.ndarray, jpeg_cache: JpegSizeCache | None = None
+) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
+    """:func:`check_compressed` for the images ``buffer[starts[i]:ends[i]]`` without copying them.
+
+    Returns (valid mask, encoding per image ('' where invalid), widths, heights); the verdicts are
+    those of :func:`check_compressed` (tested). JPEG sizes come through ``jpeg_cache``.
+    """
+    n = len(starts)
+    valid = np.zeros(n, bool)
+    widths = np.zeros(n, np.int32)
+    heights = np.zeros(n, np.int32)
+    encodings = [""] * n
+    cache = jpeg_cache if jpeg_cache is not None else JpegSizeCache()
+    view = memoryview(buffer)
+    for i, (s, e) in enumerate(zip(starts.tolist(), ends.tolist(), strict=True)):
+        size = None
+        if e - s >= 8 and buffer[s : s + 3] == b"\xff\xd8\xff" and buffer[e - 2 : e] == b"\xff\xd9":
+            kind, size = "jpeg", cache(view[s:e])
+        elif e - s >= 24 and buffer[s : s + 8] == b"\x89PNG\r\n\x1a\n":
+            kind, size = "png", png_size(view[s:e])
+        else:  # short, trailing padding, or not JPEG/PNG: the reference check decides
+            got = check_compressed("", bytes(view[s:e]))
+            if not isinstance(got, str):
+                kind, size = got[0], (got[1], got[2])
+        if size is not None:
+            valid[i], encodings[i] = True, kind
+            widths[i], heights[i] = size
+    return valid, encodings, widths, heights
 
 
 def check_compressed(fmt_field: str, data: bytes) -> tuple[str, int, int] | str:

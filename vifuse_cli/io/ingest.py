@@ -53,9 +53,10 @@ from vifuse_cli.io.cdr import (
     CameraInfoRecord,
     CdrDecodeError,
     MessageDecoder,
+    fast_compressed_image_batch,
     normalize_type_name,
 )
-from vifuse_cli.io.images import check_compressed, check_raw
+from vifuse_cli.io.images import JpegSizeCache, check_compressed, check_compressed_batch, check_raw
 from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile
 from vifuse_cli.io.rig import (
     AgentConfig,
@@ -221,6 +222,35 @@ def binary_array(items: Sequence[bytes]) -> pa.Array:
     return pa.Array.from_buffers(pa.large_binary(), len(items), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(items))])
 
 
+def binary_column(refs: Sequence[tuple[Any, int, int]], type_: pa.DataType = pa.large_binary()) -> pa.ChunkedArray:
+    """A binary column from ``(buffer, offset, length)`` references, zero-copy where it can.
+
+    Consecutive references that are adjacent in the same buffer (frames of one chunk, in order) become
+    one Arrow array over that buffer (offsets + the buffer itself, no copy); when the references are
+    too scattered for that to pay, the bytes are joined into one buffer (one copy).
+    """
+    runs: list[list[Any]] = []  # [buffer, end of the run, value offsets]
+    for buf, off, n in refs:
+        if runs and runs[-1][0] is buf and runs[-1][1] == off:
+            runs[-1][1] = off + n
+            runs[-1][2].append(off + n)
+        else:
+            runs.append([buf, off + n, [off, off + n]])
+    if len(runs) * 4 > len(refs):
+        return pa.chunked_array(
+            [binary_array([memoryview(buf)[off : off + n] for buf, off, n in refs])], type=pa.large_binary()
+        ) if type_ == pa.large_binary() else pa.chunked_array([binary_array(
+        [memoryview(buf)[off : off + n] for buf, off, n in refs])]).cast(type_)
+    chunks = [
+        pa.Array.from_buffers(
+            pa.large_binary(), len(offs) - 1, [None, pa.py_buffer(np.asarray(offs, np.int64)), pa.py_buffer(buf)]
+        )
+        for buf, _end, offs in runs
+    ]
+    col = pa.chunked_array(chunks, type=pa.large_binary())
+    return col if type_ == pa.large_binary() else col.cast(type_)
+
+
 def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
     """Stable time order, keeping the first of equal time stamps.
 
@@ -285,7 +315,30 @@ class FrameCollector:
         st = self._streams.get(agent)
         if st is None:
             st = self._streams[agent] = _FrameStream(self, agent, self.acct.stream(stream_key))
-        st.add((t_ns, log_t_ns, camera, encoding, width, height, data))
+        st.add((t_ns, log_t_ns, camera, encoding, width, height, (data, 0, len(data))))
+
+    def add_many(
+        self,
+        agent: str,
+        camera: str,
+        t_ns: np.ndarray,
+        log_t_ns: np.ndarray,
+        encodings: Sequence[str],
+        widths: np.ndarray,
+        heights: np.ndarray,
+        buffer: Any,
+        offsets: np.ndarray,
+        stream_key: str,
+    ) -> None:
+        """Frames whose bytes are ``buffer[offsets[i]:offsets[i+1]]`` (one buffer, no per-frame copy)."""
+        st = self._streams.get(agent)
+        if st is None:
+            st = self._streams[agent] = _FrameStream(self, agent, self.acct.stream(stream_key))
+        off = offsets.tolist()
+        for i, (t, lt, enc, w, h) in enumerate(
+            zip(t_ns.tolist(), log_t_ns.tolist(), encodings, widths.tolist(), heights.tolist(), strict=True)
+        ):
+            st.add((t, lt, camera, enc, w, h, (buffer, off[i], off[i + 1] - off[i])))
 
     def finish(self) -> dict[str, int]:
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -363,8 +416,11 @@ class _FrameStream:
         cols = list(zip(*rows, strict=True))
         names = ["t_ns", "log_t_ns", "camera", "encoding", "width", "height", "data"]
         schema = self.owner.file_schema
-        arrays = {n: pa.array(c, type=schema.field(n).type) for n, c in zip(names[:-1], cols[:-1], strict=True)}
-        arrays["data"] = binary_array(cols[-1])
+        arrays: dict[str, Any] = {
+            n: pa.chunked_array([pa.array(c, type=schema.field(n).type)])
+            for n, c in zip(names[:-1], cols[:-1], strict=True)
+        }
+        arrays["data"] = binary_column(cols[-1], schema.field("data").type)
         return pa.Table.from_arrays([arrays[f.name] for f in schema], schema=schema)
 
     def _write_pending(self) -> None:
@@ -482,6 +538,7 @@ class Ingest:
         self.t_b_m: dict[str, np.ndarray] = {}
         self.camera_info_msgs: dict[str, CameraInfoRecord] = {}
         self.mcap_reports: list[dict[str, Any]] = []
+        self.jpeg_caches: dict[str, JpegSizeCache] = {}
 
     # ---------------------------------------------------------------- inputs
 
@@ -606,11 +663,10 @@ class Ingest:
                 if topic not in summary:
                     raise self.missing_topic_error(path, mf, topic, rs[0])
                 self.check_channel(path, summary[topic], rs, set())
-        pool = ThreadPoolExecutor(max_workers=1)  # sha256 of the file, overlapped with the scan
-        sha_future = pool.submit(sha256_file, path)
+        hasher = hashlib.sha256()  # fed by the scan itself: one read of the file
         decoders: dict[int, MessageDecoder] = {}
         checked: set[int] = set()
-        for batch in mf.iter_batches(roles):
+        for batch in mf.iter_batches(roles, hasher=hasher):
             ch = batch.channel
             rs = roles[ch.topic]
             if ch.id not in checked:
@@ -624,8 +680,7 @@ class Ingest:
             if topic not in mf.report.topics and rs[0].kind != "camera_info":
                 raise self.missing_topic_error(path, mf, topic, rs[0])
         rep = mf.report
-        sha_hex, size = sha_future.result()
-        pool.shutdown()
+        sha_hex, size = (hasher.hexdigest(), mf.size) if mf.hash_ok else sha256_file(path)
         truncated = None
         if rep.truncated_at is not None:
             truncated = {"at_offset": rep.truncated_at, "bytes_unread": rep.truncated_bytes}
@@ -755,6 +810,8 @@ class Ingest:
                 )
         elif r.kind == "camera":
             st = self.acct.stream(self.key_for(r), src)
+            if dec.type == ros2_msgs.COMPRESSED_IMAGE and self.add_compressed_batch(batch, dec, r, st):
+                return
             for log_t, p in zip(batch.log_t_ns.tolist(), batch.payloads, strict=True):
                 st.received += 1
                 try:
@@ -801,6 +858,48 @@ class Ingest:
                     st.repaired["repeated_camera_info_merged"] += 1
                 else:
                     st.left_out["camera_info_changed"] += 1
+
+    def add_compressed_batch(self, batch: Batch, dec: MessageDecoder, r: Role, st: StreamStats) -> bool:
+        """CompressedImage frames of one chunk in bulk: stamps and image spans by numpy, the bytes of the
+        valid images copied once into one buffer. False (nothing done) when the batch needs the
+        per-message path (not chunk-backed, or a payload the bulk decoder declines)."""
+        if batch.buffer is None or not dec.use_fast:
+            return False
+        spans = fast_compressed_image_batch(batch.buffer, batch.starts, batch.ends)
+        if spans is None:
+            return False
+        cache = self.jpeg_caches.setdefault(r.agent, JpegSizeCache())
+        valid, encodings, widths, heights = check_compressed_batch(
+            batch.buffer, spans.data_start, spans.data_end, cache
+        )
+        n = len(valid)
+        st.received += n
+        if not valid.all():
+            st.left_out["undecodable_image"] += int(n - valid.sum())
+            keep = np.flatnonzero(valid)
+            encodings = [encodings[i] for i in keep]
+        else:
+            keep = slice(None)
+        start, end = spans.data_start[keep], spans.data_end[keep]
+        if len(start) == 0:
+            return True
+        u8 = np.frombuffer(batch.buffer, np.uint8)
+        data = np.concatenate([u8[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True)])
+        offsets = np.zeros(len(start) + 1, np.int64)
+        np.cumsum(end - start, out=offsets[1:])
+        self.frames.add_many(
+            r.agent,
+            CAMERA,
+            spans.t_ns[keep],
+            batch.log_t_ns[keep],
+            encodings,
+            widths[keep],
+            heights[keep],
+            data,
+            offsets,
+            self.key_for(r),
+        )
+        return True
 
     # ---------------------------------------------------------------- ASL / CSV
 

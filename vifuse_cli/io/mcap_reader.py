@@ -25,8 +25,10 @@ import struct
 import zlib
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -62,13 +64,40 @@ class ChannelInfo:
         return self.schema_data.decode("utf-8", errors="replace")
 
 
-@dataclass
 class Batch:
-    """Messages of one channel from one chunk, in file order."""
+    """Messages of one channel from one chunk, in file order.
 
-    channel: ChannelInfo
-    log_t_ns: np.ndarray  # int64
-    payloads: list[bytes]
+    Chunk-backed batches keep the decompressed chunk (``buffer``) and the payload byte ranges
+    ``buffer[starts[i]:ends[i]]``, so bulk decoders can gather straight from the chunk with numpy
+    (:func:`vifuse_cli.io.cdr.compressed_image_batch`); ``payloads`` (zero-copy memoryviews) is built on
+    first use.
+    """
+
+    __slots__ = ("channel", "log_t_ns", "buffer", "starts", "ends", "_payloads")
+
+    def __init__(
+        self,
+        channel: ChannelInfo,
+        log_t_ns: np.ndarray,
+        payloads: list[bytes] | None = None,
+        buffer: bytes | None = None,
+        starts: np.ndarray | None = None,
+        ends: np.ndarray | None = None,
+    ):
+        self.channel = channel
+        self.log_t_ns = log_t_ns  # int64
+        self._payloads = payloads
+        self.buffer, self.starts, self.ends = buffer, starts, ends
+
+    @property
+    def payloads(self) -> list[bytes]:
+        if self._payloads is None:
+            view = memoryview(self.buffer)  # type: ignore[arg-type]
+            self._payloads = [view[s:e] for s, e in zip(self.starts.tolist(), self.ends.tolist(), strict=True)]  # type: ignore[union-attr]
+        return self._payloads
+
+    def __len__(self) -> int:
+        return len(self.log_t_ns)
 
 
 @dataclass
@@ -117,6 +146,41 @@ def _parse_channel(body: memoryview | bytes) -> tuple[int, int, str, str]:
     return cid, sid, topic, enc
 
 
+def _libdeflate_crc32() -> Any:
+    """``libdeflate_crc32`` from the system libdeflate (carry-less multiply: ~4x zlib's crc32), or None.
+
+    Only an accelerator: the value is the same CRC-32 as :func:`zlib.crc32` (tested); without the
+    library, zlib's is used.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("deflate")
+    if not name:
+        return None
+    try:
+        fn = ctypes.CDLL(name).libdeflate_crc32
+    except (OSError, AttributeError):
+        return None
+    fn.restype = ctypes.c_uint32
+    fn.argtypes = [ctypes.c_uint32, ctypes.c_char_p, ctypes.c_size_t]
+    if fn(0, b"123456789", 9) != zlib.crc32(b"123456789"):  # the CRC-32 check value, 0xCBF43926
+        return None
+
+    def crc32(data: bytes) -> int:
+        return int(fn(0, data, len(data)))
+
+    return crc32
+
+
+def crc32(data: bytes) -> int:
+    """CRC-32 (the MCAP chunk checksum) of ``data`` (bytes)."""
+    return _CRC32(data)
+
+
+_CRC32 = _libdeflate_crc32() or zlib.crc32
+
+
 def _decompress(compression: str, data: bytes | memoryview, size: int) -> bytes:
     if compression == "":
         return bytes(data)
@@ -154,6 +218,8 @@ class McapFile:
         self._channels: dict[int, ChannelInfo] = {}
         self._chunk_channels: dict[int, set[int]] = {}  # chunk offset -> channel ids (summary)
         self._chunk_offsets: list[int] = []
+        self.hashed_bytes = 0  # bytes given to the hasher by the last iter_batches (the file size)
+        self.hash_ok = False  # whether that hash covers the whole file in order
         with self.path.open("rb") as fh:
             head = fh.read(8)
             if head != MAGIC:
@@ -212,102 +278,27 @@ class McapFile:
 
     # ------------------------------------------------------------------ scan
 
-    def iter_batches(self, topics: Iterable[str]) -> Iterator[Batch]:
-        """Stream every message of ``topics`` once, in file order, as per-chunk batches."""
+    def iter_batches(self, topics: Iterable[str], hasher: Any = None) -> Iterator[Batch]:
+        """Stream every message of ``topics`` once, in file order, as per-chunk batches.
+
+        With ``hasher`` (a ``hashlib`` object) every byte of the file, in order, also goes to
+        ``hasher.update`` in the same read pass (chunks of other topics are then read instead of
+        skipped, and the summary section after the data is read to the end of the file); the update
+        runs in a worker thread overlapping the decoding (hashlib releases the GIL on large buffers).
+        After the iteration :attr:`hashed_bytes` is the file size that was hashed.
+        """
         wanted_topics = set(topics)
         report = self.report
         count_others = report.summary_counts is None
         with self.path.open("rb", buffering=0) as raw:
-            fh = io.BufferedReader(raw, buffer_size=1 << 20)
-            fh.seek(8)
-            pos = 8
-            pending_corrupt: CorruptChunk | None = None
-            scratch = bytearray(4 << 20)  # reused for every chunk record (no page faults per chunk)
-            loose: dict[int, tuple[list[int], list[bytes]]] = {}
-            loose_n = 0
-            while True:
-                head = fh.read(9)
-                if len(head) < 9:
-                    self._truncated(pos)
-                    break
-                op, length = _REC.unpack(head)
-                body_start = pos + 9
-                bad_opcode = op == 0 or _MAX_OPCODE < op < 0x80
-                if bad_opcode or length > self.size - body_start:
-                    if not self._complete:  # recorder crash: the last record was cut off
-                        self._truncated(pos)
-                        break
-                    what = (
-                        f"invalid record header (opcode {op})"
-                        if bad_opcode
-                        else (f"record length {length} runs past the end of the file")
-                    )
-                    cc = self._corrupt(pos, what)  # raises unless on_corrupt == "skip"
-                    nxt = self._next_chunk_offset(pos)
-                    if nxt is None:
-                        cc.lost["<rest of file>"] = self.size - pos
-                        break
-                    fh.seek(nxt)
-                    pos = nxt
-                    continue
-                if op == OP_MESSAGE_INDEX and pending_corrupt is not None:
-                    body = fh.read(length)
-                    (cid,) = _U16.unpack_from(body, 0)
-                    (n,) = _U32.unpack_from(body, 2)
-                    ch = self._channels.get(cid)
-                    topic = ch.topic if ch else f"<channel {cid}>"
-                    pending_corrupt.lost[topic] = pending_corrupt.lost.get(topic, 0) + n // 16
-                    pos = body_start + length
-                    continue
-                pending_corrupt = None
-                if op == OP_CHUNK:
-                    want = self._chunk_wanted(pos, wanted_topics)
-                    if want is False:
-                        fh.seek(length, io.SEEK_CUR)
-                    else:
-                        if len(scratch) < length:
-                            scratch = bytearray(max(length, 2 * len(scratch)))
-                        body = memoryview(scratch)[:length]
-                        if fh.readinto(body) != length:
-                            self._truncated(pos)
-                            break
-                        try:
-                            records = self._chunk_records(body)
-                        except ValueError as exc:
-                            pending_corrupt = self._corrupt(pos, str(exc))
-                        else:
-                            try:
-                                yield from self._scan_records(records, wanted_topics, count_others, pos)
-                            except _CorruptInner as exc:
-                                pending_corrupt = self._corrupt(pos, str(exc))
-                elif op in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
-                    body = fh.read(length)
-                    if op == OP_MESSAGE:
-                        cid, _seq, log_t, _pub = _MSG.unpack_from(body, 0)
-                        ch = self._channels.get(cid)
-                        if ch is None:
-                            raise RecordingError(
-                                f"{self.path}: message at byte offset {pos} uses channel "
-                                f"{cid}, which no Channel record defines"
-                            )
-                        if ch.topic in wanted_topics:
-                            bucket = loose.setdefault(cid, ([], []))
-                            bucket[0].append(log_t)
-                            bucket[1].append(body[22:])
-                            loose_n += 1
-                            if loose_n >= UNCHUNKED_BATCH:
-                                yield from self._flush(loose)
-                                loose_n = 0
-                        elif count_others:
-                            report.other_topics[ch.topic] += 1
-                    else:
-                        self._definition(op, body, pos)
-                elif op in (OP_DATA_END, OP_FOOTER):
-                    break
-                else:
-                    fh.seek(length, io.SEEK_CUR)
-                pos = body_start + length
-            yield from self._flush(loose)
+            src = _Source(raw, hasher)
+            try:
+                yield from self._scan_file(src, wanted_topics, count_others)
+                src.drain()  # the summary and footer after the data section (hash only)
+            finally:
+                src.close()
+            self.hashed_bytes = src.pos
+            self.hash_ok = src.hash_ok and src.pos == self.size
         if report.summary_counts is not None:
             for topic, n in report.summary_counts.items():
                 if topic not in wanted_topics and n:
@@ -320,12 +311,101 @@ class McapFile:
                     if missing > 0:
                         last.lost[topic] = last.lost.get(topic, 0) + missing
 
+    def _scan_file(self, src: _Source, wanted_topics: set[str], count_others: bool) -> Iterator[Batch]:
+        report = self.report
+        src.read(8)  # magic, checked in __init__
+        pos = 8
+        pending_corrupt: CorruptChunk | None = None
+        loose: dict[int, tuple[list[int], list[bytes]]] = {}
+        loose_n = 0
+        while True:
+            head = src.read(9)
+            if len(head) < 9:
+                self._truncated(pos)
+                break
+            op, length = _REC.unpack(head)
+            body_start = pos + 9
+            bad_opcode = op == 0 or _MAX_OPCODE < op < 0x80
+            if bad_opcode or length > self.size - body_start:
+                if not self._complete:  # recorder crash: the last record was cut off
+                    self._truncated(pos)
+                    break
+                what = (
+                    f"invalid record header (opcode {op})"
+                    if bad_opcode
+                    else (f"record length {length} runs past the end of the file")
+                )
+                cc = self._corrupt(pos, what)  # raises unless on_corrupt == "skip"
+                nxt = self._next_chunk_offset(pos)
+                if nxt is None:
+                    cc.lost["<rest of file>"] = self.size - pos
+                    break
+                src.skip_to(nxt)
+                pos = nxt
+                continue
+            if op == OP_MESSAGE_INDEX and pending_corrupt is not None:
+                body = src.read(length)
+                (cid,) = _U16.unpack_from(body, 0)
+                (n,) = _U32.unpack_from(body, 2)
+                ch = self._channels.get(cid)
+                topic = ch.topic if ch else f"<channel {cid}>"
+                pending_corrupt.lost[topic] = pending_corrupt.lost.get(topic, 0) + n // 16
+                pos = body_start + length
+                continue
+            pending_corrupt = None
+            if op == OP_CHUNK:
+                want = self._chunk_wanted(pos, wanted_topics)
+                if want is False:
+                    src.skip(length)
+                else:
+                    body = src.read_large(length)
+                    if len(body) != length:
+                        self._truncated(pos)
+                        break
+                    try:
+                        records = self._chunk_records(body)
+                    except ValueError as exc:
+                        pending_corrupt = self._corrupt(pos, str(exc))
+                    else:
+                        try:
+                            yield from self._scan_records(records, wanted_topics, count_others, pos)
+                        except _CorruptInner as exc:
+                            pending_corrupt = self._corrupt(pos, str(exc))
+            elif op in (OP_SCHEMA, OP_CHANNEL, OP_MESSAGE):
+                body = src.read(length)
+                if op == OP_MESSAGE:
+                    cid, _seq, log_t, _pub = _MSG.unpack_from(body, 0)
+                    ch = self._channels.get(cid)
+                    if ch is None:
+                        raise RecordingError(
+                            f"{self.path}: message at byte offset {pos} uses channel "
+                            f"{cid}, which no Channel record defines"
+                        )
+                    if ch.topic in wanted_topics:
+                        bucket = loose.setdefault(cid, ([], []))
+                        bucket[0].append(log_t)
+                        bucket[1].append(body[22:])
+                        loose_n += 1
+                        if loose_n >= UNCHUNKED_BATCH:
+                            yield from self._flush(loose)
+                            loose_n = 0
+                    elif count_others:
+                        report.other_topics[ch.topic] += 1
+                else:
+                    self._definition(op, body, pos)
+            elif op in (OP_DATA_END, OP_FOOTER):
+                break
+            else:
+                src.skip(length)
+            pos = body_start + length
+        yield from self._flush(loose)
+
     def _flush(self, loose: dict[int, tuple[list[int], list[bytes]]]) -> Iterator[Batch]:
         for cid, (times, payloads) in loose.items():
             if payloads:
                 ch = self._channels[cid]
                 self.report.delivered[ch.topic] += len(payloads)
-                yield Batch(ch, np.asarray(times, dtype=np.int64), payloads)
+                yield Batch(ch, np.asarray(times, dtype=np.int64), list(payloads))
         loose.clear()
 
     def _chunk_wanted(self, offset: int, wanted_topics: set[str]) -> bool | None:
@@ -354,7 +434,7 @@ class McapFile:
             raise ValueError(f"{compression} decompression failed ({exc})") from exc
         if len(data) != usize:
             raise ValueError(f"chunk decompressed to {len(data)} bytes, header says {usize}")
-        if crc != 0 and zlib.crc32(data) != crc:
+        if crc != 0 and crc32(data) != crc:
             raise ValueError("chunk CRC mismatch")
         return data
 
@@ -363,9 +443,8 @@ class McapFile:
     ) -> Iterator[Batch]:
         """Messages inside one decompressed chunk. Validates the whole chunk before yielding anything."""
         rec_unpack, msg_unpack = _REC.unpack_from, _MSG.unpack_from
-        view = memoryview(data)  # payloads are zero-copy views into the chunk; decoders copy what they keep
         channels = self._channels
-        buckets: dict[int, tuple[list[int], list[bytes]]] = {}
+        buckets: dict[int, tuple[list[int], list[int], list[int]]] = {}  # log times, payload starts, ends
         others = self.report.other_topics
         wanted_ids = {cid for cid, c in channels.items() if c.topic in wanted_topics}
         pos, n = 0, len(data)
@@ -384,9 +463,10 @@ class McapFile:
                 if cid in wanted_ids:
                     b = buckets.get(cid)
                     if b is None:
-                        b = buckets[cid] = ([], [])
+                        b = buckets[cid] = ([], [], [])
                     b[0].append(log_t)
-                    b[1].append(view[body + 22 : end])
+                    b[1].append(body + 22)
+                    b[2].append(end)
                 elif cid not in channels:
                     raise _CorruptInner(f"message uses channel {cid}, which no Channel record defines")
                 elif count_others:
@@ -400,7 +480,16 @@ class McapFile:
             elif op == 0 or _MAX_OPCODE < op < 0x80:
                 raise _CorruptInner(f"invalid inner record opcode {op}")
             pos = end
-        yield from self._flush(buckets)
+        for cid, (times, starts, ends) in buckets.items():
+            ch = channels[cid]
+            self.report.delivered[ch.topic] += len(times)
+            yield Batch(
+                ch,
+                np.asarray(times, dtype=np.int64),
+                buffer=data,
+                starts=np.asarray(starts, dtype=np.int64),
+                ends=np.asarray(ends, dtype=np.int64),
+            )
 
     def _definition(self, op: int, body: bytes, offset: int) -> None:
         try:
@@ -439,6 +528,95 @@ class McapFile:
             if off > pos:
                 return off
         return None
+
+
+class _Source:
+    """Sequential reads of one file; with a hasher, every byte read or skipped is hashed, in file order.
+
+    Hash updates run in one worker thread (FIFO, so in order). Large reads (chunk records) land in one
+    of two rotating buffers: a buffer is refilled only once its previous hash update is done, so the
+    update of chunk k overlaps the decompression and decoding of chunk k (and the read of chunk k+1).
+    """
+
+    LARGE = 4 << 20
+
+    def __init__(self, raw: Any, hasher: Any = None):
+        self.fh = io.BufferedReader(raw, buffer_size=1 << 20)
+        self.hasher = hasher
+        self.pos = 0
+        self.hash_ok = hasher is not None  # False after a backward seek (the caller then hashes apart)
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vifuse-sha256") if hasher is not None else None
+        self._small = bytearray()
+        self._bufs = [bytearray(self.LARGE), bytearray(self.LARGE)]
+        self._futs: list[Future | None] = [None, None]
+        self._turn = 0
+
+    def read(self, n: int) -> bytes:
+        b = self.fh.read(n)
+        self.pos += len(b)
+        if self._pool is not None:
+            self._small += b
+            if len(self._small) >= 1 << 20:
+                self._flush_small()
+        return b
+
+    def _flush_small(self) -> None:
+        if self._small and self._pool is not None:
+            data = bytes(self._small)
+            self._small.clear()
+            self._pool.submit(self.hasher.update, data)
+
+    def read_large(self, n: int) -> memoryview:
+        """Up to ``n`` bytes (fewer at the end of the file), valid until the next-but-one call."""
+        i = self._turn
+        self._turn ^= 1
+        fut = self._futs[i]
+        if fut is not None:
+            fut.result()
+            self._futs[i] = None
+        if len(self._bufs[i]) < n:  # a new buffer: the old one may still be exported
+            self._bufs[i] = bytearray(max(n, 2 * len(self._bufs[i])))
+        view = memoryview(self._bufs[i])[:n]
+        got = self.fh.readinto(view) or 0
+        self.pos += got
+        view = view[:got]
+        if self._pool is not None:
+            self._flush_small()
+            self._futs[i] = self._pool.submit(self.hasher.update, view)
+        return view
+
+    def skip(self, n: int) -> None:
+        if self._pool is None:
+            self.fh.seek(n, io.SEEK_CUR)
+            self.pos += n
+            return
+        if n < 1 << 16:  # message indexes and the like: through the small-read path
+            self.read(n)
+            return
+        while n > 0:
+            got = len(self.read_large(min(n, self.LARGE)))
+            if got == 0:
+                break
+            n -= got
+
+    def skip_to(self, offset: int) -> None:
+        if offset >= self.pos:
+            self.skip(offset - self.pos)
+        else:
+            self.fh.seek(offset)
+            self.pos = offset
+            self.hash_ok = False
+
+    def drain(self) -> None:
+        """Hash the rest of the file (the summary section and footer)."""
+        if self._pool is not None:
+            while len(self.read_large(self.LARGE)):
+                pass
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._flush_small()
+            self._pool.shutdown(wait=True)
 
 
 class _CorruptInner(Exception):
