@@ -22,7 +22,7 @@ rotation of +90 degrees about x: ``(x, y, z)_W = (x_m, -z_m, y_m)``, ``q_W_M = q
 use ``clock: per-agent`` or shift it yourself. Frames where the rigid body was not tracked (empty cells)
 are left out and counted.
 
-CSV parsing uses ``pyarrow.csv`` (multi-threaded C++, well over a million IMU rows per second).
+CSV parsing uses ``pyarrow.csv`` (C++; IMU logs are cut into blocks of lines parsed by two threads).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from __future__ import annotations
 import csv
 import io
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -126,6 +126,61 @@ def _stream_csv(path: Path, names: list[str], types: dict[str, pa.DataType]) -> 
         raise RecordingError(f"{path}: cannot read ({exc})") from exc
 
 
+def _parallel_csv(
+    path: Path,
+    names: list[str],
+    types: dict[str, pa.DataType],
+    convert: Callable[[pa.Table], Any],
+    block_bytes: int = CSV_BLOCK,
+    workers: int = 2,
+) -> Iterator[Any]:
+    """``convert(table)`` for consecutive blocks of whole lines of a one-header-line CSV, in file order.
+
+    The file is cut at line ends into ``block_bytes`` blocks, each parsed by ``pyarrow.csv.read_csv``
+    (C++, GIL released) in a pool of ``workers`` threads: the cores parse in parallel while memory
+    stays bounded by the blocks in flight (``2 * workers``). Same values as one ``open_csv`` pass
+    (the format has no quoted line breaks).
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    read = pacsv.ReadOptions(column_names=names, use_threads=False, block_size=block_bytes + (1 << 16))
+    conv = pacsv.ConvertOptions(column_types=types, include_columns=list(types), strings_can_be_null=False)
+
+    def parse(block: memoryview) -> Any:
+        return convert(pacsv.read_csv(pa.py_buffer(block), read_options=read, convert_options=conv))
+
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="vifuse-csv")
+    inflight: list[Any] = []
+    try:
+        with path.open("rb") as fh:
+            pos = len(fh.readline())  # the header, checked by the caller
+            while True:
+                data = fh.read(block_bytes)
+                if not data:  # end of file: the rest, in order
+                    while inflight:
+                        yield inflight.pop(0).result()
+                    break
+                cut = data.rfind(b"\n") + 1 if len(data) == block_bytes else len(data)
+                if cut == 0:  # one line longer than a block: read a longer block
+                    block_bytes *= 2
+                    fh.seek(pos)
+                    continue
+                inflight.append(pool.submit(parse, memoryview(data)[:cut]))
+                pos += cut
+                if cut < len(data):
+                    fh.seek(pos)  # the partial last line starts the next block
+                while len(inflight) > 2 * workers:
+                    yield inflight.pop(0).result()
+    except pa.ArrowInvalid as exc:
+        raise RecordingError(csv_error_message(path, names, str(exc))) from exc
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read ({exc})") from exc
+    finally:
+        for f in inflight:
+            f.cancel()
+        pool.shutdown(wait=True)
+
+
 def csv_error_message(path: Path, names: list[str], arrow_msg: str) -> str:
     """pyarrow's CSV error with the line number and the column name (pyarrow gives neither for bad cells)."""
     first = arrow_msg.split("\n")[0]
@@ -152,11 +207,17 @@ def read_imu_csv(path: Path) -> Iterator[ImuBlock]:
         raise MissingStreamError(f"{path}: IMU CSV not found")
     names = _check_header(path, IMU_COLUMNS, IMU_HEADER)
     types = {IMU_COLUMNS[0]: pa.int64(), **{c: pa.float64() for c in IMU_COLUMNS[1:]}}
-    for batch in _stream_csv(path, names, types):
-        cols = [batch.column(c).to_numpy(zero_copy_only=False) for c in IMU_COLUMNS]
-        if any(batch.column(c).null_count for c in IMU_COLUMNS):
+
+    def block(table: pa.Table) -> ImuBlock | None:
+        if any(table.column(c).null_count for c in IMU_COLUMNS):
+            return None
+        cols = [table.column(c).to_numpy() for c in IMU_COLUMNS]
+        return ImuBlock(cols[0], np.column_stack(cols[1:4]), np.column_stack(cols[4:7]))
+
+    for blk in _parallel_csv(path, names, types, block):
+        if blk is None:
             raise RecordingError(f"{path}: empty cells in the IMU log")
-        yield ImuBlock(cols[0].astype(np.int64), np.column_stack(cols[1:4]), np.column_stack(cols[4:7]))
+        yield blk
 
 
 # ----------------------------------------------------------------------------------------- poses

@@ -883,8 +883,10 @@ class Ingest:
         start, end = spans.data_start[keep], spans.data_end[keep]
         if len(start) == 0:
             return True
-        u8 = np.frombuffer(batch.buffer, np.uint8)
-        data = np.concatenate([u8[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True)])
+        # one copy of the image bytes, GIL held (a copy per image that releases and re-takes the GIL
+        # is much slower on a loaded machine: every hand-off waits for the other threads)
+        view = memoryview(batch.buffer)
+        data = b"".join([view[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True)])
         offsets = np.zeros(len(start) + 1, np.int64)
         np.cumsum(end - start, out=offsets[1:])
         self.frames.add_many(
