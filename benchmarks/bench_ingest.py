@@ -166,25 +166,54 @@ def rig_for(folder: Path, agents: list[str], camera: bool) -> Path:
 # ------------------------------------------------------------------------------------------ measures
 
 
+def repeats() -> int:
+    """Floor and ingest are each measured this many times, alternating; the best of each is kept
+    (wall and CPU separately): on a shared machine the best run is the one least disturbed."""
+    return 1 if smoke() else 3
+
+
 def raw_floor(path: Path, topics: list[str]) -> tuple[int, float]:
     from mcap.reader import make_reader
 
-    t0, c0 = time.perf_counter(), time.process_time()
-    n = 0
-    with path.open("rb") as fh:
-        for _ in make_reader(fh).iter_messages(topics=topics, log_time_order=False):
-            n += 1
-    CPU[("raw", str(path), tuple(topics))] = time.process_time() - c0
-    return n, time.perf_counter() - t0
+    best_wall, best_cpu = float("inf"), float("inf")
+    for _ in range(repeats()):
+        t0, c0 = time.perf_counter(), time.process_time()
+        n = 0
+        with path.open("rb") as fh:
+            for _ in make_reader(fh).iter_messages(topics=topics, log_time_order=False):
+                n += 1
+        best_cpu = min(best_cpu, time.process_time() - c0)
+        best_wall = min(best_wall, time.perf_counter() - t0)
+    CPU[("raw", str(path), tuple(topics))] = best_cpu
+    return n, best_wall
 
 
 def timed_ingest(rig: Path, out: Path) -> float:
+    import shutil
+
     from vifuse_cli.io.ingest import ingest
 
-    t0, c0 = time.perf_counter(), time.process_time()
-    ingest(rig, out)
-    CPU[("ingest", str(rig))] = time.process_time() - c0
-    return time.perf_counter() - t0
+    best_wall, best_cpu = float("inf"), float("inf")
+    for _ in range(repeats()):
+        shutil.rmtree(out, ignore_errors=True)  # a fresh OUT each time (no old dataset to move away)
+        t0, c0 = time.perf_counter(), time.process_time()
+        ingest(rig, out)
+        best_cpu = min(best_cpu, time.process_time() - c0)
+        best_wall = min(best_wall, time.perf_counter() - t0)
+    CPU[("ingest", str(rig))] = best_cpu
+    return best_wall
+
+
+def sha256_cpu(path: Path) -> float:
+    """CPU seconds of hashlib.sha256 over the file (part of every ingest: the manifest's input hash)."""
+    import hashlib
+
+    c0 = time.process_time()
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        while block := fh.read(1 << 22):
+            h.update(block)
+    return time.process_time() - c0
 
 
 def ingest_peak_rss_mb(rig: Path, out: Path) -> tuple[float, float]:
@@ -264,23 +293,24 @@ def bench_mcap_images(tmp: Path, seconds: float) -> dict:
     cpu_raw = CPU[("raw", str(folder / "flight.mcap"), tuple(counts))]
     t_ing = timed_ingest(rig, folder / "out")
     cpu_ing = CPU[("ingest", str(rig))]
-    # reader + decoder + image checks alone, no writing or hashing (the part the floor compares to)
-    from vifuse_cli.io.cdr import MessageDecoder
-    from vifuse_cli.io.images import check_compressed
+    # reader + decoder + image checks alone (the bulk path ingest takes), no writing or hashing
+    from vifuse_cli.io.cdr import MessageDecoder, fast_compressed_image_batch
+    from vifuse_cli.io.images import JpegSizeCache, check_compressed_batch
     from vifuse_cli.io.mcap_reader import McapFile
 
     t0 = time.perf_counter()
     ok = 0
+    cache = JpegSizeCache()
     for b in McapFile(folder / "flight.mcap").iter_batches(list(counts)):
         dec = MessageDecoder(b.channel.schema_name, b.channel.schema_text)
         if "camera" in b.channel.topic:
-            for pl in b.payloads:
-                fr = dec.frame(pl)
-                ok += not isinstance(check_compressed(fr.encoding, fr.data), str)
+            sp = fast_compressed_image_batch(b.buffer, b.starts, b.ends)
+            ok += int(check_compressed_batch(b.buffer, sp.data_start, sp.data_end, cache)[0].sum())
         else:
             dec.imu(b.payloads)
     t_dec = time.perf_counter() - t0
     assert ok == n_img
+    sha_cpu = sha256_cpu(folder / "flight.mcap")
     return {
         "image_messages": n_img,
         "all_messages": sum(counts.values()),
@@ -297,6 +327,7 @@ def bench_mcap_images(tmp: Path, seconds: float) -> dict:
         "raw_all_cpu_s": cpu_raw,
         "ingest_cpu_s": cpu_ing,
         "ingest_over_raw_all_topics_cpu": cpu_raw / cpu_ing,
+        "sha256_of_file_cpu_s": sha_cpu,
     }
 
 
@@ -337,10 +368,12 @@ def bench_euroc_csv(tmp: Path, n: int) -> dict:
         for s in range(0, n, block):
             lines = [f"{t[i]}," + ",".join(repr(float(x)) for x in v[i]) for i in range(s, min(n, s + block))]
             fh.write("\n".join(lines) + "\n")
-    t0, c0 = time.perf_counter(), time.process_time()
-    rows = sum(len(b.t_ns) for b in read_imu_csv(folder / "data.csv"))
-    t_parse, c_parse = time.perf_counter() - t0, time.process_time() - c0
-    assert rows == n
+    t_parse, c_parse = float("inf"), float("inf")
+    for _ in range(repeats()):
+        t0, c0 = time.perf_counter(), time.process_time()
+        rows = sum(len(b.t_ns) for b in read_imu_csv(folder / "data.csv"))
+        t_parse, c_parse = min(t_parse, time.perf_counter() - t0), min(c_parse, time.process_time() - c0)
+        assert rows == n
     rig = tmp / "asl-rig.yaml"
     rig.write_text(yaml.safe_dump({"vifuse_rig": 1, "agents": {"a": {"source": "asl", "imu": {}}}}))
     t_ing = timed_ingest(rig, tmp / "asl-out")
@@ -350,6 +383,7 @@ def bench_euroc_csv(tmp: Path, n: int) -> dict:
         "parse_rows_per_s": n / t_parse,
         "ingest_rows_per_s": n / t_ing,
         "parse_rows_per_cpu_s": n / c_parse,
+        "parse_threads": 2,
     }
 
 
@@ -371,6 +405,8 @@ def run(tmp: Path) -> dict:
         "euroc_csv": bench_euroc_csv(tmp, 50_000 if quick else 2_000_000),
         "memory": bench_memory(tmp, [2.0, 4.0] if quick else [60.0, 480.0]),
     }
+    res["machine"]["load_avg_1min_end"] = os.getloadavg()[0]
+    res["repeats"] = repeats()
     res["targets"] = {
         "mcap_imu_ingest_over_raw >= 0.7": res["mcap_imu"]["ingest_over_raw"] >= 0.7,
         "mcap_images_ingest_over_raw >= 0.7": res["mcap_images"]["ingest_over_raw_all_topics"] >= 0.7,
@@ -388,8 +424,10 @@ def markdown(res: dict) -> str:
     lines = [
         f"# Ingest speed ({'smoke' if res['smoke'] else 'full'} run)",
         "",
-        f"Machine: {res['machine']['cpus']} CPUs, load average {res['machine']['load_avg_1min']:.1f}",
-        "(shared machine: absolute rates vary with load; the ratios are measured back to back in one run).",
+        f"Machine: {res['machine']['cpus']} CPUs, load average {res['machine']['load_avg_1min']:.1f} at the start, "
+        f"{res['machine'].get('load_avg_1min_end', float('nan')):.1f} at the end",
+        "(shared machine: absolute rates vary with load; the ratios are measured back to back in one run;",
+        f"floor and ingest each best of {res.get('repeats', 1)}, wall and CPU separately).",
         "",
         "| measure | raw `iter_messages` floor | vifuse | ratio | target |",
         "|---|---|---|---|---|",
@@ -416,6 +454,7 @@ def markdown(res: dict) -> str:
         f"| MCAP IMU + JPEG, CPU seconds (all threads) | {g['raw_all_cpu_s']:.2f} | "
         f"{g['ingest_cpu_s']:.2f} | "
         f"{g['ingest_over_raw_all_topics_cpu']:.2f}x | >= 0.7x |",
+        f"| of which: sha256 of the input alone (hashlib, CPU s) | | {g.get('sha256_of_file_cpu_s', float('nan')):.2f} | | |",
         "",
         "Peak RSS of a fresh `ingest` process (IMU 200 Hz + 30 Hz JPEG, two agents):",
         "",

@@ -163,8 +163,8 @@ class NumericCollector:
             if v is None:  # log_t_ns absent (CSV sources)
                 block[c] = None
             else:
-                v = np.asarray(v)
-                block[c] = v.copy() if all_kept else v[keep]
+                v = np.asarray(v)  # callers hand over fresh arrays: kept as is until the flush copies them
+                block[c] = v if all_kept else v[keep]
         block["_n"] = m  # type: ignore[assignment]
         self._buffers[agent].append(block)
         self._buffered[agent] += m
@@ -178,6 +178,9 @@ class NumericCollector:
         arrays = []
         for c in self.columns:
             f = self._schema.field(c)
+            if all(b[c] is not None for b in blocks):  # one numpy concatenation, one zero-copy Arrow array
+                arrays.append(pa.array(np.concatenate([b[c] for b in blocks]), type=f.type))
+                continue
             parts = [pa.array(b[c], type=f.type) if b[c] is not None else pa.nulls(b["_n"], f.type) for b in blocks]
             arrays.append(pa.chunked_array(parts, type=f.type).combine_chunks())
         if agent not in self._writers:
