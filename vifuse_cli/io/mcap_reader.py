@@ -5,7 +5,8 @@
 once, in file order, chunk by chunk: for every chunk it yields, per wanted channel, the log times and
 raw CDR payloads (:class:`Batch`), which the caller decodes in bulk (:mod:`vifuse_cli.io.cdr`).
 Memory is bounded by one chunk. Chunks without a wanted channel are skipped undecompressed when the
-summary's chunk index says so.
+summary's chunk index says so. Given a ``hasher``, the same pass hashes every byte of the file (for the
+manifest's sha256) in a worker thread, so the file is read once.
 
 The record loop is our own (a few ``struct.unpack_from`` per message, cheaper than building
 ``mcap.records.Message`` objects) because it must also:
