@@ -160,7 +160,9 @@ def _libdeflate_crc32() -> Any:
     if not name:
         return None
     try:
-        fn = ctypes.CDLL(name).libdeflate_crc32
+        # PyDLL: the call keeps the GIL (a 1 MB chunk takes ~40 us; releasing and re-taking the GIL
+        # around it costs more than that on a busy machine)
+        fn = ctypes.PyDLL(name).libdeflate_crc32
     except (OSError, AttributeError):
         return None
     fn.restype = ctypes.c_uint32
