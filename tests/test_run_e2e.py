@@ -164,8 +164,8 @@ def test_interrupted_run_keeps_earlier_outputs_and_resumes(first, rec, tmp_path,
 
 
 def test_dask_executor_matches_serial(first, rec, tmp_path):
-    """`--executor dask`: solve tasks (windows.parquet row groups, by path) run on the cluster's workers;
-    detect still uses its local process pool (its tracking state runs per camera stream)."""
+    """`--executor dask`: detect tasks (frames row-group ranges) and solve tasks (windows.parquet row groups)
+    run on the cluster's workers, by path; the results equal the serial run's."""
     distributed = pytest.importorskip("distributed")
     result, good = first
     assert result.returncode == 0

@@ -133,11 +133,15 @@ def detect(
         help="With --overlay: only frames START:END (frame indices per camera, END exclusive).")] = None,
     force: Annotated[bool, typer.Option(
         help="Detect even when the rig gives external bearings (replaces the imported ones).")] = False,
+    executor: Annotated[str, typer.Option(help="serial, process or dask.")] = "process",
+    scheduler: Annotated[str, typer.Option(help="Dask scheduler address tcp://HOST:PORT (--executor dask).")] = "",
 ) -> None:
     """Find the red tags in every frame and write OUT/bearings.parquet (unit bearings in the body frame)."""
     from vifuse_cli.detect import detect_dataset
+    from vifuse_cli.parallel import ExecutorConfig
 
-    detect_dataset(dataset, workers=workers, overlay=overlay, every=every, force=force, overlay_range=overlay_range)
+    detect_dataset(dataset, workers=workers, overlay=overlay, every=every, force=force, overlay_range=overlay_range,
+                   executor=ExecutorConfig(executor, workers, scheduler or None))
 
 
 @app.command()
@@ -165,11 +169,15 @@ def solve(
     solver: Annotated[str, typer.Option(help="coop or single.")] = "coop",
     method: Annotated[str, typer.Option(help="Comma-separated methods, or all. Default: the most accurate.")] = "default",
     workers: Annotated[int, typer.Option(help="Worker processes (0 = number of cores).")] = 0,
+    executor: Annotated[str, typer.Option(help="serial, process or dask.")] = "process",
+    scheduler: Annotated[str, typer.Option(help="Dask scheduler address tcp://HOST:PORT (--executor dask).")] = "",
 ) -> None:
     """Solve every window and write OUT/solutions.parquet; prints a one-line summary per method."""
+    from vifuse_cli.parallel import ExecutorConfig
     from vifuse_cli.solvers import solve_dataset
 
-    solve_dataset(dataset, solver=solver, methods=method, workers=workers)
+    solve_dataset(dataset, solver=solver, methods=method, workers=workers,
+                  executor=ExecutorConfig(executor, workers, scheduler or None))
 
 
 @app.command()
