@@ -126,8 +126,8 @@ def test_fast_and_reference_paths_give_the_same_estimator(noisy, with_bias, cons
     """The whole reweighted method (3 passes, Huber) through the fast path and through the QR/SVD path."""
     sys_fast = build_system(noisy, with_bias)
     sys_ref = build_system(noisy, with_bias)
-    fast = solve_linear(sys_fast, G, constrain, fast=True).candidates[0]
-    ref = solve_linear(sys_ref, G, constrain, fast=False).candidates[0]
+    fast = solve_linear(sys_fast, G, constrain, bias_prior_sigma=PRIOR, fast=True).candidates[0]
+    ref = solve_linear(sys_ref, G, constrain, bias_prior_sigma=PRIOR, fast=False).candidates[0]
     np.testing.assert_allclose(fast.y, ref.y, rtol=0, atol=1e-9 * np.abs(ref.y).max())
     np.testing.assert_allclose(fast.features, ref.features, rtol=0, atol=1e-9 * np.abs(ref.features).max())
     assert abs(fast.cost - ref.cost) <= 1e-8 * ref.cost

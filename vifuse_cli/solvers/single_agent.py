@@ -24,7 +24,10 @@ Statuses are ``ok`` or ``code: detail`` with the number behind it (the code is w
 - from the linear system: ``null_space``, ``no_scale``, ``degenerate_configuration`` (column-scaled condition
   number beyond ``MAX_CONDITION``: a special configuration the checks did not name), ``ambiguous`` (two
   candidates the bearings do not separate; the estimate is the better one);
-- ``ml``: ``not_converged``, ``gyro_bias_unobservable`` (with the gyro-bias option).
+- plausibility (``bias`` and ``ml``): ``implausible_bias`` (``|b_a|`` beyond ``MAX_PLAUSIBLE_ACCEL_BIAS``; the
+  estimate is kept in the row for diagnosis);
+- ``ml``: ``not_converged``, ``inconsistent`` (the inlier bearing residuals do not fit their sigmas: chi-square),
+  ``gyro_bias_unobservable`` (with the gyro-bias option).
 
 Batched: :func:`vifuse_cli.solvers.single_batch.solve_batch` (closed-form and constrained on many windows).
 """
@@ -40,6 +43,7 @@ from vifuse_cli.geometry import roll_pitch_from_gravity, so3_log
 from vifuse_cli.solvers.problem import SingleWindow, Solution
 from vifuse_cli.solvers.single_closed_form import (
     BIAS_PRIOR_SIGMA,
+    MAX_PLAUSIBLE_ACCEL_BIAS,
     LinearResult,
     SingleSystem,
     build_system,
@@ -134,6 +138,18 @@ def degenerate_status(result: LinearResult) -> str | None:
     return None
 
 
+def implausible_bias_status(accel_bias: Array | None, bound: float = MAX_PLAUSIBLE_ACCEL_BIAS) -> str | None:
+    """``implausible_bias: |b_a| 3.6 m/s^2 > 1.0 ...`` when the estimated accelerometer bias is beyond ``bound``
+    (m/s^2, ``MAX_PLAUSIBLE_ACCEL_BIAS``: ~3x the largest MEMS turn-on bias), else None."""
+    if accel_bias is None:
+        return None
+    norm = float(np.linalg.norm(accel_bias))
+    if not np.isfinite(norm) or norm > bound:
+        return (f"implausible_bias: |b_a| {norm:.2g} m/s^2 > {bound} (beyond any MEMS turn-on bias: the window "
+                "does not separate the bias from gravity and scale)")
+    return None
+
+
 def _candidate_dict(window: SingleWindow, sys: SingleSystem, cand) -> dict:
     feats, vel, chi, bias = state_at_reference(window, sys, cand.features, cand.y)
     return {"velocity": vel, "gravity": chi, "features": feats, "accel_bias": bias, "cost": cand.cost,
@@ -188,7 +204,7 @@ def linear_solution(window: SingleWindow, with_bias: bool, constrain_gravity: bo
         return failed(window, degenerate, start, condition_number=result.condition_number)
     cands = [_candidate_dict(window, sys, c) for c in result.candidates]
     best = cands[0]
-    status = _ambiguity(result) or "ok"
+    status = implausible_bias_status(best["accel_bias"]) or _ambiguity(result) or "ok"
     n = len(sys.mu)
     sol = Solution(
         status=status, velocity=best["velocity"], gravity=best["gravity"], features=best["features"],

@@ -38,6 +38,14 @@ from vifuse_cli.solvers.single_closed_form import (
 Array = NDArray[np.float64]
 
 GYRO_BIAS_PRIOR_SIGMA = 2e-4  # rad/s: what a 1 s static segment leaves at the EuRoC density 1.7e-4 rad/s/sqrt(Hz)
+GYRO_TURN_ON_SIGMA = 0.05  # rad/s: prior on an unknown gyro bias (no static segment; EuRoC turn-on biases up to 0.08)
+# consistency of the fit (``inconsistent`` status): the whitened inlier residuals (bearings within HUBER_K sigmas)
+# against chi-square, and the share of bearings beyond HUBER_K sigmas (Gaussian: exp(-K^2/2) = 1.1 %). The RMS
+# ratio bound leaves room for what the bearing sigmas do not count (IMU noise over the window, measured on the
+# single-room windows: inlier RMS ratio <= ~1.3); a biased gyro gives ratios of 3-4 and most bearings outliers.
+INCONSISTENT_RMS_RATIO = 2.0
+INCONSISTENT_OUTLIER_SHARE = 0.25
+INCONSISTENT_P_VALUE = 1e-3
 HUBER_K = 3.0  # Huber threshold in sigmas: Gaussian inliers are untouched, mis-associated tracks are down-weighted
 
 
@@ -409,7 +417,44 @@ def _gyro_bias_window_sd(window: SingleWindow, prob: MlProblem, jac: Array, best
     return sd, "IMU taken as exact: optimistic"
 
 
-def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool = False,
+def gyro_bias_unknown(window: SingleWindow) -> bool:
+    """True when the window stage did not estimate the gyro bias (``bias_source`` ``gyro=zero``: no static
+    segment, or ``--gyro-bias zero``): the closed forms then see the full turn-on bias."""
+    source = (window.diagnostics or {}).get("bias_source_1") or ""
+    return "gyro=zero" in str(source)
+
+
+def consistency(prob: MlProblem, result: MlResult) -> dict[str, float]:
+    """Whitened residual statistics at the estimate: inlier RMS ratio (per axis, 1 for a fit at the sigmas),
+    chi-square p-value of the inliers, the share of bearings beyond ``HUBER_K`` sigmas."""
+    from scipy.stats import chi2
+
+    huber = prob.huber
+    prob.huber = None
+    q, _ = _rays(prob, result.features_n, result.velocity_n, result.gravity_n, result.accel_bias, result.gyro_bias)
+    prob.huber = huber
+    n = len(prob.times)
+    norms = np.linalg.norm(_residual(prob, q, result.accel_bias)[:2 * n].reshape(n, 2), axis=1)
+    inlier = norms <= HUBER_K
+    n_in = int(inlier.sum())
+    chi_sq = float(norms[inlier] @ norms[inlier])
+    dof = max(2 * n_in - prob.n_params, 1)
+    return {"rms_ratio": float(np.sqrt(chi_sq / dof)), "p_value": float(chi2.sf(chi_sq, dof)),
+            "outlier_share": 1.0 - n_in / max(n, 1), "dof": float(dof)}
+
+
+def inconsistent_status(stats: dict[str, float]) -> str | None:
+    """``inconsistent: ...`` when the model does not fit the bearings at their sigmas (see the constants)."""
+    rms, p, out = stats["rms_ratio"], stats["p_value"], stats["outlier_share"]
+    if out > INCONSISTENT_OUTLIER_SHARE or (rms > INCONSISTENT_RMS_RATIO and p < INCONSISTENT_P_VALUE):
+        return (f"inconsistent: inlier residual RMS {rms:.2f} x the bearing sigmas (chi-square p {p:.1e}, "
+                f"{int(stats['dof'])} dof), {100 * out:.0f} % of bearings beyond {HUBER_K:g} sigma (bounds "
+                f"{INCONSISTENT_RMS_RATIO} x, {100 * INCONSISTENT_OUTLIER_SHARE:.0f} %): the model does not fit "
+                "(unmodelled gyro bias, time offset, wrong calibration?)")
+    return None
+
+
+def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool | None = None,
               max_iterations: int = 50, bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA,
               huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA) -> Solution:
     """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
@@ -421,10 +466,27 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     gyro bias known, so their start is off by the bias). The posterior standard deviation says whether the window
     observes it: when the window alone gives a standard deviation at least the prior's on every axis (with the
     IMU noise counted: :func:`_gyro_bias_window_sd`), the status is ``gyro_bias_unobservable: ...`` with the
-    numbers (the state is the MAP estimate, ``gyro_bias`` None)."""
-    from vifuse_cli.solvers.single_agent import degenerate_status, failed, observability_status, summarize
+    numbers (the state is the MAP estimate, ``gyro_bias`` None).
+
+    ``estimate_gyro_bias=None`` (default): on when the window stage did not estimate the gyro bias
+    (:func:`gyro_bias_unknown`), then with the prior ``GYRO_TURN_ON_SIGMA`` (the full turn-on bias is unknown).
+    With bearing sigmas the fit is checked (:func:`consistency`): ``inconsistent: ...`` when it does not fit."""
+    from vifuse_cli.solvers.single_agent import (
+        degenerate_status,
+        failed,
+        implausible_bias_status,
+        observability_status,
+        summarize,
+    )
 
     start = time.perf_counter()
+    auto_gyro = ""
+    if estimate_gyro_bias is None:
+        estimate_gyro_bias = gyro_bias_unknown(window)
+        if estimate_gyro_bias:
+            gyro_bias_prior_sigma = GYRO_TURN_ON_SIGMA
+            auto_gyro = (f"gyro bias estimated (window stage: {window.diagnostics.get('bias_source_1')}), prior "
+                         f"{GYRO_TURN_ON_SIGMA} rad/s")
     sys = build_system(window, with_bias=estimate_accel_bias)
     reason = observability_status(window, sys)
     bias_note = ""
@@ -484,6 +546,11 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
                       f"({how}), >= the prior {prob.gyro_prior_sigma:.1e} ({span:.1f} s window: the bearings do not "
                       "improve on the static estimate)")
             bg = None
+    stats = consistency(prob, best) if prob.whitened else None
+    if stats is not None and status == "ok":
+        status = inconsistent_status(stats) or status
+    if status == "ok" and estimate_accel_bias:
+        status = implausible_bias_status(ba) or status
     sol = Solution(status=status,
                    velocity=state[0:3], gravity=state[3:6], features=feats, accel_bias=ba, gyro_bias=bg,
                    candidate_costs=[r.cost for r in results],
@@ -494,8 +561,8 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
         + [f"{window.feature_ids[k]}.{a}" for k in sys.used_features for a in "xyz"]
     sol.extra.update(covariance_order=order, iterations=iterations, n_images=sys.n_images,
                      n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
-                     exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost,
-                     note="; ".join(x for x in (lin.note, bias_note, gyro_note) if x))
+                     exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost, consistency=stats,
+                     note="; ".join(x for x in (lin.note, bias_note, auto_gyro, gyro_note) if x))
     summarize(sol)
     sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
     return sol
