@@ -104,10 +104,12 @@ def solution_row(window: CoopWindow | SingleWindow, solver: str, method: str, so
     return row
 
 
-def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[str]) -> list[dict[str, Any]]:
+def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[str],
+                 precomputed: dict[str, Solution] | None = None) -> list[dict[str, Any]]:
     """All rows of one window (pure apart from timing). A window the window stage marked as not ok
     (gap_in_imu, too_few_bearings, ...) gets one row per method carrying that status, so every window
-    is counted downstream and none silently disappears."""
+    is counted downstream and none silently disappears. ``precomputed``: single-agent solutions of this
+    window already computed by method name (the batched path, :func:`solve_single_windows`)."""
     import time
 
     if window.status != "ok":
@@ -123,6 +125,9 @@ def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[s
     table, _ = _single_methods()
     rows = []
     for name in methods:
+        if precomputed and name in precomputed:
+            rows.append(solution_row(window, solver, name, precomputed[name]))
+            continue
         start = time.perf_counter()
         try:
             sol = table[name](window)  # type: ignore[arg-type]
@@ -133,9 +138,48 @@ def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[s
     return rows
 
 
+# single-agent methods with a batched path (constrain_gravity of single_batch.solve_batch)
+BATCHED_SINGLE_METHODS = {"closed-form": False, "constrained": True}
+
+
+def solve_single_windows(windows: list[SingleWindow], methods: list[str], batch: bool = True) -> list[dict[str, Any]]:
+    """Rows of several single-agent windows: ``closed-form`` and ``constrained`` through the batched path
+    (:func:`vifuse_cli.solvers.single_batch.solve_batch`: the same estimator and statuses, windows it must not
+    take solved by the single-window function) when there are two or more solvable windows, the other methods
+    window by window. ``runtime_us`` of a batched row is the batch's time divided by its windows."""
+    import time
+
+    solvable = [w for w in windows if w.status == "ok"]
+    pre: dict[int, dict[str, Solution]] = {id(w): {} for w in solvable}
+    if batch and len(solvable) > 1:
+        from vifuse_cli.solvers.single_batch import solve_batch
+
+        for name in methods:
+            if name not in BATCHED_SINGLE_METHODS:
+                continue
+            start = time.perf_counter()
+            try:
+                res = solve_batch(solvable, BATCHED_SINGLE_METHODS[name])
+            except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:  # the per-window path says why
+                logger.debug("solve single/%s: batched path failed (%s), window by window", name, exc)
+                continue
+            share = (time.perf_counter() - start) * 1e6 / len(solvable)
+            for i, w in enumerate(solvable):
+                sol = res.solution(i)
+                sol.extra["runtime_us"] = share
+                pre[id(w)][name] = sol
+    return [row for w in windows for row in solve_window(w, "single", methods, pre.get(id(w)))]
+
+
+def _solve_list(windows: list, solver: str, methods: list[str]) -> list[dict[str, Any]]:
+    if solver == "single":
+        return solve_single_windows(windows, methods)
+    return [row for w in windows for row in solve_window(w, solver, methods)]
+
+
 def _solve_chunk(args: tuple[list, str, list[str]]) -> list[dict[str, Any]]:
     windows, solver, methods = args
-    return [row for w in windows for row in solve_window(w, solver, methods)]
+    return _solve_list(windows, solver, methods)
 
 
 def solve_windows(windows: Iterable[CoopWindow | SingleWindow], solver: str, methods: list[str],
@@ -186,7 +230,7 @@ def _solve_row_group(task: tuple[str, int, str, list[str]]) -> list[dict[str, An
 
     dataset, index, solver, methods = task
     windows = read_windows_row_group(dataset, index, solver, only_ok=False)
-    return [row for w in windows for row in solve_window(w, solver, methods)]
+    return _solve_list(windows, solver, methods)
 
 
 def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequence[str] = "default",

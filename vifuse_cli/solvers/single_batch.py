@@ -34,7 +34,9 @@ BATCH_EIG_TOL = 1e-10  # scaled normal-matrix eigenvalue ratio below which a win
 @dataclass
 class BatchResult:
     """Per window at t_ref (in B): ``velocity`` (B, 3), ``gravity`` (B, 3), ``features`` (list of (K_w, 3)),
-    ``cost`` (sum of squared bearing angles, rad^2), ``status`` and whether the single-window path solved it."""
+    ``cost`` (sum of squared bearing angles, rad^2), ``status`` and whether the single-window path solved it;
+    ``condition_number`` (column-scaled reduced system of the last pass, as the single-window methods report it),
+    ``n_bearings``, and the single-window path's own :class:`Solution` where it was taken (else None)."""
 
     velocity: Array
     gravity: Array
@@ -42,15 +44,26 @@ class BatchResult:
     cost: Array
     status: list[str]
     single_path: NDArray[np.bool_]
+    condition_number: Array | None = None
+    n_bearings: NDArray[np.int64] | None = None
+    single_solutions: list[Solution | None] | None = None
 
     def solution(self, i: int) -> Solution:
-        """Window ``i`` as a :class:`Solution` (roll, pitch, speed, distances in ``extra``)."""
+        """Window ``i`` as a :class:`Solution` (roll, pitch, speed, distances in ``extra``): the single-window
+        method's own result where it was taken, else the fast path's with the residual RMS and condition number
+        the single-window method reports."""
         from vifuse_cli.solvers.single_agent import summarize
 
+        if self.single_solutions is not None and self.single_solutions[i] is not None:
+            return self.single_solutions[i]
         ok = np.all(np.isfinite(self.velocity[i]))
         sol = Solution(status=self.status[i], velocity=self.velocity[i] if ok else None,
                        gravity=self.gravity[i] if ok else None, features=self.features[i],
                        candidate_costs=[float(self.cost[i])] if ok else [])
+        if ok and self.n_bearings is not None:
+            sol.residual_rms_rad = float(np.sqrt(self.cost[i] / max(int(self.n_bearings[i]), 1)))
+        if ok and self.condition_number is not None:
+            sol.condition_number = float(self.condition_number[i])
         return summarize(sol) if ok else sol
 
 
@@ -182,6 +195,9 @@ def solve_batch(windows: list[SingleWindow], constrain_gravity: bool, reweight: 
     vel_out = np.full((b_all, 3), np.nan)
     grav_out = np.full((b_all, 3), np.nan)
     cost_out = np.full(b_all, np.nan)
+    cond_out = np.full(b_all, np.nan)
+    n_bear = np.array([len(w.imu.times) for w in windows], dtype=np.int64)
+    sols: list[Solution | None] = [None] * b_all
     feats_out: list[Array] = [np.full((len(w.feature_ids), 3), np.nan) for w in windows]
     status = ["ok"] * b_all
     single = np.zeros(b_all, dtype=bool)
@@ -200,18 +216,21 @@ def solve_batch(windows: list[SingleWindow], constrain_gravity: bool, reweight: 
             vel_out[good] = res["velocity"][ok]
             grav_out[good] = res["gravity"][ok]
             cost_out[good] = res["cost"][ok]
+            cond_out[good] = res["condition_number"][ok]
             for j in np.flatnonzero(ok):
                 lo = sub.foff[j]
                 feats_out[idx[j]] = res["features"][lo:lo + sub.k_w[j]]
     fn = constrained if constrain_gravity else closed_form
     for i in np.flatnonzero(single):
         sol = fn(windows[i], reweight=reweight)
+        sols[i] = sol
         status[i] = sol.status
         if sol.velocity is not None:
             vel_out[i], grav_out[i] = sol.velocity, sol.gravity
             cost_out[i] = sol.candidate_costs[0]
+            cond_out[i] = np.nan if sol.condition_number is None else sol.condition_number
         feats_out[i] = sol.features
-    return BatchResult(vel_out, grav_out, feats_out, cost_out, status, single)
+    return BatchResult(vel_out, grav_out, feats_out, cost_out, status, single, cond_out, n_bear, sols)
 
 
 def _solve_flat(f: _Flat, constrain: bool, reweight: int) -> dict:
@@ -250,14 +269,18 @@ def _solve_flat(f: _Flat, constrain: bool, reweight: int) -> dict:
     ok = np.ones(b, dtype=bool)
     groups = [(k, np.flatnonzero(f.k_w == k)) for k in np.unique(f.k_w)]
     y = np.zeros((b, 6))
+    cond = np.full(b, np.nan)
     feats = np.zeros((f.kg, 3))
     for p in range(reweight + 1):
         mom_f = np.matmul(powers_g * weights_g[:, None, :], terms_g)  # (Kg, 5, 12)
         tot = np.add.reduceat(mom_f.reshape(f.kg, 60), f.foff, axis=0).reshape(b, 5, 12).transpose(1, 0, 2)
         mom = mom_f.transpose(1, 0, 2)  # (5, Kg, 12)
         for k, wi in groups:
-            yk, fk, okk = _solve_group(mom, tot, f.foff[wi], k, wi, f.gravity[wi], constrain, check=(p == 0))
+            yk, fk, okk, ck = _solve_group(mom, tot, f.foff[wi], k, wi, f.gravity[wi], constrain, check=(p == 0),
+                                           diagnostics=(p == reweight))
             y[wi] = yk
+            if ck is not None:
+                cond[wi] = ck
             feats[f.foff[wi][:, None] + np.arange(k)[None, :]] = fk
             ok[wi] &= okk
         y_f = y[f.fwin]  # (Kg, 6)
@@ -291,13 +314,30 @@ def _solve_flat(f: _Flat, constrain: bool, reweight: int) -> dict:
     velocity = np.einsum("bji,bj->bi", c, v_n)
     gravity = np.einsum("bji,bj->bi", c, y[:, 3:6])
     feats_b = np.einsum("kj,kji->ki", feats - disp[f.fwin], c[f.fwin])
-    return {"ok": ok, "velocity": velocity, "gravity": gravity, "features": feats_b, "cost": cost}
+    from vifuse_cli.solvers.single_agent import MAX_CONDITION
+
+    ok &= cond <= MAX_CONDITION  # degenerate_configuration: the single-window path gives the status
+    return {"ok": ok, "velocity": velocity, "gravity": gravity, "features": feats_b, "cost": cost,
+            "condition_number": cond}
+
+
+def _reduced_condition(a_s: Array, nf: int) -> Array:
+    """Condition number of the column-scaled reduced system (features eliminated): the square root of the
+    eigenvalue ratio of the Schur complement of the feature block, unit diagonal (``_reduced_diagnostics``)."""
+    red = a_s[:, nf:, nf:] - np.einsum("bfi,bfj->bij", a_s[:, :nf, nf:], np.linalg.solve(a_s[:, :nf, :nf],
+                                                                                        a_s[:, :nf, nf:]))
+    dd = 1.0 / np.sqrt(np.maximum(np.diagonal(red, axis1=1, axis2=2), 1e-300))
+    ev = np.linalg.eigvalsh(red * dd[:, :, None] * dd[:, None, :])
+    sv = np.sqrt(np.maximum(ev, 0.0))
+    return sv[:, -1] / np.maximum(sv[:, 0], 1e-300)
 
 
 def _solve_group(mom: Array, tot: Array, foff: NDArray[np.int64], k: int, wi: NDArray[np.int64], gravity: Array,
-                 constrain: bool, check: bool) -> tuple[Array, Array, NDArray[np.bool_]]:
+                 constrain: bool, check: bool, diagnostics: bool = False
+                 ) -> tuple[Array, Array, NDArray[np.bool_], Array | None]:
     """The normal equations of the windows ``wi`` (all with K features): [F_1..F_K, V, chi] (chi last: the
-    unconstrained order is the same), equilibrated, solved by one batched call."""
+    unconstrained order is the same), equilibrated, solved by one batched call; with ``diagnostics`` the
+    condition number of the reduced system too (else None)."""
     bk = len(wi)
     nf = 3 * k
     size = nf + 6
@@ -329,10 +369,11 @@ def _solve_group(mom: Array, tot: Array, foff: NDArray[np.int64], k: int, wi: ND
         ev = np.linalg.eigvalsh(a_s if not constrain else a_s[:, :nf + 3, :nf + 3])
         ok &= ev[:, 0] > BATCH_EIG_TOL * ev[:, -1]
     a_s[~ok] = np.eye(size)  # placeholders, solved by the single path
+    cond = _reduced_condition(a_s, nf) if diagnostics else None
     rhs_s = s * rhs
     if not constrain:
         x = np.linalg.solve(a_s, rhs_s[:, :, None])[:, :, 0] * s
-        return x[:, nf:], x[:, :nf].reshape(bk, k, 3), ok
+        return x[:, nf:], x[:, :nf].reshape(bk, k, 3), ok, cond
     no = nf + 3
     a_oo = a_s[:, :no, :no]
     aug = np.concatenate([a_s[:, :no, no:], rhs_s[:, :no, None]], axis=2)  # (bk, no, 4)
@@ -350,4 +391,4 @@ def _solve_group(mom: Array, tot: Array, foff: NDArray[np.int64], k: int, wi: ND
     chi = np.einsum("bij,bj->bi", u, np.where(np.isfinite(z), z, 0.0))
     x_o = (sol[:, :, 3] - np.einsum("bia,ba->bi", sol[:, :, :3], chi / sc)) * s[:, :no]
     y = np.concatenate([x_o[:, nf:], chi], axis=1)
-    return y, x_o[:, :nf].reshape(bk, k, 3), ok
+    return y, x_o[:, :nf].reshape(bk, k, 3), ok, cond

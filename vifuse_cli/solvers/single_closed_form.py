@@ -690,13 +690,15 @@ def score_candidates(sys: SingleSystem, result: LinearResult) -> LinearResult:
 
 
 # m/s^2: zero-mean prior on the accelerometer bias. Wide enough that the data decide for real MEMS turn-on biases
-# (EuRoC ADIS16448: 0.1-0.3 m/s^2 per axis; consumer MEMS up to ~0.5): at 0.1 the prior shrank a 0.2 m/s^2 bias by
-# 10-20 % on exact-IMU windows (ROBUST_FINDINGS F2); it still keeps chi and b_a from trading 2 g (a quadrotor's
-# nearly constant attitude makes them nearly collinear). The Kalibr noise model the window carries has densities
-# and random walks only (no turn-on bias), so this is a documented default, not derived from the rig.
-BIAS_PRIOR_SIGMA = 0.5
+# (EuRoC ADIS16448: 0.1-0.3 m/s^2 per axis; the window stage removes only the along-gravity part): at 0.1 the prior
+# shrank a 0.2 m/s^2 bias by 10-20 % on exact-IMU windows (ROBUST_FINDINGS F2), at 0.3 by ~1-4 % (1e-3..5e-4 rad
+# bearings). Not wider: tilt and horizontal bias trade on short windows of near-constant attitude, and the linear
+# ``bias`` method at 0.5 put 22 % speed / 26 deg pitch errors into single-room windows (0.3: flagged as
+# ``implausible_bias`` instead). The Kalibr noise model the window carries has densities and random walks only
+# (no turn-on bias), so this is a documented default, not derived from the rig.
+BIAS_PRIOR_SIGMA = 0.3
 # m/s^2: |b_a| beyond which an estimate is reported as ``implausible_bias`` (not ok): ~3x the largest MEMS turn-on
-# bias above, 2 prior sigmas; an estimate this large is the linear system trading gravity / scale for bias.
+# bias above, ~3 prior sigmas; an estimate this large is the linear system trading gravity / scale for bias.
 MAX_PLAUSIBLE_ACCEL_BIAS = 1.0
 
 

@@ -38,6 +38,10 @@ from vifuse_cli.solvers.single_closed_form import (
 Array = NDArray[np.float64]
 
 GYRO_BIAS_PRIOR_SIGMA = 2e-4  # rad/s: what a 1 s static segment leaves at the EuRoC density 1.7e-4 rad/s/sqrt(Hz)
+# m/s^2: the accelerometer-bias prior of ml's linear start (the refinement has ``bias_prior_sigma``): the linear
+# system with a wide prior trades tilt for horizontal bias on short windows of near-constant attitude (measured on
+# single-room windows: 22 % speed error, 26 deg pitch at 0.5); started here, the refinement lets the data decide.
+START_BIAS_PRIOR_SIGMA = 0.1
 GYRO_TURN_ON_SIGMA = 0.05  # rad/s: prior on an unknown gyro bias (no static segment; EuRoC turn-on biases up to 0.08)
 # consistency of the fit (``inconsistent`` status): the whitened inlier residuals (bearings within HUBER_K sigmas)
 # against chi-square, and the share of bearings beyond HUBER_K sigmas (Gaussian: exp(-K^2/2) = 1.1 %). The RMS
@@ -456,7 +460,8 @@ def inconsistent_status(stats: dict[str, float]) -> str | None:
 
 def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool | None = None,
               max_iterations: int = 50, bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA,
-              huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA) -> Solution:
+              huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA,
+              start_bias_prior_sigma: float | None = START_BIAS_PRIOR_SIGMA) -> Solution:
     """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
     refine by Levenberg-Marquardt, report the state at t_ref with its covariance.
 
@@ -496,7 +501,9 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
             bias_note, reason, sys, estimate_accel_bias = f"accelerometer bias not estimated ({reason})", None, sys0, False
     if reason:
         return failed(window, reason, start)
-    lin = solve_linear(sys, window.gravity, constrain_gravity=True, bias_prior_sigma=bias_prior_sigma)
+    start_prior = bias_prior_sigma if start_bias_prior_sigma is None or bias_prior_sigma is None else min(
+        start_bias_prior_sigma, bias_prior_sigma)
+    lin = solve_linear(sys, window.gravity, constrain_gravity=True, bias_prior_sigma=start_prior)
     if not lin.candidates:
         return failed(window, lin.status, start)
     degenerate = degenerate_status(lin)
