@@ -42,6 +42,10 @@ GYRO_BIAS_PRIOR_SIGMA = 2e-4  # rad/s: what a 1 s static segment leaves at the E
 # system with a wide prior trades tilt for horizontal bias on short windows of near-constant attitude (measured on
 # single-room windows: 22 % speed error, 26 deg pitch at 0.5); started here, the refinement lets the data decide.
 START_BIAS_PRIOR_SIGMA = 0.1
+# Levenberg-Marquardt iterations of the gyro-bias stage at least: its start (the state without the gyro bias) is
+# far off when the whole turn-on bias is unknown (measured: 0.02 rad/s, real-path 3 s windows, 50 -> not converged,
+# 200 -> 0.2-1.7 % speed error)
+GYRO_STAGE_MAX_ITERATIONS = 200
 GYRO_TURN_ON_SIGMA = 0.05  # rad/s: prior on an unknown gyro bias (no static segment; EuRoC turn-on biases up to 0.08)
 # consistency of the fit (``inconsistent`` status): the whitened inlier residuals (bearings within HUBER_K sigmas)
 # against chi-square, and the share of bearings beyond HUBER_K sigmas (Gaussian: exp(-K^2/2) = 1.1 %). The RMS
@@ -522,7 +526,8 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
         prob = make_problem(window, sys.used_features, estimate_accel_bias, True, bias_prior_sigma)
         prob.huber, prob.gyro_prior_sigma = huber, (gyro_bias_prior_sigma if prob.whitened else None)
         results = [refine(prob, best.features_n, best.velocity_n, best.gravity_n,
-                          best.accel_bias if estimate_accel_bias else None, None, max_iterations)] + results
+                          best.accel_bias if estimate_accel_bias else None, None,
+                          max(max_iterations, GYRO_STAGE_MAX_ITERATIONS))] + results
         best = results[0]
         iterations += best.iterations
     theta = _theta_from(prob, best.features_n, best.velocity_n, best.accel_bias, best.gyro_bias)
