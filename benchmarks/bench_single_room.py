@@ -39,7 +39,12 @@ from vifuse_cli.geometry import roll_pitch_from_gravity  # noqa: E402
 from vifuse_cli.simulate.trajectory import random_flight  # noqa: E402
 from vifuse_cli.solvers.single_agent import SINGLE_METHODS  # noqa: E402
 from vifuse_cli.solvers.single_closed_form import BIAS_PRIOR_SIGMA  # noqa: E402
-from vifuse_cli.solvers.single_ml import cramer_rao_bound, cramer_rao_bound_imu, ml_method  # noqa: E402
+from vifuse_cli.solvers.single_ml import (  # noqa: E402
+    START_BIAS_PRIOR_SIGMA,
+    cramer_rao_bound,
+    cramer_rao_bound_imu,
+    ml_method,
+)
 from vifuse_cli.solvers.single_simulation import (  # noqa: E402
     EUROC_NOISE,
     pipeline_room_trial,
@@ -256,7 +261,8 @@ def markdown(full: dict, exact: dict, args, load0, load1) -> str:
            "gyro bias = its mean, accelerometer bias = its component along gravity) -> imu/preintegration "
            "integrate_flight -> window/assemble single_window (camera 30 Hz on its own clock, 0.5 px / 450 px "
            "bearing noise, t_ref = window end) -> the solver. `bias` and `ml` use a zero-mean accelerometer-bias "
-           f"prior sigma {BIAS_PRIOR_SIGMA} m/s^2; ml+gyro-bias a zero-mean residual gyro-bias prior 2e-4 rad/s.", "",
+           f"prior sigma {BIAS_PRIOR_SIGMA} m/s^2 (ml's linear start {START_BIAS_PRIOR_SIGMA}); ml+gyro-bias a "
+           "zero-mean residual gyro-bias prior 2e-4 rad/s.", "",
            "Bound (3 s): hybrid Cramer-Rao bound with the IMU noise counted (cramer_rao_bound_imu: the bearings "
            "linearized at the truth, the preintegration errors at every image time and at t_ref as Gaussian nuisance "
            "with the covariance propagated from the white noise, both random walks and the residual gyro bias of "
