@@ -83,6 +83,27 @@ def simulate(
     static: Annotated[float, typer.Option(help="Seconds on the ground before take-off.")] = 1.5,
     imu_yaml: Annotated[Path | None, typer.Option(
         help="Kalibr imu.yaml to take the IMU noise densities and random walks from (default EuRoC-like).")] = None,
+    imu_profile: Annotated[str, typer.Option(
+        help="default, or real: ADIS16448-like turn-on biases (0.1-0.3 m/s^2, 0.01-0.03 rad/s per axis).")] = "default",
+    vibration: Annotated[float, typer.Option(
+        help="Propeller vibration amplitude at the accelerometer in m/s^2 (1-5 typical; 0 = none), not anti-aliased.")] = 0.0,
+    vibration_hz: Annotated[float | None, typer.Option(
+        help="Rotor fundamental in Hz (default: drawn per drone in 80-200 Hz).")] = None,
+    vibration_idle: Annotated[float, typer.Option(
+        help="Vibration factor while on the ground (motors idling before take-off; 0 = motors off).")] = 0.0,
+    imu_jitter: Annotated[float, typer.Option(help="Standard deviation of the IMU time stamp jitter in s.")] = 0.0,
+    separation: Annotated[float | None, typer.Option(
+        help="Distance in m between the drones' flight centres (default drawn 2-4 m; e.g. 40: tags too small to see).")] = None,
+    parked: Annotated[int, typer.Option(help="The last N drones stay on the ground the whole flight.")] = 0,
+    brightness: Annotated[float, typer.Option(help="Image gain (0.4 dark, 1.8 over-exposed).")] = 1.0,
+    tag_hue: Annotated[float, typer.Option(help="Degrees added to the tags' hue (+ orange, - magenta).")] = 0.0,
+    specular: Annotated[float, typer.Option(
+        help="Saturated white highlight on each tag, radius as a fraction of the tag radius (0 = none).")] = 0.0,
+    image_noise: Annotated[float, typer.Option(help="Image sensor noise standard deviation in DN.")] = 2.0,
+    topic_style: Annotated[str, typer.Option(
+        help="MCAP topic names: vifuse (/<agent>/imu/data ...) or mavros (/<agent>/mavros/imu/data_raw, "
+             "/<agent>/camera/color/..., /vrpn_client_node/<agent>/pose).")] = "vifuse",
+    focal: Annotated[float, typer.Option(help="Focal length in px (e.g. 250 with --distortion equidistant: fisheye).")] = 450.0,
 ) -> None:
     """Simulate N quadrotors in a motion-capture room and write what a lab would have recorded.
 
@@ -101,6 +122,9 @@ def simulate(
         camera_delays=parse_seconds_list(camera_delays, "--camera-delays"), synced_cameras=synced_cameras,
         noise_free=noise_free, blur=blur,
         jpeg_quality=jpeg_quality, yaw=yaw, distortion=distortion, t_static=static, imu_yaml=imu_yaml,
+        imu_profile=imu_profile, vibration=vibration, vibration_hz=vibration_hz, vibration_idle=vibration_idle,
+        imu_jitter=imu_jitter, separation=separation, parked=parked, brightness=brightness, tag_hue=tag_hue,
+        specular=specular, image_noise=image_noise, topic_style=topic_style, focal=focal,
     )
     run_simulation(out=out, scenario=scenario, n_agents=agents, duration=duration, seed=seed, fmt=fmt,
                    options=options)

@@ -8,10 +8,12 @@ from pathlib import Path
 
 from vifuse_cli.errors import UsageError
 
-SCENARIOS = ("loops", "figure8", "hover")  # = simulate.trajectory.SCENARIOS (checked in tests)
+SCENARIOS = ("loops", "figure8", "hover", "line", "spin")  # = simulate.trajectory.SCENARIOS (checked in tests)
 YAW_MODES = ("face", "fixed", "turn")
 DISTORTION_MODELS = ("radtan", "equidistant", "none")
 FORMATS = ("mcap", "asl")
+IMU_PROFILES = ("default", "real")
+TOPIC_STYLES = ("vifuse", "mavros")
 AGENT_NAMES = ("alpha", "bravo", "charlie", "delta", "echo", "foxtrot", "golf", "hotel")
 MARKER_FILE = "simulation.json"
 
@@ -40,6 +42,25 @@ class SimulationOptions:
     width: int = 640
     height: int = 480
     focal: float = 450.0
+    # real-data variants (simulate/vibration.py); the defaults leave the output byte-identical
+    imu_profile: str = "default"  # default | real (ADIS16448-like turn-on biases 0.1-0.3 m/s^2, 0.01-0.03 rad/s)
+    vibration: float = 0.0  # m/s^2 propeller vibration amplitude at the accelerometer (0 = none)
+    vibration_hz: float | None = None  # rotor fundamental; None = drawn per drone in 80-200 Hz
+    vibration_idle: float = 0.0  # vibration factor on the ground (motors idling before take-off)
+    imu_jitter: float = 0.0  # s, standard deviation of the IMU stamp jitter
+    separation: float | None = None  # m between neighbouring drones' flight centres (None = drawn 2-4 m)
+    parked: int = 0  # the last N drones stay on the ground the whole flight
+    brightness: float = 1.0  # image gain (0.4 dark, 1.8 bright: clipping)
+    tag_hue: float = 0.0  # deg added to the tags' hue (+ toward orange, - toward magenta)
+    specular: float = 0.0  # radius of a saturated white highlight on each tag, fraction of the tag radius
+    image_noise: float = 2.0  # DN, Gaussian sensor noise per channel
+    topic_style: str = "vifuse"  # vifuse (/<agent>/imu/data) | mavros (/<agent>/mavros/imu/data_raw, vrpn mocap)
+
+
+#: Options added for the robustness variants: written to simulation.json only when not at their default
+#: (so the default recording, and sample_data/, keep their bytes).
+VARIANT_FIELDS = ("imu_profile", "vibration", "vibration_hz", "vibration_idle", "imu_jitter", "separation", "parked",
+                  "brightness", "tag_hue", "specular", "image_noise", "topic_style")
 
 
 def _per_agent(values: tuple[float, ...] | None, n: int, what: str) -> list[float]:
@@ -101,6 +122,32 @@ def check_arguments(out: Path, scenario: str, n_agents: int, duration: float, se
         raise UsageError(f"--static: expected a non-negative number of seconds, got {options.t_static:g}")
     if options.width < 16 or options.height < 16 or options.focal <= 0:
         raise UsageError("--width/--height/--focal: expected an image of at least 16 x 16 px and f > 0")
+    if options.imu_profile not in IMU_PROFILES:
+        raise UsageError(f"--imu-profile: unknown profile {options.imu_profile!r}; expected one of "
+                         f"{', '.join(IMU_PROFILES)}")
+    if options.topic_style not in TOPIC_STYLES:
+        raise UsageError(f"--topic-style: unknown style {options.topic_style!r}; expected one of "
+                         f"{', '.join(TOPIC_STYLES)}")
+    if not math.isfinite(options.vibration) or not 0 <= options.vibration <= 50:
+        raise UsageError(f"--vibration: expected an amplitude in [0, 50] m/s^2, got {options.vibration:g}")
+    if options.vibration_hz is not None and not (math.isfinite(options.vibration_hz) and 0 < options.vibration_hz <= 2000):
+        raise UsageError(f"--vibration-hz: expected a frequency in (0, 2000] Hz, got {options.vibration_hz:g}")
+    if not math.isfinite(options.vibration_idle) or not 0 <= options.vibration_idle <= 1:
+        raise UsageError(f"--vibration-idle: expected a fraction in [0, 1], got {options.vibration_idle:g}")
+    if not math.isfinite(options.imu_jitter) or not 0 <= options.imu_jitter <= 0.05:
+        raise UsageError(f"--imu-jitter: expected a standard deviation in [0, 0.05] s, got {options.imu_jitter:g}")
+    if options.separation is not None and not (math.isfinite(options.separation) and 0.5 <= options.separation <= 500):
+        raise UsageError(f"--separation: expected a distance in [0.5, 500] m, got {options.separation:g}")
+    if not isinstance(options.parked, int) or not 0 <= options.parked < n_agents:
+        raise UsageError(f"--parked: expected 0 to {n_agents - 1} drones (at least one flies), got {options.parked}")
+    if not math.isfinite(options.brightness) or not 0.05 <= options.brightness <= 5:
+        raise UsageError(f"--brightness: expected a gain in [0.05, 5], got {options.brightness:g}")
+    if not math.isfinite(options.tag_hue) or not -90 <= options.tag_hue <= 90:
+        raise UsageError(f"--tag-hue: expected a hue shift in [-90, 90] deg, got {options.tag_hue:g}")
+    if not math.isfinite(options.specular) or not 0 <= options.specular <= 1:
+        raise UsageError(f"--specular: expected a fraction of the tag radius in [0, 1], got {options.specular:g}")
+    if not math.isfinite(options.image_noise) or not 0 <= options.image_noise <= 50:
+        raise UsageError(f"--image-noise: expected a standard deviation in [0, 50] DN, got {options.image_noise:g}")
     offsets = _per_agent(options.clock_offsets, n_agents, "--clock-offsets")
     shifts = _per_agent(options.timeshifts, n_agents, "--timeshift")
     delays = _per_agent(options.camera_delays, n_agents, "--camera-delays")

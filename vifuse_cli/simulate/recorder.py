@@ -33,20 +33,30 @@ CHUNK_SIZE = 1024 * 1024
 JPEG_FORMAT = "bgr8; jpeg compressed bgr8"
 
 
-def imu_topic(agent: str) -> str:
-    return f"/{agent}/imu/data"
+# Topic names per style: ``vifuse`` (the default, above) or ``mavros`` (a PX4 / RealSense / VRPN lab:
+# ``/<agent>/mavros/imu/data_raw``, ``/<agent>/camera/color/image_raw/compressed``,
+# ``/<agent>/camera/color/camera_info``, ``/vrpn_client_node/<agent>/pose``).
+_TOPICS = {
+    "vifuse": ("/{a}/imu/data", "/{a}/camera/image_raw/compressed", "/{a}/camera/camera_info", "/mocap/{a}/pose"),
+    "mavros": ("/{a}/mavros/imu/data_raw", "/{a}/camera/color/image_raw/compressed", "/{a}/camera/color/camera_info",
+               "/vrpn_client_node/{a}/pose"),
+}
 
 
-def image_topic(agent: str) -> str:
-    return f"/{agent}/camera/image_raw/compressed"
+def imu_topic(agent: str, style: str = "vifuse") -> str:
+    return _TOPICS[style][0].format(a=agent)
 
 
-def camera_info_topic(agent: str) -> str:
-    return f"/{agent}/camera/camera_info"
+def image_topic(agent: str, style: str = "vifuse") -> str:
+    return _TOPICS[style][1].format(a=agent)
 
 
-def mocap_topic(agent: str) -> str:
-    return f"/mocap/{agent}/pose"
+def camera_info_topic(agent: str, style: str = "vifuse") -> str:
+    return _TOPICS[style][2].format(a=agent)
+
+
+def mocap_topic(agent: str, style: str = "vifuse") -> str:
+    return _TOPICS[style][3].format(a=agent)
 
 
 def camera_info_fields(calib: CameraCalibration) -> dict[str, Any]:
@@ -72,9 +82,10 @@ def camera_info_fields(calib: CameraCalibration) -> dict[str, Any]:
 class McapRecorder:
     """Write one ROS 2 MCAP (see module docstring)."""
 
-    def __init__(self, stream: IO[bytes], noise: dict[str, ImuNoise]):
+    def __init__(self, stream: IO[bytes], noise: dict[str, ImuNoise], topic_style: str = "vifuse"):
         from mcap_ros2.writer import Writer
 
+        self.style = topic_style
         self._writer = Writer(stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
                               enable_crcs=True)
         recorded = (msgs.IMU, msgs.COMPRESSED_IMAGE, msgs.CAMERA_INFO, msgs.POSE_STAMPED)
@@ -103,17 +114,17 @@ class McapRecorder:
             "linear_acceleration": {"x": float(accel[0]), "y": float(accel[1]), "z": float(accel[2])},
             "linear_acceleration_covariance": cov_a,
         }
-        self._write(imu_topic(agent), msgs.IMU, message, log_ns)
+        self._write(imu_topic(agent, self.style), msgs.IMU, message, log_ns)
 
     def image(self, agent: str, stamp_ns: int, log_ns: int, jpeg: bytes) -> None:
         message = {"header": {"stamp": msgs.stamp(stamp_ns), "frame_id": f"{agent}/camera"},
                    "format": JPEG_FORMAT, "data": jpeg}
-        self._write(image_topic(agent), msgs.COMPRESSED_IMAGE, message, log_ns)
+        self._write(image_topic(agent, self.style), msgs.COMPRESSED_IMAGE, message, log_ns)
 
     def camera_info(self, agent: str, stamp_ns: int, log_ns: int, calib: CameraCalibration) -> None:
         message = {"header": {"stamp": msgs.stamp(stamp_ns), "frame_id": f"{agent}/camera"},
                    **camera_info_fields(calib)}
-        self._write(camera_info_topic(agent), msgs.CAMERA_INFO, message, log_ns)
+        self._write(camera_info_topic(agent, self.style), msgs.CAMERA_INFO, message, log_ns)
 
     def pose(self, agent: str, stamp_ns: int, log_ns: int, position: np.ndarray,
              quaternion_xyzw: np.ndarray) -> None:
@@ -123,7 +134,7 @@ class McapRecorder:
             "pose": {"position": {"x": float(position[0]), "y": float(position[1]), "z": float(position[2])},
                      "orientation": {"x": x, "y": y, "z": z, "w": w}},
         }
-        self._write(mocap_topic(agent), msgs.POSE_STAMPED, message, log_ns)
+        self._write(mocap_topic(agent, self.style), msgs.POSE_STAMPED, message, log_ns)
 
     def close(self) -> None:
         self._writer.finish()

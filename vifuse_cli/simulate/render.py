@@ -83,6 +83,15 @@ class RenderOptions:
         Blur direction; None draws it from ``rng``.
     tag_color_bgr, body_color_bgr, distractor_color_bgr : tuple
         Colours (B, G, R).
+    brightness : float
+        Gain on the whole frame before the sensor noise (0.4: dark room, 1.8: over-exposed with
+        clipped channels); 1 leaves the frame unchanged.
+    tag_hue_shift_deg : float
+        Added to the tags' hue (HSV, degrees): + toward orange, - toward magenta (other tag paints or
+        white balance); 0 leaves the colour unchanged.
+    specular : float
+        Radius, as a fraction of the tag's radius, of a saturated white highlight drawn on each tag
+        (centre 0.35 radius up-left of the tag centre, a glossy ball under a ceiling light); 0 = none.
     """
 
     room_seed: int = 0
@@ -98,6 +107,17 @@ class RenderOptions:
     tag_color_bgr: tuple[int, int, int] = (40, 35, 215)
     body_color_bgr: tuple[int, int, int] = (48, 46, 44)
     distractor_color_bgr: tuple[int, int, int] = (30, 30, 200)
+    brightness: float = 1.0
+    tag_hue_shift_deg: float = 0.0
+    specular: float = 0.0
+
+
+def hue_shifted_bgr(color_bgr: tuple[int, int, int], shift_deg: float) -> tuple[int, int, int]:
+    """``color_bgr`` with its HSV hue turned by ``shift_deg`` (saturation and value kept)."""
+    hsv = cv2.cvtColor(np.uint8([[color_bgr]]), cv2.COLOR_BGR2HSV).astype(float)[0, 0]
+    hsv[0] = (hsv[0] + shift_deg / 2.0) % 180.0  # OpenCV hue is degrees / 2
+    pix = cv2.cvtColor(np.uint8([[np.round(hsv)]]), cv2.COLOR_HSV2BGR)[0, 0]
+    return int(pix[0]), int(pix[1]), int(pix[2])
 
 
 @dataclass(frozen=True)
@@ -288,7 +308,7 @@ def _box_corners(centre: np.ndarray, half: np.ndarray) -> np.ndarray:
 @dataclass
 class _Obj:
     depth: float
-    kind: str  # 'tag' | 'solid'
+    kind: str  # 'tag' | 'solid' | 'highlight' (on a tag: does not occlude it)
     color: np.ndarray
     cover: tuple[int, int, np.ndarray] | None
     truth_index: int = -1
@@ -304,6 +324,7 @@ def _drone_objects(
     color_body: np.ndarray,
     truths: list,
     objs: list,
+    specular: float = 0.0,
 ) -> None:
     t_w_b = np.asarray(drone["T_W_B"], float)
     t_c_b = T_C_W @ t_w_b
@@ -336,7 +357,8 @@ def _drone_objects(
         depth = float(pc[:, 2].mean()) if behind is None else float(tag_depth[behind]) + 1e-6
         objs.append(_Obj(depth, "solid", color_body, _fill_uv(cam, uv, convex=True)))
     for k, s in enumerate(tags_b):
-        _tag_object(cam, s @ r.T + t, float(drone["tag_diameter"]), name, k, xn_grid, color_tag, truths, objs)
+        _tag_object(cam, s @ r.T + t, float(drone["tag_diameter"]), name, k, xn_grid, color_tag, truths, objs,
+                    specular)
 
 
 def _tag_object(
@@ -349,6 +371,7 @@ def _tag_object(
     color: np.ndarray,
     truths: list,
     objs: list,
+    specular: float = 0.0,
 ) -> None:
     depth = float(p_c[2])
     if depth < MIN_DEPTH:
@@ -383,6 +406,13 @@ def _tag_object(
         )
     )
     objs.append(_Obj(depth, "tag", color, (x0, y0, cover) if cover.size else None, len(truths) - 1))
+    if specular > 0 and cover.size:
+        spot_n = centre_n + np.array([-0.35, -0.35]) / np.sqrt(2.0) * radius_n
+        spot_uv, _ = cam.project(np.array([spot_n[0] * depth, spot_n[1] * depth, depth]))
+        hx, hy, hcover, _ = _disc_cover(cam, xn_grid, spot_n, specular * radius_n, spot_uv)
+        if hcover.size:
+            objs.append(_Obj(depth - 1e-6, "highlight", np.array([255.0, 255.0, 255.0], np.float32),
+                             (hx, hy, hcover)))
 
 
 def _distractor_boxes(options: RenderOptions) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -451,7 +481,10 @@ def render_frame(
 
     truths: list[TagTruth] = []
     objs: list[_Obj] = []
-    tag_color = np.array(options.tag_color_bgr, np.float32)
+    tag_bgr = options.tag_color_bgr
+    if options.tag_hue_shift_deg != 0:
+        tag_bgr = hue_shifted_bgr(tag_bgr, options.tag_hue_shift_deg)
+    tag_color = np.array(tag_bgr, np.float32)
     body_color = np.array(options.body_color_bgr, np.float32)
     red = np.array(options.distractor_color_bgr, np.float32)
     for i, drone in enumerate(drones):
@@ -465,6 +498,7 @@ def render_frame(
             body_color,
             truths,
             objs,
+            options.specular,
         )
     if landmarks_w is not None:
         lw = np.asarray(landmarks_w, float).reshape(-1, 3)
@@ -479,6 +513,7 @@ def render_frame(
                 tag_color,
                 truths,
                 objs,
+                options.specular,
             )
     for _c, corners_w in _distractor_boxes(options):
         pc = corners_w @ T_C_W[:3, :3].T + T_C_W[:3, 3]
@@ -497,7 +532,7 @@ def render_frame(
         if obj.cover is None:
             continue
         x0, y0, cover = obj.cover
-        for tag in drawn_tags:
+        for tag in (drawn_tags if obj.kind != "highlight" else ()):
             tx0, ty0, tcov = tag.cover  # type: ignore[misc]
             ix0, iy0 = max(x0, tx0), max(y0, ty0)
             ix1 = min(x0 + cover.shape[1], tx0 + tcov.shape[1])
@@ -531,6 +566,8 @@ def render_frame(
             _blur_kernel(options.blur_length_px, options.blur_angle_deg, rng),
             borderType=cv2.BORDER_REFLECT,
         )
+    if options.brightness != 1.0:
+        img *= np.float32(options.brightness)
     if options.noise_sigma > 0:
         img += rng.normal(0.0, options.noise_sigma, img.shape).astype(np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8), truths

@@ -22,6 +22,7 @@ from vifuse_cli.simulate.options import (
     AGENT_NAMES,
     FORMATS,
     MARKER_FILE,
+    VARIANT_FIELDS,
     SimulationOptions,
     _per_agent,
     check_arguments,
@@ -45,10 +46,16 @@ from vifuse_cli.simulate.sensors import (
     sample_times_ns,
 )
 from vifuse_cli.simulate.trajectory import Flight, KinematicState, random_flight
+from vifuse_cli.simulate.vibration import (
+    jittered_stamps_ns,
+    motor_envelope,
+    propeller_vibration,
+    real_turn_on_biases,
+)
 
 # independent random streams (so e.g. turning frames off does not change the IMU noise)
 (_STREAM_FLIGHT, _STREAM_SETUP, _STREAM_IMU, _STREAM_MOCAP, _STREAM_FRAMES, _STREAM_LANDMARKS,
- _STREAM_BEARINGS) = range(7)
+ _STREAM_BEARINGS, _STREAM_TURN_ON, _STREAM_VIBRATION, _STREAM_JITTER) = range(10)
 
 
 def _rng(seed: int, *stream: int) -> np.random.Generator:
@@ -88,7 +95,8 @@ class _Plan:
 def _plan(scenario: str, n_agents: int, duration: float, seed: int, options: SimulationOptions) -> _Plan:
     names = list(AGENT_NAMES[:n_agents])
     flight = random_flight(_rng(seed, _STREAM_FLIGHT), scenario=scenario, n_agents=n_agents,
-                           duration=duration, yaw_mode=options.yaw, t_static=options.t_static, names=names)
+                           duration=duration, yaw_mode=options.yaw, t_static=options.t_static, names=names,
+                           separation=options.separation, parked=options.parked)
     setup_rng = _rng(seed, _STREAM_SETUP)
     offsets = _per_agent(options.clock_offsets, n_agents, "--clock-offsets")
     shifts = _per_agent(options.timeshifts, n_agents, "--timeshift")
@@ -171,7 +179,9 @@ class _Frames:
         self.base_options = self.render.RenderOptions(
             room_seed=int(seed), room_min=(-room.half_x, -room.half_y, 0.0),
             room_max=(room.half_x, room.half_y, room.height), distractors=int(options.distractors),
-            noise_sigma=0.0 if options.noise_free else 2.0)
+            noise_sigma=0.0 if options.noise_free else float(options.image_noise),
+            brightness=float(options.brightness), tag_hue_shift_deg=float(options.tag_hue),
+            specular=float(options.specular))
         self.blur_px: list[np.ndarray] = []
         self.blur_deg: list[np.ndarray] = []
         if options.blur > 0:
@@ -241,10 +251,12 @@ def _record(plan: _Plan, options: SimulationOptions, seed: int, fmt: str, tmp: P
     order = np.lexsort((idx_a, kind_a, agent_a, log_a))
     offset_ns = [int(round(s.clock_offset * NS)) for s in setups]
     shift_ns = [int(round(s.calibration.timeshift_cam_imu * NS)) for s in setups]
+    imu_stamps = [jittered_stamps_ns(plan.imu_t[i], options.imu_jitter, _rng(seed, _STREAM_JITTER, i))
+                  for i in range(n)] if options.imu_jitter > 0 else plan.imu_t
 
     if fmt == "mcap":
         fh = (tmp / "flight.mcap").open("wb")
-        rec: Any = recorder.McapRecorder(fh, {s.name: plan.noise for s in setups})
+        rec: Any = recorder.McapRecorder(fh, {s.name: plan.noise for s in setups}, options.topic_style)
     else:
         fh = None
         rec = recorder.AslRecorder(tmp, [s.name for s in setups])
@@ -255,7 +267,7 @@ def _record(plan: _Plan, options: SimulationOptions, seed: int, fmt: str, tmp: P
             log_ns = EPOCH_NS + int(log_a[e])
             name = setups[i].name
             if kind == 0:
-                stamp = EPOCH_NS + int(plan.imu_t[i][j]) + offset_ns[i]
+                stamp = EPOCH_NS + int(imu_stamps[i][j]) + offset_ns[i]
                 rec.imu(name, stamp, log_ns, imu[i].gyro[j], imu[i].accel[j])
             elif kind == 1:
                 stamp = EPOCH_NS + int(plan.cam_t[i][j]) + offset_ns[i] - shift_ns[i]
@@ -335,17 +347,17 @@ def _bearings_csv(plan: _Plan, options: SimulationOptions, seed: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _rig_text(plan: _Plan, fmt: str, frames: bool = True, bearings: bool = False) -> str:
+def _rig_text(plan: _Plan, fmt: str, frames: bool = True, bearings: bool = False, style: str = "vifuse") -> str:
     """The rig; without frames it names no camera (the camchain files are still written)."""
     agents = []
     for s in plan.setups:
         if fmt == "mcap":
             entry = {
                 "name": s.name, "source": "flight.mcap",
-                "imu": {"topic": recorder.imu_topic(s.name), "kalibr": f"{s.name}-imu.yaml"},
-                "camera": {"topic": recorder.image_topic(s.name), "camchain": f"{s.name}-camchain.yaml",
-                           "camera_info_topic": recorder.camera_info_topic(s.name)},
-                "mocap": {"topic": recorder.mocap_topic(s.name), "T_B_M": s.T_B_M},
+                "imu": {"topic": recorder.imu_topic(s.name, style), "kalibr": f"{s.name}-imu.yaml"},
+                "camera": {"topic": recorder.image_topic(s.name, style), "camchain": f"{s.name}-camchain.yaml",
+                           "camera_info_topic": recorder.camera_info_topic(s.name, style)},
+                "mocap": {"topic": recorder.mocap_topic(s.name, style), "T_B_M": s.T_B_M},
             }
         else:
             entry = {
@@ -364,9 +376,14 @@ def _rig_text(plan: _Plan, fmt: str, frames: bool = True, bearings: bool = False
 
 
 def _summary(plan: _Plan, scenario: str, n_agents: int, duration: float, seed: int, fmt: str,
-             options: SimulationOptions, imu: list[ImuSamples]) -> dict[str, Any]:
+             options: SimulationOptions, imu: list[ImuSamples],
+             vibration_hz: list[float] | None = None) -> dict[str, Any]:
     opts = asdict(options)
     opts["imu_yaml"] = None if options.imu_yaml is None else str(options.imu_yaml)
+    defaults = SimulationOptions()
+    for key in VARIANT_FIELDS:  # only when used: the default simulation.json keeps its bytes
+        if opts[key] == getattr(defaults, key):
+            del opts[key]
     return {
         "vifuse_simulation": 1,
         "command": {"scenario": scenario, "agents": n_agents, "duration": duration, "seed": seed,
@@ -386,10 +403,21 @@ def _summary(plan: _Plan, scenario: str, n_agents: int, duration: float, seed: i
              "imu_samples": len(plan.imu_t[i]), "camera_frames": len(plan.cam_t[i]),
              "mocap_poses": len(plan.mocap_t), "T_B_M": s.T_B_M.tolist(),
              "tags_b": TAGS_B.tolist(), "tag_diameter": TAG_DIAMETER,
-             "motion": asdict(plan.flight.drones[i])}
+             "motion": _motion_dict(plan.flight.drones[i]),
+             **({"vibration_hz": vibration_hz[i]} if vibration_hz else {})}
             for i, s in enumerate(plan.setups)
         ],
     }
+
+
+def _motion_dict(motion: Any) -> dict[str, Any]:
+    """The drone's motion parameters; the fields added for degenerate flights only when used."""
+    d = asdict(motion)
+    if not d["parked"]:
+        del d["parked"]
+    if d["spin_rate"] == 0.0:
+        del d["spin_rate"]
+    return d
 
 
 def run_simulation(out: Path | str, scenario: str = "loops", n_agents: int = 2, duration: float = 12.0,
@@ -416,25 +444,38 @@ def run_simulation(out: Path | str, scenario: str = "loops", n_agents: int = 2, 
             raise OutputError(f"--out: cannot create {out}: {exc.strerror or exc}") from exc
         if not os.access(tmp, os.W_OK):
             raise OutputError(f"--out: cannot write into {out.parent}")
-        imu, truth = [], []
+        imu, truth, vibration_hz = [], [], []
         for i, s in enumerate(plan.setups):
             st = plan.flight.state(plan.imu_t[i] / NS)[s.name]
-            samples = simulate_imu(st, plan.flight.gravity, plan.noise, imu_rng[i], rate=options.imu_rate,
+            bg0 = ba0 = None
+            if options.imu_profile == "real" and not options.noise_free:
+                bg0, ba0 = real_turn_on_biases(_rng(seed, _STREAM_TURN_ON, i))
+            samples = simulate_imu(st, plan.flight.gravity, plan.noise, imu_rng[i], bg0, ba0, rate=options.imu_rate,
                                    noise_free=options.noise_free)
+            if options.vibration > 0:
+                motion = plan.flight.drones[i]
+                thrust = np.linalg.norm(st.acceleration - np.array([0.0, 0.0, -plan.flight.gravity]), axis=1)
+                envelope = motor_envelope(st.times, motion.t_static, motion.parked, options.vibration_idle)
+                acc_vib, gyro_vib, f0 = propeller_vibration(st.times, thrust / plan.flight.gravity, envelope,
+                                                            options.vibration, _rng(seed, _STREAM_VIBRATION, i),
+                                                            options.vibration_hz)
+                samples = replace(samples, gyro=samples.gyro + gyro_vib, accel=samples.accel + acc_vib)
+                vibration_hz.append(f0)
             imu.append(samples)
             truth.append(_truth_table(s.name, plan.imu_t[i], st, samples))
         _record(plan, options, seed, fmt, tmp, imu)
         write_table(pa.concat_tables(truth), tmp, "truth")
         for s in plan.setups:
-            topic = recorder.imu_topic(s.name) if fmt == "mcap" else None
+            topic = recorder.imu_topic(s.name, options.topic_style) if fmt == "mcap" else None
             (tmp / f"{s.name}-imu.yaml").write_text(files.kalibr_imu_yaml(plan.noise, topic), encoding="utf-8")
-            cam_topic = recorder.image_topic(s.name) if fmt == "mcap" else None
+            cam_topic = recorder.image_topic(s.name, options.topic_style) if fmt == "mcap" else None
             (tmp / f"{s.name}-camchain.yaml").write_text(files.kalibr_camchain_yaml(s.calibration, cam_topic),
                                                          encoding="utf-8")
         if options.bearings:
             (tmp / BEARINGS_FILE).write_text(_bearings_csv(plan, options, seed), encoding="utf-8")
-        (tmp / "rig.yaml").write_text(_rig_text(plan, fmt, options.frames, options.bearings), encoding="utf-8")
-        summary = _summary(plan, scenario, n_agents, duration, seed, fmt, options, imu)
+        (tmp / "rig.yaml").write_text(_rig_text(plan, fmt, options.frames, options.bearings, options.topic_style),
+                                      encoding="utf-8")
+        summary = _summary(plan, scenario, n_agents, duration, seed, fmt, options, imu, vibration_hz)
         (tmp / MARKER_FILE).write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     logger.info("simulate: wrote %s (%s, %d agents, %.1f s, seed %d)", out, scenario, n_agents, duration, seed)
     return out

@@ -1,0 +1,281 @@
+"""Robustness of the whole pipeline on data it was not tuned on: real-like IMUs, vibration, jitter,
+other topic names and formats, degenerate flights, rendering variants.
+
+For each variant: ``vifuse simulate`` a short flight with the variant's options, then
+``vifuse run RIG --out OUT`` (the real pipeline: ingest, detect, window, solve, evaluate), and check
+
+- no traceback and the exit code the README documents (0 here: every variant is valid data);
+- degenerate windows carry a failing status with the reason (``no_excitation`` ...) and no solver
+  returns a confident scale for them (a solution ``ok`` in a window whose flight segment is degenerate
+  is counted as ``confident_degenerate``);
+- accuracy against mocap from ``OUT/evaluation/summary.json``: coop ``ml`` median scale error and
+  rotation error, single ``ml`` median speed error and distance error.
+
+Writes benchmarks/results/robustness.{json,md}; ``VIFUSE_BENCH_SMOKE=1``: two variants, 3 s, no frames
+(bearings from the simulator), seconds, written to robustness_smoke.{json,md}.
+
+    python benchmarks/bench_robustness.py [--only NAME,NAME] [--workdir DIR] [--keep]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS = REPO / "benchmarks" / "results"
+COMMAND = "python benchmarks/bench_robustness.py"
+
+# common options of every full-mode variant: 7 s flights (degenerate ones 9 s), cameras at 20 Hz,
+# four landmarks for the single-agent windows, 1.5 s on the ground
+COMMON = ["--agents", "2", "--camera-rate", "20", "--landmarks", "4", "--static", "1.5"]
+REAL = ["--imu-profile", "real"]
+VIB = REAL + ["--vibration", "3"]
+
+
+@dataclass
+class Variant:
+    name: str
+    group: str
+    args: list[str]
+    what: str
+    duration: float = 7.0
+    degenerate_after_s: float | None = None  # windows starting after this (s from the flight start) are degenerate
+    expect_no_coop: bool = False  # the drones cannot see each other: every coop window must fail
+    seed: int = 1
+    run_args: list[str] = field(default_factory=list)
+
+
+VARIANTS = [
+    Variant("baseline", "reference", [], "default simulator (EuRoC-like noise, small biases)"),
+    Variant("real-imu", "imu", REAL, "ADIS16448-like: turn-on biases 0.1-0.3 m/s^2, 0.01-0.03 rad/s"),
+    Variant("real-vib-200", "imu", VIB, "real IMU + 3 m/s^2 propeller vibration, 200 Hz"),
+    Variant("real-vib-100", "imu", VIB + ["--imu-rate", "100"], "same at 100 Hz (harmonics alias)"),
+    Variant("real-vib-400", "imu", VIB + ["--imu-rate", "400"], "same at 400 Hz"),
+    Variant("real-vib-1000", "imu", VIB + ["--imu-rate", "1000"], "same at 1000 Hz"),
+    Variant("vib-5", "imu", REAL + ["--vibration", "5"], "real IMU + 5 m/s^2 vibration, 200 Hz"),
+    Variant("vib-idle", "imu", VIB + ["--vibration-idle", "0.5"], "motors idling on the ground (static segment shakes)"),
+    Variant("jitter-1ms", "imu", REAL + ["--imu-jitter", "0.001"], "IMU stamps +-1 ms jitter"),
+    Variant("jitter-3ms", "imu", REAL + ["--imu-jitter", "0.003"], "IMU stamps +-3 ms jitter (out of order)"),
+    Variant("no-static", "imu", REAL + ["--static", "0"], "real biases, no static segment before take-off"),
+    Variant("clock-offsets", "imu", VIB + ["--clock-offsets", "0.0373,-0.0129"],
+            "per-agent clocks (+37.3 / -12.9 ms) with real IMU + vibration"),
+    Variant("mavros-topics", "rig", ["--topic-style", "mavros"], "other topic names (mavros / RealSense / VRPN)"),
+    Variant("asl", "rig", ["--format", "asl"], "EuRoC/ASL folders (PNG frames)"),
+    Variant("hover", "degenerate", ["--scenario", "hover"], "constant-velocity drift after take-off",
+            duration=9.0, degenerate_after_s=3.6),
+    Variant("line", "degenerate", ["--scenario", "line"], "straight line at constant speed", duration=9.0,
+            degenerate_after_s=3.6),
+    Variant("spin", "degenerate", ["--scenario", "spin"], "pure rotation in place", duration=9.0,
+            degenerate_after_s=3.6),
+    Variant("parked", "degenerate", ["--parked", "1"], "bravo stays on the ground, alpha flies loops"),
+    Variant("far", "degenerate", ["--separation", "40"], "drones 40 m apart: tags below a pixel",
+            expect_no_coop=True),
+    Variant("dark", "render", ["--brightness", "0.4"], "dark room (gain 0.4)"),
+    Variant("bright", "render", ["--brightness", "1.8"], "over-exposed (gain 1.8, clipping)"),
+    Variant("hue-orange", "render", ["--tag-hue", "20"], "tag hue +20 deg (orange)"),
+    Variant("hue-magenta", "render", ["--tag-hue", "-25"], "tag hue -25 deg (magenta)"),
+    Variant("specular", "render", ["--specular", "0.35", "--brightness", "1.3"], "saturated highlight on the tags"),
+    Variant("blur", "render", ["--blur", "0.02"], "20 ms exposure motion blur"),
+    Variant("noisy", "render", ["--image-noise", "8"], "sensor noise 8 DN"),
+    Variant("jpeg-30", "render", ["--jpeg-quality", "30"], "JPEG quality 30"),
+    Variant("fisheye", "render", ["--distortion", "equidistant", "--focal", "300"], "fisheye (equidistant, f = 300 px, 130 deg)"),
+]
+
+SMOKE_VARIANTS = [
+    Variant("baseline", "reference", ["--no-frames", "--bearings", "--landmarks", "4"], "no frames, simulator bearings",
+            duration=4.0),
+    Variant("real-vib-200", "imu", VIB + ["--no-frames", "--bearings", "--landmarks", "4"],
+            "real IMU + vibration, simulator bearings", duration=4.0),
+]
+
+
+def _python() -> str:
+    return sys.executable
+
+
+def _cpu_children() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _median(summary: dict, solver: str, method: str, metric: str) -> float | None:
+    try:
+        return summary["solvers"][solver][method]["errors"][metric]["median"]
+    except (KeyError, TypeError):
+        return None
+
+
+def _read(out: Path, name: str, columns: list[str]):
+    import pandas as pd
+
+    path = out / f"{name}.parquet"
+    if not path.exists():
+        return None
+    return pd.read_parquet(path, columns=columns)
+
+
+def evaluate_variant(v: Variant, work: Path, smoke: bool) -> dict:
+    sim, out = work / v.name / "sim", work / v.name / "out"
+    shutil.rmtree(work / v.name, ignore_errors=True)
+    (work / v.name).mkdir(parents=True)
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    common = [] if smoke else COMMON
+    sim_cmd = [_python(), "-m", "vifuse_cli", "simulate", "--out", str(sim), "--duration", str(v.duration),
+               "--seed", str(v.seed), *common, *v.args]
+    t0, c0 = time.perf_counter(), _cpu_children()
+    p = subprocess.run(sim_cmd, capture_output=True, text=True, env=env, cwd=REPO)
+    res: dict = {"name": v.name, "group": v.group, "what": v.what, "simulate_args": v.args,
+                 "duration_s": v.duration, "simulate_rc": p.returncode}
+    if p.returncode != 0:
+        res.update(verdict="FAIL", problems=[f"simulate exited {p.returncode}: {p.stderr.strip()[-400:]}"])
+        return res
+    run_cmd = [_python(), "-m", "vifuse_cli", "run", str(sim / "rig.yaml"), "--out", str(out), *v.run_args]
+    p = subprocess.run(run_cmd, capture_output=True, text=True, env=env, cwd=REPO)
+    res.update(run_rc=p.returncode, wall_s=time.perf_counter() - t0, cpu_s=_cpu_children() - c0,
+               traceback="Traceback" in p.stderr)
+    (work / v.name / "run.stderr").write_text(p.stderr, encoding="utf-8")
+    problems: list[str] = []
+    if p.returncode != 0:
+        tail = [ln for ln in p.stderr.strip().splitlines() if ln.strip()][-1:] or [""]
+        problems.append(f"run exited {p.returncode}: {tail[0][:300]}")
+    if res["traceback"]:
+        problems.append("traceback on stderr")
+    summary_path = out / "evaluation" / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    res.update(coop_ml_scale_pct=_median(summary, "coop", "ml", "scale_pct"),
+               coop_ml_rotation_deg=_median(summary, "coop", "ml", "rotation_deg"),
+               single_ml_speed_pct=_median(summary, "single", "ml", "speed_pct"),
+               single_ml_distance_pct=_median(summary, "single", "ml", "distance_pct"),
+               single_ml_roll_deg=_median(summary, "single", "ml", "roll_deg"))
+    windows = _read(out, "windows", ["mode", "window_id", "status", "status_detail", "t_start_ns"])
+    sols = _read(out, "solutions", ["solver", "method", "window_id", "observer", "status"])
+    manifest_path = out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+    agents = (manifest.get("window") or {}).get("agents") or {}
+    res["bias_source"] = {a: f"gyro {d['bias']['gyro_source']}, accel {d['bias']['accel_source']}"
+                          for a, d in agents.items()}
+    sim_doc = json.loads((sim / "simulation.json").read_text())
+    truth_bias = {a["name"]: a["initial_gyro_bias"] for a in sim_doc["agents"]}
+    res["gyro_bias_error"] = {}
+    for a, d in agents.items():
+        est = d["bias"]["gyro_bias"]
+        res["gyro_bias_error"][a] = max(abs(e - t) for e, t in zip(est, truth_bias[a], strict=True))
+    if windows is not None:
+        res["window_status"] = {m: dict(Counter(windows[windows["mode"] == m]["status"])) for m in ("coop", "single")}
+        res["window_reasons"] = sorted({f"{r.mode}/{r.status}: {r.status_detail}" for r in windows.itertuples()
+                                        if r.status != "ok"})[:6]
+        t_epoch = sim_doc["epoch_ns"]
+        if v.degenerate_after_s is not None:
+            degenerate = windows[(windows["t_start_ns"] - t_epoch) * 1e-9 >= v.degenerate_after_s]
+            ok_deg = degenerate[degenerate["status"] == "ok"]
+            res["degenerate_windows"] = len(degenerate)
+            res["degenerate_windows_ok_status"] = len(ok_deg)
+            if len(ok_deg):
+                problems.append(f"{len(ok_deg)} of {len(degenerate)} degenerate windows have status ok")
+            if sols is not None:
+                ids = {(m, i) for m, i in zip(degenerate["mode"], degenerate["window_id"], strict=True)}
+                confident = sols[[(s, i) in ids for s, i in zip(sols["solver"], sols["window_id"], strict=True)]
+                                 & (sols["status"] == "ok")]
+                res["confident_degenerate"] = int(len(confident))
+                if len(confident):
+                    problems.append(f"{len(confident)} solutions 'ok' in degenerate windows "
+                                    f"({', '.join(sorted(set(confident['solver'] + '/' + confident['method'])))})")
+        if v.expect_no_coop:
+            coop_ok = windows[(windows["mode"] == "coop") & (windows["status"] == "ok")]
+            if len(coop_ok):
+                problems.append(f"{len(coop_ok)} coop windows ok although the drones cannot see each other")
+    res["problems"] = problems
+    res["verdict"] = "FAIL" if problems else "pass"
+    return res
+
+
+def _fmt(x: float | None, digits: int = 2) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def markdown(results: list[dict], smoke: bool, load: str) -> str:
+    lines = [
+        "# Robustness: the whole pipeline on variants it was not tuned on",
+        "",
+        f"Command: `{COMMAND}`" + (" (smoke: `VIFUSE_BENCH_SMOKE=1`)" if smoke else ""),
+        "",
+        "Each variant: `vifuse simulate` (seed 1, options below, plus "
+        f"`{' '.join(COMMON) if not smoke else ''}`), then `vifuse run RIG --out OUT` with the defaults "
+        "(3 s windows, 1 s stride). Errors are medians over the windows from `OUT/evaluation/summary.json` "
+        "(coop `ml`: scale %, rotation deg; single `ml`: speed %, distance %). `gyro bias err` is the largest "
+        "per-axis error of the gyro bias the window stage subtracted (rad/s, over both drones). "
+        f"Load average when measured: {load}.",
+        "",
+        "| variant | options | rc | coop ml scale % | coop ml rot deg | single ml speed % | single ml dist % "
+        "| gyro bias err | coop windows | single windows | verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        ws = r.get("window_status", {})
+
+        def counts(mode: str, ws: dict = ws) -> str:
+            return ", ".join(f"{k} {v}" for k, v in sorted(ws.get(mode, {}).items())) or "-"
+
+        gbe = max(r.get("gyro_bias_error", {}).values(), default=None)
+        lines.append(
+            f"| {r['name']} | `{' '.join(r['simulate_args']) or '(default)'}` | {r.get('run_rc', r['simulate_rc'])} "
+            f"| {_fmt(r.get('coop_ml_scale_pct'))} | {_fmt(r.get('coop_ml_rotation_deg'), 3)} "
+            f"| {_fmt(r.get('single_ml_speed_pct'))} | {_fmt(r.get('single_ml_distance_pct'))} | {_fmt(gbe, 4)} "
+            f"| {counts('coop')} | {counts('single')} | {r['verdict']} |")
+    lines += ["", "## Problems and reasons per variant", ""]
+    for r in results:
+        lines.append(f"- **{r['name']}** ({r['what']}): " + ("; ".join(r["problems"]) if r["problems"] else "no problem")
+                     + (f". Bias: {r['bias_source']}" if r.get("bias_source") else "")
+                     + (f". Failing-window reasons: {' | '.join(r['window_reasons'])}" if r.get("window_reasons") else ""))
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", help="comma-separated variant names (default: all)")
+    ap.add_argument("--workdir", type=Path, help="where the simulations and OUT folders go (default: a temp dir)")
+    ap.add_argument("--keep", action="store_true", help="keep the work folder")
+    args = ap.parse_args(argv)
+    smoke = os.environ.get("VIFUSE_BENCH_SMOKE") == "1"
+    variants = SMOKE_VARIANTS if smoke else VARIANTS
+    if args.only:
+        names = set(args.only.split(","))
+        unknown = names - {v.name for v in variants}
+        if unknown:
+            ap.error(f"unknown variants: {', '.join(sorted(unknown))}")
+        variants = [v for v in variants if v.name in names]
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="vifuse-robust-"))
+    work.mkdir(parents=True, exist_ok=True)
+    results = []
+    try:
+        for v in variants:
+            r = evaluate_variant(v, work, smoke)
+            print(f"{v.name}: {r['verdict']} {'; '.join(r.get('problems', []))}", file=sys.stderr, flush=True)
+            results.append(r)
+    finally:
+        if not args.keep and args.workdir is None:
+            shutil.rmtree(work, ignore_errors=True)
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    stem = "robustness_smoke" if smoke else "robustness"
+    if args.only and not smoke:
+        stem += "_partial"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"{stem}.json").write_text(json.dumps({"command": COMMAND, "smoke": smoke, "load": load,
+                                                       "variants": results}, indent=2) + "\n", encoding="utf-8")
+    (RESULTS / f"{stem}.md").write_text(markdown(results, smoke, load), encoding="utf-8")
+    return 0 if all(r["verdict"] == "pass" for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
