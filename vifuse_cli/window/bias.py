@@ -10,9 +10,26 @@ ruins them. Before take-off the vehicle is still, so there
 
 A sample is *still* when, in the window of ``window_s`` seconds centred on it, every gyro axis and
 every accelerometer axis has a standard deviation below its threshold and ``| |mean f| - g |`` is below
-``max_gravity_error``. Thresholds are ``k`` times the per-sample white-noise standard deviation from
-the Kalibr densities (``density * sqrt(rate)``), with floors for vibration. The static segment is the
-first run of still samples lasting at least ``min_duration_s``.
+``max_gravity_error`` and the mean angular rate is below ``max_gyro_bias`` (0.15 rad/s; a quadrotor in a
+steady turn reads a constant specific force of about ``g`` and a constant rate). Thresholds are ``k`` times the per-sample white-noise standard deviation from
+the Kalibr densities (``density * sqrt(rate)``), with floors.
+
+Vibration. A drone on the ground with its motors idling (or any IMU on a vibrating mount) is still but
+its raw samples shake by metres per second squared at the propeller frequencies (80-200 Hz, or their
+aliases at the IMU rate). Such a sample is still too when the *low-passed* signals are quiet: two
+cascaded centred moving averages of ``lowpass_s`` (a triangle filter: zeros at multiples of
+``1 / lowpass_s``, sidelobes falling as ``1 / f^2``) have, over the same window, a standard deviation below
+``k`` times the filtered white noise (floors ``lowpass_gyro_floor`` / ``lowpass_accel_floor``), while the
+raw standard deviations stay below the ceilings ``vibration_gyro_max`` / ``vibration_accel_max``.
+Vibration is zero-mean, so the segment's mean gyro is still the bias (an alias near 0 Hz is not:
+it moves the low-passed signal, and the sample is not still).
+
+The static segment is the first run of still samples lasting at least ``min_duration_s``; failing that,
+the first lasting at least ``short_min_duration_s`` that begins with the recording or ends it (a drone on
+the ground before take-off or after landing; a short pause in flight is not trusted: a constant yaw rate
+about the thrust axis looks exactly like a gyro bias to an IMU) (``kind`` says which: ``still``, ``vibrating``,
+``short``; the mean of ``N`` samples has a standard error of ``sigma / sqrt(N)``, 3.4e-4 rad/s for 0.3 s
+of a 200 Hz EuRoC-like gyro).
 """
 
 from __future__ import annotations
@@ -41,6 +58,7 @@ class StaticSegment:
     accel_std: float  # max over axes, m/s^2
     gyro_threshold: float
     accel_threshold: float
+    kind: str = "still"  # still | vibrating (raw samples shake, low-passed quiet) | short (< min_duration_s)
 
     @property
     def duration_s(self) -> float:
@@ -84,11 +102,32 @@ def _rolling_std(x: Array, half: int) -> Array:
     return np.sqrt(np.maximum(var, 0.0))
 
 
+def _lowpass(x: Array, half: int) -> Array:
+    """Two cascaded centred moving averages of ``2 half + 1`` samples (clipped at the ends)."""
+    return _rolling_mean(_rolling_mean(x, half), half)
+
+
+def _lowpass_noise_factor(half: int) -> float:
+    """Standard deviation of unit white noise after :func:`_lowpass` (away from the ends)."""
+    box = np.full(2 * half + 1, 1.0 / (2 * half + 1))
+    return float(np.sqrt(np.sum(np.convolve(box, box) ** 2)))
+
+
+def _runs(mask: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0] - 1
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
 def detect_static_segment(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gravity: float,
                           gyro_noise_density: float, accel_noise_density: float, window_s: float = 0.5,
                           min_duration_s: float = 1.0, k_sigma: float = 5.0, gyro_floor: float = 0.01,
-                          accel_floor: float = 0.1, max_gravity_error: float = 0.5) -> StaticSegment | None:
-    """The first still segment of at least ``min_duration_s`` (module docstring), or None."""
+                          accel_floor: float = 0.1, max_gravity_error: float = 0.5, lowpass_s: float = 0.2,
+                          lowpass_gyro_floor: float = 0.002, lowpass_accel_floor: float = 0.02,
+                          vibration_gyro_max: float = 0.5, vibration_accel_max: float = 8.0,
+                          short_min_duration_s: float = 0.3, max_gyro_bias: float = 0.15) -> StaticSegment | None:
+    """The first still segment of at least ``min_duration_s`` (module docstring), else the first of at least
+    ``short_min_duration_s``, or None."""
     t = np.asarray(t_ns, dtype=np.int64)
     w = np.asarray(gyro, dtype=float)
     f = np.asarray(accel, dtype=float)
@@ -101,24 +140,44 @@ def detect_static_segment(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, gr
     accel_thr = max(k_sigma * accel_noise_density * np.sqrt(rate), accel_floor)
     half = max(1, round(0.5 * window_s / dt))
     gstd = _rolling_std(w, half).max(axis=1)
-    astd = _rolling_std(f, half)
+    astd = _rolling_std(f, half).max(axis=1)
     fmean_norm = np.linalg.norm(_rolling_mean(f, half), axis=1)
-    still = (gstd < gyro_thr) & (astd.max(axis=1) < accel_thr) & (np.abs(fmean_norm - gravity) < max_gravity_error)
+    gravity_ok = np.abs(fmean_norm - gravity) < max_gravity_error
+    # a still gyro reads its bias (EuRoC's ADIS16448: up to 0.08 rad/s); a steady turn reads more
+    rate_ok = np.linalg.norm(_rolling_mean(w, half), axis=1) < max_gyro_bias
+    quiet = (gstd < gyro_thr) & (astd < accel_thr)
+    # vibration-tolerant test: the low-passed signals are quiet, the raw ones below the ceilings
+    lp_half = max(1, round(0.5 * lowpass_s / dt))
+    factor = _lowpass_noise_factor(lp_half)
+    lp_gyro_thr = max(k_sigma * gyro_noise_density * np.sqrt(rate) * factor, lowpass_gyro_floor)
+    lp_accel_thr = max(k_sigma * accel_noise_density * np.sqrt(rate) * factor, lowpass_accel_floor)
+    lp_gstd = _rolling_std(_lowpass(w, lp_half), half).max(axis=1)
+    lp_astd = _rolling_std(_lowpass(f, lp_half), half).max(axis=1)
+    shaking = ((lp_gstd < lp_gyro_thr) & (lp_astd < lp_accel_thr) & (gstd < vibration_gyro_max)
+               & (astd < vibration_accel_max))
+    still = (quiet | shaking) & gravity_ok & rate_ok
     if not still.any():
         return None
-    edges = np.diff(np.concatenate([[0], still.astype(np.int8), [0]]))
-    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0] - 1
-    for s, e in zip(starts, ends, strict=True):
-        if (t[e] - t[s]) * NS >= min_duration_s:
-            seg = slice(s, e + 1)
-            return StaticSegment(
-                start_ns=int(t[s]), end_ns=int(t[e]), n_samples=int(e - s + 1),
-                gyro_mean=tuple(float(x) for x in w[seg].mean(axis=0)),  # type: ignore[arg-type]
-                accel_mean=tuple(float(x) for x in f[seg].mean(axis=0)),  # type: ignore[arg-type]
-                gyro_std=float(w[seg].std(axis=0).max()), accel_std=float(f[seg].std(axis=0).max()),
-                gyro_threshold=float(gyro_thr), accel_threshold=float(accel_thr),
-            )
-    return None
+    runs = _runs(still)
+    chosen = next(((s, e) for s, e in runs if (t[e] - t[s]) * NS >= min_duration_s), None)
+    short = chosen is None
+    if short:  # only at the start or the end of the recording: on the ground, not a pause in flight
+        chosen = next(((s, e) for s, e in runs if (t[e] - t[s]) * NS >= short_min_duration_s
+                       and (s == 0 or e == n - 1)), None)
+        if chosen is None:
+            return None
+    s, e = chosen
+    seg = slice(s, e + 1)
+    vibrating = not bool(quiet[seg].all())
+    return StaticSegment(
+        start_ns=int(t[s]), end_ns=int(t[e]), n_samples=int(e - s + 1),
+        gyro_mean=tuple(float(x) for x in w[seg].mean(axis=0)),  # type: ignore[arg-type]
+        accel_mean=tuple(float(x) for x in f[seg].mean(axis=0)),  # type: ignore[arg-type]
+        gyro_std=float(w[seg].std(axis=0).max()), accel_std=float(f[seg].std(axis=0).max()),
+        gyro_threshold=float(gyro_thr if not vibrating else vibration_gyro_max),
+        accel_threshold=float(accel_thr if not vibrating else vibration_accel_max),
+        kind="short" if short else ("vibrating" if vibrating else "still"),
+    )
 
 
 def _rolling_mean(x: Array, half: int) -> Array:
@@ -159,6 +218,10 @@ def choose_bias(gyro_option: str, accel_option: str, segment: StaticSegment | No
     where = (f"static segment {segment.duration_s:.2f} s ({segment.n_samples} samples, gyro std "
              f"{segment.gyro_std:.4f} < {segment.gyro_threshold:.4f} rad/s, accel std "
              f"{segment.accel_std:.3f} < {segment.accel_threshold:.3f} m/s^2)") if segment else ""
+    if segment is not None and segment.kind == "vibrating":
+        where += "; vibrating (motors idling?): still by the low-passed signals, vibration averages out"
+    elif segment is not None and segment.kind == "short":
+        where += "; shorter than 1 s (no longer still run): a less precise bias"
     none = "no static segment found (no still run of >= 1 s): bias assumed zero"
     if gkind == "given":
         gb, gsrc, grs = gvec, "given", "--gyro-bias given on the command line"

@@ -1,0 +1,97 @@
+"""Window stage on real-like IMU data: vibration on the ground, short static segments, steady turns."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vifuse_cli.simulate.trajectory import random_flight
+from vifuse_cli.simulate.vibration import motor_envelope, propeller_vibration, real_turn_on_biases
+from vifuse_cli.window.bias import choose_bias, detect_static_segment
+
+GYRO_ND, ACCEL_ND = 1.7e-4, 2.0e-3
+G = 9.81
+
+
+def _imu(rate: float, seed: int, t_static: float = 2.0, vibration: float = 0.0, idle: float = 0.0,
+         duration: float = 6.0, f0: float = 130.0):
+    rng = np.random.default_rng(seed)
+    flight = random_flight(rng, duration=duration, t_static=t_static)
+    t = np.arange(0.0, duration, 1 / rate)
+    st = flight.state(t)[flight.names[0]]
+    bg, ba = real_turn_on_biases(rng)
+    g = st.omega_b + bg + rng.normal(0, GYRO_ND * np.sqrt(rate), (len(t), 3))
+    f = st.specific_force_b(G) + ba + rng.normal(0, ACCEL_ND * np.sqrt(rate), (len(t), 3))
+    if vibration:
+        thrust = np.linalg.norm(st.acceleration - [0, 0, -G], axis=1) / G
+        env = motor_envelope(t, t_static, False, idle)
+        acc_v, gyro_v, _ = propeller_vibration(t, thrust, env, vibration, rng, f0)
+        g, f = g + gyro_v, f + acc_v
+    return np.round(t * 1e9).astype(np.int64), g, f, bg
+
+
+@pytest.mark.parametrize("rate", [100.0, 200.0, 400.0])
+def test_static_segment_found_with_motors_idling(rate):
+    # 3 m/s^2 vibration, half of it while idling on the ground: raw accel std ~1 m/s^2 (10x the old floor)
+    t_ns, g, f, bg = _imu(rate, seed=int(rate), vibration=3.0, idle=0.5)
+    seg = detect_static_segment(t_ns, g, f, G, GYRO_ND, ACCEL_ND)
+    assert seg is not None, "a vibrating but still drone has a static segment"
+    # (the filters are clipped at the recording start: the segment may begin a few tenths of a second in)
+    assert seg.kind == "vibrating" and seg.start_ns <= 0.5e9 and 1.0 <= seg.duration_s and seg.end_ns <= 2.0e9
+    choice = choose_bias("static", "static", seg, G)
+    np.testing.assert_allclose(choice.gyro_bias, bg, atol=1e-3)  # vibration is zero-mean
+    assert "vibrating" in choice.gyro_reason
+
+
+def test_plain_static_segment_is_unchanged_by_the_vibration_test():
+    t_ns, g, f, bg = _imu(200.0, seed=5)
+    seg = detect_static_segment(t_ns, g, f, G, GYRO_ND, ACCEL_ND)
+    assert seg is not None and seg.kind == "still" and seg.start_ns == 0 and seg.duration_s <= 2.0
+    np.testing.assert_allclose(seg.gyro_mean, bg, atol=6e-4)
+
+
+def test_flight_without_static_segment_keeps_no_segment_even_with_vibration():
+    t_ns, g, f, _ = _imu(200.0, seed=7, t_static=0.0, vibration=3.0)
+    assert detect_static_segment(t_ns, g, f, G, GYRO_ND, ACCEL_ND) is None
+
+
+def test_short_static_segment_is_used_and_said():
+    t_ns, g, f, bg = _imu(200.0, seed=9, t_static=0.55)
+    seg = detect_static_segment(t_ns, g, f, G, GYRO_ND, ACCEL_ND)
+    assert seg is not None and seg.kind == "short" and 0.3 <= seg.duration_s < 1.0
+    choice = choose_bias("static", "static", seg, G)
+    np.testing.assert_allclose(choice.gyro_bias, bg, atol=1.5e-3)
+    assert "shorter than 1 s" in choice.gyro_reason
+
+
+def test_steady_turn_is_not_a_static_segment():
+    # a quadrotor in a steady coordinated turn: constant body rate, constant |f| close to g
+    rate = 200.0
+    rng = np.random.default_rng(3)
+    n = int(4 * rate)
+    t_ns = np.round(np.arange(n) / rate * 1e9).astype(np.int64)
+    g = np.tile([0.0, 0.0, 0.6], (n, 1)) + rng.normal(0, GYRO_ND * np.sqrt(rate), (n, 3))
+    f = np.tile([0.0, 0.0, np.hypot(G, 0.6 * 0.5)], (n, 1)) + rng.normal(0, ACCEL_ND * np.sqrt(rate), (n, 3))
+    assert detect_static_segment(t_ns, g, f, G, GYRO_ND, ACCEL_ND) is None
+
+
+def _turning_flight(rate: float, steady: tuple[float, float], yaw_rate: float, seed: int):
+    """Gyro z varies fast except for a steady turn at ``yaw_rate`` during ``steady`` (s); f = g along z."""
+    rng = np.random.default_rng(seed)
+    n = int(6 * rate)
+    t = np.arange(n) / rate
+    wz = yaw_rate + 0.4 * np.sin(3.0 * t)
+    inside = (t >= steady[0]) & (t <= steady[1])
+    wz[inside] = yaw_rate
+    g = np.stack([np.zeros(n), np.zeros(n), wz], axis=1) + rng.normal(0, GYRO_ND * np.sqrt(rate), (n, 3))
+    f = np.tile([0.0, 0.0, G], (n, 1)) + rng.normal(0, ACCEL_ND * np.sqrt(rate), (n, 3))
+    return np.round(t * 1e9).astype(np.int64), g, f
+
+
+def test_pause_in_flight_is_not_taken_for_a_static_segment():
+    # 1.6 s of steady 0.25 rad/s yaw mid-flight: to an IMU, a gyro z bias of 0.25 rad/s
+    t_ns, g, f = _turning_flight(200.0, (2.0, 3.6), 0.25, seed=1)
+    assert detect_static_segment(t_ns, g, f, G, GYRO_ND, ACCEL_ND) is None
+    # a short steady stretch in flight (0.6 s at 0.05 rad/s) is not trusted either
+    t_ns, g, f = _turning_flight(200.0, (2.0, 2.6), 0.05, seed=2)
+    assert detect_static_segment(t_ns, g, f, G, GYRO_ND, ACCEL_ND) is None
