@@ -95,3 +95,42 @@ def test_pause_in_flight_is_not_taken_for_a_static_segment():
     # a short steady stretch in flight (0.6 s at 0.05 rad/s) is not trusted either
     t_ns, g, f = _turning_flight(200.0, (2.0, 2.6), 0.05, seed=2)
     assert detect_static_segment(t_ns, g, f, G, GYRO_ND, ACCEL_ND) is None
+
+
+def test_accel_bias_from_single_agent_windows():
+    """--accel-bias single: a 0.2 m/s^2 horizontal bias the static segment cannot see is recovered from the
+    agent's own landmark windows (noise-free IMU and bearings: within a few mm/s^2)."""
+    from vifuse_cli.imu.preintegration import integrate_flight
+    from vifuse_cli.window.assemble import AgentImu, BearingSeries, Thresholds, window_starts
+    from vifuse_cli.window.bias import BiasChoice
+    from vifuse_cli.window.build import _single_accel_bias
+
+    rate, duration = 200.0, 8.0
+    flight = random_flight(np.random.default_rng(21), duration=duration, t_static=1.0)
+    name = flight.names[0]
+    t = np.arange(0.0, duration, 1 / rate)
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    st = flight.state(t)[name]
+    true_ba = np.array([0.2, -0.15, 0.1])
+    accel = st.specific_force_b(G) + true_ba
+    start = BiasChoice((0.0, 0.0, 0.0), "zero", "test", (0.0, 0.0, 0.0), "zero", "test", None)
+    agent = AgentImu(name, integrate_flight(t_ns, st.omega_b, accel, np.zeros(3), np.zeros(3), jacobians=True))
+    landmarks = np.array([[4.0, 1.0, 0.0], [-3.0, 3.5, 1.0], [1.0, -4.0, 2.0], [-4.0, -2.0, 0.5]])
+    cam_t = np.arange(0.0, duration, 0.05)
+    sc = flight.state(cam_t)[name]
+    ts, bs, ids = [], [], []
+    for k, lm in enumerate(landmarks):
+        ray = np.einsum("nji,nj->ni", sc.rotation, lm - sc.position)
+        ts.append(np.round(cam_t * 1e9).astype(np.int64))
+        bs.append(ray / np.linalg.norm(ray, axis=1, keepdims=True))
+        ids.append(np.full(len(cam_t), str(k)))
+    order = np.argsort(np.concatenate(ts), kind="stable")
+    cam = BearingSeries(np.concatenate(ts)[order], np.concatenate(bs)[order], np.zeros(len(order)),
+                        None, np.concatenate(ids)[order])  # sigma 0: exact, no bias prior
+    starts = window_starts(int(t_ns[0]), int(t_ns[-1]), int(3e9), int(1e9))
+    choice = _single_accel_bias(name, agent, cam, starts, int(3e9), "end", G, Thresholds(), start)
+    assert choice.accel_source == "single" and "median of" in choice.accel_reason
+    np.testing.assert_allclose(choice.accel_bias, true_ba, atol=5e-3)
+    # no landmark bearings: the static choice stays, and says why
+    empty = _single_accel_bias(name, agent, BearingSeries.empty(), starts, int(3e9), "end", G, Thresholds(), start)
+    assert empty.accel_source == "zero" and "--accel-bias single not possible" in empty.accel_reason

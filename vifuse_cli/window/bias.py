@@ -11,8 +11,9 @@ ruins them. Before take-off the vehicle is still, so there
 A sample is *still* when, in the window of ``window_s`` seconds centred on it, every gyro axis and
 every accelerometer axis has a standard deviation below its threshold and ``| |mean f| - g |`` is below
 ``max_gravity_error`` and the mean angular rate is below ``max_gyro_bias`` (0.15 rad/s; a quadrotor in a
-steady turn reads a constant specific force of about ``g`` and a constant rate). Thresholds are ``k`` times the per-sample white-noise standard deviation from
-the Kalibr densities (``density * sqrt(rate)``), with floors.
+steady turn reads a constant specific force of about ``g`` and a constant rate). Thresholds are ``k``
+times the per-sample white-noise standard deviation from the Kalibr densities (``density * sqrt(rate)``),
+with floors.
 
 Vibration. A drone on the ground with its motors idling (or any IMU on a vibrating mount) is still but
 its raw samples shake by metres per second squared at the propeller frequencies (80-200 Hz, or their
@@ -196,9 +197,12 @@ def accel_bias_along_gravity(accel_mean: ArrayLike, gravity: float) -> Array:
 
 
 def parse_bias_option(value: str, option: str) -> tuple[str, Array | None]:
-    """``static`` | ``zero`` | ``x,y,z`` -> (kind, vector or None); UsageError naming the option otherwise."""
+    """``static`` | ``zero`` | ``x,y,z`` (and, for ``--accel-bias``, ``single``) -> (kind, vector or None);
+    UsageError naming the option otherwise."""
     v = value.strip().lower()
     if v in ("static", "zero"):
+        return v, None
+    if v == "single" and option == "--accel-bias":
         return v, None
     parts = [p for p in v.replace(" ", "").split(",") if p]
     try:
@@ -206,7 +210,8 @@ def parse_bias_option(value: str, option: str) -> tuple[str, Array | None]:
     except ValueError:
         vec = np.zeros(0)
     if vec.shape != (3,) or not np.all(np.isfinite(vec)):
-        raise UsageError(f"{option} {value!r}: expected static, zero or three comma-separated numbers x,y,z")
+        extra = ", single" if option == "--accel-bias" else ""
+        raise UsageError(f"{option} {value!r}: expected static, zero{extra} or three comma-separated numbers x,y,z")
     return "given", vec
 
 
@@ -235,7 +240,7 @@ def choose_bias(gyro_option: str, accel_option: str, segment: StaticSegment | No
         ab, asrc, ars = avec, "given", "--accel-bias given on the command line"
     elif akind == "zero":
         ab, asrc, ars = np.zeros(3), "zero", "--accel-bias zero"
-    elif segment is not None:
+    elif segment is not None:  # static, and the starting point of single
         ab = accel_bias_along_gravity(segment.accel_mean, gravity)
         excess = float(np.linalg.norm(segment.accel_mean)) - gravity
         asrc, ars = "static", f"component along gravity (|mean f| - g = {excess:+.4f} m/s^2) over the {where}"
@@ -243,3 +248,23 @@ def choose_bias(gyro_option: str, accel_option: str, segment: StaticSegment | No
         ab, asrc, ars = np.zeros(3), "zero", none
     return BiasChoice(tuple(float(x) for x in gb), gsrc, grs,  # type: ignore[arg-type]
                       tuple(float(x) for x in ab), asrc, ars, segment)  # type: ignore[arg-type]
+
+
+MIN_SINGLE_ESTIMATES = 3
+
+
+def accel_bias_from_single(start_bias: ArrayLike, estimates: ArrayLike, windows: int) -> tuple[Array | None, str]:
+    """``--accel-bias single``: the bias the windows subtracted plus the per-axis median of the residual
+    accelerometer biases the single-agent ``ml`` method estimated in ``windows`` windows (``estimates``
+    (K, 3) in B, from the windows whose solution is ``ok``). None (and why) with fewer than
+    ``MIN_SINGLE_ESTIMATES``."""
+    est = np.asarray(estimates, dtype=float).reshape(-1, 3)
+    est = est[np.all(np.isfinite(est), axis=1)]
+    if len(est) < MIN_SINGLE_ESTIMATES:
+        return None, (f"only {len(est)} of {windows} single-agent windows gave an accelerometer bias "
+                      f"(need {MIN_SINGLE_ESTIMATES})")
+    med = np.median(est, axis=0)
+    spread = np.median(np.abs(est - med), axis=0) * 1.4826  # robust standard deviation per axis
+    total = np.asarray(start_bias, dtype=float).reshape(3) + med
+    return total, (f"median of {len(est)} single-agent ml estimates over {windows} windows (landmarks; "
+                   f"robust spread {np.array2string(spread, precision=3)} m/s^2) added to the static one")

@@ -17,6 +17,7 @@ import json
 import logging
 import time
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,13 @@ from vifuse_cli.window.assemble import (
     iter_single_windows,
     window_starts,
 )
-from vifuse_cli.window.bias import BiasChoice, choose_bias, detect_static_segment, parse_bias_option
+from vifuse_cli.window.bias import (
+    BiasChoice,
+    accel_bias_from_single,
+    choose_bias,
+    detect_static_segment,
+    parse_bias_option,
+)
 from vifuse_cli.window.clock import ClockOffset, estimate_clock_offset
 from vifuse_cli.window.table import rows_to_table, window_row
 
@@ -169,6 +176,36 @@ def _clock_offsets(dataset: Path, rig: Rig, imu: dict, biases: dict[str, BiasCho
     return out
 
 
+SINGLE_BIAS_MAX_WINDOWS = 40  # single-agent windows solved per agent for --accel-bias single (evenly spaced)
+
+
+def _single_accel_bias(agent: str, flight_agent: AgentImu, cam: BearingSeries, starts: np.ndarray, length_ns: int,
+                       at: str, gravity: float, th: Thresholds, start: BiasChoice) -> BiasChoice:
+    """``--accel-bias single``: the accelerometer bias from the agent's own single-agent windows (landmark
+    bearings, Martinelli 2012 with the bias as unknown; the ``ml`` method), median over windows; the static
+    choice (with the reason) when there are too few."""
+    from vifuse_cli.solvers.single_agent import ml
+
+    pick = starts
+    if len(starts) > SINGLE_BIAS_MAX_WINDOWS:
+        pick = starts[np.linspace(0, len(starts) - 1, SINGLE_BIAS_MAX_WINDOWS).round().astype(int)]
+    estimates = []
+    tried = 0
+    if len(cam):
+        for aw in iter_single_windows(flight_agent, cam, pick, length_ns, at, gravity, th):
+            if aw.window.status != "ok":
+                continue
+            tried += 1
+            sol = ml(aw.window)
+            if sol.status == "ok" and sol.accel_bias is not None:
+                estimates.append(np.asarray(sol.accel_bias, float))
+    total, reason = accel_bias_from_single(start.accel_bias, np.array(estimates).reshape(-1, 3), tried)
+    if total is None:
+        log.warning("agent %s: --accel-bias single: %s; using the static estimate", agent, reason)
+        return replace(start, accel_reason=f"{start.accel_reason}; --accel-bias single not possible: {reason}")
+    return replace(start, accel_bias=tuple(float(x) for x in total), accel_source="single", accel_reason=reason)
+
+
 def _pairs(names: list[str], cams: dict[tuple[str, str], BearingSeries]) -> list[tuple[str, str]]:
     pairs = []
     for i, a in enumerate(names):
@@ -219,11 +256,12 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     del imu_table
     # biases from each agent's static segment
     biases: dict[str, BiasChoice] = {}
+    single_accel = accel_bias.strip().lower() == "single"
     for a in names:
         t, g, f = imu[a]
         n = rig.agent(a).imu.noise
         seg = detect_static_segment(t, g, f, rig.gravity, n.gyroscope_noise_density, n.accelerometer_noise_density)
-        biases[a] = choose_bias(gyro_bias, accel_bias, seg, rig.gravity)
+        biases[a] = choose_bias(gyro_bias, "static" if single_accel else accel_bias, seg, rig.gravity)
         if biases[a].gyro_source == "zero" and seg is None and gyro_bias.strip().lower() == "static":
             log.warning("agent %s: no static segment found; gyro bias assumed zero", a)
     clocks = _clock_offsets(dataset, rig, imu, biases)
@@ -235,7 +273,6 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         flight = integrate_flight(t + np.int64(offsets[a]), g, f, biases[a].gyro_bias, biases[a].accel_bias,
                                   jacobians=(mode == "single"))
         agents[a] = AgentImu(a, flight, _noise(cfg), _camera_centre(cfg), np.asarray(cfg.tags_b, float).reshape(-1, 3))
-    del imu
     bearings = read_table(dataset, "bearings")
     ok = pc.and_(pc.equal(bearings.column("status"), "ok"), pc.is_valid(bearings.column("bx")))
     bearings = bearings.filter(ok)
@@ -245,6 +282,19 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     t_first = max(ag.flight.t0_ns for ag in agents.values())
     t_last = max(ag.flight.t_end_ns for ag in agents.values())
     starts = window_starts(t_first, t_last, length_ns, stride_ns)
+    if single_accel and mode == "coop":  # single-agent windows estimate their own bias: static for them
+        for a in names:
+            cam = _bearing_series(bearings, a, pc.starts_with(bearings.column("target"), "landmark:"), offsets[a],
+                                  _default_sigma(rig.agent(a)), True)
+            single_agent = replace(agents[a], flight=integrate_flight(
+                imu[a][0] + np.int64(offsets[a]), imu[a][1], imu[a][2], biases[a].gyro_bias, biases[a].accel_bias,
+                jacobians=True))
+            biases[a] = _single_accel_bias(a, single_agent, cam, starts, length_ns, at, rig.gravity, th, biases[a])
+            if biases[a].accel_source == "single":
+                t, g, f = imu[a]
+                agents[a] = replace(agents[a], flight=integrate_flight(t + np.int64(offsets[a]), g, f,
+                                                                       biases[a].gyro_bias, biases[a].accel_bias))
+    del imu
     tol_ns = round(sync_tolerance / NS)
     meta = {a: {"gyro_bias": biases[a].gyro_bias, "accel_bias": biases[a].accel_bias,
                 "bias_source": f"gyro={biases[a].gyro_source};accel={biases[a].accel_source}",
