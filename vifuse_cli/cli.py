@@ -174,6 +174,8 @@ def window(
     gyro_bias: Annotated[str, typer.Option(help="static, zero or x,y,z in rad/s.")] = "static",
     at: Annotated[str, typer.Option(help="Reference time: end or start of the window.")] = "end",
     accel_bias: Annotated[str, typer.Option(help="static (component along gravity from the static segment), "
+                                                 "single (coop: each drone's full bias from its own landmark "
+                                                 "windows, single-agent ml; falls back to static), "
                                                  "zero or x,y,z in m/s^2.")] = "static",
 ) -> None:
     """Align clocks, preintegrate the IMU once per flight and write OUT/windows.parquet."""

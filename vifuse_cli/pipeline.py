@@ -40,7 +40,7 @@ STATE_FILE = "stages.json"
 # the same table (a test keeps them equal); a --config file overrides any subset.
 STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "detect": {"enabled": True},
-    "window": {"length": 3.0, "stride": 1.0, "sync_tolerance": 0.005, "gyro_bias": "static", "accel_bias": "static",
+    "window": {"length": 3.0, "stride": 1.0, "sync_tolerance": 0.005, "gyro_bias": "static", "accel_bias": "single",
                "at": "end"},
     "solve": {"coop_methods": "all", "single_methods": "all"},
     "evaluate": {"methods": "all"},

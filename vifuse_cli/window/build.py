@@ -201,7 +201,8 @@ def _single_accel_bias(agent: str, flight_agent: AgentImu, cam: BearingSeries, s
                 estimates.append(np.asarray(sol.accel_bias, float))
     total, reason = accel_bias_from_single(start.accel_bias, np.array(estimates).reshape(-1, 3), tried)
     if total is None:
-        log.warning("agent %s: --accel-bias single: %s; using the static estimate", agent, reason)
+        (log.warning if len(cam) else log.info)("agent %s: --accel-bias single: %s; using the static estimate",
+                                                agent, reason)
         return replace(start, accel_reason=f"{start.accel_reason}; --accel-bias single not possible: {reason}")
     return replace(start, accel_bias=tuple(float(x) for x in total), accel_source="single", accel_reason=reason)
 
