@@ -32,6 +32,8 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "benchmarks" / "results"
 COMMAND = "python benchmarks/bench_robustness.py"
@@ -52,6 +54,7 @@ class Variant:
     duration: float = 7.0
     degenerate_after_s: float | None = None  # windows starting after this (s from the flight start) are degenerate
     expect_no_coop: bool = False  # the drones cannot see each other: every coop window must fail
+    degenerate_single_agents: list[str] = field(default_factory=list)  # their single windows are degenerate
     seed: int = 1
     run_args: list[str] = field(default_factory=list)
 
@@ -76,9 +79,15 @@ VARIANTS = [
             duration=9.0, degenerate_after_s=3.6),
     Variant("line", "degenerate", ["--scenario", "line"], "straight line at constant speed", duration=9.0,
             degenerate_after_s=3.6),
+    Variant("hover-real", "degenerate", ["--scenario", "hover"] + VIB,
+            "constant-velocity drift with a real IMU + vibration (biases look like acceleration)", duration=9.0,
+            degenerate_after_s=3.6),
+    Variant("line-real", "degenerate", ["--scenario", "line"] + VIB, "straight line, real IMU + vibration",
+            duration=9.0, degenerate_after_s=3.6),
     Variant("spin", "degenerate", ["--scenario", "spin"], "pure rotation in place", duration=9.0,
             degenerate_after_s=3.6),
-    Variant("parked", "degenerate", ["--parked", "1"], "bravo stays on the ground, alpha flies loops"),
+    Variant("parked", "degenerate", ["--parked", "1"], "bravo stays on the ground, alpha flies loops",
+            degenerate_single_agents=["bravo"]),
     Variant("far", "degenerate", ["--separation", "40"], "drones 40 m apart: tags below a pixel",
             expect_no_coop=True),
     Variant("dark", "render", ["--brightness", "0.4"], "dark room (gain 0.4)"),
@@ -185,12 +194,23 @@ def evaluate_variant(v: Variant, work: Path, smoke: bool) -> dict:
                 problems.append(f"{len(ok_deg)} of {len(degenerate)} degenerate windows have status ok")
             if sols is not None:
                 ids = {(m, i) for m, i in zip(degenerate["mode"], degenerate["window_id"], strict=True)}
-                confident = sols[[(s, i) in ids for s, i in zip(sols["solver"], sols["window_id"], strict=True)]
-                                 & (sols["status"] == "ok")]
+                mask = np.array([(s, i) in ids for s, i in zip(sols["solver"], sols["window_id"], strict=True)],
+                                dtype=bool)
+                confident = sols[mask & (sols["status"] == "ok").to_numpy()]
                 res["confident_degenerate"] = int(len(confident))
                 if len(confident):
                     problems.append(f"{len(confident)} solutions 'ok' in degenerate windows "
                                     f"({', '.join(sorted(set(confident['solver'] + '/' + confident['method'])))})")
+        if v.degenerate_single_agents and sols is not None:
+            single = windows[(windows["mode"] == "single")]
+            # single windows of a parked drone: constant (zero) velocity, Property 8: no scale
+            sw = sols[(sols["solver"] == "single") & sols["observer"].isin(v.degenerate_single_agents)]
+            ok_sw = sw[sw["status"] == "ok"]
+            res["parked_single_solutions_ok"] = int(len(ok_sw))
+            res["parked_single_windows"] = int(len(single)) // 2
+            if len(ok_sw):
+                problems.append(f"{len(ok_sw)} single-agent solutions 'ok' for the parked drone "
+                                f"({', '.join(sorted(set(ok_sw['method'])))})")
         if v.expect_no_coop:
             coop_ok = windows[(windows["mode"] == "coop") & (windows["status"] == "ok")]
             if len(coop_ok):
