@@ -134,3 +134,72 @@ def test_accel_bias_from_single_agent_windows():
     # no landmark bearings: the static choice stays, and says why
     empty = _single_accel_bias(name, agent, BearingSeries.empty(), starts, int(3e9), "end", G, Thresholds(), start)
     assert empty.accel_source == "zero" and "--accel-bias single not possible" in empty.accel_reason
+
+
+def _agent_and_landmarks(scenario: str, seed: int, accel_error=(0.0, 0.0, 0.0), vibration: float = 0.0,
+                         rate: float = 200.0, duration: float = 9.0):
+    """An AgentImu (noise-free IMU plus ``accel_error`` and vibration) and exact landmark bearings."""
+    from vifuse_cli.imu.preintegration import integrate_flight
+    from vifuse_cli.window.assemble import AgentImu, BearingSeries
+
+    flight = random_flight(np.random.default_rng(seed), scenario=scenario, duration=duration, t_static=1.0)
+    name = flight.names[0]
+    t = np.arange(0.0, duration, 1 / rate)
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    st = flight.state(t)[name]
+    gyro, accel = st.omega_b.copy(), st.specific_force_b(G) + np.asarray(accel_error)
+    if vibration:
+        thrust = np.linalg.norm(st.acceleration - [0, 0, -G], axis=1) / G
+        acc_v, gyro_v, _ = propeller_vibration(t, thrust, motor_envelope(t, 1.0, False), vibration,
+                                               np.random.default_rng(seed), 145.0)
+        gyro, accel = gyro + gyro_v, accel + acc_v
+    agent = AgentImu(name, integrate_flight(t_ns, gyro, accel, np.zeros(3), np.zeros(3), jacobians=True))
+    landmarks = np.array([[4.0, 1.0, 0.0], [-3.0, 3.5, 1.0], [1.0, -4.0, 2.0], [-4.0, -2.0, 0.5]])
+    cam_t = np.arange(0.0, duration, 0.05)
+    sc = flight.state(cam_t)[name]
+    ts, bs, ids = [], [], []
+    for k, lm in enumerate(landmarks):
+        ray = np.einsum("nji,nj->ni", sc.rotation, lm - sc.position)
+        ts.append(np.round(cam_t * 1e9).astype(np.int64))
+        bs.append(ray / np.linalg.norm(ray, axis=1, keepdims=True))
+        ids.append(np.full(len(cam_t), str(k)))
+    order = np.argsort(np.concatenate(ts), kind="stable")
+    cam = BearingSeries(np.concatenate(ts)[order], np.concatenate(bs)[order], np.full(len(order), 1e-3), None,
+                        np.concatenate(ids)[order])
+    return agent, cam
+
+
+def _late_single_status(agent, cam) -> list[str]:
+    from vifuse_cli.window.assemble import iter_single_windows, window_starts
+
+    starts = window_starts(int(4e9), int(9e9) - 1, int(3e9), int(1e9))  # after take-off (ends at 3 s)
+    return [aw.window.status for aw in iter_single_windows(agent, cam, starts, int(3e9), "end", G)]
+
+
+def test_vibration_is_not_excitation():
+    # hovering drift at constant velocity with 3 m/s^2 propeller vibration: still degenerate
+    agent, cam = _agent_and_landmarks("hover", seed=31, vibration=3.0)
+    assert _late_single_status(agent, cam) == ["no_excitation"] * 2
+    # coop: two such drones
+    from vifuse_cli.window.assemble import BearingSeries, iter_coop_windows, window_starts
+
+    other, _ = _agent_and_landmarks("hover", seed=32, vibration=3.0)
+    n = 120
+    view = BearingSeries(np.round(np.linspace(4.0, 8.9, n) * 1e9).astype(np.int64),
+                         np.tile([1.0, 0.0, 0.0], (n, 1)) + np.linspace(0, 0.01, n)[:, None] * [0, 1, 0],
+                         np.full(n, 1e-3))
+    starts = window_starts(int(4e9), int(9e9) - 1, int(3e9), int(1e9))
+    status = [aw.window.status for aw in iter_coop_windows(agent, other, view, view, starts, int(3e9), "end", G,
+                                                           int(5e6))]
+    assert status == ["no_excitation"] * 2
+
+
+def test_excitation_a_constant_bias_explains_is_not_excitation():
+    # spinning in place with a 0.2 m/s^2 horizontal accelerometer error nobody removed: it rotates with the
+    # body, looks like 0.2 m/s^2 of acceleration, and the single-agent methods would take it for the bias
+    agent, cam = _agent_and_landmarks("spin", seed=33, accel_error=(0.2, -0.1, 0.0))
+    statuses = _late_single_status(agent, cam)
+    assert statuses == ["no_excitation"] * 2
+    # and a real flight keeps its windows
+    agent, cam = _agent_and_landmarks("loops", seed=34, accel_error=(0.2, -0.1, 0.0))
+    assert _late_single_status(agent, cam) == ["ok"] * 2

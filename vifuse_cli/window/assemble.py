@@ -27,6 +27,11 @@ Diagnostics (the facts that say whether a window can be trusted; column names of
   (the parallax).
 - ``imu_max_gap_s``: the largest IMU sample interval in the window.
 
+The acceleration diagnostics are low-passed (a 0.2 s triangle, :func:`kinematic_acceleration_n0`):
+propeller vibration of metres per second squared is not excitation. Single agent: the part of the
+acceleration a constant accelerometer bias in B explains does not count either
+(:func:`bias_robust_excitation`; the single-agent methods estimate that bias).
+
 Status (first that applies, with the number behind it in ``status_detail`` / ``status_value``):
 ``no_imu``, ``gap_in_imu``, ``too_few_bearings``, ``no_excitation``, ``collinear`` (coop) or
 ``no_parallax`` (single), else ``ok``. Thresholds are :class:`Thresholds`.
@@ -48,6 +53,7 @@ Array = NDArray[np.float64]
 NS = 1e-9
 GRAVITY_SPAN_S = 30.0  # half-span of the average that gives gravity in N0 (diagnostics only)
 DIAG_STEP_S = 0.1  # spacing of the diagnostic evaluation times
+SMOOTHING_S = 0.2  # half-width of the triangle that low-passes the acceleration diagnostics (vibration)
 HEADINGS = 72  # relative-heading grid (5 deg) for the relative-acceleration bounds
 
 
@@ -187,16 +193,46 @@ def preintegrated_at(agent1: AgentImu, agent2: AgentImu | None, t_start_ns: int,
 
 # ----------------------------------------------------------------------------- diagnostics
 def kinematic_acceleration_n0(agent: AgentImu, t_start_ns: int, t_end_ns: int, t_ns: NDArray[np.int64],
-                              gravity: float) -> tuple[Array, Array]:
-    """Kinematic acceleration ``R_N0_W a_W`` at ``t_ns`` (n, 3) and the unit up vector in N0 (3,)."""
+                              gravity: float, smoothing_s: float = SMOOTHING_S) -> tuple[Array, Array]:
+    """Kinematic acceleration ``R_N0_W a_W`` at ``t_ns`` (n, 3), low-passed, and the unit up vector in N0 (3,).
+
+    The IMU acceleration is averaged with a triangle of half-width ``smoothing_s`` (the second difference
+    of the cumulative double integral ``S2``, exact for the piecewise-linear interpolant): propeller
+    vibration (80-200 Hz or its aliases) is zero-mean and drops out (``sinc^2``: 3 m/s^2 at 55 Hz leaves
+    2.5e-3 m/s^2), the flight's own accelerations (below ~2 Hz) pass unchanged. ``t_ns`` must lie at
+    least ``smoothing_s`` inside the IMU span (:func:`_diag_times` keeps them inside the window).
+    """
     f = agent.flight
     mid = (t_start_ns + t_end_ns) // 2
     span = round(agent.gravity_span_s / NS)
     lo, hi = max(f.t0_ns, mid - span), min(f.t_end_ns, mid + span)
     up = f.mean_specific_force_n0(lo, hi)
     up = up / np.linalg.norm(up)
-    _, _, _, a = f.evaluate(t_ns)
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    if smoothing_s > 0:
+        d = np.int64(round(smoothing_s / NS))
+        _, _, s2, _ = f.evaluate(np.concatenate([t_ns - d, t_ns, t_ns + d]))
+        n = t_ns.shape[0]
+        a = (s2[:n] - 2.0 * s2[n:2 * n] + s2[2 * n:]) / (d * NS) ** 2
+    else:
+        _, _, _, a = f.evaluate(t_ns)
     return a + f.offset - gravity * up, up
+
+
+def bias_robust_excitation(agent: AgentImu, t_ns: NDArray[np.int64], acc_n0: Array) -> float:
+    """Mean |acceleration| (m/s^2) that a constant accelerometer bias in B cannot explain.
+
+    A bias error ``b`` shows up in the N0 frame as ``Q(t) b``; the least-squares ``b`` over the window
+    is taken out and the mean norm of what is left returned. Single-agent windows estimate the bias
+    with the scale (the ``bias`` and ``ml`` methods), so only this part makes the scale observable:
+    a hovering drone whose uncorrected 0.2 m/s^2 horizontal bias looks like acceleration is still
+    degenerate (Property 8 with an unknown bias).
+    """
+    q, _, _, _ = agent.flight.evaluate(np.asarray(t_ns, dtype=np.int64))
+    rot = quat_to_matrix(q).reshape(-1, 3, 3)
+    b, *_ = np.linalg.lstsq(rot.reshape(-1, 3), acc_n0.reshape(-1), rcond=None)
+    rest = acc_n0 - np.einsum("nij,j->ni", rot, b)
+    return float(np.linalg.norm(rest, axis=1).mean())
 
 
 def _level_components(acc: Array, up: Array) -> tuple[Array, Array]:
@@ -249,10 +285,13 @@ def sync_pairs(t1_ns: NDArray[np.int64], t2_ns: NDArray[np.int64], tolerance_ns:
     return np.stack([i[ok], j[ok]], axis=1).astype(np.int64)
 
 
-def _diag_times(t_start_ns: int, t_end_ns: int) -> NDArray[np.int64]:
-    """Evenly spaced times in integer arithmetic (float64 cannot hold epoch nanoseconds exactly)."""
-    n = max(11, int(np.ceil((t_end_ns - t_start_ns) * NS / DIAG_STEP_S)) + 1)
-    return np.int64(t_start_ns) + (np.arange(n, dtype=np.int64) * np.int64(t_end_ns - t_start_ns)) // np.int64(n - 1)
+def _diag_times(t_start_ns: int, t_end_ns: int, margin_s: float = SMOOTHING_S) -> NDArray[np.int64]:
+    """Evenly spaced times in integer arithmetic (float64 cannot hold epoch nanoseconds exactly), ``margin_s``
+    inside the window ends (the smoothing of :func:`kinematic_acceleration_n0` stays inside the window)."""
+    margin = min(round(margin_s / NS), (t_end_ns - t_start_ns) // 4)
+    t0, t1 = t_start_ns + margin, t_end_ns - margin
+    n = max(11, int(np.ceil((t1 - t0) * NS / DIAG_STEP_S)) + 1)
+    return np.int64(t0) + (np.arange(n, dtype=np.int64) * np.int64(t1 - t0)) // np.int64(n - 1)
 
 
 def _accel_stats(acc: Array) -> tuple[float, float]:
@@ -415,6 +454,7 @@ def single_window(window_id: int, t_start_ns: int, t_end_ns: int, t_ref_ns: int,
     td = _diag_times(t_start_ns, t_end_ns)
     acc, _ = kinematic_acceleration_n0(agent, t_start_ns, t_end_ns, td, gravity)
     diag["accel_1_mean"], diag["accel_1_min"] = _accel_stats(acc)
+    unexplained = bias_robust_excitation(agent, td, acc)
     mu = _rotated(q["rot_1"], cam.bearings)
     spreads = [bearing_spread_deg(mu[feature_index == k]) for k in range(len(feature_ids))]
     spread = max(spreads) if spreads else 0.0
@@ -429,6 +469,11 @@ def single_window(window_id: int, t_start_ns: int, t_end_ns: int, t_ref_ns: int,
         diag.update(status="no_excitation", status_value=diag["accel_1_mean"],
                     status_detail=f"mean acceleration {diag['accel_1_mean']:.3f} m/s^2 < {th.min_excitation} "
                                   "(constant velocity: scale not observable, Property 8)")
+    elif unexplained < th.min_excitation:
+        diag.update(status="no_excitation", status_value=unexplained,
+                    status_detail=f"mean acceleration {diag['accel_1_mean']:.3f} m/s^2, but only {unexplained:.3f} "
+                                  f"< {th.min_excitation} m/s^2 of it is not explainable by a constant accelerometer "
+                                  "bias (scale not observable with the bias unknown, Property 8)")
     elif spread < limit:
         diag.update(status="no_parallax", status_value=spread,
                     status_detail=f"largest feature parallax {spread:.3f} deg < {limit:.3f} deg")
@@ -480,6 +525,6 @@ def with_status(win: CoopWindow | SingleWindow, diagnostics: dict) -> CoopWindow
 
 __all__ = [
     "AgentImu", "AssembledWindow", "BearingSeries", "Thresholds", "bearing_spread_deg", "coop_window",
-    "iter_coop_windows", "iter_single_windows", "kinematic_acceleration_n0", "preintegrated_at",
+    "bias_robust_excitation", "iter_coop_windows", "iter_single_windows", "kinematic_acceleration_n0", "preintegrated_at",
     "preintegrated_many", "relative_acceleration_bounds", "single_window", "sync_pairs", "window_starts",
 ]
