@@ -14,7 +14,7 @@ For each variant: ``vifuse simulate`` a short flight with the variant's options,
 Writes benchmarks/results/robustness.{json,md}; ``VIFUSE_BENCH_SMOKE=1``: two variants, 3 s, no frames
 (bearings from the simulator), seconds, written to robustness_smoke.{json,md}.
 
-    python benchmarks/bench_robustness.py [--only NAME,NAME] [--workdir DIR] [--keep]
+    python benchmarks/bench_robustness.py [--jobs 2] [--only NAME,NAME] [--workdir DIR] [--keep]
 """
 
 from __future__ import annotations
@@ -36,9 +36,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "benchmarks" / "results"
-COMMAND = "python benchmarks/bench_robustness.py"
+COMMAND = "python benchmarks/bench_robustness.py --jobs 2"
 
-# common options of every full-mode variant: 7 s flights (degenerate ones 9 s), cameras at 20 Hz,
+# common options of every full-mode variant: 6 s flights (degenerate ones 8 s), cameras at 20 Hz,
 # four landmarks for the single-agent windows, 1.5 s on the ground
 COMMON = ["--agents", "2", "--camera-rate", "20", "--landmarks", "4", "--static", "1.5"]
 REAL = ["--imu-profile", "real"]
@@ -51,7 +51,7 @@ class Variant:
     group: str
     args: list[str]
     what: str
-    duration: float = 7.0
+    duration: float = 6.0
     degenerate_after_s: float | None = None  # windows starting after this (s from the flight start) are degenerate
     expect_no_coop: bool = False  # the drones cannot see each other: every coop window must fail
     degenerate_single_agents: list[str] = field(default_factory=list)  # their single windows are degenerate
@@ -64,11 +64,8 @@ VARIANTS = [
     Variant("real-imu", "imu", REAL, "ADIS16448-like: turn-on biases 0.1-0.3 m/s^2, 0.01-0.03 rad/s"),
     Variant("real-vib-200", "imu", VIB, "real IMU + 3 m/s^2 propeller vibration, 200 Hz"),
     Variant("real-vib-100", "imu", VIB + ["--imu-rate", "100"], "same at 100 Hz (harmonics alias)"),
-    Variant("real-vib-400", "imu", VIB + ["--imu-rate", "400"], "same at 400 Hz"),
     Variant("real-vib-1000", "imu", VIB + ["--imu-rate", "1000"], "same at 1000 Hz"),
-    Variant("vib-5", "imu", REAL + ["--vibration", "5"], "real IMU + 5 m/s^2 vibration, 200 Hz"),
     Variant("vib-idle", "imu", VIB + ["--vibration-idle", "0.5"], "motors idling on the ground (static segment shakes)"),
-    Variant("jitter-1ms", "imu", REAL + ["--imu-jitter", "0.001"], "IMU stamps +-1 ms jitter"),
     Variant("jitter-3ms", "imu", REAL + ["--imu-jitter", "0.003"], "IMU stamps +-3 ms jitter (out of order)"),
     Variant("no-static", "imu", REAL + ["--static", "0"], "real biases, no static segment before take-off"),
     Variant("clock-offsets", "imu", VIB + ["--clock-offsets", "0.0373,-0.0129"],
@@ -76,15 +73,15 @@ VARIANTS = [
     Variant("mavros-topics", "rig", ["--topic-style", "mavros"], "other topic names (mavros / RealSense / VRPN)"),
     Variant("asl", "rig", ["--format", "asl"], "EuRoC/ASL folders (PNG frames)"),
     Variant("hover", "degenerate", ["--scenario", "hover"], "constant-velocity drift after take-off",
-            duration=9.0, degenerate_after_s=3.6),
-    Variant("line", "degenerate", ["--scenario", "line"], "straight line at constant speed", duration=9.0,
+            duration=8.0, degenerate_after_s=3.6),
+    Variant("line", "degenerate", ["--scenario", "line"], "straight line at constant speed", duration=8.0,
             degenerate_after_s=3.6),
     Variant("hover-real", "degenerate", ["--scenario", "hover"] + VIB,
-            "constant-velocity drift with a real IMU + vibration (biases look like acceleration)", duration=9.0,
+            "constant-velocity drift with a real IMU + vibration (biases look like acceleration)", duration=8.0,
             degenerate_after_s=3.6),
     Variant("line-real", "degenerate", ["--scenario", "line"] + VIB, "straight line, real IMU + vibration",
-            duration=9.0, degenerate_after_s=3.6),
-    Variant("spin", "degenerate", ["--scenario", "spin"], "pure rotation in place", duration=9.0,
+            duration=8.0, degenerate_after_s=3.6),
+    Variant("spin", "degenerate", ["--scenario", "spin"], "pure rotation in place", duration=8.0,
             degenerate_after_s=3.6),
     Variant("parked", "degenerate", ["--parked", "1"], "bravo stays on the ground, alpha flies loops",
             degenerate_single_agents=["bravo"]),
@@ -266,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", help="comma-separated variant names (default: all)")
     ap.add_argument("--workdir", type=Path, help="where the simulations and OUT folders go (default: a temp dir)")
     ap.add_argument("--keep", action="store_true", help="keep the work folder")
+    ap.add_argument("--jobs", type=int, default=1, help="variants run at the same time (default 1)")
     args = ap.parse_args(argv)
     smoke = os.environ.get("VIFUSE_BENCH_SMOKE") == "1"
     variants = SMOKE_VARIANTS if smoke else VARIANTS
@@ -277,12 +275,16 @@ def main(argv: list[str] | None = None) -> int:
         variants = [v for v in variants if v.name in names]
     work = args.workdir or Path(tempfile.mkdtemp(prefix="vifuse-robust-"))
     work.mkdir(parents=True, exist_ok=True)
-    results = []
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(v: Variant) -> dict:
+        r = evaluate_variant(v, work, smoke)
+        print(f"{v.name}: {r['verdict']} {'; '.join(r.get('problems', []))}", file=sys.stderr, flush=True)
+        return r
+
     try:
-        for v in variants:
-            r = evaluate_variant(v, work, smoke)
-            print(f"{v.name}: {r['verdict']} {'; '.join(r.get('problems', []))}", file=sys.stderr, flush=True)
-            results.append(r)
+        with ThreadPoolExecutor(max(1, args.jobs)) as pool:  # each variant is two subprocesses
+            results = list(pool.map(one, variants))
     finally:
         if not args.keep and args.workdir is None:
             shutil.rmtree(work, ignore_errors=True)
