@@ -23,6 +23,18 @@ Sensors (:mod:`.sensors`, :mod:`.imu_model`)
     Mocap of each rigid body M (``T_W_M = T_W_B T_B_M``, a few cm / degrees off B) at ``--mocap-rate``
     (120 Hz) with 0.3 mm and 0.06 deg noise per axis. ``--noise-free`` turns every noise and bias off.
 
+Real-data variants (all off by default: the default recording keeps its bytes; see :mod:`.vibration`)
+    ``--imu-profile real``: ADIS16448-like turn-on biases, 0.1-0.3 m/s^2 and 0.01-0.03 rad/s per axis.
+    ``--vibration A`` (m/s^2): four rotors at 80-200 Hz (``--vibration-hz``) and their second harmonics,
+    not anti-aliased (at 100-400 Hz they fold into the estimator's band); motors off on the ground unless
+    ``--vibration-idle``. ``--imu-jitter S``: Gaussian IMU stamp jitter. ``--scenario line`` (constant
+    velocity) and ``spin`` (pure rotation in place) join ``hover``; ``--parked N`` keeps the last N drones
+    on the ground; ``--separation D`` puts the flight centres D m apart (40: tags below a pixel).
+    Rendering: ``--brightness`` gain, ``--tag-hue`` shift (+ orange, - magenta), ``--specular`` white
+    highlight on the tags, ``--image-noise`` DN, ``--focal`` (with ``--distortion equidistant``: fisheye).
+    ``--topic-style mavros``: ``/<agent>/mavros/imu/data_raw``, ``/<agent>/camera/color/...``,
+    ``/vrpn_client_node/<agent>/pose``. benchmarks/bench_robustness.py runs the pipeline on each.
+
 Clocks
     True time 0 is UNIX 1 700 000 000 s. Agent i's IMU stamps true time + ``--clock-offsets[i]``
     (rig ``clock: per-agent`` when any is non-zero); its camera stamps true time + offset -

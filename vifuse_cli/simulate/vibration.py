@@ -13,8 +13,9 @@ Propeller vibration (``--vibration A`` m/s^2)
     drone (or ``--vibration-hz``) and ``d_k`` uniform in +-3 %. Each rotor shakes the IMU mount along
     its own random direction (mostly vertical) at its fundamental and second harmonic (half the
     amplitude), with random phases: ``sum_k e_k (cos(phi_k) + 0.5 cos(2 phi_k + psi_k))``, the phase
-    ``phi_k(t) = 2 pi int f_k dt``. The accelerometer sum is scaled so each axis' RMS over the flight is
-    ``A / sqrt(2)`` (that of a sinusoid of amplitude A) when the motors run at full envelope; the gyro
+    ``phi_k(t) = 2 pi int f_k dt``. The accelerometer sum is scaled so its RMS per axis (averaged over the
+    axes, rotors taken as incoherent) is ``A / sqrt(2)``, that of a sinusoid of amplitude A, when the motors
+    run at full envelope; the gyro
     sees the same signals with ``GYRO_PER_ACCEL`` rad/s per m/s^2 along independent directions. The
     signal is evaluated at the sample times with no anti-aliasing filter, so at 100-400 Hz rates
     the harmonics fold down into the band the estimator uses (as with an unfiltered MEMS IMU). The
