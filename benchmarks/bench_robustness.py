@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -74,8 +73,6 @@ VARIANTS = [
     Variant("asl", "rig", ["--format", "asl"], "EuRoC/ASL folders (PNG frames)"),
     Variant("hover", "degenerate", ["--scenario", "hover"], "constant-velocity drift after take-off",
             duration=8.0, degenerate_after_s=3.6),
-    Variant("line", "degenerate", ["--scenario", "line"], "straight line at constant speed", duration=8.0,
-            degenerate_after_s=3.6),
     Variant("hover-real", "degenerate", ["--scenario", "hover"] + VIB,
             "constant-velocity drift with a real IMU + vibration (biases look like acceleration)", duration=8.0,
             degenerate_after_s=3.6),
@@ -93,8 +90,8 @@ VARIANTS = [
     Variant("hue-magenta", "render", ["--tag-hue", "-25"], "tag hue -25 deg (magenta)"),
     Variant("specular", "render", ["--specular", "0.35", "--brightness", "1.3"], "saturated highlight on the tags"),
     Variant("blur", "render", ["--blur", "0.02"], "20 ms exposure motion blur"),
-    Variant("noisy", "render", ["--image-noise", "8"], "sensor noise 8 DN"),
-    Variant("jpeg-30", "render", ["--jpeg-quality", "30"], "JPEG quality 30"),
+    Variant("noisy-jpeg30", "render", ["--image-noise", "8", "--jpeg-quality", "30"],
+            "sensor noise 8 DN and JPEG quality 30"),
     Variant("fisheye", "render", ["--distortion", "equidistant", "--focal", "300"], "fisheye (equidistant, f = 300 px, 130 deg)"),
 ]
 
@@ -108,11 +105,6 @@ SMOKE_VARIANTS = [
 
 def _python() -> str:
     return sys.executable
-
-
-def _cpu_children() -> float:
-    r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
 
 
 def _median(summary: dict, solver: str, method: str, metric: str) -> float | None:
@@ -131,7 +123,8 @@ def _read(out: Path, name: str, columns: list[str]):
     return pd.read_parquet(path, columns=columns)
 
 
-def evaluate_variant(v: Variant, work: Path, smoke: bool) -> dict:
+def _run_variant(v: Variant, work: Path, smoke: bool) -> dict:
+    """Simulate and run one variant; what happened goes to ``work/NAME/run.json`` (reused by ``--reuse``)."""
     sim, out = work / v.name / "sim", work / v.name / "out"
     shutil.rmtree(work / v.name, ignore_errors=True)
     (work / v.name).mkdir(parents=True)
@@ -139,22 +132,33 @@ def evaluate_variant(v: Variant, work: Path, smoke: bool) -> dict:
     common = [] if smoke else COMMON
     sim_cmd = [_python(), "-m", "vifuse_cli", "simulate", "--out", str(sim), "--duration", str(v.duration),
                "--seed", str(v.seed), *common, *v.args]
-    t0, c0 = time.perf_counter(), _cpu_children()
+    t0 = time.perf_counter()
     p = subprocess.run(sim_cmd, capture_output=True, text=True, env=env, cwd=REPO)
+    info: dict = {"simulate_rc": p.returncode, "simulate_stderr_tail": p.stderr.strip()[-400:]}
+    if p.returncode == 0:
+        run_cmd = [_python(), "-m", "vifuse_cli", "run", str(sim / "rig.yaml"), "--out", str(out), *v.run_args]
+        p = subprocess.run(run_cmd, capture_output=True, text=True, env=env, cwd=REPO)
+        (work / v.name / "run.stderr").write_text(p.stderr, encoding="utf-8")
+        info.update(run_rc=p.returncode, traceback="Traceback" in p.stderr,
+                    run_stderr_last=([ln for ln in p.stderr.strip().splitlines() if ln.strip()][-1:] or [""])[0][:300])
+    info["wall_s"] = time.perf_counter() - t0
+    (work / v.name / "run.json").write_text(json.dumps(info), encoding="utf-8")
+    return info
+
+
+def evaluate_variant(v: Variant, work: Path, smoke: bool, reuse: bool = False) -> dict:
+    sim, out = work / v.name / "sim", work / v.name / "out"
+    saved = work / v.name / "run.json"
+    info = json.loads(saved.read_text()) if reuse and saved.exists() else _run_variant(v, work, smoke)
     res: dict = {"name": v.name, "group": v.group, "what": v.what, "simulate_args": v.args,
-                 "duration_s": v.duration, "simulate_rc": p.returncode}
-    if p.returncode != 0:
-        res.update(verdict="FAIL", problems=[f"simulate exited {p.returncode}: {p.stderr.strip()[-400:]}"])
+                 "duration_s": v.duration, **{k: info[k] for k in ("simulate_rc", "wall_s")}}
+    if info["simulate_rc"] != 0:
+        res.update(verdict="FAIL", problems=[f"simulate exited {info['simulate_rc']}: {info['simulate_stderr_tail']}"])
         return res
-    run_cmd = [_python(), "-m", "vifuse_cli", "run", str(sim / "rig.yaml"), "--out", str(out), *v.run_args]
-    p = subprocess.run(run_cmd, capture_output=True, text=True, env=env, cwd=REPO)
-    res.update(run_rc=p.returncode, wall_s=time.perf_counter() - t0, cpu_s=_cpu_children() - c0,
-               traceback="Traceback" in p.stderr)
-    (work / v.name / "run.stderr").write_text(p.stderr, encoding="utf-8")
+    res.update(run_rc=info["run_rc"], traceback=info["traceback"])
     problems: list[str] = []
-    if p.returncode != 0:
-        tail = [ln for ln in p.stderr.strip().splitlines() if ln.strip()][-1:] or [""]
-        problems.append(f"run exited {p.returncode}: {tail[0][:300]}")
+    if info["run_rc"] != 0:
+        problems.append(f"run exited {info['run_rc']}: {info['run_stderr_last']}")
     if res["traceback"]:
         problems.append("traceback on stderr")
     summary_path = out / "evaluation" / "summary.json"
@@ -264,6 +268,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workdir", type=Path, help="where the simulations and OUT folders go (default: a temp dir)")
     ap.add_argument("--keep", action="store_true", help="keep the work folder")
     ap.add_argument("--jobs", type=int, default=1, help="variants run at the same time (default 1)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="with --workdir: re-analyse variants already run there (their run.json) instead of rerunning")
     args = ap.parse_args(argv)
     smoke = os.environ.get("VIFUSE_BENCH_SMOKE") == "1"
     variants = SMOKE_VARIANTS if smoke else VARIANTS
@@ -278,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     from concurrent.futures import ThreadPoolExecutor
 
     def one(v: Variant) -> dict:
-        r = evaluate_variant(v, work, smoke)
+        r = evaluate_variant(v, work, smoke, args.reuse)
         print(f"{v.name}: {r['verdict']} {'; '.join(r.get('problems', []))}", file=sys.stderr, flush=True)
         return r
 

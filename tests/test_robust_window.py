@@ -203,3 +203,20 @@ def test_excitation_a_constant_bias_explains_is_not_excitation():
     # and a real flight keeps its windows
     agent, cam = _agent_and_landmarks("loops", seed=34, accel_error=(0.2, -0.1, 0.0))
     assert _late_single_status(agent, cam) == ["ok"] * 2
+
+
+def test_accelerometer_in_g_is_a_dataset_error(tmp_path):
+    import pyarrow as pa
+
+    from vifuse_cli.errors import DatasetError
+    from vifuse_cli.window.build import _imu_arrays
+
+    n = 400
+    t = np.arange(n, dtype=np.int64) * 5_000_000
+    cols = {"agent": ["alpha"] * n, "t_ns": t, "gx": np.zeros(n), "gy": np.zeros(n), "gz": np.zeros(n),
+            "ax": np.zeros(n), "ay": np.zeros(n), "az": np.ones(n)}
+    with pytest.raises(DatasetError, match=r"alpha: median \|accelerometer\| is 1 m/s\^2.*in g instead of m/s\^2"):
+        _imu_arrays(pa.table(cols), "alpha", tmp_path / "imu.parquet", G)
+    cols["az"] = np.full(n, G)
+    t_out, _, _ = _imu_arrays(pa.table(cols), "alpha", tmp_path / "imu.parquet", G)
+    assert len(t_out) == n

@@ -69,7 +69,7 @@ def _check_options(length: float, stride: float, mode: str, sync_tolerance: floa
     parse_bias_option(accel_bias, "--accel-bias")
 
 
-def _imu_arrays(table, agent: str, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _imu_arrays(table, agent: str, path: Path, gravity: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     sub = table.filter(pc.equal(table.column("agent"), agent))
     t = sub.column("t_ns").to_numpy()
     gyro = np.stack([sub.column(c).to_numpy() for c in ("gx", "gy", "gz")], axis=1)
@@ -86,7 +86,19 @@ def _imu_arrays(table, agent: str, path: Path) -> tuple[np.ndarray, np.ndarray, 
         raise DatasetError(f"{path}: agent {agent}: IMU sample at t_ns={t[k]} is not finite")
     if len(t) < 10:
         raise DatasetError(f"{path}: agent {agent}: only {len(t)} IMU samples")
+    _check_units(path, agent, accel, gravity)
     return t.astype(np.int64), gyro, accel
+
+
+def _check_units(path: Path, agent: str, accel: np.ndarray, gravity: float | None) -> None:
+    """A flying or resting IMU reads a specific force of about g most of the time (hover: exactly g)."""
+    if gravity is None:
+        return
+    median = float(np.median(np.linalg.norm(accel, axis=1)))
+    if not 0.5 * gravity <= median <= 2.0 * gravity:
+        hint = " (is the accelerometer in g instead of m/s^2?)" if abs(median - 1.0) < 0.3 else ""
+        raise DatasetError(f"{path}: agent {agent}: median |accelerometer| is {median:.3g} m/s^2, expected about "
+                           f"g = {gravity:g} m/s^2{hint}")
 
 
 def _noise(agent: AgentConfig) -> ImuNoiseParams:
@@ -253,7 +265,7 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         raise DatasetError(f"{imu_path}: coop windows need IMU data of two agents; found {', '.join(names) or 'none'}")
     if not names:
         raise DatasetError(f"{imu_path}: no IMU samples of any rig agent ({', '.join(rig.agent_names)})")
-    imu = {a: _imu_arrays(imu_table, a, imu_path) for a in names}
+    imu = {a: _imu_arrays(imu_table, a, imu_path, rig.gravity) for a in names}
     del imu_table
     # biases from each agent's static segment
     biases: dict[str, BiasChoice] = {}
