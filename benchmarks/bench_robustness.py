@@ -11,8 +11,10 @@ For each variant: ``vifuse simulate`` a short flight with the variant's options,
 - accuracy against mocap from ``OUT/evaluation/summary.json``: coop ``ml`` median scale error and
   rotation error, single ``ml`` median speed error and distance error.
 
-Writes benchmarks/results/robustness.{json,md}; ``VIFUSE_BENCH_SMOKE=1``: two variants, 3 s, no frames
-(bearings from the simulator), seconds, written to robustness_smoke.{json,md}.
+Writes benchmarks/results/robustness.{json,md}; ``VIFUSE_BENCH_SMOKE=1``: one variant (real IMU +
+vibration), 4 s, no frames (bearings from the simulator), ~20 s of CPU, written to robustness_smoke.{json,md}.
+``pytest -m benchmark benchmarks/bench_robustness.py`` asserts that no variant crashed (exit code 0, no
+traceback); the accuracy and degenerate-window verdicts are in the tables.
 
     python benchmarks/bench_robustness.py [--jobs 2] [--only NAME,NAME] [--workdir DIR] [--keep]
 """
@@ -32,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "benchmarks" / "results"
@@ -96,8 +99,6 @@ VARIANTS = [
 ]
 
 SMOKE_VARIANTS = [
-    Variant("baseline", "reference", ["--no-frames", "--bearings", "--landmarks", "4"], "no frames, simulator bearings",
-            duration=4.0),
     Variant("real-vib-200", "imu", VIB + ["--no-frames", "--bearings", "--landmarks", "4"],
             "real IMU + vibration, simulator bearings", duration=4.0),
 ]
@@ -231,8 +232,8 @@ def markdown(results: list[dict], smoke: bool, load: str) -> str:
         "",
         f"Command: `{COMMAND}`" + (" (smoke: `VIFUSE_BENCH_SMOKE=1`)" if smoke else ""),
         "",
-        "Each variant: `vifuse simulate` (seed 1, options below, plus "
-        f"`{' '.join(COMMON) if not smoke else ''}`), then `vifuse run RIG --out OUT` with the defaults "
+        "Each variant: `vifuse simulate` (seed 1, 6 s flights, degenerate ones 8 s; the options below"
+        + (f", plus `{' '.join(COMMON)}`" if not smoke else "") + "), then `vifuse run RIG --out OUT` with the defaults "
         "(3 s windows, 1 s stride). Errors are medians over the windows from `OUT/evaluation/summary.json` "
         "(coop `ml`: scale %, rotation deg; single `ml`: speed %, distance %). `gyro bias err` is the largest "
         "per-axis error of the gyro bias the window stage subtracted (rad/s, over both drones). "
@@ -262,6 +263,43 @@ def markdown(results: list[dict], smoke: bool, load: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+@pytest.mark.benchmark
+def test_bench_robustness(tmp_path):
+    results = run_all(work=tmp_path)
+    crashed = [r["name"] for r in results if r.get("run_rc", r["simulate_rc"]) != 0 or r.get("traceback")]
+    assert not crashed, f"variants that crashed: {crashed}"
+
+
+def run_all(work: Path, only: str | None = None, jobs: int = 1, reuse: bool = False) -> list[dict]:
+    """Run (or re-analyse) the variants, write the results files, return the per-variant results."""
+    smoke = os.environ.get("VIFUSE_BENCH_SMOKE") == "1"
+    variants = SMOKE_VARIANTS if smoke else VARIANTS
+    if only:
+        names = set(only.split(","))
+        unknown = names - {v.name for v in variants}
+        if unknown:
+            raise SystemExit(f"unknown variants: {', '.join(sorted(unknown))}")
+        variants = [v for v in variants if v.name in names]
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(v: Variant) -> dict:
+        r = evaluate_variant(v, work, smoke, reuse)
+        print(f"{v.name}: {r['verdict']} {'; '.join(r.get('problems', []))}", file=sys.stderr, flush=True)
+        return r
+
+    with ThreadPoolExecutor(max(1, jobs)) as pool:  # each variant is two subprocesses
+        results = list(pool.map(one, variants))
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    stem = "robustness_smoke" if smoke else "robustness"
+    if only and not smoke:
+        stem += "_partial"
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / f"{stem}.json").write_text(json.dumps({"command": COMMAND, "smoke": smoke, "load": load,
+                                                       "variants": results}, indent=2) + "\n", encoding="utf-8")
+    (RESULTS / f"{stem}.md").write_text(markdown(results, smoke, load), encoding="utf-8")
+    return results
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", help="comma-separated variant names (default: all)")
@@ -271,37 +309,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reuse", action="store_true",
                     help="with --workdir: re-analyse variants already run there (their run.json) instead of rerunning")
     args = ap.parse_args(argv)
-    smoke = os.environ.get("VIFUSE_BENCH_SMOKE") == "1"
-    variants = SMOKE_VARIANTS if smoke else VARIANTS
-    if args.only:
-        names = set(args.only.split(","))
-        unknown = names - {v.name for v in variants}
-        if unknown:
-            ap.error(f"unknown variants: {', '.join(sorted(unknown))}")
-        variants = [v for v in variants if v.name in names]
     work = args.workdir or Path(tempfile.mkdtemp(prefix="vifuse-robust-"))
     work.mkdir(parents=True, exist_ok=True)
-    from concurrent.futures import ThreadPoolExecutor
-
-    def one(v: Variant) -> dict:
-        r = evaluate_variant(v, work, smoke, args.reuse)
-        print(f"{v.name}: {r['verdict']} {'; '.join(r.get('problems', []))}", file=sys.stderr, flush=True)
-        return r
-
     try:
-        with ThreadPoolExecutor(max(1, args.jobs)) as pool:  # each variant is two subprocesses
-            results = list(pool.map(one, variants))
+        results = run_all(work, args.only, args.jobs, args.reuse)
     finally:
         if not args.keep and args.workdir is None:
             shutil.rmtree(work, ignore_errors=True)
-    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
-    stem = "robustness_smoke" if smoke else "robustness"
-    if args.only and not smoke:
-        stem += "_partial"
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{stem}.json").write_text(json.dumps({"command": COMMAND, "smoke": smoke, "load": load,
-                                                       "variants": results}, indent=2) + "\n", encoding="utf-8")
-    (RESULTS / f"{stem}.md").write_text(markdown(results, smoke, load), encoding="utf-8")
     return 0 if all(r["verdict"] == "pass" for r in results) else 1
 
 
