@@ -220,3 +220,23 @@ def test_accelerometer_in_g_is_a_dataset_error(tmp_path):
     cols["az"] = np.full(n, G)
     t_out, _, _ = _imu_arrays(pa.table(cols), "alpha", tmp_path / "imu.parquet", G)
     assert len(t_out) == n
+
+
+def test_gyro_bias_from_mocap_without_static_segment():
+    from vifuse_cli.simulate.sensors import mocap_offset, mocap_poses
+    from vifuse_cli.window.bias import gyro_bias_from_mocap
+
+    rng = np.random.default_rng(41)
+    flight = random_flight(rng, duration=7.0, t_static=0.0)
+    name = flight.names[0]
+    t = np.arange(0.0, 7.0, 1 / 200.0)
+    st = flight.state(t)[name]
+    bg = np.array([0.021, -0.017, 0.028])
+    gyro = st.omega_b + bg + rng.normal(0, GYRO_ND * np.sqrt(200.0), (len(t), 3))
+    mt = np.arange(0.0, 7.0, 1 / 120.0)
+    t_b_m = mocap_offset(rng)
+    mocap = mocap_poses(flight.state(mt)[name], np.round(mt * 1e9).astype(np.int64), t_b_m, rng)
+    bias, used, spread = gyro_bias_from_mocap(np.round(t * 1e9).astype(np.int64), gyro, mocap.t_ns,
+                                              mocap.quaternion_xyzw, t_b_m[:3, :3])
+    assert used >= 12 and np.all(spread < 0.01)
+    np.testing.assert_allclose(bias, bg, atol=2e-3)  # 1e-3 rad mocap noise over 0.5 s intervals

@@ -171,7 +171,8 @@ def window(
     stride: Annotated[float, typer.Option(help="Stride between window starts in seconds.")] = 1.0,
     mode: Annotated[str, typer.Option(help="coop (ordered agent pairs) or single (per agent).")] = "coop",
     sync_tolerance: Annotated[float, typer.Option(help="Max time difference (s) to pair the two cameras.")] = 0.005,
-    gyro_bias: Annotated[str, typer.Option(help="static, zero or x,y,z in rad/s.")] = "static",
+    gyro_bias: Annotated[str, typer.Option(help="static, zero, mocap (fit of the integrated gyro to the motion-capture "
+                                                "rotations: flights without a static segment) or x,y,z in rad/s.")] = "static",
     at: Annotated[str, typer.Option(help="Reference time: end or start of the window.")] = "end",
     accel_bias: Annotated[str, typer.Option(help="static (component along gravity from the static segment), "
                                                  "single (coop: each drone's full bias from its own landmark "

@@ -204,13 +204,15 @@ def parse_bias_option(value: str, option: str) -> tuple[str, Array | None]:
         return v, None
     if v == "single" and option == "--accel-bias":
         return v, None
+    if v == "mocap" and option == "--gyro-bias":
+        return v, None
     parts = [p for p in v.replace(" ", "").split(",") if p]
     try:
         vec = np.array([float(p) for p in parts])
     except ValueError:
         vec = np.zeros(0)
     if vec.shape != (3,) or not np.all(np.isfinite(vec)):
-        extra = ", single" if option == "--accel-bias" else ""
+        extra = ", single" if option == "--accel-bias" else ", mocap"
         raise UsageError(f"{option} {value!r}: expected static, zero{extra} or three comma-separated numbers x,y,z")
     return "given", vec
 
@@ -219,6 +221,8 @@ def choose_bias(gyro_option: str, accel_option: str, segment: StaticSegment | No
                 gravity: float) -> BiasChoice:
     """Resolve ``--gyro-bias`` / ``--accel-bias`` for one agent given its static segment (or None)."""
     gkind, gvec = parse_bias_option(gyro_option, "--gyro-bias")
+    if gkind == "mocap":  # decided later (build.py, after the clocks); static until then
+        gkind = "static"
     akind, avec = parse_bias_option(accel_option, "--accel-bias")
     where = (f"static segment {segment.duration_s:.2f} s ({segment.n_samples} samples, gyro std "
              f"{segment.gyro_std:.4f} < {segment.gyro_threshold:.4f} rad/s, accel std "
@@ -227,7 +231,8 @@ def choose_bias(gyro_option: str, accel_option: str, segment: StaticSegment | No
         where += "; vibrating (motors idling?): still by the low-passed signals, vibration averages out"
     elif segment is not None and segment.kind == "short":
         where += "; shorter than 1 s (no longer still run): a less precise bias"
-    none = "no static segment found (no still run of >= 1 s): bias assumed zero"
+    none = ("no static segment found (no still run of >= 1 s, nor of >= 0.3 s at the start or end): bias assumed "
+            "zero (with motion capture: --gyro-bias mocap)")
     if gkind == "given":
         gb, gsrc, grs = gvec, "given", "--gyro-bias given on the command line"
     elif gkind == "zero":
@@ -268,3 +273,53 @@ def accel_bias_from_single(start_bias: ArrayLike, estimates: ArrayLike, windows:
     total = np.asarray(start_bias, dtype=float).reshape(3) + med
     return total, (f"median of {len(est)} single-agent ml estimates over {windows} windows (landmarks; "
                    f"robust spread {np.array2string(spread, precision=3)} m/s^2) added to the static one")
+
+
+def gyro_bias_from_mocap(imu_t_ns: ArrayLike, gyro: ArrayLike, mocap_t_ns: ArrayLike, quat_w_m_xyzw: ArrayLike,
+                         rot_b_m: ArrayLike, interval_s: float = 0.5, iterations: int = 6) -> tuple[Array, int, Array]:
+    """``--gyro-bias mocap``: the gyro bias that makes the integrated gyro agree with the mocap rotations.
+
+    Over intervals ``[t_a, t_b]`` of about ``interval_s`` (consecutive, non-overlapping mocap samples, inside
+    the IMU span; times on one clock), the body rotation from the mocap is
+    ``dR_m = R_W_B(t_a)^T R_W_B(t_b)`` with ``R_W_B = R_W_M R_B_M^T``, and the gyro's is ``dR_g(b)``
+    (exact per-sample exponentials, :func:`vifuse_cli.imu.preintegration.integrate_flight`, bias ``b``
+    subtracted). Fixed point: ``b <- b - median_i Log(dR_g(b)^T dR_m) / (t_b - t_a)`` (per axis; the
+    median ignores mocap glitches). Mocap orientation noise of 1e-3 rad gives ~3e-3 rad/s per interval.
+    Pure; returns (bias (3,) rad/s, intervals used, robust per-axis spread of the last residuals).
+    """
+    from vifuse_cli.geometry import quat_to_matrix, so3_log
+    from vifuse_cli.imu.preintegration import integrate_flight
+
+    t = np.asarray(imu_t_ns, dtype=np.int64)
+    w = np.asarray(gyro, dtype=float)
+    mt = np.asarray(mocap_t_ns, dtype=np.int64)
+    order = np.argsort(mt, kind="stable")
+    mt = mt[order]
+    r_w_b = quat_to_matrix(np.asarray(quat_w_m_xyzw, dtype=float)[order]).reshape(-1, 3, 3) @ np.asarray(rot_b_m).T
+    inside = (mt >= t[0]) & (mt <= t[-1])
+    mt, r_w_b = mt[inside], r_w_b[inside]
+    if len(mt) < 2:
+        return np.zeros(3), 0, np.full(3, np.nan)
+    step = max(1, int(round(interval_s / (float(np.median(np.diff(mt))) * NS))))
+    ia = np.arange(0, len(mt) - step, step)
+    ib = ia + step
+    if len(ia) == 0:
+        return np.zeros(3), 0, np.full(3, np.nan)
+    dr_m = np.einsum("nji,njk->nik", r_w_b[ia], r_w_b[ib])
+    dt = (mt[ib] - mt[ia]) * NS
+    bias = np.zeros(3)
+    rates = np.zeros((len(ia), 3))
+    zeros = np.zeros_like(w)
+    for _ in range(iterations):
+        flight = integrate_flight(t, w, zeros, bias, None)
+        q_a, *_ = flight.evaluate(mt[ia])
+        q_b, *_ = flight.evaluate(mt[ib])
+        dr_g = np.einsum("nji,njk->nik", quat_to_matrix(q_a).reshape(-1, 3, 3), quat_to_matrix(q_b).reshape(-1, 3, 3))
+        residual = so3_log(np.einsum("nji,njk->nik", dr_g, dr_m))
+        rates = residual / dt[:, None]
+        update = np.median(rates, axis=0)
+        bias = bias - update
+        if np.abs(update).max() < 1e-7:
+            break
+    spread = 1.4826 * np.median(np.abs(rates - np.median(rates, axis=0)), axis=0)
+    return bias, int(len(ia)), spread

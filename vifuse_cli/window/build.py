@@ -219,6 +219,33 @@ def _single_accel_bias(agent: str, flight_agent: AgentImu, cam: BearingSeries, s
     return replace(start, accel_bias=tuple(float(x) for x in total), accel_source="single", accel_reason=reason)
 
 
+def _mocap_gyro_biases(dataset: Path, rig: Rig, imu: dict, offsets: dict[str, int],
+                       biases: dict[str, BiasChoice]) -> dict[str, BiasChoice]:
+    """``--gyro-bias mocap``: each agent's gyro bias from its mocap rotations (bias.gyro_bias_from_mocap)."""
+    from vifuse_cli.window.bias import gyro_bias_from_mocap
+
+    try:
+        mocap = read_table(dataset, "mocap")
+    except DatasetError as exc:
+        raise DatasetError(f"--gyro-bias mocap needs the mocap table: {exc}") from exc
+    out = dict(biases)
+    for agent, (t, gyro, _) in imu.items():
+        sub = mocap.filter(pc.equal(mocap.column("agent"), agent))
+        cfg = rig.agent(agent).mocap
+        if sub.num_rows < 10 or cfg is None:
+            raise DatasetError(f"{table_path(dataset, 'mocap')}: --gyro-bias mocap needs mocap poses of agent "
+                               f"{agent} (found {sub.num_rows})")
+        q = np.stack([sub.column(c).to_numpy() for c in ("qx", "qy", "qz", "qw")], axis=1)
+        bias, used, spread = gyro_bias_from_mocap(t + np.int64(offsets[agent]), gyro, sub.column("t_ns").to_numpy(),
+                                                  q, np.asarray(cfg.T_B_M)[:3, :3])
+        if used < 3:
+            raise DatasetError(f"agent {agent}: --gyro-bias mocap: IMU and mocap overlap for only {used} intervals")
+        out[agent] = replace(biases[agent], gyro_bias=tuple(float(x) for x in bias), gyro_source="mocap",
+                             gyro_reason=f"fit of the integrated gyro to the mocap rotations over {used} intervals "
+                                         f"of 0.5 s (robust spread {np.array2string(spread, precision=4)} rad/s)")
+    return out
+
+
 def _pairs(names: list[str], cams: dict[tuple[str, str], BearingSeries]) -> list[tuple[str, str]]:
     pairs = []
     for i, a in enumerate(names):
@@ -276,9 +303,12 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         seg = detect_static_segment(t, g, f, rig.gravity, n.gyroscope_noise_density, n.accelerometer_noise_density)
         biases[a] = choose_bias(gyro_bias, "static" if single_accel else accel_bias, seg, rig.gravity)
         if biases[a].gyro_source == "zero" and seg is None and gyro_bias.strip().lower() == "static":
-            log.warning("agent %s: no static segment found; gyro bias assumed zero", a)
+            log.warning("agent %s: no static segment found; gyro bias assumed zero (with motion capture: "
+                        "--gyro-bias mocap)", a)
     clocks = _clock_offsets(dataset, rig, imu, biases)
     offsets = {a: (clocks[a].offset_ns if clocks[a] is not None else 0) for a in names}
+    if gyro_bias.strip().lower() == "mocap":
+        biases = _mocap_gyro_biases(dataset, rig, imu, offsets, biases)
     agents: dict[str, AgentImu] = {}
     for a in names:
         t, g, f = imu[a]
