@@ -59,6 +59,7 @@ class Variant:
     degenerate_single_agents: list[str] = field(default_factory=list)  # their single windows are degenerate
     seed: int = 1
     run_args: list[str] = field(default_factory=list)
+    window_config: dict = field(default_factory=dict)  # [window] keys of a pipeline.toml passed with --config
 
 
 VARIANTS = [
@@ -70,6 +71,8 @@ VARIANTS = [
     Variant("vib-idle", "imu", VIB + ["--vibration-idle", "0.5"], "motors idling on the ground (static segment shakes)"),
     Variant("jitter-3ms", "imu", REAL + ["--imu-jitter", "0.003"], "IMU stamps +-3 ms jitter (out of order)"),
     Variant("no-static", "imu", REAL + ["--static", "0"], "real biases, no static segment before take-off"),
+    Variant("no-static-mocap", "imu", REAL + ["--static", "0"], "no static segment, `--gyro-bias mocap` (pipeline.toml)",
+            window_config={"gyro_bias": "mocap"}),
     Variant("clock-offsets", "imu", VIB + ["--clock-offsets", "0.0373,-0.0129"],
             "per-agent clocks (+37.3 / -12.9 ms) with real IMU + vibration"),
     Variant("mavros-topics", "rig", ["--topic-style", "mavros"], "other topic names (mavros / RealSense / VRPN)"),
@@ -137,7 +140,13 @@ def _run_variant(v: Variant, work: Path, smoke: bool) -> dict:
     p = subprocess.run(sim_cmd, capture_output=True, text=True, env=env, cwd=REPO)
     info: dict = {"simulate_rc": p.returncode, "simulate_stderr_tail": p.stderr.strip()[-400:]}
     if p.returncode == 0:
-        run_cmd = [_python(), "-m", "vifuse_cli", "run", str(sim / "rig.yaml"), "--out", str(out), *v.run_args]
+        extra = list(v.run_args)
+        if v.window_config:
+            toml = work / v.name / "pipeline.toml"
+            toml.write_text("[window]\n" + "".join(f'{k} = "{val}"\n' for k, val in v.window_config.items()),
+                            encoding="utf-8")
+            extra += ["--config", str(toml)]
+        run_cmd = [_python(), "-m", "vifuse_cli", "run", str(sim / "rig.yaml"), "--out", str(out), *extra]
         p = subprocess.run(run_cmd, capture_output=True, text=True, env=env, cwd=REPO)
         (work / v.name / "run.stderr").write_text(p.stderr, encoding="utf-8")
         info.update(run_rc=p.returncode, traceback="Traceback" in p.stderr,
@@ -153,6 +162,8 @@ def evaluate_variant(v: Variant, work: Path, smoke: bool, reuse: bool = False) -
     info = json.loads(saved.read_text()) if reuse and saved.exists() else _run_variant(v, work, smoke)
     res: dict = {"name": v.name, "group": v.group, "what": v.what, "simulate_args": v.args,
                  "duration_s": v.duration, **{k: info[k] for k in ("simulate_rc", "wall_s")}}
+    if v.window_config:
+        res["config_note"] = " + run `[window] " + ", ".join(f"{k} = {val}" for k, val in v.window_config.items()) + "`"
     if info["simulate_rc"] != 0:
         res.update(verdict="FAIL", problems=[f"simulate exited {info['simulate_rc']}: {info['simulate_stderr_tail']}"])
         return res
@@ -251,7 +262,8 @@ def markdown(results: list[dict], smoke: bool, load: str) -> str:
 
         gbe = max(r.get("gyro_bias_error", {}).values(), default=None)
         lines.append(
-            f"| {r['name']} | `{' '.join(r['simulate_args']) or '(default)'}` | {r.get('run_rc', r['simulate_rc'])} "
+            f"| {r['name']} | `{' '.join(r['simulate_args']) or '(default)'}`{r.get('config_note', '')} "
+            f"| {r.get('run_rc', r['simulate_rc'])} "
             f"| {_fmt(r.get('coop_ml_scale_pct'))} | {_fmt(r.get('coop_ml_rotation_deg'), 3)} "
             f"| {_fmt(r.get('single_ml_speed_pct'))} | {_fmt(r.get('single_ml_distance_pct'))} | {_fmt(gbe, 4)} "
             f"| {counts('coop')} | {counts('single')} | {r['verdict']} |")
