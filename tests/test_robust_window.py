@@ -240,3 +240,20 @@ def test_gyro_bias_from_mocap_without_static_segment():
                                               mocap.quaternion_xyzw, t_b_m[:3, :3])
     assert used >= 12 and np.all(spread < 0.01)
     np.testing.assert_allclose(bias, bg, atol=2e-3)  # 1e-3 rad mocap noise over 0.5 s intervals
+
+
+def test_coop_excitation_constant_biases_explain_is_not_excitation():
+    # two drones on straight lines at constant speed; 0.08 m/s^2 of uncorrected horizontal bias each
+    # (what is left after a real IMU's bias estimate) must not pass for relative acceleration
+    from vifuse_cli.window.assemble import BearingSeries, iter_coop_windows, window_starts
+
+    a1, _ = _agent_and_landmarks("line", seed=51, accel_error=(0.08, 0.0, 0.0))
+    a2, _ = _agent_and_landmarks("line", seed=52, accel_error=(0.0, -0.08, 0.0))
+    n = 120
+    view = BearingSeries(np.round(np.linspace(4.0, 8.9, n) * 1e9).astype(np.int64),
+                         np.tile([1.0, 0.0, 0.0], (n, 1)) + np.linspace(0, 0.05, n)[:, None] * [0, 1, 0],
+                         np.full(n, 1e-3))
+    starts = window_starts(int(4e9), int(9e9) - 1, int(3e9), int(1e9))
+    wins = list(iter_coop_windows(a1, a2, view, view, starts, int(3e9), "end", G, int(5e6)))
+    assert [w.window.status for w in wins] == ["no_excitation"] * 2
+    assert all("not explainable by constant accelerometer biases" in w.diagnostics["status_detail"] for w in wins)

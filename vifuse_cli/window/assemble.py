@@ -30,7 +30,8 @@ Diagnostics (the facts that say whether a window can be trusted; column names of
 The acceleration diagnostics are low-passed (a 0.2 s triangle, :func:`kinematic_acceleration_n0`):
 propeller vibration of metres per second squared is not excitation. Single agent: the part of the
 acceleration a constant accelerometer bias in B explains does not count either
-(:func:`bias_robust_excitation`; the single-agent methods estimate that bias).
+(:func:`bias_robust_excitation`; the single-agent methods estimate that bias); coop: the relative
+acceleration bound is also taken on what constant biases of the two agents cannot explain.
 
 Status (first that applies, with the number behind it in ``status_detail`` / ``status_value``):
 ``no_imu``, ``gap_in_imu``, ``too_few_bearings``, ``no_excitation``, ``collinear`` (coop) or
@@ -219,6 +220,14 @@ def kinematic_acceleration_n0(agent: AgentImu, t_start_ns: int, t_end_ns: int, t
     return a + f.offset - gravity * up, up
 
 
+def bias_free_acceleration(agent: AgentImu, t_ns: NDArray[np.int64], acc_n0: Array) -> Array:
+    """``acc_n0`` minus ``Q(t) b`` with the least-squares constant ``b`` (what no accelerometer bias in B explains)."""
+    q, _, _, _ = agent.flight.evaluate(np.asarray(t_ns, dtype=np.int64))
+    rot = quat_to_matrix(q).reshape(-1, 3, 3)
+    b, *_ = np.linalg.lstsq(rot.reshape(-1, 3), acc_n0.reshape(-1), rcond=None)
+    return acc_n0 - np.einsum("nij,j->ni", rot, b)
+
+
 def bias_robust_excitation(agent: AgentImu, t_ns: NDArray[np.int64], acc_n0: Array) -> float:
     """Mean |acceleration| (m/s^2) that a constant accelerometer bias in B cannot explain.
 
@@ -228,11 +237,7 @@ def bias_robust_excitation(agent: AgentImu, t_ns: NDArray[np.int64], acc_n0: Arr
     a hovering drone whose uncorrected 0.2 m/s^2 horizontal bias looks like acceleration is still
     degenerate (Property 8 with an unknown bias).
     """
-    q, _, _, _ = agent.flight.evaluate(np.asarray(t_ns, dtype=np.int64))
-    rot = quat_to_matrix(q).reshape(-1, 3, 3)
-    b, *_ = np.linalg.lstsq(rot.reshape(-1, 3), acc_n0.reshape(-1), rcond=None)
-    rest = acc_n0 - np.einsum("nij,j->ni", rot, b)
-    return float(np.linalg.norm(rest, axis=1).mean())
+    return float(np.linalg.norm(bias_free_acceleration(agent, t_ns, acc_n0), axis=1).mean())
 
 
 def _level_components(acc: Array, up: Array) -> tuple[Array, Array]:
@@ -402,6 +407,10 @@ def coop_window(window_id: int, t_start_ns: int, t_end_ns: int, t_ref_ns: int, a
     diag["accel_2_mean"], diag["accel_2_min"] = _accel_stats(acc2)
     lower, upper, rmin = relative_acceleration_bounds(acc1, up1, acc2, up2)
     diag.update(rel_accel_mean_lower=lower, rel_accel_mean_upper=upper, rel_accel_min=rmin)
+    # the same bound on what constant accelerometer bias errors cannot explain (real IMUs: residual biases
+    # of a few 0.01 m/s^2 after the static or single-agent estimate make 0.1 m/s^2 of "excitation" doubtful)
+    _, upper_free, _ = relative_acceleration_bounds(bias_free_acceleration(agent1, td, acc1), up1,
+                                                    bias_free_acceleration(agent2, td, acc2), up2)
     # bearing spread in the window frames (Property 2)
     spread1 = bearing_spread_deg(_rotated(q1["rot_1"], cam1.bearings))
     spread2 = bearing_spread_deg(_rotated(quats["cam2"]["rot_2"], cam2.bearings)) if obs2 is not None else None
@@ -418,6 +427,11 @@ def coop_window(window_id: int, t_start_ns: int, t_end_ns: int, t_ref_ns: int, a
         diag.update(status="no_excitation", status_value=upper,
                     status_detail=f"mean relative acceleration <= {upper:.3f} m/s^2 < {th.min_excitation} "
                                   "(scale not observable, Property 1)")
+    elif upper_free < th.min_excitation:
+        diag.update(status="no_excitation", status_value=upper_free,
+                    status_detail=f"mean relative acceleration <= {upper:.3f} m/s^2, but <= {upper_free:.3f} < "
+                                  f"{th.min_excitation} m/s^2 of it is not explainable by constant accelerometer "
+                                  "biases (scale not observable, Property 1)")
     elif best_spread < limit:
         diag.update(status="collinear", status_value=best_spread,
                     status_detail=f"bearing spread {best_spread:.3f} deg < {limit:.3f} deg "
@@ -525,6 +539,7 @@ def with_status(win: CoopWindow | SingleWindow, diagnostics: dict) -> CoopWindow
 
 __all__ = [
     "AgentImu", "AssembledWindow", "BearingSeries", "Thresholds", "bearing_spread_deg", "coop_window",
-    "bias_robust_excitation", "iter_coop_windows", "iter_single_windows", "kinematic_acceleration_n0", "preintegrated_at",
+    "bias_free_acceleration", "bias_robust_excitation", "iter_coop_windows", "iter_single_windows",
+    "kinematic_acceleration_n0", "preintegrated_at",
     "preintegrated_many", "relative_acceleration_bounds", "single_window", "sync_pairs", "window_starts",
 ]
