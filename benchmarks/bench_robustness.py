@@ -187,6 +187,10 @@ def evaluate_variant(v: Variant, work: Path, smoke: bool, reuse: bool = False) -
     agents = (manifest.get("window") or {}).get("agents") or {}
     res["bias_source"] = {a: f"gyro {d['bias']['gyro_source']}, accel {d['bias']['accel_source']}"
                           for a, d in agents.items()}
+    coop_bias = _read(out, "windows", ["mode", "observer", "target", "bias_source_1", "bias_source_2"])
+    if coop_bias is not None and (coop_bias["mode"] == "coop").any():
+        row = coop_bias[coop_bias["mode"] == "coop"].iloc[0]
+        res["bias_source_coop"] = {row["observer"]: row["bias_source_1"], row["target"]: row["bias_source_2"]}
     sim_doc = json.loads((sim / "simulation.json").read_text())
     truth_bias = {a["name"]: a["initial_gyro_bias"] for a in sim_doc["agents"]}
     res["gyro_bias_error"] = {}
@@ -270,7 +274,8 @@ def markdown(results: list[dict], smoke: bool, load: str) -> str:
     lines += ["", "## Problems and reasons per variant", ""]
     for r in results:
         lines.append(f"- **{r['name']}** ({r['what']}): " + ("; ".join(r["problems"]) if r["problems"] else "no problem")
-                     + (f". Bias: {r['bias_source']}" if r.get("bias_source") else "")
+                     + (f". Bias (single windows): {r['bias_source']}" if r.get("bias_source") else "")
+                     + (f"; coop windows: {r['bias_source_coop']}" if r.get("bias_source_coop") else "")
                      + (f". Failing-window reasons: {' | '.join(r['window_reasons'])}" if r.get("window_reasons") else ""))
     return "\n".join(lines) + "\n"
 
