@@ -86,6 +86,8 @@ def test_feature_mapping_by_id_and_by_track_vote():
     est = np.array([[0, 0, 8.5], [1.2, 0, 0]])
     assert nearest_landmarks(est, truth).tolist() == [2, 0]
     assert nearest_landmarks(np.array([[np.nan] * 3, [0, 4.0, 0]]), truth).tolist() == [-1, 1]
+    # a diverged solve (found on a real-like rendering: features at 8e294 m) is unassigned, not a crash
+    assert nearest_landmarks(np.array([[8e294, 1.0, 0.0], [0, 4.0, 0]]), truth).tolist() == [-1, 1]
     # ids that are rig indices (with or without the prefix): the identity, 'id'
     assert feature_mapping([(["landmark:2", "landmark:0"], est, truth)]) == ({"landmark:2": 2, "landmark:0": 0}, "id")
     assert feature_mapping([(["2", "0"], est, truth)]) == ({"2": 2, "0": 0}, "id")

@@ -14,7 +14,7 @@ import pytest
 from vifuse_cli.simulate.trajectory import random_flight
 from vifuse_cli.simulate.windows import exact_single_window, single_truth
 from vifuse_cli.solvers.dataset import parse_methods, solve_single_windows, solve_window
-from vifuse_cli.solvers.single_agent import bias_method, implausible_bias_status
+from vifuse_cli.solvers.single_agent import bias_method, implausible_bias_status, implausible_state_status
 from vifuse_cli.solvers.single_closed_form import MAX_PLAUSIBLE_ACCEL_BIAS
 from vifuse_cli.solvers.single_ml import INCONSISTENT_RMS_RATIO, ml_method
 from vifuse_cli.solvers.single_simulation import (
@@ -149,3 +149,13 @@ def test_batched_rows_equal_the_per_window_rows():
             else:
                 assert x == y, (key, b["window_id"], b["method"], x, y)
     assert {r["status"].split(":")[0] for r in single} >= {"ok", "too_few_bearings"}
+
+
+def test_diverged_state_is_a_status():
+    """Features at 8e294 m or a 1 km/s drone are a diverged solve, never ``ok``; unused (NaN) features are ignored."""
+    feats = np.array([[3.0, 1.0, 0.5], [np.nan] * 3])
+    assert implausible_state_status(np.array([1.0, 0.0, 0.0]), feats) is None
+    far = np.array([[8.2e294, 1.0, 0.0], [2.0, 0.0, 0.0]])
+    assert implausible_state_status(np.zeros(3), far).startswith("diverged: feature distance 8.2e+294 m")
+    assert implausible_state_status(np.array([1e3, 0, 0]), feats).startswith("diverged: speed")
+    assert implausible_state_status(np.array([np.inf, 0, 0]), feats).startswith("diverged: speed")

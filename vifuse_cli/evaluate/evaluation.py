@@ -128,14 +128,19 @@ def _window_rms(grid: Array, magnitude: Array, t_start: Array, t_end: Array) -> 
     return out
 
 
+#: Feature estimates beyond this (m, per coordinate) are left unassigned (-1) rather than matched.
+MAX_FEATURE_COORDINATE_M = 1e6
+
+
 def nearest_landmarks(estimates: Array, truth: Array) -> NDArray[np.int64]:
     """One-to-one assignment (Hungarian, Euclidean) of estimated features to true landmark positions.
 
     ``estimates`` (K, 3), ``truth`` (L, 3), both in B; returns the landmark index per feature, -1 for
-    non-finite estimates or when there are more features than landmarks.
+    non-finite or diverged (beyond ``MAX_FEATURE_COORDINATE_M``) estimates or when there are more features than landmarks.
     """
     out = np.full(estimates.shape[0], -1, dtype=np.int64)
-    finite = np.all(np.isfinite(estimates), axis=1)
+    # a diverged estimate (|x| ~ 1e300) would overflow the distances to inf and make the assignment infeasible
+    finite = np.all(np.isfinite(estimates) & (np.abs(estimates) < MAX_FEATURE_COORDINATE_M), axis=1)
     if truth.shape[0] == 0 or not finite.any():
         return out
     est_idx = np.flatnonzero(finite)

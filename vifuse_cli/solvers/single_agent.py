@@ -24,6 +24,8 @@ Statuses are ``ok`` or ``code: detail`` with the number behind it (the code is w
 - from the linear system: ``null_space``, ``no_scale``, ``degenerate_configuration`` (column-scaled condition
   number beyond ``MAX_CONDITION``: a special configuration the checks did not name), ``ambiguous`` (two
   candidates the bearings do not separate; the estimate is the better one);
+- plausibility (every method): ``diverged`` (speed or a feature distance beyond ``MAX_PLAUSIBLE_SPEED`` /
+  ``MAX_PLAUSIBLE_FEATURE_DISTANCE`` or not finite);
 - plausibility (``bias`` and ``ml``): ``implausible_bias`` (``|b_a|`` beyond ``MAX_PLAUSIBLE_ACCEL_BIAS``; the
   estimate is kept in the row for diagnosis);
 - ``ml``: ``not_converged``, ``inconsistent`` (the inlier bearing residuals do not fit their sigmas: chi-square),
@@ -150,6 +152,35 @@ def implausible_bias_status(accel_bias: Array | None, bound: float = MAX_PLAUSIB
     return None
 
 
+#: A static tag farther than this (m) is below a pixel for any camera the detector can use (a 5 cm tag at
+#: 1 km is 0.02 px at f = 450 px), and a drone faster than MAX_PLAUSIBLE_SPEED (m/s) is not one we track:
+#: an estimate beyond either is a diverged solve, whatever its residual says.
+MAX_PLAUSIBLE_FEATURE_DISTANCE = 1000.0
+MAX_PLAUSIBLE_SPEED = 100.0
+
+
+def implausible_state_status(velocity: Array | None, features: Array | None) -> str | None:
+    """``diverged: ...`` when the speed or a feature distance is non-finite or beyond the plausible bounds
+    (``MAX_PLAUSIBLE_SPEED``, ``MAX_PLAUSIBLE_FEATURE_DISTANCE``), else None. Features that were not used
+    (NaN rows) are ignored."""
+    if velocity is not None:
+        speed = float(np.linalg.norm(velocity))
+        if not np.isfinite(speed) or speed > MAX_PLAUSIBLE_SPEED:
+            return f"diverged: speed {speed:.3g} m/s > {MAX_PLAUSIBLE_SPEED:g}"
+    if features is not None:
+        feats = np.asarray(features, float).reshape(-1, 3)
+        used = ~np.all(np.isnan(feats), axis=1)
+        if used.any():
+            scale = np.max(np.abs(feats[used]), axis=1, keepdims=True)  # norms of 1e300 would overflow
+            with np.errstate(invalid="ignore", divide="ignore"):
+                dist = scale[:, 0] * np.linalg.norm(feats[used] / np.where(scale > 0, scale, 1.0), axis=1)
+            worst = float(np.max(np.where(np.isfinite(dist), dist, np.inf)))
+            if worst > MAX_PLAUSIBLE_FEATURE_DISTANCE:
+                return (f"diverged: feature distance {worst:.3g} m > {MAX_PLAUSIBLE_FEATURE_DISTANCE:g} "
+                        "(a tag that far is below a pixel)")
+    return None
+
+
 def _candidate_dict(window: SingleWindow, sys: SingleSystem, cand) -> dict:
     feats, vel, chi, bias = state_at_reference(window, sys, cand.features, cand.y)
     return {"velocity": vel, "gravity": chi, "features": feats, "accel_bias": bias, "cost": cand.cost,
@@ -204,7 +235,8 @@ def linear_solution(window: SingleWindow, with_bias: bool, constrain_gravity: bo
         return failed(window, degenerate, start, condition_number=result.condition_number)
     cands = [_candidate_dict(window, sys, c) for c in result.candidates]
     best = cands[0]
-    status = implausible_bias_status(best["accel_bias"]) or _ambiguity(result) or "ok"
+    status = (implausible_state_status(best["velocity"], best["features"])
+              or implausible_bias_status(best["accel_bias"]) or _ambiguity(result) or "ok")
     n = len(sys.mu)
     sol = Solution(
         status=status, velocity=best["velocity"], gravity=best["gravity"], features=best["features"],

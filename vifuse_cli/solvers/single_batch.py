@@ -189,7 +189,7 @@ def _subset(windows: list[SingleWindow], keep: NDArray[np.bool_]) -> list[Single
 
 def solve_batch(windows: list[SingleWindow], constrain_gravity: bool, reweight: int = 2) -> BatchResult:
     """``closed-form`` (``constrain_gravity=False``) or ``constrained`` on many windows (module docstring)."""
-    from vifuse_cli.solvers.single_agent import closed_form, constrained
+    from vifuse_cli.solvers.single_agent import closed_form, constrained, implausible_state_status
 
     b_all = len(windows)
     vel_out = np.full((b_all, 3), np.nan)
@@ -220,6 +220,7 @@ def solve_batch(windows: list[SingleWindow], constrain_gravity: bool, reweight: 
             for j in np.flatnonzero(ok):
                 lo = sub.foff[j]
                 feats_out[idx[j]] = res["features"][lo:lo + sub.k_w[j]]
+                status[idx[j]] = implausible_state_status(vel_out[idx[j]], feats_out[idx[j]]) or "ok"
     fn = constrained if constrain_gravity else closed_form
     for i in np.flatnonzero(single):
         sol = fn(windows[i], reweight=reweight)

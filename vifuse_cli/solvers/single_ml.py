@@ -484,6 +484,7 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
         degenerate_status,
         failed,
         implausible_bias_status,
+        implausible_state_status,
         observability_status,
         summarize,
     )
@@ -563,6 +564,8 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
         status = inconsistent_status(stats) or status
     if status == "ok" and estimate_accel_bias:
         status = implausible_bias_status(ba) or status
+    if status == "ok":
+        status = implausible_state_status(state[0:3], feats) or status
     sol = Solution(status=status,
                    velocity=state[0:3], gravity=state[3:6], features=feats, accel_bias=ba, gyro_bias=bg,
                    candidate_costs=[r.cost for r in results],
