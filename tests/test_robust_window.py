@@ -115,6 +115,20 @@ def test_accel_bias_from_single_agent_windows():
     accel = st.specific_force_b(G) + true_ba
     start = BiasChoice((0.0, 0.0, 0.0), "zero", "test", (0.0, 0.0, 0.0), "zero", "test", None)
     agent = AgentImu(name, integrate_flight(t_ns, st.omega_b, accel, np.zeros(3), np.zeros(3), jacobians=True))
+    cam = _landmark_bearings(flight, name, duration, 0.0)  # sigma 0: exact, no bias prior
+    starts = window_starts(int(t_ns[0]), int(t_ns[-1]), int(3e9), int(1e9))
+    choice = _single_accel_bias(name, agent, cam, starts, int(3e9), "end", G, Thresholds(), start)
+    assert choice.accel_source == "single" and "median of" in choice.accel_reason
+    np.testing.assert_allclose(choice.accel_bias, true_ba, atol=5e-3)
+    # no landmark bearings: the static choice stays, and says why
+    empty = _single_accel_bias(name, agent, BearingSeries.empty(), starts, int(3e9), "end", G, Thresholds(), start)
+    assert empty.accel_source == "zero" and "--accel-bias single not possible" in empty.accel_reason
+
+
+def _landmark_bearings(flight, name: str, duration: float, sigma_rad: float):
+    """Exact bearings at 20 Hz from ``name`` to four static landmarks, as the window stage reads them."""
+    from vifuse_cli.window.assemble import BearingSeries
+
     landmarks = np.array([[4.0, 1.0, 0.0], [-3.0, 3.5, 1.0], [1.0, -4.0, 2.0], [-4.0, -2.0, 0.5]])
     cam_t = np.arange(0.0, duration, 0.05)
     sc = flight.state(cam_t)[name]
@@ -125,22 +139,15 @@ def test_accel_bias_from_single_agent_windows():
         bs.append(ray / np.linalg.norm(ray, axis=1, keepdims=True))
         ids.append(np.full(len(cam_t), str(k)))
     order = np.argsort(np.concatenate(ts), kind="stable")
-    cam = BearingSeries(np.concatenate(ts)[order], np.concatenate(bs)[order], np.zeros(len(order)),
-                        None, np.concatenate(ids)[order])  # sigma 0: exact, no bias prior
-    starts = window_starts(int(t_ns[0]), int(t_ns[-1]), int(3e9), int(1e9))
-    choice = _single_accel_bias(name, agent, cam, starts, int(3e9), "end", G, Thresholds(), start)
-    assert choice.accel_source == "single" and "median of" in choice.accel_reason
-    np.testing.assert_allclose(choice.accel_bias, true_ba, atol=5e-3)
-    # no landmark bearings: the static choice stays, and says why
-    empty = _single_accel_bias(name, agent, BearingSeries.empty(), starts, int(3e9), "end", G, Thresholds(), start)
-    assert empty.accel_source == "zero" and "--accel-bias single not possible" in empty.accel_reason
+    return BearingSeries(np.concatenate(ts)[order], np.concatenate(bs)[order], np.full(len(order), sigma_rad),
+                         None, np.concatenate(ids)[order])
 
 
 def _agent_and_landmarks(scenario: str, seed: int, accel_error=(0.0, 0.0, 0.0), vibration: float = 0.0,
                          rate: float = 200.0, duration: float = 9.0):
     """An AgentImu (noise-free IMU plus ``accel_error`` and vibration) and exact landmark bearings."""
     from vifuse_cli.imu.preintegration import integrate_flight
-    from vifuse_cli.window.assemble import AgentImu, BearingSeries
+    from vifuse_cli.window.assemble import AgentImu
 
     flight = random_flight(np.random.default_rng(seed), scenario=scenario, duration=duration, t_static=1.0)
     name = flight.names[0]
@@ -154,18 +161,7 @@ def _agent_and_landmarks(scenario: str, seed: int, accel_error=(0.0, 0.0, 0.0), 
                                                np.random.default_rng(seed), 145.0)
         gyro, accel = gyro + gyro_v, accel + acc_v
     agent = AgentImu(name, integrate_flight(t_ns, gyro, accel, np.zeros(3), np.zeros(3), jacobians=True))
-    landmarks = np.array([[4.0, 1.0, 0.0], [-3.0, 3.5, 1.0], [1.0, -4.0, 2.0], [-4.0, -2.0, 0.5]])
-    cam_t = np.arange(0.0, duration, 0.05)
-    sc = flight.state(cam_t)[name]
-    ts, bs, ids = [], [], []
-    for k, lm in enumerate(landmarks):
-        ray = np.einsum("nji,nj->ni", sc.rotation, lm - sc.position)
-        ts.append(np.round(cam_t * 1e9).astype(np.int64))
-        bs.append(ray / np.linalg.norm(ray, axis=1, keepdims=True))
-        ids.append(np.full(len(cam_t), str(k)))
-    order = np.argsort(np.concatenate(ts), kind="stable")
-    cam = BearingSeries(np.concatenate(ts)[order], np.concatenate(bs)[order], np.full(len(order), 1e-3), None,
-                        np.concatenate(ids)[order])
+    cam = _landmark_bearings(flight, name, duration, 1e-3)
     return agent, cam
 
 
