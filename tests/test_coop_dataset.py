@@ -63,7 +63,8 @@ def test_process_pool_gives_the_same_rows(windows):
 
 
 def test_solve_dataset_writes_table(tmp_path, caplog):
-    """A real windows table (window stage) solved task by task, each task one row group read by path."""
+    """A real windows table (window stage) solved task by task, each task a row range read by path; a pool of
+    two gives the same rows as one worker."""
     from tests.test_window_build import make_dataset
     from vifuse_cli.window import build_windows, read_windows
 
@@ -84,9 +85,32 @@ def test_solve_dataset_writes_table(tmp_path, caplog):
     import shutil
 
     shutil.copytree(tmp_path, pooled, ignore=shutil.ignore_patterns("pooled"))
+    # the windows of one mode sit in one row group: tasks are row ranges of it, so the pool really has work
+    from vifuse_cli.solvers.dataset import SOLVE_TASK_WINDOWS
+    from vifuse_cli.window.table import window_row_ranges
+
+    ranges = window_row_ranges(pooled, "coop", SOLVE_TASK_WINDOWS)
+    assert len(ranges) >= 2 and sum(b - a for _, a, b in ranges) >= n_ok
+    assert window_row_ranges(pooled, "single", SOLVE_TASK_WINDOWS) == []
     solve_dataset(pooled, solver="coop", methods="linear,ml", workers=2)
-    cols = [c for c in table.column_names if c != "runtime_us"]
-    assert read_table(pooled, "solutions").select(cols).equals(table.select(cols))
+    # same rows; floats equal to rounding (a worker's single-threaded BLAS and array alignment change the
+    # last bits of reductions, nothing more)
+    serial, pool = table.to_pandas(), read_table(pooled, "solutions").to_pandas()
+    assert list(pool.columns) == list(serial.columns)
+    for col in serial.columns.drop("runtime_us"):
+        a, b = serial[col], pool[col]
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(b.to_numpy(), a.to_numpy(), rtol=1e-9, atol=1e-15, err_msg=col)
+        elif a.dtype == object and len(a) and isinstance(a.dropna().iloc[0] if a.notna().any() else None,
+                                                              (list, np.ndarray)):
+            for u, v in zip(a, b, strict=True):
+                if u is None or v is None:
+                    assert u is None and v is None, col
+                else:
+                    np.testing.assert_allclose(np.asarray(v, float), np.asarray(u, float), rtol=1e-9, atol=1e-15,
+                                               err_msg=col)
+        else:
+            assert a.tolist() == b.tolist(), col
     with pytest.raises(DatasetError, match="not a dataset folder"):
         solve_dataset(tmp_path / "missing")
 

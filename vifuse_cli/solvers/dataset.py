@@ -224,12 +224,18 @@ def summarize(rows: list[dict[str, Any]], solver: str, methods: list[str]) -> li
     return lines
 
 
-def _solve_row_group(task: tuple[str, int, str, list[str]]) -> list[dict[str, Any]]:
-    """One task: read one row group of windows.parquet by path, solve its windows (runs on any executor)."""
+#: Windows per solve task: a few seconds of work, so a pool or a cluster gets several tasks per flight
+#: (the rows do not depend on it: every window is solved on its own).
+SOLVE_TASK_WINDOWS = 4
+
+
+def _solve_row_group(task: tuple[str, int, int, int, str, list[str]]) -> list[dict[str, Any]]:
+    """One task: read rows ``start:stop`` of one row group of windows.parquet by path, solve those windows
+    (runs on any executor)."""
     from vifuse_cli.window.table import read_windows_row_group
 
-    dataset, index, solver, methods = task
-    windows = read_windows_row_group(dataset, index, solver, only_ok=False)
+    dataset, index, start, stop, solver, methods = task
+    windows = read_windows_row_group(dataset, index, solver, only_ok=False, rows=(start, stop))
     return _solve_list(windows, solver, methods)
 
 
@@ -238,8 +244,9 @@ def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequ
     """Solve every window of ``dataset`` with ``methods``; write ``dataset/solutions.parquet``; return its path.
 
     Existing rows of the *other* solver are kept, so ``--solver coop`` and ``--solver single`` runs add up.
-    Work is spread by row group of windows.parquet: each task carries the dataset path and a row-group
-    index, never window data, so the same tasks run on the local process pool or a Dask cluster.
+    Work is spread by row ranges of windows.parquet (``SOLVE_TASK_WINDOWS`` windows per task): each task
+    carries the dataset path, a row-group index and a row range, never window data, so the same tasks run
+    on the local process pool or a Dask cluster.
     """
     from vifuse_cli.io.store import read_table, table_path, write_table
 
@@ -249,11 +256,11 @@ def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequ
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise DatasetError(f"{dataset}: not a dataset folder (run vifuse window first)")
-    from vifuse_cli.window.table import open_windows_table
+    from vifuse_cli.window.table import window_row_ranges
 
-    n_groups = open_windows_table(dataset).num_row_groups
     config = executor or ExecutorConfig("process", workers)
-    tasks = [(str(dataset.absolute()), i, solver, names) for i in range(n_groups)]
+    tasks = [(str(dataset.absolute()), i, a, b, solver, names)
+             for i, a, b in window_row_ranges(dataset, solver, SOLVE_TASK_WINDOWS)]
     progress = Progress(f"solve {solver}: windows")
     rows = []
     for part in map_tasks(_solve_row_group, tasks, config):

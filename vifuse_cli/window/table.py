@@ -236,10 +236,29 @@ def read_windows(dataset: Path | str, mode: str, only_ok: bool = True,
         yield from _windows_of(batch, mode, only_ok)
 
 
-def read_windows_row_group(dataset: Path | str, index: int, mode: str,
-                           only_ok: bool = True) -> list[CoopWindow | SingleWindow]:
-    """The windows of ``mode`` in row group ``index``: the unit of work a solve task reads by path."""
-    return list(_windows_of(open_windows_table(dataset).read_row_group(index), mode, only_ok))
+def read_windows_row_group(dataset: Path | str, index: int, mode: str, only_ok: bool = True,
+                           rows: tuple[int, int] | None = None) -> list[CoopWindow | SingleWindow]:
+    """The windows of ``mode`` in row group ``index`` (only its rows ``start:stop`` when ``rows`` is given):
+    the unit of work a solve task reads by path."""
+    table = open_windows_table(dataset).read_row_group(index)
+    if rows is not None:
+        table = table.slice(rows[0], max(0, rows[1] - rows[0]))
+    return list(_windows_of(table, mode, only_ok))
+
+
+def window_row_ranges(dataset: Path | str, mode: str, chunk: int) -> list[tuple[int, int, int]]:
+    """``(row group, start, stop)`` ranges of at most ``chunk`` rows covering the rows of ``mode`` (reads only
+    the ``mode`` column): solve tasks, small enough that a pool or cluster has several per flight."""
+    pf = open_windows_table(dataset)
+    out: list[tuple[int, int, int]] = []
+    for index in range(pf.num_row_groups):
+        modes = pf.read_row_group(index, columns=["mode"]).column("mode").to_pylist()
+        mine = [k for k, m in enumerate(modes) if m == mode]
+        if not mine:
+            continue
+        lo, hi = mine[0], mine[-1] + 1
+        out.extend((index, a, min(a + chunk, hi)) for a in range(lo, hi, chunk))
+    return out
 
 
 def read_window_summary(dataset: Path | str) -> pa.Table:
