@@ -201,6 +201,15 @@ def closed_form_c(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | 
     return xi, eta, rot, raw, cond
 
 
+
+def _linear_count_status(window: CoopWindow) -> str | None:
+    """``too_few_bearings: ...`` when the window has too few bearings for Sigma_Lin: the shared count, and
+    camera 1 alone must carry ``MIN_CAMERA1_BEARINGS`` unless three synchronized pairs fix R."""
+    status = count_status(window)
+    if status is None and len(window.cam1) < MIN_CAMERA1_BEARINGS and len(window.sync_pairs) < 3:
+        status = f"too_few_bearings: {len(window.cam1)} camera-1 bearings (need {MIN_CAMERA1_BEARINGS})"
+    return status
+
 def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     """The paper's closed form C: Sigma_Lin (eqs. 7 and 9) by unweighted least squares.
 
@@ -211,9 +220,7 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     distance of the raw R_A from SO(3)), ``lever_arms`` and ``outliers`` (bearings rejected).
     """
     start = time.perf_counter()
-    status = count_status(window)
-    if status is None and len(window.cam1) < MIN_CAMERA1_BEARINGS and len(window.sync_pairs) < 3:
-        status = f"too_few_bearings: {len(window.cam1)} camera-1 bearings (need {MIN_CAMERA1_BEARINGS})"
+    status = _linear_count_status(window)
     if status is not None:
         return Solution(status=status, extra={"method": "linear"})
     rows1, _ = camera_rows(window)
@@ -364,9 +371,7 @@ def solve_linear_weighted(window: CoopWindow, passes: int = 3) -> Solution:
     its pair's sigma, which removes the pull toward zero scale (DESIGN.md pitfalls). R_A projected onto
     SO(3), then (xi_A, eta_A) re-solved with angular weights from both cameras.
     """
-    status = count_status(window)
-    if status is None and len(window.cam1) < MIN_CAMERA1_BEARINGS and len(window.sync_pairs) < 3:
-        status = f"too_few_bearings: {len(window.cam1)} camera-1 bearings (need {MIN_CAMERA1_BEARINGS})"
+    status = _linear_count_status(window)
     if status is not None:
         return Solution(status=status, extra={"method": "linear-weighted"})
     rows1, rows2 = camera_rows(window)
