@@ -85,13 +85,12 @@ def test_solve_dataset_writes_table(tmp_path, caplog):
     import shutil
 
     shutil.copytree(tmp_path, pooled, ignore=shutil.ignore_patterns("pooled"))
-    # the windows of one mode sit in one row group: tasks are row ranges of it, so the pool really has work
-    from vifuse_cli.solvers.dataset import SOLVE_TASK_WINDOWS
-    from vifuse_cli.window.table import window_row_ranges
+    # several tasks per flight, so the pool really has work
+    from vifuse_cli.window.table import WINDOWS_PER_ROW_GROUP, window_row_ranges
 
-    ranges = window_row_ranges(pooled, "coop", SOLVE_TASK_WINDOWS)
+    ranges = window_row_ranges(pooled, "coop", WINDOWS_PER_ROW_GROUP)
     assert len(ranges) >= 2 and sum(b - a for _, a, b in ranges) >= n_ok
-    assert window_row_ranges(pooled, "single", SOLVE_TASK_WINDOWS) == []
+    assert window_row_ranges(pooled, "single", WINDOWS_PER_ROW_GROUP) == []
     solve_dataset(pooled, solver="coop", methods="linear,ml", workers=2)
     # same rows; floats equal to rounding (a worker's single-threaded BLAS and array alignment change the
     # last bits of reductions, nothing more)

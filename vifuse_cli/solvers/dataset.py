@@ -224,9 +224,6 @@ def summarize(rows: list[dict[str, Any]], solver: str, methods: list[str]) -> li
     return lines
 
 
-#: Windows per solve task: a few seconds of work, so a pool or a cluster gets several tasks per flight
-#: (the rows do not depend on it: every window is solved on its own).
-SOLVE_TASK_WINDOWS = 4
 
 
 def _solve_row_group(task: tuple[str, int, int, int, str, list[str]]) -> list[dict[str, Any]]:
@@ -244,9 +241,10 @@ def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequ
     """Solve every window of ``dataset`` with ``methods``; write ``dataset/solutions.parquet``; return its path.
 
     Existing rows of the *other* solver are kept, so ``--solver coop`` and ``--solver single`` runs add up.
-    Work is spread by row ranges of windows.parquet (``SOLVE_TASK_WINDOWS`` windows per task): each task
-    carries the dataset path, a row-group index and a row range, never window data, so the same tasks run
-    on the local process pool or a Dask cluster.
+    Work is spread by the row groups of windows.parquet (the window stage writes ``WINDOWS_PER_ROW_GROUP``
+    windows per group; an older table's large groups are cut into row ranges of that size): each task carries
+    the dataset path, a row-group index and a row range, never window data, so the same tasks run on the
+    local process pool or a Dask cluster.
     """
     from vifuse_cli.io.store import read_table, table_path, write_table
 
@@ -256,11 +254,11 @@ def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequ
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise DatasetError(f"{dataset}: not a dataset folder (run vifuse window first)")
-    from vifuse_cli.window.table import window_row_ranges
+    from vifuse_cli.window.table import WINDOWS_PER_ROW_GROUP, window_row_ranges
 
     config = executor or ExecutorConfig("process", workers)
     tasks = [(str(dataset.absolute()), i, a, b, solver, names)
-             for i, a, b in window_row_ranges(dataset, solver, SOLVE_TASK_WINDOWS)]
+             for i, a, b in window_row_ranges(dataset, solver, WINDOWS_PER_ROW_GROUP)]
     progress = Progress(f"solve {solver}: windows")
     rows = []
     for part in map_tasks(_solve_row_group, tasks, config):

@@ -45,7 +45,7 @@ from vifuse_cli.window.bias import (
     parse_bias_option,
 )
 from vifuse_cli.window.clock import ClockOffset, estimate_clock_offset
-from vifuse_cli.window.table import rows_to_table, window_row
+from vifuse_cli.window.table import WINDOWS_PER_ROW_GROUP, rows_to_table, window_row
 
 log = logging.getLogger("vifuse.window")
 NS = 1e-9
@@ -347,7 +347,7 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     pair_list: list[list[str]] = []
     n_units = max(1, len(names) * (len(names) - 1) // 2) if mode == "coop" else len(names)
     progress = Progress("window", total=len(starts) * n_units)
-    with TableWriter(dataset, "windows") as writer:
+    with TableWriter(dataset, "windows", row_group_rows=WINDOWS_PER_ROW_GROUP) as writer:
         _keep_other_mode(dataset, mode, writer)
 
         def emit(row: dict) -> None:

@@ -246,6 +246,11 @@ def read_windows_row_group(dataset: Path | str, index: int, mode: str, only_ok: 
     return list(_windows_of(table, mode, only_ok))
 
 
+#: Windows per Parquet row group of windows.parquet: a row group is one solve task (a few seconds of work), so a
+#: pool or a cluster gets several per flight and each task reads only its own rows.
+WINDOWS_PER_ROW_GROUP = 4
+
+
 def window_row_ranges(dataset: Path | str, mode: str, chunk: int) -> list[tuple[int, int, int]]:
     """``(row group, start, stop)`` ranges of at most ``chunk`` rows covering the rows of ``mode`` (reads only
     the ``mode`` column): solve tasks, small enough that a pool or cluster has several per flight."""
