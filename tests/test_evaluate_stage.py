@@ -143,6 +143,29 @@ def test_summary_counts_and_errors(evaluated):
     assert d["n"] == 2 * single["evaluated"] and d["max"] == pytest.approx(5.0, abs=0.05)
 
 
+def test_model_error_estimates_are_evaluated_inconsistent_are_not(tmp_path):
+    """A closed form's ``model_error`` (residual explained by its own approximation) is its answer and is
+    evaluated; ``inconsistent`` is not. The report lists the solver statuses behind the counts."""
+    make_dataset(tmp_path)
+    sol = pd.read_parquet(tmp_path / "solutions.parquet")
+    scaled = np.flatnonzero(((sol["method"] == "scaled") & (sol["status"] == "ok")).to_numpy())
+    sol.loc[scaled[:3], "status"] = "model_error: residual RMS 0.03 rad = 200 x the bearing noise (limit 20)"
+    sol.loc[scaled[3:5], "status"] = "inconsistent: residual RMS 0.3 rad = 2000 x the bearing noise (limit 20)"
+    write_table(sol, tmp_path, "solutions")
+    summary = evaluate_dataset(tmp_path)
+    entry = summary["solvers"]["coop"]["scaled"]
+    n = len(WINDOW_TIMES)
+    assert entry["solved"] == n - 3 and entry["unsolved"] == 3  # 1 rejected + 2 inconsistent
+    assert entry["errors"]["scale_pct"]["median"] == pytest.approx(2.0, abs=0.01)
+    df = pd.read_parquet(tmp_path / "evaluation" / "windows.parquet")
+    rows = df[df["method"] == "scaled"]
+    assert rows["solution_status"].str.startswith("model_error").sum() == 3
+    assert rows.loc[rows["solution_status"].str.startswith("model_error"), "scale_pct"].notna().sum() >= 2
+    assert rows.loc[rows["solution_status"].str.startswith("inconsistent"), "scale_pct"].isna().all()
+    report = (tmp_path / "evaluation" / "report.md").read_text()
+    assert "`scaled` 2 inconsistent, 3 model_error," in report
+
+
 def test_mocap_truth_equals_simulator_truth(evaluated):
     """Issue 8 'Done when': on a simulator recording, evaluate's truth equals the exact truth within
     1 mm, 0.05 deg and 1 cm/s (here: 120 Hz mocap, 0.1 mm / 0.005 deg noise, non-identity T_B_M)."""

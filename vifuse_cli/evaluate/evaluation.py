@@ -40,6 +40,12 @@ def status_code(status: object) -> str:
     return str(status).split(":", 1)[0].strip() if isinstance(status, str) else ""
 
 
+# Solution statuses whose estimate is evaluated. ``model_error`` (closed forms only): the residual is above
+# the noise but within what the method's own approximation predicts (tag midpoint, antiparallel pair rays,
+# preintegration taken as exact) -- the estimate is the method's answer, not a failure; with real lever arms
+# it is the usual status of ``linear``/``separated``, and leaving it out would evaluate almost none of them.
+EVALUATED_STATUSES = ("ok", "model_error")
+
 COOP_ERRORS = ("scale_pct", "position_m", "position_pct", "speed_pct", "velocity_mps", "rotation_deg")
 SINGLE_ERRORS = ("speed_pct", "velocity_mps", "roll_deg", "pitch_deg", "gravity_deg", "distance_pct")
 ERRORS = {"coop": COOP_ERRORS, "single": SINGLE_ERRORS}
@@ -265,7 +271,7 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
     feature_ids: list[list[str] | None] = [None] * n
     feature_lms: list[list[int] | None] = [None] * n
     feature_match: list[str | None] = [None] * n
-    status_ok = np.array([status_code(s) == "ok" for s in out["solution_status"]], dtype=bool)
+    status_ok = np.array([status_code(s) in EVALUATED_STATUSES for s in out["solution_status"]], dtype=bool)
 
     def take(agent: str | None, rows: NDArray[np.int64]) -> TruthAt:
         info = truth_rows[agent]

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from vifuse_cli.evaluate.evaluation import ERRORS, status_code
+from vifuse_cli.evaluate.evaluation import ERRORS, EVALUATED_STATUSES, status_code
 from vifuse_cli.evaluate.metrics import summary_stats
 
 SUMMARY_VERSION = 1
@@ -139,6 +139,13 @@ def markdown_report(table: pd.DataFrame, summary: dict, t0_s: float, plots: list
             rows.append([f"`{method}`", str(e["windows"]), str(e["solved"]), str(e["no_truth"]), str(e["evaluated"])]
                         + [f"{_fmt(e['errors'][k]['median'])} / {_fmt(e['errors'][k]['p90'])}" for k in keys])
         md += _md_table(head, rows) + [""]
+        statuses = []
+        for method in methods:
+            codes = Counter(table.loc[(table["solver"] == solver) & (table["method"] == method),
+                                      "solution_status"].map(status_code))
+            statuses.append(f"`{method}` " + ", ".join(f"{n} {c or 'missing'}" for c, n in sorted(codes.items())))
+        md += ["Solver statuses: " + "; ".join(statuses) + f". Evaluated: {', '.join(EVALUATED_STATUSES)} "
+               "(`model_error`: a closed form's residual explained by its own approximation).", ""]
         # worst windows by the primary error
         primary = PRIMARY.get(solver, keys[0] if keys else None)
         sub = table[(table["solver"] == solver) & (table["status"].map(status_code) == "ok")]
