@@ -40,7 +40,12 @@ def _pyplot():
 def _log_if_wide(ax, values: np.ndarray) -> None:
     v = values[np.isfinite(values) & (values > 0)]
     if v.size >= 2 and v.max() / v.min() > 300:
+        from matplotlib.ticker import NullFormatter, NullLocator
+
         ax.set_yscale("log")
+        # minor log ticks with their labels are most of a figure's drawing time, and unreadable at this size
+        ax.yaxis.set_minor_locator(NullLocator())
+        ax.yaxis.set_minor_formatter(NullFormatter())
 
 
 def plot_errors_vs_time(table: pd.DataFrame, solver: str, grid_s: np.ndarray, excitation: np.ndarray | None,
