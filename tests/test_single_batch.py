@@ -47,6 +47,8 @@ def test_batch_equals_single_window_methods(windows, constrain):
         np.testing.assert_allclose(res.velocity[i], ref.velocity, rtol=0, atol=1e-9 * scale)
         np.testing.assert_allclose(res.gravity[i], ref.gravity, rtol=0, atol=1e-9 * 10)
         np.testing.assert_allclose(res.features[i], ref.features, rtol=0, atol=1e-9 * np.abs(ref.features).max())
-        assert abs(res.cost[i] - ref.candidate_costs[0]) <= 1e-8 * max(ref.candidate_costs[0], 1e-30) + 1e-24
+        # noise-free windows: both costs are rounding noise, ~(1e-12 rad)^2 per bearing
+        floor = 1e-24 * len(w.bearings)
+        assert abs(res.cost[i] - ref.candidate_costs[0]) <= 1e-8 * max(ref.candidate_costs[0], 1e-30) + floor
         sol = res.solution(i)
         assert sol.extra["speed"] == pytest.approx(ref.extra["speed"], abs=1e-9)

@@ -16,7 +16,13 @@ from vifuse_cli.simulate.windows import exact_single_window, single_truth
 from vifuse_cli.solvers.dataset import parse_methods, solve_single_windows, solve_window
 from vifuse_cli.solvers.single_agent import bias_method, implausible_bias_status, implausible_state_status
 from vifuse_cli.solvers.single_closed_form import MAX_PLAUSIBLE_ACCEL_BIAS
-from vifuse_cli.solvers.single_ml import INCONSISTENT_RMS_RATIO, ml_method
+from vifuse_cli.solvers.single_ml import (
+    INCONSISTENT_OUTLIER_SHARE,
+    INCONSISTENT_SCALE_RATIO,
+    SIGMA_RESCALE_MIN,
+    ml_method,
+    residual_scales,
+)
 from vifuse_cli.solvers.single_simulation import (
     add_accel_bias,
     paper_trial,
@@ -99,7 +105,44 @@ def test_unknown_gyro_bias_is_right_or_flagged(gyro_scene, t0):
     assert "gyro bias estimated (window stage: gyro=zero" in auto.extra["note"]
     plain = ml_method(w, estimate_gyro_bias=False)
     assert np.abs(plain.velocity - truth[1]).max() > 0.05  # a confident answer would be wrong
-    assert plain.status.startswith("inconsistent: inlier residual RMS"), plain.status
+    assert plain.status.startswith("inconsistent: residual scale"), plain.status
+    c = plain.extra["consistency"]  # flagged by the smoothness of the residuals, not only by their tails
+    assert c["fit_scale"] > SIGMA_RESCALE_MIN and c["scale_ratio"] > INCONSISTENT_SCALE_RATIO, c
+
+
+def test_residual_scales_tell_noise_from_a_smooth_model_error():
+    """White residuals of scale 2.5: fit and noise scale both ~2.5 (ratio ~1); the same plus a smooth drift along
+    each track (a model error) of the same size: the fit scale grows, the noise scale (successive differences)
+    does not."""
+    rng = np.random.default_rng(0)
+    n_feat, n_img = 5, 60
+    slot = np.repeat(np.arange(n_feat), n_img)
+    times = np.tile(np.arange(n_img) / 20.0, n_feat)
+    order = rng.permutation(len(slot))  # the scales do not depend on the bearings' order
+    white = 2.5 * rng.standard_normal((len(slot), 2))
+    fit, noise, n_diff = residual_scales(white[order], slot[order], times[order], 20)
+    assert n_diff == n_feat * (n_img - 1)
+    assert fit == pytest.approx(2.5, rel=0.15) and noise == pytest.approx(2.5, rel=0.15)
+    drift = 8.0 * np.stack([np.sin(times + slot), np.cos(2 * times - slot)], axis=1)
+    fit2, noise2, _ = residual_scales((white + drift)[order], slot[order], times[order], 20)
+    assert fit2 > 2 * fit and noise2 == pytest.approx(noise, rel=0.15)
+
+
+def test_understated_bearing_sigmas_are_noise_not_inconsistency(scene):
+    """room_trial bearings (0.5 px noise) declared 2.5 x too precise (as the sample data's detected centroids
+    are, 1.3-2.3 x): ml measures the scale, refits at it and says ok, with the covariance of the window whose
+    sigmas are right (the old outlier-share check called these inconsistent)."""
+    flight, agent, tags = scene
+    trial = room_trial(np.random.default_rng(1), flight, agent, tags, 5.0, 3.0)
+    right = ml_method(trial.window)
+    under = ml_method(replace(trial.window, sigma_rad=np.asarray(trial.window.sigma_rad) / 2.5))
+    assert right.status == "ok" and right.extra["bearing_sigma_scale"] == 1.0
+    assert under.status == "ok", under.status
+    assert under.extra["bearing_sigma_scale"] == pytest.approx(2.5, rel=0.15)
+    assert "bearing sigmas x" in under.extra["note"]
+    sd = np.sqrt(np.diag(under.covariance)[:3] / np.diag(right.covariance)[:3])
+    assert np.all((sd > 0.85) & (sd < 1.15)), sd
+    np.testing.assert_allclose(under.velocity, right.velocity, atol=3 * np.sqrt(np.diag(right.covariance)[:3]).max())
 
 
 def test_consistent_noisy_windows_stay_ok(scene):
@@ -109,7 +152,9 @@ def test_consistent_noisy_windows_stay_ok(scene):
         trial = room_trial(np.random.default_rng(seed), flight, agent, tags, 5.0, 3.0)
         sol = ml_method(trial.window)
         assert sol.status == "ok", sol.status
-        assert sol.extra["consistency"]["rms_ratio"] < INCONSISTENT_RMS_RATIO / 1.5
+        c = sol.extra["consistency"]
+        assert c["fit_scale"] < SIGMA_RESCALE_MIN and c["scale_ratio"] < INCONSISTENT_SCALE_RATIO / 1.5, c
+        assert c["outlier_share"] < INCONSISTENT_OUTLIER_SHARE / 5, c
 
 
 def _row_windows():

@@ -233,7 +233,51 @@ def _solve_row_group(task: tuple[str, int, int, int, str, list[str]]) -> list[di
 
     dataset, index, start, stop, solver, methods = task
     windows = read_windows_row_group(dataset, index, solver, only_ok=False, rows=(start, stop))
+    if solver == "single":
+        segments = static_segments(dataset)
+        windows = [with_static_segment(w, segments.get(w.agent)) for w in windows]
     return _solve_list(windows, solver, methods)
+
+
+def static_segments(dataset: Path | str) -> dict[str, dict[str, Any]]:
+    """Per agent, the window stage's static segment (manifest.json ``window.agents.<a>.bias.static_segment``) as
+    the diagnostics ``single_closed_form.STATIC_DIAGNOSTICS`` (suffix ``_1``), its middle on the windows' clock
+    (plus the agent's clock offset); agents without one are left out."""
+    import json
+
+    try:
+        manifest = json.loads((Path(dataset) / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    out: dict[str, dict[str, Any]] = {}
+    agents = (manifest.get("window") or {}).get("agents") or {}
+    for agent, info in agents.items():
+        seg = ((info or {}).get("bias") or {}).get("static_segment")
+        if not seg:
+            continue
+        offset = int(((info or {}).get("clock_offset") or {}).get("offset_ns") or 0)
+        out[agent] = {"static_accel_mean_1": [float(x) for x in seg["accel_mean"]],
+                      "static_duration_s_1": float(seg["duration_s"]),
+                      "static_mid_ns_1": (int(seg["start_ns"]) + int(seg["end_ns"])) // 2 + offset}
+    return out
+
+
+def with_static_segment(window: SingleWindow, segment: dict[str, Any] | None) -> SingleWindow:
+    """The window with the static segment in its diagnostics, when its subtracted accelerometer bias is that
+    segment's component along gravity (``accel=static``: the manifest describes the segment these windows used;
+    else unchanged, and the solvers' accelerometer-bias prior stays isotropic)."""
+    from dataclasses import replace
+
+    from vifuse_cli.window.bias import accel_bias_along_gravity
+
+    diag = window.diagnostics or {}
+    subtracted = diag.get("accel_bias_1")
+    if segment is None or subtracted is None or "accel=static" not in str(diag.get("bias_source_1") or ""):
+        return window
+    expected = accel_bias_along_gravity(segment["static_accel_mean_1"], window.gravity)
+    if not np.allclose(np.asarray(subtracted, float), expected, rtol=0, atol=1e-9):
+        return window
+    return replace(window, diagnostics={**diag, **segment})
 
 
 def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequence[str] = "default",

@@ -46,8 +46,10 @@ from vifuse_cli.solvers.problem import SingleWindow, Solution
 from vifuse_cli.solvers.single_closed_form import (
     BIAS_PRIOR_SIGMA,
     MAX_PLAUSIBLE_ACCEL_BIAS,
+    BiasPrior,
     LinearResult,
     SingleSystem,
+    accel_bias_prior,
     build_system,
     solve_linear,
     state_at_reference,
@@ -220,7 +222,7 @@ def _ambiguity(result: LinearResult) -> str | None:
 
 
 def linear_solution(window: SingleWindow, with_bias: bool, constrain_gravity: bool, reweight: int = 2,
-                    bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA) -> Solution:
+                    bias_prior_sigma: BiasPrior = BIAS_PRIOR_SIGMA) -> Solution:
     """Run one linear method on a window and package the :class:`Solution` (all candidates in extra)."""
     start = time.perf_counter()
     sys = build_system(window, with_bias)
@@ -262,10 +264,13 @@ def constrained(window: SingleWindow, reweight: int = 2) -> Solution:
 
 
 def bias_method(window: SingleWindow, constrain_gravity: bool = True, reweight: int = 2,
-                bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA) -> Solution:
-    """Accelerometer bias as three more linear unknowns (property 13, eqs. 27-28), with a weak zero-mean
-    prior (``bias_prior_sigma`` m/s^2; None for the plain least squares)."""
-    return linear_solution(window, True, constrain_gravity, reweight, bias_prior_sigma)
+                bias_prior_sigma: BiasPrior = BIAS_PRIOR_SIGMA) -> Solution:
+    """Accelerometer bias as three more linear unknowns (property 13, eqs. 27-28), with a zero-mean prior on
+    the residual bias: ``bias_prior_sigma`` m/s^2 (the turn-on bias; None for the plain least squares), tight
+    along gravity when the window stage measured that component (:func:`accel_bias_prior`), or a 3x3
+    covariance as given."""
+    prior = accel_bias_prior(window, bias_prior_sigma) if np.ndim(bias_prior_sigma) == 0 else bias_prior_sigma
+    return linear_solution(window, True, constrain_gravity, reweight, prior)
 
 
 def ml(window: SingleWindow, **kwargs) -> Solution:

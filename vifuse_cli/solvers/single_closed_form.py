@@ -54,6 +54,36 @@ from scipy.linalg import lapack
 from vifuse_cli.solvers.problem import Preintegrated, SingleWindow
 
 Array = NDArray[np.float64]
+# the accelerometer-bias prior: a standard deviation (m/s^2, every axis) or a 3x3 covariance in B; None: none
+BiasPrior = float | Array | None
+
+
+def bias_prior_sqrt_information(prior: BiasPrior) -> Array | None:
+    """``L`` (3, 3) with ``L^T L`` the prior's information (``I / sigma^2`` or the covariance's inverse), so the
+    prior's residual rows are ``L b_a``; None for no prior (None, or a sigma <= 0)."""
+    if prior is None:
+        return None
+    p = np.asarray(prior, dtype=float)
+    if p.ndim == 0:
+        return np.eye(3) / float(p) if float(p) > 0 else None
+    if p.shape != (3, 3):
+        raise ValueError(f"accelerometer-bias prior: a sigma or a 3x3 covariance, got shape {p.shape}")
+    values, vectors = np.linalg.eigh(0.5 * (p + p.T))
+    if values.min() <= 0:
+        raise ValueError(f"accelerometer-bias prior covariance not positive definite (eigenvalues {values})")
+    return vectors.T / np.sqrt(values)[:, None]
+
+
+def cap_bias_prior(prior: BiasPrior, sigma_max: float | None) -> BiasPrior:
+    """The prior with no standard deviation above ``sigma_max`` (a sigma: the smaller; a covariance: its
+    eigenvalues clipped at ``sigma_max^2``); ``prior`` itself when either is None."""
+    if prior is None or sigma_max is None:
+        return prior
+    p = np.asarray(prior, dtype=float)
+    if p.ndim == 0:
+        return min(float(p), float(sigma_max))
+    values, vectors = np.linalg.eigh(0.5 * (p + p.T))
+    return (vectors * np.minimum(values, float(sigma_max) ** 2)) @ vectors.T
 
 HUBER_K = 3.0  # robust (Huber) threshold in sigmas for the reweighted passes
 SV_NULL_TOL = 1e-9  # singular-value ratio (column-scaled factor) treated as a structural null direction
@@ -220,11 +250,12 @@ class ReducedSystem:
         return self.feature_rhs - self.feature_gain @ y
 
 
-def reduce_system(sys: SingleSystem, weights: Array, bias_prior_sigma: float | None = None) -> ReducedSystem:
+def reduce_system(sys: SingleSystem, weights: Array, bias_prior_sigma: BiasPrior = None) -> ReducedSystem:
     """Eliminate the features (3x3 blocks), stack the reduced rows, QR-factor them (vectorized).
 
-    ``bias_prior_sigma`` (m/s^2) adds the rows ``b_a / sigma_b = 0`` (a zero-mean Gaussian prior on the
-    accelerometer bias, as in MAP initializers); it is skipped when the bearings are exact (sigma = 0).
+    ``bias_prior_sigma`` (m/s^2, or a 3x3 covariance: :func:`bias_prior_sqrt_information`) adds the rows
+    ``L b_a = 0`` (a zero-mean Gaussian prior on the accelerometer bias, as in MAP initializers); it is skipped
+    when the bearings are exact (sigma = 0).
     """
     mu, d, r = sys.mu, sys.design, sys.known
     n, m = len(mu), sys.m
@@ -246,9 +277,10 @@ def reduce_system(sys: SingleSystem, weights: Array, bias_prior_sigma: float | N
     rows -= mu[:, :, None] * np.einsum("ni,nim->nm", mu, rows)[:, None, :]  # P_j
     rows *= sw
     stacked = rows.reshape(3 * n, m + 1)
-    if sys.with_bias and bias_prior_sigma and np.any(sys.sigma > 0):
+    root = bias_prior_sqrt_information(bias_prior_sigma)
+    if sys.with_bias and root is not None and np.any(sys.sigma > 0):
         prior = np.zeros((3, m + 1))
-        prior[:, 6:9] = np.eye(3) / bias_prior_sigma
+        prior[:, 6:9] = root
         stacked = np.vstack([stacked, prior])
     tri = np.linalg.qr(stacked, mode="r")
     if tri.shape[0] < m + 1:  # fewer rows than columns
@@ -303,7 +335,7 @@ def _fast_cache(sys: SingleSystem) -> _FastCache:
     return sys._blocks
 
 
-def normal_equations(sys: SingleSystem, weights: Array, bias_prior_sigma: float | None = None,
+def normal_equations(sys: SingleSystem, weights: Array, bias_prior_sigma: BiasPrior = None,
                      chi_last: bool = False) -> tuple[Array, Array, float]:
     """The full weighted normal equations ``A x = b`` of eq. 22 projected, x = [F_1..F_K', V, chi (, b_a)] (or
     [F, V, (b_a), chi] with ``chi_last``), and ``c0 = sum w r^T P r`` (cost = x^T A x - 2 b^T x + c0). Built from
@@ -341,8 +373,9 @@ def normal_equations(sys: SingleSystem, weights: Array, bias_prior_sigma: float 
         yy[iv, ib], yy[ib, iv] = vb, vb.T
         yy[ic, ib], yy[ib, ic] = cb, cb.T
         yy[ib, ib] = tot[0, 22:31].reshape(3, 3)
-        if bias_prior_sigma and fc.any_noise:
-            yy[ib, ib] += np.eye(3) / bias_prior_sigma**2
+        root = bias_prior_sqrt_information(bias_prior_sigma)
+        if root is not None and fc.any_noise:
+            yy[ib, ib] += root.T @ root
         ry[ib] = tot[0, 31:34]
     fy2 = fy.reshape(nf, m)
     a[:nf, nf:] = fy2
@@ -384,7 +417,7 @@ def _reduced_diagnostics(chol: Array, s: Array, nf: int) -> tuple[float, Array]:
     return float(sv[-1] / max(sv[0], 1e-300)), sv / sv[-1]
 
 
-def solve_unconstrained_fast(sys: SingleSystem, weights: Array, bias_prior_sigma: float | None,
+def solve_unconstrained_fast(sys: SingleSystem, weights: Array, bias_prior_sigma: BiasPrior,
                              diagnostics: bool = True) -> LinearResult | None:
     """Eq. 23 by Cholesky of the scaled full normal equations (one LAPACK factorization of a (3K + m) matrix);
     None when it is too close to singular for the normal equations (the caller then uses the QR path)."""
@@ -399,7 +432,7 @@ def solve_unconstrained_fast(sys: SingleSystem, weights: Array, bias_prior_sigma
     return LinearResult([LinearCandidate(x[nf:], x[:nf].reshape(-1, 3))], "ok", 0, cond, ratio)
 
 
-def solve_constrained_fast(sys: SingleSystem, weights: Array, gravity: float, bias_prior_sigma: float | None,
+def solve_constrained_fast(sys: SingleSystem, weights: Array, gravity: float, bias_prior_sigma: BiasPrior,
                            diagnostics: bool = True) -> LinearResult | None:
     """``|chi| = g`` by Cholesky of the normal equations ordered [F, V, (b_a), chi]: the trailing 3x3 block of the
     factor is the Schur complement ``M`` (everything else eliminated) and the forward solve gives ``m``; then the
@@ -697,6 +730,41 @@ def score_candidates(sys: SingleSystem, result: LinearResult) -> LinearResult:
 # ``implausible_bias`` instead). The Kalibr noise model the window carries has densities and random walks only
 # (no turn-on bias), so this is a documented default, not derived from the rig.
 BIAS_PRIOR_SIGMA = 0.3
+# window diagnostics (per agent, suffix ``_1``) that describe the window stage's static accelerometer estimate:
+# the segment's mean specific force in B (its direction u: the bias along u was measured), its length and middle
+STATIC_DIAGNOSTICS = ("static_accel_mean", "static_duration_s", "static_mid_ns")
+
+
+def accel_bias_prior(window: SingleWindow, turn_on_sigma: float | None = BIAS_PRIOR_SIGMA) -> BiasPrior:
+    """The accelerometer-bias prior of a window: zero-mean on the residual bias (what the window stage left), with
+    ``turn_on_sigma`` (m/s^2) on every axis, except along gravity when the window stage measured that component.
+
+    With ``accel=static`` (``bias_source_1``) and the static segment in the diagnostics (``STATIC_DIAGNOSTICS``:
+    mean specific force ``m`` in B, duration ``T``, middle ``t_s``), the component along ``u = m / |m|`` was
+    subtracted, ``(|m| - g) u``; what is left of it is the white noise of the segment's mean and the bias walk
+    since, ``sigma_u^2 = sigma_a^2 / T + q_a |t_A - t_s|`` (Kalibr density and random walk of the window's noise
+    model), and across ``u`` the turn-on bias plus the same walk. The covariance ``sigma_x^2 (I - u u^T) +
+    sigma_u^2 u u^T`` (in B, the bias is body-fixed). Otherwise (no static estimate, ``given``, ``single``, or a
+    windows table without the static segment) ``turn_on_sigma`` on every axis: the component along gravity is
+    then not known better than the rest. None when ``turn_on_sigma`` is None (no prior)."""
+    if turn_on_sigma is None:
+        return None
+    diag = window.diagnostics or {}
+    if "accel=static" not in str(diag.get("bias_source_1") or ""):
+        return turn_on_sigma
+    mean, duration, mid_ns = (diag.get(f"{k}_1") for k in STATIC_DIAGNOSTICS)
+    if mean is None or duration is None or mid_ns is None or not float(duration) > 0:
+        return turn_on_sigma
+    m = np.asarray(mean, dtype=float).reshape(3)
+    if not np.all(np.isfinite(m)) or np.linalg.norm(m) == 0:
+        return turn_on_sigma
+    u = m / np.linalg.norm(m)
+    noise = window.noise
+    walk_var = noise.accel_random_walk ** 2 * abs(int(window.t_start_ns) - int(mid_ns)) * 1e-9
+    along_var = noise.accel_noise_density ** 2 / float(duration) + walk_var
+    across_var = float(turn_on_sigma) ** 2 + walk_var
+    uu = np.outer(u, u)
+    return across_var * (np.eye(3) - uu) + along_var * uu
 # m/s^2: |b_a| beyond which an estimate is reported as ``implausible_bias`` (not ok): ~3x the largest MEMS turn-on
 # bias above, ~3 prior sigmas; an estimate this large is the linear system trading gravity / scale for bias.
 MAX_PLAUSIBLE_ACCEL_BIAS = 1.0
@@ -710,7 +778,7 @@ def minimal_case(sys: SingleSystem) -> bool:
 
 
 def _solve_pass(sys: SingleSystem, weights: Array, gravity: float, constrain_gravity: bool,
-                bias_prior_sigma: float | None, fast: bool, diagnostics: bool = True) -> LinearResult:
+                bias_prior_sigma: BiasPrior, fast: bool, diagnostics: bool = True) -> LinearResult:
     """One weighted solve: normal equations when well conditioned, else the QR/SVD path."""
     if fast:
         res = (solve_constrained_fast(sys, weights, gravity, bias_prior_sigma, diagnostics) if constrain_gravity
@@ -722,7 +790,7 @@ def _solve_pass(sys: SingleSystem, weights: Array, gravity: float, constrain_gra
 
 
 def solve_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2,
-                 bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA, fast: bool = True) -> LinearResult:
+                 bias_prior_sigma: BiasPrior = BIAS_PRIOR_SIGMA, fast: bool = True) -> LinearResult:
     """Closed form (``constrain_gravity=False``) or |chi| = g exactly, with ``reweight`` depth passes.
 
     ``fast``: the normal equations (:func:`normal_equations`, one Cholesky factorization per pass), with the

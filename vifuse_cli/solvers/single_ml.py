@@ -20,7 +20,7 @@ which is also the Cramer-Rao bound when evaluated at the truth (:func:`cramer_ra
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,8 +29,12 @@ from vifuse_cli.geometry import hat, so3_exp
 from vifuse_cli.solvers.problem import SingleWindow, Solution
 from vifuse_cli.solvers.single_closed_form import (
     BIAS_PRIOR_SIGMA,
+    BiasPrior,
+    accel_bias_prior,
     bias_jacobians,
+    bias_prior_sqrt_information,
     build_system,
+    cap_bias_prior,
     rotation_integrals,
     solve_linear,
 )
@@ -47,13 +51,24 @@ START_BIAS_PRIOR_SIGMA = 0.1
 # 200 -> 0.2-1.7 % speed error)
 GYRO_STAGE_MAX_ITERATIONS = 200
 GYRO_TURN_ON_SIGMA = 0.05  # rad/s: prior on an unknown gyro bias (no static segment; EuRoC turn-on biases up to 0.08)
-# consistency of the fit (``inconsistent`` status): the whitened inlier residuals (bearings within HUBER_K sigmas)
-# against chi-square, and the share of bearings beyond HUBER_K sigmas (Gaussian: exp(-K^2/2) = 1.1 %). The RMS
-# ratio bound leaves room for what the bearing sigmas do not count (IMU noise over the window, measured on the
-# single-room windows: inlier RMS ratio <= ~1.3); a biased gyro gives ratios of 3-4 and most bearings outliers.
-INCONSISTENT_RMS_RATIO = 2.0
+# consistency of the fit (``inconsistent`` status, :func:`consistency`). The bearing noise is measured from the
+# bearings themselves: the successive differences of each feature's residuals (a model error -- an unmodelled gyro
+# bias, a time offset, a wrong calibration -- is smooth along a track and cancels in them; white noise does not).
+# The fit is inconsistent when its residual scale is beyond the stated sigmas (more than SIGMA_RESCALE_MIN times
+# them: residuals within the stated noise fit, whatever their shape) and more than INCONSISTENT_SCALE_RATIO times
+# that noise scale
+# (white noise: 1; noise with lag-1 correlation rho: 1 / sqrt(1 - rho), 2 at rho = 0.75; a 0.02 rad/s gyro bias on
+# noise-free bearings: 6-9), or when more than INCONSISTENT_OUTLIER_SHARE of the bearings are beyond HUBER_K
+# sigmas at the measured scale (Gaussian: exp(-K^2/2) = 1.1 %: mis-associated tracks, not noise). The ratio needs
+# MIN_NOISE_DIFFERENCES successive differences (else only the outlier share is checked).
+INCONSISTENT_SCALE_RATIO = 2.0
 INCONSISTENT_OUTLIER_SHARE = 0.25
-INCONSISTENT_P_VALUE = 1e-3
+MIN_NOISE_DIFFERENCES = 20
+# the stated bearing sigmas (the detector's ``sigma_rad``) are multiplied by the measured residual scale when it
+# exceeds this factor, and the fit repeated, so that the Huber threshold, the weight of the bias priors against the
+# bearings and the covariance follow the real noise (sample data: detected centroids 1.3-2.6 x their stated sigma);
+# never scaled down (a detector that overstates its noise gives a conservative covariance)
+SIGMA_RESCALE_MIN = 1.2
 HUBER_K = 3.0  # Huber threshold in sigmas: Gaussian inliers are untouched, mis-associated tracks are down-weighted
 
 
@@ -108,7 +123,7 @@ class MlProblem:
     jb: Array | None
     use_accel_bias: bool
     use_gyro_bias: bool
-    bias_prior_sigma: float | None = None  # zero-mean prior on b_a (residual b_a / sigma_b)
+    bias_prior_root: Array | None = None  # zero-mean prior on b_a: residual rows L b_a (bias_prior_sqrt_information)
     whitened: bool = True  # residuals in sigmas (False: exact bearings, residuals in rad)
     huber: float | None = HUBER_K  # robust loss on each bearing's whitened 2-D residual (None: least squares)
     gyro_prior_sigma: float | None = None  # zero-mean prior on the residual gyro bias (residual b_g / sigma)
@@ -146,8 +161,8 @@ def _rays(prob: MlProblem, feats: Array, vel: Array, chi: Array, ba: Array, bg: 
 def _residual(prob: MlProblem, q: Array, ba: Array, bg: Array | None = None) -> Array:
     u = q / np.linalg.norm(q, axis=1, keepdims=True)
     res = (np.einsum("nij,nj->ni", prob.basis, u) * prob.inv_sigma[:, None]).ravel()
-    if prob.use_accel_bias and prob.bias_prior_sigma:
-        res = np.concatenate([res, ba / prob.bias_prior_sigma])
+    if prob.use_accel_bias and prob.bias_prior_root is not None:
+        res = np.concatenate([res, prob.bias_prior_root @ ba])
     if prob.use_gyro_bias and prob.gyro_prior_sigma and bg is not None:
         res = np.concatenate([res, bg / prob.gyro_prior_sigma])
     return res
@@ -198,9 +213,9 @@ def residual_and_jacobian(prob: MlProblem, theta: Array, chi0: Array, basis: Arr
         res = res.copy()
         res[:2 * n] *= f2
         jac *= f2[:, None]
-    if prob.use_accel_bias and prob.bias_prior_sigma:
+    if prob.use_accel_bias and prob.bias_prior_root is not None:
         prior = np.zeros((3, jac.shape[1]))
-        prior[:, 3 * k + 5: 3 * k + 8] = np.eye(3) / prob.bias_prior_sigma
+        prior[:, 3 * k + 5: 3 * k + 8] = prob.bias_prior_root
         jac = np.vstack([jac, prior])
     if prob.use_gyro_bias and prob.gyro_prior_sigma:
         prior = np.zeros((3, jac.shape[1]))
@@ -228,7 +243,7 @@ class MlResult:
 
 
 def make_problem(window: SingleWindow, used: NDArray[np.int64], accel_bias: bool, gyro_bias: bool,
-                 bias_prior_sigma: float | None = None) -> MlProblem:
+                 bias_prior_sigma: BiasPrior = None) -> MlProblem:
     imu = window.imu
     index = np.asarray(window.feature_index)
     slot_of = np.full(len(window.feature_ids), -1, dtype=np.int64)
@@ -241,7 +256,7 @@ def make_problem(window: SingleWindow, used: NDArray[np.int64], accel_bias: bool
         jb = jb[keep]
     b = np.asarray(window.bearings, float)[keep]
     sig = np.asarray(window.sigma_rad, float)[keep]
-    prior = bias_prior_sigma if np.any(sig > 0) else None  # exact bearings: the data decide
+    prior = bias_prior_sqrt_information(bias_prior_sigma) if np.any(sig > 0) else None  # exact bearings: the data decide
     sig = np.where(sig > 0, sig, 1.0)
     return MlProblem(np.asarray(imu.times, float)[keep], imu.rot_1[keep], imu.beta_1[keep], b, _tangent_basis(b),
                      1.0 / sig, slot_of[index][keep], len(used), np.asarray(window.camera_centre, float),
@@ -305,6 +320,12 @@ def refine(prob: MlProblem, features_n: Array, velocity_n: Array, gravity_n: Arr
     return MlResult(feats, vel, chi, ba, bg, cost, iterations, jac.T @ jac, converged)
 
 
+def _rescaled(prob: MlProblem, sigma_scale: float) -> MlProblem:
+    """The problem with every bearing sigma multiplied by ``sigma_scale`` (priors unchanged)."""
+
+    return replace(prob, inv_sigma=prob.inv_sigma / sigma_scale)
+
+
 def _theta_from(prob: MlProblem, feats: Array, vel: Array, ba: Array, bg: Array) -> Array:
     parts = [feats.ravel(), vel, np.zeros(2)]
     if prob.use_accel_bias:
@@ -366,7 +387,7 @@ def _map_covariance(window, prob, theta, chi0, basis, jac) -> Array:
 
 
 def cramer_rao_bound(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
-                     accel_bias: bool = True, gyro_bias: bool = False, bias_prior_sigma: float | None = None) -> Array:
+                     accel_bias: bool = True, gyro_bias: bool = False, bias_prior_sigma: BiasPrior = None) -> Array:
     """Cramer-Rao bound (bearing noise only, IMU taken as exact, biases unknown) of the state at t_ref
     [V, chi, (b_a), (b_g), F_k] at the true window-start unknowns (N frame), all features used.
     ``bias_prior_sigma`` adds the prior's information ``I / sigma_b^2`` (the bound of the MAP estimate)."""
@@ -385,7 +406,6 @@ GYRO_SD_MAX_BEARINGS = 240  # bearings kept (whole images) for the gyro-bias obs
 
 def thin_window(window: SingleWindow, max_bearings: int) -> SingleWindow:
     """The window with every k-th image only (the first and last kept), at most about ``max_bearings`` bearings."""
-    from dataclasses import replace
 
     times = np.asarray(window.imu.times)
     step = int(np.ceil(len(times) / max(max_bearings, 1)))
@@ -406,7 +426,7 @@ def thin_window(window: SingleWindow, max_bearings: int) -> SingleWindow:
 
 
 def _gyro_bias_window_sd(window: SingleWindow, prob: MlProblem, jac: Array, best: MlResult, accel_bias: bool,
-                         bias_prior_sigma: float | None, all_features: bool) -> tuple[Array, str]:
+                         bias_prior_sigma: BiasPrior, all_features: bool) -> tuple[Array, str]:
     """Per-axis sd of the gyro bias from the window alone: with the IMU noise counted (:func:`cramer_rao_bound_imu`
     at the estimate, on every k-th image so it stays cheap: fewer images give a larger sd) when every feature is
     used and the accelerometer bias is estimated, else from ml's information (IMU taken as exact: optimistic)."""
@@ -433,8 +453,10 @@ def gyro_bias_unknown(window: SingleWindow) -> bool:
 
 
 def consistency(prob: MlProblem, result: MlResult) -> dict[str, float]:
-    """Whitened residual statistics at the estimate: inlier RMS ratio (per axis, 1 for a fit at the sigmas),
-    chi-square p-value of the inliers, the share of bearings beyond ``HUBER_K`` sigmas."""
+    """Whitened residual statistics at the estimate (plain least squares, no Huber): the robust residual scale of
+    the fit and the bearing noise scale from successive differences (:func:`residual_scales`, 1 for bearings at
+    their sigmas), their ratio, the share of bearings beyond ``HUBER_K`` times the larger of 1 and the fit scale,
+    and the inlier RMS ratio with its chi-square p-value (inliers: within ``HUBER_K`` sigmas as stated)."""
     from scipy.stats import chi2
 
     huber = prob.huber
@@ -442,28 +464,55 @@ def consistency(prob: MlProblem, result: MlResult) -> dict[str, float]:
     q, _ = _rays(prob, result.features_n, result.velocity_n, result.gravity_n, result.accel_bias, result.gyro_bias)
     prob.huber = huber
     n = len(prob.times)
-    norms = np.linalg.norm(_residual(prob, q, result.accel_bias)[:2 * n].reshape(n, 2), axis=1)
+    r2 = _residual(prob, q, result.accel_bias)[:2 * n].reshape(n, 2)
+    norms = np.linalg.norm(r2, axis=1)
     inlier = norms <= HUBER_K
     n_in = int(inlier.sum())
     chi_sq = float(norms[inlier] @ norms[inlier])
     dof = max(2 * n_in - prob.n_params, 1)
-    return {"rms_ratio": float(np.sqrt(chi_sq / dof)), "p_value": float(chi2.sf(chi_sq, dof)),
-            "outlier_share": 1.0 - n_in / max(n, 1), "dof": float(dof)}
+    fit_scale, noise_scale, n_diff = residual_scales(r2, prob.slot, prob.times, prob.n_params)
+    scale = max(fit_scale, 1.0) if np.isfinite(fit_scale) else 1.0
+    ratio = fit_scale / noise_scale if n_diff >= MIN_NOISE_DIFFERENCES and noise_scale > 0 else float("nan")
+    return {"rms_ratio": float(np.sqrt(chi_sq / dof)), "p_value": float(chi2.sf(chi_sq, dof)), "dof": float(dof),
+            "outlier_share": float(np.mean(norms > HUBER_K * scale)) if n else 0.0, "fit_scale": fit_scale,
+            "noise_scale": noise_scale, "scale_ratio": ratio, "n_differences": float(n_diff)}
+
+
+def residual_scales(residuals: Array, slot: NDArray[np.int64], times: Array,
+                    n_params: int) -> tuple[float, float, int]:
+    """(fit scale, noise scale, number of differences) of whitened 2-D bearing residuals ``residuals`` (n, 2), robust (medians).
+
+    Fit scale: ``sqrt(median |r_j|^2 / (2 ln 2))`` (``|r|^2 / s^2`` is chi-square(2) for isotropic Gaussian
+    residuals of scale s, median ``2 ln 2``), times ``sqrt(2n / (2n - p))`` for the ``p`` fitted parameters.
+    Noise scale: the same from the successive differences ``r_{j+1} - r_j`` of each feature's residuals in
+    time order (variance ``2 s^2`` per axis for white noise): a model error is smooth along a track and
+    cancels in the differences, so the noise scale measures the bearing noise alone. NaN when undefined."""
+    n = len(residuals)
+    sq = np.einsum("ij,ij->i", residuals, residuals)
+    ln2 = np.log(2.0)
+    fit = float(np.sqrt(np.median(sq) / (2 * ln2) * 2 * n / max(2 * n - n_params, 1))) if n else float("nan")
+    order = np.lexsort((times, slot))
+    same = slot[order][1:] == slot[order][:-1]
+    d = (residuals[order][1:] - residuals[order][:-1])[same]
+    noise = float(np.sqrt(np.median(np.einsum("ij,ij->i", d, d)) / (4 * ln2))) if len(d) else float("nan")
+    return fit, noise, int(len(d))
 
 
 def inconsistent_status(stats: dict[str, float]) -> str | None:
-    """``inconsistent: ...`` when the model does not fit the bearings at their sigmas (see the constants)."""
-    rms, p, out = stats["rms_ratio"], stats["p_value"], stats["outlier_share"]
-    if out > INCONSISTENT_OUTLIER_SHARE or (rms > INCONSISTENT_RMS_RATIO and p < INCONSISTENT_P_VALUE):
-        return (f"inconsistent: inlier residual RMS {rms:.2f} x the bearing sigmas (chi-square p {p:.1e}, "
-                f"{int(stats['dof'])} dof), {100 * out:.0f} % of bearings beyond {HUBER_K:g} sigma (bounds "
-                f"{INCONSISTENT_RMS_RATIO} x, {100 * INCONSISTENT_OUTLIER_SHARE:.0f} %): the model does not fit "
-                "(unmodelled gyro bias, time offset, wrong calibration?)")
-    return None
+    """``inconsistent: ...`` when the residuals are not bearing noise (see the constants), with the numbers."""
+    ratio, out = stats["scale_ratio"], stats["outlier_share"]
+    beyond = stats["fit_scale"] > SIGMA_RESCALE_MIN  # residuals within the stated sigmas fit, whatever their shape
+    if not ((beyond and ratio > INCONSISTENT_SCALE_RATIO) or out > INCONSISTENT_OUTLIER_SHARE):
+        return None
+    return (f"inconsistent: residual scale {stats['fit_scale']:.2f} x the bearing sigmas, "
+            f"{ratio:.1f} x the bearing noise measured from successive differences along the tracks "
+            f"({stats['noise_scale']:.2f} x; bound {INCONSISTENT_SCALE_RATIO:g} x), {100 * out:.0f} % of bearings "
+            f"beyond {HUBER_K:g} sigma at that scale (bound {100 * INCONSISTENT_OUTLIER_SHARE:.0f} %): the model "
+            "does not fit (unmodelled gyro bias, time offset, wrong calibration, mis-associated tracks?)")
 
 
 def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool | None = None,
-              max_iterations: int = 50, bias_prior_sigma: float | None = BIAS_PRIOR_SIGMA,
+              max_iterations: int = 50, bias_prior_sigma: BiasPrior = BIAS_PRIOR_SIGMA,
               huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA,
               start_bias_prior_sigma: float | None = START_BIAS_PRIOR_SIGMA) -> Solution:
     """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
@@ -506,8 +555,9 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
             bias_note, reason, sys, estimate_accel_bias = f"accelerometer bias not estimated ({reason})", None, sys0, False
     if reason:
         return failed(window, reason, start)
-    start_prior = bias_prior_sigma if start_bias_prior_sigma is None or bias_prior_sigma is None else min(
-        start_bias_prior_sigma, bias_prior_sigma)
+    if np.ndim(bias_prior_sigma) == 0:  # a turn-on sigma: tight along gravity when the window stage measured it
+        bias_prior_sigma = accel_bias_prior(window, bias_prior_sigma)
+    start_prior = cap_bias_prior(bias_prior_sigma, start_bias_prior_sigma)
     lin = solve_linear(sys, window.gravity, constrain_gravity=True, bias_prior_sigma=start_prior)
     if not lin.candidates:
         return failed(window, lin.status, start)
@@ -531,6 +581,21 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
                           max(max_iterations, GYRO_STAGE_MAX_ITERATIONS))] + results
         best = results[0]
         iterations += best.iterations
+    stats = consistency(prob, best) if prob.whitened else None
+    sigma_scale = 1.0
+    if stats is not None and stats["fit_scale"] > SIGMA_RESCALE_MIN and inconsistent_status(stats) is None:
+        # the bearings are noisier than their stated sigmas, but noise (white, unbiased): refit at the real scale
+        sigma_scale = stats["fit_scale"]
+        window = replace(window, sigma_rad=np.asarray(window.sigma_rad, float) * sigma_scale)
+        prob = _rescaled(prob, sigma_scale)
+        again = refine(prob, best.features_n, best.velocity_n, best.gravity_n,
+                       best.accel_bias if estimate_accel_bias else None,
+                       best.gyro_bias if estimate_gyro_bias else None, max_iterations)
+        iterations += again.iterations
+        results = [again] + results
+        best = again
+        stats = consistency(prob, best)
+        stats["stated_sigma_scale"] = sigma_scale
     theta = _theta_from(prob, best.features_n, best.velocity_n, best.accel_bias, best.gyro_bias)
     state = reference_state(window, prob, best.features_n, best.velocity_n, best.gravity_n, best.accel_bias,
                             best.gyro_bias)
@@ -559,13 +624,15 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
                       f"({how}), >= the prior {prob.gyro_prior_sigma:.1e} ({span:.1f} s window: the bearings do not "
                       "improve on the static estimate)")
             bg = None
-    stats = consistency(prob, best) if prob.whitened else None
     if stats is not None and status == "ok":
         status = inconsistent_status(stats) or status
     if status == "ok" and estimate_accel_bias:
         status = implausible_bias_status(ba) or status
     if status == "ok":
         status = implausible_state_status(state[0:3], feats) or status
+    scale_note = (f"bearing sigmas x {sigma_scale:.2f} (the residual scale; noise from successive differences "
+                  f"{stats['noise_scale'] * sigma_scale:.2f} x the stated sigmas: white, so the stated sigmas are "
+                  "too small, not the model wrong)") if sigma_scale != 1.0 and stats is not None else ""
     sol = Solution(status=status,
                    velocity=state[0:3], gravity=state[3:6], features=feats, accel_bias=ba, gyro_bias=bg,
                    candidate_costs=[r.cost for r in results],
@@ -577,7 +644,8 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
     sol.extra.update(covariance_order=order, iterations=iterations, n_images=sys.n_images,
                      n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
                      exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost, consistency=stats,
-                     note="; ".join(x for x in (lin.note, bias_note, auto_gyro, gyro_note) if x))
+                     bearing_sigma_scale=sigma_scale,
+                     note="; ".join(x for x in (lin.note, bias_note, auto_gyro, gyro_note, scale_note) if x))
     summarize(sol)
     sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
     return sol
@@ -642,7 +710,7 @@ def preintegration_error_covariance(times: Array, rot: Array, accel_n: Array, no
 
 def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
                          accel_bias_n: Array | None = None, gyro_bias_var: float = 0.0,
-                         bias_prior_sigma: float | None = None, gyro_bias: bool = False) -> Array:
+                         bias_prior_sigma: BiasPrior = None, gyro_bias: bool = False) -> Array:
     """Hybrid Cramer-Rao bound of the state at t_ref [V, chi, b_a, F_k] counting the IMU noise.
 
     The bearings are ``r = J_theta theta + J_p p + n`` (whitened, linearized at the truth ``theta``: the window-start
@@ -657,7 +725,6 @@ def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Ar
     ``gyro_bias``: the constant gyro bias is an unknown too (state [V, chi, b_a, b_g, F_k]); pass
     ``gyro_bias_var = 0`` then (its random part is the parameter).
     """
-    from dataclasses import replace
 
     used = np.arange(len(window.feature_ids))
     prob = make_problem(window, used, True, gyro_bias, bias_prior_sigma)

@@ -338,16 +338,33 @@ class PipelineTrial:
     t_static_mid: float  # middle of the static segment (s), for the residual gyro-bias variance
 
 
+def stage_bias_diagnostics(bias, suffix: str = "1") -> dict:
+    """The window diagnostics ``vifuse solve`` gives a solver about one agent's biases (a ``window/bias.BiasChoice``):
+    ``bias_source``, ``gyro_bias``, ``accel_bias`` (windows.parquet) and the static segment's mean specific force,
+    duration and middle (``single_closed_form.STATIC_DIAGNOSTICS``, from the window manifest; None without one)."""
+    seg = bias.static_segment
+    return {f"bias_source_{suffix}": f"gyro={bias.gyro_source};accel={bias.accel_source}",
+            f"gyro_bias_{suffix}": list(map(float, bias.gyro_bias)), f"accel_bias_{suffix}": list(map(float, bias.accel_bias)),
+            f"static_accel_mean_{suffix}": None if seg is None else list(map(float, seg.accel_mean)),
+            f"static_duration_s_{suffix}": None if seg is None else float(seg.duration_s),
+            f"static_mid_ns_{suffix}": None if seg is None else (int(seg.start_ns) + int(seg.end_ns)) // 2}
+
+
 def pipeline_room_trial(rng: np.random.Generator, flight: Flight, agent: str, tags_w: Array, t_start: float,
                         length: float, noise: ImuNoiseParams = EUROC_NOISE, sigma_bearing: float = 0.5 / 450.0,
                         camera_rate: float = 30.0, camera_centre: Array | None = None,
-                        gyro_bias_option: str = "static", accel_bias_option: str = "static") -> PipelineTrial:
+                        gyro_bias_option: str = "static", accel_bias_option: str = "static",
+                        imu_profile: str = "default") -> PipelineTrial:
     """The single-room window through the real path: ``simulate/imu_model.simulate_imu`` (Kalibr noise model:
     white noise, initial biases N(0, 0.005 rad/s) / N(0, 0.05 m/s^2) per axis, random walks) on the flight's
     200 Hz samples -> ``window/bias`` (static segment, ``--gyro-bias`` / ``--accel-bias`` options, default
     ``static``) -> ``imu/preintegration.integrate_flight`` (with the bias Jacobians) -> ``window/assemble``
     ``single_window`` on camera times (``camera_rate`` Hz, not on IMU samples), every tag seen in every image
     with ``sigma_bearing`` rad noise. The truth is at the window end (``t_ref = t_end``, as ``vifuse window``).
+    ``imu_profile="real"``: ADIS16448-like turn-on biases instead (``simulate/vibration.real_turn_on_biases``,
+    0.1-0.3 m/s^2 and 0.01-0.03 rad/s per axis, as ``vifuse simulate --imu-profile real``). The window's
+    diagnostics carry what ``vifuse solve`` gives the solvers: the bias source and subtracted biases
+    (windows.parquet) and the static segment (the window manifest; ``single_closed_form.STATIC_DIAGNOSTICS``).
     """
     from vifuse_cli.imu.preintegration import integrate_flight
     from vifuse_cli.io.rig import ImuNoise
@@ -362,7 +379,16 @@ def pipeline_room_trial(rng: np.random.Generator, flight: Flight, agent: str, ta
     st = flight.state(t_imu)[agent]
     kalibr = ImuNoise(noise.gyro_noise_density, noise.gyro_random_walk, noise.accel_noise_density,
                       noise.accel_random_walk, noise.rate_hz)
-    samples = simulate_imu(st, flight.gravity, kalibr, rng, rate=noise.rate_hz)
+    if imu_profile == "real":
+        from vifuse_cli.simulate.vibration import real_turn_on_biases
+
+        bg0, ba0 = real_turn_on_biases(rng)
+        samples = simulate_imu(st, flight.gravity, kalibr, rng, rate=noise.rate_hz, initial_gyro_bias=bg0,
+                               initial_accel_bias=ba0)
+    elif imu_profile == "default":
+        samples = simulate_imu(st, flight.gravity, kalibr, rng, rate=noise.rate_hz)
+    else:
+        raise ValueError(f"imu_profile {imu_profile!r}: expected default or real")
     seg = detect_static_segment(t_ns, samples.gyro, samples.accel, flight.gravity, noise.gyro_noise_density,
                                 noise.accel_noise_density)
     bias = choose_bias(gyro_bias_option, accel_bias_option, seg, flight.gravity)
@@ -382,6 +408,7 @@ def pipeline_room_trial(rng: np.random.Generator, flight: Flight, agent: str, ta
                         np.tile(np.array([f"landmark:{i}" for i in range(k)]), len(t_img)))
     t0_ns, t1_ns = round(t_start * 1e9), round((t_start + length) * 1e9)
     aw = single_window(0, t0_ns, t1_ns, t1_ns, imu_agent, cam, flight.gravity)
+    aw.window.diagnostics.update(stage_bias_diagnostics(bias))
     end = flight.state(np.array([t1_ns * 1e-9]))[agent]
     r = end.rotation[0]
     g_w = np.array([0.0, 0.0, -flight.gravity])
