@@ -28,8 +28,14 @@ Statuses are ``ok`` or ``code: detail`` with the number behind it (the code is w
   ``MAX_PLAUSIBLE_FEATURE_DISTANCE`` or not finite);
 - plausibility (``bias`` and ``ml``): ``implausible_bias`` (``|b_a|`` beyond ``MAX_PLAUSIBLE_ACCEL_BIAS``; the
   estimate is kept in the row for diagnosis);
-- ``ml``: ``not_converged``, ``inconsistent`` (the inlier bearing residuals do not fit their sigmas: chi-square),
+- ``ml``: ``not_converged``, ``inconsistent`` (residuals beyond the stated bearing sigmas and smoother than the
+  bearing noise measured from successive differences along the tracks, or heavy tails: a model error, not noise;
+  white residuals beyond the stated sigmas rescale the sigmas instead, ``bearing_sigma_scale``),
   ``gyro_bias_unobservable`` (with the gyro-bias option).
+
+The accelerometer-bias prior of ``bias`` and ``ml`` is zero-mean on the residual bias the window stage left:
+the turn-on sigma ``BIAS_PRIOR_SIGMA`` across gravity and, when the window stage measured the component along
+gravity on a static segment, that estimate's error along it (:func:`single_closed_form.accel_bias_prior`).
 
 Batched: :func:`vifuse_cli.solvers.single_batch.solve_batch` (closed-form and constrained on many windows).
 """

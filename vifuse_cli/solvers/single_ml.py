@@ -12,7 +12,10 @@ Model (problem.py conventions; t relative to tA, everything in N = body at tA)::
 here from the preintegrated values at the bearing times: ``Jv(t) = [vel(t)]x H(t) - int [vel]x C``,
 ``Jb = int Jv``, trapezoid rule). Gravity lives on the sphere ``|chi| = g``: a 2-D tangent step and a
 retraction. Levenberg-Marquardt with the analytic Jacobian (numerical for b_g) and a Huber loss (3 sigma) per bearing
-(mis-associated landmark tracks); the covariance is the
+(mis-associated landmark tracks); the accelerometer-bias prior is ``single_closed_form.accel_bias_prior`` (tight
+along the static gravity direction when the window stage measured that component); the bearing sigmas are
+rescaled to the measured residual scale when they are too small and the residuals are noise (:func:`consistency`);
+the covariance is the
 inverse Gauss-Newton Hessian ``(J^T J)^-1`` mapped to the state at ``t_ref`` (V, chi, [b_a], [b_g], F_k),
 which is also the Cramer-Rao bound when evaluated at the truth (:func:`cramer_rao_bound`).
 """
@@ -528,7 +531,12 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
 
     ``estimate_gyro_bias=None`` (default): on when the window stage did not estimate the gyro bias
     (:func:`gyro_bias_unknown`), then with the prior ``GYRO_TURN_ON_SIGMA`` (the full turn-on bias is unknown).
-    With bearing sigmas the fit is checked (:func:`consistency`): ``inconsistent: ...`` when it does not fit."""
+    ``bias_prior_sigma``: the accelerometer turn-on sigma (m/s^2), made tight along gravity when the window stage
+    measured that component (:func:`accel_bias_prior`), or a 3x3 covariance taken as given, or None.
+    With bearing sigmas the fit is checked (:func:`consistency`): residuals beyond ``SIGMA_RESCALE_MIN`` times the
+    stated sigmas that are bearing noise (as large as the noise from successive differences, no heavy tail) rescale
+    the sigmas and the fit is repeated (``extra["bearing_sigma_scale"]``); ``inconsistent: ...`` when they are not
+    noise."""
     from vifuse_cli.solvers.single_agent import (
         degenerate_status,
         failed,
