@@ -15,11 +15,13 @@ from vifuse_cli.solvers.coop_linear import (
     X_TO_THETA,
     _sync_rows,
     closed_form_c,
+    closed_form_c_core,
     dense_sigma_lin,
     normal_equations,
     solve_linear,
     solve_linear_batch,
     solve_linear_dense,
+    solve_linear_general,
 )
 
 OBS, TGT = "drone0", "drone1"
@@ -53,6 +55,99 @@ def test_same_estimate_as_dense_sigma_lin(flight, sigma, two, lever):
     assert np.abs(rot - rot_d).max() < 1e-10
     assert np.abs(xi - xi_d).max() < 1e-10 * scale and np.abs(eta - eta_d).max() < 1e-10 * scale
     assert np.isfinite(cond) and cond > 1
+
+
+def _core(w):
+    rows1, _ = camera_rows(w)
+    nu, mu = _sync_rows(w, rows1.direction)
+    return closed_form_c_core(rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1e-3, 2e-2])
+@pytest.mark.parametrize("two", [True, False])
+@pytest.mark.parametrize("lever", [False, True])
+def test_core_same_estimate_as_dense_sigma_lin(flight, sigma, two, lever):
+    """The lean core (one Gram matrix, one Cholesky factor) is numpy.linalg.lstsq of the dense Sigma_Lin
+    too, and agrees with closed_form_c to rounding, condition number included."""
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, rate_2=30.0 if two else None, sigma_rad=sigma,
+                          rng=np.random.default_rng(4), **(LEVER1 if lever else {}))
+    xi, eta, rot, raw, cond = _core(w)
+    xi_d, eta_d, rot_d, raw_d = solve_linear_dense(w)
+    scale = max(np.abs(xi_d).max(), 1.0)
+    assert np.abs(raw - raw_d).max() < 1e-10
+    assert np.abs(rot - rot_d).max() < 1e-10
+    assert np.abs(xi - xi_d).max() < 1e-10 * scale and np.abs(eta - eta_d).max() < 1e-10 * scale
+    assert cond == pytest.approx(_fast(w)[4], rel=1e-6)
+
+
+def test_core_matches_closed_form_c_on_random_windows(flight):
+    """40 random windows (lengths, rates, noise, lever arms, one or two cameras): the core's estimate is
+    closed_form_c's to rounding; noise-free ones are exact to 1e-8 (both when the normal equations are
+    used and when an ill-conditioned one-camera window goes to the QR path)."""
+    rng = np.random.default_rng(21)
+    for k in range(40):
+        sigma = [0.0, 1e-4, 1e-3, 1e-2][k % 4]
+        start, length = float(rng.uniform(2.0, 6.0)), float(rng.uniform(0.7, 3.0))
+        lever, one_camera = k % 3 == 0, k % 5 == 0
+        w = exact_coop_window(flight, OBS, TGT, start, length, rate_1=float(rng.choice([10.0, 30.0])),
+                              rate_2=None if one_camera else 30.0, sigma_rad=sigma, rng=rng,
+                              **(LEVER1 if lever else {}))
+        core, ref = _core(w), _fast(w)
+        scale = max(np.abs(ref[0]).max(), 1.0)
+        np.testing.assert_allclose(core[2], ref[2], atol=1e-10)
+        np.testing.assert_allclose(core[3], ref[3], atol=1e-10)
+        np.testing.assert_allclose(core[0], ref[0], atol=1e-10 * scale)
+        np.testing.assert_allclose(core[1], ref[1], atol=1e-10 * scale)
+        assert core[4] == pytest.approx(ref[4], rel=1e-6)
+        if sigma == 0.0 and (one_camera or not lever):  # eq. 9 is exact without lever arms
+            sol = solve_linear(w)
+            p, v, r = coop_truth(flight, OBS, TGT, start + length)
+            assert sol.status == "ok", sol.status
+            assert np.linalg.norm(sol.position - p) < 1e-8 * np.linalg.norm(p)
+            assert np.abs(sol.rotation - r).max() < 1e-8
+
+
+def _same_solution(a, b):
+    assert a.status == b.status
+    assert set(a.extra) == set(b.extra)
+    for field in ("position", "velocity", "rotation"):
+        x, y = getattr(a, field), getattr(b, field)
+        assert (x is None) == (y is None), field
+        if x is not None:
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-9)
+    assert a.condition_number == pytest.approx(b.condition_number, rel=1e-6)
+    assert a.residual_rms_rad == pytest.approx(b.residual_rms_rad, rel=1e-6, abs=1e-11)
+    assert a.candidate_costs == pytest.approx(b.candidate_costs, rel=1e-6, abs=1e-11)
+    assert a.extra["scale_snr"] == pytest.approx(b.extra["scale_snr"], rel=1e-6)
+    assert a.extra["r_orthonormality"] == pytest.approx(b.extra["r_orthonormality"], rel=1e-6, abs=1e-11)
+    assert a.extra["outliers"] == b.extra["outliers"]
+
+
+def test_lean_call_is_the_general_call(flight):
+    """solve_linear's lean path (core + one diagnostics pass) returns the Solution of the general path
+    (closed_form_c, trim_outliers, coop_common.finish): statuses ok, no_relative_acceleration (constant
+    relative velocity: a short window), model_error, inconsistent (outliers), with and without trimming."""
+    rng = np.random.default_rng(8)
+    seen = set()
+    lever = dict(camera_centre_1=[0.06, 0.01, 0.03], camera_centre_2=[0.05, -0.02, 0.02],
+                 tags_1=[[0.0, 0.1, 0.03], [0.0, -0.1, 0.03]], tags_2=[[0.1, 0.0, 0.02], [-0.1, 0.0, 0.02]])
+    for k in range(24):
+        w = exact_coop_window(flight, OBS, TGT, 3.0 + 0.2 * k, [3.0, 0.3, 2.0][k % 3],
+                              rate_2=None if k % 4 == 2 else 30.0, sigma_rad=[1e-3, 1e-5, 0.0][k % 3], rng=rng,
+                              **(lever if k % 2 else {}))
+        if k % 6 == 5:
+            w = _corrupt(w, rng, 0.03)
+        for reject in (True, False):
+            a, b = solve_linear(w, reject_outliers=reject), solve_linear_general(w, reject_outliers=reject)
+            _same_solution(a, b)
+            seen.add(a.status.split(":")[0])
+    from tests.test_coop_solvers import _constant_velocity_window
+
+    for w in (_constant_velocity_window(np.array([0.3, -0.2, 0.1])), _constant_velocity_window(np.zeros(3))):
+        a, b = solve_linear(w), solve_linear_general(w)
+        _same_solution(a, b)
+        seen.add(a.status.split(":")[0])
+    assert {"ok", "no_relative_acceleration", "model_error", "inconsistent"} <= seen, seen
 
 
 def test_normal_matrix_is_dense_sigma_lin_with_lambda_eliminated(flight):

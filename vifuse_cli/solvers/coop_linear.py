@@ -50,13 +50,18 @@ one camera (or when synchronized pairs are dropped).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import replace
 
 import numpy as np
+from scipy.linalg import lapack
 
 from vifuse_cli.solvers.coop_common import (
+    MAX_RESIDUAL_SCALE,
+    SCALE_SNR_MIN,
     Array,
+    CameraRows,
     camera_rows,
     cholesky_solve,
     consistency_status,
@@ -70,7 +75,7 @@ from vifuse_cli.solvers.coop_common import (
     solve_translation,
     tangent_basis,
 )
-from vifuse_cli.solvers.problem import CoopWindow, Solution
+from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
 
 BATCH_CHUNK = 1024  # windows per numpy pass in solve_linear_batch
 COND_MAX = 1e7  # equilibrated Sigma_Lin; beyond this the scale direction is numerically null (Property 1)
@@ -201,6 +206,79 @@ def closed_form_c(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | 
     return xi, eta, rot, raw, cond
 
 
+# ---- lean core (one window, arrays in / arrays out, the fewest numpy calls) -------------------------------
+# Unknowns ``Y = [xi', eta, R, -I3]`` (3 x 8) and features ``f_j = (1, t_j - tbar, u_j - ubar, v_j)``: the
+# projected eq.-7 residual of bearing j is ``P_j Y f_j`` and eq. 9's is ``Y psi_j`` with
+# ``psi_j = (0, 0, nu_j, -mu_j)``. Over ``vec(Y)`` (row-major, index 8 a + k) the Gram matrix of all of them is
+# ``I3 (x) F^T F - W^T W`` (``F`` the features and psi stacked, ``W_j = vec(mu_j f_j^T)``, camera-1 rows
+# only): one 24 x 24 matrix whose rows / columns of (xi', eta, R) are the 15 x 15 normal matrix and whose
+# columns of the -1 entries of -I3 (k = 5, 6, 7 of rows a = 0, 1, 2), summed, are the right-hand side.
+# _SEL picks both at once, in the order (xi'_0..2, eta_0..2, R row-major) then the three -I3 columns.
+_SEL_ROWS = np.array([0, 8, 16, 1, 9, 17, 2, 3, 4, 10, 11, 12, 18, 19, 20])
+_SEL = _SEL_ROWS[:, None] * 24 + np.concatenate([_SEL_ROWS, [5, 14, 23]])[None, :]  # flat indices (15, 18)
+_EYE3_KRON = np.eye(3)[:, None, :, None]
+#: the 6 x 6 (xi', eta) block is re-checked by its own dpocon only when the full system's reciprocal condition
+#: is below this (a principal sub-block is never worse conditioned than the whole in the 2-norm; the margin
+#: covers the 1-norm estimates of both)
+_SUBBLOCK_RCOND_CHECK = 1e-3
+_dpotrf, _dpotrs, _dpocon, _dgesdd = lapack.dpotrf, lapack.dpotrs, lapack.dpocon, lapack.dgesdd
+
+
+def closed_form_c_core(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None = None,
+                       mu_sync: Array | None = None) -> tuple[Array, Array, Array, Array, float]:
+    """The closed form C of one window with the fewest numpy calls: the estimate of :func:`closed_form_c`.
+
+    Same arguments and returns ``(xi_A, eta_A, R_A projected, raw R_A, condition number)``; the same
+    least squares, centring, Jacobi equilibration and ``dpocon`` condition estimate, assembled as one
+    Gram matrix (see the comment above) and solved by one Cholesky factorization, whose leading 6 x 6
+    block also solves the (xi', eta) re-solve with R_A fixed. No Python loop over bearings; about 35
+    numpy / LAPACK calls in all. Windows whose normal equations are ill-conditioned (``QR_BELOW_RCOND``)
+    or not positive definite go to :func:`closed_form_c` (QR of the explicit rows).
+    """
+    n = mu.shape[0]
+    m = 0 if nu_sync is None else nu_sync.shape[0]
+    f = np.empty((n + m, 8))
+    f[:n, 0] = 1.0
+    f[:n, 1] = times
+    f[:n, 2:5] = u
+    means = (f[:n, 0] / n) @ f[:n, 1:5]  # (tbar, ubar)
+    f[:n, 1:5] -= means
+    f[:n, 5:] = v
+    if m:
+        f[n:, :2] = 0.0
+        f[n:, 2:5] = nu_sync
+        np.negative(mu_sync, out=f[n:, 5:])
+    w_rows = (mu[:, :, None] * f[:n, None, :]).reshape(n, 24)
+    gram = (_EYE3_KRON * (f.T @ f)[None, :, None, :]).reshape(24, 24) - w_rows.T @ w_rows
+    sel = gram.take(_SEL)
+    normal = sel[:, :15]
+    rhs = np.add.reduce(sel[:, 15:], 1)
+    d = normal.diagonal() ** -0.5
+    scaled = normal * (d[:, None] * d)
+    factor, info = _dpotrf(scaled)
+    if info != 0:
+        return closed_form_c(mu, times, u, v, nu_sync, mu_sync)
+    rcond = _dpocon(factor, np.abs(scaled).sum(0).max())[0]
+    if rcond < QR_BELOW_RCOND:
+        return closed_form_c(mu, times, u, v, nu_sync, mu_sync)
+    x = _dpotrs(factor, rhs * d)[0] * d
+    raw = x[6:].reshape(3, 3)
+    left, _, right, info = _dgesdd(raw)
+    if info != 0:
+        return closed_form_c(mu, times, u, v, nu_sync, mu_sync)
+    (a, b, c), (e, g, h), (p, q, s) = raw.tolist()
+    if a * (g * s - h * q) - b * (e * s - h * p) + c * (e * q - g * p) < 0:
+        left[:, 2] = -left[:, 2]
+    rot = left @ right
+    factor6 = factor[:6, :6]
+    if rcond < _SUBBLOCK_RCOND_CHECK and _dpocon(factor6, np.abs(scaled[:6, :6]).sum(0).max())[0] < QR_BELOW_RCOND:
+        return closed_form_c(mu, times, u, v, nu_sync, mu_sync)
+    d6 = d[:6]
+    y = _dpotrs(factor6, (rhs[:6] - normal[:6, 6:] @ rot.reshape(9)) * d6)[0] * d6
+    eta = y[3:]
+    xi = y[:3] - eta * means[0] - rot @ means[1:]
+    return xi, eta, rot, raw, float(rcond ** -0.5)
+
 
 def _linear_count_status(window: CoopWindow) -> str | None:
     """``too_few_bearings: ...`` when the window has too few bearings for Sigma_Lin: the shared count, and
@@ -218,15 +296,103 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     state at t_ref; with ``reject_outliers`` one rejection pass (module docstring). ``condition_number``
     is that of the column-equilibrated Sigma_Lin; ``extra`` holds ``r_orthonormality`` (Frobenius
     distance of the raw R_A from SO(3)), ``lever_arms`` and ``outliers`` (bearings rejected).
+
+    Windows whose residual is consistent with the noise (no trimming, status decided by the condition
+    number and the scale signal) take the lean path, :func:`closed_form_c_core` plus the one vectorized
+    diagnostics pass :func:`_diagnostics`; the others (trimming, ``model_error`` / ``inconsistent``,
+    non-finite) the general one, :func:`solve_linear_general`. Both give the same :class:`Solution`.
     """
     start = time.perf_counter()
     status = _linear_count_status(window)
     if status is not None:
         return Solution(status=status, extra={"method": "linear"})
-    rows1, _ = camera_rows(window)
+    rows1, rows2 = camera_rows(window)
     nu_s, mu_s = _sync_rows(window, rows1.direction)
-    xi, eta, rot_a, raw_r, cond = closed_form_c(rows1.direction, rows1.times, rows1.offset_rot,
-                                                rows1.offset_fixed, nu_s, mu_s)
+    xi, eta, rot_a, raw_r, cond = closed_form_c_core(rows1.direction, rows1.times, rows1.offset_rot,
+                                                     rows1.offset_fixed, nu_s, mu_s)
+    diag = _diagnostics(window, rows1, rows2, xi, eta, rot_a)
+    if diag is None:  # not consistent with the noise, or not finite: trimming and the full status logic
+        return solve_linear_general(window, reject_outliers, start, (xi, eta, rot_a, raw_r, cond))
+    res, mean_dist, snr, signal = diag
+    info = {"lever_arms": has_lever_arms(window), "outliers": 0,
+            "r_orthonormality": float(np.sqrt(np.add.reduce((raw_r - rot_a).reshape(9) ** 2))),
+            "solve_us": (time.perf_counter() - start) * 1e6, "method": "linear",
+            "xi_a": xi, "eta_a": eta, "rot_a": rot_a, "scale_snr": snr, "scale_signal_rad": signal}
+    status = None
+    if not cond < COND_MAX:
+        status = f"no_relative_acceleration: Sigma_Lin condition number {cond:.2g} (Property 1)"
+    elif snr < SCALE_SNR_MIN:
+        status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
+    p, v, r = coop_state_at_reference(window.reference, xi, eta, rot_a)
+    if status is not None:  # the scale is not trustworthy; R still is
+        return Solution(status=status, rotation=r, candidate_costs=[res], residual_rms_rad=res,
+                        condition_number=cond, extra=info)
+    return Solution(status="ok", position=p, velocity=v, rotation=r, candidate_costs=[res],
+                    residual_rms_rad=res, condition_number=cond, extra=info)
+
+
+def _diagnostics(window: CoopWindow, rows1: CameraRows, rows2: CameraRows | None, xi: Array, eta: Array,
+                 rot: Array) -> tuple[float, float, float, float] | None:
+    """(residual RMS, mean camera-1 distance, scale SNR, scale signal) of a window in one vectorized pass,
+    or None when the estimate is not finite or its residual RMS is beyond ``MAX_RESIDUAL_SCALE`` x the noise.
+
+    The same quantities as coop_common.residual_terms, scale_signal and consistency_status (which
+    :func:`solve_linear_general` uses): both cameras' rays at once (camera 2's measured direction
+    ``-R_A nu_j`` compared with the unsigned ray), the chordal angle, the affine fit of
+    ``R_A beta_2 - beta_1`` in closed form.
+    """
+    rot_t = rot.T
+    n1 = len(rows1)
+    if rows2 is None:
+        times, o_rot, o_fix, meas = rows1.times, rows1.offset_rot, rows1.offset_fixed, rows1.direction
+        sigma = rows1.sigma
+    else:
+        times = np.concatenate((rows1.times, rows2.times))
+        o_rot = np.concatenate((rows1.offset_rot, rows2.offset_rot))
+        o_fix = np.concatenate((rows1.offset_fixed, rows2.offset_fixed))
+        meas = np.concatenate((rows1.direction, rows2.direction @ -rot_t))
+        sigma = np.concatenate((rows1.sigma, rows2.sigma))
+    ray = o_rot @ rot_t
+    ray += xi
+    ray += times[:, None] * eta
+    ray -= o_fix
+    dist = np.sqrt(np.add.reduce(ray * ray, 1))
+    diff = ray / dist[:, None] - meas
+    angles = 2.0 * np.arcsin(np.minimum(0.5 * np.sqrt(np.add.reduce(diff * diff, 1)), 1.0))
+    res = float(np.sqrt(np.add.reduce(angles * angles) / angles.shape[0]))
+    if not math.isfinite(res):  # a non-finite entry of xi, eta or R reaches every ray
+        return None
+    sigma_med = median(sigma)
+    if not (sigma_med <= 0 or res / (np.sqrt(2.0) * sigma_med) <= MAX_RESIDUAL_SCALE):
+        return None  # not consistent with the noise: trimming / model_error / inconsistent
+    mean_dist = float(np.add.reduce(dist[:n1]) / n1)
+    if mean_dist < 1e-6:  # collapsed to zero scale: no signal (coop_common.scale_signal)
+        return res, mean_dist, 0.0, 0.0
+    imu = window.cam1.imu
+    disp = imu.beta_2 @ rot_t - imu.beta_1
+    t1 = rows1.times
+    tc = t1 - np.add.reduce(t1) / n1
+    dc = disp - np.add.reduce(disp, 0) / n1
+    slope = (tc @ dc) / max(float(tc @ tc), 1e-300)
+    dc -= tc[:, None] * slope
+    signal = float(np.sqrt(np.add.reduce((dc * dc).reshape(-1)) / n1)) / max(mean_dist, 1e-12) if n1 >= 3 else 0.0
+    noise = max(median(rows1.sigma), 1e-12) / np.sqrt(max(angles.shape[0], 1))
+    return res, mean_dist, signal / noise, signal
+
+
+def solve_linear_general(window: CoopWindow, reject_outliers: bool = True, start: float | None = None,
+                         state: tuple | None = None) -> Solution:
+    """:func:`solve_linear` by the general path: :func:`closed_form_c`, :func:`trim_outliers`,
+    coop_common.finish (every status). ``state`` = C's result when the caller has it already."""
+    start = time.perf_counter() if start is None else start
+    status = _linear_count_status(window)
+    if status is not None:
+        return Solution(status=status, extra={"method": "linear"})
+    rows1, _ = camera_rows(window)
+    if state is None:
+        nu_s, mu_s = _sync_rows(window, rows1.direction)
+        state = closed_form_c(rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu_s, mu_s)
+    xi, eta, rot_a, raw_r, cond = state
     extra = {"lever_arms": has_lever_arms(window), "outliers": 0}
     terms = None
     if reject_outliers:
@@ -235,7 +401,8 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
                 return None
             rows1s, _ = camera_rows(sub)
             nu_ss, mu_ss = _sync_rows(sub, rows1s.direction)
-            return closed_form_c(rows1s.direction, rows1s.times, rows1s.offset_rot, rows1s.offset_fixed, nu_ss, mu_ss)
+            return closed_form_c_core(rows1s.direction, rows1s.times, rows1s.offset_rot, rows1s.offset_fixed,
+                                      nu_ss, mu_ss)
 
         window, state, extra["outliers"], terms = trim_outliers(window, (xi, eta, rot_a, raw_r, cond), resolve)
         xi, eta, rot_a, raw_r, cond = state
@@ -451,5 +618,6 @@ def solve_linear_batch(mu: Array, times: Array, u: Array, v: Array, nu_sync: Arr
                           "mean_distance_m": np.mean(np.sqrt(rr), axis=-1)}
 
 
-__all__ = ["closed_form_c", "dense_sigma_lin", "normal_equations", "solve_linear", "solve_linear_batch",
-           "solve_linear_dense", "solve_linear_weighted", "tangent_basis"]
+__all__ = ["closed_form_c", "closed_form_c_core", "dense_sigma_lin", "normal_equations", "solve_linear",
+           "solve_linear_batch", "solve_linear_dense", "solve_linear_general", "solve_linear_weighted",
+           "tangent_basis"]
