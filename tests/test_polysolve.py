@@ -116,10 +116,12 @@ def test_roots_at_infinity_are_flagged_not_returned() -> None:
     expected = np.array([[sx, sy * 2.0, sx] for sx in (1.0, -1.0) for sy in (1.0, -1.0)])
     assert found.shape == (4, 3)
     assert match_error(expected, found) < 1e-10
-    # the 4-fold root at infinity (0:0:0:1) is smeared by rounding into points of huge norm: never "real"
+    # the 4-fold root at infinity (0:0:0:1) is smeared by rounding into points of huge norm: never "real".
+    # Where they land is rounding noise (a 4-fold root moves by ~eps^(1/4)): norms from 7e2 to 1.4e4 were
+    # seen with two equivalent null-space computations; all far from the finite roots (norm 2.45)
     assert result.is_real[0].sum() == 4
     near = result.roots[0][result.is_near_real[0]]
-    assert np.all(np.linalg.norm(near, axis=1) > 1e3)
+    assert np.all(np.linalg.norm(near, axis=1) > 1e2)
 
 
 def test_near_double_root_is_reported_near_real() -> None:

@@ -316,32 +316,61 @@ def _dot(a: Array, b: Array) -> Array:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
+#: ``vec([m]x)`` (row-major) ``= m @ _HAT_MAP`` for stacked vectors m (..., 3): one matmul instead of six writes
+_HAT_MAP = np.zeros((3, 9))
+_HAT_MAP[2, 1], _HAT_MAP[1, 2], _HAT_MAP[2, 3] = -1.0, 1.0, 1.0
+_HAT_MAP[0, 5], _HAT_MAP[1, 6], _HAT_MAP[0, 7] = -1.0, -1.0, 1.0
+
+
 @dataclass
 class _Observations:
-    """Component-first copies (3, B, N) / (3, 3, B, N) of one camera's data for the refinement."""
+    """One camera's data for the refinement, in its agent's window-start frame (N1 for camera 1, N2 for
+    camera 2), arrays (B, N, ...): there the residual and its Jacobian need no per-bearing rotation.
 
-    rot: Array       # C_1 (camera 1) or C_2 (camera 2) at the bearing times
-    times: Array     # (B, N)
+    ``direction`` is the measured bearing in that frame (``C_1 b`` or ``C_2 b``); ``hat_w2`` camera 1's
+    constant ``[w2]x`` (None for camera 2); ``weight`` 1 / sigma, 0 for padding.
+    """
+
+    camera: int
+    times: Array
     w1: Array
     w2: Array
-    bearing: Array
-    weight: Array    # (B, N): 1 / sigma, 0 for padding
+    direction: Array
+    weight: Array
+    hat_w2: Array | None
 
     @classmethod
-    def build(cls, rot: Array, times: Array, w1: Array, w2: Array, bearing: Array, sigma: Array,
+    def build(cls, camera: int, rot: Array, times: Array, w1: Array, w2: Array, bearing: Array, sigma: Array,
               ok: NDArray[np.bool_]) -> _Observations:
-        return cls(np.ascontiguousarray(rot.transpose(2, 3, 0, 1)), times,
-                   np.ascontiguousarray(w1.transpose(2, 0, 1)), np.ascontiguousarray(w2.transpose(2, 0, 1)),
-                   np.ascontiguousarray(bearing.transpose(2, 0, 1)), np.where(ok, 1.0 / sigma, 0.0))
+        direction = (rot @ bearing[..., None])[..., 0]
+        hat_w2 = (w2 @ _HAT_MAP).reshape(w2.shape + (3,)) if camera == 0 else None
+        return cls(camera, times, w1, w2, direction, np.where(ok, 1.0 / sigma, 0.0), hat_w2)
 
+    def take(self, idx: NDArray[np.int64]) -> _Observations:
+        """The windows ``idx`` (repetitions allowed)."""
+        return _Observations(self.camera, self.times[idx], self.w1[idx], self.w2[idx], self.direction[idx],
+                             self.weight[idx], None if self.hat_w2 is None else self.hat_w2[idx])
 
-_OBS_FIELDS = ("rot", "times", "w1", "w2", "bearing", "weight")
+    def rays(self, xi: Array, eta: Array, rot: Array) -> Array:
+        """Predicted (unnormalized) bearings in this camera's frame, (B, N, 3).
+
+        Camera 1: ``xi + eta t + R w2 - w1`` (in N1); camera 2: ``-(R^T (xi + eta t - w1) + w2)`` (in N2).
+        """
+        if self.camera == 0:
+            ray = self.w2 @ np.swapaxes(rot, 1, 2)
+            ray += xi[:, None]
+            ray += eta[:, None] * self.times[..., None]
+            ray -= self.w1
+            return ray
+        ray = (xi[:, None] + eta[:, None] * self.times[..., None] - self.w1) @ rot
+        ray += self.w2
+        return np.negative(ray, out=ray)
 
 
 def _observations(bt: _Batch) -> list[_Observations]:
-    out = [_Observations.build(bt.c1_1, bt.t1, bt.w1_1, bt.w2_1, bt.b1, bt.sig1, bt.ok1)]
+    out = [_Observations.build(0, bt.c1_1, bt.t1, bt.w1_1, bt.w2_1, bt.b1, bt.sig1, bt.ok1)]
     if bt.b2.shape[1]:
-        out.append(_Observations.build(bt.c2_2, bt.t2, bt.w1_2, bt.w2_2, bt.b2, bt.sig2, bt.ok2))
+        out.append(_Observations.build(1, bt.c2_2, bt.t2, bt.w1_2, bt.w2_2, bt.b2, bt.sig2, bt.ok2))
     return out
 
 
@@ -433,53 +462,58 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
     return lin
 
 
-def _predict(obs: list[_Observations], xi: Array, eta: Array, rot: Array, jacobian: bool):
-    """Whitened residuals (B, 3N) of all bearings, Jacobians (B, 9, 3N) over (xi, eta, delta).
+def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
+    """Gauss-Newton terms of the whitened chordal residuals ``(u - b) / sigma`` of all bearings:
+    (cost (B,), Hessian ``J^T J`` (B, 9, 9), gradient ``J^T r`` (B, 9)) over (xi, eta, delta), ``R <- R exp([delta]x)``.
 
-    Camera 1 predicts ``d = C_1^T (xi + eta t + R w2 - w1)`` in B1; camera 2
-    ``d = -C_2^T (R^T (xi + eta t - w1) + w2)`` in B2 (``R <- R exp([delta]x)``). The residual is the
-    chordal difference ``u - b`` of the predicted and measured unit vectors (norm ``2 sin(angle/2)``,
-    the angle for small errors, and still increasing for a ray behind the camera, unlike a tangent-
-    plane projection). Also returns the exact angles (B, N_total), the validity mask and the behind-the-camera mask.
+    Each residual is taken in its camera's window-start frame (a rotation of the body-frame one: the
+    same cost, ``J^T J`` and ``J^T r``). With ``u = a / |a|`` (``a`` the ray, :meth:`_Observations.rays`),
+    ``du = (I - u u^T) da / |a|``; ``da`` is ``(I, t I, -R [w2]x)`` for camera 1 and
+    ``-(R^T, t R^T, [R^T (xi + eta t - w1)]x)`` for camera 2.
     """
-    nb = xi.shape[0]
-    xs, es = xi.T[:, :, None], eta.T[:, :, None]
-    rs = rot.transpose(1, 2, 0)[..., None]  # (3, 3, B, 1)
-    res_parts, jac_parts, angles, valid, behind = [], [], [], [], []
-    for cam, ob in enumerate(obs):
-        if cam == 0:
-            d = _mtv(ob.rot, xs + es * ob.times + _mv(rs, ob.w2) - ob.w1)
-        else:
-            a = _mtv(rs, xs + es * ob.times - ob.w1)
-            d = -_mtv(ob.rot, a + ob.w2)
-        norm = np.sqrt(_dot(d, d))
-        u = d / np.maximum(norm, 1e-300)
-        res_parts.append(((u - ob.bearing) * ob.weight).transpose(1, 0, 2).reshape(nb, -1))
-        cosine = _dot(u, ob.bearing)
-        angles.append(np.arctan2(np.sqrt(np.maximum(_dot(*(2 * [_cross(u, ob.bearing)])), 0.0)), cosine))
-        valid.append(ob.weight > 0)
-        behind.append((cosine < 0) & (ob.weight > 0))
-        if jacobian:
-            jac = np.empty((3, 9) + d.shape[1:])
-            scale = ob.weight / np.maximum(norm, 1e-300)
-            for k in range(3):
-                g = -u[k] * u * scale  # d u_k / d d = (e_k - u_k u) / |d|
-                g[k] += scale
-                m = _mv(ob.rot, g)
-                if cam == 0:
-                    jac[k, 0:3] = m
-                    jac[k, 3:6] = m * ob.times
-                    jac[k, 6:9] = _cross(ob.w2, _mtv(rs, m))
-                else:
-                    dxi = -_mv(rs, m)
-                    jac[k, 0:3] = dxi
-                    jac[k, 3:6] = dxi * ob.times
-                    jac[k, 6:9] = _cross(a, m)
-            jac_parts.append(jac.transpose(2, 1, 0, 3).reshape(nb, 9, -1))
-    res = np.concatenate(res_parts, axis=1)
-    jac_all = np.concatenate(jac_parts, axis=2) if jacobian else None
-    return (res, jac_all, np.concatenate(angles, axis=1), np.concatenate(valid, axis=1),
-            np.concatenate(behind, axis=1))
+    eye = np.eye(3)
+    cost, hess, grad = 0.0, 0.0, 0.0
+    for ob in obs:
+        ray = ob.rays(xi, eta, rot)
+        norm = np.maximum(np.sqrt(np.add.reduce(ray * ray, -1)), 1e-300)
+        u = ray / norm[..., None]
+        res = (u - ob.direction) * ob.weight[..., None]
+        proj = eye - u[..., :, None] * u[..., None, :]
+        proj *= (ob.weight / norm)[..., None, None]
+        if ob.camera == 0:
+            d_rot = -(proj @ (rot[:, None] @ ob.hat_w2))
+            sign = 1.0
+        else:  # d(ray) = -(R^T, t R^T, [a]x): the minus sign goes to the gradient
+            a = (xi[:, None] + eta[:, None] * ob.times[..., None] - ob.w1) @ rot  # R^T (xi + eta t - w1), rows
+            d_rot = proj @ (a @ _HAT_MAP).reshape(a.shape + (3,))
+            proj = proj @ np.swapaxes(rot, 1, 2)[:, None]
+            sign = -1.0
+        jac = np.concatenate([proj, proj * ob.times[..., None, None], d_rot], axis=-1).reshape(xi.shape[0], -1, 9)
+        res = res.reshape(xi.shape[0], -1)
+        cost = cost + np.add.reduce(res * res, 1)
+        hess = hess + np.swapaxes(jac, 1, 2) @ jac
+        grad = grad + sign * (res[:, None, :] @ jac)[:, 0]
+    return cost, hess, grad
+
+
+def _angles(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
+    """Angles (B, N_total) between predicted and measured bearings (``2 atan2(|u - b|, |u + b|)``), cameras 1
+    then 2; the validity mask; the behind-the-camera mask (angle above 90 deg)."""
+    angles, valid, behind = [], [], []
+    for ob in obs:
+        ray = ob.rays(xi, eta, rot)
+        u = ray / np.maximum(np.sqrt(np.add.reduce(ray * ray, -1)), 1e-300)[..., None]
+        minus = u - ob.direction
+        plus = u + ob.direction
+        chord_minus = np.sqrt(np.add.reduce(minus * minus, -1))
+        chord_plus = np.sqrt(np.add.reduce(plus * plus, -1))
+        ok = ob.weight > 0
+        angles.append(2.0 * np.arctan2(chord_minus, chord_plus))
+        valid.append(ok)
+        behind.append((chord_minus > chord_plus) & ok)
+    if len(obs) == 1:
+        return angles[0], valid[0], behind[0]
+    return np.concatenate(angles, axis=1), np.concatenate(valid, axis=1), np.concatenate(behind, axis=1)
 
 
 def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterations: int = 10):
@@ -489,10 +523,7 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
     and the final cost (sum of squared whitened residuals).
     """
     nb = xi.shape[0]
-    res, jac, _, _, _ = _predict(obs, xi, eta, rot, True)
-    cost = np.sum(res**2, axis=1)
-    hess = jac @ np.swapaxes(jac, 1, 2)
-    grad = np.einsum("bik,bk->bi", jac, res)
+    cost, hess, grad = _normal_equations(obs, xi, eta, rot)
     damping = np.full(nb, 1e-6)
     active = np.ones(nb, dtype=bool)
     eye = np.eye(9)
@@ -500,7 +531,7 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
         if nb > 8 and 0 < active.sum() <= nb // 2:
             # most windows converged: continue on the others only (padding-free subset, fresh damping)
             idx = np.flatnonzero(active)
-            sub = [_Observations(*(getattr(ob, f)[..., idx, :] for f in _OBS_FIELDS)) for ob in obs]
+            sub = [ob.take(idx) for ob in obs]
             xs, es, rs, hs, cs = _refine(sub, xi[idx], eta[idx], rot[idx], iterations - iteration)
             xi, eta, rot, hess, cost = xi.copy(), eta.copy(), rot.copy(), hess.copy(), cost.copy()
             xi[idx], eta[idx], rot[idx], hess[idx], cost[idx] = xs, es, rs, hs, cs
@@ -514,15 +545,12 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
         step = np.where(active[:, None] & np.all(np.isfinite(step), axis=1, keepdims=True), step, 0.0)
         xi_n, eta_n = xi + step[:, 0:3], eta + step[:, 3:6]
         rot_n = rot @ so3_exp(step[:, 6:9])
-        res_n, jac_n, _, _, _ = _predict(obs, xi_n, eta_n, rot_n, True)
-        cost_n = np.sum(res_n**2, axis=1)
+        cost_n, hess_n, grad_n = _normal_equations(obs, xi_n, eta_n, rot_n)
         accept = active & (cost_n <= cost)
         xi = np.where(accept[:, None], xi_n, xi)
         eta = np.where(accept[:, None], eta_n, eta)
         rot = np.where(accept[:, None, None], rot_n, rot)
         if accept.any():
-            hess_n = jac_n @ np.swapaxes(jac_n, 1, 2)
-            grad_n = np.einsum("bik,bk->bi", jac_n, res_n)
             hess = np.where(accept[:, None, None], hess_n, hess)
             grad = np.where(accept[:, None], grad_n, grad)
         small = np.linalg.norm(step, axis=1) < 1e-10 * (1.0 + np.linalg.norm(xi, axis=1))
@@ -704,7 +732,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
 
     obs = _observations(bt)
     xi_a, eta_a, rot_a, hess_all, cost = _refine(obs, xi_a, eta_a, rot_a)
-    _, _, angle, valid, behind = _predict(obs, xi_a, eta_a, rot_a, False)
+    angle, valid, behind = _angles(obs, xi_a, eta_a, rot_a)
 
     # a refinement that ends far above the noise level started in the wrong basin: restart it from
     # every other real root, the four half-turn charts of R_0 and the half turns of the result
@@ -727,7 +755,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         lin0 = _linear_unknowns(r_factor[owner_a], start_rot)
         lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
                                            DEPTH_REWEIGHTINGS)
-        sub_obs = [_Observations(*(getattr(ob, f)[..., owner_a, :] for f in _OBS_FIELDS)) for ob in obs]
+        sub_obs = [ob.take(owner_a) for ob in obs]
         xs, es, rs, hs, cs = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
         for k in retry:
             mine = np.flatnonzero(owner_a == k)
@@ -735,7 +763,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
             n_restarts[k] = mine.size
             if cs[best] < cost[k]:
                 xi_a[k], eta_a[k], rot_a[k], hess_all[k], cost[k] = xs[best], es[best], rs[best], hs[best], cs[best]
-        _, _, angle, valid, behind = _predict(obs, xi_a, eta_a, rot_a, False)
+        angle, valid, behind = _angles(obs, xi_a, eta_a, rot_a)
     col = np.sqrt(np.maximum(np.diagonal(hess_all, axis1=1, axis2=2), 1e-300))
     normalized = hess_all / (col[:, :, None] * col[:, None, :])
     eig = np.linalg.eigvalsh(normalized)

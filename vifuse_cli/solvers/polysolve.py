@@ -40,6 +40,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import lapack
+
+_dgeqrf, _dormqr, _dgeqp3 = lapack.dgeqrf, lapack.dormqr, lapack.dgeqp3
 
 Array = NDArray[np.float64]
 
@@ -159,18 +162,28 @@ _DROPPED_ROWS = (10 + 9, 20 + 9, 20 + 8)
 _KEPT_ROWS = np.array([r for r in range(30) if r not in _DROPPED_ROWS])
 
 
+_NULL_SEED = np.zeros((35, 8))
+_NULL_SEED[27:] = np.eye(8)
+
+
 def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
     """Orthonormal null space (B, 35, 8) of Macaulay matrices (B, 30, 35) and a rank-gap measure (B,).
 
-    Fast path: complete QR of the 27 kept rows (transposed); its last 8 columns are orthogonal to
-    those rows. Where that basis does not annihilate all 30 rows (the kept rows were dependent) the
-    SVD of the full matrix is used instead. ``gap`` is ``sigma_28 / sigma_27`` on the SVD path and
-    ``||M N|| / ||M||`` on the QR path (both about 1e-16 for a zero-dimensional system).
+    Fast path: Householder QR of the 27 kept rows (transposed, LAPACK ``dgeqrf``) and its reflectors
+    applied to the last 8 unit vectors (``dormqr``): the last 8 columns of the complete Q, orthogonal to
+    those rows, without forming the other 27 (the same basis as a complete QR). Where that basis does not
+    annihilate all 30 rows (the kept rows were dependent) the SVD of the full matrix is used instead.
+    ``gap`` is ``sigma_28 / sigma_27`` on the SVD path and ``||M N|| / ||M||`` on the QR path (both about
+    1e-16 for a zero-dimensional system).
     """
-    q, _ = np.linalg.qr(np.swapaxes(mac[:, _KEPT_ROWS, :], -1, -2), mode="complete")
-    null = q[:, :, 27:]
-    scale = np.linalg.norm(mac, axis=(-1, -2))
-    gap = np.linalg.norm(mac @ null, axis=(-1, -2)) / np.maximum(scale, 1e-300)
+    kept_t = np.swapaxes(mac[:, _KEPT_ROWS, :], -1, -2)  # (B, 35, 27)
+    null = np.empty((mac.shape[0], 35, 8))
+    for b in range(mac.shape[0]):
+        factor, tau, _, _ = _dgeqrf(kept_t[b])
+        null[b] = _dormqr("L", "N", factor, tau, _NULL_SEED, 280)[0]
+    scale = np.sqrt(np.add.reduce((mac * mac).reshape(mac.shape[0], -1), 1))
+    product = mac @ null
+    gap = np.sqrt(np.add.reduce((product * product).reshape(mac.shape[0], -1), 1)) / np.maximum(scale, 1e-300)
     redo = ~(gap < 1e-10)
     if np.any(redo):
         _, sing, vh = np.linalg.svd(mac[redo], full_matrices=True)
@@ -186,15 +199,13 @@ def _pivoted_columns(matrix: Array) -> tuple[NDArray[np.int64], Array]:
     Small batches use LAPACK (scipy) per matrix; large ones a vectorized modified Gram-Schmidt.
     """
     batch, rank = matrix.shape[0], matrix.shape[1]
-    if batch <= 16:
-        from scipy.linalg import qr
-
+    if batch <= 16:  # LAPACK dgeqp3 (what scipy.linalg.qr(pivoting=True) calls), 1-based pivots
         chosen = np.empty((batch, rank), dtype=np.int64)
         pivots = np.empty((batch, rank))
         for b in range(batch):
-            r, piv = qr(matrix[b], mode="r", pivoting=True)
-            chosen[b] = piv[:rank]
-            pivots[b] = np.abs(np.diagonal(r))[:rank]
+            factor, piv, _, _, _ = _dgeqp3(matrix[b])
+            chosen[b] = piv[:rank] - 1
+            pivots[b] = np.abs(factor.diagonal()[:rank])
         return chosen, pivots
     work = matrix.copy()
     chosen = np.empty((batch, rank), dtype=np.int64)
@@ -346,9 +357,10 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     # 5. Newton polish in the generic chart
     big_y = np.concatenate([np.ones(y.shape[:-1] + (1,)), y], axis=-1)  # (B, 8, 4)
     step = np.zeros(y.shape)
+    forms_t = np.swapaxes(forms_g, -1, -2)[:, None]  # (B, 1, 3, 4, 4): Q_e^T (symmetric: Q_e)
     for _ in range(newton_steps):
-        qy = np.einsum("beij,bkj->bkei", forms_g, big_y)  # (B, 8, 3, 4)
-        f = np.einsum("bkei,bki->bke", qy, big_y)
+        qy = (big_y[:, :, None, None, :] @ forms_t)[..., 0, :]  # (B, 8, 3, 4): Q_e Y_k
+        f = (qy @ big_y[..., None])[..., 0]  # (B, 8, 3): Y_k^T Q_e Y_k
         jac = 2.0 * qy[..., 1:]
         try:
             step = np.linalg.solve(jac, f[..., None])[..., 0]
