@@ -72,15 +72,16 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from vifuse_cli.geometry import hat, project_to_so3, so3_exp
+from vifuse_cli.geometry import hat, project_to_so3
 from vifuse_cli.solvers import polysolve
 from vifuse_cli.solvers.coop_common import (
     COLLINEAR_SNR_MIN,
     SCALE_SNR_MIN,
     count_status,
+    cross,
     model_error_rad,
 )
-from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
+from vifuse_cli.solvers.problem import CoopWindow, Solution
 
 Array = NDArray[np.float64]
 
@@ -168,7 +169,68 @@ class _Batch:
     lever_s2: Array   # (B, 3) mean target tag of camera 1, in B2
 
 
+def _mean_tags(cam) -> Array:
+    return np.mean(cam.target_tags, axis=0) if len(cam.target_tags) else np.zeros(3)
+
+
+def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
+    """:func:`_stack` without padding, one numpy call per field, when every window has the same camera-1,
+    camera-2 and pair counts (windows of one flight at one rate); None otherwise."""
+    first = windows[0]
+    n2 = len(first.cam2) if first.cam2 is not None else 0
+    ns = len(first.sync_pairs) if n2 else 0
+    n1 = len(first.cam1)
+    for w in windows:
+        m2 = len(w.cam2) if w.cam2 is not None else 0
+        if len(w.cam1) != n1 or m2 != n2 or (m2 and len(w.sync_pairs) != ns):
+            return None
+    nb = len(windows)
+
+    def cam_arrays(cams, centre_is_camera: bool):
+        imus = [c.imu for c in cams]
+        if any(i.rot_2 is None or i.beta_2 is None for i in imus):
+            raise ValueError("cooperative windows need both agents' preintegration")
+        times = np.stack([i.times for i in imus])
+        rot1, rot2 = np.stack([i.rot_1 for i in imus]), np.stack([i.rot_2 for i in imus])
+        beta1, beta2 = np.stack([i.beta_1 for i in imus]), np.stack([i.beta_2 for i in imus])
+        centre = np.stack([np.asarray(c.camera_centre, dtype=float) for c in cams])
+        tags = np.stack([_mean_tags(c) for c in cams])
+        # camera 1: centre on B1, tags on B2; camera 2: centre on B2, tags on B1
+        off1, off2 = (centre, tags) if centre_is_camera else (tags, centre)
+        w1 = beta1 + (rot1 @ off1[:, None, :, None])[..., 0]
+        w2 = beta2 + (rot2 @ off2[:, None, :, None])[..., 0]
+        bearings = np.stack([c.bearings for c in cams])
+        sigma = np.empty((nb, bearings.shape[1]))
+        for k, c in enumerate(cams):
+            sigma[k] = c.sigma_rad
+        ok = np.isfinite(bearings).all(axis=2)
+        bearings = np.where(ok[..., None], bearings, [0.0, 0.0, 1.0])
+        bearings = bearings / np.linalg.norm(bearings, axis=-1, keepdims=True)
+        lever = np.any(centre != 0, axis=1) | np.any(tags != 0, axis=1)
+        return times, rot1, rot2, w1, w2, bearings, np.maximum(sigma, MIN_SIGMA_RAD), ok, lever, centre, tags
+
+    t1, c11, c21, w11, w21, b1, sig1, ok1, lever, lever_c1, lever_s2 = cam_arrays([w.cam1 for w in windows], True)
+    if n2:
+        t2, c12, c22, w12, w22, b2, sig2, ok2, lever2, _, _ = cam_arrays([w.cam2 for w in windows], False)
+        lever = lever | lever2
+        pairs = np.stack([np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2) for w in windows])
+        pair1, pair2 = pairs[..., 0], pairs[..., 1]
+        rows = np.arange(nb)[:, None]
+        okp = ok1[rows, pair1] & ok2[rows, pair2]
+    else:
+        t2, sig2, ok2 = np.zeros((nb, 0)), np.ones((nb, 0)), np.zeros((nb, 0), dtype=bool)
+        c12 = c22 = np.zeros((nb, 0, 3, 3))
+        w12 = w22 = b2 = np.zeros((nb, 0, 3))
+        pair1 = pair2 = np.zeros((nb, 0), dtype=np.int64)
+        okp = np.zeros((nb, 0), dtype=bool)
+    return _Batch(nb, t1, c11, c21, w11, w21, b1, sig1, ok1, t2, c12, c22, w12, w22, b2, sig2, ok2,
+                  pair1, pair2, okp, lever, lever_c1, lever_s2)
+
+
 def _stack(windows: Sequence[CoopWindow]) -> _Batch:
+    uniform = _stack_uniform(windows)
+    if uniform is not None:
+        return uniform
     nb = len(windows)
     n1 = max(len(w.cam1) for w in windows)
     n2 = max((len(w.cam2) if w.cam2 is not None else 0) for w in windows)
@@ -261,10 +323,28 @@ def _linear_rows(bt: _Batch) -> tuple[Array, Array, Array, Array]:
 
 
 def _qr_factor(rows1: Array, w1: Array, rows_p: Array, wp: Array) -> Array:
-    """Upper-triangular factor (B, 16, 16) of the weighted, stacked rows."""
+    """Upper-triangular factor (B, 16, 16) of the weighted, stacked rows.
+
+    The pair rows of component a, ``nu_j^T`` in columns ``6 + 3a .. 8 + 3a`` and ``mu_j[a]`` in column 15,
+    share ``nu_j``: the triangular factor ``R6`` of the (ns, 6) matrix ``[w nu, w mu]`` gives, in
+    columns (0, 1, 2, 3 + a), rows with the same Gram matrix as that component's ns rows. Those 3 x 6
+    rows stand in for the 3 ns pair rows (an orthogonal transformation: the same R up to rounding and row
+    signs, which nothing downstream depends on).
+    """
     nb = rows1.shape[0]
     a1 = (rows1 * w1[:, :, None, None]).reshape(nb, -1, 16)
-    ap = (rows_p * wp[:, :, None, None]).reshape(nb, -1, 16)
+    ns = rows_p.shape[1]
+    if ns > 6:
+        wp3 = wp[:, :, None]
+        r6 = np.linalg.qr(np.concatenate([rows_p[:, :, 0, 6:9] * wp3, rows_p[:, :, :, 15] * wp3], axis=2),
+                          mode="r")  # (B, 6, 6)
+        ap = np.zeros((nb, 3, 6, 16))
+        for a in range(3):
+            ap[:, a, :, 6 + 3 * a:9 + 3 * a] = r6[:, :, :3]
+            ap[:, a, :, 15] = r6[:, :, 3 + a]
+        ap = ap.reshape(nb, 18, 16)
+    else:
+        ap = (rows_p * wp[:, :, None, None]).reshape(nb, -1, 16)
     stacked = np.concatenate([a1, ap], axis=1)
     if stacked.shape[1] < 16:
         stacked = np.concatenate([stacked, np.zeros((nb, 16 - stacked.shape[1], 16))], axis=1)
@@ -273,15 +353,14 @@ def _qr_factor(rows1: Array, w1: Array, rows_p: Array, wp: Array) -> Array:
 
 def _solve_or_lstsq(matrix: Array, rhs: Array) -> Array:
     """Batched ``matrix^{-1} rhs`` (B, n, n), (B, n); min-norm least squares where singular/ill-posed."""
-    with np.errstate(all="ignore"):
-        try:
-            out = np.linalg.solve(matrix, rhs[..., None])[..., 0]
-            bad = ~np.all(np.isfinite(out), axis=1)
-        except np.linalg.LinAlgError:
-            out = np.zeros(rhs.shape)
-            bad = np.ones(rhs.shape[0], dtype=bool)
-        diag = np.abs(np.diagonal(matrix, axis1=1, axis2=2))
-        bad |= diag.min(axis=1) <= 1e-13 * np.maximum(diag.max(axis=1), 1e-300)
+    try:  # (numpy.linalg silences its own floating-point warnings)
+        out = np.linalg.solve(matrix, rhs[..., None])[..., 0]
+        bad = ~np.isfinite(np.add.reduce(out, 1))
+    except np.linalg.LinAlgError:
+        out = np.zeros(rhs.shape)
+        bad = np.ones(rhs.shape[0], dtype=bool)
+    diag = np.abs(np.diagonal(matrix, axis1=1, axis2=2))
+    bad |= np.minimum.reduce(diag, 1) <= 1e-13 * np.maximum(np.maximum.reduce(diag, 1), 1e-300)
     if bad.any():
         out[bad] = np.einsum("bij,bj->bi", np.linalg.pinv(matrix[bad], rcond=1e-12), rhs[bad])
     return out
@@ -434,9 +513,11 @@ def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array
 
 def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
     """lambda_j = mu_j . (xi_A + eta_A t_j + R_A w2_j - w1_j), clipped to >= 0.1 x their median."""
-    ray = (lin[:, None, 0:3] + lin[:, None, 3:6] * bt.t1[..., None]
-           + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1)
-    depth = np.abs(np.sum(ray * mu, axis=-1))
+    ray = bt.w2_1 @ np.swapaxes(rot, 1, 2)
+    ray += lin[:, None, 0:3]
+    ray += lin[:, None, 3:6] * bt.t1[..., None]
+    ray -= bt.w1_1
+    depth = np.abs(np.add.reduce(ray * mu, -1))
     typical = _masked_median(depth, bt.ok1 & np.isfinite(depth))
     typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
     depth = np.where(np.isfinite(depth), depth, typical[:, None])
@@ -468,31 +549,69 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
 
     Each residual is taken in its camera's window-start frame (a rotation of the body-frame one: the
     same cost, ``J^T J`` and ``J^T r``). With ``u = a / |a|`` (``a`` the ray, :meth:`_Observations.rays`),
-    ``du = (I - u u^T) da / |a|``; ``da`` is ``(I, t I, -R [w2]x)`` for camera 1 and
-    ``-(R^T, t R^T, [R^T (xi + eta t - w1)]x)`` for camera 2.
+    ``du = P da / |a|``, ``P = I - u u^T``, and ``da = A T dp`` with ``A = (I, t I, -[e]x)`` and
+    ``T = blockdiag(I, I, R)``, ``e = R w2`` for camera 1; ``da = -A T dp`` with ``T = blockdiag(R^T, R^T, I)``,
+    ``e = -R^T (xi + eta t - w1)`` for camera 2. So ``J^T J = T^T (K^T K - G^T G) T`` and
+    ``J^T r = +-T^T K^T P r``, with the rows ``K = s A`` (three per bearing, ``s = 1 / (sigma |a|)``) and
+    ``G = s A^T u = s (u, t u, e x u)`` (one per bearing); ``K^T K`` from weighted sums (its blocks are
+    ``I``, ``t I``, ``[e]x`` and ``|e|^2 I - e e^T``), no 3 x 3 stacks.
     """
+    nb = xi.shape[0]
     eye = np.eye(3)
+    rot_t = np.swapaxes(rot, 1, 2)
     cost, hess, grad = 0.0, 0.0, 0.0
     for ob in obs:
-        ray = ob.rays(xi, eta, rot)
+        if ob.camera == 0:
+            e = ob.w2 @ rot_t
+            ray = e + xi[:, None]
+            ray += eta[:, None] * ob.times[..., None]
+            ray -= ob.w1
+        else:
+            e = (ob.w1 - xi[:, None] - eta[:, None] * ob.times[..., None]) @ rot
+            ray = e - ob.w2
         norm = np.maximum(np.sqrt(np.add.reduce(ray * ray, -1)), 1e-300)
         u = ray / norm[..., None]
         res = (u - ob.direction) * ob.weight[..., None]
-        proj = eye - u[..., :, None] * u[..., None, :]
-        proj *= (ob.weight / norm)[..., None, None]
+        scale = ob.weight / norm
+        # K^T K = sum s^2 A^T A from weighted sums: blocks I, t I, t^2 I, -[e]x, -t [e]x, |e|^2 I - e e^T
+        s2 = scale * scale
+        s2t = s2 * ob.times
+        sums = np.stack([np.add.reduce(s2, 1), np.add.reduce(s2t, 1), np.add.reduce(s2t * ob.times, 1)], axis=1)
+        sum_e = (np.stack([s2, s2t], axis=1) @ e)  # (B, 2, 3): sum s^2 e, sum s^2 t e
+        e_gram = np.swapaxes(e * s2[..., None], 1, 2) @ e
+        h_cam = np.zeros((nb, 9, 9))
+        for i, j, k in ((0, 0, 0), (0, 1, 1), (1, 0, 1), (1, 1, 2)):
+            h_cam[:, 3 * i:3 * i + 3, 3 * j:3 * j + 3] = eye * sums[:, k, None, None]
+        hat_sum = (sum_e @ _HAT_MAP).reshape(nb, 2, 3, 3)
+        h_cam[:, 0:3, 6:9] = -hat_sum[:, 0]
+        h_cam[:, 3:6, 6:9] = -hat_sum[:, 1]
+        h_cam[:, 6:9, 0:3] = hat_sum[:, 0]
+        h_cam[:, 6:9, 3:6] = hat_sum[:, 1]
+        h_cam[:, 6:9, 6:9] = eye * np.trace(e_gram, axis1=1, axis2=2)[:, None, None] - e_gram
+        g_rows = np.empty(u.shape[:2] + (9,))
+        np.multiply(u, scale[..., None], out=g_rows[..., 0:3])
+        np.multiply(g_rows[..., 0:3], ob.times[..., None], out=g_rows[..., 3:6])
+        np.multiply(cross(e, u), scale[..., None], out=g_rows[..., 6:9])
+        h_cam -= np.swapaxes(g_rows, 1, 2) @ g_rows
+        # K^T P r = sum s (P r, t P r, e x P r)
+        spres = (res - u * np.add.reduce(u * res, -1)[..., None]) * scale[..., None]
+        g_cam = np.concatenate([np.add.reduce(spres, 1), (ob.times[:, None, :] @ spres)[:, 0],
+                                np.add.reduce(cross(e, spres), 1)], axis=1)
+        transform = np.zeros((nb, 9, 9))
         if ob.camera == 0:
-            d_rot = -(proj @ (rot[:, None] @ ob.hat_w2))
-            sign = 1.0
-        else:  # d(ray) = -(R^T, t R^T, [a]x): the minus sign goes to the gradient
-            a = (xi[:, None] + eta[:, None] * ob.times[..., None] - ob.w1) @ rot  # R^T (xi + eta t - w1), rows
-            d_rot = proj @ (a @ _HAT_MAP).reshape(a.shape + (3,))
-            proj = proj @ np.swapaxes(rot, 1, 2)[:, None]
-            sign = -1.0
-        jac = np.concatenate([proj, proj * ob.times[..., None, None], d_rot], axis=-1).reshape(xi.shape[0], -1, 9)
-        res = res.reshape(xi.shape[0], -1)
+            transform[:, 0:3, 0:3] = eye
+            transform[:, 3:6, 3:6] = eye
+            transform[:, 6:9, 6:9] = rot
+        else:
+            transform[:, 0:3, 0:3] = rot_t
+            transform[:, 3:6, 3:6] = rot_t
+            transform[:, 6:9, 6:9] = eye
+            g_cam = -g_cam
+        transform_t = np.swapaxes(transform, 1, 2)
+        res = res.reshape(nb, -1)
         cost = cost + np.add.reduce(res * res, 1)
-        hess = hess + np.swapaxes(jac, 1, 2) @ jac
-        grad = grad + sign * (res[:, None, :] @ jac)[:, 0]
+        hess = hess + transform_t @ h_cam @ transform
+        grad = grad + (transform_t @ g_cam[..., None])[..., 0]
     return cost, hess, grad
 
 
@@ -514,6 +633,18 @@ def _angles(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tupl
     if len(obs) == 1:
         return angles[0], valid[0], behind[0]
     return np.concatenate(angles, axis=1), np.concatenate(valid, axis=1), np.concatenate(behind, axis=1)
+
+
+def _so3_exp(rotation_vector: Array) -> Array:
+    """geometry.so3_exp (Rodrigues, Taylor series below 1e-4 rad) for (B, 3), with fewer numpy calls."""
+    theta2 = np.add.reduce(rotation_vector * rotation_vector, 1)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - np.cos(safe)) / (safe * safe))
+    k = (rotation_vector @ _HAT_MAP).reshape(-1, 3, 3)
+    return np.eye(3) + a[:, None, None] * k + b[:, None, None] * (k @ k)
 
 
 def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterations: int = 10):
@@ -542,9 +673,9 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
             step = -np.linalg.solve(lhs, grad[..., None])[..., 0]
         except np.linalg.LinAlgError:
             step = -np.einsum("bij,bj->bi", np.linalg.pinv(lhs), grad)
-        step = np.where(active[:, None] & np.all(np.isfinite(step), axis=1, keepdims=True), step, 0.0)
+        step = np.where((active & np.isfinite(np.add.reduce(step, 1)))[:, None], step, 0.0)
         xi_n, eta_n = xi + step[:, 0:3], eta + step[:, 3:6]
-        rot_n = rot @ so3_exp(step[:, 6:9])
+        rot_n = rot @ _so3_exp(step[:, 6:9])
         cost_n, hess_n, grad_n = _normal_equations(obs, xi_n, eta_n, rot_n)
         accept = active & (cost_n <= cost)
         xi = np.where(accept[:, None], xi_n, xi)
@@ -553,7 +684,7 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
         if accept.any():
             hess = np.where(accept[:, None, None], hess_n, hess)
             grad = np.where(accept[:, None], grad_n, grad)
-        small = np.linalg.norm(step, axis=1) < 1e-10 * (1.0 + np.linalg.norm(xi, axis=1))
+        small = np.sqrt(np.add.reduce(step * step, 1)) < 1e-10 * (1.0 + np.sqrt(np.add.reduce(xi * xi, 1)))
         converged = (accept & ((cost - cost_n) <= 1e-9 * cost + 1e-30)) | small
         cost = np.where(accept, cost_n, cost)
         damping = np.where(accept, damping * 0.1, damping * 10.0)
@@ -774,12 +905,18 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     col_snr, col_spread = _collinearity(mu, bt.ok1, bt.sig1)
     rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     covariances = _state_covariances(windows, hess_all, rot_a)
+    refs = _reference_arrays(windows)
+    p0_all, v0_all, r0_all = _states_at_reference(refs, *unrefined)
+    p_all, v_all, r_all = _states_at_reference(refs, xi_a, eta_a, rot_a)
+    finite_all = np.isfinite(np.add.reduce(xi_a + eta_a, 1) + np.add.reduce(rot_a.reshape(nb, 9), 1))
+    n_behind_all, n_valid_all = behind.sum(axis=1), valid.sum(axis=1)
+    cov_ok = ~np.isnan(np.add.reduce(covariances.reshape(nb, -1), 1))
     out: list[Solution] = []
     for k, w in enumerate(windows):
         cond = float(cond_all[k])
-        p0, v0, r0 = coop_state_at_reference(w.reference, *(u[k] for u in unrefined))
-        n_behind = int(behind[k].sum())
-        n_valid = int(valid[k].sum())
+        p0, v0, r0 = p0_all[k], v0_all[k], r0_all[k]
+        n_behind = int(n_behind_all[k])
+        n_valid = int(n_valid_all[k])
         info = {
             "method": METHOD, "xi_a": xi_a[k].copy(), "eta_a": eta_a[k].copy(), "rot_a": rot_a[k].copy(),
             "scale_snr": float(snr_all[k]), "scale_signal_rad": float(signal_all[k]),
@@ -793,15 +930,13 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
             "sync_pairs_used": int(np_valid[k]),
             "restarts": int(n_restarts[k]),
         }
-        if not (np.all(np.isfinite(xi_a[k])) and np.all(np.isfinite(eta_a[k]))
-                and np.all(np.isfinite(rot_a[k]))):
+        if not finite_all[k]:
             out.append(Solution(status="solver_failed: non-finite solution", extra=info))
             continue
-        p, v, r = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
-        sol = Solution(status="ok", position=p, velocity=v, rotation=r,
+        sol = Solution(status="ok", position=p_all[k], velocity=v_all[k], rotation=r_all[k],
                        candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
                        residual_rms_rad=float(rms_final[k]), condition_number=cond,
-                       covariance=None if np.isnan(covariances[k]).any() else covariances[k], extra=info)
+                       covariance=covariances[k] if cov_ok[k] else None, extra=info)
         if snr_all[k] < SCALE_SNR_MIN:  # as coop_common.finish: the scale is not trustworthy, R is
             sol.status = f"no_relative_acceleration: scale SNR {snr_all[k]:.2g} (Property 1)"
             sol.position = sol.velocity = sol.covariance = None
@@ -821,7 +956,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         elif sol.status == "ok" and rms_final[k] > INCONSISTENT_RMS_SIGMA * sig_med[k]:
             detail = (f"angular residual RMS {rms_final[k]:.3g} rad = {rms_final[k] / sig_med[k]:.3g} sigma "
                       f"after {int(n_restarts[k])} restarts")
-            model, why = model_error_rad(w, float(np.linalg.norm(p)), uses_pairs=False)
+            model, why = model_error_rad(w, float(np.linalg.norm(p_all[k])), uses_pairs=False)
             if model > 0 and rms_final[k] <= INCONSISTENT_RMS_SIGMA * sig_med[k] + model:
                 sol.status = (f"model_error: {detail}, within this method's approximation (~{model:.2g} rad: "
                               f"{why}); ml models the tags and IMU errors")
@@ -829,6 +964,25 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
                 sol.status = f"inconsistent: {detail} (wrong basin or outliers)"
         out.append(sol)
     return out
+
+
+def _reference_arrays(windows: Sequence[CoopWindow]) -> dict[str, Array]:
+    """The windows' reference preintegration (at t_ref) stacked: C1, C2 (B, 3, 3), t (B,), beta, velocity (B, 3)."""
+    refs = [w.reference for w in windows]
+    if any(r.rot_2 is None or r.vel_2 is None or r.beta_2 is None for r in refs):
+        raise ValueError("cooperative windows need both agents' reference preintegration")
+    return {"c1": np.stack([r.rot_1[0] for r in refs]), "c2": np.stack([r.rot_2[0] for r in refs]),  # type: ignore[index]
+            "t": np.array([float(r.times[0]) for r in refs]),
+            "beta1": np.stack([r.beta_1[0] for r in refs]), "beta2": np.stack([r.beta_2[0] for r in refs]),  # type: ignore[index]
+            "vel1": np.stack([r.vel_1[0] for r in refs]), "vel2": np.stack([r.vel_2[0] for r in refs])}  # type: ignore[index]
+
+
+def _states_at_reference(refs: dict[str, Array], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
+    """problem.coop_state_at_reference for stacked windows: (P, V, R_B1_B2) at t_ref, (B, 3), (B, 3), (B, 3, 3)."""
+    c1t = np.swapaxes(refs["c1"], 1, 2)
+    xi_ref = xi + eta * refs["t"][:, None] + (rot @ refs["beta2"][..., None])[..., 0] - refs["beta1"]
+    eta_ref = eta + (rot @ refs["vel2"][..., None])[..., 0] - refs["vel1"]
+    return (c1t @ xi_ref[..., None])[..., 0], (c1t @ eta_ref[..., None])[..., 0], c1t @ rot @ refs["c2"]
 
 
 def _kron_rot_identity(rot: Array) -> Array:
