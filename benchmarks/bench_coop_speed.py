@@ -39,6 +39,16 @@ PAPER_MS = {"linear": 0.46, "analytic": 1.1}
 TARGET_US = {"linear": 50, "analytic": 500, "ml": 3000}  # issue #6, at 90 bearings per camera
 
 
+def _uptime() -> str:
+    """The ``uptime`` line (load averages), recorded next to the numbers."""
+    import subprocess
+
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, check=False).stdout.strip()
+    except OSError:
+        return "load average " + ", ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
 def _median_us(fn, repeats: int) -> float:
     """Median CPU time (us) of ``fn()``: process CPU time, not wall time, because the machine is shared
     (wall time there mostly measures the other sessions). The rows cache is cleared before each call."""
@@ -53,22 +63,52 @@ def _median_us(fn, repeats: int) -> float:
 
 
 def linear_stages(w, repeats: int) -> dict[str, float]:
-    """Median CPU us of the stages of solve_linear on one window (where the time goes)."""
-    from vifuse_cli.solvers.coop_common import _camera_rows, finish, residual_terms
-    from vifuse_cli.solvers.coop_linear import _sync_rows, closed_form_c
+    """Median CPU us of the stages of solve_linear's lean path on one window (where the time goes)."""
+    from vifuse_cli.solvers.coop_common import _camera_rows
+    from vifuse_cli.solvers.coop_linear import _diagnostics, _sync_rows, closed_form_c_core
+    from vifuse_cli.solvers.problem import coop_state_at_reference
+
+    rows1, rows2 = camera_rows(w)
+    nu, mu = _sync_rows(w, rows1.direction)
+    args = (rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
+    xi, eta, rot, _, _ = closed_form_c_core(*args)
+    return {"camera rows (mu, u, v; coop_common, shared by all methods)": _median_us(lambda: _camera_rows(w), repeats),
+            "lean core C (closed_form_c_core: Gram matrix, Cholesky, SO(3) projection, 6x6 re-solve)":
+                _median_us(lambda: closed_form_c_core(*args), repeats),
+            "diagnostics pass (residual angles of both cameras, scale SNR, consistency)":
+                _median_us(lambda: _diagnostics(w, rows1, rows2, xi, eta, rot), repeats),
+            "state at t_ref": _median_us(lambda: coop_state_at_reference(w.reference, xi, eta, rot), repeats)}
+
+
+def linear_latency(w, repeats: int) -> dict[str, float]:
+    """Median CPU us, one window, measured interleaved-free but in the same run: the lean core alone
+    (arrays in, estimate out), the full method call (statuses, diagnostics, Solution), the general path
+    (closed_form_c, trim_outliers, coop_common.finish: the previous implementation of the call) and the
+    previous core (closed_form_c)."""
+    from vifuse_cli.solvers.coop_linear import _sync_rows, closed_form_c, closed_form_c_core, solve_linear_general
 
     rows1, _ = camera_rows(w)
     nu, mu = _sync_rows(w, rows1.direction)
     args = (rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
-    xi, eta, rot, _, _ = closed_form_c(*args)
-    terms = residual_terms(w, xi, eta, rot)
-    return {"camera rows (mu, u, v)": _median_us(lambda: _camera_rows(w), repeats),
-            "closed form C (normal equations, 2 Cholesky solves, SO(3) projection)":
-                _median_us(lambda: closed_form_c(*args), repeats),
-            "residual angles, both cameras": _median_us(lambda: (camera_rows(w), residual_terms(w, xi, eta, rot)),
-                                                        repeats),
-            "finish (state at t_ref, scale SNR, statuses)":
-                _median_us(lambda: (camera_rows(w), finish(w, xi, eta, rot, "linear", terms=terms)), repeats)}
+    return {"core_us": _median_us(lambda: closed_form_c_core(*args), repeats),
+            "core_previous_us": _median_us(lambda: closed_form_c(*args), repeats),
+            "full_us": _median_us(lambda: solve_linear(w), repeats),
+            "general_path_us": _median_us(lambda: solve_linear_general(w), repeats)}
+
+
+def linear_lines(res: dict) -> list[str]:
+    """Markdown lines for the linear core / full-call table."""
+    lines = ["", "`linear` (the paper's C), lean core vs full call (median CPU us, same run; the floors are those "
+             "of the table above):", "",
+             "| bearings / camera | lean core (`closed_form_c_core`) | previous core (`closed_form_c`) | full call "
+             "(`solve_linear`) | general path (`solve_linear_general`) | floor: LAPACK dposv 15x15 | "
+             "floor: one numpy add |", "|---|---|---|---|---|---|---|"]
+    for e in res["latency"]:
+        lin = e["linear_latency_us"]
+        lines.append(f"| {e['bearings_per_camera']} | {lin['core_us']:.0f} | {lin['core_previous_us']:.0f} | "
+                     f"{lin['full_us']:.0f} | {lin['general_path_us']:.0f} | {e['floor_lapack_posv15_us']:.1f} | "
+                     f"{e['floor_numpy_add_us']:.1f} |")
+    return lines
 
 
 def batch_inputs(windows):
@@ -90,7 +130,8 @@ def main() -> None:
     if SMOKE:
         reps = {k: 3 for k in reps}
     res = {"benchmark": "coop-speed", "seed": args.seed, "smoke": SMOKE, "machine": machine(),
-           "command": f"python benchmarks/bench_coop_speed.py --seed {args.seed}", "latency": [], "batched": {}}
+           "command": f"python benchmarks/bench_coop_speed.py --seed {args.seed}", "latency": [], "batched": {},
+           "uptime_start": _uptime()}
     for rate in (10.0, 30.0, 60.0):
         w = exact_coop_window(flight, "drone0", "drone1", 6.0, 3.0, rate_1=rate, rate_2=rate, sigma_rad=1.11e-3,
                               rng=rng, camera_centre_1=CAMERA, camera_centre_2=CAMERA, tags_1=TAGS, tags_2=TAGS)
@@ -99,6 +140,7 @@ def main() -> None:
             entry["methods"][name] = _median_us(lambda fn=fn, w=w: fn(w), reps.get(name, 20))
         entry["linear_no_rejection_us"] = _median_us(lambda w=w: solve_linear(w, reject_outliers=False), reps["linear"])
         entry["linear_stages_us"] = linear_stages(w, reps["linear"])
+        entry["linear_latency_us"] = linear_latency(w, reps["linear"])
         a, b = dense_sigma_lin(w)
         entry["floor_dense_lstsq_us"] = _median_us(lambda a=a, b=b: np.linalg.lstsq(a, b, rcond=None), reps["linear"])
         m15 = np.eye(15) + 0.1
@@ -140,6 +182,7 @@ def main() -> None:
                       "analytic_windows": n_an, "analytic_windows_per_s": n_an / dt_an,
                       "floor_batched_solve15_windows_per_s": n_batch / dt_floor}
     res["load_avg_end"] = os.getloadavg()
+    res["uptime_end"] = _uptime()
     del base
     print(res["batched"], flush=True)
     lines = ["# Cooperative solver speed", "",
@@ -157,13 +200,16 @@ def main() -> None:
         lines.append(f"| {e['bearings_per_camera']} | " + " | ".join(f"{e['methods'][m]:.0f}" for m in methods)
                      + f" | {e['linear_no_rejection_us']:.0f} | {e['floor_dense_lstsq_us']:.0f} | "
                      f"{e['floor_solve15_us']:.1f} | {e['floor_lapack_posv15_us']:.1f} | {e['floor_numpy_add_us']:.1f} |")
+    lines += linear_lines(res)
     stages = res["latency"][1 if len(res["latency"]) > 1 else 0]["linear_stages_us"]
     lines += ["", f"Where `linear`'s time goes ({res['latency'][1 if len(res['latency']) > 1 else 0]['bearings_per_camera']} "
-              "bearings per camera, median CPU us; stages that need the camera rows include recomputing them): "
-              + "; ".join(f"{k} {v:.0f}" for k, v in stages.items()) + ". Each stage is a handful of numpy calls "
-              "on (n, 3) arrays, and one numpy call costs 2 to 15 us of CPU here (see the floors): the whole "
-              "method is about 100 of them, so 50 us (some 5 such calls) is out of reach for numpy code on this "
-              "machine; the batched form amortizes the call overhead over windows instead."]
+              "bearings per camera, median CPU us of the lean path's stages): "
+              + "; ".join(f"{k} {v:.0f}" for k, v in stages.items()) + ". The lean core is about 35 numpy / "
+              "LAPACK calls (the 24 x 24 Gram matrix of all rows by one product, one Cholesky factor that also "
+              "solves the 6 x 6 re-solve, a 3 x 3 SVD) and the diagnostics pass about 30; one such call costs "
+              "2 to 15 us of CPU on this loaded machine (see the floors), so 50 us (a dozen calls) is out of reach "
+              "for numpy code here: what is left is call overhead, not arithmetic. The batched form amortizes the "
+              "call overhead over windows instead."]
     lines += ["", "Targets (issue #6, 91 bearings): " + ", ".join(f"{k} <= {v} us" for k, v in TARGET_US.items())
               + "; measured: " + ", ".join(f"{k} {res['latency'][1]['methods'][k]:.0f} us" for k in TARGET_US
                                           if len(res["latency"]) > 1 and k in res["latency"][1]["methods"]) + "."]
@@ -176,7 +222,8 @@ def main() -> None:
               f"{b['floor_batched_solve15_windows_per_s']:.0f} windows/s.", "",
               f"Batched analytic A (`solve_analytic_batch`, {b['analytic_windows']} windows): "
               f"{b['analytic_windows_per_s']:.0f} windows/s (target >= 2000).", "",
-              f"Load average at the end: {res['load_avg_end'][0]:.1f}.", "",
+              f"Load average at the end: {res['load_avg_end'][0]:.1f} (`uptime` at the start: {res['uptime_start']}; "
+              f"at the end: {res['uptime_end']}).", "",
               "Paper (MATLAB, i7 3.1 GHz, 4 s windows, 21 bearings per camera): C 0.46 ms, A 1.1 ms.", ""]
     write_results("coop_speed", res, "\n".join(lines))
 

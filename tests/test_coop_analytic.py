@@ -345,3 +345,95 @@ def test_vectorized_scale_signal_matches_coop_common() -> None:
     for k in range(1, 4):
         if mask[k].any():
             assert np.isclose(median[k], np.median(values[k][mask[k]]))
+
+
+# ---- the fast internals against independent computations ------------------------------------------------
+
+
+def _body_frame_residuals(window: CoopWindow, xi: np.ndarray, eta: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """Whitened chordal residuals ``(d / |d| - b) / sigma`` of every bearing in its body frame, straight from
+    the module docstring's model (camera 1: d = C1^T (xi + eta t + R w2 - w1), camera 2:
+    d = -C2^T (R^T (xi + eta t - w1) + w2), lever arms in w1 / w2)."""
+    out = []
+    for k, cam in enumerate((window.cam1, window.cam2)):
+        if cam is None:
+            continue
+        imu = cam.imu
+        tags = np.mean(cam.target_tags, axis=0) if len(cam.target_tags) else np.zeros(3)
+        centre = np.asarray(cam.camera_centre, float)
+        if k == 0:
+            w1 = imu.beta_1 + imu.rot_1 @ centre
+            w2 = imu.beta_2 + imu.rot_2 @ tags
+            d = np.einsum("nji,nj->ni", imu.rot_1, xi + np.outer(imu.times, eta) + w2 @ rot.T - w1)
+        else:
+            w1 = imu.beta_1 + imu.rot_1 @ tags
+            w2 = imu.beta_2 + imu.rot_2 @ centre
+            a = (xi + np.outer(imu.times, eta) - w1) @ rot + w2
+            d = -np.einsum("nji,nj->ni", imu.rot_2, a)
+        u = d / np.linalg.norm(d, axis=1, keepdims=True)
+        out.append(((u - cam.bearings) / np.asarray(cam.sigma_rad)[:, None]).ravel())
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("two", [True, False])
+def test_gauss_newton_terms_match_finite_differences(two: bool) -> None:
+    """_normal_equations (residuals in the window-start frames, J^T J as one Gram product) against the
+    residuals in the body frames and their central-difference Jacobian over (xi, eta, delta),
+    R <- R exp([delta]x): cost, J^T J and J^T r, with lever arms, away from the solution."""
+    from vifuse_cli.solvers import coop_analytic as ca
+
+    rng = np.random.default_rng(12)
+    window, _ = make_window(pair(rng), two_cameras=two, lever_arms=True, sigma=1e-3, rng=rng)
+    sol = solve_analytic(window)
+    xi = sol.extra["xi_a"] + rng.normal(0, 0.05, 3)
+    eta = sol.extra["eta_a"] + rng.normal(0, 0.05, 3)
+    rot = sol.extra["rot_a"] @ so3_exp(rng.normal(0, 0.02, 3))
+    res = _body_frame_residuals(window, xi, eta, rot)
+    jac = np.empty((res.size, 9))
+    h = 1e-6
+    for i in range(9):
+        step = np.zeros(9)
+        step[i] = h
+        plus = _body_frame_residuals(window, xi + step[:3], eta + step[3:6], rot @ so3_exp(step[6:]))
+        minus = _body_frame_residuals(window, xi - step[:3], eta - step[3:6], rot @ so3_exp(-step[6:]))
+        jac[:, i] = (plus - minus) / (2 * h)
+    cost, hess, grad = ca._normal_equations(ca._observations(ca._stack([window])), xi[None], eta[None], rot[None])
+    assert cost[0] == pytest.approx(float(res @ res), rel=1e-10)
+    np.testing.assert_allclose(hess[0], jac.T @ jac, rtol=1e-6, atol=1e-6 * np.abs(jac.T @ jac).max())
+    np.testing.assert_allclose(grad[0], jac.T @ res, rtol=1e-6, atol=1e-6 * np.abs(jac.T @ res).max())
+    assert np.linalg.eigvalsh(hess[0]).min() >= -1e-12 * np.abs(hess[0]).max()
+
+
+def test_uniform_stacking_equals_the_padded_loop() -> None:
+    """Windows of equal sizes are stacked field by field; the result is the window-by-window padded one."""
+    from vifuse_cli.solvers import coop_analytic as ca
+
+    rng = np.random.default_rng(13)
+    for two, lever in ((True, True), (False, True), (True, False)):
+        windows = [make_window(pair(rng), two_cameras=two, lever_arms=lever, sigma=1e-3, rng=rng)[0] for _ in range(3)]
+        fast, slow = ca._stack_uniform(windows), ca._stack_padded(windows)
+        assert fast is not None
+        for name in slow.__dataclass_fields__:
+            a, b = getattr(fast, name), getattr(slow, name)
+            if isinstance(b, np.ndarray):
+                assert a.shape == b.shape and a.dtype == b.dtype, name
+                np.testing.assert_allclose(a, b, rtol=1e-15, atol=1e-15, err_msg=name)
+            else:
+                assert a == b, name
+    uneven = [make_window(pair(rng), duration=d)[0] for d in (2.0, 3.0)]
+    assert ca._stack_uniform(uneven) is None
+
+
+def test_states_at_reference_match_the_single_window_function() -> None:
+    from vifuse_cli.solvers import coop_analytic as ca
+    from vifuse_cli.solvers.problem import coop_state_at_reference
+
+    rng = np.random.default_rng(14)
+    windows = [make_window(pair(rng), lever_arms=True)[0] for _ in range(3)]
+    xi, eta = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+    rot = so3_exp(rng.normal(size=(3, 3)))
+    p, v, r = ca._states_at_reference(ca._reference_arrays(windows), xi, eta, rot)
+    for k, w in enumerate(windows):
+        for got, want in zip((p[k], v[k], r[k]), coop_state_at_reference(w.reference, xi[k], eta[k], rot[k]),
+                             strict=True):
+            np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-14)

@@ -208,3 +208,19 @@ def test_ten_thousand_planted_systems() -> None:
             ok = result.is_real[b].sum() == n_real + 1 and match_error(planted[b], result.real(b)) < 1e-8
             successes += bool(ok)
     assert successes / 10000 >= 0.999
+
+
+def test_null_space_is_the_complete_qr_one() -> None:
+    """The Macaulay null space from dgeqrf + dormqr (last 8 columns of Q only) spans the space of the
+    last 8 columns of numpy's complete QR, is orthonormal and annihilates all 30 rows."""
+    rng = np.random.default_rng(5)
+    coefficients = rng.standard_normal((20, 3, 10))
+    g = coefficients @ ps._DEFAULT_CHART_MAP
+    mac = np.zeros((20, 30, 35))
+    mac[:, ps._MAC_ROW_A, ps._MAC_COL_A] = g[:, ps._MAC_EQ_A, ps._MAC_TERM_A]
+    null, gap = ps._macaulay_null_space(mac)
+    q, _ = np.linalg.qr(np.swapaxes(mac[:, ps._KEPT_ROWS, :], -1, -2), mode="complete")
+    ref = q[:, :, 27:]
+    np.testing.assert_allclose(null @ np.swapaxes(null, 1, 2), ref @ np.swapaxes(ref, 1, 2), atol=1e-12)
+    np.testing.assert_allclose(np.swapaxes(null, 1, 2) @ null, np.broadcast_to(np.eye(8), (20, 8, 8)), atol=1e-13)
+    assert np.all(gap < 1e-12)

@@ -228,9 +228,13 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
 
 
 def _stack(windows: Sequence[CoopWindow]) -> _Batch:
+    """Stacked, padded arrays of the windows (:func:`_stack_uniform` when they have equal sizes)."""
     uniform = _stack_uniform(windows)
-    if uniform is not None:
-        return uniform
+    return uniform if uniform is not None else _stack_padded(windows)
+
+
+def _stack_padded(windows: Sequence[CoopWindow]) -> _Batch:
+    """:func:`_stack` window by window, padding every window to the largest counts (zero weights)."""
     nb = len(windows)
     n1 = max(len(w.cam1) for w in windows)
     n2 = max((len(w.cam2) if w.cam2 is not None else 0) for w in windows)
@@ -323,28 +327,10 @@ def _linear_rows(bt: _Batch) -> tuple[Array, Array, Array, Array]:
 
 
 def _qr_factor(rows1: Array, w1: Array, rows_p: Array, wp: Array) -> Array:
-    """Upper-triangular factor (B, 16, 16) of the weighted, stacked rows.
-
-    The pair rows of component a, ``nu_j^T`` in columns ``6 + 3a .. 8 + 3a`` and ``mu_j[a]`` in column 15,
-    share ``nu_j``: the triangular factor ``R6`` of the (ns, 6) matrix ``[w nu, w mu]`` gives, in
-    columns (0, 1, 2, 3 + a), rows with the same Gram matrix as that component's ns rows. Those 3 x 6
-    rows stand in for the 3 ns pair rows (an orthogonal transformation: the same R up to rounding and row
-    signs, which nothing downstream depends on).
-    """
+    """Upper-triangular factor (B, 16, 16) of the weighted, stacked rows."""
     nb = rows1.shape[0]
     a1 = (rows1 * w1[:, :, None, None]).reshape(nb, -1, 16)
-    ns = rows_p.shape[1]
-    if ns > 6:
-        wp3 = wp[:, :, None]
-        r6 = np.linalg.qr(np.concatenate([rows_p[:, :, 0, 6:9] * wp3, rows_p[:, :, :, 15] * wp3], axis=2),
-                          mode="r")  # (B, 6, 6)
-        ap = np.zeros((nb, 3, 6, 16))
-        for a in range(3):
-            ap[:, a, :, 6 + 3 * a:9 + 3 * a] = r6[:, :, :3]
-            ap[:, a, :, 15] = r6[:, :, 3 + a]
-        ap = ap.reshape(nb, 18, 16)
-    else:
-        ap = (rows_p * wp[:, :, None, None]).reshape(nb, -1, 16)
+    ap = (rows_p * wp[:, :, None, None]).reshape(nb, -1, 16)
     stacked = np.concatenate([a1, ap], axis=1)
     if stacked.shape[1] < 16:
         stacked = np.concatenate([stacked, np.zeros((nb, 16 - stacked.shape[1], 16))], axis=1)
@@ -551,15 +537,14 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
     same cost, ``J^T J`` and ``J^T r``). With ``u = a / |a|`` (``a`` the ray, :meth:`_Observations.rays`),
     ``du = P da / |a|``, ``P = I - u u^T``, and ``da = A T dp`` with ``A = (I, t I, -[e]x)`` and
     ``T = blockdiag(I, I, R)``, ``e = R w2`` for camera 1; ``da = -A T dp`` with ``T = blockdiag(R^T, R^T, I)``,
-    ``e = -R^T (xi + eta t - w1)`` for camera 2. So ``J^T J = T^T (K^T K - G^T G) T`` and
-    ``J^T r = +-T^T K^T P r``, with the rows ``K = s A`` (three per bearing, ``s = 1 / (sigma |a|)``) and
-    ``G = s A^T u = s (u, t u, e x u)`` (one per bearing); ``K^T K`` from weighted sums (its blocks are
-    ``I``, ``t I``, ``[e]x`` and ``|e|^2 I - e e^T``), no 3 x 3 stacks.
+    ``e = -R^T (xi + eta t - w1)`` for camera 2. So ``J = +-s P A T`` (``s = 1 / (sigma |a|)``), whose rotation
+    block ``-s P [e]x = s (u (u x e)^T - [e]x)`` needs no 3 x 3 matrix products; ``J^T J`` and ``J^T r``
+    are one Gram product / matrix-vector product over both cameras' rows (J^T J exactly a Gram matrix).
     """
     nb = xi.shape[0]
     eye = np.eye(3)
     rot_t = np.swapaxes(rot, 1, 2)
-    cost, hess, grad = 0.0, 0.0, 0.0
+    jac_parts, res_parts = [], []
     for ob in obs:
         if ob.camera == 0:
             e = ob.w2 @ rot_t
@@ -573,46 +558,28 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
         u = ray / norm[..., None]
         res = (u - ob.direction) * ob.weight[..., None]
         scale = ob.weight / norm
-        # K^T K = sum s^2 A^T A from weighted sums: blocks I, t I, t^2 I, -[e]x, -t [e]x, |e|^2 I - e e^T
-        s2 = scale * scale
-        s2t = s2 * ob.times
-        sums = np.stack([np.add.reduce(s2, 1), np.add.reduce(s2t, 1), np.add.reduce(s2t * ob.times, 1)], axis=1)
-        sum_e = (np.stack([s2, s2t], axis=1) @ e)  # (B, 2, 3): sum s^2 e, sum s^2 t e
-        e_gram = np.swapaxes(e * s2[..., None], 1, 2) @ e
-        h_cam = np.zeros((nb, 9, 9))
-        for i, j, k in ((0, 0, 0), (0, 1, 1), (1, 0, 1), (1, 1, 2)):
-            h_cam[:, 3 * i:3 * i + 3, 3 * j:3 * j + 3] = eye * sums[:, k, None, None]
-        hat_sum = (sum_e @ _HAT_MAP).reshape(nb, 2, 3, 3)
-        h_cam[:, 0:3, 6:9] = -hat_sum[:, 0]
-        h_cam[:, 3:6, 6:9] = -hat_sum[:, 1]
-        h_cam[:, 6:9, 0:3] = hat_sum[:, 0]
-        h_cam[:, 6:9, 3:6] = hat_sum[:, 1]
-        h_cam[:, 6:9, 6:9] = eye * np.trace(e_gram, axis1=1, axis2=2)[:, None, None] - e_gram
-        g_rows = np.empty(u.shape[:2] + (9,))
-        np.multiply(u, scale[..., None], out=g_rows[..., 0:3])
-        np.multiply(g_rows[..., 0:3], ob.times[..., None], out=g_rows[..., 3:6])
-        np.multiply(cross(e, u), scale[..., None], out=g_rows[..., 6:9])
-        h_cam -= np.swapaxes(g_rows, 1, 2) @ g_rows
-        # K^T P r = sum s (P r, t P r, e x P r)
-        spres = (res - u * np.add.reduce(u * res, -1)[..., None]) * scale[..., None]
-        g_cam = np.concatenate([np.add.reduce(spres, 1), (ob.times[:, None, :] @ spres)[:, 0],
-                                np.add.reduce(cross(e, spres), 1)], axis=1)
-        transform = np.zeros((nb, 9, 9))
-        if ob.camera == 0:
-            transform[:, 0:3, 0:3] = eye
-            transform[:, 3:6, 3:6] = eye
-            transform[:, 6:9, 6:9] = rot
+        # J rows s P A, stored parameter-major (B, 9, N, 3) so that J^T J is one Gram product (exactly PSD)
+        proj = eye - u[..., :, None] * u[..., None, :]
+        proj *= scale[..., None, None]
+        d_rot = u[..., :, None] * cross(u, e)[..., None, :]  # -s P [e]x = s (u (u x e)^T - [e]x)
+        d_rot -= (e @ _HAT_MAP).reshape(e.shape + (3,))
+        d_rot *= scale[..., None, None]
+        jac = np.empty((nb, 9) + u.shape[1:])
+        jac[:, 0:3] = np.moveaxis(proj, -1, 1)
+        np.multiply(jac[:, 0:3], ob.times[:, None, :, None], out=jac[:, 3:6])
+        jac[:, 6:9] = np.moveaxis(d_rot, -1, 1)
+        jac = jac.reshape(nb, 9, -1)
+        if ob.camera == 0:  # J = J~ T: T^T acts on the parameter rows
+            jac[:, 6:9] = rot_t @ jac[:, 6:9]
         else:
-            transform[:, 0:3, 0:3] = rot_t
-            transform[:, 3:6, 3:6] = rot_t
-            transform[:, 6:9, 6:9] = eye
-            g_cam = -g_cam
-        transform_t = np.swapaxes(transform, 1, 2)
-        res = res.reshape(nb, -1)
-        cost = cost + np.add.reduce(res * res, 1)
-        hess = hess + transform_t @ h_cam @ transform
-        grad = grad + (transform_t @ g_cam[..., None])[..., 0]
-    return cost, hess, grad
+            jac[:, 0:3] = rot @ jac[:, 0:3]
+            jac[:, 3:6] = rot @ jac[:, 3:6]
+            np.negative(jac, out=jac)
+        jac_parts.append(jac)
+        res_parts.append(res.reshape(nb, -1))
+    jac = jac_parts[0] if len(jac_parts) == 1 else np.concatenate(jac_parts, axis=2)
+    res = res_parts[0] if len(res_parts) == 1 else np.concatenate(res_parts, axis=1)
+    return np.add.reduce(res * res, 1), jac @ np.swapaxes(jac, 1, 2), (jac @ res[..., None])[..., 0]
 
 
 def _angles(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
