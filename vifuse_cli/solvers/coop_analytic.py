@@ -113,13 +113,20 @@ def _cayley_lift() -> Array:
 
 CAYLEY_LIFT = _cayley_lift()
 
+#: ``vec([m]x)`` (row-major) ``= m @ _HAT_MAP`` for stacked vectors m (..., 3): one matmul instead of six writes
+_HAT_MAP = np.zeros((3, 9))
+_HAT_MAP[2, 1], _HAT_MAP[1, 2], _HAT_MAP[2, 3] = -1.0, 1.0, 1.0
+_HAT_MAP[0, 5], _HAT_MAP[1, 6], _HAT_MAP[0, 7] = -1.0, -1.0, 1.0
+
 
 def cayley_rotation(q: Array) -> Array:
     """``R(q)`` of the quaternion ``(1, q)``, (..., 3) -> (..., 3, 3)."""
     q = np.asarray(q, dtype=float)
-    s = 1.0 + np.sum(q * q, axis=-1)
-    eye = np.broadcast_to(np.eye(3), q.shape[:-1] + (3, 3))
-    num = (2.0 - s)[..., None, None] * eye + 2.0 * q[..., :, None] * q[..., None, :] + 2.0 * hat(q)
+    s = 1.0 + np.add.reduce(q * q, -1)
+    num = q[..., :, None] * q[..., None, :]
+    num += (q @ _HAT_MAP).reshape(q.shape + (3,))
+    num *= 2.0
+    num += np.eye(3) * (2.0 - s)[..., None, None]
     return num / s[..., None, None]
 
 
@@ -379,12 +386,6 @@ def _cross(a: Array, b: Array) -> Array:
 
 def _dot(a: Array, b: Array) -> Array:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-#: ``vec([m]x)`` (row-major) ``= m @ _HAT_MAP`` for stacked vectors m (..., 3): one matmul instead of six writes
-_HAT_MAP = np.zeros((3, 9))
-_HAT_MAP[2, 1], _HAT_MAP[1, 2], _HAT_MAP[2, 3] = -1.0, 1.0, 1.0
-_HAT_MAP[0, 5], _HAT_MAP[1, 6], _HAT_MAP[0, 7] = -1.0, -1.0, 1.0
 
 
 @dataclass
