@@ -95,6 +95,47 @@ def profile_shares(windows) -> dict[str, float]:
     return out
 
 
+#: the implementation before the single-window / batched speed work (issue #6), timed alongside
+BASELINE_REV = "d3643c6"
+
+
+def load_baseline(rev: str = BASELINE_REV):
+    """(coop_analytic, polysolve) modules as they were at git revision ``rev`` (None when git or the revision
+    is not available): the previous implementation, to time in the same run as the current one."""
+    import importlib.util
+    import subprocess
+    import tempfile
+
+    folder = Path(tempfile.mkdtemp(prefix="vifuse_baseline_"))
+    modules = []
+    for name in ("polysolve", "coop_analytic"):
+        shown = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:vifuse_cli/solvers/{name}.py"],
+                               capture_output=True, text=True, check=False)
+        if shown.returncode != 0:
+            return None
+        source = shown.stdout.replace("from vifuse_cli.solvers import polysolve",
+                                      "import vifuse_baseline_polysolve as polysolve")
+        path = folder / f"vifuse_baseline_{name}.py"
+        path.write_text(source)
+        spec = importlib.util.spec_from_file_location(f"vifuse_baseline_{name}", path)
+        module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+        sys.modules[f"vifuse_baseline_{name}"] = module
+        spec.loader.exec_module(module)  # type: ignore[union-attr]
+        modules.append(module)
+    return modules[1], modules[0]
+
+
+def _interleaved_cpu(fns: list, items) -> list[np.ndarray]:
+    """CPU seconds of each ``fn(item)``, the functions alternated per item (same load for all)."""
+    out: list[list[float]] = [[] for _ in fns]
+    for item in items:
+        for k, fn in enumerate(fns):
+            c0 = time.process_time()
+            fn(item)
+            out[k].append(time.process_time() - c0)
+    return [np.array(x) for x in out]
+
+
 def _uptime() -> str:
     import subprocess
 
@@ -161,6 +202,24 @@ def run(smoke: bool = False, seed: int = 7) -> dict:
     poly_wall, poly_cpu = time.perf_counter() - w0, time.process_time() - c0
 
     shares = profile_shares(windows[:5 if smoke else 40])
+    comparison = None
+    baseline = load_baseline()
+    if baseline is not None:
+        old, old_poly = baseline
+        old.solve_analytic(windows[0])
+        new_cpu, old_cpu = _interleaved_cpu([coop_analytic.solve_analytic, old.solve_analytic], windows[:n_single])
+        n_cmp = 40 if smoke else 400
+        new_b, old_b = _interleaved_cpu([coop_analytic.solve_analytic_batch, old.solve_analytic_batch],
+                                        [windows[:n_cmp]] * 3)
+        pn, po = _interleaved_cpu([polysolve.solve_quadratic_systems, old_poly.solve_quadratic_systems],
+                                  [coefficients[:n_cmp]] * 3)
+        comparison = {"revision": BASELINE_REV, "single_median_cpu_us": float(np.median(new_cpu) * 1e6),
+                      "single_median_cpu_us_baseline": float(np.median(old_cpu) * 1e6),
+                      "single_speedup_median": float(np.median(old_cpu / new_cpu)),
+                      "batch_windows": n_cmp, "batched_windows_per_cpu_s": n_cmp / float(np.median(new_b)),
+                      "batched_windows_per_cpu_s_baseline": n_cmp / float(np.median(old_b)),
+                      "polysolve_batched_systems_per_cpu_s": n_cmp / float(np.median(pn)),
+                      "polysolve_batched_systems_per_cpu_s_baseline": n_cmp / float(np.median(po))}
     one_cam, one_truth = make_windows(10 if smoke else 200, rng, two_cameras=False)
     one_solutions = coop_analytic.solve_analytic_batch(one_cam)
 
@@ -192,6 +251,7 @@ def run(smoke: bool = False, seed: int = 7) -> dict:
         "accuracy": accuracy,
         "targets": {"analytic_single_median_us": 500, "analytic_batched_windows_per_s": 2000},
         "single_profile_shares_pct": shares,
+        "same_run_vs_previous_implementation": comparison,
         "uptime_start": uptime_start,
         "uptime_end": _uptime(),
     }
@@ -253,6 +313,7 @@ def write(result: dict) -> None:
         f"CPU-time ratios to the baseline measured in the same run: single {r['ratio_single_cpu']:.1f}x, "
         f"batched {r['ratio_batched_cpu']:.2f}x per window.",
         "",
+        *_comparison_lines(r["same_run_vs_previous_implementation"]),
         "Where a single call's time goes (cProfile, cumulative share of `solve_analytic`, 40 windows; nested: "
         "the three-quadric stages include polysolve):",
         "",
@@ -272,6 +333,28 @@ def write(result: dict) -> None:
         "Paper (MATLAB, i7 3.1 GHz, 4 s windows): A 1.1 ms, C 0.46 ms per window.",
     ]
     (RESULTS / f"{name}.md").write_text("\n".join(lines) + "\n")
+
+
+def _comparison_lines(c: dict | None) -> list[str]:
+    if c is None:
+        return ["(The previous implementation could not be loaded from git: no same-run comparison.)", ""]
+    return [
+        f"Same run, the calls alternated with the previous implementation (git {c['revision']}, loaded from git "
+        "by this script), CPU time:",
+        "",
+        "| quantity | now | previous | ratio |",
+        "|---|---|---|---|",
+        f"| analytic, single window, median | {c['single_median_cpu_us']:.0f} us | "
+        f"{c['single_median_cpu_us_baseline']:.0f} us | {c['single_speedup_median']:.2f}x faster (median of "
+        "per-window ratios) |",
+        f"| analytic, batched ({c['batch_windows']} windows, median of 3) | {c['batched_windows_per_cpu_s']:.0f} "
+        f"windows/s | {c['batched_windows_per_cpu_s_baseline']:.0f} windows/s | "
+        f"{c['batched_windows_per_cpu_s'] / c['batched_windows_per_cpu_s_baseline']:.2f}x |",
+        f"| three-quadric solver, batched | {c['polysolve_batched_systems_per_cpu_s']:.0f} systems/s | "
+        f"{c['polysolve_batched_systems_per_cpu_s_baseline']:.0f} systems/s | "
+        f"{c['polysolve_batched_systems_per_cpu_s'] / c['polysolve_batched_systems_per_cpu_s_baseline']:.2f}x |",
+        "",
+    ]
 
 
 @pytest.mark.benchmark

@@ -62,6 +62,21 @@ def _median_us(fn, repeats: int) -> float:
     return 1e6 * float(np.median(times))
 
 
+def _interleaved_median_us(fns: dict, repeats: int) -> dict[str, float]:
+    """Median CPU us of each of ``fns`` (name -> callable), the calls interleaved (one of each per round),
+    so that all of them see the same machine load; the rows cache is cleared before each call."""
+    for fn in fns.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            coop_common._ROWS_CACHE.clear()
+            t0 = time.process_time()
+            fn()
+            times[name].append(time.process_time() - t0)
+    return {k: 1e6 * float(np.median(v)) for k, v in times.items()}
+
+
 def linear_stages(w, repeats: int) -> dict[str, float]:
     """Median CPU us of the stages of solve_linear's lean path on one window (where the time goes)."""
     from vifuse_cli.solvers.coop_common import _camera_rows
@@ -72,42 +87,46 @@ def linear_stages(w, repeats: int) -> dict[str, float]:
     nu, mu = _sync_rows(w, rows1.direction)
     args = (rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
     xi, eta, rot, _, _ = closed_form_c_core(*args)
-    return {"camera rows (mu, u, v; coop_common, shared by all methods)": _median_us(lambda: _camera_rows(w), repeats),
-            "lean core C (closed_form_c_core: Gram matrix, Cholesky, SO(3) projection, 6x6 re-solve)":
-                _median_us(lambda: closed_form_c_core(*args), repeats),
-            "diagnostics pass (residual angles of both cameras, scale SNR, consistency)":
-                _median_us(lambda: _diagnostics(w, rows1, rows2, xi, eta, rot), repeats),
-            "state at t_ref": _median_us(lambda: coop_state_at_reference(w.reference, xi, eta, rot), repeats)}
+    return _interleaved_median_us({
+        "camera rows (mu, u, v; coop_common, shared by all methods)": lambda: _camera_rows(w),
+        "lean core C (closed_form_c_core: Gram matrix, Cholesky, SO(3) projection, 6x6 re-solve)":
+            lambda: closed_form_c_core(*args),
+        "diagnostics pass (residual angles of both cameras, scale SNR, consistency)":
+            lambda: _diagnostics(w, rows1, rows2, xi, eta, rot),
+        "state at t_ref": lambda: coop_state_at_reference(w.reference, xi, eta, rot)}, repeats)
 
 
 def linear_latency(w, repeats: int) -> dict[str, float]:
-    """Median CPU us, one window, measured interleaved-free but in the same run: the lean core alone
-    (arrays in, estimate out), the full method call (statuses, diagnostics, Solution), the general path
-    (closed_form_c, trim_outliers, coop_common.finish: the previous implementation of the call) and the
-    previous core (closed_form_c)."""
+    """Median CPU us, one window, the calls interleaved: the lean core alone (arrays in, estimate out),
+    the full method call (statuses, diagnostics, Solution), the general path (closed_form_c, trim_outliers,
+    coop_common.finish: the previous implementation of the call), the previous core (closed_form_c) and
+    the floors (one LAPACK dposv 15 x 15, one numpy add of (n, 3) arrays)."""
     from vifuse_cli.solvers.coop_linear import _sync_rows, closed_form_c, closed_form_c_core, solve_linear_general
 
     rows1, _ = camera_rows(w)
     nu, mu = _sync_rows(w, rows1.direction)
     args = (rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
-    return {"core_us": _median_us(lambda: closed_form_c_core(*args), repeats),
-            "core_previous_us": _median_us(lambda: closed_form_c(*args), repeats),
-            "full_us": _median_us(lambda: solve_linear(w), repeats),
-            "general_path_us": _median_us(lambda: solve_linear_general(w), repeats)}
+    m15 = np.eye(15) + 0.1
+    ones = np.ones(15)
+    return _interleaved_median_us({
+        "core_us": lambda: closed_form_c_core(*args), "core_previous_us": lambda: closed_form_c(*args),
+        "full_us": lambda: solve_linear(w), "general_path_us": lambda: solve_linear_general(w),
+        "floor_dposv_us": lambda: lapack.dposv(m15, ones),
+        "floor_add_us": lambda: w.cam1.bearings + w.cam1.bearings}, repeats)
 
 
 def linear_lines(res: dict) -> list[str]:
     """Markdown lines for the linear core / full-call table."""
-    lines = ["", "`linear` (the paper's C), lean core vs full call (median CPU us, same run; the floors are those "
-             "of the table above):", "",
+    lines = ["", "`linear` (the paper's C), lean core vs full call (median CPU us, the six calls interleaved so "
+             "that they see the same load; the previous implementation's core and call measured alongside):", "",
              "| bearings / camera | lean core (`closed_form_c_core`) | previous core (`closed_form_c`) | full call "
              "(`solve_linear`) | general path (`solve_linear_general`) | floor: LAPACK dposv 15x15 | "
              "floor: one numpy add |", "|---|---|---|---|---|---|---|"]
     for e in res["latency"]:
         lin = e["linear_latency_us"]
         lines.append(f"| {e['bearings_per_camera']} | {lin['core_us']:.0f} | {lin['core_previous_us']:.0f} | "
-                     f"{lin['full_us']:.0f} | {lin['general_path_us']:.0f} | {e['floor_lapack_posv15_us']:.1f} | "
-                     f"{e['floor_numpy_add_us']:.1f} |")
+                     f"{lin['full_us']:.0f} | {lin['general_path_us']:.0f} | {lin['floor_dposv_us']:.1f} | "
+                     f"{lin['floor_add_us']:.1f} |")
     return lines
 
 
@@ -140,7 +159,7 @@ def main() -> None:
             entry["methods"][name] = _median_us(lambda fn=fn, w=w: fn(w), reps.get(name, 20))
         entry["linear_no_rejection_us"] = _median_us(lambda w=w: solve_linear(w, reject_outliers=False), reps["linear"])
         entry["linear_stages_us"] = linear_stages(w, reps["linear"])
-        entry["linear_latency_us"] = linear_latency(w, reps["linear"])
+        entry["linear_latency_us"] = linear_latency(w, 3 * reps["linear"])
         a, b = dense_sigma_lin(w)
         entry["floor_dense_lstsq_us"] = _median_us(lambda a=a, b=b: np.linalg.lstsq(a, b, rcond=None), reps["linear"])
         m15 = np.eye(15) + 0.1
