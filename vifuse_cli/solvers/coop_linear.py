@@ -24,6 +24,13 @@ computes the *same* least-squares estimate (tests/test_coop_linear.py checks it 
 3. R_A projected onto SO(3) (SVD), then ``(xi', eta_A)`` re-solved with R_A fixed from the 6 x 6
    sub-block of the same normal matrix (eq. 7 rows only, unweighted, as in the paper).
 
+Speed: :func:`closed_form_c_core` is the same estimate with the fewest numpy calls (the 24 x 24 Gram
+matrix of all rows of ``[xi', eta, R, -I3]`` by one product, one Cholesky factor whose leading 6 x 6 block
+also solves step 3; tests/test_coop_linear.py checks it against the dense lstsq and :func:`closed_form_c`);
+:func:`solve_linear` runs it and one vectorized diagnostics pass, and hands the windows that need
+trimming or a ``model_error`` / ``inconsistent`` status to :func:`solve_linear_general` (the same
+:class:`Solution` either way).
+
 Diagnostics come from the same small matrices: ``condition_number`` = ``sqrt(1 / rcond)`` of the
 Cholesky factor of the equilibrated, centred 15 x 15 normal matrix (LAPACK ``dpocon``, a 1-norm
 estimate: the condition number of the equilibrated Sigma_Lin with lambda eliminated, within a
