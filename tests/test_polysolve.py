@@ -116,10 +116,12 @@ def test_roots_at_infinity_are_flagged_not_returned() -> None:
     expected = np.array([[sx, sy * 2.0, sx] for sx in (1.0, -1.0) for sy in (1.0, -1.0)])
     assert found.shape == (4, 3)
     assert match_error(expected, found) < 1e-10
-    # the 4-fold root at infinity (0:0:0:1) is smeared by rounding into points of huge norm: never "real"
+    # the 4-fold root at infinity (0:0:0:1) is smeared by rounding into points of huge norm: never "real".
+    # Where they land is rounding noise (a 4-fold root moves by ~eps^(1/4)): norms from 7e2 to 1.4e4 were
+    # seen with two equivalent null-space computations; all far from the finite roots (norm 2.45)
     assert result.is_real[0].sum() == 4
     near = result.roots[0][result.is_near_real[0]]
-    assert np.all(np.linalg.norm(near, axis=1) > 1e3)
+    assert np.all(np.linalg.norm(near, axis=1) > 1e2)
 
 
 def test_near_double_root_is_reported_near_real() -> None:
@@ -206,3 +208,19 @@ def test_ten_thousand_planted_systems() -> None:
             ok = result.is_real[b].sum() == n_real + 1 and match_error(planted[b], result.real(b)) < 1e-8
             successes += bool(ok)
     assert successes / 10000 >= 0.999
+
+
+def test_null_space_is_the_complete_qr_one() -> None:
+    """The Macaulay null space from dgeqrf + dormqr (last 8 columns of Q only) spans the space of the
+    last 8 columns of numpy's complete QR, is orthonormal and annihilates all 30 rows."""
+    rng = np.random.default_rng(5)
+    coefficients = rng.standard_normal((20, 3, 10))
+    g = coefficients @ ps._DEFAULT_CHART_MAP
+    mac = np.zeros((20, 30, 35))
+    mac[:, ps._MAC_ROW_A, ps._MAC_COL_A] = g[:, ps._MAC_EQ_A, ps._MAC_TERM_A]
+    null, gap = ps._macaulay_null_space(mac)
+    q, _ = np.linalg.qr(np.swapaxes(mac[:, ps._KEPT_ROWS, :], -1, -2), mode="complete")
+    ref = q[:, :, 27:]
+    np.testing.assert_allclose(null @ np.swapaxes(null, 1, 2), ref @ np.swapaxes(ref, 1, 2), atol=1e-12)
+    np.testing.assert_allclose(np.swapaxes(null, 1, 2) @ null, np.broadcast_to(np.eye(8), (20, 8, 8)), atol=1e-13)
+    assert np.all(gap < 1e-12)

@@ -72,15 +72,16 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from vifuse_cli.geometry import hat, project_to_so3, so3_exp
+from vifuse_cli.geometry import hat, project_to_so3
 from vifuse_cli.solvers import polysolve
 from vifuse_cli.solvers.coop_common import (
     COLLINEAR_SNR_MIN,
     SCALE_SNR_MIN,
     count_status,
+    cross,
     model_error_rad,
 )
-from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
+from vifuse_cli.solvers.problem import CoopWindow, Solution
 
 Array = NDArray[np.float64]
 
@@ -112,13 +113,20 @@ def _cayley_lift() -> Array:
 
 CAYLEY_LIFT = _cayley_lift()
 
+#: ``vec([m]x)`` (row-major) ``= m @ _HAT_MAP`` for stacked vectors m (..., 3): one matmul instead of six writes
+_HAT_MAP = np.zeros((3, 9))
+_HAT_MAP[2, 1], _HAT_MAP[1, 2], _HAT_MAP[2, 3] = -1.0, 1.0, 1.0
+_HAT_MAP[0, 5], _HAT_MAP[1, 6], _HAT_MAP[0, 7] = -1.0, -1.0, 1.0
+
 
 def cayley_rotation(q: Array) -> Array:
     """``R(q)`` of the quaternion ``(1, q)``, (..., 3) -> (..., 3, 3)."""
     q = np.asarray(q, dtype=float)
-    s = 1.0 + np.sum(q * q, axis=-1)
-    eye = np.broadcast_to(np.eye(3), q.shape[:-1] + (3, 3))
-    num = (2.0 - s)[..., None, None] * eye + 2.0 * q[..., :, None] * q[..., None, :] + 2.0 * hat(q)
+    s = 1.0 + np.add.reduce(q * q, -1)
+    num = q[..., :, None] * q[..., None, :]
+    num += (q @ _HAT_MAP).reshape(q.shape + (3,))
+    num *= 2.0
+    num += np.eye(3) * (2.0 - s)[..., None, None]
     return num / s[..., None, None]
 
 
@@ -168,7 +176,72 @@ class _Batch:
     lever_s2: Array   # (B, 3) mean target tag of camera 1, in B2
 
 
+def _mean_tags(cam) -> Array:
+    return np.mean(cam.target_tags, axis=0) if len(cam.target_tags) else np.zeros(3)
+
+
+def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
+    """:func:`_stack` without padding, one numpy call per field, when every window has the same camera-1,
+    camera-2 and pair counts (windows of one flight at one rate); None otherwise."""
+    first = windows[0]
+    n2 = len(first.cam2) if first.cam2 is not None else 0
+    ns = len(first.sync_pairs) if n2 else 0
+    n1 = len(first.cam1)
+    for w in windows:
+        m2 = len(w.cam2) if w.cam2 is not None else 0
+        if len(w.cam1) != n1 or m2 != n2 or (m2 and len(w.sync_pairs) != ns):
+            return None
+    nb = len(windows)
+
+    def cam_arrays(cams, centre_is_camera: bool):
+        imus = [c.imu for c in cams]
+        if any(i.rot_2 is None or i.beta_2 is None for i in imus):
+            raise ValueError("cooperative windows need both agents' preintegration")
+        times = np.stack([i.times for i in imus])
+        rot1, rot2 = np.stack([i.rot_1 for i in imus]), np.stack([i.rot_2 for i in imus])
+        beta1, beta2 = np.stack([i.beta_1 for i in imus]), np.stack([i.beta_2 for i in imus])
+        centre = np.stack([np.asarray(c.camera_centre, dtype=float) for c in cams])
+        tags = np.stack([_mean_tags(c) for c in cams])
+        # camera 1: centre on B1, tags on B2; camera 2: centre on B2, tags on B1
+        off1, off2 = (centre, tags) if centre_is_camera else (tags, centre)
+        w1 = beta1 + (rot1 @ off1[:, None, :, None])[..., 0]
+        w2 = beta2 + (rot2 @ off2[:, None, :, None])[..., 0]
+        bearings = np.stack([c.bearings for c in cams])
+        sigma = np.empty((nb, bearings.shape[1]))
+        for k, c in enumerate(cams):
+            sigma[k] = c.sigma_rad
+        ok = np.isfinite(bearings).all(axis=2)
+        bearings = np.where(ok[..., None], bearings, [0.0, 0.0, 1.0])
+        bearings = bearings / np.linalg.norm(bearings, axis=-1, keepdims=True)
+        lever = np.any(centre != 0, axis=1) | np.any(tags != 0, axis=1)
+        return times, rot1, rot2, w1, w2, bearings, np.maximum(sigma, MIN_SIGMA_RAD), ok, lever, centre, tags
+
+    t1, c11, c21, w11, w21, b1, sig1, ok1, lever, lever_c1, lever_s2 = cam_arrays([w.cam1 for w in windows], True)
+    if n2:
+        t2, c12, c22, w12, w22, b2, sig2, ok2, lever2, _, _ = cam_arrays([w.cam2 for w in windows], False)
+        lever = lever | lever2
+        pairs = np.stack([np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2) for w in windows])
+        pair1, pair2 = pairs[..., 0], pairs[..., 1]
+        rows = np.arange(nb)[:, None]
+        okp = ok1[rows, pair1] & ok2[rows, pair2]
+    else:
+        t2, sig2, ok2 = np.zeros((nb, 0)), np.ones((nb, 0)), np.zeros((nb, 0), dtype=bool)
+        c12 = c22 = np.zeros((nb, 0, 3, 3))
+        w12 = w22 = b2 = np.zeros((nb, 0, 3))
+        pair1 = pair2 = np.zeros((nb, 0), dtype=np.int64)
+        okp = np.zeros((nb, 0), dtype=bool)
+    return _Batch(nb, t1, c11, c21, w11, w21, b1, sig1, ok1, t2, c12, c22, w12, w22, b2, sig2, ok2,
+                  pair1, pair2, okp, lever, lever_c1, lever_s2)
+
+
 def _stack(windows: Sequence[CoopWindow]) -> _Batch:
+    """Stacked, padded arrays of the windows (:func:`_stack_uniform` when they have equal sizes)."""
+    uniform = _stack_uniform(windows)
+    return uniform if uniform is not None else _stack_padded(windows)
+
+
+def _stack_padded(windows: Sequence[CoopWindow]) -> _Batch:
+    """:func:`_stack` window by window, padding every window to the largest counts (zero weights)."""
     nb = len(windows)
     n1 = max(len(w.cam1) for w in windows)
     n2 = max((len(w.cam2) if w.cam2 is not None else 0) for w in windows)
@@ -273,15 +346,14 @@ def _qr_factor(rows1: Array, w1: Array, rows_p: Array, wp: Array) -> Array:
 
 def _solve_or_lstsq(matrix: Array, rhs: Array) -> Array:
     """Batched ``matrix^{-1} rhs`` (B, n, n), (B, n); min-norm least squares where singular/ill-posed."""
-    with np.errstate(all="ignore"):
-        try:
-            out = np.linalg.solve(matrix, rhs[..., None])[..., 0]
-            bad = ~np.all(np.isfinite(out), axis=1)
-        except np.linalg.LinAlgError:
-            out = np.zeros(rhs.shape)
-            bad = np.ones(rhs.shape[0], dtype=bool)
-        diag = np.abs(np.diagonal(matrix, axis1=1, axis2=2))
-        bad |= diag.min(axis=1) <= 1e-13 * np.maximum(diag.max(axis=1), 1e-300)
+    try:  # (numpy.linalg silences its own floating-point warnings)
+        out = np.linalg.solve(matrix, rhs[..., None])[..., 0]
+        bad = ~np.isfinite(np.add.reduce(out, 1))
+    except np.linalg.LinAlgError:
+        out = np.zeros(rhs.shape)
+        bad = np.ones(rhs.shape[0], dtype=bool)
+    diag = np.abs(np.diagonal(matrix, axis1=1, axis2=2))
+    bad |= np.minimum.reduce(diag, 1) <= 1e-13 * np.maximum(np.maximum.reduce(diag, 1), 1e-300)
     if bad.any():
         out[bad] = np.einsum("bij,bj->bi", np.linalg.pinv(matrix[bad], rcond=1e-12), rhs[bad])
     return out
@@ -318,30 +390,53 @@ def _dot(a: Array, b: Array) -> Array:
 
 @dataclass
 class _Observations:
-    """Component-first copies (3, B, N) / (3, 3, B, N) of one camera's data for the refinement."""
+    """One camera's data for the refinement, in its agent's window-start frame (N1 for camera 1, N2 for
+    camera 2), arrays (B, N, ...): there the residual and its Jacobian need no per-bearing rotation.
 
-    rot: Array       # C_1 (camera 1) or C_2 (camera 2) at the bearing times
-    times: Array     # (B, N)
+    ``direction`` is the measured bearing in that frame (``C_1 b`` or ``C_2 b``); ``hat_w2`` camera 1's
+    constant ``[w2]x`` (None for camera 2); ``weight`` 1 / sigma, 0 for padding.
+    """
+
+    camera: int
+    times: Array
     w1: Array
     w2: Array
-    bearing: Array
-    weight: Array    # (B, N): 1 / sigma, 0 for padding
+    direction: Array
+    weight: Array
+    hat_w2: Array | None
 
     @classmethod
-    def build(cls, rot: Array, times: Array, w1: Array, w2: Array, bearing: Array, sigma: Array,
+    def build(cls, camera: int, rot: Array, times: Array, w1: Array, w2: Array, bearing: Array, sigma: Array,
               ok: NDArray[np.bool_]) -> _Observations:
-        return cls(np.ascontiguousarray(rot.transpose(2, 3, 0, 1)), times,
-                   np.ascontiguousarray(w1.transpose(2, 0, 1)), np.ascontiguousarray(w2.transpose(2, 0, 1)),
-                   np.ascontiguousarray(bearing.transpose(2, 0, 1)), np.where(ok, 1.0 / sigma, 0.0))
+        direction = (rot @ bearing[..., None])[..., 0]
+        hat_w2 = (w2 @ _HAT_MAP).reshape(w2.shape + (3,)) if camera == 0 else None
+        return cls(camera, times, w1, w2, direction, np.where(ok, 1.0 / sigma, 0.0), hat_w2)
 
+    def take(self, idx: NDArray[np.int64]) -> _Observations:
+        """The windows ``idx`` (repetitions allowed)."""
+        return _Observations(self.camera, self.times[idx], self.w1[idx], self.w2[idx], self.direction[idx],
+                             self.weight[idx], None if self.hat_w2 is None else self.hat_w2[idx])
 
-_OBS_FIELDS = ("rot", "times", "w1", "w2", "bearing", "weight")
+    def rays(self, xi: Array, eta: Array, rot: Array) -> Array:
+        """Predicted (unnormalized) bearings in this camera's frame, (B, N, 3).
+
+        Camera 1: ``xi + eta t + R w2 - w1`` (in N1); camera 2: ``-(R^T (xi + eta t - w1) + w2)`` (in N2).
+        """
+        if self.camera == 0:
+            ray = self.w2 @ np.swapaxes(rot, 1, 2)
+            ray += xi[:, None]
+            ray += eta[:, None] * self.times[..., None]
+            ray -= self.w1
+            return ray
+        ray = (xi[:, None] + eta[:, None] * self.times[..., None] - self.w1) @ rot
+        ray += self.w2
+        return np.negative(ray, out=ray)
 
 
 def _observations(bt: _Batch) -> list[_Observations]:
-    out = [_Observations.build(bt.c1_1, bt.t1, bt.w1_1, bt.w2_1, bt.b1, bt.sig1, bt.ok1)]
+    out = [_Observations.build(0, bt.c1_1, bt.t1, bt.w1_1, bt.w2_1, bt.b1, bt.sig1, bt.ok1)]
     if bt.b2.shape[1]:
-        out.append(_Observations.build(bt.c2_2, bt.t2, bt.w1_2, bt.w2_2, bt.b2, bt.sig2, bt.ok2))
+        out.append(_Observations.build(1, bt.c2_2, bt.t2, bt.w1_2, bt.w2_2, bt.b2, bt.sig2, bt.ok2))
     return out
 
 
@@ -405,9 +500,11 @@ def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array
 
 def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
     """lambda_j = mu_j . (xi_A + eta_A t_j + R_A w2_j - w1_j), clipped to >= 0.1 x their median."""
-    ray = (lin[:, None, 0:3] + lin[:, None, 3:6] * bt.t1[..., None]
-           + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1)
-    depth = np.abs(np.sum(ray * mu, axis=-1))
+    ray = bt.w2_1 @ np.swapaxes(rot, 1, 2)
+    ray += lin[:, None, 0:3]
+    ray += lin[:, None, 3:6] * bt.t1[..., None]
+    ray -= bt.w1_1
+    depth = np.abs(np.add.reduce(ray * mu, -1))
     typical = _masked_median(depth, bt.ok1 & np.isfinite(depth))
     typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
     depth = np.where(np.isfinite(depth), depth, typical[:, None])
@@ -433,53 +530,89 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
     return lin
 
 
-def _predict(obs: list[_Observations], xi: Array, eta: Array, rot: Array, jacobian: bool):
-    """Whitened residuals (B, 3N) of all bearings, Jacobians (B, 9, 3N) over (xi, eta, delta).
+def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
+    """Gauss-Newton terms of the whitened chordal residuals ``(u - b) / sigma`` of all bearings:
+    (cost (B,), Hessian ``J^T J`` (B, 9, 9), gradient ``J^T r`` (B, 9)) over (xi, eta, delta), ``R <- R exp([delta]x)``.
 
-    Camera 1 predicts ``d = C_1^T (xi + eta t + R w2 - w1)`` in B1; camera 2
-    ``d = -C_2^T (R^T (xi + eta t - w1) + w2)`` in B2 (``R <- R exp([delta]x)``). The residual is the
-    chordal difference ``u - b`` of the predicted and measured unit vectors (norm ``2 sin(angle/2)``,
-    the angle for small errors, and still increasing for a ray behind the camera, unlike a tangent-
-    plane projection). Also returns the exact angles (B, N_total), the validity mask and the behind-the-camera mask.
+    Each residual is taken in its camera's window-start frame (a rotation of the body-frame one: the
+    same cost, ``J^T J`` and ``J^T r``). With ``u = a / |a|`` (``a`` the ray, :meth:`_Observations.rays`),
+    ``du = P da / |a|``, ``P = I - u u^T``, and ``da = A T dp`` with ``A = (I, t I, -[e]x)`` and
+    ``T = blockdiag(I, I, R)``, ``e = R w2`` for camera 1; ``da = -A T dp`` with ``T = blockdiag(R^T, R^T, I)``,
+    ``e = -R^T (xi + eta t - w1)`` for camera 2. So ``J = +-s P A T`` (``s = 1 / (sigma |a|)``), whose rotation
+    block ``-s P [e]x = s (u (u x e)^T - [e]x)`` needs no 3 x 3 matrix products; ``J^T J`` and ``J^T r``
+    are one Gram product / matrix-vector product over both cameras' rows (J^T J exactly a Gram matrix).
     """
     nb = xi.shape[0]
-    xs, es = xi.T[:, :, None], eta.T[:, :, None]
-    rs = rot.transpose(1, 2, 0)[..., None]  # (3, 3, B, 1)
-    res_parts, jac_parts, angles, valid, behind = [], [], [], [], []
-    for cam, ob in enumerate(obs):
-        if cam == 0:
-            d = _mtv(ob.rot, xs + es * ob.times + _mv(rs, ob.w2) - ob.w1)
+    eye = np.eye(3)
+    rot_t = np.swapaxes(rot, 1, 2)
+    jac_parts, res_parts = [], []
+    for ob in obs:
+        if ob.camera == 0:
+            e = ob.w2 @ rot_t
+            ray = e + xi[:, None]
+            ray += eta[:, None] * ob.times[..., None]
+            ray -= ob.w1
         else:
-            a = _mtv(rs, xs + es * ob.times - ob.w1)
-            d = -_mtv(ob.rot, a + ob.w2)
-        norm = np.sqrt(_dot(d, d))
-        u = d / np.maximum(norm, 1e-300)
-        res_parts.append(((u - ob.bearing) * ob.weight).transpose(1, 0, 2).reshape(nb, -1))
-        cosine = _dot(u, ob.bearing)
-        angles.append(np.arctan2(np.sqrt(np.maximum(_dot(*(2 * [_cross(u, ob.bearing)])), 0.0)), cosine))
-        valid.append(ob.weight > 0)
-        behind.append((cosine < 0) & (ob.weight > 0))
-        if jacobian:
-            jac = np.empty((3, 9) + d.shape[1:])
-            scale = ob.weight / np.maximum(norm, 1e-300)
-            for k in range(3):
-                g = -u[k] * u * scale  # d u_k / d d = (e_k - u_k u) / |d|
-                g[k] += scale
-                m = _mv(ob.rot, g)
-                if cam == 0:
-                    jac[k, 0:3] = m
-                    jac[k, 3:6] = m * ob.times
-                    jac[k, 6:9] = _cross(ob.w2, _mtv(rs, m))
-                else:
-                    dxi = -_mv(rs, m)
-                    jac[k, 0:3] = dxi
-                    jac[k, 3:6] = dxi * ob.times
-                    jac[k, 6:9] = _cross(a, m)
-            jac_parts.append(jac.transpose(2, 1, 0, 3).reshape(nb, 9, -1))
-    res = np.concatenate(res_parts, axis=1)
-    jac_all = np.concatenate(jac_parts, axis=2) if jacobian else None
-    return (res, jac_all, np.concatenate(angles, axis=1), np.concatenate(valid, axis=1),
-            np.concatenate(behind, axis=1))
+            e = (ob.w1 - xi[:, None] - eta[:, None] * ob.times[..., None]) @ rot
+            ray = e - ob.w2
+        norm = np.maximum(np.sqrt(np.add.reduce(ray * ray, -1)), 1e-300)
+        u = ray / norm[..., None]
+        res = (u - ob.direction) * ob.weight[..., None]
+        scale = ob.weight / norm
+        # J rows s P A, stored parameter-major (B, 9, N, 3) so that J^T J is one Gram product (exactly PSD)
+        proj = eye - u[..., :, None] * u[..., None, :]
+        proj *= scale[..., None, None]
+        d_rot = u[..., :, None] * cross(u, e)[..., None, :]  # -s P [e]x = s (u (u x e)^T - [e]x)
+        d_rot -= (e @ _HAT_MAP).reshape(e.shape + (3,))
+        d_rot *= scale[..., None, None]
+        jac = np.empty((nb, 9) + u.shape[1:])
+        jac[:, 0:3] = np.moveaxis(proj, -1, 1)
+        np.multiply(jac[:, 0:3], ob.times[:, None, :, None], out=jac[:, 3:6])
+        jac[:, 6:9] = np.moveaxis(d_rot, -1, 1)
+        jac = jac.reshape(nb, 9, -1)
+        if ob.camera == 0:  # J = J~ T: T^T acts on the parameter rows
+            jac[:, 6:9] = rot_t @ jac[:, 6:9]
+        else:
+            jac[:, 0:3] = rot @ jac[:, 0:3]
+            jac[:, 3:6] = rot @ jac[:, 3:6]
+            np.negative(jac, out=jac)
+        jac_parts.append(jac)
+        res_parts.append(res.reshape(nb, -1))
+    jac = jac_parts[0] if len(jac_parts) == 1 else np.concatenate(jac_parts, axis=2)
+    res = res_parts[0] if len(res_parts) == 1 else np.concatenate(res_parts, axis=1)
+    return np.add.reduce(res * res, 1), jac @ np.swapaxes(jac, 1, 2), (jac @ res[..., None])[..., 0]
+
+
+def _angles(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
+    """Angles (B, N_total) between predicted and measured bearings (``2 atan2(|u - b|, |u + b|)``), cameras 1
+    then 2; the validity mask; the behind-the-camera mask (angle above 90 deg)."""
+    angles, valid, behind = [], [], []
+    for ob in obs:
+        ray = ob.rays(xi, eta, rot)
+        u = ray / np.maximum(np.sqrt(np.add.reduce(ray * ray, -1)), 1e-300)[..., None]
+        minus = u - ob.direction
+        plus = u + ob.direction
+        chord_minus = np.sqrt(np.add.reduce(minus * minus, -1))
+        chord_plus = np.sqrt(np.add.reduce(plus * plus, -1))
+        ok = ob.weight > 0
+        angles.append(2.0 * np.arctan2(chord_minus, chord_plus))
+        valid.append(ok)
+        behind.append((chord_minus > chord_plus) & ok)
+    if len(obs) == 1:
+        return angles[0], valid[0], behind[0]
+    return np.concatenate(angles, axis=1), np.concatenate(valid, axis=1), np.concatenate(behind, axis=1)
+
+
+def _so3_exp(rotation_vector: Array) -> Array:
+    """geometry.so3_exp (Rodrigues, Taylor series below 1e-4 rad) for (B, 3), with fewer numpy calls."""
+    theta2 = np.add.reduce(rotation_vector * rotation_vector, 1)
+    theta = np.sqrt(theta2)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta2 / 6.0 + theta2**2 / 120.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta2 / 24.0 + theta2**2 / 720.0, (1.0 - np.cos(safe)) / (safe * safe))
+    k = (rotation_vector @ _HAT_MAP).reshape(-1, 3, 3)
+    return np.eye(3) + a[:, None, None] * k + b[:, None, None] * (k @ k)
 
 
 def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterations: int = 10):
@@ -489,10 +622,7 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
     and the final cost (sum of squared whitened residuals).
     """
     nb = xi.shape[0]
-    res, jac, _, _, _ = _predict(obs, xi, eta, rot, True)
-    cost = np.sum(res**2, axis=1)
-    hess = jac @ np.swapaxes(jac, 1, 2)
-    grad = np.einsum("bik,bk->bi", jac, res)
+    cost, hess, grad = _normal_equations(obs, xi, eta, rot)
     damping = np.full(nb, 1e-6)
     active = np.ones(nb, dtype=bool)
     eye = np.eye(9)
@@ -500,7 +630,7 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
         if nb > 8 and 0 < active.sum() <= nb // 2:
             # most windows converged: continue on the others only (padding-free subset, fresh damping)
             idx = np.flatnonzero(active)
-            sub = [_Observations(*(getattr(ob, f)[..., idx, :] for f in _OBS_FIELDS)) for ob in obs]
+            sub = [ob.take(idx) for ob in obs]
             xs, es, rs, hs, cs = _refine(sub, xi[idx], eta[idx], rot[idx], iterations - iteration)
             xi, eta, rot, hess, cost = xi.copy(), eta.copy(), rot.copy(), hess.copy(), cost.copy()
             xi[idx], eta[idx], rot[idx], hess[idx], cost[idx] = xs, es, rs, hs, cs
@@ -511,21 +641,18 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
             step = -np.linalg.solve(lhs, grad[..., None])[..., 0]
         except np.linalg.LinAlgError:
             step = -np.einsum("bij,bj->bi", np.linalg.pinv(lhs), grad)
-        step = np.where(active[:, None] & np.all(np.isfinite(step), axis=1, keepdims=True), step, 0.0)
+        step = np.where((active & np.isfinite(np.add.reduce(step, 1)))[:, None], step, 0.0)
         xi_n, eta_n = xi + step[:, 0:3], eta + step[:, 3:6]
-        rot_n = rot @ so3_exp(step[:, 6:9])
-        res_n, jac_n, _, _, _ = _predict(obs, xi_n, eta_n, rot_n, True)
-        cost_n = np.sum(res_n**2, axis=1)
+        rot_n = rot @ _so3_exp(step[:, 6:9])
+        cost_n, hess_n, grad_n = _normal_equations(obs, xi_n, eta_n, rot_n)
         accept = active & (cost_n <= cost)
         xi = np.where(accept[:, None], xi_n, xi)
         eta = np.where(accept[:, None], eta_n, eta)
         rot = np.where(accept[:, None, None], rot_n, rot)
         if accept.any():
-            hess_n = jac_n @ np.swapaxes(jac_n, 1, 2)
-            grad_n = np.einsum("bik,bk->bi", jac_n, res_n)
             hess = np.where(accept[:, None, None], hess_n, hess)
             grad = np.where(accept[:, None], grad_n, grad)
-        small = np.linalg.norm(step, axis=1) < 1e-10 * (1.0 + np.linalg.norm(xi, axis=1))
+        small = np.sqrt(np.add.reduce(step * step, 1)) < 1e-10 * (1.0 + np.sqrt(np.add.reduce(xi * xi, 1)))
         converged = (accept & ((cost - cost_n) <= 1e-9 * cost + 1e-30)) | small
         cost = np.where(accept, cost_n, cost)
         damping = np.where(accept, damping * 0.1, damping * 10.0)
@@ -704,7 +831,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
 
     obs = _observations(bt)
     xi_a, eta_a, rot_a, hess_all, cost = _refine(obs, xi_a, eta_a, rot_a)
-    _, _, angle, valid, behind = _predict(obs, xi_a, eta_a, rot_a, False)
+    angle, valid, behind = _angles(obs, xi_a, eta_a, rot_a)
 
     # a refinement that ends far above the noise level started in the wrong basin: restart it from
     # every other real root, the four half-turn charts of R_0 and the half turns of the result
@@ -727,7 +854,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         lin0 = _linear_unknowns(r_factor[owner_a], start_rot)
         lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
                                            DEPTH_REWEIGHTINGS)
-        sub_obs = [_Observations(*(getattr(ob, f)[..., owner_a, :] for f in _OBS_FIELDS)) for ob in obs]
+        sub_obs = [ob.take(owner_a) for ob in obs]
         xs, es, rs, hs, cs = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
         for k in retry:
             mine = np.flatnonzero(owner_a == k)
@@ -735,7 +862,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
             n_restarts[k] = mine.size
             if cs[best] < cost[k]:
                 xi_a[k], eta_a[k], rot_a[k], hess_all[k], cost[k] = xs[best], es[best], rs[best], hs[best], cs[best]
-        _, _, angle, valid, behind = _predict(obs, xi_a, eta_a, rot_a, False)
+        angle, valid, behind = _angles(obs, xi_a, eta_a, rot_a)
     col = np.sqrt(np.maximum(np.diagonal(hess_all, axis1=1, axis2=2), 1e-300))
     normalized = hess_all / (col[:, :, None] * col[:, None, :])
     eig = np.linalg.eigvalsh(normalized)
@@ -746,12 +873,18 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     col_snr, col_spread = _collinearity(mu, bt.ok1, bt.sig1)
     rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     covariances = _state_covariances(windows, hess_all, rot_a)
+    refs = _reference_arrays(windows)
+    p0_all, v0_all, r0_all = _states_at_reference(refs, *unrefined)
+    p_all, v_all, r_all = _states_at_reference(refs, xi_a, eta_a, rot_a)
+    finite_all = np.isfinite(np.add.reduce(xi_a + eta_a, 1) + np.add.reduce(rot_a.reshape(nb, 9), 1))
+    n_behind_all, n_valid_all = behind.sum(axis=1), valid.sum(axis=1)
+    cov_ok = ~np.isnan(np.add.reduce(covariances.reshape(nb, -1), 1))
     out: list[Solution] = []
     for k, w in enumerate(windows):
         cond = float(cond_all[k])
-        p0, v0, r0 = coop_state_at_reference(w.reference, *(u[k] for u in unrefined))
-        n_behind = int(behind[k].sum())
-        n_valid = int(valid[k].sum())
+        p0, v0, r0 = p0_all[k], v0_all[k], r0_all[k]
+        n_behind = int(n_behind_all[k])
+        n_valid = int(n_valid_all[k])
         info = {
             "method": METHOD, "xi_a": xi_a[k].copy(), "eta_a": eta_a[k].copy(), "rot_a": rot_a[k].copy(),
             "scale_snr": float(snr_all[k]), "scale_signal_rad": float(signal_all[k]),
@@ -765,15 +898,13 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
             "sync_pairs_used": int(np_valid[k]),
             "restarts": int(n_restarts[k]),
         }
-        if not (np.all(np.isfinite(xi_a[k])) and np.all(np.isfinite(eta_a[k]))
-                and np.all(np.isfinite(rot_a[k]))):
+        if not finite_all[k]:
             out.append(Solution(status="solver_failed: non-finite solution", extra=info))
             continue
-        p, v, r = coop_state_at_reference(w.reference, xi_a[k], eta_a[k], rot_a[k])
-        sol = Solution(status="ok", position=p, velocity=v, rotation=r,
+        sol = Solution(status="ok", position=p_all[k], velocity=v_all[k], rotation=r_all[k],
                        candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
                        residual_rms_rad=float(rms_final[k]), condition_number=cond,
-                       covariance=None if np.isnan(covariances[k]).any() else covariances[k], extra=info)
+                       covariance=covariances[k] if cov_ok[k] else None, extra=info)
         if snr_all[k] < SCALE_SNR_MIN:  # as coop_common.finish: the scale is not trustworthy, R is
             sol.status = f"no_relative_acceleration: scale SNR {snr_all[k]:.2g} (Property 1)"
             sol.position = sol.velocity = sol.covariance = None
@@ -793,7 +924,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         elif sol.status == "ok" and rms_final[k] > INCONSISTENT_RMS_SIGMA * sig_med[k]:
             detail = (f"angular residual RMS {rms_final[k]:.3g} rad = {rms_final[k] / sig_med[k]:.3g} sigma "
                       f"after {int(n_restarts[k])} restarts")
-            model, why = model_error_rad(w, float(np.linalg.norm(p)), uses_pairs=False)
+            model, why = model_error_rad(w, float(np.linalg.norm(p_all[k])), uses_pairs=False)
             if model > 0 and rms_final[k] <= INCONSISTENT_RMS_SIGMA * sig_med[k] + model:
                 sol.status = (f"model_error: {detail}, within this method's approximation (~{model:.2g} rad: "
                               f"{why}); ml models the tags and IMU errors")
@@ -801,6 +932,25 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
                 sol.status = f"inconsistent: {detail} (wrong basin or outliers)"
         out.append(sol)
     return out
+
+
+def _reference_arrays(windows: Sequence[CoopWindow]) -> dict[str, Array]:
+    """The windows' reference preintegration (at t_ref) stacked: C1, C2 (B, 3, 3), t (B,), beta, velocity (B, 3)."""
+    refs = [w.reference for w in windows]
+    if any(r.rot_2 is None or r.vel_2 is None or r.beta_2 is None for r in refs):
+        raise ValueError("cooperative windows need both agents' reference preintegration")
+    return {"c1": np.stack([r.rot_1[0] for r in refs]), "c2": np.stack([r.rot_2[0] for r in refs]),  # type: ignore[index]
+            "t": np.array([float(r.times[0]) for r in refs]),
+            "beta1": np.stack([r.beta_1[0] for r in refs]), "beta2": np.stack([r.beta_2[0] for r in refs]),  # type: ignore[index]
+            "vel1": np.stack([r.vel_1[0] for r in refs]), "vel2": np.stack([r.vel_2[0] for r in refs])}  # type: ignore[index]
+
+
+def _states_at_reference(refs: dict[str, Array], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
+    """problem.coop_state_at_reference for stacked windows: (P, V, R_B1_B2) at t_ref, (B, 3), (B, 3), (B, 3, 3)."""
+    c1t = np.swapaxes(refs["c1"], 1, 2)
+    xi_ref = xi + eta * refs["t"][:, None] + (rot @ refs["beta2"][..., None])[..., 0] - refs["beta1"]
+    eta_ref = eta + (rot @ refs["vel2"][..., None])[..., 0] - refs["vel1"]
+    return (c1t @ xi_ref[..., None])[..., 0], (c1t @ eta_ref[..., None])[..., 0], c1t @ rot @ refs["c2"]
 
 
 def _kron_rot_identity(rot: Array) -> Array:
