@@ -146,6 +146,35 @@ def test_no_relative_acceleration_is_flagged():
     assert rotation_error_deg(sol.rotation, truth_r) < 1e-6
 
 
+def test_collapsed_scale_is_not_ok_without_relative_acceleration():
+    """Constant relative velocity with realistic noise (bearings 1e-4 rad, ~0.1 mm of IMU position error,
+    EuRoC-like noise stated): the closed forms' least squares collapses toward zero scale (|P| ~0.1 m of
+    2.1 m), and their bearing-based scale SNR, divided by those small distances, looks large. The
+    IMU-only Property 1 check (coop_common.imu_motion_snr) does not depend on the estimated scale."""
+    rng = np.random.default_rng(2)
+    w = _constant_velocity_window(np.array([0.3, -0.2, 0.1]))
+
+    def noisy(cam: CameraObservations) -> CameraObservations:
+        b = cam.bearings + rng.normal(0, 1e-4, cam.bearings.shape)
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        walks = []
+        for _ in range(2):  # a smooth random walk of 0.1 mm amplitude on each agent's preintegrated position
+            walk = np.cumsum(np.cumsum(rng.normal(0, 1, (len(cam.imu.times), 3)), 0), 0)
+            walks.append(walk * 1e-4 / np.abs(walk).max())
+        imu = dataclasses.replace(cam.imu, beta_1=cam.imu.beta_1 + walks[0], beta_2=cam.imu.beta_2 + walks[1])
+        return dataclasses.replace(cam, bearings=b, imu=imu)
+
+    w = dataclasses.replace(w, cam1=noisy(w.cam1), cam2=noisy(w.cam2))  # default (EuRoC-like) IMU noise
+    for name, method in coop_methods().items():
+        sol = method(w)
+        assert sol.status.startswith("no_relative_acceleration: "), (name, sol.status)
+        assert sol.position is None, name
+    silent = ImuNoiseParams(0.0, 0.0, 0.0, 0.0, 200.0)  # no IMU noise stated: only the bearing-based check
+    collapsed = solve_linear(dataclasses.replace(w, noise_1=silent, noise_2=silent))
+    # what the IMU check catches: an 'ok' at a fraction of the true 2.1 m
+    assert collapsed.status == "ok" and np.linalg.norm(collapsed.position) < 0.5
+
+
 def test_collinear_pairs_are_flagged():
     w = _constant_velocity_window(np.zeros(3))  # fixed relative position: every pair along one axis
     sol = solve_separated(w)

@@ -79,6 +79,8 @@ from vifuse_cli.solvers.coop_common import (
     SCALE_SNR_MIN,
     count_status,
     cross,
+    imu_motion_snr,
+    imu_motion_status,
     model_error_rad,
 )
 from vifuse_cli.solvers.problem import CoopWindow, Solution
@@ -905,8 +907,12 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
                        candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
                        residual_rms_rad=float(rms_final[k]), condition_number=cond,
                        covariance=covariances[k] if cov_ok[k] else None, extra=info)
-        if snr_all[k] < SCALE_SNR_MIN:  # as coop_common.finish: the scale is not trustworthy, R is
-            sol.status = f"no_relative_acceleration: scale SNR {snr_all[k]:.2g} (Property 1)"
+        imu_snr, imu_signal = imu_motion_snr(w, rot_a[k])
+        info["imu_motion_snr"] = imu_snr
+        imu_status = imu_motion_status(imu_snr, imu_signal)
+        if snr_all[k] < SCALE_SNR_MIN or imu_status:  # as coop_common.finish: the scale is not trustworthy, R is
+            sol.status = (f"no_relative_acceleration: scale SNR {snr_all[k]:.2g} (Property 1)"
+                          if snr_all[k] < SCALE_SNR_MIN else imu_status)
             sol.position = sol.velocity = sol.covariance = None
             out.append(sol)
             continue

@@ -24,6 +24,8 @@ the code is what a table groups by (``status.split(":")[0]``):
 
 - ``too_few_bearings: 3 (need 5)`` (also ``... camera-1 bearings (need 8)`` for C)
 - ``no_relative_acceleration: scale SNR 0.8 (Property 1)`` / ``...: Sigma_Lin condition number 3e+07 (Property 1)``
+  / ``...: relative motion 0.002 m beyond constant velocity = 0.4 x the IMU noise (Property 1)`` (the IMUs
+  alone: a closed form collapsed toward zero scale passes the bearing-based scale SNR by its small distances)
   (P and V withheld, R kept)
 - ``collinear_bearings: angular spread ... rad, signal-to-noise ...`` (Property 2 / camera-1 rays)
 - ``no_synchronized_pairs: 0 (need 2)`` (separated)
@@ -392,6 +394,32 @@ def scale_signal(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array,
     return signal / noise, signal
 
 
+def imu_motion_snr(window: CoopWindow, rot_a: Array) -> tuple[float, float]:
+    """(signal-to-noise ratio, signal in m) of the relative acceleration as the IMUs alone see it (Property 1).
+
+    The signal is the non-affine RMS of ``d(t) = R_A beta_2 - beta_1`` in metres (as :func:`scale_signal`,
+    not divided by an estimated distance); the noise is the RMS position error the window's stated IMU
+    noise puts into it (:func:`imu_error_rad` at unit distance). Independent of the estimated scale, so a
+    closed form that collapsed toward zero scale (the pitfall of DESIGN.md: with no relative acceleration
+    every scale fits the bearings, and the least squares prefers the smallest) cannot pass it by its own
+    small distances. ``inf`` when the window states no IMU noise (noise-free inputs).
+    """
+    noise_m = imu_error_rad(window, 1.0)
+    imu = window.cam1.imu
+    if not noise_m > 0 or imu.beta_2 is None:
+        return float("inf"), float("nan")
+    signal_m = nonaffine_rms(np.asarray(window.cam1.times, float), imu.beta_2 @ np.asarray(rot_a).T - imu.beta_1)
+    return signal_m / noise_m, signal_m
+
+
+def imu_motion_status(snr: float, signal_m: float) -> str | None:
+    """``no_relative_acceleration: ...`` when :func:`imu_motion_snr` is below SCALE_SNR_MIN, else None."""
+    if snr < SCALE_SNR_MIN:
+        return (f"no_relative_acceleration: relative motion {signal_m:.2g} m beyond constant velocity = "
+                f"{snr:.2g} x the IMU noise (Property 1)")
+    return None
+
+
 def collinearity_signal(directions: Array, sigma: float) -> tuple[float, float]:
     """(signal-to-noise ratio, angular spread in rad) of a set of unit directions (Property 2).
 
@@ -429,6 +457,10 @@ def finish(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array, method: 
     p, v, r = coop_state_at_reference(window.reference, xi_a, eta_a, rot_a)
     if status is None and snr < SCALE_SNR_MIN:
         status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
+    if status is None:
+        imu_snr, imu_signal = imu_motion_snr(window, rot_a)
+        info["imu_motion_snr"] = imu_snr
+        status = imu_motion_status(imu_snr, imu_signal)
     if status is None:
         status = consistency_status(window, res, mean_dist, method)
     sol = Solution(status=status or "ok", position=p, velocity=v, rotation=r,

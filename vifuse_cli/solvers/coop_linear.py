@@ -75,6 +75,8 @@ from vifuse_cli.solvers.coop_common import (
     count_status,
     finish,
     has_lever_arms,
+    imu_motion_snr,
+    imu_motion_status,
     median,
     project_rotation,
     projected_normal,
@@ -330,6 +332,9 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
         status = f"no_relative_acceleration: Sigma_Lin condition number {cond:.2g} (Property 1)"
     elif snr < SCALE_SNR_MIN:
         status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
+    else:
+        info["imu_motion_snr"], imu_signal = imu_motion_snr(window, rot_a)
+        status = imu_motion_status(info["imu_motion_snr"], imu_signal)
     p, v, r = coop_state_at_reference(window.reference, xi, eta, rot_a)
     if status is not None:  # the scale is not trustworthy; R still is
         return Solution(status=status, rotation=r, candidate_costs=[res], residual_rms_rad=res,
