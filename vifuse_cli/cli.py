@@ -218,12 +218,16 @@ def evaluate(
         help="Largest mocap rotation smoothing window in ms, full width (chosen per t_ref by the ICI rule; "
              "0 = plain SLERP).")] = 1500.0,
     max_gap: Annotated[float, typer.Option(help="Largest mocap gap around t_ref in ms; wider gaps give no_truth.")] = 50.0,
+    gyro_aided: Annotated[bool, typer.Option(
+        "--gyro-aided/--mocap-only",
+        help="Rotation truth from the integrated gyro anchored to the mocap (where the dataset has an imu "
+             "table), or from the mocap alone (the --rotation-window smoother).")] = True,
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
     from vifuse_cli.evaluate import evaluate_dataset, truth_config
 
     evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots,
-                     config=truth_config(truth_window, rotation_window, max_gap))
+                     config=truth_config(truth_window, rotation_window, max_gap, gyro_aided=gyro_aided))
 
 
 @app.command()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import jsonschema
@@ -79,6 +80,40 @@ def build_tracks(mocap: pd.DataFrame, rig: Rig) -> tuple[dict[str, BodyTrack], l
         tracks[str(agent)] = make_track(str(agent), rows["t_ns"].to_numpy(), rows[["px", "py", "pz"]].to_numpy(),
                                         rows[["qx", "qy", "qz", "qw"]].to_numpy(), t_b_m)
     return tracks, notes
+
+
+def attach_gyro(tracks: dict[str, BodyTrack], out: Path) -> dict[str, str]:
+    """Give each track its agent's gyro samples (``OUT/imu.parquet``) on the mocap clock, for the gyro-aided
+    rotation truth. The clock offset is the window stage's (``manifest.json`` window.agents.<a>.clock_offset,
+    0 for ``clock: common``). Returns, per agent, where its gyro came from or why there is none."""
+    info: dict[str, str] = {}
+    try:
+        imu = read_table(out, "imu", columns=["agent", "t_ns", "gx", "gy", "gz"]).to_pandas()
+    except (OSError, pa.ArrowInvalid, DatasetError) as exc:
+        return {agent: f"no gyro ({exc.__class__.__name__}: no readable imu table): mocap-only rotation"
+                for agent in tracks}
+    try:
+        manifest = json.loads((out / "manifest.json").read_text(encoding="utf-8"))
+        clocks = manifest.get("window", {}).get("agents", {})
+    except (OSError, ValueError, AttributeError):
+        clocks = {}
+    for agent, rows in imu.groupby("agent", sort=False):
+        agent = str(agent)
+        if agent not in tracks or len(rows) < 2:
+            continue
+        entry = clocks.get(agent, {}) if isinstance(clocks, dict) else {}
+        offset_ns = int((entry.get("clock_offset") or {}).get("offset_ns", 0)) if isinstance(entry, dict) else 0
+        t_ns = rows["t_ns"].to_numpy(dtype=np.int64) + np.int64(offset_ns)
+        rates = rows[["gx", "gy", "gz"]].to_numpy(dtype=float)
+        keep = np.all(np.isfinite(rates), axis=1)
+        order = np.argsort(t_ns[keep], kind="stable")
+        t_s, rates = t_ns[keep][order].astype(float) * NS, rates[keep][order]
+        first = np.concatenate([[True], np.diff(t_s) > 0])
+        tracks[agent] = replace(tracks[agent], gyro_times=t_s[first], gyro_rates=rates[first])
+        info[agent] = f"imu table, {int(first.sum())} samples, clock offset {offset_ns * NS:.4f} s"
+    for agent in tracks:
+        info.setdefault(agent, "no gyro samples in the imu table: mocap-only rotation")
+    return info
 
 
 def _no_overlap_error(table: pd.DataFrame, tracks: dict[str, BodyTrack], out: Path) -> DatasetError:
@@ -190,6 +225,7 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
         raise DatasetError(f"{out / 'mocap.parquet'}: the mocap table is empty: nothing to evaluate against")
     windows = _read_windows(out)
     tracks, notes = build_tracks(mocap, rig)
+    gyro_info = attach_gyro(tracks, out) if config.gyro_aided else {}
     excitation = excitation_grid(tracks, config)
     inputs = EvaluationInputs(solutions=solutions, tracks=tracks, agent_order=rig.agent_names, gravity=rig.gravity,
                               landmarks_w=rig.landmarks_w, windows=windows, config=config, excitation=excitation)
@@ -236,6 +272,8 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
                      f"{_num(check['rotation_deg_max'])} deg (R), {_num(check['gravity_deg_median'])} / "
                      f"{_num(check['gravity_deg_max'])} deg (gravity)")
     truth_info = config.describe()
+    if gyro_info:
+        truth_info["gyro"] = gyro_info
     truth_info["mocap"] = {agent: mocap_quality(tr, config) for agent, tr in tracks.items()}
     truth_info["uncertainty"] = truth_uncertainty(table)
     summary = build_summary(table, out, truth_info, notes, files)

@@ -69,7 +69,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vifuse_cli.geometry import quat_to_matrix, roll_pitch_from_gravity, so3_exp, so3_log
+from vifuse_cli.geometry import matrix_to_quat, quat_to_matrix, roll_pitch_from_gravity, so3_exp, so3_log
 
 Array = NDArray[np.float64]
 NS = 1e-9
@@ -90,6 +90,7 @@ class TruthConfig:
     ici_rc: float = 0.5  # relative ICI: stop once the intersection is narrower than rc x the newest interval
     ici_growth: float = 1.2  # ratio of successive ICI half-widths
     max_chart_angle: float = 2.0  # rad, largest |log(R_s^T R_i)| in a rotation fit window
+    gyro_aided: bool = True  # rotation from the integrated gyro, anchored to the mocap (where the track has a gyro)
 
     def describe(self) -> dict:
         if self.rotation == "slerp":
@@ -102,6 +103,10 @@ class TruthConfig:
                         f"log(R_slerp^T R_i) over a window chosen per t_ref by the relative ICI rule (gamma "
                         f"{self.ici_gamma:g}, rc {self.ici_rc:g}, at most +-{self.rotation_half_width * 1e3:g} ms) "
                         f"from the track's orientation noise")
+        if self.gyro_aided:
+            rotation = ("gyro-aided: integrated gyro R_G(t), times its world-frame offset E = R_mocap R_G^T smoothed "
+                        "by a cubic smoothing spline (white-acceleration state-space smoother) with the smoothing "
+                        f"chosen by maximum likelihood (agents without gyro samples: {rotation})")
         return {
             "rotation": rotation,
             "position": f"local polynomial fit, degree {self.degree}, window +-{self.half_width * 1e3:g} ms",
@@ -113,11 +118,13 @@ class TruthConfig:
 
 
 def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 1500.0,
-                 max_gap_ms: float = 50.0, rotation_adaptive: bool = True) -> TruthConfig:
+                 max_gap_ms: float = 50.0, rotation_adaptive: bool = True, gyro_aided: bool = True) -> TruthConfig:
     """A :class:`TruthConfig` from full window widths in ms (the ``vifuse evaluate`` options).
 
     ``rotation_window_ms``: the largest rotation smoothing window (adaptive) or the window
-    (``rotation_adaptive=False``); 0 means plain SLERP. Raises :class:`UsageError` for non-positive windows.
+    (``rotation_adaptive=False``) of the mocap-only rotation; 0 means plain SLERP (and no gyro aiding).
+    ``gyro_aided``: the rotation from the integrated gyro anchored to the mocap where the agent has gyro
+    samples (``--gyro-aided/--mocap-only``). Raises :class:`UsageError` for non-positive windows.
     """
     from vifuse_cli.errors import UsageError
 
@@ -128,7 +135,8 @@ def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 150
         raise UsageError(f"--rotation-window: expected milliseconds >= 0, got {rotation_window_ms:g}")
     mode = "slerp" if rotation_window_ms == 0 else ("adaptive" if rotation_adaptive else "smoothed")
     return TruthConfig(half_width=truth_window_ms * 5e-4, max_gap=max_gap_ms * 1e-3, rotation=mode,
-                       rotation_half_width=max(rotation_window_ms, 1.0) * 5e-4)
+                       rotation_half_width=max(rotation_window_ms, 1.0) * 5e-4,
+                       gyro_aided=gyro_aided and mode != "slerp")
 
 
 @dataclass(frozen=True)
@@ -141,6 +149,8 @@ class BodyTrack:
     rotation: Array
     rotation_noise: float | None = None  # per-axis orientation noise (rad), see rotation_noise()
     position_noise: float | None = None  # per-axis position noise (m), see position_noise()
+    gyro_times: Array | None = None  # (k,) s, on the mocap clock: the agent's gyro samples (for gyro_aided)
+    gyro_rates: Array | None = None  # (k, 3) rad/s, w_B as recorded (bias included)
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -345,8 +355,15 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
         rot[g] = slerp(track.rotation[idx[g] - 1], track.rotation[idx[g]], frac)
         sigma_rot[g] = noise  # SLERP between two samples: about sigma per axis
         window[g] = 0.0
+        aided = np.zeros(g.shape[0], dtype=bool)
+        if config.gyro_aided and track.gyro_times is not None and track.gyro_rates is not None:
+            aided = (tq[g] >= track.gyro_times[0]) & (tq[g] <= track.gyro_times[-1]) if len(track.gyro_times) > 1 \
+                else aided
+            if aided.any():
+                ga = gyro_aided_rotation(track, tq[g[aided]], config.max_gap)
+                rot[g[aided]], sigma_rot[g[aided]], window[g[aided]] = ga.rotation, ga.sigma, ga.half_width
         if config.rotation != "slerp":
-            for i in g:
+            for i in g[~aided]:
                 rot[i], window[i], sigma_rot[i] = smooth_rotation(
                     t, track.rotation, tq[i], rot[i], noise, config,
                     adaptive=config.rotation == "adaptive")
@@ -422,6 +439,241 @@ def smooth_rotation(times: Array, rotations: Array, t_query: float, base: Array,
     if best is None:
         return base, 0.0, sigma
     return base @ so3_exp(best[0]), best[1], best[2]
+
+
+# --- gyro-aided rotation ------------------------------------------------------------------------------------------
+
+
+def _quat_multiply(a: Array, b: Array) -> Array:
+    """Hamilton product of stacked xyzw quaternions."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def integrate_gyro(times: ArrayLike, rates: ArrayLike) -> Array:
+    """Orientation ``R_G(t_j)`` (k, 3, 3) of the integrated gyro, ``R_G(t_0) = I``, ``dR_G/dt = R_G [w]x``.
+
+    Each step rotates by ``exp((w_j + w_{j+1}) / 2 dt)`` (trapezoid); the running product is a prefix
+    product by recursive doubling (log2(k) vectorised quaternion products, no per-sample Python loop).
+    """
+    t = np.asarray(times, dtype=float).reshape(-1)
+    w = np.asarray(rates, dtype=float).reshape(-1, 3)
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (t.size, 1))
+    if t.size > 1:
+        q[1:] = matrix_to_quat(so3_exp(0.5 * (w[1:] + w[:-1]) * np.diff(t)[:, None]))
+    step = 1
+    while step < t.size:
+        q[step:] = _quat_multiply(q[:-step], q[step:])
+        step *= 2
+    return quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
+def gyro_orientation_at(times: Array, rates: Array, orientation: Array, t_query: ArrayLike) -> Array:
+    """``R_G`` at ``t_query`` from the integrated samples: the last sample before, rotated by the rate at
+    the middle of the remaining interval (rate linear between samples)."""
+    tq = np.atleast_1d(np.asarray(t_query, dtype=float))
+    j = np.clip(np.searchsorted(times, tq, side="right") - 1, 0, times.size - 2)
+    tau = tq - times[j]
+    mid = rates[j] + (rates[j + 1] - rates[j]) * (0.5 * tau / (times[j + 1] - times[j]))[:, None]
+    return orientation[j] @ so3_exp(mid * tau[:, None])
+
+
+SPLINE_EPS = 1e-6  # precision of the diffuse prior on each segment's first state (value and slope)
+
+
+def _spline_system(u: Array, starts: Array, lam: float) -> tuple[Array, float]:
+    """Upper banded precision ``A`` (4, 2N) of the white-acceleration model x = (f, f') observed in unit
+    noise, with process noise ``lam`` per unit time (``u`` in sample units) and its prior log-determinant.
+
+    Transition ``F = [[1, h], [0, 1]]``, ``Q = lam [[h^3/3, h^2/2], [h^2/2, h]]``; no transition into a
+    segment start (``starts``), whose state gets the diffuse prior ``SPLINE_EPS I`` instead.
+    """
+    n = u.shape[0]
+    link = np.flatnonzero(~starts[1:])
+    h = np.diff(u)[link]
+    det = lam * lam * h**4 / 12.0  # det Q
+    wi = np.stack([np.stack([lam * h, -lam * h**2 / 2], -1), np.stack([-lam * h**2 / 2, lam * h**3 / 3], -1)], 1)
+    wi /= det[:, None, None]  # Q^-1
+    f = np.zeros((h.size, 2, 2))
+    f[:, 0, 0] = f[:, 1, 1] = 1.0
+    f[:, 0, 1] = h
+    jac = np.concatenate([-f, np.broadcast_to(np.eye(2), f.shape)], axis=2)  # x_{k+1} - F x_k = J [x_k; x_{k+1}]
+    blocks = np.einsum("kai,kab,kbj->kij", jac, wi, jac)
+    ab = np.zeros((4, 2 * n))
+    for a in range(4):
+        for b in range(a, 4):
+            ab[3 + a - b, 2 * link + b] += blocks[:, a, b]
+    ab[3, 0::2] += 1.0
+    first = np.flatnonzero(starts)
+    ab[3, 2 * first] += SPLINE_EPS
+    ab[3, 2 * first + 1] += SPLINE_EPS
+    log_det_prior = -float(np.sum(np.log(det))) + 2 * first.size * math.log(SPLINE_EPS)
+    return ab, log_det_prior
+
+
+def _spline_fit(u: Array, y: Array, starts: Array, lam: float) -> tuple[Array, float, float, Array] | None:
+    """MAP states (N, 2, d) of the smoother, its negative log marginal likelihood with the noise variance
+    profiled out, that variance, and the Cholesky factor; ``None`` if the system is not positive definite."""
+    from scipy.linalg import cho_solve_banded, cholesky_banded
+
+    n, d = y.shape
+    ab, log_det_prior = _spline_system(u, starts, lam)
+    try:
+        factor = cholesky_banded(ab, lower=False)
+    except np.linalg.LinAlgError:
+        return None
+    rhs = np.zeros((2 * n, d))
+    rhs[0::2] = y
+    x = cho_solve_banded((factor, False), rhs).reshape(n, 2, d)
+    link = np.flatnonzero(~starts[1:])
+    h = np.diff(u)[link]
+    dx0 = x[link + 1, 0] - x[link, 0] - h[:, None] * x[link, 1]  # process residuals, in Q's eigen-free form:
+    dx1 = x[link + 1, 1] - x[link, 1]
+    # (dx0, dx1) Q^-1 (dx0, dx1)^T with Q^-1 = 12 / (lam h^4) [[h, -h^2/2], [-h^2/2, h^3/3]]
+    energy = 12.0 / (lam * h[:, None] ** 4) * (h[:, None] * dx0**2 - h[:, None] ** 2 * dx0 * dx1
+                                               + h[:, None] ** 3 / 3 * dx1**2)
+    residual = y - x[:, 0]
+    quad = float(np.sum(residual**2) + np.sum(energy) + SPLINE_EPS * np.sum(x[starts] ** 2))
+    scale = quad / (n * d)
+    if not scale > 0:
+        return None
+    nll = 0.5 * d * (n * math.log(scale) + 2.0 * float(np.sum(np.log(factor[3]))) - log_det_prior)
+    return x, nll, scale, factor
+
+
+def smoothing_spline_ml(u: Array, y: Array, starts: Array, log_lam_range: tuple[float, float] = (-40.0, 0.0)
+                        ) -> tuple[float, Array, float, Array]:
+    """Cubic smoothing spline (white-acceleration fixed-interval smoother) of ``y`` (N, d) at ``u`` (sample
+    units), its process-noise intensity ``lam`` (relative to the measurement noise) maximising the marginal
+    likelihood: a grid of log lam in steps of 2, then golden-section to 0.05. Returns lam, the states
+    (N, 2, d), the ML noise variance and the Cholesky factor."""
+    def nll(log_lam: float) -> float:
+        fit = _spline_fit(u, y, starts, math.exp(log_lam))
+        return math.inf if fit is None else fit[1]
+
+    grid = np.arange(log_lam_range[0], log_lam_range[1] + 1e-9, 2.0)
+    values = [nll(v) for v in grid]
+    k = int(np.argmin(values))
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    golden = (math.sqrt(5.0) - 1.0) / 2.0
+    c1, c2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
+    f1, f2 = nll(c1), nll(c2)
+    while hi - lo > 0.05:
+        if f1 < f2:
+            hi, c2, f2 = c2, c1, f1
+            c1 = hi - golden * (hi - lo)
+            f1 = nll(c1)
+        else:
+            lo, c1, f1 = c1, c2, f2
+            c2 = lo + golden * (hi - lo)
+            f2 = nll(c2)
+    lam = math.exp(0.5 * (lo + hi))
+    fit = _spline_fit(u, y, starts, lam)
+    if fit is None:
+        raise np.linalg.LinAlgError("smoothing spline: no positive-definite system in the lambda range")
+    return lam, fit[0], fit[2], fit[3]
+
+
+def _spline_at(u: Array, x: Array, starts: Array, lam: float, uq: Array) -> tuple[Array, Array, Array]:
+    """Posterior mean (m, d) of the value at ``uq`` between the bracketing states (the cubic Hermite
+    interpolant of value and slope, which is the smoothing spline there), and the interpolation weights on
+    the two bracketing states: ``value = c0 @ x[k] + c1 @ x[k + 1]`` with ``c0, c1`` (m, 2), and ``k``."""
+    k = np.clip(np.searchsorted(u, uq, side="right") - 1, 0, u.size - 2)
+    h = u[k + 1] - u[k]
+    s = np.clip((uq - u[k]) / h, 0.0, 1.0)
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    c0 = np.stack([h00, h10 * h], -1)
+    c1 = np.stack([h01, h11 * h], -1)
+    value = np.einsum("mi,mid->md", c0, x[k]) + np.einsum("mi,mid->md", c1, x[k + 1])
+    return value, np.concatenate([c0, c1], axis=1), k
+
+
+def _spline_weight_norms(u: Array, starts: Array, lam: float, coeffs: Array, k: Array) -> Array:
+    """``||w||^2`` of the spline's weights ``w = H A^-1 c`` on the samples for each query (``c``: its
+    coefficients on the states ``k``, ``k + 1``). ``A^-1 c`` decays geometrically away from ``k`` (scale
+    ``lam^(-1/4)`` samples), so each is solved on the samples within +-``12 lam^(-1/4) + 8`` of ``k`` alone
+    (the data outside left out; the tail beyond is below 1e-5 of the peak): O(block) per query, not O(N)."""
+    from scipy.linalg import cho_solve_banded, cholesky_banded
+
+    n = u.size
+    reach = int(min(n, math.ceil(12.0 * lam ** -0.25) + 8))
+    norm2 = np.empty(k.size)
+    for i, ki in enumerate(k):
+        lo, hi = max(0, int(ki) - reach), min(n, int(ki) + 2 + reach)
+        loc_starts = starts[lo:hi].copy()
+        loc_starts[0] = True
+        ab, _ = _spline_system(u[lo:hi], loc_starts, lam)
+        if lo > 0:  # no diffuse prior at the cut: the dynamics link to the samples outside is dropped
+            ab[3, 0] -= SPLINE_EPS
+            ab[3, 1] -= SPLINE_EPS
+        rhs = np.zeros(2 * (hi - lo))
+        rhs[2 * (int(ki) - lo): 2 * (int(ki) - lo) + 4] = coeffs[i]
+        try:
+            z = cho_solve_banded((cholesky_banded(ab, lower=False), False), rhs)
+        except np.linalg.LinAlgError:
+            norm2[i] = np.nan
+            continue
+        norm2[i] = float(np.sum(z[0::2] ** 2))
+    return norm2
+
+
+@dataclass
+class GyroAided:
+    """Gyro-aided orientation at query times: rotation (m, 3, 3), predicted per-axis 1-sigma (m,) of its mocap
+    noise part (rad), the spline's equivalent half-width (s, (m,)), and the ML smoothing intensity."""
+
+    rotation: Array
+    sigma: Array
+    half_width: Array
+    lam: float
+
+
+def gyro_aided_rotation(track: BodyTrack, t_query_s: ArrayLike, max_gap: float = 0.05) -> GyroAided:
+    """``R_W_B(t) = E(t) R_G(t)``: the integrated gyro ``R_G`` carries the attitude's fast motion, the
+    mocap only has to fix its slowly drifting world-frame offset ``E = R_W_B R_G^T``.
+
+    ``E_i = R_mocap(t_i) R_G(t_i)^T`` moves only by the gyro's errors (``dE/dt = -[R_W_B b]x E`` for a
+    bias ``b``, plus the angle random walk), so it can be averaged over seconds where the attitude itself
+    cannot (its spectrum reaches 2-3 Hz on the simulator's loops: a mocap-only smoother is limited to
+    ~0.16-0.19 sigma per axis, the Wiener limit of that spectrum). Its quaternion components (sign made
+    continuous) are smoothed by a cubic smoothing spline - the fixed-interval smoother of a white-
+    acceleration model, solved as one banded system - whose intensity is chosen by maximum marginal
+    likelihood (no tuning; the measurement variance is profiled out), split at mocap gaps over
+    ``max_gap`` and at gyro gaps over 5 median sample intervals. The 1-sigma is ``sigma ||w||`` with
+    ``w`` the spline's weights on the mocap samples at ``t`` (the mocap-noise part; the gyro's angle
+    random walk inside the window is not included).
+    """
+    tq = np.atleast_1d(np.asarray(t_query_s, dtype=float))
+    tg = np.asarray(track.gyro_times, dtype=float)
+    wg = np.asarray(track.gyro_rates, dtype=float)
+    r_g = integrate_gyro(tg, wg)
+    t = track.times
+    inside = (t >= tg[0]) & (t <= tg[-1])
+    tm, rm = t[inside], track.rotation[inside]
+    offset = rm @ np.swapaxes(gyro_orientation_at(tg, wg, r_g, tm), 1, 2)
+    q = matrix_to_quat(offset)
+    flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
+    flips[flips == 0] = 1.0
+    q[1:] *= np.cumprod(flips)[:, None]
+    unit = float(np.median(np.diff(tm)))
+    u = (tm - tm[0]) / unit
+    gyro_gap = np.diff(tg) > 5.0 * float(np.median(np.diff(tg)))
+    crossed = np.zeros(tm.size, dtype=bool)  # a gyro gap between two mocap samples: E jumps there
+    if gyro_gap.any():
+        gap_index = np.searchsorted(tm, tg[1:][gyro_gap], side="left")
+        crossed[gap_index[gap_index < tm.size]] = True
+    starts = np.concatenate([[True], np.diff(tm) > max_gap]) | crossed
+    lam, states, _, factor = smoothing_spline_ml(u, q, starts)
+    uq = (tq - tm[0]) / unit
+    value, coeffs, k = _spline_at(u, states, starts, lam, uq)
+    value /= np.linalg.norm(value, axis=1, keepdims=True)
+    rotation = quat_to_matrix(value) @ gyro_orientation_at(tg, wg, r_g, tq)
+    norm2 = _spline_weight_norms(u, starts, lam, coeffs, k)
+    noise = track.rotation_noise if track.rotation_noise is not None else rotation_noise(t, track.rotation)
+    half_width = 0.5 * unit / np.maximum(norm2, 1e-12)  # N_eff / 2 samples, in s
+    return GyroAided(rotation, noise * np.sqrt(norm2), half_width, lam)
 
 
 def coop_truth(observer: TruthAt, target: TruthAt) -> tuple[Array, Array, Array, Array]:
