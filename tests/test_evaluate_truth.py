@@ -336,3 +336,130 @@ def test_adaptive_window_stays_short_at_a_manoeuvre():
         fixed = truth_at(track, near, TruthConfig(rotation="smoothed", rotation_half_width=half_width,
                                                   rotation_degree=degree))
         assert np.median(rotation_error_deg(fixed.rotation, yaw(near))) > 5 * np.median(err_near)
+
+
+# --- gyro-aided rotation ---------------------------------------------------------------------------------------
+
+
+def _with_gyro(tracks, flight, rng, rate_hz=200.0, noise=True):
+    """Attach the simulator's IMU gyro (EuRoC-like noise, drawn turn-on bias; vifuse_cli/simulate/imu_model.py)."""
+    import dataclasses
+
+    from vifuse_cli.io.rig import ImuNoise
+    from vifuse_cli.simulate.imu_model import simulate_imu
+
+    t = np.arange(0.0, flight.duration, 1.0 / rate_hz)
+    states = flight.state(t)
+    out = {}
+    for name, track in tracks.items():
+        gyro = simulate_imu(states[name], flight.gravity, ImuNoise() if noise else None, rng).gyro
+        out[name] = dataclasses.replace(track, gyro_times=t, gyro_rates=gyro)
+    return out
+
+
+def test_integrate_gyro_follows_the_attitude(flight):
+    """Noise-free 200 Hz gyro over 10 s of loops (up to 2 rad/s): R_G(t) = R(t0)^T R(t) within 0.005 deg,
+    at the samples and between them."""
+    from vifuse_cli.evaluate.truth import gyro_orientation_at, integrate_gyro
+
+    t = np.arange(0.0, 10.0, 1 / 200)
+    st = flight.state(t)[flight.names[0]]
+    r_g = integrate_gyro(t, st.omega_b)
+    r0t = np.swapaxes(st.rotation[:1], 1, 2)
+    assert rotation_error_deg(r_g, r0t @ st.rotation).max() < 0.005
+    tq = np.random.default_rng(1).uniform(0.1, 9.9, 100)
+    exact = r0t @ flight.state(tq)[flight.names[0]].rotation
+    assert rotation_error_deg(gyro_orientation_at(t, st.omega_b, r_g, tq), exact).max() < 0.005
+
+
+@pytest.mark.parametrize("ratio", [4e-8, 4e-5])
+def test_smoothing_spline_ml_recovers_the_smoothing(ratio):
+    """A white-acceleration process in white noise (sigma 0.5): maximum likelihood finds the process /
+    measurement noise ratio within a factor e and the noise variance within 5 %."""
+    import math
+
+    from vifuse_cli.evaluate.truth import smoothing_spline_ml
+
+    rng = np.random.default_rng(0)
+    n, sigma = 4000, 0.5
+    chol = np.linalg.cholesky(ratio * sigma**2 * np.array([[1 / 3, 1 / 2], [1 / 2, 1.0]]))
+    x = np.zeros((n, 2))
+    for k in range(1, n):
+        x[k] = [x[k - 1, 0] + x[k - 1, 1], x[k - 1, 1]] + chol @ rng.normal(size=2)
+    y = x[:, :1] + rng.normal(size=(n, 1)) * sigma
+    starts = np.zeros(n, dtype=bool)
+    starts[0] = True
+    lam, states, scale, _ = smoothing_spline_ml(np.arange(n, dtype=float), y, starts)
+    assert abs(math.log(lam) - math.log(ratio)) < 1.0
+    assert scale == pytest.approx(sigma**2, rel=0.05)
+    assert np.sqrt(np.mean((states[:, 0, 0] - x[:, 0]) ** 2)) < 0.5 * sigma  # it smooths
+
+
+def _criterion_errors(flight, gyro, seed=0):
+    """Issue 8 setting: 120 Hz mocap at the simulator's default noise, the simulator's 200 Hz gyro, the
+    test's T_B_M; 200 reference times in 4-9.5 s. Errors of P (m), R (deg), V (m/s), B1's truth and state."""
+    from vifuse_cli.simulate.sensors import MOCAP_POSITION_SIGMA, MOCAP_ROTATION_SIGMA
+
+    rng = np.random.default_rng(seed)
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=MOCAP_POSITION_SIGMA,
+                            sigma_rotation_rad=MOCAP_ROTATION_SIGMA, rng=rng)
+    tracks = _with_gyro(_tracks(mocap), flight, rng)
+    tq = rng.uniform(4.0, 9.5, 200)
+    a, b = (truth_at(tracks[n], tq, TruthConfig(gyro_aided=gyro)) for n in flight.names)
+    p, v, r, _ = coop_truth(a, b)
+    st, p_x, v_x, r_x = _exact(flight, tq)
+    errors = (np.linalg.norm(p - p_x, axis=1), rotation_error_deg(r, r_x), np.linalg.norm(v - v_x, axis=1))
+    return errors, a, st[flight.names[0]]
+
+
+@pytest.mark.parametrize("gyro", [True, pytest.param(False, marks=pytest.mark.xfail(
+    strict=True, reason="mocap-only rotation: R max 0.071 deg here (the attitude's spectrum reaches 2-3 Hz, so "
+                        "no smoother of the mocap alone averages below ~0.16 sigma per axis)"))])
+def test_issue8_rotation_and_velocity_criteria_at_default_noise(flight, gyro):
+    """Issue 8 at the simulator's default mocap noise (0.3 mm, 1 mrad per axis, 120 Hz) and gyro (EuRoC-like):
+    R within 0.05 deg and V within 1 cm/s at every one of 200 reference times, |P| = 3-6 m; P within 1 mm
+    in the median (its maximum: see the xfail test below). The gyro-aided orientation of B1 is at its
+    predicted mocap-noise 1-sigma (RMS ratio ~ 1: the errors are noise, not a bias)."""
+    (p_err, r_err, v_err), b1, b1_exact = _criterion_errors(flight, gyro)
+    assert r_err.max() < 0.05
+    assert v_err.max() < 1e-2
+    assert np.median(p_err) < 1e-3
+    e1 = np.radians(rotation_error_deg(b1.rotation, b1_exact.rotation))
+    z = e1 / (np.sqrt(3) * b1.rotation_sigma)
+    assert 0.8 < np.sqrt(np.mean(z * z)) < 1.3
+
+
+@pytest.mark.xfail(strict=True, reason="not reached: P max 1.9 mm at |P| = 3-6 m (gyro-aided; mocap-only 4.1 mm). "
+                                       "The P error is |P| times B1's orientation error, whose floor with this "
+                                       "gyro (angle random walk 1.7e-4 rad/sqrt(s)) and mocap is ~9e-5 rad per "
+                                       "axis: a 1 mm maximum needs |P| < ~3 m")
+def test_issue8_position_criterion_at_default_noise(flight):
+    (p_err, _, _), _, _ = _criterion_errors(flight, gyro=True)
+    assert p_err.max() < 1e-3
+
+
+def test_gyro_aided_with_bias_gaps_and_partial_gyro(flight):
+    """A 0.03 rad/s gyro bias (the real-IMU profile's largest) is absorbed by the mocap anchor; a 200 ms
+    mocap occlusion still gives no_truth; queries outside the gyro's span fall back to the mocap-only
+    smoother (finite values, the adaptive window)."""
+    import dataclasses
+
+    rng = np.random.default_rng(3)
+    mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=3e-4, sigma_rotation_rad=1e-3, rng=rng)
+    t_s = mocap["t_ns"].to_numpy() * 1e-9
+    mocap = mocap[~((t_s > 6.0) & (t_s < 6.2))]
+    tracks = _with_gyro(_tracks(mocap), flight, rng, noise=False)
+    name = flight.names[0]
+    tr = tracks[name]
+    biased = dataclasses.replace(tr, gyro_rates=tr.gyro_rates + np.array([0.03, -0.03, 0.03]))
+    keep = biased.gyro_times < 8.0
+    partial = dataclasses.replace(biased, gyro_times=biased.gyro_times[keep], gyro_rates=biased.gyro_rates[keep])
+    tq = np.array([4.5, 5.5, 6.1, 7.0, 8.5, 9.0])
+    out = truth_at(partial, tq)
+    exact = flight.state(tq)[name].rotation
+    assert out.valid.tolist() == [True, True, False, True, True, True]
+    assert "mocap gap of" in out.reasons[2]
+    err = rotation_error_deg(out.rotation[out.valid], exact[out.valid])
+    assert err.max() < 0.05
+    # gyro-aided where the gyro covers t_ref: a long effective window; mocap-only after 8 s: the ICI window
+    assert np.all(out.rotation_window[[0, 1, 3]] > 0.75) and np.all(out.rotation_window[[4, 5]] <= 0.75)

@@ -499,8 +499,12 @@ def _spline_system(u: Array, starts: Array, lam: float) -> tuple[Array, float]:
     f = np.zeros((h.size, 2, 2))
     f[:, 0, 0] = f[:, 1, 1] = 1.0
     f[:, 0, 1] = h
-    jac = np.concatenate([-f, np.broadcast_to(np.eye(2), f.shape)], axis=2)  # x_{k+1} - F x_k = J [x_k; x_{k+1}]
-    blocks = np.einsum("kai,kab,kbj->kij", jac, wi, jac)
+    ftw = np.swapaxes(f, 1, 2) @ wi  # J^T Q^-1 J with J = [-F, I] (x_{k+1} - F x_k = J [x_k; x_{k+1}])
+    blocks = np.empty((h.size, 4, 4))
+    blocks[:, :2, :2] = ftw @ f
+    blocks[:, :2, 2:] = -ftw
+    blocks[:, 2:, :2] = -np.swapaxes(ftw, 1, 2)
+    blocks[:, 2:, 2:] = wi
     ab = np.zeros((4, 2 * n))
     for a in range(4):
         for b in range(a, 4):
@@ -547,20 +551,20 @@ def smoothing_spline_ml(u: Array, y: Array, starts: Array, log_lam_range: tuple[
                         ) -> tuple[float, Array, float, Array]:
     """Cubic smoothing spline (white-acceleration fixed-interval smoother) of ``y`` (N, d) at ``u`` (sample
     units), its process-noise intensity ``lam`` (relative to the measurement noise) maximising the marginal
-    likelihood: a grid of log lam in steps of 2, then golden-section to 0.05. Returns lam, the states
+    likelihood: a grid of log lam in steps of 4, then golden-section to 0.1. Returns lam, the states
     (N, 2, d), the ML noise variance and the Cholesky factor."""
     def nll(log_lam: float) -> float:
         fit = _spline_fit(u, y, starts, math.exp(log_lam))
         return math.inf if fit is None else fit[1]
 
-    grid = np.arange(log_lam_range[0], log_lam_range[1] + 1e-9, 2.0)
+    grid = np.arange(log_lam_range[0], log_lam_range[1] + 1e-9, 4.0)
     values = [nll(v) for v in grid]
     k = int(np.argmin(values))
     lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
     golden = (math.sqrt(5.0) - 1.0) / 2.0
     c1, c2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
     f1, f2 = nll(c1), nll(c2)
-    while hi - lo > 0.05:
+    while hi - lo > 0.1:
         if f1 < f2:
             hi, c2, f2 = c2, c1, f1
             c1 = hi - golden * (hi - lo)
@@ -590,15 +594,20 @@ def _spline_at(u: Array, x: Array, starts: Array, lam: float, uq: Array) -> tupl
     return value, np.concatenate([c0, c1], axis=1), k
 
 
-def _spline_weight_norms(u: Array, starts: Array, lam: float, coeffs: Array, k: Array) -> Array:
-    """``||w||^2`` of the spline's weights ``w = H A^-1 c`` on the samples for each query (``c``: its
-    coefficients on the states ``k``, ``k + 1``). ``A^-1 c`` decays geometrically away from ``k`` (scale
-    ``lam^(-1/4)`` samples), so each is solved on the samples within +-``12 lam^(-1/4) + 8`` of ``k`` alone
-    (the data outside left out; the tail beyond is below 1e-5 of the peak): O(block) per query, not O(N)."""
+def _spline_weight_norms(u: Array, starts: Array, lam: float, coeffs: Array, k: Array, uq: Array,
+                         walk: float = 0.0) -> Array:
+    """Variance factor of the spline's value at each query, in units of the per-sample noise variance:
+    ``||w||^2 + walk sum_ij w_i w_j min(|u_i - u|, |u_j - u|) [same side]``, ``w = H A^-1 c`` the weights on
+    the samples (``c``: the query's coefficients on the states ``k``, ``k + 1``). The second term is the
+    variance a random walk of intensity ``walk`` (per sample unit, relative to the noise) adds: the
+    gyro's angle random walk between the samples and the query. ``A^-1 c`` decays geometrically away from
+    ``k`` (as ``exp(-d / (sqrt(2) lam^(-1/4)))``, d in samples), so each is solved on the samples within
+    +-``8 lam^(-1/4) + 8`` of ``k`` alone (the data outside left out; the weights beyond are below 0.4 % of
+    the peak): O(block) per query, not O(N)."""
     from scipy.linalg import cho_solve_banded, cholesky_banded
 
     n = u.size
-    reach = int(min(n, math.ceil(12.0 * lam ** -0.25) + 8))
+    reach = int(min(n, math.ceil(8.0 * lam ** -0.25) + 8))
     norm2 = np.empty(k.size)
     for i, ki in enumerate(k):
         lo, hi = max(0, int(ki) - reach), min(n, int(ki) + 2 + reach)
@@ -611,12 +620,41 @@ def _spline_weight_norms(u: Array, starts: Array, lam: float, coeffs: Array, k: 
         rhs = np.zeros(2 * (hi - lo))
         rhs[2 * (int(ki) - lo): 2 * (int(ki) - lo) + 4] = coeffs[i]
         try:
-            z = cho_solve_banded((cholesky_banded(ab, lower=False), False), rhs)
+            w = cho_solve_banded((cholesky_banded(ab, lower=False), False), rhs)[0::2]
         except np.linalg.LinAlgError:
             norm2[i] = np.nan
             continue
-        norm2[i] = float(np.sum(z[0::2] ** 2))
+        total = float(np.sum(w * w))
+        if walk > 0:
+            lag = u[lo:hi] - uq[i]
+            for side in (lag >= 0, lag < 0):  # sum_k (|lag_k| - |lag_k-1|) (sum of w beyond k)^2, outward
+                order = np.argsort(np.abs(lag[side]))
+                dist = np.abs(lag[side])[order]
+                tail = np.cumsum(w[side][order][::-1])[::-1]
+                total += walk * float(np.sum(np.diff(dist, prepend=0.0) * tail**2))
+        norm2[i] = total
     return norm2
+
+
+GYRO_BIAS_ITERATIONS = 2  # constant-bias fits before the spline (the second removes the first's linearisation error)
+
+
+def _offset_drift_bias(times: Array, rotations: Array, offset: Array) -> Array:
+    """Constant gyro bias ``b`` (3,) that explains the drift of ``E = R_mocap R_G^T``: ``dE/dt = -[R_W_B b]x E``,
+    so ``log(E_i E_m^T) = c - M_i b`` with ``M_i = int_{t_m}^{t_i} R_W_B dt`` (trapezoid over the mocap
+    rotations, ``m`` the middle sample): linear least squares in ``(c, b)`` over all samples (the mocap
+    noise averages out over the flight; a slowly varying bias leaves a drift the spline follows)."""
+    n = times.shape[0]
+    if n < 10:
+        return np.zeros(3)
+    mid = n // 2
+    theta = so3_log(offset @ offset[mid].T)
+    steps = 0.5 * (rotations[1:] + rotations[:-1]) * np.diff(times)[:, None, None]
+    integral = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(steps, axis=0)])
+    integral -= integral[mid]
+    design = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -integral], axis=2).reshape(3 * n, 6)
+    solution, *_ = np.linalg.lstsq(design, theta.reshape(3 * n), rcond=None)
+    return solution[3:]
 
 
 @dataclass
@@ -630,29 +668,46 @@ class GyroAided:
     lam: float
 
 
-def gyro_aided_rotation(track: BodyTrack, t_query_s: ArrayLike, max_gap: float = 0.05) -> GyroAided:
-    """``R_W_B(t) = E(t) R_G(t)``: the integrated gyro ``R_G`` carries the attitude's fast motion, the
-    mocap only has to fix its slowly drifting world-frame offset ``E = R_W_B R_G^T``.
+@dataclass
+class _GyroFit:
+    """The per-track part of :func:`gyro_aided_rotation` (independent of the query times)."""
 
-    ``E_i = R_mocap(t_i) R_G(t_i)^T`` moves only by the gyro's errors (``dE/dt = -[R_W_B b]x E`` for a
-    bias ``b``, plus the angle random walk), so it can be averaged over seconds where the attitude itself
-    cannot (its spectrum reaches 2-3 Hz on the simulator's loops: a mocap-only smoother is limited to
-    ~0.16-0.19 sigma per axis, the Wiener limit of that spectrum). Its quaternion components (sign made
-    continuous) are smoothed by a cubic smoothing spline - the fixed-interval smoother of a white-
-    acceleration model, solved as one banded system - whose intensity is chosen by maximum marginal
-    likelihood (no tuning; the measurement variance is profiled out), split at mocap gaps over
-    ``max_gap`` and at gyro gaps over 5 median sample intervals. The 1-sigma is ``sigma ||w||`` with
-    ``w`` the spline's weights on the mocap samples at ``t`` (the mocap-noise part; the gyro's angle
-    random walk inside the window is not included).
-    """
-    tq = np.atleast_1d(np.asarray(t_query_s, dtype=float))
+    source: tuple  # (times, rotation, gyro_times, gyro_rates) arrays it was computed from (identity = cache key)
+    max_gap: float
+    gyro_times: Array
+    gyro_rates: Array  # bias-corrected
+    gyro_orientation: Array
+    t0: float
+    unit: float
+    u: Array
+    states: Array
+    starts: Array
+    lam: float
+    noise: float
+    walk: float
+    bias: Array
+
+
+_GYRO_FITS: list[_GyroFit] = []  # the last few fits: evaluate asks the same track for windows, then for its report
+
+
+def _gyro_fit(track: BodyTrack, max_gap: float) -> _GyroFit:
+    for fit in _GYRO_FITS:
+        if fit.max_gap == max_gap and all(x is y for x, y in zip(
+                fit.source, (track.times, track.rotation, track.gyro_times, track.gyro_rates), strict=True)):
+            return fit
     tg = np.asarray(track.gyro_times, dtype=float)
-    wg = np.asarray(track.gyro_rates, dtype=float)
-    r_g = integrate_gyro(tg, wg)
+    raw = np.asarray(track.gyro_rates, dtype=float)
     t = track.times
     inside = (t >= tg[0]) & (t <= tg[-1])
     tm, rm = t[inside], track.rotation[inside]
-    offset = rm @ np.swapaxes(gyro_orientation_at(tg, wg, r_g, tm), 1, 2)
+    bias = np.zeros(3)
+    for _ in range(GYRO_BIAS_ITERATIONS + 1):
+        wg = raw - bias
+        r_g = integrate_gyro(tg, wg)
+        offset = rm @ np.swapaxes(gyro_orientation_at(tg, wg, r_g, tm), 1, 2)
+        if _ < GYRO_BIAS_ITERATIONS:
+            bias = bias + _offset_drift_bias(tm, rm, offset)
     q = matrix_to_quat(offset)
     flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
     flips[flips == 0] = 1.0
@@ -665,15 +720,43 @@ def gyro_aided_rotation(track: BodyTrack, t_query_s: ArrayLike, max_gap: float =
         gap_index = np.searchsorted(tm, tg[1:][gyro_gap], side="left")
         crossed[gap_index[gap_index < tm.size]] = True
     starts = np.concatenate([[True], np.diff(tm) > max_gap]) | crossed
-    lam, states, _, factor = smoothing_spline_ml(u, q, starts)
-    uq = (tq - tm[0]) / unit
-    value, coeffs, k = _spline_at(u, states, starts, lam, uq)
-    value /= np.linalg.norm(value, axis=1, keepdims=True)
-    rotation = quat_to_matrix(value) @ gyro_orientation_at(tg, wg, r_g, tq)
-    norm2 = _spline_weight_norms(u, starts, lam, coeffs, k)
+    lam, states, _, _ = smoothing_spline_ml(u, q, starts)
     noise = track.rotation_noise if track.rotation_noise is not None else rotation_noise(t, track.rotation)
-    half_width = 0.5 * unit / np.maximum(norm2, 1e-12)  # N_eff / 2 samples, in s
-    return GyroAided(rotation, noise * np.sqrt(norm2), half_width, lam)
+    # the gyro's white rate noise (difference-based, per sample) -> angle random walk density^2 in rad^2/s
+    walk_density2 = position_noise(tg, raw) ** 2 * float(np.median(np.diff(tg)))
+    walk = walk_density2 * unit / max(noise, 1e-12) ** 2  # per sample unit, relative to the mocap noise
+    fit = _GyroFit((track.times, track.rotation, track.gyro_times, track.gyro_rates), max_gap, tg, wg, r_g,
+                   float(tm[0]), unit, u, states, starts, lam, float(noise), float(walk), bias)
+    _GYRO_FITS.insert(0, fit)
+    del _GYRO_FITS[8:]
+    return fit
+
+
+def gyro_aided_rotation(track: BodyTrack, t_query_s: ArrayLike, max_gap: float = 0.05) -> GyroAided:
+    """``R_W_B(t) = E(t) R_G(t)``: the integrated gyro ``R_G`` carries the attitude's fast motion, the
+    mocap only has to fix its slowly drifting world-frame offset ``E = R_W_B R_G^T``.
+
+    ``E_i = R_mocap(t_i) R_G(t_i)^T`` moves only by the gyro's errors (``dE/dt = -[R_W_B b]x E`` for a
+    bias ``b``, plus the angle random walk), so it can be averaged over seconds where the attitude itself
+    cannot (its spectrum reaches 2-3 Hz on the simulator's loops: a mocap-only smoother is limited to
+    ~0.15-0.19 sigma per axis, the Wiener limit of that spectrum). A constant bias is fitted first
+    (:func:`_offset_drift_bias`, twice) and removed from the rates. The quaternion components of ``E``
+    (sign made continuous) are then smoothed by a cubic smoothing spline - the fixed-interval smoother of
+    a white-acceleration model, solved as one banded system - whose intensity is chosen by maximum
+    marginal likelihood (no tuning; the measurement variance is profiled out), split at mocap gaps over
+    ``max_gap`` and at gyro gaps over 5 median sample intervals. The 1-sigma (per axis) is that of the
+    mocap noise through the spline's weights plus the gyro's angle random walk between the samples and
+    ``t`` (its density from the rates' difference-based noise), see :func:`_spline_weight_norms`.
+    """
+    tq = np.atleast_1d(np.asarray(t_query_s, dtype=float))
+    fit = _gyro_fit(track, max_gap)
+    uq = (tq - fit.t0) / fit.unit
+    value, coeffs, k = _spline_at(fit.u, fit.states, fit.starts, fit.lam, uq)
+    value /= np.linalg.norm(value, axis=1, keepdims=True)
+    rotation = quat_to_matrix(value) @ gyro_orientation_at(fit.gyro_times, fit.gyro_rates, fit.gyro_orientation, tq)
+    norm2 = _spline_weight_norms(fit.u, fit.starts, fit.lam, coeffs, k, uq, fit.walk)
+    half_width = 0.5 * fit.unit / np.maximum(norm2, 1e-12)  # a uniform window of the same variance, half, in s
+    return GyroAided(rotation, fit.noise * np.sqrt(norm2), half_width, fit.lam)
 
 
 def coop_truth(observer: TruthAt, target: TruthAt) -> tuple[Array, Array, Array, Array]:
