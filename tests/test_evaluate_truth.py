@@ -463,3 +463,27 @@ def test_gyro_aided_with_bias_gaps_and_partial_gyro(flight):
     assert err.max() < 0.05
     # gyro-aided where the gyro covers t_ref: a long effective window; mocap-only after 8 s: the ICI window
     assert np.all(out.rotation_window[[0, 1, 3]] > 0.75) and np.all(out.rotation_window[[4, 5]] <= 0.75)
+
+
+def test_attach_gyro_puts_the_imu_on_the_mocap_clock(tmp_path, flight):
+    """evaluate's stage reads OUT/imu.parquet and shifts each agent's gyro by the window stage's clock
+    offset (manifest.json); an agent without IMU rows keeps the mocap-only rotation."""
+    import json
+
+    import pandas as pd
+
+    from vifuse_cli.evaluate.stage import attach_gyro
+    from vifuse_cli.io.store import write_table
+
+    a, b = flight.names
+    t_ns = np.arange(0, 2_000_000_000, 5_000_000, dtype=np.int64)
+    rates = np.random.default_rng(0).normal(size=(t_ns.size, 3))
+    write_table(pd.DataFrame({"agent": a, "t_ns": t_ns, "gx": rates[:, 0], "gy": rates[:, 1], "gz": rates[:, 2],
+                              "ax": 0.0, "ay": 0.0, "az": 9.81, "log_t_ns": t_ns}), tmp_path, "imu")
+    (tmp_path / "manifest.json").write_text(json.dumps(
+        {"window": {"agents": {a: {"clock_offset": {"offset_s": 0.012, "offset_ns": 12_000_000}}}}}))
+    tracks = _tracks(synthetic_mocap(flight, T_B_M, rate_hz=120.0, t_end=3.0))
+    info = attach_gyro(tracks, tmp_path)
+    assert np.allclose(tracks[a].gyro_times, (t_ns + 12_000_000) * 1e-9) and np.allclose(tracks[a].gyro_rates, rates)
+    assert tracks[b].gyro_times is None and "mocap-only" in info[b] and "0.0120 s" in info[a]
+    assert "mocap-only" in next(iter(attach_gyro(tracks, tmp_path / "missing").values()))

@@ -7,7 +7,28 @@ Pipeline, per agent:
    a zero quaternion (what trackers write while occluded) are dropped first.
 2. At a query time ``t`` (the window's ``t_ref``):
 
-   - rotation: SLERP between the two samples that bracket ``t``
+   - rotation, **gyro-aided** (default where the agent has gyro samples, ``TruthConfig.gyro_aided``,
+     ``vifuse evaluate --gyro-aided/--mocap-only``; :func:`gyro_aided_rotation`): ``R_W_B(t) = E(t) R_G(t)``
+     with ``R_G`` the integrated gyro and ``E = R_mocap R_G^T`` its world-frame offset, which moves only
+     by the gyro's bias (fitted and removed) and angle random walk, so it is averaged over seconds by a
+     cubic smoothing spline (white-acceleration fixed-interval smoother, one banded solve) with its
+     smoothing chosen by maximum marginal likelihood - from the data, no tuning. Why: the mocap alone
+     cannot get there. On the simulator's loops the attitude has spectral content above the noise up to
+     2-3 Hz (yaw facing the other drone, tilt harmonics), so the best linear smoother of 120 Hz mocap at
+     1 mrad (the Wiener limit of that spectrum) reaches 0.15-0.19 sigma per axis - the mocap-only
+     smoother below is already there (0.163 sigma) - while the gyro-aided floor is set by the gyro's angle
+     random walk: ``sqrt(sqrt(q sigma^2 / f) / 2)`` ~ 9e-5 rad per axis for ``q = (1.7e-4 rad/sqrt(s))^2``
+     (EuRoC-like), ``sigma`` 1 mrad, ``f`` 120 Hz (random walk observed in white noise, smoothed).
+     Measured on 16 simulator flights (loops, loops at 6 m, figure8, line, spin, hover; 200 reference
+     times each in 3.5-11.7 s; default mocap and IMU noise; ``|P|`` 2-7 m): coop P error median / p90 /
+     max 0.45 / 0.95 / 1.96 mm, R 0.012 / 0.021 / 0.032 deg, V 0.22 / 0.37 / 0.57 cm/s (mocap-only
+     0.73 / 1.66 / 7.3 mm, 0.022 / 0.038 / 0.103 deg, the same V); with a 0.03 rad/s gyro bias the
+     same; errors / predicted 1-sigma RMS 1.01. R within 0.05 deg and V within 1 cm/s everywhere (issue 8);
+     P within 1 mm only where ``|P|`` < ~3 m: its error is ``|P|`` times B1's orientation error.
+     Caveat for real data: the gyro must be on the mocap clock (the window stage's clock offset is
+     applied); a residual sync error ``dt`` shows up as ``omega dt`` in the truth. Queries outside the
+     gyro's span, and agents without gyro samples, use the mocap-only rotation:
+   - rotation, mocap-only: SLERP between the two samples that bracket ``t``
      (``R_s = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``), then (default
      ``rotation="adaptive"``) a local polynomial fit of the rotation vectors ``c_i = log(R_s^T R_i)`` (the
      tangent space at the local reference ``R_s``), degree ``rotation_degree`` (6), evaluated at ``t``:
@@ -38,8 +59,10 @@ Pipeline, per agent:
      ``sigma ||w||`` (RMS of error / prediction 1.01), i.e. they are the averaging limit of the window,
      not a bias. That limit: per axis ``sigma sqrt(K_d / N)``, N samples in the window, K_6 ~ 4.8, so
      ``|P| 0.163 sigma`` per axis perpendicular to P (0.5 mm at 3 m, 1 mm at 6 m, and Rayleigh tails 3x
-     that): **a 1 mm maximum is out of reach at this noise for |P| > ~2 m** - it needs ~6x more samples
-     per estimate (a 3-4 s window over which the attitude is a low-degree polynomial to 1e-5 rad);
+     that). Longer windows do not help (the attitude is not a low-degree polynomial over seconds: fixed
+     degree 4-12 fits over +-0.5-4 s are no better in the median, and worse in the tails), nor does a
+     global maximum-likelihood smoothing spline of the attitude (white jerk or snap: P median 0.88-0.94 mm
+     on the flights above) - the Wiener limit above is why; the gyro-aided rotation is the way past it;
    - position and velocity: a **local polynomial fit** (the Savitzky-Golay smoothing differentiator
      generalised to irregular sampling): a least-squares polynomial of degree ``degree`` (4) in
      ``t_i - t`` over the samples within ``+- half_width`` (200 ms); position = its value at ``t``,
