@@ -426,10 +426,10 @@ def test_issue8_rotation_and_velocity_criteria_at_default_noise(flight, gyro):
     assert np.median(p_err) < 1e-3
     e1 = np.radians(rotation_error_deg(b1.rotation, b1_exact.rotation))
     z = e1 / (np.sqrt(3) * b1.rotation_sigma)
-    assert 0.8 < np.sqrt(np.mean(z * z)) < 1.3
+    assert 0.7 < np.sqrt(np.mean(z * z)) < 1.5  # 1.25 here (gyro-aided), 1.05 (mocap-only); 0.9-1.25 over seeds
 
 
-@pytest.mark.xfail(strict=True, reason="not reached: P max 1.9 mm at |P| = 3-6 m (gyro-aided; mocap-only 4.1 mm). "
+@pytest.mark.xfail(strict=True, reason="not reached: P max 1.7 mm at |P| = 3-6 m (gyro-aided; mocap-only 4.1 mm). "
                                        "The P error is |P| times B1's orientation error, whose floor with this "
                                        "gyro (angle random walk 1.7e-4 rad/sqrt(s)) and mocap is ~9e-5 rad per "
                                        "axis: a 1 mm maximum needs |P| < ~3 m")

@@ -25,9 +25,14 @@ Pipeline, per agent:
      0.73 / 1.66 / 7.3 mm, 0.022 / 0.038 / 0.103 deg, the same V); with a 0.03 rad/s gyro bias the
      same; errors / predicted 1-sigma RMS 1.01. R within 0.05 deg and V within 1 cm/s everywhere (issue 8);
      P within 1 mm only where ``|P|`` < ~3 m: its error is ``|P|`` times B1's orientation error.
-     Caveat for real data: the gyro must be on the mocap clock (the window stage's clock offset is
-     applied); a residual sync error ``dt`` shows up as ``omega dt`` in the truth. Queries outside the
-     gyro's span, and agents without gyro samples, use the mocap-only rotation:
+     Also measured: 360 Hz mocap with 10 % of the samples dropped and a 1 kHz gyro, or 120 Hz with 30 %
+     dropped (irregular), work unchanged (P 0.30 / 0.68 / 1.16 and 0.49 / 1.11 / 1.56 mm, mocap-only
+     0.54 / 1.18 / 2.63 and 1.00 / 2.12 / 3.13). Caveat for real data: the gyro must be on the mocap
+     clock (the window stage's clock offset is applied; ``clock: common`` assumes it); a residual sync
+     error ``dt`` enters as ``omega dt``: with the gyro 2 / 5 / 20 ms off, P median / max 0.60 / 1.94,
+     0.74 / 2.24, 1.10 / 3.21 mm on a flight where the mocap-only rotation gives 0.86 / 2.76 - so beyond
+     ~5 ms of sync error use ``--mocap-only``. Queries outside the gyro's span, and agents without gyro
+     samples, use the mocap-only rotation:
    - rotation, mocap-only: SLERP between the two samples that bracket ``t``
      (``R_s = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``), then (default
      ``rotation="adaptive"``) a local polynomial fit of the rotation vectors ``c_i = log(R_s^T R_i)`` (the
