@@ -629,22 +629,21 @@ def _spline_weight_norms(u: Array, starts: Array, lam: float, coeffs: Array, k: 
     the samples (``c``: the query's coefficients on the states ``k``, ``k + 1``). The second term is the
     variance a random walk of intensity ``walk`` (per sample unit, relative to the noise) adds: the
     gyro's angle random walk between the samples and the query. ``A^-1 c`` decays geometrically away from
-    ``k`` (as ``exp(-d / (sqrt(2) lam^(-1/4)))``, d in samples), so each is solved on the samples within
-    +-``8 lam^(-1/4) + 8`` of ``k`` alone (the data outside left out; the weights beyond are below 0.4 % of
-    the peak): O(block) per query, not O(N)."""
+    ``k`` (as ``exp(-d / (sqrt(2) lam^(-1/4)))``, d in samples), so each is solved on the principal block
+    of the states within +-``8 lam^(-1/4) + 8`` samples of ``k`` (the weights beyond are below 0.4 % of the
+    peak): O(block) per query, not O(N)."""
     from scipy.linalg import cho_solve_banded, cholesky_banded
 
     n = u.size
     reach = int(min(n, math.ceil(8.0 * lam ** -0.25) + 8))
+    full, _ = _spline_system(u, starts, lam)
     norm2 = np.empty(k.size)
     for i, ki in enumerate(k):
         lo, hi = max(0, int(ki) - reach), min(n, int(ki) + 2 + reach)
-        loc_starts = starts[lo:hi].copy()
-        loc_starts[0] = True
-        ab, _ = _spline_system(u[lo:hi], loc_starts, lam)
-        if lo > 0:  # no diffuse prior at the cut: the dynamics link to the samples outside is dropped
-            ab[3, 0] -= SPLINE_EPS
-            ab[3, 1] -= SPLINE_EPS
+        ab = full[:, 2 * lo: 2 * hi].copy()  # the principal block (the states outside held fixed)
+        ab[0, :3] = 0.0  # upper-band entries that couple to states before the block
+        ab[1, :2] = 0.0
+        ab[2, :1] = 0.0
         rhs = np.zeros(2 * (hi - lo))
         rhs[2 * (int(ki) - lo): 2 * (int(ki) - lo) + 4] = coeffs[i]
         try:
