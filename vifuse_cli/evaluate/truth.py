@@ -7,7 +7,33 @@ Pipeline, per agent:
    a zero quaternion (what trackers write while occluded) are dropped first.
 2. At a query time ``t`` (the window's ``t_ref``):
 
-   - rotation: SLERP between the two samples that bracket ``t``
+   - rotation, **gyro-aided** (default where the agent has gyro samples, ``TruthConfig.gyro_aided``,
+     ``vifuse evaluate --gyro-aided/--mocap-only``; :func:`gyro_aided_rotation`): ``R_W_B(t) = E(t) R_G(t)``
+     with ``R_G`` the integrated gyro and ``E = R_mocap R_G^T`` its world-frame offset, which moves only
+     by the gyro's bias (fitted and removed) and angle random walk, so it is averaged over seconds by a
+     cubic smoothing spline (white-acceleration fixed-interval smoother, one banded solve) with its
+     smoothing chosen by maximum marginal likelihood - from the data, no tuning. Why: the mocap alone
+     cannot get there. On the simulator's loops the attitude has spectral content above the noise up to
+     2-3 Hz (yaw facing the other drone, tilt harmonics), so the best linear smoother of 120 Hz mocap at
+     1 mrad (the Wiener limit of that spectrum) reaches 0.15-0.19 sigma per axis - the mocap-only
+     smoother below is already there (0.163 sigma) - while the gyro-aided floor is set by the gyro's angle
+     random walk: ``sqrt(sqrt(q sigma^2 / f) / 2)`` ~ 9e-5 rad per axis for ``q = (1.7e-4 rad/sqrt(s))^2``
+     (EuRoC-like), ``sigma`` 1 mrad, ``f`` 120 Hz (random walk observed in white noise, smoothed).
+     Measured on 16 simulator flights (loops, loops at 6 m, figure8, line, spin, hover; 200 reference
+     times each in 3.5-11.7 s; default mocap and IMU noise; ``|P|`` 2-7 m): coop P error median / p90 /
+     max 0.45 / 0.95 / 1.96 mm, R 0.012 / 0.021 / 0.032 deg, V 0.22 / 0.37 / 0.57 cm/s (mocap-only
+     0.73 / 1.66 / 7.3 mm, 0.022 / 0.038 / 0.103 deg, the same V); with a 0.03 rad/s gyro bias the
+     same; errors / predicted 1-sigma RMS 1.01. R within 0.05 deg and V within 1 cm/s everywhere (issue 8);
+     P within 1 mm only where ``|P|`` < ~3 m: its error is ``|P|`` times B1's orientation error.
+     Also measured: 360 Hz mocap with 10 % of the samples dropped and a 1 kHz gyro, or 120 Hz with 30 %
+     dropped (irregular), work unchanged (P 0.30 / 0.68 / 1.16 and 0.49 / 1.11 / 1.56 mm, mocap-only
+     0.54 / 1.18 / 2.63 and 1.00 / 2.12 / 3.13). Caveat for real data: the gyro must be on the mocap
+     clock (the window stage's clock offset is applied; ``clock: common`` assumes it); a residual sync
+     error ``dt`` enters as ``omega dt``: with the gyro 2 / 5 / 20 ms off, P median / max 0.60 / 1.94,
+     0.74 / 2.24, 1.10 / 3.21 mm on a flight where the mocap-only rotation gives 0.86 / 2.76 - so beyond
+     ~5 ms of sync error use ``--mocap-only``. Queries outside the gyro's span, and agents without gyro
+     samples, use the mocap-only rotation:
+   - rotation, mocap-only: SLERP between the two samples that bracket ``t``
      (``R_s = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``), then (default
      ``rotation="adaptive"``) a local polynomial fit of the rotation vectors ``c_i = log(R_s^T R_i)`` (the
      tangent space at the local reference ``R_s``), degree ``rotation_degree`` (6), evaluated at ``t``:
@@ -38,8 +64,10 @@ Pipeline, per agent:
      ``sigma ||w||`` (RMS of error / prediction 1.01), i.e. they are the averaging limit of the window,
      not a bias. That limit: per axis ``sigma sqrt(K_d / N)``, N samples in the window, K_6 ~ 4.8, so
      ``|P| 0.163 sigma`` per axis perpendicular to P (0.5 mm at 3 m, 1 mm at 6 m, and Rayleigh tails 3x
-     that): **a 1 mm maximum is out of reach at this noise for |P| > ~2 m** - it needs ~6x more samples
-     per estimate (a 3-4 s window over which the attitude is a low-degree polynomial to 1e-5 rad);
+     that). Longer windows do not help (the attitude is not a low-degree polynomial over seconds: fixed
+     degree 4-12 fits over +-0.5-4 s are no better in the median, and worse in the tails), nor does a
+     global maximum-likelihood smoothing spline of the attitude (white jerk or snap: P median 0.88-0.94 mm
+     on the flights above) - the Wiener limit above is why; the gyro-aided rotation is the way past it;
    - position and velocity: a **local polynomial fit** (the Savitzky-Golay smoothing differentiator
      generalised to irregular sampling): a least-squares polynomial of degree ``degree`` (4) in
      ``t_i - t`` over the samples within ``+- half_width`` (200 ms); position = its value at ``t``,
@@ -69,7 +97,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vifuse_cli.geometry import quat_to_matrix, roll_pitch_from_gravity, so3_exp, so3_log
+from vifuse_cli.geometry import matrix_to_quat, quat_to_matrix, roll_pitch_from_gravity, so3_exp, so3_log
 
 Array = NDArray[np.float64]
 NS = 1e-9
@@ -90,6 +118,7 @@ class TruthConfig:
     ici_rc: float = 0.5  # relative ICI: stop once the intersection is narrower than rc x the newest interval
     ici_growth: float = 1.2  # ratio of successive ICI half-widths
     max_chart_angle: float = 2.0  # rad, largest |log(R_s^T R_i)| in a rotation fit window
+    gyro_aided: bool = True  # rotation from the integrated gyro, anchored to the mocap (where the track has a gyro)
 
     def describe(self) -> dict:
         if self.rotation == "slerp":
@@ -102,6 +131,10 @@ class TruthConfig:
                         f"log(R_slerp^T R_i) over a window chosen per t_ref by the relative ICI rule (gamma "
                         f"{self.ici_gamma:g}, rc {self.ici_rc:g}, at most +-{self.rotation_half_width * 1e3:g} ms) "
                         f"from the track's orientation noise")
+        if self.gyro_aided:
+            rotation = ("gyro-aided: integrated gyro R_G(t), times its world-frame offset E = R_mocap R_G^T smoothed "
+                        "by a cubic smoothing spline (white-acceleration state-space smoother) with the smoothing "
+                        f"chosen by maximum likelihood (agents without gyro samples: {rotation})")
         return {
             "rotation": rotation,
             "position": f"local polynomial fit, degree {self.degree}, window +-{self.half_width * 1e3:g} ms",
@@ -113,11 +146,13 @@ class TruthConfig:
 
 
 def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 1500.0,
-                 max_gap_ms: float = 50.0, rotation_adaptive: bool = True) -> TruthConfig:
+                 max_gap_ms: float = 50.0, rotation_adaptive: bool = True, gyro_aided: bool = True) -> TruthConfig:
     """A :class:`TruthConfig` from full window widths in ms (the ``vifuse evaluate`` options).
 
     ``rotation_window_ms``: the largest rotation smoothing window (adaptive) or the window
-    (``rotation_adaptive=False``); 0 means plain SLERP. Raises :class:`UsageError` for non-positive windows.
+    (``rotation_adaptive=False``) of the mocap-only rotation; 0 means plain SLERP (and no gyro aiding).
+    ``gyro_aided``: the rotation from the integrated gyro anchored to the mocap where the agent has gyro
+    samples (``--gyro-aided/--mocap-only``). Raises :class:`UsageError` for non-positive windows.
     """
     from vifuse_cli.errors import UsageError
 
@@ -128,7 +163,8 @@ def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 150
         raise UsageError(f"--rotation-window: expected milliseconds >= 0, got {rotation_window_ms:g}")
     mode = "slerp" if rotation_window_ms == 0 else ("adaptive" if rotation_adaptive else "smoothed")
     return TruthConfig(half_width=truth_window_ms * 5e-4, max_gap=max_gap_ms * 1e-3, rotation=mode,
-                       rotation_half_width=max(rotation_window_ms, 1.0) * 5e-4)
+                       rotation_half_width=max(rotation_window_ms, 1.0) * 5e-4,
+                       gyro_aided=gyro_aided and mode != "slerp")
 
 
 @dataclass(frozen=True)
@@ -141,6 +177,8 @@ class BodyTrack:
     rotation: Array
     rotation_noise: float | None = None  # per-axis orientation noise (rad), see rotation_noise()
     position_noise: float | None = None  # per-axis position noise (m), see position_noise()
+    gyro_times: Array | None = None  # (k,) s, on the mocap clock: the agent's gyro samples (for gyro_aided)
+    gyro_rates: Array | None = None  # (k, 3) rad/s, w_B as recorded (bias included)
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -345,8 +383,15 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
         rot[g] = slerp(track.rotation[idx[g] - 1], track.rotation[idx[g]], frac)
         sigma_rot[g] = noise  # SLERP between two samples: about sigma per axis
         window[g] = 0.0
+        aided = np.zeros(g.shape[0], dtype=bool)
+        if config.gyro_aided and track.gyro_times is not None and track.gyro_rates is not None:
+            aided = (tq[g] >= track.gyro_times[0]) & (tq[g] <= track.gyro_times[-1]) if len(track.gyro_times) > 1 \
+                else aided
+            if aided.any():
+                ga = gyro_aided_rotation(track, tq[g[aided]], config.max_gap)
+                rot[g[aided]], sigma_rot[g[aided]], window[g[aided]] = ga.rotation, ga.sigma, ga.half_width
         if config.rotation != "slerp":
-            for i in g:
+            for i in g[~aided]:
                 rot[i], window[i], sigma_rot[i] = smooth_rotation(
                     t, track.rotation, tq[i], rot[i], noise, config,
                     adaptive=config.rotation == "adaptive")
@@ -422,6 +467,323 @@ def smooth_rotation(times: Array, rotations: Array, t_query: float, base: Array,
     if best is None:
         return base, 0.0, sigma
     return base @ so3_exp(best[0]), best[1], best[2]
+
+
+# --- gyro-aided rotation ------------------------------------------------------------------------------------------
+
+
+def _quat_multiply(a: Array, b: Array) -> Array:
+    """Hamilton product of stacked xyzw quaternions."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def integrate_gyro(times: ArrayLike, rates: ArrayLike) -> Array:
+    """Orientation ``R_G(t_j)`` (k, 3, 3) of the integrated gyro, ``R_G(t_0) = I``, ``dR_G/dt = R_G [w]x``.
+
+    Each step rotates by ``exp((w_j + w_{j+1}) / 2 dt)`` (trapezoid); the running product is a prefix
+    product by recursive doubling (log2(k) vectorised quaternion products, no per-sample Python loop).
+    """
+    t = np.asarray(times, dtype=float).reshape(-1)
+    w = np.asarray(rates, dtype=float).reshape(-1, 3)
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (t.size, 1))
+    if t.size > 1:
+        q[1:] = matrix_to_quat(so3_exp(0.5 * (w[1:] + w[:-1]) * np.diff(t)[:, None]))
+    step = 1
+    while step < t.size:
+        q[step:] = _quat_multiply(q[:-step], q[step:])
+        step *= 2
+    return quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
+def gyro_orientation_at(times: Array, rates: Array, orientation: Array, t_query: ArrayLike) -> Array:
+    """``R_G`` at ``t_query`` from the integrated samples: the last sample before, rotated by the rate at
+    the middle of the remaining interval (rate linear between samples)."""
+    tq = np.atleast_1d(np.asarray(t_query, dtype=float))
+    j = np.clip(np.searchsorted(times, tq, side="right") - 1, 0, times.size - 2)
+    tau = tq - times[j]
+    mid = rates[j] + (rates[j + 1] - rates[j]) * (0.5 * tau / (times[j + 1] - times[j]))[:, None]
+    return orientation[j] @ so3_exp(mid * tau[:, None])
+
+
+SPLINE_EPS = 1e-6  # precision of the diffuse prior on each segment's first state (value and slope)
+
+
+def _spline_system(u: Array, starts: Array, lam: float) -> tuple[Array, float]:
+    """Upper banded precision ``A`` (4, 2N) of the white-acceleration model x = (f, f') observed in unit
+    noise, with process noise ``lam`` per unit time (``u`` in sample units) and its prior log-determinant.
+
+    Transition ``F = [[1, h], [0, 1]]``, ``Q = lam [[h^3/3, h^2/2], [h^2/2, h]]``; no transition into a
+    segment start (``starts``), whose state gets the diffuse prior ``SPLINE_EPS I`` instead.
+    """
+    n = u.shape[0]
+    link = np.flatnonzero(~starts[1:])
+    h = np.diff(u)[link]
+    det = lam * lam * h**4 / 12.0  # det Q
+    wi = np.stack([np.stack([lam * h, -lam * h**2 / 2], -1), np.stack([-lam * h**2 / 2, lam * h**3 / 3], -1)], 1)
+    wi /= det[:, None, None]  # Q^-1
+    f = np.zeros((h.size, 2, 2))
+    f[:, 0, 0] = f[:, 1, 1] = 1.0
+    f[:, 0, 1] = h
+    ftw = np.swapaxes(f, 1, 2) @ wi  # J^T Q^-1 J with J = [-F, I] (x_{k+1} - F x_k = J [x_k; x_{k+1}])
+    blocks = np.empty((h.size, 4, 4))
+    blocks[:, :2, :2] = ftw @ f
+    blocks[:, :2, 2:] = -ftw
+    blocks[:, 2:, :2] = -np.swapaxes(ftw, 1, 2)
+    blocks[:, 2:, 2:] = wi
+    ab = np.zeros((4, 2 * n))
+    for a in range(4):
+        for b in range(a, 4):
+            ab[3 + a - b, 2 * link + b] += blocks[:, a, b]
+    ab[3, 0::2] += 1.0
+    first = np.flatnonzero(starts)
+    ab[3, 2 * first] += SPLINE_EPS
+    ab[3, 2 * first + 1] += SPLINE_EPS
+    log_det_prior = -float(np.sum(np.log(det))) + 2 * first.size * math.log(SPLINE_EPS)
+    return ab, log_det_prior
+
+
+def _spline_fit(u: Array, y: Array, starts: Array, lam: float) -> tuple[Array, float, float, Array] | None:
+    """MAP states (N, 2, d) of the smoother, its negative log marginal likelihood with the noise variance
+    profiled out, that variance, and the Cholesky factor; ``None`` if the system is not positive definite."""
+    from scipy.linalg import cho_solve_banded, cholesky_banded
+
+    n, d = y.shape
+    ab, log_det_prior = _spline_system(u, starts, lam)
+    try:
+        factor = cholesky_banded(ab, lower=False)
+    except np.linalg.LinAlgError:
+        return None
+    rhs = np.zeros((2 * n, d))
+    rhs[0::2] = y
+    x = cho_solve_banded((factor, False), rhs).reshape(n, 2, d)
+    link = np.flatnonzero(~starts[1:])
+    h = np.diff(u)[link]
+    dx0 = x[link + 1, 0] - x[link, 0] - h[:, None] * x[link, 1]  # process residuals, in Q's eigen-free form:
+    dx1 = x[link + 1, 1] - x[link, 1]
+    # (dx0, dx1) Q^-1 (dx0, dx1)^T with Q^-1 = 12 / (lam h^4) [[h, -h^2/2], [-h^2/2, h^3/3]]
+    energy = 12.0 / (lam * h[:, None] ** 4) * (h[:, None] * dx0**2 - h[:, None] ** 2 * dx0 * dx1
+                                               + h[:, None] ** 3 / 3 * dx1**2)
+    residual = y - x[:, 0]
+    quad = float(np.sum(residual**2) + np.sum(energy) + SPLINE_EPS * np.sum(x[starts] ** 2))
+    scale = quad / (n * d)
+    if not scale > 0:
+        return None
+    nll = 0.5 * d * (n * math.log(scale) + 2.0 * float(np.sum(np.log(factor[3]))) - log_det_prior)
+    return x, nll, scale, factor
+
+
+def smoothing_spline_ml(u: Array, y: Array, starts: Array, log_lam_range: tuple[float, float] = (-40.0, 0.0)
+                        ) -> tuple[float, Array, float, Array]:
+    """Cubic smoothing spline (white-acceleration fixed-interval smoother) of ``y`` (N, d) at ``u`` (sample
+    units), its process-noise intensity ``lam`` (relative to the measurement noise) maximising the marginal
+    likelihood: a grid of log lam in steps of 4, then golden-section to 0.1. Returns lam, the states
+    (N, 2, d), the ML noise variance and the Cholesky factor."""
+    def nll(log_lam: float) -> float:
+        fit = _spline_fit(u, y, starts, math.exp(log_lam))
+        return math.inf if fit is None else fit[1]
+
+    grid = np.arange(log_lam_range[0], log_lam_range[1] + 1e-9, 4.0)
+    values = [nll(v) for v in grid]
+    k = int(np.argmin(values))
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    golden = (math.sqrt(5.0) - 1.0) / 2.0
+    c1, c2 = hi - golden * (hi - lo), lo + golden * (hi - lo)
+    f1, f2 = nll(c1), nll(c2)
+    while hi - lo > 0.1:
+        if f1 < f2:
+            hi, c2, f2 = c2, c1, f1
+            c1 = hi - golden * (hi - lo)
+            f1 = nll(c1)
+        else:
+            lo, c1, f1 = c1, c2, f2
+            c2 = lo + golden * (hi - lo)
+            f2 = nll(c2)
+    lam = math.exp(0.5 * (lo + hi))
+    fit = _spline_fit(u, y, starts, lam)
+    if fit is None:
+        raise np.linalg.LinAlgError("smoothing spline: no positive-definite system in the lambda range")
+    return lam, fit[0], fit[2], fit[3]
+
+
+def _spline_at(u: Array, x: Array, starts: Array, lam: float, uq: Array) -> tuple[Array, Array, Array]:
+    """Posterior mean (m, d) of the value at ``uq`` between the bracketing states (the cubic Hermite
+    interpolant of value and slope, which is the smoothing spline there), and the interpolation weights on
+    the two bracketing states: ``value = c0 @ x[k] + c1 @ x[k + 1]`` with ``c0, c1`` (m, 2), and ``k``."""
+    k = np.clip(np.searchsorted(u, uq, side="right") - 1, 0, u.size - 2)
+    h = u[k + 1] - u[k]
+    s = np.clip((uq - u[k]) / h, 0.0, 1.0)
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    c0 = np.stack([h00, h10 * h], -1)
+    c1 = np.stack([h01, h11 * h], -1)
+    value = np.einsum("mi,mid->md", c0, x[k]) + np.einsum("mi,mid->md", c1, x[k + 1])
+    return value, np.concatenate([c0, c1], axis=1), k
+
+
+def _spline_weight_norms(u: Array, starts: Array, lam: float, coeffs: Array, k: Array, uq: Array,
+                         walk: float = 0.0) -> Array:
+    """Variance factor of the spline's value at each query, in units of the per-sample noise variance:
+    ``||w||^2 + walk sum_ij w_i w_j min(|u_i - u|, |u_j - u|) [same side]``, ``w = H A^-1 c`` the weights on
+    the samples (``c``: the query's coefficients on the states ``k``, ``k + 1``). The second term is the
+    variance a random walk of intensity ``walk`` (per sample unit, relative to the noise) adds: the
+    gyro's angle random walk between the samples and the query. ``A^-1 c`` decays geometrically away from
+    ``k`` (as ``exp(-d / (sqrt(2) lam^(-1/4)))``, d in samples), so each is solved on the principal block
+    of the states within +-``8 lam^(-1/4) + 8`` samples of ``k`` (the weights beyond are below 0.4 % of the
+    peak): O(block) per query, not O(N)."""
+    from scipy.linalg import cho_solve_banded, cholesky_banded
+
+    n = u.size
+    reach = int(min(n, math.ceil(8.0 * lam ** -0.25) + 8))
+    full, _ = _spline_system(u, starts, lam)
+    norm2 = np.empty(k.size)
+    for i, ki in enumerate(k):
+        lo, hi = max(0, int(ki) - reach), min(n, int(ki) + 2 + reach)
+        ab = full[:, 2 * lo: 2 * hi].copy()  # the principal block (the states outside held fixed)
+        ab[0, :3] = 0.0  # upper-band entries that couple to states before the block
+        ab[1, :2] = 0.0
+        ab[2, :1] = 0.0
+        rhs = np.zeros(2 * (hi - lo))
+        rhs[2 * (int(ki) - lo): 2 * (int(ki) - lo) + 4] = coeffs[i]
+        try:
+            w = cho_solve_banded((cholesky_banded(ab, lower=False), False), rhs)[0::2]
+        except np.linalg.LinAlgError:
+            norm2[i] = np.nan
+            continue
+        total = float(np.sum(w * w))
+        if walk > 0:
+            lag = u[lo:hi] - uq[i]
+            for side in (lag >= 0, lag < 0):  # sum_k (|lag_k| - |lag_k-1|) (sum of w beyond k)^2, outward
+                order = np.argsort(np.abs(lag[side]))
+                dist = np.abs(lag[side])[order]
+                tail = np.cumsum(w[side][order][::-1])[::-1]
+                total += walk * float(np.sum(np.diff(dist, prepend=0.0) * tail**2))
+        norm2[i] = total
+    return norm2
+
+
+GYRO_BIAS_ITERATIONS = 2  # constant-bias fits before the spline (the second removes the first's linearisation error)
+
+
+def _offset_drift_bias(times: Array, rotations: Array, offset: Array) -> Array:
+    """Constant gyro bias ``b`` (3,) that explains the drift of ``E = R_mocap R_G^T``: ``dE/dt = -[R_W_B b]x E``,
+    so ``log(E_i E_m^T) = c - M_i b`` with ``M_i = int_{t_m}^{t_i} R_W_B dt`` (trapezoid over the mocap
+    rotations, ``m`` the middle sample): linear least squares in ``(c, b)`` over all samples (the mocap
+    noise averages out over the flight; a slowly varying bias leaves a drift the spline follows)."""
+    n = times.shape[0]
+    if n < 10:
+        return np.zeros(3)
+    mid = n // 2
+    theta = so3_log(offset @ offset[mid].T)
+    steps = 0.5 * (rotations[1:] + rotations[:-1]) * np.diff(times)[:, None, None]
+    integral = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(steps, axis=0)])
+    integral -= integral[mid]
+    design = np.concatenate([np.broadcast_to(np.eye(3), (n, 3, 3)), -integral], axis=2).reshape(3 * n, 6)
+    solution, *_ = np.linalg.lstsq(design, theta.reshape(3 * n), rcond=None)
+    return solution[3:]
+
+
+@dataclass
+class GyroAided:
+    """Gyro-aided orientation at query times: rotation (m, 3, 3), predicted per-axis 1-sigma (m,) of its mocap
+    noise part (rad), the spline's equivalent half-width (s, (m,)), and the ML smoothing intensity."""
+
+    rotation: Array
+    sigma: Array
+    half_width: Array
+    lam: float
+
+
+@dataclass
+class _GyroFit:
+    """The per-track part of :func:`gyro_aided_rotation` (independent of the query times)."""
+
+    source: tuple  # (times, rotation, gyro_times, gyro_rates) arrays it was computed from (identity = cache key)
+    max_gap: float
+    gyro_times: Array
+    gyro_rates: Array  # bias-corrected
+    gyro_orientation: Array
+    t0: float
+    unit: float
+    u: Array
+    states: Array
+    starts: Array
+    lam: float
+    noise: float
+    walk: float
+    bias: Array
+
+
+_GYRO_FITS: list[_GyroFit] = []  # the last few fits: evaluate asks the same track for windows, then for its report
+
+
+def _gyro_fit(track: BodyTrack, max_gap: float) -> _GyroFit:
+    for fit in _GYRO_FITS:
+        if fit.max_gap == max_gap and all(x is y for x, y in zip(
+                fit.source, (track.times, track.rotation, track.gyro_times, track.gyro_rates), strict=True)):
+            return fit
+    tg = np.asarray(track.gyro_times, dtype=float)
+    raw = np.asarray(track.gyro_rates, dtype=float)
+    t = track.times
+    inside = (t >= tg[0]) & (t <= tg[-1])
+    tm, rm = t[inside], track.rotation[inside]
+    bias = np.zeros(3)
+    for _ in range(GYRO_BIAS_ITERATIONS + 1):
+        wg = raw - bias
+        r_g = integrate_gyro(tg, wg)
+        offset = rm @ np.swapaxes(gyro_orientation_at(tg, wg, r_g, tm), 1, 2)
+        if _ < GYRO_BIAS_ITERATIONS:
+            bias = bias + _offset_drift_bias(tm, rm, offset)
+    q = matrix_to_quat(offset)
+    flips = np.sign(np.sum(q[1:] * q[:-1], axis=1))
+    flips[flips == 0] = 1.0
+    q[1:] *= np.cumprod(flips)[:, None]
+    unit = float(np.median(np.diff(tm)))
+    u = (tm - tm[0]) / unit
+    gyro_gap = np.diff(tg) > 5.0 * float(np.median(np.diff(tg)))
+    crossed = np.zeros(tm.size, dtype=bool)  # a gyro gap between two mocap samples: E jumps there
+    if gyro_gap.any():
+        gap_index = np.searchsorted(tm, tg[1:][gyro_gap], side="left")
+        crossed[gap_index[gap_index < tm.size]] = True
+    starts = np.concatenate([[True], np.diff(tm) > max_gap]) | crossed
+    lam, states, _, _ = smoothing_spline_ml(u, q, starts)
+    noise = track.rotation_noise if track.rotation_noise is not None else rotation_noise(t, track.rotation)
+    # the gyro's white rate noise (difference-based, per sample) -> angle random walk density^2 in rad^2/s
+    walk_density2 = position_noise(tg, raw) ** 2 * float(np.median(np.diff(tg)))
+    walk = walk_density2 * unit / max(noise, 1e-12) ** 2  # per sample unit, relative to the mocap noise
+    fit = _GyroFit((track.times, track.rotation, track.gyro_times, track.gyro_rates), max_gap, tg, wg, r_g,
+                   float(tm[0]), unit, u, states, starts, lam, float(noise), float(walk), bias)
+    _GYRO_FITS.insert(0, fit)
+    del _GYRO_FITS[8:]
+    return fit
+
+
+def gyro_aided_rotation(track: BodyTrack, t_query_s: ArrayLike, max_gap: float = 0.05) -> GyroAided:
+    """``R_W_B(t) = E(t) R_G(t)``: the integrated gyro ``R_G`` carries the attitude's fast motion, the
+    mocap only has to fix its slowly drifting world-frame offset ``E = R_W_B R_G^T``.
+
+    ``E_i = R_mocap(t_i) R_G(t_i)^T`` moves only by the gyro's errors (``dE/dt = -[R_W_B b]x E`` for a
+    bias ``b``, plus the angle random walk), so it can be averaged over seconds where the attitude itself
+    cannot (its spectrum reaches 2-3 Hz on the simulator's loops: a mocap-only smoother is limited to
+    ~0.15-0.19 sigma per axis, the Wiener limit of that spectrum). A constant bias is fitted first
+    (:func:`_offset_drift_bias`, twice) and removed from the rates. The quaternion components of ``E``
+    (sign made continuous) are then smoothed by a cubic smoothing spline - the fixed-interval smoother of
+    a white-acceleration model, solved as one banded system - whose intensity is chosen by maximum
+    marginal likelihood (no tuning; the measurement variance is profiled out), split at mocap gaps over
+    ``max_gap`` and at gyro gaps over 5 median sample intervals. The 1-sigma (per axis) is that of the
+    mocap noise through the spline's weights plus the gyro's angle random walk between the samples and
+    ``t`` (its density from the rates' difference-based noise), see :func:`_spline_weight_norms`.
+    """
+    tq = np.atleast_1d(np.asarray(t_query_s, dtype=float))
+    fit = _gyro_fit(track, max_gap)
+    uq = (tq - fit.t0) / fit.unit
+    value, coeffs, k = _spline_at(fit.u, fit.states, fit.starts, fit.lam, uq)
+    value /= np.linalg.norm(value, axis=1, keepdims=True)
+    rotation = quat_to_matrix(value) @ gyro_orientation_at(fit.gyro_times, fit.gyro_rates, fit.gyro_orientation, tq)
+    norm2 = _spline_weight_norms(fit.u, fit.starts, fit.lam, coeffs, k, uq, fit.walk)
+    half_width = 0.5 * fit.unit / np.maximum(norm2, 1e-12)  # a uniform window of the same variance, half, in s
+    return GyroAided(rotation, fit.noise * np.sqrt(norm2), half_width, fit.lam)
 
 
 def coop_truth(observer: TruthAt, target: TruthAt) -> tuple[Array, Array, Array, Array]:
