@@ -455,7 +455,7 @@ def test_gyro_aided_with_bias_gaps_and_partial_gyro(flight):
     keep = biased.gyro_times < 8.0
     partial = dataclasses.replace(biased, gyro_times=biased.gyro_times[keep], gyro_rates=biased.gyro_rates[keep])
     tq = np.array([4.5, 5.5, 6.1, 7.0, 8.5, 9.0])
-    out = truth_at(partial, tq)
+    out = truth_at(partial, tq, TruthConfig(gyro_aided=True))
     exact = flight.state(tq)[name].rotation
     assert out.valid.tolist() == [True, True, False, True, True, True]
     assert "mocap gap of" in out.reasons[2]

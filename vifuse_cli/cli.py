@@ -221,7 +221,8 @@ def evaluate(
     gyro_aided: Annotated[bool, typer.Option(
         "--gyro-aided/--mocap-only",
         help="Rotation truth from the integrated gyro anchored to the mocap (where the dataset has an imu "
-             "table), or from the mocap alone (the --rotation-window smoother).")] = True,
+             "table; opt-in: the truth then shares the gyro with the estimators and needs the IMU on the mocap "
+             "clock), or from the mocap alone (the --rotation-window smoother; default).")] = False,
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
     from vifuse_cli.evaluate import evaluate_dataset, truth_config

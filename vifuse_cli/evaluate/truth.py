@@ -7,8 +7,10 @@ Pipeline, per agent:
    a zero quaternion (what trackers write while occluded) are dropped first.
 2. At a query time ``t`` (the window's ``t_ref``):
 
-   - rotation, **gyro-aided** (default where the agent has gyro samples, ``TruthConfig.gyro_aided``,
-     ``vifuse evaluate --gyro-aided/--mocap-only``; :func:`gyro_aided_rotation`): ``R_W_B(t) = E(t) R_G(t)``
+   - rotation, **gyro-aided** (opt-in: ``TruthConfig.gyro_aided``, ``vifuse evaluate --gyro-aided``, used
+     where the agent has gyro samples; :func:`gyro_aided_rotation`. Not the default because the truth then
+     shares the gyro with the estimators it judges and depends on the IMU-mocap sync; the issue's truth is
+     the mocap's): ``R_W_B(t) = E(t) R_G(t)``
      with ``R_G`` the integrated gyro and ``E = R_mocap R_G^T`` its world-frame offset, which moves only
      by the gyro's bias (fitted and removed) and angle random walk, so it is averaged over seconds by a
      cubic smoothing spline (white-acceleration fixed-interval smoother, one banded solve) with its
@@ -33,7 +35,7 @@ Pipeline, per agent:
      0.74 / 2.24, 1.10 / 3.21 mm on a flight where the mocap-only rotation gives 0.86 / 2.76 - so beyond
      ~5 ms of sync error use ``--mocap-only``. Queries outside the gyro's span, and agents without gyro
      samples, use the mocap-only rotation:
-   - rotation, mocap-only: SLERP between the two samples that bracket ``t``
+   - rotation, mocap-only (the default): SLERP between the two samples that bracket ``t``
      (``R_s = R_0 exp(s log(R_0^T R_1))``, ``s = (t - t_0) / (t_1 - t_0)``), then (default
      ``rotation="adaptive"``) a local polynomial fit of the rotation vectors ``c_i = log(R_s^T R_i)`` (the
      tangent space at the local reference ``R_s``), degree ``rotation_degree`` (6), evaluated at ``t``:
@@ -118,7 +120,7 @@ class TruthConfig:
     ici_rc: float = 0.5  # relative ICI: stop once the intersection is narrower than rc x the newest interval
     ici_growth: float = 1.2  # ratio of successive ICI half-widths
     max_chart_angle: float = 2.0  # rad, largest |log(R_s^T R_i)| in a rotation fit window
-    gyro_aided: bool = True  # rotation from the integrated gyro, anchored to the mocap (where the track has a gyro)
+    gyro_aided: bool = False  # rotation from the integrated gyro, anchored to the mocap (where the track has a gyro)
 
     def describe(self) -> dict:
         if self.rotation == "slerp":
@@ -146,7 +148,7 @@ class TruthConfig:
 
 
 def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 1500.0,
-                 max_gap_ms: float = 50.0, rotation_adaptive: bool = True, gyro_aided: bool = True) -> TruthConfig:
+                 max_gap_ms: float = 50.0, rotation_adaptive: bool = True, gyro_aided: bool = False) -> TruthConfig:
     """A :class:`TruthConfig` from full window widths in ms (the ``vifuse evaluate`` options).
 
     ``rotation_window_ms``: the largest rotation smoothing window (adaptive) or the window
