@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from vifuse_cli.geometry import hat, so3_exp
-from vifuse_cli.solvers.coop_common import Array, count_status, finish, solve_translation, tangent_basis
+from vifuse_cli.solvers.coop_common import Array, count_status, cross, finish, solve_translation, tangent_basis
 from vifuse_cli.solvers.coop_imu_modes import build_modes
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
 
@@ -70,6 +70,13 @@ class _Obs:
     tags: Array  # (K,3) in the observed body
     slots: int  # rays per image (K) when per-tag, else 1
     tag_index: Array  # (n,) assigned tag (per-tag mode), or -1 = midpoint
+    # precomputed once per window (see _precompute): the fast residual path works in the ray frame
+    # F = [E, b] of each measured bearing, so one (n, 3, 3) product per evaluation remains
+    frame_t: Array | None = None  # (n,3,3) F^T C^T: N-frame vector -> ray-frame coordinates (C of the observer)
+    centre_f: Array | None = None  # (n,3) F^T c, the camera centre in ray-frame coordinates
+    tag_rot: Array | None = None  # (n,K,3) C_other s_k: every tag offset rotated into the observed agent's N frame
+    image: Array | None = None  # (n,) image index of each ray (rays of one image share a time stamp)
+    slot: Array | None = None  # (n,) position of the ray within its image
 
 
 def _tangent_basis(b: Array) -> Array:
@@ -97,12 +104,25 @@ def _stack(obs: CameraObservations, camera: int, use_tags: bool) -> _Obs | None:
     if per_tag:
         b = rays[img, slot]
         b = b / np.linalg.norm(b, axis=1, keepdims=True)
-        return _Obs(camera, imu.times[img], imu.rot_1[img], imu.rot_2[img], imu.beta_1[img], imu.beta_2[img], b,
-                    _tangent_basis(b), sigma[img], centre, tags, k, np.zeros(len(img), dtype=np.int64))
+        return _precompute(_Obs(camera, imu.times[img], imu.rot_1[img], imu.rot_2[img], imu.beta_1[img],
+                                imu.beta_2[img], b, _tangent_basis(b), sigma[img], centre, tags, k,
+                                np.zeros(len(img), dtype=np.int64)))
     mid = tags.mean(axis=0, keepdims=True) if len(tags) else np.zeros((1, 3))
     b = np.asarray(obs.bearings, float)
-    return _Obs(camera, imu.times, imu.rot_1, imu.rot_2, imu.beta_1, imu.beta_2, b, _tangent_basis(b), sigma,
-                centre, mid, 1, np.zeros(n, dtype=np.int64))
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)  # unit by contract; the ray frame needs it exactly
+    return _precompute(_Obs(camera, imu.times, imu.rot_1, imu.rot_2, imu.beta_1, imu.beta_2, b, _tangent_basis(b),
+                            sigma, centre, mid, 1, np.zeros(n, dtype=np.int64)))
+
+
+def _precompute(o: _Obs) -> _Obs:
+    """Fill the per-window constants of the fast residual path (frame, rotated offsets, image groups)."""
+    frame = np.concatenate([o.basis, o.bearing[:, :, None]], axis=2)  # (n,3,3) columns e1, e2, b
+    own, other = (o.c1, o.c2) if o.camera == 1 else (o.c2, o.c1)
+    o.frame_t = np.ascontiguousarray(np.swapaxes(own @ frame, 1, 2))  # (C F)^T = F^T C^T
+    o.centre_f = np.einsum("nia,i->na", frame, o.centre)
+    o.tag_rot = np.einsum("nij,kj->nki", other, o.tags)
+    o.image, o.slot = _image_groups(o)
+    return o
 
 
 def _image_groups(o: _Obs) -> tuple[Array, Array]:
@@ -116,16 +136,15 @@ def _image_groups(o: _Obs) -> tuple[Array, Array]:
     return img, slot
 
 
-def _rays_all_tags(o: _Obs, xi: Array, eta: Array, rot: Array) -> Array:
-    """Predicted unit rays for every observation and every tag: (n, K, 3)."""
-    if o.camera == 1:
-        g = o.beta2[:, None, :] + np.einsum("nij,kj->nki", o.c2, o.tags)
-        m = xi + (o.times[:, None] * eta)[:, None, :] + g @ rot.T - o.beta1[:, None, :]
-        r = np.einsum("nji,nkj->nki", o.c1, m) - o.centre
-    else:
-        q = o.beta1[:, None, :] + np.einsum("nij,kj->nki", o.c1, o.tags) - xi - (o.times[:, None] * eta)[:, None, :]
-        r = np.einsum("nji,nkj->nki", o.c2, q @ rot - o.beta2[:, None, :]) - o.centre
-    return r / np.linalg.norm(r, axis=2, keepdims=True)
+def _rotate(theta: Array, v: Array) -> Array:
+    """``exp([theta]x) v`` (Rodrigues on vectors, no matrices); ``theta`` broadcasts against ``v`` (..., 3)."""
+    t2 = np.einsum("...i,...i->...", theta, theta)[..., None]
+    small = t2 < 1e-8
+    ang = np.sqrt(np.where(small, 1.0, t2))
+    a = np.where(small, 1.0 - t2 / 6.0 + t2**2 / 120.0, np.sin(ang) / ang)
+    b = np.where(small, 0.5 - t2 / 24.0 + t2**2 / 720.0, (1.0 - np.cos(ang)) / (ang * ang))
+    tv = cross(np.broadcast_to(theta, v.shape), v)
+    return v + a * tv + b * cross(np.broadcast_to(theta, v.shape), tv)
 
 
 def _assign(o: _Obs, xi: Array, eta: Array, rot: Array) -> None:
@@ -134,19 +153,92 @@ def _assign(o: _Obs, xi: Array, eta: Array, rot: Array) -> None:
     if k == 1:
         o.tag_index[:] = 0
         return
-    u = _rays_all_tags(o, xi, eta, rot)  # (n, K, 3)
-    cost = 1.0 - np.einsum("ni,nki->nk", o.bearing, u)  # (n rays, K tags)
-    img, slot = _image_groups(o)
-    n_img = int(img.max()) + 1
+    # predicted rays to every tag in ray-frame coordinates: cos(angle to the measurement) = r_3 / |r|
+    if o.camera == 1:
+        m = (xi + o.times[:, None] * eta)[:, None, :] + (o.beta2[:, None, :] + o.tag_rot) @ rot.T - o.beta1[:, None, :]
+        r = np.einsum("nij,nkj->nki", o.frame_t, m) - o.centre_f[:, None, :]
+    else:
+        q = o.beta1[:, None, :] + o.tag_rot - (xi + o.times[:, None] * eta)[:, None, :]
+        r = np.einsum("nij,nkj->nki", o.frame_t, q @ rot - o.beta2[:, None, :]) - o.centre_f[:, None, :]
+    cost = 1.0 - r[:, :, 2] / np.sqrt(np.einsum("nki,nki->nk", r, r))  # (n rays, K tags)
+    n_img = int(o.image.max()) + 1
     grid = np.zeros((n_img, k, k))  # image, slot, tag (missing slots cost 0)
-    grid[img, slot] = cost
+    grid[o.image, o.slot] = cost
     if k <= 4:
-        perms = np.array(list(itertools.permutations(range(k))))  # (P, K)
+        perms = _PERMUTATIONS.get(k)
+        if perms is None:
+            perms = _PERMUTATIONS[k] = np.array(list(itertools.permutations(range(k))))  # (P, K)
         total = grid[:, np.arange(k)[None, :], perms].sum(axis=2)  # (n_img, P)
         best = perms[np.argmin(total, axis=1)]  # (n_img, K)
     else:  # greedy fallback for many tags
         best = np.argmin(grid, axis=2)
-    o.tag_index[:] = best[img, slot]
+    o.tag_index[:] = best[o.image, o.slot]
+
+
+_PERMUTATIONS: dict[int, Array] = {}
+
+
+#: IMU-mode corrections of one camera's rays: (theta_1, dbeta_1, theta_2, dbeta_2), each (n, 3), agents 1 and 2
+Corrections = tuple[Array, Array, Array, Array]
+
+
+def _evaluate(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool = False,
+              corrections: Corrections | None = None, sensitivities: tuple[Array, Array] | None = None
+              ) -> tuple[Array, Array | None, Array | None]:
+    """Whitened residuals (2n,), their Jacobian over (xi, eta, dphi) (2n, 9) and, with ``sensitivities``,
+    over the IMU modes z (2n, 2 nz): the fast path of :func:`_residuals` / :func:`_imu_terms`.
+
+    Works in each ray's frame ``F = [E, b]``: ``r' = F^T r``, residual ``r'_{1,2} / |r'| / sigma``.
+    ``corrections`` applies the preintegration errors (C_i <- exp([theta_i]x) C_i, beta_i <- beta_i + dbeta_i)
+    exactly; ``sensitivities`` = (S_1, S_2), (n, 6, nz) each: d(theta_i, beta_i)/dz_i at the rays' times.
+    """
+    t = o.times[:, None]
+    cs = o.tag_rot[np.arange(len(o.times)), o.tag_index]  # C_other s of the assigned tag
+    beta1, beta2 = o.beta1, o.beta2
+    if corrections is not None:
+        th1, db1, th2, db2 = corrections
+        cs = _rotate(th2 if o.camera == 1 else th1, cs)
+        beta1, beta2 = beta1 + db1, beta2 + db2
+        th_own = th1 if o.camera == 1 else th2
+    if o.camera == 1:
+        rg = (beta2 + cs) @ rot.T
+        v = xi + t * eta + rg - beta1  # m: tag relative to camera-1 IMU, in N1
+    else:
+        q = beta1 + cs - xi - t * eta
+        v = q @ rot - beta2  # w = R^T q - beta_2, in N2
+    v_own = v if corrections is None else _rotate(-th_own, v)  # exp(-theta) v: C' = exp(theta) C
+    r = np.einsum("nij,nj->ni", o.frame_t, v_own) - o.centre_f
+    norm = np.sqrt(np.einsum("ni,ni->n", r, r))
+    u = r / norm[:, None]
+    res = (u[:, :2] / o.sigma[:, None]).ravel()
+    if not jacobian:
+        return res, None, None
+    # d res / d v (N-frame coordinates): rows (e_a - u_a u)^T A / (|r| sigma), A = F^T C'^T
+    ua = np.einsum("ni,nij->nj", u, o.frame_t)
+    ln = (o.frame_t[:, :2, :] - u[:, :2, None] * ua[:, None, :]) / (norm * o.sigma)[:, None, None]  # (n,2,3)
+    if corrections is not None:
+        ln = _rotate(th_own[:, None, :], ln)  # row a of L A exp(-theta) = exp(theta) (A^T l_a)
+    n = len(o.times)
+    tt = o.times[:, None, None]
+    if o.camera == 1:
+        jx = np.concatenate([ln, tt * ln, -cross(ln, rg[:, None, :])], axis=2)
+    else:
+        lrt = (ln.reshape(-1, 3) @ rot.T).reshape(n, 2, 3)  # L R^T
+        jx = np.concatenate([-lrt, -tt * lrt, cross(lrt, q[:, None, :])], axis=2)
+    jx = jx.reshape(-1, 9)
+    if sensitivities is None:
+        return res, jx, None
+    # d r / d(theta_i, beta_i) of both agents (N-frame rows), then times the mode sensitivities
+    if o.camera == 1:
+        lr = (ln.reshape(-1, 3) @ rot).reshape(n, 2, 3)  # L R
+        coef1 = np.concatenate([cross(ln, v[:, None, :]), -ln], axis=2)
+        coef2 = np.concatenate([-cross(lr, cs[:, None, :]), lr], axis=2)
+    else:
+        coef2 = np.concatenate([cross(ln, v[:, None, :]), -ln], axis=2)
+        coef1 = np.concatenate([-cross(lrt, cs[:, None, :]), lrt], axis=2)
+    s1, s2 = sensitivities
+    jz = np.concatenate([coef1 @ s1, coef2 @ s2], axis=2).reshape(2 * n, -1)
+    return res, jx, jz
 
 
 def _residuals(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool) -> tuple[Array, Array | None]:
@@ -188,7 +280,7 @@ def _stack_window(window: CoopWindow, use_tags: bool) -> list[_Obs]:
 
 def _ray_sq(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> Array:
     """Squared whitened residual of every ray (n,): chi2 with 2 degrees of freedom under the noise model."""
-    return np.concatenate([np.sum(_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) ** 2, axis=1) for o in obs])
+    return np.concatenate([np.sum(_evaluate(o, xi, eta, rot)[0].reshape(-1, 2) ** 2, axis=1) for o in obs])
 
 
 def _rho(e2: Array, cauchy: float | None) -> Array:
@@ -210,7 +302,7 @@ def noise_scale_median(e2: Array) -> float:
 
 def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy: float | None) -> tuple[Array, Array]:
     """Residuals and Jacobian, each ray scaled by sqrt of its IRLS weight ``1 / (1 + e2 / c^2)`` (Cauchy)."""
-    parts = [_residuals(o, xi, eta, rot, True) for o in obs]
+    parts = [_evaluate(o, xi, eta, rot, True) for o in obs]
     res = np.concatenate([p[0] for p in parts])
     jac = np.concatenate([p[1] for p in parts])
     if cauchy is not None:
@@ -303,7 +395,8 @@ def robust_refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[A
 def _subset(o: _Obs, keep: Array) -> _Obs:
     return replace(o, times=o.times[keep], c1=o.c1[keep], c2=o.c2[keep], beta1=o.beta1[keep],
                    beta2=o.beta2[keep], bearing=o.bearing[keep], basis=o.basis[keep], sigma=o.sigma[keep],
-                   tag_index=o.tag_index[keep].copy())
+                   tag_index=o.tag_index[keep].copy(), frame_t=o.frame_t[keep], centre_f=o.centre_f[keep],
+                   tag_rot=o.tag_rot[keep], image=o.image[keep], slot=o.slot[keep])
 
 
 def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[list[_Obs], Array, float]:
@@ -329,6 +422,19 @@ def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[
         if np.any(keep):
             out.append(_subset(o, keep))
     return out, outlier, s2_post
+
+
+#: squared Mahalanobis distance (whitened units, least-squares information) below which two least-squares
+#: minima are the same (0.1 sigma; converged minima differ by ~1e-3 sigma, distinct basins by many sigma)
+SAME_MINIMUM = 1e-2
+
+
+def _same_minimum(a: tuple[Array, Array, Array], b: tuple[Array, Array, Array, Array]) -> bool:
+    """True when the unknowns ``a`` are within SAME_MINIMUM (Mahalanobis, b's information) of the minimum ``b``."""
+    from vifuse_cli.geometry import so3_log
+
+    d = np.concatenate([a[0] - b[0], a[1] - b[1], so3_log(a[2] @ b[2].T)])
+    return float(d @ b[3] @ d) < SAME_MINIMUM
 
 
 def start_unknowns(window: CoopWindow, sol: Solution) -> tuple[Array, Array, Array] | None:
@@ -487,19 +593,24 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     results = []
     queue = [(name, unk) for _, name, unk in starts]
     flipped = False
+    basins: list[tuple[Array, Array, Array, Array]] = []  # least-squares minima reached so far (with J^T J)
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
         # plain least squares first: when no ray is beyond the outlier threshold it is the answer
-        xi_l, eta_l, rot_l, _, _, iters = refine(obs, xi.copy(), eta.copy(), rot.copy())
+        xi_l, eta_l, rot_l, _, hess_l, iters = refine(obs, xi.copy(), eta.copy(), rot.copy())
         e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
         scale = noise_scale_median(e2)
         if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
             results.append((scale, name, xi_l, eta_l, rot_l, iters))
             break
-        xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
-        results.append((scale, name, xi, eta, rot, iters + more))
-        if scale < CONSISTENT_RMS:  # median residual consistent with the noise
-            break
+        # a start whose least-squares minimum is one already reached lies in that basin: its robust
+        # refinement would find the same optimum again (the costly part on detected data), so it is skipped
+        if not any(_same_minimum((xi_l, eta_l, rot_l), b) for b in basins):
+            basins.append((xi_l, eta_l, rot_l, hess_l))
+            xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
+            results.append((scale, name, xi, eta, rot, iters + more))
+            if scale < CONSISTENT_RMS:  # median residual consistent with the noise
+                break
         if not queue and not flipped and len(window.sync_pairs) < 2:
             # one-camera windows have a mirror basin near a half turn about gravity: try the flip
             flipped = True
@@ -525,43 +636,49 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     modes = build_modes(window) if imu_noise else None
     reference = window.reference
     g_z = None
+    joint = None
     if modes is not None:  # second stage: the preintegration errors as unknowns with their prior
-        xi, eta, rot, z, _, hess_joint = refine_with_imu(obs, modes, xi, eta, rot)
+        xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot)
         reference, sens = corrected_reference(window, modes, z)
         g_z = reference_z_jacobian(reference, sens, xi, eta, rot)
-        hess = hess_joint
         win_ref = replace(window, reference=reference)
+        # residuals with the corrected preintegration the estimate was made with
+        whitened = _joint_terms(obs, modes, xi, eta, rot, z, False)[0].reshape(-1, 2)
     else:
         win_ref = window
+        whitened = np.concatenate([_evaluate(o, xi, eta, rot)[0] for o in obs]).reshape(-1, 2)
     sigmas = np.concatenate([o.sigma for o in obs])
-    if modes is not None:  # residuals with the corrected preintegration the estimate was made with
-        unweighted = np.concatenate([_imu_terms(o, modes, xi, eta, rot, z, False)[0].reshape(-1, 2)
-                                     * o.sigma[:, None] for o in obs])
-    else:
-        unweighted = np.concatenate([_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) * o.sigma[:, None]
-                                     for o in obs])
+    unweighted = whitened * sigmas[:, None]
     rms = float(np.sqrt(np.mean(np.sum(unweighted**2, axis=1))))
-    whitened_sq = np.sum((unweighted / sigmas[:, None]) ** 2, axis=1)
+    whitened_sq = np.sum(whitened**2, axis=1)
     dof = max(2 * len(sigmas) - 9, 1)
     variance_factor = float(np.sum(whitened_sq) / dof)  # a posteriori variance factor of the inliers
     cov = None
-    ev = np.linalg.eigvalsh(hess)
-    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
-    d = 1.0 / np.sqrt(np.maximum(np.diag(hess), 1e-300))
-    ev_eq = np.linalg.eigvalsh(hess * d[:, None] * d[None, :])
-    cond_eq = float(ev_eq[-1] / ev_eq[0]) if ev_eq[0] > 0 else float("inf")
+    # condition numbers of the state's information (with IMU modes: z marginalized, the Schur complement)
+    try:
+        info_x = hess if joint is None else joint.state_information()
+        ev = np.linalg.eigvalsh(info_x)
+        cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+        d = 1.0 / np.sqrt(np.maximum(np.diag(info_x), 1e-300))
+        ev_eq = np.linalg.eigvalsh(info_x * d[:, None] * d[None, :])
+        cond_eq = float(ev_eq[-1] / ev_eq[0]) if ev_eq[0] > 0 else float("inf")
+    except np.linalg.LinAlgError:  # non-finite information (degenerate window)
+        cond = cond_eq = float("inf")
     sig_in = np.concatenate([np.broadcast_to(np.asarray(c.sigma_rad, float), (len(c),))
                              for c in (window.cam1, window.cam2) if c is not None])
     if np.all(sig_in > 0) and np.isfinite(cond) and cond < 1e15:
-        g = reference_jacobian(win_ref, eta, rot, xi)
-        if g_z is not None:
-            g = np.concatenate([g, g_z], axis=1)
         # optimistic sigmas: the bearing information divided by the a posteriori variance factor (never
-        # below the stated noise); the IMU modes' prior (unit information, last 2 nz entries) is kept
-        prior = np.zeros(len(hess))
-        prior[9:] = 1.0
-        hess_scaled = (hess - np.diag(prior)) / max(1.0, variance_factor) + np.diag(prior)
-        cov = g @ np.linalg.inv(hess_scaled) @ g.T
+        # below the stated noise); the IMU modes' prior (unit information) is kept
+        scale = max(1.0, variance_factor)
+        g = reference_jacobian(win_ref, eta, rot, xi)
+        if joint is None:
+            cov = g @ np.linalg.solve(hess / scale, g.T)
+        else:  # g H^-1 g^T by blocks: g_z D^-1 g_z^T + M S^-1 M^T, M = g_x - g_z D^-1 H_zx (no dense inverse)
+            chol = _cholesky(np.eye(len(joint.dzz)) + joint.dzz / scale)
+            y = _cho_solve(chol, np.concatenate([joint.hxz.T / scale, g_z.T], axis=1))
+            schur = joint.hxx / scale - joint.hxz @ y[:, :9] / scale
+            m = g - g_z @ y[:, :9]
+            cov = g_z @ y[:, 9:] + m @ np.linalg.solve(schur, m.T)
         cov = 0.5 * (cov + cov.T)
     noise_scale = float(np.sqrt(variance_factor)) if np.all(sig_in > 0) else float("nan")
     status = None
@@ -659,8 +776,132 @@ def _imu_terms(o: _Obs, modes, xi: Array, eta: Array, rot: Array, z: Array, jaco
     return res, jx, jz
 
 
-def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6):
-    """Joint Gauss-Newton / LM over (xi_A, eta_A, dphi, z) with the prior |z|^2 (coop_imu_modes)."""
+@dataclass
+class JointInformation:
+    """Gauss-Newton information of the joint (x, z) problem in blocks (x = (xi_A, eta_A, dphi), z the modes):
+    ``H = [[hxx, hxz], [hxz^T, dzz + I]]`` (the prior |z|^2 contributes the identity)."""
+
+    hxx: Array  # (9, 9) J_x^T J_x
+    hxz: Array  # (9, 2 nz) J_x^T J_z
+    dzz: Array  # (2 nz, 2 nz) J_z^T J_z (bearing part)
+
+    def state_information(self, scale: float = 1.0) -> Array:
+        """Schur complement of the z block: the information of x with z marginalized, bearing part / scale."""
+        chol = _cholesky(np.eye(len(self.dzz)) + self.dzz / scale)
+        y = _cho_solve(chol, self.hxz.T / scale)
+        return self.hxx / scale - self.hxz @ y / scale
+
+    def dense(self) -> Array:
+        return np.block([[self.hxx, self.hxz], [self.hxz.T, self.dzz + np.eye(len(self.dzz))]])
+
+
+def _cholesky(a: Array) -> Array:
+    return np.linalg.cholesky(a)
+
+
+def _cho_solve(chol: Array, rhs: Array) -> Array:
+    from scipy.linalg import solve_triangular
+
+    return solve_triangular(chol, solve_triangular(chol, rhs, lower=True, check_finite=False), lower=True,
+                            trans="T", check_finite=False)
+
+
+def _mode_sensitivities(modes, o: _Obs) -> tuple[Array, Array]:
+    """(S_1, S_2), each (n, 6, nz): d(theta_i, beta_i)/dz_i at the rays' times (cached per (modes, obs))."""
+    key = (id(modes), id(o), "sens")
+    hit = _MODES_CACHE.get(key)
+    if hit is not None and hit[0] is modes and hit[1] is o:
+        return hit[2]
+    th1, b1, th2, b2 = _modes_at(modes, o)
+    sens = (np.concatenate([th1, b1], axis=1), np.concatenate([th2, b2], axis=1))
+    _MODES_CACHE[key] = (modes, o, sens)
+    return sens
+
+
+def _corrections(sens: tuple[Array, Array], z: Array) -> Corrections:
+    """(theta_1, dbeta_1, theta_2, dbeta_2) at the rays' times for the mode coefficients z."""
+    nz = sens[0].shape[2]
+    e1, e2 = sens[0] @ z[:nz], sens[1] @ z[nz:]
+    return e1[:, :3], e1[:, 3:], e2[:, :3], e2[:, 3:]
+
+
+def _joint_terms(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, z: Array, jacobian: bool):
+    """Residuals of every camera with the preintegration corrected by z; with ``jacobian`` also J_x, J_z."""
+    parts = []
+    for o in obs:
+        sens = _mode_sensitivities(modes, o)
+        parts.append(_evaluate(o, xi, eta, rot, jacobian, _corrections(sens, z), sens if jacobian else None))
+    res = np.concatenate([p[0] for p in parts])
+    if not jacobian:
+        return res, None, None
+    return res, np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
+
+
+def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6
+                    ) -> tuple[Array, Array, Array, Array, float, JointInformation]:
+    """Joint Gauss-Newton over (xi_A, eta_A, dphi, z) with the prior |z|^2 (coop_imu_modes), by blocks.
+
+    Every iteration forms the z block ``D = J_z^T J_z + I`` (2 nz = 96 unknowns with the default modes),
+    factors it (Cholesky, the one O(nz^3) step) and solves the 9x9 Schur complement
+    ``S = H_xx - H_xz D^-1 H_zx`` for dx, then back-substitutes dz = -D^-1 (g_z + H_zx dx): the same step as
+    the dense (9 + 2 nz) system (:func:`refine_with_imu_dense`), without forming or inverting it. The z block
+    must be current: on windows where the IMU errors absorb most of the information (detected data) S is a
+    small difference of large terms, and a stale D makes it indefinite. Returns (xi, eta, R, z, cost,
+    information at the last evaluated point: the estimate, or the start of a last step below CONVERGED_STEP).
+    """
+    nz2 = 2 * modes.nz
+    z = np.zeros(nz2)
+    res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
+    cost = float(res @ res)
+    damping = 0.0
+    for _ in range(iterations):
+        dzz = jz.T @ jz
+        hxx, hxz = jx.T @ jx, jx.T @ jz
+        try:
+            chol = _cholesky(np.eye(nz2) + dzz)
+        except np.linalg.LinAlgError:  # non-finite Jacobian (degenerate window): stay where we are
+            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz)
+        gx, gz = jx.T @ res, jz.T @ res + z
+        y = _cho_solve(chol, np.concatenate([hxz.T, gz[:, None]], axis=1))  # D^-1 [H_zx, g_z]
+        schur = hxx - hxz @ y[:, :9]
+        rhs = gx - hxz @ y[:, 9]
+        diag = np.maximum(np.diag(schur), 1e-12)
+        accepted = False
+        converged = False
+        for attempt in range(6):
+            try:
+                dx = -np.linalg.solve(schur + damping * np.diag(diag), rhs)
+            except np.linalg.LinAlgError:
+                damping = max(10 * damping, 1e-6)
+                continue
+            dz = -(y[:, 9] + y[:, :9] @ dx)
+            # model decrease -g.s - s.H.s / 2 with D dz = -(g_z + H_zx dx):  s.H.s = dx.Hxx.dx + 2 dx.Hxz.dz + dz.D.dz
+            quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz - dz @ (gz + hxz.T @ dx))
+            # converged: the Gauss-Newton step (predicted decrease s.H.s / 2) is below CONVERGED_STEP in
+            # Mahalanobis size, i.e. 1e-3 sigma: trying it would cost evaluations for changes far below the noise
+            if attempt == 0 and -float(gx @ dx + gz @ dz) - 0.5 * quad <= 0.5 * CONVERGED_STEP:
+                converged = True
+                break
+            xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], so3_exp(dx[6:9]) @ rot, z + dz
+            res_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, False)[0]
+            cost_n = float(res_n @ res_n + z_n @ z_n)
+            if cost_n <= cost:
+                accepted = True
+                break
+            damping = max(10 * damping, 1e-6)
+        if converged or not accepted:
+            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz)
+        xi, eta, rot, z, cost = xi_n, eta_n, rot_n, z_n, cost_n
+        damping = damping / 10 if damping > 1e-9 else 0.0
+        if quad < CONVERGED_STEP:  # Mahalanobis size of the step: the information at its start is returned
+            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz)
+        res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
+    return xi, eta, rot, z, cost, JointInformation(jx.T @ jx, jx.T @ jz, jz.T @ jz)
+
+
+def refine_with_imu_dense(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6):
+    """Dense reference of :func:`refine_with_imu` (the whole (9 + 2 nz) system formed and solved every
+    iteration; returns its information matrix). Kept for the tests: an independent computation."""
     nz2 = 2 * modes.nz
     z = np.zeros(nz2)
 
