@@ -74,30 +74,44 @@ def build_modes(window: CoopWindow, n_modes: int = DEFAULT_MODES) -> ImuModes | 
     m = np.arange(n_modes)
     phi = np.where(m == 0, np.sqrt(1.0 / span), np.sqrt(2.0 / span)) * np.cos(np.outer(mid - times[0], m) * np.pi / span)
     nz = 12 * n_modes
+    # integral of each mode from the window start at the grid points (the bias walks' inputs)
+    phi_int = np.concatenate([np.zeros((1, n_modes)), np.cumsum(phi * h[:, None], axis=0)])
     thetas, gammas, betas = [], [], []
     for agent in (0, 1):
         nzp: ImuNoiseParams = noises[agent]
         c = rots[agent][:-1]  # (g-1,3,3), piecewise constant on each interval
         accel = np.diff(vels[agent], axis=0) / h[:, None]  # a = C f on each interval
-        sig = (nzp.gyro_noise_density, nzp.accel_noise_density, nzp.gyro_random_walk, nzp.accel_random_walk)
-        u = np.zeros((4, len(h), 3, nz))  # channel inputs: gyro white, accel white, gyro walk, accel walk
-        for ch in range(4):
-            for axis in range(3):
-                cols = ch * 3 * n_modes + axis * n_modes + m
-                u[ch, :, axis, cols] = (sig[ch] * phi).T
-        def integrate(rate: Array) -> Array:
-            out = np.zeros((len(times),) + rate.shape[1:])
-            out[1:] = np.cumsum(rate * h[:, None, None], axis=0)
-            return out
-        b_g = integrate(u[2])
-        b_a = integrate(u[3])
-        d_theta = integrate(c @ (u[0] + b_g[:-1]))
-        d_gamma = integrate(-hat(accel) @ d_theta[:-1] + c @ (u[1] + b_a[:-1]))
-        d_beta = integrate(d_gamma[:-1])
+        k3 = 3 * n_modes
+        gyro_white, gyro_walk = _driven(c, nzp.gyro_noise_density * phi, nzp.gyro_random_walk * phi_int[:-1])
+        accel_white, accel_walk = _driven(c, nzp.accel_noise_density * phi, nzp.accel_random_walk * phi_int[:-1])
+        d_theta = np.zeros((len(times), 3, nz))
+        d_theta[1:, :, 0:k3] = np.cumsum(gyro_white * h[:, None, None], axis=0)
+        d_theta[1:, :, 2 * k3:3 * k3] = np.cumsum(gyro_walk * h[:, None, None], axis=0)
+        rate = np.zeros((len(h), 3, nz))
+        gyro_cols = np.r_[0:k3, 2 * k3:3 * k3]
+        rate[:, :, gyro_cols] = -hat(accel) @ d_theta[:-1][:, :, gyro_cols]
+        rate[:, :, k3:2 * k3] += accel_white
+        rate[:, :, 3 * k3:] += accel_walk
+        d_gamma = np.zeros((len(times), 3, nz))
+        d_gamma[1:] = np.cumsum(rate * h[:, None, None], axis=0)
+        d_beta = np.zeros((len(times), 3, nz))
+        d_beta[1:] = np.cumsum(d_gamma[:-1] * h[:, None, None], axis=0)
         thetas.append(d_theta)
         gammas.append(d_gamma)
         betas.append(d_beta)
     return ImuModes(times, (thetas[0], thetas[1]), (gammas[0], gammas[1]), (betas[0], betas[1]), nz)
+
+
+def _driven(c: Array, white: Array, walk: Array) -> tuple[Array, Array]:
+    """C times the channel inputs, white noise and bias walk, per interval: (g-1, 3, 3 K) each.
+
+    Channel axis i, mode m drives column i K + m (within the channel's block) with ``white[:, m]``
+    (sigma phi_m) or ``walk[:, m]`` (sigma times the integral of phi_m) along body axis i, so C times it is
+    column i of C scaled: an outer product (no sparse (g, 3, nz) inputs, no batched matmul).
+    """
+    g, k = white.shape
+    return ((c[:, :, :, None] * white[:, None, None, :]).reshape(g, 3, 3 * k),
+            (c[:, :, :, None] * walk[:, None, None, :]).reshape(g, 3, 3 * k))
 
 
 def _silent(n: ImuNoiseParams) -> bool:

@@ -49,7 +49,8 @@ OUTLIER_CHI2 = 23.0  # chi2(2 dof) quantile 1 - 1e-5 (4.8 sigma): a ray beyond i
 CHI2_2_MEDIAN = 2.0 * np.log(2.0)  # median of chi2(2 dof): robust noise scale from the median ray residual
 MAX_NOISE_SCALE = 10.0  # a posteriori noise scale above which the window is inconsistent with its sigmas
 MAX_OUTLIER_FRACTION = 0.5  # more outliers than this: no consensus, inconsistent
-GRADUATED_ITERATIONS = 8  # LM iterations per intermediate Cauchy scale
+GRADUATED_ITERATIONS = 8  # LM iterations per intermediate Cauchy scale (at most)
+ROUGH_DECREASE = 1e-3  # an intermediate Cauchy scale ends when an iteration lowers its cost by less than this fraction
 MAX_CONDITION = 1e10  # condition number of the Jacobi-equilibrated information matrix
 
 
@@ -138,13 +139,17 @@ def _image_groups(o: _Obs) -> tuple[Array, Array]:
 
 def _rotate(theta: Array, v: Array) -> Array:
     """``exp([theta]x) v`` (Rodrigues on vectors, no matrices); ``theta`` broadcasts against ``v`` (..., 3)."""
-    t2 = np.einsum("...i,...i->...", theta, theta)[..., None]
-    small = t2 < 1e-8
-    ang = np.sqrt(np.where(small, 1.0, t2))
-    a = np.where(small, 1.0 - t2 / 6.0 + t2**2 / 120.0, np.sin(ang) / ang)
-    b = np.where(small, 0.5 - t2 / 24.0 + t2**2 / 720.0, (1.0 - np.cos(ang)) / (ang * ang))
-    tv = cross(np.broadcast_to(theta, v.shape), v)
-    return v + a * tv + b * cross(np.broadcast_to(theta, v.shape), tv)
+    t2 = theta[..., 0:1] ** 2 + theta[..., 1:2] ** 2 + theta[..., 2:3] ** 2
+    if float(np.max(t2, initial=0.0)) < 1e-4:  # |theta| < 0.01 rad (IMU-error corrections): series, exact to rounding
+        a = 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0))
+        b = 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0))
+    else:
+        small = t2 < 1e-8
+        ang = np.sqrt(np.where(small, 1.0, t2))
+        a = np.where(small, 1.0 - t2 / 6.0, np.sin(ang) / ang)
+        b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ang)) / (ang * ang))
+    tv = cross(theta, v)
+    return v + a * tv + b * cross(theta, tv)
 
 
 def _assign(o: _Obs, xi: Array, eta: Array, rot: Array) -> None:
@@ -324,11 +329,13 @@ def _negligible(step: Array, grad: Array, hess: Array, cost: float) -> bool:
 
 
 def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: int = MAX_ITERATIONS,
-           cauchy: float | None = None) -> tuple[Array, Array, Array, float, Array, int]:
+           cauchy: float | None = None, rough: float = 0.0) -> tuple[Array, Array, Array, float, Array, int]:
     """Levenberg-Marquardt on the whitened bearing residuals; returns (xi, eta, R, cost, J^T W J, iterations).
 
     With ``cauchy`` = c the loss of a ray with squared whitened residual e2 is ``c^2 log(1 + e2 / c^2)``
-    (iteratively reweighted: weight ``1 / (1 + e2 / c^2)``), so gross outliers barely pull.
+    (iteratively reweighted: weight ``1 / (1 + e2 / c^2)``), so gross outliers barely pull. ``rough`` > 0
+    ends the iteration at the first accepted step that lowers the cost by less than that fraction (a rough
+    optimum, for the intermediate scales of :func:`robust_refine`).
     """
     cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
     damping = 1e-4
@@ -359,8 +366,11 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
             damping *= 4
         if converged or not improved:
             return xi, eta, rot, cost, hess, it  # hess is J^T W J at the current estimate
+        slow = cost - cost_n <= rough * cost
         xi, eta, rot, cost = xi_n, eta_n, rot_n, cost_n
         damping = max(damping / 3, 1e-9)
+        if slow and rough > 0:
+            return xi, eta, rot, cost, hess, it
         # Mahalanobis size of the step (whitened units): below 1e-3 sigma the estimate has converged
         if float(step @ hess @ step) < CONVERGED_STEP and it % 3 != 0:
             return xi, eta, rot, cost, hess, it
@@ -380,7 +390,8 @@ def robust_refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[A
     c = CAUCHY_SCALE * max(1.0, scale)
     total = 0
     for _ in range(8):  # the intermediate scales need only a rough optimum
-        xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, max_iterations=GRADUATED_ITERATIONS, cauchy=c)
+        xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, max_iterations=GRADUATED_ITERATIONS, cauchy=c,
+                                           rough=ROUGH_DECREASE)
         total += iters
         scale = noise_scale_median(_ray_sq(obs, xi, eta, rot))
         target = CAUCHY_SCALE * max(1.0, scale)
@@ -601,14 +612,14 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
         scale = noise_scale_median(e2)
         if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
-            results.append((scale, name, xi_l, eta_l, rot_l, iters))
+            results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
             break
         # a start whose least-squares minimum is one already reached lies in that basin: its robust
         # refinement would find the same optimum again (the costly part on detected data), so it is skipped
         if not any(_same_minimum((xi_l, eta_l, rot_l), b) for b in basins):
             basins.append((xi_l, eta_l, rot_l, hess_l))
             xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
-            results.append((scale, name, xi, eta, rot, iters + more))
+            results.append((scale, name, xi, eta, rot, iters + more, None))
             if scale < CONSISTENT_RMS:  # median residual consistent with the noise
                 break
         if not queue and not flipped and len(window.sync_pairs) < 2:
@@ -623,16 +634,17 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 xi_f, eta_f, _ = solve_translation(window, rot_f, reweight=1, angular=True)
                 queue.append((f"{best[1]} flipped {axis_name}", (xi_f, eta_f, rot_f)))
     results.sort(key=lambda r: r[0])
-    _, name, xi, eta, rot, iters = results[0]
+    _, name, xi, eta, rot, iters, hess = results[0]
     _cost(obs, xi, eta, rot, assign=True)
     n_all = sum(len(o.times) for o in obs)
     inliers, outlier, _ = _split_inliers(obs, xi, eta, rot)
     n_out = int(np.sum(outlier))
     if n_out and inliers:  # plain maximum likelihood on the inliers (the Cauchy weights bias nothing then)
         obs = inliers
-    xi, eta, rot, _, hess, more = refine(obs, xi, eta, rot)  # (converged already on clean windows)
-    iters += more
-    _cost(obs, xi, eta, rot, assign=True)
+    if n_out or hess is None:  # (a least-squares result on all rays is converged already)
+        xi, eta, rot, _, hess, more = refine(obs, xi, eta, rot)
+        iters += more
+        _cost(obs, xi, eta, rot, assign=True)
     modes = build_modes(window) if imu_noise else None
     reference = window.reference
     g_z = None
@@ -643,7 +655,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         g_z = reference_z_jacobian(reference, sens, xi, eta, rot)
         win_ref = replace(window, reference=reference)
         # residuals with the corrected preintegration the estimate was made with
-        whitened = _joint_terms(obs, modes, xi, eta, rot, z, False)[0].reshape(-1, 2)
+        whitened = joint.residuals.reshape(-1, 2)
     else:
         win_ref = window
         whitened = np.concatenate([_evaluate(o, xi, eta, rot)[0] for o in obs]).reshape(-1, 2)
@@ -784,6 +796,7 @@ class JointInformation:
     hxx: Array  # (9, 9) J_x^T J_x
     hxz: Array  # (9, 2 nz) J_x^T J_z
     dzz: Array  # (2 nz, 2 nz) J_z^T J_z (bearing part)
+    residuals: Array | None = None  # whitened bearing residuals at the returned estimate
 
     def state_information(self, scale: float = 1.0) -> Array:
         """Schur complement of the z block: the information of x with z marginalized, bearing part / scale."""
@@ -820,8 +833,9 @@ def _mode_sensitivities(modes, o: _Obs) -> tuple[Array, Array]:
 
 def _corrections(sens: tuple[Array, Array], z: Array) -> Corrections:
     """(theta_1, dbeta_1, theta_2, dbeta_2) at the rays' times for the mode coefficients z."""
-    nz = sens[0].shape[2]
-    e1, e2 = sens[0] @ z[:nz], sens[1] @ z[nz:]
+    n, _, nz = sens[0].shape
+    e1 = (sens[0].reshape(-1, nz) @ z[:nz]).reshape(n, 6)
+    e2 = (sens[1].reshape(-1, nz) @ z[nz:]).reshape(n, 6)
     return e1[:, :3], e1[:, 3:], e2[:, :3], e2[:, 3:]
 
 
@@ -860,7 +874,7 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
         try:
             chol = _cholesky(np.eye(nz2) + dzz)
         except np.linalg.LinAlgError:  # non-finite Jacobian (degenerate window): stay where we are
-            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz)
+            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res)
         gx, gz = jx.T @ res, jz.T @ res + z
         y = _cho_solve(chol, np.concatenate([hxz.T, gz[:, None]], axis=1))  # D^-1 [H_zx, g_z]
         schur = hxx - hxz @ y[:, :9]
@@ -890,13 +904,13 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
                 break
             damping = max(10 * damping, 1e-6)
         if converged or not accepted:
-            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz)
+            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res)
         xi, eta, rot, z, cost = xi_n, eta_n, rot_n, z_n, cost_n
         damping = damping / 10 if damping > 1e-9 else 0.0
         if quad < CONVERGED_STEP:  # Mahalanobis size of the step: the information at its start is returned
-            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz)
+            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res_n)
         res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
-    return xi, eta, rot, z, cost, JointInformation(jx.T @ jx, jx.T @ jz, jz.T @ jz)
+    return xi, eta, rot, z, cost, JointInformation(jx.T @ jx, jx.T @ jz, jz.T @ jz, res)
 
 
 def refine_with_imu_dense(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6):
