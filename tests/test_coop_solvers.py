@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from vifuse_cli.geometry import rotation_error_deg, so3_exp
+from vifuse_cli.geometry import rotation_error_deg, so3_exp, so3_log
 from vifuse_cli.simulate.trajectory import random_flight
 from vifuse_cli.simulate.windows import coop_truth, exact_coop_window
 from vifuse_cli.solvers.coop import coop_methods, solve_coop_window
@@ -251,3 +251,97 @@ def test_solve_coop_window_shares_starts(flight):
     assert list(sols) == ["ml", "linear"]
     assert sols["ml"].extra["runtime_us"] >= sols["linear"].extra["runtime_us"]
     assert sols["ml"].residual_rms_rad < 3e-3
+
+
+def _noisy_imu_window(flight, seed: int = 2, length: float = 2.0):
+    """Bearing noise plus an IMU error realization of the first-order model (as in bench_coop_loops)."""
+    from vifuse_cli.solvers.coop_crb import apply_imu_errors
+
+    noise = ImuNoiseParams(gyro_noise_density=1e-3, accel_noise_density=1e-2, gyro_random_walk=1e-4,
+                           accel_random_walk=1e-2)
+    rng = np.random.default_rng(seed)
+    w = exact_coop_window(flight, OBS, TGT, 5.0, length, rate_1=20.0, rate_2=20.0, delay_2=0.01, noise=noise,
+                          sigma_rad=1e-3, rng=rng, **LEVER)
+    models = tuple(truth_imu_model(flight, a, 5.0, length, noise, rate=200.0) for a in (OBS, TGT))
+    return apply_imu_errors(w, models, tuple(m.sample(rng) for m in models)), noise
+
+
+def test_fast_residuals_match_the_reference(flight):
+    """The ray-frame residual path (_evaluate) equals the direct formulas (_residuals / _imu_terms): residuals,
+    state Jacobian and IMU-mode Jacobian, with lever arms, unsynchronized cameras, per-tag and midpoint rays."""
+    from vifuse_cli.solvers.coop_imu_modes import build_modes
+    from vifuse_cli.solvers.coop_ml import _assign, _corrections, _evaluate, _imu_terms, _mode_sensitivities
+
+    w, _ = _noisy_imu_window(flight)
+    modes = build_modes(w)
+    rng = np.random.default_rng(8)
+    xi, eta = rng.normal(size=3) + [2, 0, 0], rng.normal(size=3)
+    rot = so3_exp(rng.normal(size=3) * 0.3)
+    z = rng.normal(size=2 * modes.nz)
+    for use_tags in (True, False):
+        for o in _stack_window(w, use_tags):
+            _assign(o, xi, eta, rot)
+            res_ref, jac_ref = _residuals(o, xi, eta, rot, True)
+            res, jac, _ = _evaluate(o, xi, eta, rot, True)
+            np.testing.assert_allclose(res, res_ref, rtol=0, atol=1e-9 * np.max(np.abs(res_ref)))
+            np.testing.assert_allclose(jac, jac_ref, rtol=0, atol=1e-12 * np.max(np.abs(jac_ref)))
+            res_ref, jx_ref, jz_ref = _imu_terms(o, modes, xi, eta, rot, z, True)
+            sens = _mode_sensitivities(modes, o)
+            res, jx, jz = _evaluate(o, xi, eta, rot, True, _corrections(sens, z), sens)
+            np.testing.assert_allclose(res, res_ref, rtol=0, atol=1e-9 * np.max(np.abs(res_ref)))
+            np.testing.assert_allclose(jx, jx_ref, rtol=0, atol=1e-12 * np.max(np.abs(jx_ref)))
+            np.testing.assert_allclose(jz, jz_ref, rtol=0, atol=1e-12 * np.max(np.abs(jz_ref)))
+
+
+def test_imu_mode_jacobian_matches_finite_differences(flight):
+    """d residual / dz of the fast path at z = 0 against central differences of the exact corrected model."""
+    from vifuse_cli.solvers.coop_imu_modes import build_modes
+    from vifuse_cli.solvers.coop_ml import _assign, _corrections, _evaluate, _mode_sensitivities
+
+    w, _ = _noisy_imu_window(flight)
+    modes = build_modes(w)
+    xi, eta, rot = coop_truth(flight, OBS, TGT, 5.0)
+    h = 1e-3  # z is in prior units: 1e-3 of the noise's standard deviation
+    for o in _stack_window(w, True):
+        _assign(o, xi, eta, rot)
+        sens = _mode_sensitivities(modes, o)
+        _, _, jz = _evaluate(o, xi, eta, rot, True, None, sens)
+        cols = []
+        for e in np.eye(2 * modes.nz):
+            plus = _evaluate(o, xi, eta, rot, False, _corrections(sens, h * e))[0]
+            minus = _evaluate(o, xi, eta, rot, False, _corrections(sens, -h * e))[0]
+            cols.append((plus - minus) / (2 * h))
+        np.testing.assert_allclose(jz, np.stack(cols, axis=1), rtol=0, atol=1e-6 * np.max(np.abs(jz)))
+
+
+def test_schur_joint_refinement_equals_the_dense_system(flight):
+    """refine_with_imu (Schur complement over the IMU modes) reaches the optimum of the dense (9 + 2 nz)
+    Gauss-Newton reference, and its block information / covariance equal the dense inverse's."""
+    from vifuse_cli.solvers.coop_imu_modes import build_modes
+    from vifuse_cli.solvers.coop_ml import _assign, refine, refine_with_imu, refine_with_imu_dense
+
+    w, _ = _noisy_imu_window(flight, seed=5)
+    modes = build_modes(w)
+    obs = _stack_window(w, True)
+    xi, eta, rot = coop_truth(flight, OBS, TGT, 5.0)
+    for o in obs:
+        _assign(o, xi, eta, rot)
+    xi, eta, rot, *_ = refine(obs, xi, eta, rot)  # the bearing-only optimum: where solve_ml starts the joint stage
+    fast = refine_with_imu(obs, modes, xi, eta, rot, iterations=20)
+    dense = refine_with_imu_dense(obs, modes, xi, eta, rot, iterations=20)
+    info = dense[5]
+    d = np.concatenate([fast[0] - dense[0], fast[1] - dense[1], so3_log(fast[2] @ dense[2].T), fast[3] - dense[3]])
+    assert float(d @ info @ d) < 1e-6  # Mahalanobis distance below 1e-3 sigma (the convergence tolerance)
+    assert abs(fast[4] - dense[4]) < 1e-9 * dense[4]
+    joint = fast[5]
+    np.testing.assert_allclose(joint.dense(), info, rtol=0, atol=1e-6 * np.max(np.abs(info)))
+    inv = np.linalg.inv(info)
+    np.testing.assert_allclose(np.linalg.inv(joint.state_information()), inv[:9, :9], rtol=1e-5)
+    rng = np.random.default_rng(1)
+    g_x, g_z = rng.normal(size=(9, 9)), rng.normal(size=(9, 2 * modes.nz)) * 1e-3
+    for scale in (1.0, 4.0):  # an algebraic identity: the blocks against the dense inverse of the same matrix
+        h_s = joint.dense()
+        h_s[:, :] -= np.diag(np.r_[np.zeros(9), np.ones(2 * modes.nz)])
+        h_s = h_s / scale + np.diag(np.r_[np.zeros(9), np.ones(2 * modes.nz)])
+        g = np.concatenate([g_x, g_z], axis=1)
+        np.testing.assert_allclose(joint.covariance(g_x, g_z, scale), g @ np.linalg.inv(h_s) @ g.T, rtol=1e-7)

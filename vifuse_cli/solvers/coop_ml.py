@@ -685,12 +685,8 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         g = reference_jacobian(win_ref, eta, rot, xi)
         if joint is None:
             cov = g @ np.linalg.solve(hess / scale, g.T)
-        else:  # g H^-1 g^T by blocks: g_z D^-1 g_z^T + M S^-1 M^T, M = g_x - g_z D^-1 H_zx (no dense inverse)
-            chol = _cholesky(np.eye(len(joint.dzz)) + joint.dzz / scale)
-            y = _cho_solve(chol, np.concatenate([joint.hxz.T / scale, g_z.T], axis=1))
-            schur = joint.hxx / scale - joint.hxz @ y[:, :9] / scale
-            m = g - g_z @ y[:, :9]
-            cov = g_z @ y[:, 9:] + m @ np.linalg.solve(schur, m.T)
+        else:  # g H^-1 g^T by blocks (z marginalized through the Schur complement)
+            cov = joint.covariance(g, g_z, scale)
         cov = 0.5 * (cov + cov.T)
     noise_scale = float(np.sqrt(variance_factor)) if np.all(sig_in > 0) else float("nan")
     status = None
@@ -800,23 +796,32 @@ class JointInformation:
 
     def state_information(self, scale: float = 1.0) -> Array:
         """Schur complement of the z block: the information of x with z marginalized, bearing part / scale."""
-        chol = _cholesky(np.eye(len(self.dzz)) + self.dzz / scale)
-        y = _cho_solve(chol, self.hxz.T / scale)
+        y = _spd_solve(np.eye(len(self.dzz)) + self.dzz / scale, self.hxz.T / scale)
         return self.hxx / scale - self.hxz @ y / scale
+
+    def covariance(self, g_x: Array, g_z: Array, scale: float = 1.0) -> Array:
+        """``g H_s^-1 g^T`` for ``g = [g_x, g_z]`` and the information with its bearing part divided by
+        ``scale`` (``H_s``), by blocks: ``g_z D^-1 g_z^T + M S^-1 M^T`` with ``M = g_x - g_z D^-1 H_zx``,
+        S the Schur complement (no dense inverse)."""
+        y = _spd_solve(np.eye(len(self.dzz)) + self.dzz / scale, np.concatenate([self.hxz.T / scale, g_z.T], axis=1))
+        schur = self.hxx / scale - self.hxz @ y[:, :9] / scale
+        m = g_x - g_z @ y[:, :9]
+        cov = g_z @ y[:, 9:] + m @ np.linalg.solve(schur, m.T)
+        return 0.5 * (cov + cov.T)
 
     def dense(self) -> Array:
         return np.block([[self.hxx, self.hxz], [self.hxz.T, self.dzz + np.eye(len(self.dzz))]])
 
 
-def _cholesky(a: Array) -> Array:
-    return np.linalg.cholesky(a)
+def _spd_solve(a: Array, rhs: Array) -> Array:
+    """``a^-1 rhs`` for symmetric positive definite ``a`` (one LAPACK posv call: Cholesky and both triangular
+    solves); raises LinAlgError when ``a`` is not positive definite (or not finite)."""
+    from scipy.linalg import lapack
 
-
-def _cho_solve(chol: Array, rhs: Array) -> Array:
-    from scipy.linalg import solve_triangular
-
-    return solve_triangular(chol, solve_triangular(chol, rhs, lower=True, check_finite=False), lower=True,
-                            trans="T", check_finite=False)
+    _, x, info = lapack.dposv(a, rhs, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"posv: info {info}")
+    return x
 
 
 def _mode_sensitivities(modes, o: _Obs) -> tuple[Array, Array]:
@@ -844,7 +849,8 @@ def _joint_terms(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, z: A
     parts = []
     for o in obs:
         sens = _mode_sensitivities(modes, o)
-        parts.append(_evaluate(o, xi, eta, rot, jacobian, _corrections(sens, z), sens if jacobian else None))
+        corrections = _corrections(sens, z) if z.any() else None  # (z = 0 at the start: nothing to correct)
+        parts.append(_evaluate(o, xi, eta, rot, jacobian, corrections, sens if jacobian else None))
     res = np.concatenate([p[0] for p in parts])
     if not jacobian:
         return res, None, None
@@ -871,12 +877,11 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     for _ in range(iterations):
         dzz = jz.T @ jz
         hxx, hxz = jx.T @ jx, jx.T @ jz
+        gx, gz = jx.T @ res, jz.T @ res + z
         try:
-            chol = _cholesky(np.eye(nz2) + dzz)
+            y = _spd_solve(np.eye(nz2) + dzz, np.concatenate([hxz.T, gz[:, None]], axis=1))  # D^-1 [H_zx, g_z]
         except np.linalg.LinAlgError:  # non-finite Jacobian (degenerate window): stay where we are
             return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res)
-        gx, gz = jx.T @ res, jz.T @ res + z
-        y = _cho_solve(chol, np.concatenate([hxz.T, gz[:, None]], axis=1))  # D^-1 [H_zx, g_z]
         schur = hxx - hxz @ y[:, :9]
         rhs = gx - hxz @ y[:, 9]
         diag = np.maximum(np.diag(schur), 1e-12)
