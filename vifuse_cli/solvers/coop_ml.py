@@ -42,6 +42,11 @@ STEP_TOLERANCE = 1e-10  # squared step size in whitened units (sigma^2)
 # the next one would be far smaller still; the information matrix of the step's start point is returned
 # (1e-3 sigma away: the covariance it gives differs by that much, relatively)
 CONVERGED_STEP = 1e-6
+# the joint refinement over (x, z) ends on an accepted step below 1e-2 sigma (squared Mahalanobis size 1e-4), and so
+# does the bearing-only refinement that only provides its start: Gauss-Newton converges here with a small linear
+# rate (the last steps shrink ~1000x per iteration on the coop-loops windows), so the error left after such a
+# step is ~1e-5 sigma; the information returned is the step's start's (a relative change far below 1e-3)
+POLISHED_STEP = 1e-4
 SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
 # Robustness (gross outliers: wrong blob pairings, a static tag taken for the other drone)
 CAUCHY_SCALE = 3.0  # Cauchy loss scale, in units of the (estimated) noise scale
@@ -211,18 +216,23 @@ def _evaluate(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool = False
     else:
         q = beta1 + cs - xi - t * eta
         v = q @ rot - beta2  # w = R^T q - beta_2, in N2
-    v_own = v if corrections is None else _rotate(-th_own, v)  # exp(-theta) v: C' = exp(theta) C
-    r = np.einsum("nij,nj->ni", o.frame_t, v_own) - o.centre_f
+    # A' = F^T C'^T = A exp(-theta): its rows are exp(theta) (rows of A); for residuals alone exp(-theta) v is cheaper
+    frame = o.frame_t
+    if corrections is not None and jacobian:
+        frame = _rotate(th_own[:, None, :], frame)
+        r = np.einsum("nij,nj->ni", frame, v) - o.centre_f
+    elif corrections is not None:
+        r = np.einsum("nij,nj->ni", frame, _rotate(-th_own, v)) - o.centre_f
+    else:
+        r = np.einsum("nij,nj->ni", frame, v) - o.centre_f
     norm = np.sqrt(np.einsum("ni,ni->n", r, r))
     u = r / norm[:, None]
     res = (u[:, :2] / o.sigma[:, None]).ravel()
     if not jacobian:
         return res, None, None
-    # d res / d v (N-frame coordinates): rows (e_a - u_a u)^T A / (|r| sigma), A = F^T C'^T
-    ua = np.einsum("ni,nij->nj", u, o.frame_t)
-    ln = (o.frame_t[:, :2, :] - u[:, :2, None] * ua[:, None, :]) / (norm * o.sigma)[:, None, None]  # (n,2,3)
-    if corrections is not None:
-        ln = _rotate(th_own[:, None, :], ln)  # row a of L A exp(-theta) = exp(theta) (A^T l_a)
+    # d res / d v (N-frame coordinates): rows (e_a - u_a u)^T A' / (|r| sigma)
+    ua = np.einsum("ni,nij->nj", u, frame)
+    ln = (frame[:, :2, :] - u[:, :2, None] * ua[:, None, :]) / (norm * o.sigma)[:, None, None]  # (n,2,3)
     n = len(o.times)
     tt = o.times[:, None, None]
     if o.camera == 1:
@@ -329,13 +339,15 @@ def _negligible(step: Array, grad: Array, hess: Array, cost: float) -> bool:
 
 
 def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: int = MAX_ITERATIONS,
-           cauchy: float | None = None, rough: float = 0.0) -> tuple[Array, Array, Array, float, Array, int]:
+           cauchy: float | None = None, rough: float = 0.0, converged_step: float = CONVERGED_STEP
+           ) -> tuple[Array, Array, Array, float, Array, int]:
     """Levenberg-Marquardt on the whitened bearing residuals; returns (xi, eta, R, cost, J^T W J, iterations).
 
     With ``cauchy`` = c the loss of a ray with squared whitened residual e2 is ``c^2 log(1 + e2 / c^2)``
     (iteratively reweighted: weight ``1 / (1 + e2 / c^2)``), so gross outliers barely pull. ``rough`` > 0
     ends the iteration at the first accepted step that lowers the cost by less than that fraction (a rough
-    optimum, for the intermediate scales of :func:`robust_refine`).
+    optimum, for the intermediate scales of :func:`robust_refine`). An accepted step of squared Mahalanobis
+    size below ``converged_step`` ends it (CONVERGED_STEP; POLISHED_STEP when the joint stage polishes the result).
     """
     cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
     damping = 1e-4
@@ -372,7 +384,7 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
         if slow and rough > 0:
             return xi, eta, rot, cost, hess, it
         # Mahalanobis size of the step (whitened units): below 1e-3 sigma the estimate has converged
-        if float(step @ hess @ step) < CONVERGED_STEP and it % 3 != 0:
+        if float(step @ hess @ step) < converged_step and it % 3 != 0:
             return xi, eta, rot, cost, hess, it
         if it % 3 == 0:  # re-resolve tag assignment as the estimate moves
             cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
@@ -430,7 +442,9 @@ def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[
         n = len(o.times)
         keep = ~outlier[at:at + n]
         at += n
-        if np.any(keep):
+        if np.all(keep):
+            out.append(o)  # nothing rejected: the same rays (and their cached mode sensitivities)
+        elif np.any(keep):
             out.append(_subset(o, keep))
     return out, outlier, s2_post
 
@@ -570,10 +584,20 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         return Solution(status=status, extra={"method": "ml"})
     obs = _stack_window(window, use_tags)
     n_res = 2 * sum(len(o.times) for o in obs)
+    scores: dict[int, float] = {}  # least-median-of-squares score of each start evaluated so far (by id)
+
+    def score(unk: tuple[Array, Array, Array]) -> Array:
+        for o in obs:
+            _assign(o, *unk)
+        return _ray_sq(obs, *unk)
+
     def close_enough(sol: Solution) -> bool:
         unk = start_unknowns(window, sol)
-        return (unk is not None and all(np.all(np.isfinite(x)) for x in unk)
-                and np.sqrt(_cost(obs, *unk, assign=True) / max(n_res, 1)) < GOOD_START_RMS)
+        if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
+            return False
+        e2 = score(unk)
+        scores[id(sol)] = noise_scale_median(e2)
+        return bool(np.sqrt(np.sum(e2) / max(n_res, 1)) < GOOD_START_RMS)
 
     # the closed forms given (already computed for other methods) first; then the missing ones lazily,
     # cheapest first, until one start is close enough
@@ -591,13 +615,16 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 break
     if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
         initial = {**initial, **yaw_sweep_starts(window)}
+    modes = build_modes(window) if imu_noise else None
+    # with the joint stage to polish it, the bearing-only least squares needs only POLISHED_STEP convergence
+    ls_step = POLISHED_STEP if modes is not None else CONVERGED_STEP
     starts = []
     for name, sol in initial.items():
         unk = start_unknowns(window, sol)
         if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
             continue
-        _cost(obs, *unk, assign=True)
-        starts.append((noise_scale_median(_ray_sq(obs, *unk)), name, unk))  # least median of squares
+        lms = scores[id(sol)] if id(sol) in scores else noise_scale_median(score(unk))
+        starts.append((lms, name, unk))  # least median of squares
     if not starts:
         return Solution(status="solver_failed: no closed-form start", extra={"method": "ml"})
     starts.sort(key=lambda s: s[0])
@@ -608,7 +635,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
         # plain least squares first: when no ray is beyond the outlier threshold it is the answer
-        xi_l, eta_l, rot_l, _, hess_l, iters = refine(obs, xi.copy(), eta.copy(), rot.copy())
+        xi_l, eta_l, rot_l, _, hess_l, iters = refine(obs, xi.copy(), eta.copy(), rot.copy(), converged_step=ls_step)
         e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
         scale = noise_scale_median(e2)
         if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
@@ -642,10 +669,9 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     if n_out and inliers:  # plain maximum likelihood on the inliers (the Cauchy weights bias nothing then)
         obs = inliers
     if n_out or hess is None:  # (a least-squares result on all rays is converged already)
-        xi, eta, rot, _, hess, more = refine(obs, xi, eta, rot)
+        xi, eta, rot, _, hess, more = refine(obs, xi, eta, rot, converged_step=ls_step)
         iters += more
         _cost(obs, xi, eta, rot, assign=True)
-    modes = build_modes(window) if imu_noise else None
     reference = window.reference
     g_z = None
     joint = None
@@ -896,23 +922,21 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
             dz = -(y[:, 9] + y[:, :9] @ dx)
             # model decrease -g.s - s.H.s / 2 with D dz = -(g_z + H_zx dx):  s.H.s = dx.Hxx.dx + 2 dx.Hxz.dz + dz.D.dz
             quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz - dz @ (gz + hxz.T @ dx))
-            # converged: the Gauss-Newton step (predicted decrease s.H.s / 2) is below CONVERGED_STEP in
-            # Mahalanobis size, i.e. 1e-3 sigma: trying it would cost evaluations for changes far below the noise
-            if attempt == 0 and -float(gx @ dx + gz @ dz) - 0.5 * quad <= 0.5 * CONVERGED_STEP:
-                converged = True
-                break
             xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], so3_exp(dx[6:9]) @ rot, z + dz
             res_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, False)[0]
             cost_n = float(res_n @ res_n + z_n @ z_n)
             if cost_n <= cost:
                 accepted = True
                 break
+            if attempt == 0 and quad < POLISHED_STEP:  # a step below 1e-2 sigma that does not lower the cost:
+                converged = True  # the estimate is at the optimum to rounding
+                break
             damping = max(10 * damping, 1e-6)
         if converged or not accepted:
             return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res)
         xi, eta, rot, z, cost = xi_n, eta_n, rot_n, z_n, cost_n
         damping = damping / 10 if damping > 1e-9 else 0.0
-        if quad < CONVERGED_STEP:  # Mahalanobis size of the step: the information at its start is returned
+        if quad < POLISHED_STEP:  # Mahalanobis size of the step: the information at its start is returned
             return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res_n)
         res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
     return xi, eta, rot, z, cost, JointInformation(jx.T @ jx, jx.T @ jz, jz.T @ jz, res)
