@@ -83,6 +83,7 @@ class _Obs:
     tag_rot: Array | None = None  # (n,K,3) C_other s_k: every tag offset rotated into the observed agent's N frame
     image: Array | None = None  # (n,) image index of each ray (rays of one image share a time stamp)
     slot: Array | None = None  # (n,) position of the ray within its image
+    assigned_at: bytes | None = None  # the unknowns (bytes) the tag assignment was last resolved at
 
 
 def _tangent_basis(b: Array) -> Array:
@@ -163,6 +164,10 @@ def _assign(o: _Obs, xi: Array, eta: Array, rot: Array) -> None:
     if k == 1:
         o.tag_index[:] = 0
         return
+    key = np.asarray(xi, float).tobytes() + np.asarray(eta, float).tobytes() + np.asarray(rot, float).tobytes()
+    if o.assigned_at == key:  # resolved at these unknowns already (a deterministic function of them)
+        return
+    o.assigned_at = key
     # predicted rays to every tag in ray-frame coordinates: cos(angle to the measurement) = r_3 / |r|
     if o.camera == 1:
         m = (xi + o.times[:, None] * eta)[:, None, :] + (o.beta2[:, None, :] + o.tag_rot) @ rot.T - o.beta1[:, None, :]
@@ -294,8 +299,28 @@ def _stack_window(window: CoopWindow, use_tags: bool) -> list[_Obs]:
 
 
 def _ray_sq(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> Array:
-    """Squared whitened residual of every ray (n,): chi2 with 2 degrees of freedom under the noise model."""
-    return np.concatenate([np.sum(_evaluate(o, xi, eta, rot)[0].reshape(-1, 2) ** 2, axis=1) for o in obs])
+    """Squared whitened residual of every ray (n,): chi2 with 2 degrees of freedom under the noise model.
+
+    The last result is remembered (solve_ml asks for the residuals of the same estimate several times:
+    after the refinement that ended there, for the outlier split, after re-resolving the tags)."""
+    key = _memo_key(obs, xi, eta, rot)
+    if _RAY_SQ_MEMO and _RAY_SQ_MEMO[0] is obs and _RAY_SQ_MEMO[1] == key:
+        return _RAY_SQ_MEMO[2]
+    e2 = np.concatenate([np.sum(_evaluate(o, xi, eta, rot)[0].reshape(-1, 2) ** 2, axis=1) for o in obs])
+    _remember(obs, key, e2)
+    return e2
+
+
+_RAY_SQ_MEMO: list = []  # [obs list, key, e2] of the last evaluation
+
+
+def _memo_key(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> bytes:
+    return b"".join([np.asarray(xi, float).tobytes(), np.asarray(eta, float).tobytes(), np.asarray(rot, float).tobytes()]
+                    + [o.tag_index.tobytes() for o in obs])
+
+
+def _remember(obs: list[_Obs], key: bytes, e2: Array) -> None:
+    _RAY_SQ_MEMO[:] = [obs, key, e2]
 
 
 def _rho(e2: Array, cauchy: float | None) -> Array:
@@ -320,8 +345,9 @@ def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy:
     parts = [_evaluate(o, xi, eta, rot, True) for o in obs]
     res = np.concatenate([p[0] for p in parts])
     jac = np.concatenate([p[1] for p in parts])
+    e2 = np.sum(res.reshape(-1, 2) ** 2, axis=1)
+    _remember(obs, _memo_key(obs, xi, eta, rot), e2)
     if cauchy is not None:
-        e2 = np.sum(res.reshape(-1, 2) ** 2, axis=1)
         w = np.repeat(1.0 / np.sqrt(1.0 + e2 / cauchy**2), 2)
         res, jac = res * w, jac * w[:, None]
     return res, jac
@@ -339,7 +365,8 @@ def _negligible(step: Array, grad: Array, hess: Array, cost: float) -> bool:
 
 
 def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: int = MAX_ITERATIONS,
-           cauchy: float | None = None, rough: float = 0.0, converged_step: float = CONVERGED_STEP
+           cauchy: float | None = None, rough: float = 0.0, converged_step: float = CONVERGED_STEP,
+           known_minima: list[tuple[Array, Array, Array, Array]] | None = None
            ) -> tuple[Array, Array, Array, float, Array, int]:
     """Levenberg-Marquardt on the whitened bearing residuals; returns (xi, eta, R, cost, J^T W J, iterations).
 
@@ -348,6 +375,8 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
     ends the iteration at the first accepted step that lowers the cost by less than that fraction (a rough
     optimum, for the intermediate scales of :func:`robust_refine`). An accepted step of squared Mahalanobis
     size below ``converged_step`` ends it (CONVERGED_STEP; POLISHED_STEP when the joint stage polishes the result).
+    An iterate within SAME_MINIMUM of one of ``known_minima`` (least-squares minima with their information)
+    ends it too: it is in that minimum's basin, where the iteration would end.
     """
     cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
     damping = 1e-4
@@ -383,6 +412,8 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
         damping = max(damping / 3, 1e-9)
         if slow and rough > 0:
             return xi, eta, rot, cost, hess, it
+        if known_minima and any(_same_minimum((xi, eta, rot), b) for b in known_minima):
+            return xi, eta, rot, cost, hess, it
         # Mahalanobis size of the step (whitened units): below 1e-3 sigma the estimate has converged
         if float(step @ hess @ step) < converged_step and it % 3 != 0:
             return xi, eta, rot, cost, hess, it
@@ -410,7 +441,9 @@ def robust_refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[A
         if c <= 1.01 * target:
             break
         c = max(target, c / 4.0)
-    xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, cauchy=c)
+    # the robust optimum only classifies the rays (outliers far beyond OUTLIER_CHI2) and starts the plain
+    # least squares on the inliers, which converges fully: 1e-2 sigma (POLISHED_STEP) is enough here
+    xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, cauchy=c, converged_step=POLISHED_STEP)
     scale = noise_scale_median(_ray_sq(obs, xi, eta, rot))
     return xi, eta, rot, scale, total + iters
 
@@ -419,7 +452,7 @@ def _subset(o: _Obs, keep: Array) -> _Obs:
     return replace(o, times=o.times[keep], c1=o.c1[keep], c2=o.c2[keep], beta1=o.beta1[keep],
                    beta2=o.beta2[keep], bearing=o.bearing[keep], basis=o.basis[keep], sigma=o.sigma[keep],
                    tag_index=o.tag_index[keep].copy(), frame_t=o.frame_t[keep], centre_f=o.centre_f[keep],
-                   tag_rot=o.tag_rot[keep], image=o.image[keep], slot=o.slot[keep])
+                   tag_rot=o.tag_rot[keep], image=o.image[keep], slot=o.slot[keep], assigned_at=None)
 
 
 def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[list[_Obs], Array, float]:
@@ -634,16 +667,18 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     basins: list[tuple[Array, Array, Array, Array]] = []  # least-squares minima reached so far (with J^T J)
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
-        # plain least squares first: when no ray is beyond the outlier threshold it is the answer
-        xi_l, eta_l, rot_l, _, hess_l, iters = refine(obs, xi.copy(), eta.copy(), rot.copy(), converged_step=ls_step)
-        e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
-        scale = noise_scale_median(e2)
-        if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
-            results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
-            break
-        # a start whose least-squares minimum is one already reached lies in that basin: its robust
-        # refinement would find the same optimum again (the costly part on detected data), so it is skipped
+        # plain least squares first: when no ray is beyond the outlier threshold it is the answer. A start whose
+        # least squares reaches the basin of a minimum already explored (within SAME_MINIMUM of it: refine stops
+        # there) would only find that minimum again, not consistent and with the same robust optimum (the costly
+        # part on detected data): it is skipped
+        xi_l, eta_l, rot_l, _, hess_l, iters = refine(obs, xi.copy(), eta.copy(), rot.copy(), converged_step=ls_step,
+                                                      known_minima=basins)
         if not any(_same_minimum((xi_l, eta_l, rot_l), b) for b in basins):
+            e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
+            scale = noise_scale_median(e2)
+            if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
+                results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
+                break
             basins.append((xi_l, eta_l, rot_l, hess_l))
             xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
             results.append((scale, name, xi, eta, rot, iters + more, None))
