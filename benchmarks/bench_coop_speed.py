@@ -3,7 +3,11 @@
 batched closed form, next to a plain least-squares floor measured in the same run.
 
     /work/main/.venv/bin/python benchmarks/bench_coop_speed.py [--seed 1]
+    /work/main/.venv/bin/python benchmarks/bench_coop_speed.py --methods ml [--name coop_speed_ml]
     VIFUSE_BENCH_SMOKE=1 ... (seconds)
+
+``--methods`` measures only the named methods' latency (with the numpy floors and, for ml, where its time
+goes) and writes results/<name>.md/.json (default coop_speed_<methods>), leaving coop_speed.md alone.
 
 Windows: coop-loops geometry (3 s, two cameras at 10 / 30 / 60 Hz, 1.11 mrad bearing noise, tags and
 camera offsets). Latency = median of repeated single-window calls of the full method (statuses,
@@ -71,6 +75,68 @@ def linear_stages(w, repeats: int) -> dict[str, float]:
                 _median_us(lambda: (camera_rows(w), finish(w, xi, eta, rot, "linear", terms=terms)), repeats)}
 
 
+def ml_stages(w, repeats: int) -> dict[str, float]:
+    """Median CPU us of the stages of solve_ml on one window (where the time goes)."""
+    from vifuse_cli.solvers import coop_ml
+    from vifuse_cli.solvers.coop_imu_modes import build_modes
+    from vifuse_cli.solvers.coop_separated import solve_separated
+
+    start = coop_ml.start_unknowns(w, solve_separated(w))
+    obs = coop_ml._stack_window(w, True)
+    for o in obs:
+        coop_ml._assign(o, *start)
+    xi, eta, rot, *_ = coop_ml.refine(obs, *(x.copy() for x in start), converged_step=coop_ml.POLISHED_STEP)
+    modes = build_modes(w)
+    stages = {"closed-form start (separated)": _median_us(lambda: solve_separated(w), repeats),
+              "rays stacked, per-window constants": _median_us(lambda: coop_ml._stack_window(w, True), repeats),
+              "bearing-only least squares from the start":
+                  _median_us(lambda: coop_ml.refine(obs, *(x.copy() for x in start),
+                                                    converged_step=coop_ml.POLISHED_STEP), repeats),
+              "IMU-error modes (build_modes)": _median_us(lambda: build_modes(w), repeats)}
+    if modes is not None:
+        stages["joint refinement over the modes (Schur complement)"] = _median_us(
+            lambda: coop_ml.refine_with_imu(obs, modes, xi, eta, rot), repeats)
+    return stages
+
+
+def ml_only_markdown(res: dict) -> str:
+    names = res["methods_measured"]
+    lines = [f"# Cooperative solver speed: {', '.join(names)}", "",
+             f"Command: `{res['command']}`; machine {res['machine']['processor']}, {res['machine']['cpus']} cores "
+             f"shared with other sessions (load average {res['machine']['load_avg'][0]:.1f} at start, "
+             f"{res['load_avg_end'][0]:.1f} at the end); numpy {res['machine']['numpy']}, one process, one BLAS thread.", "",
+             "Median per-window latency (us of process CPU time), full method call (statuses, residual RMS, "
+             "covariance; ml includes its closed-form start), same windows as coop_speed.md (coop-loops geometry, "
+             "3 s, two cameras, tags and camera offsets, EuRoC-like IMU noise: ml estimates the IMU-error modes):", "",
+             "| bearings / camera | " + " | ".join(names) + " | floor: one 15x15 numpy.linalg.solve "
+             "| floor: LAPACK dposv 15x15 | floor: one numpy add (n x 3) |",
+             "|---|" + "---|" * (len(names) + 3)]
+    for e in res["latency"]:
+        lines.append(f"| {e['bearings_per_camera']} | " + " | ".join(f"{e['methods'][m]:.0f}" for m in names)
+                     + f" | {e['floor_solve15_us']:.1f} | {e['floor_lapack_posv15_us']:.1f} | "
+                     f"{e['floor_numpy_add_us']:.1f} |")
+    mid = res["latency"][1 if len(res["latency"]) > 1 else 0]
+    base = res.get("baseline")
+    if base:
+        lines += ["", f"Baseline `{base['file']}` (command `{base['command']}`, {base['machine']['date_utc']} UTC, "
+                  f"load {base['machine']['load_avg'][0]:.1f}):", "",
+                  "| bearings / camera | " + " | ".join(f"{m} baseline | {m} now | speed-up" for m in names) + " |",
+                  "|---|" + "---|" * (3 * len(names))]
+        for e, b in zip(res["latency"], base["latency"], strict=False):
+            lines.append(f"| {e['bearings_per_camera']} | " + " | ".join(
+                f"{b['methods'][m]:.0f} | {e['methods'][m]:.0f} | {b['methods'][m] / e['methods'][m]:.1f}x"
+                for m in names) + " |")
+    if "ml_stages_us" in mid:
+        lines += ["", f"Where `ml`'s time goes ({mid['bearings_per_camera']} bearings per camera, median CPU us of "
+                  "each stage called alone): " + "; ".join(f"{k} {v:.0f}" for k, v in mid["ml_stages_us"].items())
+                  + ". Each stage is a few hundred numpy calls on (n, 3) to (n, 2, 96) arrays (a call costs "
+                  "2 to 15 us here, see the floors)."]
+    if "ml" in names and len(res["latency"]) > 1:
+        lines += ["", f"Target (issue #6, 91 bearings): ml <= {TARGET_US['ml']} us; measured "
+                  f"{res['latency'][1]['methods']['ml']:.0f} us."]
+    return "\n".join(lines) + "\n"
+
+
 def batch_inputs(windows):
     rows = [camera_rows(w) for w in windows]
     i, j = windows[0].sync_pairs.T
@@ -82,31 +148,64 @@ def batch_inputs(windows):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--methods", default="", help="comma list: measure only these methods' latency")
+    ap.add_argument("--name", default="", help="results name with --methods (default coop_speed_<methods>)")
+    ap.add_argument("--baseline", default="", help="with --methods: results JSON of another code version to "
+                    "compare against (e.g. the same command run on the previous commit)")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     flight = random_flight(rng, duration=14.0)
     methods = coop_methods()
+    only = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if only:
+        methods = {name: methods[name] for name in only}
     reps = {"linear": 200, "separated": 200, "analytic": 100, "ml": 40}
     if SMOKE:
         reps = {k: 3 for k in reps}
+    command = f"python benchmarks/bench_coop_speed.py --seed {args.seed}" + (
+        f" --methods {args.methods}" + (f" --name {args.name}" if args.name else "")
+        + (f" --baseline {args.baseline}" if args.baseline else "") if only else "")
     res = {"benchmark": "coop-speed", "seed": args.seed, "smoke": SMOKE, "machine": machine(),
-           "command": f"python benchmarks/bench_coop_speed.py --seed {args.seed}", "latency": [], "batched": {}}
+           "command": command, "latency": [], "batched": {}}
     for rate in (10.0, 30.0, 60.0):
         w = exact_coop_window(flight, "drone0", "drone1", 6.0, 3.0, rate_1=rate, rate_2=rate, sigma_rad=1.11e-3,
                               rng=rng, camera_centre_1=CAMERA, camera_centre_2=CAMERA, tags_1=TAGS, tags_2=TAGS)
         entry = {"bearings_per_camera": len(w.cam1), "methods": {}}
         for name, fn in methods.items():
             entry["methods"][name] = _median_us(lambda fn=fn, w=w: fn(w), reps.get(name, 20))
+        m15 = np.eye(15) + 0.1
+        if only:  # the requested methods and the numpy floors only
+            from vifuse_cli.solvers import coop_ml
+
+            if "ml" in methods and hasattr(coop_ml, "POLISHED_STEP"):  # (older coop_ml: no stage breakdown)
+                entry["ml_stages_us"] = ml_stages(w, reps["ml"])
+            entry["floor_solve15_us"] = _median_us(lambda m15=m15: np.linalg.solve(m15, np.ones(15)), reps["linear"])
+            entry["floor_lapack_posv15_us"] = _median_us(lambda m15=m15: lapack.dposv(m15, np.ones(15)), reps["linear"])
+            entry["floor_numpy_add_us"] = _median_us(lambda w=w: w.cam1.bearings + w.cam1.bearings, reps["linear"])
+            res["latency"].append(entry)
+            print(entry, flush=True)
+            continue
         entry["linear_no_rejection_us"] = _median_us(lambda w=w: solve_linear(w, reject_outliers=False), reps["linear"])
         entry["linear_stages_us"] = linear_stages(w, reps["linear"])
         a, b = dense_sigma_lin(w)
         entry["floor_dense_lstsq_us"] = _median_us(lambda a=a, b=b: np.linalg.lstsq(a, b, rcond=None), reps["linear"])
-        m15 = np.eye(15) + 0.1
         entry["floor_solve15_us"] = _median_us(lambda m15=m15: np.linalg.solve(m15, np.ones(15)), reps["linear"])
         entry["floor_lapack_posv15_us"] = _median_us(lambda m15=m15: lapack.dposv(m15, np.ones(15)), reps["linear"])
         entry["floor_numpy_add_us"] = _median_us(lambda w=w: w.cam1.bearings + w.cam1.bearings, reps["linear"])
         res["latency"].append(entry)
         print(entry, flush=True)
+    if only:
+        res["methods_measured"] = list(methods)
+        res["load_avg_end"] = os.getloadavg()
+        if args.baseline:
+            import json
+            from pathlib import Path
+
+            base = json.loads(Path(args.baseline).read_text())
+            res["baseline"] = {"file": args.baseline, "command": base["command"], "machine": base["machine"],
+                               "load_avg_end": base.get("load_avg_end"), "latency": base["latency"]}
+        write_results(args.name or "coop_speed_" + "_".join(methods), res, ml_only_markdown(res))
+        return
     n_batch = 200 if SMOKE else 5000
     base = exact_coop_window(flight, "drone0", "drone1", 6.0, 3.0, camera_centre_1=CAMERA, camera_centre_2=CAMERA,
                              tags_1=TAGS, tags_2=TAGS)
