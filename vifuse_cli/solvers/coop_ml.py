@@ -342,15 +342,21 @@ def noise_scale_median(e2: Array) -> float:
 
 def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy: float | None) -> tuple[Array, Array]:
     """Residuals and Jacobian, each ray scaled by sqrt of its IRLS weight ``1 / (1 + e2 / c^2)`` (Cauchy)."""
+    return _system(obs, xi, eta, rot, cauchy)[1:]
+
+
+def _system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy: float | None) -> tuple[float, Array, Array]:
+    """(cost as :func:`_cost` without re-assignment, weighted residuals, weighted Jacobian) in one pass."""
     parts = [_evaluate(o, xi, eta, rot, True) for o in obs]
     res = np.concatenate([p[0] for p in parts])
     jac = np.concatenate([p[1] for p in parts])
     e2 = np.sum(res.reshape(-1, 2) ** 2, axis=1)
     _remember(obs, _memo_key(obs, xi, eta, rot), e2)
+    cost = float(np.sum(_rho(e2, cauchy)))
     if cauchy is not None:
         w = np.repeat(1.0 / np.sqrt(1.0 + e2 / cauchy**2), 2)
         res, jac = res * w, jac * w[:, None]
-    return res, jac
+    return cost, res, jac
 
 
 #: a Gauss-Newton step whose predicted cost decrease is below this fraction of (1 + cost) is not tried:
@@ -382,8 +388,10 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
     damping = 1e-4
     hess = np.eye(9)
     it = 0
+    system = None  # (weighted residuals, Jacobian) at the current estimate when already evaluated
     for it in range(1, max_iterations + 1):
-        res, jac = _weighted_system(obs, xi, eta, rot, cauchy)
+        res, jac = system if system is not None else _weighted_system(obs, xi, eta, rot, cauchy)
+        system = None
         hess = jac.T @ jac
         grad = jac.T @ res
         diag = np.maximum(np.diag(hess), 1e-12)
@@ -400,7 +408,11 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
                 break
             xi_n, eta_n = xi + step[:3], eta + step[3:6]
             rot_n = so3_exp(step[6:]) @ rot
-            cost_n = _cost(obs, xi_n, eta_n, rot_n, assign=False, cauchy=cauchy)
+            # a step that will not end the iteration: its Jacobian is evaluated with its cost (one pass)
+            if float(step @ hess @ step) >= converged_step and it < max_iterations:
+                cost_n, *sys_n = _system(obs, xi_n, eta_n, rot_n, cauchy)
+            else:
+                cost_n, sys_n = _cost(obs, xi_n, eta_n, rot_n, assign=False, cauchy=cauchy), None
             if cost_n <= cost:
                 improved = True
                 break
@@ -409,6 +421,7 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
             return xi, eta, rot, cost, hess, it  # hess is J^T W J at the current estimate
         slow = cost - cost_n <= rough * cost
         xi, eta, rot, cost = xi_n, eta_n, rot_n, cost_n
+        system = tuple(sys_n) if sys_n else None
         damping = max(damping / 3, 1e-9)
         if slow and rough > 0:
             return xi, eta, rot, cost, hess, it
@@ -418,7 +431,10 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
         if float(step @ hess @ step) < converged_step and it % 3 != 0:
             return xi, eta, rot, cost, hess, it
         if it % 3 == 0:  # re-resolve tag assignment as the estimate moves
+            before = [o.tag_index.copy() for o in obs]
             cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
+            if not all(np.array_equal(b, o.tag_index) for b, o in zip(before, obs, strict=True)):
+                system = None  # another assignment: the Jacobian is re-evaluated
     _, jac = _weighted_system(obs, xi, eta, rot, cauchy)
     return xi, eta, rot, cost, jac.T @ jac, it
 
@@ -958,7 +974,8 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
             # model decrease -g.s - s.H.s / 2 with D dz = -(g_z + H_zx dx):  s.H.s = dx.Hxx.dx + 2 dx.Hxz.dz + dz.D.dz
             quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz - dz @ (gz + hxz.T @ dx))
             xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], so3_exp(dx[6:9]) @ rot, z + dz
-            res_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, False)[0]
+            # a step that will not end the iteration: its Jacobians are evaluated with its residuals (one pass)
+            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP)
             cost_n = float(res_n @ res_n + z_n @ z_n)
             if cost_n <= cost:
                 accepted = True
@@ -973,7 +990,7 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
         damping = damping / 10 if damping > 1e-9 else 0.0
         if quad < POLISHED_STEP:  # Mahalanobis size of the step: the information at its start is returned
             return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res_n)
-        res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
+        res, jx, jz = res_n, jx_n, jz_n
     return xi, eta, rot, z, cost, JointInformation(jx.T @ jx, jx.T @ jz, jz.T @ jz, res)
 
 
