@@ -14,10 +14,23 @@ measured unit bearing ``b`` is ``E^T (r / |r|) / sigma`` with ``E`` an orthonorm
 normal to ``b``: the bearing-angle error (two components) in units of sigma. Levenberg-Marquardt with
 analytic Jacobians, vectorized over observations.
 
+Evaluation (:func:`_evaluate`): every ray is computed in its own frame ``F = [E, b]``, with ``F^T C^T``,
+``F^T c`` and the rotated tag offsets precomputed once per window, so a residual is one batched 3x3
+product and its first two components over the norm; :func:`_residuals` / :func:`_imu_terms` are the
+direct formulas, kept as the reference (tests, coop_crb).
+
 Covariance: ``(J^T J)^-1`` of the whitened problem at the optimum (the Gauss-Newton / Fisher
 information), propagated to the reported state by the linearization of ``coop_state_at_reference``.
-Order ``(P, V, dR)`` with ``R_hat = exp([dR]x) R`` (rotation error vector in B1). It counts the
-bearing noise only (the preintegrated IMU quantities are taken as exact).
+Order ``(P, V, dR)`` with ``R_hat = exp([dR]x) R`` (rotation error vector in B1). Without IMU noise it
+counts the bearing noise only (the preintegrated IMU quantities are taken as exact).
+
+With IMU noise (coop_imu_modes) a second stage estimates the preintegration errors ``z`` (2 x 48 mode
+coefficients with a unit prior) jointly with the state by Gauss-Newton on blocks (:func:`refine_with_imu`):
+the z block ``J_z^T J_z + I`` is solved by one Cholesky (LAPACK posv) per iteration and the state step
+comes from the 9x9 Schur complement; the covariance ``g H^-1 g^T`` is formed by the same blocks
+(:class:`JointInformation`), never as a dense inverse. The condition numbers reported are those of the
+state's information with z marginalized (that Schur complement). :func:`refine_with_imu_dense` is the
+dense reference.
 """
 
 from __future__ import annotations
