@@ -317,14 +317,15 @@ def _ray_sq(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> Array:
     The last result is remembered (solve_ml asks for the residuals of the same estimate several times:
     after the refinement that ended there, for the outlier split, after re-resolving the tags)."""
     key = _memo_key(obs, xi, eta, rot)
-    if _RAY_SQ_MEMO and _RAY_SQ_MEMO[0] is obs and _RAY_SQ_MEMO[1] == key:
-        return _RAY_SQ_MEMO[2]
+    memo = _RAY_SQ_MEMO  # one read of the global: a tuple replaced whole, so threads never see a mixture
+    if memo is not None and memo[0] is obs and memo[1] == key:
+        return memo[2]
     e2 = np.concatenate([np.sum(_evaluate(o, xi, eta, rot)[0].reshape(-1, 2) ** 2, axis=1) for o in obs])
     _remember(obs, key, e2)
     return e2
 
 
-_RAY_SQ_MEMO: list = []  # [obs list, key, e2] of the last evaluation
+_RAY_SQ_MEMO: tuple[list, bytes, Array] | None = None  # (obs list, key, e2) of the last evaluation
 
 
 def _memo_key(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> bytes:
@@ -333,7 +334,8 @@ def _memo_key(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> bytes:
 
 
 def _remember(obs: list[_Obs], key: bytes, e2: Array) -> None:
-    _RAY_SQ_MEMO[:] = [obs, key, e2]
+    global _RAY_SQ_MEMO
+    _RAY_SQ_MEMO = (obs, key, e2)
 
 
 def _rho(e2: Array, cauchy: float | None) -> Array:
