@@ -118,8 +118,8 @@ def ml_only_markdown(res: dict) -> str:
     mid = res["latency"][1 if len(res["latency"]) > 1 else 0]
     base = res.get("baseline")
     if base:
-        lines += ["", f"Baseline `{base['file']}` (command `{base['command']}`, {base['machine']['date_utc']} UTC, "
-                  f"load {base['machine']['load_avg'][0]:.1f}):", "",
+        lines += ["", f"Baseline `{base['file']}` (code {base['code'] or '?'}, command `{base['command']}`, "
+                  f"{base['machine']['date_utc']} UTC, load {base['machine']['load_avg'][0]:.1f}):", "",
                   "| bearings / camera | " + " | ".join(f"{m} baseline | {m} now | speed-up" for m in names) + " |",
                   "|---|" + "---|" * (3 * len(names))]
         for e, b in zip(res["latency"], base["latency"], strict=False):
@@ -150,6 +150,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--methods", default="", help="comma list: measure only these methods' latency")
     ap.add_argument("--name", default="", help="results name with --methods (default coop_speed_<methods>)")
+    ap.add_argument("--code", default="", help="label of the code measured (e.g. a commit), kept in the results")
     ap.add_argument("--baseline", default="", help="with --methods: results JSON of another code version to "
                     "compare against (e.g. the same command run on the previous commit)")
     args = ap.parse_args()
@@ -164,7 +165,8 @@ def main() -> None:
         reps = {k: 3 for k in reps}
     command = f"python benchmarks/bench_coop_speed.py --seed {args.seed}" + (
         f" --methods {args.methods}" + (f" --name {args.name}" if args.name else "")
-        + (f" --baseline {args.baseline}" if args.baseline else "") if only else "")
+        + (f" --baseline {args.baseline}" if args.baseline else "")
+        + (f" --code {args.code}" if args.code else "") if only else "")
     res = {"benchmark": "coop-speed", "seed": args.seed, "smoke": SMOKE, "machine": machine(),
            "command": command, "latency": [], "batched": {}}
     for rate in (10.0, 30.0, 60.0):
@@ -196,6 +198,7 @@ def main() -> None:
         print(entry, flush=True)
     if only:
         res["methods_measured"] = list(methods)
+        res["code"] = args.code
         res["load_avg_end"] = os.getloadavg()
         if args.baseline:
             import json
@@ -203,6 +206,7 @@ def main() -> None:
 
             base = json.loads(Path(args.baseline).read_text())
             res["baseline"] = {"file": args.baseline, "command": base["command"], "machine": base["machine"],
+                               "code": base.get("code", ""),
                                "load_avg_end": base.get("load_avg_end"), "latency": base["latency"]}
         write_results(args.name or "coop_speed_" + "_".join(methods), res, ml_only_markdown(res))
         return

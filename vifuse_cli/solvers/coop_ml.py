@@ -513,9 +513,10 @@ def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[
     return out, outlier, s2_post
 
 
-#: squared Mahalanobis distance (whitened units, least-squares information) below which two least-squares
-#: minima are the same (0.1 sigma; converged minima differ by ~1e-3 sigma, distinct basins by many sigma)
-SAME_MINIMUM = 1e-2
+#: squared Mahalanobis distance (whitened units, least-squares information) below which an estimate is in the
+#: basin of a least-squares minimum already found (1 sigma: within it the quadratic model holds, the iteration
+#: ends at that minimum; converged minima of one basin differ by ~1e-2 sigma, distinct basins by many sigma)
+SAME_MINIMUM = 1.0
 
 
 def _same_minimum(a: tuple[Array, Array, Array], b: tuple[Array, Array, Array, Array]) -> bool:
