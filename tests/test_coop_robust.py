@@ -153,3 +153,35 @@ def test_zero_noise_raises_no_warning(flight):
         warnings.simplefilter("error")
         for fn in coop_methods().values():
             assert fn(w).status == "ok"
+
+
+def test_starts_in_an_explored_basin_skip_the_robust_refinement(flight, monkeypatch):
+    """IMU errors larger than the stated bearing noise make every bearing-only minimum inconsistent, so every
+    closed-form start is tried (as on detected data); those reaching an explored basin skip the robust stage,
+    and the answer is the one of refining them all (within the convergence tolerance)."""
+    from vifuse_cli.solvers import coop_ml
+    from vifuse_cli.solvers.coop_crb import apply_imu_errors, truth_imu_model
+    from vifuse_cli.solvers.problem import ImuNoiseParams
+
+    noise = ImuNoiseParams(gyro_noise_density=1e-3, accel_noise_density=2e-2, gyro_random_walk=1e-4,
+                           accel_random_walk=2e-2)
+    rng = np.random.default_rng(4)
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, rate_1=20.0, rate_2=20.0, noise=noise, sigma_rad=SIGMA, rng=rng,
+                          tags_1=[[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]], tags_2=[[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]])
+    models = tuple(truth_imu_model(flight, a, 5.0, 3.0, noise, rate=200.0) for a in (OBS, TGT))
+    w = apply_imu_errors(w, models, tuple(m.sample(rng) for m in models))
+    initial = {name: fn(w) for name, fn in coop_ml.default_initializers().items()}
+    calls = []
+    real = coop_ml.robust_refine
+    monkeypatch.setattr(coop_ml, "robust_refine", lambda *a: calls.append(1) or real(*a))
+    sol = coop_ml.solve_ml(w, initial=dict(initial))
+    assert sol.status == "ok", sol.status
+    assert len(calls) == 1 < len(initial)  # one basin, one robust refinement
+    calls.clear()
+    monkeypatch.setattr(coop_ml, "_same_minimum", lambda *a: False)  # every start refined to the end
+    every = coop_ml.solve_ml(w, initial=dict(initial))
+    assert len(calls) == len(initial)
+    d = np.concatenate([sol.position - every.position, sol.velocity - every.velocity])
+    sd = np.sqrt(np.diag(every.covariance))[:6]
+    assert np.max(np.abs(d) / sd) < 1e-3, np.max(np.abs(d) / sd)  # the convergence tolerance
+    np.testing.assert_allclose(np.sqrt(np.diag(sol.covariance)), np.sqrt(np.diag(every.covariance)), rtol=1e-3)
