@@ -345,3 +345,37 @@ def test_schur_joint_refinement_equals_the_dense_system(flight):
         h_s = h_s / scale + np.diag(np.r_[np.zeros(9), np.ones(2 * modes.nz)])
         g = np.concatenate([g_x, g_z], axis=1)
         np.testing.assert_allclose(joint.covariance(g_x, g_z, scale), g @ np.linalg.inv(h_s) @ g.T, rtol=1e-7)
+
+
+def test_fused_cameras_evaluation_equals_per_camera(flight):
+    """Both cameras in one evaluation (_evaluate_fused) give the per-camera rows stacked: residuals, state and
+    IMU-mode Jacobians, with and without the mode corrections, per-tag and midpoint rays."""
+    from vifuse_cli.solvers.coop_imu_modes import build_modes
+    from vifuse_cli.solvers.coop_ml import (
+        _assign,
+        _corrections,
+        _evaluate,
+        _evaluate_fused,
+        _fused,
+        _fused_sensitivities,
+        _mode_sensitivities,
+    )
+
+    w, _ = _noisy_imu_window(flight)
+    modes = build_modes(w)
+    rng = np.random.default_rng(9)
+    xi, eta = rng.normal(size=3) + [2, 0, 0], rng.normal(size=3)
+    rot = so3_exp(rng.normal(size=3) * 0.3)
+    z = rng.normal(size=2 * modes.nz)
+    for use_tags in (True, False):
+        obs = _stack_window(w, use_tags)
+        for o in obs:
+            _assign(o, xi, eta, rot)
+        f = _fused(obs)
+        sens = _fused_sensitivities(f, modes)
+        for zz in (None, z):
+            parts = [_evaluate(o, xi, eta, rot, True, None if zz is None else _corrections(_mode_sensitivities(modes, o), zz),
+                               _mode_sensitivities(modes, o)) for o in obs]
+            fused = _evaluate_fused(f, xi, eta, rot, True, zz, sens)
+            for got, want in zip(fused, [np.concatenate([p[k] for p in parts]) for k in range(3)], strict=True):
+                np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * np.max(np.abs(want)))

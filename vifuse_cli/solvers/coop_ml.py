@@ -38,7 +38,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -274,6 +274,112 @@ def _evaluate(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool = False
     return res, jx, jz
 
 
+@dataclass
+class _Fused:
+    """The rays of every camera of a window in one set of arrays (camera-1 rays first), so one evaluation
+    covers both cameras (:func:`_evaluate_fused`); the per-camera :class:`_Obs` keep the tag assignment."""
+
+    parts: list[_Obs]
+    times: Array
+    sigma: Array
+    frame_t: Array
+    centre_f: Array
+    beta1: Array
+    beta2: Array
+    cam2: Array  # (n,1) bool: ray of camera 2 (observer B2)
+    cam2f: Array  # (n,1) float
+    cam1f: Array  # (n,1) float
+    sens: dict = field(default_factory=dict)  # id(modes) -> (modes, S_1, S_2) at every ray
+
+
+def _fused(obs: list[_Obs]) -> _Fused:
+    """The fused view of ``obs`` (cached for the list object)."""
+    memo = _FUSED_MEMO
+    if memo is not None and memo[0] is obs:
+        return memo[1]
+    cam2 = np.concatenate([np.full(len(o.times), o.camera == 2) for o in obs])[:, None]
+    f = _Fused(obs, *(np.concatenate([getattr(o, k) for o in obs]) for k in
+                      ("times", "sigma", "frame_t", "centre_f", "beta1", "beta2")),
+               cam2, cam2.astype(float), 1.0 - cam2.astype(float))
+    _set_fused(obs, f)
+    return f
+
+
+_FUSED_MEMO: tuple[list, _Fused] | None = None
+
+
+def _set_fused(obs: list[_Obs], f: _Fused) -> None:
+    global _FUSED_MEMO
+    _FUSED_MEMO = (obs, f)
+
+
+def _fused_sensitivities(f: _Fused, modes) -> tuple[Array, Array]:
+    hit = f.sens.get(id(modes))
+    if hit is not None and hit[0] is modes:
+        return hit[1], hit[2]
+    parts = [_mode_sensitivities(modes, o) for o in f.parts]
+    s1, s2 = np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts])
+    f.sens[id(modes)] = (modes, s1, s2)
+    return s1, s2
+
+
+def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool = False, z: Array | None = None,
+                    sensitivities: tuple[Array, Array] | None = None) -> tuple[Array, Array | None, Array | None]:
+    """:func:`_evaluate` of every camera at once (the rows of each camera in turn): the same formulas with
+    per-ray selections between the camera-1 form (observer B1) and the camera-2 form (observer B2).
+
+    ``z`` applies the IMU-mode corrections (``sensitivities`` = fused (S_1, S_2) required then); with
+    ``jacobian`` and ``sensitivities`` the z Jacobian is returned too."""
+    n = len(f.times)
+    t = f.times[:, None]
+    m2 = f.cam2
+    cs = np.concatenate([o.tag_rot[np.arange(len(o.times)), o.tag_index] for o in f.parts])
+    beta1, beta2 = f.beta1, f.beta2
+    th_own = None
+    if z is not None:
+        s1, s2 = sensitivities
+        nz = s1.shape[2]
+        e1 = (s1.reshape(-1, nz) @ z[:nz]).reshape(n, 6)
+        e2 = (s2.reshape(-1, nz) @ z[nz:]).reshape(n, 6)
+        th_own = np.where(m2, e2[:, :3], e1[:, :3])
+        cs = _rotate(np.where(m2, e1[:, :3], e2[:, :3]), cs)
+        beta1, beta2 = beta1 + e1[:, 3:], beta2 + e2[:, 3:]
+    p = xi + t * eta
+    y = np.where(m2, beta1, beta2) + cs - f.cam2f * p  # camera 1: g = beta_2 + C_2 s; camera 2: q = h - p
+    ry = np.where(m2, y @ rot, y @ rot.T)  # R g (camera 1), R^T q (camera 2)
+    v = ry + f.cam1f * p - np.where(m2, beta2, beta1)
+    frame = f.frame_t
+    if th_own is not None and jacobian:
+        frame = _rotate(th_own[:, None, :], frame)
+        r = np.einsum("nij,nj->ni", frame, v) - f.centre_f
+    elif th_own is not None:
+        r = np.einsum("nij,nj->ni", frame, _rotate(-th_own, v)) - f.centre_f
+    else:
+        r = np.einsum("nij,nj->ni", frame, v) - f.centre_f
+    norm = np.sqrt(np.einsum("ni,ni->n", r, r))
+    u = r / norm[:, None]
+    res = (u[:, :2] / f.sigma[:, None]).ravel()
+    if not jacobian:
+        return res, None, None
+    ua = np.einsum("ni,nij->nj", u, frame)
+    ln = (frame[:, :2, :] - u[:, :2, None] * ua[:, None, :]) / (norm * f.sigma)[:, None, None]
+    flat = ln.reshape(-1, 3)
+    lrt = (flat @ rot.T).reshape(n, 2, 3)  # L R^T
+    lr = (flat @ rot).reshape(n, 2, 3)  # L R
+    m2r = m2[:, :, None]
+    k_x = np.where(m2r, -lrt, ln)  # d r / d xi
+    jx = np.concatenate([k_x, f.times[:, None, None] * k_x, cross(k_x, -np.where(m2, y, ry)[:, None, :])], axis=2)
+    jx = jx.reshape(-1, 9)
+    if sensitivities is None:
+        return res, jx, None
+    lo = np.where(m2r, lrt, lr)
+    own = np.concatenate([cross(ln, v[:, None, :]), -ln], axis=2)  # the observer's (theta, beta)
+    other = np.concatenate([-cross(lo, cs[:, None, :]), lo], axis=2)  # the observed agent's
+    s1, s2 = sensitivities
+    jz = np.concatenate([np.where(m2r, other, own) @ s1, np.where(m2r, own, other) @ s2], axis=2).reshape(2 * n, -1)
+    return res, jx, jz
+
+
 def _residuals(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool) -> tuple[Array, Array | None]:
     """Whitened residuals (2n,) and Jacobian (2n, 9) over (xi, eta, dphi)."""
     s = o.tags[o.tag_index]  # (n,3)
@@ -320,7 +426,7 @@ def _ray_sq(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> Array:
     memo = _RAY_SQ_MEMO  # one read of the global: a tuple replaced whole, so threads never see a mixture
     if memo is not None and memo[0] is obs and memo[1] == key:
         return memo[2]
-    e2 = np.concatenate([np.sum(_evaluate(o, xi, eta, rot)[0].reshape(-1, 2) ** 2, axis=1) for o in obs])
+    e2 = np.sum(_evaluate_fused(_fused(obs), xi, eta, rot)[0].reshape(-1, 2) ** 2, axis=1)
     _remember(obs, key, e2)
     return e2
 
@@ -362,9 +468,7 @@ def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy:
 
 def _system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy: float | None) -> tuple[float, Array, Array]:
     """(cost as :func:`_cost` without re-assignment, weighted residuals, weighted Jacobian) in one pass."""
-    parts = [_evaluate(o, xi, eta, rot, True) for o in obs]
-    res = np.concatenate([p[0] for p in parts])
-    jac = np.concatenate([p[1] for p in parts])
+    res, jac, _ = _evaluate_fused(_fused(obs), xi, eta, rot, True)
     e2 = np.sum(res.reshape(-1, 2) ** 2, axis=1)
     _remember(obs, _memo_key(obs, xi, eta, rot), e2)
     cost = float(np.sum(_rho(e2, cauchy)))
@@ -939,15 +1043,10 @@ def _corrections(sens: tuple[Array, Array], z: Array) -> Corrections:
 
 def _joint_terms(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, z: Array, jacobian: bool):
     """Residuals of every camera with the preintegration corrected by z; with ``jacobian`` also J_x, J_z."""
-    parts = []
-    for o in obs:
-        sens = _mode_sensitivities(modes, o)
-        corrections = _corrections(sens, z) if z.any() else None  # (z = 0 at the start: nothing to correct)
-        parts.append(_evaluate(o, xi, eta, rot, jacobian, corrections, sens if jacobian else None))
-    res = np.concatenate([p[0] for p in parts])
-    if not jacobian:
-        return res, None, None
-    return res, np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])
+    f = _fused(obs)
+    sens = _fused_sensitivities(f, modes)
+    # (z = 0 at the start: nothing to correct)
+    return _evaluate_fused(f, xi, eta, rot, jacobian, z if z.any() else None, sens)
 
 
 def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6
