@@ -1058,8 +1058,11 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     ``S = H_xx - H_xz D^-1 H_zx`` for dx, then back-substitutes dz = -D^-1 (g_z + H_zx dx): the same step as
     the dense (9 + 2 nz) system (:func:`refine_with_imu_dense`), without forming or inverting it. The z block
     must be current: on windows where the IMU errors absorb most of the information (detected data) S is a
-    small difference of large terms, and a stale D makes it indefinite. Returns (xi, eta, R, z, cost,
-    information at the last evaluated point: the estimate, or the start of a last step below CONVERGED_STEP).
+    small difference of large terms, and a stale D makes it indefinite. The iteration ends on an accepted
+    step below POLISHED_STEP (1e-2 sigma; such a step is evaluated for its residuals only, any other one with
+    its Jacobians in the same pass). Returns (xi, eta, R, z, cost, information at the last point whose
+    Jacobians were evaluated: the estimate, or the start of that last small step, with the residuals at the
+    estimate).
     """
     nz2 = 2 * modes.nz
     z = np.zeros(nz2)
