@@ -14,10 +14,23 @@ measured unit bearing ``b`` is ``E^T (r / |r|) / sigma`` with ``E`` an orthonorm
 normal to ``b``: the bearing-angle error (two components) in units of sigma. Levenberg-Marquardt with
 analytic Jacobians, vectorized over observations.
 
+Evaluation (:func:`_evaluate`): every ray is computed in its own frame ``F = [E, b]``, with ``F^T C^T``,
+``F^T c`` and the rotated tag offsets precomputed once per window, so a residual is one batched 3x3
+product and its first two components over the norm; :func:`_residuals` / :func:`_imu_terms` are the
+direct formulas, kept as the reference (tests, coop_crb).
+
 Covariance: ``(J^T J)^-1`` of the whitened problem at the optimum (the Gauss-Newton / Fisher
 information), propagated to the reported state by the linearization of ``coop_state_at_reference``.
-Order ``(P, V, dR)`` with ``R_hat = exp([dR]x) R`` (rotation error vector in B1). It counts the
-bearing noise only (the preintegrated IMU quantities are taken as exact).
+Order ``(P, V, dR)`` with ``R_hat = exp([dR]x) R`` (rotation error vector in B1). Without IMU noise it
+counts the bearing noise only (the preintegrated IMU quantities are taken as exact).
+
+With IMU noise (coop_imu_modes) a second stage estimates the preintegration errors ``z`` (2 x 48 mode
+coefficients with a unit prior) jointly with the state by Gauss-Newton on blocks (:func:`refine_with_imu`):
+the z block ``J_z^T J_z + I`` is solved by one Cholesky (LAPACK posv) per iteration and the state step
+comes from the 9x9 Schur complement; the covariance ``g H^-1 g^T`` is formed by the same blocks
+(:class:`JointInformation`), never as a dense inverse. The condition numbers reported are those of the
+state's information with z marginalized (that Schur complement). :func:`refine_with_imu_dense` is the
+dense reference.
 """
 
 from __future__ import annotations
@@ -25,12 +38,12 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from vifuse_cli.geometry import hat, so3_exp
-from vifuse_cli.solvers.coop_common import Array, count_status, finish, solve_translation, tangent_basis
+from vifuse_cli.solvers.coop_common import Array, count_status, cross, finish, solve_translation, tangent_basis
 from vifuse_cli.solvers.coop_imu_modes import build_modes
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
 
@@ -42,6 +55,11 @@ STEP_TOLERANCE = 1e-10  # squared step size in whitened units (sigma^2)
 # the next one would be far smaller still; the information matrix of the step's start point is returned
 # (1e-3 sigma away: the covariance it gives differs by that much, relatively)
 CONVERGED_STEP = 1e-6
+# the joint refinement over (x, z) ends on an accepted step below 1e-2 sigma (squared Mahalanobis size 1e-4), and so
+# does the bearing-only refinement that only provides its start: Gauss-Newton converges here with a small linear
+# rate (the last steps shrink ~1000x per iteration on the coop-loops windows), so the error left after such a
+# step is ~1e-5 sigma; the information returned is the step's start's (a relative change far below 1e-3)
+POLISHED_STEP = 1e-4
 SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
 # Robustness (gross outliers: wrong blob pairings, a static tag taken for the other drone)
 CAUCHY_SCALE = 3.0  # Cauchy loss scale, in units of the (estimated) noise scale
@@ -49,7 +67,8 @@ OUTLIER_CHI2 = 23.0  # chi2(2 dof) quantile 1 - 1e-5 (4.8 sigma): a ray beyond i
 CHI2_2_MEDIAN = 2.0 * np.log(2.0)  # median of chi2(2 dof): robust noise scale from the median ray residual
 MAX_NOISE_SCALE = 10.0  # a posteriori noise scale above which the window is inconsistent with its sigmas
 MAX_OUTLIER_FRACTION = 0.5  # more outliers than this: no consensus, inconsistent
-GRADUATED_ITERATIONS = 8  # LM iterations per intermediate Cauchy scale
+GRADUATED_ITERATIONS = 8  # LM iterations per intermediate Cauchy scale (at most)
+ROUGH_DECREASE = 1e-3  # an intermediate Cauchy scale ends when an iteration lowers its cost by less than this fraction
 MAX_CONDITION = 1e10  # condition number of the Jacobi-equilibrated information matrix
 
 
@@ -70,6 +89,14 @@ class _Obs:
     tags: Array  # (K,3) in the observed body
     slots: int  # rays per image (K) when per-tag, else 1
     tag_index: Array  # (n,) assigned tag (per-tag mode), or -1 = midpoint
+    # precomputed once per window (see _precompute): the fast residual path works in the ray frame
+    # F = [E, b] of each measured bearing, so one (n, 3, 3) product per evaluation remains
+    frame_t: Array | None = None  # (n,3,3) F^T C^T: N-frame vector -> ray-frame coordinates (C of the observer)
+    centre_f: Array | None = None  # (n,3) F^T c, the camera centre in ray-frame coordinates
+    tag_rot: Array | None = None  # (n,K,3) C_other s_k: every tag offset rotated into the observed agent's N frame
+    image: Array | None = None  # (n,) image index of each ray (rays of one image share a time stamp)
+    slot: Array | None = None  # (n,) position of the ray within its image
+    assigned_at: bytes | None = None  # the unknowns (bytes) the tag assignment was last resolved at
 
 
 def _tangent_basis(b: Array) -> Array:
@@ -97,12 +124,25 @@ def _stack(obs: CameraObservations, camera: int, use_tags: bool) -> _Obs | None:
     if per_tag:
         b = rays[img, slot]
         b = b / np.linalg.norm(b, axis=1, keepdims=True)
-        return _Obs(camera, imu.times[img], imu.rot_1[img], imu.rot_2[img], imu.beta_1[img], imu.beta_2[img], b,
-                    _tangent_basis(b), sigma[img], centre, tags, k, np.zeros(len(img), dtype=np.int64))
+        return _precompute(_Obs(camera, imu.times[img], imu.rot_1[img], imu.rot_2[img], imu.beta_1[img],
+                                imu.beta_2[img], b, _tangent_basis(b), sigma[img], centre, tags, k,
+                                np.zeros(len(img), dtype=np.int64)))
     mid = tags.mean(axis=0, keepdims=True) if len(tags) else np.zeros((1, 3))
     b = np.asarray(obs.bearings, float)
-    return _Obs(camera, imu.times, imu.rot_1, imu.rot_2, imu.beta_1, imu.beta_2, b, _tangent_basis(b), sigma,
-                centre, mid, 1, np.zeros(n, dtype=np.int64))
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)  # unit by contract; the ray frame needs it exactly
+    return _precompute(_Obs(camera, imu.times, imu.rot_1, imu.rot_2, imu.beta_1, imu.beta_2, b, _tangent_basis(b),
+                            sigma, centre, mid, 1, np.zeros(n, dtype=np.int64)))
+
+
+def _precompute(o: _Obs) -> _Obs:
+    """Fill the per-window constants of the fast residual path (frame, rotated offsets, image groups)."""
+    frame = np.concatenate([o.basis, o.bearing[:, :, None]], axis=2)  # (n,3,3) columns e1, e2, b
+    own, other = (o.c1, o.c2) if o.camera == 1 else (o.c2, o.c1)
+    o.frame_t = np.ascontiguousarray(np.swapaxes(own @ frame, 1, 2))  # (C F)^T = F^T C^T
+    o.centre_f = np.einsum("nia,i->na", frame, o.centre)
+    o.tag_rot = np.einsum("nij,kj->nki", other, o.tags)
+    o.image, o.slot = _image_groups(o)
+    return o
 
 
 def _image_groups(o: _Obs) -> tuple[Array, Array]:
@@ -116,16 +156,19 @@ def _image_groups(o: _Obs) -> tuple[Array, Array]:
     return img, slot
 
 
-def _rays_all_tags(o: _Obs, xi: Array, eta: Array, rot: Array) -> Array:
-    """Predicted unit rays for every observation and every tag: (n, K, 3)."""
-    if o.camera == 1:
-        g = o.beta2[:, None, :] + np.einsum("nij,kj->nki", o.c2, o.tags)
-        m = xi + (o.times[:, None] * eta)[:, None, :] + g @ rot.T - o.beta1[:, None, :]
-        r = np.einsum("nji,nkj->nki", o.c1, m) - o.centre
+def _rotate(theta: Array, v: Array) -> Array:
+    """``exp([theta]x) v`` (Rodrigues on vectors, no matrices); ``theta`` broadcasts against ``v`` (..., 3)."""
+    t2 = theta[..., 0:1] ** 2 + theta[..., 1:2] ** 2 + theta[..., 2:3] ** 2
+    if float(np.max(t2, initial=0.0)) < 1e-4:  # |theta| < 0.01 rad (IMU-error corrections): series, exact to rounding
+        a = 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0))
+        b = 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0))
     else:
-        q = o.beta1[:, None, :] + np.einsum("nij,kj->nki", o.c1, o.tags) - xi - (o.times[:, None] * eta)[:, None, :]
-        r = np.einsum("nji,nkj->nki", o.c2, q @ rot - o.beta2[:, None, :]) - o.centre
-    return r / np.linalg.norm(r, axis=2, keepdims=True)
+        small = t2 < 1e-8
+        ang = np.sqrt(np.where(small, 1.0, t2))
+        a = np.where(small, 1.0 - t2 / 6.0, np.sin(ang) / ang)
+        b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ang)) / (ang * ang))
+    tv = cross(theta, v)
+    return v + a * tv + b * cross(theta, tv)
 
 
 def _assign(o: _Obs, xi: Array, eta: Array, rot: Array) -> None:
@@ -134,19 +177,207 @@ def _assign(o: _Obs, xi: Array, eta: Array, rot: Array) -> None:
     if k == 1:
         o.tag_index[:] = 0
         return
-    u = _rays_all_tags(o, xi, eta, rot)  # (n, K, 3)
-    cost = 1.0 - np.einsum("ni,nki->nk", o.bearing, u)  # (n rays, K tags)
-    img, slot = _image_groups(o)
-    n_img = int(img.max()) + 1
+    key = np.asarray(xi, float).tobytes() + np.asarray(eta, float).tobytes() + np.asarray(rot, float).tobytes()
+    if o.assigned_at == key:  # resolved at these unknowns already (a deterministic function of them)
+        return
+    o.assigned_at = key
+    # predicted rays to every tag in ray-frame coordinates: cos(angle to the measurement) = r_3 / |r|
+    if o.camera == 1:
+        m = (xi + o.times[:, None] * eta)[:, None, :] + (o.beta2[:, None, :] + o.tag_rot) @ rot.T - o.beta1[:, None, :]
+        r = np.einsum("nij,nkj->nki", o.frame_t, m) - o.centre_f[:, None, :]
+    else:
+        q = o.beta1[:, None, :] + o.tag_rot - (xi + o.times[:, None] * eta)[:, None, :]
+        r = np.einsum("nij,nkj->nki", o.frame_t, q @ rot - o.beta2[:, None, :]) - o.centre_f[:, None, :]
+    cost = 1.0 - r[:, :, 2] / np.sqrt(np.einsum("nki,nki->nk", r, r))  # (n rays, K tags)
+    n_img = int(o.image.max()) + 1
     grid = np.zeros((n_img, k, k))  # image, slot, tag (missing slots cost 0)
-    grid[img, slot] = cost
+    grid[o.image, o.slot] = cost
     if k <= 4:
-        perms = np.array(list(itertools.permutations(range(k))))  # (P, K)
+        perms = _PERMUTATIONS.get(k)
+        if perms is None:
+            perms = _PERMUTATIONS[k] = np.array(list(itertools.permutations(range(k))))  # (P, K)
         total = grid[:, np.arange(k)[None, :], perms].sum(axis=2)  # (n_img, P)
         best = perms[np.argmin(total, axis=1)]  # (n_img, K)
     else:  # greedy fallback for many tags
         best = np.argmin(grid, axis=2)
-    o.tag_index[:] = best[img, slot]
+    o.tag_index[:] = best[o.image, o.slot]
+
+
+_PERMUTATIONS: dict[int, Array] = {}
+
+
+#: IMU-mode corrections of one camera's rays: (theta_1, dbeta_1, theta_2, dbeta_2), each (n, 3), agents 1 and 2
+Corrections = tuple[Array, Array, Array, Array]
+
+
+def _evaluate(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool = False,
+              corrections: Corrections | None = None, sensitivities: tuple[Array, Array] | None = None
+              ) -> tuple[Array, Array | None, Array | None]:
+    """Whitened residuals (2n,), their Jacobian over (xi, eta, dphi) (2n, 9) and, with ``sensitivities``,
+    over the IMU modes z (2n, 2 nz): the fast path of :func:`_residuals` / :func:`_imu_terms`.
+
+    Works in each ray's frame ``F = [E, b]``: ``r' = F^T r``, residual ``r'_{1,2} / |r'| / sigma``.
+    ``corrections`` applies the preintegration errors (C_i <- exp([theta_i]x) C_i, beta_i <- beta_i + dbeta_i)
+    exactly; ``sensitivities`` = (S_1, S_2), (n, 6, nz) each: d(theta_i, beta_i)/dz_i at the rays' times.
+    """
+    t = o.times[:, None]
+    cs = o.tag_rot[np.arange(len(o.times)), o.tag_index]  # C_other s of the assigned tag
+    beta1, beta2 = o.beta1, o.beta2
+    if corrections is not None:
+        th1, db1, th2, db2 = corrections
+        cs = _rotate(th2 if o.camera == 1 else th1, cs)
+        beta1, beta2 = beta1 + db1, beta2 + db2
+        th_own = th1 if o.camera == 1 else th2
+    if o.camera == 1:
+        rg = (beta2 + cs) @ rot.T
+        v = xi + t * eta + rg - beta1  # m: tag relative to camera-1 IMU, in N1
+    else:
+        q = beta1 + cs - xi - t * eta
+        v = q @ rot - beta2  # w = R^T q - beta_2, in N2
+    # A' = F^T C'^T = A exp(-theta): its rows are exp(theta) (rows of A); for residuals alone exp(-theta) v is cheaper
+    frame = o.frame_t
+    if corrections is not None and jacobian:
+        frame = _rotate(th_own[:, None, :], frame)
+        r = np.einsum("nij,nj->ni", frame, v) - o.centre_f
+    elif corrections is not None:
+        r = np.einsum("nij,nj->ni", frame, _rotate(-th_own, v)) - o.centre_f
+    else:
+        r = np.einsum("nij,nj->ni", frame, v) - o.centre_f
+    norm = np.sqrt(np.einsum("ni,ni->n", r, r))
+    u = r / norm[:, None]
+    res = (u[:, :2] / o.sigma[:, None]).ravel()
+    if not jacobian:
+        return res, None, None
+    # d res / d v (N-frame coordinates): rows (e_a - u_a u)^T A' / (|r| sigma)
+    ua = np.einsum("ni,nij->nj", u, frame)
+    ln = (frame[:, :2, :] - u[:, :2, None] * ua[:, None, :]) / (norm * o.sigma)[:, None, None]  # (n,2,3)
+    n = len(o.times)
+    tt = o.times[:, None, None]
+    if o.camera == 1:
+        jx = np.concatenate([ln, tt * ln, -cross(ln, rg[:, None, :])], axis=2)
+    else:
+        lrt = (ln.reshape(-1, 3) @ rot.T).reshape(n, 2, 3)  # L R^T
+        jx = np.concatenate([-lrt, -tt * lrt, cross(lrt, q[:, None, :])], axis=2)
+    jx = jx.reshape(-1, 9)
+    if sensitivities is None:
+        return res, jx, None
+    # d r / d(theta_i, beta_i) of both agents (N-frame rows), then times the mode sensitivities
+    if o.camera == 1:
+        lr = (ln.reshape(-1, 3) @ rot).reshape(n, 2, 3)  # L R
+        coef1 = np.concatenate([cross(ln, v[:, None, :]), -ln], axis=2)
+        coef2 = np.concatenate([-cross(lr, cs[:, None, :]), lr], axis=2)
+    else:
+        coef2 = np.concatenate([cross(ln, v[:, None, :]), -ln], axis=2)
+        coef1 = np.concatenate([-cross(lrt, cs[:, None, :]), lrt], axis=2)
+    s1, s2 = sensitivities
+    jz = np.concatenate([coef1 @ s1, coef2 @ s2], axis=2).reshape(2 * n, -1)
+    return res, jx, jz
+
+
+@dataclass
+class _Fused:
+    """The rays of every camera of a window in one set of arrays (camera-1 rays first), so one evaluation
+    covers both cameras (:func:`_evaluate_fused`); the per-camera :class:`_Obs` keep the tag assignment."""
+
+    parts: list[_Obs]
+    times: Array
+    sigma: Array
+    frame_t: Array
+    centre_f: Array
+    beta1: Array
+    beta2: Array
+    cam2: Array  # (n,1) bool: ray of camera 2 (observer B2)
+    cam2f: Array  # (n,1) float
+    cam1f: Array  # (n,1) float
+    sens: dict = field(default_factory=dict)  # id(modes) -> (modes, S_1, S_2) at every ray
+
+
+def _fused(obs: list[_Obs]) -> _Fused:
+    """The fused view of ``obs`` (cached for the list object)."""
+    memo = _FUSED_MEMO
+    if memo is not None and memo[0] is obs:
+        return memo[1]
+    cam2 = np.concatenate([np.full(len(o.times), o.camera == 2) for o in obs])[:, None]
+    f = _Fused(obs, *(np.concatenate([getattr(o, k) for o in obs]) for k in
+                      ("times", "sigma", "frame_t", "centre_f", "beta1", "beta2")),
+               cam2, cam2.astype(float), 1.0 - cam2.astype(float))
+    _set_fused(obs, f)
+    return f
+
+
+_FUSED_MEMO: tuple[list, _Fused] | None = None
+
+
+def _set_fused(obs: list[_Obs], f: _Fused) -> None:
+    global _FUSED_MEMO
+    _FUSED_MEMO = (obs, f)
+
+
+def _fused_sensitivities(f: _Fused, modes) -> tuple[Array, Array]:
+    hit = f.sens.get(id(modes))
+    if hit is not None and hit[0] is modes:
+        return hit[1], hit[2]
+    parts = [_mode_sensitivities(modes, o) for o in f.parts]
+    s1, s2 = np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts])
+    f.sens[id(modes)] = (modes, s1, s2)
+    return s1, s2
+
+
+def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool = False, z: Array | None = None,
+                    sensitivities: tuple[Array, Array] | None = None) -> tuple[Array, Array | None, Array | None]:
+    """:func:`_evaluate` of every camera at once (the rows of each camera in turn): the same formulas with
+    per-ray selections between the camera-1 form (observer B1) and the camera-2 form (observer B2).
+
+    ``z`` applies the IMU-mode corrections (``sensitivities`` = fused (S_1, S_2) required then); with
+    ``jacobian`` and ``sensitivities`` the z Jacobian is returned too."""
+    n = len(f.times)
+    t = f.times[:, None]
+    m2 = f.cam2
+    cs = np.concatenate([o.tag_rot[np.arange(len(o.times)), o.tag_index] for o in f.parts])
+    beta1, beta2 = f.beta1, f.beta2
+    th_own = None
+    if z is not None:
+        s1, s2 = sensitivities
+        nz = s1.shape[2]
+        e1 = (s1.reshape(-1, nz) @ z[:nz]).reshape(n, 6)
+        e2 = (s2.reshape(-1, nz) @ z[nz:]).reshape(n, 6)
+        th_own = np.where(m2, e2[:, :3], e1[:, :3])
+        cs = _rotate(np.where(m2, e1[:, :3], e2[:, :3]), cs)
+        beta1, beta2 = beta1 + e1[:, 3:], beta2 + e2[:, 3:]
+    p = xi + t * eta
+    y = np.where(m2, beta1, beta2) + cs - f.cam2f * p  # camera 1: g = beta_2 + C_2 s; camera 2: q = h - p
+    ry = np.where(m2, y @ rot, y @ rot.T)  # R g (camera 1), R^T q (camera 2)
+    v = ry + f.cam1f * p - np.where(m2, beta2, beta1)
+    frame = f.frame_t
+    if th_own is not None and jacobian:
+        frame = _rotate(th_own[:, None, :], frame)
+        r = np.einsum("nij,nj->ni", frame, v) - f.centre_f
+    elif th_own is not None:
+        r = np.einsum("nij,nj->ni", frame, _rotate(-th_own, v)) - f.centre_f
+    else:
+        r = np.einsum("nij,nj->ni", frame, v) - f.centre_f
+    norm = np.sqrt(np.einsum("ni,ni->n", r, r))
+    u = r / norm[:, None]
+    res = (u[:, :2] / f.sigma[:, None]).ravel()
+    if not jacobian:
+        return res, None, None
+    ua = np.einsum("ni,nij->nj", u, frame)
+    ln = (frame[:, :2, :] - u[:, :2, None] * ua[:, None, :]) / (norm * f.sigma)[:, None, None]
+    flat = ln.reshape(-1, 3)
+    lrt = (flat @ rot.T).reshape(n, 2, 3)  # L R^T
+    lr = (flat @ rot).reshape(n, 2, 3)  # L R
+    m2r = m2[:, :, None]
+    k_x = np.where(m2r, -lrt, ln)  # d r / d xi
+    jx = np.concatenate([k_x, f.times[:, None, None] * k_x, cross(k_x, -np.where(m2, y, ry)[:, None, :])], axis=2)
+    jx = jx.reshape(-1, 9)
+    if sensitivities is None:
+        return res, jx, None
+    lo = np.where(m2r, lrt, lr)
+    own = np.concatenate([cross(ln, v[:, None, :]), -ln], axis=2)  # the observer's (theta, beta)
+    other = np.concatenate([-cross(lo, cs[:, None, :]), lo], axis=2)  # the observed agent's
+    s1, s2 = sensitivities
+    jz = np.concatenate([np.where(m2r, other, own) @ s1, np.where(m2r, own, other) @ s2], axis=2).reshape(2 * n, -1)
+    return res, jx, jz
 
 
 def _residuals(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool) -> tuple[Array, Array | None]:
@@ -187,8 +418,30 @@ def _stack_window(window: CoopWindow, use_tags: bool) -> list[_Obs]:
 
 
 def _ray_sq(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> Array:
-    """Squared whitened residual of every ray (n,): chi2 with 2 degrees of freedom under the noise model."""
-    return np.concatenate([np.sum(_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) ** 2, axis=1) for o in obs])
+    """Squared whitened residual of every ray (n,): chi2 with 2 degrees of freedom under the noise model.
+
+    The last result is remembered (solve_ml asks for the residuals of the same estimate several times:
+    after the refinement that ended there, for the outlier split, after re-resolving the tags)."""
+    key = _memo_key(obs, xi, eta, rot)
+    memo = _RAY_SQ_MEMO  # one read of the global: a tuple replaced whole, so threads never see a mixture
+    if memo is not None and memo[0] is obs and memo[1] == key:
+        return memo[2]
+    e2 = np.sum(_evaluate_fused(_fused(obs), xi, eta, rot)[0].reshape(-1, 2) ** 2, axis=1)
+    _remember(obs, key, e2)
+    return e2
+
+
+_RAY_SQ_MEMO: tuple[list, bytes, Array] | None = None  # (obs list, key, e2) of the last evaluation
+
+
+def _memo_key(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> bytes:
+    return b"".join([np.asarray(xi, float).tobytes(), np.asarray(eta, float).tobytes(), np.asarray(rot, float).tobytes()]
+                    + [o.tag_index.tobytes() for o in obs])
+
+
+def _remember(obs: list[_Obs], key: bytes, e2: Array) -> None:
+    global _RAY_SQ_MEMO
+    _RAY_SQ_MEMO = (obs, key, e2)
 
 
 def _rho(e2: Array, cauchy: float | None) -> Array:
@@ -210,14 +463,19 @@ def noise_scale_median(e2: Array) -> float:
 
 def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy: float | None) -> tuple[Array, Array]:
     """Residuals and Jacobian, each ray scaled by sqrt of its IRLS weight ``1 / (1 + e2 / c^2)`` (Cauchy)."""
-    parts = [_residuals(o, xi, eta, rot, True) for o in obs]
-    res = np.concatenate([p[0] for p in parts])
-    jac = np.concatenate([p[1] for p in parts])
+    return _system(obs, xi, eta, rot, cauchy)[1:]
+
+
+def _system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy: float | None) -> tuple[float, Array, Array]:
+    """(cost as :func:`_cost` without re-assignment, weighted residuals, weighted Jacobian) in one pass."""
+    res, jac, _ = _evaluate_fused(_fused(obs), xi, eta, rot, True)
+    e2 = np.sum(res.reshape(-1, 2) ** 2, axis=1)
+    _remember(obs, _memo_key(obs, xi, eta, rot), e2)
+    cost = float(np.sum(_rho(e2, cauchy)))
     if cauchy is not None:
-        e2 = np.sum(res.reshape(-1, 2) ** 2, axis=1)
         w = np.repeat(1.0 / np.sqrt(1.0 + e2 / cauchy**2), 2)
         res, jac = res * w, jac * w[:, None]
-    return res, jac
+    return cost, res, jac
 
 
 #: a Gauss-Newton step whose predicted cost decrease is below this fraction of (1 + cost) is not tried:
@@ -232,18 +490,27 @@ def _negligible(step: Array, grad: Array, hess: Array, cost: float) -> bool:
 
 
 def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: int = MAX_ITERATIONS,
-           cauchy: float | None = None) -> tuple[Array, Array, Array, float, Array, int]:
+           cauchy: float | None = None, rough: float = 0.0, converged_step: float = CONVERGED_STEP,
+           known_minima: list[tuple[Array, Array, Array, Array]] | None = None
+           ) -> tuple[Array, Array, Array, float, Array, int]:
     """Levenberg-Marquardt on the whitened bearing residuals; returns (xi, eta, R, cost, J^T W J, iterations).
 
     With ``cauchy`` = c the loss of a ray with squared whitened residual e2 is ``c^2 log(1 + e2 / c^2)``
-    (iteratively reweighted: weight ``1 / (1 + e2 / c^2)``), so gross outliers barely pull.
+    (iteratively reweighted: weight ``1 / (1 + e2 / c^2)``), so gross outliers barely pull. ``rough`` > 0
+    ends the iteration at the first accepted step that lowers the cost by less than that fraction (a rough
+    optimum, for the intermediate scales of :func:`robust_refine`). An accepted step of squared Mahalanobis
+    size below ``converged_step`` ends it (CONVERGED_STEP; POLISHED_STEP when the joint stage polishes the result).
+    An iterate within SAME_MINIMUM of one of ``known_minima`` (least-squares minima with their information)
+    ends it too: it is in that minimum's basin, where the iteration would end.
     """
     cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
     damping = 1e-4
     hess = np.eye(9)
     it = 0
+    system = None  # (weighted residuals, Jacobian) at the current estimate when already evaluated
     for it in range(1, max_iterations + 1):
-        res, jac = _weighted_system(obs, xi, eta, rot, cauchy)
+        res, jac = system if system is not None else _weighted_system(obs, xi, eta, rot, cauchy)
+        system = None
         hess = jac.T @ jac
         grad = jac.T @ res
         diag = np.maximum(np.diag(hess), 1e-12)
@@ -260,20 +527,33 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
                 break
             xi_n, eta_n = xi + step[:3], eta + step[3:6]
             rot_n = so3_exp(step[6:]) @ rot
-            cost_n = _cost(obs, xi_n, eta_n, rot_n, assign=False, cauchy=cauchy)
+            # a step that will not end the iteration: its Jacobian is evaluated with its cost (one pass)
+            if float(step @ hess @ step) >= converged_step and it < max_iterations:
+                cost_n, *sys_n = _system(obs, xi_n, eta_n, rot_n, cauchy)
+            else:
+                cost_n, sys_n = _cost(obs, xi_n, eta_n, rot_n, assign=False, cauchy=cauchy), None
             if cost_n <= cost:
                 improved = True
                 break
             damping *= 4
         if converged or not improved:
             return xi, eta, rot, cost, hess, it  # hess is J^T W J at the current estimate
+        slow = cost - cost_n <= rough * cost
         xi, eta, rot, cost = xi_n, eta_n, rot_n, cost_n
+        system = tuple(sys_n) if sys_n else None
         damping = max(damping / 3, 1e-9)
+        if slow and rough > 0:
+            return xi, eta, rot, cost, hess, it
+        if known_minima and any(_same_minimum((xi, eta, rot), b) for b in known_minima):
+            return xi, eta, rot, cost, hess, it
         # Mahalanobis size of the step (whitened units): below 1e-3 sigma the estimate has converged
-        if float(step @ hess @ step) < CONVERGED_STEP and it % 3 != 0:
+        if float(step @ hess @ step) < converged_step and it % 3 != 0:
             return xi, eta, rot, cost, hess, it
         if it % 3 == 0:  # re-resolve tag assignment as the estimate moves
+            before = [o.tag_index.copy() for o in obs]
             cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
+            if not all(np.array_equal(b, o.tag_index) for b, o in zip(before, obs, strict=True)):
+                system = None  # another assignment: the Jacobian is re-evaluated
     _, jac = _weighted_system(obs, xi, eta, rot, cauchy)
     return xi, eta, rot, cost, jac.T @ jac, it
 
@@ -288,14 +568,17 @@ def robust_refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[A
     c = CAUCHY_SCALE * max(1.0, scale)
     total = 0
     for _ in range(8):  # the intermediate scales need only a rough optimum
-        xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, max_iterations=GRADUATED_ITERATIONS, cauchy=c)
+        xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, max_iterations=GRADUATED_ITERATIONS, cauchy=c,
+                                           rough=ROUGH_DECREASE)
         total += iters
         scale = noise_scale_median(_ray_sq(obs, xi, eta, rot))
         target = CAUCHY_SCALE * max(1.0, scale)
         if c <= 1.01 * target:
             break
         c = max(target, c / 4.0)
-    xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, cauchy=c)
+    # the robust optimum only classifies the rays (outliers far beyond OUTLIER_CHI2) and starts the plain
+    # least squares on the inliers, which converges fully: 1e-2 sigma (POLISHED_STEP) is enough here
+    xi, eta, rot, _, _, iters = refine(obs, xi, eta, rot, cauchy=c, converged_step=POLISHED_STEP)
     scale = noise_scale_median(_ray_sq(obs, xi, eta, rot))
     return xi, eta, rot, scale, total + iters
 
@@ -303,7 +586,8 @@ def robust_refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[A
 def _subset(o: _Obs, keep: Array) -> _Obs:
     return replace(o, times=o.times[keep], c1=o.c1[keep], c2=o.c2[keep], beta1=o.beta1[keep],
                    beta2=o.beta2[keep], bearing=o.bearing[keep], basis=o.basis[keep], sigma=o.sigma[keep],
-                   tag_index=o.tag_index[keep].copy())
+                   tag_index=o.tag_index[keep].copy(), frame_t=o.frame_t[keep], centre_f=o.centre_f[keep],
+                   tag_rot=o.tag_rot[keep], image=o.image[keep], slot=o.slot[keep], assigned_at=None)
 
 
 def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[list[_Obs], Array, float]:
@@ -326,9 +610,25 @@ def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[
         n = len(o.times)
         keep = ~outlier[at:at + n]
         at += n
-        if np.any(keep):
+        if np.all(keep):
+            out.append(o)  # nothing rejected: the same rays (and their cached mode sensitivities)
+        elif np.any(keep):
             out.append(_subset(o, keep))
     return out, outlier, s2_post
+
+
+#: squared Mahalanobis distance (whitened units, least-squares information) below which an estimate is in the
+#: basin of a least-squares minimum already found (1 sigma: within it the quadratic model holds, the iteration
+#: ends at that minimum; converged minima of one basin differ by ~1e-2 sigma, distinct basins by many sigma)
+SAME_MINIMUM = 1.0
+
+
+def _same_minimum(a: tuple[Array, Array, Array], b: tuple[Array, Array, Array, Array]) -> bool:
+    """True when the unknowns ``a`` are within SAME_MINIMUM (Mahalanobis, b's information) of the minimum ``b``."""
+    from vifuse_cli.geometry import so3_log
+
+    d = np.concatenate([a[0] - b[0], a[1] - b[1], so3_log(a[2] @ b[2].T)])
+    return float(d @ b[3] @ d) < SAME_MINIMUM
 
 
 def start_unknowns(window: CoopWindow, sol: Solution) -> tuple[Array, Array, Array] | None:
@@ -453,10 +753,20 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         return Solution(status=status, extra={"method": "ml"})
     obs = _stack_window(window, use_tags)
     n_res = 2 * sum(len(o.times) for o in obs)
+    scores: dict[int, float] = {}  # least-median-of-squares score of each start evaluated so far (by id)
+
+    def score(unk: tuple[Array, Array, Array]) -> Array:
+        for o in obs:
+            _assign(o, *unk)
+        return _ray_sq(obs, *unk)
+
     def close_enough(sol: Solution) -> bool:
         unk = start_unknowns(window, sol)
-        return (unk is not None and all(np.all(np.isfinite(x)) for x in unk)
-                and np.sqrt(_cost(obs, *unk, assign=True) / max(n_res, 1)) < GOOD_START_RMS)
+        if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
+            return False
+        e2 = score(unk)
+        scores[id(sol)] = noise_scale_median(e2)
+        return bool(np.sqrt(np.sum(e2) / max(n_res, 1)) < GOOD_START_RMS)
 
     # the closed forms given (already computed for other methods) first; then the missing ones lazily,
     # cheapest first, until one start is close enough
@@ -474,32 +784,42 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 break
     if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
         initial = {**initial, **yaw_sweep_starts(window)}
+    modes = build_modes(window) if imu_noise else None
+    # with the joint stage to polish it, the bearing-only least squares needs only POLISHED_STEP convergence
+    ls_step = POLISHED_STEP if modes is not None else CONVERGED_STEP
     starts = []
     for name, sol in initial.items():
         unk = start_unknowns(window, sol)
         if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
             continue
-        _cost(obs, *unk, assign=True)
-        starts.append((noise_scale_median(_ray_sq(obs, *unk)), name, unk))  # least median of squares
+        lms = scores[id(sol)] if id(sol) in scores else noise_scale_median(score(unk))
+        starts.append((lms, name, unk))  # least median of squares
     if not starts:
         return Solution(status="solver_failed: no closed-form start", extra={"method": "ml"})
     starts.sort(key=lambda s: s[0])
     results = []
     queue = [(name, unk) for _, name, unk in starts]
     flipped = False
+    basins: list[tuple[Array, Array, Array, Array]] = []  # least-squares minima reached so far (with J^T J)
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
-        # plain least squares first: when no ray is beyond the outlier threshold it is the answer
-        xi_l, eta_l, rot_l, _, _, iters = refine(obs, xi.copy(), eta.copy(), rot.copy())
-        e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
-        scale = noise_scale_median(e2)
-        if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
-            results.append((scale, name, xi_l, eta_l, rot_l, iters))
-            break
-        xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
-        results.append((scale, name, xi, eta, rot, iters + more))
-        if scale < CONSISTENT_RMS:  # median residual consistent with the noise
-            break
+        # plain least squares first: when no ray is beyond the outlier threshold it is the answer. A start whose
+        # least squares reaches the basin of a minimum already explored (within SAME_MINIMUM of it: refine stops
+        # there) would only find that minimum again, not consistent and with the same robust optimum (the costly
+        # part on detected data): it is skipped
+        xi_l, eta_l, rot_l, _, hess_l, iters = refine(obs, xi.copy(), eta.copy(), rot.copy(), converged_step=ls_step,
+                                                      known_minima=basins)
+        if not any(_same_minimum((xi_l, eta_l, rot_l), b) for b in basins):
+            e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
+            scale = noise_scale_median(e2)
+            if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
+                results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
+                break
+            basins.append((xi_l, eta_l, rot_l, hess_l))
+            xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
+            results.append((scale, name, xi, eta, rot, iters + more, None))
+            if scale < CONSISTENT_RMS:  # median residual consistent with the noise
+                break
         if not queue and not flipped and len(window.sync_pairs) < 2:
             # one-camera windows have a mirror basin near a half turn about gravity: try the flip
             flipped = True
@@ -512,56 +832,58 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 xi_f, eta_f, _ = solve_translation(window, rot_f, reweight=1, angular=True)
                 queue.append((f"{best[1]} flipped {axis_name}", (xi_f, eta_f, rot_f)))
     results.sort(key=lambda r: r[0])
-    _, name, xi, eta, rot, iters = results[0]
+    _, name, xi, eta, rot, iters, hess = results[0]
     _cost(obs, xi, eta, rot, assign=True)
     n_all = sum(len(o.times) for o in obs)
     inliers, outlier, _ = _split_inliers(obs, xi, eta, rot)
     n_out = int(np.sum(outlier))
     if n_out and inliers:  # plain maximum likelihood on the inliers (the Cauchy weights bias nothing then)
         obs = inliers
-    xi, eta, rot, _, hess, more = refine(obs, xi, eta, rot)  # (converged already on clean windows)
-    iters += more
-    _cost(obs, xi, eta, rot, assign=True)
-    modes = build_modes(window) if imu_noise else None
+    if n_out or hess is None:  # (a least-squares result on all rays is converged already)
+        xi, eta, rot, _, hess, more = refine(obs, xi, eta, rot, converged_step=ls_step)
+        iters += more
+        _cost(obs, xi, eta, rot, assign=True)
     reference = window.reference
     g_z = None
+    joint = None
     if modes is not None:  # second stage: the preintegration errors as unknowns with their prior
-        xi, eta, rot, z, _, hess_joint = refine_with_imu(obs, modes, xi, eta, rot)
+        xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot)
         reference, sens = corrected_reference(window, modes, z)
         g_z = reference_z_jacobian(reference, sens, xi, eta, rot)
-        hess = hess_joint
         win_ref = replace(window, reference=reference)
+        # residuals with the corrected preintegration the estimate was made with
+        whitened = joint.residuals.reshape(-1, 2)
     else:
         win_ref = window
+        whitened = np.concatenate([_evaluate(o, xi, eta, rot)[0] for o in obs]).reshape(-1, 2)
     sigmas = np.concatenate([o.sigma for o in obs])
-    if modes is not None:  # residuals with the corrected preintegration the estimate was made with
-        unweighted = np.concatenate([_imu_terms(o, modes, xi, eta, rot, z, False)[0].reshape(-1, 2)
-                                     * o.sigma[:, None] for o in obs])
-    else:
-        unweighted = np.concatenate([_residuals(o, xi, eta, rot, False)[0].reshape(-1, 2) * o.sigma[:, None]
-                                     for o in obs])
+    unweighted = whitened * sigmas[:, None]
     rms = float(np.sqrt(np.mean(np.sum(unweighted**2, axis=1))))
-    whitened_sq = np.sum((unweighted / sigmas[:, None]) ** 2, axis=1)
+    whitened_sq = np.sum(whitened**2, axis=1)
     dof = max(2 * len(sigmas) - 9, 1)
     variance_factor = float(np.sum(whitened_sq) / dof)  # a posteriori variance factor of the inliers
     cov = None
-    ev = np.linalg.eigvalsh(hess)
-    cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
-    d = 1.0 / np.sqrt(np.maximum(np.diag(hess), 1e-300))
-    ev_eq = np.linalg.eigvalsh(hess * d[:, None] * d[None, :])
-    cond_eq = float(ev_eq[-1] / ev_eq[0]) if ev_eq[0] > 0 else float("inf")
+    # condition numbers of the state's information (with IMU modes: z marginalized, the Schur complement)
+    try:
+        info_x = hess if joint is None else joint.state_information()
+        ev = np.linalg.eigvalsh(info_x)
+        cond = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
+        d = 1.0 / np.sqrt(np.maximum(np.diag(info_x), 1e-300))
+        ev_eq = np.linalg.eigvalsh(info_x * d[:, None] * d[None, :])
+        cond_eq = float(ev_eq[-1] / ev_eq[0]) if ev_eq[0] > 0 else float("inf")
+    except np.linalg.LinAlgError:  # non-finite information (degenerate window)
+        cond = cond_eq = float("inf")
     sig_in = np.concatenate([np.broadcast_to(np.asarray(c.sigma_rad, float), (len(c),))
                              for c in (window.cam1, window.cam2) if c is not None])
     if np.all(sig_in > 0) and np.isfinite(cond) and cond < 1e15:
-        g = reference_jacobian(win_ref, eta, rot, xi)
-        if g_z is not None:
-            g = np.concatenate([g, g_z], axis=1)
         # optimistic sigmas: the bearing information divided by the a posteriori variance factor (never
-        # below the stated noise); the IMU modes' prior (unit information, last 2 nz entries) is kept
-        prior = np.zeros(len(hess))
-        prior[9:] = 1.0
-        hess_scaled = (hess - np.diag(prior)) / max(1.0, variance_factor) + np.diag(prior)
-        cov = g @ np.linalg.inv(hess_scaled) @ g.T
+        # below the stated noise); the IMU modes' prior (unit information) is kept
+        scale = max(1.0, variance_factor)
+        g = reference_jacobian(win_ref, eta, rot, xi)
+        if joint is None:
+            cov = g @ np.linalg.solve(hess / scale, g.T)
+        else:  # g H^-1 g^T by blocks (z marginalized through the Schur complement)
+            cov = joint.covariance(g, g_z, scale)
         cov = 0.5 * (cov + cov.T)
     noise_scale = float(np.sqrt(variance_factor)) if np.all(sig_in > 0) else float("nan")
     status = None
@@ -659,8 +981,140 @@ def _imu_terms(o: _Obs, modes, xi: Array, eta: Array, rot: Array, z: Array, jaco
     return res, jx, jz
 
 
-def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6):
-    """Joint Gauss-Newton / LM over (xi_A, eta_A, dphi, z) with the prior |z|^2 (coop_imu_modes)."""
+@dataclass
+class JointInformation:
+    """Gauss-Newton information of the joint (x, z) problem in blocks (x = (xi_A, eta_A, dphi), z the modes):
+    ``H = [[hxx, hxz], [hxz^T, dzz + I]]`` (the prior |z|^2 contributes the identity)."""
+
+    hxx: Array  # (9, 9) J_x^T J_x
+    hxz: Array  # (9, 2 nz) J_x^T J_z
+    dzz: Array  # (2 nz, 2 nz) J_z^T J_z (bearing part)
+    residuals: Array | None = None  # whitened bearing residuals at the returned estimate
+
+    def state_information(self, scale: float = 1.0) -> Array:
+        """Schur complement of the z block: the information of x with z marginalized, bearing part / scale."""
+        y = _spd_solve(np.eye(len(self.dzz)) + self.dzz / scale, self.hxz.T / scale)
+        return self.hxx / scale - self.hxz @ y / scale
+
+    def covariance(self, g_x: Array, g_z: Array, scale: float = 1.0) -> Array:
+        """``g H_s^-1 g^T`` for ``g = [g_x, g_z]`` and the information with its bearing part divided by
+        ``scale`` (``H_s``), by blocks: ``g_z D^-1 g_z^T + M S^-1 M^T`` with ``M = g_x - g_z D^-1 H_zx``,
+        S the Schur complement (no dense inverse)."""
+        y = _spd_solve(np.eye(len(self.dzz)) + self.dzz / scale, np.concatenate([self.hxz.T / scale, g_z.T], axis=1))
+        schur = self.hxx / scale - self.hxz @ y[:, :9] / scale
+        m = g_x - g_z @ y[:, :9]
+        cov = g_z @ y[:, 9:] + m @ np.linalg.solve(schur, m.T)
+        return 0.5 * (cov + cov.T)
+
+    def dense(self) -> Array:
+        return np.block([[self.hxx, self.hxz], [self.hxz.T, self.dzz + np.eye(len(self.dzz))]])
+
+
+def _spd_solve(a: Array, rhs: Array) -> Array:
+    """``a^-1 rhs`` for symmetric positive definite ``a`` (one LAPACK posv call: Cholesky and both triangular
+    solves); raises LinAlgError when ``a`` is not positive definite (or not finite)."""
+    from scipy.linalg import lapack
+
+    _, x, info = lapack.dposv(a, rhs, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"posv: info {info}")
+    return x
+
+
+def _mode_sensitivities(modes, o: _Obs) -> tuple[Array, Array]:
+    """(S_1, S_2), each (n, 6, nz): d(theta_i, beta_i)/dz_i at the rays' times (cached per (modes, obs))."""
+    key = (id(modes), id(o), "sens")
+    hit = _MODES_CACHE.get(key)
+    if hit is not None and hit[0] is modes and hit[1] is o:
+        return hit[2]
+    th1, b1, th2, b2 = _modes_at(modes, o)
+    sens = (np.concatenate([th1, b1], axis=1), np.concatenate([th2, b2], axis=1))
+    _MODES_CACHE[key] = (modes, o, sens)
+    return sens
+
+
+def _corrections(sens: tuple[Array, Array], z: Array) -> Corrections:
+    """(theta_1, dbeta_1, theta_2, dbeta_2) at the rays' times for the mode coefficients z."""
+    n, _, nz = sens[0].shape
+    e1 = (sens[0].reshape(-1, nz) @ z[:nz]).reshape(n, 6)
+    e2 = (sens[1].reshape(-1, nz) @ z[nz:]).reshape(n, 6)
+    return e1[:, :3], e1[:, 3:], e2[:, :3], e2[:, 3:]
+
+
+def _joint_terms(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, z: Array, jacobian: bool):
+    """Residuals of every camera with the preintegration corrected by z; with ``jacobian`` also J_x, J_z."""
+    f = _fused(obs)
+    sens = _fused_sensitivities(f, modes)
+    # (z = 0 at the start: nothing to correct)
+    return _evaluate_fused(f, xi, eta, rot, jacobian, z if z.any() else None, sens)
+
+
+def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6
+                    ) -> tuple[Array, Array, Array, Array, float, JointInformation]:
+    """Joint Gauss-Newton over (xi_A, eta_A, dphi, z) with the prior |z|^2 (coop_imu_modes), by blocks.
+
+    Every iteration forms the z block ``D = J_z^T J_z + I`` (2 nz = 96 unknowns with the default modes),
+    factors it (Cholesky, the one O(nz^3) step) and solves the 9x9 Schur complement
+    ``S = H_xx - H_xz D^-1 H_zx`` for dx, then back-substitutes dz = -D^-1 (g_z + H_zx dx): the same step as
+    the dense (9 + 2 nz) system (:func:`refine_with_imu_dense`), without forming or inverting it. The z block
+    must be current: on windows where the IMU errors absorb most of the information (detected data) S is a
+    small difference of large terms, and a stale D makes it indefinite. The iteration ends on an accepted
+    step below POLISHED_STEP (1e-2 sigma; such a step is evaluated for its residuals only, any other one with
+    its Jacobians in the same pass). Returns (xi, eta, R, z, cost, information at the last point whose
+    Jacobians were evaluated: the estimate, or the start of that last small step, with the residuals at the
+    estimate).
+    """
+    nz2 = 2 * modes.nz
+    z = np.zeros(nz2)
+    res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
+    cost = float(res @ res)
+    damping = 0.0
+    for _ in range(iterations):
+        dzz = jz.T @ jz
+        hxx, hxz = jx.T @ jx, jx.T @ jz
+        gx, gz = jx.T @ res, jz.T @ res + z
+        try:
+            y = _spd_solve(np.eye(nz2) + dzz, np.concatenate([hxz.T, gz[:, None]], axis=1))  # D^-1 [H_zx, g_z]
+        except np.linalg.LinAlgError:  # non-finite Jacobian (degenerate window): stay where we are
+            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res)
+        schur = hxx - hxz @ y[:, :9]
+        rhs = gx - hxz @ y[:, 9]
+        diag = np.maximum(np.diag(schur), 1e-12)
+        accepted = False
+        converged = False
+        for attempt in range(6):
+            try:
+                dx = -np.linalg.solve(schur + damping * np.diag(diag), rhs)
+            except np.linalg.LinAlgError:
+                damping = max(10 * damping, 1e-6)
+                continue
+            dz = -(y[:, 9] + y[:, :9] @ dx)
+            # model decrease -g.s - s.H.s / 2 with D dz = -(g_z + H_zx dx):  s.H.s = dx.Hxx.dx + 2 dx.Hxz.dz + dz.D.dz
+            quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz - dz @ (gz + hxz.T @ dx))
+            xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], so3_exp(dx[6:9]) @ rot, z + dz
+            # a step that will not end the iteration: its Jacobians are evaluated with its residuals (one pass)
+            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP)
+            cost_n = float(res_n @ res_n + z_n @ z_n)
+            if cost_n <= cost:
+                accepted = True
+                break
+            if attempt == 0 and quad < POLISHED_STEP:  # a step below 1e-2 sigma that does not lower the cost:
+                converged = True  # the estimate is at the optimum to rounding
+                break
+            damping = max(10 * damping, 1e-6)
+        if converged or not accepted:
+            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res)
+        xi, eta, rot, z, cost = xi_n, eta_n, rot_n, z_n, cost_n
+        damping = damping / 10 if damping > 1e-9 else 0.0
+        if quad < POLISHED_STEP:  # Mahalanobis size of the step: the information at its start is returned
+            return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res_n)
+        res, jx, jz = res_n, jx_n, jz_n
+    return xi, eta, rot, z, cost, JointInformation(jx.T @ jx, jx.T @ jz, jz.T @ jz, res)
+
+
+def refine_with_imu_dense(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6):
+    """Dense reference of :func:`refine_with_imu` (the whole (9 + 2 nz) system formed and solved every
+    iteration; returns its information matrix). Kept for the tests: an independent computation."""
     nz2 = 2 * modes.nz
     z = np.zeros(nz2)
 
