@@ -268,7 +268,19 @@ def combine(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point: maps errors to exit codes and one-line messages on stderr."""
+    """Console entry point: maps errors to exit codes and one-line messages on stderr.
+
+    BLAS runs one thread per process unless the user's environment says otherwise (set here, before
+    numpy is first imported): the stages parallelize over frames and windows, and a multi-threaded BLAS
+    on the small per-window matrices spends more CPU spinning than computing (coop ml on the sample
+    data: 25 % less CPU with one thread).
+    """
+    import os
+
+    from vifuse_cli.parallel import THREAD_ENV
+
+    for key in THREAD_ENV:
+        os.environ.setdefault(key, "1")
     try:
         rv = app(args=argv, standalone_mode=False)
         # typer turns KeyboardInterrupt (and a typer.Exit raised in a command) into an exit code that,
