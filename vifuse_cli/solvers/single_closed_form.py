@@ -708,6 +708,348 @@ def solve_gravity_constrained(red: ReducedSystem, gravity: float, chi_slice: sli
     return LinearResult(cands, "ok", int(hard), cond, ratio, note)
 
 
+# --------------------------------------------------------------------------- lean core (closed form, |chi| = g)
+
+# Below this, a window's lean normal equations are not trusted (the caller takes the Cholesky / QR path): the
+# determinant of a feature's unit-diagonal 3x3 block, and the smallest eigenvalue of the reduced (V, chi) system
+# (the V block with |chi| = g) in the scaling that gives the full normal matrix a unit diagonal (a lower bound:
+# the own-diagonal eigenvalue times the smallest S_ii / A_ii). As FAST_RCOND: the normal equations then lose at
+# most ~8 of 16 digits, and what the gate leaves out is solved by the reference computation.
+LEAN_RCOND = 1e-8
+_SYM = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])  # the 3x3 entries among the 6 unique ones of mu mu^T
+N_MOMENT_COLUMNS = 10  # per bearing: [1, mu mu^T (6 unique), P r]
+# cofactors of a symmetric 3x3 from its unique entries (a00 a01 a02 a11 a12 a22): c = a[i] a[j] - a[k] a[l]
+_COF = np.array([[3, 2, 1, 0, 1, 0], [5, 4, 4, 5, 2, 3], [4, 1, 2, 2, 0, 1], [4, 5, 3, 2, 4, 1]])
+
+
+def _moment_maps() -> tuple[Array, Array]:
+    """Constant maps from the moments ``mom[p, c] = sum_j w_j t_j^p col_c(j)`` (p = 0..4, the 10 columns of
+    :data:`N_MOMENT_COLUMNS`; flattened p-major) to the normal-equation blocks, using
+    ``sum w t^p P_ab = mom[p, 0] delta_ab - mom[p, 1 + SYM_ab]`` and ``sum w t^p P r = mom[p, 7:10]``.
+
+    Per feature (30): ``A_ff`` (3x3) then the 3x7 ``[A_fV, A_fchi, b_f]``, ``A_fV = -sum w t P``,
+    ``A_fchi = -sum w t^2 P / 2``, ``b_f = sum w P r``. Per window (42, 6x7): ``[A_yy | b_y]`` with
+    ``A_VV = sum w t^2 P``, ``A_Vchi = sum w t^3 P / 2``, ``A_chichi = sum w t^4 P / 4``, ``b_V = -sum w t P r``,
+    ``b_chi = -sum w t^2 P r / 2`` (the window's sums over all its features)."""
+    c = N_MOMENT_COLUMNS
+    per_feature = np.zeros((5 * c, 30))  # the first 9 columns: A_ff's 6 unique entries (a00 a01 a02 a11 a12 a22)
+    per_window = np.zeros((5 * c, 42))
+
+    def put_p(out: Array, col: int, p: int, a: int, b: int, coef: float) -> None:
+        out[p * c + 0, col] += coef * (a == b)
+        out[p * c + 1 + _SYM[a, b], col] -= coef
+
+    for a in range(3):
+        for b in range(3):
+            if a <= b:
+                put_p(per_feature, _SYM[a, b], 0, a, b, 1.0)
+            put_p(per_feature, 9 + 7 * a + b, 1, a, b, -1.0)
+            put_p(per_feature, 9 + 7 * a + 3 + b, 2, a, b, -0.5)
+            put_p(per_window, 7 * a + b, 2, a, b, 1.0)
+            put_p(per_window, 7 * a + 3 + b, 3, a, b, 0.5)
+            put_p(per_window, 7 * (3 + a) + b, 3, a, b, 0.5)
+            put_p(per_window, 7 * (3 + a) + 3 + b, 4, a, b, 0.25)
+        per_feature[0 * c + 7 + a, 9 + 7 * a + 6] = 1.0
+        per_window[1 * c + 7 + a, 7 * a + 6] = -1.0
+        per_window[2 * c + 7 + a, 7 * (3 + a) + 6] = -0.5
+    return per_feature, per_window
+
+
+_FEATURE_MAP, _WINDOW_MAP = _moment_maps()
+
+
+@dataclass
+class LeanLayout:
+    """The bearings of B windows grouped by feature into a zero-padded (Kg, L) layout (Kg features in all, L the
+    most bearings of one feature; the features of a window are consecutive rows, in window order)."""
+
+    foff: NDArray[np.int64]  # (B,) first row of each window
+    k_w: NDArray[np.int64]  # (B,) features per window
+    fwin: NDArray[np.int64]  # (Kg,) window of each row
+    valid: NDArray[np.bool_]  # (Kg, L) a bearing (False: padding)
+    n_w: NDArray[np.int64]  # (B,) bearings per window
+    mu: Array  # (Kg, L, 3) bearings in N
+    known: Array  # (Kg, L, 3) r_j
+    tt: Array  # (Kg, L, 2) [t, t^2 / 2]
+    sigma: Array  # (Kg, L) bearing sigma (1 for exact bearings and padding)
+    noisy: NDArray[np.bool_]  # (B,) some bearing of the window has sigma > 0 (Huber weights)
+    powers: Array  # (Kg, 5, L) t^p
+    columns: Array  # (Kg, L, 10) [1, mu mu^T (6), P r], zero at padding
+    gravity: Array  # (B,)
+    dense: bool  # every row full and every window the same size: per-window medians by a reshape
+
+    @property
+    def n_windows(self) -> int:
+        return len(self.k_w)
+
+
+def lean_layout(mu: Array, known: Array, times: Array, sigma: Array, row: NDArray[np.int64],
+                k_w: NDArray[np.int64], gravity: Array) -> LeanLayout:
+    """:class:`LeanLayout` from flat per-bearing arrays: ``row`` (n,) is each bearing's feature row
+    (``foff[window] + slot``, every row with at least one bearing)."""
+    k_w = np.asarray(k_w, dtype=np.int64)
+    b, kg, n = len(k_w), int(k_w.sum()), len(times)
+    foff = np.zeros(b, dtype=np.int64)
+    np.cumsum(k_w[:-1], out=foff[1:])
+    fwin = np.repeat(np.arange(b), k_w)
+    counts = np.bincount(row, minlength=kg)
+    width = int(counts.max())
+    order = np.argsort(row, kind="stable")
+    start = np.zeros(kg, dtype=np.int64)
+    np.cumsum(counts[:-1], out=start[1:])
+    slot = np.arange(width)
+    valid = slot[None, :] < counts[:, None]
+    gather = np.where(valid, order[np.minimum(start[:, None] + slot[None, :], n - 1)], n)  # n: the zero row
+
+    def padded(x: Array, fill: float = 0.0) -> Array:
+        out = np.empty((n + 1,) + x.shape[1:])
+        out[:n] = x
+        out[n] = fill
+        return out[gather]
+
+    mu_g, r_g, t_g = padded(mu), padded(known), padded(times)
+    sig_g = padded(np.where(sigma > 0, sigma, 1.0), 1.0)
+    n_w = np.bincount(fwin, weights=counts, minlength=b).astype(np.int64)
+    noisy = np.bincount(fwin, weights=np.bincount(row, weights=sigma > 0, minlength=kg), minlength=b) > 0
+    powers = np.empty((kg, 5, width))
+    powers[:, 0] = valid
+    powers[:, 1] = t_g
+    for p in range(2, 5):
+        np.multiply(powers[:, p - 1], t_g, out=powers[:, p])
+    cols = np.empty((kg, width, N_MOMENT_COLUMNS))
+    cols[:, :, 0] = valid
+    cols[:, :, 1:4] = mu_g[:, :, 0:1] * mu_g
+    cols[:, :, 4:6] = mu_g[:, :, 1:2] * mu_g[:, :, 1:]
+    cols[:, :, 6] = mu_g[:, :, 2] * mu_g[:, :, 2]
+    cols[:, :, 7:] = r_g - mu_g * np.einsum("kli,kli->kl", mu_g, r_g)[:, :, None]
+    tt = np.stack([t_g, 0.5 * t_g * t_g], axis=2)
+    dense = bool(valid.all()) and bool(np.all(k_w == k_w[0]))
+    return LeanLayout(foff, k_w, fwin, valid, n_w, mu_g, r_g, tt, sig_g, noisy, powers, cols,
+                      np.broadcast_to(np.asarray(gravity, float), (b,)).copy(), dense)
+
+
+def lean_layout_of_system(sys: SingleSystem, gravity: float) -> LeanLayout:
+    """The one-window :class:`LeanLayout` of a :class:`SingleSystem` (closed form / |chi| = g, no bias)."""
+    return lean_layout(sys.mu, sys.known, sys.times, sys.sigma, sys.feature_slot,
+                       np.array([len(sys.used_features)]), np.array([gravity]))
+
+
+def secular_roots(sig: Array, e: Array, radius: Array) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """Vectorized :func:`_sphere_diagonal` without its hard case: per row (sig ascending) the root
+    ``lambda* < sig_0`` of ``sum e_i^2 / (sig_i - lambda)^2 = r^2`` by safeguarded Newton on ``1/|z| - 1/r``;
+    returns (z = e / (sig - lambda*), lambda*, hard-case mask: ``e_0 = 0``, not solved here)."""
+    en = np.sqrt((e * e).sum(axis=1))
+    hard = np.abs(e[:, 0]) <= 1e-13 * np.maximum(en, 1e-300)
+    r = radius
+    hi = sig[:, 0] - np.abs(e[:, 0]) / r
+    lo = sig[:, 0] - en / r
+    lam = lo.copy()
+    active = ~hard
+    for _ in range(100):
+        q = e / (sig - lam[:, None])
+        nz2 = (q * q).sum(axis=1)
+        nz = np.sqrt(nz2)
+        dn = (q * q / (sig - lam[:, None])).sum(axis=1) / nz
+        phi = 1.0 / nz - 1.0 / r
+        active &= ~(np.abs(phi) * r < 1e-15)
+        if not active.any():
+            break
+        lo = np.where(active & (phi > 0), lam, lo)
+        hi = np.where(active & (phi <= 0), lam, hi)
+        new = lam + phi * nz2 / dn
+        bad = ~((lo <= new) & (new < hi)) | ~np.isfinite(new)
+        new = np.where(bad, 0.5 * (lo + hi), new)
+        small = np.abs(new - lam) <= 1e-15 * np.maximum(1.0, np.abs(lam))
+        lam = np.where(active, new, lam)
+        active &= ~small
+        if not active.any():
+            break
+    return e / (sig - lam[:, None]), lam, hard
+
+
+def _secular_root_one(sig: Array, e: Array, radius: Array) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """:func:`secular_roots` of one row in plain floats (a numpy call per operation would dominate)."""
+    s0, s1, s2 = (float(x) for x in sig[0])
+    e0, e1, e2 = (float(x) for x in e[0])
+    r = float(radius[0])
+    en = (e0 * e0 + e1 * e1 + e2 * e2) ** 0.5
+    if abs(e0) <= 1e-13 * max(en, 1e-300):
+        return np.zeros_like(e), np.zeros(1), np.ones(1, dtype=bool)
+    hi, lo = s0 - abs(e0) / r, s0 - en / r
+    lam = lo
+    for _ in range(100):
+        d0, d1, d2 = s0 - lam, s1 - lam, s2 - lam
+        q0, q1, q2 = e0 / d0, e1 / d1, e2 / d2
+        nz2 = q0 * q0 + q1 * q1 + q2 * q2
+        nz = nz2 ** 0.5
+        phi = 1.0 / nz - 1.0 / r
+        if abs(phi) * r < 1e-15:
+            break
+        if phi > 0:
+            lo = lam
+        else:
+            hi = lam
+        dn = (q0 * q0 / d0 + q1 * q1 / d1 + q2 * q2 / d2) / nz
+        new = lam + phi * nz2 / dn
+        if not lo <= new < hi:  # also NaN
+            new = 0.5 * (lo + hi)
+        if abs(new - lam) <= 1e-15 * max(1.0, abs(lam)):
+            lam = new
+            break
+        lam = new
+    return e / (sig - lam), np.array([lam]), np.zeros(1, dtype=bool)
+
+
+def segment_median(values: Array, seg: NDArray[np.int64], n_seg: int) -> Array:
+    """Median of ``values`` (>= 0) within each segment id (as np.median: the mean of the two middle values)."""
+    span = float(np.nanmax(np.abs(values))) if len(values) else 1.0
+    key = seg + 0.5 * np.nan_to_num(values, nan=0.0) / (span * (1.0 + 1e-9) if span > 0 else 1.0)
+    order = np.argsort(key, kind="stable")
+    v = values[order]
+    counts = np.bincount(seg, minlength=n_seg)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return 0.5 * (v[start + (counts - 1) // 2] + v[start + counts // 2])
+
+
+@dataclass
+class LeanSolution:
+    """Per window of a :class:`LeanLayout`: ``y = [V_A, chi_A]`` (B, 6) and the features (Kg, 3), in N; the
+    bearing-angle cost (rad^2), the fraction of positive depths, the column-scaled condition number and
+    ascending singular-value ratios of the reduced system of the last pass (what :func:`solve_unconstrained`
+    reports), the Lagrange multiplier of ``|chi| = g`` (NaN without), and ``ok``: False where a gate failed
+    (:data:`LEAN_RCOND`, the hard case of the sphere problem, a non-finite result): the caller solves those
+    windows by the reference computation."""
+
+    y: Array
+    features: Array
+    cost: Array
+    positive_depth: Array
+    condition_number: Array
+    eigen_ratio: Array
+    lagrange: Array
+    ok: NDArray[np.bool_]
+
+
+def _per_window(lay: LeanLayout, x: Array) -> Array:
+    """Sums over each window's feature rows of ``x`` (Kg, ...)."""
+    if lay.n_windows == 1:
+        return x.sum(axis=0, keepdims=True)
+    if lay.dense:
+        return x.reshape((lay.n_windows, int(lay.k_w[0])) + x.shape[1:]).sum(axis=1)
+    return np.add.reduceat(x, lay.foff, axis=0)
+
+
+def _lean_pass(lay: LeanLayout, weights: Array, constrain: bool, last: bool
+               ) -> tuple[Array, Array, NDArray[np.bool_], Array | None, Array | None, Array]:
+    """One weighted solve of every window: (y (B, 6), features (Kg, 3), ok, condition number and singular-value
+    ratios (the last pass only, else None), Lagrange multiplier)."""
+    kg, b = len(lay.fwin), lay.n_windows
+    mom = np.matmul(lay.powers * weights[:, None, :], lay.columns).reshape(kg, 5 * N_MOMENT_COLUMNS)
+    blocks = mom @ _FEATURE_MAP  # (Kg, 30)
+    reduced = (_per_window(lay, mom) @ _WINDOW_MAP).reshape(b, 6, 7)  # [A_yy | b_y]
+    coupling = blocks[:, 9:].reshape(kg, 3, 7)  # [A_fy | b_f]
+    # each feature eliminated by its 3x3 block A_ff: the inverse from its cofactors (symmetric), its determinant
+    a6 = blocks[:, :6]  # a00 a01 a02 a11 a12 a22
+    cof = a6[:, _COF[0]] * a6[:, _COF[1]] - a6[:, _COF[2]] * a6[:, _COF[3]]
+    det = (a6[:, :3] * cof[:, :3]).sum(axis=1)
+    ok_f = det > LEAN_RCOND * (a6[:, 0] * a6[:, 3] * a6[:, 5])
+    gain = np.matmul(cof[:, _SYM], coupling) / np.where(ok_f, det, 1.0)[:, None, None]  # A_ff^-1 [A_fy | b_f]
+    a_yy_diag = reduced[:, np.arange(6), np.arange(6)]
+    reduced -= _per_window(lay, np.matmul(coupling[:, :, :6].transpose(0, 2, 1), gain))  # Schur complement
+    s_diag = reduced[:, np.arange(6), np.arange(6)]
+    ok = (_per_window(lay, ~ok_f) == 0) & np.all(s_diag > 0, axis=1)
+    d = 1.0 / np.sqrt(np.where(s_diag > 0, s_diag, 1.0))
+    scaled = reduced * d[:, :, None]
+    scaled[:, :, :6] *= d[:, None, :]  # [D S D | D s]
+    shrink = s_diag / np.where(a_yy_diag > 0, a_yy_diag, 1.0)  # S_ii / A_ii (<= 1)
+    cond = ratio = None
+    if last or not constrain:
+        ev = np.linalg.eigvalsh(scaled[:, :, :6])
+        sv = np.sqrt(np.maximum(ev, 0.0))
+        cond = sv[:, -1] / np.maximum(sv[:, 0], 1e-300)
+        ratio = sv / np.maximum(sv[:, -1:], 1e-300)
+    lagrange = np.full(b, np.nan)
+    if not constrain:
+        ok &= ev[:, 0] * shrink.min(axis=1) > LEAN_RCOND
+        scaled[~ok, :, :6] = np.eye(6)
+        y = np.linalg.solve(scaled[:, :, :6], scaled[:, :, 6:])[:, :, 0] * d
+    else:
+        s_vv = scaled[:, :3, :3]
+        ok &= np.linalg.eigvalsh(s_vv)[:, 0] * shrink[:, :3].min(axis=1) > LEAN_RCOND
+        s_vv[~ok] = np.eye(3)
+        elim = np.linalg.solve(s_vv, scaled[:, :3, 3:])  # S_vv^-1 [S_vc | s_v]
+        red = scaled[:, 3:, 3:] - np.matmul(scaled[:, 3:, :3], elim)  # [Q | l] of chi / d_c
+        dc = d[:, 3:]
+        quad = red[:, :, :3] / (dc[:, :, None] * dc[:, None, :])
+        quad = 0.5 * (quad + quad.transpose(0, 2, 1))
+        lin = red[:, :, 3] / dc
+        sig, u = np.linalg.eigh(quad)
+        e = np.einsum("bji,bj->bi", u, lin)
+        z, lagrange, hard = secular_roots(sig, e, lay.gravity) if b > 1 else _secular_root_one(sig, e, lay.gravity)
+        ok &= ~hard & (sig[:, 0] > NULL_TOL * np.abs(sig[:, 2]))
+        chi = np.einsum("bij,bj->bi", u, z)
+        v = (elim[:, :, 3] - np.einsum("bij,bj->bi", elim[:, :, :3], chi / dc)) * d[:, :3]
+        y = np.concatenate([v, chi], axis=1)
+    ok &= np.all(np.isfinite(y), axis=1)
+    y = np.where(ok[:, None], y, 0.0)
+    feats = gain[:, :, 6] - np.einsum("kij,kj->ki", gain[:, :, :6], y[lay.fwin])
+    return y, feats, ok, cond, ratio, lagrange
+
+
+def lean_solve(lay: LeanLayout, constrain_gravity: bool, reweight: int = 2) -> LeanSolution:
+    """``closed-form`` (eq. 23) or ``|chi| = g`` on every window of ``lay`` with ``reweight`` depth / Huber passes:
+    the estimator of :func:`solve_linear` (same weights, :func:`depth_weights`), computed from the structure.
+
+    Per pass: the time moments of the per-bearing columns per feature (one batched product), the 3x3 feature
+    blocks eliminated by their cofactor inverses (Schur complement, summed per window), the 6x6 (V, chi) system
+    solved (closed form) or V eliminated and the 3x3 secular equation solved (``|chi| = g``), the features back-
+    substituted, then depths and bearing angles for the next weights. No loop over bearings or windows."""
+    valid = lay.valid
+    b = lay.n_windows
+    weights = valid / (lay.sigma * lay.sigma)
+    ok = np.ones(b, dtype=bool)
+    for p in range(reweight + 1):
+        last = p == reweight
+        y, feats, ok_p, cond, ratio, lagrange = _lean_pass(lay, weights, constrain_gravity, last)
+        ok &= ok_p
+        pos = (feats[:, None, :] - lay.known) - np.matmul(lay.tt, y[lay.fwin].reshape(-1, 2, 3))
+        lam = np.einsum("kli,kli->kl", pos, lay.mu)
+        perp = pos - lam[:, :, None] * lay.mu
+        ang = np.arctan2(np.sqrt(np.einsum("kli,kli->kl", perp, perp)), lam)
+        if last:
+            break
+        abs_lam = np.abs(lam)
+        if lay.dense:
+            flat = abs_lam.reshape(b, -1)
+            m = flat.shape[1]
+            part = np.partition(flat, [(m - 1) // 2, m // 2], axis=1)
+            med = 0.5 * (part[:, (m - 1) // 2] + part[:, m // 2])
+        else:
+            med = segment_median(abs_lam[valid], np.broadcast_to(lay.fwin[:, None], valid.shape)[valid], b)
+        floor = np.maximum(0.05 * med, 1e-2)
+        lam_c = np.maximum(abs_lam, floor[lay.fwin][:, None])
+        weights = valid / (lay.sigma * lam_c) ** 2
+        z = np.abs(ang) / lay.sigma
+        huber = np.where(z > HUBER_K, HUBER_K / np.maximum(z, 1e-300), 1.0)
+        weights = np.where(lay.noisy[lay.fwin][:, None], weights * huber, weights)
+    ang = np.where(valid, ang, 0.0)
+    cost = _per_window(lay, np.einsum("kl,kl->k", ang, ang))
+    positive = _per_window(lay, np.count_nonzero((lam > 0) & valid, axis=1)) / np.maximum(lay.n_w, 1)
+    return LeanSolution(y, feats, cost, positive, cond, ratio, lagrange, ok)
+
+
+def lean_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2
+                ) -> LinearResult | None:
+    """:func:`solve_linear` of one window (no bias, not a minimal case) by :func:`lean_solve`; None when a gate
+    failed (the caller then takes the Cholesky / QR path)."""
+    sol = lean_solve(lean_layout_of_system(sys, gravity), constrain_gravity, reweight)
+    if not sol.ok[0]:
+        return None
+    cand = LinearCandidate(sol.y[0], sol.features, float(sol.cost[0]), float(sol.positive_depth[0]))
+    note = f"lagrange multiplier {sol.lagrange[0]:.3e}" if constrain_gravity else ""
+    return LinearResult([cand], "ok", 0, float(sol.condition_number[0]), sol.eigen_ratio[0], note)
+
+
 # --------------------------------------------------------------------------- drivers
 
 
@@ -801,6 +1143,10 @@ def solve_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, rew
     (``G ~ t^2/2 I``): without a prior the minimizer can flip gravity and put ``2 g`` into the bias.
     """
     fast = fast and not minimal_case(sys)
+    if fast and not sys.with_bias:
+        lean = lean_linear(sys, gravity, constrain_gravity, reweight)
+        if lean is not None:
+            return lean
     result = _solve_pass(sys, depth_weights(sys, None), gravity, constrain_gravity, bias_prior_sigma, fast,
                          reweight == 0)
     for i in range(reweight):
