@@ -92,10 +92,12 @@ class _Flat:
         self.kg = int(self.k_w.sum())
         self.fwin = np.repeat(np.arange(b), self.k_w)
         centre = np.array([np.asarray(w.camera_centre, float) for w in windows])
-        mu = np.matmul(rot, bear[:, :, None])[:, :, 0]
-        self.mu = mu / np.sqrt(np.einsum("ni,ni->n", mu, mu))[:, None]
-        beta = np.asarray(np.concatenate([w.imu.beta_1 for w in windows]), float)
-        self.known = beta + np.matmul(rot, centre[self.win][:, :, None])[:, :, 0]
+        mu = np.einsum("nij,nj->ni", rot, bear)
+        mu /= np.sqrt(np.einsum("ni,ni->n", mu, mu))[:, None]
+        self.mu = mu
+        self.known = np.asarray(np.concatenate([w.imu.beta_1 for w in windows]), float)
+        if np.any(centre):
+            self.known = self.known + np.einsum("nij,nj->ni", rot, centre[self.win])
         self.gravity = np.array([w.gravity for w in windows], float)
         self.accel_density = np.array([w.noise.accel_noise_density for w in windows], float)
         self.ref_t = np.array([float(w.reference.times[0]) for w in windows])
@@ -148,6 +150,8 @@ class _Flat:
 
     def layout(self, take: NDArray[np.bool_]):
         """The :class:`~vifuse_cli.solvers.single_closed_form.LeanLayout` of the windows ``take``."""
+        if take.all():
+            return lean_layout(self.mu, self.known, self.t, self.sigma, self.gf, self.k_w, self.gravity)
         keep = take[self.win]
         k_w = self.k_w[take]
         foff = np.zeros(len(k_w), dtype=np.int64)

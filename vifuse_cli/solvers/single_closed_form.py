@@ -718,6 +718,7 @@ def solve_gravity_constrained(red: ReducedSystem, gravity: float, chi_slice: sli
 LEAN_RCOND = 1e-8
 _SYM = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])  # the 3x3 entries among the 6 unique ones of mu mu^T
 N_MOMENT_COLUMNS = 10  # per bearing: [1, mu mu^T (6 unique), P r]
+_UPPER = np.array([[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]])  # (row, column) of the 6 unique entries
 # cofactors of a symmetric 3x3 from its unique entries (a00 a01 a02 a11 a12 a22): c = a[i] a[j] - a[k] a[l]
 _COF = np.array([[3, 2, 1, 0, 1, 0], [5, 4, 4, 5, 2, 3], [4, 1, 2, 2, 0, 1], [4, 5, 3, 2, 4, 1]])
 
@@ -761,18 +762,21 @@ _FEATURE_MAP, _WINDOW_MAP = _moment_maps()
 @dataclass
 class LeanLayout:
     """The bearings of B windows grouped by feature into a zero-padded (Kg, L) layout (Kg features in all, L the
-    most bearings of one feature; the features of a window are consecutive rows, in window order)."""
+    most bearings of one feature; the features of a window are consecutive rows, in window order). Vectors are
+    stored component-major, (3, Kg, L): the per-bearing dot products are then sums of contiguous arrays."""
 
     foff: NDArray[np.int64]  # (B,) first row of each window
     k_w: NDArray[np.int64]  # (B,) features per window
     fwin: NDArray[np.int64]  # (Kg,) window of each row
     valid: NDArray[np.bool_]  # (Kg, L) a bearing (False: padding)
     n_w: NDArray[np.int64]  # (B,) bearings per window
-    mu: Array  # (Kg, L, 3) bearings in N
-    known: Array  # (Kg, L, 3) r_j
-    tt: Array  # (Kg, L, 2) [t, t^2 / 2]
+    mu: Array  # (3, Kg, L) bearings in N
+    known: Array  # (3, Kg, L) r_j
+    t: Array  # (Kg, L) bearing times
+    t_half2: Array  # (Kg, L) t^2 / 2
     sigma: Array  # (Kg, L) bearing sigma (1 for exact bearings and padding)
-    noisy: NDArray[np.bool_]  # (B,) some bearing of the window has sigma > 0 (Huber weights)
+    huber_tan: Array  # (Kg, L) |perp| / lambda below this is an angle below HUBER_K sigma (no Huber weight)
+    noisy_rows: NDArray[np.bool_]  # (Kg, 1) the row's window has a bearing with sigma > 0 (Huber weights)
     powers: Array  # (Kg, 5, L) t^p
     columns: Array  # (Kg, L, 10) [1, mu mu^T (6), P r], zero at padding
     gravity: Array  # (B,)
@@ -794,21 +798,32 @@ def lean_layout(mu: Array, known: Array, times: Array, sigma: Array, row: NDArra
     fwin = np.repeat(np.arange(b), k_w)
     counts = np.bincount(row, minlength=kg)
     width = int(counts.max())
+    dense = bool(np.all(counts == width)) and bool(np.all(k_w == k_w[0]))
     order = np.argsort(row, kind="stable")
-    start = np.zeros(kg, dtype=np.int64)
-    np.cumsum(counts[:-1], out=start[1:])
-    slot = np.arange(width)
-    valid = slot[None, :] < counts[:, None]
-    gather = np.where(valid, order[np.minimum(start[:, None] + slot[None, :], n - 1)], n)  # n: the zero row
-
-    def padded(x: Array, fill: float = 0.0) -> Array:
-        out = np.empty((n + 1,) + x.shape[1:])
-        out[:n] = x
-        out[n] = fill
-        return out[gather]
-
-    mu_g, r_g, t_g = padded(mu), padded(known), padded(times)
-    sig_g = padded(np.where(sigma > 0, sigma, 1.0), 1.0)
+    if dense:
+        gather = order.reshape(kg, width)
+        valid = np.ones((kg, width), dtype=bool)
+    else:
+        start = np.zeros(kg, dtype=np.int64)
+        np.cumsum(counts[:-1], out=start[1:])
+        slot = np.arange(width)
+        valid = slot[None, :] < counts[:, None]
+        gather = np.where(valid, order[np.minimum(start[:, None] + slot[None, :], n - 1)], n)  # n: a zero row
+    # per bearing, flat: [1, mu mu^T (6), P r] and the vectors component-major, with a zero row n for padding
+    flat = np.empty((n + 1, N_MOMENT_COLUMNS))
+    flat[n] = 0.0
+    flat[:n, 0] = 1.0
+    np.multiply(mu[:, _UPPER[0]], mu[:, _UPPER[1]], out=flat[:n, 1:7])
+    np.subtract(known, mu * np.einsum("ni,ni->n", mu, known)[:, None], out=flat[:n, 7:])
+    vec = np.zeros((7, n + 1))
+    vec[0:3, :n] = mu.T
+    vec[3:6, :n] = known.T
+    vec[6, :n] = times
+    vec_g = np.take(vec, gather, axis=1)  # (7, Kg, L), contiguous
+    t_g = vec_g[6]
+    sig = np.ones(n + 1)
+    sig[:n] = np.where(sigma > 0, sigma, 1.0)
+    sig_g = sig[gather]
     n_w = np.bincount(fwin, weights=counts, minlength=b).astype(np.int64)
     noisy = np.bincount(fwin, weights=np.bincount(row, weights=sigma > 0, minlength=kg), minlength=b) > 0
     powers = np.empty((kg, 5, width))
@@ -816,16 +831,11 @@ def lean_layout(mu: Array, known: Array, times: Array, sigma: Array, row: NDArra
     powers[:, 1] = t_g
     for p in range(2, 5):
         np.multiply(powers[:, p - 1], t_g, out=powers[:, p])
-    cols = np.empty((kg, width, N_MOMENT_COLUMNS))
-    cols[:, :, 0] = valid
-    cols[:, :, 1:4] = mu_g[:, :, 0:1] * mu_g
-    cols[:, :, 4:6] = mu_g[:, :, 1:2] * mu_g[:, :, 1:]
-    cols[:, :, 6] = mu_g[:, :, 2] * mu_g[:, :, 2]
-    cols[:, :, 7:] = r_g - mu_g * np.einsum("kli,kli->kl", mu_g, r_g)[:, :, None]
-    tt = np.stack([t_g, 0.5 * t_g * t_g], axis=2)
-    dense = bool(valid.all()) and bool(np.all(k_w == k_w[0]))
-    return LeanLayout(foff, k_w, fwin, valid, n_w, mu_g, r_g, tt, sig_g, noisy, powers, cols,
-                      np.broadcast_to(np.asarray(gravity, float), (b,)).copy(), dense)
+    # tan(x) >= x: |perp| / lambda below K sigma (1 - 1e-9) is an angle below K sigma, no arctan needed there
+    huber_tan = np.where(sig_g < 1.0 / HUBER_K, HUBER_K * (1.0 - 1e-9) * sig_g, 0.0)
+    return LeanLayout(foff, k_w, fwin, valid, n_w, vec_g[0:3], vec_g[3:6], t_g, 0.5 * t_g * t_g, sig_g, huber_tan,
+                      noisy[fwin][:, None], powers, flat[gather], np.broadcast_to(np.asarray(gravity, float),
+                                                                                   (b,)).copy(), dense)
 
 
 def lean_layout_of_system(sys: SingleSystem, gravity: float) -> LeanLayout:
@@ -939,6 +949,33 @@ def _per_window(lay: LeanLayout, x: Array) -> Array:
     return np.add.reduceat(x, lay.foff, axis=0)
 
 
+def _reduced_constrained(scaled: Array, d: Array, shrink: Array, gravity: Array
+                         ) -> tuple[Array, NDArray[np.bool_], Array]:
+    """``min y^T S y - 2 s^T y  s.t. |chi| = g`` per window from ``[D S D | D s]`` (B, 6, 7), ``D = diag(d)``:
+    V eliminated (its 3x3 block, gated by :data:`LEAN_RCOND` with ``shrink = S_ii / A_ii``), then the secular
+    equation on the eigen-decomposition of the 3x3 ``M`` (:func:`secular_roots`). Returns (y, ok, lambda*)."""
+    b = len(d)
+    # V eliminated by the cofactor inverse of its unit-diagonal 3x3 block; its determinant bounds the smallest
+    # eigenvalue from below: det = l1 l2 l3 <= l_min ((3 - l_min) / 2)^2 <= 9/4 l_min
+    v6 = scaled[:, _UPPER[0], _UPPER[1]]
+    cof = v6[:, _COF[0]] * v6[:, _COF[1]] - v6[:, _COF[2]] * v6[:, _COF[3]]
+    det = (v6[:, :3] * cof[:, :3]).sum(axis=1)
+    ok = 4.0 / 9.0 * det * shrink[:, :3].min(axis=1) > LEAN_RCOND
+    elim = np.matmul(cof[:, _SYM], scaled[:, :3, 3:]) / np.where(ok, det, 1.0)[:, None, None]  # S_vv^-1 [S_vc | s_v]
+    red = scaled[:, 3:, 3:] - np.matmul(scaled[:, 3:, :3], elim)  # [M | m] of chi / d_c
+    dc = d[:, 3:]
+    quad = red[:, :, :3] / (dc[:, :, None] * dc[:, None, :])
+    quad = 0.5 * (quad + quad.transpose(0, 2, 1))
+    lin = red[:, :, 3] / dc
+    sig, u = np.linalg.eigh(quad)
+    e = np.matmul(lin[:, None, :], u)[:, 0]
+    z, lagrange, hard = secular_roots(sig, e, gravity) if b > 1 else _secular_root_one(sig, e, gravity)
+    ok &= ~hard & (sig[:, 0] > NULL_TOL * np.abs(sig[:, 2]))
+    chi = np.matmul(u, z[:, :, None])[:, :, 0]
+    v = (elim[:, :, 3] - np.matmul(elim[:, :, :3], (chi / dc)[:, :, None])[:, :, 0]) * d[:, :3]
+    return np.concatenate([v, chi], axis=1), ok, lagrange
+
+
 def _lean_pass(lay: LeanLayout, weights: Array, constrain: bool, last: bool
                ) -> tuple[Array, Array, NDArray[np.bool_], Array | None, Array | None, Array]:
     """One weighted solve of every window: (y (B, 6), features (Kg, 3), ok, condition number and singular-value
@@ -968,28 +1005,14 @@ def _lean_pass(lay: LeanLayout, weights: Array, constrain: bool, last: bool
         sv = np.sqrt(np.maximum(ev, 0.0))
         cond = sv[:, -1] / np.maximum(sv[:, 0], 1e-300)
         ratio = sv / np.maximum(sv[:, -1:], 1e-300)
-    lagrange = np.full(b, np.nan)
     if not constrain:
         ok &= ev[:, 0] * shrink.min(axis=1) > LEAN_RCOND
         scaled[~ok, :, :6] = np.eye(6)
         y = np.linalg.solve(scaled[:, :, :6], scaled[:, :, 6:])[:, :, 0] * d
+        lagrange = np.full(b, np.nan)
     else:
-        s_vv = scaled[:, :3, :3]
-        ok &= np.linalg.eigvalsh(s_vv)[:, 0] * shrink[:, :3].min(axis=1) > LEAN_RCOND
-        s_vv[~ok] = np.eye(3)
-        elim = np.linalg.solve(s_vv, scaled[:, :3, 3:])  # S_vv^-1 [S_vc | s_v]
-        red = scaled[:, 3:, 3:] - np.matmul(scaled[:, 3:, :3], elim)  # [Q | l] of chi / d_c
-        dc = d[:, 3:]
-        quad = red[:, :, :3] / (dc[:, :, None] * dc[:, None, :])
-        quad = 0.5 * (quad + quad.transpose(0, 2, 1))
-        lin = red[:, :, 3] / dc
-        sig, u = np.linalg.eigh(quad)
-        e = np.einsum("bji,bj->bi", u, lin)
-        z, lagrange, hard = secular_roots(sig, e, lay.gravity) if b > 1 else _secular_root_one(sig, e, lay.gravity)
-        ok &= ~hard & (sig[:, 0] > NULL_TOL * np.abs(sig[:, 2]))
-        chi = np.einsum("bij,bj->bi", u, z)
-        v = (elim[:, :, 3] - np.einsum("bij,bj->bi", elim[:, :, :3], chi / dc)) * d[:, :3]
-        y = np.concatenate([v, chi], axis=1)
+        y, ok_c, lagrange = _reduced_constrained(scaled, d, shrink, lay.gravity)
+        ok &= ok_c
     ok &= np.all(np.isfinite(y), axis=1)
     y = np.where(ok[:, None], y, 0.0)
     feats = gain[:, :, 6] - np.einsum("kij,kj->ki", gain[:, :, :6], y[lay.fwin])
@@ -1012,30 +1035,53 @@ def lean_solve(lay: LeanLayout, constrain_gravity: bool, reweight: int = 2) -> L
         last = p == reweight
         y, feats, ok_p, cond, ratio, lagrange = _lean_pass(lay, weights, constrain_gravity, last)
         ok &= ok_p
-        pos = (feats[:, None, :] - lay.known) - np.matmul(lay.tt, y[lay.fwin].reshape(-1, 2, 3))
-        lam = np.einsum("kli,kli->kl", pos, lay.mu)
-        perp = pos - lam[:, :, None] * lay.mu
-        ang = np.arctan2(np.sqrt(np.einsum("kli,kli->kl", perp, perp)), lam)
+        lam, perp = _rays(lay, y, feats)
         if last:
             break
-        abs_lam = np.abs(lam)
-        if lay.dense:
-            flat = abs_lam.reshape(b, -1)
-            m = flat.shape[1]
-            part = np.partition(flat, [(m - 1) // 2, m // 2], axis=1)
-            med = 0.5 * (part[:, (m - 1) // 2] + part[:, m // 2])
-        else:
-            med = segment_median(abs_lam[valid], np.broadcast_to(lay.fwin[:, None], valid.shape)[valid], b)
-        floor = np.maximum(0.05 * med, 1e-2)
-        lam_c = np.maximum(abs_lam, floor[lay.fwin][:, None])
-        weights = valid / (lay.sigma * lam_c) ** 2
-        z = np.abs(ang) / lay.sigma
-        huber = np.where(z > HUBER_K, HUBER_K / np.maximum(z, 1e-300), 1.0)
-        weights = np.where(lay.noisy[lay.fwin][:, None], weights * huber, weights)
-    ang = np.where(valid, ang, 0.0)
+        weights = _next_weights(lay, lam, perp)
+    ang = np.where(valid, np.arctan2(perp, lam), 0.0)
     cost = _per_window(lay, np.einsum("kl,kl->k", ang, ang))
     positive = _per_window(lay, np.count_nonzero((lam > 0) & valid, axis=1)) / np.maximum(lay.n_w, 1)
     return LeanSolution(y, feats, cost, positive, cond, ratio, lagrange, ok)
+
+
+def _rays(lay: LeanLayout, y: Array, feats: Array) -> tuple[Array, Array]:
+    """(depths ``lambda_j``, ``|perp_j|``) of the predicted rays ``F_k + D_j y - r_j`` against ``mu_j``, (Kg, L);
+    the bearing angle is ``arctan2(|perp|, lambda)`` (:func:`ray_geometry`)."""
+    y_f = np.ascontiguousarray(y[lay.fwin].T)  # (6, Kg)
+    pos = np.ascontiguousarray(feats.T)[:, :, None] - lay.known
+    pos -= y_f[0:3, :, None] * lay.t
+    pos -= y_f[3:6, :, None] * lay.t_half2
+    lam = np.einsum("ikl,ikl->kl", pos, lay.mu)
+    pos -= lam * lay.mu
+    return lam, np.sqrt(np.einsum("ikl,ikl->kl", pos, pos))
+
+
+def _next_weights(lay: LeanLayout, lam: Array, perp: Array) -> Array:
+    """:func:`depth_weights` on the layout: ``1 / (sigma lambda_c)^2`` with lambda clipped at 5 % of the window's
+    median depth (and 1 cm), times the Huber weight ``K sigma / angle`` beyond K sigmas (noisy windows). The
+    arctan is taken only where the Huber weight can differ from 1 (``|perp| / lambda`` beyond ``tan(K sigma)``)."""
+    b = lay.n_windows
+    abs_lam = np.abs(lam)
+    if lay.dense:
+        flat = abs_lam.reshape(b, -1)
+        m = flat.shape[1]
+        part = np.partition(flat, [(m - 1) // 2, m // 2], axis=1)
+        med = 0.5 * (part[:, (m - 1) // 2] + part[:, m // 2])
+    else:
+        valid = lay.valid
+        med = segment_median(abs_lam[valid], np.broadcast_to(lay.fwin[:, None], valid.shape)[valid], b)
+    floor = np.maximum(0.05 * med, 1e-2)[lay.fwin][:, None]
+    np.maximum(abs_lam, floor, out=abs_lam)
+    abs_lam *= lay.sigma
+    weights = 1.0 / (abs_lam * abs_lam)
+    if not lay.dense:
+        weights *= lay.valid
+    beyond = ~(perp < lay.huber_tan * lam) & lay.noisy_rows & lay.valid
+    if beyond.any():
+        z = np.arctan2(perp[beyond], lam[beyond]) / lay.sigma[beyond]
+        weights[beyond] *= np.where(z > HUBER_K, HUBER_K / np.maximum(z, 1e-300), 1.0)
+    return weights
 
 
 def lean_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2
