@@ -777,8 +777,8 @@ class LeanLayout:
     sigma: Array  # (Kg, L) bearing sigma (1 for exact bearings and padding)
     huber_tan: Array  # (Kg, L) |perp| / lambda below this is an angle below HUBER_K sigma (no Huber weight)
     noisy_rows: NDArray[np.bool_]  # (Kg, 1) the row's window has a bearing with sigma > 0 (Huber weights)
-    powers: Array  # (Kg, 5, L) t^p
-    columns: Array  # (Kg, L, 10) [1, mu mu^T (6), P r], zero at padding
+    powers: Array  # (5, Kg, L) t^p, zero at padding
+    columns: Array  # (10, Kg, L) [1, mu mu^T (6), P r], zero at padding
     gravity: Array  # (B,)
     dense: bool  # every row full and every window the same size: per-window medians by a reshape
 
@@ -809,33 +809,35 @@ def lean_layout(mu: Array, known: Array, times: Array, sigma: Array, row: NDArra
         slot = np.arange(width)
         valid = slot[None, :] < counts[:, None]
         gather = np.where(valid, order[np.minimum(start[:, None] + slot[None, :], n - 1)], n)  # n: a zero row
-    # per bearing, flat: [1, mu mu^T (6), P r] and the vectors component-major, with a zero row n for padding
-    flat = np.empty((n + 1, N_MOMENT_COLUMNS))
-    flat[n] = 0.0
-    flat[:n, 0] = 1.0
-    np.multiply(mu[:, _UPPER[0]], mu[:, _UPPER[1]], out=flat[:n, 1:7])
-    np.subtract(known, mu * np.einsum("ni,ni->n", mu, known)[:, None], out=flat[:n, 7:])
-    vec = np.zeros((7, n + 1))
-    vec[0:3, :n] = mu.T
-    vec[3:6, :n] = known.T
-    vec[6, :n] = times
-    vec_g = np.take(vec, gather, axis=1)  # (7, Kg, L), contiguous
-    t_g = vec_g[6]
+    # per bearing, component-major with a zero column n for padding: [1, mu mu^T (6), P r] (the moment columns),
+    # mu, r, t; gathered into (17, Kg, L) by one take
+    mu_t, known_t = mu.T, known.T
+    rows = np.empty((17, n + 1))
+    rows[:, n] = 0.0
+    rows[0, :n] = 1.0
+    rows[10:13, :n] = mu_t
+    rows[13:16, :n] = known_t
+    rows[16, :n] = times
+    mu_c = rows[10:13, :n]
+    np.multiply(mu_c[_UPPER[0]], mu_c[_UPPER[1]], out=rows[1:7, :n])
+    np.subtract(rows[13:16, :n], mu_c * np.einsum("in,in->n", mu_c, rows[13:16, :n]), out=rows[7:10, :n])
+    g = np.take(rows, gather, axis=1)  # (17, Kg, L)
+    t_g = g[16]
     sig = np.ones(n + 1)
     sig[:n] = np.where(sigma > 0, sigma, 1.0)
     sig_g = sig[gather]
     n_w = np.bincount(fwin, weights=counts, minlength=b).astype(np.int64)
     noisy = np.bincount(fwin, weights=np.bincount(row, weights=sigma > 0, minlength=kg), minlength=b) > 0
-    powers = np.empty((kg, 5, width))
-    powers[:, 0] = valid
-    powers[:, 1] = t_g
+    powers = np.empty((5, kg, width))  # t^p, component-major (zero at padding)
+    powers[0] = g[0]
+    powers[1] = t_g
     for p in range(2, 5):
-        np.multiply(powers[:, p - 1], t_g, out=powers[:, p])
+        np.multiply(powers[p - 1], t_g, out=powers[p])
     # tan(x) >= x: |perp| / lambda below K sigma (1 - 1e-9) is an angle below K sigma, no arctan needed there
     huber_tan = np.where(sig_g < 1.0 / HUBER_K, HUBER_K * (1.0 - 1e-9) * sig_g, 0.0)
-    return LeanLayout(foff, k_w, fwin, valid, n_w, vec_g[0:3], vec_g[3:6], t_g, 0.5 * t_g * t_g, sig_g, huber_tan,
-                      noisy[fwin][:, None], powers, flat[gather], np.broadcast_to(np.asarray(gravity, float),
-                                                                                   (b,)).copy(), dense)
+    return LeanLayout(foff, k_w, fwin, valid, n_w, g[10:13], g[13:16], t_g, 0.5 * t_g * t_g, sig_g, huber_tan,
+                      noisy[fwin][:, None], powers, g[0:10], np.broadcast_to(np.asarray(gravity, float),
+                                                                              (b,)).copy(), dense)
 
 
 def lean_layout_of_system(sys: SingleSystem, gravity: float) -> LeanLayout:
@@ -981,7 +983,8 @@ def _lean_pass(lay: LeanLayout, weights: Array, constrain: bool, last: bool
     """One weighted solve of every window: (y (B, 6), features (Kg, 3), ok, condition number and singular-value
     ratios (the last pass only, else None), Lagrange multiplier)."""
     kg, b = len(lay.fwin), lay.n_windows
-    mom = np.matmul(lay.powers * weights[:, None, :], lay.columns).reshape(kg, 5 * N_MOMENT_COLUMNS)
+    weighted = lay.powers * weights  # (5, Kg, L)
+    mom = np.matmul(weighted.transpose(1, 0, 2), lay.columns.transpose(1, 2, 0)).reshape(kg, 5 * N_MOMENT_COLUMNS)
     blocks = mom @ _FEATURE_MAP  # (Kg, 30)
     reduced = (_per_window(lay, mom) @ _WINDOW_MAP).reshape(b, 6, 7)  # [A_yy | b_y]
     coupling = blocks[:, 9:].reshape(kg, 3, 7)  # [A_fy | b_f]
