@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from vifuse_cli.simulate.trajectory import random_flight
-from vifuse_cli.simulate.windows import exact_single_window
+from vifuse_cli.simulate.windows import exact_single_window, single_truth
 from vifuse_cli.solvers.single_agent import closed_form, constrained
 from vifuse_cli.solvers.single_batch import solve_batch
 from vifuse_cli.solvers.single_simulation import paper_trial, room_tags, room_trial
@@ -52,3 +54,84 @@ def test_batch_equals_single_window_methods(windows, constrain):
         assert abs(res.cost[i] - ref.candidate_costs[0]) <= 1e-8 * max(ref.candidate_costs[0], 1e-30) + floor
         sol = res.solution(i)
         assert sol.extra["speed"] == pytest.approx(ref.extra["speed"], abs=1e-9)
+
+
+def _drop_bearings(window, rng, fraction):
+    keep = rng.random(len(window.bearings)) >= fraction
+    for k in range(len(window.feature_ids)):
+        keep[np.flatnonzero(window.feature_index == k)[:3]] = True
+    imu = window.imu
+    sub = {f: (getattr(imu, f)[keep] if getattr(imu, f) is not None else None)
+           for f in ("times", "rot_1", "vel_1", "beta_1", "rot_int_1", "rot_dint_1")}
+    return replace(window, bearings=window.bearings[keep], sigma_rad=window.sigma_rad[keep],
+                   feature_index=window.feature_index[keep], imu=replace(imu, **sub))
+
+
+@pytest.fixture(scope="module")
+def ragged_windows():
+    """Windows whose features have different numbers of bearings (the padded layout, per-window medians by a
+    segmented sort), per-bearing sigmas, a feature with nearly parallel rays (the lean gate refuses it), and a
+    window with a dropped feature (build_system drops it: the single path)."""
+    rng = np.random.default_rng(77)
+    out = []
+    for i in range(5):
+        flight = random_flight(rng, n_agents=1, duration=12.0)
+        tags = room_tags(rng, int(rng.integers(3, 7)))
+        w = room_trial(rng, flight, flight.names[0], tags, float(rng.uniform(4.0, 8.0)), 3.0,
+                       camera_centre=np.array([0.05, 0.0, 0.02])).window
+        w = _drop_bearings(w, rng, 0.35)
+        if i == 1:
+            w = replace(w, sigma_rad=w.sigma_rad * rng.uniform(0.5, 2.0, len(w.sigma_rad)))
+        out.append(w)
+    w = out[0]
+    rows = np.flatnonzero(w.feature_index == 1)
+    bearings = w.bearings.copy()
+    direction = w.imu.rot_1[rows[0]] @ bearings[rows[0]] + 1e-8 * rng.normal(size=(len(rows), 3))
+    out.append(replace(w, bearings=_with_rows(bearings, rows, np.einsum("nji,nj->ni", w.imu.rot_1[rows], direction))))
+    keep = w.feature_index != 2  # feature 2 never seen: dropped by build_system
+    imu = w.imu
+    out.append(replace(w, bearings=w.bearings[keep], sigma_rad=w.sigma_rad[keep], feature_index=w.feature_index[keep],
+                       imu=replace(imu, times=imu.times[keep], rot_1=imu.rot_1[keep], vel_1=imu.vel_1[keep],
+                                   beta_1=imu.beta_1[keep], rot_int_1=None, rot_dint_1=None)))
+    return out
+
+
+def _with_rows(array, rows, values):
+    out = array.copy()
+    out[rows] = values
+    return out
+
+
+@pytest.mark.parametrize("constrain", [False, True])
+def test_ragged_batch_equals_single_window_methods(ragged_windows, constrain):
+    fn = constrained if constrain else closed_form
+    res = solve_batch(ragged_windows, constrain)
+    assert not res.single_path[:5].any() and res.single_path[5:].all()
+    for i, w in enumerate(ragged_windows):
+        ref = fn(w)
+        assert res.status[i] == ref.status
+        if ref.velocity is None:
+            continue
+        np.testing.assert_allclose(res.velocity[i], ref.velocity, rtol=0, atol=1e-9 * max(1.0, np.abs(ref.velocity).max()))
+        np.testing.assert_allclose(res.gravity[i], ref.gravity, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(res.features[i], ref.features, rtol=0, atol=1e-9 * np.nanmax(np.abs(ref.features)))
+        assert abs(res.cost[i] - ref.candidate_costs[0]) <= 1e-8 * ref.candidate_costs[0]
+        assert res.solution(i).condition_number == pytest.approx(ref.condition_number, rel=1e-6)
+
+
+def test_batch_noise_free_exact():
+    rng = np.random.default_rng(8)
+    flight = random_flight(rng, n_agents=1, duration=12.0)
+    tags = room_tags(rng, 5)
+    agent = flight.names[0]
+    windows = [exact_single_window(flight, agent, tags, t0, 2.5, rate=12.0, camera_centre=[0.04, 0.0, -0.02])
+               for t0 in (3.0, 5.0, 7.0)]
+    windows[1] = _drop_bearings(windows[1], rng, 0.3)
+    for constrain in (False, True):
+        res = solve_batch(windows, constrain)
+        assert not res.single_path.any()
+        for i, t0 in enumerate((3.0, 5.0, 7.0)):
+            feats, vel, chi = single_truth(flight, agent, tags, t0 + 2.5)
+            assert res.status[i] == "ok"
+            assert max(np.abs(res.features[i] - feats).max(), np.abs(res.velocity[i] - vel).max(),
+                       np.abs(res.gravity[i] - chi).max()) < 1e-8

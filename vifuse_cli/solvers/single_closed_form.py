@@ -819,7 +819,8 @@ def lean_layout(mu: Array, known: Array, times: Array, sigma: Array, row: NDArra
     rows[13:16, :n] = known_t
     rows[16, :n] = times
     mu_c = rows[10:13, :n]
-    np.multiply(mu_c[_UPPER[0]], mu_c[_UPPER[1]], out=rows[1:7, :n])
+    for c, (i, j) in enumerate(_UPPER.T):
+        np.multiply(mu_c[i], mu_c[j], out=rows[1 + c, :n])
     np.subtract(rows[13:16, :n], mu_c * np.einsum("in,in->n", mu_c, rows[13:16, :n]), out=rows[7:10, :n])
     g = np.take(rows, gather, axis=1)  # (17, Kg, L)
     t_g = g[16]
@@ -1090,7 +1091,9 @@ def _next_weights(lay: LeanLayout, lam: Array, perp: Array) -> Array:
 def lean_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2
                 ) -> LinearResult | None:
     """:func:`solve_linear` of one window (no bias, not a minimal case) by :func:`lean_solve`; None when a gate
-    failed (the caller then takes the Cholesky / QR path)."""
+    failed. The same numbers as the single-window fast path, but not faster on one window: with B = 1 the lean
+    core's ~100 numpy calls per pass cost more than the Cholesky path's LAPACK calls (benchmarks/results/
+    single_speed.md); it pays batched (:func:`vifuse_cli.solvers.single_batch.solve_batch`)."""
     sol = lean_solve(lean_layout_of_system(sys, gravity), constrain_gravity, reweight)
     if not sol.ok[0]:
         return None
@@ -1192,10 +1195,6 @@ def solve_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, rew
     (``G ~ t^2/2 I``): without a prior the minimizer can flip gravity and put ``2 g`` into the bias.
     """
     fast = fast and not minimal_case(sys)
-    if fast and not sys.with_bias:
-        lean = lean_linear(sys, gravity, constrain_gravity, reweight)
-        if lean is not None:
-            return lean
     result = _solve_pass(sys, depth_weights(sys, None), gravity, constrain_gravity, bias_prior_sigma, fast,
                          reweight == 0)
     for i in range(reweight):
