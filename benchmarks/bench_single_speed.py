@@ -114,7 +114,7 @@ def main() -> None:
         for name, constrain in (("batch closed-form", False), ("batch constrained", True)):
             res = solve_batch(batch, constrain)
             assert not res.single_path.any()  # every window through the lean core
-            t = timeit(lambda ws, c=constrain: solve_batch(ws, c), batch, max(BLOCKS, repeats // 20))
+            t = timeit(lambda ws, c=constrain: solve_batch(ws, c), batch, max(BLOCKS, 3 * BLOCKS * repeats // 300))
             row[name] = {k: (v / n_batch if k != "cpu_blocks_us" else [x / n_batch for x in v]) for k, v in t.items()}
         rows.append(row)
         print(n_img, {k: round(v["cpu_us"]) for k, v in row.items() if isinstance(v, dict)}, flush=True)

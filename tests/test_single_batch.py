@@ -116,7 +116,13 @@ def test_ragged_batch_equals_single_window_methods(ragged_windows, constrain):
         np.testing.assert_allclose(res.gravity[i], ref.gravity, rtol=0, atol=1e-8)
         np.testing.assert_allclose(res.features[i], ref.features, rtol=0, atol=1e-9 * np.nanmax(np.abs(ref.features)))
         assert abs(res.cost[i] - ref.candidate_costs[0]) <= 1e-8 * ref.candidate_costs[0]
-        assert res.solution(i).condition_number == pytest.approx(ref.condition_number, rel=1e-6)
+        sol = res.solution(i)
+        assert sol.condition_number == pytest.approx(ref.condition_number, rel=1e-6)
+        if not res.single_path[i]:
+            assert sol.extra["n_images"] == ref.extra["n_images"]
+            assert sol.extra["gravity_norm"] == pytest.approx(ref.extra["gravity_norm"], rel=1e-12)
+            if constrain:  # the same multiplier (the notes round it to 4 digits)
+                assert sol.extra["note"] == ref.extra["note"]
 
 
 def test_batch_noise_free_exact():

@@ -36,7 +36,8 @@ class BatchResult:
     """Per window at t_ref (in B): ``velocity`` (B, 3), ``gravity`` (B, 3), ``features`` (list of (K_w, 3)),
     ``cost`` (sum of squared bearing angles, rad^2), ``status`` and whether the single-window path solved it;
     ``condition_number`` (column-scaled reduced system of the last pass, as the single-window methods report it),
-    ``n_bearings``, and the single-window path's own :class:`Solution` where it was taken (else None)."""
+    ``n_bearings``, the single-window path's own :class:`Solution` where it was taken (else None), and for the
+    lean path the Lagrange multiplier of ``|chi| = g`` (NaN for the closed form) and the number of images."""
 
     velocity: Array
     gravity: Array
@@ -47,6 +48,8 @@ class BatchResult:
     condition_number: Array | None = None
     n_bearings: NDArray[np.int64] | None = None
     single_solutions: list[Solution | None] | None = None
+    lagrange: Array | None = None
+    n_images: NDArray[np.int64] | None = None
 
     def solution(self, i: int) -> Solution:
         """Window ``i`` as a :class:`Solution` (roll, pitch, speed, distances in ``extra``): the single-window
@@ -64,6 +67,13 @@ class BatchResult:
             sol.residual_rms_rad = float(np.sqrt(self.cost[i] / max(int(self.n_bearings[i]), 1)))
         if ok and self.condition_number is not None:
             sol.condition_number = float(self.condition_number[i])
+        if ok:  # the single-window methods' extras (one candidate: no minimal case on this path)
+            lagr = np.nan if self.lagrange is None else float(self.lagrange[i])
+            sol.extra.update(note="" if np.isnan(lagr) else f"lagrange multiplier {lagr:.3e}",
+                             n_features_used=len(self.features[i]), dropped_features=[],
+                             gravity_norm=float(np.linalg.norm(self.gravity[i])))
+            if self.n_images is not None:
+                sol.extra["n_images"] = int(self.n_images[i])
         return summarize(sol) if ok else sol
 
 
@@ -146,6 +156,7 @@ class _Flat:
         rms = np.sqrt(np.add.reduceat(np.einsum("ni,ni->n", res, res), woff) / self.n_w)
         span = _segments_max(t, woff) - np.minimum.reduceat(t, woff)
         noise = 3.0 * self.accel_density * np.sqrt(np.maximum(span, 1e-12)) + 1e-9
+        self.n_images = n_img.astype(np.int64)
         return sorted_ok & all_f & parallax & enough & (rms > noise) & (tt > 0)
 
     def layout(self, take: NDArray[np.bool_]):
@@ -189,7 +200,9 @@ def solve_batch(windows: list[SingleWindow], constrain_gravity: bool, reweight: 
     cond_out = np.full(b_all, np.nan)
     n_bear = np.array([len(w.imu.times) for w in windows], dtype=np.int64)
     sols: list[Solution | None] = [None] * b_all
-    feats_out: list[Array] = [np.full((len(w.feature_ids), 3), np.nan) for w in windows]
+    feats_out: list[Array] = [np.empty((0, 3))] * b_all  # every window's set below (lean or single path)
+    lagr_out = np.full(b_all, np.nan)
+    n_img_out = np.zeros(b_all, dtype=np.int64)
     status = ["ok"] * b_all
     single = np.ones(b_all, dtype=bool)
     lean_idx = np.flatnonzero((n_bear > 0) & np.array([len(w.feature_ids) > 0 for w in windows], dtype=bool))
@@ -210,6 +223,8 @@ def solve_batch(windows: list[SingleWindow], constrain_gravity: bool, reweight: 
             grav_out[gi] = f["gravity"][good]
             cost_out[gi] = res.cost[good]
             cond_out[gi] = res.condition_number[good]
+            lagr_out[gi] = res.lagrange[good]
+            n_img_out[gi] = flat.n_images[take][good]
             k_sub = flat.k_w[take]
             foff = np.zeros(len(k_sub), dtype=np.int64)
             np.cumsum(k_sub[:-1], out=foff[1:])
@@ -227,7 +242,8 @@ def solve_batch(windows: list[SingleWindow], constrain_gravity: bool, reweight: 
             cost_out[i] = sol.candidate_costs[0]
             cond_out[i] = np.nan if sol.condition_number is None else sol.condition_number
         feats_out[i] = sol.features
-    return BatchResult(vel_out, grav_out, feats_out, cost_out, status, single, cond_out, n_bear, sols)
+    return BatchResult(vel_out, grav_out, feats_out, cost_out, status, single, cond_out, n_bear, sols, lagr_out,
+                       n_img_out)
 
 
 def res_fwin(flat: _Flat, take: NDArray[np.bool_]) -> NDArray[np.int64]:

@@ -40,7 +40,10 @@ Two computations of the same estimator: the fast path (:func:`normal_equations`:
 equations is a time moment ``sum_j w_j t_j^p (term)_j`` of per-bearing terms, one Cholesky factorization of the
 equilibrated (3K + m) matrix per pass, ``|chi| = g`` from the trailing 3x3 block of that factor and a few
 Newton steps on its eigen-decomposition) and the QR/SVD path (:func:`reduce_system`), used for the minimal
-cases and whenever the normal equations are too ill-conditioned (``FAST_RCOND``).
+cases and whenever the normal equations are too ill-conditioned (``FAST_RCOND``). The batched solve path uses a
+third computation of the closed form and ``|chi| = g`` (no bias), the lean core (:func:`lean_solve`): many windows'
+bearings in one padded per-feature layout, the 3x3 feature blocks eliminated by their cofactor inverses, the
+6x6 (V, chi) systems / 3x3 secular equations of all windows at once (``LEAN_RCOND`` gates it).
 """
 
 from __future__ import annotations
@@ -1091,9 +1094,10 @@ def _next_weights(lay: LeanLayout, lam: Array, perp: Array) -> Array:
 def lean_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2
                 ) -> LinearResult | None:
     """:func:`solve_linear` of one window (no bias, not a minimal case) by :func:`lean_solve`; None when a gate
-    failed. The same numbers as the single-window fast path, but not faster on one window: with B = 1 the lean
-    core's ~100 numpy calls per pass cost more than the Cholesky path's LAPACK calls (benchmarks/results/
-    single_speed.md); it pays batched (:func:`vifuse_cli.solvers.single_batch.solve_batch`)."""
+    failed. The same numbers as the single-window Cholesky path, but not faster on one window: with B = 1 the
+    lean core's numpy calls (dozens per pass, each on a few numbers) cost more than the Cholesky path's LAPACK
+    calls (benchmarks/results/single_speed.md), so the single-window methods keep that path; the lean core pays
+    batched (:func:`vifuse_cli.solvers.single_batch.solve_batch`)."""
     sol = lean_solve(lean_layout_of_system(sys, gravity), constrain_gravity, reweight)
     if not sol.ok[0]:
         return None
