@@ -40,7 +40,10 @@ Two computations of the same estimator: the fast path (:func:`normal_equations`:
 equations is a time moment ``sum_j w_j t_j^p (term)_j`` of per-bearing terms, one Cholesky factorization of the
 equilibrated (3K + m) matrix per pass, ``|chi| = g`` from the trailing 3x3 block of that factor and a few
 Newton steps on its eigen-decomposition) and the QR/SVD path (:func:`reduce_system`), used for the minimal
-cases and whenever the normal equations are too ill-conditioned (``FAST_RCOND``).
+cases and whenever the normal equations are too ill-conditioned (``FAST_RCOND``). The batched solve path uses a
+third computation of the closed form and ``|chi| = g`` (no bias), the lean core (:func:`lean_solve`): many windows'
+bearings in one padded per-feature layout, the 3x3 feature blocks eliminated by their cofactor inverses, the
+6x6 (V, chi) systems / 3x3 secular equations of all windows at once (``LEAN_RCOND`` gates it).
 """
 
 from __future__ import annotations
@@ -706,6 +709,401 @@ def solve_gravity_constrained(red: ReducedSystem, gravity: float, chi_slice: sli
         cands.append(LinearCandidate(y, red.features(y)))
     note = f"lagrange multiplier {lam:.3e}" + ("; hard case: two global minimizers" if hard else "")
     return LinearResult(cands, "ok", int(hard), cond, ratio, note)
+
+
+# --------------------------------------------------------------------------- lean core (closed form, |chi| = g)
+
+# Below this, a window's lean normal equations are not trusted (the caller takes the Cholesky / QR path): the
+# determinant of a feature's unit-diagonal 3x3 block, and the smallest eigenvalue of the reduced (V, chi) system
+# (the V block with |chi| = g) in the scaling that gives the full normal matrix a unit diagonal (a lower bound:
+# the own-diagonal eigenvalue times the smallest S_ii / A_ii). As FAST_RCOND: the normal equations then lose at
+# most ~8 of 16 digits, and what the gate leaves out is solved by the reference computation.
+LEAN_RCOND = 1e-8
+_SYM = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])  # the 3x3 entries among the 6 unique ones of mu mu^T
+N_MOMENT_COLUMNS = 10  # per bearing: [1, mu mu^T (6 unique), P r]
+_UPPER = np.array([[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]])  # (row, column) of the 6 unique entries
+# cofactors of a symmetric 3x3 from its unique entries (a00 a01 a02 a11 a12 a22): c = a[i] a[j] - a[k] a[l]
+_COF = np.array([[3, 2, 1, 0, 1, 0], [5, 4, 4, 5, 2, 3], [4, 1, 2, 2, 0, 1], [4, 5, 3, 2, 4, 1]])
+
+
+def _moment_maps() -> tuple[Array, Array]:
+    """Constant maps from the moments ``mom[p, c] = sum_j w_j t_j^p col_c(j)`` (p = 0..4, the 10 columns of
+    :data:`N_MOMENT_COLUMNS`; flattened p-major) to the normal-equation blocks, using
+    ``sum w t^p P_ab = mom[p, 0] delta_ab - mom[p, 1 + SYM_ab]`` and ``sum w t^p P r = mom[p, 7:10]``.
+
+    Per feature (30): ``A_ff`` (3x3) then the 3x7 ``[A_fV, A_fchi, b_f]``, ``A_fV = -sum w t P``,
+    ``A_fchi = -sum w t^2 P / 2``, ``b_f = sum w P r``. Per window (42, 6x7): ``[A_yy | b_y]`` with
+    ``A_VV = sum w t^2 P``, ``A_Vchi = sum w t^3 P / 2``, ``A_chichi = sum w t^4 P / 4``, ``b_V = -sum w t P r``,
+    ``b_chi = -sum w t^2 P r / 2`` (the window's sums over all its features)."""
+    c = N_MOMENT_COLUMNS
+    per_feature = np.zeros((5 * c, 30))  # the first 9 columns: A_ff's 6 unique entries (a00 a01 a02 a11 a12 a22)
+    per_window = np.zeros((5 * c, 42))
+
+    def put_p(out: Array, col: int, p: int, a: int, b: int, coef: float) -> None:
+        out[p * c + 0, col] += coef * (a == b)
+        out[p * c + 1 + _SYM[a, b], col] -= coef
+
+    for a in range(3):
+        for b in range(3):
+            if a <= b:
+                put_p(per_feature, _SYM[a, b], 0, a, b, 1.0)
+            put_p(per_feature, 9 + 7 * a + b, 1, a, b, -1.0)
+            put_p(per_feature, 9 + 7 * a + 3 + b, 2, a, b, -0.5)
+            put_p(per_window, 7 * a + b, 2, a, b, 1.0)
+            put_p(per_window, 7 * a + 3 + b, 3, a, b, 0.5)
+            put_p(per_window, 7 * (3 + a) + b, 3, a, b, 0.5)
+            put_p(per_window, 7 * (3 + a) + 3 + b, 4, a, b, 0.25)
+        per_feature[0 * c + 7 + a, 9 + 7 * a + 6] = 1.0
+        per_window[1 * c + 7 + a, 7 * a + 6] = -1.0
+        per_window[2 * c + 7 + a, 7 * (3 + a) + 6] = -0.5
+    return per_feature, per_window
+
+
+_FEATURE_MAP, _WINDOW_MAP = _moment_maps()
+
+
+@dataclass
+class LeanLayout:
+    """The bearings of B windows grouped by feature into a zero-padded (Kg, L) layout (Kg features in all, L the
+    most bearings of one feature; the features of a window are consecutive rows, in window order). Vectors are
+    stored component-major, (3, Kg, L): the per-bearing dot products are then sums of contiguous arrays."""
+
+    foff: NDArray[np.int64]  # (B,) first row of each window
+    k_w: NDArray[np.int64]  # (B,) features per window
+    fwin: NDArray[np.int64]  # (Kg,) window of each row
+    valid: NDArray[np.bool_]  # (Kg, L) a bearing (False: padding)
+    n_w: NDArray[np.int64]  # (B,) bearings per window
+    mu: Array  # (3, Kg, L) bearings in N
+    known: Array  # (3, Kg, L) r_j
+    t: Array  # (Kg, L) bearing times
+    t_half2: Array  # (Kg, L) t^2 / 2
+    sigma: Array  # (Kg, L) bearing sigma (1 for exact bearings and padding)
+    huber_tan: Array  # (Kg, L) |perp| / lambda below this is an angle below HUBER_K sigma (no Huber weight)
+    noisy_rows: NDArray[np.bool_]  # (Kg, 1) the row's window has a bearing with sigma > 0 (Huber weights)
+    powers: Array  # (5, Kg, L) t^p, zero at padding
+    columns: Array  # (10, Kg, L) [1, mu mu^T (6), P r], zero at padding
+    gravity: Array  # (B,)
+    dense: bool  # every row full and every window the same size: per-window medians by a reshape
+
+    @property
+    def n_windows(self) -> int:
+        return len(self.k_w)
+
+
+def lean_layout(mu: Array, known: Array, times: Array, sigma: Array, row: NDArray[np.int64],
+                k_w: NDArray[np.int64], gravity: Array) -> LeanLayout:
+    """:class:`LeanLayout` from flat per-bearing arrays: ``row`` (n,) is each bearing's feature row
+    (``foff[window] + slot``, every row with at least one bearing)."""
+    k_w = np.asarray(k_w, dtype=np.int64)
+    b, kg, n = len(k_w), int(k_w.sum()), len(times)
+    foff = np.zeros(b, dtype=np.int64)
+    np.cumsum(k_w[:-1], out=foff[1:])
+    fwin = np.repeat(np.arange(b), k_w)
+    counts = np.bincount(row, minlength=kg)
+    width = int(counts.max())
+    dense = bool(np.all(counts == width)) and bool(np.all(k_w == k_w[0]))
+    order = np.argsort(row, kind="stable")
+    if dense:
+        gather = order.reshape(kg, width)
+        valid = np.ones((kg, width), dtype=bool)
+    else:
+        start = np.zeros(kg, dtype=np.int64)
+        np.cumsum(counts[:-1], out=start[1:])
+        slot = np.arange(width)
+        valid = slot[None, :] < counts[:, None]
+        gather = np.where(valid, order[np.minimum(start[:, None] + slot[None, :], n - 1)], n)  # n: a zero row
+    # per bearing, component-major with a zero column n for padding: [1, mu mu^T (6), P r] (the moment columns),
+    # mu, r, t; gathered into (17, Kg, L) by one take
+    mu_t, known_t = mu.T, known.T
+    rows = np.empty((17, n + 1))
+    rows[:, n] = 0.0
+    rows[0, :n] = 1.0
+    rows[10:13, :n] = mu_t
+    rows[13:16, :n] = known_t
+    rows[16, :n] = times
+    mu_c = rows[10:13, :n]
+    for c, (i, j) in enumerate(_UPPER.T):
+        np.multiply(mu_c[i], mu_c[j], out=rows[1 + c, :n])
+    np.subtract(rows[13:16, :n], mu_c * np.einsum("in,in->n", mu_c, rows[13:16, :n]), out=rows[7:10, :n])
+    g = np.take(rows, gather, axis=1)  # (17, Kg, L)
+    t_g = g[16]
+    sig = np.ones(n + 1)
+    sig[:n] = np.where(sigma > 0, sigma, 1.0)
+    sig_g = sig[gather]
+    n_w = np.bincount(fwin, weights=counts, minlength=b).astype(np.int64)
+    noisy = np.bincount(fwin, weights=np.bincount(row, weights=sigma > 0, minlength=kg), minlength=b) > 0
+    powers = np.empty((5, kg, width))  # t^p, component-major (zero at padding)
+    powers[0] = g[0]
+    powers[1] = t_g
+    for p in range(2, 5):
+        np.multiply(powers[p - 1], t_g, out=powers[p])
+    # tan(x) >= x: |perp| / lambda below K sigma (1 - 1e-9) is an angle below K sigma, no arctan needed there
+    huber_tan = np.where(sig_g < 1.0 / HUBER_K, HUBER_K * (1.0 - 1e-9) * sig_g, 0.0)
+    return LeanLayout(foff, k_w, fwin, valid, n_w, g[10:13], g[13:16], t_g, 0.5 * t_g * t_g, sig_g, huber_tan,
+                      noisy[fwin][:, None], powers, g[0:10], np.broadcast_to(np.asarray(gravity, float),
+                                                                              (b,)).copy(), dense)
+
+
+def lean_layout_of_system(sys: SingleSystem, gravity: float) -> LeanLayout:
+    """The one-window :class:`LeanLayout` of a :class:`SingleSystem` (closed form / |chi| = g, no bias)."""
+    return lean_layout(sys.mu, sys.known, sys.times, sys.sigma, sys.feature_slot,
+                       np.array([len(sys.used_features)]), np.array([gravity]))
+
+
+def secular_roots(sig: Array, e: Array, radius: Array) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """Vectorized :func:`_sphere_diagonal` without its hard case: per row (sig ascending) the root
+    ``lambda* < sig_0`` of ``sum e_i^2 / (sig_i - lambda)^2 = r^2`` by safeguarded Newton on ``1/|z| - 1/r``;
+    returns (z = e / (sig - lambda*), lambda*, hard-case mask: ``e_0 = 0``, not solved here)."""
+    en = np.sqrt((e * e).sum(axis=1))
+    hard = np.abs(e[:, 0]) <= 1e-13 * np.maximum(en, 1e-300)
+    r = radius
+    hi = sig[:, 0] - np.abs(e[:, 0]) / r
+    lo = sig[:, 0] - en / r
+    lam = lo.copy()
+    active = ~hard
+    for _ in range(100):
+        q = e / (sig - lam[:, None])
+        nz2 = (q * q).sum(axis=1)
+        nz = np.sqrt(nz2)
+        dn = (q * q / (sig - lam[:, None])).sum(axis=1) / nz
+        phi = 1.0 / nz - 1.0 / r
+        active &= ~(np.abs(phi) * r < 1e-15)
+        if not active.any():
+            break
+        lo = np.where(active & (phi > 0), lam, lo)
+        hi = np.where(active & (phi <= 0), lam, hi)
+        new = lam + phi * nz2 / dn
+        bad = ~((lo <= new) & (new < hi)) | ~np.isfinite(new)
+        new = np.where(bad, 0.5 * (lo + hi), new)
+        small = np.abs(new - lam) <= 1e-15 * np.maximum(1.0, np.abs(lam))
+        lam = np.where(active, new, lam)
+        active &= ~small
+        if not active.any():
+            break
+    return e / (sig - lam[:, None]), lam, hard
+
+
+def _secular_root_one(sig: Array, e: Array, radius: Array) -> tuple[Array, Array, NDArray[np.bool_]]:
+    """:func:`secular_roots` of one row in plain floats (a numpy call per operation would dominate)."""
+    s0, s1, s2 = (float(x) for x in sig[0])
+    e0, e1, e2 = (float(x) for x in e[0])
+    r = float(radius[0])
+    en = (e0 * e0 + e1 * e1 + e2 * e2) ** 0.5
+    if abs(e0) <= 1e-13 * max(en, 1e-300):
+        return np.zeros_like(e), np.zeros(1), np.ones(1, dtype=bool)
+    hi, lo = s0 - abs(e0) / r, s0 - en / r
+    lam = lo
+    for _ in range(100):
+        d0, d1, d2 = s0 - lam, s1 - lam, s2 - lam
+        q0, q1, q2 = e0 / d0, e1 / d1, e2 / d2
+        nz2 = q0 * q0 + q1 * q1 + q2 * q2
+        nz = nz2 ** 0.5
+        phi = 1.0 / nz - 1.0 / r
+        if abs(phi) * r < 1e-15:
+            break
+        if phi > 0:
+            lo = lam
+        else:
+            hi = lam
+        dn = (q0 * q0 / d0 + q1 * q1 / d1 + q2 * q2 / d2) / nz
+        new = lam + phi * nz2 / dn
+        if not lo <= new < hi:  # also NaN
+            new = 0.5 * (lo + hi)
+        if abs(new - lam) <= 1e-15 * max(1.0, abs(lam)):
+            lam = new
+            break
+        lam = new
+    return e / (sig - lam), np.array([lam]), np.zeros(1, dtype=bool)
+
+
+def segment_median(values: Array, seg: NDArray[np.int64], n_seg: int) -> Array:
+    """Median of ``values`` (>= 0) within each segment id (as np.median: the mean of the two middle values)."""
+    span = float(np.nanmax(np.abs(values))) if len(values) else 1.0
+    key = seg + 0.5 * np.nan_to_num(values, nan=0.0) / (span * (1.0 + 1e-9) if span > 0 else 1.0)
+    order = np.argsort(key, kind="stable")
+    v = values[order]
+    counts = np.bincount(seg, minlength=n_seg)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return 0.5 * (v[start + (counts - 1) // 2] + v[start + counts // 2])
+
+
+@dataclass
+class LeanSolution:
+    """Per window of a :class:`LeanLayout`: ``y = [V_A, chi_A]`` (B, 6) and the features (Kg, 3), in N; the
+    bearing-angle cost (rad^2), the fraction of positive depths, the column-scaled condition number and
+    ascending singular-value ratios of the reduced system of the last pass (what :func:`solve_unconstrained`
+    reports), the Lagrange multiplier of ``|chi| = g`` (NaN without), and ``ok``: False where a gate failed
+    (:data:`LEAN_RCOND`, the hard case of the sphere problem, a non-finite result): the caller solves those
+    windows by the reference computation."""
+
+    y: Array
+    features: Array
+    cost: Array
+    positive_depth: Array
+    condition_number: Array
+    eigen_ratio: Array
+    lagrange: Array
+    ok: NDArray[np.bool_]
+
+
+def _per_window(lay: LeanLayout, x: Array) -> Array:
+    """Sums over each window's feature rows of ``x`` (Kg, ...)."""
+    if lay.n_windows == 1:
+        return x.sum(axis=0, keepdims=True)
+    if lay.dense:
+        return x.reshape((lay.n_windows, int(lay.k_w[0])) + x.shape[1:]).sum(axis=1)
+    return np.add.reduceat(x, lay.foff, axis=0)
+
+
+def _reduced_constrained(scaled: Array, d: Array, shrink: Array, gravity: Array
+                         ) -> tuple[Array, NDArray[np.bool_], Array]:
+    """``min y^T S y - 2 s^T y  s.t. |chi| = g`` per window from ``[D S D | D s]`` (B, 6, 7), ``D = diag(d)``:
+    V eliminated (its 3x3 block, gated by :data:`LEAN_RCOND` with ``shrink = S_ii / A_ii``), then the secular
+    equation on the eigen-decomposition of the 3x3 ``M`` (:func:`secular_roots`). Returns (y, ok, lambda*)."""
+    b = len(d)
+    # V eliminated by the cofactor inverse of its unit-diagonal 3x3 block; its determinant bounds the smallest
+    # eigenvalue from below: det = l1 l2 l3 <= l_min ((3 - l_min) / 2)^2 <= 9/4 l_min
+    v6 = scaled[:, _UPPER[0], _UPPER[1]]
+    cof = v6[:, _COF[0]] * v6[:, _COF[1]] - v6[:, _COF[2]] * v6[:, _COF[3]]
+    det = (v6[:, :3] * cof[:, :3]).sum(axis=1)
+    ok = 4.0 / 9.0 * det * shrink[:, :3].min(axis=1) > LEAN_RCOND
+    elim = np.matmul(cof[:, _SYM], scaled[:, :3, 3:]) / np.where(ok, det, 1.0)[:, None, None]  # S_vv^-1 [S_vc | s_v]
+    red = scaled[:, 3:, 3:] - np.matmul(scaled[:, 3:, :3], elim)  # [M | m] of chi / d_c
+    dc = d[:, 3:]
+    quad = red[:, :, :3] / (dc[:, :, None] * dc[:, None, :])
+    quad = 0.5 * (quad + quad.transpose(0, 2, 1))
+    lin = red[:, :, 3] / dc
+    sig, u = np.linalg.eigh(quad)
+    e = np.matmul(lin[:, None, :], u)[:, 0]
+    z, lagrange, hard = secular_roots(sig, e, gravity) if b > 1 else _secular_root_one(sig, e, gravity)
+    ok &= ~hard & (sig[:, 0] > NULL_TOL * np.abs(sig[:, 2]))
+    chi = np.matmul(u, z[:, :, None])[:, :, 0]
+    v = (elim[:, :, 3] - np.matmul(elim[:, :, :3], (chi / dc)[:, :, None])[:, :, 0]) * d[:, :3]
+    return np.concatenate([v, chi], axis=1), ok, lagrange
+
+
+def _lean_pass(lay: LeanLayout, weights: Array, constrain: bool, last: bool
+               ) -> tuple[Array, Array, NDArray[np.bool_], Array | None, Array | None, Array]:
+    """One weighted solve of every window: (y (B, 6), features (Kg, 3), ok, condition number and singular-value
+    ratios (the last pass only, else None), Lagrange multiplier)."""
+    kg, b = len(lay.fwin), lay.n_windows
+    weighted = lay.powers * weights  # (5, Kg, L)
+    mom = np.matmul(weighted.transpose(1, 0, 2), lay.columns.transpose(1, 2, 0)).reshape(kg, 5 * N_MOMENT_COLUMNS)
+    blocks = mom @ _FEATURE_MAP  # (Kg, 30)
+    reduced = (_per_window(lay, mom) @ _WINDOW_MAP).reshape(b, 6, 7)  # [A_yy | b_y]
+    coupling = blocks[:, 9:].reshape(kg, 3, 7)  # [A_fy | b_f]
+    # each feature eliminated by its 3x3 block A_ff: the inverse from its cofactors (symmetric), its determinant
+    a6 = blocks[:, :6]  # a00 a01 a02 a11 a12 a22
+    cof = a6[:, _COF[0]] * a6[:, _COF[1]] - a6[:, _COF[2]] * a6[:, _COF[3]]
+    det = (a6[:, :3] * cof[:, :3]).sum(axis=1)
+    ok_f = det > LEAN_RCOND * (a6[:, 0] * a6[:, 3] * a6[:, 5])
+    gain = np.matmul(cof[:, _SYM], coupling) / np.where(ok_f, det, 1.0)[:, None, None]  # A_ff^-1 [A_fy | b_f]
+    a_yy_diag = reduced[:, np.arange(6), np.arange(6)]
+    reduced -= _per_window(lay, np.matmul(coupling[:, :, :6].transpose(0, 2, 1), gain))  # Schur complement
+    s_diag = reduced[:, np.arange(6), np.arange(6)]
+    ok = (_per_window(lay, ~ok_f) == 0) & np.all(s_diag > 0, axis=1)
+    d = 1.0 / np.sqrt(np.where(s_diag > 0, s_diag, 1.0))
+    scaled = reduced * d[:, :, None]
+    scaled[:, :, :6] *= d[:, None, :]  # [D S D | D s]
+    shrink = s_diag / np.where(a_yy_diag > 0, a_yy_diag, 1.0)  # S_ii / A_ii (<= 1)
+    cond = ratio = None
+    if last or not constrain:
+        ev = np.linalg.eigvalsh(scaled[:, :, :6])
+        sv = np.sqrt(np.maximum(ev, 0.0))
+        cond = sv[:, -1] / np.maximum(sv[:, 0], 1e-300)
+        ratio = sv / np.maximum(sv[:, -1:], 1e-300)
+    if not constrain:
+        ok &= ev[:, 0] * shrink.min(axis=1) > LEAN_RCOND
+        scaled[~ok, :, :6] = np.eye(6)
+        y = np.linalg.solve(scaled[:, :, :6], scaled[:, :, 6:])[:, :, 0] * d
+        lagrange = np.full(b, np.nan)
+    else:
+        y, ok_c, lagrange = _reduced_constrained(scaled, d, shrink, lay.gravity)
+        ok &= ok_c
+    ok &= np.all(np.isfinite(y), axis=1)
+    y = np.where(ok[:, None], y, 0.0)
+    feats = gain[:, :, 6] - np.einsum("kij,kj->ki", gain[:, :, :6], y[lay.fwin])
+    return y, feats, ok, cond, ratio, lagrange
+
+
+def lean_solve(lay: LeanLayout, constrain_gravity: bool, reweight: int = 2) -> LeanSolution:
+    """``closed-form`` (eq. 23) or ``|chi| = g`` on every window of ``lay`` with ``reweight`` depth / Huber passes:
+    the estimator of :func:`solve_linear` (same weights, :func:`depth_weights`), computed from the structure.
+
+    Per pass: the time moments of the per-bearing columns per feature (one batched product), the 3x3 feature
+    blocks eliminated by their cofactor inverses (Schur complement, summed per window), the 6x6 (V, chi) system
+    solved (closed form) or V eliminated and the 3x3 secular equation solved (``|chi| = g``), the features back-
+    substituted, then depths and bearing angles for the next weights. No loop over bearings or windows."""
+    valid = lay.valid
+    b = lay.n_windows
+    weights = valid / (lay.sigma * lay.sigma)
+    ok = np.ones(b, dtype=bool)
+    for p in range(reweight + 1):
+        last = p == reweight
+        y, feats, ok_p, cond, ratio, lagrange = _lean_pass(lay, weights, constrain_gravity, last)
+        ok &= ok_p
+        lam, perp = _rays(lay, y, feats)
+        if last:
+            break
+        weights = _next_weights(lay, lam, perp)
+    ang = np.where(valid, np.arctan2(perp, lam), 0.0)
+    cost = _per_window(lay, np.einsum("kl,kl->k", ang, ang))
+    positive = _per_window(lay, np.count_nonzero((lam > 0) & valid, axis=1)) / np.maximum(lay.n_w, 1)
+    return LeanSolution(y, feats, cost, positive, cond, ratio, lagrange, ok)
+
+
+def _rays(lay: LeanLayout, y: Array, feats: Array) -> tuple[Array, Array]:
+    """(depths ``lambda_j``, ``|perp_j|``) of the predicted rays ``F_k + D_j y - r_j`` against ``mu_j``, (Kg, L);
+    the bearing angle is ``arctan2(|perp|, lambda)`` (:func:`ray_geometry`)."""
+    y_f = np.ascontiguousarray(y[lay.fwin].T)  # (6, Kg)
+    pos = np.ascontiguousarray(feats.T)[:, :, None] - lay.known
+    pos -= y_f[0:3, :, None] * lay.t
+    pos -= y_f[3:6, :, None] * lay.t_half2
+    lam = np.einsum("ikl,ikl->kl", pos, lay.mu)
+    pos -= lam * lay.mu
+    return lam, np.sqrt(np.einsum("ikl,ikl->kl", pos, pos))
+
+
+def _next_weights(lay: LeanLayout, lam: Array, perp: Array) -> Array:
+    """:func:`depth_weights` on the layout: ``1 / (sigma lambda_c)^2`` with lambda clipped at 5 % of the window's
+    median depth (and 1 cm), times the Huber weight ``K sigma / angle`` beyond K sigmas (noisy windows). The
+    arctan is taken only where the Huber weight can differ from 1 (``|perp| / lambda`` beyond ``tan(K sigma)``)."""
+    b = lay.n_windows
+    abs_lam = np.abs(lam)
+    if lay.dense:
+        flat = abs_lam.reshape(b, -1)
+        m = flat.shape[1]
+        part = np.partition(flat, [(m - 1) // 2, m // 2], axis=1)
+        med = 0.5 * (part[:, (m - 1) // 2] + part[:, m // 2])
+    else:
+        valid = lay.valid
+        med = segment_median(abs_lam[valid], np.broadcast_to(lay.fwin[:, None], valid.shape)[valid], b)
+    floor = np.maximum(0.05 * med, 1e-2)[lay.fwin][:, None]
+    np.maximum(abs_lam, floor, out=abs_lam)
+    abs_lam *= lay.sigma
+    weights = 1.0 / (abs_lam * abs_lam)
+    if not lay.dense:
+        weights *= lay.valid
+    beyond = ~(perp < lay.huber_tan * lam) & lay.noisy_rows & lay.valid
+    if beyond.any():
+        z = np.arctan2(perp[beyond], lam[beyond]) / lay.sigma[beyond]
+        weights[beyond] *= np.where(z > HUBER_K, HUBER_K / np.maximum(z, 1e-300), 1.0)
+    return weights
+
+
+def lean_linear(sys: SingleSystem, gravity: float, constrain_gravity: bool, reweight: int = 2
+                ) -> LinearResult | None:
+    """:func:`solve_linear` of one window (no bias, not a minimal case) by :func:`lean_solve`; None when a gate
+    failed. The same numbers as the single-window Cholesky path, but not faster on one window: with B = 1 the
+    lean core's numpy calls (dozens per pass, each on a few numbers) cost more than the Cholesky path's LAPACK
+    calls (benchmarks/results/single_speed.md), so the single-window methods keep that path; the lean core pays
+    batched (:func:`vifuse_cli.solvers.single_batch.solve_batch`)."""
+    sol = lean_solve(lean_layout_of_system(sys, gravity), constrain_gravity, reweight)
+    if not sol.ok[0]:
+        return None
+    cand = LinearCandidate(sol.y[0], sol.features, float(sol.cost[0]), float(sol.positive_depth[0]))
+    note = f"lagrange multiplier {sol.lagrange[0]:.3e}" if constrain_gravity else ""
+    return LinearResult([cand], "ok", 0, float(sol.condition_number[0]), sol.eigen_ratio[0], note)
 
 
 # --------------------------------------------------------------------------- drivers
