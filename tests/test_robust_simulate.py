@@ -34,7 +34,13 @@ def _tree_hash(root: Path) -> str:
 #   vifuse simulate --out g2 --duration 0.25 --seed 4 --format asl --landmarks 2 --blur 0.005 \
 #     --clock-offsets 0.01,-0.02 --bearings --imu-rate 400 --distortion equidistant
 GOLDEN_DEFAULT = "3e58f333a1bc81ddb3d339ebd743b9f6fe037831188a7fa4474405d1c316cd73"
-GOLDEN_ASL = "681024d9ad35717e424ce6806b374d6f21d53b3ac04b335633857334be477303"
+# The ASL variant (equidistant lens, blur) goes through numpy's SIMD transcendental functions, whose last
+# ulp differs between CPUs (AVX-512 builds use SVML): the same simulator at b82ea8b gives one hash per CPU
+# family. Both were recorded with the pre-options simulator (b82ea8b) on the machine in question.
+GOLDEN_ASL = {
+    "681024d9ad35717e424ce6806b374d6f21d53b3ac04b335633857334be477303",  # x86-64 with AVX-512
+    "38db8f4553d5d6f60872745243ad57195960310a10868df779669ed86ca5dfa9",  # x86-64 AVX2 (AMD EPYC)
+}
 
 
 def test_default_recording_keeps_its_bytes(tmp_path):
@@ -46,7 +52,7 @@ def test_other_paths_keep_their_bytes(tmp_path):
     opts = SimulationOptions(landmarks=2, blur=0.005, clock_offsets=(0.01, -0.02), bearings=True, imu_rate=400.0,
                              distortion="equidistant")
     out = run_simulation(tmp_path / "g2", duration=0.25, seed=4, fmt="asl", options=opts)
-    assert _tree_hash(out) == GOLDEN_ASL
+    assert _tree_hash(out) in GOLDEN_ASL
 
 
 def test_variant_options_change_the_recording_and_are_recorded(tmp_path):
