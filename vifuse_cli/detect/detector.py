@@ -28,6 +28,7 @@ pairs, all with a landmark; 1 with it).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -101,8 +102,10 @@ class FrameDetector:
         # 1) tracking: search around each prediction
         for geom in self.targets:
             track = self.tracks[geom.name]
-            region = track.search_region(t_cam_ns, w, h)
             pred = track.predict(t_cam_ns)
+            if pred is None:
+                continue
+            region = track.search_region(t_cam_ns, w, h, pred)
             if region is None:
                 continue
             if full is not None:
@@ -111,7 +114,7 @@ class FrameDetector:
             else:
                 blobs, _ = find_blobs(img_bgr, self.lens, self.segment, roi=region)
                 seen.extend(blobs)
-            pair = self._best_tracked_pair(blobs, geom, track, t_cam_ns)
+            pair = self._best_tracked_pair(blobs, geom, track, t_cam_ns, pred)
             if pair is not None:
                 results[geom.name] = self._found(
                     geom, [blobs[pair[0]], blobs[pair[1]]], "tracking", region, pred, t_cam_ns
@@ -209,44 +212,48 @@ class FrameDetector:
 
     # ------------------------------------------------------------------ helpers
     def _best_tracked_pair(
-        self, blobs: list[Blob], geom: TargetGeometry, track: PairTrack, t_ns: int
+        self, blobs: list[Blob], geom: TargetGeometry, track: PairTrack, t_ns: int, pred: np.ndarray
     ) -> tuple[int, int] | None:
         pairs = pair_candidates(blobs, geom, self.f_px, self.pairing)
         best, best_cost = None, track.gate_px()
         for p in pairs:
-            if not self._continues_track(blobs[p.i], blobs[p.j], track, t_ns):
+            if not self._continues_track(blobs[p.i], blobs[p.j], track, t_ns, pred):
                 continue
             uv = np.array([[blobs[p.i].u, blobs[p.i].v], [blobs[p.j].u, blobs[p.j].v]])
-            c = track.match_cost(uv, t_ns)
+            c = track.match_cost(uv, t_ns, pred)
             if c <= best_cost:
                 best, best_cost = (p.i, p.j), c
         return best
 
-    def _continues_track(self, a: Blob, b: Blob, track: PairTrack, t_ns: int) -> bool:
+    def _continues_track(
+        self, a: Blob, b: Blob, track: PairTrack, t_ns: int, pred: np.ndarray | None = None
+    ) -> bool:
         """Track continuity: neither blob of a candidate pair may be the continuation of a blob that
         was a separate object (not the target's tags) in the previous frame, i.e. lie nearer that
         blob's prediction (within its gate) than the prediction of the tag it would replace. Stops
-        the pair from sliding onto a static landmark or a distractor when one tag is hidden."""
-        pred = track.predict(t_ns)
-        if pred is None or not self.others.blobs:
+        the pair from sliding onto a static landmark or a distractor when one tag is hidden.
+        ``pred``: the track's prediction at ``t_ns`` if already known."""
+        if not self.others.blobs:
             return True
-        uv = np.array([[a.u, a.v], [b.u, b.v]])
-        straight = np.linalg.norm(uv - pred, axis=1)
-        crossed = np.linalg.norm(uv[::-1] - pred, axis=1)[::-1]
-        d_own = straight if straight.sum() <= crossed.sum() else crossed
-        d_other, gate = self.others.nearest(uv, t_ns)
-        return not bool(np.any((d_other < d_own) & (d_other <= gate)))
+        if pred is None:
+            pred = track.predict(t_ns)
+            if pred is None:
+                return True
+        (p0, q0), (p1, q1) = pred.tolist()
+        s0, s1 = math.hypot(a.u - p0, a.v - q0), math.hypot(b.u - p1, b.v - q1)
+        c0, c1 = math.hypot(a.u - p1, a.v - q1), math.hypot(b.u - p0, b.v - q0)
+        d_own = (s0, s1) if s0 + s1 <= c0 + c1 else (c0, c1)
+        d_other, gate = self.others.nearest(np.array([[a.u, a.v], [b.u, b.v]]), t_ns)
+        return not any(do < dn and do <= g for do, dn, g in zip(d_other.tolist(), d_own, gate.tolist(), strict=True))
 
     def _found(
         self, geom: TargetGeometry, pair: list[Blob], mode: str, region, pred, t_ns: int
     ) -> TargetResult:
         pair = sorted(pair, key=lambda b: b.u)
         uv = np.array([[b.u, b.v] for b in pair])
-        rays, _sig, cov_b = tag_rays(
-            self.cam, np.array([b.xn for b in pair]), uv, np.array([b.cov_px for b in pair])
-        )
+        rays, _sig, cov_b = tag_rays(self.cam, np.array([b.xn for b in pair]), uv, [b.cov_px for b in pair])
         bearing, sigma = midpoint_ray(rays, cov_b)
-        self.tracks[geom.name].update(uv, float(np.mean([b.diameter_px for b in pair])), t_ns)
+        self.tracks[geom.name].update(uv, sum(b.diameter_px for b in pair) / len(pair), t_ns)
         return TargetResult(geom.name, "ok", mode, pair, rays, bearing, sigma, region, pred)
 
     def _not_found(

@@ -10,6 +10,7 @@ test holds across the whole lens.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -57,25 +58,30 @@ def blob_angle_diameter(blob: Blob, f_px: float) -> float:
     return blob.diameter_px / f_px
 
 
-def _ray(blob: Blob) -> np.ndarray:
-    r = np.array([blob.xn[0], blob.xn[1], 1.0])
-    return r / np.linalg.norm(r)
+def _ray(blob: Blob) -> tuple[float, float, float]:
+    x, y = blob.xn.tolist()
+    n = math.sqrt(x * x + y * y + 1.0)
+    return x / n, y / n, 1.0 / n
 
 
 def pair_candidates(
     blobs: list[Blob], geom: TargetGeometry, f_px: float, params: PairParams, exclude: set[int] | None = None
 ) -> list[Pair]:
-    """All blob pairs consistent with the target's geometry, best first."""
+    """All blob pairs consistent with the target's geometry, best first (Python floats: a handful of
+    blobs per search)."""
     exclude = exclude or set()
     s, d3 = geom.spacing, geom.tag_diameter
     if s <= 0 or len(blobs) < 2:
         return []
     rays = [_ray(b) for b in blobs]
-    ang_d = [blob_angle_diameter(b, f_px) for b in blobs]
+    diam = [b.diameter_px for b in blobs]
+    ang_d = [d / f_px for d in diam]
+    max_ratio = s / d3
     out: list[Pair] = []
     for i in range(len(blobs)):
         if i in exclude:
             continue
+        xi, yi, zi = rays[i]
         for j in range(i + 1, len(blobs)):
             if j in exclude:
                 continue
@@ -83,17 +89,17 @@ def pair_candidates(
             rng = d3 / max(dm, 1e-9)
             if not (params.range_min <= rng <= params.range_max):
                 continue
-            sep = float(np.arccos(np.clip(rays[i] @ rays[j], -1.0, 1.0)))
+            xj, yj, zj = rays[j]
+            sep = math.acos(min(max(xi * xj + yi * yj + zi * zj, -1.0), 1.0))
             # measurement slack: ~1 px on each size
-            slack_px = 1.5 / max(min(blobs[i].diameter_px, blobs[j].diameter_px), 1.0)
+            slack_px = 1.5 / max(min(diam[i], diam[j]), 1.0)
             ratio = sep / dm
-            if ratio > (s / d3) * (1 + params.spacing_slack) + slack_px * (s / d3) or ratio < 0.8:
+            if ratio > max_ratio * (1 + params.spacing_slack) + slack_px * max_ratio or ratio < 0.8:
                 continue
             big, small = max(ang_d[i], ang_d[j]), min(ang_d[i], ang_d[j])
-            depth_ratio = (rng + s / 2) / (rng - s / 2) if rng > s / 2 else np.inf
+            depth_ratio = (rng + s / 2) / (rng - s / 2) if rng > s / 2 else math.inf
             if big / small > depth_ratio * (1 + params.size_slack) + 2 * slack_px:
                 continue
-            score = abs(np.log(big / small))
-            out.append(Pair(i, j, float(score)))
+            out.append(Pair(i, j, abs(math.log(big / small))))
     out.sort(key=lambda p: p.score)
     return out

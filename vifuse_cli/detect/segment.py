@@ -83,24 +83,25 @@ class Rejection:
 
 
 class LensMap:
-    """Per-camera lookup tables: undistorted normalized coordinates and pixel area of every pixel.
+    """Per-camera lookup table: undistorted normalized coordinates and pixel area of every pixel.
 
-    Filled lazily by tiles of ``TILE x TILE`` pixels the first time a blob touches them
-    (:meth:`lookup`): a tracking worker only ever needs the tiles where the tags were, and a new
-    worker starts without undistorting all 300k pixels first.
+    One ``(H * W, 3)`` table ``(xn_x, xn_y, area)`` indexed by the flat pixel index ``v * W + u``
+    (one ``take`` per blob gathers all three). Filled lazily by tiles of ``TILE x TILE`` pixels the
+    first time a blob touches them (:meth:`table`): a tracking worker only ever needs the tiles
+    where the tags were, and a new worker starts without undistorting all 300k pixels first.
     """
 
     TILE = 32
 
     def __init__(self, cam: CameraModel):
         self.cam = cam
-        self._xn = np.empty((cam.height, cam.width, 2))
-        self._area = np.empty((cam.height, cam.width))
+        self._tab = np.empty((cam.height * cam.width, 3))
         t = self.TILE
         self._ready = np.zeros((-(-cam.height // t), -(-cam.width // t)), bool)
 
     def _fill(self, ty0: int, ty1: int, tx0: int, tx1: int) -> None:
         t = self.TILE
+        grid = self._tab.reshape(self.cam.height, self.cam.width, 3)
         for ty in range(ty0, ty1):
             for tx in range(tx0, tx1):
                 if self._ready[ty, tx]:
@@ -109,29 +110,34 @@ class LensMap:
                 y1, x1 = min(y0 + t, self.cam.height), min(x0 + t, self.cam.width)
                 u, v = np.meshgrid(np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float))
                 xn = self.cam.undistort(np.stack([u, v], axis=-1))
-                self._xn[y0:y1, x0:x1] = xn
-                self._area[y0:y1, x0:x1] = 1.0 / np.abs(np.linalg.det(self.cam.pixel_jacobian(xn)))
+                grid[y0:y1, x0:x1, :2] = xn
+                grid[y0:y1, x0:x1, 2] = 1.0 / np.abs(np.linalg.det(self.cam.pixel_jacobian(xn)))
                 self._ready[ty, tx] = True
 
-    def lookup(self, gy: np.ndarray, gx: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
-        """``(xn (N, 2), area (N,))`` at the pixels ``(gy, gx)``, all inside ``box = (x0, y0, x1, y1)``."""
+    def table(self, box: tuple[int, int, int, int]) -> np.ndarray:
+        """The flat ``(H * W, 3)`` table, filled at least over ``box = (x0, y0, x1, y1)``."""
         t = self.TILE
         ty0, ty1, tx0, tx1 = box[1] // t, (box[3] - 1) // t + 1, box[0] // t, (box[2] - 1) // t + 1
         if not self._ready[ty0:ty1, tx0:tx1].all():
             self._fill(ty0, ty1, tx0, tx1)
-        return self._xn[gy, gx], self._area[gy, gx]
+        return self._tab
+
+    def lookup(self, gy: np.ndarray, gx: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """``(xn (N, 2), area (N,))`` at the pixels ``(gy, gx)``, all inside ``box = (x0, y0, x1, y1)``."""
+        vals = self.table(box).take(np.asarray(gy) * self.cam.width + np.asarray(gx), axis=0)
+        return vals[:, :2], vals[:, 2]
 
     @property
     def xn(self) -> np.ndarray:
         """The whole ``(H, W, 2)`` table (fills every tile)."""
         self._fill(0, self._ready.shape[0], 0, self._ready.shape[1])
-        return self._xn
+        return self._tab.reshape(self.cam.height, self.cam.width, 3)[..., :2]
 
     @property
     def area(self) -> np.ndarray:
         """The whole ``(H, W)`` pixel-area table (fills every tile)."""
         self._fill(0, self._ready.shape[0], 0, self._ready.shape[1])
-        return self._area
+        return self._tab.reshape(self.cam.height, self.cam.width, 3)[..., 2]
 
 
 def redness(img_bgr: np.ndarray) -> np.ndarray:
@@ -157,7 +163,8 @@ def find_blobs(
     full resolution only there (a component lies inside its cells' bounding box).
     Returns the accepted blobs and the rejected red components with their reason.
     """
-    h_img, w_img = img_bgr.shape[:2]
+    img = img_bgr if img_bgr.flags.c_contiguous else np.ascontiguousarray(img_bgr)
+    h_img, w_img = img.shape[:2]
     if roi is None:
         x0, y0, x1, y1 = 0, 0, w_img, h_img
     else:
@@ -165,36 +172,37 @@ def find_blobs(
         x1, y1 = min(int(roi[2]), w_img), min(int(roi[3]), h_img)
         if x1 - x0 < 3 or y1 - y0 < 3:
             return [], []
-    sub = img_bgr[y0:y1, x0:x1]
-    red = redness(sub)
+    red = redness(img[y0:y1, x0:x1])
     _, mask = cv2.threshold(red, params.min_redness - 1, 255, cv2.THRESH_BINARY)
     blobs: list[Blob] = []
     rejections: list[Rejection] = []
     h, w = mask.shape
     if h * w <= 160 * 160:
-        _search_region(sub, red, mask, (0, 0, w, h), x0, y0, lens, params, noise_floor_px, blobs, rejections)
+        _search_region(img, red, mask, (0, 0, w, h), x0, y0, lens, params, noise_floor_px, blobs, rejections)
         return blobs, rejections
     cw, ch = -(-w // COARSE), -(-h // COARSE)
     coarse = cv2.resize(mask, (cw, ch), interpolation=cv2.INTER_AREA)
-    n, _, stats, _ = cv2.connectedComponentsWithStats((coarse > 0).astype(np.uint8), connectivity=8)
+    n, _, stats, _ = cv2.connectedComponentsWithStats((coarse > 0).view(np.uint8), connectivity=8)
     for cx, cy, cbw, cbh, _ in stats[1:].tolist():
         inner = (cx * COARSE, cy * COARSE, min((cx + cbw) * COARSE, w), min((cy + cbh) * COARSE, h))
-        _search_region(sub, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections)
+        _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections)
     return blobs, rejections
 
 
 PAD = 6
 
 
-def _search_region(sub, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections) -> None:
-    """Label the components of ``mask`` inside ``inner`` (x0, y0, x1, y1 of ``sub``) and check them."""
+def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections) -> None:
+    """Label the components of ``mask`` inside ``inner`` (x0, y0, x1, y1 of ``mask``, whose top-left
+    pixel is ``(x0, y0)`` in ``img``) and check them."""
     h, w = mask.shape
     ix0, iy0, ix1, iy1 = inner
     rx0, ry0, rx1, ry1 = max(ix0 - PAD, 0), max(iy0 - PAD, 0), min(ix1 + PAD, w), min(iy1 + PAD, h)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask[ry0:ry1, rx0:rx1], connectivity=8)
     if n <= 1:
         return
-    rsub, rred = sub[ry0:ry1, rx0:rx1], red[ry0:ry1, rx0:rx1]
+    rred = red[ry0:ry1, rx0:rx1]
+    background = labels == 0
     ox, oy = x0 + rx0, y0 + ry0
     min_area = params.min_area
     max_size = params.max_diameter_px * 1.2
@@ -207,12 +215,13 @@ def _search_region(sub, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
         if max(bw, bh) > max_size:
             rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, "size"))
             continue
+        stat = (bx, by, bw, bh, area)
         result = _measure_component(
-            rsub, rred, labels, lab, (bx, by, bw, bh, area), ox, oy, lens, params, noise_floor_px
+            img, rred, labels, background, lab, stat, ox, oy, lens, params, noise_floor_px
         )
         if result == "shape" and area >= 2 * min_area:
             parts = _split_touching(
-                rsub, rred, labels, n, lab, (bx, by, bw, bh, area), ox, oy, lens, params, noise_floor_px
+                img, rred, labels, background, n, lab, stat, ox, oy, lens, params, noise_floor_px
             )
             if parts:
                 blobs.extend(parts)
@@ -227,9 +236,10 @@ SPLIT_LEVELS = (0.5, 0.65, 0.8)
 
 
 def _split_touching(
-    sub: np.ndarray,
+    img: np.ndarray,
     red: np.ndarray,
     labels: np.ndarray,
+    background: np.ndarray,
     n_labels: int,
     lab: int,
     stat: tuple[int, int, int, int, int],
@@ -281,7 +291,8 @@ def _split_touching(
             continue
         px, py, pw, ph = cv2.boundingRect(part_u8)
         res = _measure_component(
-            sub, red, split, part_lab, (bx + px, by + py, pw, ph, part_area), x0, y0, lens, params, noise_floor_px
+            img, red, split, background, part_lab, (bx + px, by + py, pw, ph, part_area), x0, y0,
+            lens, params, noise_floor_px,
         )
         if not isinstance(res, str):
             out.append(res)
@@ -291,13 +302,15 @@ def _split_touching(
 _KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _KERNEL3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 _POW = np.arange(5.0)
+_ARANGE = np.arange(4096.0)
 _CENTROID_PAD = 4
 
 
 def _measure_component(
-    sub: np.ndarray,
+    img: np.ndarray,
     red: np.ndarray,
     labels: np.ndarray,
+    background: np.ndarray,
     lab: int,
     stat: tuple[int, int, int, int, int],
     x0: int,
@@ -308,10 +321,11 @@ def _measure_component(
 ) -> Blob | str:
     """Check one component (colour, shape) and measure it: the :class:`Blob`, or the rejection reason.
 
-    ``sub``/``red``/``labels`` are the searched window (image, redness, component labels), whose
-    top-left pixel is ``(x0, y0)`` in the image; ``stat`` the component's bounding box and area.
-    Everything is computed on the component's bounding box padded by 4 px (a few dozen numpy / OpenCV
-    calls per component, whatever its size).
+    ``red``/``labels``/``background`` (``labels == 0``) are the searched window (redness, component
+    labels), whose top-left pixel is ``(x0, y0)`` in ``img`` (the whole frame, C-contiguous BGR);
+    ``stat`` the component's bounding box and area in the window. Everything is computed on the
+    component's bounding box padded by 4 px (a few dozen numpy / OpenCV calls per component,
+    whatever its size).
 
     Colour: the mean colour of the blob's core (the half-peak region: the edge pixels of a small blob
     are mostly background and would dilute it) must pass the brightness, saturation and hue floors.
@@ -329,12 +343,12 @@ def _measure_component(
     pad = _CENTROID_PAD
     ax0, ay0 = max(bx - pad, 0), max(by - pad, 0)
     ax1, ay1 = min(bx + bw + pad, w_win), min(by + bh + pad, h_win)
-    lab_win = labels[ay0:ay1, ax0:ax1]
+    own = labels[ay0:ay1, ax0:ax1] == lab
+    free = own | background[ay0:ay1, ax0:ax1]  # not another component
     red_win = red[ay0:ay1, ax0:ax1]
-    pix_win = sub[ay0:ay1, ax0:ax1]
-    own = lab_win == lab
-    bsl = (slice(by - ay0, by - ay0 + bh), slice(bx - ax0, bx - ax0 + bw))
-    own_b, red_b = own[bsl], red_win[bsl]
+    gx0, gy0 = x0 + ax0, y0 + ay0  # the padded window's top-left pixel in the image
+    sy, sx = by - ay0, bx - ax0
+    own_b, red_b = own[sy : sy + bh, sx : sx + bw], red_win[sy : sy + bh, sx : sx + bw]
     if area >= 10:
         vals = red_b[own_b]
         k = int(0.9 * (len(vals) - 1))
@@ -345,26 +359,28 @@ def _measure_component(
     core_u8 = core.view(np.uint8)
     m = cv2.moments(core_u8, binaryImage=True)
     area_h = int(m["m00"])
-    b, g, r, _ = cv2.mean(pix_win[bsl], mask=core_u8 if area_h else own_b.view(np.uint8))
+    pix_b = img[gy0 + sy : gy0 + sy + bh, gx0 + sx : gx0 + sx + bw]
+    b, g, r, _ = cv2.mean(pix_b, mask=core_u8 if area_h else own_b.view(np.uint8))
     mx, mn = max(r, g, b), min(r, g, b)
     if mx < params.min_value or (mx - mn) / max(mx, 1.0) < params.min_saturation or r < mx:
         return "colour"
     # hue of a red-dominant colour: 60 (G - B) / (R - min) deg, negative below 0 (wrap-around)
     if abs(60.0 * (g - b) / max(r - mn, 1.0)) > params.max_hue_deg:
         return "colour"
-    # soft weights and their central moments mu_pq = C[q, p]
-    lab_b = lab_win[bsl]
-    w = red_b.astype(np.float64) * (1.0 / max(peak, 1.0))
+    if area_h < 3:
+        return "shape"
+    # soft weights (>= 0.25, not on another component) and their central moments mu_pq = C[q, p]
+    w = red_b * (1.0 / max(peak, 1.0))
     np.minimum(w, 1.0, out=w)
-    w[(w < 0.25) | ((lab_b != lab) & (lab_b != 0))] = 0.0
+    w[(w < 0.25) | ~free[sy : sy + bh, sx : sx + bw]] = 0.0
     col_w, row_w = w.sum(axis=0), w.sum(axis=1)
     wt = float(col_w.sum())
     if wt <= 0:
         return "shape"
-    cx = float(col_w @ np.arange(bw)) / wt
-    cy = float(row_w @ np.arange(bh)) / wt
-    dxp = (np.arange(bw) - cx)[:, None] ** _POW  # (bw, 5)
-    dyp = (np.arange(bh) - cy)[:, None] ** _POW  # (bh, 5)
+    cx = float(col_w @ _ARANGE[:bw]) / wt
+    cy = float(row_w @ _ARANGE[:bh]) / wt
+    dxp = (_ARANGE[:bw] - cx)[:, None] ** _POW  # (bw, 5)
+    dyp = (_ARANGE[:bh] - cy)[:, None] ** _POW  # (bh, 5)
     mom = dyp.T @ w @ dxp  # mom[q, p] = sum w dx^p dy^q
     sxx = mom[0, 2] / wt + 1 / 12
     syy = mom[2, 0] / wt + 1 / 12
@@ -377,17 +393,14 @@ def _measure_component(
     min_ratio = params.min_axis_ratio - 0.2 * min(max((8.0 - size) / 2.0, 0.0), 1.0)
     if math.sqrt(l2 / l1) < min_ratio:
         return "shape"
-    if area_h < 3:
-        return "shape"
-    if area_h >= 40:
-        _, _, hw, hh = cv2.boundingRect(core_u8)
-        fill = area_h / float(hw * hh)
-        if fill < params.fill_min or (area_h >= 50 and fill > params.fill_max):
-            return "shape"
     if area_h >= 20:
+        hy, hx = np.divmod(np.flatnonzero(core), bw)
+        if area_h >= 40:
+            fill = area_h / float((int(hx.max()) - int(hx.min()) + 1) * (int(hy[-1]) - int(hy[0]) + 1))
+            if fill < params.fill_min or (area_h >= 50 and fill > params.fill_max):
+                return "shape"
         cxx, cyy, cxy = m["mu20"] / area_h + 1 / 12, m["mu02"] / area_h + 1 / 12, m["mu11"] / area_h
         hdet = cxx * cyy - cxy * cxy
-        hy, hx = np.nonzero(core)
         dx, dy = hx - m["m10"] / area_h, hy - m["m01"] / area_h
         maha2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / hdet
         if math.sqrt(float(maha2.max())) > params.max_radius_sigma + 1.0 / hdet**0.25:
@@ -400,9 +413,10 @@ def _measure_component(
         c4 = math.hypot(re4, im4) * wt / (mom[0, 2] + mom[2, 0]) ** 2
         if c4 > (params.max_c4_small if diameter < 12.0 else params.max_c4):
             return "shape"
-    blob = _coverage_centroid(
-        pix_win, red_win, lab_win, own, lab, x0 + ax0, y0 + ay0, lens, noise_floor_px
-    )
+    # the component's pixel centroid in the window (exact: pixels on the angular bins' edges stay put)
+    mo = cv2.moments(own.view(np.uint8), binaryImage=True)
+    cu, cv_ = mo["m10"] / max(mo["m00"], 1.0), mo["m01"] / max(mo["m00"], 1.0)
+    blob = _coverage_centroid(img, gx0, gy0, red_win, own, free, cu, cv_, lens, noise_floor_px)
     if blob is None:
         return "shape"
     blob.area = area
@@ -411,18 +425,20 @@ def _measure_component(
 
 
 def _coverage_centroid(
-    pix_win: np.ndarray,
-    red_win: np.ndarray,
-    lab_win: np.ndarray,
-    own: np.ndarray,
-    lab: int,
+    img: np.ndarray,
     gx0: int,
     gy0: int,
+    red_win: np.ndarray,
+    own: np.ndarray,
+    free: np.ndarray,
+    cu: float,
+    cv_: float,
     lens: LensMap,
     noise_floor_px: float,
 ) -> Blob | None:
     """Coverage-weighted, lens-aware centroid of one component (``own``: its pixels in the window
-    whose top-left pixel is ``(gx0, gy0)`` in the image).
+    whose top-left pixel is ``(gx0, gy0)`` in ``img``; ``free``: the window's pixels not on another
+    component; ``(cu, cv_)``: the component's pixel centroid in the window).
 
     Each pixel's weight is its estimated tag coverage ``c = <p - B, T - B> / |T - B|^2`` (two-colour
     model), with ``T`` the tag colour (mean of the component's interior) and ``B`` the local
@@ -431,18 +447,19 @@ def _coverage_centroid(
     values, so blur that is symmetric, such as JPEG's chroma subsampling, moves no mass and keeps the
     centroid; a thresholded redness weight does not (measured: twice the error on JPEG frames).
     The support is the component dilated by one pixel (the anti-aliased and blurred edge).
-    Computed on the flat lists of support and ring pixels.
+    Computed on the flat lists of support and ring pixels (raster order each), gathered from the
+    image and the lens table by flat pixel index.
     """
+    h_win, w_win = own.shape
     own_u8 = own.view(np.uint8)
-    free = own | (lab_win == 0)  # not another component
     support = cv2.dilate(own_u8, _KERNEL3).view(bool) & free
     grown = cv2.dilate(support.view(np.uint8), _KERNEL).view(bool) & free  # support + ring
-    ys, xs = np.nonzero(grown)  # raster order; the ring and support subsets keep it
-    in_sup = support[ys, xs]
-    n_sup = int(np.count_nonzero(in_sup))
-    n_ring = len(ys) - n_sup
+    sup_idx = np.flatnonzero(support)
+    ring_idx = np.flatnonzero(grown ^ support)
+    n_sup, n_ring = len(sup_idx), len(ring_idx)
     if n_ring < 4:
         return None
+    pix_win = img[gy0 : gy0 + h_win, gx0 : gx0 + w_win]
     # tag colour: mean of the interior (or of the reddest half of a small blob)
     interior = cv2.erode(own_u8, _KERNEL3)
     if cv2.countNonZero(interior) < 3:
@@ -450,44 +467,44 @@ def _coverage_centroid(
         thr = np.partition(vals, len(vals) // 2)[len(vals) // 2]
         interior = (own & (red_win >= thr)).view(np.uint8)
     tag = np.array(cv2.mean(pix_win, mask=interior)[:3])
-    m = cv2.moments(own_u8, binaryImage=True)
-    cu, cv_ = m["m10"] / max(m["m00"], 1.0), m["m01"] / max(m["m00"], 1.0)
+    # support then ring pixels: window rows/columns and flat indices into the image
+    idx = np.concatenate((sup_idx, ring_idx))
+    ys, xs = np.divmod(idx, w_win)
+    width = img.shape[1]
+    flat = ys * width + xs + (gy0 * width + gx0)
     # background per direction from the blob centre: angular bins of the ring
     n_bins = int(min(max(n_ring // 6, 1), 16))
     scale = n_bins / (2 * np.pi)
     bins = np.minimum(((np.arctan2(ys - cv_, xs - cu) + np.pi) * scale).astype(np.intp), n_bins - 1)
-    pix_all = pix_win[ys, xs].astype(np.float64)
-    in_ring = ~in_sup
-    rb, sb = bins[in_ring], bins[in_sup]
-    ring_pix, pix = pix_all[in_ring], pix_all[in_sup]
+    pix_all = img.reshape(-1, 3).take(flat, axis=0).astype(np.float64)
+    pix, ring_pix = pix_all[:n_sup], pix_all[n_sup:]
+    sb, rb = bins[:n_sup], bins[n_sup:]
     counts = np.bincount(rb, minlength=n_bins)
     sums = np.bincount(
         (rb[:, None] * 3 + _RGB).ravel(), weights=ring_pix.ravel(), minlength=3 * n_bins
     ).reshape(n_bins, 3)
     mean_all = sums.sum(axis=0) / n_ring
     bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all)
-    back = bin_colour[sb]
+    back = bin_colour.take(sb, axis=0)
     delta = tag - back
     norm2 = np.maximum(np.einsum("ij,ij->i", delta, delta), 100.0)
     w = np.clip(np.einsum("ij,ij->i", pix - back, delta) / norm2, -0.3, 1.3)
-    gy, gx = ys[in_sup] + gy0, xs[in_sup] + gx0  # full-image pixel indices
-    h_win, w_win = own.shape
-    xn, area = lens.lookup(gy, gx, (gx0, gy0, gx0 + w_win, gy0 + h_win))
+    lens_vals = lens.table((gx0, gy0, gx0 + w_win, gy0 + h_win)).take(flat[:n_sup], axis=0)  # xn_x, xn_y, area
     # all weighted sums in one product: weights (w, w * area, max(w, 0), 1) x features
     # (1, u, v, u^2, v^2, u v, xn_x, xn_y); u, v relative to the support's first pixel (conditioning)
-    u = (gx - gx[0]).astype(np.float64)
-    v = (gy - gy[0]).astype(np.float64)
+    u = (xs[:n_sup] - xs[0]).astype(np.float64)
+    v = (ys[:n_sup] - ys[0]).astype(np.float64)
     feats = np.empty((n_sup, 8))
     feats[:, 0] = 1.0
     feats[:, 1] = u
     feats[:, 2] = v
-    feats[:, 3] = u * u
-    feats[:, 4] = v * v
-    feats[:, 5] = u * v
-    feats[:, 6:] = xn
+    np.multiply(u, u, out=feats[:, 3])
+    np.multiply(v, v, out=feats[:, 4])
+    np.multiply(u, v, out=feats[:, 5])
+    feats[:, 6:] = lens_vals[:, :2]
     weights = np.empty((4, n_sup))
     weights[0] = w
-    weights[1] = w * area
+    np.multiply(w, lens_vals[:, 2], out=weights[1])
     np.maximum(w, 0.0, out=weights[2])
     weights[3] = 1.0
     (
@@ -510,7 +527,7 @@ def _coverage_centroid(
     # its per-direction background, along the tag-background colour axis
     axis = tag - mean_all
     axis = axis / max(math.sqrt(float(axis @ axis)), 10.0)
-    resid = (ring_pix - bin_colour[rb]) @ axis
+    resid = (ring_pix - bin_colour.take(rb, axis=0)) @ axis
     sigma_dn = max(1.2533 * float(np.abs(resid).sum()) / n_ring, 0.3)
     half = n_sup // 2
     if n_sup % 2:

@@ -8,6 +8,7 @@ without a detection the prediction is dropped.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,19 +36,24 @@ class PairTrack:
         dt = (t_ns - self.t_ns) * 1e-9
         return self.uv + self.velocity * dt
 
-    def search_region(self, t_ns: int, width: int, height: int) -> tuple[int, int, int, int] | None:
-        """(x0, y0, x1, y1) around the prediction: the pair's extent plus a margin that grows with the
-        tag size, the speed and the number of missed frames."""
-        pred = self.predict(t_ns)
+    def search_region(
+        self, t_ns: int, width: int, height: int, pred: np.ndarray | None = None
+    ) -> tuple[int, int, int, int] | None:
+        """(x0, y0, x1, y1) around the prediction (``pred``: :meth:`predict` at ``t_ns`` if already
+        known): the pair's extent plus a margin that grows with the tag size, the speed and the
+        number of missed frames."""
         if pred is None:
-            return None
+            pred = self.predict(t_ns)
+            if pred is None:
+                return None
         dt = (t_ns - (self.t_ns or t_ns)) * 1e-9
-        speed = float(np.max(np.linalg.norm(self.velocity, axis=1))) * abs(dt)
+        (vx0, vy0), (vx1, vy1) = self.velocity.tolist()
+        speed = max(math.hypot(vx0, vy0), math.hypot(vx1, vy1)) * abs(dt)
         margin = 2.0 * self.diameter_px + 12.0 + 0.5 * speed + 10.0 * self.misses
-        x0, y0 = pred.min(axis=0) - margin
-        x1, y1 = pred.max(axis=0) + margin
-        x0, y0 = max(int(np.floor(x0)), 0), max(int(np.floor(y0)), 0)
-        x1, y1 = min(int(np.ceil(x1)) + 1, width), min(int(np.ceil(y1)) + 1, height)
+        (u0, v0), (u1, v1) = pred.tolist()
+        x0, y0 = max(math.floor(min(u0, u1) - margin), 0), max(math.floor(min(v0, v1) - margin), 0)
+        x1 = min(math.ceil(max(u0, u1) + margin) + 1, width)
+        y1 = min(math.ceil(max(v0, v1) + margin) + 1, height)
         if x1 - x0 < 4 or y1 - y0 < 4:
             return None
         return x0, y0, x1, y1
@@ -55,14 +61,18 @@ class PairTrack:
     def gate_px(self) -> float:
         return 1.5 * self.diameter_px + 8.0 + 8.0 * self.misses
 
-    def match_cost(self, uv_pair: np.ndarray, t_ns: int) -> float:
-        """Mean distance (px) of a candidate pair to the prediction (best of the two tag orders)."""
-        pred = self.predict(t_ns)
+    def match_cost(self, uv_pair: np.ndarray, t_ns: int, pred: np.ndarray | None = None) -> float:
+        """Mean distance (px) of a candidate pair to the prediction (best of the two tag orders);
+        ``pred``: :meth:`predict` at ``t_ns`` if already known."""
         if pred is None:
-            return 0.0
-        a = np.linalg.norm(uv_pair - pred, axis=1).mean()
-        b = np.linalg.norm(uv_pair[::-1] - pred, axis=1).mean()
-        return float(min(a, b))
+            pred = self.predict(t_ns)
+            if pred is None:
+                return 0.0
+        (a0, b0), (a1, b1) = np.asarray(uv_pair, float).tolist()
+        (p0, q0), (p1, q1) = pred.tolist()
+        straight = 0.5 * (math.hypot(a0 - p0, b0 - q0) + math.hypot(a1 - p1, b1 - q1))
+        crossed = 0.5 * (math.hypot(a1 - p0, b1 - q0) + math.hypot(a0 - p1, b0 - q1))
+        return min(straight, crossed)
 
     def update(self, uv_pair: np.ndarray, diameter_px: float, t_ns: int) -> None:
         uv_pair = np.asarray(uv_pair, float)
@@ -70,10 +80,11 @@ class PairTrack:
             dt = (t_ns - self.t_ns) * 1e-9
             prev = self.uv
             # keep tag identity: match to the previous order
-            if (
-                np.linalg.norm(uv_pair[::-1] - prev, axis=1).sum()
-                < np.linalg.norm(uv_pair - prev, axis=1).sum()
-            ):
+            (a0, b0), (a1, b1) = uv_pair.tolist()
+            (p0, q0), (p1, q1) = prev.tolist()
+            if math.hypot(a1 - p0, b1 - q0) + math.hypot(a0 - p1, b0 - q1) < math.hypot(
+                a0 - p0, b0 - q0
+            ) + math.hypot(a1 - p1, b1 - q1):
                 prev = prev[::-1]
             if dt > 0:
                 vel = (uv_pair - prev) / dt
