@@ -23,6 +23,17 @@ Pipeline per frame (modules):
 The measurement time is ``t_ns = t_cam + timeshift_cam_imu`` (observer's IMU clock).
 """
 
-from vifuse_cli.detect.dataset import detect_dataset
+from __future__ import annotations
+
+from typing import Any
 
 __all__ = ["detect_dataset"]
+
+
+def __getattr__(name: str) -> Any:
+    # lazy: a pool worker imports vifuse_cli.detect.worker without the dataset side (pandas, scipy)
+    if name == "detect_dataset":
+        from vifuse_cli.detect.dataset import detect_dataset
+
+        return detect_dataset
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

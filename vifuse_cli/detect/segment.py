@@ -141,9 +141,20 @@ class LensMap:
 
 
 def redness(img_bgr: np.ndarray) -> np.ndarray:
-    """``R - max(G, B)`` saturating at 0 (uint8)."""
-    b, g, r = cv2.split(img_bgr)
-    return cv2.subtract(r, cv2.max(g, b))
+    """``R - max(G, B)`` saturating at 0 (uint8), as ``R - min(R, max(G, B))`` on the channel views
+    (numpy on the strided channels: measured 2-3x faster than cv2.split + cv2.max + cv2.subtract)."""
+    r = img_bgr[..., 2]
+    return r - np.minimum(r, np.maximum(img_bgr[..., 0], img_bgr[..., 1]))
+
+
+def _label(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """``cv2.connectedComponentsWithStats`` (8-connectivity) with 16-bit labels where they cannot
+    overflow (an 8-connected image of h x w pixels has at most ceil(h/2) ceil(w/2) components; the
+    32-bit label path of OpenCV 4.13 with statistics measured 2x slower): (count, labels, stats)."""
+    h, w = mask.shape
+    ltype = cv2.CV_16U if ((h + 1) // 2) * ((w + 1) // 2) + 2 < 65535 else cv2.CV_32S
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, None, None, None, 8, ltype)
+    return n, labels, stats
 
 
 COARSE = 8  # full-frame search: cells of COARSE x COARSE pixels locate the red regions first
@@ -182,7 +193,7 @@ def find_blobs(
         return blobs, rejections
     cw, ch = -(-w // COARSE), -(-h // COARSE)
     coarse = cv2.resize(mask, (cw, ch), interpolation=cv2.INTER_AREA)
-    n, _, stats, _ = cv2.connectedComponentsWithStats((coarse > 0).view(np.uint8), connectivity=8)
+    n, _, stats = _label((coarse > 0).view(np.uint8))
     for cx, cy, cbw, cbh, _ in stats[1:].tolist():
         inner = (cx * COARSE, cy * COARSE, min((cx + cbw) * COARSE, w), min((cy + cbh) * COARSE, h))
         _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections)
@@ -198,7 +209,7 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
     h, w = mask.shape
     ix0, iy0, ix1, iy1 = inner
     rx0, ry0, rx1, ry1 = max(ix0 - PAD, 0), max(iy0 - PAD, 0), min(ix1 + PAD, w), min(iy1 + PAD, h)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask[ry0:ry1, rx0:rx1], connectivity=8)
+    n, labels, stats = _label(mask[ry0:ry1, rx0:rx1])
     if n <= 1:
         return
     rred = red[ry0:ry1, rx0:rx1]
@@ -286,7 +297,7 @@ def _split_touching(
     out = []
     for part_lab, part in ((n_labels, first), (n_labels + 1, own_b & ~first)):
         part_u8 = part.view(np.uint8)
-        part_area = cv2.countNonZero(part_u8)
+        part_area = int(np.count_nonzero(part))
         if part_area < params.min_area:
             continue
         px, py, pw, ph = cv2.boundingRect(part_u8)
@@ -462,7 +473,7 @@ def _coverage_centroid(
     pix_win = img[gy0 : gy0 + h_win, gx0 : gx0 + w_win]
     # tag colour: mean of the interior (or of the reddest half of a small blob)
     interior = cv2.erode(own_u8, _KERNEL3)
-    if cv2.countNonZero(interior) < 3:
+    if np.count_nonzero(interior) < 3:
         vals = red_win[own]
         thr = np.partition(vals, len(vals) // 2)[len(vals) // 2]
         interior = (own & (red_win >= thr)).view(np.uint8)
