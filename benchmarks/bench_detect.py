@@ -33,8 +33,12 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import cv2
-import numpy as np
+# "one core": BLAS pinned like the pool's workers (before numpy loads it); OpenCV below
+for _key in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_key, "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -175,20 +179,31 @@ def _decode_chunk(chunk: list[bytes]) -> int:
     return len(chunk)
 
 
-def _decode_task(task) -> int:
-    """The imdecode floor as a task of the same shape as detect's: read the row range, decode."""
-    from vifuse_cli.detect.dataset import _parquet_file
+def _decode_task(task) -> tuple[int, float]:
+    """The imdecode floor as a task of the same shape as detect's: read the row range, decode.
+    Returns (frames, CPU seconds of this task in its process)."""
+    from vifuse_cli.detect.worker import _parquet_file
 
+    c0 = time.process_time()
     cv2.setNumThreads(1)
     frames = _parquet_file(task.path).read_row_group(task.row_group, columns=["data"])
     data = frames.column("data").combine_chunks()
     for k in range(task.row_start, task.row_stop):
         cv2.imdecode(np.frombuffer(data[k].as_buffer(), np.uint8), cv2.IMREAD_COLOR)
-    return task.row_stop - task.row_start
+    return task.row_stop - task.row_start, time.process_time() - c0
+
+
+def _detect_task_cpu(task) -> tuple[int, float]:
+    """``detect_task`` (read, decode, detect, build the rows) and its CPU seconds."""
+    from vifuse_cli.detect.worker import detect_task
+
+    c0 = time.process_time()
+    detect_task(task)
+    return task.row_stop - task.row_start, time.process_time() - c0
 
 
 def _warm(_: int) -> int:
-    import vifuse_cli.detect.dataset  # noqa: F401
+    import vifuse_cli.detect.worker  # noqa: F401
 
     cv2.setNumThreads(1)
     return 0
@@ -234,14 +249,33 @@ def speed_end_to_end(n_frames: int, seed: int, workers: int) -> dict:
         def best(fn, repeats: int = 2) -> float:
             return min(_timed(fn) for _ in range(repeats))
 
+        def cpu_of(results: list[tuple[int, float]]) -> float:
+            return sum(c for _, c in results)
+
+        load = [os.getloadavg()[0]]
         decode_1 = len(jpegs) / best(lambda: [_decode_task(t) for t in tasks])
         detect_1 = len(jpegs) / best(lambda: detect_dataset(out, workers=1))
+        # CPU time of the same work in this process (wall is contaminated on a shared machine)
+        decode_1_cpu = len(jpegs) / min(cpu_of([_decode_task(t) for t in tasks]) for _ in range(2))
+        c_detect = []
+        for _ in range(2):
+            c0 = time.process_time()
+            detect_dataset(out, workers=1)
+            c_detect.append(time.process_time() - c0)
+        detect_1_cpu = len(jpegs) / min(c_detect)
         detect_cold = len(jpegs) / best(lambda: detect_dataset(out, workers=workers))
+        load.append(os.getloadavg()[0])
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
             list(pool.map(_warm, range(workers)))
-            decode_pool = len(jpegs) / best(lambda: list(pool.map(_decode_task, tasks)))
-            list(pool.map(dmod.detect_task, tasks[:workers]))  # detectors built in each worker
-            detect_warm = len(jpegs) / best(lambda: list(pool.map(dmod.detect_task, tasks)))
+            decode_runs: list = []
+            decode_pool = len(jpegs) / best(lambda: decode_runs.append(list(pool.map(_decode_task, tasks))))
+            list(pool.map(_detect_task_cpu, tasks[:workers]))  # detectors built in each worker
+            detect_runs: list = []
+            detect_warm = len(jpegs) / best(lambda: detect_runs.append(list(pool.map(_detect_task_cpu, tasks))))
+        load.append(os.getloadavg()[0])
+        # CPU seconds per frame in the pool's workers (best run), the same frames and tasks
+        decode_pool_cpu = len(jpegs) / min(cpu_of(r) for r in decode_runs)
+        detect_pool_cpu = len(jpegs) / min(cpu_of(r) for r in detect_runs)
     return {
         "frames": n_frames,
         "workers": workers,
@@ -254,8 +288,19 @@ def speed_end_to_end(n_frames: int, seed: int, workers: int) -> dict:
         "ratio_1core": detect_1 / decode_1,
         "ratio_pool_cold": detect_cold / decode_pool,
         "ratio_pool_warm": detect_warm / decode_pool,
+        "cpu_fps": {
+            "imdecode_1core": decode_1_cpu,
+            "detect_dataset_1core": detect_1_cpu,
+            "imdecode_pool_per_worker": decode_pool_cpu,
+            "detect_tasks_pool_per_worker": detect_pool_cpu,
+        },
+        "ratio_1core_cpu": detect_1_cpu / decode_1_cpu,
+        "ratio_pool_cpu": detect_pool_cpu / decode_pool_cpu,
+        "load1": load,
         "note": "wall clock, best of 2; cold = detect_dataset as run by a user (pool start-up, "
-        "planning, Parquet reads, writing bearings); warm = the same tasks on a started pool",
+        "planning, Parquet reads, writing bearings); warm = the same tasks on a started pool; CPU: "
+        "process CPU time of the same work (1 core: this process; pool: sum over the tasks in the "
+        "workers, best of the runs)",
     }
 
 
@@ -355,7 +400,8 @@ def sample_pairs(run_dir: Path) -> dict:
 
 def write_results(results: dict) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "detect.json").write_text(json.dumps(results, indent=2) + "\n")
+    stem = "detect_smoke" if results.get("smoke") else "detect"  # smoke never overwrites the full results
+    (RESULTS / f"{stem}.json").write_text(json.dumps(results, indent=2) + "\n")
     lines = [
         "# Detector benchmark",
         "",
@@ -434,6 +480,17 @@ def write_results(results: dict) -> None:
             f"{e['frames']} frames in {e['tasks']} tasks. {e['note']}. Issue target: >= 0.8x imdecode.",
             "",
         ]
+        if "cpu_fps" in e:
+            c = e["cpu_fps"]
+            lines += [
+                "CPU time (frames per CPU second; the machine is shared, so wall clock is contaminated): "
+                f"1 core imdecode {c['imdecode_1core']:.0f}, detect_dataset {c['detect_dataset_1core']:.0f} "
+                f"(ratio {e['ratio_1core_cpu']:.2f}); pool of {e['workers']}, per worker: imdecode tasks "
+                f"{c['imdecode_pool_per_worker']:.0f}, detect tasks {c['detect_tasks_pool_per_worker']:.0f} "
+                f"(ratio {e['ratio_pool_cpu']:.2f}). Load (1 min) before / after the 1-core and cold runs / "
+                f"after the pool: {[round(x, 1) for x in e['load1']]}.",
+                "",
+            ]
     if "memory" in results:
         lines += [
             "## Memory (detect_dataset, 1 worker, fresh process): peak RSS",
@@ -468,8 +525,8 @@ def write_results(results: dict) -> None:
         lines.append("")
     if results.get("before"):
         before = "\n".join(("##" + ln if ln.startswith("#") else ln) for ln in results["before"].splitlines())
-        lines += ["## Before this change (same command, same machine, main at b82ea8b)", "", before, ""]
-    (RESULTS / "detect.md").write_text("\n".join(lines))
+        lines += [f"## Before this change ({results.get('before_label') or 'previous results'})", "", before, ""]
+    (RESULTS / f"{stem}.md").write_text("\n".join(lines))
 
 
 def main() -> None:
@@ -486,6 +543,7 @@ def main() -> None:
         help="score the bearings of a `vifuse run sample_data/rig.yaml --out DIR` (repeatable)",
     )
     ap.add_argument("--before", help="a Markdown file with the previous results, appended for reference")
+    ap.add_argument("--before-label", default="", help="what --before is (e.g. the commit it was measured at)")
     args = ap.parse_args()
     smoke = os.environ.get("VIFUSE_BENCH_SMOKE") == "1"
     n_frames, n_seeds = (20, 1) if smoke else (args.frames, args.seeds)
@@ -514,6 +572,7 @@ def main() -> None:
             print(label, json.dumps(results["sample_pairs"][label]), flush=True)
     if args.before:
         results["before"] = Path(args.before).read_text()
+        results["before_label"] = args.before_label
     write_results(results)
 
 
