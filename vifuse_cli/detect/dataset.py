@@ -14,6 +14,9 @@ process (sequential, cheap), and the rows are streamed into the bearings table a
 frames.
 
 One row per frame and target drone, found or not; one row per frame and live landmark track.
+
+The worker side (tasks, decoding, rows) lives in :mod:`.worker`, which a pool worker imports
+without this module's dependencies (the store, pandas, scipy for the landmark assignment).
 """
 
 from __future__ import annotations
