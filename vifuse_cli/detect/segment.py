@@ -85,8 +85,9 @@ class Rejection:
 class LensMap:
     """Per-camera lookup table: undistorted normalized coordinates and pixel area of every pixel.
 
-    One ``(H * W, 3)`` table ``(xn_x, xn_y, area)`` indexed by the flat pixel index ``v * W + u``
-    (one ``take`` per blob gathers all three). Filled lazily by tiles of ``TILE x TILE`` pixels the
+    One ``(H * W, 3)`` table ``(area * xn_x, area * xn_y, area)`` indexed by the flat pixel index
+    ``v * W + u``: one ``take`` per blob gathers it, and one product with the pixel weights gives
+    the three sums of the lens-aware centroid. Filled lazily by tiles of ``TILE x TILE`` pixels the
     first time a blob touches them (:meth:`table`): a tracking worker only ever needs the tiles
     where the tags were, and a new worker starts without undistorting all 300k pixels first.
     """
@@ -110,12 +111,14 @@ class LensMap:
                 y1, x1 = min(y0 + t, self.cam.height), min(x0 + t, self.cam.width)
                 u, v = np.meshgrid(np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float))
                 xn = self.cam.undistort(np.stack([u, v], axis=-1))
-                grid[y0:y1, x0:x1, :2] = xn
-                grid[y0:y1, x0:x1, 2] = 1.0 / np.abs(np.linalg.det(self.cam.pixel_jacobian(xn)))
+                area = 1.0 / np.abs(np.linalg.det(self.cam.pixel_jacobian(xn)))
+                grid[y0:y1, x0:x1, :2] = xn * area[..., None]
+                grid[y0:y1, x0:x1, 2] = area
                 self._ready[ty, tx] = True
 
     def table(self, box: tuple[int, int, int, int]) -> np.ndarray:
-        """The flat ``(H * W, 3)`` table, filled at least over ``box = (x0, y0, x1, y1)``."""
+        """The flat ``(H * W, 3)`` table ``(area * xn_x, area * xn_y, area)``, filled at least over
+        ``box = (x0, y0, x1, y1)``."""
         t = self.TILE
         ty0, ty1, tx0, tx1 = box[1] // t, (box[3] - 1) // t + 1, box[0] // t, (box[2] - 1) // t + 1
         if not self._ready[ty0:ty1, tx0:tx1].all():
@@ -125,13 +128,14 @@ class LensMap:
     def lookup(self, gy: np.ndarray, gx: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
         """``(xn (N, 2), area (N,))`` at the pixels ``(gy, gx)``, all inside ``box = (x0, y0, x1, y1)``."""
         vals = self.table(box).take(np.asarray(gy) * self.cam.width + np.asarray(gx), axis=0)
-        return vals[:, :2], vals[:, 2]
+        return vals[:, :2] / vals[:, 2:], vals[:, 2]
 
     @property
     def xn(self) -> np.ndarray:
-        """The whole ``(H, W, 2)`` table (fills every tile)."""
+        """The whole ``(H, W, 2)`` undistorted normalized coordinates (fills every tile)."""
         self._fill(0, self._ready.shape[0], 0, self._ready.shape[1])
-        return self._tab.reshape(self.cam.height, self.cam.width, 3)[..., :2]
+        grid = self._tab.reshape(self.cam.height, self.cam.width, 3)
+        return grid[..., :2] / grid[..., 2:]
 
     @property
     def area(self) -> np.ndarray:
@@ -412,8 +416,9 @@ def _measure_component(
                 return "shape"
         cxx, cyy, cxy = m["mu20"] / area_h + 1 / 12, m["mu02"] / area_h + 1 / 12, m["mu11"] / area_h
         hdet = cxx * cyy - cxy * cxy
-        dx, dy = hx - m["m10"] / area_h, hy - m["m01"] / area_h
-        maha2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / hdet
+        d = np.column_stack((hx - m["m10"] / area_h, hy - m["m01"] / area_h))
+        inv_cov = np.array([[cyy, -cxy], [-cxy, cxx]]) / hdet
+        maha2 = np.einsum("ij,jk,ik->i", d, inv_cov, d)
         if math.sqrt(float(maha2.max())) > params.max_radius_sigma + 1.0 / hdet**0.25:
             return "shape"
     diameter = 2.0 * math.sqrt(area_h / math.pi)
@@ -500,30 +505,19 @@ def _coverage_centroid(
     delta = tag - back
     norm2 = np.maximum(np.einsum("ij,ij->i", delta, delta), 100.0)
     w = np.clip(np.einsum("ij,ij->i", pix - back, delta) / norm2, -0.3, 1.3)
-    lens_vals = lens.table((gx0, gy0, gx0 + w_win, gy0 + h_win)).take(flat[:n_sup], axis=0)  # xn_x, xn_y, area
-    # all weighted sums in one product: weights (w, w * area, max(w, 0), 1) x features
-    # (1, u, v, u^2, v^2, u v, xn_x, xn_y); u, v relative to the support's first pixel (conditioning)
-    u = (xs[:n_sup] - xs[0]).astype(np.float64)
-    v = (ys[:n_sup] - ys[0]).astype(np.float64)
-    feats = np.empty((n_sup, 8))
-    feats[:, 0] = 1.0
-    feats[:, 1] = u
-    feats[:, 2] = v
-    np.multiply(u, u, out=feats[:, 3])
-    np.multiply(v, v, out=feats[:, 4])
-    np.multiply(u, v, out=feats[:, 5])
-    feats[:, 6:] = lens_vals[:, :2]
-    weights = np.empty((4, n_sup))
+    # lens-aware centroid: sum w (area xn_x, area xn_y, area), one product with the lens table rows
+    lens_rows = lens.table((gx0, gy0, gx0 + w_win, gy0 + h_win)).take(flat[:n_sup], axis=0)
+    wax, way, total = (w @ lens_rows).tolist()
+    # pixel moments: weights (w, max(w, 0), 1) x window-pixel features (1, u, v, u^2, v^2, u v)
+    weights = np.empty((3, n_sup))
     weights[0] = w
-    np.multiply(w, lens_vals[:, 2], out=weights[1])
-    np.maximum(w, 0.0, out=weights[2])
-    weights[3] = 1.0
+    np.maximum(w, 0.0, out=weights[1])
+    weights[2] = 1.0
     (
-        (wsum, wu, wv, _, _, _, _, _),
-        (total, _, _, _, _, _, wax, way),
-        (wps, pu1, pv1, puu, pvv, puv, _, _),
-        (n1, nu, nv, nuu, nvv, nuv, _, _),
-    ) = (weights @ feats).tolist()
+        (wsum, wu, wv, _, _, _),
+        (wps, pu1, pv1, puu, pvv, puv),
+        (n1, nu, nv, nuu, nvv, nuv),
+    ) = (weights @ _pixel_features(h_win, w_win).take(sup_idx, axis=0)).tolist()
     if total <= 0 or wsum <= 0:
         return None
     cn = np.array([wax / total, way / total])
@@ -557,3 +551,17 @@ def _coverage_centroid(
 
 
 _RGB = np.arange(3)
+_FEATURES: dict[int, np.ndarray] = {}
+
+
+def _pixel_features(h: int, w: int) -> np.ndarray:
+    """``(1, u, v, u^2, v^2, u v)`` of every pixel of an ``h x w`` window, rows by flat index
+    ``v * w + u`` (cached per width; a window is at most a tag's bounding box plus 8 px)."""
+    tab = _FEATURES.get(w)
+    if tab is None or len(tab) < h * w:
+        v, u = np.divmod(np.arange(max(h, 64) * w, dtype=np.float64), w)
+        tab = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
+        if len(_FEATURES) >= 64:
+            _FEATURES.clear()
+        _FEATURES[w] = tab
+    return tab
