@@ -7,9 +7,10 @@ spawned worker, most of it scipy.optimize, pandas and pyarrow.dataset; this modu
 
 A task is ``(frames Parquet file, row group, row range)``, never the frame bytes: it reads its own
 frames (``pq.ParquetFile.read_row_group``, the file kept open per worker), starts with a fresh
-tracker (its first frame is searched full-frame, as after a lost track), decodes each frame into
-one reused buffer and returns its bearings rows as an Arrow table. A worker keeps one detector
-(camera model, lens tables) per stream key across tasks.
+tracker (its first frame is searched full-frame, as after a lost track), decodes and detects frame
+by frame and returns its bearings rows as an Arrow table. A worker keeps one detector (camera
+model, lens tables) per stream key and the open Parquet file across tasks. (``cv2.imdecode`` has no
+output-buffer argument in Python, so each frame is decoded into a new array.)
 """
 
 from __future__ import annotations
