@@ -556,12 +556,19 @@ _FEATURES: dict[int, np.ndarray] = {}
 
 def _pixel_features(h: int, w: int) -> np.ndarray:
     """``(1, u, v, u^2, v^2, u v)`` of every pixel of an ``h x w`` window, rows by flat index
-    ``v * w + u`` (cached per width; a window is at most a tag's bounding box plus 8 px)."""
+    ``v * w + u``. Cached for windows up to 64 x 64 pixels (tags; at most 16 widths, 3 MB);
+    larger windows (red clutter in a full-frame search) get theirs computed."""
     tab = _FEATURES.get(w)
-    if tab is None or len(tab) < h * w:
-        v, u = np.divmod(np.arange(max(h, 64) * w, dtype=np.float64), w)
-        tab = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
-        if len(_FEATURES) >= 64:
+    if tab is not None and len(tab) >= h * w:
+        return tab
+    small = h <= _FEATURE_SIDE and w <= _FEATURE_SIDE
+    v, u = np.divmod(np.arange((_FEATURE_SIDE if small else h) * w, dtype=np.float64), w)
+    tab = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
+    if small:
+        if len(_FEATURES) >= 16:
             _FEATURES.clear()
         _FEATURES[w] = tab
     return tab
+
+
+_FEATURE_SIDE = 64
