@@ -311,7 +311,8 @@ def _timed(fn) -> float:
 
 
 def memory(n_small: int, n_large: int, seed: int) -> dict:
-    """Peak RSS of a fresh process running detect_dataset (1 worker) on recordings of two lengths."""
+    """Peak RSS (VmHWM) of a fresh process running detect_dataset (1 worker) on recordings of two
+    lengths."""
     make = r"""
 import sys
 from pathlib import Path
@@ -323,12 +324,19 @@ spec = SequenceSpec(n_frames=int(sys.argv[2]), seed={seed}, keep_image=False,
                     options=RenderOptions(noise_sigma=2.0))
 make_dataset(Path(sys.argv[1]), spec)
 """
+    # VmHWM: this process's own peak. ru_maxrss is not: Linux carries the hiwater mark of the mm
+    # replaced at exec into it, so a child spawned by this (large) benchmark process reports at
+    # least the parent's resident size (measured: ~500 MB either way, whatever the child did).
     run = r"""
 import resource, sys
 sys.path.insert(0, {root!r})
 from vifuse_cli.detect import detect_dataset
 detect_dataset(sys.argv[1], workers=1)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+try:
+    with open("/proc/self/status") as fh:
+        print(next(int(line.split()[1]) for line in fh if line.startswith("VmHWM:")))
+except (OSError, StopIteration):
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
     res = {}
     fmt = {"root": str(ROOT), "tests": str(ROOT / "tests"), "seed": seed}
@@ -493,7 +501,7 @@ def write_results(results: dict) -> None:
             ]
     if "memory" in results:
         lines += [
-            "## Memory (detect_dataset, 1 worker, fresh process): peak RSS",
+            "## Memory (detect_dataset, 1 worker, fresh process): peak RSS (VmHWM of that process)",
             "",
             "| frames | peak RSS (kB) |",
             "|---|---|",
@@ -508,8 +516,10 @@ def write_results(results: dict) -> None:
                 "frames (the lens tables fill by 32x32 tiles as the target moves: at most 7.4 MB)."
             )
         lines.append(
-            "The peak is the same at both lengths: it is reached before the frame loop (imports, the "
-            "first task); frames and bearings stream through one row group at a time."
+            "Frames and bearings stream through one row group at a time, so the peak should not grow "
+            "with the recording's length. (Results before 2026-12-19 20:10 read ru_maxrss, which for "
+            "a child of this benchmark reports the benchmark process's own size: ~450-500 MB at any "
+            "length.)"
         )
         lines.append("")
     if results.get("sample_pairs"):
