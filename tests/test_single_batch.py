@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from tests.single_fixtures import drop_bearings
 from vifuse_cli.simulate.trajectory import random_flight
 from vifuse_cli.simulate.windows import exact_single_window, single_truth
 from vifuse_cli.solvers.single_agent import closed_form, constrained
@@ -56,17 +57,6 @@ def test_batch_equals_single_window_methods(windows, constrain):
         assert sol.extra["speed"] == pytest.approx(ref.extra["speed"], abs=1e-9)
 
 
-def _drop_bearings(window, rng, fraction):
-    keep = rng.random(len(window.bearings)) >= fraction
-    for k in range(len(window.feature_ids)):
-        keep[np.flatnonzero(window.feature_index == k)[:3]] = True
-    imu = window.imu
-    sub = {f: (getattr(imu, f)[keep] if getattr(imu, f) is not None else None)
-           for f in ("times", "rot_1", "vel_1", "beta_1", "rot_int_1", "rot_dint_1")}
-    return replace(window, bearings=window.bearings[keep], sigma_rad=window.sigma_rad[keep],
-                   feature_index=window.feature_index[keep], imu=replace(imu, **sub))
-
-
 @pytest.fixture(scope="module")
 def ragged_windows():
     """Windows whose features have different numbers of bearings (the padded layout, per-window medians by a
@@ -79,7 +69,7 @@ def ragged_windows():
         tags = room_tags(rng, int(rng.integers(3, 7)))
         w = room_trial(rng, flight, flight.names[0], tags, float(rng.uniform(4.0, 8.0)), 3.0,
                        camera_centre=np.array([0.05, 0.0, 0.02])).window
-        w = _drop_bearings(w, rng, 0.35)
+        w = drop_bearings(w, rng, 0.35)
         if i == 1:
             w = replace(w, sigma_rad=w.sigma_rad * rng.uniform(0.5, 2.0, len(w.sigma_rad)))
         out.append(w)
@@ -132,7 +122,7 @@ def test_batch_noise_free_exact():
     agent = flight.names[0]
     windows = [exact_single_window(flight, agent, tags, t0, 2.5, rate=12.0, camera_centre=[0.04, 0.0, -0.02])
                for t0 in (3.0, 5.0, 7.0)]
-    windows[1] = _drop_bearings(windows[1], rng, 0.3)
+    windows[1] = drop_bearings(windows[1], rng, 0.3)
     for constrain in (False, True):
         res = solve_batch(windows, constrain)
         assert not res.single_path.any()

@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from tests.single_fixtures import drop_bearings
 from vifuse_cli.simulate.trajectory import random_flight
 from vifuse_cli.simulate.windows import exact_single_window, single_truth
 from vifuse_cli.solvers.single_closed_form import (
@@ -144,20 +145,6 @@ def test_fast_and_reference_paths_give_the_same_estimator(noisy, with_bias, cons
 # --------------------------------------------------------------------------- the lean core (batched solve path)
 
 
-def _drop_bearings(window, rng, fraction):
-    """The window without a random ``fraction`` of its bearings (features keep >= 3): features then have different
-    numbers of bearings, the lean core's padded (non-dense) layout."""
-    keep = rng.random(len(window.bearings)) >= fraction
-    for k in range(len(window.feature_ids)):
-        rows = np.flatnonzero(window.feature_index == k)
-        keep[rows[:3]] = True
-    imu = window.imu
-    sub = {f: (getattr(imu, f)[keep] if getattr(imu, f) is not None else None)
-           for f in ("times", "rot_1", "vel_1", "beta_1", "rot_int_1", "rot_dint_1")}
-    return replace(window, bearings=window.bearings[keep], sigma_rad=window.sigma_rad[keep],
-                   feature_index=window.feature_index[keep], imu=replace(imu, **sub))
-
-
 @pytest.fixture(scope="module")
 def noisy_windows():
     """Noisy room windows of 3-7 features, some with dropped bearings, some with per-bearing sigmas."""
@@ -169,7 +156,7 @@ def noisy_windows():
         w = room_trial(rng, flight, flight.names[0], tags, float(rng.uniform(4.0, 8.0)), 3.0, camera_rate=10.0,
                        sigma_bearing=np.radians(0.2), camera_centre=np.array([0.05, 0.01, -0.02])).window
         if i % 2:
-            w = _drop_bearings(w, rng, 0.3)
+            w = drop_bearings(w, rng, 0.3)
         if i % 3 == 2:
             w = replace(w, sigma_rad=w.sigma_rad * rng.uniform(0.5, 2.0, len(w.sigma_rad)))
         out.append(w)
@@ -229,7 +216,7 @@ def test_lean_noise_free_exact(constrain):
     tags = room_tags(rng, 5)
     agent = flight.names[0]
     w = exact_single_window(flight, agent, tags, 5.0, 3.0, rate=10.0, camera_centre=[0.06, -0.01, 0.03])
-    w = _drop_bearings(w, rng, 0.25)
+    w = drop_bearings(w, rng, 0.25)
     sys = build_system(w)
     lean = lean_linear(sys, G, constrain)
     assert lean is not None
