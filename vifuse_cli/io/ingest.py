@@ -74,6 +74,7 @@ logger = logging.getLogger("vifuse")
 
 SCRATCH_ROWS = 65536  # IMU/mocap rows buffered per agent before a scratch write
 FRAME_GROUP = 128  # frames per row group (scratch and output): streaming readers load one at a time
+KEEP_CHUNK_FRACTION = 4  # frames reference their chunk buffer when their bytes are >= 1/4 of it, else copied
 CAMERA = "cam0"
 SUPPORTED_SCHEMA_ENCODING = "ros2msg"
 SUPPORTED_MESSAGE_ENCODING = "cdr"
@@ -218,38 +219,33 @@ class NumericCollector:
         return rows
 
 
-def binary_array(items: Sequence[bytes]) -> pa.Array:
-    """large_binary array from bytes objects with one copy (``pa.array`` on a list of bytes is slower)."""
-    offsets = np.zeros(len(items) + 1, np.int64)
-    np.cumsum([len(b) for b in items], out=offsets[1:])
-    return pa.Array.from_buffers(pa.large_binary(), len(items), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(items))])
-
-
 def binary_column(refs: Sequence[tuple[Any, int, int]], type_: pa.DataType = pa.large_binary()) -> pa.ChunkedArray:
-    """A binary column from ``(buffer, offset, length)`` references, zero-copy where it can.
+    """A binary column from ``(buffer, offset, length)`` references, without copying any bytes.
 
     Consecutive references that are adjacent in the same buffer (frames of one chunk, in order) become
-    one Arrow array over that buffer (offsets + the buffer itself, no copy); when the references are
-    too scattered for that to pay, the bytes are joined into one buffer (one copy).
+    one Arrow array over that buffer; every other reference becomes a one-value array over its own
+    buffer. All arrays share one offsets buffer (each starts at its own position in it), so a row group
+    of frames scattered over many chunk buffers costs one small numpy array, not a copy of the images.
     """
-    runs: list[list[Any]] = []  # [buffer, end of the run, value offsets]
+    bounds: list[int] = []  # value boundaries of every run, run after run
+    runs: list[list[Any]] = []  # [buffer, first index in bounds, number of values]
+    last_buf, last_end = None, -1
     for buf, off, n in refs:
-        if runs and runs[-1][0] is buf and runs[-1][1] == off:
-            runs[-1][1] = off + n
-            runs[-1][2].append(off + n)
+        if buf is last_buf and off == last_end:
+            runs[-1][2] += 1
         else:
-            runs.append([buf, off + n, [off, off + n]])
-    if len(runs) * 4 > len(refs):
-        return pa.chunked_array(
-            [binary_array([memoryview(buf)[off : off + n] for buf, off, n in refs])], type=pa.large_binary()
-        ) if type_ == pa.large_binary() else pa.chunked_array([binary_array(
-        [memoryview(buf)[off : off + n] for buf, off, n in refs])]).cast(type_)
-    chunks = [
-        pa.Array.from_buffers(
-            pa.large_binary(), len(offs) - 1, [None, pa.py_buffer(np.asarray(offs, np.int64)), pa.py_buffer(buf)]
-        )
-        for buf, _end, offs in runs
-    ]
+            runs.append([buf, len(bounds), 1])
+            bounds.append(off)
+        last_buf, last_end = buf, off + n
+        bounds.append(last_end)
+    offsets = pa.py_buffer(np.asarray(bounds, np.int64))
+    data_buffers: dict[int, pa.Buffer] = {}
+    chunks = []
+    for buf, first, count in runs:
+        data = data_buffers.get(id(buf))
+        if data is None:
+            data = data_buffers[id(buf)] = pa.py_buffer(buf)
+        chunks.append(pa.Array.from_buffers(pa.large_binary(), count, [None, offsets, data], 0, first))
     col = pa.chunked_array(chunks, type=pa.large_binary())
     return col if type_ == pa.large_binary() else col.cast(type_)
 
@@ -330,18 +326,22 @@ class FrameCollector:
         widths: np.ndarray,
         heights: np.ndarray,
         buffer: Any,
-        offsets: np.ndarray,
+        starts: np.ndarray,
+        ends: np.ndarray,
         stream_key: str,
     ) -> None:
-        """Frames whose bytes are ``buffer[offsets[i]:offsets[i+1]]`` (one buffer, no per-frame copy)."""
+        """Frames whose bytes are ``buffer[starts[i]:ends[i]]``, kept as references into ``buffer``
+        (which must not change while referenced, like a chunk :attr:`Batch.buffer`): it stays alive
+        until those rows are written."""
         st = self._streams.get(agent)
         if st is None:
             st = self._streams[agent] = _FrameStream(self, agent, self.acct.stream(stream_key))
-        off = offsets.tolist()
-        for i, (t, lt, enc, w, h) in enumerate(
-            zip(t_ns.tolist(), log_t_ns.tolist(), encodings, widths.tolist(), heights.tolist(), strict=True)
+        add = st.add
+        for t, lt, enc, w, h, s, e in zip(
+            t_ns.tolist(), log_t_ns.tolist(), encodings, widths.tolist(), heights.tolist(),
+            starts.tolist(), ends.tolist(), strict=True
         ):
-            st.add((t, lt, camera, enc, w, h, (buffer, off[i], off[i + 1] - off[i])))
+            add((t, lt, camera, enc, w, h, (buffer, s, e - s)))
 
     def finish(self) -> dict[str, int]:
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -863,8 +863,8 @@ class Ingest:
                     st.left_out["camera_info_changed"] += 1
 
     def add_compressed_batch(self, batch: Batch, dec: MessageDecoder, r: Role, st: StreamStats) -> bool:
-        """CompressedImage frames of one chunk in bulk: stamps and image spans by numpy, the bytes of the
-        valid images copied once into one buffer. False (nothing done) when the batch needs the
+        """CompressedImage frames of one chunk in bulk: stamps and image spans by numpy, the image bytes
+        left in the chunk buffer (referenced, not copied). False (nothing done) when the batch needs the
         per-message path (not chunk-backed, or a payload the bulk decoder declines)."""
         if batch.buffer is None or not dec.use_fast:
             return False
@@ -886,12 +886,15 @@ class Ingest:
         start, end = spans.data_start[keep], spans.data_end[keep]
         if len(start) == 0:
             return True
-        # one copy of the image bytes, GIL held (a copy per image that releases and re-takes the GIL
-        # is much slower on a loaded machine: every hand-off waits for the other threads)
-        view = memoryview(batch.buffer)
-        data = b"".join([view[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True)])
-        offsets = np.zeros(len(start) + 1, np.int64)
-        np.cumsum(end - start, out=offsets[1:])
+        # the frames keep references into the chunk buffer (no copy of the image bytes) when they are a
+        # good part of it; when they are a small part (a few small images among many other messages),
+        # they are copied out, so the frames waiting to be written never pin much more than their own size
+        buffer, sizes = batch.buffer, end - start
+        if int(sizes.sum()) * KEEP_CHUNK_FRACTION < len(buffer):
+            view = memoryview(buffer)
+            buffer = b"".join([view[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True)])
+            end = np.cumsum(sizes)
+            start = end - sizes
         self.frames.add_many(
             r.agent,
             CAMERA,
@@ -900,8 +903,9 @@ class Ingest:
             encodings,
             widths[keep],
             heights[keep],
-            data,
-            offsets,
+            buffer,
+            start,
+            end,
             self.key_for(r),
         )
         return True

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import io
 import struct
+import sys
+import threading
 import zlib
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
@@ -71,7 +73,8 @@ class Batch:
     Chunk-backed batches keep the decompressed chunk (``buffer``) and the payload byte ranges
     ``buffer[starts[i]:ends[i]]``, so bulk decoders can gather straight from the chunk with numpy
     (:func:`vifuse_cli.io.cdr.compressed_image_batch`); ``payloads`` (zero-copy memoryviews) is built on
-    first use.
+    first use. The buffer's bytes never change while anything refers to it (the reader reuses a chunk
+    buffer only once nothing else holds it), so callers may keep references to it instead of copies.
     """
 
     __slots__ = ("channel", "log_t_ns", "buffer", "starts", "ends", "_payloads")
@@ -166,36 +169,101 @@ def _libdeflate_crc32() -> Any:
     except (OSError, AttributeError):
         return None
     fn.restype = ctypes.c_uint32
-    fn.argtypes = [ctypes.c_uint32, ctypes.c_char_p, ctypes.c_size_t]
+    fn.argtypes = [ctypes.c_uint32, ctypes.c_void_p, ctypes.c_size_t]
     if fn(0, b"123456789", 9) != zlib.crc32(b"123456789"):  # the CRC-32 check value, 0xCBF43926
         return None
 
-    def crc32(data: bytes) -> int:
-        return int(fn(0, data, len(data)))
+    def crc32(data: bytes | bytearray | memoryview) -> int:
+        if isinstance(data, bytes):
+            return int(fn(0, data, len(data)))
+        view = memoryview(data)
+        if view.readonly or not view.c_contiguous:
+            return zlib.crc32(view)
+        n = view.nbytes
+        return int(fn(0, (ctypes.c_char * n).from_buffer(view) if n else None, n))
 
     return crc32
 
 
-def crc32(data: bytes) -> int:
-    """CRC-32 (the MCAP chunk checksum) of ``data`` (bytes)."""
+def crc32(data: bytes | bytearray | memoryview) -> int:
+    """CRC-32 (the MCAP chunk checksum) of ``data`` (bytes or a buffer)."""
     return _CRC32(data)
 
 
 _CRC32 = _libdeflate_crc32() or zlib.crc32
 
 
+_ZSTD = threading.local()  # one zstd decompression context per thread, reused chunk after chunk
+POOLED_MAX = 64 << 20  # chunks up to this size decompress into reused buffers; bigger ones get their own
+
+
+def _zstd() -> Any:
+    dctx = getattr(_ZSTD, "dctx", None)
+    if dctx is None:
+        import zstandard
+
+        dctx = _ZSTD.dctx = zstandard.ZstdDecompressor()
+    return dctx
+
+
 def _decompress(compression: str, data: bytes | memoryview, size: int) -> bytes:
     if compression == "":
         return bytes(data)
     if compression == "zstd":
-        import zstandard
-
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        return _zstd().decompress(data, max_output_size=size)
     if compression == "lz4":
         import lz4.frame
 
         return lz4.frame.decompress(bytes(data))
     raise ValueError(f"unsupported chunk compression {compression!r} (expected zstd, lz4 or none)")
+
+
+def _decompress_into(compression: str, data: memoryview, out: memoryview) -> int | None:
+    """Decompress ``data`` into ``out`` (exactly ``len(out)`` bytes expected); the number of bytes the
+    data holds when that differs (``len(out) + 1`` for "more"), None when written in full, or
+    ``NotImplemented`` for a compression without an in-place decoder."""
+    if compression == "":
+        if len(data) != len(out):
+            return len(data)
+        out[:] = data
+        return None
+    if compression == "zstd":
+        reader = _zstd().stream_reader(data, read_across_frames=False)
+        got = reader.readinto(out)
+        while got < len(out):  # readinto may stop early at a block boundary
+            more = reader.readinto(out[got:])
+            if more == 0:
+                return got
+            got += more
+        return len(out) + 1 if reader.read(1) else None
+    return NotImplemented  # type: ignore[return-value]
+
+
+class _ChunkBuffers:
+    """Reused buffers for decompressed chunks.
+
+    A chunk's buffer backs the :class:`Batch` objects made from it and whatever the caller keeps of
+    them (image bytes waiting in a reorder buffer or a writer queue as Arrow buffers or memoryviews):
+    each of these holds a reference to the ``bytearray``. A buffer is handed out again only once
+    nothing but this pool refers to it (its CPython reference count), so reuse never changes bytes that
+    anyone can still see. Reusing buffers instead of allocating a fresh one per chunk saves the page
+    faults of new memory (as much CPU as the decompression itself when the chunks are mostly images).
+    """
+
+    def __init__(self) -> None:
+        self._bufs: list[bytearray] = []
+
+    def get(self, size: int) -> memoryview:
+        """A writable view of ``size`` bytes that nobody else refers to."""
+        bufs = self._bufs
+        for i in range(len(bufs)):
+            if sys.getrefcount(bufs[i]) == 2:  # the list and getrefcount's argument: free
+                if len(bufs[i]) < size:
+                    bufs[i] = bytearray(size + size // 8)
+                return memoryview(bufs[i])[:size]
+        buf = bytearray(max(size + size // 8, 1 << 20))
+        bufs.append(buf)
+        return memoryview(buf)[:size]
 
 
 class McapFile:
@@ -221,6 +289,7 @@ class McapFile:
         self._channels: dict[int, ChannelInfo] = {}
         self._chunk_channels: dict[int, set[int]] = {}  # chunk offset -> channel ids (summary)
         self._chunk_offsets: list[int] = []
+        self._buffers = _ChunkBuffers()
         self.hashed_bytes = 0  # bytes given to the hasher by the last iter_batches (the file size)
         self.hash_ok = False  # whether that hash covers the whole file in order
         with self.path.open("rb") as fh:
@@ -420,7 +489,7 @@ class McapFile:
             return None
         return any(self._channels[c].topic in wanted_topics for c in ids if c in self._channels)
 
-    def _chunk_records(self, body: bytes | memoryview) -> bytes:
+    def _chunk_records(self, body: bytes | memoryview) -> bytes | memoryview:
         try:
             _start, _end, usize, crc = _CHUNK_HEAD.unpack_from(body, 0)
             compression, pos = _read_string(body, 28)
@@ -429,20 +498,29 @@ class McapFile:
             raise ValueError(f"unreadable chunk header ({exc})") from exc
         if pos + 8 + n > len(body):
             raise ValueError("chunk data runs past the record")
+        compressed = memoryview(body)[pos + 8 : pos + 8 + n]
+        data: bytes | memoryview
         try:
-            data = _decompress(compression, memoryview(body)[pos + 8 : pos + 8 + n], usize)
+            got: Any = NotImplemented
+            if usize <= POOLED_MAX and compression in ("", "zstd"):
+                data = self._buffers.get(usize)
+                got = _decompress_into(compression, compressed, data)
+            if got is NotImplemented:
+                data = _decompress(compression, compressed, usize)
+                got = None if len(data) == usize else len(data)
         except ValueError:
             raise
         except Exception as exc:  # zstd/lz4 raise their own error types
             raise ValueError(f"{compression} decompression failed ({exc})") from exc
-        if len(data) != usize:
-            raise ValueError(f"chunk decompressed to {len(data)} bytes, header says {usize}")
+        if got is not None:
+            what = f"more than {usize} bytes" if got > usize else f"{got} bytes"
+            raise ValueError(f"chunk decompressed to {what}, header says {usize}")
         if crc != 0 and crc32(data) != crc:
             raise ValueError("chunk CRC mismatch")
         return data
 
     def _scan_records(
-        self, data: bytes, wanted_topics: set[str], count_others: bool, chunk_offset: int
+        self, data: bytes | memoryview, wanted_topics: set[str], count_others: bool, chunk_offset: int
     ) -> Iterator[Batch]:
         """Messages inside one decompressed chunk. Validates the whole chunk before yielding anything."""
         rec_unpack, msg_unpack = _REC.unpack_from, _MSG.unpack_from
@@ -483,12 +561,18 @@ class McapFile:
             elif op == 0 or _MAX_OPCODE < op < 0x80:
                 raise _CorruptInner(f"invalid inner record opcode {op}")
             pos = end
+        batches = []
         for cid, (times, starts, ends) in buckets.items():
-            ch = channels[cid]
-            self.report.delivered[ch.topic] += len(times)
+            try:
+                log_t_ns = np.asarray(times, dtype=np.int64)
+            except OverflowError:
+                raise _CorruptInner(f"message log time {max(times)} ns is beyond the int64 range") from None
+            batches.append((channels[cid], log_t_ns, starts, ends))
+        for ch, log_t_ns, starts, ends in batches:
+            self.report.delivered[ch.topic] += len(log_t_ns)
             yield Batch(
                 ch,
-                np.asarray(times, dtype=np.int64),
+                log_t_ns,
                 buffer=data,
                 starts=np.asarray(starts, dtype=np.int64),
                 ends=np.asarray(ends, dtype=np.int64),
@@ -544,7 +628,9 @@ class _Source:
     LARGE = 4 << 20
 
     def __init__(self, raw: Any, hasher: Any = None):
-        self.fh = io.BufferedReader(raw, buffer_size=1 << 20)
+        # a small buffer: reads larger than it (chunk records) go straight from the file into the
+        # caller's buffer instead of through this one (a copy of most of the file otherwise)
+        self.fh = io.BufferedReader(raw, buffer_size=1 << 16)
         self.hasher = hasher
         self.pos = 0
         self.hash_ok = hasher is not None  # False after a backward seek (the caller then hashes apart)
