@@ -147,6 +147,9 @@ def test_crc32_accelerator_equals_zlib():
         data = rng.bytes(n)
         assert mcap_reader.crc32(data) == zlib.crc32(data)
     assert mcap_reader._libdeflate_crc32() is None or mcap_reader._libdeflate_crc32()(b"abc") == zlib.crc32(b"abc")
+    data = bytearray(rng.bytes(5000))  # buffers (the reused chunk buffers), not only bytes
+    for view in (data, memoryview(data)[3:4000], memoryview(data)[:0], memoryview(bytes(data))[1:]):
+        assert mcap_reader.crc32(view) == zlib.crc32(view)
 
 
 @pytest.fixture
@@ -241,6 +244,22 @@ def test_read_imu_csv_is_exact_and_names_a_bad_line(tmp_path):
         list(read_imu_csv(path))
 
 
+def test_kept_chunk_buffers_are_never_reused_and_released_ones_are(two_topic_mcap):
+    """Payloads kept from early batches (as the frame reorder buffer keeps image bytes) still hold
+    their bytes after the rest of the file has been decompressed into the reused chunk buffers."""
+    f = McapFile(two_topic_mcap)
+    kept, copies, seen = [], [], 0
+    for b in f.iter_batches(["/imu", "/cam"]):
+        seen += 1
+        if seen % 3 == 0:
+            kept.append(b.payloads)
+            copies.append([bytes(p) for p in b.payloads])
+    assert len(f.report.corrupt_chunks) == 0 and seen > 30
+    assert [[bytes(p) for p in ps] for ps in kept] == copies
+    # the pool grew to about the number of chunks still referenced, not to the number of chunks
+    assert len(f._buffers._bufs) <= len(kept) + 3
+
+
 def test_binary_column_zero_copy_runs_and_joined_fallback_give_the_same_values():
     seg = np.frombuffer(b"aaaBBBBccDDDDDe", np.uint8)
     other = b"0123456789"
@@ -250,4 +269,8 @@ def test_binary_column_zero_copy_runs_and_joined_fallback_give_the_same_values()
     assert col.to_pylist() == [b"aaa", b"BBBB", b"cc", b"DDDDD", b"e"]
     scattered = [(other, 5, 2), (seg, 3, 4), (other, 0, 1), (b"zz", 0, 2), (seg, 0, 0)]
     assert binary_column(scattered).to_pylist() == [b"56", b"BBBB", b"0", b"zz", b""]
+    mixed = binary_column(runs[:2] + scattered + runs[2:])
+    assert mixed.to_pylist() == [b"aaa", b"BBBB", b"56", b"BBBB", b"0", b"zz", b"", b"cc", b"DDDDD", b"e"]
+    big = bytearray(b"x" * 100)  # the values are views of the buffers, not copies
+    assert binary_column([(big, 10, 5), (big, 50, 3)]).chunk(0).buffers()[2].address == pa.py_buffer(big).address
     assert binary_column(runs[:2] + scattered + runs[2:], pa.binary()).type == pa.binary()
