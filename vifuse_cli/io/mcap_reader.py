@@ -244,14 +244,15 @@ class _ChunkBuffers:
 
     A chunk's buffer backs the :class:`Batch` objects made from it and whatever the caller keeps of
     them (image bytes waiting in a reorder buffer or a writer queue as Arrow buffers or memoryviews):
-    each of these holds a reference to the ``bytearray``. A buffer is handed out again only once
+    each of these holds a reference to the buffer's array. A buffer is handed out again only once
     nothing but this pool refers to it (its CPython reference count), so reuse never changes bytes that
     anyone can still see. Reusing buffers instead of allocating a fresh one per chunk saves the page
-    faults of new memory (as much CPU as the decompression itself when the chunks are mostly images).
+    faults of new memory (as much CPU as the decompression itself when the chunks are mostly images);
+    new buffers are left uninitialized (``np.empty``): the decompression writes every byte handed out.
     """
 
     def __init__(self) -> None:
-        self._bufs: list[bytearray] = []
+        self._bufs: list[np.ndarray] = []
 
     def get(self, size: int) -> memoryview:
         """A writable view of ``size`` bytes that nobody else refers to."""
@@ -259,9 +260,9 @@ class _ChunkBuffers:
         for i in range(len(bufs)):
             if sys.getrefcount(bufs[i]) == 2:  # the list and getrefcount's argument: free
                 if len(bufs[i]) < size:
-                    bufs[i] = bytearray(size + size // 8)
+                    bufs[i] = np.empty(size + size // 8, np.uint8)
                 return memoryview(bufs[i])[:size]
-        buf = bytearray(max(size + size // 8, 1 << 20))
+        buf = np.empty(max(size + size // 8, 1 << 20), np.uint8)
         bufs.append(buf)
         return memoryview(buf)[:size]
 
