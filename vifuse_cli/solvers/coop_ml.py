@@ -210,6 +210,31 @@ _PERMUTATIONS: dict[int, Array] = {}
 Corrections = tuple[Array, Array, Array, Array]
 
 
+def _ray_residuals(frame_t: Array, centre_f: Array, sigma: Array, v: Array, th_own: Array | None,
+                   jacobian: bool) -> tuple[Array, Array | None]:
+    """Whitened residuals (2n,) of the predicted rays ``v`` (N frame) in each ray's frame, and with
+    ``jacobian`` their derivative over v, rows ``(e_a - u_a u)^T A' / (|r| sigma)`` (n, 2, 3).
+
+    ``th_own``: the observer's IMU-mode rotation correction. ``A' = F^T C'^T = A exp(-theta)``: its rows
+    are exp(theta) (rows of A); for residuals alone exp(-theta) v is cheaper.
+    """
+    frame = frame_t
+    if th_own is not None and jacobian:
+        frame = _rotate(th_own[:, None, :], frame)
+        r = np.einsum("nij,nj->ni", frame, v) - centre_f
+    elif th_own is not None:
+        r = np.einsum("nij,nj->ni", frame, _rotate(-th_own, v)) - centre_f
+    else:
+        r = np.einsum("nij,nj->ni", frame, v) - centre_f
+    norm = np.sqrt(np.einsum("ni,ni->n", r, r))
+    u = r / norm[:, None]
+    res = (u[:, :2] / sigma[:, None]).ravel()
+    if not jacobian:
+        return res, None
+    ua = np.einsum("ni,nij->nj", u, frame)
+    return res, (frame[:, :2, :] - u[:, :2, None] * ua[:, None, :]) / (norm * sigma)[:, None, None]
+
+
 def _evaluate(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool = False,
               corrections: Corrections | None = None, sensitivities: tuple[Array, Array] | None = None
               ) -> tuple[Array, Array | None, Array | None]:
@@ -234,23 +259,10 @@ def _evaluate(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool = False
     else:
         q = beta1 + cs - xi - t * eta
         v = q @ rot - beta2  # w = R^T q - beta_2, in N2
-    # A' = F^T C'^T = A exp(-theta): its rows are exp(theta) (rows of A); for residuals alone exp(-theta) v is cheaper
-    frame = o.frame_t
-    if corrections is not None and jacobian:
-        frame = _rotate(th_own[:, None, :], frame)
-        r = np.einsum("nij,nj->ni", frame, v) - o.centre_f
-    elif corrections is not None:
-        r = np.einsum("nij,nj->ni", frame, _rotate(-th_own, v)) - o.centre_f
-    else:
-        r = np.einsum("nij,nj->ni", frame, v) - o.centre_f
-    norm = np.sqrt(np.einsum("ni,ni->n", r, r))
-    u = r / norm[:, None]
-    res = (u[:, :2] / o.sigma[:, None]).ravel()
-    if not jacobian:
+    res, ln = _ray_residuals(o.frame_t, o.centre_f, o.sigma, v, th_own if corrections is not None else None,
+                             jacobian)
+    if ln is None:
         return res, None, None
-    # d res / d v (N-frame coordinates): rows (e_a - u_a u)^T A' / (|r| sigma)
-    ua = np.einsum("ni,nij->nj", u, frame)
-    ln = (frame[:, :2, :] - u[:, :2, None] * ua[:, None, :]) / (norm * o.sigma)[:, None, None]  # (n,2,3)
     n = len(o.times)
     tt = o.times[:, None, None]
     if o.camera == 1:
@@ -348,21 +360,9 @@ def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool
     y = np.where(m2, beta1, beta2) + cs - f.cam2f * p  # camera 1: g = beta_2 + C_2 s; camera 2: q = h - p
     ry = np.where(m2, y @ rot, y @ rot.T)  # R g (camera 1), R^T q (camera 2)
     v = ry + f.cam1f * p - np.where(m2, beta2, beta1)
-    frame = f.frame_t
-    if th_own is not None and jacobian:
-        frame = _rotate(th_own[:, None, :], frame)
-        r = np.einsum("nij,nj->ni", frame, v) - f.centre_f
-    elif th_own is not None:
-        r = np.einsum("nij,nj->ni", frame, _rotate(-th_own, v)) - f.centre_f
-    else:
-        r = np.einsum("nij,nj->ni", frame, v) - f.centre_f
-    norm = np.sqrt(np.einsum("ni,ni->n", r, r))
-    u = r / norm[:, None]
-    res = (u[:, :2] / f.sigma[:, None]).ravel()
-    if not jacobian:
+    res, ln = _ray_residuals(f.frame_t, f.centre_f, f.sigma, v, th_own, jacobian)
+    if ln is None:
         return res, None, None
-    ua = np.einsum("ni,nij->nj", u, frame)
-    ln = (frame[:, :2, :] - u[:, :2, None] * ua[:, None, :]) / (norm * f.sigma)[:, None, None]
     flat = ln.reshape(-1, 3)
     lrt = (flat @ rot.T).reshape(n, 2, 3)  # L R^T
     lr = (flat @ rot).reshape(n, 2, 3)  # L R
