@@ -144,11 +144,14 @@ def test_interrupted_run_keeps_earlier_outputs_and_resumes(first, rec, tmp_path,
         except ValueError:
             pass
         time.sleep(0.05)
+    signalled_unix = time.time()
     proc.send_signal(sig)
     _out, stderr = proc.communicate(timeout=120)
-    if proc.returncode == 0 and "evaluate: done" in stderr:  # a race, not a swallowed signal: the rerun is a
-        # few seconds, and on a loaded machine this loop can see the ingest record only after the run ended
-        pytest.skip("the rerun finished before the signal arrived (machine too fast or this test descheduled)")
+    if proc.returncode == 0:  # a race or a swallowed signal: the stage records tell which
+        finished = json.loads((out / ".vifuse" / "stages.json").read_text())["evaluate"]["finished_unix"]
+        assert finished <= signalled_unix, f"the run went on after the signal: {stderr}"
+        # the rerun is a few seconds; on a loaded machine this loop may see the ingest record only after it ended
+        pytest.skip("the rerun finished before the signal was sent (machine too fast or this test descheduled)")
     if sig == signal.SIGKILL:
         assert proc.returncode == -signal.SIGKILL
     else:
