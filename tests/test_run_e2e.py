@@ -40,8 +40,11 @@ def _stage_log(stderr: str) -> dict[str, str]:
 def _popen(*args) -> subprocess.Popen:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    # SIGINT back to its default in the child: a shell that starts the test suite in the background
+    # (`cmd &`, nohup) leaves it ignored, and an ignored SIGINT is inherited (Python then installs no handler)
     return subprocess.Popen([sys.executable, "-m", "vifuse_cli", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
+                            stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 @pytest.fixture(scope="module")
