@@ -33,10 +33,15 @@ def flight():
     return random_flight(np.random.default_rng(11))
 
 
-def _fast(w):
+def _c_inputs(w):
+    """The camera rows and synchronized pairs both closed-form-C implementations take."""
     rows1, _ = camera_rows(w)
     nu, mu = _sync_rows(w, rows1.direction)
-    return closed_form_c(rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
+    return rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu
+
+
+def _fast(w):
+    return closed_form_c(*_c_inputs(w))
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1e-3, 2e-2])
@@ -58,9 +63,7 @@ def test_same_estimate_as_dense_sigma_lin(flight, sigma, two, lever):
 
 
 def _core(w):
-    rows1, _ = camera_rows(w)
-    nu, mu = _sync_rows(w, rows1.direction)
-    return closed_form_c_core(rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
+    return closed_form_c_core(*_c_inputs(w))
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1e-3, 2e-2])

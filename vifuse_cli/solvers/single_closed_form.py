@@ -645,32 +645,11 @@ def _sphere_diagonal(sig: Array, e: Array, radius: float, singular: Array) -> tu
             return [base + tau * direction, base - tau * direction], float(sig[0]), True
         e = np.where(lowest, 0.0, e)
 
-    # Newton on phi(lambda) = 1/|z(lambda)| - 1/r (nearly linear: More and Sorensen 1983), safeguarded by
-    # bisection on [lo, hi]; plain floats: p is 3 (or 6), a numpy call per operation would dominate
     sl, el = [float(x) for x in sig], [float(x) for x in e]
     en = float(np.sqrt(sum(x * x for x in el)))
     hi = sl[0] - abs(el[0]) / radius if el[0] != 0 else sl[0]
     lo = sl[0] - en / radius
-    lam = lo
-    for _ in range(100):
-        q = [ei / (si - lam) for si, ei in zip(sl, el, strict=True)]
-        nz2 = sum(x * x for x in q)
-        nz = nz2 ** 0.5
-        dn = sum(x * x / (si - lam) for x, si in zip(q, sl, strict=True)) / nz  # d|z|/dlambda
-        phi = 1.0 / nz - 1.0 / radius  # decreasing in lambda
-        if abs(phi) * radius < 1e-15:
-            break
-        if phi > 0:
-            lo = lam
-        else:
-            hi = lam
-        new = lam + phi * nz2 / dn
-        if not (lo <= new < hi) or not np.isfinite(new):
-            new = 0.5 * (lo + hi)
-        if abs(new - lam) <= 1e-15 * max(1.0, abs(lam)):
-            lam = new
-            break
-        lam = new
+    lam = _secular_newton(sl, el, radius, lo, hi)
     return [e / (sig - lam)], float(lam), False
 
 
@@ -883,6 +862,35 @@ def secular_roots(sig: Array, e: Array, radius: Array) -> tuple[Array, Array, ND
     return e / (sig - lam[:, None]), lam, hard
 
 
+def _secular_newton(sig: list[float], e: list[float], radius: float, lo: float, hi: float) -> float:
+    """The root in ``[lo, hi)`` of ``phi(lambda) = 1/|z(lambda)| - 1/radius``, ``z_i = e_i / (sig_i - lambda)``.
+
+    Newton on phi (nearly linear: More and Sorensen 1983), safeguarded by bisection on ``[lo, hi]``; plain
+    floats: p is 3 (or 6), and a numpy call per operation would dominate.
+    """
+    lam = lo
+    for _ in range(100):
+        d = [si - lam for si in sig]
+        q = [ei / di for ei, di in zip(e, d, strict=True)]
+        nz2 = sum(x * x for x in q)
+        nz = nz2 ** 0.5
+        phi = 1.0 / nz - 1.0 / radius  # decreasing in lambda
+        if abs(phi) * radius < 1e-15:
+            break
+        if phi > 0:
+            lo = lam
+        else:
+            hi = lam
+        dn = sum(x * x / di for x, di in zip(q, d, strict=True)) / nz  # d|z|/dlambda
+        new = lam + phi * nz2 / dn
+        if not lo <= new < hi:  # also NaN and inf
+            new = 0.5 * (lo + hi)
+        if abs(new - lam) <= 1e-15 * max(1.0, abs(lam)):
+            return new
+        lam = new
+    return lam
+
+
 def _secular_root_one(sig: Array, e: Array, radius: Array) -> tuple[Array, Array, NDArray[np.bool_]]:
     """:func:`secular_roots` of one row in plain floats (a numpy call per operation would dominate)."""
     s0, s1, s2 = (float(x) for x in sig[0])
@@ -891,28 +899,7 @@ def _secular_root_one(sig: Array, e: Array, radius: Array) -> tuple[Array, Array
     en = (e0 * e0 + e1 * e1 + e2 * e2) ** 0.5
     if abs(e0) <= 1e-13 * max(en, 1e-300):
         return np.zeros_like(e), np.zeros(1), np.ones(1, dtype=bool)
-    hi, lo = s0 - abs(e0) / r, s0 - en / r
-    lam = lo
-    for _ in range(100):
-        d0, d1, d2 = s0 - lam, s1 - lam, s2 - lam
-        q0, q1, q2 = e0 / d0, e1 / d1, e2 / d2
-        nz2 = q0 * q0 + q1 * q1 + q2 * q2
-        nz = nz2 ** 0.5
-        phi = 1.0 / nz - 1.0 / r
-        if abs(phi) * r < 1e-15:
-            break
-        if phi > 0:
-            lo = lam
-        else:
-            hi = lam
-        dn = (q0 * q0 / d0 + q1 * q1 / d1 + q2 * q2 / d2) / nz
-        new = lam + phi * nz2 / dn
-        if not lo <= new < hi:  # also NaN
-            new = 0.5 * (lo + hi)
-        if abs(new - lam) <= 1e-15 * max(1.0, abs(lam)):
-            lam = new
-            break
-        lam = new
+    lam = _secular_newton([s0, s1, s2], [e0, e1, e2], r, s0 - en / r, s0 - abs(e0) / r)
     return e / (sig - lam), np.array([lam]), np.zeros(1, dtype=bool)
 
 
