@@ -79,7 +79,8 @@ from vifuse_cli.solvers.coop_common import (
     SCALE_SNR_MIN,
     count_status,
     cross,
-    imu_motion_snr,
+    tangent_basis,
+    imu_motion_snr_batch,
     imu_motion_status,
     model_error_rad,
 )
@@ -94,6 +95,9 @@ MIN_SIGMA_RAD = 1e-12
 MIN_CAMERA1_BEARINGS = 3
 #: Jacobian condition number (columns normalized) above which the window is called degenerate
 MAX_CONDITION = 1e8
+#: windows per vectorized pass in solve_analytic_batch (larger batches are split: the stacked (B, n, ...)
+#: arrays of a pass then stay in cache; the per-pass Python overhead is spread over this many windows)
+BATCH_CHUNK = 128
 
 
 def _cayley_lift() -> Array:
@@ -137,15 +141,6 @@ def _monomials(q: Array) -> Array:
     return np.stack([np.ones_like(x), x, y, z, x * x, x * y, x * z, y * y, y * z, z * z], axis=-1)
 
 
-def tangent_basis(u: Array) -> Array:
-    """Orthonormal basis (..., 3, 2) of the plane orthogonal to unit vectors u (..., 3)."""
-    helper = np.where((np.abs(u[..., 0]) < 0.9)[..., None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    e1 = np.cross(u, helper)
-    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
-    e2 = np.cross(u, e1)
-    return np.stack([e1, e2], axis=-1)
-
-
 @dataclass
 class _Batch:
     """Stacked, padded arrays of B windows (invalid entries have zero weight)."""
@@ -176,6 +171,9 @@ class _Batch:
     lever_arms: NDArray[np.bool_]
     lever_c1: Array   # (B, 3) camera-1 centre in B1
     lever_s2: Array   # (B, 3) mean target tag of camera 1, in B2
+    beta2_1: Array    # (B, n1, 3) beta_2 at the camera-1 times
+    beta1_1: Array    # (B, n1, 3) beta_1 at the camera-1 times
+    valid_1: NDArray[np.bool_] | None  # (B, n1) camera-1 entries that are bearings (not padding); None: all
 
 
 def _mean_tags(cam) -> Array:
@@ -216,11 +214,13 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         bearings = np.where(ok[..., None], bearings, [0.0, 0.0, 1.0])
         bearings = bearings / np.linalg.norm(bearings, axis=-1, keepdims=True)
         lever = np.any(centre != 0, axis=1) | np.any(tags != 0, axis=1)
-        return times, rot1, rot2, w1, w2, bearings, np.maximum(sigma, MIN_SIGMA_RAD), ok, lever, centre, tags
+        return (times, rot1, rot2, w1, w2, bearings, np.maximum(sigma, MIN_SIGMA_RAD), ok, lever, centre, tags,
+                beta1, beta2)
 
-    t1, c11, c21, w11, w21, b1, sig1, ok1, lever, lever_c1, lever_s2 = cam_arrays([w.cam1 for w in windows], True)
+    (t1, c11, c21, w11, w21, b1, sig1, ok1, lever, lever_c1, lever_s2,
+     beta1_1, beta2_1) = cam_arrays([w.cam1 for w in windows], True)
     if n2:
-        t2, c12, c22, w12, w22, b2, sig2, ok2, lever2, _, _ = cam_arrays([w.cam2 for w in windows], False)
+        t2, c12, c22, w12, w22, b2, sig2, ok2, lever2, _, _, _, _ = cam_arrays([w.cam2 for w in windows], False)
         lever = lever | lever2
         pairs = np.stack([np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2) for w in windows])
         pair1, pair2 = pairs[..., 0], pairs[..., 1]
@@ -233,7 +233,7 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         pair1 = pair2 = np.zeros((nb, 0), dtype=np.int64)
         okp = np.zeros((nb, 0), dtype=bool)
     return _Batch(nb, t1, c11, c21, w11, w21, b1, sig1, ok1, t2, c12, c22, w12, w22, b2, sig2, ok2,
-                  pair1, pair2, okp, lever, lever_c1, lever_s2)
+                  pair1, pair2, okp, lever, lever_c1, lever_s2, beta2_1, beta1_1, None)
 
 
 def _stack(windows: Sequence[CoopWindow]) -> _Batch:
@@ -263,6 +263,8 @@ def _stack_padded(windows: Sequence[CoopWindow]) -> _Batch:
     okp = np.zeros((nb, ns), dtype=bool)
     lever = np.zeros(nb, dtype=bool)
     lever_c1, lever_s2 = np.zeros((nb, 3)), np.zeros((nb, 3))
+    beta1_1, beta2_1 = alloc(n1, 3), alloc(n1, 3)
+    valid_1 = np.zeros((nb, n1), dtype=bool)
     for k, w in enumerate(windows):
         cam = w.cam1
         imu = cam.imu
@@ -272,6 +274,7 @@ def _stack_padded(windows: Sequence[CoopWindow]) -> _Batch:
         c1 = np.asarray(cam.camera_centre, dtype=float)
         lever_c1[k], lever_s2[k] = c1, s2
         t1[k, :m], c11[k, :m], c21[k, :m] = imu.times, imu.rot_1, imu.rot_2
+        beta1_1[k, :m], beta2_1[k, :m], valid_1[k, :m] = imu.beta_1, imu.beta_2, True
         w11[k, :m] = imu.beta_1 + imu.rot_1 @ c1
         w21[k, :m] = imu.beta_2 + imu.rot_2 @ s2
         b1[k, :m], sig1[k, :m] = cam.bearings, np.maximum(cam.sigma_rad, MIN_SIGMA_RAD)
@@ -300,7 +303,8 @@ def _stack_padded(windows: Sequence[CoopWindow]) -> _Batch:
     b1 = b1 / np.linalg.norm(b1, axis=-1, keepdims=True)
     b2 = b2 / np.linalg.norm(b2, axis=-1, keepdims=True)
     return _Batch(nb, t1, c11, c21, w11, w21, b1, sig1, ok1, t2, c12, c22, w12, w22, b2, sig2, ok2,
-                  pair1, pair2, okp, lever, lever_c1, lever_s2)
+                  pair1, pair2, okp, lever, lever_c1, lever_s2, beta2_1, beta1_1,
+                  None if valid_1.all() else valid_1)
 
 
 def _take_batch(bt: _Batch, idx: NDArray[np.int64]) -> _Batch:
@@ -311,8 +315,8 @@ def _take_batch(bt: _Batch, idx: NDArray[np.int64]) -> _Batch:
     return _Batch(**values)
 
 
-def _linear_rows(bt: _Batch) -> tuple[Array, Array, Array, Array]:
-    """Camera-1 rows (B, n1, 2, 16) and pair rows (B, ns, 3, 16) of ``[A_x, A_r, -b]``, plus mu."""
+def _camera1_rows(bt: _Batch) -> tuple[Array, Array, Array]:
+    """Camera-1 rows (B, n1, 2, 16) of ``[A_x, A_r, -b]``, mu (B, n1, 3) and the tangent bases (B, n1, 3, 2)."""
     nb = bt.n_windows
     mu = np.einsum("bnij,bnj->bni", bt.c1_1, bt.b1)
     tb = tangent_basis(mu)  # (B, n1, 3, 2)
@@ -320,29 +324,64 @@ def _linear_rows(bt: _Batch) -> tuple[Array, Array, Array, Array]:
     n1 = mu.shape[1]
     rows1 = np.empty((nb, n1, 2, 16))
     rows1[..., 0:3] = tbt
-    rows1[..., 3:6] = tbt * bt.t1[:, :, None, None]
-    rows1[..., 6:15] = (tbt[..., :, None] * bt.w2_1[:, :, None, None, :]).reshape(nb, n1, 2, 9)
+    np.multiply(tbt, bt.t1[:, :, None, None], out=rows1[..., 3:6])
+    np.multiply(tbt[..., :, None], bt.w2_1[:, :, None, None, :], out=rows1[..., 6:15].reshape(nb, n1, 2, 3, 3))
     rows1[..., 15] = -np.einsum("bnki,bni->bnk", tbt, bt.w1_1)
-    ns = bt.pair1.shape[1]
+    return rows1, mu, tb
+
+
+def _pair_vectors(bt: _Batch, mu: Array) -> tuple[Array, Array]:
+    """``nu_j`` (camera 2, in N2) and ``mu_i`` of the synchronized pairs, (B, ns, 3) each."""
+    rows_idx = np.arange(bt.n_windows)[:, None]
+    nu = np.einsum("bnij,bnj->bni", bt.c2_2[rows_idx, bt.pair2], bt.b2[rows_idx, bt.pair2])
+    return nu, mu[rows_idx, bt.pair1]
+
+
+def _linear_rows(bt: _Batch) -> tuple[Array, Array, Array, Array]:
+    """Camera-1 rows (B, n1, 2, 16) and pair rows (B, ns, 3, 16) of ``[A_x, A_r, -b]``, plus mu and the bases.
+
+    The explicit pair rows (eq. 9, ``R nu + mu = 0``: three rows per pair); the solver uses their
+    compressed equivalent, :func:`_compressed_pair_rows`."""
+    rows1, mu, tb = _camera1_rows(bt)
+    nb, ns = bt.n_windows, bt.pair1.shape[1]
     rows_p = np.zeros((nb, ns, 3, 16))
     if ns:
-        rows_idx = np.arange(nb)[:, None]
-        nu = np.einsum("bnij,bnj->bni", bt.c2_2[rows_idx, bt.pair2], bt.b2[rows_idx, bt.pair2])
-        mu_p = mu[rows_idx, bt.pair1]
+        nu, mu_p = _pair_vectors(bt, mu)
         for a in range(3):
             rows_p[:, :, a, 6 + 3 * a:9 + 3 * a] = nu
         rows_p[..., 15] = mu_p  # R nu + mu = 0
     return rows1, rows_p, mu, tb
 
 
-def _qr_factor(rows1: Array, w1: Array, rows_p: Array, wp: Array) -> Array:
-    """Upper-triangular factor (B, 16, 16) of the weighted, stacked rows."""
-    nb = rows1.shape[0]
-    a1 = (rows1 * w1[:, :, None, None]).reshape(nb, -1, 16)
-    ap = (rows_p * wp[:, :, None, None]).reshape(nb, -1, 16)
-    stacked = np.concatenate([a1, ap], axis=1)
-    if stacked.shape[1] < 16:
-        stacked = np.concatenate([stacked, np.zeros((nb, 16 - stacked.shape[1], 16))], axis=1)
+def _compressed_pair_rows(nu: Array, mu_p: Array, wp: Array) -> Array:
+    """10 rows (B, 10, 16) with the same Gram matrix as the weighted explicit pair rows (3 ns of them).
+
+    Row a of pair j is ``w_j [0_6, nu_j^T in the columns of R's row a, 0, mu_ja]``. With the triangular factor
+    ``[[R11, R12], [0, R22]]`` of the (ns x 6) matrix ``w [nu, mu]``, the rows ``[R11 | R12[:, a]]`` (placed in R's row
+    a and column 15) give the same sums ``w^2 nu nu^T`` and ``w^2 nu mu_a``; the rest of column 15's sum, ``|R22|_F^2``,
+    is one more row. The same least squares, so the same triangular factor of the whole stack (up to rounding and row
+    signs, which nothing downstream depends on), from a QR of about a third of the rows.
+    """
+    nb, ns = wp.shape
+    m = np.zeros((nb, max(ns, 6), 6))
+    m[:, :ns, 0:3] = nu * wp[..., None]
+    m[:, :ns, 3:6] = mu_p * wp[..., None]
+    r = np.linalg.qr(m, mode="r")  # (B, 6, 6)
+    rows = np.zeros((nb, 10, 16))
+    for a in range(3):
+        rows[:, 3 * a:3 * a + 3, 6 + 3 * a:9 + 3 * a] = r[:, 0:3, 0:3]
+        rows[:, 3 * a:3 * a + 3, 15] = r[:, 0:3, 3 + a]
+    rows[:, 9, 15] = np.sqrt(np.add.reduce(r[:, 3:6, 3:6].reshape(nb, 9) ** 2, 1))
+    return rows
+
+
+def _qr_factor(rows1: Array, w1: Array, pair_rows: Array) -> Array:
+    """Upper-triangular factor (B, 16, 16) of the weighted camera-1 rows stacked on the (weighted) pair rows."""
+    nb, n1 = rows1.shape[:2]
+    npair = pair_rows.shape[1]
+    stacked = np.zeros((nb, max(2 * n1 + npair, 16), 16))
+    np.multiply(rows1, w1[:, :, None, None], out=stacked[:, :2 * n1].reshape(nb, n1, 2, 16))
+    stacked[:, 2 * n1:2 * n1 + npair] = pair_rows
     return np.linalg.qr(stacked, mode="r")
 
 
@@ -469,14 +508,13 @@ def _collinearity(mu: Array, ok: NDArray[np.bool_], sigma: Array) -> tuple[Array
 
 
 def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array]:
-    """Vectorized :func:`coop_common.scale_signal` (Property 1): (signal-to-noise, signal in rad), (B,).
+    """Vectorized :func:`coop_common.scale_signal` (Property 1): (signal-to-noise, signal in rad), (B,), and
+    ``d(t)`` (B, n1, 3) (for :func:`coop_common.imu_motion_snr_batch`).
 
     ``d(t) = R_A beta_2 - beta_1`` at the camera-1 times minus its least-squares affine fit in t; its
     RMS over the mean camera-1 ray length, divided by ``median(sigma_1) / sqrt(n_1 + n_2)``.
     """
-    beta1 = bt.w1_1 - np.einsum("bnij,bj->bni", bt.c1_1, bt.lever_c1)
-    beta2 = bt.w2_1 - np.einsum("bnij,bj->bni", bt.c2_1, bt.lever_s2)
-    disp = np.einsum("bij,bnj->bni", rot, beta2) - beta1
+    disp = bt.beta2_1 @ np.swapaxes(rot, 1, 2) - bt.beta1_1
     ok = bt.ok1
     m = ok.astype(float)
     t = bt.t1
@@ -497,7 +535,7 @@ def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array
     n = ok.sum(1) + (bt.ok2.sum(1) if bt.ok2.shape[1] else 0)
     sigma = _masked_median(bt.sig1, ok)
     noise = np.maximum(sigma, 1e-12) / np.sqrt(np.maximum(n, 1))
-    return signal / noise, signal
+    return signal / noise, signal, disp
 
 
 def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
@@ -540,17 +578,21 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
     same cost, ``J^T J`` and ``J^T r``). With ``u = a / |a|`` (``a`` the ray, :meth:`_Observations.rays`),
     ``du = P da / |a|``, ``P = I - u u^T``, and ``da = A T dp`` with ``A = (I, t I, -[e]x)`` and
     ``T = blockdiag(I, I, R)``, ``e = R w2`` for camera 1; ``da = -A T dp`` with ``T = blockdiag(R^T, R^T, I)``,
-    ``e = -R^T (xi + eta t - w1)`` for camera 2. So ``J = +-s P A T`` (``s = 1 / (sigma |a|)``), whose rotation
-    block ``-s P [e]x = s (u (u x e)^T - [e]x)`` needs no 3 x 3 matrix products; ``J^T J`` and ``J^T r``
-    are one Gram product / matrix-vector product over both cameras' rows (J^T J exactly a Gram matrix).
+    ``e = -R^T (xi + eta t - w1)`` for camera 2. So ``J = +-s P A T`` (``s = 1 / (sigma |a|)``).
+
+    The per-bearing Jacobian is never formed: with ``w = u x e``, ``P [e]x = [e]x - u w^T`` and
+    ``[e]x^T P [e]x = |e|^2 I - e e^T - w w^T``, every block of ``J~^T J~ = sum s^2 (P, t P, -P [e]x)^T (...)``
+    and of ``J~^T r`` is a sum of products of the per-bearing features ``(s, s t, s u, s t u, s w, s e, r, u.r)``:
+    one Gram matrix (B, 18, 18) of those per camera (one batched matrix product), then ``T^T (.) T`` on 9 x 9
+    blocks. The cost is the trace of its residual block.
     """
     nb = xi.shape[0]
-    eye = np.eye(3)
-    rot_t = np.swapaxes(rot, 1, 2)
-    jac_parts, res_parts = [], []
+    hess = np.zeros((nb, 9, 9))
+    grad = np.zeros((nb, 9))
+    cost = np.zeros(nb)
     for ob in obs:
         if ob.camera == 0:
-            e = ob.w2 @ rot_t
+            e = ob.w2 @ np.swapaxes(rot, 1, 2)
             ray = e + xi[:, None]
             ray += eta[:, None] * ob.times[..., None]
             ray -= ob.w1
@@ -559,30 +601,61 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
             ray = e - ob.w2
         norm = np.maximum(np.sqrt(np.add.reduce(ray * ray, -1)), 1e-300)
         u = ray / norm[..., None]
-        res = (u - ob.direction) * ob.weight[..., None]
         scale = ob.weight / norm
-        # J rows s P A, stored parameter-major (B, 9, N, 3) so that J^T J is one Gram product (exactly PSD)
-        proj = eye - u[..., :, None] * u[..., None, :]
-        proj *= scale[..., None, None]
-        d_rot = u[..., :, None] * cross(u, e)[..., None, :]  # -s P [e]x = s (u (u x e)^T - [e]x)
-        d_rot -= (e @ _HAT_MAP).reshape(e.shape + (3,))
-        d_rot *= scale[..., None, None]
-        jac = np.empty((nb, 9) + u.shape[1:])
-        jac[:, 0:3] = np.moveaxis(proj, -1, 1)
-        np.multiply(jac[:, 0:3], ob.times[:, None, :, None], out=jac[:, 3:6])
-        jac[:, 6:9] = np.moveaxis(d_rot, -1, 1)
-        jac = jac.reshape(nb, 9, -1)
-        if ob.camera == 0:  # J = J~ T: T^T acts on the parameter rows
-            jac[:, 6:9] = rot_t @ jac[:, 6:9]
-        else:
-            jac[:, 0:3] = rot @ jac[:, 0:3]
-            jac[:, 3:6] = rot @ jac[:, 3:6]
-            np.negative(jac, out=jac)
-        jac_parts.append(jac)
-        res_parts.append(res.reshape(nb, -1))
-    jac = jac_parts[0] if len(jac_parts) == 1 else np.concatenate(jac_parts, axis=2)
-    res = res_parts[0] if len(res_parts) == 1 else np.concatenate(res_parts, axis=1)
-    return np.add.reduce(res * res, 1), jac @ np.swapaxes(jac, 1, 2), (jac @ res[..., None])[..., 0]
+        feat = np.empty(u.shape[:-1] + (18,))
+        feat[..., 0] = scale
+        np.multiply(scale, ob.times, out=feat[..., 1])
+        su = feat[..., 2:5]
+        np.multiply(u, scale[..., None], out=su)
+        np.multiply(su, ob.times[..., None], out=feat[..., 5:8])
+        feat[..., 8:11] = cross(su, e)  # s w
+        np.multiply(e, scale[..., None], out=feat[..., 11:14])
+        res = feat[..., 14:17]
+        np.subtract(u, ob.direction, out=res)
+        res *= ob.weight[..., None]
+        feat[..., 17] = np.add.reduce(u * res, -1)  # u . r
+        gram = np.swapaxes(feat, 1, 2) @ feat  # (B, 18, 18)
+        g_uu, g_utu, g_tutu = gram[:, 2:5, 2:5], gram[:, 2:5, 5:8], gram[:, 5:8, 5:8]
+        g_ee, g_ww = gram[:, 11:14, 11:14], gram[:, 8:11, 8:11]
+        eye = np.eye(3)
+        h = np.empty((nb, 9, 9))
+        h[:, 0:3, 0:3] = gram[:, 0, 0, None, None] * eye - g_uu
+        h[:, 0:3, 3:6] = gram[:, 0, 1, None, None] * eye - g_utu
+        h[:, 3:6, 3:6] = gram[:, 1, 1, None, None] * eye - g_tutu
+        h[:, 0:3, 6:9] = gram[:, 2:5, 8:11] - (gram[:, 0, 11:14] @ _HAT_MAP).reshape(nb, 3, 3)
+        h[:, 3:6, 6:9] = gram[:, 5:8, 8:11] - (gram[:, 1, 11:14] @ _HAT_MAP).reshape(nb, 3, 3)
+        h[:, 6:9, 6:9] = (g_ee[:, 0, 0] + g_ee[:, 1, 1] + g_ee[:, 2, 2])[:, None, None] * eye - g_ee - g_ww
+        h[:, 3:6, 0:3] = np.swapaxes(h[:, 0:3, 3:6], 1, 2)
+        h[:, 6:9, 0:6] = np.swapaxes(h[:, 0:6, 6:9], 1, 2)
+        # J~^T r = sum s (P r, t P r, e x r + w (u . r)); (s e) x r from the antisymmetric part of sum (s e) r^T
+        m_er = gram[:, 11:14, 14:17]
+        g = np.empty((nb, 9))
+        g[:, 0:3] = gram[:, 0, 14:17] - gram[:, 2:5, 17]
+        g[:, 3:6] = gram[:, 1, 14:17] - gram[:, 5:8, 17]
+        g[:, 6] = m_er[:, 1, 2] - m_er[:, 2, 1]
+        g[:, 7] = m_er[:, 2, 0] - m_er[:, 0, 2]
+        g[:, 8] = m_er[:, 0, 1] - m_er[:, 1, 0]
+        g[:, 6:9] += gram[:, 8:11, 17]
+        # J = J~ T: H = T^T H~ T, g = T^T g~ (camera 2: J = -J~ T)
+        if ob.camera == 0:  # T = blockdiag(I, I, R)
+            h[:, 0:6, 6:9] = h[:, 0:6, 6:9] @ rot
+            h[:, 6:9, 0:6] = np.swapaxes(h[:, 0:6, 6:9], 1, 2)
+            h[:, 6:9, 6:9] = np.swapaxes(rot, 1, 2) @ h[:, 6:9, 6:9] @ rot
+            g[:, 6:9] = (g[:, None, 6:9] @ rot)[:, 0]
+        else:  # T = blockdiag(R^T, R^T, I)
+            rot_t = np.swapaxes(rot, 1, 2)
+            for a in (0, 3):
+                for b in (0, 3):
+                    h[:, a:a + 3, b:b + 3] = rot @ h[:, a:a + 3, b:b + 3] @ rot_t
+                h[:, a:a + 3, 6:9] = rot @ h[:, a:a + 3, 6:9]
+                h[:, 6:9, a:a + 3] = np.swapaxes(h[:, a:a + 3, 6:9], 1, 2)
+            g[:, 0:3] = -(g[:, None, 0:3] @ rot_t)[:, 0]
+            g[:, 3:6] = -(g[:, None, 3:6] @ rot_t)[:, 0]
+            g[:, 6:9] = -g[:, 6:9]
+        hess += h
+        grad += g
+        cost += gram[:, 14, 14] + gram[:, 15, 15] + gram[:, 16, 16]
+    return cost, hess, grad
 
 
 def _angles(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
@@ -773,8 +846,9 @@ def solve_analytic_batch(windows: Sequence[CoopWindow]) -> list[Solution]:
             out[k] = Solution(status=status, extra={"method": METHOD})
         else:
             todo.append(k)
-    if todo:
-        for k, sol in zip(todo, _solve_guarded([windows[k] for k in todo]), strict=True):
+    for at in range(0, len(todo), BATCH_CHUNK):  # chunks keep the stacked arrays in cache
+        chunk = todo[at:at + BATCH_CHUNK]
+        for k, sol in zip(chunk, _solve_guarded([windows[k] for k in chunk]), strict=True):
             out[k] = sol
     elapsed_us = (time.perf_counter() - start) * 1e6 / max(len(windows), 1)
     for sol in out:
@@ -787,7 +861,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     """The vectorized method A on windows that passed the bearing count."""
     nb = len(windows)
     bt = _stack(windows)
-    rows1, rows_p, mu, _ = _linear_rows(bt)
+    rows1, mu, _ = _camera1_rows(bt)
     np_valid = bt.okp.sum(axis=1) if bt.okp.shape[1] else np.zeros(nb, dtype=np.int64)
 
     # stage 1: camera-1 rows at a common depth of 1 m (angles times metres)
@@ -796,9 +870,10 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         rows_idx = np.arange(nb)[:, None]
         sig_p = np.hypot(bt.sig1[rows_idx, bt.pair1], bt.sig2[rows_idx, bt.pair2])
         wp = np.where(bt.okp, 1.0 / sig_p, 0.0)
+        pair_rows = _compressed_pair_rows(*_pair_vectors(bt, mu), wp)
     else:
-        wp = np.zeros((nb, 0))
-    r_factor = _qr_factor(rows1, w1, rows_p, wp)
+        pair_rows = np.zeros((nb, 0, 16))
+    r_factor = _qr_factor(rows1, w1, pair_rows)
     z = _unconstrained(r_factor)
     rot0 = project_to_so3(z[:, 6:15].reshape(nb, 3, 3))
     rot0 = np.where(np.all(np.isfinite(rot0), axis=(1, 2))[:, None, None], rot0, np.eye(3))
@@ -822,7 +897,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     lin = _linear_unknowns(r_factor, rot_a)
     for _ in range(STAGE2_REWEIGHTINGS):
         lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
-        r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), rows_p, wp)
+        r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), pair_rows)
         rot_a, costs, has_root, cand_rot = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
         lin = _linear_unknowns(r_factor, rot_a)
     usable_count = np.isfinite(costs).sum(axis=1)
@@ -871,7 +946,8 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
 
-    snr_all, signal_all = _scale_signals(bt, xi_a, eta_a, rot_a)
+    snr_all, signal_all, disp_all = _scale_signals(bt, xi_a, eta_a, rot_a)
+    imu_snr_all, imu_signal_all = imu_motion_snr_batch(windows, bt.t1, disp_all, bt.valid_1)
     col_snr, col_spread = _collinearity(mu, bt.ok1, bt.sig1)
     rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     covariances = _state_covariances(windows, hess_all, rot_a)
@@ -907,7 +983,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
                        candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
                        residual_rms_rad=float(rms_final[k]), condition_number=cond,
                        covariance=covariances[k] if cov_ok[k] else None, extra=info)
-        imu_snr, imu_signal = imu_motion_snr(w, rot_a[k])
+        imu_snr, imu_signal = float(imu_snr_all[k]), float(imu_signal_all[k])
         info["imu_motion_snr"] = imu_snr
         imu_status = imu_motion_status(imu_snr, imu_signal)
         if snr_all[k] < SCALE_SNR_MIN or imu_status:  # as coop_common.finish: the scale is not trustworthy, R is

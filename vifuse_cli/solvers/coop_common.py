@@ -37,6 +37,7 @@ the code is what a table groups by (``status.split(":")[0]``):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -394,7 +395,7 @@ def scale_signal(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array,
     return signal / noise, signal
 
 
-def imu_motion_snr(window: CoopWindow, rot_a: Array) -> tuple[float, float]:
+def imu_motion_snr(window: CoopWindow, rot_a: Array, signal_m: float | None = None) -> tuple[float, float]:
     """(signal-to-noise ratio, signal in m) of the relative acceleration as the IMUs alone see it (Property 1).
 
     The signal is the non-affine RMS of ``d(t) = R_A beta_2 - beta_1`` in metres (as :func:`scale_signal`,
@@ -402,14 +403,48 @@ def imu_motion_snr(window: CoopWindow, rot_a: Array) -> tuple[float, float]:
     noise puts into it (:func:`imu_error_rad` at unit distance). Independent of the estimated scale, so a
     closed form that collapsed toward zero scale (the pitfall of DESIGN.md: with no relative acceleration
     every scale fits the bearings, and the least squares prefers the smallest) cannot pass it by its own
-    small distances. ``inf`` when the window states no IMU noise (noise-free inputs).
+    small distances. ``inf`` when the window states no IMU noise (noise-free inputs). ``signal_m``: that
+    non-affine RMS when the caller computed it already (at the camera-1 times, for this ``rot_a``).
     """
     noise_m = imu_error_rad(window, 1.0)
     imu = window.cam1.imu
     if not noise_m > 0 or imu.beta_2 is None:
         return float("inf"), float("nan")
-    signal_m = nonaffine_rms(np.asarray(window.cam1.times, float), imu.beta_2 @ np.asarray(rot_a).T - imu.beta_1)
+    if signal_m is None:
+        signal_m = nonaffine_rms(np.asarray(window.cam1.times, float), imu.beta_2 @ np.asarray(rot_a).T - imu.beta_1)
     return signal_m / noise_m, signal_m
+
+
+def imu_motion_snr_batch(windows: list[CoopWindow], times: Array, disp: Array, valid: Array | None = None
+                         ) -> tuple[Array, Array]:
+    """:func:`imu_motion_snr` of many windows at once: ``times`` (B, n) their camera-1 times, ``disp`` (B, n, 3)
+    ``R_A beta_2 - beta_1`` there, ``valid`` (B, n) the entries that are bearings (not padding; None = all).
+    Returns (signal-to-noise ratio, signal in m), each (B,)."""
+    nb, n = times.shape
+    coef = np.array([imu_variance_coefficients(w) for w in windows]).reshape(nb, 3)
+    if valid is None:
+        count = np.full(nb, n)
+        signal = nonaffine_rms_batch(times, disp) if n >= 3 else np.zeros(nb)
+        t2 = times * times
+        var = t2 * times * (coef[:, 0:1] + t2 * (coef[:, 1:2] + t2 * coef[:, 2:3]))
+        var_sum = np.add.reduce(var, 1)
+    else:
+        m = valid.astype(float)
+        count = np.add.reduce(m, 1)
+        c = np.maximum(count, 1.0)
+        tc = times - (np.add.reduce(m * times, 1) / c)[:, None]
+        dc = disp - (np.einsum("bn,bni->bi", m, disp) / c[:, None])[:, None, :]
+        tcm = tc * m
+        slope = np.einsum("bn,bni->bi", tcm, dc) / np.maximum(np.add.reduce(tcm * tc, 1), 1e-300)[:, None]
+        resid = dc - tc[..., None] * slope[:, None, :]
+        signal = np.where(count >= 3, np.sqrt(np.einsum("bn,bni,bni->b", m, resid, resid) / c), 0.0)
+        t2 = times * times
+        var = t2 * times * (coef[:, 0:1] + t2 * (coef[:, 1:2] + t2 * coef[:, 2:3]))
+        var_sum = np.add.reduce(var * m, 1)
+    noise = np.sqrt(var_sum / np.maximum(count, 1)) * (count > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        snr = np.where(noise > 0, signal / np.where(noise > 0, noise, 1.0), np.inf)
+    return snr, np.where(noise > 0, signal, np.nan)
 
 
 def imu_motion_status(snr: float, signal_m: float) -> str | None:
@@ -513,6 +548,18 @@ def model_error_rad(window: CoopWindow, mean_distance: float, uses_pairs: bool) 
     return err + imu, "; ".join(why) + f" at {mean_distance:.2g} m"
 
 
+def imu_variance_coefficients(window: CoopWindow) -> tuple[float, float, float]:
+    """``(a3, a5, a7)`` of the per-axis relative-position variance ``a3 t^3 + a5 t^5 + a7 t^7`` that the window's
+    stated IMU noise puts into the preintegrated positions (both agents; see :func:`imu_error_rad`)."""
+    g2 = float(window.gravity) ** 2
+    a3 = a5 = a7 = 0.0
+    for n in (window.noise_1, window.noise_2):
+        a3 += n.accel_noise_density ** 2 / 3
+        a5 += (n.accel_random_walk ** 2 + g2 * n.gyro_noise_density ** 2) / 20
+        a7 += g2 * n.gyro_random_walk ** 2 / 252
+    return a3, a5, a7
+
+
 def imu_error_rad(window: CoopWindow, mean_distance: float) -> float:
     """RMS over the camera-1 bearing times of the relative-position error per axis (/ distance, rad) that the window's
     stated IMU noise (``noise_1``, ``noise_2``: white noise and bias random walks, from tA) puts into the
@@ -520,15 +567,14 @@ def imu_error_rad(window: CoopWindow, mean_distance: float) -> float:
     (accelerometer / gyro white noise and random walks; a gyro error tilts gravity). Constant biases are
     not in the noise model and come on top.
     """
-    t = np.asarray(window.cam1.times, float)
-    if not len(t) or not mean_distance > 0:
+    t = window.cam1.imu.times
+    n = t.shape[0]
+    if not n or not mean_distance > 0:
         return 0.0
-    g2 = float(window.gravity) ** 2
-    var = np.zeros_like(t)
-    for n in (window.noise_1, window.noise_2):
-        var += (n.accel_noise_density ** 2 * t ** 3 / 3 + n.accel_random_walk ** 2 * t ** 5 / 20
-                + g2 * n.gyro_noise_density ** 2 * t ** 5 / 20 + g2 * n.gyro_random_walk ** 2 * t ** 7 / 252)
-    return float(np.sqrt(var.mean())) / mean_distance
+    a3, a5, a7 = imu_variance_coefficients(window)
+    t2 = t * t
+    var = t2 * t * (a3 + t2 * (a5 + a7 * t2))
+    return math.sqrt(float(np.add.reduce(var)) / n) / mean_distance
 
 
 def consistency_status(window: CoopWindow, residual_rms_rad: float, mean_distance: float = 0.0,
