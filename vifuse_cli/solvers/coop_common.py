@@ -80,7 +80,17 @@ class CameraRows:
 
 def _mean_tag(obs: CameraObservations) -> Array:
     tags = np.asarray(obs.target_tags, dtype=float).reshape(-1, 3)
-    return tags.mean(axis=0) if len(tags) else np.zeros(3)
+    k = tags.shape[0]
+    return np.add.reduce(tags, 0) / k if k else np.zeros(3)  # (what ndarray.mean computes, without its overhead)
+
+
+def _sigma_vector(obs: CameraObservations) -> Array:
+    """The camera's bearing sigmas as an (n,) float array (a scalar or list broadcast)."""
+    sig = obs.sigma_rad
+    n = obs.bearings.shape[0]
+    if isinstance(sig, np.ndarray) and sig.dtype == np.float64 and sig.shape == (n,):
+        return sig
+    return np.broadcast_to(np.asarray(sig, float), (n,))
 
 
 _ROWS_CACHE: dict[int, tuple[CoopWindow, tuple]] = {}
@@ -131,7 +141,7 @@ def _camera_rows(window: CoopWindow) -> tuple[CameraRows, CameraRows | None]:
     mu = np.einsum("nij,nj->ni", imu.rot_1, c1.bearings)
     u = _plus(imu.beta_2, _rotate_offset(imu.rot_2, _mean_tag(c1)))
     v = _plus(imu.beta_1, _rotate_offset(imu.rot_1, np.asarray(c1.camera_centre, float)))
-    rows1 = CameraRows(imu.times, mu, u, v, np.broadcast_to(np.asarray(c1.sigma_rad, float), (len(c1),)), 1.0)
+    rows1 = CameraRows(imu.times, mu, u, v, _sigma_vector(c1), 1.0)
     if window.cam2 is None or len(window.cam2) == 0:
         return rows1, None
     c2 = window.cam2
@@ -140,7 +150,7 @@ def _camera_rows(window: CoopWindow) -> tuple[CameraRows, CameraRows | None]:
     nu = np.einsum("nij,nj->ni", imu2.rot_2, c2.bearings)
     w = _plus(imu2.beta_2, _rotate_offset(imu2.rot_2, np.asarray(c2.camera_centre, float)))
     z = _plus(imu2.beta_1, _rotate_offset(imu2.rot_1, _mean_tag(c2)))
-    rows2 = CameraRows(imu2.times, nu, w, z, np.broadcast_to(np.asarray(c2.sigma_rad, float), (len(c2),)), -1.0)
+    rows2 = CameraRows(imu2.times, nu, w, z, _sigma_vector(c2), -1.0)
     return rows1, rows2
 
 

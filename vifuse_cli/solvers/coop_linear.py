@@ -322,7 +322,7 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     diag = _diagnostics(window, rows1, rows2, xi, eta, rot_a)
     if diag is None:  # not consistent with the noise, or not finite: trimming and the full status logic
         return solve_linear_general(window, reject_outliers, start, (xi, eta, rot_a, raw_r, cond))
-    res, mean_dist, snr, signal = diag
+    res, mean_dist, snr, signal, nonaffine_m = diag
     info = {"lever_arms": has_lever_arms(window), "outliers": 0,
             "r_orthonormality": float(np.sqrt(np.add.reduce((raw_r - rot_a).reshape(9) ** 2))),
             "solve_us": (time.perf_counter() - start) * 1e6, "method": "linear",
@@ -333,7 +333,7 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     elif snr < SCALE_SNR_MIN:
         status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
     else:
-        info["imu_motion_snr"], imu_signal = imu_motion_snr(window, rot_a)
+        info["imu_motion_snr"], imu_signal = imu_motion_snr(window, rot_a, nonaffine_m)
         status = imu_motion_status(info["imu_motion_snr"], imu_signal)
     p, v, r = coop_state_at_reference(window.reference, xi, eta, rot_a)
     if status is not None:  # the scale is not trustworthy; R still is
@@ -344,9 +344,10 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
 
 
 def _diagnostics(window: CoopWindow, rows1: CameraRows, rows2: CameraRows | None, xi: Array, eta: Array,
-                 rot: Array) -> tuple[float, float, float, float] | None:
-    """(residual RMS, mean camera-1 distance, scale SNR, scale signal) of a window in one vectorized pass,
-    or None when the estimate is not finite or its residual RMS is beyond ``MAX_RESIDUAL_SCALE`` x the noise.
+                 rot: Array) -> tuple[float, float, float, float, float | None] | None:
+    """(residual RMS, mean camera-1 distance, scale SNR, scale signal, non-affine RMS of ``R_A beta_2 - beta_1`` in m
+    or None when not computed) of a window in one vectorized pass, or None when the estimate is not finite or its
+    residual RMS is beyond ``MAX_RESIDUAL_SCALE`` x the noise.
 
     The same quantities as coop_common.residual_terms, scale_signal and consistency_status (which
     :func:`solve_linear_general` uses): both cameras' rays at once (camera 2's measured direction
@@ -379,7 +380,7 @@ def _diagnostics(window: CoopWindow, rows1: CameraRows, rows2: CameraRows | None
         return None  # not consistent with the noise: trimming / model_error / inconsistent
     mean_dist = float(np.add.reduce(dist[:n1]) / n1)
     if mean_dist < 1e-6:  # collapsed to zero scale: no signal (coop_common.scale_signal)
-        return res, mean_dist, 0.0, 0.0
+        return res, mean_dist, 0.0, 0.0, None
     imu = window.cam1.imu
     disp = imu.beta_2 @ rot_t - imu.beta_1
     t1 = rows1.times
@@ -387,9 +388,10 @@ def _diagnostics(window: CoopWindow, rows1: CameraRows, rows2: CameraRows | None
     dc = disp - np.add.reduce(disp, 0) / n1
     slope = (tc @ dc) / max(float(tc @ tc), 1e-300)
     dc -= tc[:, None] * slope
-    signal = float(np.sqrt(np.add.reduce((dc * dc).reshape(-1)) / n1)) / max(mean_dist, 1e-12) if n1 >= 3 else 0.0
-    noise = max(median(rows1.sigma), 1e-12) / np.sqrt(max(angles.shape[0], 1))
-    return res, mean_dist, signal / noise, signal
+    nonaffine_m = math.sqrt(float(np.add.reduce((dc * dc).reshape(-1))) / n1) if n1 >= 3 else 0.0
+    signal = nonaffine_m / max(mean_dist, 1e-12)
+    noise = max(median(rows1.sigma), 1e-12) / math.sqrt(max(angles.shape[0], 1))
+    return res, mean_dist, signal / noise, signal, nonaffine_m
 
 
 def solve_linear_general(window: CoopWindow, reject_outliers: bool = True, start: float | None = None,

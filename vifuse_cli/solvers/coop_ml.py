@@ -329,8 +329,10 @@ def _fused_sensitivities(f: _Fused, modes) -> tuple[Array, Array]:
     hit = f.sens.get(id(modes))
     if hit is not None and hit[0] is modes:
         return hit[1], hit[2]
-    parts = [_mode_sensitivities(modes, o) for o in f.parts]
-    s1, s2 = np.concatenate([q[0] for q in parts]), np.concatenate([q[1] for q in parts])
+    # (theta_a, beta_a) of every ray in one fancy index per agent: the same values as the per-camera
+    # _mode_sensitivities, concatenated, with two copies of the (rays, 6, nz) arrays instead of six
+    k = modes.index(f.times)
+    s1, s2 = (np.concatenate([modes.theta[a], modes.beta[a]], axis=1)[k] for a in (0, 1))
     f.sens[id(modes)] = (modes, s1, s2)
     return s1, s2
 
