@@ -69,7 +69,8 @@ PROFILE_STAGES = {
     "refinement (Levenberg-Marquardt)": ("coop_analytic.py", "_refine"),
     "reweighted (xi, eta) solves": ("coop_analytic.py", "_reweighted_linear_unknowns"),
     "stacking the window's arrays": ("coop_analytic.py", "_stack"),
-    "linear rows": ("coop_analytic.py", "_linear_rows"),
+    "camera-1 rows": ("coop_analytic.py", "_camera1_rows"),
+    "eq.-9 pair rows, compressed": ("coop_analytic.py", "_compressed_pair_rows"),
     "QR of the linear rows": ("coop_analytic.py", "_qr_factor"),
     "Property 1 scale signal": ("coop_analytic.py", "_scale_signals"),
     "covariances": ("coop_analytic.py", "_state_covariances"),
@@ -95,8 +96,8 @@ def profile_shares(windows) -> dict[str, float]:
     return out
 
 
-#: the implementation before the single-window / batched speed work (issue #6), timed alongside
-BASELINE_REV = "d3643c6"
+#: the implementation before the last speed work (branch coopspeed: main at 2639cdd), timed alongside
+BASELINE_REV = "2639cdd"
 
 
 def load_baseline(rev: str = BASELINE_REV):

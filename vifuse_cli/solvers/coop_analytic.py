@@ -79,10 +79,10 @@ from vifuse_cli.solvers.coop_common import (
     SCALE_SNR_MIN,
     count_status,
     cross,
-    tangent_basis,
     imu_motion_snr_batch,
     imu_motion_status,
     model_error_rad,
+    tangent_basis,
 )
 from vifuse_cli.solvers.problem import CoopWindow, Solution
 
@@ -570,6 +570,54 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
     return lin
 
 
+def _gauss_newton_map() -> Array:
+    """(324, 91): the Gram matrix (18 x 18, flattened) of the per-bearing features of :func:`_normal_equations`
+    -> (``J~^T J~`` (81, row-major), ``J~^T r`` (9), cost). Features: 0 ``s``, 1 ``s t``, 2-4 ``s u``, 5-7 ``s t u``,
+    8-10 ``s w``, 11-13 ``s e``, 14-16 ``r``, 17 ``u . r``."""
+    out = np.zeros((18, 18, 91))
+
+    def h(i: int, j: int, a: int, b: int, c: float) -> None:  # H~[i, j] (and its mirror) += c G[a, b]
+        out[a, b, 9 * i + j] += c
+        if i != j:
+            out[a, b, 9 * j + i] += c
+
+    for i in range(3):
+        for j in range(3):
+            d = 1.0 if i == j else 0.0
+            if j >= i:
+                h(i, j, 0, 0, d)  # sum s^2 P
+                h(i, j, 2 + i, 2 + j, -1.0)
+                h(3 + i, 3 + j, 1, 1, d)  # sum s^2 t^2 P
+                h(3 + i, 3 + j, 5 + i, 5 + j, -1.0)
+                h(6 + i, 6 + j, 11, 11, d)  # sum s^2 (|e|^2 I - e e^T - w w^T)
+                h(6 + i, 6 + j, 12, 12, d)
+                h(6 + i, 6 + j, 13, 13, d)
+                h(6 + i, 6 + j, 11 + i, 11 + j, -1.0)
+                h(6 + i, 6 + j, 8 + i, 8 + j, -1.0)
+            h(i, 3 + j, 0, 1, d)  # sum s^2 t P
+            h(i, 3 + j, 2 + i, 5 + j, -1.0)
+            h(i, 6 + j, 2 + i, 8 + j, 1.0)  # -sum s^2 P [e]x = sum s^2 u w^T - [sum s^2 e]x
+            h(3 + i, 6 + j, 5 + i, 8 + j, 1.0)
+            for k in range(3):
+                if _HAT_MAP[k, 3 * i + j]:
+                    h(i, 6 + j, 0, 11 + k, -_HAT_MAP[k, 3 * i + j])
+                    h(3 + i, 6 + j, 1, 11 + k, -_HAT_MAP[k, 3 * i + j])
+    for i in range(3):
+        out[0, 14 + i, 81 + i] += 1.0  # sum s P r = sum s r - sum s u (u . r)
+        out[2 + i, 17, 81 + i] -= 1.0
+        out[1, 14 + i, 84 + i] += 1.0
+        out[5 + i, 17, 84 + i] -= 1.0
+        out[8 + i, 17, 87 + i] += 1.0  # sum s (e x r + w (u . r))
+        out[14 + i, 14 + i, 90] += 1.0  # cost
+    for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):  # (sum (s e) x r)_k from sum (s e) r^T
+        out[11 + a, 14 + b, 87 + k] += 1.0
+        out[11 + b, 14 + a, 87 + k] -= 1.0
+    return out.reshape(324, 91)
+
+
+_GN_MAP = _gauss_newton_map()
+
+
 def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
     """Gauss-Newton terms of the whitened chordal residuals ``(u - b) / sigma`` of all bearings:
     (cost (B,), Hessian ``J^T J`` (B, 9, 9), gradient ``J^T r`` (B, 9)) over (xi, eta, delta), ``R <- R exp([delta]x)``.
@@ -587,9 +635,7 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
     blocks. The cost is the trace of its residual block.
     """
     nb = xi.shape[0]
-    hess = np.zeros((nb, 9, 9))
-    grad = np.zeros((nb, 9))
-    cost = np.zeros(nb)
+    grams = []
     for ob in obs:
         if ob.camera == 0:
             e = ob.w2 @ np.swapaxes(rot, 1, 2)
@@ -614,47 +660,23 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
         np.subtract(u, ob.direction, out=res)
         res *= ob.weight[..., None]
         feat[..., 17] = np.add.reduce(u * res, -1)  # u . r
-        gram = np.swapaxes(feat, 1, 2) @ feat  # (B, 18, 18)
-        g_uu, g_utu, g_tutu = gram[:, 2:5, 2:5], gram[:, 2:5, 5:8], gram[:, 5:8, 5:8]
-        g_ee, g_ww = gram[:, 11:14, 11:14], gram[:, 8:11, 8:11]
-        eye = np.eye(3)
-        h = np.empty((nb, 9, 9))
-        h[:, 0:3, 0:3] = gram[:, 0, 0, None, None] * eye - g_uu
-        h[:, 0:3, 3:6] = gram[:, 0, 1, None, None] * eye - g_utu
-        h[:, 3:6, 3:6] = gram[:, 1, 1, None, None] * eye - g_tutu
-        h[:, 0:3, 6:9] = gram[:, 2:5, 8:11] - (gram[:, 0, 11:14] @ _HAT_MAP).reshape(nb, 3, 3)
-        h[:, 3:6, 6:9] = gram[:, 5:8, 8:11] - (gram[:, 1, 11:14] @ _HAT_MAP).reshape(nb, 3, 3)
-        h[:, 6:9, 6:9] = (g_ee[:, 0, 0] + g_ee[:, 1, 1] + g_ee[:, 2, 2])[:, None, None] * eye - g_ee - g_ww
-        h[:, 3:6, 0:3] = np.swapaxes(h[:, 0:3, 3:6], 1, 2)
-        h[:, 6:9, 0:6] = np.swapaxes(h[:, 0:6, 6:9], 1, 2)
-        # J~^T r = sum s (P r, t P r, e x r + w (u . r)); (s e) x r from the antisymmetric part of sum (s e) r^T
-        m_er = gram[:, 11:14, 14:17]
-        g = np.empty((nb, 9))
-        g[:, 0:3] = gram[:, 0, 14:17] - gram[:, 2:5, 17]
-        g[:, 3:6] = gram[:, 1, 14:17] - gram[:, 5:8, 17]
-        g[:, 6] = m_er[:, 1, 2] - m_er[:, 2, 1]
-        g[:, 7] = m_er[:, 2, 0] - m_er[:, 0, 2]
-        g[:, 8] = m_er[:, 0, 1] - m_er[:, 1, 0]
-        g[:, 6:9] += gram[:, 8:11, 17]
-        # J = J~ T: H = T^T H~ T, g = T^T g~ (camera 2: J = -J~ T)
-        if ob.camera == 0:  # T = blockdiag(I, I, R)
-            h[:, 0:6, 6:9] = h[:, 0:6, 6:9] @ rot
-            h[:, 6:9, 0:6] = np.swapaxes(h[:, 0:6, 6:9], 1, 2)
-            h[:, 6:9, 6:9] = np.swapaxes(rot, 1, 2) @ h[:, 6:9, 6:9] @ rot
-            g[:, 6:9] = (g[:, None, 6:9] @ rot)[:, 0]
-        else:  # T = blockdiag(R^T, R^T, I)
-            rot_t = np.swapaxes(rot, 1, 2)
-            for a in (0, 3):
-                for b in (0, 3):
-                    h[:, a:a + 3, b:b + 3] = rot @ h[:, a:a + 3, b:b + 3] @ rot_t
-                h[:, a:a + 3, 6:9] = rot @ h[:, a:a + 3, 6:9]
-                h[:, 6:9, a:a + 3] = np.swapaxes(h[:, a:a + 3, 6:9], 1, 2)
-            g[:, 0:3] = -(g[:, None, 0:3] @ rot_t)[:, 0]
-            g[:, 3:6] = -(g[:, None, 3:6] @ rot_t)[:, 0]
-            g[:, 6:9] = -g[:, 6:9]
-        hess += h
-        grad += g
-        cost += gram[:, 14, 14] + gram[:, 15, 15] + gram[:, 16, 16]
+        grams.append(np.swapaxes(feat, 1, 2) @ feat)  # (B, 18, 18)
+    # every entry of (H~, g~, cost) is a fixed linear combination of the Gram entries (_GN_MAP); then H = T^T H~ T,
+    # g = +-T^T g~ with T = blockdiag(I, I, R) (camera 1) or blockdiag(R^T, R^T, I) (camera 2, sign -)
+    terms = np.stack(grams, axis=1).reshape(nb, len(obs), 324) @ _GN_MAP  # (B, cameras, 91)
+    transform = np.zeros((nb, len(obs), 9, 9))
+    rot_t = np.swapaxes(rot, 1, 2)
+    for k, ob in enumerate(obs):
+        if ob.camera == 0:
+            transform[:, k, 0:3, 0:3] = transform[:, k, 3:6, 3:6] = np.eye(3)
+            transform[:, k, 6:9, 6:9] = rot
+        else:
+            transform[:, k, 0:3, 0:3] = transform[:, k, 3:6, 3:6] = rot_t
+            transform[:, k, 6:9, 6:9] = np.eye(3)
+            terms[:, k, 81:90] *= -1.0  # J = -J~ T: g = -T^T g~
+    hess = np.add.reduce(np.swapaxes(transform, 2, 3) @ terms[..., :81].reshape(nb, -1, 9, 9) @ transform, 1)
+    grad = np.add.reduce((terms[..., None, 81:90] @ transform)[..., 0, :], 1)
+    cost = np.add.reduce(terms[..., 90], 1)
     return cost, hess, grad
 
 
