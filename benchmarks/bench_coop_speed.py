@@ -81,6 +81,23 @@ def _interleaved_median_us(fns: dict, repeats: int) -> dict[str, float]:
     return {k: 1e6 * float(np.median(v)) for k, v in times.items()}
 
 
+def profiled_calls(fn, w, repeats: int = 5) -> float:
+    """Function calls per call of ``fn(w)`` that cProfile counts (Python functions and the C functions they call,
+    numpy's included; array operators such as ``a + b`` are not calls to it, so this is a lower bound on the numpy
+    calls). Times the floor of one numpy call (``floor_numpy_add_us``) it bounds what numpy code can reach."""
+    import cProfile
+    import pstats
+
+    fn(w)
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(repeats):
+        coop_common._ROWS_CACHE.clear()
+        fn(w)
+    prof.disable()
+    return sum(v[1] for v in pstats.Stats(prof).stats.values()) / repeats  # type: ignore[attr-defined]
+
+
 def linear_stages(w, repeats: int) -> dict[str, float]:
     """Median CPU us of the stages of solve_linear's lean path on one window (where the time goes)."""
     from vifuse_cli.solvers.coop_common import _camera_rows
@@ -246,6 +263,7 @@ def main() -> None:
             res["latency"].append(entry)
             print(entry, flush=True)
             continue
+        entry["profiled_calls"] = {name: profiled_calls(fn, w) for name, fn in methods.items()}
         entry["linear_no_rejection_us"] = _median_us(lambda w=w: solve_linear(w, reject_outliers=False), reps["linear"])
         entry["linear_stages_us"] = linear_stages(w, reps["linear"])
         entry["linear_latency_us"] = linear_latency(w, 3 * reps["linear"])
@@ -331,6 +349,12 @@ def main() -> None:
               "2 to 15 us of CPU on this loaded machine (see the floors), so 50 us (a dozen calls) is out of reach "
               "for numpy code here: what is left is call overhead, not arithmetic. The batched form amortizes the "
               "call overhead over windows instead."]
+    mid = res["latency"][1 if len(res["latency"]) > 1 else 0]
+    lines += ["", f"Call counts ({mid['bearings_per_camera']} bearings per camera; cProfile, Python and C functions per "
+              "method call; array operators are not counted, so a lower bound on the numpy calls) and what they "
+              f"cost at the floor of one numpy call measured in this run ({mid['floor_numpy_add_us']:.1f} us): "
+              + "; ".join(f"{k} {v:.0f} calls = {v * mid['floor_numpy_add_us']:.0f} us"
+                          for k, v in mid["profiled_calls"].items()) + "."]
     lines += ["", "Targets (issue #6, 91 bearings): " + ", ".join(f"{k} <= {v} us" for k, v in TARGET_US.items())
               + "; measured: " + ", ".join(f"{k} {res['latency'][1]['methods'][k]:.0f} us" for k in TARGET_US
                                           if len(res["latency"]) > 1 and k in res["latency"][1]["methods"]) + "."]

@@ -71,6 +71,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 
 from vifuse_cli.geometry import hat, project_to_so3
 from vifuse_cli.solvers import polysolve
@@ -78,7 +79,6 @@ from vifuse_cli.solvers.coop_common import (
     COLLINEAR_SNR_MIN,
     SCALE_SNR_MIN,
     count_status,
-    cross,
     imu_motion_snr_batch,
     imu_motion_status,
     model_error_rad,
@@ -120,6 +120,7 @@ def _cayley_lift() -> Array:
 CAYLEY_LIFT = _cayley_lift()
 
 #: ``vec([m]x)`` (row-major) ``= m @ _HAT_MAP`` for stacked vectors m (..., 3): one matmul instead of six writes
+_dgesv = lapack.dgesv
 _HAT_MAP = np.zeros((3, 9))
 _HAT_MAP[2, 1], _HAT_MAP[1, 2], _HAT_MAP[2, 3] = -1.0, 1.0, 1.0
 _HAT_MAP[0, 5], _HAT_MAP[1, 6], _HAT_MAP[0, 7] = -1.0, -1.0, 1.0
@@ -385,10 +386,22 @@ def _qr_factor(rows1: Array, w1: Array, pair_rows: Array) -> Array:
     return np.linalg.qr(stacked, mode="r")
 
 
+def _solve(matrix: Array, rhs: Array) -> Array:
+    """``numpy.linalg.solve(matrix, rhs[..., None])[..., 0]`` for (B, n, n), (B, n); one window (B = 1) by LAPACK
+    ``dgesv`` directly (the same LU with partial pivoting, without numpy's batched-call overhead). Raises
+    LinAlgError on an exactly singular matrix, as numpy does."""
+    if matrix.shape[0] != 1:
+        return np.linalg.solve(matrix, rhs[..., None])[..., 0]
+    _, _, x, info = _dgesv(matrix[0], rhs[0])
+    if info > 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return x[None]
+
+
 def _solve_or_lstsq(matrix: Array, rhs: Array) -> Array:
     """Batched ``matrix^{-1} rhs`` (B, n, n), (B, n); min-norm least squares where singular/ill-posed."""
     try:  # (numpy.linalg silences its own floating-point warnings)
-        out = np.linalg.solve(matrix, rhs[..., None])[..., 0]
+        out = _solve(matrix, rhs)
         bad = ~np.isfinite(np.add.reduce(out, 1))
     except np.linalg.LinAlgError:
         out = np.zeros(rhs.shape)
@@ -487,6 +500,10 @@ DEPTH_REWEIGHTINGS = 3
 
 def _masked_median(values: Array, mask: NDArray[np.bool_]) -> Array:
     """Per-row median of ``values[b][mask[b]]`` (B, N) -> (B,) as np.median; NaN for an empty row."""
+    n = values.shape[1]
+    if n and mask.all():  # nothing masked (the usual case): the same two order statistics, fewer numpy calls
+        ordered = np.sort(values, axis=1)
+        return 0.5 * (ordered[:, (n - 1) // 2] + ordered[:, n // 2])
     ordered = np.sort(np.where(mask, values, np.inf), axis=1)
     count = mask.sum(axis=1)
     rows = np.arange(len(values))
@@ -616,6 +633,8 @@ def _gauss_newton_map() -> Array:
 
 
 _GN_MAP = _gauss_newton_map()
+_GN_USED = np.flatnonzero(np.any(_GN_MAP != 0, axis=1))  # the Gram entries the map reads
+_GN_MAP_USED = np.ascontiguousarray(_GN_MAP[_GN_USED])
 
 
 def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
@@ -654,7 +673,9 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
         su = feat[..., 2:5]
         np.multiply(u, scale[..., None], out=su)
         np.multiply(su, ob.times[..., None], out=feat[..., 5:8])
-        feat[..., 8:11] = cross(su, e)  # s w
+        for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):  # s w = (s u) x e, written in place
+            np.multiply(su[..., a], e[..., b], out=feat[..., 8 + k])
+            feat[..., 8 + k] -= su[..., b] * e[..., a]
         np.multiply(e, scale[..., None], out=feat[..., 11:14])
         res = feat[..., 14:17]
         np.subtract(u, ob.direction, out=res)
@@ -663,7 +684,7 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
         grams.append(np.swapaxes(feat, 1, 2) @ feat)  # (B, 18, 18)
     # every entry of (H~, g~, cost) is a fixed linear combination of the Gram entries (_GN_MAP); then H = T^T H~ T,
     # g = +-T^T g~ with T = blockdiag(I, I, R) (camera 1) or blockdiag(R^T, R^T, I) (camera 2, sign -)
-    terms = np.stack(grams, axis=1).reshape(nb, len(obs), 324) @ _GN_MAP  # (B, cameras, 91)
+    terms = np.stack(grams, axis=1).reshape(nb, len(obs), 324)[..., _GN_USED] @ _GN_MAP_USED  # (B, cameras, 91)
     transform = np.zeros((nb, len(obs), 9, 9))
     rot_t = np.swapaxes(rot, 1, 2)
     for k, ob in enumerate(obs):
@@ -735,7 +756,7 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
         diag = np.diagonal(hess, axis1=1, axis2=2)
         lhs = hess + damping[:, None, None] * (eye * (diag[:, None, :] + 1e-12))
         try:
-            step = -np.linalg.solve(lhs, grad[..., None])[..., 0]
+            step = -_solve(lhs, grad)
         except np.linalg.LinAlgError:
             step = -np.einsum("bij,bj->bi", np.linalg.pinv(lhs), grad)
         step = np.where((active & np.isfinite(np.add.reduce(step, 1)))[:, None], step, 0.0)

@@ -164,8 +164,6 @@ _KEPT_ROWS = np.array([r for r in range(30) if r not in _DROPPED_ROWS])
 
 _NULL_SEED = np.zeros((35, 8))
 _NULL_SEED[27:] = np.eye(8)
-#: batches up to this size call LAPACK per system (scipy: no numpy gufunc overhead); larger ones numpy's batched QR
-_LAPACK_LOOP_MAX = 4
 
 
 def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
@@ -179,13 +177,10 @@ def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
     1e-16 for a zero-dimensional system).
     """
     kept_t = np.swapaxes(mac[:, _KEPT_ROWS, :], -1, -2)  # (B, 35, 27)
-    if mac.shape[0] > _LAPACK_LOOP_MAX:  # numpy's batched QR (dgeqrf + dorgqr per matrix, in C): the same columns
-        null = np.linalg.qr(kept_t, mode="complete")[0][:, :, 27:]
-    else:
-        null = np.empty((mac.shape[0], 35, 8))
-        for b in range(mac.shape[0]):
-            factor, tau, _, _ = _dgeqrf(kept_t[b])
-            null[b] = _dormqr("L", "N", factor, tau, _NULL_SEED, 280)[0]
+    null = np.empty((mac.shape[0], 35, 8))
+    for b in range(mac.shape[0]):
+        factor, tau, _, _ = _dgeqrf(kept_t[b])
+        null[b] = _dormqr("L", "N", factor, tau, _NULL_SEED, 280)[0]
     scale = np.sqrt(np.add.reduce((mac * mac).reshape(mac.shape[0], -1), 1))
     product = mac @ null
     gap = np.sqrt(np.add.reduce((product * product).reshape(mac.shape[0], -1), 1)) / np.maximum(scale, 1e-300)
