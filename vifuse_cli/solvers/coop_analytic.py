@@ -205,8 +205,9 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         tags = np.stack([_mean_tags(c) for c in cams])
         # camera 1: centre on B1, tags on B2; camera 2: centre on B2, tags on B1
         off1, off2 = (centre, tags) if centre_is_camera else (tags, centre)
-        w1 = beta1 + (rot1 @ off1[:, None, :, None])[..., 0]
-        w2 = beta2 + (rot2 @ off2[:, None, :, None])[..., 0]
+        # (no offset, the common case without lever arms: beta itself, the same values as beta + C 0)
+        w1 = beta1 + np.einsum("bnij,bj->bni", rot1, off1) if off1.any() else beta1
+        w2 = beta2 + np.einsum("bnij,bj->bni", rot2, off2) if off2.any() else beta2
         bearings = np.stack([c.bearings for c in cams])
         sigma = np.empty((nb, bearings.shape[1]))
         for k, c in enumerate(cams):
