@@ -943,9 +943,8 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
         r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), pair_rows)
         rot_a, costs, has_root, cand_rot = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
-        lin = _linear_unknowns(r_factor, rot_a)
+        lin = _linear_unknowns(r_factor, rot_a)  # (the start of the next pass, and of the final reweighting)
     usable_count = np.isfinite(costs).sum(axis=1)
-    lin = _linear_unknowns(r_factor, rot_a)
     lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
     xi_a, eta_a = lin[:, 0:3], lin[:, 3:6]
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
