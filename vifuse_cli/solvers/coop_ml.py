@@ -36,16 +36,20 @@ dense reference.
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.linalg import lapack
 
 from vifuse_cli.geometry import hat, so3_exp
 from vifuse_cli.solvers.coop_common import Array, count_status, cross, finish, solve_translation, tangent_basis
 from vifuse_cli.solvers.coop_imu_modes import build_modes
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
+
+_dgesv = lapack.dgesv
 
 MAX_ITERATIONS = 30
 CONSISTENT_RMS = 3.0  # whitened residual RMS below which a start is accepted without trying others
@@ -99,6 +103,33 @@ class _Obs:
     assigned_at: bytes | None = None  # the unknowns (bytes) the tag assignment was last resolved at
 
 
+def _exp_vector(w: Array) -> Array:
+    """``geometry.so3_exp`` of one rotation vector (3,) (the same Rodrigues formula and series below 1e-4 rad) in
+    Python floats and one array construction: the LM steps' increments, where numpy's per-call cost dominates."""
+    x, y, z = float(w[0]), float(w[1]), float(w[2])
+    t2 = x * x + y * y + z * z
+    theta = math.sqrt(t2)
+    if theta < 1e-4:
+        a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+        b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    else:
+        a = math.sin(theta) / theta
+        b = (1.0 - math.cos(theta)) / t2
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    return np.array([[1.0 - b * (y * y + z * z), bxy - a * z, bxz + a * y],
+                     [bxy + a * z, 1.0 - b * (x * x + z * z), byz - a * x],
+                     [bxz - a * y, byz + a * x, 1.0 - b * (x * x + y * y)]])
+
+
+def _solve_small(a: Array, b: Array) -> Array:
+    """``numpy.linalg.solve(a, b)`` for one small system by LAPACK ``dgesv`` directly (the same LU with partial
+    pivoting, without numpy's wrapper); raises LinAlgError on an exactly singular matrix, as numpy does."""
+    _, _, x, info = _dgesv(a, b)
+    if info != 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return x
+
+
 def _tangent_basis(b: Array) -> Array:
     return tangent_basis(b)
 
@@ -147,6 +178,15 @@ def _precompute(o: _Obs) -> _Obs:
 
 def _image_groups(o: _Obs) -> tuple[Array, Array]:
     """(image index per ray, slot index per ray) recovered from the stacked per-tag rays."""
+    n = len(o.times)
+    step = np.diff(o.times)
+    if n and bool(np.all(step >= 0)):  # times in order (as stacked): the same groups without sorting
+        first = np.empty(n, dtype=bool)
+        first[0] = True
+        np.greater(step, 0, out=first[1:])
+        img = np.cumsum(first) - 1
+        starts = np.flatnonzero(first)
+        return img, np.arange(n) - np.repeat(starts, np.diff(np.append(starts, n)))
     _, img = np.unique(o.times, return_inverse=True)
     slot = np.zeros(len(img), dtype=np.int64)
     order = np.argsort(img, kind="stable")
@@ -302,6 +342,7 @@ class _Fused:
     cam2f: Array  # (n,1) float
     cam1f: Array  # (n,1) float
     sens: dict = field(default_factory=dict)  # id(modes) -> (modes, S_1, S_2) at every ray
+    tag_offsets: tuple[bytes, Array] | None = None  # (tag assignment, C_other s of every ray's assigned tag)
 
 
 def _fused(obs: list[_Obs]) -> _Fused:
@@ -347,7 +388,12 @@ def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool
     n = len(f.times)
     t = f.times[:, None]
     m2 = f.cam2
-    cs = np.concatenate([o.tag_rot[np.arange(len(o.times)), o.tag_index] for o in f.parts])
+    key = b"".join([o.tag_index.tobytes() for o in f.parts])
+    if f.tag_offsets is not None and f.tag_offsets[0] == key:  # the same assignment as the last evaluation
+        cs = f.tag_offsets[1]
+    else:
+        cs = np.concatenate([o.tag_rot[np.arange(len(o.times)), o.tag_index] for o in f.parts])
+        f.tag_offsets = (key, cs)
     beta1, beta2 = f.beta1, f.beta2
     th_own = None
     if z is not None:
@@ -378,8 +424,11 @@ def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool
     own = np.concatenate([cross(ln, v[:, None, :]), -ln], axis=2)  # the observer's (theta, beta)
     other = np.concatenate([-cross(lo, cs[:, None, :]), lo], axis=2)  # the observed agent's
     s1, s2 = sensitivities
-    jz = np.concatenate([np.where(m2r, other, own) @ s1, np.where(m2r, own, other) @ s2], axis=2).reshape(2 * n, -1)
-    return res, jx, jz
+    nz = s1.shape[2]
+    jz = np.empty((n, 2, 2 * nz))
+    np.matmul(np.where(m2r, other, own), s1, out=jz[:, :, :nz])
+    np.matmul(np.where(m2r, own, other), s2, out=jz[:, :, nz:])
+    return res, jx, jz.reshape(2 * n, -1)
 
 
 def _residuals(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool) -> tuple[Array, Array | None]:
@@ -520,7 +569,7 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
         converged = False
         for attempt in range(8):
             try:
-                step = -np.linalg.solve(hess + damping * np.diag(diag), grad)
+                step = -_solve_small(hess + damping * np.diag(diag), grad)
             except np.linalg.LinAlgError:
                 damping *= 10
                 continue
@@ -528,7 +577,7 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
                 converged = True
                 break
             xi_n, eta_n = xi + step[:3], eta + step[3:6]
-            rot_n = so3_exp(step[6:]) @ rot
+            rot_n = _exp_vector(step[6:]) @ rot
             # a step that will not end the iteration: its Jacobian is evaluated with its cost (one pass)
             if float(step @ hess @ step) >= converged_step and it < max_iterations:
                 cost_n, *sys_n = _system(obs, xi_n, eta_n, rot_n, cauchy)
@@ -1086,14 +1135,14 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
         converged = False
         for attempt in range(6):
             try:
-                dx = -np.linalg.solve(schur + damping * np.diag(diag), rhs)
+                dx = -_solve_small(schur + damping * np.diag(diag), rhs)
             except np.linalg.LinAlgError:
                 damping = max(10 * damping, 1e-6)
                 continue
             dz = -(y[:, 9] + y[:, :9] @ dx)
             # model decrease -g.s - s.H.s / 2 with D dz = -(g_z + H_zx dx):  s.H.s = dx.Hxx.dx + 2 dx.Hxz.dz + dz.D.dz
             quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz - dz @ (gz + hxz.T @ dx))
-            xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], so3_exp(dx[6:9]) @ rot, z + dz
+            xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], _exp_vector(dx[6:9]) @ rot, z + dz
             # a step that will not end the iteration: its Jacobians are evaluated with its residuals (one pass)
             res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP)
             cost_n = float(res_n @ res_n + z_n @ z_n)
