@@ -448,8 +448,9 @@ class _Observations:
     """One camera's data for the refinement, in its agent's window-start frame (N1 for camera 1, N2 for
     camera 2), arrays (B, N, ...): there the residual and its Jacobian need no per-bearing rotation.
 
-    ``direction`` is the measured bearing in that frame (``C_1 b`` or ``C_2 b``); ``hat_w2`` camera 1's
-    constant ``[w2]x`` (None for camera 2); ``weight`` 1 / sigma, 0 for padding.
+    ``direction`` is the measured bearing in that frame (``C_1 b`` or ``C_2 b``); ``weight`` 1 / sigma, 0 for
+    padding; ``w1_t``, ``w2_t``, ``direction_t`` the same vectors component-major (B, 3, N), contiguous (the
+    Gauss-Newton terms are formed in that layout, one contiguous row per component).
     """
 
     camera: int
@@ -458,19 +459,24 @@ class _Observations:
     w2: Array
     direction: Array
     weight: Array
-    hat_w2: Array | None
+    w1_t: Array
+    w2_t: Array
+    direction_t: Array
 
     @classmethod
     def build(cls, camera: int, rot: Array, times: Array, w1: Array, w2: Array, bearing: Array, sigma: Array,
               ok: NDArray[np.bool_]) -> _Observations:
         direction = (rot @ bearing[..., None])[..., 0]
-        hat_w2 = (w2 @ _HAT_MAP).reshape(w2.shape + (3,)) if camera == 0 else None
-        return cls(camera, times, w1, w2, direction, np.where(ok, 1.0 / sigma, 0.0), hat_w2)
+
+        def t(v: Array) -> Array:
+            return np.ascontiguousarray(np.swapaxes(v, 1, 2))
+
+        return cls(camera, times, w1, w2, direction, np.where(ok, 1.0 / sigma, 0.0), t(w1), t(w2), t(direction))
 
     def take(self, idx: NDArray[np.int64]) -> _Observations:
         """The windows ``idx`` (repetitions allowed)."""
         return _Observations(self.camera, self.times[idx], self.w1[idx], self.w2[idx], self.direction[idx],
-                             self.weight[idx], None if self.hat_w2 is None else self.hat_w2[idx])
+                             self.weight[idx], self.w1_t[idx], self.w2_t[idx], self.direction_t[idx])
 
     def rays(self, xi: Array, eta: Array, rot: Array) -> Array:
         """Predicted (unnormalized) bearings in this camera's frame, (B, N, 3).
@@ -656,38 +662,41 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
     """
     nb = xi.shape[0]
     grams = []
-    for ob in obs:
+    rot_t = np.swapaxes(rot, 1, 2)
+    for ob in obs:  # component-major (B, 3, N) / (B, 18, N): every feature row is contiguous
+        t = ob.times[:, None, :]
         if ob.camera == 0:
-            e = ob.w2 @ np.swapaxes(rot, 1, 2)
-            ray = e + xi[:, None]
-            ray += eta[:, None] * ob.times[..., None]
-            ray -= ob.w1
+            e = rot @ ob.w2_t
+            ray = e + xi[:, :, None]
+            ray += eta[:, :, None] * t
+            ray -= ob.w1_t
         else:
-            e = (ob.w1 - xi[:, None] - eta[:, None] * ob.times[..., None]) @ rot
-            ray = e - ob.w2
-        norm = np.maximum(np.sqrt(np.add.reduce(ray * ray, -1)), 1e-300)
-        u = ray / norm[..., None]
+            e = ob.w1_t - xi[:, :, None]
+            e -= eta[:, :, None] * t
+            e = rot_t @ e
+            ray = e - ob.w2_t
+        norm = np.maximum(np.sqrt(np.add.reduce(ray * ray, 1)), 1e-300)
         scale = ob.weight / norm
-        feat = np.empty(u.shape[:-1] + (18,))
-        feat[..., 0] = scale
-        np.multiply(scale, ob.times, out=feat[..., 1])
-        su = feat[..., 2:5]
-        np.multiply(u, scale[..., None], out=su)
-        np.multiply(su, ob.times[..., None], out=feat[..., 5:8])
-        for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):  # s w = (s u) x e, written in place
-            np.multiply(su[..., a], e[..., b], out=feat[..., 8 + k])
-            feat[..., 8 + k] -= su[..., b] * e[..., a]
-        np.multiply(e, scale[..., None], out=feat[..., 11:14])
-        res = feat[..., 14:17]
-        np.subtract(u, ob.direction, out=res)
-        res *= ob.weight[..., None]
-        feat[..., 17] = np.add.reduce(u * res, -1)  # u . r
-        grams.append(np.swapaxes(feat, 1, 2) @ feat)  # (B, 18, 18)
+        feat = np.empty((nb, 18, ob.times.shape[1]))
+        u = np.divide(ray, norm[:, None, :], out=ray)
+        feat[:, 0] = scale
+        np.multiply(scale, ob.times, out=feat[:, 1])
+        su = feat[:, 2:5]
+        np.multiply(u, scale[:, None, :], out=su)
+        np.multiply(su, t, out=feat[:, 5:8])
+        for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):  # s w = (s u) x e
+            np.multiply(su[:, a], e[:, b], out=feat[:, 8 + k])
+            feat[:, 8 + k] -= su[:, b] * e[:, a]
+        np.multiply(e, scale[:, None, :], out=feat[:, 11:14])
+        res = feat[:, 14:17]
+        np.subtract(u, ob.direction_t, out=res)
+        res *= ob.weight[:, None, :]
+        np.add.reduce(u * res, 1, out=feat[:, 17])  # u . r
+        grams.append(feat @ np.swapaxes(feat, 1, 2))  # (B, 18, 18)
     # every entry of (H~, g~, cost) is a fixed linear combination of the Gram entries (_GN_MAP); then H = T^T H~ T,
     # g = +-T^T g~ with T = blockdiag(I, I, R) (camera 1) or blockdiag(R^T, R^T, I) (camera 2, sign -)
     terms = np.stack(grams, axis=1).reshape(nb, len(obs), 324)[..., _GN_USED] @ _GN_MAP_USED  # (B, cameras, 91)
     transform = np.zeros((nb, len(obs), 9, 9))
-    rot_t = np.swapaxes(rot, 1, 2)
     for k, ob in enumerate(obs):
         if ob.camera == 0:
             transform[:, k, 0:3, 0:3] = transform[:, k, 3:6, 3:6] = np.eye(3)
