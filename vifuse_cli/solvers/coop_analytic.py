@@ -568,7 +568,7 @@ def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
     ray += lin[:, None, 0:3]
     ray += lin[:, None, 3:6] * bt.t1[..., None]
     ray -= bt.w1_1
-    depth = np.abs(np.add.reduce(ray * mu, -1))
+    depth = np.abs(np.einsum("bni,bni->bn", ray, mu))
     typical = _masked_median(depth, bt.ok1 & np.isfinite(depth))
     typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
     depth = np.where(np.isfinite(depth), depth, typical[:, None])
@@ -584,7 +584,10 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
     """
     nb = rows1.shape[0]
     a = rows1[..., :6].reshape(nb, -1, 6)
-    rhs = -(np.einsum("bnki,bi->bnk", rows1[..., 6:15], rot.reshape(nb, 9)) + rows1[..., 15]).reshape(nb, -1)
+    aug = np.zeros((nb, 16, 1))  # [0 (xi, eta), vec R, 1]: the rows' R and constant columns in one product
+    aug[:, 6:15, 0] = rot.reshape(nb, 9)
+    aug[:, 15, 0] = 1.0
+    rhs = -(rows1.reshape(nb, -1, 16) @ aug)[..., 0]
     for _ in range(iterations):
         weight = np.repeat(w1 / _depths(bt, mu, lin, rot), 2, axis=1)
         aw = a * weight[..., None]
