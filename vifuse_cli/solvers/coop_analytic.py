@@ -568,7 +568,7 @@ def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
     ray += lin[:, None, 0:3]
     ray += lin[:, None, 3:6] * bt.t1[..., None]
     ray -= bt.w1_1
-    depth = np.abs(np.einsum("bni,bni->bn", ray, mu))
+    depth = np.abs(np.add.reduce(ray * mu, -1))
     typical = _masked_median(depth, bt.ok1 & np.isfinite(depth))
     typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
     depth = np.where(np.isfinite(depth), depth, typical[:, None])
