@@ -81,6 +81,85 @@ def _interleaved_median_us(fns: dict, repeats: int) -> dict[str, float]:
     return {k: 1e6 * float(np.median(v)) for k, v in times.items()}
 
 
+def load_baseline_package(rev: str):
+    """The package ``vifuse_cli`` as it was at git revision ``rev``, importable as ``vifuse_baseline`` (None when git
+    or the revision is not available): the previous implementation, timed in the same run (interleaved) as this one."""
+    import importlib
+    import io
+    import subprocess
+    import sys
+    import tarfile
+    import tempfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    shown = subprocess.run(["git", "-C", str(root), "archive", rev, "vifuse_cli"], capture_output=True, check=False)
+    if shown.returncode != 0:
+        return None
+    folder = Path(tempfile.mkdtemp(prefix="vifuse_baseline_"))
+    with tarfile.open(fileobj=io.BytesIO(shown.stdout)) as tar:
+        tar.extractall(folder, filter="data")
+    (folder / "vifuse_cli").rename(folder / "vifuse_baseline")
+    for path in (folder / "vifuse_baseline").rglob("*.py"):
+        path.write_text(path.read_text().replace("vifuse_cli", "vifuse_baseline"))
+    sys.path.insert(0, str(folder))
+    return importlib.import_module("vifuse_baseline.solvers.coop"), importlib.import_module(
+        "vifuse_baseline.solvers.coop_analytic"), importlib.import_module("vifuse_baseline.solvers.coop_common")
+
+
+def compare_with_baseline(base, windows: dict, batch: list, reps: dict) -> dict:
+    """Median CPU us of every method, this code and the baseline's, the calls interleaved (same load for both),
+    at each bearing count; and batched analytic windows/s of both (3 interleaved passes)."""
+    coop_b, analytic_b, common_b = base
+    new, old = coop_methods(), coop_b.coop_methods()
+    out = {"single": {}, "batched_analytic": {}}
+    for n, w in windows.items():
+        row = {}
+        for name in new:
+            if name not in old:
+                continue
+            times = {"now": [], "baseline": []}
+            new[name](w), old[name](w)
+            for _ in range(reps.get(name, 20)):
+                for label, fn in (("now", new[name]), ("baseline", old[name])):
+                    coop_common._ROWS_CACHE.clear()
+                    common_b._ROWS_CACHE.clear()
+                    t0 = time.process_time()
+                    fn(w)
+                    times[label].append(time.process_time() - t0)
+            now, was = np.array(times["now"]), np.array(times["baseline"])
+            row[name] = {"now_us": 1e6 * float(np.median(now)), "baseline_us": 1e6 * float(np.median(was)),
+                         "speedup_median_of_ratios": float(np.median(was / now))}
+        out["single"][n] = row
+    from vifuse_cli.solvers.coop_analytic import solve_analytic_batch
+
+    passes = {"now": [], "baseline": []}
+    for _ in range(3):
+        for label, fn in (("now", solve_analytic_batch), ("baseline", analytic_b.solve_analytic_batch)):
+            t0 = time.process_time()
+            fn(batch)
+            passes[label].append(time.process_time() - t0)
+    out["batched_analytic"] = {"windows": len(batch), **{f"{k}_windows_per_s": len(batch) / float(np.median(v))
+                                                          for k, v in passes.items()}}
+    return out
+
+
+def comparison_lines(c: dict, rev: str) -> list[str]:
+    """Markdown lines for the same-run comparison with the baseline revision."""
+    names = list(next(iter(c["single"].values())))
+    lines = ["", f"Same run, the calls interleaved with the previous implementation (git {rev}, the package loaded from "
+             "git by this script): median CPU us per call, this code / baseline (speed-up = median of the per-round "
+             "ratios):", "", "| bearings / camera | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for n, row in c["single"].items():
+        lines.append(f"| {n} | " + " | ".join(f"{row[m]['now_us']:.0f} / {row[m]['baseline_us']:.0f} "
+                                             f"({row[m]['speedup_median_of_ratios']:.2f}x)" for m in names) + " |")
+    b = c["batched_analytic"]
+    lines += ["", f"Batched analytic (`solve_analytic_batch`, {b['windows']} windows, median of 3 interleaved passes): "
+              f"{b['now_windows_per_s']:.0f} windows/s now, {b['baseline_windows_per_s']:.0f} windows/s baseline "
+              f"({b['now_windows_per_s'] / b['baseline_windows_per_s']:.2f}x)."]
+    return lines
+
+
 def profiled_calls(fn, w, repeats: int = 5) -> float:
     """Function calls per call of ``fn(w)`` that cProfile counts (Python functions and the C functions they call,
     numpy's included; array operators such as ``a + b`` are not calls to it, so this is a lower bound on the numpy
@@ -227,6 +306,8 @@ def main() -> None:
     ap.add_argument("--methods", default="", help="comma list: measure only these methods' latency")
     ap.add_argument("--name", default="", help="results name with --methods (default coop_speed_<methods>)")
     ap.add_argument("--code", default="", help="label of the code measured (e.g. a commit), kept in the results")
+    ap.add_argument("--compare-rev", default="2639cdd", help="git revision of the previous implementation timed "
+                    "alongside (interleaved) in the full run; empty to skip")
     ap.add_argument("--baseline", default="", help="with --methods: results JSON of another code version to "
                     "compare against (e.g. the same command run on the previous commit)")
     args = ap.parse_args()
@@ -245,10 +326,12 @@ def main() -> None:
         + (f" --code {args.code}" if args.code else "") if only else "")
     res = {"benchmark": "coop-speed", "seed": args.seed, "smoke": SMOKE, "machine": machine(),
            "command": command, "latency": [], "batched": {}, "uptime_start": _uptime()}
+    latency_windows = {}
     for rate in (10.0, 30.0, 60.0):
         w = exact_coop_window(flight, "drone0", "drone1", 6.0, 3.0, rate_1=rate, rate_2=rate, sigma_rad=1.11e-3,
                               rng=rng, camera_centre_1=CAMERA, camera_centre_2=CAMERA, tags_1=TAGS, tags_2=TAGS)
         entry = {"bearings_per_camera": len(w.cam1), "methods": {}}
+        latency_windows[len(w.cam1)] = w
         for name, fn in methods.items():
             entry["methods"][name] = _median_us(lambda fn=fn, w=w: fn(w), reps.get(name, 20))
         m15 = np.eye(15) + 0.1
@@ -320,6 +403,10 @@ def main() -> None:
                       "linear_windows_per_s": n_batch / dt, "linear_with_diagnostics_windows_per_s": n_batch / dt_diag,
                       "analytic_windows": n_an, "analytic_windows_per_s": n_an / dt_an,
                       "floor_batched_solve15_windows_per_s": n_batch / dt_floor}
+    base_pkg = load_baseline_package(args.compare_rev) if args.compare_rev else None
+    if base_pkg is not None:
+        res["comparison"] = {"revision": args.compare_rev,
+                             **compare_with_baseline(base_pkg, latency_windows, batch_an, reps)}
     res["load_avg_end"] = os.getloadavg()
     res["uptime_end"] = _uptime()
     del base
@@ -370,6 +457,8 @@ def main() -> None:
               f"Load average at the end: {res['load_avg_end'][0]:.1f} (`uptime` at the start: {res['uptime_start']}; "
               f"at the end: {res['uptime_end']}).", "",
               "Paper (MATLAB, i7 3.1 GHz, 4 s windows, 21 bearings per camera): C 0.46 ms, A 1.1 ms.", ""]
+    if "comparison" in res:
+        lines += comparison_lines(res["comparison"], res["comparison"]["revision"]) + [""]
     write_results("coop_speed", res, "\n".join(lines))
 
 
