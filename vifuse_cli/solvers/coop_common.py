@@ -387,6 +387,12 @@ def scale_signal(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array,
     bearing angle by which a wrong scale would show; times sqrt(n) / sigma it is a signal-to-noise ratio.
     ``mean_distance`` (the mean predicted camera-1 distance) when the caller has it (:func:`residual_terms`).
     """
+    return _scale_terms(window, xi_a, eta_a, rot_a, mean_distance)[:2]
+
+
+def _scale_terms(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array,
+                 mean_distance: float | None = None) -> tuple[float, float, float | None]:
+    """:func:`scale_signal` and the non-affine RMS of ``d(t)`` in m it is made of (None when not computed)."""
     rows1, _ = camera_rows(window)
     imu = window.cam1.imu
     assert imu.beta_2 is not None
@@ -397,12 +403,13 @@ def scale_signal(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array,
     else:
         mean_dist = mean_distance
     if mean_dist < 1e-6:  # the solution collapsed to zero scale: nothing fixes it (no signal)
-        return 0.0, 0.0
-    signal = nonaffine_rms(rows1.times, disp) / max(mean_dist, 1e-12)
+        return 0.0, 0.0, None
+    nonaffine_m = nonaffine_rms(rows1.times, disp)
+    signal = nonaffine_m / max(mean_dist, 1e-12)
     n = len(rows1) + (len(window.cam2) if window.cam2 is not None else 0)
     sigma = median(rows1.sigma) if len(rows1) else 0.0
     noise = max(sigma, 1e-12) / np.sqrt(max(n, 1))
-    return signal / noise, signal
+    return signal / noise, signal, nonaffine_m
 
 
 def imu_motion_snr(window: CoopWindow, rot_a: Array, signal_m: float | None = None) -> tuple[float, float]:
@@ -496,14 +503,14 @@ def finish(window: CoopWindow, xi_a: Array, eta_a: Array, rot_a: Array, method: 
         return Solution(status="solver_failed: non-finite solution", extra=info)
     angles, mean_dist = residual_terms(window, xi_a, eta_a, rot_a) if terms is None else terms
     res = float(np.sqrt(np.mean(angles * angles))) if residual is None and angles.size else residual
-    snr, signal = scale_signal(window, xi_a, eta_a, rot_a, mean_dist)
+    snr, signal, nonaffine_m = _scale_terms(window, xi_a, eta_a, rot_a, mean_dist)
     info["scale_snr"] = snr
     info["scale_signal_rad"] = signal
     p, v, r = coop_state_at_reference(window.reference, xi_a, eta_a, rot_a)
     if status is None and snr < SCALE_SNR_MIN:
         status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
     if status is None:
-        imu_snr, imu_signal = imu_motion_snr(window, rot_a)
+        imu_snr, imu_signal = imu_motion_snr(window, rot_a, nonaffine_m)  # (the same d(t), computed once)
         info["imu_motion_snr"] = imu_snr
         status = imu_motion_status(imu_snr, imu_signal)
     if status is None:
