@@ -119,8 +119,9 @@ def _cayley_lift() -> Array:
 
 CAYLEY_LIFT = _cayley_lift()
 
-#: ``vec([m]x)`` (row-major) ``= m @ _HAT_MAP`` for stacked vectors m (..., 3): one matmul instead of six writes
 _dgesv = lapack.dgesv
+
+#: ``vec([m]x)`` (row-major) ``= m @ _HAT_MAP`` for stacked vectors m (..., 3): one matmul instead of six writes
 _HAT_MAP = np.zeros((3, 9))
 _HAT_MAP[2, 1], _HAT_MAP[1, 2], _HAT_MAP[2, 3] = -1.0, 1.0, 1.0
 _HAT_MAP[0, 5], _HAT_MAP[1, 6], _HAT_MAP[0, 7] = -1.0, -1.0, 1.0
@@ -531,7 +532,7 @@ def _collinearity(mu: Array, ok: NDArray[np.bool_], sigma: Array) -> tuple[Array
     return spread * np.sqrt(n) / np.maximum(_masked_median(sigma, ok), 1e-12), spread
 
 
-def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array]:
+def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
     """Vectorized :func:`coop_common.scale_signal` (Property 1): (signal-to-noise, signal in rad), (B,), and
     ``d(t)`` (B, n1, 3) (for :func:`coop_common.imu_motion_snr_batch`).
 
