@@ -67,6 +67,53 @@ def compressed_cdr(t_ns: int, data: bytes) -> bytes:
     return b + struct.pack("<I", len(data)) + data
 
 
+def image_cdr(t_ns: int, width: int, height: int, encoding: bytes, data: bytes | memoryview) -> bytes:
+    """sensor_msgs/msg/Image in CDR_LE, rows tightly packed (step = width x channels)."""
+    b = _pad(_header(t_ns, b"camera"), 4)
+    enc = encoding + b"\0"
+    b += struct.pack("<III", height, width, len(enc)) + enc + b"\0"  # ... is_bigendian = 0
+    b = _pad(b, 4)
+    return b + struct.pack("<II", len(data) // height, len(data)) + bytes(data)
+
+
+def write_raw_mcap_streaming(
+    path: Path, agents: list[str], seconds: float, imu_hz: int, cam_hz: int, shape: tuple[int, int]
+) -> dict[str, int]:
+    """IMU + raw rgb8 ``sensor_msgs/msg/Image`` frames (incompressible noise, 8 distinct frames per agent),
+    zstd chunks of 1 MB (each frame is then a chunk of its own, as with a recorder's default chunk size)."""
+    from mcap.writer import CompressionType, Writer
+
+    rng = np.random.default_rng(2)
+    h, w = shape
+    frames = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8).tobytes() for _ in range(8)]
+    counts: dict[str, int] = {}
+    with path.open("wb") as fh:
+        wr = Writer(fh, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        wr.start(profile="ros2", library="vifuse-bench")
+        s_imu = wr.register_schema(R.IMU, "ros2msg", R.MSGDEFS[R.IMU].encode())
+        s_img = wr.register_schema(R.IMAGE, "ros2msg", R.MSGDEFS[R.IMAGE].encode())
+        ch = {}
+        for a in agents:
+            ch[(a, "imu")] = wr.register_channel(f"/{a}/imu/data", "cdr", s_imu)
+            ch[(a, "cam")] = wr.register_channel(f"/{a}/camera/image_raw", "cdr", s_img)
+        per_frame = imu_hz // cam_hz
+        k = 0
+        for i in range(int(seconds * imu_hz)):
+            t = T0 + i * (1_000_000_000 // imu_hz)
+            for a in agents:
+                g = rng.normal(size=3)
+                wr.add_message(ch[(a, "imu")], log_time=t, publish_time=t, data=imu_cdr(t, g, g + 9.81))
+                counts[f"/{a}/imu/data"] = counts.get(f"/{a}/imu/data", 0) + 1
+                if i % per_frame == 0:
+                    # logged 5 ms after the exposure stamp, as a driver would: stamps stay in order
+                    data = image_cdr(t, w, h, b"rgb8", frames[k % len(frames)])
+                    wr.add_message(ch[(a, "cam")], log_time=t + 5_000_000, publish_time=t, data=data)
+                    k += 1
+                    counts[f"/{a}/camera/image_raw"] = counts.get(f"/{a}/camera/image_raw", 0) + 1
+        wr.finish()
+    return counts
+
+
 def write_mcap(path: Path, streams: list[tuple[str, str, list[tuple[int, bytes]]]]) -> dict[str, int]:
     from mcap.writer import CompressionType, Writer
 
@@ -142,13 +189,16 @@ def make_jpegs(n: int, shape=(480, 640)) -> list[bytes]:
     return out
 
 
-def rig_for(folder: Path, agents: list[str], camera: bool) -> Path:
+def rig_for(
+    folder: Path, agents: list[str], camera: bool, image_topic: str = "camera/image_raw/compressed",
+    resolution: tuple[int, int] = (640, 480),
+) -> Path:
     cam = {
         "cam0": {
             "camera_model": "pinhole",
-            "intrinsics": [500.0, 500.0, 320.0, 240.0],
+            "intrinsics": [500.0, 500.0, resolution[0] / 2, resolution[1] / 2],
             "distortion_model": "none",
-            "resolution": [640, 480],
+            "resolution": list(resolution),
         }
     }
     (folder / "cam.yaml").write_text(yaml.safe_dump(cam))
@@ -156,7 +206,7 @@ def rig_for(folder: Path, agents: list[str], camera: bool) -> Path:
     for a in agents:
         d = {"source": "flight.mcap", "imu": {"topic": f"/{a}/imu/data"}}
         if camera:
-            d["camera"] = {"topic": f"/{a}/camera/image_raw/compressed", "camchain": "cam.yaml"}
+            d["camera"] = {"topic": f"/{a}/{image_topic}", "camchain": "cam.yaml"}
         doc["agents"][a] = d
     path = folder / "rig.yaml"
     path.write_text(yaml.safe_dump(doc))
@@ -354,6 +404,71 @@ def bench_memory(tmp: Path, seconds_list: list[float]) -> list[dict]:
     return out
 
 
+def bench_mcap_raw_images(tmp: Path, seconds: float) -> dict:
+    """Raw rgb8 640x480 frames (921 kB) + IMU: ingest against the raw floor over all topics."""
+    folder = tmp / "raw"
+    folder.mkdir()
+    agents = ["alpha", "bravo"]
+    counts = write_raw_mcap_streaming(folder / "flight.mcap", agents, seconds, 200, 30, (480, 640))
+    rig = rig_for(folder, agents, camera=True, image_topic="camera/image_raw")
+    n_img = sum(v for k, v in counts.items() if "camera" in k)
+    n_raw_all, t_raw_all = raw_floor(folder / "flight.mcap", list(counts))
+    cpu_raw = CPU[("raw", str(folder / "flight.mcap"), tuple(counts))]
+    t_ing = timed_ingest(rig, folder / "out")
+    cpu_ing = CPU[("ingest", str(rig))]
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(folder / "out" / "frames.parquet", columns=["t_ns"]).num_rows == n_img
+    res = {
+        "image_messages": n_img,
+        "all_messages": sum(counts.values()),
+        "file_mb": (folder / "flight.mcap").stat().st_size / 1e6,
+        "frame_kb": 640 * 480 * 3 / 1e3,
+        "raw_iter_all_messages_per_s": n_raw_all / t_raw_all,
+        "ingest_all_messages_per_s": sum(counts.values()) / t_ing,
+        "ingest_over_raw_all_topics": (sum(counts.values()) / t_ing) / (n_raw_all / t_raw_all),
+        "raw_all_cpu_s": cpu_raw,
+        "ingest_cpu_s": cpu_ing,
+        "ingest_over_raw_all_topics_cpu": cpu_raw / cpu_ing,
+        "sha256_of_file_cpu_s": sha256_cpu(folder / "flight.mcap"),
+    }
+    import shutil
+
+    shutil.rmtree(folder)
+    return res
+
+
+def bench_memory_raw(tmp: Path, file_bytes: float, shapes: list[tuple[int, int]]) -> list[dict]:
+    """Peak RSS of a fresh ingest process for raw rgb8 MCAPs of about ``file_bytes`` (two agents,
+    30 Hz cameras + 200 Hz IMU): the frames are 0.9 to 2.8 MB, so a reorder buffer or row group
+    counted in frames alone would hold hundreds of MB."""
+    out = []
+    for h, w in shapes:
+        folder = tmp / f"memraw{w}x{h}"
+        folder.mkdir()
+        seconds = max(1.0, round(file_bytes / (2 * 30 * w * h * 3), 1))
+        counts = write_raw_mcap_streaming(folder / "flight.mcap", ["alpha", "bravo"], seconds, 200, 30, (h, w))
+        rig = rig_for(folder, ["alpha", "bravo"], camera=True, image_topic="camera/image_raw", resolution=(w, h))
+        rss, wall = ingest_peak_rss_mb(rig, folder / "out")
+        out.append(
+            {
+                "encoding": "rgb8",
+                "width": w,
+                "height": h,
+                "frame_mb": w * h * 3 / 1e6,
+                "frames": sum(v for k, v in counts.items() if "camera" in k),
+                "seconds": seconds,
+                "file_mb": (folder / "flight.mcap").stat().st_size / 1e6,
+                "peak_rss_mb": rss,
+                "wall_s": wall,
+            }
+        )
+        import shutil
+
+        shutil.rmtree(folder)
+    return out
+
+
 def bench_euroc_csv(tmp: Path, n: int) -> dict:
     from vifuse_cli.io.asl import IMU_HEADER, read_imu_csv
 
@@ -403,7 +518,9 @@ def run(tmp: Path) -> dict:
         "mcap_imu": bench_mcap_imu(tmp, 5_000 if quick else 300_000),
         "mcap_images": bench_mcap_images(tmp, 2.0 if quick else 60.0),
         "euroc_csv": bench_euroc_csv(tmp, 50_000 if quick else 2_000_000),
+        "mcap_raw_images": bench_mcap_raw_images(tmp, 1.0 if quick else 6.0),
         "memory": bench_memory(tmp, [2.0, 4.0] if quick else [60.0, 480.0]),
+        "memory_raw": bench_memory_raw(tmp, 40e6 if quick else 2e9, [(480, 640), (720, 1280)]),
     }
     res["machine"]["load_avg_1min_end"] = os.getloadavg()[0]
     res["repeats"] = repeats()
@@ -414,13 +531,17 @@ def run(tmp: Path) -> dict:
         "euroc_csv_rows_per_cpu_s >= 1e6": res["euroc_csv"]["parse_rows_per_cpu_s"] >= 1e6,
         "mcap_imu_ingest_over_raw_cpu >= 0.7": res["mcap_imu"]["ingest_over_raw_cpu"] >= 0.7,
         "mcap_images_ingest_over_raw_cpu >= 0.7": res["mcap_images"]["ingest_over_raw_all_topics_cpu"] >= 0.7,
+        "mcap_raw_images_ingest_over_raw >= 0.7": res["mcap_raw_images"]["ingest_over_raw_all_topics"] >= 0.7,
+        "mcap_raw_images_ingest_over_raw_cpu >= 0.7": res["mcap_raw_images"]["ingest_over_raw_all_topics_cpu"]
+        >= 0.7,
         "peak_rss_mb <= 400": max(m["peak_rss_mb"] for m in res["memory"]) <= 400,
+        "raw_rgb8_peak_rss_mb <= 400": max(m["peak_rss_mb"] for m in res["memory_raw"]) <= 400,
     }
     return res
 
 
 def markdown(res: dict) -> str:
-    i, g, c = res["mcap_imu"], res["mcap_images"], res["euroc_csv"]
+    i, g, c, r = res["mcap_imu"], res["mcap_images"], res["euroc_csv"], res["mcap_raw_images"]
     lines = [
         f"# Ingest speed ({'smoke' if res['smoke'] else 'full'} run)",
         "",
@@ -455,6 +576,12 @@ def markdown(res: dict) -> str:
         f"{g['ingest_cpu_s']:.2f} | "
         f"{g['ingest_over_raw_all_topics_cpu']:.2f}x | >= 0.7x |",
         f"| of which: sha256 of the input alone (hashlib, CPU s) | | {g.get('sha256_of_file_cpu_s', float('nan')):.2f} | | |",
+        f"| MCAP all msgs/s, IMU + raw rgb8 640x480 frames ({r['all_messages']} msgs, {r['file_mb']:.0f} MB) | "
+        f"{r['raw_iter_all_messages_per_s']:,.0f} | {r['ingest_all_messages_per_s']:,.0f} | "
+        f"{r['ingest_over_raw_all_topics']:.2f}x | >= 0.7x |",
+        f"| MCAP IMU + raw rgb8, CPU seconds (all threads) | {r['raw_all_cpu_s']:.2f} | {r['ingest_cpu_s']:.2f} | "
+        f"{r['ingest_over_raw_all_topics_cpu']:.2f}x | >= 0.7x |",
+        f"| of which: sha256 of the input alone (hashlib, CPU s) | | {r['sha256_of_file_cpu_s']:.2f} | | |",
         "",
         "Peak RSS of a fresh `ingest` process (IMU 200 Hz + 30 Hz JPEG, two agents):",
         "",
@@ -463,6 +590,18 @@ def markdown(res: dict) -> str:
     ]
     for m in res["memory"]:
         lines.append(f"| {m['seconds']:g} s | {m['file_mb']:.0f} | {m['peak_rss_mb']:.0f} | {m['wall_s']:.1f} |")
+    lines += [
+        "",
+        "Peak RSS of a fresh `ingest` process, raw `sensor_msgs/msg/Image` rgb8 (30 Hz, two agents, + IMU 200 Hz):",
+        "",
+        "| frames | frame MB | file MB | peak RSS MB | wall s |",
+        "|---|---|---|---|---|",
+    ]
+    for m in res["memory_raw"]:
+        lines.append(
+            f"| {m['frames']} x {m['width']}x{m['height']} | {m['frame_mb']:.2f} | {m['file_mb']:.0f} | "
+            f"{m['peak_rss_mb']:.0f} | {m['wall_s']:.1f} |"
+        )
     lines += [
         "",
         "Targets: " + ", ".join(f"{k}: {'pass' if v else 'FAIL'}" for k, v in res["targets"].items()),

@@ -273,4 +273,10 @@ def test_binary_column_zero_copy_runs_and_joined_fallback_give_the_same_values()
     assert mixed.to_pylist() == [b"aaa", b"BBBB", b"56", b"BBBB", b"0", b"zz", b"", b"cc", b"DDDDD", b"e"]
     big = bytearray(b"x" * 100)  # the values are views of the buffers, not copies
     assert binary_column([(big, 10, 5), (big, 50, 3)]).chunk(0).buffers()[2].address == pa.py_buffer(big).address
-    assert binary_column(runs[:2] + scattered + runs[2:], pa.binary()).type == pa.binary()
+    small = binary_column(runs[:2] + scattered + runs[2:], pa.binary())
+    assert small.type == pa.binary()
+    assert small.to_pylist() == mixed.to_pylist()
+    # 32-bit offsets are built directly (a cast from large_binary would copy every image)
+    assert binary_column([(big, 10, 5), (big, 50, 3)], pa.binary()).chunk(0).buffers()[2].address == (
+        pa.py_buffer(big).address
+    )

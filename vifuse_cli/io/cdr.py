@@ -299,6 +299,71 @@ def fast_compressed_image_batch(
     return CompressedImageSpans(np.asarray(t_ns, np.int64), np.asarray(d0, np.int64), np.asarray(d1, np.int64))
 
 
+@dataclass
+class ImageSpans:
+    """Bulk ``sensor_msgs/msg/Image`` decoding result: the fields and where each image's pixels are."""
+
+    t_ns: np.ndarray  # int64 header.stamp
+    height: np.ndarray  # int64
+    width: np.ndarray
+    encoding: list[str]
+    is_bigendian: np.ndarray
+    step: np.ndarray
+    data_start: np.ndarray  # int64 offsets into the chunk buffer
+    data_end: np.ndarray
+
+
+def fast_image_batch(buffer: bytes, starts: np.ndarray, ends: np.ndarray) -> ImageSpans | None:
+    """:func:`fast_image` for every payload ``buffer[starts[i]:ends[i]]`` without copying the pixels.
+
+    Same checks as the per-message decoder; None when any payload is not plain CDR_LE or is malformed
+    (then decode per message, which falls back to the generic decoder).
+    """
+    unpack_u32, unpack_stamp, unpack_2u32 = _U32.unpack_from, _STAMP.unpack_from, struct.Struct("<II").unpack_from
+    t_ns, hs, ws, encs, bigs, steps, d0, d1 = [], [], [], [], [], [], [], []
+    enc_cache: dict[bytes, str] = {}
+    try:
+        for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
+            if buffer[s : s + 2] != _LE:
+                return None
+            sec, nsec = unpack_stamp(buffer, s + 4)
+            (flen,) = unpack_u32(buffer, s + 12)
+            end = 16 + flen  # payload-relative from here on
+            if flen == 0 or s + end > e:
+                return None
+            pos = 4 + ((end - 1) // 4) * 4  # _align(end, 4)
+            height, width = unpack_2u32(buffer, s + pos)
+            (n,) = unpack_u32(buffer, s + pos + 8)
+            end = pos + 12 + n
+            if n == 0 or s + end + 1 > e:  # the encoding string and is_bigendian
+                return None
+            raw_enc = bytes(buffer[s + pos + 12 : s + end - 1])
+            enc = enc_cache.get(raw_enc)
+            if enc is None:
+                enc = enc_cache[raw_enc] = raw_enc.decode("utf-8", errors="replace")
+            is_big = buffer[s + end]
+            pos = 4 + ((end + 1 - 1) // 4) * 4  # _align(end + 1, 4)
+            step, n = unpack_2u32(buffer, s + pos)
+            start = s + pos + 8
+            if start + n > e:
+                return None
+            t_ns.append(sec * 1_000_000_000 + nsec)
+            hs.append(height)
+            ws.append(width)
+            encs.append(enc)
+            bigs.append(is_big)
+            steps.append(step)
+            d0.append(start)
+            d1.append(start + n)
+    except struct.error:
+        return None
+
+    def i64(v: list[int]) -> np.ndarray:
+        return np.asarray(v, np.int64)
+
+    return ImageSpans(i64(t_ns), i64(hs), i64(ws), encs, i64(bigs), i64(steps), i64(d0), i64(d1))
+
+
 def fast_image(b: bytes) -> FrameRecord | None:
     if bytes(b[:2]) != _LE:
         return None

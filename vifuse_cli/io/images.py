@@ -141,6 +141,8 @@ def check_compressed(fmt_field: str, data: bytes) -> tuple[str, int, int] | str:
         return "empty image data"
     kind = sniff_format(data)
     if kind is None:
+        if "compresseddepth" in fmt_field.lower():
+            return "compressedDepth (a depth image: a 12-byte header, then PNG or RVL) is not supported"
         return f"not JPEG or PNG data (format field {fmt_field!r})"
     size = png_size(data) if kind == "png" else jpeg_size(data)
     if size is None:

@@ -53,10 +53,18 @@ from vifuse_cli.io.cdr import (
     CameraInfoRecord,
     CdrDecodeError,
     MessageDecoder,
+    fast_compressed_image,
     fast_compressed_image_batch,
+    fast_image_batch,
     normalize_type_name,
 )
-from vifuse_cli.io.images import JpegSizeCache, check_compressed, check_compressed_batch, check_raw
+from vifuse_cli.io.images import (
+    RAW_CHANNELS,
+    JpegSizeCache,
+    check_compressed,
+    check_compressed_batch,
+    check_raw,
+)
 from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile
 from vifuse_cli.io.rig import (
     AgentConfig,
@@ -74,6 +82,10 @@ logger = logging.getLogger("vifuse")
 
 SCRATCH_ROWS = 65536  # IMU/mocap rows buffered per agent before a scratch write
 FRAME_GROUP = 128  # frames per row group (scratch and output): streaming readers load one at a time
+FRAME_GROUP_BYTES = 16 << 20  # ... or fewer: a row group is closed once its image bytes reach this
+FRAME_WRITES_IN_FLIGHT = 2  # row groups queued for the writer thread, over all camera streams
+REORDER_FRAMES = 256  # reorder buffer: at most this many frames per camera stream
+REORDER_BYTES = 64 << 20  # ... and at most this many image bytes over all camera streams together
 KEEP_CHUNK_FRACTION = 4  # frames reference their chunk buffer when their bytes are >= 1/4 of it, else copied
 CAMERA = "cam0"
 SUPPORTED_SCHEMA_ENCODING = "ros2msg"
@@ -226,6 +238,8 @@ def binary_column(refs: Sequence[tuple[Any, int, int]], type_: pa.DataType = pa.
     one Arrow array over that buffer; every other reference becomes a one-value array over its own
     buffer. All arrays share one offsets buffer (each starts at its own position in it), so a row group
     of frames scattered over many chunk buffers costs one small numpy array, not a copy of the images.
+    ``pa.binary()`` (32-bit offsets) is built the same way when every offset fits, which is always the
+    case for chunk buffers and single images: a cast from ``large_binary`` would copy every image.
     """
     bounds: list[int] = []  # value boundaries of every run, run after run
     runs: list[list[Any]] = []  # [buffer, first index in bounds, number of values]
@@ -238,16 +252,18 @@ def binary_column(refs: Sequence[tuple[Any, int, int]], type_: pa.DataType = pa.
             bounds.append(off)
         last_buf, last_end = buf, off + n
         bounds.append(last_end)
-    offsets = pa.py_buffer(np.asarray(bounds, np.int64))
+    small = type_ == pa.binary() and (not bounds or max(bounds) < 2**31)
+    built = pa.binary() if small else pa.large_binary()
+    offsets = pa.py_buffer(np.asarray(bounds, np.int32 if small else np.int64))
     data_buffers: dict[int, pa.Buffer] = {}
     chunks = []
     for buf, first, count in runs:
         data = data_buffers.get(id(buf))
         if data is None:
             data = data_buffers[id(buf)] = pa.py_buffer(buf)
-        chunks.append(pa.Array.from_buffers(pa.large_binary(), count, [None, offsets, data], 0, first))
-    col = pa.chunked_array(chunks, type=pa.large_binary())
-    return col if type_ == pa.large_binary() else col.cast(type_)
+        chunks.append(pa.Array.from_buffers(built, count, [None, offsets, data], 0, first))
+    col = pa.chunked_array(chunks, type=built)
+    return col if built == type_ else col.cast(type_)
 
 
 def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
@@ -271,15 +287,28 @@ def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
 class FrameCollector:
     """Encoded frames per agent, written straight into ``frames.parquet/agent=<a>/part-0.parquet``.
 
-    Frames pass through a reorder buffer of ``window`` frames per agent (a heap on ``t_ns``), so stamps
-    that are locally out of order come out sorted without a second copy of the image bytes. A frame
-    older than one already written (disorder deeper than the window) goes to a scratch file, and at the
-    end that agent's output and the scratch are merged by an external sort that reads one row group
-    (``FRAME_GROUP`` frames) at a time. The ``data`` column is stored uncompressed (JPEG/PNG do not
-    compress; zstd on them only costs time); the other columns use zstd like every table.
+    Frames pass through a reorder buffer (a heap on ``t_ns`` per agent), so stamps that are locally out
+    of order come out sorted without a second copy of the image bytes. The buffer is bounded twice: at
+    most ``window`` frames per agent, and at most ``max_bytes`` image bytes over all agents together
+    (when a new frame would exceed it, the oldest frame of the agent holding the most bytes is written
+    out first): 256 small JPEGs are 15 MB, but 256 raw 640x480 rgb8 frames are 236 MB. A frame older
+    than one already written (disorder deeper than the buffer) goes to a scratch file, and at the end
+    that agent's output and the scratch are merged by an external sort that reads one row group at a
+    time. Row groups hold ``FRAME_GROUP`` frames or fewer, closed early once their image bytes reach
+    ``FRAME_GROUP_BYTES``, so a streaming reader (and the writer's queue) never holds more than a few
+    tens of MB of images whatever the frame size. The ``data`` column is stored uncompressed (JPEG/PNG
+    do not compress; zstd on them only costs time); the other columns use zstd like every table.
     """
 
-    def __init__(self, out_dir: Path, scratch: Path, acct: Accounting, window: int = 256):
+    def __init__(
+        self,
+        out_dir: Path,
+        scratch: Path,
+        acct: Accounting,
+        window: int = REORDER_FRAMES,
+        max_bytes: int = REORDER_BYTES,
+        group_bytes: int = FRAME_GROUP_BYTES,
+    ):
         from vifuse_cli.schemas import load_table_schema
 
         self.schema = load_table_schema("frames")
@@ -287,9 +316,11 @@ class FrameCollector:
         self.file_schema = arrow.remove(arrow.get_field_index("agent"))
         self.folder = out_dir / "frames.parquet"
         self.scratch = scratch / "frames"
-        self.acct, self.window = acct, window
+        self.acct, self.window, self.max_bytes, self.group_bytes = acct, window, max_bytes, group_bytes
+        self.buffered_bytes = 0  # image bytes in the reorder buffers of all streams
         self.compression = {f.name: ("none" if f.name == "data" else "zstd") for f in self.file_schema}
         self._streams: dict[str, _FrameStream] = {}
+        self.inflight: list[Any] = []  # futures of row-group writes (all streams), oldest first
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vifuse-frames")
 
     def output_writer(self, path: Path) -> pq.ParquetWriter:
@@ -315,6 +346,26 @@ class FrameCollector:
         if st is None:
             st = self._streams[agent] = _FrameStream(self, agent, self.acct.stream(stream_key))
         st.add((t_ns, log_t_ns, camera, encoding, width, height, (data, 0, len(data))))
+
+    def add_span(
+        self,
+        agent: str,
+        camera: str,
+        t_ns: int,
+        log_t_ns: int | None,
+        encoding: str,
+        width: int,
+        height: int,
+        buffer: Any,
+        start: int,
+        length: int,
+        stream_key: str,
+    ) -> None:
+        """One frame whose bytes are ``buffer[start:start + length]`` (kept as a reference, see add_many)."""
+        st = self._streams.get(agent)
+        if st is None:
+            st = self._streams[agent] = _FrameStream(self, agent, self.acct.stream(stream_key))
+        st.add((t_ns, log_t_ns, camera, encoding, width, height, (buffer, start, length)))
 
     def add_many(
         self,
@@ -355,11 +406,10 @@ class FrameCollector:
 
     def close(self) -> None:
         """Wait for queued writes and close every file (also on errors, so the temp folder can go)."""
-        for st in self._streams.values():
-            for f in st.inflight:
-                with contextlib.suppress(Exception):
-                    f.result()
-            st.inflight = []
+        for f in self.inflight:
+            with contextlib.suppress(Exception):
+                f.result()
+        self.inflight = []
         self.pool.shutdown(wait=True)
         for st in self._streams.values():
             for w in (st.writer, st.late):
@@ -372,14 +422,16 @@ class _FrameStream:
     def __init__(self, owner: FrameCollector, agent: str, stats: StreamStats):
         self.owner, self.agent, self.stats = owner, agent, stats
         self.heap: list[tuple[int, int, tuple]] = []
+        self.heap_bytes = 0  # image bytes in the heap (counted in owner.buffered_bytes too)
         self.seq = 0
         self.max_in = None
         self.last_out: int | None = None
         self.pending: list[tuple] = []
+        self.pending_bytes = 0
         self.writer: pq.ParquetWriter | None = None
-        self.inflight: list[Any] = []  # futures of row-group writes
         self.late: pq.ParquetWriter | None = None
         self.late_rows: list[tuple] = []
+        self.late_bytes = 0
         self.rows = 0
         self.t_min: int | None = None
         folder = owner.folder / f"agent={agent}"
@@ -396,13 +448,30 @@ class _FrameStream:
                 self.stats.left_out["duplicate_timestamp"] += 1
             else:  # deeper disorder than the window: merged at the end
                 self.late_rows.append(row)
-                if len(self.late_rows) >= FRAME_GROUP:
+                self.late_bytes += row[6][2]
+                if len(self.late_rows) >= FRAME_GROUP or self.late_bytes >= self.owner.group_bytes:
                     self._write_late()
             return
         heapq.heappush(self.heap, (t, self.seq, row))
         self.seq += 1
-        if len(self.heap) > self.owner.window:
-            self._emit(heapq.heappop(self.heap)[2])
+        n = row[6][2]
+        self.heap_bytes += n
+        owner = self.owner
+        owner.buffered_bytes += n
+        if len(self.heap) > owner.window:
+            self.pop()
+        while owner.buffered_bytes > owner.max_bytes:
+            fullest = max(owner._streams.values(), key=lambda s: s.heap_bytes)
+            if not fullest.heap:
+                break
+            fullest.pop()
+
+    def pop(self) -> None:
+        """Write out the oldest frame of the reorder buffer."""
+        row = heapq.heappop(self.heap)[2]
+        self.heap_bytes -= row[6][2]
+        self.owner.buffered_bytes -= row[6][2]
+        self._emit(row)
 
     def _emit(self, row: tuple) -> None:
         if self.last_out is not None and row[0] == self.last_out:
@@ -412,7 +481,8 @@ class _FrameStream:
         if self.t_min is None:
             self.t_min = row[0]
         self.pending.append(row)
-        if len(self.pending) >= FRAME_GROUP:
+        self.pending_bytes += row[6][2]
+        if len(self.pending) >= FRAME_GROUP or self.pending_bytes >= self.owner.group_bytes:
             self._write_pending()
 
     def _table(self, rows: list[tuple]) -> pa.Table:
@@ -433,12 +503,14 @@ class _FrameStream:
             self.writer = self.owner.output_writer(self.path)
         table = self._table(self.pending)
         # pyarrow writes without the GIL: a writer thread overlaps the image bytes' I/O with reading;
-        # at most two row groups in flight, in order (one worker)
-        while len(self.inflight) >= 2:
-            self.inflight.pop(0).result()
-        self.inflight.append(self.owner.pool.submit(self.writer.write_table, table, row_group_size=FRAME_GROUP))
+        # at most FRAME_WRITES_IN_FLIGHT row groups queued over all streams, in order (one worker)
+        inflight = self.owner.inflight
+        while len(inflight) >= FRAME_WRITES_IN_FLIGHT:
+            inflight.pop(0).result()
+        inflight.append(self.owner.pool.submit(self.writer.write_table, table, row_group_size=FRAME_GROUP))
         self.rows += len(self.pending)
         self.pending = []
+        self.pending_bytes = 0
 
     def _write_late(self) -> None:
         if not self.late_rows:
@@ -453,14 +525,15 @@ class _FrameStream:
             )
         self.late.write_table(self._table(self.late_rows), row_group_size=FRAME_GROUP)
         self.late_rows = []
+        self.late_bytes = 0
 
     def finish(self) -> int:
         while self.heap:
-            self._emit(heapq.heappop(self.heap)[2])
+            self.pop()
         self._write_pending()
-        for f in self.inflight:
-            f.result()
-        self.inflight = []
+        inflight = self.owner.inflight
+        while inflight:  # FIFO: this stream's row groups are written once every earlier one is
+            inflight.pop(0).result()
         if self.writer is not None:
             self.writer.close()
         self._write_late()
@@ -485,15 +558,20 @@ class _FrameStream:
         if dup:
             self.stats.left_out["duplicate_timestamp"] += dup
         starts, groups = [0], []
+        row_bytes = 1.0  # largest mean bytes per frame of any row group: sizes the output row groups
         for fi, f in enumerate(files):
             for g in range(f.num_row_groups):
                 groups.append((fi, g))
-                starts.append(starts[-1] + f.metadata.row_group(g).num_rows)
+                md = f.metadata.row_group(g)
+                starts.append(starts[-1] + md.num_rows)
+                if md.num_rows:
+                    row_bytes = max(row_bytes, md.total_byte_size / md.num_rows)
         starts_arr = np.asarray(starts)
+        per_group = int(max(1, min(FRAME_GROUP, self.owner.group_bytes // row_bytes)))
         writer = self.owner.output_writer(self.path)
         cache: dict[int, pa.Table] = {}
-        for s in range(0, len(order), FRAME_GROUP):
-            idx = order[s : s + FRAME_GROUP]
+        for s in range(0, len(order), per_group):
+            idx = order[s : s + per_group]
             need = np.unique(np.searchsorted(starts_arr, idx, side="right") - 1)
             for g in [g for g in cache if g not in need]:
                 del cache[g]
@@ -542,6 +620,7 @@ class Ingest:
         self.camera_info_msgs: dict[str, CameraInfoRecord] = {}
         self.mcap_reports: list[dict[str, Any]] = []
         self.jpeg_caches: dict[str, JpegSizeCache] = {}
+        self.bad_images: dict[str, tuple[str, str]] = {}  # agent -> (format field, why) of its first bad frame
 
     # ---------------------------------------------------------------- inputs
 
@@ -682,6 +761,7 @@ class Ingest:
         for topic, rs in roles.items():
             if topic not in mf.report.topics and rs[0].kind != "camera_info":
                 raise self.missing_topic_error(path, mf, topic, rs[0])
+        self.check_cameras_usable(path, roles)
         rep = mf.report
         sha_hex, size = (hasher.hexdigest(), mf.size) if mf.hash_ok else sha256_file(path)
         truncated = None
@@ -815,6 +895,8 @@ class Ingest:
             st = self.acct.stream(self.key_for(r), src)
             if dec.type == ros2_msgs.COMPRESSED_IMAGE and self.add_compressed_batch(batch, dec, r, st):
                 return
+            if dec.type == ros2_msgs.IMAGE and self.add_raw_batch(batch, dec, r, st):
+                return
             for log_t, p in zip(batch.log_t_ns.tolist(), batch.payloads, strict=True):
                 st.received += 1
                 try:
@@ -826,17 +908,17 @@ class Ingest:
                     chk = check_compressed(fr.encoding, fr.data)
                     if isinstance(chk, str):
                         st.left_out["undecodable_image"] += 1
+                        self.note_bad_image(r, fr.encoding, chk)
                         continue
                     enc, w, h = chk
                 else:
                     why = check_raw(fr.encoding, fr.width, fr.height, fr.step, len(fr.data))
                     if why is not None:
                         st.left_out["undecodable_image"] += 1
+                        self.note_bad_image(r, fr.encoding, why)
                         continue
                     enc, w, h = fr.encoding.lower(), fr.width, fr.height
-                    if fr.step != w * _raw_channels(enc):  # keep rows tightly packed: width x channels
-                        fr.data = repack_rows(fr.data, h, fr.step, w * _raw_channels(enc))
-                        st.repaired["row_padding_removed"] += 1
+                    fr.data = raw_pixels(enc, w, h, fr.step, fr.is_bigendian, fr.data, st)
                 self.frames.add(r.agent, CAMERA, fr.t_ns, int(log_t), enc, w, h, fr.data, self.key_for(r))
         elif r.kind == "camera_info":
             st = self.acct.stream(self.key_for(r), src)
@@ -862,6 +944,66 @@ class Ingest:
                 else:
                     st.left_out["camera_info_changed"] += 1
 
+    def note_bad_image(self, r: Role, fmt: str, why: str) -> None:
+        """Keep the first reason an agent's frame was undecodable (see :meth:`check_cameras_usable`)."""
+        self.bad_images.setdefault(r.agent, (fmt, why))
+
+    def check_cameras_usable(self, path: Path, roles: dict[str, list[Role]]) -> None:
+        """A camera topic none of whose frames is usable is a wrong rig or an unsupported format (depth,
+        video, an unknown raw encoding): an error naming it, not a stream of left-out frames."""
+        for topic, rs in roles.items():
+            r = rs[0]
+            if r.kind != "camera":
+                continue
+            st = self.acct.streams.get(self.key_for(r))
+            if st is None or st.received == 0 or st.left_out.get("undecodable_image", 0) < st.received:
+                continue
+            fmt, why = self.bad_images.get(r.agent, ("", "undecodable"))
+            raise RecordingError(
+                f"{path}: topic {topic} ({r.key}): none of its {st.received} frames is usable: {why} "
+                f"(format/encoding field {fmt!r}); vifuse reads JPEG or PNG CompressedImage and raw Image "
+                f"({', '.join(sorted(RAW_CHANNELS))})"
+            )
+
+    def add_raw_batch(self, batch: Batch, dec: MessageDecoder, r: Role, st: StreamStats) -> bool:
+        """Image frames of one chunk in bulk, the pixels left in the chunk buffer (referenced, not copied)
+        when their rows are tightly packed; False (nothing done) when the per-message path must decode."""
+        if batch.buffer is None or not dec.use_fast:
+            return False
+        sp = fast_image_batch(batch.buffer, batch.starts, batch.ends)
+        if sp is None:
+            return False
+        n = len(sp.t_ns)
+        st.received += n
+        buffer = batch.buffer
+        frame_bytes = int((sp.data_end - sp.data_start).sum())
+        copy_out = frame_bytes * KEEP_CHUNK_FRACTION < len(buffer)  # see add_compressed_batch
+        view = memoryview(buffer)
+        key = self.key_for(r)
+        add = self.frames.add_span
+        for i, (t, lt, h, w, enc, big, step, a, b) in enumerate(
+            zip(
+                sp.t_ns.tolist(), batch.log_t_ns.tolist(), sp.height.tolist(), sp.width.tolist(), sp.encoding,
+                sp.is_bigendian.tolist(), sp.step.tolist(), sp.data_start.tolist(), sp.data_end.tolist(),
+                strict=True,
+            )
+        ):
+            why = check_raw(enc, w, h, step, b - a)
+            if why is not None:
+                st.left_out["undecodable_image"] += 1
+                self.note_bad_image(r, enc, why)
+                continue
+            enc = sp.encoding[i].lower()
+            if step == w * _raw_channels(enc) and not (big and enc in BIG_ENDIAN_SENSITIVE):
+                if copy_out:
+                    add(r.agent, CAMERA, t, lt, enc, w, h, bytes(view[a:b]), 0, b - a, key)
+                else:
+                    add(r.agent, CAMERA, t, lt, enc, w, h, buffer, a, b - a, key)
+                continue
+            data = raw_pixels(enc, w, h, step, big, view[a:b], st)
+            add(r.agent, CAMERA, t, lt, enc, w, h, data, 0, len(data), key)
+        return True
+
     def add_compressed_batch(self, batch: Batch, dec: MessageDecoder, r: Role, st: StreamStats) -> bool:
         """CompressedImage frames of one chunk in bulk: stamps and image spans by numpy, the image bytes
         left in the chunk buffer (referenced, not copied). False (nothing done) when the batch needs the
@@ -879,6 +1021,11 @@ class Ingest:
         st.received += n
         if not valid.all():
             st.left_out["undecodable_image"] += int(n - valid.sum())
+            if r.agent not in self.bad_images:  # the reason, for the error when no frame is usable
+                i = int(np.flatnonzero(~valid)[0])
+                fr = fast_compressed_image(bytes(memoryview(batch.buffer)[batch.starts[i] : batch.ends[i]]))
+                if fr is not None:
+                    self.note_bad_image(r, fr.encoding, str(check_compressed(fr.encoding, fr.data)))
             keep = np.flatnonzero(valid)
             encodings = [encodings[i] for i in keep]
         else:
@@ -1263,14 +1410,30 @@ def with_empty_blocks(rig: Rig) -> Rig:
 
 
 def _raw_channels(enc: str) -> int:
-    from vifuse_cli.io.images import RAW_CHANNELS
-
     return RAW_CHANNELS[enc]
 
 
-def repack_rows(data: bytes, height: int, step: int, row_bytes: int) -> bytes:
+def repack_rows(data: bytes | memoryview, height: int, step: int, row_bytes: int) -> bytes:
     arr = np.frombuffer(data, np.uint8).reshape(height, step)
     return np.ascontiguousarray(arr[:, :row_bytes]).tobytes()
+
+
+BIG_ENDIAN_SENSITIVE = {"mono16", "16uc1"}  # raw encodings whose pixels are multi-byte
+
+
+def raw_pixels(
+    enc: str, width: int, height: int, step: int, is_bigendian: int, data: bytes | memoryview, st: StreamStats
+) -> bytes | memoryview:
+    """Raw pixels as the frames table stores them: rows tightly packed (width x bytes per pixel) and
+    16-bit values little endian. ``enc`` is lower case and ``data`` passed :func:`check_raw`."""
+    row_bytes = width * _raw_channels(enc)
+    if step != row_bytes:
+        data = repack_rows(data, height, step, row_bytes)
+        st.repaired["row_padding_removed"] += 1
+    if is_bigendian and enc in BIG_ENDIAN_SENSITIVE:
+        data = np.frombuffer(data, ">u2").astype("<u2").tobytes()
+        st.repaired["big_endian_pixels_swapped"] += 1
+    return data
 
 
 def decode_robust(fn: Callable[[list[bytes]], Any], payloads: list[bytes]) -> tuple[Any, list[int]]:
