@@ -37,6 +37,42 @@ class CdrDecodeError(ValueError):
     """A payload that is not a valid CDR message of the expected type."""
 
 
+class UnsupportedEncapsulationError(ValueError):
+    """A payload in a CDR representation vifuse does not read (XCDR2, parameter lists): a recording-level
+    error, not one bad message."""
+
+
+# the encapsulation identifier (first two bytes, big endian) of the representations DDS may use
+_ENCAPSULATIONS = {
+    0x0000: "CDR_BE",
+    0x0001: "CDR_LE",
+    0x0002: "PL_CDR_BE",
+    0x0003: "PL_CDR_LE",
+    0x0006: "CDR2_BE (XCDR2)",
+    0x0007: "CDR2_LE (XCDR2)",
+    0x0008: "PL_CDR2_BE (XCDR2)",
+    0x0009: "PL_CDR2_LE (XCDR2)",
+    0x000A: "D_CDR2_BE (XCDR2)",
+    0x000B: "D_CDR2_LE (XCDR2)",
+}
+
+
+def check_encapsulation(payload: bytes | memoryview) -> None:
+    """Accept classic CDR (XCDR1) in either byte order; name any other known representation.
+
+    Unknown first bytes are left to the decoder (a corrupt message, counted as undecodable).
+    """
+    if len(payload) < 4:
+        return
+    kind = (payload[0] << 8) | payload[1]
+    if kind in (0x0000, 0x0001) or kind not in _ENCAPSULATIONS:
+        return
+    raise UnsupportedEncapsulationError(
+        f"CDR encapsulation 0x{kind:04x} ({_ENCAPSULATIONS[kind]}) is not supported; vifuse reads ROS 2 "
+        "classic CDR (XCDR1), little endian (0x0001) or big endian (0x0000)"
+    )
+
+
 def _align(pos: int, n: int) -> int:
     """Align absolute buffer position ``pos`` to ``n`` relative to the CDR origin (offset 4)."""
     rel = pos - 4
@@ -81,7 +117,9 @@ class PoseColumns:
     t_ns: np.ndarray
     position: np.ndarray  # (N, 3)
     quat_xyzw: np.ndarray  # (N, 4)
-    child_frame_id: list[str] | None = None  # TransformStamped only
+    child_frame_id: list[str] | None = None  # TransformStamped, TFMessage, Odometry
+    frame_id: list[str] | None = None  # parent frame (header.frame_id): TFMessage only
+    msg_index: np.ndarray | None = None  # TFMessage: the message (payload index) each row came from
 
 
 @dataclass
@@ -123,8 +161,9 @@ def _imu_dtype(length: int) -> np.dtype:
 
 
 @functools.lru_cache(maxsize=64)
-def _pose_dtype(length: int) -> np.dtype:
-    p = length - _POSE_TAIL
+def _pose_dtype(length: int, after_pose: int = 0) -> np.dtype:
+    """Header, then (at ``length - after_pose - 56``) position and orientation float64s."""
+    p = length - _POSE_TAIL - after_pose
     return np.dtype(
         {
             "names": ["enc", "sec", "nanosec", "flen", "position", "quat"],
@@ -209,6 +248,89 @@ def fast_pose_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
         return None
     t, (pos, quat) = _gather(got, n, ("position", 3), ("quat", 4))
     return PoseColumns(t, pos, quat)
+
+
+_POSE_COV = 288  # float64[36] covariance after the pose of a PoseWithCovariance
+_ODOM_AFTER_POSE = 288 + 48 + 288  # pose covariance, twist, twist covariance
+
+
+def fast_pose_with_covariance_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
+    """Vectorized ``geometry_msgs/msg/PoseWithCovarianceStamped``; None when the generic decoder must be used."""
+    n = len(payloads)
+    if n == 0:
+        return PoseColumns(np.empty(0, np.int64), np.empty((0, 3)), np.empty((0, 4)))
+    got = _batch_fixed(payloads, functools.partial(_pose_dtype, after_pose=_POSE_COV), _POSE_TAIL + _POSE_COV)
+    if got is None:
+        return None
+    t, (pos, quat) = _gather(got, n, ("position", 3), ("quat", 4))
+    return PoseColumns(t, pos, quat)
+
+
+def fast_odometry(payloads: Sequence[bytes]) -> PoseColumns | None:
+    """``nav_msgs/msg/Odometry`` pose (per message: the child_frame_id string sets the offsets)."""
+    n = len(payloads)
+    t = np.empty(n, np.int64)
+    pos = np.empty((n, 3))
+    quat = np.empty((n, 4))
+    children: list[str] = []
+    try:
+        for i, b in enumerate(payloads):
+            if bytes(b[:2]) != _LE:
+                return None
+            sec, nsec = _STAMP.unpack_from(b, 4)
+            child, end = _string(b, _header_end(b))
+            p = _align(end, 8)
+            if p + _POSE_TAIL + _ODOM_AFTER_POSE != len(b):
+                return None
+            v = _F64x7.unpack_from(b, p)
+            t[i] = _stamp_ns(sec, nsec)
+            pos[i] = v[:3]
+            quat[i] = v[3:]
+            children.append(child)
+    except (struct.error, CdrDecodeError):
+        return None
+    return PoseColumns(t, pos, quat, children)
+
+
+def fast_tf_message(payloads: Sequence[bytes]) -> PoseColumns | None:
+    """``tf2_msgs/msg/TFMessage``: one row per transform, with its message index, parent and child frames."""
+    t, pos, quat, children, parents, index = [], [], [], [], [], []
+    try:
+        for i, b in enumerate(payloads):
+            if bytes(b[:2]) != _LE:
+                return None
+            (count,) = _U32.unpack_from(b, 4)
+            if count > (len(b) - 8) // 72:  # each transform is at least 72 bytes: a corrupt count
+                return None
+            pos_ = 8
+            for _ in range(count):
+                pos_ = _align(pos_, 4)
+                sec, nsec = _STAMP.unpack_from(b, pos_)
+                parent, end = _string(b, pos_ + 8)
+                child, end = _string(b, end)
+                p = _align(end, 8)
+                if p + _POSE_TAIL > len(b):
+                    return None
+                v = _F64x7.unpack_from(b, p)
+                t.append(_stamp_ns(sec, nsec))
+                pos.append(v[:3])
+                quat.append(v[3:])
+                parents.append(parent)
+                children.append(child)
+                index.append(i)
+                pos_ = p + _POSE_TAIL
+            if pos_ != len(b):
+                return None
+    except (struct.error, CdrDecodeError):
+        return None
+    return PoseColumns(
+        np.asarray(t, np.int64),
+        np.asarray(pos, np.float64).reshape(-1, 3),
+        np.asarray(quat, np.float64).reshape(-1, 4),
+        children,
+        parents,
+        np.asarray(index, np.int64),
+    )
 
 
 def fast_transform_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
@@ -419,6 +541,7 @@ class GenericDecoder:
         self._decode = types[schema_name]
 
     def __call__(self, payload: bytes | memoryview) -> Any:
+        check_encapsulation(payload)
         try:
             return self._decode(bytes(payload))
         except Exception as exc:  # the generic decoder raises assorted errors on bad bytes
@@ -459,6 +582,42 @@ class GenericDecoder:
             children.append(m.child_frame_id)
         return PoseColumns(t, p, q, children)
 
+    def pose_with_covariance_stamped(self, payloads: Sequence[bytes]) -> PoseColumns:
+        n = len(payloads)
+        t, p, q = np.empty(n, np.int64), np.empty((n, 3)), np.empty((n, 4))
+        for i, b in enumerate(payloads):
+            m = self(b)
+            t[i] = _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec)
+            pp, qq = m.pose.pose.position, m.pose.pose.orientation
+            p[i] = (pp.x, pp.y, pp.z)
+            q[i] = (qq.x, qq.y, qq.z, qq.w)
+        return PoseColumns(t, p, q)
+
+    def odometry(self, payloads: Sequence[bytes]) -> PoseColumns:
+        out = self.pose_with_covariance_stamped(payloads)
+        out.child_frame_id = [self(b).child_frame_id for b in payloads]
+        return out
+
+    def tf_message(self, payloads: Sequence[bytes]) -> PoseColumns:
+        t, p, q, children, parents, index = [], [], [], [], [], []
+        for i, b in enumerate(payloads):
+            for tr in self(b).transforms:
+                t.append(_stamp_ns(tr.header.stamp.sec, tr.header.stamp.nanosec))
+                pp, qq = tr.transform.translation, tr.transform.rotation
+                p.append((pp.x, pp.y, pp.z))
+                q.append((qq.x, qq.y, qq.z, qq.w))
+                parents.append(tr.header.frame_id)
+                children.append(tr.child_frame_id)
+                index.append(i)
+        return PoseColumns(
+            np.asarray(t, np.int64),
+            np.asarray(p, np.float64).reshape(-1, 3),
+            np.asarray(q, np.float64).reshape(-1, 4),
+            children,
+            parents,
+            np.asarray(index, np.int64),
+        )
+
     def compressed_image(self, b: bytes) -> FrameRecord:
         m = self(b)
         t = _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec)
@@ -492,7 +651,13 @@ class GenericDecoder:
 SUPPORTED_TYPES = {
     "imu": (ros2_msgs.IMU,),
     "camera": (ros2_msgs.COMPRESSED_IMAGE, ros2_msgs.IMAGE),
-    "mocap": (ros2_msgs.POSE_STAMPED, ros2_msgs.TRANSFORM_STAMPED),
+    "mocap": (
+        ros2_msgs.POSE_STAMPED,
+        ros2_msgs.TRANSFORM_STAMPED,
+        ros2_msgs.TF_MESSAGE,
+        ros2_msgs.ODOMETRY,
+        ros2_msgs.POSE_WITH_COVARIANCE_STAMPED,
+    ),
     "camera_info": (ros2_msgs.CAMERA_INFO,),
 }
 
@@ -532,16 +697,18 @@ class MessageDecoder:
         return out
 
     def pose(self, payloads: Sequence[bytes]) -> PoseColumns:
-        if self.type == ros2_msgs.POSE_STAMPED:
-            out = fast_pose_stamped(payloads) if self.use_fast else None
-            if out is None:
-                self.fallbacks += len(payloads)
-                out = self.generic.pose_stamped(payloads)
-            return out
-        out = fast_transform_stamped(payloads) if self.use_fast else None
+        """Poses of any mocap type (``SUPPORTED_TYPES["mocap"]``)."""
+        fast, generic = {
+            ros2_msgs.POSE_STAMPED: (fast_pose_stamped, "pose_stamped"),
+            ros2_msgs.TRANSFORM_STAMPED: (fast_transform_stamped, "transform_stamped"),
+            ros2_msgs.TF_MESSAGE: (fast_tf_message, "tf_message"),
+            ros2_msgs.ODOMETRY: (fast_odometry, "odometry"),
+            ros2_msgs.POSE_WITH_COVARIANCE_STAMPED: (fast_pose_with_covariance_stamped, "pose_with_covariance_stamped"),
+        }[self.type]
+        out = fast(payloads) if self.use_fast else None
         if out is None:
             self.fallbacks += len(payloads)
-            out = self.generic.transform_stamped(payloads)
+            out = getattr(self.generic, generic)(payloads)
         return out
 
     def frame(self, payload: bytes) -> FrameRecord:

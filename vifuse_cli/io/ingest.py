@@ -53,6 +53,7 @@ from vifuse_cli.io.cdr import (
     CameraInfoRecord,
     CdrDecodeError,
     MessageDecoder,
+    UnsupportedEncapsulationError,
     fast_compressed_image,
     fast_compressed_image_batch,
     fast_image_batch,
@@ -65,7 +66,7 @@ from vifuse_cli.io.images import (
     check_compressed_batch,
     check_raw,
 )
-from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile
+from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile, describe_topics, mcap_files
 from vifuse_cli.io.rig import (
     AgentConfig,
     CameraConfig,
@@ -90,6 +91,8 @@ KEEP_CHUNK_FRACTION = 4  # frames reference their chunk buffer when their bytes 
 CAMERA = "cam0"
 SUPPORTED_SCHEMA_ENCODING = "ros2msg"
 SUPPORTED_MESSAGE_ENCODING = "cdr"
+
+SHAREABLE_MOCAP_TYPES = (ros2_msgs.TRANSFORM_STAMPED, ros2_msgs.TF_MESSAGE)  # rows go by child_frame_id
 
 _IMU_COLS = ["t_ns", "gx", "gy", "gz", "ax", "ay", "az", "log_t_ns"]
 _MOCAP_COLS = ["t_ns", "px", "py", "pz", "qx", "qy", "qz", "qw", "log_t_ns"]
@@ -620,6 +623,7 @@ class Ingest:
         self.camera_info_msgs: dict[str, CameraInfoRecord] = {}
         self.mcap_reports: list[dict[str, Any]] = []
         self.jpeg_caches: dict[str, JpegSizeCache] = {}
+        self.child_frames: dict[str, dict[str, str]] = {}  # by-child mocap topic -> child frame -> its parent
         self.bad_images: dict[str, tuple[str, str]] = {}  # agent -> (format field, why) of its first bad frame
 
     # ---------------------------------------------------------------- inputs
@@ -696,8 +700,8 @@ class Ingest:
             if len(rs) > 1 and rs[0].kind != "mocap":
                 raise RigError(
                     f"{self.rig.path}: topic {topic} is named by several agents "
-                    f"({', '.join(r.agent for r in rs)}); only a TransformStamped mocap topic can be "
-                    "shared (told apart by child_frame_id)"
+                    f"({', '.join(r.agent for r in rs)}); only a TransformStamped or TFMessage mocap topic "
+                    "can be shared (told apart by child_frame_id)"
                 )
         return roles
 
@@ -715,17 +719,36 @@ class Ingest:
             raise RecordingError(
                 f"{path}: topic {ch.topic} ({r.key}) has type {ch.schema_name}; expected {' or '.join(SUPPORTED_TYPES[r.kind])}"
             )
-        if len(roles) > 1 and ty != ros2_msgs.TRANSFORM_STAMPED:
+        if len(roles) > 1 and ty not in SHAREABLE_MOCAP_TYPES:
             raise RigError(
                 f"{self.rig.path}: topic {ch.topic} ({ty}) is named by several agents "
-                f"({', '.join(x.agent for x in roles)}); only a TransformStamped topic can be shared"
+                f"({', '.join(x.agent for x in roles)}); only a TransformStamped or TFMessage topic can be "
+                "shared (told apart by child_frame_id)"
             )
 
-    def missing_topic_error(self, path: Path, mf: McapFile, topic: str, role: Role) -> MissingStreamError:
-        return MissingStreamError(f"{path}: topic {topic} ({role.key}) is not in the file; it has {mf.describe_topics()}")
+    def missing_topic_error(
+        self, path: Path, topics: dict[str, ChannelInfo], topic: str, role: Role
+    ) -> MissingStreamError:
+        what = "the file" if path.is_file() else "the recording's files"
+        return MissingStreamError(f"{path}: topic {topic} ({role.key}) is not in {what}; it has {describe_topics(topics)}")
 
-    def read_mcap(self, path: Path, agents: list[AgentConfig]) -> None:
-        roles = self.mcap_roles(path, agents)
+    def read_mcap(self, source: Path, agents: list[AgentConfig]) -> None:
+        """An MCAP file, or a rosbag2 folder of split MCAP files (read in order, as one recording)."""
+        roles = self.mcap_roles(source, agents)
+        files = mcap_files(source)
+        topics: dict[str, ChannelInfo] = {}
+        for path in files:
+            topics.update(self.read_mcap_file(path, agents, roles, early_topic_check=len(files) == 1))
+        for topic, rs in roles.items():
+            if topic not in topics and rs[0].kind != "camera_info":
+                raise self.missing_topic_error(source, topics, topic, rs[0])
+        self.check_cameras_usable(source, roles)
+        self.check_child_frames_found(source, roles, {t: normalize_type_name(c.schema_name) for t, c in topics.items()})
+
+    def read_mcap_file(
+        self, path: Path, agents: list[AgentConfig], roles: dict[str, list[Role]], early_topic_check: bool
+    ) -> dict[str, ChannelInfo]:
+        """One MCAP file of an agent group's source; returns the topics it has."""
         mf = McapFile(path, on_corrupt=self.on_corrupt)
         # camera_info auto-discovery when a camera has no camchain and no explicit topic
         summary = mf.summary_topics()
@@ -743,7 +766,9 @@ class Ingest:
         if summary is not None:
             for topic, rs in roles.items():
                 if topic not in summary:
-                    raise self.missing_topic_error(path, mf, topic, rs[0])
+                    if early_topic_check:
+                        raise self.missing_topic_error(path, summary, topic, rs[0])
+                    continue
                 self.check_channel(path, summary[topic], rs, set())
         hasher = hashlib.sha256()  # fed by the scan itself: one read of the file
         decoders: dict[int, MessageDecoder] = {}
@@ -757,11 +782,10 @@ class Ingest:
             dec = decoders.get(ch.id)
             if dec is None:
                 dec = decoders[ch.id] = MessageDecoder(ch.schema_name, ch.schema_text)
-            self.dispatch(path, batch, dec, rs)
-        for topic, rs in roles.items():
-            if topic not in mf.report.topics and rs[0].kind != "camera_info":
-                raise self.missing_topic_error(path, mf, topic, rs[0])
-        self.check_cameras_usable(path, roles)
+            try:
+                self.dispatch(path, batch, dec, rs)
+            except UnsupportedEncapsulationError as exc:
+                raise RecordingError(f"{path}: topic {ch.topic} ({rs[0].key}): {exc}") from exc
         rep = mf.report
         sha_hex, size = (hasher.hexdigest(), mf.size) if mf.hash_ok else sha256_file(path)
         truncated = None
@@ -813,6 +837,7 @@ class Ingest:
             topics=topic_counts,
             fallback_decoded=int(sum(d.fallbacks for d in decoders.values())),
         )
+        return dict(rep.topics)
 
     def key_for(self, r: Role) -> str:
         return {
@@ -856,10 +881,17 @@ class Ingest:
                 st.left_out["undecodable_message"] += len(bad)
             if cols is None:
                 return
-            if len(roles) == 1:
+            if cols.msg_index is not None:  # TFMessage: several transforms per message
+                log_t = log_t[cols.msg_index]
+            if not self.by_child_frame(dec.type, roles):
                 targets = [(r, np.ones(len(cols.t_ns), bool))]
             else:
                 child = np.asarray(cols.child_frame_id or [""] * len(cols.t_ns), dtype=object)
+                seen = self.child_frames.setdefault(batch.channel.topic, {})
+                parents = cols.frame_id or [""] * len(child)
+                for c, par in zip(child.tolist(), parents, strict=True):
+                    if c not in seen:
+                        seen[c] = par
                 targets, claimed = [], np.zeros(len(child), bool)
                 for rr in roles:
                     a = self.rig.agents[rr.agent]
@@ -943,6 +975,30 @@ class Ingest:
                     st.repaired["repeated_camera_info_merged"] += 1
                 else:
                     st.left_out["camera_info_changed"] += 1
+
+    @staticmethod
+    def by_child_frame(msg_type: str, roles: list[Role]) -> bool:
+        """Whether a mocap topic's poses go to agents by ``child_frame_id``: always for TFMessage (``/tf``
+        carries every frame of the tree), and for a TransformStamped topic named by several agents."""
+        return msg_type == ros2_msgs.TF_MESSAGE or len(roles) > 1
+
+    def check_child_frames_found(self, path: Path, roles: dict[str, list[Role]], types: dict[str, str]) -> None:
+        """Every agent reading a mocap topic by child_frame_id got poses, or an error lists the frames seen."""
+        for topic, rs in roles.items():
+            if rs[0].kind != "mocap" or not self.by_child_frame(types.get(topic, ""), rs):
+                continue
+            for r in rs:
+                st = self.acct.streams.get(self.key_for(r))
+                if st is not None and st.received > 0:
+                    continue
+                a = self.rig.agents[r.agent]
+                want = a.mocap.rigid_body if a.mocap and a.mocap.rigid_body else r.agent
+                seen = self.child_frames.get(topic, {})
+                frames = ", ".join(f"{c} (parent {p or '?'})" for c, p in sorted(seen.items())) or "none"
+                raise MissingStreamError(
+                    f"{path}: topic {topic} ({r.key}): no transform has child_frame_id {want!r} "
+                    f"(agents.{r.agent}.mocap.rigid_body, default the agent name); child frames on the topic: {frames}"
+                )
 
     def note_bad_image(self, r: Role, fmt: str, why: str) -> None:
         """Keep the first reason an agent's frame was undecodable (see :meth:`check_cameras_usable`)."""

@@ -344,10 +344,7 @@ class McapFile:
         return dict(self.report.topics) if self.report.has_summary else None
 
     def describe_topics(self) -> str:
-        topics = self.report.topics
-        if not topics:
-            return "no topics"
-        return ", ".join(f"{t} ({c.schema_name or 'no schema'})" for t, c in sorted(topics.items()))
+        return describe_topics(self.report.topics)
 
     # ------------------------------------------------------------------ scan
 
@@ -616,6 +613,88 @@ class McapFile:
             if off > pos:
                 return off
         return None
+
+
+def describe_topics(topics: dict[str, ChannelInfo]) -> str:
+    """``/a/imu (sensor_msgs/msg/Imu), /tf (tf2_msgs/msg/TFMessage)`` for error messages."""
+    if not topics:
+        return "no topics"
+    return ", ".join(f"{t} ({c.schema_name or 'no schema'})" for t, c in sorted(topics.items()))
+
+
+def is_rosbag2_folder(folder: Path) -> bool:
+    """A ``ros2 bag record`` output folder: ``metadata.yaml`` and/or ``*.mcap`` split files."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return False
+    meta = folder / "metadata.yaml"
+    if meta.is_file():
+        with meta.open("rb") as fh:
+            if b"rosbag2_bagfile_information" in fh.read(1 << 16):
+                return True
+    return any(folder.glob("*.mcap"))
+
+
+def _split_index(path: Path) -> tuple[int, str]:
+    """``flight_12.mcap`` -> (12, name): split files in numeric order (``_10`` after ``_9``)."""
+    stem = path.name.split(".")[0]
+    tail = stem.rsplit("_", 1)[-1]
+    return (int(tail) if tail.isdigit() else -1, path.name)
+
+
+def mcap_files(source: Path) -> list[Path]:
+    """The MCAP files of a source: the file itself, or the split files of a rosbag2 folder in recording
+    order (``metadata.yaml`` ``relative_file_paths``, else ``*.mcap`` by split index).
+
+    Raises RecordingError naming what is not supported: other rosbag2 storage plugins (sqlite3 ``.db3``)
+    and file-level compression (``*.mcap.zstd``).
+    """
+    source = Path(source)
+    if not source.is_dir():
+        return [source]
+    meta_path = source / "metadata.yaml"
+    names: list[str] | None = None
+    if meta_path.is_file():
+        import yaml
+
+        try:
+            doc = yaml.safe_load(meta_path.read_text(encoding="utf-8")) or {}
+        except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
+            raise RecordingError(f"{meta_path}: unreadable rosbag2 metadata ({exc})") from exc
+        info = doc.get("rosbag2_bagfile_information", {}) if isinstance(doc, dict) else {}
+        storage = str(info.get("storage_identifier", "mcap"))
+        if storage != "mcap":
+            raise RecordingError(
+                f"{meta_path}: rosbag2 storage {storage!r} is not supported, only 'mcap' "
+                "(convert with `ros2 bag convert` to the mcap storage, e.g. `-s mcap`)"
+            )
+        if str(info.get("compression_mode", "") or "").upper() == "FILE":
+            raise RecordingError(
+                f"{meta_path}: file-compressed rosbag2 ({info.get('compression_format')}, compression_mode FILE) "
+                "is not supported: decompress the split files first (e.g. `zstd -d *.mcap.zstd`), "
+                "and remove compression_mode from metadata.yaml"
+            )
+        paths = info.get("relative_file_paths")
+        if isinstance(paths, list) and paths:
+            names = [str(n) for n in paths]
+    if names is None:
+        found = sorted(source.glob("*.mcap"), key=_split_index)
+        if not found:
+            other = sorted(p.name for p in source.iterdir() if p.suffix in (".db3", ".zstd", ".bag"))
+            raise RecordingError(
+                f"{source}: no .mcap files in the recording folder"
+                + (f" (it has {', '.join(other)}: not supported, convert to mcap)" if other else "")
+            )
+        return found
+    files = []
+    for n in names:
+        p = source / n
+        if not p.is_file():
+            raise RecordingError(f"{meta_path}: relative_file_paths names {n}, which is not in {source}")
+        if p.suffix != ".mcap":
+            raise RecordingError(f"{p}: not an .mcap split file (compressed or another storage); not supported")
+        files.append(p)
+    return files
 
 
 class _Source:

@@ -257,6 +257,10 @@ def _source_kind(source: Path) -> str:
     if source.is_dir():
         if (source / "imu0").is_dir() or (source / "mav0" / "imu0").is_dir():
             return "asl"
+        from vifuse_cli.io.mcap_reader import is_rosbag2_folder
+
+        if is_rosbag2_folder(source):  # ros2 bag record output: metadata.yaml + split *.mcap files
+            return "mcap"
         return "csv"
     return "mcap" if source.suffix.lower() == ".mcap" else "csv"
 

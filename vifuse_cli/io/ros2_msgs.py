@@ -21,6 +21,11 @@ _DEPS = {
     "geometry_msgs/Transform": "geometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation\n",
     "sensor_msgs/RegionOfInterest": "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\n"
     "bool do_rectify\n",
+    "geometry_msgs/TransformStamped": "std_msgs/Header header\nstring child_frame_id\n"
+    "geometry_msgs/Transform transform\n",
+    "geometry_msgs/PoseWithCovariance": "geometry_msgs/Pose pose\nfloat64[36] covariance\n",
+    "geometry_msgs/Twist": "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular\n",
+    "geometry_msgs/TwistWithCovariance": "geometry_msgs/Twist twist\nfloat64[36] covariance\n",
 }
 
 _TOP = {
@@ -47,6 +52,43 @@ _TOP = {
             "builtin_interfaces/Time",
             "geometry_msgs/Transform",
             "geometry_msgs/Vector3",
+            "geometry_msgs/Quaternion",
+        ],
+    ),
+    "tf2_msgs/msg/TFMessage": (
+        "geometry_msgs/TransformStamped[] transforms\n",
+        [
+            "geometry_msgs/TransformStamped",
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/Transform",
+            "geometry_msgs/Vector3",
+            "geometry_msgs/Quaternion",
+        ],
+    ),
+    "nav_msgs/msg/Odometry": (
+        "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
+        "geometry_msgs/TwistWithCovariance twist\n",
+        [
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/PoseWithCovariance",
+            "geometry_msgs/Pose",
+            "geometry_msgs/Point",
+            "geometry_msgs/Quaternion",
+            "geometry_msgs/TwistWithCovariance",
+            "geometry_msgs/Twist",
+            "geometry_msgs/Vector3",
+        ],
+    ),
+    "geometry_msgs/msg/PoseWithCovarianceStamped": (
+        "std_msgs/Header header\ngeometry_msgs/PoseWithCovariance pose\n",
+        [
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/PoseWithCovariance",
+            "geometry_msgs/Pose",
+            "geometry_msgs/Point",
             "geometry_msgs/Quaternion",
         ],
     ),
@@ -81,6 +123,9 @@ MSGDEFS: dict[str, str] = {name: _msgdef(name) for name in _TOP}
 IMU = "sensor_msgs/msg/Imu"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
+TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_WITH_COVARIANCE_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
@@ -143,6 +188,48 @@ def transform_stamped_message(
                 "w": float(quat_xyzw[3]),
             },
         },
+    }
+
+
+def tf_message(transforms: list[dict[str, Any]]) -> dict[str, Any]:
+    """A ``tf2_msgs/msg/TFMessage`` from :func:`transform_stamped_message` dictionaries."""
+    return {"transforms": list(transforms)}
+
+
+def _pose(position: Any, quat_xyzw: Any) -> dict[str, Any]:
+    return {
+        "position": {"x": float(position[0]), "y": float(position[1]), "z": float(position[2])},
+        "orientation": {
+            "x": float(quat_xyzw[0]),
+            "y": float(quat_xyzw[1]),
+            "z": float(quat_xyzw[2]),
+            "w": float(quat_xyzw[3]),
+        },
+    }
+
+
+def _covariance(n: int = 36) -> list[float]:
+    return [float(i % 7) * 1e-4 for i in range(n)]
+
+
+def pose_with_covariance_stamped_message(
+    t_ns: int, position: Any, quat_xyzw: Any, frame_id: str = "world"
+) -> dict[str, Any]:
+    return {"header": header(t_ns, frame_id), "pose": {"pose": _pose(position, quat_xyzw), "covariance": _covariance()}}
+
+
+def odometry_message(
+    t_ns: int, position: Any, quat_xyzw: Any, child_frame_id: str = "base_link", frame_id: str = "world",
+    linear: Any = (0.0, 0.0, 0.0), angular: Any = (0.0, 0.0, 0.0),
+) -> dict[str, Any]:
+    def vec(v: Any) -> dict[str, float]:
+        return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+    return {
+        "header": header(t_ns, frame_id),
+        "child_frame_id": child_frame_id,
+        "pose": {"pose": _pose(position, quat_xyzw), "covariance": _covariance()},
+        "twist": {"twist": {"linear": vec(linear), "angular": vec(angular)}, "covariance": _covariance()},
     }
 
 
