@@ -80,6 +80,7 @@ def test_fast_and_generic_decoders_agree_bit_for_bit(mixed_mcap):
             assert np.array_equal(a.t_ns, b.t_ns)
             assert np.array_equal(_bits(a.gyro), _bits(b.gyro))
             assert np.array_equal(_bits(a.accel), _bits(b.accel))
+            assert np.array_equal(a.unavailable, b.unavailable)
         elif fast.type in (R.POSE_STAMPED, R.TRANSFORM_STAMPED):
             a, b = fast.pose(batch.payloads), slow.pose(batch.payloads)
             assert np.array_equal(a.t_ns, b.t_ns)

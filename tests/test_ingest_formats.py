@@ -382,6 +382,40 @@ def test_odometry_and_pose_with_covariance_as_mocap(tmp_path, msg_type):
     assert manifest(tmp_path / "out")["inputs"][0]["fallback_decoded"] == 0  # the fast decoder read them all
 
 
+def test_imu_without_orientation_is_read_and_without_gyro_is_left_out(tmp_path):
+    """REP 145: orientation_covariance[0] = -1 (no orientation: most IMUs) is read as usual; a sample whose
+    angular_velocity or linear_acceleration covariance[0] is -1 has no such values and is counted."""
+    msgs = []
+    for i in range(30):
+        m = R.imu_message(T0 + i * 1000, [i, 0, 0], [0, 0, 9.81])
+        m["orientation"] = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0}
+        if i % 10 == 3:
+            m["angular_velocity_covariance"] = [-1.0] + [0.0] * 8
+        if i % 10 == 7:
+            m["linear_acceleration_covariance"] = [-1.0] + [0.0] * 8
+        msgs.append(("/imu", R.IMU, m, T0 + i * 1000))
+    write_rosbag2_mcap(tmp_path / "f.mcap", msgs)
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {
+        "source": "f.mcap", "imu": {"topic": "/imu"}}}})
+    ingest(rig, tmp_path / "out")
+    imu = pd.read_parquet(tmp_path / "out" / "imu.parquet")
+    assert imu.gx.tolist() == [float(i) for i in range(30) if i % 10 not in (3, 7)]
+    m = manifest(tmp_path / "out")
+    assert m["left_out"]["imu_field_unavailable"] == {"solo/imu": 6}
+    assert m["streams"]["solo/imu"]["received"] == 30
+    # the same through the generic decoder (big endian): same rows, same count
+    write_rosbag2_mcap(tmp_path / "f.mcap", msgs, big_endian=True)
+    ingest(rig, tmp_path / "out")
+    assert pd.read_parquet(tmp_path / "out" / "imu.parquet").gx.tolist() == imu.gx.tolist()
+    assert manifest(tmp_path / "out")["left_out"]["imu_field_unavailable"] == {"solo/imu": 6}
+    # an IMU with no gyro at all: an error saying so
+    for _, _, msg, _ in msgs:
+        msg["angular_velocity_covariance"] = [-1.0] + [0.0] * 8
+    write_rosbag2_mcap(tmp_path / "f.mcap", msgs)
+    r = run_cli("ingest", rig, "--out", tmp_path / "out2")
+    assert_user_error(r, 3, "agents.solo.imu: no IMU samples", "angular_velocity_covariance[0]")
+
+
 # ------------------------------------------------------------------------------ CompressedImage formats
 
 

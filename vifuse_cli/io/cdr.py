@@ -110,6 +110,9 @@ class ImuColumns:
     t_ns: np.ndarray
     gyro: np.ndarray  # (N, 3)
     accel: np.ndarray  # (N, 3)
+    # REP 145: covariance[0] = -1 means "no estimate"; for the gyro or accelerometer the sample is unusable
+    # (orientation_covariance[0] = -1, no orientation, is the usual case and is fine: vifuse ignores it)
+    unavailable: np.ndarray | None = None  # (N,) bool: angular_velocity or linear_acceleration covariance[0] == -1
 
 
 @dataclass
@@ -152,9 +155,9 @@ def _imu_dtype(length: int) -> np.dtype:
     p = length - _IMU_TAIL
     return np.dtype(
         {
-            "names": ["enc", "sec", "nanosec", "flen", "gyro", "accel"],
-            "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 3)],
-            "offsets": [0, 4, 8, 12, p + 32 + 72, p + 32 + 72 + 24 + 72],
+            "names": ["enc", "sec", "nanosec", "flen", "gyro", "gcov0", "accel", "acov0"],
+            "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 1), ("<f8", 3), ("<f8", 1)],
+            "offsets": [0, 4, 8, 12, p + 104, p + 128, p + 200, p + 224],
             "itemsize": length,
         }
     )
@@ -234,8 +237,8 @@ def fast_imu(payloads: Sequence[bytes]) -> ImuColumns | None:
     got = _batch_fixed(payloads, _imu_dtype, _IMU_TAIL)
     if got is None:
         return None
-    t, (gyro, accel) = _gather(got, n, ("gyro", 3), ("accel", 3))
-    return ImuColumns(t, gyro, accel)
+    t, (gyro, accel, gcov0, acov0) = _gather(got, n, ("gyro", 3), ("accel", 3), ("gcov0", 1), ("acov0", 1))
+    return ImuColumns(t, gyro, accel, (gcov0[:, 0] == -1.0) | (acov0[:, 0] == -1.0))
 
 
 def fast_pose_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
@@ -550,13 +553,15 @@ class GenericDecoder:
     def imu(self, payloads: Sequence[bytes]) -> ImuColumns:
         n = len(payloads)
         t, g, a = np.empty(n, np.int64), np.empty((n, 3)), np.empty((n, 3))
+        unavailable = np.zeros(n, bool)
         for i, b in enumerate(payloads):
             m = self(b)
             t[i] = _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec)
             w, f = m.angular_velocity, m.linear_acceleration
             g[i] = (w.x, w.y, w.z)
             a[i] = (f.x, f.y, f.z)
-        return ImuColumns(t, g, a)
+            unavailable[i] = m.angular_velocity_covariance[0] == -1.0 or m.linear_acceleration_covariance[0] == -1.0
+        return ImuColumns(t, g, a, unavailable)
 
     def pose_stamped(self, payloads: Sequence[bytes]) -> PoseColumns:
         n = len(payloads)

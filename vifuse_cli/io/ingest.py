@@ -52,6 +52,7 @@ from vifuse_cli.io.cdr import (
     SUPPORTED_TYPES,
     CameraInfoRecord,
     CdrDecodeError,
+    ImuColumns,
     MessageDecoder,
     UnsupportedEncapsulationError,
     fast_compressed_image,
@@ -857,6 +858,14 @@ class Ingest:
                 st.received += len(bad)
                 st.left_out["undecodable_message"] += len(bad)
             log_t = np.delete(batch.log_t_ns, bad) if bad else batch.log_t_ns
+            if cols is not None and cols.unavailable is not None and cols.unavailable.any():
+                # REP 145 covariance[0] = -1: this IMU gives no gyro or no accelerometer values
+                n_bad = int(cols.unavailable.sum())
+                st.received += n_bad
+                st.left_out["imu_field_unavailable"] += n_bad
+                keep = ~cols.unavailable
+                cols = ImuColumns(cols.t_ns[keep], cols.gyro[keep], cols.accel[keep])
+                log_t = log_t[keep]
             if cols is not None:
                 self.imu.add(
                     r.agent,
@@ -1281,7 +1290,13 @@ class Ingest:
         for name, a in self.rig.agents.items():
             st = self.acct.streams.get(f"{name}/imu")
             if st is None or st.rows == 0:
-                raise RecordingError(f"agents.{name}.imu: no IMU samples in {self._imu_source(a)}")
+                why = ""
+                if st is not None and st.left_out.get("imu_field_unavailable"):
+                    why = (
+                        f" ({st.left_out['imu_field_unavailable']} messages have angular_velocity_covariance[0] or "
+                        "linear_acceleration_covariance[0] = -1: the IMU reports no gyro or no accelerometer)"
+                    )
+                raise RecordingError(f"agents.{name}.imu: no IMU samples in {self._imu_source(a)}{why}")
         cal_dir = out / "calibration"
         cal_dir.mkdir()
         cam_rows = []
