@@ -31,7 +31,8 @@ sys.path.insert(0, str(REPO))
 from vifuse_cli.io import ros2_msgs as R  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results"
-CPU: dict[tuple, float] = {}  # CPU seconds (all threads) of the last measurement of each kind
+CPU: dict[tuple, float] = {}  # CPU seconds (all threads) of the last measurement of each kind (best run)
+CPU_MEDIAN: dict[tuple, float] = {}  # ... median over the runs
 T0 = 1_700_000_000_000_000_000
 
 
@@ -225,16 +226,17 @@ def repeats() -> int:
 def raw_floor(path: Path, topics: list[str]) -> tuple[int, float]:
     from mcap.reader import make_reader
 
-    best_wall, best_cpu = float("inf"), float("inf")
+    best_wall, cpus = float("inf"), []
     for _ in range(repeats()):
         t0, c0 = time.perf_counter(), time.process_time()
         n = 0
         with path.open("rb") as fh:
             for _ in make_reader(fh).iter_messages(topics=topics, log_time_order=False):
                 n += 1
-        best_cpu = min(best_cpu, time.process_time() - c0)
+        cpus.append(time.process_time() - c0)
         best_wall = min(best_wall, time.perf_counter() - t0)
-    CPU[("raw", str(path), tuple(topics))] = best_cpu
+    CPU[("raw", str(path), tuple(topics))] = min(cpus)
+    CPU_MEDIAN[("raw", str(path), tuple(topics))] = float(np.median(cpus))
     return n, best_wall
 
 
@@ -243,14 +245,15 @@ def timed_ingest(rig: Path, out: Path) -> float:
 
     from vifuse_cli.io.ingest import ingest
 
-    best_wall, best_cpu = float("inf"), float("inf")
+    best_wall, cpus = float("inf"), []
     for _ in range(repeats()):
         shutil.rmtree(out, ignore_errors=True)  # a fresh OUT each time (no old dataset to move away)
         t0, c0 = time.perf_counter(), time.process_time()
         ingest(rig, out)
-        best_cpu = min(best_cpu, time.process_time() - c0)
+        cpus.append(time.process_time() - c0)
         best_wall = min(best_wall, time.perf_counter() - t0)
-    CPU[("ingest", str(rig))] = best_cpu
+    CPU[("ingest", str(rig))] = min(cpus)
+    CPU_MEDIAN[("ingest", str(rig))] = float(np.median(cpus))
     return best_wall
 
 
@@ -325,6 +328,8 @@ def bench_mcap_imu(tmp: Path, n_per_agent: int) -> dict:
         "raw_cpu_s": cpu_raw,
         "ingest_cpu_s": cpu_ing,
         "ingest_over_raw_cpu": cpu_raw / cpu_ing,
+        "ingest_over_raw_cpu_median": CPU_MEDIAN[("raw", str(folder / "flight.mcap"), tuple(topics))]
+        / CPU_MEDIAN[("ingest", str(rig))],
     }
 
 
@@ -377,6 +382,8 @@ def bench_mcap_images(tmp: Path, seconds: float) -> dict:
         "raw_all_cpu_s": cpu_raw,
         "ingest_cpu_s": cpu_ing,
         "ingest_over_raw_all_topics_cpu": cpu_raw / cpu_ing,
+        "ingest_over_raw_all_topics_cpu_median": CPU_MEDIAN[("raw", str(folder / "flight.mcap"), tuple(counts))]
+        / CPU_MEDIAN[("ingest", str(rig))],
         "sha256_of_file_cpu_s": sha_cpu,
     }
 
@@ -430,6 +437,8 @@ def bench_mcap_raw_images(tmp: Path, seconds: float) -> dict:
         "raw_all_cpu_s": cpu_raw,
         "ingest_cpu_s": cpu_ing,
         "ingest_over_raw_all_topics_cpu": cpu_raw / cpu_ing,
+        "ingest_over_raw_all_topics_cpu_median": CPU_MEDIAN[("raw", str(folder / "flight.mcap"), tuple(counts))]
+        / CPU_MEDIAN[("ingest", str(rig))],
         "sha256_of_file_cpu_s": sha256_cpu(folder / "flight.mcap"),
     }
     import shutil
@@ -446,7 +455,7 @@ def bench_memory_raw(tmp: Path, file_bytes: float, shapes: list[tuple[int, int]]
     for h, w in shapes:
         folder = tmp / f"memraw{w}x{h}"
         folder.mkdir()
-        seconds = max(1.0, round(file_bytes / (2 * 30 * w * h * 3), 1))
+        seconds = max(0.2, round(file_bytes / (2 * 30 * w * h * 3), 1))
         counts = write_raw_mcap_streaming(folder / "flight.mcap", ["alpha", "bravo"], seconds, 200, 30, (h, w))
         rig = rig_for(folder, ["alpha", "bravo"], camera=True, image_topic="camera/image_raw", resolution=(w, h))
         rss, wall = ingest_peak_rss_mb(rig, folder / "out")
@@ -518,7 +527,7 @@ def run(tmp: Path) -> dict:
         "mcap_imu": bench_mcap_imu(tmp, 5_000 if quick else 300_000),
         "mcap_images": bench_mcap_images(tmp, 2.0 if quick else 60.0),
         "euroc_csv": bench_euroc_csv(tmp, 50_000 if quick else 2_000_000),
-        "mcap_raw_images": bench_mcap_raw_images(tmp, 1.0 if quick else 6.0),
+        "mcap_raw_images": bench_mcap_raw_images(tmp, 0.4 if quick else 6.0),
         "memory": bench_memory(tmp, [2.0, 4.0] if quick else [60.0, 480.0]),
         "memory_raw": bench_memory_raw(tmp, 40e6 if quick else 2e9, [(480, 640), (720, 1280)]),
     }
@@ -548,7 +557,8 @@ def markdown(res: dict) -> str:
         f"Machine: {res['machine']['cpus']} CPUs, load average {res['machine']['load_avg_1min']:.1f} at the start, "
         f"{res['machine'].get('load_avg_1min_end', float('nan')):.1f} at the end",
         "(shared machine: absolute rates vary with load; the ratios are measured back to back in one run;",
-        f"floor and ingest each best of {res.get('repeats', 1)}, wall and CPU separately).",
+        f"floor and ingest each best of {res.get('repeats', 1)}, wall and CPU separately; CPU ratios also as the",
+        "ratio of the medians).",
         "",
         "| measure | raw `iter_messages` floor | vifuse | ratio | target |",
         "|---|---|---|---|---|",
@@ -571,16 +581,18 @@ def markdown(res: dict) -> str:
         f"| EuRoC CSV IMU rows per CPU-second, parse | | {c['parse_rows_per_cpu_s']:,.0f} | | >= 1,000,000 |",
         f"| EuRoC CSV IMU rows/s, whole ingest | | {c['ingest_rows_per_s']:,.0f} | | |",
         f"| MCAP IMU, CPU seconds (all threads) | {i['raw_cpu_s']:.2f} | {i['ingest_cpu_s']:.2f} | "
-        f"{i['ingest_over_raw_cpu']:.2f}x | >= 0.7x |",
+        f"{i['ingest_over_raw_cpu']:.2f}x (median {i['ingest_over_raw_cpu_median']:.2f}x) | >= 0.7x |",
         f"| MCAP IMU + JPEG, CPU seconds (all threads) | {g['raw_all_cpu_s']:.2f} | "
         f"{g['ingest_cpu_s']:.2f} | "
-        f"{g['ingest_over_raw_all_topics_cpu']:.2f}x | >= 0.7x |",
+        f"{g['ingest_over_raw_all_topics_cpu']:.2f}x (median {g['ingest_over_raw_all_topics_cpu_median']:.2f}x) | "
+        ">= 0.7x |",
         f"| of which: sha256 of the input alone (hashlib, CPU s) | | {g.get('sha256_of_file_cpu_s', float('nan')):.2f} | | |",
         f"| MCAP all msgs/s, IMU + raw rgb8 640x480 frames ({r['all_messages']} msgs, {r['file_mb']:.0f} MB) | "
         f"{r['raw_iter_all_messages_per_s']:,.0f} | {r['ingest_all_messages_per_s']:,.0f} | "
         f"{r['ingest_over_raw_all_topics']:.2f}x | >= 0.7x |",
         f"| MCAP IMU + raw rgb8, CPU seconds (all threads) | {r['raw_all_cpu_s']:.2f} | {r['ingest_cpu_s']:.2f} | "
-        f"{r['ingest_over_raw_all_topics_cpu']:.2f}x | >= 0.7x |",
+        f"{r['ingest_over_raw_all_topics_cpu']:.2f}x (median {r['ingest_over_raw_all_topics_cpu_median']:.2f}x) | "
+        ">= 0.7x |",
         f"| of which: sha256 of the input alone (hashlib, CPU s) | | {r['sha256_of_file_cpu_s']:.2f} | | |",
         "",
         "Peak RSS of a fresh `ingest` process (IMU 200 Hz + 30 Hz JPEG, two agents):",
