@@ -354,6 +354,11 @@ def test_rosbag2_split_folder(tmp_path):
     write_yaml(bag / "metadata.yaml", {"rosbag2_bagfile_information": {"storage_identifier": "sqlite3"}})
     r = run_cli("ingest", rig, "--out", tmp_path / "out3")
     assert_user_error(r, 3, "metadata.yaml", "rosbag2 storage 'sqlite3' is not supported")
+    write_yaml(bag / "metadata.yaml", {"rosbag2_bagfile_information": {
+        "storage_identifier": "mcap", "compression_format": "zstd", "compression_mode": "FILE",
+        "relative_file_paths": ["flight_0.mcap.zstd"]}})
+    r = run_cli("ingest", rig, "--out", tmp_path / "out3")
+    assert_user_error(r, 3, "file-compressed rosbag2 (zstd, compression_mode FILE) is not supported")
 
 
 # ------------------------------------------------------------------------------ other mocap types
