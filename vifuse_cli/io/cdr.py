@@ -37,6 +37,42 @@ class CdrDecodeError(ValueError):
     """A payload that is not a valid CDR message of the expected type."""
 
 
+class UnsupportedEncapsulationError(ValueError):
+    """A payload in a CDR representation vifuse does not read (XCDR2, parameter lists): a recording-level
+    error, not one bad message."""
+
+
+# the encapsulation identifier (first two bytes, big endian) of the representations DDS may use
+_ENCAPSULATIONS = {
+    0x0000: "CDR_BE",
+    0x0001: "CDR_LE",
+    0x0002: "PL_CDR_BE",
+    0x0003: "PL_CDR_LE",
+    0x0006: "CDR2_BE (XCDR2)",
+    0x0007: "CDR2_LE (XCDR2)",
+    0x0008: "PL_CDR2_BE (XCDR2)",
+    0x0009: "PL_CDR2_LE (XCDR2)",
+    0x000A: "D_CDR2_BE (XCDR2)",
+    0x000B: "D_CDR2_LE (XCDR2)",
+}
+
+
+def check_encapsulation(payload: bytes | memoryview) -> None:
+    """Accept classic CDR (XCDR1) in either byte order; name any other known representation.
+
+    Unknown first bytes are left to the decoder (a corrupt message, counted as undecodable).
+    """
+    if len(payload) < 4:
+        return
+    kind = (payload[0] << 8) | payload[1]
+    if kind in (0x0000, 0x0001) or kind not in _ENCAPSULATIONS:
+        return
+    raise UnsupportedEncapsulationError(
+        f"CDR encapsulation 0x{kind:04x} ({_ENCAPSULATIONS[kind]}) is not supported; vifuse reads ROS 2 "
+        "classic CDR (XCDR1), little endian (0x0001) or big endian (0x0000)"
+    )
+
+
 def _align(pos: int, n: int) -> int:
     """Align absolute buffer position ``pos`` to ``n`` relative to the CDR origin (offset 4)."""
     rel = pos - 4
@@ -74,6 +110,9 @@ class ImuColumns:
     t_ns: np.ndarray
     gyro: np.ndarray  # (N, 3)
     accel: np.ndarray  # (N, 3)
+    # REP 145: covariance[0] = -1 means "no estimate"; for the gyro or accelerometer the sample is unusable
+    # (orientation_covariance[0] = -1, no orientation, is the usual case and is fine: vifuse ignores it)
+    unavailable: np.ndarray | None = None  # (N,) bool: angular_velocity or linear_acceleration covariance[0] == -1
 
 
 @dataclass
@@ -81,7 +120,9 @@ class PoseColumns:
     t_ns: np.ndarray
     position: np.ndarray  # (N, 3)
     quat_xyzw: np.ndarray  # (N, 4)
-    child_frame_id: list[str] | None = None  # TransformStamped only
+    child_frame_id: list[str] | None = None  # TransformStamped, TFMessage, Odometry
+    frame_id: list[str] | None = None  # parent frame (header.frame_id): TFMessage only
+    msg_index: np.ndarray | None = None  # TFMessage: the message (payload index) each row came from
 
 
 @dataclass
@@ -114,17 +155,18 @@ def _imu_dtype(length: int) -> np.dtype:
     p = length - _IMU_TAIL
     return np.dtype(
         {
-            "names": ["enc", "sec", "nanosec", "flen", "gyro", "accel"],
-            "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 3)],
-            "offsets": [0, 4, 8, 12, p + 32 + 72, p + 32 + 72 + 24 + 72],
+            "names": ["enc", "sec", "nanosec", "flen", "gyro", "gcov0", "accel", "acov0"],
+            "formats": ["<u2", "<i4", "<u4", "<u4", ("<f8", 3), ("<f8", 1), ("<f8", 3), ("<f8", 1)],
+            "offsets": [0, 4, 8, 12, p + 104, p + 128, p + 200, p + 224],
             "itemsize": length,
         }
     )
 
 
 @functools.lru_cache(maxsize=64)
-def _pose_dtype(length: int) -> np.dtype:
-    p = length - _POSE_TAIL
+def _pose_dtype(length: int, after_pose: int = 0) -> np.dtype:
+    """Header, then (at ``length - after_pose - 56``) position and orientation float64s."""
+    p = length - _POSE_TAIL - after_pose
     return np.dtype(
         {
             "names": ["enc", "sec", "nanosec", "flen", "position", "quat"],
@@ -195,8 +237,8 @@ def fast_imu(payloads: Sequence[bytes]) -> ImuColumns | None:
     got = _batch_fixed(payloads, _imu_dtype, _IMU_TAIL)
     if got is None:
         return None
-    t, (gyro, accel) = _gather(got, n, ("gyro", 3), ("accel", 3))
-    return ImuColumns(t, gyro, accel)
+    t, (gyro, accel, gcov0, acov0) = _gather(got, n, ("gyro", 3), ("accel", 3), ("gcov0", 1), ("acov0", 1))
+    return ImuColumns(t, gyro, accel, (gcov0[:, 0] == -1.0) | (acov0[:, 0] == -1.0))
 
 
 def fast_pose_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
@@ -209,6 +251,89 @@ def fast_pose_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
         return None
     t, (pos, quat) = _gather(got, n, ("position", 3), ("quat", 4))
     return PoseColumns(t, pos, quat)
+
+
+_POSE_COV = 288  # float64[36] covariance after the pose of a PoseWithCovariance
+_ODOM_AFTER_POSE = 288 + 48 + 288  # pose covariance, twist, twist covariance
+
+
+def fast_pose_with_covariance_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
+    """Vectorized ``geometry_msgs/msg/PoseWithCovarianceStamped``; None when the generic decoder must be used."""
+    n = len(payloads)
+    if n == 0:
+        return PoseColumns(np.empty(0, np.int64), np.empty((0, 3)), np.empty((0, 4)))
+    got = _batch_fixed(payloads, functools.partial(_pose_dtype, after_pose=_POSE_COV), _POSE_TAIL + _POSE_COV)
+    if got is None:
+        return None
+    t, (pos, quat) = _gather(got, n, ("position", 3), ("quat", 4))
+    return PoseColumns(t, pos, quat)
+
+
+def fast_odometry(payloads: Sequence[bytes]) -> PoseColumns | None:
+    """``nav_msgs/msg/Odometry`` pose (per message: the child_frame_id string sets the offsets)."""
+    n = len(payloads)
+    t = np.empty(n, np.int64)
+    pos = np.empty((n, 3))
+    quat = np.empty((n, 4))
+    children: list[str] = []
+    try:
+        for i, b in enumerate(payloads):
+            if bytes(b[:2]) != _LE:
+                return None
+            sec, nsec = _STAMP.unpack_from(b, 4)
+            child, end = _string(b, _header_end(b))
+            p = _align(end, 8)
+            if p + _POSE_TAIL + _ODOM_AFTER_POSE != len(b):
+                return None
+            v = _F64x7.unpack_from(b, p)
+            t[i] = _stamp_ns(sec, nsec)
+            pos[i] = v[:3]
+            quat[i] = v[3:]
+            children.append(child)
+    except (struct.error, CdrDecodeError):
+        return None
+    return PoseColumns(t, pos, quat, children)
+
+
+def fast_tf_message(payloads: Sequence[bytes]) -> PoseColumns | None:
+    """``tf2_msgs/msg/TFMessage``: one row per transform, with its message index, parent and child frames."""
+    t, pos, quat, children, parents, index = [], [], [], [], [], []
+    try:
+        for i, b in enumerate(payloads):
+            if bytes(b[:2]) != _LE:
+                return None
+            (count,) = _U32.unpack_from(b, 4)
+            if count > (len(b) - 8) // 72:  # each transform is at least 72 bytes: a corrupt count
+                return None
+            pos_ = 8
+            for _ in range(count):
+                pos_ = _align(pos_, 4)
+                sec, nsec = _STAMP.unpack_from(b, pos_)
+                parent, end = _string(b, pos_ + 8)
+                child, end = _string(b, end)
+                p = _align(end, 8)
+                if p + _POSE_TAIL > len(b):
+                    return None
+                v = _F64x7.unpack_from(b, p)
+                t.append(_stamp_ns(sec, nsec))
+                pos.append(v[:3])
+                quat.append(v[3:])
+                parents.append(parent)
+                children.append(child)
+                index.append(i)
+                pos_ = p + _POSE_TAIL
+            if pos_ != len(b):
+                return None
+    except (struct.error, CdrDecodeError):
+        return None
+    return PoseColumns(
+        np.asarray(t, np.int64),
+        np.asarray(pos, np.float64).reshape(-1, 3),
+        np.asarray(quat, np.float64).reshape(-1, 4),
+        children,
+        parents,
+        np.asarray(index, np.int64),
+    )
 
 
 def fast_transform_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
@@ -299,6 +424,71 @@ def fast_compressed_image_batch(
     return CompressedImageSpans(np.asarray(t_ns, np.int64), np.asarray(d0, np.int64), np.asarray(d1, np.int64))
 
 
+@dataclass
+class ImageSpans:
+    """Bulk ``sensor_msgs/msg/Image`` decoding result: the fields and where each image's pixels are."""
+
+    t_ns: np.ndarray  # int64 header.stamp
+    height: np.ndarray  # int64
+    width: np.ndarray
+    encoding: list[str]
+    is_bigendian: np.ndarray
+    step: np.ndarray
+    data_start: np.ndarray  # int64 offsets into the chunk buffer
+    data_end: np.ndarray
+
+
+def fast_image_batch(buffer: bytes, starts: np.ndarray, ends: np.ndarray) -> ImageSpans | None:
+    """:func:`fast_image` for every payload ``buffer[starts[i]:ends[i]]`` without copying the pixels.
+
+    Same checks as the per-message decoder; None when any payload is not plain CDR_LE or is malformed
+    (then decode per message, which falls back to the generic decoder).
+    """
+    unpack_u32, unpack_stamp, unpack_2u32 = _U32.unpack_from, _STAMP.unpack_from, struct.Struct("<II").unpack_from
+    t_ns, hs, ws, encs, bigs, steps, d0, d1 = [], [], [], [], [], [], [], []
+    enc_cache: dict[bytes, str] = {}
+    try:
+        for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
+            if buffer[s : s + 2] != _LE:
+                return None
+            sec, nsec = unpack_stamp(buffer, s + 4)
+            (flen,) = unpack_u32(buffer, s + 12)
+            end = 16 + flen  # payload-relative from here on
+            if flen == 0 or s + end > e:
+                return None
+            pos = 4 + ((end - 1) // 4) * 4  # _align(end, 4)
+            height, width = unpack_2u32(buffer, s + pos)
+            (n,) = unpack_u32(buffer, s + pos + 8)
+            end = pos + 12 + n
+            if n == 0 or s + end + 1 > e:  # the encoding string and is_bigendian
+                return None
+            raw_enc = bytes(buffer[s + pos + 12 : s + end - 1])
+            enc = enc_cache.get(raw_enc)
+            if enc is None:
+                enc = enc_cache[raw_enc] = raw_enc.decode("utf-8", errors="replace")
+            is_big = buffer[s + end]
+            pos = 4 + ((end + 1 - 1) // 4) * 4  # _align(end + 1, 4)
+            step, n = unpack_2u32(buffer, s + pos)
+            start = s + pos + 8
+            if start + n > e:
+                return None
+            t_ns.append(sec * 1_000_000_000 + nsec)
+            hs.append(height)
+            ws.append(width)
+            encs.append(enc)
+            bigs.append(is_big)
+            steps.append(step)
+            d0.append(start)
+            d1.append(start + n)
+    except struct.error:
+        return None
+
+    def i64(v: list[int]) -> np.ndarray:
+        return np.asarray(v, np.int64)
+
+    return ImageSpans(i64(t_ns), i64(hs), i64(ws), encs, i64(bigs), i64(steps), i64(d0), i64(d1))
+
+
 def fast_image(b: bytes) -> FrameRecord | None:
     if bytes(b[:2]) != _LE:
         return None
@@ -354,6 +544,7 @@ class GenericDecoder:
         self._decode = types[schema_name]
 
     def __call__(self, payload: bytes | memoryview) -> Any:
+        check_encapsulation(payload)
         try:
             return self._decode(bytes(payload))
         except Exception as exc:  # the generic decoder raises assorted errors on bad bytes
@@ -362,13 +553,15 @@ class GenericDecoder:
     def imu(self, payloads: Sequence[bytes]) -> ImuColumns:
         n = len(payloads)
         t, g, a = np.empty(n, np.int64), np.empty((n, 3)), np.empty((n, 3))
+        unavailable = np.zeros(n, bool)
         for i, b in enumerate(payloads):
             m = self(b)
             t[i] = _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec)
             w, f = m.angular_velocity, m.linear_acceleration
             g[i] = (w.x, w.y, w.z)
             a[i] = (f.x, f.y, f.z)
-        return ImuColumns(t, g, a)
+            unavailable[i] = m.angular_velocity_covariance[0] == -1.0 or m.linear_acceleration_covariance[0] == -1.0
+        return ImuColumns(t, g, a, unavailable)
 
     def pose_stamped(self, payloads: Sequence[bytes]) -> PoseColumns:
         n = len(payloads)
@@ -393,6 +586,42 @@ class GenericDecoder:
             q[i] = (qq.x, qq.y, qq.z, qq.w)
             children.append(m.child_frame_id)
         return PoseColumns(t, p, q, children)
+
+    def pose_with_covariance_stamped(self, payloads: Sequence[bytes]) -> PoseColumns:
+        n = len(payloads)
+        t, p, q = np.empty(n, np.int64), np.empty((n, 3)), np.empty((n, 4))
+        for i, b in enumerate(payloads):
+            m = self(b)
+            t[i] = _stamp_ns(m.header.stamp.sec, m.header.stamp.nanosec)
+            pp, qq = m.pose.pose.position, m.pose.pose.orientation
+            p[i] = (pp.x, pp.y, pp.z)
+            q[i] = (qq.x, qq.y, qq.z, qq.w)
+        return PoseColumns(t, p, q)
+
+    def odometry(self, payloads: Sequence[bytes]) -> PoseColumns:
+        out = self.pose_with_covariance_stamped(payloads)
+        out.child_frame_id = [self(b).child_frame_id for b in payloads]
+        return out
+
+    def tf_message(self, payloads: Sequence[bytes]) -> PoseColumns:
+        t, p, q, children, parents, index = [], [], [], [], [], []
+        for i, b in enumerate(payloads):
+            for tr in self(b).transforms:
+                t.append(_stamp_ns(tr.header.stamp.sec, tr.header.stamp.nanosec))
+                pp, qq = tr.transform.translation, tr.transform.rotation
+                p.append((pp.x, pp.y, pp.z))
+                q.append((qq.x, qq.y, qq.z, qq.w))
+                parents.append(tr.header.frame_id)
+                children.append(tr.child_frame_id)
+                index.append(i)
+        return PoseColumns(
+            np.asarray(t, np.int64),
+            np.asarray(p, np.float64).reshape(-1, 3),
+            np.asarray(q, np.float64).reshape(-1, 4),
+            children,
+            parents,
+            np.asarray(index, np.int64),
+        )
 
     def compressed_image(self, b: bytes) -> FrameRecord:
         m = self(b)
@@ -427,7 +656,13 @@ class GenericDecoder:
 SUPPORTED_TYPES = {
     "imu": (ros2_msgs.IMU,),
     "camera": (ros2_msgs.COMPRESSED_IMAGE, ros2_msgs.IMAGE),
-    "mocap": (ros2_msgs.POSE_STAMPED, ros2_msgs.TRANSFORM_STAMPED),
+    "mocap": (
+        ros2_msgs.POSE_STAMPED,
+        ros2_msgs.TRANSFORM_STAMPED,
+        ros2_msgs.TF_MESSAGE,
+        ros2_msgs.ODOMETRY,
+        ros2_msgs.POSE_WITH_COVARIANCE_STAMPED,
+    ),
     "camera_info": (ros2_msgs.CAMERA_INFO,),
 }
 
@@ -467,16 +702,18 @@ class MessageDecoder:
         return out
 
     def pose(self, payloads: Sequence[bytes]) -> PoseColumns:
-        if self.type == ros2_msgs.POSE_STAMPED:
-            out = fast_pose_stamped(payloads) if self.use_fast else None
-            if out is None:
-                self.fallbacks += len(payloads)
-                out = self.generic.pose_stamped(payloads)
-            return out
-        out = fast_transform_stamped(payloads) if self.use_fast else None
+        """Poses of any mocap type (``SUPPORTED_TYPES["mocap"]``)."""
+        fast, generic = {
+            ros2_msgs.POSE_STAMPED: (fast_pose_stamped, "pose_stamped"),
+            ros2_msgs.TRANSFORM_STAMPED: (fast_transform_stamped, "transform_stamped"),
+            ros2_msgs.TF_MESSAGE: (fast_tf_message, "tf_message"),
+            ros2_msgs.ODOMETRY: (fast_odometry, "odometry"),
+            ros2_msgs.POSE_WITH_COVARIANCE_STAMPED: (fast_pose_with_covariance_stamped, "pose_with_covariance_stamped"),
+        }[self.type]
+        out = fast(payloads) if self.use_fast else None
         if out is None:
             self.fallbacks += len(payloads)
-            out = self.generic.transform_stamped(payloads)
+            out = getattr(self.generic, generic)(payloads)
         return out
 
     def frame(self, payload: bytes) -> FrameRecord:

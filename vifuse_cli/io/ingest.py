@@ -52,12 +52,22 @@ from vifuse_cli.io.cdr import (
     SUPPORTED_TYPES,
     CameraInfoRecord,
     CdrDecodeError,
+    ImuColumns,
     MessageDecoder,
+    UnsupportedEncapsulationError,
+    fast_compressed_image,
     fast_compressed_image_batch,
+    fast_image_batch,
     normalize_type_name,
 )
-from vifuse_cli.io.images import JpegSizeCache, check_compressed, check_compressed_batch, check_raw
-from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile
+from vifuse_cli.io.images import (
+    RAW_CHANNELS,
+    JpegSizeCache,
+    check_compressed,
+    check_compressed_batch,
+    check_raw,
+)
+from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile, describe_topics, mcap_files
 from vifuse_cli.io.rig import (
     AgentConfig,
     CameraConfig,
@@ -74,10 +84,16 @@ logger = logging.getLogger("vifuse")
 
 SCRATCH_ROWS = 65536  # IMU/mocap rows buffered per agent before a scratch write
 FRAME_GROUP = 128  # frames per row group (scratch and output): streaming readers load one at a time
+FRAME_GROUP_BYTES = 16 << 20  # ... or fewer: a row group is closed once its image bytes reach this
+FRAME_WRITES_IN_FLIGHT = 2  # row groups queued for the writer thread, over all camera streams
+REORDER_FRAMES = 256  # reorder buffer: at most this many frames per camera stream
+REORDER_BYTES = 64 << 20  # ... and at most this many image bytes over all camera streams together
 KEEP_CHUNK_FRACTION = 4  # frames reference their chunk buffer when their bytes are >= 1/4 of it, else copied
 CAMERA = "cam0"
 SUPPORTED_SCHEMA_ENCODING = "ros2msg"
 SUPPORTED_MESSAGE_ENCODING = "cdr"
+
+SHAREABLE_MOCAP_TYPES = (ros2_msgs.TRANSFORM_STAMPED, ros2_msgs.TF_MESSAGE)  # rows go by child_frame_id
 
 _IMU_COLS = ["t_ns", "gx", "gy", "gz", "ax", "ay", "az", "log_t_ns"]
 _MOCAP_COLS = ["t_ns", "px", "py", "pz", "qx", "qy", "qz", "qw", "log_t_ns"]
@@ -226,6 +242,8 @@ def binary_column(refs: Sequence[tuple[Any, int, int]], type_: pa.DataType = pa.
     one Arrow array over that buffer; every other reference becomes a one-value array over its own
     buffer. All arrays share one offsets buffer (each starts at its own position in it), so a row group
     of frames scattered over many chunk buffers costs one small numpy array, not a copy of the images.
+    ``pa.binary()`` (32-bit offsets) is built the same way when every offset fits, which is always the
+    case for chunk buffers and single images: a cast from ``large_binary`` would copy every image.
     """
     bounds: list[int] = []  # value boundaries of every run, run after run
     runs: list[list[Any]] = []  # [buffer, first index in bounds, number of values]
@@ -238,16 +256,18 @@ def binary_column(refs: Sequence[tuple[Any, int, int]], type_: pa.DataType = pa.
             bounds.append(off)
         last_buf, last_end = buf, off + n
         bounds.append(last_end)
-    offsets = pa.py_buffer(np.asarray(bounds, np.int64))
+    small = type_ == pa.binary() and (not bounds or max(bounds) < 2**31)
+    built = pa.binary() if small else pa.large_binary()
+    offsets = pa.py_buffer(np.asarray(bounds, np.int32 if small else np.int64))
     data_buffers: dict[int, pa.Buffer] = {}
     chunks = []
     for buf, first, count in runs:
         data = data_buffers.get(id(buf))
         if data is None:
             data = data_buffers[id(buf)] = pa.py_buffer(buf)
-        chunks.append(pa.Array.from_buffers(pa.large_binary(), count, [None, offsets, data], 0, first))
-    col = pa.chunked_array(chunks, type=pa.large_binary())
-    return col if type_ == pa.large_binary() else col.cast(type_)
+        chunks.append(pa.Array.from_buffers(built, count, [None, offsets, data], 0, first))
+    col = pa.chunked_array(chunks, type=built)
+    return col if built == type_ else col.cast(type_)
 
 
 def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
@@ -271,15 +291,28 @@ def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
 class FrameCollector:
     """Encoded frames per agent, written straight into ``frames.parquet/agent=<a>/part-0.parquet``.
 
-    Frames pass through a reorder buffer of ``window`` frames per agent (a heap on ``t_ns``), so stamps
-    that are locally out of order come out sorted without a second copy of the image bytes. A frame
-    older than one already written (disorder deeper than the window) goes to a scratch file, and at the
-    end that agent's output and the scratch are merged by an external sort that reads one row group
-    (``FRAME_GROUP`` frames) at a time. The ``data`` column is stored uncompressed (JPEG/PNG do not
-    compress; zstd on them only costs time); the other columns use zstd like every table.
+    Frames pass through a reorder buffer (a heap on ``t_ns`` per agent), so stamps that are locally out
+    of order come out sorted without a second copy of the image bytes. The buffer is bounded twice: at
+    most ``window`` frames per agent, and at most ``max_bytes`` image bytes over all agents together
+    (when a new frame would exceed it, the oldest frame of the agent holding the most bytes is written
+    out first): 256 small JPEGs are 15 MB, but 256 raw 640x480 rgb8 frames are 236 MB. A frame older
+    than one already written (disorder deeper than the buffer) goes to a scratch file, and at the end
+    that agent's output and the scratch are merged by an external sort that reads one row group at a
+    time. Row groups hold ``FRAME_GROUP`` frames or fewer, closed early once their image bytes reach
+    ``FRAME_GROUP_BYTES``, so a streaming reader (and the writer's queue) never holds more than a few
+    tens of MB of images whatever the frame size. The ``data`` column is stored uncompressed (JPEG/PNG
+    do not compress; zstd on them only costs time); the other columns use zstd like every table.
     """
 
-    def __init__(self, out_dir: Path, scratch: Path, acct: Accounting, window: int = 256):
+    def __init__(
+        self,
+        out_dir: Path,
+        scratch: Path,
+        acct: Accounting,
+        window: int = REORDER_FRAMES,
+        max_bytes: int = REORDER_BYTES,
+        group_bytes: int = FRAME_GROUP_BYTES,
+    ):
         from vifuse_cli.schemas import load_table_schema
 
         self.schema = load_table_schema("frames")
@@ -287,9 +320,11 @@ class FrameCollector:
         self.file_schema = arrow.remove(arrow.get_field_index("agent"))
         self.folder = out_dir / "frames.parquet"
         self.scratch = scratch / "frames"
-        self.acct, self.window = acct, window
+        self.acct, self.window, self.max_bytes, self.group_bytes = acct, window, max_bytes, group_bytes
+        self.buffered_bytes = 0  # image bytes in the reorder buffers of all streams
         self.compression = {f.name: ("none" if f.name == "data" else "zstd") for f in self.file_schema}
         self._streams: dict[str, _FrameStream] = {}
+        self.inflight: list[Any] = []  # futures of row-group writes (all streams), oldest first
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vifuse-frames")
 
     def output_writer(self, path: Path) -> pq.ParquetWriter:
@@ -315,6 +350,26 @@ class FrameCollector:
         if st is None:
             st = self._streams[agent] = _FrameStream(self, agent, self.acct.stream(stream_key))
         st.add((t_ns, log_t_ns, camera, encoding, width, height, (data, 0, len(data))))
+
+    def add_span(
+        self,
+        agent: str,
+        camera: str,
+        t_ns: int,
+        log_t_ns: int | None,
+        encoding: str,
+        width: int,
+        height: int,
+        buffer: Any,
+        start: int,
+        length: int,
+        stream_key: str,
+    ) -> None:
+        """One frame whose bytes are ``buffer[start:start + length]`` (kept as a reference, see add_many)."""
+        st = self._streams.get(agent)
+        if st is None:
+            st = self._streams[agent] = _FrameStream(self, agent, self.acct.stream(stream_key))
+        st.add((t_ns, log_t_ns, camera, encoding, width, height, (buffer, start, length)))
 
     def add_many(
         self,
@@ -355,11 +410,10 @@ class FrameCollector:
 
     def close(self) -> None:
         """Wait for queued writes and close every file (also on errors, so the temp folder can go)."""
-        for st in self._streams.values():
-            for f in st.inflight:
-                with contextlib.suppress(Exception):
-                    f.result()
-            st.inflight = []
+        for f in self.inflight:
+            with contextlib.suppress(Exception):
+                f.result()
+        self.inflight = []
         self.pool.shutdown(wait=True)
         for st in self._streams.values():
             for w in (st.writer, st.late):
@@ -372,14 +426,16 @@ class _FrameStream:
     def __init__(self, owner: FrameCollector, agent: str, stats: StreamStats):
         self.owner, self.agent, self.stats = owner, agent, stats
         self.heap: list[tuple[int, int, tuple]] = []
+        self.heap_bytes = 0  # image bytes in the heap (counted in owner.buffered_bytes too)
         self.seq = 0
         self.max_in = None
         self.last_out: int | None = None
         self.pending: list[tuple] = []
+        self.pending_bytes = 0
         self.writer: pq.ParquetWriter | None = None
-        self.inflight: list[Any] = []  # futures of row-group writes
         self.late: pq.ParquetWriter | None = None
         self.late_rows: list[tuple] = []
+        self.late_bytes = 0
         self.rows = 0
         self.t_min: int | None = None
         folder = owner.folder / f"agent={agent}"
@@ -396,13 +452,30 @@ class _FrameStream:
                 self.stats.left_out["duplicate_timestamp"] += 1
             else:  # deeper disorder than the window: merged at the end
                 self.late_rows.append(row)
-                if len(self.late_rows) >= FRAME_GROUP:
+                self.late_bytes += row[6][2]
+                if len(self.late_rows) >= FRAME_GROUP or self.late_bytes >= self.owner.group_bytes:
                     self._write_late()
             return
         heapq.heappush(self.heap, (t, self.seq, row))
         self.seq += 1
-        if len(self.heap) > self.owner.window:
-            self._emit(heapq.heappop(self.heap)[2])
+        n = row[6][2]
+        self.heap_bytes += n
+        owner = self.owner
+        owner.buffered_bytes += n
+        if len(self.heap) > owner.window:
+            self.pop()
+        while owner.buffered_bytes > owner.max_bytes:
+            fullest = max(owner._streams.values(), key=lambda s: s.heap_bytes)
+            if not fullest.heap:
+                break
+            fullest.pop()
+
+    def pop(self) -> None:
+        """Write out the oldest frame of the reorder buffer."""
+        row = heapq.heappop(self.heap)[2]
+        self.heap_bytes -= row[6][2]
+        self.owner.buffered_bytes -= row[6][2]
+        self._emit(row)
 
     def _emit(self, row: tuple) -> None:
         if self.last_out is not None and row[0] == self.last_out:
@@ -412,7 +485,8 @@ class _FrameStream:
         if self.t_min is None:
             self.t_min = row[0]
         self.pending.append(row)
-        if len(self.pending) >= FRAME_GROUP:
+        self.pending_bytes += row[6][2]
+        if len(self.pending) >= FRAME_GROUP or self.pending_bytes >= self.owner.group_bytes:
             self._write_pending()
 
     def _table(self, rows: list[tuple]) -> pa.Table:
@@ -433,12 +507,14 @@ class _FrameStream:
             self.writer = self.owner.output_writer(self.path)
         table = self._table(self.pending)
         # pyarrow writes without the GIL: a writer thread overlaps the image bytes' I/O with reading;
-        # at most two row groups in flight, in order (one worker)
-        while len(self.inflight) >= 2:
-            self.inflight.pop(0).result()
-        self.inflight.append(self.owner.pool.submit(self.writer.write_table, table, row_group_size=FRAME_GROUP))
+        # at most FRAME_WRITES_IN_FLIGHT row groups queued over all streams, in order (one worker)
+        inflight = self.owner.inflight
+        while len(inflight) >= FRAME_WRITES_IN_FLIGHT:
+            inflight.pop(0).result()
+        inflight.append(self.owner.pool.submit(self.writer.write_table, table, row_group_size=FRAME_GROUP))
         self.rows += len(self.pending)
         self.pending = []
+        self.pending_bytes = 0
 
     def _write_late(self) -> None:
         if not self.late_rows:
@@ -453,14 +529,15 @@ class _FrameStream:
             )
         self.late.write_table(self._table(self.late_rows), row_group_size=FRAME_GROUP)
         self.late_rows = []
+        self.late_bytes = 0
 
     def finish(self) -> int:
         while self.heap:
-            self._emit(heapq.heappop(self.heap)[2])
+            self.pop()
         self._write_pending()
-        for f in self.inflight:
-            f.result()
-        self.inflight = []
+        inflight = self.owner.inflight
+        while inflight:  # FIFO: this stream's row groups are written once every earlier one is
+            inflight.pop(0).result()
         if self.writer is not None:
             self.writer.close()
         self._write_late()
@@ -485,15 +562,20 @@ class _FrameStream:
         if dup:
             self.stats.left_out["duplicate_timestamp"] += dup
         starts, groups = [0], []
+        row_bytes = 1.0  # largest mean bytes per frame of any row group: sizes the output row groups
         for fi, f in enumerate(files):
             for g in range(f.num_row_groups):
                 groups.append((fi, g))
-                starts.append(starts[-1] + f.metadata.row_group(g).num_rows)
+                md = f.metadata.row_group(g)
+                starts.append(starts[-1] + md.num_rows)
+                if md.num_rows:
+                    row_bytes = max(row_bytes, md.total_byte_size / md.num_rows)
         starts_arr = np.asarray(starts)
+        per_group = int(max(1, min(FRAME_GROUP, self.owner.group_bytes // row_bytes)))
         writer = self.owner.output_writer(self.path)
         cache: dict[int, pa.Table] = {}
-        for s in range(0, len(order), FRAME_GROUP):
-            idx = order[s : s + FRAME_GROUP]
+        for s in range(0, len(order), per_group):
+            idx = order[s : s + per_group]
             need = np.unique(np.searchsorted(starts_arr, idx, side="right") - 1)
             for g in [g for g in cache if g not in need]:
                 del cache[g]
@@ -542,6 +624,8 @@ class Ingest:
         self.camera_info_msgs: dict[str, CameraInfoRecord] = {}
         self.mcap_reports: list[dict[str, Any]] = []
         self.jpeg_caches: dict[str, JpegSizeCache] = {}
+        self.child_frames: dict[str, dict[str, str]] = {}  # by-child mocap topic -> child frame -> its parent
+        self.bad_images: dict[str, tuple[str, str]] = {}  # agent -> (format field, why) of its first bad frame
 
     # ---------------------------------------------------------------- inputs
 
@@ -617,8 +701,8 @@ class Ingest:
             if len(rs) > 1 and rs[0].kind != "mocap":
                 raise RigError(
                     f"{self.rig.path}: topic {topic} is named by several agents "
-                    f"({', '.join(r.agent for r in rs)}); only a TransformStamped mocap topic can be "
-                    "shared (told apart by child_frame_id)"
+                    f"({', '.join(r.agent for r in rs)}); only a TransformStamped or TFMessage mocap topic "
+                    "can be shared (told apart by child_frame_id)"
                 )
         return roles
 
@@ -636,17 +720,36 @@ class Ingest:
             raise RecordingError(
                 f"{path}: topic {ch.topic} ({r.key}) has type {ch.schema_name}; expected {' or '.join(SUPPORTED_TYPES[r.kind])}"
             )
-        if len(roles) > 1 and ty != ros2_msgs.TRANSFORM_STAMPED:
+        if len(roles) > 1 and ty not in SHAREABLE_MOCAP_TYPES:
             raise RigError(
                 f"{self.rig.path}: topic {ch.topic} ({ty}) is named by several agents "
-                f"({', '.join(x.agent for x in roles)}); only a TransformStamped topic can be shared"
+                f"({', '.join(x.agent for x in roles)}); only a TransformStamped or TFMessage topic can be "
+                "shared (told apart by child_frame_id)"
             )
 
-    def missing_topic_error(self, path: Path, mf: McapFile, topic: str, role: Role) -> MissingStreamError:
-        return MissingStreamError(f"{path}: topic {topic} ({role.key}) is not in the file; it has {mf.describe_topics()}")
+    def missing_topic_error(
+        self, path: Path, topics: dict[str, ChannelInfo], topic: str, role: Role
+    ) -> MissingStreamError:
+        what = "the file" if path.is_file() else "the recording's files"
+        return MissingStreamError(f"{path}: topic {topic} ({role.key}) is not in {what}; it has {describe_topics(topics)}")
 
-    def read_mcap(self, path: Path, agents: list[AgentConfig]) -> None:
-        roles = self.mcap_roles(path, agents)
+    def read_mcap(self, source: Path, agents: list[AgentConfig]) -> None:
+        """An MCAP file, or a rosbag2 folder of split MCAP files (read in order, as one recording)."""
+        roles = self.mcap_roles(source, agents)
+        files = mcap_files(source)
+        topics: dict[str, ChannelInfo] = {}
+        for path in files:
+            topics.update(self.read_mcap_file(path, agents, roles, early_topic_check=len(files) == 1))
+        for topic, rs in roles.items():
+            if topic not in topics and rs[0].kind != "camera_info":
+                raise self.missing_topic_error(source, topics, topic, rs[0])
+        self.check_cameras_usable(source, roles)
+        self.check_child_frames_found(source, roles, {t: normalize_type_name(c.schema_name) for t, c in topics.items()})
+
+    def read_mcap_file(
+        self, path: Path, agents: list[AgentConfig], roles: dict[str, list[Role]], early_topic_check: bool
+    ) -> dict[str, ChannelInfo]:
+        """One MCAP file of an agent group's source; returns the topics it has."""
         mf = McapFile(path, on_corrupt=self.on_corrupt)
         # camera_info auto-discovery when a camera has no camchain and no explicit topic
         summary = mf.summary_topics()
@@ -664,7 +767,9 @@ class Ingest:
         if summary is not None:
             for topic, rs in roles.items():
                 if topic not in summary:
-                    raise self.missing_topic_error(path, mf, topic, rs[0])
+                    if early_topic_check:
+                        raise self.missing_topic_error(path, summary, topic, rs[0])
+                    continue
                 self.check_channel(path, summary[topic], rs, set())
         hasher = hashlib.sha256()  # fed by the scan itself: one read of the file
         decoders: dict[int, MessageDecoder] = {}
@@ -678,10 +783,10 @@ class Ingest:
             dec = decoders.get(ch.id)
             if dec is None:
                 dec = decoders[ch.id] = MessageDecoder(ch.schema_name, ch.schema_text)
-            self.dispatch(path, batch, dec, rs)
-        for topic, rs in roles.items():
-            if topic not in mf.report.topics and rs[0].kind != "camera_info":
-                raise self.missing_topic_error(path, mf, topic, rs[0])
+            try:
+                self.dispatch(path, batch, dec, rs)
+            except UnsupportedEncapsulationError as exc:
+                raise RecordingError(f"{path}: topic {ch.topic} ({rs[0].key}): {exc}") from exc
         rep = mf.report
         sha_hex, size = (hasher.hexdigest(), mf.size) if mf.hash_ok else sha256_file(path)
         truncated = None
@@ -733,6 +838,7 @@ class Ingest:
             topics=topic_counts,
             fallback_decoded=int(sum(d.fallbacks for d in decoders.values())),
         )
+        return dict(rep.topics)
 
     def key_for(self, r: Role) -> str:
         return {
@@ -752,6 +858,14 @@ class Ingest:
                 st.received += len(bad)
                 st.left_out["undecodable_message"] += len(bad)
             log_t = np.delete(batch.log_t_ns, bad) if bad else batch.log_t_ns
+            if cols is not None and cols.unavailable is not None and cols.unavailable.any():
+                # REP 145 covariance[0] = -1: this IMU gives no gyro or no accelerometer values
+                n_bad = int(cols.unavailable.sum())
+                st.received += n_bad
+                st.left_out["imu_field_unavailable"] += n_bad
+                keep = ~cols.unavailable
+                cols = ImuColumns(cols.t_ns[keep], cols.gyro[keep], cols.accel[keep])
+                log_t = log_t[keep]
             if cols is not None:
                 self.imu.add(
                     r.agent,
@@ -776,10 +890,17 @@ class Ingest:
                 st.left_out["undecodable_message"] += len(bad)
             if cols is None:
                 return
-            if len(roles) == 1:
+            if cols.msg_index is not None:  # TFMessage: several transforms per message
+                log_t = log_t[cols.msg_index]
+            if not self.by_child_frame(dec.type, roles):
                 targets = [(r, np.ones(len(cols.t_ns), bool))]
             else:
                 child = np.asarray(cols.child_frame_id or [""] * len(cols.t_ns), dtype=object)
+                seen = self.child_frames.setdefault(batch.channel.topic, {})
+                parents = cols.frame_id or [""] * len(child)
+                for c, par in zip(child.tolist(), parents, strict=True):
+                    if c not in seen:
+                        seen[c] = par
                 targets, claimed = [], np.zeros(len(child), bool)
                 for rr in roles:
                     a = self.rig.agents[rr.agent]
@@ -815,6 +936,8 @@ class Ingest:
             st = self.acct.stream(self.key_for(r), src)
             if dec.type == ros2_msgs.COMPRESSED_IMAGE and self.add_compressed_batch(batch, dec, r, st):
                 return
+            if dec.type == ros2_msgs.IMAGE and self.add_raw_batch(batch, dec, r, st):
+                return
             for log_t, p in zip(batch.log_t_ns.tolist(), batch.payloads, strict=True):
                 st.received += 1
                 try:
@@ -826,17 +949,17 @@ class Ingest:
                     chk = check_compressed(fr.encoding, fr.data)
                     if isinstance(chk, str):
                         st.left_out["undecodable_image"] += 1
+                        self.note_bad_image(r, fr.encoding, chk)
                         continue
                     enc, w, h = chk
                 else:
                     why = check_raw(fr.encoding, fr.width, fr.height, fr.step, len(fr.data))
                     if why is not None:
                         st.left_out["undecodable_image"] += 1
+                        self.note_bad_image(r, fr.encoding, why)
                         continue
                     enc, w, h = fr.encoding.lower(), fr.width, fr.height
-                    if fr.step != w * _raw_channels(enc):  # keep rows tightly packed: width x channels
-                        fr.data = repack_rows(fr.data, h, fr.step, w * _raw_channels(enc))
-                        st.repaired["row_padding_removed"] += 1
+                    fr.data = raw_pixels(enc, w, h, fr.step, fr.is_bigendian, fr.data, st)
                 self.frames.add(r.agent, CAMERA, fr.t_ns, int(log_t), enc, w, h, fr.data, self.key_for(r))
         elif r.kind == "camera_info":
             st = self.acct.stream(self.key_for(r), src)
@@ -862,6 +985,90 @@ class Ingest:
                 else:
                     st.left_out["camera_info_changed"] += 1
 
+    @staticmethod
+    def by_child_frame(msg_type: str, roles: list[Role]) -> bool:
+        """Whether a mocap topic's poses go to agents by ``child_frame_id``: always for TFMessage (``/tf``
+        carries every frame of the tree), and for a TransformStamped topic named by several agents."""
+        return msg_type == ros2_msgs.TF_MESSAGE or len(roles) > 1
+
+    def check_child_frames_found(self, path: Path, roles: dict[str, list[Role]], types: dict[str, str]) -> None:
+        """Every agent reading a mocap topic by child_frame_id got poses, or an error lists the frames seen."""
+        for topic, rs in roles.items():
+            if rs[0].kind != "mocap" or not self.by_child_frame(types.get(topic, ""), rs):
+                continue
+            for r in rs:
+                st = self.acct.streams.get(self.key_for(r))
+                if st is not None and st.received > 0:
+                    continue
+                a = self.rig.agents[r.agent]
+                want = a.mocap.rigid_body if a.mocap and a.mocap.rigid_body else r.agent
+                seen = self.child_frames.get(topic, {})
+                frames = ", ".join(f"{c} (parent {p or '?'})" for c, p in sorted(seen.items())) or "none"
+                raise MissingStreamError(
+                    f"{path}: topic {topic} ({r.key}): no transform has child_frame_id {want!r} "
+                    f"(agents.{r.agent}.mocap.rigid_body, default the agent name); child frames on the topic: {frames}"
+                )
+
+    def note_bad_image(self, r: Role, fmt: str, why: str) -> None:
+        """Keep the first reason an agent's frame was undecodable (see :meth:`check_cameras_usable`)."""
+        self.bad_images.setdefault(r.agent, (fmt, why))
+
+    def check_cameras_usable(self, path: Path, roles: dict[str, list[Role]]) -> None:
+        """A camera topic none of whose frames is usable is a wrong rig or an unsupported format (depth,
+        video, an unknown raw encoding): an error naming it, not a stream of left-out frames."""
+        for topic, rs in roles.items():
+            r = rs[0]
+            if r.kind != "camera":
+                continue
+            st = self.acct.streams.get(self.key_for(r))
+            if st is None or st.received == 0 or st.left_out.get("undecodable_image", 0) < st.received:
+                continue
+            fmt, why = self.bad_images.get(r.agent, ("", "undecodable"))
+            raise RecordingError(
+                f"{path}: topic {topic} ({r.key}): none of its {st.received} frames is usable: {why} "
+                f"(format/encoding field {fmt!r}); vifuse reads JPEG or PNG CompressedImage and raw Image "
+                f"({', '.join(sorted(RAW_CHANNELS))})"
+            )
+
+    def add_raw_batch(self, batch: Batch, dec: MessageDecoder, r: Role, st: StreamStats) -> bool:
+        """Image frames of one chunk in bulk, the pixels left in the chunk buffer (referenced, not copied)
+        when their rows are tightly packed; False (nothing done) when the per-message path must decode."""
+        if batch.buffer is None or not dec.use_fast:
+            return False
+        sp = fast_image_batch(batch.buffer, batch.starts, batch.ends)
+        if sp is None:
+            return False
+        n = len(sp.t_ns)
+        st.received += n
+        buffer = batch.buffer
+        frame_bytes = int((sp.data_end - sp.data_start).sum())
+        copy_out = frame_bytes * KEEP_CHUNK_FRACTION < len(buffer)  # see add_compressed_batch
+        view = memoryview(buffer)
+        key = self.key_for(r)
+        add = self.frames.add_span
+        for i, (t, lt, h, w, enc, big, step, a, b) in enumerate(
+            zip(
+                sp.t_ns.tolist(), batch.log_t_ns.tolist(), sp.height.tolist(), sp.width.tolist(), sp.encoding,
+                sp.is_bigendian.tolist(), sp.step.tolist(), sp.data_start.tolist(), sp.data_end.tolist(),
+                strict=True,
+            )
+        ):
+            why = check_raw(enc, w, h, step, b - a)
+            if why is not None:
+                st.left_out["undecodable_image"] += 1
+                self.note_bad_image(r, enc, why)
+                continue
+            enc = sp.encoding[i].lower()
+            if step == w * _raw_channels(enc) and not (big and enc in BIG_ENDIAN_SENSITIVE):
+                if copy_out:
+                    add(r.agent, CAMERA, t, lt, enc, w, h, bytes(view[a:b]), 0, b - a, key)
+                else:
+                    add(r.agent, CAMERA, t, lt, enc, w, h, buffer, a, b - a, key)
+                continue
+            data = raw_pixels(enc, w, h, step, big, view[a:b], st)
+            add(r.agent, CAMERA, t, lt, enc, w, h, data, 0, len(data), key)
+        return True
+
     def add_compressed_batch(self, batch: Batch, dec: MessageDecoder, r: Role, st: StreamStats) -> bool:
         """CompressedImage frames of one chunk in bulk: stamps and image spans by numpy, the image bytes
         left in the chunk buffer (referenced, not copied). False (nothing done) when the batch needs the
@@ -879,6 +1086,11 @@ class Ingest:
         st.received += n
         if not valid.all():
             st.left_out["undecodable_image"] += int(n - valid.sum())
+            if r.agent not in self.bad_images:  # the reason, for the error when no frame is usable
+                i = int(np.flatnonzero(~valid)[0])
+                fr = fast_compressed_image(bytes(memoryview(batch.buffer)[batch.starts[i] : batch.ends[i]]))
+                if fr is not None:
+                    self.note_bad_image(r, fr.encoding, str(check_compressed(fr.encoding, fr.data)))
             keep = np.flatnonzero(valid)
             encodings = [encodings[i] for i in keep]
         else:
@@ -1078,7 +1290,13 @@ class Ingest:
         for name, a in self.rig.agents.items():
             st = self.acct.streams.get(f"{name}/imu")
             if st is None or st.rows == 0:
-                raise RecordingError(f"agents.{name}.imu: no IMU samples in {self._imu_source(a)}")
+                why = ""
+                if st is not None and st.left_out.get("imu_field_unavailable"):
+                    why = (
+                        f" ({st.left_out['imu_field_unavailable']} messages have angular_velocity_covariance[0] or "
+                        "linear_acceleration_covariance[0] = -1: the IMU reports no gyro or no accelerometer)"
+                    )
+                raise RecordingError(f"agents.{name}.imu: no IMU samples in {self._imu_source(a)}{why}")
         cal_dir = out / "calibration"
         cal_dir.mkdir()
         cam_rows = []
@@ -1263,14 +1481,30 @@ def with_empty_blocks(rig: Rig) -> Rig:
 
 
 def _raw_channels(enc: str) -> int:
-    from vifuse_cli.io.images import RAW_CHANNELS
-
     return RAW_CHANNELS[enc]
 
 
-def repack_rows(data: bytes, height: int, step: int, row_bytes: int) -> bytes:
+def repack_rows(data: bytes | memoryview, height: int, step: int, row_bytes: int) -> bytes:
     arr = np.frombuffer(data, np.uint8).reshape(height, step)
     return np.ascontiguousarray(arr[:, :row_bytes]).tobytes()
+
+
+BIG_ENDIAN_SENSITIVE = {"mono16", "16uc1"}  # raw encodings whose pixels are multi-byte
+
+
+def raw_pixels(
+    enc: str, width: int, height: int, step: int, is_bigendian: int, data: bytes | memoryview, st: StreamStats
+) -> bytes | memoryview:
+    """Raw pixels as the frames table stores them: rows tightly packed (width x bytes per pixel) and
+    16-bit values little endian. ``enc`` is lower case and ``data`` passed :func:`check_raw`."""
+    row_bytes = width * _raw_channels(enc)
+    if step != row_bytes:
+        data = repack_rows(data, height, step, row_bytes)
+        st.repaired["row_padding_removed"] += 1
+    if is_bigendian and enc in BIG_ENDIAN_SENSITIVE:
+        data = np.frombuffer(data, ">u2").astype("<u2").tobytes()
+        st.repaired["big_endian_pixels_swapped"] += 1
+    return data
 
 
 def decode_robust(fn: Callable[[list[bytes]], Any], payloads: list[bytes]) -> tuple[Any, list[int]]:
