@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vifuse_cli.geometry import hat, so3_exp
+from vifuse_cli.solvers.coop_common import SCALE_SNR_MIN
 from vifuse_cli.solvers.problem import SingleWindow, Solution
 from vifuse_cli.solvers.single_closed_form import (
     BIAS_PRIOR_SIGMA,
@@ -73,6 +74,33 @@ MIN_NOISE_DIFFERENCES = 20
 # never scaled down (a detector that overstates its noise gives a conservative covariance)
 SIGMA_RESCALE_MIN = 1.2
 HUBER_K = 3.0  # Huber threshold in sigmas: Gaussian inliers are untouched, mis-associated tracks are down-weighted
+# Per-track consistency (:func:`track_statistics`; mis-associated landmark tracks: another drone's tag taken for a
+# static one, an identity switch, a spurious blob). The Huber loss bounds what one such track does to the fit but
+# leaves it in the estimate and the reported features; a track is rejected when its chi-square at the window's
+# robust residual scale (max(1, fit scale): the stated sigmas, or the measured scale when it is larger) is beyond
+# what the window's model error allows, TRACK_SCALE_RATIO (= INCONSISTENT_SCALE_RATIO: the same allowance for
+# smooth model errors as the window test; clean tracks of the robustness runs and single-room windows: chi2/dof
+# <= 2.5, i.e. a ratio <= 1.6), AND improbable for Gaussian noise: chi-square tail below TRACK_FALSE_ALARM / (number
+# of tracks) (Bonferroni: one false alarm in 1000 windows; a two-image track with one redundant equation cannot
+# reach it by a moderate misfit). The worst track is split at its residual jump (an identity switch: the longer
+# segment kept when it then fits, MIN_SEGMENT_IMAGES at least) or dropped, the window solved again from the
+# linear start, until no track is rejected (``extra["rejected_tracks"]``, the bearings removed in ``outliers``,
+# the solutions table's ``n_outliers``). A track left inconsistent (the last feature) gives ``inconsistent: ...``.
+TRACK_SCALE_RATIO = INCONSISTENT_SCALE_RATIO
+TRACK_FALSE_ALARM = 1e-3
+MIN_SEGMENT_IMAGES = 4
+# Tracks of fewer images than this are not used with noisy bearings: a feature seen twice has one redundant
+# equation (4 for 3 unknowns), so the static-landmark model cannot be checked on it, and a moving object tracked
+# for two images fits a static point exactly (robustness runs: two-image tracks of the other drone's tags
+# located 300-1500 % off with ok status). Three images give three redundant equations (the paper's minimal case
+# with two features keeps its three images).
+MIN_TRACK_IMAGES = 3
+# Weak scale (Property 1 / 8 in the single-agent form): the state is reported but not ``ok`` when the covariance
+# gives a relative standard deviation of the speed or of the mean feature distance beyond 1 / SCALE_SNR_MIN,
+# the cooperative solvers' scale signal-to-noise bound (coop_common.SCALE_SNR_MIN = 3: a scale known to a third
+# of itself). A feature whose own distance is that uncertain in an otherwise ``ok`` window is not reported
+# (NaN row, ``extra["unlocated_features"]``).
+WEAK_SCALE_RELATIVE_SD = 1.0 / SCALE_SNR_MIN
 
 
 def _tangent_basis(v: Array) -> Array:
@@ -481,6 +509,87 @@ def consistency(prob: MlProblem, result: MlResult) -> dict[str, float]:
             "noise_scale": noise_scale, "scale_ratio": ratio, "n_differences": float(n_diff)}
 
 
+def whitened_residuals(prob: MlProblem, result: MlResult) -> Array:
+    """(n, 2) whitened bearing residuals at ``result`` (plain least squares: no Huber weight)."""
+    q, _ = _rays(prob, result.features_n, result.velocity_n, result.gravity_n, result.accel_bias, result.gyro_bias)
+    n = len(prob.times)
+    return _residual(replace(prob, huber=None), q, result.accel_bias)[:2 * n].reshape(n, 2)
+
+
+def track_statistics(residuals: Array, slot: NDArray[np.int64], n_tracks: int, scale: float) -> dict[str, Array]:
+    """Per track (slot ``0 .. n_tracks-1``) chi-square of its whitened 2-D bearing residuals ``residuals`` (n, 2) at
+    the residual scale ``scale``: ``n`` bearings, ``chi2`` = sum |r / scale|^2, ``dof`` = 2 n - 3 (its own
+    position fitted; at least 1), ``ratio`` = sqrt(chi2 / dof), ``log_p`` = log of the chi-square tail, and
+    ``flagged``: beyond ``TRACK_SCALE_RATIO`` and a tail below ``TRACK_FALSE_ALARM / n_tracks`` (module constants)."""
+    from scipy.stats import chi2 as chi2_dist
+
+    sq = np.einsum("ij,ij->i", residuals, residuals) / max(scale, 1e-300) ** 2
+    n = np.bincount(slot, minlength=n_tracks).astype(float)
+    chi2 = np.bincount(slot, weights=sq, minlength=n_tracks)
+    dof = np.maximum(2 * n - 3, 1.0)
+    ratio = np.sqrt(chi2 / dof)
+    log_p = chi2_dist.logsf(chi2, dof)
+    flagged = (n > 0) & (ratio > TRACK_SCALE_RATIO) & (log_p < np.log(TRACK_FALSE_ALARM / max(n_tracks, 1)))
+    return {"n": n, "chi2": chi2, "dof": dof, "ratio": ratio, "log_p": log_p, "flagged": flagged}
+
+
+def residual_jump(residuals: Array, min_segment: int = MIN_SEGMENT_IMAGES) -> int | None:
+    """Index (into the time-ordered ``residuals`` (n, 2) of one track) where the second segment starts at the most
+    likely change of the residuals' mean (least within-segment sum of squares; an identity switch moves the
+    residuals by the angle between the two landmarks), both segments at least ``min_segment`` long; None if the
+    track is too short."""
+    n = len(residuals)
+    if n < 2 * min_segment:
+        return None
+    csum = np.cumsum(residuals, axis=0)
+    csq = np.cumsum(np.einsum("ij,ij->i", residuals, residuals))
+    i = np.arange(min_segment, n - min_segment + 1)
+    left = csq[i - 1] - np.einsum("ij,ij->i", csum[i - 1], csum[i - 1]) / i
+    right_sum = csum[-1] - csum[i - 1]
+    right = (csq[-1] - csq[i - 1]) - np.einsum("ij,ij->i", right_sum, right_sum) / (n - i)
+    return int(i[np.argmin(left + right)])
+
+
+def scale_spread(velocity: Array, features: Array, covariance: Array, order: list[str],
+                 feature_ids: tuple[str, ...]) -> tuple[float, float, Array]:
+    """(sd(|V|) / |V|, sd(mean distance) / mean distance, per-feature sd(|F_k|) / |F_k|) from the state covariance
+    (first order; rows named by ``order``); NaN where undefined. Features are the located (finite) rows."""
+    cov = np.asarray(covariance, float)
+    speed = float(np.linalg.norm(velocity))
+    rel_v = float(np.sqrt(max(velocity @ cov[:3, :3] @ velocity, 0.0)) / speed ** 2) if speed > 0 else float("nan")
+    index = {name: i for i, name in enumerate(order)}
+    grad = np.zeros(len(order))
+    rel_f = np.full(len(feature_ids), np.nan)
+    dists = []
+    for k, fid in enumerate(feature_ids):
+        f = features[k]
+        i = index.get(f"{fid}.x")
+        if i is None or not np.all(np.isfinite(f)):
+            continue
+        d = float(np.linalg.norm(f))
+        if d <= 0:
+            continue
+        u = f / d
+        rel_f[k] = float(np.sqrt(max(u @ cov[i:i + 3, i:i + 3] @ u, 0.0))) / d
+        grad[i:i + 3] = u
+        dists.append(d)
+    if not dists:
+        return rel_v, float("nan"), rel_f
+    grad /= len(dists)
+    mean_d = float(np.mean(dists))
+    return rel_v, float(np.sqrt(max(grad @ cov @ grad, 0.0))) / mean_d, rel_f
+
+
+def weak_scale_status(rel_speed: float, rel_distance: float, bound: float = WEAK_SCALE_RELATIVE_SD) -> str | None:
+    """``weak_scale: sigma(|V|)/|V| = ...`` when the relative sd of the speed or of the mean feature distance is
+    beyond ``bound`` (1 / coop_common.SCALE_SNR_MIN), else None."""
+    if not (rel_speed > bound or rel_distance > bound):
+        return None
+    return (f"weak_scale: sigma(|V|)/|V| = {rel_speed:.2f}, sigma(mean distance)/mean distance = {rel_distance:.2f} "
+            f"(bound {bound:.2f} = 1/SCALE_SNR_MIN): the window determines the scale too weakly (Property 1: too "
+            "little acceleration for the distance to the features)")
+
+
 def residual_scales(residuals: Array, slot: NDArray[np.int64], times: Array,
                     n_params: int) -> tuple[float, float, int]:
     """(fit scale, noise scale, number of differences) of whitened 2-D bearing residuals ``residuals`` (n, 2), robust (medians).
@@ -514,7 +623,7 @@ def inconsistent_status(stats: dict[str, float]) -> str | None:
             "does not fit (unmodelled gyro bias, time offset, wrong calibration, mis-associated tracks?)")
 
 
-def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool | None = None,
+def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool | None = None,
               max_iterations: int = 50, bias_prior_sigma: BiasPrior = BIAS_PRIOR_SIGMA,
               huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA,
               start_bias_prior_sigma: float | None = START_BIAS_PRIOR_SIGMA) -> Solution:
@@ -638,6 +747,12 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
         status = implausible_bias_status(ba) or status
     if status == "ok":
         status = implausible_state_status(state[0:3], feats) or status
+    order = ["vx", "vy", "vz", "gx", "gy", "gz"] + (["bax", "bay", "baz"] if estimate_accel_bias else []) \
+        + (["bgx", "bgy", "bgz"] if estimate_gyro_bias else []) \
+        + [f"{window.feature_ids[k]}.{a}" for k in sys.used_features for a in "xyz"]
+    rel_v, rel_d, rel_f = scale_spread(state[0:3], feats, cov, order, window.feature_ids)
+    if status == "ok" and prob.whitened:
+        status = weak_scale_status(rel_v, rel_d) or status
     scale_note = (f"bearing sigmas x {sigma_scale:.2f} (the residual scale; noise from successive differences "
                   f"{stats['noise_scale'] * sigma_scale:.2f} x the stated sigmas: white, so the stated sigmas are "
                   "too small, not the model wrong)") if sigma_scale != 1.0 and stats is not None else ""
@@ -646,13 +761,18 @@ def ml_method(window: SingleWindow, estimate_accel_bias: bool = True, estimate_g
                    candidate_costs=[r.cost for r in results],
                    residual_rms_rad=float(np.sqrt(best.cost / (2 * n)) * np.median(1.0 / prob.inv_sigma)),
                    covariance=cov, condition_number=float(np.linalg.cond(best.hessian)))
-    order = ["vx", "vy", "vz", "gx", "gy", "gz"] + (["bax", "bay", "baz"] if estimate_accel_bias else []) \
-        + (["bgx", "bgy", "bgz"] if estimate_gyro_bias else []) \
-        + [f"{window.feature_ids[k]}.{a}" for k in sys.used_features for a in "xyz"]
+    tracks = None
+    if stats is not None:  # per-track chi-square at the window's robust residual scale (ml_method rejects)
+        scale = max(stats["fit_scale"], 1.0) if np.isfinite(stats["fit_scale"]) else 1.0
+        r2 = whitened_residuals(prob, best)
+        tracks = track_statistics(r2, prob.slot, prob.n_feat, scale)
+        tracks.update(feature=np.asarray(sys.used_features), residuals=r2 / scale, slot=prob.slot, times=prob.times,
+                      stated_factor=(scale * sigma_scale) ** 2)
     sol.extra.update(covariance_order=order, iterations=iterations, n_images=sys.n_images,
                      n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
                      exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost, consistency=stats,
-                     bearing_sigma_scale=sigma_scale,
+                     bearing_sigma_scale=sigma_scale, relative_sd_speed=rel_v, relative_sd_distance=rel_d,
+                     relative_sd_features=rel_f, _tracks=tracks,
                      note="; ".join(x for x in (lin.note, bias_note, auto_gyro, gyro_note, scale_note) if x))
     summarize(sol)
     sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
@@ -811,3 +931,151 @@ def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Ar
     m = (g_theta - g_p @ k_gain @ j_theta) @ a + g_p @ k_gain
     cross = m @ sigma_pe.T @ g_p.T
     return m @ s_e @ m.T - cross - cross.T + g_p @ sigma_p @ g_p.T
+
+
+def _select_bearings(window: SingleWindow, keep: NDArray[np.bool_]) -> SingleWindow:
+    """The window with the bearings where ``keep`` only (feature ids unchanged: a feature without bearings is not
+    located, a NaN row)."""
+    imu = window.imu
+
+    def sub(x):
+        return None if x is None else np.asarray(x)[keep]
+
+    pre = replace(imu, times=sub(imu.times), rot_1=sub(imu.rot_1), vel_1=sub(imu.vel_1), beta_1=sub(imu.beta_1),
+                  rot_2=sub(imu.rot_2), vel_2=sub(imu.vel_2), beta_2=sub(imu.beta_2), rot_int_1=sub(imu.rot_int_1),
+                  rot_dint_1=sub(imu.rot_dint_1))
+    return replace(window, imu=pre, bearings=np.asarray(window.bearings)[keep],
+                   sigma_rad=np.asarray(window.sigma_rad)[keep], feature_index=np.asarray(window.feature_index)[keep])
+
+
+def _track_passes(sol: Solution, feature: int) -> bool:
+    """True when ``sol`` is solved and the track of window feature ``feature`` is not flagged in it."""
+    tracks = sol.extra.get("_tracks")
+    if sol.velocity is None:
+        return False
+    if tracks is None:
+        return True
+    rows = np.flatnonzero(tracks["feature"] == feature)
+    return len(rows) == 0 or not bool(tracks["flagged"][rows[0]])
+
+
+def _misfit(sol: Solution) -> float:
+    """Chi-square per degree of freedom of all tracks at the stated bearing sigmas (inf when unsolved): the
+    criterion by which one track's removal is chosen over another's (the removal that explains most misfit)."""
+    tracks = sol.extra.get("_tracks")
+    if sol.velocity is None or tracks is None:
+        return float("inf")
+    return float(tracks["chi2"].sum() * tracks["stated_factor"] / max(tracks["dof"][tracks["n"] > 0].sum(), 1.0))
+
+
+def _split_window(window: SingleWindow, tracks: dict, j: int) -> tuple[SingleWindow, str, int] | None:
+    """(window, what was done, bearings removed) keeping the longer segment of track slot ``j`` at its residual
+    jump (:func:`residual_jump`; ties: the later segment, nearer t_ref), or None when the track is too short."""
+    k = int(tracks["feature"][j])
+    index = np.asarray(window.feature_index)
+    rows_window = np.flatnonzero(index == k)
+    in_slot = np.flatnonzero(tracks["slot"] == j)
+    order = in_slot[np.argsort(tracks["times"][in_slot], kind="stable")]
+    cut = residual_jump(tracks["residuals"][order])
+    if cut is None:
+        return None
+    t_cut = 0.5 * (tracks["times"][order[cut - 1]] + tracks["times"][order[cut]])
+    later = np.asarray(window.imu.times)[rows_window] > t_cut
+    keep_later = later.sum() >= (~later).sum()
+    remove = np.zeros(len(index), dtype=bool)
+    remove[rows_window[~later if keep_later else later]] = True
+    return (_select_bearings(window, ~remove),
+            f"split at {t_cut:.2f} s (residual jump), kept the {int((~remove[rows_window]).sum())} bearings "
+            f"{'after' if keep_later else 'before'}", int(remove.sum()))
+
+
+def ml_method(window: SingleWindow, **kwargs) -> Solution:
+    """The ``ml`` method (:func:`_ml_fit`: closed-form start, Levenberg-Marquardt, covariance, statuses) with
+    per-track outlier rejection on noisy bearings (module constants ``TRACK_*``, ``MIN_TRACK_IMAGES``): tracks of
+    fewer than ``MIN_TRACK_IMAGES`` images are left out; after each fit the worst track beyond the chi-square test
+    of :func:`track_statistics` is split at its residual jump (the longer segment kept if it then passes) or
+    dropped, and the window solved again, while more than one feature is left. ``extra["rejected_tracks"]`` lists
+    what was done (feature id, chi2/dof, bearings, action), ``extra["outliers"]`` counts the bearings removed
+    (``n_outliers``); a rejected feature is a NaN row. A track still inconsistent at the end gives
+    ``inconsistent: track ...``; so does a window whose consistent part cannot be solved on its own. In an ``ok``
+    window a feature whose distance has a relative sd beyond ``WEAK_SCALE_RELATIVE_SD`` is not reported
+    (``extra["unlocated_features"]``). Keywords as :func:`_ml_fit`."""
+    start = time.perf_counter()
+    sigma = np.asarray(window.sigma_rad, float)
+    index = np.asarray(window.feature_index)
+    rejected: list[dict] = []
+    removed = 0
+    current = window
+    if len(sigma) and np.any(sigma > 0):  # tracks whose static-landmark model cannot be checked
+        counts = np.bincount(index, minlength=len(window.feature_ids))
+        short = counts[index] < MIN_TRACK_IMAGES
+        if short.any():
+            for k in np.flatnonzero((counts > 0) & (counts < MIN_TRACK_IMAGES)):
+                rejected.append({"feature": window.feature_ids[k], "bearings": int(counts[k]),
+                                 "action": f"dropped (fewer than {MIN_TRACK_IMAGES} images: not checkable)"})
+            removed += int(short.sum())
+            current = _select_bearings(window, ~short)
+    sol = _ml_fit(current, **kwargs)
+    stop = ""
+    for _ in range(len(window.feature_ids)):
+        tracks = sol.extra.get("_tracks")
+        if tracks is None or not tracks["flagged"].any():
+            break
+        if int(np.count_nonzero(tracks["n"] > 0)) <= 1:
+            stop = "the last feature"
+            break
+        # which track to remove: the one whose removal leaves the least misfit, tried for every track (a fit pulled
+        # by a bad track flags good ones, and need not flag the bad one: the worst residual is not the criterion)
+        index_now = np.asarray(current.feature_index)
+        best: tuple[float, int, Solution, SingleWindow] | None = None
+        for j in np.flatnonzero(tracks["n"] > 0):
+            k = int(tracks["feature"][j])
+            w_j = _select_bearings(current, index_now != k)
+            trial = _ml_fit(w_j, **kwargs)
+            score = _misfit(trial)
+            if np.isfinite(score) and (best is None or score < best[0]):
+                best = (score, int(j), trial, w_j)
+        if best is None:
+            stop = "no track can be removed (the rest cannot be solved alone)"
+            break
+        _, j, trial, w_j = best
+        k = int(tracks["feature"][j])
+        record = {"feature": window.feature_ids[k], "bearings": int(tracks["n"][j]),
+                  "chi2_per_dof": float(tracks["ratio"][j] ** 2), "dof": float(tracks["dof"][j])}
+        action, n_removed = "dropped", int(tracks["n"][j])
+        split = _split_window(current, tracks, j)
+        if split is not None:  # an identity switch: the longer segment kept when it then fits
+            trial_split = _ml_fit(split[0], **kwargs)
+            if _track_passes(trial_split, k) and not trial_split.extra["_tracks"]["flagged"].any():
+                trial, w_j, action, n_removed = trial_split, split[0], split[1], split[2]
+        rejected.append({**record, "action": action, "removed": n_removed})
+        removed += n_removed
+        sol, current = trial, w_j
+    tracks = sol.extra.pop("_tracks", None)
+    if tracks is not None and tracks["flagged"].any() and (sol.status == "ok" or sol.status.startswith(
+            "not_converged")):
+        bad = np.flatnonzero(tracks["flagged"])
+        detail = ", ".join(f"{window.feature_ids[int(tracks['feature'][j])]} chi2/dof {tracks['ratio'][j] ** 2:.3g} "
+                           f"({int(tracks['n'][j])} bearings)" for j in bad)
+        sol.status = (f"inconsistent: track {detail} beyond {TRACK_SCALE_RATIO:g}^2 x the residual scale and a "
+                      f"chi-square tail < {TRACK_FALSE_ALARM:g}/{len(tracks['n'])} ({stop or 'not removable'}; "
+                      f"{len(rejected)} track(s) rejected before): no static landmark explains it")
+    if sol.status == "ok" and sol.features is not None:
+        rel_f = np.asarray(sol.extra.get("relative_sd_features", []), float)
+        weak = np.flatnonzero(rel_f > WEAK_SCALE_RELATIVE_SD)
+        if len(weak):
+            sol.features = sol.features.copy()
+            sol.features[weak] = np.nan
+            sol.extra["unlocated_features"] = [window.feature_ids[k] for k in weak]
+            if "distances" in sol.extra:
+                sol.extra["distances"] = np.linalg.norm(sol.features, axis=1)
+    if rejected:
+        note = "rejected tracks: " + "; ".join(
+            f"{r['feature']} ({r['bearings']} bearings"
+            + (f", chi2/dof {r['chi2_per_dof']:.3g}" if "chi2_per_dof" in r else "") + f"): {r['action']}"
+            for r in rejected)
+        sol.extra["note"] = "; ".join(x for x in (sol.extra.get("note", ""), note) if x)
+    sol.extra["rejected_tracks"] = rejected
+    sol.extra["outliers"] = removed if len(sigma) and np.any(sigma > 0) else None
+    sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
+    return sol
