@@ -89,6 +89,7 @@ HUBER_K = 3.0  # Huber threshold in sigmas: Gaussian inliers are untouched, mis-
 TRACK_SCALE_RATIO = INCONSISTENT_SCALE_RATIO
 TRACK_FALSE_ALARM = 1e-3
 MIN_SEGMENT_IMAGES = 4
+MAX_REMOVAL_CANDIDATES = 4  # tracks (least probable first) whose removal is tried per rejection step: one fit each
 # Tracks of fewer images than this are not used with noisy bearings: a feature seen twice has one redundant
 # equation (4 for 3 unknowns), so the static-landmark model cannot be checked on it, and a moving object tracked
 # for two images fits a static point exactly (robustness runs: two-image tracks of the other drone's tags
@@ -750,9 +751,11 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
     order = ["vx", "vy", "vz", "gx", "gy", "gz"] + (["bax", "bay", "baz"] if estimate_accel_bias else []) \
         + (["bgx", "bgy", "bgz"] if estimate_gyro_bias else []) \
         + [f"{window.feature_ids[k]}.{a}" for k in sys.used_features for a in "xyz"]
-    rel_v, rel_d, rel_f = scale_spread(state[0:3], feats, cov, order, window.feature_ids)
-    if status == "ok" and prob.whitened:
-        status = weak_scale_status(rel_v, rel_d) or status
+    rel_v, rel_d, rel_f = float("nan"), float("nan"), np.full(len(window.feature_ids), np.nan)
+    if prob.whitened:  # a covariance in rad^2 units only with bearing sigmas (exact bearings: unit weights)
+        rel_v, rel_d, rel_f = scale_spread(state[0:3], feats, cov, order, window.feature_ids)
+        if status == "ok":
+            status = weak_scale_status(rel_v, rel_d) or status
     scale_note = (f"bearing sigmas x {sigma_scale:.2f} (the residual scale; noise from successive differences "
                   f"{stats['noise_scale'] * sigma_scale:.2f} x the stated sigmas: white, so the stated sigmas are "
                   "too small, not the model wrong)") if sigma_scale != 1.0 and stats is not None else ""
@@ -968,25 +971,31 @@ def _misfit(sol: Solution) -> float:
     return float(tracks["chi2"].sum() * tracks["stated_factor"] / max(tracks["dof"][tracks["n"] > 0].sum(), 1.0))
 
 
-def _split_window(window: SingleWindow, tracks: dict, j: int) -> tuple[SingleWindow, str, int] | None:
-    """(window, what was done, bearings removed) keeping the longer segment of track slot ``j`` at its residual
-    jump (:func:`residual_jump`; ties: the later segment, nearer t_ref), or None when the track is too short."""
+def _split_keep(window: SingleWindow, keep: NDArray[np.bool_], tracks: dict, j: int
+                ) -> tuple[NDArray[np.bool_], str, int] | None:
+    """(bearings kept, what was done, bearings removed) keeping the longer segment of track slot ``j`` at its
+    residual jump (:func:`residual_jump`; ties: the later segment, nearer t_ref); ``keep``: the bearings of
+    ``window`` in the fit that ``tracks`` describes. None when the track is too short to split."""
     k = int(tracks["feature"][j])
-    index = np.asarray(window.feature_index)
-    rows_window = np.flatnonzero(index == k)
     in_slot = np.flatnonzero(tracks["slot"] == j)
     order = in_slot[np.argsort(tracks["times"][in_slot], kind="stable")]
     cut = residual_jump(tracks["residuals"][order])
     if cut is None:
         return None
     t_cut = 0.5 * (tracks["times"][order[cut - 1]] + tracks["times"][order[cut]])
-    later = np.asarray(window.imu.times)[rows_window] > t_cut
+    rows = np.flatnonzero(keep & (np.asarray(window.feature_index) == k))
+    later = np.asarray(window.imu.times)[rows] > t_cut
     keep_later = later.sum() >= (~later).sum()
-    remove = np.zeros(len(index), dtype=bool)
-    remove[rows_window[~later if keep_later else later]] = True
-    return (_select_bearings(window, ~remove),
-            f"split at {t_cut:.2f} s (residual jump), kept the {int((~remove[rows_window]).sum())} bearings "
-            f"{'after' if keep_later else 'before'}", int(remove.sum()))
+    out = keep.copy()
+    out[rows[~later if keep_later else later]] = False
+    n_kept = int(later.sum() if keep_later else (~later).sum())
+    return (out, f"split at {t_cut:.2f} s (residual jump), kept the {n_kept} bearings "
+                 f"{'after' if keep_later else 'before'}", len(rows) - n_kept)
+
+
+def _consistent(sol: Solution) -> bool:
+    tracks = sol.extra.get("_tracks")
+    return sol.status == "ok" and tracks is not None and not tracks["flagged"].any()
 
 
 def ml_method(window: SingleWindow, **kwargs) -> Solution:
@@ -1004,19 +1013,18 @@ def ml_method(window: SingleWindow, **kwargs) -> Solution:
     sigma = np.asarray(window.sigma_rad, float)
     index = np.asarray(window.feature_index)
     rejected: list[dict] = []
-    removed = 0
-    current = window
+    keep = np.ones(len(index), dtype=bool)
     if len(sigma) and np.any(sigma > 0):  # tracks whose static-landmark model cannot be checked
         counts = np.bincount(index, minlength=len(window.feature_ids))
         short = counts[index] < MIN_TRACK_IMAGES
-        if short.any():
-            for k in np.flatnonzero((counts > 0) & (counts < MIN_TRACK_IMAGES)):
-                rejected.append({"feature": window.feature_ids[k], "bearings": int(counts[k]),
-                                 "action": f"dropped (fewer than {MIN_TRACK_IMAGES} images: not checkable)"})
-            removed += int(short.sum())
-            current = _select_bearings(window, ~short)
-    sol = _ml_fit(current, **kwargs)
+        for k in np.flatnonzero((counts > 0) & (counts < MIN_TRACK_IMAGES)):
+            rejected.append({"feature": window.feature_ids[k], "bearings": int(counts[k]),
+                             "action": f"dropped (fewer than {MIN_TRACK_IMAGES} images: not checkable)",
+                             "removed": int(counts[k])})
+        keep = ~short
+    sol = _ml_fit(_select_bearings(window, keep) if not keep.all() else window, **kwargs)
     stop = ""
+    dropped: list[int] = []
     for _ in range(len(window.feature_ids)):
         tracks = sol.extra.get("_tracks")
         if tracks is None or not tracks["flagged"].any():
@@ -1024,33 +1032,42 @@ def ml_method(window: SingleWindow, **kwargs) -> Solution:
         if int(np.count_nonzero(tracks["n"] > 0)) <= 1:
             stop = "the last feature"
             break
-        # which track to remove: the one whose removal leaves the least misfit, tried for every track (a fit pulled
-        # by a bad track flags good ones, and need not flag the bad one: the worst residual is not the criterion)
-        index_now = np.asarray(current.feature_index)
-        best: tuple[float, int, Solution, SingleWindow] | None = None
-        for j in np.flatnonzero(tracks["n"] > 0):
-            k = int(tracks["feature"][j])
-            w_j = _select_bearings(current, index_now != k)
-            trial = _ml_fit(w_j, **kwargs)
+        # which track to remove: the one whose removal leaves the least misfit, tried for the MAX_REMOVAL_CANDIDATES
+        # least probable tracks (a fit pulled by a bad track flags good ones, and need not flag the bad one first;
+        # a good track removed on the way is re-admitted below)
+        best: tuple[float, int, Solution, NDArray[np.bool_]] | None = None
+        present = np.flatnonzero(tracks["n"] > 0)
+        for j in present[np.argsort(tracks["log_p"][present], kind="stable")][:MAX_REMOVAL_CANDIDATES]:
+            keep_j = keep & (index != int(tracks["feature"][j]))
+            trial = _ml_fit(_select_bearings(window, keep_j), **kwargs)
             score = _misfit(trial)
             if np.isfinite(score) and (best is None or score < best[0]):
-                best = (score, int(j), trial, w_j)
+                best = (score, int(j), trial, keep_j)
         if best is None:
             stop = "no track can be removed (the rest cannot be solved alone)"
             break
-        _, j, trial, w_j = best
+        _, j, trial, keep_j = best
         k = int(tracks["feature"][j])
         record = {"feature": window.feature_ids[k], "bearings": int(tracks["n"][j]),
                   "chi2_per_dof": float(tracks["ratio"][j] ** 2), "dof": float(tracks["dof"][j])}
-        action, n_removed = "dropped", int(tracks["n"][j])
-        split = _split_window(current, tracks, j)
-        if split is not None:  # an identity switch: the longer segment kept when it then fits
-            trial_split = _ml_fit(split[0], **kwargs)
-            if _track_passes(trial_split, k) and not trial_split.extra["_tracks"]["flagged"].any():
-                trial, w_j, action, n_removed = trial_split, split[0], split[1], split[2]
-        rejected.append({**record, "action": action, "removed": n_removed})
-        removed += n_removed
-        sol, current = trial, w_j
+        action = "dropped"
+        split = _split_keep(window, keep, tracks, j)
+        if split is not None:  # an identity switch: the longer segment kept when the fit is then consistent
+            trial_split = _ml_fit(_select_bearings(window, split[0]), **kwargs)
+            if _consistent(trial_split):
+                trial, keep_j, action = trial_split, split[0], split[1]
+        if action == "dropped":
+            dropped.append(k)
+        rejected.append({**record, "action": action, "removed": int((keep & ~keep_j).sum())})
+        sol, keep = trial, keep_j
+    if dropped and _consistent(sol):  # greedy removals: a track dropped early is re-admitted when it now fits
+        for k in dropped:
+            keep_k = keep | (index == k)
+            trial = _ml_fit(_select_bearings(window, keep_k), **kwargs)
+            if _consistent(trial):
+                sol, keep = trial, keep_k
+                rejected = [r for r in rejected if r["feature"] != window.feature_ids[k]]
+    removed = int((~keep).sum())
     tracks = sol.extra.pop("_tracks", None)
     if tracks is not None and tracks["flagged"].any() and (sol.status == "ok" or sol.status.startswith(
             "not_converged")):
