@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.single_fixtures import select_bearings, switched_track, with_random_walk_track
+from tests.single_fixtures import moving_point_tracks, select_bearings, switched_track, with_random_walk_track
 from vifuse_cli.simulate.trajectory import random_flight
 from vifuse_cli.solvers.single_ml import (
     MIN_TRACK_IMAGES,
@@ -92,8 +92,8 @@ def test_spurious_track_is_dropped_and_the_estimate_is_the_clean_one(scene):
 
 
 def test_garbage_only_is_not_ok(scene):
-    """Only spurious tracks (random walks): the state is not reported as ok, and the reason names the tracks or
-    the misfit."""
+    """Only spurious tracks (random walks): the state is not reported as ok (a regression guard: the code before
+    per-track rejection said ``not_converged`` here too)."""
     trial, _ = scene
     w = trial.window
     for j in range(3):
@@ -101,6 +101,24 @@ def test_garbage_only_is_not_ok(scene):
     w = select_bearings(w, w.feature_index >= 5)
     sol = ml_method(w)
     assert sol.status != "ok" and sol.status.split(":")[0] in {"inconsistent", "not_converged"}, sol.status
+
+
+@pytest.mark.xfail(strict=True, reason="not detectable from the bearings: another drone's tags move smoothly, and a "
+                   "static scene seen from a wrong ego-motion explains them to ~1.4-2 x the bearing noise (residual "
+                   "scale / successive-difference noise 1.3-1.8 < INCONSISTENT_SCALE_RATIO); the detector must not "
+                   "take a drone's tags for landmarks")
+def test_another_drones_tags_only_are_not_ok():
+    """Bearings to another drone's three tags only, taken for static landmarks: the estimate is 45 % off in speed;
+    the status should not be ok. Documents the limit (strict xfail: turn it into a plain test when it passes)."""
+    rng = np.random.default_rng(0)
+    flight = random_flight(rng, n_agents=2, duration=12.0)
+    a, b = flight.names
+    trial = room_trial(np.random.default_rng(1), flight, a, room_tags(rng, 4), 5.0, 3.0)
+    w = moving_point_tracks(trial.window, flight, a, b, [[0, 0.1, 0], [0, -0.1, 0], [0.1, 0, 0.05]], 0.5 / 450,
+                            np.random.default_rng(2))
+    sol = ml_method(w)
+    assert sol.velocity is not None and _speed_error(sol, trial) > 0.3  # the fixture is wrong garbage
+    assert sol.status != "ok", sol.status
 
 
 def test_short_tracks_are_left_out(scene):

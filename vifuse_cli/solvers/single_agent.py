@@ -30,8 +30,13 @@ Statuses are ``ok`` or ``code: detail`` with the number behind it (the code is w
   estimate is kept in the row for diagnosis);
 - ``ml``: ``not_converged``, ``inconsistent`` (residuals beyond the stated bearing sigmas and smoother than the
   bearing noise measured from successive differences along the tracks, or heavy tails: a model error, not noise;
-  white residuals beyond the stated sigmas rescale the sigmas instead, ``bearing_sigma_scale``),
-  ``gyro_bias_unobservable`` (with the gyro-bias option).
+  white residuals beyond the stated sigmas rescale the sigmas instead, ``bearing_sigma_scale``; or a landmark
+  track no static point explains that cannot be removed: ``inconsistent: track ...``), ``weak_scale`` (the
+  covariance gives the speed or the mean feature distance a relative sd beyond 1 / coop_common.SCALE_SNR_MIN),
+  ``gyro_bias_unobservable`` (with the gyro-bias option). ``ml`` splits or drops inconsistent landmark tracks
+  (another drone's tag, an identity switch) and leaves out tracks of fewer than three images before it answers:
+  ``extra["rejected_tracks"]``, the bearings removed in ``extra["outliers"]`` (the ``n_outliers`` column), a
+  rejected or unlocated feature is a NaN row (:func:`vifuse_cli.solvers.single_ml.ml_method`).
 
 The accelerometer-bias prior of ``bias`` and ``ml`` is zero-mean on the residual bias the window stage left:
 the turn-on sigma ``BIAS_PRIOR_SIGMA`` across gravity and, when the window stage measured the component along

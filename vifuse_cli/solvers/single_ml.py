@@ -18,6 +18,11 @@ rescaled to the measured residual scale when they are too small and the residual
 the covariance is the
 inverse Gauss-Newton Hessian ``(J^T J)^-1`` mapped to the state at ``t_ref`` (V, chi, [b_a], [b_g], F_k),
 which is also the Cramer-Rao bound when evaluated at the truth (:func:`cramer_rao_bound`).
+
+Landmark tracks are checked one by one (:func:`ml_method`, :func:`track_statistics`): a track whose chi-square at
+the window's residual scale no static landmark explains is split at its residual jump (an identity switch) or
+dropped, and the window solved again; tracks of fewer than ``MIN_TRACK_IMAGES`` images are left out; a scale the
+covariance leaves uncertain to more than a third is ``weak_scale`` (the cooperative solvers' SCALE_SNR_MIN).
 """
 
 from __future__ import annotations
