@@ -651,7 +651,9 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
     With bearing sigmas the fit is checked (:func:`consistency`): residuals beyond ``SIGMA_RESCALE_MIN`` times the
     stated sigmas that are bearing noise (as large as the noise from successive differences, no heavy tail) rescale
     the sigmas and the fit is repeated (``extra["bearing_sigma_scale"]``); ``inconsistent: ...`` when they are not
-    noise."""
+    noise; ``weak_scale: ...`` when the covariance leaves the speed or the mean feature distance uncertain beyond
+    ``WEAK_SCALE_RELATIVE_SD`` of itself (``extra["relative_sd_speed"]``, ``["relative_sd_distance"]``). The
+    per-track statistics for :func:`ml_method` are in ``extra["_tracks"]`` (removed by it)."""
     from vifuse_cli.solvers.single_agent import (
         degenerate_status,
         failed,
@@ -1006,9 +1008,13 @@ def _consistent(sol: Solution) -> bool:
 def ml_method(window: SingleWindow, **kwargs) -> Solution:
     """The ``ml`` method (:func:`_ml_fit`: closed-form start, Levenberg-Marquardt, covariance, statuses) with
     per-track outlier rejection on noisy bearings (module constants ``TRACK_*``, ``MIN_TRACK_IMAGES``): tracks of
-    fewer than ``MIN_TRACK_IMAGES`` images are left out; after each fit the worst track beyond the chi-square test
-    of :func:`track_statistics` is split at its residual jump (the longer segment kept if it then passes) or
-    dropped, and the window solved again, while more than one feature is left. ``extra["rejected_tracks"]`` lists
+    fewer than ``MIN_TRACK_IMAGES`` images are left out; while a track fails the chi-square test of
+    :func:`track_statistics` and more than one feature is left, the window is solved without each of the
+    ``MAX_REMOVAL_CANDIDATES`` least probable tracks, the removal leaving the least misfit (:func:`_misfit`) is
+    taken -- or, when that track splits at its residual jump into a longer segment that then fits, the split
+    (an identity switch) -- and the window solved again; tracks dropped on the way are re-admitted one by one
+    when the window still fits with them (a greedy removal can take a good track first). Cost: one fit per
+    candidate and step; a clean window has one fit, as before. ``extra["rejected_tracks"]`` lists
     what was done (feature id, chi2/dof, bearings, action), ``extra["outliers"]`` counts the bearings removed
     (``n_outliers``); a rejected feature is a NaN row. A track still inconsistent at the end gives
     ``inconsistent: track ...``; so does a window whose consistent part cannot be solved on its own. In an ``ok``
