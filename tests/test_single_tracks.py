@@ -158,7 +158,7 @@ def test_track_statistics_against_a_direct_chi_square():
     slot = np.repeat([0, 1, 2], [40, 40, 5])
     res = rng.standard_normal((85, 2))
     res[slot == 1] *= 3.0  # a track at three times the noise
-    stats = track_statistics(res * 2.0, slot, 3, 2.0)
+    stats = track_statistics(res * 2.0, slot, 3, 2.0, huber=None)
     from scipy.stats import chi2
 
     for j in range(3):
@@ -168,6 +168,13 @@ def test_track_statistics_against_a_direct_chi_square():
         assert stats["chi2"][j] == pytest.approx(c) and stats["dof"][j] == dof
         assert stats["log_p"][j] == pytest.approx(chi2.logsf(c, dof))
     assert list(stats["flagged"]) == [False, True, False]
+    # with the fit's Huber loss one gross bearing (40 sigma) in a long clean track does not flag it; plain squares do
+    one = res.copy()
+    one[0] = [40.0, 0.0]
+    assert track_statistics(one, slot, 3, 1.0, huber=None)["flagged"][0]
+    robust = track_statistics(one, slot, 3, 1.0, huber=3.0)
+    assert not robust["flagged"][0] and robust["flagged"][1]
+    assert robust["chi2"][0] == pytest.approx(float((res[1:40] ** 2).sum()) + 2 * 3.0 * 40.0 - 9.0)
 
 
 def test_residual_jump_finds_the_switch():

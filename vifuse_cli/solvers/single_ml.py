@@ -522,14 +522,22 @@ def whitened_residuals(prob: MlProblem, result: MlResult) -> Array:
     return _residual(replace(prob, huber=None), q, result.accel_bias)[:2 * n].reshape(n, 2)
 
 
-def track_statistics(residuals: Array, slot: NDArray[np.int64], n_tracks: int, scale: float) -> dict[str, Array]:
+def track_statistics(residuals: Array, slot: NDArray[np.int64], n_tracks: int, scale: float,
+                     huber: float | None = HUBER_K) -> dict[str, Array]:
     """Per track (slot ``0 .. n_tracks-1``) chi-square of its whitened 2-D bearing residuals ``residuals`` (n, 2) at
-    the residual scale ``scale``: ``n`` bearings, ``chi2`` = sum |r / scale|^2, ``dof`` = 2 n - 3 (its own
-    position fitted; at least 1), ``ratio`` = sqrt(chi2 / dof), ``log_p`` = log of the chi-square tail, and
-    ``flagged``: beyond ``TRACK_SCALE_RATIO`` and a tail below ``TRACK_FALSE_ALARM / n_tracks`` (module constants)."""
+    the residual scale ``scale``: ``n`` bearings, ``chi2`` = sum rho(|r / scale|) with the fit's Huber loss
+    (``rho(x) = x^2`` up to ``huber`` sigmas, ``2 k x - k^2`` beyond; None: plain squares), so that one gross
+    bearing (a tag entering the image) does not condemn a long track that the fit down-weights anyway, while a
+    track that many bearings contradict (an identity switch, a moving tag) still fails; ``rho <= x^2`` keeps the
+    chi-square tail conservative. ``dof`` = 2 n - 3 (its own position fitted; at least 1), ``ratio`` =
+    sqrt(chi2 / dof), ``log_p`` = log of the chi-square tail, and ``flagged``: beyond ``TRACK_SCALE_RATIO`` and a
+    tail below ``TRACK_FALSE_ALARM / n_tracks`` (module constants)."""
     from scipy.stats import chi2 as chi2_dist
 
     sq = np.einsum("ij,ij->i", residuals, residuals) / max(scale, 1e-300) ** 2
+    if huber:
+        norm = np.sqrt(sq)
+        sq = np.where(norm <= huber, sq, 2 * huber * norm - huber * huber)
     n = np.bincount(slot, minlength=n_tracks).astype(float)
     chi2 = np.bincount(slot, weights=sq, minlength=n_tracks)
     dof = np.maximum(2 * n - 3, 1.0)
@@ -775,7 +783,7 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
     if stats is not None:  # per-track chi-square at the window's robust residual scale (ml_method rejects)
         scale = max(stats["fit_scale"], 1.0) if np.isfinite(stats["fit_scale"]) else 1.0
         r2 = whitened_residuals(prob, best)
-        tracks = track_statistics(r2, prob.slot, prob.n_feat, scale)
+        tracks = track_statistics(r2, prob.slot, prob.n_feat, scale, prob.huber)
         tracks.update(feature=np.asarray(sys.used_features), residuals=r2 / scale, slot=prob.slot, times=prob.times,
                       stated_factor=(scale * sigma_scale) ** 2)
     sol.extra.update(covariance_order=order, iterations=iterations, n_images=sys.n_images,
