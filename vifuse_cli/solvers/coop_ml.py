@@ -46,8 +46,9 @@ from scipy.linalg import lapack
 
 from vifuse_cli.geometry import hat, so3_exp
 from vifuse_cli.solvers.coop_common import Array, count_status, cross, finish, solve_translation, tangent_basis
-from vifuse_cli.solvers.coop_imu_modes import build_modes
+from vifuse_cli.solvers.coop_imu_modes import ImuModes, _grid, build_modes
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
+from vifuse_cli.solvers.single_closed_form import BIAS_PRIOR_SIGMA
 
 _dgesv = lapack.dgesv
 
@@ -74,6 +75,12 @@ MAX_OUTLIER_FRACTION = 0.5  # more outliers than this: no consensus, inconsisten
 GRADUATED_ITERATIONS = 8  # LM iterations per intermediate Cauchy scale (at most)
 ROUGH_DECREASE = 1e-3  # an intermediate Cauchy scale ends when an iteration lowers its cost by less than this fraction
 MAX_CONDITION = 1e10  # condition number of the Jacobi-equilibrated information matrix
+# Accelerometer bias (robustness_findings F1): per drone a constant residual bias b_i with the zero-mean prior
+# N(0, ACCEL_BIAS_PRIOR_SIGMA^2 I) per axis. The window's Kalibr noise model has no turn-on bias, so the sigma is
+# the single-agent solvers' documented default (single_closed_form.BIAS_PRIOR_SIGMA, 0.3 m/s^2).
+ACCEL_BIAS_PRIOR_SIGMA = BIAS_PRIOR_SIGMA
+ESTIMATE_ACCEL_BIAS = True  # the default of solve_ml (benchmarks/results/coop_bias.md)
+BIAS_ITERATIONS = 12  # joint iterations when the bias is estimated (its start ignores it: several steps)
 
 
 @dataclass
@@ -641,10 +648,13 @@ def _subset(o: _Obs, keep: Array) -> _Obs:
                    tag_rot=o.tag_rot[keep], image=o.image[keep], slot=o.slot[keep], assigned_at=None)
 
 
-def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> tuple[list[_Obs], Array, float]:
+def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array, e2: Array | None = None
+                   ) -> tuple[list[_Obs], Array, float]:
     """Inlier rays (squared whitened residual below OUTLIER_CHI2 x the noise scale^2), the outlier mask
-    over all rays, and the a posteriori variance factor of the inliers (sum e2 / (2 n_in - 9))."""
-    e2 = _ray_sq(obs, xi, eta, rot)
+    over all rays, and the a posteriori variance factor of the inliers (sum e2 / (2 n_in - 9)).
+    ``e2``: the squared whitened residuals of every ray (default: the bearing-only ones at the unknowns)."""
+    if e2 is None:
+        e2 = _ray_sq(obs, xi, eta, rot)
     s2 = max(1.0, noise_scale_median(e2) ** 2)
     outlier = e2 > OUTLIER_CHI2 * s2
     for _ in range(3):  # re-estimate the scale from the inliers, then re-classify
@@ -785,7 +795,8 @@ def default_initializers() -> dict[str, Callable[[CoopWindow], Solution]]:
 
 
 def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use_tags: bool = True,
-             imu_noise: bool = True) -> Solution:
+             imu_noise: bool = True, accel_bias: bool | None = None,
+             accel_bias_prior_sigma: float = ACCEL_BIAS_PRIOR_SIGMA) -> Solution:
     """Maximum likelihood (bearing angles, both cameras, lever arms exact) from the best closed form.
 
     ``initial`` maps method name -> an already computed Solution; when none of them is a close start, the
@@ -797,7 +808,18 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     With ``imu_noise`` (and nonzero ``window.noise_1/2``) a second stage estimates the preintegration
     errors jointly (coop_imu_modes): the state at t_ref then uses the corrected reference preintegration
     and the covariance counts the IMU noise too (columns (P, V, dR) as above).
+
+    With ``accel_bias`` (default ESTIMATE_ACCEL_BIAS) each drone's constant residual accelerometer bias joins
+    that stage (3 unknowns each, zero-mean prior of ``accel_bias_prior_sigma`` m/s^2 per axis,
+    :func:`with_accel_bias`; the stage runs then even without IMU noise). Only part of the two biases is
+    observable (the rest is confounded with the tilt, and between the drones when they do not rotate): the
+    prior keeps the problem well posed. ``accel_bias`` of the Solution is the relative bias ``R b_2 - b_1`` in
+    B1 at t_ref; ``extra`` holds ``accel_bias_1`` / ``accel_bias_2`` (each drone's, in its own body frame at the
+    window start) and ``accel_bias_relative_cov`` (3x3). The rays are re-classified (outliers) with the bias
+    estimated, since an unmodelled bias makes whole stretches of rays look like outliers.
     """
+    if accel_bias is None:
+        accel_bias = ESTIMATE_ACCEL_BIAS
     start = time.perf_counter()
     status = count_status(window)
     if status is not None:
@@ -836,6 +858,9 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
         initial = {**initial, **yaw_sweep_starts(window)}
     modes = build_modes(window) if imu_noise else None
+    noise_modes = modes is not None
+    if accel_bias:
+        modes = with_accel_bias(window, modes, accel_bias_prior_sigma)
     # with the joint stage to polish it, the bearing-only least squares needs only POLISHED_STEP convergence
     ls_step = POLISHED_STEP if modes is not None else CONVERGED_STEP
     starts = []
@@ -885,6 +910,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     results.sort(key=lambda r: r[0])
     _, name, xi, eta, rot, iters, hess = results[0]
     _cost(obs, xi, eta, rot, assign=True)
+    all_obs = obs
     n_all = sum(len(o.times) for o in obs)
     inliers, outlier, _ = _split_inliers(obs, xi, eta, rot)
     n_out = int(np.sum(outlier))
@@ -898,7 +924,15 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     g_z = None
     joint = None
     if modes is not None:  # second stage: the preintegration errors as unknowns with their prior
-        xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot)
+        iterations = BIAS_ITERATIONS if accel_bias else 6
+        xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations)
+        if accel_bias:  # re-classify every ray with the bias estimated; refine again when the inliers change
+            e2 = np.sum(_joint_terms(all_obs, modes, xi, eta, rot, z, False)[0].reshape(-1, 2) ** 2, axis=1)
+            inliers_b, outlier_b, _ = _split_inliers(all_obs, xi, eta, rot, e2)
+            if inliers_b and not np.array_equal(outlier_b, outlier):
+                obs, outlier = inliers_b, outlier_b
+                n_out = int(np.sum(outlier))
+                xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z)
         reference, sens = corrected_reference(window, modes, z)
         g_z = reference_z_jacobian(reference, sens, xi, eta, rot)
         win_ref = replace(window, reference=reference)
@@ -936,6 +970,13 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         else:  # g H^-1 g^T by blocks (z marginalized through the Schur complement)
             cov = joint.covariance(g, g_z, scale)
         cov = 0.5 * (cov + cov.T)
+    bias_extra = {}
+    rel_bias = None
+    if accel_bias and joint is not None:
+        b1, b2, rel_bias, gb_x, gb_z = accel_bias_estimate(reference, modes, z, rot, accel_bias_prior_sigma)
+        bias_extra = {"accel_bias_1": b1, "accel_bias_2": b2, "accel_bias_relative_cov": None}
+        if cov is not None:
+            bias_extra["accel_bias_relative_cov"] = joint.covariance(gb_x, gb_z, max(1.0, variance_factor))
     noise_scale = float(np.sqrt(variance_factor)) if np.all(sig_in > 0) else float("nan")
     status = None
     if n_out > MAX_OUTLIER_FRACTION * n_all:
@@ -948,10 +989,13 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     extra = {"start": name, "iterations": iters, "per_tag": any(o.slots > 1 for o in obs),
              "n_rays": int(n_all), "outliers": n_out, "outlier_fraction": n_out / max(n_all, 1),
              "noise_scale": noise_scale, "variance_factor": variance_factor, "condition_equilibrated": cond_eq,
-             "xi_a": xi, "eta_a": eta, "rot_a": rot, "imu_modes": modes is not None,
+             "xi_a": xi, "eta_a": eta, "rot_a": rot, "imu_modes": noise_modes, "accel_bias_estimated": bool(accel_bias),
+             **bias_extra,
              "solve_us": (time.perf_counter() - start) * 1e6}
     sol = finish(win_ref, xi, eta, rot, "ml", candidate_costs=[r[0] for r in results], condition_number=cond,
                  covariance=cov, extra=extra, residual=rms)
+    if rel_bias is not None:
+        sol.accel_bias = rel_bias
     if status is not None and sol.status == "ok":  # a more specific verdict (Property 1) takes precedence
         sol.status = status
         sol.covariance = None
@@ -1100,8 +1144,8 @@ def _joint_terms(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, z: A
     return _evaluate_fused(f, xi, eta, rot, jacobian, z if z.any() else None, sens)
 
 
-def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6
-                    ) -> tuple[Array, Array, Array, Array, float, JointInformation]:
+def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6,
+                    z0: Array | None = None) -> tuple[Array, Array, Array, Array, float, JointInformation]:
     """Joint Gauss-Newton over (xi_A, eta_A, dphi, z) with the prior |z|^2 (coop_imu_modes), by blocks.
 
     Every iteration forms the z block ``D = J_z^T J_z + I`` (2 nz = 96 unknowns with the default modes),
@@ -1111,14 +1155,15 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     must be current: on windows where the IMU errors absorb most of the information (detected data) S is a
     small difference of large terms, and a stale D makes it indefinite. The iteration ends on an accepted
     step below POLISHED_STEP (1e-2 sigma; such a step is evaluated for its residuals only, any other one with
-    its Jacobians in the same pass). Returns (xi, eta, R, z, cost, information at the last point whose
+    its Jacobians in the same pass). ``z0``: the start of z (zero by default). Returns (xi, eta, R, z, cost,
+    information at the last point whose
     Jacobians were evaluated: the estimate, or the start of that last small step, with the residuals at the
     estimate).
     """
     nz2 = 2 * modes.nz
-    z = np.zeros(nz2)
+    z = np.zeros(nz2) if z0 is None else np.array(z0, float)
     res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
-    cost = float(res @ res)
+    cost = float(res @ res + z @ z)
     damping = 0.0
     for _ in range(iterations):
         dzz = jz.T @ jz
@@ -1237,3 +1282,68 @@ def reference_z_jacobian(ref, sens, xi: Array, eta: Array, rot: Array) -> Array:
     gv = np.concatenate([c1t @ hat(eta_ref) @ th1 - c1t @ ga1, c1t @ rot @ ga2], axis=1)
     gr = np.concatenate([-c1t @ th1, c1t @ rot @ th2], axis=1)
     return np.concatenate([gp, gv, gr], axis=0)
+
+
+def bias_integrals(times: Array, rots: Array) -> tuple[Array, Array]:
+    """``H(t) = int_0^t C`` and ``G(t) = int_0^t H`` (each (g, 3, 3)) on the sorted grid ``times`` (t[0] = 0).
+
+    ``C`` (the preintegrated rotation, (g, 3, 3)) is taken as linear between grid points: H by the trapezoid
+    rule, G by the exact integral of that piecewise-quadratic H (``h H_k + h^2 (C_k / 3 + C_k+1 / 6)``). A
+    constant accelerometer bias ``b`` adds ``H b`` to the preintegrated velocity and ``G b`` to beta. The
+    error against the exact integrals is O(h^2 |dC/dt|^2): ~1e-4 relative at 30 Hz and 1 rad/s
+    (tests/test_coop_bias.py measures it against a finely sampled integration).
+    """
+    h = np.diff(times)[:, None, None]
+    c0, c1 = rots[:-1], rots[1:]
+    steps_h = 0.5 * h * (c0 + c1)
+    big_h = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(steps_h, axis=0)])
+    steps_g = h * big_h[:-1] + h * h * (c0 / 3.0 + c1 / 6.0)
+    big_g = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(steps_g, axis=0)])
+    return big_h, big_g
+
+
+def with_accel_bias(window: CoopWindow, modes: ImuModes | None, sigma: float = ACCEL_BIAS_PRIOR_SIGMA) -> ImuModes:
+    """``modes`` (or none) with each drone's constant accelerometer bias appended as 3 unknowns of unit prior.
+
+    Column block of agent i: ``z_b = b_i / sigma``; the bias enters the preintegration as ``-H_i b_i`` (velocity)
+    and ``-G_i b_i`` (beta), no rotation, with H, G of :func:`bias_integrals` on the modes' grid (the window's
+    bearing times, the reference time and 0). The last 3 of each agent's ``nz`` columns are the bias.
+    """
+    times, rots, _ = _grid(window)
+    if modes is not None and not np.array_equal(times, modes.times):  # (the same grid by construction)
+        raise ValueError("IMU modes and bias integrals on different grids")
+    thetas, gammas, betas = [], [], []
+    for agent in (0, 1):
+        big_h, big_g = bias_integrals(times, rots[agent])
+        zero = np.zeros((len(times), 3, 3))
+        if modes is None:
+            thetas.append(zero)
+            gammas.append(-sigma * big_h)
+            betas.append(-sigma * big_g)
+        else:
+            thetas.append(np.concatenate([modes.theta[agent], zero], axis=2))
+            gammas.append(np.concatenate([modes.gamma[agent], -sigma * big_h], axis=2))
+            betas.append(np.concatenate([modes.beta[agent], -sigma * big_g], axis=2))
+    nz = 3 + (0 if modes is None else modes.nz)
+    return ImuModes(times, (thetas[0], thetas[1]), (gammas[0], gammas[1]), (betas[0], betas[1]), nz)
+
+
+def accel_bias_estimate(reference, modes: ImuModes, z: Array, rot_a: Array, sigma: float) -> tuple[Array, Array, Array,
+                                                                                                Array, Array]:
+    """(b_1, b_2, relative bias, its Jacobian over (xi_A, eta_A, dphi) (3, 9), over z (3, 2 nz)).
+
+    The relative bias ``R b_2 - b_1`` in B1 at t_ref (R = R_B1_B2 there, from the corrected reference rotations):
+    the specific-force error of the relative acceleration, the part of the two biases the bearings see best.
+    """
+    nz = modes.nz
+    b1 = sigma * z[nz - 3:nz]
+    b2 = sigma * z[2 * nz - 3:2 * nz]
+    c1t = reference.rot_1[0].T
+    r2 = c1t @ rot_a @ reference.rot_2[0]  # R_B1_B2 at t_ref
+    rel = r2 @ b2 - b1
+    g_x = np.zeros((3, 9))
+    g_x[:, 6:9] = -c1t @ hat(rot_a @ reference.rot_2[0] @ b2)
+    g_z = np.zeros((3, 2 * nz))
+    g_z[:, nz - 3:nz] = -sigma * np.eye(3)
+    g_z[:, 2 * nz - 3:] = sigma * r2
+    return b1, b2, rel, g_x, g_z
