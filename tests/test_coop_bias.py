@@ -111,7 +111,10 @@ def test_default_prior_on_planted_bias(flight):
 
 
 def test_zero_bias_matches_bias_free_model(flight):
-    """Zero planted bias, bearing noise: the estimates with and without bias unknowns agree within the noise."""
+    """Zero planted bias, bearing noise: the estimates with and without bias unknowns agree within the noise.
+
+    Under the bias-free truth the difference of the two nested ML estimates has the covariance
+    ``cov_bias - cov_plain`` (the larger model's extra spread): each component within 4 of its sigmas."""
     t0, length = 5.0, 3.0
     sigma = 1.1e-3
     w = exact_coop_window(flight, OBS, TGT, t0, length, sigma_rad=sigma, rng=np.random.default_rng(3),
@@ -119,10 +122,10 @@ def test_zero_bias_matches_bias_free_model(flight):
     a = solve_ml(w, accel_bias=True)
     b = solve_ml(w, accel_bias=False)
     assert a.status == b.status == "ok"
-    sd = np.sqrt(np.diag(b.covariance))
+    sd = np.sqrt(np.maximum(np.diag(a.covariance - b.covariance), 0.0))
     d = np.concatenate([a.position - b.position, a.velocity - b.velocity])
-    assert np.all(np.abs(d) < 2.0 * sd[:6]), (d, sd[:6])
-    assert rotation_error_deg(a.rotation, b.rotation) < 2.0 * np.degrees(np.linalg.norm(sd[6:]))
+    assert np.all(np.abs(d) < 4.0 * sd[:6]), (d, sd[:6])
+    assert rotation_error_deg(a.rotation, b.rotation) < 4.0 * np.degrees(np.linalg.norm(sd[6:]))
     cov = a.extra["accel_bias_relative_cov"]
     assert cov is not None and np.all(np.linalg.eigvalsh(cov) > 0)
     assert np.all(np.sqrt(np.diag(cov)) < 0.3)  # the bearings say more than the prior

@@ -859,8 +859,10 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         initial = {**initial, **yaw_sweep_starts(window)}
     modes = build_modes(window) if imu_noise else None
     noise_modes = modes is not None
+    bias_modes = None
     if accel_bias:
-        modes = with_accel_bias(window, modes, accel_bias_prior_sigma)
+        bias_modes = with_accel_bias(window, None, accel_bias_prior_sigma)
+        modes = bias_modes if modes is None else with_accel_bias(window, modes, accel_bias_prior_sigma)
     # with the joint stage to polish it, the bearing-only least squares needs only POLISHED_STEP convergence
     ls_step = POLISHED_STEP if modes is not None else CONVERGED_STEP
     starts = []
@@ -925,7 +927,12 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     joint = None
     if modes is not None:  # second stage: the preintegration errors as unknowns with their prior
         iterations = BIAS_ITERATIONS if accel_bias else 6
-        xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations)
+        z0 = None
+        if bias_modes is not None:  # the biases first (large steps from a start that ignores them), then all
+            xi, eta, rot, z_b, _ = refine_bias(obs, bias_modes, xi, eta, rot)
+            z0 = np.zeros(2 * modes.nz)
+            z0[modes.nz - 3:modes.nz], z0[2 * modes.nz - 3:] = z_b[:3], z_b[3:]
+        xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z0)
         if accel_bias:  # re-classify every ray with the bias estimated; refine again when the inliers change
             e2 = np.sum(_joint_terms(all_obs, modes, xi, eta, rot, z, False)[0].reshape(-1, 2) ** 2, axis=1)
             inliers_b, outlier_b, _ = _split_inliers(all_obs, xi, eta, rot, e2)
@@ -1206,6 +1213,50 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
             return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res_n)
         res, jx, jz = res_n, jx_n, jz_n
     return xi, eta, rot, z, cost, JointInformation(jx.T @ jx, jx.T @ jz, jz.T @ jz, res)
+
+
+def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Array,
+                max_iterations: int = MAX_ITERATIONS) -> tuple[Array, Array, Array, Array, float]:
+    """Levenberg-Marquardt over (xi_A, eta_A, dphi, z) with the prior |z|^2 for a small z (the biases alone,
+    :func:`with_accel_bias` without IMU modes: 15 unknowns), dense, Marquardt damping on every unknown.
+
+    The start ignores the bias (the bearing-only optimum), which may be far from the answer: the joint stage
+    (:func:`refine_with_imu`) damps only the state block and cannot take the large bias steps needed then; this
+    stage provides its start. Returns (xi, eta, R, z, cost)."""
+    z = np.zeros(2 * modes.nz)
+    res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
+    cost = float(res @ res)
+    damping = 1e-4
+    prior = np.concatenate([np.zeros(9), np.ones(len(z))])
+    for _ in range(max_iterations):
+        jac = np.concatenate([jx, jz], axis=1)
+        hess = jac.T @ jac + np.diag(prior)
+        grad = jac.T @ res + prior * np.concatenate([np.zeros(9), z])
+        diag = np.maximum(np.diag(hess), 1e-12)
+        accepted = False
+        for attempt in range(10):
+            try:
+                step = -_solve_small(hess + damping * np.diag(diag), grad)
+            except np.linalg.LinAlgError:
+                damping *= 10
+                continue
+            if attempt == 0 and _negligible(step, grad, hess, cost):
+                return xi, eta, rot, z, cost
+            xi_n, eta_n, rot_n, z_n = xi + step[:3], eta + step[3:6], _exp_vector(step[6:9]) @ rot, z + step[9:]
+            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, True)
+            cost_n = float(res_n @ res_n + z_n @ z_n)
+            if cost_n <= cost:
+                accepted = True
+                break
+            damping *= 10
+        if not accepted:
+            break
+        xi, eta, rot, z, cost = xi_n, eta_n, rot_n, z_n, cost_n
+        res, jx, jz = res_n, jx_n, jz_n
+        damping = max(damping / 10, 1e-9)
+        if float(step @ hess @ step) < CONVERGED_STEP:
+            break
+    return xi, eta, rot, z, cost
 
 
 def refine_with_imu_dense(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, iterations: int = 6):
