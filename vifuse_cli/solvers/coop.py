@@ -53,9 +53,10 @@ def _timed(fn: Callable[[CoopWindow], Solution], window: CoopWindow) -> Solution
     return sol
 
 
-def solve_coop_window(window: CoopWindow, methods: list[str]) -> dict[str, Solution]:
+def solve_coop_window(window: CoopWindow, methods: list[str], ml_options: dict | None = None) -> dict[str, Solution]:
     """Run ``methods`` on one window. ``ml`` starts from the closed forms computed for the other methods
-    (shared) and runs the others it needs itself; its ``runtime_us`` includes the shared ones."""
+    (shared) and runs the others it needs itself; its ``runtime_us`` includes the shared ones.
+    ``ml_options``: keyword arguments of :func:`coop_ml.solve_ml` (e.g. ``accel_bias``, ``accel_bias_prior_sigma``)."""
     table = coop_methods()
     out: dict[str, Solution] = {}
     status = count_status(window)
@@ -69,7 +70,7 @@ def solve_coop_window(window: CoopWindow, methods: list[str]) -> dict[str, Solut
         # cheapest first, only when none of these is close (its runtime_us includes the shared ones)
         inits = {name: out[name] for name in default_initializers() if name in out}
         init_us = sum(sol.extra.get("runtime_us", 0.0) for sol in inits.values())
-        ml = _timed(lambda w: solve_ml(w, initial=inits), window)
+        ml = _timed(lambda w: solve_ml(w, initial=inits, **(ml_options or {})), window)
         ml.extra["runtime_us"] += init_us
         out["ml"] = ml
     return {name: out[name] for name in methods}

@@ -79,7 +79,12 @@ MAX_CONDITION = 1e10  # condition number of the Jacobi-equilibrated information 
 # N(0, ACCEL_BIAS_PRIOR_SIGMA^2 I) per axis. The window's Kalibr noise model has no turn-on bias, so the sigma is
 # the single-agent solvers' documented default (single_closed_form.BIAS_PRIOR_SIGMA, 0.3 m/s^2).
 ACCEL_BIAS_PRIOR_SIGMA = BIAS_PRIOR_SIGMA
-ESTIMATE_ACCEL_BIAS = True  # the default of solve_ml (benchmarks/results/coop_bias.md)
+# the default of solve_ml: "auto" estimates the biases when the window stage could not supply a drone's bias
+# (its accel bias source static: the along-gravity part only, or zero), see accel_bias_unknown. The bias unknowns
+# cost accuracy when the biases are known (benchmarks/results/coop_bias.md: `known` 1.7x the scale / speed /
+# rotation error) and remove most of the error when they are not (`real`, `real-static`: 10x)
+ESTIMATE_ACCEL_BIAS: bool | str = "auto"
+UNSUPPLIED_ACCEL_SOURCES = ("static", "zero")  # window/bias.py sources that leave (part of) the bias unknown
 BIAS_ITERATIONS = 12  # joint iterations when the bias is estimated (its start ignores it: several steps)
 
 
@@ -794,8 +799,20 @@ def default_initializers() -> dict[str, Callable[[CoopWindow], Solution]]:
     return inits
 
 
+def accel_bias_unknown(window: CoopWindow) -> bool:
+    """True when the window's diagnostics say a drone's accelerometer bias was not supplied in full (window
+    stage source ``accel=static`` or ``accel=zero`` in ``bias_source_1/2``); False without such diagnostics."""
+    diag = window.diagnostics or {}
+    for i in ("1", "2"):
+        for part in str(diag.get(f"bias_source_{i}") or "").split(";"):
+            key, _, value = part.strip().partition("=")
+            if key == "accel" and value in UNSUPPLIED_ACCEL_SOURCES:
+                return True
+    return False
+
+
 def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use_tags: bool = True,
-             imu_noise: bool = True, accel_bias: bool | None = None,
+             imu_noise: bool = True, accel_bias: bool | str | None = None,
              accel_bias_prior_sigma: float = ACCEL_BIAS_PRIOR_SIGMA) -> Solution:
     """Maximum likelihood (bearing angles, both cameras, lever arms exact) from the best closed form.
 
@@ -809,17 +826,22 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     errors jointly (coop_imu_modes): the state at t_ref then uses the corrected reference preintegration
     and the covariance counts the IMU noise too (columns (P, V, dR) as above).
 
-    With ``accel_bias`` (default ESTIMATE_ACCEL_BIAS) each drone's constant residual accelerometer bias joins
-    that stage (3 unknowns each, zero-mean prior of ``accel_bias_prior_sigma`` m/s^2 per axis,
-    :func:`with_accel_bias`; the stage runs then even without IMU noise). Only part of the two biases is
-    observable (the rest is confounded with the tilt, and between the drones when they do not rotate): the
-    prior keeps the problem well posed. ``accel_bias`` of the Solution is the relative bias ``R b_2 - b_1`` in
-    B1 at t_ref; ``extra`` holds ``accel_bias_1`` / ``accel_bias_2`` (each drone's, in its own body frame at the
-    window start) and ``accel_bias_relative_cov`` (3x3). The rays are re-classified (outliers) with the bias
+    With ``accel_bias`` (True; ``"auto"``: :func:`accel_bias_unknown`; None: ESTIMATE_ACCEL_BIAS) each drone's
+    constant residual accelerometer bias joins that stage (3 unknowns each, zero-mean prior of
+    ``accel_bias_prior_sigma`` m/s^2 per axis, :func:`with_accel_bias`; first alone by :func:`refine_bias`; the
+    stage runs then even without IMU noise). Only part of the two biases is observable (the rest is confounded
+    with the tilt, and between the drones when they do not rotate): the prior keeps the problem well posed.
+    ``accel_bias`` of the Solution is the relative bias ``R b_2 - b_1`` in B1 at t_ref; ``extra`` holds
+    ``accel_bias_1`` / ``accel_bias_2`` (each drone's, in its body frame) and ``accel_bias_relative_cov`` (3x3,
+    None without bearing sigmas). The rays are re-classified (outliers) with the bias
     estimated, since an unmodelled bias makes whole stretches of rays look like outliers.
     """
     if accel_bias is None:
         accel_bias = ESTIMATE_ACCEL_BIAS
+    if accel_bias == "auto":
+        accel_bias = accel_bias_unknown(window)
+    elif not isinstance(accel_bias, bool):
+        raise ValueError(f"accel_bias must be True, False or 'auto', not {accel_bias!r}")
     start = time.perf_counter()
     status = count_status(window)
     if status is not None:
