@@ -60,22 +60,31 @@ def trial(rng: np.random.Generator, variant: str, length: float = 3.0):
     biases = (turn_on_bias(rng, variant), turn_on_bias(rng, variant))
     states = tuple(m.sample(rng, accel_bias=b) for m, b in zip(models, biases, strict=True))
     window = apply_imu_errors(window, models, states)
-    return window, coop_truth(flight, OBS, TGT, t0 + length)
+    truth = coop_truth(flight, OBS, TGT, t0 + length)
+    return window, truth, truth[2] @ biases[1] - biases[0]  # relative turn-on bias R b_2 - b_1 in B1 at t_ref
 
 
 def run(variant: str, n: int, rng: np.random.Generator) -> dict:
     errs: dict[str, list] = {"ml": [], "ml+bias": []}
     cpu: dict[str, list] = {"ml": [], "ml+bias": []}
+    bias_err, bias_z = [], []  # relative-bias error (m/s^2, norm) and per-axis error / reported sigma
     start = time.perf_counter()
     for _ in range(n):
-        window, truth = trial(rng, variant)
+        window, truth, rel_bias = trial(rng, variant)
         for name, flag in (("ml", False), ("ml+bias", True)):
             c0 = time.process_time()
             sol = solve_ml(window, accel_bias=flag)
             cpu[name].append(time.process_time() - c0)
             errs[name].append(errors(sol, truth))
+            cov = sol.extra.get("accel_bias_relative_cov")
+            if flag and sol.status == "ok" and cov is not None:
+                bias_err.append(float(np.linalg.norm(sol.accel_bias - rel_bias)))
+                bias_z.extend(((sol.accel_bias - rel_bias) / np.sqrt(np.diag(cov))).tolist())
     out = {"variant": variant, "trials": n, "seconds": time.perf_counter() - start, "load_avg": os.getloadavg(),
-           "methods": {}}
+           "methods": {}, "relative_bias": {
+               "error_norm_median": float(np.median(bias_err)) if bias_err else None,
+               "z_rms": float(np.sqrt(np.mean(np.square(bias_z)))) if bias_z else None,
+               "z_abs_median": float(np.median(np.abs(bias_z))) if bias_z else None}}
     for name in errs:
         out["methods"][name] = summarize(errs[name])
         out["methods"][name]["median_cpu_ms"] = 1e3 * float(np.median(cpu[name]))
@@ -99,6 +108,14 @@ def markdown(res: dict) -> str:
                          f"{fmt(s['speed_pct'])} / {fmt(s['speed_pct'], 'p90')} | "
                          f"{fmt(s['rotation_deg'])} / {fmt(s['rotation_deg'], 'p90')} | {s['median_cpu_ms']:.1f} | "
                          f"{v['load_avg'][0]:.1f} |")
+    lines += ["", "Relative bias ``R b_2 - b_1`` (B1 at t_ref) estimated by ml+bias against the planted turn-on "
+              "biases (the simulated bias random walk adds to them), per axis error / reported sigma:", "",
+              "| variant | median error norm m/s^2 | z RMS | median abs z (0.674 if calibrated) |", "|---|---|---|---|"]
+    for v in res["variants"]:
+        rb = v["relative_bias"]
+        if rb["z_rms"] is not None:
+            lines.append(f"| {v['variant']} | {rb['error_norm_median']:.3g} | {rb['z_rms']:.3g} | "
+                         f"{rb['z_abs_median']:.3g} |")
     lines += ["", "Variants: see the docstring of benchmarks/bench_coop_bias.py.", ""]
     return "\n".join(lines)
 
