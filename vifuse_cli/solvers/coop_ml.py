@@ -80,9 +80,10 @@ MAX_CONDITION = 1e10  # condition number of the Jacobi-equilibrated information 
 # the single-agent solvers' documented default (single_closed_form.BIAS_PRIOR_SIGMA, 0.3 m/s^2).
 ACCEL_BIAS_PRIOR_SIGMA = BIAS_PRIOR_SIGMA
 # the default of solve_ml: "auto" estimates the biases when the window stage could not supply a drone's bias
-# (its accel bias source static: the along-gravity part only, or zero), see accel_bias_unknown. The bias unknowns
-# cost accuracy when the biases are known (benchmarks/results/coop_bias.md: `known` 1.7x the scale / speed /
-# rotation error) and remove most of the error when they are not (`real`, `real-static`: 10x)
+# (its accel bias source static: the along-gravity part only, or zero), see accel_bias_unknown. On the coop-loops
+# trials (benchmarks/results/coop_bias.md, 200 each) the bias unknowns cost accuracy when the biases are known
+# (median scale 0.20 -> 0.30 %, speed 0.60 -> 1.03 %, rotation 0.026 -> 0.036 deg) and remove most of the error
+# when they are not (ADIS-like turn-on biases: 3.6 -> 0.31 %, 12.8 -> 1.06 %, 0.64 -> 0.035 deg)
 ESTIMATE_ACCEL_BIAS: bool | str = "auto"
 UNSUPPLIED_ACCEL_SOURCES = ("static", "zero")  # window/bias.py sources that leave (part of) the bias unknown
 BIAS_ITERATIONS = 12  # joint iterations when the bias is estimated (its start ignores it: several steps)
