@@ -96,17 +96,24 @@ if __name__ == "__main__":
 """
 
 
-def run_benchmark(duration: float, workers: int, seed: int = 0) -> dict[str, Any]:
+def simulate(rec: Path, duration: float, seed: int) -> float:
+    """``vifuse simulate`` the benchmark's recording into ``rec``; returns its wall seconds."""
+    t0 = time.perf_counter()
+    sim = subprocess.run([sys.executable, "-m", "vifuse_cli", "simulate", "--out", str(rec), "--duration",
+                          str(duration), "--seed", str(seed), "--camera-rate", "30", "--imu-rate", "200"],
+                         capture_output=True, text=True, env=_env())
+    if sim.returncode != 0:
+        raise RuntimeError(sim.stderr)
+    return time.perf_counter() - t0
+
+
+def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path | None = None) -> dict[str, Any]:
+    """``recording``: a folder ``vifuse simulate`` wrote with this duration and seed (reused, not timed);
+    else one is simulated into a temporary folder."""
     with tempfile.TemporaryDirectory(prefix="vifuse-e2e-") as tmp:
         tmp_path = Path(tmp)
-        rec, out = tmp_path / "rec", tmp_path / "out"
-        t0 = time.perf_counter()
-        sim = subprocess.run([sys.executable, "-m", "vifuse_cli", "simulate", "--out", str(rec), "--duration",
-                              str(duration), "--seed", str(seed), "--camera-rate", "30", "--imu-rate", "200"],
-                             capture_output=True, text=True, env=_env())
-        if sim.returncode != 0:
-            raise RuntimeError(sim.stderr)
-        sim_s = time.perf_counter() - t0
+        rec, out = (recording or tmp_path / "rec"), tmp_path / "out"
+        sim_s = None if recording is not None else simulate(rec, duration, seed)
         run = timed([sys.executable, "-m", "vifuse_cli", "run", str(rec / "rig.yaml"), "--out", str(out),
                      "--workers", str(workers)])
         script = tmp_path / "decode.py"

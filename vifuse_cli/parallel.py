@@ -1,18 +1,37 @@
 """Executors that spread independent tasks (frame batches, window batches) over workers.
 
-``serial`` runs in-process; ``process`` (the default) uses a spawn-context process pool whose
-workers pin BLAS and OpenCV to one thread each (N workers x M threads would oversubscribe the
-cores); ``dask`` submits the same tasks to an existing ``dask.distributed`` scheduler (optional
-extra ``vifuse[dask]``). Tasks are module-level functions with small, picklable arguments —
-typically paths to Parquet partitions and row-group indices, never the data itself — so the
-same task runs unchanged on a laptop pool or a cluster worker that mounts the same file system.
-Results come back in task order whatever the executor.
+``serial`` runs in-process; ``process`` (the default) uses a local process pool whose workers
+pin BLAS and OpenCV to one thread each (N workers x M threads would oversubscribe the cores);
+``dask`` submits the same tasks to an existing ``dask.distributed`` scheduler (optional extra
+``vifuse[dask]``). Tasks are module-level functions with small, picklable arguments — typically
+paths to Parquet partitions and row-group indices, never the data itself — so the same task runs
+unchanged on a laptop pool or a cluster worker that mounts the same file system. Results come back
+in task order whatever the executor.
+
+Pool start-up. A spawned worker imports numpy, OpenCV, pyarrow and the task's module itself:
+measured 0.6 s of CPU per detect worker and 1.6 s per solve worker (scipy), paid by every worker of
+every pool - on a 60 s flight that was 4.5 s of the run's 26 CPU seconds. Where the platform has it
+(Linux, macOS), the pool's workers are therefore forked from a *fork server*
+(``multiprocessing`` ``forkserver`` context): one clean, single-threaded process, started once per
+``vifuse`` process, that imports the task modules once (:func:`preload`) and forks each worker from
+that state (copy-on-write: milliseconds per worker). Workers are never forked from the main process
+itself, whose Arrow and OpenCV thread pools make ``fork`` unsafe. The fork server is stopped and
+reaped at exit (:func:`shutdown`, also registered with ``atexit``), so its CPU and its workers' CPU
+count in the process tree's resource usage like the workers of a spawn pool.
+
+CPU accounting. The workers are the fork server's children, not this process's, so
+``RUSAGE_CHILDREN`` of this process does not see them until the fork server is reaped. Each task
+therefore measures its own CPU time in the worker (``RUSAGE_SELF`` before and after) and
+:func:`task_cpu_seconds` sums what came back (process and dask executors): a stage's CPU is its own
+process's plus that (see :mod:`vifuse_cli.pipeline`).
 """
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
 import os
+import resource
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -71,6 +90,94 @@ class ExecutorConfig:
             raise UsageError(f"--workers must be >= 0 (0 = number of cores), got {self.workers}")
 
 
+# ----------------------------------------------------------------------------------------------- pool start-up
+
+_PRELOAD: list[str] = []
+_STARTED_FORKSERVER = False
+_TASK_CPU = [0.0]  # tasks run in workers that are not this process's children (fork server, dask)
+_POOL_TASK_CPU = [0.0]  # the fork server's workers' tasks since it started
+
+
+def preload(*modules: str) -> None:
+    """Modules the pool workers need (task functions' modules and what they import lazily): the fork
+    server imports them once, before it forks any worker. Must be called before the first pool of this
+    process starts (later calls take effect only if the fork server is not running yet); a module
+    missing from the list is imported by each worker on its first task, as with spawn."""
+    for name in modules:
+        if name not in _PRELOAD:
+            _PRELOAD.append(name)
+
+
+def _mp_context() -> mp.context.BaseContext:
+    global _STARTED_FORKSERVER
+    if "forkserver" not in mp.get_all_start_methods():  # pragma: no cover - Windows
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    if not _STARTED_FORKSERVER:
+        from multiprocessing import forkserver
+
+        ctx.set_forkserver_preload(list(_PRELOAD))
+        forkserver.ensure_running()  # with this process's (pinned) thread environment
+        _STARTED_FORKSERVER = True
+    return ctx
+
+
+def shutdown() -> float | None:
+    """Stop and reap the fork server (if this process started one): its CPU and that of the workers it
+    reaped then count in this process's ``RUSAGE_CHILDREN``. Idempotent; registered with ``atexit``.
+
+    Returns the pool's start-up CPU seconds not already counted by :func:`task_cpu_seconds` (the fork
+    server's imports and forks, the workers' start and idle time), or None when no fork server ran."""
+    global _STARTED_FORKSERVER
+    if not _STARTED_FORKSERVER:
+        return None
+    from multiprocessing import forkserver
+
+    before = _children_cpu()
+    stop = getattr(forkserver._forkserver, "_stop", None)  # CPython >= 3.9
+    if stop is not None:
+        stop()
+    _STARTED_FORKSERVER = False
+    overhead = max(_children_cpu() - before - _POOL_TASK_CPU[0], 0.0)
+    _POOL_TASK_CPU[0] = 0.0
+    return overhead
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+atexit.register(shutdown)
+
+
+def task_cpu_seconds() -> float:
+    """CPU seconds (user + system) that tasks spent in workers which are not this process's children (the
+    fork server's, dask's), summed over this process's :func:`map_tasks` calls so far. (A spawn pool's
+    workers are children: their CPU is in ``RUSAGE_CHILDREN`` once the pool is shut down.)"""
+    return _TASK_CPU[0]
+
+
+def _self_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _measured(call: tuple[Callable[[T], R], T]) -> tuple[R, float]:
+    """Worker side: run one task and return its result with the CPU seconds it took in this worker."""
+    fn, task = call
+    start = _self_cpu()
+    result = fn(task)
+    return result, _self_cpu() - start
+
+
+def _unwrap(results: Iterable[tuple[R, float]], *counters: list[float]) -> Iterator[R]:
+    for result, cpu in results:
+        for counter in counters:
+            counter[0] += cpu
+        yield result
+
+
 def map_tasks(fn: Callable[[T], R], tasks: Sequence[T], config: ExecutorConfig | None = None,
               ) -> Iterator[R]:
     """Apply ``fn`` to every task; yields results in task order, streaming as they complete in order.
@@ -79,7 +186,7 @@ def map_tasks(fn: Callable[[T], R], tasks: Sequence[T], config: ExecutorConfig |
     """
     config = config or ExecutorConfig()
     if config.kind == "dask":
-        yield from _dask_map(fn, tasks, config.scheduler or "")
+        yield from _unwrap(_dask_map(_measured, [(fn, t) for t in tasks], config.scheduler or ""), _TASK_CPU)
         return
     workers = min(resolve_workers(config.workers), max(1, len(tasks)))
     if config.kind == "serial" or workers == 1 or len(tasks) <= 1:
@@ -88,12 +195,15 @@ def map_tasks(fn: Callable[[T], R], tasks: Sequence[T], config: ExecutorConfig |
         return
     saved = {k: os.environ.get(k) for k in THREAD_ENV}
     try:
-        for k in THREAD_ENV:  # inherited by spawned workers before numpy loads its BLAS
+        for k in THREAD_ENV:  # inherited by the fork server (or spawned workers) before numpy loads its BLAS
             os.environ[k] = "1"
-        ctx = mp.get_context("spawn")
+        preload(fn.__module__)
+        ctx = _mp_context()
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=pin_threads) as pool:
             # bounded look-ahead keeps memory flat in the number of tasks
-            yield from _bounded_map(pool, fn, tasks, depth=4 * workers)
+            counters = (_TASK_CPU, _POOL_TASK_CPU) if ctx.get_start_method() == "forkserver" else ()
+            yield from _unwrap(_bounded_map(pool, _measured, ((fn, t) for t in tasks), depth=4 * workers),
+                               *counters)
     finally:
         for k, v in saved.items():
             if v is None:

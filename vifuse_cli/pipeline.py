@@ -198,6 +198,7 @@ class Stage:
     inputs: Callable[[RunContext], list[Path]]
     outputs: list[str]
     params: dict[str, Any]
+    worker_modules: tuple[str, ...] = ()  # what its pool tasks import (preloaded by the fork server)
 
 
 @dataclass
@@ -260,6 +261,7 @@ def build_stages(ctx: RunContext) -> list[Stage]:
     from vifuse_cli.evaluate import evaluate_dataset
     from vifuse_cli.io.ingest import ingest
     from vifuse_cli.solvers import solve_dataset
+    from vifuse_cli.solvers.dataset import WORKER_MODULES as SOLVE_WORKER_MODULES
     from vifuse_cli.window import build_windows
 
     c = ctx.config
@@ -304,10 +306,11 @@ def build_stages(ctx: RunContext) -> list[Stage]:
     return [
         Stage("ingest", lambda _ctx: ingest(ctx.rig_path, out), _rig_inputs, tables, {}),
         Stage("detect", run_detect, rel("frames.parquet", "camera_info.parquet", "rig.yaml"),
-              ["bearings.parquet"], dict(c["detect"])),
+              ["bearings.parquet"], dict(c["detect"]), ("vifuse_cli.detect.worker",)),
         Stage("window", run_window, rel("imu.parquet", "bearings.parquet", "mocap.parquet", "rig.yaml"),
               ["windows.parquet"], dict(w)),
-        Stage("solve", run_solve, rel("windows.parquet"), ["solutions.parquet"], dict(c["solve"])),
+        Stage("solve", run_solve, rel("windows.parquet"), ["solutions.parquet"], dict(c["solve"]),
+              SOLVE_WORKER_MODULES),
         Stage("evaluate", run_evaluate, rel("solutions.parquet", "windows.parquet", "mocap.parquet", "rig.yaml"),
               ["evaluation"], dict(c["evaluate"])),
     ]
@@ -343,9 +346,12 @@ def code_fingerprint() -> str:
 
 
 def _cpu_seconds() -> float:
-    """User + system CPU of this process and of its reaped children (pool workers)."""
+    """User + system CPU of this process, of its reaped children, and of the pool tasks run in workers
+    (the fork server's workers are not this process's children: :func:`vifuse_cli.parallel.task_cpu_seconds`)."""
+    from vifuse_cli.parallel import task_cpu_seconds
+
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime + task_cpu_seconds()
 
 
 def _load_state(out: Path) -> dict[str, Any]:
@@ -369,11 +375,13 @@ def _input_key(path: Path, out: Path) -> str:
 
 def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> list[StageReport]:
     """Run or skip each stage in order; a stage reruns if it, or anything it reads, changed."""
+    from vifuse_cli import parallel
+
     state = _load_state(ctx.out)
     cache = HashCache(state.get("_hash_cache", {}))
     reports: list[StageReport] = []
     dirty = force
-    for stage in stages:
+    for k, stage in enumerate(stages):
         t0, cpu0 = time.perf_counter(), _cpu_seconds()
         inputs = {_input_key(p, ctx.out): cache.path(p) for p in stage.inputs(ctx)}
         params = _params_hash(stage.params)
@@ -400,6 +408,8 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
             logger.info("%s: skipped (inputs and parameters unchanged)", stage.name)
             continue
         logger.info("%s: running (%s)", stage.name, reason)
+        # every later stage reruns too: the fork server (started by the first pool) imports all their task modules
+        parallel.preload(*(m for later in stages[k:] for m in later.worker_modules))
         stage.run(ctx)
         dirty = True
         wall, cpu = time.perf_counter() - t0, _cpu_seconds() - cpu0
@@ -414,6 +424,21 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
         logger.info("%s: done in %.1f s (CPU %.1f s)", stage.name, wall, cpu)
         reports.append(StageReport(stage.name, "ran", reason, wall, cpu))
     return reports
+
+
+def _record_pool_overhead(out: Path) -> None:
+    """Reap the pool's fork server (so its CPU counts in this process tree) and record the CPU it spent
+    outside the stages' tasks (imports once, forks) as ``_pool`` in the stage records."""
+    from vifuse_cli import parallel
+
+    overhead = parallel.shutdown()
+    if overhead is None or not (out / STATE_DIR / STATE_FILE).exists():
+        return
+    state = _load_state(out)
+    state["_pool"] = {"cpu_s": round(overhead, 3), "what": "process pool start-up outside the stages' tasks: the "
+                      "fork server's imports of the task modules, forking and idle workers"}
+    _save_state(out, state)
+    logger.info("process pool start-up (fork server imports, forks): CPU %.1f s", overhead)
 
 
 def run_pipeline(rig: Path, out: Path, config: Path | None = None, force: bool = False, workers: int = 0,
@@ -433,7 +458,10 @@ def run_pipeline(rig: Path, out: Path, config: Path | None = None, force: bool =
         raise UsageError(f"--out {out}: exists and is not a folder")
     ctx = RunContext(Path(rig).absolute(), out, cfg, cfg["executor"]["workers"])
     with output_lock(out):
-        reports = run_stages(ctx, build_stages(ctx), force=force)
+        try:
+            reports = run_stages(ctx, build_stages(ctx), force=force)
+        finally:
+            _record_pool_overhead(out)
     if json_out:
         summary_path = out / "evaluation" / "summary.json"
         doc = {

@@ -25,6 +25,14 @@ from vifuse_cli.solvers.problem import CoopWindow, SingleWindow, Solution
 
 SOLVERS = ("coop", "single")
 
+#: What a solve task imports (most of it lazily): the pool's fork server imports these once
+#: (:func:`vifuse_cli.parallel.preload`) instead of every worker on its first task (~1 s of CPU each, scipy).
+WORKER_MODULES = (
+    "vifuse_cli.solvers.dataset", "vifuse_cli.solvers.coop", "vifuse_cli.solvers.coop_analytic",
+    "vifuse_cli.solvers.single_agent", "vifuse_cli.solvers.single_batch", "vifuse_cli.window.table",
+    "vifuse_cli.window.bias",
+)
+
 
 def _single_methods() -> tuple[dict[str, Callable[[SingleWindow], Solution]], str]:
     try:
@@ -301,6 +309,9 @@ def solve_dataset(dataset: Path | str, solver: str = "coop", methods: str | Sequ
     from vifuse_cli.window.table import WINDOWS_PER_ROW_GROUP, window_row_ranges
 
     config = executor or ExecutorConfig("process", workers)
+    from vifuse_cli.parallel import preload
+
+    preload(*WORKER_MODULES)
     tasks = [(str(dataset.absolute()), i, a, b, solver, names)
              for i, a, b in window_row_ranges(dataset, solver, WINDOWS_PER_ROW_GROUP)]
     progress = Progress(f"solve {solver}: windows")
