@@ -1,14 +1,26 @@
 """`vifuse run` end to end vs cv2.imdecode alone on the same frames (issue 9, "Speed").
 
-Run: ``python benchmarks/bench_end_to_end.py [--workers 2] [--duration 60]`` or
-``pytest -m benchmark benchmarks/bench_end_to_end.py`` (``VIFUSE_BENCH_SMOKE=1``: a 4 s flight).
-Writes ``benchmarks/results/end_to_end[_smoke].{json,md}``.
+Run: ``python benchmarks/bench_end_to_end.py [--workers 2] [--duration 60] [--repeats 3] [--recording DIR]``
+or ``pytest -m benchmark benchmarks/bench_end_to_end.py`` (``VIFUSE_BENCH_SMOKE=1``: a 4 s flight, one repeat).
+Writes ``benchmarks/results/end_to_end[_smoke].{json,md}`` (other durations: ``end_to_end_<d>s``).
 
-Protocol: ``vifuse simulate`` writes a two-drone MCAP (640x480 JPEG at 30 Hz, IMU 200 Hz; not timed);
-then ``vifuse run RIG --out OUT --workers W`` in a subprocess (wall time, CPU time of the process tree from
-``RUSAGE_CHILDREN``, peak RSS = the largest ``ru_maxrss`` of any reaped descendant); then the baseline:
-every JPEG of ``OUT/frames.parquet`` decoded with ``cv2.imdecode`` in a pool of the same W worker processes
-(one OpenCV thread each), same measurements. Target: run / imdecode <= 1.5.
+Protocol: ``vifuse simulate`` writes a two-drone MCAP (640x480 JPEG at 30 Hz, IMU 200 Hz; not timed;
+``--recording DIR`` reuses one it wrote before with the same duration and seed). Then, ``--repeats`` times and
+interleaved (so that a change of the machine's load hits all alike), each in a subprocess on a fresh OUT:
+
+- the floor: every JPEG of ``OUT/frames.parquet`` decoded with ``cv2.imdecode`` in a pool of the same W worker
+  processes (:func:`vifuse_cli.parallel.map_tasks`, one OpenCV thread each);
+- ``vifuse run RIG --out OUT --workers W`` with the **default** configuration (pipelines/pipeline.toml: each
+  solver's default method, no plots);
+- the same with **every method and the plots** (pipelines/compare_methods.toml: what ``vifuse run`` did before
+  the default changed, and what ``make demo`` runs).
+
+Per command: wall time, CPU time of the process tree (``RUSAGE_CHILDREN`` of a wrapper process, i.e. every reaped
+descendant: pool workers and the pool's fork server included), peak RSS (the largest ``ru_maxrss`` of any reaped
+descendant) and the 1-minute load average before and after. Ratios use the medians over the repeats. Per stage:
+``OUT/.vifuse/stages.json`` of the run with the median CPU (the stage's own process, its reaped children and the
+CPU its pool tasks measured in the workers; ``pool start-up`` is the fork server's one-time imports and forks).
+Target: run / imdecode <= 1.5.
 
 The machine this ran on is shared by other jobs: the 1-minute load average is recorded next to every
 number. When the load exceeds the core count, wall times measure the other jobs as much as ours; the
@@ -21,6 +33,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -107,32 +121,87 @@ def simulate(rec: Path, duration: float, seed: int) -> float:
     return time.perf_counter() - t0
 
 
-def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path | None = None) -> dict[str, Any]:
+CONFIGS = {
+    "default": None,
+    "all methods + plots": ROOT / "pipelines" / "compare_methods.toml",
+}
+
+
+def _stage_table(out: Path) -> dict[str, Any]:
+    stages = json.loads((out / ".vifuse" / "stages.json").read_text())
+    table = {k: {"wall_s": v.get("wall_s"), "cpu_s": v.get("cpu_s")} for k, v in stages.items()
+             if not k.startswith("_")}
+    if "_pool" in stages:
+        table["pool start-up"] = {"wall_s": None, "cpu_s": stages["_pool"]["cpu_s"]}
+    return table
+
+
+def _method_costs(out: Path) -> dict[str, Any]:
+    """Per solver and method: windows and the median / total ``runtime_us`` in solutions.parquet (wall clock in the
+    worker; coop ``ml`` includes the closed forms it starts from, shared with those methods' rows)."""
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(out / "solutions.parquet", columns=["solver", "method", "runtime_us"]).to_pylist()
+    acc: dict[str, list[float]] = {}
+    for r in t:
+        acc.setdefault(f"{r['solver']}/{r['method']}", []).append(float(r["runtime_us"] or 0.0))
+    return {k: {"windows": len(v), "median_ms": statistics.median(v) / 1e3, "total_s": sum(v) / 1e6}
+            for k, v in acc.items()}
+
+
+def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path | None = None,
+                  repeats: int = 3) -> dict[str, Any]:
     """``recording``: a folder ``vifuse simulate`` wrote with this duration and seed (reused, not timed);
     else one is simulated into a temporary folder."""
+    import pyarrow.parquet as pq
+
     with tempfile.TemporaryDirectory(prefix="vifuse-e2e-") as tmp:
         tmp_path = Path(tmp)
-        rec, out = (recording or tmp_path / "rec"), tmp_path / "out"
+        rec = recording or tmp_path / "rec"
         sim_s = None if recording is not None else simulate(rec, duration, seed)
-        run = timed([sys.executable, "-m", "vifuse_cli", "run", str(rec / "rig.yaml"), "--out", str(out),
-                     "--workers", str(workers)])
         script = tmp_path / "decode.py"
         script.write_text(DECODE_SCRIPT)
-        decode = timed([sys.executable, str(script), str(out), str(workers)])
-        import pyarrow.parquet as pq
-
-        n_frames = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "frames.parquet").rglob("*.parquet"))
-        n_decoded = int(decode["stdout"].strip() or 0)
-        stages = json.loads((out / ".vifuse" / "stages.json").read_text())
+        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in CONFIGS}
+        decodes: list[dict[str, Any]] = []
+        n_frames = n_decoded = 0
+        for rep in range(repeats):
+            for name, config in CONFIGS.items():
+                out = tmp_path / f"out-{rep}-{name.split()[0]}"
+                cmd = [sys.executable, "-m", "vifuse_cli", "run", str(rec / "rig.yaml"), "--out", str(out),
+                       "--workers", str(workers)] + (["--config", str(config)] if config else [])
+                r = timed(cmd)
+                r["stages"] = _stage_table(out)
+                if config is not None:
+                    r["methods"] = _method_costs(out)
+                runs[name].append(r)
+                if name == "default":
+                    d = timed([sys.executable, str(script), str(out), str(workers)])
+                    decodes.append(d)
+                    n_frames = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "frames.parquet").rglob("*.parquet"))
+                    n_decoded = int(d["stdout"].strip() or 0)
+                if rep < repeats - 1 or name != "default":
+                    shutil.rmtree(out, ignore_errors=True)
+    dec_cpu = statistics.median(d["cpu_s"] for d in decodes)
+    dec_wall = statistics.median(d["wall_s"] for d in decodes)
+    configs = {}
+    for name, rs in runs.items():
+        cpu = statistics.median(r["cpu_s"] for r in rs)
+        wall = statistics.median(r["wall_s"] for r in rs)
+        typical = sorted(rs, key=lambda r: r["cpu_s"])[len(rs) // 2]
+        configs[name] = {
+            "config": str(CONFIGS[name].relative_to(ROOT)) if CONFIGS[name] else "defaults (pipelines/pipeline.toml)",
+            "cpu_s": cpu, "wall_s": wall, "ratio_cpu": cpu / dec_cpu, "ratio_wall": wall / dec_wall,
+            "peak_rss_mib": max(r["peak_rss_mib"] for r in rs), "stages": typical["stages"],
+            "methods": typical.get("methods"),
+            "runs": [{k: v for k, v in r.items() if k not in ("stderr_tail", "stdout", "stages", "methods")}
+                     for r in rs],
+        }
     return {
-        "duration_s": duration, "workers": workers, "seed": seed, "frames": n_frames, "decoded": n_decoded,
-        "simulate_wall_s": sim_s, "run": run, "imdecode": decode,
-        "peak_rss_mib": run["peak_rss_mib"],
-        "ratio_wall": run["wall_s"] / decode["wall_s"], "ratio_cpu": run["cpu_s"] / decode["cpu_s"],
-        "stage_order": [k for k in stages if not k.startswith("_")],
-        "stages": {k: {"wall_s": v.get("wall_s"), "cpu_s": v.get("cpu_s")} for k, v in stages.items()
-                   if not k.startswith("_")},
-        "cores": os.cpu_count(),
+        "duration_s": duration, "workers": workers, "seed": seed, "repeats": repeats, "frames": n_frames,
+        "decoded": n_decoded, "simulate_wall_s": sim_s, "reused_recording": recording is not None,
+        "imdecode": {"cpu_s": dec_cpu, "wall_s": dec_wall,
+                     "runs": [{k: v for k, v in d.items() if k not in ("stderr_tail", "stdout")} for d in decodes]},
+        "configs": configs, "cores": os.cpu_count(),
     }
 
 
@@ -141,39 +210,68 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
     stem = "end_to_end_smoke" if smoke else ("end_to_end" if res["duration_s"] == 60 else
                                              f"end_to_end_{res['duration_s']:g}s")
     (RESULTS / f"{stem}.json").write_text(json.dumps(res, indent=2) + "\n")
-    overloaded = max(res["run"]["load1_before"], res["imdecode"]["load1_before"]) > (res["cores"] or 1)
+    loads = [r["load1_before"] for c in res["configs"].values() for r in c["runs"]]
+    loads += [r["load1_before"] for r in res["imdecode"]["runs"]]
+    overloaded = max(loads) > (res["cores"] or 1)
     used = "CPU" if overloaded else "wall"
-    ratio = res["ratio_cpu"] if overloaded else res["ratio_wall"]
+    dec = res["imdecode"]
+    n = max(res["frames"], 1)
+    fmt_loads = lambda rs: ", ".join(f"{r['load1_before']:.1f}/{r['load1_after']:.1f}" for r in rs)  # noqa: E731
     lines = [
         f"# vifuse run end to end ({res['duration_s']:g} s two-drone flight, {res['frames']} JPEG frames "
-        f"640x480, {res['workers']} workers)", "",
-        "| what | wall s | CPU s | load avg (1 min) before / after |", "|---|---|---|---|",
-        f"| `vifuse run` | {res['run']['wall_s']:.1f} | {res['run']['cpu_s']:.1f} | "
-        f"{res['run']['load1_before']:.1f} / {res['run']['load1_after']:.1f} |",
-        f"| cv2.imdecode of every frame, same workers | {res['imdecode']['wall_s']:.1f} | "
-        f"{res['imdecode']['cpu_s']:.1f} | {res['imdecode']['load1_before']:.1f} / "
-        f"{res['imdecode']['load1_after']:.1f} |", "",
-        f"- ratio run / imdecode: wall {res['ratio_wall']:.2f}, CPU {res['ratio_cpu']:.2f} "
-        f"(target <= 1.5; judged on the **{used}** ratio"
-        + (": the load average exceeded the core count, so wall times mostly measure other jobs)" if overloaded
-           else ")"),
-        f"- **{'PASS' if ratio <= 1.5 else 'FAIL'}** ({ratio:.2f})",
-        f"- peak RSS of a `vifuse run` process (ru_maxrss of reaped children): {res['peak_rss_mib']:.0f} MiB",
-        f"- cores: {res['cores']}; simulate (not timed against the target) {res['simulate_wall_s']:.0f} s wall",
-        "", "Per stage (from OUT/.vifuse/stages.json; CPU includes the stage's pool workers), in units of the "
-        "imdecode floor:", "", "| stage | wall s | CPU s | CPU / imdecode CPU |", "|---|---|---|---|",
+        f"640x480, {res['workers']} workers, median of {res['repeats']})", "",
+        "Command: `python benchmarks/bench_end_to_end.py --duration "
+        f"{res['duration_s']:g} --workers {res['workers']} --repeats {res['repeats']}`"
+        + (" (with `--recording`: a simulation of the same duration and seed reused)" if res["reused_recording"] else ""),
+        "",
+        "| what | wall s | CPU s | CPU / imdecode CPU | peak RSS MiB | load avg (1 min) before/after, per repeat |",
+        "|---|---|---|---|---|---|",
+        f"| cv2.imdecode of every frame, same workers (the floor) | {dec['wall_s']:.1f} | {dec['cpu_s']:.1f} | 1.00 | "
+        f"{max(r['peak_rss_mib'] for r in dec['runs']):.0f} | {fmt_loads(dec['runs'])} |",
     ]
-    for name, t in res.get("stages", {}).items():
-        if t.get("wall_s") is None:
-            continue
-        lines.append(f"| {name} | {t['wall_s']:.1f} | {t['cpu_s']:.1f} | {t['cpu_s'] / res['imdecode']['cpu_s']:.2f} |")
+    for name, c in res["configs"].items():
+        lines.append(f"| `vifuse run`, {name} (`{c['config']}`) | {c['wall_s']:.1f} | {c['cpu_s']:.1f} | "
+                     f"**{c['ratio_cpu']:.2f}** | {c['peak_rss_mib']:.0f} | {fmt_loads(c['runs'])} |")
+    lines += ["", f"Judged on the **{used}** ratio"
+              + (" (the load average exceeded the core count, so wall times mostly measure other jobs)." if overloaded
+                 else "."), "", "| configuration | ratio CPU | ratio wall | target <= 1.5 |", "|---|---|---|---|"]
+    for name, c in res["configs"].items():
+        ratio = c["ratio_cpu"] if overloaded else c["ratio_wall"]
+        lines.append(f"| {name} | {c['ratio_cpu']:.2f} | {c['ratio_wall']:.2f} | "
+                     f"**{'PASS' if ratio <= 1.5 else 'FAIL'}** ({ratio:.2f}) |")
+    lines += ["", f"Floor per frame: {1e3 * dec['cpu_s'] / n:.2f} ms of CPU (imdecode, incl. reading the row groups and the "
+              "pool). cores: " + f"{res['cores']}" + (f"; simulate (not timed) {res['simulate_wall_s']:.0f} s wall"
+                                                     if res["simulate_wall_s"] else ""), "",
+              "Per stage (the run with the median CPU; CPU includes the stage's pool tasks), in units of the imdecode "
+              "floor:", ""]
+    names = list(res["configs"])
+    lines += ["| stage | " + " | ".join(f"{n_} CPU s | {n_} / floor" for n_ in names) + " |",
+              "|---|" + "---|---|" * len(names)]
+    stage_names = list(dict.fromkeys(k for c in res["configs"].values() for k in c["stages"]))
+    for st in stage_names:
+        cells = []
+        for name in names:
+            t = res["configs"][name]["stages"].get(st)
+            cells += ["-", "-"] if not t or t.get("cpu_s") is None else [f"{t['cpu_s']:.1f}", f"{t['cpu_s'] / dec['cpu_s']:.2f}"]
+        lines.append(f"| {st} | " + " | ".join(cells) + " |")
+    det = res["configs"]["default"]["stages"].get("detect")
+    if det and det.get("cpu_s"):
+        lines += ["", f"Detect per frame: {1e3 * det['cpu_s'] / n:.2f} ms of CPU vs imdecode alone "
+                  f"{1e3 * dec['cpu_s'] / n:.2f} ms ({det['cpu_s'] / dec['cpu_s']:.2f}x): the stage decodes every frame, "
+                  "so it cannot cost less than the floor; the rest is the per-frame detector."]
+    methods = next((c["methods"] for c in res["configs"].values() if c.get("methods")), None)
+    if methods:
+        lines += ["", "Solve cost per method (all-methods run; `runtime_us` of solutions.parquet, wall clock in the "
+                  "worker; coop `ml` includes the closed forms it starts from, which its rows share with theirs):", "",
+                  "| solver/method | windows | median ms | total s |", "|---|---|---|---|"]
+        lines += [f"| {k} | {v['windows']} | {v['median_ms']:.1f} | {v['total_s']:.2f} |" for k, v in methods.items()]
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
     return RESULTS / f"{stem}.md"
 
 
 @pytest.mark.benchmark
 def test_end_to_end_benchmark():
-    res = run_benchmark(4.0 if SMOKE else 60.0, workers=2)
+    res = run_benchmark(4.0 if SMOKE else 60.0, workers=2, repeats=1 if SMOKE else 3)
     md = write_results(res, SMOKE)
     assert res["frames"] > 0 and res["decoded"] == res["frames"] and md.exists()
 
@@ -183,8 +281,11 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=4.0 if SMOKE else 60.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=1 if SMOKE else 3)
+    ap.add_argument("--recording", type=Path, default=None,
+                    help="reuse this `vifuse simulate` output (same --duration and --seed) instead of simulating")
     args = ap.parse_args()
-    res = run_benchmark(args.duration, args.workers, args.seed)
+    res = run_benchmark(args.duration, args.workers, args.seed, args.recording, args.repeats)
     print(write_results(res, SMOKE).read_text())
 
 

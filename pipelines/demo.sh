@@ -9,7 +9,8 @@ import importlib.util, sys
 sys.exit(0 if importlib.util.find_spec("vifuse_cli.pipeline") else 1)
 PY
 then
-  "$VIFUSE" run sample_data/rig.yaml --out "$OUT"
+  # every method side by side, with plots (the defaults solve with the most accurate method only)
+  "$VIFUSE" run sample_data/rig.yaml --out "$OUT" --config pipelines/compare_methods.toml
 else
   echo "demo: pipeline stages not all implemented yet; showing the CLI" >&2
   "$VIFUSE" --version

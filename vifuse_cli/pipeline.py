@@ -46,8 +46,12 @@ STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "detect": {"enabled": True},
     "window": {"length": 3.0, "stride": 1.0, "sync_tolerance": 0.005, "gyro_bias": "static", "accel_bias": "single",
                "at": "end"},
-    "solve": {"coop_methods": "all", "single_methods": "all"},
-    "evaluate": {"methods": "all"},
+    # the default (most accurate, measured) method of each solver; "all" compares every method (opt-in: on a 60 s
+    # flight it costs ~1.3x the CPU of the default's solve, benchmarks/results/end_to_end.md)
+    "solve": {"coop_methods": "default", "single_methods": "default"},
+    # plots are opt-in here (matplotlib's import and three figures were ~2 s of CPU per flight); report.md,
+    # summary.json and the tables are complete without them, and `vifuse evaluate OUT --plots` draws them later
+    "evaluate": {"methods": "all", "plots": False},
     "executor": {"kind": "process", "workers": 0, "scheduler": ""},
 }
 
@@ -301,7 +305,7 @@ def build_stages(ctx: RunContext) -> list[Stage]:
                           executor=ctx.executor)
 
     def run_evaluate(_ctx: RunContext) -> None:
-        evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False)
+        evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False, plots_enabled=c["evaluate"]["plots"])
 
     return [
         Stage("ingest", lambda _ctx: ingest(ctx.rig_path, out), _rig_inputs, tables, {}),
@@ -443,9 +447,14 @@ def _record_pool_overhead(out: Path) -> None:
 
 def run_pipeline(rig: Path, out: Path, config: Path | None = None, force: bool = False, workers: int = 0,
                  executor: str | None = None, scheduler: str | None = None,
-                 json_out: bool = False) -> list[StageReport]:
-    """Everything from the recording to the evaluation table, skipping what is up to date."""
+                 json_out: bool = False, plots: bool | None = None) -> list[StageReport]:
+    """Everything from the recording to the evaluation table, skipping what is up to date.
+
+    ``plots``: write the evaluation's PNG plots (overrides ``[evaluate] plots`` of the config; None = the config's).
+    """
     cfg = load_config(config)
+    if plots is not None:
+        cfg["evaluate"]["plots"] = bool(plots)
     if workers:
         cfg["executor"]["workers"] = workers
     if executor:

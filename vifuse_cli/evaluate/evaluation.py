@@ -23,7 +23,7 @@ from vifuse_cli.evaluate.truth import (
     TruthAt,
     TruthConfig,
     coop_truth,
-    local_polynomial,
+    local_polynomials,
     single_truth,
     truth_at,
 )
@@ -70,12 +70,10 @@ def acceleration_curve(track: BodyTrack, times_s: Array, half_width: float) -> A
     out = np.full((len(times_s), 3), np.nan)
     if len(track) < 4:
         return out
-    for i, t in enumerate(times_s):
-        if t < track.times[0] or t > track.times[-1]:
-            continue
-        coeffs, _ = local_polynomial(track.times, track.position, float(t), half_width, 2)
-        if coeffs is not None:
-            out[i] = 2.0 * coeffs[2] / half_width**2
+    times_s = np.asarray(times_s, dtype=float)
+    inside = np.flatnonzero((times_s >= track.times[0]) & (times_s <= track.times[-1]))
+    coeffs, _, _ = local_polynomials(track.times, track.position, times_s[inside], half_width, 2)  # all at once
+    out[inside] = 2.0 * coeffs[:, 2] / half_width**2  # NaN where local_polynomial gives None
     return out
 
 

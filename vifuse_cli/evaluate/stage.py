@@ -262,7 +262,8 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     if plots_enabled and not have_mpl:
         plot_note = "plots skipped: matplotlib is not installed (pip install 'vifuse[plots]')"
     elif not plots_enabled:
-        plot_note = "plots skipped (disabled)"
+        plot_note = ("plots skipped (not asked for: `vifuse evaluate OUT --plots` draws them from these tables; "
+                     "`vifuse run` writes them with `[evaluate] plots = true` in its pipeline.toml)")
     check = _simulator_check(out, table, rig.gravity)
     if check is not None:
         notes.append(f"simulator recording: the mocap-derived truth of {check['rows']} rows deviates from the exact "

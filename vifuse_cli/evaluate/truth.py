@@ -330,6 +330,77 @@ def local_polynomial(times: Array, values: Array, t_query: float, half_width: fl
     return coeffs, n
 
 
+def symmetric_windows(times: Array, t_query: ArrayLike, half_width: ArrayLike) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """:func:`symmetric_window` for many queries at once (``t_query`` and ``half_width`` broadcast):
+    the index ranges ``[lo, hi)``, empty (``lo == hi``) where the single-query function returns one."""
+    tq, h = np.broadcast_arrays(np.asarray(t_query, dtype=float), np.asarray(half_width, dtype=float))
+    lo = np.searchsorted(times, tq - h, side="left")
+    hi = np.searchsorted(times, tq + h, side="right")
+    some = hi > lo
+    if times.size == 0:
+        return lo, lo.copy()
+    first = times[np.minimum(lo, times.size - 1)]
+    last = times[np.maximum(hi - 1, 0)]
+    reach = np.minimum(h, np.minimum(tq - first, last - tq))
+    empty = ~some | (reach < 0)
+    shrink = ~empty & (reach < h)
+    if shrink.any():
+        eps = 1e-9
+        lo = np.where(shrink, np.searchsorted(times, tq - reach - eps, side="left"), lo)
+        hi = np.where(shrink, np.searchsorted(times, tq + reach + eps, side="right"), hi)
+    hi = np.where(empty, lo, hi)
+    return lo, hi
+
+
+def _batched_fits(u: Array, mask: NDArray[np.bool_], values: Array, degrees: NDArray[np.intp],
+                  n_coeffs: int) -> tuple[Array, Array]:
+    """Least-squares polynomials, one per row: row ``k`` fits ``values[k, i]`` (``(k, L, d)``) against
+    ``u[k, i]`` over the ``i`` with ``mask[k, i]``, with degree ``degrees[k]`` (rows with a degree below
+    ``MIN_DEGREE`` are left NaN). Batched QR of the (masked) Vandermonde matrices, as accurate as ``lstsq``.
+
+    Returns the first ``n_coeffs`` coefficients ``(k, n_coeffs, d)`` (NaN beyond a row's degree) and
+    ``||w||`` ``(k,)``, the norm of the weights with ``c_0 = w @ y`` (``sqrt((V^T V)^-1)_00``)."""
+    k, _, d = values.shape
+    coeffs = np.full((k, n_coeffs, d), np.nan)
+    wnorm = np.full(k, np.nan)
+    for deg in np.unique(degrees):
+        if deg < MIN_DEGREE:
+            continue
+        rows = np.flatnonzero(degrees == deg)
+        m = mask[rows]
+        vander = np.where(m[..., None], u[rows][..., None] ** np.arange(deg + 1.0), 0.0)  # (g, L, p)
+        q, r = np.linalg.qr(vander)
+        qty = np.swapaxes(q, -1, -2) @ np.where(m[..., None], values[rows], 0.0)  # (g, p, d)
+        c = np.linalg.solve(r, qty)
+        take = min(n_coeffs, deg + 1)
+        coeffs[rows, :take] = c[:, :take]
+        e0 = np.zeros((rows.size, deg + 1, 1))
+        e0[:, 0, 0] = 1.0
+        wnorm[rows] = np.linalg.norm(np.linalg.solve(np.swapaxes(r, -1, -2), e0)[..., 0], axis=1)
+    return coeffs, wnorm
+
+
+def local_polynomials(times: Array, values: Array, t_query: ArrayLike, half_width: float, degree: int,
+                      n_coeffs: int = 3) -> tuple[Array, NDArray[np.intp], Array]:
+    """:func:`local_polynomial` at many query times at once: ``(coeffs (m, n_coeffs, d), n (m,), ||w|| (m,))``,
+    NaN coefficients where the single-query function returns None (fewer than 4 samples in the symmetric
+    window); ``||w||`` is the norm of the weights giving ``c_0`` (the fit's noise gain)."""
+    tq = np.atleast_1d(np.asarray(t_query, dtype=float))
+    vals = np.asarray(values, dtype=float).reshape(len(times), -1)
+    lo, hi = symmetric_windows(times, tq, half_width)
+    n = hi - lo
+    degrees = np.minimum(degree, n - 2)
+    width = int(n.max()) if n.size else 0
+    if width == 0:
+        return np.full((tq.size, n_coeffs, vals.shape[1]), np.nan), n, np.full(tq.size, np.nan)
+    idx = lo[:, None] + np.arange(width)
+    mask = idx < hi[:, None]
+    idx = np.minimum(idx, len(times) - 1)
+    u = (times[idx] - tq[:, None]) / half_width
+    coeffs, wnorm = _batched_fits(u, mask, vals[idx], degrees, n_coeffs)
+    return coeffs, n, wnorm
+
+
 def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = TruthConfig()) -> TruthAt:
     """Interpolated and smoothed body truth of one agent at ``t_query_s`` (s); see the module docstring."""
     tq = np.atleast_1d(np.asarray(t_query_s, dtype=float))
@@ -352,6 +423,12 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
     good = []
     pos_sigma = np.full(m, np.nan)
     p_noise = track.position_noise if track.position_noise is not None else position_noise(t, track.position)
+    # the local fits of every query at once (batched QR; the same fits as local_polynomial, query by query)
+    fit = inside & (gap <= config.max_gap)
+    cand = np.flatnonzero(fit)
+    coeffs, n_fit, w_norm = local_polynomials(t, track.position, tq[cand], config.half_width, config.degree)
+    wide, _, _ = local_polynomials(t, track.position, tq[cand], config.accel_half_width, 2)
+    fitted = dict(zip(cand.tolist(), range(cand.size), strict=True))
     for i in range(m):
         if not inside[i]:
             reasons[i] = (f"t_ref outside the mocap time range of agent {name} "
@@ -360,19 +437,16 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
             reasons[i] = (f"mocap gap of {gap[i] * 1e3:.0f} ms around t_ref for agent {name} "
                           f"(max {config.max_gap * 1e3:.0f} ms)")
         else:
-            coeffs, n = local_polynomial(t, track.position, tq[i], config.half_width, config.degree)
-            if coeffs is None:
-                reasons[i] = (f"only {n} mocap samples in a symmetric window of at most +-{config.half_width * 1e3:.0f} ms "
-                              f"around t_ref for agent {name} (need {MIN_DEGREE + 2})")
+            j = fitted[i]
+            if not np.isfinite(coeffs[j, 0, 0]):
+                reasons[i] = (f"only {n_fit[j]} mocap samples in a symmetric window of at most "
+                              f"+-{config.half_width * 1e3:.0f} ms around t_ref for agent {name} (need {MIN_DEGREE + 2})")
                 continue
-            pos[i] = coeffs[0]
-            vel[i] = coeffs[1] / config.half_width
-            lo, hi = symmetric_window(t, tq[i], config.half_width)
-            w_pos = _center_weights((t[lo:hi] - tq[i]) / config.half_width, coeffs.shape[0] - 1)
-            pos_sigma[i] = p_noise * float(np.linalg.norm(w_pos))
-            wide, _ = local_polynomial(t, track.position, tq[i], config.accel_half_width, 2)
-            if wide is not None:
-                acc[i] = 2.0 * wide[2] / config.accel_half_width**2
+            pos[i] = coeffs[j, 0]
+            vel[i] = coeffs[j, 1] / config.half_width
+            pos_sigma[i] = p_noise * float(w_norm[j])
+            if np.isfinite(wide[j, 2, 0]):
+                acc[i] = 2.0 * wide[j, 2] / config.accel_half_width**2
             good.append(i)
     sigma_rot = np.full(m, np.nan)
     window = np.full(m, np.nan)
@@ -450,22 +524,27 @@ def smooth_rotation(times: Array, rotations: Array, t_query: float, base: Array,
     if grid[-1] < h_max:
         grid.append(h_max)
     noise = max(float(sigma), 1e-12)  # noise-free data: intervals of zero width, the shortest window wins
+    # every grid window's fit at once (batched QR), then the ICI rule walks them in order
+    hs = np.asarray(grid, dtype=float)
+    a, b = symmetric_windows(dt, 0.0, np.minimum(hs, h_max))
+    width = int((b - a).max())
+    idx = a[:, None] + np.arange(width)
+    mask = idx < b[:, None]
+    idx = np.minimum(idx, len(dt) - 1)
+    coeffs, w_norms = _batched_fits(dt[idx] / hs[:, None], mask, chart[idx], np.minimum(degree, b - a - 2), 1)
     best: tuple[Array, float, float] | None = None
     lower = np.full(3, -np.inf)
     upper = np.full(3, np.inf)
-    for h in grid:
-        a, b = symmetric_window(dt, 0.0, min(h, h_max))
-        use = min(degree, b - a - 2)
-        if use < MIN_DEGREE:
+    for k, h in enumerate(grid):
+        if not np.isfinite(w_norms[k]):  # fewer than MIN_DEGREE + 2 samples
             continue
-        w = _center_weights(dt[a:b] / h, use)
-        estimate = w @ chart[a:b]
-        spread = config.ici_gamma * noise * float(np.linalg.norm(w))
+        estimate = coeffs[k, 0]
+        spread = config.ici_gamma * noise * float(w_norms[k])
         lower = np.maximum(lower, estimate - spread)
         upper = np.minimum(upper, estimate + spread)
         if best is not None and np.any(upper - lower < 2.0 * config.ici_rc * spread):
             break
-        best = (estimate, float(h), float(sigma * np.linalg.norm(w)))
+        best = (estimate, float(h), float(sigma * w_norms[k]))
     if best is None:
         return base, 0.0, sigma
     return base @ so3_exp(best[0]), best[1], best[2]
@@ -885,14 +964,17 @@ def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe
                          max(1, min(n_probe, n // 10)))
     pos_res: list[float] = []
     dof_p = 0
-    for t in probes:
-        lo, hi = symmetric_window(track.times, float(t), config.half_width)
-        coeffs, m = local_polynomial(track.times, track.position, float(t), config.half_width, config.degree)
-        if coeffs is not None and m > coeffs.shape[0]:
-            u = (track.times[lo:hi] - t) / config.half_width
-            r = track.position[lo:hi] - np.vander(u, coeffs.shape[0], increasing=True) @ coeffs
+    # the same local fits as truth_at, at every probe at once; residuals over each probe's window
+    coeffs, m_fit, _ = local_polynomials(track.times, track.position, probes, config.half_width, config.degree,
+                                         n_coeffs=config.degree + 1)
+    lo, hi = symmetric_windows(track.times, probes, config.half_width)
+    for j, t in enumerate(probes):
+        n_c = int(np.isfinite(coeffs[j, :, 0]).sum())
+        if n_c and m_fit[j] > n_c:
+            u = (track.times[lo[j]:hi[j]] - t) / config.half_width
+            r = track.position[lo[j]:hi[j]] - np.vander(u, n_c, increasing=True) @ coeffs[j, :n_c]
             pos_res.append(float(np.sum(r * r)))
-            dof_p += 3 * (m - coeffs.shape[0])
+            dof_p += 3 * (int(m_fit[j]) - n_c)
     smoothed = truth_at(track, probes[:: max(1, len(probes) // 50)], config)
     ok = smoothed.valid
     return {
