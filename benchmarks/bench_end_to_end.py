@@ -127,12 +127,16 @@ CONFIGS = {
 }
 
 
-def _stage_table(out: Path) -> dict[str, Any]:
+def _stage_table(out: Path, total_cpu_s: float) -> dict[str, Any]:
+    """Per stage wall and CPU from stages.json, the pool's start-up, and the rest of the run's CPU (interpreter
+    start, imports before the first stage, hashing inputs and outputs, stage records)."""
     stages = json.loads((out / ".vifuse" / "stages.json").read_text())
     table = {k: {"wall_s": v.get("wall_s"), "cpu_s": v.get("cpu_s")} for k, v in stages.items()
              if not k.startswith("_")}
     if "_pool" in stages:
         table["pool start-up"] = {"wall_s": None, "cpu_s": stages["_pool"]["cpu_s"]}
+    counted = sum(t["cpu_s"] or 0.0 for t in table.values())
+    table["outside the stages"] = {"wall_s": None, "cpu_s": total_cpu_s - counted}
     return table
 
 
@@ -170,7 +174,7 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
                 cmd = [sys.executable, "-m", "vifuse_cli", "run", str(rec / "rig.yaml"), "--out", str(out),
                        "--workers", str(workers)] + (["--config", str(config)] if config else [])
                 r = timed(cmd)
-                r["stages"] = _stage_table(out)
+                r["stages"] = _stage_table(out, r["cpu_s"])
                 if config is not None:
                     r["methods"] = _method_costs(out)
                 runs[name].append(r)

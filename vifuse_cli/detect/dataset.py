@@ -26,6 +26,7 @@ import hashlib
 import pickle
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -48,6 +49,9 @@ from vifuse_cli.io.rig import CameraCalibration, Rig, load_dataset_rig
 from vifuse_cli.io.store import TableWriter, read_table, table_path
 from vifuse_cli.log import Progress, logger
 from vifuse_cli.parallel import ExecutorConfig, map_tasks
+
+if TYPE_CHECKING:
+    from vifuse_cli.detect.landmarks import LandmarkTracker
 
 
 # ------------------------------------------------------------------------------------------ dataset
@@ -249,7 +253,8 @@ def detect_dataset(
         return specs[(observer, camera)]
 
     tasks = plan_tasks(dataset, list(observer_targets), spec_for, chunk_frames)
-    from vifuse_cli.detect.landmarks import LandmarkTracker  # scipy: main process only
+    if landmarks:
+        from vifuse_cli.detect.landmarks import LandmarkTracker  # scipy.optimize: main process only, when needed
 
     trackers: dict[tuple[str, str], LandmarkTracker] = {}
     counts: dict[tuple[str, str], collections.Counter] = {}

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
 
 from vifuse_cli.evaluate import metrics
 from vifuse_cli.evaluate.truth import (
@@ -149,6 +148,8 @@ def nearest_landmarks(estimates: Array, truth: Array) -> NDArray[np.int64]:
         return out
     est_idx = np.flatnonzero(finite)
     cost = np.linalg.norm(estimates[est_idx, None, :] - truth[None, :, :], axis=-1)
+    from scipy.optimize import linear_sum_assignment  # lazy: single-agent rows only (0.5 s import)
+
     rows, cols = linear_sum_assignment(cost)
     out[est_idx[rows]] = cols
     return out

@@ -22,7 +22,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.optimize import minimize_scalar
 
 Array = NDArray[np.float64]
 NS = 1e-9
@@ -121,6 +120,8 @@ def estimate_clock_offset(imu_t_ns: ArrayLike, gyro: ArrayLike, mocap_t_ns: Arra
     lags = np.arange(-np.floor(max_offset_s * grid_hz), np.floor(max_offset_s * grid_hz) + 1) * step
     scores = np.array([_correlation(imu_t, imu_rate, grid, mocap_on_grid, lag) for lag in lags])
     best = int(np.argmax(scores))
+    from scipy.optimize import minimize_scalar  # lazy: only a per-agent clock needs it (0.5 s import)
+
     res = minimize_scalar(lambda o: -_correlation(imu_t, imu_rate, grid, mocap_on_grid, o),
                           bounds=(lags[best] - 1.5 * step, lags[best] + 1.5 * step), method="bounded",
                           options={"xatol": 1e-6})

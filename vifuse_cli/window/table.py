@@ -18,12 +18,17 @@ import pyarrow.parquet as pq
 
 from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.geometry import quat_to_matrix
-from vifuse_cli.io.store import table_path
 from vifuse_cli.schemas import load_table_schema, schema_tag
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, ImuNoiseParams, Preintegrated, SingleWindow
 from vifuse_cli.window.assemble import AssembledWindow
 
 NS = 1e-9
+
+
+def table_path(out_dir: Path | str, name: str) -> Path:
+    """``OUT/<name>.parquet``, as :func:`vifuse_cli.io.store.table_path` (not imported from there: the store pulls in
+    pyarrow.dataset and pandas, 0.5 s of CPU in every process that only reads windows, such as a solve worker)."""
+    return Path(out_dir) / f"{name}.parquet"
 DIAGNOSTIC_COLUMNS = (
     "status_detail", "status_value", "n_bearings_1", "n_bearings_2", "n_sync_pairs", "accel_1_mean", "accel_1_min",
     "accel_2_mean", "accel_2_min", "rel_accel_mean_lower", "rel_accel_mean_upper", "rel_accel_min",
