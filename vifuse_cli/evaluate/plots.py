@@ -140,8 +140,11 @@ def plot_top_view(table: pd.DataFrame, tracks: dict[str, BodyTrack], method: str
         p_true = sub[["true_px", "true_py", "true_pz"]].to_numpy(dtype=float)
         est_w = st.position + np.einsum("nij,nj->ni", st.rotation, p_hat)
         true_w = st.position + np.einsum("nij,nj->ni", st.rotation, p_true)
-        for a, b in zip(st.position, est_w, strict=True):
-            ax.plot([a[0], b[0]], [a[1], b[1]], "-", color="0.6", lw=0.4)
+        from matplotlib.collections import LineCollection
+
+        # one artist for all the B1 -> estimated B2 segments (a line per window was most of the figure's drawing)
+        ax.add_collection(LineCollection(np.stack([st.position[:, :2], est_w[:, :2]], axis=1), colors="0.6",
+                                         linewidths=0.4))
         ax.plot(st.position[:, 0], st.position[:, 1], "k.", ms=3, label=f"B1 = {obs} at t_ref")
         ax.plot(true_w[:, 0], true_w[:, 1], "go", ms=4, mfc="none", label="B2 true")
         ax.plot(est_w[:, 0], est_w[:, 1], "rx", ms=4, label=f"B2 estimated ({method})")
@@ -149,7 +152,7 @@ def plot_top_view(table: pd.DataFrame, tracks: dict[str, BodyTrack], method: str
     ax.set_xlabel("x W m")
     ax.set_ylabel("y W m")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize="small")
+    ax.legend(loc="upper right", fontsize="small", framealpha=0.7)  # "best" scans every plotted point
     ax.set_title("top view: mocap tracks and relative positions from B1")
     fig.subplots_adjust(left=0.12, right=0.97, bottom=0.08, top=0.94)
     fig.savefig(path, dpi=100)
