@@ -158,3 +158,61 @@ def test_dask_local_cluster_matches_serial():
         tasks = list(range(10))
         got = list(map_tasks(_square, tasks, ExecutorConfig("dask", scheduler=cluster.scheduler_address)))
     assert got == [t * t for t in tasks]
+
+
+def test_compare_methods_config_turns_on_every_method_and_the_plots():
+    c = load_config(REPO / "pipelines" / "compare_methods.toml")
+    assert c["solve"] == {"coop_methods": "all", "single_methods": "all"}
+    assert c["evaluate"]["plots"] is True
+    assert STAGE_DEFAULTS["solve"] == {"coop_methods": "default", "single_methods": "default"}
+    assert STAGE_DEFAULTS["evaluate"]["plots"] is False
+
+
+def _burn(seconds: float) -> float:
+    """Spend ``seconds`` of this process's CPU time; returns what it measured."""
+    import time
+
+    start = time.process_time()
+    x = 0
+    while time.process_time() - start < seconds:
+        x += 1
+    return time.process_time() - start
+
+
+def test_pool_task_cpu_is_counted_and_the_fork_server_is_reaped():
+    import resource
+
+    from vifuse_cli import parallel
+
+    def children() -> float:
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
+    parallel.shutdown()  # a fork server of an earlier test: reaped now, not inside the measurement
+    before_tasks, before_children = parallel.task_cpu_seconds(), children()
+    burnt = sum(map_tasks(_burn, [0.2] * 4, ExecutorConfig("process", workers=2)))
+    assert burnt >= 0.8
+    if "forkserver" not in __import__("multiprocessing").get_all_start_methods():
+        pytest.skip("no fork server on this platform: a spawn pool's workers are reaped children")
+    counted = parallel.task_cpu_seconds() - before_tasks
+    assert counted == pytest.approx(burnt, rel=0.2)
+    overhead = parallel.shutdown()  # the workers are the fork server's children: their CPU arrives with it
+    assert overhead is not None and overhead >= 0.0
+    assert children() - before_children >= 0.95 * counted
+    assert parallel.shutdown() is None  # idempotent
+
+
+def test_fork_server_preloads_the_task_modules(tmp_path):
+    if "forkserver" not in __import__("multiprocessing").get_all_start_methods():
+        pytest.skip("no fork server on this platform")
+    (tmp_path / "probe_mod.py").write_text("import sys\n\ndef loaded(name):\n    return name in sys.modules\n")
+    code = ("from vifuse_cli import parallel\n"
+            "parallel.preload('vifuse_cli.detect.worker')\n"
+            "import probe_mod\n"
+            "print(list(parallel.map_tasks(probe_mod.loaded, ['vifuse_cli.detect.worker', 'vifuse_cli.evaluate.stage'],"
+            " parallel.ExecutorConfig('process', 2))))\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(REPO)]))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    # preloaded in the fork server before the workers were forked; a module nobody asked for is not
+    assert p.stdout.strip() == "[True, False]"
