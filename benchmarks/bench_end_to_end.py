@@ -12,14 +12,16 @@ interleaved (so that a change of the machine's load hits all alike), each in a s
   processes (:func:`vifuse_cli.parallel.map_tasks`, one OpenCV thread each);
 - ``vifuse run RIG --out OUT --workers W`` with the **default** configuration (pipelines/pipeline.toml: each
   solver's default method, no plots);
+- the same with **every method** of each solver (no plots);
 - the same with **every method and the plots** (pipelines/compare_methods.toml: what ``vifuse run`` did before
   the default changed, and what ``make demo`` runs).
 
 Per command: wall time, CPU time of the process tree (``RUSAGE_CHILDREN`` of a wrapper process, i.e. every reaped
 descendant: pool workers and the pool's fork server included), peak RSS (the largest ``ru_maxrss`` of any reaped
 descendant) and the 1-minute load average before and after. Ratios use the medians over the repeats. Per stage:
-``OUT/.vifuse/stages.json`` of the run with the median CPU (the stage's own process, its reaped children and the
-CPU its pool tasks measured in the workers; ``pool start-up`` is the fork server's one-time imports and forks).
+``OUT/.vifuse/stages.json``, median over the repeats (the stage's own process, its reaped children and the CPU
+its pool tasks measured in the workers; ``pool start-up`` is the fork server's one-time imports and forks;
+``outside the stages`` the rest of the run's CPU: interpreter start, imports, hashing, records).
 Target: run / imdecode <= 1.5.
 
 The machine this ran on is shared by other jobs: the 1-minute load average is recorded next to every
@@ -121,10 +123,20 @@ def simulate(rec: Path, duration: float, seed: int) -> float:
     return time.perf_counter() - t0
 
 
-CONFIGS = {
-    "default": None,
+ALL_METHODS_TOML = '[solve]\ncoop_methods = "all"\nsingle_methods = "all"\n'
+CONFIGS: dict[str, Path | str | None] = {
+    "default": None,  # pipelines/pipeline.toml's defaults: each solver's default method, no plots
+    "all methods": ALL_METHODS_TOML,  # every method, no plots (written to a temporary pipeline.toml)
     "all methods + plots": ROOT / "pipelines" / "compare_methods.toml",
 }
+
+
+def _config_label(config: Path | str | None) -> str:
+    if config is None:
+        return "defaults (pipelines/pipeline.toml)"
+    if isinstance(config, str):
+        return "[solve] coop_methods = single_methods = \"all\""
+    return str(config.relative_to(ROOT))
 
 
 def _stage_table(out: Path, total_cpu_s: float) -> dict[str, Any]:
@@ -169,13 +181,16 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         decodes: list[dict[str, Any]] = []
         n_frames = n_decoded = 0
         for rep in range(repeats):
-            for name, config in CONFIGS.items():
-                out = tmp_path / f"out-{rep}-{name.split()[0]}"
+            for c_index, (name, config) in enumerate(CONFIGS.items()):
+                out = tmp_path / f"out-{rep}-{c_index}"
+                if isinstance(config, str):
+                    (tmp_path / f"config-{c_index}.toml").write_text(config)
+                    config = tmp_path / f"config-{c_index}.toml"
                 cmd = [sys.executable, "-m", "vifuse_cli", "run", str(rec / "rig.yaml"), "--out", str(out),
                        "--workers", str(workers)] + (["--config", str(config)] if config else [])
                 r = timed(cmd)
                 r["stages"] = _stage_table(out, r["cpu_s"])
-                if config is not None:
+                if name == "all methods":
                     r["methods"] = _method_costs(out)
                 runs[name].append(r)
                 if name == "default":
@@ -192,10 +207,17 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         cpu = statistics.median(r["cpu_s"] for r in rs)
         wall = statistics.median(r["wall_s"] for r in rs)
         typical = sorted(rs, key=lambda r: r["cpu_s"])[len(rs) // 2]
+        stage_names = list(dict.fromkeys(k for r in rs for k in r["stages"]))
+        stages = {}
+        for st in stage_names:  # per stage, the median over the repeats
+            cpus = [r["stages"][st]["cpu_s"] for r in rs if st in r["stages"] and r["stages"][st]["cpu_s"] is not None]
+            walls = [r["stages"][st]["wall_s"] for r in rs if st in r["stages"] and r["stages"][st]["wall_s"] is not None]
+            stages[st] = {"cpu_s": statistics.median(cpus) if cpus else None,
+                          "wall_s": statistics.median(walls) if walls else None, "cpu_s_runs": cpus}
         configs[name] = {
-            "config": str(CONFIGS[name].relative_to(ROOT)) if CONFIGS[name] else "defaults (pipelines/pipeline.toml)",
+            "config": _config_label(CONFIGS[name]),
             "cpu_s": cpu, "wall_s": wall, "ratio_cpu": cpu / dec_cpu, "ratio_wall": wall / dec_wall,
-            "peak_rss_mib": max(r["peak_rss_mib"] for r in rs), "stages": typical["stages"],
+            "peak_rss_mib": max(r["peak_rss_mib"] for r in rs), "stages": stages,
             "methods": typical.get("methods"),
             "runs": [{k: v for k, v in r.items() if k not in ("stderr_tail", "stdout", "stages", "methods")}
                      for r in rs],
@@ -246,7 +268,7 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
     lines += ["", f"Floor per frame: {1e3 * dec['cpu_s'] / n:.2f} ms of CPU (imdecode, incl. reading the row groups and the "
               "pool). cores: " + f"{res['cores']}" + (f"; simulate (not timed) {res['simulate_wall_s']:.0f} s wall"
                                                      if res["simulate_wall_s"] else ""), "",
-              "Per stage (the run with the median CPU; CPU includes the stage's pool tasks), in units of the imdecode "
+              "Per stage (median over the repeats; CPU includes the stage's pool tasks), in units of the imdecode "
               "floor:", ""]
     names = list(res["configs"])
     lines += ["| stage | " + " | ".join(f"{n_} CPU s | {n_} / floor" for n_ in names) + " |",
@@ -265,7 +287,8 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
                   "so it cannot cost less than the floor; the rest is the per-frame detector."]
     methods = next((c["methods"] for c in res["configs"].values() if c.get("methods")), None)
     if methods:
-        lines += ["", "Solve cost per method (all-methods run; `runtime_us` of solutions.parquet, wall clock in the "
+        lines += ["", "Solve cost per method (the all-methods run with the median CPU; `runtime_us` of solutions.parquet, "
+                  "wall clock in the "
                   "worker; coop `ml` includes the closed forms it starts from, which its rows share with theirs):", "",
                   "| solver/method | windows | median ms | total s |", "|---|---|---|---|"]
         lines += [f"| {k} | {v['windows']} | {v['median_ms']:.1f} | {v['total_s']:.2f} |" for k, v in methods.items()]
