@@ -46,8 +46,8 @@ STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "detect": {"enabled": True},
     "window": {"length": 3.0, "stride": 1.0, "sync_tolerance": 0.005, "gyro_bias": "static", "accel_bias": "single",
                "at": "end"},
-    # the default (most accurate, measured) method of each solver; "all" compares every method (opt-in: on a 60 s
-    # flight it costs ~1.3x the CPU of the default's solve, benchmarks/results/end_to_end.md)
+    # the default (most accurate, measured) method of each solver: one answer per window; "all" compares every
+    # method (opt-in; pipelines/pipeline.toml says what it costs, benchmarks/results/end_to_end.md measures it)
     "solve": {"coop_methods": "default", "single_methods": "default"},
     # plots are opt-in here (matplotlib's import and three figures were ~2 s of CPU per flight); report.md,
     # summary.json and the tables are complete without them, and `vifuse evaluate OUT --plots` draws them later
