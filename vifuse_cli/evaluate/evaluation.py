@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
-from scipy.optimize import linear_sum_assignment
 
 from vifuse_cli.evaluate import metrics
 from vifuse_cli.evaluate.truth import (
@@ -23,7 +22,7 @@ from vifuse_cli.evaluate.truth import (
     TruthAt,
     TruthConfig,
     coop_truth,
-    local_polynomial,
+    local_polynomials,
     single_truth,
     truth_at,
 )
@@ -70,12 +69,10 @@ def acceleration_curve(track: BodyTrack, times_s: Array, half_width: float) -> A
     out = np.full((len(times_s), 3), np.nan)
     if len(track) < 4:
         return out
-    for i, t in enumerate(times_s):
-        if t < track.times[0] or t > track.times[-1]:
-            continue
-        coeffs, _ = local_polynomial(track.times, track.position, float(t), half_width, 2)
-        if coeffs is not None:
-            out[i] = 2.0 * coeffs[2] / half_width**2
+    times_s = np.asarray(times_s, dtype=float)
+    inside = np.flatnonzero((times_s >= track.times[0]) & (times_s <= track.times[-1]))
+    coeffs, _, _ = local_polynomials(track.times, track.position, times_s[inside], half_width, 2)  # all at once
+    out[inside] = 2.0 * coeffs[:, 2] / half_width**2  # NaN where local_polynomial gives None
     return out
 
 
@@ -151,6 +148,8 @@ def nearest_landmarks(estimates: Array, truth: Array) -> NDArray[np.int64]:
         return out
     est_idx = np.flatnonzero(finite)
     cost = np.linalg.norm(estimates[est_idx, None, :] - truth[None, :, :], axis=-1)
+    from scipy.optimize import linear_sum_assignment  # lazy: single-agent rows only (0.5 s import)
+
     rows, cols = linear_sum_assignment(cost)
     out[est_idx[rows]] = cols
     return out
