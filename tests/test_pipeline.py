@@ -216,3 +216,17 @@ def test_fork_server_preloads_the_task_modules(tmp_path):
     assert p.returncode == 0, p.stderr
     # preloaded in the fork server before the workers were forked; a module nobody asked for is not
     assert p.stdout.strip() == "[True, False]"
+
+
+@pytest.mark.parametrize(("flag", "expected"), [([], None), (["--plots"], True), (["--no-plots"], False)])
+def test_run_plots_flag_reaches_the_pipeline(monkeypatch, tmp_path, flag, expected):
+    from typer.testing import CliRunner
+
+    import vifuse_cli.pipeline as pipeline
+    from vifuse_cli.cli import app
+
+    seen: dict = {}
+    monkeypatch.setattr(pipeline, "run_pipeline", lambda *a, **kw: seen.update(kw))
+    result = CliRunner().invoke(app, ["run", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "out"), *flag])
+    assert result.exit_code == 0, result.output
+    assert seen["plots"] is expected

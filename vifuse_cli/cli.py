@@ -243,6 +243,9 @@ def run(
     json_out: Annotated[bool, typer.Option("--json", help="Print a machine-readable summary on stdout.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="Only warnings and errors on stderr.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging on stderr.")] = False,
+    plots: Annotated[bool | None, typer.Option("--plots/--no-plots",
+                                               help="Write the evaluation's PNG plots (default: [evaluate] plots "
+                                                    "of the config, off in pipelines/pipeline.toml).")] = None,
 ) -> None:
     """Run ingest, detect, window, solve and evaluate; skip stages whose inputs and parameters are unchanged.
 
@@ -253,7 +256,7 @@ def run(
     if quiet or verbose:
         setup_logging(quiet=quiet, verbose=verbose)
     run_pipeline(rig, out, config=config, force=force, workers=workers, executor=executor or None,
-                 scheduler=scheduler or None, json_out=json_out)
+                 scheduler=scheduler or None, json_out=json_out, plots=plots)
 
 
 @app.command()
