@@ -269,8 +269,9 @@ def fast_pose_with_covariance_stamped(payloads: Sequence[bytes]) -> PoseColumns 
     return PoseColumns(t, pos, quat)
 
 
-def fast_odometry(payloads: Sequence[bytes]) -> PoseColumns | None:
-    """``nav_msgs/msg/Odometry`` pose (per message: the child_frame_id string sets the offsets)."""
+def _fast_child_frame_pose(payloads: Sequence[bytes], after_pose: int) -> PoseColumns | None:
+    """Header, child_frame_id, then a pose (7 float64) and ``after_pose`` bytes to the end of each message:
+    TransformStamped (0) and Odometry (its covariance and twist); the child_frame_id string sets the offsets."""
     n = len(payloads)
     t = np.empty(n, np.int64)
     pos = np.empty((n, 3))
@@ -283,7 +284,7 @@ def fast_odometry(payloads: Sequence[bytes]) -> PoseColumns | None:
             sec, nsec = _STAMP.unpack_from(b, 4)
             child, end = _string(b, _header_end(b))
             p = _align(end, 8)
-            if p + _POSE_TAIL + _ODOM_AFTER_POSE != len(b):
+            if p + _POSE_TAIL + after_pose != len(b):
                 return None
             v = _F64x7.unpack_from(b, p)
             t[i] = _stamp_ns(sec, nsec)
@@ -293,6 +294,11 @@ def fast_odometry(payloads: Sequence[bytes]) -> PoseColumns | None:
     except (struct.error, CdrDecodeError):
         return None
     return PoseColumns(t, pos, quat, children)
+
+
+def fast_odometry(payloads: Sequence[bytes]) -> PoseColumns | None:
+    """``nav_msgs/msg/Odometry`` pose."""
+    return _fast_child_frame_pose(payloads, _ODOM_AFTER_POSE)
 
 
 def fast_tf_message(payloads: Sequence[bytes]) -> PoseColumns | None:
@@ -337,28 +343,8 @@ def fast_tf_message(payloads: Sequence[bytes]) -> PoseColumns | None:
 
 
 def fast_transform_stamped(payloads: Sequence[bytes]) -> PoseColumns | None:
-    n = len(payloads)
-    t = np.empty(n, np.int64)
-    pos = np.empty((n, 3))
-    quat = np.empty((n, 4))
-    children: list[str] = []
-    try:
-        for i, b in enumerate(payloads):
-            if bytes(b[:2]) != _LE:
-                return None
-            sec, nsec = _STAMP.unpack_from(b, 4)
-            child, end = _string(b, _header_end(b))
-            p = _align(end, 8)
-            if p + _POSE_TAIL != len(b):
-                return None
-            v = _F64x7.unpack_from(b, p)
-            t[i] = _stamp_ns(sec, nsec)
-            pos[i] = v[:3]
-            quat[i] = v[3:]
-            children.append(child)
-    except (struct.error, CdrDecodeError):
-        return None
-    return PoseColumns(t, pos, quat, children)
+    """``geometry_msgs/msg/TransformStamped``."""
+    return _fast_child_frame_pose(payloads, 0)
 
 
 def fast_compressed_image(b: bytes) -> FrameRecord | None:
