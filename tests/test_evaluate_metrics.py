@@ -98,6 +98,22 @@ def test_feature_mapping_by_id_and_by_track_vote():
     assert how == "track-vote" and mapping == {"landmark:0": 2, "landmark:1": 0}
 
 
+def test_features_map_to_the_landmark_they_point_at():
+    """A landmark split into two tracks in one window keeps both (one-to-one pushed the second onto another
+    landmark), and a feature three times too far keeps its landmark, not the nearer one it lands beside."""
+    from vifuse_cli.evaluate.evaluation import feature_mapping, nearest_landmarks
+
+    truth = np.array([[2.0, 0, 0], [0, 2.0, 0], [1.0, 6.0, 0.0]])
+    split = np.array([[2.01, 0.01, 0], [1.99, -0.01, 0.0], [0, 2.02, 0]])
+    assert nearest_landmarks(split, truth).tolist() == [0, 0, 1]
+    far = np.array([[0, 6.0, 0]])  # points at landmark 1 (3x its distance) though nearer to landmark 2
+    assert np.linalg.norm(far[0] - truth[2]) < np.linalg.norm(far[0] - truth[1])
+    assert nearest_landmarks(far, truth).tolist() == [1]
+    assert nearest_landmarks(np.zeros((1, 3)), truth).tolist() == [-1]
+    mapping, _ = feature_mapping([(["landmark:5", "landmark:9", "landmark:7"], split, truth)])
+    assert mapping == {"landmark:5": 0, "landmark:9": 0, "landmark:7": 1}
+
+
 def test_planted_errors_through_the_evaluation():
     """Every metric end to end (solutions + noise-free mocap -> evaluate_windows), with planted errors
     whose values are known by hand: coop P 2 % long (scale 2 %, position 2 % = 0.02 |P| m), V 10 % long

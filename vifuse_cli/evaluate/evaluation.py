@@ -136,22 +136,25 @@ MAX_FEATURE_COORDINATE_M = 1e6
 
 
 def nearest_landmarks(estimates: Array, truth: Array) -> NDArray[np.int64]:
-    """One-to-one assignment (Hungarian, Euclidean) of estimated features to true landmark positions.
+    """The true landmark each estimated feature points at: least angle between directions from B's origin.
 
     ``estimates`` (K, 3), ``truth`` (L, 3), both in B; returns the landmark index per feature, -1 for
-    non-finite or diverged (beyond ``MAX_FEATURE_COORDINATE_M``) estimates or when there are more features than landmarks.
+    non-finite, zero or diverged (beyond ``MAX_FEATURE_COORDINATE_M``) estimates. By direction, not by
+    Euclidean distance, so a feature at the wrong scale keeps its landmark (its distance error stays
+    visible instead of being flattered by a nearer landmark); many-to-one, because the detector may split
+    one landmark into several tracks within a window (a one-to-one assignment pushed the second track onto
+    another landmark and reported 70-370 % errors for a correct estimate).
     """
     out = np.full(estimates.shape[0], -1, dtype=np.int64)
-    # a diverged estimate (|x| ~ 1e300) would overflow the distances to inf and make the assignment infeasible
-    finite = np.all(np.isfinite(estimates) & (np.abs(estimates) < MAX_FEATURE_COORDINATE_M), axis=1)
-    if truth.shape[0] == 0 or not finite.any():
+    norm = np.linalg.norm(np.where(np.isfinite(estimates), estimates, 0.0), axis=1)
+    usable = np.all(np.isfinite(estimates) & (np.abs(estimates) < MAX_FEATURE_COORDINATE_M), axis=1) & (norm > 1e-9)
+    truth_norm = np.linalg.norm(truth, axis=1)
+    if truth.shape[0] == 0 or not usable.any() or not (truth_norm > 0).any():
         return out
-    est_idx = np.flatnonzero(finite)
-    cost = np.linalg.norm(estimates[est_idx, None, :] - truth[None, :, :], axis=-1)
-    from scipy.optimize import linear_sum_assignment  # lazy: single-agent rows only (0.5 s import)
-
-    rows, cols = linear_sum_assignment(cost)
-    out[est_idx[rows]] = cols
+    est_dir = estimates[usable] / norm[usable, None]
+    truth_dir = np.where(truth_norm[:, None] > 0, truth / np.maximum(truth_norm, 1e-300)[:, None], np.nan)
+    cosines = np.nan_to_num(est_dir @ truth_dir.T, nan=-np.inf)
+    out[np.flatnonzero(usable)] = np.argmax(cosines, axis=1)
     return out
 
 
@@ -160,8 +163,8 @@ def feature_mapping(samples: list[tuple[list[str], Array, Array]]) -> tuple[dict
 
     ``samples``: (feature ids, estimates (K, 3), true landmark positions (L, 3)) per window. The
     detector names features ``landmark:<track id>`` (track ids count up in order of discovery, they are
-    not rig indices), an external bearings CSV may use rig indices. So each window votes with its
-    nearest one-to-one assignment and each id takes its majority landmark: one fixed mapping for the
+    not rig indices), an external bearings CSV may use rig indices. So each window votes with the
+    landmark each feature points at (:func:`nearest_landmarks`) and each id takes its majority landmark: one fixed mapping for the
     whole dataset, so a bad estimate in one window is not re-assigned to flatter it. Returns the
     mapping and ``'id'`` when it is the identity on ``landmark:<k>`` / ``<k>`` ids, else ``'track-vote'``.
     """
