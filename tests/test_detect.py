@@ -107,7 +107,7 @@ def test_pairing_respects_the_tag_geometry(lens):
 
 
 def test_landmark_tracks_keep_ids_and_report_lost():
-    tracker = LandmarkTracker(max_missed=2)
+    tracker = LandmarkTracker(max_missed=2, min_hits=1)
 
     def cand(u, v):
         return {"u": u, "v": v, "diameter_px": 6.0}

@@ -187,8 +187,8 @@ class FrameDetector:
             )
         landmark_candidates: list[dict[str, Any]] = []
         if self.landmarks:
-            claimed = {(b.u, b.v) for r in results.values() if r.status == "ok" for b in r.blobs}
-            lm = [b for b in blobs if (b.u, b.v) not in claimed]
+            claims = self._claims(blobs, results)
+            lm = blobs
             if lm:
                 rays, sig, _ = tag_rays(
                     self.cam,
@@ -196,9 +196,10 @@ class FrameDetector:
                     np.array([[b.u, b.v] for b in lm]),
                     np.array([b.cov_px for b in lm]),
                 )
-                for b, r, s in zip(lm, rays, sig, strict=True):
+                for b, r, s, claim in zip(lm, rays, sig, claims, strict=True):
                     landmark_candidates.append(
-                        {"u": b.u, "v": b.v, "diameter_px": b.diameter_px, "ray_b": r, "sigma_rad": float(s)}
+                        {"u": b.u, "v": b.v, "diameter_px": b.diameter_px, "ray_b": r, "sigma_rad": float(s),
+                         "claim": claim}
                     )
         claimed_uv = {(b.u, b.v) for r in results.values() if r.status == "ok" for b in r.blobs}
         # where a tracked target was missed, a blob near its prediction may be one of its tags: it
@@ -211,6 +212,24 @@ class FrameDetector:
         )
 
     # ------------------------------------------------------------------ helpers
+    def _claims(self, blobs: list[Blob], results: dict[str, TargetResult]) -> list[str | None]:
+        """Per blob: ``"tag"`` when a target's result holds it (a found pair, or the single tag near
+        a tracked target), ``"near"`` when it lies within the gate of a tracked target's predicted
+        tags (a landmark there cannot be told from the target's tag), else None."""
+        held = {(b.u, b.v) for r in results.values() if r.status in ("ok", "rejected:single_tag")
+                for b in r.blobs}
+        near = [(r.prediction, self.tracks[r.target].gate_px()) for r in results.values()
+                if r.status != "ok" and r.prediction is not None]
+        out: list[str | None] = []
+        for b in blobs:
+            if (b.u, b.v) in held:
+                out.append("tag")
+            elif any(float(np.min(np.hypot(p[:, 0] - b.u, p[:, 1] - b.v))) <= g for p, g in near):
+                out.append("near")
+            else:
+                out.append(None)
+        return out
+
     def _best_tracked_pair(
         self, blobs: list[Blob], geom: TargetGeometry, track: PairTrack, t_ns: int, pred: np.ndarray
     ) -> tuple[int, int] | None:

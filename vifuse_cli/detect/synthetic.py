@@ -9,8 +9,10 @@ the observer's body frame.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -287,3 +289,149 @@ def score_sequence(calib: CameraCalibration, spec: SequenceSpec, min_found_px: f
         modes,
         seconds,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Landmark tracks on the simulator's own renderings (``vifuse simulate`` frames, with truth)
+
+
+@dataclass
+class SimulatorFrame:
+    """One camera frame of a ``vifuse simulate`` flight, decoded as the pipeline sees it."""
+
+    t_ns: int  # true capture time (simulator clock), ns
+    image: np.ndarray  # BGR, after the recording's JPEG round trip
+    truths: list[TagTruth]  # every tag's and landmark's exact image truth
+
+
+def simulator_frames(
+    options: Any, agent: int = 0, scenario: str = "loops", n_agents: int = 2, duration: float = 6.0,
+    seed: int = 1,
+) -> tuple[CameraCalibration, list[str], Iterator[SimulatorFrame]]:
+    """The frames agent ``agent`` records in ``vifuse simulate`` with ``options``
+    (:class:`~vifuse_cli.simulate.options.SimulationOptions`), rendered again with their truth.
+
+    Same plan, rendering options, random streams and JPEG quality as the recorder (so the images are
+    the recording's; ASL's PNG is not reproduced). Returns the agent's calibration, the other drones'
+    names and the frame iterator. Uses the simulator's planning internals (``simulate.run``), which
+    do not return the renderer's truth themselves.
+    """
+    from dataclasses import replace
+
+    from vifuse_cli.simulate import run as sim
+
+    plan = sim._plan(scenario, n_agents, duration, seed, options)
+    frames = sim._Frames(plan, options, seed)
+    me = plan.setups[agent]
+    states = frames.states[agent]
+    r_w_c, p_w_c = sim._camera_poses(states[me.name], me.calibration.T_cam_imu)
+    others = [s.name for s in plan.setups if s.name != me.name]
+
+    def gen() -> Iterator[SimulatorFrame]:
+        for j, t_ns in enumerate(plan.cam_t[agent].tolist()):
+            drones = []
+            for name in others:
+                so = states[name]
+                drones.append({"name": name, "T_W_B": _pose(so.rotation[j], so.position[j]), "tags_b": sim.TAGS_B,
+                               "tag_diameter": sim.TAG_DIAMETER, "body_size": sim.BODY_SIZE})
+            opts = frames.base_options
+            if frames.blur_px:
+                opts = replace(opts, motion_blur=True, blur_length_px=float(frames.blur_px[agent][j]),
+                               blur_angle_deg=float(frames.blur_deg[agent][j]))
+            img, truths = render_frame(me.calibration, _pose(r_w_c[j], p_w_c[j]), drones, plan.landmarks_w,
+                                       sim.LANDMARK_DIAMETER, frames.rngs[agent], opts)
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(options.jpeg_quality)])
+            assert ok
+            yield SimulatorFrame(int(t_ns), cv2.imdecode(buf, cv2.IMREAD_COLOR), truths)
+
+    return me.calibration, others, gen()
+
+
+@dataclass
+class LandmarkTrackScore:
+    """Reported landmark tracks against the renderer's truth.
+
+    ``labels[track_id]`` counts the true object of each reported detection (``landmark:<k>``,
+    ``<drone>:<tag>``, or ``none``: no tag within ``max(2, d/2)`` px); ``visible`` is the number of
+    fully visible landmark appearances at least 4 px across (frames x landmarks).
+    """
+
+    frames: int
+    labels: dict[int, dict[str, int]]
+    visible: int
+
+    @property
+    def detections(self) -> int:
+        return sum(sum(c.values()) for c in self.labels.values())
+
+    def _majority(self, counts: dict[str, int]) -> tuple[str, int]:
+        return max(counts.items(), key=lambda kv: kv[1])
+
+    @property
+    def purity(self) -> float:
+        """Reported detections that belong to their track's landmark (the track's most frequent true
+        object, counted only when it is a landmark), over all reported detections."""
+        good = sum(n for lab, n in (self._majority(c) for c in self.labels.values()) if lab.startswith("landmark"))
+        return good / self.detections if self.detections else float("nan")
+
+    @property
+    def track_purities(self) -> list[float]:
+        return [self._majority(c)[1] / sum(c.values()) for c in self.labels.values()]
+
+    @property
+    def spurious_tracks(self) -> int:
+        """Tracks whose most frequent true object is not a landmark (a drone's tag, nothing)."""
+        return sum(not self._majority(c)[0].startswith("landmark") for c in self.labels.values())
+
+    @property
+    def coverage(self) -> float:
+        """Correctly reported landmark detections over the visible landmark appearances."""
+        good = sum(n for lab, n in (self._majority(c) for c in self.labels.values()) if lab.startswith("landmark"))
+        return good / self.visible if self.visible else float("nan")
+
+    def summary(self) -> dict[str, float]:
+        tp = self.track_purities
+        return {"frames": self.frames, "tracks": len(self.labels), "detections": self.detections,
+                "purity": self.purity, "min_track_purity": min(tp) if tp else float("nan"),
+                "spurious_tracks": self.spurious_tracks, "coverage": self.coverage}
+
+
+def score_landmark_tracks(
+    options: Any, agent: int = 0, duration: float = 6.0, seed: int = 1, chunk_frames: int = 128,
+    n_agents: int = 2,
+) -> LandmarkTrackScore:
+    """Run the detector (landmarks on; tracker restarted every ``chunk_frames`` frames as in a
+    ``vifuse detect`` task) and the landmark tracker on :func:`simulator_frames` and score the
+    reported tracks."""
+    from collections import Counter
+
+    from vifuse_cli.detect.camera import CameraModel
+    from vifuse_cli.detect.detector import FrameDetector
+    from vifuse_cli.detect.landmarks import LandmarkTracker
+    from vifuse_cli.detect.pairing import TargetGeometry
+    from vifuse_cli.simulate import run as sim
+
+    calib, others, frames = simulator_frames(options, agent, n_agents=n_agents, duration=duration, seed=seed)
+    det = FrameDetector(CameraModel.from_calibration(calib),
+                        [TargetGeometry(n, sim.TAGS_B, sim.TAG_DIAMETER) for n in others], landmarks=True)
+    tracker = LandmarkTracker()
+    labels: dict[int, Counter] = {}
+    visible = n = 0
+    for k, fr in enumerate(frames):
+        n += 1
+        if k % chunk_frames == 0:
+            det.reset()
+        res = det.process(fr.image, fr.t_ns)
+        seen = [t for t in fr.truths if t.in_front and np.isfinite(t.u) and np.isfinite(t.v)]
+        visible += sum(t.owner == "landmark" and t.fully_visible and t.diameter_px >= 4.0 for t in seen)
+        for track_id, cand in tracker.step(fr.t_ns, res.landmarks):
+            if cand is None:
+                continue
+            label = "none"
+            if seen:
+                d = [math.hypot(cand["u"] - t.u, cand["v"] - t.v) for t in seen]
+                i = int(np.argmin(d))
+                if d[i] <= max(2.0, 0.5 * seen[i].diameter_px):
+                    label = f"{seen[i].owner}:{seen[i].index}"
+            labels.setdefault(track_id, Counter())[label] += 1
+    return LandmarkTrackScore(n, {k: dict(v) for k, v in labels.items()}, visible)
