@@ -6,6 +6,14 @@ the pair at most ``s / r``, so the angular separation of the two blobs relative 
 size cannot exceed ``s / D`` (plus measurement slack), and the two sizes differ at most by the
 depth ratio ``(r + s/2) / (r - s/2)``. Angles are measured between the undistorted rays, so the
 test holds across the whole lens.
+
+The size test is on the *difference* of the measured diameters: the detector's diameter carries an
+additive bias shared by neighbouring blobs (blur, JPEG: measured on ``vifuse simulate`` frames,
++0.7 to +1.0 px in focus, blurred and fisheye, -0.5 px in a dark room) and a per-blob spread of
+0.2-0.4 px (sd). So ``d_big - d_small <= (depth_ratio - 1)(1 + size_slack) d_small + size_noise_px``
+with ``size_noise_px = 1.5`` (about 3 sd of the difference of two diameters). A ratio test with a
+slack of ``1.5 px / d`` on each size, as before, let a 3.6 px tag pair with a 5.8 px landmark or
+distractor beside it (the wrong pairs of benchmarks/bench_detect.py and of the fisheye landmarks).
 """
 
 from __future__ import annotations
@@ -41,7 +49,8 @@ class PairParams:
     """Tolerances of the pair test. ``range_min``/``range_max`` bound plausible target ranges (m)."""
 
     spacing_slack: float = 0.25  # relative slack on s / D
-    size_slack: float = 0.25  # relative slack on the depth ratio
+    size_slack: float = 0.25  # relative slack on the depth ratio's excess over 1
+    size_noise_px: float = 1.5  # allowance on the difference of the two measured diameters (px)
     range_min: float = 0.15
     range_max: float = 30.0
 
@@ -96,9 +105,9 @@ def pair_candidates(
             ratio = sep / dm
             if ratio > max_ratio * (1 + params.spacing_slack) + slack_px * max_ratio or ratio < 0.8:
                 continue
-            big, small = max(ang_d[i], ang_d[j]), min(ang_d[i], ang_d[j])
+            big, small = max(diam[i], diam[j]), min(diam[i], diam[j])
             depth_ratio = (rng + s / 2) / (rng - s / 2) if rng > s / 2 else math.inf
-            if big / small > depth_ratio * (1 + params.size_slack) + 2 * slack_px:
+            if big - small > (depth_ratio - 1) * (1 + params.size_slack) * small + params.size_noise_px:
                 continue
             out.append(Pair(i, j, abs(math.log(big / small))))
     out.sort(key=lambda p: p.score)
