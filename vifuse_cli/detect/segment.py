@@ -3,7 +3,7 @@
 Images are **BGR** (OpenCV's order). Redness is ``R - max(G, B)`` (saturating, 8-bit): it is high
 only for hues near red on either side of the hue wrap-around (0/360 deg), so no two-band HSV
 test is needed for the mask; each candidate component is then checked for its median hue
-(within ``max_hue_deg`` of red, both sides of 0), saturation and brightness floors.
+(``min_hue_deg`` .. ``max_hue_deg`` around red), saturation and brightness floors.
 
 Centroids are lens-aware: each pixel of the blob is placed at its exact undistorted normalized
 position (a per-camera lookup table) and weighted by ``redness - weight_floor`` times its area
@@ -27,8 +27,12 @@ class SegmentParams:
     """Thresholds of the red-tag segmentation (8-bit scale).
 
     - min_redness: mask threshold on ``R - max(G, B)``; min_value: brightness floor (max channel);
-      min_saturation: ``(max - min) / max`` floor; max_hue_deg: hue within this many degrees of red
-      (both sides of 0). Colour is the mean colour of the blob's half-peak core.
+      min_saturation: ``(max - min) / max`` floor; the hue must lie in ``[min_hue_deg, max_hue_deg]``
+      (negative: toward magenta). Colour is the mean colour of the blob's half-peak core. The magenta
+      side is wider: JPEG and the background pull a small tag's core hue toward magenta (measured on
+      ``vifuse simulate`` frames, 240 tags each: the default red tags (-1.7 deg) read median -9, min
+      -20; tags turned to -25 deg read median -32, min -37; tags turned to +20 deg read max +20.3).
+      The room's clutter colours stay at hue <= -40 deg (320 deg) or are desaturated.
     - weight_floor: unused by the coverage centroid (kept for callers that threshold redness).
     - min_area / max_diameter_px: component size limits.
     - min_axis_ratio: minor/major axis ratio of the redness-weighted second moments (a disc is 1;
@@ -49,6 +53,7 @@ class SegmentParams:
     min_value: int = 70
     min_saturation: float = 0.45
     max_hue_deg: float = 20.0
+    min_hue_deg: float = -38.0
     weight_floor: float = 10.0
     min_area: int = 5
     max_diameter_px: float = 200.0
@@ -380,7 +385,8 @@ def _measure_component(
     if mx < params.min_value or (mx - mn) / max(mx, 1.0) < params.min_saturation or r < mx:
         return "colour"
     # hue of a red-dominant colour: 60 (G - B) / (R - min) deg, negative below 0 (wrap-around)
-    if abs(60.0 * (g - b) / max(r - mn, 1.0)) > params.max_hue_deg:
+    hue = 60.0 * (g - b) / max(r - mn, 1.0)
+    if hue > params.max_hue_deg or hue < params.min_hue_deg:
         return "colour"
     if area_h < 3:
         return "shape"
@@ -545,10 +551,24 @@ def _coverage_centroid(
     duu = nuu - 2 * pu * nu + pu * pu * n1
     dvv = nvv - 2 * pv * nv + pv * pv * n1
     duv = nuv - pu * nv - pv * nu + pu * pv * n1
-    nf = noise_floor_px**2
+    nf = noise_floor_px**2 + (CENTROID_FLOOR_PX2 / max(diameter, 1.0)) ** 2
     cov = np.array([[k * duu + nf, k * duv], [k * duv, k * dvv + nf]])
     return Blob(uu, vv, cn, diameter, 0, cov, (0, 0, 0, 0))
 
+
+#: Centroid error floor ``CENTROID_FLOOR_PX2 / d`` (px per axis, ``d`` the measured diameter), added
+#: in quadrature to the pixel-noise covariance. The noise term alone (ring residual propagated through
+#: the coverage weights) explained a third to a half of the error of blobs under 8 px: on rendered
+#: frames (tests' SequenceSpec, radtan f = 450 px, noise 2 DN, ranges 1-3.5 and 3-8 m) the normalized
+#: errors had RMS 2.3-2.9 (JPEG 90) and 2.7-3.7 (JPEG 80) for 3-10 px tags. The unexplained variance
+#: per axis falls as ``d^-2`` (JPEG's chroma quantization and the rendered edge move a roughly fixed
+#: amount of coverage mass whatever the size; a per-pixel error would give a size-independent floor,
+#: an edge-only one ``d^-1``). Fitted at JPEG 80 on 2257 tags (seeds 11, 12, 31-38; tags within 2 px
+#: of another tag left out): c = 1.0 gives RMS 0.98 overall, 1.31 / 0.93 / 0.99 / 0.97 / 0.95 for
+#: 2.5-4 / 4-6 / 6-8 / 8-12 / >= 12 px. At JPEG 90 the same data need c = 0.65: the detector does not
+#: know the JPEG quality, so the floor is the JPEG-80 one (sigma about 1.25x too large at JPEG 90).
+#: Test on other seeds: tests/test_detect_sigma.py.
+CENTROID_FLOOR_PX2 = 1.0
 
 _RGB = np.arange(3)
 _FEATURES: dict[int, np.ndarray] = {}

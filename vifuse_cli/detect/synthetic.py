@@ -353,12 +353,14 @@ class LandmarkTrackScore:
 
     ``labels[track_id]`` counts the true object of each reported detection (``landmark:<k>``,
     ``<drone>:<tag>``, or ``none``: no tag within ``max(2, d/2)`` px); ``visible`` is the number of
-    fully visible landmark appearances at least 4 px across (frames x landmarks).
+    fully visible landmark appearances at least 3 px across (frames x landmarks), ``covered`` how
+    many of them a reported detection of that landmark matches.
     """
 
     frames: int
     labels: dict[int, dict[str, int]]
     visible: int
+    covered: int
 
     @property
     def detections(self) -> int:
@@ -385,9 +387,8 @@ class LandmarkTrackScore:
 
     @property
     def coverage(self) -> float:
-        """Correctly reported landmark detections over the visible landmark appearances."""
-        good = sum(n for lab, n in (self._majority(c) for c in self.labels.values()) if lab.startswith("landmark"))
-        return good / self.visible if self.visible else float("nan")
+        """Visible landmark appearances that a reported detection matches."""
+        return self.covered / self.visible if self.visible else float("nan")
 
     def summary(self) -> dict[str, float]:
         tp = self.track_purities
@@ -416,14 +417,16 @@ def score_landmark_tracks(
                         [TargetGeometry(n, sim.TAGS_B, sim.TAG_DIAMETER) for n in others], landmarks=True)
     tracker = LandmarkTracker()
     labels: dict[int, Counter] = {}
-    visible = n = 0
+    visible = covered = n = 0
     for k, fr in enumerate(frames):
         n += 1
         if k % chunk_frames == 0:
             det.reset()
         res = det.process(fr.image, fr.t_ns)
         seen = [t for t in fr.truths if t.in_front and np.isfinite(t.u) and np.isfinite(t.v)]
-        visible += sum(t.owner == "landmark" and t.fully_visible and t.diameter_px >= 4.0 for t in seen)
+        wanted = {f"landmark:{t.index}" for t in seen if t.owner == "landmark" and t.fully_visible
+                  and t.diameter_px >= 3.0}
+        visible += len(wanted)
         for track_id, cand in tracker.step(fr.t_ns, res.landmarks):
             if cand is None:
                 continue
@@ -434,4 +437,7 @@ def score_landmark_tracks(
                 if d[i] <= max(2.0, 0.5 * seen[i].diameter_px):
                     label = f"{seen[i].owner}:{seen[i].index}"
             labels.setdefault(track_id, Counter())[label] += 1
-    return LandmarkTrackScore(n, {k: dict(v) for k, v in labels.items()}, visible)
+            if label in wanted:
+                covered += 1
+                wanted.discard(label)
+    return LandmarkTrackScore(n, {k: dict(v) for k, v in labels.items()}, visible, covered)
