@@ -214,16 +214,24 @@ class FrameDetector:
     # ------------------------------------------------------------------ helpers
     def _claims(self, blobs: list[Blob], results: dict[str, TargetResult]) -> list[str | None]:
         """Per blob: ``"tag"`` when a target's result holds it (a found pair, or the single tag near
-        a tracked target), ``"near"`` when it lies within the gate of a tracked target's predicted
-        tags (a landmark there cannot be told from the target's tag), else None."""
+        a tracked target); ``"pair"`` when it forms a pair consistent with a target's tag geometry
+        with another blob of the frame (a drone whose pair was not taken: ambiguous, or untracked);
+        ``"near"`` when it lies within the gate of a tracked target's predicted tags (a landmark there
+        cannot be told from the target's tag); else None."""
         held = {(b.u, b.v) for r in results.values() if r.status in ("ok", "rejected:single_tag")
                 for b in r.blobs}
         near = [(r.prediction, self.tracks[r.target].gate_px()) for r in results.values()
                 if r.status != "ok" and r.prediction is not None]
+        in_pair: set[int] = set()
+        for geom in self.targets:
+            for p in pair_candidates(blobs, geom, self.f_px, self.pairing):
+                in_pair.update((p.i, p.j))
         out: list[str | None] = []
-        for b in blobs:
+        for k, b in enumerate(blobs):
             if (b.u, b.v) in held:
                 out.append("tag")
+            elif k in in_pair:
+                out.append("pair")
             elif any(float(np.min(np.hypot(p[:, 0] - b.u, p[:, 1] - b.v))) <= g for p, g in near):
                 out.append("near")
             else:

@@ -26,10 +26,13 @@ Association per frame (gyro-free; every track is a constant-velocity Kalman filt
    missed frames. Ids (``landmark:<id>``) are given at confirmation, in order, and never reused.
 
 Reported: confirmed tracks that are not a drone's tag -- whose detections were claimed as a target's
-tag (``claim == "tag"``: in a found pair, or the single tag near a tracked target) in at most
-``max_claimed_fraction`` of their detections -- with their candidate, or ``None`` (a ``lost`` row)
-when missed or when this frame's detection is claimed (``"tag"`` or ``"near"``: near a target's
-prediction, where a landmark and a drone's tag cannot be told apart).
+tag (``claim`` ``"tag"``: in a found pair, or the single tag near a tracked target; ``"pair"``: in a
+geometry-consistent pair with another blob) in at most ``max_claimed_fraction`` of their detections
+-- with their candidate, or ``None`` (a ``lost`` row) when missed or when this frame's detection
+carries any claim (also ``"near"``: near a target's prediction, where a landmark and a drone's tag
+cannot be told apart). Measured on ``vifuse simulate`` renderings (6 variants, both drones): the
+tag-claimed fraction of drone-tag tracks was 0.57-1.0, of landmark tracks 0-0.09 (one landmark the
+detector had paired with a drone's tag: 0.67 before the pairing size test).
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 _BIG = 1e9
+_TAG_CLAIMS = ("tag", "pair")  # claims that count as evidence of a drone's tag
 
 
 @dataclass
@@ -117,7 +121,7 @@ class LandmarkTracker:
             vel, sv = ego_velocity, max(ego_spread, 0.25 * float(np.linalg.norm(ego_velocity)), 30.0)
         tr = _Track(np.array([cand["u"], cand["v"]], float), vel.copy(), np.diag([r2, sv * sv]),
                     int(t_ns), float(cand["diameter_px"]))
-        tr.claimed = int(cand.get("claim") == "tag")
+        tr.claimed = int(cand.get("claim") in _TAG_CLAIMS)
         return tr
 
     def _update(self, tr: _Track, uv: np.ndarray, pred: np.ndarray, p: np.ndarray, t_ns: int,
@@ -131,7 +135,7 @@ class LandmarkTracker:
         tr.t_ns, tr.missed = int(t_ns), 0
         tr.hits += 1
         tr.diameter_px = float(cand["diameter_px"])
-        tr.claimed += int(cand.get("claim") == "tag")
+        tr.claimed += int(cand.get("claim") in _TAG_CLAIMS)
 
     # ------------------------------------------------------------------ one frame
     def step(self, t_ns: int, candidates: list[dict[str, Any]]) -> list[tuple[int, dict[str, Any] | None]]:

@@ -32,7 +32,11 @@ class SegmentParams:
       side is wider: JPEG and the background pull a small tag's core hue toward magenta (measured on
       ``vifuse simulate`` frames, 240 tags each: the default red tags (-1.7 deg) read median -9, min
       -20; tags turned to -25 deg read median -32, min -37; tags turned to +20 deg read max +20.3).
-      The room's clutter colours stay at hue <= -40 deg (320 deg) or are desaturated.
+      The room's clutter colours stay at hue <= -40 deg (320 deg) or are desaturated. The saturation floor
+      (0.45) is what rejects small tags with JPEG 30 and 8 DN noise (core saturation p5 0.33) and
+      fisheye 3 px tags (p5 0.42); 0.3 would keep them, and the round red-ish clutter of the
+      distractor scenes sits at 0.21-0.22, but the landmark tracker then takes the other drone's
+      isolated 2-3 px tags for landmarks (tests/test_detect_landmarks.py fisheye: purity 0.96).
     - weight_floor: unused by the coverage centroid (kept for callers that threshold redness).
     - min_area / max_diameter_px: component size limits.
     - min_axis_ratio: minor/major axis ratio of the redness-weighted second moments (a disc is 1;
