@@ -53,10 +53,16 @@ def _timed(fn: Callable[[CoopWindow], Solution], window: CoopWindow) -> Solution
     return sol
 
 
-def solve_coop_window(window: CoopWindow, methods: list[str], ml_options: dict | None = None) -> dict[str, Solution]:
+def solve_coop_window(window: CoopWindow, methods: list[str], ml_options: dict | None = None,
+                      precomputed: dict[str, Solution] | None = None,
+                      initializers: dict[str, Callable[[CoopWindow], Solution]] | None = None) -> dict[str, Solution]:
     """Run ``methods`` on one window. ``ml`` starts from the closed forms computed for the other methods
     (shared) and runs the others it needs itself; its ``runtime_us`` includes the shared ones.
-    ``ml_options``: keyword arguments of :func:`coop_ml.solve_ml` (e.g. ``accel_bias``, ``accel_bias_prior_sigma``)."""
+    ``ml_options``: keyword arguments of :func:`coop_ml.solve_ml` (e.g. ``accel_bias``, ``accel_bias_prior_sigma``).
+    ``precomputed``: solutions of this window already computed by method name (e.g. a batched analytic,
+    with its ``runtime_us`` share), used instead of running those methods. ``initializers``: closed forms
+    ml runs lazily when it needs them, by name (:func:`coop_ml.solve_ml`); the ``runtime_us`` their
+    solutions carry is added to ml's (a batch's share, not the time of a cache lookup)."""
     table = coop_methods()
     out: dict[str, Solution] = {}
     status = count_status(window)
@@ -64,13 +70,30 @@ def solve_coop_window(window: CoopWindow, methods: list[str], ml_options: dict |
         return {name: Solution(status=status, extra={"method": name, "runtime_us": 0.0}) for name in methods}
     for name in methods:
         if name != "ml":
-            out[name] = _timed(table[name], window)
+            out[name] = precomputed[name] if precomputed and name in precomputed else _timed(table[name], window)
     if "ml" in methods:
         # the closed forms computed for the other methods are ml's first starts; the rest it runs lazily,
         # cheapest first, only when none of these is close (its runtime_us includes the shared ones)
         inits = {name: out[name] for name in default_initializers() if name in out}
         init_us = sum(sol.extra.get("runtime_us", 0.0) for sol in inits.values())
-        ml = _timed(lambda w: solve_ml(w, initial=inits, **(ml_options or {})), window)
-        ml.extra["runtime_us"] += init_us
+        lazy_us: list[float] = []
+        counted = None
+        if initializers:
+            def counted_run(fn: Callable[[CoopWindow], Solution]) -> Callable[[CoopWindow], Solution]:
+                def run(w: CoopWindow) -> Solution:
+                    start = time.perf_counter()
+                    sol = fn(w)
+                    # the call's own time (a lookup, or the whole batch for the first window) is replaced by
+                    # the solution's runtime_us (its share of the batch)
+                    lazy_us.append(float(sol.extra.get("runtime_us", 0.0)) - (time.perf_counter() - start) * 1e6)
+                    return sol
+                return run
+
+            counted = {name: counted_run(fn) for name, fn in initializers.items()}
+        options = dict(ml_options or {})
+        if counted:
+            options["initializers"] = counted
+        ml = _timed(lambda w: solve_ml(w, initial=inits, **options), window)
+        ml.extra["runtime_us"] += init_us + sum(lazy_us)
         out["ml"] = ml
     return {name: out[name] for name in methods}

@@ -814,14 +814,17 @@ def accel_bias_unknown(window: CoopWindow) -> bool:
 
 def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use_tags: bool = True,
              imu_noise: bool = True, accel_bias: bool | str | None = None,
-             accel_bias_prior_sigma: float = ACCEL_BIAS_PRIOR_SIGMA) -> Solution:
+             accel_bias_prior_sigma: float = ACCEL_BIAS_PRIOR_SIGMA,
+             initializers: dict[str, Callable[[CoopWindow], Solution]] | None = None) -> Solution:
     """Maximum likelihood (bearing angles, both cameras, lever arms exact) from the best closed form.
 
     ``initial`` maps method name -> an already computed Solution; when none of them is a close start, the
     missing closed forms are run lazily, cheapest first, until one start has a whitened residual RMS
     below 10. Every start is ranked by the ML cost; LM runs from the best, and from the next ones when
     that does not reach a residual RMS within 3 sigma. ``candidate_costs`` are the final costs (sum of
-    squared whitened residuals), the selected one first.
+    squared whitened residuals), the selected one first. ``initializers`` replaces closed forms of
+    :func:`default_initializers` by name for that lazy run (the same estimator computed another way, e.g. the
+    analytic starts of many windows batched by ``solvers.dataset``); the order and the choice are unchanged.
 
     With ``imu_noise`` (and nonzero ``window.noise_1/2``) a second stage estimates the preintegration
     errors jointly (coop_imu_modes): the state at t_ref then uses the corrected reference preintegration
@@ -868,7 +871,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     # cheapest first, until one start is close enough
     initial = dict(initial or {})
     if not any(close_enough(sol) for sol in initial.values()):
-        inits = default_initializers()
+        inits = {**default_initializers(), **(initializers or {})}
         for name in [n for n in ("separated", "analytic", "linear-weighted", "linear") if n in inits and n not in initial]:
             try:
                 with np.errstate(all="ignore"):

@@ -113,11 +113,14 @@ def solution_row(window: CoopWindow | SingleWindow, solver: str, method: str, so
 
 
 def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[str],
-                 precomputed: dict[str, Solution] | None = None) -> list[dict[str, Any]]:
+                 precomputed: dict[str, Solution] | None = None,
+                 coop_initializers: dict[str, Callable[[CoopWindow], Solution]] | None = None) -> list[dict[str, Any]]:
     """All rows of one window (pure apart from timing). A window the window stage marked as not ok
     (gap_in_imu, too_few_bearings, ...) gets one row per method carrying that status, so every window
     is counted downstream and none silently disappears. ``precomputed``: single-agent solutions of this
-    window already computed by method name (the batched path, :func:`solve_single_windows`)."""
+    window already computed by method name (the batched paths, :func:`solve_single_windows`,
+    :func:`solve_coop_windows`); ``coop_initializers``: closed forms ml runs lazily, by name
+    (:func:`vifuse_cli.solvers.coop.solve_coop_window`)."""
     import time
 
     if window.status != "ok":
@@ -128,7 +131,8 @@ def solve_window(window: CoopWindow | SingleWindow, solver: str, methods: list[s
     if solver == "coop":
         from vifuse_cli.solvers.coop import solve_coop_window
 
-        sols = solve_coop_window(window, methods)  # type: ignore[arg-type]
+        sols = solve_coop_window(window, methods, precomputed=precomputed,  # type: ignore[arg-type]
+                                 initializers=coop_initializers)
         return [solution_row(window, solver, name, sol) for name, sol in sols.items()]
     table, _ = _single_methods()
     rows = []
@@ -179,10 +183,58 @@ def solve_single_windows(windows: list[SingleWindow], methods: list[str], batch:
     return [row for w in windows for row in solve_window(w, "single", methods, pre.get(id(w)))]
 
 
+class BatchedAnalytic:
+    """Method A (coop_analytic) of several coop windows solved together by ``solve_analytic_batch`` (the same
+    estimator vectorized over windows: P, V, R agree with the window-by-window ``solve_analytic`` to ~1e-8
+    relative, the tolerance of its refinement), the first time one of them is asked for. A window outside the
+    batch, or all of them when the batch raises, is solved alone. Each batched solution's ``runtime_us`` is the
+    batch's time divided by its windows."""
+
+    def __init__(self, windows: Sequence[CoopWindow]) -> None:
+        self._windows = [w for w in windows if w.status == "ok"]
+        self._solutions: dict[int, Solution] | None = None
+
+    def _solve_all(self) -> dict[int, Solution]:
+        from vifuse_cli.solvers.coop_analytic import solve_analytic_batch
+
+        try:
+            sols = solve_analytic_batch(self._windows) if len(self._windows) > 1 else []
+        except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:  # each window alone says why
+            logger.debug("solve coop/analytic: batched path failed (%s), window by window", exc)
+            sols = []
+        return {id(w): sol for w, sol in zip(self._windows, sols, strict=False)}
+
+    def __call__(self, window: CoopWindow) -> Solution:
+        if self._solutions is None:
+            self._solutions = self._solve_all()
+        sol = self._solutions.get(id(window))
+        if sol is None:
+            from vifuse_cli.solvers.coop import _timed
+            from vifuse_cli.solvers.coop_analytic import solve_analytic
+
+            return _timed(solve_analytic, window)
+        return sol
+
+
+def solve_coop_windows(windows: list[CoopWindow], methods: list[str], batch: bool = True) -> list[dict[str, Any]]:
+    """Rows of several coop windows. With ``batch`` the analytic solutions (method ``analytic``, and ml's
+    analytic start when it needs one) come from one :class:`BatchedAnalytic` of the windows, computed the
+    first time one is needed; everything else window by window (:func:`solve_window`)."""
+    from vifuse_cli.solvers.coop import _analytic
+
+    batched = BatchedAnalytic(windows) if batch and _analytic() is not None and (
+        "analytic" in methods or "ml" in methods) else None
+    rows = []
+    for w in windows:
+        pre = {"analytic": batched(w)} if batched is not None and "analytic" in methods and w.status == "ok" else None
+        rows += solve_window(w, "coop", methods, pre, {"analytic": batched} if batched is not None else None)
+    return rows
+
+
 def _solve_list(windows: list, solver: str, methods: list[str]) -> list[dict[str, Any]]:
     if solver == "single":
         return solve_single_windows(windows, methods)
-    return [row for w in windows for row in solve_window(w, solver, methods)]
+    return solve_coop_windows(windows, methods)
 
 
 def _solve_chunk(args: tuple[list, str, list[str]]) -> list[dict[str, Any]]:
