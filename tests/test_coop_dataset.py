@@ -146,3 +146,42 @@ def test_cli_solve_errors(tmp_path):
 
     assert_user_error(run_cli("solve", str(tmp_path), "--method", "fancy"), 2, "--method 'fancy'", "linear")
     assert_user_error(run_cli("solve", str(tmp_path / "missing")), 3, "missing", "not a dataset folder")
+
+
+def test_batched_analytic_rows_match_window_by_window(windows):
+    """The analytic rows (and ml, which may start from them) of a batch agree with the window-by-window path."""
+    from vifuse_cli.solvers.dataset import solve_coop_windows
+
+    _, ws = windows
+    batched = solve_coop_windows(ws, ["analytic", "ml"], batch=True)
+    alone = solve_coop_windows(ws, ["analytic", "ml"], batch=False)
+    assert [(r["window_id"], r["method"], r["status"]) for r in batched] == [
+        (r["window_id"], r["method"], r["status"]) for r in alone]
+    for b, a in zip(batched, alone, strict=True):
+        for key in ("px", "py", "pz", "vx", "vy", "vz", "qx", "qy", "qz", "qw"):
+            assert b[key] == pytest.approx(a[key], rel=1e-6, abs=1e-9), (b["method"], key)
+        assert b["runtime_us"] > 0
+
+
+def test_ml_runs_a_supplied_closed_form_lazily_and_counts_its_time(windows):
+    """solve_coop_window passes ``initializers`` to ml: run only when ml needs that start (here: separated
+    gives none), and the runtime_us the start carries is counted in ml's."""
+    from vifuse_cli.solvers.coop import solve_coop_window
+    from vifuse_cli.solvers.coop_analytic import solve_analytic
+    from vifuse_cli.solvers.problem import Solution
+
+    _, ws = windows
+    calls = []
+
+    def analytic(w):
+        calls.append(w)
+        sol = solve_analytic(w)
+        sol.extra["runtime_us"] = 5e6  # a batch share, far above the window's own solve time
+        return sol
+
+    ml = solve_coop_window(ws[0], ["ml"], initializers={"analytic": analytic})["ml"]
+    assert ml.status == "ok" and calls == []  # separated is a close start: analytic never needed
+    no_start = {"separated": lambda w: Solution(status="no start"), "analytic": analytic}
+    ml = solve_coop_window(ws[0], ["ml"], initializers=no_start)["ml"]
+    assert calls == [ws[0]] and ml.status == "ok" and ml.extra["start"] == "analytic"
+    assert 5e6 < ml.extra["runtime_us"] < 5e6 + 6e7
