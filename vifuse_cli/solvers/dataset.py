@@ -3,7 +3,10 @@
 Windows come from ``vifuse_cli.window.read_windows(dataset, mode)`` (mode ``coop`` or ``single``).
 They are spread over a process pool (``workers``; BLAS pinned to one thread per worker so the pool
 does not oversubscribe the cores); each (window, method) gives one row of the ``solutions`` table
-(schemas/solutions.schema.json). A one-line summary per method goes to stderr.
+(schemas/solutions.schema.json). A one-line summary per method goes to stderr. Within one task the coop
+windows' analytic solutions (method ``analytic``, ml's analytic start) are solved together
+(:class:`BatchedAnalytic`: 12 ms per window in batches of 4, 6 ms in one of 57, against 19 ms alone, on a
+detected 60 s flight), and so are the single-agent closed forms (:func:`solve_single_windows`).
 """
 
 from __future__ import annotations
