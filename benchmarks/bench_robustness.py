@@ -177,6 +177,7 @@ def evaluate_variant(v: Variant, work: Path, smoke: bool, reuse: bool = False) -
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
     res.update(coop_ml_scale_pct=_median(summary, "coop", "ml", "scale_pct"),
                coop_ml_rotation_deg=_median(summary, "coop", "ml", "rotation_deg"),
+               coop_ml_speed_pct=_median(summary, "coop", "ml", "speed_pct"),
                single_ml_speed_pct=_median(summary, "single", "ml", "speed_pct"),
                single_ml_distance_pct=_median(summary, "single", "ml", "distance_pct"),
                single_ml_roll_deg=_median(summary, "single", "ml", "roll_deg"))
@@ -254,9 +255,9 @@ def markdown(results: list[dict], smoke: bool, load: str) -> str:
         "per-axis error of the gyro bias the window stage subtracted (rad/s, over both drones). "
         f"Load average when measured: {load}.",
         "",
-        "| variant | options | rc | coop ml scale % | coop ml rot deg | single ml speed % | single ml dist % "
-        "| gyro bias err | coop windows | single windows | verdict |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| variant | options | rc | coop ml scale % | coop ml rot deg | coop ml speed % | single ml speed % "
+        "| single ml dist % | gyro bias err | coop windows | single windows | verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         ws = r.get("window_status", {})
@@ -269,7 +270,8 @@ def markdown(results: list[dict], smoke: bool, load: str) -> str:
             f"| {r['name']} | `{' '.join(r['simulate_args']) or '(default)'}`{r.get('config_note', '')} "
             f"| {r.get('run_rc', r['simulate_rc'])} "
             f"| {_fmt(r.get('coop_ml_scale_pct'))} | {_fmt(r.get('coop_ml_rotation_deg'), 3)} "
-            f"| {_fmt(r.get('single_ml_speed_pct'))} | {_fmt(r.get('single_ml_distance_pct'))} | {_fmt(gbe, 4)} "
+            f"| {_fmt(r.get('coop_ml_speed_pct'))} | {_fmt(r.get('single_ml_speed_pct'))} "
+            f"| {_fmt(r.get('single_ml_distance_pct'))} | {_fmt(gbe, 4)} "
             f"| {counts('coop')} | {counts('single')} | {r['verdict']} |")
     lines += ["", "## Problems and reasons per variant", ""]
     for r in results:

@@ -133,14 +133,14 @@ def test_zero_bias_matches_bias_free_model(flight):
     assert np.all(np.diag(a.covariance) >= np.diag(b.covariance) * (1 - 1e-6))
 
 
-@pytest.mark.parametrize("source,expected", [(None, False), ("gyro=static;accel=single", False),
+@pytest.mark.parametrize("source,expected", [(None, False), ("gyro=static;accel=single", True),
                                              ("gyro=static;accel=given", False), ("gyro=static;accel=static", True),
                                              ("gyro=zero;accel=zero", True)])
 def test_auto_default_follows_the_window_bias_source(flight, source, expected):
     """``accel_bias="auto"`` (the default): the bias unknowns are used when the window stage left a drone's
     accelerometer bias (partly) unknown, per its ``bias_source_2`` diagnostics."""
     w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, noise=SILENT, **LEVER)
-    w = dataclasses.replace(w, diagnostics={"bias_source_1": "gyro=static;accel=single", "bias_source_2": source})
+    w = dataclasses.replace(w, diagnostics={"bias_source_1": "gyro=static;accel=given", "bias_source_2": source})
     assert accel_bias_unknown(w) is expected
     sol = solve_ml(plant_bias(w, (BIAS_1, BIAS_2)))
     assert sol.extra["accel_bias_estimated"] is expected

@@ -79,13 +79,16 @@ MAX_CONDITION = 1e10  # condition number of the Jacobi-equilibrated information 
 # N(0, ACCEL_BIAS_PRIOR_SIGMA^2 I) per axis. The window's Kalibr noise model has no turn-on bias, so the sigma is
 # the single-agent solvers' documented default (single_closed_form.BIAS_PRIOR_SIGMA, 0.3 m/s^2).
 ACCEL_BIAS_PRIOR_SIGMA = BIAS_PRIOR_SIGMA
-# the default of solve_ml: "auto" estimates the biases when the window stage could not supply a drone's bias
-# (its accel bias source static: the along-gravity part only, or zero), see accel_bias_unknown. On the coop-loops
+# the default of solve_ml: "auto" estimates the biases unless the window stage subtracted a bias given on the
+# command line (sources static: the along-gravity part only; zero; single: the median of the drone's own
+# single-agent estimates: on 24 windows of 8 simulated flights (benchmarks/results/coop_bias_flights.md) coop ml
+# median scale / velocity / rotation errors 2.54 % / 11.1 % / 0.22 deg with the bias unknowns off, 1.25 % / 2.07 % /
+# 0.073 deg with them on), see accel_bias_unknown. On the coop-loops
 # trials (benchmarks/results/coop_bias.md, 200 each) the bias unknowns cost accuracy when the biases are known
 # (median scale 0.20 -> 0.30 %, speed 0.60 -> 1.03 %, rotation 0.026 -> 0.036 deg) and remove most of the error
 # when they are not (ADIS-like turn-on biases: 3.6 -> 0.31 %, 12.8 -> 1.06 %, 0.64 -> 0.035 deg)
 ESTIMATE_ACCEL_BIAS: bool | str = "auto"
-UNSUPPLIED_ACCEL_SOURCES = ("static", "zero")  # window/bias.py sources that leave (part of) the bias unknown
+UNSUPPLIED_ACCEL_SOURCES = ("static", "zero", "single")  # window/bias.py sources that leave (part of) the bias unknown
 BIAS_ITERATIONS = 12  # joint iterations when the bias is estimated (its start ignores it: several steps)
 
 
@@ -802,7 +805,8 @@ def default_initializers() -> dict[str, Callable[[CoopWindow], Solution]]:
 
 def accel_bias_unknown(window: CoopWindow) -> bool:
     """True when the window's diagnostics say a drone's accelerometer bias was not supplied in full (window
-    stage source ``accel=static`` or ``accel=zero`` in ``bias_source_1/2``); False without such diagnostics."""
+    stage source ``accel=static``, ``accel=zero`` or ``accel=single`` in ``bias_source_1/2``: only ``given``
+    counts as known); False without such diagnostics."""
     diag = window.diagnostics or {}
     for i in ("1", "2"):
         for part in str(diag.get(f"bias_source_{i}") or "").split(";"):
