@@ -295,18 +295,24 @@ def _noisy_imu_window(flight, seed: int = 2, length: float = 2.0):
     return apply_imu_errors(w, models, tuple(m.sample(rng) for m in models)), noise
 
 
-def test_fast_residuals_match_the_reference(flight):
-    """The ray-frame residual path (_evaluate) equals the direct formulas (_residuals / _imu_terms): residuals,
-    state Jacobian and IMU-mode Jacobian, with lever arms, unsynchronized cameras, per-tag and midpoint rays."""
+def _random_state_with_modes(flight, seed: int):
+    """A noisy-IMU window, its IMU modes and a random state (xi, eta, R) and mode vector z to evaluate at."""
     from vifuse_cli.solvers.coop_imu_modes import build_modes
-    from vifuse_cli.solvers.coop_ml import _assign, _corrections, _evaluate, _imu_terms, _mode_sensitivities
 
     w, _ = _noisy_imu_window(flight)
     modes = build_modes(w)
-    rng = np.random.default_rng(8)
+    rng = np.random.default_rng(seed)
     xi, eta = rng.normal(size=3) + [2, 0, 0], rng.normal(size=3)
     rot = so3_exp(rng.normal(size=3) * 0.3)
-    z = rng.normal(size=2 * modes.nz)
+    return w, modes, xi, eta, rot, rng.normal(size=2 * modes.nz)
+
+
+def test_fast_residuals_match_the_reference(flight):
+    """The ray-frame residual path (_evaluate) equals the direct formulas (_residuals / _imu_terms): residuals,
+    state Jacobian and IMU-mode Jacobian, with lever arms, unsynchronized cameras, per-tag and midpoint rays."""
+    from vifuse_cli.solvers.coop_ml import _assign, _corrections, _evaluate, _imu_terms, _mode_sensitivities
+
+    w, modes, xi, eta, rot, z = _random_state_with_modes(flight, seed=8)
     for use_tags in (True, False):
         for o in _stack_window(w, use_tags):
             _assign(o, xi, eta, rot)
@@ -379,7 +385,6 @@ def test_schur_joint_refinement_equals_the_dense_system(flight):
 def test_fused_cameras_evaluation_equals_per_camera(flight):
     """Both cameras in one evaluation (_evaluate_fused) give the per-camera rows stacked: residuals, state and
     IMU-mode Jacobians, with and without the mode corrections, per-tag and midpoint rays."""
-    from vifuse_cli.solvers.coop_imu_modes import build_modes
     from vifuse_cli.solvers.coop_ml import (
         _assign,
         _corrections,
@@ -390,12 +395,7 @@ def test_fused_cameras_evaluation_equals_per_camera(flight):
         _mode_sensitivities,
     )
 
-    w, _ = _noisy_imu_window(flight)
-    modes = build_modes(w)
-    rng = np.random.default_rng(9)
-    xi, eta = rng.normal(size=3) + [2, 0, 0], rng.normal(size=3)
-    rot = so3_exp(rng.normal(size=3) * 0.3)
-    z = rng.normal(size=2 * modes.nz)
+    w, modes, xi, eta, rot, z = _random_state_with_modes(flight, seed=9)
     for use_tags in (True, False):
         obs = _stack_window(w, use_tags)
         for o in obs:

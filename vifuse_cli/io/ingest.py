@@ -346,10 +346,7 @@ class FrameCollector:
         data: bytes,
         stream_key: str,
     ) -> None:
-        st = self._streams.get(agent)
-        if st is None:
-            st = self._streams[agent] = _FrameStream(self, agent, self.acct.stream(stream_key))
-        st.add((t_ns, log_t_ns, camera, encoding, width, height, (data, 0, len(data))))
+        self.add_span(agent, camera, t_ns, log_t_ns, encoding, width, height, data, 0, len(data), stream_key)
 
     def add_span(
         self,
