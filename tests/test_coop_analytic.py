@@ -327,7 +327,7 @@ def test_vectorized_scale_signal_matches_coop_common() -> None:
     bt = ca._stack(windows)
     xi, eta = rng.normal(size=(5, 3)) * 2, rng.normal(size=(5, 3))
     rot = so3_exp(rng.normal(size=(5, 3)))
-    snr, signal, _ = ca._scale_signals(bt, xi, eta, rot)
+    snr, signal, _, _ = ca._scale_signals(bt, xi, eta, rot)
     for k, w in enumerate(windows):
         ref_snr, ref_signal = scale_signal(w, xi[k], eta[k], rot[k])
         assert np.isclose(snr[k], ref_snr, rtol=1e-10) and np.isclose(signal[k], ref_signal, rtol=1e-10)

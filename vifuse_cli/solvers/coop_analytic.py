@@ -73,7 +73,6 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
 
-from vifuse_cli.geometry import hat, project_to_so3
 from vifuse_cli.solvers import polysolve
 from vifuse_cli.solvers.coop_common import (
     COLLINEAR_SNR_MIN,
@@ -95,6 +94,9 @@ MIN_SIGMA_RAD = 1e-12
 MIN_CAMERA1_BEARINGS = 3
 #: Jacobian condition number (columns normalized) above which the window is called degenerate
 MAX_CONDITION = 1e8
+#: relative motion beyond constant velocity (non-affine RMS of ``R_A beta_2 - beta_1``, m) above which a window whose
+#: camera-1 rays are collinear is reported ``collinear_bearings`` rather than by its (then arbitrary) scale SNR
+COLLINEAR_MOTION_M = 1e-6
 #: windows per vectorized pass in solve_analytic_batch (larger batches are split: the stacked (B, n, ...)
 #: arrays of a pass then stay in cache; the per-pass Python overhead is spread over this many windows)
 BATCH_CHUNK = 128
@@ -119,7 +121,7 @@ def _cayley_lift() -> Array:
 
 CAYLEY_LIFT = _cayley_lift()
 
-_dgesv = lapack.dgesv
+_dgesv, _dgeqrf, _dgesvd = lapack.dgesv, lapack.dgeqrf, lapack.dgesvd
 
 #: ``vec([m]x)`` (row-major) ``= m @ _HAT_MAP`` for stacked vectors m (..., 3): one matmul instead of six writes
 _HAT_MAP = np.zeros((3, 9))
@@ -179,7 +181,8 @@ class _Batch:
 
 
 def _mean_tags(cam) -> Array:
-    return np.mean(cam.target_tags, axis=0) if len(cam.target_tags) else np.zeros(3)
+    tags = np.asarray(cam.target_tags, dtype=float).reshape(-1, 3)
+    return np.add.reduce(tags, 0) / len(tags) if len(tags) else np.zeros(3)  # (np.mean's arithmetic)
 
 
 def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
@@ -195,28 +198,31 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
             return None
     nb = len(windows)
 
+    def stack(values: list) -> Array:  # (one window: a view with a leading axis, no copy)
+        return np.asarray(values[0], dtype=float)[None] if nb == 1 else np.stack(values).astype(float, copy=False)
+
     def cam_arrays(cams, centre_is_camera: bool):
         imus = [c.imu for c in cams]
         if any(i.rot_2 is None or i.beta_2 is None for i in imus):
             raise ValueError("cooperative windows need both agents' preintegration")
-        times = np.stack([i.times for i in imus])
-        rot1, rot2 = np.stack([i.rot_1 for i in imus]), np.stack([i.rot_2 for i in imus])
-        beta1, beta2 = np.stack([i.beta_1 for i in imus]), np.stack([i.beta_2 for i in imus])
-        centre = np.stack([np.asarray(c.camera_centre, dtype=float) for c in cams])
-        tags = np.stack([_mean_tags(c) for c in cams])
+        times = stack([i.times for i in imus])
+        rot1, rot2 = stack([i.rot_1 for i in imus]), stack([i.rot_2 for i in imus])
+        beta1, beta2 = stack([i.beta_1 for i in imus]), stack([i.beta_2 for i in imus])
+        centre = stack([c.camera_centre for c in cams])
+        tags = stack([_mean_tags(c) for c in cams])
         # camera 1: centre on B1, tags on B2; camera 2: centre on B2, tags on B1
         off1, off2 = (centre, tags) if centre_is_camera else (tags, centre)
         # (no offset, the common case without lever arms: beta itself, the same values as beta + C 0)
-        w1 = beta1 + np.einsum("bnij,bj->bni", rot1, off1) if off1.any() else beta1
-        w2 = beta2 + np.einsum("bnij,bj->bni", rot2, off2) if off2.any() else beta2
-        bearings = np.stack([c.bearings for c in cams])
-        sigma = np.empty((nb, bearings.shape[1]))
-        for k, c in enumerate(cams):
-            sigma[k] = c.sigma_rad
-        ok = np.isfinite(bearings).all(axis=2)
-        bearings = np.where(ok[..., None], bearings, [0.0, 0.0, 1.0])
-        bearings = bearings / np.linalg.norm(bearings, axis=-1, keepdims=True)
-        lever = np.any(centre != 0, axis=1) | np.any(tags != 0, axis=1)
+        w1 = beta1 + (rot1 @ off1[:, None, :, None])[..., 0] if off1.any() else beta1
+        w2 = beta2 + (rot2 @ off2[:, None, :, None])[..., 0] if off2.any() else beta2
+        bearings = stack([c.bearings for c in cams])
+        n = bearings.shape[1]
+        sigma = stack([np.broadcast_to(np.asarray(c.sigma_rad, dtype=float), (n,)) for c in cams])
+        ok = np.isfinite(np.add.reduce(bearings, 2))
+        if not ok.all():
+            bearings = np.where(ok[..., None], bearings, [0.0, 0.0, 1.0])
+        bearings = bearings / np.sqrt(np.add.reduce(bearings * bearings, 2))[..., None]
+        lever = np.add.reduce(np.abs(centre) + np.abs(tags), 1) != 0
         return (times, rot1, rot2, w1, w2, bearings, np.maximum(sigma, MIN_SIGMA_RAD), ok, lever, centre, tags,
                 beta1, beta2)
 
@@ -225,7 +231,8 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
     if n2:
         t2, c12, c22, w12, w22, b2, sig2, ok2, lever2, _, _, _, _ = cam_arrays([w.cam2 for w in windows], False)
         lever = lever | lever2
-        pairs = np.stack([np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2) for w in windows])
+        pairs = (np.asarray(first.sync_pairs, dtype=np.int64).reshape(1, -1, 2) if nb == 1 else
+                 np.stack([np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2) for w in windows]))
         pair1, pair2 = pairs[..., 0], pairs[..., 1]
         rows = np.arange(nb)[:, None]
         okp = ok1[rows, pair1] & ok2[rows, pair2]
@@ -369,7 +376,7 @@ def _compressed_pair_rows(nu: Array, mu_p: Array, wp: Array) -> Array:
     m = np.zeros((nb, max(ns, 6), 6))
     m[:, :ns, 0:3] = nu * wp[..., None]
     m[:, :ns, 3:6] = mu_p * wp[..., None]
-    r = np.linalg.qr(m, mode="r")  # (B, 6, 6)
+    r = _triangular_factor(m)  # (B, 6, 6)
     rows = np.zeros((nb, 10, 16))
     for a in range(3):
         rows[:, 3 * a:3 * a + 3, 6 + 3 * a:9 + 3 * a] = r[:, 0:3, 0:3]
@@ -385,7 +392,18 @@ def _qr_factor(rows1: Array, w1: Array, pair_rows: Array) -> Array:
     stacked = np.zeros((nb, max(2 * n1 + npair, 16), 16))
     np.multiply(rows1, w1[:, :, None, None], out=stacked[:, :2 * n1].reshape(nb, n1, 2, 16))
     stacked[:, 2 * n1:2 * n1 + npair] = pair_rows
-    return np.linalg.qr(stacked, mode="r")
+    return _triangular_factor(stacked)
+
+
+def _triangular_factor(matrix: Array) -> Array:
+    """``numpy.linalg.qr(matrix, mode="r")`` of (B, m, n) matrices, m >= n; one matrix by LAPACK ``dgeqrf`` directly
+    (the same Householder factorization, without numpy's wrapper)."""
+    if matrix.shape[0] != 1:
+        return np.linalg.qr(matrix, mode="r")
+    factor, _, _, info = _dgeqrf(matrix[0].T.copy().T, overwrite_a=True)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"QR factorization failed (dgeqrf info {info})")
+    return np.triu(factor[:matrix.shape[2]])[None]
 
 
 def _solve(matrix: Array, rhs: Array) -> Array:
@@ -413,6 +431,31 @@ def _solve_or_lstsq(matrix: Array, rhs: Array) -> Array:
     if bad.any():
         out[bad] = np.einsum("bij,bj->bi", np.linalg.pinv(matrix[bad], rcond=1e-12), rhs[bad])
     return out
+
+
+def _det3(m: Array) -> Array:
+    """Determinants (...,) of 3 x 3 matrices (...,  3, 3) by cofactors."""
+    return (m[..., 0, 0] * (m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1])
+            - m[..., 0, 1] * (m[..., 1, 0] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 0])
+            + m[..., 0, 2] * (m[..., 1, 0] * m[..., 2, 1] - m[..., 1, 1] * m[..., 2, 0]))
+
+
+def _project_so3(matrix: Array) -> Array:
+    """geometry.project_to_so3 of (B, 3, 3) matrices (SVD, ``U[:, 2]`` times ``sign det(U V^T)``); one matrix by LAPACK
+    ``dgesvd`` directly."""
+    if matrix.shape[0] != 1:
+        u, _, vt = np.linalg.svd(matrix)
+        u[..., :, 2] *= np.sign(_det3(u @ vt))[..., None]
+        return u @ vt
+    u, _, vt, info = _dgesvd(matrix[0])
+    if info != 0:
+        raise np.linalg.LinAlgError(f"SVD did not converge (dgesvd info {info})")
+    rot = u @ vt
+    det = float(_det3(rot))
+    if det > 0:
+        return rot[None]
+    u[:, 2] *= np.sign(det)
+    return (u @ vt)[None]
 
 
 def _unconstrained(r_factor: Array) -> Array:
@@ -532,9 +575,9 @@ def _collinearity(mu: Array, ok: NDArray[np.bool_], sigma: Array) -> tuple[Array
     return spread * np.sqrt(n) / np.maximum(_masked_median(sigma, ok), 1e-12), spread
 
 
-def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
-    """Vectorized :func:`coop_common.scale_signal` (Property 1): (signal-to-noise, signal in rad), (B,), and
-    ``d(t)`` (B, n1, 3) (for :func:`coop_common.imu_motion_snr_batch`).
+def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array, Array]:
+    """Vectorized :func:`coop_common.scale_signal` (Property 1): (signal-to-noise, signal in rad), (B,),
+    ``d(t)`` (B, n1, 3) (for :func:`coop_common.imu_motion_snr_batch`) and its non-affine RMS in metres (B,).
 
     ``d(t) = R_A beta_2 - beta_1`` at the camera-1 times minus its least-squares affine fit in t; its
     RMS over the mean camera-1 ray length, divided by ``median(sigma_1) / sqrt(n_1 + n_2)``.
@@ -560,7 +603,7 @@ def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array
     n = ok.sum(1) + (bt.ok2.sum(1) if bt.ok2.shape[1] else 0)
     sigma = _masked_median(bt.sig1, ok)
     noise = np.maximum(sigma, 1e-12) / np.sqrt(np.maximum(n, 1))
-    return signal / noise, signal, disp
+    return signal / noise, signal, disp, rms
 
 
 def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
@@ -932,7 +975,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         pair_rows = np.zeros((nb, 0, 16))
     r_factor = _qr_factor(rows1, w1, pair_rows)
     z = _unconstrained(r_factor)
-    rot0 = project_to_so3(z[:, 6:15].reshape(nb, 3, 3))
+    rot0 = _project_so3(z[:, 6:15].reshape(nb, 3, 3))
     rot0 = np.where(np.all(np.isfinite(rot0), axis=(1, 2))[:, None, None], rot0, np.eye(3))
     # first chart: centred at the closed form R_0. Where the best root lies far from R_0 (R_0 was poor,
     # typical with one camera) or there is no real root, also try the charts centred at R_0 turned by
@@ -1002,12 +1045,12 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
 
-    snr_all, signal_all, disp_all = _scale_signals(bt, xi_a, eta_a, rot_a)
+    snr_all, signal_all, disp_all, nonaffine_m = _scale_signals(bt, xi_a, eta_a, rot_a)
     imu_snr_all, imu_signal_all = imu_motion_snr_batch(windows, bt.t1, disp_all, bt.valid_1)
     col_snr, col_spread = _collinearity(mu, bt.ok1, bt.sig1)
     rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
-    covariances = _state_covariances(windows, hess_all, rot_a)
     refs = _reference_arrays(windows)
+    covariances = _state_covariances(refs, hess_all, rot_a)
     p0_all, v0_all, r0_all = _states_at_reference(refs, *unrefined)
     p_all, v_all, r_all = _states_at_reference(refs, xi_a, eta_a, rot_a)
     finite_all = np.isfinite(np.add.reduce(xi_a + eta_a, 1) + np.add.reduce(rot_a.reshape(nb, 9), 1))
@@ -1041,16 +1084,20 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
                        covariance=covariances[k] if cov_ok[k] else None, extra=info)
         imu_snr, imu_signal = float(imu_snr_all[k]), float(imu_signal_all[k])
         info["imu_motion_snr"] = imu_snr
+        snr, spread = float(col_snr[k]), float(col_spread[k])
+        collinear = snr < COLLINEAR_SNR_MIN
         imu_status = imu_motion_status(imu_snr, imu_signal)
-        if snr_all[k] < SCALE_SNR_MIN or imu_status:  # as coop_common.finish: the scale is not trustworthy, R is
+        # Property 1 first, as coop_common.finish (the scale is not trustworthy, R is) -- except on collinear
+        # windows with relative motion beyond constant velocity (> COLLINEAR_MOTION_M): there the range along the
+        # line, and so the distance the scale SNR divides by, is arbitrary, and the data-only collinearity says why
+        if (snr_all[k] < SCALE_SNR_MIN and not (collinear and nonaffine_m[k] > COLLINEAR_MOTION_M)) or imu_status:
             sol.status = (f"no_relative_acceleration: scale SNR {snr_all[k]:.2g} (Property 1)"
                           if snr_all[k] < SCALE_SNR_MIN else imu_status)
             sol.position = sol.velocity = sol.covariance = None
             out.append(sol)
             continue
-        snr, spread = float(col_snr[k]), float(col_spread[k])
         sol.extra["collinear_spread_rad"], sol.extra["collinear_snr"] = spread, snr
-        if sol.status == "ok" and snr < COLLINEAR_SNR_MIN:
+        if sol.status == "ok" and collinear:
             # every camera-1 ray (in N1) along one line: the range along it is not observable
             sol.status = (f"collinear_bearings: angular spread {spread:.2g} rad, signal-to-noise {snr:.2g} "
                           "of the camera-1 rays")
@@ -1077,6 +1124,10 @@ def _reference_arrays(windows: Sequence[CoopWindow]) -> dict[str, Array]:
     refs = [w.reference for w in windows]
     if any(r.rot_2 is None or r.vel_2 is None or r.beta_2 is None for r in refs):
         raise ValueError("cooperative windows need both agents' reference preintegration")
+    if len(refs) == 1:  # (one window: views, no stacking)
+        r = refs[0]
+        return {"c1": r.rot_1[:1], "c2": r.rot_2[:1], "t": np.asarray(r.times[:1], dtype=float),  # type: ignore[index]
+                "beta1": r.beta_1[:1], "beta2": r.beta_2[:1], "vel1": r.vel_1[:1], "vel2": r.vel_2[:1]}  # type: ignore[index]
     return {"c1": np.stack([r.rot_1[0] for r in refs]), "c2": np.stack([r.rot_2[0] for r in refs]),  # type: ignore[index]
             "t": np.array([float(r.times[0]) for r in refs]),
             "beta1": np.stack([r.beta_1[0] for r in refs]), "beta2": np.stack([r.beta_2[0] for r in refs]),  # type: ignore[index]
@@ -1096,32 +1147,34 @@ def _kron_rot_identity(rot: Array) -> Array:
     return np.einsum("bac,de->badce", rot, np.eye(3)).reshape(-1, 9, 9)
 
 
-def _state_covariances(windows: Sequence[CoopWindow], hess: Array, rot: Array) -> Array:
+def _state_covariances(refs: dict[str, Array], hess: Array, rot: Array) -> Array:
     """Covariances (B, 9, 9) of (P, V, phi) at t_ref from the Gauss-Newton Hessians over (xi, eta, delta).
 
     ``P = C1^T (xi + eta t + R beta2 - beta1)``, ``V = C1^T (eta + R gamma2 - gamma1)``,
     ``R_ref = C1^T R C2``; with ``R <- R exp([delta]x)``: ``dP/ddelta = -C1^T R [beta2]x``,
     ``dV/ddelta = -C1^T R [gamma2]x``, and ``C1^T R exp([delta]x) C2 = exp([C1^T R delta]x) R_ref``, so the
-    rotation error on the left, in B1 at t_ref, is ``phi = C1^T R delta``. NaN where the Hessian is singular.
+    rotation error on the left, in B1 at t_ref, is ``phi = C1^T R delta``. NaN where the Hessian is singular
+    (2-norm condition number, the ratio of its extreme eigenvalues, above 1e15). ``refs``: :func:`_reference_arrays`.
     """
-    refs = [w.reference for w in windows]
-    c1 = np.stack([r.rot_1[0] for r in refs])
-    t = np.array([float(r.times[0]) for r in refs])
-    beta2 = np.stack([r.beta_2[0] for r in refs])  # type: ignore[index]
-    vel2 = np.stack([r.vel_2[0] for r in refs])  # type: ignore[index]
-    c1t = np.swapaxes(c1, 1, 2)
-    jac = np.zeros((len(refs), 9, 9))
-    jac[:, 0:3, 0:3] = c1t
-    jac[:, 0:3, 3:6] = t[:, None, None] * c1t
-    jac[:, 0:3, 6:9] = -c1t @ rot @ hat(beta2)
-    jac[:, 3:6, 3:6] = c1t
-    jac[:, 3:6, 6:9] = -c1t @ rot @ hat(vel2)
-    jac[:, 6:9, 6:9] = c1t @ rot
-    det_ok = np.linalg.cond(hess) < 1e15
-    cov_z = np.linalg.inv(np.where(det_ok[:, None, None], hess, np.eye(9)))
+    nb = hess.shape[0]
+    c1t = np.swapaxes(refs["c1"], 1, 2)
+    c1t_rot = c1t @ rot
+    jac = np.zeros((nb, 9, 9))
+    jac[:, 0:3, 0:3] = jac[:, 3:6, 3:6] = c1t
+    jac[:, 0:3, 3:6] = refs["t"][:, None, None] * c1t
+    hats = (np.stack([refs["beta2"], refs["vel2"]], axis=1) @ _HAT_MAP).reshape(nb, 2, 3, 3)
+    jac[:, 0:6, 6:9] = (-c1t_rot[:, None] @ hats).reshape(nb, 6, 3)
+    jac[:, 6:9, 6:9] = c1t_rot
+    finite = np.isfinite(np.add.reduce(hess.reshape(nb, 81), 1))
+    if not finite.all():
+        hess = np.where(finite[:, None, None], hess, 0.0)
+    eig = np.linalg.eigvalsh(hess)  # ascending; a Gauss-Newton Hessian is symmetric positive semi-definite
+    with np.errstate(divide="ignore", invalid="ignore"):
+        det_ok = finite & (np.abs(eig[:, -1]) < 1e15 * np.abs(eig[:, 0]))
+    cov_z = np.linalg.inv(hess if det_ok.all() else np.where(det_ok[:, None, None], hess, np.eye(9)))
     cov = jac @ cov_z @ np.swapaxes(jac, 1, 2)
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    return np.where(det_ok[:, None, None], cov, np.nan)
+    return cov if det_ok.all() else np.where(det_ok[:, None, None], cov, np.nan)
 
 
 def solve_analytic(window: CoopWindow) -> Solution:

@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import lapack
 
-_dgeqrf, _dormqr, _dgeqp3 = lapack.dgeqrf, lapack.dormqr, lapack.dgeqp3
+_dgeqrf, _dormqr, _dgeqp3, _dgesv, _dgeev = lapack.dgeqrf, lapack.dormqr, lapack.dgeqp3, lapack.dgesv, lapack.dgeev
 
 Array = NDArray[np.float64]
 
@@ -176,16 +176,17 @@ def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
     ``gap`` is ``sigma_28 / sigma_27`` on the SVD path and ``||M N|| / ||M||`` on the QR path (both about
     1e-16 for a zero-dimensional system).
     """
-    kept_t = np.swapaxes(mac[:, _KEPT_ROWS, :], -1, -2)  # (B, 35, 27)
-    null = np.empty((mac.shape[0], 35, 8))
-    for b in range(mac.shape[0]):
-        factor, tau, _, _ = _dgeqrf(kept_t[b])
+    nb = mac.shape[0]
+    kept = mac[:, _KEPT_ROWS]  # (B, 27, 35), C order: kept[b].T is the Fortran-ordered (35, 27) LAPACK wants
+    null = np.empty((nb, 35, 8))
+    for b in range(nb):
+        factor, tau, _, _ = _dgeqrf(kept[b].T, overwrite_a=True)
         null[b] = _dormqr("L", "N", factor, tau, _NULL_SEED, 280)[0]
-    scale = np.sqrt(np.add.reduce((mac * mac).reshape(mac.shape[0], -1), 1))
     product = mac @ null
-    gap = np.sqrt(np.add.reduce((product * product).reshape(mac.shape[0], -1), 1)) / np.maximum(scale, 1e-300)
+    scale = np.sqrt(np.einsum("bij,bij->b", mac, mac))
+    gap = np.sqrt(np.einsum("bij,bij->b", product, product)) / np.maximum(scale, 1e-300)
     redo = ~(gap < 1e-10)
-    if np.any(redo):
+    if redo.any():
         _, sing, vh = np.linalg.svd(mac[redo], full_matrices=True)
         null[redo] = np.swapaxes(vh[:, 27:, :], -1, -2)
         gap[redo] = sing[:, 27] / np.maximum(sing[:, 26], 1e-300)
@@ -321,13 +322,13 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     if c.shape[-2:] != (3, 10):
         raise ValueError(f"coefficients must have shape (B, 3, 10), got {c.shape}")
     batch = c.shape[0]
-    c = c / (np.linalg.norm(c, axis=-1, keepdims=True) + 1e-300)
+    c = c / (np.sqrt(np.einsum("bet,bet->be", c, c))[..., None] + 1e-300)
     t = _DEFAULT_CHART if chart is None else np.asarray(chart, dtype=float)
 
     # 1. chart change: g_i(Y) = Y^T (T^T Q_i T) Y, coefficients in y with Y = (1, y) (a linear map)
     g = c @ (_DEFAULT_CHART_MAP if chart is None else _chart_map(t))
-    g = g / (np.linalg.norm(g, axis=-1, keepdims=True) + 1e-300)
-    forms_g = g[..., _FORM_INDEX] * _FORM_SCALE  # (B, 3, 4, 4)
+    g /= np.sqrt(np.einsum("bet,bet->be", g, g))[..., None] + 1e-300
+    forms_g = g[..., _FORM_INDEX] * _FORM_SCALE  # (B, 3, 4, 4), symmetric
 
     # 2. Macaulay matrix of degree 4 and its null space
     mac = np.zeros((batch, 30, 35))
@@ -335,62 +336,132 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     null, gap = _macaulay_null_space(mac)
 
     # 3. basis among the 20 monomials of degree <= 3: QR with column pivoting on N3^T (8 x 20)
-    rows = np.arange(batch)
+    rows = np.arange(batch)[:, None]
     chosen, pivots = _pivoted_columns(np.swapaxes(null[:, :20, :], -1, -2))
-    n_basis = null[rows[:, None], chosen, :]  # (B, 8, 8)
-    h = _DEFAULT_FORM
-    n_shift = [null[rows[:, None], _SHIFT[j][chosen], :] for j in range(3)]
-    n_h = h[0] * n_shift[0] + h[1] * n_shift[1] + h[2] * n_shift[2]
+    n_basis = null[rows, chosen]  # (B, 8, 8)
+    n_shift = null[rows[None], _SHIFT[:, chosen]]  # (3, B, 8, 8): rows y_j * b of the basis monomials b
+    n_h = (_DEFAULT_FORM @ n_shift.reshape(3, -1)).reshape(batch, 8, 8)  # rows h * b, h = c . y
     # |r_11| / |r_88| of the pivoted QR: a cheap estimate of the condition of N_B
     basis_cond = pivots[:, 0] / np.maximum(pivots[:, -1], 1e-300)
     good = np.isfinite(basis_cond) & (basis_cond < 1e12)
-    n_basis_safe = np.where(good[:, None, None], n_basis, np.eye(8))
+    all_good = bool(good.all())
+    n_basis_safe = n_basis if all_good else np.where(good[:, None, None], n_basis, np.eye(8))
 
     # 4. multiplication matrix and its eigenvectors
-    mult = np.linalg.solve(n_basis_safe, n_h)
-    _, eigvec = np.linalg.eig(mult)  # (B, 8, 8) complex, columns
+    eigvec = _eigenvectors(_solve_square(n_basis_safe, n_h))  # (B, 8, 8), columns; real when all roots are
     v_basis = n_basis @ eigvec  # monomials of the basis at each root, (B, 8, 8)
-    denom = np.sum(np.abs(v_basis) ** 2, axis=1)  # (B, 8)
-    y = np.stack([np.sum((n_shift[j] @ eigvec) * np.conj(v_basis), axis=1) for j in range(3)], axis=-1)
-    y = y / np.maximum(denom, 1e-300)[..., None]  # (B, 8, 3)
+    if np.iscomplexobj(v_basis):
+        denom = np.einsum("bmk,bmk->bk", v_basis.real, v_basis.real) + np.einsum("bmk,bmk->bk", v_basis.imag,
+                                                                                  v_basis.imag)
+        y = np.einsum("jbmk,bmk->bkj", n_shift @ eigvec, v_basis.conj())
+    else:
+        denom = np.einsum("bmk,bmk->bk", v_basis, v_basis)
+        y = np.einsum("jbmk,bmk->bkj", n_shift @ eigvec, v_basis)
+    y /= np.maximum(denom, 1e-300)[..., None]  # (B, 8, 3)
 
     # 5. Newton polish in the generic chart
-    big_y = np.concatenate([np.ones(y.shape[:-1] + (1,)), y], axis=-1)  # (B, 8, 4)
+    big_y = np.empty(y.shape[:-1] + (4,), dtype=y.dtype)  # (B, 8, 4)
+    big_y[..., 0] = 1.0
+    big_y[..., 1:] = y
     step = np.zeros(y.shape)
-    forms_t = np.swapaxes(forms_g, -1, -2)[:, None]  # (B, 1, 3, 4, 4): Q_e^T (symmetric: Q_e)
+    # [b, i, 4 e + j] = Q_e[i, j]: Y_k^T Q_e for all roots k and equations e by one product
+    forms_row = np.swapaxes(forms_g, 1, 2).reshape(batch, 4, 12).astype(y.dtype)
     for _ in range(newton_steps):
-        qy = (big_y[:, :, None, None, :] @ forms_t)[..., 0, :]  # (B, 8, 3, 4): Q_e Y_k
-        f = (qy @ big_y[..., None])[..., 0]  # (B, 8, 3): Y_k^T Q_e Y_k
-        jac = 2.0 * qy[..., 1:]
+        qy = (big_y @ forms_row).reshape(batch, 8, 3, 4)  # (B, 8, 3, 4): Y_k^T Q_e (= (Q_e Y_k)^T, Q_e symmetric)
+        f = qy @ big_y[..., None]  # (B, 8, 3, 1): Y_k^T Q_e Y_k; the Jacobian in y is 2 (Q_e Y_k)[1:]
         try:
-            step = np.linalg.solve(jac, f[..., None])[..., 0]
+            step = 0.5 * np.linalg.solve(qy[..., 1:], f)[..., 0]  # (solve(2 J, f): scaling by 2 is exact)
         except np.linalg.LinAlgError:  # an exactly singular Jacobian somewhere: slow, safe path
-            step, _ = _solve3(jac, f)
-        step = np.where(np.isfinite(step), step, 0.0)
+            step, _ = _solve3(2.0 * qy[..., 1:], f[..., 0])
+        if not np.isfinite(step).all():
+            step = np.where(np.isfinite(step), step, 0.0)
         big_y[..., 1:] -= step
     y = big_y[..., 1:]
     # size of the last correction: tiny for a simple root (quadratic convergence), not for a multiple one
-    last_step = np.linalg.norm(step, axis=-1) / (1.0 + np.linalg.norm(y, axis=-1))
+    last_step = _abs_norm(step) / (1.0 + _abs_norm(y))
 
-    big_x = np.einsum("ij,bkj->bki", t, big_y)
-    at_inf = np.abs(big_x[..., 0]) <= infinity_tol * np.linalg.norm(big_x, axis=-1)
+    big_x = big_y @ t.T
+    at_inf = np.abs(big_x[..., 0]) <= infinity_tol * _abs_norm(big_x)
     x = big_x[..., 1:] / np.where(at_inf, 1.0, big_x[..., 0])[..., None]
-    x = np.where(at_inf[..., None], np.nan, x)
-    bad = ~good
-    x[bad] = np.nan
-    at_inf[bad] = True
+    if at_inf.any():
+        x[at_inf] = np.nan
+    if not all_good:
+        x[~good] = np.nan
+        at_inf[~good] = True
 
-    size = 1.0 + np.linalg.norm(np.real(x), axis=-1)
-    imag = np.max(np.abs(np.imag(x)), axis=-1)
-    finite = ~at_inf & np.all(np.isfinite(x), axis=-1)
-    small_imag = finite & (imag <= real_tol * size)
-    x = np.where(small_imag[..., None], np.real(x) + 0j, x)
-    val = evaluate_quadrics(c, np.where(finite[..., None], x, 0.0))
-    resid = np.max(np.abs(val), axis=-1) / (1.0 + np.sum(np.abs(x) ** 2, axis=-1))
-    resid = np.where(finite, resid, np.nan)
+    finite = ~at_inf & np.isfinite(np.add.reduce(x, -1))
+    all_finite = bool(finite.all())
+    if np.iscomplexobj(x):
+        xr, xi = x.real, x.imag
+        norm2_real = np.einsum("bki,bki->bk", xr, xr)
+        size = 1.0 + np.sqrt(norm2_real)
+        imag = np.abs(xi).max(axis=-1)
+        small_imag = finite & (imag <= real_tol * size)
+        x = np.where(small_imag[..., None], xr + 0j, x)
+        x_safe = x if all_finite else np.where(finite[..., None], x, 0.0)
+        x2 = np.einsum("bki,bki->bk", x_safe.real, x_safe.real) + np.einsum("bki,bki->bk", x_safe.imag, x_safe.imag)
+    else:  # every root real (all eigenvalues of the multiplication matrix real): the same, in real arithmetic
+        x_safe = x if all_finite else np.where(finite[..., None], x, 0.0)
+        x2 = np.einsum("bki,bki->bk", x_safe, x_safe)
+        size = 1.0 + np.sqrt(x2)
+        imag = np.zeros(finite.shape)
+        small_imag = finite
+        x = x + 0j
+    resid = np.abs(_quadric_values(c, x_safe)).max(axis=-1) / (1.0 + x2)
+    if not all_finite:
+        resid = np.where(finite, resid, np.nan)
     is_real = small_imag & (resid <= residual_tol) & (last_step <= real_tol)
     near = finite & ~is_real & (imag <= near_real_tol * size) & (resid <= np.sqrt(residual_tol))
     return QuadraticRoots(x, is_real, near, resid, at_inf, gap, basis_cond)
+
+
+def _abs_norm(v: NDArray) -> Array:
+    """Euclidean norm along the last axis of a real or complex array."""
+    if np.iscomplexobj(v):
+        return np.sqrt(np.einsum("...i,...i->...", v.real, v.real) + np.einsum("...i,...i->...", v.imag, v.imag))
+    return np.sqrt(np.einsum("...i,...i->...", v, v))
+
+
+#: position of the monomial X_i X_j (X = (1, x, y, z)) of each of the 10 coefficients in the flattened X X^T
+_PRODUCT_INDEX = 4 * _SYM_I + _SYM_J
+
+
+def _quadric_values(c: Array, x: NDArray) -> NDArray:
+    """Values (B, K, 3) of quadrics c (B, 3, 10) at points x (B, K, 3) (real or complex)."""
+    big = np.empty(x.shape[:-1] + (4,), dtype=x.dtype)
+    big[..., 0] = 1.0
+    big[..., 1:] = x
+    mono = (big[..., :, None] * big[..., None, :]).reshape(x.shape[:-1] + (16,))[..., _PRODUCT_INDEX]
+    return mono @ np.swapaxes(c, -1, -2)
+
+
+def _solve_square(a: Array, b: Array) -> Array:
+    """``solve(a, b)`` for (B, n, n) systems; one system by LAPACK ``dgesv`` directly (numpy's wrapper costs more
+    than the 8 x 8 solve)."""
+    if a.shape[0] == 1:
+        _, _, x, info = _dgesv(a[0], b[0])
+        if info > 0:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return x[None]
+    return np.linalg.solve(a, b)
+
+
+def _eigenvectors(a: Array) -> NDArray:
+    """Right eigenvectors (columns) of (B, n, n) real matrices, as ``numpy.linalg.eig`` returns them (real when every
+    eigenvalue of the batch is real, else complex); one matrix by LAPACK ``dgeev`` directly."""
+    if a.shape[0] != 1:
+        return np.linalg.eig(a)[1]
+    wr, wi, _, vr, info = _dgeev(a[0], compute_vl=0, compute_vr=1)
+    if info > 0:
+        raise np.linalg.LinAlgError("Eigenvalues did not converge")
+    if not wi.any():
+        return vr[None]
+    out = vr.astype(complex)
+    first = np.flatnonzero(wi > 0)  # a complex pair (j, j + 1): vr[:, j] +- i vr[:, j + 1]
+    re, im = vr[:, first], vr[:, first + 1]
+    out[:, first] = re + 1j * im
+    out[:, first + 1] = re - 1j * im
+    return out[None]
 
 
 def polish_real_roots(coefficients: ArrayLike, points: ArrayLike, steps: int = 3) -> Array:
