@@ -65,6 +65,7 @@ perturbation on the left), the same convention as ``ml`` and schemas/solutions.s
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -489,60 +490,67 @@ def _dot(a: Array, b: Array) -> Array:
 
 @dataclass
 class _Observations:
-    """One camera's data for the refinement, in its agent's window-start frame (N1 for camera 1, N2 for
-    camera 2), arrays (B, N, ...): there the residual and its Jacobian need no per-bearing rotation.
+    """Both cameras' data for the refinement, each in its agent's window-start frame (N1 for camera 1, N2 for
+    camera 2: there the residual and its Jacobian need no per-bearing rotation), stacked camera-first and
+    component-major, (C, B, 3, N) with C the number of cameras and N the larger bearing count (padding has weight 0,
+    and then every Gauss-Newton feature of it is 0): each camera's block is contiguous.
 
-    ``direction`` is the measured bearing in that frame (``C_1 b`` or ``C_2 b``); ``weight`` 1 / sigma, 0 for
-    padding; ``w1_t``, ``w2_t``, ``direction_t`` the same vectors component-major (B, 3, N), contiguous (the
-    Gauss-Newton terms are formed in that layout, one contiguous row per component).
+    Camera 1's ray is ``e + (xi + eta t) - fixed`` with ``e = R moving`` (``moving = w2``, ``fixed = w1``); camera 2's
+    is ``e - fixed`` with ``e = R^T (moving - xi - eta t)`` (``moving = w1``, ``fixed = w2``). ``direction`` is the
+    measured bearing in that frame (``C_1 b`` or ``C_2 b``); ``weight`` 1 / sigma, 0 for padding; ``sigma`` the
+    bearing sigmas (1 for padding).
     """
 
-    camera: int
-    times: Array
-    w1: Array
-    w2: Array
-    direction: Array
-    weight: Array
-    w1_t: Array
-    w2_t: Array
-    direction_t: Array
-
-    @classmethod
-    def build(cls, camera: int, rot: Array, times: Array, w1: Array, w2: Array, bearing: Array, sigma: Array,
-              ok: NDArray[np.bool_]) -> _Observations:
-        direction = (rot @ bearing[..., None])[..., 0]
-
-        def t(v: Array) -> Array:
-            return np.ascontiguousarray(np.swapaxes(v, 1, 2))
-
-        return cls(camera, times, w1, w2, direction, np.where(ok, 1.0 / sigma, 0.0), t(w1), t(w2), t(direction))
+    times: Array      # (C, B, 1, N)
+    moving: Array     # (C, B, 3, N)
+    fixed: Array      # (C, B, 3, N)
+    direction: Array  # (C, B, 3, N)
+    weight: Array     # (C, B, 1, N)
+    sigma: Array      # (C, B, N)
 
     def take(self, idx: NDArray[np.int64]) -> _Observations:
         """The windows ``idx`` (repetitions allowed)."""
-        return _Observations(self.camera, self.times[idx], self.w1[idx], self.w2[idx], self.direction[idx],
-                             self.weight[idx], self.w1_t[idx], self.w2_t[idx], self.direction_t[idx])
+        return _Observations(self.times[:, idx], self.moving[:, idx], self.fixed[:, idx], self.direction[:, idx],
+                             self.weight[:, idx], self.sigma[:, idx])
 
-    def rays(self, xi: Array, eta: Array, rot: Array) -> Array:
-        """Predicted (unnormalized) bearings in this camera's frame, (B, N, 3).
+    def rays(self, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array]:
+        """(predicted unnormalized bearings in each camera's frame, ``e``), both (C, B, 3, N)."""
+        e = np.empty(self.moving.shape)
+        ray = np.empty(self.moving.shape)
+        xi_c, eta_c = xi[:, :, None], eta[:, :, None]
+        np.matmul(rot, self.moving[0], out=e[0])
+        np.add(e[0], xi_c, out=ray[0])
+        ray[0] += eta_c * self.times[0]
+        ray[0] -= self.fixed[0]
+        if len(e) == 2:
+            inner = self.moving[1] - xi_c
+            inner -= eta_c * self.times[1]
+            np.matmul(np.swapaxes(rot, 1, 2), inner, out=e[1])
+            np.subtract(e[1], self.fixed[1], out=ray[1])
+        return ray, e
 
-        Camera 1: ``xi + eta t + R w2 - w1`` (in N1); camera 2: ``-(R^T (xi + eta t - w1) + w2)`` (in N2).
-        """
-        if self.camera == 0:
-            ray = self.w2 @ np.swapaxes(rot, 1, 2)
-            ray += xi[:, None]
-            ray += eta[:, None] * self.times[..., None]
-            ray -= self.w1
-            return ray
-        ray = (xi[:, None] + eta[:, None] * self.times[..., None] - self.w1) @ rot
-        ray += self.w2
-        return np.negative(ray, out=ray)
 
-
-def _observations(bt: _Batch) -> list[_Observations]:
-    out = [_Observations.build(0, bt.c1_1, bt.t1, bt.w1_1, bt.w2_1, bt.b1, bt.sig1, bt.ok1)]
-    if bt.b2.shape[1]:
-        out.append(_Observations.build(1, bt.c2_2, bt.t2, bt.w1_2, bt.w2_2, bt.b2, bt.sig2, bt.ok2))
-    return out
+def _observations(bt: _Batch) -> _Observations:
+    """The refinement's :class:`_Observations` of a stacked batch."""
+    nb, n1 = bt.t1.shape
+    n2 = bt.t2.shape[1]
+    nc = 2 if n2 else 1
+    n = max(n1, n2)
+    times = np.zeros((nc, nb, 1, n))
+    moving, fixed, direction = np.zeros((nc, nb, 3, n)), np.zeros((nc, nb, 3, n)), np.zeros((nc, nb, 3, n))
+    weight, sigma = np.zeros((nc, nb, 1, n)), np.ones((nc, nb, n))
+    cams = [(bt.t1, bt.w2_1, bt.w1_1, bt.c1_1, bt.b1, bt.sig1, bt.ok1)]
+    if nc == 2:
+        cams.append((bt.t2, bt.w1_2, bt.w2_2, bt.c2_2, bt.b2, bt.sig2, bt.ok2))
+    for k, (t, mov, fix, rot, bearing, sig, ok) in enumerate(cams):
+        m = t.shape[1]
+        times[k, :, 0, :m] = t
+        moving[k, :, :, :m] = np.swapaxes(mov, 1, 2)
+        fixed[k, :, :, :m] = np.swapaxes(fix, 1, 2)
+        direction[k, :, :, :m] = np.swapaxes((rot @ bearing[..., None])[..., 0], 1, 2)
+        weight[k, :, 0, :m] = np.where(ok, 1.0 / sig, 0.0)
+        sigma[k, :, :m] = sig
+    return _Observations(times, moving, fixed, direction, weight, sigma)
 
 
 #: iteratively reweighted (1 / lambda_j) solves of (xi_A, eta_A) with R_A fixed, before the refinement
@@ -691,7 +699,7 @@ _GN_USED = np.flatnonzero(np.any(_GN_MAP != 0, axis=1))  # the Gram entries the 
 _GN_MAP_USED = np.ascontiguousarray(_GN_MAP[_GN_USED])
 
 
-def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
+def _normal_equations(obs: _Observations, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
     """Gauss-Newton terms of the whitened chordal residuals ``(u - b) / sigma`` of all bearings:
     (cost (B,), Hessian ``J^T J`` (B, 9, 9), gradient ``J^T r`` (B, 9)) over (xi, eta, delta), ``R <- R exp([delta]x)``.
 
@@ -704,78 +712,77 @@ def _normal_equations(obs: list[_Observations], xi: Array, eta: Array, rot: Arra
     The per-bearing Jacobian is never formed: with ``w = u x e``, ``P [e]x = [e]x - u w^T`` and
     ``[e]x^T P [e]x = |e|^2 I - e e^T - w w^T``, every block of ``J~^T J~ = sum s^2 (P, t P, -P [e]x)^T (...)``
     and of ``J~^T r`` is a sum of products of the per-bearing features ``(s, s t, s u, s t u, s w, s e, r, u.r)``:
-    one Gram matrix (B, 18, 18) of those per camera (one batched matrix product), then ``T^T (.) T`` on 9 x 9
-    blocks. The cost is the trace of its residual block.
+    one Gram matrix (B, C, 18, 18) of those per camera (one batched matrix product for both cameras), then
+    ``T^T (.) T`` on 9 x 9 blocks. The cost is the trace of its residual block.
     """
-    nb = xi.shape[0]
-    grams = []
-    rot_t = np.swapaxes(rot, 1, 2)
-    for ob in obs:  # component-major (B, 3, N) / (B, 18, N): every feature row is contiguous
-        t = ob.times[:, None, :]
-        if ob.camera == 0:
-            e = rot @ ob.w2_t
-            ray = e + xi[:, :, None]
-            ray += eta[:, :, None] * t
-            ray -= ob.w1_t
-        else:
-            e = ob.w1_t - xi[:, :, None]
-            e -= eta[:, :, None] * t
-            e = rot_t @ e
-            ray = e - ob.w2_t
-        norm = np.maximum(np.sqrt(np.add.reduce(ray * ray, 1)), 1e-300)
-        scale = ob.weight / norm
-        feat = np.empty((nb, 18, ob.times.shape[1]))
-        u = np.divide(ray, norm[:, None, :], out=ray)
-        feat[:, 0] = scale
-        np.multiply(scale, ob.times, out=feat[:, 1])
-        su = feat[:, 2:5]
-        np.multiply(u, scale[:, None, :], out=su)
-        np.multiply(su, t, out=feat[:, 5:8])
-        for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):  # s w = (s u) x e
-            np.multiply(su[:, a], e[:, b], out=feat[:, 8 + k])
-            feat[:, 8 + k] -= su[:, b] * e[:, a]
-        np.multiply(e, scale[:, None, :], out=feat[:, 11:14])
-        res = feat[:, 14:17]
-        np.subtract(u, ob.direction_t, out=res)
-        res *= ob.weight[:, None, :]
-        np.add.reduce(u * res, 1, out=feat[:, 17])  # u . r
-        grams.append(feat @ np.swapaxes(feat, 1, 2))  # (B, 18, 18)
-    # every entry of (H~, g~, cost) is a fixed linear combination of the Gram entries (_GN_MAP); then H = T^T H~ T,
-    # g = +-T^T g~ with T = blockdiag(I, I, R) (camera 1) or blockdiag(R^T, R^T, I) (camera 2, sign -)
-    terms = np.stack(grams, axis=1).reshape(nb, len(obs), 324)[..., _GN_USED] @ _GN_MAP_USED  # (B, cameras, 91)
-    transform = np.zeros((nb, len(obs), 9, 9))
-    for k, ob in enumerate(obs):
-        if ob.camera == 0:
-            transform[:, k, 0:3, 0:3] = transform[:, k, 3:6, 3:6] = np.eye(3)
-            transform[:, k, 6:9, 6:9] = rot
-        else:
-            transform[:, k, 0:3, 0:3] = transform[:, k, 3:6, 3:6] = rot_t
-            transform[:, k, 6:9, 6:9] = np.eye(3)
-            terms[:, k, 81:90] *= -1.0  # J = -J~ T: g = -T^T g~
-    hess = np.add.reduce(np.swapaxes(transform, 2, 3) @ terms[..., :81].reshape(nb, -1, 9, 9) @ transform, 1)
-    grad = np.add.reduce((terms[..., None, 81:90] @ transform)[..., 0, :], 1)
-    cost = np.add.reduce(terms[..., 90], 1)
+    cost, hess, grad, _ = _gauss_newton_terms(obs, xi, eta, rot)
     return cost, hess, grad
 
 
-def _angles(obs: list[_Observations], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
-    """Angles (B, N_total) between predicted and measured bearings (``2 atan2(|u - b|, |u + b|)``), cameras 1
-    then 2; the validity mask; the behind-the-camera mask (angle above 90 deg)."""
-    angles, valid, behind = [], [], []
-    for ob in obs:
-        ray = ob.rays(xi, eta, rot)
-        u = ray / np.maximum(np.sqrt(np.add.reduce(ray * ray, -1)), 1e-300)[..., None]
-        minus = u - ob.direction
-        plus = u + ob.direction
-        chord_minus = np.sqrt(np.add.reduce(minus * minus, -1))
-        chord_plus = np.sqrt(np.add.reduce(plus * plus, -1))
-        ok = ob.weight > 0
-        angles.append(2.0 * np.arctan2(chord_minus, chord_plus))
-        valid.append(ok)
-        behind.append((chord_minus > chord_plus) & ok)
-    if len(obs) == 1:
-        return angles[0], valid[0], behind[0]
-    return np.concatenate(angles, axis=1), np.concatenate(valid, axis=1), np.concatenate(behind, axis=1)
+def _gauss_newton_terms(obs: _Observations, xi: Array, eta: Array, rot: Array
+                        ) -> tuple[Array, Array, Array, Array]:
+    """:func:`_normal_equations` and the chord ``|u - b|`` of every bearing (C, B, N) (for :func:`_angles`)."""
+    nc, nb, _, n = obs.moving.shape
+    ray, e = obs.rays(xi, eta, rot)
+    norm = np.sqrt(np.add.reduce(ray * ray, 2, keepdims=True))  # (C, B, 1, N)
+    np.maximum(norm, 1e-300, out=norm)
+    scale = obs.weight / norm
+    u = np.divide(ray, norm, out=ray)
+    feat = np.empty((nc, nb, 18, n))
+    feat[:, :, 0:1] = scale
+    np.multiply(scale, obs.times, out=feat[:, :, 1:2])
+    su = feat[:, :, 2:5]
+    np.multiply(u, scale, out=su)
+    np.multiply(su, obs.times, out=feat[:, :, 5:8])
+    for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):  # s w = (s u) x e
+        np.multiply(su[:, :, a], e[:, :, b], out=feat[:, :, 8 + k])
+        feat[:, :, 8 + k] -= su[:, :, b] * e[:, :, a]
+    np.multiply(e, scale, out=feat[:, :, 11:14])
+    diff = u - obs.direction
+    chord = np.sqrt(np.add.reduce(diff * diff, 2))  # (C, B, N)
+    res = feat[:, :, 14:17]
+    np.multiply(diff, obs.weight, out=res)
+    np.add.reduce(u * res, 2, out=feat[:, :, 17])  # u . r
+    gram = feat @ np.swapaxes(feat, 2, 3)  # (C, B, 18, 18)
+    # every entry of (H~, g~, cost) is a fixed linear combination of the Gram entries (_GN_MAP); then H = T^T H~ T,
+    # g = +-T^T g~ with T = blockdiag(I, I, R) (camera 1) or blockdiag(R^T, R^T, I) (camera 2, sign -)
+    terms = gram.reshape(nc, nb, 324)[..., _GN_USED] @ _GN_MAP_USED  # (C, B, 91)
+    transform = np.zeros((nc, nb, 9, 9))
+    transform[0, :, 0:6, 0:6] = _EYE6
+    transform[0, :, 6:9, 6:9] = rot
+    if nc == 2:
+        rot_t = np.swapaxes(rot, 1, 2)
+        transform[1, :, 0:3, 0:3] = transform[1, :, 3:6, 3:6] = rot_t
+        transform[1, :, 6:9, 6:9] = _EYE3
+        terms[1, :, 81:90] *= -1.0  # J = -J~ T: g = -T^T g~
+    hess = np.add.reduce(np.swapaxes(transform, 2, 3) @ terms[..., :81].reshape(nc, nb, 9, 9) @ transform, 0)
+    grad = np.add.reduce((terms[..., None, 81:90] @ transform)[..., 0, :], 0)
+    cost = np.add.reduce(terms[..., 90], 0)
+    return cost, hess, grad, chord
+
+
+_EYE3, _EYE6, _EYE9 = np.eye(3), np.eye(6), np.eye(9)
+
+
+def _angles_from_chords(obs: _Observations, chord: Array) -> tuple[Array, Array, Array]:
+    """(angles (B, C N) between predicted and measured bearings, ``2 atan2(|u - b|, |u + b|)`` with
+    ``|u + b|^2 = 4 - |u - b|^2`` for unit vectors; validity mask; behind-the-camera mask (angle above 90 deg)),
+    cameras 1 then 2 (padded to the larger count, padding invalid). ``chord`` (C, B, N)."""
+    nb = chord.shape[1]
+    chord = np.swapaxes(chord, 0, 1).reshape(nb, -1)
+    plus = np.sqrt(np.maximum(4.0 - chord * chord, 0.0))
+    valid = np.swapaxes(obs.weight, 0, 1).reshape(nb, -1) > 0
+    return 2.0 * np.arctan2(chord, plus), valid, (chord > plus) & valid
+
+
+def _angles(obs: _Observations, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
+    """Angles (B, C N) between predicted and measured bearings (``2 atan2(|u - b|, |u + b|)``), cameras 1
+    then 2 (camera-major, padded to the larger count: padding is invalid); the validity mask; the
+    behind-the-camera mask (angle above 90 deg)."""
+    ray, _ = obs.rays(xi, eta, rot)
+    u = ray / np.maximum(np.sqrt(np.add.reduce(ray * ray, 2, keepdims=True)), 1e-300)
+    diff = u - obs.direction
+    return _angles_from_chords(obs, np.sqrt(np.add.reduce(diff * diff, 2)))
 
 
 def _so3_exp(rotation_vector: Array) -> Array:
@@ -790,13 +797,15 @@ def _so3_exp(rotation_vector: Array) -> Array:
     return np.eye(3) + a[:, None, None] * k + b[:, None, None] * (k @ k)
 
 
-def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterations: int = 10):
+def _refine(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: int = 10):
     """Levenberg-Marquardt on the whitened angular residuals.
 
     Returns the refined ``xi, eta, R``, the Gauss-Newton Hessian ``J^T J`` (B, 9, 9) at the result
     and the final cost (sum of squared whitened residuals).
     """
     nb = xi.shape[0]
+    if nb == 1:
+        return _refine_one(obs, xi, eta, rot, iterations)
     cost, hess, grad = _normal_equations(obs, xi, eta, rot)
     damping = np.full(nb, 1e-6)
     active = np.ones(nb, dtype=bool)
@@ -805,7 +814,7 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
         if nb > 8 and 0 < active.sum() <= nb // 2:
             # most windows converged: continue on the others only (padding-free subset, fresh damping)
             idx = np.flatnonzero(active)
-            sub = [ob.take(idx) for ob in obs]
+            sub = obs.take(idx)
             xs, es, rs, hs, cs = _refine(sub, xi[idx], eta[idx], rot[idx], iterations - iteration)
             xi, eta, rot, hess, cost = xi.copy(), eta.copy(), rot.copy(), hess.copy(), cost.copy()
             xi[idx], eta[idx], rot[idx], hess[idx], cost[idx] = xs, es, rs, hs, cs
@@ -835,6 +844,52 @@ def _refine(obs: list[_Observations], xi: Array, eta: Array, rot: Array, iterati
         if not active.any():
             break
     return xi, eta, rot, hess, cost
+
+
+def _so3_exp_one(rotation_vector: Array) -> Array:
+    """:func:`_so3_exp` of one rotation vector (3,) -> (3, 3), the scalars in Python floats."""
+    x, y, z = rotation_vector.tolist()
+    theta2 = x * x + y * y + z * z
+    if theta2 < 1e-8:  # theta < 1e-4
+        a, b = 1.0 - theta2 / 6.0 + theta2**2 / 120.0, 0.5 - theta2 / 24.0 + theta2**2 / 720.0
+    else:
+        theta = math.sqrt(theta2)
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta2
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return _EYE3 + a * k + b * (k @ k)
+
+
+def _refine_one(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: int = 10):
+    """:func:`_refine` of one window (B = 1), the same Levenberg-Marquardt steps with the control flow in Python
+    scalars (the batched masks cost more than the 9 x 9 solves here)."""
+    cost, hess, grad = _normal_equations(obs, xi, eta, rot)
+    cost_now = float(cost[0])
+    xi_now, eta_now, rot_now = xi[0], eta[0], rot[0]
+    damping = 1e-6
+    for _ in range(iterations):
+        h = hess[0]
+        lhs = h.copy()
+        lhs.flat[::10] += damping * (h.diagonal() + 1e-12)
+        _, _, solution, info = _dgesv(lhs, grad[0])
+        step = -(np.linalg.pinv(lhs) @ grad[0]) if info > 0 else -solution
+        if not math.isfinite(float(np.add.reduce(step))):
+            break  # (the batched form takes a zero step there: the same point, converged)
+        xi_n, eta_n = xi_now + step[0:3], eta_now + step[3:6]
+        rot_n = rot_now @ _so3_exp_one(step[6:9])
+        cost_n, hess_n, grad_n = _normal_equations(obs, xi_n[None], eta_n[None], rot_n[None])
+        new = float(cost_n[0])
+        converged = False
+        if new <= cost_now:
+            xi_now, eta_now, rot_now, hess, grad = xi_n, eta_n, rot_n, hess_n, grad_n
+            converged = (cost_now - new) <= 1e-9 * cost_now + 1e-30
+            cost_now = new
+            damping *= 0.1
+        else:
+            damping *= 10.0
+        step_norm = math.sqrt(float(step @ step))
+        if converged or step_norm < 1e-10 * (1.0 + math.sqrt(float(xi_now @ xi_now))) or damping >= 1e8:
+            break
+    return xi_now[None], eta_now[None], rot_now[None], hess, np.array([cost_now])
 
 
 #: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights), at most
@@ -1011,7 +1066,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
 
     # a refinement that ends far above the noise level started in the wrong basin: restart it from
     # every other real root, the four half-turn charts of R_0 and the half turns of the result
-    sig_all = np.concatenate([bt.sig1, bt.sig2], axis=1)
+    sig_all = np.swapaxes(obs.sigma, 0, 1).reshape(nb, -1)  # (aligned with the angles: cameras 1 then 2, padded)
     sig_med = _masked_median(sig_all, valid)
     rms = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     retry = np.flatnonzero(rms > RETRY_RMS_SIGMA * sig_med)
@@ -1030,7 +1085,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         lin0 = _linear_unknowns(r_factor[owner_a], start_rot)
         lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
                                            DEPTH_REWEIGHTINGS)
-        sub_obs = [ob.take(owner_a) for ob in obs]
+        sub_obs = obs.take(owner_a)
         xs, es, rs, hs, cs = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
         for k in retry:
             mine = np.flatnonzero(owner_a == k)
