@@ -141,11 +141,6 @@ def cayley_rotation(q: Array) -> Array:
     return num / s[..., None, None]
 
 
-def _monomials(q: Array) -> Array:
-    x, y, z = q[..., 0], q[..., 1], q[..., 2]
-    return np.stack([np.ones_like(x), x, y, z, x * x, x * y, x * z, y * y, y * z, z * z], axis=-1)
-
-
 @dataclass
 class _Batch:
     """Stacked, padded arrays of B windows (invalid entries have zero weight)."""
@@ -915,8 +910,30 @@ def _cost_at(r_factor: Array, rot: Array) -> Array:
     return np.sum(np.einsum("bij,bj->bi", r_factor[:, 6:16, 6:16], aug) ** 2, axis=1)
 
 
+@dataclass
+class _Candidates:
+    """The last chart's candidate roots of :func:`_analytic_stage`: ``q`` (B, 8, 3) in the chart centred at
+    ``centre`` (B, 3, 3); their rotations are ``centre R(q)`` (:meth:`rotations`, formed only when asked for)."""
+
+    q: Array
+    centre: Array
+
+    def rotations(self, k: int, which: NDArray[np.bool_]) -> Array:
+        """Rotations (m, 3, 3) of window ``k``'s candidates ``which`` (8,)."""
+        return self.centre[k] @ cayley_rotation(self.q[k][which])
+
+
+def _chart_quadrics(r_block: Array, centre: Array) -> Array:
+    """``E = R_22 blockdiag(kron(R_c, I), 1) L`` (B, 10, 10) for the eliminated rows ``R_22`` (B, 10, 10) and chart
+    centres ``R_c`` (B, 3, 3): ``E v(q) = s [vec(R_c R(q)); 1]`` residuals (module docstring, step 3)."""
+    nb = r_block.shape[0]
+    # (X kron(R, I))[i, 3 c + e] = sum_a X[i, 3 a + e] R[a, c]: R^T times each row of X seen as a 3 x 3 matrix
+    rotated = (np.swapaxes(centre, 1, 2)[:, None] @ r_block[:, :, :9].reshape(nb, 10, 3, 3)).reshape(nb, 10, 9)
+    return np.concatenate([rotated, r_block[:, :, 9:]], axis=2) @ CAYLEY_LIFT
+
+
 def _analytic_stage(r_factor: Array, centre: Array,
-                    iterations: int) -> tuple[Array, Array, NDArray, Array]:
+                    iterations: int) -> tuple[Array, Array, NDArray, _Candidates]:
     """Steps 3-5 of the module docstring, with the chart re-centred on the best candidate.
 
     Each iteration builds the three quadrics in the chart centred at ``centre``, solves them with
@@ -925,42 +942,53 @@ def _analytic_stage(r_factor: Array, centre: Array,
     truth is a root in any chart; with noise the re-centring removes the linearization error of the
     first chart (a far-off closed-form ``R_0``, typical with one camera). Returns the rotation
     (B, 3, 3), the candidate costs of the last iteration (B, 8; inf for non-real roots), whether
-    any real root was found there, and the candidates' rotations (B, 8, 3, 3).
+    any real root was found there, and the candidates (:class:`_Candidates`).
     """
     nb = r_factor.shape[0]
     costs = np.full((nb, 8), np.inf)
     has_root = np.zeros(nb, dtype=bool)
     centre = centre.copy()
-    candidates = np.broadcast_to(np.eye(3), (nb, 8, 3, 3)).copy()
+    cand_q = np.zeros((nb, 8, 3))
+    cand_centre = np.broadcast_to(_EYE3, (nb, 3, 3)).copy()
     todo = np.arange(nb)
+    r_block = r_factor[:, 6:16, 6:16]
     for _ in range(iterations):
         if not todo.size:
             break
         m = todo.size
-        chart = np.zeros((m, 10, 10))
-        chart[:, 9, 9] = 1.0
-        chart[:, :9, :9] = _kron_rot_identity(centre[todo])
-        e_mat = r_factor[todo, 6:16, 6:16] @ chart @ CAYLEY_LIFT  # (m, 10, 10)
-        h_mat = np.swapaxes(e_mat, 1, 2) @ e_mat
-        scale = np.linalg.norm(h_mat[:, 1:4, :], axis=(1, 2))[:, None, None]
-        coefficients = h_mat[:, 1:4, :] / np.maximum(scale, 1e-300)
+        every = m == nb
+        here = centre if every else centre[todo]
+        e_mat = _chart_quadrics(r_block if every else r_block[todo], here)  # (m, 10, 10)
+        h_rows = np.swapaxes(e_mat, 1, 2) @ e_mat[:, :, 1:4]  # (m, 10, 3): columns 1-3 of H = E^T E
+        coefficients = np.swapaxes(h_rows, 1, 2)  # rows q_1..q_3 of H v(q) = 0 (H symmetric)
+        coefficients = coefficients / np.maximum(np.sqrt(np.einsum("bij,bij->b", coefficients, coefficients)),
+                                                 1e-300)[:, None, None]
         roots = polysolve.solve_quadratic_systems(coefficients)
         usable = roots.is_real | roots.is_near_real
-        cand = np.where(usable[..., None], np.real(np.nan_to_num(roots.roots)), 0.0)  # (m, 8, 3)
-        resid = np.einsum("bij,bkj->bki", e_mat, _monomials(cand))
-        cost = np.where(usable, np.sum(resid**2, axis=-1) / (1.0 + np.sum(cand**2, axis=-1)) ** 2, np.inf)
-        costs[todo] = cost
-        candidates[todo] = centre[todo, None] @ cayley_rotation(cand)
-        has_root[todo] = usable.any(axis=1)
+        cand = np.where(usable[..., None], roots.roots.real, 0.0)  # (m, 8, 3) (NaN of the unusable ones dropped)
+        big = np.empty((m, 8, 4))
+        big[..., 0] = 1.0
+        big[..., 1:] = cand
+        mono = (big[..., :, None] * big[..., None, :]).reshape(m, 8, 16)[..., polysolve._PRODUCT_INDEX]
+        resid = mono @ np.swapaxes(e_mat, 1, 2)  # (m, 8, 10): E v(q) of every candidate
+        norm2 = np.einsum("bki,bki->bk", cand, cand)
+        cost = np.where(usable, np.einsum("bki,bki->bk", resid, resid) / (1.0 + norm2) ** 2, np.inf)
         best = np.argmin(cost, axis=1)
-        centre_cost = np.sum(e_mat[:, :, 0] ** 2, axis=-1)  # q = 0
-        improve = cost[np.arange(m), best] < centre_cost
-        q_best = np.where(improve[:, None], cand[np.arange(m), best], 0.0)
-        centre[todo] = centre[todo] @ cayley_rotation(q_best)
+        rows = np.arange(m)
+        centre_cost = np.einsum("bi,bi->b", e_mat[:, :, 0], e_mat[:, :, 0])  # q = 0
+        improve = cost[rows, best] < centre_cost
+        q_best = np.where(improve[:, None], cand[rows, best], 0.0)
+        if every:
+            costs, cand_q, cand_centre, has_root = cost, cand, here, usable.any(axis=1)
+            centre = centre @ cayley_rotation(q_best)
+        else:
+            costs[todo], cand_q[todo], cand_centre[todo] = cost, cand, here
+            has_root[todo] = usable.any(axis=1)
+            centre[todo] = here @ cayley_rotation(q_best)
         # a move of |q| ~ angle / 2 leaves a linearization error of order |q|^2: below the tolerance
         # the refinement takes over; only the windows that moved more are solved again
-        todo = todo[np.linalg.norm(q_best, axis=1) >= RECENTRE_TOLERANCE]
-    return centre, costs, has_root, candidates
+        todo = todo[np.einsum("bi,bi->b", q_best, q_best) >= RECENTRE_TOLERANCE ** 2]
+    return centre, costs, has_root, _Candidates(cand_q, cand_centre)
 
 
 def _solve_guarded(windows: list[CoopWindow]) -> list[Solution]:
@@ -1053,7 +1081,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     for _ in range(STAGE2_REWEIGHTINGS):
         lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
         r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), pair_rows)
-        rot_a, costs, has_root, cand_rot = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
+        rot_a, costs, has_root, candidates = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
         lin = _linear_unknowns(r_factor, rot_a)  # (the start of the next pass, and of the final reweighting)
     usable_count = np.isfinite(costs).sum(axis=1)
     lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
@@ -1075,7 +1103,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         starts, owner = [], []
         for k in retry:
             ok = np.isfinite(costs[k])
-            options = [cand_rot[k][ok], rot0[k] @ _HALF_TURNS, rot_a[k] @ _HALF_TURNS[1:]]
+            options = [candidates.rotations(k, ok), rot0[k] @ _HALF_TURNS, rot_a[k] @ _HALF_TURNS[1:]]
             options = np.concatenate(options, axis=0)
             starts.append(options)
             owner += [k] * len(options)
@@ -1195,11 +1223,6 @@ def _states_at_reference(refs: dict[str, Array], xi: Array, eta: Array, rot: Arr
     xi_ref = xi + eta * refs["t"][:, None] + (rot @ refs["beta2"][..., None])[..., 0] - refs["beta1"]
     eta_ref = eta + (rot @ refs["vel2"][..., None])[..., 0] - refs["vel1"]
     return (c1t @ xi_ref[..., None])[..., 0], (c1t @ eta_ref[..., None])[..., 0], c1t @ rot @ refs["c2"]
-
-
-def _kron_rot_identity(rot: Array) -> Array:
-    """``kron(R, I3)`` (B, 9, 9): ``vec(R R') = kron(R, I) vec(R')`` for row-major vec."""
-    return np.einsum("bac,de->badce", rot, np.eye(3)).reshape(-1, 9, 9)
 
 
 def _state_covariances(refs: dict[str, Array], hess: Array, rot: Array) -> Array:
