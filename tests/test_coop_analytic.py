@@ -248,7 +248,8 @@ def test_no_relative_acceleration_is_flagged() -> None:
         d.rv_amp = np.zeros(3)
     window, _ = make_window((d1, d2), two_cameras=True)
     sol = solve_analytic(window)
-    assert sol.status.startswith("no_relative_acceleration: scale SNR"), sol.status
+    # (either Property 1 signal: the bearing-based scale SNR of the -- arbitrary -- solution, or the IMU-only one)
+    assert sol.status.startswith("no_relative_acceleration: ") and sol.status.endswith("(Property 1)"), sol.status
     assert sol.position is None and sol.rotation is not None
 
 

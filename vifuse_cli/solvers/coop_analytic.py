@@ -181,6 +181,16 @@ def _mean_tags(cam) -> Array:
     return np.add.reduce(tags, 0) / len(tags) if len(tags) else np.zeros(3)  # (np.mean's arithmetic)
 
 
+def _mean_tags_stacked(cams: list) -> Array:
+    """:func:`_mean_tags` of every camera (B, 3), in one pass when they all have the same number of tags."""
+    tags = [c.target_tags for c in cams]
+    count = len(tags[0])
+    if count and all(len(t) == count for t in tags):
+        stacked = np.asarray(tags, dtype=float).reshape(len(tags), count, 3)
+        return np.add.reduce(stacked, 1) / count
+    return np.array([_mean_tags(c) for c in cams]).reshape(len(cams), 3)
+
+
 def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
     """:func:`_stack` without padding, one numpy call per field, when every window has the same camera-1,
     camera-2 and pair counts (windows of one flight at one rate); None otherwise."""
@@ -205,7 +215,7 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         rot1, rot2 = stack([i.rot_1 for i in imus]), stack([i.rot_2 for i in imus])
         beta1, beta2 = stack([i.beta_1 for i in imus]), stack([i.beta_2 for i in imus])
         centre = stack([c.camera_centre for c in cams])
-        tags = stack([_mean_tags(c) for c in cams])
+        tags = _mean_tags_stacked(cams)
         # camera 1: centre on B1, tags on B2; camera 2: centre on B2, tags on B1
         off1, off2 = (centre, tags) if centre_is_camera else (tags, centre)
         # (no offset, the common case without lever arms: beta itself, the same values as beta + C 0)
@@ -213,7 +223,11 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         w2 = beta2 + (rot2 @ off2[:, None, :, None])[..., 0] if off2.any() else beta2
         bearings = stack([c.bearings for c in cams])
         n = bearings.shape[1]
-        sigma = stack([np.broadcast_to(np.asarray(c.sigma_rad, dtype=float), (n,)) for c in cams])
+        sigmas = [c.sigma_rad for c in cams]
+        if all(isinstance(x, np.ndarray) and x.shape == (n,) for x in sigmas):
+            sigma = stack(sigmas)
+        else:
+            sigma = stack([np.broadcast_to(np.asarray(x, dtype=float), (n,)) for x in sigmas])
         ok = np.isfinite(np.add.reduce(bearings, 2))
         if not ok.all():
             bearings = np.where(ok[..., None], bearings, [0.0, 0.0, 1.0])
@@ -611,36 +625,59 @@ def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array
 
 def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
     """lambda_j = mu_j . (xi_A + eta_A t_j + R_A w2_j - w1_j), clipped to >= 0.1 x their median."""
-    ray = bt.w2_1 @ np.swapaxes(rot, 1, 2)
-    ray += lin[:, None, 0:3]
-    ray += lin[:, None, 3:6] * bt.t1[..., None]
-    ray -= bt.w1_1
-    depth = np.abs(np.add.reduce(ray * mu, -1))
-    typical = _masked_median(depth, bt.ok1 & np.isfinite(depth))
-    typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
-    depth = np.where(np.isfinite(depth), depth, typical[:, None])
-    return np.clip(depth, 0.1 * typical[:, None], None)
+    fixed = bt.w2_1 @ np.swapaxes(rot, 1, 2)
+    fixed -= bt.w1_1
+    return _clipped_depths(np.add.reduce(fixed * mu, -1), mu, bt.t1, bt.ok1, lin)
 
 
-def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, rot: Array, lin: Array,
-                                iterations: int) -> Array:
+def _clipped_depths(mu_fixed: Array, mu: Array, times: Array, ok: NDArray[np.bool_], lin: Array) -> Array:
+    """:func:`_depths` from ``mu_j . (R_A w2_j - w1_j)`` (B, n): ``|that + mu_j . xi_A + t_j mu_j . eta_A|``, clipped."""
+    nb = mu.shape[0]
+    along = mu @ np.swapaxes(lin.reshape(nb, 2, 3), 1, 2)  # (B, n, 2): mu . xi_A, mu . eta_A
+    depth = np.abs(mu_fixed + along[..., 0] + times * along[..., 1])
+    finite = np.isfinite(depth)
+    typical = _masked_median(depth, ok & finite)
+    if not (np.isfinite(typical).all() and (typical > 0).all()):
+        typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
+    if not finite.all():
+        depth = np.where(finite, depth, typical[:, None])
+    return np.maximum(depth, 0.1 * typical[:, None])
+
+
+def _depth_moments(mu: Array, times: Array) -> Array:
+    """Per camera-1 bearing, ``a_j^T a_j`` (B, n, 36) of its two rows ``a_j = T_j^T [I, t_j I]`` in (xi_A, eta_A):
+    ``kron([[1, t], [t, t^2]], P_j)`` with ``P_j = I - mu_j mu_j^T`` (T_j T_j^T; fixed per window)."""
+    nb, n = times.shape
+    proj = _EYE3 - mu[..., :, None] * mu[..., None, :]  # (B, n, 3, 3)
+    powers = np.stack([np.ones_like(times), times, times * times], axis=-1)[..., _TIME_BLOCKS]  # (B, n, 2, 2)
+    return (powers[..., :, None, :, None] * proj[..., None, :, None, :]).reshape(nb, n, 36)
+
+
+_TIME_BLOCKS = np.array([[0, 1], [1, 2]])
+
+
+def _reweighted_linear_unknowns(bt: _Batch, mu: Array, w1: Array, rot: Array, lin: Array, iterations: int,
+                                moments: Array) -> Array:
     """(xi_A, eta_A) (B, 6) for fixed R_A from the camera-1 rows weighted by 1 / (sigma_j lambda_j).
 
     The algebraic residual is in metres; with the weights from the current depths it approximates the
-    angular one, which removes the pull toward a small scale before the refinement.
+    angular one, which removes the pull toward a small scale before the refinement. The normal equations
+    are ``sum_j q_j a_j^T a_j`` (``moments`` from :func:`_depth_moments`) and ``-sum_j q_j [P_j f_j; t_j P_j f_j]``
+    with ``f_j = R_A w2_j - w1_j`` and ``q_j = (w_j / lambda_j)^2``: one product each per pass.
     """
-    nb = rows1.shape[0]
-    a = rows1[..., :6].reshape(nb, -1, 6)
-    aug = np.zeros((nb, 16, 1))  # [0 (xi, eta), vec R, 1]: the rows' R and constant columns in one product
-    aug[:, 6:15, 0] = rot.reshape(nb, 9)
-    aug[:, 15, 0] = 1.0
-    rhs = -(rows1.reshape(nb, -1, 16) @ aug)[..., 0]
+    nb, n = w1.shape
+    fixed = bt.w2_1 @ np.swapaxes(rot, 1, 2)
+    fixed -= bt.w1_1
+    mu_fixed = np.add.reduce(fixed * mu, -1)  # (B, n)
+    proj_fixed = fixed - mu * mu_fixed[..., None]  # P_j f_j
+    rhs_terms = np.concatenate([proj_fixed, proj_fixed * bt.t1[..., None]], axis=-1)  # (B, n, 6)
     for _ in range(iterations):
-        weight = np.repeat(w1 / _depths(bt, mu, lin, rot), 2, axis=1)
-        aw = a * weight[..., None]
-        normal = np.swapaxes(aw, 1, 2) @ aw
-        new = _solve_or_lstsq(normal, np.einsum("bni,bn->bi", aw, rhs * weight))
-        lin = np.where(np.all(np.isfinite(new), axis=1, keepdims=True), new, lin)
+        q = w1 / _clipped_depths(mu_fixed, mu, bt.t1, bt.ok1, lin)
+        q = (q * q)[:, None, :]  # (B, 1, n)
+        normal = (q @ moments).reshape(nb, 6, 6)
+        new = _solve_or_lstsq(normal, -(q @ rhs_terms)[:, 0])
+        finite = np.isfinite(np.add.reduce(new, 1))
+        lin = new if finite.all() else np.where(finite[:, None], new, lin)
     return lin
 
 
@@ -1078,13 +1115,14 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
 
     # stage 2: whitened angles, rows reweighted by 1 / lambda_j from the previous solution (repeated)
     lin = _linear_unknowns(r_factor, rot_a)
+    moments = _depth_moments(mu, bt.t1)
     for _ in range(STAGE2_REWEIGHTINGS):
-        lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
+        lin = _reweighted_linear_unknowns(bt, mu, w1, rot_a, lin, 1, moments)
         r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), pair_rows)
         rot_a, costs, has_root, candidates = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
         lin = _linear_unknowns(r_factor, rot_a)  # (the start of the next pass, and of the final reweighting)
     usable_count = np.isfinite(costs).sum(axis=1)
-    lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
+    lin = _reweighted_linear_unknowns(bt, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS, moments)
     xi_a, eta_a = lin[:, 0:3], lin[:, 3:6]
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 
@@ -1111,8 +1149,8 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         start_rot = np.concatenate(starts, axis=0)
         sub = _take_batch(bt, owner_a)
         lin0 = _linear_unknowns(r_factor[owner_a], start_rot)
-        lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
-                                           DEPTH_REWEIGHTINGS)
+        lin0 = _reweighted_linear_unknowns(sub, mu[owner_a], w1[owner_a], start_rot, lin0, DEPTH_REWEIGHTINGS,
+                                           moments[owner_a])
         sub_obs = obs.take(owner_a)
         xs, es, rs, hs, cs = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
         for k in retry:
