@@ -248,9 +248,30 @@ def test_no_relative_acceleration_is_flagged() -> None:
         d.rv_amp = np.zeros(3)
     window, _ = make_window((d1, d2), two_cameras=True)
     sol = solve_analytic(window)
-    # (either Property 1 signal: the bearing-based scale SNR of the -- arbitrary -- solution, or the IMU-only one)
+    # both drones still: the rays are collinear too, which is checked first (it depends on the data only; the
+    # Property 1 signals depend on R_A about that line, which the bearings then leave arbitrary)
+    assert sol.status.startswith(("no_relative_acceleration: ", "collinear_bearings: ")), sol.status
+    assert sol.rotation is not None
+    if sol.status.startswith("no_relative_acceleration"):
+        assert sol.status.endswith("(Property 1)") and sol.position is None
+
+
+def test_uniform_relative_motion_is_flagged() -> None:
+    """Drone 2 drifts past drone 1 in (nearly) uniform straight motion, no attitude change: the bearings sweep
+    about 20 deg (not collinear, R_A observable), but the relative acceleration is ~1e-7 m/s^2: Property 1."""
+    rng = np.random.default_rng(31)
+    d1 = random_drone(rng, np.zeros(3))
+    d2 = random_drone(rng, np.array([3.0, 1.0, 0.5]))
+    for d in (d1, d2):
+        d.rv_amp = np.zeros(3)
+        d.amp, d.freq, d.phase = np.zeros(3), np.ones(3), np.zeros(3)
+    d2.amp, d2.freq = np.array([300.0, 200.0, 100.0]), np.full(3, 1e-3)  # p = centre + amp sin(f t): v ~ 0.3 m/s
+    window, _ = make_window((d1, d2), two_cameras=True, sigma=1e-3, rng=rng)
+    sol = solve_analytic(window)
+    # (the bearing-based scale SNR or the IMU-only signal, whichever is below its limit)
     assert sol.status.startswith("no_relative_acceleration: ") and sol.status.endswith("(Property 1)"), sol.status
     assert sol.position is None and sol.rotation is not None
+    assert sol.extra["collinear_snr"] > 100
 
 
 def test_collinear_bearings_are_degenerate() -> None:

@@ -95,9 +95,6 @@ MIN_SIGMA_RAD = 1e-12
 MIN_CAMERA1_BEARINGS = 3
 #: Jacobian condition number (columns normalized) above which the window is called degenerate
 MAX_CONDITION = 1e8
-#: relative motion beyond constant velocity (non-affine RMS of ``R_A beta_2 - beta_1``, m) above which a window whose
-#: camera-1 rays are collinear is reported ``collinear_bearings`` rather than by its (then arbitrary) scale SNR
-COLLINEAR_MOTION_M = 1e-6
 #: windows per vectorized pass in solve_analytic_batch (larger batches are split: the stacked (B, n, ...)
 #: arrays of a pass then stay in cache; the per-pass Python overhead is spread over this many windows)
 BATCH_CHUNK = 128
@@ -644,38 +641,27 @@ def _clipped_depths(mu_fixed: Array, mu: Array, times: Array, ok: NDArray[np.boo
     return np.maximum(depth, 0.1 * typical[:, None])
 
 
-def _depth_moments(mu: Array, times: Array) -> Array:
-    """Per camera-1 bearing, ``a_j^T a_j`` (B, n, 36) of its two rows ``a_j = T_j^T [I, t_j I]`` in (xi_A, eta_A):
-    ``kron([[1, t], [t, t^2]], P_j)`` with ``P_j = I - mu_j mu_j^T`` (T_j T_j^T; fixed per window)."""
-    nb, n = times.shape
-    proj = _EYE3 - mu[..., :, None] * mu[..., None, :]  # (B, n, 3, 3)
-    powers = np.stack([np.ones_like(times), times, times * times], axis=-1)[..., _TIME_BLOCKS]  # (B, n, 2, 2)
-    return (powers[..., :, None, :, None] * proj[..., None, :, None, :]).reshape(nb, n, 36)
-
-
-_TIME_BLOCKS = np.array([[0, 1], [1, 2]])
-
-
-def _reweighted_linear_unknowns(bt: _Batch, mu: Array, w1: Array, rot: Array, lin: Array, iterations: int,
-                                moments: Array) -> Array:
+def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, rot: Array, lin: Array,
+                                iterations: int) -> Array:
     """(xi_A, eta_A) (B, 6) for fixed R_A from the camera-1 rows weighted by 1 / (sigma_j lambda_j).
 
     The algebraic residual is in metres; with the weights from the current depths it approximates the
-    angular one, which removes the pull toward a small scale before the refinement. The normal equations
-    are ``sum_j q_j a_j^T a_j`` (``moments`` from :func:`_depth_moments`) and ``-sum_j q_j [P_j f_j; t_j P_j f_j]``
-    with ``f_j = R_A w2_j - w1_j`` and ``q_j = (w_j / lambda_j)^2``: one product each per pass.
+    angular one, which removes the pull toward a small scale before the refinement. The right-hand side is
+    ``-sum_j q_j [P_j f_j; t_j P_j f_j]`` with ``f_j = R_A w2_j - w1_j``, ``P_j = I - mu_j mu_j^T`` and
+    ``q_j = (w_j / lambda_j)^2`` (one product per pass; ``P_j = T_j T_j^T`` for the rows' tangent bases).
     """
-    nb, n = w1.shape
+    nb = rows1.shape[0]
+    a = rows1[..., :6].reshape(nb, -1, 6)
     fixed = bt.w2_1 @ np.swapaxes(rot, 1, 2)
     fixed -= bt.w1_1
     mu_fixed = np.add.reduce(fixed * mu, -1)  # (B, n)
     proj_fixed = fixed - mu * mu_fixed[..., None]  # P_j f_j
     rhs_terms = np.concatenate([proj_fixed, proj_fixed * bt.t1[..., None]], axis=-1)  # (B, n, 6)
     for _ in range(iterations):
-        q = w1 / _clipped_depths(mu_fixed, mu, bt.t1, bt.ok1, lin)
-        q = (q * q)[:, None, :]  # (B, 1, n)
-        normal = (q @ moments).reshape(nb, 6, 6)
-        new = _solve_or_lstsq(normal, -(q @ rhs_terms)[:, 0])
+        weight = w1 / _clipped_depths(mu_fixed, mu, bt.t1, bt.ok1, lin)
+        aw = a * np.repeat(weight, 2, axis=1)[..., None]
+        normal = np.swapaxes(aw, 1, 2) @ aw
+        new = _solve_or_lstsq(normal, -((weight * weight)[:, None, :] @ rhs_terms)[:, 0])
         finite = np.isfinite(np.add.reduce(new, 1))
         lin = new if finite.all() else np.where(finite[:, None], new, lin)
     return lin
@@ -1115,14 +1101,13 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
 
     # stage 2: whitened angles, rows reweighted by 1 / lambda_j from the previous solution (repeated)
     lin = _linear_unknowns(r_factor, rot_a)
-    moments = _depth_moments(mu, bt.t1)
     for _ in range(STAGE2_REWEIGHTINGS):
-        lin = _reweighted_linear_unknowns(bt, mu, w1, rot_a, lin, 1, moments)
+        lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
         r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), pair_rows)
         rot_a, costs, has_root, candidates = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
         lin = _linear_unknowns(r_factor, rot_a)  # (the start of the next pass, and of the final reweighting)
     usable_count = np.isfinite(costs).sum(axis=1)
-    lin = _reweighted_linear_unknowns(bt, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS, moments)
+    lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
     xi_a, eta_a = lin[:, 0:3], lin[:, 3:6]
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 
@@ -1149,8 +1134,8 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         start_rot = np.concatenate(starts, axis=0)
         sub = _take_batch(bt, owner_a)
         lin0 = _linear_unknowns(r_factor[owner_a], start_rot)
-        lin0 = _reweighted_linear_unknowns(sub, mu[owner_a], w1[owner_a], start_rot, lin0, DEPTH_REWEIGHTINGS,
-                                           moments[owner_a])
+        lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
+                                           DEPTH_REWEIGHTINGS)
         sub_obs = obs.take(owner_a)
         xs, es, rs, hs, cs = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
         for k in retry:
@@ -1166,7 +1151,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
 
-    snr_all, signal_all, disp_all, nonaffine_m = _scale_signals(bt, xi_a, eta_a, rot_a)
+    snr_all, signal_all, disp_all, _ = _scale_signals(bt, xi_a, eta_a, rot_a)
     imu_snr_all, imu_signal_all = imu_motion_snr_batch(windows, bt.t1, disp_all, bt.valid_1)
     col_snr, col_spread = _collinearity(mu, bt.ok1, bt.sig1)
     rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
@@ -1206,22 +1191,22 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         imu_snr, imu_signal = float(imu_snr_all[k]), float(imu_signal_all[k])
         info["imu_motion_snr"] = imu_snr
         snr, spread = float(col_snr[k]), float(col_spread[k])
-        collinear = snr < COLLINEAR_SNR_MIN
+        info["collinear_spread_rad"], info["collinear_snr"] = spread, snr
+        if snr < COLLINEAR_SNR_MIN:
+            # every camera-1 ray (in N1) along one line: the range along it (and, for the bearings, R_A about it) is
+            # not observable. Checked first: it depends on the data only, where Property 1 below depends on R_A
+            # (gravity cancels only with the right one), which is then arbitrary
+            sol.status = (f"collinear_bearings: angular spread {spread:.2g} rad, signal-to-noise {snr:.2g} "
+                          "of the camera-1 rays")
+            out.append(sol)
+            continue
         imu_status = imu_motion_status(imu_snr, imu_signal)
-        # Property 1 first, as coop_common.finish (the scale is not trustworthy, R is) -- except on collinear
-        # windows with relative motion beyond constant velocity (> COLLINEAR_MOTION_M): there the range along the
-        # line, and so the distance the scale SNR divides by, is arbitrary, and the data-only collinearity says why
-        if (snr_all[k] < SCALE_SNR_MIN and not (collinear and nonaffine_m[k] > COLLINEAR_MOTION_M)) or imu_status:
+        if snr_all[k] < SCALE_SNR_MIN or imu_status:  # as coop_common.finish: the scale is not trustworthy, R is
             sol.status = (f"no_relative_acceleration: scale SNR {snr_all[k]:.2g} (Property 1)"
                           if snr_all[k] < SCALE_SNR_MIN else imu_status)
             sol.position = sol.velocity = sol.covariance = None
             out.append(sol)
             continue
-        sol.extra["collinear_spread_rad"], sol.extra["collinear_snr"] = spread, snr
-        if sol.status == "ok" and collinear:
-            # every camera-1 ray (in N1) along one line: the range along it is not observable
-            sol.status = (f"collinear_bearings: angular spread {spread:.2g} rad, signal-to-noise {snr:.2g} "
-                          "of the camera-1 rays")
         if sol.status == "ok" and (cond > MAX_CONDITION or not np.isfinite(cond)):
             sol.status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
                           f"> {MAX_CONDITION:.0e} (collinear bearings or too little motion)")
