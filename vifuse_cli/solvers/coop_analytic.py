@@ -95,6 +95,9 @@ MIN_SIGMA_RAD = 1e-12
 MIN_CAMERA1_BEARINGS = 3
 #: Jacobian condition number (columns normalized) above which the window is called degenerate
 MAX_CONDITION = 1e8
+#: Newton steps polishing the three-quadric roots (polysolve's default is 3): the eigenvector roots are accurate to
+#: ~1e-10 and Newton converges quadratically, so two reach rounding level; only the refinement's start depends on them
+NEWTON_STEPS = 2
 #: windows per vectorized pass in solve_analytic_batch (larger batches are split: the stacked (B, n, ...)
 #: arrays of a pass then stay in cache; the per-pass Python overhead is spread over this many windows)
 BATCH_CHUNK = 128
@@ -986,7 +989,7 @@ def _analytic_stage(r_factor: Array, centre: Array,
         coefficients = np.swapaxes(h_rows, 1, 2)  # rows q_1..q_3 of H v(q) = 0 (H symmetric)
         coefficients = coefficients / np.maximum(np.sqrt(np.einsum("bij,bij->b", coefficients, coefficients)),
                                                  1e-300)[:, None, None]
-        roots = polysolve.solve_quadratic_systems(coefficients)
+        roots = polysolve.solve_quadratic_systems(coefficients, newton_steps=NEWTON_STEPS)
         usable = roots.is_real | roots.is_near_real
         cand = np.where(usable[..., None], roots.roots.real, 0.0)  # (m, 8, 3) (NaN of the unusable ones dropped)
         big = np.empty((m, 8, 4))
