@@ -821,13 +821,13 @@ def _so3_exp(rotation_vector: Array) -> Array:
 def _refine(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: int = 10):
     """Levenberg-Marquardt on the whitened angular residuals.
 
-    Returns the refined ``xi, eta, R``, the Gauss-Newton Hessian ``J^T J`` (B, 9, 9) at the result
-    and the final cost (sum of squared whitened residuals).
+    Returns the refined ``xi, eta, R``, the Gauss-Newton Hessian ``J^T J`` (B, 9, 9) at the result,
+    the final cost (sum of squared whitened residuals) and the chords ``|u - b|`` there (C, B, N).
     """
     nb = xi.shape[0]
     if nb == 1:
         return _refine_one(obs, xi, eta, rot, iterations)
-    cost, hess, grad = _normal_equations(obs, xi, eta, rot)
+    cost, hess, grad, chord = _gauss_newton_terms(obs, xi, eta, rot)
     damping = np.full(nb, 1e-6)
     active = np.ones(nb, dtype=bool)
     eye = np.eye(9)
@@ -836,9 +836,9 @@ def _refine(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: i
             # most windows converged: continue on the others only (padding-free subset, fresh damping)
             idx = np.flatnonzero(active)
             sub = obs.take(idx)
-            xs, es, rs, hs, cs = _refine(sub, xi[idx], eta[idx], rot[idx], iterations - iteration)
-            xi, eta, rot, hess, cost = xi.copy(), eta.copy(), rot.copy(), hess.copy(), cost.copy()
-            xi[idx], eta[idx], rot[idx], hess[idx], cost[idx] = xs, es, rs, hs, cs
+            xs, es, rs, hs, cs, chs = _refine(sub, xi[idx], eta[idx], rot[idx], iterations - iteration)
+            xi, eta, rot, hess, cost, chord = xi.copy(), eta.copy(), rot.copy(), hess.copy(), cost.copy(), chord.copy()
+            xi[idx], eta[idx], rot[idx], hess[idx], cost[idx], chord[:, idx] = xs, es, rs, hs, cs, chs
             break
         diag = np.diagonal(hess, axis1=1, axis2=2)
         lhs = hess + damping[:, None, None] * (eye * (diag[:, None, :] + 1e-12))
@@ -849,7 +849,7 @@ def _refine(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: i
         step = np.where((active & np.isfinite(np.add.reduce(step, 1)))[:, None], step, 0.0)
         xi_n, eta_n = xi + step[:, 0:3], eta + step[:, 3:6]
         rot_n = rot @ _so3_exp(step[:, 6:9])
-        cost_n, hess_n, grad_n = _normal_equations(obs, xi_n, eta_n, rot_n)
+        cost_n, hess_n, grad_n, chord_n = _gauss_newton_terms(obs, xi_n, eta_n, rot_n)
         accept = active & (cost_n <= cost)
         xi = np.where(accept[:, None], xi_n, xi)
         eta = np.where(accept[:, None], eta_n, eta)
@@ -857,6 +857,7 @@ def _refine(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: i
         if accept.any():
             hess = np.where(accept[:, None, None], hess_n, hess)
             grad = np.where(accept[:, None], grad_n, grad)
+            chord = np.where(accept[None, :, None], chord_n, chord)
         small = np.sqrt(np.add.reduce(step * step, 1)) < 1e-10 * (1.0 + np.sqrt(np.add.reduce(xi * xi, 1)))
         converged = (accept & ((cost - cost_n) <= 1e-9 * cost + 1e-30)) | small
         cost = np.where(accept, cost_n, cost)
@@ -864,7 +865,7 @@ def _refine(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: i
         active = active & ~converged & (damping < 1e8)
         if not active.any():
             break
-    return xi, eta, rot, hess, cost
+    return xi, eta, rot, hess, cost, chord
 
 
 def _so3_exp_one(rotation_vector: Array) -> Array:
@@ -883,7 +884,7 @@ def _so3_exp_one(rotation_vector: Array) -> Array:
 def _refine_one(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: int = 10):
     """:func:`_refine` of one window (B = 1), the same Levenberg-Marquardt steps with the control flow in Python
     scalars (the batched masks cost more than the 9 x 9 solves here)."""
-    cost, hess, grad = _normal_equations(obs, xi, eta, rot)
+    cost, hess, grad, chord = _gauss_newton_terms(obs, xi, eta, rot)
     cost_now = float(cost[0])
     xi_now, eta_now, rot_now = xi[0], eta[0], rot[0]
     damping = 1e-6
@@ -897,11 +898,11 @@ def _refine_one(obs: _Observations, xi: Array, eta: Array, rot: Array, iteration
             break  # (the batched form takes a zero step there: the same point, converged)
         xi_n, eta_n = xi_now + step[0:3], eta_now + step[3:6]
         rot_n = rot_now @ _so3_exp_one(step[6:9])
-        cost_n, hess_n, grad_n = _normal_equations(obs, xi_n[None], eta_n[None], rot_n[None])
+        cost_n, hess_n, grad_n, chord_n = _gauss_newton_terms(obs, xi_n[None], eta_n[None], rot_n[None])
         new = float(cost_n[0])
         converged = False
         if new <= cost_now:
-            xi_now, eta_now, rot_now, hess, grad = xi_n, eta_n, rot_n, hess_n, grad_n
+            xi_now, eta_now, rot_now, hess, grad, chord = xi_n, eta_n, rot_n, hess_n, grad_n, chord_n
             converged = (cost_now - new) <= 1e-9 * cost_now + 1e-30
             cost_now = new
             damping *= 0.1
@@ -910,7 +911,7 @@ def _refine_one(obs: _Observations, xi: Array, eta: Array, rot: Array, iteration
         step_norm = math.sqrt(float(step @ step))
         if converged or step_norm < 1e-10 * (1.0 + math.sqrt(float(xi_now @ xi_now))) or damping >= 1e8:
             break
-    return xi_now[None], eta_now[None], rot_now[None], hess, np.array([cost_now])
+    return xi_now[None], eta_now[None], rot_now[None], hess, np.array([cost_now]), chord
 
 
 #: chart re-centrings in stage 1 (unit depths) and stage 2 (1/lambda weights), at most
@@ -1115,8 +1116,8 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 
     obs = _observations(bt)
-    xi_a, eta_a, rot_a, hess_all, cost = _refine(obs, xi_a, eta_a, rot_a)
-    angle, valid, behind = _angles(obs, xi_a, eta_a, rot_a)
+    xi_a, eta_a, rot_a, hess_all, cost, chord = _refine(obs, xi_a, eta_a, rot_a)
+    angle, valid, behind = _angles_from_chords(obs, chord)
 
     # a refinement that ends far above the noise level started in the wrong basin: restart it from
     # every other real root, the four half-turn charts of R_0 and the half turns of the result
@@ -1140,7 +1141,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
                                            DEPTH_REWEIGHTINGS)
         sub_obs = obs.take(owner_a)
-        xs, es, rs, hs, cs = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
+        xs, es, rs, hs, cs, _ = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
         for k in retry:
             mine = np.flatnonzero(owner_a == k)
             best = mine[np.argmin(np.where(np.isfinite(cs[mine]), cs[mine], np.inf))]
