@@ -335,10 +335,20 @@ def _take_batch(bt: _Batch, idx: NDArray[np.int64]) -> _Batch:
     return _Batch(**values)
 
 
+def _directions(bt: _Batch) -> tuple[Array, Array]:
+    """(``mu_j = C_1 b_j`` (B, n1, 3) in N1, ``nu_j = C_2 b'_j`` (B, n2, 3) in N2) of every bearing, computed once per
+    batch (the linear rows, the pair rows and the refinement all use them)."""
+    cached = bt.__dict__.get("_directions")
+    if cached is None:
+        cached = ((bt.c1_1 @ bt.b1[..., None])[..., 0], (bt.c2_2 @ bt.b2[..., None])[..., 0])
+        bt.__dict__["_directions"] = cached
+    return cached
+
+
 def _camera1_rows(bt: _Batch) -> tuple[Array, Array, Array]:
     """Camera-1 rows (B, n1, 2, 16) of ``[A_x, A_r, -b]``, mu (B, n1, 3) and the tangent bases (B, n1, 3, 2)."""
     nb = bt.n_windows
-    mu = np.einsum("bnij,bnj->bni", bt.c1_1, bt.b1)
+    mu = _directions(bt)[0]
     tb = tangent_basis(mu)  # (B, n1, 3, 2)
     tbt = np.swapaxes(tb, -1, -2)  # (B, n1, 2, 3)
     n1 = mu.shape[1]
@@ -353,8 +363,7 @@ def _camera1_rows(bt: _Batch) -> tuple[Array, Array, Array]:
 def _pair_vectors(bt: _Batch, mu: Array) -> tuple[Array, Array]:
     """``nu_j`` (camera 2, in N2) and ``mu_i`` of the synchronized pairs, (B, ns, 3) each."""
     rows_idx = np.arange(bt.n_windows)[:, None]
-    nu = np.einsum("bnij,bnj->bni", bt.c2_2[rows_idx, bt.pair2], bt.b2[rows_idx, bt.pair2])
-    return nu, mu[rows_idx, bt.pair1]
+    return _directions(bt)[1][rows_idx, bt.pair2], mu[rows_idx, bt.pair1]
 
 
 def _linear_rows(bt: _Batch) -> tuple[Array, Array, Array, Array]:
@@ -548,15 +557,16 @@ def _observations(bt: _Batch) -> _Observations:
     times = np.zeros((nc, nb, 1, n))
     moving, fixed, direction = np.zeros((nc, nb, 3, n)), np.zeros((nc, nb, 3, n)), np.zeros((nc, nb, 3, n))
     weight, sigma = np.zeros((nc, nb, 1, n)), np.ones((nc, nb, n))
-    cams = [(bt.t1, bt.w2_1, bt.w1_1, bt.c1_1, bt.b1, bt.sig1, bt.ok1)]
+    mu, nu = _directions(bt)
+    cams = [(bt.t1, bt.w2_1, bt.w1_1, mu, bt.sig1, bt.ok1)]
     if nc == 2:
-        cams.append((bt.t2, bt.w1_2, bt.w2_2, bt.c2_2, bt.b2, bt.sig2, bt.ok2))
-    for k, (t, mov, fix, rot, bearing, sig, ok) in enumerate(cams):
+        cams.append((bt.t2, bt.w1_2, bt.w2_2, nu, bt.sig2, bt.ok2))
+    for k, (t, mov, fix, direction_k, sig, ok) in enumerate(cams):
         m = t.shape[1]
         times[k, :, 0, :m] = t
         moving[k, :, :, :m] = np.swapaxes(mov, 1, 2)
         fixed[k, :, :, :m] = np.swapaxes(fix, 1, 2)
-        direction[k, :, :, :m] = np.swapaxes((rot @ bearing[..., None])[..., 0], 1, 2)
+        direction[k, :, :, :m] = np.swapaxes(direction_k, 1, 2)
         weight[k, :, 0, :m] = np.where(ok, 1.0 / sig, 0.0)
         sigma[k, :, :m] = sig
     return _Observations(times, moving, fixed, direction, weight, sigma)
