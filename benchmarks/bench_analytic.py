@@ -96,8 +96,8 @@ def profile_shares(windows) -> dict[str, float]:
     return out
 
 
-#: the implementation before the last speed work (branch coopspeed: main at 2639cdd), timed alongside
-BASELINE_REV = "2639cdd"
+#: the implementation before the last speed work (branch anafast: main at efd6227), timed alongside
+BASELINE_REV = "efd6227"
 
 
 def load_baseline(rev: str = BASELINE_REV):
@@ -124,6 +124,18 @@ def load_baseline(rev: str = BASELINE_REV):
         spec.loader.exec_module(module)  # type: ignore[union-attr]
         modules.append(module)
     return modules[1], modules[0]
+
+
+def _solution_differences(new: list, old: list) -> dict:
+    """Largest relative differences of P, V (over their norms) and R between two lists of solutions of the same
+    windows (those ok in both), and how many statuses differ."""
+    both = [(a, b) for a, b in zip(new, old, strict=True) if a.status == "ok" and b.status == "ok"]
+    dp = [float(np.linalg.norm(a.position - b.position) / np.linalg.norm(b.position)) for a, b in both]
+    dv = [float(np.linalg.norm(a.velocity - b.velocity) / np.linalg.norm(b.velocity)) for a, b in both]
+    dr = [float(np.linalg.norm(a.rotation - b.rotation)) for a, b in both]
+    return {"windows_ok_in_both": len(both), "status_differs": sum(a.status != b.status for a, b in zip(new, old, strict=True)),
+            "max_position_rel": max(dp, default=float("nan")), "max_velocity_rel": max(dv, default=float("nan")),
+            "max_rotation": max(dr, default=float("nan")), "median_position_rel": float(np.median(dp)) if dp else float("nan")}
 
 
 def _interleaved_cpu(fns: list, items) -> list[np.ndarray]:
@@ -209,6 +221,10 @@ def run(smoke: bool = False, seed: int = 7) -> dict:
         old, old_poly = baseline
         old.solve_analytic(windows[0])
         new_cpu, old_cpu = _interleaved_cpu([coop_analytic.solve_analytic, old.solve_analytic], windows[:n_single])
+        same = _solution_differences([coop_analytic.solve_analytic(w) for w in windows[:n_single]],
+                                     [old.solve_analytic(w) for w in windows[:n_single]])
+        floor_add = float(np.median(_interleaved_cpu([lambda w: w.cam1.bearings + w.cam1.bearings],
+                                                     windows[:n_single] * 5)[0]) * 1e6)
         n_cmp = 40 if smoke else 400
         new_b, old_b = _interleaved_cpu([coop_analytic.solve_analytic_batch, old.solve_analytic_batch],
                                         [windows[:n_cmp]] * 3)
@@ -217,6 +233,7 @@ def run(smoke: bool = False, seed: int = 7) -> dict:
         comparison = {"revision": BASELINE_REV, "single_median_cpu_us": float(np.median(new_cpu) * 1e6),
                       "single_median_cpu_us_baseline": float(np.median(old_cpu) * 1e6),
                       "single_speedup_median": float(np.median(old_cpu / new_cpu)),
+                      "floor_numpy_add_us": floor_add, "same_solution": same,
                       "batch_windows": n_cmp, "batched_windows_per_cpu_s": n_cmp / float(np.median(new_b)),
                       "batched_windows_per_cpu_s_baseline": n_cmp / float(np.median(old_b)),
                       "polysolve_batched_systems_per_cpu_s": n_cmp / float(np.median(pn)),
@@ -323,11 +340,16 @@ def write(result: dict) -> None:
         *[f"| {k} | {v:.0f}% |" for k, v in r["single_profile_shares_pct"].items() if not k.startswith("function")],
         "",
         f"A single call makes {r['single_profile_shares_pct']['function calls per window (cProfile, Python and C)']:.0f} "
-        "function calls (cProfile count: numpy's Python wrappers and the C functions they call; three polynomial "
-        "solves of 8 roots with their Macaulay null spaces, eigenvectors and Newton polish, two QR eliminations, "
-        "about 5 Gauss-Newton evaluations, the reweighted solves, the diagnostics), each numpy call costing "
-        "2 to 15 us of CPU on this machine: 500 us allows about 100 numpy calls. What is left is call overhead "
-        "spread over every stage; the batched path amortizes it over windows.",
+        "function calls (cProfile count: numpy's Python wrappers and the C functions they call; array operators are "
+        "not counted). Its work: two three-quadric solves (stage 1 at the closed form's chart, stage 2 after the "
+        "1/lambda reweighting; a third re-centred one on about a quarter of the two-camera windows, three more charts "
+        "where the first root is far from the closed form), each a Macaulay null space, a pivoted QR, an 8 x 8 "
+        "eigenproblem and complex Newton polish of 8 roots; two QR eliminations; the depth-reweighted (xi, eta) "
+        "solves; about 4 Gauss-Newton evaluations of the refinement; the diagnostics. Each numpy call costs one to "
+        "several times the numpy-add floor of the same run, so 500 us is a budget of roughly 100-300 calls: the "
+        "three-quadric solves alone take more (about 70 calls each). What is left is call overhead spread over "
+        "every stage; the batched path amortizes it over windows, where the arithmetic (QR of the 2n x 16 rows, the "
+        "batched null spaces and eigenproblems, the refinement's feature Gram matrices) is what remains.",
         "",
         f"`uptime` at the start: {r['uptime_start']}; at the end: {r['uptime_end']}.",
         "",
@@ -351,9 +373,17 @@ def _comparison_lines(c: dict | None) -> list[str]:
         f"| analytic, batched ({c['batch_windows']} windows, median of 3) | {c['batched_windows_per_cpu_s']:.0f} "
         f"windows/s | {c['batched_windows_per_cpu_s_baseline']:.0f} windows/s | "
         f"{c['batched_windows_per_cpu_s'] / c['batched_windows_per_cpu_s_baseline']:.2f}x |",
+        f"| floor: one numpy add of (n, 3) arrays, same run | {c['floor_numpy_add_us']:.1f} us | | |",
         f"| three-quadric solver, batched | {c['polysolve_batched_systems_per_cpu_s']:.0f} systems/s | "
         f"{c['polysolve_batched_systems_per_cpu_s_baseline']:.0f} systems/s | "
         f"{c['polysolve_batched_systems_per_cpu_s'] / c['polysolve_batched_systems_per_cpu_s_baseline']:.2f}x |",
+        "",
+        f"Same solutions: on the {c['same_solution']['windows_ok_in_both']} single windows ok in both, the refined P, V, R "
+        f"of this code and of {c['revision']} differ by at most {c['same_solution']['max_position_rel']:.1e} (position, "
+        f"relative), {c['same_solution']['max_velocity_rel']:.1e} (velocity, relative), "
+        f"{c['same_solution']['max_rotation']:.1e} (rotation matrix, Frobenius); "
+        f"{c['same_solution']['status_differs']} statuses differ. (The refinement stops at a relative cost decrease of "
+        "1e-9, so two implementations that round differently stop at points of the same minimum that far apart.)",
         "",
     ]
 
