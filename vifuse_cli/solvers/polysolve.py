@@ -377,11 +377,13 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
             step = np.where(np.isfinite(step), step, 0.0)
         big_y[..., 1:] -= step
     y = big_y[..., 1:]
+    norm2_big = _abs_norm2(big_y)  # |Y|^2 = 1 + |y|^2 = |X|^2 (T orthogonal)
     # size of the last correction: tiny for a simple root (quadratic convergence), not for a multiple one
-    last_step = _abs_norm(step) / (1.0 + _abs_norm(y))
+    last_step = np.sqrt(_abs_norm2(step)) / (1.0 + np.sqrt(np.maximum(norm2_big - 1.0, 0.0)))
 
     big_x = big_y @ t.T
-    at_inf = np.abs(big_x[..., 0]) <= infinity_tol * _abs_norm(big_x)
+    x0 = big_x[..., 0]
+    at_inf = (x0.real * x0.real + x0.imag * x0.imag if np.iscomplexobj(x0) else x0 * x0) <= infinity_tol**2 * norm2_big
     x = big_x[..., 1:] / np.where(at_inf, 1.0, big_x[..., 0])[..., None]
     if at_inf.any():
         x[at_inf] = np.nan
@@ -415,11 +417,11 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     return QuadraticRoots(x, is_real, near, resid, at_inf, gap, basis_cond)
 
 
-def _abs_norm(v: NDArray) -> Array:
-    """Euclidean norm along the last axis of a real or complex array."""
+def _abs_norm2(v: NDArray) -> Array:
+    """Squared Euclidean norm along the last axis of a real or complex array."""
     if np.iscomplexobj(v):
-        return np.sqrt(np.einsum("...i,...i->...", v.real, v.real) + np.einsum("...i,...i->...", v.imag, v.imag))
-    return np.sqrt(np.einsum("...i,...i->...", v, v))
+        return np.einsum("...i,...i->...", v.real, v.real) + np.einsum("...i,...i->...", v.imag, v.imag)
+    return np.einsum("...i,...i->...", v, v)
 
 
 #: position of the monomial X_i X_j (X = (1, x, y, z)) of each of the 10 coefficients in the flattened X X^T
