@@ -439,6 +439,14 @@ def _solve(matrix: Array, rhs: Array) -> Array:
 
 def _solve_or_lstsq(matrix: Array, rhs: Array) -> Array:
     """Batched ``matrix^{-1} rhs`` (B, n, n), (B, n); min-norm least squares where singular/ill-posed."""
+    if matrix.shape[0] == 1:  # one system: the same tests on Python scalars
+        m = matrix[0]
+        _, _, x, info = _dgesv(m, rhs[0])
+        diag = np.abs(m.diagonal())
+        small = float(diag.min()) <= 1e-13 * max(float(diag.max()), 1e-300)
+        if info == 0 and not small and math.isfinite(float(np.add.reduce(x))):
+            return x[None]
+        return (np.linalg.pinv(m, rcond=1e-12) @ rhs[0])[None]
     try:  # (numpy.linalg silences its own floating-point warnings)
         out = _solve(matrix, rhs)
         bad = ~np.isfinite(np.add.reduce(out, 1))
