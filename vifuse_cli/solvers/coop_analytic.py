@@ -600,43 +600,55 @@ def _masked_median(values: Array, mask: NDArray[np.bool_]) -> Array:
     return np.where(count > 0, middle, np.nan)
 
 
-def _collinearity(mu: Array, ok: NDArray[np.bool_], sigma: Array) -> tuple[Array, Array]:
-    """Vectorized :func:`coop_common.collinearity_signal` of the camera-1 rays mu (B, N, 3)."""
-    n = ok.sum(axis=1)
-    m = np.where(ok[..., None], mu, 0.0)
+def _collinearity(mu: Array, ok: NDArray[np.bool_], sigma: Array,
+                  sigma_median: Array | None = None) -> tuple[Array, Array]:
+    """Vectorized :func:`coop_common.collinearity_signal` of the camera-1 rays mu (B, N, 3) (``sigma_median``: the
+    masked median of ``sigma`` when the caller has it)."""
+    n = np.add.reduce(ok, 1)
+    m = mu if ok.all() else np.where(ok[..., None], mu, 0.0)
     second = np.swapaxes(m, 1, 2) @ m / np.maximum(n, 1)[:, None, None]
     spread = np.sqrt(np.maximum(np.linalg.eigvalsh(second)[:, 1], 0.0))
     spread = np.where(n >= 2, spread, 0.0)
-    return spread * np.sqrt(n) / np.maximum(_masked_median(sigma, ok), 1e-12), spread
+    median = _masked_median(sigma, ok) if sigma_median is None else sigma_median
+    return spread * np.sqrt(n) / np.maximum(median, 1e-12), spread
 
 
-def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array, Array]:
+def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array,
+                   sigma_median: Array | None = None) -> tuple[Array, Array, Array, Array]:
     """Vectorized :func:`coop_common.scale_signal` (Property 1): (signal-to-noise, signal in rad), (B,),
     ``d(t)`` (B, n1, 3) (for :func:`coop_common.imu_motion_snr_batch`) and its non-affine RMS in metres (B,).
 
     ``d(t) = R_A beta_2 - beta_1`` at the camera-1 times minus its least-squares affine fit in t; its
-    RMS over the mean camera-1 ray length, divided by ``median(sigma_1) / sqrt(n_1 + n_2)``.
+    RMS over the mean camera-1 ray length, divided by ``median(sigma_1) / sqrt(n_1 + n_2)``
+    (``sigma_median``: that median when the caller has it).
     """
-    disp = bt.beta2_1 @ np.swapaxes(rot, 1, 2) - bt.beta1_1
+    rot_t = np.swapaxes(rot, 1, 2)
+    disp = bt.beta2_1 @ rot_t
+    disp -= bt.beta1_1
     ok = bt.ok1
     m = ok.astype(float)
     t = bt.t1
     # affine fit per window (normal equations of [1, t], masked)
-    s0, s1, s2 = m.sum(1), (m * t).sum(1), (m * t * t).sum(1)
+    mt = m * t
+    s0, s1, s2 = np.add.reduce(m, 1), np.add.reduce(mt, 1), np.add.reduce(mt * t, 1)
     det = s0 * s2 - s1 * s1
     safe = np.where(np.abs(det) > 1e-300, det, 1.0)
-    y0 = np.einsum("bn,bni->bi", m, disp)
-    y1 = np.einsum("bn,bni->bi", m * t, disp)
+    y01 = np.stack([m, mt], axis=1) @ disp  # (B, 2, 3): sum m d, sum m t d
+    y0, y1 = y01[:, 0], y01[:, 1]
     a0 = (s2[:, None] * y0 - s1[:, None] * y1) / safe[:, None]
     a1 = (s0[:, None] * y1 - s1[:, None] * y0) / safe[:, None]
-    resid = disp - a0[:, None] - a1[:, None] * t[..., None]
-    rms = np.sqrt(np.sum(m[..., None] * resid**2, axis=(1, 2)) / np.maximum(s0, 1))
+    resid = disp - a0[:, None]
+    resid -= a1[:, None] * t[..., None]
+    rms = np.sqrt(np.einsum("bn,bni,bni->b", m, resid, resid) / np.maximum(s0, 1))
     rms = np.where(s0 >= 3, rms, 0.0)
-    ray = xi[:, None] + eta[:, None] * t[..., None] + np.einsum("bij,bnj->bni", rot, bt.w2_1) - bt.w1_1
-    mean_dist = np.sum(m * np.linalg.norm(ray, axis=-1), axis=1) / np.maximum(s0, 1)
+    ray = bt.w2_1 @ rot_t
+    ray += xi[:, None]
+    ray += eta[:, None] * t[..., None]
+    ray -= bt.w1_1
+    mean_dist = np.add.reduce(m * np.sqrt(np.add.reduce(ray * ray, 2)), 1) / np.maximum(s0, 1)
     signal = rms / np.maximum(mean_dist, 1e-12)
-    n = ok.sum(1) + (bt.ok2.sum(1) if bt.ok2.shape[1] else 0)
-    sigma = _masked_median(bt.sig1, ok)
+    n = s0 + (np.add.reduce(bt.ok2, 1) if bt.ok2.shape[1] else 0)
+    sigma = _masked_median(bt.sig1, ok) if sigma_median is None else sigma_median
     noise = np.maximum(sigma, 1e-12) / np.sqrt(np.maximum(n, 1))
     return signal / noise, signal, disp, rms
 
@@ -1173,9 +1185,10 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
 
-    snr_all, signal_all, disp_all, _ = _scale_signals(bt, xi_a, eta_a, rot_a)
+    sig1_median = _masked_median(bt.sig1, bt.ok1)
+    snr_all, signal_all, disp_all, _ = _scale_signals(bt, xi_a, eta_a, rot_a, sig1_median)
     imu_snr_all, imu_signal_all = imu_motion_snr_batch(windows, bt.t1, disp_all, bt.valid_1)
-    col_snr, col_spread = _collinearity(mu, bt.ok1, bt.sig1)
+    col_snr, col_spread = _collinearity(mu, bt.ok1, bt.sig1, sig1_median)
     rms_final = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     refs = _reference_arrays(windows)
     covariances = _state_covariances(refs, hess_all, rot_a)
