@@ -122,7 +122,7 @@ def _cayley_lift() -> Array:
 
 CAYLEY_LIFT = _cayley_lift()
 
-_dgesv, _dgeqrf, _dgesvd = lapack.dgesv, lapack.dgeqrf, lapack.dgesvd
+_dgesv, _dgeqrf, _dgesvd, _dsyevd = lapack.dgesv, lapack.dgeqrf, lapack.dgesvd, lapack.dsyevd
 
 #: ``vec([m]x)`` (row-major) ``= m @ _HAT_MAP`` for stacked vectors m (..., 3): one matmul instead of six writes
 _HAT_MAP = np.zeros((3, 9))
@@ -460,6 +460,16 @@ def _solve_or_lstsq(matrix: Array, rhs: Array) -> Array:
     return out
 
 
+def _eigenvalues_symmetric(matrix: Array) -> Array:
+    """``numpy.linalg.eigvalsh`` of (B, n, n) symmetric matrices (lower triangle); one by LAPACK ``dsyevd``."""
+    if matrix.shape[0] != 1:
+        return np.linalg.eigvalsh(matrix)
+    values, _, info = _dsyevd(matrix[0], compute_v=0, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"Eigenvalues did not converge (dsyevd info {info})")
+    return values[None]
+
+
 def _det3(m: Array) -> Array:
     """Determinants (...,) of 3 x 3 matrices (...,  3, 3) by cofactors."""
     return (m[..., 0, 0] * (m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1])
@@ -587,8 +597,9 @@ DEPTH_REWEIGHTINGS = 3
 def _masked_median(values: Array, mask: NDArray[np.bool_]) -> Array:
     """Per-row median of ``values[b][mask[b]]`` (B, N) -> (B,) as np.median; NaN for an empty row."""
     n = values.shape[1]
-    if n and mask.all():  # nothing masked (the usual case): the same two order statistics, fewer numpy calls
-        ordered = np.sort(values, axis=1)
+    if n and np.logical_and.reduce(mask, None):  # nothing masked (the usual case): the same two order statistics
+        ordered = values.copy()
+        ordered.sort(axis=1)
         return 0.5 * (ordered[:, (n - 1) // 2] + ordered[:, n // 2])
     ordered = np.sort(np.where(mask, values, np.inf), axis=1)
     count = mask.sum(axis=1)
@@ -1181,7 +1192,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         angle, valid, behind = _angles(obs, xi_a, eta_a, rot_a)
     col = np.sqrt(np.maximum(np.diagonal(hess_all, axis1=1, axis2=2), 1e-300))
     normalized = hess_all / (col[:, :, None] * col[:, None, :])
-    eig = np.linalg.eigvalsh(normalized)
+    eig = _eigenvalues_symmetric(normalized)
     # eigenvalues of the normalized Hessian are squared singular values; floor at 1e-32 (cond <= 1e16)
     cond_all = np.sqrt(np.abs(eig[:, -1]) / np.maximum(eig[:, 0], 1e-32 * np.abs(eig[:, -1]) + 1e-300))
 
@@ -1304,10 +1315,16 @@ def _state_covariances(refs: dict[str, Array], hess: Array, rot: Array) -> Array
     finite = np.isfinite(np.add.reduce(hess.reshape(nb, 81), 1))
     if not finite.all():
         hess = np.where(finite[:, None, None], hess, 0.0)
-    eig = np.linalg.eigvalsh(hess)  # ascending; a Gauss-Newton Hessian is symmetric positive semi-definite
+    eig = _eigenvalues_symmetric(hess)  # ascending; a Gauss-Newton Hessian is symmetric positive semi-definite
     with np.errstate(divide="ignore", invalid="ignore"):
         det_ok = finite & (np.abs(eig[:, -1]) < 1e15 * np.abs(eig[:, 0]))
-    cov_z = np.linalg.inv(hess if det_ok.all() else np.where(det_ok[:, None, None], hess, np.eye(9)))
+    if nb == 1 and det_ok[0]:
+        _, _, inverse, info = _dgesv(hess[0], _EYE9)
+        if info > 0:
+            raise np.linalg.LinAlgError("Singular matrix")
+        cov_z = inverse[None]
+    else:
+        cov_z = np.linalg.inv(hess if det_ok.all() else np.where(det_ok[:, None, None], hess, np.eye(9)))
     cov = jac @ cov_z @ np.swapaxes(jac, 1, 2)
     cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
     return cov if det_ok.all() else np.where(det_ok[:, None, None], cov, np.nan)
