@@ -58,6 +58,16 @@ Statuses other than ``ok`` are ``code: detail`` with the number behind them: ``t
 ``no_relative_acceleration`` (Property 1), ``collinear_bearings`` (camera-1 rays along one line),
 ``degenerate: condition number`` (refinement Jacobian, columns normalized), ``degenerate: ... behind
 the camera`` and ``inconsistent: angular residual RMS`` (above ``INCONSISTENT_RMS_SIGMA`` sigmas).
+``collinear_bearings`` is checked before Property 1: it depends on the data only, while with collinear
+rays ``R_A`` about their line (and so the Property 1 signals, gravity cancelling only with the right
+``R_A``) is arbitrary.
+
+Implementation (speed): everything is vectorized over windows, and one window (``solve_analytic``)
+takes LAPACK directly (``dgeqrf``, ``dgesv``, ``dgesvd``, ``dsyevd``, through scipy) with the
+Levenberg-Marquardt control flow in Python scalars; the refinement forms the Gauss-Newton terms of
+both cameras from one camera-first feature array; the polynomial roots get ``NEWTON_STEPS`` Newton
+steps. The refined solution is the previous implementation's to the refinement's stopping tolerance
+(tests/test_coop_analytic.py::test_same_solution_as_the_previous_implementation).
 
 Covariance order: ``(P, V, phi)`` at ``t_ref`` with ``R_true = exp([phi]x) R_hat`` (phi in B1 at t_ref, a
 perturbation on the left), the same convention as ``ml`` and schemas/solutions.schema.json.
