@@ -1023,14 +1023,12 @@ def _analytic_stage(r_factor: Array, centre: Array,
     any real root was found there, and the candidates (:class:`_Candidates`).
     """
     nb = r_factor.shape[0]
-    costs = np.full((nb, 8), np.inf)
-    has_root = np.zeros(nb, dtype=bool)
-    centre = centre.copy()
-    cand_q = np.zeros((nb, 8, 3))
-    cand_centre = np.broadcast_to(_EYE3, (nb, 3, 3)).copy()
+    if iterations < 1 or not nb:
+        return (centre.copy(), np.full((nb, 8), np.inf), np.zeros(nb, dtype=bool),
+                _Candidates(np.zeros((nb, 8, 3)), np.broadcast_to(_EYE3, (nb, 3, 3)).copy()))
     todo = np.arange(nb)
     r_block = r_factor[:, 6:16, 6:16]
-    for _ in range(iterations):
+    for _ in range(iterations):  # (the first pass takes every window and sets costs, candidates, has_root)
         if not todo.size:
             break
         m = todo.size
@@ -1137,12 +1135,14 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     r_factor = _qr_factor(rows1, w1, pair_rows)
     z = _unconstrained(r_factor)
     rot0 = _project_so3(z[:, 6:15].reshape(nb, 3, 3))
-    rot0 = np.where(np.all(np.isfinite(rot0), axis=(1, 2))[:, None, None], rot0, np.eye(3))
+    finite0 = np.isfinite(np.add.reduce(rot0.reshape(nb, 9), 1))
+    if not finite0.all():
+        rot0 = np.where(finite0[:, None, None], rot0, _EYE3)
     # first chart: centred at the closed form R_0. Where the best root lies far from R_0 (R_0 was poor,
     # typical with one camera) or there is no real root, also try the charts centred at R_0 turned by
     # 180 deg about each axis (their union covers SO(3) well) and keep the least cost.
     rot_a, _, found, _ = _analytic_stage(r_factor, rot0, 1)
-    cos_moved = (np.trace(np.swapaxes(rot0, 1, 2) @ rot_a, axis1=1, axis2=2) - 1.0) / 2.0
+    cos_moved = (np.einsum("bij,bij->b", rot0, rot_a) - 1.0) / 2.0  # trace(R_0^T R_A) = 1 + 2 cos(angle)
     retry = np.flatnonzero(~found | (cos_moved < np.cos(np.radians(MULTI_START_ANGLE_DEG))))
     if retry.size:
         centres = (rot0[retry, None] @ _HALF_TURNS[None, 1:]).reshape(-1, 3, 3)  # (3 R, 3, 3)
