@@ -183,10 +183,10 @@ def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
         factor, tau, _, _ = _dgeqrf(kept[b].T, overwrite_a=True)
         null[b] = _dormqr("L", "N", factor, tau, _NULL_SEED, 280)[0]
     product = mac @ null
-    scale = np.sqrt(np.einsum("bij,bij->b", mac, mac))
-    gap = np.sqrt(np.einsum("bij,bij->b", product, product)) / np.maximum(scale, 1e-300)
+    scale = np.sqrt(_sum_squares(mac.reshape(nb, -1)))
+    gap = np.sqrt(_sum_squares(product.reshape(nb, -1))) / np.maximum(scale, 1e-300)
     redo = ~(gap < 1e-10)
-    if redo.any():
+    if _any(redo):
         _, sing, vh = np.linalg.svd(mac[redo], full_matrices=True)
         null[redo] = np.swapaxes(vh[:, 27:, :], -1, -2)
         gap[redo] = sing[:, 27] / np.maximum(sing[:, 26], 1e-300)
@@ -322,12 +322,12 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     if c.shape[-2:] != (3, 10):
         raise ValueError(f"coefficients must have shape (B, 3, 10), got {c.shape}")
     batch = c.shape[0]
-    c = c / (np.sqrt(np.einsum("bet,bet->be", c, c))[..., None] + 1e-300)
+    c = c / (np.sqrt(_sum_squares(c))[..., None] + 1e-300)
     t = _DEFAULT_CHART if chart is None else np.asarray(chart, dtype=float)
 
     # 1. chart change: g_i(Y) = Y^T (T^T Q_i T) Y, coefficients in y with Y = (1, y) (a linear map)
     g = c @ (_DEFAULT_CHART_MAP if chart is None else _chart_map(t))
-    g /= np.sqrt(np.einsum("bet,bet->be", g, g))[..., None] + 1e-300
+    g /= np.sqrt(_sum_squares(g))[..., None] + 1e-300
     forms_g = g[..., _FORM_INDEX] * _FORM_SCALE  # (B, 3, 4, 4), symmetric
 
     # 2. Macaulay matrix of degree 4 and its null space
@@ -344,18 +344,17 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     # |r_11| / |r_88| of the pivoted QR: a cheap estimate of the condition of N_B
     basis_cond = pivots[:, 0] / np.maximum(pivots[:, -1], 1e-300)
     good = np.isfinite(basis_cond) & (basis_cond < 1e12)
-    all_good = bool(good.all())
+    all_good = bool(_all(good))
     n_basis_safe = n_basis if all_good else np.where(good[:, None, None], n_basis, np.eye(8))
 
     # 4. multiplication matrix and its eigenvectors
     eigvec = _eigenvectors(_solve_square(n_basis_safe, n_h))  # (B, 8, 8), columns; real when all roots are
     v_basis = n_basis @ eigvec  # monomials of the basis at each root, (B, 8, 8)
     if np.iscomplexobj(v_basis):
-        denom = np.einsum("bmk,bmk->bk", v_basis.real, v_basis.real) + np.einsum("bmk,bmk->bk", v_basis.imag,
-                                                                                  v_basis.imag)
+        denom = _add(v_basis.real * v_basis.real + v_basis.imag * v_basis.imag, 1)
         y = np.einsum("jbmk,bmk->bkj", n_shift @ eigvec, v_basis.conj())
     else:
-        denom = np.einsum("bmk,bmk->bk", v_basis, v_basis)
+        denom = _add(v_basis * v_basis, 1)
         y = np.einsum("jbmk,bmk->bkj", n_shift @ eigvec, v_basis)
     y /= np.maximum(denom, 1e-300)[..., None]  # (B, 8, 3)
 
@@ -373,7 +372,7 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
             step = 0.5 * np.linalg.solve(qy[..., 1:], f)[..., 0]  # (solve(2 J, f): scaling by 2 is exact)
         except np.linalg.LinAlgError:  # an exactly singular Jacobian somewhere: slow, safe path
             step, _ = _solve3(2.0 * qy[..., 1:], f[..., 0])
-        if not np.isfinite(step).all():
+        if not _all(np.isfinite(step)):
             step = np.where(np.isfinite(step), step, 0.0)
         big_y[..., 1:] -= step
     y = big_y[..., 1:]
@@ -385,26 +384,26 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     x0 = big_x[..., 0]
     at_inf = (x0.real * x0.real + x0.imag * x0.imag if np.iscomplexobj(x0) else x0 * x0) <= infinity_tol**2 * norm2_big
     x = big_x[..., 1:] / np.where(at_inf, 1.0, big_x[..., 0])[..., None]
-    if at_inf.any():
+    if _any(at_inf):
         x[at_inf] = np.nan
     if not all_good:
         x[~good] = np.nan
         at_inf[~good] = True
 
     finite = ~at_inf & np.isfinite(np.add.reduce(x, -1))
-    all_finite = bool(finite.all())
+    all_finite = bool(_all(finite))
     if np.iscomplexobj(x):
         xr, xi = x.real, x.imag
-        norm2_real = np.einsum("bki,bki->bk", xr, xr)
+        norm2_real = _sum_squares(xr)
         size = 1.0 + np.sqrt(norm2_real)
         imag = np.abs(xi).max(axis=-1)
         small_imag = finite & (imag <= real_tol * size)
         x = np.where(small_imag[..., None], xr + 0j, x)
         x_safe = x if all_finite else np.where(finite[..., None], x, 0.0)
-        x2 = np.einsum("bki,bki->bk", x_safe.real, x_safe.real) + np.einsum("bki,bki->bk", x_safe.imag, x_safe.imag)
+        x2 = _abs_norm2(x_safe)
     else:  # every root real (all eigenvalues of the multiplication matrix real): the same, in real arithmetic
         x_safe = x if all_finite else np.where(finite[..., None], x, 0.0)
-        x2 = np.einsum("bki,bki->bk", x_safe, x_safe)
+        x2 = _sum_squares(x_safe)
         size = 1.0 + np.sqrt(x2)
         imag = np.zeros(finite.shape)
         small_imag = finite
@@ -420,8 +419,26 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
 def _abs_norm2(v: NDArray) -> Array:
     """Squared Euclidean norm along the last axis of a real or complex array."""
     if np.iscomplexobj(v):
-        return np.einsum("...i,...i->...", v.real, v.real) + np.einsum("...i,...i->...", v.imag, v.imag)
-    return np.einsum("...i,...i->...", v, v)
+        return _add(v.real * v.real + v.imag * v.imag, -1)
+    return _add(v * v, -1)
+
+
+_add = np.add.reduce
+
+
+def _all(mask: NDArray) -> bool:
+    """``mask.all()`` by the ufunc reduction directly (fewer Python-level calls)."""
+    return bool(np.logical_and.reduce(mask, axis=None))
+
+
+def _any(mask: NDArray) -> bool:
+    """``mask.any()`` by the ufunc reduction directly."""
+    return bool(np.logical_or.reduce(mask, axis=None))
+
+
+def _sum_squares(v: Array) -> Array:
+    """Sum of squares along the last axis of a real array (ufunc calls only: einsum's wrapper costs more here)."""
+    return _add(v * v, -1)
 
 
 #: position of the monomial X_i X_j (X = (1, x, y, z)) of each of the 10 coefficients in the flattened X X^T
@@ -456,7 +473,7 @@ def _eigenvectors(a: Array) -> NDArray:
     wr, wi, _, vr, info = _dgeev(a[0], compute_vl=0, compute_vr=1)
     if info > 0:
         raise np.linalg.LinAlgError("Eigenvalues did not converge")
-    if not wi.any():
+    if not _any(wi != 0):
         return vr[None]
     out = vr.astype(complex)
     first = np.flatnonzero(wi > 0)  # a complex pair (j, j + 1): vr[:, j] +- i vr[:, j + 1]
