@@ -140,6 +140,16 @@ _HAT_MAP[2, 1], _HAT_MAP[1, 2], _HAT_MAP[2, 3] = -1.0, 1.0, 1.0
 _HAT_MAP[0, 5], _HAT_MAP[1, 6], _HAT_MAP[0, 7] = -1.0, -1.0, 1.0
 
 
+def _all(mask: NDArray) -> bool:
+    """``mask.all()`` by the ufunc reduction directly (fewer Python-level calls on small arrays)."""
+    return bool(np.logical_and.reduce(mask, axis=None))
+
+
+def _any(mask: NDArray) -> bool:
+    """``mask.any()`` by the ufunc reduction directly."""
+    return bool(np.logical_or.reduce(mask, axis=None))
+
+
 def cayley_rotation(q: Array) -> Array:
     """``R(q)`` of the quaternion ``(1, q)``, (..., 3) -> (..., 3, 3)."""
     q = np.asarray(q, dtype=float)
@@ -229,8 +239,8 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         # camera 1: centre on B1, tags on B2; camera 2: centre on B2, tags on B1
         off1, off2 = (centre, tags) if centre_is_camera else (tags, centre)
         # (no offset, the common case without lever arms: beta itself, the same values as beta + C 0)
-        w1 = beta1 + (rot1 @ off1[:, None, :, None])[..., 0] if off1.any() else beta1
-        w2 = beta2 + (rot2 @ off2[:, None, :, None])[..., 0] if off2.any() else beta2
+        w1 = beta1 + (rot1 @ off1[:, None, :, None])[..., 0] if _any(off1) else beta1
+        w2 = beta2 + (rot2 @ off2[:, None, :, None])[..., 0] if _any(off2) else beta2
         bearings = stack([c.bearings for c in cams])
         n = bearings.shape[1]
         sigmas = [c.sigma_rad for c in cams]
@@ -239,7 +249,7 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         else:
             sigma = stack([np.broadcast_to(np.asarray(x, dtype=float), (n,)) for x in sigmas])
         ok = np.isfinite(np.add.reduce(bearings, 2))
-        if not ok.all():
+        if not _all(ok):
             bearings = np.where(ok[..., None], bearings, [0.0, 0.0, 1.0])
         bearings = bearings / np.sqrt(np.add.reduce(bearings * bearings, 2))[..., None]
         lever = np.add.reduce(np.abs(centre) + np.abs(tags), 1) != 0
@@ -360,7 +370,7 @@ def _camera1_rows(bt: _Batch) -> tuple[Array, Array, Array]:
     nb = bt.n_windows
     mu = _directions(bt)[0]
     tb = tangent_basis(mu)  # (B, n1, 3, 2)
-    tbt = np.swapaxes(tb, -1, -2)  # (B, n1, 2, 3)
+    tbt = tb.swapaxes(-1, -2)  # (B, n1, 2, 3)
     n1 = mu.shape[1]
     rows1 = np.empty((nb, n1, 2, 16))
     rows1[..., 0:3] = tbt
@@ -571,7 +581,7 @@ class _Observations:
         if len(e) == 2:
             inner = self.moving[1] - xi_c
             inner -= eta_c * self.times[1]
-            np.matmul(np.swapaxes(rot, 1, 2), inner, out=e[1])
+            np.matmul(rot.swapaxes(1, 2), inner, out=e[1])
             np.subtract(e[1], self.fixed[1], out=ray[1])
         return ray, e
 
@@ -592,9 +602,9 @@ def _observations(bt: _Batch) -> _Observations:
     for k, (t, mov, fix, direction_k, sig, ok) in enumerate(cams):
         m = t.shape[1]
         times[k, :, 0, :m] = t
-        moving[k, :, :, :m] = np.swapaxes(mov, 1, 2)
-        fixed[k, :, :, :m] = np.swapaxes(fix, 1, 2)
-        direction[k, :, :, :m] = np.swapaxes(direction_k, 1, 2)
+        moving[k, :, :, :m] = mov.swapaxes(1, 2)
+        fixed[k, :, :, :m] = fix.swapaxes(1, 2)
+        direction[k, :, :, :m] = direction_k.swapaxes(1, 2)
         weight[k, :, 0, :m] = np.where(ok, 1.0 / sig, 0.0)
         sigma[k, :, :m] = sig
     return _Observations(times, moving, fixed, direction, weight, sigma)
@@ -626,8 +636,8 @@ def _collinearity(mu: Array, ok: NDArray[np.bool_], sigma: Array,
     """Vectorized :func:`coop_common.collinearity_signal` of the camera-1 rays mu (B, N, 3) (``sigma_median``: the
     masked median of ``sigma`` when the caller has it)."""
     n = np.add.reduce(ok, 1)
-    m = mu if ok.all() else np.where(ok[..., None], mu, 0.0)
-    second = np.swapaxes(m, 1, 2) @ m / np.maximum(n, 1)[:, None, None]
+    m = mu if _all(ok) else np.where(ok[..., None], mu, 0.0)
+    second = m.swapaxes(1, 2) @ m / np.maximum(n, 1)[:, None, None]
     spread = np.sqrt(np.maximum(np.linalg.eigvalsh(second)[:, 1], 0.0))
     spread = np.where(n >= 2, spread, 0.0)
     median = _masked_median(sigma, ok) if sigma_median is None else sigma_median
@@ -643,7 +653,7 @@ def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array,
     RMS over the mean camera-1 ray length, divided by ``median(sigma_1) / sqrt(n_1 + n_2)``
     (``sigma_median``: that median when the caller has it).
     """
-    rot_t = np.swapaxes(rot, 1, 2)
+    rot_t = rot.swapaxes(1, 2)
     disp = bt.beta2_1 @ rot_t
     disp -= bt.beta1_1
     ok = bt.ok1
@@ -676,7 +686,7 @@ def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array,
 
 def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
     """lambda_j = mu_j . (xi_A + eta_A t_j + R_A w2_j - w1_j), clipped to >= 0.1 x their median."""
-    fixed = bt.w2_1 @ np.swapaxes(rot, 1, 2)
+    fixed = bt.w2_1 @ rot.swapaxes(1, 2)
     fixed -= bt.w1_1
     return _clipped_depths(np.add.reduce(fixed * mu, -1), mu, bt.t1, bt.ok1, lin)
 
@@ -684,13 +694,13 @@ def _depths(bt: _Batch, mu: Array, lin: Array, rot: Array) -> Array:
 def _clipped_depths(mu_fixed: Array, mu: Array, times: Array, ok: NDArray[np.bool_], lin: Array) -> Array:
     """:func:`_depths` from ``mu_j . (R_A w2_j - w1_j)`` (B, n): ``|that + mu_j . xi_A + t_j mu_j . eta_A|``, clipped."""
     nb = mu.shape[0]
-    along = mu @ np.swapaxes(lin.reshape(nb, 2, 3), 1, 2)  # (B, n, 2): mu . xi_A, mu . eta_A
+    along = mu @ (lin.reshape(nb, 2, 3)).swapaxes(1, 2)  # (B, n, 2): mu . xi_A, mu . eta_A
     depth = np.abs(mu_fixed + along[..., 0] + times * along[..., 1])
     finite = np.isfinite(depth)
     typical = _masked_median(depth, ok & finite)
-    if not (np.isfinite(typical).all() and (typical > 0).all()):
+    if not (_all(np.isfinite(typical)) and _all(typical > 0)):
         typical = np.where(np.isfinite(typical) & (typical > 0), typical, 1.0)
-    if not finite.all():
+    if not _all(finite):
         depth = np.where(finite, depth, typical[:, None])
     return np.maximum(depth, 0.1 * typical[:, None])
 
@@ -706,7 +716,7 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
     """
     nb = rows1.shape[0]
     a = rows1[..., :6].reshape(nb, -1, 6)
-    fixed = bt.w2_1 @ np.swapaxes(rot, 1, 2)
+    fixed = bt.w2_1 @ rot.swapaxes(1, 2)
     fixed -= bt.w1_1
     mu_fixed = np.add.reduce(fixed * mu, -1)  # (B, n)
     proj_fixed = fixed - mu * mu_fixed[..., None]  # P_j f_j
@@ -714,10 +724,10 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
     for _ in range(iterations):
         weight = w1 / _clipped_depths(mu_fixed, mu, bt.t1, bt.ok1, lin)
         aw = a * np.repeat(weight, 2, axis=1)[..., None]
-        normal = np.swapaxes(aw, 1, 2) @ aw
+        normal = aw.swapaxes(1, 2) @ aw
         new = _solve_or_lstsq(normal, -((weight * weight)[:, None, :] @ rhs_terms)[:, 0])
         finite = np.isfinite(np.add.reduce(new, 1))
-        lin = new if finite.all() else np.where(finite[:, None], new, lin)
+        lin = new if _all(finite) else np.where(finite[:, None], new, lin)
     return lin
 
 
@@ -815,7 +825,7 @@ def _gauss_newton_terms(obs: _Observations, xi: Array, eta: Array, rot: Array
     res = feat[:, :, 14:17]
     np.multiply(diff, obs.weight, out=res)
     np.add.reduce(u * res, 2, out=feat[:, :, 17])  # u . r
-    gram = feat @ np.swapaxes(feat, 2, 3)  # (C, B, 18, 18)
+    gram = feat @ feat.swapaxes(2, 3)  # (C, B, 18, 18)
     # every entry of (H~, g~, cost) is a fixed linear combination of the Gram entries (_GN_MAP); then H = T^T H~ T,
     # g = +-T^T g~ with T = blockdiag(I, I, R) (camera 1) or blockdiag(R^T, R^T, I) (camera 2, sign -)
     terms = gram.reshape(nc, nb, 324)[..., _GN_USED] @ _GN_MAP_USED  # (C, B, 91)
@@ -823,11 +833,11 @@ def _gauss_newton_terms(obs: _Observations, xi: Array, eta: Array, rot: Array
     transform[0, :, 0:6, 0:6] = _EYE6
     transform[0, :, 6:9, 6:9] = rot
     if nc == 2:
-        rot_t = np.swapaxes(rot, 1, 2)
+        rot_t = rot.swapaxes(1, 2)
         transform[1, :, 0:3, 0:3] = transform[1, :, 3:6, 3:6] = rot_t
         transform[1, :, 6:9, 6:9] = _EYE3
         terms[1, :, 81:90] *= -1.0  # J = -J~ T: g = -T^T g~
-    hess = np.add.reduce(np.swapaxes(transform, 2, 3) @ terms[..., :81].reshape(nc, nb, 9, 9) @ transform, 0)
+    hess = np.add.reduce(transform.swapaxes(2, 3) @ terms[..., :81].reshape(nc, nb, 9, 9) @ transform, 0)
     grad = np.add.reduce((terms[..., None, 81:90] @ transform)[..., 0, :], 0)
     cost = np.add.reduce(terms[..., 90], 0)
     return cost, hess, grad, chord
@@ -841,9 +851,9 @@ def _angles_from_chords(obs: _Observations, chord: Array) -> tuple[Array, Array,
     ``|u + b|^2 = 4 - |u - b|^2`` for unit vectors; validity mask; behind-the-camera mask (angle above 90 deg)),
     cameras 1 then 2 (padded to the larger count, padding invalid). ``chord`` (C, B, N)."""
     nb = chord.shape[1]
-    chord = np.swapaxes(chord, 0, 1).reshape(nb, -1)
+    chord = chord.swapaxes(0, 1).reshape(nb, -1)
     plus = np.sqrt(np.maximum(4.0 - chord * chord, 0.0))
-    valid = np.swapaxes(obs.weight, 0, 1).reshape(nb, -1) > 0
+    valid = obs.weight.swapaxes(0, 1).reshape(nb, -1) > 0
     return 2.0 * np.arctan2(chord, plus), valid, (chord > plus) & valid
 
 
@@ -905,7 +915,7 @@ def _refine(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: i
         xi = np.where(accept[:, None], xi_n, xi)
         eta = np.where(accept[:, None], eta_n, eta)
         rot = np.where(accept[:, None, None], rot_n, rot)
-        if accept.any():
+        if _any(accept):
             hess = np.where(accept[:, None, None], hess_n, hess)
             grad = np.where(accept[:, None], grad_n, grad)
             chord = np.where(accept[None, :, None], chord_n, chord)
@@ -914,7 +924,7 @@ def _refine(obs: _Observations, xi: Array, eta: Array, rot: Array, iterations: i
         cost = np.where(accept, cost_n, cost)
         damping = np.where(accept, damping * 0.1, damping * 10.0)
         active = active & ~converged & (damping < 1e8)
-        if not active.any():
+        if not _any(active):
             break
     return xi, eta, rot, hess, cost, chord
 
@@ -1006,7 +1016,7 @@ def _chart_quadrics(r_block: Array, centre: Array) -> Array:
     centres ``R_c`` (B, 3, 3): ``E v(q) = s [vec(R_c R(q)); 1]`` residuals (module docstring, step 3)."""
     nb = r_block.shape[0]
     # (X kron(R, I))[i, 3 c + e] = sum_a X[i, 3 a + e] R[a, c]: R^T times each row of X seen as a 3 x 3 matrix
-    rotated = (np.swapaxes(centre, 1, 2)[:, None] @ r_block[:, :, :9].reshape(nb, 10, 3, 3)).reshape(nb, 10, 9)
+    rotated = (centre.swapaxes(1, 2)[:, None] @ r_block[:, :, :9].reshape(nb, 10, 3, 3)).reshape(nb, 10, 9)
     return np.concatenate([rotated, r_block[:, :, 9:]], axis=2) @ CAYLEY_LIFT
 
 
@@ -1035,8 +1045,8 @@ def _analytic_stage(r_factor: Array, centre: Array,
         every = m == nb
         here = centre if every else centre[todo]
         e_mat = _chart_quadrics(r_block if every else r_block[todo], here)  # (m, 10, 10)
-        h_rows = np.swapaxes(e_mat, 1, 2) @ e_mat[:, :, 1:4]  # (m, 10, 3): columns 1-3 of H = E^T E
-        coefficients = np.swapaxes(h_rows, 1, 2)  # rows q_1..q_3 of H v(q) = 0 (H symmetric)
+        h_rows = e_mat.swapaxes(1, 2) @ e_mat[:, :, 1:4]  # (m, 10, 3): columns 1-3 of H = E^T E
+        coefficients = h_rows.swapaxes(1, 2)  # rows q_1..q_3 of H v(q) = 0 (H symmetric)
         coefficients = coefficients / np.maximum(np.sqrt(np.einsum("bij,bij->b", coefficients, coefficients)),
                                                  1e-300)[:, None, None]
         roots = polysolve.solve_quadratic_systems(coefficients, newton_steps=NEWTON_STEPS)
@@ -1046,7 +1056,7 @@ def _analytic_stage(r_factor: Array, centre: Array,
         big[..., 0] = 1.0
         big[..., 1:] = cand
         mono = (big[..., :, None] * big[..., None, :]).reshape(m, 8, 16)[..., polysolve._PRODUCT_INDEX]
-        resid = mono @ np.swapaxes(e_mat, 1, 2)  # (m, 8, 10): E v(q) of every candidate
+        resid = mono @ e_mat.swapaxes(1, 2)  # (m, 8, 10): E v(q) of every candidate
         norm2 = np.einsum("bki,bki->bk", cand, cand)
         cost = np.where(usable, np.einsum("bki,bki->bk", resid, resid) / (1.0 + norm2) ** 2, np.inf)
         best = np.argmin(cost, axis=1)
@@ -1136,7 +1146,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     z = _unconstrained(r_factor)
     rot0 = _project_so3(z[:, 6:15].reshape(nb, 3, 3))
     finite0 = np.isfinite(np.add.reduce(rot0.reshape(nb, 9), 1))
-    if not finite0.all():
+    if not _all(finite0):
         rot0 = np.where(finite0[:, None, None], rot0, _EYE3)
     # first chart: centred at the closed form R_0. Where the best root lies far from R_0 (R_0 was poor,
     # typical with one camera) or there is no real root, also try the charts centred at R_0 turned by
@@ -1172,7 +1182,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
 
     # a refinement that ends far above the noise level started in the wrong basin: restart it from
     # every other real root, the four half-turn charts of R_0 and the half turns of the result
-    sig_all = np.swapaxes(obs.sigma, 0, 1).reshape(nb, -1)  # (aligned with the angles: cameras 1 then 2, padded)
+    sig_all = obs.sigma.swapaxes(0, 1).reshape(nb, -1)  # (aligned with the angles: cameras 1 then 2, padded)
     sig_med = _masked_median(sig_all, valid)
     rms = np.sqrt(np.sum(np.where(valid, angle, 0.0) ** 2, axis=1) / np.maximum(valid.sum(axis=1), 1))
     retry = np.flatnonzero(rms > RETRY_RMS_SIGMA * sig_med)
@@ -1298,7 +1308,7 @@ def _reference_arrays(windows: Sequence[CoopWindow]) -> dict[str, Array]:
 
 def _states_at_reference(refs: dict[str, Array], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
     """problem.coop_state_at_reference for stacked windows: (P, V, R_B1_B2) at t_ref, (B, 3), (B, 3), (B, 3, 3)."""
-    c1t = np.swapaxes(refs["c1"], 1, 2)
+    c1t = refs["c1"].swapaxes(1, 2)
     xi_ref = xi + eta * refs["t"][:, None] + (rot @ refs["beta2"][..., None])[..., 0] - refs["beta1"]
     eta_ref = eta + (rot @ refs["vel2"][..., None])[..., 0] - refs["vel1"]
     return (c1t @ xi_ref[..., None])[..., 0], (c1t @ eta_ref[..., None])[..., 0], c1t @ rot @ refs["c2"]
@@ -1314,7 +1324,7 @@ def _state_covariances(refs: dict[str, Array], hess: Array, rot: Array) -> Array
     (2-norm condition number, the ratio of its extreme eigenvalues, above 1e15). ``refs``: :func:`_reference_arrays`.
     """
     nb = hess.shape[0]
-    c1t = np.swapaxes(refs["c1"], 1, 2)
+    c1t = refs["c1"].swapaxes(1, 2)
     c1t_rot = c1t @ rot
     jac = np.zeros((nb, 9, 9))
     jac[:, 0:3, 0:3] = jac[:, 3:6, 3:6] = c1t
@@ -1323,7 +1333,7 @@ def _state_covariances(refs: dict[str, Array], hess: Array, rot: Array) -> Array
     jac[:, 0:6, 6:9] = (-c1t_rot[:, None] @ hats).reshape(nb, 6, 3)
     jac[:, 6:9, 6:9] = c1t_rot
     finite = np.isfinite(np.add.reduce(hess.reshape(nb, 81), 1))
-    if not finite.all():
+    if not _all(finite):
         hess = np.where(finite[:, None, None], hess, 0.0)
     eig = _eigenvalues_symmetric(hess)  # ascending; a Gauss-Newton Hessian is symmetric positive semi-definite
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -1334,10 +1344,10 @@ def _state_covariances(refs: dict[str, Array], hess: Array, rot: Array) -> Array
             raise np.linalg.LinAlgError("Singular matrix")
         cov_z = inverse[None]
     else:
-        cov_z = np.linalg.inv(hess if det_ok.all() else np.where(det_ok[:, None, None], hess, np.eye(9)))
-    cov = jac @ cov_z @ np.swapaxes(jac, 1, 2)
-    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-    return cov if det_ok.all() else np.where(det_ok[:, None, None], cov, np.nan)
+        cov_z = np.linalg.inv(hess if _all(det_ok) else np.where(det_ok[:, None, None], hess, np.eye(9)))
+    cov = jac @ cov_z @ jac.swapaxes(1, 2)
+    cov = 0.5 * (cov + cov.swapaxes(1, 2))
+    return cov if _all(det_ok) else np.where(det_ok[:, None, None], cov, np.nan)
 
 
 def solve_analytic(window: CoopWindow) -> Solution:

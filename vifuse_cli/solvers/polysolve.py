@@ -188,7 +188,7 @@ def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
     redo = ~(gap < 1e-10)
     if _any(redo):
         _, sing, vh = np.linalg.svd(mac[redo], full_matrices=True)
-        null[redo] = np.swapaxes(vh[:, 27:, :], -1, -2)
+        null[redo] = vh[:, 27:, :].swapaxes(-1, -2)
         gap[redo] = sing[:, 27] / np.maximum(sing[:, 26], 1e-300)
     return null, gap
 
@@ -337,7 +337,7 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
 
     # 3. basis among the 20 monomials of degree <= 3: QR with column pivoting on N3^T (8 x 20)
     rows = np.arange(batch)[:, None]
-    chosen, pivots = _pivoted_columns(np.swapaxes(null[:, :20, :], -1, -2))
+    chosen, pivots = _pivoted_columns(null[:, :20, :].swapaxes(-1, -2))
     n_basis = null[rows, chosen]  # (B, 8, 8)
     n_shift = null[rows[None], _SHIFT[:, chosen]]  # (3, B, 8, 8): rows y_j * b of the basis monomials b
     n_h = (_DEFAULT_FORM @ n_shift.reshape(3, -1)).reshape(batch, 8, 8)  # rows h * b, h = c . y
@@ -364,7 +364,7 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     big_y[..., 1:] = y
     step = np.zeros(y.shape)
     # [b, i, 4 e + j] = Q_e[i, j]: Y_k^T Q_e for all roots k and equations e by one product
-    forms_row = np.swapaxes(forms_g, 1, 2).reshape(batch, 4, 12).astype(y.dtype)
+    forms_row = forms_g.swapaxes(1, 2).reshape(batch, 4, 12).astype(y.dtype)
     for _ in range(newton_steps):
         qy = (big_y @ forms_row).reshape(batch, 8, 3, 4)  # (B, 8, 3, 4): Y_k^T Q_e (= (Q_e Y_k)^T, Q_e symmetric)
         f = qy @ big_y[..., None]  # (B, 8, 3, 1): Y_k^T Q_e Y_k; the Jacobian in y is 2 (Q_e Y_k)[1:]
@@ -451,7 +451,7 @@ def _quadric_values(c: Array, x: NDArray) -> NDArray:
     big[..., 0] = 1.0
     big[..., 1:] = x
     mono = (big[..., :, None] * big[..., None, :]).reshape(x.shape[:-1] + (16,))[..., _PRODUCT_INDEX]
-    return mono @ np.swapaxes(c, -1, -2)
+    return mono @ c.swapaxes(-1, -2)
 
 
 def _solve_square(a: Array, b: Array) -> Array:
