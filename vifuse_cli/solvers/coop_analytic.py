@@ -140,6 +140,9 @@ _HAT_MAP[2, 1], _HAT_MAP[1, 2], _HAT_MAP[2, 3] = -1.0, 1.0, 1.0
 _HAT_MAP[0, 5], _HAT_MAP[1, 6], _HAT_MAP[0, 7] = -1.0, -1.0, 1.0
 
 
+_sum = np.add.reduce
+
+
 def _all(mask: NDArray) -> bool:
     """``mask.all()`` by the ufunc reduction directly (fewer Python-level calls on small arrays)."""
     return bool(np.logical_and.reduce(mask, axis=None))
@@ -522,7 +525,7 @@ def _unconstrained(r_factor: Array) -> Array:
 
 def _linear_unknowns(r_factor: Array, rot: Array) -> Array:
     """(xi_A, eta_A) (B, 6) minimizing the cost for given R_A (B, 3, 3)."""
-    rhs = np.einsum("bij,bj->bi", r_factor[:, :6, 6:15], rot.reshape(-1, 9)) + r_factor[:, :6, 15]
+    rhs = (r_factor[:, :6, 6:15] @ rot.reshape(-1, 9, 1))[..., 0] + r_factor[:, :6, 15]
     return -_solve_or_lstsq(r_factor[:, :6, :6], rhs)
 
 
@@ -670,7 +673,7 @@ def _scale_signals(bt: _Batch, xi: Array, eta: Array, rot: Array,
     a1 = (s0[:, None] * y1 - s1[:, None] * y0) / safe[:, None]
     resid = disp - a0[:, None]
     resid -= a1[:, None] * t[..., None]
-    rms = np.sqrt(np.einsum("bn,bni,bni->b", m, resid, resid) / np.maximum(s0, 1))
+    rms = np.sqrt(_sum(m * _sum(resid * resid, 2), 1) / np.maximum(s0, 1))
     rms = np.where(s0 >= 3, rms, 0.0)
     ray = bt.w2_1 @ rot_t
     ray += xi[:, None]
@@ -1047,7 +1050,7 @@ def _analytic_stage(r_factor: Array, centre: Array,
         e_mat = _chart_quadrics(r_block if every else r_block[todo], here)  # (m, 10, 10)
         h_rows = e_mat.swapaxes(1, 2) @ e_mat[:, :, 1:4]  # (m, 10, 3): columns 1-3 of H = E^T E
         coefficients = h_rows.swapaxes(1, 2)  # rows q_1..q_3 of H v(q) = 0 (H symmetric)
-        coefficients = coefficients / np.maximum(np.sqrt(np.einsum("bij,bij->b", coefficients, coefficients)),
+        coefficients = coefficients / np.maximum(np.sqrt(_sum((coefficients * coefficients).reshape(m, 30), 1)),
                                                  1e-300)[:, None, None]
         roots = polysolve.solve_quadratic_systems(coefficients, newton_steps=NEWTON_STEPS)
         usable = roots.is_real | roots.is_near_real
@@ -1057,11 +1060,11 @@ def _analytic_stage(r_factor: Array, centre: Array,
         big[..., 1:] = cand
         mono = (big[..., :, None] * big[..., None, :]).reshape(m, 8, 16)[..., polysolve._PRODUCT_INDEX]
         resid = mono @ e_mat.swapaxes(1, 2)  # (m, 8, 10): E v(q) of every candidate
-        norm2 = np.einsum("bki,bki->bk", cand, cand)
-        cost = np.where(usable, np.einsum("bki,bki->bk", resid, resid) / (1.0 + norm2) ** 2, np.inf)
+        norm2 = _sum(cand * cand, 2)
+        cost = np.where(usable, _sum(resid * resid, 2) / (1.0 + norm2) ** 2, np.inf)
         best = np.argmin(cost, axis=1)
         rows = np.arange(m)
-        centre_cost = np.einsum("bi,bi->b", e_mat[:, :, 0], e_mat[:, :, 0])  # q = 0
+        centre_cost = _sum(e_mat[:, :, 0] * e_mat[:, :, 0], 1)  # q = 0
         improve = cost[rows, best] < centre_cost
         q_best = np.where(improve[:, None], cand[rows, best], 0.0)
         if every:
@@ -1073,7 +1076,7 @@ def _analytic_stage(r_factor: Array, centre: Array,
             centre[todo] = here @ cayley_rotation(q_best)
         # a move of |q| ~ angle / 2 leaves a linearization error of order |q|^2: below the tolerance
         # the refinement takes over; only the windows that moved more are solved again
-        todo = todo[np.einsum("bi,bi->b", q_best, q_best) >= RECENTRE_TOLERANCE ** 2]
+        todo = todo[_sum(q_best * q_best, 1) >= RECENTRE_TOLERANCE ** 2]
     return centre, costs, has_root, _Candidates(cand_q, cand_centre)
 
 
@@ -1152,7 +1155,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # typical with one camera) or there is no real root, also try the charts centred at R_0 turned by
     # 180 deg about each axis (their union covers SO(3) well) and keep the least cost.
     rot_a, _, found, _ = _analytic_stage(r_factor, rot0, 1)
-    cos_moved = (np.einsum("bij,bij->b", rot0, rot_a) - 1.0) / 2.0  # trace(R_0^T R_A) = 1 + 2 cos(angle)
+    cos_moved = (_sum((rot0 * rot_a).reshape(nb, 9), 1) - 1.0) / 2.0  # trace(R_0^T R_A) = 1 + 2 cos(angle)
     retry = np.flatnonzero(~found | (cos_moved < np.cos(np.radians(MULTI_START_ANGLE_DEG))))
     if retry.size:
         centres = (rot0[retry, None] @ _HALF_TURNS[None, 1:]).reshape(-1, 3, 3)  # (3 R, 3, 3)
