@@ -107,8 +107,42 @@ def _decoded_frames(n: int, seed: int) -> tuple[list[np.ndarray], list[bytes]]:
     return [f.image for f in frames], [f.jpeg for f in frames]
 
 
+LANDMARKS_W = np.array([[1.2, -0.6, 0.5], [1.5, 0.8, 1.8], [2.0, 0.2, 0.3], [2.5, -0.9, 1.4]])
+
+
+def _landmark_frames(n: int, seed: int) -> list[np.ndarray]:
+    spec = SequenceSpec(
+        n_frames=n, seed=seed, jpeg_quality=90, options=RenderOptions(noise_sigma=2.0), landmarks_w=LANDMARKS_W
+    )
+    return [f.image for f in generate(default_calibration(), spec)]
+
+
+def speed_landmarks(images: list[np.ndarray], repeats: int) -> dict:
+    """Landmarks on (single-agent recordings): CPU frames/s of the detector with the full frame searched
+    every frame (``landmark_full_every=1``, what it did before) and every 5th frame (the default:
+    the regions around the predicted blobs between), and how many landmark candidates each reported."""
+    cv2.setNumThreads(1)
+    cam = CameraModel.from_calibration(default_calibration())
+    out = {"load1_before": os.getloadavg()[0]}
+    for every in (1, 5):
+        det = FrameDetector(cam, [TargetGeometry("bravo", TAGS_B, 0.04)], landmarks=True, landmark_full_every=every)
+        cpu, n, cands = 0.0, 0, 0
+        for _ in range(repeats):
+            det.reset()
+            for k, img in enumerate(images):
+                c0 = time.process_time()
+                res = det.process(img, 1_000_000_000 + k * 33_333_333)
+                cpu += time.process_time() - c0
+                n += 1
+                cands += len(res.landmarks)
+        out[f"full_every_{every}"] = {"fps_cpu": n / cpu, "frames": n, "candidates_per_frame": cands / n}
+    out["load1_after"] = os.getloadavg()[0]
+    return out
+
+
 def speed_single_core(images: list[np.ndarray], repeats: int, best_of: int = 5) -> dict:
     cv2.setNumThreads(1)
+    load_before = os.getloadavg()[0]
     cam = CameraModel.from_calibration(default_calibration())
     det = FrameDetector(cam, [TargetGeometry("bravo", TAGS_B, 0.04)])
     out = {}
@@ -169,6 +203,7 @@ def speed_single_core(images: list[np.ndarray], repeats: int, best_of: int = 5) 
     for img in images:
         b, g, r = cv2.split(img)
     out["cv2_split_fps_cpu"] = len(images) / (time.process_time() - c0)
+    out["load1"] = [load_before, os.getloadavg()[0]]
     return out
 
 
@@ -467,9 +502,27 @@ def write_results(results: dict) -> None:
         "",
         "Issue targets: tracking >= 1000 fps, full frame >= 250 fps. Best of N: each frame is "
         "processed N times from the same tracker state and the fastest run counts (other sessions "
-        "on the shared machine only ever add time).",
+        "on the shared machine only ever add time)."
+        + (f" Load (1 min) before / after: {[round(x, 1) for x in s['load1']]}." if "load1" in s else ""),
         "",
     ]
+    if "speed_landmarks" in results:
+        lm = results["speed_landmarks"]
+        lines += [
+            "### Landmarks on (4 static tags in the room; CPU time, one core)",
+            "",
+            "| full-frame search | fps (CPU) | landmark candidates per frame | frames |",
+            "|---|---|---|---|",
+        ]
+        for every in (1, 5):
+            r = lm[f"full_every_{every}"]
+            label = "every frame (before)" if every == 1 else f"every {every}th frame, predicted regions between"
+            lines.append(f"| {label} | {r['fps_cpu']:.0f} | {r['candidates_per_frame']:.2f} | {r['frames']} |")
+        lines += [
+            "",
+            f"Load (1 min) before / after: {lm['load1_before']:.1f} / {lm['load1_after']:.1f}.",
+            "",
+        ]
     if "end_to_end" in results:
         e = results["end_to_end"]
         lines += [
@@ -569,6 +622,8 @@ def main() -> None:
     images, _ = _decoded_frames(20 if smoke else 120, args.seed + 50)
     results["speed_single_core"] = speed_single_core(images, 1 if smoke else 3)
     print(json.dumps(results["speed_single_core"]), flush=True)
+    results["speed_landmarks"] = speed_landmarks(_landmark_frames(20 if smoke else 120, args.seed + 55), 1 if smoke else 2)
+    print(json.dumps(results["speed_landmarks"]), flush=True)
     results["end_to_end"] = speed_end_to_end(24 if smoke else 400, args.seed + 60, args.workers)
     print(json.dumps(results["end_to_end"]), flush=True)
     if not smoke:

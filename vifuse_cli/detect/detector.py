@@ -15,8 +15,13 @@ drone, found or not, with a status:
   pairs none of which is near the track's prediction (a single far pair is taken as a jump);
 - ``lost``: nothing red and tag-like at all.
 
-When landmarks are enabled, the full frame is searched every frame and the round blobs no target
-claimed are returned as landmark candidates (associated into tracks by :mod:`.landmarks`).
+When landmarks are enabled, the round blobs no target claimed are returned as landmark candidates
+(associated into tracks by :mod:`.landmarks`). The full frame is searched every
+``landmark_full_every``-th frame (and whenever a target is not found in its region, or nothing
+is known yet); in the frames between, only the regions around the predictions of the previous
+frame's blobs (:class:`OtherBlobs`) and of the tracked targets are searched, merged where they
+overlap. A landmark that comes into view is then picked up at the next full search, at most
+``landmark_full_every - 1`` frames late.
 
 Track continuity: the blobs of the previous frame that no target claimed (landmarks, distractors)
 are remembered with a constant-velocity prediction (:class:`OtherBlobs`); while a target is tracked,
@@ -76,6 +81,7 @@ class FrameDetector:
         segment: SegmentParams | None = None,
         pairing: PairParams | None = None,
         lens: LensMap | None = None,
+        landmark_full_every: int = 5,
     ):
         self.cam = cam
         self.lens = lens or LensMap(cam)
@@ -86,10 +92,47 @@ class FrameDetector:
         self.tracks = {t.name: PairTrack() for t in targets}
         self.f_px = float(np.sqrt(cam.fu * cam.fv))
         self.others = OtherBlobs()
+        self.landmark_full_every = max(int(landmark_full_every), 1)
+        self._since_full = 0  # frames since the last full-frame search (landmarks on)
 
     def reset(self) -> None:
         self.tracks = {t.name: PairTrack() for t in self.targets}
         self.others = OtherBlobs()
+        self._since_full = 0
+
+    def _landmark_search(
+        self, img_bgr: np.ndarray, t_cam_ns: int
+    ) -> tuple[tuple[list[Blob], list[Rejection]], bool]:
+        """The blobs of a landmark frame and whether they come from the full frame: the regions
+        around the predicted other blobs and tracked targets (merged where they overlap), or the
+        full frame every ``landmark_full_every``-th frame, after a reset, or when nothing is predicted."""
+        h, w = img_bgr.shape[:2]
+        regions: list[list[int]] = []
+        if 0 < self._since_full < self.landmark_full_every:
+            for u, v, du, dv, d in self.others.predicted(t_cam_ns):
+                if not (-d <= u < w + d and -d <= v < h + d):
+                    continue
+                m = 1.5 * d + 12.0 + 0.5 * math.hypot(du, dv)
+                regions.append([math.floor(u - m), math.floor(v - m), math.ceil(u + m) + 1, math.ceil(v + m) + 1])
+            for geom in self.targets:
+                track = self.tracks[geom.name]
+                pred = track.predict(t_cam_ns)
+                region = None if pred is None else track.search_region(t_cam_ns, w, h, pred)
+                if region is None:
+                    regions = []  # a target to look for everywhere
+                    break
+                regions.append(list(region))
+        if not regions:
+            self._since_full = 1
+            return find_blobs(img_bgr, self.lens, self.segment), True
+        self._since_full += 1
+        blobs: list[Blob] = []
+        rejections: list[Rejection] = []
+        for x0, y0, x1, y1 in _merge_boxes(regions, w, h):
+            b, r = find_blobs(img_bgr, self.lens, self.segment, roi=(x0, y0, x1, y1))
+            blobs.extend(b)
+            rejections.extend(r)
+        return (blobs, rejections), False
 
     # ------------------------------------------------------------------ one frame
     def process(self, img_bgr: np.ndarray, t_cam_ns: int) -> FrameResult:
@@ -97,8 +140,9 @@ class FrameDetector:
         results: dict[str, TargetResult] = {}
         seen: list[Blob] = []  # every blob found this frame (for the other-blob memory)
         full: tuple[list[Blob], list[Rejection]] | None = None
+        whole = False  # ``full`` searched the whole frame
         if self.landmarks:
-            full = find_blobs(img_bgr, self.lens, self.segment)
+            full, whole = self._landmark_search(img_bgr, t_cam_ns)
         # 1) tracking: search around each prediction
         for geom in self.targets:
             track = self.tracks[geom.name]
@@ -123,8 +167,10 @@ class FrameDetector:
         missing = [g for g in self.targets if g.name not in results]
         used: set[tuple[float, float]] = {(b.u, b.v) for r in results.values() for b in r.blobs}
         if missing or self.landmarks:
-            if full is None:
+            if full is None or (missing and not whole):
                 full = find_blobs(img_bgr, self.lens, self.segment)
+                if self.landmarks:
+                    self._since_full = 1
             blobs, rejections = full
             seen = list(full[0])
         else:
@@ -330,6 +376,12 @@ class OtherBlobs:
         self.blobs: list[tuple[float, float, float, float, float]] = []  # u, v, du/dt, dv/dt, diameter
         self.t_ns: int | None = None
 
+    def predicted(self, t_ns: int) -> list[tuple[float, float, float, float, float]]:
+        """``(u, v, du, dv, diameter)`` per blob: its predicted position at ``t_ns`` and its motion
+        (px) since the previous frame's time."""
+        dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
+        return [(u + vu * dt, v + vv * dt, vu * dt, vv * dt, d) for u, v, vu, vv, d in self.blobs]
+
     def predict(self, t_ns: int) -> np.ndarray:
         arr = np.array(self.blobs, float).reshape(-1, 5)
         dt = 0.0 if self.t_ns is None else (t_ns - self.t_ns) * 1e-9
@@ -368,6 +420,27 @@ class OtherBlobs:
             new.append((b.u, b.v, vel[0], vel[1], b.diameter_px))
         self.blobs = new
         self.t_ns = int(t_ns)
+
+
+def _merge_boxes(boxes: list[list[int]], width: int, height: int) -> list[tuple[int, int, int, int]]:
+    """Boxes ``[x0, y0, x1, y1]`` clipped to the image, overlapping ones (or within 8 px) merged into
+    their union until none overlap (a blob is searched once, and whole)."""
+    out = [[max(b[0], 0), max(b[1], 0), min(b[2], width), min(b[3], height)] for b in boxes]
+    out = [b for b in out if b[2] - b[0] >= 4 and b[3] - b[1] >= 4]
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if a[0] < b[2] + 8 and b[0] < a[2] + 8 and a[1] < b[3] + 8 and b[1] < a[3] + 8:
+                    out[i] = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [tuple(b) for b in out]  # type: ignore[misc]
 
 
 def draw_overlay(img_bgr: np.ndarray, result: FrameResult, label: str = "") -> np.ndarray:

@@ -300,8 +300,11 @@ def _split_touching(
             break
     if cores is None:
         return []
+    ipp = cv2.ipp.useIPP()
+    cv2.ipp.setUseIPP(False)  # small windows: see _KERNEL
     d1 = cv2.distanceTransform((~cores[0]).view(np.uint8), cv2.DIST_L2, 3)
     d2 = cv2.distanceTransform((~cores[1]).view(np.uint8), cv2.DIST_L2, 3)
+    cv2.ipp.setUseIPP(ipp)
     split = labels.copy()
     win = split[by : by + bh, bx : bx + bw]
     first = own_b & (d1 <= d2)
@@ -323,6 +326,10 @@ def _split_touching(
     return out
 
 
+#: OpenCV's IPP path of the morphology and distance transforms costs ~10 us a call of fixed overhead
+#: on windows of a few hundred pixels (measured on the 2-core benchmark machine: three calls on a
+#: 28 x 28 window 99 us with IPP, 9 us without; same output). The detector switches IPP off around
+#: them (``cv2.ipp.setUseIPP`` is per thread in OpenCV 4) and restores the caller's setting.
 _KERNEL = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _KERNEL3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 _POW = np.arange(5.0)
@@ -478,8 +485,12 @@ def _coverage_centroid(
     """
     h_win, w_win = own.shape
     own_u8 = own.view(np.uint8)
+    ipp = cv2.ipp.useIPP()
+    cv2.ipp.setUseIPP(False)  # small windows: see _KERNEL
     support = cv2.dilate(own_u8, _KERNEL3).view(bool) & free
     grown = cv2.dilate(support.view(np.uint8), _KERNEL).view(bool) & free  # support + ring
+    interior = cv2.erode(own_u8, _KERNEL3)
+    cv2.ipp.setUseIPP(ipp)
     sup_idx = np.flatnonzero(support)
     ring_idx = np.flatnonzero(grown ^ support)
     n_sup, n_ring = len(sup_idx), len(ring_idx)
@@ -487,7 +498,6 @@ def _coverage_centroid(
         return None
     pix_win = img[gy0 : gy0 + h_win, gx0 : gx0 + w_win]
     # tag colour: mean of the interior (or of the reddest half of a small blob)
-    interior = cv2.erode(own_u8, _KERNEL3)
     if np.count_nonzero(interior) < 3:
         vals = red_win[own]
         thr = np.partition(vals, len(vals) // 2)[len(vals) // 2]
