@@ -433,9 +433,8 @@ def _measure_component(
                 return "shape"
         cxx, cyy, cxy = m["mu20"] / area_h + 1 / 12, m["mu02"] / area_h + 1 / 12, m["mu11"] / area_h
         hdet = cxx * cyy - cxy * cxy
-        d = np.column_stack((hx - m["m10"] / area_h, hy - m["m01"] / area_h))
-        inv_cov = np.array([[cyy, -cxy], [-cxy, cxx]]) / hdet
-        maha2 = np.einsum("ij,jk,ik->i", d, inv_cov, d)
+        dx, dy = hx - m["m10"] / area_h, hy - m["m01"] / area_h
+        maha2 = (cyy / hdet) * dx * dx - (2.0 * cxy / hdet) * dx * dy + (cxx / hdet) * dy * dy
         if math.sqrt(float(maha2.max())) > params.max_radius_sigma + 1.0 / hdet**0.25:
             return "shape"
     diameter = 2.0 * math.sqrt(area_h / math.pi)
