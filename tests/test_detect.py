@@ -237,3 +237,37 @@ def test_pair_does_not_slide_onto_a_static_blob_when_a_tag_is_hidden(lens):
     det.reset()
     fresh = det.process(_disc_image([(305.0, 240.0, 5.0, red), landmark]), 2_000_000_000)
     assert fresh.targets[0].status == "ok"
+
+
+def test_landmark_frames_search_the_full_frame_only_every_nth_frame(lens, monkeypatch):
+    """Landmarks on: between the full-frame searches (every ``landmark_full_every``-th frame) only the
+    regions around the previous frame's blobs and the tracked target are searched; every landmark
+    stays a candidate in every frame, and one that comes into view is picked up at the next full
+    search."""
+    import vifuse_cli.detect.detector as detector_module
+
+    red = (35, 35, 215)
+    searches: list[bool] = []  # per find_blobs call: the full frame?
+    real = detector_module.find_blobs
+
+    def spy(img, lens_map, params, roi=None, **kw):
+        searches.append(roi is None)
+        return real(img, lens_map, params, roi=roi, **kw)
+
+    monkeypatch.setattr(detector_module, "find_blobs", spy)
+    det = FrameDetector(CAM, [TargetGeometry("bravo", TAGS_B, 0.04)], landmarks=True, lens=lens, landmark_full_every=5)
+    static = [(120.0, 100.0, 6.0, red), (520.0, 380.0, 7.0, red)]
+    newcomer = (500.0, 90.0, 6.0, red)  # in view from frame 2 on
+    full_frames, found_newcomer = [], []
+    for k in range(11):
+        tags = [(300.0 + 2 * k, 240.0, 5.0, red), (340.0 + 2 * k, 240.0, 5.0, red)]
+        discs = tags + static + ([newcomer] if k >= 2 else [])
+        searches.clear()
+        res = det.process(_disc_image(discs), 1_000_000_000 + k * 33_333_333)
+        assert res.targets[0].status == "ok"
+        full_frames.append(any(searches))
+        uv = [(round(c["u"]), round(c["v"])) for c in res.landmarks]
+        assert (120, 100) in uv and (520, 380) in uv, (k, uv)
+        found_newcomer.append((500, 90) in uv)
+    assert [k for k, f in enumerate(full_frames) if f] == [0, 5, 10]
+    assert found_newcomer == [False] * 5 + [True] * 6  # first full search after it came into view
