@@ -155,11 +155,9 @@ def test_zero_noise_raises_no_warning(flight):
             assert fn(w).status == "ok"
 
 
-def test_starts_in_an_explored_basin_skip_the_robust_refinement(flight, monkeypatch):
-    """IMU errors larger than the stated bearing noise make every bearing-only minimum inconsistent, so every
-    closed-form start is tried (as on detected data); those reaching an explored basin skip the robust stage,
-    and the answer is the one of refining them all (within the convergence tolerance)."""
-    from vifuse_cli.solvers import coop_ml
+def _large_imu_error_window(flight):
+    """IMU errors larger than the stated bearing noise: every bearing-only minimum is inconsistent (as on detected
+    data); the window states that IMU noise, so the joint stage models it."""
     from vifuse_cli.solvers.coop_crb import apply_imu_errors, truth_imu_model
     from vifuse_cli.solvers.problem import ImuNoiseParams
 
@@ -169,7 +167,17 @@ def test_starts_in_an_explored_basin_skip_the_robust_refinement(flight, monkeypa
     w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, rate_1=20.0, rate_2=20.0, noise=noise, sigma_rad=SIGMA, rng=rng,
                           tags_1=[[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]], tags_2=[[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]])
     models = tuple(truth_imu_model(flight, a, 5.0, 3.0, noise, rate=200.0) for a in (OBS, TGT))
-    w = apply_imu_errors(w, models, tuple(m.sample(rng) for m in models))
+    return apply_imu_errors(w, models, tuple(m.sample(rng) for m in models))
+
+
+def test_starts_in_an_explored_basin_skip_the_robust_refinement(flight, monkeypatch):
+    """Without the joint check every closed-form start is tried when every bearing-only minimum is inconsistent;
+    those reaching an explored basin skip the robust stage, and the answer is the one of refining them all
+    (within the convergence tolerance)."""
+    from vifuse_cli.solvers import coop_ml
+
+    monkeypatch.setattr(coop_ml, "JOINT_CONSISTENCY_CHECK", False)
+    w = _large_imu_error_window(flight)
     initial = {name: fn(w) for name, fn in coop_ml.default_initializers().items()}
     calls = []
     real = coop_ml.robust_refine
@@ -185,3 +193,34 @@ def test_starts_in_an_explored_basin_skip_the_robust_refinement(flight, monkeypa
     sd = np.sqrt(np.diag(every.covariance))[:6]
     assert np.max(np.abs(d) / sd) < 1e-3, np.max(np.abs(d) / sd)  # the convergence tolerance
     np.testing.assert_allclose(np.sqrt(np.diag(sol.covariance)), np.sqrt(np.diag(every.covariance)), rtol=1e-3)
+
+
+def test_joint_check_accepts_the_first_basin(flight, monkeypatch):
+    """With the IMU errors modelled, the first start's basin is accepted by the joint stage (its median residual
+    within the noise): no robust stage, no other closed form computed, and the answer (estimate, covariance,
+    rays kept) is the one of the full multi-start search without the check."""
+    from vifuse_cli.solvers import coop_ml
+
+    w = _large_imu_error_window(flight)
+    robust, computed = [], []
+    real = coop_ml.robust_refine
+    monkeypatch.setattr(coop_ml, "robust_refine", lambda *a: robust.append(1) or real(*a))
+    inits = {name: (lambda win, fn=fn, name=name: computed.append(name) or fn(win))
+             for name, fn in coop_ml.default_initializers().items()}
+    sol = coop_ml.solve_ml(w, initializers=inits)
+    assert sol.status == "ok", sol.status
+    assert robust == [] and computed == ["separated"] and len(sol.candidate_costs) == 1
+    robust.clear()
+    computed.clear()
+    monkeypatch.setattr(coop_ml, "JOINT_CONSISTENCY_CHECK", False)
+    full = coop_ml.solve_ml(w, initializers=inits)
+    assert robust and len(computed) > 1  # the search the check saves
+    assert full.status == "ok" and full.extra["outliers"] == sol.extra["outliers"]
+    assert abs(sol.extra["noise_scale"] - full.extra["noise_scale"]) < 1e-6 * full.extra["noise_scale"]
+    d = np.concatenate([sol.position - full.position, sol.velocity - full.velocity])
+    sd = np.sqrt(np.diag(full.covariance))[:6]
+    print("check vs full search, max |difference| / sd:", np.max(np.abs(d) / sd))
+    assert np.max(np.abs(d) / sd) < 1e-2, np.max(np.abs(d) / sd)
+    sd_rot_deg = np.degrees(np.linalg.norm(np.sqrt(np.diag(full.covariance))[6:]))
+    assert rotation_error_deg(sol.rotation, full.rotation) < 1e-2 * sd_rot_deg
+    np.testing.assert_allclose(np.sqrt(np.diag(sol.covariance)), np.sqrt(np.diag(full.covariance)), rtol=1e-3)

@@ -871,22 +871,6 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         scores[id(sol)] = noise_scale_median(e2)
         return bool(np.sqrt(np.sum(e2) / max(n_res, 1)) < GOOD_START_RMS)
 
-    # the closed forms given (already computed for other methods) first; then the missing ones lazily,
-    # cheapest first, until one start is close enough
-    initial = dict(initial or {})
-    if not any(close_enough(sol) for sol in initial.values()):
-        inits = {**default_initializers(), **(initializers or {})}
-        for name in [n for n in ("separated", "analytic", "linear-weighted", "linear") if n in inits and n not in initial]:
-            try:
-                with np.errstate(all="ignore"):
-                    sol = inits[name](window)
-            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
-                continue
-            initial[name] = sol
-            if close_enough(sol):
-                break
-    if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
-        initial = {**initial, **yaw_sweep_starts(window)}
     modes = build_modes(window) if imu_noise else None
     noise_modes = modes is not None
     bias_modes = None
@@ -895,18 +879,56 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         modes = bias_modes if modes is None else with_accel_bias(window, modes, accel_bias_prior_sigma)
     # with the joint stage to polish it, the bearing-only least squares needs only POLISHED_STEP convergence
     ls_step = POLISHED_STEP if modes is not None else CONVERGED_STEP
-    starts = []
-    for name, sol in initial.items():
-        unk = start_unknowns(window, sol)
-        if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
-            continue
-        lms = scores[id(sol)] if id(sol) in scores else noise_scale_median(score(unk))
-        starts.append((lms, name, unk))  # least median of squares
-    if not starts:
+    joint_iterations = BIAS_ITERATIONS if accel_bias else 6
+    # with two synchronized cameras (no mirror basin, Property 2) the joint stage may accept a start's basin
+    check_joint = JOINT_CONSISTENCY_CHECK and modes is not None and len(window.sync_pairs) >= 2
+    joint_start = None  # (accepted result, the check's (xi, eta, R, z, joint information) on every ray)
+
+    # the closed forms given (already computed for other methods) first; then the missing ones lazily,
+    # cheapest first, until one start is close enough. With the joint check, the first missing one that gives a
+    # start is refined before the next is computed (on detected data no start is close enough to the
+    # bearing-only model, and the first basin is the answer): the rest only when its basin is not accepted
+    initial = dict(initial or {})
+    inits = {**default_initializers(), **(initializers or {})}
+    lazy = [] if any(close_enough(sol) for sol in initial.values()) else [
+        n for n in ("separated", "analytic", "linear-weighted", "linear") if n in inits and n not in initial]
+
+    def run_lazy() -> dict[str, Solution]:
+        """The next lazily computed closed forms: until one is close enough (with the joint check: one start)."""
+        new: dict[str, Solution] = {}
+        while lazy:
+            name = lazy.pop(0)
+            try:
+                with np.errstate(all="ignore"):
+                    sol = inits[name](window)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+                continue
+            new[name] = sol
+            if close_enough(sol) or (check_joint and start_unknowns(window, sol) is not None):
+                break
+        return new
+
+    def ranked(sols: dict[str, Solution]) -> list[tuple[str, tuple[Array, Array, Array]]]:
+        """The finite starts of ``sols``, least median of squares first."""
+        out = []
+        for name, sol in sols.items():
+            unk = start_unknowns(window, sol)
+            if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
+                continue
+            lms = scores[id(sol)] if id(sol) in scores else noise_scale_median(score(unk))
+            out.append((lms, name, unk))  # least median of squares
+        out.sort(key=lambda r: r[0])
+        return [(name, unk) for _, name, unk in out]
+
+    initial.update(run_lazy())
+    if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
+        initial = {**initial, **yaw_sweep_starts(window)}
+    queue = ranked(initial)
+    while not queue and lazy:
+        queue = ranked(run_lazy())
+    if not queue:
         return Solution(status="solver_failed: no closed-form start", extra={"method": "ml"})
-    starts.sort(key=lambda s: s[0])
     results = []
-    queue = [(name, unk) for _, name, unk in starts]
     flipped = False
     basins: list[tuple[Array, Array, Array, Array]] = []  # least-squares minima reached so far (with J^T J)
     while queue:
@@ -924,10 +946,22 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
                 break
             basins.append((xi_l, eta_l, rot_l, hess_l))
+            if check_joint:
+                # the bearing-only minimum is not consistent, but the IMU errors (and biases) it ignores may be why
+                # (detected data: every bearing-only minimum is 3-13 x the noise): the joint stage from it decides.
+                # When the joint residuals' median is within the noise the basin is the answer; the other starts
+                # and the robust stage (which only serve to find a consistent basin) are not needed
+                joint_try = _joint_from(obs, modes, bias_modes, xi_l, eta_l, rot_l, joint_iterations)
+                if joint_try[0] < CONSISTENT_RMS:
+                    results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
+                    joint_start = (results[-1], joint_try[1])
+                    break
             xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
             results.append((scale, name, xi, eta, rot, iters + more, None))
             if scale < CONSISTENT_RMS:  # median residual consistent with the noise
                 break
+        while not queue and lazy:  # the start's basin was not accepted: the next closed forms
+            queue = ranked(run_lazy())
         if not queue and not flipped and len(window.sync_pairs) < 2:
             # one-camera windows have a mirror basin near a half turn about gravity: try the flip
             flipped = True
@@ -941,14 +975,20 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 queue.append((f"{best[1]} flipped {axis_name}", (xi_f, eta_f, rot_f)))
     results.sort(key=lambda r: r[0])
     _, name, xi, eta, rot, iters, hess = results[0]
-    _cost(obs, xi, eta, rot, assign=True)
+    checked = joint_start is not None and joint_start[0] is results[0]
     all_obs = obs
     n_all = sum(len(o.times) for o in obs)
-    inliers, outlier, _ = _split_inliers(obs, xi, eta, rot)
+    if checked:  # the rays classified by the joint residuals at the check's estimate (all rays), as below with
+        # the biases: the bearing-only residuals see the IMU errors as outliers
+        xi, eta, rot, z, joint = joint_start[1]
+        inliers, outlier, _ = _split_inliers(obs, xi, eta, rot, np.sum(joint.residuals.reshape(-1, 2) ** 2, axis=1))
+    else:
+        _cost(obs, xi, eta, rot, assign=True)
+        inliers, outlier, _ = _split_inliers(obs, xi, eta, rot)
     n_out = int(np.sum(outlier))
     if n_out and inliers:  # plain maximum likelihood on the inliers (the Cauchy weights bias nothing then)
         obs = inliers
-    if n_out or hess is None:  # (a least-squares result on all rays is converged already)
+    if (n_out or hess is None) and not checked:  # (a least-squares result on all rays is converged already)
         xi, eta, rot, _, hess, more = refine(obs, xi, eta, rot, converged_step=ls_step)
         iters += more
         _cost(obs, xi, eta, rot, assign=True)
@@ -956,14 +996,17 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     g_z = None
     joint = None
     if modes is not None:  # second stage: the preintegration errors as unknowns with their prior
-        iterations = BIAS_ITERATIONS if accel_bias else 6
-        z0 = None
-        if bias_modes is not None:  # the biases first (large steps from a start that ignores them), then all
-            xi, eta, rot, z_b, _ = refine_bias(obs, bias_modes, xi, eta, rot)
-            z0 = np.zeros(2 * modes.nz)
-            z0[modes.nz - 3:modes.nz], z0[2 * modes.nz - 3:] = z_b[:3], z_b[3:]
-        xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z0)
-        if accel_bias:  # re-classify every ray with the bias estimated; refine again when the inliers change
+        iterations = joint_iterations
+        classified = False  # the rays classified at the joint estimate already
+        if checked:  # the joint stage ran from this basin's bearing-only minimum (the check): on the inliers
+            xi, eta, rot, z, joint = joint_start[1]  # from its estimate (the same optimum, closer)
+            classified = obs is all_obs
+            if not classified:
+                xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z)
+        else:
+            xi, eta, rot, z, joint = _joint_from(obs, modes, bias_modes, xi, eta, rot, iterations)[1]
+        if accel_bias and not classified:  # re-classify every ray with the bias estimated; refine again when
+            # the inliers change
             e2 = np.sum(_joint_terms(all_obs, modes, xi, eta, rot, z, False)[0].reshape(-1, 2) ** 2, axis=1)
             inliers_b, outlier_b, _ = _split_inliers(all_obs, xi, eta, rot, e2)
             if inliers_b and not np.array_equal(outlier_b, outlier):
@@ -1037,6 +1080,26 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         sol.status = status
         sol.covariance = None
     return sol
+
+
+#: solve_ml accepts a start's basin when the joint stage (IMU errors, biases) from its bearing-only minimum brings the
+#: median residual within CONSISTENT_RMS noise scales, even though that minimum is not consistent (tests switch it off)
+JOINT_CONSISTENCY_CHECK = True
+
+
+def _joint_from(obs: list[_Obs], modes: ImuModes, bias_modes: ImuModes | None, xi: Array, eta: Array, rot: Array,
+                iterations: int) -> tuple[float, tuple[Array, Array, Array, Array, JointInformation]]:
+    """The joint stage of solve_ml from a bearing-only estimate: with ``bias_modes`` the biases first
+    (:func:`refine_bias`: large steps from a start that ignores them), then every mode (:func:`refine_with_imu`).
+    Returns (robust noise scale of the joint residuals, (xi, eta, R, z, joint information))."""
+    z0 = None
+    if bias_modes is not None:
+        xi, eta, rot, z_b, _ = refine_bias(obs, bias_modes, xi, eta, rot)
+        z0 = np.zeros(2 * modes.nz)
+        z0[modes.nz - 3:modes.nz], z0[2 * modes.nz - 3:] = z_b[:3], z_b[3:]
+    xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z0)
+    e2 = np.sum(joint.residuals.reshape(-1, 2) ** 2, axis=1)
+    return noise_scale_median(e2), (xi, eta, rot, z, joint)
 
 
 _MODES_CACHE: dict[tuple, tuple] = {}
