@@ -408,3 +408,32 @@ def test_fused_cameras_evaluation_equals_per_camera(flight):
             fused = _evaluate_fused(f, xi, eta, rot, True, zz, sens)
             for got, want in zip(fused, [np.concatenate([p[k] for p in parts]) for k in range(3)], strict=True):
                 np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * np.max(np.abs(want)))
+
+
+def test_joint_system_equals_the_mode_jacobian_products(flight):
+    """The joint Gauss-Newton blocks formed per time stamp (_joint_system, no J_z) equal the products of the per-ray
+    J_z of _evaluate_fused: per-tag and midpoint rays, unsynchronized cameras, at z = 0 and a random z."""
+    from vifuse_cli.solvers.coop_ml import (
+        _assign,
+        _evaluate_fused,
+        _fused,
+        _fused_sensitivities,
+        _joint_system,
+        with_accel_bias,
+    )
+
+    w, modes, xi, eta, rot, z = _random_state_with_modes(flight, seed=10)
+    for mm in (modes, with_accel_bias(w, modes)):
+        zz_all = np.concatenate([z[:modes.nz], [0.3, -0.2, 0.1], z[modes.nz:], [0.1, 0.2, -0.4]]) if mm is not modes else z
+        for use_tags in (True, False):
+            obs = _stack_window(w, use_tags)
+            for o in obs:
+                _assign(o, xi, eta, rot)
+            f = _fused(obs)
+            for zz in (np.zeros(2 * mm.nz), zz_all):
+                res, jx, jz = _evaluate_fused(f, xi, eta, rot, True, zz if zz.any() else None, _fused_sensitivities(f, mm))
+                res_g, (hxx, hxz, dzz, gx, gz) = _joint_system(f, mm, xi, eta, rot, zz, True)
+                np.testing.assert_allclose(res_g, res, rtol=0, atol=1e-12 * np.max(np.abs(res)))
+                for got, want in ((hxx, jx.T @ jx), (hxz, jx.T @ jz), (dzz, jz.T @ jz), (gx, jx.T @ res),
+                                  (gz, jz.T @ res)):
+                    np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.max(np.abs(want)))

@@ -402,21 +402,46 @@ def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool
     ``z`` applies the IMU-mode corrections (``sensitivities`` = fused (S_1, S_2) required then); with
     ``jacobian`` and ``sensitivities`` the z Jacobian is returned too."""
     n = len(f.times)
-    t = f.times[:, None]
-    m2 = f.cam2
-    key = b"".join([o.tag_index.tobytes() for o in f.parts])
-    if f.tag_offsets is not None and f.tag_offsets[0] == key:  # the same assignment as the last evaluation
-        cs = f.tag_offsets[1]
-    else:
-        cs = np.concatenate([o.tag_rot[np.arange(len(o.times)), o.tag_index] for o in f.parts])
-        f.tag_offsets = (key, cs)
-    beta1, beta2 = f.beta1, f.beta2
-    th_own = None
+    e1 = e2 = None
     if z is not None:
         s1, s2 = sensitivities
         nz = s1.shape[2]
         e1 = (s1.reshape(-1, nz) @ z[:nz]).reshape(n, 6)
         e2 = (s2.reshape(-1, nz) @ z[nz:]).reshape(n, 6)
+    res, jx, c1, c2 = _fused_core(f, xi, eta, rot, jacobian, e1, e2, sensitivities is not None)
+    if jx is None or c1 is None:
+        return res, jx, None
+    s1, s2 = sensitivities
+    nz = s1.shape[2]
+    jz = np.empty((n, 2, 2 * nz))
+    np.matmul(c1, s1, out=jz[:, :, :nz])
+    np.matmul(c2, s2, out=jz[:, :, nz:])
+    return res, jx, jz.reshape(2 * n, -1)
+
+
+def _assigned_offsets(f: _Fused) -> Array:
+    """``C_other s`` of every ray's assigned tag (n, 3), cached for the current assignment."""
+    key = b"".join([o.tag_index.tobytes() for o in f.parts])
+    if f.tag_offsets is not None and f.tag_offsets[0] == key:  # the same assignment as the last evaluation
+        return f.tag_offsets[1]
+    cs = np.concatenate([o.tag_rot[np.arange(len(o.times)), o.tag_index] for o in f.parts])
+    f.tag_offsets = (key, cs)
+    return cs
+
+
+def _fused_core(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool, e1: Array | None, e2: Array | None,
+                mode_jacobian: bool) -> tuple[Array, Array | None, Array | None, Array | None]:
+    """Whitened residuals (2n,) of every ray with the preintegration errors ``e1``, ``e2`` ((n, 6) each: (theta_a,
+    dbeta_a) of agent a at the rays' times; None = none) applied exactly; with ``jacobian`` the state Jacobian
+    (2n, 9) and, with ``mode_jacobian``, the residuals' derivatives over each agent's (theta_a, beta_a) at the
+    ray, (n, 2, 6) for agents 1 and 2 (times the mode sensitivities they give the z Jacobian)."""
+    n = len(f.times)
+    t = f.times[:, None]
+    m2 = f.cam2
+    cs = _assigned_offsets(f)
+    beta1, beta2 = f.beta1, f.beta2
+    th_own = None
+    if e1 is not None:
         th_own = np.where(m2, e2[:, :3], e1[:, :3])
         cs = _rotate(np.where(m2, e1[:, :3], e2[:, :3]), cs)
         beta1, beta2 = beta1 + e1[:, 3:], beta2 + e2[:, 3:]
@@ -426,7 +451,7 @@ def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool
     v = ry + f.cam1f * p - np.where(m2, beta2, beta1)
     res, ln = _ray_residuals(f.frame_t, f.centre_f, f.sigma, v, th_own, jacobian)
     if ln is None:
-        return res, None, None
+        return res, None, None, None
     flat = ln.reshape(-1, 3)
     lrt = (flat @ rot.T).reshape(n, 2, 3)  # L R^T
     lr = (flat @ rot).reshape(n, 2, 3)  # L R
@@ -434,17 +459,91 @@ def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool
     k_x = np.where(m2r, -lrt, ln)  # d r / d xi
     jx = np.concatenate([k_x, f.times[:, None, None] * k_x, cross(k_x, -np.where(m2, y, ry)[:, None, :])], axis=2)
     jx = jx.reshape(-1, 9)
-    if sensitivities is None:
-        return res, jx, None
+    if not mode_jacobian:
+        return res, jx, None, None
     lo = np.where(m2r, lrt, lr)
     own = np.concatenate([cross(ln, v[:, None, :]), -ln], axis=2)  # the observer's (theta, beta)
     other = np.concatenate([-cross(lo, cs[:, None, :]), lo], axis=2)  # the observed agent's
-    s1, s2 = sensitivities
-    nz = s1.shape[2]
-    jz = np.empty((n, 2, 2 * nz))
-    np.matmul(np.where(m2r, other, own), s1, out=jz[:, :, :nz])
-    np.matmul(np.where(m2r, own, other), s2, out=jz[:, :, nz:])
-    return res, jx, jz.reshape(2 * n, -1)
+    return res, jx, np.where(m2r, other, own), np.where(m2r, own, other)
+
+
+@dataclass
+class _TimeGroups:
+    """The rays of a fused window grouped by time stamp (rays of one time share the IMU-mode sensitivities)."""
+
+    times: Array  # (K,) distinct ray times
+    of_ray: Array  # (n,) group of every ray
+    members: Array  # (K, m) rays of each group, padded with n (a row of zeros)
+
+
+def _time_groups(f: _Fused) -> _TimeGroups:
+    groups = f.sens.get("groups")
+    if groups is None:
+        times, of_ray = np.unique(f.times, return_inverse=True)
+        n, k = len(f.times), len(times)
+        order = np.argsort(of_ray, kind="stable")
+        counts = np.bincount(of_ray, minlength=k)
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        members = np.full((k, int(counts.max())), n)
+        members[of_ray[order], np.arange(n) - first[of_ray[order]]] = order
+        groups = f.sens["groups"] = _TimeGroups(times, of_ray, members)
+    return groups
+
+
+def _group_sensitivities(f: _Fused, modes: ImuModes) -> tuple[Array, Array]:
+    """(S_1, S_2), each (K, 6, nz): d(theta_a, beta_a)/dz_a at the distinct ray times (cached per modes)."""
+    key = ("groups", id(modes))
+    hit = f.sens.get(key)
+    if hit is not None and hit[0] is modes:
+        return hit[1], hit[2]
+    k = modes.index(_time_groups(f).times)
+    s1, s2 = (np.concatenate([modes.theta[a], modes.beta[a]], axis=1)[k] for a in (0, 1))
+    f.sens[key] = (modes, s1, s2)
+    return s1, s2
+
+
+#: the Gauss-Newton blocks of the joint problem at one point: (H_xx (9, 9), H_xz (9, 2 nz), D_zz = J_z^T J_z
+#: (2 nz, 2 nz), g_x = J_x^T r (9,), J_z^T r (2 nz,)), bearing terms only (the prior |z|^2 adds I and z)
+JointSystem = tuple[Array, Array, Array, Array, Array]
+
+
+def _joint_system(f: _Fused, modes: ImuModes, xi: Array, eta: Array, rot: Array, z: Array, jacobian: bool
+                  ) -> tuple[Array, JointSystem | None]:
+    """Whitened residuals (2n,) with the preintegration corrected by the modes ``z`` and, with ``jacobian``, the
+    Gauss-Newton blocks of :data:`JointSystem`: the products of :func:`_evaluate_fused`'s ``[J_x, J_z]`` formed
+    without J_z. The rays of one time stamp share the sensitivities ``S_k = diag(S_1k, S_2k)`` (12 x 2 nz), so
+    with ``C_r`` (2 x 12) the derivative of ray r over the agents' (theta, beta), ``J_z^T J_z = sum_k S_k^T M_k S_k``
+    with ``M_k = sum_{r at k} C_r^T C_r`` (12 x 12), and likewise ``J_z^T J_x``, ``J_z^T r``: the sums per time are
+    one batched product over the padded groups, the rest a few (6 K x nz) products per agent block."""
+    groups = _time_groups(f)
+    s1, s2 = _group_sensitivities(f, modes)
+    nz = modes.nz
+    e1 = e2 = None
+    if z.any():  # (z = 0 at the start: nothing to correct)
+        e1 = (s1.reshape(-1, nz) @ z[:nz]).reshape(-1, 6)[groups.of_ray]
+        e2 = (s2.reshape(-1, nz) @ z[nz:]).reshape(-1, 6)[groups.of_ray]
+    res, jx, c1, c2 = _fused_core(f, xi, eta, rot, jacobian, e1, e2, True)
+    if jx is None:
+        return res, None
+    n = len(f.times)
+    k, m = groups.members.shape
+    rows = np.empty((n + 1, 2, 22))  # per ray: [C_1, C_2 | J_x | r], and a zero row for the padding
+    rows[n] = 0.0
+    rows[:n, :, 0:6] = c1
+    rows[:n, :, 6:12] = c2
+    rows[:n, :, 12:21] = jx.reshape(n, 2, 9)
+    rows[:n, :, 21] = res.reshape(n, 2)
+    grouped = rows[groups.members].reshape(k, 2 * m, 22)
+    sums = np.swapaxes(grouped[:, :, :12], 1, 2) @ grouped  # (K, 12, 22): [M_k | N_k | q_k]
+    f1, f2 = s1.reshape(-1, nz), s2.reshape(-1, nz)
+    d11 = f1.T @ (sums[:, 0:6, 0:6] @ s1).reshape(-1, nz)
+    d12 = f1.T @ (sums[:, 0:6, 6:12] @ s2).reshape(-1, nz)
+    d22 = f2.T @ (sums[:, 6:12, 6:12] @ s2).reshape(-1, nz)
+    dzz = np.empty((2 * nz, 2 * nz))
+    dzz[:nz, :nz], dzz[:nz, nz:], dzz[nz:, :nz], dzz[nz:, nz:] = d11, d12, d12.T, d22
+    hzx = np.concatenate([f1.T @ sums[:, 0:6, 12:21].reshape(-1, 9), f2.T @ sums[:, 6:12, 12:21].reshape(-1, 9)])
+    gz = np.concatenate([f1.T @ sums[:, 0:6, 21].ravel(), f2.T @ sums[:, 6:12, 21].ravel()])
+    return res, (jx.T @ jx, hzx.T, dzz, jx.T @ res, gz)
 
 
 def _residuals(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool) -> tuple[Array, Array | None]:
@@ -1007,7 +1106,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
             xi, eta, rot, z, joint = _joint_from(obs, modes, bias_modes, xi, eta, rot, iterations)[1]
         if accel_bias and not classified:  # re-classify every ray with the bias estimated; refine again when
             # the inliers change
-            e2 = np.sum(_joint_terms(all_obs, modes, xi, eta, rot, z, False)[0].reshape(-1, 2) ** 2, axis=1)
+            e2 = np.sum(_joint_system(_fused(all_obs), modes, xi, eta, rot, z, False)[0].reshape(-1, 2) ** 2, axis=1)
             inliers_b, outlier_b, _ = _split_inliers(all_obs, xi, eta, rot, e2)
             if inliers_b and not np.array_equal(outlier_b, outlier):
                 obs, outlier = inliers_b, outlier_b
@@ -1262,13 +1361,13 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     """
     nz2 = 2 * modes.nz
     z = np.zeros(nz2) if z0 is None else np.array(z0, float)
-    res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
+    f = _fused(obs)
+    res, system = _joint_system(f, modes, xi, eta, rot, z, True)
     cost = float(res @ res + z @ z)
     damping = 0.0
     for _ in range(iterations):
-        dzz = jz.T @ jz
-        hxx, hxz = jx.T @ jx, jx.T @ jz
-        gx, gz = jx.T @ res, jz.T @ res + z
+        hxx, hxz, dzz, gx, gz = system
+        gz = gz + z
         try:
             y = _spd_solve(np.eye(nz2) + dzz, np.concatenate([hxz.T, gz[:, None]], axis=1))  # D^-1 [H_zx, g_z]
         except np.linalg.LinAlgError:  # non-finite Jacobian (degenerate window): stay where we are
@@ -1289,7 +1388,7 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
             quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz - dz @ (gz + hxz.T @ dx))
             xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], _exp_vector(dx[6:9]) @ rot, z + dz
             # a step that will not end the iteration: its Jacobians are evaluated with its residuals (one pass)
-            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP)
+            res_n, system_n = _joint_system(f, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP)
             cost_n = float(res_n @ res_n + z_n @ z_n)
             if cost_n <= cost:
                 accepted = True
@@ -1304,8 +1403,8 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
         damping = damping / 10 if damping > 1e-9 else 0.0
         if quad < POLISHED_STEP:  # Mahalanobis size of the step: the information at its start is returned
             return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res_n)
-        res, jx, jz = res_n, jx_n, jz_n
-    return xi, eta, rot, z, cost, JointInformation(jx.T @ jx, jx.T @ jz, jz.T @ jz, res)
+        res, system = res_n, system_n
+    return xi, eta, rot, z, cost, JointInformation(system[0], system[1], system[2], res)
 
 
 def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Array,
