@@ -437,3 +437,28 @@ def test_joint_system_equals_the_mode_jacobian_products(flight):
                 for got, want in ((hxx, jx.T @ jx), (hxz, jx.T @ jz), (dzz, jz.T @ jz), (gx, jx.T @ res),
                                   (gz, jz.T @ res)):
                     np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.max(np.abs(want)))
+
+
+def test_exp_matrices_match_so3_exp():
+    from vifuse_cli.solvers.coop_ml import _exp_matrices
+
+    rng = np.random.default_rng(3)
+    for scale in (1e-9, 1e-5, 1e-3, 0.5, 3.0):
+        w = rng.normal(size=(20, 3)) * scale
+        w[0] = 0.0
+        np.testing.assert_allclose(_exp_matrices(w), np.stack([so3_exp(x) for x in w]), rtol=0, atol=4e-15)
+
+
+def test_separated_start_is_the_separated_estimate(flight):
+    """ml's lean separated start (no Solution, no trimming) is solve_separated's estimate on untrimmed windows,
+    and None where solve_separated gives none (one camera)."""
+    from vifuse_cli.solvers.coop_ml import separated_start, start_unknowns
+
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 2.0, sigma_rad=1e-3, rng=np.random.default_rng(3), **LEVER)
+    full = solve_separated(w)
+    assert full.status == "ok" and full.extra["outliers"] == 0
+    lean = separated_start(w)
+    for got, want in zip(start_unknowns(w, lean), start_unknowns(w, full), strict=True):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(want)))))
+    assert separated_start(exact_coop_window(flight, OBS, TGT, 5.0, 2.0)) is not None
+    assert separated_start(exact_coop_window(flight, OBS, TGT, 5.0, 2.0, rate_2=None)) is None

@@ -65,6 +65,10 @@ CONVERGED_STEP = 1e-6
 # rate (the last steps shrink ~1000x per iteration on the coop-loops windows), so the error left after such a
 # step is ~1e-5 sigma; the information returned is the step's start's (a relative change far below 1e-3)
 POLISHED_STEP = 1e-4
+# the bearing-only least squares that only starts the joint stage (IMU modes) ends on an accepted step below 0.1 sigma
+# (squared Mahalanobis size 1e-2): its steps shrink ~10x (in sigma) per iteration (coop-loops and detected windows),
+# so it is within ~1e-2 sigma of its optimum, far inside the basin the joint stage then polishes to POLISHED_STEP
+START_STEP = 1e-2
 SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
 # Robustness (gross outliers: wrong blob pairings, a static tag taken for the other drone)
 CAUCHY_SCALE = 3.0  # Cauchy loss scale, in units of the (estimated) noise scale
@@ -135,6 +139,34 @@ def _exp_vector(w: Array) -> Array:
     return np.array([[1.0 - b * (y * y + z * z), bxy - a * z, bxz + a * y],
                      [bxy + a * z, 1.0 - b * (x * x + z * z), byz - a * x],
                      [bxz - a * y, byz + a * x, 1.0 - b * (x * x + y * y)]])
+
+
+def _exp_matrices(w: Array) -> Array:
+    """``geometry.so3_exp`` of stacked rotation vectors (m, 3) -> (m, 3, 3): the Rodrigues formula
+    ``I + a [w]x + b [w]x^2 = (1 - b |w|^2) I + a [w]x + b w w^T``, with its series below 1e-4 rad (as
+    :func:`_exp_vector`; the IMU-mode corrections are ~1e-3 rad)."""
+    t2 = np.einsum("ni,ni->n", w, w)
+    if float(np.max(t2, initial=0.0)) < 1e-8:
+        a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+        b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    else:
+        small = t2 < 1e-8
+        theta = np.sqrt(np.where(small, 1.0, t2))
+        a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(theta) / theta)
+        b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(theta)) / np.where(small, 1.0, t2))
+    out = (b[:, None, None] * w[:, :, None]) * w[:, None, :]
+    diag = 1.0 - b * t2
+    aw = a[:, None] * w
+    out[:, 0, 0] += diag
+    out[:, 1, 1] += diag
+    out[:, 2, 2] += diag
+    out[:, 0, 1] -= aw[:, 2]
+    out[:, 1, 0] += aw[:, 2]
+    out[:, 0, 2] += aw[:, 1]
+    out[:, 2, 0] -= aw[:, 1]
+    out[:, 1, 2] -= aw[:, 0]
+    out[:, 2, 1] += aw[:, 0]
+    return out
 
 
 def _solve_small(a: Array, b: Array) -> Array:
@@ -267,15 +299,21 @@ Corrections = tuple[Array, Array, Array, Array]
 
 
 def _ray_residuals(frame_t: Array, centre_f: Array, sigma: Array, v: Array, th_own: Array | None,
-                   jacobian: bool) -> tuple[Array, Array | None]:
+                   jacobian: bool, rot_own: Array | None = None) -> tuple[Array, Array | None]:
     """Whitened residuals (2n,) of the predicted rays ``v`` (N frame) in each ray's frame, and with
     ``jacobian`` their derivative over v, rows ``(e_a - u_a u)^T A' / (|r| sigma)`` (n, 2, 3).
 
     ``th_own``: the observer's IMU-mode rotation correction. ``A' = F^T C'^T = A exp(-theta)``: its rows
-    are exp(theta) (rows of A); for residuals alone exp(-theta) v is cheaper.
+    are exp(theta) (rows of A); for residuals alone exp(-theta) v is cheaper. ``rot_own``: exp(theta) as
+    matrices (n, 3, 3) instead (th_own is ignored then).
     """
     frame = frame_t
-    if th_own is not None and jacobian:
+    if rot_own is not None and jacobian:
+        frame = frame_t @ np.swapaxes(rot_own, 1, 2)
+        r = np.einsum("nij,nj->ni", frame, v) - centre_f
+    elif rot_own is not None:
+        r = np.einsum("nij,nj->ni", frame, np.einsum("nji,nj->ni", rot_own, v)) - centre_f
+    elif th_own is not None and jacobian:
         frame = _rotate(th_own[:, None, :], frame)
         r = np.einsum("nij,nj->ni", frame, v) - centre_f
     elif th_own is not None:
@@ -430,26 +468,33 @@ def _assigned_offsets(f: _Fused) -> Array:
 
 
 def _fused_core(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool, e1: Array | None, e2: Array | None,
-                mode_jacobian: bool) -> tuple[Array, Array | None, Array | None, Array | None]:
+                mode_jacobian: bool, rotations: tuple[Array, Array] | None = None
+                ) -> tuple[Array, Array | None, Array | None, Array | None]:
     """Whitened residuals (2n,) of every ray with the preintegration errors ``e1``, ``e2`` ((n, 6) each: (theta_a,
     dbeta_a) of agent a at the rays' times; None = none) applied exactly; with ``jacobian`` the state Jacobian
     (2n, 9) and, with ``mode_jacobian``, the residuals' derivatives over each agent's (theta_a, beta_a) at the
-    ray, (n, 2, 6) for agents 1 and 2 (times the mode sensitivities they give the z Jacobian)."""
+    ray, (n, 2, 6) for agents 1 and 2 (times the mode sensitivities they give the z Jacobian). ``rotations``:
+    ``exp([theta]x)`` of the observer's and of the observed agent's theta at every ray (n, 3, 3) when the caller
+    formed them (then only the dbeta parts of e1, e2 are read)."""
     n = len(f.times)
     t = f.times[:, None]
     m2 = f.cam2
     cs = _assigned_offsets(f)
     beta1, beta2 = f.beta1, f.beta2
-    th_own = None
+    th_own = rot_own = None
     if e1 is not None:
-        th_own = np.where(m2, e2[:, :3], e1[:, :3])
-        cs = _rotate(np.where(m2, e1[:, :3], e2[:, :3]), cs)
+        if rotations is None:
+            th_own = np.where(m2, e2[:, :3], e1[:, :3])
+            cs = _rotate(np.where(m2, e1[:, :3], e2[:, :3]), cs)
+        else:
+            rot_own = rotations[0]
+            cs = np.einsum("nij,nj->ni", rotations[1], cs)
         beta1, beta2 = beta1 + e1[:, 3:], beta2 + e2[:, 3:]
     p = xi + t * eta
     y = np.where(m2, beta1, beta2) + cs - f.cam2f * p  # camera 1: g = beta_2 + C_2 s; camera 2: q = h - p
     ry = np.where(m2, y @ rot, y @ rot.T)  # R g (camera 1), R^T q (camera 2)
     v = ry + f.cam1f * p - np.where(m2, beta2, beta1)
-    res, ln = _ray_residuals(f.frame_t, f.centre_f, f.sigma, v, th_own, jacobian)
+    res, ln = _ray_residuals(f.frame_t, f.centre_f, f.sigma, v, th_own, jacobian, rot_own)
     if ln is None:
         return res, None, None, None
     flat = ln.reshape(-1, 3)
@@ -474,6 +519,8 @@ class _TimeGroups:
     times: Array  # (K,) distinct ray times
     of_ray: Array  # (n,) group of every ray
     members: Array  # (K, m) rays of each group, padded with n (a row of zeros)
+    own: Array  # (n,) index of the ray's observer's quantity in per-group arrays stacked agent 1, agent 2 (2K)
+    other: Array  # (n,) likewise, the observed agent's
 
 
 def _time_groups(f: _Fused) -> _TimeGroups:
@@ -486,7 +533,8 @@ def _time_groups(f: _Fused) -> _TimeGroups:
         first = np.concatenate([[0], np.cumsum(counts)[:-1]])
         members = np.full((k, int(counts.max())), n)
         members[of_ray[order], np.arange(n) - first[of_ray[order]]] = order
-        groups = f.sens["groups"] = _TimeGroups(times, of_ray, members)
+        cam2 = f.cam2[:, 0].astype(np.int64)
+        groups = f.sens["groups"] = _TimeGroups(times, of_ray, members, of_ray + k * cam2, of_ray + k * (1 - cam2))
     return groups
 
 
@@ -518,11 +566,15 @@ def _joint_system(f: _Fused, modes: ImuModes, xi: Array, eta: Array, rot: Array,
     groups = _time_groups(f)
     s1, s2 = _group_sensitivities(f, modes)
     nz = modes.nz
-    e1 = e2 = None
+    e1 = e2 = rotations = None
     if z.any():  # (z = 0 at the start: nothing to correct)
-        e1 = (s1.reshape(-1, nz) @ z[:nz]).reshape(-1, 6)[groups.of_ray]
-        e2 = (s2.reshape(-1, nz) @ z[nz:]).reshape(-1, 6)[groups.of_ray]
-    res, jx, c1, c2 = _fused_core(f, xi, eta, rot, jacobian, e1, e2, True)
+        g1 = (s1.reshape(-1, nz) @ z[:nz]).reshape(-1, 6)
+        g2 = (s2.reshape(-1, nz) @ z[nz:]).reshape(-1, 6)
+        e1, e2 = g1[groups.of_ray], g2[groups.of_ray]
+        # exp([theta_a]x) per time stamp (K of them), then the observer's and the observed agent's at every ray
+        both = _exp_matrices(np.concatenate([g1[:, :3], g2[:, :3]]))  # (2K, 3, 3): agent 1's, then agent 2's
+        rotations = (both[groups.own], both[groups.other])
+    res, jx, c1, c2 = _fused_core(f, xi, eta, rot, jacobian, e1, e2, True, rotations)
     if jx is None:
         return res, None
     n = len(f.times)
@@ -885,6 +937,27 @@ def yaw_sweep_starts(window: CoopWindow, steps: int = 36, keep: int = 4) -> dict
             for k in minima[:keep]}
 
 
+def separated_start(window: CoopWindow) -> Solution | None:
+    """The ``separated`` closed form's estimate (coop_separated: R_A by Procrustes over the synchronized pairs, then
+    (xi_A, eta_A) by the angular-weighted translation solve, both as solve_separated computes them) as window-start
+    unknowns in ``extra``, without its statuses, diagnostics and outlier trimming; None where solve_separated gives
+    no estimate (fewer than 2 pairs, collinear pairs) or the solve fails."""
+    from vifuse_cli.solvers.coop_common import COLLINEAR_SNR_MIN
+    from vifuse_cli.solvers.coop_separated import MIN_PAIRS, _pairs_rotation
+
+    if window.cam2 is None or len(window.cam2) == 0 or len(window.sync_pairs) < MIN_PAIRS:
+        return None
+    try:
+        with np.errstate(all="ignore"):
+            rot_a, _, snr, _ = _pairs_rotation(window)
+            if not snr >= COLLINEAR_SNR_MIN:
+                return None
+            xi, eta, _ = solve_translation(window, rot_a, reweight=2, angular=True)
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return None
+    return Solution(extra={"method": "separated", "xi_a": xi, "eta_a": eta, "rot_a": rot_a})
+
+
 def default_initializers() -> dict[str, Callable[[CoopWindow], Solution]]:
     """The closed forms ML may start from (analytic when its module is available)."""
     from vifuse_cli.solvers.coop_linear import solve_linear, solve_linear_weighted
@@ -977,7 +1050,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         bias_modes = with_accel_bias(window, None, accel_bias_prior_sigma)
         modes = bias_modes if modes is None else with_accel_bias(window, modes, accel_bias_prior_sigma)
     # with the joint stage to polish it, the bearing-only least squares needs only POLISHED_STEP convergence
-    ls_step = POLISHED_STEP if modes is not None else CONVERGED_STEP
+    ls_step = START_STEP if modes is not None else CONVERGED_STEP
     joint_iterations = BIAS_ITERATIONS if accel_bias else 6
     # with two synchronized cameras (no mirror basin, Property 2) the joint stage may accept a start's basin
     check_joint = JOINT_CONSISTENCY_CHECK and modes is not None and len(window.sync_pairs) >= 2
@@ -988,7 +1061,9 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     # start is refined before the next is computed (on detected data no start is close enough to the
     # bearing-only model, and the first basin is the answer): the rest only when its basin is not accepted
     initial = dict(initial or {})
-    inits = {**default_initializers(), **(initializers or {})}
+    defaults = default_initializers()
+    default_separated = defaults.get("separated")
+    inits = {**defaults, **(initializers or {})}
     lazy = [] if any(close_enough(sol) for sol in initial.values()) else [
         n for n in ("separated", "analytic", "linear-weighted", "linear") if n in inits and n not in initial]
 
@@ -997,6 +1072,13 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         new: dict[str, Solution] = {}
         while lazy:
             name = lazy.pop(0)
+            if name == "separated" and inits[name] is default_separated:
+                # its estimate without the Solution around it (statuses, diagnostics, outlier trimming: what a
+                # start does not need); when it is not close enough, the method itself (its trimming may help)
+                sol = separated_start(window)
+                if sol is not None and close_enough(sol):
+                    new[name] = sol
+                    break
             try:
                 with np.errstate(all="ignore"):
                     sol = inits[name](window)
@@ -1387,11 +1469,14 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
             # model decrease -g.s - s.H.s / 2 with D dz = -(g_z + H_zx dx):  s.H.s = dx.Hxx.dx + 2 dx.Hxz.dz + dz.D.dz
             quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz - dz @ (gz + hxz.T @ dx))
             xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], _exp_vector(dx[6:9]) @ rot, z + dz
-            # a step that will not end the iteration: its Jacobians are evaluated with its residuals (one pass)
-            res_n, system_n = _joint_system(f, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP)
+            # a first try that will not end the iteration: its Jacobians are evaluated with its residuals (one
+            # pass); after a rejection (the step may well fail again) the residuals alone
+            res_n, system_n = _joint_system(f, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP and attempt == 0)
             cost_n = float(res_n @ res_n + z_n @ z_n)
             if cost_n <= cost:
                 accepted = True
+                if system_n is None and quad >= POLISHED_STEP:
+                    res_n, system_n = _joint_system(f, modes, xi_n, eta_n, rot_n, z_n, True)
                 break
             if attempt == 0 and quad < POLISHED_STEP:  # a step below 1e-2 sigma that does not lower the cost:
                 converged = True  # the estimate is at the optimum to rounding
