@@ -462,3 +462,38 @@ def test_separated_start_is_the_separated_estimate(flight):
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(want)))))
     assert separated_start(exact_coop_window(flight, OBS, TGT, 5.0, 2.0)) is not None
     assert separated_start(exact_coop_window(flight, OBS, TGT, 5.0, 2.0, rate_2=None)) is None
+
+
+def test_build_modes_equals_the_reference(flight):
+    """The batched IMU-mode sensitivities (both agents, every channel at once) equal the agent-by-agent formulas."""
+    from vifuse_cli.solvers.coop_imu_modes import build_modes, build_modes_reference
+
+    w, _ = _noisy_imu_window(flight)
+    w = dataclasses.replace(w, noise_2=ImuNoiseParams(gyro_noise_density=3e-4, accel_noise_density=4e-3,
+                                                      gyro_random_walk=2e-5, accel_random_walk=1e-3))
+    fast, ref = build_modes(w), build_modes_reference(w)
+    assert fast.nz == ref.nz and np.array_equal(fast.times, ref.times)
+    for name in ("theta", "gamma", "beta"):
+        for a in (0, 1):
+            want = getattr(ref, name)[a]
+            np.testing.assert_allclose(getattr(fast, name)[a], want, rtol=0, atol=1e-13 * np.max(np.abs(want)))
+
+
+@pytest.mark.parametrize("two", [True, False])
+def test_batched_translations_match_solve_translation(flight, two):
+    """The yaw sweep's batched translation solves and residual RMS equal coop_common's per-rotation ones."""
+    from vifuse_cli.solvers.coop_common import residual_rms, solve_translation
+    from vifuse_cli.solvers.coop_ml import residual_rms_for_rotations, translations_for_rotations
+
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 2.0, rate_2=30.0 if two else None, delay_2=0.01, sigma_rad=1e-3,
+                          rng=np.random.default_rng(6), **LEVER)
+    rng = np.random.default_rng(7)
+    rots = np.stack([so3_exp(rng.normal(size=3)) for _ in range(12)])
+    xi, eta = translations_for_rotations(w, rots, reweight=1)
+    rms = residual_rms_for_rotations(w, xi, eta, rots)
+    for k, rot in enumerate(rots):
+        xi_r, eta_r, _ = solve_translation(w, rot, reweight=1, angular=True)
+        scale = max(1.0, float(np.max(np.abs(xi_r))), float(np.max(np.abs(eta_r))))
+        np.testing.assert_allclose(xi[k], xi_r, rtol=0, atol=1e-9 * scale)
+        np.testing.assert_allclose(eta[k], eta_r, rtol=0, atol=1e-9 * scale)
+        np.testing.assert_allclose(rms[k], residual_rms(w, xi_r, eta_r, rot), rtol=1e-9)

@@ -61,7 +61,51 @@ def _grid(window: CoopWindow) -> tuple[Array, list[Array], list[Array]]:
 
 
 def build_modes(window: CoopWindow, n_modes: int = DEFAULT_MODES) -> ImuModes | None:
-    """The linear map z -> preintegration errors for ``window`` (None when its IMU noise is zero)."""
+    """The linear map z -> preintegration errors for ``window`` (None when its IMU noise is zero).
+
+    Both agents and all four channels at once (leading axis: agent): per interval the driving input of mode column
+    ``ch 3 K + i K + m`` is ``C e_i sigma_ch phi_m`` (white) or ``C e_i sigma_ch int phi_m`` (walk); the gyro
+    columns integrate to dtheta, whose ``-[a]x dtheta`` drives dgamma with the accelerometer columns, and dbeta is
+    the integral of dgamma (the same sums as :func:`build_modes_reference`, one pass).
+    """
+    noises = (window.noise_1, window.noise_2)
+    if all(_silent(n) for n in noises):
+        return None
+    times, rots, vels = _grid(window)
+    if len(times) < 3:
+        return None
+    span = float(times[-1] - times[0])
+    h = np.diff(times)
+    mid = times[:-1] + 0.5 * h
+    m = np.arange(n_modes)
+    phi = np.where(m == 0, np.sqrt(1.0 / span), np.sqrt(2.0 / span)) * np.cos(np.outer(mid - times[0], m) * np.pi / span)
+    nz = 12 * n_modes
+    g = len(times)
+    # integral of each mode from the window start at the grid points (the bias walks' inputs)
+    phi_int = np.concatenate([np.zeros((1, n_modes)), np.cumsum(phi * h[:, None], axis=0)])
+    # channels in z order: gyro white, accel white, gyro walk, accel walk; sigma (agent, channel)
+    sig = np.array([[n.gyro_noise_density, n.accel_noise_density, n.gyro_random_walk, n.accel_random_walk]
+                    for n in noises])
+    inputs = sig[:, :, None, None] * np.stack([phi, phi, phi_int[:-1], phi_int[:-1]])[None]  # (2, 4, g-1, K)
+    c = np.stack(rots)[:, :-1]  # (2, g-1, 3, 3), piecewise constant on each interval
+    # (2, g-1, row, channel, axis i, mode) -> (2, g-1, 3, nz): C e_i times the channel's input
+    driven = (c[:, :, :, None, :, None] * np.moveaxis(inputs, 1, 2)[:, :, None, :, None, :]).reshape(2, g - 1, 3, nz)
+    gyro = np.zeros(nz, dtype=bool)
+    gyro[0:3 * n_modes] = gyro[6 * n_modes:9 * n_modes] = True
+    hh = h[None, :, None, None]
+    d_theta = np.zeros((2, g, 3, nz))
+    np.cumsum(driven * gyro * hh, axis=1, out=d_theta[:, 1:])
+    accel = np.diff(np.stack(vels), axis=1) / h[None, :, None]  # a = C f on each interval
+    rate = driven * ~gyro - hat(accel) @ d_theta[:, :-1]
+    d_gamma = np.zeros((2, g, 3, nz))
+    np.cumsum(rate * hh, axis=1, out=d_gamma[:, 1:])
+    d_beta = np.zeros((2, g, 3, nz))
+    np.cumsum(d_gamma[:, :-1] * hh, axis=1, out=d_beta[:, 1:])
+    return ImuModes(times, (d_theta[0], d_theta[1]), (d_gamma[0], d_gamma[1]), (d_beta[0], d_beta[1]), nz)
+
+
+def build_modes_reference(window: CoopWindow, n_modes: int = DEFAULT_MODES) -> ImuModes | None:
+    """:func:`build_modes` agent by agent, channel by channel (the direct formulas; kept for the tests)."""
     noises = (window.noise_1, window.noise_2)
     if all(_silent(n) for n in noises):
         return None

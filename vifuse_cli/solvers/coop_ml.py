@@ -905,6 +905,80 @@ def _any_normal(a: Array) -> Array:
     return n / np.linalg.norm(n)
 
 
+def translations_for_rotations(window: CoopWindow, rots: Array, reweight: int = 1) -> tuple[Array, Array]:
+    """``coop_common.solve_translation(window, R, reweight, angular=True)`` for many rotations ``rots`` (B, 3, 3)
+    at once: (xi_A (B, 3), eta_A (B, 3)). The same passes (angular weights 1 / (sigma lambda), lambda from the
+    previous pass) with the normal equations of every rotation formed and solved in one batch; a rotation whose
+    Jacobi-equilibrated normal matrix is ill-conditioned (condition above 1e6, where solve_translation switches to
+    the explicit rows) is solved by solve_translation itself."""
+    from vifuse_cli.solvers.coop_common import camera_rows, projected_normal
+
+    rows1, rows2 = camera_rows(window)
+    nb = len(rots)
+    rot_t = np.swapaxes(rots, 1, 2)
+    if rows2 is None:
+        d = np.broadcast_to(rows1.direction, (nb,) + rows1.direction.shape)
+        t, sig = rows1.times, rows1.sigma
+        f = rows1.offset_fixed - rows1.offset_rot @ rot_t
+    else:
+        d = np.concatenate([np.broadcast_to(rows1.direction, (nb,) + rows1.direction.shape), rows2.direction @ rot_t],
+                           axis=1)
+        t = np.concatenate([rows1.times, rows2.times])
+        f = np.concatenate([rows1.offset_fixed, rows2.offset_fixed]) - \
+            np.concatenate([rows1.offset_rot, rows2.offset_rot]) @ rot_t
+        sig = np.concatenate([rows1.sigma, rows2.sigma])
+    sigma = np.where(sig > 0, sig, 1.0)
+    tbar = float(t.mean())
+    phi = np.empty((len(t), 2))
+    phi[:, 0] = 1.0
+    phi[:, 1] = t - tbar
+    phi = np.broadcast_to(phi, (nb,) + phi.shape)  # (projected_normal takes the batch shape from phi)
+    weights = np.broadcast_to(1.0 / sigma, (nb, len(t)))
+    xi = eta = np.zeros((nb, 3))
+    ill = np.zeros(nb, dtype=bool)
+    for it in range(reweight + 1):
+        if it > 0:
+            lam = np.abs(np.einsum("bni,bni->bn", d, xi[:, None, :] + t[:, None] * eta[:, None, :] - f))
+            floor = 1e-3 * np.maximum(np.median(lam, axis=1), 1e-9)
+            weights = 1.0 / (sigma * np.maximum(lam, floor[:, None]))
+        normal, rhs = projected_normal(d, phi, f, weights)
+        diag = np.einsum("bii->bi", normal)
+        scale = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
+        scaled = normal * scale[:, :, None] * scale[:, None, :]
+        with np.errstate(all="ignore"):
+            ev = np.linalg.eigvalsh(scaled)
+            ill = ill | ~(ev[:, 0] > 1e-6 * ev[:, -1]) | ~np.all(diag > 0, axis=1)
+            ok = ~ill
+            y = np.zeros((nb, 6))
+            if ok.any():
+                y[ok] = np.linalg.solve(scaled[ok], (rhs * scale)[ok][:, :, None])[:, :, 0] * scale[ok]
+        eta = y[:, 1::2]
+        xi = y[:, 0::2] - eta * tbar
+    for k in np.flatnonzero(ill):  # (rare) the reference, with its explicit-rows fallback
+        xi[k], eta[k], _ = solve_translation(window, rots[k], reweight=reweight, angular=True)
+    return xi, eta
+
+
+def residual_rms_for_rotations(window: CoopWindow, xi: Array, eta: Array, rots: Array) -> Array:
+    """``coop_common.residual_rms`` (RMS midpoint bearing angle, both cameras) of B candidates at once: (B,)."""
+    from vifuse_cli.solvers.coop_common import camera_rows
+
+    rows1, rows2 = camera_rows(window)
+    rot_t = np.swapaxes(rots, 1, 2)
+    total, count = 0.0, 0
+    for rows in (rows1, rows2):
+        if rows is None:
+            continue
+        ray = rows.sign * (xi[:, None, :] + rows.times[:, None] * eta[:, None, :] + rows.offset_rot @ rot_t
+                           - rows.offset_fixed)
+        meas = rows.direction if rows.sign > 0 else rows.direction @ rot_t
+        diff = ray / np.sqrt(np.einsum("bni,bni->bn", ray, ray))[:, :, None] - meas
+        angle = 2.0 * np.arcsin(np.minimum(0.5 * np.sqrt(np.einsum("bni,bni->bn", diff, diff)), 1.0))
+        total = total + np.einsum("bn,bn->b", angle, angle)
+        count += angle.shape[1]
+    return np.sqrt(total / count) if count else np.full(len(rots), np.nan)
+
+
 def yaw_sweep_starts(window: CoopWindow, steps: int = 36, keep: int = 4) -> dict[str, Solution]:
     """Starts for windows without synchronized pairs (one camera, or delayed camera 2).
 
@@ -912,9 +986,8 @@ def yaw_sweep_starts(window: CoopWindow, steps: int = 36, keep: int = 4) -> dict
     rotation must map one to the other: roll and pitch of R_A); the heading about that axis is swept
     in ``steps`` steps, (xi_A, eta_A) solved linearly for each (angular weights, both cameras), and the
     ``keep`` best local minima of the midpoint residual over the heading returned (as window-start unknowns in ``extra``).
+    Every heading at once (:func:`translations_for_rotations`, :func:`residual_rms_for_rotations`).
     """
-    from vifuse_cli.solvers.coop_common import residual_rms
-
     imu = window.cam1.imu
     assert imu.beta_2 is not None
     up_1 = _mean_specific_force(imu.times, imu.beta_1)
@@ -923,17 +996,14 @@ def yaw_sweep_starts(window: CoopWindow, steps: int = 36, keep: int = 4) -> dict
         return {}
     up_1, up_2 = up_1 / np.linalg.norm(up_1), up_2 / np.linalg.norm(up_2)
     base = _rotation_between(up_2, up_1)
-    scored = []
-    for psi in np.arange(steps) * (2 * np.pi / steps):
-        rot = so3_exp(up_1 * psi) @ base
-        xi, eta, _ = solve_translation(window, rot, reweight=1, angular=True)
-        scored.append((residual_rms(window, xi, eta, rot), psi, xi, eta, rot))
-    costs = np.array([r[0] for r in scored])
+    psis = np.arange(steps) * (2 * np.pi / steps)
+    rots = so3_exp(up_1[None, :] * psis[:, None]) @ base
+    xi, eta = translations_for_rotations(window, rots, reweight=1)
+    costs = residual_rms_for_rotations(window, xi, eta, rots)
     # local minima of the cost around the circle (distinct basins), best first
     minima = [k for k in range(steps) if costs[k] <= costs[k - 1] and costs[k] <= costs[(k + 1) % steps]]
     minima.sort(key=lambda k: costs[k])
-    return {f"yaw-sweep {np.degrees(scored[k][1]):.0f}": Solution(extra={"xi_a": scored[k][2], "eta_a": scored[k][3],
-                                                                          "rot_a": scored[k][4]})
+    return {f"yaw-sweep {np.degrees(psis[k]):.0f}": Solution(extra={"xi_a": xi[k], "eta_a": eta[k], "rot_a": rots[k]})
             for k in minima[:keep]}
 
 
