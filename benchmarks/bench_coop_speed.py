@@ -234,24 +234,51 @@ def ml_stages(w, repeats: int) -> dict[str, float]:
     """Median CPU us of the stages of solve_ml on one window (where the time goes)."""
     from vifuse_cli.solvers import coop_ml
     from vifuse_cli.solvers.coop_imu_modes import build_modes
-    from vifuse_cli.solvers.coop_separated import solve_separated
 
-    start = coop_ml.start_unknowns(w, solve_separated(w))
+    lean = getattr(coop_ml, "separated_start", None)
+    if lean is None:  # (older coop_ml: the full closed form)
+        from vifuse_cli.solvers.coop_separated import solve_separated as lean
+    step = getattr(coop_ml, "START_STEP", coop_ml.POLISHED_STEP)
+    start = coop_ml.start_unknowns(w, lean(w))
     obs = coop_ml._stack_window(w, True)
     for o in obs:
         coop_ml._assign(o, *start)
-    xi, eta, rot, *_ = coop_ml.refine(obs, *(x.copy() for x in start), converged_step=coop_ml.POLISHED_STEP)
+    xi, eta, rot, *_ = coop_ml.refine(obs, *(x.copy() for x in start), converged_step=step)
     modes = build_modes(w)
-    stages = {"closed-form start (separated)": _median_us(lambda: solve_separated(w), repeats),
+    stages = {"closed-form start (separated)": _median_us(lambda: lean(w), repeats),
               "rays stacked, per-window constants": _median_us(lambda: coop_ml._stack_window(w, True), repeats),
               "bearing-only least squares from the start":
-                  _median_us(lambda: coop_ml.refine(obs, *(x.copy() for x in start),
-                                                    converged_step=coop_ml.POLISHED_STEP), repeats),
+                  _median_us(lambda: coop_ml.refine(obs, *(x.copy() for x in start), converged_step=step), repeats),
               "IMU-error modes (build_modes)": _median_us(lambda: build_modes(w), repeats)}
     if modes is not None:
         stages["joint refinement over the modes (Schur complement)"] = _median_us(
             lambda: coop_ml.refine_with_imu(obs, modes, xi, eta, rot), repeats)
     return stages
+
+
+def dataset_windows(folder: str) -> list:
+    """The coop windows of a dataset folder (its windows.parquet, as ``vifuse solve`` reads them)."""
+    from vifuse_cli.window.table import read_windows_row_group, window_row_ranges
+
+    windows = []
+    for index, start, stop in window_row_ranges(folder, "coop", 1000):
+        windows += read_windows_row_group(folder, index, "coop", only_ok=False, rows=(start, stop))
+    return windows
+
+
+def dataset_latency(folder: str, repeats: int) -> dict:
+    """ml on the windows of a dataset (e.g. detected bearings): per window the median CPU us of ``repeats``
+    calls; the median and the total over the windows, and how many took the joint-stage check."""
+    from vifuse_cli.solvers.coop_ml import solve_ml
+
+    per_window, starts = [], []
+    for w in dataset_windows(folder):
+        if len(w.cam1) == 0:
+            continue
+        per_window.append(_median_us(lambda w=w: solve_ml(w), repeats))
+        starts.append(str(solve_ml(w).extra.get("start")))
+    return {"folder": folder, "windows": len(per_window), "median_us": float(np.median(per_window)),
+            "max_us": float(np.max(per_window)), "per_window_us": per_window, "starts": starts}
 
 
 def ml_only_markdown(res: dict) -> str:
@@ -289,6 +316,20 @@ def ml_only_markdown(res: dict) -> str:
     if "ml" in names and len(res["latency"]) > 1:
         lines += ["", f"Target (issue #6, 91 bearings): ml <= {TARGET_US['ml']} us; measured "
                   f"{res['latency'][1]['methods']['ml']:.0f} us."]
+    data = res.get("dataset")
+    if data:
+        starts = {k: data["starts"].count(k) for k in sorted(set(data["starts"]))}
+        line = (f"ml on the {data['windows']} coop windows of `{data['folder']}` (windows.parquet of a `vifuse run`: "
+                f"bearings from the detector): median {data['median_us']:.0f} us of CPU per window (median of "
+                "repeated calls per window), slowest window " f"{data['max_us']:.0f} us; starts used: "
+                + ", ".join(f"{k} {v}" for k, v in starts.items()) + ".")
+        old = (base or {}).get("dataset")
+        if old:
+            line += (f" Baseline on the same windows: median {old['median_us']:.0f} us, slowest {old['max_us']:.0f} us "
+                     f"({old['median_us'] / data['median_us']:.1f}x).")
+        lines += ["", line]
+    if res.get("uptime_start"):
+        lines += ["", f"`uptime` at the start: {res['uptime_start']}; at the end: {res.get('uptime_end', '?')}."]
     return "\n".join(lines) + "\n"
 
 
@@ -310,6 +351,9 @@ def main() -> None:
                     "alongside (interleaved) in the full run; empty to skip")
     ap.add_argument("--baseline", default="", help="with --methods: results JSON of another code version to "
                     "compare against (e.g. the same command run on the previous commit)")
+    ap.add_argument("--dataset", default="", help="with --methods ml: also time ml on the coop windows of this "
+                    "dataset folder (windows.parquet, e.g. `vifuse run` on a `vifuse simulate` recording: detected "
+                    "bearings)")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     flight = random_flight(rng, duration=14.0)
@@ -323,6 +367,7 @@ def main() -> None:
     command = f"python benchmarks/bench_coop_speed.py --seed {args.seed}" + (
         f" --methods {args.methods}" + (f" --name {args.name}" if args.name else "")
         + (f" --baseline {args.baseline}" if args.baseline else "")
+        + (f" --dataset {args.dataset}" if args.dataset else "")
         + (f" --code {args.code}" if args.code else "") if only else "")
     res = {"benchmark": "coop-speed", "seed": args.seed, "smoke": SMOKE, "machine": machine(),
            "command": command, "latency": [], "batched": {}, "uptime_start": _uptime()}
@@ -360,6 +405,9 @@ def main() -> None:
     if only:
         res["methods_measured"] = list(methods)
         res["code"] = args.code
+        if args.dataset and "ml" in methods:
+            res["dataset"] = dataset_latency(args.dataset, 2 if SMOKE else 7)
+            print(res["dataset"], flush=True)
         res["load_avg_end"] = os.getloadavg()
         if args.baseline:
             import json
@@ -368,7 +416,9 @@ def main() -> None:
             base = json.loads(Path(args.baseline).read_text())
             res["baseline"] = {"file": args.baseline, "command": base["command"], "machine": base["machine"],
                                "code": base.get("code", ""),
-                               "load_avg_end": base.get("load_avg_end"), "latency": base["latency"]}
+                               "load_avg_end": base.get("load_avg_end"), "latency": base["latency"],
+                               "dataset": base.get("dataset")}
+        res["uptime_end"] = _uptime()
         write_results(args.name or "coop_speed_" + "_".join(methods), res, ml_only_markdown(res))
         return
     n_batch = 200 if SMOKE else 5000
