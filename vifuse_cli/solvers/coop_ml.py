@@ -1066,11 +1066,18 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
 
     ``initial`` maps method name -> an already computed Solution; when none of them is a close start, the
     missing closed forms are run lazily, cheapest first, until one start has a whitened residual RMS
-    below 10. Every start is ranked by the ML cost; LM runs from the best, and from the next ones when
-    that does not reach a residual RMS within 3 sigma. ``candidate_costs`` are the final costs (sum of
-    squared whitened residuals), the selected one first. ``initializers`` replaces closed forms of
-    :func:`default_initializers` by name for that lazy run (the same estimator computed another way, e.g. the
-    analytic starts of many windows batched by ``solvers.dataset``); the order and the choice are unchanged.
+    below 10 (``separated`` as :func:`separated_start` first). Every start is ranked by its least median of
+    squares; the bearing-only least squares runs from the best, and from the next ones when that does not reach
+    a median residual within 3 sigma without outliers (a start reaching a basin already explored is skipped).
+    With IMU modes and two synchronized cameras a basin whose bearing-only minimum is not consistent is judged by
+    the joint stage from it (:data:`JOINT_CONSISTENCY_CHECK`: the IMU errors and biases the bearing-only model
+    ignores make every such minimum inconsistent on detected data): accepted when the joint residuals' median is
+    within 3 sigma; only then are the lazy closed forms computed one at a time, and the robust stage
+    (:func:`robust_refine`) runs only when no basin is accepted. ``candidate_costs``: robust noise scales
+    (median-based, 1 = the stated sigmas) of the bearing-only residuals at each distinct minimum explored, the
+    selected one first. ``initializers`` replaces closed forms of :func:`default_initializers` by name for that
+    lazy run (the same estimator computed another way, e.g. the analytic starts of many windows batched by
+    ``solvers.dataset``); the order and the choice are unchanged.
 
     With ``imu_noise`` (and nonzero ``window.noise_1/2``) a second stage estimates the preintegration
     errors jointly (coop_imu_modes): the state at t_ref then uses the corrected reference preintegration
@@ -1182,6 +1189,9 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     results = []
     flipped = False
     basins: list[tuple[Array, Array, Array, Array]] = []  # least-squares minima reached so far (with J^T J)
+    # (check mode) starts awaiting the robust stage: (name, start, iterations, robust scale of its least squares)
+    deferred: list[tuple[str, tuple[Array, Array, Array], int, float]] = []
+    done = False  # a start's basin accepted
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
         # plain least squares first: when no ray is beyond the outlier threshold it is the answer. A start whose
@@ -1195,22 +1205,28 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
             scale = noise_scale_median(e2)
             if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
                 results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
+                done = True
                 break
             basins.append((xi_l, eta_l, rot_l, hess_l))
             if check_joint:
                 # the bearing-only minimum is not consistent, but the IMU errors (and biases) it ignores may be why
                 # (detected data: every bearing-only minimum is 3-13 x the noise): the joint stage from it decides.
                 # When the joint residuals' median is within the noise the basin is the answer; the other starts
-                # and the robust stage (which only serve to find a consistent basin) are not needed
+                # and the robust stage (which only serve to find a consistent basin) are not needed. Otherwise the
+                # other starts are tried first, the robust stage only when none is accepted (below)
                 joint_try = _joint_from(obs, modes, bias_modes, xi_l, eta_l, rot_l, joint_iterations)
                 if joint_try[0] < CONSISTENT_RMS:
                     results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
                     joint_start = (results[-1], joint_try[1])
+                    done = True
                     break
-            xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
-            results.append((scale, name, xi, eta, rot, iters + more, None))
-            if scale < CONSISTENT_RMS:  # median residual consistent with the noise
-                break
+                deferred.append((name, (xi, eta, rot), iters, scale))
+            else:
+                xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
+                results.append((scale, name, xi, eta, rot, iters + more, None))
+                if scale < CONSISTENT_RMS:  # median residual consistent with the noise
+                    done = True
+                    break
         while not queue and lazy:  # the start's basin was not accepted: the next closed forms
             queue = ranked(run_lazy())
         if not queue and not flipped and len(window.sync_pairs) < 2:
@@ -1224,6 +1240,15 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 rot_f = so3_exp(np.pi * axis) @ best[4]
                 xi_f, eta_f, _ = solve_translation(window, rot_f, reweight=1, angular=True)
                 queue.append((f"{best[1]} flipped {axis_name}", (xi_f, eta_f, rot_f)))
+    unrefined = [d[3] for d in deferred]  # basins explored by their least squares only (candidates' costs)
+    for name, (xi, eta, rot), iters, _ in [] if done else deferred:  # no basin accepted: the robust stage, in turn
+        unrefined.pop(0)
+        xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
+        results.append((scale, name, xi, eta, rot, iters + more, None))
+        if scale < CONSISTENT_RMS:
+            break
+    if not results:  # (every start in one basin whose robust stage ran: cannot happen; defensive)
+        return Solution(status="solver_failed: no start converged", extra={"method": "ml"})
     results.sort(key=lambda r: r[0])
     _, name, xi, eta, rot, iters, hess = results[0]
     checked = joint_start is not None and joint_start[0] is results[0]
@@ -1323,7 +1348,8 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
              "xi_a": xi, "eta_a": eta, "rot_a": rot, "imu_modes": noise_modes, "accel_bias_estimated": bool(accel_bias),
              **bias_extra,
              "solve_us": (time.perf_counter() - start) * 1e6}
-    sol = finish(win_ref, xi, eta, rot, "ml", candidate_costs=[r[0] for r in results], condition_number=cond,
+    costs = [r[0] for r in results] + sorted(unrefined)  # the selected minimum first
+    sol = finish(win_ref, xi, eta, rot, "ml", candidate_costs=costs, condition_number=cond,
                  covariance=cov, extra=extra, residual=rms)
     if rel_bias is not None:
         sol.accel_bias = rel_bias
@@ -1345,7 +1371,8 @@ def _joint_from(obs: list[_Obs], modes: ImuModes, bias_modes: ImuModes | None, x
     Returns (robust noise scale of the joint residuals, (xi, eta, R, z, joint information))."""
     z0 = None
     if bias_modes is not None:
-        xi, eta, rot, z_b, _ = refine_bias(obs, bias_modes, xi, eta, rot)
+        xi, eta, rot, z_b, _ = refine_bias(obs, bias_modes, xi, eta, rot, max_iterations=iterations,
+                                           converged_step=START_STEP)
         z0 = np.zeros(2 * modes.nz)
         z0[modes.nz - 3:modes.nz], z0[2 * modes.nz - 3:] = z_b[:3], z_b[3:]
     xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z0)
@@ -1563,13 +1590,16 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
 
 
 def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Array,
-                max_iterations: int = MAX_ITERATIONS) -> tuple[Array, Array, Array, Array, float]:
+                max_iterations: int = MAX_ITERATIONS, converged_step: float = CONVERGED_STEP
+                ) -> tuple[Array, Array, Array, Array, float]:
     """Levenberg-Marquardt over (xi_A, eta_A, dphi, z) with the prior |z|^2 for a small z (the biases alone,
     :func:`with_accel_bias` without IMU modes: 15 unknowns), dense, Marquardt damping on every unknown.
 
     The start ignores the bias (the bearing-only optimum), which may be far from the answer: the joint stage
     (:func:`refine_with_imu`) damps only the state block and cannot take the large bias steps needed then; this
-    stage provides its start. Returns (xi, eta, R, z, cost)."""
+    stage provides its start. An accepted step of squared Mahalanobis size below ``converged_step`` ends it (solve_ml:
+    START_STEP, the joint stage polishes). A step tried again after a rejection is evaluated for its residuals
+    first, its Jacobians only once accepted. Returns (xi, eta, R, z, cost)."""
     z = np.zeros(2 * modes.nz)
     res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
     cost = float(res @ res)
@@ -1590,7 +1620,8 @@ def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Ar
             if attempt == 0 and _negligible(step, grad, hess, cost):
                 return xi, eta, rot, z, cost
             xi_n, eta_n, rot_n, z_n = xi + step[:3], eta + step[3:6], _exp_vector(step[6:9]) @ rot, z + step[9:]
-            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, True)
+            final = float(step @ hess @ step) < converged_step  # accepted, this step ends the iteration
+            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, attempt == 0 and not final)
             cost_n = float(res_n @ res_n + z_n @ z_n)
             if cost_n <= cost:
                 accepted = True
@@ -1599,10 +1630,12 @@ def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Ar
         if not accepted:
             break
         xi, eta, rot, z, cost = xi_n, eta_n, rot_n, z_n, cost_n
+        if final:
+            break
+        if jx_n is None:  # accepted after a rejection: its Jacobians now
+            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi, eta, rot, z, True)
         res, jx, jz = res_n, jx_n, jz_n
         damping = max(damping / 10, 1e-9)
-        if float(step @ hess @ step) < CONVERGED_STEP:
-            break
     return xi, eta, rot, z, cost
 
 
