@@ -292,6 +292,18 @@ def _assign(o: _Obs, xi: Array, eta: Array, rot: Array) -> None:
 
 
 _PERMUTATIONS: dict[int, Array] = {}
+#: a least squares that ends less than this Mahalanobis distance (sigma) from where the tags were last assigned keeps
+#: that assignment as resolved at its end: the predicted rays moved by ~ the bearing noise, far below the tags'
+#: angular separation, so only a ray within that noise of a tie could change (and both tags fit it equally)
+ASSIGNMENT_MOVE = 1.0
+
+
+def _mark_assigned(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> None:
+    """Record the current tag assignment of ``obs`` as resolved at these unknowns (see ASSIGNMENT_MOVE)."""
+    key = np.asarray(xi, float).tobytes() + np.asarray(eta, float).tobytes() + np.asarray(rot, float).tobytes()
+    for o in obs:
+        if o.slots > 1:
+            o.assigned_at = key
 
 
 #: IMU-mode corrections of one camera's rays: (theta_1, dbeta_1, theta_2, dbeta_2), each (n, 3), agents 1 and 2
@@ -725,6 +737,7 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
     damping = 1e-4
     hess = np.eye(9)
     it = 0
+    moved = 0.0  # Mahalanobis length (sigma) of the path since the tags were last assigned
     system = None  # (weighted residuals, Jacobian) at the current estimate when already evaluated
     for it in range(1, max_iterations + 1):
         res, jac = system if system is not None else _weighted_system(obs, xi, eta, rot, cauchy)
@@ -765,13 +778,20 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
         if known_minima and any(_same_minimum((xi, eta, rot), b) for b in known_minima):
             return xi, eta, rot, cost, hess, it
         # Mahalanobis size of the step (whitened units): below 1e-3 sigma the estimate has converged
-        if float(step @ hess @ step) < converged_step and it % 3 != 0:
+        size = float(step @ hess @ step)
+        moved += math.sqrt(max(size, 0.0))
+        if size < converged_step and it % 3 != 0:
+            if moved < ASSIGNMENT_MOVE:
+                _mark_assigned(obs, xi, eta, rot)
             return xi, eta, rot, cost, hess, it
         if it % 3 == 0:  # re-resolve tag assignment as the estimate moves
             before = [o.tag_index.copy() for o in obs]
             cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
+            moved = 0.0
             if not all(np.array_equal(b, o.tag_index) for b, o in zip(before, obs, strict=True)):
                 system = None  # another assignment: the Jacobian is re-evaluated
+            elif size < converged_step:  # converged, and the assignment stands there
+                return xi, eta, rot, cost, hess, it
     _, jac = _weighted_system(obs, xi, eta, rot, cauchy)
     return xi, eta, rot, cost, jac.T @ jac, it
 
