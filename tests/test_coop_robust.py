@@ -224,3 +224,32 @@ def test_joint_check_accepts_the_first_basin(flight, monkeypatch):
     sd_rot_deg = np.degrees(np.linalg.norm(np.sqrt(np.diag(full.covariance))[6:]))
     assert rotation_error_deg(sol.rotation, full.rotation) < 1e-2 * sd_rot_deg
     np.testing.assert_allclose(np.sqrt(np.diag(sol.covariance)), np.sqrt(np.diag(full.covariance)), rtol=1e-3)
+
+
+def test_joint_check_falls_back_with_gross_outliers(flight, monkeypatch):
+    """IMU errors beyond the bearing noise and 10% of the bearings replaced by random directions: the outliers pull
+    the plain least squares, the joint check accepts no basin and the robust stage runs as without the check;
+    every wrong ray (and only those) is rejected, and the answer is the full search's."""
+    from vifuse_cli.solvers import coop_ml
+
+    rng = np.random.default_rng(21)
+    w = _large_imu_error_window(flight)
+    cams = {}
+    for key in ("cam1", "cam2"):
+        cam = getattr(w, key)
+        rows = rng.choice(len(cam), int(round(0.1 * len(cam))), replace=False)
+        cams[key] = _corrupt(cam, rows, _random_directions(rng, len(rows)))
+    bad = dataclasses.replace(w, **cams)
+    n_bad = sum(int(round(0.1 * len(getattr(w, k)))) for k in ("cam1", "cam2"))
+    calls = []
+    real = coop_ml.robust_refine
+    monkeypatch.setattr(coop_ml, "robust_refine", lambda *a: calls.append(1) or real(*a))
+    sol = coop_ml.solve_ml(bad)
+    assert calls  # no basin accepted by the joint check
+    monkeypatch.setattr(coop_ml, "JOINT_CONSISTENCY_CHECK", False)
+    full = coop_ml.solve_ml(bad)
+    assert sol.status == full.status == "ok", (sol.status, full.status)
+    assert sol.extra["outliers"] == full.extra["outliers"] == 2 * n_bad  # both tag rays of every wrong image
+    d = np.concatenate([sol.position - full.position, sol.velocity - full.velocity])
+    sd = np.sqrt(np.diag(full.covariance))[:6]
+    assert np.max(np.abs(d) / sd) < 1e-2, np.max(np.abs(d) / sd)

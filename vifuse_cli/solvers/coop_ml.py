@@ -28,9 +28,15 @@ With IMU noise (coop_imu_modes) a second stage estimates the preintegration erro
 coefficients with a unit prior) jointly with the state by Gauss-Newton on blocks (:func:`refine_with_imu`):
 the z block ``J_z^T J_z + I`` is solved by one Cholesky (LAPACK posv) per iteration and the state step
 comes from the 9x9 Schur complement; the covariance ``g H^-1 g^T`` is formed by the same blocks
-(:class:`JointInformation`), never as a dense inverse. The condition numbers reported are those of the
-state's information with z marginalized (that Schur complement). :func:`refine_with_imu_dense` is the
-dense reference.
+(:class:`JointInformation`), never as a dense inverse. The blocks are summed per time stamp
+(:func:`_joint_system`: the rays of one time share the mode sensitivities), so J_z itself is never formed.
+The condition numbers reported are those of the state's information with z marginalized (that Schur
+complement). :func:`refine_with_imu_dense` is the dense reference.
+
+Multi-start (solve_ml): the closed forms are tried lazily; on detected data no bearing-only minimum is consistent
+(the IMU errors and biases it ignores), so with two synchronized cameras the joint stage from a start's
+bearing-only minimum decides whether its basin is the answer (:data:`JOINT_CONSISTENCY_CHECK`), before any
+other closed form is computed or the robust stage runs.
 """
 
 from __future__ import annotations
@@ -1301,8 +1307,8 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z)
         else:
             xi, eta, rot, z, joint = _joint_from(obs, modes, bias_modes, xi, eta, rot, iterations)[1]
-        if accel_bias and not classified:  # re-classify every ray with the bias estimated; refine again when
-            # the inliers change
+        if (accel_bias or checked) and not classified:  # re-classify every ray with the bias (the checked path: the
+            # IMU errors) estimated, at the estimate on the inliers; refine again when the inliers change
             e2 = np.sum(_joint_system(_fused(all_obs), modes, xi, eta, rot, z, False)[0].reshape(-1, 2) ** 2, axis=1)
             inliers_b, outlier_b, _ = _split_inliers(all_obs, xi, eta, rot, e2)
             if inliers_b and not np.array_equal(outlier_b, outlier):
