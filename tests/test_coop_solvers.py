@@ -443,7 +443,7 @@ def test_exp_matrices_match_so3_exp():
     from vifuse_cli.solvers.coop_ml import _exp_matrices
 
     rng = np.random.default_rng(3)
-    for scale in (1e-9, 1e-5, 1e-3, 0.5, 3.0):
+    for scale in (1e-9, 1e-5, 1e-3, 5e-3, 0.5, 3.0):
         w = rng.normal(size=(20, 3)) * scale
         w[0] = 0.0
         np.testing.assert_allclose(_exp_matrices(w), np.stack([so3_exp(x) for x in w]), rtol=0, atol=4e-15)

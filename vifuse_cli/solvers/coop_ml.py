@@ -51,7 +51,15 @@ import numpy as np
 from scipy.linalg import lapack
 
 from vifuse_cli.geometry import hat, so3_exp
-from vifuse_cli.solvers.coop_common import Array, count_status, cross, finish, solve_translation, tangent_basis
+from vifuse_cli.solvers.coop_common import (
+    Array,
+    count_status,
+    cross,
+    finish,
+    median,
+    solve_translation,
+    tangent_basis,
+)
 from vifuse_cli.solvers.coop_imu_modes import ImuModes, _grid, build_modes
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
 from vifuse_cli.solvers.single_closed_form import BIAS_PRIOR_SIGMA
@@ -152,9 +160,9 @@ def _exp_matrices(w: Array) -> Array:
     ``I + a [w]x + b [w]x^2 = (1 - b |w|^2) I + a [w]x + b w w^T``, with its series below 1e-4 rad (as
     :func:`_exp_vector`; the IMU-mode corrections are ~1e-3 rad)."""
     t2 = np.einsum("ni,ni->n", w, w)
-    if float(np.max(t2, initial=0.0)) < 1e-8:
-        a = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
-        b = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    if float(np.max(t2, initial=0.0)) < 1e-4:  # |w| < 0.01 rad: the series to t2^3, exact to rounding (as _rotate)
+        a = 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0))
+        b = 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0))
     else:
         small = t2 < 1e-8
         theta = np.sqrt(np.where(small, 1.0, t2))
@@ -693,8 +701,11 @@ def _cost(obs: list[_Obs], xi: Array, eta: Array, rot: Array, assign: bool, cauc
 
 
 def noise_scale_median(e2: Array) -> float:
-    """Robust noise scale (1 = the sigmas are right) from the median squared ray residual."""
-    return float(np.sqrt(np.median(e2) / CHI2_2_MEDIAN)) if len(e2) else float("nan")
+    """Robust noise scale (1 = the sigmas are right) from the median squared ray residual (coop_common.median: the
+    same value as numpy.median, without its overhead)."""
+    if not len(e2) or np.isnan(e2).any():  # (numpy.median of an array with a NaN is NaN)
+        return float("nan")
+    return float(np.sqrt(median(e2) / CHI2_2_MEDIAN))
 
 
 def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy: float | None) -> tuple[Array, Array]:
