@@ -1732,7 +1732,7 @@ def corrected_reference(window: CoopWindow, modes, z: Array):
     for agent, tag in ((0, "1"), (1, "2")):
         th, ga, be = (x[0] for x in modes.at(agent, ref.times[:1]))
         zz = z[agent * nz:(agent + 1) * nz]
-        kw["rot_" + tag] = so3_exp(th @ zz)[None] @ getattr(ref, "rot_" + tag)
+        kw["rot_" + tag] = _exp_vector(th @ zz)[None] @ getattr(ref, "rot_" + tag)
         kw["vel_" + tag] = getattr(ref, "vel_" + tag) + (ga @ zz)[None]
         kw["beta_" + tag] = getattr(ref, "beta_" + tag) + (be @ zz)[None]
         sens.append((th, ga, be))
