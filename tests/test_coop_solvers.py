@@ -408,3 +408,92 @@ def test_fused_cameras_evaluation_equals_per_camera(flight):
             fused = _evaluate_fused(f, xi, eta, rot, True, zz, sens)
             for got, want in zip(fused, [np.concatenate([p[k] for p in parts]) for k in range(3)], strict=True):
                 np.testing.assert_allclose(got, want, rtol=0, atol=1e-13 * np.max(np.abs(want)))
+
+
+def test_joint_system_equals_the_mode_jacobian_products(flight):
+    """The joint Gauss-Newton blocks formed per time stamp (_joint_system, no J_z) equal the products of the per-ray
+    J_z of _evaluate_fused: per-tag and midpoint rays, unsynchronized cameras, at z = 0 and a random z."""
+    from vifuse_cli.solvers.coop_ml import (
+        _assign,
+        _evaluate_fused,
+        _fused,
+        _fused_sensitivities,
+        _joint_system,
+        with_accel_bias,
+    )
+
+    w, modes, xi, eta, rot, z = _random_state_with_modes(flight, seed=10)
+    for mm in (modes, with_accel_bias(w, modes)):
+        zz_all = np.concatenate([z[:modes.nz], [0.3, -0.2, 0.1], z[modes.nz:], [0.1, 0.2, -0.4]]) if mm is not modes else z
+        for use_tags in (True, False):
+            obs = _stack_window(w, use_tags)
+            for o in obs:
+                _assign(o, xi, eta, rot)
+            f = _fused(obs)
+            for zz in (np.zeros(2 * mm.nz), zz_all):
+                res, jx, jz = _evaluate_fused(f, xi, eta, rot, True, zz if zz.any() else None, _fused_sensitivities(f, mm))
+                res_g, (hxx, hxz, dzz, gx, gz) = _joint_system(f, mm, xi, eta, rot, zz, True)
+                np.testing.assert_allclose(res_g, res, rtol=0, atol=1e-12 * np.max(np.abs(res)))
+                for got, want in ((hxx, jx.T @ jx), (hxz, jx.T @ jz), (dzz, jz.T @ jz), (gx, jx.T @ res),
+                                  (gz, jz.T @ res)):
+                    np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.max(np.abs(want)))
+
+
+def test_exp_matrices_match_so3_exp():
+    from vifuse_cli.solvers.coop_ml import _exp_matrices
+
+    rng = np.random.default_rng(3)
+    for scale in (1e-9, 1e-5, 1e-3, 5e-3, 0.5, 3.0):
+        w = rng.normal(size=(20, 3)) * scale
+        w[0] = 0.0
+        np.testing.assert_allclose(_exp_matrices(w), np.stack([so3_exp(x) for x in w]), rtol=0, atol=4e-15)
+
+
+def test_separated_start_is_the_separated_estimate(flight):
+    """ml's lean separated start (no Solution, no trimming) is solve_separated's estimate on untrimmed windows,
+    and None where solve_separated gives none (one camera)."""
+    from vifuse_cli.solvers.coop_ml import separated_start, start_unknowns
+
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 2.0, sigma_rad=1e-3, rng=np.random.default_rng(3), **LEVER)
+    full = solve_separated(w)
+    assert full.status == "ok" and full.extra["outliers"] == 0
+    lean = separated_start(w)
+    for got, want in zip(start_unknowns(w, lean), start_unknowns(w, full), strict=True):
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(1.0, float(np.max(np.abs(want)))))
+    assert separated_start(exact_coop_window(flight, OBS, TGT, 5.0, 2.0)) is not None
+    assert separated_start(exact_coop_window(flight, OBS, TGT, 5.0, 2.0, rate_2=None)) is None
+
+
+def test_build_modes_equals_the_reference(flight):
+    """The batched IMU-mode sensitivities (both agents, every channel at once) equal the agent-by-agent formulas."""
+    from vifuse_cli.solvers.coop_imu_modes import build_modes, build_modes_reference
+
+    w, _ = _noisy_imu_window(flight)
+    w = dataclasses.replace(w, noise_2=ImuNoiseParams(gyro_noise_density=3e-4, accel_noise_density=4e-3,
+                                                      gyro_random_walk=2e-5, accel_random_walk=1e-3))
+    fast, ref = build_modes(w), build_modes_reference(w)
+    assert fast.nz == ref.nz and np.array_equal(fast.times, ref.times)
+    for name in ("theta", "gamma", "beta"):
+        for a in (0, 1):
+            want = getattr(ref, name)[a]
+            np.testing.assert_allclose(getattr(fast, name)[a], want, rtol=0, atol=1e-13 * np.max(np.abs(want)))
+
+
+@pytest.mark.parametrize("two", [True, False])
+def test_batched_translations_match_solve_translation(flight, two):
+    """The yaw sweep's batched translation solves and residual RMS equal coop_common's per-rotation ones."""
+    from vifuse_cli.solvers.coop_common import residual_rms, solve_translation
+    from vifuse_cli.solvers.coop_ml import residual_rms_for_rotations, translations_for_rotations
+
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 2.0, rate_2=30.0 if two else None, delay_2=0.01, sigma_rad=1e-3,
+                          rng=np.random.default_rng(6), **LEVER)
+    rng = np.random.default_rng(7)
+    rots = np.stack([so3_exp(rng.normal(size=3)) for _ in range(12)])
+    xi, eta = translations_for_rotations(w, rots, reweight=1)
+    rms = residual_rms_for_rotations(w, xi, eta, rots)
+    for k, rot in enumerate(rots):
+        xi_r, eta_r, _ = solve_translation(w, rot, reweight=1, angular=True)
+        scale = max(1.0, float(np.max(np.abs(xi_r))), float(np.max(np.abs(eta_r))))
+        np.testing.assert_allclose(xi[k], xi_r, rtol=0, atol=1e-9 * scale)
+        np.testing.assert_allclose(eta[k], eta_r, rtol=0, atol=1e-9 * scale)
+        np.testing.assert_allclose(rms[k], residual_rms(w, xi_r, eta_r, rot), rtol=1e-9)

@@ -28,9 +28,15 @@ With IMU noise (coop_imu_modes) a second stage estimates the preintegration erro
 coefficients with a unit prior) jointly with the state by Gauss-Newton on blocks (:func:`refine_with_imu`):
 the z block ``J_z^T J_z + I`` is solved by one Cholesky (LAPACK posv) per iteration and the state step
 comes from the 9x9 Schur complement; the covariance ``g H^-1 g^T`` is formed by the same blocks
-(:class:`JointInformation`), never as a dense inverse. The condition numbers reported are those of the
-state's information with z marginalized (that Schur complement). :func:`refine_with_imu_dense` is the
-dense reference.
+(:class:`JointInformation`), never as a dense inverse. The blocks are summed per time stamp
+(:func:`_joint_system`: the rays of one time share the mode sensitivities), so J_z itself is never formed.
+The condition numbers reported are those of the state's information with z marginalized (that Schur
+complement). :func:`refine_with_imu_dense` is the dense reference.
+
+Multi-start (solve_ml): the closed forms are tried lazily; on detected data no bearing-only minimum is consistent
+(the IMU errors and biases it ignores), so with two synchronized cameras the joint stage from a start's
+bearing-only minimum decides whether its basin is the answer (:data:`JOINT_CONSISTENCY_CHECK`), before any
+other closed form is computed or the robust stage runs.
 """
 
 from __future__ import annotations
@@ -45,7 +51,15 @@ import numpy as np
 from scipy.linalg import lapack
 
 from vifuse_cli.geometry import hat, so3_exp
-from vifuse_cli.solvers.coop_common import Array, count_status, cross, finish, solve_translation, tangent_basis
+from vifuse_cli.solvers.coop_common import (
+    Array,
+    count_status,
+    cross,
+    finish,
+    median,
+    solve_translation,
+    tangent_basis,
+)
 from vifuse_cli.solvers.coop_imu_modes import ImuModes, _grid, build_modes
 from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
 from vifuse_cli.solvers.single_closed_form import BIAS_PRIOR_SIGMA
@@ -65,6 +79,10 @@ CONVERGED_STEP = 1e-6
 # rate (the last steps shrink ~1000x per iteration on the coop-loops windows), so the error left after such a
 # step is ~1e-5 sigma; the information returned is the step's start's (a relative change far below 1e-3)
 POLISHED_STEP = 1e-4
+# the bearing-only least squares that only starts the joint stage (IMU modes) ends on an accepted step below 0.1 sigma
+# (squared Mahalanobis size 1e-2): its steps shrink ~10x (in sigma) per iteration (coop-loops and detected windows),
+# so it is within ~1e-2 sigma of its optimum, far inside the basin the joint stage then polishes to POLISHED_STEP
+START_STEP = 1e-2
 SIGMA_FLOOR = 1e-3  # rad, used only to weight noise-free (sigma = 0) inputs
 # Robustness (gross outliers: wrong blob pairings, a static tag taken for the other drone)
 CAUCHY_SCALE = 3.0  # Cauchy loss scale, in units of the (estimated) noise scale
@@ -135,6 +153,34 @@ def _exp_vector(w: Array) -> Array:
     return np.array([[1.0 - b * (y * y + z * z), bxy - a * z, bxz + a * y],
                      [bxy + a * z, 1.0 - b * (x * x + z * z), byz - a * x],
                      [bxz - a * y, byz + a * x, 1.0 - b * (x * x + y * y)]])
+
+
+def _exp_matrices(w: Array) -> Array:
+    """``geometry.so3_exp`` of stacked rotation vectors (m, 3) -> (m, 3, 3): the Rodrigues formula
+    ``I + a [w]x + b [w]x^2 = (1 - b |w|^2) I + a [w]x + b w w^T``, with its series below 1e-4 rad (as
+    :func:`_exp_vector`; the IMU-mode corrections are ~1e-3 rad)."""
+    t2 = np.einsum("ni,ni->n", w, w)
+    if float(np.max(t2, initial=0.0)) < 1e-4:  # |w| < 0.01 rad: the series to t2^3, exact to rounding (as _rotate)
+        a = 1.0 - t2 / 6.0 * (1.0 - t2 / 20.0 * (1.0 - t2 / 42.0))
+        b = 0.5 - t2 / 24.0 * (1.0 - t2 / 30.0 * (1.0 - t2 / 56.0))
+    else:
+        small = t2 < 1e-8
+        theta = np.sqrt(np.where(small, 1.0, t2))
+        a = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(theta) / theta)
+        b = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - np.cos(theta)) / np.where(small, 1.0, t2))
+    out = (b[:, None, None] * w[:, :, None]) * w[:, None, :]
+    diag = 1.0 - b * t2
+    aw = a[:, None] * w
+    out[:, 0, 0] += diag
+    out[:, 1, 1] += diag
+    out[:, 2, 2] += diag
+    out[:, 0, 1] -= aw[:, 2]
+    out[:, 1, 0] += aw[:, 2]
+    out[:, 0, 2] += aw[:, 1]
+    out[:, 2, 0] -= aw[:, 1]
+    out[:, 1, 2] -= aw[:, 0]
+    out[:, 2, 1] += aw[:, 0]
+    return out
 
 
 def _solve_small(a: Array, b: Array) -> Array:
@@ -260,6 +306,18 @@ def _assign(o: _Obs, xi: Array, eta: Array, rot: Array) -> None:
 
 
 _PERMUTATIONS: dict[int, Array] = {}
+#: a least squares that ends less than this Mahalanobis distance (sigma) from where the tags were last assigned keeps
+#: that assignment as resolved at its end: the predicted rays moved by ~ the bearing noise, far below the tags'
+#: angular separation, so only a ray within that noise of a tie could change (and both tags fit it equally)
+ASSIGNMENT_MOVE = 1.0
+
+
+def _mark_assigned(obs: list[_Obs], xi: Array, eta: Array, rot: Array) -> None:
+    """Record the current tag assignment of ``obs`` as resolved at these unknowns (see ASSIGNMENT_MOVE)."""
+    key = np.asarray(xi, float).tobytes() + np.asarray(eta, float).tobytes() + np.asarray(rot, float).tobytes()
+    for o in obs:
+        if o.slots > 1:
+            o.assigned_at = key
 
 
 #: IMU-mode corrections of one camera's rays: (theta_1, dbeta_1, theta_2, dbeta_2), each (n, 3), agents 1 and 2
@@ -267,15 +325,21 @@ Corrections = tuple[Array, Array, Array, Array]
 
 
 def _ray_residuals(frame_t: Array, centre_f: Array, sigma: Array, v: Array, th_own: Array | None,
-                   jacobian: bool) -> tuple[Array, Array | None]:
+                   jacobian: bool, rot_own: Array | None = None) -> tuple[Array, Array | None]:
     """Whitened residuals (2n,) of the predicted rays ``v`` (N frame) in each ray's frame, and with
     ``jacobian`` their derivative over v, rows ``(e_a - u_a u)^T A' / (|r| sigma)`` (n, 2, 3).
 
     ``th_own``: the observer's IMU-mode rotation correction. ``A' = F^T C'^T = A exp(-theta)``: its rows
-    are exp(theta) (rows of A); for residuals alone exp(-theta) v is cheaper.
+    are exp(theta) (rows of A); for residuals alone exp(-theta) v is cheaper. ``rot_own``: exp(theta) as
+    matrices (n, 3, 3) instead (th_own is ignored then).
     """
     frame = frame_t
-    if th_own is not None and jacobian:
+    if rot_own is not None and jacobian:
+        frame = frame_t @ np.swapaxes(rot_own, 1, 2)
+        r = np.einsum("nij,nj->ni", frame, v) - centre_f
+    elif rot_own is not None:
+        r = np.einsum("nij,nj->ni", frame, np.einsum("nji,nj->ni", rot_own, v)) - centre_f
+    elif th_own is not None and jacobian:
         frame = _rotate(th_own[:, None, :], frame)
         r = np.einsum("nij,nj->ni", frame, v) - centre_f
     elif th_own is not None:
@@ -402,31 +466,63 @@ def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool
     ``z`` applies the IMU-mode corrections (``sensitivities`` = fused (S_1, S_2) required then); with
     ``jacobian`` and ``sensitivities`` the z Jacobian is returned too."""
     n = len(f.times)
-    t = f.times[:, None]
-    m2 = f.cam2
-    key = b"".join([o.tag_index.tobytes() for o in f.parts])
-    if f.tag_offsets is not None and f.tag_offsets[0] == key:  # the same assignment as the last evaluation
-        cs = f.tag_offsets[1]
-    else:
-        cs = np.concatenate([o.tag_rot[np.arange(len(o.times)), o.tag_index] for o in f.parts])
-        f.tag_offsets = (key, cs)
-    beta1, beta2 = f.beta1, f.beta2
-    th_own = None
+    e1 = e2 = None
     if z is not None:
         s1, s2 = sensitivities
         nz = s1.shape[2]
         e1 = (s1.reshape(-1, nz) @ z[:nz]).reshape(n, 6)
         e2 = (s2.reshape(-1, nz) @ z[nz:]).reshape(n, 6)
-        th_own = np.where(m2, e2[:, :3], e1[:, :3])
-        cs = _rotate(np.where(m2, e1[:, :3], e2[:, :3]), cs)
+    res, jx, c1, c2 = _fused_core(f, xi, eta, rot, jacobian, e1, e2, sensitivities is not None)
+    if jx is None or c1 is None:
+        return res, jx, None
+    s1, s2 = sensitivities
+    nz = s1.shape[2]
+    jz = np.empty((n, 2, 2 * nz))
+    np.matmul(c1, s1, out=jz[:, :, :nz])
+    np.matmul(c2, s2, out=jz[:, :, nz:])
+    return res, jx, jz.reshape(2 * n, -1)
+
+
+def _assigned_offsets(f: _Fused) -> Array:
+    """``C_other s`` of every ray's assigned tag (n, 3), cached for the current assignment."""
+    key = b"".join([o.tag_index.tobytes() for o in f.parts])
+    if f.tag_offsets is not None and f.tag_offsets[0] == key:  # the same assignment as the last evaluation
+        return f.tag_offsets[1]
+    cs = np.concatenate([o.tag_rot[np.arange(len(o.times)), o.tag_index] for o in f.parts])
+    f.tag_offsets = (key, cs)
+    return cs
+
+
+def _fused_core(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool, e1: Array | None, e2: Array | None,
+                mode_jacobian: bool, rotations: tuple[Array, Array] | None = None
+                ) -> tuple[Array, Array | None, Array | None, Array | None]:
+    """Whitened residuals (2n,) of every ray with the preintegration errors ``e1``, ``e2`` ((n, 6) each: (theta_a,
+    dbeta_a) of agent a at the rays' times; None = none) applied exactly; with ``jacobian`` the state Jacobian
+    (2n, 9) and, with ``mode_jacobian``, the residuals' derivatives over each agent's (theta_a, beta_a) at the
+    ray, (n, 2, 6) for agents 1 and 2 (times the mode sensitivities they give the z Jacobian). ``rotations``:
+    ``exp([theta]x)`` of the observer's and of the observed agent's theta at every ray (n, 3, 3) when the caller
+    formed them (then only the dbeta parts of e1, e2 are read)."""
+    n = len(f.times)
+    t = f.times[:, None]
+    m2 = f.cam2
+    cs = _assigned_offsets(f)
+    beta1, beta2 = f.beta1, f.beta2
+    th_own = rot_own = None
+    if e1 is not None:
+        if rotations is None:
+            th_own = np.where(m2, e2[:, :3], e1[:, :3])
+            cs = _rotate(np.where(m2, e1[:, :3], e2[:, :3]), cs)
+        else:
+            rot_own = rotations[0]
+            cs = np.einsum("nij,nj->ni", rotations[1], cs)
         beta1, beta2 = beta1 + e1[:, 3:], beta2 + e2[:, 3:]
     p = xi + t * eta
     y = np.where(m2, beta1, beta2) + cs - f.cam2f * p  # camera 1: g = beta_2 + C_2 s; camera 2: q = h - p
     ry = np.where(m2, y @ rot, y @ rot.T)  # R g (camera 1), R^T q (camera 2)
     v = ry + f.cam1f * p - np.where(m2, beta2, beta1)
-    res, ln = _ray_residuals(f.frame_t, f.centre_f, f.sigma, v, th_own, jacobian)
+    res, ln = _ray_residuals(f.frame_t, f.centre_f, f.sigma, v, th_own, jacobian, rot_own)
     if ln is None:
-        return res, None, None
+        return res, None, None, None
     flat = ln.reshape(-1, 3)
     lrt = (flat @ rot.T).reshape(n, 2, 3)  # L R^T
     lr = (flat @ rot).reshape(n, 2, 3)  # L R
@@ -434,17 +530,98 @@ def _evaluate_fused(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool
     k_x = np.where(m2r, -lrt, ln)  # d r / d xi
     jx = np.concatenate([k_x, f.times[:, None, None] * k_x, cross(k_x, -np.where(m2, y, ry)[:, None, :])], axis=2)
     jx = jx.reshape(-1, 9)
-    if sensitivities is None:
-        return res, jx, None
+    if not mode_jacobian:
+        return res, jx, None, None
     lo = np.where(m2r, lrt, lr)
     own = np.concatenate([cross(ln, v[:, None, :]), -ln], axis=2)  # the observer's (theta, beta)
     other = np.concatenate([-cross(lo, cs[:, None, :]), lo], axis=2)  # the observed agent's
-    s1, s2 = sensitivities
-    nz = s1.shape[2]
-    jz = np.empty((n, 2, 2 * nz))
-    np.matmul(np.where(m2r, other, own), s1, out=jz[:, :, :nz])
-    np.matmul(np.where(m2r, own, other), s2, out=jz[:, :, nz:])
-    return res, jx, jz.reshape(2 * n, -1)
+    return res, jx, np.where(m2r, other, own), np.where(m2r, own, other)
+
+
+@dataclass
+class _TimeGroups:
+    """The rays of a fused window grouped by time stamp (rays of one time share the IMU-mode sensitivities)."""
+
+    times: Array  # (K,) distinct ray times
+    of_ray: Array  # (n,) group of every ray
+    members: Array  # (K, m) rays of each group, padded with n (a row of zeros)
+    own: Array  # (n,) index of the ray's observer's quantity in per-group arrays stacked agent 1, agent 2 (2K)
+    other: Array  # (n,) likewise, the observed agent's
+
+
+def _time_groups(f: _Fused) -> _TimeGroups:
+    groups = f.sens.get("groups")
+    if groups is None:
+        times, of_ray = np.unique(f.times, return_inverse=True)
+        n, k = len(f.times), len(times)
+        order = np.argsort(of_ray, kind="stable")
+        counts = np.bincount(of_ray, minlength=k)
+        first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        members = np.full((k, int(counts.max())), n)
+        members[of_ray[order], np.arange(n) - first[of_ray[order]]] = order
+        cam2 = f.cam2[:, 0].astype(np.int64)
+        groups = f.sens["groups"] = _TimeGroups(times, of_ray, members, of_ray + k * cam2, of_ray + k * (1 - cam2))
+    return groups
+
+
+def _group_sensitivities(f: _Fused, modes: ImuModes) -> tuple[Array, Array]:
+    """(S_1, S_2), each (K, 6, nz): d(theta_a, beta_a)/dz_a at the distinct ray times (cached per modes)."""
+    key = ("groups", id(modes))
+    hit = f.sens.get(key)
+    if hit is not None and hit[0] is modes:
+        return hit[1], hit[2]
+    k = modes.index(_time_groups(f).times)
+    s1, s2 = (np.concatenate([modes.theta[a], modes.beta[a]], axis=1)[k] for a in (0, 1))
+    f.sens[key] = (modes, s1, s2)
+    return s1, s2
+
+
+#: the Gauss-Newton blocks of the joint problem at one point: (H_xx (9, 9), H_xz (9, 2 nz), D_zz = J_z^T J_z
+#: (2 nz, 2 nz), g_x = J_x^T r (9,), J_z^T r (2 nz,)), bearing terms only (the prior |z|^2 adds I and z)
+JointSystem = tuple[Array, Array, Array, Array, Array]
+
+
+def _joint_system(f: _Fused, modes: ImuModes, xi: Array, eta: Array, rot: Array, z: Array, jacobian: bool
+                  ) -> tuple[Array, JointSystem | None]:
+    """Whitened residuals (2n,) with the preintegration corrected by the modes ``z`` and, with ``jacobian``, the
+    Gauss-Newton blocks of :data:`JointSystem`: the products of :func:`_evaluate_fused`'s ``[J_x, J_z]`` formed
+    without J_z. The rays of one time stamp share the sensitivities ``S_k = diag(S_1k, S_2k)`` (12 x 2 nz), so
+    with ``C_r`` (2 x 12) the derivative of ray r over the agents' (theta, beta), ``J_z^T J_z = sum_k S_k^T M_k S_k``
+    with ``M_k = sum_{r at k} C_r^T C_r`` (12 x 12), and likewise ``J_z^T J_x``, ``J_z^T r``: the sums per time are
+    one batched product over the padded groups, the rest a few (6 K x nz) products per agent block."""
+    groups = _time_groups(f)
+    s1, s2 = _group_sensitivities(f, modes)
+    nz = modes.nz
+    e1 = e2 = rotations = None
+    if z.any():  # (z = 0 at the start: nothing to correct)
+        g1 = (s1.reshape(-1, nz) @ z[:nz]).reshape(-1, 6)
+        g2 = (s2.reshape(-1, nz) @ z[nz:]).reshape(-1, 6)
+        e1, e2 = g1[groups.of_ray], g2[groups.of_ray]
+        # exp([theta_a]x) per time stamp (K of them), then the observer's and the observed agent's at every ray
+        both = _exp_matrices(np.concatenate([g1[:, :3], g2[:, :3]]))  # (2K, 3, 3): agent 1's, then agent 2's
+        rotations = (both[groups.own], both[groups.other])
+    res, jx, c1, c2 = _fused_core(f, xi, eta, rot, jacobian, e1, e2, True, rotations)
+    if jx is None:
+        return res, None
+    n = len(f.times)
+    k, m = groups.members.shape
+    rows = np.empty((n + 1, 2, 22))  # per ray: [C_1, C_2 | J_x | r], and a zero row for the padding
+    rows[n] = 0.0
+    rows[:n, :, 0:6] = c1
+    rows[:n, :, 6:12] = c2
+    rows[:n, :, 12:21] = jx.reshape(n, 2, 9)
+    rows[:n, :, 21] = res.reshape(n, 2)
+    grouped = rows[groups.members].reshape(k, 2 * m, 22)
+    sums = np.swapaxes(grouped[:, :, :12], 1, 2) @ grouped  # (K, 12, 22): [M_k | N_k | q_k]
+    f1, f2 = s1.reshape(-1, nz), s2.reshape(-1, nz)
+    d11 = f1.T @ (sums[:, 0:6, 0:6] @ s1).reshape(-1, nz)
+    d12 = f1.T @ (sums[:, 0:6, 6:12] @ s2).reshape(-1, nz)
+    d22 = f2.T @ (sums[:, 6:12, 6:12] @ s2).reshape(-1, nz)
+    dzz = np.empty((2 * nz, 2 * nz))
+    dzz[:nz, :nz], dzz[:nz, nz:], dzz[nz:, :nz], dzz[nz:, nz:] = d11, d12, d12.T, d22
+    hzx = np.concatenate([f1.T @ sums[:, 0:6, 12:21].reshape(-1, 9), f2.T @ sums[:, 6:12, 12:21].reshape(-1, 9)])
+    gz = np.concatenate([f1.T @ sums[:, 0:6, 21].ravel(), f2.T @ sums[:, 6:12, 21].ravel()])
+    return res, (jx.T @ jx, hzx.T, dzz, jx.T @ res, gz)
 
 
 def _residuals(o: _Obs, xi: Array, eta: Array, rot: Array, jacobian: bool) -> tuple[Array, Array | None]:
@@ -524,8 +701,11 @@ def _cost(obs: list[_Obs], xi: Array, eta: Array, rot: Array, assign: bool, cauc
 
 
 def noise_scale_median(e2: Array) -> float:
-    """Robust noise scale (1 = the sigmas are right) from the median squared ray residual."""
-    return float(np.sqrt(np.median(e2) / CHI2_2_MEDIAN)) if len(e2) else float("nan")
+    """Robust noise scale (1 = the sigmas are right) from the median squared ray residual (coop_common.median: the
+    same value as numpy.median, without its overhead)."""
+    if not len(e2) or np.isnan(e2).any():  # (numpy.median of an array with a NaN is NaN)
+        return float("nan")
+    return float(np.sqrt(median(e2) / CHI2_2_MEDIAN))
 
 
 def _weighted_system(obs: list[_Obs], xi: Array, eta: Array, rot: Array, cauchy: float | None) -> tuple[Array, Array]:
@@ -574,6 +754,7 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
     damping = 1e-4
     hess = np.eye(9)
     it = 0
+    moved = 0.0  # Mahalanobis length (sigma) of the path since the tags were last assigned
     system = None  # (weighted residuals, Jacobian) at the current estimate when already evaluated
     for it in range(1, max_iterations + 1):
         res, jac = system if system is not None else _weighted_system(obs, xi, eta, rot, cauchy)
@@ -614,13 +795,20 @@ def refine(obs: list[_Obs], xi: Array, eta: Array, rot: Array, max_iterations: i
         if known_minima and any(_same_minimum((xi, eta, rot), b) for b in known_minima):
             return xi, eta, rot, cost, hess, it
         # Mahalanobis size of the step (whitened units): below 1e-3 sigma the estimate has converged
-        if float(step @ hess @ step) < converged_step and it % 3 != 0:
+        size = float(step @ hess @ step)
+        moved += math.sqrt(max(size, 0.0))
+        if size < converged_step and it % 3 != 0:
+            if moved < ASSIGNMENT_MOVE:
+                _mark_assigned(obs, xi, eta, rot)
             return xi, eta, rot, cost, hess, it
         if it % 3 == 0:  # re-resolve tag assignment as the estimate moves
             before = [o.tag_index.copy() for o in obs]
             cost = _cost(obs, xi, eta, rot, assign=True, cauchy=cauchy)
+            moved = 0.0
             if not all(np.array_equal(b, o.tag_index) for b, o in zip(before, obs, strict=True)):
                 system = None  # another assignment: the Jacobian is re-evaluated
+            elif size < converged_step:  # converged, and the assignment stands there
+                return xi, eta, rot, cost, hess, it
     _, jac = _weighted_system(obs, xi, eta, rot, cauchy)
     return xi, eta, rot, cost, jac.T @ jac, it
 
@@ -754,6 +942,80 @@ def _any_normal(a: Array) -> Array:
     return n / np.linalg.norm(n)
 
 
+def translations_for_rotations(window: CoopWindow, rots: Array, reweight: int = 1) -> tuple[Array, Array]:
+    """``coop_common.solve_translation(window, R, reweight, angular=True)`` for many rotations ``rots`` (B, 3, 3)
+    at once: (xi_A (B, 3), eta_A (B, 3)). The same passes (angular weights 1 / (sigma lambda), lambda from the
+    previous pass) with the normal equations of every rotation formed and solved in one batch; a rotation whose
+    Jacobi-equilibrated normal matrix is ill-conditioned (condition above 1e6, where solve_translation switches to
+    the explicit rows) is solved by solve_translation itself."""
+    from vifuse_cli.solvers.coop_common import camera_rows, projected_normal
+
+    rows1, rows2 = camera_rows(window)
+    nb = len(rots)
+    rot_t = np.swapaxes(rots, 1, 2)
+    if rows2 is None:
+        d = np.broadcast_to(rows1.direction, (nb,) + rows1.direction.shape)
+        t, sig = rows1.times, rows1.sigma
+        f = rows1.offset_fixed - rows1.offset_rot @ rot_t
+    else:
+        d = np.concatenate([np.broadcast_to(rows1.direction, (nb,) + rows1.direction.shape), rows2.direction @ rot_t],
+                           axis=1)
+        t = np.concatenate([rows1.times, rows2.times])
+        f = np.concatenate([rows1.offset_fixed, rows2.offset_fixed]) - \
+            np.concatenate([rows1.offset_rot, rows2.offset_rot]) @ rot_t
+        sig = np.concatenate([rows1.sigma, rows2.sigma])
+    sigma = np.where(sig > 0, sig, 1.0)
+    tbar = float(t.mean())
+    phi = np.empty((len(t), 2))
+    phi[:, 0] = 1.0
+    phi[:, 1] = t - tbar
+    phi = np.broadcast_to(phi, (nb,) + phi.shape)  # (projected_normal takes the batch shape from phi)
+    weights = np.broadcast_to(1.0 / sigma, (nb, len(t)))
+    xi = eta = np.zeros((nb, 3))
+    ill = np.zeros(nb, dtype=bool)
+    for it in range(reweight + 1):
+        if it > 0:
+            lam = np.abs(np.einsum("bni,bni->bn", d, xi[:, None, :] + t[:, None] * eta[:, None, :] - f))
+            floor = 1e-3 * np.maximum(np.median(lam, axis=1), 1e-9)
+            weights = 1.0 / (sigma * np.maximum(lam, floor[:, None]))
+        normal, rhs = projected_normal(d, phi, f, weights)
+        diag = np.einsum("bii->bi", normal)
+        scale = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
+        scaled = normal * scale[:, :, None] * scale[:, None, :]
+        with np.errstate(all="ignore"):
+            ev = np.linalg.eigvalsh(scaled)
+            ill = ill | ~(ev[:, 0] > 1e-6 * ev[:, -1]) | ~np.all(diag > 0, axis=1)
+            ok = ~ill
+            y = np.zeros((nb, 6))
+            if ok.any():
+                y[ok] = np.linalg.solve(scaled[ok], (rhs * scale)[ok][:, :, None])[:, :, 0] * scale[ok]
+        eta = y[:, 1::2]
+        xi = y[:, 0::2] - eta * tbar
+    for k in np.flatnonzero(ill):  # (rare) the reference, with its explicit-rows fallback
+        xi[k], eta[k], _ = solve_translation(window, rots[k], reweight=reweight, angular=True)
+    return xi, eta
+
+
+def residual_rms_for_rotations(window: CoopWindow, xi: Array, eta: Array, rots: Array) -> Array:
+    """``coop_common.residual_rms`` (RMS midpoint bearing angle, both cameras) of B candidates at once: (B,)."""
+    from vifuse_cli.solvers.coop_common import camera_rows
+
+    rows1, rows2 = camera_rows(window)
+    rot_t = np.swapaxes(rots, 1, 2)
+    total, count = 0.0, 0
+    for rows in (rows1, rows2):
+        if rows is None:
+            continue
+        ray = rows.sign * (xi[:, None, :] + rows.times[:, None] * eta[:, None, :] + rows.offset_rot @ rot_t
+                           - rows.offset_fixed)
+        meas = rows.direction if rows.sign > 0 else rows.direction @ rot_t
+        diff = ray / np.sqrt(np.einsum("bni,bni->bn", ray, ray))[:, :, None] - meas
+        angle = 2.0 * np.arcsin(np.minimum(0.5 * np.sqrt(np.einsum("bni,bni->bn", diff, diff)), 1.0))
+        total = total + np.einsum("bn,bn->b", angle, angle)
+        count += angle.shape[1]
+    return np.sqrt(total / count) if count else np.full(len(rots), np.nan)
+
+
 def yaw_sweep_starts(window: CoopWindow, steps: int = 36, keep: int = 4) -> dict[str, Solution]:
     """Starts for windows without synchronized pairs (one camera, or delayed camera 2).
 
@@ -761,9 +1023,8 @@ def yaw_sweep_starts(window: CoopWindow, steps: int = 36, keep: int = 4) -> dict
     rotation must map one to the other: roll and pitch of R_A); the heading about that axis is swept
     in ``steps`` steps, (xi_A, eta_A) solved linearly for each (angular weights, both cameras), and the
     ``keep`` best local minima of the midpoint residual over the heading returned (as window-start unknowns in ``extra``).
+    Every heading at once (:func:`translations_for_rotations`, :func:`residual_rms_for_rotations`).
     """
-    from vifuse_cli.solvers.coop_common import residual_rms
-
     imu = window.cam1.imu
     assert imu.beta_2 is not None
     up_1 = _mean_specific_force(imu.times, imu.beta_1)
@@ -772,18 +1033,36 @@ def yaw_sweep_starts(window: CoopWindow, steps: int = 36, keep: int = 4) -> dict
         return {}
     up_1, up_2 = up_1 / np.linalg.norm(up_1), up_2 / np.linalg.norm(up_2)
     base = _rotation_between(up_2, up_1)
-    scored = []
-    for psi in np.arange(steps) * (2 * np.pi / steps):
-        rot = so3_exp(up_1 * psi) @ base
-        xi, eta, _ = solve_translation(window, rot, reweight=1, angular=True)
-        scored.append((residual_rms(window, xi, eta, rot), psi, xi, eta, rot))
-    costs = np.array([r[0] for r in scored])
+    psis = np.arange(steps) * (2 * np.pi / steps)
+    rots = so3_exp(up_1[None, :] * psis[:, None]) @ base
+    xi, eta = translations_for_rotations(window, rots, reweight=1)
+    costs = residual_rms_for_rotations(window, xi, eta, rots)
     # local minima of the cost around the circle (distinct basins), best first
     minima = [k for k in range(steps) if costs[k] <= costs[k - 1] and costs[k] <= costs[(k + 1) % steps]]
     minima.sort(key=lambda k: costs[k])
-    return {f"yaw-sweep {np.degrees(scored[k][1]):.0f}": Solution(extra={"xi_a": scored[k][2], "eta_a": scored[k][3],
-                                                                          "rot_a": scored[k][4]})
+    return {f"yaw-sweep {np.degrees(psis[k]):.0f}": Solution(extra={"xi_a": xi[k], "eta_a": eta[k], "rot_a": rots[k]})
             for k in minima[:keep]}
+
+
+def separated_start(window: CoopWindow) -> Solution | None:
+    """The ``separated`` closed form's estimate (coop_separated: R_A by Procrustes over the synchronized pairs, then
+    (xi_A, eta_A) by the angular-weighted translation solve, both as solve_separated computes them) as window-start
+    unknowns in ``extra``, without its statuses, diagnostics and outlier trimming; None where solve_separated gives
+    no estimate (fewer than 2 pairs, collinear pairs) or the solve fails."""
+    from vifuse_cli.solvers.coop_common import COLLINEAR_SNR_MIN
+    from vifuse_cli.solvers.coop_separated import MIN_PAIRS, _pairs_rotation
+
+    if window.cam2 is None or len(window.cam2) == 0 or len(window.sync_pairs) < MIN_PAIRS:
+        return None
+    try:
+        with np.errstate(all="ignore"):
+            rot_a, _, snr, _ = _pairs_rotation(window)
+            if not snr >= COLLINEAR_SNR_MIN:
+                return None
+            xi, eta, _ = solve_translation(window, rot_a, reweight=2, angular=True)
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return None
+    return Solution(extra={"method": "separated", "xi_a": xi, "eta_a": eta, "rot_a": rot_a})
 
 
 def default_initializers() -> dict[str, Callable[[CoopWindow], Solution]]:
@@ -824,11 +1103,18 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
 
     ``initial`` maps method name -> an already computed Solution; when none of them is a close start, the
     missing closed forms are run lazily, cheapest first, until one start has a whitened residual RMS
-    below 10. Every start is ranked by the ML cost; LM runs from the best, and from the next ones when
-    that does not reach a residual RMS within 3 sigma. ``candidate_costs`` are the final costs (sum of
-    squared whitened residuals), the selected one first. ``initializers`` replaces closed forms of
-    :func:`default_initializers` by name for that lazy run (the same estimator computed another way, e.g. the
-    analytic starts of many windows batched by ``solvers.dataset``); the order and the choice are unchanged.
+    below 10 (``separated`` as :func:`separated_start` first). Every start is ranked by its least median of
+    squares; the bearing-only least squares runs from the best, and from the next ones when that does not reach
+    a median residual within 3 sigma without outliers (a start reaching a basin already explored is skipped).
+    With IMU modes and two synchronized cameras a basin whose bearing-only minimum is not consistent is judged by
+    the joint stage from it (:data:`JOINT_CONSISTENCY_CHECK`: the IMU errors and biases the bearing-only model
+    ignores make every such minimum inconsistent on detected data): accepted when the joint residuals' median is
+    within 3 sigma; only then are the lazy closed forms computed one at a time, and the robust stage
+    (:func:`robust_refine`) runs only when no basin is accepted. ``candidate_costs``: robust noise scales
+    (median-based, 1 = the stated sigmas) of the bearing-only residuals at each distinct minimum explored, the
+    selected one first. ``initializers`` replaces closed forms of :func:`default_initializers` by name for that
+    lazy run (the same estimator computed another way, e.g. the analytic starts of many windows batched by
+    ``solvers.dataset``); the order and the choice are unchanged.
 
     With ``imu_noise`` (and nonzero ``window.noise_1/2``) a second stage estimates the preintegration
     errors jointly (coop_imu_modes): the state at t_ref then uses the corrected reference preintegration
@@ -871,22 +1157,6 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         scores[id(sol)] = noise_scale_median(e2)
         return bool(np.sqrt(np.sum(e2) / max(n_res, 1)) < GOOD_START_RMS)
 
-    # the closed forms given (already computed for other methods) first; then the missing ones lazily,
-    # cheapest first, until one start is close enough
-    initial = dict(initial or {})
-    if not any(close_enough(sol) for sol in initial.values()):
-        inits = {**default_initializers(), **(initializers or {})}
-        for name in [n for n in ("separated", "analytic", "linear-weighted", "linear") if n in inits and n not in initial]:
-            try:
-                with np.errstate(all="ignore"):
-                    sol = inits[name](window)
-            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
-                continue
-            initial[name] = sol
-            if close_enough(sol):
-                break
-    if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
-        initial = {**initial, **yaw_sweep_starts(window)}
     modes = build_modes(window) if imu_noise else None
     noise_modes = modes is not None
     bias_modes = None
@@ -894,21 +1164,71 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         bias_modes = with_accel_bias(window, None, accel_bias_prior_sigma)
         modes = bias_modes if modes is None else with_accel_bias(window, modes, accel_bias_prior_sigma)
     # with the joint stage to polish it, the bearing-only least squares needs only POLISHED_STEP convergence
-    ls_step = POLISHED_STEP if modes is not None else CONVERGED_STEP
-    starts = []
-    for name, sol in initial.items():
-        unk = start_unknowns(window, sol)
-        if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
-            continue
-        lms = scores[id(sol)] if id(sol) in scores else noise_scale_median(score(unk))
-        starts.append((lms, name, unk))  # least median of squares
-    if not starts:
+    ls_step = START_STEP if modes is not None else CONVERGED_STEP
+    joint_iterations = BIAS_ITERATIONS if accel_bias else 6
+    # with two synchronized cameras (no mirror basin, Property 2) the joint stage may accept a start's basin
+    check_joint = JOINT_CONSISTENCY_CHECK and modes is not None and len(window.sync_pairs) >= 2
+    joint_start = None  # (accepted result, the check's (xi, eta, R, z, joint information) on every ray)
+
+    # the closed forms given (already computed for other methods) first; then the missing ones lazily,
+    # cheapest first, until one start is close enough. With the joint check, the first missing one that gives a
+    # start is refined before the next is computed (on detected data no start is close enough to the
+    # bearing-only model, and the first basin is the answer): the rest only when its basin is not accepted
+    initial = dict(initial or {})
+    defaults = default_initializers()
+    default_separated = defaults.get("separated")
+    inits = {**defaults, **(initializers or {})}
+    lazy = [] if any(close_enough(sol) for sol in initial.values()) else [
+        n for n in ("separated", "analytic", "linear-weighted", "linear") if n in inits and n not in initial]
+
+    def run_lazy() -> dict[str, Solution]:
+        """The next lazily computed closed forms: until one is close enough (with the joint check: one start)."""
+        new: dict[str, Solution] = {}
+        while lazy:
+            name = lazy.pop(0)
+            if name == "separated" and inits[name] is default_separated:
+                # its estimate without the Solution around it (statuses, diagnostics, outlier trimming: what a
+                # start does not need); when it is not close enough, the method itself (its trimming may help)
+                sol = separated_start(window)
+                if sol is not None and close_enough(sol):
+                    new[name] = sol
+                    break
+            try:
+                with np.errstate(all="ignore"):
+                    sol = inits[name](window)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+                continue
+            new[name] = sol
+            if close_enough(sol) or (check_joint and start_unknowns(window, sol) is not None):
+                break
+        return new
+
+    def ranked(sols: dict[str, Solution]) -> list[tuple[str, tuple[Array, Array, Array]]]:
+        """The finite starts of ``sols``, least median of squares first."""
+        out = []
+        for name, sol in sols.items():
+            unk = start_unknowns(window, sol)
+            if unk is None or not all(np.all(np.isfinite(x)) for x in unk):
+                continue
+            lms = scores[id(sol)] if id(sol) in scores else noise_scale_median(score(unk))
+            out.append((lms, name, unk))  # least median of squares
+        out.sort(key=lambda r: r[0])
+        return [(name, unk) for _, name, unk in out]
+
+    initial.update(run_lazy())
+    if len(window.sync_pairs) < 2:  # no Property-2 start: sweep the heading about gravity
+        initial = {**initial, **yaw_sweep_starts(window)}
+    queue = ranked(initial)
+    while not queue and lazy:
+        queue = ranked(run_lazy())
+    if not queue:
         return Solution(status="solver_failed: no closed-form start", extra={"method": "ml"})
-    starts.sort(key=lambda s: s[0])
     results = []
-    queue = [(name, unk) for _, name, unk in starts]
     flipped = False
     basins: list[tuple[Array, Array, Array, Array]] = []  # least-squares minima reached so far (with J^T J)
+    # (check mode) starts awaiting the robust stage: (name, start, iterations, robust scale of its least squares)
+    deferred: list[tuple[str, tuple[Array, Array, Array], int, float]] = []
+    done = False  # a start's basin accepted
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
         # plain least squares first: when no ray is beyond the outlier threshold it is the answer. A start whose
@@ -922,12 +1242,30 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
             scale = noise_scale_median(e2)
             if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
                 results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
+                done = True
                 break
             basins.append((xi_l, eta_l, rot_l, hess_l))
-            xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
-            results.append((scale, name, xi, eta, rot, iters + more, None))
-            if scale < CONSISTENT_RMS:  # median residual consistent with the noise
-                break
+            if check_joint:
+                # the bearing-only minimum is not consistent, but the IMU errors (and biases) it ignores may be why
+                # (detected data: every bearing-only minimum is 3-13 x the noise): the joint stage from it decides.
+                # When the joint residuals' median is within the noise the basin is the answer; the other starts
+                # and the robust stage (which only serve to find a consistent basin) are not needed. Otherwise the
+                # other starts are tried first, the robust stage only when none is accepted (below)
+                joint_try = _joint_from(obs, modes, bias_modes, xi_l, eta_l, rot_l, joint_iterations)
+                if joint_try[0] < CONSISTENT_RMS:
+                    results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
+                    joint_start = (results[-1], joint_try[1])
+                    done = True
+                    break
+                deferred.append((name, (xi, eta, rot), iters, scale))
+            else:
+                xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
+                results.append((scale, name, xi, eta, rot, iters + more, None))
+                if scale < CONSISTENT_RMS:  # median residual consistent with the noise
+                    done = True
+                    break
+        while not queue and lazy:  # the start's basin was not accepted: the next closed forms
+            queue = ranked(run_lazy())
         if not queue and not flipped and len(window.sync_pairs) < 2:
             # one-camera windows have a mirror basin near a half turn about gravity: try the flip
             flipped = True
@@ -939,16 +1277,31 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 rot_f = so3_exp(np.pi * axis) @ best[4]
                 xi_f, eta_f, _ = solve_translation(window, rot_f, reweight=1, angular=True)
                 queue.append((f"{best[1]} flipped {axis_name}", (xi_f, eta_f, rot_f)))
+    unrefined = [d[3] for d in deferred]  # basins explored by their least squares only (candidates' costs)
+    for name, (xi, eta, rot), iters, _ in [] if done else deferred:  # no basin accepted: the robust stage, in turn
+        unrefined.pop(0)
+        xi, eta, rot, scale, more = robust_refine(obs, xi.copy(), eta.copy(), rot.copy())
+        results.append((scale, name, xi, eta, rot, iters + more, None))
+        if scale < CONSISTENT_RMS:
+            break
+    if not results:  # (every start in one basin whose robust stage ran: cannot happen; defensive)
+        return Solution(status="solver_failed: no start converged", extra={"method": "ml"})
     results.sort(key=lambda r: r[0])
     _, name, xi, eta, rot, iters, hess = results[0]
-    _cost(obs, xi, eta, rot, assign=True)
+    checked = joint_start is not None and joint_start[0] is results[0]
     all_obs = obs
     n_all = sum(len(o.times) for o in obs)
-    inliers, outlier, _ = _split_inliers(obs, xi, eta, rot)
+    if checked:  # the rays classified by the joint residuals at the check's estimate (all rays), as below with
+        # the biases: the bearing-only residuals see the IMU errors as outliers
+        xi, eta, rot, z, joint = joint_start[1]
+        inliers, outlier, _ = _split_inliers(obs, xi, eta, rot, np.sum(joint.residuals.reshape(-1, 2) ** 2, axis=1))
+    else:
+        _cost(obs, xi, eta, rot, assign=True)
+        inliers, outlier, _ = _split_inliers(obs, xi, eta, rot)
     n_out = int(np.sum(outlier))
     if n_out and inliers:  # plain maximum likelihood on the inliers (the Cauchy weights bias nothing then)
         obs = inliers
-    if n_out or hess is None:  # (a least-squares result on all rays is converged already)
+    if (n_out or hess is None) and not checked:  # (a least-squares result on all rays is converged already)
         xi, eta, rot, _, hess, more = refine(obs, xi, eta, rot, converged_step=ls_step)
         iters += more
         _cost(obs, xi, eta, rot, assign=True)
@@ -956,15 +1309,18 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     g_z = None
     joint = None
     if modes is not None:  # second stage: the preintegration errors as unknowns with their prior
-        iterations = BIAS_ITERATIONS if accel_bias else 6
-        z0 = None
-        if bias_modes is not None:  # the biases first (large steps from a start that ignores them), then all
-            xi, eta, rot, z_b, _ = refine_bias(obs, bias_modes, xi, eta, rot)
-            z0 = np.zeros(2 * modes.nz)
-            z0[modes.nz - 3:modes.nz], z0[2 * modes.nz - 3:] = z_b[:3], z_b[3:]
-        xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z0)
-        if accel_bias:  # re-classify every ray with the bias estimated; refine again when the inliers change
-            e2 = np.sum(_joint_terms(all_obs, modes, xi, eta, rot, z, False)[0].reshape(-1, 2) ** 2, axis=1)
+        iterations = joint_iterations
+        classified = False  # the rays classified at the joint estimate already
+        if checked:  # the joint stage ran from this basin's bearing-only minimum (the check): on the inliers
+            xi, eta, rot, z, joint = joint_start[1]  # from its estimate (the same optimum, closer)
+            classified = obs is all_obs
+            if not classified:
+                xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z)
+        else:
+            xi, eta, rot, z, joint = _joint_from(obs, modes, bias_modes, xi, eta, rot, iterations)[1]
+        if (accel_bias or checked) and not classified:  # re-classify every ray with the bias (the checked path: the
+            # IMU errors) estimated, at the estimate on the inliers; refine again when the inliers change
+            e2 = np.sum(_joint_system(_fused(all_obs), modes, xi, eta, rot, z, False)[0].reshape(-1, 2) ** 2, axis=1)
             inliers_b, outlier_b, _ = _split_inliers(all_obs, xi, eta, rot, e2)
             if inliers_b and not np.array_equal(outlier_b, outlier):
                 obs, outlier = inliers_b, outlier_b
@@ -1029,7 +1385,8 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
              "xi_a": xi, "eta_a": eta, "rot_a": rot, "imu_modes": noise_modes, "accel_bias_estimated": bool(accel_bias),
              **bias_extra,
              "solve_us": (time.perf_counter() - start) * 1e6}
-    sol = finish(win_ref, xi, eta, rot, "ml", candidate_costs=[r[0] for r in results], condition_number=cond,
+    costs = [r[0] for r in results] + sorted(unrefined)  # the selected minimum first
+    sol = finish(win_ref, xi, eta, rot, "ml", candidate_costs=costs, condition_number=cond,
                  covariance=cov, extra=extra, residual=rms)
     if rel_bias is not None:
         sol.accel_bias = rel_bias
@@ -1037,6 +1394,27 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         sol.status = status
         sol.covariance = None
     return sol
+
+
+#: solve_ml accepts a start's basin when the joint stage (IMU errors, biases) from its bearing-only minimum brings the
+#: median residual within CONSISTENT_RMS noise scales, even though that minimum is not consistent (tests switch it off)
+JOINT_CONSISTENCY_CHECK = True
+
+
+def _joint_from(obs: list[_Obs], modes: ImuModes, bias_modes: ImuModes | None, xi: Array, eta: Array, rot: Array,
+                iterations: int) -> tuple[float, tuple[Array, Array, Array, Array, JointInformation]]:
+    """The joint stage of solve_ml from a bearing-only estimate: with ``bias_modes`` the biases first
+    (:func:`refine_bias`: large steps from a start that ignores them), then every mode (:func:`refine_with_imu`).
+    Returns (robust noise scale of the joint residuals, (xi, eta, R, z, joint information))."""
+    z0 = None
+    if bias_modes is not None:
+        xi, eta, rot, z_b, _ = refine_bias(obs, bias_modes, xi, eta, rot, max_iterations=iterations,
+                                           converged_step=START_STEP)
+        z0 = np.zeros(2 * modes.nz)
+        z0[modes.nz - 3:modes.nz], z0[2 * modes.nz - 3:] = z_b[:3], z_b[3:]
+    xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z0)
+    e2 = np.sum(joint.residuals.reshape(-1, 2) ** 2, axis=1)
+    return noise_scale_median(e2), (xi, eta, rot, z, joint)
 
 
 _MODES_CACHE: dict[tuple, tuple] = {}
@@ -1199,13 +1577,13 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     """
     nz2 = 2 * modes.nz
     z = np.zeros(nz2) if z0 is None else np.array(z0, float)
-    res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
+    f = _fused(obs)
+    res, system = _joint_system(f, modes, xi, eta, rot, z, True)
     cost = float(res @ res + z @ z)
     damping = 0.0
     for _ in range(iterations):
-        dzz = jz.T @ jz
-        hxx, hxz = jx.T @ jx, jx.T @ jz
-        gx, gz = jx.T @ res, jz.T @ res + z
+        hxx, hxz, dzz, gx, gz = system
+        gz = gz + z
         try:
             y = _spd_solve(np.eye(nz2) + dzz, np.concatenate([hxz.T, gz[:, None]], axis=1))  # D^-1 [H_zx, g_z]
         except np.linalg.LinAlgError:  # non-finite Jacobian (degenerate window): stay where we are
@@ -1225,11 +1603,14 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
             # model decrease -g.s - s.H.s / 2 with D dz = -(g_z + H_zx dx):  s.H.s = dx.Hxx.dx + 2 dx.Hxz.dz + dz.D.dz
             quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz - dz @ (gz + hxz.T @ dx))
             xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], _exp_vector(dx[6:9]) @ rot, z + dz
-            # a step that will not end the iteration: its Jacobians are evaluated with its residuals (one pass)
-            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP)
+            # a first try that will not end the iteration: its Jacobians are evaluated with its residuals (one
+            # pass); after a rejection (the step may well fail again) the residuals alone
+            res_n, system_n = _joint_system(f, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP and attempt == 0)
             cost_n = float(res_n @ res_n + z_n @ z_n)
             if cost_n <= cost:
                 accepted = True
+                if system_n is None and quad >= POLISHED_STEP:
+                    res_n, system_n = _joint_system(f, modes, xi_n, eta_n, rot_n, z_n, True)
                 break
             if attempt == 0 and quad < POLISHED_STEP:  # a step below 1e-2 sigma that does not lower the cost:
                 converged = True  # the estimate is at the optimum to rounding
@@ -1241,18 +1622,21 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
         damping = damping / 10 if damping > 1e-9 else 0.0
         if quad < POLISHED_STEP:  # Mahalanobis size of the step: the information at its start is returned
             return xi, eta, rot, z, cost, JointInformation(hxx, hxz, dzz, res_n)
-        res, jx, jz = res_n, jx_n, jz_n
-    return xi, eta, rot, z, cost, JointInformation(jx.T @ jx, jx.T @ jz, jz.T @ jz, res)
+        res, system = res_n, system_n
+    return xi, eta, rot, z, cost, JointInformation(system[0], system[1], system[2], res)
 
 
 def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Array,
-                max_iterations: int = MAX_ITERATIONS) -> tuple[Array, Array, Array, Array, float]:
+                max_iterations: int = MAX_ITERATIONS, converged_step: float = CONVERGED_STEP
+                ) -> tuple[Array, Array, Array, Array, float]:
     """Levenberg-Marquardt over (xi_A, eta_A, dphi, z) with the prior |z|^2 for a small z (the biases alone,
     :func:`with_accel_bias` without IMU modes: 15 unknowns), dense, Marquardt damping on every unknown.
 
     The start ignores the bias (the bearing-only optimum), which may be far from the answer: the joint stage
     (:func:`refine_with_imu`) damps only the state block and cannot take the large bias steps needed then; this
-    stage provides its start. Returns (xi, eta, R, z, cost)."""
+    stage provides its start. An accepted step of squared Mahalanobis size below ``converged_step`` ends it (solve_ml:
+    START_STEP, the joint stage polishes). A step tried again after a rejection is evaluated for its residuals
+    first, its Jacobians only once accepted. Returns (xi, eta, R, z, cost)."""
     z = np.zeros(2 * modes.nz)
     res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
     cost = float(res @ res)
@@ -1273,7 +1657,8 @@ def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Ar
             if attempt == 0 and _negligible(step, grad, hess, cost):
                 return xi, eta, rot, z, cost
             xi_n, eta_n, rot_n, z_n = xi + step[:3], eta + step[3:6], _exp_vector(step[6:9]) @ rot, z + step[9:]
-            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, True)
+            final = float(step @ hess @ step) < converged_step  # accepted, this step ends the iteration
+            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, attempt == 0 and not final)
             cost_n = float(res_n @ res_n + z_n @ z_n)
             if cost_n <= cost:
                 accepted = True
@@ -1282,10 +1667,12 @@ def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Ar
         if not accepted:
             break
         xi, eta, rot, z, cost = xi_n, eta_n, rot_n, z_n, cost_n
+        if final:
+            break
+        if jx_n is None:  # accepted after a rejection: its Jacobians now
+            res_n, jx_n, jz_n = _joint_terms(obs, modes, xi, eta, rot, z, True)
         res, jx, jz = res_n, jx_n, jz_n
         damping = max(damping / 10, 1e-9)
-        if float(step @ hess @ step) < CONVERGED_STEP:
-            break
     return xi, eta, rot, z, cost
 
 
@@ -1345,7 +1732,7 @@ def corrected_reference(window: CoopWindow, modes, z: Array):
     for agent, tag in ((0, "1"), (1, "2")):
         th, ga, be = (x[0] for x in modes.at(agent, ref.times[:1]))
         zz = z[agent * nz:(agent + 1) * nz]
-        kw["rot_" + tag] = so3_exp(th @ zz)[None] @ getattr(ref, "rot_" + tag)
+        kw["rot_" + tag] = _exp_vector(th @ zz)[None] @ getattr(ref, "rot_" + tag)
         kw["vel_" + tag] = getattr(ref, "vel_" + tag) + (ga @ zz)[None]
         kw["beta_" + tag] = getattr(ref, "beta_" + tag) + (be @ zz)[None]
         sens.append((th, ga, be))
