@@ -69,14 +69,15 @@ from vifuse_cli.solvers.coop_common import (
     SCALE_SNR_MIN,
     Array,
     CameraRows,
+    _sigma_vector,
     camera_rows,
     cholesky_solve,
     consistency_status,
     count_status,
     finish,
     has_lever_arms,
-    imu_motion_snr,
     imu_motion_status,
+    imu_variance_coefficients,
     median,
     project_rotation,
     projected_normal,
@@ -84,7 +85,12 @@ from vifuse_cli.solvers.coop_common import (
     solve_translation,
     tangent_basis,
 )
-from vifuse_cli.solvers.problem import CoopWindow, Solution, coop_state_at_reference
+from vifuse_cli.solvers.problem import CoopWindow, Solution
+
+try:  # einsum without its Python wrapper (numpy >= 2; the same function np.einsum calls)
+    from numpy._core.multiarray import c_einsum as _c_einsum
+except ImportError:  # pragma: no cover - numpy 1.x
+    from numpy.core.multiarray import c_einsum as _c_einsum
 
 BATCH_CHUNK = 1024  # windows per numpy pass in solve_linear_batch
 COND_MAX = 1e7  # equilibrated Sigma_Lin; beyond this the scale direction is numerically null (Property 1)
@@ -289,6 +295,234 @@ def closed_form_c_core(mu: Array, times: Array, u: Array, v: Array, nu_sync: Arr
     return xi, eta, rot, raw, float(rcond ** -0.5)
 
 
+# ---- one-pass lean path of solve_linear (the fewest numpy calls, from the window's own arrays) ------------
+# The lean call keeps everything per bearing in two feature-major arrays (one column per "point"):
+# ``X`` (11 rows): 0:3 v (the vector the ray subtracts), 3:6 u (the vector R_A multiplies), 6 t, 7 one, 8:11 the
+# measured direction (mu for camera 1; -R_A nu for camera 2 once R_A is known). Columns: 0 (vel_1, vel_2, 1, 0)
+# at t_ref, 1:4 (0, columns of C_2(t_ref), 0, 0), 4 (beta_1, beta_2, t_ref, 1) at t_ref, 5 (0, 0, 0, 1), then
+# camera 2's m bearings (z, w, t, 1), camera 1's n bearings (v, u, t, 1) and the p synchronized pairs
+# (mu_i, -nu_j, 0, 0) (eq. 9). Columns 4 .. camera 1 are centred (u - ubar, t - tbar: an exact change of
+# variables). ``W`` (16 x n, camera 1): ``mu_a (u_b, t, 1)`` for a = 0..2, then ``s = mu . v``.
+# Then, with ``Y = [-I3, R_A, eta_A, xi'] (3 x 8)``:
+# * two Gram matrices (X's camera-1 and pair columns, 8 x 8; W's, 16 x 16) hold the 15 x 15 normal matrix
+#   ``I3 (x) G - W^T W`` and its right-hand side (module docstring); _IDX_X / _IDX_W / _MASK_X pick them;
+# * ``Y @ X[:8]`` (one product) is every predicted ray of both cameras, xi_A, xi and V at t_ref and
+#   R_A C_2(t_ref): residual angles, RMS, the scale signal and the state at t_ref follow by whole-array
+#   operations, without a pass per camera.
+def _x_row(k) -> int:
+    return 7 if k == "one" else 6 if k == "t" else 3 + k[1]
+
+
+def _w_row(a: int, k) -> int:
+    return 5 * a + (4 if k == "one" else 3 if k == "t" else k[1])
+
+
+_Q = [(a, "one") for a in range(3)] + [(a, "t") for a in range(3)] + [(a, ("u", b)) for a in range(3) for b in range(3)]
+_IDX_X = np.zeros((15, 16), dtype=np.intp)  # flat indices into the 8 x 8 Gram of X: G[phi_k, phi_k'], G[v_a, phi_k]
+_IDX_W = np.zeros((15, 16), dtype=np.intp)  # flat indices into the 16 x 16 Gram of W: (W^T W)[q, q'], (W^T s)[q]
+_MASK_X = np.zeros((15, 16))  # delta_aa' (the I3 (x) G structure), 1 for the right-hand side
+for _q, (_a, _k) in enumerate(_Q):
+    for _q2, (_a2, _k2) in enumerate(_Q):
+        _IDX_X[_q, _q2] = 8 * _x_row(_k) + _x_row(_k2)
+        _IDX_W[_q, _q2] = 16 * _w_row(_a, _k) + _w_row(_a2, _k2)
+        _MASK_X[_q, _q2] = float(_a == _a2)
+    _IDX_X[_q, 15] = 8 * _a + _x_row(_k)
+    _IDX_W[_q, 15] = 16 * _w_row(_a, _k) + 15
+    _MASK_X[_q, 15] = 1.0
+_NEG_EYE3 = -np.eye(3)
+_IMU_POWERS = np.array([[3.0], [5.0], [7.0]])  # coop_common.imu_error_rad: a3 t^3 + a5 t^5 + a7 t^7
+_REF_T_ONE = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0, 1.0]])  # rows t, one of columns 0:6
+_INV_N: dict[int, Array] = {}  # read-only vectors 1/n (n,), by n: the camera-1 means as one product
+
+
+def _mean_vector(n: int) -> Array:
+    vec = _INV_N.get(n)
+    if vec is None:
+        if len(_INV_N) > 64:
+            _INV_N.clear()
+        vec = _INV_N[n] = np.full(n, 1.0 / n)
+        vec.flags.writeable = False
+    return vec
+
+
+def _mean_tag_list(obs) -> list[float]:
+    """:func:`coop_common._mean_tag` as a list (the same sums, in Python: a handful of tags)."""
+    rows = np.asarray(obs.target_tags, dtype=float).reshape(-1, 3).tolist()
+    k = len(rows)
+    if not k:
+        return [0.0, 0.0, 0.0]
+    return [sum(r[0] for r in rows) / k, sum(r[1] for r in rows) / k, sum(r[2] for r in rows) / k]
+
+
+def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
+    """:func:`solve_linear`'s Solution by one pass over ``X`` and ``W`` (see the comment above), or None when
+    the window needs the general path (normal equations ill-conditioned or not positive definite, residual
+    not finite or beyond ``MAX_RESIDUAL_SCALE`` x the noise: trimming, model_error / inconsistent)."""
+    cam1, cam2 = window.cam1, window.cam2
+    imu1 = cam1.imu
+    t1 = imu1.times
+    n = t1.shape[0]
+    m = 0 if cam2 is None else cam2.bearings.shape[0]
+    pairs = window.sync_pairs
+    p = pairs.shape[0] if m else 0
+    c1 = np.asarray(cam1.camera_centre, dtype=float)
+    c1l = c1.tolist()
+    m2l = _mean_tag_list(cam1)
+    lever = any(c1l) or any(m2l)
+    if cam2 is not None:
+        c2 = np.asarray(cam2.camera_centre, dtype=float)
+        c2l = c2.tolist()
+        m1l = _mean_tag_list(cam2)
+        lever = lever or any(c2l) or any(m1l)
+    c_2 = 6  # camera 2's first column
+    c_1 = c_2 + m  # camera 1
+    c_p = c_1 + n  # pairs
+    ref = window.reference
+    x = np.empty((11, c_p + p))
+    x[6:8, 0:6] = _REF_T_ONE
+    x[0:3, 0] = ref.vel_1[0]
+    x[3:6, 0] = ref.vel_2[0]
+    x[0:3, 1:4] = 0.0
+    x[3:6, 1:4] = ref.rot_2[0]
+    x[0:3, 4] = ref.beta_1[0]
+    x[3:6, 4] = ref.beta_2[0]
+    x[6, 4] = ref.times[0]
+    x[0:6, 5] = 0.0
+    x[7, c_2:c_p] = 1.0
+    x[6, c_1:c_p] = t1
+    lever_v = lever_u = None  # camera 1's R_1 c_1 and R_2 m_2 (3, n), when not zero
+    if any(c1l):
+        lever_v = (imu1.rot_1.reshape(-1, 3) @ c1).reshape(n, 3).T
+        np.add(imu1.beta_1.T, lever_v, out=x[0:3, c_1:c_p])
+    else:
+        x[0:3, c_1:c_p] = imu1.beta_1.T
+    if any(m2l):
+        lever_u = (imu1.rot_2.reshape(-1, 3) @ np.array(m2l)).reshape(n, 3).T
+        np.add(imu1.beta_2.T, lever_u, out=x[3:6, c_1:c_p])
+    else:
+        x[3:6, c_1:c_p] = imu1.beta_2.T
+    mu = x[8:11, c_1:c_p]
+    _c_einsum("nij,nj->in", imu1.rot_1, cam1.bearings, out=mu)
+    if m:
+        imu2 = cam2.imu
+        x[6, c_2:c_1] = imu2.times
+        if any(m1l):
+            np.add(imu2.beta_1.T, (imu2.rot_1.reshape(-1, 3) @ np.array(m1l)).reshape(m, 3).T, out=x[0:3, c_2:c_1])
+        else:
+            x[0:3, c_2:c_1] = imu2.beta_1.T
+        if any(c2l):
+            np.add(imu2.beta_2.T, (imu2.rot_2.reshape(-1, 3) @ c2).reshape(m, 3).T, out=x[3:6, c_2:c_1])
+        else:
+            x[3:6, c_2:c_1] = imu2.beta_2.T
+        nu_neg = _c_einsum("nij,nj->in", imu2.rot_2, np.negative(cam2.bearings))
+        if p:
+            x[0:3, c_p:] = mu.take(pairs[:, 0], axis=1)
+            x[3:6, c_p:] = nu_neg.take(pairs[:, 1], axis=1)
+            x[6:8, c_p:] = 0.0
+    means = x[3:7, c_1:c_p] @ _mean_vector(n)  # (ubar, tbar)
+    x[3:7, 4:c_p] -= means[:, None]
+    w = np.empty((16, n))
+    np.multiply(mu[:, None, :], x[None, 3:8, c_1:c_p], out=w[:15].reshape(3, 5, n))
+    _c_einsum("in,in->n", mu, x[0:3, c_1:c_p], out=w[15])
+    xg = x[0:8, c_1:]
+    gram_x = xg @ xg.T
+    block = gram_x.take(_IDX_X)
+    block *= _MASK_X
+    block -= (w @ w.T).take(_IDX_W)
+    normal = block[:, :15]
+    rhs = block[:, 15]
+    d = normal.diagonal() ** -0.5
+    scaled = normal * (d[:, None] * d)
+    factor, info = _dpotrf(scaled)
+    if info != 0:
+        return None
+    rcond = _dpocon(factor, max(np.add.reduce(np.abs(scaled), 0).tolist()))[0]
+    if not rcond >= QR_BELOW_RCOND:
+        return None
+    sol = _dpotrs(factor, rhs * d)[0] * d
+    raw = sol[6:].reshape(3, 3)
+    left, sv, right, info = _dgesdd(raw)
+    if info != 0:
+        return None
+    (a, b, c), (e, g, h), (k, q, s) = raw.tolist()
+    s0, s1, s2 = sv.tolist()
+    if a * (g * s - h * q) - b * (e * s - h * k) + c * (e * q - g * k) < 0:
+        left[:, 2] = -left[:, 2]
+        s2 += 1.0
+    else:
+        s2 -= 1.0
+    rot = left @ right
+    factor6 = factor[:6, :6]
+    if rcond < _SUBBLOCK_RCOND_CHECK and _dpocon(factor6, np.abs(scaled[:6, :6]).sum(0).max())[0] < QR_BELOW_RCOND:
+        return None
+    d6 = d[:6]
+    y = _dpotrs(factor6, (rhs[:6] - normal[:6, 6:] @ rot.reshape(9)) * d6)[0] * d6
+    rays = np.concatenate((_NEG_EYE3, rot, y.reshape(2, 3)[::-1].T), axis=1) @ x[0:8, :c_p]
+    if m:  # camera 2's measured direction in N1: -R_A nu, next to camera 1's mu
+        np.matmul(rot, nu_neg, out=x[8:11, c_2:c_1])
+    r = rays[:, c_2:]
+    dist = np.sqrt(_c_einsum("in,in->n", r, r))
+    chord = r / dist
+    chord -= x[8:11, c_2:c_p]
+    half = _c_einsum("in,in->n", chord, chord)
+    half *= 0.25
+    np.sqrt(half, out=half)
+    np.arcsin(half, out=half)
+    count = n + m
+    res = 2.0 * math.sqrt(float(half @ half) / count)
+    if not math.isfinite(res):  # non-finite estimate, or a chord beyond 2 by rounding: the general path
+        return None
+    sig1 = _sigma_vector(cam1)
+    sigma_med = median(sig1 if not m else np.concatenate((sig1, _sigma_vector(cam2))))
+    if not (sigma_med <= 0 or res / (math.sqrt(2.0) * sigma_med) <= MAX_RESIDUAL_SCALE):
+        return None
+    mean_dist = float(dist[m:] @ _mean_vector(n))
+    nonaffine_m = None
+    if mean_dist < 1e-6:  # collapsed to zero scale: no signal (coop_common.scale_signal)
+        snr = signal = 0.0
+    else:
+        # R_A beta_2 - beta_1 at the camera-1 times up to an affine function of t: the camera-1 rays without
+        # their lever-arm terms (R_A R_2 m_2 - R_1 c_1); its residual from the affine fit in (t - tbar, 1)
+        disp = r[:, m:]
+        if lever_v is not None:
+            disp = disp + lever_v
+        if lever_u is not None:
+            disp = disp - rot @ lever_u
+        basis = x[6:8, c_1:c_p]
+        coef = disp @ basis.T
+        coef /= gram_x.diagonal()[6:8]  # (sum (t - tbar)^2 > 0: rcond passed, n): pair columns have t = 1 = 0
+        disp = disp - coef @ basis
+        disp = disp.reshape(-1)
+        nonaffine_m = math.sqrt(float(disp @ disp) / n) if n >= 3 else 0.0
+        signal = nonaffine_m / max(mean_dist, 1e-12)
+        snr = signal / (max(median(sig1), 1e-12) / math.sqrt(count))
+    cond = float(rcond ** -0.5)
+    info = {"lever_arms": bool(lever), "outliers": 0,
+            "r_orthonormality": math.sqrt((s0 - 1.0) ** 2 + (s1 - 1.0) ** 2 + s2 * s2),
+            "solve_us": 0.0, "method": "linear", "xi_a": rays[:, 5], "eta_a": y[3:], "rot_a": rot,
+            "scale_snr": snr, "scale_signal_rad": signal}
+    if not cond < COND_MAX:
+        status = f"no_relative_acceleration: Sigma_Lin condition number {cond:.2g} (Property 1)"
+    elif snr < SCALE_SNR_MIN:
+        status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
+    else:  # coop_common.imu_motion_snr with imu_error_rad(window, 1) in closed form
+        a3, a5, a7 = imu_variance_coefficients(window)
+        m3, m5, m7 = (np.power(t1, _IMU_POWERS) @ _mean_vector(n)).tolist()  # mean t^3, t^5, t^7
+        noise_m = math.sqrt(a3 * m3 + a5 * m5 + a7 * m7)
+        if not noise_m > 0:
+            info["imu_motion_snr"], imu_signal = float("inf"), float("nan")
+        else:
+            info["imu_motion_snr"], imu_signal = nonaffine_m / noise_m, nonaffine_m
+        status = imu_motion_status(info["imu_motion_snr"], imu_signal)
+    state = ref.rot_1[0].T @ rays[:, 0:5]  # (V, R_A C_2(t_ref), xi) at t_ref, in B1
+    info["solve_us"] = (time.perf_counter() - start) * 1e6
+    if status is not None:  # the scale is not trustworthy; R still is
+        return Solution(status=status, rotation=state[:, 1:4], candidate_costs=[res], residual_rms_rad=res,
+                        condition_number=cond, extra=info)
+    return Solution(status="ok", position=state[:, 4], velocity=state[:, 0], rotation=state[:, 1:4],
+                    candidate_costs=[res], residual_rms_rad=res, condition_number=cond, extra=info)
+
+
 def _linear_count_status(window: CoopWindow) -> str | None:
     """``too_few_bearings: ...`` when the window has too few bearings for Sigma_Lin: the shared count, and
     camera 1 alone must carry ``MIN_CAMERA1_BEARINGS`` unless three synchronized pairs fix R."""
@@ -315,32 +549,10 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     status = _linear_count_status(window)
     if status is not None:
         return Solution(status=status, extra={"method": "linear"})
-    rows1, rows2 = camera_rows(window)
-    nu_s, mu_s = _sync_rows(window, rows1.direction)
-    xi, eta, rot_a, raw_r, cond = closed_form_c_core(rows1.direction, rows1.times, rows1.offset_rot,
-                                                     rows1.offset_fixed, nu_s, mu_s)
-    diag = _diagnostics(window, rows1, rows2, xi, eta, rot_a)
-    if diag is None:  # not consistent with the noise, or not finite: trimming and the full status logic
-        return solve_linear_general(window, reject_outliers, start, (xi, eta, rot_a, raw_r, cond))
-    res, mean_dist, snr, signal, nonaffine_m = diag
-    info = {"lever_arms": has_lever_arms(window), "outliers": 0,
-            "r_orthonormality": float(np.sqrt(np.add.reduce((raw_r - rot_a).reshape(9) ** 2))),
-            "solve_us": (time.perf_counter() - start) * 1e6, "method": "linear",
-            "xi_a": xi, "eta_a": eta, "rot_a": rot_a, "scale_snr": snr, "scale_signal_rad": signal}
-    status = None
-    if not cond < COND_MAX:
-        status = f"no_relative_acceleration: Sigma_Lin condition number {cond:.2g} (Property 1)"
-    elif snr < SCALE_SNR_MIN:
-        status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
-    else:
-        info["imu_motion_snr"], imu_signal = imu_motion_snr(window, rot_a, nonaffine_m)
-        status = imu_motion_status(info["imu_motion_snr"], imu_signal)
-    p, v, r = coop_state_at_reference(window.reference, xi, eta, rot_a)
-    if status is not None:  # the scale is not trustworthy; R still is
-        return Solution(status=status, rotation=r, candidate_costs=[res], residual_rms_rad=res,
-                        condition_number=cond, extra=info)
-    return Solution(status="ok", position=p, velocity=v, rotation=r, candidate_costs=[res],
-                    residual_rms_rad=res, condition_number=cond, extra=info)
+    sol = _lean_solution(window, start)
+    if sol is not None:
+        return sol
+    return solve_linear_general(window, reject_outliers, start)
 
 
 def _diagnostics(window: CoopWindow, rows1: CameraRows, rows2: CameraRows | None, xi: Array, eta: Array,
