@@ -178,9 +178,11 @@ def profiled_calls(fn, w, repeats: int = 5) -> float:
 
 
 def linear_stages(w, repeats: int) -> dict[str, float]:
-    """Median CPU us of the stages of solve_linear's lean path on one window (where the time goes)."""
+    """Median CPU us, one window, the calls interleaved: solve_linear's one-pass path (coop_linear._lean_solution)
+    next to the pieces of the previous lean path (camera rows, closed_form_c_core, _diagnostics, state at t_ref),
+    which the general path and the other methods still use."""
     from vifuse_cli.solvers.coop_common import _camera_rows
-    from vifuse_cli.solvers.coop_linear import _diagnostics, _sync_rows, closed_form_c_core
+    from vifuse_cli.solvers.coop_linear import _diagnostics, _lean_solution, _sync_rows, closed_form_c_core
     from vifuse_cli.solvers.problem import coop_state_at_reference
 
     rows1, rows2 = camera_rows(w)
@@ -188,12 +190,12 @@ def linear_stages(w, repeats: int) -> dict[str, float]:
     args = (rows1.direction, rows1.times, rows1.offset_rot, rows1.offset_fixed, nu, mu)
     xi, eta, rot, _, _ = closed_form_c_core(*args)
     return _interleaved_median_us({
-        "camera rows (mu, u, v; coop_common, shared by all methods)": lambda: _camera_rows(w),
-        "lean core C (closed_form_c_core: Gram matrix, Cholesky, SO(3) projection, 6x6 re-solve)":
-            lambda: closed_form_c_core(*args),
-        "diagnostics pass (residual angles of both cameras, scale SNR, consistency)":
-            lambda: _diagnostics(w, rows1, rows2, xi, eta, rot),
-        "state at t_ref": lambda: coop_state_at_reference(w.reference, xi, eta, rot)}, repeats)
+        "one-pass path (_lean_solution: rows, Gram matrices, C, diagnostics, state, Solution)":
+            lambda: _lean_solution(w, 0.0),
+        "previous path: camera rows (mu, u, v; coop_common, shared by all methods)": lambda: _camera_rows(w),
+        "previous path: lean core C (closed_form_c_core)": lambda: closed_form_c_core(*args),
+        "previous path: diagnostics pass (_diagnostics)": lambda: _diagnostics(w, rows1, rows2, xi, eta, rot),
+        "previous path: state at t_ref": lambda: coop_state_at_reference(w.reference, xi, eta, rot)}, repeats)
 
 
 def linear_latency(w, repeats: int) -> dict[str, float]:
@@ -227,6 +229,69 @@ def linear_lines(res: dict) -> list[str]:
         lines.append(f"| {e['bearings_per_camera']} | {lin['core_us']:.0f} | {lin['core_previous_us']:.0f} | "
                      f"{lin['full_us']:.0f} | {lin['general_path_us']:.0f} | {lin['floor_dposv_us']:.1f} | "
                      f"{lin['floor_add_us']:.1f} |")
+    return lines
+
+
+def linear_detail(w, repeats: int, baseline) -> dict:
+    """``linear`` in the --methods run (median CPU us, the calls interleaved so that they see the same load): the full
+    call, its one-pass path alone, the general path, the baseline revision's full call (when loaded) and the floors;
+    with the baseline, the median of the per-round ratios baseline / now; cProfile call counts of both."""
+    from vifuse_cli.solvers.coop_linear import _lean_solution, solve_linear_general
+
+    m15 = np.eye(15) + 0.1
+    ones = np.ones(15)
+    fns = {"full_us": lambda: solve_linear(w), "one_pass_us": lambda: _lean_solution(w, 0.0),
+           "general_path_us": lambda: solve_linear_general(w),
+           "floor_dposv_us": lambda: lapack.dposv(m15, ones),
+           "floor_add_us": lambda: w.cam1.bearings + w.cam1.bearings}
+    if baseline is not None:
+        coop_b, _, common_b = baseline
+        fns["baseline_full_us"] = lambda: coop_b.coop_methods()["linear"](w)
+    for fn in fns.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            coop_common._ROWS_CACHE.clear()
+            if baseline is not None:
+                baseline[2]._ROWS_CACHE.clear()
+            t0 = time.process_time()
+            fn()
+            times[name].append(time.process_time() - t0)
+    out: dict = {k: 1e6 * float(np.median(v)) for k, v in times.items()}
+    out["profiled_calls"] = profiled_calls(solve_linear, w)
+    if baseline is not None:
+        out["speedup_median_of_ratios"] = float(np.median(np.array(times["baseline_full_us"]) /
+                                                          np.array(times["full_us"])))
+        out["baseline_profiled_calls"] = profiled_calls(baseline[0].coop_methods()["linear"], w)
+    return out
+
+
+def linear_only_lines(res: dict) -> list[str]:
+    """Markdown lines for the linear detail of a --methods run."""
+    rev = res.get("linear_baseline_rev") or ""
+    has_base = "baseline_full_us" in res["latency"][0]["linear_detail"]
+    lines = ["", "`linear` (the paper's C) in detail: median CPU us, the calls interleaved (one of each per round, so that "
+             "they see the same load)" + (f", against the previous implementation (git {rev}, loaded from git by this "
+                                         "script)" if has_base else "") + ":", "",
+             "| bearings / camera | full call (`solve_linear`) | one-pass path alone (`_lean_solution`) | general path "
+             "(`solve_linear_general`) |" + (f" previous full call (git {rev}) | speed-up (median of per-round ratios) |"
+                                              if has_base else "") + " floor: LAPACK dposv 15x15 | floor: one numpy add |"
+             + " calls counted by cProfile (now" + (" / previous" if has_base else "") + ") |",
+             "|---|---|---|---|" + ("---|---|" if has_base else "") + "---|---|---|"]
+    for e in res["latency"]:
+        d = e["linear_detail"]
+        row = f"| {e['bearings_per_camera']} | {d['full_us']:.0f} | {d['one_pass_us']:.0f} | {d['general_path_us']:.0f} |"
+        if has_base:
+            row += f" {d['baseline_full_us']:.0f} | {d['speedup_median_of_ratios']:.2f}x |"
+        row += f" {d['floor_dposv_us']:.1f} | {d['floor_add_us']:.1f} | {d['profiled_calls']:.0f}"
+        row += (f" / {d['baseline_profiled_calls']:.0f} |" if has_base else " |")
+        lines.append(row)
+    mid = res["latency"][1 if len(res["latency"]) > 1 else 0]
+    d = mid["linear_detail"]
+    lines += ["", f"Target (issue #6, {mid['bearings_per_camera']} bearings): linear <= {TARGET_US['linear']} us; measured "
+              f"{d['full_us']:.0f} us = {d['full_us'] / d['floor_add_us']:.0f} x the floor of one numpy call measured in "
+              f"the same rounds ({d['floor_add_us']:.1f} us, timer included)."]
     return lines
 
 
@@ -323,10 +388,16 @@ def main() -> None:
     command = f"python benchmarks/bench_coop_speed.py --seed {args.seed}" + (
         f" --methods {args.methods}" + (f" --name {args.name}" if args.name else "")
         + (f" --baseline {args.baseline}" if args.baseline else "")
-        + (f" --code {args.code}" if args.code else "") if only else "")
+        + (f" --code {args.code}" if args.code else "")
+        + (f" --compare-rev {args.compare_rev}" if "linear" in only and args.compare_rev != "2639cdd" else "")
+        if only else "")
     res = {"benchmark": "coop-speed", "seed": args.seed, "smoke": SMOKE, "machine": machine(),
            "command": command, "latency": [], "batched": {}, "uptime_start": _uptime()}
     latency_windows = {}
+    linear_baseline = None
+    if only and "linear" in methods and args.compare_rev:
+        linear_baseline = load_baseline_package(args.compare_rev)
+        res["linear_baseline_rev"] = args.compare_rev if linear_baseline is not None else ""
     for rate in (10.0, 30.0, 60.0):
         w = exact_coop_window(flight, "drone0", "drone1", 6.0, 3.0, rate_1=rate, rate_2=rate, sigma_rad=1.11e-3,
                               rng=rng, camera_centre_1=CAMERA, camera_centre_2=CAMERA, tags_1=TAGS, tags_2=TAGS)
@@ -343,6 +414,8 @@ def main() -> None:
             entry["floor_solve15_us"] = _median_us(lambda m15=m15: np.linalg.solve(m15, np.ones(15)), reps["linear"])
             entry["floor_lapack_posv15_us"] = _median_us(lambda m15=m15: lapack.dposv(m15, np.ones(15)), reps["linear"])
             entry["floor_numpy_add_us"] = _median_us(lambda w=w: w.cam1.bearings + w.cam1.bearings, reps["linear"])
+            if "linear" in methods:
+                entry["linear_detail"] = linear_detail(w, 3 * reps["linear"], linear_baseline)
             res["latency"].append(entry)
             print(entry, flush=True)
             continue
@@ -369,7 +442,10 @@ def main() -> None:
             res["baseline"] = {"file": args.baseline, "command": base["command"], "machine": base["machine"],
                                "code": base.get("code", ""),
                                "load_avg_end": base.get("load_avg_end"), "latency": base["latency"]}
-        write_results(args.name or "coop_speed_" + "_".join(methods), res, ml_only_markdown(res))
+        markdown = ml_only_markdown(res)
+        if "linear" in methods:
+            markdown += "\n".join(linear_only_lines(res)) + "\n"
+        write_results(args.name or "coop_speed_" + "_".join(methods), res, markdown)
         return
     n_batch = 200 if SMOKE else 5000
     base = exact_coop_window(flight, "drone0", "drone1", 6.0, 3.0, camera_centre_1=CAMERA, camera_centre_2=CAMERA,
@@ -429,13 +505,14 @@ def main() -> None:
     lines += linear_lines(res)
     stages = res["latency"][1 if len(res["latency"]) > 1 else 0]["linear_stages_us"]
     lines += ["", f"Where `linear`'s time goes ({res['latency'][1 if len(res['latency']) > 1 else 0]['bearings_per_camera']} "
-              "bearings per camera, median CPU us of the lean path's stages): "
-              + "; ".join(f"{k} {v:.0f}" for k, v in stages.items()) + ". The lean core is about 35 numpy / "
-              "LAPACK calls (the 24 x 24 Gram matrix of all rows by one product, one Cholesky factor that also "
-              "solves the 6 x 6 re-solve, a 3 x 3 SVD) and the diagnostics pass about 30; one such call costs "
-              "2 to 15 us of CPU on this loaded machine (see the floors), so 50 us (a dozen calls) is out of reach "
-              "for numpy code here: what is left is call overhead, not arithmetic. The batched form amortizes the "
-              "call overhead over windows instead."]
+              "bearings per camera, median CPU us, interleaved): "
+              + "; ".join(f"{k} {v:.0f}" for k, v in stages.items()) + ". The one-pass path is about 80 numpy / "
+              "LAPACK calls from the window's own arrays (about 27 to lay out the features, 6 for the two Gram matrices "
+              "and the 15 x 15 system, 20 for the equilibrated Cholesky factor, its condition estimate, the SO(3) "
+              "projection and the 6 x 6 re-solve, 2 for every ray of both cameras and the state at t_ref, about 20 for "
+              "the residual angles, the scale signal and the IMU noise); one such call costs 2 to 15 us of CPU here "
+              "(see the floors), so 50 us is out of reach for numpy code: what is left is call overhead, not "
+              "arithmetic. The batched form amortizes the call overhead over windows instead."]
     mid = res["latency"][1 if len(res["latency"]) > 1 else 0]
     lines += ["", f"Call counts ({mid['bearings_per_camera']} bearings per camera; cProfile, Python and C functions per "
               "method call; array operators are not counted, so a lower bound on the numpy calls) and what they "

@@ -280,3 +280,49 @@ def test_imu_error_allowance_matches_monte_carlo(flight):
     idx = np.minimum(np.round(w.cam1.times / dt).astype(int), steps - 1)
     mc = float(np.sqrt(np.mean(pos[:, idx] ** 2)))  # RMS over paths and bearing times (one axis)
     assert imu_error_rad(w, 1.0) == pytest.approx(mc, rel=0.1)
+
+
+def test_one_pass_lean_path_is_the_general_path_on_random_windows(flight):
+    """The one-pass lean path of solve_linear (coop_linear._lean_solution: feature-major arrays, two Gram
+    matrices, one product for every ray) against the general path (closed_form_c, trim_outliers,
+    coop_common.finish: independent code, the previous implementation of the call) on 80 random windows:
+    lengths, rates, camera-2 delays (unsynchronized, so fewer or no eq.-9 pairs), noise, lever arms on either
+    camera, one or two cameras. Same status and extra keys; estimate, residual RMS, condition number and scale
+    signals to 1e-9 relative (noise-free residuals, ~1e-13 rad, to 1e-13 absolute)."""
+    from vifuse_cli.solvers.coop_linear import _lean_solution
+
+    rng = np.random.default_rng(77)
+    levers = [{}, LEVER1, dict(camera_centre_1=[0.05, 0.0, 0.0], camera_centre_2=[0.05, 0.0, 0.0],
+                               tags_1=[[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]], tags_2=[[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]]),
+              dict(camera_centre_2=[0.02, -0.03, 0.01], tags_1=[[0.05, 0.1, 0.02], [0.05, -0.1, 0.02]])]
+    lean = 0
+    for k in range(80):
+        rate_1 = float(rng.choice([10.0, 30.0, 60.0]))
+        rate_2 = [None, rate_1, 30.0, 10.0][k % 4]
+        w = exact_coop_window(flight, OBS, TGT, float(rng.uniform(2.0, 6.0)), float(rng.uniform(0.8, 3.0)),
+                              rate_1=rate_1, rate_2=rate_2, delay_2=[0.0, 0.0, 0.013][k % 3] if rate_2 else 0.0,
+                              sigma_rad=[0.0, 1e-4, 1.11e-3, 5e-3][k % 4 if k % 8 < 4 else (k + 1) % 4], rng=rng,
+                              **levers[k % 4])
+        a = _lean_solution(w, 0.0)
+        if a is None:  # ill-conditioned (one camera) or not consistent with the noise: the general path
+            continue
+        lean += 1
+        b = solve_linear_general(w)
+        assert a.status == b.status, (k, a.status, b.status)
+        assert set(a.extra) == set(b.extra), k
+        scale = max(np.linalg.norm(b.extra["xi_a"]), 1.0)
+        for x, y in ((a.position, b.position), (a.velocity, b.velocity), (a.extra["xi_a"], b.extra["xi_a"]),
+                     (a.extra["eta_a"], b.extra["eta_a"])):
+            assert (x is None) == (y is None), k
+            if x is not None:
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-9 * scale)
+        np.testing.assert_allclose(a.rotation, b.rotation, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.extra["rot_a"], b.extra["rot_a"], rtol=0, atol=1e-9)
+        assert a.residual_rms_rad == pytest.approx(b.residual_rms_rad, rel=1e-9, abs=1e-13), k
+        assert a.condition_number == pytest.approx(b.condition_number, rel=1e-9), k
+        for key in ("scale_snr", "scale_signal_rad", "imu_motion_snr"):
+            if key in b.extra:
+                assert a.extra[key] == pytest.approx(b.extra[key], rel=1e-9), (k, key)
+        assert a.extra["r_orthonormality"] == pytest.approx(b.extra["r_orthonormality"], rel=1e-6, abs=1e-12), k
+        assert a.extra["lever_arms"] == b.extra["lever_arms"] and a.extra["outliers"] == 0
+    assert lean >= 25, lean  # 31 of the 80 (the rest: one camera, ill-conditioned; eq. 9 with lever arms, model_error)

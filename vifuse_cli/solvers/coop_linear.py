@@ -24,12 +24,16 @@ computes the *same* least-squares estimate (tests/test_coop_linear.py checks it 
 3. R_A projected onto SO(3) (SVD), then ``(xi', eta_A)`` re-solved with R_A fixed from the 6 x 6
    sub-block of the same normal matrix (eq. 7 rows only, unweighted, as in the paper).
 
-Speed: :func:`closed_form_c_core` is the same estimate with the fewest numpy calls (the 24 x 24 Gram
-matrix of all rows of ``[xi', eta, R, -I3]`` by one product, one Cholesky factor whose leading 6 x 6 block
-also solves step 3; tests/test_coop_linear.py checks it against the dense lstsq and :func:`closed_form_c`);
-:func:`solve_linear` runs it and one vectorized diagnostics pass, and hands the windows that need
-trimming or a ``model_error`` / ``inconsistent`` status to :func:`solve_linear_general` (the same
-:class:`Solution` either way).
+Speed: :func:`solve_linear` takes a one-pass path (:func:`_lean_solution`, about 80 numpy / LAPACK calls,
+no Python loop over bearings or cameras) straight from the window's arrays: camera 1's and camera 2's features,
+the eq.-9 pairs and the reference time laid out feature-major in one array, the normal matrix of step 2 from two
+small Gram matrices, one equilibrated Cholesky factor (whose leading 6 x 6 block also solves step 3), a 3 x 3 SVD,
+then one product giving every predicted ray of both cameras, xi_A and the state at t_ref, from which the residual
+angles, the scale signal and the statuses follow. Windows that need trimming, a ``model_error`` /
+``inconsistent`` status or the QR path go to :func:`solve_linear_general` (:func:`closed_form_c`,
+:func:`trim_outliers`, coop_common.finish); tests/test_coop_linear.py checks that both give the same
+:class:`Solution`. :func:`closed_form_c_core` (the same estimate from CameraRows, the fewest numpy calls) serves the
+trimming passes.
 
 Diagnostics come from the same small matrices: ``condition_number`` = ``sqrt(1 / rcond)`` of the
 Cholesky factor of the equilibrated, centred 15 x 15 normal matrix (LAPACK ``dpocon``, a 1-norm
@@ -499,7 +503,7 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     cond = float(rcond ** -0.5)
     info = {"lever_arms": bool(lever), "outliers": 0,
             "r_orthonormality": math.sqrt((s0 - 1.0) ** 2 + (s1 - 1.0) ** 2 + s2 * s2),
-            "solve_us": 0.0, "method": "linear", "xi_a": rays[:, 5], "eta_a": y[3:], "rot_a": rot,
+            "solve_us": 0.0, "method": "linear", "xi_a": rays[:, 5].copy(), "eta_a": y[3:], "rot_a": rot,
             "scale_snr": snr, "scale_signal_rad": signal}
     if not cond < COND_MAX:
         status = f"no_relative_acceleration: Sigma_Lin condition number {cond:.2g} (Property 1)"
@@ -541,9 +545,9 @@ def solve_linear(window: CoopWindow, reject_outliers: bool = True) -> Solution:
     distance of the raw R_A from SO(3)), ``lever_arms`` and ``outliers`` (bearings rejected).
 
     Windows whose residual is consistent with the noise (no trimming, status decided by the condition
-    number and the scale signal) take the lean path, :func:`closed_form_c_core` plus the one vectorized
-    diagnostics pass :func:`_diagnostics`; the others (trimming, ``model_error`` / ``inconsistent``,
-    non-finite) the general one, :func:`solve_linear_general`. Both give the same :class:`Solution`.
+    number and the scale signal) take the one-pass path :func:`_lean_solution`; the others (trimming,
+    ``model_error`` / ``inconsistent``, ill-conditioned, non-finite) the general one,
+    :func:`solve_linear_general`. Both give the same :class:`Solution`.
     """
     start = time.perf_counter()
     status = _linear_count_status(window)
