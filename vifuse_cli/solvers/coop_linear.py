@@ -240,7 +240,7 @@ _EYE3_KRON = np.eye(3)[:, None, :, None]
 #: is below this (a principal sub-block is never worse conditioned than the whole in the 2-norm; the margin
 #: covers the 1-norm estimates of both)
 _SUBBLOCK_RCOND_CHECK = 1e-3
-_dpotrf, _dpotrs, _dpocon, _dgesdd = lapack.dpotrf, lapack.dpotrs, lapack.dpocon, lapack.dgesdd
+_dpotrf, _dpotrs, _dpocon, _dgesdd, _dposv = lapack.dpotrf, lapack.dpotrs, lapack.dpocon, lapack.dgesdd, lapack.dposv
 
 
 def closed_form_c_core(mu: Array, times: Array, u: Array, v: Array, nu_sync: Array | None = None,
@@ -335,6 +335,7 @@ for _q, (_a, _k) in enumerate(_Q):
     _MASK_X[_q, 15] = 1.0
 _NEG_EYE3 = -np.eye(3)
 _IMU_POWERS = np.array([[3.0], [5.0], [7.0]])  # coop_common.imu_error_rad: a3 t^3 + a5 t^5 + a7 t^7
+_ZEROS_3X3, _ZEROS_3X1 = np.zeros((3, 3)), np.zeros((3, 1))
 _REF_T_ONE = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0, 1.0]])  # rows t, one of columns 0:6
 _INV_N: dict[int, Array] = {}  # read-only vectors 1/n (n,), by n: the camera-1 means as one product
 
@@ -383,15 +384,10 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     c_p = c_1 + n  # pairs
     ref = window.reference
     x = np.empty((11, c_p + p))
+    x[0:3, 0:6] = np.concatenate((ref.vel_1.T, _ZEROS_3X3, ref.beta_1.T, _ZEROS_3X1), axis=1)
+    x[3:6, 0:6] = np.concatenate((ref.vel_2.T, ref.rot_2[0], ref.beta_2.T, _ZEROS_3X1), axis=1)
     x[6:8, 0:6] = _REF_T_ONE
-    x[0:3, 0] = ref.vel_1[0]
-    x[3:6, 0] = ref.vel_2[0]
-    x[0:3, 1:4] = 0.0
-    x[3:6, 1:4] = ref.rot_2[0]
-    x[0:3, 4] = ref.beta_1[0]
-    x[3:6, 4] = ref.beta_2[0]
     x[6, 4] = ref.times[0]
-    x[0:6, 5] = 0.0
     x[7, c_2:c_p] = 1.0
     x[6, c_1:c_p] = t1
     lever_v = lever_u = None  # camera 1's R_1 c_1 and R_2 m_2 (3, n), when not zero
@@ -437,13 +433,13 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     rhs = block[:, 15]
     d = normal.diagonal() ** -0.5
     scaled = normal * (d[:, None] * d)
-    factor, info = _dpotrf(scaled)
+    factor, sol, info = _dposv(scaled, rhs * d)  # (upper factor, solution of the equilibrated system)
     if info != 0:
         return None
     rcond = _dpocon(factor, max(np.add.reduce(np.abs(scaled), 0).tolist()))[0]
     if not rcond >= QR_BELOW_RCOND:
         return None
-    sol = _dpotrs(factor, rhs * d)[0] * d
+    sol *= d
     raw = sol[6:].reshape(3, 3)
     left, sv, right, info = _dgesdd(raw)
     if info != 0:
