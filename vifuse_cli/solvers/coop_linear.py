@@ -313,11 +313,11 @@ def closed_form_c_core(mu: Array, times: Array, u: Array, v: Array, nu_sync: Arr
 # * ``Y @ X[:8]`` (one product) is every predicted ray of both cameras, xi_A, xi and V at t_ref and
 #   R_A C_2(t_ref): residual angles, RMS, the scale signal and the state at t_ref follow by whole-array
 #   operations, without a pass per camera.
-def _x_row(k) -> int:
+def _x_row(k: str | tuple) -> int:
     return 7 if k == "one" else 6 if k == "t" else 3 + k[1]
 
 
-def _w_row(a: int, k) -> int:
+def _w_row(a: int, k: str | tuple) -> int:
     return 5 * a + (4 if k == "one" else 3 if k == "t" else k[1])
 
 
