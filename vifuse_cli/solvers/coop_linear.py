@@ -334,7 +334,6 @@ for _q, (_a, _k) in enumerate(_Q):
     _IDX_W[_q, 15] = 16 * _w_row(_a, _k) + 15
     _MASK_X[_q, 15] = 1.0
 _NEG_EYE3 = -np.eye(3)
-_IMU_POWERS = np.array([[3.0], [5.0], [7.0]])  # coop_common.imu_error_rad: a3 t^3 + a5 t^5 + a7 t^7
 _ZEROS_3X3, _ZEROS_3X1 = np.zeros((3, 3)), np.zeros((3, 1))
 _REF_T_ONE = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0, 1.0]])  # rows t, one of columns 0:6
 _INV_N: dict[int, Array] = {}  # read-only vectors 1/n (n,), by n: the camera-1 means as one product
@@ -392,12 +391,12 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     x[6, c_1:c_p] = t1
     lever_v = lever_u = None  # camera 1's R_1 c_1 and R_2 m_2 (3, n), when not zero
     if any(c1l):
-        lever_v = (imu1.rot_1.reshape(-1, 3) @ c1).reshape(n, 3).T
+        lever_v = imu1.rot_1.reshape(-1, 3).dot(c1).reshape(n, 3).T
         np.add(imu1.beta_1.T, lever_v, out=x[0:3, c_1:c_p])
     else:
         x[0:3, c_1:c_p] = imu1.beta_1.T
     if any(m2l):
-        lever_u = (imu1.rot_2.reshape(-1, 3) @ np.array(m2l)).reshape(n, 3).T
+        lever_u = imu1.rot_2.reshape(-1, 3).dot(np.array(m2l)).reshape(n, 3).T
         np.add(imu1.beta_2.T, lever_u, out=x[3:6, c_1:c_p])
     else:
         x[3:6, c_1:c_p] = imu1.beta_2.T
@@ -407,11 +406,11 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
         imu2 = cam2.imu
         x[6, c_2:c_1] = imu2.times
         if any(m1l):
-            np.add(imu2.beta_1.T, (imu2.rot_1.reshape(-1, 3) @ np.array(m1l)).reshape(m, 3).T, out=x[0:3, c_2:c_1])
+            np.add(imu2.beta_1.T, imu2.rot_1.reshape(-1, 3).dot(np.array(m1l)).reshape(m, 3).T, out=x[0:3, c_2:c_1])
         else:
             x[0:3, c_2:c_1] = imu2.beta_1.T
         if any(c2l):
-            np.add(imu2.beta_2.T, (imu2.rot_2.reshape(-1, 3) @ c2).reshape(m, 3).T, out=x[3:6, c_2:c_1])
+            np.add(imu2.beta_2.T, imu2.rot_2.reshape(-1, 3).dot(c2).reshape(m, 3).T, out=x[3:6, c_2:c_1])
         else:
             x[3:6, c_2:c_1] = imu2.beta_2.T
         nu_neg = _c_einsum("nij,nj->in", imu2.rot_2, np.negative(cam2.bearings))
@@ -419,7 +418,7 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
             x[0:3, c_p:] = mu.take(pairs[:, 0], axis=1)
             x[3:6, c_p:] = nu_neg.take(pairs[:, 1], axis=1)
             x[6:8, c_p:] = 0.0
-    means = x[3:7, c_1:c_p] @ _mean_vector(n)  # (ubar, tbar)
+    means = x[3:7, c_1:c_p].dot(_mean_vector(n))  # (ubar, tbar)
     x[3:7, 4:c_p] -= means[:, None]
     w = np.empty((16, n))
     np.multiply(mu[:, None, :], x[None, 3:8, c_1:c_p], out=w[:15].reshape(3, 5, n))
@@ -428,7 +427,7 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     gram_x = xg @ xg.T
     block = gram_x.take(_IDX_X)
     block *= _MASK_X
-    block -= (w @ w.T).take(_IDX_W)
+    block -= w.dot(w.T).take(_IDX_W)
     normal = block[:, :15]
     rhs = block[:, 15]
     d = normal.diagonal() ** -0.5
@@ -451,13 +450,13 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
         s2 += 1.0
     else:
         s2 -= 1.0
-    rot = left @ right
+    rot = left.dot(right)
     factor6 = factor[:6, :6]
     if rcond < _SUBBLOCK_RCOND_CHECK and _dpocon(factor6, np.abs(scaled[:6, :6]).sum(0).max())[0] < QR_BELOW_RCOND:
         return None
     d6 = d[:6]
-    y = _dpotrs(factor6, (rhs[:6] - normal[:6, 6:] @ rot.reshape(9)) * d6)[0] * d6
-    rays = np.concatenate((_NEG_EYE3, rot, y.reshape(2, 3)[::-1].T), axis=1) @ x[0:8, :c_p]
+    y = _dpotrs(factor6, (rhs[:6] - normal[:6, 6:].dot(rot.reshape(9))) * d6)[0] * d6
+    rays = np.concatenate((_NEG_EYE3, rot, y.reshape(2, 3)[::-1].T), axis=1).dot(x[0:8, :c_p])
     if m:  # camera 2's measured direction in N1: -R_A nu, next to camera 1's mu
         np.matmul(rot, nu_neg, out=x[8:11, c_2:c_1])
     r = rays[:, c_2:]
@@ -469,14 +468,14 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     np.sqrt(half, out=half)
     np.arcsin(half, out=half)
     count = n + m
-    res = 2.0 * math.sqrt(float(half @ half) / count)
+    res = 2.0 * math.sqrt(float(half.dot(half)) / count)
     if not math.isfinite(res):  # non-finite estimate, or a chord beyond 2 by rounding: the general path
         return None
     sig1 = _sigma_vector(cam1)
     sigma_med = median(sig1 if not m else np.concatenate((sig1, _sigma_vector(cam2))))
     if not (sigma_med <= 0 or res / (math.sqrt(2.0) * sigma_med) <= MAX_RESIDUAL_SCALE):
         return None
-    mean_dist = float(dist[m:] @ _mean_vector(n))
+    mean_dist = float(dist[m:].dot(_mean_vector(n)))
     nonaffine_m = None
     if mean_dist < 1e-6:  # collapsed to zero scale: no signal (coop_common.scale_signal)
         snr = signal = 0.0
@@ -487,13 +486,13 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
         if lever_v is not None:
             disp = disp + lever_v
         if lever_u is not None:
-            disp = disp - rot @ lever_u
+            disp = disp - rot.dot(lever_u)
         basis = x[6:8, c_1:c_p]
-        coef = disp @ basis.T
+        coef = disp.dot(basis.T)
         coef /= gram_x.diagonal()[6:8]  # (sum (t - tbar)^2 > 0: rcond passed, n): pair columns have t = 1 = 0
-        disp = disp - coef @ basis
+        disp = disp - coef.dot(basis)
         disp = disp.reshape(-1)
-        nonaffine_m = math.sqrt(float(disp @ disp) / n) if n >= 3 else 0.0
+        nonaffine_m = math.sqrt(float(disp.dot(disp)) / n) if n >= 3 else 0.0
         signal = nonaffine_m / max(mean_dist, 1e-12)
         snr = signal / (max(median(sig1), 1e-12) / math.sqrt(count))
     cond = float(rcond ** -0.5)
@@ -507,14 +506,19 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
         status = f"no_relative_acceleration: scale SNR {snr:.2g} (Property 1)"
     else:  # coop_common.imu_motion_snr with imu_error_rad(window, 1) in closed form
         a3, a5, a7 = imu_variance_coefficients(window)
-        m3, m5, m7 = (np.power(t1, _IMU_POWERS) @ _mean_vector(n)).tolist()  # mean t^3, t^5, t^7
-        noise_m = math.sqrt(a3 * m3 + a5 * m5 + a7 * m7)
+        t2 = t1 * t1
+        poly = t2 * a7
+        poly += a5
+        poly *= t2
+        poly += a3
+        t2 *= t1
+        noise_m = math.sqrt(float(poly.dot(t2)) / n)  # t^3 (a3 + t^2 (a5 + a7 t^2)), as imu_error_rad
         if not noise_m > 0:
             info["imu_motion_snr"], imu_signal = float("inf"), float("nan")
         else:
             info["imu_motion_snr"], imu_signal = nonaffine_m / noise_m, nonaffine_m
         status = imu_motion_status(info["imu_motion_snr"], imu_signal)
-    state = ref.rot_1[0].T @ rays[:, 0:5]  # (V, R_A C_2(t_ref), xi) at t_ref, in B1
+    state = ref.rot_1[0].T.dot(rays[:, 0:5])  # (V, R_A C_2(t_ref), xi) at t_ref, in B1
     info["solve_us"] = (time.perf_counter() - start) * 1e6
     if status is not None:  # the scale is not trustworthy; R still is
         return Solution(status=status, rotation=state[:, 1:4], candidate_costs=[res], residual_rms_rad=res,
