@@ -358,6 +358,13 @@ def _mean_tag_list(obs) -> list[float]:
     return [sum(r[0] for r in rows) / k, sum(r[1] for r in rows) / k, sum(r[2] for r in rows) / k]
 
 
+def _median_1d(values: Array) -> float:
+    """coop_common.median of a fresh 1-d array (sorted in place: no copy, no wrapper)."""
+    values.sort()
+    k = values.shape[0]
+    return float(0.5 * (values[(k - 1) // 2] + values[k // 2])) if k else float("nan")
+
+
 def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     """:func:`solve_linear`'s Solution by one pass over ``X`` and ``W`` (see the comment above), or None when
     the window needs the general path (normal equations ill-conditioned or not positive definite, residual
@@ -452,7 +459,8 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
         s2 -= 1.0
     rot = left.dot(right)
     factor6 = factor[:6, :6]
-    if rcond < _SUBBLOCK_RCOND_CHECK and _dpocon(factor6, np.abs(scaled[:6, :6]).sum(0).max())[0] < QR_BELOW_RCOND:
+    if (rcond < _SUBBLOCK_RCOND_CHECK
+            and _dpocon(factor6, max(np.add.reduce(np.abs(scaled[:6, :6]), 0).tolist()))[0] < QR_BELOW_RCOND):
         return None
     d6 = d[:6]
     y = _dpotrs(factor6, (rhs[:6] - normal[:6, 6:].dot(rot.reshape(9))) * d6)[0] * d6
@@ -472,7 +480,7 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     if not math.isfinite(res):  # non-finite estimate, or a chord beyond 2 by rounding: the general path
         return None
     sig1 = _sigma_vector(cam1)
-    sigma_med = median(sig1 if not m else np.concatenate((sig1, _sigma_vector(cam2))))
+    sigma_med = _median_1d(np.concatenate((sig1, _sigma_vector(cam2))) if m else sig1.copy())
     if not (sigma_med <= 0 or res / (math.sqrt(2.0) * sigma_med) <= MAX_RESIDUAL_SCALE):
         return None
     mean_dist = float(dist[m:].dot(_mean_vector(n)))
@@ -494,7 +502,7 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
         disp = disp.reshape(-1)
         nonaffine_m = math.sqrt(float(disp.dot(disp)) / n) if n >= 3 else 0.0
         signal = nonaffine_m / max(mean_dist, 1e-12)
-        snr = signal / (max(median(sig1), 1e-12) / math.sqrt(count))
+        snr = signal / (max(_median_1d(sig1.copy()), 1e-12) / math.sqrt(count))
     cond = float(rcond ** -0.5)
     info = {"lever_arms": bool(lever), "outliers": 0,
             "r_orthonormality": math.sqrt((s0 - 1.0) ** 2 + (s1 - 1.0) ** 2 + s2 * s2),
