@@ -6,15 +6,22 @@
 ``ml``        maximum likelihood on bearing angles, lever arms exact (coop_ml.solve_ml)
 
 The default is ``ml``: the most accurate in benchmarks/results/coop_loops.md.
+
+After ``ml``, :func:`solve_coop_window` checks an ``ok`` ml answer whose relative rotation is not fixed by
+synchronized ray pairs (one camera, or camera 2 unsynchronized) for other minima the data allow
+(coop_ambiguity.ambiguity_check): a distinct minimum within the chi-square profile-likelihood limit but outside
+the reported covariance's region turns the status into ``ambiguous: ...`` (covariance withheld).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
 import numpy as np
 
+from vifuse_cli.solvers.coop_ambiguity import ambiguity_check
 from vifuse_cli.solvers.coop_common import count_status
 from vifuse_cli.solvers.coop_linear import solve_linear
 from vifuse_cli.solvers.coop_ml import default_initializers, solve_ml
@@ -55,14 +62,17 @@ def _timed(fn: Callable[[CoopWindow], Solution], window: CoopWindow) -> Solution
 
 def solve_coop_window(window: CoopWindow, methods: list[str], ml_options: dict | None = None,
                       precomputed: dict[str, Solution] | None = None,
-                      initializers: dict[str, Callable[[CoopWindow], Solution]] | None = None) -> dict[str, Solution]:
+                      initializers: dict[str, Callable[[CoopWindow], Solution]] | None = None,
+                      check_ambiguity: bool = True) -> dict[str, Solution]:
     """Run ``methods`` on one window. ``ml`` starts from the closed forms computed for the other methods
     (shared) and runs the others it needs itself; its ``runtime_us`` includes the shared ones.
     ``ml_options``: keyword arguments of :func:`coop_ml.solve_ml` (e.g. ``accel_bias``, ``accel_bias_prior_sigma``).
     ``precomputed``: solutions of this window already computed by method name (e.g. a batched analytic,
     with its ``runtime_us`` share), used instead of running those methods. ``initializers``: closed forms
     ml runs lazily when it needs them, by name (:func:`coop_ml.solve_ml`); the ``runtime_us`` their
-    solutions carry is added to ml's (a batch's share, not the time of a cache lookup)."""
+    solutions carry is added to ml's (a batch's share, not the time of a cache lookup). ``check_ambiguity``:
+    run :func:`coop_ambiguity.ambiguity_check` on ml's answer (its time is part of ml's ``runtime_us`` and is
+    ``extra["ambiguity_us"]``; its numbers are ``extra["ambiguity"]``)."""
     table = coop_methods()
     out: dict[str, Solution] = {}
     status = count_status(window)
@@ -95,5 +105,26 @@ def solve_coop_window(window: CoopWindow, methods: list[str], ml_options: dict |
             options["initializers"] = counted
         ml = _timed(lambda w: solve_ml(w, initial=inits, **options), window)
         ml.extra["runtime_us"] += init_us + sum(lazy_us)
+        if check_ambiguity:
+            _check_ambiguity(window, ml, {name: sol for name, sol in out.items() if name != "ml"})
         out["ml"] = ml
     return {name: out[name] for name in methods}
+
+
+def _check_ambiguity(window: CoopWindow, ml: Solution, closed_forms: dict[str, Solution]) -> None:
+    """coop_ambiguity.ambiguity_check on ``ml`` (in place): its numbers in ``extra``, its verdict in the status."""
+    start = time.perf_counter()
+    try:
+        report = ambiguity_check(window, ml, closed_forms)
+    except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:  # the check failed: say so, keep ml
+        ml.extra["ambiguity"] = {"error": f"{type(exc).__name__}: {exc}"}
+        report = None
+    elapsed = (time.perf_counter() - start) * 1e6
+    ml.extra["ambiguity_us"] = elapsed
+    ml.extra["runtime_us"] += elapsed
+    if report is None:
+        return
+    ml.extra["ambiguity"] = dataclasses.asdict(report)
+    if report.status is not None:
+        ml.status = report.status
+        ml.covariance = None  # it describes one of the minima only
