@@ -15,7 +15,6 @@ the reported covariance's region turns the status into ``ambiguous: ...`` (covar
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 
@@ -124,7 +123,7 @@ def _check_ambiguity(window: CoopWindow, ml: Solution, closed_forms: dict[str, S
     ml.extra["runtime_us"] += elapsed
     if report is None:
         return
-    ml.extra["ambiguity"] = dataclasses.asdict(report)
+    ml.extra["ambiguity"] = report.summary()
     if report.status is not None:
         ml.status = report.status
         ml.covariance = None  # it describes one of the minima only

@@ -13,32 +13,43 @@ synchronized antiparallel ray pairs (MOM 2019 Property 2), i.e. one camera or un
   acceleration that constant accelerometer biases cannot explain (Property 1 with bias unknowns); when ML
   estimates the biases and that part is small, the cost has a long flat valley along the line of sight.
 
-The check (:func:`ambiguity_check`) re-minimizes the same negative log-likelihood from distinct starts that do
-not depend on the ML answer's basin (the answer flipped by a half turn about gravity and about each body axis
-of B2, the heading sweep of :func:`coop_ml.yaw_sweep_starts`, the other methods' closed forms) and compares
-the minima it reaches with the reported one:
+The check (:func:`ambiguity_check`) re-minimizes the same negative log-likelihood from starts that do not depend
+on the ML answer's basin (the answer turned about gravity in 45 degree steps and by a half turn about each body
+axis of B2, the heading sweep of :func:`coop_ml.yaw_sweep_starts`, the other methods' closed forms) and compares
+the points it reaches with the reported answer:
 
-- the likelihood-ratio (profile) confidence region of the 9 state unknowns at level ``LEVEL`` is
-  ``cost - cost_min <= chi2_9(LEVEL)`` (times the a posteriori variance factor when it exceeds 1,
-  quasi-likelihood); the region the reported covariance describes at the same level is the Mahalanobis
-  ellipsoid ``d^T Cov^-1 d <= chi2_9(LEVEL)``;
-- a distinct minimum inside the first and outside the second contradicts the reported covariance: the window
-  gets ``ambiguous: ...`` with both numbers (cost excess and Mahalanobis distance) and the state difference.
+- the likelihood-ratio (profile) confidence region of the 9 state unknowns at level ``LEVEL`` (99 %) is
+  ``cost - cost_reported <= chi2_9(LEVEL)`` (times the a posteriori variance factor when it exceeds 1,
+  quasi-likelihood);
+- the reported covariance rejects a point at level ``COVARIANCE_LEVEL`` (1 - 1e-4) when its squared Mahalanobis
+  distance exceeds ``chi2_9(COVARIANCE_LEVEL)`` (5.8 sigma);
+- a point inside the first region that the covariance rejects contradicts the covariance by two orders of
+  magnitude in probability: the window gets ``ambiguous: ...`` with both numbers (cost excess or deficit, and
+  Mahalanobis distance) and the state difference. A point that fits *better* by more than the limit means ml
+  stopped in a local minimum; the status says so.
 
-The cost here is an independent implementation of the ML model (:class:`RayModel`): per-tag rays with the
-tag assignment resolved per image, lever arms and camera offsets exact, each camera at its own times, and,
-when ML estimated them, each drone's constant accelerometer bias with the same zero-mean prior
-(``b_i = sigma_b z_i``, cost ``+ |z|^2``) entering the preintegration as ``-G_i b_i``
-(:func:`coop_ml.bias_integrals`). It does not model the IMU white noise and bias walks that ML adds as further
-unknowns (coop_imu_modes): without them the cost is stiffer, so its minima are at least as well separated as
-ML's and the check errs toward ``ok``. Unknowns ``(xi_A, eta_A, dphi, z_1, z_2)`` with ``R_A <- exp([dphi]x) R_A``
-as in coop_ml; Levenberg-Marquardt with central-difference Jacobians evaluated in one batched pass.
+The cost is an independent implementation of the ML model (:class:`RayModel`): per-tag rays with the tag
+assignment resolved per image, lever arms and camera offsets exact, each camera at its own times, and, when ML
+estimated them, each drone's constant accelerometer bias with the same zero-mean prior (``b_i = sigma_b z_i``,
+cost ``+ |z|^2``) entering the preintegration as ``-G_i b_i`` (:func:`coop_ml.bias_integrals`). Outliers: every
+start is descended first by least squares on the reported answer's inliers (coop_ml's rule: squared whitened
+error above ``OUTLIER_CHI2`` x noise scale^2 at the reported answer), then, when the answer rejected rays, with
+every ray's squared error capped there (a truncated quadratic), so points with different outliers compare on the
+same data. It does not model the IMU white noise and bias walks ML adds as further unknowns (coop_imu_modes):
+without them the cost is stiffer, its alternatives fit no better than under ML's model, and the check errs toward
+``ok``. Unknowns ``(xi_A, eta_A, dphi, z_1, z_2)`` with ``R_A <- exp([dphi]x) R_A`` as in coop_ml;
+Levenberg-Marquardt with analytic Jacobians (:func:`evaluate`). Runs from other starts are capped at
+``START_ITERATIONS``: the verdict needs a point, not a converged minimum, so a cap can only miss an alternative.
+
+Only windows whose rotation is not fixed by synchronized pairs are checked (:func:`applies`): with two
+synchronized cameras Property 2 gives R_A by Procrustes and the remaining unknowns enter linearly.
 
 Pure functions, no I/O. Called by ``coop.solve_coop_window`` after ``ml`` through its public result only.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
@@ -61,19 +72,29 @@ from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Preintegr
 
 Array = NDArray[np.float64]
 
-#: confidence level of both regions compared (profile likelihood and reported covariance)
+STATE_DOF = 9  # (P, V, rotation): the bias unknowns are profiled out in both regions compared
+#: the profile-likelihood region: minima the data do not reject at 1 - LEVEL (cost excess <= chi2_9(LEVEL) = 21.7)
 LEVEL = 0.99
-STATE_DOF = 9  # (P, V, rotation): the bias unknowns are profiled out in both regions
-CHI2_STATE = float(chi2.ppf(LEVEL, STATE_DOF))  # 21.67
+CHI2_STATE = float(chi2.ppf(LEVEL, STATE_DOF))
+#: the reported covariance's region a flagged minimum lies outside: the covariance rejects it at 1 - COVARIANCE_LEVEL
+#: (squared Mahalanobis distance > chi2_9(COVARIANCE_LEVEL) = 33.7, 5.8 sigma): a minimum the data accept at 1 %
+#: that the covariance puts at odds below 1e-4 makes the covariance misleading by two orders of magnitude
+COVARIANCE_LEVEL = 0.9999
+CHI2_COVARIANCE = float(chi2.ppf(COVARIANCE_LEVEL, STATE_DOF))
 #: two minima are the same when they are closer than this (squared Mahalanobis distance in the information of
 #: the better one): the quadratic model holds within a few sigma, distinct basins are far apart
 SAME_MINIMUM = 1.0
-MAX_ITERATIONS = 60
+MAX_ITERATIONS = 200  # from the reported answer (converged by ml already: a few)
+# from the other starts. A run that has not converged by then ends where it is: the verdict needs a point that fits
+# within the limit and lies far outside the reported covariance, not a minimum, so an unconverged run can only
+# miss an alternative (the iteration count bounds the check's time: long bias-tilt valleys take hundreds)
+START_ITERATIONS = 100
+HEADING_STEPS = 8  # heading starts: the reported R_A turned about gravity in steps of 45 deg
 START_SEPARATION = np.radians(5.0)  # starts closer than this in rotation to one tried already are skipped
 # an accepted LM step lowering the cost by less than this fraction, or this much (in chi-square units: far below the
 # limits compared, ~20), ends the iteration
 RELATIVE_DECREASE = 1e-10
-ABSOLUTE_DECREASE = 1e-4
+ABSOLUTE_DECREASE = 1e-3
 
 
 # ----------------------------------------------------------------------------- the cost model
@@ -297,25 +318,23 @@ def _ray_jacobian(model: RayModel, cam: CameraRays, rays: _Rays, u: Array, norm:
 def ray_errors(model: RayModel, params: Array, rot0: Array) -> list[Array]:
     """Per camera, the squared whitened angle error (m, k) of every ray slot against its assigned tag at ``params``
     (p,); 0 where a slot has no ray."""
-    xi, eta, rot, b_1, b_2 = _unpack(model, params, rot0)
-    out = []
+    res, _, used = evaluate(model, params, rot0)
+    e2 = np.einsum("ni,ni->n", res[:2 * model.n_rays].reshape(-1, 2), res[:2 * model.n_rays].reshape(-1, 2))
+    out, first = [], 0
     for cam in model.cameras:
-        e, _, _ = _angle_errors(cam, _predict(cam, xi, eta, rot, b_1, b_2))
-        tags = _best_permutations(cam, e)
-        m_idx, k_idx = np.indices(tags.shape)
-        e_sel = e[m_idx, k_idx, tags]
-        out.append(np.where(cam.valid, np.einsum("mka,mka->mk", e_sel, e_sel), 0.0))
+        grid = np.zeros(cam.valid.shape)
+        count = int(cam.valid.sum())
+        grid[cam.valid] = e2[first:first + count]  # (np.nonzero order = row-major, as evaluate stacks them)
+        first += count
+        out.append(grid)
     return out
 
 
-def without_outliers(model: RayModel, params: Array, rot0: Array, limit: float) -> tuple[RayModel, int]:
-    """``model`` without the rays whose squared whitened error at ``params`` exceeds ``limit``; (model, removed)."""
-    cams, removed = [], 0
-    for cam, e2 in zip(model.cameras, ray_errors(model, params, rot0), strict=True):
-        keep = cam.valid & (e2 <= limit)
-        removed += int(cam.valid.sum() - keep.sum())
-        cams.append(replace(cam, valid=keep))
-    return RayModel(tuple(cams), model.bias_sigma), removed
+def without_outliers(model: RayModel, params: Array, rot0: Array, limit: float) -> RayModel:
+    """``model`` without the rays whose squared whitened error at ``params`` exceeds ``limit``."""
+    cams = [replace(cam, valid=cam.valid & (e2 <= limit))
+            for cam, e2 in zip(model.cameras, ray_errors(model, params, rot0), strict=True)]
+    return RayModel(tuple(cams), model.bias_sigma)
 
 
 def cost(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None = None) -> float:
@@ -330,14 +349,20 @@ def cost(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None = N
 
 @dataclass(frozen=True)
 class Minimum:
-    """A local minimum of :class:`RayModel`'s cost: window-start unknowns, bias coordinates, cost, information."""
+    """A local minimum of :class:`RayModel`'s cost: window-start unknowns, bias coordinates, cost, information.
+
+    ``cost`` is the truncated quadratic: every ray's squared whitened error capped at the outlier limit, plus the
+    bias prior; ``inlier_cost`` / ``inliers`` the part (and count) of the rays below the cap.
+    """
 
     xi: Array
     eta: Array
     rot: Array
     z: Array  # (6,) bias coordinates b_i / sigma_b (zeros without bias unknowns)
     cost: float
-    information: Array  # J^T J over (xi, eta, dphi) with the biases profiled out (9, 9)
+    inlier_cost: float
+    inliers: int
+    information: Array  # J^T J over (xi, eta, dphi) of the inliers with the biases profiled out (9, 9)
     iterations: int
     start: str
 
@@ -350,23 +375,47 @@ def _profiled_information(jtj: Array) -> Array:
     return a - b @ np.linalg.solve(c, b.T)
 
 
+def _truncated(model: RayModel, res: Array, limit: float) -> tuple[float, float, Array]:
+    """(truncated cost, inlier cost, inlier mask over the rays) of a residual vector of :func:`evaluate`."""
+    n_prior = 0 if model.bias_sigma is None else 6
+    rays = res[:len(res) - n_prior].reshape(-1, 2)
+    e2 = np.einsum("ni,ni->n", rays, rays)
+    inlier = e2 <= limit
+    prior = float(res[len(res) - n_prior:] @ res[len(res) - n_prior:]) if n_prior else 0.0
+    inlier_cost = float(np.sum(e2[inlier]))
+    n_out = int(np.sum(~inlier))
+    return inlier_cost + (limit * n_out if n_out else 0.0) + prior, inlier_cost, inlier
+
+
+def _masked(model: RayModel, res: Array, jac: Array, inlier: Array) -> tuple[Array, Array]:
+    """Residuals and Jacobian with the rays beyond the cap zeroed (their cost is the constant cap)."""
+    keep = np.ones(len(res), dtype=bool)
+    keep[:2 * len(inlier)] = np.repeat(inlier, 2)
+    return np.where(keep, res, 0.0), jac * keep[:, None]
+
+
 def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None = None, start: str = "",
-             max_iterations: int = MAX_ITERATIONS) -> Minimum:
-    """Levenberg-Marquardt on :class:`RayModel`'s cost from (xi_A, eta_A, R_A[, z]); the tag assignment is
-    re-resolved at every accepted point."""
+             outlier_limit: float = np.inf, max_iterations: int = MAX_ITERATIONS,
+             known: list[Minimum] | None = None) -> Minimum | None:
+    """Levenberg-Marquardt on :class:`RayModel`'s cost from (xi_A, eta_A, R_A[, z]), every ray's squared whitened
+    error capped at ``outlier_limit`` (a truncated quadratic: rays beyond it are outliers of that point, with
+    no pull; inf = plain least squares); the tag assignment and the outliers are re-resolved at every accepted
+    point. ``known``: minima found already; an iterate in one's basin (:func:`_same`) ends the run with None
+    (it would only find that minimum again)."""
     rot0 = np.asarray(rot, float).copy()
     params = np.zeros(model.n_params)
     params[0:3], params[3:6] = xi, eta
     if model.bias_sigma is not None and z is not None:
         params[9:15] = z
     res, jac, _ = evaluate(model, params, rot0, jacobian=True)
-    current = float(res @ res)
+    assert jac is not None
+    current, inlier_cost, inlier = _truncated(model, res, outlier_limit)
+    res_m, jac_m = _masked(model, res, jac, inlier)
     damping = 1e-3
     iters = 0
     while iters < max_iterations:
         iters += 1
-        assert jac is not None
-        jtj, grad = jac.T @ jac, jac.T @ res
+        jtj, grad = jac_m.T @ jac_m, jac_m.T @ res_m
         scale = np.maximum(np.diag(jtj), 1e-12)
         try:
             step = -np.linalg.solve(jtj + damping * np.diag(scale), grad)
@@ -374,42 +423,67 @@ def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None
             damping *= 10.0
             continue
         trial = params + step
-        r_t = evaluate(model, trial, rot0)[0]
-        new = float(r_t @ r_t)
+        new = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
         if np.isfinite(new) and new <= current:
             decrease = current - new
             rot0 = so3_exp(trial[6:9]) @ rot0  # re-centre the rotation chart on the accepted point
             trial[6:9] = 0.0
-            params, current = trial, new
+            params = trial
             res, jac, _ = evaluate(model, params, rot0, jacobian=True)
-            damping = max(damping / 3.0, 1e-9)
+            assert jac is not None
+            current, inlier_cost, inlier = _truncated(model, res, outlier_limit)
+            res_m, jac_m = _masked(model, res, jac, inlier)
+            damping = max(damping / 10.0, 1e-9)
+            if known:
+                info = _profiled_information(jac_m.T @ jac_m)
+                if any(_in_basin(params[0:3], params[3:6], rot0, info, other) for other in known):
+                    return None
             if decrease <= max(RELATIVE_DECREASE * current, ABSOLUTE_DECREASE * min(1.0, current)):
                 break
         else:
             damping *= 10.0
             if damping > 1e10:
                 break
-    assert jac is not None
-    info = _profiled_information(jac.T @ jac)
+    try:
+        info = _profiled_information(jac_m.T @ jac_m)
+    except np.linalg.LinAlgError:
+        info = np.full((9, 9), np.nan)
     z_out = params[9:15].copy() if model.bias_sigma is not None else np.zeros(6)
-    return Minimum(params[0:3].copy(), params[3:6].copy(), rot0, z_out, current, info, iters, start)
+    return Minimum(params[0:3].copy(), params[3:6].copy(), rot0, z_out, current, inlier_cost, int(inlier.sum()),
+                   info, iters, start)
 
 
 # ----------------------------------------------------------------------------- the check
 @dataclass(frozen=True)
 class AmbiguityReport:
-    """What :func:`ambiguity_check` found. ``status`` is None when the reported answer stands."""
+    """What :func:`ambiguity_check` found. ``status`` is None when the reported answer stands.
+
+    Costs are :class:`Minimum` costs (truncated quadratic over every ray, bias prior included). The alternative
+    is the distinct minimum that decided the verdict (flagged) or else the lowest distinct one (None: none).
+    """
 
     status: str | None
     ml_cost: float  # this model's minimum in the reported answer's basin
-    best_alternative_cost: float | None  # the lowest distinct minimum (None: no distinct one)
+    best_alternative_cost: float | None
     cost_limit: float  # the profile region's cost excess limit (chi2_9(LEVEL) x the variance factor)
     mahalanobis: float | None  # of the alternative from the reported answer, in the reported covariance (sigma units)
     rotation_deg: float | None  # between the alternative and the reported answer
     velocity_mps: float | None
     position_m: float | None
+    alternative_start: str | None
     minima: int  # distinct minima found
-    starts: int
+    starts: int  # starts minimized (the reported answer's included)
+    alternative: tuple[Array, Array, Array] | None = None  # its window-start unknowns (xi_A, eta_A, R_A)
+
+    @property
+    def lower(self) -> bool:
+        """The alternative fits better than the reported answer by more than the limit (ml stopped in a local
+        minimum the data reject)."""
+        return self.best_alternative_cost is not None and self.best_alternative_cost < self.ml_cost - self.cost_limit
+
+    def summary(self) -> dict:
+        """The numbers as plain floats / strings (the unknowns left out)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "alternative"}
 
 
 def applies(window: CoopWindow) -> bool:
@@ -418,16 +492,25 @@ def applies(window: CoopWindow) -> bool:
     return len(window.sync_pairs) < 2
 
 
-def _half_turn_starts(window: CoopWindow, rot: Array) -> dict[str, Array]:
-    """R_A turned by pi about gravity (the mean specific force in N1) and about each body axis of B2."""
+def _gravity_direction(window: CoopWindow) -> Array:
+    """Unit mean specific force of B1 over the window in N1 (up, when the drone is not accelerating hard)."""
     imu = window.cam1.imu
-    up = np.zeros(3)
-    if len(imu.times) >= 2:
-        basis = np.stack([0.5 * imu.times**2, imu.times**3], axis=1)
-        up = np.linalg.lstsq(basis, imu.beta_1, rcond=None)[0][0]
+    if len(imu.times) < 2:
+        return np.zeros(3)
+    basis = np.stack([0.5 * imu.times**2, imu.times**3], axis=1)
+    up = np.linalg.lstsq(basis, imu.beta_1, rcond=None)[0][0]
+    norm = float(np.linalg.norm(up))
+    return up / norm if norm > 0 else np.zeros(3)
+
+
+def heading_starts(window: CoopWindow, rot: Array, steps: int = HEADING_STEPS) -> dict[str, Array]:
+    """``rot`` (R_A) turned about gravity by every multiple of 2 pi / ``steps`` (the heading is what one camera sees
+    least), and by a half turn about each body axis of B2 (the tag pattern's mirror symmetries)."""
     out = {}
+    up = _gravity_direction(window)
     if np.linalg.norm(up) > 0:
-        out["half turn about gravity"] = so3_exp(np.pi * up / np.linalg.norm(up)) @ rot
+        for k in range(1, steps):
+            out[f"heading {360 * k // steps} deg"] = so3_exp(2 * np.pi * k / steps * up) @ rot
     for k, axis in enumerate("xyz"):
         out[f"half turn about B2 {axis}"] = rot @ so3_exp(np.pi * np.eye(3)[k])
     return out
@@ -467,19 +550,33 @@ def _h_at(grid: Array, window: CoopWindow, agent: int, k: int) -> Array:
     return big_h[k]
 
 
+
+def _in_basin(xi: Array, eta: Array, rot: Array, information: Array, m: Minimum) -> bool:
+    """True when (xi_A, eta_A, R_A), with its own ``information``, is within SAME_MINIMUM of minimum ``m`` in both
+    informations (squared Mahalanobis distances): a minimum with few inliers has little information, and its
+    metric alone would take far points for its own."""
+    if not (np.all(np.isfinite(m.information)) and np.all(np.isfinite(information))):
+        return False
+    d = np.concatenate([xi - m.xi, eta - m.eta, so3_log(rot @ m.rot.T)])
+    return float(d @ m.information @ d) < SAME_MINIMUM and float(d @ information @ d) < SAME_MINIMUM
+
+
 def _same(a: Minimum, b: Minimum) -> bool:
-    d = np.concatenate([a.xi - b.xi, a.eta - b.eta, so3_log(a.rot @ b.rot.T)])
-    info = b.information if b.cost <= a.cost else a.information
-    return float(d @ info @ d) < SAME_MINIMUM
+    """Two minima of one basin."""
+    return _in_basin(a.xi, a.eta, a.rot, a.information, b)
 
 
 def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str, Solution] | None = None,
                     bias_sigma: float | None = None) -> AmbiguityReport | None:
     """Multi-start profile check of the ML solution ``sol`` of ``window`` (see the module docstring).
 
-    ``closed_forms``: other methods' solutions of the window (extra starts). ``bias_sigma``: the accelerometer
-    biases' prior sigma when ML estimated them (``sol.extra["accel_bias_estimated"]``; default its prior).
-    Returns None when there is nothing to check (``sol`` not ok, no covariance, rotation fixed by pairs).
+    Every minimum is found with the same truncated quadratic over all rays (cap: coop_ml's outlier limit
+    ``OUTLIER_CHI2`` x the reported noise scale^2), so minima with different outliers compare on the same data.
+    Starts: the reported answer (its basin), :func:`heading_starts`, :func:`coop_ml.yaw_sweep_starts` and
+    ``closed_forms`` (other methods' solutions of the window), each once (starts within START_SEPARATION in
+    rotation of one tried are skipped). ``bias_sigma``: the accelerometer biases' prior sigma when ML estimated
+    them (``sol.extra["accel_bias_estimated"]``; default coop_ml's prior). Returns None when there is nothing to
+    check (``sol`` not ok, no covariance, or the rotation fixed by synchronized pairs: :func:`applies`).
     """
     if sol.status != "ok" or sol.covariance is None or not applies(window):
         return None
@@ -487,73 +584,90 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
         return None
     if bias_sigma is None and sol.extra.get("accel_bias_estimated"):
         bias_sigma = ACCEL_BIAS_PRIOR_SIGMA
-    model = ray_model(window, bias_sigma)
     unk = start_unknowns(window, sol)
-    if unk is None:
+    try:
+        cov_inv = np.linalg.inv(np.asarray(sol.covariance, float))
+    except np.linalg.LinAlgError:
         return None
+    if unk is None or not np.all(np.isfinite(cov_inv)):
+        return None
+    model = ray_model(window, bias_sigma)
     xi, eta, rot = unk
     z0 = None
     if bias_sigma is not None and "accel_bias_1" in sol.extra:
         z0 = np.concatenate([np.asarray(sol.extra["accel_bias_1"]), np.asarray(sol.extra["accel_bias_2"])]) / bias_sigma
+    noise_scale = float(sol.extra.get("noise_scale", 1.0))
+    cap = OUTLIER_CHI2 * max(1.0, noise_scale**2 if np.isfinite(noise_scale) else 1.0)
     params = np.zeros(model.n_params)
     params[0:3], params[3:6] = xi, eta
     if z0 is not None:
         params[9:15] = z0
-    # the reported answer's inliers (coop_ml's outlier rule at its noise scale)
-    noise_scale = float(sol.extra.get("noise_scale", 1.0))
-    noise_scale = noise_scale if np.isfinite(noise_scale) else 1.0
-    model, removed = without_outliers(model, params, rot, OUTLIER_CHI2 * max(1.0, noise_scale**2))
-    basin = minimize(model, xi, eta, rot, z0, start="reported")
+    # every start: least squares on the reported answer's inliers (a pull from every ray, no outlier's), then the
+    # truncated quadratic over all rays from there (rays the reported answer rejected count where they fit)
+    reported_inliers = without_outliers(model, params, rot, cap)
+
+    rejected = reported_inliers.n_rays < model.n_rays
+
+    def descend(x0: Array, e0: Array, r0: Array, z: Array | None, name: str, known: list[Minimum] | None,
+                iterations: int) -> Minimum | None:
+        first = minimize(reported_inliers, x0, e0, r0, z, start=name, known=known, max_iterations=iterations)
+        if first is None or not rejected:
+            return first
+        return minimize(model, first.xi, first.eta, first.rot, first.z, start=name, outlier_limit=cap, known=known,
+                        max_iterations=iterations)
+
+    basin = descend(xi, eta, rot, z0, "reported", None, MAX_ITERATIONS)
+    assert basin is not None
     starts: dict[str, tuple[Array, Array, Array, Array | None]] = {}
-    for name, r in _half_turn_starts(window, basin.rot).items():
+    for name, r in heading_starts(window, basin.rot).items():
+        # the reported answer's translation (its line of sight and scale), the biases from zero
         starts[name] = (basin.xi, basin.eta, r, None)
     for name, s in {**yaw_sweep_starts(window), **dict(closed_forms or {})}.items():
         u = start_unknowns(window, s)
         if u is not None and all(np.all(np.isfinite(x)) for x in u):
             starts[name] = (u[0], u[1], u[2], None)
-    cov = np.asarray(sol.covariance, float)
-    try:
-        cov_inv = np.linalg.inv(cov)
-    except np.linalg.LinAlgError:
-        return None
-    dof = max(2 * model.n_rays - STATE_DOF, 1)
+
+    def limit_of(minima: list[Minimum]) -> float:
+        best = min(minima, key=lambda m: m.cost)
+        return CHI2_STATE * max(1.0, best.inlier_cost / max(2 * best.inliers - STATE_DOF, 1))
+
     minima: list[Minimum] = [basin]
     tried: list[Array] = [basin.rot]
     flagged = None
     for name, (x0, e0, r0, zz) in starts.items():
-        # starts whose rotation is within START_SEPARATION of one already tried lead to the same basins
         if any(np.linalg.norm(so3_log(r0 @ r.T)) < START_SEPARATION for r in tried):
             continue
         tried.append(r0)
-        m = minimize(model, x0, e0, r0, zz, start=name)
-        if not np.isfinite(m.cost) or any(_same(m, other) for other in minima):
+        m = descend(x0, e0, r0, zz, name, minima, START_ITERATIONS)
+        if m is None or not np.isfinite(m.cost) or any(_same(m, other) for other in minima):
             continue
         minima.append(m)
-        best_cost = min(x.cost for x in minima)
-        limit = CHI2_STATE * max(1.0, best_cost / dof)
-        if m.cost - min(basin.cost, best_cost) <= limit:
+        if m.cost - basin.cost <= limit_of(minima):
             d = _state_difference(window, model, m, sol)
             d2 = float(d @ cov_inv @ d)
-            if d2 > CHI2_STATE:  # the first such minimum decides (the others cannot undo it)
+            if d2 > CHI2_COVARIANCE:  # inside the profile region, far outside the reported one: decided
                 flagged = (m, d, d2)
                 break
-    best_cost = min(x.cost for x in minima)
-    limit = CHI2_STATE * max(1.0, best_cost / dof)
-    alternatives = sorted(minima[1:], key=lambda m: m.cost)
+    limit = limit_of(minima)
     if flagged is None:
-        alt = alternatives[0] if alternatives else None
-        if alt is None:
-            return AmbiguityReport(None, basin.cost, None, limit, None, None, None, None, len(minima), len(tried))
-        d = _state_difference(window, model, alt, sol)
-        return AmbiguityReport(None, basin.cost, alt.cost, limit, float(np.sqrt(max(d @ cov_inv @ d, 0.0))),
-                               float(np.degrees(np.linalg.norm(d[6:9]))), float(np.linalg.norm(d[3:6])),
-                               float(np.linalg.norm(d[0:3])), len(minima), len(tried))
-    m, d, d2 = flagged
-    excess = m.cost - basin.cost
-    status = (f"ambiguous: another minimum (start {m.start}) fits within {excess:+.3g} of the cost "
-              f"(limit {limit:.3g}, chi2_9 {LEVEL:g}) at {np.sqrt(d2):.3g} sigma of the reported covariance: "
-              f"{np.degrees(np.linalg.norm(d[6:9])):.3g} deg, {np.linalg.norm(d[3:6]):.3g} m/s, "
-              f"{np.linalg.norm(d[0:3]):.3g} m apart (rotation not fixed by synchronized pairs)")
-    return AmbiguityReport(status, basin.cost, m.cost, limit, float(np.sqrt(d2)),
-                           float(np.degrees(np.linalg.norm(d[6:9]))), float(np.linalg.norm(d[3:6])),
-                           float(np.linalg.norm(d[0:3])), len(minima), len(tried))
+        alternatives = sorted(minima[1:], key=lambda m: m.cost)
+        if not alternatives:
+            return AmbiguityReport(None, basin.cost, None, limit, None, None, None, None, None, len(minima), len(tried))
+        m = alternatives[0]
+        d = _state_difference(window, model, m, sol)
+        d2 = float(d @ cov_inv @ d)
+    else:
+        m, d, d2 = flagged
+    numbers = (float(np.sqrt(max(d2, 0.0))), float(np.degrees(np.linalg.norm(d[6:9]))), float(np.linalg.norm(d[3:6])),
+               float(np.linalg.norm(d[0:3])))
+    status = None
+    if flagged is not None:
+        excess = m.cost - basin.cost
+        fit = (f"fits {-excess:.3g} better than the reported one (ml stopped in a local minimum)" if excess < 0 else
+               f"fits within {excess:.3g} of its cost")
+        status = (f"ambiguous: another minimum (start {m.start}) {fit}, limit {limit:.3g} (chi2_9 {LEVEL:g}), at "
+                  f"{numbers[0]:.3g} sigma of the reported covariance (limit {np.sqrt(CHI2_COVARIANCE):.2g}): "
+                  f"{numbers[1]:.3g} deg, {numbers[2]:.3g} m/s, "
+                  f"{numbers[3]:.3g} m apart (rotation not fixed by synchronized pairs)")
+    return AmbiguityReport(status, basin.cost, m.cost, limit, *numbers, m.start, len(minima), len(tried),
+                           (m.xi, m.eta, m.rot))

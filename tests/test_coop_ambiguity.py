@@ -1,0 +1,139 @@
+"""The multi-start ambiguity check of coop ml (solvers/coop_ambiguity.py): its cost model against the kinematic
+truth, and its verdict on one-camera windows with and without a heading ambiguity."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vifuse_cli.geometry import rotation_error_deg, so3_exp
+from vifuse_cli.simulate.trajectory import random_flight
+from vifuse_cli.simulate.windows import coop_truth, exact_coop_window
+from vifuse_cli.solvers import coop_ambiguity as ca
+from vifuse_cli.solvers.coop import solve_coop_window
+from vifuse_cli.solvers.problem import Solution
+
+OBS, TGT = "drone0", "drone1"
+TAGS = np.array([[0.0, 0.1, 0.0], [0.0, -0.1, 0.0]])  # two tags symmetric about the body origin (coop-loops rig)
+CAMERA = np.array([0.05, 0.0, 0.0])
+LEVER = dict(camera_centre_1=[0.06, 0.01, 0.03], camera_centre_2=[0.05, -0.02, 0.02],
+             tags_1=[[0.0, 0.1, 0.03], [0.0, -0.1, 0.03]], tags_2=[[0.1, 0.0, 0.02], [-0.1, 0.0, 0.02]])
+SIGMA = 1e-3
+
+
+@pytest.fixture(scope="module")
+def loops():
+    return random_flight(np.random.default_rng(11))
+
+
+@pytest.fixture(scope="module")
+def spin():
+    """Both drones take off and turn in place (robustness variant ``spin``): the relative acceleration is the
+    difference of two vertical take-off profiles."""
+    return random_flight(np.random.default_rng(3), scenario="spin")
+
+
+def _one_camera(flight, t0: float, rng: np.random.Generator | None, sigma: float = SIGMA, **kw):
+    return exact_coop_window(flight, OBS, TGT, t0, 3.0, rate_2=None, sigma_rad=sigma, rng=rng,
+                             camera_centre_1=CAMERA, tags_1=TAGS, tags_2=TAGS, **kw)
+
+
+@pytest.mark.parametrize("two", [False, True])
+@pytest.mark.parametrize("bias", [None, 0.3])
+def test_cost_model_exact_with_analytic_jacobian(loops, two, bias):
+    """Noise-free: zero cost at the truth (lever arms, tag assignment, both cameras), the analytic Jacobian equals
+    central differences, and LM from a perturbed start returns to the truth."""
+    w = exact_coop_window(loops, OBS, TGT, 5.0, 3.0, rate_2=30.0 if two else None, **LEVER)
+    xi, eta, rot = coop_truth(loops, OBS, TGT, 5.0)
+    model = ca.ray_model(w, bias)
+    assert model.n_rays == 2 * (len(w.cam1) + (len(w.cam2) if two else 0))
+    assert ca.cost(model, xi, eta, rot) < 1e-16
+    rng = np.random.default_rng(0)
+    params = np.zeros(model.n_params)
+    params[0:3], params[3:6] = xi + 0.1, eta - 0.05
+    if bias is not None:
+        params[9:15] = 0.5 * rng.normal(size=6)
+    rot0 = so3_exp([0.02, -0.01, 0.03]) @ rot
+    res, jac, assignment = ca.evaluate(model, params, rot0, jacobian=True)
+    numeric = np.zeros_like(jac)
+    for k in range(model.n_params):
+        step = np.zeros(model.n_params)
+        step[k] = 1e-6
+        numeric[:, k] = (ca.evaluate(model, params + step, rot0, assignment=assignment)[0]
+                         - ca.evaluate(model, params - step, rot0, assignment=assignment)[0]) / 2e-6
+    assert np.max(np.abs(jac - numeric)) < 1e-6 * np.max(np.abs(jac))
+    found = ca.minimize(model, xi + 0.05, eta - 0.02, so3_exp([0.01, 0.0, 0.0]) @ rot)
+    assert found.cost < 1e-16
+    assert np.max(np.abs(found.xi - xi)) < 1e-8 and np.max(np.abs(found.eta - eta)) < 1e-8
+    assert np.radians(rotation_error_deg(found.rot, rot)) < 1e-8
+    # the state at t_ref of the truth's minimum is the truth (the difference the check measures)
+    p, v, r = coop_truth(loops, OBS, TGT, 8.0)
+    assert np.max(np.abs(ca._state_difference(w, model, found, Solution(position=p, velocity=v, rotation=r)))) < 1e-8
+
+
+def test_spin_take_off_one_camera_is_ambiguous(spin):
+    """One camera, both drones climbing while turning in place, symmetric tags, biases unknown: the half turn of
+    R_A about gravity changes neither the (vertical) relative acceleration nor the tag pattern; ml is `ok` with a
+    covariance of a few tenths of a degree, the check finds the mirror minimum at the same cost."""
+    w = _one_camera(spin, 0.5, np.random.default_rng(5))
+    sol = solve_coop_window(w, ["ml"], ml_options={"accel_bias": True})["ml"]
+    assert sol.status.startswith("ambiguous:"), sol.status
+    assert sol.covariance is None
+    rep = sol.extra["ambiguity"]
+    assert rep["status"] == sol.status
+    assert abs(rep["best_alternative_cost"] - rep["ml_cost"]) < rep["cost_limit"]
+    assert rep["mahalanobis"] ** 2 > ca.CHI2_STATE
+    assert rep["rotation_deg"] > 90.0  # the mirror: a half turn about gravity
+    # the same window without the check: the confident answer this prevents
+    plain = solve_coop_window(w, ["ml"], ml_options={"accel_bias": True}, check_ambiguity=False)["ml"]
+    assert plain.status == "ok" and plain.covariance is not None
+    assert np.degrees(np.sqrt(np.max(np.linalg.eigvalsh(plain.covariance[6:9, 6:9])))) < 5.0
+
+
+def test_spin_take_off_noise_free_is_exactly_ambiguous(spin):
+    """Noise-free bearings (a stated sigma): ml may land on the truth, the mirror fits exactly as well."""
+    w = _one_camera(spin, 0.5, None)
+    sol = solve_coop_window(w, ["ml"], ml_options={"accel_bias": True})["ml"]
+    assert sol.status.startswith("ambiguous:"), sol.status
+    rep = sol.extra["ambiguity"]
+    assert rep["ml_cost"] < 1e-12 and rep["best_alternative_cost"] < 1e-12
+    assert rep["rotation_deg"] > 90.0
+
+
+def test_well_excited_one_camera_stays_ok(loops):
+    """Looping flight, one camera, noisy bearings, biases unknown: every other minimum is far above the limit."""
+    w = _one_camera(loops, 5.0, np.random.default_rng(7))
+    sol = solve_coop_window(w, ["ml"], ml_options={"accel_bias": True})["ml"]
+    assert sol.status == "ok", sol.status
+    assert sol.covariance is not None
+    rep = sol.extra["ambiguity"]
+    assert rep["status"] is None and rep["starts"] >= 2
+    if rep["best_alternative_cost"] is not None:
+        assert rep["best_alternative_cost"] - rep["ml_cost"] > rep["cost_limit"]
+    p, v, r = coop_truth(loops, OBS, TGT, 8.0)
+    assert rotation_error_deg(sol.rotation, r) < 2.0
+    assert np.linalg.norm(sol.position - p) / np.linalg.norm(p) < 0.05
+
+
+def test_noise_free_well_excited_exact_and_ok(loops):
+    """Noise-free bearings with a stated sigma: ml exact, the check runs and keeps `ok`."""
+    w = _one_camera(loops, 5.0, None)
+    sol = solve_coop_window(w, ["ml"])["ml"]
+    assert sol.status == "ok", sol.status
+    assert sol.extra["ambiguity"]["status"] is None
+    assert sol.extra["ambiguity"]["ml_cost"] < 1e-12
+    p, v, r = coop_truth(loops, OBS, TGT, 8.0)
+    assert np.linalg.norm(sol.position - p) / np.linalg.norm(p) < 1e-8
+    assert np.linalg.norm(sol.velocity - v) / np.linalg.norm(v) < 1e-8
+    assert np.radians(rotation_error_deg(sol.rotation, r)) < 1e-8
+
+
+def test_synchronized_two_camera_windows_are_not_checked(loops):
+    """Property 2 fixes R_A from the antiparallel pairs: the check does not apply (and costs nothing)."""
+    w = exact_coop_window(loops, OBS, TGT, 5.0, 3.0, sigma_rad=SIGMA, rng=np.random.default_rng(1),
+                          camera_centre_1=CAMERA, camera_centre_2=CAMERA, tags_1=TAGS, tags_2=TAGS)
+    assert not ca.applies(w)
+    sol = solve_coop_window(w, ["ml"])["ml"]
+    assert sol.status == "ok"
+    assert "ambiguity" not in sol.extra
+    assert ca.ambiguity_check(w, sol) is None
