@@ -137,3 +137,14 @@ def test_synchronized_two_camera_windows_are_not_checked(loops):
     assert sol.status == "ok"
     assert "ambiguity" not in sol.extra
     assert ca.ambiguity_check(w, sol) is None
+
+
+def test_reflection_is_not_ok(spin):
+    """ml can refine a start outside SO(3) (here ``linear`` on a noise-free one-camera spin window) into an `ok`
+    answer with determinant -1; solve_coop_window reports it as a solver failure."""
+    w = _one_camera(spin, 1.0, None)
+    sol = solve_coop_window(w, ["ml"], ml_options={"accel_bias": True})["ml"]
+    plain = solve_coop_window(w, ["ml"], ml_options={"accel_bias": True}, check_ambiguity=False)["ml"]
+    if plain.status == "ok" and np.linalg.det(plain.rotation) < 0:
+        assert sol.status.startswith("solver_failed: rotation is a reflection"), sol.status
+    assert not (sol.status == "ok" and np.linalg.det(sol.rotation) < 0)

@@ -111,8 +111,17 @@ def solve_coop_window(window: CoopWindow, methods: list[str], ml_options: dict |
 
 
 def _check_ambiguity(window: CoopWindow, ml: Solution, closed_forms: dict[str, Solution]) -> None:
-    """coop_ambiguity.ambiguity_check on ``ml`` (in place): its numbers in ``extra``, its verdict in the status."""
+    """coop_ambiguity.ambiguity_check on ``ml`` (in place): its numbers in ``extra``, its verdict in the status.
+
+    An ``ok`` answer whose rotation is a reflection (determinant -1: ml refined a start outside SO(3), e.g.
+    ``linear`` on a one-camera window) is ``solver_failed`` instead: no check of it is meaningful."""
     start = time.perf_counter()
+    if ml.status == "ok" and ml.rotation is not None and float(np.linalg.det(ml.rotation)) < 0.0:
+        ml.status = (f"solver_failed: rotation is a reflection (determinant {np.linalg.det(ml.rotation):.3g}, "
+                     f"start {ml.extra.get('start')})")
+        ml.covariance = None
+        ml.extra["ambiguity_us"] = 0.0
+        return
     try:
         report = ambiguity_check(window, ml, closed_forms)
     except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:  # the check failed: say so, keep ml
