@@ -166,10 +166,13 @@ def _method_costs(out: Path) -> dict[str, Any]:
 
 
 def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path | None = None,
-                  repeats: int = 3) -> dict[str, Any]:
+                  repeats: int = 3, configs: list[str] | None = None) -> dict[str, Any]:
     """``recording``: a folder ``vifuse simulate`` wrote with this duration and seed (reused, not timed);
-    else one is simulated into a temporary folder."""
+    else one is simulated into a temporary folder. ``configs``: a subset of :data:`CONFIGS` (names; the floor
+    runs with ``default``, which is therefore always included), default all."""
     import pyarrow.parquet as pq
+
+    chosen = {name: CONFIGS[name] for name in CONFIGS if configs is None or name in configs or name == "default"}
 
     with tempfile.TemporaryDirectory(prefix="vifuse-e2e-") as tmp:
         tmp_path = Path(tmp)
@@ -177,11 +180,11 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         sim_s = None if recording is not None else simulate(rec, duration, seed)
         script = tmp_path / "decode.py"
         script.write_text(DECODE_SCRIPT)
-        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in CONFIGS}
+        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in chosen}
         decodes: list[dict[str, Any]] = []
         n_frames = n_decoded = 0
         for rep in range(repeats):
-            for c_index, (name, config) in enumerate(CONFIGS.items()):
+            for c_index, (name, config) in enumerate(chosen.items()):
                 out = tmp_path / f"out-{rep}-{c_index}"
                 if isinstance(config, str):
                     (tmp_path / f"config-{c_index}.toml").write_text(config)
@@ -227,7 +230,7 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         "decoded": n_decoded, "simulate_wall_s": sim_s, "reused_recording": recording is not None,
         "imdecode": {"cpu_s": dec_cpu, "wall_s": dec_wall,
                      "runs": [{k: v for k, v in d.items() if k not in ("stderr_tail", "stdout")} for d in decodes]},
-        "configs": configs, "cores": os.cpu_count(),
+        "configs": configs, "cores": os.cpu_count(), "subset": len(chosen) < len(CONFIGS),
     }
 
 
@@ -235,6 +238,8 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
     RESULTS.mkdir(exist_ok=True)
     stem = "end_to_end_smoke" if smoke else ("end_to_end" if res["duration_s"] == 60 else
                                              f"end_to_end_{res['duration_s']:g}s")
+    if res.get("subset") and not smoke:  # a subset of the configurations never replaces the full results
+        stem += "_subset"
     (RESULTS / f"{stem}.json").write_text(json.dumps(res, indent=2) + "\n")
     loads = [r["load1_before"] for c in res["configs"].values() for r in c["runs"]]
     loads += [r["load1_before"] for r in res["imdecode"]["runs"]]
@@ -311,8 +316,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=1 if SMOKE else 3)
     ap.add_argument("--recording", type=Path, default=None,
                     help="reuse this `vifuse simulate` output (same --duration and --seed) instead of simulating")
+    ap.add_argument("--configs", default="",
+                    help="comma-separated subset of: " + ", ".join(CONFIGS) + " (default all; 'default' always runs: "
+                         "the floor is measured with it); a subset writes end_to_end*_subset.{md,json}")
     args = ap.parse_args()
-    res = run_benchmark(args.duration, args.workers, args.seed, args.recording, args.repeats)
+    subset = [c.strip() for c in args.configs.split(",") if c.strip()] or None
+    unknown = sorted(set(subset or []) - set(CONFIGS))
+    if unknown:
+        ap.error(f"--configs: unknown {', '.join(unknown)}; expected {', '.join(CONFIGS)}")
+    res = run_benchmark(args.duration, args.workers, args.seed, args.recording, args.repeats, subset)
     print(write_results(res, SMOKE).read_text())
 
 

@@ -230,3 +230,143 @@ def test_run_plots_flag_reaches_the_pipeline(monkeypatch, tmp_path, flag, expect
     result = CliRunner().invoke(app, ["run", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "out"), *flag])
     assert result.exit_code == 0, result.output
     assert seen["plots"] is expected
+
+
+def test_an_input_changed_while_its_stage_ran_is_recorded_unknown_and_reruns(tmp_path):
+    """A stage that runs anyway has its inputs hashed after it ran: one that changed meanwhile must not be
+    recorded with its new hash (the outputs came from the old bytes), so the next run redoes the stage."""
+    out = tmp_path / "out"
+    src = tmp_path / "input.txt"
+    src.write_text("v1")
+    ctx = RunContext(tmp_path / "rig.yaml", out, load_config(None), 1)
+    calls: list[str] = []
+    stages = _make_stages(out, calls)
+    inner = stages[0].run
+
+    def run_and_touch(c):
+        inner(c)
+        src.write_text("v2, written while stage a ran")
+
+    stages[0] = Stage("a", run_and_touch, stages[0].inputs, stages[0].outputs, stages[0].params)
+    run_stages(ctx, stages)
+    state = json.loads((out / ".vifuse" / "stages.json").read_text())
+    assert state["a"]["inputs"] == {str(src): None}
+    calls.clear()
+    reports = run_stages(ctx, _make_stages(out, calls))
+    assert calls == ["a", "b", "c"] and reports[0].reason == "input changed: input.txt"
+    assert (out / "c.txt").read_text() == "v2, written while stage a ran|a|b|c"
+
+
+def test_ingest_hashes_of_its_recordings_are_reused_only_while_they_are_unchanged(tmp_path):
+    """The ingest stage's own sha256 of a recording (manifest.json inputs) is recorded instead of hashing
+    the file again, for files unchanged since the stage started; anything else is hashed."""
+    import hashlib
+
+    out = tmp_path / "out"
+    rec, other = tmp_path / "flight.mcap", tmp_path / "imu.csv"
+    rec.write_bytes(b"recording")
+    other.write_bytes(b"imu")
+    claimed = "ab" * 32  # not the file's sha256: shows which hash was recorded
+
+    def fake_ingest(_ctx):
+        out.mkdir(exist_ok=True)
+        (out / "manifest.json").write_text(json.dumps({"inputs": [
+            {"path": str(rec), "size": rec.stat().st_size, "sha256": claimed},
+            {"path": str(other), "size": 999, "sha256": claimed}]}))  # wrong size: not trusted
+        (out / "imu.parquet").write_text("rows")
+
+    ctx = RunContext(tmp_path / "rig.yaml", out, load_config(None), 1)
+    stage = Stage("ingest", fake_ingest, lambda _c: [rec, other], ["imu.parquet"], {})
+    run_stages(ctx, [stage])
+    inputs = json.loads((out / ".vifuse" / "stages.json").read_text())["ingest"]["inputs"]
+    assert inputs == {str(rec): claimed, str(other): hashlib.sha256(b"imu").hexdigest()}
+
+
+def _run_python(code: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=timeout)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the persistent pool is forked on Linux only")
+def test_persistent_pool_is_forked_from_this_process_and_reused():
+    code = (
+        "import json, os\n"
+        "from vifuse_cli import parallel\n"
+        "from tests.test_pipeline import _burn, _pid, _ppid, _square\n"
+        "started = parallel.start_pool(2, ['tests.test_pipeline'])\n"
+        "cfg = parallel.ExecutorConfig('process', 2)\n"
+        "parents = set(parallel.map_tasks(_ppid, list(range(6)), cfg))\n"
+        "pids = set()\n"
+        "for _ in range(4):\n"
+        "    pids |= set(parallel.map_tasks(_pid, list(range(6)), cfg))\n"
+        "t0 = parallel.task_cpu_seconds()\n"
+        "burnt = sum(parallel.map_tasks(_burn, [0.2] * 4, cfg))\n"
+        "counted = parallel.task_cpu_seconds() - t0\n"
+        "overhead = parallel.shutdown()\n"
+        "after = sorted(parallel.map_tasks(_square, [1, 2, 3], cfg))\n"  # the fork server, as before
+        "parallel.shutdown()\n"
+        "print(json.dumps({'started': started, 'parents': sorted(parents), 'me': os.getpid(), 'pids': sorted(pids),"
+        " 'burnt': burnt, 'counted': counted, 'overhead': overhead, 'after': after}))\n"
+    )
+    p = _run_python(code)
+    assert p.returncode == 0, p.stderr
+    got = json.loads(p.stdout)
+    assert got["started"] is True
+    assert got["parents"] == [got["me"]]  # workers forked from the calling process, no fork server between
+    assert 1 <= len(got["pids"]) <= 2  # one pool of two workers, reused by every map_tasks call
+    assert got["counted"] == pytest.approx(got["burnt"], rel=0.2) and got["burnt"] >= 0.8
+    assert got["overhead"] is not None and got["overhead"] >= 0.0
+    assert got["after"] == [1, 4, 9]
+
+
+def _pid(_task: int) -> int:
+    return os.getpid()
+
+
+def _ppid(_task: int) -> int:
+    return os.getppid()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the persistent pool is forked on Linux only")
+def test_persistent_pool_is_not_forked_while_another_thread_runs():
+    code = (
+        "import threading\n"
+        "from vifuse_cli import parallel\n"
+        "from tests.test_pipeline import _square\n"
+        "stop = threading.Event()\n"
+        "t = threading.Thread(target=stop.wait, name='busy'); t.start()\n"
+        "started = parallel.start_pool(2)\n"
+        "got = list(parallel.map_tasks(_square, [1, 2, 3], parallel.ExecutorConfig('process', 2)))\n"
+        "stop.set(); t.join(); parallel.shutdown()\n"
+        "print(started, got)\n"
+    )
+    p = _run_python(code)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split("\n")[0] == "False [1, 4, 9]"  # refused; the fork server ran the tasks
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_pool_workers_end_when_the_run_is_killed():
+    import signal
+    import time
+
+    code = (
+        "import os, signal, sys\n"
+        "from vifuse_cli import parallel\n"
+        "from tests.test_pipeline import _pid\n"
+        "assert parallel.start_pool(2)\n"
+        "print(' '.join(map(str, sorted(set(parallel.map_tasks(_pid, list(range(8)),"
+        " parallel.ExecutorConfig('process', 2)))))), flush=True)\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    p = _run_python(code)
+    assert p.returncode == -signal.SIGKILL, p.stderr
+    workers = [int(x) for x in p.stdout.split()]
+    assert workers
+    deadline = time.monotonic() + 30
+    alive = workers
+    while alive and time.monotonic() < deadline:
+        alive = [w for w in workers if Path(f"/proc/{w}").exists() and
+                 "zombie" not in Path(f"/proc/{w}/status").read_text().lower()]
+        time.sleep(0.1)
+    assert not alive, f"pool workers {alive} outlived the killed run"

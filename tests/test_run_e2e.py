@@ -189,3 +189,24 @@ def test_dask_executor_matches_serial(first, rec, tmp_path):
     pd.testing.assert_frame_equal(
         pd.read_parquet(out / "solutions.parquet").drop(columns=["runtime_us"]),
         pd.read_parquet(good / "solutions.parquet").drop(columns=["runtime_us"]))
+
+
+def test_two_worker_run_matches_one_worker_and_records_the_recordings_true_hash(first, rec, tmp_path):
+    """`--workers 2` (the run's persistent pool, forked once) writes the tables of the `--workers 1` run, value for
+    value; the recordings' hashes it records (taken over from the ingest stage's own) are their real sha256."""
+    result, good = first
+    assert result.returncode == 0, result.stderr
+    out = tmp_path / "out"
+    two = run_cli("run", rec / "rig.yaml", "--out", out, "--workers", "2", "--config", rec.parent / "pipeline.toml")
+    assert two.returncode == 0, two.stderr
+    for table in ("imu.parquet", "bearings.parquet", "windows.parquet", "solutions.parquet",
+                  "evaluation/windows.parquet"):  # all but the solvers' measured run times
+        pd.testing.assert_frame_equal(pd.read_parquet(out / table).drop(columns=["runtime_us"], errors="ignore"),
+                                      pd.read_parquet(good / table).drop(columns=["runtime_us"], errors="ignore"))
+    state = json.loads((out / ".vifuse" / "stages.json").read_text())
+    recorded = {k: v for k, v in state["ingest"]["inputs"].items() if not k.startswith("OUT/")}
+    files = [Path(k) for k in recorded if Path(k).is_file()]
+    assert rec / "flight.mcap" in files
+    for path in files:
+        assert recorded[str(path)] == hashlib.sha256(path.read_bytes()).hexdigest(), path
+    assert state["_pool"]["cpu_s"] >= 0.0  # the pool ran (solve tasks) and its start-up was recorded

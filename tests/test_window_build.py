@@ -371,3 +371,22 @@ def test_per_agent_clock_without_mocap_is_a_dataset_error(tmp_path):
     shutil.rmtree(tmp_path / "mocap.parquet")
     with pytest.raises(DatasetError, match="per-agent needs the mocap table"):
         build_windows(tmp_path, length=2.0)
+
+
+def test_accel_bias_single_without_landmarks_writes_the_static_windows(coop_dataset, tmp_path):
+    """``--accel-bias single`` on a flight without landmark bearings falls back to the static estimate and
+    skips the single-agent pass (no Jacobian integration, no solver): its windows are the ``static`` ones,
+    value for value, and the manifest says why."""
+    folder, _flight = coop_dataset
+    single, static = tmp_path / "single", tmp_path / "static"
+    for target in (single, static):
+        shutil.copytree(folder, target)
+    build_windows(single, length=3.0, stride=1.0, accel_bias="single")
+    build_windows(static, length=3.0, stride=1.0, accel_bias="static")
+    a = pd.read_parquet(single / "windows.parquet")
+    b = pd.read_parquet(static / "windows.parquet")
+    assert len(a) == 9
+    pd.testing.assert_frame_equal(a, b)
+    for agent in json.loads((single / "manifest.json").read_text())["window"]["agents"].values():
+        assert agent["bias"]["accel_source"] == "static"
+        assert "--accel-bias single not possible" in agent["bias"]["accel_reason"]

@@ -12,12 +12,23 @@ Pool start-up. A spawned worker imports numpy, OpenCV, pyarrow and the task's mo
 measured 0.6 s of CPU per detect worker and 1.6 s per solve worker (scipy), paid by every worker of
 every pool - on a 60 s flight that was 4.5 s of the run's 26 CPU seconds. Where the platform has it
 (Linux, macOS), the pool's workers are therefore forked from a *fork server*
-(``multiprocessing`` ``forkserver`` context): one clean, single-threaded process, started once per
-``vifuse`` process, that imports the task modules once (:func:`preload`) and forks each worker from
-that state (copy-on-write: milliseconds per worker). Workers are never forked from the main process
-itself, whose Arrow and OpenCV thread pools make ``fork`` unsafe. The fork server is stopped and
-reaped at exit (:func:`shutdown`, also registered with ``atexit``), so its CPU and its workers' CPU
-count in the process tree's resource usage like the workers of a spawn pool.
+(``multiprocessing`` ``forkserver`` context): one clean process, started once per ``vifuse``
+process, that imports the task modules once (:func:`preload`) and forks each worker from that state
+(copy-on-write: milliseconds per worker). The fork server is stopped and reaped at exit
+(:func:`shutdown`, also registered with ``atexit``), so its CPU and its workers' CPU count in the
+process tree's resource usage like the workers of a spawn pool.
+
+A process that runs several stages (``vifuse run``) already imports most of what the workers need
+(numpy, pyarrow, pandas, OpenCV): the fork server imported all of it a second time (1.1 s of CPU on a
+60 s flight, a fifth of the imdecode floor). :func:`start_pool` therefore forks one persistent pool
+straight from the calling process, once, *before* it has done any work that starts threads (Arrow's
+I/O and compute thread pools, OpenCV's, a multi-threaded BLAS), and every later :func:`map_tasks`
+of a ``process`` executor with at most that many workers reuses it. ``fork`` is unsafe only with
+other threads alive (their locks are copied held): the pool is forked only when the process has no
+other OS thread except jemalloc's background purger, which Arrow starts on import and whose
+allocator locks jemalloc's own ``pthread_atfork`` handlers take and release around a fork (the fork
+server forks its workers with the same thread alive); otherwise, and on platforms without ``fork``
+(or without ``/proc`` to check), the fork server is used as before.
 
 CPU accounting. The workers are the fork server's children, not this process's, so
 ``RUSAGE_CHILDREN`` of this process does not see them until the fork server is reaped. Each task
@@ -29,11 +40,15 @@ process's plus that (see :mod:`vifuse_cli.pipeline`).
 from __future__ import annotations
 
 import atexit
+import gc
+import importlib
 import multiprocessing as mp
 import os
 import resource
+import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -62,15 +77,37 @@ def resolve_workers(workers: int) -> int:
 
 
 def pin_threads() -> None:
-    """Worker initializer: one BLAS / OpenCV thread per worker process."""
+    """Worker initializer: one BLAS / OpenCV thread per worker process, and (Linux) the worker ends with its
+    parent: a ``vifuse`` killed by a signal (SIGTERM, SIGKILL) left its idle pool workers behind forever."""
     for key in THREAD_ENV:
         os.environ[key] = "1"
+    _die_with_parent()
     try:
         import cv2
 
         cv2.setNumThreads(1)
     except ImportError:  # pragma: no cover - cv2 is a dependency
         pass
+
+
+def _die_with_parent() -> None:
+    """``prctl(PR_SET_PDEATHSIG, SIGTERM)`` (Linux; elsewhere nothing): SIGTERM, at its default action, when
+    the process that forked this one ends; a parent gone before the call ends this process at once."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, int(signal.SIGTERM), 0, 0, 0) != 0:  # PR_SET_PDEATHSIG
+            return
+    except (OSError, AttributeError):
+        return
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if os.getppid() != parent:  # the parent ended before the request was in place
+        os._exit(1)
 
 
 @dataclass(frozen=True)
@@ -94,6 +131,9 @@ class ExecutorConfig:
 
 _PRELOAD: list[str] = []
 _STARTED_FORKSERVER = False
+_FORK_POOL: dict[str, Any] = {"pool": None, "workers": 0}  # the persistent pool of start_pool()
+#: OS threads that may be alive when the persistent pool is forked (see the module docstring)
+FORK_SAFE_THREADS = ("jemalloc_bg_thd",)
 _TASK_CPU = [0.0]  # tasks run in workers that are not this process's children (fork server, dask)
 _POOL_TASK_CPU = [0.0]  # the fork server's workers' tasks since it started
 
@@ -122,22 +162,99 @@ def _mp_context() -> mp.context.BaseContext:
     return ctx
 
 
-def shutdown() -> float | None:
-    """Stop and reap the fork server (if this process started one): its CPU and that of the workers it
-    reaped then count in this process's ``RUSAGE_CHILDREN``. Idempotent; registered with ``atexit``.
-
-    Returns the pool's start-up CPU seconds not already counted by :func:`task_cpu_seconds` (the fork
-    server's imports and forks, the workers' start and idle time), or None when no fork server ran."""
-    global _STARTED_FORKSERVER
-    if not _STARTED_FORKSERVER:
+def other_threads() -> list[str] | None:
+    """Names of this process's OS threads other than the calling one (Linux ``/proc``); None where unknown."""
+    try:
+        me = str(_gettid())
+        names = []
+        for tid in os.listdir("/proc/self/task"):
+            if tid != me:
+                with open(f"/proc/self/task/{tid}/comm", encoding="utf-8", errors="replace") as fh:
+                    names.append(fh.read().strip())
+        return names
+    except (OSError, AttributeError):
         return None
-    from multiprocessing import forkserver
 
+
+def _gettid() -> int:
+    return int(getattr(os, "gettid", os.getpid)())
+
+
+def _noop(value: int) -> int:
+    return value
+
+
+def start_pool(workers: int, modules: Sequence[str] = ()) -> bool:
+    """Fork the persistent worker pool of this process now (module docstring): import ``modules`` (the
+    task modules of the work to come) here, then fork ``workers`` processes from this state. Later
+    :func:`map_tasks` calls with a ``process`` executor of at most ``workers`` workers run on it;
+    :func:`shutdown` stops it.
+
+    Returns True when the pool runs (already or now); False, changing nothing but the imports, when it
+    cannot be forked safely (another thread is alive, no ``fork`` or no ``/proc``) or ``workers`` resolves
+    to one - :func:`map_tasks` then uses the fork server as before.
+    """
+    n = resolve_workers(workers)
+    if _FORK_POOL["pool"] is not None:
+        return n <= _FORK_POOL["workers"]
+    if n <= 1 or not sys.platform.startswith("linux") or "fork" not in mp.get_all_start_methods():
+        return False
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    try:
+        for k in THREAD_ENV:
+            os.environ[k] = "1"
+        for name in modules:
+            importlib.import_module(name)
+        threads = other_threads()
+        if threads is None or any(t not in FORK_SAFE_THREADS for t in threads):
+            from vifuse_cli.log import logger
+
+            logger.debug("worker pool: %s alive, not forking from this process (fork server instead)",
+                         ", ".join(threads) if threads else "unknown threads")
+            return False
+        gc.freeze()  # the workers' garbage collector leaves the inherited objects (and their pages) alone
+        try:
+            pool = ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("fork"), initializer=pin_threads)
+            # a fork context starts all its workers at the first submit, before its manager thread: now
+            pool.submit(_noop, 0).result()
+        finally:
+            gc.unfreeze()
+    finally:
+        _restore_env(saved)
+    _FORK_POOL.update(pool=pool, workers=n)
+    return True
+
+
+def _restore_env(saved: dict[str, str | None]) -> None:
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+def shutdown() -> float | None:
+    """Stop and reap the persistent pool (:func:`start_pool`) and the fork server (if this process started
+    them): their CPU and that of the workers they reaped then count in this process's ``RUSAGE_CHILDREN``.
+    Idempotent; registered with ``atexit``.
+
+    Returns the pools' start-up CPU seconds not already counted by :func:`task_cpu_seconds` (the fork
+    server's imports and forks, the workers' start and idle time), or None when neither ran."""
+    global _STARTED_FORKSERVER
+    pool = _FORK_POOL["pool"]
+    if not _STARTED_FORKSERVER and pool is None:
+        return None
     before = _children_cpu()
-    stop = getattr(forkserver._forkserver, "_stop", None)  # CPython >= 3.9
-    if stop is not None:
-        stop()
-    _STARTED_FORKSERVER = False
+    if pool is not None:
+        _FORK_POOL.update(pool=None, workers=0)
+        pool.shutdown(wait=True, cancel_futures=True)
+    if _STARTED_FORKSERVER:
+        from multiprocessing import forkserver
+
+        stop = getattr(forkserver._forkserver, "_stop", None)  # CPython >= 3.9
+        if stop is not None:
+            stop()
+        _STARTED_FORKSERVER = False
     overhead = max(_children_cpu() - before - _POOL_TASK_CPU[0], 0.0)
     _POOL_TASK_CPU[0] = 0.0
     return overhead
@@ -193,6 +310,15 @@ def map_tasks(fn: Callable[[T], R], tasks: Sequence[T], config: ExecutorConfig |
         for task in tasks:
             yield fn(task)
         return
+    pool = _FORK_POOL["pool"]
+    if pool is not None and resolve_workers(config.workers) <= _FORK_POOL["workers"]:
+        try:
+            yield from _unwrap(_bounded_map(pool, _measured, ((fn, t) for t in tasks), depth=4 * workers),
+                               _TASK_CPU, _POOL_TASK_CPU)
+        except BrokenProcessPool:
+            _FORK_POOL.update(pool=None, workers=0)  # a worker died: later calls start a new pool
+            raise
+        return
     saved = {k: os.environ.get(k) for k in THREAD_ENV}
     try:
         for k in THREAD_ENV:  # inherited by the fork server (or spawned workers) before numpy loads its BLAS
@@ -205,24 +331,26 @@ def map_tasks(fn: Callable[[T], R], tasks: Sequence[T], config: ExecutorConfig |
             yield from _unwrap(_bounded_map(pool, _measured, ((fn, t) for t in tasks), depth=4 * workers),
                                *counters)
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        _restore_env(saved)
 
 
 def _bounded_map(pool: ProcessPoolExecutor, fn: Callable[[T], R], tasks: Iterable[T], depth: int
                  ) -> Iterator[R]:
+    """Results in task order with at most ``depth`` tasks submitted ahead; tasks not started yet are
+    cancelled when the caller stops early (an error, an interrupt), so a persistent pool is left idle."""
     from collections import deque
 
     pending: deque[Any] = deque()
-    for task in tasks:
-        pending.append(pool.submit(fn, task))
-        if len(pending) >= depth:
+    try:
+        for task in tasks:
+            pending.append(pool.submit(fn, task))
+            if len(pending) >= depth:
+                yield pending.popleft().result()
+        while pending:
             yield pending.popleft().result()
-    while pending:
-        yield pending.popleft().result()
+    finally:
+        for fut in pending:
+            fut.cancel()
 
 
 def _dask_map(fn: Callable[[T], R], tasks: Sequence[T], scheduler: str) -> Iterator[R]:

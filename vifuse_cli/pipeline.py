@@ -121,6 +121,40 @@ class HashCache:
         return h.hexdigest()
 
 
+def _stamp(path: Path) -> Any:
+    """(size, mtime_ns) of a file, the sorted (name, size, mtime_ns) of a folder's files, None if missing:
+    what tells whether a path changed while a stage ran (as :class:`HashCache` trusts it to)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return None
+    if not path.is_dir():
+        return (st.st_size, st.st_mtime_ns)
+    return tuple(sorted((str(q.relative_to(path)), q.stat().st_size, q.stat().st_mtime_ns)
+                        for q in path.rglob("*") if q.is_file() and not q.name.startswith(".tmp")))
+
+
+def _seed_from_manifest(cache: HashCache, out: Path, stamps: dict[Path, Any]) -> None:
+    """The ingest stage hashes each recording it reads, with the read itself (``OUT/manifest.json``
+    ``inputs[].sha256``): reuse those instead of reading a recording a second time (a 60 s flight's MCAP is
+    170 MB), for the input files that did not change while ingest ran."""
+    try:
+        listed = json.loads((out / "manifest.json").read_text()).get("inputs") or []
+    except (OSError, ValueError, AttributeError):
+        return
+    for entry in listed:
+        if not isinstance(entry, dict) or not isinstance(entry.get("path"), str):
+            continue
+        sha = entry.get("sha256")
+        if not isinstance(sha, str) or len(sha) != 64:
+            continue
+        path = Path(entry["path"])
+        stamp = stamps.get(path)
+        if stamp is None or not path.is_file() or _stamp(path) != stamp or stamp[0] != entry.get("size"):
+            continue
+        cache.entries[str(path.resolve())] = [stamp[0], stamp[1], sha]
+
+
 def _params_hash(params: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(params, sort_keys=True, default=str).encode()).hexdigest()
 
@@ -284,14 +318,21 @@ def build_stages(ctx: RunContext) -> list[Stage]:
 
     w = c["window"]
 
+    known_modes: dict[Any, list[str]] = {}
+
     def modes(_ctx: RunContext) -> list[str]:
-        """coop needs two agents; single needs bearings to static tags (landmark tracks)."""
-        found = []
-        if len(_dataset_rig(_ctx).agents) >= 2:
-            found.append("coop")
-        if _has_landmark_bearings(out):
-            found.append("single")
-        return found
+        """coop needs two agents; single needs bearings to static tags (landmark tracks). The window and the
+        solve stage ask the same question of the same files: answered once while they are unchanged."""
+        key = (_stamp(out / "rig.yaml"), _stamp(out / "bearings.parquet"))
+        if key not in known_modes:
+            found = []
+            if len(_dataset_rig(_ctx).agents) >= 2:
+                found.append("coop")
+            if _has_landmark_bearings(out):
+                found.append("single")
+            known_modes.clear()
+            known_modes[key] = found
+        return list(known_modes[key])
 
     def run_window(_ctx: RunContext) -> None:
         for mode in modes(_ctx):
@@ -309,12 +350,14 @@ def build_stages(ctx: RunContext) -> list[Stage]:
 
     return [
         Stage("ingest", lambda _ctx: ingest(ctx.rig_path, out), _rig_inputs, tables, {}),
+        # pandas: pyarrow imports it on a process's first pa.array (0.3 s of CPU in every detect worker);
+        # scipy.spatial.transform: the rotation conversions of vifuse_cli.geometry in every solve worker
         Stage("detect", run_detect, rel("frames.parquet", "camera_info.parquet", "rig.yaml"),
-              ["bearings.parquet"], dict(c["detect"]), ("vifuse_cli.detect.worker",)),
+              ["bearings.parquet"], dict(c["detect"]), ("vifuse_cli.detect.worker", "pandas")),
         Stage("window", run_window, rel("imu.parquet", "bearings.parquet", "mocap.parquet", "rig.yaml"),
               ["windows.parquet"], dict(w)),
         Stage("solve", run_solve, rel("windows.parquet"), ["solutions.parquet"], dict(c["solve"]),
-              SOLVE_WORKER_MODULES),
+              (*SOLVE_WORKER_MODULES, "scipy.spatial.transform")),
         Stage("evaluate", run_evaluate, rel("solutions.parquet", "windows.parquet", "mocap.parquet", "rig.yaml"),
               ["evaluation"], dict(c["evaluate"])),
     ]
@@ -332,6 +375,7 @@ class StageReport:
 
 
 _CODE_FINGERPRINT: str | None = None
+_POOL_START_CPU = [0.0]  # CPU this process spent starting the persistent worker pool (run_stages)
 
 
 def code_fingerprint() -> str:
@@ -385,12 +429,13 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
     cache = HashCache(state.get("_hash_cache", {}))
     reports: list[StageReport] = []
     dirty = force
+    pool_tried = False
     for k, stage in enumerate(stages):
         t0, cpu0 = time.perf_counter(), _cpu_seconds()
-        inputs = {_input_key(p, ctx.out): cache.path(p) for p in stage.inputs(ctx)}
+        paths = stage.inputs(ctx)
         params = _params_hash(stage.params)
         record = state.get(stage.name)
-        outputs_now = {o: cache.path(ctx.out / o) for o in stage.outputs}
+        inputs: dict[str, str | None] | None = None  # hashed here only when the decision needs them
         reason = ""
         if dirty:
             reason = "--force" if force else "an earlier stage ran"
@@ -398,24 +443,44 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
             reason = "never ran"
         elif record.get("params") != params:
             reason = "parameters changed"
-        elif record.get("inputs") != inputs:
-            changed = [k for k in inputs if record.get("inputs", {}).get(k) != inputs[k]]
-            reason = f"input changed: {Path(changed[0]).name}" if changed else "inputs changed"
-        elif record.get("outputs") != outputs_now:
-            reason = "an output is missing or was modified"
-        elif record.get("version") != __version__:
-            reason = f"vifuse version changed ({record.get('version')} -> {__version__})"
-        elif record.get("code") != code_fingerprint():
-            reason = "vifuse code changed since this stage ran"
+        else:
+            inputs = {_input_key(p, ctx.out): cache.path(p) for p in paths}
+            outputs_now = {o: cache.path(ctx.out / o) for o in stage.outputs}
+            if record.get("inputs") != inputs:
+                changed = [k for k in inputs if record.get("inputs", {}).get(k) != inputs[k]]
+                reason = f"input changed: {Path(changed[0]).name}" if changed else "inputs changed"
+            elif record.get("outputs") != outputs_now:
+                reason = "an output is missing or was modified"
+            elif record.get("version") != __version__:
+                reason = f"vifuse version changed ({record.get('version')} -> {__version__})"
+            elif record.get("code") != code_fingerprint():
+                reason = "vifuse code changed since this stage ran"
         if not reason:
             reports.append(StageReport(stage.name, "skipped", "inputs and parameters unchanged", 0.0))
             logger.info("%s: skipped (inputs and parameters unchanged)", stage.name)
             continue
         logger.info("%s: running (%s)", stage.name, reason)
-        # every later stage reruns too: the fork server (started by the first pool) imports all their task modules
-        parallel.preload(*(m for later in stages[k:] for m in later.worker_modules))
+        # every later stage reruns too: their task modules are imported once, by the pool's parent
+        later_modules = [m for later in stages[k:] for m in later.worker_modules]
+        parallel.preload(*later_modules)
+        if not pool_tried and later_modules and ctx.executor.kind == "process":
+            # before this process does any work that starts threads (see vifuse_cli.parallel.start_pool); its
+            # CPU (importing the task modules here, forking) is the pool's start-up, not this stage's
+            pool_tried = True
+            w0, c0 = time.perf_counter(), _cpu_seconds()
+            parallel.start_pool(ctx.workers, later_modules)
+            started_cpu = _cpu_seconds() - c0
+            _POOL_START_CPU[0] += started_cpu
+            t0, cpu0 = t0 + time.perf_counter() - w0, cpu0 + started_cpu
+        # a stage that runs anyway has its inputs hashed after it ran (ingest: reusing its own hashes), and
+        # an input that changed meanwhile is recorded as unknown, so that the next run redoes the stage
+        stamps = {p: _stamp(p) for p in paths} if inputs is None else {}
         stage.run(ctx)
         dirty = True
+        if inputs is None:
+            if stage.name == "ingest":
+                _seed_from_manifest(cache, ctx.out, stamps)
+            inputs = {_input_key(p, ctx.out): cache.path(p) if _stamp(p) == stamps[p] else None for p in paths}
         wall, cpu = time.perf_counter() - t0, _cpu_seconds() - cpu0
         state = _load_state(ctx.out) if stage.name == "ingest" else state  # ingest replaces OUT
         state[stage.name] = {
@@ -436,13 +501,16 @@ def _record_pool_overhead(out: Path) -> None:
     from vifuse_cli import parallel
 
     overhead = parallel.shutdown()
+    started, _POOL_START_CPU[0] = _POOL_START_CPU[0], 0.0
     if overhead is None or not (out / STATE_DIR / STATE_FILE).exists():
         return
+    overhead += started
     state = _load_state(out)
-    state["_pool"] = {"cpu_s": round(overhead, 3), "what": "process pool start-up outside the stages' tasks: the "
-                      "fork server's imports of the task modules, forking and idle workers"}
+    state["_pool"] = {"cpu_s": round(overhead, 3), "what": "process pool start-up outside the stages' tasks: "
+                      "importing the task modules once (in this process before it forks its persistent pool, or in "
+                      "the fork server), forking and idle workers"}
     _save_state(out, state)
-    logger.info("process pool start-up (fork server imports, forks): CPU %.1f s", overhead)
+    logger.info("process pool start-up (importing the task modules once, forks): CPU %.1f s", overhead)
 
 
 def run_pipeline(rig: Path, out: Path, config: Path | None = None, force: bool = False, workers: int = 0,

@@ -195,15 +195,16 @@ def _single_accel_bias(agent: str, flight_agent: AgentImu, cam: BearingSeries, s
                        at: str, gravity: float, th: Thresholds, start: BiasChoice) -> BiasChoice:
     """``--accel-bias single``: the accelerometer bias from the agent's own single-agent windows (landmark
     bearings, Martinelli 2012 with the bias as unknown; the ``ml`` method), median over windows; the static
-    choice (with the reason) when there are too few."""
-    from vifuse_cli.solvers.single_agent import ml
-
+    choice (with the reason) when there are too few. ``flight_agent`` is only used when ``cam`` has bearings
+    (the solver and its scipy are imported only then)."""
     pick = starts
     if len(starts) > SINGLE_BIAS_MAX_WINDOWS:
         pick = starts[np.linspace(0, len(starts) - 1, SINGLE_BIAS_MAX_WINDOWS).round().astype(int)]
     estimates = []
     tried = 0
     if len(cam):
+        from vifuse_cli.solvers.single_agent import ml
+
         for aw in iter_single_windows(flight_agent, cam, pick, length_ns, at, gravity, th):
             if aw.window.status != "ok":
                 continue
@@ -329,7 +330,8 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         for a in names:
             cam = _bearing_series(bearings, a, pc.starts_with(bearings.column("target"), "landmark:"), offsets[a],
                                   _default_sigma(rig.agent(a)), True)
-            single_agent = replace(agents[a], flight=integrate_flight(
+            # no landmark bearings: no single-agent window to solve, so no pass with the bias Jacobians either
+            single_agent = agents[a] if len(cam) == 0 else replace(agents[a], flight=integrate_flight(
                 imu[a][0] + np.int64(offsets[a]), imu[a][1], imu[a][2], biases[a].gyro_bias, biases[a].accel_bias,
                 jacobians=True))
             biases[a] = _single_accel_bias(a, single_agent, cam, starts, length_ns, at, rig.gravity, th, biases[a])
