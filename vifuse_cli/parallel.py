@@ -42,17 +42,18 @@ from __future__ import annotations
 import atexit
 import gc
 import importlib
-import multiprocessing as mp
 import os
 import resource
 import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from vifuse_cli.errors import UsageError
+
+if TYPE_CHECKING:  # imported where a pool starts: `vifuse --help` and the CLI's start-up need neither
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -149,6 +150,8 @@ def preload(*modules: str) -> None:
 
 
 def _mp_context() -> mp.context.BaseContext:
+    import multiprocessing as mp
+
     global _STARTED_FORKSERVER
     if "forkserver" not in mp.get_all_start_methods():  # pragma: no cover - Windows
         return mp.get_context("spawn")
@@ -194,6 +197,9 @@ def start_pool(workers: int, modules: Sequence[str] = ()) -> bool:
     cannot be forked safely (another thread is alive, no ``fork`` or no ``/proc``) or ``workers`` resolves
     to one - :func:`map_tasks` then uses the fork server as before.
     """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
     n = resolve_workers(workers)
     if _FORK_POOL["pool"] is not None:
         return n <= _FORK_POOL["workers"]
@@ -310,6 +316,9 @@ def map_tasks(fn: Callable[[T], R], tasks: Sequence[T], config: ExecutorConfig |
         for task in tasks:
             yield fn(task)
         return
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
     pool = _FORK_POOL["pool"]
     if pool is not None and resolve_workers(config.workers) <= _FORK_POOL["workers"]:
         try:
