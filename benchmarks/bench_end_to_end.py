@@ -238,7 +238,7 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
     RESULTS.mkdir(exist_ok=True)
     stem = "end_to_end_smoke" if smoke else ("end_to_end" if res["duration_s"] == 60 else
                                              f"end_to_end_{res['duration_s']:g}s")
-    if res.get("subset") and not smoke:  # a subset of the configurations never replaces the full results
+    if res.get("subset"):  # a subset of the configurations never replaces the results of all of them
         stem += "_subset"
     (RESULTS / f"{stem}.json").write_text(json.dumps(res, indent=2) + "\n")
     loads = [r["load1_before"] for c in res["configs"].values() for r in c["runs"]]
