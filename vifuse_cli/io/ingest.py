@@ -83,6 +83,7 @@ from vifuse_cli.schemas import load_json_schema
 logger = logging.getLogger("vifuse")
 
 SCRATCH_ROWS = 65536  # IMU/mocap rows buffered per agent before a scratch write
+IMU_MERGE = 4096  # IMU messages of one channel decoded together (a chunk holds a few dozen: per-call costs)
 FRAME_GROUP = 128  # frames per row group (scratch and output): streaming readers load one at a time
 FRAME_GROUP_BYTES = 16 << 20  # ... or fewer: a row group is closed once its image bytes reach this
 FRAME_WRITES_IN_FLIGHT = 2  # row groups queued for the writer thread, over all camera streams
@@ -286,6 +287,33 @@ def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
     dup = np.zeros(len(t), bool)
     dup[1:] = ts[1:] == ts[:-1]
     return order[~dup], ooo, int(dup.sum())
+
+
+class _PendingMessages:
+    """Messages of one channel collected over several chunks, to be decoded in one call.
+
+    The payloads are copied out of the chunk buffers (IMU messages are a few hundred bytes), so
+    collecting them never keeps a chunk buffer from being reused. :meth:`take` returns them in file
+    order as one :class:`Batch`: decoding it gives the same rows as decoding the chunks' batches one
+    by one.
+    """
+
+    def __init__(self, channel: ChannelInfo) -> None:
+        self.channel = channel
+        self.log_t: list[np.ndarray] = []
+        self.payloads: list[bytes] = []
+        self.n = 0
+
+    def add(self, batch: Batch) -> int:
+        self.log_t.append(batch.log_t_ns)
+        self.payloads.extend([bytes(p) for p in batch.payloads])
+        self.n += len(batch)
+        return self.n
+
+    def take(self) -> Batch:
+        merged = Batch(self.channel, np.concatenate(self.log_t), list(self.payloads))
+        self.log_t, self.payloads, self.n = [], [], 0
+        return merged
 
 
 class FrameCollector:
@@ -771,6 +799,14 @@ class Ingest:
         hasher = hashlib.sha256()  # fed by the scan itself: one read of the file
         decoders: dict[int, MessageDecoder] = {}
         checked: set[int] = set()
+        imu_pending: dict[int, _PendingMessages] = {}  # IMU batches merged over chunks, per channel
+
+        def dispatch(batch: Batch, dec: MessageDecoder, rs: list[Role]) -> None:
+            try:
+                self.dispatch(path, batch, dec, rs)
+            except UnsupportedEncapsulationError as exc:
+                raise RecordingError(f"{path}: topic {batch.channel.topic} ({rs[0].key}): {exc}") from exc
+
         for batch in mf.iter_batches(roles, hasher=hasher):
             ch = batch.channel
             rs = roles[ch.topic]
@@ -780,10 +816,15 @@ class Ingest:
             dec = decoders.get(ch.id)
             if dec is None:
                 dec = decoders[ch.id] = MessageDecoder(ch.schema_name, ch.schema_text)
-            try:
-                self.dispatch(path, batch, dec, rs)
-            except UnsupportedEncapsulationError as exc:
-                raise RecordingError(f"{path}: topic {ch.topic} ({rs[0].key}): {exc}") from exc
+            if rs[0].kind == "imu":
+                pend = imu_pending.setdefault(ch.id, _PendingMessages(ch))
+                if pend.add(batch) >= IMU_MERGE:
+                    dispatch(pend.take(), dec, rs)
+                continue
+            dispatch(batch, dec, rs)
+        for cid, pend in imu_pending.items():
+            if pend.n:
+                dispatch(pend.take(), decoders[cid], roles[pend.channel.topic])
         rep = mf.report
         sha_hex, size = (hasher.hexdigest(), mf.size) if mf.hash_ok else sha256_file(path)
         truncated = None

@@ -5,8 +5,9 @@
 once, in file order, chunk by chunk: for every chunk it yields, per wanted channel, the log times and
 raw CDR payloads (:class:`Batch`), which the caller decodes in bulk (:mod:`vifuse_cli.io.cdr`).
 Memory is bounded by one chunk. Chunks without a wanted channel are skipped undecompressed when the
-summary's chunk index says so. Given a ``hasher``, the same pass hashes every byte of the file (for the
-manifest's sha256) in a worker thread, so the file is read once.
+summary's chunk index says so. Given a ``hasher``, a worker thread hashes every byte of the file (for
+the manifest's sha256) from a memory map of the same page-cache pages the scan reads, a little ahead of
+the scan, so the file is read from disk once and the hash overlaps the decoding.
 
 The record loop is our own (a few ``struct.unpack_from`` per message, cheaper than building
 ``mcap.records.Message`` objects) because it must also:
@@ -22,13 +23,14 @@ The record loop is our own (a few ``struct.unpack_from`` per message, cheaper th
 from __future__ import annotations
 
 import io
+import mmap
+import os
 import struct
 import sys
 import threading
 import zlib
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -352,23 +354,27 @@ class McapFile:
         """Stream every message of ``topics`` once, in file order, as per-chunk batches.
 
         With ``hasher`` (a ``hashlib`` object) every byte of the file, in order, also goes to
-        ``hasher.update`` in the same read pass (chunks of other topics are then read instead of
-        skipped, and the summary section after the data is read to the end of the file); the update
-        runs in a worker thread overlapping the decoding (hashlib releases the GIL on large buffers).
-        After the iteration :attr:`hashed_bytes` is the file size that was hashed.
+        ``hasher.update``, from a worker thread that maps the file while the scan reads it
+        (:class:`_FileHasher`: no second copy of the bytes, and the scan never waits for the hash).
+        After the iteration :attr:`hashed_bytes` is the number of bytes hashed and :attr:`hash_ok`
+        whether that is the whole file.
         """
         wanted_topics = set(topics)
         report = self.report
         count_others = report.summary_counts is None
-        with self.path.open("rb", buffering=0) as raw:
-            src = _Source(raw, hasher)
-            try:
+        hashing = _FileHasher(self.path, self.size, hasher) if hasher is not None else None
+        self.hashed_bytes, self.hash_ok = 0, False
+        try:
+            with self.path.open("rb", buffering=0) as raw:
+                src = _Source(raw, hashing.progress if hashing is not None else None)
                 yield from self._scan_file(src, wanted_topics, count_others)
-                src.drain()  # the summary and footer after the data section (hash only)
-            finally:
-                src.close()
-            self.hashed_bytes = src.pos
-            self.hash_ok = src.hash_ok and src.pos == self.size
+        except BaseException:
+            if hashing is not None:
+                hashing.cancel()
+            raise
+        if hashing is not None:
+            self.hash_ok = hashing.finish()
+            self.hashed_bytes = hashing.hashed
         if report.summary_counts is not None:
             for topic, n in report.summary_counts.items():
                 if topic not in wanted_topics and n:
@@ -698,94 +704,115 @@ def mcap_files(source: Path) -> list[Path]:
 
 
 class _Source:
-    """Sequential reads of one file; with a hasher, every byte read or skipped is hashed, in file order.
-
-    Hash updates run in one worker thread (FIFO, so in order). Large reads (chunk records) land in one
-    of two rotating buffers: a buffer is refilled only once its previous hash update is done, so the
-    update of chunk k overlaps the decompression and decoding of chunk k (and the read of chunk k+1).
-    """
+    """Sequential reads of one file. Large reads (chunk records) land in one of two rotating buffers,
+    so a chunk's bytes stay valid while the next record is read."""
 
     LARGE = 4 << 20
 
-    def __init__(self, raw: Any, hasher: Any = None):
+    def __init__(self, raw: Any, progress: Any = None):
         # a small buffer: reads larger than it (chunk records) go straight from the file into the
         # caller's buffer instead of through this one (a copy of most of the file otherwise)
         self.fh = io.BufferedReader(raw, buffer_size=1 << 16)
-        self.hasher = hasher
         self.pos = 0
-        self.hash_ok = hasher is not None  # False after a backward seek (the caller then hashes apart)
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vifuse-sha256") if hasher is not None else None
-        self._small = bytearray()
+        self._progress = progress  # called with the position after each large read or skip
         self._bufs = [bytearray(self.LARGE), bytearray(self.LARGE)]
-        self._futs: list[Future | None] = [None, None]
         self._turn = 0
 
     def read(self, n: int) -> bytes:
         b = self.fh.read(n)
         self.pos += len(b)
-        if self._pool is not None:
-            self._small += b
-            if len(self._small) >= 1 << 20:
-                self._flush_small()
         return b
-
-    def _flush_small(self) -> None:
-        if self._small and self._pool is not None:
-            data = bytes(self._small)
-            self._small.clear()
-            self._pool.submit(self.hasher.update, data)
 
     def read_large(self, n: int) -> memoryview:
         """Up to ``n`` bytes (fewer at the end of the file), valid until the next-but-one call."""
         i = self._turn
         self._turn ^= 1
-        fut = self._futs[i]
-        if fut is not None:
-            fut.result()
-            self._futs[i] = None
         if len(self._bufs[i]) < n:  # a new buffer: the old one may still be exported
             self._bufs[i] = bytearray(max(n, 2 * len(self._bufs[i])))
         view = memoryview(self._bufs[i])[:n]
         got = self.fh.readinto(view) or 0
         self.pos += got
-        view = view[:got]
-        if self._pool is not None:
-            self._flush_small()
-            self._futs[i] = self._pool.submit(self.hasher.update, view)
-        return view
+        if self._progress is not None:
+            self._progress(self.pos)
+        return view[:got]
 
     def skip(self, n: int) -> None:
-        if self._pool is None:
-            self.fh.seek(n, io.SEEK_CUR)
-            self.pos += n
-            return
-        if n < 1 << 16:  # message indexes and the like: through the small-read path
-            self.read(n)
-            return
-        while n > 0:
-            got = len(self.read_large(min(n, self.LARGE)))
-            if got == 0:
-                break
-            n -= got
+        self.fh.seek(n, io.SEEK_CUR)
+        self.pos += n
+        if self._progress is not None:
+            self._progress(self.pos)
 
     def skip_to(self, offset: int) -> None:
-        if offset >= self.pos:
-            self.skip(offset - self.pos)
-        else:
-            self.fh.seek(offset)
-            self.pos = offset
-            self.hash_ok = False
+        self.fh.seek(offset)
+        self.pos = offset
 
-    def drain(self) -> None:
-        """Hash the rest of the file (the summary section and footer)."""
-        if self._pool is not None:
-            while len(self.read_large(self.LARGE)):
-                pass
 
-    def close(self) -> None:
-        if self._pool is not None:
-            self._flush_small()
-            self._pool.shutdown(wait=True)
+class _FileHasher:
+    """``hasher.update`` over every byte of a file, in order, in a worker thread of its own.
+
+    The worker maps the file window by window (``mmap``: the page-cache pages themselves, no copy) and
+    hands each window to ``hasher.update``, which releases the GIL, so the hash runs on the other core
+    while the scan reads, decompresses and decodes, and the scan never waits for it (only
+    :meth:`finish` does). The worker stays at most ``LEAD`` bytes ahead of the scan's read position:
+    on a file that is not in the page cache yet, the pages it pulls in are still cached when the scan
+    gets there, so the disk is read once. A file that is shorter than ``size`` by the time a window is
+    mapped (cut while being read) stops the hash short: :meth:`finish` then returns False.
+    """
+
+    WINDOW = 8 << 20  # a multiple of mmap.ALLOCATIONGRANULARITY
+    LEAD = 64 << 20
+
+    def __init__(self, path: Path, size: int, hasher: Any):
+        self.hasher, self.size = hasher, size
+        self.hashed = 0
+        self.error: BaseException | None = None
+        self._scan_pos = 0
+        self._stop = False
+        self._waiting = False
+        self._cond = threading.Condition()
+        self._fh = path.open("rb", buffering=0)
+        self._thread = threading.Thread(target=self._run, name="vifuse-sha256", daemon=True)
+        self._thread.start()
+
+    def progress(self, pos: int) -> None:
+        """The scan has read up to ``pos``."""
+        self._scan_pos = pos
+        if self._waiting:
+            with self._cond:
+                self._cond.notify()
+
+    def _run(self) -> None:
+        try:
+            fd = self._fh.fileno()
+            pos = 0
+            while pos < self.size:
+                n = min(self.WINDOW, self.size - pos)
+                with self._cond:
+                    while not self._stop and pos + n > self._scan_pos + self.LEAD:
+                        self._waiting = True
+                        self._cond.wait(0.05)
+                    self._waiting = False
+                if self._stop or os.fstat(fd).st_size < pos + n:
+                    return
+                with mmap.mmap(fd, n, offset=pos, access=mmap.ACCESS_READ) as window:
+                    self.hasher.update(window)
+                pos += n
+                self.hashed = pos
+        except BaseException as exc:  # reported by finish(): the caller then hashes apart
+            self.error = exc
+        finally:
+            self._fh.close()
+
+    def finish(self) -> bool:
+        """Hash the rest of the file (no longer held back by the scan); True if every byte was hashed."""
+        self.progress(self.size + self.LEAD)
+        self._thread.join()
+        return self.error is None and self.hashed == self.size
+
+    def cancel(self) -> None:
+        self._stop = True
+        self.progress(self._scan_pos)
+        self._thread.join()
 
 
 class _CorruptInner(Exception):
