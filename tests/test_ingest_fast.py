@@ -280,3 +280,83 @@ def test_binary_column_zero_copy_runs_and_joined_fallback_give_the_same_values()
     assert binary_column([(big, 10, 5), (big, 50, 3)], pa.binary()).chunk(0).buffers()[2].address == (
         pa.py_buffer(big).address
     )
+
+
+def test_hash_thread_with_small_windows_and_lead_and_deferred_wait(two_topic_mcap, monkeypatch):
+    """The hash worker maps the file window by window, held back to LEAD bytes ahead of the scan:
+    with windows and lead much smaller than the file the digest is still the file's sha256, also
+    when the caller waits for it only after the iteration."""
+    monkeypatch.setattr(mcap_reader._FileHasher, "WINDOW", mmap_granularity())
+    monkeypatch.setattr(mcap_reader._FileHasher, "LEAD", 2 * mmap_granularity())
+    size = two_topic_mcap.stat().st_size
+    assert size > 10 * mmap_granularity()  # many windows, the last one partial
+    h = hashlib.sha256()
+    f = McapFile(two_topic_mcap)
+    n = sum(len(b) for b in f.iter_batches(["/imu", "/cam"], hasher=h, wait_for_hash=False))
+    assert n == sum(f.report.summary_counts.values())
+    assert f.wait_for_hash() and f.hash_ok and f.hashed_bytes == size
+    assert h.hexdigest() == hashlib.sha256(two_topic_mcap.read_bytes()).hexdigest()
+
+
+def mmap_granularity() -> int:
+    import mmap
+
+    return mmap.ALLOCATIONGRANULARITY
+
+
+def test_hash_thread_reports_a_file_shorter_than_expected_and_can_be_cancelled(two_topic_mcap, monkeypatch):
+    size = two_topic_mcap.stat().st_size
+    short = mcap_reader._FileHasher(two_topic_mcap, size + 1, hashlib.sha256())  # the file "shrank"
+    assert short.finish() is False and short.hashed < size + 1
+    whole = mcap_reader._FileHasher(two_topic_mcap, size, hashlib.sha256())
+    assert whole.finish() is True and whole.hashed == size
+    monkeypatch.setattr(mcap_reader._FileHasher, "LEAD", 0)
+    held = mcap_reader._FileHasher(two_topic_mcap, size, hashlib.sha256())  # waits for a scan that never comes
+    held._thread.join(0.2)
+    assert held._thread.is_alive() and held.hashed == 0
+    held.cancel()
+    assert not held._thread.is_alive() and held.hashed == 0
+
+
+def test_imu_merged_over_chunks_gives_the_tables_of_per_chunk_decoding(tmp_path, monkeypatch):
+    """IMU batches of many chunks are decoded in one call (ingest.IMU_MERGE messages): the tables and
+    the counts are those of decoding chunk by chunk (out-of-order stamps, a duplicate, a NaN and samples
+    without accelerometer values spread over the chunks)."""
+    import json
+
+    import yaml
+
+    from vifuse_cli.io import ingest as ingest_mod
+
+    rng = np.random.default_rng(9)
+    n = 600
+    t = T0 + rng.permutation(n).astype(np.int64) * 5_000_000
+    t[100] = t[40]  # a duplicate stamp, later in the file
+    path = tmp_path / "f.mcap"
+    with R.McapRecorder(path, chunk_size=4096) as rec:  # a dozen IMU messages per chunk
+        for i in range(n):
+            g, a = rng.normal(size=3), rng.normal(size=3)
+            if i == 250:
+                g[1] = np.nan
+            msg = R.imu_message(int(t[i]), g, a)
+            if i % 97 == 5:
+                msg["linear_acceleration_covariance"] = [-1.0] + [0.0] * 8
+            rec.write("/imu", R.IMU, msg, T0 + i)
+    rig = tmp_path / "rig.yaml"
+    rig.write_text(yaml.safe_dump({"vifuse_rig": 1, "agents": {"a": {"source": "f.mcap", "imu": {"topic": "/imu"}}}}))
+    outs = {}
+    for merge in (1, 64, 4096):
+        monkeypatch.setattr(ingest_mod, "IMU_MERGE", merge)
+        outs[merge] = ingest_mod.ingest(rig, tmp_path / f"out{merge}")
+    ref = outs[1]
+    parts = sorted(p.relative_to(ref) for p in (ref / "imu.parquet").rglob("*.parquet"))
+    assert parts
+    manifests = {k: json.loads((o / "manifest.json").read_text()) for k, o in outs.items()}
+    assert manifests[1]["left_out"] == {
+        "duplicate_timestamp": {"a/imu": 1}, "nan_or_inf": {"a/imu": 1}, "imu_field_unavailable": {"a/imu": 7}
+    }
+    for merge, out in outs.items():
+        for rel in parts:
+            assert (out / rel).read_bytes() == (ref / rel).read_bytes(), (merge, rel)
+        for key in ("left_out", "repaired", "streams", "rows", "inputs"):
+            assert manifests[merge][key] == manifests[1][key], (merge, key)

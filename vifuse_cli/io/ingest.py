@@ -643,6 +643,7 @@ class Ingest:
         self.mocap = NumericCollector(self.scratch, "mocap", _MOCAP_COLS, self.acct)
         self.frames = FrameCollector(tmp, self.scratch, self.acct)
         self.inputs: list[dict[str, Any]] = []
+        self.pending_hashes: list[tuple[dict[str, Any], McapFile, Any]] = []  # (input entry, file, hasher)
         self.cal: dict[str, CameraCal] = {}
         self.imu_kalibr: dict[str, dict[str, Any]] = {}
         self.t_b_m: dict[str, np.ndarray] = {}
@@ -662,6 +663,15 @@ class Ingest:
             sha, size = sha256_file(path)
         self.inputs.append({"path": str(path), "kind": kind, "size": int(size or 0), "sha256": sha, **extra})
 
+    def finish_input_hashes(self) -> None:
+        """The sha256 of the MCAP inputs, hashed while the rest of the ingest went on."""
+        for entry, mf, hasher in self.pending_hashes:
+            if mf.wait_for_hash():
+                entry["sha256"], entry["size"] = hasher.hexdigest(), mf.size
+            else:  # the scan's hash does not cover the file (it changed while being read): hash it again
+                entry["sha256"], entry["size"] = sha256_file(Path(entry["path"]))
+        self.pending_hashes = []
+
     # ---------------------------------------------------------------- run
 
     def run(self) -> None:
@@ -669,6 +679,8 @@ class Ingest:
             self._run()
         finally:
             self.frames.close()  # no-op after a normal finish; on errors stops the writer thread
+            for _, mf, _ in self.pending_hashes:  # on errors: stop the hash threads still running
+                mf.cancel_hash()
 
     def _run(self) -> None:
         self.rig = rig = with_empty_blocks(self.rig)
@@ -807,7 +819,7 @@ class Ingest:
             except UnsupportedEncapsulationError as exc:
                 raise RecordingError(f"{path}: topic {batch.channel.topic} ({rs[0].key}): {exc}") from exc
 
-        for batch in mf.iter_batches(roles, hasher=hasher):
+        for batch in mf.iter_batches(roles, hasher=hasher, wait_for_hash=False):
             ch = batch.channel
             rs = roles[ch.topic]
             if ch.id not in checked:
@@ -826,7 +838,6 @@ class Ingest:
             if pend.n:
                 dispatch(pend.take(), decoders[cid], roles[pend.channel.topic])
         rep = mf.report
-        sha_hex, size = (hasher.hexdigest(), mf.size) if mf.hash_ok else sha256_file(path)
         truncated = None
         if rep.truncated_at is not None:
             truncated = {"at_offset": rep.truncated_at, "bytes_unread": rep.truncated_bytes}
@@ -868,14 +879,15 @@ class Ingest:
         self.add_input(
             path,
             "mcap",
-            sha=sha_hex,
-            size=size,
+            sha="",  # the hash is still running: filled in by finish_input_hashes
+            size=mf.size,
             has_summary=rep.has_summary,
             truncated=truncated,
             corrupt_chunks=corrupt,
             topics=topic_counts,
             fallback_decoded=int(sum(d.fallbacks for d in decoders.values())),
         )
+        self.pending_hashes.append((self.inputs[-1], mf, hasher))
         return dict(rep.topics)
 
     def key_for(self, r: Role) -> str:
@@ -1445,6 +1457,7 @@ class Ingest:
             encoding="utf-8",
         )
         self.add_input(self.rig.path, "rig")
+        self.finish_input_hashes()
         manifest = self.manifest(rows, bearings_info)
         jsonschema.Draft202012Validator(load_json_schema("manifest")).validate(manifest)
         write_json_atomic(out / "manifest.json", manifest)

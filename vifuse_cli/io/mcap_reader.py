@@ -295,6 +295,7 @@ class McapFile:
         self._buffers = _ChunkBuffers()
         self.hashed_bytes = 0  # bytes given to the hasher by the last iter_batches (the file size)
         self.hash_ok = False  # whether that hash covers the whole file in order
+        self._hashing: _FileHasher | None = None
         with self.path.open("rb") as fh:
             head = fh.read(8)
             if head != MAGIC:
@@ -350,14 +351,16 @@ class McapFile:
 
     # ------------------------------------------------------------------ scan
 
-    def iter_batches(self, topics: Iterable[str], hasher: Any = None) -> Iterator[Batch]:
+    def iter_batches(self, topics: Iterable[str], hasher: Any = None, wait_for_hash: bool = True) -> Iterator[Batch]:
         """Stream every message of ``topics`` once, in file order, as per-chunk batches.
 
         With ``hasher`` (a ``hashlib`` object) every byte of the file, in order, also goes to
         ``hasher.update``, from a worker thread that maps the file while the scan reads it
         (:class:`_FileHasher`: no second copy of the bytes, and the scan never waits for the hash).
         After the iteration :attr:`hashed_bytes` is the number of bytes hashed and :attr:`hash_ok`
-        whether that is the whole file.
+        whether that is the whole file; with ``wait_for_hash=False`` the hash may still be running
+        when the iteration ends (so the caller can go on with other work), and :meth:`wait_for_hash`
+        waits for it and sets these two.
         """
         wanted_topics = set(topics)
         report = self.report
@@ -373,8 +376,10 @@ class McapFile:
                 hashing.cancel()
             raise
         if hashing is not None:
-            self.hash_ok = hashing.finish()
-            self.hashed_bytes = hashing.hashed
+            hashing.release()
+            self._hashing = hashing
+            if wait_for_hash:
+                self.wait_for_hash()
         if report.summary_counts is not None:
             for topic, n in report.summary_counts.items():
                 if topic not in wanted_topics and n:
@@ -386,6 +391,20 @@ class McapFile:
                     missing = report.summary_counts.get(topic, 0) - report.delivered.get(topic, 0) - counted
                     if missing > 0:
                         last.lost[topic] = last.lost.get(topic, 0) + missing
+
+    def wait_for_hash(self) -> bool:
+        """Wait for the hash of the last :meth:`iter_batches` to finish; returns :attr:`hash_ok`."""
+        hashing, self._hashing = self._hashing, None
+        if hashing is not None:
+            self.hash_ok = hashing.finish()
+            self.hashed_bytes = hashing.hashed
+        return self.hash_ok
+
+    def cancel_hash(self) -> None:
+        """Stop the hash of the last :meth:`iter_batches` (the caller no longer needs it)."""
+        hashing, self._hashing = self._hashing, None
+        if hashing is not None:
+            hashing.cancel()
 
     def _scan_file(self, src: _Source, wanted_topics: set[str], count_others: bool) -> Iterator[Batch]:
         report = self.report
@@ -803,9 +822,13 @@ class _FileHasher:
         finally:
             self._fh.close()
 
-    def finish(self) -> bool:
-        """Hash the rest of the file (no longer held back by the scan); True if every byte was hashed."""
+    def release(self) -> None:
+        """The scan is over: hash the rest of the file without waiting for it."""
         self.progress(self.size + self.LEAD)
+
+    def finish(self) -> bool:
+        """Wait for the hash of the whole file; True if every byte was hashed."""
+        self.release()
         self._thread.join()
         return self.error is None and self.hashed == self.size
 
