@@ -218,9 +218,82 @@ def rig_for(
 
 
 def repeats() -> int:
-    """Floor and ingest are each measured this many times, alternating; the best of each is kept
-    (wall and CPU separately): on a shared machine the best run is the one least disturbed."""
+    """Floor and ingest are each measured this many times; the best of each is kept (wall and CPU
+    separately): on a shared machine the best run is the one least disturbed. Medians are kept too."""
     return 1 if smoke() else 3
+
+
+def image_repeats() -> int:
+    """Runs of floor and ingest, alternating, for the image cases (a second or less each)."""
+    return 1 if smoke() else 7
+
+
+WALL_MEDIAN: dict[tuple, float] = {}  # wall seconds, median over the runs (alternating measurements)
+
+
+def floor_and_ingest_alternating(path: Path, topics: list[str], rig: Path, out: Path) -> tuple[int, float, float]:
+    """Floor (raw ``iter_messages`` over ``topics``) and whole ingest, run one after the other
+    :func:`image_repeats` times, so that both see the same machine load. Returns (messages of the
+    floor, best floor wall s, best ingest wall s); CPU and medians go to CPU / CPU_MEDIAN / WALL_MEDIAN."""
+    import shutil
+
+    from mcap.reader import make_reader
+
+    from vifuse_cli.io.ingest import ingest
+
+    runs: dict[str, list[tuple[float, float]]] = {"raw": [], "ingest": []}
+    n = 0
+    for _ in range(image_repeats()):
+        t0, c0 = time.perf_counter(), time.process_time()
+        n = 0
+        with path.open("rb") as fh:
+            for _ in make_reader(fh).iter_messages(topics=topics, log_time_order=False):
+                n += 1
+        runs["raw"].append((time.perf_counter() - t0, time.process_time() - c0))
+        shutil.rmtree(out, ignore_errors=True)  # a fresh OUT each time (no old dataset to move away)
+        t0, c0 = time.perf_counter(), time.process_time()
+        ingest(rig, out)
+        runs["ingest"].append((time.perf_counter() - t0, time.process_time() - c0))
+    keys = {"raw": ("raw", str(path), tuple(topics)), "ingest": ("ingest", str(rig))}
+    for kind, key in keys.items():
+        walls, cpus = zip(*runs[kind], strict=True)
+        CPU[key], CPU_MEDIAN[key], WALL_MEDIAN[key] = min(cpus), float(np.median(cpus)), float(np.median(walls))
+    return n, min(w for w, _ in runs["raw"]), min(w for w, _ in runs["ingest"])
+
+
+def scan_cpu(path: Path, topics: list[str]) -> float:
+    """CPU seconds of vifuse's MCAP scan alone (read, decompress, CRC, record walk; no decoding, no hash)."""
+    from vifuse_cli.io.mcap_reader import McapFile
+
+    c0 = time.process_time()
+    for _ in McapFile(path).iter_batches(topics):
+        pass
+    return time.process_time() - c0
+
+
+def frames_write_cpu(out: Path) -> tuple[float, float]:
+    """(CPU s, MB) of writing the ingested frames again with ingest's own Parquet writer settings
+    (the frames table's share of an ingest: Parquet encoding and the kernel's copy into the page cache)."""
+    import tempfile
+
+    import pyarrow.parquet as pq
+
+    from vifuse_cli.io.ingest import Accounting, FrameCollector
+
+    parts = sorted((out / "frames.parquet").rglob("*.parquet"))
+    tables = [pq.read_table(p) for p in parts]
+    with tempfile.TemporaryDirectory(dir=out.parent) as d:
+        fc = FrameCollector(Path(d), Path(d), Accounting())
+        try:
+            c0 = time.process_time()
+            for i, t in enumerate(tables):
+                w = fc.output_writer(Path(d) / f"{i}.parquet")
+                w.write_table(t, row_group_size=128)
+                w.close()
+            cpu = time.process_time() - c0
+        finally:
+            fc.close()
+    return cpu, sum(t.column("data").nbytes for t in tables) / 1e6
 
 
 def raw_floor(path: Path, topics: list[str]) -> tuple[int, float]:
@@ -344,10 +417,12 @@ def bench_mcap_images(tmp: Path, seconds: float) -> dict:
     n_img = sum(counts[t] for t in img_topics)
     n_raw, t_raw = raw_floor(folder / "flight.mcap", img_topics)
     assert n_raw == n_img
-    n_raw_all, t_raw_all = raw_floor(folder / "flight.mcap", list(counts))
-    cpu_raw = CPU[("raw", str(folder / "flight.mcap"), tuple(counts))]
-    t_ing = timed_ingest(rig, folder / "out")
-    cpu_ing = CPU[("ingest", str(rig))]
+    n_raw_all, t_raw_all, t_ing = floor_and_ingest_alternating(
+        folder / "flight.mcap", list(counts), rig, folder / "out"
+    )
+    key_raw, key_ing = ("raw", str(folder / "flight.mcap"), tuple(counts)), ("ingest", str(rig))
+    cpu_raw = CPU[key_raw]
+    cpu_ing = CPU[key_ing]
     # reader + decoder + image checks alone (the bulk path ingest takes), no writing or hashing
     from vifuse_cli.io.cdr import MessageDecoder, fast_compressed_image_batch
     from vifuse_cli.io.images import JpegSizeCache, check_compressed_batch
@@ -376,6 +451,7 @@ def bench_mcap_images(tmp: Path, seconds: float) -> dict:
         "ingest_all_messages_per_s": sum(counts.values()) / t_ing,
         "ingest_image_messages_per_s_whole_file": n_img / t_ing,
         "ingest_over_raw_all_topics": (sum(counts.values()) / t_ing) / (n_raw_all / t_raw_all),
+        "ingest_over_raw_all_topics_median": WALL_MEDIAN[key_raw] / WALL_MEDIAN[key_ing],
         "ingest_over_raw_image_topics": (n_img / t_ing) / (n_raw / t_raw),
         "read_decode_check_all_messages_per_s": sum(counts.values()) / t_dec,
         "read_decode_check_over_raw_all_topics": (sum(counts.values()) / t_dec) / (n_raw_all / t_raw_all),
@@ -419,13 +495,20 @@ def bench_mcap_raw_images(tmp: Path, seconds: float) -> dict:
     counts = write_raw_mcap_streaming(folder / "flight.mcap", agents, seconds, 200, 30, (480, 640))
     rig = rig_for(folder, agents, camera=True, image_topic="camera/image_raw")
     n_img = sum(v for k, v in counts.items() if "camera" in k)
-    n_raw_all, t_raw_all = raw_floor(folder / "flight.mcap", list(counts))
-    cpu_raw = CPU[("raw", str(folder / "flight.mcap"), tuple(counts))]
-    t_ing = timed_ingest(rig, folder / "out")
-    cpu_ing = CPU[("ingest", str(rig))]
+    n_raw_all, t_raw_all, t_ing = floor_and_ingest_alternating(
+        folder / "flight.mcap", list(counts), rig, folder / "out"
+    )
+    key_raw, key_ing = ("raw", str(folder / "flight.mcap"), tuple(counts)), ("ingest", str(rig))
+    cpu_raw = CPU[key_raw]
+    cpu_ing = CPU[key_ing]
     import pyarrow.parquet as pq
 
     assert pq.read_table(folder / "out" / "frames.parquet", columns=["t_ns"]).num_rows == n_img
+    # the costs an ingest cannot leave out, each measured alone (best of three): the scan (what the
+    # floor does too), the manifest's sha256 of the input, and writing the frames table
+    scan_s = min(scan_cpu(folder / "flight.mcap", list(counts)) for _ in range(3))
+    sha_s = min(sha256_cpu(folder / "flight.mcap") for _ in range(3))
+    write_s, frames_mb = min(frames_write_cpu(folder / "out") for _ in range(3))
     res = {
         "image_messages": n_img,
         "all_messages": sum(counts.values()),
@@ -437,9 +520,16 @@ def bench_mcap_raw_images(tmp: Path, seconds: float) -> dict:
         "raw_all_cpu_s": cpu_raw,
         "ingest_cpu_s": cpu_ing,
         "ingest_over_raw_all_topics_cpu": cpu_raw / cpu_ing,
-        "ingest_over_raw_all_topics_cpu_median": CPU_MEDIAN[("raw", str(folder / "flight.mcap"), tuple(counts))]
-        / CPU_MEDIAN[("ingest", str(rig))],
-        "sha256_of_file_cpu_s": sha256_cpu(folder / "flight.mcap"),
+        "ingest_over_raw_all_topics_cpu_median": CPU_MEDIAN[key_raw] / CPU_MEDIAN[key_ing],
+        "ingest_over_raw_all_topics_median": WALL_MEDIAN[key_raw] / WALL_MEDIAN[key_ing],
+        "raw_all_wall_s_median": WALL_MEDIAN[key_raw],
+        "ingest_wall_s_median": WALL_MEDIAN[key_ing],
+        "sha256_of_file_cpu_s": sha_s,
+        "scan_cpu_s": scan_s,
+        "frames_parquet_write_cpu_s": write_s,
+        "frames_mb": frames_mb,
+        "unavoidable_cpu_s": scan_s + sha_s + write_s,
+        "best_possible_cpu_ratio": cpu_raw / (scan_s + sha_s + write_s),
     }
     import shutil
 
@@ -533,6 +623,7 @@ def run(tmp: Path) -> dict:
     }
     res["machine"]["load_avg_1min_end"] = os.getloadavg()[0]
     res["repeats"] = repeats()
+    res["image_repeats"] = image_repeats()
     res["targets"] = {
         "mcap_imu_ingest_over_raw >= 0.7": res["mcap_imu"]["ingest_over_raw"] >= 0.7,
         "mcap_images_ingest_over_raw >= 0.7": res["mcap_images"]["ingest_over_raw_all_topics"] >= 0.7,
@@ -558,7 +649,8 @@ def markdown(res: dict) -> str:
         f"{res['machine'].get('load_avg_1min_end', float('nan')):.1f} at the end",
         "(shared machine: absolute rates vary with load; the ratios are measured back to back in one run;",
         f"floor and ingest each best of {res.get('repeats', 1)}, wall and CPU separately; CPU ratios also as the",
-        "ratio of the medians).",
+        f"ratio of the medians; the image cases run floor and ingest alternately, {res.get('image_repeats', 1)} times",
+        "each, and give the ratio of the median walls too).",
         "",
         "| measure | raw `iter_messages` floor | vifuse | ratio | target |",
         "|---|---|---|---|---|",
@@ -569,7 +661,8 @@ def markdown(res: dict) -> str:
         f"{i['read_and_decode_messages_per_s']:,.0f} | {i['read_and_decode_over_raw']:.2f}x | |",
         f"| MCAP all msgs/s, IMU + {g['mean_jpeg_kb']:.0f} kB JPEG frames ({g['all_messages']} msgs, "
         f"{g['file_mb']:.0f} MB) | {g['raw_iter_all_messages_per_s']:,.0f} | "
-        f"{g['ingest_all_messages_per_s']:,.0f} | {g['ingest_over_raw_all_topics']:.2f}x | >= 0.7x |",
+        f"{g['ingest_all_messages_per_s']:,.0f} | {g['ingest_over_raw_all_topics']:.2f}x "
+        f"(median {g.get('ingest_over_raw_all_topics_median', float('nan')):.2f}x) | >= 0.7x |",
         f"| MCAP all msgs/s, IMU + JPEG, read + decode + image checks only | "
         f"{g['raw_iter_all_messages_per_s']:,.0f} | {g['read_decode_check_all_messages_per_s']:,.0f} | "
         f"{g['read_decode_check_over_raw_all_topics']:.2f}x | |",
@@ -589,11 +682,16 @@ def markdown(res: dict) -> str:
         f"| of which: sha256 of the input alone (hashlib, CPU s) | | {g.get('sha256_of_file_cpu_s', float('nan')):.2f} | | |",
         f"| MCAP all msgs/s, IMU + raw rgb8 640x480 frames ({r['all_messages']} msgs, {r['file_mb']:.0f} MB) | "
         f"{r['raw_iter_all_messages_per_s']:,.0f} | {r['ingest_all_messages_per_s']:,.0f} | "
-        f"{r['ingest_over_raw_all_topics']:.2f}x | >= 0.7x |",
+        f"{r['ingest_over_raw_all_topics']:.2f}x (median {r['ingest_over_raw_all_topics_median']:.2f}x) | >= 0.7x |",
         f"| MCAP IMU + raw rgb8, CPU seconds (all threads) | {r['raw_all_cpu_s']:.2f} | {r['ingest_cpu_s']:.2f} | "
         f"{r['ingest_over_raw_all_topics_cpu']:.2f}x (median {r['ingest_over_raw_all_topics_cpu_median']:.2f}x) | "
         ">= 0.7x |",
         f"| of which: sha256 of the input alone (hashlib, CPU s) | | {r['sha256_of_file_cpu_s']:.2f} | | |",
+        f"| of which: the MCAP scan alone (read, decompress, CRC; CPU s) | | {r['scan_cpu_s']:.2f} | | |",
+        f"| of which: writing the frames table alone ({r['frames_mb']:.0f} MB of pixels, Parquet + kernel; CPU s) | | "
+        f"{r['frames_parquet_write_cpu_s']:.2f} | | |",
+        f"| MCAP IMU + raw rgb8: floor CPU over those three together (the best CPU ratio any ingest can reach) | "
+        f"{r['raw_all_cpu_s']:.2f} | {r['unavoidable_cpu_s']:.2f} | {r['best_possible_cpu_ratio']:.2f}x | |",
         "",
         "Peak RSS of a fresh `ingest` process (IMU 200 Hz + 30 Hz JPEG, two agents):",
         "",
