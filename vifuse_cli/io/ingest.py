@@ -655,13 +655,18 @@ class Ingest:
 
     # ---------------------------------------------------------------- inputs
 
-    def add_input(self, path: Path, kind: str, sha: str | None = None, size: int | None = None, **extra: Any) -> None:
+    def add_input(
+        self, path: Path, kind: str, sha: str | None = None, size: int | None = None, **extra: Any
+    ) -> dict[str, Any]:
+        """The manifest entry of an input (added once per path)."""
         path = Path(path)
-        if any(i["path"] == str(path) for i in self.inputs):
-            return
+        for entry in self.inputs:
+            if entry["path"] == str(path):
+                return entry
         if sha is None:
             sha, size = sha256_file(path)
         self.inputs.append({"path": str(path), "kind": kind, "size": int(size or 0), "sha256": sha, **extra})
+        return self.inputs[-1]
 
     def finish_input_hashes(self) -> None:
         """The sha256 of the MCAP inputs, hashed while the rest of the ingest went on."""
@@ -808,7 +813,7 @@ class Ingest:
                         raise self.missing_topic_error(path, summary, topic, rs[0])
                     continue
                 self.check_channel(path, summary[topic], rs, set())
-        hasher = hashlib.sha256()  # fed by the scan itself: one read of the file
+        hasher = hashlib.sha256()  # fed by a worker thread while the file is scanned (McapFile.iter_batches)
         decoders: dict[int, MessageDecoder] = {}
         checked: set[int] = set()
         imu_pending: dict[int, _PendingMessages] = {}  # IMU batches merged over chunks, per channel
@@ -876,7 +881,7 @@ class Ingest:
                 "summary_count": exp,
                 "type": rep.topics[topic].schema_name if topic in rep.topics else None,
             }
-        self.add_input(
+        entry = self.add_input(
             path,
             "mcap",
             sha="",  # the hash is still running: filled in by finish_input_hashes
@@ -887,7 +892,7 @@ class Ingest:
             topics=topic_counts,
             fallback_decoded=int(sum(d.fallbacks for d in decoders.values())),
         )
-        self.pending_hashes.append((self.inputs[-1], mf, hasher))
+        self.pending_hashes.append((entry, mf, hasher))
         return dict(rep.topics)
 
     def key_for(self, r: Role) -> str:

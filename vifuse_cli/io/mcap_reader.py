@@ -824,7 +824,9 @@ class _FileHasher:
 
     def release(self) -> None:
         """The scan is over: hash the rest of the file without waiting for it."""
-        self.progress(self.size + self.LEAD)
+        with self._cond:
+            self._scan_pos = self.size + self.LEAD
+            self._cond.notify()
 
     def finish(self) -> bool:
         """Wait for the hash of the whole file; True if every byte was hashed."""
@@ -833,8 +835,9 @@ class _FileHasher:
         return self.error is None and self.hashed == self.size
 
     def cancel(self) -> None:
-        self._stop = True
-        self.progress(self._scan_pos)
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
         self._thread.join()
 
 
