@@ -83,6 +83,7 @@ from vifuse_cli.schemas import load_json_schema
 logger = logging.getLogger("vifuse")
 
 SCRATCH_ROWS = 65536  # IMU/mocap rows buffered per agent before a scratch write
+IMU_MERGE = 4096  # IMU messages of one channel decoded together (a chunk holds a few dozen: per-call costs)
 FRAME_GROUP = 128  # frames per row group (scratch and output): streaming readers load one at a time
 FRAME_GROUP_BYTES = 16 << 20  # ... or fewer: a row group is closed once its image bytes reach this
 FRAME_WRITES_IN_FLIGHT = 2  # row groups queued for the writer thread, over all camera streams
@@ -286,6 +287,33 @@ def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
     dup = np.zeros(len(t), bool)
     dup[1:] = ts[1:] == ts[:-1]
     return order[~dup], ooo, int(dup.sum())
+
+
+class _PendingMessages:
+    """Messages of one channel collected over several chunks, to be decoded in one call.
+
+    The payloads are copied out of the chunk buffers (IMU messages are a few hundred bytes), so
+    collecting them never keeps a chunk buffer from being reused. :meth:`take` returns them in file
+    order as one :class:`Batch`: decoding it gives the same rows as decoding the chunks' batches one
+    by one.
+    """
+
+    def __init__(self, channel: ChannelInfo) -> None:
+        self.channel = channel
+        self.log_t: list[np.ndarray] = []
+        self.payloads: list[bytes] = []
+        self.n = 0
+
+    def add(self, batch: Batch) -> int:
+        self.log_t.append(batch.log_t_ns)
+        self.payloads.extend([bytes(p) for p in batch.payloads])
+        self.n += len(batch)
+        return self.n
+
+    def take(self) -> Batch:
+        merged = Batch(self.channel, np.concatenate(self.log_t), list(self.payloads))
+        self.log_t, self.payloads, self.n = [], [], 0
+        return merged
 
 
 class FrameCollector:
@@ -615,6 +643,7 @@ class Ingest:
         self.mocap = NumericCollector(self.scratch, "mocap", _MOCAP_COLS, self.acct)
         self.frames = FrameCollector(tmp, self.scratch, self.acct)
         self.inputs: list[dict[str, Any]] = []
+        self.pending_hashes: list[tuple[dict[str, Any], McapFile, Any]] = []  # (input entry, file, hasher)
         self.cal: dict[str, CameraCal] = {}
         self.imu_kalibr: dict[str, dict[str, Any]] = {}
         self.t_b_m: dict[str, np.ndarray] = {}
@@ -626,13 +655,27 @@ class Ingest:
 
     # ---------------------------------------------------------------- inputs
 
-    def add_input(self, path: Path, kind: str, sha: str | None = None, size: int | None = None, **extra: Any) -> None:
+    def add_input(
+        self, path: Path, kind: str, sha: str | None = None, size: int | None = None, **extra: Any
+    ) -> dict[str, Any]:
+        """The manifest entry of an input (added once per path)."""
         path = Path(path)
-        if any(i["path"] == str(path) for i in self.inputs):
-            return
+        for entry in self.inputs:
+            if entry["path"] == str(path):
+                return entry
         if sha is None:
             sha, size = sha256_file(path)
         self.inputs.append({"path": str(path), "kind": kind, "size": int(size or 0), "sha256": sha, **extra})
+        return self.inputs[-1]
+
+    def finish_input_hashes(self) -> None:
+        """The sha256 of the MCAP inputs, hashed while the rest of the ingest went on."""
+        for entry, mf, hasher in self.pending_hashes:
+            if mf.wait_for_hash():
+                entry["sha256"], entry["size"] = hasher.hexdigest(), mf.size
+            else:  # the scan's hash does not cover the file (it changed while being read): hash it again
+                entry["sha256"], entry["size"] = sha256_file(Path(entry["path"]))
+        self.pending_hashes = []
 
     # ---------------------------------------------------------------- run
 
@@ -641,6 +684,8 @@ class Ingest:
             self._run()
         finally:
             self.frames.close()  # no-op after a normal finish; on errors stops the writer thread
+            for _, mf, _ in self.pending_hashes:  # on errors: stop the hash threads still running
+                mf.cancel_hash()
 
     def _run(self) -> None:
         self.rig = rig = with_empty_blocks(self.rig)
@@ -768,10 +813,18 @@ class Ingest:
                         raise self.missing_topic_error(path, summary, topic, rs[0])
                     continue
                 self.check_channel(path, summary[topic], rs, set())
-        hasher = hashlib.sha256()  # fed by the scan itself: one read of the file
+        hasher = hashlib.sha256()  # fed by a worker thread while the file is scanned (McapFile.iter_batches)
         decoders: dict[int, MessageDecoder] = {}
         checked: set[int] = set()
-        for batch in mf.iter_batches(roles, hasher=hasher):
+        imu_pending: dict[int, _PendingMessages] = {}  # IMU batches merged over chunks, per channel
+
+        def dispatch(batch: Batch, dec: MessageDecoder, rs: list[Role]) -> None:
+            try:
+                self.dispatch(path, batch, dec, rs)
+            except UnsupportedEncapsulationError as exc:
+                raise RecordingError(f"{path}: topic {batch.channel.topic} ({rs[0].key}): {exc}") from exc
+
+        for batch in mf.iter_batches(roles, hasher=hasher, wait_for_hash=False):
             ch = batch.channel
             rs = roles[ch.topic]
             if ch.id not in checked:
@@ -780,12 +833,16 @@ class Ingest:
             dec = decoders.get(ch.id)
             if dec is None:
                 dec = decoders[ch.id] = MessageDecoder(ch.schema_name, ch.schema_text)
-            try:
-                self.dispatch(path, batch, dec, rs)
-            except UnsupportedEncapsulationError as exc:
-                raise RecordingError(f"{path}: topic {ch.topic} ({rs[0].key}): {exc}") from exc
+            if rs[0].kind == "imu":
+                pend = imu_pending.setdefault(ch.id, _PendingMessages(ch))
+                if pend.add(batch) >= IMU_MERGE:
+                    dispatch(pend.take(), dec, rs)
+                continue
+            dispatch(batch, dec, rs)
+        for cid, pend in imu_pending.items():
+            if pend.n:
+                dispatch(pend.take(), decoders[cid], roles[pend.channel.topic])
         rep = mf.report
-        sha_hex, size = (hasher.hexdigest(), mf.size) if mf.hash_ok else sha256_file(path)
         truncated = None
         if rep.truncated_at is not None:
             truncated = {"at_offset": rep.truncated_at, "bytes_unread": rep.truncated_bytes}
@@ -824,17 +881,18 @@ class Ingest:
                 "summary_count": exp,
                 "type": rep.topics[topic].schema_name if topic in rep.topics else None,
             }
-        self.add_input(
+        entry = self.add_input(
             path,
             "mcap",
-            sha=sha_hex,
-            size=size,
+            sha="",  # the hash is still running: filled in by finish_input_hashes
+            size=mf.size,
             has_summary=rep.has_summary,
             truncated=truncated,
             corrupt_chunks=corrupt,
             topics=topic_counts,
             fallback_decoded=int(sum(d.fallbacks for d in decoders.values())),
         )
+        self.pending_hashes.append((entry, mf, hasher))
         return dict(rep.topics)
 
     def key_for(self, r: Role) -> str:
@@ -1404,6 +1462,7 @@ class Ingest:
             encoding="utf-8",
         )
         self.add_input(self.rig.path, "rig")
+        self.finish_input_hashes()
         manifest = self.manifest(rows, bearings_info)
         jsonschema.Draft202012Validator(load_json_schema("manifest")).validate(manifest)
         write_json_atomic(out / "manifest.json", manifest)
