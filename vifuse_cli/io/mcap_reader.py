@@ -23,7 +23,6 @@ The record loop is our own (a few ``struct.unpack_from`` per message, cheaper th
 from __future__ import annotations
 
 import io
-import mmap
 import os
 import struct
 import sys
@@ -769,16 +768,16 @@ class _Source:
 class _FileHasher:
     """``hasher.update`` over every byte of a file, in order, in a worker thread of its own.
 
-    The worker maps the file window by window (``mmap``: the page-cache pages themselves, no copy) and
-    hands each window to ``hasher.update``, which releases the GIL, so the hash runs on the other core
+    The worker reads the file window by window into one reused buffer (``os.preadv`` and
+    ``hasher.update`` both release the GIL), so the hash runs on the other core
     while the scan reads, decompresses and decodes, and the scan never waits for it (only
     :meth:`finish` does). The worker stays at most ``LEAD`` bytes ahead of the scan's read position:
     on a file that is not in the page cache yet, the pages it pulls in are still cached when the scan
     gets there, so the disk is read once. A file that is shorter than ``size`` by the time a window is
-    mapped (cut while being read) stops the hash short: :meth:`finish` then returns False.
+    read (cut while being read) stops the hash short: :meth:`finish` then returns False.
     """
 
-    WINDOW = 8 << 20  # a multiple of mmap.ALLOCATIONGRANULARITY
+    WINDOW = 8 << 20
     LEAD = 64 << 20
 
     def __init__(self, path: Path, size: int, hasher: Any):
@@ -803,6 +802,7 @@ class _FileHasher:
     def _run(self) -> None:
         try:
             fd = self._fh.fileno()
+            view = memoryview(bytearray(self.WINDOW))
             pos = 0
             while pos < self.size:
                 n = min(self.WINDOW, self.size - pos)
@@ -813,8 +813,12 @@ class _FileHasher:
                     self._waiting = False
                 if self._stop or os.fstat(fd).st_size < pos + n:
                     return
-                with mmap.mmap(fd, n, offset=pos, access=mmap.ACCESS_READ) as window:
-                    self.hasher.update(window)
+                # pread into one reused buffer rather than mmap: a file cut while a mapped window is
+                # hashed would kill the process with SIGBUS, with no message; a short read just stops.
+                got = os.preadv(fd, [view[:n]], pos)
+                if got < n:
+                    return
+                self.hasher.update(view[:n])
                 pos += n
                 self.hashed = pos
         except BaseException as exc:  # reported by finish(): the caller then hashes apart
