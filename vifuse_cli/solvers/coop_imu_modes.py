@@ -60,14 +60,10 @@ def _grid(window: CoopWindow) -> tuple[Array, list[Array], list[Array]]:
     return t_unique, [r[first] for r in rots], [v[first] for v in vels]
 
 
-def build_modes(window: CoopWindow, n_modes: int = DEFAULT_MODES) -> ImuModes | None:
-    """The linear map z -> preintegration errors for ``window`` (None when its IMU noise is zero).
-
-    Both agents and all four channels at once (leading axis: agent): per interval the driving input of mode column
-    ``ch 3 K + i K + m`` is ``C e_i sigma_ch phi_m`` (white) or ``C e_i sigma_ch int phi_m`` (walk); the gyro
-    columns integrate to dtheta, whose ``-[a]x dtheta`` drives dgamma with the accelerometer columns, and dbeta is
-    the integral of dgamma (the same sums as :func:`build_modes_reference`, one pass).
-    """
+def _mode_basis(window: CoopWindow, n_modes: int):
+    """What both mode builders start from: the agents' noise parameters, the common time grid with each agent's
+    rotations and velocities on it, the grid steps ``h`` and the cosine modes ``phi`` at the interval midpoints
+    (orthonormal over the window); None when the IMU noise is zero or the grid has fewer than 3 points."""
     noises = (window.noise_1, window.noise_2)
     if all(_silent(n) for n in noises):
         return None
@@ -79,6 +75,21 @@ def build_modes(window: CoopWindow, n_modes: int = DEFAULT_MODES) -> ImuModes | 
     mid = times[:-1] + 0.5 * h
     m = np.arange(n_modes)
     phi = np.where(m == 0, np.sqrt(1.0 / span), np.sqrt(2.0 / span)) * np.cos(np.outer(mid - times[0], m) * np.pi / span)
+    return noises, times, rots, vels, h, phi
+
+
+def build_modes(window: CoopWindow, n_modes: int = DEFAULT_MODES) -> ImuModes | None:
+    """The linear map z -> preintegration errors for ``window`` (None when its IMU noise is zero).
+
+    Both agents and all four channels at once (leading axis: agent): per interval the driving input of mode column
+    ``ch 3 K + i K + m`` is ``C e_i sigma_ch phi_m`` (white) or ``C e_i sigma_ch int phi_m`` (walk); the gyro
+    columns integrate to dtheta, whose ``-[a]x dtheta`` drives dgamma with the accelerometer columns, and dbeta is
+    the integral of dgamma (the same sums as :func:`build_modes_reference`, one pass).
+    """
+    basis = _mode_basis(window, n_modes)
+    if basis is None:
+        return None
+    noises, times, rots, vels, h, phi = basis
     nz = 12 * n_modes
     g = len(times)
     # integral of each mode from the window start at the grid points (the bias walks' inputs)
@@ -106,17 +117,10 @@ def build_modes(window: CoopWindow, n_modes: int = DEFAULT_MODES) -> ImuModes | 
 
 def build_modes_reference(window: CoopWindow, n_modes: int = DEFAULT_MODES) -> ImuModes | None:
     """:func:`build_modes` agent by agent, channel by channel (the direct formulas; kept for the tests)."""
-    noises = (window.noise_1, window.noise_2)
-    if all(_silent(n) for n in noises):
+    basis = _mode_basis(window, n_modes)
+    if basis is None:
         return None
-    times, rots, vels = _grid(window)
-    if len(times) < 3:
-        return None
-    span = float(times[-1] - times[0])
-    h = np.diff(times)
-    mid = times[:-1] + 0.5 * h
-    m = np.arange(n_modes)
-    phi = np.where(m == 0, np.sqrt(1.0 / span), np.sqrt(2.0 / span)) * np.cos(np.outer(mid - times[0], m) * np.pi / span)
+    noises, times, rots, vels, h, phi = basis
     nz = 12 * n_modes
     # integral of each mode from the window start at the grid points (the bias walks' inputs)
     phi_int = np.concatenate([np.zeros((1, n_modes)), np.cumsum(phi * h[:, None], axis=0)])
