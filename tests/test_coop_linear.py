@@ -326,3 +326,19 @@ def test_one_pass_lean_path_is_the_general_path_on_random_windows(flight):
         assert a.extra["r_orthonormality"] == pytest.approx(b.extra["r_orthonormality"], rel=1e-6, abs=1e-12), k
         assert a.extra["lever_arms"] == b.extra["lever_arms"] and a.extra["outliers"] == 0
     assert lean >= 25, lean  # 31 of the 80 (the rest: one camera, ill-conditioned; eq. 9 with lever arms, model_error)
+
+
+def test_rotation_projection_of_rank_two_matrices_is_a_rotation():
+    """Near rank 2 (one camera, weak excitation) det(raw R) is rounding noise: the projection's sign must come from
+    the SVD factors (a wrong one returned a reflection that ml then refined into an `ok` answer)."""
+    from vifuse_cli.solvers.coop_common import project_rotation
+
+    rng = np.random.default_rng(5)
+    for k in range(300):
+        u, _, vt = np.linalg.svd(rng.normal(size=(3, 3)))
+        raw = u @ np.diag([rng.uniform(1, 3), rng.uniform(0.1, 1), 10.0 ** -rng.uniform(14, 18) * (k % 3 - 1)]) @ vt
+        rot = project_rotation(raw)
+        uu, _, vv = np.linalg.svd(raw)
+        expected = uu @ np.diag([1.0, 1.0, np.sign(np.linalg.det(uu) * np.linalg.det(vv))]) @ vv
+        assert np.linalg.det(rot) == pytest.approx(1.0, abs=1e-12)
+        np.testing.assert_allclose(rot, expected, atol=1e-9)

@@ -259,7 +259,10 @@ def shutdown() -> float | None:
 
         stop = getattr(forkserver._forkserver, "_stop", None)  # CPython >= 3.9
         if stop is not None:
-            stop()
+            try:
+                stop()
+            except OSError:  # its listener socket file already removed (multiprocessing's own exit clean-up)
+                pass
         _STARTED_FORKSERVER = False
     overhead = max(_children_cpu() - before - _POOL_TASK_CPU[0], 0.0)
     _POOL_TASK_CPU[0] = 0.0

@@ -161,16 +161,21 @@ def median(values: Array) -> float:
     return float(0.5 * (s[(n - 1) // 2] + s[n // 2])) if n else float("nan")
 
 
+def det3(m: Array) -> float:
+    """Determinant of one 3 x 3 matrix by its cofactor expansion (Python floats: cheaper than a LAPACK call)."""
+    (a, b, c), (d, e, f), (g, h, k) = m.tolist()
+    return a * (e * k - f * h) - b * (d * k - f * g) + c * (d * h - e * g)
+
+
 def project_rotation(matrix: Array) -> Array:
     """Closest rotation(s) in the Frobenius norm (SVD, determinant +1); (..., 3, 3). LAPACK directly for one."""
     if matrix.ndim == 2:
         u, _, vt, info = lapack.dgesvd(matrix)
         if info != 0:
             raise np.linalg.LinAlgError(f"SVD did not converge (dgesvd info {info})")
-        m = matrix
-        det = (m[0, 0] * (m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]) - m[0, 1] * (m[1, 0] * m[2, 2] - m[1, 2] * m[2, 0])
-               + m[0, 2] * (m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]))
-        if det < 0:
+        # the sign from the orthogonal factors (each det +-1), not from det(matrix): near rank 2 (one camera,
+        # weak excitation) the latter is rounding noise and a wrong sign gives a reflection
+        if det3(u) * det3(vt) < 0:
             u[:, 2] = -u[:, 2]
         return u @ vt
     u, _, vt = np.linalg.svd(matrix)

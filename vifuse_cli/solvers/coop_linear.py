@@ -78,6 +78,7 @@ from vifuse_cli.solvers.coop_common import (
     cholesky_solve,
     consistency_status,
     count_status,
+    det3,
     finish,
     has_lever_arms,
     imu_motion_status,
@@ -285,8 +286,7 @@ def closed_form_c_core(mu: Array, times: Array, u: Array, v: Array, nu_sync: Arr
     left, _, right, info = _dgesdd(raw)
     if info != 0:
         return closed_form_c(mu, times, u, v, nu_sync, mu_sync)
-    (a, b, c), (e, g, h), (p, q, s) = raw.tolist()
-    if a * (g * s - h * q) - b * (e * s - h * p) + c * (e * q - g * p) < 0:
+    if det3(left) * det3(right) < 0:  # not det(raw): its sign is rounding noise near rank 2
         left[:, 2] = -left[:, 2]
     rot = left @ right
     factor6 = factor[:6, :6]
@@ -437,7 +437,10 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     block -= w.dot(w.T).take(_IDX_W)
     normal = block[:, :15]
     rhs = block[:, 15]
-    d = normal.diagonal() ** -0.5
+    diagonal = normal.diagonal()
+    if not diagonal.min() > 0.0:  # an unknown no row constrains (one camera: camera 2's columns): general path
+        return None
+    d = diagonal ** -0.5
     scaled = normal * (d[:, None] * d)
     factor, sol, info = _dposv(scaled, rhs * d)  # (upper factor, solution of the equilibrated system)
     if info != 0:
@@ -450,9 +453,8 @@ def _lean_solution(window: CoopWindow, start: float) -> Solution | None:
     left, sv, right, info = _dgesdd(raw)
     if info != 0:
         return None
-    (a, b, c), (e, g, h), (k, q, s) = raw.tolist()
     s0, s1, s2 = sv.tolist()
-    if a * (g * s - h * q) - b * (e * s - h * k) + c * (e * q - g * k) < 0:
+    if det3(left) * det3(right) < 0:  # not det(raw): its sign is rounding noise near rank 2
         left[:, 2] = -left[:, 2]
         s2 += 1.0
     else:
