@@ -50,8 +50,11 @@ def run_variant(label: str, n: int, seed: int) -> dict:
         before = ml.status
         err = errors(ml, truth) or {}
         start = time.process_time()
-        _check_ambiguity(window, ml, {m: s for m, s in sols.items() if m != "ml"})
+        _check_ambiguity(window, ml, {m: s for m, s in sols.items() if m != "ml"}, ml_options)
+        restarted = "restarted_from" in ml.extra
+        err_after = (errors(ml, truth) or {}) if restarted else err
         rows.append({"before": before, "after": ml.status, "rotation_deg": err.get("rotation_deg"),
+                     "rotation_deg_after": err_after.get("rotation_deg"), "restarted": restarted,
                      "ml_cpu_s": ml_cpu, "check_cpu_s": time.process_time() - start,
                      "applies": "ambiguity" in ml.extra})
     ok_before = [r for r in rows if r["before"] == "ok"]
@@ -62,9 +65,12 @@ def run_variant(label: str, n: int, seed: int) -> dict:
     out = {"label": label, "trials": n, "seed": seed,
            "ok_pct_without": 100.0 * len(ok_before) / n, "ok_pct_with": 100.0 * len(ok_after) / n,
            "flagged": len(flagged), "confident_wrong_without": len(wrong),
-           "confident_wrong_flagged": sum(r["after"] != "ok" for r in wrong),
+           "confident_wrong_flagged": sum(r["after"] != "ok" or float(r["rotation_deg_after"] or 0.0) <= WRONG_DEG
+                                          for r in wrong),
            "flagged_rotation_deg": sorted(round(float(r["rotation_deg"]), 2) for r in flagged),
-           "max_rotation_deg_left_ok": max((float(r["rotation_deg"]) for r in ok_after), default=None),
+           "max_rotation_deg_left_ok": max((float(r["rotation_deg_after"]) for r in ok_after), default=None),
+           "restarted_ok": sum(r["restarted"] for r in rows),
+           "restarted_rotation_deg": sorted(round(float(r["rotation_deg_after"]), 2) for r in rows if r["restarted"]),
            "median_ml_cpu_s": float(np.median([r["ml_cpu_s"] for r in rows])),
            "median_check_cpu_s": float(np.median([r["check_cpu_s"] for r in checked])) if checked else 0.0,
            "load": ", ".join(f"{x:.1f}" for x in os.getloadavg())}
@@ -77,17 +83,23 @@ def markdown(res: dict) -> str:
     lines = ["# coop ml ambiguity check: false alarms and catches (coop-loops protocol)", "",
              f"Command: `{res['command']}`; machine: {res['machine']['processor']}, {res['machine']['cpus']} cores "
              f"shared; {res['date']}. A confident wrong answer: ml `ok` with rotation error > {WRONG_DEG:g} deg.", "",
-             "| variant | trials | ml ok % without / with check | flagged | confident wrong (flagged) | "
-             "rotation deg of flagged | largest rotation error left ok (deg) | CPU s ml / check (median) | load |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| variant | trials | ml ok % without / with check | flagged | restarted to ok (rotation deg after) | "
+             "confident wrong (caught) | rotation deg of flagged | largest rotation error left ok (deg) | "
+             "CPU s ml / check (median) | load |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for v in res["variants"]:
         left = "-" if v["max_rotation_deg_left_ok"] is None else f"{v['max_rotation_deg_left_ok']:.3g}"
         lines.append(f"| {v['label']} | {v['trials']} | {v['ok_pct_without']:.1f} / {v['ok_pct_with']:.1f} | "
-                     f"{v['flagged']} | {v['confident_wrong_without']} ({v['confident_wrong_flagged']}) | "
+                     f"{v['flagged']} | {v['restarted_ok']} "
+                     f"({', '.join(f'{x:.3g}' for x in v['restarted_rotation_deg']) or '-'}) | "
+                     f"{v['confident_wrong_without']} ({v['confident_wrong_flagged']}) | "
                      f"{', '.join(f'{x:.3g}' for x in v['flagged_rotation_deg']) or '-'} | {left} | "
                      f"{v['median_ml_cpu_s']:.3g} / {v['median_check_cpu_s']:.3g} | {v['load']} |")
     lines += ["", "The check applies only to windows without two synchronized pairs (one camera, unsynchronized "
-              "cameras); on the main variant it does not run.", ""]
+              "cameras); on the main variant it does not run. Restarted: the check found a minimum that fits better "
+              "than ml's by more than its limit, ml was solved again from it and the new answer passed the check "
+              "(it replaces the first); caught: a confident wrong answer that ended flagged or restarted to within "
+              f"{WRONG_DEG:g} deg.", ""]
     return "\n".join(lines)
 
 

@@ -148,3 +148,24 @@ def test_reflection_is_not_ok(spin):
     if plain.status == "ok" and np.linalg.det(plain.rotation) < 0:
         assert sol.status.startswith("solver_failed: rotation is a reflection"), sol.status
     assert not (sol.status == "ok" and np.linalg.det(sol.rotation) < 0)
+
+
+def test_local_minimum_is_restarted_from_the_better_alternative():
+    """coop-loops, one camera (benchmarks/bench_coop_loops.make_trial, seed 1, first trial): ml alone stops in a
+    local minimum ~159 deg off; the check finds a minimum that fits better by more than its limit, ml restarted
+    from it passes the check, and that answer replaces the first (within a few degrees of the truth)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    from bench_coop_loops import make_trial
+
+    window, truth, _ = make_trial(np.random.default_rng(1), length=3.0, two_cameras=False)
+    methods = ["linear", "analytic", "ml"]
+    plain = solve_coop_window(window, methods, check_ambiguity=False)["ml"]
+    checked = solve_coop_window(window, methods)["ml"]
+    assert plain.status == "ok" and rotation_error_deg(plain.rotation, truth[2]) > 90.0
+    assert checked.status == "ok" and "restarted_from" in checked.extra, checked.status
+    assert checked.extra["restarted_from"]["status"].startswith("ambiguous")
+    assert rotation_error_deg(checked.rotation, truth[2]) < 5.0
+    assert checked.covariance is not None

@@ -15,13 +15,14 @@ the reported covariance's region turns the status into ``ambiguous: ...`` (covar
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 
 import numpy as np
 
 from vifuse_cli.solvers.coop_ambiguity import ambiguity_check
-from vifuse_cli.solvers.coop_common import count_status
+from vifuse_cli.solvers.coop_common import count_status, finish
 from vifuse_cli.solvers.coop_linear import solve_linear
 from vifuse_cli.solvers.coop_ml import default_initializers, solve_ml
 from vifuse_cli.solvers.coop_separated import solve_separated
@@ -105,16 +106,22 @@ def solve_coop_window(window: CoopWindow, methods: list[str], ml_options: dict |
         ml = _timed(lambda w: solve_ml(w, initial=inits, **options), window)
         ml.extra["runtime_us"] += init_us + sum(lazy_us)
         if check_ambiguity:
-            _check_ambiguity(window, ml, {name: sol for name, sol in out.items() if name != "ml"})
+            _check_ambiguity(window, ml, {name: sol for name, sol in out.items() if name != "ml"}, options)
         out["ml"] = ml
     return {name: out[name] for name in methods}
 
 
-def _check_ambiguity(window: CoopWindow, ml: Solution, closed_forms: dict[str, Solution]) -> None:
+def _check_ambiguity(window: CoopWindow, ml: Solution, closed_forms: dict[str, Solution],
+                     ml_options: dict | None = None) -> None:
     """coop_ambiguity.ambiguity_check on ``ml`` (in place): its numbers in ``extra``, its verdict in the status.
 
-    An ``ok`` answer whose rotation is a reflection (determinant -1: ml refined a start outside SO(3), e.g.
-    ``linear`` on a one-camera window) is ``solver_failed`` instead: no check of it is meaningful."""
+    When the check found a minimum that fits better than ml's by more than the check's own limit (ml stopped in
+    a local minimum the data reject: :attr:`AmbiguityReport.lower`), ml is solved again from it
+    (``ml_options`` as for the first solve); the new answer replaces the old one only if it is ``ok`` and passes
+    the check itself (``extra["restarted_from"]`` says so), else the window keeps the ``ambiguous`` verdict.
+
+    An ``ok`` answer whose rotation is a reflection (determinant -1: ml refined a start outside SO(3)) is
+    ``solver_failed`` instead: no check of it is meaningful."""
     start = time.perf_counter()
     if ml.status == "ok" and ml.rotation is not None and float(np.linalg.det(ml.rotation)) < 0.0:
         ml.status = (f"solver_failed: rotation is a reflection (determinant {np.linalg.det(ml.rotation):.3g}, "
@@ -133,6 +140,37 @@ def _check_ambiguity(window: CoopWindow, ml: Solution, closed_forms: dict[str, S
     if report is None:
         return
     ml.extra["ambiguity"] = report.summary()
+    if report.status is not None and report.lower and report.alternative is not None:
+        retried = _restart_from_alternative(window, report, closed_forms, ml_options)
+        ml.extra["ambiguity_us"] += (time.perf_counter() - start) * 1e6 - elapsed
+        ml.extra["runtime_us"] += (time.perf_counter() - start) * 1e6 - elapsed
+        if retried is not None:
+            first = {"status": report.status, "ambiguity": ml.extra["ambiguity"]}
+            runtime, ambiguity_us = ml.extra["runtime_us"], ml.extra["ambiguity_us"]
+            for f in dataclasses.fields(Solution):
+                setattr(ml, f.name, getattr(retried, f.name))
+            ml.extra.update(runtime_us=runtime, ambiguity_us=ambiguity_us, restarted_from=first)
+            return
     if report.status is not None:
         ml.status = report.status
         ml.covariance = None  # it describes one of the minima only
+
+
+def _restart_from_alternative(window: CoopWindow, report, closed_forms: dict[str, Solution],
+                              ml_options: dict | None) -> Solution | None:
+    """ml solved from the ambiguity check's better minimum; None unless that answer is ``ok``, a rotation,
+    and passes :func:`coop_ambiguity.ambiguity_check` itself."""
+    xi_a, eta_a, rot_a = report.alternative
+    start = finish(window, xi_a, eta_a, rot_a, "ambiguity-alternative")
+    options = {k: v for k, v in (ml_options or {}).items() if k != "initial"}
+    try:
+        retried = solve_ml(window, initial={"ambiguity-alternative": start}, **options)
+        if retried.status != "ok" or retried.rotation is None or float(np.linalg.det(retried.rotation)) < 0.0:
+            return None
+        second = ambiguity_check(window, retried, closed_forms)
+    except (np.linalg.LinAlgError, FloatingPointError, ValueError):
+        return None
+    if second is None or second.status is not None:
+        return None
+    retried.extra["ambiguity"] = second.summary()
+    return retried
