@@ -66,19 +66,26 @@ def _median_us(fn, repeats: int) -> float:
     return 1e6 * float(np.median(times))
 
 
-def _interleaved_median_us(fns: dict, repeats: int) -> dict[str, float]:
-    """Median CPU us of each of ``fns`` (name -> callable), the calls interleaved (one of each per round),
-    so that all of them see the same machine load; the rows cache is cleared before each call."""
+def _interleaved_times(fns: dict, repeats: int, caches: tuple = ()) -> dict[str, list[float]]:
+    """CPU seconds of each call of ``fns`` (name -> callable), the calls interleaved (one of each per round),
+    so that all of them see the same machine load; the rows cache (and ``caches``) cleared before each call."""
     for fn in fns.values():
         fn()
     times: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
             coop_common._ROWS_CACHE.clear()
+            for cache in caches:
+                cache.clear()
             t0 = time.process_time()
             fn()
             times[name].append(time.process_time() - t0)
-    return {k: 1e6 * float(np.median(v)) for k, v in times.items()}
+    return times
+
+
+def _interleaved_median_us(fns: dict, repeats: int) -> dict[str, float]:
+    """Median CPU us of each of ``fns``, timed by :func:`_interleaved_times`."""
+    return {k: 1e6 * float(np.median(v)) for k, v in _interleaved_times(fns, repeats).items()}
 
 
 def load_baseline_package(rev: str):
@@ -247,17 +254,7 @@ def linear_detail(w, repeats: int, baseline) -> dict:
     if baseline is not None:
         coop_b, _, common_b = baseline
         fns["baseline_full_us"] = lambda: coop_b.coop_methods()["linear"](w)
-    for fn in fns.values():
-        fn()
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            coop_common._ROWS_CACHE.clear()
-            if baseline is not None:
-                baseline[2]._ROWS_CACHE.clear()
-            t0 = time.process_time()
-            fn()
-            times[name].append(time.process_time() - t0)
+    times = _interleaved_times(fns, repeats, () if baseline is None else (baseline[2]._ROWS_CACHE,))
     out: dict = {k: 1e6 * float(np.median(v)) for k, v in times.items()}
     out["profiled_calls"] = profiled_calls(solve_linear, w)
     if baseline is not None:
