@@ -242,11 +242,11 @@ def _fmt(x: float | None, digits: int = 2) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def markdown(results: list[dict], smoke: bool, load: str) -> str:
+def markdown(results: list[dict], smoke: bool, load: str, command: str = COMMAND) -> str:
     lines = [
         "# Robustness: the whole pipeline on variants it was not tuned on",
         "",
-        f"Command: `{COMMAND}`" + (" (smoke: `VIFUSE_BENCH_SMOKE=1`)" if smoke else ""),
+        f"Command: `{command}`" + (" (smoke: `VIFUSE_BENCH_SMOKE=1`)" if smoke else ""),
         "",
         "Each variant: `vifuse simulate` (seed 1, 6 s flights, degenerate ones 8 s; the options below"
         + (f", plus `{' '.join(COMMON)}`" if not smoke else "") + "), then `vifuse run RIG --out OUT` with the defaults "
@@ -310,12 +310,15 @@ def run_all(work: Path, only: str | None = None, jobs: int = 1, reuse: bool = Fa
         results = list(pool.map(one, variants))
     load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
     stem = "robustness_smoke" if smoke else "robustness"
-    if only and not smoke:
-        stem += "_partial"
+    command = COMMAND
+    if only:
+        command += f" --only {only}"
+        if not smoke:
+            stem += "_partial"  # a subset never overwrites the full table
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{stem}.json").write_text(json.dumps({"command": COMMAND, "smoke": smoke, "load": load,
+    (RESULTS / f"{stem}.json").write_text(json.dumps({"command": command, "smoke": smoke, "load": load,
                                                        "variants": results}, indent=2) + "\n", encoding="utf-8")
-    (RESULTS / f"{stem}.md").write_text(markdown(results, smoke, load), encoding="utf-8")
+    (RESULTS / f"{stem}.md").write_text(markdown(results, smoke, load, command), encoding="utf-8")
     return results
 
 
