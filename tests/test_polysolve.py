@@ -210,17 +210,35 @@ def test_ten_thousand_planted_systems() -> None:
     assert successes / 10000 >= 0.999
 
 
-def test_null_space_is_the_complete_qr_one() -> None:
-    """The Macaulay null space from dgeqrf + dormqr (last 8 columns of Q only) spans the space of the
-    last 8 columns of numpy's complete QR, is orthonormal and annihilates all 30 rows."""
-    rng = np.random.default_rng(5)
-    coefficients = rng.standard_normal((20, 3, 10))
+def _macaulay(coefficients: np.ndarray) -> np.ndarray:
     g = coefficients @ ps._DEFAULT_CHART_MAP
-    mac = np.zeros((20, 30, 35))
+    mac = np.zeros((coefficients.shape[0], 30, 35))
     mac[:, ps._MAC_ROW_A, ps._MAC_COL_A] = g[:, ps._MAC_EQ_A, ps._MAC_TERM_A]
-    null, gap = ps._macaulay_null_space(mac)
+    return mac
+
+
+@pytest.mark.parametrize("batch", [1, 20])
+def test_null_space_is_the_complete_qr_one(batch: int) -> None:
+    """Both null-space paths span the space of the last 8 columns of numpy's complete QR of the kept rows and
+    annihilate all 30 rows: the QR one (dgeqrf + dormqr, last 8 columns of Q only) orthonormal, the split one
+    (degree-3 null space + a 15 x 15 solve for the degree-4 rows) with orthonormal degree <= 3 rows."""
+    rng = np.random.default_rng(5)
+    mac = _macaulay(rng.standard_normal((batch, 3, 10)))
     q, _ = np.linalg.qr(np.swapaxes(mac[:, ps._KEPT_ROWS, :], -1, -2), mode="complete")
     ref = q[:, :, 27:]
-    np.testing.assert_allclose(null @ np.swapaxes(null, 1, 2), ref @ np.swapaxes(ref, 1, 2), atol=1e-12)
-    np.testing.assert_allclose(np.swapaxes(null, 1, 2) @ null, np.broadcast_to(np.eye(8), (20, 8, 8)), atol=1e-13)
-    assert np.all(gap < 1e-12)
+    projector = ref @ np.swapaxes(ref, 1, 2)
+    eye8 = np.broadcast_to(np.eye(8), (batch, 8, 8))
+    null_qr, gap_qr = ps._macaulay_null_space_qr(mac)
+    np.testing.assert_allclose(null_qr @ np.swapaxes(null_qr, 1, 2), projector, atol=1e-12)
+    np.testing.assert_allclose(np.swapaxes(null_qr, 1, 2) @ null_qr, eye8, atol=1e-13)
+    assert np.all(gap_qr < 1e-12)
+    null, gap = ps._macaulay_null_space(mac)
+    np.testing.assert_allclose(projector @ null, null, atol=1e-12)  # inside the reference space ...
+    # ... of rank 8: orthonormal degree <= 3 rows (split path), or orthonormal (the QR path, taken where the degree-4
+    # rows are large: roots far out in the chart, about 0.4 % of these random systems)
+    gram3 = np.swapaxes(null[:, :20], 1, 2) @ null[:, :20]
+    gram = np.swapaxes(null, 1, 2) @ null
+    split = np.abs(gram3 - eye8).max(axis=(1, 2)) < 1e-13
+    assert np.all(split | (np.abs(gram - eye8).max(axis=(1, 2)) < 1e-13))
+    assert split.sum() >= batch - 1
+    assert np.abs(mac @ null).max() < 1e-12 and np.all(gap < 1e-12)

@@ -708,7 +708,7 @@ def _clipped_depths(mu_fixed: Array, mu: Array, times: Array, ok: NDArray[np.boo
     return np.maximum(depth, 0.1 * typical[:, None])
 
 
-def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, rot: Array, lin: Array,
+def _reweighted_linear_unknowns(bt: _Batch, mu: Array, w1: Array, rot: Array, lin: Array,
                                 iterations: int) -> Array:
     """(xi_A, eta_A) (B, 6) for fixed R_A from the camera-1 rows weighted by 1 / (sigma_j lambda_j).
 
@@ -717,18 +717,32 @@ def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, 
     ``-sum_j q_j [P_j f_j; t_j P_j f_j]`` with ``f_j = R_A w2_j - w1_j``, ``P_j = I - mu_j mu_j^T`` and
     ``q_j = (w_j / lambda_j)^2`` (one product per pass; ``P_j = T_j T_j^T`` for the rows' tangent bases).
     """
-    nb = rows1.shape[0]
-    a = rows1[..., :6].reshape(nb, -1, 6)
+    nb, n = mu.shape[:2]
     fixed = bt.w2_1 @ rot.swapaxes(1, 2)
     fixed -= bt.w1_1
     mu_fixed = np.add.reduce(fixed * mu, -1)  # (B, n)
     proj_fixed = fixed - mu * mu_fixed[..., None]  # P_j f_j
     rhs_terms = np.concatenate([proj_fixed, proj_fixed * bt.t1[..., None]], axis=-1)  # (B, n, 6)
+    # the normal matrix sum_j q_j [[P_j, t_j P_j], [t_j P_j, t_j^2 P_j]] (the rows' 2 x 6 blocks T_j^T [I, t_j I], as
+    # P_j = T_j T_j^T = I - mu_j mu_j^T) from the sums of q_j t_j^k and of q_j t_j^k mu_j mu_j^T (k = 0, 1, 2): one
+    # (B, 3, n) x (B, n, 10) product per pass instead of the (B, 2 n, 6) weighted rows
+    powers = np.empty((nb, n, 3))
+    powers[..., 0] = 1.0
+    powers[..., 1] = bt.t1
+    np.multiply(bt.t1, bt.t1, out=powers[..., 2])
+    moments = np.empty((nb, n, 10))
+    np.multiply(mu[..., :, None], mu[..., None, :], out=moments[..., :9].reshape(nb, n, 3, 3))
+    moments[..., 9] = -1.0
+    normal = np.empty((nb, 2, 3, 2, 3))
     for _ in range(iterations):
         weight = w1 / _clipped_depths(mu_fixed, mu, bt.t1, bt.ok1, lin)
-        aw = a * np.repeat(weight, 2, axis=1)[..., None]
-        normal = aw.swapaxes(1, 2) @ aw
-        new = _solve_or_lstsq(normal, -((weight * weight)[:, None, :] @ rhs_terms)[:, 0])
+        q = weight * weight
+        sums = (powers * q[..., None]).swapaxes(1, 2) @ moments  # (B, 3, 10): sum q t^k mu mu^T, -sum q t^k
+        blocks = -sums[..., :9].reshape(nb, 3, 3, 3)
+        blocks -= sums[..., 9, None, None] * _EYE3  # sum q t^k (I - mu mu^T)
+        normal[:, 0, :, 0], normal[:, 0, :, 1], normal[:, 1, :, 1] = blocks[:, 0], blocks[:, 1], blocks[:, 2]
+        normal[:, 1, :, 0] = blocks[:, 1]
+        new = _solve_or_lstsq(normal.reshape(nb, 6, 6), -(q[:, None, :] @ rhs_terms)[:, 0])
         finite = np.isfinite(np.add.reduce(new, 1))
         lin = new if _all(finite) else np.where(finite[:, None], new, lin)
     return lin
@@ -1170,12 +1184,12 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # stage 2: whitened angles, rows reweighted by 1 / lambda_j from the previous solution (repeated)
     lin = _linear_unknowns(r_factor, rot_a)
     for _ in range(STAGE2_REWEIGHTINGS):
-        lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
+        lin = _reweighted_linear_unknowns(bt, mu, w1, rot_a, lin, 1)
         r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), pair_rows)
         rot_a, costs, has_root, candidates = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
         lin = _linear_unknowns(r_factor, rot_a)  # (the start of the next pass, and of the final reweighting)
     usable_count = np.isfinite(costs).sum(axis=1)
-    lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
+    lin = _reweighted_linear_unknowns(bt, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
     xi_a, eta_a = lin[:, 0:3], lin[:, 3:6]
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 
@@ -1202,7 +1216,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         start_rot = np.concatenate(starts, axis=0)
         sub = _take_batch(bt, owner_a)
         lin0 = _linear_unknowns(r_factor[owner_a], start_rot)
-        lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
+        lin0 = _reweighted_linear_unknowns(sub, mu[owner_a], w1[owner_a], start_rot, lin0,
                                            DEPTH_REWEIGHTINGS)
         sub_obs = obs.take(owner_a)
         xs, es, rs, hs, cs, _ = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)
@@ -1231,35 +1245,46 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     finite_all = np.isfinite(np.add.reduce(xi_a + eta_a, 1) + np.add.reduce(rot_a.reshape(nb, 9), 1))
     n_behind_all, n_valid_all = behind.sum(axis=1), valid.sum(axis=1)
     cov_ok = ~np.isnan(np.add.reduce(covariances.reshape(nb, -1), 1))
+    # per-window values as Python scalars in one conversion each (the loop below only assembles the Solutions)
+    finite_costs = np.isfinite(costs)
+    cost_rows = np.sort(np.where(finite_costs, costs, np.inf), axis=1).tolist()
+    n_costs = np.add.reduce(finite_costs, 1).tolist()
+    cond_l, n_behind_l, n_valid_l = cond_all.tolist(), n_behind_all.tolist(), n_valid_all.tolist()
+    snr_l, signal_l, usable_l = snr_all.tolist(), signal_all.tolist(), usable_count.tolist()
+    has_root_l, lever_l, pairs_l = has_root.tolist(), bt.lever_arms.tolist(), np.asarray(np_valid).tolist()
+    restarts_l, finite_l, cov_ok_l = n_restarts.tolist(), finite_all.tolist(), cov_ok.tolist()
+    imu_snr_l, imu_signal_l = imu_snr_all.tolist(), imu_signal_all.tolist()
+    col_snr_l, col_spread_l = col_snr.tolist(), col_spread.tolist()
+    rms_l, sig_med_l = rms_final.tolist(), sig_med.tolist()
+    xi_c, eta_c, rot_c = xi_a.copy(), eta_a.copy(), rot_a.copy()  # (one copy each: the rows are the windows' own)
     out: list[Solution] = []
     for k, w in enumerate(windows):
-        cond = float(cond_all[k])
-        p0, v0, r0 = p0_all[k], v0_all[k], r0_all[k]
-        n_behind = int(n_behind_all[k])
-        n_valid = int(n_valid_all[k])
+        cond = cond_l[k]
+        n_behind = n_behind_l[k]
+        n_valid = n_valid_l[k]
         info = {
-            "method": METHOD, "xi_a": xi_a[k].copy(), "eta_a": eta_a[k].copy(), "rot_a": rot_a[k].copy(),
-            "scale_snr": float(snr_all[k]), "scale_signal_rad": float(signal_all[k]),
-            "candidate_count": int(usable_count[k]),
-            "real_root_found": bool(has_root[k]),
-            "unrefined": {"position": p0, "velocity": v0, "rotation": r0},
+            "method": METHOD, "xi_a": xi_c[k], "eta_a": eta_c[k], "rot_a": rot_c[k],
+            "scale_snr": snr_l[k], "scale_signal_rad": signal_l[k],
+            "candidate_count": usable_l[k],
+            "real_root_found": has_root_l[k],
+            "unrefined": {"position": p0_all[k], "velocity": v0_all[k], "rotation": r0_all[k]},
             "linear_rotation_a": rot0[k],
             "chart_iterations": CHART_ITERATIONS,
             "behind_camera": n_behind,
-            "lever_arms": bool(bt.lever_arms[k]),
-            "sync_pairs_used": int(np_valid[k]),
-            "restarts": int(n_restarts[k]),
+            "lever_arms": lever_l[k],
+            "sync_pairs_used": pairs_l[k],
+            "restarts": restarts_l[k],
         }
-        if not finite_all[k]:
+        if not finite_l[k]:
             out.append(Solution(status="solver_failed: non-finite solution", extra=info))
             continue
         sol = Solution(status="ok", position=p_all[k], velocity=v_all[k], rotation=r_all[k],
-                       candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
-                       residual_rms_rad=float(rms_final[k]), condition_number=cond,
-                       covariance=covariances[k] if cov_ok[k] else None, extra=info)
-        imu_snr, imu_signal = float(imu_snr_all[k]), float(imu_signal_all[k])
+                       candidate_costs=cost_rows[k][:n_costs[k]],
+                       residual_rms_rad=rms_l[k], condition_number=cond,
+                       covariance=covariances[k] if cov_ok_l[k] else None, extra=info)
+        imu_snr, imu_signal = imu_snr_l[k], imu_signal_l[k]
         info["imu_motion_snr"] = imu_snr
-        snr, spread = float(col_snr[k]), float(col_spread[k])
+        snr, spread = col_snr_l[k], col_spread_l[k]
         info["collinear_spread_rad"], info["collinear_snr"] = spread, snr
         if snr < COLLINEAR_SNR_MIN:
             # every camera-1 ray (in N1) along one line: the range along it (and, for the bearings, R_A about it) is
@@ -1270,22 +1295,22 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
             out.append(sol)
             continue
         imu_status = imu_motion_status(imu_snr, imu_signal)
-        if snr_all[k] < SCALE_SNR_MIN or imu_status:  # as coop_common.finish: the scale is not trustworthy, R is
-            sol.status = (f"no_relative_acceleration: scale SNR {snr_all[k]:.2g} (Property 1)"
-                          if snr_all[k] < SCALE_SNR_MIN else imu_status)
+        if snr_l[k] < SCALE_SNR_MIN or imu_status:  # as coop_common.finish: the scale is not trustworthy, R is
+            sol.status = (f"no_relative_acceleration: scale SNR {snr_l[k]:.2g} (Property 1)"
+                          if snr_l[k] < SCALE_SNR_MIN else imu_status)
             sol.position = sol.velocity = sol.covariance = None
             out.append(sol)
             continue
-        if sol.status == "ok" and (cond > MAX_CONDITION or not np.isfinite(cond)):
+        if sol.status == "ok" and (cond > MAX_CONDITION or not math.isfinite(cond)):
             sol.status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
                           f"> {MAX_CONDITION:.0e} (collinear bearings or too little motion)")
         elif sol.status == "ok" and n_behind > 0.5 * n_valid:
             sol.status = f"degenerate: {n_behind} of {n_valid} bearings behind the camera"
-        elif sol.status == "ok" and rms_final[k] > INCONSISTENT_RMS_SIGMA * sig_med[k]:
-            detail = (f"angular residual RMS {rms_final[k]:.3g} rad = {rms_final[k] / sig_med[k]:.3g} sigma "
-                      f"after {int(n_restarts[k])} restarts")
+        elif sol.status == "ok" and rms_l[k] > INCONSISTENT_RMS_SIGMA * sig_med_l[k]:
+            detail = (f"angular residual RMS {rms_l[k]:.3g} rad = {rms_l[k] / sig_med_l[k]:.3g} sigma "
+                      f"after {restarts_l[k]} restarts")
             model, why = model_error_rad(w, float(np.linalg.norm(p_all[k])), uses_pairs=False)
-            if model > 0 and rms_final[k] <= INCONSISTENT_RMS_SIGMA * sig_med[k] + model:
+            if model > 0 and rms_l[k] <= INCONSISTENT_RMS_SIGMA * sig_med_l[k] + model:
                 sol.status = (f"model_error: {detail}, within this method's approximation (~{model:.2g} rad: "
                               f"{why}); ml models the tags and IMU errors")
             else:

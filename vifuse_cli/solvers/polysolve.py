@@ -165,11 +165,64 @@ _KEPT_ROWS = np.array([r for r in range(30) if r not in _DROPPED_ROWS])
 _NULL_SEED = np.zeros((35, 8))
 _NULL_SEED[27:] = np.eye(8)
 
+# The degree-4 null space from the degree-3 one. Rows with multipliers of degree <= 1 (12 of them) involve only the
+# 20 monomials of degree <= 3: they are the degree-3 Macaulay matrix M3 (12 x 20, no syzygy in degree 3, rank 12),
+# whose null space N3 (20 x 8) is the degree <= 3 part of N (both are spanned by the root evaluations). The degree-4
+# part X4 (15 x 8) then follows from the 15 kept rows with degree-2 multipliers, whose degree-4 block (15 x 15:
+# those multipliers times the quadrics' quadratic parts) is invertible when no solution is at infinity, which the
+# generic chart ensures: M4[:, 4] X4 = -M4[:, <=3] N3. A 20 x 12 QR and a 15 x 15 solve instead of a 35 x 27 QR.
+_ROWS_DEG3 = np.array([10 * i + a for i in range(3) for a in range(4)])
+_ROWS_DEG4 = np.array([10 * i + a for i in range(3) for a in range(4, 10) if 10 * i + a not in _DROPPED_ROWS])
+_NULL_SEED3 = np.zeros((20, 8))
+_NULL_SEED3[12:] = np.eye(8)
+#: degree-4 entries of the null basis (whose degree <= 3 part is orthonormal) beyond this: roots far out in the
+#: generic chart, where the 15 x 15 block is ill-conditioned; those systems take the 35 x 27 QR instead
+_SPLIT_NULL_MAX = 1e3
+
 
 def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
+    """A null space basis (B, 35, 8) of Macaulay matrices (B, 30, 35) and a rank-gap measure (B,).
+
+    Fast path (the comment above): the degree <= 3 rows of the basis are the orthonormal null space of the degree-3
+    Macaulay matrix (the last 8 columns of the complete Q of its transpose), the degree-4 rows a 15 x 15 solve; the
+    basis is the same subspace as :func:`_macaulay_null_space_qr`'s, in another basis (nothing downstream depends on
+    the basis: the multiplication matrix and the roots are invariant). Where it does not annihilate all 30 rows or
+    its degree-4 rows are large (:data:`_SPLIT_NULL_MAX`), :func:`_macaulay_null_space_qr` is used. ``gap`` is
+    ``||M N|| / (||M|| ||N||)`` (about 1e-16 for a zero-dimensional system), or that function's.
+    """
+    nb = mac.shape[0]
+    m3 = mac[:, _ROWS_DEG3, :20]  # (B, 12, 20)
+    m4 = mac[:, _ROWS_DEG4]  # (B, 15, 35)
+    null = np.empty((nb, 35, 8))
+    if nb == 1:  # LAPACK directly: numpy's batched wrappers cost more than these small factorizations
+        factor, tau, _, _ = _dgeqrf(m3[0].T)
+        n3 = _dormqr("L", "N", factor, tau, _NULL_SEED3, 160)[0]
+        _, _, x4, info = _dgesv(m4[0, :, 20:], -(m4[0, :, :20] @ n3))
+        null[0, :20], null[0, 20:] = n3, x4
+        ok = info == 0
+    else:
+        null[:, :20] = np.linalg.qr(m3.swapaxes(1, 2), mode="complete")[0][:, :, 12:]
+        rhs = m4[:, :, :20] @ null[:, :20]
+        try:
+            null[:, 20:] = np.linalg.solve(m4[:, :, 20:], -rhs)
+            ok = True
+        except np.linalg.LinAlgError:  # an exactly singular block somewhere: the QR path for every system
+            ok = False
+    if not ok:
+        return _macaulay_null_space_qr(mac)
+    product = mac @ null
+    scale = np.sqrt(_sum_squares(mac.reshape(nb, -1)) * _sum_squares(null.reshape(nb, -1)) / 8.0)
+    gap = np.sqrt(_sum_squares(product.reshape(nb, -1))) / np.maximum(scale, 1e-300)
+    redo = ~((gap < 1e-10) & (np.abs(null[:, 20:]).reshape(nb, -1).max(axis=1) <= _SPLIT_NULL_MAX))
+    if _any(redo):
+        null[redo], gap[redo] = _macaulay_null_space_qr(mac[redo])
+    return null, gap
+
+
+def _macaulay_null_space_qr(mac: Array) -> tuple[Array, Array]:
     """Orthonormal null space (B, 35, 8) of Macaulay matrices (B, 30, 35) and a rank-gap measure (B,).
 
-    Fast path: Householder QR of the 27 kept rows (transposed, LAPACK ``dgeqrf``) and its reflectors
+    Householder QR of the 27 kept rows (transposed, LAPACK ``dgeqrf``) and its reflectors
     applied to the last 8 unit vectors (``dormqr``): the last 8 columns of the complete Q, orthogonal to
     those rows, without forming the other 27 (the same basis as a complete QR). Where that basis does not
     annihilate all 30 rows (the kept rows were dependent) the SVD of the full matrix is used instead.
@@ -247,6 +300,19 @@ def _solve3(a: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
                     np.stack([c02, c12, c22], -1)], -2)
     x = np.einsum("...ij,...j->...i", adj, b) / safe[..., None]
     return np.where(ok[..., None], x, 0.0), np.abs(det) / scale**3
+
+
+_NEXT, _NEXT2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
+def _solve3_cofactor(a: NDArray, b: NDArray) -> NDArray:
+    """``a^{-1} b`` for stacked 3 x 3 systems (..., 3, 3), (..., 3) (real or complex) by the cofactors: the rows of the
+    cofactor matrix are the cross products of the other two rows, ``a^{-1} b = cof^T b / det``. Non-finite where
+    ``det = 0`` (no exception, no guard: the caller zeroes those steps)."""
+    rows1, rows2 = a[..., _NEXT, :], a[..., _NEXT2, :]
+    cof = rows1[..., _NEXT] * rows2[..., _NEXT2] - rows1[..., _NEXT2] * rows2[..., _NEXT]  # (..., 3, 3)
+    det = _add(a[..., 0, :] * cof[..., 0, :], -1)
+    return _add(cof * b[..., :, None], -2) / det[..., None]
 
 
 @dataclass
@@ -368,10 +434,14 @@ def solve_quadratic_systems(coefficients: ArrayLike, *, real_tol: float = 1e-8,
     for _ in range(newton_steps):
         qy = (big_y @ forms_row).reshape(batch, 8, 3, 4)  # (B, 8, 3, 4): Y_k^T Q_e (= (Q_e Y_k)^T, Q_e symmetric)
         f = qy @ big_y[..., None]  # (B, 8, 3, 1): Y_k^T Q_e Y_k; the Jacobian in y is 2 (Q_e Y_k)[1:]
-        try:
-            step = 0.5 * np.linalg.solve(qy[..., 1:], f)[..., 0]  # (solve(2 J, f): scaling by 2 is exact)
-        except np.linalg.LinAlgError:  # an exactly singular Jacobian somewhere: slow, safe path
-            step, _ = _solve3(2.0 * qy[..., 1:], f[..., 0])
+        if batch > 1:  # 8 B systems of 3 x 3: cofactors in a dozen whole-array operations (no per-system LAPACK call)
+            with np.errstate(divide="ignore", invalid="ignore"):  # (an exactly singular Jacobian: non-finite, zeroed)
+                step = 0.5 * _solve3_cofactor(qy[..., 1:], f[..., 0])
+        else:
+            try:
+                step = 0.5 * np.linalg.solve(qy[..., 1:], f)[..., 0]  # (solve(2 J, f): scaling by 2 is exact)
+            except np.linalg.LinAlgError:  # an exactly singular Jacobian somewhere: slow, safe path
+                step, _ = _solve3(2.0 * qy[..., 1:], f[..., 0])
         if not _all(np.isfinite(step)):
             step = np.where(np.isfinite(step), step, 0.0)
         big_y[..., 1:] -= step
