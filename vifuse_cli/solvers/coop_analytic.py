@@ -242,8 +242,10 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         # camera 1: centre on B1, tags on B2; camera 2: centre on B2, tags on B1
         off1, off2 = (centre, tags) if centre_is_camera else (tags, centre)
         # (no offset, the common case without lever arms: beta itself, the same values as beta + C 0)
-        w1 = beta1 + (rot1 @ off1[:, None, :, None])[..., 0] if _any(off1) else beta1
-        w2 = beta2 + (rot2 @ off2[:, None, :, None])[..., 0] if _any(off2) else beta2
+        # C offset at every bearing: one (3 n x 3) x (3,) product per window (a stacked 3 x 3 matmul per bearing, as
+        # rot @ off[:, None, :, None], takes numpy's slow small-matrix loop)
+        w1 = beta1 + (rot1.reshape(nb, -1, 3) @ off1[:, :, None]).reshape(beta1.shape) if _any(off1) else beta1
+        w2 = beta2 + (rot2.reshape(nb, -1, 3) @ off2[:, :, None]).reshape(beta2.shape) if _any(off2) else beta2
         bearings = stack([c.bearings for c in cams])
         n = bearings.shape[1]
         sigmas = [c.sigma_rad for c in cams]
@@ -363,7 +365,8 @@ def _directions(bt: _Batch) -> tuple[Array, Array]:
     batch (the linear rows, the pair rows and the refinement all use them)."""
     cached = bt.__dict__.get("_directions")
     if cached is None:
-        cached = ((bt.c1_1 @ bt.b1[..., None])[..., 0], (bt.c2_2 @ bt.b2[..., None])[..., 0])
+        # (einsum: a stacked matmul of one 3 x 3 per bearing takes numpy's slow small-matrix loop)
+        cached = (np.einsum("bnij,bnj->bni", bt.c1_1, bt.b1), np.einsum("bnij,bnj->bni", bt.c2_2, bt.b2))
         bt.__dict__["_directions"] = cached
     return cached
 
