@@ -14,7 +14,11 @@ specialised to three dense quadrics, whose Bezout number is 8:
    rank is 27 (the three Koszul syzygies ``g_i g_j - g_j g_i`` live in degree 4) and its null space
    ``N`` (35 x 8) is spanned by the evaluations of the monomials at the 8 roots:
    ``N = V K`` with ``V[m, k] = m(y_k)`` and ``K`` invertible. Degree 3 is not enough: the basis
-   must live in degree <= 3 and its shifts by a variable in degree <= 4.
+   must live in degree <= 3 and its shifts by a variable in degree <= 4. ``N`` is computed in two
+   small steps (``_macaulay_null_space``): its degree <= 3 rows are the null space of the degree-3
+   Macaulay matrix (12 x 20, rank 12: orthonormal, by QR), its degree-4 rows follow from a 15 x 15
+   solve with the degree-4 block of the rows of degree-2 multipliers (invertible when no root is at
+   infinity: the generic chart); the 35 x 27 QR of the kept rows is the fallback.
 3. **Basis choice.** QR with column pivoting on the rows of ``N`` of the 20 monomials of degree
    <= 3 picks 8 monomials ``B`` whose block ``N_B`` is well conditioned.
 4. **Multiplication matrix.** For a random linear form ``h = c . y``:
