@@ -711,7 +711,7 @@ def _clipped_depths(mu_fixed: Array, mu: Array, times: Array, ok: NDArray[np.boo
     return np.maximum(depth, 0.1 * typical[:, None])
 
 
-def _reweighted_linear_unknowns(bt: _Batch, mu: Array, w1: Array, rot: Array, lin: Array,
+def _reweighted_linear_unknowns(bt: _Batch, rows1: Array, mu: Array, w1: Array, rot: Array, lin: Array,
                                 iterations: int) -> Array:
     """(xi_A, eta_A) (B, 6) for fixed R_A from the camera-1 rows weighted by 1 / (sigma_j lambda_j).
 
@@ -720,32 +720,18 @@ def _reweighted_linear_unknowns(bt: _Batch, mu: Array, w1: Array, rot: Array, li
     ``-sum_j q_j [P_j f_j; t_j P_j f_j]`` with ``f_j = R_A w2_j - w1_j``, ``P_j = I - mu_j mu_j^T`` and
     ``q_j = (w_j / lambda_j)^2`` (one product per pass; ``P_j = T_j T_j^T`` for the rows' tangent bases).
     """
-    nb, n = mu.shape[:2]
+    nb = rows1.shape[0]
+    a = rows1[..., :6].reshape(nb, -1, 6)
     fixed = bt.w2_1 @ rot.swapaxes(1, 2)
     fixed -= bt.w1_1
     mu_fixed = np.add.reduce(fixed * mu, -1)  # (B, n)
     proj_fixed = fixed - mu * mu_fixed[..., None]  # P_j f_j
     rhs_terms = np.concatenate([proj_fixed, proj_fixed * bt.t1[..., None]], axis=-1)  # (B, n, 6)
-    # the normal matrix sum_j q_j [[P_j, t_j P_j], [t_j P_j, t_j^2 P_j]] (the rows' 2 x 6 blocks T_j^T [I, t_j I], as
-    # P_j = T_j T_j^T = I - mu_j mu_j^T) from the sums of q_j t_j^k and of q_j t_j^k mu_j mu_j^T (k = 0, 1, 2): one
-    # (B, 3, n) x (B, n, 10) product per pass instead of the (B, 2 n, 6) weighted rows
-    powers = np.empty((nb, n, 3))
-    powers[..., 0] = 1.0
-    powers[..., 1] = bt.t1
-    np.multiply(bt.t1, bt.t1, out=powers[..., 2])
-    moments = np.empty((nb, n, 10))
-    np.multiply(mu[..., :, None], mu[..., None, :], out=moments[..., :9].reshape(nb, n, 3, 3))
-    moments[..., 9] = -1.0
-    normal = np.empty((nb, 2, 3, 2, 3))
     for _ in range(iterations):
         weight = w1 / _clipped_depths(mu_fixed, mu, bt.t1, bt.ok1, lin)
-        q = weight * weight
-        sums = (powers * q[..., None]).swapaxes(1, 2) @ moments  # (B, 3, 10): sum q t^k mu mu^T, -sum q t^k
-        blocks = -sums[..., :9].reshape(nb, 3, 3, 3)
-        blocks -= sums[..., 9, None, None] * _EYE3  # sum q t^k (I - mu mu^T)
-        normal[:, 0, :, 0], normal[:, 0, :, 1], normal[:, 1, :, 1] = blocks[:, 0], blocks[:, 1], blocks[:, 2]
-        normal[:, 1, :, 0] = blocks[:, 1]
-        new = _solve_or_lstsq(normal.reshape(nb, 6, 6), -(q[:, None, :] @ rhs_terms)[:, 0])
+        aw = a * np.repeat(weight, 2, axis=1)[..., None]
+        normal = aw.swapaxes(1, 2) @ aw
+        new = _solve_or_lstsq(normal, -((weight * weight)[:, None, :] @ rhs_terms)[:, 0])
         finite = np.isfinite(np.add.reduce(new, 1))
         lin = new if _all(finite) else np.where(finite[:, None], new, lin)
     return lin
@@ -1187,12 +1173,12 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     # stage 2: whitened angles, rows reweighted by 1 / lambda_j from the previous solution (repeated)
     lin = _linear_unknowns(r_factor, rot_a)
     for _ in range(STAGE2_REWEIGHTINGS):
-        lin = _reweighted_linear_unknowns(bt, mu, w1, rot_a, lin, 1)
+        lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, 1)
         r_factor = _qr_factor(rows1, w1 / _depths(bt, mu, lin, rot_a), pair_rows)
         rot_a, costs, has_root, candidates = _analytic_stage(r_factor, rot_a, CHART_ITERATIONS[1])
         lin = _linear_unknowns(r_factor, rot_a)  # (the start of the next pass, and of the final reweighting)
     usable_count = np.isfinite(costs).sum(axis=1)
-    lin = _reweighted_linear_unknowns(bt, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
+    lin = _reweighted_linear_unknowns(bt, rows1, mu, w1, rot_a, lin, DEPTH_REWEIGHTINGS)
     xi_a, eta_a = lin[:, 0:3], lin[:, 3:6]
     unrefined = (xi_a.copy(), eta_a.copy(), rot_a.copy())
 
@@ -1219,7 +1205,7 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
         start_rot = np.concatenate(starts, axis=0)
         sub = _take_batch(bt, owner_a)
         lin0 = _linear_unknowns(r_factor[owner_a], start_rot)
-        lin0 = _reweighted_linear_unknowns(sub, mu[owner_a], w1[owner_a], start_rot, lin0,
+        lin0 = _reweighted_linear_unknowns(sub, rows1[owner_a], mu[owner_a], w1[owner_a], start_rot, lin0,
                                            DEPTH_REWEIGHTINGS)
         sub_obs = obs.take(owner_a)
         xs, es, rs, hs, cs, _ = _refine(sub_obs, lin0[:, :3], lin0[:, 3:6], start_rot)

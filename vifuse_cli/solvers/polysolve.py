@@ -14,7 +14,7 @@ specialised to three dense quadrics, whose Bezout number is 8:
    rank is 27 (the three Koszul syzygies ``g_i g_j - g_j g_i`` live in degree 4) and its null space
    ``N`` (35 x 8) is spanned by the evaluations of the monomials at the 8 roots:
    ``N = V K`` with ``V[m, k] = m(y_k)`` and ``K`` invertible. Degree 3 is not enough: the basis
-   must live in degree <= 3 and its shifts by a variable in degree <= 4. ``N`` is computed in two
+   must live in degree <= 3 and its shifts by a variable in degree <= 4. For batches ``N`` is computed in two
    small steps (``_macaulay_null_space``): its degree <= 3 rows are the null space of the degree-3
    Macaulay matrix (12 x 20, rank 12: orthonormal, by QR), its degree-4 rows follow from a 15 x 15
    solve with the degree-4 block of the rows of degree-2 multipliers (invertible when no root is at
@@ -177,8 +177,6 @@ _NULL_SEED[27:] = np.eye(8)
 # generic chart ensures: M4[:, 4] X4 = -M4[:, <=3] N3. A 20 x 12 QR and a 15 x 15 solve instead of a 35 x 27 QR.
 _ROWS_DEG3 = np.array([10 * i + a for i in range(3) for a in range(4)])
 _ROWS_DEG4 = np.array([10 * i + a for i in range(3) for a in range(4, 10) if 10 * i + a not in _DROPPED_ROWS])
-_NULL_SEED3 = np.zeros((20, 8))
-_NULL_SEED3[12:] = np.eye(8)
 #: degree-4 entries of the null basis (whose degree <= 3 part is orthonormal) beyond this: roots far out in the
 #: generic chart, where the 15 x 15 block is ill-conditioned; those systems take the 35 x 27 QR instead
 _SPLIT_NULL_MAX = 1e3
@@ -187,32 +185,24 @@ _SPLIT_NULL_MAX = 1e3
 def _macaulay_null_space(mac: Array) -> tuple[Array, Array]:
     """A null space basis (B, 35, 8) of Macaulay matrices (B, 30, 35) and a rank-gap measure (B,).
 
-    Fast path (the comment above): the degree <= 3 rows of the basis are the orthonormal null space of the degree-3
+    Batches (the comment above): the degree <= 3 rows of the basis are the orthonormal null space of the degree-3
     Macaulay matrix (the last 8 columns of the complete Q of its transpose), the degree-4 rows a 15 x 15 solve; the
     basis is the same subspace as :func:`_macaulay_null_space_qr`'s, in another basis (nothing downstream depends on
     the basis: the multiplication matrix and the roots are invariant). Where it does not annihilate all 30 rows or
     its degree-4 rows are large (:data:`_SPLIT_NULL_MAX`), :func:`_macaulay_null_space_qr` is used. ``gap`` is
-    ``||M N|| / (||M|| ||N||)`` (about 1e-16 for a zero-dimensional system), or that function's.
+    ``||M N|| / (||M|| ||N||)`` (about 1e-16 for a zero-dimensional system), or that function's. One system
+    (B = 1) takes :func:`_macaulay_null_space_qr` directly.
     """
     nb = mac.shape[0]
+    if nb == 1:  # one system: the fewer numpy calls of the QR path (the flops saved here are worth less than a call)
+        return _macaulay_null_space_qr(mac)
     m3 = mac[:, _ROWS_DEG3, :20]  # (B, 12, 20)
     m4 = mac[:, _ROWS_DEG4]  # (B, 15, 35)
     null = np.empty((nb, 35, 8))
-    if nb == 1:  # LAPACK directly: numpy's batched wrappers cost more than these small factorizations
-        factor, tau, _, _ = _dgeqrf(m3[0].T)
-        n3 = _dormqr("L", "N", factor, tau, _NULL_SEED3, 160)[0]
-        _, _, x4, info = _dgesv(m4[0, :, 20:], -(m4[0, :, :20] @ n3))
-        null[0, :20], null[0, 20:] = n3, x4
-        ok = info == 0
-    else:
-        null[:, :20] = np.linalg.qr(m3.swapaxes(1, 2), mode="complete")[0][:, :, 12:]
-        rhs = m4[:, :, :20] @ null[:, :20]
-        try:
-            null[:, 20:] = np.linalg.solve(m4[:, :, 20:], -rhs)
-            ok = True
-        except np.linalg.LinAlgError:  # an exactly singular block somewhere: the QR path for every system
-            ok = False
-    if not ok:
+    null[:, :20] = np.linalg.qr(m3.swapaxes(1, 2), mode="complete")[0][:, :, 12:]
+    try:
+        null[:, 20:] = np.linalg.solve(m4[:, :, 20:], -(m4[:, :, :20] @ null[:, :20]))
+    except np.linalg.LinAlgError:  # an exactly singular block somewhere: the QR path for every system
         return _macaulay_null_space_qr(mac)
     product = mac @ null
     scale = np.sqrt(_sum_squares(mac.reshape(nb, -1)) * _sum_squares(null.reshape(nb, -1)) / 8.0)
