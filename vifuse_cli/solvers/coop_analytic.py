@@ -228,7 +228,8 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
     nb = len(windows)
 
     def stack(values: list) -> Array:  # (one window: a view with a leading axis, no copy)
-        return np.asarray(values[0], dtype=float)[None] if nb == 1 else np.stack(values).astype(float, copy=False)
+        # (np.array copies a list of equal-shape arrays in C: about 3x faster than np.stack's per-array Python loop)
+        return np.asarray(values[0], dtype=float)[None] if nb == 1 else np.array(values, dtype=float)
 
     def cam_arrays(cams, centre_is_camera: bool):
         imus = [c.imu for c in cams]
@@ -267,7 +268,7 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         t2, c12, c22, w12, w22, b2, sig2, ok2, lever2, _, _, _, _ = cam_arrays([w.cam2 for w in windows], False)
         lever = lever | lever2
         pairs = (np.asarray(first.sync_pairs, dtype=np.int64).reshape(1, -1, 2) if nb == 1 else
-                 np.stack([np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2) for w in windows]))
+                 np.array([np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2) for w in windows]))
         pair1, pair2 = pairs[..., 0], pairs[..., 1]
         rows = np.arange(nb)[:, None]
         okp = ok1[rows, pair1] & ok2[rows, pair2]
@@ -1317,10 +1318,10 @@ def _reference_arrays(windows: Sequence[CoopWindow]) -> dict[str, Array]:
         r = refs[0]
         return {"c1": r.rot_1[:1], "c2": r.rot_2[:1], "t": np.asarray(r.times[:1], dtype=float),  # type: ignore[index]
                 "beta1": r.beta_1[:1], "beta2": r.beta_2[:1], "vel1": r.vel_1[:1], "vel2": r.vel_2[:1]}  # type: ignore[index]
-    return {"c1": np.stack([r.rot_1[0] for r in refs]), "c2": np.stack([r.rot_2[0] for r in refs]),  # type: ignore[index]
+    return {"c1": np.array([r.rot_1[0] for r in refs]), "c2": np.array([r.rot_2[0] for r in refs]),  # type: ignore[index]
             "t": np.array([float(r.times[0]) for r in refs]),
-            "beta1": np.stack([r.beta_1[0] for r in refs]), "beta2": np.stack([r.beta_2[0] for r in refs]),  # type: ignore[index]
-            "vel1": np.stack([r.vel_1[0] for r in refs]), "vel2": np.stack([r.vel_2[0] for r in refs])}  # type: ignore[index]
+            "beta1": np.array([r.beta_1[0] for r in refs]), "beta2": np.array([r.beta_2[0] for r in refs]),  # type: ignore[index]
+            "vel1": np.array([r.vel_1[0] for r in refs]), "vel2": np.array([r.vel_2[0] for r in refs])}  # type: ignore[index]
 
 
 def _states_at_reference(refs: dict[str, Array], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
