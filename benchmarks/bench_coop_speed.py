@@ -568,7 +568,12 @@ def main() -> None:
                           for k, v in mid["profiled_calls"].items()) + "."]
     lines += ["", "Targets (issue #6, 91 bearings): " + ", ".join(f"{k} <= {v} us" for k, v in TARGET_US.items())
               + "; measured: " + ", ".join(f"{k} {res['latency'][1]['methods'][k]:.0f} us" for k in TARGET_US
-                                          if len(res["latency"]) > 1 and k in res["latency"][1]["methods"]) + "."]
+                                          if len(res["latency"]) > 1 and k in res["latency"][1]["methods"]) + ". "
+              "The single-window targets are below what each method's call count costs at the floor of one numpy call "
+              "(previous line): `analytic` is a fixed sequence (two QR eliminations, two or three three-quadric solves "
+              "of about 50 numpy / LAPACK calls each, four reweighted 6 x 6 solves, three or four Levenberg-Marquardt "
+              "steps, the diagnostics), independent of the bearing count; fewer calls would need fewer stages, which "
+              "changes its answers. Batches share every call over the windows of a pass."]
     b = res["batched"]
     lines += ["", f"Batched closed form C (CPU time) (`solve_linear_batch`, {b['windows']} windows x {b['bearings_per_camera']} "
               f"bearings per camera, one numpy pass, median of 3 passes): "
