@@ -228,7 +228,8 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
     nb = len(windows)
 
     def stack(values: list) -> Array:  # (one window: a view with a leading axis, no copy)
-        return np.asarray(values[0], dtype=float)[None] if nb == 1 else np.stack(values).astype(float, copy=False)
+        # (np.array copies a list of equal-shape arrays in C: about 3x faster than np.stack's per-array Python loop)
+        return np.asarray(values[0], dtype=float)[None] if nb == 1 else np.array(values, dtype=float)
 
     def cam_arrays(cams, centre_is_camera: bool):
         imus = [c.imu for c in cams]
@@ -242,8 +243,10 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         # camera 1: centre on B1, tags on B2; camera 2: centre on B2, tags on B1
         off1, off2 = (centre, tags) if centre_is_camera else (tags, centre)
         # (no offset, the common case without lever arms: beta itself, the same values as beta + C 0)
-        w1 = beta1 + (rot1 @ off1[:, None, :, None])[..., 0] if _any(off1) else beta1
-        w2 = beta2 + (rot2 @ off2[:, None, :, None])[..., 0] if _any(off2) else beta2
+        # C offset at every bearing: one (3 n x 3) x (3,) product per window (a stacked 3 x 3 matmul per bearing, as
+        # rot @ off[:, None, :, None], takes numpy's slow small-matrix loop)
+        w1 = beta1 + (rot1.reshape(nb, -1, 3) @ off1[:, :, None]).reshape(beta1.shape) if _any(off1) else beta1
+        w2 = beta2 + (rot2.reshape(nb, -1, 3) @ off2[:, :, None]).reshape(beta2.shape) if _any(off2) else beta2
         bearings = stack([c.bearings for c in cams])
         n = bearings.shape[1]
         sigmas = [c.sigma_rad for c in cams]
@@ -265,7 +268,7 @@ def _stack_uniform(windows: Sequence[CoopWindow]) -> _Batch | None:
         t2, c12, c22, w12, w22, b2, sig2, ok2, lever2, _, _, _, _ = cam_arrays([w.cam2 for w in windows], False)
         lever = lever | lever2
         pairs = (np.asarray(first.sync_pairs, dtype=np.int64).reshape(1, -1, 2) if nb == 1 else
-                 np.stack([np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2) for w in windows]))
+                 np.array([np.asarray(w.sync_pairs, dtype=np.int64).reshape(-1, 2) for w in windows]))
         pair1, pair2 = pairs[..., 0], pairs[..., 1]
         rows = np.arange(nb)[:, None]
         okp = ok1[rows, pair1] & ok2[rows, pair2]
@@ -363,7 +366,8 @@ def _directions(bt: _Batch) -> tuple[Array, Array]:
     batch (the linear rows, the pair rows and the refinement all use them)."""
     cached = bt.__dict__.get("_directions")
     if cached is None:
-        cached = ((bt.c1_1 @ bt.b1[..., None])[..., 0], (bt.c2_2 @ bt.b2[..., None])[..., 0])
+        # (einsum: a stacked matmul of one 3 x 3 per bearing takes numpy's slow small-matrix loop)
+        cached = (np.einsum("bnij,bnj->bni", bt.c1_1, bt.b1), np.einsum("bnij,bnj->bni", bt.c2_2, bt.b2))
         bt.__dict__["_directions"] = cached
     return cached
 
@@ -1231,35 +1235,46 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
     finite_all = np.isfinite(np.add.reduce(xi_a + eta_a, 1) + np.add.reduce(rot_a.reshape(nb, 9), 1))
     n_behind_all, n_valid_all = behind.sum(axis=1), valid.sum(axis=1)
     cov_ok = ~np.isnan(np.add.reduce(covariances.reshape(nb, -1), 1))
+    # per-window values as Python scalars in one conversion each (the loop below only assembles the Solutions)
+    finite_costs = np.isfinite(costs)
+    cost_rows = np.sort(np.where(finite_costs, costs, np.inf), axis=1).tolist()
+    n_costs = np.add.reduce(finite_costs, 1).tolist()
+    cond_l, n_behind_l, n_valid_l = cond_all.tolist(), n_behind_all.tolist(), n_valid_all.tolist()
+    snr_l, signal_l, usable_l = snr_all.tolist(), signal_all.tolist(), usable_count.tolist()
+    has_root_l, lever_l, pairs_l = has_root.tolist(), bt.lever_arms.tolist(), np.asarray(np_valid).tolist()
+    restarts_l, finite_l, cov_ok_l = n_restarts.tolist(), finite_all.tolist(), cov_ok.tolist()
+    imu_snr_l, imu_signal_l = imu_snr_all.tolist(), imu_signal_all.tolist()
+    col_snr_l, col_spread_l = col_snr.tolist(), col_spread.tolist()
+    rms_l, sig_med_l = rms_final.tolist(), sig_med.tolist()
+    xi_c, eta_c, rot_c = xi_a.copy(), eta_a.copy(), rot_a.copy()  # (one copy each: the rows are the windows' own)
     out: list[Solution] = []
     for k, w in enumerate(windows):
-        cond = float(cond_all[k])
-        p0, v0, r0 = p0_all[k], v0_all[k], r0_all[k]
-        n_behind = int(n_behind_all[k])
-        n_valid = int(n_valid_all[k])
+        cond = cond_l[k]
+        n_behind = n_behind_l[k]
+        n_valid = n_valid_l[k]
         info = {
-            "method": METHOD, "xi_a": xi_a[k].copy(), "eta_a": eta_a[k].copy(), "rot_a": rot_a[k].copy(),
-            "scale_snr": float(snr_all[k]), "scale_signal_rad": float(signal_all[k]),
-            "candidate_count": int(usable_count[k]),
-            "real_root_found": bool(has_root[k]),
-            "unrefined": {"position": p0, "velocity": v0, "rotation": r0},
+            "method": METHOD, "xi_a": xi_c[k], "eta_a": eta_c[k], "rot_a": rot_c[k],
+            "scale_snr": snr_l[k], "scale_signal_rad": signal_l[k],
+            "candidate_count": usable_l[k],
+            "real_root_found": has_root_l[k],
+            "unrefined": {"position": p0_all[k], "velocity": v0_all[k], "rotation": r0_all[k]},
             "linear_rotation_a": rot0[k],
             "chart_iterations": CHART_ITERATIONS,
             "behind_camera": n_behind,
-            "lever_arms": bool(bt.lever_arms[k]),
-            "sync_pairs_used": int(np_valid[k]),
-            "restarts": int(n_restarts[k]),
+            "lever_arms": lever_l[k],
+            "sync_pairs_used": pairs_l[k],
+            "restarts": restarts_l[k],
         }
-        if not finite_all[k]:
+        if not finite_l[k]:
             out.append(Solution(status="solver_failed: non-finite solution", extra=info))
             continue
         sol = Solution(status="ok", position=p_all[k], velocity=v_all[k], rotation=r_all[k],
-                       candidate_costs=[float(c) for c in np.sort(costs[k][np.isfinite(costs[k])])],
-                       residual_rms_rad=float(rms_final[k]), condition_number=cond,
-                       covariance=covariances[k] if cov_ok[k] else None, extra=info)
-        imu_snr, imu_signal = float(imu_snr_all[k]), float(imu_signal_all[k])
+                       candidate_costs=cost_rows[k][:n_costs[k]],
+                       residual_rms_rad=rms_l[k], condition_number=cond,
+                       covariance=covariances[k] if cov_ok_l[k] else None, extra=info)
+        imu_snr, imu_signal = imu_snr_l[k], imu_signal_l[k]
         info["imu_motion_snr"] = imu_snr
-        snr, spread = float(col_snr[k]), float(col_spread[k])
+        snr, spread = col_snr_l[k], col_spread_l[k]
         info["collinear_spread_rad"], info["collinear_snr"] = spread, snr
         if snr < COLLINEAR_SNR_MIN:
             # every camera-1 ray (in N1) along one line: the range along it (and, for the bearings, R_A about it) is
@@ -1270,22 +1285,22 @@ def _solve_batch(windows: list[CoopWindow]) -> list[Solution]:
             out.append(sol)
             continue
         imu_status = imu_motion_status(imu_snr, imu_signal)
-        if snr_all[k] < SCALE_SNR_MIN or imu_status:  # as coop_common.finish: the scale is not trustworthy, R is
-            sol.status = (f"no_relative_acceleration: scale SNR {snr_all[k]:.2g} (Property 1)"
-                          if snr_all[k] < SCALE_SNR_MIN else imu_status)
+        if snr_l[k] < SCALE_SNR_MIN or imu_status:  # as coop_common.finish: the scale is not trustworthy, R is
+            sol.status = (f"no_relative_acceleration: scale SNR {snr_l[k]:.2g} (Property 1)"
+                          if snr_l[k] < SCALE_SNR_MIN else imu_status)
             sol.position = sol.velocity = sol.covariance = None
             out.append(sol)
             continue
-        if sol.status == "ok" and (cond > MAX_CONDITION or not np.isfinite(cond)):
+        if sol.status == "ok" and (cond > MAX_CONDITION or not math.isfinite(cond)):
             sol.status = (f"degenerate: condition number {cond:.3g} of the (xi, eta, R) Jacobian "
                           f"> {MAX_CONDITION:.0e} (collinear bearings or too little motion)")
         elif sol.status == "ok" and n_behind > 0.5 * n_valid:
             sol.status = f"degenerate: {n_behind} of {n_valid} bearings behind the camera"
-        elif sol.status == "ok" and rms_final[k] > INCONSISTENT_RMS_SIGMA * sig_med[k]:
-            detail = (f"angular residual RMS {rms_final[k]:.3g} rad = {rms_final[k] / sig_med[k]:.3g} sigma "
-                      f"after {int(n_restarts[k])} restarts")
+        elif sol.status == "ok" and rms_l[k] > INCONSISTENT_RMS_SIGMA * sig_med_l[k]:
+            detail = (f"angular residual RMS {rms_l[k]:.3g} rad = {rms_l[k] / sig_med_l[k]:.3g} sigma "
+                      f"after {restarts_l[k]} restarts")
             model, why = model_error_rad(w, float(np.linalg.norm(p_all[k])), uses_pairs=False)
-            if model > 0 and rms_final[k] <= INCONSISTENT_RMS_SIGMA * sig_med[k] + model:
+            if model > 0 and rms_l[k] <= INCONSISTENT_RMS_SIGMA * sig_med_l[k] + model:
                 sol.status = (f"model_error: {detail}, within this method's approximation (~{model:.2g} rad: "
                               f"{why}); ml models the tags and IMU errors")
             else:
@@ -1303,10 +1318,10 @@ def _reference_arrays(windows: Sequence[CoopWindow]) -> dict[str, Array]:
         r = refs[0]
         return {"c1": r.rot_1[:1], "c2": r.rot_2[:1], "t": np.asarray(r.times[:1], dtype=float),  # type: ignore[index]
                 "beta1": r.beta_1[:1], "beta2": r.beta_2[:1], "vel1": r.vel_1[:1], "vel2": r.vel_2[:1]}  # type: ignore[index]
-    return {"c1": np.stack([r.rot_1[0] for r in refs]), "c2": np.stack([r.rot_2[0] for r in refs]),  # type: ignore[index]
+    return {"c1": np.array([r.rot_1[0] for r in refs]), "c2": np.array([r.rot_2[0] for r in refs]),  # type: ignore[index]
             "t": np.array([float(r.times[0]) for r in refs]),
-            "beta1": np.stack([r.beta_1[0] for r in refs]), "beta2": np.stack([r.beta_2[0] for r in refs]),  # type: ignore[index]
-            "vel1": np.stack([r.vel_1[0] for r in refs]), "vel2": np.stack([r.vel_2[0] for r in refs])}  # type: ignore[index]
+            "beta1": np.array([r.beta_1[0] for r in refs]), "beta2": np.array([r.beta_2[0] for r in refs]),  # type: ignore[index]
+            "vel1": np.array([r.vel_1[0] for r in refs]), "vel2": np.array([r.vel_2[0] for r in refs])}  # type: ignore[index]
 
 
 def _states_at_reference(refs: dict[str, Array], xi: Array, eta: Array, rot: Array) -> tuple[Array, Array, Array]:
