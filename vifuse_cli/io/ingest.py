@@ -96,6 +96,8 @@ SUPPORTED_MESSAGE_ENCODING = "cdr"
 
 SHAREABLE_MOCAP_TYPES = (ros2_msgs.TRANSFORM_STAMPED, ros2_msgs.TF_MESSAGE)  # rows go by child_frame_id
 
+ZERO_STAMP = "zero_header_stamp_log_time_used"  # repaired: header.stamp 0 (driver never set it) -> log time
+
 _IMU_COLS = ["t_ns", "gx", "gy", "gz", "ax", "ay", "az", "log_t_ns"]
 _MOCAP_COLS = ["t_ns", "px", "py", "pz", "qx", "qy", "qz", "qw", "log_t_ns"]
 
@@ -269,6 +271,19 @@ def binary_column(refs: Sequence[tuple[Any, int, int]], type_: pa.DataType = pa.
         chunks.append(pa.Array.from_buffers(built, count, [None, offsets, data], 0, first))
     col = pa.chunked_array(chunks, type=built)
     return col if built == type_ else col.cast(type_)
+
+
+def stamp_or_log_time(t_ns: np.ndarray, log_t_ns: np.ndarray, st: StreamStats) -> np.ndarray:
+    """``header.stamp`` times, with the recorder's log time where the stamp is 0.
+
+    Some drivers never fill ``header.stamp`` (it stays 0 s 0 ns): without this every message would share
+    one time and all but one be left out as duplicates. Counted in ``repaired[ZERO_STAMP]``.
+    """
+    zero = t_ns == 0
+    if not zero.any():
+        return t_ns
+    st.repaired[ZERO_STAMP] += int(zero.sum())
+    return np.where(zero, np.asarray(log_t_ns, np.int64), t_ns)
 
 
 def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
@@ -769,6 +784,18 @@ class Ingest:
                 "shared (told apart by child_frame_id)"
             )
 
+    def warn_zero_stamps(self, source: Path, roles: dict[str, list[Role]]) -> None:
+        """One warning per stream whose messages had ``header.stamp = 0`` (their log time was used)."""
+        for topic, rs in roles.items():
+            for r in rs:
+                st = self.acct.streams.get(self.key_for(r))
+                n = st.repaired.get(ZERO_STAMP, 0) if st is not None else 0
+                if n:
+                    self.acct.warn(
+                        f"{source}: topic {topic} ({r.key}): {n} of {st.received} messages have header.stamp = 0 "
+                        "(the driver does not stamp them): their recorder log time is used instead"
+                    )
+
     def missing_topic_error(
         self, path: Path, topics: dict[str, ChannelInfo], topic: str, role: Role
     ) -> MissingStreamError:
@@ -786,6 +813,7 @@ class Ingest:
             if topic not in topics and rs[0].kind != "camera_info":
                 raise self.missing_topic_error(source, topics, topic, rs[0])
         self.check_cameras_usable(source, roles)
+        self.warn_zero_stamps(source, roles)
         self.check_child_frames_found(source, roles, {t: normalize_type_name(c.schema_name) for t, c in topics.items()})
 
     def read_mcap_file(
@@ -925,7 +953,7 @@ class Ingest:
                 self.imu.add(
                     r.agent,
                     {
-                        "t_ns": cols.t_ns,
+                        "t_ns": stamp_or_log_time(cols.t_ns, log_t, st),
                         "gx": cols.gyro[:, 0],
                         "gy": cols.gyro[:, 1],
                         "gz": cols.gyro[:, 2],
@@ -975,7 +1003,7 @@ class Ingest:
                 self.mocap.add(
                     rr.agent,
                     {
-                        "t_ns": cols.t_ns[m],
+                        "t_ns": stamp_or_log_time(cols.t_ns[m], log_t[m], self.acct.stream(self.key_for(rr), src)),
                         "px": cols.position[m, 0],
                         "py": cols.position[m, 1],
                         "pz": cols.position[m, 2],
@@ -1015,7 +1043,11 @@ class Ingest:
                         continue
                     enc, w, h = fr.encoding.lower(), fr.width, fr.height
                     fr.data = raw_pixels(enc, w, h, fr.step, fr.is_bigendian, fr.data, st)
-                self.frames.add(r.agent, CAMERA, fr.t_ns, int(log_t), enc, w, h, fr.data, self.key_for(r))
+                t = fr.t_ns
+                if t == 0:  # a driver that never sets header.stamp
+                    t = int(log_t)
+                    st.repaired[ZERO_STAMP] += 1
+                self.frames.add(r.agent, CAMERA, t, int(log_t), enc, w, h, fr.data, self.key_for(r))
         elif r.kind == "camera_info":
             st = self.acct.stream(self.key_for(r), src)
             for p in batch.payloads:
@@ -1114,6 +1146,9 @@ class Ingest:
                 self.note_bad_image(r, enc, why)
                 continue
             enc = sp.encoding[i].lower()
+            if t == 0:  # a driver that never sets header.stamp
+                t = lt
+                st.repaired[ZERO_STAMP] += 1
             if step == w * _raw_channels(enc) and not (big and enc in BIG_ENDIAN_SENSITIVE):
                 if copy_out:
                     add(r.agent, CAMERA, t, lt, enc, w, h, bytes(view[a:b]), 0, b - a, key)
@@ -1162,11 +1197,12 @@ class Ingest:
             buffer = b"".join([view[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True)])
             end = np.cumsum(sizes)
             start = end - sizes
+        log_t = batch.log_t_ns[keep]
         self.frames.add_many(
             r.agent,
             CAMERA,
-            spans.t_ns[keep],
-            batch.log_t_ns[keep],
+            stamp_or_log_time(spans.t_ns[keep], log_t, st),
+            log_t,
             encodings,
             widths[keep],
             heights[keep],

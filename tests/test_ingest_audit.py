@@ -1,0 +1,92 @@
+"""Break-it audit of the input side: recordings as other rigs and drivers write them, each case one that
+vifuse got wrong or answered unclearly before (see the test docstrings)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_ingest_fixtures import T0, camchain_doc, jpeg, write_yaml  # noqa: E402
+from test_ingest_formats import MSG_FILES, write_rosbag2_mcap  # noqa: E402
+
+from vifuse_cli.io import ros2_msgs as R  # noqa: E402
+from vifuse_cli.io.ingest import ingest  # noqa: E402
+
+ZERO_STAMP = "zero_header_stamp_log_time_used"
+
+
+MSG_FILES.setdefault(  # sensor_msgs/msg/Image.msg as ROS 2 Humble installs it (comments shortened)
+    "sensor_msgs/msg/Image",
+    "# This message contains an uncompressed image\n# (0, 0) is at top-left corner of image\n\n"
+    "std_msgs/Header header # Header timestamp should be acquisition time of image\n\n"
+    "uint32 height                # image height, that is, number of rows\n"
+    "uint32 width                 # image width, that is, number of columns\n\n"
+    "string encoding       # Encoding of pixels -- channel meaning, ordering, size\n"
+    "                      # taken from the list of strings in include/sensor_msgs/image_encodings.hpp\n\n"
+    "uint8 is_bigendian    # is this data bigendian?\nuint32 step           # Full row length in bytes\n"
+    "uint8[] data          # actual matrix data, size is (step * rows)\n",
+)
+
+
+def manifest(out: Path) -> dict:
+    return json.loads((out / "manifest.json").read_text())
+
+
+# ------------------------------------------------------------------------------ header.stamp = 0
+
+
+@pytest.mark.parametrize("chunked", [True, False])  # bulk (chunk) decoders and the per-message path
+@pytest.mark.parametrize("image", ["compressed", "raw"])
+def test_zero_header_stamps_take_the_log_time(tmp_path, chunked, image):
+    """Some drivers never set ``header.stamp`` (0 s, 0 ns). Before, every message of such a stream had
+    one time: all but one IMU sample was left out as a duplicate and the run ended in the window stage
+    ("only 1 IMU samples"). Now the recorder's log time stands in, counted and warned about."""
+    log_imu = T0 + np.arange(40, dtype=np.int64) * 5_000_000 + 17
+    log_mocap = T0 + np.arange(10, dtype=np.int64) * 20_000_000 + 3
+    log_cam = T0 + np.arange(5, dtype=np.int64) * 40_000_000 + 9
+    msgs = []
+    for i, lt in enumerate(log_imu):
+        stamp = 0 if i % 4 else int(lt) - 1000  # three of four unstamped, the rest stamped
+        msgs.append(("/imu", R.IMU, R.imu_message(stamp, [i, 0, 0], [0, 0, 9.81]), int(lt)))
+    for i, lt in enumerate(log_mocap):
+        msgs.append(("/pose", R.POSE_STAMPED, R.pose_stamped_message(0, [i, 0, 0], [0, 0, 0, 1]), int(lt)))
+        tf = R.tf_message([R.transform_stamped_message(0, [i, 1, 0], [0, 0, 0, 1], "bravo")])
+        msgs.append(("/tf", R.TF_MESSAGE, tf, int(lt)))
+    for i, lt in enumerate(log_cam):
+        if image == "compressed":
+            msgs.append(("/cam", R.COMPRESSED_IMAGE, R.compressed_image_message(0, jpeg(i)), int(lt)))
+        else:
+            px = np.full((48, 64, 3), i, np.uint8)
+            msgs.append(("/cam", R.IMAGE, R.image_message(0, px, "bgr8"), int(lt)))
+    msgs += [("/imu2", R.IMU, R.imu_message(int(lt), [0, 0, 0], [0, 0, 9.81]), int(lt)) for lt in log_imu]
+    msgs.sort(key=lambda m: m[3])
+    write_rosbag2_mcap(tmp_path / "f.mcap", msgs, chunked=chunked)
+    write_yaml(tmp_path / "cam.yaml", camchain_doc())
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {
+        "alpha": {"source": "f.mcap", "imu": {"topic": "/imu"}, "camera": {"topic": "/cam", "camchain": "cam.yaml"},
+                  "mocap": {"topic": "/pose"}},
+        "bravo": {"source": "f.mcap", "imu": {"topic": "/imu2"}, "mocap": {"topic": "/tf"}},
+    }})
+    out = tmp_path / "out"
+    ingest(rig, out)
+    imu = pd.read_parquet(out / "imu.parquet")
+    a = imu[imu.agent == "alpha"]
+    expected = [int(lt) - 1000 if i % 4 == 0 else int(lt) for i, lt in enumerate(log_imu)]
+    assert a.t_ns.tolist() == expected
+    assert a.gx.tolist() == [float(i) for i in range(40)]
+    mocap = pd.read_parquet(out / "mocap.parquet")
+    assert mocap[mocap.agent == "alpha"].t_ns.tolist() == log_mocap.tolist()
+    assert mocap[mocap.agent == "bravo"].t_ns.tolist() == log_mocap.tolist()
+    assert mocap[mocap.agent == "bravo"].py.tolist() == [1.0] * 10
+    frames = pd.read_parquet(out / "frames.parquet")
+    assert frames.t_ns.tolist() == log_cam.tolist()
+    m = manifest(out)
+    assert m["repaired"][ZERO_STAMP] == {"alpha/imu": 30, "alpha/mocap": 10, "bravo/mocap": 10, "alpha/cam0": 5}
+    assert "duplicate_timestamp" not in m["left_out"]
+    assert any("header.stamp = 0" in w and "/imu" in w for w in m["warnings"])
