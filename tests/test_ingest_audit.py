@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
+from conftest import assert_user_error, run_cli  # noqa: E402
 from test_ingest_fixtures import T0, camchain_doc, jpeg, write_yaml  # noqa: E402
 from test_ingest_formats import MSG_FILES, write_rosbag2_mcap  # noqa: E402
 
@@ -90,3 +91,52 @@ def test_zero_header_stamps_take_the_log_time(tmp_path, chunked, image):
     assert m["repaired"][ZERO_STAMP] == {"alpha/imu": 30, "alpha/mocap": 10, "bravo/mocap": 10, "alpha/cam0": 5}
     assert "duplicate_timestamp" not in m["left_out"]
     assert any("header.stamp = 0" in w and "/imu" in w for w in m["warnings"])
+
+
+# ------------------------------------------------------------------------------ recordings vifuse cannot read
+
+
+@pytest.mark.parametrize(
+    "name, head, fragments",
+    [
+        ("flight.bag", b"#ROSBAG V2.0\n", ("a ROS 1 bag", "rosbags-convert")),
+        ("flight.db3", b"SQLite format 3\x00" + b"\x00" * 84, ("rosbag2 sqlite3", "mcap convert")),
+        ("flight_0.mcap.zstd", b"\x28\xb5\x2f\xfd" + b"\x00" * 12, ("compressed file", "zstd -d")),
+    ],
+    ids=["ros1_bag", "db3", "zstd"],
+)
+def test_unreadable_recording_files_are_named(tmp_path, name, head, fragments):
+    """A ROS 1 bag, a rosbag2 .db3 file or a file-compressed split given as ``source``: before, each was
+    read as an EuRoC IMU CSV and the error quoted the EuRoC header against the file's first bytes."""
+    (tmp_path / name).write_bytes(head)
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {
+        "source": name, "imu": {"topic": "/imu"}}}})
+    r = run_cli("ingest", rig, "--out", tmp_path / "out")
+    assert_user_error(r, 3, name, *fragments)
+    assert "EuRoC" not in r.stderr
+
+
+def test_mcap_without_the_mcap_suffix_is_read_as_mcap(tmp_path):
+    """An MCAP file is told by its magic bytes, whatever its name (before: read as an IMU CSV)."""
+    msgs = [("/imu", R.IMU, R.imu_message(T0 + i * 1000, [i, 0, 0], [0, 0, 9.81]), T0 + i * 1000) for i in range(10)]
+    write_rosbag2_mcap(tmp_path / "flight_recording", msgs)
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {
+        "source": "flight_recording", "imu": {"topic": "/imu"}}}})
+    ingest(rig, tmp_path / "out")
+    assert pd.read_parquet(tmp_path / "out" / "imu.parquet").gx.tolist() == [float(i) for i in range(10)]
+
+
+def test_ros1_messages_in_an_mcap_say_how_to_convert(tmp_path):
+    from mcap.writer import Writer
+
+    with (tmp_path / "f.mcap").open("wb") as fh:
+        w = Writer(fh)
+        w.start(profile="ros1", library="mcap convert")
+        sid = w.register_schema("sensor_msgs/Imu", "ros1msg", b"Header header\n")
+        cid = w.register_channel("/imu", "ros1", sid)
+        w.add_message(cid, log_time=T0, publish_time=T0, data=b"\x00" * 64)
+        w.finish()
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {
+        "source": "f.mcap", "imu": {"topic": "/imu"}}}})
+    assert_user_error(run_cli("ingest", rig, "--out", tmp_path / "out"), 3, "ros1msg", "ROS 1 messages",
+                      "rosbags-convert")

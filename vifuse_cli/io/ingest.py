@@ -771,6 +771,12 @@ class Ingest:
                 "and "
                 f"message encoding {ch.message_encoding!r}; only ROS 2 'ros2msg' schemas with 'cdr' messages "
                 "are supported (ros2idl, protobuf, json... are not)"
+                + (
+                    "; this MCAP holds ROS 1 messages (converted from a .bag?): convert them to ROS 2 "
+                    "(e.g. with rosbags-convert)"
+                    if ch.schema_encoding == "ros1msg" or ch.message_encoding == "ros1"
+                    else ""
+                )
             )
         ty = normalize_type_name(ch.schema_name)
         if ty not in SUPPORTED_TYPES[r.kind]:

@@ -262,7 +262,43 @@ def _source_kind(source: Path) -> str:
         if is_rosbag2_folder(source):  # ros2 bag record output: metadata.yaml + split *.mcap files
             return "mcap"
         return "csv"
-    return "mcap" if source.suffix.lower() == ".mcap" else "csv"
+    return _file_kind(source)
+
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _file_kind(source: Path) -> str:
+    """'mcap' or 'csv' for a file source, by its first bytes (then its suffix); recordings vifuse cannot
+    read (ROS 1 bags, rosbag2 sqlite3, compressed files) are a RecordingError saying what they are."""
+    from vifuse_cli.errors import RecordingError
+
+    try:
+        with source.open("rb") as fh:
+            head = fh.read(16)
+    except OSError as exc:
+        raise RecordingError(f"{source}: cannot read the recording: {exc}") from exc
+    suffix = "".join(source.suffixes[-2:]).lower()
+    if head.startswith(_MCAP_MAGIC) or source.suffix.lower() == ".mcap":
+        return "mcap"
+    if head.startswith(b"#ROSBAG") or source.suffix.lower() == ".bag":
+        raise RecordingError(
+            f"{source}: a ROS 1 bag; vifuse reads ROS 2 recordings (MCAP): convert its messages to ROS 2 "
+            "(e.g. with rosbags-convert) into an MCAP bag (`mcap convert` alone keeps ROS 1 messages)"
+        )
+    if head.startswith(b"SQLite format 3\0") or source.suffix.lower() == ".db3":
+        raise RecordingError(
+            f"{source}: a rosbag2 sqlite3 (.db3) file; vifuse reads the mcap storage: convert it with "
+            "`ros2 bag convert` (storage_id: mcap) or `mcap convert IN.db3 OUT.mcap`"
+        )
+    if head.startswith(b"\x28\xb5\x2f\xfd") or head.startswith(b"\x04\x22\x4d\x18") or suffix.endswith(
+        (".zstd", ".zst", ".lz4")
+    ):
+        raise RecordingError(
+            f"{source}: a compressed file (zstd or lz4, as `ros2 bag record --compression-mode file` writes); "
+            "decompress it first (e.g. `zstd -d`)"
+        )
+    return "csv"
 
 
 def load_rig(path: Path | str) -> Rig:
