@@ -140,3 +140,64 @@ def test_ros1_messages_in_an_mcap_say_how_to_convert(tmp_path):
         "source": "f.mcap", "imu": {"topic": "/imu"}}}})
     assert_user_error(run_cli("ingest", rig, "--out", tmp_path / "out"), 3, "ros1msg", "ROS 1 messages",
                       "rosbags-convert")
+
+
+# ------------------------------------------------------------------------------ units and clocks
+
+
+def _spinning_recording(folder: Path, gyro_scale: float, rate: float = 0.5, mocap: bool = True,
+                        imu_offset_ns: int = 0) -> Path:
+    """2 s of an IMU turning at ``rate`` rad/s about z (its gyro multiplied by ``gyro_scale``), with
+    motion capture of the same turn; the IMU stamps shifted by ``imu_offset_ns``."""
+    from scipy.spatial.transform import Rotation
+
+    msgs = []
+    for i in range(400):
+        t = T0 + i * 5_000_000
+        msgs.append(("/imu", R.IMU, R.imu_message(t + imu_offset_ns, [0, 0, rate * gyro_scale], [0, 0, 9.81]), t))
+    if mocap:
+        for i in range(200):
+            t = T0 + i * 10_000_000
+            q = Rotation.from_rotvec([0, 0, rate * i * 0.01]).as_quat()
+            msgs.append(("/pose", R.POSE_STAMPED, R.pose_stamped_message(t, [0, 0, 1], q), t))
+    msgs.sort(key=lambda m: m[3])
+    write_rosbag2_mcap(folder / "f.mcap", msgs)
+    agent = {"source": "f.mcap", "imu": {"topic": "/imu"}}
+    if mocap:
+        agent["mocap"] = {"topic": "/pose"}
+    return write_yaml(folder / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": agent}})
+
+
+@pytest.mark.parametrize(
+    "gyro_scale, rate, mocap, warned",
+    [
+        (1.0, 0.5, True, None),  # rad/s: no warning
+        (np.rad2deg(1.0), 0.5, True, "57 times the rotation rate of the motion capture"),
+        (np.rad2deg(1.0), 3.0, False, "beyond the +-34.9 rad/s"),
+        (1.0, 3.0, False, None),
+    ],
+    ids=["rad_s", "deg_s_vs_mocap", "deg_s_beyond_full_scale", "rad_s_no_mocap"],
+)
+def test_gyro_in_deg_per_s_is_warned_about(tmp_path, gyro_scale, rate, mocap, warned):
+    """A gyro logged in deg/s (a user error sensor_msgs/Imu forbids, common in CSV exports): before, the
+    run went through and every window was ``inconsistent`` with nothing saying why."""
+    rig = _spinning_recording(tmp_path, gyro_scale, rate, mocap)
+    ingest(rig, tmp_path / "out")
+    deg = [w for w in manifest(tmp_path / "out")["warnings"] if "deg/s" in w]
+    if warned is None:
+        assert deg == []
+    else:
+        assert len(deg) == 1 and "agents.solo.imu: the gyro looks like deg/s" in deg[0] and warned in deg[0], deg
+
+
+def test_streams_on_different_clocks_are_warned_about(tmp_path):
+    """IMU stamped with time since boot, mocap with wall time, ``clock: common``: before, ingest said
+    nothing and the run ended in evaluate with "no solution has motion-capture truth"."""
+    rig = _spinning_recording(tmp_path, 1.0, imu_offset_ns=-T0 + 12_000_000_000)
+    ingest(rig, tmp_path / "out")
+    w = [x for x in manifest(tmp_path / "out")["warnings"] if "do not overlap" in x]
+    assert len(w) == 1 and "agents.solo: the mocap stream" in w[0] and "clock: per-agent" in w[0], w
+    assert "[12.000, 13.995] s" in w[0]
+    rig = _spinning_recording(tmp_path, 1.0, imu_offset_ns=3_000_000)  # overlapping: nothing said
+    ingest(rig, tmp_path / "out")
+    assert not [x for x in manifest(tmp_path / "out")["warnings"] if "do not overlap" in x]

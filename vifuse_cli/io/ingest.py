@@ -149,6 +149,7 @@ class NumericCollector:
         self._buffers: dict[str, list[dict[str, Any]]] = {}
         self._buffered: dict[str, int] = {}
         self.agents: list[str] = []
+        self.rate_p95: dict[str, float] = {}  # agent -> 95th percentile of its rotation rate, rad/s (see finish)
 
     def add(self, agent: str, cols: dict[str, np.ndarray], stream_key: str) -> None:
         st = self.acct.stream(stream_key)
@@ -231,6 +232,9 @@ class NumericCollector:
                 writer.write(tbl)
                 st.rows = tbl.num_rows
                 rows[agent] = tbl.num_rows
+                rate = rotation_rate_p95(tbl, self.table)
+                if rate is not None:
+                    self.rate_p95[agent] = rate
                 if tbl.num_rows:
                     ts = tbl.column("t_ns").to_numpy()
                     st.t_min_ns, st.t_max_ns = int(ts[0]), int(ts[-1])
@@ -271,6 +275,35 @@ def binary_column(refs: Sequence[tuple[Any, int, int]], type_: pa.DataType = pa.
         chunks.append(pa.Array.from_buffers(built, count, [None, offsets, data], 0, first))
     col = pa.chunked_array(chunks, type=built)
     return col if built == type_ else col.cast(type_)
+
+
+GYRO_FULL_SCALE = np.deg2rad(2000.0)  # rad/s: the largest range of common MEMS gyros (+-2000 deg/s)
+RATE_SAMPLE = 200_000  # rows used for the rotation-rate percentiles (evenly spread over the flight)
+
+
+def rotation_rate_p95(tbl: pa.Table, table: str) -> float | None:
+    """95th percentile of an agent's rotation rate in rad/s: ``|gyro|`` for the IMU, the angle between
+    consecutive mocap orientations over their time step for mocap. For the unit checks of
+    :meth:`Ingest.check_units`; None when there are too few rows."""
+    n = tbl.num_rows
+    step = max(1, n // RATE_SAMPLE)
+    if table == "imu":
+        if n < 10:
+            return None
+        w = np.column_stack([tbl.column(c).to_numpy()[::step] for c in ("gx", "gy", "gz")])
+        return float(np.percentile(np.linalg.norm(w, axis=1), 95))
+    if table == "mocap" and n >= 20:
+        idx = np.arange(0, n - 1, step)
+        q = np.column_stack([tbl.column(c).to_numpy() for c in ("qx", "qy", "qz", "qw")])
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        t = tbl.column("t_ns").to_numpy()
+        dt = (t[idx + 1] - t[idx]) * 1e-9
+        dot = np.clip(np.abs(np.sum(q[idx] * q[idx + 1], axis=1)), 0.0, 1.0)
+        ok = dt > 0
+        if ok.sum() < 10:
+            return None
+        return float(np.percentile(2.0 * np.arccos(dot[ok]) / dt[ok], 95))
+    return None
 
 
 def stamp_or_log_time(t_ns: np.ndarray, log_t_ns: np.ndarray, st: StreamStats) -> np.ndarray:
@@ -1384,6 +1417,8 @@ class Ingest:
         rows["imu"] = self.imu.finish(out, lambda a: f"{a}/imu")
         rows["mocap"] = self.mocap.finish(out, lambda a: f"{a}/mocap")
         rows["frames"] = self.frames.finish()
+        self.check_units()
+        self.check_time_overlap()
         for name, a in self.rig.agents.items():
             st = self.acct.streams.get(f"{name}/imu")
             if st is None or st.rows == 0:
@@ -1508,6 +1543,55 @@ class Ingest:
         manifest = self.manifest(rows, bearings_info)
         jsonschema.Draft202012Validator(load_json_schema("manifest")).validate(manifest)
         write_json_atomic(out / "manifest.json", manifest)
+
+    def check_units(self) -> None:
+        """Warn when an IMU's gyro looks like deg/s: rates beyond any MEMS gyro's range in rad/s, or
+        about 57 (180/pi) times the rotation rate the motion capture shows."""
+        for name in self.rig.agents:
+            gyro = self.imu.rate_p95.get(name)
+            if gyro is None:
+                continue
+            mocap = self.mocap.rate_p95.get(name)
+            why = None
+            if gyro > GYRO_FULL_SCALE:
+                why = (f"95 % of |gyro| is up to {gyro:.1f}, beyond the +-{GYRO_FULL_SCALE:.1f} rad/s "
+                       "(2000 deg/s) range of MEMS gyros")
+            elif mocap is not None and mocap > 0.2 and 30.0 < gyro / mocap < 110.0:
+                why = (f"|gyro| (95th percentile {gyro:.2f}) is {gyro / mocap:.0f} times the rotation rate "
+                       f"of the motion capture ({mocap:.2f} rad/s); deg/s is 57.3 times rad/s")
+            if why:
+                self.acct.warn(
+                    f"agents.{name}.imu: the gyro looks like deg/s, vifuse expects rad/s (sensor_msgs/Imu "
+                    f"angular_velocity, EuRoC w_RS_S): {why}"
+                )
+
+    def check_time_overlap(self) -> None:
+        """Warn when an agent's streams do not overlap in time: a camera or IMU stamped on another clock
+        (e.g. time since boot against wall time) gives windows with no bearings or no truth."""
+        def span(key: str) -> tuple[int, int] | None:
+            st = self.acct.streams.get(key)
+            if st is None or not st.rows or st.t_min_ns is None or st.t_max_ns is None:
+                return None
+            return st.t_min_ns, st.t_max_ns
+
+        def fmt(sp: tuple[int, int]) -> str:
+            return f"[{sp[0] * 1e-9:.3f}, {sp[1] * 1e-9:.3f}] s"
+
+        for name in self.rig.agents:
+            imu = span(f"{name}/imu")
+            if imu is None:
+                continue
+            others = [(f"{name}/{CAMERA}", "camera")]
+            if self.rig.clock == "common":  # per-agent: mocap is on its own clock by design
+                others.append((f"{name}/mocap", "mocap"))
+            for key, what in others:
+                sp = span(key)
+                if sp is not None and (sp[1] < imu[0] or sp[0] > imu[1]):
+                    hint = "" if what == "camera" else " (or set clock: per-agent in the rig)"
+                    self.acct.warn(
+                        f"agents.{name}: the {what} stream {fmt(sp)} and the IMU {fmt(imu)} do not overlap in "
+                        f"time: they are stamped on different clocks{hint}"
+                    )
 
     def _imu_source(self, a: AgentConfig) -> str:
         if a.imu.file is not None:
