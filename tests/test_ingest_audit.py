@@ -201,3 +201,43 @@ def test_streams_on_different_clocks_are_warned_about(tmp_path):
     rig = _spinning_recording(tmp_path, 1.0, imu_offset_ns=3_000_000)  # overlapping: nothing said
     ingest(rig, tmp_path / "out")
     assert not [x for x in manifest(tmp_path / "out")["warnings"] if "do not overlap" in x]
+
+
+# ------------------------------------------------------------------------------ OpenCV-written YAML
+
+
+def _opencv_matrix(m: np.ndarray) -> str:
+    return ("!!opencv-matrix\n  rows: 4\n  cols: 4\n  dt: d\n  data: [" + ", ".join(repr(float(x)) for x in m.ravel())
+            + "]\n")
+
+
+def test_opencv_yaml_calibration_files_are_read(tmp_path):
+    """``%YAML:1.0`` first lines and ``!!opencv-matrix`` values, as cv::FileStorage writes calibration
+    files (VINS/ORB-SLAM tools, camera drivers): before, "invalid YAML (while scanning a directive ...)"
+    for a sensor.yaml or camchain written that way."""
+    from test_ingest_fixtures import make_asl_folder
+
+    from vifuse_cli.io.rig import load_rig
+
+    truth = make_asl_folder(tmp_path / "a", n_imu=20, n_cam=2, n_gt=10)
+    mav0 = tmp_path / "a" / "mav0"
+    for sensor in ("cam0", "imu0"):
+        p = mav0 / sensor / "sensor.yaml"
+        p.write_text("%YAML:1.0\n---\n" + p.read_text())
+    t_c_b = np.linalg.inv(truth["T_B_C"])
+    cam = camchain_doc()["cam0"]
+    lines = ["%YAML:1.0", "cam0:"]
+    for k in ("camera_model", "intrinsics", "distortion_model", "distortion_coeffs", "resolution"):
+        lines.append(f"  {k}: {json.dumps(cam[k])}")
+    lines.append("  T_cam_imu: " + _opencv_matrix(t_c_b).replace("\n  ", "\n    ").rstrip())
+    (tmp_path / "camchain.yaml").write_text("\n".join(lines) + "\n")
+    agents = {"alpha": {"source": "a", "imu": {}, "camera": {"camchain": "camchain.yaml"}},
+              "bravo": {"source": "a", "imu": {}, "camera": {}}}
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": agents})
+    out = tmp_path / "out"
+    ingest(rig, out)
+    ds = load_rig(out / "rig.yaml")
+    for name in ("alpha", "bravo"):  # from the camchain / from cam0/sensor.yaml: the same T_C_B
+        np.testing.assert_allclose(ds.agents[name].camera.calibration.T_cam_imu, t_c_b, atol=1e-12)
+    assert ds.agents["alpha"].camera.calibration.intrinsics == tuple(cam["intrinsics"])
+    assert ds.agents["bravo"].imu.noise.gyroscope_noise_density == 1.6968e-04  # imu0/sensor.yaml

@@ -42,6 +42,7 @@ import yaml
 
 from vifuse_cli.errors import MissingStreamError, RecordingError
 from vifuse_cli.io.images import jpeg_size, png_size, sniff_format
+from vifuse_cli.io.rig import load_yaml_text
 
 CSV_BLOCK = 8 << 20  # bytes per streamed CSV block
 
@@ -453,8 +454,8 @@ def _sensor_yaml(path: Path) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, OSError) as exc:
+        doc = load_yaml_text(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
         raise RecordingError(f"{path}: invalid YAML ({exc})") from exc
     if not isinstance(doc, dict):
         raise RecordingError(f"{path}: expected a mapping (EuRoC sensor.yaml)")

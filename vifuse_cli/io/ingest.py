@@ -75,6 +75,7 @@ from vifuse_cli.io.rig import (
     Rig,
     load_kalibr_camchain,
     load_rig,
+    load_yaml_text,
     validate_rig_document,
 )
 from vifuse_cli.io.store import TableWriter, atomic_path, write_json_atomic, write_table
@@ -1391,8 +1392,8 @@ class Ingest:
     def resolve_camera_calibration(self, a: AgentConfig) -> None:
         assert a.camera is not None
         if a.camera.calibration is not None:
-            with a.camera.camchain.open("r", encoding="utf-8") as fh:  # type: ignore[union-attr]
-                self.cal[a.name] = CameraCal(yaml.safe_load(fh), str(a.camera.camchain))
+            doc = load_yaml_text(a.camera.camchain.read_text(encoding="utf-8"))  # type: ignore[union-attr]
+            self.cal[a.name] = CameraCal(doc, str(a.camera.camchain))
             self.add_input(a.camera.camchain, "kalibr_camchain")  # type: ignore[arg-type]
             return
         ci = self.camera_info_msgs.get(a.name)

@@ -126,14 +126,36 @@ class Rig:
         return replace(self, agents=agents)
 
 
+class _CalibrationLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that also reads what OpenCV's ``cv::FileStorage`` writes (VINS, ORB-SLAM and
+    many camera drivers' calibration files): ``!!opencv-matrix`` mappings (rows, cols, dt, data) are read
+    as plain mappings, which :func:`_matrix` and EuRoC ``T_BS`` accept."""
+
+
+_CalibrationLoader.add_constructor(
+    "tag:yaml.org,2002:opencv-matrix", lambda loader, node: loader.construct_mapping(node, deep=True)
+)
+
+
+def load_yaml_text(text: str) -> Any:
+    """Parse a YAML document as :func:`yaml.safe_load` does, accepting OpenCV's files too: a first line
+    ``%YAML:1.0`` (a directive PyYAML rejects: YAML spells it ``%YAML 1.0``) and ``!!opencv-matrix``."""
+    if text.startswith("\ufeff"):
+        text = text[1:]
+    if text.startswith("%YAML:"):
+        text = text.split("\n", 1)[1] if "\n" in text else ""
+        if text.lstrip().startswith("---"):
+            text = text.lstrip()[3:]
+    return yaml.load(text, Loader=_CalibrationLoader)  # noqa: S506 - a SafeLoader subclass
+
+
 def _read_yaml(path: Path, what: str) -> Any:
     if not path.exists():
         raise RigError(f"{path}: {what} not found")
     if path.is_dir():
         raise RigError(f"{path}: {what} is a folder, expected a YAML file")
     try:
-        with path.open("r", encoding="utf-8") as fh:
-            return yaml.safe_load(fh)
+        return load_yaml_text(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
@@ -167,6 +189,12 @@ def validate_rig_document(doc: Any, path: Path) -> None:
 
 
 def _matrix(value: Any, path: Path, key: str, shape: tuple[int, ...]) -> np.ndarray:
+    if isinstance(value, dict) and "data" in value:  # OpenCV !!opencv-matrix / EuRoC {rows, cols, data}
+        try:
+            value = np.asarray(value["data"], dtype=float).reshape(int(value.get("rows", -1)), -1)
+            value = value.reshape(shape) if value.size == int(np.prod(shape)) else value
+        except (TypeError, ValueError) as exc:
+            raise RigError(f"{path}: key {key}: expected rows, cols and data = rows x cols numbers") from exc
     try:
         m = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
