@@ -241,3 +241,58 @@ def test_opencv_yaml_calibration_files_are_read(tmp_path):
         np.testing.assert_allclose(ds.agents[name].camera.calibration.T_cam_imu, t_c_b, atol=1e-12)
     assert ds.agents["alpha"].camera.calibration.intrinsics == tuple(cam["intrinsics"])
     assert ds.agents["bravo"].imu.noise.gyroscope_noise_density == 1.6968e-04  # imu0/sensor.yaml
+
+
+# ------------------------------------------------------------------------------ distortion model names
+
+
+@pytest.mark.parametrize(
+    "name, expected",
+    [("radial-tangential", "radtan"), ("equidist", "equidistant"), ("Equidistant", "equidistant"),
+     ("kannala_brandt", "equidistant"), ("plumb_bob", "radtan")],
+)
+def test_camchain_distortion_model_spellings(tmp_path, name, expected):
+    """Other tools' names for Kalibr's two models (EuRoC sensor.yaml's radial-tangential, Kalibr's
+    pinhole-equi as equidist, OpenCV's Kannala-Brandt): before, "'equidist' is not supported"."""
+    from vifuse_cli.io.rig import load_kalibr_camchain
+
+    doc = camchain_doc()
+    doc["cam0"]["distortion_model"] = name
+    cal = load_kalibr_camchain(write_yaml(tmp_path / "camchain.yaml", doc))
+    assert cal.distortion_model == expected
+    assert cal.distortion == tuple(doc["cam0"]["distortion_coeffs"])
+
+
+def _camera_info(model: str, d: list[float]):
+    from vifuse_cli.io.cdr import CameraInfoRecord
+
+    k = (300.0, 0.0, 32.0, 0.0, 301.0, 24.0, 0.0, 0.0, 1.0)
+    return CameraInfoRecord(t_ns=T0, width=64, height=48, distortion_model=model, d=list(d), k=list(k))
+
+
+@pytest.mark.parametrize(
+    "model, d, expected_model, expected_d",
+    [
+        ("plumb_bob", [], "none", []),  # drivers of rectified cameras publish no coefficients
+        ("", [], "none", []),
+        ("rational_polynomial", [0.1, -0.01, 0.001, 0.002, 0.003, 0.0, 0.0, 0.0], "radtan",
+         [0.1, -0.01, 0.001, 0.002, 0.003]),
+        ("plumb_bob", [0.1, -0.01, 0.001, 0.002, 0.0], "radtan", [0.1, -0.01, 0.001, 0.002]),
+    ],
+)
+def test_camera_info_without_coefficients_or_rational_polynomial(model, d, expected_model, expected_d):
+    """CameraInfo as real drivers publish it: an empty ``d`` (before: "plumb_bob needs 4 or 5
+    coefficients, got 0") and rational_polynomial whose k4-k6 are 0 (before: not supported)."""
+    from vifuse_cli.io.ingest import camchain_from_camera_info
+
+    cam = camchain_from_camera_info(_camera_info(model, d), "agents.a.camera")["cam0"]
+    assert cam["distortion_model"] == expected_model and cam["distortion_coeffs"] == expected_d
+    assert cam["intrinsics"] == [300.0, 301.0, 32.0, 24.0]
+
+
+def test_camera_info_rational_polynomial_with_k4_to_k6_is_named():
+    from vifuse_cli.errors import RecordingError
+    from vifuse_cli.io.ingest import camchain_from_camera_info
+
+    with pytest.raises(RecordingError, match="rational_polynomial with k4, k5, k6"):
+        camchain_from_camera_info(_camera_info("rational_polynomial", [0.1, 0, 0, 0, 0, 0.5, 0, 0]), "agents.a.camera")

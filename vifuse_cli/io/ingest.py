@@ -1730,8 +1730,11 @@ def guess_camera_info_topic(image_topic: str, topics: dict[str, ChannelInfo]) ->
 _CI_MODELS = {
     "plumb_bob": "radtan",
     "radtan": "radtan",
+    "rational_polynomial": "radtan",  # k1 k2 p1 p2 k3 k4 k5 k6: plumb_bob when k4 = k5 = k6 = 0
     "equidistant": "equidistant",
     "fisheye": "equidistant",
+    "none": "none",
+    "": "none",
 }
 
 
@@ -1740,11 +1743,25 @@ def camchain_from_camera_info(ci: CameraInfoRecord, key: str) -> dict[str, Any]:
     model = ci.distortion_model.lower()
     if model not in _CI_MODELS:
         raise RecordingError(
-            f"{key}: CameraInfo distortion_model {ci.distortion_model!r} is not supported (plumb_bob, equidistant)"
+            f"{key}: CameraInfo distortion_model {ci.distortion_model!r} is not supported (plumb_bob, "
+            "rational_polynomial without k4-k6, equidistant); give a Kalibr camchain"
         )
     dmodel = _CI_MODELS[model]
     d = list(ci.d)
-    if dmodel == "radtan":
+    if model == "rational_polynomial":
+        if len(d) < 8 or any(x != 0.0 for x in d[5:]):
+            raise RecordingError(
+                f"{key}: CameraInfo rational_polynomial with k4, k5, k6 = {d[5:8]} is not supported (only its "
+                "plumb_bob part: k4 = k5 = k6 = 0); give a Kalibr camchain (radtan or equidistant)"
+            )
+        d = d[:5]
+    if not d:  # no coefficients (drivers of rectified or uncalibrated-distortion cameras): no distortion
+        dmodel = "none"
+    if dmodel == "none":
+        if any(d):
+            raise RecordingError(f"{key}: CameraInfo distortion_model {ci.distortion_model!r} with coefficients {d}")
+        d = []
+    elif dmodel == "radtan":
         if len(d) == 5 and d[4] == 0.0:
             d = d[:4]
         if len(d) not in (4, 5):

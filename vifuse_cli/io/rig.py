@@ -235,8 +235,11 @@ def load_kalibr_imu(path: Path) -> ImuNoise:
     return ImuNoise(**values, source=str(path))
 
 
-_DISTORTION_ALIASES = {"radtan": "radtan", "plumb_bob": "radtan", "equidistant": "equidistant",
-                       "fisheye": "equidistant", "none": "none"}
+_DISTORTION_ALIASES = {
+    "radtan": "radtan", "plumb_bob": "radtan", "radial-tangential": "radtan", "radial_tangential": "radtan",
+    "equidistant": "equidistant", "equidist": "equidistant", "equi": "equidistant", "fisheye": "equidistant",
+    "kannala_brandt": "equidistant", "none": "none",
+}  # Kalibr's names, then those of EuRoC sensor.yaml, ROS CameraInfo and OpenCV for the same models
 
 
 def load_kalibr_camchain(path: Path, camera: str = "cam0") -> CameraCalibration:
@@ -255,7 +258,7 @@ def load_kalibr_camchain(path: Path, camera: str = "cam0") -> CameraCalibration:
             raise RigError(f"{path}: key {pre}{k} is missing")
     intr = _matrix(c["intrinsics"], path, pre + "intrinsics", (4,))
     res = _matrix(c["resolution"], path, pre + "resolution", (2,))
-    dmodel = str(c.get("distortion_model", "none"))
+    dmodel = str(c.get("distortion_model", "none")).strip().lower()
     if dmodel not in _DISTORTION_ALIASES:
         raise RigError(f"{path}: key {pre}distortion_model: {dmodel!r} is not supported "
                        "(expected radtan, equidistant or none)")
