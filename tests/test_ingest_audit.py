@@ -296,3 +296,22 @@ def test_camera_info_rational_polynomial_with_k4_to_k6_is_named():
 
     with pytest.raises(RecordingError, match="rational_polynomial with k4, k5, k6"):
         camchain_from_camera_info(_camera_info("rational_polynomial", [0.1, 0, 0, 0, 0, 0.5, 0, 0]), "agents.a.camera")
+
+
+# ------------------------------------------------------------------------------ CSV logs
+
+
+def test_csv_time_stamps_in_seconds_are_named_as_such(tmp_path):
+    """An IMU CSV whose first column is seconds (``1403636579.758555``): before, the error said the
+    time stamp "is not a number", which it is."""
+    from test_ingest_fixtures import make_asl_folder
+
+    make_asl_folder(tmp_path / "a", n_imu=5, n_cam=1, n_gt=3)
+    csv = tmp_path / "a" / "mav0" / "imu0" / "data.csv"
+    lines = csv.read_text().splitlines()
+    t = int(lines[1].split(",")[0])
+    lines[1] = f"{t // 10**9}.{t % 10**9:09d}," + lines[1].split(",", 1)[1]
+    csv.write_text("\n".join(lines) + "\n")
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"a": {"source": "a", "imu": {}}}})
+    r = run_cli("ingest", rig, "--out", tmp_path / "out")
+    assert_user_error(r, 3, str(csv), "line 2", "column timestamp", "is not an integer", "nanoseconds")

@@ -190,12 +190,16 @@ def csv_error_message(path: Path, names: list[str], arrow_msg: str) -> str:
         return f"{path}: {first}"
     col, value = int(m.group(1)), m.group(2)
     name = names[col] if col < len(names) else f"#{col + 1}"
+    what = "is not a number"
+    if col == 0 and re.fullmatch(r"\s*[+-]?(\d+\.\d*|\.\d+|\d+(\.\d*)?[eE][+-]?\d+)\s*", value):
+        what = ("is not an integer: time stamps are integer nanoseconds (EuRoC '#timestamp [ns]'); "
+                "a log in seconds must be converted")
     with path.open("r", encoding="utf-8", errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
             cells = line.rstrip("\r\n").split(",")
-            if lineno > 1 and col < len(cells) and cells[col].strip() == value:
-                return f"{path}: line {lineno}: column {name}: {value!r} is not a number"
-    return f"{path}: column {name}: {value!r} is not a number"
+            if lineno > 1 and col < len(cells) and cells[col].strip() == value.strip():
+                return f"{path}: line {lineno}: column {name}: {value!r} {what}"
+    return f"{path}: column {name}: {value!r} {what}"
 
 
 # ----------------------------------------------------------------------------------------- IMU
