@@ -315,3 +315,27 @@ def test_csv_time_stamps_in_seconds_are_named_as_such(tmp_path):
     rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"a": {"source": "a", "imu": {}}}})
     r = run_cli("ingest", rig, "--out", tmp_path / "out")
     assert_user_error(r, 3, str(csv), "line 2", "column timestamp", "is not an integer", "nanoseconds")
+
+
+def test_many_repeated_imu_stamps_are_warned_about(tmp_path):
+    """A driver that stamps IMU samples in bursts (several samples, one stamp) loses most of them to
+    ``duplicate_timestamp``: before, counted in the manifest only; now also a warning. A stray
+    duplicate (a resent message) is still only counted."""
+    def record(period: int) -> dict:
+        msgs = [("/imu", R.IMU, R.imu_message(T0 + (i // period) * 5_000_000, [i, 0, 0], [0, 0, 9.81]), T0 + i)
+                for i in range(200)]
+        if period == 1:
+            msgs.append(("/imu", R.IMU, R.imu_message(T0, [0, 0, 0], [0, 0, 9.81]), T0 + 500))
+        write_rosbag2_mcap(tmp_path / "f.mcap", msgs)
+        rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {
+            "source": "f.mcap", "imu": {"topic": "/imu"}}}})
+        ingest(rig, tmp_path / "out")
+        return manifest(tmp_path / "out")
+
+    m = record(4)
+    assert m["left_out"]["duplicate_timestamp"] == {"solo/imu": 150}
+    w = [x for x in m["warnings"] if "repeat an earlier time stamp" in x]
+    assert len(w) == 1 and w[0].startswith("solo/imu: 150 of 200 imu samples"), w
+    m = record(1)
+    assert m["left_out"]["duplicate_timestamp"] == {"solo/imu": 1}
+    assert not [x for x in m["warnings"] if "repeat an earlier time stamp" in x]

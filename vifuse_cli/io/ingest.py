@@ -83,6 +83,7 @@ from vifuse_cli.schemas import load_json_schema
 
 logger = logging.getLogger("vifuse")
 
+DUPLICATE_WARN_FRACTION = 100  # warn when more than 1 in this many IMU/mocap samples repeat a time stamp
 SCRATCH_ROWS = 65536  # IMU/mocap rows buffered per agent before a scratch write
 IMU_MERGE = 4096  # IMU messages of one channel decoded together (a chunk holds a few dozen: per-call costs)
 FRAME_GROUP = 128  # frames per row group (scratch and output): streaming readers load one at a time
@@ -229,6 +230,12 @@ class NumericCollector:
                     st.repaired["out_of_order_sorted"] += ooo
                 if dup:
                     st.left_out["duplicate_timestamp"] += dup
+                    if dup * DUPLICATE_WARN_FRACTION > len(t):
+                        self.acct.warn(
+                            f"{stream_key(agent)}: {dup} of {len(t)} {self.table} samples repeat an earlier "
+                            "time stamp and are left out (only the first of each is kept): does the driver "
+                            "stamp several samples with one time?"
+                        )
                 tbl = tbl.take(pa.array(order)).append_column("agent", pa.array([agent] * len(order), pa.string()))
                 writer.write(tbl)
                 st.rows = tbl.num_rows
