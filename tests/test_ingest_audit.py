@@ -339,3 +339,59 @@ def test_many_repeated_imu_stamps_are_warned_about(tmp_path):
     m = record(1)
     assert m["left_out"]["duplicate_timestamp"] == {"solo/imu": 1}
     assert not [x for x in m["warnings"] if "repeat an earlier time stamp" in x]
+
+
+# ------------------------------------------------------------------------------ raw image encodings
+
+
+def bt601_yuv422(rgb: np.ndarray, order: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (H, W * 2) uint8 YUV 4:2:2 by the BT.601 video-range formulas (U, V of
+    the left pixel of each pair), packed ``YUYV`` or ``UYVY``."""
+    x = rgb.astype(float) / 255.0
+    r, g, b = x[..., 0], x[..., 1], x[..., 2]
+    y = 16 + 65.481 * r + 128.553 * g + 24.966 * b
+    u = 128 - 37.797 * r - 74.203 * g + 112.0 * b
+    v = 128 + 112.0 * r - 93.786 * g - 18.214 * b
+    h, w = y.shape
+    out = np.empty((h, w // 2, 4))
+    y0, y1, u0, v0 = y[:, 0::2], y[:, 1::2], u[:, 0::2], v[:, 0::2]
+    planes = (y0, u0, y1, v0) if order == "yuyv" else (u0, y0, v0, y1)
+    for k, plane in enumerate(planes):
+        out[..., k] = plane
+    return np.round(out).astype(np.uint8).reshape(h, w * 2)
+
+
+@pytest.mark.parametrize("chunked", [True, False])
+@pytest.mark.parametrize("encoding, order", [("yuv422_yuy2", "yuyv"), ("yuv422", "uyvy"), ("yuyv", "yuyv")])
+def test_yuv422_frames_are_stored_as_bgr8(tmp_path, chunked, encoding, order):
+    """USB (UVC) cameras send YUV 4:2:2 (``yuv422_yuy2``; ``yuv422`` is UYVY): before, every frame was
+    left out ("unsupported raw encoding") and the ingest failed. Now each is converted to bgr8 (the
+    detector's input), with row padding removed first."""
+    rgb = np.zeros((6, 8, 3), np.uint8)
+    rgb[:, :4] = (255, 0, 0)  # red left half, green right half
+    rgb[:, 4:] = (0, 255, 0)
+    packed = bt601_yuv422(rgb, order)
+    step = packed.shape[1] + 4
+    padded = np.zeros((6, step), np.uint8)
+    padded[:, : packed.shape[1]] = packed
+    msgs = []
+    for i in range(3):
+        t = T0 + i * 1000
+        data = packed if i else padded
+        msg = {"header": R.header(t), "height": 6, "width": 8, "encoding": encoding, "is_bigendian": 0,
+               "step": int(data.shape[1]), "data": data.tobytes()}
+        msgs.append(("/cam", R.IMAGE, msg, t))
+        msgs.append(("/imu", R.IMU, R.imu_message(t, [0, 0, 0], [0, 0, 9.81]), t))
+    write_rosbag2_mcap(tmp_path / "f.mcap", msgs, chunked=chunked)
+    write_yaml(tmp_path / "cam.yaml", camchain_doc())
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {
+        "source": "f.mcap", "imu": {"topic": "/imu"}, "camera": {"topic": "/cam", "camchain": "cam.yaml"}}}})
+    ingest(rig, tmp_path / "out")
+    frames = pd.read_parquet(tmp_path / "out" / "frames.parquet")
+    assert frames.encoding.tolist() == ["bgr8"] * 3
+    for data in frames.data:
+        bgr = np.frombuffer(data, np.uint8).reshape(6, 8, 3)
+        assert np.abs(bgr[..., ::-1].astype(int) - rgb).max() <= 3
+    m = manifest(tmp_path / "out")
+    assert m["repaired"]["yuv422_converted_to_bgr8"] == {"solo/cam0": 3}
+    assert m["repaired"]["row_padding_removed"] == {"solo/cam0": 1}

@@ -25,7 +25,22 @@ RAW_CHANNELS = {
     "bayer_bggr8": 1,
     "bayer_gbrg8": 1,
     "bayer_grbg8": 1,
+    "yuv422": 2,  # UYVY (ROS image_encodings YUV422); converted to bgr8 at ingest
+    "uyvy": 2,
+    "yuv422_yuy2": 2,  # YUYV, as USB (UVC) cameras send it
+    "yuyv": 2,
 }
+
+YUV422_TO_BGR = {"yuv422": "COLOR_YUV2BGR_UYVY", "uyvy": "COLOR_YUV2BGR_UYVY",
+                 "yuv422_yuy2": "COLOR_YUV2BGR_YUY2", "yuyv": "COLOR_YUV2BGR_YUY2"}
+
+
+def yuv422_to_bgr8(encoding: str, width: int, height: int, data: bytes | memoryview) -> bytes:
+    """Tightly packed YUV 4:2:2 pixels (``encoding`` in :data:`YUV422_TO_BGR`) as bgr8 bytes."""
+    import cv2
+
+    yuv = np.frombuffer(data, np.uint8).reshape(height, width, 2)
+    return cv2.cvtColor(yuv, getattr(cv2, YUV422_TO_BGR[encoding])).tobytes()
 
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
@@ -163,4 +178,6 @@ def check_raw(encoding: str, width: int, height: int, step: int, nbytes: int) ->
         return f"step {step} < width {width} x {RAW_CHANNELS[enc]} bytes"
     if nbytes != step * height:
         return f"{nbytes} data bytes, expected step x height = {step * height}"
+    if enc in YUV422_TO_BGR and width % 2:
+        return f"odd width {width} for {encoding} (4:2:2 pixels come in pairs)"
     return None

@@ -62,10 +62,12 @@ from vifuse_cli.io.cdr import (
 )
 from vifuse_cli.io.images import (
     RAW_CHANNELS,
+    YUV422_TO_BGR,
     JpegSizeCache,
     check_compressed,
     check_compressed_batch,
     check_raw,
+    yuv422_to_bgr8,
 )
 from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile, describe_topics, mcap_files
 from vifuse_cli.io.rig import (
@@ -1090,6 +1092,7 @@ class Ingest:
                         continue
                     enc, w, h = fr.encoding.lower(), fr.width, fr.height
                     fr.data = raw_pixels(enc, w, h, fr.step, fr.is_bigendian, fr.data, st)
+                    enc, fr.data = stored_pixels(enc, w, h, fr.data, st)
                 t = fr.t_ns
                 if t == 0:  # a driver that never sets header.stamp
                     t = int(log_t)
@@ -1196,13 +1199,14 @@ class Ingest:
             if t == 0:  # a driver that never sets header.stamp
                 t = lt
                 st.repaired[ZERO_STAMP] += 1
-            if step == w * _raw_channels(enc) and not (big and enc in BIG_ENDIAN_SENSITIVE):
+            if step == w * _raw_channels(enc) and not (big and enc in BIG_ENDIAN_SENSITIVE) and enc not in YUV422_TO_BGR:
                 if copy_out:
                     add(r.agent, CAMERA, t, lt, enc, w, h, bytes(view[a:b]), 0, b - a, key)
                 else:
                     add(r.agent, CAMERA, t, lt, enc, w, h, buffer, a, b - a, key)
                 continue
             data = raw_pixels(enc, w, h, step, big, view[a:b], st)
+            enc, data = stored_pixels(enc, w, h, data, st)
             add(r.agent, CAMERA, t, lt, enc, w, h, data, 0, len(data), key)
         return True
 
@@ -1695,6 +1699,17 @@ def raw_pixels(
         data = np.frombuffer(data, ">u2").astype("<u2").tobytes()
         st.repaired["big_endian_pixels_swapped"] += 1
     return data
+
+
+def stored_pixels(
+    enc: str, width: int, height: int, data: bytes | memoryview, st: StreamStats
+) -> tuple[str, bytes | memoryview]:
+    """(encoding, pixels) as the frames table stores them: YUV 4:2:2 (which the detector does not read)
+    converted to bgr8, counted in ``repaired.yuv422_converted_to_bgr8``; every other encoding as it is."""
+    if enc in YUV422_TO_BGR:
+        st.repaired["yuv422_converted_to_bgr8"] += 1
+        return "bgr8", yuv422_to_bgr8(enc, width, height, data)
+    return enc, data
 
 
 def decode_robust(fn: Callable[[list[bytes]], Any], payloads: list[bytes]) -> tuple[Any, list[int]]:
