@@ -395,3 +395,49 @@ def test_yuv422_frames_are_stored_as_bgr8(tmp_path, chunked, encoding, order):
     m = manifest(tmp_path / "out")
     assert m["repaired"]["yuv422_converted_to_bgr8"] == {"solo/cam0": 3}
     assert m["repaired"]["row_padding_removed"] == {"solo/cam0": 1}
+
+
+@pytest.mark.parametrize(
+    "header, order",
+    [
+        # rostopic echo -p / ROS 2 bag-to-CSV exports: %time (receive) and field.header.stamp (used)
+        ("%time,field.header.seq,field.header.stamp,field.header.frame_id,field.orientation.x,field.orientation.y,"
+         "field.orientation.z,field.orientation.w,field.angular_velocity.x,field.angular_velocity.y,"
+         "field.angular_velocity.z,field.linear_acceleration.x,field.linear_acceleration.y,"
+         "field.linear_acceleration.z", "rostopic"),
+        ("t,ax,ay,az,gx,gy,gz", "accel_first"),
+        ("Timestamp (ns), Gyro X (rad/s), Gyro Y (rad/s), Gyro Z (rad/s), Acc X (m/s^2), Acc Y (m/s^2), "
+         "Acc Z (m/s^2)", "euroc_order"),
+    ],
+    ids=["rostopic", "t_ax_gx", "spelled_out"],
+)
+def test_imu_csv_with_other_column_names(tmp_path, header, order):
+    """IMU CSVs that name the EuRoC columns another common way: before, "expected the EuRoC header"."""
+    rng = np.random.default_rng(4)
+    n = 25
+    t = T0 + np.arange(n, dtype=np.int64) * 5_000_000
+    g, a = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)) + [0, 0, 9.81]
+    rows = []
+    for i in range(n):
+        gs, as_ = [repr(float(x)) for x in g[i]], [repr(float(x)) for x in a[i]]
+        if order == "rostopic":
+            cells = [str(t[i] + 123_456), str(i), str(t[i]), "imu", "0", "0", "0", "1", *gs, *as_]
+        elif order == "accel_first":
+            cells = [str(t[i]), *as_, *gs]
+        else:
+            cells = [str(t[i]), *gs, *as_]
+        rows.append(",".join(cells))
+    (tmp_path / "imu.csv").write_text(header + "\n" + "\n".join(rows) + "\n")
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {
+        "source": "imu.csv", "imu": {}}}})
+    ingest(rig, tmp_path / "out")
+    imu = pd.read_parquet(tmp_path / "out" / "imu.parquet")
+    assert imu.t_ns.tolist() == t.tolist()
+    np.testing.assert_array_equal(imu[["gx", "gy", "gz"]].to_numpy(), g)
+    np.testing.assert_array_equal(imu[["ax", "ay", "az"]].to_numpy(), a)
+
+
+def test_imu_csv_header_mixing_names_is_still_an_error(tmp_path):
+    (tmp_path / "imu.csv").write_text("t,gx,gyro_y,gz,ax,ay,az\n1,0,0,0,0,0,9.8\n")
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {"source": "imu.csv", "imu": {}}}})
+    assert_user_error(run_cli("ingest", rig, "--out", tmp_path / "out"), 3, "line 1", "expected the EuRoC header")

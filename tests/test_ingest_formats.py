@@ -536,8 +536,8 @@ def test_euroc_csv_crlf_trailing_blank_line_and_header_variants(tmp_path):
     assert frames.t_ns.tolist() == [int(t[i * 10]) for i in range(4)]
     assert [bytes(b) for b in frames.data] == [png(i) for i in range(4)]
     assert not manifest(tmp_path / "out")["left_out"]
-    # a header that is not EuRoC's is still refused, naming the line
-    (root / "imu0" / "data.csv").write_bytes(b"time,gx,gy,gz,ax,ay,az\r\n1,0,0,0,0,0,9.8\r\n")
+    # a header that is not EuRoC's nor one consistent other naming (test_ingest_audit) is refused, naming the line
+    (root / "imu0" / "data.csv").write_bytes(b"time,gyro_x,gy,gz,ax,ay,az\r\n1,0,0,0,0,0,9.8\r\n")
     r = run_cli("ingest", rig, "--out", tmp_path / "out2")
     assert_user_error(r, 3, "imu0/data.csv: line 1: expected the EuRoC header")
 

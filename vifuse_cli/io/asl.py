@@ -115,6 +115,45 @@ def _check_header(path: Path, expected: list[str], example: str) -> list[str]:
     return names
 
 
+_TIME_NAMES = ("header_stamp", "timestamp", "t_ns", "time_ns", "timestamp_ns", "stamp", "time", "t")
+_GYRO_PREFIXES = ("w_rs_s_", "angular_velocity_", "gyro_", "gyr_", "gyroscope_", "omega_", "g", "w")
+_ACCEL_PREFIXES = ("a_rs_s_", "linear_acceleration_", "accel_", "acc_", "accelerometer_", "a")
+
+
+def _plain_name(cell: str) -> str:
+    """A header cell reduced for matching: ``%time`` -> ``time``, ``field.angular_velocity.x`` ->
+    ``angular_velocity_x``, ``Gyro X (rad/s)`` -> ``gyro_x``."""
+    cell = re.sub(r"\[.*?\]|\(.*?\)", "", cell.strip().lstrip("\ufeff").strip().lstrip("#%")).strip().lower()
+    cell = re.sub(r"^field\.", "", cell)
+    return re.sub(r"[^a-z0-9]+", "_", cell).strip("_")
+
+
+def imu_column_names(line: str) -> list[str] | None:
+    """Column names for an IMU CSV header that is not EuRoC's but names the same columns another common
+    way (``rostopic echo -p`` / ROS 2 CSV exports: ``field.header.stamp``, ``field.angular_velocity.x``...;
+    ``t, gx, gy, gz, ax, ay, az``; ``gyro_x``, ``acc_x``...): the header's cells with the seven matched
+    ones renamed to :data:`IMU_COLUMNS`, or None. The three gyro (and the three accelerometer) columns
+    must share one naming, so a header mixing names is not guessed at."""
+    plain = [_plain_name(c) for c in line.rstrip("\r\n").split(",")]
+    found: dict[str, int] = {}
+    for name in _TIME_NAMES:
+        if plain.count(name) == 1:
+            found[IMU_COLUMNS[0]] = plain.index(name)
+            break
+    for prefixes, columns in ((_GYRO_PREFIXES, IMU_COLUMNS[1:4]), (_ACCEL_PREFIXES, IMU_COLUMNS[4:7])):
+        for pre in prefixes:
+            if all(plain.count(pre + axis) == 1 for axis in "xyz"):
+                for col, axis in zip(columns, "xyz", strict=True):
+                    found[col] = plain.index(pre + axis)
+                break
+    if len(found) != len(IMU_COLUMNS) or len(set(found.values())) != len(IMU_COLUMNS):
+        return None
+    names = [f"_column_{i}" for i in range(len(plain))]
+    for col, i in found.items():
+        names[i] = col
+    return names
+
+
 def _stream_csv(path: Path, names: list[str], types: dict[str, pa.DataType]) -> Iterator[pa.RecordBatch]:
     read = pacsv.ReadOptions(skip_rows=1, column_names=names, block_size=CSV_BLOCK)
     convert = pacsv.ConvertOptions(column_types=types, include_columns=list(types), strings_can_be_null=False)
@@ -210,7 +249,13 @@ def read_imu_csv(path: Path) -> Iterator[ImuBlock]:
     path = Path(path)
     if not path.is_file():
         raise MissingStreamError(f"{path}: IMU CSV not found")
-    names = _check_header(path, IMU_COLUMNS, IMU_HEADER)
+    try:
+        names = _check_header(path, IMU_COLUMNS, IMU_HEADER)
+    except RecordingError:
+        other = imu_column_names(_first_line(path))
+        if other is None:
+            raise
+        names = other
     types = {IMU_COLUMNS[0]: pa.int64(), **{c: pa.float64() for c in IMU_COLUMNS[1:]}}
 
     def block(table: pa.Table) -> ImuBlock | None:
