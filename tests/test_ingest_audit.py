@@ -441,3 +441,45 @@ def test_imu_csv_header_mixing_names_is_still_an_error(tmp_path):
     (tmp_path / "imu.csv").write_text("t,gx,gyro_y,gz,ax,ay,az\n1,0,0,0,0,0,9.8\n")
     rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {"source": "imu.csv", "imu": {}}}})
     assert_user_error(run_cli("ingest", rig, "--out", tmp_path / "out"), 3, "line 1", "expected the EuRoC header")
+
+
+# ------------------------------------------------------------------------------ rig
+
+
+def test_rotations_typed_with_few_decimals_are_made_orthonormal(tmp_path, caplog):
+    """A T_B_M or T_cam_imu copied with 4 decimals (from a CAD tool or a printout): before, "not a rigid
+    transform" (orthonormal to 1e-5 only). Now the nearest rotation is used, with a warning; a matrix
+    that is no rotation at all is still refused."""
+    from scipy.spatial.transform import Rotation
+
+    from vifuse_cli.errors import RigError
+    from vifuse_cli.io.rig import load_rig
+
+    exact = np.eye(4)
+    exact[:3, :3] = Rotation.from_euler("xyz", [0.3, -0.2, 1.1]).as_matrix()
+    exact[:3, 3] = [0.05, -0.01, 0.02]
+    rounded = np.round(exact, 4)
+    assert np.abs(rounded[:3, :3] @ rounded[:3, :3].T - np.eye(3)).max() > 1e-5
+    msgs = [("/imu", R.IMU, R.imu_message(T0 + i * 1000, [0, 0, 0], [0, 0, 9.81]), T0 + i * 1000) for i in range(5)]
+    write_rosbag2_mcap(tmp_path / "f.mcap", msgs)
+    write_yaml(tmp_path / "cam.yaml", camchain_doc(T_cam_imu=rounded))
+    agent = {"source": "f.mcap", "imu": {"topic": "/imu"}, "camera": {"topic": "/cam", "camchain": "cam.yaml"},
+             "mocap": {"topic": "/pose", "T_B_M": rounded.tolist()}}
+    rig_path = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": agent}})
+    from vifuse_cli.io import rig as rig_module
+
+    rig_module._WARNED.clear()
+    with caplog.at_level("WARNING", logger="vifuse"):
+        rig = load_rig(rig_path)
+        load_rig(rig_path)  # warned once per process
+    a = rig.agents["solo"]
+    for m in (a.mocap.T_B_M, a.camera.calibration.T_cam_imu):
+        np.testing.assert_allclose(m[:3, :3] @ m[:3, :3].T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(m[:3, :3]) > 0
+        np.testing.assert_allclose(m, exact, atol=2e-4)  # the nearest rotation: within the rounding
+        np.testing.assert_array_equal(m[:3, 3], rounded[:3, 3])
+    assert sum("nearest rotation is used" in r.getMessage() for r in caplog.records) == 2
+    agent["mocap"]["T_B_M"] = (np.diag([1.0, 1.0, 1.1, 1.0])).tolist()  # a scale, not a rounding
+    write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": agent}})
+    with pytest.raises(RigError, match="agents.solo.mocap.T_B_M: not a rigid transform"):
+        load_rig(rig_path)

@@ -1404,6 +1404,8 @@ class Ingest:
         assert a.camera is not None
         if a.camera.calibration is not None:
             doc = load_yaml_text(a.camera.camchain.read_text(encoding="utf-8"))  # type: ignore[union-attr]
+            # T_cam_imu as loaded (an OpenCV matrix as a list; a rounded rotation block made orthonormal)
+            doc["cam0"]["T_cam_imu"] = a.camera.calibration.T_cam_imu.tolist()
             self.cal[a.name] = CameraCal(doc, str(a.camera.camchain))
             self.add_input(a.camera.camchain, "kalibr_camchain")  # type: ignore[arg-type]
             return

@@ -7,6 +7,7 @@ Every error is a :class:`~vifuse_cli.errors.RigError` naming the file and the ke
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -204,13 +205,28 @@ def _matrix(value: Any, path: Path, key: str, shape: tuple[int, ...]) -> np.ndar
     return m
 
 
+ROTATION_ROUNDING_TOL = 2e-3  # max |R R^T - I| of a rotation typed with 3 or more decimals
+_WARNED: set[str] = set()
+
+
 def _check_rigid(m: np.ndarray, path: Path, key: str) -> np.ndarray:
+    """``m`` if it is a rigid transform; a rotation block that is orthonormal only to the rounding of a
+    matrix typed with a few decimals (``|R R^T - I| <= ROTATION_ROUNDING_TOL``) is replaced by the
+    nearest rotation (SVD), with a warning; anything further off is a RigError."""
     r = m[:3, :3]
-    if not np.allclose(r @ r.T, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0 or not np.allclose(
-        m[3], [0, 0, 0, 1]
-    ):
+    err = float(np.abs(r @ r.T - np.eye(3)).max())
+    if err > ROTATION_ROUNDING_TOL or np.linalg.det(r) < 0 or not np.allclose(m[3], [0, 0, 0, 1]):
         raise RigError(f"{path}: key {key}: not a rigid transform (rotation block must be orthonormal, "
-                       "det +1, last row 0 0 0 1)")
+                       f"det +1, last row 0 0 0 1; |R R^T - I| = {err:.2g})")
+    if err > 1e-5:
+        u, _, vt = np.linalg.svd(r)
+        m = m.copy()
+        m[:3, :3] = u @ vt
+        note = (f"{path}: key {key}: rotation block orthonormal only to {err:.1g} (rounded entries?): the nearest "
+                f"rotation is used (entries changed by up to {np.abs(m[:3, :3] - r).max():.1g})")
+        if note not in _WARNED:  # once per process: a run loads the rig more than once
+            _WARNED.add(note)
+            logging.getLogger("vifuse").warning(note)
     return m
 
 
