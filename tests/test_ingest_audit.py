@@ -483,3 +483,21 @@ def test_rotations_typed_with_few_decimals_are_made_orthonormal(tmp_path, caplog
     write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": agent}})
     with pytest.raises(RigError, match="agents.solo.mocap.T_B_M: not a rigid transform"):
         load_rig(rig_path)
+
+
+def test_camchain_without_t_cam_imu_is_warned_about(tmp_path, caplog):
+    """``kalibr_calibrate_cameras`` writes a camchain without T_cam_imu (only the camera-IMU calibration
+    adds it): before, identity was assumed silently, a camera frame rotated 90 deg from a real body frame."""
+    from vifuse_cli.io import rig as rig_module
+    from vifuse_cli.io.rig import load_kalibr_camchain
+
+    doc = camchain_doc()
+    rig_module._WARNED.clear()
+    with caplog.at_level("WARNING", logger="vifuse"):
+        load_kalibr_camchain(write_yaml(tmp_path / "with.yaml", doc))
+        assert not caplog.records
+        del doc["cam0"]["T_cam_imu"]
+        cal = load_kalibr_camchain(write_yaml(tmp_path / "camchain.yaml", doc))
+    np.testing.assert_array_equal(cal.T_cam_imu, np.eye(4))
+    notes = [r.getMessage() for r in caplog.records]
+    assert len(notes) == 1 and "cam0.T_cam_imu is missing" in notes[0] and "camchain-imucam" in notes[0], notes

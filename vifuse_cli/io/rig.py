@@ -222,12 +222,16 @@ def _check_rigid(m: np.ndarray, path: Path, key: str) -> np.ndarray:
         u, _, vt = np.linalg.svd(r)
         m = m.copy()
         m[:3, :3] = u @ vt
-        note = (f"{path}: key {key}: rotation block orthonormal only to {err:.1g} (rounded entries?): the nearest "
-                f"rotation is used (entries changed by up to {np.abs(m[:3, :3] - r).max():.1g})")
-        if note not in _WARNED:  # once per process: a run loads the rig more than once
-            _WARNED.add(note)
-            logging.getLogger("vifuse").warning(note)
+        _warn_once(f"{path}: key {key}: rotation block orthonormal only to {err:.1g} (rounded entries?): the "
+                   f"nearest rotation is used (entries changed by up to {np.abs(m[:3, :3] - r).max():.1g})")
     return m
+
+
+def _warn_once(note: str) -> None:
+    """A warning about a rig or calibration file, once per process (a run loads the rig more than once)."""
+    if note not in _WARNED:
+        _WARNED.add(note)
+        logging.getLogger("vifuse").warning(note)
 
 
 def load_kalibr_imu(path: Path) -> ImuNoise:
@@ -284,6 +288,9 @@ def load_kalibr_camchain(path: Path, camera: str = "cam0") -> CameraCalibration:
     if len(coeffs) not in expected:
         raise RigError(f"{path}: key {pre}distortion_coeffs: {dmodel} needs {expected[0]} coefficients, "
                        f"got {len(coeffs)}")
+    if "T_cam_imu" not in c:
+        _warn_once(f"{path}: key {pre}T_cam_imu is missing (a camera-only Kalibr camchain?): the camera is taken "
+                   "to sit at the IMU, axes aligned (T_cam_imu = identity); give the camchain-imucam file")
     t = _check_rigid(_matrix(c.get("T_cam_imu", np.eye(4).tolist()), path, pre + "T_cam_imu", (4, 4)),
                      path, pre + "T_cam_imu")
     try:
