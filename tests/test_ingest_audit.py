@@ -501,3 +501,17 @@ def test_camchain_without_t_cam_imu_is_warned_about(tmp_path, caplog):
     np.testing.assert_array_equal(cal.T_cam_imu, np.eye(4))
     notes = [r.getMessage() for r in caplog.records]
     assert len(notes) == 1 and "cam0.T_cam_imu is missing" in notes[0] and "camchain-imucam" in notes[0], notes
+
+
+def test_asl_camera_without_data_csv_reads_time_stamp_named_images(tmp_path):
+    """An ASL folder whose cam0/ has only data/<t_ns>.png (exporters that skip data.csv): before,
+    "camera CSV not found"."""
+    from test_ingest_fixtures import make_asl_folder
+
+    truth = make_asl_folder(tmp_path / "a", n_imu=20, n_cam=4, n_gt=10)
+    (tmp_path / "a" / "mav0" / "cam0" / "data.csv").unlink()
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"a": {
+        "source": "a", "imu": {}, "camera": {}}}})
+    ingest(rig, tmp_path / "out")
+    frames = pd.read_parquet(tmp_path / "out" / "frames.parquet")
+    assert [(int(t), bytes(d)) for t, d in zip(frames.t_ns, frames.data, strict=True)] == truth["frames"]

@@ -445,10 +445,15 @@ def list_image_folder(folder: Path) -> tuple[list[ImageFile], int]:
 
 
 def list_euroc_cam(cam_dir: Path) -> tuple[list[ImageFile], dict[str, int]]:
-    """cam0/data.csv rows -> image files (missing files counted, not raised)."""
+    """cam0/data.csv rows -> image files (missing files counted, not raised). Without data.csv, the
+    images of ``cam0/data/`` named by their time stamp (as other ASL writers leave them)."""
     csv_path = cam_dir / "data.csv"
     if not csv_path.is_file():
-        raise MissingStreamError(f"{csv_path}: camera CSV not found")
+        if (cam_dir / "data").is_dir():
+            images, bad = list_image_folder(cam_dir / "data")
+            if images:
+                return images, ({"not_timestamp_named": bad} if bad else {})
+        raise MissingStreamError(f"{csv_path}: camera CSV not found (nor time-stamp-named images in data/)")
     names = _check_header(csv_path, ["timestamp", "filename"], CAM_HEADER)
     tbl = pacsv.read_csv(
         csv_path,

@@ -1282,7 +1282,8 @@ class Ingest:
                     f"{folder.root}: no cam0/ folder for agents.{name}.camera (omit camera, or give camera.folder)"
                 )
             images, left = asl_io.list_euroc_cam(folder.cam_dir)
-            self.add_input(folder.cam_dir / "data.csv", "euroc_cam_csv")
+            if (folder.cam_dir / "data.csv").is_file():  # else the images of data/, named by time stamp
+                self.add_input(folder.cam_dir / "data.csv", "euroc_cam_csv")
             self.read_images(name, images, left, str(folder.cam_dir))
             if a.camera.calibration is None:
                 self.cal[name] = CameraCal(asl_io.camchain_from_sensor_yaml(folder), str(folder.cam_dir / "sensor.yaml"))
