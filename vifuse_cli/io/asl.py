@@ -42,6 +42,7 @@ import yaml
 
 from vifuse_cli.errors import MissingStreamError, RecordingError
 from vifuse_cli.io.images import jpeg_size, png_size, sniff_format
+from vifuse_cli.io.rig import load_yaml_text
 
 CSV_BLOCK = 8 << 20  # bytes per streamed CSV block
 
@@ -111,6 +112,45 @@ def _check_header(path: Path, expected: list[str], example: str) -> list[str]:
     names = _header_names(line)
     if names[: len(expected)] != expected:
         raise RecordingError(f"{path}: line 1: expected the EuRoC header {example!r}, got {line.strip()!r}")
+    return names
+
+
+_TIME_NAMES = ("header_stamp", "timestamp", "t_ns", "time_ns", "timestamp_ns", "stamp", "time", "t")
+_GYRO_PREFIXES = ("w_rs_s_", "angular_velocity_", "gyro_", "gyr_", "gyroscope_", "omega_", "g", "w")
+_ACCEL_PREFIXES = ("a_rs_s_", "linear_acceleration_", "accel_", "acc_", "accelerometer_", "a")
+
+
+def _plain_name(cell: str) -> str:
+    """A header cell reduced for matching: ``%time`` -> ``time``, ``field.angular_velocity.x`` ->
+    ``angular_velocity_x``, ``Gyro X (rad/s)`` -> ``gyro_x``."""
+    cell = re.sub(r"\[.*?\]|\(.*?\)", "", cell.strip().lstrip("\ufeff").strip().lstrip("#%")).strip().lower()
+    cell = re.sub(r"^field\.", "", cell)
+    return re.sub(r"[^a-z0-9]+", "_", cell).strip("_")
+
+
+def imu_column_names(line: str) -> list[str] | None:
+    """Column names for an IMU CSV header that is not EuRoC's but names the same columns another common
+    way (``rostopic echo -p`` / ROS 2 CSV exports: ``field.header.stamp``, ``field.angular_velocity.x``...;
+    ``t, gx, gy, gz, ax, ay, az``; ``gyro_x``, ``acc_x``...): the header's cells with the seven matched
+    ones renamed to :data:`IMU_COLUMNS`, or None. The three gyro (and the three accelerometer) columns
+    must share one naming, so a header mixing names is not guessed at."""
+    plain = [_plain_name(c) for c in line.rstrip("\r\n").split(",")]
+    found: dict[str, int] = {}
+    for name in _TIME_NAMES:
+        if plain.count(name) == 1:
+            found[IMU_COLUMNS[0]] = plain.index(name)
+            break
+    for prefixes, columns in ((_GYRO_PREFIXES, IMU_COLUMNS[1:4]), (_ACCEL_PREFIXES, IMU_COLUMNS[4:7])):
+        for pre in prefixes:
+            if all(plain.count(pre + axis) == 1 for axis in "xyz"):
+                for col, axis in zip(columns, "xyz", strict=True):
+                    found[col] = plain.index(pre + axis)
+                break
+    if len(found) != len(IMU_COLUMNS) or len(set(found.values())) != len(IMU_COLUMNS):
+        return None
+    names = [f"_column_{i}" for i in range(len(plain))]
+    for col, i in found.items():
+        names[i] = col
     return names
 
 
@@ -189,12 +229,16 @@ def csv_error_message(path: Path, names: list[str], arrow_msg: str) -> str:
         return f"{path}: {first}"
     col, value = int(m.group(1)), m.group(2)
     name = names[col] if col < len(names) else f"#{col + 1}"
+    what = "is not a number"
+    if col == 0 and re.fullmatch(r"\s*[+-]?(\d+\.\d*|\.\d+|\d+(\.\d*)?[eE][+-]?\d+)\s*", value):
+        what = ("is not an integer: time stamps are integer nanoseconds (EuRoC '#timestamp [ns]'); "
+                "a log in seconds must be converted")
     with path.open("r", encoding="utf-8", errors="replace") as fh:
         for lineno, line in enumerate(fh, start=1):
             cells = line.rstrip("\r\n").split(",")
-            if lineno > 1 and col < len(cells) and cells[col].strip() == value:
-                return f"{path}: line {lineno}: column {name}: {value!r} is not a number"
-    return f"{path}: column {name}: {value!r} is not a number"
+            if lineno > 1 and col < len(cells) and cells[col].strip() == value.strip():
+                return f"{path}: line {lineno}: column {name}: {value!r} {what}"
+    return f"{path}: column {name}: {value!r} {what}"
 
 
 # ----------------------------------------------------------------------------------------- IMU
@@ -205,7 +249,13 @@ def read_imu_csv(path: Path) -> Iterator[ImuBlock]:
     path = Path(path)
     if not path.is_file():
         raise MissingStreamError(f"{path}: IMU CSV not found")
-    names = _check_header(path, IMU_COLUMNS, IMU_HEADER)
+    try:
+        names = _check_header(path, IMU_COLUMNS, IMU_HEADER)
+    except RecordingError:
+        other = imu_column_names(_first_line(path))
+        if other is None:
+            raise
+        names = other
     types = {IMU_COLUMNS[0]: pa.int64(), **{c: pa.float64() for c in IMU_COLUMNS[1:]}}
 
     def block(table: pa.Table) -> ImuBlock | None:
@@ -395,10 +445,15 @@ def list_image_folder(folder: Path) -> tuple[list[ImageFile], int]:
 
 
 def list_euroc_cam(cam_dir: Path) -> tuple[list[ImageFile], dict[str, int]]:
-    """cam0/data.csv rows -> image files (missing files counted, not raised)."""
+    """cam0/data.csv rows -> image files (missing files counted, not raised). Without data.csv, the
+    images of ``cam0/data/`` named by their time stamp (as other ASL writers leave them)."""
     csv_path = cam_dir / "data.csv"
     if not csv_path.is_file():
-        raise MissingStreamError(f"{csv_path}: camera CSV not found")
+        if (cam_dir / "data").is_dir():
+            images, bad = list_image_folder(cam_dir / "data")
+            if images:
+                return images, ({"not_timestamp_named": bad} if bad else {})
+        raise MissingStreamError(f"{csv_path}: camera CSV not found (nor time-stamp-named images in data/)")
     names = _check_header(csv_path, ["timestamp", "filename"], CAM_HEADER)
     tbl = pacsv.read_csv(
         csv_path,
@@ -453,8 +508,8 @@ def _sensor_yaml(path: Path) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, OSError) as exc:
+        doc = load_yaml_text(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
         raise RecordingError(f"{path}: invalid YAML ({exc})") from exc
     if not isinstance(doc, dict):
         raise RecordingError(f"{path}: expected a mapping (EuRoC sensor.yaml)")

@@ -62,10 +62,12 @@ from vifuse_cli.io.cdr import (
 )
 from vifuse_cli.io.images import (
     RAW_CHANNELS,
+    YUV422_TO_BGR,
     JpegSizeCache,
     check_compressed,
     check_compressed_batch,
     check_raw,
+    yuv422_to_bgr8,
 )
 from vifuse_cli.io.mcap_reader import Batch, ChannelInfo, McapFile, describe_topics, mcap_files
 from vifuse_cli.io.rig import (
@@ -75,6 +77,7 @@ from vifuse_cli.io.rig import (
     Rig,
     load_kalibr_camchain,
     load_rig,
+    load_yaml_text,
     validate_rig_document,
 )
 from vifuse_cli.io.store import TableWriter, atomic_path, write_json_atomic, write_table
@@ -82,6 +85,7 @@ from vifuse_cli.schemas import load_json_schema
 
 logger = logging.getLogger("vifuse")
 
+DUPLICATE_WARN_FRACTION = 100  # warn when more than 1 in this many IMU/mocap samples repeat a time stamp
 SCRATCH_ROWS = 65536  # IMU/mocap rows buffered per agent before a scratch write
 IMU_MERGE = 4096  # IMU messages of one channel decoded together (a chunk holds a few dozen: per-call costs)
 FRAME_GROUP = 128  # frames per row group (scratch and output): streaming readers load one at a time
@@ -95,6 +99,8 @@ SUPPORTED_SCHEMA_ENCODING = "ros2msg"
 SUPPORTED_MESSAGE_ENCODING = "cdr"
 
 SHAREABLE_MOCAP_TYPES = (ros2_msgs.TRANSFORM_STAMPED, ros2_msgs.TF_MESSAGE)  # rows go by child_frame_id
+
+ZERO_STAMP = "zero_header_stamp_log_time_used"  # repaired: header.stamp 0 (driver never set it) -> log time
 
 _IMU_COLS = ["t_ns", "gx", "gy", "gz", "ax", "ay", "az", "log_t_ns"]
 _MOCAP_COLS = ["t_ns", "px", "py", "pz", "qx", "qy", "qz", "qw", "log_t_ns"]
@@ -147,6 +153,7 @@ class NumericCollector:
         self._buffers: dict[str, list[dict[str, Any]]] = {}
         self._buffered: dict[str, int] = {}
         self.agents: list[str] = []
+        self.rate_p95: dict[str, float] = {}  # agent -> 95th percentile of its rotation rate, rad/s (see finish)
 
     def add(self, agent: str, cols: dict[str, np.ndarray], stream_key: str) -> None:
         st = self.acct.stream(stream_key)
@@ -225,10 +232,19 @@ class NumericCollector:
                     st.repaired["out_of_order_sorted"] += ooo
                 if dup:
                     st.left_out["duplicate_timestamp"] += dup
+                    if dup * DUPLICATE_WARN_FRACTION > len(t):
+                        self.acct.warn(
+                            f"{stream_key(agent)}: {dup} of {len(t)} {self.table} samples repeat an earlier "
+                            "time stamp and are left out (only the first of each is kept): does the driver "
+                            "stamp several samples with one time?"
+                        )
                 tbl = tbl.take(pa.array(order)).append_column("agent", pa.array([agent] * len(order), pa.string()))
                 writer.write(tbl)
                 st.rows = tbl.num_rows
                 rows[agent] = tbl.num_rows
+                rate = rotation_rate_p95(tbl, self.table)
+                if rate is not None:
+                    self.rate_p95[agent] = rate
                 if tbl.num_rows:
                     ts = tbl.column("t_ns").to_numpy()
                     st.t_min_ns, st.t_max_ns = int(ts[0]), int(ts[-1])
@@ -269,6 +285,48 @@ def binary_column(refs: Sequence[tuple[Any, int, int]], type_: pa.DataType = pa.
         chunks.append(pa.Array.from_buffers(built, count, [None, offsets, data], 0, first))
     col = pa.chunked_array(chunks, type=built)
     return col if built == type_ else col.cast(type_)
+
+
+GYRO_FULL_SCALE = np.deg2rad(2000.0)  # rad/s: the largest range of common MEMS gyros (+-2000 deg/s)
+RATE_SAMPLE = 200_000  # rows used for the rotation-rate percentiles (evenly spread over the flight)
+
+
+def rotation_rate_p95(tbl: pa.Table, table: str) -> float | None:
+    """95th percentile of an agent's rotation rate in rad/s: ``|gyro|`` for the IMU, the angle between
+    consecutive mocap orientations over their time step for mocap. For the unit checks of
+    :meth:`Ingest.check_units`; None when there are too few rows."""
+    n = tbl.num_rows
+    step = max(1, n // RATE_SAMPLE)
+    if table == "imu":
+        if n < 10:
+            return None
+        w = np.column_stack([tbl.column(c).to_numpy()[::step] for c in ("gx", "gy", "gz")])
+        return float(np.percentile(np.linalg.norm(w, axis=1), 95))
+    if table == "mocap" and n >= 20:
+        idx = np.arange(0, n - 1, step)
+        q = np.column_stack([tbl.column(c).to_numpy() for c in ("qx", "qy", "qz", "qw")])
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        t = tbl.column("t_ns").to_numpy()
+        dt = (t[idx + 1] - t[idx]) * 1e-9
+        dot = np.clip(np.abs(np.sum(q[idx] * q[idx + 1], axis=1)), 0.0, 1.0)
+        ok = dt > 0
+        if ok.sum() < 10:
+            return None
+        return float(np.percentile(2.0 * np.arccos(dot[ok]) / dt[ok], 95))
+    return None
+
+
+def stamp_or_log_time(t_ns: np.ndarray, log_t_ns: np.ndarray, st: StreamStats) -> np.ndarray:
+    """``header.stamp`` times, with the recorder's log time where the stamp is 0.
+
+    Some drivers never fill ``header.stamp`` (it stays 0 s 0 ns): without this every message would share
+    one time and all but one be left out as duplicates. Counted in ``repaired[ZERO_STAMP]``.
+    """
+    zero = t_ns == 0
+    if not zero.any():
+        return t_ns
+    st.repaired[ZERO_STAMP] += int(zero.sum())
+    return np.where(zero, np.asarray(log_t_ns, np.int64), t_ns)
 
 
 def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
@@ -756,6 +814,12 @@ class Ingest:
                 "and "
                 f"message encoding {ch.message_encoding!r}; only ROS 2 'ros2msg' schemas with 'cdr' messages "
                 "are supported (ros2idl, protobuf, json... are not)"
+                + (
+                    "; this MCAP holds ROS 1 messages (converted from a .bag?): convert them to ROS 2 "
+                    "(e.g. with rosbags-convert)"
+                    if ch.schema_encoding == "ros1msg" or ch.message_encoding == "ros1"
+                    else ""
+                )
             )
         ty = normalize_type_name(ch.schema_name)
         if ty not in SUPPORTED_TYPES[r.kind]:
@@ -768,6 +832,18 @@ class Ingest:
                 f"({', '.join(x.agent for x in roles)}); only a TransformStamped or TFMessage topic can be "
                 "shared (told apart by child_frame_id)"
             )
+
+    def warn_zero_stamps(self, source: Path, roles: dict[str, list[Role]]) -> None:
+        """One warning per stream whose messages had ``header.stamp = 0`` (their log time was used)."""
+        for topic, rs in roles.items():
+            for r in rs:
+                st = self.acct.streams.get(self.key_for(r))
+                n = st.repaired.get(ZERO_STAMP, 0) if st is not None else 0
+                if n:
+                    self.acct.warn(
+                        f"{source}: topic {topic} ({r.key}): {n} of {st.received} messages have header.stamp = 0 "
+                        "(the driver does not stamp them): their recorder log time is used instead"
+                    )
 
     def missing_topic_error(
         self, path: Path, topics: dict[str, ChannelInfo], topic: str, role: Role
@@ -786,6 +862,7 @@ class Ingest:
             if topic not in topics and rs[0].kind != "camera_info":
                 raise self.missing_topic_error(source, topics, topic, rs[0])
         self.check_cameras_usable(source, roles)
+        self.warn_zero_stamps(source, roles)
         self.check_child_frames_found(source, roles, {t: normalize_type_name(c.schema_name) for t, c in topics.items()})
 
     def read_mcap_file(
@@ -925,7 +1002,7 @@ class Ingest:
                 self.imu.add(
                     r.agent,
                     {
-                        "t_ns": cols.t_ns,
+                        "t_ns": stamp_or_log_time(cols.t_ns, log_t, st),
                         "gx": cols.gyro[:, 0],
                         "gy": cols.gyro[:, 1],
                         "gz": cols.gyro[:, 2],
@@ -975,7 +1052,7 @@ class Ingest:
                 self.mocap.add(
                     rr.agent,
                     {
-                        "t_ns": cols.t_ns[m],
+                        "t_ns": stamp_or_log_time(cols.t_ns[m], log_t[m], self.acct.stream(self.key_for(rr), src)),
                         "px": cols.position[m, 0],
                         "py": cols.position[m, 1],
                         "pz": cols.position[m, 2],
@@ -1015,7 +1092,12 @@ class Ingest:
                         continue
                     enc, w, h = fr.encoding.lower(), fr.width, fr.height
                     fr.data = raw_pixels(enc, w, h, fr.step, fr.is_bigendian, fr.data, st)
-                self.frames.add(r.agent, CAMERA, fr.t_ns, int(log_t), enc, w, h, fr.data, self.key_for(r))
+                    enc, fr.data = stored_pixels(enc, w, h, fr.data, st)
+                t = fr.t_ns
+                if t == 0:  # a driver that never sets header.stamp
+                    t = int(log_t)
+                    st.repaired[ZERO_STAMP] += 1
+                self.frames.add(r.agent, CAMERA, t, int(log_t), enc, w, h, fr.data, self.key_for(r))
         elif r.kind == "camera_info":
             st = self.acct.stream(self.key_for(r), src)
             for p in batch.payloads:
@@ -1114,13 +1196,17 @@ class Ingest:
                 self.note_bad_image(r, enc, why)
                 continue
             enc = sp.encoding[i].lower()
-            if step == w * _raw_channels(enc) and not (big and enc in BIG_ENDIAN_SENSITIVE):
+            if t == 0:  # a driver that never sets header.stamp
+                t = lt
+                st.repaired[ZERO_STAMP] += 1
+            if step == w * _raw_channels(enc) and not (big and enc in BIG_ENDIAN_SENSITIVE) and enc not in YUV422_TO_BGR:
                 if copy_out:
                     add(r.agent, CAMERA, t, lt, enc, w, h, bytes(view[a:b]), 0, b - a, key)
                 else:
                     add(r.agent, CAMERA, t, lt, enc, w, h, buffer, a, b - a, key)
                 continue
             data = raw_pixels(enc, w, h, step, big, view[a:b], st)
+            enc, data = stored_pixels(enc, w, h, data, st)
             add(r.agent, CAMERA, t, lt, enc, w, h, data, 0, len(data), key)
         return True
 
@@ -1162,11 +1248,12 @@ class Ingest:
             buffer = b"".join([view[a:b] for a, b in zip(start.tolist(), end.tolist(), strict=True)])
             end = np.cumsum(sizes)
             start = end - sizes
+        log_t = batch.log_t_ns[keep]
         self.frames.add_many(
             r.agent,
             CAMERA,
-            spans.t_ns[keep],
-            batch.log_t_ns[keep],
+            stamp_or_log_time(spans.t_ns[keep], log_t, st),
+            log_t,
             encodings,
             widths[keep],
             heights[keep],
@@ -1195,7 +1282,8 @@ class Ingest:
                     f"{folder.root}: no cam0/ folder for agents.{name}.camera (omit camera, or give camera.folder)"
                 )
             images, left = asl_io.list_euroc_cam(folder.cam_dir)
-            self.add_input(folder.cam_dir / "data.csv", "euroc_cam_csv")
+            if (folder.cam_dir / "data.csv").is_file():  # else the images of data/, named by time stamp
+                self.add_input(folder.cam_dir / "data.csv", "euroc_cam_csv")
             self.read_images(name, images, left, str(folder.cam_dir))
             if a.camera.calibration is None:
                 self.cal[name] = CameraCal(asl_io.camchain_from_sensor_yaml(folder), str(folder.cam_dir / "sensor.yaml"))
@@ -1316,8 +1404,10 @@ class Ingest:
     def resolve_camera_calibration(self, a: AgentConfig) -> None:
         assert a.camera is not None
         if a.camera.calibration is not None:
-            with a.camera.camchain.open("r", encoding="utf-8") as fh:  # type: ignore[union-attr]
-                self.cal[a.name] = CameraCal(yaml.safe_load(fh), str(a.camera.camchain))
+            doc = load_yaml_text(a.camera.camchain.read_text(encoding="utf-8"))  # type: ignore[union-attr]
+            # T_cam_imu as loaded (an OpenCV matrix as a list; a rounded rotation block made orthonormal)
+            doc["cam0"]["T_cam_imu"] = a.camera.calibration.T_cam_imu.tolist()
+            self.cal[a.name] = CameraCal(doc, str(a.camera.camchain))
             self.add_input(a.camera.camchain, "kalibr_camchain")  # type: ignore[arg-type]
             return
         ci = self.camera_info_msgs.get(a.name)
@@ -1342,6 +1432,8 @@ class Ingest:
         rows["imu"] = self.imu.finish(out, lambda a: f"{a}/imu")
         rows["mocap"] = self.mocap.finish(out, lambda a: f"{a}/mocap")
         rows["frames"] = self.frames.finish()
+        self.check_units()
+        self.check_time_overlap()
         for name, a in self.rig.agents.items():
             st = self.acct.streams.get(f"{name}/imu")
             if st is None or st.rows == 0:
@@ -1467,6 +1559,55 @@ class Ingest:
         jsonschema.Draft202012Validator(load_json_schema("manifest")).validate(manifest)
         write_json_atomic(out / "manifest.json", manifest)
 
+    def check_units(self) -> None:
+        """Warn when an IMU's gyro looks like deg/s: rates beyond any MEMS gyro's range in rad/s, or
+        about 57 (180/pi) times the rotation rate the motion capture shows."""
+        for name in self.rig.agents:
+            gyro = self.imu.rate_p95.get(name)
+            if gyro is None:
+                continue
+            mocap = self.mocap.rate_p95.get(name)
+            why = None
+            if gyro > GYRO_FULL_SCALE:
+                why = (f"95 % of |gyro| is up to {gyro:.1f}, beyond the +-{GYRO_FULL_SCALE:.1f} rad/s "
+                       "(2000 deg/s) range of MEMS gyros")
+            elif mocap is not None and mocap > 0.2 and 30.0 < gyro / mocap < 110.0:
+                why = (f"|gyro| (95th percentile {gyro:.2f}) is {gyro / mocap:.0f} times the rotation rate "
+                       f"of the motion capture ({mocap:.2f} rad/s); deg/s is 57.3 times rad/s")
+            if why:
+                self.acct.warn(
+                    f"agents.{name}.imu: the gyro looks like deg/s, vifuse expects rad/s (sensor_msgs/Imu "
+                    f"angular_velocity, EuRoC w_RS_S): {why}"
+                )
+
+    def check_time_overlap(self) -> None:
+        """Warn when an agent's streams do not overlap in time: a camera or IMU stamped on another clock
+        (e.g. time since boot against wall time) gives windows with no bearings or no truth."""
+        def span(key: str) -> tuple[int, int] | None:
+            st = self.acct.streams.get(key)
+            if st is None or not st.rows or st.t_min_ns is None or st.t_max_ns is None:
+                return None
+            return st.t_min_ns, st.t_max_ns
+
+        def fmt(sp: tuple[int, int]) -> str:
+            return f"[{sp[0] * 1e-9:.3f}, {sp[1] * 1e-9:.3f}] s"
+
+        for name in self.rig.agents:
+            imu = span(f"{name}/imu")
+            if imu is None:
+                continue
+            others = [(f"{name}/{CAMERA}", "camera")]
+            if self.rig.clock == "common":  # per-agent: mocap is on its own clock by design
+                others.append((f"{name}/mocap", "mocap"))
+            for key, what in others:
+                sp = span(key)
+                if sp is not None and (sp[1] < imu[0] or sp[0] > imu[1]):
+                    hint = "" if what == "camera" else " (or set clock: per-agent in the rig)"
+                    self.acct.warn(
+                        f"agents.{name}: the {what} stream {fmt(sp)} and the IMU {fmt(imu)} do not overlap in "
+                        f"time: they are stamped on different clocks{hint}"
+                    )
+
     def _imu_source(self, a: AgentConfig) -> str:
         if a.imu.file is not None:
             return str(a.imu.file)
@@ -1563,6 +1704,17 @@ def raw_pixels(
     return data
 
 
+def stored_pixels(
+    enc: str, width: int, height: int, data: bytes | memoryview, st: StreamStats
+) -> tuple[str, bytes | memoryview]:
+    """(encoding, pixels) as the frames table stores them: YUV 4:2:2 (which the detector does not read)
+    converted to bgr8, counted in ``repaired.yuv422_converted_to_bgr8``; every other encoding as it is."""
+    if enc in YUV422_TO_BGR:
+        st.repaired["yuv422_converted_to_bgr8"] += 1
+        return "bgr8", yuv422_to_bgr8(enc, width, height, data)
+    return enc, data
+
+
 def decode_robust(fn: Callable[[list[bytes]], Any], payloads: list[bytes]) -> tuple[Any, list[int]]:
     """Decode a batch; when it fails, decode one by one and return the indices that do not decode."""
     try:
@@ -1603,8 +1755,11 @@ def guess_camera_info_topic(image_topic: str, topics: dict[str, ChannelInfo]) ->
 _CI_MODELS = {
     "plumb_bob": "radtan",
     "radtan": "radtan",
+    "rational_polynomial": "radtan",  # k1 k2 p1 p2 k3 k4 k5 k6: plumb_bob when k4 = k5 = k6 = 0
     "equidistant": "equidistant",
     "fisheye": "equidistant",
+    "none": "none",
+    "": "none",
 }
 
 
@@ -1613,11 +1768,25 @@ def camchain_from_camera_info(ci: CameraInfoRecord, key: str) -> dict[str, Any]:
     model = ci.distortion_model.lower()
     if model not in _CI_MODELS:
         raise RecordingError(
-            f"{key}: CameraInfo distortion_model {ci.distortion_model!r} is not supported (plumb_bob, equidistant)"
+            f"{key}: CameraInfo distortion_model {ci.distortion_model!r} is not supported (plumb_bob, "
+            "rational_polynomial without k4-k6, equidistant); give a Kalibr camchain"
         )
     dmodel = _CI_MODELS[model]
     d = list(ci.d)
-    if dmodel == "radtan":
+    if model == "rational_polynomial":
+        if len(d) < 8 or any(x != 0.0 for x in d[5:]):
+            raise RecordingError(
+                f"{key}: CameraInfo rational_polynomial with k4, k5, k6 = {d[5:8]} is not supported (only its "
+                "plumb_bob part: k4 = k5 = k6 = 0); give a Kalibr camchain (radtan or equidistant)"
+            )
+        d = d[:5]
+    if not d:  # no coefficients (drivers of rectified or uncalibrated-distortion cameras): no distortion
+        dmodel = "none"
+    if dmodel == "none":
+        if any(d):
+            raise RecordingError(f"{key}: CameraInfo distortion_model {ci.distortion_model!r} with coefficients {d}")
+        d = []
+    elif dmodel == "radtan":
         if len(d) == 5 and d[4] == 0.0:
             d = d[:4]
         if len(d) not in (4, 5):

@@ -7,6 +7,7 @@ Every error is a :class:`~vifuse_cli.errors.RigError` naming the file and the ke
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -126,14 +127,36 @@ class Rig:
         return replace(self, agents=agents)
 
 
+class _CalibrationLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that also reads what OpenCV's ``cv::FileStorage`` writes (VINS, ORB-SLAM and
+    many camera drivers' calibration files): ``!!opencv-matrix`` mappings (rows, cols, dt, data) are read
+    as plain mappings, which :func:`_matrix` and EuRoC ``T_BS`` accept."""
+
+
+_CalibrationLoader.add_constructor(
+    "tag:yaml.org,2002:opencv-matrix", lambda loader, node: loader.construct_mapping(node, deep=True)
+)
+
+
+def load_yaml_text(text: str) -> Any:
+    """Parse a YAML document as :func:`yaml.safe_load` does, accepting OpenCV's files too: a first line
+    ``%YAML:1.0`` (a directive PyYAML rejects: YAML spells it ``%YAML 1.0``) and ``!!opencv-matrix``."""
+    if text.startswith("\ufeff"):
+        text = text[1:]
+    if text.startswith("%YAML:"):
+        text = text.split("\n", 1)[1] if "\n" in text else ""
+        if text.lstrip().startswith("---"):
+            text = text.lstrip()[3:]
+    return yaml.load(text, Loader=_CalibrationLoader)  # noqa: S506 - a SafeLoader subclass
+
+
 def _read_yaml(path: Path, what: str) -> Any:
     if not path.exists():
         raise RigError(f"{path}: {what} not found")
     if path.is_dir():
         raise RigError(f"{path}: {what} is a folder, expected a YAML file")
     try:
-        with path.open("r", encoding="utf-8") as fh:
-            return yaml.safe_load(fh)
+        return load_yaml_text(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
@@ -167,6 +190,12 @@ def validate_rig_document(doc: Any, path: Path) -> None:
 
 
 def _matrix(value: Any, path: Path, key: str, shape: tuple[int, ...]) -> np.ndarray:
+    if isinstance(value, dict) and "data" in value:  # OpenCV !!opencv-matrix / EuRoC {rows, cols, data}
+        try:
+            value = np.asarray(value["data"], dtype=float).reshape(int(value.get("rows", -1)), -1)
+            value = value.reshape(shape) if value.size == int(np.prod(shape)) else value
+        except (TypeError, ValueError) as exc:
+            raise RigError(f"{path}: key {key}: expected rows, cols and data = rows x cols numbers") from exc
     try:
         m = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -176,14 +205,33 @@ def _matrix(value: Any, path: Path, key: str, shape: tuple[int, ...]) -> np.ndar
     return m
 
 
+ROTATION_ROUNDING_TOL = 2e-3  # max |R R^T - I| of a rotation typed with 3 or more decimals
+_WARNED: set[str] = set()
+
+
 def _check_rigid(m: np.ndarray, path: Path, key: str) -> np.ndarray:
+    """``m`` if it is a rigid transform; a rotation block that is orthonormal only to the rounding of a
+    matrix typed with a few decimals (``|R R^T - I| <= ROTATION_ROUNDING_TOL``) is replaced by the
+    nearest rotation (SVD), with a warning; anything further off is a RigError."""
     r = m[:3, :3]
-    if not np.allclose(r @ r.T, np.eye(3), atol=1e-5) or np.linalg.det(r) < 0 or not np.allclose(
-        m[3], [0, 0, 0, 1]
-    ):
+    err = float(np.abs(r @ r.T - np.eye(3)).max())
+    if err > ROTATION_ROUNDING_TOL or np.linalg.det(r) < 0 or not np.allclose(m[3], [0, 0, 0, 1]):
         raise RigError(f"{path}: key {key}: not a rigid transform (rotation block must be orthonormal, "
-                       "det +1, last row 0 0 0 1)")
+                       f"det +1, last row 0 0 0 1; |R R^T - I| = {err:.2g})")
+    if err > 1e-5:
+        u, _, vt = np.linalg.svd(r)
+        m = m.copy()
+        m[:3, :3] = u @ vt
+        _warn_once(f"{path}: key {key}: rotation block orthonormal only to {err:.1g} (rounded entries?): the "
+                   f"nearest rotation is used (entries changed by up to {np.abs(m[:3, :3] - r).max():.1g})")
     return m
+
+
+def _warn_once(note: str) -> None:
+    """A warning about a rig or calibration file, once per process (a run loads the rig more than once)."""
+    if note not in _WARNED:
+        _WARNED.add(note)
+        logging.getLogger("vifuse").warning(note)
 
 
 def load_kalibr_imu(path: Path) -> ImuNoise:
@@ -207,8 +255,11 @@ def load_kalibr_imu(path: Path) -> ImuNoise:
     return ImuNoise(**values, source=str(path))
 
 
-_DISTORTION_ALIASES = {"radtan": "radtan", "plumb_bob": "radtan", "equidistant": "equidistant",
-                       "fisheye": "equidistant", "none": "none"}
+_DISTORTION_ALIASES = {
+    "radtan": "radtan", "plumb_bob": "radtan", "radial-tangential": "radtan", "radial_tangential": "radtan",
+    "equidistant": "equidistant", "equidist": "equidistant", "equi": "equidistant", "fisheye": "equidistant",
+    "kannala_brandt": "equidistant", "none": "none",
+}  # Kalibr's names, then those of EuRoC sensor.yaml, ROS CameraInfo and OpenCV for the same models
 
 
 def load_kalibr_camchain(path: Path, camera: str = "cam0") -> CameraCalibration:
@@ -227,7 +278,7 @@ def load_kalibr_camchain(path: Path, camera: str = "cam0") -> CameraCalibration:
             raise RigError(f"{path}: key {pre}{k} is missing")
     intr = _matrix(c["intrinsics"], path, pre + "intrinsics", (4,))
     res = _matrix(c["resolution"], path, pre + "resolution", (2,))
-    dmodel = str(c.get("distortion_model", "none"))
+    dmodel = str(c.get("distortion_model", "none")).strip().lower()
     if dmodel not in _DISTORTION_ALIASES:
         raise RigError(f"{path}: key {pre}distortion_model: {dmodel!r} is not supported "
                        "(expected radtan, equidistant or none)")
@@ -237,6 +288,9 @@ def load_kalibr_camchain(path: Path, camera: str = "cam0") -> CameraCalibration:
     if len(coeffs) not in expected:
         raise RigError(f"{path}: key {pre}distortion_coeffs: {dmodel} needs {expected[0]} coefficients, "
                        f"got {len(coeffs)}")
+    if "T_cam_imu" not in c:
+        _warn_once(f"{path}: key {pre}T_cam_imu is missing (a camera-only Kalibr camchain?): the camera is taken "
+                   "to sit at the IMU, axes aligned (T_cam_imu = identity); give the camchain-imucam file")
     t = _check_rigid(_matrix(c.get("T_cam_imu", np.eye(4).tolist()), path, pre + "T_cam_imu", (4, 4)),
                      path, pre + "T_cam_imu")
     try:
@@ -262,7 +316,43 @@ def _source_kind(source: Path) -> str:
         if is_rosbag2_folder(source):  # ros2 bag record output: metadata.yaml + split *.mcap files
             return "mcap"
         return "csv"
-    return "mcap" if source.suffix.lower() == ".mcap" else "csv"
+    return _file_kind(source)
+
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _file_kind(source: Path) -> str:
+    """'mcap' or 'csv' for a file source, by its first bytes (then its suffix); recordings vifuse cannot
+    read (ROS 1 bags, rosbag2 sqlite3, compressed files) are a RecordingError saying what they are."""
+    from vifuse_cli.errors import RecordingError
+
+    try:
+        with source.open("rb") as fh:
+            head = fh.read(16)
+    except OSError as exc:
+        raise RecordingError(f"{source}: cannot read the recording: {exc}") from exc
+    suffix = "".join(source.suffixes[-2:]).lower()
+    if head.startswith(_MCAP_MAGIC) or source.suffix.lower() == ".mcap":
+        return "mcap"
+    if head.startswith(b"#ROSBAG") or source.suffix.lower() == ".bag":
+        raise RecordingError(
+            f"{source}: a ROS 1 bag; vifuse reads ROS 2 recordings (MCAP): convert its messages to ROS 2 "
+            "(e.g. with rosbags-convert) into an MCAP bag (`mcap convert` alone keeps ROS 1 messages)"
+        )
+    if head.startswith(b"SQLite format 3\0") or source.suffix.lower() == ".db3":
+        raise RecordingError(
+            f"{source}: a rosbag2 sqlite3 (.db3) file; vifuse reads the mcap storage: convert it with "
+            "`ros2 bag convert` (storage_id: mcap) or `mcap convert IN.db3 OUT.mcap`"
+        )
+    if head.startswith(b"\x28\xb5\x2f\xfd") or head.startswith(b"\x04\x22\x4d\x18") or suffix.endswith(
+        (".zstd", ".zst", ".lz4")
+    ):
+        raise RecordingError(
+            f"{source}: a compressed file (zstd or lz4, as `ros2 bag record --compression-mode file` writes); "
+            "decompress it first (e.g. `zstd -d`)"
+        )
+    return "csv"
 
 
 def load_rig(path: Path | str) -> Rig:
