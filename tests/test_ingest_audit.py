@@ -515,3 +515,17 @@ def test_asl_camera_without_data_csv_reads_time_stamp_named_images(tmp_path):
     ingest(rig, tmp_path / "out")
     frames = pd.read_parquet(tmp_path / "out" / "frames.parquet")
     assert [(int(t), bytes(d)) for t, d in zip(frames.t_ns, frames.data, strict=True)] == truth["frames"]
+
+
+@pytest.mark.parametrize("rig_topic, hint", [("imu", "did you mean /imu?"), ("/IMU", "did you mean /imu?"),
+                                              ("/imu_raw", None)])
+def test_missing_topic_names_the_close_one(tmp_path, rig_topic, hint):
+    """A rig topic written without the leading slash (ROS 2 names are absolute in a bag) or in another
+    case: the error names the file's topic it most likely means."""
+    msgs = [("/imu", R.IMU, R.imu_message(T0 + i * 1000, [i, 0, 0], [0, 0, 9.81]), T0 + i * 1000) for i in range(10)]
+    write_rosbag2_mcap(tmp_path / "f.mcap", msgs)
+    rig = write_yaml(tmp_path / "rig.yaml", {"vifuse_rig": 1, "agents": {"solo": {
+        "source": "f.mcap", "imu": {"topic": rig_topic}}}})
+    r = run_cli("ingest", rig, "--out", tmp_path / "out")
+    assert_user_error(r, 3, "f.mcap", rig_topic, "/imu")
+    assert (hint in r.stderr) if hint else ("did you mean" not in r.stderr)

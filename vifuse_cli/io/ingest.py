@@ -24,6 +24,7 @@ Behaviour:
 from __future__ import annotations
 
 import contextlib
+import difflib
 import hashlib
 import heapq
 import logging
@@ -849,7 +850,10 @@ class Ingest:
         self, path: Path, topics: dict[str, ChannelInfo], topic: str, role: Role
     ) -> MissingStreamError:
         what = "the file" if path.is_file() else "the recording's files"
-        return MissingStreamError(f"{path}: topic {topic} ({role.key}) is not in {what}; it has {describe_topics(topics)}")
+        return MissingStreamError(
+            f"{path}: topic {topic} ({role.key}) is not in {what}{_topic_hint(topic, topics)}; "
+            f"it has {describe_topics(topics)}"
+        )
 
     def read_mcap(self, source: Path, agents: list[AgentConfig]) -> None:
         """An MCAP file, or a rosbag2 folder of split MCAP files (read in order, as one recording)."""
@@ -1729,6 +1733,17 @@ def decode_robust(fn: Callable[[list[bytes]], Any], payloads: list[bytes]) -> tu
         except CdrDecodeError:
             bad.append(i)
     return (fn(good) if good else None), bad
+
+
+def _topic_hint(topic: str, topics: dict[str, ChannelInfo]) -> str:
+    """' (did you mean /imu0?)' when the rig's name differs from one in the file only by slashes or case."""
+    def key(name: str) -> str:
+        return name.strip("/").lower()
+
+    close = [t for t in topics if key(t) == key(topic)]
+    if not close:
+        close = difflib.get_close_matches(topic, list(topics), n=1, cutoff=0.8)
+    return f" (did you mean {close[0]}?)" if close else ""
 
 
 def guess_camera_info_topic(image_topic: str, topics: dict[str, ChannelInfo]) -> str | None:
