@@ -64,6 +64,7 @@ from vifuse_cli.solvers.coop_ml import (
     ACCEL_BIAS_PRIOR_SIGMA,
     OUTLIER_CHI2,
     SIGMA_FLOOR,
+    _exp_vector,
     bias_integrals,
     start_unknowns,
     yaw_sweep_starts,
@@ -200,7 +201,7 @@ def ray_model(window: CoopWindow, bias_sigma: float | None = None) -> RayModel:
 def _unpack(model: RayModel, params: Array, rot0: Array) -> tuple[Array, Array, Array, Array, Array]:
     """(xi, eta, R, b_1, b_2) of a parameter vector (p,): R = exp([dphi]x) R0, b_i = sigma_b z_i."""
     xi, eta = params[0:3], params[3:6]
-    rot = so3_exp(params[6:9]) @ rot0
+    rot = _exp_vector(params[6:9]) @ rot0
     if model.bias_sigma is None:
         return xi, eta, rot, np.zeros(3), np.zeros(3)
     return xi, eta, rot, model.bias_sigma * params[9:12], model.bias_sigma * params[12:15]
@@ -315,6 +316,106 @@ def _ray_jacobian(model: RayModel, cam: CameraRays, rays: _Rays, u: Array, norm:
     return jac.reshape(2 * n, model.n_params)
 
 
+def _linear_rays(model: RayModel, cam: CameraRays, rots: Array) -> tuple[Array, Array]:
+    """Every ray of ``cam`` as an affine function of the linear unknowns x = (xi, eta[, z_1, z_2]) for each of
+    B rotations: r = A x + r0 (observing body frame, camera centre removed); A (B, m, 3, p - 3), r0 (B, m, t, 3).
+    (:func:`_predict` with the rotation fixed: camera 1 ``v = xi + eta t + R (beta_2 - sigma_b G_2 z_2 + C_2 s)
+    - beta_1 + sigma_b G_1 z_1``, camera 2 ``v = R^T (beta_1 - sigma_b G_1 z_1 + C_1 s - xi - eta t) - beta_2
+    + sigma_b G_2 z_2``, r = C_own^T v - c.)"""
+    nb, m = len(rots), len(cam.times)
+    n_lin = model.n_params - 3
+    own = cam.rot_1 if cam.camera == 1 else cam.rot_2
+    own_t = np.swapaxes(own, 1, 2)  # (m, 3, 3)
+    a = np.zeros((nb, m, 3, n_lin))
+    if cam.camera == 1:
+        a[:, :, :, 0:3] = own_t
+        a[:, :, :, 3:6] = own_t * cam.times[:, None, None]
+        if model.bias_sigma is not None:
+            a[:, :, :, 6:9] = model.bias_sigma * own_t @ cam.g_1
+            a[:, :, :, 9:12] = -model.bias_sigma * np.einsum("mij,bjk,mkl->bmil", own_t, rots, cam.g_2)
+        w = cam.beta_2[:, None, :] + np.einsum("mij,tj->mti", cam.rot_2, cam.tags)  # (m, t, 3)
+        v0 = np.einsum("bij,mtj->bmti", rots, w) - cam.beta_1[None, :, None, :]
+    else:
+        rt_own = np.einsum("mji,bkj->bmik", own, rots)  # C_2^T R^T (B, m, 3, 3)
+        a[:, :, :, 0:3] = -rt_own
+        a[:, :, :, 3:6] = -rt_own * cam.times[None, :, None, None]
+        if model.bias_sigma is not None:
+            a[:, :, :, 6:9] = -model.bias_sigma * rt_own @ cam.g_1
+            a[:, :, :, 9:12] = model.bias_sigma * own_t @ cam.g_2
+        q = cam.beta_1[:, None, :] + np.einsum("mij,tj->mti", cam.rot_1, cam.tags)
+        v0 = np.einsum("bji,mtj->bmti", rots, q) - cam.beta_2[None, :, None, :]
+    r0 = np.einsum("mji,bmtj->bmti", own, v0) - cam.centre
+    return a, r0
+
+
+#: passes of :func:`profile_rotations` (the tag assignment and the ranges re-resolved between them)
+PROFILE_PASSES = 3
+
+
+def profile_rotations(model: RayModel, rots: Array, ranges: list[Array] | None = None,
+                      passes: int = PROFILE_PASSES, x0: Array | None = None) -> tuple[Array, Array]:
+    """The linear unknowns (xi, eta[, z]) minimizing the cost at each of B fixed rotations ``rots`` (B, 3, 3), all at
+    once: (parameter vectors (B, p) with dphi = 0, their costs (B,)).
+
+    Gauss-Newton on the linear unknowns with the ray lengths frozen per pass (``e = E^T (A x + r0) / (|r| sigma)``
+    is linear in x then: iteratively reweighted least squares, the angular weights of coop_common's translation
+    solve); per pass the tag assignment (per image, the permutation with the least error) and the lengths are
+    re-resolved at the previous pass's x. ``ranges`` (per camera (m,)): the lengths of the first pass (default:
+    1 m for every ray, the first pass then assigns tags at x = 0). The costs are the plain sums of squares of
+    :func:`evaluate` (no cap)."""
+    nb = len(rots)
+    n_lin = model.n_params - 3
+    x = np.zeros((nb, n_lin)) if x0 is None else np.array(np.broadcast_to(x0, (nb, n_lin)), float)
+    parts = [(cam, *_linear_rays(model, cam, rots)) for cam in model.cameras]
+    costs = np.zeros(nb)
+    for it in range(passes + 1):
+        normal = np.zeros((nb, n_lin, n_lin))
+        rhs = np.zeros((nb, n_lin))
+        costs = np.zeros(nb)
+        for c, (cam, a, r0) in enumerate(parts):
+            r = np.einsum("bmil,bl->bmi", a, x)[:, :, None, :] + r0  # (B, m, t, 3)
+            norm = np.sqrt(np.einsum("bmti,bmti->bmt", r, r))
+            e = np.einsum("mkia,bmti->bmkta", cam.basis, r) / (norm * cam.sigma[None, :, None])[:, :, None, :, None]
+            e2 = np.where(cam.valid[None, :, :, None], np.einsum("bmkta,bmkta->bmkt", e, e), 0.0)
+            slots = np.arange(cam.permutations.shape[1])
+            total = e2[:, :, slots[None, :], cam.permutations].sum(axis=3)  # (B, m, P)
+            best = np.argmin(total, axis=2)
+            costs += np.take_along_axis(total, best[:, :, None], axis=2)[:, :, 0].sum(axis=1)
+            if it == passes:
+                continue
+            tags = cam.permutations[best]  # (B, m, k)
+            lengths = np.take_along_axis(norm, tags, axis=2)  # (B, m, k): each slot's assigned tag's length
+            if it == 0:
+                lengths = np.ones_like(lengths) if ranges is None else np.broadcast_to(ranges[c][None, :, None],
+                                                                                     lengths.shape)
+            r0_k = np.take_along_axis(r0, tags[..., None], axis=2)  # (B, m, k, 3)
+            weight = np.where(cam.valid[None], 1.0 / (np.maximum(lengths, 1e-6) * cam.sigma[None, :, None]), 0.0)
+            rows = np.einsum("mkia,bmil->bmkal", cam.basis, a) * weight[..., None, None]  # (B, m, k, 2, p)
+            b = np.einsum("mkia,bmki->bmka", cam.basis, r0_k) * weight[..., None]
+            rows = rows.reshape(nb, -1, n_lin)
+            b = b.reshape(nb, -1)
+            normal += np.einsum("bnl,bnj->blj", rows, rows)
+            rhs -= np.einsum("bnl,bn->bl", rows, b)
+        if model.bias_sigma is not None:
+            costs += np.einsum("bi,bi->b", x[:, 6:], x[:, 6:])
+        if it == passes:
+            break
+        if model.bias_sigma is not None:  # the prior |z|^2
+            normal[:, 6:, 6:] += np.eye(n_lin - 6)
+        diag = np.einsum("bii->bi", normal)
+        scale = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
+        with np.errstate(all="ignore"):
+            try:
+                y = np.linalg.solve(normal * scale[:, :, None] * scale[:, None, :], (rhs * scale)[:, :, None])
+                x = y[:, :, 0] * scale
+            except np.linalg.LinAlgError:
+                x = np.stack([np.linalg.lstsq(nm, rh, rcond=None)[0] for nm, rh in zip(normal, rhs, strict=True)])
+    params = np.zeros((nb, model.n_params))
+    params[:, 0:6] = x[:, 0:6]
+    params[:, 9:] = x[:, 6:]
+    return params, costs
+
+
 def ray_errors(model: RayModel, params: Array, rot0: Array) -> list[Array]:
     """Per camera, the squared whitened angle error (m, k) of every ray slot against its assigned tag at ``params``
     (p,); 0 where a slot has no ray."""
@@ -394,9 +495,29 @@ def _masked(model: RayModel, res: Array, jac: Array, inlier: Array) -> tuple[Arr
     return np.where(keep, res, 0.0), jac * keep[:, None]
 
 
+def _project_linear(model: RayModel, params: Array, rot0: Array, current: float, outlier_limit: float
+                    ) -> tuple[Array, float]:
+    """(params, cost) after one Gauss-Newton step on the linear unknowns (xi, eta[, z]) at fixed rotation, when it
+    lowers the truncated cost (else the input)."""
+    res, jac, _ = evaluate(model, params, rot0, jacobian=True)
+    assert jac is not None
+    _, _, inlier = _truncated(model, res, outlier_limit)
+    res_m, jac_m = _masked(model, res, jac, inlier)
+    lin = np.r_[0:6, 9:model.n_params]
+    j = jac_m[:, lin]
+    try:
+        step = -np.linalg.solve(j.T @ j + 1e-12 * np.eye(len(lin)), j.T @ res_m)
+    except np.linalg.LinAlgError:
+        return params, current
+    trial = params.copy()
+    trial[lin] += step
+    new = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
+    return (trial, new) if np.isfinite(new) and new < current else (params, current)
+
+
 def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None = None, start: str = "",
              outlier_limit: float = np.inf, max_iterations: int = MAX_ITERATIONS,
-             known: list[Minimum] | None = None) -> Minimum | None:
+             known: list[Minimum] | None = None, project: bool = True) -> Minimum | None:
     """Levenberg-Marquardt on :class:`RayModel`'s cost from (xi_A, eta_A, R_A[, z]), every ray's squared whitened
     error capped at ``outlier_limit`` (a truncated quadratic: rays beyond it are outliers of that point, with
     no pull; inf = plain least squares); the tag assignment and the outliers are re-resolved at every accepted
@@ -424,9 +545,13 @@ def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None
             continue
         trial = params + step
         new = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
+        if project and np.isfinite(new):
+            # variable projection: the unknowns entering the rays linearly (all but the rotation) re-solved at
+            # the trial rotation by one Gauss-Newton step, so the iterate follows the curved floor of the valley
+            trial, new = _project_linear(model, trial, rot0, new, outlier_limit)
         if np.isfinite(new) and new <= current:
             decrease = current - new
-            rot0 = so3_exp(trial[6:9]) @ rot0  # re-centre the rotation chart on the accepted point
+            rot0 = _exp_vector(trial[6:9]) @ rot0  # re-centre the rotation chart on the accepted point
             trial[6:9] = 0.0
             params = trial
             res, jac, _ = evaluate(model, params, rot0, jacobian=True)
@@ -551,13 +676,32 @@ def _h_at(grid: Array, window: CoopWindow, agent: int, k: int) -> Array:
 
 
 
+def _ray_lengths(model: RayModel, params: Array, rot: Array) -> list[Array]:
+    """Per camera, the mean length of the predicted rays (m,) at ``params`` (the first ranges of
+    :func:`profile_rotations`)."""
+    xi, eta, r, b_1, b_2 = _unpack(model, params, rot)
+    return [np.linalg.norm(_predict(cam, xi, eta, r, b_1, b_2).r, axis=2).mean(axis=1) for cam in model.cameras]
+
+
+def _log(rot: Array) -> Array:
+    """``geometry.so3_log`` of one rotation matrix, without scipy's per-call cost away from a half turn (the
+    iterations' basin tests); near pi (where the skew part loses the axis) geometry.so3_log itself."""
+    c = 0.5 * (rot[0, 0] + rot[1, 1] + rot[2, 2] - 1.0)
+    w = 0.5 * np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    if c < -0.9:
+        return so3_log(rot)
+    s = float(np.sqrt(w @ w))
+    theta = float(np.arctan2(s, min(max(c, -1.0), 1.0)))
+    return w * (theta / s if s > 1e-12 else 1.0 + s * s / 6.0)
+
+
 def _in_basin(xi: Array, eta: Array, rot: Array, information: Array, m: Minimum) -> bool:
     """True when (xi_A, eta_A, R_A), with its own ``information``, is within SAME_MINIMUM of minimum ``m`` in both
     informations (squared Mahalanobis distances): a minimum with few inliers has little information, and its
     metric alone would take far points for its own."""
     if not (np.all(np.isfinite(m.information)) and np.all(np.isfinite(information))):
         return False
-    d = np.concatenate([xi - m.xi, eta - m.eta, so3_log(rot @ m.rot.T)])
+    d = np.concatenate([xi - m.xi, eta - m.eta, _log(rot @ m.rot.T)])
     return float(d @ m.information @ d) < SAME_MINIMUM and float(d @ information @ d) < SAME_MINIMUM
 
 
@@ -618,27 +762,59 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
 
     basin = descend(xi, eta, rot, z0, "reported", None, MAX_ITERATIONS)
     assert basin is not None
-    starts: dict[str, tuple[Array, Array, Array, Array | None]] = {}
-    for name, r in heading_starts(window, basin.rot).items():
-        # the reported answer's translation (its line of sight and scale), the biases from zero
-        starts[name] = (basin.xi, basin.eta, r, None)
-    for name, s in {**yaw_sweep_starts(window), **dict(closed_forms or {})}.items():
-        u = start_unknowns(window, s)
-        if u is not None and all(np.all(np.isfinite(x)) for x in u):
-            starts[name] = (u[0], u[1], u[2], None)
 
     def limit_of(minima: list[Minimum]) -> float:
         best = min(minima, key=lambda m: m.cost)
         return CHI2_STATE * max(1.0, best.inlier_cost / max(2 * best.inliers - STATE_DOF, 1))
 
     minima: list[Minimum] = [basin]
-    tried: list[Array] = [basin.rot]
     flagged = None
-    for name, (x0, e0, r0, zz) in starts.items():
-        if any(np.linalg.norm(so3_log(r0 @ r.T)) < START_SEPARATION for r in tried):
+    reported_cost = basin.cost  # the cost the alternatives are compared with (the reported answer's, see below)
+    # the minimum of this model in the reported answer's basin is itself an alternative when the reported
+    # covariance rejects it: ml stopped short along a flat valley (or its model's optimum differs). The reported
+    # answer then costs its profile at its own rotation (the linear unknowns re-solved: what the two models'
+    # different IMU error terms change least), and the basin is decided like any other minimum
+    d = _state_difference(window, model, basin, sol)
+    d2 = float(d @ cov_inv @ d)
+    if d2 > CHI2_COVARIANCE:
+        x_rep = np.concatenate([params[0:6], params[9:]])
+        ranges = _ray_lengths(reported_inliers, params, rot)
+        rep_params, rep_cost = profile_rotations(reported_inliers, rot[None], ranges, x0=x_rep)
+        if rejected:  # the truncated cost over every ray, as the basin's
+            rep_cost = np.array([_truncated(model, evaluate(model, rep_params[0], rot)[0], cap)[0]])
+        reported_cost = max(float(rep_cost[0]), basin.cost)
+        flagged = (basin, d, d2)
+    starts: dict[str, Array] = {}
+    if flagged is None:
+        starts = heading_starts(window, basin.rot)
+        for name, s in {**yaw_sweep_starts(window), **dict(closed_forms or {})}.items():
+            u = start_unknowns(window, s)
+            if u is not None and all(np.all(np.isfinite(x)) for x in u):
+                starts[name] = u[2]
+    tried: list[Array] = [basin.rot]
+    names = []
+    for name, r0 in starts.items():
+        if any(np.linalg.norm(_log(r0 @ r.T)) < START_SEPARATION for r in tried):
             continue
         tried.append(r0)
-        m = descend(x0, e0, r0, zz, name, minima, START_ITERATIONS)
+        names.append(name)
+    if names:
+        # every start's linear unknowns (translation, biases) profiled at its rotation from the basin's, all at once;
+        # the starts descended in the order of their profile costs (a start in a better basin decides early)
+        rots = np.stack([starts[name] for name in names])
+        x_basin = np.concatenate([basin.xi, basin.eta, basin.z if model.bias_sigma is not None else []])
+        basin_params = np.concatenate([basin.xi, basin.eta, np.zeros(3), basin.z if model.bias_sigma is not None
+                                       else []])
+        start_params, start_costs = profile_rotations(reported_inliers, rots,
+                                                      _ray_lengths(reported_inliers, basin_params, basin.rot),
+                                                      x0=x_basin)
+        order = np.argsort(np.where(np.isfinite(start_costs), start_costs, np.inf), kind="stable")
+    else:
+        order = np.zeros(0, dtype=int)
+    for i in order:
+        p0 = start_params[i]
+        zz = p0[9:15] if model.bias_sigma is not None else None
+        m = descend(p0[0:3], p0[3:6], rots[i], zz, names[i], minima, START_ITERATIONS)
         if m is None or not np.isfinite(m.cost) or any(_same(m, other) for other in minima):
             continue
         minima.append(m)
@@ -652,7 +828,8 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
     if flagged is None:
         alternatives = sorted(minima[1:], key=lambda m: m.cost)
         if not alternatives:
-            return AmbiguityReport(None, basin.cost, None, limit, None, None, None, None, None, len(minima), len(tried))
+            return AmbiguityReport(None, basin.cost, None, limit, None, None, None, None, None, len(minima),
+                                   len(tried))
         m = alternatives[0]
         d = _state_difference(window, model, m, sol)
         d2 = float(d @ cov_inv @ d)
@@ -662,12 +839,12 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
                float(np.linalg.norm(d[0:3])))
     status = None
     if flagged is not None:
-        excess = m.cost - basin.cost
+        excess = m.cost - reported_cost
         fit = (f"fits {-excess:.3g} better than the reported one (ml stopped in a local minimum)" if excess < 0 else
                f"fits within {excess:.3g} of its cost")
         status = (f"ambiguous: another minimum (start {m.start}) {fit}, limit {limit:.3g} (chi2_9 {LEVEL:g}), at "
                   f"{numbers[0]:.3g} sigma of the reported covariance (limit {np.sqrt(CHI2_COVARIANCE):.2g}): "
                   f"{numbers[1]:.3g} deg, {numbers[2]:.3g} m/s, "
                   f"{numbers[3]:.3g} m apart (rotation not fixed by synchronized pairs)")
-    return AmbiguityReport(status, basin.cost, m.cost, limit, *numbers, m.start, len(minima), len(tried),
+    return AmbiguityReport(status, reported_cost, m.cost, limit, *numbers, m.start, len(minima), len(tried),
                            (m.xi, m.eta, m.rot))
