@@ -169,3 +169,65 @@ def test_local_minimum_is_restarted_from_the_better_alternative():
     assert checked.extra["restarted_from"]["status"].startswith("ambiguous")
     assert rotation_error_deg(checked.rotation, truth[2]) < 5.0
     assert checked.covariance is not None
+
+
+@pytest.mark.parametrize("two", [False, True])
+@pytest.mark.parametrize("bias", [None, 0.3])
+def test_profile_rotations_exact_noise_free(loops, two, bias):
+    """Noise-free: at the true rotation the batched profile of the linear unknowns (translation, biases) returns
+    the truth's from a perturbed start (cost ~0), and at other rotations it never costs less than the full LM from
+    that rotation with the linear unknowns free (it is that minimization restricted to the rotation given)."""
+    w = exact_coop_window(loops, OBS, TGT, 5.0, 3.0, rate_2=30.0 if two else None, **LEVER)
+    xi, eta, rot = coop_truth(loops, OBS, TGT, 5.0)
+    model = ca.ray_model(w, bias)
+    n_lin = model.n_params - 3
+    x0 = np.zeros(n_lin)
+    x0[0:3], x0[3:6] = xi + np.array([0.3, -0.2, 0.1]), eta + 0.05
+    if bias is not None:
+        x0[6:] = 0.2
+    truth = np.zeros(model.n_params)
+    truth[0:3], truth[3:6] = xi, eta
+    rots = np.stack([rot, so3_exp([0.0, 0.0, 0.3]) @ rot])
+    params, costs = ca.profile_rotations(model, rots, ca._ray_lengths(model, truth, rot), passes=8, x0=x0)
+    assert costs[0] < 1e-14
+    assert np.max(np.abs(params[0, 0:3] - xi)) < 1e-8 and np.max(np.abs(params[0, 3:6] - eta)) < 1e-8
+    if bias is not None:
+        assert np.max(np.abs(params[0, 9:])) < 1e-7
+    # the costs are the model's own at the returned unknowns
+    for p, r, c in zip(params, rots, costs, strict=True):
+        assert c == pytest.approx(ca.cost(model, p[0:3], p[3:6], r, p[9:] if bias is not None else None), rel=1e-10)
+    assert costs[1] > 1.0  # a 17 deg heading error does not fit noise-free rays
+
+
+def _bench_trials(n: int, **kw):
+    """The first ``n`` windows of benchmarks/bench_coop_ambiguity.py's one-camera variants (seed 1)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "benchmarks"))
+    from bench_coop_loops import make_trial
+
+    rng = np.random.default_rng(1)
+    return [make_trial(rng, length=3.0, two_cameras=False, **kw)[:2] for _ in range(n)]
+
+
+def test_stopped_short_in_the_bias_valley_is_ambiguous():
+    """coop-loops, one camera, unknown accelerometer biases (the benchmark's third variant, seed 1, 13th window): ml
+    ends 35 deg off, `ok`, with a covariance that puts the truth 60 sigma away; its joint stage stopped along the
+    flat tilt-bias-heading valley. Re-minimized from ml's answer, the check's model walks 32 deg along it to a point
+    within 3 deg of the truth that fits better by more than the limit, outside the reported covariance: the window
+    is `ambiguous` (ml restarted from that point returns to its first answer, so no restart replaces it)."""
+    window, truth = _bench_trials(13, accel_bias_std=0.05)[12]
+    methods = ["linear", "analytic", "ml"]
+    options = {"accel_bias": True}
+    plain = solve_coop_window(window, methods, ml_options=options, check_ambiguity=False)["ml"]
+    assert plain.status == "ok" and rotation_error_deg(plain.rotation, truth[2]) > 20.0
+    checked = solve_coop_window(window, methods, ml_options=options)["ml"]
+    assert checked.status.startswith("ambiguous:"), checked.status
+    rep = checked.extra["ambiguity"]
+    assert rep["alternative_start"] == "reported"
+    assert rep["ml_cost"] - rep["best_alternative_cost"] > rep["cost_limit"]
+    assert rep["mahalanobis"] ** 2 > ca.CHI2_COVARIANCE
+    report = ca.ambiguity_check(window, plain)
+    true_start = ca.start_unknowns(window, Solution(position=truth[0], velocity=truth[1], rotation=truth[2]))
+    assert rotation_error_deg(report.alternative[2], true_start[2]) < 5.0

@@ -55,6 +55,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
@@ -89,11 +90,20 @@ MAX_ITERATIONS = 200  # from the reported answer (converged by ml already: a few
 # from the other starts. A run that has not converged by then ends where it is: the verdict needs a point that fits
 # within the limit and lies far outside the reported covariance, not a minimum, so an unconverged run can only
 # miss an alternative (the iteration count bounds the check's time: long bias-tilt valleys take hundreds)
-START_ITERATIONS = 100
+START_ITERATIONS = 30
+#: a run from another start whose cost after GIVE_UP_ITERATIONS iterations still exceeds the best minimum's by more
+#: than GIVE_UP_LIMITS limits ends there. With profiled starts and variable projection, every run of the benchmark
+#: windows (benchmarks/bench_coop_ambiguity.py, seed 1, 120 one-camera windows) that reached a minimum within the
+#: limit of another or below it did so in 4-15 iterations; the runs this cuts (and the cap above) were crawling
+#: toward minima thousands above (or, a few, back into the reported answer's basin, which is no alternative)
+GIVE_UP_ITERATIONS = 15
+GIVE_UP_LIMITS = 11.0
 HEADING_STEPS = 8  # heading starts: the reported R_A turned about gravity in steps of 45 deg
 START_SEPARATION = np.radians(5.0)  # starts closer than this in rotation to one tried already are skipped
 # an accepted LM step lowering the cost by less than this fraction, or this much (in chi-square units: far below the
 # limits compared, ~20), ends the iteration
+#: the parameters entering the rays linearly (xi, eta, z): all but the rotation increment 6:9
+LINEAR = np.r_[0:6, 9:15]
 RELATIVE_DECREASE = 1e-10
 ABSOLUTE_DECREASE = 1e-3
 
@@ -495,34 +505,53 @@ def _masked(model: RayModel, res: Array, jac: Array, inlier: Array) -> tuple[Arr
     return np.where(keep, res, 0.0), jac * keep[:, None]
 
 
-def _project_linear(model: RayModel, params: Array, rot0: Array, current: float, outlier_limit: float
-                    ) -> tuple[Array, float]:
-    """(params, cost) after one Gauss-Newton step on the linear unknowns (xi, eta[, z]) at fixed rotation, when it
-    lowers the truncated cost (else the input)."""
+def _project_linear(model: RayModel, params: Array, rot0: Array, outlier_limit: float) -> tuple[Array, float]:
+    """(trial params, truncated cost) at ``params`` and after one Gauss-Newton step there on the linear unknowns
+    (xi, eta[, z]) at its rotation, whichever costs less."""
     res, jac, _ = evaluate(model, params, rot0, jacobian=True)
     assert jac is not None
-    _, _, inlier = _truncated(model, res, outlier_limit)
+    new, _, inlier = _truncated(model, res, outlier_limit)
+    if not np.isfinite(new):
+        return params, new
     res_m, jac_m = _masked(model, res, jac, inlier)
-    lin = np.r_[0:6, 9:model.n_params]
-    j = jac_m[:, lin]
+    lin = LINEAR[:model.n_params - 3]
+    j_lin = jac_m[:, lin]
     try:
-        step = -np.linalg.solve(j.T @ j + 1e-12 * np.eye(len(lin)), j.T @ res_m)
+        step = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(j_lin.T @ j_lin + 1e-12 * np.eye(len(lin))),
+                                       j_lin.T @ res_m)
     except np.linalg.LinAlgError:
-        return params, current
+        return params, new
     trial = params.copy()
     trial[lin] += step
-    new = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
-    return (trial, new) if np.isfinite(new) and new < current else (params, current)
+    projected = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
+    return (trial, projected) if np.isfinite(projected) and projected < new else (params, new)
+
+
+TRACE: list | None = None
+
+
+def _linearized_floor(jac: Array, res: Array) -> float:
+    """The least cost of the Gauss-Newton model at the current point: the part of the residuals outside the
+    Jacobian's range, ``|r|^2 - g^T (J^T J)^-1 g``."""
+    grad = jac.T @ res
+    try:
+        step = np.linalg.lstsq(jac, res, rcond=None)[0]
+    except np.linalg.LinAlgError:
+        return 0.0
+    return float(max(res @ res - grad @ step, 0.0))
 
 
 def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None = None, start: str = "",
              outlier_limit: float = np.inf, max_iterations: int = MAX_ITERATIONS,
-             known: list[Minimum] | None = None, project: bool = True) -> Minimum | None:
+             known: list[Minimum] | None = None, project: bool = True,
+             give_up_above: float = np.inf) -> Minimum | None:
     """Levenberg-Marquardt on :class:`RayModel`'s cost from (xi_A, eta_A, R_A[, z]), every ray's squared whitened
     error capped at ``outlier_limit`` (a truncated quadratic: rays beyond it are outliers of that point, with
     no pull; inf = plain least squares); the tag assignment and the outliers are re-resolved at every accepted
     point. ``known``: minima found already; an iterate in one's basin (:func:`_same`) ends the run with None
-    (it would only find that minimum again)."""
+    (it would only find that minimum again). ``give_up_above``: a run whose cost is still above this after
+    GIVE_UP_ITERATIONS iterations ends with None too (it is descending into a basin far above what is compared).
+    ``project``: variable projection of the linear unknowns at every trial point (:func:`_project_linear`)."""
     rot0 = np.asarray(rot, float).copy()
     params = np.zeros(model.n_params)
     params[0:3], params[3:6] = xi, eta
@@ -544,11 +573,12 @@ def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None
             damping *= 10.0
             continue
         trial = params + step
-        new = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
-        if project and np.isfinite(new):
+        if project:
             # variable projection: the unknowns entering the rays linearly (all but the rotation) re-solved at
             # the trial rotation by one Gauss-Newton step, so the iterate follows the curved floor of the valley
-            trial, new = _project_linear(model, trial, rot0, new, outlier_limit)
+            trial, new = _project_linear(model, trial, rot0, outlier_limit)
+        else:
+            new = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
         if np.isfinite(new) and new <= current:
             decrease = current - new
             rot0 = _exp_vector(trial[6:9]) @ rot0  # re-centre the rotation chart on the accepted point
@@ -563,6 +593,10 @@ def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None
                 info = _profiled_information(jac_m.T @ jac_m)
                 if any(_in_basin(params[0:3], params[3:6], rot0, info, other) for other in known):
                     return None
+            if TRACE is not None:
+                TRACE.append((start, iters, current, _linearized_floor(jac_m, res_m)))
+            if iters >= GIVE_UP_ITERATIONS and current > give_up_above:
+                return None
             if decrease <= max(RELATIVE_DECREASE * current, ABSOLUTE_DECREASE * min(1.0, current)):
                 break
         else:
@@ -752,38 +786,45 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
 
     rejected = reported_inliers.n_rays < model.n_rays
 
-    def descend(x0: Array, e0: Array, r0: Array, z: Array | None, name: str, known: list[Minimum] | None,
-                iterations: int) -> Minimum | None:
-        first = minimize(reported_inliers, x0, e0, r0, z, start=name, known=known, max_iterations=iterations)
-        if first is None or not rejected:
-            return first
-        return minimize(model, first.xi, first.eta, first.rot, first.z, start=name, outlier_limit=cap, known=known,
-                        max_iterations=iterations)
-
-    basin = descend(xi, eta, rot, z0, "reported", None, MAX_ITERATIONS)
-    assert basin is not None
-
     def limit_of(minima: list[Minimum]) -> float:
         best = min(minima, key=lambda m: m.cost)
         return CHI2_STATE * max(1.0, best.inlier_cost / max(2 * best.inliers - STATE_DOF, 1))
 
+    def descend(x0: Array, e0: Array, r0: Array, z: Array | None, name: str, known: list[Minimum] | None,
+                iterations: int) -> Minimum | None:
+        give_up = np.inf if not known else min(m.cost for m in known) + GIVE_UP_LIMITS * limit_of(known)
+        first = minimize(reported_inliers, x0, e0, r0, z, start=name, known=known, max_iterations=iterations,
+                         give_up_above=give_up)
+        if first is None or not rejected:
+            return first
+        return minimize(model, first.xi, first.eta, first.rot, first.z, start=name, outlier_limit=cap, known=known,
+                        max_iterations=iterations, give_up_above=give_up)
+
+    basin = descend(xi, eta, rot, z0, "reported", None, MAX_ITERATIONS)
+    assert basin is not None
+
     minima: list[Minimum] = [basin]
     flagged = None
     reported_cost = basin.cost  # the cost the alternatives are compared with (the reported answer's, see below)
-    # the minimum of this model in the reported answer's basin is itself an alternative when the reported
-    # covariance rejects it: ml stopped short along a flat valley (or its model's optimum differs). The reported
-    # answer then costs its profile at its own rotation (the linear unknowns re-solved: what the two models'
-    # different IMU error terms change least), and the basin is decided like any other minimum
-    d = _state_difference(window, model, basin, sol)
-    d2 = float(d @ cov_inv @ d)
-    if d2 > CHI2_COVARIANCE:
-        x_rep = np.concatenate([params[0:6], params[9:]])
-        ranges = _ray_lengths(reported_inliers, params, rot)
-        rep_params, rep_cost = profile_rotations(reported_inliers, rot[None], ranges, x0=x_rep)
-        if rejected:  # the truncated cost over every ray, as the basin's
-            rep_cost = np.array([_truncated(model, evaluate(model, rep_params[0], rot)[0], cap)[0]])
-        reported_cost = max(float(rep_cost[0]), basin.cost)
-        flagged = (basin, d, d2)
+    # with bias unknowns, this model's minimum in the reported answer's basin is itself an alternative when the
+    # reported covariance rejects it and the reported answer fits worse by more than the limit: ml stopped short in
+    # the flat tilt-bias-heading valley (its joint stage runs a fixed number of iterations). The reported answer
+    # then costs its profile at its own rotation (the linear unknowns re-solved: what the two models' different IMU
+    # error terms change least). Without bias unknowns this model lacks the freedom ml's IMU error terms give (the
+    # biases absorb most of it over a window), its optimum in a basin differs from ml's by several of ml's sigmas
+    # on correct answers (benchmarks/results/coop_ambiguity.md), and only distinct minima are compared
+    if model.bias_sigma is not None:
+        d = _state_difference(window, model, basin, sol)
+        d2 = float(d @ cov_inv @ d)
+        if d2 > CHI2_COVARIANCE:
+            x_rep = np.concatenate([params[0:6], params[9:]])
+            rep_params, rep_cost = profile_rotations(reported_inliers, rot[None],
+                                                     _ray_lengths(reported_inliers, params, rot), x0=x_rep)
+            if rejected:  # the truncated cost over every ray, as the basin's
+                rep_cost = np.array([_truncated(model, evaluate(model, rep_params[0], rot)[0], cap)[0]])
+            if float(rep_cost[0]) - basin.cost > limit_of(minima):
+                reported_cost = float(rep_cost[0])
+                flagged = (basin, d, d2)
     starts: dict[str, Array] = {}
     if flagged is None:
         starts = heading_starts(window, basin.rot)

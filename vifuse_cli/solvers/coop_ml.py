@@ -1044,6 +1044,19 @@ def yaw_sweep_starts(window: CoopWindow, steps: int = 36, keep: int = 4) -> dict
             for k in minima[:keep]}
 
 
+def half_turn_starts(window: CoopWindow, name: str, rot: Array) -> list[tuple[str, tuple[Array, Array, Array]]]:
+    """Starts for the mirror basins of one-camera windows: R_A turned by a half turn about the mean specific force
+    (up) and about B2's x and y axes (the symmetric tag pattern), (xi_A, eta_A) solved linearly for each."""
+    up = _mean_specific_force(window.cam1.imu.times, window.cam1.imu.beta_1)
+    up = up / max(np.linalg.norm(up), 1e-12)
+    out = []
+    for axis_name, axis in (("up", up), ("x", rot @ np.array([1.0, 0, 0])), ("y", rot @ np.array([0, 1.0, 0]))):
+        rot_f = so3_exp(np.pi * axis) @ rot
+        xi_f, eta_f, _ = solve_translation(window, rot_f, reweight=1, angular=True)
+        out.append((f"{name} flipped {axis_name}", (xi_f, eta_f, rot_f)))
+    return out
+
+
 def separated_start(window: CoopWindow) -> Solution | None:
     """The ``separated`` closed form's estimate (coop_separated: R_A by Procrustes over the synchronized pairs, then
     (xi_A, eta_A) by the angular-weighted translation solve, both as solve_separated computes them) as window-start
@@ -1229,8 +1242,25 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     # (check mode) starts awaiting the robust stage: (name, start, iterations, robust scale of its least squares)
     deferred: list[tuple[str, tuple[Array, Array, Array], int, float]] = []
     done = False  # a start's basin accepted
+    # one-camera windows (no Property-2 rotation): a consistent basin does not end the search, since a mirror or
+    # heading basin can be consistent too; the starts queued already and the half-turn flips of the first
+    # consistent minimum are refined by least squares as well, and the least-squares cost decides (explore_minima)
+    explore = EXPLORE_ONE_CAMERA and len(window.sync_pairs) < 2
+    explored: list[tuple[float, tuple]] = []  # (cost, results entry) of the consistent least-squares minima
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
+        if explored:  # exploring: least squares only, a basin reached already ends the start
+            xi_l, eta_l, rot_l, _, hess_l, iters = refine(obs, xi.copy(), eta.copy(), rot.copy(),
+                                                          max_iterations=EXPLORE_ITERATIONS, converged_step=ls_step,
+                                                          known_minima=basins)
+            if any(_same_minimum((xi_l, eta_l, rot_l), b) for b in basins):
+                continue
+            basins.append((xi_l, eta_l, rot_l, hess_l))
+            e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
+            scale = noise_scale_median(e2)
+            if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
+                explored.append((float(np.sum(e2)), (scale, name, xi_l, eta_l, rot_l, iters, hess_l)))
+            continue
         # plain least squares first: when no ray is beyond the outlier threshold it is the answer. A start whose
         # least squares reaches the basin of a minimum already explored (within SAME_MINIMUM of it: refine stops
         # there) would only find that minimum again, not consistent and with the same robust optimum (the costly
@@ -1241,6 +1271,15 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
             e2 = _ray_sq(obs, xi_l, eta_l, rot_l)
             scale = noise_scale_median(e2)
             if scale < CONSISTENT_RMS and float(np.max(e2)) <= OUTLIER_CHI2 * max(1.0, scale**2):
+                if explore:
+                    explored.append((float(np.sum(e2)), (scale, name, xi_l, eta_l, rot_l, iters, hess_l)))
+                    basins.append((xi_l, eta_l, rot_l, hess_l))
+                    if EXPLORE_ONE_CAMERA == "flips":
+                        queue = []
+                    if not flipped:
+                        queue += half_turn_starts(window, name, rot_l)
+                        flipped = True
+                    continue
                 results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
                 done = True
                 break
@@ -1270,13 +1309,11 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
             # one-camera windows have a mirror basin near a half turn about gravity: try the flip
             flipped = True
             best = min(results, key=lambda r: r[0])
-            up = _mean_specific_force(window.cam1.imu.times, window.cam1.imu.beta_1)
-            up = up / max(np.linalg.norm(up), 1e-12)
-            for axis_name, axis in (("up", up), ("x", best[4] @ np.array([1.0, 0, 0])),
-                                    ("y", best[4] @ np.array([0, 1.0, 0]))):
-                rot_f = so3_exp(np.pi * axis) @ best[4]
-                xi_f, eta_f, _ = solve_translation(window, rot_f, reweight=1, angular=True)
-                queue.append((f"{best[1]} flipped {axis_name}", (xi_f, eta_f, rot_f)))
+            queue += half_turn_starts(window, best[1], best[4])
+    if explored:  # the consistent least-squares minimum of least cost
+        explored.sort(key=lambda c: c[0])
+        results = [explored[0][1]]
+        done = True
     unrefined = [d[3] for d in deferred]  # basins explored by their least squares only (candidates' costs)
     for name, (xi, eta, rot), iters, _ in [] if done else deferred:  # no basin accepted: the robust stage, in turn
         unrefined.pop(0)
@@ -1395,6 +1432,11 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         sol.covariance = None
     return sol
 
+
+#: solve_ml on windows without two synchronized pairs refines every queued start and the half-turn flips of the first
+#: consistent minimum, and keeps the consistent least-squares minimum of least cost (tests switch it off)
+EXPLORE_ONE_CAMERA: bool | str = "flips"
+EXPLORE_ITERATIONS = 10
 
 #: solve_ml accepts a start's basin when the joint stage (IMU errors, biases) from its bearing-only minimum brings the
 #: median residual within CONSISTENT_RMS noise scales, even though that minimum is not consistent (tests switch it off)
