@@ -9,7 +9,8 @@ tags, EuRoC-like IMU noise). Per trial: ``solve_coop_window`` without the check,
 (``coop._check_ambiguity``), so both verdicts come from the same estimate. Variants: two synchronized cameras (the
 issue's success target: the check does not apply there), one camera, one camera with unknown accelerometer biases
 (0.05 m/s^2 per axis, ml's bias unknowns on). A "confident wrong" answer is an ``ok`` one with rotation error above
-10 deg. CPU seconds of ml and of the check are per trial (process time), with the load average next to them.
+10 deg. CPU seconds of ml and of the check are per trial (process time), with the load average next to them, and
+the check's CPU over ml's in the same trial (the load-independent number).
 """
 
 from __future__ import annotations
@@ -71,8 +72,11 @@ def run_variant(label: str, n: int, seed: int) -> dict:
            "max_rotation_deg_left_ok": max((float(r["rotation_deg_after"]) for r in ok_after), default=None),
            "restarted_ok": sum(r["restarted"] for r in rows),
            "restarted_rotation_deg": sorted(round(float(r["rotation_deg_after"]), 2) for r in rows if r["restarted"]),
+           "flagged_not_wrong": sum(float(r["rotation_deg"] or 0.0) <= WRONG_DEG for r in flagged),
            "median_ml_cpu_s": float(np.median([r["ml_cpu_s"] for r in rows])),
            "median_check_cpu_s": float(np.median([r["check_cpu_s"] for r in checked])) if checked else 0.0,
+           "median_check_to_ml": (float(np.median([r["check_cpu_s"] / r["ml_cpu_s"] for r in checked]))
+                                  if checked else 0.0),
            "load": ", ".join(f"{x:.1f}" for x in os.getloadavg())}
     print(f"{label}: ok {out['ok_pct_without']:.1f} % -> {out['ok_pct_with']:.1f} %, flagged {out['flagged']}, "
           f"confident wrong {out['confident_wrong_without']} (flagged {out['confident_wrong_flagged']})", flush=True)
@@ -83,18 +87,19 @@ def markdown(res: dict) -> str:
     lines = ["# coop ml ambiguity check: false alarms and catches (coop-loops protocol)", "",
              f"Command: `{res['command']}`; machine: {res['machine']['processor']}, {res['machine']['cpus']} cores "
              f"shared; {res['date']}. A confident wrong answer: ml `ok` with rotation error > {WRONG_DEG:g} deg.", "",
-             "| variant | trials | ml ok % without / with check | flagged | restarted to ok (rotation deg after) | "
-             "confident wrong (caught) | rotation deg of flagged | largest rotation error left ok (deg) | "
-             "CPU s ml / check (median) | load |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| variant | trials | ml ok % without / with check | flagged (of them within 10 deg) | "
+             "restarted to ok (rotation deg after) | confident wrong (caught) | rotation deg of flagged | "
+             "largest rotation error left ok (deg) | CPU s ml / check (median) | check / ml CPU (median) | load |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for v in res["variants"]:
         left = "-" if v["max_rotation_deg_left_ok"] is None else f"{v['max_rotation_deg_left_ok']:.3g}"
         lines.append(f"| {v['label']} | {v['trials']} | {v['ok_pct_without']:.1f} / {v['ok_pct_with']:.1f} | "
-                     f"{v['flagged']} | {v['restarted_ok']} "
+                     f"{v['flagged']} ({v['flagged_not_wrong']}) | {v['restarted_ok']} "
                      f"({', '.join(f'{x:.3g}' for x in v['restarted_rotation_deg']) or '-'}) | "
                      f"{v['confident_wrong_without']} ({v['confident_wrong_flagged']}) | "
                      f"{', '.join(f'{x:.3g}' for x in v['flagged_rotation_deg']) or '-'} | {left} | "
-                     f"{v['median_ml_cpu_s']:.3g} / {v['median_check_cpu_s']:.3g} | {v['load']} |")
+                     f"{v['median_ml_cpu_s']:.3g} / {v['median_check_cpu_s']:.3g} | {v['median_check_to_ml']:.3g} | "
+                     f"{v['load']} |")
     lines += ["", "The check applies only to windows without two synchronized pairs (one camera, unsynchronized "
               "cameras); on the main variant it does not run. Restarted: the check found a minimum that fits better "
               "than ml's by more than its limit, ml was solved again from it and the new answer passed the check "

@@ -231,3 +231,19 @@ def test_stopped_short_in_the_bias_valley_is_ambiguous():
     report = ca.ambiguity_check(window, plain)
     true_start = ca.start_unknowns(window, Solution(position=truth[0], velocity=truth[1], rotation=truth[2]))
     assert rotation_error_deg(report.alternative[2], true_start[2]) < 5.0
+
+
+def test_ml_finds_the_mirror_basin_itself(monkeypatch):
+    """coop-loops, one camera (the benchmark's second variant, seed 1, 7th window): the first consistent basin ml
+    reaches is the mirror, 125 deg off; ml refines its half turn about gravity too and keeps the better fit, so
+    without the check it returns the right answer (switched off, the old behaviour: the mirror)."""
+    from vifuse_cli.solvers import coop_ml
+
+    window, truth = _bench_trials(7)[6]
+    methods = ["linear", "analytic", "ml"]
+    found = solve_coop_window(window, methods, check_ambiguity=False)["ml"]
+    assert found.status == "ok" and rotation_error_deg(found.rotation, truth[2]) < 5.0, found.extra.get("start")
+    assert "flipped up" in found.extra["start"]
+    monkeypatch.setattr(coop_ml, "EXPLORE_ONE_CAMERA", False)
+    mirror = solve_coop_window(window, methods, check_ambiguity=False)["ml"]
+    assert mirror.status == "ok" and rotation_error_deg(mirror.rotation, truth[2]) > 90.0

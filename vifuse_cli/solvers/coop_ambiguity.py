@@ -38,8 +38,19 @@ every ray's squared error capped there (a truncated quadratic), so points with d
 same data. It does not model the IMU white noise and bias walks ML adds as further unknowns (coop_imu_modes):
 without them the cost is stiffer, its alternatives fit no better than under ML's model, and the check errs toward
 ``ok``. Unknowns ``(xi_A, eta_A, dphi, z_1, z_2)`` with ``R_A <- exp([dphi]x) R_A`` as in coop_ml;
-Levenberg-Marquardt with analytic Jacobians (:func:`evaluate`). Runs from other starts are capped at
-``START_ITERATIONS``: the verdict needs a point, not a converged minimum, so a cap can only miss an alternative.
+Levenberg-Marquardt with analytic Jacobians (:func:`evaluate`).
+
+Cost. Every start's linear unknowns (translation and biases: they enter the rays linearly) are first solved at its
+rotation, all starts at once (:func:`profile_rotations`, reweighted least squares); the LM re-solves them at every
+trial rotation (variable projection, :func:`_project_linear`), so it follows the curved tilt-bias valley instead of
+crawling along it. Runs from other starts are capped at ``START_ITERATIONS`` and given up after
+``GIVE_UP_ITERATIONS`` when still far above the best minimum (``GIVE_UP_LIMITS`` limits): the verdict needs a
+point, not a converged minimum, so a cap can only miss an alternative; benchmarks/results/coop_ambiguity.md has
+what it catches and costs.
+
+With bias unknowns the minimum in the reported answer's own basin is compared with the reported answer too: ml's
+joint stage runs a fixed number of iterations and can stop partway along the flat tilt-bias-heading valley (tens of
+degrees), where its covariance (the local curvature) is not an honest account of what the data allow.
 
 Only windows whose rotation is not fixed by synchronized pairs are checked (:func:`applies`): with two
 synchronized cameras Property 2 gives R_A by Procrustes and the remaining unknowns enter linearly.
@@ -89,21 +100,22 @@ SAME_MINIMUM = 1.0
 MAX_ITERATIONS = 200  # from the reported answer (converged by ml already: a few)
 # from the other starts. A run that has not converged by then ends where it is: the verdict needs a point that fits
 # within the limit and lies far outside the reported covariance, not a minimum, so an unconverged run can only
-# miss an alternative (the iteration count bounds the check's time: long bias-tilt valleys take hundreds)
+# miss an alternative
 START_ITERATIONS = 30
 #: a run from another start whose cost after GIVE_UP_ITERATIONS iterations still exceeds the best minimum's by more
-#: than GIVE_UP_LIMITS limits ends there. With profiled starts and variable projection, every run of the benchmark
-#: windows (benchmarks/bench_coop_ambiguity.py, seed 1, 120 one-camera windows) that reached a minimum within the
-#: limit of another or below it did so in 4-15 iterations; the runs this cuts (and the cap above) were crawling
-#: toward minima thousands above (or, a few, back into the reported answer's basin, which is no alternative)
+#: than GIVE_UP_LIMITS limits ends there (with None: no alternative). Measured with profiled starts and variable
+#: projection on the benchmark windows (benchmarks/bench_coop_ambiguity.py, seed 1, 118 checked one-camera windows,
+#: 1689 runs capped at 100 iterations): the runs reaching a minimum below the reported one by more than the limit took 4-15
+#: iterations; the only runs the two cuts stop that would have ended within the limit ended in the reported
+#: answer's own basin (no alternative); the cuts remove 68 % (no bias unknowns) and 74 % (bias) of the iterations
 GIVE_UP_ITERATIONS = 15
 GIVE_UP_LIMITS = 11.0
 HEADING_STEPS = 8  # heading starts: the reported R_A turned about gravity in steps of 45 deg
 START_SEPARATION = np.radians(5.0)  # starts closer than this in rotation to one tried already are skipped
-# an accepted LM step lowering the cost by less than this fraction, or this much (in chi-square units: far below the
-# limits compared, ~20), ends the iteration
 #: the parameters entering the rays linearly (xi, eta, z): all but the rotation increment 6:9
 LINEAR = np.r_[0:6, 9:15]
+# an accepted LM step lowering the cost by less than this fraction, or this much (in chi-square units: far below the
+# limits compared, ~20), ends the iteration
 RELATIVE_DECREASE = 1e-10
 ABSOLUTE_DECREASE = 1e-3
 
@@ -527,20 +539,6 @@ def _project_linear(model: RayModel, params: Array, rot0: Array, outlier_limit: 
     return (trial, projected) if np.isfinite(projected) and projected < new else (params, new)
 
 
-TRACE: list | None = None
-
-
-def _linearized_floor(jac: Array, res: Array) -> float:
-    """The least cost of the Gauss-Newton model at the current point: the part of the residuals outside the
-    Jacobian's range, ``|r|^2 - g^T (J^T J)^-1 g``."""
-    grad = jac.T @ res
-    try:
-        step = np.linalg.lstsq(jac, res, rcond=None)[0]
-    except np.linalg.LinAlgError:
-        return 0.0
-    return float(max(res @ res - grad @ step, 0.0))
-
-
 def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None = None, start: str = "",
              outlier_limit: float = np.inf, max_iterations: int = MAX_ITERATIONS,
              known: list[Minimum] | None = None, project: bool = True,
@@ -593,8 +591,6 @@ def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None
                 info = _profiled_information(jac_m.T @ jac_m)
                 if any(_in_basin(params[0:3], params[3:6], rot0, info, other) for other in known):
                     return None
-            if TRACE is not None:
-                TRACE.append((start, iters, current, _linearized_floor(jac_m, res_m)))
             if iters >= GIVE_UP_ITERATIONS and current > give_up_above:
                 return None
             if decrease <= max(RELATIVE_DECREASE * current, ABSOLUTE_DECREASE * min(1.0, current)):
@@ -805,6 +801,7 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
 
     minima: list[Minimum] = [basin]
     flagged = None
+    basin_flag = None  # (basin, state difference, its squared Mahalanobis distance) when the basin decides
     reported_cost = basin.cost  # the cost the alternatives are compared with (the reported answer's, see below)
     # with bias unknowns, this model's minimum in the reported answer's basin is itself an alternative when the
     # reported covariance rejects it and the reported answer fits worse by more than the limit: ml stopped short in
@@ -824,14 +821,14 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
                 rep_cost = np.array([_truncated(model, evaluate(model, rep_params[0], rot)[0], cap)[0]])
             if float(rep_cost[0]) - basin.cost > limit_of(minima):
                 reported_cost = float(rep_cost[0])
-                flagged = (basin, d, d2)
-    starts: dict[str, Array] = {}
-    if flagged is None:
-        starts = heading_starts(window, basin.rot)
-        for name, s in {**yaw_sweep_starts(window), **dict(closed_forms or {})}.items():
-            u = start_unknowns(window, s)
-            if u is not None and all(np.all(np.isfinite(x)) for x in u):
-                starts[name] = u[2]
+                basin_flag = (basin, d, d2)
+    # the other starts (also when the basin decided already: a distinct minimum below it by more than the limit
+    # is the better one to restart ml from)
+    starts = heading_starts(window, basin.rot)
+    for name, s in {**yaw_sweep_starts(window), **dict(closed_forms or {})}.items():
+        u = start_unknowns(window, s)
+        if u is not None and all(np.all(np.isfinite(x)) for x in u):
+            starts[name] = u[2]
     tried: list[Array] = [basin.rot]
     names = []
     for name, r0 in starts.items():
@@ -862,9 +859,13 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
         if m.cost - basin.cost <= limit_of(minima):
             d = _state_difference(window, model, m, sol)
             d2 = float(d @ cov_inv @ d)
-            if d2 > CHI2_COVARIANCE:  # inside the profile region, far outside the reported one: decided
+            # inside the profile region, far outside the reported one: decided (when the basin decided already,
+            # only a minimum below it by more than the limit replaces it)
+            if d2 > CHI2_COVARIANCE and (basin_flag is None or m.cost < basin.cost - limit_of(minima)):
                 flagged = (m, d, d2)
                 break
+    if flagged is None:
+        flagged = basin_flag
     limit = limit_of(minima)
     if flagged is None:
         alternatives = sorted(minima[1:], key=lambda m: m.cost)

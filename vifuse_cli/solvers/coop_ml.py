@@ -1242,17 +1242,16 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     # (check mode) starts awaiting the robust stage: (name, start, iterations, robust scale of its least squares)
     deferred: list[tuple[str, tuple[Array, Array, Array], int, float]] = []
     done = False  # a start's basin accepted
-    # one-camera windows (no Property-2 rotation): a consistent basin does not end the search, since a mirror or
-    # heading basin can be consistent too; the starts queued already and the half-turn flips of the first
-    # consistent minimum are refined by least squares as well, and the least-squares cost decides (explore_minima)
+    # one-camera windows (no Property-2 rotation): a consistent basin does not end the search, since its mirror
+    # (a half turn about gravity) can be consistent too; that flip is refined by least squares as well and the
+    # least-squares cost decides between the consistent minima (EXPLORE_ONE_CAMERA)
     explore = EXPLORE_ONE_CAMERA and len(window.sync_pairs) < 2
     explored: list[tuple[float, tuple]] = []  # (cost, results entry) of the consistent least-squares minima
     while queue:
         name, (xi, eta, rot) = queue.pop(0)
         if explored:  # exploring: least squares only, a basin reached already ends the start
             xi_l, eta_l, rot_l, _, hess_l, iters = refine(obs, xi.copy(), eta.copy(), rot.copy(),
-                                                          max_iterations=EXPLORE_ITERATIONS, converged_step=ls_step,
-                                                          known_minima=basins)
+                                                          converged_step=ls_step, known_minima=basins)
             if any(_same_minimum((xi_l, eta_l, rot_l), b) for b in basins):
                 continue
             basins.append((xi_l, eta_l, rot_l, hess_l))
@@ -1274,11 +1273,10 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 if explore:
                     explored.append((float(np.sum(e2)), (scale, name, xi_l, eta_l, rot_l, iters, hess_l)))
                     basins.append((xi_l, eta_l, rot_l, hess_l))
-                    if EXPLORE_ONE_CAMERA == "flips":
-                        queue = []
-                    if not flipped:
-                        queue += half_turn_starts(window, name, rot_l)
-                        flipped = True
+                    # the half turn about gravity of this minimum only (the mirror basin of the symmetric tags):
+                    # the other queued starts and the other flips found no further basin on the benchmark windows
+                    queue = half_turn_starts(window, name, rot_l)[:1]
+                    flipped = True
                     continue
                 results.append((scale, name, xi_l, eta_l, rot_l, iters, hess_l))
                 done = True
@@ -1433,10 +1431,11 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     return sol
 
 
-#: solve_ml on windows without two synchronized pairs refines every queued start and the half-turn flips of the first
-#: consistent minimum, and keeps the consistent least-squares minimum of least cost (tests switch it off)
-EXPLORE_ONE_CAMERA: bool | str = "flips"
-EXPLORE_ITERATIONS = 10
+#: solve_ml on windows without two synchronized pairs refines the half turn about gravity of its first consistent
+#: least-squares minimum too and keeps the consistent minimum of least cost. coop-loops one camera (benchmark windows
+#: of bench_coop_ambiguity.py, seed 1): 3 of 7 confident wrong answers found right by ml itself, ml CPU about 2x;
+#: the other queued starts and the flips about B2's axes found no further one (tests switch it off)
+EXPLORE_ONE_CAMERA = True
 
 #: solve_ml accepts a start's basin when the joint stage (IMU errors, biases) from its bearing-only minimum brings the
 #: median residual within CONSISTENT_RMS noise scales, even though that minimum is not consistent (tests switch it off)
