@@ -38,8 +38,19 @@ every ray's squared error capped there (a truncated quadratic), so points with d
 same data. It does not model the IMU white noise and bias walks ML adds as further unknowns (coop_imu_modes):
 without them the cost is stiffer, its alternatives fit no better than under ML's model, and the check errs toward
 ``ok``. Unknowns ``(xi_A, eta_A, dphi, z_1, z_2)`` with ``R_A <- exp([dphi]x) R_A`` as in coop_ml;
-Levenberg-Marquardt with analytic Jacobians (:func:`evaluate`). Runs from other starts are capped at
-``START_ITERATIONS``: the verdict needs a point, not a converged minimum, so a cap can only miss an alternative.
+Levenberg-Marquardt with analytic Jacobians (:func:`evaluate`).
+
+Cost. Every start's linear unknowns (translation and biases: they enter the rays linearly) are first solved at its
+rotation, all starts at once (:func:`profile_rotations`, reweighted least squares); the LM re-solves them at every
+trial rotation (variable projection, :func:`_project_linear`), so it follows the curved tilt-bias valley instead of
+crawling along it. Runs from other starts are capped at ``START_ITERATIONS`` and given up after
+``GIVE_UP_ITERATIONS`` when still far above the best minimum (``GIVE_UP_LIMITS`` limits): the verdict needs a
+point, not a converged minimum, so a cap can only miss an alternative; benchmarks/results/coop_ambiguity.md has
+what it catches and costs.
+
+With bias unknowns the minimum in the reported answer's own basin is compared with the reported answer too: ml's
+joint stage runs a fixed number of iterations and can stop partway along the flat tilt-bias-heading valley (tens of
+degrees), where its covariance (the local curvature) is not an honest account of what the data allow.
 
 Only windows whose rotation is not fixed by synchronized pairs are checked (:func:`applies`): with two
 synchronized cameras Property 2 gives R_A by Procrustes and the remaining unknowns enter linearly.
@@ -55,6 +66,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
@@ -64,6 +76,7 @@ from vifuse_cli.solvers.coop_ml import (
     ACCEL_BIAS_PRIOR_SIGMA,
     OUTLIER_CHI2,
     SIGMA_FLOOR,
+    _exp_vector,
     bias_integrals,
     start_unknowns,
     yaw_sweep_starts,
@@ -87,10 +100,20 @@ SAME_MINIMUM = 1.0
 MAX_ITERATIONS = 200  # from the reported answer (converged by ml already: a few)
 # from the other starts. A run that has not converged by then ends where it is: the verdict needs a point that fits
 # within the limit and lies far outside the reported covariance, not a minimum, so an unconverged run can only
-# miss an alternative (the iteration count bounds the check's time: long bias-tilt valleys take hundreds)
-START_ITERATIONS = 100
+# miss an alternative
+START_ITERATIONS = 30
+#: a run from another start whose cost after GIVE_UP_ITERATIONS iterations still exceeds the best minimum's by more
+#: than GIVE_UP_LIMITS limits ends there (with None: no alternative). Measured with profiled starts and variable
+#: projection on the benchmark windows (benchmarks/bench_coop_ambiguity.py, seed 1, 118 checked one-camera windows,
+#: 1689 runs capped at 100 iterations): the runs reaching a minimum below the reported one by more than the limit took 4-15
+#: iterations; the only runs the two cuts stop that would have ended within the limit ended in the reported
+#: answer's own basin (no alternative); the cuts remove 68 % (no bias unknowns) and 74 % (bias) of the iterations
+GIVE_UP_ITERATIONS = 15
+GIVE_UP_LIMITS = 11.0
 HEADING_STEPS = 8  # heading starts: the reported R_A turned about gravity in steps of 45 deg
 START_SEPARATION = np.radians(5.0)  # starts closer than this in rotation to one tried already are skipped
+#: the parameters entering the rays linearly (xi, eta, z): all but the rotation increment 6:9
+LINEAR = np.r_[0:6, 9:15]
 # an accepted LM step lowering the cost by less than this fraction, or this much (in chi-square units: far below the
 # limits compared, ~20), ends the iteration
 RELATIVE_DECREASE = 1e-10
@@ -200,7 +223,7 @@ def ray_model(window: CoopWindow, bias_sigma: float | None = None) -> RayModel:
 def _unpack(model: RayModel, params: Array, rot0: Array) -> tuple[Array, Array, Array, Array, Array]:
     """(xi, eta, R, b_1, b_2) of a parameter vector (p,): R = exp([dphi]x) R0, b_i = sigma_b z_i."""
     xi, eta = params[0:3], params[3:6]
-    rot = so3_exp(params[6:9]) @ rot0
+    rot = _exp_vector(params[6:9]) @ rot0
     if model.bias_sigma is None:
         return xi, eta, rot, np.zeros(3), np.zeros(3)
     return xi, eta, rot, model.bias_sigma * params[9:12], model.bias_sigma * params[12:15]
@@ -315,6 +338,106 @@ def _ray_jacobian(model: RayModel, cam: CameraRays, rays: _Rays, u: Array, norm:
     return jac.reshape(2 * n, model.n_params)
 
 
+def _linear_rays(model: RayModel, cam: CameraRays, rots: Array) -> tuple[Array, Array]:
+    """Every ray of ``cam`` as an affine function of the linear unknowns x = (xi, eta[, z_1, z_2]) for each of
+    B rotations: r = A x + r0 (observing body frame, camera centre removed); A (B, m, 3, p - 3), r0 (B, m, t, 3).
+    (:func:`_predict` with the rotation fixed: camera 1 ``v = xi + eta t + R (beta_2 - sigma_b G_2 z_2 + C_2 s)
+    - beta_1 + sigma_b G_1 z_1``, camera 2 ``v = R^T (beta_1 - sigma_b G_1 z_1 + C_1 s - xi - eta t) - beta_2
+    + sigma_b G_2 z_2``, r = C_own^T v - c.)"""
+    nb, m = len(rots), len(cam.times)
+    n_lin = model.n_params - 3
+    own = cam.rot_1 if cam.camera == 1 else cam.rot_2
+    own_t = np.swapaxes(own, 1, 2)  # (m, 3, 3)
+    a = np.zeros((nb, m, 3, n_lin))
+    if cam.camera == 1:
+        a[:, :, :, 0:3] = own_t
+        a[:, :, :, 3:6] = own_t * cam.times[:, None, None]
+        if model.bias_sigma is not None:
+            a[:, :, :, 6:9] = model.bias_sigma * own_t @ cam.g_1
+            a[:, :, :, 9:12] = -model.bias_sigma * np.einsum("mij,bjk,mkl->bmil", own_t, rots, cam.g_2)
+        w = cam.beta_2[:, None, :] + np.einsum("mij,tj->mti", cam.rot_2, cam.tags)  # (m, t, 3)
+        v0 = np.einsum("bij,mtj->bmti", rots, w) - cam.beta_1[None, :, None, :]
+    else:
+        rt_own = np.einsum("mji,bkj->bmik", own, rots)  # C_2^T R^T (B, m, 3, 3)
+        a[:, :, :, 0:3] = -rt_own
+        a[:, :, :, 3:6] = -rt_own * cam.times[None, :, None, None]
+        if model.bias_sigma is not None:
+            a[:, :, :, 6:9] = -model.bias_sigma * rt_own @ cam.g_1
+            a[:, :, :, 9:12] = model.bias_sigma * own_t @ cam.g_2
+        q = cam.beta_1[:, None, :] + np.einsum("mij,tj->mti", cam.rot_1, cam.tags)
+        v0 = np.einsum("bji,mtj->bmti", rots, q) - cam.beta_2[None, :, None, :]
+    r0 = np.einsum("mji,bmtj->bmti", own, v0) - cam.centre
+    return a, r0
+
+
+#: passes of :func:`profile_rotations` (the tag assignment and the ranges re-resolved between them)
+PROFILE_PASSES = 3
+
+
+def profile_rotations(model: RayModel, rots: Array, ranges: list[Array] | None = None,
+                      passes: int = PROFILE_PASSES, x0: Array | None = None) -> tuple[Array, Array]:
+    """The linear unknowns (xi, eta[, z]) minimizing the cost at each of B fixed rotations ``rots`` (B, 3, 3), all at
+    once: (parameter vectors (B, p) with dphi = 0, their costs (B,)).
+
+    Gauss-Newton on the linear unknowns with the ray lengths frozen per pass (``e = E^T (A x + r0) / (|r| sigma)``
+    is linear in x then: iteratively reweighted least squares, the angular weights of coop_common's translation
+    solve); per pass the tag assignment (per image, the permutation with the least error) and the lengths are
+    re-resolved at the previous pass's x. ``ranges`` (per camera (m,)): the lengths of the first pass (default:
+    1 m for every ray, the first pass then assigns tags at x = 0). The costs are the plain sums of squares of
+    :func:`evaluate` (no cap)."""
+    nb = len(rots)
+    n_lin = model.n_params - 3
+    x = np.zeros((nb, n_lin)) if x0 is None else np.array(np.broadcast_to(x0, (nb, n_lin)), float)
+    parts = [(cam, *_linear_rays(model, cam, rots)) for cam in model.cameras]
+    costs = np.zeros(nb)
+    for it in range(passes + 1):
+        normal = np.zeros((nb, n_lin, n_lin))
+        rhs = np.zeros((nb, n_lin))
+        costs = np.zeros(nb)
+        for c, (cam, a, r0) in enumerate(parts):
+            r = np.einsum("bmil,bl->bmi", a, x)[:, :, None, :] + r0  # (B, m, t, 3)
+            norm = np.sqrt(np.einsum("bmti,bmti->bmt", r, r))
+            e = np.einsum("mkia,bmti->bmkta", cam.basis, r) / (norm * cam.sigma[None, :, None])[:, :, None, :, None]
+            e2 = np.where(cam.valid[None, :, :, None], np.einsum("bmkta,bmkta->bmkt", e, e), 0.0)
+            slots = np.arange(cam.permutations.shape[1])
+            total = e2[:, :, slots[None, :], cam.permutations].sum(axis=3)  # (B, m, P)
+            best = np.argmin(total, axis=2)
+            costs += np.take_along_axis(total, best[:, :, None], axis=2)[:, :, 0].sum(axis=1)
+            if it == passes:
+                continue
+            tags = cam.permutations[best]  # (B, m, k)
+            lengths = np.take_along_axis(norm, tags, axis=2)  # (B, m, k): each slot's assigned tag's length
+            if it == 0:
+                lengths = np.ones_like(lengths) if ranges is None else np.broadcast_to(ranges[c][None, :, None],
+                                                                                     lengths.shape)
+            r0_k = np.take_along_axis(r0, tags[..., None], axis=2)  # (B, m, k, 3)
+            weight = np.where(cam.valid[None], 1.0 / (np.maximum(lengths, 1e-6) * cam.sigma[None, :, None]), 0.0)
+            rows = np.einsum("mkia,bmil->bmkal", cam.basis, a) * weight[..., None, None]  # (B, m, k, 2, p)
+            b = np.einsum("mkia,bmki->bmka", cam.basis, r0_k) * weight[..., None]
+            rows = rows.reshape(nb, -1, n_lin)
+            b = b.reshape(nb, -1)
+            normal += np.einsum("bnl,bnj->blj", rows, rows)
+            rhs -= np.einsum("bnl,bn->bl", rows, b)
+        if model.bias_sigma is not None:
+            costs += np.einsum("bi,bi->b", x[:, 6:], x[:, 6:])
+        if it == passes:
+            break
+        if model.bias_sigma is not None:  # the prior |z|^2
+            normal[:, 6:, 6:] += np.eye(n_lin - 6)
+        diag = np.einsum("bii->bi", normal)
+        scale = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
+        with np.errstate(all="ignore"):
+            try:
+                y = np.linalg.solve(normal * scale[:, :, None] * scale[:, None, :], (rhs * scale)[:, :, None])
+                x = y[:, :, 0] * scale
+            except np.linalg.LinAlgError:
+                x = np.stack([np.linalg.lstsq(nm, rh, rcond=None)[0] for nm, rh in zip(normal, rhs, strict=True)])
+    params = np.zeros((nb, model.n_params))
+    params[:, 0:6] = x[:, 0:6]
+    params[:, 9:] = x[:, 6:]
+    return params, costs
+
+
 def ray_errors(model: RayModel, params: Array, rot0: Array) -> list[Array]:
     """Per camera, the squared whitened angle error (m, k) of every ray slot against its assigned tag at ``params``
     (p,); 0 where a slot has no ray."""
@@ -394,14 +517,39 @@ def _masked(model: RayModel, res: Array, jac: Array, inlier: Array) -> tuple[Arr
     return np.where(keep, res, 0.0), jac * keep[:, None]
 
 
+def _project_linear(model: RayModel, params: Array, rot0: Array, outlier_limit: float) -> tuple[Array, float]:
+    """(trial params, truncated cost) at ``params`` and after one Gauss-Newton step there on the linear unknowns
+    (xi, eta[, z]) at its rotation, whichever costs less."""
+    res, jac, _ = evaluate(model, params, rot0, jacobian=True)
+    assert jac is not None
+    new, _, inlier = _truncated(model, res, outlier_limit)
+    if not np.isfinite(new):
+        return params, new
+    res_m, jac_m = _masked(model, res, jac, inlier)
+    lin = LINEAR[:model.n_params - 3]
+    j_lin = jac_m[:, lin]
+    try:
+        step = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(j_lin.T @ j_lin + 1e-12 * np.eye(len(lin))),
+                                       j_lin.T @ res_m)
+    except np.linalg.LinAlgError:
+        return params, new
+    trial = params.copy()
+    trial[lin] += step
+    projected = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
+    return (trial, projected) if np.isfinite(projected) and projected < new else (params, new)
+
+
 def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None = None, start: str = "",
              outlier_limit: float = np.inf, max_iterations: int = MAX_ITERATIONS,
-             known: list[Minimum] | None = None) -> Minimum | None:
+             known: list[Minimum] | None = None, project: bool = True,
+             give_up_above: float = np.inf) -> Minimum | None:
     """Levenberg-Marquardt on :class:`RayModel`'s cost from (xi_A, eta_A, R_A[, z]), every ray's squared whitened
     error capped at ``outlier_limit`` (a truncated quadratic: rays beyond it are outliers of that point, with
     no pull; inf = plain least squares); the tag assignment and the outliers are re-resolved at every accepted
     point. ``known``: minima found already; an iterate in one's basin (:func:`_same`) ends the run with None
-    (it would only find that minimum again)."""
+    (it would only find that minimum again). ``give_up_above``: a run whose cost is still above this after
+    GIVE_UP_ITERATIONS iterations ends with None too (it is descending into a basin far above what is compared).
+    ``project``: variable projection of the linear unknowns at every trial point (:func:`_project_linear`)."""
     rot0 = np.asarray(rot, float).copy()
     params = np.zeros(model.n_params)
     params[0:3], params[3:6] = xi, eta
@@ -423,10 +571,15 @@ def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None
             damping *= 10.0
             continue
         trial = params + step
-        new = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
+        if project:
+            # variable projection: the unknowns entering the rays linearly (all but the rotation) re-solved at
+            # the trial rotation by one Gauss-Newton step, so the iterate follows the curved floor of the valley
+            trial, new = _project_linear(model, trial, rot0, outlier_limit)
+        else:
+            new = _truncated(model, evaluate(model, trial, rot0)[0], outlier_limit)[0]
         if np.isfinite(new) and new <= current:
             decrease = current - new
-            rot0 = so3_exp(trial[6:9]) @ rot0  # re-centre the rotation chart on the accepted point
+            rot0 = _exp_vector(trial[6:9]) @ rot0  # re-centre the rotation chart on the accepted point
             trial[6:9] = 0.0
             params = trial
             res, jac, _ = evaluate(model, params, rot0, jacobian=True)
@@ -438,6 +591,8 @@ def minimize(model: RayModel, xi: Array, eta: Array, rot: Array, z: Array | None
                 info = _profiled_information(jac_m.T @ jac_m)
                 if any(_in_basin(params[0:3], params[3:6], rot0, info, other) for other in known):
                     return None
+            if iters >= GIVE_UP_ITERATIONS and current > give_up_above:
+                return None
             if decrease <= max(RELATIVE_DECREASE * current, ABSOLUTE_DECREASE * min(1.0, current)):
                 break
         else:
@@ -551,13 +706,32 @@ def _h_at(grid: Array, window: CoopWindow, agent: int, k: int) -> Array:
 
 
 
+def _ray_lengths(model: RayModel, params: Array, rot: Array) -> list[Array]:
+    """Per camera, the mean length of the predicted rays (m,) at ``params`` (the first ranges of
+    :func:`profile_rotations`)."""
+    xi, eta, r, b_1, b_2 = _unpack(model, params, rot)
+    return [np.linalg.norm(_predict(cam, xi, eta, r, b_1, b_2).r, axis=2).mean(axis=1) for cam in model.cameras]
+
+
+def _log(rot: Array) -> Array:
+    """``geometry.so3_log`` of one rotation matrix, without scipy's per-call cost away from a half turn (the
+    iterations' basin tests); near pi (where the skew part loses the axis) geometry.so3_log itself."""
+    c = 0.5 * (rot[0, 0] + rot[1, 1] + rot[2, 2] - 1.0)
+    w = 0.5 * np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
+    if c < -0.9:
+        return so3_log(rot)
+    s = float(np.sqrt(w @ w))
+    theta = float(np.arctan2(s, min(max(c, -1.0), 1.0)))
+    return w * (theta / s if s > 1e-12 else 1.0 + s * s / 6.0)
+
+
 def _in_basin(xi: Array, eta: Array, rot: Array, information: Array, m: Minimum) -> bool:
     """True when (xi_A, eta_A, R_A), with its own ``information``, is within SAME_MINIMUM of minimum ``m`` in both
     informations (squared Mahalanobis distances): a minimum with few inliers has little information, and its
     metric alone would take far points for its own."""
     if not (np.all(np.isfinite(m.information)) and np.all(np.isfinite(information))):
         return False
-    d = np.concatenate([xi - m.xi, eta - m.eta, so3_log(rot @ m.rot.T)])
+    d = np.concatenate([xi - m.xi, eta - m.eta, _log(rot @ m.rot.T)])
     return float(d @ m.information @ d) < SAME_MINIMUM and float(d @ information @ d) < SAME_MINIMUM
 
 
@@ -608,51 +782,96 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
 
     rejected = reported_inliers.n_rays < model.n_rays
 
-    def descend(x0: Array, e0: Array, r0: Array, z: Array | None, name: str, known: list[Minimum] | None,
-                iterations: int) -> Minimum | None:
-        first = minimize(reported_inliers, x0, e0, r0, z, start=name, known=known, max_iterations=iterations)
-        if first is None or not rejected:
-            return first
-        return minimize(model, first.xi, first.eta, first.rot, first.z, start=name, outlier_limit=cap, known=known,
-                        max_iterations=iterations)
-
-    basin = descend(xi, eta, rot, z0, "reported", None, MAX_ITERATIONS)
-    assert basin is not None
-    starts: dict[str, tuple[Array, Array, Array, Array | None]] = {}
-    for name, r in heading_starts(window, basin.rot).items():
-        # the reported answer's translation (its line of sight and scale), the biases from zero
-        starts[name] = (basin.xi, basin.eta, r, None)
-    for name, s in {**yaw_sweep_starts(window), **dict(closed_forms or {})}.items():
-        u = start_unknowns(window, s)
-        if u is not None and all(np.all(np.isfinite(x)) for x in u):
-            starts[name] = (u[0], u[1], u[2], None)
-
     def limit_of(minima: list[Minimum]) -> float:
         best = min(minima, key=lambda m: m.cost)
         return CHI2_STATE * max(1.0, best.inlier_cost / max(2 * best.inliers - STATE_DOF, 1))
 
+    def descend(x0: Array, e0: Array, r0: Array, z: Array | None, name: str, known: list[Minimum] | None,
+                iterations: int) -> Minimum | None:
+        give_up = np.inf if not known else min(m.cost for m in known) + GIVE_UP_LIMITS * limit_of(known)
+        first = minimize(reported_inliers, x0, e0, r0, z, start=name, known=known, max_iterations=iterations,
+                         give_up_above=give_up)
+        if first is None or not rejected:
+            return first
+        return minimize(model, first.xi, first.eta, first.rot, first.z, start=name, outlier_limit=cap, known=known,
+                        max_iterations=iterations, give_up_above=give_up)
+
+    basin = descend(xi, eta, rot, z0, "reported", None, MAX_ITERATIONS)
+    assert basin is not None
+
     minima: list[Minimum] = [basin]
-    tried: list[Array] = [basin.rot]
     flagged = None
-    for name, (x0, e0, r0, zz) in starts.items():
-        if any(np.linalg.norm(so3_log(r0 @ r.T)) < START_SEPARATION for r in tried):
+    basin_flag = None  # (basin, state difference, its squared Mahalanobis distance) when the basin decides
+    reported_cost = basin.cost  # the cost the alternatives are compared with (the reported answer's, see below)
+    # with bias unknowns, this model's minimum in the reported answer's basin is itself an alternative when the
+    # reported covariance rejects it and the reported answer fits worse by more than the limit: ml stopped short in
+    # the flat tilt-bias-heading valley (its joint stage runs a fixed number of iterations). The reported answer
+    # then costs its profile at its own rotation (the linear unknowns re-solved: what the two models' different IMU
+    # error terms change least). Without bias unknowns this model lacks the freedom ml's IMU error terms give (the
+    # biases absorb most of it over a window), its optimum in a basin differs from ml's by several of ml's sigmas
+    # on correct answers (benchmarks/results/coop_ambiguity.md), and only distinct minima are compared
+    if model.bias_sigma is not None:
+        d = _state_difference(window, model, basin, sol)
+        d2 = float(d @ cov_inv @ d)
+        if d2 > CHI2_COVARIANCE:
+            x_rep = np.concatenate([params[0:6], params[9:]])
+            rep_params, rep_cost = profile_rotations(reported_inliers, rot[None],
+                                                     _ray_lengths(reported_inliers, params, rot), x0=x_rep)
+            if rejected:  # the truncated cost over every ray, as the basin's
+                rep_cost = np.array([_truncated(model, evaluate(model, rep_params[0], rot)[0], cap)[0]])
+            if float(rep_cost[0]) - basin.cost > limit_of(minima):
+                reported_cost = float(rep_cost[0])
+                basin_flag = (basin, d, d2)
+    # the other starts (also when the basin decided already: a distinct minimum below it by more than the limit
+    # is the better one to restart ml from)
+    starts = heading_starts(window, basin.rot)
+    for name, s in {**yaw_sweep_starts(window), **dict(closed_forms or {})}.items():
+        u = start_unknowns(window, s)
+        if u is not None and all(np.all(np.isfinite(x)) for x in u):
+            starts[name] = u[2]
+    tried: list[Array] = [basin.rot]
+    names = []
+    for name, r0 in starts.items():
+        if any(np.linalg.norm(_log(r0 @ r.T)) < START_SEPARATION for r in tried):
             continue
         tried.append(r0)
-        m = descend(x0, e0, r0, zz, name, minima, START_ITERATIONS)
+        names.append(name)
+    if names:
+        # every start's linear unknowns (translation, biases) profiled at its rotation from the basin's, all at once;
+        # the starts descended in the order of their profile costs (a start in a better basin decides early)
+        rots = np.stack([starts[name] for name in names])
+        x_basin = np.concatenate([basin.xi, basin.eta, basin.z if model.bias_sigma is not None else []])
+        basin_params = np.concatenate([basin.xi, basin.eta, np.zeros(3), basin.z if model.bias_sigma is not None
+                                       else []])
+        start_params, start_costs = profile_rotations(reported_inliers, rots,
+                                                      _ray_lengths(reported_inliers, basin_params, basin.rot),
+                                                      x0=x_basin)
+        order = np.argsort(np.where(np.isfinite(start_costs), start_costs, np.inf), kind="stable")
+    else:
+        order = np.zeros(0, dtype=int)
+    for i in order:
+        p0 = start_params[i]
+        zz = p0[9:15] if model.bias_sigma is not None else None
+        m = descend(p0[0:3], p0[3:6], rots[i], zz, names[i], minima, START_ITERATIONS)
         if m is None or not np.isfinite(m.cost) or any(_same(m, other) for other in minima):
             continue
         minima.append(m)
         if m.cost - basin.cost <= limit_of(minima):
             d = _state_difference(window, model, m, sol)
             d2 = float(d @ cov_inv @ d)
-            if d2 > CHI2_COVARIANCE:  # inside the profile region, far outside the reported one: decided
+            # inside the profile region, far outside the reported one: decided (when the basin decided already,
+            # only a minimum below it by more than the limit replaces it)
+            if d2 > CHI2_COVARIANCE and (basin_flag is None or m.cost < basin.cost - limit_of(minima)):
                 flagged = (m, d, d2)
                 break
+    if flagged is None:
+        flagged = basin_flag
     limit = limit_of(minima)
     if flagged is None:
         alternatives = sorted(minima[1:], key=lambda m: m.cost)
         if not alternatives:
-            return AmbiguityReport(None, basin.cost, None, limit, None, None, None, None, None, len(minima), len(tried))
+            return AmbiguityReport(None, basin.cost, None, limit, None, None, None, None, None, len(minima),
+                                   len(tried))
         m = alternatives[0]
         d = _state_difference(window, model, m, sol)
         d2 = float(d @ cov_inv @ d)
@@ -662,12 +881,12 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
                float(np.linalg.norm(d[0:3])))
     status = None
     if flagged is not None:
-        excess = m.cost - basin.cost
+        excess = m.cost - reported_cost
         fit = (f"fits {-excess:.3g} better than the reported one (ml stopped in a local minimum)" if excess < 0 else
                f"fits within {excess:.3g} of its cost")
         status = (f"ambiguous: another minimum (start {m.start}) {fit}, limit {limit:.3g} (chi2_9 {LEVEL:g}), at "
                   f"{numbers[0]:.3g} sigma of the reported covariance (limit {np.sqrt(CHI2_COVARIANCE):.2g}): "
                   f"{numbers[1]:.3g} deg, {numbers[2]:.3g} m/s, "
                   f"{numbers[3]:.3g} m apart (rotation not fixed by synchronized pairs)")
-    return AmbiguityReport(status, basin.cost, m.cost, limit, *numbers, m.start, len(minima), len(tried),
+    return AmbiguityReport(status, reported_cost, m.cost, limit, *numbers, m.start, len(minima), len(tried),
                            (m.xi, m.eta, m.rot))
