@@ -118,9 +118,10 @@ def markdown_report(table: pd.DataFrame, summary: dict, t0_s: float, plots: list
         md += ["Motion capture per agent (noise per sample and axis: position = RMS residual of the local fits, "
                "rotation = difference-based estimate; smoothed = the rotation fit's window and its predicted "
                "1-sigma, medians):", ""]
-        md += _md_table(["agent", "samples", "rate Hz", "gaps > max", "longest gap ms", "position noise mm",
-                         "rotation noise deg", "smoothing window ms", "smoothed rotation 1-sigma deg"],
-                        [[a, str(q["samples"]), _fmt(q["rate_hz"]), str(q["gaps_over_max"]), _fmt(q["longest_gap_ms"]),
+        md += _md_table(["agent", "samples", "outliers dropped", "rate Hz", "gaps > max", "longest gap ms",
+                         "position noise mm", "rotation noise deg", "smoothing window ms", "smoothed rotation 1-sigma deg"],
+                        [[a, str(q["samples"]), str(q.get("outliers_dropped", 0)), _fmt(q["rate_hz"]),
+                          str(q["gaps_over_max"]), _fmt(q["longest_gap_ms"]),
                           _fmt(q["position_noise_mm"]), _fmt(q["rotation_noise_deg"]),
                           _fmt(q.get("rotation_window_ms_median")), _fmt(q.get("rotation_sigma_deg_median"))]
                          for a, q in mocap.items()])

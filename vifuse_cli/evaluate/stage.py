@@ -30,7 +30,15 @@ from vifuse_cli.errors import DatasetError, UsageError
 from vifuse_cli.evaluate import plots
 from vifuse_cli.evaluate.evaluation import EvaluationInputs, evaluate_windows, excitation_grid, truth_check
 from vifuse_cli.evaluate.report import build_summary, console_table, markdown_report, write_tum
-from vifuse_cli.evaluate.truth import NS, BodyTrack, TruthConfig, make_track, mocap_quality, sampled_truth_at
+from vifuse_cli.evaluate.truth import (
+    NS,
+    BodyTrack,
+    TruthConfig,
+    make_track,
+    mocap_clock_offset,
+    mocap_quality,
+    sampled_truth_at,
+)
 from vifuse_cli.io.rig import Rig, load_dataset_rig
 from vifuse_cli.io.store import atomic_path, read_table
 from vifuse_cli.log import logger
@@ -79,6 +87,9 @@ def build_tracks(mocap: pd.DataFrame, rig: Rig) -> tuple[dict[str, BodyTrack], l
             notes.append(f"agent {agent}: no mocap block in the rig, T_B_M taken as identity")
         tracks[str(agent)] = make_track(str(agent), rows["t_ns"].to_numpy(), rows[["px", "py", "pz"]].to_numpy(),
                                         rows[["qx", "qy", "qz", "qw"]].to_numpy(), t_b_m)
+        if tracks[str(agent)].outliers:
+            notes.append(f"agent {agent}: {tracks[str(agent)].outliers} mocap poses dropped as outliers (marker swaps, "
+                         "flips or glitches: off the neighbouring samples' motion)")
     return tracks, notes
 
 
@@ -113,6 +124,35 @@ def attach_gyro(tracks: dict[str, BodyTrack], out: Path) -> dict[str, str]:
         info[agent] = f"imu table, {int(first.sum())} samples, clock offset {offset_ns * NS:.4f} s"
     for agent in tracks:
         info.setdefault(agent, "no gyro samples in the imu table: mocap-only rotation")
+    return info
+
+
+def align_mocap_clocks(tracks: dict[str, BodyTrack], config: TruthConfig, notes: list[str]) -> dict[str, dict]:
+    """Put each mocap track on the solutions' clock (``config.mocap_offset``): ``"estimate"`` estimates the
+    mocap latency from the track's gyro (:func:`truth.mocap_clock_offset`) and removes it when usable, a
+    number (s) is removed as given, ``"none"`` leaves the stamps. Replaces the tracks in place; returns
+    per agent what was done (for summary.json) and appends a note per shifted or doubtful agent."""
+    info: dict[str, dict] = {}
+    for agent, track in list(tracks.items()):
+        if config.mocap_offset == "none":
+            continue
+        if config.mocap_offset == "estimate":
+            entry = mocap_clock_offset(track)
+            applied = entry.get("offset_ms") if entry.get("usable") else None
+            if "offset_ms" in entry and not entry["usable"]:
+                notes.append(f"agent {agent}: mocap clock offset {entry['offset_ms']:.1f} ms not applied (gyro/mocap "
+                             f"rate correlation {entry['correlation']:.2f}, second peak {entry['second_peak']}): "
+                             "the truth may lag the IMU")
+        else:
+            applied = float(config.mocap_offset) * 1e3
+            entry = {"offset_ms": applied, "given": True}
+        entry["applied_ms"] = applied
+        info[agent] = entry
+        if applied is not None and len(track):
+            tracks[agent] = replace(track, times=track.times - applied * 1e-3)
+            if abs(applied) >= 1.0:
+                notes.append(f"agent {agent}: mocap stamps are {applied:.1f} ms late against the IMU "
+                             f"({'given' if entry.get('given') else 'estimated'}); removed before the truth")
     return info
 
 
@@ -225,7 +265,10 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
         raise DatasetError(f"{out / 'mocap.parquet'}: the mocap table is empty: nothing to evaluate against")
     windows = _read_windows(out)
     tracks, notes = build_tracks(mocap, rig)
-    gyro_info = attach_gyro(tracks, out) if config.gyro_aided else {}
+    gyro_info = attach_gyro(tracks, out) if config.gyro_aided or config.mocap_offset == "estimate" else {}
+    clock_info = align_mocap_clocks(tracks, config, notes)
+    if not config.gyro_aided:
+        gyro_info = {}
     excitation = excitation_grid(tracks, config)
     inputs = EvaluationInputs(solutions=solutions, tracks=tracks, agent_order=rig.agent_names, gravity=rig.gravity,
                               landmarks_w=rig.landmarks_w, windows=windows, config=config, excitation=excitation)
@@ -275,7 +318,8 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     truth_info = config.describe()
     if gyro_info:
         truth_info["gyro"] = gyro_info
-    truth_info["mocap"] = {agent: mocap_quality(tr, config) for agent, tr in tracks.items()}
+    truth_info["mocap"] = {agent: {**mocap_quality(tr, config), "clock_offset": clock_info.get(agent)}
+                           for agent, tr in tracks.items()}
     truth_info["uncertainty"] = truth_uncertainty(table)
     summary = build_summary(table, out, truth_info, notes, files)
     if check is not None:

@@ -5,6 +5,9 @@ Pipeline, per agent:
 1. Body poses from the rigid-body poses: ``T_W_B = T_W_M inv(T_B_M)`` (``T_B_M`` from the rig), so
    ``R_W_B = R_W_M R_B_M^T`` and ``p_W_B = p_W_M - R_W_B t_B_M``. Samples with non-finite values or
    a zero quaternion (what trackers write while occluded) are dropped first.
+   Then outliers - marker swaps, rigid-body flips, glitches - are dropped (:func:`pose_outliers`, a
+   Hampel-type test against the midpoints of the neighbour pairs; counted in the report's mocap table).
+   Quaternion sign flips between samples are harmless (everything works on rotation matrices).
 2. At a query time ``t`` (the window's ``t_ref``):
 
    - rotation, **gyro-aided** (opt-in: ``TruthConfig.gyro_aided``, ``vifuse evaluate --gyro-aided``, used
@@ -121,6 +124,7 @@ class TruthConfig:
     ici_growth: float = 1.2  # ratio of successive ICI half-widths
     max_chart_angle: float = 2.0  # rad, largest |log(R_s^T R_i)| in a rotation fit window
     gyro_aided: bool = False  # rotation from the integrated gyro, anchored to the mocap (where the track has a gyro)
+    mocap_offset: str | float = "estimate"  # mocap clock vs the solutions' clock: "estimate", "none" or seconds
 
     def describe(self) -> dict:
         if self.rotation == "slerp":
@@ -144,6 +148,11 @@ class TruthConfig:
                         f"window +-{self.half_width * 1e3:g} ms",
             "acceleration": f"curvature of a local quadratic fit, window +-{self.accel_half_width * 1e3:g} ms",
             "max_gap_ms": self.max_gap * 1e3,
+            "mocap_time_offset": ("estimated per agent from the gyro and the mocap rates and removed "
+                                  "(t_mocap = t_imu + offset; see mocap.<agent>.clock_offset_ms)"
+                                  if self.mocap_offset == "estimate" else
+                                  "none (mocap stamps taken as on the solutions' clock)" if self.mocap_offset == "none"
+                                  else f"given: {float(self.mocap_offset) * 1e3:g} ms (t_mocap = t_imu + offset)"),
         }
 
 
@@ -181,6 +190,7 @@ class BodyTrack:
     position_noise: float | None = None  # per-axis position noise (m), see position_noise()
     gyro_times: Array | None = None  # (k,) s, on the mocap clock: the agent's gyro samples (for gyro_aided)
     gyro_rates: Array | None = None  # (k, 3) rad/s, w_B as recorded (bias included)
+    outliers: int = 0  # samples dropped by pose_outliers (marker swaps, flips, glitches)
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -234,7 +244,87 @@ def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, 
         t, p, q = t[first], p[first], q[first]
     pos, rot = body_poses(p, q, t_b_m)
     times = t.astype(float) * NS
-    return BodyTrack(agent, times, pos, rot, rotation_noise(times, rot), position_noise(times, pos))
+    bad = pose_outliers(times, pos, rot)
+    if bad.any():
+        times, pos, rot = times[~bad], pos[~bad], rot[~bad]
+    return BodyTrack(agent, times, pos, rot, rotation_noise(times, rot), position_noise(times, pos),
+                     outliers=int(bad.sum()))
+
+
+OUTLIER_HALF_SPAN = 4  # samples either side in the running median of pose_outliers
+OUTLIER_SIGMAS = 8.0  # an outlier is this many robust sigmas from the running median (and above the floors)
+OUTLIER_FLOOR_M = 3e-3  # m: a single sample this far off moves a +-200 ms degree-4 fit by < 0.1 mm
+OUTLIER_FLOOR_RAD = math.radians(1.0)  # rad: likewise for the rotation fits
+
+
+def pose_outliers(times: Array, positions: Array, rotations: Array,
+                  half_span: int = OUTLIER_HALF_SPAN) -> NDArray[np.bool_]:
+    """Samples that are not the body's motion: marker swaps, rigid-body flips, tracking glitches.
+
+    Vectorised, O(N half_span): each sample ``i`` is compared with the interpolation at ``t_i`` of its
+    neighbour pairs ``(i - d, i + d)``, ``d = 1 .. half_span`` (linear in position, SLERP in rotation,
+    at the fraction ``(t_i - t_{i-d}) / (t_{i+d} - t_{i-d})``, so jitter and single dropouts are no
+    outliers; exact for a constant velocity / rotation rate, off by the curvature
+    ``a (d dt)^2 / 2`` otherwise), and its distance is the median over ``d`` (a bad neighbour spoils one
+    pair, a bad sample all of them). A sample is an outlier when its position or rotation distance is
+    above ``OUTLIER_SIGMAS`` robust sigmas of that distance over the track (1.4826 x its median) and
+    above the floors ``OUTLIER_FLOOR_M`` / ``OUTLIER_FLOOR_RAD`` (below them one sample cannot move the
+    truth fits by 0.1 mm / 0.03 deg; and a smooth motion's own curvature stays below them). Samples whose
+    neighbourhood spans a gap (over 1.5 x the median spacing per interval) and the first and last
+    ``half_span`` samples are not judged. Bursts longer than about ``half_span`` samples are not caught.
+    """
+    n = times.shape[0]
+    bad = np.zeros(n, dtype=bool)
+    k = half_span
+    if n < 2 * k + 1:
+        return bad
+    centre = np.arange(k, n - k)
+    span = times[centre + k] - times[centre - k]
+    regular = span <= 1.5 * 2 * k * float(np.median(np.diff(times)))
+    d = np.arange(1, k + 1)
+    before, after = centre[:, None] - d, centre[:, None] + d  # (m, k)
+    frac = (times[centre][:, None] - times[before]) / (times[after] - times[before])  # 1/2 when regular
+    mid_p = positions[before] + frac[..., None] * (positions[after] - positions[before])
+    pos_dist = np.median(np.linalg.norm(positions[centre][:, None] - mid_p, axis=2), axis=1)
+    r0 = rotations[before]
+    mid_r = r0 @ so3_exp(frac[..., None] * so3_log(np.swapaxes(r0, -1, -2) @ rotations[after]))
+    cos = (np.einsum("mij,mkij->mk", rotations[centre], mid_r) - 1.0) / 2.0  # trace(R_i^T mid) -> cos(angle)
+    rot_dist = np.median(np.arccos(np.clip(cos, -1.0, 1.0)), axis=1)
+    flagged = np.zeros(centre.size, dtype=bool)
+    for dist, floor in ((pos_dist, OUTLIER_FLOOR_M), (rot_dist, OUTLIER_FLOOR_RAD)):
+        scale = 1.4826 * float(np.median(dist[regular])) if regular.any() else 0.0
+        flagged |= regular & (dist > max(OUTLIER_SIGMAS * scale, floor))
+    bad[centre] = flagged
+    return bad
+
+
+MOCAP_OFFSET_SEARCH_S = 0.25  # s, +- search range of the mocap latency (real systems: 5-50 ms)
+MOCAP_OFFSET_MIN_CORRELATION = 0.9  # below this the estimate is reported but not applied
+
+
+def mocap_clock_offset(track: BodyTrack) -> dict:
+    """Offset of the mocap clock to the clock of the track's gyro (the solutions' clock after ``window``):
+    ``t_mocap = t_imu + offset``, by cross-correlating the angular-rate magnitudes ``|w_B|`` (gyro) and
+    ``|w|`` from the mocap rotations (frame-independent, so ``T_B_M`` does not matter;
+    :func:`vifuse_cli.window.clock.estimate_clock_offset`, sub-sample). What a mocap latency of 5-50 ms
+    does to the truth otherwise: it is taken ``offset`` late, ``|v| offset`` in position (2 cm at 1 m/s,
+    20 ms). Returns ``{"offset_ms", "correlation", "second_peak", "usable"}`` (``usable``: correlation at
+    least ``MOCAP_OFFSET_MIN_CORRELATION`` and the peak unambiguous), or ``{"reason": ...}`` without a gyro.
+    """
+    from vifuse_cli.window.clock import estimate_clock_offset
+
+    if track.gyro_times is None or track.gyro_rates is None or len(track.gyro_times) < 10 or len(track) < 10:
+        return {"reason": "no gyro samples for this agent: mocap clock offset not estimated"}
+    try:
+        est = estimate_clock_offset(np.round(track.gyro_times * 1e9).astype(np.int64), track.gyro_rates,
+                                    np.round(track.times * 1e9).astype(np.int64), matrix_to_quat(track.rotation),
+                                    max_offset_s=MOCAP_OFFSET_SEARCH_S)
+    except ValueError as exc:
+        return {"reason": f"mocap clock offset not estimated: {exc}"}
+    unambiguous = not np.isfinite(est.second_peak) or est.second_peak < est.correlation - 0.05
+    return {"offset_ms": est.offset_s * 1e3, "correlation": est.correlation,
+            "second_peak": est.second_peak if np.isfinite(est.second_peak) else None,
+            "usable": bool(est.correlation >= MOCAP_OFFSET_MIN_CORRELATION and unambiguous)}
 
 
 NOISE_DIFFERENCE_ORDER = 6  # order k of the noise differences in rotation_noise (Var = C(2k, k) sigma^2)
@@ -945,7 +1035,7 @@ def sampled_truth_at(agent: str, t_ns: ArrayLike, position: ArrayLike, velocity:
 
 
 def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe: int = 200) -> dict:
-    """Rate, gaps and noise of one agent's mocap, for the report.
+    """Rate, gaps, dropped outliers (:func:`pose_outliers`) and noise of one agent's mocap, for the report.
 
     Position noise is the RMS residual (per axis, degrees-of-freedom corrected) of the same local fits
     the truth uses, at up to ``n_probe`` evenly spread times, in mm; orientation noise is the
@@ -955,7 +1045,8 @@ def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe
     """
     n = len(track)
     if n < 2:
-        return {"samples": n, "rate_hz": None, "gaps_over_max": 0, "longest_gap_ms": None,
+        return {"samples": n, "outliers_dropped": track.outliers, "rate_hz": None, "gaps_over_max": 0,
+                "longest_gap_ms": None,
                 "position_noise_mm": None, "rotation_noise_deg": None, "rotation_window_ms_median": None,
                 "rotation_sigma_deg_median": None}
     dt = np.diff(track.times)
@@ -979,6 +1070,7 @@ def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe
     ok = smoothed.valid
     return {
         "samples": n,
+        "outliers_dropped": track.outliers,
         "rate_hz": float(1.0 / np.median(dt)),
         "gaps_over_max": int(np.sum(dt > config.max_gap)),
         "longest_gap_ms": float(dt.max() * 1e3),
