@@ -191,6 +191,7 @@ class BodyTrack:
     gyro_times: Array | None = None  # (k,) s, on the mocap clock: the agent's gyro samples (for gyro_aided)
     gyro_rates: Array | None = None  # (k, 3) rad/s, w_B as recorded (bias included)
     outliers: int = 0  # samples dropped by pose_outliers (marker swaps, flips, glitches)
+    invalid: int = 0  # samples dropped as non-finite or with a zero quaternion (occlusion markers)
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -236,6 +237,7 @@ def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, 
     q = np.asarray(q_w_m, dtype=float).reshape(-1, 4)
     norm = np.linalg.norm(q, axis=1)
     keep = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1) & (norm > 1e-6)
+    invalid = int((~keep).sum())
     t, p, q = t[keep], p[keep], q[keep]
     order = np.argsort(t, kind="stable")
     t, p, q = t[order], p[order], q[order]
@@ -248,7 +250,7 @@ def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, 
     if bad.any():
         times, pos, rot = times[~bad], pos[~bad], rot[~bad]
     return BodyTrack(agent, times, pos, rot, rotation_noise(times, rot), position_noise(times, pos),
-                     outliers=int(bad.sum()))
+                     outliers=int(bad.sum()), invalid=invalid)
 
 
 OUTLIER_HALF_SPAN = 4  # samples either side in the running median of pose_outliers
@@ -265,13 +267,15 @@ def pose_outliers(times: Array, positions: Array, rotations: Array,
     neighbour pairs ``(i - d, i + d)``, ``d = 1 .. half_span`` (linear in position, SLERP in rotation,
     at the fraction ``(t_i - t_{i-d}) / (t_{i+d} - t_{i-d})``, so jitter and single dropouts are no
     outliers; exact for a constant velocity / rotation rate, off by the curvature
-    ``a (d dt)^2 / 2`` otherwise), and its distance is the median over ``d`` (a bad neighbour spoils one
-    pair, a bad sample all of them). A sample is an outlier when its position or rotation distance is
-    above ``OUTLIER_SIGMAS`` robust sigmas of that distance over the track (1.4826 x its median) and
+    ``a (d dt)^2 / 2`` otherwise), and its distance is the second smallest over ``d`` (a bad neighbour
+    spoils one pair, two bad neighbours two, a bad sample all of them). A sample is an outlier when its
+    position or rotation distance is above ``OUTLIER_SIGMAS`` robust sigmas of that distance over the
+    track (1.4826 x its median) and
     above the floors ``OUTLIER_FLOOR_M`` / ``OUTLIER_FLOOR_RAD`` (below them one sample cannot move the
     truth fits by 0.1 mm / 0.03 deg; and a smooth motion's own curvature stays below them). Samples whose
     neighbourhood spans a gap (over 1.5 x the median spacing per interval) and the first and last
-    ``half_span`` samples are not judged. Bursts longer than about ``half_span`` samples are not caught.
+    ``half_span`` samples are not judged. Bursts of more than two samples within ``half_span`` are not
+    caught, and their neighbours may be dropped with them.
     """
     n = times.shape[0]
     bad = np.zeros(n, dtype=bool)
@@ -285,13 +289,14 @@ def pose_outliers(times: Array, positions: Array, rotations: Array,
     before, after = centre[:, None] - d, centre[:, None] + d  # (m, k)
     frac = (times[centre][:, None] - times[before]) / (times[after] - times[before])  # 1/2 when regular
     mid_p = positions[before] + frac[..., None] * (positions[after] - positions[before])
-    pos_dist = np.median(np.linalg.norm(positions[centre][:, None] - mid_p, axis=2), axis=1)
+    pos_pairs = np.linalg.norm(positions[centre][:, None] - mid_p, axis=2)  # (m, k)
     r0 = rotations[before]
     mid_r = r0 @ so3_exp(frac[..., None] * so3_log(np.swapaxes(r0, -1, -2) @ rotations[after]))
     cos = (np.einsum("mij,mkij->mk", rotations[centre], mid_r) - 1.0) / 2.0  # trace(R_i^T mid) -> cos(angle)
-    rot_dist = np.median(np.arccos(np.clip(cos, -1.0, 1.0)), axis=1)
+    rot_pairs = np.arccos(np.clip(cos, -1.0, 1.0))
     flagged = np.zeros(centre.size, dtype=bool)
-    for dist, floor in ((pos_dist, OUTLIER_FLOOR_M), (rot_dist, OUTLIER_FLOOR_RAD)):
+    for pairs, floor in ((pos_pairs, OUTLIER_FLOOR_M), (rot_pairs, OUTLIER_FLOOR_RAD)):
+        dist = np.partition(pairs, 1, axis=1)[:, 1]  # the second-closest pair: two bad neighbours are ignored
         scale = 1.4826 * float(np.median(dist[regular])) if regular.any() else 0.0
         flagged |= regular & (dist > max(OUTLIER_SIGMAS * scale, floor))
     bad[centre] = flagged
@@ -558,8 +563,12 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
     t = track.times
     name = track.agent
     if len(track) < 2:
-        reasons = [f"no mocap samples for agent {name}" if len(track) == 0 else
-                   f"only one mocap sample for agent {name}"] * m
+        if len(track) == 0 and track.invalid:
+            reason = (f"no valid mocap pose for agent {name} ({track.invalid} samples, all non-finite or with a "
+                      "zero quaternion)")
+        else:
+            reason = f"no mocap samples for agent {name}" if len(track) == 0 else f"only one mocap sample for agent {name}"
+        reasons = [reason] * m
         return TruthAt(tq, pos, vel, acc, rot, reasons)
     idx = np.clip(np.searchsorted(t, tq, side="right"), 1, len(t) - 1)
     t0, t1 = t[idx - 1], t[idx]
