@@ -47,9 +47,9 @@ def _write_imu(folder, flight, rate_hz: float = 200.0) -> None:
     write_table(pd.concat(frames, ignore_index=True), folder, "imu")
 
 
-def _check(summary: dict) -> dict:
+def _check(summary: dict, min_rows: int = 20) -> dict:
     check = summary["truth_check"]
-    assert check["rows"] > 20
+    assert check["rows"] >= min_rows
     return check
 
 
@@ -150,7 +150,7 @@ def test_occlusion_gaps_give_statuses_or_right_values(tmp_path, rate_hz):
         drop |= (a == "drone0") & (t > lo) & (t < hi)
     _rewrite(tmp_path, "mocap", m[~drop])
     summary = evaluate_dataset(tmp_path, plots_enabled=False)
-    check = _check(summary)
+    check = _check(summary, min_rows=12)
     assert check["position_mm_max"] < P_MAX_MM and check["velocity_cms_max"] < V_MAX_CMS
     df = pd.read_parquet(tmp_path / "evaluation" / "windows.parquet")
     missing = df[~df["has_truth"]]

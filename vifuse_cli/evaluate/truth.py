@@ -85,7 +85,13 @@ Pipeline, per agent:
      (``+- accel_half_width``, 150 ms).
 
 3. Validity: ``t`` must lie inside the agent's mocap time range, the bracketing samples must be at
-   most ``max_gap`` (50 ms) apart, and the symmetric fit window must hold 4 samples. Otherwise the
+   most ``max_gap`` (50 ms) apart, the symmetric fit window must hold 4 samples, and the velocity's
+   predicted 1-sigma (the track's position noise through the fit's slope weights) must be at most
+   ``max_velocity_sigma`` (0.5 cm/s per axis: 2 sigma within the issue's 1 cm/s): next to a gap or the
+   end of the data the window shrinks to the samples on both sides (+-10 ms at 360 Hz gave 4.6 cm/s
+   velocity errors at 0.1 mm noise before this check); noise-free mocap keeps its short windows. The full
+   +-200 ms window has 0.30 / 0.18 cm/s per mm of position noise at 120 / 360 Hz, so mocap noisier than
+   ~1.6 mm at 120 Hz needs a wider ``half_width`` (``--truth-window``). Otherwise the
    query gets a reason string (e.g. ``"mocap gap of 83 ms around t_ref for agent alpha (max 50 ms)"``)
    and NaN values - never a silent zero.
 
@@ -115,6 +121,7 @@ class TruthConfig:
     half_width: float = 0.2  # s, local fit window for position and velocity (+-)
     degree: int = 4  # local polynomial degree (position and velocity)
     max_gap: float = 0.05  # s, largest allowed spacing of the samples bracketing t_ref
+    max_velocity_sigma: float = 0.005  # m/s, largest predicted 1-sigma (per axis) of the velocity truth
     accel_half_width: float = 0.15  # s, wider fit for the acceleration (excitation diagnostic)
     rotation: str = "adaptive"  # "adaptive" (ICI window), "smoothed" (fixed window) or "slerp"
     rotation_half_width: float = 0.75  # s, largest local fit window for the rotation smoothing (+-)
@@ -148,6 +155,7 @@ class TruthConfig:
                         f"window +-{self.half_width * 1e3:g} ms",
             "acceleration": f"curvature of a local quadratic fit, window +-{self.accel_half_width * 1e3:g} ms",
             "max_gap_ms": self.max_gap * 1e3,
+            "max_velocity_sigma_cms": self.max_velocity_sigma * 1e2,
             "mocap_time_offset": ("estimated per agent from the gyro and the mocap rates and removed "
                                   "(t_mocap = t_imu + offset; see mocap.<agent>.clock_offset_ms)"
                                   if self.mocap_offset == "estimate" else
@@ -503,16 +511,17 @@ def symmetric_windows(times: Array, t_query: ArrayLike, half_width: ArrayLike) -
 
 
 def _batched_fits(u: Array, mask: NDArray[np.bool_], values: Array, degrees: NDArray[np.intp],
-                  n_coeffs: int) -> tuple[Array, Array]:
+                  n_coeffs: int, n_gains: int = 1) -> tuple[Array, Array]:
     """Least-squares polynomials, one per row: row ``k`` fits ``values[k, i]`` (``(k, L, d)``) against
     ``u[k, i]`` over the ``i`` with ``mask[k, i]``, with degree ``degrees[k]`` (rows with a degree below
     ``MIN_DEGREE`` are left NaN). Batched QR of the (masked) Vandermonde matrices, as accurate as ``lstsq``.
 
     Returns the first ``n_coeffs`` coefficients ``(k, n_coeffs, d)`` (NaN beyond a row's degree) and
-    ``||w||`` ``(k,)``, the norm of the weights with ``c_0 = w @ y`` (``sqrt((V^T V)^-1)_00``)."""
+    ``||w||`` ``(k,)``, the norm of the weights with ``c_0 = w @ y`` (``sqrt((V^T V)^-1)_00``); with
+    ``n_gains`` > 1, ``(k, n_gains)``: the same for ``c_0 .. c_{n_gains - 1}``."""
     k, _, d = values.shape
     coeffs = np.full((k, n_coeffs, d), np.nan)
-    wnorm = np.full(k, np.nan)
+    wnorm = np.full((k, n_gains), np.nan)
     for deg in np.unique(degrees):
         if deg < MIN_DEGREE:
             continue
@@ -524,17 +533,18 @@ def _batched_fits(u: Array, mask: NDArray[np.bool_], values: Array, degrees: NDA
         c = np.linalg.solve(r, qty)
         take = min(n_coeffs, deg + 1)
         coeffs[rows, :take] = c[:, :take]
-        e0 = np.zeros((rows.size, deg + 1, 1))
-        e0[:, 0, 0] = 1.0
-        wnorm[rows] = np.linalg.norm(np.linalg.solve(np.swapaxes(r, -1, -2), e0)[..., 0], axis=1)
-    return coeffs, wnorm
+        e = np.zeros((rows.size, deg + 1, n_gains))
+        e[:, np.arange(n_gains), np.arange(n_gains)] = 1.0
+        wnorm[rows] = np.linalg.norm(np.linalg.solve(np.swapaxes(r, -1, -2), e), axis=1)
+    return coeffs, (wnorm[:, 0] if n_gains == 1 else wnorm)
 
 
 def local_polynomials(times: Array, values: Array, t_query: ArrayLike, half_width: float, degree: int,
-                      n_coeffs: int = 3) -> tuple[Array, NDArray[np.intp], Array]:
+                      n_coeffs: int = 3, n_gains: int = 1) -> tuple[Array, NDArray[np.intp], Array]:
     """:func:`local_polynomial` at many query times at once: ``(coeffs (m, n_coeffs, d), n (m,), ||w|| (m,))``,
     NaN coefficients where the single-query function returns None (fewer than 4 samples in the symmetric
-    window); ``||w||`` is the norm of the weights giving ``c_0`` (the fit's noise gain)."""
+    window); ``||w||`` is the norm of the weights giving ``c_0`` (the fit's noise gain), ``(m, n_gains)``
+    for ``c_0 .. c_{n_gains - 1}`` when ``n_gains`` > 1 (``c_1``'s: the slope's noise gain, times half_width)."""
     tq = np.atleast_1d(np.asarray(t_query, dtype=float))
     vals = np.asarray(values, dtype=float).reshape(len(times), -1)
     lo, hi = symmetric_windows(times, tq, half_width)
@@ -542,12 +552,13 @@ def local_polynomials(times: Array, values: Array, t_query: ArrayLike, half_widt
     degrees = np.minimum(degree, n - 2)
     width = int(n.max()) if n.size else 0
     if width == 0:
-        return np.full((tq.size, n_coeffs, vals.shape[1]), np.nan), n, np.full(tq.size, np.nan)
+        gains = np.full(tq.size, np.nan) if n_gains == 1 else np.full((tq.size, n_gains), np.nan)
+        return np.full((tq.size, n_coeffs, vals.shape[1]), np.nan), n, gains
     idx = lo[:, None] + np.arange(width)
     mask = idx < hi[:, None]
     idx = np.minimum(idx, len(times) - 1)
     u = (times[idx] - tq[:, None]) / half_width
-    coeffs, wnorm = _batched_fits(u, mask, vals[idx], degrees, n_coeffs)
+    coeffs, wnorm = _batched_fits(u, mask, vals[idx], degrees, n_coeffs, n_gains)
     return coeffs, n, wnorm
 
 
@@ -580,7 +591,9 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
     # the local fits of every query at once (batched QR; the same fits as local_polynomial, query by query)
     fit = inside & (gap <= config.max_gap)
     cand = np.flatnonzero(fit)
-    coeffs, n_fit, w_norm = local_polynomials(t, track.position, tq[cand], config.half_width, config.degree)
+    coeffs, n_fit, gains = local_polynomials(t, track.position, tq[cand], config.half_width, config.degree,
+                                             n_gains=2)
+    w_norm, v_sigma = gains[:, 0], p_noise * gains[:, 1] / config.half_width  # predicted 1-sigma of p and v
     wide, _, _ = local_polynomials(t, track.position, tq[cand], config.accel_half_width, 2)
     fitted = dict(zip(cand.tolist(), range(cand.size), strict=True))
     for i in range(m):
@@ -595,6 +608,13 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
             if not np.isfinite(coeffs[j, 0, 0]):
                 reasons[i] = (f"only {n_fit[j]} mocap samples in a symmetric window of at most "
                               f"+-{config.half_width * 1e3:.0f} ms around t_ref for agent {name} (need {MIN_DEGREE + 2})")
+                continue
+            if v_sigma[j] > config.max_velocity_sigma:
+                lo_s, hi_s = symmetric_windows(t, tq[i], config.half_width)
+                reach = min(tq[i] - t[int(lo_s)], t[int(hi_s) - 1] - tq[i]) if hi_s > lo_s else 0.0
+                reasons[i] = (f"mocap gap or end of data near t_ref for agent {name}: the symmetric fit window is "
+                              f"only +-{reach * 1e3:.0f} ms ({n_fit[j]} samples), velocity truth 1-sigma "
+                              f"{v_sigma[j] * 1e2:.1f} cm/s (max {config.max_velocity_sigma * 1e2:g})")
                 continue
             pos[i] = coeffs[j, 0]
             vel[i] = coeffs[j, 1] / config.half_width
