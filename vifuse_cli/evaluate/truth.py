@@ -315,30 +315,70 @@ MOCAP_OFFSET_SEARCH_S = 0.25  # s, +- search range of the mocap latency (real sy
 MOCAP_OFFSET_MIN_CORRELATION = 0.9  # below this the estimate is reported but not applied
 
 
+MOCAP_OFFSET_GRID_HZ = 200.0  # Hz, grid of the rate-magnitude cross-correlation
+MOCAP_OFFSET_PEAK_EXCLUSION_S = 0.05  # s, a second correlation peak counts beyond this from the best
+
+
+def _rate_magnitude_offset(track: BodyTrack) -> tuple[float, float, float | None]:
+    """Coarse ``t_mocap = t_imu + offset`` from the angular-rate magnitudes (``|w_B|`` of the gyro, ``|w|``
+    of the mocap rotations by central differences: frame-independent, so ``T_B_M`` does not matter), as
+    :func:`vifuse_cli.window.clock.estimate_clock_offset` but with every lag at once (FFT, O(N log N))
+    on a ``MOCAP_OFFSET_GRID_HZ`` grid, the peak refined by a parabola. Returns the offset (s), the peak's
+    normalized correlation and the highest other local peak beyond ``MOCAP_OFFSET_PEAK_EXCLUSION_S``."""
+    from vifuse_cli.window.clock import mocap_rate_magnitude
+
+    m_t_ns, m_rate = mocap_rate_magnitude(np.round(track.times * 1e9).astype(np.int64), matrix_to_quat(track.rotation))
+    m_t = m_t_ns.astype(float) * NS
+    tg = track.gyro_times
+    g_rate = np.linalg.norm(track.gyro_rates, axis=1)
+    step = 1.0 / MOCAP_OFFSET_GRID_HZ
+    lo, hi = max(m_t[0], tg[0]), min(m_t[-1], tg[-1])
+    if hi - lo < 4 * MOCAP_OFFSET_SEARCH_S:
+        raise ValueError(f"IMU and mocap overlap for only {max(hi - lo, 0.0):.2f} s")
+    grid = np.arange(lo, hi, step)
+    a = np.interp(grid, m_t, m_rate)
+    b = np.interp(grid, tg, g_rate)
+    a, b = a - a.mean(), b - b.mean()
+    size = 1 << int(np.ceil(np.log2(2 * grid.size)))
+    corr = np.fft.irfft(np.fft.rfft(a, size) * np.conj(np.fft.rfft(b, size)), size)
+    max_lag = int(MOCAP_OFFSET_SEARCH_S * MOCAP_OFFSET_GRID_HZ)
+    lags = np.arange(-max_lag, max_lag + 1)
+    # corr[l] = sum_j a[j + l] b[j]: mocap at t + l step matches the gyro at t, so offset = l step
+    overlap = grid.size - np.abs(lags)
+    values = corr[lags % size] / np.maximum(overlap, 1) * grid.size / max(float(np.linalg.norm(a) * np.linalg.norm(b)),
+                                                                           1e-300)
+    best = int(np.argmax(values))
+    shift = 0.0
+    if 0 < best < values.size - 1:
+        y0, y1, y2 = values[best - 1: best + 2]
+        denom = y0 - 2 * y1 + y2
+        shift = 0.5 * (y0 - y2) / denom if denom < 0 else 0.0
+    inner = np.zeros(values.size, dtype=bool)
+    inner[1:-1] = (values[1:-1] >= values[:-2]) & (values[1:-1] >= values[2:])
+    others = inner & (np.abs(lags - lags[best]) * step > MOCAP_OFFSET_PEAK_EXCLUSION_S)
+    second = float(values[others].max()) if others.any() else None
+    return float((lags[best] + shift) * step), float(values[best]), second
+
+
 def mocap_clock_offset(track: BodyTrack) -> dict:
     """Offset of the mocap clock to the clock of the track's gyro (the solutions' clock after ``window``):
-    ``t_mocap = t_imu + offset``, by cross-correlating the angular-rate magnitudes ``|w_B|`` (gyro) and
-    ``|w|`` from the mocap rotations (frame-independent, so ``T_B_M`` does not matter;
-    :func:`vifuse_cli.window.clock.estimate_clock_offset`, sub-sample). What a mocap latency of 5-50 ms
-    does to the truth otherwise: it is taken ``offset`` late, ``|v| offset`` in position (2 cm at 1 m/s,
-    20 ms). Returns ``{"offset_ms", "correlation", "second_peak", "usable"}`` (``usable``: correlation at
-    least ``MOCAP_OFFSET_MIN_CORRELATION`` and the peak unambiguous), or ``{"reason": ...}`` without a gyro.
+    ``t_mocap = t_imu + offset``: coarse from the angular-rate magnitudes (:func:`_rate_magnitude_offset`),
+    then refined by matching the mocap rotations to the integrated gyro (:func:`_refine_mocap_offset`).
+    What a mocap latency of 5-50 ms does to the truth otherwise: it is taken ``offset`` late, ``|v| offset``
+    in position (2 cm at 1 m/s, 20 ms). Returns ``{"offset_ms", "rate_offset_ms", "correlation",
+    "second_peak", "usable"}`` (``usable``: correlation at least ``MOCAP_OFFSET_MIN_CORRELATION`` and the
+    peak unambiguous, 0.05 above any other), or ``{"reason": ...}`` without a gyro.
     """
-    from vifuse_cli.window.clock import estimate_clock_offset
-
     if track.gyro_times is None or track.gyro_rates is None or len(track.gyro_times) < 10 or len(track) < 10:
         return {"reason": "no gyro samples for this agent: mocap clock offset not estimated"}
     try:
-        est = estimate_clock_offset(np.round(track.gyro_times * 1e9).astype(np.int64), track.gyro_rates,
-                                    np.round(track.times * 1e9).astype(np.int64), matrix_to_quat(track.rotation),
-                                    max_offset_s=MOCAP_OFFSET_SEARCH_S)
+        coarse, correlation, second = _rate_magnitude_offset(track)
     except ValueError as exc:
         return {"reason": f"mocap clock offset not estimated: {exc}"}
-    unambiguous = not np.isfinite(est.second_peak) or est.second_peak < est.correlation - 0.05
-    refined = _refine_mocap_offset(track, est.offset_s)
-    return {"offset_ms": refined * 1e3, "rate_offset_ms": est.offset_s * 1e3, "correlation": est.correlation,
-            "second_peak": est.second_peak if np.isfinite(est.second_peak) else None,
-            "usable": bool(est.correlation >= MOCAP_OFFSET_MIN_CORRELATION and unambiguous)}
+    unambiguous = second is None or second < correlation - 0.05
+    refined = _refine_mocap_offset(track, coarse)
+    return {"offset_ms": refined * 1e3, "rate_offset_ms": coarse * 1e3, "correlation": correlation,
+            "second_peak": second, "usable": bool(correlation >= MOCAP_OFFSET_MIN_CORRELATION and unambiguous)}
 
 
 MOCAP_OFFSET_SEGMENT_S = 1.0  # s, segments with their own world-frame offset E and drift in _refine_mocap_offset
@@ -383,7 +423,7 @@ def _refine_mocap_offset(track: BodyTrack, offset_s: float) -> float:
     """The offset that best aligns the mocap rotations with the integrated gyro (:func:`_offset_cost`),
     searched within +-``MOCAP_OFFSET_REFINE_S`` of the rate-magnitude estimate ``offset_s``. Rotations,
     not rates: a rate from mocap differences has ``sqrt(2) sigma / dt`` of noise (0.17 rad/s at 1 mrad and
-    120 Hz), the rotation only ``sigma``; measured on a 60 s simulator flight, the rate estimate was off by
+    120 Hz), the rotation only ``sigma``; measured on a 60 s simulator flight, window.clock's rate estimate was off by
     1.0 / -1.3 ms for the two drones, this one by -0.12 / 0.08 ms (relative truth P median 0.85 mm with a 20
     ms latency removed, 21 mm with it left in)."""
     from scipy.optimize import minimize_scalar
