@@ -277,7 +277,9 @@ def test_gaps_range_and_missing_samples_give_reasons_not_values(flight):
 
 
 def test_fit_window_shrinks_symmetrically_at_the_end_of_the_data(flight):
-    """t_ref 20 ms before the last mocap sample: the fit uses +-20 ms, not a one-sided 200 ms window."""
+    """t_ref 20 ms before the last mocap sample: the fit uses +-20 ms, not a one-sided 200 ms window; with
+    noise its velocity (5 samples, predicted 1-sigma ~1.1 cm/s per axis at 0.1 mm) is not truth but a
+    reason, while noise-free mocap keeps it (exact to the fit's bias)."""
     rng = np.random.default_rng(8)
     mocap = synthetic_mocap(flight, T_B_M, rate_hz=120.0, sigma_position=1e-4, rng=rng, t_end=8.0)
     tracks = _tracks(mocap)
@@ -286,7 +288,13 @@ def test_fit_window_shrinks_symmetrically_at_the_end_of_the_data(flight):
     out = truth_at(tr, tq)
     st = flight.state(tq)[flight.names[0]]
     v_err = np.linalg.norm(out.velocity - st.velocity, axis=1)
-    assert out.valid.all() and v_err.max() < 0.05
+    assert out.valid.tolist() == [False, True, True] and v_err[1:].max() < 0.01
+    assert "end of data near t_ref" in out.reasons[0] and "holds only 5 samples (-13 to +20 ms)" in out.reasons[0]
+    assert "velocity truth 1-sigma 1.1 cm/s (max 0.5)" in out.reasons[0]
+    clean = _tracks(synthetic_mocap(flight, T_B_M, rate_hz=120.0, t_end=8.0))[flight.names[0]]
+    exact = truth_at(clean, tq)
+    assert exact.valid.all()
+    assert np.linalg.norm(exact.velocity - st.velocity, axis=1).max() < 0.01
     lo, hi = symmetric_window(tr.times, float(tq[0]), 0.2)
     assert tr.times[hi - 1] == tr.times[-1] and tr.times[lo] >= tq[0] - 0.02 - 1e-9
     assert tr.times[lo - 1] < tq[0] - 0.02

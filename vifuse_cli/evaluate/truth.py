@@ -651,9 +651,10 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
                 continue
             if v_sigma[j] > config.max_velocity_sigma:
                 lo_s, hi_s = symmetric_windows(t, tq[i], config.half_width)
-                reach = min(tq[i] - t[int(lo_s)], t[int(hi_s) - 1] - tq[i]) if hi_s > lo_s else 0.0
-                reasons[i] = (f"mocap gap or end of data near t_ref for agent {name}: the symmetric fit window is "
-                              f"only +-{reach * 1e3:.0f} ms ({n_fit[j]} samples), velocity truth 1-sigma "
+                lo_s, hi_s = int(lo_s), max(int(hi_s), int(lo_s) + 1)
+                reasons[i] = (f"mocap gap or end of data near t_ref for agent {name}: the symmetric fit window "
+                              f"holds only {n_fit[j]} samples ({(t[lo_s] - tq[i]) * 1e3:.0f} to "
+                              f"+{(t[hi_s - 1] - tq[i]) * 1e3:.0f} ms), velocity truth 1-sigma "
                               f"{v_sigma[j] * 1e2:.1f} cm/s (max {config.max_velocity_sigma * 1e2:g})")
                 continue
             pos[i] = coeffs[j, 0]
