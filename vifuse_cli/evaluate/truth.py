@@ -404,7 +404,8 @@ def _offset_cost(track: BodyTrack, gyro_orientation: Array, offset_s: float) -> 
     u, _, vt = np.linalg.svd(total)
     e_ref = u @ vt
     e_ref[np.linalg.det(e_ref) < 0] *= -1.0
-    theta = so3_log(np.swapaxes(e_ref[seg], 1, 2) @ d)  # (n, 3)
+    rel = np.swapaxes(e_ref[seg], 1, 2) @ d  # within mrad of I: its skew part is log(rel) to O(angle^3)
+    theta = 0.5 * np.stack([rel[:, 2, 1] - rel[:, 1, 2], rel[:, 0, 2] - rel[:, 2, 0], rel[:, 1, 0] - rel[:, 0, 1]], axis=1)
     count = np.bincount(seg, minlength=n_seg).astype(float)
     t_mean = np.bincount(seg, tm, n_seg) / np.maximum(count, 1.0)
     tc = tm - t_mean[seg]
