@@ -82,6 +82,10 @@ def build_tracks(mocap: pd.DataFrame, rig: Rig) -> tuple[dict[str, BodyTrack], l
         cfg = rig.agents.get(str(agent))
         if cfg is not None and cfg.mocap is not None:
             t_b_m = cfg.mocap.T_B_M
+            if np.array_equal(np.asarray(t_b_m, dtype=float), np.eye(4)):
+                notes.append(f"agent {agent}: T_B_M is the identity (given or by default): the mocap rigid body "
+                             "frame is taken as the IMU frame; if the mocap body is defined elsewhere, give its pose "
+                             "in B as mocap.T_B_M in the rig")
         else:
             t_b_m = np.eye(4)
             notes.append(f"agent {agent}: no mocap block in the rig, T_B_M taken as identity")
