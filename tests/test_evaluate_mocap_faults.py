@@ -165,3 +165,20 @@ def test_mocap_without_a_valid_pose_is_a_one_line_error_exit_3(tmp_path):
     _rewrite(tmp_path, "mocap", m.assign(qx=0.0, qy=0.0, qz=0.0, qw=0.0))
     res = run_cli("evaluate", tmp_path, "--no-plots")
     assert_user_error(res, 3, "no solution has motion-capture truth", "no valid mocap pose", "zero quaternion")
+
+
+def test_t_b_m_convention_is_the_pose_of_m_in_b(tmp_path):
+    """The rig's T_B_M is the pose of the mocap body M in B (T_W_B = T_W_M inv(T_B_M), DESIGN.md's T_A_B): the
+    fixture's mocap is T_W_B T_B_M, so the rig's matrix gives the exact truth and its inverse (the other
+    reading of the rig key) does not - the truth check can tell the two conventions apart."""
+    import yaml
+
+    make_dataset(tmp_path)
+    right = _check(evaluate_dataset(tmp_path, plots_enabled=False))
+    doc = yaml.safe_load((tmp_path / "rig.yaml").read_text())
+    for agent in doc["agents"].values():
+        agent["mocap"]["T_B_M"] = np.linalg.inv(np.asarray(T_B_M)).tolist()
+    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(doc))
+    wrong = _check(evaluate_dataset(tmp_path, plots_enabled=False))
+    assert right["rotation_deg_max"] < 0.05 and right["position_mm_max"] < P_MAX_MM
+    assert wrong["rotation_deg_max"] > 1.0
