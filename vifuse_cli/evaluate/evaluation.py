@@ -62,6 +62,7 @@ class EvaluationInputs:
     windows: pd.DataFrame | None = None
     config: TruthConfig = field(default_factory=TruthConfig)
     excitation: tuple[Array, dict[str, Array]] | None = None  # excitation_grid(tracks, config), if computed
+    agent_truth: dict[str, TruthAt] = field(default_factory=dict)  # filled by evaluate_windows: truth at the t_refs
 
 
 def acceleration_curve(track: BodyTrack, times_s: Array, half_width: float) -> Array:
@@ -257,6 +258,7 @@ def evaluate_windows(inputs: EvaluationInputs) -> pd.DataFrame:
         times, inverse = np.unique(t_ref_ns[rows_a], return_inverse=True)  # each method shares the window's t_ref
         truth = _agent_truth(inputs.tracks, a, times.astype(float) * NS, cfg)
         truth_rows[a] = {"index": {int(k): int(j) for k, j in zip(rows_a, inverse, strict=True)}, "truth": truth}
+        inputs.agent_truth[a] = truth
 
     grid, grid_acc = inputs.excitation if inputs.excitation is not None else excitation_grid(inputs.tracks, cfg)
 

@@ -322,7 +322,8 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     truth_info = config.describe()
     if gyro_info:
         truth_info["gyro"] = gyro_info
-    truth_info["mocap"] = {agent: {**mocap_quality(tr, config), "clock_offset": clock_info.get(agent)}
+    truth_info["mocap"] = {agent: {**mocap_quality(tr, config, truth=inputs.agent_truth.get(agent)),
+                                   "clock_offset": clock_info.get(agent)}
                            for agent, tr in tracks.items()}
     truth_info["uncertainty"] = truth_uncertainty(table)
     summary = build_summary(table, out, truth_info, notes, files)

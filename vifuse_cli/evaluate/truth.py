@@ -1160,14 +1160,17 @@ def sampled_truth_at(agent: str, t_ns: ArrayLike, position: ArrayLike, velocity:
     return out
 
 
-def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe: int = 200) -> dict:
+def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe: int = 200,
+                  truth: TruthAt | None = None) -> dict:
     """Rate, gaps, dropped outliers (:func:`pose_outliers`) and noise of one agent's mocap, for the report.
 
     Position noise is the RMS residual (per axis, degrees-of-freedom corrected) of the same local fits
     the truth uses, at up to ``n_probe`` evenly spread times, in mm; orientation noise is the
     difference-based estimate of :func:`rotation_noise` (the one the rotation smoothing uses), in deg.
     ``rotation_window_ms_median`` (full width) and ``rotation_sigma_deg_median`` (predicted per-axis
-    1-sigma of the smoothed orientation, the truth's own uncertainty) are medians over up to 50 probes.
+    1-sigma of the smoothed orientation, the truth's own uncertainty) are medians over up to 50 probes, or
+    over the valid rows of ``truth`` when given (the truth the evaluation computed at the solutions' t_ref:
+    the rotation smoothing is the costly part, so it is not run a second time for the report).
     """
     n = len(track)
     if n < 2:
@@ -1192,7 +1195,8 @@ def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe
             r = track.position[lo[j]:hi[j]] - np.vander(u, n_c, increasing=True) @ coeffs[j, :n_c]
             pos_res.append(float(np.sum(r * r)))
             dof_p += 3 * (int(m_fit[j]) - n_c)
-    smoothed = truth_at(track, probes[:: max(1, len(probes) // 50)], config)
+    smoothed = truth if truth is not None and truth.rotation_window is not None and truth.valid.any() else \
+        truth_at(track, probes[:: max(1, len(probes) // 50)], config)
     ok = smoothed.valid
     return {
         "samples": n,
