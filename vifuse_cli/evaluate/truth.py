@@ -5,6 +5,9 @@ Pipeline, per agent:
 1. Body poses from the rigid-body poses: ``T_W_B = T_W_M inv(T_B_M)`` (``T_B_M`` from the rig), so
    ``R_W_B = R_W_M R_B_M^T`` and ``p_W_B = p_W_M - R_W_B t_B_M``. Samples with non-finite values or
    a zero quaternion (what trackers write while occluded) are dropped first.
+   Then outliers - marker swaps, rigid-body flips, glitches - are dropped (:func:`pose_outliers`, a
+   Hampel-type test against the midpoints of the neighbour pairs; counted in the report's mocap table).
+   Quaternion sign flips between samples are harmless (everything works on rotation matrices).
 2. At a query time ``t`` (the window's ``t_ref``):
 
    - rotation, **gyro-aided** (opt-in: ``TruthConfig.gyro_aided``, ``vifuse evaluate --gyro-aided``, used
@@ -82,7 +85,13 @@ Pipeline, per agent:
      (``+- accel_half_width``, 150 ms).
 
 3. Validity: ``t`` must lie inside the agent's mocap time range, the bracketing samples must be at
-   most ``max_gap`` (50 ms) apart, and the symmetric fit window must hold 4 samples. Otherwise the
+   most ``max_gap`` (50 ms) apart, the symmetric fit window must hold 4 samples, and the velocity's
+   predicted 1-sigma (the track's position noise through the fit's slope weights) must be at most
+   ``max_velocity_sigma`` (0.5 cm/s per axis: 2 sigma within the issue's 1 cm/s): next to a gap or the
+   end of the data the window shrinks to the samples on both sides (+-10 ms at 360 Hz gave 4.6 cm/s
+   velocity errors at 0.1 mm noise before this check); noise-free mocap keeps its short windows. The full
+   +-200 ms window has 0.30 / 0.18 cm/s per mm of position noise at 120 / 360 Hz, so mocap noisier than
+   ~1.6 mm at 120 Hz needs a wider ``half_width`` (``--truth-window``). Otherwise the
    query gets a reason string (e.g. ``"mocap gap of 83 ms around t_ref for agent alpha (max 50 ms)"``)
    and NaN values - never a silent zero.
 
@@ -112,6 +121,7 @@ class TruthConfig:
     half_width: float = 0.2  # s, local fit window for position and velocity (+-)
     degree: int = 4  # local polynomial degree (position and velocity)
     max_gap: float = 0.05  # s, largest allowed spacing of the samples bracketing t_ref
+    max_velocity_sigma: float = 0.005  # m/s, largest predicted 1-sigma (per axis) of the velocity truth
     accel_half_width: float = 0.15  # s, wider fit for the acceleration (excitation diagnostic)
     rotation: str = "adaptive"  # "adaptive" (ICI window), "smoothed" (fixed window) or "slerp"
     rotation_half_width: float = 0.75  # s, largest local fit window for the rotation smoothing (+-)
@@ -121,6 +131,7 @@ class TruthConfig:
     ici_growth: float = 1.2  # ratio of successive ICI half-widths
     max_chart_angle: float = 2.0  # rad, largest |log(R_s^T R_i)| in a rotation fit window
     gyro_aided: bool = False  # rotation from the integrated gyro, anchored to the mocap (where the track has a gyro)
+    mocap_offset: str | float = "estimate"  # mocap clock vs the solutions' clock: "estimate", "none" or seconds
 
     def describe(self) -> dict:
         if self.rotation == "slerp":
@@ -144,6 +155,12 @@ class TruthConfig:
                         f"window +-{self.half_width * 1e3:g} ms",
             "acceleration": f"curvature of a local quadratic fit, window +-{self.accel_half_width * 1e3:g} ms",
             "max_gap_ms": self.max_gap * 1e3,
+            "max_velocity_sigma_cms": self.max_velocity_sigma * 1e2,
+            "mocap_time_offset": ("estimated per agent from the gyro and the mocap rates and removed "
+                                  "(t_mocap = t_imu + offset; see mocap.<agent>.clock_offset_ms)"
+                                  if self.mocap_offset == "estimate" else
+                                  "none (mocap stamps taken as on the solutions' clock)" if self.mocap_offset == "none"
+                                  else f"given: {float(self.mocap_offset) * 1e3:g} ms (t_mocap = t_imu + offset)"),
         }
 
 
@@ -181,6 +198,8 @@ class BodyTrack:
     position_noise: float | None = None  # per-axis position noise (m), see position_noise()
     gyro_times: Array | None = None  # (k,) s, on the mocap clock: the agent's gyro samples (for gyro_aided)
     gyro_rates: Array | None = None  # (k, 3) rad/s, w_B as recorded (bias included)
+    outliers: int = 0  # samples dropped by pose_outliers (marker swaps, flips, glitches)
+    invalid: int = 0  # samples dropped as non-finite or with a zero quaternion (occlusion markers)
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -226,6 +245,7 @@ def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, 
     q = np.asarray(q_w_m, dtype=float).reshape(-1, 4)
     norm = np.linalg.norm(q, axis=1)
     keep = np.all(np.isfinite(p), axis=1) & np.all(np.isfinite(q), axis=1) & (norm > 1e-6)
+    invalid = int((~keep).sum())
     t, p, q = t[keep], p[keep], q[keep]
     order = np.argsort(t, kind="stable")
     t, p, q = t[order], p[order], q[order]
@@ -234,7 +254,186 @@ def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, 
         t, p, q = t[first], p[first], q[first]
     pos, rot = body_poses(p, q, t_b_m)
     times = t.astype(float) * NS
-    return BodyTrack(agent, times, pos, rot, rotation_noise(times, rot), position_noise(times, pos))
+    bad = pose_outliers(times, pos, rot)
+    if bad.any():
+        times, pos, rot = times[~bad], pos[~bad], rot[~bad]
+    return BodyTrack(agent, times, pos, rot, rotation_noise(times, rot), position_noise(times, pos),
+                     outliers=int(bad.sum()), invalid=invalid)
+
+
+OUTLIER_HALF_SPAN = 4  # samples either side in the running median of pose_outliers
+OUTLIER_SIGMAS = 8.0  # an outlier is this many robust sigmas from the running median (and above the floors)
+OUTLIER_FLOOR_M = 3e-3  # m: a single sample this far off moves a +-200 ms degree-4 fit by < 0.1 mm
+OUTLIER_FLOOR_RAD = math.radians(1.0)  # rad: likewise for the rotation fits
+
+
+def pose_outliers(times: Array, positions: Array, rotations: Array,
+                  half_span: int = OUTLIER_HALF_SPAN) -> NDArray[np.bool_]:
+    """Samples that are not the body's motion: marker swaps, rigid-body flips, tracking glitches.
+
+    Vectorised, O(N half_span): each sample ``i`` is compared with the interpolation at ``t_i`` of its
+    neighbour pairs ``(i - d, i + d)``, ``d = 1 .. half_span`` (linear in position, SLERP in rotation,
+    at the fraction ``(t_i - t_{i-d}) / (t_{i+d} - t_{i-d})``, so jitter and single dropouts are no
+    outliers; exact for a constant velocity / rotation rate, off by the curvature
+    ``a (d dt)^2 / 2`` otherwise), and its distance is the second smallest over ``d`` (a bad neighbour
+    spoils one pair, two bad neighbours two, a bad sample all of them). A sample is an outlier when its
+    position or rotation distance is above ``OUTLIER_SIGMAS`` robust sigmas of that distance over the
+    track (1.4826 x its median) and
+    above the floors ``OUTLIER_FLOOR_M`` / ``OUTLIER_FLOOR_RAD`` (below them one sample cannot move the
+    truth fits by 0.1 mm / 0.03 deg; and a smooth motion's own curvature stays below them). Samples whose
+    neighbourhood spans a gap (over 1.5 x the median spacing per interval) and the first and last
+    ``half_span`` samples are not judged. Bursts of more than two samples within ``half_span`` are not
+    caught, and their neighbours may be dropped with them.
+    """
+    n = times.shape[0]
+    bad = np.zeros(n, dtype=bool)
+    k = half_span
+    if n < 2 * k + 1:
+        return bad
+    centre = np.arange(k, n - k)
+    span = times[centre + k] - times[centre - k]
+    regular = span <= 1.5 * 2 * k * float(np.median(np.diff(times)))
+    d = np.arange(1, k + 1)
+    before, after = centre[:, None] - d, centre[:, None] + d  # (m, k)
+    frac = (times[centre][:, None] - times[before]) / (times[after] - times[before])  # 1/2 when regular
+    mid_p = positions[before] + frac[..., None] * (positions[after] - positions[before])
+    pos_pairs = np.linalg.norm(positions[centre][:, None] - mid_p, axis=2)  # (m, k)
+    r0 = rotations[before]
+    mid_r = r0 @ so3_exp(frac[..., None] * so3_log(np.swapaxes(r0, -1, -2) @ rotations[after]))
+    cos = (np.einsum("mij,mkij->mk", rotations[centre], mid_r) - 1.0) / 2.0  # trace(R_i^T mid) -> cos(angle)
+    rot_pairs = np.arccos(np.clip(cos, -1.0, 1.0))
+    flagged = np.zeros(centre.size, dtype=bool)
+    for pairs, floor in ((pos_pairs, OUTLIER_FLOOR_M), (rot_pairs, OUTLIER_FLOOR_RAD)):
+        dist = np.partition(pairs, 1, axis=1)[:, 1]  # the second-closest pair: two bad neighbours are ignored
+        scale = 1.4826 * float(np.median(dist[regular])) if regular.any() else 0.0
+        flagged |= regular & (dist > max(OUTLIER_SIGMAS * scale, floor))
+    bad[centre] = flagged
+    return bad
+
+
+MOCAP_OFFSET_SEARCH_S = 0.25  # s, +- search range of the mocap latency (real systems: 5-50 ms)
+MOCAP_OFFSET_MIN_CORRELATION = 0.9  # below this the estimate is reported but not applied
+
+
+MOCAP_OFFSET_GRID_HZ = 200.0  # Hz, grid of the rate-magnitude cross-correlation
+MOCAP_OFFSET_PEAK_EXCLUSION_S = 0.05  # s, a second correlation peak counts beyond this from the best
+
+
+def _rate_magnitude_offset(track: BodyTrack) -> tuple[float, float, float | None]:
+    """Coarse ``t_mocap = t_imu + offset`` from the angular-rate magnitudes (``|w_B|`` of the gyro, ``|w|``
+    of the mocap rotations by central differences: frame-independent, so ``T_B_M`` does not matter), as
+    :func:`vifuse_cli.window.clock.estimate_clock_offset` but with every lag at once (FFT, O(N log N))
+    on a ``MOCAP_OFFSET_GRID_HZ`` grid, the peak refined by a parabola. Returns the offset (s), the peak's
+    normalized correlation and the highest other local peak beyond ``MOCAP_OFFSET_PEAK_EXCLUSION_S``."""
+    from vifuse_cli.window.clock import mocap_rate_magnitude
+
+    m_t_ns, m_rate = mocap_rate_magnitude(np.round(track.times * 1e9).astype(np.int64), matrix_to_quat(track.rotation))
+    m_t = m_t_ns.astype(float) * NS
+    tg = track.gyro_times
+    g_rate = np.linalg.norm(track.gyro_rates, axis=1)
+    step = 1.0 / MOCAP_OFFSET_GRID_HZ
+    lo, hi = max(m_t[0], tg[0]), min(m_t[-1], tg[-1])
+    if hi - lo < 4 * MOCAP_OFFSET_SEARCH_S:
+        raise ValueError(f"IMU and mocap overlap for only {max(hi - lo, 0.0):.2f} s")
+    grid = np.arange(lo, hi, step)
+    a = np.interp(grid, m_t, m_rate)
+    b = np.interp(grid, tg, g_rate)
+    a, b = a - a.mean(), b - b.mean()
+    size = 1 << int(np.ceil(np.log2(2 * grid.size)))
+    corr = np.fft.irfft(np.fft.rfft(a, size) * np.conj(np.fft.rfft(b, size)), size)
+    max_lag = int(MOCAP_OFFSET_SEARCH_S * MOCAP_OFFSET_GRID_HZ)
+    lags = np.arange(-max_lag, max_lag + 1)
+    # corr[l] = sum_j a[j + l] b[j]: mocap at t + l step matches the gyro at t, so offset = l step
+    overlap = grid.size - np.abs(lags)
+    values = corr[lags % size] / np.maximum(overlap, 1) * grid.size / max(float(np.linalg.norm(a) * np.linalg.norm(b)),
+                                                                           1e-300)
+    best = int(np.argmax(values))
+    shift = 0.0
+    if 0 < best < values.size - 1:
+        y0, y1, y2 = values[best - 1: best + 2]
+        denom = y0 - 2 * y1 + y2
+        shift = 0.5 * (y0 - y2) / denom if denom < 0 else 0.0
+    inner = np.zeros(values.size, dtype=bool)
+    inner[1:-1] = (values[1:-1] >= values[:-2]) & (values[1:-1] >= values[2:])
+    others = inner & (np.abs(lags - lags[best]) * step > MOCAP_OFFSET_PEAK_EXCLUSION_S)
+    second = float(values[others].max()) if others.any() else None
+    return float((lags[best] + shift) * step), float(values[best]), second
+
+
+def mocap_clock_offset(track: BodyTrack) -> dict:
+    """Offset of the mocap clock to the clock of the track's gyro (the solutions' clock after ``window``):
+    ``t_mocap = t_imu + offset``: coarse from the angular-rate magnitudes (:func:`_rate_magnitude_offset`),
+    then refined by matching the mocap rotations to the integrated gyro (:func:`_refine_mocap_offset`).
+    What a mocap latency of 5-50 ms does to the truth otherwise: it is taken ``offset`` late, ``|v| offset``
+    in position (2 cm at 1 m/s, 20 ms). Returns ``{"offset_ms", "rate_offset_ms", "correlation",
+    "second_peak", "usable"}`` (``usable``: correlation at least ``MOCAP_OFFSET_MIN_CORRELATION`` and the
+    peak unambiguous, 0.05 above any other), or ``{"reason": ...}`` without a gyro.
+    """
+    if track.gyro_times is None or track.gyro_rates is None or len(track.gyro_times) < 10 or len(track) < 10:
+        return {"reason": "no gyro samples for this agent: mocap clock offset not estimated"}
+    try:
+        coarse, correlation, second = _rate_magnitude_offset(track)
+    except ValueError as exc:
+        return {"reason": f"mocap clock offset not estimated: {exc}"}
+    unambiguous = second is None or second < correlation - 0.05
+    refined = _refine_mocap_offset(track, coarse)
+    return {"offset_ms": refined * 1e3, "rate_offset_ms": coarse * 1e3, "correlation": correlation,
+            "second_peak": second, "usable": bool(correlation >= MOCAP_OFFSET_MIN_CORRELATION and unambiguous)}
+
+
+MOCAP_OFFSET_SEGMENT_S = 1.0  # s, segments with their own world-frame offset E and drift in _refine_mocap_offset
+MOCAP_OFFSET_REFINE_S = 0.006  # s, +- search range around the rate-magnitude estimate
+
+
+def _offset_cost(track: BodyTrack, gyro_orientation: Array, offset_s: float) -> float:
+    """Mean squared misfit (rad^2) of the mocap rotations to the integrated gyro taken ``offset_s`` earlier:
+    ``D_i = R_mocap(t_i) R_G(t_i - offset)^T`` is the gyro's world-frame offset, constant up to the gyro's
+    drift, so per segment of ``MOCAP_OFFSET_SEGMENT_S`` the residual of ``log(E_s^T D_i)`` after a
+    linear fit in time (``E_s``: the segment's chordal mean) is what a wrong offset leaves: ``w dt``."""
+    tg = track.gyro_times
+    tm = track.times - offset_s
+    inside = (tm >= tg[0]) & (tm <= tg[-1])
+    if inside.sum() < 10:
+        return float("inf")
+    tm = tm[inside]
+    d = track.rotation[inside] @ np.swapaxes(gyro_orientation_at(tg, track.gyro_rates, gyro_orientation, tm), 1, 2)
+    seg = ((tm - tm[0]) / MOCAP_OFFSET_SEGMENT_S).astype(np.intp)
+    n_seg = int(seg[-1]) + 1
+    total = np.zeros((n_seg, 3, 3))
+    np.add.at(total, seg, d)
+    u, _, vt = np.linalg.svd(total)
+    e_ref = u @ vt
+    e_ref[np.linalg.det(e_ref) < 0] *= -1.0
+    rel = np.swapaxes(e_ref[seg], 1, 2) @ d  # within mrad of I: its skew part is log(rel) to O(angle^3)
+    theta = 0.5 * np.stack([rel[:, 2, 1] - rel[:, 1, 2], rel[:, 0, 2] - rel[:, 2, 0], rel[:, 1, 0] - rel[:, 0, 1]], axis=1)
+    count = np.bincount(seg, minlength=n_seg).astype(float)
+    t_mean = np.bincount(seg, tm, n_seg) / np.maximum(count, 1.0)
+    tc = tm - t_mean[seg]
+    stt = np.bincount(seg, tc * tc, n_seg)
+    cost = 0.0
+    for axis in range(3):
+        y = theta[:, axis]
+        y_mean = np.bincount(seg, y, n_seg) / np.maximum(count, 1.0)
+        yc = y - y_mean[seg]
+        sty = np.bincount(seg, tc * yc, n_seg)
+        cost += float(np.sum(yc * yc) - np.sum(np.where(stt > 0, sty * sty / np.where(stt > 0, stt, 1.0), 0.0)))
+    return cost / tm.size
+
+
+def _refine_mocap_offset(track: BodyTrack, offset_s: float) -> float:
+    """The offset that best aligns the mocap rotations with the integrated gyro (:func:`_offset_cost`),
+    searched within +-``MOCAP_OFFSET_REFINE_S`` of the rate-magnitude estimate ``offset_s``. Rotations,
+    not rates: a rate from mocap differences has ``sqrt(2) sigma / dt`` of noise (0.17 rad/s at 1 mrad and
+    120 Hz), the rotation only ``sigma``; measured on a 60 s simulator flight, window.clock's rate estimate was off by
+    1.0 / -1.3 ms for the two drones, this one by -0.12 / 0.08 ms (relative truth P median 0.85 mm with a 20
+    ms latency removed, 21 mm with it left in)."""
+    from scipy.optimize import minimize_scalar
+
+    gyro_orientation = integrate_gyro(track.gyro_times, track.gyro_rates)
+    res = minimize_scalar(lambda o: _offset_cost(track, gyro_orientation, o),
+                          bounds=(offset_s - MOCAP_OFFSET_REFINE_S, offset_s + MOCAP_OFFSET_REFINE_S),
+                          method="bounded", options={"xatol": 1e-5})
+    return float(res.x) if np.isfinite(res.fun) else offset_s
 
 
 NOISE_DIFFERENCE_ORDER = 6  # order k of the noise differences in rotation_noise (Var = C(2k, k) sigma^2)
@@ -353,16 +552,17 @@ def symmetric_windows(times: Array, t_query: ArrayLike, half_width: ArrayLike) -
 
 
 def _batched_fits(u: Array, mask: NDArray[np.bool_], values: Array, degrees: NDArray[np.intp],
-                  n_coeffs: int) -> tuple[Array, Array]:
+                  n_coeffs: int, n_gains: int = 1) -> tuple[Array, Array]:
     """Least-squares polynomials, one per row: row ``k`` fits ``values[k, i]`` (``(k, L, d)``) against
     ``u[k, i]`` over the ``i`` with ``mask[k, i]``, with degree ``degrees[k]`` (rows with a degree below
     ``MIN_DEGREE`` are left NaN). Batched QR of the (masked) Vandermonde matrices, as accurate as ``lstsq``.
 
     Returns the first ``n_coeffs`` coefficients ``(k, n_coeffs, d)`` (NaN beyond a row's degree) and
-    ``||w||`` ``(k,)``, the norm of the weights with ``c_0 = w @ y`` (``sqrt((V^T V)^-1)_00``)."""
+    ``||w||`` ``(k,)``, the norm of the weights with ``c_0 = w @ y`` (``sqrt((V^T V)^-1)_00``); with
+    ``n_gains`` > 1, ``(k, n_gains)``: the same for ``c_0 .. c_{n_gains - 1}``."""
     k, _, d = values.shape
     coeffs = np.full((k, n_coeffs, d), np.nan)
-    wnorm = np.full(k, np.nan)
+    wnorm = np.full((k, n_gains), np.nan)
     for deg in np.unique(degrees):
         if deg < MIN_DEGREE:
             continue
@@ -374,17 +574,18 @@ def _batched_fits(u: Array, mask: NDArray[np.bool_], values: Array, degrees: NDA
         c = np.linalg.solve(r, qty)
         take = min(n_coeffs, deg + 1)
         coeffs[rows, :take] = c[:, :take]
-        e0 = np.zeros((rows.size, deg + 1, 1))
-        e0[:, 0, 0] = 1.0
-        wnorm[rows] = np.linalg.norm(np.linalg.solve(np.swapaxes(r, -1, -2), e0)[..., 0], axis=1)
-    return coeffs, wnorm
+        e = np.zeros((rows.size, deg + 1, n_gains))
+        e[:, np.arange(n_gains), np.arange(n_gains)] = 1.0
+        wnorm[rows] = np.linalg.norm(np.linalg.solve(np.swapaxes(r, -1, -2), e), axis=1)
+    return coeffs, (wnorm[:, 0] if n_gains == 1 else wnorm)
 
 
 def local_polynomials(times: Array, values: Array, t_query: ArrayLike, half_width: float, degree: int,
-                      n_coeffs: int = 3) -> tuple[Array, NDArray[np.intp], Array]:
+                      n_coeffs: int = 3, n_gains: int = 1) -> tuple[Array, NDArray[np.intp], Array]:
     """:func:`local_polynomial` at many query times at once: ``(coeffs (m, n_coeffs, d), n (m,), ||w|| (m,))``,
     NaN coefficients where the single-query function returns None (fewer than 4 samples in the symmetric
-    window); ``||w||`` is the norm of the weights giving ``c_0`` (the fit's noise gain)."""
+    window); ``||w||`` is the norm of the weights giving ``c_0`` (the fit's noise gain), ``(m, n_gains)``
+    for ``c_0 .. c_{n_gains - 1}`` when ``n_gains`` > 1 (``c_1``'s: the slope's noise gain, times half_width)."""
     tq = np.atleast_1d(np.asarray(t_query, dtype=float))
     vals = np.asarray(values, dtype=float).reshape(len(times), -1)
     lo, hi = symmetric_windows(times, tq, half_width)
@@ -392,12 +593,13 @@ def local_polynomials(times: Array, values: Array, t_query: ArrayLike, half_widt
     degrees = np.minimum(degree, n - 2)
     width = int(n.max()) if n.size else 0
     if width == 0:
-        return np.full((tq.size, n_coeffs, vals.shape[1]), np.nan), n, np.full(tq.size, np.nan)
+        gains = np.full(tq.size, np.nan) if n_gains == 1 else np.full((tq.size, n_gains), np.nan)
+        return np.full((tq.size, n_coeffs, vals.shape[1]), np.nan), n, gains
     idx = lo[:, None] + np.arange(width)
     mask = idx < hi[:, None]
     idx = np.minimum(idx, len(times) - 1)
     u = (times[idx] - tq[:, None]) / half_width
-    coeffs, wnorm = _batched_fits(u, mask, vals[idx], degrees, n_coeffs)
+    coeffs, wnorm = _batched_fits(u, mask, vals[idx], degrees, n_coeffs, n_gains)
     return coeffs, n, wnorm
 
 
@@ -413,8 +615,12 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
     t = track.times
     name = track.agent
     if len(track) < 2:
-        reasons = [f"no mocap samples for agent {name}" if len(track) == 0 else
-                   f"only one mocap sample for agent {name}"] * m
+        if len(track) == 0 and track.invalid:
+            reason = (f"no valid mocap pose for agent {name} ({track.invalid} samples, all non-finite or with a "
+                      "zero quaternion)")
+        else:
+            reason = f"no mocap samples for agent {name}" if len(track) == 0 else f"only one mocap sample for agent {name}"
+        reasons = [reason] * m
         return TruthAt(tq, pos, vel, acc, rot, reasons)
     idx = np.clip(np.searchsorted(t, tq, side="right"), 1, len(t) - 1)
     t0, t1 = t[idx - 1], t[idx]
@@ -426,7 +632,9 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
     # the local fits of every query at once (batched QR; the same fits as local_polynomial, query by query)
     fit = inside & (gap <= config.max_gap)
     cand = np.flatnonzero(fit)
-    coeffs, n_fit, w_norm = local_polynomials(t, track.position, tq[cand], config.half_width, config.degree)
+    coeffs, n_fit, gains = local_polynomials(t, track.position, tq[cand], config.half_width, config.degree,
+                                             n_gains=2)
+    w_norm, v_sigma = gains[:, 0], p_noise * gains[:, 1] / config.half_width  # predicted 1-sigma of p and v
     wide, _, _ = local_polynomials(t, track.position, tq[cand], config.accel_half_width, 2)
     fitted = dict(zip(cand.tolist(), range(cand.size), strict=True))
     for i in range(m):
@@ -441,6 +649,14 @@ def truth_at(track: BodyTrack, t_query_s: ArrayLike, config: TruthConfig = Truth
             if not np.isfinite(coeffs[j, 0, 0]):
                 reasons[i] = (f"only {n_fit[j]} mocap samples in a symmetric window of at most "
                               f"+-{config.half_width * 1e3:.0f} ms around t_ref for agent {name} (need {MIN_DEGREE + 2})")
+                continue
+            if v_sigma[j] > config.max_velocity_sigma:
+                lo_s, hi_s = symmetric_windows(t, tq[i], config.half_width)
+                lo_s, hi_s = int(lo_s), max(int(hi_s), int(lo_s) + 1)
+                reasons[i] = (f"mocap gap or end of data near t_ref for agent {name}: the symmetric fit window "
+                              f"holds only {n_fit[j]} samples ({(t[lo_s] - tq[i]) * 1e3:.0f} to "
+                              f"+{(t[hi_s - 1] - tq[i]) * 1e3:.0f} ms), velocity truth 1-sigma "
+                              f"{v_sigma[j] * 1e2:.1f} cm/s (max {config.max_velocity_sigma * 1e2:g})")
                 continue
             pos[i] = coeffs[j, 0]
             vel[i] = coeffs[j, 1] / config.half_width
@@ -944,18 +1160,22 @@ def sampled_truth_at(agent: str, t_ns: ArrayLike, position: ArrayLike, velocity:
     return out
 
 
-def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe: int = 200) -> dict:
-    """Rate, gaps and noise of one agent's mocap, for the report.
+def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe: int = 200,
+                  truth: TruthAt | None = None) -> dict:
+    """Rate, gaps, dropped outliers (:func:`pose_outliers`) and noise of one agent's mocap, for the report.
 
     Position noise is the RMS residual (per axis, degrees-of-freedom corrected) of the same local fits
     the truth uses, at up to ``n_probe`` evenly spread times, in mm; orientation noise is the
     difference-based estimate of :func:`rotation_noise` (the one the rotation smoothing uses), in deg.
     ``rotation_window_ms_median`` (full width) and ``rotation_sigma_deg_median`` (predicted per-axis
-    1-sigma of the smoothed orientation, the truth's own uncertainty) are medians over up to 50 probes.
+    1-sigma of the smoothed orientation, the truth's own uncertainty) are medians over up to 50 probes, or
+    over the valid rows of ``truth`` when given (the truth the evaluation computed at the solutions' t_ref:
+    the rotation smoothing is the costly part, so it is not run a second time for the report).
     """
     n = len(track)
     if n < 2:
-        return {"samples": n, "rate_hz": None, "gaps_over_max": 0, "longest_gap_ms": None,
+        return {"samples": n, "outliers_dropped": track.outliers, "rate_hz": None, "gaps_over_max": 0,
+                "longest_gap_ms": None,
                 "position_noise_mm": None, "rotation_noise_deg": None, "rotation_window_ms_median": None,
                 "rotation_sigma_deg_median": None}
     dt = np.diff(track.times)
@@ -975,10 +1195,12 @@ def mocap_quality(track: BodyTrack, config: TruthConfig = TruthConfig(), n_probe
             r = track.position[lo[j]:hi[j]] - np.vander(u, n_c, increasing=True) @ coeffs[j, :n_c]
             pos_res.append(float(np.sum(r * r)))
             dof_p += 3 * (int(m_fit[j]) - n_c)
-    smoothed = truth_at(track, probes[:: max(1, len(probes) // 50)], config)
+    smoothed = truth if truth is not None and truth.rotation_window is not None and truth.valid.any() else \
+        truth_at(track, probes[:: max(1, len(probes) // 50)], config)
     ok = smoothed.valid
     return {
         "samples": n,
+        "outliers_dropped": track.outliers,
         "rate_hz": float(1.0 / np.median(dt)),
         "gaps_over_max": int(np.sum(dt > config.max_gap)),
         "longest_gap_ms": float(dt.max() * 1e3),
