@@ -277,7 +277,44 @@ def main(argv: list[str] | None = None) -> None:
     numpy is first imported): the stages parallelize over frames and windows, and a multi-threaded BLAS
     on the small per-window matrices spends more CPU spinning than computing (coop ml on the sample
     data: 25 % less CPU with one thread).
+
+    Called as the process's entry point (``argv`` None: the ``vifuse`` script, ``python -m vifuse_cli``), the
+    process ends once the command is done, its output flushed and the ``atexit`` handlers run (the worker
+    pool is reaped there), without the interpreter's teardown of every imported module: that teardown was
+    ~0.4 s of CPU after a `vifuse run` (pandas, scipy, pyarrow, OpenCV loaded) and wrote nothing. Every
+    table and file is complete, closed and renamed into place before a command returns. Called with
+    ``argv`` (tests, embedding), it raises :class:`SystemExit` as before.
     """
+    try:
+        _main(argv)
+    except SystemExit as exc:
+        if argv is not None:
+            raise
+        _exit_now(exc.code)
+
+
+def _exit_now(code: object) -> None:
+    """What ``sys.exit(code)`` does at the top of the process, minus the interpreter's module teardown."""
+    import atexit
+    import os
+
+    if code is None:
+        status = 0
+    elif isinstance(code, int):
+        status = code
+    else:
+        sys.stderr.write(f"{code}\n")
+        status = 1
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: as the interpreter, exit 120 if it was fine so far
+            status = status or 120
+    os._exit(status & 0xFF)
+
+
+def _main(argv: list[str] | None) -> None:
     import os
 
     from vifuse_cli.parallel import THREAD_ENV

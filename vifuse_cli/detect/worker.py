@@ -31,6 +31,7 @@ from vifuse_cli.detect.detector import FrameDetector, FrameResult, draw_overlay
 from vifuse_cli.detect.pairing import TargetGeometry
 from vifuse_cli.errors import DatasetError
 from vifuse_cli.io.rig import CameraCalibration
+from vifuse_cli.parallel import tune_malloc
 from vifuse_cli.schemas import load_table_schema
 
 CHUNK_FRAMES = 128  # frames per task (ingest writes row groups of 128 frames)
@@ -163,6 +164,7 @@ def _parquet_file(path: str) -> pq.ParquetFile:
 def detect_task(task: FrameTask) -> TaskResult:
     """Run one task: read its frames from the Parquet file by path, detect, return the rows."""
     cv2.setNumThreads(1)
+    tune_malloc()  # the frame-sized buffers stay on the heap between frames (12-20 % less CPU)
     spec = task.spec
     det = _detector_for(spec)
     det.reset()

@@ -21,7 +21,6 @@ from typing import Any
 
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from vifuse_cli.errors import DatasetError, OutputError
@@ -223,6 +222,8 @@ def read_table(out_dir: Path | str, name: str, columns: list[str] | None = None,
 
     ``filter`` is a pyarrow.compute expression, e.g. ``pc.field("agent") == "alpha"``.
     """
+    import pyarrow.dataset as ds  # here, not at import: ~0.4 s of CPU that writers and `vifuse --help` do not need
+
     path = table_path(out_dir, name)
     schema = load_table_schema(name)
     if not path.exists():
