@@ -63,7 +63,7 @@ WRAPPER = (
     "p = subprocess.run(sys.argv[2:])\n"
     "r = resource.getrusage(resource.RUSAGE_CHILDREN)\n"
     "open(sys.argv[1], 'w').write(json.dumps({'rc': p.returncode, 'cpu_s': r.ru_utime + r.ru_stime,"
-    " 'maxrss_mib': r.ru_maxrss / 1024}))\n")
+    " 'sys_s': r.ru_stime, 'minflt': r.ru_minflt, 'maxrss_mib': r.ru_maxrss / 1024}))\n")
 
 
 def timed(cmd: list[str]) -> dict[str, Any]:
@@ -81,7 +81,8 @@ def timed(cmd: list[str]) -> dict[str, Any]:
     os.unlink(usage_path)
     if usage["rc"] != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed ({usage['rc']}):\n{proc.stderr[-3000:]}")
-    return {"wall_s": wall, "cpu_s": usage["cpu_s"], "peak_rss_mib": usage["maxrss_mib"],
+    return {"wall_s": wall, "cpu_s": usage["cpu_s"], "sys_s": usage.get("sys_s"), "minor_faults": usage.get("minflt"),
+            "peak_rss_mib": usage["maxrss_mib"],
             "load1_before": load0, "load1_after": os.getloadavg()[0], "stderr_tail": proc.stderr[-800:],
             "stdout": proc.stdout[-200:]}
 
@@ -230,8 +231,20 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         "decoded": n_decoded, "simulate_wall_s": sim_s, "reused_recording": recording is not None,
         "imdecode": {"cpu_s": dec_cpu, "wall_s": dec_wall,
                      "runs": [{k: v for k, v in d.items() if k not in ("stderr_tail", "stdout")} for d in decodes]},
-        "configs": configs, "cores": os.cpu_count(), "subset": len(chosen) < len(CONFIGS),
+        "configs": configs, "cores": os.cpu_count(), "subset": len(chosen) < len(CONFIGS), "code": _git_head(),
     }
+
+
+def _git_head() -> str | None:
+    """The commit the benchmark ran (``+dirty`` with uncommitted changes), None outside a git checkout."""
+    try:
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head + ("+dirty" if dirty else "")
 
 
 def write_results(res: dict[str, Any], smoke: bool) -> Path:
@@ -253,7 +266,8 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
         f"640x480, {res['workers']} workers, median of {res['repeats']})", "",
         "Command: `python benchmarks/bench_end_to_end.py --duration "
         f"{res['duration_s']:g} --workers {res['workers']} --repeats {res['repeats']}`"
-        + (" (with `--recording`: a simulation of the same duration and seed reused)" if res["reused_recording"] else ""),
+        + (" (with `--recording`: a simulation of the same duration and seed reused)" if res["reused_recording"] else "")
+        + (f"; code at {res['code']}" if res.get("code") else ""),
         "",
         "| what | wall s | CPU s | CPU / imdecode CPU | peak RSS MiB | load avg (1 min) before/after, per repeat |",
         "|---|---|---|---|---|---|",
@@ -263,6 +277,12 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
     for name, c in res["configs"].items():
         lines.append(f"| `vifuse run`, {name} (`{c['config']}`) | {c['wall_s']:.1f} | {c['cpu_s']:.1f} | "
                      f"**{c['ratio_cpu']:.2f}** | {c['peak_rss_mib']:.0f} | {fmt_loads(c['runs'])} |")
+    med = lambda rs, k: statistics.median(r[k] for r in rs) if all(r.get(k) is not None for r in rs) else None  # noqa: E731
+    kernel = [(name, med(c["runs"], "sys_s"), med(c["runs"], "minor_faults")) for name, c in
+              [("imdecode floor", dec), *res["configs"].items()]]
+    if all(s_ is not None for _, s_, _f in kernel):
+        lines += ["", "Of the CPU, in the kernel (median sys s / minor page faults of the process tree): "
+                  + "; ".join(f"{name} {s_:.2f} s / {f_ / 1e3:.0f}k" for name, s_, f_ in kernel) + "."]
     lines += ["", f"Judged on the **{used}** ratio"
               + (" (the load average exceeded the core count, so wall times mostly measure other jobs)." if overloaded
                  else "."), "", "| configuration | ratio CPU | ratio wall | target <= 1.5 |", "|---|---|---|---|"]

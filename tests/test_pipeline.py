@@ -370,3 +370,130 @@ def test_pool_workers_end_when_the_run_is_killed():
                  "zombie" not in Path(f"/proc/{w}/status").read_text().lower()]
         time.sleep(0.1)
     assert not alive, f"pool workers {alive} outlived the killed run"
+
+
+def _forked_probe(seconds: float) -> tuple[int, float]:
+    """The pid it ran in and the CPU it spent (see :func:`_burn`)."""
+    return os.getpid(), _burn(seconds)
+
+
+def _forked_failure(kind: str) -> None:
+    from vifuse_cli.errors import DatasetError
+
+    if kind == "dataset":
+        raise DatasetError("frames.parquet: row group 3: cannot read frames")
+    raise ValueError("a bug in the forked stage")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork_call forks on Linux only")
+def test_fork_call_returns_the_result_raises_the_childs_error_and_counts_its_cpu_when_reaped():
+    code = (
+        "import json, os, resource\n"
+        "from vifuse_cli import parallel\n"
+        "os.environ.update(dict.fromkeys(parallel.THREAD_ENV, '1'))\n"  # as vifuse's main: no BLAS threads
+        "from vifuse_cli.errors import DatasetError\n"
+        "from tests.test_pipeline import _forked_failure, _forked_probe\n"
+        "children = lambda: sum(resource.getrusage(resource.RUSAGE_CHILDREN)[:2])\n"
+        "errors = []\n"
+        "for kind in ('dataset', 'bug'):\n"
+        "    try:\n"
+        "        parallel.fork_call(_forked_failure, kind).result()\n"
+        "    except (DatasetError, ValueError) as exc:\n"
+        "        errors.append([type(exc).__name__, str(exc), '\\n'.join(getattr(exc, '__notes__', []))])\n"
+        "before = children()\n"
+        "call = parallel.fork_call(_forked_probe, 0.3, label='probe')\n"
+        "parallel.start_pool(2)\n"  # forks (and multiprocessing reaps what it knows) while the call runs
+        "pid, burnt = call.result()\n"
+        "counted = children() - before\n"
+        "parallel.shutdown()\n"
+        "print(json.dumps({'me': os.getpid(), 'pid': pid, 'burnt': burnt, 'counted': counted, 'errors': errors}))\n"
+    )
+    p = _run_python(code)
+    assert p.returncode == 0, p.stderr
+    got = json.loads(p.stdout)
+    assert got["pid"] != got["me"] and got["burnt"] >= 0.3
+    # the child's CPU arrives with result() (it is not reaped by the pool's start), all of it
+    assert got["counted"] >= 0.95 * got["burnt"]
+    (name, message, notes), (bug_name, bug_message, bug_notes) = got["errors"]
+    assert (name, message, notes) == ("DatasetError", "frames.parquet: row group 3: cannot read frames", "")
+    assert (bug_name, bug_message) == ("ValueError", "a bug in the forked stage")
+    assert "Traceback" in bug_notes and "_forked_failure" in bug_notes  # where the bug was, for the report
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the persistent pool is forked on Linux only")
+def test_a_stage_overlapping_the_pool_start_runs_in_a_child_is_recorded_and_then_skipped(tmp_path):
+    """run_stages runs a stage with overlaps_pool_start in a forked child while it starts the pool: the stage's
+    outputs and records are those of an in-process run, its CPU includes the child's, its error is raised."""
+    code = (
+        "import json, os, sys\n"
+        "from pathlib import Path\n"
+        "from vifuse_cli import parallel\n"
+        "os.environ.update(dict.fromkeys(parallel.THREAD_ENV, '1'))\n"
+        "from vifuse_cli.errors import DatasetError\n"
+        "from vifuse_cli.pipeline import RunContext, Stage, load_config, run_stages\n"
+        "from tests.test_pipeline import _burn\n"
+        f"out = Path({str(tmp_path / 'out')!r}); src = out.parent / 'input.txt'; src.write_text('v1')\n"
+        "def first(_ctx):\n"
+        "    _burn(0.3)\n"
+        "    out.mkdir(exist_ok=True)\n"
+        "    (out / 'a.txt').write_text(src.read_text() + f'|a in {os.getpid()}')\n"
+        "    if os.environ.get('FAIL'):\n"
+        "        raise DatasetError('input.txt: invalid')\n"
+        "def second(_ctx):\n"
+        "    (out / 'b.txt').write_text((out / 'a.txt').read_text() + '|b')\n"
+        "def stages():\n"
+        "    return [Stage('a', first, lambda _c: [src], ['a.txt'], {}, overlaps_pool_start=True),\n"
+        "            Stage('b', second, lambda _c: [out / 'a.txt'], ['b.txt'], {}, ('tests.test_pipeline',))]\n"
+        "ctx = RunContext(src.parent / 'rig.yaml', out, load_config(None), 2)\n"
+        "try:\n"
+        "    reports = run_stages(ctx, stages())\n"
+        "except DatasetError as exc:\n"
+        "    print(json.dumps({'error': str(exc)})); sys.exit(0)\n"
+        "finally:\n"
+        "    parallel.shutdown()\n"
+        "again = run_stages(ctx, stages())\n"
+        "print(json.dumps({'me': os.getpid(), 'b': (out / 'b.txt').read_text(),\n"
+        "                  'ran': [[r.name, r.action, r.cpu_seconds] for r in reports],\n"
+        "                  'again': [r.action for r in again],\n"
+        "                  'state': json.loads((out / '.vifuse' / 'stages.json').read_text())['a']['inputs']}))\n"
+    )
+    p = _run_python(code)
+    assert p.returncode == 0, p.stderr
+    got = json.loads(p.stdout)
+    data, child = got["b"].rsplit("|a in ", 1)
+    assert data == "v1" and child.endswith("|b") and int(child[: -len("|b")]) != got["me"]
+    (a, a_action, a_cpu), (b, b_action, _) = got["ran"]
+    assert (a, a_action, b, b_action) == ("a", "ran", "b", "ran") and a_cpu >= 0.3
+    assert got["again"] == ["skipped", "skipped"]
+    assert list(got["state"].values()) != [None]  # the input hashed after the child finished
+    env_fail = dict(os.environ, FAIL="1", PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    (tmp_path / "out").joinpath(".vifuse", "stages.json").unlink()
+    failed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env_fail, timeout=120)
+    assert failed.returncode == 0, failed.stderr
+    assert json.loads(failed.stdout) == {"error": "input.txt: invalid"}
+    assert not (tmp_path / "out" / ".vifuse" / "stages.json").exists()  # nothing recorded for the failed stage
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_forked_call_ends_when_the_run_is_killed():
+    import signal
+    import time
+
+    code = (
+        "import os, signal, time\n"
+        "from vifuse_cli import parallel\n"
+        "os.environ.update(dict.fromkeys(parallel.THREAD_ENV, '1'))\n"
+        "from tests.test_pipeline import _forked_probe\n"
+        "call = parallel.fork_call(_forked_probe, 600.0)\n"
+        "print(call._pid, flush=True)\n"
+        "time.sleep(0.5)\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    p = _run_python(code)
+    assert p.returncode == -signal.SIGKILL, p.stderr
+    child = int(p.stdout.split()[0])
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and Path(f"/proc/{child}").exists() and \
+            "zombie" not in Path(f"/proc/{child}/status").read_text().lower():
+        time.sleep(0.1)
+    assert not Path(f"/proc/{child}").exists() or "zombie" in Path(f"/proc/{child}/status").read_text().lower()

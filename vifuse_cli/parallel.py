@@ -40,6 +40,7 @@ process's plus that (see :mod:`vifuse_cli.pipeline`).
 from __future__ import annotations
 
 import atexit
+import contextlib
 import gc
 import importlib
 import os
@@ -224,6 +225,107 @@ def _gettid() -> int:
 
 def _noop(value: int) -> int:
     return value
+
+
+# ----------------------------------------------------------------------------------------------- forked call
+
+class ForkedCall:
+    """A call running in a child process forked by :func:`fork_call`; :meth:`result` waits for it."""
+
+    def __init__(self, pid: int, conn: Any, label: str):
+        self._pid, self._conn, self._label = pid, conn, label
+        self._status: int | None = None
+
+    def _reap(self, block: bool = True) -> int | None:
+        if self._status is None:
+            pid, status = os.waitpid(self._pid, 0 if block else os.WNOHANG)
+            if pid:
+                self._status = os.waitstatus_to_exitcode(status)
+        return self._status
+
+    def result(self) -> Any:
+        """The call's return value, or its exception raised here (an internal error carries the child's
+        traceback as a note). Reaps the child, so its CPU counts in this process's ``RUSAGE_CHILDREN`` from
+        here on (and not before: no one else waits for it)."""
+        import pickle
+
+        try:
+            ok, value = pickle.loads(self._conn.recv_bytes())
+        except (EOFError, OSError):
+            raise RuntimeError(f"{self._label}: the forked process ended without a result "
+                               f"(exit code {self._reap()})") from None
+        finally:
+            self._conn.close()
+            self._reap()
+        if ok:
+            return value
+        raise value
+
+    def cancel(self) -> None:
+        """Stop the child (SIGTERM) if it still runs, and reap it."""
+        import signal
+
+        if self._reap(block=False) is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self._pid, signal.SIGTERM)
+            self._reap()
+        self._conn.close()
+
+
+def fork_call(fn: Callable[..., Any], *args: Any, label: str = "call") -> ForkedCall | None:
+    """Run ``fn(*args)`` in a child forked from this process now (nothing is pickled but the result), so that
+    this process can do other work meanwhile - ``vifuse run`` imports the task modules and forks its pool while
+    the ingest stage reads the recording. Same conditions as :func:`start_pool`: Linux with ``fork`` and no
+    other OS thread alive but jemalloc's; otherwise None (the caller runs ``fn`` itself). The child ends with
+    this process (``PR_SET_PDEATHSIG``); only :class:`ForkedCall` reaps it (a ``multiprocessing`` child would
+    be reaped by the next ``Process.start``, e.g. the pool's, and its CPU counted there)."""
+    from multiprocessing.connection import Connection
+
+    if not sys.platform.startswith("linux") or not hasattr(os, "fork"):
+        return None
+    threads = other_threads()
+    if threads is None or any(t not in FORK_SAFE_THREADS for t in threads):
+        return None
+    read_fd, write_fd = os.pipe()
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns
+        status = 1
+        try:
+            os.close(read_fd)
+            _forked_main(Connection(write_fd, readable=False), fn, args)
+            status = 0
+        finally:
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(Exception):
+                    stream.flush()
+            os._exit(status)
+    os.close(write_fd)
+    return ForkedCall(pid, Connection(read_fd, writable=False), label)
+
+
+def _forked_main(conn: Any, fn: Callable[..., Any], args: tuple[Any, ...]) -> None:
+    """Child side of :func:`fork_call`: run, send ``(True, value)`` or ``(False, exception)``."""
+    import pickle
+    import traceback
+
+    _die_with_parent()
+    try:
+        payload: tuple[bool, Any] = (True, fn(*args))
+    except BaseException as exc:  # noqa: BLE001 - every outcome goes back to the parent, KeyboardInterrupt too
+        from vifuse_cli.errors import VifuseError
+
+        if not isinstance(exc, VifuseError | KeyboardInterrupt | SystemExit):
+            exc.add_note("".join(traceback.format_exception(exc)).rstrip())
+        payload = (False, exc)
+    try:
+        data = pickle.dumps(payload)
+    except Exception:  # noqa: BLE001 - an unpicklable result or exception: its text
+        data = pickle.dumps((False, RuntimeError("".join(traceback.format_exception(payload[1]))
+                                                 if not payload[0] else "unpicklable result")))
+    conn.send_bytes(data)
+    conn.close()
 
 
 def start_pool(workers: int, modules: Sequence[str] = ()) -> bool:

@@ -237,6 +237,9 @@ class Stage:
     outputs: list[str]
     params: dict[str, Any]
     worker_modules: tuple[str, ...] = ()  # what its pool tasks import (preloaded by the fork server)
+    #: may run in a child forked from this process while this process imports the task modules and forks the
+    #: pool (run_stages): only for a stage that runs before any pool task and shares no state in memory
+    overlaps_pool_start: bool = False
 
 
 @dataclass
@@ -349,7 +352,7 @@ def build_stages(ctx: RunContext) -> list[Stage]:
         evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False, plots_enabled=c["evaluate"]["plots"])
 
     return [
-        Stage("ingest", lambda _ctx: ingest(ctx.rig_path, out), _rig_inputs, tables, {}),
+        Stage("ingest", lambda _ctx: ingest(ctx.rig_path, out), _rig_inputs, tables, {}, overlaps_pool_start=True),
         # pandas: pyarrow imports it on a process's first pa.array (0.3 s of CPU in every detect worker);
         # scipy.spatial.transform: the rotation conversions of vifuse_cli.geometry in every solve worker
         Stage("detect", run_detect, rel("frames.parquet", "camera_info.parquet", "rig.yaml"),
@@ -460,22 +463,40 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
             logger.info("%s: skipped (inputs and parameters unchanged)", stage.name)
             continue
         logger.info("%s: running (%s)", stage.name, reason)
-        # every later stage reruns too: their task modules are imported once, by the pool's parent
-        later_modules = [m for later in stages[k:] for m in later.worker_modules]
-        parallel.preload(*later_modules)
-        if not pool_tried and later_modules and ctx.executor.kind == "process":
-            # before this process does any work that starts threads (see vifuse_cli.parallel.start_pool); its
-            # CPU (importing the task modules here, forking) is the pool's start-up, not this stage's
-            pool_tried = True
-            w0, c0 = time.perf_counter(), _cpu_seconds()
-            parallel.start_pool(ctx.workers, later_modules)
-            started_cpu = _cpu_seconds() - c0
-            _POOL_START_CPU[0] += started_cpu
-            t0, cpu0 = t0 + time.perf_counter() - w0, cpu0 + started_cpu
         # a stage that runs anyway has its inputs hashed after it ran (ingest: reusing its own hashes), and
         # an input that changed meanwhile is recorded as unknown, so that the next run redoes the stage
         stamps = {p: _stamp(p) for p in paths} if inputs is None else {}
-        stage.run(ctx)
+        # every later stage reruns too: their task modules are imported once, by the pool's parent
+        later_modules = [m for later in stages[k:] for m in later.worker_modules]
+        parallel.preload(*later_modules)
+        forked = None
+        if not pool_tried and later_modules and ctx.executor.kind == "process":
+            # before this process does any work that starts threads (see vifuse_cli.parallel.start_pool); its
+            # CPU (importing the task modules here, forking) is the pool's start-up, not this stage's. A stage
+            # that allows it (ingest) runs meanwhile in a forked child, on the other core: the two were
+            # 0.8-1.2 s of wall clock each, one after the other, on a 60 s flight
+            pool_tried = True
+            forked = parallel.fork_call(stage.run, ctx, label=stage.name) if stage.overlaps_pool_start else None
+            w0, c0 = time.perf_counter(), _cpu_seconds()
+            try:
+                parallel.start_pool(ctx.workers, later_modules)
+            except BaseException:
+                if forked is not None:
+                    forked.cancel()
+                raise
+            started_cpu = _cpu_seconds() - c0  # the child is not reaped yet: its CPU is not in here
+            _POOL_START_CPU[0] += started_cpu
+            cpu0 += started_cpu
+            if forked is None:
+                t0 += time.perf_counter() - w0
+        if forked is not None:
+            try:
+                forked.result()  # its exception, if any, raised here
+            except BaseException:
+                forked.cancel()
+                raise
+        else:
+            stage.run(ctx)
         dirty = True
         if inputs is None:
             if stage.name == "ingest":

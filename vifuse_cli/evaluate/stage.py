@@ -291,7 +291,12 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
             files[p] = "plot"
     if plot_note:
         summary["notes"].append(plot_note)
-    jsonschema.validate(summary, load_json_schema("summary"))
+    # the instance only: jsonschema.validate() also checks the schema against its metaschema on every call (0.04 s,
+    # ten times the instance's check); tests/test_evaluate_stage.py validates with it
+    schema = load_json_schema("summary")
+    error = jsonschema.exceptions.best_match(jsonschema.validators.validator_for(schema)(schema).iter_errors(summary))
+    if error is not None:
+        raise error
 
     with atomic_path(out / EVALUATION_DIR) as tmp:
         tmp.mkdir(parents=True)
