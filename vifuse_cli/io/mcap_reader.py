@@ -160,14 +160,20 @@ def _libdeflate_crc32() -> Any:
     import ctypes
     import ctypes.util
 
-    name = ctypes.util.find_library("deflate")
-    if not name:
-        return None
-    try:
-        # PyDLL: the call keeps the GIL (a 1 MB chunk takes ~40 us; releasing and re-taking the GIL
-        # around it costs more than that on a busy machine)
-        fn = ctypes.PyDLL(name).libdeflate_crc32
-    except (OSError, AttributeError):
+    # PyDLL: the call keeps the GIL (a 1 MB chunk takes ~40 us; releasing and re-taking the GIL
+    # around it costs more than that on a busy machine). The usual soname first: find_library runs
+    # `ldconfig -p` in a subprocess, paid by every process that imports this module.
+    fn = None
+    for name in ("libdeflate.so.0", None):
+        name = name or ctypes.util.find_library("deflate")
+        if not name:
+            return None
+        try:
+            fn = ctypes.PyDLL(name).libdeflate_crc32
+            break
+        except (OSError, AttributeError):
+            continue
+    if fn is None:
         return None
     fn.restype = ctypes.c_uint32
     fn.argtypes = [ctypes.c_uint32, ctypes.c_void_p, ctypes.c_size_t]

@@ -68,7 +68,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
-from scipy.stats import chi2
+from scipy.special import chdtri  # not scipy.stats: its import is ~0.5 s in every pool worker
 
 from vifuse_cli.geometry import hat, so3_exp, so3_log
 from vifuse_cli.solvers.coop_common import tangent_basis
@@ -88,12 +88,12 @@ Array = NDArray[np.float64]
 STATE_DOF = 9  # (P, V, rotation): the bias unknowns are profiled out in both regions compared
 #: the profile-likelihood region: minima the data do not reject at 1 - LEVEL (cost excess <= chi2_9(LEVEL) = 21.7)
 LEVEL = 0.99
-CHI2_STATE = float(chi2.ppf(LEVEL, STATE_DOF))
+CHI2_STATE = float(chdtri(STATE_DOF, 1.0 - LEVEL))
 #: the reported covariance's region a flagged minimum lies outside: the covariance rejects it at 1 - COVARIANCE_LEVEL
 #: (squared Mahalanobis distance > chi2_9(COVARIANCE_LEVEL) = 33.7, 5.8 sigma): a minimum the data accept at 1 %
 #: that the covariance puts at odds below 1e-4 makes the covariance misleading by two orders of magnitude
 COVARIANCE_LEVEL = 0.9999
-CHI2_COVARIANCE = float(chi2.ppf(COVARIANCE_LEVEL, STATE_DOF))
+CHI2_COVARIANCE = float(chdtri(STATE_DOF, 1.0 - COVARIANCE_LEVEL))
 #: two minima are the same when they are closer than this (squared Mahalanobis distance in the information of
 #: the better one): the quadratic model holds within a few sigma, distinct basins are far apart
 SAME_MINIMUM = 1.0
