@@ -182,3 +182,29 @@ def test_t_b_m_convention_is_the_pose_of_m_in_b(tmp_path):
     wrong = _check(evaluate_dataset(tmp_path, plots_enabled=False))
     assert right["rotation_deg_max"] < 0.05 and right["position_mm_max"] < P_MAX_MM
     assert wrong["rotation_deg_max"] > 1.0
+
+
+def test_mocap_offset_option_of_the_cli_and_the_pipeline_config(tmp_path):
+    """`vifuse evaluate --mocap-offset MS|none|estimate` and `[evaluate] mocap_offset` of pipeline.toml reach
+    the truth; an unreadable value is a one-line usage error before anything runs."""
+    import json
+
+    from vifuse_cli.errors import UsageError
+    from vifuse_cli.pipeline import load_config
+
+    flight = make_dataset(tmp_path)
+    _write_imu(tmp_path, flight)
+    m = _mocap(tmp_path)
+    _rewrite(tmp_path, "mocap", m.assign(t_ns=m["t_ns"] + 20_000_000))
+    r = run_cli("evaluate", tmp_path, "--no-plots", "--mocap-offset", "20")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads((tmp_path / "evaluation" / "summary.json").read_text())
+    assert all(summary["truth"]["mocap"][a]["clock_offset"]["given"] for a in flight.names)
+    assert summary["truth_check"]["position_mm_max"] < P_MAX_MM
+    assert_user_error(run_cli("evaluate", tmp_path, "--mocap-offset", "late"), 2, "--mocap-offset", "'late'")
+    cfg = tmp_path / "p.toml"
+    cfg.write_text('[evaluate]\nmocap_offset = "12.5"\n')
+    assert load_config(cfg)["evaluate"]["mocap_offset"] == "12.5"
+    cfg.write_text('[evaluate]\nmocap_offset = "soon"\n')
+    with pytest.raises(UsageError, match="evaluate.mocap_offset"):
+        load_config(cfg)

@@ -223,12 +223,16 @@ def evaluate(
         help="Rotation truth from the integrated gyro anchored to the mocap (where the dataset has an imu "
              "table; opt-in: the truth then shares the gyro with the estimators and needs the IMU on the mocap "
              "clock), or from the mocap alone (the --rotation-window smoother; default).")] = False,
+    mocap_offset: Annotated[str, typer.Option(
+        help="Mocap latency against the IMU: estimate (from the gyro, removed when the estimate is clear), "
+             "none, or milliseconds (t_mocap = t_imu + offset).")] = "estimate",
 ) -> None:
     """Compare solutions with motion capture; write OUT/evaluation/ (tables, summary.json, report, plots)."""
     from vifuse_cli.evaluate import evaluate_dataset, truth_config
 
     evaluate_dataset(dataset, methods=methods, json_out=json_out, plots_enabled=plots,
-                     config=truth_config(truth_window, rotation_window, max_gap, gyro_aided=gyro_aided))
+                     config=truth_config(truth_window, rotation_window, max_gap, gyro_aided=gyro_aided,
+                                        mocap_offset=mocap_offset))
 
 
 @app.command()

@@ -51,7 +51,7 @@ STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "solve": {"coop_methods": "default", "single_methods": "default"},
     # plots are opt-in here (matplotlib's import and three figures were ~2 s of CPU per flight); report.md,
     # summary.json and the tables are complete without them, and `vifuse evaluate OUT --plots` draws them later
-    "evaluate": {"methods": "all", "plots": False},
+    "evaluate": {"methods": "all", "plots": False, "mocap_offset": "estimate"},
     "executor": {"kind": "process", "workers": 0, "scheduler": ""},
 }
 
@@ -79,6 +79,9 @@ def load_config(path: Path | None) -> dict[str, dict[str, Any]]:
                 raise UsageError(f"--config {path}: key {stage}.{key}: expected {type(default).__name__}, "
                                  f"got {value!r}")
             config[stage][key] = float(value) if isinstance(default, float) else value
+    from vifuse_cli.evaluate.truth import parse_mocap_offset
+
+    parse_mocap_offset(config["evaluate"]["mocap_offset"], f"--config {path}: key evaluate.mocap_offset")
     return config
 
 
@@ -299,7 +302,7 @@ def _has_landmark_bearings(out: Path) -> bool:
 def build_stages(ctx: RunContext) -> list[Stage]:
     """The stage list for this rig (what the rig allows: coop needs two agents, single needs landmarks)."""
     from vifuse_cli.detect import detect_dataset
-    from vifuse_cli.evaluate import evaluate_dataset
+    from vifuse_cli.evaluate import evaluate_dataset, truth_config
     from vifuse_cli.io.ingest import ingest
     from vifuse_cli.solvers import solve_dataset
     from vifuse_cli.solvers.dataset import WORKER_MODULES as SOLVE_WORKER_MODULES
@@ -349,7 +352,8 @@ def build_stages(ctx: RunContext) -> list[Stage]:
                           executor=ctx.executor)
 
     def run_evaluate(_ctx: RunContext) -> None:
-        evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False, plots_enabled=c["evaluate"]["plots"])
+        evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False, plots_enabled=c["evaluate"]["plots"],
+                         config=truth_config(mocap_offset=c["evaluate"]["mocap_offset"]))
 
     return [
         Stage("ingest", lambda _ctx: ingest(ctx.rig_path, out), _rig_inputs, tables, {}, overlaps_pool_start=True),

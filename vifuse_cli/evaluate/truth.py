@@ -164,14 +164,33 @@ class TruthConfig:
         }
 
 
+def parse_mocap_offset(text: str, name: str = "--mocap-offset") -> str | float:
+    """``"estimate"``, ``"none"`` or a mocap latency in milliseconds (t_mocap = t_imu + offset) -> the
+    :attr:`TruthConfig.mocap_offset` value (seconds for a number). Raises :class:`UsageError` otherwise."""
+    from vifuse_cli.errors import UsageError
+
+    word = str(text).strip().lower()
+    if word in ("estimate", "none"):
+        return word
+    try:
+        ms = float(word.removesuffix("ms"))
+    except ValueError:
+        ms = float("nan")
+    if not np.isfinite(ms):
+        raise UsageError(f"{name}: expected estimate, none or a latency in milliseconds, got {text!r}")
+    return ms * 1e-3
+
+
 def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 1500.0,
-                 max_gap_ms: float = 50.0, rotation_adaptive: bool = True, gyro_aided: bool = False) -> TruthConfig:
+                 max_gap_ms: float = 50.0, rotation_adaptive: bool = True, gyro_aided: bool = False,
+                 mocap_offset: str = "estimate") -> TruthConfig:
     """A :class:`TruthConfig` from full window widths in ms (the ``vifuse evaluate`` options).
 
     ``rotation_window_ms``: the largest rotation smoothing window (adaptive) or the window
     (``rotation_adaptive=False``) of the mocap-only rotation; 0 means plain SLERP (and no gyro aiding).
     ``gyro_aided``: the rotation from the integrated gyro anchored to the mocap where the agent has gyro
-    samples (``--gyro-aided/--mocap-only``). Raises :class:`UsageError` for non-positive windows.
+    samples (``--gyro-aided/--mocap-only``). ``mocap_offset``: see :func:`parse_mocap_offset`.
+    Raises :class:`UsageError` for non-positive windows or an unreadable offset.
     """
     from vifuse_cli.errors import UsageError
 
@@ -183,7 +202,7 @@ def truth_config(truth_window_ms: float = 400.0, rotation_window_ms: float = 150
     mode = "slerp" if rotation_window_ms == 0 else ("adaptive" if rotation_adaptive else "smoothed")
     return TruthConfig(half_width=truth_window_ms * 5e-4, max_gap=max_gap_ms * 1e-3, rotation=mode,
                        rotation_half_width=max(rotation_window_ms, 1.0) * 5e-4,
-                       gyro_aided=gyro_aided and mode != "slerp")
+                       gyro_aided=gyro_aided and mode != "slerp", mocap_offset=parse_mocap_offset(mocap_offset))
 
 
 @dataclass(frozen=True)
