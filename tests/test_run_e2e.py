@@ -210,3 +210,22 @@ def test_two_worker_run_matches_one_worker_and_records_the_recordings_true_hash(
     for path in files:
         assert recorded[str(path)] == hashlib.sha256(path.read_bytes()).hexdigest(), path
     assert state["_pool"]["cpu_s"] >= 0.0  # the pool ran (solve tasks) and its start-up was recorded
+
+
+def test_one_agent_without_landmarks_says_there_is_nothing_to_solve(rec, tmp_path):
+    """One drone and no static tag: neither solver applies. Before, the run went on with no windows and
+    ended in evaluate with "table 'solutions' not found"; now the window stage names the reason (exit 3)
+    and keeps what ingest and detect wrote."""
+    import yaml
+
+    doc = yaml.safe_load((rec / "rig.yaml").read_text())
+    first = next(iter(doc["agents"]))
+    doc["agents"] = {first: doc["agents"][first]}
+    doc.pop("landmarks", None)
+    doc.pop("bearings", None)  # the recording's external bearings name the other drone
+    rig = rec / "solo-no-landmarks.yaml"  # beside the recording: its relative paths stay valid
+    rig.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "out"
+    result = run_cli("run", rig, "--out", out, "--workers", "1")
+    assert_user_error(result, 3, "nothing to solve", first, "no landmarks")
+    assert (out / "imu.parquet").exists() and not (out / "solutions.parquet").exists()

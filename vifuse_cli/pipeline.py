@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from vifuse_cli import __version__
-from vifuse_cli.errors import LockError, UsageError
+from vifuse_cli.errors import DatasetError, LockError, UsageError
 from vifuse_cli.io.store import write_json_atomic
 from vifuse_cli.log import logger
 from vifuse_cli.parallel import ExecutorConfig
@@ -299,6 +299,27 @@ def _has_landmark_bearings(out: Path) -> bool:
     return bool(pc.any(pc.and_(landmark, pc.equal(targets["status"], "ok"))).as_py())
 
 
+def _nothing_to_solve(out: Path, rig: Any) -> DatasetError:
+    """One agent and no static tag seen: neither solver has anything to work on (the error, not an empty run
+    that ends in evaluate with 'no solutions table')."""
+    import pyarrow.compute as pc
+
+    from vifuse_cli.io.store import read_table, table_path
+
+    seen = "there is no bearings table"
+    if getattr(rig, "landmarks_w", None) is None:
+        seen = "the rig lists no landmarks"
+    elif table_path(out, "bearings").exists():
+        rows = read_table(out, "bearings", columns=["target", "status"])
+        landmark = pc.starts_with(rows["target"], "landmark:")
+        counts = pc.value_counts(pc.filter(rows["status"], landmark)).to_pylist()
+        found = ", ".join(f"{c['values']} {c['counts']}" for c in counts) or "none"
+        seen = f"bearings.parquet has no ok landmark bearing (landmark rows by status: {found})"
+    names = ", ".join(str(a) for a in rig.agents)
+    return DatasetError(f"{out}: nothing to solve: the rig has one agent ({names}; coop needs two) and {seen}: "
+                        "the single-agent solver needs the camera to see the rig's static tags (landmarks)")
+
+
 def build_stages(ctx: RunContext) -> list[Stage]:
     """The stage list for this rig (what the rig allows: coop needs two agents, single needs landmarks)."""
     from vifuse_cli.detect import detect_dataset
@@ -341,6 +362,8 @@ def build_stages(ctx: RunContext) -> list[Stage]:
         return list(known_modes[key])
 
     def run_window(_ctx: RunContext) -> None:
+        if not modes(_ctx):
+            raise _nothing_to_solve(out, _dataset_rig(_ctx))
         for mode in modes(_ctx):
             build_windows(out, length=w["length"], stride=w["stride"], mode=mode,
                           sync_tolerance=w["sync_tolerance"], gyro_bias=w["gyro_bias"],
