@@ -160,14 +160,14 @@ def redness(img_bgr: np.ndarray) -> np.ndarray:
     return r - np.minimum(r, np.maximum(img_bgr[..., 0], img_bgr[..., 1]))
 
 
-def _label(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+def _label(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     """``cv2.connectedComponentsWithStats`` (8-connectivity) with 16-bit labels where they cannot
     overflow (an 8-connected image of h x w pixels has at most ceil(h/2) ceil(w/2) components; the
-    32-bit label path of OpenCV 4.13 with statistics measured 2x slower): (count, labels, stats)."""
+    32-bit label path of OpenCV 4.13 with statistics measured 2x slower):
+    (count, labels, stats, pixel centroids)."""
     h, w = mask.shape
     ltype = cv2.CV_16U if ((h + 1) // 2) * ((w + 1) // 2) + 2 < 65535 else cv2.CV_32S
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, None, None, None, 8, ltype)
-    return n, labels, stats
+    return cv2.connectedComponentsWithStats(mask, None, None, None, 8, ltype)
 
 
 COARSE = 8  # full-frame search: cells of COARSE x COARSE pixels locate the red regions first
@@ -201,16 +201,23 @@ def find_blobs(
     blobs: list[Blob] = []
     rejections: list[Rejection] = []
     h, w = mask.shape
-    if h * w <= 160 * 160:
-        _search_region(img, red, mask, (0, 0, w, h), x0, y0, lens, params, noise_floor_px, blobs, rejections)
+    ipp = cv2.ipp.useIPP()
+    cv2.ipp.setUseIPP(False)  # the per-blob morphology works on small windows: see _KERNEL
+    try:
+        if h * w <= 160 * 160:
+            _search_region(img, red, mask, (0, 0, w, h), x0, y0, lens, params, noise_floor_px, blobs, rejections)
+            return blobs, rejections
+        cw, ch = -(-w // COARSE), -(-h // COARSE)
+        cv2.ipp.setUseIPP(ipp)
+        coarse = cv2.resize(mask, (cw, ch), interpolation=cv2.INTER_AREA)
+        cv2.ipp.setUseIPP(False)
+        n, _, stats, _ = _label((coarse > 0).view(np.uint8))
+        for cx, cy, cbw, cbh, _ in stats[1:].tolist():
+            inner = (cx * COARSE, cy * COARSE, min((cx + cbw) * COARSE, w), min((cy + cbh) * COARSE, h))
+            _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections)
         return blobs, rejections
-    cw, ch = -(-w // COARSE), -(-h // COARSE)
-    coarse = cv2.resize(mask, (cw, ch), interpolation=cv2.INTER_AREA)
-    n, _, stats = _label((coarse > 0).view(np.uint8))
-    for cx, cy, cbw, cbh, _ in stats[1:].tolist():
-        inner = (cx * COARSE, cy * COARSE, min((cx + cbw) * COARSE, w), min((cy + cbh) * COARSE, h))
-        _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections)
-    return blobs, rejections
+    finally:
+        cv2.ipp.setUseIPP(ipp)
 
 
 PAD = 6
@@ -222,7 +229,7 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
     h, w = mask.shape
     ix0, iy0, ix1, iy1 = inner
     rx0, ry0, rx1, ry1 = max(ix0 - PAD, 0), max(iy0 - PAD, 0), min(ix1 + PAD, w), min(iy1 + PAD, h)
-    n, labels, stats = _label(mask[ry0:ry1, rx0:rx1])
+    n, labels, stats, centroids = _label(mask[ry0:ry1, rx0:rx1])
     if n <= 1:
         return
     rred = red[ry0:ry1, rx0:rx1]
@@ -230,6 +237,7 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
     ox, oy = x0 + rx0, y0 + ry0
     min_area = params.min_area
     max_size = params.max_diameter_px * 1.2
+    cents = centroids.tolist()
     for lab, (bx, by, bw, bh, area) in enumerate(stats.tolist()):
         if lab == 0 or area < min_area:
             continue
@@ -241,7 +249,7 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
             continue
         stat = (bx, by, bw, bh, area)
         result = _measure_component(
-            img, rred, labels, background, lab, stat, ox, oy, lens, params, noise_floor_px
+            img, rred, labels, background, lab, stat, ox, oy, lens, params, noise_floor_px, cents[lab]
         )
         if result == "shape" and area >= 2 * min_area:
             parts = _split_touching(
@@ -300,11 +308,8 @@ def _split_touching(
             break
     if cores is None:
         return []
-    ipp = cv2.ipp.useIPP()
-    cv2.ipp.setUseIPP(False)  # small windows: see _KERNEL
-    d1 = cv2.distanceTransform((~cores[0]).view(np.uint8), cv2.DIST_L2, 3)
+    d1 = cv2.distanceTransform((~cores[0]).view(np.uint8), cv2.DIST_L2, 3)  # IPP off: see find_blobs
     d2 = cv2.distanceTransform((~cores[1]).view(np.uint8), cv2.DIST_L2, 3)
-    cv2.ipp.setUseIPP(ipp)
     split = labels.copy()
     win = split[by : by + bh, bx : bx + bw]
     first = own_b & (d1 <= d2)
@@ -349,23 +354,26 @@ def _measure_component(
     lens: LensMap,
     params: SegmentParams,
     noise_floor_px: float,
+    centroid: tuple[float, float] | list[float] | None = None,
 ) -> Blob | str:
     """Check one component (colour, shape) and measure it: the :class:`Blob`, or the rejection reason.
 
     ``red``/``labels``/``background`` (``labels == 0``) are the searched window (redness, component
     labels), whose top-left pixel is ``(x0, y0)`` in ``img`` (the whole frame, C-contiguous BGR);
-    ``stat`` the component's bounding box and area in the window. Everything is computed on the
-    component's bounding box padded by 4 px (a few dozen numpy / OpenCV calls per component,
-    whatever its size).
+    ``stat`` the component's bounding box and area in the window, ``centroid`` its pixel centroid
+    there (``cv2.connectedComponentsWithStats`` gives it; computed when None). Everything is computed
+    on the component's bounding box padded by 4 px (a few dozen numpy / OpenCV calls per component,
+    whatever its size). The caller switches OpenCV's IPP off (see :data:`_KERNEL`).
 
     Colour: the mean colour of the blob's core (the half-peak region: the edge pixels of a small blob
     are mostly background and would dilute it) must pass the brightness, saturation and hue floors.
 
     Shape: elongation and four-fold symmetry from soft weights ``w = redness / peak`` (>= 0.25; the
     90th percentile of the blob's redness is the peak), which JPEG's chroma blocks and the
-    anti-aliased edge disturb least; their central moments up to order 4 come from two small matrix
-    products ``dy^q . w . dx^p``. Fill and extent on the half-peak region (the low-threshold mask of a
-    small blurred disc is square-ish, its half-maximum region follows the disc's outline).
+    anti-aliased edge disturb least; their second central moments from ``cv2.moments``, those of order
+    4 (four-fold symmetry, blobs of 8 px and more) from two small matrix products
+    ``dy^q . w . dx^p``. Fill and extent on the half-peak region (the low-threshold mask of a small
+    blurred disc is square-ish, its half-maximum region follows the disc's outline).
 
     Centroid: see :func:`_coverage_centroid`.
     """
@@ -386,7 +394,8 @@ def _measure_component(
         peak = float(np.partition(vals, k)[k])
     else:
         peak = float(red_b.max())
-    core = (red_b >= 0.5 * peak) & own_b
+    core = red_b >= 0.5 * peak
+    core &= own_b
     core_u8 = core.view(np.uint8)
     m = cv2.moments(core_u8, binaryImage=True)
     area_h = int(m["m00"])
@@ -401,22 +410,19 @@ def _measure_component(
         return "colour"
     if area_h < 3:
         return "shape"
-    # soft weights (>= 0.25, not on another component) and their central moments mu_pq = C[q, p]
+    # soft weights (>= 0.25, not on another component) and their central moments
     w = red_b * (1.0 / max(peak, 1.0))
     np.minimum(w, 1.0, out=w)
-    w[(w < 0.25) | ~free[sy : sy + bh, sx : sx + bw]] = 0.0
-    col_w, row_w = w.sum(axis=0), w.sum(axis=1)
-    wt = float(col_w.sum())
+    keep = w >= 0.25
+    keep &= free[sy : sy + bh, sx : sx + bw]
+    w *= keep
+    ms = cv2.moments(w)
+    wt = ms["m00"]
     if wt <= 0:
         return "shape"
-    cx = float(col_w @ _ARANGE[:bw]) / wt
-    cy = float(row_w @ _ARANGE[:bh]) / wt
-    dxp = (_ARANGE[:bw] - cx)[:, None] ** _POW  # (bw, 5)
-    dyp = (_ARANGE[:bh] - cy)[:, None] ** _POW  # (bh, 5)
-    mom = dyp.T @ w @ dxp  # mom[q, p] = sum w dx^p dy^q
-    sxx = mom[0, 2] / wt + 1 / 12
-    syy = mom[2, 0] / wt + 1 / 12
-    sxy = mom[1, 1] / wt
+    sxx = ms["mu20"] / wt + 1 / 12
+    syy = ms["mu02"] / wt + 1 / 12
+    sxy = ms["mu11"] / wt
     tr, det = sxx + syy, sxx * syy - sxy * sxy
     disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
     l1, l2 = tr / 2 + disc, max(tr / 2 - disc, 1e-9)
@@ -440,14 +446,20 @@ def _measure_component(
     diameter = 2.0 * math.sqrt(area_h / math.pi)
     if diameter >= 8.0:
         # four-fold symmetry (boxes): |sum w z^4| / (sum w |z|^2)^2, z = x + iy
+        dxp = (_ARANGE[:bw] - ms["m10"] / wt)[:, None] ** _POW  # (bw, 5)
+        dyp = (_ARANGE[:bh] - ms["m01"] / wt)[:, None] ** _POW  # (bh, 5)
+        mom = dyp.T @ w @ dxp  # mom[q, p] = sum w dx^p dy^q
         re4 = mom[0, 4] - 6.0 * mom[2, 2] + mom[4, 0]
         im4 = 4.0 * (mom[1, 3] - mom[3, 1])
         c4 = math.hypot(re4, im4) * wt / (mom[0, 2] + mom[2, 0]) ** 2
         if c4 > (params.max_c4_small if diameter < 12.0 else params.max_c4):
             return "shape"
     # the component's pixel centroid in the window (exact: pixels on the angular bins' edges stay put)
-    mo = cv2.moments(own.view(np.uint8), binaryImage=True)
-    cu, cv_ = mo["m10"] / max(mo["m00"], 1.0), mo["m01"] / max(mo["m00"], 1.0)
+    if centroid is None:
+        mo = cv2.moments(own.view(np.uint8), binaryImage=True)
+        cu, cv_ = mo["m10"] / max(mo["m00"], 1.0), mo["m01"] / max(mo["m00"], 1.0)
+    else:
+        cu, cv_ = centroid[0] - ax0, centroid[1] - ay0
     blob = _coverage_centroid(img, gx0, gy0, red_win, own, free, cu, cv_, lens, noise_floor_px)
     if blob is None:
         return "shape"
@@ -480,24 +492,24 @@ def _coverage_centroid(
     centroid; a thresholded redness weight does not (measured: twice the error on JPEG frames).
     The support is the component dilated by one pixel (the anti-aliased and blurred edge).
     Computed on the flat lists of support and ring pixels (raster order each), gathered from the
-    image and the lens table by flat pixel index.
+    image and the lens table by flat pixel index. The caller switches OpenCV's IPP off.
     """
     h_win, w_win = own.shape
     own_u8 = own.view(np.uint8)
-    ipp = cv2.ipp.useIPP()
-    cv2.ipp.setUseIPP(False)  # small windows: see _KERNEL
-    support = cv2.dilate(own_u8, _KERNEL3).view(bool) & free
-    grown = cv2.dilate(support.view(np.uint8), _KERNEL).view(bool) & free  # support + ring
-    interior = cv2.erode(own_u8, _KERNEL3)
-    cv2.ipp.setUseIPP(ipp)
+    support = cv2.dilate(own_u8, _KERNEL3).view(bool)
+    support &= free
+    ring = cv2.dilate(support.view(np.uint8), _KERNEL).view(bool)  # support + ring
+    ring &= free
+    ring ^= support
     sup_idx = np.flatnonzero(support)
-    ring_idx = np.flatnonzero(grown ^ support)
+    ring_idx = np.flatnonzero(ring)
     n_sup, n_ring = len(sup_idx), len(ring_idx)
     if n_ring < 4:
         return None
     pix_win = img[gy0 : gy0 + h_win, gx0 : gx0 + w_win]
     # tag colour: mean of the interior (or of the reddest half of a small blob)
-    if np.count_nonzero(interior) < 3:
+    interior = cv2.erode(own_u8, _KERNEL3)
+    if cv2.countNonZero(interior) < 3:
         vals = red_win[own]
         thr = np.partition(vals, len(vals) // 2)[len(vals) // 2]
         interior = (own & (red_win >= thr)).view(np.uint8)
@@ -506,24 +518,38 @@ def _coverage_centroid(
     idx = np.concatenate((sup_idx, ring_idx))
     ys, xs = np.divmod(idx, w_win)
     width = img.shape[1]
-    flat = ys * width + xs + (gy0 * width + gx0)
+    flat = ys * width
+    flat += xs
+    flat += gy0 * width + gx0
     # background per direction from the blob centre: angular bins of the ring
-    n_bins = int(min(max(n_ring // 6, 1), 16))
-    scale = n_bins / (2 * np.pi)
-    bins = np.minimum(((np.arctan2(ys - cv_, xs - cu) + np.pi) * scale).astype(np.intp), n_bins - 1)
+    n_bins = min(max(n_ring // 6, 1), 16)
+    ang = np.arctan2(ys - cv_, xs - cu)
+    ang += np.pi
+    ang *= n_bins / (2 * np.pi)
+    bins = ang.astype(np.intp)
+    np.minimum(bins, n_bins - 1, out=bins)
     pix_all = img.reshape(-1, 3).take(flat, axis=0).astype(np.float64)
     pix, ring_pix = pix_all[:n_sup], pix_all[n_sup:]
     sb, rb = bins[:n_sup], bins[n_sup:]
     counts = np.bincount(rb, minlength=n_bins)
+    rb3 = rb * 3
     sums = np.bincount(
-        (rb[:, None] * 3 + _RGB).ravel(), weights=ring_pix.ravel(), minlength=3 * n_bins
+        (rb3[:, None] + _RGB).ravel(), weights=ring_pix.ravel(), minlength=3 * n_bins
     ).reshape(n_bins, 3)
-    mean_all = sums.sum(axis=0) / n_ring
-    bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all)
+    mean_all = np.add.reduce(sums, axis=0) / n_ring
+    if counts.all():
+        bin_colour = sums / counts[:, None]
+    else:
+        bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all)
     back = bin_colour.take(sb, axis=0)
     delta = tag - back
-    norm2 = np.maximum(np.einsum("ij,ij->i", delta, delta), 100.0)
-    w = np.clip(np.einsum("ij,ij->i", pix - back, delta) / norm2, -0.3, 1.3)
+    norm2 = np.einsum("ij,ij->i", delta, delta)
+    np.maximum(norm2, 100.0, out=norm2)
+    pix -= back
+    w = np.einsum("ij,ij->i", pix, delta)
+    w /= norm2
+    np.maximum(w, -0.3, out=w)
+    np.minimum(w, 1.3, out=w)
     # lens-aware centroid: sum w (area xn_x, area xn_y, area), one product with the lens table rows
     lens_rows = lens.table((gx0, gy0, gx0 + w_win, gy0 + h_win)).take(flat[:n_sup], axis=0)
     wax, way, total = (w @ lens_rows).tolist()
@@ -540,7 +566,7 @@ def _coverage_centroid(
     if total <= 0 or wsum <= 0:
         return None
     cn = np.array([wax / total, way / total])
-    uu, vv = lens.cam.project_normalized_point(float(cn[0]), float(cn[1]))
+    uu, vv = lens.cam.project_normalized_point(wax / total, way / total)
     # pixel-space moments (size and the centroid covariance) about the weighted centre (pu, pv)
     pu, pv = wu / wsum, wv / wsum
     sxx = (puu - 2 * pu * pu1 + pu * pu * wps) / wps
@@ -551,8 +577,9 @@ def _coverage_centroid(
     # its per-direction background, along the tag-background colour axis
     axis = tag - mean_all
     axis = axis / max(math.sqrt(float(axis @ axis)), 10.0)
-    resid = (ring_pix - bin_colour.take(rb, axis=0)) @ axis
-    sigma_dn = max(1.2533 * float(np.abs(resid).sum()) / n_ring, 0.3)
+    resid = ring_pix @ axis
+    resid -= (bin_colour @ axis).take(rb)
+    sigma_dn = max(1.2533 * float(np.add.reduce(np.abs(resid))) / n_ring, 0.3)
     half = n_sup // 2
     if n_sup % 2:
         med = float(np.partition(norm2, half)[half])
