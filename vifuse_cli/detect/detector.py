@@ -89,14 +89,24 @@ class FrameDetector:
         self.landmarks = landmarks
         self.segment = segment or SegmentParams()
         self.pairing = pairing or PairParams()
-        self.tracks = {t.name: PairTrack() for t in targets}
+        self.tracks = {t.name: self._new_track() for t in targets}
         self.f_px = float(np.sqrt(cam.fu * cam.fv))
         self.others = OtherBlobs()
         self.landmark_full_every = max(int(landmark_full_every), 1)
         self._since_full = 0  # frames since the last full-frame search (landmarks on)
 
+    def _new_track(self) -> PairTrack:
+        """A target track. With landmarks on, a target coasting on explained misses claims the blobs
+        near its prediction (they are not reported as landmarks: one may be its tag), so its track
+        ends after ``max_coast`` misses like an unexplained one (a longer coast measured landmark
+        coverage 0.63 instead of 0.77 on tests/test_detect_landmarks.py's fisheye)."""
+        track = PairTrack()
+        if self.landmarks:
+            track.max_coast_explained = track.max_coast
+        return track
+
     def reset(self) -> None:
-        self.tracks = {t.name: PairTrack() for t in self.targets}
+        self.tracks = {t.name: self._new_track() for t in self.targets}
         self.others = OtherBlobs()
         self._since_full = 0
 
@@ -144,6 +154,7 @@ class FrameDetector:
         if self.landmarks:
             full, whole = self._landmark_search(img_bgr, t_cam_ns)
         # 1) tracking: search around each prediction
+        explained: dict[str, tuple[list[Blob], list[Rejection], np.ndarray]] = {}  # local evidence of a miss
         for geom in self.targets:
             track = self.tracks[geom.name]
             pred = track.predict(t_cam_ns)
@@ -152,19 +163,34 @@ class FrameDetector:
             region = track.search_region(t_cam_ns, w, h, pred)
             if region is None:
                 continue
+            x0, y0, x1, y1 = region
             if full is not None:
-                x0, y0, x1, y1 = region
                 blobs = [b for b in full[0] if x0 <= b.u < x1 and y0 <= b.v < y1]
+                local_rej = [r for r in full[1] if x0 <= r.u < x1 and y0 <= r.v < y1]
             else:
-                blobs, _ = find_blobs(img_bgr, self.lens, self.segment, roi=region)
+                blobs, local_rej = find_blobs(img_bgr, self.lens, self.segment, roi=region)
                 seen.extend(blobs)
-            pair = self._best_tracked_pair(blobs, geom, track, t_cam_ns, pred)
+            pair, n_pairs = self._best_tracked_pair(blobs, geom, track, t_cam_ns, pred)
             if pair is not None:
                 results[geom.name] = self._found(
                     geom, [blobs[pair[0]], blobs[pair[1]]], "tracking", region, pred, t_cam_ns
                 )
-        # 2) full frame for the rest
+            elif n_pairs == 0 and self._miss_explained(blobs, local_rej, pred, 2.0 * track.gate_px(), t_cam_ns):
+                # red near the prediction and no pair of the target's geometry anywhere in the
+                # region (a pair there, off the gate, may be the target moved fast: full search)
+                explained[geom.name] = (blobs, local_rej, pred)
+        # 2) full frame for the rest; a target whose miss the region explains waits for its
+        # re-acquisition period (PairTrack.full_search_due) unless the full frame is searched anyway
         missing = [g for g in self.targets if g.name not in results]
+        need_full = [
+            g for g in missing if g.name not in explained or self.tracks[g.name].full_search_due()
+        ]
+        searched_full = whole or bool(need_full)
+        if searched_full:
+            deferred = []
+        else:
+            deferred = missing
+            missing = []
         used: set[tuple[float, float]] = {(b.u, b.v) for r in results.values() for b in r.blobs}
         if missing or self.landmarks:
             if full is None or (missing and not whole):
@@ -175,6 +201,12 @@ class FrameDetector:
             seen = list(full[0])
         else:
             blobs, rejections = [], []
+        for geom in deferred:
+            track = self.tracks[geom.name]
+            local_blobs, local_rej, pred = explained[geom.name]
+            results[geom.name] = self._not_found(
+                geom, track, pred, local_blobs, [], local_rej, w, h, t_cam_ns, "tracking", True, False
+            )
         free = [k for k, b in enumerate(blobs) if (b.u, b.v) not in used]
         untracked = [g for g in missing if self.tracks[g.name].predict(t_cam_ns) is None]
         for geom in missing:
@@ -209,7 +241,7 @@ class FrameDetector:
                     chosen = pairs[0]
                     track.uv = None
                 elif pairs:
-                    track.miss()
+                    track.miss(geom.name in explained)
                     results[geom.name] = TargetResult(
                         geom.name,
                         "rejected:ambiguous",
@@ -229,7 +261,7 @@ class FrameDetector:
                 free = [k for k in free if (blobs[k].u, blobs[k].v) not in {(b.u, b.v) for b in pb}]
                 continue
             results[geom.name] = self._not_found(
-                geom, track, pred, cand_blobs, pairs, rejections, w, h, t_cam_ns
+                geom, track, pred, cand_blobs, pairs, rejections, w, h, t_cam_ns, explained=geom.name in explained
             )
         landmark_candidates: list[dict[str, Any]] = []
         if self.landmarks:
@@ -286,7 +318,9 @@ class FrameDetector:
 
     def _best_tracked_pair(
         self, blobs: list[Blob], geom: TargetGeometry, track: PairTrack, t_ns: int, pred: np.ndarray
-    ) -> tuple[int, int] | None:
+    ) -> tuple[tuple[int, int] | None, int]:
+        """The pair of ``blobs`` that continues the track within its gate (or None), and how many
+        pairs of the target's geometry there were."""
         pairs = pair_candidates(blobs, geom, self.f_px, self.pairing)
         best, best_cost = None, track.gate_px()
         for p in pairs:
@@ -296,7 +330,24 @@ class FrameDetector:
             c = track.match_cost(uv, t_ns, pred)
             if c <= best_cost:
                 best, best_cost = (p.i, p.j), c
-        return best
+        return best, len(pairs)
+
+    def _miss_explained(
+        self, blobs: list[Blob], rejections: list[Rejection], pred: np.ndarray, radius: float, t_ns: int
+    ) -> bool:
+        """Whether the region's red components explain a miss: a rejected red component, or a blob
+        that does not continue a separate object of the previous frame (:class:`OtherBlobs`: a
+        landmark or distractor there is no evidence of the target), within ``radius`` px of a
+        predicted tag."""
+        (p0, q0), (p1, q1) = pred.tolist()
+        near = [c for c in (*blobs, *rejections)
+                if math.hypot(c.u - p0, c.v - q0) <= radius or math.hypot(c.u - p1, c.v - q1) <= radius]
+        if not near or not self.others.blobs:
+            return bool(near)
+        d_other, gate = self.others.nearest(np.array([[c.u, c.v] for c in near]), t_ns)
+        return any(
+            isinstance(c, Rejection) or d > g for c, d, g in zip(near, d_other.tolist(), gate.tolist(), strict=True)
+        )
 
     def _continues_track(
         self, a: Blob, b: Blob, track: PairTrack, t_ns: int, pred: np.ndarray | None = None
@@ -340,10 +391,15 @@ class FrameDetector:
         w: int,
         h: int,
         t_ns: int,
+        mode: str = "full",
+        explained: bool = False,
+        searched_full: bool = True,
     ) -> TargetResult:
+        """The row of a target not found: ``blobs``/``rejections`` are what the search (``mode``: the
+        full frame, or only the tracking region) found; ``explained``/``searched_full`` go to
+        :meth:`PairTrack.miss`."""
         region = track.search_region(t_ns, w, h)
-        track.miss()
-        mode = "full"
+        track.miss(explained, searched_full)
         if pred is not None and np.all(
             (pred[:, 0] < 0) | (pred[:, 0] >= w) | (pred[:, 1] < 0) | (pred[:, 1] >= h)
         ):

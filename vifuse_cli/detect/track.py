@@ -2,8 +2,15 @@
 
 The tracker keeps the last image positions of the two tags and their velocities (px/s). Each
 frame it predicts where the tags are; the detector searches the region around the prediction first
-(mode ``tracking``) and falls back to the full frame (mode ``full``). After ``max_coast`` frames
-without a detection the prediction is dropped.
+(mode ``tracking``) and falls back to the full frame (mode ``full``).
+
+Re-acquisition: a miss is *explained* when the region holds red components near the predicted
+tags (the two tags merged into one blob when the drone is seen end-on, one tag hidden, a tag
+rejected for its shape): the target is most likely still there. The detector then searches the
+full frame only every ``reacquire_every``-th consecutive miss (a target that did leave is found at
+most ``reacquire_every - 1`` frames late), and the track survives up to ``max_coast_explained``
+explained misses; after ``max_coast`` misses with nothing red near the prediction it is dropped.
+The region and the gate grow with the misses up to ``max_coast`` of them.
 """
 
 from __future__ import annotations
@@ -19,15 +26,24 @@ class PairTrack:
     """State of one target's track in one camera."""
 
     max_coast: int = 5
+    max_coast_explained: int = 30
+    reacquire_every: int = 4
     uv: np.ndarray | None = None  # (2, 2) last tag centroids (sorted by u)
     velocity: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
     diameter_px: float = 0.0
     t_ns: int | None = None
-    misses: int = 0
+    misses: int = 0  # consecutive frames without the pair
+    unexplained: int = 0  # of these, frames with nothing red near the prediction
+    since_full: int = 0  # consecutive misses since the last full-frame search
 
     @property
     def active(self) -> bool:
-        return self.uv is not None and self.misses <= self.max_coast
+        return self.uv is not None
+
+    def full_search_due(self) -> bool:
+        """After an explained miss in the region: whether this frame's full-frame search is due
+        (every ``reacquire_every``-th consecutive miss)."""
+        return self.since_full + 1 >= self.reacquire_every
 
     def predict(self, t_ns: int) -> np.ndarray | None:
         """Predicted (2, 2) tag positions at ``t_ns``, or None without an active track."""
@@ -49,7 +65,7 @@ class PairTrack:
         dt = (t_ns - (self.t_ns or t_ns)) * 1e-9
         (vx0, vy0), (vx1, vy1) = self.velocity.tolist()
         speed = max(math.hypot(vx0, vy0), math.hypot(vx1, vy1)) * abs(dt)
-        margin = 2.0 * self.diameter_px + 12.0 + 0.5 * speed + 10.0 * self.misses
+        margin = 2.0 * self.diameter_px + 12.0 + 0.5 * speed + 10.0 * min(self.misses, self.max_coast)
         (u0, v0), (u1, v1) = pred.tolist()
         x0, y0 = max(math.floor(min(u0, u1) - margin), 0), max(math.floor(min(v0, v1) - margin), 0)
         x1 = min(math.ceil(max(u0, u1) + margin) + 1, width)
@@ -59,7 +75,7 @@ class PairTrack:
         return x0, y0, x1, y1
 
     def gate_px(self) -> float:
-        return 1.5 * self.diameter_px + 8.0 + 8.0 * self.misses
+        return 1.5 * self.diameter_px + 8.0 + 8.0 * min(self.misses, self.max_coast)
 
     def match_cost(self, uv_pair: np.ndarray, t_ns: int, pred: np.ndarray | None = None) -> float:
         """Mean distance (px) of a candidate pair to the prediction (best of the two tag orders);
@@ -76,7 +92,7 @@ class PairTrack:
 
     def update(self, uv_pair: np.ndarray, diameter_px: float, t_ns: int) -> None:
         uv_pair = np.asarray(uv_pair, float)
-        if self.uv is not None and self.t_ns is not None and self.misses <= self.max_coast:
+        if self.uv is not None and self.t_ns is not None:
             dt = (t_ns - self.t_ns) * 1e-9
             prev = self.uv
             # keep tag identity: match to the previous order
@@ -94,10 +110,15 @@ class PairTrack:
         self.uv = uv_pair
         self.diameter_px = float(diameter_px)
         self.t_ns = int(t_ns)
-        self.misses = 0
+        self.misses = self.unexplained = self.since_full = 0
 
-    def miss(self) -> None:
+    def miss(self, explained: bool = False, searched_full: bool = True) -> None:
+        """A frame without the pair: ``explained`` when red components lay near the prediction,
+        ``searched_full`` when the full frame was searched too."""
         self.misses += 1
-        if self.misses > self.max_coast:
+        self.unexplained += 0 if explained else 1
+        self.since_full = 0 if searched_full else self.since_full + 1
+        if self.unexplained > self.max_coast or self.misses > self.max_coast_explained:
             self.uv = None
             self.velocity = np.zeros((2, 2))
+            self.misses = self.unexplained = self.since_full = 0
