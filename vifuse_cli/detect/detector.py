@@ -82,7 +82,12 @@ class FrameDetector:
         pairing: PairParams | None = None,
         lens: LensMap | None = None,
         landmark_full_every: int = 5,
+        compression_step_dn: float | None = None,
     ):
+        """``compression_step_dn``: the frames' JPEG chroma quantization step
+        (:func:`~vifuse_cli.detect.segment.jpeg_chroma_step` of one frame's bytes; 0 for
+        uncompressed frames; None: unknown), for the centroid covariance. It may also be set later
+        (attribute of the same name), e.g. from the first frame's bytes."""
         self.cam = cam
         self.lens = lens or LensMap(cam)
         self.targets = targets
@@ -93,7 +98,13 @@ class FrameDetector:
         self.f_px = float(np.sqrt(cam.fu * cam.fv))
         self.others = OtherBlobs()
         self.landmark_full_every = max(int(landmark_full_every), 1)
+        self.compression_step_dn = compression_step_dn
         self._since_full = 0  # frames since the last full-frame search (landmarks on)
+
+    def _find(
+        self, img_bgr: np.ndarray, roi: tuple[int, int, int, int] | None = None
+    ) -> tuple[list[Blob], list[Rejection]]:
+        return find_blobs(img_bgr, self.lens, self.segment, roi=roi, compression_step_dn=self.compression_step_dn)
 
     def _new_track(self) -> PairTrack:
         """A target track. With landmarks on, a target coasting on explained misses claims the blobs
@@ -134,12 +145,12 @@ class FrameDetector:
                 regions.append(list(region))
         if not regions:
             self._since_full = 1
-            return find_blobs(img_bgr, self.lens, self.segment), True
+            return self._find(img_bgr), True
         self._since_full += 1
         blobs: list[Blob] = []
         rejections: list[Rejection] = []
         for x0, y0, x1, y1 in _merge_boxes(regions, w, h):
-            b, r = find_blobs(img_bgr, self.lens, self.segment, roi=(x0, y0, x1, y1))
+            b, r = self._find(img_bgr, roi=(x0, y0, x1, y1))
             blobs.extend(b)
             rejections.extend(r)
         return (blobs, rejections), False
@@ -168,7 +179,7 @@ class FrameDetector:
                 blobs = [b for b in full[0] if x0 <= b.u < x1 and y0 <= b.v < y1]
                 local_rej = [r for r in full[1] if x0 <= r.u < x1 and y0 <= r.v < y1]
             else:
-                blobs, local_rej = find_blobs(img_bgr, self.lens, self.segment, roi=region)
+                blobs, local_rej = self._find(img_bgr, roi=region)
                 seen.extend(blobs)
             pair, n_pairs = self._best_tracked_pair(blobs, geom, track, t_cam_ns, pred)
             if pair is not None:
@@ -194,7 +205,7 @@ class FrameDetector:
         used: set[tuple[float, float]] = {(b.u, b.v) for r in results.values() for b in r.blobs}
         if missing or self.landmarks:
             if full is None or (missing and not whole):
-                full = find_blobs(img_bgr, self.lens, self.segment)
+                full = self._find(img_bgr)
                 if self.landmarks:
                     self._since_full = 1
             blobs, rejections = full

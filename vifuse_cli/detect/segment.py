@@ -80,6 +80,7 @@ class Blob:
     area: int  # mask pixels
     cov_px: np.ndarray  # (2, 2) centroid covariance (px^2)
     bbox: tuple[int, int, int, int]  # x, y, w, h in the full image
+    contrast_dn: float = 0.0  # |tag colour - background colour| (8-bit DN)
 
 
 @dataclass
@@ -179,8 +180,13 @@ def find_blobs(
     params: SegmentParams,
     roi: tuple[int, int, int, int] | None = None,
     noise_floor_px: float = 0.05,
+    compression_step_dn: float | None = None,
 ) -> tuple[list[Blob], list[Rejection]]:
     """Red, round blobs in ``img_bgr`` (optionally only inside ``roi = (x0, y0, x1, y1)``).
+
+    ``compression_step_dn``: the JPEG chroma quantization step the frames were compressed with
+    (:func:`jpeg_chroma_step`; 0 for uncompressed frames); it sets the compression term of the
+    centroid covariance (:func:`centroid_floor_px`). None: unknown, taken as JPEG quality 80's.
 
     Large regions are searched coarse to fine: the red mask is reduced to cells of 8 x 8 pixels,
     connected groups of red cells give small regions, and the connected components are labelled at
@@ -206,18 +212,23 @@ def find_blobs(
     try:
         if h * w <= 160 * 160:
             _search_region(img, red, mask, (0, 0, w, h), x0, y0, lens, params, noise_floor_px, blobs, rejections)
-            return blobs, rejections
-        cw, ch = -(-w // COARSE), -(-h // COARSE)
-        cv2.ipp.setUseIPP(ipp)
-        coarse = cv2.resize(mask, (cw, ch), interpolation=cv2.INTER_AREA)
-        cv2.ipp.setUseIPP(False)
-        n, _, stats, _ = _label((coarse > 0).view(np.uint8))
-        for cx, cy, cbw, cbh, _ in stats[1:].tolist():
-            inner = (cx * COARSE, cy * COARSE, min((cx + cbw) * COARSE, w), min((cy + cbh) * COARSE, h))
-            _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections)
-        return blobs, rejections
+        else:
+            cw, ch = -(-w // COARSE), -(-h // COARSE)
+            cv2.ipp.setUseIPP(ipp)
+            coarse = cv2.resize(mask, (cw, ch), interpolation=cv2.INTER_AREA)
+            cv2.ipp.setUseIPP(False)
+            n, _, stats, _ = _label((coarse > 0).view(np.uint8))
+            for cx, cy, cbw, cbh, _ in stats[1:].tolist():
+                inner = (cx * COARSE, cy * COARSE, min((cx + cbw) * COARSE, w), min((cy + cbh) * COARSE, h))
+                _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, blobs, rejections)
     finally:
         cv2.ipp.setUseIPP(ipp)
+    step = DEFAULT_COMPRESSION_STEP_DN if compression_step_dn is None else compression_step_dn
+    for b in blobs:
+        f2 = centroid_floor_px(b.diameter_px, b.contrast_dn, step) ** 2
+        b.cov_px[0, 0] += f2
+        b.cov_px[1, 1] += f2
+    return blobs, rejections
 
 
 PAD = 6
@@ -576,7 +587,8 @@ def _coverage_centroid(
     # centroid covariance: d c / d w_i = (x_i - c) / W; weight noise from the ring's spread about
     # its per-direction background, along the tag-background colour axis
     axis = tag - mean_all
-    axis = axis / max(math.sqrt(float(axis @ axis)), 10.0)
+    contrast = math.sqrt(float(axis @ axis))
+    axis = axis / max(contrast, 10.0)
     resid = ring_pix @ axis
     resid -= (bin_colour @ axis).take(rb)
     sigma_dn = max(1.2533 * float(np.add.reduce(np.abs(resid))) / n_ring, 0.3)
@@ -591,24 +603,70 @@ def _coverage_centroid(
     duu = nuu - 2 * pu * nu + pu * pu * n1
     dvv = nvv - 2 * pv * nv + pv * pv * n1
     duv = nuv - pu * nv - pv * nu + pu * pv * n1
-    nf = noise_floor_px**2 + (CENTROID_FLOOR_PX2 / max(diameter, 1.0)) ** 2
+    nf = noise_floor_px**2  # + the compression term: find_blobs
     cov = np.array([[k * duu + nf, k * duv], [k * duv, k * dvv + nf]])
-    return Blob(uu, vv, cn, diameter, 0, cov, (0, 0, 0, 0))
+    return Blob(uu, vv, cn, diameter, 0, cov, (0, 0, 0, 0), contrast)
 
 
-#: Centroid error floor ``CENTROID_FLOOR_PX2 / d`` (px per axis, ``d`` the measured diameter), added
-#: in quadrature to the pixel-noise covariance. The noise term alone (ring residual propagated through
-#: the coverage weights) explained a third to a half of the error of blobs under 8 px: on rendered
-#: frames (tests' SequenceSpec, radtan f = 450 px, noise 2 DN, ranges 1-3.5 and 3-8 m) the normalized
-#: errors had RMS 2.3-2.9 (JPEG 90) and 2.7-3.7 (JPEG 80) for 3-10 px tags. The unexplained variance
-#: per axis falls as ``d^-2`` (JPEG's chroma quantization and the rendered edge move a roughly fixed
-#: amount of coverage mass whatever the size; a per-pixel error would give a size-independent floor,
-#: an edge-only one ``d^-1``). Fitted at JPEG 80 on 2257 tags (seeds 11, 12, 31-38; tags within 2 px
-#: of another tag left out): c = 1.0 gives RMS 0.98 overall, 1.31 / 0.93 / 0.99 / 0.97 / 0.95 for
-#: 2.5-4 / 4-6 / 6-8 / 8-12 / >= 12 px. At JPEG 90 the same data need c = 0.65: the detector does not
-#: know the JPEG quality, so the floor is the JPEG-80 one (sigma about 1.25x too large at JPEG 90).
-#: Test on other seeds: tests/test_detect_sigma.py.
-CENTROID_FLOOR_PX2 = 1.0
+#: Centroid error floor (px per axis) added in quadrature to the pixel-noise covariance:
+#: ``(FLOOR_EDGE_PX + FLOOR_COMPRESSION * (step / contrast) ** FLOOR_EXPONENT) / d``
+#: (:func:`centroid_floor_px`). The pixel-noise term alone (ring residual propagated through the
+#: coverage weights) explains a quarter of the error or less at JPEG 90; the rest falls as ``1/d``
+#: with the tag size (the needed floor x d is about flat from 2.5 to 18 px), and grows with the JPEG
+#: chroma quantization step relative to the tag-background contrast, sub-linearly (a dark room at
+#: the same quality needs more; JPEG 50 about twice JPEG 90). Fitted by maximum likelihood on
+#: isolated tags of rendered frames (radtan f = 450 px, noise 2 DN; seeds 21-24 and 41-43, 0.7-8 m;
+#: 1800 tags) at three qualities only: no JPEG, 90 and 50. Per-axis normalized-error RMS on the
+#: renderings not fitted (same seeds): JPEG 95 1.08, 80 1.08, 70 1.10, 30 0.92, 30 with 8 DN noise
+#: 0.95, 90 with 8 DN 0.83, dark room (brightness 0.4) at 90 0.85 and at 80 0.90, equidistant lens
+#: at 90 1.04; fitted: no JPEG 0.87, 90 1.04, 50 1.02. Not modelled: motion blur (6 px: 1.32) and
+#: over-exposure with clipped channels (brightness 1.8: 1.28), where sigma is too small. (The
+#: previous floor, ``1.0 / d`` fitted at JPEG 80, gave 0.2 without JPEG, 0.7 at 90, 1.8 at 50.)
+#: Checked on other seeds: tests/test_detect_sigma.py.
+FLOOR_EDGE_PX = 0.16
+FLOOR_COMPRESSION = 2.1
+FLOOR_EXPONENT = 0.7
+#: the JPEG chroma step taken when the frames' compression is unknown: libjpeg's quality 80 table
+#: (mean of the 64 entries), a conservative guess for recorded camera streams
+DEFAULT_COMPRESSION_STEP_DN = 34.7
+
+
+def centroid_floor_px(diameter_px: float, contrast_dn: float, step_dn: float) -> float:
+    """Centroid error (px per axis) not explained by the pixel noise: the rendered or optical edge
+    (``FLOOR_EDGE_PX / d``) and the JPEG quantization of the tag's colour edge, a coverage error
+    that grows with the quantization step relative to the tag-background contrast
+    (``FLOOR_COMPRESSION * (step / contrast) ** FLOOR_EXPONENT / d``); ``d`` the measured
+    diameter (px), ``contrast_dn`` and ``step_dn`` in 8-bit DN."""
+    ratio = max(step_dn, 0.0) / max(contrast_dn, 10.0)
+    return (FLOOR_EDGE_PX + FLOOR_COMPRESSION * ratio**FLOOR_EXPONENT) / max(diameter_px, 1.0)
+
+
+def jpeg_chroma_step(data: bytes) -> float | None:
+    """Mean of the chroma quantization table (the luma one for a grey image) of a JPEG file, in
+    8-bit DN: the compression strength the centroid covariance needs (libjpeg's tables: 8.7 at
+    quality 95, 17.3 at 90, 34.7 at 80, 86 at 50). None when ``data`` is not a JPEG or has no
+    table before its first scan."""
+    if len(data) < 4 or data[0] != 0xFF or data[1] != 0xD8:
+        return None
+    tables: dict[int, float] = {}
+    i = 2
+    while i + 4 <= len(data) and data[i] == 0xFF:
+        marker = data[i + 1]
+        if marker == 0xDA:  # start of scan: the tables come before it
+            break
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker == 0xDB:
+            j = i + 4
+            while j < i + 2 + length:
+                precision, table_id = data[j] >> 4, data[j] & 15
+                n = 128 if precision else 64
+                vals = np.frombuffer(data[j + 1 : j + 1 + n], ">u2" if precision else np.uint8)
+                tables[table_id] = float(vals.mean())
+                j += 1 + n
+        i += 2 + length
+    if not tables:
+        return None
+    return tables.get(1, tables.get(0))
 
 _RGB = np.arange(3)
 _FEATURES: dict[int, np.ndarray] = {}

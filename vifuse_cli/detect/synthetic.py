@@ -223,6 +223,7 @@ def score_sequence(calib: CameraCalibration, spec: SequenceSpec, min_found_px: f
     from vifuse_cli.detect.camera import CameraModel
     from vifuse_cli.detect.detector import FrameDetector
     from vifuse_cli.detect.pairing import TargetGeometry
+    from vifuse_cli.detect.segment import jpeg_chroma_step
 
     det = FrameDetector(
         CameraModel.from_calibration(calib),
@@ -236,6 +237,8 @@ def score_sequence(calib: CameraCalibration, spec: SequenceSpec, min_found_px: f
     n = 0
     for fr in generate(calib, spec):
         n += 1
+        if n == 1:  # the frames' compression, as a user's pipeline reads it from the JPEG bytes
+            det.compression_step_dn = jpeg_chroma_step(fr.jpeg) if fr.jpeg else 0.0
         t0 = time.perf_counter()
         res = det.process(fr.image, fr.t_ns)
         seconds += time.perf_counter() - t0
