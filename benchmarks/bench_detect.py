@@ -47,6 +47,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from vifuse_cli.detect.camera import CameraModel  # noqa: E402
 from vifuse_cli.detect.detector import FrameDetector  # noqa: E402
 from vifuse_cli.detect.pairing import TargetGeometry  # noqa: E402
+from vifuse_cli.detect.segment import jpeg_chroma_step  # noqa: E402
 from vifuse_cli.detect.synthetic import (  # noqa: E402
     TAGS_B,
     SequenceSpec,
@@ -140,12 +141,22 @@ def speed_landmarks(images: list[np.ndarray], repeats: int) -> dict:
     return out
 
 
-def speed_single_core(images: list[np.ndarray], repeats: int, best_of: int = 5) -> dict:
+def speed_single_core(
+    images: list[np.ndarray], repeats: int, best_of: int = 5, compression_step_dn: float | None = None
+) -> dict:
     cv2.setNumThreads(1)
     load_before = os.getloadavg()[0]
     cam = CameraModel.from_calibration(default_calibration())
-    det = FrameDetector(cam, [TargetGeometry("bravo", TAGS_B, 0.04)])
+    det = FrameDetector(cam, [TargetGeometry("bravo", TAGS_B, 0.04)], compression_step_dn=compression_step_dn)
     out = {}
+    # first pass of a fresh detector, timed apart: the lens table fills by tiles where the tags go
+    # (a one-off per worker process), numpy / OpenCV warm up; the passes below run warm
+    cpu = 0.0
+    for k, img in enumerate(images):
+        c0 = time.process_time()
+        det.process(img, 1_000_000_000 + k * 33_333_333)
+        cpu += time.process_time() - c0
+    out["tracking_first_pass"] = {"fps_cpu": len(images) / cpu, "frames": len(images)}
     for mode in ("tracking", "full"):
         cpu, wall, n, modes = 0.0, 0.0, 0, {}
         for _ in range(repeats):
@@ -500,6 +511,12 @@ def write_results(results: dict) -> None:
         f"{s['full']['fps_wall']:.0f} | {bf['fps']:.0f} | {s['full']['frames']} |",
         f"| (reference: cv2.split of the frame) | {s['cv2_split_fps_cpu']:.0f} | - | - | - |",
         "",
+        "The rows above run warm: one pass of the same frames first, timed apart. "
+        + (f"That first pass of a fresh detector (the lens table filling by 32x32 tiles where the tags go, "
+           f"once per worker process): {s['tracking_first_pass']['fps_cpu']:.0f} fps (CPU). "
+           if "tracking_first_pass" in s else "")
+        + "Results before 2026-12-20 03:30 timed the first pass inside the tracking row.",
+        "",
         "Issue targets: tracking >= 1000 fps, full frame >= 250 fps. Best of N: each frame is "
         "processed N times from the same tracker state and the fastest run counts (other sessions "
         "on the shared machine only ever add time)."
@@ -619,8 +636,10 @@ def main() -> None:
         "smoke": smoke,
     }
     results["accuracy"] = accuracy(n_frames, [args.seed + k for k in range(n_seeds)])
-    images, _ = _decoded_frames(20 if smoke else 120, args.seed + 50)
-    results["speed_single_core"] = speed_single_core(images, 1 if smoke else 3)
+    images, jpegs = _decoded_frames(20 if smoke else 120, args.seed + 50)
+    results["speed_single_core"] = speed_single_core(
+        images, 1 if smoke else 3, compression_step_dn=jpeg_chroma_step(jpegs[0])
+    )
     print(json.dumps(results["speed_single_core"]), flush=True)
     results["speed_landmarks"] = speed_landmarks(_landmark_frames(20 if smoke else 120, args.seed + 55), 1 if smoke else 2)
     print(json.dumps(results["speed_landmarks"]), flush=True)
