@@ -271,3 +271,64 @@ def test_landmark_frames_search_the_full_frame_only_every_nth_frame(lens, monkey
         found_newcomer.append((500, 90) in uv)
     assert [k for k, f in enumerate(full_frames) if f] == [0, 5, 10]
     assert found_newcomer == [False] * 5 + [True] * 6  # first full search after it came into view
+
+
+def test_jpeg_chroma_step_is_the_mean_of_the_chroma_table():
+    """Against the JPEG standard's chroma table (ITU T.81 Annex K) scaled as libjpeg does for a
+    quality setting; bytes that are not a JPEG give None."""
+    from vifuse_cli.detect.segment import jpeg_chroma_step
+
+    annex_k_chroma = np.full((8, 8), 99.0)
+    annex_k_chroma[:4, :4] = [[17, 18, 24, 47], [18, 21, 26, 66], [24, 26, 56, 99], [47, 66, 99, 99]]
+    img = np.random.default_rng(0).integers(0, 255, (32, 32, 3), dtype=np.uint8)
+    for quality in (30, 50, 80, 90, 95):
+        scale = 5000 // quality if quality < 50 else 200 - 2 * quality  # libjpeg: integer arithmetic
+        expected = np.clip(np.floor((annex_k_chroma * scale + 50) / 100), 1, 255).mean()
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        assert jpeg_chroma_step(buf.tobytes()) == pytest.approx(expected, abs=1e-12), quality
+    ok, png = cv2.imencode(".png", img)
+    assert jpeg_chroma_step(png.tobytes()) is None
+
+
+def test_a_miss_explained_by_red_at_the_prediction_searches_the_full_frame_every_4th_frame(lens, monkeypatch):
+    """Re-acquisition: the two tags seen end-on merge into one blob at the prediction; the tracking
+    region explains the miss, so the full frame is searched only every 4th consecutive miss, and
+    the track survives until the tags separate again (found in the tracking region)."""
+    import vifuse_cli.detect.detector as detector_module
+
+    red = (35, 35, 215)
+    searches: list[bool] = []
+    real = detector_module.find_blobs
+
+    def spy(img, lens_map, params, roi=None, **kw):
+        searches.append(roi is None)
+        return real(img, lens_map, params, roi=roi, **kw)
+
+    monkeypatch.setattr(detector_module, "find_blobs", spy)
+    det = FrameDetector(CAM, [TargetGeometry("bravo", TAGS_B, 0.04)], lens=lens)
+    full, modes, statuses = [], [], []
+    for k in range(12):
+        if 3 <= k < 10:  # end-on: one round blob where the pair's midpoint is
+            discs = [(320.0, 240.0, 6.0, red)]
+        else:
+            discs = [(300.0, 240.0, 5.0, red), (340.0, 240.0, 5.0, red)]
+        searches.clear()
+        tr = det.process(_disc_image(discs), 1_000_000_000 + k * 33_333_333).targets[0]
+        full.append(any(searches))
+        modes.append(tr.mode)
+        statuses.append(tr.status)
+    assert statuses[:3] == ["ok"] * 3 and statuses[10:] == ["ok"] * 2
+    assert all(s.startswith("rejected:") for s in statuses[3:10]), statuses
+    # frame 0: nothing tracked yet; misses 1-7 are frames 3-9: the 4th (frame 6) searches the full frame
+    assert [k for k, f in enumerate(full) if f] == [0, 6], full
+    assert modes[10:] == ["tracking"] * 2
+
+
+def test_a_large_region_of_any_width_finds_its_blobs(lens):
+    """Regions above 160 x 160 px are searched coarse to fine by cells of 8 x 8 px; a region whose
+    size is not a multiple of 8 used to be resized by a fractional factor, its cells drifted off
+    their pixels, and a blob 100 px into a 211 px wide region was lost."""
+    img = _disc_image([(320.0, 240.0, 6.0, (35, 35, 215))])
+    for roi in [(215, 155, 426, 326), (217, 150, 421, 331), (216, 152, 424, 328)]:
+        blobs, _ = find_blobs(img, lens, SegmentParams(), roi=roi)
+        assert len(blobs) == 1 and np.hypot(blobs[0].u - 320.0, blobs[0].v - 240.0) < 0.1, roi

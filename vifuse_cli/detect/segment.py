@@ -214,8 +214,14 @@ def find_blobs(
             _search_region(img, red, mask, (0, 0, w, h), x0, y0, lens, params, noise_floor_px, blobs, rejections)
         else:
             cw, ch = -(-w // COARSE), -(-h // COARSE)
+            # cells of exactly COARSE x COARSE pixels: pad the mask to a multiple of COARSE (a
+            # region of another width would be resized by a fractional factor, and its cells would
+            # drift off their pixels: a blob 100 px into a 211 px wide region fell outside its cell)
+            padded = mask if (cw * COARSE, ch * COARSE) == (w, h) else cv2.copyMakeBorder(
+                mask, 0, ch * COARSE - h, 0, cw * COARSE - w, cv2.BORDER_CONSTANT, value=0
+            )
             cv2.ipp.setUseIPP(ipp)
-            coarse = cv2.resize(mask, (cw, ch), interpolation=cv2.INTER_AREA)
+            coarse = cv2.resize(padded, (cw, ch), interpolation=cv2.INTER_AREA)
             cv2.ipp.setUseIPP(False)
             n, _, stats, _ = _label((coarse > 0).view(np.uint8))
             for cx, cy, cbw, cbh, _ in stats[1:].tolist():
