@@ -200,3 +200,20 @@ def test_dask_executor_gives_the_same_table(base, tmp_path):
     pd.testing.assert_frame_equal(
         read_table(a, "bearings").to_pandas(), read_table(b, "bearings").to_pandas()
     )
+
+
+def test_bearing_sigma_follows_the_frames_jpeg_quality(tmp_path):
+    """The centroid covariance's compression term comes from the stream's own JPEG tables (read from the
+    frame bytes by the detect task), 0 for raw frames. Before, the detect stage left it at its default
+    (taken as JPEG 80) whatever the frames were: sigma_rad was the same at quality 95 and 50."""
+    medians = {}
+    for name, quality, encoding in (("q95", 95, "jpeg"), ("q50", 50, "jpeg"), ("raw", None, "bgr8")):
+        spec = SequenceSpec(n_frames=8, seed=2, options=RenderOptions(noise_sigma=1.0), jpeg_quality=quality)
+        out, _ = make_dataset(tmp_path / name, spec, encoding=encoding)
+        detect_dataset(out, workers=1)
+        table = read_table(out, "bearings").to_pandas()
+        ok = table[table.status == "ok"]
+        assert len(ok) >= 4
+        medians[name] = float(ok.sigma_rad.median())
+    assert medians["raw"] < medians["q95"] < medians["q50"], medians
+    assert medians["q50"] > 1.5 * medians["q95"], medians

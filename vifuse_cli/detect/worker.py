@@ -29,6 +29,7 @@ import pyarrow.parquet as pq
 from vifuse_cli.detect.camera import CameraModel
 from vifuse_cli.detect.detector import FrameDetector, FrameResult, draw_overlay
 from vifuse_cli.detect.pairing import TargetGeometry
+from vifuse_cli.detect.segment import jpeg_chroma_step
 from vifuse_cli.errors import DatasetError
 from vifuse_cli.io.rig import CameraCalibration
 from vifuse_cli.parallel import tune_malloc
@@ -161,6 +162,16 @@ def _parquet_file(path: str) -> pq.ParquetFile:
     return pf
 
 
+def _compression_step(encoding: str | None, data: pa.Buffer) -> float | None:
+    """:func:`jpeg_chroma_step` of a JPEG frame (told by its bytes), 0 for raw or PNG frames, None
+    (the detector's default) for a JPEG whose header has no table."""
+    enc = (encoding or "").strip().lower()
+    if "jpeg" in enc or "jpg" in enc or "png" in enc or enc in ("compressed", ""):
+        view = memoryview(data).cast("B")  # pyarrow buffers export signed bytes
+        return 0.0 if view[:8].tobytes() == b"\x89PNG\r\n\x1a\n" else jpeg_chroma_step(view)
+    return 0.0
+
+
 def detect_task(task: FrameTask) -> TaskResult:
     """Run one task: read its frames from the Parquet file by path, detect, return the rows."""
     cv2.setNumThreads(1)
@@ -196,6 +207,10 @@ def detect_task(task: FrameTask) -> TaskResult:
             if buf is None:
                 raise UndecodableFrame("no image bytes")
             img = decode_frame(enc_list[k], int(w_list[k] or 0), int(h_list[k] or 0), buf)
+            if k == 0 or enc_list[k] != enc_list[k - 1]:
+                # the centroid covariance's compression term: the stream's JPEG quantization (one
+                # header read per task; a stream keeps its quality), 0 for lossless frames
+                det.compression_step_dn = _compression_step(enc_list[k], buf)
         except UndecodableFrame:
             for name in names:
                 rows.empty(t_ns, name, "rejected:undecodable")
