@@ -47,3 +47,19 @@ def assert_user_error(result: CliResult, code: int, *fragments: str) -> None:
     last = lines[-1]
     for f in fragments:
         assert f in last, f"{f!r} not in {last!r}"
+
+
+@pytest.fixture(autouse=True)
+def _vifuse_logger_as_found():
+    """Each test starts with the ``vifuse`` logger unconfigured (propagating, no handler): a test that runs
+    the CLI in-process sets it up on pytest's captured stderr, which later tests must not write to (and
+    whose ``propagate = False`` would hide their records from ``caplog``)."""
+    import logging
+
+    log = logging.getLogger("vifuse")
+    saved = (log.handlers[:], log.level, log.propagate)
+    log.handlers[:], log.propagate = [], True
+    log.setLevel(logging.NOTSET)
+    yield
+    log.handlers[:], log.propagate = saved[0], saved[2]
+    log.setLevel(saved[1])
