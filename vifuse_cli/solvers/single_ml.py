@@ -640,7 +640,7 @@ def inconsistent_status(stats: dict[str, float]) -> str | None:
 def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool | None = None,
               max_iterations: int = 50, bias_prior_sigma: BiasPrior = BIAS_PRIOR_SIGMA,
               huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA,
-              start_bias_prior_sigma: float | None = START_BIAS_PRIOR_SIGMA) -> Solution:
+              start_bias_prior_sigma: float | None = START_BIAS_PRIOR_SIGMA, imu_noise: bool = True) -> Solution:
     """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
     refine by Levenberg-Marquardt, report the state at t_ref with its covariance.
 
@@ -660,7 +660,10 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
     stated sigmas that are bearing noise (as large as the noise from successive differences, no heavy tail) rescale
     the sigmas and the fit is repeated (``extra["bearing_sigma_scale"]``); ``inconsistent: ...`` when they are not
     noise; ``weak_scale: ...`` when the covariance leaves the speed or the mean feature distance uncertain beyond
-    ``WEAK_SCALE_RELATIVE_SD`` of itself (``extra["relative_sd_speed"]``, ``["relative_sd_distance"]``). The
+    ``WEAK_SCALE_RELATIVE_SD`` of itself (``extra["relative_sd_speed"]``, ``["relative_sd_distance"]``).
+    The covariance counts the IMU noise ``window.noise`` states (:func:`imu_noise_covariance`; ``imu_noise=False``:
+    bearings only, the IMU taken as exact); ``extra["velocity_sd_bearings"]`` / ``["velocity_sd_imu"]`` split
+    the velocity standard deviations. The
     per-track statistics for :func:`ml_method` are in ``extra["_tracks"]`` (removed by it)."""
     from vifuse_cli.solvers.single_agent import (
         degenerate_status,
@@ -734,7 +737,12 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
                             best.gyro_bias)
     basis = _sphere_basis(best.gravity_n)
     _, jac = residual_and_jacobian(prob, theta, best.gravity_n, basis)
-    cov = _map_covariance(window, prob, theta, best.gravity_n, basis, jac)
+    cov_bearings = _map_covariance(window, prob, theta, best.gravity_n, basis, jac)
+    cov_imu = np.zeros_like(cov_bearings)
+    if prob.whitened and imu_noise:  # the IMU noise the rig states, propagated through the estimate
+        residual_gyro_var = 0.0 if estimate_gyro_bias else GYRO_BIAS_PRIOR_SIGMA ** 2
+        cov_imu = imu_noise_covariance(window, prob, theta, best.gravity_n, basis, residual_gyro_var)
+    cov = cov_bearings + cov_imu
     i = 6
     ba = state[i:i + 3] if estimate_accel_bias else None
     i += 3 * estimate_accel_bias
@@ -790,6 +798,8 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
                      n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
                      exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost, consistency=stats,
                      bearing_sigma_scale=sigma_scale, relative_sd_speed=rel_v, relative_sd_distance=rel_d,
+                     velocity_sd_bearings=np.sqrt(np.diag(cov_bearings[:3, :3])).tolist(),
+                     velocity_sd_imu=np.sqrt(np.clip(np.diag(cov_imu[:3, :3]), 0.0, None)).tolist(),
                      relative_sd_features=rel_f, _tracks=tracks,
                      note="; ".join(x for x in (lin.note, bias_note, auto_gyro, gyro_note, scale_note) if x))
     summarize(sol)
@@ -854,31 +864,14 @@ def preintegration_error_covariance(times: Array, rot: Array, accel_n: Array, no
     return cov
 
 
-def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
-                         accel_bias_n: Array | None = None, gyro_bias_var: float = 0.0,
-                         bias_prior_sigma: BiasPrior = None, gyro_bias: bool = False) -> Array:
-    """Hybrid Cramer-Rao bound of the state at t_ref [V, chi, b_a, F_k] counting the IMU noise.
-
-    The bearings are ``r = J_theta theta + J_p p + n`` (whitened, linearized at the truth ``theta``: the window-start
-    unknowns, accelerometer bias unknown) where ``p`` are the preintegration errors at the image times and at
-    t_ref, Gaussian with the covariance of :func:`preintegration_error_covariance` (white noise, random walks,
-    the residual gyro bias), and the state at t_ref is ``s = G_theta theta + G_p p`` (the reference
-    preintegration is noisy too; signs as in the observation ``-r(theta_0)``). The bound is the covariance of
-    the best linear unbiased estimator of ``s`` (unbiased for every theta; p random):
-    ``L = G_p K + (G_theta - G_p K J_theta) A``, with
-    ``A = (J^T S^-1 J)^-1 J^T S^-1``, ``S = J_p Sigma_p J_p^T + I``, ``K = Sigma_p J_p^T S^-1``; for this linear
-    Gaussian model it is the hybrid CRB. ``bias_prior_sigma`` adds the prior's rows, as ``ml`` has them.
-    ``gyro_bias``: the constant gyro bias is an unknown too (state [V, chi, b_a, b_g, F_k]); pass
-    ``gyro_bias_var = 0`` then (its random part is the parameter).
-    """
-
-    used = np.arange(len(window.feature_ids))
-    prob = make_problem(window, used, True, gyro_bias, bias_prior_sigma)
-    prob.huber = None
-    chi0 = window.gravity * gravity_n / np.linalg.norm(gravity_n)
-    basis = _sphere_basis(chi0)
-    ba = np.zeros(3) if accel_bias_n is None else np.asarray(accel_bias_n, float)
-    theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), ba, np.zeros(3))
+def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array,
+                    gyro_bias_var: float) -> tuple[Array, Array, Array, Array]:
+    """Linear model of the preintegration errors at a state ``theta`` (N unknowns of ``prob``):
+    ``(sigma_p, j_p, g_theta, g_p)``. ``p`` stacks ``[phi, dvel, dbeta]`` (9 each) at the image times and at t_ref
+    (sorted, duplicates merged), Gaussian with ``sigma_p`` (:func:`preintegration_error_covariance` from
+    ``window.noise`` and ``gyro_bias_var``); ``j_p`` (rows of ``residual_and_jacobian``, prior rows zero) and
+    ``g_p`` are the derivatives of the whitened residuals and of the state at t_ref (:func:`reference_state`)
+    with respect to ``p``, ``g_theta`` that of the state with respect to ``theta`` (central differences)."""
     _, j_theta = residual_and_jacobian(prob, theta, chi0, basis)
     n_b = len(prob.times)
     # the grid: the image times and t_ref, sorted, without duplicates (t_ref may be an image time)
@@ -938,6 +931,56 @@ def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Ar
                 ref = replace(ref0, beta_1=ref0.beta_1 + d)
             outs.append(reference_state(replace(window, reference=ref), prob, feats, vel, chi, ba_, bg))
         g_p[:, 9 * ref_pos + c] = (outs[0] - outs[1]) / (2 * eps)
+    return sigma_p, j_p, g_theta, g_p
+
+
+def imu_noise_covariance(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array,
+                         gyro_bias_var: float) -> Array:
+    """What the IMU noise adds to the covariance of ``ml``'s state at t_ref (same rows as :func:`_map_covariance`).
+
+    ``ml`` weights the bearings only, so to first order its error is ``ds = G_theta dtheta + G_p p`` with
+    ``dtheta = -A (J_p p + n)``, ``A = (J^T J)^-1 J^T`` (its Gauss-Newton step, prior rows included): the bearing
+    part ``G_theta (J^T J)^-1 G_theta^T`` is :func:`_map_covariance`, the IMU part (returned) is
+    ``M sigma_p M^T`` with ``M = G_p - G_theta A J_p`` (:func:`imu_error_model`: white noise and random walks
+    from ``window.noise``, the residual gyro bias of variance ``gyro_bias_var``). Unweighted by the Huber loss
+    (inliers). Without it the covariance takes the IMU as exact: measured on real-IMU flights, normalized velocity
+    errors of 3.4-7 (chi2_3 median 2.37) at the stated densities."""
+    flat = replace(prob, huber=None)
+    _, jac = residual_and_jacobian(flat, theta, chi0, basis)
+    sigma_p, j_p, g_theta, g_p = imu_error_model(window, flat, theta, chi0, basis, gyro_bias_var)
+    a = np.linalg.pinv(jac.T @ jac) @ jac.T
+    m = g_p - g_theta @ (a @ j_p)
+    cov = m @ sigma_p @ m.T
+    return 0.5 * (cov + cov.T)
+
+
+def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
+                         accel_bias_n: Array | None = None, gyro_bias_var: float = 0.0,
+                         bias_prior_sigma: BiasPrior = None, gyro_bias: bool = False) -> Array:
+    """Hybrid Cramer-Rao bound of the state at t_ref [V, chi, b_a, F_k] counting the IMU noise.
+
+    The bearings are ``r = J_theta theta + J_p p + n`` (whitened, linearized at the truth ``theta``: the window-start
+    unknowns, accelerometer bias unknown) where ``p`` are the preintegration errors at the image times and at
+    t_ref, Gaussian with the covariance of :func:`preintegration_error_covariance` (white noise, random walks,
+    the residual gyro bias), and the state at t_ref is ``s = G_theta theta + G_p p`` (the reference
+    preintegration is noisy too; signs as in the observation ``-r(theta_0)``). The bound is the covariance of
+    the best linear unbiased estimator of ``s`` (unbiased for every theta; p random):
+    ``L = G_p K + (G_theta - G_p K J_theta) A``, with
+    ``A = (J^T S^-1 J)^-1 J^T S^-1``, ``S = J_p Sigma_p J_p^T + I``, ``K = Sigma_p J_p^T S^-1``; for this linear
+    Gaussian model it is the hybrid CRB. ``bias_prior_sigma`` adds the prior's rows, as ``ml`` has them.
+    ``gyro_bias``: the constant gyro bias is an unknown too (state [V, chi, b_a, b_g, F_k]); pass
+    ``gyro_bias_var = 0`` then (its random part is the parameter).
+    """
+
+    used = np.arange(len(window.feature_ids))
+    prob = make_problem(window, used, True, gyro_bias, bias_prior_sigma)
+    prob.huber = None
+    chi0 = window.gravity * gravity_n / np.linalg.norm(gravity_n)
+    basis = _sphere_basis(chi0)
+    ba = np.zeros(3) if accel_bias_n is None else np.asarray(accel_bias_n, float)
+    theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), ba, np.zeros(3))
+    _, j_theta = residual_and_jacobian(prob, theta, chi0, basis)
+    sigma_p, j_p, g_theta, g_p = imu_error_model(window, prob, theta, chi0, basis, gyro_bias_var)
     s_e = j_p @ sigma_p @ j_p.T + np.eye(j_p.shape[0])
     from scipy.linalg import cho_factor, cho_solve
 
