@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from vifuse_cli.geometry import hat, so3_exp
 from vifuse_cli.solvers.coop_common import SCALE_SNR_MIN
-from vifuse_cli.solvers.problem import SingleWindow, Solution
+from vifuse_cli.solvers.problem import ImuNoiseParams, SingleWindow, Solution
 from vifuse_cli.solvers.single_closed_form import (
     BIAS_PRIOR_SIGMA,
     BiasPrior,
@@ -107,6 +107,57 @@ MIN_TRACK_IMAGES = 3
 # of itself). A feature whose own distance is that uncertain in an otherwise ``ok`` window is not reported
 # (NaN row, ``extra["unlocated_features"]``).
 WEAK_SCALE_RELATIVE_SD = 1.0 / SCALE_SNR_MIN
+
+
+# In-flight IMU noise measured in the window (:func:`measured_imu_noise`). An unfiltered MEMS IMU on a drone folds
+# propeller vibration (80-200 Hz and harmonics) into the band the estimator uses: at 100 Hz the in-flight density was
+# 0.1-0.43 m/s^2/sqrt(Hz) against the 0.002 the rig states (robustness real-vib-100, measured - true samples),
+# normalized velocity errors of ml ~20-35 (chi2_3 median 2.37). A measured density above the stated one by this
+# ratio replaces it (observability and covariance); below it the rig's value stands (the estimate's own spread).
+# The gyro density is not measured (see measured_imu_noise).
+IMU_NOISE_MEASURED_RATIO = 2.0
+MIN_NOISE_INTERVALS = 10  # second differences needed to measure the density
+_CHI2_1_MEDIAN = 0.454936  # median of chi2 with 1 degree of freedom
+
+
+def measured_imu_noise(window: SingleWindow) -> tuple[float, int]:
+    """(accelerometer density m/s^2/sqrt(Hz), fourth differences used) of the IMU noise in this window, from its
+    preintegrated double integral ``beta_1`` at the image times (no raw samples needed).
+
+    With images every ``h`` (uniform: spacing within 10 % of the median, else NaN), ``u_j = (beta_j+1 - beta_j) / h``
+    is the mean velocity over an interval, and ``D_j = (u_j - 3 u_j+1 + 3 u_j+2 - u_j+3) / h`` the second difference
+    of triangle-weighted mean accelerations (kernel nodes [0, 1, -2, 1, 0] / h over ``t_j .. t_j+4``): white noise of
+    density ``q`` gives ``var D = q^2 8 / (3 h)`` per axis, a smooth flight's part is ``~a w^4 h^2`` (loops, < 1 Hz:
+    well under a mm/s^2 at 20 Hz images), and a vibration line at ``f >> 1/h`` leaks only ``~1/(pi f h)^2``
+    (the triangle's sinc^2) -- what the bearings see of it through ``beta``. ``q^2`` is the median of the squared
+    normalized ``D`` (all axes) over the chi2_1 median (robust to a manoeuvre). NaN when the window has fewer than
+    ``MIN_NOISE_INTERVALS`` of them. The gyro is not measured (only ``C`` at the image times: a single integral)."""
+    t, first = np.unique(np.asarray(window.imu.times, float), return_index=True)
+    if len(t) < MIN_NOISE_INTERVALS + 5:
+        return float("nan"), 0
+    h_all = np.diff(t)
+    h = float(np.median(h_all))
+    if h <= 0 or np.max(np.abs(h_all - h)) > 0.1 * h:
+        return float("nan"), 0
+    beta = np.asarray(window.imu.beta_1, float)[first]
+    u = np.diff(beta, axis=0) / h
+    d = (u[:-3] - 3.0 * u[1:-2] + 3.0 * u[2:-1] - u[3:]) / h
+    z2 = (d * d) / (8.0 / (3.0 * h))
+    return float(np.sqrt(np.median(z2) / _CHI2_1_MEDIAN)), len(d)
+
+
+def with_measured_imu_noise(window: SingleWindow, ratio: float = IMU_NOISE_MEASURED_RATIO
+                            ) -> tuple[SingleWindow, dict]:
+    """The window with its accelerometer noise density raised to the measured one (:func:`measured_imu_noise`) when
+    that exceeds the stated one by ``ratio``, and what was measured (``extra["imu_noise_measured"]``)."""
+    accel, n = measured_imu_noise(window)
+    stated: ImuNoiseParams = window.noise
+    info = {"accel_density": accel, "differences": n, "accel_ratio": accel / stated.accel_noise_density,
+            "used": False}
+    if n == 0 or not info["accel_ratio"] > ratio:
+        return window, info
+    info["used"] = True
+    return replace(window, noise=replace(stated, accel_noise_density=accel)), info
 
 
 def _tangent_basis(v: Array) -> Array:
@@ -640,7 +691,8 @@ def inconsistent_status(stats: dict[str, float]) -> str | None:
 def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool | None = None,
               max_iterations: int = 50, bias_prior_sigma: BiasPrior = BIAS_PRIOR_SIGMA,
               huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA,
-              start_bias_prior_sigma: float | None = START_BIAS_PRIOR_SIGMA, imu_noise: bool = True) -> Solution:
+              start_bias_prior_sigma: float | None = START_BIAS_PRIOR_SIGMA, imu_noise: bool = True,
+            measure_imu_noise: bool = True) -> Solution:
     """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
     refine by Levenberg-Marquardt, report the state at t_ref with its covariance.
 
@@ -675,6 +727,14 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
     )
 
     start = time.perf_counter()
+    imu_info: dict = {}
+    imu_note = ""
+    if measure_imu_noise:
+        window, imu_info = with_measured_imu_noise(window)
+        if imu_info["used"]:
+            imu_note = (f"accelerometer noise measured in the window {imu_info['accel_density']:.2e} m/s^2/sqrt(Hz), "
+                        f"{imu_info['accel_ratio']:.1f} x the rig's (> {IMU_NOISE_MEASURED_RATIO:g} x: used; "
+                        "aliased vibration?)")
     auto_gyro = ""
     if estimate_gyro_bias is None:
         estimate_gyro_bias = gyro_bias_unknown(window)
@@ -690,7 +750,9 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
         if observability_status(window, sys0) is None:  # solve without the bias, say why
             bias_note, reason, sys, estimate_accel_bias = f"accelerometer bias not estimated ({reason})", None, sys0, False
     if reason:
-        return failed(window, reason, start)
+        if imu_info.get("used"):
+            reason += f" ({imu_note})"
+        return failed(window, reason, start, imu_noise_measured=imu_info)
     if np.ndim(bias_prior_sigma) == 0:  # a turn-on sigma: tight along gravity when the window stage measured it
         bias_prior_sigma = accel_bias_prior(window, bias_prior_sigma)
     start_prior = cap_bias_prior(bias_prior_sigma, start_bias_prior_sigma)
@@ -801,7 +863,9 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
                      velocity_sd_bearings=np.sqrt(np.diag(cov_bearings[:3, :3])).tolist(),
                      velocity_sd_imu=np.sqrt(np.clip(np.diag(cov_imu[:3, :3]), 0.0, None)).tolist(),
                      relative_sd_features=rel_f, _tracks=tracks,
-                     note="; ".join(x for x in (lin.note, bias_note, auto_gyro, gyro_note, scale_note) if x))
+                     imu_noise_measured=imu_info,
+                     note="; ".join(x for x in (lin.note, bias_note, auto_gyro, gyro_note, scale_note, imu_note)
+                                     if x))
     summarize(sol)
     sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
     return sol
