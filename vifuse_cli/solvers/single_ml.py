@@ -929,14 +929,14 @@ def preintegration_error_covariance(times: Array, rot: Array, accel_n: Array, no
 
 
 def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array,
-                    gyro_bias_var: float) -> tuple[Array, Array, Array, Array]:
+                    gyro_bias_var: float, n_rows: int) -> tuple[Array, Array, Array, Array]:
     """Linear model of the preintegration errors at a state ``theta`` (N unknowns of ``prob``):
     ``(sigma_p, j_p, g_theta, g_p)``. ``p`` stacks ``[phi, dvel, dbeta]`` (9 each) at the image times and at t_ref
     (sorted, duplicates merged), Gaussian with ``sigma_p`` (:func:`preintegration_error_covariance` from
     ``window.noise`` and ``gyro_bias_var``); ``j_p`` (rows of ``residual_and_jacobian``, prior rows zero) and
     ``g_p`` are the derivatives of the whitened residuals and of the state at t_ref (:func:`reference_state`)
-    with respect to ``p``, ``g_theta`` that of the state with respect to ``theta`` (central differences)."""
-    _, j_theta = residual_and_jacobian(prob, theta, chi0, basis)
+    with respect to ``p``, ``g_theta`` that of the state with respect to ``theta`` (central differences).
+    ``n_rows``: the rows of ``residual_and_jacobian`` (bearings first, then the prior rows)."""
     n_b = len(prob.times)
     # the grid: the image times and t_ref, sorted, without duplicates (t_ref may be an image time)
     img_t, inverse = np.unique(prob.times, return_inverse=True)
@@ -955,7 +955,7 @@ def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: A
     # J_p: bearing residuals against phi (left rotation error) and dbeta at their image (central differences)
     eps = 1e-7
     n_p = 9 * len(grid)
-    j_p = np.zeros((j_theta.shape[0], n_p))
+    j_p = np.zeros((n_rows, n_p))
     feats, vel, chi, ba_, bg = _unpack(prob, theta, chi0, basis)
     for c in range(6):
         cols = 9 * img_pos[inverse] + (c if c < 3 else 3 + c)  # phi: 0..2, dbeta: 6..8
@@ -1011,7 +1011,7 @@ def imu_noise_covariance(window: SingleWindow, prob: MlProblem, theta: Array, ch
     errors of 3.4-7 (chi2_3 median 2.37) at the stated densities."""
     flat = replace(prob, huber=None)
     _, jac = residual_and_jacobian(flat, theta, chi0, basis)
-    sigma_p, j_p, g_theta, g_p = imu_error_model(window, flat, theta, chi0, basis, gyro_bias_var)
+    sigma_p, j_p, g_theta, g_p = imu_error_model(window, flat, theta, chi0, basis, gyro_bias_var, jac.shape[0])
     a = np.linalg.pinv(jac.T @ jac) @ jac.T
     m = g_p - g_theta @ (a @ j_p)
     cov = m @ sigma_p @ m.T
@@ -1044,7 +1044,8 @@ def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Ar
     ba = np.zeros(3) if accel_bias_n is None else np.asarray(accel_bias_n, float)
     theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), ba, np.zeros(3))
     _, j_theta = residual_and_jacobian(prob, theta, chi0, basis)
-    sigma_p, j_p, g_theta, g_p = imu_error_model(window, prob, theta, chi0, basis, gyro_bias_var)
+    sigma_p, j_p, g_theta, g_p = imu_error_model(window, prob, theta, chi0, basis, gyro_bias_var,
+                                                 j_theta.shape[0])
     s_e = j_p @ sigma_p @ j_p.T + np.eye(j_p.shape[0])
     from scipy.linalg import cho_factor, cho_solve
 
