@@ -939,7 +939,7 @@ def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: A
     ``n_rows``: the rows of ``residual_and_jacobian`` (bearings first, then the prior rows)."""
     n_b = len(prob.times)
     # the grid: the image times and t_ref, sorted, without duplicates (t_ref may be an image time)
-    img_t, inverse = np.unique(prob.times, return_inverse=True)
+    img_t, img_first, inverse = np.unique(prob.times, return_index=True, return_inverse=True)  # times may be unsorted
     t_ref = float(window.reference.times[0])
     grid = np.unique(np.concatenate([img_t, [t_ref]]))
     img_pos = np.searchsorted(grid, img_t)
@@ -947,8 +947,9 @@ def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: A
     rot_grid = np.empty((len(grid), 3, 3))
     vel_grid = np.empty((len(grid), 3))
     rot_grid[ref_pos], vel_grid[ref_pos] = window.reference.rot_1[0], window.reference.vel_1[0]
-    rot_grid[img_pos] = prob.rot[np.searchsorted(prob.times, img_t)]
-    vel_grid[img_pos] = window.imu.vel_1[np.searchsorted(window.imu.times, img_t)]
+    rot_grid[img_pos] = prob.rot[img_first]
+    imu_t, imu_first = np.unique(np.asarray(window.imu.times, float), return_index=True)
+    vel_grid[img_pos] = window.imu.vel_1[imu_first[np.searchsorted(imu_t, img_t)]]
     # specific force in N by differentiating the preintegrated velocity on the grid (smooth flight)
     acc = np.gradient(vel_grid, grid, axis=0, edge_order=1) if len(grid) > 1 else np.zeros((1, 3))
     sigma_p = preintegration_error_covariance(grid, rot_grid, acc, window.noise, gyro_bias_var)
