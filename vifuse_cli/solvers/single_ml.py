@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from vifuse_cli.geometry import hat, so3_exp
 from vifuse_cli.solvers.coop_common import SCALE_SNR_MIN
-from vifuse_cli.solvers.problem import SingleWindow, Solution
+from vifuse_cli.solvers.problem import ImuNoiseParams, SingleWindow, Solution
 from vifuse_cli.solvers.single_closed_form import (
     BIAS_PRIOR_SIGMA,
     BiasPrior,
@@ -107,6 +107,57 @@ MIN_TRACK_IMAGES = 3
 # of itself). A feature whose own distance is that uncertain in an otherwise ``ok`` window is not reported
 # (NaN row, ``extra["unlocated_features"]``).
 WEAK_SCALE_RELATIVE_SD = 1.0 / SCALE_SNR_MIN
+
+
+# In-flight IMU noise measured in the window (:func:`measured_imu_noise`). An unfiltered MEMS IMU on a drone folds
+# propeller vibration (80-200 Hz and harmonics) into the band the estimator uses: at 100 Hz the in-flight density was
+# 0.1-0.43 m/s^2/sqrt(Hz) against the 0.002 the rig states (robustness real-vib-100, measured - true samples),
+# normalized velocity errors of ml ~20-35 (chi2_3 median 2.37). A measured density above the stated one by this
+# ratio replaces it (observability and covariance); below it the rig's value stands (the estimate's own spread).
+# The gyro density is not measured (see measured_imu_noise).
+IMU_NOISE_MEASURED_RATIO = 2.0
+MIN_NOISE_INTERVALS = 10  # second differences needed to measure the density
+_CHI2_1_MEDIAN = 0.454936  # median of chi2 with 1 degree of freedom
+
+
+def measured_imu_noise(window: SingleWindow) -> tuple[float, int]:
+    """(accelerometer density m/s^2/sqrt(Hz), fourth differences used) of the IMU noise in this window, from its
+    preintegrated double integral ``beta_1`` at the image times (no raw samples needed).
+
+    With images every ``h`` (uniform: spacing within 10 % of the median, else NaN), ``u_j = (beta_j+1 - beta_j) / h``
+    is the mean velocity over an interval, and ``D_j = (u_j - 3 u_j+1 + 3 u_j+2 - u_j+3) / h`` the second difference
+    of triangle-weighted mean accelerations (kernel nodes [0, 1, -2, 1, 0] / h over ``t_j .. t_j+4``): white noise of
+    density ``q`` gives ``var D = q^2 8 / (3 h)`` per axis, a smooth flight's part is ``~a w^4 h^2`` (loops, < 1 Hz:
+    well under a mm/s^2 at 20 Hz images), and a vibration line at ``f >> 1/h`` leaks only ``~1/(pi f h)^2``
+    (the triangle's sinc^2) -- what the bearings see of it through ``beta``. ``q^2`` is the median of the squared
+    normalized ``D`` (all axes) over the chi2_1 median (robust to a manoeuvre). NaN when the window has fewer than
+    ``MIN_NOISE_INTERVALS`` of them. The gyro is not measured (only ``C`` at the image times: a single integral)."""
+    t, first = np.unique(np.asarray(window.imu.times, float), return_index=True)
+    if len(t) < MIN_NOISE_INTERVALS + 5:
+        return float("nan"), 0
+    h_all = np.diff(t)
+    h = float(np.median(h_all))
+    if h <= 0 or np.max(np.abs(h_all - h)) > 0.1 * h:
+        return float("nan"), 0
+    beta = np.asarray(window.imu.beta_1, float)[first]
+    u = np.diff(beta, axis=0) / h
+    d = (u[:-3] - 3.0 * u[1:-2] + 3.0 * u[2:-1] - u[3:]) / h
+    z2 = (d * d) / (8.0 / (3.0 * h))
+    return float(np.sqrt(np.median(z2) / _CHI2_1_MEDIAN)), len(d)
+
+
+def with_measured_imu_noise(window: SingleWindow, ratio: float = IMU_NOISE_MEASURED_RATIO
+                            ) -> tuple[SingleWindow, dict]:
+    """The window with its accelerometer noise density raised to the measured one (:func:`measured_imu_noise`) when
+    that exceeds the stated one by ``ratio``, and what was measured (``extra["imu_noise_measured"]``)."""
+    accel, n = measured_imu_noise(window)
+    stated: ImuNoiseParams = window.noise
+    info = {"accel_density": accel, "differences": n, "accel_ratio": accel / stated.accel_noise_density,
+            "used": False}
+    if n == 0 or not info["accel_ratio"] > ratio:
+        return window, info
+    info["used"] = True
+    return replace(window, noise=replace(stated, accel_noise_density=accel)), info
 
 
 def _tangent_basis(v: Array) -> Array:
@@ -640,7 +691,8 @@ def inconsistent_status(stats: dict[str, float]) -> str | None:
 def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyro_bias: bool | None = None,
               max_iterations: int = 50, bias_prior_sigma: BiasPrior = BIAS_PRIOR_SIGMA,
               huber: float | None = HUBER_K, gyro_bias_prior_sigma: float | None = GYRO_BIAS_PRIOR_SIGMA,
-              start_bias_prior_sigma: float | None = START_BIAS_PRIOR_SIGMA) -> Solution:
+              start_bias_prior_sigma: float | None = START_BIAS_PRIOR_SIGMA, imu_noise: bool = True,
+            measure_imu_noise: bool = True) -> Solution:
     """The ``ml`` method: initialize from the |chi| = g closed form (with the bias when it is observable),
     refine by Levenberg-Marquardt, report the state at t_ref with its covariance.
 
@@ -660,7 +712,10 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
     stated sigmas that are bearing noise (as large as the noise from successive differences, no heavy tail) rescale
     the sigmas and the fit is repeated (``extra["bearing_sigma_scale"]``); ``inconsistent: ...`` when they are not
     noise; ``weak_scale: ...`` when the covariance leaves the speed or the mean feature distance uncertain beyond
-    ``WEAK_SCALE_RELATIVE_SD`` of itself (``extra["relative_sd_speed"]``, ``["relative_sd_distance"]``). The
+    ``WEAK_SCALE_RELATIVE_SD`` of itself (``extra["relative_sd_speed"]``, ``["relative_sd_distance"]``).
+    The covariance counts the IMU noise ``window.noise`` states (:func:`imu_noise_covariance`; ``imu_noise=False``:
+    bearings only, the IMU taken as exact); ``extra["velocity_sd_bearings"]`` / ``["velocity_sd_imu"]`` split
+    the velocity standard deviations. The
     per-track statistics for :func:`ml_method` are in ``extra["_tracks"]`` (removed by it)."""
     from vifuse_cli.solvers.single_agent import (
         degenerate_status,
@@ -672,6 +727,14 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
     )
 
     start = time.perf_counter()
+    imu_info: dict = {}
+    imu_note = ""
+    if measure_imu_noise:
+        window, imu_info = with_measured_imu_noise(window)
+        if imu_info["used"]:
+            imu_note = (f"accelerometer noise measured in the window {imu_info['accel_density']:.2e} m/s^2/sqrt(Hz), "
+                        f"{imu_info['accel_ratio']:.1f} x the rig's (> {IMU_NOISE_MEASURED_RATIO:g} x: used; "
+                        "aliased vibration?)")
     auto_gyro = ""
     if estimate_gyro_bias is None:
         estimate_gyro_bias = gyro_bias_unknown(window)
@@ -687,7 +750,9 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
         if observability_status(window, sys0) is None:  # solve without the bias, say why
             bias_note, reason, sys, estimate_accel_bias = f"accelerometer bias not estimated ({reason})", None, sys0, False
     if reason:
-        return failed(window, reason, start)
+        if imu_info.get("used"):
+            reason += f" ({imu_note})"
+        return failed(window, reason, start, imu_noise_measured=imu_info)
     if np.ndim(bias_prior_sigma) == 0:  # a turn-on sigma: tight along gravity when the window stage measured it
         bias_prior_sigma = accel_bias_prior(window, bias_prior_sigma)
     start_prior = cap_bias_prior(bias_prior_sigma, start_bias_prior_sigma)
@@ -734,7 +799,12 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
                             best.gyro_bias)
     basis = _sphere_basis(best.gravity_n)
     _, jac = residual_and_jacobian(prob, theta, best.gravity_n, basis)
-    cov = _map_covariance(window, prob, theta, best.gravity_n, basis, jac)
+    cov_bearings = _map_covariance(window, prob, theta, best.gravity_n, basis, jac)
+    cov_imu = np.zeros_like(cov_bearings)
+    if prob.whitened and imu_noise:  # the IMU noise the rig states, propagated through the estimate
+        residual_gyro_var = 0.0 if estimate_gyro_bias else GYRO_BIAS_PRIOR_SIGMA ** 2
+        cov_imu = imu_noise_covariance(window, prob, theta, best.gravity_n, basis, residual_gyro_var)
+    cov = cov_bearings + cov_imu
     i = 6
     ba = state[i:i + 3] if estimate_accel_bias else None
     i += 3 * estimate_accel_bias
@@ -790,8 +860,12 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
                      n_features_used=len(sys.used_features), dropped_features=list(sys.dropped),
                      exact_bias_jacobians=sys.exact_bias_jacobians, whitened_cost=best.cost, consistency=stats,
                      bearing_sigma_scale=sigma_scale, relative_sd_speed=rel_v, relative_sd_distance=rel_d,
+                     velocity_sd_bearings=np.sqrt(np.diag(cov_bearings[:3, :3])).tolist(),
+                     velocity_sd_imu=np.sqrt(np.clip(np.diag(cov_imu[:3, :3]), 0.0, None)).tolist(),
                      relative_sd_features=rel_f, _tracks=tracks,
-                     note="; ".join(x for x in (lin.note, bias_note, auto_gyro, gyro_note, scale_note) if x))
+                     imu_noise_measured=imu_info,
+                     note="; ".join(x for x in (lin.note, bias_note, auto_gyro, gyro_note, scale_note, imu_note)
+                                     if x))
     summarize(sol)
     sol.extra["runtime_us"] = (time.perf_counter() - start) * 1e6
     return sol
@@ -854,35 +928,18 @@ def preintegration_error_covariance(times: Array, rot: Array, accel_n: Array, no
     return cov
 
 
-def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
-                         accel_bias_n: Array | None = None, gyro_bias_var: float = 0.0,
-                         bias_prior_sigma: BiasPrior = None, gyro_bias: bool = False) -> Array:
-    """Hybrid Cramer-Rao bound of the state at t_ref [V, chi, b_a, F_k] counting the IMU noise.
-
-    The bearings are ``r = J_theta theta + J_p p + n`` (whitened, linearized at the truth ``theta``: the window-start
-    unknowns, accelerometer bias unknown) where ``p`` are the preintegration errors at the image times and at
-    t_ref, Gaussian with the covariance of :func:`preintegration_error_covariance` (white noise, random walks,
-    the residual gyro bias), and the state at t_ref is ``s = G_theta theta + G_p p`` (the reference
-    preintegration is noisy too; signs as in the observation ``-r(theta_0)``). The bound is the covariance of
-    the best linear unbiased estimator of ``s`` (unbiased for every theta; p random):
-    ``L = G_p K + (G_theta - G_p K J_theta) A``, with
-    ``A = (J^T S^-1 J)^-1 J^T S^-1``, ``S = J_p Sigma_p J_p^T + I``, ``K = Sigma_p J_p^T S^-1``; for this linear
-    Gaussian model it is the hybrid CRB. ``bias_prior_sigma`` adds the prior's rows, as ``ml`` has them.
-    ``gyro_bias``: the constant gyro bias is an unknown too (state [V, chi, b_a, b_g, F_k]); pass
-    ``gyro_bias_var = 0`` then (its random part is the parameter).
-    """
-
-    used = np.arange(len(window.feature_ids))
-    prob = make_problem(window, used, True, gyro_bias, bias_prior_sigma)
-    prob.huber = None
-    chi0 = window.gravity * gravity_n / np.linalg.norm(gravity_n)
-    basis = _sphere_basis(chi0)
-    ba = np.zeros(3) if accel_bias_n is None else np.asarray(accel_bias_n, float)
-    theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), ba, np.zeros(3))
-    _, j_theta = residual_and_jacobian(prob, theta, chi0, basis)
+def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array,
+                    gyro_bias_var: float, n_rows: int) -> tuple[Array, Array, Array, Array]:
+    """Linear model of the preintegration errors at a state ``theta`` (N unknowns of ``prob``):
+    ``(sigma_p, j_p, g_theta, g_p)``. ``p`` stacks ``[phi, dvel, dbeta]`` (9 each) at the image times and at t_ref
+    (sorted, duplicates merged), Gaussian with ``sigma_p`` (:func:`preintegration_error_covariance` from
+    ``window.noise`` and ``gyro_bias_var``); ``j_p`` (rows of ``residual_and_jacobian``, prior rows zero) and
+    ``g_p`` are the derivatives of the whitened residuals and of the state at t_ref (:func:`reference_state`)
+    with respect to ``p``, ``g_theta`` that of the state with respect to ``theta`` (central differences).
+    ``n_rows``: the rows of ``residual_and_jacobian`` (bearings first, then the prior rows)."""
     n_b = len(prob.times)
     # the grid: the image times and t_ref, sorted, without duplicates (t_ref may be an image time)
-    img_t, inverse = np.unique(prob.times, return_inverse=True)
+    img_t, img_first, inverse = np.unique(prob.times, return_index=True, return_inverse=True)  # times may be unsorted
     t_ref = float(window.reference.times[0])
     grid = np.unique(np.concatenate([img_t, [t_ref]]))
     img_pos = np.searchsorted(grid, img_t)
@@ -890,15 +947,16 @@ def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Ar
     rot_grid = np.empty((len(grid), 3, 3))
     vel_grid = np.empty((len(grid), 3))
     rot_grid[ref_pos], vel_grid[ref_pos] = window.reference.rot_1[0], window.reference.vel_1[0]
-    rot_grid[img_pos] = prob.rot[np.searchsorted(prob.times, img_t)]
-    vel_grid[img_pos] = window.imu.vel_1[np.searchsorted(window.imu.times, img_t)]
+    rot_grid[img_pos] = prob.rot[img_first]
+    imu_t, imu_first = np.unique(np.asarray(window.imu.times, float), return_index=True)
+    vel_grid[img_pos] = window.imu.vel_1[imu_first[np.searchsorted(imu_t, img_t)]]
     # specific force in N by differentiating the preintegrated velocity on the grid (smooth flight)
     acc = np.gradient(vel_grid, grid, axis=0, edge_order=1) if len(grid) > 1 else np.zeros((1, 3))
     sigma_p = preintegration_error_covariance(grid, rot_grid, acc, window.noise, gyro_bias_var)
     # J_p: bearing residuals against phi (left rotation error) and dbeta at their image (central differences)
     eps = 1e-7
     n_p = 9 * len(grid)
-    j_p = np.zeros((j_theta.shape[0], n_p))
+    j_p = np.zeros((n_rows, n_p))
     feats, vel, chi, ba_, bg = _unpack(prob, theta, chi0, basis)
     for c in range(6):
         cols = 9 * img_pos[inverse] + (c if c < 3 else 3 + c)  # phi: 0..2, dbeta: 6..8
@@ -938,6 +996,57 @@ def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Ar
                 ref = replace(ref0, beta_1=ref0.beta_1 + d)
             outs.append(reference_state(replace(window, reference=ref), prob, feats, vel, chi, ba_, bg))
         g_p[:, 9 * ref_pos + c] = (outs[0] - outs[1]) / (2 * eps)
+    return sigma_p, j_p, g_theta, g_p
+
+
+def imu_noise_covariance(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array,
+                         gyro_bias_var: float) -> Array:
+    """What the IMU noise adds to the covariance of ``ml``'s state at t_ref (same rows as :func:`_map_covariance`).
+
+    ``ml`` weights the bearings only, so to first order its error is ``ds = G_theta dtheta + G_p p`` with
+    ``dtheta = -A (J_p p + n)``, ``A = (J^T J)^-1 J^T`` (its Gauss-Newton step, prior rows included): the bearing
+    part ``G_theta (J^T J)^-1 G_theta^T`` is :func:`_map_covariance`, the IMU part (returned) is
+    ``M sigma_p M^T`` with ``M = G_p - G_theta A J_p`` (:func:`imu_error_model`: white noise and random walks
+    from ``window.noise``, the residual gyro bias of variance ``gyro_bias_var``). Unweighted by the Huber loss
+    (inliers). Without it the covariance takes the IMU as exact: measured on real-IMU flights, normalized velocity
+    errors of 3.4-7 (chi2_3 median 2.37) at the stated densities."""
+    flat = replace(prob, huber=None)
+    _, jac = residual_and_jacobian(flat, theta, chi0, basis)
+    sigma_p, j_p, g_theta, g_p = imu_error_model(window, flat, theta, chi0, basis, gyro_bias_var, jac.shape[0])
+    a = np.linalg.pinv(jac.T @ jac) @ jac.T
+    m = g_p - g_theta @ (a @ j_p)
+    cov = m @ sigma_p @ m.T
+    return 0.5 * (cov + cov.T)
+
+
+def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,
+                         accel_bias_n: Array | None = None, gyro_bias_var: float = 0.0,
+                         bias_prior_sigma: BiasPrior = None, gyro_bias: bool = False) -> Array:
+    """Hybrid Cramer-Rao bound of the state at t_ref [V, chi, b_a, F_k] counting the IMU noise.
+
+    The bearings are ``r = J_theta theta + J_p p + n`` (whitened, linearized at the truth ``theta``: the window-start
+    unknowns, accelerometer bias unknown) where ``p`` are the preintegration errors at the image times and at
+    t_ref, Gaussian with the covariance of :func:`preintegration_error_covariance` (white noise, random walks,
+    the residual gyro bias), and the state at t_ref is ``s = G_theta theta + G_p p`` (the reference
+    preintegration is noisy too; signs as in the observation ``-r(theta_0)``). The bound is the covariance of
+    the best linear unbiased estimator of ``s`` (unbiased for every theta; p random):
+    ``L = G_p K + (G_theta - G_p K J_theta) A``, with
+    ``A = (J^T S^-1 J)^-1 J^T S^-1``, ``S = J_p Sigma_p J_p^T + I``, ``K = Sigma_p J_p^T S^-1``; for this linear
+    Gaussian model it is the hybrid CRB. ``bias_prior_sigma`` adds the prior's rows, as ``ml`` has them.
+    ``gyro_bias``: the constant gyro bias is an unknown too (state [V, chi, b_a, b_g, F_k]); pass
+    ``gyro_bias_var = 0`` then (its random part is the parameter).
+    """
+
+    used = np.arange(len(window.feature_ids))
+    prob = make_problem(window, used, True, gyro_bias, bias_prior_sigma)
+    prob.huber = None
+    chi0 = window.gravity * gravity_n / np.linalg.norm(gravity_n)
+    basis = _sphere_basis(chi0)
+    ba = np.zeros(3) if accel_bias_n is None else np.asarray(accel_bias_n, float)
+    theta = _theta_from(prob, np.asarray(features_n, float), np.asarray(velocity_n, float), ba, np.zeros(3))
+    _, j_theta = residual_and_jacobian(prob, theta, chi0, basis)
+    sigma_p, j_p, g_theta, g_p = imu_error_model(window, prob, theta, chi0, basis, gyro_bias_var,
+                                                 j_theta.shape[0])
     s_e = j_p @ sigma_p @ j_p.T + np.eye(j_p.shape[0])
     from scipy.linalg import cho_factor, cho_solve
 
