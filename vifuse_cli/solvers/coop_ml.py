@@ -61,8 +61,8 @@ from vifuse_cli.solvers.coop_common import (
     tangent_basis,
 )
 from vifuse_cli.solvers.coop_imu_modes import ImuModes, _grid, build_modes
-from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, Solution
-from vifuse_cli.solvers.single_closed_form import BIAS_PRIOR_SIGMA
+from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, ImuNoiseParams, Solution
+from vifuse_cli.solvers.single_closed_form import BIAS_PRIOR_SIGMA, MAX_PLAUSIBLE_ACCEL_BIAS
 
 _dgesv = lapack.dgesv
 
@@ -1308,6 +1308,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     reference = window.reference
     g_z = None
     joint = None
+    imu_factors, imu_tests = (1.0, 1.0), []
     if modes is not None:  # second stage: the preintegration errors as unknowns with their prior
         iterations = joint_iterations
         classified = False  # the rays classified at the joint estimate already
@@ -1326,6 +1327,11 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 obs, outlier = inliers_b, outlier_b
                 n_out = int(np.sum(outlier))
                 xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z)
+        if noise_modes:  # the IMU noise the data show, when it is clearly more than the window states
+            xi, eta, rot, z, joint, modes, imu_factors, imu_tests = imu_variance_refit(
+                window, obs, modes, xi, eta, rot, z, joint, accel_bias, accel_bias_prior_sigma, iterations)
+            window = replace(window, noise_1=scaled_noise(window.noise_1, imu_factors[0]),
+                             noise_2=scaled_noise(window.noise_2, imu_factors[1]))
         reference, sens = corrected_reference(window, modes, z)
         g_z = reference_z_jacobian(reference, sens, xi, eta, rot)
         win_ref = replace(window, reference=reference)
@@ -1355,7 +1361,8 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                              for c in (window.cam1, window.cam2) if c is not None])
     if np.all(sig_in > 0) and np.isfinite(cond) and cond < 1e15:
         # optimistic sigmas: the bearing information divided by the a posteriori variance factor (never
-        # below the stated noise); the IMU modes' prior (unit information) is kept
+        # below the stated noise); the IMU modes' prior (unit information) is kept: when the data reject the
+        # stated IMU noise, imu_variance_refit has scaled the modes already
         scale = max(1.0, variance_factor)
         g = reference_jacobian(win_ref, eta, rot, xi)
         if joint is None:
@@ -1379,10 +1386,13 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                   f"{n_out} of {n_all} rays rejected as outliers")
     elif not cond_eq < MAX_CONDITION:
         status = f"inconsistent: ill-conditioned, condition number {cond_eq:.3g} ({n_out} of {n_all} rays rejected)"
+    elif bias_extra:
+        status = _implausible_bias_status(bias_extra["accel_bias_1"], bias_extra["accel_bias_2"], window)
     extra = {"start": name, "iterations": iters, "per_tag": any(o.slots > 1 for o in obs),
              "n_rays": int(n_all), "outliers": n_out, "outlier_fraction": n_out / max(n_all, 1),
              "noise_scale": noise_scale, "variance_factor": variance_factor, "condition_equilibrated": cond_eq,
              "xi_a": xi, "eta_a": eta, "rot_a": rot, "imu_modes": noise_modes, "accel_bias_estimated": bool(accel_bias),
+             "imu_noise_factors": imu_factors, "imu_variance_tests": imu_tests,
              **bias_extra,
              "solve_us": (time.perf_counter() - start) * 1e6}
     costs = [r[0] for r in results] + sorted(unrefined)  # the selected minimum first
@@ -1394,6 +1404,113 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         sol.status = status
         sol.covariance = None
     return sol
+
+
+# IMU variance components (robustness.md real-vib-100: aliased propeller vibration, 40-250 x the stated density in
+# band, unmodelled; the joint stage with the stated unit prior shrank the IMU errors and reported velocity
+# covariances 20 x too small). The prior |z_i|^2 of agent i's noise modes is a pseudo-observation group: with the
+# stated noise right, E |z_i|^2 = r_i, its redundancy (Foerstner's variance component estimation); far above it the
+# stated noise is too small for these data and is scaled up until it is not.
+IMU_VARIANCE_QUANTILE = 0.999  # chi-square(r_i) quantile of |z_i|^2 above which agent i's stated IMU noise is rejected
+IMU_VARIANCE_ITERATIONS = 1  # re-estimations of the factors (each: the joint stage again from the estimate)
+MIN_IMU_REDUNDANCY = 1.0  # below this, the bearings do not see agent i's IMU errors: no test
+
+
+def scaled_noise(noise: ImuNoiseParams, factor: float) -> ImuNoiseParams:
+    """``noise`` with every density and random walk times ``factor`` (the rate unchanged)."""
+    if factor == 1.0:
+        return noise
+    return replace(noise, gyro_noise_density=noise.gyro_noise_density * factor,
+                   gyro_random_walk=noise.gyro_random_walk * factor,
+                   accel_noise_density=noise.accel_noise_density * factor,
+                   accel_random_walk=noise.accel_random_walk * factor)
+
+
+def imu_mode_redundancy(joint: JointInformation, z: Array, nz: int, n_bias: int,
+                        scale: float = 1.0) -> list[tuple[float, float]]:
+    """Per agent ``(|z_i|^2, r_i)`` over its noise modes (the last ``n_bias`` of its ``nz`` columns, the
+    accelerometer bias, left out): ``r_i = sum_k (1 - (H^-1)_kk)`` over those columns, H the joint information with
+    its bearing part divided by ``scale`` (the prior's information is the identity, so ``1 - (H^-1)_kk`` is the
+    share of mode k the bearings determine). ``(H^-1)_zz = D^-1 + D^-1 H_zx S^-1 H_xz D^-1`` by blocks."""
+    nz2 = len(joint.dzz)
+    d = np.eye(nz2) + joint.dzz / scale
+    y = _spd_solve(d, np.concatenate([joint.hxz.T / scale, np.eye(nz2)], axis=1))
+    dinv_hzx, dinv = y[:, :9], y[:, 9:]
+    schur = joint.hxx / scale - joint.hxz @ dinv_hzx / scale
+    cov_diag = np.diag(dinv) + np.einsum("ij,ij->i", dinv_hzx, np.linalg.solve(schur, dinv_hzx.T).T)
+    out = []
+    for agent in (0, 1):
+        cols = np.arange(agent * nz, (agent + 1) * nz - n_bias)
+        out.append((float(np.sum(z[cols] ** 2)), float(np.sum(1.0 - cov_diag[cols]))))
+    return out
+
+
+def _rescaled_modes(window: CoopWindow, factors: tuple[float, float], accel_bias: bool, sigma: float) -> ImuModes:
+    w = replace(window, noise_1=scaled_noise(window.noise_1, factors[0]),
+                noise_2=scaled_noise(window.noise_2, factors[1]))
+    modes = build_modes(w)
+    return with_accel_bias(w, modes, sigma) if accel_bias else modes
+
+
+def imu_variance_refit(window: CoopWindow, obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Array,
+                       z: Array, joint: JointInformation, accel_bias: bool, sigma: float, iterations: int):
+    """The joint estimate with each agent's IMU noise scaled to what the bearings show, when they reject it.
+
+    The test is made on the joint problem with the bearing sigmas scaled by the bearings' own a posteriori noise
+    scale (when above 1; one joint solve from the estimate), so that noisier bearings than stated are not taken
+    for IMU errors (the two variance components of Foerstner's estimation). Agent i's stated noise is rejected
+    when ``|z_i|^2`` over its noise modes (:func:`imu_mode_redundancy`) exceeds the ``IMU_VARIANCE_QUANTILE``
+    chi-square quantile with ``r_i`` degrees of freedom (``r_i >= MIN_IMU_REDUNDANCY``). Then its noise is scaled
+    by ``sqrt(|z_i|^2 / r_i)`` and the joint stage runs again on the stated bearings from the estimate, with z
+    rescaled (``IMU_VARIANCE_ITERATIONS`` times at most: iterating further diverges where the modes absorb errors
+    they cannot represent, real-vib-100). Without a rejection the estimate is returned unchanged. Returns (xi, eta,
+    R, z, joint information, modes, (factor_1, factor_2), tests: per test and agent ``(|z_i|^2, r_i)``)."""
+    from scipy.stats import chi2
+
+    n_bias = 3 if accel_bias else 0
+    factors = [1.0, 1.0]
+    tests: list[list[tuple[float, float]]] = []
+    for _ in range(IMU_VARIANCE_ITERATIONS):
+        res = joint.residuals
+        vf = float(res @ res) / max(len(res) - 9, 1) if res is not None and len(res) else 1.0
+        try:
+            z_t, joint_t = z, joint
+            if vf > 1.0:  # the bearings at their own noise level
+                obs_t = [replace(o, sigma=o.sigma * math.sqrt(vf)) for o in obs]
+                *_, z_t, _, joint_t = refine_with_imu(obs_t, modes, xi, eta, rot, iterations=iterations, z0=z)
+            parts = imu_mode_redundancy(joint_t, z_t, modes.nz, n_bias)
+        except np.linalg.LinAlgError:
+            break
+        tests.append(parts)
+        change = [1.0, 1.0]
+        for i, (q, r) in enumerate(parts):
+            if r >= MIN_IMU_REDUNDANCY and q > chi2.ppf(IMU_VARIANCE_QUANTILE, r):
+                change[i] = q / r
+        if all(c == 1.0 for c in change):
+            break
+        new = [factors[i] * math.sqrt(change[i]) for i in (0, 1)]
+        modes_n = _rescaled_modes(window, (new[0], new[1]), accel_bias, sigma)
+        z0 = z.copy()
+        for i in (0, 1):  # the same IMU errors in the new units; the bias columns are unchanged
+            cols = slice(i * modes.nz, (i + 1) * modes.nz - n_bias)
+            z0[cols] *= factors[i] / new[i]
+        xi, eta, rot, z, _, joint = refine_with_imu(obs, modes_n, xi, eta, rot, iterations=iterations, z0=z0)
+        modes, factors = modes_n, new
+    return xi, eta, rot, z, joint, modes, (factors[0], factors[1]), tests
+
+
+def _implausible_bias_status(b1: Array, b2: Array, window: CoopWindow,
+                             bound: float = MAX_PLAUSIBLE_ACCEL_BIAS) -> str | None:
+    """``implausible_bias: ...`` when a drone's estimated residual accelerometer bias (on top of what the window
+    stage subtracted) is beyond ``bound`` m/s^2 (single_closed_form.MAX_PLAUSIBLE_ACCEL_BIAS, ~3 x the largest MEMS
+    turn-on bias, as the single-agent methods), else None: the bias unknowns absorbed what the IMU model could not
+    (robustness.md fisheye, window 11: 2.5 and 4.5 m/s^2, speed 60 % off, with the IMU modes' steps damped)."""
+    for name, b in ((window.observer, b1), (window.target, b2)):
+        norm = float(np.linalg.norm(b))
+        if not np.isfinite(norm) or norm > bound:
+            return (f"implausible_bias: |b_a| of {name} {norm:.2g} m/s^2 > {bound} (beyond any MEMS turn-on bias: "
+                    "the window does not separate the biases from the relative motion)")
+    return None
 
 
 #: solve_ml accepts a start's basin when the joint stage (IMU errors, biases) from its bearing-only minimum brings the
@@ -1593,15 +1710,28 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
         diag = np.maximum(np.diag(schur), 1e-12)
         accepted = False
         converged = False
+        y_try, schur_try, rhs_try = y, schur, rhs
         for attempt in range(6):
+            if attempt > 0 and damping > 0:  # after a rejection the z block is damped too (Marquardt, diag(D)):
+                # with IMU noise far above the stated one (the variance components) the undamped z step overshoots
+                # and every state-only damping of it is rejected
+                d_diag = 1.0 + np.diag(dzz)
+                try:
+                    y_try = _spd_solve(np.eye(nz2) + dzz + damping * np.diag(d_diag),
+                                       np.concatenate([hxz.T, gz[:, None]], axis=1))
+                except np.linalg.LinAlgError:
+                    damping = max(10 * damping, 1e-6)
+                    continue
+                schur_try = hxx - hxz @ y_try[:, :9]
+                rhs_try = gx - hxz @ y_try[:, 9]
             try:
-                dx = -_solve_small(schur + damping * np.diag(diag), rhs)
+                dx = -_solve_small(schur_try + damping * np.diag(diag), rhs_try)
             except np.linalg.LinAlgError:
                 damping = max(10 * damping, 1e-6)
                 continue
-            dz = -(y[:, 9] + y[:, :9] @ dx)
+            dz = -(y_try[:, 9] + y_try[:, :9] @ dx)
             # model decrease -g.s - s.H.s / 2 with D dz = -(g_z + H_zx dx):  s.H.s = dx.Hxx.dx + 2 dx.Hxz.dz + dz.D.dz
-            quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz - dz @ (gz + hxz.T @ dx))
+            quad = float(dx @ hxx @ dx + 2.0 * dx @ hxz @ dz + dz @ (np.eye(nz2) + dzz) @ dz)
             xi_n, eta_n, rot_n, z_n = xi + dx[:3], eta + dx[3:6], _exp_vector(dx[6:9]) @ rot, z + dz
             # a first try that will not end the iteration: its Jacobians are evaluated with its residuals (one
             # pass); after a rejection (the step may well fail again) the residuals alone

@@ -45,6 +45,7 @@ from vifuse_cli.window.bias import (
     parse_bias_option,
 )
 from vifuse_cli.window.clock import ClockOffset, estimate_clock_offset
+from vifuse_cli.window.imu_noise import effective_noise, measure_noise, noise_summary
 from vifuse_cli.window.table import WINDOWS_PER_ROW_GROUP, rows_to_table, window_row
 
 log = logging.getLogger("vifuse.window")
@@ -311,12 +312,24 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
     if gyro_bias.strip().lower() == "mocap":
         biases = _mocap_gyro_biases(dataset, rig, imu, offsets, biases)
     agents: dict[str, AgentImu] = {}
+    noise_notes: dict[str, dict] = {}
     for a in names:
         t, g, f = imu[a]
         cfg = rig.agent(a)
         flight = integrate_flight(t + np.int64(offsets[a]), g, f, biases[a].gyro_bias, biases[a].accel_bias,
                                   jacobians=(mode == "single"))
-        agents[a] = AgentImu(a, flight, _noise(cfg), _camera_centre(cfg), np.asarray(cfg.tags_b, float).reshape(-1, 3))
+        # the white-noise level the flight shows (aliased propeller vibration: imu_noise) when it exceeds the rig's
+        stated = _noise(cfg)
+        measured = measure_noise(t, g, f)
+        noise = effective_noise(stated, measured)
+        noise_notes[a] = {**noise_summary(stated, measured), "gyro_noise_density_used": noise.gyro_noise_density,
+                          "accel_noise_density_used": noise.accel_noise_density}
+        if noise != stated:
+            log.warning("agent %s: the IMU's white noise in %s Hz is %.3g rad/s/sqrt(Hz) and %.3g m/s^2/sqrt(Hz) "
+                        "(%.1f x and %.1f x the rig's densities: aliased vibration?); the windows use the larger",
+                        a, "-".join(f"{x:g}" for x in measured.band_hz), *measured.level(),
+                        measured.level()[0] / stated.gyro_noise_density, measured.level()[1] / stated.accel_noise_density)
+        agents[a] = AgentImu(a, flight, noise, _camera_centre(cfg), np.asarray(cfg.tags_b, float).reshape(-1, 3))
     bearings = read_table(dataset, "bearings")
     ok = pc.and_(pc.equal(bearings.column("status"), "ok"), pc.is_valid(bearings.column("bx")))
     bearings = bearings.filter(ok)
@@ -393,6 +406,7 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         "agents": {a: {"bias": biases[a].as_dict(),
                        "clock_offset": clocks[a].as_dict() if clocks[a] is not None else
                        {"offset_s": 0.0, "offset_ns": 0, "method": "clock: common (no alignment)"},
+                       "imu_noise": noise_notes[a],
                        "imu_samples": len(agents[a].flight), "imu_rate_hz": 1.0 / agents[a].nominal_dt_s,
                        "imu_span_ns": [agents[a].flight.t0_ns, agents[a].flight.t_end_ns]} for a in names},
         "grid": {"t_first_ns": int(t_first), "t_last_ns": int(t_last), "starts": len(starts),
