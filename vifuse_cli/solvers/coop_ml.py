@@ -1408,12 +1408,14 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
 
 # IMU variance components (robustness.md real-vib-100: aliased propeller vibration, 40-250 x the stated density in
 # band, unmodelled; the joint stage with the stated unit prior shrank the IMU errors and reported velocity
-# covariances 20 x too small). The prior |z_i|^2 of agent i's noise modes is a pseudo-observation group: with the
-# stated noise right, E |z_i|^2 = r_i, its redundancy (Foerstner's variance component estimation); far above it the
-# stated noise is too small for these data and is scaled up until it is not.
+# covariances 20 x too small). The prior of agent i's noise modes is a pseudo-observation group: with the stated noise
+# right, its estimated modes are distributed as the prior allows given the bearings (imu_mode_redundancy); far
+# outside that, the stated noise is too small for these data and is scaled up (variance component estimation).
 IMU_VARIANCE_QUANTILE = 0.999  # chi-square(r_i) quantile of |z_i|^2 above which agent i's stated IMU noise is rejected
-IMU_VARIANCE_ITERATIONS = 1  # re-estimations of the factors (each: the joint stage again from the estimate)
-MIN_IMU_REDUNDANCY = 1.0  # below this, the bearings do not see agent i's IMU errors: no test
+IMU_VARIANCE_ITERATIONS = 4  # re-estimations of the factors (each: the joint stage again from the estimate)
+IMU_VARIANCE_CONVERGED = 0.1  # relative change of a factor^2 below which the estimation ends
+MIN_IMU_REDUNDANCY = 1.0  # fewer degrees of freedom than this: the bearings do not see agent i's IMU errors, no test
+MODE_DETERMINED = 1e-3  # share of a mode combination the bearings must determine to enter the test
 
 
 def scaled_noise(noise: ImuNoiseParams, factor: float) -> ImuNoiseParams:
@@ -1428,20 +1430,28 @@ def scaled_noise(noise: ImuNoiseParams, factor: float) -> ImuNoiseParams:
 
 def imu_mode_redundancy(joint: JointInformation, z: Array, nz: int, n_bias: int,
                         scale: float = 1.0) -> list[tuple[float, float]]:
-    """Per agent ``(|z_i|^2, r_i)`` over its noise modes (the last ``n_bias`` of its ``nz`` columns, the
-    accelerometer bias, left out): ``r_i = sum_k (1 - (H^-1)_kk)`` over those columns, H the joint information with
-    its bearing part divided by ``scale`` (the prior's information is the identity, so ``1 - (H^-1)_kk`` is the
-    share of mode k the bearings determine). ``(H^-1)_zz = D^-1 + D^-1 H_zx S^-1 H_xz D^-1`` by blocks."""
+    """Per agent ``(T_i, d_i)``: the test statistic of its estimated noise modes against their prior and its degrees
+    of freedom (the accelerometer bias, the last ``n_bias`` of the agent's ``nz`` columns, left out).
+
+    With H the joint information (its bearing part divided by ``scale``; the prior's is the identity), the estimate
+    ``z_hat`` of modes drawn from their prior has the covariance ``Q = I - (H^-1)_zz`` (the part of each mode the
+    bearings determine; ``(H^-1)_zz = D^-1 + D^-1 H_zx S^-1 H_xz D^-1`` by blocks). ``T_i = z_hat^T Q^+ z_hat`` over
+    the eigenvectors of agent i's block of Q with eigenvalue above ``MODE_DETERMINED`` is chi-square with
+    ``d_i`` = their number of degrees of freedom when the stated noise is right."""
     nz2 = len(joint.dzz)
     d = np.eye(nz2) + joint.dzz / scale
     y = _spd_solve(d, np.concatenate([joint.hxz.T / scale, np.eye(nz2)], axis=1))
     dinv_hzx, dinv = y[:, :9], y[:, 9:]
     schur = joint.hxx / scale - joint.hxz @ dinv_hzx / scale
-    cov_diag = np.diag(dinv) + np.einsum("ij,ij->i", dinv_hzx, np.linalg.solve(schur, dinv_hzx.T).T)
+    cov_zz = dinv + dinv_hzx @ np.linalg.solve(schur, dinv_hzx.T)
     out = []
     for agent in (0, 1):
         cols = np.arange(agent * nz, (agent + 1) * nz - n_bias)
-        out.append((float(np.sum(z[cols] ** 2)), float(np.sum(1.0 - cov_diag[cols]))))
+        q = np.eye(len(cols)) - cov_zz[np.ix_(cols, cols)]
+        ev, vec = np.linalg.eigh(0.5 * (q + q.T))
+        keep = ev > MODE_DETERMINED
+        proj = vec[:, keep].T @ z[cols]
+        out.append((float(np.sum(proj**2 / ev[keep])), float(np.sum(keep))))
     return out
 
 
@@ -1459,12 +1469,13 @@ def imu_variance_refit(window: CoopWindow, obs: list[_Obs], modes: ImuModes, xi:
     The test is made on the joint problem with the bearing sigmas scaled by the bearings' own a posteriori noise
     scale (when above 1; one joint solve from the estimate), so that noisier bearings than stated are not taken
     for IMU errors (the two variance components of Foerstner's estimation). Agent i's stated noise is rejected
-    when ``|z_i|^2`` over its noise modes (:func:`imu_mode_redundancy`) exceeds the ``IMU_VARIANCE_QUANTILE``
-    chi-square quantile with ``r_i`` degrees of freedom (``r_i >= MIN_IMU_REDUNDANCY``). Then its noise is scaled
-    by ``sqrt(|z_i|^2 / r_i)`` and the joint stage runs again on the stated bearings from the estimate, with z
-    rescaled (``IMU_VARIANCE_ITERATIONS`` times at most: iterating further diverges where the modes absorb errors
-    they cannot represent, real-vib-100). Without a rejection the estimate is returned unchanged. Returns (xi, eta,
-    R, z, joint information, modes, (factor_1, factor_2), tests: per test and agent ``(|z_i|^2, r_i)``)."""
+    when the statistic ``T_i`` of its noise modes (:func:`imu_mode_redundancy`) exceeds the ``IMU_VARIANCE_QUANTILE``
+    chi-square quantile with its ``d_i`` degrees of freedom (``d_i >= MIN_IMU_REDUNDANCY``). Then its noise is scaled
+    by ``sqrt(T_i / d_i)`` and the joint stage runs again on the stated bearings from the estimate, with z
+    rescaled; the test and the scaling repeat (a factor is never below 1) until its square changes by less than
+    ``IMU_VARIANCE_CONVERGED``, ``IMU_VARIANCE_ITERATIONS`` times at most (the first estimate is shrunk by the
+    stated prior: 7-12 x for errors drawn at 30 x). Without a rejection the estimate is returned unchanged. Returns (xi, eta,
+    R, z, joint information, modes, (factor_1, factor_2), tests: per test and agent ``(T_i, d_i)``)."""
     from scipy.stats import chi2
 
     n_bias = 3 if accel_bias else 0
@@ -1484,9 +1495,9 @@ def imu_variance_refit(window: CoopWindow, obs: list[_Obs], modes: ImuModes, xi:
         tests.append(parts)
         change = [1.0, 1.0]
         for i, (q, r) in enumerate(parts):
-            if r >= MIN_IMU_REDUNDANCY and q > chi2.ppf(IMU_VARIANCE_QUANTILE, r):
-                change[i] = q / r
-        if all(c == 1.0 for c in change):
+            if r >= MIN_IMU_REDUNDANCY and (factors[i] > 1.0 or q > chi2.ppf(IMU_VARIANCE_QUANTILE, r)):
+                change[i] = max(q / r, 1.0 / factors[i] ** 2)  # (the stated noise is a floor)
+        if all(abs(c - 1.0) < IMU_VARIANCE_CONVERGED for c in change):
             break
         new = [factors[i] * math.sqrt(change[i]) for i in (0, 1)]
         modes_n = _rescaled_modes(window, (new[0], new[1]), accel_bias, sigma)
