@@ -1416,6 +1416,11 @@ IMU_VARIANCE_ITERATIONS = 4  # re-estimations of the factors (each: the joint st
 IMU_VARIANCE_CONVERGED = 0.1  # relative change of a factor^2 below which the estimation ends
 MIN_IMU_REDUNDANCY = 1.0  # fewer degrees of freedom than this: the bearings do not see agent i's IMU errors, no test
 MODE_DETERMINED = 1e-3  # share of a mode combination the bearings must determine to enter the test
+# the smallest T_i / d_i called a rejection: the modes are a truncation (4 cosines per channel), and bearings precise
+# enough to resolve more than they carry push the remainder into z: with IMU errors drawn at the stated noise and
+# 0.12 mrad bearings T/d is 4.2 and 4.7 (tests/test_coop_robust.py's large-IMU-error window); aliased vibration
+# (robustness.md real-vib-100, tests/test_coop_imu_noise.py at 30 x): 18-135
+MIN_IMU_VARIANCE_RATIO = 10.0
 
 
 def scaled_noise(noise: ImuNoiseParams, factor: float) -> ImuNoiseParams:
@@ -1470,7 +1475,8 @@ def imu_variance_refit(window: CoopWindow, obs: list[_Obs], modes: ImuModes, xi:
     scale (when above 1; one joint solve from the estimate), so that noisier bearings than stated are not taken
     for IMU errors (the two variance components of Foerstner's estimation). Agent i's stated noise is rejected
     when the statistic ``T_i`` of its noise modes (:func:`imu_mode_redundancy`) exceeds the ``IMU_VARIANCE_QUANTILE``
-    chi-square quantile with its ``d_i`` degrees of freedom (``d_i >= MIN_IMU_REDUNDANCY``). Then its noise is scaled
+    chi-square quantile with its ``d_i`` degrees of freedom (``d_i >= MIN_IMU_REDUNDANCY``) and ``T_i / d_i`` exceeds
+    ``MIN_IMU_VARIANCE_RATIO`` (the mode truncation's own share of T). Then its noise is scaled
     by ``sqrt(T_i / d_i)`` and the joint stage runs again on the stated bearings from the estimate, with z
     rescaled; the test and the scaling repeat (a factor is never below 1) until its square changes by less than
     ``IMU_VARIANCE_CONVERGED``, ``IMU_VARIANCE_ITERATIONS`` times at most (the first estimate is shrunk by the
@@ -1495,7 +1501,8 @@ def imu_variance_refit(window: CoopWindow, obs: list[_Obs], modes: ImuModes, xi:
         tests.append(parts)
         change = [1.0, 1.0]
         for i, (q, r) in enumerate(parts):
-            if r >= MIN_IMU_REDUNDANCY and (factors[i] > 1.0 or q > chi2.ppf(IMU_VARIANCE_QUANTILE, r)):
+            if r >= MIN_IMU_REDUNDANCY and (factors[i] > 1.0 or (q > chi2.ppf(IMU_VARIANCE_QUANTILE, r)
+                                                                and q > MIN_IMU_VARIANCE_RATIO * r)):
                 change[i] = max(q / r, 1.0 / factors[i] ** 2)  # (the stated noise is a floor)
         if all(abs(c - 1.0) < IMU_VARIANCE_CONVERGED for c in change):
             break
