@@ -246,4 +246,7 @@ def test_ml_finds_the_mirror_basin_itself(monkeypatch):
     assert "flipped up" in found.extra["start"]
     monkeypatch.setattr(coop_ml, "EXPLORE_ONE_CAMERA", False)
     mirror = solve_coop_window(window, methods, check_ambiguity=False)["ml"]
-    assert mirror.status == "ok" and rotation_error_deg(mirror.rotation, truth[2]) > 90.0
+    # switched off, ml stays in the mirror: 125 deg off and `ok` before the IMU-noise test of coop ml; that test
+    # now rejects the stated IMU noise there and the scale check with the larger noise says Property 1
+    assert rotation_error_deg(mirror.rotation, truth[2]) > 90.0
+    assert mirror.status == "ok" or mirror.status.startswith("no_relative_acceleration"), mirror.status
