@@ -147,8 +147,9 @@ def nearest_landmarks(estimates: Array, truth: Array) -> NDArray[np.int64]:
     another landmark and reported 70-370 % errors for a correct estimate).
     """
     out = np.full(estimates.shape[0], -1, dtype=np.int64)
-    norm = np.linalg.norm(np.where(np.isfinite(estimates), estimates, 0.0), axis=1)
-    usable = np.all(np.isfinite(estimates) & (np.abs(estimates) < MAX_FEATURE_COORDINATE_M), axis=1) & (norm > 1e-9)
+    bounded = np.isfinite(estimates) & (np.abs(estimates) < MAX_FEATURE_COORDINATE_M)
+    norm = np.linalg.norm(np.where(bounded, estimates, 0.0), axis=1)  # (no overflow on diverged ones)
+    usable = np.all(bounded, axis=1) & (norm > 1e-9)
     truth_norm = np.linalg.norm(truth, axis=1)
     if truth.shape[0] == 0 or not usable.any() or not (truth_norm > 0).any():
         return out
