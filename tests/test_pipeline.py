@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -345,10 +346,25 @@ def test_persistent_pool_is_not_forked_while_another_thread_runs():
     assert p.stdout.split("\n")[0] == "False [1, 4, 9]"  # refused; the fork server ran the tasks
 
 
+def _still_running(pids: list[int], timeout: float = 30.0) -> list[int]:
+    """The processes of ``pids`` still running (not gone, not zombies) after waiting up to ``timeout`` s."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while True:
+        alive = []
+        for pid in pids:
+            with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+                if "zombie" not in Path(f"/proc/{pid}/status").read_text().lower():
+                    alive.append(pid)
+        if not alive or time.monotonic() >= deadline:
+            return alive
+        time.sleep(0.1)
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_pool_workers_end_when_the_run_is_killed():
     import signal
-    import time
 
     code = (
         "import os, signal, sys\n"
@@ -363,12 +379,7 @@ def test_pool_workers_end_when_the_run_is_killed():
     assert p.returncode == -signal.SIGKILL, p.stderr
     workers = [int(x) for x in p.stdout.split()]
     assert workers
-    deadline = time.monotonic() + 30
-    alive = workers
-    while alive and time.monotonic() < deadline:
-        alive = [w for w in workers if Path(f"/proc/{w}").exists() and
-                 "zombie" not in Path(f"/proc/{w}/status").read_text().lower()]
-        time.sleep(0.1)
+    alive = _still_running(workers)
     assert not alive, f"pool workers {alive} outlived the killed run"
 
 
@@ -477,7 +488,6 @@ def test_a_stage_overlapping_the_pool_start_runs_in_a_child_is_recorded_and_then
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
 def test_a_forked_call_ends_when_the_run_is_killed():
     import signal
-    import time
 
     code = (
         "import os, signal, time\n"
@@ -492,8 +502,4 @@ def test_a_forked_call_ends_when_the_run_is_killed():
     p = _run_python(code)
     assert p.returncode == -signal.SIGKILL, p.stderr
     child = int(p.stdout.split()[0])
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline and Path(f"/proc/{child}").exists() and \
-            "zombie" not in Path(f"/proc/{child}/status").read_text().lower():
-        time.sleep(0.1)
-    assert not Path(f"/proc/{child}").exists() or "zombie" in Path(f"/proc/{child}/status").read_text().lower()
+    assert not _still_running([child]), f"forked call {child} outlived the killed run"
