@@ -4,7 +4,9 @@ Pipeline, per agent:
 
 1. Body poses from the rigid-body poses: ``T_W_B = T_W_M inv(T_B_M)`` (``T_B_M`` from the rig), so
    ``R_W_B = R_W_M R_B_M^T`` and ``p_W_B = p_W_M - R_W_B t_B_M``. Samples with non-finite values or
-   a zero quaternion (what trackers write while occluded) are dropped first.
+   a zero quaternion (what trackers write while occluded) are dropped first; of samples sharing a time
+   stamp, a repeat of the same pose is kept once, and different poses at one stamp are all dropped
+   (counted in ``BodyTrack.conflicting_duplicates``: which one is the pose at that time cannot be told).
    Then outliers - marker swaps, rigid-body flips, glitches - are dropped (:func:`pose_outliers`, a
    Hampel-type test against the midpoints of the neighbour pairs; counted in the report's mocap table).
    Quaternion sign flips between samples are harmless (everything works on rotation matrices).
@@ -219,6 +221,7 @@ class BodyTrack:
     gyro_rates: Array | None = None  # (k, 3) rad/s, w_B as recorded (bias included)
     outliers: int = 0  # samples dropped by pose_outliers (marker swaps, flips, glitches)
     invalid: int = 0  # samples dropped as non-finite or with a zero quaternion (occlusion markers)
+    conflicting_duplicates: int = 0  # samples dropped because their time stamp carries different poses
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -257,8 +260,13 @@ def body_poses(p_w_m: ArrayLike, q_w_m: ArrayLike, t_b_m: ArrayLike) -> tuple[Ar
     return p_w_b, r_w_b
 
 
+DUPLICATE_POSITION_TOL = 1e-6  # m: poses at one stamp closer than this (and ...
+DUPLICATE_ANGLE_TOL = 1e-6  # rad: ... than this) are one pose sent twice
+
+
 def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, t_b_m: ArrayLike) -> BodyTrack:
-    """Clean (finite, non-zero quaternion, sorted, de-duplicated) body track of one agent."""
+    """Clean (finite, non-zero quaternion, sorted, de-duplicated) body track of one agent: a pose repeated
+    at its stamp is kept once; a stamp with different poses keeps none (``conflicting_duplicates``)."""
     t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
     p = np.asarray(p_w_m, dtype=float).reshape(-1, 3)
     q = np.asarray(q_w_m, dtype=float).reshape(-1, 4)
@@ -268,8 +276,19 @@ def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, 
     t, p, q = t[keep], p[keep], q[keep]
     order = np.argsort(t, kind="stable")
     t, p, q = t[order], p[order], q[order]
+    conflicting = 0
     if t.size:
         first = np.concatenate([[True], np.diff(t) > 0])
+        if not first.all():
+            group = np.cumsum(first) - 1
+            lead = np.flatnonzero(first)[group]
+            qn = q / np.linalg.norm(q, axis=1, keepdims=True)
+            angle = 2.0 * np.arccos(np.clip(np.abs(np.sum(qn * qn[lead], axis=1)), 0.0, 1.0))
+            differs = (np.linalg.norm(p - p[lead], axis=1) > DUPLICATE_POSITION_TOL) | (angle > DUPLICATE_ANGLE_TOL)
+            bad_group = np.zeros(int(group[-1]) + 1, dtype=bool)
+            bad_group[group[differs]] = True
+            conflicting = int(bad_group[group].sum())
+            first &= ~bad_group[group]
         t, p, q = t[first], p[first], q[first]
     pos, rot = body_poses(p, q, t_b_m)
     times = t.astype(float) * NS
@@ -277,7 +296,7 @@ def make_track(agent: str, t_ns: ArrayLike, p_w_m: ArrayLike, q_w_m: ArrayLike, 
     if bad.any():
         times, pos, rot = times[~bad], pos[~bad], rot[~bad]
     return BodyTrack(agent, times, pos, rot, rotation_noise(times, rot), position_noise(times, pos),
-                     outliers=int(bad.sum()), invalid=invalid)
+                     outliers=int(bad.sum()), invalid=invalid, conflicting_duplicates=conflicting)
 
 
 OUTLIER_HALF_SPAN = 4  # samples either side in the running median of pose_outliers

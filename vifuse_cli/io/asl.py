@@ -9,10 +9,15 @@ EuRoC layout (column headers as the dataset writes them; a leading ``#`` and spa
     mav0/cam0/sensor.yaml                  T_BS, intrinsics, distortion, resolution
     mav0/state_groundtruth_estimate0/data.csv   #timestamp, p_RS_R_x [m], ..., q_RS_w [], q_RS_x [], ...
     mav0/vicon0/data.csv (+ sensor.yaml)   #timestamp [ns],p_RS_R_x [m],...,q_RS_w [],...
+    mav0/mocap0/data.csv                   TUM-VI: the same columns (pose of the IMU, T_B_M = identity)
 
 EuRoC quaternions are scalar first (w, x, y, z); the tables store x, y, z, w. The ground-truth
 estimate is the pose of the IMU body B itself (T_B_M = identity); vicon0 is the pose of the marker
-body, placed in B by vicon0/sensor.yaml's T_BS.
+body, placed in B by vicon0/sensor.yaml's T_BS; TUM-VI's mocap0 is the pose of the IMU (T_B_M = identity,
+or mocap0/sensor.yaml's T_BS when there is one). Pose CSVs whose header names the same columns another
+way (``timestamp, px, py, pz, qw, qx, qy, qz``; ``t, x, y, z, qx, qy, qz, qw``; ``tx``, ``position_x``,
+``orientation_w`` ...) are read by those names (:func:`pose_column_names`). The rig's ``mocap.position_unit``
+and ``mocap.quaternion_order`` override what the header says (:func:`read_euroc_pose_csv`).
 
 Motive CSV export (OptiTrack): seven header rows (take metadata; blank; Type; Name; ID; Rotation/Position;
 ``Frame,Time (Seconds),X,Y,Z,W,X,Y,Z``), rotation quaternion first, time in seconds from the take start,
@@ -273,17 +278,88 @@ def read_imu_csv(path: Path) -> Iterator[ImuBlock]:
 # ----------------------------------------------------------------------------------------- poses
 
 
-def read_euroc_pose_csv(path: Path) -> Iterator[PoseBlock]:
-    """EuRoC ``state_groundtruth_estimate0`` or ``vicon0`` ``data.csv`` (quaternion w first)."""
+_POSITION_PREFIXES = ("p_rs_r_", "position_", "pos_", "p_", "p", "t", "translation_", "")
+_QUATERNION_PREFIXES = ("q_rs_", "orientation_", "quaternion_", "rotation_", "rot_", "quat_", "q_", "q")
+POSITION_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
+
+
+def pose_column_names(line: str) -> list[str] | None:
+    """Column names for a pose CSV header that names the EuRoC columns another common way (``timestamp, px,
+    py, pz, qw, qx, qy, qz``; ``t, x, y, z, qx, qy, qz, qw``; ``tx``, ``position_x``, ``orientation_w``;
+    ``rostopic echo -p`` fields): the header's cells with the eight matched ones renamed to
+    :data:`POSE_COLUMNS`, or None. The three position (and the four quaternion) columns must share one naming."""
+    plain = [_plain_name(c) for c in line.rstrip("\r\n").split(",")]
+    plain = [re.sub(r"^(pose_)+", "", c) for c in plain]  # field.pose.position.x -> position_x
+    found: dict[str, int] = {}
+    for name in _TIME_NAMES:
+        if plain.count(name) == 1:
+            found[POSE_COLUMNS[0]] = plain.index(name)
+            break
+    for pre in _POSITION_PREFIXES:
+        if all(plain.count(pre + axis) == 1 for axis in "xyz"):
+            for col, axis in zip(POSE_COLUMNS[1:4], "xyz", strict=True):
+                found[col] = plain.index(pre + axis)
+            break
+    for pre in _QUATERNION_PREFIXES:
+        if all(plain.count(pre + axis) == 1 for axis in "wxyz"):
+            for col, axis in zip(POSE_COLUMNS[4:8], "wxyz", strict=True):
+                found[col] = plain.index(pre + axis)
+            break
+    if len(found) != len(POSE_COLUMNS) or len(set(found.values())) != len(POSE_COLUMNS):
+        return None
+    names = [f"_column_{i}" for i in range(len(plain))]
+    for col, i in found.items():
+        names[i] = col
+    return names
+
+
+def pose_csv_names(path: Path) -> list[str]:
+    """The column names of a pose CSV as :func:`read_euroc_pose_csv` reads them (:data:`POSE_COLUMNS` for the
+    eight it uses), or a RecordingError naming the header."""
+    try:
+        return _check_header(path, POSE_COLUMNS, VICON_HEADER)
+    except RecordingError:
+        other = pose_column_names(_first_line(path))
+        if other is None:
+            raise RecordingError(
+                f"{path}: line 1: expected a pose CSV header: EuRoC's {VICON_HEADER!r}, or a time column "
+                "and the columns x, y, z and qw, qx, qy, qz named another consistent way (px ... qw ...), "
+                f"got {_first_line(path).strip()!r}") from None
+        return other
+
+
+def pose_csv_quaternion_order(path: Path) -> str:
+    """The quaternion axes in the order the header of a pose CSV names them (``wxyz`` for EuRoC)."""
+    names = pose_csv_names(path)
+    return "".join(c[-1] for c in sorted(POSE_COLUMNS[4:8], key=names.index))
+
+
+def read_euroc_pose_csv(path: Path, position_unit: str | None = None,
+                        quaternion_order: str | None = None) -> Iterator[PoseBlock]:
+    """EuRoC ``state_groundtruth_estimate0``, ``vicon0`` or TUM-VI ``mocap0`` ``data.csv`` (quaternion w
+    first), or a pose CSV naming the same columns another way (:func:`pose_column_names`).
+
+    ``position_unit`` (``m``, ``cm``, ``mm``; default m) scales the positions to metres. ``quaternion_order``
+    (``wxyz`` or ``xyzw``) is the order of the four quaternion columns as they stand in the file, whatever
+    their names say (for a file whose header says w first but whose writer put x first); default: by name.
+    """
     path = Path(path)
     if not path.is_file():
         raise MissingStreamError(f"{path}: motion-capture CSV not found")
-    names = _check_header(path, POSE_COLUMNS, VICON_HEADER)
+    names = pose_csv_names(path)
+    scale = POSITION_UNITS[position_unit or "m"]
+    quat_in_file_order = sorted(POSE_COLUMNS[4:8], key=names.index)
+    if quaternion_order is not None:  # the columns' positions decide, not their names
+        by_axis = dict(zip(quaternion_order, quat_in_file_order, strict=True))
+        xyzw = [by_axis[axis] for axis in "xyzw"]
+    else:
+        xyzw = [POSE_COLUMNS[5], POSE_COLUMNS[6], POSE_COLUMNS[7], POSE_COLUMNS[4]]
     types = {POSE_COLUMNS[0]: pa.int64(), **{c: pa.float64() for c in POSE_COLUMNS[1:]}}
     for batch in _stream_csv(path, names, types):
-        cols = [batch.column(c).to_numpy(zero_copy_only=False) for c in POSE_COLUMNS]
-        q = np.column_stack([cols[5], cols[6], cols[7], cols[4]])
-        yield PoseBlock(cols[0].astype(np.int64), np.column_stack(cols[1:4]), q, {})
+        t = batch.column(POSE_COLUMNS[0]).to_numpy(zero_copy_only=False).astype(np.int64)
+        p = np.column_stack([batch.column(c).to_numpy(zero_copy_only=False) for c in POSE_COLUMNS[1:4]])
+        q = np.column_stack([batch.column(c).to_numpy(zero_copy_only=False) for c in xyzw])
+        yield PoseBlock(t, p * scale if scale != 1.0 else p, q, {})
 
 
 _LENGTH_SCALE = {"meters": 1.0, "centimeters": 1e-2, "millimeters": 1e-3}
@@ -373,21 +449,31 @@ def parse_motive_header(path: Path, rigid_body: str | None, agent: str) -> Motiv
 
 
 def read_motive_csv(
-    path: Path, rigid_body: str | None, agent: str, up_axis: str = "y"
+    path: Path, rigid_body: str | None, agent: str, up_axis: str = "y", position_unit: str | None = None,
+    quaternion_order: str | None = None,
 ) -> Iterator[PoseBlock]:
-    """Poses of one rigid body from a Motive export, converted to z-up metres (see the module docstring)."""
+    """Poses of one rigid body from a Motive export, converted to z-up metres (see the module docstring).
+    ``position_unit`` / ``quaternion_order`` (the rig's) override the export's Length Units and its
+    X, Y, Z, W column names (as :func:`read_euroc_pose_csv`)."""
     path = Path(path)
     if not path.is_file():
         raise MissingStreamError(f"{path}: Motive CSV not found")
     h = parse_motive_header(path, rigid_body, agent)
     units = h.metadata.get("Length Units", "Meters").lower()
-    if units not in _LENGTH_SCALE:
+    if position_unit is not None:
+        scale = POSITION_UNITS[position_unit]
+    elif units not in _LENGTH_SCALE:
         raise RecordingError(
             f"{path}: Length Units {units!r} not supported (Meters, Centimeters, Millimeters)"
         )
-    scale = _LENGTH_SCALE[units]
+    else:
+        scale = _LENGTH_SCALE[units]
+    rot_cols = h.rot_cols
+    if quaternion_order is not None:
+        by_axis = dict(zip(quaternion_order, sorted(h.rot_cols), strict=True))
+        rot_cols = [by_axis[axis] for axis in "xyzw"]
     names = [f"c{i}" for i in range(h.n_columns)]
-    wanted = [h.time_col, *h.rot_cols, *h.pos_cols]
+    wanted = [h.time_col, *rot_cols, *h.pos_cols]
     types = {names[i]: pa.float64() for i in wanted}
     read = pacsv.ReadOptions(skip_rows=h.header_rows, column_names=names, block_size=CSV_BLOCK)
     convert = pacsv.ConvertOptions(column_types=types, include_columns=[names[i] for i in wanted])
@@ -496,7 +582,7 @@ class AslFolder:
     imu_csv: Path
     cam_dir: Path | None
     mocap_csv: Path | None
-    mocap_kind: str | None  # 'groundtruth' | 'vicon'
+    mocap_kind: str | None  # 'groundtruth' | 'vicon' | 'mocap0' (TUM-VI)
     T_B_imu: np.ndarray
     T_B_cam: np.ndarray | None
     T_B_vicon: np.ndarray | None
@@ -539,21 +625,29 @@ def find_mav0(source: Path) -> Path:
     raise MissingStreamError(f"{source}: not an EuRoC/ASL folder (no imu0/ or mav0/imu0/)")
 
 
-def open_asl(source: Path) -> AslFolder:
+MOCAP_FOLDERS = ("state_groundtruth_estimate0", "vicon0", "mocap0")  # looked for in this order
+
+
+def open_asl(source: Path, camera: str = "cam0") -> AslFolder:
+    """The ``mav0`` folder of ``source``; ``camera`` names its camera folder (``cam0``, ``cam1`` ...)."""
     root = find_mav0(source)
     imu_sensor = _sensor_yaml(root / "imu0" / "sensor.yaml")
     t_b_imu = _t_bs(imu_sensor, root / "imu0" / "sensor.yaml")
-    cam_dir = root / "cam0" if (root / "cam0").is_dir() else None
+    cam_dir = root / camera if (root / camera).is_dir() else None
     cam_sensor = _sensor_yaml(cam_dir / "sensor.yaml") if cam_dir else None
     t_b_cam = _t_bs(cam_sensor, cam_dir / "sensor.yaml") if cam_dir else None
     mocap_csv, kind, t_b_vicon = None, None, None
     gt = root / "state_groundtruth_estimate0" / "data.csv"
     vicon = root / "vicon0" / "data.csv"
+    mocap0 = root / "mocap0" / "data.csv"
     if gt.is_file():
         mocap_csv, kind = gt, "groundtruth"
     elif vicon.is_file():
         mocap_csv, kind = vicon, "vicon"
         t_b_vicon = _t_bs(_sensor_yaml(root / "vicon0" / "sensor.yaml"), root / "vicon0" / "sensor.yaml")
+    elif mocap0.is_file():  # TUM-VI: the pose of the IMU (a sensor.yaml T_BS, if any, places it like vicon0's)
+        mocap_csv, kind = mocap0, "mocap0"
+        t_b_vicon = _t_bs(_sensor_yaml(root / "mocap0" / "sensor.yaml"), root / "mocap0" / "sensor.yaml")
     return AslFolder(
         root,
         root / "imu0" / "data.csv",
@@ -579,7 +673,8 @@ _DIST = {
 
 
 def camchain_from_sensor_yaml(asl: AslFolder) -> dict[str, Any]:
-    """A Kalibr camchain document (cam0) from EuRoC cam0/sensor.yaml, with T_cam_imu = T_C_B."""
+    """A Kalibr camchain document (as cam0) from EuRoC cam0/sensor.yaml (or the camN/ folder
+    :func:`open_asl` was given), with T_cam_imu = T_C_B."""
     doc, path = asl.cam_sensor, (asl.cam_dir / "sensor.yaml") if asl.cam_dir else None
     if doc is None or asl.T_B_cam is None:
         raise MissingStreamError(
@@ -625,8 +720,9 @@ def kalibr_imu_from_sensor_yaml(asl: AslFolder) -> dict[str, Any] | None:
 
 
 def euroc_T_B_M(asl: AslFolder) -> np.ndarray:
-    """T_B_M of the ASL mocap stream: identity (ground-truth estimate), or T_B_imu^-1 T_B_vicon (vicon0)."""
-    if asl.mocap_kind == "vicon" and asl.T_B_vicon is not None:
+    """T_B_M of the ASL mocap stream: identity (ground-truth estimate; TUM-VI mocap0 without a sensor.yaml),
+    or T_B_imu^-1 T_B_vicon (vicon0, or mocap0 with a sensor.yaml T_BS)."""
+    if asl.mocap_kind in ("vicon", "mocap0") and asl.T_B_vicon is not None:
         return np.linalg.inv(asl.T_B_imu) @ asl.T_B_vicon
     if asl.mocap_kind == "groundtruth":
         return np.eye(4)

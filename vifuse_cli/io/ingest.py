@@ -11,7 +11,15 @@ Behaviour:
   ``left_out`` with a reason (``nan_or_inf``, ``duplicate_timestamp``, ``undecodable_image``,
   ``undecodable_message``, ``invalid_quaternion``, ``tracking_lost``, ``corrupt_chunk``...); messages of
   topics the rig does not name are counted under ``unknown_topic``. Out-of-order time stamps are
-  sorted (``repaired.out_of_order_sorted``), never dropped. Duplicates: the first in file order is kept.
+  sorted (``repaired.out_of_order_sorted``), never dropped. Duplicates: the first in file order is kept;
+  mocap poses that share a time stamp but differ (which is right cannot be told) are all left out
+  (``duplicate_timestamp_conflicting``, warned), so the truth interpolates between their neighbours.
+- **Checked**: a mocap pose file in the EuRoC layout (CSV or ASL) is checked against the agent's IMU for
+  its position unit and quaternion order (:mod:`vifuse_cli.io.mocap_checks`); what the data show clearly
+  is applied with a warning naming the file (``repaired.position_unit_*``, ``repaired.quaternion_order_*``),
+  unless the rig states ``mocap.position_unit`` / ``mocap.quaternion_order``.
+- **Split IMU topics**: ``imu.accel_topic`` + ``imu.gyro_topic`` (Intel RealSense) are merged onto the gyro
+  stamps, the accelerometer linearly interpolated (``left_out.outside_accel_span`` / ``accel_gap``).
 - **Streaming**: sources are read in bounded batches. IMU and mocap rows go to scratch Parquet
   files and are sorted per agent at the end holding only their numeric columns; frames go to an
   uncompressed scratch file per camera with small row groups, and are re-emitted in time order by reading
@@ -47,7 +55,7 @@ import yaml
 from vifuse_cli import __version__
 from vifuse_cli.errors import MissingStreamError, OutputError, RecordingError, RigError
 from vifuse_cli.io import asl as asl_io
-from vifuse_cli.io import ros2_msgs
+from vifuse_cli.io import mocap_checks, ros2_msgs
 from vifuse_cli.io.bearings_csv import read_bearings_csv
 from vifuse_cli.io.cdr import (
     SUPPORTED_TYPES,
@@ -99,12 +107,17 @@ CAMERA = "cam0"
 SUPPORTED_SCHEMA_ENCODING = "ros2msg"
 SUPPORTED_MESSAGE_ENCODING = "cdr"
 
+SPLIT_IMU_KINDS = {"imu_accel": "accel", "imu_gyro": "gyro"}  # Role.kind -> half of a split IMU
 SHAREABLE_MOCAP_TYPES = (ros2_msgs.TRANSFORM_STAMPED, ros2_msgs.TF_MESSAGE)  # rows go by child_frame_id
 
 ZERO_STAMP = "zero_header_stamp_log_time_used"  # repaired: header.stamp 0 (driver never set it) -> log time
 
 _IMU_COLS = ["t_ns", "gx", "gy", "gz", "ax", "ay", "az", "log_t_ns"]
 _MOCAP_COLS = ["t_ns", "px", "py", "pz", "qx", "qy", "qz", "qw", "log_t_ns"]
+_VECTOR_COLS = ["t_ns", "x", "y", "z", "log_t_ns"]  # one half of a split IMU (accel_topic / gyro_topic)
+SPLIT_IMU_MAX_GAP = 5.0  # an accelerometer gap over this many median intervals is not interpolated across
+DUPLICATE_POSITION_TOL = 1e-6  # m: mocap poses at one stamp closer than this (and ...
+DUPLICATE_ANGLE_TOL = 1e-6  # rad: ... than this) are one pose sent twice, not a conflict
 
 
 # ============================================================================================ accounting
@@ -155,6 +168,7 @@ class NumericCollector:
         self._buffered: dict[str, int] = {}
         self.agents: list[str] = []
         self.rate_p95: dict[str, float] = {}  # agent -> 95th percentile of its rotation rate, rad/s (see finish)
+        self.kept: dict[str, pa.Table] = {}  # agent -> its sorted rows, for the agents finish was asked to keep
 
     def add(self, agent: str, cols: dict[str, np.ndarray], stream_key: str) -> None:
         st = self.acct.stream(stream_key)
@@ -217,29 +231,59 @@ class NumericCollector:
         self._buffers[agent] = []
         self._buffered[agent] = 0
 
-    def finish(self, out_dir: Path, stream_key: Callable[[str], str]) -> dict[str, int]:
+    def sorted_table(self, agent: str, key: str) -> pa.Table:
+        """The agent's rows in time order, duplicates resolved (counted and warned on stream ``key``)."""
+        self._flush(agent)
+        writer = self._writers.pop(agent, None)
+        if writer is not None:
+            writer.close()
+        st = self.acct.stream(key)
+        tbl = pq.read_table(self.scratch / f"{agent}.parquet")
+        t = tbl.column("t_ns").to_numpy()
+        if self.table == "mocap":
+            order, ooo, dup, conflicts = sort_and_resolve_pose_duplicates(
+                t, np.column_stack([tbl.column(c).to_numpy() for c in ("px", "py", "pz")]),
+                np.column_stack([tbl.column(c).to_numpy() for c in ("qx", "qy", "qz", "qw")]))
+        else:
+            order, ooo, dup = sort_and_dedupe(t)
+            conflicts = None
+        if ooo:
+            st.repaired["out_of_order_sorted"] += ooo
+        if dup:
+            st.left_out["duplicate_timestamp"] += dup
+            if dup * DUPLICATE_WARN_FRACTION > len(t):
+                self.acct.warn(
+                    f"{key}: {dup} of {len(t)} {self.table} samples repeat an earlier "
+                    "time stamp and are left out (only the first of each is kept): does the driver "
+                    "stamp several samples with one time?"
+                )
+        if conflicts is not None:
+            st.left_out["duplicate_timestamp_conflicting"] += conflicts.rows
+            self.acct.warn(
+                f"{key} ({st.source}): {conflicts.stamps} time stamps carry {conflicts.rows} different poses "
+                f"(the first at t_ns {conflicts.first_t_ns}; up to {conflicts.max_position_m * 1e3:.3g} mm and "
+                f"{np.degrees(conflicts.max_angle_rad):.3g} deg apart): which pose belongs to the stamp cannot "
+                "be told, so all of them are left out and the truth interpolates between their neighbours"
+                + (": does the driver stamp several poses with one time?"
+                   if conflicts.rows * DUPLICATE_WARN_FRACTION > len(t) else "")
+            )
+        return tbl.take(pa.array(order))
+
+    def finish(self, out_dir: Path, stream_key: Callable[[str], str],
+               transform: Callable[[str, pa.Table], pa.Table] | None = None,
+               keep: Sequence[str] = ()) -> dict[str, int]:
+        """Write the table: every agent's rows sorted, duplicates resolved, then ``transform(agent, rows)``
+        (the mocap file checks). The sorted rows of the agents in ``keep`` stay in ``self.kept``."""
         rows: dict[str, int] = {}
-        for agent in self.agents:
-            self._flush(agent)
-        for w in self._writers.values():
-            w.close()
         with TableWriter(out_dir, self.table, use_dictionary=False) as writer:
             for agent in sorted(self.agents):
                 st = self.acct.stream(stream_key(agent))
-                tbl = pq.read_table(self.scratch / f"{agent}.parquet")
-                t = tbl.column("t_ns").to_numpy()
-                order, ooo, dup = sort_and_dedupe(t)
-                if ooo:
-                    st.repaired["out_of_order_sorted"] += ooo
-                if dup:
-                    st.left_out["duplicate_timestamp"] += dup
-                    if dup * DUPLICATE_WARN_FRACTION > len(t):
-                        self.acct.warn(
-                            f"{stream_key(agent)}: {dup} of {len(t)} {self.table} samples repeat an earlier "
-                            "time stamp and are left out (only the first of each is kept): does the driver "
-                            "stamp several samples with one time?"
-                        )
-                tbl = tbl.take(pa.array(order)).append_column("agent", pa.array([agent] * len(order), pa.string()))
+                tbl = self.sorted_table(agent, stream_key(agent))
+                if transform is not None:
+                    tbl = transform(agent, tbl)
+                if agent in keep:
+                    self.kept[agent] = tbl
+                tbl = tbl.append_column("agent", pa.array([agent] * tbl.num_rows, pa.string()))
                 writer.write(tbl)
                 st.rows = tbl.num_rows
                 rows[agent] = tbl.num_rows
@@ -328,6 +372,55 @@ def stamp_or_log_time(t_ns: np.ndarray, log_t_ns: np.ndarray, st: StreamStats) -
         return t_ns
     st.repaired[ZERO_STAMP] += int(zero.sum())
     return np.where(zero, np.asarray(log_t_ns, np.int64), t_ns)
+
+
+@dataclass
+class PoseConflicts:
+    """Mocap time stamps that carry different poses (:func:`sort_and_resolve_pose_duplicates`)."""
+
+    stamps: int  # time stamps with more than one distinct pose
+    rows: int  # rows at those stamps (all left out)
+    first_t_ns: int
+    max_position_m: float
+    max_angle_rad: float
+
+
+def sort_and_resolve_pose_duplicates(t: np.ndarray, position: np.ndarray, quat_xyzw: np.ndarray,
+                                     ) -> tuple[np.ndarray, int, int, PoseConflicts | None]:
+    """:func:`sort_and_dedupe` for poses: rows repeating a stamp *and* its pose (within
+    ``DUPLICATE_POSITION_TOL`` / ``DUPLICATE_ANGLE_TOL``, quaternion sign ignored: a message sent twice)
+    keep the first; a stamp with different poses keeps none of them (which is the pose at that time cannot
+    be told; its neighbours still give the truth there).
+
+    Returns (indices kept in time order, rows out of order, identical repeats left out, the conflicts or None).
+    """
+    t = np.asarray(t, dtype=np.int64)
+    if len(t) == 0:
+        return np.empty(0, np.int64), 0, 0, None
+    ooo = int(np.count_nonzero(t[1:] < np.maximum.accumulate(t)[:-1]))
+    order = np.argsort(t, kind="stable")
+    ts = t[order]
+    new_stamp = np.concatenate([[True], ts[1:] != ts[:-1]])
+    if new_stamp.all():
+        return order, ooo, 0, None
+    group = np.cumsum(new_stamp) - 1
+    first = order[np.flatnonzero(new_stamp)][group]  # each row's first row of its stamp
+    p, q = np.asarray(position, dtype=float), np.asarray(quat_xyzw, dtype=float)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    dp = np.linalg.norm(p[order] - p[first], axis=1)
+    dot = np.clip(np.abs(np.sum(q[order] * q[first], axis=1)), 0.0, 1.0)
+    angle = 2.0 * np.arccos(dot)
+    differs = (dp > DUPLICATE_POSITION_TOL) | (angle > DUPLICATE_ANGLE_TOL)
+    conflicting_group = np.zeros(int(group[-1]) + 1, bool)
+    conflicting_group[group[differs]] = True
+    in_conflict = conflicting_group[group]
+    keep = new_stamp & ~in_conflict
+    identical = int(np.count_nonzero(~new_stamp & ~in_conflict))
+    conflicts = None
+    if in_conflict.any():
+        conflicts = PoseConflicts(int(conflicting_group.sum()), int(in_conflict.sum()), int(ts[in_conflict][0]),
+                                  float(dp[in_conflict].max()), float(angle[in_conflict].max()))
+    return order[keep], ooo, identical, conflicts
 
 
 def sort_and_dedupe(t: np.ndarray) -> tuple[np.ndarray, int, int]:
@@ -711,6 +804,10 @@ class Ingest:
         self.jpeg_caches: dict[str, JpegSizeCache] = {}
         self.child_frames: dict[str, dict[str, str]] = {}  # by-child mocap topic -> child frame -> its parent
         self.bad_images: dict[str, tuple[str, str]] = {}  # agent -> (format field, why) of its first bad frame
+        self.split_imu = {half: NumericCollector(self.scratch, f"imu_{half}", _VECTOR_COLS, self.acct)
+                          for half in ("accel", "gyro")}  # imu.accel_topic / imu.gyro_topic, merged in read_mcap
+        self.mocap_files: dict[str, tuple[Path, str]] = {}  # agent -> (pose file, format) for check_mocap_file
+        self.mocap_assumed: dict[str, dict[str, str]] = {}  # agent -> what check_mocap_file found and applied
 
     # ---------------------------------------------------------------- inputs
 
@@ -773,11 +870,14 @@ class Ingest:
         roles: dict[str, list[Role]] = defaultdict(list)
         for a in agents:
             k = f"agents.{a.name}"
-            if a.imu.file is None:
+            if a.imu.file is None and a.imu.split_topics:
+                roles[a.imu.accel_topic].append(Role(a.name, "imu_accel", f"{k}.imu.accel_topic"))  # type: ignore[index]
+                roles[a.imu.gyro_topic].append(Role(a.name, "imu_gyro", f"{k}.imu.gyro_topic"))  # type: ignore[index]
+            elif a.imu.file is None:
                 if not a.imu.topic:
                     raise RigError(
                         f"{self.rig.path}: key {k}.imu.topic is required: {path.name} is an MCAP file "
-                        "(or give imu.file, a CSV log)"
+                        "(or give imu.file, a CSV log, or imu.accel_topic + imu.gyro_topic)"
                     )
                 roles[a.imu.topic].append(Role(a.name, "imu", f"{k}.imu.topic"))
             if a.camera is not None and a.camera.folder is None:
@@ -823,9 +923,10 @@ class Ingest:
                 )
             )
         ty = normalize_type_name(ch.schema_name)
-        if ty not in SUPPORTED_TYPES[r.kind]:
+        expected = SUPPORTED_TYPES["imu" if r.kind in SPLIT_IMU_KINDS else r.kind]
+        if ty not in expected:
             raise RecordingError(
-                f"{path}: topic {ch.topic} ({r.key}) has type {ch.schema_name}; expected {' or '.join(SUPPORTED_TYPES[r.kind])}"
+                f"{path}: topic {ch.topic} ({r.key}) has type {ch.schema_name}; expected {' or '.join(expected)}"
             )
         if len(roles) > 1 and ty not in SHAREABLE_MOCAP_TYPES:
             raise RigError(
@@ -865,6 +966,9 @@ class Ingest:
         for topic, rs in roles.items():
             if topic not in topics and rs[0].kind != "camera_info":
                 raise self.missing_topic_error(source, topics, topic, rs[0])
+        for a in agents:
+            if a.imu.file is None and a.imu.split_topics:
+                self.merge_split_imu(a)
         self.check_cameras_usable(source, roles)
         self.warn_zero_stamps(source, roles)
         self.check_child_frames_found(source, roles, {t: normalize_type_name(c.schema_name) for t, c in topics.items()})
@@ -914,7 +1018,7 @@ class Ingest:
             dec = decoders.get(ch.id)
             if dec is None:
                 dec = decoders[ch.id] = MessageDecoder(ch.schema_name, ch.schema_text)
-            if rs[0].kind == "imu":
+            if rs[0].kind == "imu" or rs[0].kind in SPLIT_IMU_KINDS:
                 pend = imu_pending.setdefault(ch.id, _PendingMessages(ch))
                 if pend.add(batch) >= IMU_MERGE:
                     dispatch(pend.take(), dec, rs)
@@ -982,12 +1086,27 @@ class Ingest:
             "mocap": f"{r.agent}/mocap",
             "camera": f"{r.agent}/{CAMERA}",
             "camera_info": f"{r.agent}/camera_info",
+            "imu_accel": f"{r.agent}/accel",
+            "imu_gyro": f"{r.agent}/gyro",
         }[r.kind]
 
     def dispatch(self, path: Path, batch: Batch, dec: MessageDecoder, roles: list[Role]) -> None:
         r = roles[0]
         src = f"{path}:{batch.channel.topic}"
-        if r.kind == "imu":
+        if r.kind in SPLIT_IMU_KINDS:
+            cols, bad = decode_robust(dec.imu, batch.payloads)
+            st = self.acct.stream(self.key_for(r), src)
+            if bad:
+                st.received += len(bad)
+                st.left_out["undecodable_message"] += len(bad)
+            if cols is None:
+                return
+            log_t = np.delete(batch.log_t_ns, bad) if bad else batch.log_t_ns
+            values = cols.accel if r.kind == "imu_accel" else cols.gyro  # the half this topic fills
+            self.split_imu[SPLIT_IMU_KINDS[r.kind]].add(
+                r.agent, {"t_ns": stamp_or_log_time(cols.t_ns, log_t, st), "x": values[:, 0].copy(),
+                          "y": values[:, 1].copy(), "z": values[:, 2].copy(), "log_t_ns": log_t}, self.key_for(r))
+        elif r.kind == "imu":
             cols, bad = decode_robust(dec.imu, batch.payloads)
             st = self.acct.stream(self.key_for(r), src)
             if bad:
@@ -1125,6 +1244,47 @@ class Ingest:
                     st.repaired["repeated_camera_info_merged"] += 1
                 else:
                     st.left_out["camera_info_changed"] += 1
+
+    def merge_split_imu(self, a: AgentConfig) -> None:
+        """``imu.accel_topic`` + ``imu.gyro_topic`` -> the agent's IMU rows: one per gyro sample, with the
+        accelerometer linearly interpolated at its stamp. Gyro samples outside the accelerometer's span
+        (``outside_accel_span``) or inside an accelerometer gap of over ``SPLIT_IMU_MAX_GAP`` median
+        intervals (``accel_gap``) are left out, counted on ``<agent>/imu``."""
+        name, key = a.name, f"{a.name}/imu"
+        halves = {}
+        for half, topic in (("accel", a.imu.accel_topic), ("gyro", a.imu.gyro_topic)):
+            coll = self.split_imu[half]
+            if name not in coll.agents:
+                raise RecordingError(f"{a.source}: topic {topic} (agents.{name}.imu.{half}_topic) has no samples")
+            halves[half] = coll.sorted_table(name, f"{name}/{half}")
+        acc, gyr = halves["accel"], halves["gyro"]
+        st = self.acct.stream(key, f"{a.source}:{a.imu.gyro_topic} + {a.imu.accel_topic}")
+        t_a, t_g = acc.column("t_ns").to_numpy(), gyr.column("t_ns").to_numpy()
+        if t_a.size < 2:
+            raise RecordingError(f"{a.source}: topic {a.imu.accel_topic} (agents.{name}.imu.accel_topic) has "
+                                 f"{t_a.size} usable sample(s): at least 2 are needed to interpolate the accelerometer")
+        rel_a, rel_g = (t_a - t_a[0]).astype(float), (t_g - t_a[0]).astype(float)
+        inside = (t_g >= t_a[0]) & (t_g <= t_a[-1])
+        k = np.clip(np.searchsorted(t_a, t_g, side="right"), 1, t_a.size - 1)
+        gap = (t_a[k] - t_a[k - 1]) > SPLIT_IMU_MAX_GAP * float(np.median(np.diff(t_a)))
+        keep = inside & ~gap
+        for reason, n in (("outside_accel_span", int((~inside).sum())), ("accel_gap", int((inside & gap).sum()))):
+            if n:
+                st.received += n
+                st.left_out[reason] += n
+        if (~inside).sum() * DUPLICATE_WARN_FRACTION > t_g.size or (inside & gap).any():
+            self.acct.warn(
+                f"agents.{name}.imu: {int((~keep).sum())} of {t_g.size} gyro samples ({a.imu.gyro_topic}) have no "
+                f"accelerometer sample ({a.imu.accel_topic}) on both sides within {SPLIT_IMU_MAX_GAP:g} median "
+                "intervals and are left out"
+            )
+        cols = {"t_ns": t_g[keep]}
+        for axis in "xyz":
+            cols[f"g{axis}"] = gyr.column(axis).to_numpy()[keep]
+            cols[f"a{axis}"] = np.interp(rel_g[keep], rel_a, acc.column(axis).to_numpy())
+        log_t = gyr.column("log_t_ns")
+        cols["log_t_ns"] = log_t.to_numpy()[keep] if log_t.null_count == 0 else None  # type: ignore[assignment]
+        self.imu.add(name, cols, key)
 
     @staticmethod
     def by_child_frame(msg_type: str, roles: list[Role]) -> bool:
@@ -1271,7 +1431,7 @@ class Ingest:
     # ---------------------------------------------------------------- ASL / CSV
 
     def read_asl_agent(self, a: AgentConfig) -> None:
-        folder = asl_io.open_asl(a.source)
+        folder = asl_io.open_asl(a.source, a.camera.cam if a.camera is not None else "cam0")
         name = a.name
         if a.imu.file is None:
             self.read_imu_csv(name, folder.imu_csv)
@@ -1282,8 +1442,11 @@ class Ingest:
                 self.add_input(folder.root / "imu0" / "sensor.yaml", "euroc_sensor_yaml")
         if a.camera is not None and a.camera.folder is None:
             if folder.cam_dir is None:
+                have = sorted(p.name for p in folder.root.glob("cam*") if p.is_dir())
                 raise MissingStreamError(
-                    f"{folder.root}: no cam0/ folder for agents.{name}.camera (omit camera, or give camera.folder)"
+                    f"{folder.root}: no {a.camera.cam}/ folder for agents.{name}.camera (it has "
+                    f"{', '.join(have) or 'no camera folder'}; omit camera, choose one with camera.cam, or give "
+                    "camera.folder)"
                 )
             images, left = asl_io.list_euroc_cam(folder.cam_dir)
             if (folder.cam_dir / "data.csv").is_file():  # else the images of data/, named by time stamp
@@ -1303,15 +1466,15 @@ class Ingest:
                         f"({folder.mocap_csv}): it is the pose of "
                         + (
                             "B itself (identity)"
-                            if folder.mocap_kind == "groundtruth"
-                            else "the vicon body given by vicon0/sensor.yaml T_BS"
+                            if folder.mocap_kind == "groundtruth" or (folder.mocap_kind == "mocap0" and folder.T_B_vicon is None)
+                            else f"the body given by {folder.mocap_csv.parent.name}/sensor.yaml T_BS"
                         )
                     )
                 self.t_b_m[name] = t_b_m
             elif a.mocap is not None:
                 raise MissingStreamError(
-                    f"{folder.root}: agents.{name}.mocap is given but the folder has neither "
-                    "state_groundtruth_estimate0/data.csv nor vicon0/data.csv"
+                    f"{folder.root}: agents.{name}.mocap is given but the folder has none of "
+                    + ", ".join(f"{d}/data.csv" for d in asl_io.MOCAP_FOLDERS) + " (or give mocap.file)"
                 )
 
     def read_csv_agent(self, a: AgentConfig) -> None:
@@ -1358,11 +1521,14 @@ class Ingest:
     def read_pose_csv(self, agent: str, path: Path, fmt: str) -> None:
         key = f"{agent}/mocap"
         st = self.acct.stream(key, str(path))
+        m = self.rig.agents[agent].mocap
+        unit, order = (m.position_unit, m.quaternion_order) if m is not None else (None, None)
         if fmt == "motive":
-            m = self.rig.agents[agent].mocap
-            blocks = asl_io.read_motive_csv(path, m.rigid_body if m else None, agent, m.up_axis if m else "y")
+            blocks = asl_io.read_motive_csv(path, m.rigid_body if m else None, agent, m.up_axis if m else "y",
+                                            unit, order)
         else:
-            blocks = asl_io.read_euroc_pose_csv(path)
+            blocks = asl_io.read_euroc_pose_csv(path, unit, order)
+            self.mocap_files[agent] = (Path(path), fmt)
         for blk in blocks:
             for reason, n in blk.left_out.items():
                 st.received += n
@@ -1409,8 +1575,11 @@ class Ingest:
         assert a.camera is not None
         if a.camera.calibration is not None:
             doc = load_yaml_text(a.camera.camchain.read_text(encoding="utf-8"))  # type: ignore[union-attr]
+            if a.camera.cam != CAMERA:  # the chosen camera becomes the dataset's cam0 (its pose to the IMU kept)
+                block = {k: v for k, v in doc[a.camera.cam].items() if k not in ("T_cn_cnm1", "T_cam_imu")}
+                doc = {CAMERA: block}
             # T_cam_imu as loaded (an OpenCV matrix as a list; a rounded rotation block made orthonormal)
-            doc["cam0"]["T_cam_imu"] = a.camera.calibration.T_cam_imu.tolist()
+            doc[CAMERA]["T_cam_imu"] = a.camera.calibration.T_cam_imu.tolist()
             self.cal[a.name] = CameraCal(doc, str(a.camera.camchain))
             self.add_input(a.camera.camchain, "kalibr_camchain")  # type: ignore[arg-type]
             return
@@ -1433,8 +1602,9 @@ class Ingest:
     def write_all(self) -> None:
         out, final = self.tmp, self.final_out
         rows: dict[str, dict[str, int]] = {}
-        rows["imu"] = self.imu.finish(out, lambda a: f"{a}/imu")
-        rows["mocap"] = self.mocap.finish(out, lambda a: f"{a}/mocap")
+        rows["imu"] = self.imu.finish(out, lambda a: f"{a}/imu", keep=list(self.mocap_files))
+        rows["mocap"] = self.mocap.finish(out, lambda a: f"{a}/mocap", transform=self.check_mocap_file)
+        self.imu.kept.clear()
         rows["frames"] = self.frames.finish()
         self.check_units()
         self.check_time_overlap()
@@ -1458,6 +1628,8 @@ class Ingest:
             imu: dict[str, Any] = {}
             if a.imu.topic and a.source_kind == "mcap" and a.imu.file is None:
                 imu["topic"] = a.imu.topic
+            if a.imu.split_topics and a.source_kind == "mcap" and a.imu.file is None:
+                imu["accel_topic"], imu["gyro_topic"] = a.imu.accel_topic, a.imu.gyro_topic
             if a.imu.file is not None:
                 imu["file"] = str(a.imu.file)
             kalibr = self.imu_kalibr.get(name)
@@ -1513,6 +1685,7 @@ class Ingest:
                         mocap["rigid_body"] = a.mocap.rigid_body
                     if raw.get("mocap", {}).get("up_axis"):
                         mocap["up_axis"] = a.mocap.up_axis
+                    mocap.update(self.mocap_assumed.get(name, {}))  # the unit / order the file was read with
                 mocap["T_B_M"] = np.asarray(self.t_b_m.get(name, np.eye(4))).tolist()
                 doc["mocap"] = mocap
             norm_agents[name] = doc
@@ -1562,6 +1735,78 @@ class Ingest:
         manifest = self.manifest(rows, bearings_info)
         jsonschema.Draft202012Validator(load_json_schema("manifest")).validate(manifest)
         write_json_atomic(out / "manifest.json", manifest)
+
+    def check_mocap_file(self, agent: str, tbl: pa.Table) -> pa.Table:
+        """The agent's mocap rows (time order), with the position unit and quaternion order its pose file
+        shows against the IMU (:mod:`vifuse_cli.io.mocap_checks`) when they differ from how it was read:
+        applied, warned about (naming the file, the evidence and the rig key that says it), and recorded in
+        ``repaired`` and the normalized rig. A unit or order the rig states is not second-guessed."""
+        if agent not in self.mocap_files or agent not in self.imu.kept or tbl.num_rows < 20:
+            return tbl
+        path, _ = self.mocap_files[agent]
+        cfg = self.rig.agents[agent].mocap
+        key = f"agents.{agent}.mocap"
+        imu_tbl = self.imu.kept[agent]
+        imu = mocap_checks.ImuSamples(
+            imu_tbl.column("t_ns").to_numpy(),
+            np.column_stack([imu_tbl.column(c).to_numpy() for c in ("gx", "gy", "gz")]),
+            np.column_stack([imu_tbl.column(c).to_numpy() for c in ("ax", "ay", "az")]))
+        t = tbl.column("t_ns").to_numpy()
+        p = np.column_stack([tbl.column(c).to_numpy() for c in ("px", "py", "pz")])
+        q = np.column_stack([tbl.column(c).to_numpy() for c in ("qx", "qy", "qz", "qw")])
+        overlap = min(t[-1], imu.t_ns[-1]) - max(t[0], imu.t_ns[0])
+        common = overlap > 0.5 * (t[-1] - t[0])  # one clock, or within the window stage's +-0.5 s
+        offset = mocap_checks.stream_offset(t, q, imu) if common else None
+        st = self.acct.stream(f"{agent}/mocap")
+        assumed: dict[str, str] = {}
+        r_b_m = self.t_b_m[agent][:3, :3]
+        rotation_trusted = cfg is not None and cfg.quaternion_order is not None
+        order_read = asl_io.pose_csv_quaternion_order(path)  # the header's order: the file was read by name
+        if (cfg is None or cfg.quaternion_order is None) and order_read in ("wxyz", "xyzw"):
+            other = "xyzw" if order_read == "wxyz" else "wxyz"
+            misfits_q = mocap_checks.quaternion_order_misfits(t, q, order_read, r_b_m, imu, self.rig.gravity, offset)
+            verdict, evidence = mocap_checks.decide_quaternion_order(misfits_q)
+            rotation_trusted = verdict in ("keep", "swap")
+            if verdict == "swap":
+                q = mocap_checks.other_order(q, order_read)
+                assumed["quaternion_order"] = other
+                st.repaired[f"quaternion_order_{other}_not_{order_read}"] += len(t)
+                self.acct.warn(
+                    f"{path}: the quaternion columns hold {', '.join(other)} although the header names them "
+                    f"{', '.join(order_read)}: the mocap orientations agree with the IMU only read that way "
+                    f"(misfit, 0 = agreement, {evidence}); they are read as {', '.join(other)} (set "
+                    f"{key}.quaternion_order: {other} to say so, or {order_read} to keep the header's order)")
+            elif verdict == "neither":
+                self.acct.warn(
+                    f"{path}: the mocap rotations agree with the gyro in neither quaternion order ({evidence}): is "
+                    f"{key}.T_B_M (the pose of the mocap body in the IMU frame) right?")
+        if cfg is None or cfg.position_unit is None:
+            misfits = mocap_checks.position_unit_misfits(t, p, imu, self.rig.gravity, common)
+            vector = (mocap_checks.position_unit_vector_misfits(t, p, q, r_b_m, imu, self.rig.gravity, offset)
+                      if offset is not None and rotation_trusted else None)
+            unit = mocap_checks.decide_position_unit(misfits, vector)
+            if unit is not None and misfits is not None:
+                found = (f"read in metres, the mocap's accelerations miss the accelerometer's by {misfits['m']:.3g} "
+                         "m/s^2 (largest gap of the 10/50/90 % quantiles of |a - g|), in "
+                         + ", in ".join(f"{u} by {misfits[u]:.2g}" for u in ("cm", "mm")))
+                if unit == "ambiguous":
+                    raise RecordingError(
+                        f"{path}: the positions are not in metres ({found}), and whether they are in cm or mm "
+                        f"cannot be told from this recording: set {key}.position_unit (m, cm or mm) in the rig")
+                p = p * mocap_checks.POSITION_FACTORS[unit]
+                assumed["position_unit"] = unit
+                st.repaired[f"position_unit_{unit}_to_m"] += len(t)
+                self.acct.warn(
+                    f"{path}: the positions are in {unit}, not metres ({found}); they are converted to metres "
+                    f"(set {key}.position_unit: {unit} to say so, or m to keep them as they are)")
+        if not assumed:
+            return tbl
+        self.mocap_assumed[agent] = assumed
+        columns = {"px": p[:, 0], "py": p[:, 1], "pz": p[:, 2], "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2],
+                   "qw": q[:, 3]}
+        for name, values in columns.items():
+            tbl = tbl.set_column(tbl.schema.get_field_index(name), name, pa.array(values, pa.float64()))
+        return tbl
 
     def check_units(self) -> None:
         """Warn when an IMU's gyro looks like deg/s: rates beyond any MEMS gyro's range in rad/s, or
@@ -1615,6 +1860,8 @@ class Ingest:
     def _imu_source(self, a: AgentConfig) -> str:
         if a.imu.file is not None:
             return str(a.imu.file)
+        if a.source_kind == "mcap" and a.imu.split_topics:
+            return f"{a.source} topics {a.imu.gyro_topic} + {a.imu.accel_topic}"
         if a.source_kind == "mcap":
             return f"{a.source} topic {a.imu.topic}"
         return str(a.source)

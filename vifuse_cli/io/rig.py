@@ -69,6 +69,13 @@ class ImuConfig:
     file: Path | None
     kalibr: Path | None
     noise: ImuNoise
+    accel_topic: str | None = None  # separate accelerometer and gyroscope topics (Intel RealSense):
+    gyro_topic: str | None = None  # both sensor_msgs/msg/Imu with one half filled; merged onto the gyro stamps
+
+    @property
+    def split_topics(self) -> bool:
+        """Whether the IMU comes as two topics (``accel_topic`` + ``gyro_topic``) instead of one."""
+        return self.accel_topic is not None and self.gyro_topic is not None
 
 
 @dataclass(frozen=True)
@@ -78,6 +85,7 @@ class CameraConfig:
     camchain: Path | None
     camera_info_topic: str | None
     calibration: CameraCalibration | None  # None until CameraInfo is read (no camchain given)
+    cam: str = "cam0"  # the camera of the camchain (and of an ASL folder: cam0/, cam1/ ...) this agent uses
 
 
 @dataclass(frozen=True)
@@ -88,6 +96,9 @@ class MocapConfig:
     rigid_body: str | None
     up_axis: str
     T_B_M: np.ndarray
+    position_unit: str | None = None  # 'm' | 'cm' | 'mm' of a mocap file's positions; None: m, checked on ingest
+    quaternion_order: str | None = None  # 'wxyz' | 'xyzw' of a mocap file's quaternion columns; None: as the
+    # header names them (EuRoC w first, Motive x first), checked on ingest against the gyro and accelerometer
 
 
 @dataclass(frozen=True)
@@ -262,13 +273,42 @@ _DISTORTION_ALIASES = {
 }  # Kalibr's names, then those of EuRoC sensor.yaml, ROS CameraInfo and OpenCV for the same models
 
 
+def camchain_cameras(doc: Any) -> list[str]:
+    """The camera blocks (``cam0``, ``cam1`` ...) of a parsed camchain, in file order."""
+    return [k for k, v in doc.items() if isinstance(v, dict) and str(k).startswith("cam")] if isinstance(doc, dict) else []
+
+
+def chained_t_cam_imu(doc: dict[str, Any], camera: str, path: Path) -> np.ndarray | None:
+    """``T_cam_imu`` of ``camera`` from a camchain where only an earlier camera has it: Kalibr gives camera
+    ``n`` > 0 its pose relative to camera ``n - 1`` (``T_cn_cnm1``), so ``T_cn_imu = T_cn_cnm1 T_cnm1_imu``.
+    None when the chain does not reach a camera with ``T_cam_imu``."""
+    chain = np.eye(4)
+    name = camera
+    for _ in range(16):
+        block = doc.get(name)
+        if not isinstance(block, dict):
+            return None
+        if "T_cam_imu" in block:
+            return chain @ _matrix(block["T_cam_imu"], path, f"{name}.T_cam_imu", (4, 4))
+        if "T_cn_cnm1" not in block or not name[3:].isdigit() or int(name[3:]) == 0:
+            return None
+        chain = chain @ _matrix(block["T_cn_cnm1"], path, f"{name}.T_cn_cnm1", (4, 4))
+        name = f"cam{int(name[3:]) - 1}"
+    return None
+
+
 def load_kalibr_camchain(path: Path, camera: str = "cam0") -> CameraCalibration:
-    """One camera of a Kalibr camchain YAML."""
+    """One camera of a Kalibr camchain YAML (``camera``: ``cam0``, ``cam1`` ...: the rig's ``camera.cam``)."""
     doc = _read_yaml(path, "Kalibr camchain")
     if not isinstance(doc, dict) or camera not in doc or not isinstance(doc[camera], dict):
-        have = ", ".join(doc) if isinstance(doc, dict) else "nothing"
-        raise RigError(f"{path}: key {camera} is missing (the camchain has {have})")
-    c = doc[camera]
+        have = ", ".join(camchain_cameras(doc)) or "no camera blocks"
+        hint = " (choose one with camera.cam in the rig)" if camchain_cameras(doc) else ""
+        raise RigError(f"{path}: key {camera} is missing (the camchain has {have}){hint}")
+    c = dict(doc[camera])
+    if "T_cam_imu" not in c:
+        chained = chained_t_cam_imu(doc, camera, path)
+        if chained is not None:
+            c["T_cam_imu"] = chained.tolist()
     pre = f"{camera}."
     model = str(c.get("camera_model", "pinhole"))
     if model != "pinhole":
@@ -375,14 +415,23 @@ def load_rig(path: Path | str) -> Rig:
         imu = a["imu"]
         kalibr = rel(imu.get("kalibr"))
         noise = load_kalibr_imu(kalibr) if kalibr is not None else ImuNoise()
-        imu_cfg = ImuConfig(imu.get("topic"), rel(imu.get("file")), kalibr, noise)
+        if ("accel_topic" in imu) != ("gyro_topic" in imu):
+            have, lack = ("accel_topic", "gyro_topic") if "accel_topic" in imu else ("gyro_topic", "accel_topic")
+            raise RigError(f"{path}: key {key}.imu.{lack} is missing: {have} needs it (separate accelerometer "
+                           "and gyroscope topics are given as a pair)")
+        if "accel_topic" in imu and "topic" in imu:
+            raise RigError(f"{path}: key {key}.imu: give either topic (one sensor_msgs/msg/Imu topic) or "
+                           "accel_topic + gyro_topic (two), not both")
+        imu_cfg = ImuConfig(imu.get("topic"), rel(imu.get("file")), kalibr, noise,
+                            imu.get("accel_topic"), imu.get("gyro_topic"))
         cam = a.get("camera")
         cam_cfg = None
         if cam:
             camchain = rel(cam.get("camchain"))
-            calib = load_kalibr_camchain(camchain) if camchain is not None else None
+            cam_name = cam.get("cam", "cam0")
+            calib = load_kalibr_camchain(camchain, cam_name) if camchain is not None else None
             cam_cfg = CameraConfig(cam.get("topic"), rel(cam.get("folder")), camchain,
-                                   cam.get("camera_info_topic"), calib)
+                                   cam.get("camera_info_topic"), calib, cam_name)
         tags = np.asarray(a.get("tags") or [], dtype=float).reshape(-1, 3)
         mocap = a.get("mocap")
         mocap_cfg = None
@@ -390,7 +439,8 @@ def load_rig(path: Path | str) -> Rig:
             t_b_m = _check_rigid(_matrix(mocap.get("T_B_M", np.eye(4).tolist()), path,
                                          f"{key}.mocap.T_B_M", (4, 4)), path, f"{key}.mocap.T_B_M")
             mocap_cfg = MocapConfig(mocap.get("topic"), rel(mocap.get("file")), mocap.get("format"),
-                                    mocap.get("rigid_body"), mocap.get("up_axis", "y"), t_b_m)
+                                    mocap.get("rigid_body"), mocap.get("up_axis", "y"), t_b_m,
+                                    mocap.get("position_unit"), mocap.get("quaternion_order"))
         agents[name] = AgentConfig(
             name=name, source=source, source_kind=_source_kind(source), imu=imu_cfg, camera=cam_cfg,
             tags_b=tags, tag_diameter=float(a.get("tag_diameter", DEFAULT_TAG_DIAMETER)), mocap=mocap_cfg,
