@@ -21,7 +21,6 @@ import yaml
 from tests.conftest import assert_user_error, run_cli
 from vifuse_cli.evaluate.truth import make_track
 from vifuse_cli.geometry import matrix_to_quat, so3_exp
-from vifuse_cli.io import mocap_checks
 from vifuse_cli.io.asl import GROUNDTRUTH_HEADER, IMU_HEADER, VICON_HEADER
 from vifuse_cli.io.ingest import ingest
 from vifuse_cli.simulate.trajectory import random_flight
@@ -231,6 +230,8 @@ def test_unreadable_pose_header_is_one_line_exit_3(tmp_path):
 def test_unit_misfits_are_what_the_docstring_says():
     """The metre reading of a clean 120 Hz, 0.3 mm recording misfits by well under UNIT_ACCEPT; read as mm by
     far more than UNIT_REJECT (so the thresholds are not near the data)."""
+    from vifuse_cli.io import mocap_checks
+
     flight = _flight("hover")
     t = np.arange(0.0, flight.duration, 1 / 200.0)
     st = flight.state(t)["drone0"]
