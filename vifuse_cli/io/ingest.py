@@ -1685,7 +1685,7 @@ class Ingest:
                         mocap["rigid_body"] = a.mocap.rigid_body
                     if raw.get("mocap", {}).get("up_axis"):
                         mocap["up_axis"] = a.mocap.up_axis
-                    mocap.update(self.mocap_assumed.get(name, {}))  # the unit / order the file was read with
+                mocap.update(self.mocap_assumed.get(name, {}))  # the unit / order the file was read with
                 mocap["T_B_M"] = np.asarray(self.t_b_m.get(name, np.eye(4))).tolist()
                 doc["mocap"] = mocap
             norm_agents[name] = doc
