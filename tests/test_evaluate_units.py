@@ -244,3 +244,29 @@ def test_unit_misfits_are_what_the_docstring_says():
     assert clean["m"] < 0.3 * mocap_checks.UNIT_ACCEPT
     assert in_mm["m"] > 3 * mocap_checks.UNIT_REJECT and in_mm["mm"] < 0.3 * mocap_checks.UNIT_ACCEPT
     assert mocap_checks.decide_position_unit(clean) is None and mocap_checks.decide_position_unit(in_mm) == "mm"
+
+
+def test_a_body_that_never_turns_cannot_show_its_quaternion_order(tmp_path):
+    """A hover at a constant heading near 0 (gyro ~0, so no gyro test): the misread order is a level body
+    turned 180 deg about z, which gravity cannot see. Nothing is guessed: the file is read as its header
+    says, without a warning (the README asks for ``quaternion_order`` in that case)."""
+    from vifuse_cli.io import mocap_checks
+
+    truth = write_asl(tmp_path / "rec", "hover", agent_index=0, quat_columns="xyzw")
+    out = ingest(write_rig(tmp_path, {"source": "rec"}), tmp_path / "out")
+    m = _manifest(out)
+    assert not any(k.startswith("quaternion_order") for k in m["repaired"])
+    q = _mocap_table(out)[["qx", "qy", "qz", "qw"]].to_numpy()
+    np.testing.assert_allclose(q, mocap_checks.other_order(truth["quat"], "xyzw"), atol=1e-8)  # as the header says
+
+
+def test_other_order_is_the_other_reading_of_the_same_columns():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(5, 4))
+    from vifuse_cli.io import mocap_checks
+
+    for read_as in ("wxyz", "xyzw"):
+        back = "xyzw" if read_as == "wxyz" else "wxyz"
+        np.testing.assert_array_equal(mocap_checks.other_order(mocap_checks.other_order(q, read_as), back), q)
+    columns = q  # four file columns; read as w, x, y, z -> xyzw (c1, c2, c3, c0); the other reading is (c0..c3)
+    np.testing.assert_array_equal(mocap_checks.other_order(columns[:, [1, 2, 3, 0]], "wxyz"), columns)

@@ -72,7 +72,8 @@ def test_separate_accel_and_gyro_topics_are_merged_on_the_gyro_stamps(tmp_path, 
     np.testing.assert_allclose(imu[["gx", "gy", "gz"]].to_numpy(), expected[inside, :3], rtol=0, atol=1e-12)
     np.testing.assert_allclose(imu[["ax", "ay", "az"]].to_numpy(), expected[inside, 3:], rtol=0, atol=1e-9)
     m = manifest(out)
-    assert m["streams"]["d435i/gyro"]["received"] == len(t_g)
+    assert m["streams"]["d435i/gyro"]["received"] == m["streams"]["d435i/gyro"]["rows"] == len(t_g)
+    assert m["streams"]["d435i/accel"]["rows"] == len(t_a)
     assert m["rows"]["imu"] == {"d435i": int(inside.sum())}
     norm = load_rig(out / "rig.yaml").agents["d435i"].imu
     assert (norm.accel_topic, norm.gyro_topic) == ("/camera/accel/sample", "/camera/gyro/sample")

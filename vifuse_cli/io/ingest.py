@@ -1257,6 +1257,11 @@ class Ingest:
             if name not in coll.agents:
                 raise RecordingError(f"{a.source}: topic {topic} (agents.{name}.imu.{half}_topic) has no samples")
             halves[half] = coll.sorted_table(name, f"{name}/{half}")
+            half_st = self.acct.stream(f"{name}/{half}")  # rows: the samples used for the merge
+            half_st.rows = halves[half].num_rows
+            if half_st.rows:
+                ts = halves[half].column("t_ns").to_numpy()
+                half_st.t_min_ns, half_st.t_max_ns = int(ts[0]), int(ts[-1])
         acc, gyr = halves["accel"], halves["gyro"]
         st = self.acct.stream(key, f"{a.source}:{a.imu.gyro_topic} + {a.imu.accel_topic}")
         t_a, t_g = acc.column("t_ns").to_numpy(), gyr.column("t_ns").to_numpy()
