@@ -54,7 +54,7 @@ MIN_SAMPLES = 50  # accelerations (or rotation increments) needed on each side f
 
 GYRO_STEP_S = 0.1  # s, span of the rotation increments compared with the integrated gyro
 GYRO_MIN_INCREMENT = 0.02  # rad: increments smaller than this (below 0.2 rad/s) are not compared
-GYRO_SEGMENT_S = 120.0  # s: the gyro check uses at most this much of the overlap (its middle)
+GYRO_SEGMENT_S = 600.0  # s: the gyro check uses at most this much of the overlap (its middle)
 GYRO_MIN_CORRELATION = 0.8  # rate-magnitude correlation needed to trust the latency (and the gyro check)
 ORDER_FIT = {"gravity": 0.25, "gyro": 0.3}  # misfit of an order that fits
 ORDER_MISFIT = {"gravity": 0.5, "gyro": 0.6}  # misfit of an order that does not
@@ -270,24 +270,49 @@ def _middle_segment(t_ns: NDArray[np.int64], imu: ImuSamples) -> tuple[NDArray[n
     return m_sel, ImuSamples(imu.t_ns[i_sel], imu.gyro[i_sel], imu.accel[i_sel])
 
 
+OFFSET_GRID_HZ = 100.0  # Hz, grid of the rate-magnitude cross-correlation in stream_offset
+
+
 def stream_offset(t_ns: NDArray[np.int64], quat_xyzw: Array, imu: ImuSamples, max_offset_s: float = 0.5) -> float | None:
-    """``t_mocap - t_imu`` (s) from the rate magnitudes (:func:`vifuse_cli.window.clock.estimate_clock_offset`,
-    within the window stage's +-0.5 s; independent of the quaternion order and of ``T_B_M``), over the middle
-    ``GYRO_SEGMENT_S`` of the overlap; None without overlap, or when the correlation is below
+    """``t_mocap - t_imu`` (s) within +-``max_offset_s`` (the window stage's range) from the rotation-rate
+    magnitudes, which depend neither on the quaternion order nor on ``T_B_M`` (:func:`vifuse_cli.window.clock.
+    mocap_rate_magnitude` against ``|gyro|``): the normalized cross-correlation over the whole overlap on an
+    ``OFFSET_GRID_HZ`` grid, every lag at once by FFT, the peak refined by a parabola (to ~1 ms: plenty for
+    increments over ``GYRO_STEP_S``). None without 5 s of overlap or with a peak correlation below
     ``GYRO_MIN_CORRELATION`` (too little rotation to align on)."""
-    from vifuse_cli.window.clock import estimate_clock_offset
+    from vifuse_cli.window.clock import mocap_rate_magnitude
 
     t_ns = np.asarray(t_ns, dtype=np.int64)
-    segment = _middle_segment(t_ns, imu)
-    if segment is None:
+    if t_ns.size < 10 or imu.t_ns.size < 10:
         return None
-    m_sel, seg = segment
-    try:
-        est = estimate_clock_offset(seg.t_ns, seg.gyro, t_ns[m_sel], np.asarray(quat_xyzw)[m_sel],
-                                    max_offset_s=max_offset_s)
-    except ValueError:
+    m_t_ns, m_rate = mocap_rate_magnitude(t_ns, quat_xyzw)
+    m_t, g_t = (m_t_ns - imu.t_ns[0]) * NS, (imu.t_ns - imu.t_ns[0]) * NS
+    lo, hi = max(m_t[0], g_t[0]), min(m_t[-1], g_t[-1])
+    if hi - lo < 5.0 + 2 * max_offset_s:
         return None
-    return est.offset_s if est.correlation >= GYRO_MIN_CORRELATION else None
+    step = 1.0 / OFFSET_GRID_HZ
+    grid = np.arange(lo, hi, step)
+    a = np.interp(grid, m_t, m_rate)
+    b = np.interp(grid, g_t, np.linalg.norm(imu.gyro, axis=1))
+    a, b = a - a.mean(), b - b.mean()
+    scale = float(np.linalg.norm(a) * np.linalg.norm(b))
+    if scale <= 0:
+        return None
+    size = 1 << int(np.ceil(np.log2(2 * grid.size)))
+    corr = np.fft.irfft(np.fft.rfft(a, size) * np.conj(np.fft.rfft(b, size)), size)
+    max_lag = int(max_offset_s * OFFSET_GRID_HZ)
+    lags = np.arange(-max_lag, max_lag + 1)
+    # corr[l] = sum_j a[j + l] b[j]: the mocap at t + l step matches the gyro at t
+    values = corr[lags % size] * grid.size / np.maximum(grid.size - np.abs(lags), 1) / scale
+    best = int(np.argmax(values))
+    if not values[best] >= GYRO_MIN_CORRELATION:
+        return None
+    shift = 0.0
+    if 0 < best < values.size - 1:
+        y0, y1, y2 = values[best - 1: best + 2]
+        denom = y0 - 2 * y1 + y2
+        shift = 0.5 * (y0 - y2) / denom if denom < 0 else 0.0
+    return float((lags[best] + shift) * step)
 
 
 def quaternion_order_misfits(t_ns: NDArray[np.int64], quat_xyzw: Array, read_as: str, r_b_m: Array,
