@@ -54,6 +54,7 @@ MIN_SAMPLES = 50  # accelerations (or rotation increments) needed on each side f
 
 GYRO_STEP_S = 0.1  # s, span of the rotation increments compared with the integrated gyro
 GYRO_MIN_INCREMENT = 0.02  # rad: increments smaller than this (below 0.2 rad/s) are not compared
+MAX_PAIRS = 20000  # rotation increments (and samples of the mean up direction) used at most
 GYRO_SEGMENT_S = 600.0  # s: the gyro check uses at most this much of the overlap (its middle)
 GYRO_MIN_CORRELATION = 0.8  # rate-magnitude correlation needed to trust the latency (and the gyro check)
 ORDER_FIT = {"gravity": 0.25, "gyro": 0.3}  # misfit of an order that fits
@@ -226,7 +227,9 @@ def _body_rotations(quat_xyzw: Array, r_b_m: Array) -> Array:
 
 def gravity_misfit(quat_xyzw: Array, r_b_m: Array, imu: ImuSamples, gravity: float) -> float:
     """``|mean R_W_B^T e_z - mean f / g|``: the mocap's mean up direction in B against the accelerometer's."""
-    up_mocap = _body_rotations(quat_xyzw, r_b_m)[:, 2, :].mean(axis=0)
+    q = np.asarray(quat_xyzw, dtype=float)
+    q = q[:: max(1, q.shape[0] // MAX_PAIRS)]  # a mean: evenly spread samples are as good as all
+    up_mocap = _body_rotations(q, r_b_m)[:, 2, :].mean(axis=0)
     return float(np.linalg.norm(up_mocap - imu.accel.mean(axis=0) / float(gravity)))
 
 
@@ -242,9 +245,11 @@ def gyro_misfit(t_ns: NDArray[np.int64], quat_xyzw: Array, r_b_m: Array, imu: Im
     t, q = t[inside], np.asarray(quat_xyzw, dtype=float)[inside]
     if t.size < MIN_SAMPLES:
         return None
-    j = np.searchsorted(t, t + GYRO_STEP_S, side="left")
-    i = np.flatnonzero(j < t.size)
-    j = j[i]
+    stride = max(1, int(round(0.5 * GYRO_STEP_S / float(np.median(np.diff(t))))),
+                 int(np.ceil(t.size / MAX_PAIRS)))  # increments every half step, at most MAX_PAIRS
+    i = np.arange(0, t.size, stride)
+    j = np.searchsorted(t, t[i] + GYRO_STEP_S, side="left")
+    i, j = i[j < t.size], j[j < t.size]
     ok = (t[j] - t[i]) < 1.5 * GYRO_STEP_S
     i, j = i[ok], j[ok]
     angle = _cumulative(t_imu, imu.gyro)
@@ -253,8 +258,7 @@ def gyro_misfit(t_ns: NDArray[np.int64], quat_xyzw: Array, r_b_m: Array, imu: Im
     if moving.sum() < MIN_SAMPLES:
         return None
     i, j, theta_gyro = i[moving], j[moving], theta_gyro[moving]
-    rot = _body_rotations(q, r_b_m)
-    theta_mocap = so3_log(np.swapaxes(rot[i], 1, 2) @ rot[j])
+    theta_mocap = so3_log(np.swapaxes(_body_rotations(q[i], r_b_m), 1, 2) @ _body_rotations(q[j], r_b_m))
     return float(np.median(np.linalg.norm(theta_mocap - theta_gyro, axis=1))
                  / np.median(np.linalg.norm(theta_gyro, axis=1)))
 
