@@ -1784,7 +1784,7 @@ class Ingest:
             elif verdict == "neither":
                 self.acct.warn(
                     f"{path}: the mocap rotations agree with the gyro in neither quaternion order ({evidence}): is "
-                    f"{key}.T_B_M (the pose of the mocap body in the IMU frame) right?")
+                    f"{key}.T_B_M (the pose of the mocap body in the IMU frame) right, and the gyro in rad/s?")
         if cfg is None or cfg.position_unit is None:
             misfits = mocap_checks.position_unit_misfits(t, p, imu, self.rig.gravity, common)
             vector = (mocap_checks.position_unit_vector_misfits(t, p, q, r_b_m, imu, self.rig.gravity, offset)
