@@ -33,6 +33,14 @@ comes from the 9x9 Schur complement; the covariance ``g H^-1 g^T`` is formed by 
 The condition numbers reported are those of the state's information with z marginalized (that Schur
 complement). :func:`refine_with_imu_dense` is the dense reference.
 
+Constant biases join z as more columns with a unit prior (:func:`with_biases`, last in each agent's block):
+the accelerometer bias ``b_a`` (``dgamma = -H b_a``, ``dbeta = -G b_a``) and, when the window stage supplied
+none, the gyro bias ``b_g`` to first order around a linearization point ``b_lin`` (``dtheta = -H db``,
+``dgamma = Jv db``, ``dbeta = Jb db``, ``db = b_g - b_lin``; prior mean ``-b_lin / sigma``). The first-order
+model errs by ``|H b|^2``-terms (5 cm over 3 s at 0.03 rad/s), so :func:`solve_ml` solves again on the window
+re-integrated at the estimate (:func:`rebias_window`, vifuse_cli.imu.gyro_bias) until the step is a small
+fraction of its sd.
+
 Multi-start (solve_ml): the closed forms are tried lazily; on detected data no bearing-only minimum is consistent
 (the IMU errors and biases it ignores), so with two synchronized cameras the joint stage from a start's
 bearing-only minimum decides whether its basin is the answer (:data:`JOINT_CONSISTENCY_CHECK`), before any
@@ -61,8 +69,10 @@ from vifuse_cli.solvers.coop_common import (
     tangent_basis,
 )
 from vifuse_cli.solvers.coop_imu_modes import ImuModes, _grid, build_modes
-from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, ImuNoiseParams, Solution
+from vifuse_cli.solvers.problem import CameraObservations, CoopWindow, ImuNoiseParams, Preintegrated, Solution
 from vifuse_cli.solvers.single_closed_form import BIAS_PRIOR_SIGMA, MAX_PLAUSIBLE_ACCEL_BIAS
+from vifuse_cli.solvers.single_ml import GYRO_BIAS_PRIOR_SIGMA as STATIC_GYRO_SIGMA
+from vifuse_cli.solvers.single_ml import GYRO_TURN_ON_SIGMA, gyro_bias_jacobians
 
 _dgesv = lapack.dgesv
 
@@ -108,6 +118,26 @@ ACCEL_BIAS_PRIOR_SIGMA = BIAS_PRIOR_SIGMA
 ESTIMATE_ACCEL_BIAS: bool | str = "auto"
 UNSUPPLIED_ACCEL_SOURCES = ("static", "zero", "single")  # window/bias.py sources that leave (part of) the bias unknown
 BIAS_ITERATIONS = 12  # joint iterations when the bias is estimated (its start ignores it: several steps)
+# Gyro bias (robustness_findings F3: no static segment, the window stage subtracted none): per drone a constant
+# residual gyro bias with the zero-mean prior N(0, sigma^2 I) per axis, sigma = single_ml.GYRO_TURN_ON_SIGMA
+# (0.05 rad/s, the single-agent solver's documented turn-on sigma: the Kalibr model has no turn-on bias) for a
+# drone whose bias the window stage did not supply (source ``gyro=zero``), GYRO_RESIDUAL_SIGMA for the other one.
+# The columns are first-order (:func:`with_biases`) around a linearization point the solver moves to the estimate
+# (the window re-integrated there, vifuse_cli.imu.gyro_bias): the first-order model alone errs by 5 cm / 4 cm/s
+# for 0.03 rad/s over 3 s (tests/test_coop_gyro_bias.py)
+GYRO_BIAS_PRIOR_SIGMA = GYRO_TURN_ON_SIGMA
+GYRO_RESIDUAL_SIGMA = STATIC_GYRO_SIGMA  # rad/s: what a 1 s static segment leaves (single_ml.GYRO_BIAS_PRIOR_SIGMA)
+ESTIMATE_GYRO_BIAS: bool | str = "auto"  # the default of solve_ml: "auto" = gyro_bias_unknown(window)
+UNSUPPLIED_GYRO_SOURCES = ("zero",)  # window/bias.py gyro sources that leave the turn-on bias unknown
+GYRO_RELINEARIZATIONS = 6  # solves at most (each relinearized at the previous one's gyro-bias estimate)
+# the relinearization ends on a gyro-bias step (the last solve's estimate minus its linearization point) below
+# GYRO_RELINEARIZED_SD of the estimate's sd on every axis: the answer then rests on the first-order columns over that
+# step only, an error ~ (0.1 sd span)^2 / 2 ~ 1e-7 rad on the coop-loops / no-static windows (sd 1-6e-3 rad/s),
+# while each solve's own convergence (POLISHED_STEP, 1e-2 sigma) leaves steps of ~1e-2 sd (no-static: 0.025, 8e-4,
+# 5e-5 rad/s, then 3e-6 ...); without an sd (exact bearings) on a step below GYRO_RELINEARIZED / span (rad), where
+# the columns' error, ~ (step span)^2 plus the quadrature's 1e-4 relative, is far below the 1e-8 of exact data
+GYRO_RELINEARIZED_SD = 0.1
+GYRO_RELINEARIZED = 1e-7
 
 
 @dataclass
@@ -1111,7 +1141,8 @@ def accel_bias_unknown(window: CoopWindow) -> bool:
 def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use_tags: bool = True,
              imu_noise: bool = True, accel_bias: bool | str | None = None,
              accel_bias_prior_sigma: float = ACCEL_BIAS_PRIOR_SIGMA,
-             initializers: dict[str, Callable[[CoopWindow], Solution]] | None = None) -> Solution:
+             initializers: dict[str, Callable[[CoopWindow], Solution]] | None = None,
+             gyro_bias: bool | str | None = None, gyro_bias_prior_sigma: float = GYRO_BIAS_PRIOR_SIGMA) -> Solution:
     """Maximum likelihood (bearing angles, both cameras, lever arms exact) from the best closed form.
 
     ``initial`` maps method name -> an already computed Solution; when none of them is a close start, the
@@ -1142,6 +1173,18 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     ``accel_bias_1`` / ``accel_bias_2`` (each drone's, in its body frame) and ``accel_bias_relative_cov`` (3x3,
     None without bearing sigmas). The rays are re-classified (outliers) with the bias
     estimated, since an unmodelled bias makes whole stretches of rays look like outliers.
+
+    With ``gyro_bias`` (True; ``"auto"``: :func:`gyro_bias_sources_unknown`, per drone; None: ESTIMATE_GYRO_BIAS)
+    each drone's constant gyro bias joins that stage too (3 unknowns each; zero-mean prior of
+    ``gyro_bias_prior_sigma`` rad/s per axis for a drone whose bias the window stage did not supply, of
+    GYRO_RESIDUAL_SIGMA for the other one). Its columns are first order around a linearization point, so the
+    window is solved again re-integrated at each estimate (:func:`rebias_window`, the previous answer as the only
+    start) until the step is below GYRO_RELINEARIZED / span, GYRO_RELINEARIZATIONS solves at most; the answer is the
+    last solve's. ``gyro_bias`` of the Solution is the relative gyro bias ``R b_2 - b_1`` in B1 at t_ref; ``extra``
+    holds ``gyro_bias_1`` / ``gyro_bias_2`` (each drone's total bias, in its body frame), ``gyro_bias_sd_1`` /
+    ``gyro_bias_sd_2`` (their marginal sd, None without bearing sigmas), ``gyro_bias_relative_cov`` and
+    ``gyro_relinearizations`` (solves made, with the step sizes ``gyro_bias_steps``). The IMU variance test
+    (:func:`imu_variance_refit`) leaves the bias columns out: it sees the noise the biases do not explain.
     """
     if accel_bias is None:
         accel_bias = ESTIMATE_ACCEL_BIAS
@@ -1149,6 +1192,59 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         accel_bias = accel_bias_unknown(window)
     elif not isinstance(accel_bias, bool):
         raise ValueError(f"accel_bias must be True, False or 'auto', not {accel_bias!r}")
+    if gyro_bias is None:
+        gyro_bias = ESTIMATE_GYRO_BIAS
+    if gyro_bias == "auto":
+        unknown = gyro_bias_sources_unknown(window)
+    elif isinstance(gyro_bias, bool):
+        unknown = (gyro_bias, gyro_bias)
+    else:
+        raise ValueError(f"gyro_bias must be True, False or 'auto', not {gyro_bias!r}")
+    accel_sigma = accel_bias_prior_sigma if accel_bias else None
+    if not any(unknown):
+        return _solve_ml_once(window, initial, use_tags, imu_noise, BiasColumns(accel_sigma), initializers, False)
+    start = time.perf_counter()
+    sigmas = (gyro_bias_prior_sigma if unknown[0] else GYRO_RESIDUAL_SIGMA,
+              gyro_bias_prior_sigma if unknown[1] else GYRO_RESIDUAL_SIGMA)
+    span = max(float(window.reference.times[0]), float(np.max(window.cam1.imu.times, initial=0.0)), 1e-9)
+    lin = np.zeros((2, 3))
+    current, starts, steps = window, initial, []
+    for solves in range(1, GYRO_RELINEARIZATIONS + 1):
+        sol = _solve_ml_once(current, starts, use_tags, imu_noise, BiasColumns(accel_sigma, sigmas, lin),
+                             initializers, solves > 1)
+        if "gyro_bias_1" not in sol.extra or "xi_a" not in sol.extra:
+            break
+        est = np.stack([sol.extra["gyro_bias_1"], sol.extra["gyro_bias_2"]])
+        step = float(np.max(np.abs(est - lin)))
+        steps.append(step)
+        sd = sol.extra.get("gyro_bias_sd_1"), sol.extra.get("gyro_bias_sd_2")
+        if sd[0] is not None and sd[1] is not None and np.all(np.stack(sd) > 0):
+            converged = bool(np.all(np.abs(est - lin) < GYRO_RELINEARIZED_SD * np.stack(sd)))
+        else:
+            converged = step * span < GYRO_RELINEARIZED
+        if not np.isfinite(step) or converged or solves == GYRO_RELINEARIZATIONS:
+            break
+        try:
+            current = rebias_window(window, est)
+        except ValueError:
+            break
+        lin = est
+        starts = {"gyro-relinearized": Solution(extra={"xi_a": sol.extra["xi_a"], "eta_a": sol.extra["eta_a"],
+                                                       "rot_a": sol.extra["rot_a"]})}
+    sol.extra.update(gyro_relinearizations=solves, gyro_bias_steps=steps,
+                     solve_us=(time.perf_counter() - start) * 1e6)
+    return sol
+
+
+def _solve_ml_once(window: CoopWindow, initial: dict[str, Solution] | None, use_tags: bool, imu_noise: bool,
+                   biases: BiasColumns, initializers: dict[str, Callable[[CoopWindow], Solution]] | None,
+                   trusted_start: bool) -> Solution:
+    """:func:`solve_ml` at one linearization point of the gyro-bias columns (``biases``); ``trusted_start``: the
+    starts given are the previous linearization's answer, no closed form is run."""
+    accel_bias = biases.accel_sigma is not None
+    accel_bias_prior_sigma = biases.accel_sigma if accel_bias else ACCEL_BIAS_PRIOR_SIGMA
+    gyro = biases.gyro_sigma is not None
+    estimating = accel_bias or gyro
     start = time.perf_counter()
     status = count_status(window)
     if status is not None:
@@ -1173,12 +1269,12 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     modes = build_modes(window) if imu_noise else None
     noise_modes = modes is not None
     bias_modes = None
-    if accel_bias:
-        bias_modes = with_accel_bias(window, None, accel_bias_prior_sigma)
-        modes = bias_modes if modes is None else with_accel_bias(window, modes, accel_bias_prior_sigma)
+    if estimating:
+        bias_modes = with_biases(window, None, biases)
+        modes = bias_modes if modes is None else with_biases(window, modes, biases)
     # with the joint stage to polish it, the bearing-only least squares needs only POLISHED_STEP convergence
     ls_step = START_STEP if modes is not None else CONVERGED_STEP
-    joint_iterations = BIAS_ITERATIONS if accel_bias else 6
+    joint_iterations = BIAS_ITERATIONS if estimating else 6
     # with two synchronized cameras (no mirror basin, Property 2) the joint stage may accept a start's basin
     check_joint = JOINT_CONSISTENCY_CHECK and modes is not None and len(window.sync_pairs) >= 2
     joint_start = None  # (accepted result, the check's (xi, eta, R, z, joint information) on every ray)
@@ -1191,7 +1287,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     defaults = default_initializers()
     default_separated = defaults.get("separated")
     inits = {**defaults, **(initializers or {})}
-    lazy = [] if any(close_enough(sol) for sol in initial.values()) else [
+    lazy = [] if trusted_start or any(close_enough(sol) for sol in initial.values()) else [
         n for n in ("separated", "analytic", "linear-weighted", "linear") if n in inits and n not in initial]
 
     def run_lazy() -> dict[str, Solution]:
@@ -1354,7 +1450,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z)
         else:
             xi, eta, rot, z, joint = _joint_from(obs, modes, bias_modes, xi, eta, rot, iterations)[1]
-        if (accel_bias or checked) and not classified:  # re-classify every ray with the bias (the checked path: the
+        if (estimating or checked) and not classified:  # re-classify every ray with the bias (the checked path: the
             # IMU errors) estimated, at the estimate on the inliers; refine again when the inliers change
             e2 = np.sum(_joint_system(_fused(all_obs), modes, xi, eta, rot, z, False)[0].reshape(-1, 2) ** 2, axis=1)
             inliers_b, outlier_b, _ = _split_inliers(all_obs, xi, eta, rot, e2)
@@ -1364,7 +1460,7 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                 xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z)
         if noise_modes:  # the IMU noise the data show, when it is clearly more than the window states
             xi, eta, rot, z, joint, modes, imu_factors, imu_tests = imu_variance_refit(
-                window, obs, modes, xi, eta, rot, z, joint, accel_bias, accel_bias_prior_sigma, iterations)
+                window, obs, modes, xi, eta, rot, z, joint, biases if estimating else None, iterations)
             window = replace(window, noise_1=scaled_noise(window.noise_1, imu_factors[0]),
                              noise_2=scaled_noise(window.noise_2, imu_factors[1]))
         reference, sens = corrected_reference(window, modes, z)
@@ -1412,6 +1508,20 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         bias_extra = {"accel_bias_1": b1, "accel_bias_2": b2, "accel_bias_relative_cov": None}
         if cov is not None:
             bias_extra["accel_bias_relative_cov"] = joint.covariance(gb_x, gb_z, max(1.0, variance_factor))
+    rel_gyro = None
+    if gyro and joint is not None:
+        g1, g2, rel_gyro, gg_x, gg_z = gyro_bias_estimate(reference, modes, z, rot)
+        bias_extra.update(gyro_bias_1=g1, gyro_bias_2=g2, gyro_bias_sd_1=None, gyro_bias_sd_2=None,
+                          gyro_bias_relative_cov=None)
+        if cov is not None:
+            scale_b = max(1.0, variance_factor)
+            nz = modes.nz
+            sel = np.zeros((6, 2 * nz))
+            sel[0:3, nz - 3:nz] = biases.gyro_sigma[0] * np.eye(3)
+            sel[3:6, 2 * nz - 3:] = biases.gyro_sigma[1] * np.eye(3)
+            sd = np.sqrt(np.maximum(np.diag(joint.covariance(np.zeros((6, 9)), sel, scale_b)), 0.0))
+            bias_extra.update(gyro_bias_sd_1=sd[:3], gyro_bias_sd_2=sd[3:],
+                              gyro_bias_relative_cov=joint.covariance(gg_x, gg_z, scale_b))
     noise_scale = float(np.sqrt(variance_factor)) if np.all(sig_in > 0) else float("nan")
     status = None
     if n_out > MAX_OUTLIER_FRACTION * n_all:
@@ -1421,12 +1531,13 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                   f"{n_out} of {n_all} rays rejected as outliers")
     elif not cond_eq < MAX_CONDITION:
         status = f"inconsistent: ill-conditioned, condition number {cond_eq:.3g} ({n_out} of {n_all} rays rejected)"
-    elif bias_extra:
+    elif "accel_bias_1" in bias_extra:
         status = _implausible_bias_status(bias_extra["accel_bias_1"], bias_extra["accel_bias_2"], window)
     extra = {"start": name, "iterations": iters, "per_tag": any(o.slots > 1 for o in obs),
              "n_rays": int(n_all), "outliers": n_out, "outlier_fraction": n_out / max(n_all, 1),
              "noise_scale": noise_scale, "variance_factor": variance_factor, "condition_equilibrated": cond_eq,
              "xi_a": xi, "eta_a": eta, "rot_a": rot, "imu_modes": noise_modes, "accel_bias_estimated": bool(accel_bias),
+             "gyro_bias_estimated": gyro,
              "imu_noise_factors": imu_factors, "imu_variance_tests": imu_tests,
              **bias_extra,
              "solve_us": (time.perf_counter() - start) * 1e6}
@@ -1435,6 +1546,8 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
                  covariance=cov, extra=extra, residual=rms)
     if rel_bias is not None:
         sol.accel_bias = rel_bias
+    if rel_gyro is not None:
+        sol.gyro_bias = rel_gyro
     if status is not None and sol.status == "ok":  # a more specific verdict (Property 1) takes precedence
         sol.status = status
         sol.covariance = None
@@ -1501,15 +1614,15 @@ def imu_mode_redundancy(joint: JointInformation, z: Array, nz: int, n_bias: int,
     return out
 
 
-def _rescaled_modes(window: CoopWindow, factors: tuple[float, float], accel_bias: bool, sigma: float) -> ImuModes:
+def _rescaled_modes(window: CoopWindow, factors: tuple[float, float], biases: BiasColumns | None) -> ImuModes:
     w = replace(window, noise_1=scaled_noise(window.noise_1, factors[0]),
                 noise_2=scaled_noise(window.noise_2, factors[1]))
     modes = build_modes(w)
-    return with_accel_bias(w, modes, sigma) if accel_bias else modes
+    return with_biases(w, modes, biases) if biases is not None else modes
 
 
 def imu_variance_refit(window: CoopWindow, obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Array,
-                       z: Array, joint: JointInformation, accel_bias: bool, sigma: float, iterations: int):
+                       z: Array, joint: JointInformation, biases: BiasColumns | None, iterations: int):
     """The joint estimate with each agent's IMU noise scaled to what the bearings show, when they reject it.
 
     The test is made on the joint problem with the bearing sigmas scaled by the bearings' own a posteriori noise
@@ -1525,7 +1638,7 @@ def imu_variance_refit(window: CoopWindow, obs: list[_Obs], modes: ImuModes, xi:
     R, z, joint information, modes, (factor_1, factor_2), tests: per test and agent ``(T_i, d_i)``)."""
     from scipy.special import chdtri  # not scipy.stats (its import is ~0.5 s per worker)
 
-    n_bias = 3 if accel_bias else 0
+    n_bias = bias_count(modes)
     factors = [1.0, 1.0]
     tests: list[list[tuple[float, float]]] = []
     for _ in range(IMU_VARIANCE_ITERATIONS):
@@ -1548,7 +1661,7 @@ def imu_variance_refit(window: CoopWindow, obs: list[_Obs], modes: ImuModes, xi:
         if all(abs(c - 1.0) < IMU_VARIANCE_CONVERGED for c in change):
             break
         new = [factors[i] * math.sqrt(change[i]) for i in (0, 1)]
-        modes_n = _rescaled_modes(window, (new[0], new[1]), accel_bias, sigma)
+        modes_n = _rescaled_modes(window, (new[0], new[1]), biases)
         z0 = z.copy()
         for i in (0, 1):  # the same IMU errors in the new units; the bias columns are unchanged
             cols = slice(i * modes.nz, (i + 1) * modes.nz - n_bias)
@@ -1587,7 +1700,8 @@ def _joint_from(obs: list[_Obs], modes: ImuModes, bias_modes: ImuModes | None, x
         xi, eta, rot, z_b, _ = refine_bias(obs, bias_modes, xi, eta, rot, max_iterations=iterations,
                                            converged_step=START_STEP)
         z0 = np.zeros(2 * modes.nz)
-        z0[modes.nz - 3:modes.nz], z0[2 * modes.nz - 3:] = z_b[:3], z_b[3:]
+        nb = bias_modes.nz  # the bias columns, last in each agent's block of the full modes
+        z0[modes.nz - nb:modes.nz], z0[2 * modes.nz - nb:] = z_b[:nb], z_b[nb:]
     xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z0)
     e2 = np.sum(joint.residuals.reshape(-1, 2) ** 2, axis=1)
     return noise_scale_median(e2), (xi, eta, rot, z, joint)
@@ -1753,13 +1867,14 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
     """
     nz2 = 2 * modes.nz
     z = np.zeros(nz2) if z0 is None else np.array(z0, float)
+    mean = prior_mean(modes)
     f = _fused(obs)
     res, system = _joint_system(f, modes, xi, eta, rot, z, True)
-    cost = float(res @ res + z @ z)
+    cost = float(res @ res + (z - mean) @ (z - mean))
     damping = 0.0
     for _ in range(iterations):
         hxx, hxz, dzz, gx, gz = system
-        gz = gz + z
+        gz = gz + z - mean
         try:
             y = _spd_solve(np.eye(nz2) + dzz, np.concatenate([hxz.T, gz[:, None]], axis=1))  # D^-1 [H_zx, g_z]
         except np.linalg.LinAlgError:  # non-finite Jacobian (degenerate window): stay where we are
@@ -1795,7 +1910,7 @@ def refine_with_imu(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Array, i
             # a first try that will not end the iteration: its Jacobians are evaluated with its residuals (one
             # pass); after a rejection (the step may well fail again) the residuals alone
             res_n, system_n = _joint_system(f, modes, xi_n, eta_n, rot_n, z_n, quad >= POLISHED_STEP and attempt == 0)
-            cost_n = float(res_n @ res_n + z_n @ z_n)
+            cost_n = float(res_n @ res_n + (z_n - mean) @ (z_n - mean))
             if cost_n <= cost:
                 accepted = True
                 if system_n is None and quad >= POLISHED_STEP:
@@ -1827,14 +1942,15 @@ def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Ar
     START_STEP, the joint stage polishes). A step tried again after a rejection is evaluated for its residuals
     first, its Jacobians only once accepted. Returns (xi, eta, R, z, cost)."""
     z = np.zeros(2 * modes.nz)
+    mean = prior_mean(modes)
     res, jx, jz = _joint_terms(obs, modes, xi, eta, rot, z, True)
-    cost = float(res @ res)
+    cost = float(res @ res + mean @ mean)
     damping = 1e-4
     prior = np.concatenate([np.zeros(9), np.ones(len(z))])
     for _ in range(max_iterations):
         jac = np.concatenate([jx, jz], axis=1)
         hess = jac.T @ jac + np.diag(prior)
-        grad = jac.T @ res + prior * np.concatenate([np.zeros(9), z])
+        grad = jac.T @ res + prior * np.concatenate([np.zeros(9), z - mean])
         diag = np.maximum(np.diag(hess), 1e-12)
         accepted = False
         for attempt in range(10):
@@ -1848,7 +1964,7 @@ def refine_bias(obs: list[_Obs], modes: ImuModes, xi: Array, eta: Array, rot: Ar
             xi_n, eta_n, rot_n, z_n = xi + step[:3], eta + step[3:6], _exp_vector(step[6:9]) @ rot, z + step[9:]
             final = float(step @ hess @ step) < converged_step  # accepted, this step ends the iteration
             res_n, jx_n, jz_n = _joint_terms(obs, modes, xi_n, eta_n, rot_n, z_n, attempt == 0 and not final)
-            cost_n = float(res_n @ res_n + z_n @ z_n)
+            cost_n = float(res_n @ res_n + (z_n - mean) @ (z_n - mean))
             if cost_n <= cost:
                 accepted = True
                 break
@@ -1870,9 +1986,11 @@ def refine_with_imu_dense(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Ar
     iteration; returns its information matrix). Kept for the tests: an independent computation."""
     nz2 = 2 * modes.nz
     z = np.zeros(nz2)
+    mean = prior_mean(modes)
 
     def cost_of(xi_, eta_, rot_, z_):
-        return float(sum(np.sum(_imu_terms(o, modes, xi_, eta_, rot_, z_, False)[0] ** 2) for o in obs) + z_ @ z_)
+        return float(sum(np.sum(_imu_terms(o, modes, xi_, eta_, rot_, z_, False)[0] ** 2) for o in obs)
+                     + (z_ - mean) @ (z_ - mean))
 
     cost = cost_of(xi, eta, rot, z)
     damping = 1e-6
@@ -1883,7 +2001,7 @@ def refine_with_imu_dense(obs: list[_Obs], modes, xi: Array, eta: Array, rot: Ar
         res = np.concatenate([p[0] for p in parts])
         jac = np.concatenate([np.concatenate([p[1], p[2]], axis=1) for p in parts])
         hess = jac.T @ jac + np.diag(prior)
-        grad = jac.T @ res + np.concatenate([np.zeros(9), z])
+        grad = jac.T @ res + np.concatenate([np.zeros(9), z - mean])
         diag = np.maximum(np.diag(hess), 1e-12)
         accepted = False
         converged = False
@@ -1959,30 +2077,112 @@ def bias_integrals(times: Array, rots: Array) -> tuple[Array, Array]:
     return big_h, big_g
 
 
-def with_accel_bias(window: CoopWindow, modes: ImuModes | None, sigma: float = ACCEL_BIAS_PRIOR_SIGMA) -> ImuModes:
-    """``modes`` (or none) with each drone's constant accelerometer bias appended as 3 unknowns of unit prior.
+@dataclass(frozen=True)
+class BiasColumns:
+    """Which constant biases join the joint stage (:func:`with_biases`).
 
-    Column block of agent i: ``z_b = b_i / sigma``; the bias enters the preintegration as ``-H_i b_i`` (velocity)
+    ``accel_sigma``: the accelerometer biases' prior sigma (m/s^2, both drones), None = not estimated.
+    ``gyro_sigma``: each drone's gyro-bias prior sigma (rad/s), None = not estimated; ``gyro_lin`` (2, 3): the
+    point the gyro columns are linearized at (the biases the window's preintegration was re-integrated for,
+    :func:`rebias_window`), the prior's mean in the column units being ``-gyro_lin / sigma`` (the prior is on the
+    total bias ``gyro_lin + sigma z``)."""
+
+    accel_sigma: float | None = None
+    gyro_sigma: tuple[float, float] | None = None
+    gyro_lin: Array = field(default_factory=lambda: np.zeros((2, 3)))
+
+
+@dataclass(frozen=True)
+class BiasedModes(ImuModes):
+    """:class:`ImuModes` with bias columns last in each agent's block of ``nz``: the accelerometer bias's
+    (``n_accel`` = 3 or 0), then the gyro bias's (``n_gyro``); ``prior_mean`` (2 nz,): the mean of z's prior (zero
+    but for the gyro columns; None = zero everywhere); ``biases`` the columns' description."""
+
+    n_accel: int = 0
+    n_gyro: int = 0
+    prior_mean: Array | None = None
+    biases: BiasColumns | None = None
+
+
+def bias_count(modes: ImuModes | None) -> int:
+    """Bias columns per agent (last in its block of ``nz``): 0 for plain :class:`ImuModes`."""
+    return int(getattr(modes, "n_accel", 0)) + int(getattr(modes, "n_gyro", 0))
+
+
+def prior_mean(modes: ImuModes) -> Array:
+    """The mean of the modes' prior (2 nz,): zero but for linearized gyro-bias columns (:class:`BiasedModes`)."""
+    mean = getattr(modes, "prior_mean", None)
+    return np.zeros(2 * modes.nz) if mean is None else mean
+
+
+def with_biases(window: CoopWindow, modes: ImuModes | None, biases: BiasColumns) -> ImuModes:
+    """``modes`` (or none) with each drone's constant biases appended as columns of unit prior (``biases``).
+
+    Accelerometer (3 columns, ``z = b_a / sigma_a``): the bias enters the preintegration as ``-H_i b_i`` (velocity)
     and ``-G_i b_i`` (beta), no rotation, with H, G of :func:`bias_integrals` on the modes' grid (the window's
-    bearing times, the reference time and 0). The last 3 of each agent's ``nz`` columns are the bias.
+    bearing times, the reference time and 0). Gyro (3 columns, ``z = (b_g - b_lin) / sigma_g``): to first order
+    ``dtheta = -H db`` (``C <- Exp(-H db) C``), ``dgamma = Jv db``, ``dbeta = Jb db`` with the trapezoid Jacobians
+    of single_ml.gyro_bias_jacobians (``Jv = [gamma]x H - int [gamma]x C``, ``Jb = int Jv``) on the same grid, at the
+    window as given (re-integrated at ``b_lin`` by the caller). Returns :class:`BiasedModes`.
     """
-    times, rots, _ = _grid(window)
+    times, rots, vels = _grid(window)
     if modes is not None and not np.array_equal(times, modes.times):  # (the same grid by construction)
         raise ValueError("IMU modes and bias integrals on different grids")
+    accel = biases.accel_sigma is not None
+    gyro = biases.gyro_sigma is not None
     thetas, gammas, betas = [], [], []
+    zero = np.zeros((len(times), 3, 3))
     for agent in (0, 1):
+        th, ga, be = ([] if modes is None else [modes.theta[agent]], [] if modes is None else [modes.gamma[agent]],
+                      [] if modes is None else [modes.beta[agent]])
         big_h, big_g = bias_integrals(times, rots[agent])
-        zero = np.zeros((len(times), 3, 3))
-        if modes is None:
-            thetas.append(zero)
-            gammas.append(-sigma * big_h)
-            betas.append(-sigma * big_g)
-        else:
-            thetas.append(np.concatenate([modes.theta[agent], zero], axis=2))
-            gammas.append(np.concatenate([modes.gamma[agent], -sigma * big_h], axis=2))
-            betas.append(np.concatenate([modes.beta[agent], -sigma * big_g], axis=2))
-    nz = 3 + (0 if modes is None else modes.nz)
-    return ImuModes(times, (thetas[0], thetas[1]), (gammas[0], gammas[1]), (betas[0], betas[1]), nz)
+        if accel:
+            sa = float(biases.accel_sigma)
+            th.append(zero)
+            ga.append(-sa * big_h)
+            be.append(-sa * big_g)
+        if gyro:
+            sg = float(biases.gyro_sigma[agent])
+            jv, jb = gyro_bias_jacobians(times, rots[agent], vels[agent], big_h)
+            th.append(-sg * big_h)
+            ga.append(sg * jv)
+            be.append(sg * jb)
+        thetas.append(np.concatenate(th, axis=2))
+        gammas.append(np.concatenate(ga, axis=2))
+        betas.append(np.concatenate(be, axis=2))
+    nz = thetas[0].shape[2]
+    mean = None
+    if gyro and np.any(biases.gyro_lin):
+        mean = np.zeros(2 * nz)
+        for agent in (0, 1):
+            mean[agent * nz + nz - 3:(agent + 1) * nz] = -np.asarray(biases.gyro_lin[agent]) / biases.gyro_sigma[agent]
+    return BiasedModes(times, (thetas[0], thetas[1]), (gammas[0], gammas[1]), (betas[0], betas[1]), nz,
+                       3 * accel, 3 * gyro, mean, biases)
+
+
+def with_accel_bias(window: CoopWindow, modes: ImuModes | None, sigma: float = ACCEL_BIAS_PRIOR_SIGMA) -> ImuModes:
+    """``modes`` (or none) with each drone's constant accelerometer bias appended as 3 unknowns of unit prior
+    (:func:`with_biases` with the accelerometer columns only): the last 3 of each agent's ``nz`` columns."""
+    return with_biases(window, modes, BiasColumns(accel_sigma=sigma))
+
+
+def _bias_pair(reference, modes: ImuModes, z: Array, rot_a: Array, start: int, sigmas: tuple[float, float],
+               offsets: Array) -> tuple[Array, Array, Array, Array, Array]:
+    """(b_1, b_2, relative bias, its Jacobian over (xi_A, eta_A, dphi) (3, 9), over z (3, 2 nz)) of the bias whose
+    3 columns start at ``start`` in each agent's block: ``b_i = offsets_i + sigma_i z``; relative ``R b_2 - b_1``
+    in B1 at t_ref (R = R_B1_B2 there, from the corrected reference rotations)."""
+    nz = modes.nz
+    b1 = offsets[0] + sigmas[0] * z[start:start + 3]
+    b2 = offsets[1] + sigmas[1] * z[nz + start:nz + start + 3]
+    c1t = reference.rot_1[0].T
+    r2 = c1t @ rot_a @ reference.rot_2[0]  # R_B1_B2 at t_ref
+    rel = r2 @ b2 - b1
+    g_x = np.zeros((3, 9))
+    g_x[:, 6:9] = -c1t @ hat(rot_a @ reference.rot_2[0] @ b2)
+    g_z = np.zeros((3, 2 * nz))
+    g_z[:, start:start + 3] = -sigmas[0] * np.eye(3)
+    g_z[:, nz + start:nz + start + 3] = sigmas[1] * r2
+    return b1, b2, rel, g_x, g_z
 
 
 def accel_bias_estimate(reference, modes: ImuModes, z: Array, rot_a: Array, sigma: float) -> tuple[Array, Array, Array,
@@ -1992,15 +2192,69 @@ def accel_bias_estimate(reference, modes: ImuModes, z: Array, rot_a: Array, sigm
     The relative bias ``R b_2 - b_1`` in B1 at t_ref (R = R_B1_B2 there, from the corrected reference rotations):
     the specific-force error of the relative acceleration, the part of the two biases the bearings see best.
     """
-    nz = modes.nz
-    b1 = sigma * z[nz - 3:nz]
-    b2 = sigma * z[2 * nz - 3:2 * nz]
-    c1t = reference.rot_1[0].T
-    r2 = c1t @ rot_a @ reference.rot_2[0]  # R_B1_B2 at t_ref
-    rel = r2 @ b2 - b1
-    g_x = np.zeros((3, 9))
-    g_x[:, 6:9] = -c1t @ hat(rot_a @ reference.rot_2[0] @ b2)
-    g_z = np.zeros((3, 2 * nz))
-    g_z[:, nz - 3:nz] = -sigma * np.eye(3)
-    g_z[:, 2 * nz - 3:] = sigma * r2
-    return b1, b2, rel, g_x, g_z
+    start = modes.nz - bias_count(modes) if bias_count(modes) else modes.nz - 3
+    return _bias_pair(reference, modes, z, rot_a, start, (sigma, sigma), np.zeros((2, 3)))
+
+
+def gyro_bias_estimate(reference, modes: BiasedModes, z: Array, rot_a: Array) -> tuple[Array, Array, Array, Array,
+                                                                                       Array]:
+    """(b_1, b_2, relative gyro bias ``R b_2 - b_1`` in B1 at t_ref, its Jacobians over x (3, 9) and z (3, 2 nz)):
+    each drone's total gyro bias, the linearization point plus the columns' step (:class:`BiasColumns`)."""
+    assert modes.biases is not None and modes.biases.gyro_sigma is not None
+    return _bias_pair(reference, modes, z, rot_a, modes.nz - 3, modes.biases.gyro_sigma,
+                      np.asarray(modes.biases.gyro_lin, float))
+
+
+def gyro_bias_sources_unknown(window: CoopWindow) -> tuple[bool, bool]:
+    """Per drone: True when the window's diagnostics say the window stage supplied no gyro bias (source
+    ``gyro=zero`` in ``bias_source_1/2``: no static segment, or ``--gyro-bias zero``); False without them."""
+    diag = window.diagnostics or {}
+    out = []
+    for i in ("1", "2"):
+        unknown = False
+        for part in str(diag.get(f"bias_source_{i}") or "").split(";"):
+            key, _, value = part.strip().partition("=")
+            unknown = unknown or (key == "gyro" and value in UNSUPPLIED_GYRO_SOURCES)
+        out.append(unknown)
+    return out[0], out[1]
+
+
+def gyro_bias_unknown(window: CoopWindow) -> bool:
+    """True when a drone's gyro bias was not supplied by the window stage (:func:`gyro_bias_sources_unknown`)."""
+    return any(gyro_bias_sources_unknown(window))
+
+
+def _grid_with_beta(window: CoopWindow) -> tuple[Array, list[Array], list[Array], list[Array]]:
+    """:func:`coop_imu_modes._grid` with each agent's beta on the grid too."""
+    parts: list[Preintegrated] = [window.cam1.imu, window.reference]
+    if window.cam2 is not None:
+        parts.append(window.cam2.imu)
+    times = np.concatenate([[0.0]] + [p.times for p in parts])
+    t_unique, first = np.unique(times, return_index=True)
+    out = []
+    for name, start in (("rot", np.eye(3)[None]), ("vel", np.zeros((1, 3))), ("beta", np.zeros((1, 3)))):
+        out.append([np.concatenate([start] + [getattr(p, f"{name}_{a}") for p in parts])[first] for a in (1, 2)])
+    return t_unique, out[0], out[1], out[2]
+
+
+def rebias_window(window: CoopWindow, biases: Array) -> CoopWindow:
+    """``window`` with each drone's preintegration re-integrated for a gyro bias ``biases[i]`` lower (2, 3)
+    (vifuse_cli.imu.gyro_bias.rebias_grid on the union of its times). Raises ValueError for a window with times
+    before its start (the grid is integrated from C(0) = I)."""
+    from vifuse_cli.imu.gyro_bias import rebias_grid
+
+    times, rots, vels, betas = _grid_with_beta(window)
+    if times[0] < 0.0:
+        raise ValueError("window has preintegration times before its start")
+    new = [rebias_grid(times, rots[a], vels[a], betas[a], np.asarray(biases[a], float)) for a in (0, 1)]
+
+    def on(pre: Preintegrated) -> Preintegrated:
+        k = np.searchsorted(times, pre.times)
+        kw = {}
+        for a, tag in ((0, "1"), (1, "2")):
+            kw["rot_" + tag], kw["vel_" + tag], kw["beta_" + tag] = new[a][0][k], new[a][1][k], new[a][2][k]
+        return replace(pre, **kw)
+
+    cam2 = None if window.cam2 is None else replace(window.cam2, imu=on(window.cam2.imu))
+    return replace(window, cam1=replace(window.cam1, imu=on(window.cam1.imu)), cam2=cam2,
+                   reference=on(window.reference))
