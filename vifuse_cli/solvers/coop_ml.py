@@ -130,14 +130,17 @@ GYRO_RESIDUAL_SIGMA = STATIC_GYRO_SIGMA  # rad/s: what a 1 s static segment leav
 ESTIMATE_GYRO_BIAS: bool | str = "auto"  # the default of solve_ml: "auto" = gyro_bias_unknown(window)
 UNSUPPLIED_GYRO_SOURCES = ("zero",)  # window/bias.py gyro sources that leave the turn-on bias unknown
 GYRO_RELINEARIZATIONS = 6  # solves at most (each relinearized at the previous one's gyro-bias estimate)
-# the relinearization ends on a gyro-bias step (the last solve's estimate minus its linearization point) below
-# GYRO_RELINEARIZED_SD of the estimate's sd on every axis: the answer then rests on the first-order columns over that
-# step only, an error ~ (0.1 sd span)^2 / 2 ~ 1e-7 rad on the coop-loops / no-static windows (sd 1-6e-3 rad/s),
-# while each solve's own convergence (POLISHED_STEP, 1e-2 sigma) leaves steps of ~1e-2 sd (no-static: 0.025, 8e-4,
-# 5e-5 rad/s, then 3e-6 ...); without an sd (exact bearings) on a step below GYRO_RELINEARIZED / span (rad), where
+# the relinearization (with the stated IMU noise) ends on a gyro-bias step (a solve's estimate minus its
+# linearization point) below GYRO_RELINEARIZED_SD of the estimate's sd on every axis; the steps shrink 15-30 x per
+# solve (no-static windows: 0.025, 8e-4, 5e-5 rad/s at sd 1-6e-3), so the final solve (the variance-component test
+# on) moves ~0.05 sd unless that test rescales the noise (then ~1 sd: first-order error ~ (sd span)^2 / 2 ~ 2e-4
+# rad, below the bearing noise). Without an sd (exact bearings) on a step below GYRO_RELINEARIZED / span (rad), where
 # the columns' error, ~ (step span)^2 plus the quadrature's 1e-4 relative, is far below the 1e-8 of exact data
-GYRO_RELINEARIZED_SD = 0.1
+GYRO_RELINEARIZED_SD = 1.0
 GYRO_RELINEARIZED = 1e-7
+# an estimated gyro bias beyond this (rad/s, 3 x the turn-on sigma; window/bias.py takes a segment with a larger
+# gyro mean for motion, not for a bias) ends the relinearization and makes an ``ok`` answer ``implausible_bias``
+MAX_PLAUSIBLE_GYRO_BIAS = 3.0 * GYRO_TURN_ON_SIGMA
 
 
 @dataclass
@@ -1179,11 +1182,14 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
     ``gyro_bias_prior_sigma`` rad/s per axis for a drone whose bias the window stage did not supply, of
     GYRO_RESIDUAL_SIGMA for the other one). Its columns are first order around a linearization point, so the
     window is solved again re-integrated at each estimate (:func:`rebias_window`, the previous answer as the only
-    start) until the step is below GYRO_RELINEARIZED / span, GYRO_RELINEARIZATIONS solves at most; the answer is the
-    last solve's. ``gyro_bias`` of the Solution is the relative gyro bias ``R b_2 - b_1`` in B1 at t_ref; ``extra``
-    holds ``gyro_bias_1`` / ``gyro_bias_2`` (each drone's total bias, in its body frame), ``gyro_bias_sd_1`` /
-    ``gyro_bias_sd_2`` (their marginal sd, None without bearing sigmas), ``gyro_bias_relative_cov`` and
-    ``gyro_relinearizations`` (solves made, with the step sizes ``gyro_bias_steps``). The IMU variance test
+    start), with the stated IMU noise, until the step is below GYRO_RELINEARIZED_SD of its sd (GYRO_RELINEARIZED /
+    span without bearing sigmas), and once more at the last estimate with the variance-component test; the answer is
+    that last solve's (GYRO_RELINEARIZATIONS solves at most). A bias beyond MAX_PLAUSIBLE_GYRO_BIAS ends the
+    relinearization and makes an ``ok`` answer ``implausible_bias``. ``gyro_bias`` of the Solution is the
+    relative gyro bias ``R b_2 - b_1`` in B1 at t_ref; ``extra`` holds ``gyro_bias_1`` / ``gyro_bias_2`` (each
+    drone's total bias, in its body frame), ``gyro_bias_sd_1`` / ``gyro_bias_sd_2`` (their marginal sd, None
+    without bearing sigmas), ``gyro_bias_relative_cov`` and ``gyro_relinearizations`` (solves made, with the step
+    sizes ``gyro_bias_steps``). The IMU variance test
     (:func:`imu_variance_refit`) leaves the bias columns out: it sees the noise the biases do not explain.
     """
     if accel_bias is None:
@@ -1208,22 +1214,33 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
               gyro_bias_prior_sigma if unknown[1] else GYRO_RESIDUAL_SIGMA)
     span = max(float(window.reference.times[0]), float(np.max(window.cam1.imu.times, initial=0.0)), 1e-9)
     lin = np.zeros((2, 3))
-    current, starts, steps = window, initial, []
-    for solves in range(1, GYRO_RELINEARIZATIONS + 1):
-        sol = _solve_ml_once(current, starts, use_tags, imu_noise, BiasColumns(accel_sigma, sigmas, lin),
-                             initializers, solves > 1)
+    current, starts, steps, solves = window, initial, [], 0
+
+    def estimate(sol: Solution) -> Array | None:
         if "gyro_bias_1" not in sol.extra or "xi_a" not in sol.extra:
-            break
-        est = np.stack([sol.extra["gyro_bias_1"], sol.extra["gyro_bias_2"]])
-        step = float(np.max(np.abs(est - lin)))
-        steps.append(step)
+            return None
+        return np.stack([sol.extra["gyro_bias_1"], sol.extra["gyro_bias_2"]])
+
+    # relinearize with the stated IMU noise (the variance-component test is a yes / no decision that can flip
+    # between nearby linearization points and keep the iteration from settling), then one solve with the test
+    while solves < GYRO_RELINEARIZATIONS - 1:
+        solves += 1
+        sol = _solve_ml_once(current, starts, use_tags, imu_noise, BiasColumns(accel_sigma, sigmas, lin),
+                             initializers, starts is not initial, variance_test=False)
+        est = estimate(sol)
+        if est is None:  # (no joint stage: a status from before it)
+            sol.extra.update(gyro_relinearizations=solves, gyro_bias_steps=steps,
+                             solve_us=(time.perf_counter() - start) * 1e6)
+            return sol
+        step = np.abs(est - lin)
+        steps.append(float(np.max(step)))
+        if not np.all(np.isfinite(est)) or float(np.max(np.abs(est))) > MAX_PLAUSIBLE_GYRO_BIAS:
+            break  # no plausible bias to relinearize at: the last plausible point stays
         sd = sol.extra.get("gyro_bias_sd_1"), sol.extra.get("gyro_bias_sd_2")
         if sd[0] is not None and sd[1] is not None and np.all(np.stack(sd) > 0):
-            converged = bool(np.all(np.abs(est - lin) < GYRO_RELINEARIZED_SD * np.stack(sd)))
+            converged = bool(np.all(step < GYRO_RELINEARIZED_SD * np.stack(sd)))
         else:
-            converged = step * span < GYRO_RELINEARIZED
-        if not np.isfinite(step) or converged or solves == GYRO_RELINEARIZATIONS:
-            break
+            converged = steps[-1] * span < GYRO_RELINEARIZED
         try:
             current = rebias_window(window, est)
         except ValueError:
@@ -1231,16 +1248,29 @@ def solve_ml(window: CoopWindow, initial: dict[str, Solution] | None = None, use
         lin = est
         starts = {"gyro-relinearized": Solution(extra={"xi_a": sol.extra["xi_a"], "eta_a": sol.extra["eta_a"],
                                                        "rot_a": sol.extra["rot_a"]})}
-    sol.extra.update(gyro_relinearizations=solves, gyro_bias_steps=steps,
-                     solve_us=(time.perf_counter() - start) * 1e6)
+        if converged:
+            break
+    solves += 1
+    sol = _solve_ml_once(current, starts, use_tags, imu_noise, BiasColumns(accel_sigma, sigmas, lin), initializers,
+                         starts is not initial, variance_test=True)
+    est = estimate(sol)
+    if est is not None:
+        steps.append(float(np.max(np.abs(est - lin))))
+        norm = float(np.max(np.linalg.norm(est, axis=1)))
+        if sol.status == "ok" and not norm <= MAX_PLAUSIBLE_GYRO_BIAS:
+            sol.status = (f"implausible_bias: |b_g| {norm:.2g} rad/s > {MAX_PLAUSIBLE_GYRO_BIAS} (beyond any MEMS "
+                          "turn-on gyro bias: the window does not separate the gyro biases from the motion)")
+            sol.covariance = None
+    sol.extra.update(gyro_relinearizations=solves, gyro_bias_steps=steps, solve_us=(time.perf_counter() - start) * 1e6)
     return sol
 
 
 def _solve_ml_once(window: CoopWindow, initial: dict[str, Solution] | None, use_tags: bool, imu_noise: bool,
                    biases: BiasColumns, initializers: dict[str, Callable[[CoopWindow], Solution]] | None,
-                   trusted_start: bool) -> Solution:
+                   trusted_start: bool, variance_test: bool = True) -> Solution:
     """:func:`solve_ml` at one linearization point of the gyro-bias columns (``biases``); ``trusted_start``: the
-    starts given are the previous linearization's answer, no closed form is run."""
+    starts given are the previous linearization's answer, no closed form is run; ``variance_test``: the IMU
+    variance components (:func:`imu_variance_refit`) are estimated (else the stated noise is kept)."""
     accel_bias = biases.accel_sigma is not None
     accel_bias_prior_sigma = biases.accel_sigma if accel_bias else ACCEL_BIAS_PRIOR_SIGMA
     gyro = biases.gyro_sigma is not None
@@ -1458,7 +1488,7 @@ def _solve_ml_once(window: CoopWindow, initial: dict[str, Solution] | None, use_
                 obs, outlier = inliers_b, outlier_b
                 n_out = int(np.sum(outlier))
                 xi, eta, rot, z, _, joint = refine_with_imu(obs, modes, xi, eta, rot, iterations=iterations, z0=z)
-        if noise_modes:  # the IMU noise the data show, when it is clearly more than the window states
+        if noise_modes and variance_test:  # the IMU noise the data show, when it is clearly more than the window states
             xi, eta, rot, z, joint, modes, imu_factors, imu_tests = imu_variance_refit(
                 window, obs, modes, xi, eta, rot, z, joint, biases if estimating else None, iterations)
             window = replace(window, noise_1=scaled_noise(window.noise_1, imu_factors[0]),
