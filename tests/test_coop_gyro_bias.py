@@ -220,3 +220,21 @@ def test_noisy_window_bias_within_its_sd_and_variance_test_quiet(flight):
     without = solve_ml(wb, gyro_bias=False, accel_bias=False)
     assert without.status != "ok" or max(without.extra["imu_noise_factors"]) > 3.0, without.status
     print("with", _errors(sol, truth), "without", without.status, without.extra.get("imu_noise_factors"))
+
+
+def test_solutions_row_carries_the_relative_gyro_bias(flight):
+    """The solutions table's ``bg`` columns (schema slot "gyro bias when refined") hold coop ml's relative gyro bias
+    ``R b_2 - b_1`` in B1 at t_ref, as ``ba`` holds the relative accelerometer bias; without the unknowns they are
+    absent (null)."""
+    from vifuse_cli.solvers.dataset import solution_row
+
+    w = exact_coop_window(flight, OBS, TGT, 5.0, 3.0, noise=SILENT, **LEVER)
+    w = dataclasses.replace(rebias_window(w, -GYRO), diagnostics={"bias_source_1": "gyro=zero;accel=given",
+                                                                  "bias_source_2": "gyro=zero;accel=given"})
+    sol = solve_ml(w)
+    row = solution_row(w, "coop", "ml", sol)
+    np.testing.assert_allclose([row["bgx"], row["bgy"], row["bgz"]], sol.gyro_bias, rtol=0, atol=0)
+    r = coop_truth(flight, OBS, TGT, 8.0)[2]
+    np.testing.assert_allclose(sol.gyro_bias, r @ GYRO[1] - GYRO[0], atol=2e-3)  # default prior, 1 mrad weights
+    plain = solution_row(w, "coop", "ml", solve_ml(w, gyro_bias=False))
+    assert "bgx" not in plain
