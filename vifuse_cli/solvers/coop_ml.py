@@ -459,10 +459,10 @@ class _Fused:
 
 
 def _fused(obs: list[_Obs]) -> _Fused:
-    """The fused view of ``obs`` (cached for the list object)."""
-    memo = _FUSED_MEMO
-    if memo is not None and memo[0] is obs:
-        return memo[1]
+    """The fused view of ``obs`` (cached for the list object: the last ``FUSED_MEMO_SIZE`` lists)."""
+    for held, f in _FUSED_MEMO:
+        if held is obs:
+            return f
     cam2 = np.concatenate([np.full(len(o.times), o.camera == 2) for o in obs])[:, None]
     f = _Fused(obs, *(np.concatenate([getattr(o, k) for o in obs]) for k in
                       ("times", "sigma", "frame_t", "centre_f", "beta1", "beta2")),
@@ -471,12 +471,24 @@ def _fused(obs: list[_Obs]) -> _Fused:
     return f
 
 
-_FUSED_MEMO: tuple[list, _Fused] | None = None
+#: fused views kept (solve_ml alternates between all rays, the inliers and the variance test's rescaled rays: with
+#: one slot each switch rebuilt the view and its per-time groups and mode sensitivities)
+FUSED_MEMO_SIZE = 4
+_FUSED_MEMO: list[tuple[list, _Fused]] = []
 
 
 def _set_fused(obs: list[_Obs], f: _Fused) -> None:
-    global _FUSED_MEMO
-    _FUSED_MEMO = (obs, f)
+    _FUSED_MEMO.insert(0, (obs, f))
+    del _FUSED_MEMO[FUSED_MEMO_SIZE:]
+
+
+def _rescaled_obs(obs: list[_Obs], factor: float) -> list[_Obs]:
+    """``obs`` with every bearing sigma times ``factor``, and its fused view from the view of ``obs`` (the same
+    arrays but sigma; the per-time groups and mode sensitivities, which depend on the times only, shared)."""
+    scaled = [replace(o, sigma=o.sigma * factor) for o in obs]
+    f = _fused(obs)
+    _set_fused(scaled, replace(f, parts=scaled, sigma=np.concatenate([o.sigma for o in scaled]), sens=f.sens))
+    return scaled
 
 
 def _fused_sensitivities(f: _Fused, modes) -> tuple[Array, Array]:
@@ -914,11 +926,29 @@ def _split_inliers(obs: list[_Obs], xi: Array, eta: Array, rot: Array, e2: Array
 SAME_MINIMUM = 1.0
 
 
+def _log_vector(r: Array) -> Array:
+    """``geometry.so3_log`` of one rotation matrix (3,): ``theta / sin(theta)`` times the axial vector of the
+    antisymmetric part, theta = atan2(|axial|, (tr R - 1) / 2), in Python floats (scipy's Rotation costs ~0.8 ms a
+    call here, and refine asks for one per iterate and known minimum). Beyond 150 deg (where the axial vector
+    loses the precision of the axis) scipy's."""
+    m = r.tolist()
+    x = 0.5 * (m[2][1] - m[1][2])
+    y = 0.5 * (m[0][2] - m[2][0])
+    z = 0.5 * (m[1][0] - m[0][1])
+    c = 0.5 * (m[0][0] + m[1][1] + m[2][2] - 1.0)
+    if c < -0.866:
+        from vifuse_cli.geometry import so3_log
+
+        return so3_log(r)
+    s = math.sqrt(x * x + y * y + z * z)
+    theta = math.atan2(s, c)
+    k = 1.0 + theta * theta / 6.0 if s < 1e-8 else theta / s  # theta / sin(theta)
+    return np.array([k * x, k * y, k * z])
+
+
 def _same_minimum(a: tuple[Array, Array, Array], b: tuple[Array, Array, Array, Array]) -> bool:
     """True when the unknowns ``a`` are within SAME_MINIMUM (Mahalanobis, b's information) of the minimum ``b``."""
-    from vifuse_cli.geometry import so3_log
-
-    d = np.concatenate([a[0] - b[0], a[1] - b[1], so3_log(a[2] @ b[2].T)])
+    d = np.concatenate([a[0] - b[0], a[1] - b[1], _log_vector(a[2] @ b[2].T)])
     return float(d @ b[3] @ d) < SAME_MINIMUM
 
 
@@ -1677,7 +1707,7 @@ def imu_variance_refit(window: CoopWindow, obs: list[_Obs], modes: ImuModes, xi:
         try:
             z_t, joint_t = z, joint
             if vf > 1.0:  # the bearings at their own noise level
-                obs_t = [replace(o, sigma=o.sigma * math.sqrt(vf)) for o in obs]
+                obs_t = _rescaled_obs(obs, math.sqrt(vf))
                 *_, z_t, _, joint_t = refine_with_imu(obs_t, modes, xi, eta, rot, iterations=iterations, z0=z)
             parts = imu_mode_redundancy(joint_t, z_t, modes.nz, n_bias)
         except np.linalg.LinAlgError:
