@@ -555,8 +555,9 @@ def _fused_core(f: _Fused, xi: Array, eta: Array, rot: Array, jacobian: bool, e1
     th_own = rot_own = None
     if e1 is not None:
         if rotations is None:
-            th_own = np.where(m2, e2[:, :3], e1[:, :3])
-            cs = _rotate(np.where(m2, e1[:, :3], e2[:, :3]), cs)
+            if e1[:, :3].any() or e2[:, :3].any():  # (the bias-only modes of refine_bias: no rotation, exp(0) = I)
+                th_own = np.where(m2, e2[:, :3], e1[:, :3])
+                cs = _rotate(np.where(m2, e1[:, :3], e2[:, :3]), cs)
         else:
             rot_own = rotations[0]
             cs = np.einsum("nij,nj->ni", rotations[1], cs)
