@@ -2176,6 +2176,10 @@ def prior_mean(modes: ImuModes) -> Array:
     return np.zeros(2 * modes.nz) if mean is None else mean
 
 
+#: (window, biases, (grid times, per agent the bias columns' blocks)) of the last with_biases call
+_BIAS_COLUMNS_MEMO: list[tuple | None] = [None]
+
+
 def with_biases(window: CoopWindow, modes: ImuModes | None, biases: BiasColumns) -> ImuModes:
     """``modes`` (or none) with each drone's constant biases appended as columns of unit prior (``biases``).
 
@@ -2186,28 +2190,38 @@ def with_biases(window: CoopWindow, modes: ImuModes | None, biases: BiasColumns)
     of single_ml.gyro_bias_jacobians (``Jv = [gamma]x H - int [gamma]x C``, ``Jb = int Jv``) on the same grid, at the
     window as given (re-integrated at ``b_lin`` by the caller). Returns :class:`BiasedModes`.
     """
-    times, rots, vels = _grid(window)
-    if modes is not None and not np.array_equal(times, modes.times):  # (the same grid by construction)
-        raise ValueError("IMU modes and bias integrals on different grids")
     accel = biases.accel_sigma is not None
     gyro = biases.gyro_sigma is not None
+    memo = _BIAS_COLUMNS_MEMO[0]
+    if memo is not None and memo[0] is window and memo[1] is biases:  # (solve_ml: the bias-only and the full modes)
+        times, columns = memo[2]
+    else:
+        times, rots, vels = _grid(window)
+        columns = []  # per agent: the bias columns' (theta, gamma, beta) blocks
+        zero = np.zeros((len(times), 3, 3))
+        for agent in (0, 1):
+            th, ga, be = [], [], []
+            big_h, big_g = bias_integrals(times, rots[agent])
+            if accel:
+                sa = float(biases.accel_sigma)
+                th.append(zero)
+                ga.append(-sa * big_h)
+                be.append(-sa * big_g)
+            if gyro:
+                sg = float(biases.gyro_sigma[agent])
+                jv, jb = gyro_bias_jacobians(times, rots[agent], vels[agent], big_h)
+                th.append(-sg * big_h)
+                ga.append(sg * jv)
+                be.append(sg * jb)
+            columns.append((th, ga, be))
+        _BIAS_COLUMNS_MEMO[0] = (window, biases, (times, columns))
+    if modes is not None and not np.array_equal(times, modes.times):  # (the same grid by construction)
+        raise ValueError("IMU modes and bias integrals on different grids")
     thetas, gammas, betas = [], [], []
-    zero = np.zeros((len(times), 3, 3))
     for agent in (0, 1):
         th, ga, be = ([] if modes is None else [modes.theta[agent]], [] if modes is None else [modes.gamma[agent]],
                       [] if modes is None else [modes.beta[agent]])
-        big_h, big_g = bias_integrals(times, rots[agent])
-        if accel:
-            sa = float(biases.accel_sigma)
-            th.append(zero)
-            ga.append(-sa * big_h)
-            be.append(-sa * big_g)
-        if gyro:
-            sg = float(biases.gyro_sigma[agent])
-            jv, jb = gyro_bias_jacobians(times, rots[agent], vels[agent], big_h)
-            th.append(-sg * big_h)
-            ga.append(sg * jv)
-            be.append(sg * jb)
+        th, ga, be = th + columns[agent][0], ga + columns[agent][1], be + columns[agent][2]
         thetas.append(np.concatenate(th, axis=2))
         gammas.append(np.concatenate(ga, axis=2))
         betas.append(np.concatenate(be, axis=2))
