@@ -390,9 +390,51 @@ def ml_only_markdown(res: dict) -> str:
             line += (f" Baseline on the same windows: median {old['median_us']:.0f} us, slowest {old['max_us']:.0f} us "
                      f"({old['median_us'] / data['median_us']:.1f}x).")
         lines += ["", line]
+    inter = res.get("ml_interleaved")
+    if inter:
+        lat, data = inter["latency"], inter["dataset"]
+        lines += ["", f"Same run, calls interleaved with ml at `{inter['rev']}` (one call of each in turn, the order "
+                  f"alternating, {inter['repeats']} rounds, median CPU us per window; the ratio is the one to read on "
+                  "this shared machine: runs a minute apart differed by up to 1.5x here):", "",
+                  "| window | ml baseline | ml now | speed-up |", "|---|---|---|---|"]
+        for row in lat:
+            lines.append(f"| {row['bearings_per_camera']} bearings / camera | {row['baseline_us']:.0f} | "
+                         f"{row['now_us']:.0f} | {row['baseline_us'] / row['now_us']:.2f}x |")
+        if data:
+            b, n = np.array([r["baseline_us"] for r in data]), np.array([r["now_us"] for r in data])
+            lines.append(f"| dataset windows ({len(data)}): median | {np.median(b):.0f} | {np.median(n):.0f} | "
+                         f"{np.median(b) / np.median(n):.2f}x (median of per-window ratios "
+                         f"{np.median(b / n):.2f}x, total {b.sum() / n.sum():.2f}x) |")
     if res.get("uptime_start"):
         lines += ["", f"`uptime` at the start: {res['uptime_start']}; at the end: {res.get('uptime_end', '?')}."]
     return "\n".join(lines) + "\n"
+
+
+def ml_interleaved(base, windows: list, n_latency: int, rev: str, repeats: int) -> dict:
+    """Median CPU us per window of ml (this code) and of ml at ``rev`` (``base`` from :func:`load_baseline_package`),
+    the calls interleaved per window so that both see the same load; the first ``n_latency`` windows are the
+    latency windows (their bearing counts are recorded), the rest the dataset's."""
+    from vifuse_cli.solvers.coop_ml import solve_ml
+
+    solve_old = base[0].coop_methods()["ml"]
+    rows = []
+    for k, w in enumerate(windows):
+        fns = {"now": lambda w=w: solve_ml(w), "baseline": lambda w=w: solve_old(w)}
+        times: dict[str, list[float]] = {"now": [], "baseline": []}
+        for fn in fns.values():
+            fn()
+        for r in range(repeats):  # the order alternates: the second call of a round finds the window's data in cache
+            for name in (("now", "baseline") if r % 2 == 0 else ("baseline", "now")):
+                coop_common._ROWS_CACHE.clear()
+                base[2]._ROWS_CACHE.clear()
+                t0 = time.process_time()
+                fns[name]()
+                times[name].append(time.process_time() - t0)
+        row = {k2: 1e6 * float(np.median(v)) for k2, v in (("now_us", times["now"]), ("baseline_us", times["baseline"]))}
+        if k < n_latency:
+            row["bearings_per_camera"] = len(w.cam1)
+        rows.append(row)
+    return {"rev": rev, "repeats": repeats, "latency": rows[:n_latency], "dataset": rows[n_latency:]}
 
 
 def batch_inputs(windows):
@@ -413,6 +455,9 @@ def main() -> None:
                     "alongside (interleaved) in the full run; empty to skip")
     ap.add_argument("--baseline", default="", help="with --methods: results JSON of another code version to "
                     "compare against (e.g. the same command run on the previous commit)")
+    ap.add_argument("--ml-compare-rev", default="", help="with --methods ml: git revision of the previous ml timed "
+                    "in the same run, its calls interleaved with this code's (the same load for both), on the latency "
+                    "windows and the --dataset windows")
     ap.add_argument("--dataset", default="", help="with --methods ml: also time ml on the coop windows of this "
                     "dataset folder (windows.parquet, e.g. `vifuse run` on a `vifuse simulate` recording: detected "
                     "bearings)")
@@ -430,6 +475,7 @@ def main() -> None:
         f" --methods {args.methods}" + (f" --name {args.name}" if args.name else "")
         + (f" --baseline {args.baseline}" if args.baseline else "")
         + (f" --dataset {args.dataset}" if args.dataset else "")
+        + (f" --ml-compare-rev {args.ml_compare_rev}" if args.ml_compare_rev else "")
         + (f" --code {args.code}" if args.code else "")
         + (f" --compare-rev {args.compare_rev}" if "linear" in only and args.compare_rev != "2639cdd" else "")
         if only else "")
@@ -478,6 +524,14 @@ def main() -> None:
         if args.dataset and "ml" in methods:
             res["dataset"] = dataset_latency(args.dataset, 2 if SMOKE else 7)
             print(res["dataset"], flush=True)
+        if args.ml_compare_rev and "ml" in methods:
+            base_pkg = load_baseline_package(args.ml_compare_rev)
+            if base_pkg is not None:
+                windows = list(latency_windows.values())
+                if args.dataset:
+                    windows += [w for w in dataset_windows(args.dataset) if len(w.cam1)]
+                res["ml_interleaved"] = ml_interleaved(base_pkg, windows, len(latency_windows), args.ml_compare_rev,
+                                                       2 if SMOKE else 9)
         res["load_avg_end"] = os.getloadavg()
         if args.baseline:
             import json
