@@ -558,8 +558,13 @@ def _coverage_centroid(
         bin_colour = sums / counts[:, None]
     else:
         bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all)
+    # colour axis per direction; the ring's main colour variation projected out of it (see
+    # _background_free_axes): w = <p - B, a> / <T - B, a> is then the coverage whichever mix of the
+    # ring's colours lies under the pixel
+    spread = _background_spread_direction(ring_pix, mean_all, tag)
+    bin_axis = _background_free_axes(tag - bin_colour, spread)
     back = bin_colour.take(sb, axis=0)
-    delta = tag - back
+    delta = bin_axis.take(sb, axis=0)
     norm2 = np.einsum("ij,ij->i", delta, delta)
     np.maximum(norm2, 100.0, out=norm2)
     pix -= back
@@ -594,7 +599,8 @@ def _coverage_centroid(
     # its per-direction background, along the tag-background colour axis
     axis = tag - mean_all
     contrast = math.sqrt(float(axis @ axis))
-    axis = axis / max(contrast, 10.0)
+    axis = _background_free_axes(axis[None], spread)[0]
+    axis = axis / max(math.sqrt(float(axis @ axis)), 10.0)
     resid = ring_pix @ axis
     resid -= (bin_colour @ axis).take(rb)
     sigma_dn = max(1.2533 * float(np.add.reduce(np.abs(resid))) / n_ring, 0.3)
@@ -614,6 +620,56 @@ def _coverage_centroid(
     return Blob(uu, vv, cn, diameter, 0, cov, (0, 0, 0, 0), contrast)
 
 
+#: Ring colour spread (DN, standard deviation along its principal colour direction) above which the
+#: coverage weights ignore that direction (:func:`_background_spread_direction`).
+BACKGROUND_SPREAD_DN = 6.0
+#: The tag-background colour axis must keep at least this fraction of its squared length when the
+#: spread direction is projected out of it (the noise of the weights grows as 1 / sqrt(fraction));
+#: below, the ring varies along the tag's own colour and nothing is projected out.
+MIN_AXIS_KEPT = 0.1
+
+
+def _background_spread_direction(ring_pix: np.ndarray, mean_all: np.ndarray, tag: np.ndarray) -> np.ndarray | None:
+    """Unit colour direction along which the ring's pixels vary most, or None when that spread is
+    below :data:`BACKGROUND_SPREAD_DN` (a plain background: sensor and JPEG noise only) or lies so
+    near the tag's colour axis ``tag - mean_all`` that less than :data:`MIN_AXIS_KEPT` of it
+    would be left."""
+    dev = ring_pix - mean_all
+    cov = dev.T @ dev
+    cov /= len(ring_pix)
+    if float(cov.trace()) <= BACKGROUND_SPREAD_DN**2:  # the largest eigenvalue is at most the trace
+        return None
+    lam, vec = np.linalg.eigh(cov)
+    if lam[2] <= BACKGROUND_SPREAD_DN**2:
+        return None
+    spread = vec[:, 2]
+    axis = tag - mean_all
+    along = float(axis @ spread)
+    norm2 = float(axis @ axis)
+    if norm2 - along * along < MIN_AXIS_KEPT * norm2:
+        return None
+    return spread
+
+
+def _background_free_axes(axes: np.ndarray, spread: np.ndarray | None) -> np.ndarray:
+    """Tag-background colour axes ``d = T - B`` (rows) with the ring's spread direction ``n``
+    removed, ``a = d - (d . n) n`` (``d`` itself when ``spread`` is None).
+
+    The ring (1-3 px outside the blob) can hold colours that are not the background right under
+    the blob's edge pixels: a drone's dark arm or body just beyond a gap of room 1-2 px wide is in
+    the ring of the tag's inner side but not under its edge. Against the dark ring colour the
+    room-coloured gap pixels read as 0.3-0.4 tag (the axis is mostly the red channel), which pulled
+    both tags of a drone toward each other by ~0.4 centroid sigma (robustness F14). With ``n``
+    projected out, ``<p - B, a> = c <T - B, a>`` for ``p = c T + (1 - c) (B + s n)`` whatever ``s``:
+    the coverage of a pixel over any mix of the ring's two main colours. The same ``n`` for every
+    direction of the blob: then the directions' axes differ only by the ring colours' differences
+    along ``n``, and colour that JPEG's chroma subsampling moves between directions keeps its
+    weight (a different ``a`` per direction measured +0.07 px toward the arm on JPEG 90 frames)."""
+    if spread is None:
+        return axes
+    return axes - (axes @ spread)[:, None] * spread
+
+
 #: Centroid error floor (px per axis) added in quadrature to the pixel-noise covariance:
 #: ``(FLOOR_EDGE_PX + FLOOR_COMPRESSION * (step / contrast) ** FLOOR_EXPONENT) / d``
 #: (:func:`centroid_floor_px`). The pixel-noise term alone (ring residual propagated through the
@@ -629,9 +685,17 @@ def _coverage_centroid(
 #: over-exposure with clipped channels (brightness 1.8: 1.28), where sigma is too small. (The
 #: previous floor, ``1.0 / d`` fitted at JPEG 80, gave 0.2 without JPEG, 0.7 at 90, 1.8 at 50.)
 #: Checked on other seeds: tests/test_detect_sigma.py.
-FLOOR_EDGE_PX = 0.16
-FLOOR_COMPRESSION = 2.1
-FLOOR_EXPONENT = 0.7
+#: Refitted (same model, same maximum likelihood) after the coverage weights stopped reading a
+#: drone's dark arm beyond a thin gap of room as tag (robustness F14): on the same kind of renderings
+#: (seeds 21-24 at 1-3.5 / 3-8 m, 41 at 0.7-2.5, 42 at 2-5, 43 at 4-8 m; 60 frames each; no JPEG,
+#: 90, 50; 1091 isolated tags) the per-axis centroid error without JPEG fell from 0.062 to 0.019 px
+#: RMS, and the edge term went to 0: it had been that bias (0.16 / 2.1 / 0.7 left JPEG 95 at 0.66).
+#: Per-axis normalized-error RMS with the refit, renderings not fitted (tests/test_detect_sigma.py's
+#: seeds 51-53): JPEG 95 0.79, 70 1.01, 30 with 8 DN noise 0.97, dark room at 80 1.03, equidistant
+#: at 90 0.84; step unknown on JPEG 80 (seeds 21-24) 1.09 for tags of 2.5-6 px, 0.97 for 8-40 px.
+FLOOR_EDGE_PX = 0.0
+FLOOR_COMPRESSION = 2.37
+FLOOR_EXPONENT = 0.73
 #: the JPEG chroma step taken when the frames' compression is unknown: libjpeg's quality 80 table
 #: (mean of the 64 entries), a conservative guess for recorded camera streams
 DEFAULT_COMPRESSION_STEP_DN = 34.7
