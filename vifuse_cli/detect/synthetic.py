@@ -444,3 +444,60 @@ def score_landmark_tracks(
                 covered += 1
                 wanted.discard(label)
     return LandmarkTrackScore(n, {k: dict(v) for k, v in labels.items()}, visible, covered)
+
+
+def pair_axis_errors(
+    options: Any, agent: int = 0, duration: float = 20.0, seed: int = 1, n_agents: int = 2, chunk_frames: int = 128,
+) -> dict[str, np.ndarray]:
+    """Per-tag centroid errors along the pair axis on :func:`simulator_frames` (robustness F14).
+
+    Runs the detector as a ``vifuse detect`` task does (landmarks on, restarted every
+    ``chunk_frames`` frames) and, for every frame where agent ``agent`` reports the first other
+    drone's pair ``ok`` with both blobs on their true tags, gives per tag: ``along`` / ``perp`` the
+    error of the centroid's undistorted position (px at the focal length) along the direction to
+    the other tag (+ toward it) and across it, ``sigma`` the centroid's reported sigma (px, mean of
+    the two axes), ``visible`` the renderer's ``fully_visible``; and per frame ``separation_error_mrad``,
+    the angle between the two detected tag rays minus the true one (negative: pulled together).
+    """
+    from vifuse_cli.detect.camera import CameraModel
+    from vifuse_cli.detect.detector import FrameDetector
+    from vifuse_cli.detect.pairing import TargetGeometry
+    from vifuse_cli.detect.segment import jpeg_chroma_step
+    from vifuse_cli.simulate import run as sim
+
+    calib, others, frames = simulator_frames(options, agent, n_agents=n_agents, duration=duration, seed=seed)
+    cam = CameraModel.from_calibration(calib)
+    det = FrameDetector(cam, [TargetGeometry(n, sim.TAGS_B, sim.TAG_DIAMETER) for n in others], landmarks=True)
+    ok, buf = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8), [cv2.IMWRITE_JPEG_QUALITY, int(options.jpeg_quality)])
+    det.compression_step_dn = jpeg_chroma_step(buf.tobytes()) if ok else None  # the recording's quality
+    out: dict[str, list] = {"along": [], "perp": [], "sigma": [], "visible": [], "separation_error_mrad": []}
+
+    def ray(xn: np.ndarray) -> np.ndarray:
+        r = np.array([xn[0], xn[1], 1.0])
+        return r / np.linalg.norm(r)
+
+    for k, fr in enumerate(frames):
+        if k % chunk_frames == 0:
+            det.reset()
+        tr = det.process(fr.image, fr.t_ns).targets[0]
+        if tr.status != "ok" or len(tr.blobs) != 2:
+            continue
+        truths = [t for t in fr.truths if t.owner == others[0]]
+        tuv = np.array([[t.u, t.v] for t in truths])
+        dist = np.linalg.norm(np.array([[b.u, b.v] for b in tr.blobs])[:, None] - tuv[None], axis=-1)
+        match = [int(np.argmin(dist[i])) for i in range(2)]
+        if sorted(match) != [0, 1] or any(dist[i, match[i]] > max(2.0, truths[match[i]].diameter_px / 2) for i in range(2)):
+            continue
+        blobs = [tr.blobs[match.index(0)], tr.blobs[match.index(1)]]
+        txn = np.array([np.asarray(t.position_c[:2]) / t.position_c[2] for t in truths])
+        true_sep = math.acos(float(np.clip(ray(txn[0]) @ ray(txn[1]), -1.0, 1.0)))
+        est_sep = math.acos(float(np.clip(ray(blobs[0].xn) @ ray(blobs[1].xn), -1.0, 1.0)))
+        out["separation_error_mrad"].append(1e3 * (est_sep - true_sep))
+        for i in range(2):
+            axis = (txn[1 - i] - txn[i]) / np.linalg.norm(txn[1 - i] - txn[i])
+            err = (blobs[i].xn - txn[i]) * cam.fu
+            out["along"].append(float(err @ axis))
+            out["perp"].append(float(err @ np.array([-axis[1], axis[0]])))
+            out["sigma"].append(float(np.sqrt(np.trace(blobs[i].cov_px) / 2)))
+            out["visible"].append(bool(truths[i].fully_visible))
+    return {k: np.array(v) for k, v in out.items()}
