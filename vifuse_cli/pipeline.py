@@ -26,7 +26,7 @@ import socket
 import sys
 import time
 import tomllib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -243,6 +243,9 @@ class Stage:
     #: may run in a child forked from this process while this process imports the task modules and forks the
     #: pool (run_stages): only for a stage that runs before any pool task and shares no state in memory
     overlaps_pool_start: bool = False
+    #: what ``run`` imports in this process (the stage's own module, pandas, scipy ...): imported by run_stages
+    #: while a stage that overlaps the pool start runs in its child, not one after the other with it
+    modules: tuple[str, ...] = ()
 
 
 @dataclass
@@ -321,13 +324,12 @@ def _nothing_to_solve(out: Path, rig: Any) -> DatasetError:
 
 
 def build_stages(ctx: RunContext) -> list[Stage]:
-    """The stage list for this rig (what the rig allows: coop needs two agents, single needs landmarks)."""
-    from vifuse_cli.detect import detect_dataset
-    from vifuse_cli.evaluate import evaluate_dataset, truth_config
-    from vifuse_cli.io.ingest import ingest
-    from vifuse_cli.solvers import solve_dataset
+    """The stage list for this rig (what the rig allows: coop needs two agents, single needs landmarks).
+
+    Each stage imports its module when it runs (``Stage.modules``): the ingest stage's child is forked before
+    this process imports pandas, scipy, OpenCV and the other stages' code (0.8 s of CPU), which it then does
+    while the child reads the recording (:func:`run_stages`)."""
     from vifuse_cli.solvers.dataset import WORKER_MODULES as SOLVE_WORKER_MODULES
-    from vifuse_cli.window import build_windows
 
     c = ctx.config
     out = ctx.out
@@ -336,7 +338,14 @@ def build_stages(ctx: RunContext) -> list[Stage]:
     def rel(*names: str) -> Callable[[RunContext], list[Path]]:
         return lambda _ctx: [out / n for n in names]
 
+    def run_ingest(_ctx: RunContext) -> None:
+        from vifuse_cli.io.ingest import ingest
+
+        ingest(ctx.rig_path, out)
+
     def run_detect(_ctx: RunContext) -> None:
+        from vifuse_cli.detect.dataset import detect_dataset
+
         if not c["detect"]["enabled"] or not _has_cameras(_ctx):
             logger.info("detect: skipped (%s)", "disabled in config" if not c["detect"]["enabled"]
                         else "the rig gives external bearings or no agent has a camera")
@@ -362,6 +371,8 @@ def build_stages(ctx: RunContext) -> list[Stage]:
         return list(known_modes[key])
 
     def run_window(_ctx: RunContext) -> None:
+        from vifuse_cli.window.build import build_windows
+
         if not modes(_ctx):
             raise _nothing_to_solve(out, _dataset_rig(_ctx))
         for mode in modes(_ctx):
@@ -370,26 +381,35 @@ def build_stages(ctx: RunContext) -> list[Stage]:
                           accel_bias=w["accel_bias"], at=w["at"])
 
     def run_solve(_ctx: RunContext) -> None:
+        from vifuse_cli.solvers.dataset import solve_dataset
+
         for mode in modes(_ctx):
             solve_dataset(out, solver=mode, methods=c["solve"][f"{mode}_methods"], workers=ctx.workers,
                           executor=ctx.executor)
 
     def run_evaluate(_ctx: RunContext) -> None:
+        from vifuse_cli.evaluate.stage import evaluate_dataset
+        from vifuse_cli.evaluate.truth import truth_config
+
         evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False, plots_enabled=c["evaluate"]["plots"],
                          config=truth_config(mocap_offset=c["evaluate"]["mocap_offset"]))
 
     return [
-        Stage("ingest", lambda _ctx: ingest(ctx.rig_path, out), _rig_inputs, tables, {}, overlaps_pool_start=True),
+        Stage("ingest", run_ingest, _rig_inputs, tables, {}, overlaps_pool_start=True,
+              modules=("vifuse_cli.io.ingest",)),
         # pandas: pyarrow imports it on a process's first pa.array (0.3 s of CPU in every detect worker);
         # scipy.spatial.transform: the rotation conversions of vifuse_cli.geometry in every solve worker
         Stage("detect", run_detect, rel("frames.parquet", "camera_info.parquet", "rig.yaml"),
-              ["bearings.parquet"], dict(c["detect"]), ("vifuse_cli.detect.worker", "pandas")),
+              ["bearings.parquet"], dict(c["detect"]), ("vifuse_cli.detect.worker", "pandas"),
+              modules=("vifuse_cli.detect.dataset",)),
         Stage("window", run_window, rel("imu.parquet", "bearings.parquet", "mocap.parquet", "rig.yaml"),
-              ["windows.parquet"], dict(w)),
+              ["windows.parquet"], dict(w), modules=("vifuse_cli.window.build",)),
         Stage("solve", run_solve, rel("windows.parquet"), ["solutions.parquet"], dict(c["solve"]),
-              (*SOLVE_WORKER_MODULES, "scipy.spatial.transform")),
+              (*SOLVE_WORKER_MODULES, "scipy.spatial.transform"), modules=("vifuse_cli.solvers.dataset",)),
+        # scipy.optimize, scipy.linalg: the truth's mocap clock offset and smoothing (imported on first use)
         Stage("evaluate", run_evaluate, rel("solutions.parquet", "windows.parquet", "mocap.parquet", "rig.yaml"),
-              ["evaluation"], dict(c["evaluate"])),
+              ["evaluation"], dict(c["evaluate"]),
+              modules=("vifuse_cli.evaluate.stage", "scipy.optimize", "scipy.linalg")),
     ]
 
 
@@ -451,6 +471,25 @@ def _input_key(path: Path, out: Path) -> str:
         return str(path)
 
 
+def _run_and_hash_outputs(stage: Stage, ctx: RunContext) -> dict[str, list[Any]]:
+    """A stage run in a forked child (:func:`run_stages`): run it, then hash its outputs there too (the 160 MB
+    frames table of a 60 s flight: 0.14 s of CPU that this process, importing meanwhile, then need not spend
+    before the next stage). Returns the :class:`HashCache` entries; the parent trusts them, like its own,
+    only while each file's (size, mtime_ns) is unchanged."""
+    stage.run(ctx)
+    cache = HashCache()
+    for name in stage.outputs:
+        cache.path(ctx.out / name)
+    return cache.entries
+
+
+def _import_all(modules: Iterable[str]) -> None:
+    import importlib
+
+    for name in dict.fromkeys(modules):
+        importlib.import_module(name)
+
+
 def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> list[StageReport]:
     """Run or skip each stage in order; a stage reruns if it, or anything it reads, changed."""
     from vifuse_cli import parallel
@@ -503,22 +542,29 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
             # that allows it (ingest) runs meanwhile in a forked child, on the other core: the two were
             # 0.8-1.2 s of wall clock each, one after the other, on a 60 s flight
             pool_tried = True
-            forked = parallel.fork_call(stage.run, ctx, label=stage.name) if stage.overlaps_pool_start else None
+            forked = (parallel.fork_call(_run_and_hash_outputs, stage, ctx, label=stage.name)
+                      if stage.overlaps_pool_start else None)
             w0, c0 = time.perf_counter(), _cpu_seconds()
             try:
                 parallel.start_pool(ctx.workers, later_modules)
+                started_cpu = _cpu_seconds() - c0  # the child is not reaped yet: its CPU is not in here
+                _POOL_START_CPU[0] += started_cpu
+                cpu0 += started_cpu
+                if forked is not None:
+                    # and what the later stages import in this process (pandas, scipy, each stage's module:
+                    # 0.8 s of CPU that ran before the first stage): the run's, not this stage's
+                    c1 = _cpu_seconds()
+                    _import_all(m for later in stages[k + 1:] for m in later.modules)
+                    cpu0 += _cpu_seconds() - c1
             except BaseException:
                 if forked is not None:
                     forked.cancel()
                 raise
-            started_cpu = _cpu_seconds() - c0  # the child is not reaped yet: its CPU is not in here
-            _POOL_START_CPU[0] += started_cpu
-            cpu0 += started_cpu
             if forked is None:
                 t0 += time.perf_counter() - w0
         if forked is not None:
             try:
-                forked.result()  # its exception, if any, raised here
+                cache.entries.update(forked.result())  # its exception, if any, raised here
             except BaseException:
                 forked.cancel()
                 raise
