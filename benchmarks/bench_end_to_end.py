@@ -24,6 +24,12 @@ its pool tasks measured in the workers; ``pool start-up`` is the fork server's o
 ``outside the stages`` the rest of the run's CPU: interpreter start, imports, hashing, records).
 Target: run / imdecode <= 1.5.
 
+Bytecode: before timing, the package's modules are compiled to ``__pycache__`` (``compileall``, as ``pip install``
+does for an installed package; not timed). Without it, a checkout run under ``PYTHONDONTWRITEBYTECODE=1`` (this
+benchmark's machine sets it) compiles every vifuse module it imports again in every run: measured 0.35 s of CPU
+per ``vifuse run``, a cost of the environment, not of the pipeline. ``--no-compile`` skips the step (to measure
+that case, also remove ``vifuse_cli/**/__pycache__``: bytecode already there is used).
+
 The machine this ran on is shared by other jobs: the 1-minute load average is recorded next to every
 number. When the load exceeds the core count, wall times measure the other jobs as much as ours; the
 CPU-time ratio (our process tree's user+sys seconds) is the meaningful comparison then, and the report
@@ -166,13 +172,23 @@ def _method_costs(out: Path) -> dict[str, Any]:
             for k, v in acc.items()}
 
 
+def compile_package() -> bool:
+    """Write the bytecode of every vifuse module (what an installed package has; module docstring). True when
+    every module compiled."""
+    import compileall
+
+    return bool(compileall.compile_dir(str(ROOT / "vifuse_cli"), quiet=1))
+
+
 def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path | None = None,
-                  repeats: int = 3, configs: list[str] | None = None) -> dict[str, Any]:
+                  repeats: int = 3, configs: list[str] | None = None, bytecode: bool = True) -> dict[str, Any]:
     """``recording``: a folder ``vifuse simulate`` wrote with this duration and seed (reused, not timed);
     else one is simulated into a temporary folder. ``configs``: a subset of :data:`CONFIGS` (names; the floor
-    runs with ``default``, which is therefore always included), default all."""
+    runs with ``default``, which is therefore always included), default all. ``bytecode``: compile the package
+    first (:func:`compile_package`)."""
     import pyarrow.parquet as pq
 
+    compiled = compile_package() if bytecode else False
     chosen = {name: CONFIGS[name] for name in CONFIGS if configs is None or name in configs or name == "default"}
 
     with tempfile.TemporaryDirectory(prefix="vifuse-e2e-") as tmp:
@@ -232,6 +248,8 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         "imdecode": {"cpu_s": dec_cpu, "wall_s": dec_wall,
                      "runs": [{k: v for k, v in d.items() if k not in ("stderr_tail", "stdout")} for d in decodes]},
         "configs": configs, "cores": os.cpu_count(), "subset": len(chosen) < len(CONFIGS), "code": _git_head(),
+        "bytecode_precompiled": compiled,
+        "pythondontwritebytecode": bool(os.environ.get("PYTHONDONTWRITEBYTECODE")),
     }
 
 
@@ -268,6 +286,12 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
         f"{res['duration_s']:g} --workers {res['workers']} --repeats {res['repeats']}`"
         + (" (with `--recording`: a simulation of the same duration and seed reused)" if res["reused_recording"] else "")
         + (f"; code at {res['code']}" if res.get("code") else ""),
+        "",
+        ("The package's bytecode was compiled before timing (as installed; the module docstring says why)."
+         if res.get("bytecode_precompiled") else
+         "No bytecode was compiled before timing (`--no-compile`)" + ("; PYTHONDONTWRITEBYTECODE was set, so every "
+                                                                     "run compiled the vifuse modules it imports."
+                                                                     if res.get("pythondontwritebytecode") else ".")),
         "",
         "| what | wall s | CPU s | CPU / imdecode CPU | peak RSS MiB | load avg (1 min) before/after, per repeat |",
         "|---|---|---|---|---|---|",
@@ -339,12 +363,15 @@ def main() -> None:
     ap.add_argument("--configs", default="",
                     help="comma-separated subset of: " + ", ".join(CONFIGS) + " (default all; 'default' always runs: "
                          "the floor is measured with it); a subset writes end_to_end*_subset.{md,json}")
+    ap.add_argument("--no-compile", action="store_true",
+                    help="do not compile the package's bytecode before timing (module docstring)")
     args = ap.parse_args()
     subset = [c.strip() for c in args.configs.split(",") if c.strip()] or None
     unknown = sorted(set(subset or []) - set(CONFIGS))
     if unknown:
         ap.error(f"--configs: unknown {', '.join(unknown)}; expected {', '.join(CONFIGS)}")
-    res = run_benchmark(args.duration, args.workers, args.seed, args.recording, args.repeats, subset)
+    res = run_benchmark(args.duration, args.workers, args.seed, args.recording, args.repeats, subset,
+                        bytecode=not args.no_compile)
     print(write_results(res, SMOKE).read_text())
 
 

@@ -469,3 +469,35 @@ def test_truth_check_finds_the_truth_next_to_the_recording(tmp_path):
     assert check["position_mm_median"] <= check["position_mm_max"] < 1.0
     (data / "manifest.json").write_text(json.dumps({"vifuse_manifest": 1, "inputs": []}))
     assert "truth_check" not in evaluate_dataset(data, methods="exact", plots_enabled=False)
+
+
+def test_truth_prepared_earlier_is_used_only_while_it_holds(tmp_path):
+    """`vifuse run` prepares the truth in a pool worker before the solutions exist (prepare_truth_task): the
+    evaluation with it is the evaluation without it; a prepared truth whose config, mocap or clock offsets no
+    longer match the dataset is prepared again (a marker note shows which one was used)."""
+    from vifuse_cli.evaluate import TruthConfig, truth_config
+    from vifuse_cli.evaluate.stage import prepare_truth, prepare_truth_task
+
+    flight = make_dataset(tmp_path)
+    evaluate_dataset(tmp_path, plots_enabled=False)
+    direct = pd.read_parquet(tmp_path / "evaluation" / "windows.parquet").drop(columns=["runtime_us"])
+
+    def marked(prepared):
+        assert prepared is not None
+        prepared.notes.append("marker: prepared earlier")
+        return prepared
+
+    used = evaluate_dataset(tmp_path, plots_enabled=False,
+                            prepared=marked(prepare_truth_task((str(tmp_path), TruthConfig(), None))))
+    assert "marker: prepared earlier" in used["notes"]
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "evaluation" / "windows.parquet")
+                                  .drop(columns=["runtime_us"]), direct)
+    other_config = evaluate_dataset(tmp_path, plots_enabled=False, config=truth_config(max_gap_ms=20),
+                                    prepared=marked(prepare_truth(tmp_path)))
+    assert "marker: prepared earlier" not in other_config["notes"]
+    # the window stage's manifest names no offset (0): a truth shifted by 5 ms is not the dataset's
+    shifted = marked(prepare_truth(tmp_path, offsets_ns={name: 5_000_000 for name in flight.names}))
+    assert "marker: prepared earlier" not in evaluate_dataset(tmp_path, plots_enabled=False, prepared=shifted)["notes"]
+    stale = marked(prepare_truth(tmp_path))
+    _rewrite_mocap(tmp_path, pd.read_parquet(tmp_path / "mocap.parquet").iloc[::2])
+    assert "marker: prepared earlier" not in evaluate_dataset(tmp_path, plots_enabled=False, prepared=stale)["notes"]

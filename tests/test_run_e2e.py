@@ -193,12 +193,18 @@ def test_dask_executor_matches_serial(first, rec, tmp_path):
 
 def test_two_worker_run_matches_one_worker_and_records_the_recordings_true_hash(first, rec, tmp_path):
     """`--workers 2` (the run's persistent pool, forked once) writes the tables of the `--workers 1` run, value for
-    value; the recordings' hashes it records (taken over from the ingest stage's own) are their real sha256."""
+    value; the recordings' hashes it records (taken over from the ingest stage's own) are their real sha256, and
+    so are the hashes of ingest's outputs (taken in its forked child). The evaluation used the truth a pool worker
+    prepared beside the window stage (and is the `--workers 1` run's, which prepared it in the evaluate stage)."""
+    from vifuse_cli.pipeline import HashCache
+
     result, good = first
     assert result.returncode == 0, result.stderr
     out = tmp_path / "out"
-    two = run_cli("run", rec / "rig.yaml", "--out", out, "--workers", "2", "--config", rec.parent / "pipeline.toml")
+    two = run_cli("run", rec / "rig.yaml", "--out", out, "--workers", "2", "--config", rec.parent / "pipeline.toml",
+                  "--verbose")
     assert two.returncode == 0, two.stderr
+    assert "evaluate: using the truth prepared beside the earlier stages" in two.stderr
     for table in ("imu.parquet", "bearings.parquet", "windows.parquet", "solutions.parquet",
                   "evaluation/windows.parquet"):  # all but the solvers' measured run times
         pd.testing.assert_frame_equal(pd.read_parquet(out / table).drop(columns=["runtime_us"], errors="ignore"),
@@ -210,6 +216,8 @@ def test_two_worker_run_matches_one_worker_and_records_the_recordings_true_hash(
     for path in files:
         assert recorded[str(path)] == hashlib.sha256(path.read_bytes()).hexdigest(), path
     assert state["_pool"]["cpu_s"] >= 0.0  # the pool ran (solve tasks) and its start-up was recorded
+    outputs = state["ingest"]["outputs"]
+    assert outputs and outputs == {name: HashCache().path(out / name) for name in outputs}
 
 
 def test_one_agent_without_landmarks_says_there_is_nothing_to_solve(rec, tmp_path):

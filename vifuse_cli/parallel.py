@@ -445,6 +445,29 @@ def _unwrap(results: Iterable[tuple[R, float]], *counters: list[float]) -> Itera
         yield result
 
 
+def submit(fn: Callable[[T], R], task: T) -> Callable[[], R] | None:
+    """Start ``fn(task)`` on the persistent pool (:func:`start_pool`) now, beside whatever this process does next
+    (``vifuse run`` prepares the evaluation's truth while the window and solve stages run). Returns a function that
+    waits for the result (the task's exception raised there; its CPU counted like a :func:`map_tasks` task's when
+    it is collected), or None when no persistent pool runs: the caller then does the work itself when it needs it.
+    A task never collected is cancelled or finished by :func:`shutdown`."""
+    pool = _FORK_POOL["pool"]
+    if pool is None:
+        return None
+    try:
+        future = pool.submit(_measured, (fn, task))
+    except RuntimeError:  # broken or shut down
+        return None
+
+    def result() -> R:
+        value, cpu = future.result()
+        _TASK_CPU[0] += cpu
+        _POOL_TASK_CPU[0] += cpu
+        return value
+
+    return result
+
+
 def map_tasks(fn: Callable[[T], R], tasks: Sequence[T], config: ExecutorConfig | None = None,
               ) -> Iterator[R]:
     """Apply ``fn`` to every task; yields results in task order, streaming as they complete in order.

@@ -323,6 +323,25 @@ def _nothing_to_solve(out: Path, rig: Any) -> DatasetError:
                         "the single-agent solver needs the camera to see the rig's static tags (landmarks)")
 
 
+def _prepare_truth_task(task: tuple[str, Any, dict[str, int] | None]) -> Any:
+    from vifuse_cli.evaluate.stage import prepare_truth_task
+
+    return prepare_truth_task(task)
+
+
+def _collect(started: dict[str, Callable[[], Any] | None]) -> Any:
+    """The result of a task started with :func:`vifuse_cli.parallel.submit`, once; None if none was started or
+    it failed (the stage then does the work itself)."""
+    result = started.pop("result", None)
+    if result is None:
+        return None
+    try:
+        return result()
+    except Exception as exc:  # noqa: BLE001 - a worker's failure only costs the head start
+        logger.debug("background task failed (%s: %s); the stage does the work itself", type(exc).__name__, exc)
+        return None
+
+
 def build_stages(ctx: RunContext) -> list[Stage]:
     """The stage list for this rig (what the rig allows: coop needs two agents, single needs landmarks).
 
@@ -370,11 +389,27 @@ def build_stages(ctx: RunContext) -> list[Stage]:
             known_modes[key] = found
         return list(known_modes[key])
 
+    # the evaluation's truth (mocap tracks, gyro, clock offsets, excitation) needs no solution: prepared in a pool
+    # worker beside the window stage (one core's work: the other was idle) when the clock offsets are known
+    # before it (clock: common, all 0), else beside the solve stage; the evaluate stage takes it while it holds
+    truth: dict[str, Callable[[], Any] | None] = {}
+
+    def start_truth(offsets_ns: dict[str, int] | None) -> None:
+        from vifuse_cli import parallel
+        from vifuse_cli.evaluate.truth import truth_config
+
+        if "result" not in truth:
+            task = (str(out), truth_config(mocap_offset=c["evaluate"]["mocap_offset"]), offsets_ns)
+            truth["result"] = parallel.submit(_prepare_truth_task, task)
+
     def run_window(_ctx: RunContext) -> None:
         from vifuse_cli.window.build import build_windows
 
         if not modes(_ctx):
             raise _nothing_to_solve(out, _dataset_rig(_ctx))
+        rig = _dataset_rig(_ctx)
+        if rig.clock != "per-agent":
+            start_truth({a: 0 for a in rig.agents})
         for mode in modes(_ctx):
             build_windows(out, length=w["length"], stride=w["stride"], mode=mode,
                           sync_tolerance=w["sync_tolerance"], gyro_bias=w["gyro_bias"],
@@ -383,6 +418,7 @@ def build_stages(ctx: RunContext) -> list[Stage]:
     def run_solve(_ctx: RunContext) -> None:
         from vifuse_cli.solvers.dataset import solve_dataset
 
+        start_truth(None)  # the window stage's offsets, from its manifest
         for mode in modes(_ctx):
             solve_dataset(out, solver=mode, methods=c["solve"][f"{mode}_methods"], workers=ctx.workers,
                           executor=ctx.executor)
@@ -392,7 +428,7 @@ def build_stages(ctx: RunContext) -> list[Stage]:
         from vifuse_cli.evaluate.truth import truth_config
 
         evaluate_dataset(out, methods=c["evaluate"]["methods"], json_out=False, plots_enabled=c["evaluate"]["plots"],
-                         config=truth_config(mocap_offset=c["evaluate"]["mocap_offset"]))
+                         config=truth_config(mocap_offset=c["evaluate"]["mocap_offset"]), prepared=_collect(truth))
 
     return [
         Stage("ingest", run_ingest, _rig_inputs, tables, {}, overlaps_pool_start=True,
@@ -406,9 +442,10 @@ def build_stages(ctx: RunContext) -> list[Stage]:
               ["windows.parquet"], dict(w), modules=("vifuse_cli.window.build",)),
         Stage("solve", run_solve, rel("windows.parquet"), ["solutions.parquet"], dict(c["solve"]),
               (*SOLVE_WORKER_MODULES, "scipy.spatial.transform"), modules=("vifuse_cli.solvers.dataset",)),
-        # scipy.optimize, scipy.linalg: the truth's mocap clock offset and smoothing (imported on first use)
+        # scipy.optimize, scipy.linalg: the truth's mocap clock offset and smoothing (imported on first use); its
+        # pool task: the truth prepared beside the window and solve stages (start_truth)
         Stage("evaluate", run_evaluate, rel("solutions.parquet", "windows.parquet", "mocap.parquet", "rig.yaml"),
-              ["evaluation"], dict(c["evaluate"]),
+              ["evaluation"], dict(c["evaluate"]), ("vifuse_cli.evaluate.stage", "scipy.optimize", "scipy.linalg"),
               modules=("vifuse_cli.evaluate.stage", "scipy.optimize", "scipy.linalg")),
     ]
 

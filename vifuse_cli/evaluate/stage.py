@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import sys
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import jsonschema
@@ -97,27 +97,38 @@ def build_tracks(mocap: pd.DataFrame, rig: Rig) -> tuple[dict[str, BodyTrack], l
     return tracks, notes
 
 
-def attach_gyro(tracks: dict[str, BodyTrack], out: Path) -> dict[str, str]:
+def window_clock_offsets(out: Path) -> dict[str, int]:
+    """Each agent's clock offset (ns) to the mocap clock as the window stage found it (``manifest.json``
+    window.agents.<a>.clock_offset.offset_ns; the window stage writes 0 for ``clock: common``); agents the
+    manifest does not name are absent (0)."""
+    try:
+        manifest = json.loads((out / "manifest.json").read_text(encoding="utf-8"))
+        clocks = manifest.get("window", {}).get("agents", {})
+    except (OSError, ValueError, AttributeError):
+        clocks = {}
+    offsets: dict[str, int] = {}
+    for agent, entry in (clocks.items() if isinstance(clocks, dict) else ()):
+        offset = (entry.get("clock_offset") or {}).get("offset_ns", 0) if isinstance(entry, dict) else 0
+        offsets[str(agent)] = int(offset) if isinstance(offset, int | float) else 0
+    return offsets
+
+
+def attach_gyro(tracks: dict[str, BodyTrack], out: Path, offsets_ns: dict[str, int] | None = None) -> dict[str, str]:
     """Give each track its agent's gyro samples (``OUT/imu.parquet``) on the mocap clock, for the gyro-aided
-    rotation truth. The clock offset is the window stage's (``manifest.json`` window.agents.<a>.clock_offset,
-    0 for ``clock: common``). Returns, per agent, where its gyro came from or why there is none."""
+    rotation truth. The clock offset is ``offsets_ns`` (per agent, 0 for one not named), by default the window
+    stage's (:func:`window_clock_offsets`). Returns, per agent, where its gyro came from or why there is none."""
     info: dict[str, str] = {}
     try:
         imu = read_table(out, "imu", columns=["agent", "t_ns", "gx", "gy", "gz"]).to_pandas()
     except (OSError, pa.ArrowInvalid, DatasetError) as exc:
         return {agent: f"no gyro ({exc.__class__.__name__}: no readable imu table): mocap-only rotation"
                 for agent in tracks}
-    try:
-        manifest = json.loads((out / "manifest.json").read_text(encoding="utf-8"))
-        clocks = manifest.get("window", {}).get("agents", {})
-    except (OSError, ValueError, AttributeError):
-        clocks = {}
+    offsets = window_clock_offsets(out) if offsets_ns is None else offsets_ns
     for agent, rows in imu.groupby("agent", sort=False):
         agent = str(agent)
         if agent not in tracks or len(rows) < 2:
             continue
-        entry = clocks.get(agent, {}) if isinstance(clocks, dict) else {}
-        offset_ns = int((entry.get("clock_offset") or {}).get("offset_ns", 0)) if isinstance(entry, dict) else 0
+        offset_ns = int(offsets.get(agent, 0))
         t_ns = rows["t_ns"].to_numpy(dtype=np.int64) + np.int64(offset_ns)
         rates = rows[["gx", "gy", "gz"]].to_numpy(dtype=float)
         keep = np.all(np.isfinite(rates), axis=1)
@@ -249,13 +260,94 @@ def _best_method(summary: dict) -> str | None:
     return min(scored)[1] if scored else (next(iter(coop)) if coop else None)
 
 
+#: the files the truth is prepared from (:func:`prepare_truth`): mocap poses, gyro samples, the rig's T_B_M
+TRUTH_SOURCES = ("mocap.parquet", "imu.parquet", "rig.yaml")
+
+
+@dataclass
+class PreparedTruth:
+    """The motion-capture truth of a dataset before any solution is looked at (:func:`prepare_truth`): the body
+    tracks (gyro attached, on the solutions' clock), their notes, where the gyro and the clock offsets came from,
+    and the excitation grid; with what it was prepared from, so :func:`evaluate_dataset` can tell it still holds."""
+
+    tracks: dict[str, BodyTrack]
+    notes: list[str]
+    gyro_info: dict[str, str]
+    clock_info: dict[str, dict]
+    excitation: tuple[np.ndarray, dict[str, np.ndarray]]
+    config: TruthConfig
+    offsets_ns: dict[str, int]  # the IMU-to-mocap clock offsets the gyro was shifted by
+    sources: dict[str, tuple | None] = field(default_factory=dict)  # TRUTH_SOURCES' files (_source_stamps)
+
+
+def _source_stamps(out: Path) -> dict[str, tuple | None]:
+    """(name, size, mtime_ns) of each file of each of TRUTH_SOURCES (a partitioned table is a folder); None when
+    missing."""
+    stamps: dict[str, tuple | None] = {}
+    for name in TRUTH_SOURCES:
+        path = out / name
+        try:
+            files = sorted(q for q in path.rglob("*") if q.is_file()) if path.is_dir() else [path]
+            stamps[name] = tuple((q.relative_to(out).as_posix(), q.stat().st_size, q.stat().st_mtime_ns)
+                                 for q in files)
+        except OSError:
+            stamps[name] = None
+    return stamps
+
+
+def prepare_truth(out: Path | str, config: TruthConfig | None = None, rig: Rig | None = None,
+                  offsets_ns: dict[str, int] | None = None) -> PreparedTruth:
+    """Everything :func:`evaluate_dataset` derives from the mocap, the gyro and the rig alone: it needs no
+    solution, so ``vifuse run`` prepares it in a pool worker while the window and solve stages run (0.5 s of
+    CPU on a 60 s flight). ``offsets_ns``: the gyro's clock offsets to the mocap (default: the window stage's,
+    :func:`window_clock_offsets`). Raises :class:`DatasetError` for an unreadable or empty mocap table."""
+    out = Path(out)
+    config = config or TruthConfig()
+    sources = _source_stamps(out)
+    rig = rig or load_dataset_rig(out)
+    mocap = read_table(out, "mocap").to_pandas()
+    if mocap.empty:
+        raise DatasetError(f"{out / 'mocap.parquet'}: the mocap table is empty: nothing to evaluate against")
+    tracks, notes = build_tracks(mocap, rig)
+    offsets = window_clock_offsets(out) if offsets_ns is None else dict(offsets_ns)
+    gyro_info = attach_gyro(tracks, out, offsets) if config.gyro_aided or config.mocap_offset == "estimate" else {}
+    clock_info = align_mocap_clocks(tracks, config, notes)
+    if not config.gyro_aided:
+        gyro_info = {}
+    excitation = excitation_grid(tracks, config)
+    return PreparedTruth(tracks, notes, gyro_info, clock_info, excitation, config,
+                         {a: int(offsets.get(a, 0)) for a in tracks}, sources)
+
+
+def prepare_truth_task(task: tuple[str, TruthConfig, dict[str, int] | None]) -> PreparedTruth | None:
+    """Pool task: :func:`prepare_truth` of ``(OUT, config, offsets_ns)``, None when it cannot (the evaluate stage
+    then prepares the truth itself, and reports the error) or when a source changed while it ran."""
+    out, config, offsets_ns = task
+    try:
+        prepared = prepare_truth(out, config, offsets_ns=offsets_ns)
+    except (DatasetError, OSError, ValueError):
+        return None
+    return prepared if prepared.sources == _source_stamps(Path(out)) else None
+
+
+def _still_valid(prepared: PreparedTruth | None, out: Path, config: TruthConfig) -> bool:
+    """Whether ``prepared`` is what :func:`prepare_truth` would return now: same config, same source files,
+    and the gyro on the clock offsets the window stage's manifest now gives."""
+    if prepared is None or prepared.config != config or prepared.sources != _source_stamps(out):
+        return False
+    now = window_clock_offsets(out)
+    return all(now.get(agent, 0) == offset for agent, offset in prepared.offsets_ns.items())
+
+
 def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all", json_out: bool = False,
-                     config: TruthConfig | None = None, plots_enabled: bool = True) -> dict:
+                     config: TruthConfig | None = None, plots_enabled: bool = True,
+                     prepared: PreparedTruth | None = None) -> dict:
     """Evaluate ``dataset/solutions.parquet`` against ``dataset/mocap.parquet``; write ``dataset/evaluation/``.
 
     Returns the summary (the content of summary.json). Raises :class:`DatasetError` when a table or
     the rig is missing or no solution overlaps the motion capture, :class:`UsageError` for an unknown
-    ``methods`` entry.
+    ``methods`` entry. ``prepared``: the truth :func:`prepare_truth` made earlier; used only while it still holds
+    (same config, source files and clock offsets), else prepared again here.
     """
     out = Path(dataset)
     config = config or TruthConfig()
@@ -264,16 +356,16 @@ def evaluate_dataset(dataset: Path | str, methods: str | list[str] | None = "all
     if solutions.empty:
         raise DatasetError(f"{out / 'solutions.parquet'}: no solutions to evaluate (run solve first)")
     solutions = _select_methods(solutions, methods, out / "solutions.parquet")
-    mocap = read_table(out, "mocap").to_pandas()
-    if mocap.empty:
-        raise DatasetError(f"{out / 'mocap.parquet'}: the mocap table is empty: nothing to evaluate against")
+    if _still_valid(prepared, out, config):
+        logger.debug("evaluate: using the truth prepared beside the earlier stages")
+    else:
+        if prepared is not None:
+            logger.debug("evaluate: the truth prepared beside the earlier stages no longer holds; preparing it again")
+        prepared = prepare_truth(out, config, rig)
+    assert prepared is not None
     windows = _read_windows(out)
-    tracks, notes = build_tracks(mocap, rig)
-    gyro_info = attach_gyro(tracks, out) if config.gyro_aided or config.mocap_offset == "estimate" else {}
-    clock_info = align_mocap_clocks(tracks, config, notes)
-    if not config.gyro_aided:
-        gyro_info = {}
-    excitation = excitation_grid(tracks, config)
+    tracks, notes = prepared.tracks, list(prepared.notes)
+    gyro_info, clock_info, excitation = prepared.gyro_info, prepared.clock_info, prepared.excitation
     inputs = EvaluationInputs(solutions=solutions, tracks=tracks, agent_order=rig.agent_names, gravity=rig.gravity,
                               landmarks_w=rig.landmarks_w, windows=windows, config=config, excitation=excitation)
     table = evaluate_windows(inputs)
