@@ -119,6 +119,23 @@ if __name__ == "__main__":
 """
 
 
+# Start-up: a process that only starts the interpreter and imports what it needs. For the floor: what the decode
+# script imports; for ``vifuse run``: the CLI and every module its stages and their pool tasks import (the run
+# imports each once, in its main process; the workers are forked with them). Their difference is what the run's
+# start-up costs beyond the floor's, whatever the stages do (the lower bound in the results).
+FLOOR_IMPORTS = "import cv2, numpy, pyarrow.parquet, vifuse_cli.parallel"
+RUN_IMPORTS = r"""
+import importlib
+from pathlib import Path
+import vifuse_cli.cli
+from vifuse_cli.pipeline import RunContext, build_stages, load_config
+ctx = RunContext(Path("rig.yaml"), Path("out"), load_config(None), 2)
+for stage in build_stages(ctx):
+    for name in (*stage.modules, *stage.worker_modules):
+        importlib.import_module(name)
+"""
+
+
 def simulate(rec: Path, duration: float, seed: int) -> float:
     """``vifuse simulate`` the benchmark's recording into ``rec``; returns its wall seconds."""
     t0 = time.perf_counter()
@@ -199,6 +216,7 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         script.write_text(DECODE_SCRIPT)
         runs: dict[str, list[dict[str, Any]]] = {name: [] for name in chosen}
         decodes: list[dict[str, Any]] = []
+        startups: dict[str, list[dict[str, Any]]] = {"floor": [], "run": []}
         n_frames = n_decoded = 0
         for rep in range(repeats):
             for c_index, (name, config) in enumerate(chosen.items()):
@@ -216,6 +234,8 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
                 if name == "default":
                     d = timed([sys.executable, str(script), str(out), str(workers)])
                     decodes.append(d)
+                    startups["floor"].append(timed([sys.executable, "-c", FLOOR_IMPORTS]))
+                    startups["run"].append(timed([sys.executable, "-c", RUN_IMPORTS]))
                     n_frames = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "frames.parquet").rglob("*.parquet"))
                     n_decoded = int(d["stdout"].strip() or 0)
                 if rep < repeats - 1 or name != "default":
@@ -247,6 +267,11 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         "decoded": n_decoded, "simulate_wall_s": sim_s, "reused_recording": recording is not None,
         "imdecode": {"cpu_s": dec_cpu, "wall_s": dec_wall,
                      "runs": [{k: v for k, v in d.items() if k not in ("stderr_tail", "stdout")} for d in decodes]},
+        "startup": {name: {"cpu_s": statistics.median(r["cpu_s"] for r in rs),
+                           "wall_s": statistics.median(r["wall_s"] for r in rs),
+                           "imports": FLOOR_IMPORTS if name == "floor" else "the CLI, every stage's modules and "
+                                                                              "their pool tasks' (RUN_IMPORTS)"}
+                    for name, rs in startups.items() if rs},
         "configs": configs, "cores": os.cpu_count(), "subset": len(chosen) < len(CONFIGS), "code": _git_head(),
         "bytecode_precompiled": compiled,
         "pythondontwritebytecode": bool(os.environ.get("PYTHONDONTWRITEBYTECODE")),
@@ -334,6 +359,7 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
         lines += ["", f"Detect per frame: {1e3 * det['cpu_s'] / n:.2f} ms of CPU vs imdecode alone "
                   f"{1e3 * dec['cpu_s'] / n:.2f} ms ({det['cpu_s'] / dec['cpu_s']:.2f}x): the stage decodes every frame, "
                   "so it cannot cost less than the floor; the rest is the per-frame detector."]
+    lines += _lower_bound_lines(res)
     methods = next((c["methods"] for c in res["configs"].values() if c.get("methods")), None)
     if methods:
         lines += ["", "Solve cost per method (the all-methods run with the median CPU; `runtime_us` of solutions.parquet, "
@@ -343,6 +369,33 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
         lines += [f"| {k} | {v['windows']} | {v['median_ms']:.1f} | {v['total_s']:.2f} |" for k, v in methods.items()]
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
     return RESULTS / f"{stem}.md"
+
+
+def _lower_bound_lines(res: dict[str, Any]) -> list[str]:
+    """What the default run cannot cost less than, in floor units (CPU), from this run's measurements: every frame
+    decoded once (1.00), the start-up beyond the floor's (a process importing what the run imports, minus one
+    importing what the floor imports) and the default solver's measured CPU; everything else taken as free."""
+    dec = res["imdecode"]["cpu_s"]
+    start = res.get("startup") or {}
+    default = res["configs"].get("default")
+    if not default or "run" not in start or "floor" not in start or not dec:
+        return []
+    stages = {k: (v.get("cpu_s") or 0.0) / dec for k, v in default["stages"].items()}
+    startup = max(start["run"]["cpu_s"] - start["floor"]["cpu_s"], 0.0) / dec
+    solve = stages.get("solve", 0.0)
+    bound = 1.0 + startup + solve
+    cores = res["cores"] or 1
+    wall_bound = bound * dec / min(cores, res["workers"]) / res["imdecode"]["wall_s"]
+    rest = (stages.get("pool start-up", 0.0) + stages.get("outside the stages", 0.0)) - startup
+    return ["", "Lower bound of the default run (CPU, floor units; from the numbers above): every frame decoded once "
+            f"(1.00) + the start-up beyond the floor's ({startup:.2f}: interpreter and imports of the CLI, every stage "
+            f"and pool task, {start['run']['cpu_s']:.2f} s, minus the floor's {start['floor']['cpu_s']:.2f} s, each "
+            f"measured alone) + the default solver ({solve:.2f}) = **{bound:.2f}**, with ingest, the detector's own "
+            "work, window, evaluate, the hashes and the pool free. On "
+            f"{min(cores, res['workers'])} busy cores that is a wall ratio of at least {wall_bound:.2f}. Measured "
+            f"{default['ratio_cpu']:.2f}; the gap: detector beyond the decode {stages.get('detect', 0.0) - 1.0:.2f}, "
+            f"ingest {stages.get('ingest', 0.0):.2f}, window {stages.get('window', 0.0):.2f}, evaluate "
+            f"{stages.get('evaluate', 0.0):.2f}, pool start-up and outside the stages beyond the imports {rest:.2f}."]
 
 
 @pytest.mark.benchmark

@@ -285,8 +285,7 @@ def _dataset_rig(ctx: RunContext) -> Any:
     return load_dataset_rig(ctx.out)
 
 
-def _has_cameras(ctx: RunContext) -> bool:
-    rig = _dataset_rig(ctx)
+def _has_cameras(rig: Any) -> bool:
     return rig.bearings is None and any(a.camera is not None for a in rig.agents.values())
 
 
@@ -357,6 +356,16 @@ def build_stages(ctx: RunContext) -> list[Stage]:
     def rel(*names: str) -> Callable[[RunContext], list[Path]]:
         return lambda _ctx: [out / n for n in names]
 
+    known_rigs: dict[Any, Any] = {}
+
+    def dataset_rig() -> Any:
+        """OUT/rig.yaml, parsed and validated once while it is unchanged (each parse is ~0.03 s of CPU: YAML)."""
+        key = _stamp(out / "rig.yaml")
+        if key not in known_rigs:
+            known_rigs.clear()
+            known_rigs[key] = _dataset_rig(ctx)
+        return known_rigs[key]
+
     def run_ingest(_ctx: RunContext) -> None:
         from vifuse_cli.io.ingest import ingest
 
@@ -365,7 +374,7 @@ def build_stages(ctx: RunContext) -> list[Stage]:
     def run_detect(_ctx: RunContext) -> None:
         from vifuse_cli.detect.dataset import detect_dataset
 
-        if not c["detect"]["enabled"] or not _has_cameras(_ctx):
+        if not c["detect"]["enabled"] or not _has_cameras(dataset_rig()):
             logger.info("detect: skipped (%s)", "disabled in config" if not c["detect"]["enabled"]
                         else "the rig gives external bearings or no agent has a camera")
             return
@@ -381,7 +390,7 @@ def build_stages(ctx: RunContext) -> list[Stage]:
         key = (_stamp(out / "rig.yaml"), _stamp(out / "bearings.parquet"))
         if key not in known_modes:
             found = []
-            if len(_dataset_rig(_ctx).agents) >= 2:
+            if len(dataset_rig().agents) >= 2:
                 found.append("coop")
             if _has_landmark_bearings(out):
                 found.append("single")
@@ -406,10 +415,9 @@ def build_stages(ctx: RunContext) -> list[Stage]:
         from vifuse_cli.window.build import build_windows
 
         if not modes(_ctx):
-            raise _nothing_to_solve(out, _dataset_rig(_ctx))
-        rig = _dataset_rig(_ctx)
-        if rig.clock != "per-agent":
-            start_truth({a: 0 for a in rig.agents})
+            raise _nothing_to_solve(out, dataset_rig())
+        if dataset_rig().clock != "per-agent":
+            start_truth({a: 0 for a in dataset_rig().agents})
         for mode in modes(_ctx):
             build_windows(out, length=w["length"], stride=w["stride"], mode=mode,
                           sync_tolerance=w["sync_tolerance"], gyro_bias=w["gyro_bias"],

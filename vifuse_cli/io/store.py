@@ -104,6 +104,11 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"not JSON serializable: {type(obj).__name__}")
 
 
+def _string_columns(schema: pa.Schema) -> list[str]:
+    return [f.name for f in schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)
+            or pa.types.is_dictionary(f.type)]
+
+
 def _sorted(table: pa.Table, schema: TableSchema) -> pa.Table:
     keys = [k for k in schema.sort_by if k in table.column_names]
     if not keys or table.num_rows == 0:
@@ -121,9 +126,8 @@ class TableWriter:
     """
 
     def __init__(self, out_dir: Path | str, name: str, row_group_rows: int = ROW_GROUP_ROWS,
-                 use_dictionary: bool | list[str] = True):
+                 use_dictionary: bool | list[str] | None = None):
         self.schema = load_table_schema(name)
-        self.use_dictionary = use_dictionary  # False for float tables: dictionary attempts cost ~5x the write
         self.target = table_path(out_dir, name)
         self.tmp = _tmp_sibling(self.target)
         self.row_group_rows = row_group_rows
@@ -134,6 +138,10 @@ class TableWriter:
         self._file_schema = (
             arrow.remove(arrow.get_field_index(self._part)) if self._part else arrow
         )
+        # default: dictionary pages for the string columns only (agent, status, method ...). Tried on the float
+        # and list columns too, they cost CPU and bytes: windows.parquet of a 60 s flight 0.13 -> 0.11 s of CPU
+        # and 2.7 -> 2.3 MB, bearings.parquet 0.49 -> 0.40 MB
+        self.use_dictionary = _string_columns(self._file_schema) if use_dictionary is None else use_dictionary
         try:
             Path(out_dir).mkdir(parents=True, exist_ok=True)
             if self._part:
