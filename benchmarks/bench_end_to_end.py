@@ -384,16 +384,14 @@ def _lower_bound_lines(res: dict[str, Any]) -> list[str]:
     startup = max(start["run"]["cpu_s"] - start["floor"]["cpu_s"], 0.0) / dec
     solve = stages.get("solve", 0.0)
     bound = 1.0 + startup + solve
-    cores = res["cores"] or 1
-    wall_bound = bound * dec / min(cores, res["workers"]) / res["imdecode"]["wall_s"]
     rest = (stages.get("pool start-up", 0.0) + stages.get("outside the stages", 0.0)) - startup
     return ["", "Lower bound of the default run (CPU, floor units; from the numbers above): every frame decoded once "
             f"(1.00) + the start-up beyond the floor's ({startup:.2f}: interpreter and imports of the CLI, every stage "
             f"and pool task, {start['run']['cpu_s']:.2f} s, minus the floor's {start['floor']['cpu_s']:.2f} s, each "
             f"measured alone) + the default solver ({solve:.2f}) = **{bound:.2f}**, with ingest, the detector's own "
-            "work, window, evaluate, the hashes and the pool free. On "
-            f"{min(cores, res['workers'])} busy cores that is a wall ratio of at least {wall_bound:.2f}. Measured "
-            f"{default['ratio_cpu']:.2f}; the gap: detector beyond the decode {stages.get('detect', 0.0) - 1.0:.2f}, "
+            "work, window, evaluate, the hashes and the pool free (the wall ratio approaches it only if all of that "
+            f"ran on every core all the time). Measured {default['ratio_cpu']:.2f}; the gap: detector beyond the "
+            f"decode {stages.get('detect', 0.0) - 1.0:.2f}, "
             f"ingest {stages.get('ingest', 0.0):.2f}, window {stages.get('window', 0.0):.2f}, evaluate "
             f"{stages.get('evaluate', 0.0):.2f}, pool start-up and outside the stages beyond the imports {rest:.2f}."]
 

@@ -440,7 +440,7 @@ def build_stages(ctx: RunContext) -> list[Stage]:
 
     return [
         Stage("ingest", run_ingest, _rig_inputs, tables, {}, overlaps_pool_start=True,
-              modules=("vifuse_cli.io.ingest",)),
+              modules=("vifuse_cli.io.ingest", "pandas")),
         # pandas: pyarrow imports it on a process's first pa.array (0.3 s of CPU in every detect worker);
         # scipy.spatial.transform: the rotation conversions of vifuse_cli.geometry in every solve worker
         Stage("detect", run_detect, rel("frames.parquet", "camera_info.parquet", "rig.yaml"),
@@ -587,8 +587,16 @@ def run_stages(ctx: RunContext, stages: list[Stage], force: bool = False) -> lis
             # that allows it (ingest) runs meanwhile in a forked child, on the other core: the two were
             # 0.8-1.2 s of wall clock each, one after the other, on a 60 s flight
             pool_tried = True
-            forked = (parallel.fork_call(_run_and_hash_outputs, stage, ctx, label=stage.name)
-                      if stage.overlaps_pool_start else None)
+            forked = None
+            if stage.overlaps_pool_start:
+                # what both the child and this process need is imported once, before the fork (pandas: pyarrow
+                # imports it on ingest's first pa.array, and the detect workers and evaluate need it: 0.3 s of
+                # CPU when the child imported it again); what only the child needs, the child imports
+                later_needs = {m for later in stages[k + 1:] for m in (*later.modules, *later.worker_modules)}
+                w1, c1 = time.perf_counter(), _cpu_seconds()
+                _import_all(m for m in stage.modules if m in later_needs)
+                t0, cpu0 = t0 + time.perf_counter() - w1, cpu0 + _cpu_seconds() - c1  # the run's, not the stage's
+                forked = parallel.fork_call(_run_and_hash_outputs, stage, ctx, label=stage.name)
             w0, c0 = time.perf_counter(), _cpu_seconds()
             try:
                 parallel.start_pool(ctx.workers, later_modules)
