@@ -14,7 +14,10 @@ interleaved (so that a change of the machine's load hits all alike), each in a s
   solver's default method, no plots);
 - the same with **every method** of each solver (no plots);
 - the same with **every method and the plots** (pipelines/compare_methods.toml: what ``vifuse run`` did before
-  the default changed, and what ``make demo`` runs).
+  the default changed, and what ``make demo`` runs);
+- two start-up probes (after the floor): a process importing what the decode script imports, and one importing the
+  CLI and every module of the run's stages and pool tasks. Their difference is the run's start-up beyond the
+  floor's; with the decode (1.00) and the default solver's CPU it gives the lower bound the results state.
 
 Per command: wall time, CPU time of the process tree (``RUSAGE_CHILDREN`` of a wrapper process, i.e. every reaped
 descendant: pool workers and the pool's fork server included), peak RSS (the largest ``ru_maxrss`` of any reaped
