@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vifuse_cli.geometry import quat_to_matrix
+from vifuse_cli.geometry import hat, quat_to_matrix
 
 Array = NDArray[np.float64]
 NS = 1e-9
@@ -460,3 +460,165 @@ def integrate_window_direct(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, 
         qk = knots_q[k - k0]
         rot_out[j] = quat_to_matrix(quat_multiply(qk, quat_exp(magnus_vector(w[k], w[k + 1], hk, tau))))
     return rot_out, vel_out, beta_out
+
+
+# ----------------------------------------------------------------------------- first-order error propagation
+#: Euler substeps per second of the error chain (:func:`error_propagation`): the step of the model the single-agent
+#: covariance was measured with (``single_ml.preintegration_error_covariance``, robustness_findings F13)
+ERROR_SUBSTEPS_PER_S = 200.0
+ERROR_DIM = 15  # e = [phi, dvel, dbeta, db_g, db_a]
+_NILPOTENT_ORDER = 4  # F^4 = 0: the longest chain is db_g -> phi -> dvel -> dbeta
+
+
+@dataclass(frozen=True)
+class ErrorPropagation:
+    """First-order preintegration errors on a grid ``t_0 < ... < t_n-1`` (relative to tA) as a linear Gauss-Markov
+    chain on ``e = [phi, dvel, dbeta, db_g, db_a]`` (15): ``e_j = A_j e_j-1 + w_j``, ``w_j ~ N(0, Q_j)``
+    independent, ``e_-1 ~ N(0, initial)`` at tA (:func:`error_propagation`).
+
+    ``transition`` (n, 15, 15) the ``A_j``, ``noise`` (n, 15, 15) the ``Q_j``, ``initial`` (15, 15)."""
+
+    transition: Array
+    noise: Array
+    initial: Array
+
+    def __len__(self) -> int:
+        return int(self.transition.shape[0])
+
+    def marginals(self) -> Array:
+        """(n, 15, 15) ``P_j = Cov(e_j) = A_j P_j-1 A_j^T + Q_j`` (symmetrized)."""
+        out = np.empty_like(self.noise)
+        p = self.initial
+        for j in range(len(self)):
+            a = self.transition[j]
+            p = a @ p @ a.T + self.noise[j]
+            p = 0.5 * (p + p.T)
+            out[j] = p
+        return out
+
+    def covariance(self, dim: int = 9) -> Array:
+        """Joint covariance (dim n, dim n) of the first ``dim`` error components (9: ``[phi, dvel, dbeta]``) at every
+        grid time: ``Cov(e_j, e_i) = A_j ... A_i+1 P_i`` for ``j >= i``, one matrix product (the cumulative
+        transitions ``Psi_j = A_j ... A_0`` are unipotent: ``Psi_j Psi_i^-1`` is well conditioned)."""
+        n = len(self)
+        if n == 0:
+            return np.zeros((0, 0))
+        marg = self.marginals()
+        psi = np.empty_like(self.transition)
+        acc = np.eye(ERROR_DIM)
+        for j in range(n):
+            acc = self.transition[j] @ acc
+            psi[j] = acc
+        left = psi[:, :dim, :].reshape(dim * n, ERROR_DIM)  # rows of Psi_j
+        right = np.linalg.solve(psi, marg[:, :, :dim])  # Psi_i^-1 P_i, (n, 15, dim)
+        lower = (left @ right.transpose(1, 0, 2).reshape(ERROR_DIM, dim * n)).reshape(n, dim, n, dim)
+        below = np.tri(n, n, -1)[:, None, :, None]  # block (j, i) of ``lower`` is Cov(e_j, e_i) for j >= i
+        cov = (lower * below).reshape(dim * n, dim * n)
+        cov = cov + cov.T
+        diag = np.arange(n)
+        cov.reshape(n, dim, n, dim)[diag, :, diag, :] = marg[:, :dim, :dim]
+        return cov
+
+    def weighted(self, weights: Array, dim: int = 9) -> Array:
+        """``W Sigma W^T`` for ``W`` (d, dim n) and ``Sigma`` = :meth:`covariance` without forming ``Sigma``:
+        ``U_j = W_j S + U_j+1 A_j+1`` (``S`` the first ``dim`` rows of e, ``W_j`` the columns of grid time j),
+        then ``sum_j U_j Q_j U_j^T + (U_0 A_0) initial (U_0 A_0)^T``. O(n) products of (d, 15) matrices."""
+        w = np.asarray(weights, float)
+        n = len(self)
+        d = w.shape[0]
+        if n == 0:
+            return np.zeros((d, d))
+        wb = w.reshape(d, n, dim)
+        u = np.zeros((d, ERROR_DIM))
+        us = np.empty((n, d, ERROR_DIM))
+        for j in range(n - 1, -1, -1):
+            if j < n - 1:
+                u = u @ self.transition[j + 1]
+            u[:, :dim] += wb[:, j, :]
+            us[j] = u
+        weighted_noise = us @ self.noise  # (n, d, 15)
+        out = weighted_noise.transpose(1, 0, 2).reshape(d, -1) @ us.transpose(1, 0, 2).reshape(d, -1).T
+        u0 = us[0] @ self.transition[0]
+        out += u0 @ self.initial @ u0.T
+        return 0.5 * (out + out.T)
+
+
+def error_propagation(times: ArrayLike, rot: ArrayLike, accel_n: ArrayLike, gyro_noise_density: float,
+                      accel_noise_density: float, gyro_random_walk: float, accel_random_walk: float,
+                      gyro_bias_var: float = 0.0, substeps_per_s: float = ERROR_SUBSTEPS_PER_S) -> ErrorPropagation:
+    """The preintegration error chain on the grid ``times`` (sorted, relative to tA, the first >= 0) with ``C_meas =
+    Exp(phi) C``: white gyro / accelerometer noise (densities), both bias random walks, and a constant gyro-bias
+    error of variance ``gyro_bias_var`` per axis at tA (what the static estimate leaves)::
+
+        phi' = C db_g + n_g,   dvel' = -[a]x phi + C db_a + n_a,   dbeta' = dvel,   db_g' = w_g,   db_a' = w_a
+
+    ``rot`` (n, 3, 3) = C and ``accel_n`` (n, 3) = a = C f at ``times``; interval j (``t_j-1 .. t_j``, ``t_-1 = 0``)
+    holds ``C_j-1``, ``a_j-1`` (the first: I, ``a_0``). Each interval is ``m = ceil(span substeps_per_s)`` Euler steps
+    of the discrete error state (Forster et al. 2017 style, ``A = I + F h``, noise input ``B = G``, ``Q_d = diag(q) h``),
+    summed in closed form: ``F`` is nilpotent (``F^4 = 0``), so with ``N = F h``::
+
+        A^m = sum_k binom(m, k) N^k,     sum_i<m A^i Q_d A^iT = sum_k,l S_kl N^k Q_d N^lT,
+        S_kl = sum_i<m binom(i, k) binom(i, l)                                  (k, l = 0 .. 3)
+
+    -- the same numbers as stepping the m substeps one by one, at a cost independent of m, vectorized over the
+    intervals. ``substeps_per_s = inf``: the continuous chain exactly (``exp(F span)`` and the noise integral, the
+    same sums with ``1 / k!`` and ``1 / (k! l! (k + l + 1))``); the Euler chain is first order in the substep: at
+    200 / s the first images' ``dbeta`` sd is a few % under the exact one (0.05 s after tA: ~7 %), later ones less."""
+    t = np.asarray(times, float).reshape(-1)
+    n = len(t)
+    rot = np.asarray(rot, float).reshape(n, 3, 3)
+    acc = np.asarray(accel_n, float).reshape(n, 3)
+    init = np.zeros((ERROR_DIM, ERROR_DIM))
+    init[9:12, 9:12] = gyro_bias_var * np.eye(3)
+    if n == 0:
+        return ErrorPropagation(np.zeros((0, ERROR_DIM, ERROR_DIM)), np.zeros((0, ERROR_DIM, ERROR_DIM)), init)
+    span = np.diff(t, prepend=0.0)
+    moving = span > 0
+    exact = not np.isfinite(substeps_per_s)
+    if exact:  # the continuous chain: one "step" of the whole interval with the exponential's coefficients
+        steps = moving.astype(float)
+        h = np.where(moving, span, 0.0)
+    else:
+        steps = np.where(moving, np.maximum(1.0, np.ceil(span * substeps_per_s)), 0.0)
+        h = np.where(moving, span / np.maximum(steps, 1.0), 0.0)
+    c = np.concatenate([np.eye(3)[None], rot[:-1]])
+    a = np.concatenate([acc[:1], acc[:-1]])
+    hh = h[:, None, None]
+    nmat = np.zeros((n, ERROR_DIM, ERROR_DIM))
+    nmat[:, 0:3, 9:12] = c * hh
+    nmat[:, 3:6, 0:3] = -hat(a) * hh
+    nmat[:, 3:6, 12:15] = c * hh
+    nmat[:, 6:9, 3:6] = np.eye(3) * hh
+    powers = [np.broadcast_to(np.eye(ERROR_DIM), nmat.shape), nmat]
+    for _ in range(2, _NILPOTENT_ORDER):
+        powers.append(powers[-1] @ nmat)
+    powers = np.stack(powers, axis=1)  # (n, 4, 15, 15): N^k
+    fact = np.array([1.0, 1.0, 2.0, 6.0])
+    if exact:  # exp(N) = sum N^k / k!, int_0^1 exp(N s) Q exp(N s)^T ds = sum N^k Q N^lT / (k! l! (k + l + 1))
+        binom_m = np.where(moving[:, None], 1.0 / fact[None, :], 0.0)
+        binom_m[~moving, 0] = 1.0
+        k = np.arange(_NILPOTENT_ORDER)
+        s_kl = np.where(moving[:, None, None],
+                        (1.0 / (fact[:, None] * fact[None, :] * (k[:, None] + k[None, :] + 1)))[None], 0.0)
+    else:
+        # binom(m, k) and S_kl = sum_i<m binom(i, k) binom(i, l), by the sums over i (m is at most a few hundred)
+        m_max = int(steps.max())
+        i = np.arange(m_max, dtype=float)
+        binom_i = np.stack([np.ones_like(i), i, i * (i - 1) / 2, i * (i - 1) * (i - 2) / 6])  # (4, m_max)
+        prod = binom_i[:, None, :] * binom_i[None, :, :]  # (4, 4, m_max)
+        cums = np.concatenate([np.zeros((4, 4, 1)), np.cumsum(prod, axis=2)], axis=2)
+        s_kl = np.moveaxis(cums[:, :, steps.astype(int)], 2, 0)  # (n, 4, 4)
+        mm = steps
+        binom_m = np.stack([np.ones_like(mm), mm, mm * (mm - 1) / 2, mm * (mm - 1) * (mm - 2) / 6], axis=1)  # (n, 4)
+    trans = np.einsum("nk,nkab->nab", binom_m, powers)
+    q_diag = np.zeros((n, ERROR_DIM))
+    q_diag[:, 0:3] = gyro_noise_density ** 2
+    q_diag[:, 3:6] = accel_noise_density ** 2
+    q_diag[:, 9:12] = gyro_random_walk ** 2
+    q_diag[:, 12:15] = accel_random_walk ** 2
+    q_diag *= h[:, None]
+    scaled = powers * q_diag[:, None, None, :]  # N^k Q_d
+    right = np.einsum("nkl,nlcb->nkbc", s_kl, powers)  # sum_l S_kl (N^l)^T
+    noise = np.matmul(scaled, right).sum(axis=1)
+    noise = 0.5 * (noise + noise.transpose(0, 2, 1))
+    return ErrorPropagation(trans, noise, init)

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vifuse_cli.geometry import hat, so3_exp
+from vifuse_cli.imu.preintegration import ERROR_SUBSTEPS_PER_S, ErrorPropagation, error_propagation
 from vifuse_cli.solvers.coop_common import SCALE_SNR_MIN
 from vifuse_cli.solvers.problem import ImuNoiseParams, SingleWindow, Solution
 from vifuse_cli.solvers.single_closed_form import (
@@ -109,12 +110,17 @@ MIN_TRACK_IMAGES = 3
 WEAK_SCALE_RELATIVE_SD = 1.0 / SCALE_SNR_MIN
 
 
-# In-flight IMU noise measured in the window (:func:`measured_imu_noise`). An unfiltered MEMS IMU on a drone folds
-# propeller vibration (80-200 Hz and harmonics) into the band the estimator uses: at 100 Hz the in-flight density was
-# 0.1-0.43 m/s^2/sqrt(Hz) against the 0.002 the rig states (robustness real-vib-100, measured - true samples),
-# normalized velocity errors of ml ~20-35 (chi2_3 median 2.37). A measured density above the stated one by this
-# ratio replaces it (observability and covariance); below it the rig's value stands (the estimate's own spread).
-# The gyro density is not measured (see measured_imu_noise).
+# In-flight IMU noise. An unfiltered MEMS IMU on a drone folds propeller vibration (80-200 Hz and harmonics) into the
+# band the estimator uses: at 100 Hz the in-flight density was 0.1-0.43 m/s^2/sqrt(Hz) against the 0.002 the rig
+# states (robustness real-vib-100, measured - true samples), normalized velocity errors of ml ~20-35 (chi2_3 median
+# 2.37). The window stage measures it from the raw samples (window/imu_noise.py: gyro and accelerometer, 5-40 Hz,
+# the flight median) and puts it in ``window.noise`` where it exceeds the rig's by 2 x, for single windows as for
+# coop ones; the window says it measured through ``diagnostics["measured_*_noise_density_1"]``
+# (:func:`window_noise_measurement`), and ml then takes ``window.noise`` as it is (observability and covariance).
+# Only a window without that measurement (built outside the window stage, an IMU below 25 Hz, a flight shorter than
+# a 2 s block) falls back to :func:`measured_imu_noise` (accelerometer only, from ``beta_1`` at the image times: it
+# reads 0.03-0.19 where the error is 0.1-0.4 on real-vib-100, F13), used where it exceeds the stated density by
+# this ratio (the window stage's INFLATE_RATIO).
 IMU_NOISE_MEASURED_RATIO = 2.0
 MIN_NOISE_INTERVALS = 10  # second differences needed to measure the density
 _CHI2_1_MEDIAN = 0.454936  # median of chi2 with 1 degree of freedom
@@ -146,18 +152,55 @@ def measured_imu_noise(window: SingleWindow) -> tuple[float, int]:
     return float(np.sqrt(np.median(z2) / _CHI2_1_MEDIAN)), len(d)
 
 
+def window_noise_measurement(window: SingleWindow) -> tuple[float, float] | None:
+    """(gyro, accel) white-noise densities the window stage measured in the agent's flight (``diagnostics``
+    ``measured_gyro_noise_density_1`` / ``measured_accel_noise_density_1``, window/imu_noise.py), None when the
+    window carries no finite accelerometer measurement."""
+    diag = window.diagnostics or {}
+    accel = diag.get("measured_accel_noise_density_1")
+    if accel is None or not np.isfinite(float(accel)):
+        return None
+    gyro = diag.get("measured_gyro_noise_density_1")
+    return (float(gyro) if gyro is not None else float("nan")), float(accel)
+
+
 def with_measured_imu_noise(window: SingleWindow, ratio: float = IMU_NOISE_MEASURED_RATIO
                             ) -> tuple[SingleWindow, dict]:
-    """The window with its accelerometer noise density raised to the measured one (:func:`measured_imu_noise`) when
-    that exceeds the stated one by ``ratio``, and what was measured (``extra["imu_noise_measured"]``)."""
-    accel, n = measured_imu_noise(window)
+    """The window with the IMU noise model ml uses, and what was measured (``extra["imu_noise_measured"]``).
+
+    When the window stage measured the flight's noise (:func:`window_noise_measurement`) the window is returned as
+    it is: its ``noise`` already holds the measured densities where they exceed the rig's by the window stage's
+    ratio (``source`` "window", ``used`` when a density there is the measured one). Otherwise (fallback) the
+    accelerometer density is measured here (:func:`measured_imu_noise`) and replaces the stated one when it exceeds
+    it by ``ratio`` (``source`` "solver")."""
     stated: ImuNoiseParams = window.noise
-    info = {"accel_density": accel, "differences": n, "accel_ratio": accel / stated.accel_noise_density,
-            "used": False}
+    flight = window_noise_measurement(window)
+    if flight is not None:
+        gyro, accel = flight
+        used_g = bool(np.isfinite(gyro) and stated.gyro_noise_density == gyro)
+        used_a = bool(stated.accel_noise_density == accel)
+        return window, {"source": "window", "accel_density": accel, "gyro_density": gyro,
+                        "used": used_a or used_g, "used_accel": used_a, "used_gyro": used_g}
+    accel, n = measured_imu_noise(window)
+    info = {"source": "solver", "accel_density": accel, "differences": n,
+            "accel_ratio": accel / stated.accel_noise_density, "used": False}
     if n == 0 or not info["accel_ratio"] > ratio:
         return window, info
     info["used"] = True
     return replace(window, noise=replace(stated, accel_noise_density=accel)), info
+
+
+def _imu_noise_note(info: dict) -> str:
+    """The note ml adds when a measured IMU density is in the noise model (:func:`with_measured_imu_noise`)."""
+    if not info.get("used"):
+        return ""
+    if info.get("source") == "window":
+        parts = ([f"accelerometer {info['accel_density']:.2e} m/s^2/sqrt(Hz)"] if info.get("used_accel") else []) \
+            + ([f"gyro {info['gyro_density']:.2e} rad/s/sqrt(Hz)"] if info.get("used_gyro") else [])
+        return (f"IMU noise measured in the flight by the window stage, {' and '.join(parts)} (> 2 x the rig's: "
+                "used; aliased vibration?)")
+    return (f"accelerometer noise measured in the window {info['accel_density']:.2e} m/s^2/sqrt(Hz), "
+            f"{info['accel_ratio']:.1f} x the rig's (> {IMU_NOISE_MEASURED_RATIO:g} x: used; aliased vibration?)")
 
 
 def _tangent_basis(v: Array) -> Array:
@@ -460,8 +503,8 @@ def state_covariance(window: SingleWindow, prob: MlProblem, result: MlResult) ->
     return _map_covariance(window, prob, theta, chi0, basis, jac)
 
 
-def _map_covariance(window, prob, theta, chi0, basis, jac) -> Array:
-    cov_theta = np.linalg.pinv(jac.T @ jac)
+def state_jacobian(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array) -> Array:
+    """d (state at t_ref, :func:`reference_state`) / d theta by central differences (step 1e-6)."""
     eps = 1e-6
     f0 = reference_state(window, prob, *_unpack(prob, theta, chi0, basis))
     jm = np.empty((len(f0), len(theta)))
@@ -471,6 +514,13 @@ def _map_covariance(window, prob, theta, chi0, basis, jac) -> Array:
         fp = reference_state(window, prob, *_unpack(prob, theta + d, chi0, basis))
         fm = reference_state(window, prob, *_unpack(prob, theta - d, chi0, basis))
         jm[:, i] = (fp - fm) / (2 * eps)
+    return jm
+
+
+def _map_covariance(window, prob, theta, chi0, basis, jac, jm: Array | None = None) -> Array:
+    cov_theta = np.linalg.pinv(jac.T @ jac)
+    if jm is None:
+        jm = state_jacobian(window, prob, theta, chi0, basis)
     return jm @ cov_theta @ jm.T
 
 
@@ -731,10 +781,7 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
     imu_note = ""
     if measure_imu_noise:
         window, imu_info = with_measured_imu_noise(window)
-        if imu_info["used"]:
-            imu_note = (f"accelerometer noise measured in the window {imu_info['accel_density']:.2e} m/s^2/sqrt(Hz), "
-                        f"{imu_info['accel_ratio']:.1f} x the rig's (> {IMU_NOISE_MEASURED_RATIO:g} x: used; "
-                        "aliased vibration?)")
+        imu_note = _imu_noise_note(imu_info)
     auto_gyro = ""
     if estimate_gyro_bias is None:
         estimate_gyro_bias = gyro_bias_unknown(window)
@@ -799,11 +846,12 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
                             best.gyro_bias)
     basis = _sphere_basis(best.gravity_n)
     _, jac = residual_and_jacobian(prob, theta, best.gravity_n, basis)
-    cov_bearings = _map_covariance(window, prob, theta, best.gravity_n, basis, jac)
+    g_theta = state_jacobian(window, prob, theta, best.gravity_n, basis)
+    cov_bearings = _map_covariance(window, prob, theta, best.gravity_n, basis, jac, g_theta)
     cov_imu = np.zeros_like(cov_bearings)
-    if prob.whitened and imu_noise:  # the IMU noise the rig states, propagated through the estimate
+    if prob.whitened and imu_noise:  # the IMU noise of window.noise (rig or measured), propagated through the estimate
         residual_gyro_var = 0.0 if estimate_gyro_bias else GYRO_BIAS_PRIOR_SIGMA ** 2
-        cov_imu = imu_noise_covariance(window, prob, theta, best.gravity_n, basis, residual_gyro_var)
+        cov_imu = imu_noise_covariance(window, prob, theta, best.gravity_n, basis, residual_gyro_var, g_theta)
     cov = cov_bearings + cov_imu
     i = 6
     ba = state[i:i + 3] if estimate_accel_bias else None
@@ -875,7 +923,7 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
 
 
 def preintegration_error_covariance(times: Array, rot: Array, accel_n: Array, noise, gyro_bias_var: float,
-                                    substeps_per_s: float = 200.0) -> Array:
+                                    substeps_per_s: float = ERROR_SUBSTEPS_PER_S) -> Array:
     """Joint covariance of the preintegration errors ``[phi, dvel, dbeta]`` (9 each, first order) at ``times``
     (sorted, relative to tA, the first >= 0), from the IMU noise: white gyro and accelerometer noise (densities),
     both bias random walks, and a constant gyro-bias error of variance ``gyro_bias_var`` per axis (what the static
@@ -885,58 +933,37 @@ def preintegration_error_covariance(times: Array, rot: Array, accel_n: Array, no
 
         phi' = C db_g + n_g,   dvel' = -[a]x phi + C db_a + n_a,   dbeta' = dvel,   db_g' = w_g,   db_a' = w_a
 
-    integrated by Euler substeps at ``substeps_per_s``. Returns (9n, 9n).
+    discretized by Euler substeps at ``substeps_per_s`` and propagated interval by interval in closed form
+    (:func:`vifuse_cli.imu.preintegration.error_propagation`). Returns (9n, 9n).
     """
-    t = np.asarray(times, float)
-    n = len(t)
-    qg, qa = noise.gyro_noise_density ** 2, noise.accel_noise_density ** 2
-    qbg, qba = noise.gyro_random_walk ** 2, noise.accel_random_walk ** 2
-    p0 = np.zeros((15, 15))
-    p0[9:12, 9:12] = gyro_bias_var * np.eye(3)
-    trans, marg = [], []
-    prev_t, p = 0.0, p0
-    eye = np.eye(15)
-    for j in range(n):
-        span = t[j] - prev_t
-        phi_total = eye.copy()
-        if span > 0:
-            steps = max(1, int(np.ceil(span * substeps_per_s)))
-            h = span / steps
-            c = rot[j - 1] if j > 0 else np.eye(3)
-            a = accel_n[j - 1] if j > 0 else accel_n[0]
-            f = eye.copy()
-            f[0:3, 9:12] = c * h
-            f[3:6, 0:3] = -hat(a) * h
-            f[3:6, 12:15] = c * h
-            f[6:9, 3:6] = np.eye(3) * h
-            qd = np.diag(np.concatenate([np.full(3, qg * h), np.full(3, qa * h), np.zeros(3), np.full(3, qbg * h),
-                                         np.full(3, qba * h)]))
-            for _ in range(steps):
-                p = f @ p @ f.T + qd
-                phi_total = f @ phi_total
-        trans.append(phi_total)
-        marg.append(p.copy())
-        prev_t = t[j]
-    cov = np.zeros((9 * n, 9 * n))
-    for i in range(n):
-        cross = marg[i]  # Cov(e_j, e_i) = Phi(j, i) P_i
-        cov[9 * i:9 * i + 9, 9 * i:9 * i + 9] = cross[:9, :9]
-        for j in range(i + 1, n):
-            cross = trans[j] @ cross
-            cov[9 * j:9 * j + 9, 9 * i:9 * i + 9] = cross[:9, :9]
-            cov[9 * i:9 * i + 9, 9 * j:9 * j + 9] = cross[:9, :9].T
-    return cov
+    return _error_propagation(times, rot, accel_n, noise, gyro_bias_var, substeps_per_s).covariance()
+
+
+def _error_propagation(times: Array, rot: Array, accel_n: Array, noise, gyro_bias_var: float,
+                       substeps_per_s: float = ERROR_SUBSTEPS_PER_S) -> ErrorPropagation:
+    return error_propagation(times, rot, accel_n, noise.gyro_noise_density, noise.accel_noise_density,
+                             noise.gyro_random_walk, noise.accel_random_walk, gyro_bias_var, substeps_per_s)
 
 
 def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array,
                     gyro_bias_var: float, n_rows: int) -> tuple[Array, Array, Array, Array]:
     """Linear model of the preintegration errors at a state ``theta`` (N unknowns of ``prob``):
-    ``(sigma_p, j_p, g_theta, g_p)``. ``p`` stacks ``[phi, dvel, dbeta]`` (9 each) at the image times and at t_ref
-    (sorted, duplicates merged), Gaussian with ``sigma_p`` (:func:`preintegration_error_covariance` from
-    ``window.noise`` and ``gyro_bias_var``); ``j_p`` (rows of ``residual_and_jacobian``, prior rows zero) and
-    ``g_p`` are the derivatives of the whitened residuals and of the state at t_ref (:func:`reference_state`)
-    with respect to ``p``, ``g_theta`` that of the state with respect to ``theta`` (central differences).
-    ``n_rows``: the rows of ``residual_and_jacobian`` (bearings first, then the prior rows)."""
+    ``(sigma_p, j_p, g_theta, g_p)`` with ``sigma_p`` the full covariance (:func:`imu_error_linearization`)."""
+    prop, j_p, g_theta, g_p = imu_error_linearization(window, prob, theta, chi0, basis, gyro_bias_var, n_rows)
+    return prop.covariance(), j_p, g_theta, g_p
+
+
+def imu_error_linearization(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array,
+                            gyro_bias_var: float, n_rows: int, g_theta: Array | None = None
+                            ) -> tuple[ErrorPropagation, Array, Array, Array]:
+    """Linear model of the preintegration errors at a state ``theta`` (N unknowns of ``prob``):
+    ``(propagation, j_p, g_theta, g_p)``. ``p`` stacks ``[phi, dvel, dbeta]`` (9 each) at the image times and at
+    t_ref (sorted, duplicates merged), Gaussian with the covariance of ``propagation`` (the chain of
+    :func:`preintegration_error_covariance` from ``window.noise`` and ``gyro_bias_var``: ``propagation.covariance()``
+    or ``.weighted(W)``); ``j_p`` (rows of ``residual_and_jacobian``, prior rows zero) and ``g_p`` are the
+    derivatives of the whitened residuals and of the state at t_ref (:func:`reference_state`) with respect to ``p``,
+    ``g_theta`` that of the state with respect to ``theta`` (:func:`state_jacobian`, or as given). ``n_rows``: the
+    rows of ``residual_and_jacobian`` (bearings first, then the prior rows)."""
     n_b = len(prob.times)
     # the grid: the image times and t_ref, sorted, without duplicates (t_ref may be an image time)
     img_t, img_first, inverse = np.unique(prob.times, return_index=True, return_inverse=True)  # times may be unsorted
@@ -952,7 +979,7 @@ def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: A
     vel_grid[img_pos] = window.imu.vel_1[imu_first[np.searchsorted(imu_t, img_t)]]
     # specific force in N by differentiating the preintegrated velocity on the grid (smooth flight)
     acc = np.gradient(vel_grid, grid, axis=0, edge_order=1) if len(grid) > 1 else np.zeros((1, 3))
-    sigma_p = preintegration_error_covariance(grid, rot_grid, acc, window.noise, gyro_bias_var)
+    prop = _error_propagation(grid, rot_grid, acc, window.noise, gyro_bias_var)
     # J_p: bearing residuals against phi (left rotation error) and dbeta at their image (central differences)
     eps = 1e-7
     n_p = 9 * len(grid)
@@ -973,15 +1000,9 @@ def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: A
         j_p[2 * np.arange(n_b), cols] = deriv[:, 0]
         j_p[2 * np.arange(n_b) + 1, cols] = deriv[:, 1]
     # G_theta and G_p (reference block) by central differences of the state at t_ref
-    f0 = reference_state(window, prob, feats, vel, chi, ba_, bg)
-    g_theta = np.empty((len(f0), len(theta)))
-    for i in range(len(theta)):
-        d = np.zeros_like(theta)
-        d[i] = 1e-6
-        fp = reference_state(window, prob, *_unpack(prob, theta + d, chi0, basis))
-        fm = reference_state(window, prob, *_unpack(prob, theta - d, chi0, basis))
-        g_theta[:, i] = (fp - fm) / 2e-6
-    g_p = np.zeros((len(f0), n_p))
+    if g_theta is None:
+        g_theta = state_jacobian(window, prob, theta, chi0, basis)
+    g_p = np.zeros((g_theta.shape[0], n_p))
     ref0 = window.reference
     for c in range(9):
         outs = []
@@ -996,27 +1017,28 @@ def imu_error_model(window: SingleWindow, prob: MlProblem, theta: Array, chi0: A
                 ref = replace(ref0, beta_1=ref0.beta_1 + d)
             outs.append(reference_state(replace(window, reference=ref), prob, feats, vel, chi, ba_, bg))
         g_p[:, 9 * ref_pos + c] = (outs[0] - outs[1]) / (2 * eps)
-    return sigma_p, j_p, g_theta, g_p
+    return prop, j_p, g_theta, g_p
 
 
 def imu_noise_covariance(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array,
-                         gyro_bias_var: float) -> Array:
+                         gyro_bias_var: float, g_theta: Array | None = None) -> Array:
     """What the IMU noise adds to the covariance of ``ml``'s state at t_ref (same rows as :func:`_map_covariance`).
 
     ``ml`` weights the bearings only, so to first order its error is ``ds = G_theta dtheta + G_p p`` with
     ``dtheta = -A (J_p p + n)``, ``A = (J^T J)^-1 J^T`` (its Gauss-Newton step, prior rows included): the bearing
     part ``G_theta (J^T J)^-1 G_theta^T`` is :func:`_map_covariance`, the IMU part (returned) is
     ``M sigma_p M^T`` with ``M = G_p - G_theta A J_p`` (:func:`imu_error_model`: white noise and random walks
-    from ``window.noise``, the residual gyro bias of variance ``gyro_bias_var``). Unweighted by the Huber loss
+    from ``window.noise``, the residual gyro bias of variance ``gyro_bias_var``; ``g_theta``: :func:`state_jacobian`
+    at ``theta`` when the caller has it). Unweighted by the Huber loss
     (inliers). Without it the covariance takes the IMU as exact: measured on real-IMU flights, normalized velocity
     errors of 3.4-7 (chi2_3 median 2.37) at the stated densities."""
     flat = replace(prob, huber=None)
     _, jac = residual_and_jacobian(flat, theta, chi0, basis)
-    sigma_p, j_p, g_theta, g_p = imu_error_model(window, flat, theta, chi0, basis, gyro_bias_var, jac.shape[0])
+    prop, j_p, g_theta, g_p = imu_error_linearization(window, flat, theta, chi0, basis, gyro_bias_var, jac.shape[0],
+                                                      g_theta)
     a = np.linalg.pinv(jac.T @ jac) @ jac.T
     m = g_p - g_theta @ (a @ j_p)
-    cov = m @ sigma_p @ m.T
-    return 0.5 * (cov + cov.T)
+    return prop.weighted(m)  # M Sigma_p M^T by the chain's recursion (Sigma_p never formed)
 
 
 def cramer_rao_bound_imu(window: SingleWindow, features_n: Array, velocity_n: Array, gravity_n: Array,

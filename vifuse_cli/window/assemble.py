@@ -26,6 +26,10 @@ Diagnostics (the facts that say whether a window can be trusted; column names of
   largest eigenvalue of ``mean(mu mu^T)``. Single agent: the largest such spread over the features
   (the parallax).
 - ``imu_max_gap_s``: the largest IMU sample interval in the window.
+- ``measured_gyro_noise_density_1`` / ``measured_accel_noise_density_1`` (and ``_2``): the white-noise level the
+  window stage measured in the agent's flight (:mod:`vifuse_cli.window.imu_noise`, the flight median), None when it
+  measured none (IMU below 25 Hz, flight shorter than a block); the window's ``noise`` already uses it where it is
+  more than ``INFLATE_RATIO`` x the rig's, and the solvers know from these that it was measured.
 
 The acceleration diagnostics are low-passed (a 0.2 s triangle, :func:`kinematic_acceleration_n0`):
 propeller vibration of metres per second squared is not excitation. Single agent: the part of the
@@ -111,6 +115,14 @@ class AgentImu:
     camera_centre: Array = field(default_factory=lambda: np.zeros(3))
     tags_b: Array = field(default_factory=lambda: np.zeros((0, 3)))
     gravity_span_s: float = GRAVITY_SPAN_S
+    #: (gyro, accel) white-noise densities measured in the flight (imu_noise.MeasuredNoise.level), None: not measured
+    measured_noise: tuple[float, float] | None = None
+
+    def measured_noise_diagnostics(self, i: str) -> dict[str, float | None]:
+        """The ``measured_*_noise_density_<i>`` diagnostics of this agent's windows (module docstring)."""
+        gyro, accel = self.measured_noise if self.measured_noise is not None else (None, None)
+        return {f"measured_gyro_noise_density_{i}": None if gyro is None else float(gyro),
+                f"measured_accel_noise_density_{i}": None if accel is None else float(accel)}
 
     @property
     def nominal_dt_s(self) -> float:
@@ -366,7 +378,8 @@ def coop_window(window_id: int, t_start_ns: int, t_end_ns: int, t_ref_ns: int, a
     th = thresholds or Thresholds()
     ctx = contexts or (_AgentContext.make(agent1, th), _AgentContext.make(agent2, th))
     diag: dict = {"status": "ok", "status_detail": "", "status_value": None,
-                  "n_bearings_1": len(cam1), "n_bearings_2": 0 if cam2 is None else len(cam2), "n_sync_pairs": 0}
+                  "n_bearings_1": len(cam1), "n_bearings_2": 0 if cam2 is None else len(cam2), "n_sync_pairs": 0,
+                  **agent1.measured_noise_diagnostics("1"), **agent2.measured_noise_diagnostics("2")}
     imu_ok = _imu_status(list(ctx), t_start_ns, t_end_ns, diag, th)
     if not imu_ok:  # no preintegration possible: keep the bearings, no IMU quantities
         cam_obs1 = CameraObservations(Preintegrated((cam1.t_ns - t_start_ns) * NS, np.zeros((0, 3, 3)),
@@ -450,7 +463,7 @@ def single_window(window_id: int, t_start_ns: int, t_end_ns: int, t_ref_ns: int,
     feature_ids, feature_index = np.unique(ids_all, return_inverse=True) if len(cam) else (np.zeros(0, str), np.zeros(0))
     feature_index = np.asarray(feature_index, dtype=np.int64).reshape(-1)
     diag: dict = {"status": "ok", "status_detail": "", "status_value": None, "n_bearings_1": len(cam),
-                  "n_bearings_2": None, "n_sync_pairs": None}
+                  "n_bearings_2": None, "n_sync_pairs": None, **agent.measured_noise_diagnostics("1")}
     ok = _imu_status([ctx], t_start_ns, t_end_ns, diag, th)
     times = (cam.t_ns - np.int64(t_start_ns)) * NS
     if not ok:

@@ -318,20 +318,22 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
         cfg = rig.agent(a)
         flight = integrate_flight(t + np.int64(offsets[a]), g, f, biases[a].gyro_bias, biases[a].accel_bias,
                                   jacobians=(mode == "single"))
-        # coop windows: the white-noise level the flight shows (aliased propeller vibration: imu_noise) when it exceeds
-        # the rig's. Single-agent windows keep the rig's (their solvers were measured with it; robustness.md
-        # real-vib-100 single ml speed 5.3 -> 10.3 % with the measured level: an open item for them)
+        # every window (coop and single): the white-noise level the flight shows (aliased propeller vibration:
+        # imu_noise) where it exceeds the rig's; the measured level rides along in the windows' diagnostics
+        # (measured_*_noise_density_i), so the solvers know it was measured (single ml: robustness_findings F13)
         stated = _noise(cfg)
         measured = measure_noise(t, g, f)
-        noise = effective_noise(stated, measured) if mode == "coop" else stated
+        noise = effective_noise(stated, measured)
+        level = measured.level() if measured is not None and len(measured) else None
         noise_notes[a] = {**noise_summary(stated, measured), "gyro_noise_density_used": noise.gyro_noise_density,
                           "accel_noise_density_used": noise.accel_noise_density}
-        if effective_noise(stated, measured) != stated:
+        if noise != stated:
             log.warning("agent %s: the IMU's white noise in %s Hz is %.3g rad/s/sqrt(Hz) and %.3g m/s^2/sqrt(Hz) "
-                        "(%.1f x and %.1f x the rig's densities: aliased vibration?); the coop windows use the larger",
+                        "(%.1f x and %.1f x the rig's densities: aliased vibration?); the windows use the larger",
                         a, "-".join(f"{x:g}" for x in measured.band_hz), *measured.level(),
                         measured.level()[0] / stated.gyro_noise_density, measured.level()[1] / stated.accel_noise_density)
-        agents[a] = AgentImu(a, flight, noise, _camera_centre(cfg), np.asarray(cfg.tags_b, float).reshape(-1, 3))
+        agents[a] = AgentImu(a, flight, noise, _camera_centre(cfg), np.asarray(cfg.tags_b, float).reshape(-1, 3),
+                             measured_noise=level)
     bearings = read_table(dataset, "bearings")
     ok = pc.and_(pc.equal(bearings.column("status"), "ok"), pc.is_valid(bearings.column("bx")))
     bearings = bearings.filter(ok)
@@ -346,9 +348,10 @@ def build_windows(dataset: Path | str, length: float = 3.0, stride: float = 1.0,
             cam = _bearing_series(bearings, a, pc.starts_with(bearings.column("target"), "landmark:"), offsets[a],
                                   _default_sigma(rig.agent(a)), True)
             # no landmark bearings: no single-agent window to solve, so no pass with the bias Jacobians either
+            # (the same noise model as the single windows: the measured level where it exceeds the rig's)
             single_agent = agents[a] if len(cam) == 0 else replace(agents[a], flight=integrate_flight(
                 imu[a][0] + np.int64(offsets[a]), imu[a][1], imu[a][2], biases[a].gyro_bias, biases[a].accel_bias,
-                jacobians=True), noise=_noise(rig.agent(a)))
+                jacobians=True))
             biases[a] = _single_accel_bias(a, single_agent, cam, starts, length_ns, at, rig.gravity, th, biases[a])
             if biases[a].accel_source == "single":
                 t, g, f = imu[a]

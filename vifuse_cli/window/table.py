@@ -33,6 +33,8 @@ DIAGNOSTIC_COLUMNS = (
     "status_detail", "status_value", "n_bearings_1", "n_bearings_2", "n_sync_pairs", "accel_1_mean", "accel_1_min",
     "accel_2_mean", "accel_2_min", "rel_accel_mean_lower", "rel_accel_mean_upper", "rel_accel_min",
     "bearing_spread_1_deg", "bearing_spread_2_deg", "imu_max_gap_s",
+    "measured_gyro_noise_density_1", "measured_accel_noise_density_1",
+    "measured_gyro_noise_density_2", "measured_accel_noise_density_2",
 )
 META_COLUMNS = ("gyro_bias", "accel_bias", "bias_source", "clock_offset")
 
