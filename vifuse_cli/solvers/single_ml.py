@@ -765,8 +765,10 @@ def _ml_fit(window: SingleWindow, estimate_accel_bias: bool = True, estimate_gyr
     ``WEAK_SCALE_RELATIVE_SD`` of itself (``extra["relative_sd_speed"]``, ``["relative_sd_distance"]``).
     The covariance counts the IMU noise ``window.noise`` states (:func:`imu_noise_covariance`; ``imu_noise=False``:
     bearings only, the IMU taken as exact); ``extra["velocity_sd_bearings"]`` / ``["velocity_sd_imu"]`` split
-    the velocity standard deviations. The
-    per-track statistics for :func:`ml_method` are in ``extra["_tracks"]`` (removed by it)."""
+    the velocity standard deviations. ``window.noise`` holds the window stage's in-flight measurement where it
+    exceeds the rig's (:func:`with_measured_imu_noise`); ``measure_imu_noise=False`` turns off only the fallback
+    for windows without one (the in-solver estimate from ``beta_1``). The per-track statistics for :func:`ml_method`
+    are in ``extra["_tracks"]`` (removed by it)."""
     from vifuse_cli.solvers.single_agent import (
         degenerate_status,
         failed,

@@ -16,6 +16,8 @@ measured per block of ``NOISE_BLOCK_S``; the flight's level is the median over t
 take-off transient: real motion in one block). :func:`effective_noise` uses it in place of the stated density
 when it is more than ``INFLATE_RATIO`` x larger
 (else the stated value is kept exactly: a bench-like IMU keeps its rig model); the random walks stay as stated.
+Coop and single-agent windows both get that model (build.py), and carry the measured level itself in their
+``measured_*_noise_density_i`` diagnostics (single ``ml`` then skips its own in-window estimate).
 
 Well-sampled vibration (a 1000 Hz IMU: the 80-400 Hz lines are above the band) and a clean IMU (EuRoC-like
 white noise: measured density = stated) change nothing.
