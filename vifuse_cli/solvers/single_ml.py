@@ -466,24 +466,35 @@ def _theta_from(prob: MlProblem, feats: Array, vel: Array, ba: Array, bg: Array)
     return np.concatenate(parts)
 
 
-def reference_state(window: SingleWindow, prob: MlProblem, feats: Array, vel: Array, chi: Array, ba: Array,
-                    bg: Array) -> Array:
-    """State vector at t_ref [V (3), chi (3), (b_a), (b_g), F_k (3K')] in B from the N unknowns."""
+def reference_terms(window: SingleWindow, prob: MlProblem) -> tuple[Array, Array, Array | None, Array | None]:
+    """The parts of :func:`reference_state` that depend on the window only: ``H``, ``G`` at t_ref and (gyro bias
+    estimated) the gyro-bias Jacobians of vel and beta at t_ref. Computed once for a finite-difference loop."""
     ref = window.reference
     _, _, h_ref, g_ref, _ = bias_jacobians(window)
+    if not prob.use_gyro_bias:
+        return h_ref, g_ref, None, None
+    imu = window.imu
+    times = np.concatenate([imu.times, ref.times[:1]])
+    hh, _ = rotation_integrals(times, np.concatenate([imu.rot_1, ref.rot_1[:1]]))
+    jv, jb = gyro_bias_jacobians(times, np.concatenate([imu.rot_1, ref.rot_1[:1]]),
+                                 np.concatenate([imu.vel_1, ref.vel_1[:1]]), hh)
+    return h_ref, g_ref, jv[-1], jb[-1]
+
+
+def reference_state(window: SingleWindow, prob: MlProblem, feats: Array, vel: Array, chi: Array, ba: Array,
+                    bg: Array, terms: tuple | None = None) -> Array:
+    """State vector at t_ref [V (3), chi (3), (b_a), (b_g), F_k (3K')] in B from the N unknowns (``terms``:
+    :func:`reference_terms` of this window, computed here when None)."""
+    ref = window.reference
+    h_ref, g_ref, jv_ref, jb_ref = terms if terms is not None else reference_terms(window, prob)
     c = ref.rot_1[0]
     t = float(ref.times[0])
     beta = ref.beta_1[0] - g_ref @ ba
     v = ref.vel_1[0] - h_ref @ ba
     if prob.use_gyro_bias:
-        imu = window.imu
-        times = np.concatenate([imu.times, ref.times[:1]])
-        hh, _ = rotation_integrals(times, np.concatenate([imu.rot_1, ref.rot_1[:1]]))
-        jv, jb = gyro_bias_jacobians(times, np.concatenate([imu.rot_1, ref.rot_1[:1]]),
-                                     np.concatenate([imu.vel_1, ref.vel_1[:1]]), hh)
         c = so3_exp(-(h_ref @ bg)) @ c
-        beta = beta + jb[-1] @ bg
-        v = v + jv[-1] @ bg
+        beta = beta + jb_ref @ bg
+        v = v + jv_ref @ bg
     disp = vel * t + 0.5 * chi * t * t + beta
     parts = [c.T @ (vel + chi * t + v), c.T @ chi]
     if prob.use_accel_bias:
@@ -506,13 +517,14 @@ def state_covariance(window: SingleWindow, prob: MlProblem, result: MlResult) ->
 def state_jacobian(window: SingleWindow, prob: MlProblem, theta: Array, chi0: Array, basis: Array) -> Array:
     """d (state at t_ref, :func:`reference_state`) / d theta by central differences (step 1e-6)."""
     eps = 1e-6
-    f0 = reference_state(window, prob, *_unpack(prob, theta, chi0, basis))
+    terms = reference_terms(window, prob)
+    f0 = reference_state(window, prob, *_unpack(prob, theta, chi0, basis), terms)
     jm = np.empty((len(f0), len(theta)))
     for i in range(len(theta)):
         d = np.zeros_like(theta)
         d[i] = eps
-        fp = reference_state(window, prob, *_unpack(prob, theta + d, chi0, basis))
-        fm = reference_state(window, prob, *_unpack(prob, theta - d, chi0, basis))
+        fp = reference_state(window, prob, *_unpack(prob, theta + d, chi0, basis), terms)
+        fm = reference_state(window, prob, *_unpack(prob, theta - d, chi0, basis), terms)
         jm[:, i] = (fp - fm) / (2 * eps)
     return jm
 
