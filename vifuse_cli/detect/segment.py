@@ -246,6 +246,16 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
     h, w = mask.shape
     ix0, iy0, ix1, iy1 = inner
     rx0, ry0, rx1, ry1 = max(ix0 - PAD, 0), max(iy0 - PAD, 0), min(ix1 + PAD, w), min(iy1 + PAD, h)
+    # label only the red pixels' bounding box plus the centroid windows' padding (labelling with
+    # statistics costs by the area: a tracking region is mostly background). The crop's corner
+    # moves by even offsets, so that OpenCV's 2 x 2 block labelling numbers the components as on
+    # the whole region; the measurement windows, clipped to the crop, are those clipped to the region.
+    cx, cy, cw, ch = cv2.boundingRect(mask[ry0:ry1, rx0:rx1])
+    if cw == 0:
+        return
+    rx1, ry1 = min(rx0 + cx + cw + _CENTROID_PAD, rx1), min(ry0 + cy + ch + _CENTROID_PAD, ry1)
+    dx, dy = max(cx - _CENTROID_PAD, 0) & ~1, max(cy - _CENTROID_PAD, 0) & ~1
+    rx0, ry0 = rx0 + dx, ry0 + dy
     n, labels, stats, centroids = _label(mask[ry0:ry1, rx0:rx1])
     if n <= 1:
         return
@@ -254,7 +264,13 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
     ox, oy = x0 + rx0, y0 + ry0
     min_area = params.min_area
     max_size = params.max_diameter_px * 1.2
-    cents = centroids.tolist()
+    # pixel centroids on the uncropped region, bit for bit (OpenCV divides the exact coordinate sums
+    # by the area): a pixel on an angular bin's edge of the coverage centroid stays in its bin
+    areas = stats[:, cv2.CC_STAT_AREA].tolist()
+    cents = [
+        ((round(u * a) + a * dx) / a, (round(v * a) + a * dy) / a) if a else (u, v)
+        for (u, v), a in zip(centroids.tolist(), areas, strict=True)
+    ]
     for lab, (bx, by, bw, bh, area) in enumerate(stats.tolist()):
         if lab == 0 or area < min_area:
             continue
@@ -266,7 +282,7 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
             continue
         stat = (bx, by, bw, bh, area)
         result = _measure_component(
-            img, rred, labels, background, lab, stat, ox, oy, lens, params, noise_floor_px, cents[lab]
+            img, rred, labels, background, lab, stat, ox, oy, lens, params, noise_floor_px, cents[lab], (dx, dy)
         )
         if result == "shape" and area >= 2 * min_area:
             parts = _split_touching(
@@ -372,13 +388,15 @@ def _measure_component(
     params: SegmentParams,
     noise_floor_px: float,
     centroid: tuple[float, float] | list[float] | None = None,
+    centroid_origin: tuple[int, int] = (0, 0),
 ) -> Blob | str:
     """Check one component (colour, shape) and measure it: the :class:`Blob`, or the rejection reason.
 
     ``red``/``labels``/``background`` (``labels == 0``) are the searched window (redness, component
     labels), whose top-left pixel is ``(x0, y0)`` in ``img`` (the whole frame, C-contiguous BGR);
     ``stat`` the component's bounding box and area in the window, ``centroid`` its pixel centroid
-    there (``cv2.connectedComponentsWithStats`` gives it; computed when None). Everything is computed
+    there (``cv2.connectedComponentsWithStats`` gives it; computed when None), relative to the pixel
+    ``centroid_origin`` of the window (a crop's offset in the labelled region). Everything is computed
     on the component's bounding box padded by 4 px (a few dozen numpy / OpenCV calls per component,
     whatever its size). The caller switches OpenCV's IPP off (see :data:`_KERNEL`).
 
@@ -476,7 +494,7 @@ def _measure_component(
         mo = cv2.moments(own.view(np.uint8), binaryImage=True)
         cu, cv_ = mo["m10"] / max(mo["m00"], 1.0), mo["m01"] / max(mo["m00"], 1.0)
     else:
-        cu, cv_ = centroid[0] - ax0, centroid[1] - ay0
+        cu, cv_ = centroid[0] - (ax0 + centroid_origin[0]), centroid[1] - (ay0 + centroid_origin[1])
     blob = _coverage_centroid(img, gx0, gy0, red_win, own, free, cu, cv_, lens, noise_floor_px)
     if blob is None:
         return "shape"
