@@ -109,6 +109,7 @@ class LensMap:
         self._tab = np.empty((cam.height * cam.width, 3))
         t = self.TILE
         self._ready = np.zeros((-(-cam.height // t), -(-cam.width // t)), bool)
+        self._ready_rows = self._ready.tolist()  # the same flags as Python lists (cheap per-blob checks)
 
     def _fill(self, ty0: int, ty1: int, tx0: int, tx1: int) -> None:
         t = self.TILE
@@ -125,6 +126,7 @@ class LensMap:
                 grid[y0:y1, x0:x1, :2] = xn * area[..., None]
                 grid[y0:y1, x0:x1, 2] = area
                 self._ready[ty, tx] = True
+                self._ready_rows[ty][tx] = True
 
     def table(self, box: tuple[int, int, int, int]) -> np.ndarray:
         """The flat ``(H * W, 3)`` table ``(area * xn_x, area * xn_y, area)``, filled at least over
@@ -134,6 +136,15 @@ class LensMap:
         if not self._ready[ty0:ty1, tx0:tx1].all():
             self._fill(ty0, ty1, tx0, tx1)
         return self._tab
+
+    def window(self, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+        """The ``(h * w, 3)`` rows of the table over the window of ``w x h`` pixels whose top-left
+        pixel is ``(x0, y0)``, in the window's raster order (a copy; filled as needed)."""
+        t = self.TILE
+        ty0, ty1, tx0, tx1 = y0 // t, (y0 + h - 1) // t + 1, x0 // t, (x0 + w - 1) // t + 1
+        if not all(all(row[tx0:tx1]) for row in self._ready_rows[ty0:ty1]):
+            self._fill(ty0, ty1, tx0, tx1)
+        return self._tab.reshape(self.cam.height, self.cam.width, 3)[y0 : y0 + h, x0 : x0 + w].reshape(-1, 3)
 
     def lookup(self, gy: np.ndarray, gx: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
         """``(xn (N, 2), area (N,))`` at the pixels ``(gy, gx)``, all inside ``box = (x0, y0, x1, y1)``."""
@@ -432,8 +443,7 @@ def _measure_component(
     core = red_b >= 0.5 * peak
     core &= own_b
     core_u8 = core.view(np.uint8)
-    m = cv2.moments(core_u8, binaryImage=True)
-    area_h = int(m["m00"])
+    area_h = cv2.countNonZero(core_u8)
     pix_b = img[gy0 + sy : gy0 + sy + bh, gx0 + sx : gx0 + sx + bw]
     b, g, r, _ = cv2.mean(pix_b, mask=core_u8 if area_h else own_b.view(np.uint8))
     mx, mn = max(r, g, b), min(r, g, b)
@@ -467,16 +477,34 @@ def _measure_component(
     if math.sqrt(l2 / l1) < min_ratio:
         return "shape"
     if area_h >= 20:
-        hy, hx = np.divmod(np.flatnonzero(core), bw)
         if area_h >= 40:
-            fill = area_h / float((int(hx.max()) - int(hx.min()) + 1) * (int(hy[-1]) - int(hy[0]) + 1))
+            _, _, hw, hh = cv2.boundingRect(core_u8)
+            fill = area_h / float(hw * hh)
             if fill < params.fill_min or (area_h >= 50 and fill > params.fill_max):
                 return "shape"
-        cxx, cyy, cxy = m["mu20"] / area_h + 1 / 12, m["mu02"] / area_h + 1 / 12, m["mu11"] / area_h
+        # the half-peak region's moments (as cv2.moments, binaryImage=True, computes them: exact
+        # coordinate sums, central moments with 1 / m00) from the rows (1, u, v, u^2, v^2, u v) of its pixels
+        feats = _pixel_features(bh, bw).take(core.ravel().nonzero()[0], axis=0)
+        m00, m10, m01, m20, m02, m11 = np.add.reduce(feats, axis=0).tolist()
+        inv = 1.0 / m00
+        mu20, mu02, mu11 = m20 - m10 * (m10 * inv), m02 - m01 * (m01 * inv), m11 - m10 * (m01 * inv)
+        cxx, cyy, cxy = mu20 / area_h + 1 / 12, mu02 / area_h + 1 / 12, mu11 / area_h
         hdet = cxx * cyy - cxy * cxy
-        dx, dy = hx - m["m10"] / area_h, hy - m["m01"] / area_h
-        maha2 = (cyy / hdet) * dx * dx - (2.0 * cxy / hdet) * dx * dy + (cxx / hdet) * dy * dy
-        if math.sqrt(float(maha2.max())) > params.max_radius_sigma + 1.0 / hdet**0.25:
+        # Mahalanobis distance^2 of each pixel from the region's centre, a quadratic form in (u, v)
+        # expanded onto the same rows: (cyy du^2 - 2 cxy du dv + cxx dv^2) / hdet, du = u - mu
+        mu, mv = m10 / area_h, m01 / area_h
+        qa, qb, qc = cyy / hdet, -2.0 * cxy / hdet, cxx / hdet
+        quad = np.array(
+            (
+                qa * mu * mu + qb * mu * mv + qc * mv * mv,
+                -2.0 * qa * mu - qb * mv,
+                -2.0 * qc * mv - qb * mu,
+                qa,
+                qc,
+                qb,
+            )
+        )
+        if math.sqrt(max(float((feats @ quad).max()), 0.0)) > params.max_radius_sigma + 1.0 / hdet**0.25:
             return "shape"
     diameter = 2.0 * math.sqrt(area_h / math.pi)
     if diameter >= 8.0:
@@ -527,7 +555,8 @@ def _coverage_centroid(
     centroid; a thresholded redness weight does not (measured: twice the error on JPEG frames).
     The support is the component dilated by one pixel (the anti-aliased and blurred edge).
     Computed on the flat lists of support and ring pixels (raster order each), gathered from the
-    image and the lens table by flat pixel index. The caller switches OpenCV's IPP off.
+    window's pixels, lens table rows (:meth:`LensMap.window`) and pixel features
+    (:func:`_pixel_features`) by window index. The caller switches OpenCV's IPP off.
     """
     h_win, w_win = own.shape
     own_u8 = own.view(np.uint8)
@@ -536,8 +565,8 @@ def _coverage_centroid(
     ring = cv2.dilate(support.view(np.uint8), _KERNEL).view(bool)  # support + ring
     ring &= free
     ring ^= support
-    sup_idx = np.flatnonzero(support)
-    ring_idx = np.flatnonzero(ring)
+    sup_idx = support.ravel().nonzero()[0]
+    ring_idx = ring.ravel().nonzero()[0]
     n_sup, n_ring = len(sup_idx), len(ring_idx)
     if n_ring < 4:
         return None
@@ -549,28 +578,22 @@ def _coverage_centroid(
         thr = np.partition(vals, len(vals) // 2)[len(vals) // 2]
         interior = (own & (red_win >= thr)).view(np.uint8)
     tag = np.array(cv2.mean(pix_win, mask=interior)[:3])
-    # support then ring pixels: window rows/columns and flat indices into the image
+    # support then ring pixels: their window rows (1, u, v, u^2, v^2, u v) and colours
     idx = np.concatenate((sup_idx, ring_idx))
-    ys, xs = np.divmod(idx, w_win)
-    width = img.shape[1]
-    flat = ys * width
-    flat += xs
-    flat += gy0 * width + gx0
+    feats = _pixel_features(h_win, w_win).take(idx, axis=0)
+    pix_all = pix_win.reshape(-1, 3).take(idx, axis=0).astype(np.float64)
     # background per direction from the blob centre: angular bins of the ring
     n_bins = min(max(n_ring // 6, 1), 16)
-    ang = np.arctan2(ys - cv_, xs - cu)
+    ang = np.arctan2(feats[:, 2] - cv_, feats[:, 1] - cu)
     ang += np.pi
     ang *= n_bins / (2 * np.pi)
     bins = ang.astype(np.intp)
     np.minimum(bins, n_bins - 1, out=bins)
-    pix_all = img.reshape(-1, 3).take(flat, axis=0).astype(np.float64)
     pix, ring_pix = pix_all[:n_sup], pix_all[n_sup:]
     sb, rb = bins[:n_sup], bins[n_sup:]
     counts = np.bincount(rb, minlength=n_bins)
-    rb3 = rb * 3
-    sums = np.bincount(
-        (rb3[:, None] + _RGB).ravel(), weights=ring_pix.ravel(), minlength=3 * n_bins
-    ).reshape(n_bins, 3)
+    # per-bin colour sums: one product with the bins' indicator rows (integer DN: exact sums)
+    sums = (rb == _BIN_IDS[:n_bins]) @ ring_pix
     mean_all = np.add.reduce(sums, axis=0) / n_ring
     if counts.all():
         bin_colour = sums / counts[:, None]
@@ -578,16 +601,16 @@ def _coverage_centroid(
         bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all)
     back = bin_colour.take(sb, axis=0)
     delta = tag - back
-    norm2 = np.einsum("ij,ij->i", delta, delta)
-    np.maximum(norm2, 100.0, out=norm2)
     pix -= back
-    w = np.einsum("ij,ij->i", pix, delta)
+    norm2 = (delta * delta) @ _ONES3
+    np.maximum(norm2, 100.0, out=norm2)
+    pix *= delta
+    w = pix @ _ONES3
     w /= norm2
     np.maximum(w, -0.3, out=w)
     np.minimum(w, 1.3, out=w)
     # lens-aware centroid: sum w (area xn_x, area xn_y, area), one product with the lens table rows
-    lens_rows = lens.table((gx0, gy0, gx0 + w_win, gy0 + h_win)).take(flat[:n_sup], axis=0)
-    wax, way, total = (w @ lens_rows).tolist()
+    wax, way, total = (w @ lens.window(gx0, gy0, w_win, h_win).take(sup_idx, axis=0)).tolist()
     # pixel moments: weights (w, max(w, 0), 1) x window-pixel features (1, u, v, u^2, v^2, u v)
     weights = np.empty((3, n_sup))
     weights[0] = w
@@ -597,7 +620,7 @@ def _coverage_centroid(
         (wsum, wu, wv, _, _, _),
         (wps, pu1, pv1, puu, pvv, puv),
         (n1, nu, nv, nuu, nvv, nuv),
-    ) = (weights @ _pixel_features(h_win, w_win).take(sup_idx, axis=0)).tolist()
+    ) = (weights @ feats[:n_sup]).tolist()
     if total <= 0 or wsum <= 0:
         return None
     cn = np.array([wax / total, way / total])
@@ -692,14 +715,16 @@ def jpeg_chroma_step(data: bytes) -> float | None:
         return None
     return tables.get(1, tables.get(0))
 
-_RGB = np.arange(3)
+_BIN_IDS = np.arange(16)[:, None]
+_ONES3 = np.ones(3)
 _FEATURES: dict[int, np.ndarray] = {}
 
 
 def _pixel_features(h: int, w: int) -> np.ndarray:
     """``(1, u, v, u^2, v^2, u v)`` of every pixel of an ``h x w`` window, rows by flat index
-    ``v * w + u``. Cached for windows up to 64 x 64 pixels (tags; at most 16 widths, 3 MB);
-    larger windows (red clutter in a full-frame search) get theirs computed."""
+    ``v * w + u``. Cached for windows up to 64 x 64 pixels (tags and their bounding boxes: one
+    table per width, 64 w rows; 6.4 MB if every width occurs); larger windows (red clutter in a
+    full-frame search) get theirs computed."""
     tab = _FEATURES.get(w)
     if tab is not None and len(tab) >= h * w:
         return tab
@@ -707,8 +732,6 @@ def _pixel_features(h: int, w: int) -> np.ndarray:
     v, u = np.divmod(np.arange((_FEATURE_SIDE if small else h) * w, dtype=np.float64), w)
     tab = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
     if small:
-        if len(_FEATURES) >= 16:
-            _FEATURES.clear()
         _FEATURES[w] = tab
     return tab
 
