@@ -278,13 +278,7 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
     ox, oy = x0 + rx0, y0 + ry0
     min_area = params.min_area
     max_size = params.max_diameter_px * 1.2
-    # pixel centroids on the uncropped region, bit for bit (OpenCV divides the exact coordinate sums
-    # by the area): a pixel on an angular bin's edge of the coverage centroid stays in its bin
-    areas = stats[:, cv2.CC_STAT_AREA].tolist()
-    cents = [
-        ((round(u * a) + a * dx) / a, (round(v * a) + a * dy) / a) if a else (u, v)
-        for (u, v), a in zip(centroids.tolist(), areas, strict=True)
-    ]
+    cents = _uncropped_centroids(centroids, stats, dx, dy)
     for lab, (bx, by, bw, bh, area) in enumerate(stats.tolist()):
         if lab == 0 or area < min_area:
             continue
@@ -309,6 +303,20 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
             rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, result))
             continue
         blobs.append(result)
+
+
+def _uncropped_centroids(
+    centroids: np.ndarray, stats: np.ndarray, dx: int, dy: int
+) -> list[tuple[float, float]]:
+    """The pixel centroids of ``cv2.connectedComponentsWithStats`` on a crop whose corner is
+    ``(dx, dy)`` in the region, as the same call on the whole region gives them, bit for bit
+    (OpenCV divides the exact coordinate sums by the area; the sums are recovered exactly): a pixel
+    on an angular bin's edge of the coverage centroid stays in its bin."""
+    areas = stats[:, cv2.CC_STAT_AREA].tolist()
+    return [
+        ((round(u * a) + a * dx) / a, (round(v * a) + a * dy) / a) if a else (u, v)
+        for (u, v), a in zip(centroids.tolist(), areas, strict=True)
+    ]
 
 
 SPLIT_LEVELS = (0.5, 0.65, 0.8)
@@ -486,29 +494,8 @@ def _measure_component(
             fill = area_h / float(hw * hh)
             if fill < params.fill_min or (area_h >= 50 and fill > params.fill_max):
                 return "shape"
-        # the half-peak region's moments (as cv2.moments, binaryImage=True, computes them: exact
-        # coordinate sums, central moments with 1 / m00) from the rows (1, u, v, u^2, v^2, u v) of its pixels
-        feats = _pixel_features(bh, bw).take(core.ravel().nonzero()[0], axis=0)
-        m00, m10, m01, m20, m02, m11 = (_ones(len(feats)) @ feats).tolist()
-        inv = 1.0 / m00
-        mu20, mu02, mu11 = m20 - m10 * (m10 * inv), m02 - m01 * (m01 * inv), m11 - m10 * (m01 * inv)
-        cxx, cyy, cxy = mu20 / area_h + 1 / 12, mu02 / area_h + 1 / 12, mu11 / area_h
-        hdet = cxx * cyy - cxy * cxy
-        # Mahalanobis distance^2 of each pixel from the region's centre, a quadratic form in (u, v)
-        # expanded onto the same rows: (cyy du^2 - 2 cxy du dv + cxx dv^2) / hdet, du = u - mu
-        mu, mv = m10 / area_h, m01 / area_h
-        qa, qb, qc = cyy / hdet, -2.0 * cxy / hdet, cxx / hdet
-        quad = np.array(
-            (
-                qa * mu * mu + qb * mu * mv + qc * mv * mv,
-                -2.0 * qa * mu - qb * mv,
-                -2.0 * qc * mv - qb * mu,
-                qa,
-                qc,
-                qb,
-            )
-        )
-        if math.sqrt(max(float((feats @ quad).max()), 0.0)) > params.max_radius_sigma + 1.0 / hdet**0.25:
+        max_maha2, hdet = _max_mahalanobis2(core)
+        if math.sqrt(max_maha2) > params.max_radius_sigma + 1.0 / hdet**0.25:
             return "shape"
     diameter = 2.0 * math.sqrt(area_h / math.pi)
     if diameter >= 8.0:
@@ -533,6 +520,29 @@ def _measure_component(
     blob.area = area
     blob.bbox = (x0 + bx, y0 + by, bw, bh)
     return blob
+
+
+def _max_mahalanobis2(region: np.ndarray) -> tuple[float, float]:
+    """Largest squared Mahalanobis distance of the pixels of ``region`` (a bool image) from their
+    centre, under their second moments (+ 1/12 px^2 each), and the determinant of those.
+
+    The moments are those of ``cv2.moments(region, binaryImage=True)`` bit for bit (exact coordinate
+    sums, central moments with ``1 / m00``), from the pixels' rows ``(1, u, v, u^2, v^2, u v)``
+    (:func:`_pixel_features`); the distance ``(cyy du^2 - 2 cxy du dv + cxx dv^2) / det`` is a
+    quadratic form expanded onto the same rows (one product for all pixels)."""
+    h, w = region.shape
+    feats = _pixel_features(h, w).take(region.ravel().nonzero()[0], axis=0)
+    m00, m10, m01, m20, m02, m11 = (_ones(len(feats)) @ feats).tolist()
+    inv = 1.0 / m00
+    mu20, mu02, mu11 = m20 - m10 * (m10 * inv), m02 - m01 * (m01 * inv), m11 - m10 * (m01 * inv)
+    cxx, cyy, cxy = mu20 / m00 + 1 / 12, mu02 / m00 + 1 / 12, mu11 / m00
+    hdet = cxx * cyy - cxy * cxy
+    mu, mv = m10 / m00, m01 / m00
+    qa, qb, qc = cyy / hdet, -2.0 * cxy / hdet, cxx / hdet
+    quad = np.array(
+        (qa * mu * mu + qb * mu * mv + qc * mv * mv, -2.0 * qa * mu - qb * mv, -2.0 * qc * mv - qb * mu, qa, qc, qb)
+    )
+    return max(float((feats @ quad).max()), 0.0), hdet
 
 
 def _coverage_centroid(
