@@ -213,13 +213,16 @@ class TableWriter:
 
 
 def write_table(table: pa.Table | Any, out_dir: Path | str, name: str,
-                row_group_rows: int = ROW_GROUP_ROWS) -> Path:
-    """Write a whole table (pyarrow Table or pandas DataFrame) atomically, sorted by its schema."""
+                row_group_rows: int = ROW_GROUP_ROWS, use_dictionary: bool | list[str] | None = None) -> Path:
+    """Write a whole table (pyarrow Table or pandas DataFrame) atomically, sorted by its schema.
+
+    ``use_dictionary`` as :class:`TableWriter` (default: the string columns only).
+    """
     if not isinstance(table, pa.Table):
         table = pa.Table.from_pandas(table, preserve_index=False)
     schema = load_table_schema(name)
     table = _sorted(schema.conform(table), schema)
-    with TableWriter(out_dir, name, row_group_rows) as writer:
+    with TableWriter(out_dir, name, row_group_rows, use_dictionary) as writer:
         writer.write(table)
     return writer.target
 

@@ -464,7 +464,8 @@ def run_simulation(out: Path | str, scenario: str = "loops", n_agents: int = 2, 
             imu.append(samples)
             truth.append(_truth_table(s.name, plan.imu_t[i], st, samples))
         _record(plan, options, seed, fmt, tmp, imu)
-        write_table(pa.concat_tables(truth), tmp, "truth")
+        # dictionary pages on every column, as when the recordings in users' hands were written: same bytes
+        write_table(pa.concat_tables(truth), tmp, "truth", use_dictionary=True)
         for s in plan.setups:
             topic = recorder.imu_topic(s.name, options.topic_style) if fmt == "mcap" else None
             (tmp / f"{s.name}-imu.yaml").write_text(files.kalibr_imu_yaml(plan.noise, topic), encoding="utf-8")
