@@ -14,7 +14,10 @@ interleaved (so that a change of the machine's load hits all alike), each in a s
   solver's default method, no plots);
 - the same with **every method** of each solver (no plots);
 - the same with **every method and the plots** (pipelines/compare_methods.toml: what ``vifuse run`` did before
-  the default changed, and what ``make demo`` runs).
+  the default changed, and what ``make demo`` runs);
+- two start-up probes (after the floor): a process importing what the decode script imports, and one importing the
+  CLI and every module of the run's stages and pool tasks. Their difference is the run's start-up beyond the
+  floor's; with the decode (1.00) and the default solver's CPU it gives the lower bound the results state.
 
 Per command: wall time, CPU time of the process tree (``RUSAGE_CHILDREN`` of a wrapper process, i.e. every reaped
 descendant: pool workers and the pool's fork server included), peak RSS (the largest ``ru_maxrss`` of any reaped
@@ -23,6 +26,12 @@ descendant) and the 1-minute load average before and after. Ratios use the media
 its pool tasks measured in the workers; ``pool start-up`` is the fork server's one-time imports and forks;
 ``outside the stages`` the rest of the run's CPU: interpreter start, imports, hashing, records).
 Target: run / imdecode <= 1.5.
+
+Bytecode: before timing, the package's modules are compiled to ``__pycache__`` (``compileall``, as ``pip install``
+does for an installed package; not timed). Without it, a checkout run under ``PYTHONDONTWRITEBYTECODE=1`` (this
+benchmark's machine sets it) compiles every vifuse module it imports again in every run: measured 0.35 s of CPU
+per ``vifuse run``, a cost of the environment, not of the pipeline. ``--no-compile`` skips the step (to measure
+that case, also remove ``vifuse_cli/**/__pycache__``: bytecode already there is used).
 
 The machine this ran on is shared by other jobs: the 1-minute load average is recorded next to every
 number. When the load exceeds the core count, wall times measure the other jobs as much as ours; the
@@ -113,6 +122,23 @@ if __name__ == "__main__":
 """
 
 
+# Start-up: a process that only starts the interpreter and imports what it needs. For the floor: what the decode
+# script imports; for ``vifuse run``: the CLI and every module its stages and their pool tasks import (the run
+# imports each once, in its main process; the workers are forked with them). Their difference is what the run's
+# start-up costs beyond the floor's, whatever the stages do (the lower bound in the results).
+FLOOR_IMPORTS = "import cv2, numpy, pyarrow.parquet, vifuse_cli.parallel"
+RUN_IMPORTS = r"""
+import importlib
+from pathlib import Path
+import vifuse_cli.cli
+from vifuse_cli.pipeline import RunContext, build_stages, load_config
+ctx = RunContext(Path("rig.yaml"), Path("out"), load_config(None), 2)
+for stage in build_stages(ctx):
+    for name in (*stage.modules, *stage.worker_modules):
+        importlib.import_module(name)
+"""
+
+
 def simulate(rec: Path, duration: float, seed: int) -> float:
     """``vifuse simulate`` the benchmark's recording into ``rec``; returns its wall seconds."""
     t0 = time.perf_counter()
@@ -166,13 +192,23 @@ def _method_costs(out: Path) -> dict[str, Any]:
             for k, v in acc.items()}
 
 
+def compile_package() -> bool:
+    """Write the bytecode of every vifuse module (what an installed package has; module docstring). True when
+    every module compiled."""
+    import compileall
+
+    return bool(compileall.compile_dir(str(ROOT / "vifuse_cli"), quiet=1))
+
+
 def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path | None = None,
-                  repeats: int = 3, configs: list[str] | None = None) -> dict[str, Any]:
+                  repeats: int = 3, configs: list[str] | None = None, bytecode: bool = True) -> dict[str, Any]:
     """``recording``: a folder ``vifuse simulate`` wrote with this duration and seed (reused, not timed);
     else one is simulated into a temporary folder. ``configs``: a subset of :data:`CONFIGS` (names; the floor
-    runs with ``default``, which is therefore always included), default all."""
+    runs with ``default``, which is therefore always included), default all. ``bytecode``: compile the package
+    first (:func:`compile_package`)."""
     import pyarrow.parquet as pq
 
+    compiled = compile_package() if bytecode else False
     chosen = {name: CONFIGS[name] for name in CONFIGS if configs is None or name in configs or name == "default"}
 
     with tempfile.TemporaryDirectory(prefix="vifuse-e2e-") as tmp:
@@ -183,6 +219,7 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         script.write_text(DECODE_SCRIPT)
         runs: dict[str, list[dict[str, Any]]] = {name: [] for name in chosen}
         decodes: list[dict[str, Any]] = []
+        startups: dict[str, list[dict[str, Any]]] = {"floor": [], "run": []}
         n_frames = n_decoded = 0
         for rep in range(repeats):
             for c_index, (name, config) in enumerate(chosen.items()):
@@ -200,6 +237,8 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
                 if name == "default":
                     d = timed([sys.executable, str(script), str(out), str(workers)])
                     decodes.append(d)
+                    startups["floor"].append(timed([sys.executable, "-c", FLOOR_IMPORTS]))
+                    startups["run"].append(timed([sys.executable, "-c", RUN_IMPORTS]))
                     n_frames = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "frames.parquet").rglob("*.parquet"))
                     n_decoded = int(d["stdout"].strip() or 0)
                 if rep < repeats - 1 or name != "default":
@@ -231,7 +270,14 @@ def run_benchmark(duration: float, workers: int, seed: int = 0, recording: Path 
         "decoded": n_decoded, "simulate_wall_s": sim_s, "reused_recording": recording is not None,
         "imdecode": {"cpu_s": dec_cpu, "wall_s": dec_wall,
                      "runs": [{k: v for k, v in d.items() if k not in ("stderr_tail", "stdout")} for d in decodes]},
+        "startup": {name: {"cpu_s": statistics.median(r["cpu_s"] for r in rs),
+                           "wall_s": statistics.median(r["wall_s"] for r in rs),
+                           "imports": FLOOR_IMPORTS if name == "floor" else "the CLI, every stage's modules and "
+                                                                              "their pool tasks' (RUN_IMPORTS)"}
+                    for name, rs in startups.items() if rs},
         "configs": configs, "cores": os.cpu_count(), "subset": len(chosen) < len(CONFIGS), "code": _git_head(),
+        "bytecode_precompiled": compiled,
+        "pythondontwritebytecode": bool(os.environ.get("PYTHONDONTWRITEBYTECODE")),
     }
 
 
@@ -268,6 +314,12 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
         f"{res['duration_s']:g} --workers {res['workers']} --repeats {res['repeats']}`"
         + (" (with `--recording`: a simulation of the same duration and seed reused)" if res["reused_recording"] else "")
         + (f"; code at {res['code']}" if res.get("code") else ""),
+        "",
+        ("The package's bytecode was compiled before timing (as installed; the module docstring says why)."
+         if res.get("bytecode_precompiled") else
+         "No bytecode was compiled before timing (`--no-compile`)" + ("; PYTHONDONTWRITEBYTECODE was set, so every "
+                                                                     "run compiled the vifuse modules it imports."
+                                                                     if res.get("pythondontwritebytecode") else ".")),
         "",
         "| what | wall s | CPU s | CPU / imdecode CPU | peak RSS MiB | load avg (1 min) before/after, per repeat |",
         "|---|---|---|---|---|---|",
@@ -310,6 +362,7 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
         lines += ["", f"Detect per frame: {1e3 * det['cpu_s'] / n:.2f} ms of CPU vs imdecode alone "
                   f"{1e3 * dec['cpu_s'] / n:.2f} ms ({det['cpu_s'] / dec['cpu_s']:.2f}x): the stage decodes every frame, "
                   "so it cannot cost less than the floor; the rest is the per-frame detector."]
+    lines += _lower_bound_lines(res)
     methods = next((c["methods"] for c in res["configs"].values() if c.get("methods")), None)
     if methods:
         lines += ["", "Solve cost per method (the all-methods run with the median CPU; `runtime_us` of solutions.parquet, "
@@ -319,6 +372,31 @@ def write_results(res: dict[str, Any], smoke: bool) -> Path:
         lines += [f"| {k} | {v['windows']} | {v['median_ms']:.1f} | {v['total_s']:.2f} |" for k, v in methods.items()]
     (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
     return RESULTS / f"{stem}.md"
+
+
+def _lower_bound_lines(res: dict[str, Any]) -> list[str]:
+    """What the default run cannot cost less than, in floor units (CPU), from this run's measurements: every frame
+    decoded once (1.00), the start-up beyond the floor's (a process importing what the run imports, minus one
+    importing what the floor imports) and the default solver's measured CPU; everything else taken as free."""
+    dec = res["imdecode"]["cpu_s"]
+    start = res.get("startup") or {}
+    default = res["configs"].get("default")
+    if not default or "run" not in start or "floor" not in start or not dec:
+        return []
+    stages = {k: (v.get("cpu_s") or 0.0) / dec for k, v in default["stages"].items()}
+    startup = max(start["run"]["cpu_s"] - start["floor"]["cpu_s"], 0.0) / dec
+    solve = stages.get("solve", 0.0)
+    bound = 1.0 + startup + solve
+    rest = (stages.get("pool start-up", 0.0) + stages.get("outside the stages", 0.0)) - startup
+    return ["", "Lower bound of the default run (CPU, floor units; from the numbers above): every frame decoded once "
+            f"(1.00) + the start-up beyond the floor's ({startup:.2f}: interpreter and imports of the CLI, every stage "
+            f"and pool task, {start['run']['cpu_s']:.2f} s, minus the floor's {start['floor']['cpu_s']:.2f} s, each "
+            f"measured alone) + the default solver ({solve:.2f}) = **{bound:.2f}**, with ingest, the detector's own "
+            "work, window, evaluate, the hashes and the pool free (the wall ratio approaches it only if all of that "
+            f"ran on every core all the time). Measured {default['ratio_cpu']:.2f}; the gap: detector beyond the "
+            f"decode {stages.get('detect', 0.0) - 1.0:.2f}, "
+            f"ingest {stages.get('ingest', 0.0):.2f}, window {stages.get('window', 0.0):.2f}, evaluate "
+            f"{stages.get('evaluate', 0.0):.2f}, pool start-up and outside the stages beyond the imports {rest:.2f}."]
 
 
 @pytest.mark.benchmark
@@ -339,12 +417,15 @@ def main() -> None:
     ap.add_argument("--configs", default="",
                     help="comma-separated subset of: " + ", ".join(CONFIGS) + " (default all; 'default' always runs: "
                          "the floor is measured with it); a subset writes end_to_end*_subset.{md,json}")
+    ap.add_argument("--no-compile", action="store_true",
+                    help="do not compile the package's bytecode before timing (module docstring)")
     args = ap.parse_args()
     subset = [c.strip() for c in args.configs.split(",") if c.strip()] or None
     unknown = sorted(set(subset or []) - set(CONFIGS))
     if unknown:
         ap.error(f"--configs: unknown {', '.join(unknown)}; expected {', '.join(CONFIGS)}")
-    res = run_benchmark(args.duration, args.workers, args.seed, args.recording, args.repeats, subset)
+    res = run_benchmark(args.duration, args.workers, args.seed, args.recording, args.repeats, subset,
+                        bytecode=not args.no_compile)
     print(write_results(res, SMOKE).read_text())
 
 
