@@ -178,3 +178,19 @@ def test_coverage_centroid_equals_the_plain_per_pixel_implementation(model, monk
         assert bdiam == pytest.approx(diameter, rel=1e-9)
         np.testing.assert_allclose(bcov, cov, rtol=1e-9, atol=1e-15)
         assert bcontrast == pytest.approx(contrast, rel=1e-12)
+
+
+def test_closed_form_largest_eigenpair_matches_lapack_and_declines_repeated_eigenvalues():
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        x = rng.normal(size=(int(rng.integers(5, 80)), 3)) @ rng.normal(size=(3, 3)) * rng.uniform(0.1, 50)
+        cov = x.T @ x / len(x)
+        lam, vec = np.linalg.eigh(cov)
+        top = segment._largest_eigenpair_3x3(cov)
+        assert top is not None
+        assert abs(top[0] - lam[2]) <= 1e-12 * lam[2]
+        assert abs(abs(float(top[1] @ vec[:, 2])) - 1.0) <= 1e-12
+    assert segment._largest_eigenpair_3x3(np.eye(3) * 25.0) is None  # isotropic
+    assert segment._largest_eigenpair_3x3(np.diag([4.0, 9.0, 9.0])) is None  # the largest one repeated
+    top = segment._largest_eigenpair_3x3(np.diag([9.0, 4.0, 4.0]))  # the smaller one repeated: still defined
+    assert top is not None and abs(top[0] - 9.0) < 1e-12 and abs(abs(top[1][0]) - 1.0) < 1e-12

@@ -695,16 +695,50 @@ def _background_spread_direction(ring_pix: np.ndarray, mean_all: np.ndarray, tag
     cov /= len(ring_pix)
     if float(cov.trace()) <= BACKGROUND_SPREAD_DN**2:  # the largest eigenvalue is at most the trace
         return None
-    lam, vec = np.linalg.eigh(cov)
-    if lam[2] <= BACKGROUND_SPREAD_DN**2:
+    top = _largest_eigenpair_3x3(cov)
+    if top is None:  # repeated largest eigenvalue: no closed-form direction, LAPACK picks one
+        lam, vec = np.linalg.eigh(cov)
+        top = float(lam[2]), vec[:, 2]
+    if top[0] <= BACKGROUND_SPREAD_DN**2:
         return None
-    spread = vec[:, 2]
+    spread = top[1]
     axis = tag - mean_all
     along = float(axis @ spread)
     norm2 = float(axis @ axis)
     if norm2 - along * along < MIN_AXIS_KEPT * norm2:
         return None
     return spread
+
+
+def _largest_eigenpair_3x3(cov: np.ndarray) -> tuple[float, np.ndarray] | None:
+    """Largest eigenvalue and its unit eigenvector of a symmetric 3x3 matrix in closed form
+    (trigonometric solution of the characteristic cubic, O. K. Smith 1961; the vector as the longest
+    cross product of two rows of ``cov - lam I``), or None when that eigenvalue is (nearly) repeated.
+    Plain floats: a fifth of ``np.linalg.eigh``'s call overhead, once per blob."""
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = cov.tolist()
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0)
+    if p <= 1e-12 * max(abs(q), 1.0):
+        return None
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+    r = min(max(det / (2.0 * p**3), -1.0), 1.0)
+    phi = math.acos(r) / 3.0
+    lam = q + 2.0 * p * math.cos(phi)
+    r0 = (a00 - lam, a01, a02)
+    r1 = (a01, a11 - lam, a12)
+    r2 = (a02, a12, a22 - lam)
+    best, best_n2 = None, 0.0
+    for x, y in ((r0, r1), (r0, r2), (r1, r2)):
+        c = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+        n2 = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+        if n2 > best_n2:
+            best, best_n2 = c, n2
+    # a (nearly) repeated largest eigenvalue makes every cross product small against p^2: direction ill-defined
+    if best is None or best_n2 <= (1e-6 * p * p) ** 2:
+        return None
+    n = math.sqrt(best_n2)
+    return lam, np.array(best) / n
 
 
 def _background_free_axes(axes: np.ndarray, spread: np.ndarray | None) -> np.ndarray:
