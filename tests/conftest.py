@@ -10,6 +10,14 @@ from pathlib import Path
 
 import pytest
 
+from vifuse_cli.parallel import THREAD_ENV
+
+# BLAS / OpenMP at one thread unless the environment says otherwise, as `vifuse` itself sets before numpy
+# loads (cli.main): the in-process stage calls of the tests then compute what the CLI and its pool workers
+# compute (a 2-thread OpenBLAS sums in another order: serial vs pool solutions differed by 2e-8 relative)
+for _key in THREAD_ENV:
+    os.environ.setdefault(_key, "1")
+
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
 # the rig format users write (shared/examples); a vendored copy keeps the tests runnable without shared/
