@@ -109,6 +109,7 @@ class LensMap:
         self._tab = np.empty((cam.height * cam.width, 3))
         t = self.TILE
         self._ready = np.zeros((-(-cam.height // t), -(-cam.width // t)), bool)
+        self._ready_rows = self._ready.tolist()  # the same flags as Python lists (cheap per-blob checks)
 
     def _fill(self, ty0: int, ty1: int, tx0: int, tx1: int) -> None:
         t = self.TILE
@@ -125,6 +126,7 @@ class LensMap:
                 grid[y0:y1, x0:x1, :2] = xn * area[..., None]
                 grid[y0:y1, x0:x1, 2] = area
                 self._ready[ty, tx] = True
+                self._ready_rows[ty][tx] = True
 
     def table(self, box: tuple[int, int, int, int]) -> np.ndarray:
         """The flat ``(H * W, 3)`` table ``(area * xn_x, area * xn_y, area)``, filled at least over
@@ -134,6 +136,15 @@ class LensMap:
         if not self._ready[ty0:ty1, tx0:tx1].all():
             self._fill(ty0, ty1, tx0, tx1)
         return self._tab
+
+    def window(self, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+        """The ``(h * w, 3)`` rows of the table over the window of ``w x h`` pixels whose top-left
+        pixel is ``(x0, y0)``, in the window's raster order (a copy; filled as needed)."""
+        t = self.TILE
+        ty0, ty1, tx0, tx1 = y0 // t, (y0 + h - 1) // t + 1, x0 // t, (x0 + w - 1) // t + 1
+        if not all(all(row[tx0:tx1]) for row in self._ready_rows[ty0:ty1]):
+            self._fill(ty0, ty1, tx0, tx1)
+        return self._tab.reshape(self.cam.height, self.cam.width, 3)[y0 : y0 + h, x0 : x0 + w].reshape(-1, 3)
 
     def lookup(self, gy: np.ndarray, gx: np.ndarray, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
         """``(xn (N, 2), area (N,))`` at the pixels ``(gy, gx)``, all inside ``box = (x0, y0, x1, y1)``."""
@@ -156,9 +167,12 @@ class LensMap:
 
 def redness(img_bgr: np.ndarray) -> np.ndarray:
     """``R - max(G, B)`` saturating at 0 (uint8), as ``R - min(R, max(G, B))`` on the channel views
-    (numpy on the strided channels: measured 2-3x faster than cv2.split + cv2.max + cv2.subtract)."""
-    r = img_bgr[..., 2]
-    return r - np.minimum(r, np.maximum(img_bgr[..., 0], img_bgr[..., 1]))
+    (numpy on the strided channels: measured 2-3x faster than cv2.split + cv2.max + cv2.subtract;
+    R copied once, as it is read twice, and the result written in place: 20 % less again)."""
+    r = img_bgr[..., 2].copy()
+    out = np.maximum(img_bgr[..., 0], img_bgr[..., 1])
+    np.minimum(out, r, out=out)
+    return np.subtract(r, out, out=out)
 
 
 def _label(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
@@ -246,6 +260,16 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
     h, w = mask.shape
     ix0, iy0, ix1, iy1 = inner
     rx0, ry0, rx1, ry1 = max(ix0 - PAD, 0), max(iy0 - PAD, 0), min(ix1 + PAD, w), min(iy1 + PAD, h)
+    # label only the red pixels' bounding box plus the centroid windows' padding (labelling with
+    # statistics costs by the area: a tracking region is mostly background). The crop's corner
+    # moves by even offsets, so that OpenCV's 2 x 2 block labelling numbers the components as on
+    # the whole region; the measurement windows, clipped to the crop, are those clipped to the region.
+    cx, cy, cw, ch = cv2.boundingRect(mask[ry0:ry1, rx0:rx1])
+    if cw == 0:
+        return
+    rx1, ry1 = min(rx0 + cx + cw + _CENTROID_PAD, rx1), min(ry0 + cy + ch + _CENTROID_PAD, ry1)
+    dx, dy = max(cx - _CENTROID_PAD, 0) & ~1, max(cy - _CENTROID_PAD, 0) & ~1
+    rx0, ry0 = rx0 + dx, ry0 + dy
     n, labels, stats, centroids = _label(mask[ry0:ry1, rx0:rx1])
     if n <= 1:
         return
@@ -254,7 +278,7 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
     ox, oy = x0 + rx0, y0 + ry0
     min_area = params.min_area
     max_size = params.max_diameter_px * 1.2
-    cents = centroids.tolist()
+    cents = _uncropped_centroids(centroids, stats, dx, dy)
     for lab, (bx, by, bw, bh, area) in enumerate(stats.tolist()):
         if lab == 0 or area < min_area:
             continue
@@ -266,7 +290,7 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
             continue
         stat = (bx, by, bw, bh, area)
         result = _measure_component(
-            img, rred, labels, background, lab, stat, ox, oy, lens, params, noise_floor_px, cents[lab]
+            img, rred, labels, background, lab, stat, ox, oy, lens, params, noise_floor_px, cents[lab], (dx, dy)
         )
         if result == "shape" and area >= 2 * min_area:
             parts = _split_touching(
@@ -279,6 +303,20 @@ def _search_region(img, red, mask, inner, x0, y0, lens, params, noise_floor_px, 
             rejections.append(Rejection(ox + bx + bw / 2, oy + by + bh / 2, result))
             continue
         blobs.append(result)
+
+
+def _uncropped_centroids(
+    centroids: np.ndarray, stats: np.ndarray, dx: int, dy: int
+) -> list[tuple[float, float]]:
+    """The pixel centroids of ``cv2.connectedComponentsWithStats`` on a crop whose corner is
+    ``(dx, dy)`` in the region, as the same call on the whole region gives them, bit for bit
+    (OpenCV divides the exact coordinate sums by the area; the sums are recovered exactly): a pixel
+    on an angular bin's edge of the coverage centroid stays in its bin."""
+    areas = stats[:, cv2.CC_STAT_AREA].tolist()
+    return [
+        ((round(u * a) + a * dx) / a, (round(v * a) + a * dy) / a) if a else (u, v)
+        for (u, v), a in zip(centroids.tolist(), areas, strict=True)
+    ]
 
 
 SPLIT_LEVELS = (0.5, 0.65, 0.8)
@@ -372,13 +410,15 @@ def _measure_component(
     params: SegmentParams,
     noise_floor_px: float,
     centroid: tuple[float, float] | list[float] | None = None,
+    centroid_origin: tuple[int, int] = (0, 0),
 ) -> Blob | str:
     """Check one component (colour, shape) and measure it: the :class:`Blob`, or the rejection reason.
 
     ``red``/``labels``/``background`` (``labels == 0``) are the searched window (redness, component
     labels), whose top-left pixel is ``(x0, y0)`` in ``img`` (the whole frame, C-contiguous BGR);
     ``stat`` the component's bounding box and area in the window, ``centroid`` its pixel centroid
-    there (``cv2.connectedComponentsWithStats`` gives it; computed when None). Everything is computed
+    there (``cv2.connectedComponentsWithStats`` gives it; computed when None), relative to the pixel
+    ``centroid_origin`` of the window (a crop's offset in the labelled region). Everything is computed
     on the component's bounding box padded by 4 px (a few dozen numpy / OpenCV calls per component,
     whatever its size). The caller switches OpenCV's IPP off (see :data:`_KERNEL`).
 
@@ -406,16 +446,16 @@ def _measure_component(
     sy, sx = by - ay0, bx - ax0
     own_b, red_b = own[sy : sy + bh, sx : sx + bw], red_win[sy : sy + bh, sx : sx + bw]
     if area >= 10:
-        vals = red_b[own_b]
+        vals = red_b[own_b]  # a copy: partitioned in place
         k = int(0.9 * (len(vals) - 1))
-        peak = float(np.partition(vals, k)[k])
+        vals.partition(k)
+        peak = float(vals[k])
     else:
         peak = float(red_b.max())
     core = red_b >= 0.5 * peak
     core &= own_b
     core_u8 = core.view(np.uint8)
-    m = cv2.moments(core_u8, binaryImage=True)
-    area_h = int(m["m00"])
+    area_h = cv2.countNonZero(core_u8)
     pix_b = img[gy0 + sy : gy0 + sy + bh, gx0 + sx : gx0 + sx + bw]
     b, g, r, _ = cv2.mean(pix_b, mask=core_u8 if area_h else own_b.view(np.uint8))
     mx, mn = max(r, g, b), min(r, g, b)
@@ -449,16 +489,13 @@ def _measure_component(
     if math.sqrt(l2 / l1) < min_ratio:
         return "shape"
     if area_h >= 20:
-        hy, hx = np.divmod(np.flatnonzero(core), bw)
         if area_h >= 40:
-            fill = area_h / float((int(hx.max()) - int(hx.min()) + 1) * (int(hy[-1]) - int(hy[0]) + 1))
+            _, _, hw, hh = cv2.boundingRect(core_u8)
+            fill = area_h / float(hw * hh)
             if fill < params.fill_min or (area_h >= 50 and fill > params.fill_max):
                 return "shape"
-        cxx, cyy, cxy = m["mu20"] / area_h + 1 / 12, m["mu02"] / area_h + 1 / 12, m["mu11"] / area_h
-        hdet = cxx * cyy - cxy * cxy
-        dx, dy = hx - m["m10"] / area_h, hy - m["m01"] / area_h
-        maha2 = (cyy / hdet) * dx * dx - (2.0 * cxy / hdet) * dx * dy + (cxx / hdet) * dy * dy
-        if math.sqrt(float(maha2.max())) > params.max_radius_sigma + 1.0 / hdet**0.25:
+        max_maha2, hdet = _max_mahalanobis2(core)
+        if math.sqrt(max_maha2) > params.max_radius_sigma + 1.0 / hdet**0.25:
             return "shape"
     diameter = 2.0 * math.sqrt(area_h / math.pi)
     if diameter >= 8.0:
@@ -476,13 +513,36 @@ def _measure_component(
         mo = cv2.moments(own.view(np.uint8), binaryImage=True)
         cu, cv_ = mo["m10"] / max(mo["m00"], 1.0), mo["m01"] / max(mo["m00"], 1.0)
     else:
-        cu, cv_ = centroid[0] - ax0, centroid[1] - ay0
+        cu, cv_ = centroid[0] - (ax0 + centroid_origin[0]), centroid[1] - (ay0 + centroid_origin[1])
     blob = _coverage_centroid(img, gx0, gy0, red_win, own, free, cu, cv_, lens, noise_floor_px)
     if blob is None:
         return "shape"
     blob.area = area
     blob.bbox = (x0 + bx, y0 + by, bw, bh)
     return blob
+
+
+def _max_mahalanobis2(region: np.ndarray) -> tuple[float, float]:
+    """Largest squared Mahalanobis distance of the pixels of ``region`` (a bool image) from their
+    centre, under their second moments (+ 1/12 px^2 each), and the determinant of those.
+
+    The moments are those of ``cv2.moments(region, binaryImage=True)`` bit for bit (exact coordinate
+    sums, central moments with ``1 / m00``), from the pixels' rows ``(1, u, v, u^2, v^2, u v)``
+    (:func:`_pixel_features`); the distance ``(cyy du^2 - 2 cxy du dv + cxx dv^2) / det`` is a
+    quadratic form expanded onto the same rows (one product for all pixels)."""
+    h, w = region.shape
+    feats = _pixel_features(h, w).take(region.ravel().nonzero()[0], axis=0)
+    m00, m10, m01, m20, m02, m11 = (_ones(len(feats)) @ feats).tolist()
+    inv = 1.0 / m00
+    mu20, mu02, mu11 = m20 - m10 * (m10 * inv), m02 - m01 * (m01 * inv), m11 - m10 * (m01 * inv)
+    cxx, cyy, cxy = mu20 / m00 + 1 / 12, mu02 / m00 + 1 / 12, mu11 / m00
+    hdet = cxx * cyy - cxy * cxy
+    mu, mv = m10 / m00, m01 / m00
+    qa, qb, qc = cyy / hdet, -2.0 * cxy / hdet, cxx / hdet
+    quad = np.array(
+        (qa * mu * mu + qb * mu * mv + qc * mv * mv, -2.0 * qa * mu - qb * mv, -2.0 * qc * mv - qb * mu, qa, qc, qb)
+    )
+    return max(float((feats @ quad).max()), 0.0), hdet
 
 
 def _coverage_centroid(
@@ -509,7 +569,8 @@ def _coverage_centroid(
     centroid; a thresholded redness weight does not (measured: twice the error on JPEG frames).
     The support is the component dilated by one pixel (the anti-aliased and blurred edge).
     Computed on the flat lists of support and ring pixels (raster order each), gathered from the
-    image and the lens table by flat pixel index. The caller switches OpenCV's IPP off.
+    window's pixels, lens table rows (:meth:`LensMap.window`) and pixel features
+    (:func:`_pixel_features`) by window index. The caller switches OpenCV's IPP off.
     """
     h_win, w_win = own.shape
     own_u8 = own.view(np.uint8)
@@ -518,8 +579,8 @@ def _coverage_centroid(
     ring = cv2.dilate(support.view(np.uint8), _KERNEL).view(bool)  # support + ring
     ring &= free
     ring ^= support
-    sup_idx = np.flatnonzero(support)
-    ring_idx = np.flatnonzero(ring)
+    sup_idx = support.ravel().nonzero()[0]
+    ring_idx = ring.ravel().nonzero()[0]
     n_sup, n_ring = len(sup_idx), len(ring_idx)
     if n_ring < 4:
         return None
@@ -531,45 +592,45 @@ def _coverage_centroid(
         thr = np.partition(vals, len(vals) // 2)[len(vals) // 2]
         interior = (own & (red_win >= thr)).view(np.uint8)
     tag = np.array(cv2.mean(pix_win, mask=interior)[:3])
-    # support then ring pixels: window rows/columns and flat indices into the image
+    # support then ring pixels: their window rows (1, u, v, u^2, v^2, u v) and colours
     idx = np.concatenate((sup_idx, ring_idx))
-    ys, xs = np.divmod(idx, w_win)
-    width = img.shape[1]
-    flat = ys * width
-    flat += xs
-    flat += gy0 * width + gx0
+    feats = _pixel_features(h_win, w_win).take(idx, axis=0)
+    pix_all = pix_win.reshape(-1, 3).take(idx, axis=0).astype(np.float64)
     # background per direction from the blob centre: angular bins of the ring
     n_bins = min(max(n_ring // 6, 1), 16)
-    ang = np.arctan2(ys - cv_, xs - cu)
+    ang = np.arctan2(feats[:, 2] - cv_, feats[:, 1] - cu)
     ang += np.pi
     ang *= n_bins / (2 * np.pi)
     bins = ang.astype(np.intp)
     np.minimum(bins, n_bins - 1, out=bins)
-    pix_all = img.reshape(-1, 3).take(flat, axis=0).astype(np.float64)
     pix, ring_pix = pix_all[:n_sup], pix_all[n_sup:]
-    sb, rb = bins[:n_sup], bins[n_sup:]
+    rb = bins[n_sup:]
     counts = np.bincount(rb, minlength=n_bins)
-    rb3 = rb * 3
-    sums = np.bincount(
-        (rb3[:, None] + _RGB).ravel(), weights=ring_pix.ravel(), minlength=3 * n_bins
-    ).reshape(n_bins, 3)
+    # per-bin colour sums: one product with the bins' indicator rows (integer DN: exact sums)
+    sums = (rb == _BIN_IDS[:n_bins]) @ ring_pix
     mean_all = np.add.reduce(sums, axis=0) / n_ring
     if counts.all():
         bin_colour = sums / counts[:, None]
     else:
         bin_colour = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], mean_all)
-    back = bin_colour.take(sb, axis=0)
-    delta = tag - back
-    norm2 = np.einsum("ij,ij->i", delta, delta)
+    # colour axis per direction; the ring's main colour variation projected out of it (see
+    # _background_free_axes): w = <p - B, a> / <T - B, a> is then the coverage whichever mix of the
+    # ring's colours lies under the pixel (the spread from the ring's colours, before they become residuals)
+    spread = _background_spread_direction(ring_pix, mean_all, tag)
+    bin_axis = _background_free_axes(tag - bin_colour, spread)
+    # every pixel minus its direction's background (the ring's: its residual about it, for sigma)
+    back = bin_colour.take(bins, axis=0)
+    pix_all -= back
+    delta = bin_axis.take(bins[:n_sup], axis=0)
+    norm2 = (delta * delta) @ _ONES3
     np.maximum(norm2, 100.0, out=norm2)
-    pix -= back
-    w = np.einsum("ij,ij->i", pix, delta)
+    pix *= delta
+    w = pix @ _ONES3
     w /= norm2
     np.maximum(w, -0.3, out=w)
     np.minimum(w, 1.3, out=w)
     # lens-aware centroid: sum w (area xn_x, area xn_y, area), one product with the lens table rows
-    lens_rows = lens.table((gx0, gy0, gx0 + w_win, gy0 + h_win)).take(flat[:n_sup], axis=0)
-    wax, way, total = (w @ lens_rows).tolist()
+    wax, way, total = (w @ lens.window(gx0, gy0, w_win, h_win).take(sup_idx, axis=0)).tolist()
     # pixel moments: weights (w, max(w, 0), 1) x window-pixel features (1, u, v, u^2, v^2, u v)
     weights = np.empty((3, n_sup))
     weights[0] = w
@@ -579,7 +640,7 @@ def _coverage_centroid(
         (wsum, wu, wv, _, _, _),
         (wps, pu1, pv1, puu, pvv, puv),
         (n1, nu, nv, nuu, nvv, nuv),
-    ) = (weights @ _pixel_features(h_win, w_win).take(sup_idx, axis=0)).tolist()
+    ) = (weights @ feats[:n_sup]).tolist()
     if total <= 0 or wsum <= 0:
         return None
     cn = np.array([wax / total, way / total])
@@ -594,16 +655,17 @@ def _coverage_centroid(
     # its per-direction background, along the tag-background colour axis
     axis = tag - mean_all
     contrast = math.sqrt(float(axis @ axis))
-    axis = axis / max(contrast, 10.0)
+    axis = _background_free_axes(axis[None], spread)[0]
+    axis = axis / max(math.sqrt(float(axis @ axis)), 10.0)
     resid = ring_pix @ axis
-    resid -= (bin_colour @ axis).take(rb)
     sigma_dn = max(1.2533 * float(np.add.reduce(np.abs(resid))) / n_ring, 0.3)
-    half = n_sup // 2
+    half = n_sup // 2  # median of norm2 (not needed in pixel order any more: partitioned in place)
     if n_sup % 2:
-        med = float(np.partition(norm2, half)[half])
+        norm2.partition(half)
+        med = float(norm2[half])
     else:
-        part = np.partition(norm2, [half - 1, half])
-        med = 0.5 * (float(part[half - 1]) + float(part[half]))
+        norm2.partition((half - 1, half))
+        med = 0.5 * (float(norm2[half - 1]) + float(norm2[half]))
     sigma_w = sigma_dn / math.sqrt(med)
     k = sigma_w**2 / wsum**2
     duu = nuu - 2 * pu * nu + pu * pu * n1
@@ -612,6 +674,90 @@ def _coverage_centroid(
     nf = noise_floor_px**2  # + the compression term: find_blobs
     cov = np.array([[k * duu + nf, k * duv], [k * duv, k * dvv + nf]])
     return Blob(uu, vv, cn, diameter, 0, cov, (0, 0, 0, 0), contrast)
+
+
+#: Ring colour spread (DN, standard deviation along its principal colour direction) above which the
+#: coverage weights ignore that direction (:func:`_background_spread_direction`).
+BACKGROUND_SPREAD_DN = 6.0
+#: The tag-background colour axis must keep at least this fraction of its squared length when the
+#: spread direction is projected out of it (the noise of the weights grows as 1 / sqrt(fraction));
+#: below, the ring varies along the tag's own colour and nothing is projected out.
+MIN_AXIS_KEPT = 0.1
+
+
+def _background_spread_direction(ring_pix: np.ndarray, mean_all: np.ndarray, tag: np.ndarray) -> np.ndarray | None:
+    """Unit colour direction along which the ring's pixels vary most, or None when that spread is
+    below :data:`BACKGROUND_SPREAD_DN` (a plain background: sensor and JPEG noise only) or lies so
+    near the tag's colour axis ``tag - mean_all`` that less than :data:`MIN_AXIS_KEPT` of it
+    would be left."""
+    dev = ring_pix - mean_all
+    cov = dev.T @ dev
+    cov /= len(ring_pix)
+    if float(cov.trace()) <= BACKGROUND_SPREAD_DN**2:  # the largest eigenvalue is at most the trace
+        return None
+    top = _largest_eigenpair_3x3(cov)
+    if top is None:  # repeated largest eigenvalue: no closed-form direction, LAPACK picks one
+        lam, vec = np.linalg.eigh(cov)
+        top = float(lam[2]), vec[:, 2]
+    if top[0] <= BACKGROUND_SPREAD_DN**2:
+        return None
+    spread = top[1]
+    axis = tag - mean_all
+    along = float(axis @ spread)
+    norm2 = float(axis @ axis)
+    if norm2 - along * along < MIN_AXIS_KEPT * norm2:
+        return None
+    return spread
+
+
+def _largest_eigenpair_3x3(cov: np.ndarray) -> tuple[float, np.ndarray] | None:
+    """Largest eigenvalue and its unit eigenvector of a symmetric 3x3 matrix in closed form
+    (trigonometric solution of the characteristic cubic, O. K. Smith 1961; the vector as the longest
+    cross product of two rows of ``cov - lam I``), or None when that eigenvalue is (nearly) repeated.
+    Plain floats: a fifth of ``np.linalg.eigh``'s call overhead, once per blob."""
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = cov.tolist()
+    q = (a00 + a11 + a22) / 3.0
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = math.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * (a01 * a01 + a02 * a02 + a12 * a12)) / 6.0)
+    if p <= 1e-12 * max(abs(q), 1.0):
+        return None
+    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
+    r = min(max(det / (2.0 * p**3), -1.0), 1.0)
+    phi = math.acos(r) / 3.0
+    lam = q + 2.0 * p * math.cos(phi)
+    r0 = (a00 - lam, a01, a02)
+    r1 = (a01, a11 - lam, a12)
+    r2 = (a02, a12, a22 - lam)
+    best, best_n2 = None, 0.0
+    for x, y in ((r0, r1), (r0, r2), (r1, r2)):
+        c = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+        n2 = c[0] * c[0] + c[1] * c[1] + c[2] * c[2]
+        if n2 > best_n2:
+            best, best_n2 = c, n2
+    # a (nearly) repeated largest eigenvalue makes every cross product small against p^2: direction ill-defined
+    if best is None or best_n2 <= (1e-6 * p * p) ** 2:
+        return None
+    n = math.sqrt(best_n2)
+    return lam, np.array(best) / n
+
+
+def _background_free_axes(axes: np.ndarray, spread: np.ndarray | None) -> np.ndarray:
+    """Tag-background colour axes ``d = T - B`` (rows) with the ring's spread direction ``n``
+    removed, ``a = d - (d . n) n`` (``d`` itself when ``spread`` is None).
+
+    The ring (1-3 px outside the blob) can hold colours that are not the background right under
+    the blob's edge pixels: a drone's dark arm or body just beyond a gap of room 1-2 px wide is in
+    the ring of the tag's inner side but not under its edge. Against the dark ring colour the
+    room-coloured gap pixels read as 0.3-0.4 tag (the axis is mostly the red channel), which pulled
+    both tags of a drone toward each other by ~0.4 centroid sigma (robustness F14). With ``n``
+    projected out, ``<p - B, a> = c <T - B, a>`` for ``p = c T + (1 - c) (B + s n)`` whatever ``s``:
+    the coverage of a pixel over any mix of the ring's two main colours. The same ``n`` for every
+    direction of the blob: then the directions' axes differ only by the ring colours' differences
+    along ``n``, and colour that JPEG's chroma subsampling moves between directions keeps its
+    weight (a different ``a`` per direction measured +0.07 px toward the arm on JPEG 90 frames)."""
+    if spread is None:
+        return axes
+    return axes - (axes @ spread)[:, None] * spread
 
 
 #: Centroid error floor (px per axis) added in quadrature to the pixel-noise covariance:
@@ -629,9 +775,17 @@ def _coverage_centroid(
 #: over-exposure with clipped channels (brightness 1.8: 1.28), where sigma is too small. (The
 #: previous floor, ``1.0 / d`` fitted at JPEG 80, gave 0.2 without JPEG, 0.7 at 90, 1.8 at 50.)
 #: Checked on other seeds: tests/test_detect_sigma.py.
-FLOOR_EDGE_PX = 0.16
-FLOOR_COMPRESSION = 2.1
-FLOOR_EXPONENT = 0.7
+#: Refitted (same model, same maximum likelihood) after the coverage weights stopped reading a
+#: drone's dark arm beyond a thin gap of room as tag (robustness F14): on the same kind of renderings
+#: (seeds 21-24 at 1-3.5 / 3-8 m, 41 at 0.7-2.5, 42 at 2-5, 43 at 4-8 m; 60 frames each; no JPEG,
+#: 90, 50; 1091 isolated tags) the per-axis centroid error without JPEG fell from 0.062 to 0.019 px
+#: RMS, and the edge term went to 0: it had been that bias (0.16 / 2.1 / 0.7 left JPEG 95 at 0.66).
+#: Per-axis normalized-error RMS with the refit, renderings not fitted (tests/test_detect_sigma.py's
+#: seeds 51-53): JPEG 95 0.79, 70 1.01, 30 with 8 DN noise 0.97, dark room at 80 1.03, equidistant
+#: at 90 0.84; step unknown on JPEG 80 (seeds 21-24) 1.09 for tags of 2.5-6 px, 0.97 for 8-40 px.
+FLOOR_EDGE_PX = 0.0
+FLOOR_COMPRESSION = 2.37
+FLOOR_EXPONENT = 0.73
 #: the JPEG chroma step taken when the frames' compression is unknown: libjpeg's quality 80 table
 #: (mean of the 64 entries), a conservative guess for recorded camera streams
 DEFAULT_COMPRESSION_STEP_DN = 34.7
@@ -674,14 +828,23 @@ def jpeg_chroma_step(data: bytes) -> float | None:
         return None
     return tables.get(1, tables.get(0))
 
-_RGB = np.arange(3)
+_BIN_IDS = np.arange(16)[:, None]
+_ONES3 = np.ones(3)
+_ONES = np.ones(1 << 16)
+
+
+def _ones(n: int) -> np.ndarray:
+    """``n`` ones (a view of a shared vector up to 65536): column sums as one product (of
+    integer-valued features here: exact in any order)."""
+    return _ONES[:n] if n <= len(_ONES) else np.ones(n)
 _FEATURES: dict[int, np.ndarray] = {}
 
 
 def _pixel_features(h: int, w: int) -> np.ndarray:
     """``(1, u, v, u^2, v^2, u v)`` of every pixel of an ``h x w`` window, rows by flat index
-    ``v * w + u``. Cached for windows up to 64 x 64 pixels (tags; at most 16 widths, 3 MB);
-    larger windows (red clutter in a full-frame search) get theirs computed."""
+    ``v * w + u``. Cached for windows up to 64 x 64 pixels (tags and their bounding boxes: one
+    table per width, 64 w rows; 6.4 MB if every width occurs); larger windows (red clutter in a
+    full-frame search) get theirs computed."""
     tab = _FEATURES.get(w)
     if tab is not None and len(tab) >= h * w:
         return tab
@@ -689,8 +852,6 @@ def _pixel_features(h: int, w: int) -> np.ndarray:
     v, u = np.divmod(np.arange((_FEATURE_SIDE if small else h) * w, dtype=np.float64), w)
     tab = np.column_stack([np.ones_like(u), u, v, u * u, v * v, u * v])
     if small:
-        if len(_FEATURES) >= 16:
-            _FEATURES.clear()
         _FEATURES[w] = tab
     return tab
 
