@@ -35,7 +35,7 @@ from __future__ import annotations
 import csv
 import io
 import re
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -140,18 +140,27 @@ def imu_column_names(line: str) -> list[str] | None:
     ones renamed to :data:`IMU_COLUMNS`, or None. The three gyro (and the three accelerometer) columns
     must share one naming, so a header mixing names is not guessed at."""
     plain = [_plain_name(c) for c in line.rstrip("\r\n").split(",")]
+    return _matched_columns(plain, IMU_COLUMNS, [(_GYRO_PREFIXES, IMU_COLUMNS[1:4], "xyz"),
+                                                 (_ACCEL_PREFIXES, IMU_COLUMNS[4:7], "xyz")])
+
+
+def _matched_columns(plain: list[str], columns: Sequence[str],
+                     groups: Sequence[tuple[Sequence[str], Sequence[str], str]]) -> list[str] | None:
+    """``plain`` header cells with the time cell renamed to ``columns[0]`` and, per group ``(prefixes,
+    group_columns, axes)``, the first prefix naming every axis exactly once renamed to ``group_columns``;
+    None unless every one of ``columns`` is matched to its own cell."""
     found: dict[str, int] = {}
     for name in _TIME_NAMES:
         if plain.count(name) == 1:
-            found[IMU_COLUMNS[0]] = plain.index(name)
+            found[columns[0]] = plain.index(name)
             break
-    for prefixes, columns in ((_GYRO_PREFIXES, IMU_COLUMNS[1:4]), (_ACCEL_PREFIXES, IMU_COLUMNS[4:7])):
+    for prefixes, group_columns, axes in groups:
         for pre in prefixes:
-            if all(plain.count(pre + axis) == 1 for axis in "xyz"):
-                for col, axis in zip(columns, "xyz", strict=True):
+            if all(plain.count(pre + axis) == 1 for axis in axes):
+                for col, axis in zip(group_columns, axes, strict=True):
                     found[col] = plain.index(pre + axis)
                 break
-    if len(found) != len(IMU_COLUMNS) or len(set(found.values())) != len(IMU_COLUMNS):
+    if len(found) != len(columns) or len(set(found.values())) != len(columns):
         return None
     names = [f"_column_{i}" for i in range(len(plain))]
     for col, i in found.items():
@@ -290,27 +299,8 @@ def pose_column_names(line: str) -> list[str] | None:
     :data:`POSE_COLUMNS`, or None. The three position (and the four quaternion) columns must share one naming."""
     plain = [_plain_name(c) for c in line.rstrip("\r\n").split(",")]
     plain = [re.sub(r"^(pose_)+", "", c) for c in plain]  # field.pose.position.x -> position_x
-    found: dict[str, int] = {}
-    for name in _TIME_NAMES:
-        if plain.count(name) == 1:
-            found[POSE_COLUMNS[0]] = plain.index(name)
-            break
-    for pre in _POSITION_PREFIXES:
-        if all(plain.count(pre + axis) == 1 for axis in "xyz"):
-            for col, axis in zip(POSE_COLUMNS[1:4], "xyz", strict=True):
-                found[col] = plain.index(pre + axis)
-            break
-    for pre in _QUATERNION_PREFIXES:
-        if all(plain.count(pre + axis) == 1 for axis in "wxyz"):
-            for col, axis in zip(POSE_COLUMNS[4:8], "wxyz", strict=True):
-                found[col] = plain.index(pre + axis)
-            break
-    if len(found) != len(POSE_COLUMNS) or len(set(found.values())) != len(POSE_COLUMNS):
-        return None
-    names = [f"_column_{i}" for i in range(len(plain))]
-    for col, i in found.items():
-        names[i] = col
-    return names
+    return _matched_columns(plain, POSE_COLUMNS, [(_POSITION_PREFIXES, POSE_COLUMNS[1:4], "xyz"),
+                                                  (_QUATERNION_PREFIXES, POSE_COLUMNS[4:8], "wxyz")])
 
 
 def pose_csv_names(path: Path) -> list[str]:
