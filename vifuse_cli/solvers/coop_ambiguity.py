@@ -37,7 +37,10 @@ error above ``OUTLIER_CHI2`` x noise scale^2 at the reported answer), then, when
 every ray's squared error capped there (a truncated quadratic), so points with different outliers compare on the
 same data. It does not model the IMU white noise and bias walks ML adds as further unknowns (coop_imu_modes):
 without them the cost is stiffer, its alternatives fit no better than under ML's model, and the check errs toward
-``ok``. Unknowns ``(xi_A, eta_A, dphi, z_1, z_2)`` with ``R_A <- exp([dphi]x) R_A`` as in coop_ml;
+``ok``. When ML estimated the gyro biases (no static segment), the model is built on the window re-integrated at
+ML's estimates (:func:`gyro_bias_state`, coop_ml.rebias_window): known there, not unknowns; on the biased window
+itself the model is wrong by the bias (the basin minimum moves thousands in chi-square away from ML's answer).
+Unknowns ``(xi_A, eta_A, dphi, z_1, z_2)`` with ``R_A <- exp([dphi]x) R_A`` as in coop_ml;
 Levenberg-Marquardt with analytic Jacobians (:func:`evaluate`).
 
 Cost. Every start's linear unknowns (translation and biases: they enter the rays linearly) are first solved at its
@@ -78,6 +81,7 @@ from vifuse_cli.solvers.coop_ml import (
     SIGMA_FLOOR,
     _exp_vector,
     bias_integrals,
+    rebias_window,
     start_unknowns,
     yaw_sweep_starts,
 )
@@ -740,6 +744,15 @@ def _same(a: Minimum, b: Minimum) -> bool:
     return _in_basin(a.xi, a.eta, a.rot, a.information, b)
 
 
+def gyro_bias_state(sol: Solution) -> Array | None:
+    """Each drone's gyro bias (2, 3) ml converged to when it estimated them (``extra["gyro_bias_estimated"]``,
+    ``gyro_bias_1`` / ``gyro_bias_2``: total biases in each body frame), else None."""
+    if not sol.extra.get("gyro_bias_estimated") or "gyro_bias_1" not in sol.extra:
+        return None
+    gyro = np.stack([np.asarray(sol.extra["gyro_bias_1"], float), np.asarray(sol.extra["gyro_bias_2"], float)])
+    return gyro if np.all(np.isfinite(gyro)) and np.any(gyro) else None
+
+
 def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str, Solution] | None = None,
                     bias_sigma: float | None = None) -> AmbiguityReport | None:
     """Multi-start profile check of the ML solution ``sol`` of ``window`` (see the module docstring).
@@ -749,8 +762,13 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
     Starts: the reported answer (its basin), :func:`heading_starts`, :func:`coop_ml.yaw_sweep_starts` and
     ``closed_forms`` (other methods' solutions of the window), each once (starts within START_SEPARATION in
     rotation of one tried are skipped). ``bias_sigma``: the accelerometer biases' prior sigma when ML estimated
-    them (``sol.extra["accel_bias_estimated"]``; default coop_ml's prior). Returns None when there is nothing to
-    check (``sol`` not ok, no covariance, or the rotation fixed by synchronized pairs: :func:`applies`).
+    them (``sol.extra["accel_bias_estimated"]``; default coop_ml's prior). When ml estimated the gyro biases
+    (:func:`gyro_bias_state`) the model is built on ``window`` re-integrated at ml's estimates
+    (:func:`coop_ml.rebias_window`): the gyro biases are then known, not unknowns, of the model (right to first order
+    about ml's answer; an alternative minimum that needs other gyro biases fits no better than it would with them
+    free, so the check errs toward ``ok`` there, as with the IMU noise modes). Returns None when there is nothing to
+    check (``sol`` not ok, no covariance, or the rotation fixed by synchronized pairs: :func:`applies`); raises
+    ValueError when the window cannot be re-integrated (times before its start).
     """
     if sol.status != "ok" or sol.covariance is None or not applies(window):
         return None
@@ -758,6 +776,9 @@ def ambiguity_check(window: CoopWindow, sol: Solution, closed_forms: Mapping[str
         return None
     if bias_sigma is None and sol.extra.get("accel_bias_estimated"):
         bias_sigma = ACCEL_BIAS_PRIOR_SIGMA
+    gyro = gyro_bias_state(sol)
+    if gyro is not None:  # the model at ml's gyro biases (the window ml's answer was made with, to first order)
+        window = rebias_window(window, gyro)
     unk = start_unknowns(window, sol)
     try:
         cov_inv = np.linalg.inv(np.asarray(sol.covariance, float))
