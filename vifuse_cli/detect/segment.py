@@ -645,15 +645,15 @@ def _coverage_centroid(
     norm2 = np.dot(delta * delta, _ONES3)
     np.maximum(norm2, 100.0, out=norm2)
     pix *= delta
-    w = np.dot(pix, _ONES3)
+    # the weights go straight into the first row of the moment weights (w, max(w, 0), 1) below
+    weights = np.empty((3, n_sup))
+    w = np.dot(pix, _ONES3, out=weights[0])
     w /= norm2
     np.maximum(w, -0.3, out=w)
     np.minimum(w, 1.3, out=w)
     # lens-aware centroid: sum w (area xn_x, area xn_y, area), one product with the lens table rows
     wax, way, total = np.dot(w, lens.rows(gx0, gy0, w_win, h_win, sup_idx)).tolist()
     # pixel moments: weights (w, max(w, 0), 1) x window-pixel features (1, u, v, u^2, v^2, u v)
-    weights = np.empty((3, n_sup))
-    weights[0] = w
     np.maximum(w, 0.0, out=weights[1])
     weights[2] = 1.0
     (
@@ -759,7 +759,7 @@ def _largest_eigenpair_3x3(cov: np.ndarray) -> tuple[float, np.ndarray] | None:
     if best is None or best_n2 <= (1e-6 * p * p) ** 2:
         return None
     n = math.sqrt(best_n2)
-    return lam, np.array(best) / n
+    return lam, np.array((best[0] / n, best[1] / n, best[2] / n))
 
 
 def _background_free_axes(axes: np.ndarray, spread: np.ndarray | None) -> np.ndarray:
