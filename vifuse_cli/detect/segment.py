@@ -519,7 +519,7 @@ def _measure_component(
         # four-fold symmetry (boxes): |sum w z^4| / (sum w |z|^2)^2, z = x + iy
         dxp = (_ARANGE[:bw] - ms["m10"] / wt)[:, None] ** _POW  # (bw, 5)
         dyp = (_ARANGE[:bh] - ms["m01"] / wt)[:, None] ** _POW  # (bh, 5)
-        mom = np.dot(np.dot(dyp.T, w), dxp)  # mom[q, p] = sum w dx^p dy^q
+        mom = dyp.T.dot(w).dot(dxp)  # mom[q, p] = sum w dx^p dy^q
         re4 = mom[0, 4] - 6.0 * mom[2, 2] + mom[4, 0]
         im4 = 4.0 * (mom[1, 3] - mom[3, 1])
         c4 = math.hypot(re4, im4) * wt / (mom[0, 2] + mom[2, 0]) ** 2
@@ -549,7 +549,7 @@ def _max_mahalanobis2(region: np.ndarray) -> tuple[float, float]:
     quadratic form expanded onto the same rows (one product for all pixels)."""
     h, w = region.shape
     feats = _pixel_features(h, w).take(region.ravel().nonzero()[0], axis=0)
-    m00, m10, m01, m20, m02, m11 = np.dot(_ones(len(feats)), feats).tolist()
+    m00, m10, m01, m20, m02, m11 = _ones(len(feats)).dot(feats).tolist()
     inv = 1.0 / m00
     mu20, mu02, mu11 = m20 - m10 * (m10 * inv), m02 - m01 * (m01 * inv), m11 - m10 * (m01 * inv)
     cxx, cyy, cxy = mu20 / m00 + 1 / 12, mu02 / m00 + 1 / 12, mu11 / m00
@@ -559,7 +559,7 @@ def _max_mahalanobis2(region: np.ndarray) -> tuple[float, float]:
     quad = np.array(
         (qa * mu * mu + qb * mu * mv + qc * mv * mv, -2.0 * qa * mu - qb * mv, -2.0 * qc * mv - qb * mu, qa, qc, qb)
     )
-    return max(float(np.dot(feats, quad).max()), 0.0), hdet
+    return max(float(feats.dot(quad).max()), 0.0), hdet
 
 
 def _coverage_centroid(
@@ -628,7 +628,7 @@ def _coverage_centroid(
     sums = np.empty((n_bins, 3))
     for c in range(3):
         sums[:, c] = np.bincount(rb, ring_pix[:, c], n_bins)
-    mean_all = np.dot(_ones(n_bins), sums) / n_ring  # exact: integer-valued sums
+    mean_all = _ones(n_bins).dot(sums) / n_ring  # exact: integer-valued sums
     if counts.all():
         bin_colour = sums / counts[:, None]
     else:
@@ -642,17 +642,17 @@ def _coverage_centroid(
     back = bin_colour.take(bins, axis=0)
     pix_all -= back
     delta = bin_axis.take(bins[:n_sup], axis=0)
-    norm2 = np.dot(delta * delta, _ONES3)
+    norm2 = (delta * delta).dot(_ONES3)
     np.maximum(norm2, 100.0, out=norm2)
     pix *= delta
     # the weights go straight into the first row of the moment weights (w, max(w, 0), 1) below
     weights = np.empty((3, n_sup))
-    w = np.dot(pix, _ONES3, out=weights[0])
+    w = pix.dot(_ONES3, out=weights[0])
     w /= norm2
     np.maximum(w, -0.3, out=w)
     np.minimum(w, 1.3, out=w)
     # lens-aware centroid: sum w (area xn_x, area xn_y, area), one product with the lens table rows
-    wax, way, total = np.dot(w, lens.rows(gx0, gy0, w_win, h_win, sup_idx)).tolist()
+    wax, way, total = w.dot(lens.rows(gx0, gy0, w_win, h_win, sup_idx)).tolist()
     # pixel moments: weights (w, max(w, 0), 1) x window-pixel features (1, u, v, u^2, v^2, u v)
     np.maximum(w, 0.0, out=weights[1])
     weights[2] = 1.0
@@ -660,7 +660,7 @@ def _coverage_centroid(
         (wsum, wu, wv, _, _, _),
         (wps, pu1, pv1, puu, pvv, puv),
         (n1, nu, nv, nuu, nvv, nuv),
-    ) = np.dot(weights, feats[:n_sup]).tolist()
+    ) = weights.dot(feats[:n_sup]).tolist()
     if total <= 0 or wsum <= 0:
         return None
     cn = np.array([wax / total, way / total])
@@ -674,11 +674,11 @@ def _coverage_centroid(
     # centroid covariance: d c / d w_i = (x_i - c) / W; weight noise from the ring's spread about
     # its per-direction background, along the tag-background colour axis
     axis = tag - mean_all
-    contrast = math.sqrt(float(np.dot(axis, axis)))
+    contrast = math.sqrt(float(axis.dot(axis)))
     if spread is not None:  # _background_free_axes of this one axis
-        axis -= float(np.dot(axis, spread)) * spread
-    axis /= max(math.sqrt(float(np.dot(axis, axis))), 10.0)
-    resid = np.dot(ring_pix, axis)
+        axis -= float(axis.dot(spread)) * spread
+    axis /= max(math.sqrt(float(axis.dot(axis))), 10.0)
+    resid = ring_pix.dot(axis)
     sigma_dn = max(1.2533 * float(np.add.reduce(np.abs(resid))) / n_ring, 0.3)
     half = n_sup // 2  # median of norm2 (not needed in pixel order any more: partitioned in place)
     if n_sup % 2:
@@ -712,7 +712,7 @@ def _background_spread_direction(ring_pix: np.ndarray, mean_all: np.ndarray, tag
     near the tag's colour axis ``tag - mean_all`` that less than :data:`MIN_AXIS_KEPT` of it
     would be left."""
     dev = ring_pix - mean_all
-    cov = np.dot(dev.T, dev)
+    cov = dev.T.dot(dev)
     cov /= len(ring_pix)
     if float(cov.trace()) <= BACKGROUND_SPREAD_DN**2:  # the largest eigenvalue is at most the trace
         return None
@@ -724,8 +724,8 @@ def _background_spread_direction(ring_pix: np.ndarray, mean_all: np.ndarray, tag
         return None
     spread = top[1]
     axis = tag - mean_all
-    along = float(np.dot(axis, spread))
-    norm2 = float(np.dot(axis, axis))
+    along = float(axis.dot(spread))
+    norm2 = float(axis.dot(axis))
     if norm2 - along * along < MIN_AXIS_KEPT * norm2:
         return None
     return spread
@@ -778,7 +778,7 @@ def _background_free_axes(axes: np.ndarray, spread: np.ndarray | None) -> np.nda
     weight (a different ``a`` per direction measured +0.07 px toward the arm on JPEG 90 frames)."""
     if spread is None:
         return axes
-    return axes - np.dot(axes, spread)[:, None] * spread
+    return axes - axes.dot(spread)[:, None] * spread
 
 
 #: Centroid error floor (px per axis) added in quadrature to the pixel-noise covariance:
@@ -849,8 +849,9 @@ def jpeg_chroma_step(data: bytes) -> float | None:
         return None
     return tables.get(1, tables.get(0))
 
-#: Small products on the per-blob paths are written ``np.dot``: the same BLAS call as ``@`` for these
-#: 1-D / 2-D float arrays (bit for bit), without the matmul gufunc's ~1 us of dispatch per call.
+#: Small products on the per-blob paths are written ``a.dot(b)``: the same BLAS call as ``@`` for these
+#: 1-D / 2-D float arrays (bit for bit), without the matmul gufunc's dispatch (~1-2 us a call on
+#: arrays of a few hundred elements) nor ``np.dot``'s array-function dispatcher (~0.5 us).
 _ONES3 = np.ones(3)
 _ONES = np.ones(1 << 16)
 
