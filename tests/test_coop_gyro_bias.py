@@ -13,7 +13,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from vifuse_cli.geometry import quat_to_matrix, rotation_error_deg, so3_exp, so3_log
+from tests.test_coop_bias import _errors
+from vifuse_cli.geometry import quat_to_matrix, so3_exp, so3_log
 from vifuse_cli.imu.gyro_bias import rebias_grid
 from vifuse_cli.imu.preintegration import integrate_flight
 from vifuse_cli.simulate.trajectory import random_flight
@@ -44,13 +45,6 @@ GYRO = np.array([[0.02, -0.025, 0.015], [-0.018, 0.03, 0.022]])
 @pytest.fixture(scope="module")
 def flight():
     return random_flight(np.random.default_rng(11))
-
-
-def _errors(sol, truth) -> tuple[float, float, float]:
-    p, v, r = truth
-    return (float(np.linalg.norm(sol.position - p) / np.linalg.norm(p)),
-            float(np.linalg.norm(sol.velocity - v) / np.linalg.norm(v)),
-            float(np.radians(rotation_error_deg(sol.rotation, r))))
 
 
 def _biased_gyro_windows(flight, agent: str, t0: float, grid: np.ndarray, bias: np.ndarray):
